@@ -1,0 +1,25 @@
+"""Resource limits for one job (configurable; exceeding one is a coded error)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_file_bytes: int = 512 * 1024 * 1024
+    max_vertices: int = 5_000_000
+    max_joints: int = 4096
+    max_animation_samples: int = 50_000_000
+    """Frames x joints, summed over clips."""
+    load_seconds: float = 300.0
+    """Wall time allowed to the child process that reads a file."""
+    load_memory_bytes: int = 8 * 1024 * 1024 * 1024
+    """Address-space limit of that child process."""
+
+    def check(self, what: str, value: int, limit: int, pointer: str = "", file: str = "") -> None:
+        from worker.issues import CapfitError
+
+        if value > limit:
+            raise CapfitError("IMPORT_LIMIT_EXCEEDED", pointer, file, what=what, value=value,
+                              limit=limit)

@@ -1,0 +1,434 @@
+"""The one rig model: plain dataclasses of numpy arrays.
+
+Importers return a :class:`Rig`; the USD writer and the fitter read only a :class:`Rig`.
+All spatial data is in one *rig space*: the source scene's world space after the importer's
+unit/axis handling (see :attr:`Rig.meters_per_unit`, :attr:`Rig.up_axis`). Matrices follow
+:mod:`worker.core.transforms` (column vectors; quaternions ``x, y, z, w``).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core import transforms as tf
+from worker.issues import CapfitError, Issue, issue
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int32]
+
+
+@dataclass
+class Skeleton:
+    """Joints ordered parents-first.
+
+    Attributes
+    ----------
+    names : list of str, length j
+        Original joint names from the source file (``mixamorig:Hips``), or stable generated
+        names (``joint_12``) where the source has none.
+    paths : list of str, length j
+        UsdSkel joint paths built from valid identifiers (``mixamorig_Hips/mixamorig_Spine``).
+    parents : (j,) int32
+        Parent joint index, ``-1`` for a root. ``parents[i] < i``.
+    bind_world : (j, 4, 4) float64
+        Joint-to-rig-space transforms at bind time (skin cluster bind matrices, inverses of
+        glTF inverse bind matrices) -- not the rest pose.
+    rest_local : (j, 4, 4) float64
+        Joint-to-parent transforms of the rest pose (for roots: joint-to-rig-space).
+    """
+
+    names: list[str]
+    paths: list[str]
+    parents: IntArray
+    bind_world: FloatArray
+    rest_local: FloatArray
+
+    @property
+    def joint_count(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def rest_world(self) -> FloatArray:
+        """(j, 4, 4) rest-pose joint-to-rig-space transforms."""
+        return tf.world_from_local(self.rest_local, self.parents)
+
+    def bind_positions(self) -> FloatArray:
+        """(j, 3) joint origins at bind pose."""
+        return self.bind_world[:, :3, 3].copy()
+
+    def children(self) -> list[list[int]]:
+        kids: list[list[int]] = [[] for _ in self.names]
+        for j, p in enumerate(self.parents):
+            if p >= 0:
+                kids[int(p)].append(j)
+        return kids
+
+    def ancestors(self, joint: int) -> list[int]:
+        """Indices from ``joint``'s parent up to its root."""
+        chain = []
+        p = int(self.parents[joint])
+        while p >= 0:
+            chain.append(p)
+            p = int(self.parents[p])
+        return chain
+
+
+@dataclass
+class Mesh:
+    """One mesh bound to the skeleton.
+
+    Attributes
+    ----------
+    name : str
+    points : (n, 3) float64
+        Mesh-space points at bind time.
+    face_vertex_counts : (f,) int32
+    face_vertex_indices : (sum(counts),) int32
+    joint_indices : (n, k) int32
+        Skeleton joint indices of every source influence, padded with 0 (weight 0). ``k`` is
+        the largest influence count in the source -- nothing is pruned here.
+    joint_weights : (n, k) float64
+        Matching weights; rows sum to 1 (renormalized by :func:`validate_rig`).
+    geom_bind : (4, 4) float64
+        Mesh-space to rig-space transform at bind time (UsdSkel ``geomBindTransform``).
+    rigid_joint : int or None
+        Set for a mesh with no skin that is parented to a joint: it is bound rigidly to that
+        joint (``k == 1``, weight 1), as robots and props are built.
+    """
+
+    name: str
+    points: FloatArray
+    face_vertex_counts: IntArray
+    face_vertex_indices: IntArray
+    joint_indices: IntArray
+    joint_weights: FloatArray
+    geom_bind: FloatArray = field(default_factory=lambda: np.eye(4))
+    rigid_joint: int | None = None
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.points)
+
+    @property
+    def influences_per_vertex(self) -> int:
+        return int(self.joint_indices.shape[1])
+
+    def bind_points(self) -> FloatArray:
+        """(n, 3) points in rig space at bind pose."""
+        return tf.transform_points(self.geom_bind, self.points)
+
+
+@dataclass
+class Animation:
+    """One clip: per-frame local TRS of every joint (non-animated joints hold their rest pose).
+
+    Attributes
+    ----------
+    name : str
+    fps : float
+    start_frame : float
+        Frame number of the first sample; sample ``i`` is at frame ``start_frame + i``.
+    translations : (frames, j, 3) float64
+    rotations : (frames, j, 4) float64, quaternions ``(x, y, z, w)``
+    scales : (frames, j, 3) float64
+    """
+
+    name: str
+    fps: float
+    start_frame: float
+    translations: FloatArray
+    rotations: FloatArray
+    scales: FloatArray
+
+    @property
+    def frame_count(self) -> int:
+        return int(self.translations.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last sample."""
+        return max(self.frame_count - 1, 0) / self.fps
+
+    def local_matrices(self, frames: slice | Sequence[int] | None = None) -> FloatArray:
+        """(frames, j, 4, 4) local transforms."""
+        sel = slice(None) if frames is None else frames
+        return tf.compose_trs(self.translations[sel], self.rotations[sel], self.scales[sel])
+
+    def world_matrices(self, parents: IntArray, frames: slice | Sequence[int] | None = None
+                       ) -> FloatArray:
+        """(frames, j, 4, 4) joint-to-rig-space transforms."""
+        return tf.world_from_local(self.local_matrices(frames), parents)
+
+
+@dataclass
+class Rig:
+    """Everything capfit knows about one character file."""
+
+    skeleton: Skeleton
+    meshes: list[Mesh]
+    animations: list[Animation] = field(default_factory=list)
+    up_axis: str = "Y"
+    meters_per_unit: float = 1.0
+    source_path: str = ""
+    source_format: str = ""
+    source_app: str = ""
+    notes: list[Issue] = field(default_factory=list)
+    """Non-fatal findings of the importer (coded issues)."""
+
+    def bind_points(self) -> FloatArray:
+        """(N, 3) all mesh points at bind pose in rig space, meshes concatenated."""
+        if not self.meshes:
+            return np.zeros((0, 3))
+        return np.concatenate([m.bind_points() for m in self.meshes])
+
+    def height(self) -> float:
+        """Extent of the bind-pose mesh along the up axis, in rig units (joints if no mesh)."""
+        pts = self.bind_points()
+        if len(pts) == 0:
+            pts = self.skeleton.bind_positions()
+        if len(pts) == 0:
+            return 0.0
+        axis = {"X": 0, "Y": 1, "Z": 2}[self.up_axis]
+        extent = float(np.ptp(pts[:, axis]))
+        # A lying-down or flat rig: fall back to the bounding-box diagonal.
+        return extent if extent > 0 else float(np.linalg.norm(np.ptp(pts, axis=0)))
+
+
+# --------------------------------------------------------------------------------------------
+# Building a skeleton from unordered source joints
+# --------------------------------------------------------------------------------------------
+
+_INVALID = re.compile(r"[^A-Za-z0-9_]")
+
+
+def valid_identifier(name: str) -> str:
+    """The same result as ``pxr.Tf.MakeValidIdentifier`` (checked in the tests), without pxr."""
+    if not name:
+        return "_"
+    encoded = name.encode("utf-8").decode("latin-1")  # one char per UTF-8 byte, as Tf does
+    out = _INVALID.sub("_", encoded)
+    return "_" + out[1:] if out[0].isdigit() else out
+
+
+def parents_first_order(parents: Sequence[int]) -> list[int]:
+    """A permutation (new position -> old index) that puts every parent before its children.
+
+    Siblings keep their source order, so the result is stable. Raises
+    ``SKIN_SKELETON_CYCLE`` for a cyclic hierarchy.
+    """
+    count = len(parents)
+    children: list[list[int]] = [[] for _ in range(count)]
+    roots = []
+    for j, p in enumerate(parents):
+        if p < 0:
+            roots.append(j)
+        elif p >= count:
+            raise CapfitError("SKIN_JOINT_INDEX_OUT_OF_RANGE", f"joint {j}", index=p, count=count)
+        else:
+            children[p].append(j)
+    order: list[int] = []
+    stack = list(reversed(roots))
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children[j]))
+    if len(order) != count:
+        raise CapfitError("SKIN_SKELETON_CYCLE", "joints " + ", ".join(
+            str(j) for j in sorted(set(range(count)) - set(order))[:5]))
+    return order
+
+
+def joint_paths(names: Sequence[str], parents: Sequence[int]) -> list[str]:
+    """UsdSkel joint paths (``Hips/Spine``) of parents-first joints, unique among siblings."""
+    paths: list[str] = []
+    taken: dict[int, set[str]] = {}
+    for j, (name, parent) in enumerate(zip(names, parents, strict=True)):
+        base = valid_identifier(name or f"joint_{j}")
+        siblings = taken.setdefault(int(parent), set())
+        token, n = base, 1
+        while token in siblings:
+            token = f"{base}_{n}"
+            n += 1
+        siblings.add(token)
+        paths.append(token if parent < 0 else f"{paths[parent]}/{token}")
+    return paths
+
+
+def build_skeleton(
+    names: Sequence[str],
+    parents: Sequence[int],
+    rest_local: NDArray[np.floating],
+    bind_world: NDArray[np.floating] | None = None,
+    has_bind: NDArray[np.bool_] | None = None,
+) -> tuple[Skeleton, NDArray[np.int64], list[Issue]]:
+    """Order source joints parents-first and fill in missing bind transforms.
+
+    Parameters
+    ----------
+    names : length j sequence of str
+    parents : length j sequence of int, source indices, -1 for roots
+    rest_local : (j, 4, 4) float
+    bind_world : (j, 4, 4) float, optional
+        Bind transforms where the source has them.
+    has_bind : (j,) bool, optional
+        Which rows of ``bind_world`` are real; the others are derived from the nearest bound
+        ancestor and the rest pose (a joint with no skin cluster, e.g. an end bone).
+
+    Returns
+    -------
+    skeleton : Skeleton
+    new_index : (j,) int64
+        ``new_index[source_index]`` is the joint's index in ``skeleton``.
+    notes : list of Issue
+    """
+    count = len(names)
+    order = parents_first_order(list(parents))
+    new_index = np.zeros(count, dtype=np.int64)
+    new_index[order] = np.arange(count)
+    new_parents = np.array(
+        [new_index[parents[j]] if parents[j] >= 0 else -1 for j in order], dtype=np.int32)
+    rest = np.asarray(rest_local, dtype=np.float64)[order]
+    if bind_world is None:
+        bind = tf.world_from_local(rest, new_parents)
+        known = np.zeros(count, dtype=bool)
+    else:
+        bind = np.asarray(bind_world, dtype=np.float64)[order].copy()
+        known = (np.ones(count, dtype=bool) if has_bind is None
+                 else np.asarray(has_bind, dtype=bool)[order])
+    notes: list[Issue] = []
+    missing = int(count - known.sum())
+    if bind_world is not None and missing:
+        # Derive from the parent's bind: bind(j) = bind(parent) @ rest_local(j).
+        for j in range(count):
+            if not known[j]:
+                p = new_parents[j]
+                bind[j] = rest[j] if p < 0 else bind[p] @ rest[j]
+        if missing and has_bind is not None and missing < count:
+            notes.append(issue("SKIN_MISSING_BIND_TRANSFORM", count=missing))
+    ordered_names = [names[j] or f"joint_{j}" for j in order]
+    skeleton = Skeleton(
+        names=ordered_names,
+        paths=joint_paths(ordered_names, new_parents.tolist()),
+        parents=new_parents,
+        bind_world=bind,
+        rest_local=rest,
+    )
+    return skeleton, new_index, notes
+
+
+# --------------------------------------------------------------------------------------------
+# Validation and normalization
+# --------------------------------------------------------------------------------------------
+
+
+def validate_rig(rig: Rig) -> Rig:
+    """Check a freshly imported rig; raise coded errors, renormalize weights.
+
+    Raises ``SKIN_NO_SKELETON``, ``SKIN_NO_SKINNED_MESH``, ``IMPORT_NON_FINITE``,
+    ``SKIN_JOINT_INDEX_OUT_OF_RANGE``, ``SKIN_NEGATIVE_WEIGHT``, ``SKIN_ZERO_WEIGHTS``,
+    ``SKIN_BAD_BIND_TRANSFORM``. Returns the rig with weights renormalized (a note says how
+    many rows needed it).
+    """
+    skel = rig.skeleton
+    file = rig.source_path
+    if skel.joint_count == 0:
+        raise CapfitError("SKIN_NO_SKELETON", file=file)
+    if not rig.meshes:
+        raise CapfitError("SKIN_NO_SKINNED_MESH", file=file)
+    for what, arr in (("bind transforms", skel.bind_world), ("rest transforms", skel.rest_local)):
+        if not np.isfinite(arr).all():
+            bad = int(np.nonzero(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))[0][0])
+            raise CapfitError("IMPORT_NON_FINITE", f"joint {skel.names[bad]}", file, what=what)
+    dets = np.linalg.det(skel.bind_world[:, :3, :3])
+    if (np.abs(dets) < 1e-18).any():
+        bad = int(np.nonzero(np.abs(dets) < 1e-18)[0][0])
+        raise CapfitError("SKIN_BAD_BIND_TRANSFORM", f"joint {skel.names[bad]}", file)
+    for anim in rig.animations:
+        for what, arr in (("translations", anim.translations), ("rotations", anim.rotations),
+                          ("scales", anim.scales)):
+            if not np.isfinite(arr).all():
+                raise CapfitError("IMPORT_NON_FINITE", f"animation {anim.name}", file,
+                                  what=f"animation {what}")
+    meshes = []
+    renormalized = 0
+    for mesh in rig.meshes:
+        where = f"mesh {mesh.name}"
+        if not np.isfinite(mesh.points).all():
+            row = int(np.nonzero(~np.isfinite(mesh.points).all(axis=1))[0][0])
+            raise CapfitError("IMPORT_NON_FINITE", f"{where} point {row}", file, what="points")
+        if not np.isfinite(mesh.geom_bind).all():
+            raise CapfitError("IMPORT_NON_FINITE", where, file, what="mesh transform")
+        idx, wts = mesh.joint_indices, mesh.joint_weights
+        if idx.ndim != 2 or wts.shape != idx.shape or len(idx) != len(mesh.points):
+            raise CapfitError("SKIN_INFLUENCE_SHAPE", where, file, shape=f"{idx.shape}/{wts.shape}",
+                              expected=f"({len(mesh.points)}, k) for both")
+        if not np.isfinite(wts).all():
+            raise CapfitError("IMPORT_NON_FINITE", where, file, what="skin weights")
+        used = wts != 0
+        out_of_range = used & ((idx < 0) | (idx >= skel.joint_count))
+        if out_of_range.any():
+            v, c = (int(a[0]) for a in np.nonzero(out_of_range))
+            raise CapfitError("SKIN_JOINT_INDEX_OUT_OF_RANGE", f"{where} vertex {v}", file,
+                              index=int(idx[v, c]), count=skel.joint_count)
+        if (wts < 0).any():
+            v, c = (int(a[0]) for a in np.nonzero(wts < 0))
+            raise CapfitError("SKIN_NEGATIVE_WEIGHT", f"{where} vertex {v}", file,
+                              value=float(wts[v, c]))
+        sums = wts.sum(axis=1)
+        zero = sums <= 0
+        if zero.any():
+            first = int(np.nonzero(zero)[0][0])
+            raise CapfitError("SKIN_ZERO_WEIGHTS", f"{where} vertex {first}", file,
+                              count=int(zero.sum()))
+        off = np.abs(sums - 1.0) > 1e-6
+        renormalized += int(off.sum())
+        clean_idx = np.where(used, idx, 0).astype(np.int32)
+        meshes.append(replace(mesh, joint_indices=clean_idx,
+                              joint_weights=(wts / sums[:, None]).astype(np.float64)))
+    notes = list(rig.notes)
+    if renormalized:
+        notes.append(issue("SKIN_WEIGHTS_NOT_NORMALIZED", count=renormalized, file=file))
+    return replace(rig, meshes=meshes, notes=notes)
+
+
+def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:
+    """Move a uniform scale shared by every joint out of the joints and into the stage units.
+
+    Files often put the unit scale on a non-joint ancestor (Blender's ``Armature`` at 0.01):
+    folded into the root joints it would land in SkelAnimation ``scales``, which USD stores at
+    half precision (0.01 -> 0.0100021, a 2e-4 relative error). When every bind transform has
+    the same uniform scale ``s``, rig space is rescaled by ``1/s`` (so joints carry unit
+    scale) and ``meters_per_unit`` is multiplied by ``s``. Otherwise the rig is returned as is.
+    """
+    skel = rig.skeleton
+    scale = tf.uniform_scale_of(skel.bind_world)
+    s = float(np.median(scale))
+    if abs(s - 1.0) < tolerance or not np.allclose(scale, s, rtol=1e-5):
+        return rig
+    roots = skel.parents < 0
+    root_rest_scale = tf.uniform_scale_of(skel.rest_local[roots])
+    if not np.allclose(root_rest_scale, s, rtol=1e-5):
+        return rig
+    for anim in rig.animations:
+        if not np.allclose(np.abs(anim.scales[:, roots]), s, rtol=1e-4):
+            return rig
+    inv = np.diag([1 / s, 1 / s, 1 / s, 1.0])
+    rest = skel.rest_local.copy()
+    rest[roots] = inv @ rest[roots]
+    new_skel = replace(skel, bind_world=inv @ skel.bind_world, rest_local=rest)
+    meshes = [replace(m, geom_bind=inv @ m.geom_bind) for m in rig.meshes]
+    anims = []
+    for anim in rig.animations:
+        t, sc = anim.translations.copy(), anim.scales.copy()
+        t[:, roots] /= s
+        sc[:, roots] /= s
+        anims.append(replace(anim, translations=t, scales=sc))
+    return replace(rig, skeleton=new_skel, meshes=meshes, animations=anims,
+                   meters_per_unit=rig.meters_per_unit * s)

@@ -1,0 +1,126 @@
+"""File formats, isolated from the core: importers keyed by suffix, each returning a Rig.
+
+Every importer module exports ``LOADERS = {"suffix": load_function}`` where
+``load_function(path: Path, limits: Limits) -> Rig``. Third-party importers register the same
+mapping through the ``capfit.importers`` entry-point group. :func:`load_rig` is the one entry
+point: it checks the path, picks the loader, runs it (in a child process where the loader
+asks for isolation), validates the rig and turns every failure into a coded error.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from worker.core.limits import Limits
+from worker.core.rig import Rig, validate_rig
+from worker.issues import CapfitError
+
+Loader = Callable[[Path, Limits], Rig]
+
+# Built-in importer modules; each is imported lazily so a missing optional dependency only
+# fails when its format is used (trimesh's ExceptionWrapper idea).
+_BUILTIN_MODULES = {
+    "fbx": "worker.exchange.fbx",
+    "glb": "worker.exchange.gltf",
+    "gltf": "worker.exchange.gltf",
+    "usd": "worker.exchange.usd",
+    "usda": "worker.exchange.usd",
+    "usdc": "worker.exchange.usd",
+    "usdz": "worker.exchange.usd",
+}
+
+# Loaders that run natively and may crash or leak run in a forked child process.
+ISOLATED_SUFFIXES = {"fbx"}
+
+
+def supported_suffixes() -> list[str]:
+    return sorted(set(_BUILTIN_MODULES) | set(_plugin_loaders()))
+
+
+def _plugin_loaders() -> dict[str, Loader]:
+    found: dict[str, Loader] = {}
+    for ep in entry_points(group="capfit.importers"):
+        loaders = ep.load()
+        found.update({k.lower().lstrip("."): v for k, v in dict(loaders).items()})
+    return found
+
+
+def get_loader(suffix: str, file: str = "") -> Loader:
+    """The load function for ``suffix`` (without the dot), or ``IMPORT_UNSUPPORTED_FORMAT``."""
+    key = suffix.lower().lstrip(".")
+    module_name = _BUILTIN_MODULES.get(key)
+    if module_name is None:
+        plugins = _plugin_loaders()
+        if key in plugins:
+            return plugins[key]
+        raise CapfitError("IMPORT_UNSUPPORTED_FORMAT", file=file, suffix=f".{key}" if key else "",
+                          supported=", ".join("." + s for s in supported_suffixes()))
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise CapfitError("IMPORT_LOADER_UNAVAILABLE", file=file, loader=key,
+                          hint=f"pip install capfit (missing: {err.name})") from err
+    loader: Loader = module.LOADERS[key]
+    return loader
+
+
+def check_input_path(path: Path, limits: Limits) -> None:
+    """Raise the coded error for a path that is missing, not a file, empty or too big."""
+    file = str(path)
+    if not path.exists():
+        raise CapfitError("IMPORT_FILE_NOT_FOUND", file=file, path=file)
+    if not path.is_file():
+        raise CapfitError("IMPORT_NOT_A_FILE", file=file, path=file)
+    size = path.stat().st_size
+    if size == 0:
+        raise CapfitError("IMPORT_EMPTY_FILE", file=file)
+    limits.check("file size (bytes)", size, limits.max_file_bytes, file=file)
+
+
+def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | None = None) -> Rig:
+    """Read any supported rig file into a validated :class:`Rig`.
+
+    Parameters
+    ----------
+    path : str or Path
+    limits : Limits, optional
+    isolate : bool, optional
+        Run the loader in a child process. Default: only for loaders in
+        :data:`ISOLATED_SUFFIXES`.
+
+    Raises
+    ------
+    CapfitError
+        With an ``IMPORT_...`` or ``SKIN_...`` code that names the file.
+    """
+    from worker.exchange.sandbox import run_isolated
+
+    limits = limits or Limits()
+    path = Path(path)
+    file = str(path)
+    check_input_path(path, limits)
+    suffix = path.suffix.lower().lstrip(".")
+    loader = get_loader(suffix, file)
+    use_child = suffix in ISOLATED_SUFFIXES if isolate is None else isolate
+    try:
+        if use_child:
+            rig = run_isolated(loader, path, limits, timeout=limits.load_seconds,
+                               memory_bytes=limits.load_memory_bytes, file=file)
+        else:
+            rig = loader(path, limits)
+        rig = validate_rig(rig)
+    except CapfitError as err:
+        raise err.with_file(file) from None
+    except MemoryError:
+        raise CapfitError("IMPORT_LIMIT_EXCEEDED", file=file, what="memory", value="more",
+                          limit=limits.load_memory_bytes) from None
+    except Exception as err:  # a loader bug or an unforeseen corrupt input: still coded
+        raise CapfitError("IMPORT_PARSE_FAILED", file=file,
+                          detail=f"{type(err).__name__}: {err}") from None
+    limits.check("vertex count", sum(m.vertex_count for m in rig.meshes), limits.max_vertices,
+                 file=file)
+    limits.check("joint count", rig.skeleton.joint_count, limits.max_joints, file=file)
+    return rig

@@ -1,0 +1,178 @@
+"""One catalogue of issue codes, in the manner of glTF-Validator.
+
+Every problem capfit reports, fatal or not, is an :class:`Issue` whose ``code`` is a key of
+:data:`CATALOGUE`. Codes are stable: tools and scripts match on them. Families:
+
+- ``IMPORT_`` reading the input file (I/O, format, loader crashes);
+- ``SKIN_`` the skin / skeleton data inside an otherwise readable file;
+- ``PROFILE_`` bone profiles; ``OVERRIDE_`` per-asset overrides;
+- ``FIT_`` capsule fitting; ``USD_`` writing / validating the stage;
+- ``JOB_`` queue and API; ``QA_`` fit-quality checks.
+
+Fatal problems are raised as :class:`CapfitError` (which carries an :class:`Issue`);
+survivable ones are collected into the report. This module has no dependencies.
+"""
+
+from __future__ import annotations
+
+import enum
+import string
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class Severity(enum.StrEnum):
+    ERROR = "error"
+    WARNING = "warning"
+    INFO = "info"
+
+    @property
+    def rank(self) -> int:
+        return {"error": 2, "warning": 1, "info": 0}[self.value]
+
+
+@dataclass(frozen=True)
+class IssueType:
+    code: str
+    severity: Severity
+    template: str
+    """A ``str.format`` template; its fields are the issue's ``args``."""
+
+    def fields(self) -> set[str]:
+        return {name for _, name, _, _ in string.Formatter().parse(self.template) if name}
+
+
+def _types(*rows: tuple[str, Severity, str]) -> dict[str, IssueType]:
+    return {code: IssueType(code, sev, tmpl) for code, sev, tmpl in rows}
+
+
+E, W, I = Severity.ERROR, Severity.WARNING, Severity.INFO  # noqa: E741
+
+CATALOGUE: dict[str, IssueType] = _types(
+    # --- reading files ---------------------------------------------------------------------
+    ("IMPORT_FILE_NOT_FOUND", E, "no such file: {path}"),
+    ("IMPORT_NOT_A_FILE", E, "not a regular file: {path}"),
+    ("IMPORT_EMPTY_FILE", E, "file is empty"),
+    ("IMPORT_UNSUPPORTED_FORMAT", E, "no importer for suffix '{suffix}' (supported: {supported})"),
+    ("IMPORT_FORMAT_MISMATCH", E, "content does not look like {expected}: {detail}"),
+    ("IMPORT_PARSE_FAILED", E, "could not parse file: {detail}"),
+    ("IMPORT_TRUNCATED", E, "file is truncated: {detail}"),
+    ("IMPORT_UNSUPPORTED_FEATURE", E, "unsupported feature: {detail}"),
+    ("IMPORT_LOADER_CRASHED", E, "the loader process died ({detail}); the file is probably corrupt"),
+    ("IMPORT_LOADER_TIMEOUT", E, "the loader took longer than {seconds} s"),
+    ("IMPORT_LOADER_UNAVAILABLE", E, "the {loader} loader is not installed: {hint}"),
+    ("IMPORT_LIMIT_EXCEEDED", E, "{what} is {value}, over the limit of {limit}"),
+    ("IMPORT_BAD_REFERENCE", E, "{detail}"),
+    ("IMPORT_NON_FINITE", E, "{what} contains NaN or infinite values"),
+    ("IMPORT_NOTE", I, "{detail}"),
+    ("IMPORT_WARNING", W, "{detail}"),
+    # --- skin data ---------------------------------------------------------------------------
+    ("SKIN_NO_SKELETON", E, "the file has no skeleton (no joints)"),
+    ("SKIN_NO_SKINNED_MESH", E, "the file has no mesh bound to the skeleton"),
+    ("SKIN_JOINT_INDEX_OUT_OF_RANGE", E, "joint index {index} out of range (skeleton has {count} joints)"),
+    ("SKIN_NEGATIVE_WEIGHT", E, "negative skin weight {value}"),
+    ("SKIN_ZERO_WEIGHTS", E, "{count} vertices have all-zero skin weights"),
+    ("SKIN_WEIGHTS_NOT_NORMALIZED", I, "{count} vertices had weights not summing to 1 (renormalized)"),
+    ("SKIN_INFLUENCE_SHAPE", E, "influence arrays have shape {shape}, expected {expected}"),
+    ("SKIN_SKELETON_CYCLE", E, "the joint hierarchy has a cycle"),
+    ("SKIN_BAD_BIND_TRANSFORM", E, "bind transform is singular or not finite"),
+    ("SKIN_MISSING_BIND_TRANSFORM", W, "{count} joints had no bind matrix; derived from rest pose"),
+    ("SKIN_UNUSED_MESH", I, "mesh is not bound to the skeleton; left out"),
+    # --- profiles ------------------------------------------------------------------------------
+    ("PROFILE_NOT_FOUND", E, "no profile named or at '{name}' (known: {known})"),
+    ("PROFILE_SYNTAX", E, "malformed profile: {detail}"),
+    ("PROFILE_UNKNOWN_TYPE", E, "unknown character type '{type}' (known: {known})"),
+    ("PROFILE_UNKNOWN_BONE", E, "bone '{bone}' is not in the skeleton; closest: {suggestions}"),
+    ("PROFILE_BONE_NAMESPACE", W, "bone '{bone}' matched skeleton joint '{joint}' ignoring namespaces"),
+    ("PROFILE_NOT_A_CHAIN", E, "'{head}' and '{tail}' are not on one ancestor chain"),
+    ("PROFILE_MISSING_REQUIRED_PART", E, "required part '{part}' of type {type} is missing"),
+    ("PROFILE_DUPLICATE_PART", E, "part '{part}' is defined more than once"),
+    ("PROFILE_AUTO_CHOICE", I, "profile '{profile}' chosen: {reason}"),
+    ("PROFILE_NO_MATCH", E, "no shipped profile matches this skeleton: {detail}"),
+    # --- overrides -------------------------------------------------------------------------------
+    ("OVERRIDE_SYNTAX", E, "malformed overrides: {detail}"),
+    ("OVERRIDE_UNKNOWN_PART", E, "override names part '{part}', which the profile does not have"),
+    ("OVERRIDE_UNKNOWN_BONE", E, "override names bone '{bone}', not in the skeleton; closest: {suggestions}"),
+    ("OVERRIDE_APPLIED", I, "{detail}"),
+    # --- fitting ---------------------------------------------------------------------------------
+    ("FIT_NO_VERTICES", E, "part '{part}' has no member vertices; no collider written"),
+    ("FIT_TOO_FEW_VERTICES", W, "part '{part}' has only {count} member vertices (fewer than {minimum})"),
+    ("FIT_DEGENERATE_SEGMENT", W, "part '{part}' has a zero-length segment; fitted as a sphere"),
+    ("FIT_RADIUS_NOT_POSITIVE", E, "part '{part}' fitted radius {radius} is not positive"),
+    # --- USD ---------------------------------------------------------------------------------------
+    ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
+    ("USD_VALIDATION", W, "{validator}: {detail}"),
+    ("USD_INPUT_INVALID", E, "{detail}"),
+    # --- jobs / API --------------------------------------------------------------------------------
+    ("JOB_BAD_REQUEST", E, "{detail}"),
+    ("JOB_PATH_OUTSIDE_ROOTS", E, "path '{path}' is outside the configured asset roots"),
+    ("JOB_UNAUTHORIZED", E, "missing or wrong bearer token"),
+    ("JOB_UPLOAD_TOO_LARGE", E, "upload is {size} bytes, over the limit of {limit}"),
+    ("JOB_NOT_FOUND", E, "no job with id {id}"),
+    ("JOB_NOT_CANCELLABLE", E, "job {id} is {state}; only queued jobs can be cancelled"),
+    ("JOB_TIMEOUT", E, "job exceeded its time limit of {seconds} s"),
+    ("JOB_STORAGE", E, "storage error: {detail}"),
+    ("JOB_INTERNAL", E, "internal error: {detail}"),
+)
+
+
+@dataclass(frozen=True)
+class Issue:
+    """One reported problem: a catalogue code, its filled message, and where it is."""
+
+    code: str
+    message: str
+    severity: Severity
+    pointer: str = ""
+    """Where: a bone name, a prim path, a glTF JSON pointer, ``line 3`` of a profile..."""
+    file: str = ""
+    args: dict[str, Any] = field(default_factory=dict)
+
+    def line(self) -> str:
+        """The one-line terminal form: ``CODE: message (file: pointer)``."""
+        where = ", ".join(p for p in (self.file, self.pointer) if p)
+        return f"{self.code}: {self.message}" + (f" [{where}]" if where else "")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "code": self.code,
+            "severity": self.severity.value,
+            "message": self.message,
+            "pointer": self.pointer,
+            "file": self.file,
+        }
+
+
+def issue(code: str, pointer: str = "", file: str = "", **args: Any) -> Issue:
+    """Build an :class:`Issue` from the catalogue; unknown codes are a programming error."""
+    kind = CATALOGUE[code]
+    missing = kind.fields() - args.keys()
+    if missing:
+        raise KeyError(f"{code} needs {sorted(missing)}")
+    return Issue(code, kind.template.format(**args), kind.severity, pointer, file, dict(args))
+
+
+class CapfitError(Exception):
+    """A fatal, coded problem. ``str(err)`` is the one-line terminal form."""
+
+    def __init__(self, code: str, pointer: str = "", file: str = "", **args: Any) -> None:
+        self.issue = issue(code, pointer, file, **args)
+        super().__init__(self.issue.line())
+
+    @property
+    def code(self) -> str:
+        return self.issue.code
+
+    def with_file(self, file: str) -> CapfitError:
+        """The same error, naming ``file`` if it did not name one yet."""
+        if self.issue.file:
+            return self
+        return CapfitError(self.issue.code, self.issue.pointer, file, **self.issue.args)
+
+
+def worst(issues: list[Issue]) -> Severity | None:
+    return max((i.severity for i in issues), key=lambda s: s.rank, default=None)
+
+
+def has_errors(issues: list[Issue]) -> bool:
+    return any(i.severity is Severity.ERROR for i in issues)
