@@ -163,13 +163,13 @@ def world_from_local(local: NDArray[np.floating], parents: NDArray[np.integer]) 
     -------
     world : (..., j, 4, 4) float64
     """
-    local = np.asarray(local, dtype=np.float64)
-    world = local.copy()
+    local_arr: Array = np.asarray(local, dtype=np.float64)
+    world = local_arr.copy()
     # One matmul per depth level, not per joint: all joints of a level are independent.
     depth = joint_depths(parents)
     for level in range(1, int(depth.max(initial=0)) + 1):
         idx = np.nonzero(depth == level)[0]
-        world[..., idx, :, :] = world[..., parents[idx], :, :] @ local[..., idx, :, :]
+        world[..., idx, :, :] = world[..., parents[idx], :, :] @ local_arr[..., idx, :, :]
     return world
 
 
