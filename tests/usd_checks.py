@@ -22,7 +22,7 @@ def skel_binding(stage: Usd.Stage) -> tuple[UsdSkel.SkeletonQuery, UsdSkel.Bindi
 
 
 def sample_frames(count: int, samples: int = 4) -> list[int]:
-    return sorted({int(round(x)) for x in np.linspace(0, count - 1, samples)}) if count else []
+    return sorted({round(float(x)) for x in np.linspace(0, count - 1, samples)}) if count else []
 
 
 def max_skinning_error(rig: Rig, stage: Usd.Stage, samples: int = 4) -> float:
