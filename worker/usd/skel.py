@@ -63,7 +63,8 @@ def time_codes_per_second(rig: Rig) -> float:
 
 def clip_time_codes(anim: Animation, tcps: float) -> NDArray[np.float64]:
     """Stage time code of each sample of ``anim`` (clips at another fps are retimed)."""
-    return (anim.start_frame + np.arange(anim.frame_count)) * (tcps / anim.fps)
+    frames = anim.start_frame + np.arange(anim.frame_count, dtype=np.float64)
+    return np.asarray(frames * (tcps / anim.fps), dtype=np.float64)
 
 
 def set_stage_metadata(stage: Usd.Stage, rig: Rig, default_prim: Usd.Prim) -> None:
