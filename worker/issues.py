@@ -66,6 +66,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("IMPORT_NON_FINITE", E, "{what} contains NaN or infinite values"),
     ("IMPORT_NOTE", I, "{detail}"),
     ("IMPORT_WARNING", W, "{detail}"),
+    ("IMPORT_UNSAFE_ARCHIVE", E, "unsafe archive: {detail}"),
     # --- skin data ---------------------------------------------------------------------------
     ("SKIN_NO_SKELETON", E, "the file has no skeleton (no joints)"),
     ("SKIN_NO_SKINNED_MESH", E, "the file has no mesh bound to the skeleton"),
@@ -75,6 +76,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("SKIN_WEIGHTS_NOT_NORMALIZED", I, "{count} vertices had weights not summing to 1 (renormalized)"),
     ("SKIN_INFLUENCE_SHAPE", E, "influence arrays have shape {shape}, expected {expected}"),
     ("SKIN_SKELETON_CYCLE", E, "the joint hierarchy has a cycle"),
+    ("SKIN_BAD_JOINT_TOPOLOGY", E, "bad joint list: {detail}"),
     ("SKIN_BAD_BIND_TRANSFORM", E, "bind transform is singular or not finite"),
     ("SKIN_MISSING_BIND_TRANSFORM", W, "{count} joints had no bind matrix; derived from rest pose"),
     ("SKIN_UNUSED_MESH", I, "mesh is not bound to the skeleton; left out"),
@@ -99,6 +101,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("FIT_TOO_FEW_VERTICES", W, "part '{part}' has only {count} member vertices (fewer than {minimum})"),
     ("FIT_DEGENERATE_SEGMENT", W, "part '{part}' has a zero-length segment; fitted as a sphere"),
     ("FIT_RADIUS_NOT_POSITIVE", E, "part '{part}' fitted radius {radius} is not positive"),
+    ("FIT_BAD_PART", E, "part '{part}' cannot be fitted: {detail}"),
     # --- USD ---------------------------------------------------------------------------------------
     ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
     ("USD_VALIDATION", W, "{validator}: {detail}"),

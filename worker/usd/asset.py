@@ -1,0 +1,92 @@
+"""Write a fitted asset folder: root layer + rig layer + colliders layer (+ baked clips).
+
+``<dir>/<asset>.usda`` is the root layer: stage metadata, default prim, and sublayers
+``colliders.usda`` (stronger) over ``rig.usdc``, so pipelines can take the rig, the colliders
+or both. ``--bake`` adds ``baked/<clip>.usda`` per clip and sublayers the default clip's on top.
+The caller writes into a temporary folder and renames it into place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pxr import Sdf, Usd
+
+from worker.core.fitting import CapsuleFit
+from worker.core.rig import Rig
+from worker.issues import CapfitError
+from worker.usd.colliders import ColliderPrim, author_baked_transforms, author_colliders
+from worker.usd.names import valid_prim_name
+from worker.usd.skel import RigPrims, author_rig, export_atomically, set_stage_metadata
+
+RIG_LAYER = "rig.usdc"
+COLLIDERS_LAYER = "colliders.usda"
+BAKED_FOLDER = "baked"
+
+
+@dataclass
+class AssetLayers:
+    root_layer: Path
+    rig_layer: Path
+    colliders_layer: Path
+    baked_layers: dict[str, Path] = field(default_factory=dict)
+    colliders: list[ColliderPrim] = field(default_factory=list)
+    prims: RigPrims | None = None
+
+
+def _sublayer_stage(name: str, rig: Rig, prims: RigPrims) -> tuple[Usd.Stage, Sdf.Layer]:
+    """An in-memory layer with the stage metadata authored on it too (each layer of the asset
+    carries them, so any one of them opened alone still has the right units and rate)."""
+    layer = Sdf.Layer.CreateAnonymous(name)
+    stage = Usd.Stage.Open(layer)
+    root = stage.OverridePrim(prims.skel_root)
+    set_stage_metadata(stage, rig, root)
+    return stage, layer
+
+
+def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: str,
+                bake: bool = False, kinematic: bool = True) -> AssetLayers:
+    """Write the layers into ``folder`` (which must exist and be private to this call)."""
+    asset = valid_prim_name(asset_name, "Asset")
+    root_path = folder / f"{asset}.usda"
+    rig_path = folder / RIG_LAYER
+    colliders_path = folder / COLLIDERS_LAYER
+
+    rig_stage = Usd.Stage.CreateInMemory()
+    prims = author_rig(rig_stage, rig, asset)
+    export_atomically(rig_stage.GetRootLayer(), rig_path)
+
+    # The colliders layer is authored on a stage that sees the rig (to resolve prim types),
+    # with the colliders layer as edit target, then exported on its own.
+    col_stage, col_layer = _sublayer_stage(COLLIDERS_LAYER, rig, prims)
+    col_layer.subLayerPaths = [str(rig_path)]
+    colliders = author_colliders(col_stage, rig, prims, fits, kinematic=kinematic)
+    col_layer.subLayerPaths = []
+    export_atomically(col_layer, colliders_path)
+
+    baked: dict[str, Path] = {}
+    if bake and rig.animations and colliders:
+        for index, (clip, clip_path) in enumerate(prims.animations.items()):
+            path = folder / BAKED_FOLDER / f"{clip_path.name}.usda"
+            stage, layer = _sublayer_stage(path.name, rig, prims)
+            author_baked_transforms(stage, rig, prims, colliders, index)
+            export_atomically(layer, path)
+            baked[clip] = path
+
+    sublayers = [f"./{COLLIDERS_LAYER}", f"./{RIG_LAYER}"]
+    if baked:
+        default_clip = next(iter(baked.values()))
+        sublayers.insert(0, f"./{BAKED_FOLDER}/{default_clip.name}")
+    root_stage, root_layer = _sublayer_stage(root_path.name, rig, prims)
+    del root_stage  # set the sublayers without a live stage: relative paths can't resolve yet
+    root_layer.subLayerPaths = sublayers
+    root_layer.documentation = (
+        f"capfit asset {asset}: colliders.usda (UsdPhysics capsule colliders bound to joints) "
+        f"over rig.usdc (UsdSkel rig converted from {Path(rig.source_path).name}).")
+    export_atomically(root_layer, root_path)
+    if not root_path.exists():
+        raise CapfitError("USD_WRITE_FAILED", file=str(root_path), path=str(root_path),
+                          detail="root layer missing after export")
+    return AssetLayers(root_path, rig_path, colliders_path, baked, colliders, prims)

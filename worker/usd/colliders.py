@@ -1,0 +1,159 @@
+"""Author fitted capsules as UsdPhysics colliders bound rigidly to skeleton joints.
+
+Each collider is a plain ``UsdGeom.Capsule`` (physics importers we tried drop or reject
+``Capsule_1``) under ``<SkelRoot>/Colliders``:
+
+- ``radius``, ``height`` (the shaft, caps excluded), ``axis = "Z"``, ``purpose = guide``,
+  an authored ``xformOp:transform`` placing it at bind pose (what non-UsdSkel consumers see);
+- ``UsdPhysics.CollisionAPI``; by default a kinematic ``RigidBodyAPI`` (animated hit boxes);
+- ``UsdSkelBindingAPI`` with constant ``jointIndices = [head]``, ``jointWeights = [1]`` and
+  ``geomBindTransform`` = the bind placement, so UsdSkel moves it rigidly with the joint;
+- ``capfit:*`` attributes recording the part, joints and fit parameters;
+- ``FilteredPairsAPI`` between colliders whose parts share a joint (neighbours touch at rest).
+
+Physics engines read authored transforms only, so :func:`author_baked_transforms` can write
+time-sampled transforms of a clip for them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
+
+from worker.core import transforms as tf
+from worker.core.fitting import CapsuleFit
+from worker.core.rig import Rig
+from worker.usd.names import NameCache
+from worker.usd.skel import RigPrims, clip_time_codes, matrix_to_gf
+
+COLLIDERS_SCOPE = "Colliders"
+
+
+@dataclass
+class ColliderPrim:
+    fit: CapsuleFit
+    path: Sdf.Path
+
+
+def author_colliders(
+    stage: Usd.Stage,
+    rig: Rig,
+    prims: RigPrims,
+    fits: Sequence[CapsuleFit],
+    kinematic: bool = True,
+) -> list[ColliderPrim]:
+    """Author one capsule collider per fit into the stage's current edit target."""
+    scope_path = prims.skel_root.AppendChild(COLLIDERS_SCOPE)
+    UsdGeom.Scope.Define(stage, scope_path)
+    names = NameCache()
+    out: list[ColliderPrim] = []
+    joint_names = rig.skeleton.names
+    for fit in fits:
+        path = scope_path.AppendChild(names.claim(fit.part, "Part"))
+        capsule = UsdGeom.Capsule.Define(stage, path)
+        capsule.CreateRadiusAttr(float(fit.radius))
+        capsule.CreateHeightAttr(float(fit.spine_length))
+        capsule.CreateAxisAttr(UsdGeom.Tokens.z)
+        capsule.CreatePurposeAttr(UsdGeom.Tokens.guide)
+        capsule.CreateExtentAttr(_capsule_extent(fit))
+        placement = matrix_to_gf(fit.bind_transform)
+        capsule.AddTransformOp().Set(placement)
+        prim = capsule.GetPrim()
+        UsdPhysics.CollisionAPI.Apply(prim)
+        if kinematic:
+            body = UsdPhysics.RigidBodyAPI.Apply(prim)
+            body.CreateKinematicEnabledAttr(True)
+        binding = UsdSkel.BindingAPI.Apply(prim)
+        binding.CreateSkeletonRel().SetTargets([prims.skeleton])
+        binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([int(fit.head)]))
+        binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
+        binding.CreateGeomBindTransformAttr(placement)
+        _record_fit(prim, fit, joint_names)
+        out.append(ColliderPrim(fit, path))
+    _filter_neighbours(stage, out)
+    return out
+
+
+def _capsule_extent(fit: CapsuleFit) -> Vt.Vec3fArray:
+    half = fit.spine_length / 2 + fit.radius
+    return Vt.Vec3fArray([Gf.Vec3f(-fit.radius, -fit.radius, -half),
+                          Gf.Vec3f(fit.radius, fit.radius, half)])
+
+
+def _record_fit(prim: Usd.Prim, fit: CapsuleFit, joint_names: list[str]) -> None:
+    spec = fit.spec
+    values: dict[str, tuple[Sdf.ValueTypeName, object]] = {
+        "capfit:part": (Sdf.ValueTypeNames.String, fit.part),
+        "capfit:headJoint": (Sdf.ValueTypeNames.String, joint_names[fit.head]),
+        "capfit:tailJoint": (Sdf.ValueTypeNames.String, joint_names[fit.tail]),
+        "capfit:membership": (Sdf.ValueTypeNames.Token, spec.membership),
+        "capfit:radiusMode": (Sdf.ValueTypeNames.Token, spec.radius_mode),
+        "capfit:minWeight": (Sdf.ValueTypeNames.Double, float(spec.min_weight)),
+        "capfit:percentile": (Sdf.ValueTypeNames.Double, float(spec.percentile)),
+        "capfit:coverFraction": (Sdf.ValueTypeNames.Double, float(spec.cover_fraction)),
+        "capfit:radiusScale": (Sdf.ValueTypeNames.Double, float(spec.radius_scale)),
+        "capfit:offset": (Sdf.ValueTypeNames.Double3, Gf.Vec3d(*spec.offset)),
+        "capfit:vertexCount": (Sdf.ValueTypeNames.Int, int(fit.vertex_count)),
+        "capfit:insideFraction": (Sdf.ValueTypeNames.Double, float(fit.inside_fraction)),
+    }
+    if spec.fixed_radius is not None:
+        values["capfit:fixedRadius"] = (Sdf.ValueTypeNames.Double, float(spec.fixed_radius))
+    for name, (type_name, value) in values.items():
+        attr = prim.CreateAttribute(name, type_name, custom=True)
+        attr.SetVariability(Sdf.VariabilityUniform)
+        attr.Set(value)
+
+
+def _filter_neighbours(stage: Usd.Stage, colliders: list[ColliderPrim]) -> None:
+    """Filter collisions between colliders whose parts share a joint (one-way is enough)."""
+    for i, a in enumerate(colliders):
+        joints_a = {a.fit.head, a.fit.tail}
+        partners = [b.path for b in colliders[i + 1:] if joints_a & {b.fit.head, b.fit.tail}]
+        if partners:
+            api = UsdPhysics.FilteredPairsAPI.Apply(stage.GetPrimAtPath(a.path))
+            api.CreateFilteredPairsRel().SetTargets(partners)
+
+
+def collider_world_transforms(rig: Rig, fits: Sequence[CapsuleFit], anim_index: int
+                              ) -> NDArray[np.float64]:
+    """(frames, parts, 4, 4) capsule-to-rig-space transforms over one clip.
+
+    ``joint_world(t)[head] @ inverse(bind[head]) @ bind_placement``: exactly what UsdSkel's
+    rigid skinning computes.
+    """
+    anim = rig.animations[anim_index]
+    world = anim.world_matrices(rig.skeleton.parents)
+    heads = np.array([f.head for f in fits], dtype=np.int64)
+    placements = np.stack([f.bind_transform for f in fits])
+    inv_bind = tf.invert_affine(rig.skeleton.bind_world[heads])
+    return np.asarray(world[:, heads] @ (inv_bind @ placements)[None], dtype=np.float64)
+
+
+def author_baked_transforms(stage: Usd.Stage, rig: Rig, prims: RigPrims,
+                            colliders: Sequence[ColliderPrim], anim_index: int) -> None:
+    """Time-sampled collider transforms of one clip, as local opinions in the edit target.
+
+    Local opinions beat variant opinions in USD's strength order, so a baked clip cannot live
+    inside the clip variant (the bind placement in ``colliders.usda`` would shadow it); each
+    clip gets its own baked layer instead, and the root layer sublayers the default clip's.
+    """
+    if not colliders:
+        return
+    fits = [c.fit for c in colliders]
+    placements = collider_world_transforms(rig, fits, anim_index)
+    rows = np.ascontiguousarray(np.swapaxes(placements, -1, -2))  # Gf is row-vector
+    times = clip_time_codes(rig.animations[anim_index], prims.time_codes_per_second)
+    attrs = [stage.OverridePrim(c.path).CreateAttribute("xformOp:transform",
+                                                        Sdf.ValueTypeNames.Matrix4d)
+             for c in colliders]
+    layer = stage.GetEditTarget().GetLayer()
+    # Sdf-level writes inside one change block: no recomposition per sample.
+    with Sdf.ChangeBlock():
+        for part, attr in enumerate(attrs):
+            attr_path = attr.GetPath()
+            for frame, time in enumerate(times):
+                layer.SetTimeSample(attr_path, float(time), Gf.Matrix4d(rows[frame, part].tolist()))
