@@ -105,6 +105,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     # --- USD ---------------------------------------------------------------------------------------
     ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
     ("USD_VALIDATION", W, "{validator}: {detail}"),
+    ("USD_VALIDATION_ERROR", E, "the written stage fails {validator}: {detail}"),
     ("USD_INPUT_INVALID", E, "{detail}"),
     # --- jobs / API --------------------------------------------------------------------------------
     ("JOB_BAD_REQUEST", E, "{detail}"),

@@ -1,13 +1,36 @@
-"""The pipeline functions that the CLI, the Celery task and the HTTP API all call."""
+"""The pipeline functions that the CLI, the Celery task and the HTTP API all call.
+
+:func:`fit_asset` is *the* job: import -> profile -> overrides -> fit -> write layers + report.
+It is a plain function (no broker needed); it writes into a private temporary folder beside
+the destination and renames it into place, so a reader never sees a half-written asset.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
+
+from worker import __version__
+from worker.core.fitting import CapsuleFit, FitOptions
 from worker.core.limits import Limits
 from worker.core.rig import Rig, normalize_unit_scale
-from worker.issues import Issue
+from worker.issues import CapfitError, Issue, has_errors, issue
+
+Progress = Callable[[str, float], None]
+"""``progress(stage_name, fraction_done)``; fraction in 0..1."""
+
+
+def _no_progress(stage: str, fraction: float) -> None:
+    return None
 
 
 @dataclass
@@ -32,3 +55,264 @@ def convert_file(input_path: str | Path, output: str | Path, limits: Limits | No
     rig = load_normalized(input_path, limits)
     write_rig(rig, output, asset_name=Path(input_path).stem)
     return ConvertResult(rig=rig, output=Path(output), issues=list(rig.notes))
+
+
+@dataclass
+class FitRequest:
+    """Everything one fit needs. ``output_dir`` is the asset folder to create or replace."""
+
+    input_path: Path
+    output_dir: Path
+    profile: str = "auto"
+    overrides: Path | None = None
+    """None: use ``<asset>.capfit.yaml|json`` next to the input if there is one."""
+    find_overrides: bool = True
+    bake: bool = False
+    physics: str = "kinematic"
+    """``kinematic`` (animated kinematic bodies), ``none`` (colliders only)."""
+    options: FitOptions = field(default_factory=FitOptions)
+    limits: Limits = field(default_factory=Limits)
+    asset_name: str | None = None
+
+
+@dataclass
+class FitResult:
+    report: object  # worker.models.FitReport (kept lazy: pydantic import is the caller's)
+    output_dir: Path
+    issues: list[Issue]
+    fits: list[CapsuleFit]
+    rig: Rig
+
+    @property
+    def ok(self) -> bool:
+        return not has_errors(self.issues)
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResult:
+    """Run one fit job end to end. Raises :class:`CapfitError` only for fatal problems
+    (unreadable input, unusable profile or overrides, unwritable output); per-part problems
+    are in the result's issues and the report, and the other parts are still written."""
+    from worker.models import FitReport
+    from worker.usd.asset import write_asset
+
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    input_path = Path(request.input_path)
+    asset_name = request.asset_name or input_path.stem
+
+    progress("import", 0.0)
+    rig = load_normalized(input_path, request.limits)
+    timings["import_s"] = time.perf_counter() - started
+    issues: list[Issue] = list(rig.notes)
+
+    progress("profile", 0.3)
+    mark = time.perf_counter()
+    parts, profile_info, profile_issues = resolve_parts(rig, request)
+    issues += profile_issues
+    timings["profile_s"] = time.perf_counter() - mark
+
+    progress("fit", 0.4)
+    mark = time.perf_counter()
+    fits, fit_issues = fit_parts_of(rig, parts, request.options)
+    issues += fit_issues
+    timings["fit_s"] = time.perf_counter() - mark
+
+    progress("write", 0.6)
+    mark = time.perf_counter()
+    destination = Path(request.output_dir)
+    tmp = _private_folder_beside(destination)
+    try:
+        layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
+                             kinematic=request.physics == "kinematic")
+        timings["write_s"] = time.perf_counter() - mark
+        progress("validate", 0.8)
+        mark = time.perf_counter()
+        issues += validate_asset(layers.root_layer)
+        timings["validate_s"] = time.perf_counter() - mark
+        timings["total_s"] = time.perf_counter() - started
+        report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
+                              profile_info, issues, timings)
+        (tmp / "report.json").write_text(report.model_dump_json(indent=2) + "\n")
+        _replace_folder(tmp, destination)
+    except CapfitError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
+                          detail=f"{type(err).__name__}: {err}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    progress("done", 1.0)
+    assert isinstance(report, FitReport)
+    return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig)
+
+
+# --------------------------------------------------------------------------------------------
+# steps
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ProfileInfo:
+    name: str
+    path: str = ""
+    character_type: str = ""
+    reason: str = ""
+    parts_requested: int = 0
+
+
+def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list, ProfileInfo, list[Issue]]:
+    """Profile (named, a path, or ``auto``) + overrides -> resolved part specs."""
+    from worker import overrides as ovr
+    from worker import profiles
+
+    issues: list[Issue] = []
+    skeleton = rig.skeleton
+    if request.profile in ("", "auto"):
+        profile, choice = profiles.choose_profile(skeleton)
+        issues.append(choice)
+        reason = choice.message
+    else:
+        profile = profiles.load_profile(request.profile)
+        reason = f"requested: {request.profile}"
+    overrides_path = request.overrides
+    if overrides_path is None and request.find_overrides:
+        overrides_path = ovr.find_overrides(request.input_path)
+    if overrides_path is not None:
+        overrides = ovr.load_overrides(overrides_path)
+        profile, override_issues = ovr.apply_overrides(profile, overrides, skeleton)
+        issues += override_issues
+    parts, resolve_issues = profiles.resolve(profile, skeleton)
+    issues += resolve_issues
+    info = ProfileInfo(name=profile.name, path=str(profile.path or ""),
+                       character_type=profile.character_type, reason=reason,
+                       parts_requested=len(profile.parts))
+    return parts, info, issues
+
+
+def fit_parts_of(rig: Rig, parts: list, options: FitOptions) -> tuple[list[CapsuleFit], list[Issue]]:
+    from worker.core.fitting import fit_rig
+
+    fits, fit_issues = fit_rig(rig, parts, options)
+    all_issues = list(fit_issues)
+    for fit in fits:
+        all_issues += fit.issues
+    return fits, all_issues
+
+
+def validate_asset(root_layer: Path) -> list[Issue]:
+    """UsdValidation errors of the composed asset stage, as coded issues."""
+    from pxr import Usd
+
+    from worker.usd.validate import validate_stage
+
+    stage = Usd.Stage.Open(str(root_layer))
+    found = []
+    for finding in validate_stage(stage):
+        if finding.severity == "error":
+            found.append(issue("USD_VALIDATION_ERROR", ", ".join(finding.sites),
+                               validator=finding.validator, detail=finding.message))
+    return found
+
+
+def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Path,
+                 destination: Path, layers, fits: list[CapsuleFit], profile: ProfileInfo,
+                 issues: list[Issue], timings: dict[str, float]):  # type: ignore[no-untyped-def]
+    from worker.models import (
+        ClipReport,
+        ColliderReport,
+        FitOptionsReport,
+        FitReport,
+        InputReport,
+        IssueModel,
+        OutputReport,
+        ProfileReport,
+        StageReport,
+    )
+
+    mpu = rig.meters_per_unit
+    names = rig.skeleton.names
+    prim_of = {id(c.fit): str(c.path) for c in layers.colliders}
+    colliders = []
+    for fit in fits:
+        axis = fit.bind_transform[:3, 2]
+        spec = fit.spec
+        colliders.append(ColliderReport(
+            part=fit.part, head_joint=names[fit.head], tail_joint=names[fit.tail],
+            prim_path=prim_of[id(fit)], radius=fit.radius, height=fit.spine_length,
+            radius_m=fit.radius * mpu, height_m=fit.spine_length * mpu,
+            center=tuple(float(x) for x in fit.bind_transform[:3, 3]),  # type: ignore[arg-type]
+            axis=tuple(float(x) for x in axis / max(np.linalg.norm(axis), 1e-300)),  # type: ignore[arg-type]
+            vertex_count=fit.vertex_count, inside_fraction=fit.inside_fraction,
+            outside_p50=fit.outside_p50, outside_p90=fit.outside_p90,
+            outside_max=fit.outside_max, outside_p50_m=fit.outside_p50 * mpu,
+            outside_p90_m=fit.outside_p90 * mpu, outside_max_m=fit.outside_max * mpu,
+            membership=spec.membership, radius_mode=spec.radius_mode,
+            adjusted=(spec.radius_scale != 1.0 or spec.fixed_radius is not None
+                      or any(spec.offset))))
+    prims = layers.prims
+    clips = [ClipReport(name=a.name, fps=a.fps, frames=a.frame_count,
+                        prim_path=str(prims.animations.get(a.name, "")) if prims else "")
+             for a in rig.animations]
+    rel = {k: str(v) for k, v in layers.baked_layers.items()}
+    folder = destination
+    return FitReport(
+        capfit_version=__version__,
+        asset=asset_name,
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        input=InputReport(path=str(input_path), sha256=sha256_of(input_path),
+                          size_bytes=input_path.stat().st_size, format=rig.source_format,
+                          source_application=rig.source_app),
+        stage=StageReport(up_axis="Z" if rig.up_axis == "Z" else "Y", meters_per_unit=mpu,
+                          height=rig.height(), joint_count=rig.skeleton.joint_count,
+                          mesh_count=len(rig.meshes),
+                          vertex_count=sum(m.vertex_count for m in rig.meshes), clips=clips),
+        profile=ProfileReport(name=profile.name, path=profile.path,
+                              character_type=profile.character_type, reason=profile.reason,
+                              parts_requested=profile.parts_requested, parts_fitted=len(fits)),
+        options=FitOptionsReport(max_influences=request.options.max_influences,
+                                 min_vertices=request.options.min_vertices, bake=request.bake,
+                                 physics=request.physics),
+        colliders=colliders,
+        issues=[IssueModel.of(i) for i in issues],
+        outputs=OutputReport(
+            folder=str(folder),
+            root_layer=str(folder / layers.root_layer.name),
+            rig_layer=str(folder / layers.rig_layer.name),
+            colliders_layer=str(folder / layers.colliders_layer.name),
+            report=str(folder / "report.json"),
+            baked_layers={k: str(folder / Path(v).relative_to(layers.root_layer.parent))
+                          for k, v in rel.items()}),
+        timings={k: round(v, 6) for k, v in timings.items()},
+        ok=not has_errors(issues),
+    )
+
+
+def _private_folder_beside(destination: Path) -> Path:
+    try:
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f".{destination.name}.tmp-", dir=destination.parent))
+    except OSError as err:
+        raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
+                          detail=f"{type(err).__name__}: {err}") from None
+
+
+def _replace_folder(tmp: Path, destination: Path) -> None:
+    """Move ``tmp`` to ``destination``; an existing destination is swapped out, then removed."""
+    if destination.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{destination.name}.old-", dir=destination.parent))
+        os.replace(destination, old / "asset")
+        os.replace(tmp, destination)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, destination)
