@@ -84,6 +84,101 @@ def convert(
     run_guarded(body)
 
 
+def _print_fit_summary(result: Any) -> None:
+    from rich.table import Table
+
+    report = result.report
+    table = Table(title=f"{report.asset}: {len(report.colliders)} colliders "
+                  f"(profile {report.profile.name})", show_lines=False)
+    for column in ("part", "head -> tail", "radius m", "height m", "verts", "inside"):
+        table.add_column(column, justify="right" if column not in ("part", "head -> tail")
+                         else "left")
+    for c in report.colliders:
+        table.add_row(c.part, f"{c.head_joint} -> {c.tail_joint}", f"{c.radius_m:.4f}",
+                      f"{c.height_m:.4f}", str(c.vertex_count), f"{c.inside_fraction:.0%}")
+    out_console.print(table)
+    out_console.print(f"root layer: {report.outputs.root_layer}", markup=False)
+    out_console.print(f"report:     {report.outputs.report}", markup=False)
+
+
+def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
+         physics: str, max_influences: int, quiet: bool, verbose: bool) -> int:
+    from worker.core.fitting import FitOptions
+    from worker.pipeline import FitRequest, fit_asset
+
+    request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
+                         overrides=overrides, bake=bake, physics=physics,
+                         options=FitOptions(max_influences=max_influences))
+    result = fit_asset(request)
+    print_issues(result.issues, show_info=verbose)
+    if not quiet:
+        _print_fit_summary(result)
+    return 0 if result.ok else EXIT_ERROR
+
+
+@app.command()
+def fit(
+    input: Annotated[Path, typer.Argument(help="Rig file: .fbx .glb .gltf .usd .usda .usdc .usdz")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder; the asset goes "
+                                         "into OUTPUT/<asset>/")],
+    profile: Annotated[str, typer.Option("--profile", help="auto, a shipped profile name, or "
+                                         "a path to a CSV profile")] = "auto",
+    overrides: Annotated[Path | None, typer.Option("--overrides", help="Per-asset overrides "
+                         "(JSON/YAML); default: <input>.capfit.yaml|json if present")] = None,
+    bake: Annotated[bool, typer.Option("--bake", help="Also write time-sampled collider "
+                                       "transforms per clip (for physics engines)")] = False,
+    physics: Annotated[str, typer.Option("--physics", help="kinematic (animated kinematic "
+                                         "bodies) or none (colliders only)")] = "kinematic",
+    max_influences: Annotated[int, typer.Option("-k", "--max-influences",
+                                                help="Influences kept per vertex")] = 4,
+    quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
+    verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
+) -> None:
+    """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report)."""
+    if physics not in ("kinematic", "none"):
+        print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic or none, "
+                            f"not {physics!r}")])
+        raise typer.Exit(EXIT_USAGE)
+    run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
+                             quiet, verbose))
+
+
+@app.command()
+def demo(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder")] = Path(
+        "capfit-out"),
+) -> None:
+    """Fit the built-in synthetic humanoid (no input file, no Redis, no network)."""
+
+    def body() -> int:
+        from worker.core.synthetic import make_humanoid
+        from worker.usd.skel import write_rig
+
+        source = output / "synthetic_humanoid.usda"
+        write_rig(make_humanoid(bind_differs_from_rest=True).rig, source)
+        out_console.print(f"synthetic rig written to {source}", markup=False)
+        return _fit(source, output, "auto", None, True, "kinematic", 4, False, False)
+
+    run_guarded(body)
+
+
+def _register_extensions() -> None:
+    """Command groups that live in their own modules (queue, QA) add themselves here."""
+    import importlib
+
+    for name in ("worker.cli_profiles", "worker.cli_queue", "worker.cli_qa"):
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:
+                continue
+            raise
+        module.register(app)
+
+
+_register_extensions()
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Console-script entry point."""
     return app(args=argv if argv is not None else sys.argv[1:], prog_name="capfit")

@@ -110,7 +110,7 @@ class FitOptionsReport(_Model):
 class FitReport(_Model):
     """``report.json``: what was fitted, how well, and every issue."""
 
-    schema_version: Literal["FitReport.1"] = REPORT_SCHEMA
+    schema_version: Literal["FitReport.1"] = "FitReport.1"
     capfit_version: str
     asset: str
     created_at: str = Field(description="ISO 8601 UTC")

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,11 @@ from worker.core.fitting import CapsuleFit, FitOptions
 from worker.core.limits import Limits
 from worker.core.rig import Rig, normalize_unit_scale
 from worker.issues import CapfitError, Issue, has_errors, issue
+
+if TYPE_CHECKING:
+    from worker.core.fitting import PartSpec
+    from worker.models import FitReport
+    from worker.usd.asset import AssetLayers
 
 Progress = Callable[[str, float], None]
 """``progress(stage_name, fraction_done)``; fraction in 0..1."""
@@ -77,7 +83,7 @@ class FitRequest:
 
 @dataclass
 class FitResult:
-    report: object  # worker.models.FitReport (kept lazy: pydantic import is the caller's)
+    report: FitReport
     output_dir: Path
     issues: list[Issue]
     fits: list[CapsuleFit]
@@ -100,7 +106,6 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
     """Run one fit job end to end. Raises :class:`CapfitError` only for fatal problems
     (unreadable input, unusable profile or overrides, unwritable output); per-part problems
     are in the result's issues and the report, and the other parts are still written."""
-    from worker.models import FitReport
     from worker.usd.asset import write_asset
 
     timings: dict[str, float] = {}
@@ -153,7 +158,6 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress("done", 1.0)
-    assert isinstance(report, FitReport)
     return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig)
 
 
@@ -171,7 +175,7 @@ class ProfileInfo:
     parts_requested: int = 0
 
 
-def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list, ProfileInfo, list[Issue]]:
+def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], ProfileInfo, list[Issue]]:
     """Profile (named, a path, or ``auto``) + overrides -> resolved part specs."""
     from worker import overrides as ovr
     from worker import profiles
@@ -200,7 +204,8 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list, ProfileInfo, lis
     return parts, info, issues
 
 
-def fit_parts_of(rig: Rig, parts: list, options: FitOptions) -> tuple[list[CapsuleFit], list[Issue]]:
+def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
+                 ) -> tuple[list[CapsuleFit], list[Issue]]:
     from worker.core.fitting import fit_rig
 
     fits, fit_issues = fit_rig(rig, parts, options)
@@ -226,8 +231,9 @@ def validate_asset(root_layer: Path) -> list[Issue]:
 
 
 def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Path,
-                 destination: Path, layers, fits: list[CapsuleFit], profile: ProfileInfo,
-                 issues: list[Issue], timings: dict[str, float]):  # type: ignore[no-untyped-def]
+                 destination: Path, layers: AssetLayers, fits: list[CapsuleFit],
+                 profile: ProfileInfo, issues: list[Issue], timings: dict[str, float]
+                 ) -> FitReport:
     from worker.models import (
         ClipReport,
         ColliderReport,
@@ -245,14 +251,16 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
     prim_of = {id(c.fit): str(c.path) for c in layers.colliders}
     colliders = []
     for fit in fits:
-        axis = fit.bind_transform[:3, 2]
+        axis = fit.bind_transform[:3, 2] / max(float(np.linalg.norm(fit.bind_transform[:3, 2])),
+                                               1e-300)
+        center = fit.bind_transform[:3, 3]
         spec = fit.spec
         colliders.append(ColliderReport(
             part=fit.part, head_joint=names[fit.head], tail_joint=names[fit.tail],
             prim_path=prim_of[id(fit)], radius=fit.radius, height=fit.spine_length,
             radius_m=fit.radius * mpu, height_m=fit.spine_length * mpu,
-            center=tuple(float(x) for x in fit.bind_transform[:3, 3]),  # type: ignore[arg-type]
-            axis=tuple(float(x) for x in axis / max(np.linalg.norm(axis), 1e-300)),  # type: ignore[arg-type]
+            center=(float(center[0]), float(center[1]), float(center[2])),
+            axis=(float(axis[0]), float(axis[1]), float(axis[2])),
             vertex_count=fit.vertex_count, inside_fraction=fit.inside_fraction,
             outside_p50=fit.outside_p50, outside_p90=fit.outside_p90,
             outside_max=fit.outside_max, outside_p50_m=fit.outside_p50 * mpu,
