@@ -219,6 +219,6 @@ def write_rig(rig: Rig, path: str | Path, asset_name: str | None = None) -> RigP
         raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
                           detail="output must end in .usd, .usda or .usdc")
     stage = Usd.Stage.CreateInMemory()
-    prims = author_rig(stage, rig, asset_name or Path(rig.source_path).stem or "Asset")
+    prims = author_rig(stage, rig, asset_name or path.stem)
     export_atomically(stage.GetRootLayer(), path)
     return prims
