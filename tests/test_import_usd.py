@@ -204,6 +204,7 @@ def build_stage(
     extra_clip: bool = False,
     variant_clip: bool = False,
     second_skeleton: bool = False,
+    rest_transforms: bool = True,
 ) -> Path:
     """A small humanoid-ish UsdSkel stage built in memory, exported to ``out``."""
     joints = list(JOINTS if joints is None else joints)
@@ -233,7 +234,8 @@ def build_stage(
             bind[j] = bind[p] @ rest[j]
     bind = bind @ _rot(2, 3)  # bind pose differs from the rest pose
     skel.CreateBindTransformsAttr(Vt.Matrix4dArray([_gf(m) for m in bind]))
-    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([_gf(m) for m in rest]))
+    if rest_transforms:
+        skel.CreateRestTransformsAttr(Vt.Matrix4dArray([_gf(m) for m in rest]))
     binding = UsdSkel.BindingAPI.Apply(skel.GetPrim())
 
     rng = np.random.default_rng(7)
@@ -375,6 +377,12 @@ def test_built_stage_joint_names_kept(tmp_path: Path) -> None:
     rig = load_rig(build_stage(tmp_path / "names.usda", joint_names=names))
     assert rig.skeleton.names == ["mixamorig:Hips", "mixamorig:Spine", "Chest", "Left Leg",
                                   "RightLeg"]
+
+
+def test_built_stage_without_rest_transforms(tmp_path: Path) -> None:
+    rig = load_rig(build_stage(tmp_path / "norest.usda", rest_transforms=False, animation=False))
+    assert np.allclose(rig.skeleton.rest_world(), rig.skeleton.bind_world, atol=1e-9)
+    assert any("no restTransforms" in n.message for n in rig.notes)
 
 
 def test_built_stage_usdz_package(tmp_path: Path) -> None:
