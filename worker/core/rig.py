@@ -197,8 +197,9 @@ class Rig:
             return 0.0
         axis = {"X": 0, "Y": 1, "Z": 2}[self.up_axis]
         extent = float(np.ptp(pts[:, axis]))
-        # A lying-down or flat rig: fall back to the bounding-box diagonal.
-        return extent if extent > 0 else float(np.linalg.norm(np.ptp(pts, axis=0)))
+        diagonal = float(np.linalg.norm(np.ptp(pts, axis=0)))
+        # A flat rig (a grid lying in the ground plane): use the bounding-box diagonal.
+        return extent if extent > 1e-3 * diagonal else diagonal
 
 
 # --------------------------------------------------------------------------------------------
