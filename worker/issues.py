@@ -91,8 +91,10 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("PROFILE_DUPLICATE_PART", E, "part '{part}' is defined more than once"),
     ("PROFILE_AUTO_CHOICE", I, "profile '{profile}' chosen: {reason}"),
     ("PROFILE_NO_MATCH", E, "no shipped profile matches this skeleton: {detail}"),
+    ("PROFILE_AMBIGUOUS_BONE", E, "bone '{bone}' matches several joints ignoring namespaces: {candidates}"),
     # --- overrides -------------------------------------------------------------------------------
     ("OVERRIDE_SYNTAX", E, "malformed overrides: {detail}"),
+    ("OVERRIDE_NOT_FOUND", E, "no overrides file at '{path}'"),
     ("OVERRIDE_UNKNOWN_PART", E, "override names part '{part}', which the profile does not have"),
     ("OVERRIDE_UNKNOWN_BONE", E, "override names bone '{bone}', not in the skeleton; closest: {suggestions}"),
     ("OVERRIDE_APPLIED", I, "{detail}"),
