@@ -4,20 +4,65 @@ Data contract shared by the profile resolver (which produces :class:`PartSpec`),
 (:func:`fit_parts`, which produces :class:`CapsuleFit`) and the USD writer (which reads
 :class:`CapsuleFit`). Capsules are described in UsdGeom terms: the axis is local ``Z`` of
 ``bind_transform``; ``spine_length`` is UsdGeom ``height`` (the shaft, caps excluded).
+
+The algorithm is the seed tool's, made exact, vectorized and configurable:
+
+1. **Pruning.** Each vertex keeps its K strongest influences (ties: lower joint index),
+   renormalized -- :mod:`worker.core.influences`.
+2. **Membership.** ``any`` (the seed): a vertex is a member if one of its kept influences is
+   the head or the tail joint. ``dominant``: its strongest kept influence is the head, or a
+   joint strictly between head and tail on their ancestor chain (never the tail: the tail's
+   own vertices belong to the *next* bone and lie beyond the segment's end). Both honour
+   ``min_weight``.
+3. **Counting.** A vertex that is influenced by both head and tail is one sample of the
+   surface, so by default (``FitOptions.count == "vertex"``) it counts **once**. The seed's
+   loop appends a distance per matching kept bone, i.e. twice for such a vertex; that is
+   ``count == "influence"``. The seed's rule over-weights the blend zone at the joints, which
+   is exactly where the surface is furthest from a straight segment.
+4. **Radius.** Distances from the member vertices (bind pose, rig space) to the segment
+   head -> tail; the radius is a statistic of them (:data:`RadiusMode`).
+5. **Capsule** along head -> tail, centred at the midpoint, then the part's adjustments
+   (offset in the head joint's bind frame, ``fixed_radius``, ``radius_scale``); metrics are
+   measured against the adjusted capsule.
+
+Statistics
+----------
+``median`` with ``FitOptions.median == "interpolate"`` (the default) is numpy's median: the
+mean of the two middle distances for an even count, the same value as percentile 50.
+``"upper"`` is the seed's ``nth_element(size / 2)``: the upper of the two middle values.
+``percentile`` is numpy's linear-interpolation percentile. ``cover`` is the smallest radius
+with at least ``ceil(cover_fraction * n)`` member samples inside. ``mean`` and ``max`` are
+plain. The outside percentiles (p50/p90) use numpy's linear interpolation.
+
+Performance
+-----------
+No loop over all vertices per part: the (vertex, kept influence) pairs that matter are
+selected and sorted by joint once (a one-byte radix sort), and each part takes the slices of
+its joints. Distances are computed per part over its members only; the order statistics come
+from one ``np.partition`` per part.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.issues import Issue
+from worker.core.influences import concatenate_influences, keep_strongest
+from worker.core.rig import Rig, Skeleton
+from worker.issues import Issue, issue
 
 Membership = Literal["any", "dominant"]
 RadiusMode = Literal["median", "percentile", "cover", "mean", "max"]
+CountMode = Literal["vertex", "influence"]
+MedianMode = Literal["interpolate", "upper"]
+
+_MEMBERSHIPS = ("any", "dominant")
+_RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
 
 
 @dataclass(frozen=True)
@@ -33,9 +78,12 @@ class PartSpec:
         ``head == tail`` is allowed (a sphere around one joint).
     membership : {"any", "dominant"}
         ``any`` (the seed's rule): vertices whose kept influences include head or tail.
-        ``dominant``: vertices whose strongest kept influence is the head (or the tail).
+        ``dominant``: vertices whose strongest kept influence is the head, or a joint strictly
+        between head and tail on their ancestor chain (not the tail itself: its vertices are
+        the next bone's). Ties between equal strongest weights go to the lower joint index.
     min_weight : float
-        A kept influence counts for membership only if its weight is at least this.
+        A kept influence counts for membership only if its (renormalized) weight is at least
+        this. Zero weights never count.
     radius_mode : {"median", "percentile", "cover", "mean", "max"}
     percentile : float
         0..100, for ``radius_mode == "percentile"``.
@@ -46,7 +94,8 @@ class PartSpec:
     fixed_radius : float or None
         Rig units; replaces the fitted radius (then ``radius_scale`` still applies).
     offset : (3,) float
-        Translation of the capsule in the head joint's bind frame (rig units).
+        Translation of the capsule in the head joint's bind frame (rig units; the frame's
+        scale is removed, so the offset is not scaled by the joint).
     """
 
     name: str
@@ -68,6 +117,16 @@ class FitOptions:
     """K: each vertex keeps its K strongest influences (the seed keeps 4)."""
     min_vertices: int = 8
     """Fewer member vertices than this gives ``FIT_TOO_FEW_VERTICES`` (a warning)."""
+    count: CountMode = "vertex"
+    """``vertex``: a member vertex is one distance sample, even when both head and tail
+    influence it. ``influence``: one sample per matching kept influence (the seed's loop)."""
+    median: MedianMode = "interpolate"
+    """``interpolate``: numpy's median. ``upper``: the seed's ``nth_element(size / 2)``."""
+    inside_tolerance: float = 1e-9
+    """A sample counts as inside when its distance is at most ``radius * (1 + tolerance)``,
+    so vertices exactly on the surface are not lost to rounding."""
+    keep_members: bool = False
+    """Fill :attr:`CapsuleFit.member_vertices` (costs memory on big meshes)."""
 
 
 @dataclass
@@ -88,10 +147,22 @@ class CapsuleFit:
     vertex_count : int
         Member vertices.
     inside_fraction : float
-        Share of member vertices within ``radius`` of the segment.
+        Share of member vertices within ``radius`` of the segment (of the distance samples,
+        with ``FitOptions.count == "influence"``).
     outside_p50, outside_p90, outside_max : float
-        How far member vertices stick out of the capsule (0 for those inside), rig units.
+        How far member vertices stick out of the capsule (0 for those inside), rig units;
+        numpy's linear-interpolation percentiles.
     spec : PartSpec
+    issues : list of Issue
+        Warnings about this part (not repeated in the list :func:`fit_parts` returns).
+    sample_count : int
+        Distance samples behind the statistics: ``vertex_count`` with
+        ``FitOptions.count == "vertex"``; with ``"influence"`` a vertex influenced by both head
+        and tail is counted twice.
+    fitted_radius : float
+        The statistic of the distances before ``fixed_radius`` / ``radius_scale``.
+    member_vertices : (sample_count,) int64 or None
+        Indices into the concatenated points, when ``FitOptions.keep_members``.
     """
 
     part: str
@@ -107,3 +178,533 @@ class CapsuleFit:
     outside_max: float
     spec: PartSpec
     issues: list[Issue] = field(default_factory=list)
+    sample_count: int = 0
+    fitted_radius: float = 0.0
+    member_vertices: NDArray[np.int64] | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry helpers
+# --------------------------------------------------------------------------------------------
+
+
+def segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
+                      end: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Distance of each point to the segment ``start -> end`` (a point when they coincide).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    start, end : (3,) float
+
+    Returns
+    -------
+    distances : (m,) float64
+    """
+    a = np.asarray(start, dtype=np.float64)
+    axis = np.asarray(end, dtype=np.float64) - a
+    rel = np.asarray(points, dtype=np.float64) - a
+    norm2 = np.einsum("ij,ij->i", rel, rel)
+    length2 = float(axis @ axis)
+    if length2 == 0:
+        return np.sqrt(norm2)
+    # |rel - t axis|^2 = |rel|^2 - t (2 s - t L^2) with s = rel . axis: only (m,) arrays after
+    # one pass over rel, about twice as fast as forming the (m, 3) residual.
+    s = rel @ axis
+    t = s / length2
+    np.clip(t, 0.0, 1.0, out=t)
+    s *= 2.0
+    s -= t * length2
+    s *= t
+    d2 = norm2 - s
+    # The subtraction cancels for points close to the segment (d^2 << |rel|^2): recompute
+    # those few exactly from the residual, so every distance has full relative precision.
+    close = np.flatnonzero(d2 < 1e-4 * norm2)
+    if len(close):
+        res = rel[close] - t[close, None] * axis
+        d2[close] = np.einsum("ij,ij->i", res, res)
+    return np.sqrt(d2, out=d2)
+
+
+_CHUNK = 1 << 15
+"""Members per block in :func:`member_distances`: the temporaries stay in cache, and no
+allocation is big enough for the allocator to map (and page-fault in) fresh memory."""
+
+
+def member_distances(points: NDArray[np.float64], members: NDArray[np.integer],
+                     start: NDArray[np.floating], end: NDArray[np.floating]) -> NDArray[np.float64]:
+    """:func:`segment_distances` of ``points[members]``, computed block by block.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    members : (m,) int
+    start, end : (3,) float
+
+    Returns
+    -------
+    distances : (m,) float64
+    """
+    out = np.zeros(len(members))
+    for lo in range(0, len(members), _CHUNK):
+        block = members[lo:lo + _CHUNK]
+        out[lo:lo + len(block)] = segment_distances(np.take(points, block, axis=0), start, end)
+    return out
+
+
+def orthonormal_frame(matrix: NDArray[np.floating]) -> NDArray[np.float64]:
+    """The orthogonal polar factor of ``(..., 3+, 3+)`` matrices: rotation without scale/shear.
+
+    A mirrored frame (negative determinant) stays mirrored, so an offset given in a mirrored
+    joint's frame is mirrored too, as the artist sees it.
+
+    Returns
+    -------
+    rotation : (..., 3, 3) float64
+    """
+    u, _, vt = np.linalg.svd(np.asarray(matrix, dtype=np.float64)[..., :3, :3])
+    return np.asarray(u @ vt, dtype=np.float64)
+
+
+def capsule_frame(axis: NDArray[np.floating], joint_rotation: NDArray[np.floating]
+                  ) -> NDArray[np.float64]:
+    """(3, 3) right-handed rotation whose columns are the capsule's X, Y, Z axes.
+
+    Z is ``axis`` (unit). X is the first of the joint's own axes (X, then Y, then Z) that is
+    not nearly parallel to Z (``|cos| <= 0.9``), made perpendicular to it. Deriving X from the
+    joint frame rather than from a world axis makes the result follow a rigid motion of the
+    whole rig exactly (the capsule is round, so X only fixes the roll of the prim).
+    """
+    z = np.asarray(axis, dtype=np.float64)
+    rot = np.asarray(joint_rotation, dtype=np.float64)
+    for c in range(3):
+        col = rot[:, c]
+        if abs(float(col @ z)) <= 0.9:
+            break
+    x = col - (col @ z) * z
+    x /= math.sqrt(float(x @ x))
+    # z cross x, written out: np.cross costs more than the whole rest of this function.
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2],
+                  z[0] * x[1] - z[1] * x[0]])
+    frame = np.zeros((3, 3))
+    frame[:, 0], frame[:, 1], frame[:, 2] = x, y, z
+    return frame
+
+
+# --------------------------------------------------------------------------------------------
+# Membership
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Grouped:
+    """Items sorted by joint: per joint, ascending vertex ids (weights looked up on demand)."""
+
+    vertex: NDArray[np.int64]
+    item: NDArray[np.intp]
+    """Flat item index of each entry, into ``flat_weights``."""
+    flat_weights: NDArray[np.float64]
+    offsets: NDArray[np.int64]
+    compact: dict[int, int]
+
+    def _bounds(self, joint: int) -> tuple[int, int]:
+        c = self.compact.get(joint)
+        if c is None:
+            return 0, 0
+        return int(self.offsets[c]), int(self.offsets[c + 1])
+
+    def vertices(self, joint: int, min_weight: float = 0.0) -> NDArray[np.int64]:
+        """Vertices of ``joint``'s items (weight > 0, and >= ``min_weight`` if positive)."""
+        lo, hi = self._bounds(joint)
+        v = self.vertex[lo:hi]
+        if min_weight > 0:
+            v = v[self.flat_weights[self.item[lo:hi]] >= min_weight]
+        return v
+
+
+def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joints: set[int],
+                    joint_count: int, items_per_vertex: int) -> _Grouped:
+    """Group the items whose key is one of ``joints`` (and weight > 0) by key.
+
+    ``keys`` / ``weights`` are flat ``(n * items_per_vertex,)``; item ``i`` belongs to vertex
+    ``i // items_per_vertex``. One stable sort over the selected items, so vertices stay in
+    ascending order inside every group (:func:`_members_any` relies on it).
+    """
+    wanted = sorted(joints)
+    compact = {j: c for c, j in enumerate(wanted)}
+    in_range = len(keys) == 0 or (int(keys.min()) >= 0 and int(keys.max()) < joint_count)
+    if joint_count <= 255 and in_range:
+        # Few joints: sort every live item by its joint id directly (a one-byte radix pass
+        # is cheaper than first filtering by a lookup table); unwanted groups are never read.
+        compact = {j: j for j in wanted}
+        groups = joint_count
+        sel = np.flatnonzero(weights > 0)
+        code: NDArray[np.integer] = keys[sel].astype(np.uint8)
+    else:
+        lut = np.full(joint_count + 1, len(wanted), dtype=np.int32)
+        lut[wanted] = np.arange(len(wanted), dtype=np.int32)
+        safe = keys if in_range else np.where((keys >= 0) & (keys < joint_count), keys,
+                                              joint_count)
+        code_all = np.take(lut, safe)
+        groups = len(wanted)
+        sel = np.flatnonzero((code_all < groups) & (weights > 0))
+        code = code_all[sel].astype(np.uint8 if groups <= 255 else np.int32)
+    order = np.argsort(code, kind="stable")
+    sel = sel[order]
+    offsets = np.searchsorted(code[order], np.arange(groups + 1)).astype(np.int64)
+    if items_per_vertex & (items_per_vertex - 1) == 0:  # a power of two: shift, not divide
+        vertex = sel >> (items_per_vertex.bit_length() - 1)
+    else:
+        vertex = sel // items_per_vertex
+    return _Grouped(vertex=vertex.astype(np.int64, copy=False), item=sel, flat_weights=weights,
+                    offsets=offsets, compact=compact)
+
+
+def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
+                    ) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+    """Each vertex's strongest joint and its weight; ties go to the lower joint index.
+
+    Parameters
+    ----------
+    indices, weights : (n, k)
+
+    Returns
+    -------
+    joint : (n,) int32
+        ``-1`` for a vertex without any positive weight.
+    weight : (n,) float64
+    """
+    idx = np.asarray(indices)
+    wts = np.asarray(weights, dtype=np.float64)
+    if idx.shape[1] == 0:
+        return np.full(len(idx), -1, dtype=np.int32), np.zeros(len(idx))
+    best = wts.max(axis=1)
+    big = np.iinfo(np.int32).max
+    joint = np.where(wts == best[:, None], idx, big).min(axis=1)
+    joint = np.where(best > 0, joint, -1).astype(np.int32)
+    return joint, best
+
+
+def dominant_chain(parents: NDArray[np.integer], head: int, tail: int) -> list[int]:
+    """Joints whose dominant vertices belong to part ``head -> tail`` (``dominant`` mode).
+
+    The head plus the joints strictly between head and tail on their ancestor chain (either
+    direction). The tail is excluded. If the two are not on one chain, just the head.
+    """
+    if head == tail:
+        return [head]
+    for low, high in ((tail, head), (head, tail)):
+        path = []
+        j = int(parents[low])
+        while j >= 0 and j != high:
+            path.append(j)
+            j = int(parents[j])
+        if j == high:
+            return [head, *path]
+    return [head]
+
+
+# --------------------------------------------------------------------------------------------
+# Statistics
+# --------------------------------------------------------------------------------------------
+
+
+def _linear_positions(count: int, fraction: float) -> tuple[int, int, float]:
+    """numpy's linear-percentile positions: (lower index, upper index, weight of upper)."""
+    h = (count - 1) * fraction
+    lo = math.floor(h)
+    hi = min(lo + 1, count - 1)
+    return lo, hi, h - lo
+
+
+def _radius_positions(spec: PartSpec, count: int, median: MedianMode) -> tuple[int, int, float]:
+    if spec.radius_mode == "median":
+        if median == "upper":
+            return count // 2, count // 2, 0.0
+        return _linear_positions(count, 0.5)
+    if spec.radius_mode == "percentile":
+        return _linear_positions(count, spec.percentile / 100.0)
+    if spec.radius_mode == "cover":
+        # The tiny slack keeps 0.95 * 20 (= 19.000000000000004 in floats) at 19.
+        k = max(math.ceil(spec.cover_fraction * count - 1e-9), 1)
+        return k - 1, k - 1, 0.0
+    return count - 1, count - 1, 0.0  # max
+
+
+def radius_statistic(distances: NDArray[np.floating], spec: PartSpec,
+                     median: MedianMode = "interpolate") -> float:
+    """The fitted radius of ``spec.radius_mode`` over ``distances`` (see the module docstring)."""
+    d = np.asarray(distances, dtype=np.float64)
+    if spec.radius_mode == "mean":
+        return float(d.mean())
+    lo, hi, frac = _radius_positions(spec, len(d), median)
+    part = np.partition(d, sorted({lo, hi}))
+    return float(part[lo] + frac * (part[hi] - part[lo]))
+
+
+@dataclass
+class _Metrics:
+    inside_fraction: float
+    p50: float
+    p90: float
+    max: float
+
+
+def _outside_metrics(distances: NDArray[np.float64], radius: float, tolerance: float,
+                     ordered: NDArray[np.float64] | None = None) -> _Metrics:
+    """Coverage metrics of one capsule; ``ordered`` may be an already-partitioned copy."""
+    count = len(distances)
+    inside = int(np.count_nonzero(distances <= radius * (1.0 + tolerance)))
+    positions = [*_linear_positions(count, 0.5)[:2], *_linear_positions(count, 0.9)[:2], count - 1]
+    part = ordered if ordered is not None else np.partition(distances, sorted(set(positions)))
+
+    def pct(fraction: float) -> float:
+        # max(d - r, 0) is monotone in d, so its order statistics are those of d mapped.
+        lo, hi, frac = _linear_positions(count, fraction)
+        a, b = max(part[lo] - radius, 0.0), max(part[hi] - radius, 0.0)
+        return float(a + frac * (b - a))
+
+    return _Metrics(inside_fraction=inside / count, p50=pct(0.5), p90=pct(0.9),
+                    max=float(max(part[count - 1] - radius, 0.0)))
+
+
+# --------------------------------------------------------------------------------------------
+# Fitting
+# --------------------------------------------------------------------------------------------
+
+
+def _check_spec(spec: PartSpec, joint_count: int) -> str:
+    """Why ``spec`` cannot be fitted, or ``""``."""
+    for what, j in (("head", spec.head), ("tail", spec.tail)):
+        if not 0 <= j < joint_count:
+            return f"{what} joint index {j} out of range (skeleton has {joint_count} joints)"
+    if spec.membership not in _MEMBERSHIPS:
+        return f"unknown membership '{spec.membership}'"
+    if spec.radius_mode not in _RADIUS_MODES:
+        return f"unknown radius_mode '{spec.radius_mode}'"
+    if not 0.0 <= spec.percentile <= 100.0:
+        return f"percentile {spec.percentile} is not in 0..100"
+    if not 0.0 < spec.cover_fraction <= 1.0:
+        return f"cover_fraction {spec.cover_fraction} is not in (0, 1]"
+    if not 0.0 <= spec.min_weight <= 1.0:
+        return f"min_weight {spec.min_weight} is not in 0..1"
+    if not math.isfinite(spec.radius_scale):
+        return f"radius_scale {spec.radius_scale} is not finite"
+    if spec.fixed_radius is not None and not math.isfinite(spec.fixed_radius):
+        return f"fixed_radius {spec.fixed_radius} is not finite"
+    if len(spec.offset) != 3 or not all(math.isfinite(v) for v in spec.offset):
+        return f"offset {spec.offset} is not three finite numbers"
+    return ""
+
+
+def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
+                 ) -> tuple[NDArray[np.int64], int]:
+    """Sample vertices of an ``any`` part and the number of distinct vertices among them."""
+    hv = pairs.vertices(spec.head, spec.min_weight)
+    if spec.tail == spec.head:
+        return hv, len(hv)
+    tv = pairs.vertices(spec.tail, spec.min_weight)
+    # Both slices are ascending vertex ids: a tail vertex also counted through the head is
+    # found by binary search, O(members log members), no global scan.
+    if len(hv):
+        pos = np.searchsorted(hv, tv)
+        np.minimum(pos, len(hv) - 1, out=pos)
+        also_head = hv[pos] == tv
+    else:
+        also_head = np.zeros(len(tv), dtype=bool)
+    tail_only = tv[~also_head]
+    distinct = len(hv) + len(tail_only)
+    if count == "influence":
+        return np.concatenate([hv, tv]), distinct
+    return np.concatenate([hv, tail_only]), distinct
+
+
+def _members_dominant(spec: PartSpec, dominant: _Grouped, parents: NDArray[np.integer]
+                      ) -> NDArray[np.int64]:
+    chunks = [dominant.vertices(j, spec.min_weight)
+              for j in dominant_chain(parents, spec.head, spec.tail)]
+    return np.concatenate(chunks)
+
+
+def fit_parts(
+    points: NDArray[np.floating],
+    joint_indices: NDArray[np.integer],
+    joint_weights: NDArray[np.floating],
+    skeleton: Skeleton,
+    parts: Sequence[PartSpec],
+    options: FitOptions | None = None,
+) -> tuple[list[CapsuleFit], list[Issue]]:
+    """Fit one capsule per part from bind-pose points and skin weights.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Bind-pose vertex positions in rig space (all meshes concatenated).
+    joint_indices : (n, k) int
+        Skeleton joint index per influence (weight-0 entries are padding).
+    joint_weights : (n, k) float
+    skeleton : Skeleton
+        Only ``bind_world`` and ``parents`` are used.
+    parts : sequence of PartSpec
+    options : FitOptions, optional
+
+    Returns
+    -------
+    fits : list of CapsuleFit
+        One per part that could be fitted, in ``parts`` order.
+    issues : list of Issue
+        The errors of the parts that got no capsule (``FIT_NO_VERTICES``,
+        ``FIT_RADIUS_NOT_POSITIVE``, ``FIT_BAD_PART``), pointer ``part <name>``. Warnings about
+        a fitted part (``FIT_TOO_FEW_VERTICES``, ``FIT_DEGENERATE_SEGMENT``) are only in its
+        :attr:`CapsuleFit.issues`, so ``issues + [i for f in fits for i in f.issues]`` lists
+        every finding exactly once.
+    """
+    opts = options or FitOptions()
+    if opts.count not in ("vertex", "influence"):
+        raise ValueError(f"FitOptions.count must be 'vertex' or 'influence', not {opts.count!r}")
+    if opts.median not in ("interpolate", "upper"):
+        raise ValueError(f"FitOptions.median must be 'interpolate' or 'upper', not {opts.median!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    idx_in = np.asarray(joint_indices)
+    wts_in = np.asarray(joint_weights, dtype=np.float64)
+    if idx_in.ndim == 1:
+        idx_in, wts_in = idx_in[:, None], wts_in[:, None]
+    if pts.ndim != 2 or pts.shape[1] != 3 or idx_in.shape != wts_in.shape or len(idx_in) != len(pts):
+        raise ValueError(f"points {pts.shape}, joint_indices {idx_in.shape} and joint_weights "
+                         f"{wts_in.shape} do not match: expected (n, 3), (n, k), (n, k)")
+    bind = np.asarray(skeleton.bind_world, dtype=np.float64)
+    parents = np.asarray(skeleton.parents)
+    joint_count = len(bind)
+    positions = bind[:, :3, 3]
+    # Zero-length test relative to the skeleton's size, so it does not depend on units.
+    extent = float(np.linalg.norm(np.ptp(positions, axis=0))) if joint_count else 0.0
+
+    issues: list[Issue] = []
+    valid: list[PartSpec] = []
+    for spec in parts:
+        why = _check_spec(spec, joint_count)
+        if why:
+            issues.append(issue("FIT_BAD_PART", f"part {spec.name}", part=spec.name, detail=why))
+        else:
+            valid.append(spec)
+
+    # Weights are only compared within a row unless a part has a min_weight threshold, so
+    # renormalizing (a full pass over a big mesh) is skipped when nothing reads it.
+    renormalize = any(s.min_weight > 0 for s in valid)
+    kept_i, kept_w = keep_strongest(idx_in, wts_in, opts.max_influences, renormalize)
+    k_eff = kept_i.shape[1]
+    any_joints = {j for s in valid if s.membership == "any" for j in (s.head, s.tail)}
+    dom_joints = {j for s in valid if s.membership == "dominant"
+                  for j in dominant_chain(parents, s.head, s.tail)}
+    pairs = (_group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), any_joints, joint_count,
+                             k_eff) if any_joints else None)
+    dominant = None
+    if dom_joints:
+        dj, dw = dominant_joints(kept_i, kept_w)
+        dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1)
+
+    heads = sorted({s.head for s in valid})
+    rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
+
+    fits: list[CapsuleFit] = []
+    for spec in valid:
+        pointer = f"part {spec.name}"
+        if spec.membership == "any":
+            assert pairs is not None
+            members, distinct = _members_any(spec, pairs, opts.count)
+        else:
+            assert dominant is not None
+            members = _members_dominant(spec, dominant, parents)
+            distinct = len(members)
+        if len(members) == 0:
+            issues.append(issue("FIT_NO_VERTICES", pointer, part=spec.name))
+            continue
+        fit = _fit_one(spec, pts, members, distinct, bind, rotations[spec.head], extent, opts)
+        if fit.radius <= 0 or not math.isfinite(fit.radius):
+            issues.append(issue("FIT_RADIUS_NOT_POSITIVE", pointer, part=spec.name,
+                                radius=f"{fit.radius:.6g}"))
+            continue
+        if distinct < opts.min_vertices:
+            fit.issues.append(issue("FIT_TOO_FEW_VERTICES", pointer, part=spec.name,
+                                    count=distinct, minimum=opts.min_vertices))
+        fits.append(fit)
+    return fits, issues
+
+
+def _fit_one(spec: PartSpec, pts: NDArray[np.float64], members: NDArray[np.int64], distinct: int,
+             bind: NDArray[np.float64], joint_rot: NDArray[np.float64], extent: float,
+             opts: FitOptions) -> CapsuleFit:
+    start = bind[spec.head, :3, 3]
+    end = bind[spec.tail, :3, 3]
+    axis = end - start
+    length = float(np.linalg.norm(axis))
+    part_issues: list[Issue] = []
+    degenerate = spec.head == spec.tail or length <= 1e-9 * extent
+    if degenerate:
+        if spec.head != spec.tail:  # head == tail asks for a sphere: nothing to warn about
+            part_issues.append(issue("FIT_DEGENERATE_SEGMENT", f"part {spec.name}",
+                                     part=spec.name))
+        end, length = start, 0.0
+    dist = member_distances(pts, members, start, end)
+    count = len(dist)
+
+    # One partition gives the radius statistic and (without offset) every metric.
+    need = {count - 1}
+    lo = hi = 0
+    frac = 0.0
+    if spec.radius_mode != "mean":
+        lo, hi, frac = _radius_positions(spec, count, opts.median)
+        need |= {lo, hi}
+    offset = np.asarray(spec.offset, dtype=np.float64)
+    shifted = bool(offset.any())
+    if not shifted:
+        need |= {*_linear_positions(count, 0.5)[:2], *_linear_positions(count, 0.9)[:2]}
+    ordered = np.partition(dist, sorted(need))
+    fitted = (float(dist.mean()) if spec.radius_mode == "mean"
+              else float(ordered[lo] + frac * (ordered[hi] - ordered[lo])))
+    base = fitted if spec.fixed_radius is None else float(spec.fixed_radius)
+    radius = base * float(spec.radius_scale)
+
+    z = axis / length if length > 0 else joint_rot[:, 2]
+    frame = capsule_frame(z, joint_rot)
+    center = (start + end) / 2 + joint_rot @ offset
+    transform = np.eye(4)
+    transform[:3, :3] = frame
+    transform[:3, 3] = center
+
+    if shifted:
+        moved = member_distances(pts, members, start + joint_rot @ offset,
+                                 end + joint_rot @ offset)
+        metrics = _outside_metrics(moved, radius, opts.inside_tolerance)
+    else:
+        metrics = _outside_metrics(dist, radius, opts.inside_tolerance, ordered)
+    return CapsuleFit(
+        part=spec.name, head=spec.head, tail=spec.tail, radius=radius, spine_length=length,
+        bind_transform=transform, vertex_count=distinct,
+        inside_fraction=metrics.inside_fraction, outside_p50=metrics.p50,
+        outside_p90=metrics.p90, outside_max=metrics.max, spec=spec, issues=part_issues,
+        sample_count=count, fitted_radius=fitted,
+        member_vertices=members.copy() if opts.keep_members else None,
+    )
+
+
+def rig_influences(rig: Rig) -> tuple[NDArray[np.float64], NDArray[np.int32],
+                                          NDArray[np.float64]]:
+    """All meshes' bind points and influences, concatenated (influences padded to one k).
+
+    Returns
+    -------
+    points : (n, 3) float64
+    joint_indices : (n, k) int32
+    joint_weights : (n, k) float64
+    """
+    idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
+    return rig.bind_points(), idx, wts
+
+
+def fit_rig(rig: Rig, parts: Sequence[PartSpec], options: FitOptions | None = None
+            ) -> tuple[list[CapsuleFit], list[Issue]]:
+    """:func:`fit_parts` on a whole rig: every mesh's bind points and influences."""
+    points, idx, wts = rig_influences(rig)
+    return fit_parts(points, idx, wts, rig.skeleton, parts, options)
+

@@ -60,12 +60,19 @@ def merge_duplicate_influences(indices: NDArray[np.integer], weights: NDArray[np
     k = idx.shape[1] if idx.ndim == 2 else 0
     if k < 2 or len(idx) == 0:
         return idx, wts
-    live = wts != 0
     dup_rows = np.zeros(len(idx), dtype=bool)
-    # k (k-1) / 2 column comparisons: cheap for the usual k <= 8, and no per-row sort.
+    live: list[NDArray[np.bool_]] = []
+    # k (k-1) / 2 column comparisons: cheap for the usual k <= 8, and no per-row sort. The
+    # weights are looked at only when two columns share an index somewhere (padding does).
     for a in range(k - 1):
         for b in range(a + 1, k):
-            dup_rows |= (idx[:, a] == idx[:, b]) & live[:, a] & live[:, b]
+            same = idx[:, a] == idx[:, b]
+            if same.any():
+                if not live:
+                    live = [wts[:, c] != 0 for c in range(k)]
+                same &= live[a]
+                same &= live[b]
+                dup_rows |= same
     if not dup_rows.any():
         return idx, wts
     idx, wts = idx.copy(), wts.copy()
@@ -94,13 +101,22 @@ def strongest_order(indices: NDArray[np.integer], weights: NDArray[np.floating]
     return np.lexsort((tie, -wts), axis=-1)
 
 
-def keep_strongest(indices: NDArray[np.integer], weights: NDArray[np.floating], k: int
-                   ) -> tuple[IntArray, FloatArray]:
-    """The K strongest influences per vertex, renormalized, in no particular column order.
+def keep_strongest(indices: NDArray[np.integer], weights: NDArray[np.floating], k: int,
+                   renormalize: bool = True) -> tuple[IntArray, FloatArray]:
+    """The K strongest influences per vertex, in no particular column order.
 
     The fitter's fast path: when the input has ``<= k`` columns nothing is pruned, so the
     columns are neither sorted nor padded (a 1M-vertex rig is not copied). Otherwise the same
-    selection as :func:`prune_influences`.
+    selection as :func:`prune_influences`. Padding keeps its weight 0 but not necessarily
+    index 0: callers must test ``weight > 0``.
+
+    Parameters
+    ----------
+    indices, weights : (n, k_in)
+    k : int
+    renormalize : bool
+        Divide the kept weights by their sum. Only thresholds need it; comparisons within a
+        row (the dominant joint) do not.
 
     Returns
     -------
@@ -114,10 +130,9 @@ def keep_strongest(indices: NDArray[np.integer], weights: NDArray[np.floating], 
         order = strongest_order(idx, wts)[:, :k]
         idx = np.take_along_axis(idx, order, axis=1)
         wts = np.take_along_axis(wts, order, axis=1)
-    sums = wts.sum(axis=1, keepdims=True)
-    wts = wts / np.where(sums > 0, sums, 1.0)
-    # Padding and pruned-to-zero slots point at joint 0 with weight 0, as validate_rig does.
-    idx = np.where(wts > 0, idx, 0).astype(np.int32, copy=False)
+    if renormalize:
+        sums = wts.sum(axis=1, keepdims=True)
+        wts = wts / np.where(sums > 0, sums, 1.0)
     return idx, wts
 
 

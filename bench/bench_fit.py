@@ -1,0 +1,199 @@
+"""Benchmark: capfit's fitting core vs the seed's algorithm, side by side on the same rigs.
+
+Run from the project root::
+
+    python bench/bench_fit.py            # synthetic rigs + the real Mixamo rigs if present
+    python bench/bench_fit.py --quick    # fewer repetitions
+
+Columns:
+
+- ``seed port``: :mod:`seed_port`, the seed's loops (4-slot pruning in bone order, per part a
+  scan of every vertex's kept bones, ``nth_element`` median) in plain Python;
+- ``seed numpy``: the same algorithm with each part's full scan vectorized by numpy (a fairer
+  baseline for what vectorizing alone buys);
+- ``capfit``: :func:`worker.core.fitting.fit_parts` (pruning included, bind points and
+  influences prepared beforehand, as for the baselines).
+
+Times are medians of several runs, in milliseconds. ``max |dr|/r`` compares capfit in the
+seed's counting convention (``count="influence", median="upper"``) with the port, and
+capfit's defaults (each vertex counted once, interpolating median) with the port.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import seed_port  # noqa: E402
+
+from worker.core.fitting import (  # noqa: E402
+    FitOptions,
+    PartSpec,
+    fit_parts,
+    rig_influences,
+    segment_distances,
+)
+from worker.core.influences import keep_strongest  # noqa: E402
+from worker.core.rig import Rig  # noqa: E402
+from worker.core.synthetic import make_humanoid  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "rigs"
+TARGET_SPEEDUP = 20.0
+TARGET_1M_MS = 150.0
+
+# The Mixamo humanoid profile (the seed's spreadsheet, LeftHips typo fixed).
+MIXAMO_PARTS = [
+    ("Head", "Neck", "Head"), ("Neck", "Spine2", "Neck"), ("Spine", "Spine", "Spine2"),
+    *[(f"{s}{part}", f"{s}{head}", f"{s}{tail}") for s in ("Left", "Right") for part, head, tail in (
+        ("Shoulder", "Shoulder", "Arm"), ("Arm", "Arm", "ForeArm"), ("Elbow", "ForeArm", "Hand"),
+        ("Hips", "UpLeg", "Leg"), ("Knee", "Leg", "Foot"), ("Foot", "Foot", "ToeBase"))],
+]
+
+
+def mixamo_parts(rig: Rig, prefix: str = "mixamorig:") -> list[PartSpec]:
+    names = rig.skeleton.names
+    return [PartSpec(name, names.index(prefix + h), names.index(prefix + t))
+            for name, h, t in MIXAMO_PARTS]
+
+
+def timed(fn: Callable[[], object], runs: int) -> tuple[float, object]:
+    """Median wall time in ms over ``runs`` calls (after one warm-up call) and the last result."""
+    result = fn()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        result = fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times), result
+
+
+def seed_numpy(points: np.ndarray, idx: np.ndarray, wts: np.ndarray, rig: Rig,
+               parts: list[PartSpec]) -> dict[str, float]:
+    """The seed's algorithm, vectorized per part: a full scan of all kept pairs per part."""
+    kept_i, kept_w = keep_strongest(idx, wts, 4, renormalize=False)
+    pos = rig.skeleton.bind_positions()
+    out = {}
+    for p in parts:
+        hit = ((kept_i == p.head) | (kept_i == p.tail)) & (kept_w > 0)
+        rows = np.nonzero(hit)[0]  # one row per matching kept bone, as the seed appends
+        d = segment_distances(points[rows], pos[p.head], pos[p.tail])
+        out[p.name] = float(np.partition(d, len(d) // 2)[len(d) // 2]) if len(d) else float("nan")
+    return out
+
+
+def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs: int) -> dict:
+    points, idx, wts = rig_influences(rig)
+    skeleton = rig.skeleton
+    names = skeleton.names
+    row: dict = {"rig": label, "vertices": len(points), "k": idx.shape[1], "parts": len(parts)}
+    core_ms, (fits, issues) = timed(lambda: fit_parts(points, idx, wts, skeleton, parts), runs)
+    row["capfit"] = core_ms
+    row["issues"] = [i.code for i in issues]
+    np_ms, _ = timed(lambda: seed_numpy(points, idx, wts, rig, parts), max(3, runs // 3))
+    row["seed numpy"] = np_ms
+    if port_runs:
+        data = seed_port.prepare(rig)
+        spec = [(p.name, names[p.head], names[p.tail]) for p in parts]
+        port_ms, port = timed(lambda: seed_port.fit(data, spec), port_runs)
+        row["seed port"] = port_ms
+        same, _ = fit_parts(points, idx, wts, skeleton, parts,
+                            FitOptions(count="influence", median="upper"))
+        seed_diff = [abs(f.radius / port[f.part][0] - 1) for f in same
+                     if port[f.part][0]]
+        ours_diff = [abs(f.radius / port[f.part][0] - 1) for f in fits
+                     if port[f.part][0]]
+        row["dr seed conv"] = max(seed_diff, default=float("nan"))
+        row["dr default"] = max(ours_diff, default=float("nan"))
+    return row
+
+
+def load_real(name: str) -> Rig | None:
+    path = SHARED / name
+    if not path.exists():
+        print(f"  ({name}: not found in {SHARED}, skipped)")
+        return None
+    try:
+        from worker.exchange import load_rig
+
+        return load_rig(path)
+    except Exception as err:  # a missing importer is a skip, not a benchmark failure
+        print(f"  ({name}: cannot load yet: {err})")
+        return None
+
+
+def print_table(rows: list[dict]) -> None:
+    head = (f"{'rig':<28}{'verts':>9}{'k':>3}{'parts':>6}{'seed port':>11}{'seed numpy':>11}"
+            f"{'capfit':>9}{'x port':>8}{'x numpy':>8}{'|dr|/r seed':>12}{'|dr|/r dflt':>12}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        port = r.get("seed port")
+        core = r["capfit"]
+        port_s = f"{port:.1f}" if port else "-"
+        x_port = f"{port / core:.0f}x" if port else "-"
+        x_numpy = f"{r['seed numpy'] / core:.1f}x"
+        dr_seed = f"{r['dr seed conv']:.1e}" if port else "-"
+        dr_default = f"{r['dr default']:.1%}" if port else "-"
+        print(f"{r['rig']:<28}{r['vertices']:>9}{r['k']:>3}{r['parts']:>6}{port_s:>11}"
+              f"{r['seed numpy']:>11.2f}{core:>9.2f}{x_port:>8}{x_numpy:>8}{dr_seed:>12}"
+              f"{dr_default:>12}")
+    print("times in ms (median); x = speedup of capfit")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    parser.add_argument("--ring-factor", type=int, default=284,
+                        help="make_humanoid ring_factor for the big rig (284 -> 999,680 vertices)")
+    args = parser.parse_args()
+    runs = 7 if args.quick else 21
+    port_runs = 1 if args.quick else 3
+
+    rows = []
+    ok = True
+    print("capfit fitting benchmark (float64, one thread)")
+    for label, rig in (("synthetic", make_humanoid(frames=0).rig),
+                       ("synthetic blend=0.3", make_humanoid(blend=0.3, frames=0).rig)):
+        rows.append(bench_rig(label, rig, mixamo_parts(rig), runs, port_runs))
+    for name in ("mixamo_ybot.fbx", "mixamo_Michelle.glb"):
+        rig = load_real(name)
+        if rig is not None:
+            row = bench_rig(name, rig, mixamo_parts(rig), runs, port_runs)
+            rows.append(row)
+            if name == "mixamo_ybot.fbx":
+                speedup = row["seed port"] / row["capfit"]
+                ok &= speedup >= TARGET_SPEEDUP
+                ybot = f"ybot speedup vs seed port: {speedup:.0f}x (target >= {TARGET_SPEEDUP:.0f}x)"
+    start = time.perf_counter()
+    big = make_humanoid(ring_factor=args.ring_factor, blend=0.3, frames=0).rig
+    generated = time.perf_counter() - start
+    big_row = bench_rig(f"synthetic x{args.ring_factor} blend=0.3", big, mixamo_parts(big),
+                        max(5, runs // 2), 0)
+    rows.append(big_row)
+    print()
+    print_table(rows)
+    print()
+    if any(r["issues"] for r in rows):
+        print("issues:", {r["rig"]: r["issues"] for r in rows if r["issues"]})
+    if "ybot" in locals():
+        print(ybot)
+    within = big_row["capfit"] <= TARGET_1M_MS
+    ok &= within
+    print(f"{big_row['vertices']:,}-vertex rig (generated in {generated:.2f} s, not timed): "
+          f"fit_parts {big_row['capfit']:.1f} ms (median; target <= {TARGET_1M_MS:.0f} ms) "
+          f"{'PASS' if within else 'FAIL'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
