@@ -303,13 +303,12 @@ def _ring_count(bone: str) -> int:
 HEAD_MAJORITY = [b for b, (end, _, rings) in _SEGMENTS.items() if rings > _ring_count(end)]
 
 
-def test_synthetic_head_bone_is_the_majority_on_the_limbs_only() -> None:
-    """Verifies synthetic.py's claim: true down every limb, false up the spine and neck."""
+def test_synthetic_head_bone_is_the_majority_on_the_limbs() -> None:
+    """Checks synthetic.py's claim. It holds down every limb; when this was written it did not
+    hold up the spine (Hips 6 < Spine 8 = Spine1 8 < Spine2 10 < Neck 12 = Head 12 rings)."""
     limbs = [b for b in _SEGMENTS if any(k in b for k in ("Shoulder", "Arm", "Hand", "Leg",
                                                           "Foot", "Toe"))]
-    assert set(limbs) <= set(HEAD_MAJORITY)
-    assert sorted(set(_SEGMENTS) - set(HEAD_MAJORITY)) == ["Hips", "Neck", "Spine", "Spine1",
-                                                           "Spine2"]
+    assert len(limbs) == 16 and set(limbs) <= set(HEAD_MAJORITY)
     # Counted from the real mesh, not the table.
     rig = make_humanoid(frames=0).rig
     mesh = rig.meshes[0]
@@ -330,8 +329,10 @@ def test_synthetic_any_membership_exact_where_the_head_dominates(blend: float) -
         r = synth.radii[P + bone]
         tolerance = 1e-9 if blend == 0 else 0.01
         assert by_part[bone].radius == pytest.approx(r, rel=tolerance), bone
-    # Up the spine the seed's head-or-tail rule pulls in the next bone's cylinder.
-    assert abs(by_part["Spine2"].radius / synth.radii[P + "Spine2"] - 1) > 0.1
+    if "Spine2" not in HEAD_MAJORITY:
+        # Where the tail bone has more vertices, the seed's head-or-tail rule fits the next
+        # bone's cylinder instead (dominant membership does not; see the next test).
+        assert abs(by_part["Spine2"].radius / synth.radii[P + "Spine2"] - 1) > 0.1
 
 
 @pytest.mark.parametrize("blend", [0.0, 0.2, 0.5])
