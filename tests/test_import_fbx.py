@@ -39,8 +39,9 @@ def _manifest() -> dict[str, dict[str, Any]]:
 
 
 @cache
-def _rig(name: str) -> Rig:
-    return load_rig(shared_rig(name))
+def _rig(name: str, path: Path | None = None) -> Rig:
+    """The imported rig of a shared file, or of an edited copy at ``path``."""
+    return load_rig(path or shared_rig(name))
 
 
 def _clip_frames(rig: Rig) -> list[tuple[str, list[int]]]:
@@ -63,12 +64,13 @@ def _ufbx_reference(path: Path, clips: list[tuple[str, list[float]]]) -> dict[st
     ref: dict[str, Any] = {"rest_world": {}, "bind": {}, "skins": {}, "frames": {}}
     for node in nodes:
         ref["rest_world"][node.name] = us.matrix(node.node_to_world)
-    meshes = []
+    meshes, rigid = [], []
     for i in range(len(scene.meshes)):
         mesh = scene.meshes[i]
         node = mesh.instances[0]
         name = node.name or mesh.name or f"mesh_{i}"
         if not len(mesh.skin_deformers):
+            rigid.append((i, name))
             continue
         skin = mesh.skin_deformers[0]
         clusters = [skin.clusters[k] for k in range(len(skin.clusters))]
@@ -83,7 +85,11 @@ def _ufbx_reference(path: Path, clips: list[tuple[str, list[float]]]) -> dict[st
         for t in times:
             evaluated = ufbx.evaluate_scene(scene, stack.anim, float(t), evaluate_skinning=True)
             us.pin_elements(evaluated)
-            frame: dict[str, Any] = {"world": {}, "skinned": {}, "lbs": {}}
+            frame: dict[str, Any] = {"world": {}, "skinned": {}, "lbs": {}, "rigid": {}}
+            for i, name in rigid:  # an unskinned mesh moves with its node
+                mesh = evaluated.meshes[i]
+                g = us.matrix(mesh.instances[0].geometry_to_world)
+                frame["rigid"][name] = us.array(mesh.vertices, np.float64, 3) @ g[:3, :3].T + g[:3, 3]
             for node in (evaluated.nodes[k] for k in range(len(evaluated.nodes))):
                 frame["world"][node.name] = us.matrix(node.node_to_world)
             for i, name, cluster_data in meshes:
@@ -109,13 +115,14 @@ def _ufbx_reference(path: Path, clips: list[tuple[str, list[float]]]) -> dict[st
 
 
 @cache
-def _reference(name: str) -> dict[str, Any]:
-    rig = _rig(name)
+def _reference(name: str, path: Path | None = None) -> dict[str, Any]:
+    rig = _rig(name, path)
     clips = []
     for anim in rig.animations:
         frames = dict(_clip_frames(rig))[anim.name]
         clips.append((anim.name, [(anim.start_frame + i) / anim.fps for i in frames]))
-    result: dict[str, Any] = run_isolated(_ufbx_reference, shared_rig(name), clips, timeout=120)
+    result: dict[str, Any] = run_isolated(_ufbx_reference, path or shared_rig(name), clips,
+                                          timeout=120)
     return result
 
 
@@ -224,9 +231,9 @@ def test_bind_pose_skinning_is_identity(name: str) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _frame_errors(name: str) -> tuple[float, float]:
+def _frame_errors(name: str, path: Path | None = None) -> tuple[float, float]:
     """(max joint world error, max skinned point error) over the sampled frames, in rig units."""
-    rig, ref = _rig(name), _reference(name)
+    rig, ref = _rig(name, path), _reference(name, path)
     skel = rig.skeleton
     joint_error = skin_error = 0.0
     for anim in rig.animations:
@@ -238,8 +245,11 @@ def _frame_errors(name: str) -> tuple[float, float]:
             joint_error = max(joint_error, float(np.abs(world[row] - expected).max()))
             for mesh in rig.meshes:
                 points = skin_points(mesh, skel, world[row])
-                linear = ref["skins"][mesh.name] in ("LINEAR", "RIGID")
-                target = frame["skinned" if linear else "lbs"][mesh.name]
+                if mesh.rigid_joint is not None:
+                    target = frame["rigid"][mesh.name]
+                else:
+                    linear = ref["skins"][mesh.name] in ("LINEAR", "RIGID")
+                    target = frame["skinned" if linear else "lbs"][mesh.name]
                 skin_error = max(skin_error, float(np.linalg.norm(points - target, axis=1).max()))
     return joint_error, skin_error
 
@@ -387,6 +397,25 @@ def test_file_without_skin(tmp_path: Path) -> None:
     path = _edited_ascii(tmp_path, rb'(;Deformer::, Geometry::\s*\n\s*)C: "OO",\d+,\d+',
                          "no_skin.fbx")
     assert _code(path).code == "SKIN_NO_SKINNED_MESH"
+
+
+@pytest.mark.shared
+def test_unskinned_mesh_under_a_joint_is_rigid(tmp_path: Path) -> None:
+    """The dq_weights cube without its skin, re-parented from the scene root to joint2."""
+    data = shared_rig("ufbx_maya_dq_weights_7500_ascii.fbx").read_bytes()
+    joint2 = re.search(rb';Model::joint2, Model::joint1\s*\n\s*C: "OO",(\d+),', data)
+    assert joint2
+    edited = re.sub(rb'(;Deformer::, Geometry::\s*\n\s*)C: "OO",\d+,\d+', rb"\1", data)
+    edited = re.sub(rb'(;Model::pCube1, Model::RootNode\s*\n\s*C: "OO",\d+),0',
+                    rb"\1," + joint2.group(1), edited)
+    path = tmp_path / "rigid.fbx"
+    path.write_bytes(edited)
+    rig = _rig("rigid", path)
+    (mesh,) = rig.meshes
+    assert mesh.rigid_joint == rig.skeleton.index("joint2") and mesh.influences_per_vertex == 1
+    joint_error, point_error = _frame_errors("rigid", path)
+    assert joint_error <= _tolerance(rig, 1e-6)
+    assert point_error <= _tolerance(rig, 1e-6), f"rigid mesh off by {point_error:.3g}"
 
 
 @pytest.mark.shared
