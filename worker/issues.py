@@ -119,6 +119,12 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("JOB_TIMEOUT", E, "job exceeded its time limit of {seconds} s"),
     ("JOB_STORAGE", E, "storage error: {detail}"),
     ("JOB_INTERNAL", E, "internal error: {detail}"),
+    ("JOB_CONFIG", E, "bad configuration: {detail}"),
+    ("JOB_UNAVAILABLE", E, "the job store or broker is unreachable: {detail}"),
+    ("JOB_WORKER_LOST", E, "the worker process died {count} times while running this job"),
+    ("JOB_RESULT_REUSED", I, "an identical check-in was already fitted; its result is reused"),
+    ("JOB_INPUT_CHANGED", E,
+     "the input changed after check-in (sha256 {expected} then, {actual} now); check it in again"),
 )
 
 
@@ -155,7 +161,9 @@ def issue(code: str, pointer: str = "", file: str = "", **args: Any) -> Issue:
     missing = kind.fields() - args.keys()
     if missing:
         raise KeyError(f"{code} needs {sorted(missing)}")
-    return Issue(code, kind.template.format(**args), kind.severity, pointer, file, dict(args))
+    # One issue is one terminal line: fold any newlines a library put into a detail.
+    message = " ".join(kind.template.format(**args).split())
+    return Issue(code, message, kind.severity, " ".join(pointer.split()), file, dict(args))
 
 
 class CapfitError(Exception):
