@@ -44,7 +44,7 @@ def fitted(synthetic_source, tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_asset_folder_layout(fitted) -> None:
-    out, result = fitted
+    out, _result = fitted
     names = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
     assert names == ["baked/Wave.usda", "colliders.usda", "report.json", "rig.usdc",
                      "synth_man.usda"]
@@ -80,7 +80,7 @@ def test_report_keys_and_required_parts(fitted) -> None:
 
 def test_exact_radii_on_cylinder_limbs(fitted, synthetic_source) -> None:
     _, synthetic = synthetic_source
-    out, result = fitted
+    _out, result = fitted
     by_part = {c.part: c for c in result.report.colliders}
     for part, bone in (("LeftArm", "mixamorig:LeftArm"), ("RightKnee", "mixamorig:RightLeg"),
                        ("LeftHips", "mixamorig:LeftUpLeg"), ("LeftElbow", "mixamorig:LeftForeArm")):

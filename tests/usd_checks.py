@@ -47,8 +47,9 @@ def max_skinning_error(rig: Rig, stage: Usd.Stage, samples: int = 4) -> float:
         assert len(targets) == len(rig.meshes)
         frames = sample_frames(anim.frame_count) if anim is not None else [0]
         times = clip_time_codes(anim, tcps) if anim is not None else [Usd.TimeCode.Default()]
+        # With no animation UsdSkel poses the skeleton at its rest transforms.
         world = (anim.world_matrices(rig.skeleton.parents, frames) if anim is not None
-                 else rig.skeleton.bind_world[None])
+                 else rig.skeleton.rest_world()[None])
         for k, frame in enumerate(frames):
             time = Usd.TimeCode(float(times[frame])) if anim is not None else times[0]
             xforms = skel_query.ComputeSkinningTransforms(time)

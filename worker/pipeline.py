@@ -177,8 +177,8 @@ class ProfileInfo:
 
 def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], ProfileInfo, list[Issue]]:
     """Profile (named, a path, or ``auto``) + overrides -> resolved part specs."""
-    from worker import overrides as ovr
-    from worker import profiles
+    import worker.overrides as ovr
+    import worker.profiles as profiles
 
     issues: list[Issue] = []
     skeleton = rig.skeleton

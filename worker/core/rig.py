@@ -161,7 +161,7 @@ class Animation:
         sel = slice(None) if frames is None else frames
         return tf.compose_trs(self.translations[sel], self.rotations[sel], self.scales[sel])
 
-    def world_matrices(self, parents: IntArray, frames: slice | Sequence[int] | None = None
+    def world_matrices(self, parents: NDArray[np.integer], frames: slice | Sequence[int] | None = None
                        ) -> FloatArray:
         """(frames, j, 4, 4) joint-to-rig-space transforms."""
         return tf.world_from_local(self.local_matrices(frames), parents)

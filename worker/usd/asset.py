@@ -15,6 +15,7 @@ from pathlib import Path
 from pxr import Sdf, Usd
 
 from worker.core.fitting import CapsuleFit
+from worker.core.precision import stored_animations
 from worker.core.rig import Rig
 from worker.issues import CapfitError
 from worker.usd.colliders import ColliderPrim, author_baked_transforms, author_colliders
@@ -68,10 +69,11 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
 
     baked: dict[str, Path] = {}
     if bake and rig.animations and colliders:
+        stored = stored_animations(rig)
         for index, (clip, clip_path) in enumerate(prims.animations.items()):
             path = folder / BAKED_FOLDER / f"{clip_path.name}.usda"
             stage, layer = _sublayer_stage(path.name, rig, prims)
-            author_baked_transforms(stage, rig, prims, colliders, index)
+            author_baked_transforms(stage, rig.skeleton, prims, colliders, stored[index])
             export_atomically(layer, path)
             baked[clip] = path
 

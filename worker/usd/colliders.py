@@ -26,7 +26,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
-from worker.core.rig import Rig
+from worker.core.rig import Animation, Rig, Skeleton
 from worker.usd.names import NameCache
 from worker.usd.skel import RigPrims, clip_time_codes, matrix_to_gf
 
@@ -118,25 +118,26 @@ def _filter_neighbours(stage: Usd.Stage, colliders: list[ColliderPrim]) -> None:
             api.CreateFilteredPairsRel().SetTargets(partners)
 
 
-def collider_world_transforms(rig: Rig, fits: Sequence[CapsuleFit], anim_index: int
+def collider_world_transforms(skeleton: Skeleton, fits: Sequence[CapsuleFit], anim: Animation
                               ) -> NDArray[np.float64]:
     """(frames, parts, 4, 4) capsule-to-rig-space transforms over one clip.
 
     ``joint_world(t)[head] @ inverse(bind[head]) @ bind_placement``: exactly what UsdSkel's
-    rigid skinning computes.
+    rigid skinning computes -- when ``anim`` is the clip as stored in the file
+    (:func:`worker.core.precision.stored_animations`).
     """
-    anim = rig.animations[anim_index]
-    world = anim.world_matrices(rig.skeleton.parents)
+    world = anim.world_matrices(skeleton.parents)
     heads = np.array([f.head for f in fits], dtype=np.int64)
     placements = np.stack([f.bind_transform for f in fits])
-    inv_bind = tf.invert_affine(rig.skeleton.bind_world[heads])
+    inv_bind = tf.invert_affine(skeleton.bind_world[heads])
     return np.asarray(world[:, heads] @ (inv_bind @ placements)[None], dtype=np.float64)
 
 
-def author_baked_transforms(stage: Usd.Stage, rig: Rig, prims: RigPrims,
-                            colliders: Sequence[ColliderPrim], anim_index: int) -> None:
+def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrims,
+                            colliders: Sequence[ColliderPrim], stored: Animation) -> None:
     """Time-sampled collider transforms of one clip, as local opinions in the edit target.
 
+    ``stored`` is the clip as written (:func:`worker.core.precision.stored_animations`).
     Local opinions beat variant opinions in USD's strength order, so a baked clip cannot live
     inside the clip variant (the bind placement in ``colliders.usda`` would shadow it); each
     clip gets its own baked layer instead, and the root layer sublayers the default clip's.
@@ -144,9 +145,9 @@ def author_baked_transforms(stage: Usd.Stage, rig: Rig, prims: RigPrims,
     if not colliders:
         return
     fits = [c.fit for c in colliders]
-    placements = collider_world_transforms(rig, fits, anim_index)
+    placements = collider_world_transforms(skeleton, fits, stored)
     rows = np.ascontiguousarray(np.swapaxes(placements, -1, -2))  # Gf is row-vector
-    times = clip_time_codes(rig.animations[anim_index], prims.time_codes_per_second)
+    times = clip_time_codes(stored, prims.time_codes_per_second)
     attrs = [stage.OverridePrim(c.path).CreateAttribute("xformOp:transform",
                                                         Sdf.ValueTypeNames.Matrix4d)
              for c in colliders]

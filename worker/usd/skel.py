@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
 
 from worker import __version__
+from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Rig
 from worker.issues import CapfitError
 from worker.usd.names import NameCache, valid_prim_name
@@ -138,9 +139,10 @@ def author_rig(stage: Usd.Stage, rig: Rig, asset_name: str) -> RigPrims:
         anim_root = root_path.AppendChild("Animations")
         UsdGeom.Scope.Define(stage, anim_root)
         clip_names = NameCache()
-        for anim in rig.animations:
+        # half3 scales: rounded with error feedback so errors don't accumulate down chains
+        for anim, stored in zip(rig.animations, stored_animations(rig), strict=True):
             path = anim_root.AppendChild(clip_names.claim(anim.name, "Clip"))
-            author_animation(stage, path, anim, sk.paths, prims.time_codes_per_second)
+            author_animation(stage, path, stored, sk.paths, prims.time_codes_per_second)
             prims.animations[anim.name] = path
         _author_clip_variants(stage, skel_root.GetPrim(), skel_path, prims.animations)
         prims.default_clip = rig.animations[0].name

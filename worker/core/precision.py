@@ -1,0 +1,116 @@
+"""Fit animation samples to what UsdSkel can store without letting rounding accumulate.
+
+UsdSkel's SkelAnimation stores ``scales`` as ``half3[]`` (11-bit mantissa: a scale of 1.0295
+becomes 1.0293). Rounded independently, each joint's scale error moves every descendant, so
+errors add up along a chain (2.8e-4 x height on a squash-and-stretch rig). Instead, joints are
+re-expressed level by level against their parents' *rounded* transforms: each joint's local
+transform is recomputed from its exact world transform relative to the rounded parent, then
+its scale is rounded. A joint's world position is then exact up to float32, and the only
+remaining error is its own scale rounding, seen by its own vertices. That error is
+``R (s - s_rounded) * (v - c)`` for a vertex ``v`` in joint space when the translation is
+shifted by ``R (s - s_rounded) * c``: zero at a pivot ``c``, which :func:`scale_pivots` puts at
+the centre of the joint's vertices, halving the largest error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core import transforms as tf
+from worker.core.rig import Animation, Rig
+
+
+def half_exact(scales: NDArray[np.floating]) -> bool:
+    """True when every scale survives the round trip through float16 unchanged."""
+    s = np.asarray(scales, dtype=np.float64)
+    return bool(np.array_equal(s.astype(np.float16).astype(np.float64), s))
+
+
+def scale_pivots(rig: Rig, min_weight: float = 0.25) -> NDArray[np.float64]:
+    """(j, 3) per joint, the bounding-box centre (joint bind space) of the vertices it moves
+    with at least ``min_weight``; the origin for joints that move none."""
+    count = rig.skeleton.joint_count
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    inv_bind = tf.invert_affine(rig.skeleton.bind_world)
+    for mesh in rig.meshes:
+        points = mesh.bind_points()
+        rows, cols = np.nonzero(mesh.joint_weights >= min_weight)
+        joints = mesh.joint_indices[rows, cols]
+        local = np.einsum("nij,nj->ni", inv_bind[joints, :3, :3], points[rows]) \
+            + inv_bind[joints, :3, 3]
+        np.minimum.at(lo, joints, local)
+        np.maximum.at(hi, joints, local)
+    moved = np.isfinite(lo).all(axis=1)
+    centre = np.zeros((count, 3))
+    centre[moved] = (lo[moved] + hi[moved]) / 2
+    return centre
+
+
+def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
+                       pivots: NDArray[np.floating] | None = None) -> Animation:
+    """An equivalent clip whose scales are float16-exact, with error feedback (see module).
+
+    Parameters
+    ----------
+    anim : Animation
+    parents : (j,) int
+        Parents-first hierarchy.
+    pivots : (j, 3) float, optional
+        Joint-space points where each joint's rounding error is made zero
+        (:func:`scale_pivots`); the joint origins by default.
+
+    Returns
+    -------
+    Animation
+        ``anim`` itself when its scales are already float16-exact (the usual case).
+    """
+    if half_exact(anim.scales):
+        return anim
+    world = anim.world_matrices(parents)
+    translations = np.zeros_like(anim.translations)
+    rotations = np.zeros_like(anim.rotations)
+    scales = np.zeros_like(anim.scales)
+    rounded_world = np.zeros_like(world)
+    depth = tf.joint_depths(parents)
+    for level in range(int(depth.max(initial=0)) + 1):
+        idx = np.nonzero(depth == level)[0]
+        if level == 0:
+            relative = world[:, idx]
+        else:
+            relative = tf.invert_affine(rounded_world[:, parents[idx]]) @ world[:, idx]
+        t, r, s = tf.decompose_trs(relative)
+        rounded = s.astype(np.float16).astype(np.float64)
+        if pivots is not None:
+            shift = (s - rounded) * np.asarray(pivots, dtype=np.float64)[idx]
+            t = t + np.einsum("...ij,...j->...i", tf.quat_to_matrix3(r), shift)
+        s = rounded
+        # Keep rotations sign-continuous with the source so interpolation takes the short way.
+        flip = np.sum(r * anim.rotations[:, idx], axis=-1, keepdims=True) < 0
+        r = np.where(flip, -r, r)
+        translations[:, idx], rotations[:, idx], scales[:, idx] = t, r, s
+        local = tf.compose_trs(t, r, s)
+        rounded_world[:, idx] = (local if level == 0
+                                 else rounded_world[:, parents[idx]] @ local)
+    return Animation(anim.name, anim.fps, anim.start_frame, translations, rotations, scales)
+
+
+def stored_animations(rig: Rig) -> list[Animation]:
+    """Every clip exactly as the USD writer stores it: scales fitted to float16 with error
+    feedback, translations and rotations rounded to float32 (SkelAnimation's value types).
+
+    Anything derived from the written stage's animation (baked collider transforms, QA over
+    animation) uses these, so it matches what UsdSkel computes from the file.
+    """
+    needs_pivots = not all(half_exact(a.scales) for a in rig.animations)
+    pivots = scale_pivots(rig) if needs_pivots else None
+    out = []
+    for anim in rig.animations:
+        fitted = fit_to_half_scales(anim, rig.skeleton.parents, pivots)
+        out.append(Animation(
+            fitted.name, fitted.fps, fitted.start_frame,
+            fitted.translations.astype(np.float32).astype(np.float64),
+            fitted.rotations.astype(np.float32).astype(np.float64),
+            fitted.scales.astype(np.float16).astype(np.float64)))
+    return out
