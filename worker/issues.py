@@ -78,7 +78,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("SKIN_SKELETON_CYCLE", E, "the joint hierarchy has a cycle"),
     ("SKIN_BAD_JOINT_TOPOLOGY", E, "bad joint list: {detail}"),
     ("SKIN_BAD_BIND_TRANSFORM", E, "bind transform is singular or not finite"),
-    ("SKIN_MISSING_BIND_TRANSFORM", W, "{count} joints had no bind matrix; derived from rest pose"),
+    ("SKIN_MISSING_BIND_TRANSFORM", I, "{count} joints had no bind matrix; derived from rest pose"),
     ("SKIN_UNUSED_MESH", I, "mesh is not bound to the skeleton; left out"),
     # --- profiles ------------------------------------------------------------------------------
     ("PROFILE_NOT_FOUND", E, "no profile named or at '{name}' (known: {known})"),
