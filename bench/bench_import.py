@@ -24,7 +24,7 @@ from worker.pipeline import load_normalized
 from worker.usd.skel import write_rig
 
 
-def sixty_five_joint_clip(seconds: float = 20.0, fps: float = 30.0):
+def sixty_five_joint_clip(seconds: float = 20.0, fps: float = 30.0, stretch: bool = False):
     """The synthetic humanoid grown to 65 joints (finger chains), with a random 20 s clip."""
     base = make_humanoid(frames=0).rig
     sk = base.skeleton
@@ -47,8 +47,13 @@ def sixty_five_joint_clip(seconds: float = 20.0, fps: float = 30.0):
     rng = np.random.default_rng(0)
     quats = rng.normal(size=(frames, 65, 4))
     quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
-    anim = Animation("Random", fps, 0.0, np.repeat(skeleton.rest_local[None, :, :3, 3], frames, 0),
-                     quats, np.ones((frames, 65, 3)))
+    # Every value changes every frame (no sample the crate format could share).
+    translations = np.repeat(skeleton.rest_local[None, :, :3, 3], frames, 0)
+    translations += rng.normal(scale=1e-3, size=translations.shape)
+    scales = np.ones((frames, 65, 3))
+    if stretch:  # squash and stretch: non-half-exact scales take the error-feedback path
+        scales += rng.uniform(-0.03, 0.03, size=scales.shape)
+    anim = Animation("Random", fps, 0.0, translations, quats, scales)
     return replace(base, skeleton=skeleton, animations=[anim])
 
 
@@ -73,8 +78,10 @@ def main() -> None:
                          str(sum(m.vertex_count for m in rig.meshes)), str(frames),
                          f"{t_import * 1000:.0f}", f"{t_write * 1000:.0f}"])
         clip_rig = sixty_five_joint_clip()
+        stretch_rig = sixty_five_joint_clip(stretch=True)
         out = Path(tmp) / "clip.usdc"
         t_clip, _ = timed(lambda: write_rig(clip_rig, out), repeat=5)
+        t_stretch, _ = timed(lambda: write_rig(stretch_rig, out), repeat=5)
     headers = ["rig", "joints", "vertices", "frames (all clips)", "import ms", "convert (write) ms"]
     text = table(headers, rows)
     ybot = results.get("mixamo_ybot.fbx")
@@ -83,6 +90,8 @@ def main() -> None:
         "- `mixamo_ybot.fbx` not available",
         f"- 20 s, 65-joint clip (600 frames) written as .usdc: {t_clip * 1000:.0f} ms "
         "(target <= 500 ms)",
+        f"- the same clip with squash-and-stretch scales (half-precision error feedback): "
+        f"{t_stretch * 1000:.0f} ms",
     ]
     body = ("## Import and convert\n\n"
             f"`bench/bench_import.py` on {machine()}; medians of 3 runs (import includes the "
