@@ -151,15 +151,19 @@ def test_radius_modes_match_their_definitions() -> None:
 
 
 def test_segment_distances_full_precision_near_the_axis() -> None:
+    """Against an extended-precision reference: no cancellation loss, even on the axis."""
     rng = np.random.default_rng(3)
     a, b = np.array([-0.3, 0.2, 0.1]), np.array([0.7, -0.1, 0.4])
     for spread in (1e-9, 1e-4, 1e-1, 10.0):
         pts = a + rng.uniform(-0.5, 1.5, size=(5000, 1)) * (b - a) + rng.normal(size=(5000, 3)) * spread
         got = segment_distances(pts, a, b)
-        rel = pts - a
-        t = np.clip(rel @ (b - a) / ((b - a) @ (b - a)), 0, 1)
-        ref = np.linalg.norm(rel - t[:, None] * (b - a), axis=1)
-        assert np.max(np.abs(got - ref) / ref) < 1e-11
+        rel = pts.astype(np.longdouble) - a.astype(np.longdouble)
+        axis = (b - a).astype(np.longdouble)
+        t = np.clip(rel @ axis / (axis @ axis), 0, 1)
+        ref = np.sqrt(((rel - t[:, None] * axis) ** 2).sum(axis=1))
+        # Rounding the inputs' differences alone costs ~eps * |p - a| absolute.
+        bound = 1e-12 * ref + 4 * np.finfo(np.float64).eps * np.linalg.norm(pts - a, axis=1)
+        assert (np.abs(got - ref) <= bound).all(), spread
     # A zero-length segment: distance to the point.
     assert segment_distances(np.array([[3.0, 4.0, 0.0]]), a * 0, a * 0)[0] == 5.0
 
@@ -602,6 +606,20 @@ def test_fit_follows_a_rigid_motion_and_uniform_scale(q: tuple, t: tuple, scale:
         assert b.vertex_count == a.vertex_count
         assert abs(b.inside_fraction - a.inside_fraction) <= 1.0 / a.vertex_count + 1e-12
         assert b.outside_p90 == pytest.approx(scale * a.outside_p90, rel=1e-6, abs=1e-9 * size)
+
+
+def test_mirrored_rig_gives_mirrored_capsules() -> None:
+    mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
+    skel = _SMALL.rig.skeleton
+    mirrored = _fit_small(tf.transform_points(mirror, _SMALL_POINTS), _SMALL_IDX, _SMALL_WTS,
+                          replace(skel, bind_world=mirror @ skel.bind_world))
+    for a, b in zip(_BASE_FITS, mirrored, strict=True):
+        assert b.radius == pytest.approx(a.radius, rel=1e-12) and b.vertex_count == a.vertex_count
+        # Centre (offset included: it is given in the mirrored joint frame) and axis mirror;
+        # the capsule frame itself stays a proper rotation.
+        assert np.allclose(b.bind_transform[:3, 3], mirror[:3, :3] @ a.bind_transform[:3, 3])
+        assert np.allclose(b.bind_transform[:3, 2], mirror[:3, :3] @ a.bind_transform[:3, 2])
+        assert np.linalg.det(b.bind_transform[:3, :3]) == pytest.approx(1.0)
 
 
 @settings(max_examples=25, deadline=None)

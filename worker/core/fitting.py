@@ -36,10 +36,14 @@ plain. The outside percentiles (p50/p90) use numpy's linear interpolation.
 
 Performance
 -----------
-No loop over all vertices per part: the (vertex, kept influence) pairs that matter are
-selected and sorted by joint once (a one-byte radix sort), and each part takes the slices of
-its joints. Distances are computed per part over its members only; the order statistics come
-from one ``np.partition`` per part.
+No loop over all vertices per part: the live (vertex, kept influence) pairs are sorted by
+joint once (a one-byte radix sort), and each part takes the slices of its head and tail
+joints; a vertex on both is found by binary search between the two (ascending) slices.
+Distances are computed per part over its members only, in cache-sized blocks, with a
+cancellation-safe closed form (:func:`segment_distances`); the statistics come from one
+in-place sort of them per part. The loop over parts is kept (rather than one pass over all
+members of all parts) because each part's segment is then a broadcast constant instead of
+per-sample arrays, which costs less memory traffic than the loop costs in Python overhead.
 """
 
 from __future__ import annotations
@@ -201,26 +205,37 @@ def segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
     -------
     distances : (m,) float64
     """
+    rel = np.array(points, dtype=np.float64)
+    return _distances_inplace(rel, start, end, np.zeros(len(rel)))
+
+
+def _distances_inplace(rel: NDArray[np.float64], start: NDArray[np.floating],
+                       end: NDArray[np.floating], out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`segment_distances` into ``out`` (m,), overwriting ``rel`` (a fresh (m, 3) array)."""
     a = np.asarray(start, dtype=np.float64)
     axis = np.asarray(end, dtype=np.float64) - a
-    rel = np.asarray(points, dtype=np.float64) - a
-    norm2 = np.einsum("ij,ij->i", rel, rel)
+    rel -= a
+    d2 = np.einsum("ij,ij->i", rel, rel, out=out)
     length2 = float(axis @ axis)
     if length2 == 0:
-        return np.sqrt(norm2)
-    # |rel - t axis|^2 = |rel|^2 - t (2 s - t L^2) with s = rel . axis: only (m,) arrays after
-    # one pass over rel, about twice as fast as forming the (m, 3) residual.
-    s = rel @ axis
-    t = s / length2
-    np.clip(t, 0.0, 1.0, out=t)
-    s *= 2.0
-    s -= t * length2
-    s *= t
-    d2 = norm2 - s
-    # The subtraction cancels for points close to the segment (d^2 << |rel|^2): recompute
-    # those few exactly from the residual, so every distance has full relative precision.
-    close = np.flatnonzero(d2 < 1e-4 * norm2)
-    if len(close):
+        return np.sqrt(d2, out=d2)
+    # |rel - t axis|^2 = |rel|^2 - t (2 s - t L^2), s = rel . axis, t = clip(s / L^2, 0, 1):
+    # (m,) arrays only after two passes over rel, everything in place. The gemv gives 2 s
+    # directly.
+    s2 = rel @ (2.0 * axis)
+    t = s2 * (0.5 / length2)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # np.clip's wrapper costs more here
+    tl = t * length2
+    s2 -= tl
+    s2 *= t
+    d2 -= s2
+    # The subtraction's rounding error is a few eps * (L^2 + d^2), i.e. up to ~4 eps L^2 / d^2
+    # relative: points with d^2 < 1e-3 L^2 (few: near the axis or an end joint) are
+    # recomputed from the residual, so every distance is within ~5e-13 relative of exact
+    # (plus the eps * |p - head| that rounding the input difference itself costs).
+    threshold = 1e-3 * length2
+    if float(d2.min(initial=np.inf)) < threshold:
+        close = np.flatnonzero(d2 < threshold)
         res = rel[close] - t[close, None] * axis
         d2[close] = np.einsum("ij,ij->i", res, res)
     return np.sqrt(d2, out=d2)
@@ -231,24 +246,33 @@ _CHUNK = 1 << 15
 allocation is big enough for the allocator to map (and page-fault in) fresh memory."""
 
 
-def member_distances(points: NDArray[np.float64], members: NDArray[np.integer],
+def member_distances(points: NDArray[np.float64], members: Sequence[NDArray[np.integer]],
                      start: NDArray[np.floating], end: NDArray[np.floating]) -> NDArray[np.float64]:
-    """:func:`segment_distances` of ``points[members]``, computed block by block.
+    """:func:`segment_distances` of ``points[concatenate(members)]``, block by block.
 
     Parameters
     ----------
     points : (n, 3) float64
-    members : (m,) int
+    members : sequence of (m_i,) int
+        Index arrays, taken in order (not concatenated: that would be one more copy).
     start, end : (3,) float
 
     Returns
     -------
-    distances : (m,) float64
+    distances : (sum m_i,) float64
     """
-    out = np.zeros(len(members))
-    for lo in range(0, len(members), _CHUNK):
-        block = members[lo:lo + _CHUNK]
-        out[lo:lo + len(block)] = segment_distances(np.take(points, block, axis=0), start, end)
+    total = sum(len(m) for m in members)
+    out = np.zeros(total)
+    if total <= _CHUNK:  # small part: one call beats one call per index array
+        block = np.concatenate(members) if len(members) > 1 else members[0]
+        return _distances_inplace(np.take(points, block, axis=0), start, end, out)
+    row = 0
+    for chunk in members:
+        for lo in range(0, len(chunk), _CHUNK):
+            block = chunk[lo:lo + _CHUNK]
+            _distances_inplace(np.take(points, block, axis=0), start, end,
+                               out[row:row + len(block)])
+            row += len(block)
     return out
 
 
@@ -275,20 +299,19 @@ def capsule_frame(axis: NDArray[np.floating], joint_rotation: NDArray[np.floatin
     joint frame rather than from a world axis makes the result follow a rigid motion of the
     whole rig exactly (the capsule is round, so X only fixes the roll of the prim).
     """
-    z = np.asarray(axis, dtype=np.float64)
-    rot = np.asarray(joint_rotation, dtype=np.float64)
-    for c in range(3):
-        col = rot[:, c]
-        if abs(float(col @ z)) <= 0.9:
+    # Plain floats: on 3-vectors numpy's per-call overhead is most of the cost.
+    zx, zy, zz = (float(c) for c in np.asarray(axis, dtype=np.float64))
+    cols = np.asarray(joint_rotation, dtype=np.float64).T.tolist()
+    for cx, cy, cz in cols:
+        dot = cx * zx + cy * zy + cz * zz
+        if abs(dot) <= 0.9:
             break
-    x = col - (col @ z) * z
-    x /= math.sqrt(float(x @ x))
-    # z cross x, written out: np.cross costs more than the whole rest of this function.
-    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2],
-                  z[0] * x[1] - z[1] * x[0]])
-    frame = np.zeros((3, 3))
-    frame[:, 0], frame[:, 1], frame[:, 2] = x, y, z
-    return frame
+    x = [cx - dot * zx, cy - dot * zy, cz - dot * zz]
+    norm = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    xx, xy, xz = x[0] / norm, x[1] / norm, x[2] / norm
+    # y = z cross x
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
 
 # --------------------------------------------------------------------------------------------
@@ -434,12 +457,16 @@ def _radius_positions(spec: PartSpec, count: int, median: MedianMode) -> tuple[i
 def radius_statistic(distances: NDArray[np.floating], spec: PartSpec,
                      median: MedianMode = "interpolate") -> float:
     """The fitted radius of ``spec.radius_mode`` over ``distances`` (see the module docstring)."""
-    d = np.asarray(distances, dtype=np.float64)
+    d = np.sort(np.asarray(distances, dtype=np.float64))
+    return _statistic_of_sorted(d, spec, median)
+
+
+def _statistic_of_sorted(ordered: NDArray[np.float64], spec: PartSpec, median: MedianMode
+                         ) -> float:
     if spec.radius_mode == "mean":
-        return float(d.mean())
-    lo, hi, frac = _radius_positions(spec, len(d), median)
-    part = np.partition(d, sorted({lo, hi}))
-    return float(part[lo] + frac * (part[hi] - part[lo]))
+        return float(ordered.mean())
+    lo, hi, frac = _radius_positions(spec, len(ordered), median)
+    return float(ordered[lo] + frac * (ordered[hi] - ordered[lo]))
 
 
 @dataclass
@@ -450,22 +477,19 @@ class _Metrics:
     max: float
 
 
-def _outside_metrics(distances: NDArray[np.float64], radius: float, tolerance: float,
-                     ordered: NDArray[np.float64] | None = None) -> _Metrics:
-    """Coverage metrics of one capsule; ``ordered`` may be an already-partitioned copy."""
-    count = len(distances)
-    inside = int(np.count_nonzero(distances <= radius * (1.0 + tolerance)))
-    positions = [*_linear_positions(count, 0.5)[:2], *_linear_positions(count, 0.9)[:2], count - 1]
-    part = ordered if ordered is not None else np.partition(distances, sorted(set(positions)))
+def _outside_metrics(ordered: NDArray[np.float64], radius: float, tolerance: float) -> _Metrics:
+    """Coverage metrics of one capsule from its members' distances, sorted ascending."""
+    count = len(ordered)
+    inside = int(np.searchsorted(ordered, radius * (1.0 + tolerance), side="right"))
 
     def pct(fraction: float) -> float:
         # max(d - r, 0) is monotone in d, so its order statistics are those of d mapped.
         lo, hi, frac = _linear_positions(count, fraction)
-        a, b = max(part[lo] - radius, 0.0), max(part[hi] - radius, 0.0)
+        a, b = max(ordered[lo] - radius, 0.0), max(ordered[hi] - radius, 0.0)
         return float(a + frac * (b - a))
 
     return _Metrics(inside_fraction=inside / count, p50=pct(0.5), p90=pct(0.9),
-                    max=float(max(part[count - 1] - radius, 0.0)))
+                    max=float(max(ordered[-1] - radius, 0.0)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,32 +522,28 @@ def _check_spec(spec: PartSpec, joint_count: int) -> str:
 
 
 def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
-                 ) -> tuple[NDArray[np.int64], int]:
-    """Sample vertices of an ``any`` part and the number of distinct vertices among them."""
+                 ) -> tuple[list[NDArray[np.int64]], int]:
+    """Sample vertices of an ``any`` part (as chunks) and the number of distinct vertices."""
     hv = pairs.vertices(spec.head, spec.min_weight)
     if spec.tail == spec.head:
-        return hv, len(hv)
+        return [hv], len(hv)
     tv = pairs.vertices(spec.tail, spec.min_weight)
     # Both slices are ascending vertex ids: a tail vertex also counted through the head is
     # found by binary search, O(members log members), no global scan.
-    if len(hv):
+    if len(hv) and len(tv):
         pos = np.searchsorted(hv, tv)
         np.minimum(pos, len(hv) - 1, out=pos)
-        also_head = hv[pos] == tv
+        tail_only = tv[hv[pos] != tv]
     else:
-        also_head = np.zeros(len(tv), dtype=bool)
-    tail_only = tv[~also_head]
+        tail_only = tv
     distinct = len(hv) + len(tail_only)
-    if count == "influence":
-        return np.concatenate([hv, tv]), distinct
-    return np.concatenate([hv, tail_only]), distinct
+    return [hv, tv if count == "influence" else tail_only], distinct
 
 
 def _members_dominant(spec: PartSpec, dominant: _Grouped, parents: NDArray[np.integer]
-                      ) -> NDArray[np.int64]:
-    chunks = [dominant.vertices(j, spec.min_weight)
-              for j in dominant_chain(parents, spec.head, spec.tail)]
-    return np.concatenate(chunks)
+                      ) -> list[NDArray[np.int64]]:
+    return [dominant.vertices(j, spec.min_weight)
+            for j in dominant_chain(parents, spec.head, spec.tail)]
 
 
 def fit_parts(
@@ -615,8 +635,8 @@ def fit_parts(
         else:
             assert dominant is not None
             members = _members_dominant(spec, dominant, parents)
-            distinct = len(members)
-        if len(members) == 0:
+            distinct = sum(len(m) for m in members)
+        if sum(len(m) for m in members) == 0:
             issues.append(issue("FIT_NO_VERTICES", pointer, part=spec.name))
             continue
         fit = _fit_one(spec, pts, members, distinct, bind, rotations[spec.head], extent, opts)
@@ -631,7 +651,8 @@ def fit_parts(
     return fits, issues
 
 
-def _fit_one(spec: PartSpec, pts: NDArray[np.float64], members: NDArray[np.int64], distinct: int,
+def _fit_one(spec: PartSpec, pts: NDArray[np.float64], members: list[NDArray[np.int64]],
+             distinct: int,
              bind: NDArray[np.float64], joint_rot: NDArray[np.float64], extent: float,
              opts: FitOptions) -> CapsuleFit:
     start = bind[spec.head, :3, 3]
@@ -645,46 +666,36 @@ def _fit_one(spec: PartSpec, pts: NDArray[np.float64], members: NDArray[np.int64
             part_issues.append(issue("FIT_DEGENERATE_SEGMENT", f"part {spec.name}",
                                      part=spec.name))
         end, length = start, 0.0
+    # Sorted in place (numpy's SIMD sort): every statistic and metric is then an index or a
+    # binary search, and unlike a multi-kth partition it does not slow down on ties.
     dist = member_distances(pts, members, start, end)
+    dist.sort()
     count = len(dist)
-
-    # One partition gives the radius statistic and (without offset) every metric.
-    need = {count - 1}
-    lo = hi = 0
-    frac = 0.0
-    if spec.radius_mode != "mean":
-        lo, hi, frac = _radius_positions(spec, count, opts.median)
-        need |= {lo, hi}
-    offset = np.asarray(spec.offset, dtype=np.float64)
-    shifted = bool(offset.any())
-    if not shifted:
-        need |= {*_linear_positions(count, 0.5)[:2], *_linear_positions(count, 0.9)[:2]}
-    ordered = np.partition(dist, sorted(need))
-    fitted = (float(dist.mean()) if spec.radius_mode == "mean"
-              else float(ordered[lo] + frac * (ordered[hi] - ordered[lo])))
+    fitted = _statistic_of_sorted(dist, spec, opts.median)
     base = fitted if spec.fixed_radius is None else float(spec.fixed_radius)
     radius = base * float(spec.radius_scale)
+    offset = np.asarray(spec.offset, dtype=np.float64)
 
     z = axis / length if length > 0 else joint_rot[:, 2]
     frame = capsule_frame(z, joint_rot)
     center = (start + end) / 2 + joint_rot @ offset
-    transform = np.eye(4)
+    transform = np.zeros((4, 4))
     transform[:3, :3] = frame
     transform[:3, 3] = center
+    transform[3, 3] = 1.0
 
-    if shifted:
-        moved = member_distances(pts, members, start + joint_rot @ offset,
-                                 end + joint_rot @ offset)
-        metrics = _outside_metrics(moved, radius, opts.inside_tolerance)
-    else:
-        metrics = _outside_metrics(dist, radius, opts.inside_tolerance, ordered)
+    if offset.any():  # metrics are measured against the moved capsule
+        dist = member_distances(pts, members, start + joint_rot @ offset,
+                                end + joint_rot @ offset)
+        dist.sort()
+    metrics = _outside_metrics(dist, radius, opts.inside_tolerance)
     return CapsuleFit(
         part=spec.name, head=spec.head, tail=spec.tail, radius=radius, spine_length=length,
         bind_transform=transform, vertex_count=distinct,
         inside_fraction=metrics.inside_fraction, outside_p50=metrics.p50,
         outside_p90=metrics.p90, outside_max=metrics.max, spec=spec, issues=part_issues,
         sample_count=count, fitted_radius=fitted,
-        member_vertices=members.copy() if opts.keep_members else None,
+        member_vertices=np.concatenate(members) if opts.keep_members else None,
     )
 
 
