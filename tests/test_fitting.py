@@ -608,6 +608,17 @@ def test_fit_follows_a_rigid_motion_and_uniform_scale(q: tuple, t: tuple, scale:
         assert b.outside_p90 == pytest.approx(scale * a.outside_p90, rel=1e-6, abs=1e-9 * size)
 
 
+def test_blocked_distances_equal_one_block(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Big parts are measured in blocks of _CHUNK members; the result must not depend on it."""
+    import worker.core.fitting as fitting
+
+    monkeypatch.setattr(fitting, "_CHUNK", 37)
+    blocked = _fit_small(_SMALL_POINTS, _SMALL_IDX, _SMALL_WTS, _SMALL.rig.skeleton)
+    for a, b in zip(_BASE_FITS, blocked, strict=True):
+        assert (b.radius, b.inside_fraction, b.outside_p90) == (a.radius, a.inside_fraction,
+                                                                a.outside_p90)
+
+
 def test_mirrored_rig_gives_mirrored_capsules() -> None:
     mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
     skel = _SMALL.rig.skeleton

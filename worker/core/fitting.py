@@ -41,9 +41,10 @@ joint once (a one-byte radix sort), and each part takes the slices of its head a
 joints; a vertex on both is found by binary search between the two (ascending) slices.
 Distances are computed per part over its members only, in cache-sized blocks, with a
 cancellation-safe closed form (:func:`segment_distances`); the statistics come from one
-in-place sort of them per part. The loop over parts is kept (rather than one pass over all
-members of all parts) because each part's segment is then a broadcast constant instead of
-per-sample arrays, which costs less memory traffic than the loop costs in Python overhead.
+in-place sort of them per part. The loop is over parts, never over vertices: a batched pass
+over all members of all parts at once (per-sample segment arrays via ``np.repeat``) was
+measured and is no faster -- on a 28k-vertex rig it saves the per-part call overhead but
+pays it back in the repeated segment arrays, and on big rigs it only adds memory traffic.
 """
 
 from __future__ import annotations
@@ -626,7 +627,7 @@ def fit_parts(
     heads = sorted({s.head for s in valid})
     rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
 
-    fits: list[CapsuleFit] = []
+    plans: list[_Plan] = []
     for spec in valid:
         pointer = f"part {spec.name}"
         if spec.membership == "any":
@@ -639,63 +640,90 @@ def fit_parts(
         if sum(len(m) for m in members) == 0:
             issues.append(issue("FIT_NO_VERTICES", pointer, part=spec.name))
             continue
-        fit = _fit_one(spec, pts, members, distinct, bind, rotations[spec.head], extent, opts)
+        plans.append(_plan(spec, members, distinct, bind, extent))
+
+    fits: list[CapsuleFit] = []
+    for plan in plans:
+        spec = plan.spec
+        pointer = f"part {spec.name}"
+        dist = member_distances(pts, plan.members, plan.start, plan.end)
+        fit = _finish(plan, dist, pts, rotations[spec.head], opts)
         if fit.radius <= 0 or not math.isfinite(fit.radius):
             issues.append(issue("FIT_RADIUS_NOT_POSITIVE", pointer, part=spec.name,
                                 radius=f"{fit.radius:.6g}"))
             continue
-        if distinct < opts.min_vertices:
+        if plan.distinct < opts.min_vertices:
             fit.issues.append(issue("FIT_TOO_FEW_VERTICES", pointer, part=spec.name,
-                                    count=distinct, minimum=opts.min_vertices))
+                                    count=plan.distinct, minimum=opts.min_vertices))
         fits.append(fit)
     return fits, issues
 
 
-def _fit_one(spec: PartSpec, pts: NDArray[np.float64], members: list[NDArray[np.int64]],
-             distinct: int,
-             bind: NDArray[np.float64], joint_rot: NDArray[np.float64], extent: float,
-             opts: FitOptions) -> CapsuleFit:
+@dataclass
+class _Plan:
+    """One part between membership and statistics."""
+
+    spec: PartSpec
+    members: list[NDArray[np.int64]]
+    distinct: int
+    start: NDArray[np.float64]
+    end: NDArray[np.float64]
+    """Equal to ``start`` for a sphere."""
+    length: float
+    issues: list[Issue]
+
+    @property
+    def samples(self) -> int:
+        return sum(len(m) for m in self.members)
+
+
+def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
+          bind: NDArray[np.float64], extent: float) -> _Plan:
     start = bind[spec.head, :3, 3]
     end = bind[spec.tail, :3, 3]
-    axis = end - start
-    length = float(np.linalg.norm(axis))
+    length = float(np.linalg.norm(end - start))
     part_issues: list[Issue] = []
-    degenerate = spec.head == spec.tail or length <= 1e-9 * extent
-    if degenerate:
+    if spec.head == spec.tail or length <= 1e-9 * extent:
         if spec.head != spec.tail:  # head == tail asks for a sphere: nothing to warn about
             part_issues.append(issue("FIT_DEGENERATE_SEGMENT", f"part {spec.name}",
                                      part=spec.name))
         end, length = start, 0.0
+    return _Plan(spec, members, distinct, start, end, length, part_issues)
+
+
+def _finish(plan: _Plan, dist: NDArray[np.float64], pts: NDArray[np.float64],
+            joint_rot: NDArray[np.float64], opts: FitOptions) -> CapsuleFit:
+    """Statistics, placement and metrics of one part (``dist`` is sorted in place)."""
+    spec = plan.spec
     # Sorted in place (numpy's SIMD sort): every statistic and metric is then an index or a
     # binary search, and unlike a multi-kth partition it does not slow down on ties.
-    dist = member_distances(pts, members, start, end)
     dist.sort()
-    count = len(dist)
     fitted = _statistic_of_sorted(dist, spec, opts.median)
     base = fitted if spec.fixed_radius is None else float(spec.fixed_radius)
     radius = base * float(spec.radius_scale)
     offset = np.asarray(spec.offset, dtype=np.float64)
 
-    z = axis / length if length > 0 else joint_rot[:, 2]
-    frame = capsule_frame(z, joint_rot)
-    center = (start + end) / 2 + joint_rot @ offset
+    start, end, length = plan.start, plan.end, plan.length
+    z = (end - start) / length if length > 0 else joint_rot[:, 2]
+    shift = joint_rot @ offset
     transform = np.zeros((4, 4))
-    transform[:3, :3] = frame
-    transform[:3, 3] = center
+    transform[:3, :3] = capsule_frame(z, joint_rot)
+    transform[:3, 3] = (start + end) / 2 + shift
     transform[3, 3] = 1.0
 
     if offset.any():  # metrics are measured against the moved capsule
-        dist = member_distances(pts, members, start + joint_rot @ offset,
-                                end + joint_rot @ offset)
-        dist.sort()
-    metrics = _outside_metrics(dist, radius, opts.inside_tolerance)
+        moved = member_distances(pts, plan.members, start + shift, end + shift)
+        moved.sort()
+        metrics = _outside_metrics(moved, radius, opts.inside_tolerance)
+    else:
+        metrics = _outside_metrics(dist, radius, opts.inside_tolerance)
     return CapsuleFit(
         part=spec.name, head=spec.head, tail=spec.tail, radius=radius, spine_length=length,
-        bind_transform=transform, vertex_count=distinct,
+        bind_transform=transform, vertex_count=plan.distinct,
         inside_fraction=metrics.inside_fraction, outside_p50=metrics.p50,
-        outside_p90=metrics.p90, outside_max=metrics.max, spec=spec, issues=part_issues,
-        sample_count=count, fitted_radius=fitted,
-        member_vertices=np.concatenate(members) if opts.keep_members else None,
+        outside_p90=metrics.p90, outside_max=metrics.max, spec=spec, issues=plan.issues,
+        sample_count=len(dist), fitted_radius=fitted,
+        member_vertices=np.concatenate(plan.members) if opts.keep_members else None,
     )
 
 
