@@ -325,8 +325,8 @@ class _Grouped:
     """Items sorted by joint: per joint, ascending vertex ids (weights looked up on demand)."""
 
     vertex: NDArray[np.int64]
-    item: NDArray[np.intp]
-    """Flat item index of each entry, into ``flat_weights``."""
+    item: NDArray[np.intp] | None
+    """Flat item index of each entry, into ``flat_weights`` (None: not kept)."""
     flat_weights: NDArray[np.float64]
     offsets: NDArray[np.int64]
     compact: dict[int, int]
@@ -342,17 +342,21 @@ class _Grouped:
         lo, hi = self._bounds(joint)
         v = self.vertex[lo:hi]
         if min_weight > 0:
+            assert self.item is not None, "grouped without keep_items"
             v = v[self.flat_weights[self.item[lo:hi]] >= min_weight]
         return v
 
 
 def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joints: set[int],
-                    joint_count: int, items_per_vertex: int) -> _Grouped:
+                    joint_count: int, items_per_vertex: int, keep_items: bool = True
+                    ) -> _Grouped:
     """Group the items whose key is one of ``joints`` (and weight > 0) by key.
 
     ``keys`` / ``weights`` are flat ``(n * items_per_vertex,)``; item ``i`` belongs to vertex
     ``i // items_per_vertex``. One stable sort over the selected items, so vertices stay in
-    ascending order inside every group (:func:`_members_any` relies on it).
+    ascending order inside every group (:func:`_members_any` relies on it). Without
+    ``keep_items`` the weights cannot be looked up later (no ``min_weight``), which saves an
+    array as big as the selection (on big meshes fresh memory costs page faults).
     """
     wanted = sorted(joints)
     compact = {j: c for c, j in enumerate(wanted)}
@@ -363,7 +367,7 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
         compact = {j: j for j in wanted}
         groups = joint_count
         sel = np.flatnonzero(weights > 0)
-        code: NDArray[np.integer] = keys[sel].astype(np.uint8)
+        code: NDArray[np.integer] = keys.astype(np.uint8)[sel]
     else:
         lut = np.full(joint_count + 1, len(wanted), dtype=np.int32)
         lut[wanted] = np.arange(len(wanted), dtype=np.int32)
@@ -376,12 +380,13 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
     order = np.argsort(code, kind="stable")
     sel = sel[order]
     offsets = np.searchsorted(code[order], np.arange(groups + 1)).astype(np.int64)
+    vertex = sel.copy() if keep_items else sel  # shifted in place below
     if items_per_vertex & (items_per_vertex - 1) == 0:  # a power of two: shift, not divide
-        vertex = sel >> (items_per_vertex.bit_length() - 1)
+        np.right_shift(vertex, items_per_vertex.bit_length() - 1, out=vertex)
     else:
-        vertex = sel // items_per_vertex
-    return _Grouped(vertex=vertex.astype(np.int64, copy=False), item=sel, flat_weights=weights,
-                    offsets=offsets, compact=compact)
+        np.floor_divide(vertex, items_per_vertex, out=vertex)
+    return _Grouped(vertex=vertex.astype(np.int64, copy=False), item=sel if keep_items else None,
+                    flat_weights=weights, offsets=offsets, compact=compact)
 
 
 def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
@@ -618,11 +623,11 @@ def fit_parts(
     dom_joints = {j for s in valid if s.membership == "dominant"
                   for j in dominant_chain(parents, s.head, s.tail)}
     pairs = (_group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), any_joints, joint_count,
-                             k_eff) if any_joints else None)
+                             k_eff, keep_items=renormalize) if any_joints else None)
     dominant = None
     if dom_joints:
         dj, dw = dominant_joints(kept_i, kept_w)
-        dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1)
+        dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1, keep_items=renormalize)
 
     heads = sorted({s.head for s in valid})
     rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
