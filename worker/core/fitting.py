@@ -65,9 +65,11 @@ Membership = Literal["any", "dominant"]
 RadiusMode = Literal["median", "percentile", "cover", "mean", "max"]
 CountMode = Literal["vertex", "influence"]
 MedianMode = Literal["interpolate", "upper"]
+JointKind = Literal["auto", "spherical", "revolute", "fixed", "none"]
 
 _MEMBERSHIPS = ("any", "dominant")
 _RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
+_JOINT_KINDS = ("auto", "spherical", "revolute", "fixed", "none")
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,22 @@ class PartSpec:
     offset : (3,) float
         Translation of the capsule in the head joint's bind frame (rig units; the frame's
         scale is removed, so the offset is not scaled by the joint).
+    extra_joints : tuple of int
+        More member joints, for a part that covers several bones (bones merged into it,
+        fingers into the hand): with ``any``, a vertex whose kept influences include one of
+        them is a member too; with ``dominant``, a vertex whose strongest kept influence is one
+        of them. A vertex is counted once however many of the part's joints it has.
+    tail_point : (3,) float or None
+        Rig-space bind position of the segment's end, replacing ``tail``'s (a virtual tip for
+        an end bone, estimated from its vertices). ``tail`` still names a joint (the head, for
+        an end bone) for membership and reports.
+    joint : {"auto", "spherical", "revolute", "fixed", "none"}
+        Ragdoll joint to the parent part (``--physics ragdoll``); ``auto``: revolute for hinge
+        parts (knees, elbows), spherical otherwise. Not used by the fit.
+    cone_limit : float or None
+        Degrees; swing limit of a spherical ragdoll joint (``None``: the default).
+    hinge_lower, hinge_upper : float or None
+        Degrees; limits of a revolute ragdoll joint (``None``: the defaults).
     """
 
     name: str
@@ -114,6 +132,17 @@ class PartSpec:
     radius_scale: float = 1.0
     fixed_radius: float | None = None
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    extra_joints: tuple[int, ...] = ()
+    tail_point: tuple[float, float, float] | None = None
+    joint: JointKind = "auto"
+    cone_limit: float | None = None
+    hinge_lower: float | None = None
+    hinge_upper: float | None = None
+
+    @property
+    def member_joints(self) -> tuple[int, ...]:
+        """``head``, ``tail`` (when different) and ``extra_joints``, without repeats."""
+        return tuple(dict.fromkeys((self.head, self.tail, *self.extra_joints)))
 
 
 @dataclass(frozen=True)
@@ -524,12 +553,24 @@ def _check_spec(spec: PartSpec, joint_count: int) -> str:
         return f"fixed_radius {spec.fixed_radius} is not finite"
     if len(spec.offset) != 3 or not all(math.isfinite(v) for v in spec.offset):
         return f"offset {spec.offset} is not three finite numbers"
+    for j in spec.extra_joints:
+        if not 0 <= j < joint_count:
+            return f"extra joint index {j} out of range (skeleton has {joint_count} joints)"
+    if spec.tail_point is not None and (
+            len(spec.tail_point) != 3 or not all(math.isfinite(v) for v in spec.tail_point)):
+        return f"tail_point {spec.tail_point} is not three finite numbers"
+    if spec.joint not in _JOINT_KINDS:
+        return f"unknown joint '{spec.joint}'"
     return ""
 
 
 def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
                  ) -> tuple[list[NDArray[np.int64]], int]:
     """Sample vertices of an ``any`` part (as chunks) and the number of distinct vertices."""
+    if spec.extra_joints:
+        chunks = [pairs.vertices(j, spec.min_weight) for j in spec.member_joints]
+        union = np.unique(np.concatenate(chunks))
+        return (chunks if count == "influence" else [union]), len(union)
     hv = pairs.vertices(spec.head, spec.min_weight)
     if spec.tail == spec.head:
         return [hv], len(hv)
@@ -548,8 +589,13 @@ def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
 
 def _members_dominant(spec: PartSpec, dominant: _Grouped, parents: NDArray[np.integer]
                       ) -> list[NDArray[np.int64]]:
-    return [dominant.vertices(j, spec.min_weight)
-            for j in dominant_chain(parents, spec.head, spec.tail)]
+    # A vertex has one dominant joint: the joints' slices are disjoint.
+    return [dominant.vertices(j, spec.min_weight) for j in _dominant_joints_of(spec, parents)]
+
+
+def _dominant_joints_of(spec: PartSpec, parents: NDArray[np.integer]) -> list[int]:
+    chain = dominant_chain(parents, spec.head, spec.tail)
+    return list(dict.fromkeys((*chain, *spec.extra_joints)))
 
 
 def fit_parts(
@@ -619,9 +665,9 @@ def fit_parts(
     renormalize = any(s.min_weight > 0 for s in valid)
     kept_i, kept_w = keep_strongest(idx_in, wts_in, opts.max_influences, renormalize)
     k_eff = kept_i.shape[1]
-    any_joints = {j for s in valid if s.membership == "any" for j in (s.head, s.tail)}
+    any_joints = {j for s in valid if s.membership == "any" for j in s.member_joints}
     dom_joints = {j for s in valid if s.membership == "dominant"
-                  for j in dominant_chain(parents, s.head, s.tail)}
+                  for j in _dominant_joints_of(s, parents)}
     pairs = (_group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), any_joints, joint_count,
                              k_eff, keep_items=renormalize) if any_joints else None)
     dominant = None
@@ -685,11 +731,13 @@ class _Plan:
 def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
           bind: NDArray[np.float64], extent: float) -> _Plan:
     start = bind[spec.head, :3, 3]
-    end = bind[spec.tail, :3, 3]
+    end = (bind[spec.tail, :3, 3] if spec.tail_point is None
+           else np.asarray(spec.tail_point, dtype=np.float64))
     length = float(np.linalg.norm(end - start))
     part_issues: list[Issue] = []
-    if spec.head == spec.tail or length <= 1e-9 * extent:
-        if spec.head != spec.tail:  # head == tail asks for a sphere: nothing to warn about
+    sphere = spec.head == spec.tail and spec.tail_point is None
+    if sphere or length <= 1e-9 * extent:
+        if not sphere:  # head == tail asks for a sphere: nothing to warn about
             part_issues.append(issue("FIT_DEGENERATE_SEGMENT", f"part {spec.name}",
                                      part=spec.name))
         end, length = start, 0.0
