@@ -16,7 +16,7 @@ SEED_SHEET = ROOT / "tests" / "data" / "profiles" / "seed_humanoid.csv"
 
 
 def capfit(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "worker.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "worker", *args], capture_output=True,
                           text=True, timeout=120)
 
 

@@ -83,7 +83,9 @@ def test_exact_radii_on_cylinder_limbs(fitted, synthetic_source) -> None:
     _out, result = fitted
     by_part = {c.part: c for c in result.report.colliders}
     for part, bone in (("LeftArm", "mixamorig:LeftArm"), ("RightKnee", "mixamorig:RightLeg"),
-                       ("LeftHips", "mixamorig:LeftUpLeg"), ("LeftElbow", "mixamorig:LeftForeArm")):
+                       ("LeftHips", "mixamorig:LeftUpLeg"), ("LeftElbow", "mixamorig:LeftForeArm"),
+                       ("Head", "mixamorig:Neck"), ("Neck", "mixamorig:Spine2"),
+                       ("Spine", "mixamorig:Spine"), ("Hips", "mixamorig:Hips")):
         expected = synthetic.radii[bone]
         assert by_part[part].radius == pytest.approx(expected, rel=0.01), part
 
@@ -135,13 +137,13 @@ def test_refit_replaces_folder(synthetic_source, tmp_path: Path) -> None:
 
 def test_cli_fit_exit_codes_and_lines(synthetic_source, tmp_path: Path) -> None:
     source, _ = synthetic_source
-    ok = subprocess.run([sys.executable, "-m", "worker.cli", "fit", str(source), "-o",
+    ok = subprocess.run([sys.executable, "-m", "worker", "fit", str(source), "-o",
                          str(tmp_path), "-q"], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "synth_man" / "report.json").exists()
     bad_profile = tmp_path / "bad.csv"
     bad_profile.write_text("Part Name,HeadBone,TailBone\nLeftArm,mixamorig:LeftArm,mixamorig:LefForeArm\n")
-    bad = subprocess.run([sys.executable, "-m", "worker.cli", "fit", str(source), "-o",
+    bad = subprocess.run([sys.executable, "-m", "worker", "fit", str(source), "-o",
                           str(tmp_path / "o2"), "--profile", str(bad_profile), "-q"],
                          capture_output=True, text=True)
     assert bad.returncode == 1

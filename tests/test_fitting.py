@@ -304,14 +304,13 @@ def _ring_count(bone: str) -> int:
 
 
 # Parts whose head bone has more rings (vertices) than its tail bone.
+LIMB_WORDS = ("Shoulder", "Arm", "Hand", "Leg", "Foot", "Toe")
 HEAD_MAJORITY = [b for b, (end, _, rings) in _SEGMENTS.items() if rings > _ring_count(end)]
 
 
 def test_synthetic_head_bone_is_the_majority_on_the_limbs() -> None:
-    """Checks synthetic.py's claim. It holds down every limb; when this was written it did not
-    hold up the spine (Hips 6 < Spine 8 = Spine1 8 < Spine2 10 < Neck 12 = Head 12 rings)."""
-    limbs = [b for b in _SEGMENTS if any(k in b for k in ("Shoulder", "Arm", "Hand", "Leg",
-                                                          "Foot", "Toe"))]
+    """Checks synthetic.py's claim down every limb (and wherever the ring table says so)."""
+    limbs = [b for b in _SEGMENTS if any(k in b for k in LIMB_WORDS)]
     assert len(limbs) == 16 and set(limbs) <= set(HEAD_MAJORITY)
     # Counted from the real mesh, not the table.
     rig = make_humanoid(frames=0).rig
@@ -677,8 +676,11 @@ def test_matches_the_seed_port_on_the_synthetic_rig(blend: float) -> None:
     diffs = _compare_with_port(rig, segment_parts(rig.skeleton))
     for part, (seed_convention, default) in diffs.items():
         assert seed_convention < 1e-12, part
-        if part in HEAD_MAJORITY:
-            # Counting a blended vertex once instead of twice moves the median by < 1 % here.
+        if part in HEAD_MAJORITY and any(k in part for k in LIMB_WORDS):
+            # On the limbs, counting a blended vertex once instead of twice moves the median by
+            # < 1 %. Up the spine the parent's blended rings are many (the ring counts fall fast
+            # there), so the two conventions may differ by several percent; only the seed
+            # convention is checked there.
             assert default < 0.01, part
 
 

@@ -5,7 +5,10 @@ an open cylinder around the segment from the bone to its main child, with a know
 its vertices bound to that bone with weight 1 (``blend=0``) or blended with the child bone
 near the joint. Segments higher up a limb get more rings than the segments below them, so in a
 part ``head -> tail`` the head bone's vertices are the majority of the members and the median
-distance is exactly the head bone's radius even with the seed's head-or-tail membership.
+distance is exactly the head bone's radius even with the seed's head-or-tail membership (for
+every part of the Mixamo profile, spine and neck included: ring counts fall from the hips up and
+from the shoulders out, fast enough that a bone's rings outnumber its child's plus the rings its
+parent blends into it).
 """
 
 from __future__ import annotations
@@ -50,12 +53,12 @@ _JOINTS: list[tuple[str, str | None, tuple[float, float, float]]] = [
 
 # bone -> (segment end joint, radius in metres, rings)
 _SEGMENTS: dict[str, tuple[str, float, int]] = {
-    "Hips": ("Spine", 0.15, 6),
-    "Spine": ("Spine1", 0.14, 8),
-    "Spine1": ("Spine2", 0.15, 8),
-    "Spine2": ("Neck", 0.16, 10),
-    "Neck": ("Head", 0.05, 12),
-    "Head": ("HeadTop_End", 0.10, 12),
+    "Hips": ("Spine", 0.15, 44),
+    "Spine": ("Spine1", 0.14, 32),
+    "Spine1": ("Spine2", 0.15, 22),
+    "Spine2": ("Neck", 0.16, 15),
+    "Neck": ("Head", 0.05, 10),
+    "Head": ("HeadTop_End", 0.10, 6),
     "LeftShoulder": ("LeftArm", 0.05, 14),
     "LeftArm": ("LeftForeArm", 0.05, 12),
     "LeftForeArm": ("LeftHand", 0.04, 10),
