@@ -153,8 +153,9 @@ def print_table(rows: list[dict]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
-    parser.add_argument("--ring-factor", type=int, default=284,
-                        help="make_humanoid ring_factor for the big rig (284 -> 999,680 vertices)")
+    parser.add_argument("--ring-factor", type=int, default=0,
+                        help="make_humanoid ring_factor for the big rig (default: the smallest "
+                        "giving >= 1,000,000 vertices)")
     args = parser.parse_args()
     runs = 7 if args.quick else 21
     port_runs = 1 if args.quick else 3
@@ -174,6 +175,9 @@ def main() -> int:
                 speedup = row["seed port"] / row["capfit"]
                 ok &= speedup >= TARGET_SPEEDUP
                 ybot = f"ybot speedup vs seed port: {speedup:.0f}x (target >= {TARGET_SPEEDUP:.0f}x)"
+    if not args.ring_factor:
+        per_factor = make_humanoid(frames=0).rig.meshes[0].vertex_count
+        args.ring_factor = -(-1_000_000 // per_factor)
     start = time.perf_counter()
     big = make_humanoid(ring_factor=args.ring_factor, blend=0.3, frames=0).rig
     generated = time.perf_counter() - start
@@ -189,10 +193,35 @@ def main() -> int:
         print(ybot)
     within = big_row["capfit"] <= TARGET_1M_MS
     ok &= within
-    print(f"{big_row['vertices']:,}-vertex rig (generated in {generated:.2f} s, not timed): "
-          f"fit_parts {big_row['capfit']:.1f} ms (median; target <= {TARGET_1M_MS:.0f} ms) "
-          f"{'PASS' if within else 'FAIL'}")
+    big_line = (f"{big_row['vertices']:,}-vertex rig (generated in {generated:.2f} s, not timed): "
+                f"fit_parts {big_row['capfit']:.1f} ms (median; target <= {TARGET_1M_MS:.0f} ms) "
+                f"{'PASS' if within else 'FAIL'}")
+    print(big_line)
+    write_section(rows, [ybot if "ybot" in locals() else "ybot not available", big_line])
     return 0 if ok else 1
+
+
+def write_section(rows: list[dict], lines: list[str]) -> None:
+    from _report import machine, table, update_section
+
+    body_rows = []
+    for r in rows:
+        port = r.get("seed port")
+        core = r["capfit"]
+        body_rows.append([
+            r["rig"], f"{r['vertices']:,}", str(r["parts"]),
+            f"{port:.1f}" if port else "—", f"{r['seed numpy']:.2f}", f"{core:.2f}",
+            f"{port / core:.0f}×" if port else "—", f"{r['seed numpy'] / core:.1f}×",
+            f"{r['dr seed conv']:.1e}" if port else "—",
+            f"{r['dr default']:.1%}" if port else "—"])
+    text = table(["rig", "vertices", "parts", "seed port ms", "seed in numpy ms", "capfit ms",
+                  "× port", "× numpy", "max |Δr|/r, seed conventions",
+                  "max |Δr|/r, capfit defaults"], body_rows)
+    update_section("fit", "## Fitting core\n\n"
+                   f"`bench/bench_fit.py` on {machine()}: the fitting core (`fit_parts`, Mixamo "
+                   "humanoid parts, K = 4) against a faithful per-part port of the seed's loops "
+                   "(`bench/seed_port.py`) and the same algorithm written in numpy; medians.\n\n"
+                   + text + "\n\n" + "\n".join(f"- {line}" for line in lines) + "\n")
 
 
 if __name__ == "__main__":
