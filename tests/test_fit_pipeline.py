@@ -13,6 +13,7 @@ from fit_checks import (
     max_baked_error,
     max_collider_follow_error,
     open_asset,
+    physics_capsules,
     validation_errors,
 )
 from pxr import Usd, UsdGeom, UsdPhysics, UsdSkel
@@ -152,3 +153,28 @@ def test_cli_fit_exit_codes_and_lines(synthetic_source, tmp_path: Path) -> None:
     assert lines and all(line.split(":")[0].isupper() for line in lines), bad.stderr
     assert any(line.startswith("PROFILE_UNKNOWN_BONE:") and "mixamorig:LeftForeArm" in line
                for line in lines), bad.stderr
+
+
+def test_failing_parts_do_not_stop_the_others(synthetic_source, tmp_path: Path) -> None:
+    """A profile with one unknown bone and one non-chain part: the rest is still written."""
+    source, _ = synthetic_source
+    profile = tmp_path / "partly_bad.csv"
+    profile.write_text(
+        "Part Name,HeadBone,TailBone\n"
+        "LeftArm,mixamorig:LeftArm,mixamorig:LeftForeArm\n"
+        "Typo,mixamorig:LeftArm,mixamorig:LeftForArm\n"
+        "Across,mixamorig:LeftUpLeg,mixamorig:RightFoot\n"
+        "RightKnee,mixamorig:RightLeg,mixamorig:RightFoot\n")
+    out = tmp_path / "out" / "synth_man"
+    result = fit_asset(FitRequest(input_path=source, output_dir=out, profile=str(profile)))
+    assert not result.ok
+    codes = {i.code for i in result.issues}
+    assert {"PROFILE_UNKNOWN_BONE", "PROFILE_NOT_A_CHAIN"} <= codes
+    report = json.loads((out / "report.json").read_text())
+    assert [c["part"] for c in report["colliders"]] == ["LeftArm", "RightKnee"]
+    assert report["ok"] is False
+    pointers = {i["code"]: i["pointer"] for i in report["issues"]}
+    assert "Typo" in pointers["PROFILE_UNKNOWN_BONE"]
+    assert "Across" in pointers["PROFILE_NOT_A_CHAIN"]
+    stage, _ = open_asset(out)
+    assert len(physics_capsules(stage)) == 2
