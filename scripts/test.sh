@@ -1,5 +1,9 @@
 #!/usr/bin/env bash
 # Set up a venv (if needed), start the services the tests need, run lint + type checks + tests.
+#
+# Redis: the queue and API tests use $CAPFIT_TEST_REDIS_URL. When it is not given, this script
+# starts its own redis-server (AOF on) on a free local port -- installing it with apt-get if it
+# is missing -- exports the URL, and stops the server on exit. The exit code is pytest's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${CAPFIT_VENV:-.venv}
@@ -10,4 +14,57 @@ fi
 "$VENV/bin/python" -m pip install -q -e '.[dev]'
 "$VENV/bin/ruff" check worker tests bench
 "$VENV/bin/mypy"
+
+REDIS_PID=""
+REDIS_DIR=""
+stop_redis() {
+  if [ -n "$REDIS_PID" ]; then
+    kill "$REDIS_PID" 2>/dev/null || true
+    wait "$REDIS_PID" 2>/dev/null || true
+  fi
+  if [ -n "$REDIS_DIR" ]; then
+    rm -rf "$REDIS_DIR"
+  fi
+}
+trap stop_redis EXIT
+trap 'exit 130' INT
+trap 'exit 143' TERM
+
+if [ -z "${CAPFIT_TEST_REDIS_URL:-}" ]; then
+  if ! command -v redis-server >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+    SUDO=""
+    if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo -n"; fi
+    echo "redis-server is missing: installing it with apt-get" >&2
+    { $SUDO apt-get update -qq && \
+      $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq redis-server; } \
+      >/dev/null 2>&1 || echo "warning: could not install redis-server" >&2
+  fi
+  if command -v redis-server >/dev/null 2>&1; then
+    PORT=$("$VENV/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+    REDIS_DIR=$(mktemp -d "${TMPDIR:-/tmp}/capfit-redis.XXXXXX")
+    redis-server --port "$PORT" --bind 127.0.0.1 --save '' --appendonly yes \
+      --dir "$REDIS_DIR" >"$REDIS_DIR/redis.log" 2>&1 &
+    REDIS_PID=$!
+    export CAPFIT_TEST_REDIS_URL="redis://127.0.0.1:$PORT/0"
+    "$VENV/bin/python" - <<'EOF'
+import os, sys, time
+import redis
+client = redis.Redis.from_url(os.environ["CAPFIT_TEST_REDIS_URL"], socket_connect_timeout=0.5)
+for _ in range(100):
+    try:
+        client.ping()
+        sys.exit(0)
+    except redis.RedisError:
+        time.sleep(0.1)
+sys.exit("redis-server did not come up")
+EOF
+  else
+    echo "warning: no redis-server: the tests that need one skip (or start their own)" >&2
+  fi
+fi
+
+set +e
 "$VENV/bin/python" -m pytest -q "$@"
+status=$?
+set -e
+exit "$status"

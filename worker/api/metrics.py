@@ -1,0 +1,44 @@
+"""``GET /metrics``: Prometheus text read from the job store at scrape time.
+
+The numbers live in Redis (written by the workers), so every API replica reports the same
+values and nothing is lost when one restarts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from prometheus_client.registry import Collector
+
+from worker.jobs import JobStore, queue_depth
+
+
+class JobCollector(Collector):
+    def __init__(self, store: JobStore, broker: Any, queue: str) -> None:
+        self.store = store
+        self.broker = broker
+        self.queue = queue
+
+    def collect(self) -> Iterator[Metric]:
+        jobs = GaugeMetricFamily("capfit_jobs", "Jobs by state", labels=["state"])
+        for state, count in self.store.counts().items():
+            jobs.add_metric([state], count)
+        yield jobs
+        depth = GaugeMetricFamily("capfit_queue_depth", "Messages waiting in the job queue",
+                                  labels=["queue"])
+        depth.add_metric([self.queue], queue_depth(self.broker, self.queue))
+        yield depth
+        buckets, total, _count = self.store.fit_seconds()
+        yield HistogramMetricFamily("capfit_fit_duration_seconds",
+                                    "Wall time of fits run by the workers",
+                                    buckets=buckets, sum_value=total)
+
+
+def render(store: JobStore, broker: Any, queue: str) -> tuple[bytes, str]:
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(JobCollector(store, broker, queue))
+    return generate_latest(registry), CONTENT_TYPE_LATEST

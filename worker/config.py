@@ -1,0 +1,152 @@
+"""Queue, worker and API settings, read from the environment (one place, one dataclass).
+
+The environment is the interface that scripts, containers and other tools rely on:
+
+=========================== =================================================================
+``CAPFIT_BROKER_URL``       Celery broker (default ``redis://127.0.0.1:6379/0``)
+``CAPFIT_RESULT_BACKEND``   Celery result backend *and* the job store (default: the broker URL)
+``CAPFIT_API_TOKEN``        bearer token required for every write to the API
+``CAPFIT_API_URL``          where ``capfit submit`` / ``capfit watch`` reach the API (optional)
+``CAPFIT_ASSET_ROOTS``      ``:``-separated folders that job inputs may come from
+``CAPFIT_OUTPUT_ROOT``      where asset folders are written (default ``./capfit-out``)
+``CAPFIT_UPLOAD_DIR``       where uploaded check-ins are kept (default ``<output root>/.uploads``)
+``CAPFIT_PROFILE_DIRS``     extra profile folders (read by :mod:`worker.profiles` at every job)
+``CAPFIT_MAX_UPLOAD_BYTES`` upload size limit (default 512 MiB)
+``CAPFIT_JOB_SOFT_LIMIT``   seconds before a job is asked to stop (``JOB_TIMEOUT``; default 600)
+``CAPFIT_JOB_HARD_LIMIT``   seconds before its process is killed (default soft + 60)
+``CAPFIT_VISIBILITY_TIMEOUT`` seconds an unacknowledged message stays invisible (default 3600)
+``CAPFIT_MAX_TASKS_PER_CHILD`` jobs per pool process before it is replaced (default 25)
+``CAPFIT_MAX_RETRIES``      retries of a transient failure (default 3)
+``CAPFIT_QUEUE``            queue name (default ``capfit``)
+=========================== =================================================================
+
+Nothing here is cached: :func:`load_settings` reads the environment each time it is called.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from worker.issues import CapfitError
+
+DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
+
+ENV_VARS = (
+    "CAPFIT_BROKER_URL",
+    "CAPFIT_RESULT_BACKEND",
+    "CAPFIT_API_TOKEN",
+    "CAPFIT_API_URL",
+    "CAPFIT_ASSET_ROOTS",
+    "CAPFIT_OUTPUT_ROOT",
+    "CAPFIT_UPLOAD_DIR",
+    "CAPFIT_PROFILE_DIRS",
+    "CAPFIT_MAX_UPLOAD_BYTES",
+    "CAPFIT_JOB_SOFT_LIMIT",
+    "CAPFIT_JOB_HARD_LIMIT",
+    "CAPFIT_VISIBILITY_TIMEOUT",
+    "CAPFIT_MAX_TASKS_PER_CHILD",
+    "CAPFIT_MAX_RETRIES",
+    "CAPFIT_QUEUE",
+)
+"""Every variable this module reads (the deploy tests check the manifests against it)."""
+
+RETRY_BACKOFF_MAX = 60.0
+"""Longest wait between two retries, seconds (retries wait 2, 4, 8, ... up to this)."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    broker_url: str = DEFAULT_BROKER_URL
+    result_backend: str = DEFAULT_BROKER_URL
+    api_token: str | None = None
+    api_url: str | None = None
+    asset_roots: tuple[Path, ...] = ()
+    output_root: Path = field(default_factory=lambda: Path("capfit-out").resolve())
+    upload_dir: Path = field(default_factory=lambda: Path("capfit-out/.uploads").resolve())
+    max_upload_bytes: int = 512 * 1024 * 1024
+    soft_time_limit: float = 600.0
+    hard_time_limit: float = 660.0
+    visibility_timeout: float = 3600.0
+    max_tasks_per_child: int = 25
+    max_retries: int = 3
+    max_worker_lost: int = 2
+    """Deliveries whose worker process died before this job is failed (``JOB_WORKER_LOST``)."""
+    queue: str = "capfit"
+    key_prefix: str = "capfit"
+    """Prefix of the job-store keys in Redis."""
+
+    @property
+    def store_url(self) -> str:
+        """The job store lives in the result-backend Redis."""
+        return self.result_backend
+
+    @property
+    def load_seconds(self) -> float:
+        """Wall time allowed to the file loader: well inside the job's soft limit."""
+        return max(1.0, min(300.0, self.soft_time_limit * 0.8))
+
+    def check(self) -> Settings:
+        """Raise ``JOB_CONFIG`` for settings that would lose or duplicate jobs."""
+        if self.hard_time_limit <= self.soft_time_limit:
+            _bad(f"CAPFIT_JOB_HARD_LIMIT ({self.hard_time_limit:g} s) must exceed "
+                 f"CAPFIT_JOB_SOFT_LIMIT ({self.soft_time_limit:g} s)")
+        # A message reserved longer than visibility_timeout is handed to a second worker: the
+        # timeout must cover the longest job plus the longest retry wait (ETA messages count).
+        needed = self.hard_time_limit + RETRY_BACKOFF_MAX
+        if self.visibility_timeout <= needed:
+            _bad(f"CAPFIT_VISIBILITY_TIMEOUT ({self.visibility_timeout:g} s) must exceed the "
+                 f"hard job limit plus the longest retry wait ({needed:g} s)")
+        if self.max_upload_bytes <= 0:
+            _bad("CAPFIT_MAX_UPLOAD_BYTES must be positive")
+        if self.max_tasks_per_child < 1:
+            _bad("CAPFIT_MAX_TASKS_PER_CHILD must be at least 1")
+        return self
+
+
+def _bad(detail: str) -> None:
+    raise CapfitError("JOB_CONFIG", detail=detail)
+
+
+def _number(env: Mapping[str, str], name: str, default: float) -> float:
+    raw = env.get(name, "").strip()
+    if not raw:
+        return default
+    try:
+        return float(raw)
+    except ValueError:
+        raise CapfitError("JOB_CONFIG", detail=f"{name}={raw!r} is not a number") from None
+
+
+def _roots(raw: str) -> tuple[Path, ...]:
+    return tuple(Path(p).expanduser().resolve() for p in raw.split(":") if p.strip())
+
+
+def load_settings(env: Mapping[str, str] | None = None) -> Settings:
+    """Settings from ``env`` (default: ``os.environ``), validated with :meth:`Settings.check`."""
+    env = os.environ if env is None else env
+    broker = env.get("CAPFIT_BROKER_URL", "").strip() or DEFAULT_BROKER_URL
+    output_root = Path(env.get("CAPFIT_OUTPUT_ROOT", "").strip() or "capfit-out").expanduser()
+    output_root = output_root.resolve()
+    upload = env.get("CAPFIT_UPLOAD_DIR", "").strip()
+    soft = _number(env, "CAPFIT_JOB_SOFT_LIMIT", 600.0)
+    hard = _number(env, "CAPFIT_JOB_HARD_LIMIT", soft + 60.0)
+    return Settings(
+        broker_url=broker,
+        result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
+        api_token=env.get("CAPFIT_API_TOKEN", "").strip() or None,
+        api_url=env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None,
+        asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
+        output_root=output_root,
+        upload_dir=Path(upload).expanduser().resolve() if upload else output_root / ".uploads",
+        max_upload_bytes=int(_number(env, "CAPFIT_MAX_UPLOAD_BYTES", 512 * 1024 * 1024)),
+        soft_time_limit=soft,
+        hard_time_limit=hard,
+        visibility_timeout=_number(env, "CAPFIT_VISIBILITY_TIMEOUT",
+                                   max(3600.0, 2 * hard + 2 * RETRY_BACKOFF_MAX)),
+        max_tasks_per_child=int(_number(env, "CAPFIT_MAX_TASKS_PER_CHILD", 25)),
+        max_retries=int(_number(env, "CAPFIT_MAX_RETRIES", 3)),
+        queue=env.get("CAPFIT_QUEUE", "").strip() or "capfit",
+    ).check()

@@ -1,0 +1,1153 @@
+"""Check-in jobs: versioned job models, the Redis job store, submission and the job runner.
+
+The HTTP API, ``capfit submit`` / ``capfit watch`` (straight to the broker) and the Celery task
+all go through this module, and the runner calls the one pipeline function,
+:func:`worker.pipeline.fit_asset`. Nothing here imports Celery or FastAPI.
+
+Where things live
+-----------------
+- **Output**: ``<output root>/<asset>/<key16>/`` is the asset folder that ``fit_asset`` writes
+  (temp folder + rename), ``key16`` the first 16 hex digits of :func:`content_key`, a hash of
+  the input bytes, every profile file, the overrides and the options. The same check-in
+  therefore always lands in the same folder, and a folder that holds a ``report.json`` is a
+  finished result: a re-submitted or redelivered job reuses it without refitting.
+- **Job record, durable**: ``<output root>/<asset>/<key16>.job.json`` (a :class:`JobStatus`),
+  written atomically when the job is accepted and again when it ends. :func:`rebuild_index`
+  restores the Redis index from these files (and from bare ``report.json`` folders).
+- **Job record, live**: Redis (the result-backend URL) under ``capfit:``; updates are
+  compare-and-set on a revision number, so a cancel and a worker start cannot both win.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import hashlib
+import json
+import os
+import re
+import shutil
+import socket
+import time
+import uuid
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from worker import __version__
+from worker.config import Settings
+from worker.issues import CapfitError, Issue, issue
+from worker.models import FitReport, IssueModel
+from worker.overrides import Overrides
+
+if TYPE_CHECKING:
+    import redis
+
+JOB_REQUEST_SCHEMA = "JobRequest.1"
+JOB_STATUS_SCHEMA = "JobStatus.1"
+JOB_LIST_SCHEMA = "JobList.1"
+KEY_DIGITS = 16
+"""Hex digits of the content key used in folder names (64 bits)."""
+ASSET_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+RECORD_SUFFIX = ".job.json"
+
+TRANSIENT_CODES = frozenset({"USD_WRITE_FAILED", "JOB_STORAGE", "JOB_UNAVAILABLE"})
+"""Failures worth retrying: storage and broker trouble. Everything else is the input's fault
+(or a bug) and fails the job at once."""
+
+
+# ============================================================================================
+# Models (the single source of the job contracts; ``capfit schemas`` exports them)
+# ============================================================================================
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class JobState(enum.StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
+REUSABLE_STATES = frozenset({JobState.QUEUED, JobState.RUNNING, JobState.SUCCEEDED})
+"""A new check-in identical to a job in one of these states returns that job."""
+
+
+class JobOptions(_Model):
+    max_influences: int = Field(default=4, ge=1, le=64, description="Influences kept per vertex")
+    min_vertices: int = Field(default=8, ge=0, description="Fewer member vertices -> a warning")
+    bake: bool = Field(default=False,
+                       description="Also write time-sampled collider transforms per clip")
+    physics: Literal["kinematic", "none"] = Field(
+        default="kinematic",
+        description="kinematic: animated kinematic bodies; none: colliders only")
+
+
+class JobRequest(_Model):
+    """A check-in: fit this input with this profile, these overrides and options."""
+
+    schema_version: Literal["JobRequest.1"] = "JobRequest.1"
+    input: str = Field(min_length=1, description="Path of the rig file: absolute inside one of "
+                       "CAPFIT_ASSET_ROOTS, or relative to one of them")
+    profile: str = Field(default="auto", min_length=1,
+                         description="auto, a profile name, or a path to a CSV profile")
+    overrides: Overrides | str | None = Field(
+        default=None, description="Per-asset overrides: an object in the overrides format "
+        "(overrides.schema.json) or the path of an overrides file")
+    find_overrides: bool = Field(default=True, description="Without 'overrides', use "
+                                 "<input>.capfit.yaml|yml|json next to the input if present")
+    options: JobOptions = Field(default_factory=lambda: JobOptions())
+    asset: str | None = Field(default=None, pattern=ASSET_PATTERN,
+                              description="Asset id (output folder name); default: the "
+                              "input's file stem")
+
+
+class JobProgress(_Model):
+    stage: str = Field(default="queued", description="queued, start, import, profile, fit, "
+                       "write, validate, done, retry or cancelled")
+    fraction: float = Field(default=0.0, ge=0.0, le=1.0)
+
+
+class JobOutput(_Model):
+    folder: str
+    root_layer: str
+    rig_layer: str
+    colliders_layer: str
+    report: str
+    record: str = Field(description="The durable job record (this document) on disk")
+    baked_layers: dict[str, str] = Field(default_factory=dict)
+
+
+class JobDurations(_Model):
+    queued_s: float | None = Field(default=None, description="Check-in until the last attempt started")
+    run_s: float | None = Field(default=None, description="Last attempt's start until the end")
+    pipeline_s: float | None = Field(default=None, description="Wall time of the fit itself")
+    total_s: float | None = Field(default=None, description="Check-in until the end")
+
+
+class JobStatus(_Model):
+    """A job's record: its request, state, progress, result and every issue."""
+
+    schema_version: Literal["JobStatus.1"] = "JobStatus.1"
+    id: str
+    state: JobState
+    asset: str
+    key: str = Field(description="Content hash of input bytes, profiles, overrides, options")
+    input: str = Field(description="Resolved input path")
+    input_sha256: str
+    request: JobRequest
+    source: str = Field(default="api", description="api, upload, cli, watch or rebuild")
+    issues: list[IssueModel] = Field(default_factory=list)
+    last_error: IssueModel | None = Field(default=None, description="Latest transient failure (retried)")
+    output: JobOutput | None = None
+    progress: JobProgress = Field(default_factory=lambda: JobProgress())
+    ok: bool | None = Field(default=None, description="Finished without an error-severity issue")
+    reused: bool = Field(default=False, description="An identical earlier result was reused (no refit)")
+    attempts: int = Field(default=0, description="Times a worker started this job")
+    retries: int = Field(default=0, description="Retries after transient failures")
+    worker_host: str = ""
+    worker_pid: int | None = None
+    created_at: str = Field(description="ISO 8601 UTC, when the check-in was accepted")
+    started_at: str | None = None
+    finished_at: str | None = None
+    updated_at: str
+    durations: JobDurations = Field(default_factory=lambda: JobDurations())
+
+    @property
+    def ref(self) -> str:
+        """The output location relative to the output root: ``<asset>/<key16>``."""
+        return f"{self.asset}/{self.key[:KEY_DIGITS]}"
+
+    def record_path(self, output_root: Path) -> Path:
+        return output_root / self.asset / f"{self.key[:KEY_DIGITS]}{RECORD_SUFFIX}"
+
+    def output_dir(self, output_root: Path) -> Path:
+        return output_root / self.asset / self.key[:KEY_DIGITS]
+
+
+class JobList(_Model):
+    schema_version: Literal["JobList.1"] = "JobList.1"
+    items: list[JobStatus]
+    total: int
+    offset: int
+    limit: int
+    next_offset: int | None = Field(default=None, description="Offset of the next page, if any")
+
+
+class Problem(_Model):
+    """An error response: an RFC 9457 problem document (``application/problem+json``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(description="URI reference naming the problem: /v1/issues/<code>")
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    code: str = Field(description="The capfit issue code (schemas/ISSUES.md)")
+    issues: list[IssueModel] = Field(default_factory=list)
+
+
+# ============================================================================================
+# Small helpers
+# ============================================================================================
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="microseconds")
+
+
+def _seconds_between(start: str | None, end: str | None) -> float | None:
+    if not start or not end:
+        return None
+    return round((datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds(), 6)
+
+
+def new_job_id() -> str:
+    return uuid.uuid4().hex
+
+
+def asset_id_for(path: Path) -> str:
+    """A folder-safe asset id from a file name (``Hero Run.fbx`` -> ``Hero_Run``)."""
+    stem = path.name
+    for suffix in path.suffixes[-1:]:
+        stem = stem[: -len(suffix)]
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._-")[:128]
+    return cleaned or "asset"
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _canonical(doc: Any) -> bytes:
+    return json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file + fsync + rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with tmp.open("w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# ============================================================================================
+# Paths: confinement to the asset roots, file-type sniffing
+# ============================================================================================
+
+
+def _looks_like_path(text: str) -> bool:
+    return "/" in text or os.sep in text or text.lower().endswith(".csv")
+
+
+def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
+    """Resolve ``raw`` (absolute, or relative to a root) and require it inside ``roots``.
+
+    ``..`` components are refused outright; symlinks are resolved before the check, so a
+    link that points out of the roots is refused too.
+
+    Raises
+    ------
+    CapfitError
+        ``JOB_PATH_OUTSIDE_ROOTS`` (``pointer`` names the field), ``JOB_BAD_REQUEST``.
+    """
+    roots = [Path(r).resolve() for r in roots]
+    if "\x00" in raw:
+        raise CapfitError("JOB_BAD_REQUEST", what, detail=f"{what} path contains a NUL byte")
+    candidate = Path(raw).expanduser()
+    if not roots or ".." in candidate.parts:
+        raise CapfitError("JOB_PATH_OUTSIDE_ROOTS", what, path=raw)
+    if candidate.is_absolute():
+        options = [candidate]
+    else:
+        options = [root / candidate for root in roots]
+        # The first root that has the file wins; otherwise report against the first root.
+        options = [p for p in options if p.exists()] or options[:1]
+    resolved = options[0].resolve()
+    if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
+        raise CapfitError("JOB_PATH_OUTSIDE_ROOTS", what, path=raw)
+    return resolved
+
+
+_TEXT_FBX = re.compile(rb"^\s*(;|FBXHeaderExtension\s*:)")
+
+
+def sniff_format(path: Path, suffix: str | None = None) -> None:
+    """Check that the file's first bytes match its suffix (before anything is queued).
+
+    Raises
+    ------
+    CapfitError
+        ``IMPORT_UNSUPPORTED_FORMAT`` for an unknown suffix, ``IMPORT_FORMAT_MISMATCH`` when the
+        content does not look like the format the suffix claims.
+    """
+    from worker.exchange import supported_suffixes
+
+    file = str(path)
+    key = (suffix if suffix is not None else path.suffix).lower().lstrip(".")
+    if key not in supported_suffixes():
+        raise CapfitError("IMPORT_UNSUPPORTED_FORMAT", file=file, suffix=f".{key}" if key else "",
+                          supported=", ".join("." + s for s in supported_suffixes()))
+    with path.open("rb") as handle:
+        head = handle.read(4096)
+    checks: dict[str, tuple[str, Callable[[bytes], bool]]] = {
+        "fbx": ("FBX (binary or ASCII)",
+                lambda h: h.startswith(b"Kaydara FBX Binary") or bool(_TEXT_FBX.match(h))),
+        "glb": ("binary glTF", lambda h: h.startswith(b"glTF")),
+        "gltf": ("glTF JSON", lambda h: h.lstrip(b"\xef\xbb\xbf \t\r\n")[:1] == b"{"),
+        "usdc": ("USD crate", lambda h: h.startswith(b"PXR-USDC")),
+        "usda": ("USD text", lambda h: h.startswith(b"#usda")),
+        "usd": ("USD", lambda h: h.startswith((b"PXR-USDC", b"#usda"))),
+        "usdz": ("USDZ (zip)", lambda h: h.startswith(b"PK\x03\x04")),
+    }
+    if key in checks:
+        expected, ok = checks[key]
+        if not ok(head):
+            shown = head[:16].decode("latin-1").encode("unicode_escape").decode("ascii")
+            raise CapfitError("IMPORT_FORMAT_MISMATCH", file=file, expected=expected,
+                              detail=f"the file starts with '{shown}'")
+
+
+# ============================================================================================
+# The content key
+# ============================================================================================
+
+
+def profile_fingerprint(extra: Path | None = None) -> list[list[str]]:
+    """(folder rank, file name, sha256) of every profile and types file the worker would see.
+
+    All of them, not only the requested profile: ``auto`` may choose any, and overrides may
+    name another. A changed, added or removed profile file therefore changes the key.
+    """
+    from worker import profiles
+
+    rows: list[list[str]] = []
+    for rank, folder in enumerate(profiles.profile_dirs()):
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.glob("*.csv")):
+            if path.is_file():
+                rows.append([str(rank), path.name, sha256_file(path)])
+    if extra is not None:
+        rows.append(["path", extra.name, sha256_file(extra)])
+    return rows
+
+
+def content_key(input_sha256: str, profile: str, profile_path: Path | None,
+                overrides: Overrides | Path | None, options: JobOptions,
+                asset_name: str | None) -> str:
+    """The sha256 (hex) that names a job's output folder.
+
+    Parameters
+    ----------
+    input_sha256 : str
+        Of the input file's bytes.
+    profile : str
+        The request's profile spec; ``profile_path`` is its file when the spec is a path.
+    overrides : Overrides or Path or None
+        Inline overrides (hashed as canonical JSON) or an overrides file (hashed as bytes).
+    options : JobOptions
+    asset_name : str or None
+        Names the default prim, so it is part of the content.
+    """
+    if isinstance(overrides, Overrides):
+        overrides_fp: Any = ["inline", hashlib.sha256(
+            _canonical(overrides.model_dump(mode="json"))).hexdigest()]
+    elif overrides is not None:
+        overrides_fp = ["file", sha256_file(overrides)]
+    else:
+        overrides_fp = None
+    doc = {
+        "key": 1,
+        "capfit": __version__,
+        "input": input_sha256,
+        "profile": profile if profile_path is None else "path",
+        "profiles": profile_fingerprint(profile_path),
+        "overrides": overrides_fp,
+        "options": options.model_dump(mode="json"),
+        "asset_name": asset_name,
+    }
+    return hashlib.sha256(_canonical(doc)).hexdigest()
+
+
+@dataclass
+class Prepared:
+    """A request checked and resolved against the file system."""
+
+    request: JobRequest
+    input: Path
+    input_sha256: str
+    asset: str
+    key: str
+    profile_path: Path | None
+    overrides: Overrides | Path | None
+
+
+def _roots_for(settings: Settings) -> list[Path]:
+    return [*settings.asset_roots, settings.upload_dir]
+
+
+def prepare(request: JobRequest, settings: Settings, confine: bool = True,
+            input_path: Path | None = None, input_sha256: str | None = None) -> Prepared:
+    """Validate a request before it is accepted; every refusal is a coded :class:`CapfitError`.
+
+    Parameters
+    ----------
+    confine : bool
+        Require the input, a profile path and an overrides path inside the asset roots (always
+        for the API; for direct submission only when roots are configured).
+    input_path : Path, optional
+        An already resolved input (an upload that the API wrote itself).
+    input_sha256 : str, optional
+        The input's hash when the caller has just computed it.
+    """
+    from worker import profiles
+    from worker.core.limits import Limits
+    from worker.exchange import check_input_path
+    from worker.overrides import find_overrides, load_overrides
+
+    roots = _roots_for(settings)
+
+    def resolve(raw: str, what: str) -> Path:
+        if confine:
+            return confine_path(raw, roots, what)
+        return Path(raw).expanduser().resolve()
+
+    path = input_path if input_path is not None else resolve(request.input, "input")
+    check_input_path(path, Limits())  # the upload limit is for HTTP bodies, not files
+    sniff_format(path)
+
+    profile_path: Path | None = None
+    if request.profile not in ("", "auto"):
+        if _looks_like_path(request.profile):
+            profile_path = resolve(request.profile, "profile")
+            profiles.load_profile(profile_path)
+        else:
+            profiles.load_profile(request.profile)  # PROFILE_NOT_FOUND / PROFILE_SYNTAX now
+
+    overrides: Overrides | Path | None
+    if isinstance(request.overrides, Overrides):
+        overrides = request.overrides
+        named = overrides.profile
+    elif isinstance(request.overrides, str):
+        overrides = resolve(request.overrides, "overrides")
+        named = load_overrides(overrides).profile
+    else:
+        overrides = find_overrides(path) if request.find_overrides else None
+        named = load_overrides(overrides).profile if overrides is not None else None
+    if named and _looks_like_path(named) and confine:
+        confine_path(named, roots, "overrides.profile")  # no reading files outside the roots
+
+    sha = input_sha256 or sha256_file(path)
+    asset = request.asset or asset_id_for(path)
+    key = content_key(sha, request.profile, profile_path, overrides, request.options,
+                      request.asset)
+    return Prepared(request, path, sha, asset, key, profile_path, overrides)
+
+
+# ============================================================================================
+# The store
+# ============================================================================================
+
+_CREATE = """
+-- KEYS[1] ref index, KEYS[2] job hash; ARGV id, doc, state, score, asset, prefix, force
+local existing = redis.call('GET', KEYS[1])
+if existing and ARGV[7] ~= '1' then
+  local st = redis.call('HGET', ARGV[6] .. ':job:' .. existing, 'state')
+  if st == 'queued' or st == 'running' or st == 'succeeded' then return existing end
+end
+if redis.call('EXISTS', KEYS[2]) == 1 then return ARGV[1] end
+redis.call('HSET', KEYS[2], 'doc', ARGV[2], 'state', ARGV[3], 'rev', 1, 'asset', ARGV[5],
+           'score', ARGV[4])
+redis.call('SET', KEYS[1], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':state:' .. ARGV[3], ARGV[4], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':jobs', ARGV[4], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':asset:' .. ARGV[5], ARGV[4], ARGV[1])
+return ARGV[1]
+"""
+
+_UPDATE = """
+-- KEYS[1] job hash; ARGV expected rev, doc, state, prefix, id, ref key (or '')
+local rev = redis.call('HGET', KEYS[1], 'rev')
+if not rev then return -2 end
+if rev ~= ARGV[1] then return -1 end
+local old = redis.call('HGET', KEYS[1], 'state')
+local score = redis.call('HGET', KEYS[1], 'score')
+local newrev = tonumber(rev) + 1
+redis.call('HSET', KEYS[1], 'doc', ARGV[2], 'state', ARGV[3], 'rev', newrev)
+if old ~= ARGV[3] then
+  redis.call('ZREM', ARGV[4] .. ':state:' .. old, ARGV[5])
+  redis.call('ZADD', ARGV[4] .. ':state:' .. ARGV[3], score, ARGV[5])
+end
+if ARGV[6] ~= '' then redis.call('SET', ARGV[6], ARGV[5]) end
+return newrev
+"""
+
+_PUT = """
+-- KEYS[1] job hash, KEYS[2] ref index; ARGV id, doc, state, score, asset, prefix
+local old = redis.call('HGET', KEYS[1], 'state')
+local rev = tonumber(redis.call('HGET', KEYS[1], 'rev') or '0') + 1
+if old then redis.call('ZREM', ARGV[6] .. ':state:' .. old, ARGV[1]) end
+redis.call('HSET', KEYS[1], 'doc', ARGV[2], 'state', ARGV[3], 'rev', rev, 'asset', ARGV[5],
+           'score', ARGV[4])
+redis.call('SET', KEYS[2], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':state:' .. ARGV[3], ARGV[4], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':jobs', ARGV[4], ARGV[1])
+redis.call('ZADD', ARGV[6] .. ':asset:' .. ARGV[5], ARGV[4], ARGV[1])
+return rev
+"""
+
+FIT_SECONDS_BUCKETS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
+
+
+def _score(status: JobStatus) -> float:
+    return datetime.fromisoformat(status.created_at).timestamp()
+
+
+class JobStore:
+    """Job records in Redis: one hash per job plus sorted-set indices.
+
+    Keys (prefix ``capfit``): ``job:<id>`` (doc, state, rev), ``jobs`` (all, by check-in
+    time), ``state:<state>``, ``asset:<asset>``, ``ref:<asset>/<key16>`` (the job that owns an
+    output location; deduplicates check-ins) and ``metrics:fit_seconds``.
+    """
+
+    def __init__(self, client: redis.Redis, prefix: str = "capfit") -> None:
+        self.client = client
+        self.prefix = prefix
+        self._create = client.register_script(_CREATE)
+        self._update = client.register_script(_UPDATE)
+        self._put = client.register_script(_PUT)
+
+    @classmethod
+    def from_url(cls, url: str, prefix: str = "capfit") -> JobStore:
+        import redis
+
+        client = redis.Redis.from_url(url, decode_responses=True, socket_timeout=15,
+                                      socket_connect_timeout=5, health_check_interval=30,
+                                      retry_on_timeout=True)
+        return cls(client, prefix)
+
+    def _k(self, *parts: str) -> str:
+        return ":".join([self.prefix, *parts])
+
+    def ping(self) -> bool:
+        return bool(self.client.ping())
+
+    # --- reading -------------------------------------------------------------------------
+
+    def get(self, job_id: str) -> JobStatus | None:
+        found = self._get(job_id)
+        return found[0] if found else None
+
+    def _get(self, job_id: str) -> tuple[JobStatus, str] | None:
+        doc, rev = self.client.hmget(self._k("job", job_id), ["doc", "rev"])
+        if doc is None:
+            return None
+        return JobStatus.model_validate_json(doc), str(rev)
+
+    def find_ref(self, ref: str) -> str | None:
+        value = self.client.get(self._k("ref", ref))
+        return str(value) if value is not None else None
+
+    def list_jobs(self, state: JobState | None = None, asset: str | None = None, offset: int = 0,
+             limit: int = 50) -> tuple[list[JobStatus], int]:
+        """Jobs, newest first, filtered by state and/or asset; returns (page, total)."""
+        c = self.client
+        if asset is not None:
+            ids = [str(i) for i in c.zrevrange(self._k("asset", asset), 0, -1)]
+            if state is not None:
+                pipe = c.pipeline()
+                for job_id in ids:
+                    pipe.zscore(self._k("state", state.value), job_id)
+                ids = [i for i, s in zip(ids, pipe.execute(), strict=True) if s is not None]
+            total, page = len(ids), ids[offset:offset + limit]
+        else:
+            index = self._k("state", state.value) if state is not None else self._k("jobs")
+            total = int(c.zcard(index))
+            page = ([str(i) for i in c.zrevrange(index, offset, offset + limit - 1)]
+                    if limit > 0 else [])
+        pipe = c.pipeline()
+        for job_id in page:
+            pipe.hget(self._k("job", job_id), "doc")
+        docs = pipe.execute() if page else []
+        return [JobStatus.model_validate_json(d) for d in docs if d is not None], total
+
+    def counts(self) -> dict[str, int]:
+        pipe = self.client.pipeline()
+        for state in JobState:
+            pipe.zcard(self._k("state", state.value))
+        return {s.value: int(n) for s, n in zip(JobState, pipe.execute(), strict=True)}
+
+    # --- writing -------------------------------------------------------------------------
+
+    def create_or_get(self, status: JobStatus, force: bool = False) -> tuple[JobStatus, bool]:
+        """Store a new job unless an identical one (same output location) is queued, running
+        or succeeded; returns (the job that owns the check-in, created)."""
+        got = self._create(keys=[self._k("ref", status.ref), self._k("job", status.id)],
+                           args=[status.id, status.model_dump_json(), status.state.value,
+                                 _score(status), status.asset, self.prefix, "1" if force else "0"])
+        if got == status.id:
+            return status, True
+        existing = self.get(str(got))
+        if existing is None:  # removed in between: try once more without dedup
+            return self.create_or_get(status, force=True)
+        return existing, False
+
+    def update(self, job_id: str, change: Callable[[JobStatus], JobStatus | None],
+               attempts: int = 100) -> JobStatus | None:
+        """Compare-and-set ``change(current)``; ``change`` returns None to leave it alone.
+
+        Returns the stored result (the unchanged record when ``change`` declined), or None when
+        there is no such job.
+        """
+        for _ in range(attempts):
+            found = self._get(job_id)
+            if found is None:
+                return None
+            current, rev = found
+            new = change(current.model_copy(deep=True))
+            if new is None:
+                return current
+            new.updated_at = now_iso()
+            ref_key = self._k("ref", new.ref) if new.ref != current.ref else ""
+            got = self._update(keys=[self._k("job", job_id)],
+                               args=[rev, new.model_dump_json(), new.state.value, self.prefix,
+                                     job_id, ref_key])
+            if int(got) > 0:
+                return new
+            if int(got) == -2:
+                return None
+        raise CapfitError("JOB_STORAGE", detail=f"job {job_id} kept changing under the update")
+
+    def put(self, status: JobStatus) -> None:
+        """Store ``status`` unconditionally (index rebuild, a record recreated by a worker)."""
+        self._put(keys=[self._k("job", status.id), self._k("ref", status.ref)],
+                  args=[status.id, status.model_dump_json(), status.state.value, _score(status),
+                        status.asset, self.prefix])
+
+    # --- metrics -------------------------------------------------------------------------
+
+    def record_fit_seconds(self, seconds: float) -> None:
+        bucket = next((f"{b:g}" for b in FIT_SECONDS_BUCKETS if seconds <= b), "+Inf")
+        pipe = self.client.pipeline()
+        key = self._k("metrics", "fit_seconds")
+        pipe.hincrby(key, bucket, 1)
+        pipe.hincrby(key, "count", 1)
+        pipe.hincrbyfloat(key, "sum", seconds)
+        pipe.execute()
+
+    def fit_seconds(self) -> tuple[list[tuple[str, int]], float, int]:
+        """(cumulative buckets ``[(le, count)]`` ending with ``+Inf``, sum, count)."""
+        raw = self.client.hgetall(self._k("metrics", "fit_seconds"))
+        cumulative, running = [], 0
+        for le in [*(f"{b:g}" for b in FIT_SECONDS_BUCKETS), "+Inf"]:
+            running += int(raw.get(le, 0))
+            cumulative.append((le, running))
+        return cumulative, float(raw.get("sum", 0.0)), int(raw.get("count", 0))
+
+
+def queue_depth(client: redis.Redis, queue: str) -> int:
+    """Messages waiting in a kombu Redis queue (all priority sub-lists)."""
+    pipe = client.pipeline()
+    names = [queue, *(f"{queue}\x06\x16{p}" for p in range(1, 10))]
+    for name in names:
+        pipe.llen(name)
+    return sum(int(n) for n in pipe.execute())
+
+
+_stores: dict[tuple[str, str, int], JobStore] = {}
+
+
+def store_for(settings: Settings) -> JobStore:
+    """One store per process (and per fork: a pool child must not share its parent's socket)."""
+    key = (settings.store_url, settings.key_prefix, os.getpid())
+    if key not in _stores:
+        _stores[key] = JobStore.from_url(settings.store_url, settings.key_prefix)
+    return _stores[key]
+
+
+def _unavailable(err: Exception) -> CapfitError:
+    return CapfitError("JOB_UNAVAILABLE", detail=f"{type(err).__name__}: {err}")
+
+
+# ============================================================================================
+# Submission, cancellation
+# ============================================================================================
+
+Enqueue = Callable[[JobStatus], None]
+"""Sends the job's message to the broker (``worker.celery_app.enqueue``)."""
+
+
+@dataclass
+class Submission:
+    status: JobStatus
+    created: bool
+    """False: an identical check-in exists and ``status`` is that job."""
+
+
+def _save_record(status: JobStatus, settings: Settings) -> None:
+    try:
+        write_atomically(status.record_path(settings.output_root),
+                         status.model_dump_json(indent=2) + "\n")
+    except OSError as err:
+        raise CapfitError("JOB_STORAGE", file=str(status.record_path(settings.output_root)),
+                          detail=f"{type(err).__name__}: {err}") from None
+
+
+def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: Enqueue,
+           source: str = "api", confine: bool = True, input_path: Path | None = None
+           ) -> Submission:
+    """Accept a check-in: validate, deduplicate, record (Redis, then disk), then enqueue.
+
+    The record exists before the message, so a worker always finds it; the durable record is
+    on disk before the message too, so nothing acknowledged to the caller depends on Redis
+    alone. An identical check-in that is queued, running or succeeded (with its output still on
+    disk) is returned instead of a new job.
+    """
+    import redis
+
+    prepared = prepare(request, settings, confine=confine, input_path=input_path)
+    stamp = now_iso()
+    status = JobStatus(id=new_job_id(), state=JobState.QUEUED, asset=prepared.asset,
+                       key=prepared.key, input=str(prepared.input),
+                       input_sha256=prepared.input_sha256, request=request, source=source,
+                       created_at=stamp, updated_at=stamp)
+    try:
+        owner, created = store.create_or_get(status)
+        if not created and owner.state is JobState.SUCCEEDED and not (
+                owner.output and Path(owner.output.report).is_file()):
+            owner, created = store.create_or_get(status, force=True)  # output was deleted
+    except redis.RedisError as err:
+        raise _unavailable(err) from None
+    if not created:
+        return Submission(owner, False)
+    try:
+        _save_record(status, settings)
+        enqueue(status)
+    except Exception as err:
+        failure = err.issue if isinstance(err, CapfitError) else _unavailable(err).issue
+        with contextlib.suppress(Exception):
+            finish(status.id, settings, store, JobState.FAILED, [IssueModel.of(failure)])
+        raise CapfitError(failure.code, failure.pointer, failure.file, **failure.args) from None
+    return Submission(status, True)
+
+
+def cancel(job_id: str, settings: Settings, store: JobStore,
+           revoke: Callable[[str], None] | None = None) -> JobStatus:
+    """Cancel a queued job (``JOB_NOT_FOUND``, ``JOB_NOT_CANCELLABLE`` otherwise)."""
+    refusal: list[JobState] = []
+
+    def change(s: JobStatus) -> JobStatus | None:
+        if s.state is not JobState.QUEUED:
+            refusal.append(s.state)
+            return None
+        s.state = JobState.CANCELLED
+        s.finished_at = now_iso()
+        s.progress = JobProgress(stage="cancelled", fraction=0.0)
+        return s
+
+    result = store.update(job_id, change)
+    if result is None:
+        raise CapfitError("JOB_NOT_FOUND", id=job_id, pointer=job_id)
+    if refusal:
+        raise CapfitError("JOB_NOT_CANCELLABLE", id=job_id, state=refusal[0].value)
+    with contextlib.suppress(CapfitError):
+        _save_record(result, settings)
+    if revoke is not None:
+        with contextlib.suppress(Exception):
+            revoke(job_id)  # best effort: the worker re-checks the record before starting
+    return result
+
+
+# ============================================================================================
+# The runner (called by the Celery task)
+# ============================================================================================
+
+
+class TransientJobError(Exception):
+    """Storage or broker trouble: the task retries with backoff."""
+
+    def __init__(self, item: Issue) -> None:
+        super().__init__(item.line())
+        self.issue = item
+
+
+@dataclass
+class RunContext:
+    settings: Settings
+    store: JobStore
+    retries: int = 0
+    """How many times this job was retried so far (Celery's ``request.retries``)."""
+    host: str = field(default_factory=socket.gethostname)
+    pid: int = field(default_factory=os.getpid)
+    timeout_errors: tuple[type[BaseException], ...] = ()
+    """Exceptions that mean the job ran out of time (Celery's ``SoftTimeLimitExceeded``)."""
+
+
+def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
+           issues: list[IssueModel], result: FitReport | None = None, reused: bool = False,
+           pipeline_s: float | None = None, template: JobStatus | None = None) -> JobStatus:
+    """Record a job's end: the durable file first, then Redis."""
+    stamp = now_iso()
+
+    def change(s: JobStatus) -> JobStatus | None:
+        if s.state in TERMINAL_STATES and s.state is not state:
+            return None  # already ended (cancelled, or a previous delivery finished it)
+        s.state = state
+        s.issues = list(issues)
+        s.finished_at = s.finished_at if s.state in TERMINAL_STATES and s.finished_at else stamp
+        s.progress = JobProgress(stage="done", fraction=1.0)
+        s.reused = reused
+        s.ok = not any(i.severity == "error" for i in issues)
+        if result is not None:
+            out = result.outputs
+            s.output = JobOutput(folder=out.folder, root_layer=out.root_layer,
+                                 rig_layer=out.rig_layer, colliders_layer=out.colliders_layer,
+                                 report=out.report, baked_layers=dict(out.baked_layers),
+                                 record=str(s.record_path(settings.output_root)))
+        s.durations = JobDurations(
+            queued_s=_seconds_between(s.created_at, s.started_at),
+            run_s=_seconds_between(s.started_at, s.finished_at),
+            pipeline_s=round(pipeline_s, 6) if pipeline_s is not None else None,
+            total_s=_seconds_between(s.created_at, s.finished_at))
+        return s
+
+    current = store.get(job_id) or template
+    if current is None:
+        raise CapfitError("JOB_NOT_FOUND", id=job_id)
+    final = change(current.model_copy(deep=True))
+    if final is None:
+        return current
+    final.updated_at = stamp
+    try:
+        _save_record(final, settings)
+    except CapfitError as err:
+        if state is JobState.SUCCEEDED:
+            raise TransientJobError(err.issue) from None  # the retry reuses the output
+        # A failure is still recorded (in Redis) when the disk will not take the record.
+        issues = [*issues, IssueModel.of(err.issue)]
+        final = change(current.model_copy(deep=True)) or final
+    stored = store.update(job_id, change)
+    if stored is None:  # the record vanished from Redis: restore it from what we know
+        store.put(final)
+        return final
+    return stored
+
+
+
+def _read_report(path: Path) -> FitReport | None:
+    try:
+        return FitReport.model_validate_json(path.read_bytes())
+    except (OSError, ValidationError, ValueError):
+        return None
+
+
+def _clean_stale(destination: Path) -> None:
+    """Remove temp folders a killed attempt left beside ``destination``.
+
+    Safe because one output location has one job at a time: the ``ref`` index hands an
+    identical check-in the existing job, and earlier attempts of this job are dead (a live
+    one would still hold the message, which is what was redelivered to us).
+    """
+    for pattern in (f".{destination.name}.tmp-*", f".{destination.name}.old-*"):
+        for stale in destination.parent.glob(pattern):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def run_job(job_id: str, message: Mapping[str, Any], ctx: RunContext) -> JobStatus:
+    """Run one delivery of a job and return its final record.
+
+    ``message`` is the job's record as accepted (the task message carries it, so a job whose
+    Redis record was lost still runs). A job that already ended is returned untouched; a job
+    whose worker died more than ``max_worker_lost`` times fails with ``JOB_WORKER_LOST``; bad
+    input fails with its code; a timeout with ``JOB_TIMEOUT``.
+
+    Raises
+    ------
+    TransientJobError
+        Storage or Redis trouble: worth a retry.
+    """
+    import redis
+
+    try:
+        return _run_job(job_id, JobStatus.model_validate(dict(message)), ctx)
+    except redis.RedisError as err:
+        raise TransientJobError(_unavailable(err).issue) from None
+
+
+def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
+    import redis
+
+    settings, store = ctx.settings, ctx.store
+    lost_box: list[int] = []
+    stamp = now_iso()
+
+    def start(s: JobStatus) -> JobStatus | None:
+        if s.state in TERMINAL_STATES:
+            return None
+        # Starts that neither finished nor scheduled a retry: their worker process died.
+        lost_box.append(max(0, s.attempts - ctx.retries))
+        s.state = JobState.RUNNING
+        s.attempts += 1
+        s.retries = ctx.retries
+        s.started_at = stamp
+        s.worker_host = ctx.host
+        s.worker_pid = ctx.pid
+        s.progress = JobProgress(stage="start", fraction=0.0)
+        return s
+
+    status = store.update(job_id, start)
+    if status is None:  # the record is gone (Redis lost and not rebuilt): recreate it
+        store.put(template)
+        status = store.update(job_id, start)
+    if status is None or not lost_box:
+        return status or template
+    lost = lost_box[-1]
+
+    def fail(item: Issue) -> JobStatus:
+        return finish(job_id, settings, store, JobState.FAILED, [IssueModel.of(item)],
+                      template=template)
+
+    if lost > settings.max_worker_lost:
+        return fail(issue("JOB_WORKER_LOST", count=lost))
+    try:
+        return _fit(status, ctx)
+    except TransientJobError:
+        raise
+    except ctx.timeout_errors:
+        return fail(issue("JOB_TIMEOUT", seconds=round(settings.soft_time_limit, 1)))
+    except CapfitError as err:
+        if err.code in TRANSIENT_CODES:
+            raise TransientJobError(err.issue) from None
+        return fail(err.issue)
+    except redis.RedisError:
+        raise
+    except OSError as err:
+        raise TransientJobError(issue("JOB_STORAGE", file=getattr(err, "filename", "") or "",
+                                      detail=f"{type(err).__name__}: {err}")) from None
+    except Exception as err:  # a bug: coded, not retried
+        return fail(issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"))
+
+
+def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
+    from worker.core.fitting import FitOptions
+    from worker.core.limits import Limits
+    from worker.exchange import check_input_path
+    from worker.pipeline import FitRequest, fit_asset
+
+    settings, store = ctx.settings, ctx.store
+    job_id = status.id
+    request = status.request
+    path = Path(status.input)
+    confine = bool(settings.asset_roots)
+    if confine:  # defence in depth: the submitter checked too
+        confine_path(str(path), _roots_for(settings))
+    check_input_path(path, Limits())
+    sha = sha256_file(path)
+    if sha != status.input_sha256:
+        raise CapfitError("JOB_INPUT_CHANGED", file=str(path), expected=status.input_sha256[:12],
+                          actual=sha[:12])
+    prepared = prepare(request, settings, confine=confine, input_path=path, input_sha256=sha)
+    if prepared.key != status.key:
+        # A profile or overrides file changed since the check-in: the output goes where the
+        # content it is made from says, and the record follows it.
+        old_record = status.record_path(settings.output_root)
+
+        def rekey(s: JobStatus) -> JobStatus:
+            s.key = prepared.key
+            return s
+
+        status = store.update(job_id, rekey) or rekey(status)
+        with contextlib.suppress(OSError):
+            if JobStatus.model_validate_json(old_record.read_bytes()).id == job_id:
+                old_record.unlink()
+        _save_record(status, settings)
+
+    destination = status.output_dir(settings.output_root)
+    existing = _read_report(destination / "report.json")
+    if existing is not None:
+        issues = [IssueModel.of(issue("JOB_RESULT_REUSED")), *existing.issues]
+        state = JobState.SUCCEEDED if existing.ok else JobState.FAILED
+        return finish(job_id, settings, store, state, issues, existing, reused=True,
+                      template=status)
+    _clean_stale(destination)
+
+    overrides_path: Path | None = None
+    if isinstance(prepared.overrides, Overrides):
+        overrides_path = destination.parent / f"{destination.name}.overrides.json"
+        write_atomically(overrides_path, json.dumps(
+            prepared.overrides.model_dump(mode="json", exclude_unset=True), indent=2) + "\n")
+    elif isinstance(prepared.overrides, Path):
+        overrides_path = prepared.overrides
+
+    def progress(stage: str, fraction: float) -> None:
+        def change(s: JobStatus) -> JobStatus | None:
+            if s.state is not JobState.RUNNING:
+                return None
+            s.progress = JobProgress(stage=stage, fraction=min(max(fraction, 0.0), 1.0))
+            return s
+
+        with contextlib.suppress(Exception):  # a Redis hiccup must not cost the fit
+            store.update(job_id, change)
+
+    options = request.options
+    fit_request = FitRequest(
+        input_path=path, output_dir=destination,
+        profile=str(prepared.profile_path) if prepared.profile_path else request.profile,
+        overrides=overrides_path, find_overrides=False, bake=options.bake,
+        physics=options.physics,
+        options=FitOptions(max_influences=options.max_influences,
+                           min_vertices=options.min_vertices),
+        limits=Limits(load_seconds=settings.load_seconds),
+        asset_name=request.asset)
+    began = time.perf_counter()
+    result = fit_asset(fit_request, progress=progress)
+    pipeline_s = time.perf_counter() - began
+    with contextlib.suppress(Exception):
+        store.record_fit_seconds(pipeline_s)
+    state = JobState.SUCCEEDED if result.ok else JobState.FAILED
+    return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
+                  result.report, pipeline_s=pipeline_s, template=status)
+
+
+def mark_retrying(job_id: str, item: Issue, store: JobStore, retries: int) -> None:
+    """Back to ``queued`` with the transient failure noted, until the retry runs."""
+
+    def change(s: JobStatus) -> JobStatus | None:
+        if s.state in TERMINAL_STATES:
+            return None
+        s.state = JobState.QUEUED
+        s.retries = retries
+        s.last_error = IssueModel.of(item)
+        s.progress = JobProgress(stage="retry", fraction=0.0)
+        return s
+
+    store.update(job_id, change)
+
+
+def fail_if_active(job_id: str, item: Issue, settings: Settings, store: JobStore,
+                   template: JobStatus | None = None) -> JobStatus | None:
+    """Fail a job that has not ended (hard time limit, retries exhausted)."""
+    current = store.get(job_id) or template
+    if current is None or current.state in TERMINAL_STATES:
+        return current
+    return finish(job_id, settings, store, JobState.FAILED, [IssueModel.of(item)],
+                  template=current)
+
+
+# ============================================================================================
+# Rebuilding the index from disk
+# ============================================================================================
+
+
+@dataclass
+class RebuildReport:
+    restored: int = 0
+    requeued: int = 0
+    synthesized: int = 0
+    unchanged: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def _synthesized(report: FitReport, folder: Path) -> JobStatus:
+    """A record for an asset folder that has a report but no job record (fitted elsewhere)."""
+    asset, key16 = folder.parent.name, folder.name
+    created = report.created_at
+    request = JobRequest(input=report.input.path, profile=report.profile.path or
+                         report.profile.name,
+                         options=JobOptions(max_influences=report.options.max_influences,
+                                            min_vertices=report.options.min_vertices,
+                                            bake=report.options.bake,
+                                            physics="none" if report.options.physics == "none"
+                                            else "kinematic"))
+    out = report.outputs
+    return JobStatus(
+        id="r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31],
+        state=JobState.SUCCEEDED if report.ok else JobState.FAILED, asset=asset, key=key16,
+        input=report.input.path, input_sha256=report.input.sha256, request=request,
+        source="rebuild", issues=list(report.issues), ok=report.ok,
+        output=JobOutput(folder=str(folder), root_layer=out.root_layer, rig_layer=out.rig_layer,
+                         colliders_layer=out.colliders_layer, report=out.report,
+                         baked_layers=dict(out.baked_layers),
+                         record=str(folder.parent / f"{key16}{RECORD_SUFFIX}")),
+        progress=JobProgress(stage="done", fraction=1.0), created_at=created,
+        started_at=created, finished_at=created, updated_at=now_iso())
+
+
+def rebuild_index(settings: Settings, store: JobStore, enqueue: Enqueue | None = None
+                  ) -> RebuildReport:
+    """Restore the Redis records from the durable files under the output root.
+
+    Every ``<asset>/<key16>.job.json`` whose job Redis does not know (or knows in an older,
+    unfinished state) is restored; jobs whose file says queued or running are queued again
+    (sent with ``enqueue``; they resume idempotently). An asset folder with a ``report.json``
+    and no job record gets a synthesized succeeded/failed record.
+    """
+    result = RebuildReport()
+    root = settings.output_root
+    if not root.is_dir():
+        return result
+    for record in sorted(root.glob(f"*/*{RECORD_SUFFIX}")):
+        if record.name.startswith(".") or record.parent.name.startswith("."):
+            continue
+        try:
+            saved = JobStatus.model_validate_json(record.read_bytes())
+        except (OSError, ValidationError, ValueError) as err:
+            result.errors.append(f"{record}: {type(err).__name__}: {err}")
+            continue
+        current = store.get(saved.id)
+        if current is not None and (current.state in TERMINAL_STATES
+                                    or saved.state not in TERMINAL_STATES):
+            result.unchanged += 1
+            continue
+        if saved.state in TERMINAL_STATES:
+            store.put(saved)
+            result.restored += 1
+            continue
+        saved.state = JobState.QUEUED
+        saved.progress = JobProgress(stage="queued", fraction=0.0)
+        saved.updated_at = now_iso()
+        store.put(saved)
+        result.restored += 1
+        if enqueue is not None:
+            enqueue(saved)
+            result.requeued += 1
+    for report_path in sorted(root.glob("*/*/report.json")):
+        folder = report_path.parent
+        if folder.name.startswith(".") or folder.parent.name.startswith("."):
+            continue
+        if (folder.parent / f"{folder.name}{RECORD_SUFFIX}").exists():
+            continue
+        report = _read_report(report_path)
+        if report is None:
+            result.errors.append(f"{report_path}: not a readable FitReport")
+            continue
+        synthesized = _synthesized(report, folder)
+        if store.get(synthesized.id) is None:
+            store.put(synthesized)
+            result.synthesized += 1
+        else:
+            result.unchanged += 1
+    return result
