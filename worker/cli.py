@@ -121,23 +121,25 @@ def fit(
     input: Annotated[Path, typer.Argument(help="Rig file: .fbx .glb .gltf .usd .usda .usdc .usdz")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Output folder; the asset goes "
                                          "into OUTPUT/<asset>/")],
-    profile: Annotated[str, typer.Option("--profile", help="auto, a shipped profile name, or "
-                                         "a path to a CSV profile")] = "auto",
+    profile: Annotated[str, typer.Option("--profile", help="auto, auto-bones (parts from the "
+                                         "skeleton), a shipped profile name, or a path to a "
+                                         "CSV / XLSX profile")] = "auto",
     overrides: Annotated[Path | None, typer.Option("--overrides", help="Per-asset overrides "
                          "(JSON/YAML); default: <input>.capfit.yaml|json if present")] = None,
     bake: Annotated[bool, typer.Option("--bake", help="Also write time-sampled collider "
                                        "transforms per clip (for physics engines)")] = False,
     physics: Annotated[str, typer.Option("--physics", help="kinematic (animated kinematic "
-                                         "bodies) or none (colliders only)")] = "kinematic",
+                                         "bodies), none (colliders only) or ragdoll (kinematic "
+                                         "hit boxes + a dynamic ragdoll layer)")] = "kinematic",
     max_influences: Annotated[int, typer.Option("-k", "--max-influences",
                                                 help="Influences kept per vertex")] = 4,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
 ) -> None:
     """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report)."""
-    if physics not in ("kinematic", "none"):
-        print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic or none, "
-                            f"not {physics!r}")])
+    if physics not in ("kinematic", "none", "ragdoll"):
+        print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic, none or "
+                            f"ragdoll, not {physics!r}")])
         raise typer.Exit(EXIT_USAGE)
     run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
                              quiet, verbose))

@@ -92,7 +92,8 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("PROFILE_AUTO_CHOICE", I, "profile '{profile}' chosen: {reason}"),
     ("PROFILE_NO_MATCH", E, "no shipped profile matches this skeleton: {detail}"),
     ("PROFILE_AMBIGUOUS_BONE", E, "bone '{bone}' matches several joints ignoring namespaces: {candidates}"),
-    ("PROFILE_AUTO_BONES_FALLBACK", W, "no shipped profile matches ({detail}); parts generated from the skeleton (auto-bones)"),
+    ("PROFILE_AUTO_BONES_FALLBACK", W,
+     "no shipped profile matches ({detail}); parts generated from the skeleton (auto-bones)"),
     # --- overrides -------------------------------------------------------------------------------
     ("OVERRIDE_SYNTAX", E, "malformed overrides: {detail}"),
     ("OVERRIDE_NOT_FOUND", E, "no overrides file at '{path}'"),
@@ -105,7 +106,9 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("FIT_DEGENERATE_SEGMENT", W, "part '{part}' has a zero-length segment; fitted as a sphere"),
     ("FIT_RADIUS_NOT_POSITIVE", E, "part '{part}' fitted radius {radius} is not positive"),
     ("FIT_BAD_PART", E, "part '{part}' cannot be fitted: {detail}"),
-    ("FIT_AUTO_PARTS", I, "auto-bones: {count} parts from {joints} joints ({merged} merged, {skipped} skipped; minimum bone size {min_size})"),
+    ("FIT_AUTO_PARTS", I,
+     "auto-bones: {count} parts from {joints} joints ({merged} merged, {skipped} skipped; "
+     "minimum bone size {min_size})"),
     ("FIT_AUTO_MERGED", I, "bone '{bone}' merged into part '{part}': {reason}"),
     ("FIT_AUTO_SKIPPED", I, "bone '{bone}' skipped: {reason}"),
     # --- USD ---------------------------------------------------------------------------------------
@@ -113,8 +116,10 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("USD_VALIDATION", W, "{validator}: {detail}"),
     ("USD_VALIDATION_ERROR", E, "the written stage fails {validator}: {detail}"),
     ("USD_INPUT_INVALID", E, "{detail}"),
-    ("USD_RAGDOLL", I, "ragdoll: {bodies} bodies, {joints} joints ({detail}), {filtered} filtered pairs, {mass} kg"),
-    ("USD_RAGDOLL_FREE_BODY", W, "ragdoll part '{part}' has no body to hang from within reach; it is a free body"),
+    ("USD_RAGDOLL", I,
+     "ragdoll: {bodies} bodies, {joints} joints ({detail}), {filtered} filtered pairs, {mass} kg"),
+    ("USD_RAGDOLL_FREE_BODY", W,
+     "ragdoll part '{part}' has no body to hang from within reach; it is a free body"),
     # --- jobs / API --------------------------------------------------------------------------------
     ("JOB_BAD_REQUEST", E, "{detail}"),
     ("JOB_PATH_OUTSIDE_ROOTS", E, "path '{path}' is outside the configured asset roots"),

@@ -27,8 +27,10 @@ from worker.core.rig import Rig, normalize_unit_scale
 from worker.issues import CapfitError, Issue, has_errors, issue
 
 if TYPE_CHECKING:
+    from worker.core.autobones import AutoResult
     from worker.core.fitting import PartSpec
     from worker.models import FitReport
+    from worker.profiles import Profile
     from worker.usd.asset import AssetLayers
 
 Progress = Callable[[str, float], None]
@@ -75,7 +77,8 @@ class FitRequest:
     find_overrides: bool = True
     bake: bool = False
     physics: str = "kinematic"
-    """``kinematic`` (animated kinematic bodies), ``none`` (colliders only)."""
+    """``kinematic`` (animated kinematic bodies), ``none`` (colliders only), ``ragdoll``
+    (the kinematic hit boxes plus a dynamic ragdoll layer, :mod:`worker.usd.ragdoll`)."""
     options: FitOptions = field(default_factory=FitOptions)
     limits: Limits = field(default_factory=Limits)
     asset_name: str | None = None
@@ -136,7 +139,9 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
     tmp = _private_folder_beside(destination)
     try:
         layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
-                             kinematic=request.physics == "kinematic")
+                             kinematic=request.physics in ("kinematic", "ragdoll"),
+                             ragdoll=request.physics == "ragdoll")
+        issues += layers.issues
         timings["write_s"] = time.perf_counter() - mark
         progress("validate", 0.8)
         mark = time.perf_counter()
@@ -182,10 +187,27 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
 
     issues: list[Issue] = []
     skeleton = rig.skeleton
-    if request.profile in ("", "auto"):
-        profile, choice = profiles.choose_profile(skeleton)
-        issues.append(choice)
-        reason = choice.message
+    auto: AutoResult | None = None
+    if request.profile == AUTO_BONES:
+        auto = _auto_bones(rig, request)
+        profile = auto_bones_profile(auto)
+        reason = f"requested: {AUTO_BONES}"
+        issues += auto.issues(str(request.input_path))
+    elif request.profile in ("", "auto"):
+        try:
+            profile, choice = profiles.choose_profile(skeleton)
+            issues.append(choice)
+            reason = choice.message
+        except CapfitError as err:
+            if err.code != "PROFILE_NO_MATCH":
+                raise
+            # No shipped profile fits this skeleton: generate the parts from it instead.
+            fallback = issue("PROFILE_AUTO_BONES_FALLBACK", file=str(request.input_path),
+                             detail=str(err.issue.args.get("detail", "")))
+            auto = _auto_bones(rig, request)
+            profile = auto_bones_profile(auto)
+            reason = fallback.message
+            issues += [fallback, *auto.issues(str(request.input_path))]
     else:
         profile = profiles.load_profile(request.profile)
         reason = f"requested: {request.profile}"
@@ -196,12 +218,59 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         overrides = ovr.load_overrides(overrides_path)
         profile, override_issues = ovr.apply_overrides(profile, overrides, skeleton)
         issues += override_issues
-    parts, resolve_issues = profiles.resolve(profile, skeleton)
+    if auto is not None and overrides_path is None:
+        parts, resolve_issues = list(auto.parts), []  # already joint indices: nothing to resolve
+    else:
+        parts, resolve_issues = profiles.resolve(profile, skeleton)
+        if auto is not None:
+            parts = _keep_auto_tips(parts, auto)
     issues += resolve_issues
     info = ProfileInfo(name=profile.name, path=str(profile.path or ""),
                        character_type=profile.character_type, reason=reason,
                        parts_requested=len(profile.parts))
     return parts, info, issues
+
+
+AUTO_BONES = "auto-bones"
+"""``--profile auto-bones``: parts generated from the skeleton (:mod:`worker.core.autobones`)."""
+
+
+def _auto_bones(rig: Rig, request: FitRequest) -> AutoResult:
+    from worker.core.autobones import AutoOptions, auto_parts_for_rig
+
+    return auto_parts_for_rig(rig, AutoOptions(max_influences=request.options.max_influences))
+
+
+def auto_bones_profile(auto: AutoResult) -> Profile:
+    """The generated parts as a profile (bone names), so that overrides apply to them."""
+    from dataclasses import fields
+
+    from worker.core.fitting import PartSpec
+    from worker.profiles import PartRow, Profile
+
+    names = auto.skeleton.names
+    defaults = {f.name: f.default for f in fields(PartSpec) if f.name not in ("name", "head", "tail")}
+    rows = []
+    for spec in auto.parts:
+        options = {k: getattr(spec, k) for k, v in defaults.items() if getattr(spec, k) != v}
+        rows.append(PartRow(spec.name, names[spec.head], names[spec.tail], options=options))
+    return Profile(name=AUTO_BONES, path="", type=None, required=(), parts=tuple(rows),
+                   description="parts generated from the skeleton")
+
+
+def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
+    """A virtual tip belongs to the generated segment: drop it where overrides moved a bone."""
+    from dataclasses import replace
+
+    generated = {p.name: p for p in auto.parts}
+    out = []
+    for spec in parts:
+        original = generated.get(spec.name)
+        if spec.tail_point is not None and (
+                original is None or (original.head, original.tail) != (spec.head, spec.tail)):
+            spec = replace(spec, tail_point=None)
+        out.append(spec)
+    return out
 
 
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions

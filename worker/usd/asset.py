@@ -3,6 +3,8 @@
 ``<dir>/<asset>.usda`` is the root layer: stage metadata, default prim, and sublayers
 ``colliders.usda`` (stronger) over ``rig.usdc``, so pipelines can take the rig, the colliders
 or both. ``--bake`` adds ``baked/<clip>.usda`` per clip and sublayers the default clip's on top.
+``--physics ragdoll`` adds ``ragdoll.usda`` (dynamic bodies and joints under
+``<SkelRoot>/Ragdoll``, :mod:`worker.usd.ragdoll`), sublayered over ``colliders.usda``.
 The caller writes into a temporary folder and renames it into place.
 """
 
@@ -17,7 +19,7 @@ from pxr import Sdf, Usd
 from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
 from worker.core.rig import Rig
-from worker.issues import CapfitError
+from worker.issues import CapfitError, Issue
 from worker.usd.colliders import ColliderPrim, author_baked_transforms, author_colliders
 from worker.usd.names import valid_prim_name
 from worker.usd.skel import RigPrims, author_rig, export_atomically, set_stage_metadata
@@ -25,6 +27,7 @@ from worker.usd.skel import RigPrims, author_rig, export_atomically, set_stage_m
 RIG_LAYER = "rig.usdc"
 COLLIDERS_LAYER = "colliders.usda"
 BAKED_FOLDER = "baked"
+RAGDOLL_LAYER = "ragdoll.usda"
 
 
 @dataclass
@@ -35,6 +38,9 @@ class AssetLayers:
     baked_layers: dict[str, Path] = field(default_factory=dict)
     colliders: list[ColliderPrim] = field(default_factory=list)
     prims: RigPrims | None = None
+    ragdoll_layer: Path | None = None
+    issues: list[Issue] = field(default_factory=list)
+    """Findings while writing (the ragdoll's summary, free bodies)."""
 
 
 def _sublayer_stage(name: str, rig: Rig, prims: RigPrims) -> tuple[Usd.Stage, Sdf.Layer]:
@@ -48,7 +54,7 @@ def _sublayer_stage(name: str, rig: Rig, prims: RigPrims) -> tuple[Usd.Stage, Sd
 
 
 def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: str,
-                bake: bool = False, kinematic: bool = True) -> AssetLayers:
+                bake: bool = False, kinematic: bool = True, ragdoll: bool = False) -> AssetLayers:
     """Write the layers into ``folder`` (which must exist and be private to this call)."""
     asset = valid_prim_name(asset_name, "Asset")
     root_path = folder / f"{asset}.usda"
@@ -77,7 +83,22 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
             export_atomically(layer, path)
             baked[clip] = path
 
+    ragdoll_path: Path | None = None
+    found: list[Issue] = []
+    if ragdoll and fits:
+        from worker.usd.ragdoll import author_ragdoll
+
+        ragdoll_path = folder / RAGDOLL_LAYER
+        rd_stage, rd_layer = _sublayer_stage(RAGDOLL_LAYER, rig, prims)
+        rd_layer.subLayerPaths = [str(colliders_path), str(rig_path)]
+        hit_boxes = colliders[0].path.GetParentPath() if colliders else None
+        found += author_ragdoll(rd_stage, rig, prims, fits, hit_boxes).issues
+        rd_layer.subLayerPaths = []
+        export_atomically(rd_layer, ragdoll_path)
+
     sublayers = [f"./{COLLIDERS_LAYER}", f"./{RIG_LAYER}"]
+    if ragdoll_path is not None:
+        sublayers.insert(0, f"./{RAGDOLL_LAYER}")
     if baked:
         default_clip = next(iter(baked.values()))
         sublayers.insert(0, f"./{BAKED_FOLDER}/{default_clip.name}")
@@ -91,4 +112,5 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     if not root_path.exists():
         raise CapfitError("USD_WRITE_FAILED", file=str(root_path), path=str(root_path),
                           detail="root layer missing after export")
-    return AssetLayers(root_path, rig_path, colliders_path, baked, colliders, prims)
+    return AssetLayers(root_path, rig_path, colliders_path, baked, colliders, prims,
+                       ragdoll_path, found)
