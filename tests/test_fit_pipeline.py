@@ -47,7 +47,8 @@ def fitted(synthetic_source, tmp_path_factory: pytest.TempPathFactory):
 def test_asset_folder_layout(fitted) -> None:
     out, _result = fitted
     names = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
-    assert names == ["baked/Wave.usda", "colliders.usda", "report.json", "rig.usdc",
+    assert names == ["baked/Wave.usda", "colliders.usda", "preview_frames.png",
+                     "preview_front.png", "preview_side.png", "report.json", "rig.usdc",
                      "synth_man.usda"]
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")], "temp folder left"
     root = Usd.Stage.Open(str(out / "synth_man.usda"))

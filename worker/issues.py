@@ -136,6 +136,29 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("JOB_RESULT_REUSED", I, "an identical check-in was already fitted; its result is reused"),
     ("JOB_INPUT_CHANGED", E,
      "the input changed after check-in (sha256 {expected} then, {actual} now); check it in again"),
+    # --- fit quality (worker/core/qa.py; thresholds: profile "# qa.<name>: value" lines) ---------
+    ("QA_LOW_COVERAGE", W,
+     "part '{part}': only {inside} of its vertices are inside the capsule (minimum {minimum})"),
+    ("QA_OUTSIDE_FAR", W, "part '{part}': vertices stick out {p90_rel} radii at p90 (maximum {maximum})"),
+    ("QA_CAPSULE_MISSES_PART", E,
+     "part '{part}': the capsule misses its vertices ({inside} inside, the median one "
+     "{p50_rel} radii outside)"),
+    ("QA_OVERLAP", W,
+     "parts '{part}' and '{other}' (not adjacent) overlap {depth_rel} radii deep at bind pose "
+     "(maximum {maximum})"),
+    ("QA_ANIMATION_OUTSIDE", W,
+     "part '{part}': in clip '{clip}' frame {frame} vertices stick out {p90_rel} radii at p90 "
+     "({bind_p90_rel} at bind pose; growth maximum {maximum})"),
+    ("QA_ANIMATION_OVERLAP", W,
+     "parts '{part}' and '{other}' (not adjacent) overlap {depth_rel} radii deep in clip "
+     "'{clip}' frame {frame} (maximum {maximum})"),
+    ("QA_ASYMMETRIC", W,
+     "mirrored parts '{part}' and '{other}' differ: radius ratio {radius_ratio}, length ratio "
+     "{length_ratio} (maximum {maximum})"),
+    ("QA_MISSING_PART", W, "part '{part}' has no collider: {why}"),
+    ("QA_VOLUME_RATIO", W, "colliders have {ratio} times the mesh volume (expected {minimum}..{maximum})"),
+    ("QA_VOLUME_ESTIMATED", I,
+     "mesh volume estimated on a voxel grid (pitch {pitch} m): {why}"),
 )
 
 

@@ -33,6 +33,121 @@ class IssueModel(_Model):
                    pointer=item.pointer, file=item.file)
 
 
+# --------------------------------------------------------------------------------------------
+# Fit quality (worker/core/qa.py): all optional, so reports without QA stay valid
+# --------------------------------------------------------------------------------------------
+
+QASeverity = Literal["ok", "warning", "error"]
+
+
+class OutsideQA(_Model):
+    """How well member vertices are covered by a capsule. Outside distance of a vertex:
+    max(distance to the segment - radius, 0); ``_rel`` figures are divided by the radius."""
+
+    inside_fraction: float = Field(description="Share of member vertices inside the capsule")
+    outside_p50_m: float
+    outside_p90_m: float
+    outside_max_m: float
+    outside_p50_rel: float = Field(description="Outside p50 / radius")
+    outside_p90_rel: float
+    outside_max_rel: float
+
+
+class FrameOutsideQA(OutsideQA):
+    """The worst sampled frame of a clip for one collider (largest p90, then max)."""
+
+    clip: str
+    frame: float = Field(description="The clip's own frame number (start frame + sample index)")
+
+
+class OverlapQA(_Model):
+    """Two non-adjacent colliders overlapping: r_a + r_b - distance between their segments.
+    Non-adjacent: no joint of one part's chain (head, joints between, tail, merged bones)
+    equals, is the parent of or is a child of a joint of the other's."""
+
+    part: str
+    other: str
+    depth_m: float = Field(description="Positive: overlapping")
+    depth_rel: float = Field(description="depth / the smaller radius")
+    clip: str | None = Field(None, description="None: bind pose")
+    frame: float | None = None
+
+
+class ColliderQA(_Model):
+    """Per-collider QA block (``colliders[].qa``)."""
+
+    severity: QASeverity = Field(description="Worst severity of the issues about this collider")
+    codes: list[str] = Field(default_factory=list,
+                             description="Codes of the warnings/errors about this collider")
+    vertex_count: int = Field(description="Member vertices")
+    bind: OutsideQA = Field(description="At bind pose")
+    bind_overlap: OverlapQA | None = Field(
+        None, description="Deepest overlap with a non-adjacent collider at bind pose")
+    animation: FrameOutsideQA | None = Field(
+        None, description="Worst sampled frame over all clips (skinned vertices, moving capsule)")
+
+
+class ClipColliderQA(FrameOutsideQA):
+    part: str
+
+
+class ClipQA(_Model):
+    name: str
+    frames: int = Field(description="Frames in the clip")
+    sampled_frames: list[float] = Field(description="Frame numbers checked")
+    colliders: list[ClipColliderQA] = Field(default_factory=list,
+                                            description="Each collider's worst sampled frame")
+    overlaps: list[OverlapQA] = Field(
+        default_factory=list,
+        description="Non-adjacent pairs overlapping on a sampled frame (each at its deepest), "
+                    "deepest first")
+    worst_overlap: OverlapQA | None = None
+
+
+class SymmetryQA(_Model):
+    left: str
+    right: str
+    radius_ratio: float = Field(description="Left radius / right radius")
+    length_ratio: float | None = Field(None, description="Left / right segment length; "
+                                       "None when both are spheres")
+
+
+class MissingPartQA(_Model):
+    part: str
+    reason: str = Field(description="Code of the issue that explains it, or a short text")
+    required: bool = Field(description="A required part of the character type")
+
+
+class VolumeQA(_Model):
+    colliders_m3: float = Field(description="Sum of capsule volumes (overlaps counted twice)")
+    union_m3: float = Field(description="Volume of the union of the capsules (voxel grid)")
+    mesh_m3: float = Field(description="Mesh solid volume at bind pose")
+    ratio: float = Field(description="union_m3 / mesh_m3 (what QA_VOLUME_RATIO checks)")
+    method: Literal["exact", "voxel"] = Field(
+        description="exact: every mesh closed (trimesh); voxel: estimated on a voxel grid "
+                    "because a mesh is open")
+    voxel_pitch_m: float | None = None
+    open_meshes: list[str] = Field(default_factory=list)
+
+
+class QAReport(_Model):
+    """Top-level QA block (``qa``): per clip, symmetry, missing parts, volume, severities."""
+
+    severity: QASeverity = Field(description="Worst QA severity of the character")
+    severities: dict[str, QASeverity] = Field(
+        default_factory=dict, description="Part -> worst severity of its collider")
+    thresholds: dict[str, float] = Field(default_factory=dict,
+                                         description="Limits in force (profile-wide)")
+    part_thresholds: dict[str, dict[str, float]] = Field(
+        default_factory=dict, description="Per-part limits set by the profile")
+    bind_overlaps: list[OverlapQA] = Field(
+        default_factory=list, description="Non-adjacent pairs overlapping at bind pose, deepest first")
+    clips: list[ClipQA] = Field(default_factory=list)
+    symmetry: list[SymmetryQA] = Field(default_factory=list)
+    missing_parts: list[MissingPartQA] = Field(default_factory=list)
+    volume: VolumeQA | None = None
+
+
 class ColliderReport(_Model):
     part: str
     head_joint: str = Field(description="Original name of the joint the collider is bound to")
@@ -55,6 +170,7 @@ class ColliderReport(_Model):
     membership: str
     radius_mode: str
     adjusted: bool = Field(False, description="An override or profile option changed the fit")
+    qa: ColliderQA | None = Field(None, description="Fit-quality metrics and severity")
 
 
 class ProfileReport(_Model):
@@ -98,6 +214,8 @@ class OutputReport(_Model):
     colliders_layer: str
     report: str
     baked_layers: dict[str, str] = Field(default_factory=dict)
+    previews: dict[str, str] = Field(
+        default_factory=dict, description="PNG previews: front, side, frames (contact sheet)")
 
 
 class FitOptionsReport(_Model):
@@ -123,3 +241,4 @@ class FitReport(_Model):
     outputs: OutputReport
     timings: dict[str, float] = Field(default_factory=dict, description="Seconds per stage")
     ok: bool = Field(description="No error-severity issue")
+    qa: QAReport | None = Field(None, description="Fit-quality metrics (worker/core/qa.py)")

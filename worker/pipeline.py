@@ -13,7 +13,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,12 +23,13 @@ import numpy as np
 from worker import __version__
 from worker.core.fitting import CapsuleFit, FitOptions
 from worker.core.limits import Limits
-from worker.core.rig import Rig, normalize_unit_scale
-from worker.issues import CapfitError, Issue, has_errors, issue
+from worker.core.rig import Animation, Rig, normalize_unit_scale
+from worker.issues import CapfitError, Issue, Severity, has_errors, issue
 
 if TYPE_CHECKING:
     from worker.core.autobones import AutoResult
     from worker.core.fitting import PartSpec
+    from worker.core.qa import QAResult
     from worker.models import FitReport
     from worker.profiles import Profile
     from worker.usd.asset import AssetLayers
@@ -82,6 +83,8 @@ class FitRequest:
     options: FitOptions = field(default_factory=FitOptions)
     limits: Limits = field(default_factory=Limits)
     asset_name: str | None = None
+    previews: bool = True
+    """Write PNG previews next to the report (front, side, animation contact sheet)."""
 
 
 @dataclass
@@ -91,6 +94,7 @@ class FitResult:
     issues: list[Issue]
     fits: list[CapsuleFit]
     rig: Rig
+    qa: QAResult | None = None
 
     @property
     def ok(self) -> bool:
@@ -129,9 +133,19 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
 
     progress("fit", 0.4)
     mark = time.perf_counter()
-    fits, fit_issues = fit_parts_of(rig, parts, request.options)
+    # QA needs each part's member vertices (to skin them over the clips).
+    fits, fit_issues = fit_parts_of(rig, parts, replace(request.options, keep_members=True))
     issues += fit_issues
     timings["fit_s"] = time.perf_counter() - mark
+
+    progress("qa", 0.5)
+    mark = time.perf_counter()
+    from worker.core.precision import stored_animations
+
+    stored = stored_animations(rig)  # the clips as written: QA and previews see what USD has
+    qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
+    issues += qa_result.issues
+    timings["qa_s"] = time.perf_counter() - mark
 
     progress("write", 0.6)
     mark = time.perf_counter()
@@ -147,9 +161,17 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
         mark = time.perf_counter()
         issues += validate_asset(layers.root_layer)
         timings["validate_s"] = time.perf_counter() - mark
+        previews: dict[str, Path] = {}
+        if request.previews:
+            from worker.preview import write_previews
+
+            progress("preview", 0.9)
+            mark = time.perf_counter()
+            previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
+            timings["preview_s"] = time.perf_counter() - mark
         timings["total_s"] = time.perf_counter() - started
         report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
-                              profile_info, issues, timings)
+                              profile_info, issues, timings, qa=qa_result, previews=previews)
         (tmp / "report.json").write_text(report.model_dump_json(indent=2) + "\n")
         _replace_folder(tmp, destination)
     except CapfitError:
@@ -163,7 +185,8 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress("done", 1.0)
-    return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig)
+    return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
+                     qa=qa_result)
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,6 +201,12 @@ class ProfileInfo:
     character_type: str = ""
     reason: str = ""
     parts_requested: int = 0
+    part_names: list[str] = field(default_factory=list)
+    """Parts of the profile after overrides (deleted parts left out)."""
+    required: list[str] = field(default_factory=list)
+    """Required parts of the character type that overrides did not delete."""
+    qa_settings: list[tuple[str, float]] = field(default_factory=list)
+    """The profile's ``# qa.`` thresholds."""
 
 
 def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], ProfileInfo, list[Issue]]:
@@ -227,7 +256,9 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
     issues += resolve_issues
     info = ProfileInfo(name=profile.name, path=str(profile.path or ""),
                        character_type=profile.character_type, reason=reason,
-                       parts_requested=len(profile.parts))
+                       parts_requested=len(profile.parts), part_names=profile.part_names,
+                       required=[p for p in profile.required if p not in profile.exempt],
+                       qa_settings=list(getattr(profile, "qa", ())))
     return parts, info, issues
 
 
@@ -284,6 +315,31 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
     return fits, all_issues
 
 
+def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[Issue],
+           options: FitOptions, stored: list[Animation] | None = None) -> QAResult:
+    """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate`) with the
+    profile's thresholds; ``issues`` (found so far) explain missing parts; ``stored``: the
+    clips as written (:func:`worker.core.precision.stored_animations`, the default)."""
+    from worker.core.precision import stored_animations
+    from worker.core.qa import QASettings, evaluate
+
+    wanted = set(profile.part_names) | set(profile.required)
+    reasons: dict[str, str] = {}
+    for item in issues:
+        if item.severity is not Severity.ERROR:
+            continue
+        part = item.args.get("part")
+        if part is None:  # profile issues point at "<part> (line n)"
+            part = item.pointer.split(" (", 1)[0]
+        if part in wanted:
+            reasons.setdefault(str(part), item.code)
+    return evaluate(rig, fits, QASettings.from_pairs(profile.qa_settings),
+                    animations=stored if stored is not None else stored_animations(rig),
+                    requested=profile.part_names,
+                    required=profile.required, missing_reasons=reasons,
+                    inside_tolerance=options.inside_tolerance)
+
+
 def validate_asset(root_layer: Path) -> list[Issue]:
     """UsdValidation errors of the composed asset stage, as coded issues."""
     from pxr import Usd
@@ -301,7 +357,8 @@ def validate_asset(root_layer: Path) -> list[Issue]:
 
 def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Path,
                  destination: Path, layers: AssetLayers, fits: list[CapsuleFit],
-                 profile: ProfileInfo, issues: list[Issue], timings: dict[str, float]
+                 profile: ProfileInfo, issues: list[Issue], timings: dict[str, float],
+                 qa: QAResult | None = None, previews: dict[str, Path] | None = None
                  ) -> FitReport:
     from worker.models import (
         ClipReport,
@@ -318,6 +375,11 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
     mpu = rig.meters_per_unit
     names = rig.skeleton.names
     prim_of = {id(c.fit): str(c.path) for c in layers.colliders}
+    collider_qa, qa_block = {}, None
+    if qa is not None:
+        from worker.qa_report import collider_qa_models, qa_report_model
+
+        collider_qa, qa_block = collider_qa_models(qa, mpu), qa_report_model(qa, mpu)
     colliders = []
     for fit in fits:
         axis = fit.bind_transform[:3, 2] / max(float(np.linalg.norm(fit.bind_transform[:3, 2])),
@@ -336,7 +398,8 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
             outside_p90_m=fit.outside_p90 * mpu, outside_max_m=fit.outside_max * mpu,
             membership=spec.membership, radius_mode=spec.radius_mode,
             adjusted=(spec.radius_scale != 1.0 or spec.fixed_radius is not None
-                      or any(spec.offset))))
+                      or any(spec.offset)),
+            qa=collider_qa.get(fit.part)))
     prims = layers.prims
     clips = [ClipReport(name=a.name, fps=a.fps, frames=a.frame_count,
                         prim_path=str(prims.animations.get(a.name, "")) if prims else "")
@@ -369,9 +432,11 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
             colliders_layer=str(folder / layers.colliders_layer.name),
             report=str(folder / "report.json"),
             baked_layers={k: str(folder / Path(v).relative_to(layers.root_layer.parent))
-                          for k, v in rel.items()}),
+                          for k, v in rel.items()},
+            previews={k: str(folder / Path(v).name) for k, v in (previews or {}).items()}),
         timings={k: round(v, 6) for k, v in timings.items()},
         ok=not has_errors(issues),
+        qa=qa_block,
     )
 
 

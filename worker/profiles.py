@@ -211,6 +211,9 @@ class Profile:
     description : str
     exempt : frozenset of str
         Required parts that may be absent (deleted on purpose by an asset's overrides).
+    qa : tuple of (str, float)
+        Fit-quality thresholds set by ``# qa.<name>: value`` / ``# qa.<Part>.<name>: value``
+        comment lines (keys without ``qa.``; :func:`worker.core.qa.parse_qa_setting`).
     """
 
     name: str
@@ -221,6 +224,7 @@ class Profile:
     issues: tuple[Issue, ...] = ()
     description: str = ""
     exempt: frozenset[str] = frozenset()
+    qa: tuple[tuple[str, float], ...] = ()
 
     @property
     def character_type(self) -> str:
@@ -433,7 +437,30 @@ def parse_profile(text: str, name: str = "profile", path: str = "",
         else:
             char_type, required = match, types[match]
     description = meta.get("description", (0, ""))[1]
-    return Profile(name, path, char_type, required, tuple(parts), tuple(issues), description)
+    qa = _qa_settings(text, path, issues)
+    return Profile(name, path, char_type, required, tuple(parts), tuple(issues), description,
+                   qa=qa)
+
+
+_QA_LINE = re.compile(r"^#\s*qa\.(\S+?)\s*:\s*(.*?)\s*$", re.IGNORECASE)
+
+
+def _qa_settings(text: str, path: str, issues: list[Issue]) -> tuple[tuple[str, float], ...]:
+    """``# qa.<name>: value`` comment lines, validated (a bad one is a PROFILE_SYNTAX issue)."""
+    from worker.core.qa import parse_qa_setting
+
+    found: dict[str, float] = {}
+    for number, line in enumerate(text.splitlines(), start=1):
+        m = _QA_LINE.match(line.strip())
+        if not m:
+            continue
+        try:
+            part, name, value = parse_qa_setting(m.group(1), m.group(2))
+        except ValueError as err:
+            issues.append(issue("PROFILE_SYNTAX", f"line {number}", path, detail=str(err)))
+            continue
+        found[name if part is None else f"{part}.{name}"] = value
+    return tuple(found.items())
 
 
 def _row_options(row: list[str], columns: dict[str, int], line: int, path: str,

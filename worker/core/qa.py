@@ -1,0 +1,1131 @@
+"""Fit-quality (QA) metrics of fitted capsules, and the thresholds that turn them into issues.
+
+Pure numpy (trimesh only checks whether a mesh is closed and measures its volume). The
+pipeline calls :func:`evaluate` after fitting; the report and the previews read its
+:class:`QAResult`.
+
+Definitions
+-----------
+**Outside distance** of a vertex: ``max(d - r, 0)`` with ``d`` its distance to the capsule's
+segment and ``r`` the capsule radius; **relative** figures are divided by ``r``. p50 / p90 are
+numpy's linear-interpolation percentiles; a vertex counts as **inside** when
+``d <= r * (1 + FitOptions.inside_tolerance)``.
+
+**Member vertices** are the fit's (:attr:`CapsuleFit.member_vertices`, filled when
+``FitOptions.keep_members``), distinct. The bind-pose figures are the fitter's own
+(``CapsuleFit.inside_fraction``, ``outside_p50/p90/max``), not recomputed. Note that with the
+seed's ``any`` membership the tail bone's vertices are members: they lie beyond the segment's
+end, so a well fitted limb has a p90 outside distance of several radii; the default
+``outside_p90_rel_max`` allows for that.
+
+**Animation.** Each clip as the USD writer stores it (:func:`~worker.core.precision.
+stored_animations`), at most ``frames_per_clip`` evenly spaced samples (first and last
+included) and at most ``max_frames`` over all clips (spread over the clips in proportion).
+Member vertices are skinned with linear blend skinning -- the same result as
+:func:`worker.core.skinning.skin_points`, computed for all sampled frames in one matrix
+product (:func:`skin_points_batch`); capsules move rigidly with their head joint, as
+:func:`worker.usd.colliders.collider_world_transforms` (and UsdSkel) move them. Frames are
+reported as the clip's own frame numbers (``start_frame + sample index``).
+
+**Chain** of a part: its head, its tail, the joints between them on their ancestor chain and
+its ``extra_joints`` (bones merged into it).
+Two parts are **adjacent** when a joint of one chain equals, or is the parent or a child of, a
+joint of the other chain (they share a joint, or one continues the other). All other pairs are
+**non-adjacent** -- siblings such as the left and right thigh included.
+
+**Overlap depth** of two capsules: ``r_a + r_b - (distance between their segments)``, when
+positive; relative to the smaller radius.
+
+**Symmetry.** Mirrored parts are found by name (``Left``/``Right`` anywhere, ``l``/``r`` as
+a separate token: ``LeftArm``/``RightArm``, ``thigh_l``/``thigh_r``, ``Leg.L``/``Leg.R``);
+ratios are left / right of the radius and the segment length.
+
+**Volume.** The union of the capsules (voxel grid, ``height / 96``; the plain sum of capsule
+volumes, overlaps counted twice, is reported too) against the volume of the mesh solid at
+bind pose: exact (trimesh, after welding coincident vertices) when every mesh is
+closed and consistently wound; otherwise estimated on a voxel grid (:func:`voxel_volume`) for
+all meshes together, with a ``QA_VOLUME_ESTIMATED`` note.
+
+Thresholds
+----------
+:class:`QAThresholds` holds the defaults; a profile overrides them with comment lines
+``# qa.<name>: <value>`` (the whole profile) or ``# qa.<Part>.<name>: <value>`` (one part; only
+the per-part names :data:`PART_THRESHOLDS`). Setting a limit to 0 (``_min`` limits) or to a
+huge value (``_max`` limits) switches that check off.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core import transforms as tf
+from worker.core.fitting import CapsuleFit, rig_influences
+from worker.core.rig import Animation, Mesh, Rig
+from worker.issues import Issue, Severity, issue
+
+SeverityName = Literal["ok", "warning", "error"]
+
+# --------------------------------------------------------------------------------------------
+# Thresholds
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class QAThresholds:
+    """Limits that turn metrics into ``QA_`` issues (defaults; profiles override them)."""
+
+    inside_fraction_min: float = 0.4
+    """QA_LOW_COVERAGE below this share of member vertices inside (a median fit has 0.5)."""
+    outside_p90_rel_max: float = 4.5
+    """QA_OUTSIDE_FAR above this p90 outside distance, in radii (bind pose). High by default
+    because ``any`` membership counts the tail bone's vertices (see the module docstring)."""
+    miss_inside_fraction_max: float = 0.05
+    """QA_CAPSULE_MISSES_PART (an error) when fewer than this share of the member vertices is
+    inside *and* ..."""
+    miss_outside_p50_rel_min: float = 2.0
+    """... the median member vertex is more than this many radii outside."""
+    overlap_rel_max: float = 1.5
+    """QA_OVERLAP when non-adjacent capsules overlap deeper than this (in smaller radii) at
+    bind pose. Shallower overlaps are common at rest (head and shoulders, belly and thighs)
+    and are reported without an issue; 2 means the smaller capsule is swallowed whole."""
+    animation_outside_growth_max: float = 1.0
+    """QA_ANIMATION_OUTSIDE when a sampled frame's p90 outside distance exceeds the bind
+    pose's by more than this many radii."""
+    animation_overlap_rel_max: float = 2.0
+    """QA_ANIMATION_OVERLAP when non-adjacent capsules overlap deeper than this (in smaller
+    radii) on a sampled frame -- one passes through the other -- and the pair is not already
+    a bind-pose QA_OVERLAP."""
+    symmetry_ratio_max: float = 1.15
+    """QA_ASYMMETRIC when the larger / smaller radius or length of mirrored parts exceeds
+    this."""
+    volume_ratio_min: float = 0.5
+    """QA_VOLUME_RATIO when total capsule volume / mesh volume is below this ..."""
+    volume_ratio_max: float = 3.0
+    """... or above this (the union of the capsules is about 1.2-2.4 times the mesh volume
+    on the shared rigs with the seed's median fits)."""
+    frames_per_clip: float = 24
+    """Animation samples per clip (at most)."""
+    max_frames: float = 120
+    """Animation samples over all clips (at most)."""
+
+
+THRESHOLD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(QAThresholds))
+PART_THRESHOLDS: tuple[str, ...] = (
+    "inside_fraction_min", "outside_p90_rel_max", "miss_inside_fraction_max",
+    "miss_outside_p50_rel_min", "overlap_rel_max", "animation_outside_growth_max",
+    "animation_overlap_rel_max")
+"""Thresholds that may be set per part (``# qa.<Part>.<name>: value``)."""
+
+_QA_KEY = re.compile(r"^(?:(?P<part>[^.\s]+)\.)?(?P<name>[a-z0-9_]+)$")
+
+
+def parse_qa_setting(key: str, value: str) -> tuple[str | None, str, float]:
+    """Validate one ``qa.`` setting of a profile.
+
+    Parameters
+    ----------
+    key : str
+        Without the ``qa.`` prefix: ``inside_fraction_min`` or ``Head.inside_fraction_min``.
+    value : str
+
+    Returns
+    -------
+    part : str or None
+    name : str
+    number : float
+
+    Raises
+    ------
+    ValueError
+        With a one-line reason: unknown name, a name that is not per-part, not a finite
+        non-negative number, a fraction above 1, a frame count below 1.
+    """
+    m = _QA_KEY.match(key.strip())
+    if not m:
+        raise ValueError(f"qa.{key}: expected qa.<name> or qa.<Part>.<name>")
+    part, name = m.group("part"), m.group("name")
+    if name not in THRESHOLD_NAMES:
+        raise ValueError(f"qa.{key}: unknown threshold '{name}' (known: {', '.join(THRESHOLD_NAMES)})")
+    if part is not None and name not in PART_THRESHOLDS:
+        raise ValueError(f"qa.{key}: '{name}' cannot be set per part "
+                         f"(per-part: {', '.join(PART_THRESHOLDS)})")
+    try:
+        number = float(value)
+    except ValueError:
+        raise ValueError(f"qa.{key}: '{value}' is not a number") from None
+    if not math.isfinite(number) or number < 0:
+        raise ValueError(f"qa.{key}: {value} is not a finite non-negative number")
+    if "fraction" in name and number > 1:
+        raise ValueError(f"qa.{key}: {value} is a fraction, it must be in 0..1")
+    if name in ("frames_per_clip", "max_frames") and number < 1:
+        raise ValueError(f"qa.{key}: at least one frame")
+    return part, name, number
+
+
+@dataclass(frozen=True)
+class QASettings:
+    """Thresholds for the whole character and per part."""
+
+    base: QAThresholds = field(default_factory=QAThresholds)
+    parts: Mapping[str, QAThresholds] = field(default_factory=dict)
+
+    def of(self, part: str) -> QAThresholds:
+        return self.parts.get(part, self.base)
+
+    @classmethod
+    def from_pairs(cls, pairs: Iterable[tuple[str, str | float]]) -> QASettings:
+        """Settings from ``(key, value)`` pairs as :func:`parse_qa_setting` reads them
+        (profile-wide keys apply first, so a per-part key wins whatever the order)."""
+        parsed = [parse_qa_setting(k, str(v)) for k, v in pairs]
+        base = replace(QAThresholds(), **{n: v for p, n, v in parsed if p is None})
+        per_part: dict[str, dict[str, float]] = {}
+        for p, n, v in parsed:
+            if p is not None:
+                per_part.setdefault(p, {})[n] = v
+        return cls(base, {p: replace(base, **vals) for p, vals in per_part.items()})
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry
+# --------------------------------------------------------------------------------------------
+
+
+def capsule_volume(radius: float | NDArray[np.floating], length: float | NDArray[np.floating]
+                   ) -> NDArray[np.float64]:
+    """Volume of capsules: shaft cylinder plus the two caps (one ball)."""
+    r = np.asarray(radius, dtype=np.float64)
+    return np.asarray(np.pi * r * r * np.asarray(length, dtype=np.float64) + 4.0 / 3.0 * np.pi * r ** 3)
+
+
+def segment_segment_distance(p0: NDArray[np.floating], p1: NDArray[np.floating],
+                             q0: NDArray[np.floating], q1: NDArray[np.floating]
+                             ) -> NDArray[np.float64]:
+    """Shortest distance between segments ``p0 -> p1`` and ``q0 -> q1`` (broadcast).
+
+    Ericson, *Real-Time Collision Detection*, 5.1.9, branch-free over the batch; zero-length
+    segments (points) and parallel segments are handled.
+
+    Parameters
+    ----------
+    p0, p1, q0, q1 : (..., 3) float
+
+    Returns
+    -------
+    distance : (...) float64
+    """
+    p0, p1, q0, q1 = (np.asarray(a, dtype=np.float64) for a in (p0, p1, q0, q1))
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    scale = np.maximum(np.maximum(a, e), 1e-300)
+    tiny = 1e-24 * scale
+    p_point, q_point = a <= tiny, e <= tiny
+    safe_a, safe_e = np.where(p_point, 1.0, a), np.where(q_point, 1.0, e)
+    denom = a * e - b * b
+    # Nearly parallel: any s works; s = 0 then t from it (the clamps below fix the ends).
+    parallel = denom <= 1e-12 * a * e
+    s = np.where(parallel, 0.0, np.clip((b * f - c * e) / np.where(parallel, 1.0, denom), 0, 1))
+    t = (b * s + f) / safe_e
+    # t outside [0, 1]: clamp it and recompute s for the clamped t.
+    t_clamped = np.clip(t, 0.0, 1.0)
+    s = np.where(t != t_clamped, np.clip((t_clamped * b - c) / safe_a, 0.0, 1.0), s)
+    t = t_clamped
+    # Degenerate cases: a point against a segment, or two points.
+    s = np.where(p_point, 0.0, s)
+    t = np.where(p_point, np.clip(f / safe_e, 0.0, 1.0), t)
+    s = np.where(q_point & ~p_point, np.clip(-c / safe_a, 0.0, 1.0), s)
+    t = np.where(q_point, 0.0, t)
+    gap = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
+    return np.asarray(np.sqrt(np.einsum("...i,...i->...", gap, gap)), dtype=np.float64)
+
+
+def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
+                            end: NDArray[np.floating]) -> NDArray[np.floating]:
+    """Distance of points to per-frame segments, in the points' float type.
+
+    ``|rel|^2 - t (2 s - t L^2)`` with ``s = rel . axis``, ``t = clip(s / L^2, 0, 1)``: no
+    (f, m, 3) residual is formed. The subtraction loses about ``|rel|^2 / d^2`` ulps, a few
+    hundred at most for a limb (harmless for QA; the fitter has the exact version).
+
+    Parameters
+    ----------
+    points : (f, m, 3) float
+    start, end : (f, 3) float
+
+    Returns
+    -------
+    distances : (f, m), float32 for float32 points, else float64
+    """
+    pts = np.asarray(points)
+    dtype: type[np.floating] = np.float32 if pts.dtype == np.float32 else np.float64
+    a = np.asarray(start, dtype=np.float64)
+    axis64 = np.asarray(end, dtype=np.float64) - a
+    length2 = np.einsum("fi,fi->f", axis64, axis64)
+    rel: NDArray[np.floating] = pts.astype(dtype, copy=True)
+    rel -= a[:, None, :].astype(dtype)
+    axis: NDArray[np.floating] = axis64.astype(dtype)
+    s2: NDArray[np.floating] = np.einsum("fmi,fi->fm", rel, 2 * axis)
+    d2: NDArray[np.floating] = np.einsum("fmi,fmi->fm", rel, rel)
+    inv: NDArray[np.floating] = (1.0 / np.where(length2 > 0, length2, 1.0)).astype(dtype)
+    t = s2 * (0.5 * inv[:, None])
+    np.clip(t, 0.0, 1.0, out=t)
+    s2 -= t * length2.astype(dtype)[:, None]
+    s2 *= t
+    d2 -= s2
+    np.maximum(d2, 0, out=d2)
+    return np.sqrt(d2, out=d2)
+
+
+def capsule_endpoints(transforms: NDArray[np.floating], lengths: NDArray[np.floating]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Cap centres of capsules placed by ``transforms`` (local Z axis, centred).
+
+    Parameters
+    ----------
+    transforms : (..., p, 4, 4) float
+    lengths : (p,) float
+        Spine lengths (UsdGeom ``height``).
+
+    Returns
+    -------
+    start, end : (..., p, 3) float64
+        ``T @ (0, 0, -L/2)`` and ``T @ (0, 0, +L/2)``.
+    """
+    m = np.asarray(transforms, dtype=np.float64)
+    half = np.asarray(lengths, dtype=np.float64)[:, None] / 2
+    centre, z = m[..., :3, 3], m[..., :3, 2]
+    return centre - z * half, centre + z * half
+
+
+def collider_transforms(rig: Rig, fits: Sequence[CapsuleFit], world: NDArray[np.floating]
+                        ) -> NDArray[np.float64]:
+    """(f, p, 4, 4) capsule-to-rig transforms for joint poses ``world`` (f, j, 4, 4).
+
+    The formula of :func:`worker.usd.colliders.collider_world_transforms` (kept there for the
+    USD writer, which imports pxr; this one is for the pure core).
+    """
+    heads = np.array([f.head for f in fits], dtype=np.int64)
+    placements = np.stack([f.bind_transform for f in fits])
+    inv_bind = tf.invert_affine(rig.skeleton.bind_world[heads])
+    return np.asarray(np.asarray(world)[:, heads] @ (inv_bind @ placements)[None],
+                      dtype=np.float64)
+
+
+def part_chain(parents: NDArray[np.integer], head: int, tail: int) -> list[int]:
+    """Head, the joints strictly between head and tail on their ancestor chain, and tail."""
+    if head == tail:
+        return [head]
+    for low, high in ((tail, head), (head, tail)):
+        path = [low]
+        j = int(parents[low])
+        while j >= 0 and j != high:
+            path.append(j)
+            j = int(parents[j])
+        if j == high:
+            return [high, *reversed(path)]
+    return [head, tail]
+
+
+def adjacency(fits: Sequence[CapsuleFit], parents: NDArray[np.integer]) -> NDArray[np.bool_]:
+    """(p, p) True where two parts are adjacent (see the module docstring); diagonal True."""
+    par = np.asarray(parents)
+    near: list[set[int]] = []
+    chains: list[set[int]] = []
+    for f in fits:
+        # Bones merged into a part (auto-bones) belong to its chain too.
+        chain = set(part_chain(par, f.head, f.tail)) | set(getattr(f.spec, "extra_joints", ()))
+        chains.append(chain)
+        near.append(chain | {int(par[j]) for j in chain if par[j] >= 0})
+    count = len(fits)
+    adj = np.eye(count, dtype=bool)
+    for i in range(count):
+        for k in range(i + 1, count):
+            # b is the parent of a (or equal) <=> b in near[a]; a child of b <=> a's parent is b.
+            touching = bool(chains[k] & near[i]) or bool(chains[i] & near[k])
+            adj[i, k] = adj[k, i] = touching
+    return adj
+
+
+def non_adjacent_pairs(fits: Sequence[CapsuleFit], parents: NDArray[np.integer]
+                       ) -> NDArray[np.int64]:
+    """(q, 2) index pairs ``i < k`` of non-adjacent parts."""
+    adj = adjacency(fits, parents)
+    i, k = np.nonzero(~np.triu(adj))
+    keep = i < k
+    return np.stack([i[keep], k[keep]], axis=1).astype(np.int64)
+
+
+def overlap_depths(start: NDArray[np.floating], end: NDArray[np.floating],
+                   radii: NDArray[np.floating], pairs: NDArray[np.integer]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Overlap depth of capsule pairs (negative: a gap), absolute and relative.
+
+    Parameters
+    ----------
+    start, end : (..., p, 3) float
+        Cap centres.
+    radii : (p,) float
+    pairs : (q, 2) int
+
+    Returns
+    -------
+    depth : (..., q) float64
+        ``r_i + r_k - distance``; rig units.
+    relative : (..., q) float64
+        ``depth / min(r_i, r_k)``.
+    """
+    i, k = pairs[:, 0], pairs[:, 1]
+    a, b = np.asarray(start), np.asarray(end)
+    dist = segment_segment_distance(a[..., i, :], b[..., i, :], a[..., k, :], b[..., k, :])
+    r = np.asarray(radii, dtype=np.float64)
+    depth = r[i] + r[k] - dist
+    return depth, depth / np.minimum(r[i], r[k])
+
+
+# --------------------------------------------------------------------------------------------
+# Skinning many frames
+# --------------------------------------------------------------------------------------------
+
+_BLOCK = 8192
+"""Vertices per block of :class:`BlendMatrix` (bounds the size of one matrix product)."""
+
+
+class BlendMatrix:
+    """Linear blend skinning of fixed bind-pose points, for many poses at once.
+
+    ``p'(f) = sum_k w_k S_f[j_k] (p, 1)`` is linear in the skinning matrices, so it is one
+    matrix product ``(n, 4 J) @ (4 J, 3 f)`` per block of vertices, where row ``v`` of the
+    left factor holds ``w_k * (p, 1)`` in the four columns of joint ``j_k``. The left factor
+    is built once per rig (``n * 4 * J`` floats for the ``J`` joints that have weight) and
+    reused for every clip. The result equals :func:`worker.core.skinning.skin_points` per
+    frame (checked in the tests), at BLAS speed.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Bind-pose points in rig space.
+    joint_indices, joint_weights : (n, k)
+    dtype : numpy dtype
+        Of the products and the result: ``float32`` halves the time and memory (relative
+        error ~1e-6 of the coordinates, plenty for QA and pictures); ``float64`` for exactness.
+    """
+
+    def __init__(self, points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                 joint_weights: NDArray[np.floating], dtype: type = np.float64) -> None:
+        self.dtype = np.dtype(dtype)
+        pts = np.asarray(points, dtype=np.float64)
+        idx = np.asarray(joint_indices, dtype=np.int64)
+        wts = np.asarray(joint_weights, dtype=np.float64)
+        self.count = len(pts)
+        live = wts > 0
+        self.joints = np.unique(idx[live])
+        column = np.zeros(int(idx.max(initial=0)) + 1, dtype=np.int64)
+        column[self.joints] = np.arange(len(self.joints))
+        width = 4 * len(self.joints)
+        self.blocks: list[tuple[int, int, NDArray[np.floating]]] = []
+        for lo in range(0, self.count, _BLOCK):
+            hi = min(lo + _BLOCK, self.count)
+            rows, slots = np.nonzero(live[lo:hi])
+            vals = wts[lo:hi][rows, slots]
+            base = rows * width + 4 * column[idx[lo:hi][rows, slots]]
+            homog = np.concatenate([pts[lo:hi][rows], np.ones((len(rows), 1))], axis=1)
+            # bincount sums the entries of a joint listed twice in one row, as LBS does.
+            flat = np.bincount((base[:, None] + np.arange(4)).ravel(),
+                               (vals[:, None] * homog).ravel(), minlength=(hi - lo) * width)
+            self.blocks.append((lo, hi, flat.reshape(hi - lo, width).astype(self.dtype)))
+
+    def skin(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
+        """Skinned points for each pose.
+
+        Parameters
+        ----------
+        skinning : (f, j, 4, 4) float
+            ``joint_world @ inverse(bind_world)`` per frame (:func:`worker.core.skinning.
+            skinning_matrices`).
+
+        Returns
+        -------
+        points : (f, n, 3) of ``dtype``
+        """
+        skin = np.asarray(skinning, dtype=np.float64)
+        frames = skin.shape[0]
+        out = np.zeros((frames, self.count, 3), dtype=self.dtype)
+        if frames == 0 or len(self.joints) == 0:
+            return out
+        # (4 J, 3 f): row (joint, c), column (i, frame) = S_frame[joint, i, c].
+        right = skin[:, self.joints, :3, :].transpose(1, 3, 2, 0).reshape(
+            4 * len(self.joints), 3 * frames).astype(self.dtype)
+        for lo, hi, left in self.blocks:
+            out[:, lo:hi, :] = (left @ right).reshape(hi - lo, 3, frames).transpose(2, 0, 1)
+        return out
+
+
+def skin_points_batch(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                      joint_weights: NDArray[np.floating], skinning: NDArray[np.floating]
+                      ) -> NDArray[np.float64]:
+    """(f, n, 3) float64 linear blend skinning of ``points`` for poses ``skinning``
+    (f, j, 4, 4); see :class:`BlendMatrix`."""
+    return np.asarray(BlendMatrix(points, joint_indices, joint_weights).skin(skinning),
+                      dtype=np.float64)
+
+
+def sample_frames(frame_count: int, limit: int) -> NDArray[np.int64]:
+    """At most ``limit`` evenly spaced sample indices of a clip, first and last included."""
+    if frame_count <= 0 or limit <= 0:
+        return np.zeros(0, dtype=np.int64)
+    if frame_count <= limit:
+        return np.arange(frame_count, dtype=np.int64)
+    return np.unique(np.round(np.linspace(0, frame_count - 1, limit)).astype(np.int64))
+
+
+def frame_budget(frame_counts: Sequence[int], per_clip: int, total: int) -> list[int]:
+    """Samples per clip: ``min(frames, per_clip)``, scaled down (at least 1 each) so that the
+    sum stays within ``total`` where possible."""
+    want = [min(c, per_clip) for c in frame_counts]
+    if sum(want) <= total or not want:
+        return want
+    factor = total / sum(want)
+    return [max(1, min(w, math.floor(w * factor))) if w else 0 for w in want]
+
+
+# --------------------------------------------------------------------------------------------
+# Mirrors
+# --------------------------------------------------------------------------------------------
+
+_SIDE_WORDS = (("Left", "Right"), ("left", "right"), ("LEFT", "RIGHT"))
+_SIDE_TOKEN = re.compile(r"(?<![A-Za-z0-9])([LlRr])(?![A-Za-z0-9])")
+
+
+def mirror_name(name: str) -> str | None:
+    """The name of the mirrored part (``LeftArm`` -> ``RightArm``, ``thigh_l`` -> ``thigh_r``),
+    or ``None`` for a name without a side."""
+    for left, right in _SIDE_WORDS:
+        if left in name or right in name:
+            return _swap_words(name, left, right)
+    if _SIDE_TOKEN.search(name):
+        swap = {"L": "R", "R": "L", "l": "r", "r": "l"}
+        return _SIDE_TOKEN.sub(lambda m: swap[m.group(1)], name)
+    return None
+
+
+def _swap_words(name: str, left: str, right: str) -> str:
+    table = {left: right, right: left}
+    return re.sub(f"{left}|{right}", lambda m: table[m.group(0)], name)
+
+
+def is_left(name: str) -> bool:
+    """Whether a sided name is the left one."""
+    for left, right in _SIDE_WORDS:
+        if left in name:
+            return True
+        if right in name:
+            return False
+    m = _SIDE_TOKEN.search(name)
+    return bool(m and m.group(1) in "Ll")
+
+
+# --------------------------------------------------------------------------------------------
+# Volume
+# --------------------------------------------------------------------------------------------
+
+
+def triangles(mesh: Mesh) -> NDArray[np.int64]:
+    """(t, 3) fan triangulation of a mesh's polygons (degenerate polygons dropped)."""
+    counts = np.asarray(mesh.face_vertex_counts, dtype=np.int64)
+    flat = np.asarray(mesh.face_vertex_indices, dtype=np.int64)
+    if len(counts) == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = []
+    for k in range(3, int(counts.max()) + 1):
+        s = starts[counts >= k]
+        out.append(np.stack([flat[s], flat[s + k - 2], flat[s + k - 1]], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+@dataclass
+class MeshVolume:
+    volume: float
+    """Rig units cubed."""
+    method: Literal["exact", "voxel"]
+    pitch: float = 0.0
+    """Voxel edge (rig units) for ``voxel``."""
+    open_meshes: list[str] = field(default_factory=list)
+    """The single mesh, when it is not closed (several meshes are not checked)."""
+
+
+def _closed_volume(points: NDArray[np.float64], tris: NDArray[np.int64]) -> float | None:
+    """Volume of a closed, consistently wound triangle mesh, or ``None`` if it is not one."""
+    import trimesh
+
+    if len(tris) == 0:
+        return None
+    tm = trimesh.Trimesh(vertices=points, faces=tris, process=False)
+    tm.merge_vertices()  # exporters split vertices along UV seams: weld them first
+    if not (tm.is_watertight and tm.is_winding_consistent):
+        return None
+    return abs(float(tm.volume))
+
+
+def _triangle_samples(corners: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
+    """Points on triangles (t, 3, 3) no farther than ``spacing`` apart (barycentric lattice)."""
+    edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    steps = np.maximum(np.ceil(edges / spacing), 1).astype(np.int64)
+    out = [corners.reshape(-1, 3)]
+    for k in np.unique(steps[steps > 1]):
+        tri = corners[steps == k]
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = (i + j) <= k
+        u, v = i[keep] / k, j[keep] / k
+        w = 1.0 - u - v
+        pts = (w[None, :, None] * tri[:, None, 0] + u[None, :, None] * tri[:, None, 1]
+               + v[None, :, None] * tri[:, None, 2])
+        out.append(pts.reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
+    """Solid volume of a (possibly open) triangle soup, estimated on a voxel grid.
+
+    The surface is voxelized (triangles sampled at half the pitch). A voxel is solid when, along
+    each of the three grid axes, it lies between the first and the last surface voxel of its
+    grid line: holes in the surface do not leak (unlike a flood fill or ray parity), only
+    cavities that no axis-aligned line can see are filled in. Surface voxels count half, as the
+    surface passes through them.
+
+    Parameters
+    ----------
+    corners : (t, 3, 3) float
+        Triangle corners, rig space.
+    pitch : float
+        Voxel edge, rig units.
+
+    Returns
+    -------
+    volume : float
+        Rig units cubed.
+    """
+    tri = np.asarray(corners, dtype=np.float64)
+    if len(tri) == 0 or pitch <= 0:
+        return 0.0
+    samples = _triangle_samples(tri, pitch / 2)
+    lo = samples.min(axis=0) - pitch
+    cells = np.floor((samples - lo) / pitch).astype(np.int64)
+    dims = cells.max(axis=0) + 2
+    surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
+    surface[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    solid = np.ones_like(surface)
+    for axis in range(3):
+        first = np.expand_dims(np.argmax(surface, axis=axis), axis)
+        last = surface.shape[axis] - 1 - np.expand_dims(
+            np.argmax(np.flip(surface, axis=axis), axis=axis), axis)
+        # A line without surface has first = 0 and last = n - 1 but no surface at first.
+        hit = np.take_along_axis(surface, first, axis=axis)
+        shape = [1, 1, 1]
+        shape[axis] = surface.shape[axis]
+        ramp = np.arange(surface.shape[axis]).reshape(shape)
+        solid &= hit & (ramp >= first) & (ramp <= last)
+    interior = int(np.count_nonzero(solid & ~surface))
+    shell = int(np.count_nonzero(surface))
+    return (interior + 0.5 * shell) * pitch ** 3
+
+
+def capsule_union_volume(start: NDArray[np.floating], end: NDArray[np.floating],
+                         radii: NDArray[np.floating], pitch: float) -> float:
+    """Volume of the union of capsules (overlaps counted once), on a voxel grid.
+
+    Parameters
+    ----------
+    start, end : (p, 3) float
+        Cap centres.
+    radii : (p,) float
+    pitch : float
+        Voxel edge; a voxel counts when its centre is inside a capsule.
+
+    Returns
+    -------
+    volume : float
+    """
+    a = np.asarray(start, dtype=np.float64)
+    b = np.asarray(end, dtype=np.float64)
+    r = np.asarray(radii, dtype=np.float64)
+    if len(r) == 0 or pitch <= 0:
+        return 0.0
+    lo = np.minimum(a, b).min(axis=0) - r.max() - pitch
+    hi = np.maximum(a, b).max(axis=0) + r.max() + pitch
+    dims = np.ceil((hi - lo) / pitch).astype(np.int64) + 1
+    occupied = np.zeros(tuple(int(d) for d in dims), dtype=bool)
+    for i in range(len(r)):
+        # Only the capsule's own bounding box of voxels is tested.
+        c0 = np.maximum(np.floor((np.minimum(a[i], b[i]) - r[i] - lo) / pitch), 0).astype(np.int64)
+        c1 = np.minimum(np.ceil((np.maximum(a[i], b[i]) + r[i] - lo) / pitch) + 1, dims).astype(np.int64)
+        axes = [lo[k] + (np.arange(c0[k], c1[k]) + 0.5) * pitch for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(1, -1, 3)
+        inside = point_segment_distances(grid.astype(np.float32), a[i][None], b[i][None])[0] <= r[i]
+        occupied[c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]] |= inside.reshape(
+            c1[0] - c0[0], c1[1] - c0[1], c1[2] - c0[2])
+    return float(np.count_nonzero(occupied)) * pitch ** 3
+
+
+VOXELS_ALONG_HEIGHT = 96
+"""Voxel grid resolution of the volume figures (within ~2 % of exact on the shared rigs)."""
+
+
+def mesh_volume(rig: Rig, voxels_along_height: int = VOXELS_ALONG_HEIGHT) -> MeshVolume:
+    """Volume of the rig's mesh solid at bind pose.
+
+    Exact (trimesh) for a single closed, consistently wound mesh. Otherwise -- an open mesh,
+    or several meshes, which may overlap (a body inside clothes, joint pieces inside a
+    shell: their volumes do not add up) -- the union of all meshes on a voxel grid of
+    ``height / voxels_along_height`` (:func:`voxel_volume`; within about 1 % of the exact
+    volume on the closed shared rigs).
+    """
+    bind = [(m, m.bind_points(), triangles(m)) for m in rig.meshes]
+    if len(bind) == 1:
+        closed = _closed_volume(bind[0][1], bind[0][2])
+        if closed is not None:
+            return MeshVolume(closed, "exact")
+        open_meshes = [bind[0][0].name]
+    else:
+        open_meshes = []  # not checked: the union is voxelized either way
+    corners = np.concatenate([pts[tris] for _, pts, tris in bind if len(tris)]) \
+        if any(len(t) for _, _, t in bind) else np.zeros((0, 3, 3))
+    pitch = max(rig.height(), 1e-12) / voxels_along_height
+    return MeshVolume(voxel_volume(corners, pitch), "voxel", pitch, open_meshes)
+
+
+# --------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Outside:
+    """Coverage of one capsule by its member vertices (rig units; ``rel`` = / radius)."""
+
+    inside_fraction: float
+    p50: float
+    p90: float
+    max: float
+    radius: float
+
+    @property
+    def p50_rel(self) -> float:
+        return self.p50 / self.radius
+
+    @property
+    def p90_rel(self) -> float:
+        return self.p90 / self.radius
+
+    @property
+    def max_rel(self) -> float:
+        return self.max / self.radius
+
+
+@dataclass
+class Overlap:
+    """Overlap of two non-adjacent capsules (``a``, ``b``: part names)."""
+
+    a: str
+    b: str
+    depth: float
+    """Rig units; positive = overlapping."""
+    rel: float
+    """``depth`` / the smaller radius."""
+    clip: str | None = None
+    frame: float | None = None
+
+
+@dataclass
+class ClipPart:
+    """A part's worst sampled frame of one clip (by p90, then max outside distance)."""
+
+    part: str
+    frame: float
+    outside: Outside
+
+
+@dataclass
+class ClipQA:
+    name: str
+    frame_count: int
+    sampled_frames: list[float]
+    parts: list[ClipPart]
+    overlaps: list[Overlap]
+    """Non-adjacent pairs that overlap on some sampled frame (each at its deepest frame),
+    deepest (relative) first."""
+
+    @property
+    def worst_overlap(self) -> Overlap | None:
+        return self.overlaps[0] if self.overlaps else None
+
+
+@dataclass
+class Symmetry:
+    left: str
+    right: str
+    radius_ratio: float
+    """Left radius / right radius."""
+    length_ratio: float | None
+    """Left / right segment length; ``None`` when both are spheres."""
+
+
+@dataclass
+class MissingPart:
+    part: str
+    reason: str
+    """The code of the issue that explains it, or a short text."""
+    required: bool
+
+
+@dataclass
+class VolumeQA:
+    colliders: float
+    """Sum of capsule volumes (overlaps counted twice), rig units cubed."""
+    union: float
+    """Volume of the union of the capsules (voxel grid, :func:`capsule_union_volume`)."""
+    mesh: MeshVolume
+
+    @property
+    def ratio(self) -> float:
+        """Union of the capsules / mesh volume: the figure QA_VOLUME_RATIO checks."""
+        return self.union / self.mesh.volume if self.mesh.volume > 0 else math.inf
+
+
+@dataclass
+class PartQA:
+    part: str
+    vertex_count: int
+    bind: Outside
+    bind_overlap: Overlap | None
+    """Deepest overlap with a non-adjacent capsule at bind pose (``None``: none overlaps)."""
+    animation: ClipPart | None = None
+    animation_clip: str | None = None
+    """Worst clip (largest p90 over the sampled frames), its frame and figures."""
+    severity: SeverityName = "ok"
+    codes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class QAResult:
+    settings: QASettings
+    parts: list[PartQA]
+    overlaps: list[Overlap]
+    """Non-adjacent pairs overlapping at bind pose, deepest (relative) first."""
+    clips: list[ClipQA]
+    symmetry: list[Symmetry]
+    missing: list[MissingPart]
+    volume: VolumeQA | None
+    issues: list[Issue]
+
+    @property
+    def severities(self) -> dict[str, SeverityName]:
+        return {p.part: p.severity for p in self.parts}
+
+    @property
+    def severity(self) -> SeverityName:
+        ranks: dict[SeverityName, int] = {"ok": 0, "warning": 1, "error": 2}
+        worst: SeverityName = "ok"
+        for item in self.issues:
+            name: SeverityName = "ok" if item.severity is Severity.INFO else (
+                "warning" if item.severity is Severity.WARNING else "error")
+            if ranks[name] > ranks[worst]:
+                worst = name
+        for p in self.parts:
+            if ranks[p.severity] > ranks[worst]:
+                worst = p.severity
+        return worst
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float
+                  ) -> tuple[NDArray[np.float64], ...]:
+    """Per row of (f, m) distances: inside fraction, outside p50, p90, max (rig units)."""
+    d = np.sort(dist, axis=1).astype(np.float64)
+    m = d.shape[1]
+    inside = (d <= radius * (1.0 + tolerance)).sum(axis=1) / m
+    out = np.maximum(d - radius, 0.0)
+
+    def pct(q: float) -> NDArray[np.float64]:
+        h = (m - 1) * q
+        lo = math.floor(h)
+        hi = min(lo + 1, m - 1)
+        return np.asarray(out[:, lo] + (h - lo) * (out[:, hi] - out[:, lo]), dtype=np.float64)
+
+    return inside, pct(0.5), pct(0.9), out[:, -1]
+
+
+def _severity_name(sev: Severity | None) -> SeverityName:
+    if sev is Severity.ERROR:
+        return "error"
+    if sev is Severity.WARNING:
+        return "warning"
+    return "ok"
+
+
+def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None = None, *,
+             animations: Sequence[Animation] | None = None,
+             requested: Sequence[str] = (), required: Sequence[str] = (),
+             missing_reasons: Mapping[str, str] | None = None,
+             inside_tolerance: float = 1e-9, volume: bool = True) -> QAResult:
+    """Every QA metric of a fitted character, and the ``QA_`` issues its thresholds raise.
+
+    Parameters
+    ----------
+    rig : Rig
+    fits : sequence of CapsuleFit
+        With ``member_vertices`` (``FitOptions.keep_members``) for the animation figures; a
+        fit without them gets bind figures only.
+    settings : QASettings, optional
+    animations : sequence of Animation, optional
+        The clips as stored (default: :func:`~worker.core.precision.stored_animations`).
+    requested : sequence of str
+        Parts the profile asked for (after overrides; deleted parts left out).
+    required : sequence of str
+        Required parts of the character type (not deleted by overrides).
+    missing_reasons : mapping, optional
+        Part -> the code of the issue that explains why it has no collider.
+    inside_tolerance : float
+        As :attr:`FitOptions.inside_tolerance`.
+    volume : bool
+        Measure the mesh volume (the slowest part on big meshes).
+
+    Returns
+    -------
+    QAResult
+        Issue pointers are ``part <name>`` (two parts: ``part A, part B``).
+    """
+    from worker.core.precision import stored_animations
+
+    cfg = settings or QASettings()
+    base = cfg.base
+    names = [f.part for f in fits]
+    radii = np.array([f.radius for f in fits], dtype=np.float64)
+    lengths = np.array([f.spine_length for f in fits], dtype=np.float64)
+    parents = np.asarray(rig.skeleton.parents)
+    issues: list[Issue] = []
+    concerns: dict[str, list[Issue]] = {n: list(f.issues) for n, f in zip(names, fits, strict=True)}
+
+    def add(item: Issue, *parts: str) -> None:
+        issues.append(item)
+        for p in parts:
+            concerns.setdefault(p, []).append(item)
+
+    # --- bind pose: coverage ----------------------------------------------------------------
+    parts: list[PartQA] = []
+    for f in fits:
+        bind = Outside(f.inside_fraction, f.outside_p50, f.outside_p90, f.outside_max, f.radius)
+        parts.append(PartQA(f.part, f.vertex_count, bind, None))
+        lim = cfg.of(f.part)
+        pointer = f"part {f.part}"
+        if bind.inside_fraction < lim.miss_inside_fraction_max and \
+                bind.p50_rel > lim.miss_outside_p50_rel_min:
+            add(issue("QA_CAPSULE_MISSES_PART", pointer, part=f.part,
+                      inside=f"{bind.inside_fraction:.0%}", p50_rel=f"{bind.p50_rel:.2f}"), f.part)
+            continue
+        if bind.inside_fraction < lim.inside_fraction_min:
+            add(issue("QA_LOW_COVERAGE", pointer, part=f.part, inside=f"{bind.inside_fraction:.0%}",
+                      minimum=f"{lim.inside_fraction_min:.0%}"), f.part)
+        if bind.p90_rel > lim.outside_p90_rel_max:
+            add(issue("QA_OUTSIDE_FAR", pointer, part=f.part, p90_rel=f"{bind.p90_rel:.2f}",
+                      maximum=f"{lim.outside_p90_rel_max:g}"), f.part)
+
+    # --- bind pose: overlaps ----------------------------------------------------------------
+    pairs = non_adjacent_pairs(fits, parents) if fits else np.zeros((0, 2), dtype=np.int64)
+    overlaps: list[Overlap] = []
+    if len(fits) and len(pairs):
+        placements = np.stack([f.bind_transform for f in fits])
+        start, end = capsule_endpoints(placements, lengths)
+        depth, rel = overlap_depths(start, end, radii, pairs)
+        for q in np.argsort(-rel, kind="stable"):
+            if depth[q] <= 0:
+                break
+            i, k = (int(x) for x in pairs[q])
+            ov = Overlap(names[i], names[k], float(depth[q]), float(rel[q]))
+            overlaps.append(ov)
+            for me in (i, k):
+                if parts[me].bind_overlap is None:
+                    other = names[k] if me == i else names[i]
+                    parts[me].bind_overlap = Overlap(names[me], other, ov.depth, ov.rel)
+            limit = max(cfg.of(names[i]).overlap_rel_max, cfg.of(names[k]).overlap_rel_max)
+            if ov.rel > limit:
+                add(issue("QA_OVERLAP", f"part {names[i]}, part {names[k]}", part=names[i],
+                          other=names[k], depth_rel=f"{ov.rel:.2f}", maximum=f"{limit:g}"),
+                    names[i], names[k])
+
+    # --- animation ----------------------------------------------------------------------------
+    clips: list[ClipQA] = []
+    anims = list(stored_animations(rig) if animations is None else animations)
+    with_members = [i for i, f in enumerate(fits) if f.member_vertices is not None
+                    and len(f.member_vertices)]
+    if anims and fits:
+        clips = _animation_qa(rig, fits, anims, cfg, pairs, with_members, inside_tolerance)
+        anim_overlap: dict[tuple[str, str], Overlap] = {}
+        for clip in clips:
+            for cp in clip.parts:
+                pq = parts[names.index(cp.part)]
+                if pq.animation is None or (cp.outside.p90, cp.outside.max) > (
+                        pq.animation.outside.p90, pq.animation.outside.max):
+                    pq.animation, pq.animation_clip = cp, clip.name
+        for pq in parts:
+            if pq.animation is None:
+                continue
+            lim = cfg.of(pq.part)
+            growth = pq.animation.outside.p90_rel - pq.bind.p90_rel
+            if growth > lim.animation_outside_growth_max:
+                add(issue("QA_ANIMATION_OUTSIDE", f"part {pq.part}", part=pq.part,
+                          clip=pq.animation_clip, frame=f"{pq.animation.frame:g}",
+                          p90_rel=f"{pq.animation.outside.p90_rel:.2f}",
+                          bind_p90_rel=f"{pq.bind.p90_rel:.2f}",
+                          maximum=f"{lim.animation_outside_growth_max:g}"), pq.part)
+        for clip in clips:
+            for ov in clip.overlaps:
+                key = (ov.a, ov.b)
+                if key not in anim_overlap or ov.rel > anim_overlap[key].rel:
+                    anim_overlap[key] = ov
+        at_bind = {(i.args["part"], i.args["other"]) for i in issues if i.code == "QA_OVERLAP"}
+        for (a, b), ov in sorted(anim_overlap.items(), key=lambda kv: -kv[1].rel):
+            limit = max(cfg.of(a).animation_overlap_rel_max, cfg.of(b).animation_overlap_rel_max)
+            if ov.rel > limit and (a, b) not in at_bind:
+                add(issue("QA_ANIMATION_OVERLAP", f"part {a}, part {b}", part=a, other=b,
+                          clip=ov.clip, frame=f"{ov.frame:g}", depth_rel=f"{ov.rel:.2f}",
+                          maximum=f"{limit:g}"), a, b)
+
+    # --- symmetry -----------------------------------------------------------------------------
+    symmetry: list[Symmetry] = []
+    by_name = {f.part: f for f in fits}
+    for f in fits:
+        twin = mirror_name(f.part)
+        if twin is None or twin not in by_name or not is_left(f.part):
+            continue
+        g = by_name[twin]
+        length_ratio = (None if f.spine_length == 0 and g.spine_length == 0 else
+                        (f.spine_length / g.spine_length if g.spine_length > 0 else math.inf))
+        sym = Symmetry(f.part, g.part, f.radius / g.radius, length_ratio)
+        symmetry.append(sym)
+        worst = max(_spread(sym.radius_ratio), _spread(sym.length_ratio))
+        if worst > base.symmetry_ratio_max:
+            add(issue("QA_ASYMMETRIC", f"part {f.part}, part {g.part}", part=f.part, other=g.part,
+                      radius_ratio=f"{sym.radius_ratio:.3f}",
+                      length_ratio="-" if length_ratio is None else f"{length_ratio:.3f}",
+                      maximum=f"{base.symmetry_ratio_max:g}"), f.part, g.part)
+
+    # --- missing parts ------------------------------------------------------------------------
+    missing: list[MissingPart] = []
+    reasons = dict(missing_reasons or {})
+    fitted = set(names)
+    wanted = list(dict.fromkeys([*requested, *required]))
+    for part in wanted:
+        if part not in fitted:
+            why = reasons.get(part) or ("not in the profile" if part not in requested
+                                        else "no collider")
+            missing.append(MissingPart(part, why, part in required))
+    listed = {m.part for m in missing} | fitted | set(wanted)
+    for f in fits:
+        twin = mirror_name(f.part)
+        if twin is not None and twin not in listed:
+            listed.add(twin)
+            missing.append(MissingPart(twin, f"mirror of {f.part} is not in the profile", False))
+    for m in missing:
+        add(issue("QA_MISSING_PART", f"part {m.part}", part=m.part, why=m.reason))
+
+    # --- volume -------------------------------------------------------------------------------
+    vol: VolumeQA | None = None
+    if volume and fits and rig.meshes:
+        mv = mesh_volume(rig)
+        start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
+        pitch = max(rig.height(), 1e-12) / VOXELS_ALONG_HEIGHT
+        vol = VolumeQA(float(capsule_volume(radii, lengths).sum()),
+                       capsule_union_volume(start, end, radii, pitch), mv)
+        if mv.method == "voxel":
+            names_ = ", ".join(mv.open_meshes[:4]) + (", ..." if len(mv.open_meshes) > 4 else "")
+            why = (f"not closed: {names_}" if mv.open_meshes else "")
+            if len(rig.meshes) > 1:
+                why = f"{len(rig.meshes)} meshes (their union)" + (f"; {why}" if why else "")
+            add(issue("QA_VOLUME_ESTIMATED", "", why=why,
+                      pitch=f"{mv.pitch * rig.meters_per_unit:.4g}"))
+        if mv.volume > 0 and not base.volume_ratio_min <= vol.ratio <= base.volume_ratio_max:
+            add(issue("QA_VOLUME_RATIO", "", ratio=f"{vol.ratio:.2f}",
+                      minimum=f"{base.volume_ratio_min:g}", maximum=f"{base.volume_ratio_max:g}"))
+
+    for pq in parts:
+        worst_sev = max((i.severity for i in concerns.get(pq.part, [])), key=lambda s: s.rank,
+                        default=None)
+        pq.severity = _severity_name(worst_sev)
+        pq.codes = list(dict.fromkeys(i.code for i in concerns.get(pq.part, [])
+                                      if i.severity is not Severity.INFO))
+    return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues)
+
+
+def _spread(ratio: float | None) -> float:
+    """max(ratio, 1/ratio): how far a ratio is from 1, either way."""
+    if ratio is None:
+        return 1.0
+    if ratio <= 0 or not math.isfinite(ratio):
+        return math.inf
+    return max(ratio, 1.0 / ratio)
+
+
+def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
+                  cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
+                  tolerance: float) -> list[ClipQA]:
+    skel = rig.skeleton
+    names = [f.part for f in fits]
+    radii = np.array([f.radius for f in fits], dtype=np.float64)
+    lengths = np.array([f.spine_length for f in fits], dtype=np.float64)
+    members = {i: np.unique(np.asarray(fits[i].member_vertices)) for i in with_members}
+    union = (np.unique(np.concatenate(list(members.values()))) if members
+             else np.zeros(0, dtype=np.int64))
+    position = {i: np.searchsorted(union, m) for i, m in members.items()}
+    blend = None
+    if len(union):
+        points, idx, wts = rig_influences(rig)
+        blend = BlendMatrix(points[union], idx[union], wts[union], dtype=np.float32)
+    inv_bind = tf.invert_affine(skel.bind_world)
+    budget = frame_budget([a.frame_count for a in anims], int(cfg.base.frames_per_clip),
+                          int(cfg.base.max_frames))
+    out: list[ClipQA] = []
+    for anim, count in zip(anims, budget, strict=True):
+        samples = sample_frames(anim.frame_count, count)
+        if len(samples) == 0:
+            continue
+        frames = [float(anim.start_frame + s) for s in samples]
+        world = anim.world_matrices(skel.parents, samples.tolist())
+        placed = collider_transforms(rig, fits, world)
+        start, end = capsule_endpoints(placed, lengths)
+        clip_parts: list[ClipPart] = []
+        if blend is not None:
+            skinned = blend.skin(world @ inv_bind)
+            for i in with_members:
+                dist = point_segment_distances(skinned[:, position[i]], start[:, i], end[:, i])
+                inside, p50, p90, mx = _outside_rows(dist, float(radii[i]), tolerance)
+                worst = int(np.lexsort((mx, p90))[-1])
+                clip_parts.append(ClipPart(names[i], frames[worst], Outside(
+                    float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
+                    float(radii[i]))))
+        clip_pairs: list[Overlap] = []
+        if len(pairs):
+            depth, rel = overlap_depths(start, end, radii, pairs)  # (f, q)
+            best_frame = np.argmax(rel, axis=0)
+            for q, fr in enumerate(best_frame):
+                if depth[fr, q] > 0:
+                    i, k = (int(x) for x in pairs[q])
+                    clip_pairs.append(Overlap(names[i], names[k], float(depth[fr, q]),
+                                              float(rel[fr, q]), anim.name, frames[int(fr)]))
+        clip_pairs.sort(key=lambda o: -o.rel)
+        out.append(ClipQA(anim.name, anim.frame_count, frames, clip_parts, clip_pairs))
+    return out

@@ -1,0 +1,574 @@
+"""PNG previews of a fitted asset, for a QA reviewer: which collider is wrong, at a glance.
+
+Three files next to ``report.json`` (:func:`write_previews`):
+
+- ``preview_front.png`` / ``preview_side.png``: orthographic views of the bind-pose mesh with
+  every capsule drawn over it (the projection of a capsule under an orthographic camera is a
+  stadium: the segment's projection widened by the radius), filled translucent and outlined in
+  the colour of its worst QA severity -- ok green, warning amber, error red. Flagged capsules
+  are drawn last (on top) and labelled; the footer lists them with their issue codes.
+- ``preview_frames.png``: a contact sheet, one row per clip (at most :data:`SHEET_ROWS`; the
+  clips that QA issues name come first), :data:`SHEET_COLUMNS` evenly spaced frames per row,
+  each the skinned mesh with the capsules where UsdSkel puts them on that frame. Not written
+  for a rig without animation.
+
+Views: ``front`` looks at the character from +Z for a Y-up rig, from -Y for a Z-up rig (the
+glTF / Mixamo and Blender conventions for the side a character faces); ``side`` from +X.
+
+Rendering is headless numpy + Pillow: triangles are rasterized into a z-buffer (flat Lambert
+shading, both faces lit, so inconsistent winding does not matter), then the capsules are drawn
+with Pillow at twice the resolution and box-filtered down (antialiased outlines).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core import transforms as tf
+from worker.core.fitting import CapsuleFit, rig_influences
+from worker.core.qa import BlendMatrix, capsule_endpoints, collider_transforms, sample_frames, triangles
+from worker.core.rig import Animation, Rig
+
+if TYPE_CHECKING:
+    from PIL import Image as PILImage
+    from PIL import ImageFont
+
+    from worker.core.qa import QAResult
+
+PREVIEW_SIZE = (640, 800)
+"""(width, height) of ``preview_front.png`` and ``preview_side.png``."""
+TILE_SIZE = (240, 300)
+"""(width, height) of one contact-sheet tile."""
+SHEET_COLUMNS = 4
+SHEET_ROWS = 3
+HEADER = 34
+"""Height of the title strip (views and contact sheet)."""
+FOOTER = 132
+"""Height of the legend strip of the views."""
+
+COLOURS: dict[str, tuple[int, int, int]] = {
+    "ok": (34, 160, 64),
+    "warning": (255, 170, 0),
+    "error": (222, 30, 30),
+}
+BACKGROUND = (247, 247, 245)
+MESH_COLOUR = np.array([196.0, 200.0, 208.0])
+FILES = {"front": "preview_front.png", "side": "preview_side.png", "frames": "preview_frames.png"}
+_SUPERSAMPLE = 2
+_RANK = {"ok": 0, "warning": 1, "error": 2}
+
+
+def sheet_size(rows: int) -> tuple[int, int]:
+    """(width, height) of ``preview_frames.png`` with ``rows`` clip rows."""
+    return TILE_SIZE[0] * SHEET_COLUMNS, HEADER + TILE_SIZE[1] * rows
+
+
+# --------------------------------------------------------------------------------------------
+# Cameras
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class View:
+    """An orthographic view: screen right, screen up and the direction toward the viewer."""
+
+    name: str
+    right: tuple[float, float, float]
+    up: tuple[float, float, float]
+    toward: tuple[float, float, float]
+    label: str
+
+
+def views(up_axis: str) -> dict[str, View]:
+    """The ``front`` and ``side`` views of a rig with this up axis (see the module docstring)."""
+    if up_axis == "Z":
+        return {"front": View("front", (1, 0, 0), (0, 0, 1), (0, -1, 0), "front, from -Y"),
+                "side": View("side", (0, 1, 0), (0, 0, 1), (1, 0, 0), "side, from +X")}
+    return {"front": View("front", (1, 0, 0), (0, 1, 0), (0, 0, 1), "front, from +Z"),
+            "side": View("side", (0, 0, -1), (0, 1, 0), (1, 0, 0), "side, from +X")}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Rig space -> pixels (x right, y down) of one picture area."""
+
+    view: View
+    scale: float
+    """Pixels per rig unit."""
+    cx: float
+    cy: float
+    """Pixel position of the framed box's centre."""
+    mid_u: float
+    mid_v: float
+    """Screen coordinates (rig units) of that centre."""
+
+    def screen(self, points: NDArray[np.floating]) -> NDArray[np.float64]:
+        """(..., 2) screen coordinates (rig units) of (..., 3) points."""
+        basis = np.array([self.view.right, self.view.up], dtype=np.float64).T
+        return np.asarray(np.asarray(points, dtype=np.float64) @ basis, dtype=np.float64)
+
+    def project(self, points: NDArray[np.floating]) -> NDArray[np.float64]:
+        """(..., 2) pixel coordinates of (..., 3) rig-space points."""
+        uv = self.screen(points)
+        x = self.cx + (uv[..., 0] - self.mid_u) * self.scale
+        y = self.cy - (uv[..., 1] - self.mid_v) * self.scale
+        return np.stack([x, y], axis=-1)
+
+    def depth(self, points: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Distance toward the viewer (larger is nearer)."""
+        return np.asarray(np.asarray(points, dtype=np.float64) @ np.array(self.view.toward,
+                                                                          dtype=np.float64))
+
+
+def frame_camera(view: View, points: NDArray[np.floating], starts: NDArray[np.floating],
+                 ends: NDArray[np.floating], radii: NDArray[np.floating],
+                 box: tuple[int, int, int, int], margin: float = 0.04) -> Camera:
+    """The camera that fits the mesh and every capsule into pixel box ``(x0, y0, x1, y1)``."""
+    uv = [Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(points, dtype=np.float64).reshape(-1, 3))]
+    r = np.asarray(radii, dtype=np.float64)[:, None]
+    for ends_ in (starts, ends):
+        s = Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(ends_, dtype=np.float64).reshape(-1, 3))
+        uv += [s - r, s + r]
+    allv = np.concatenate([u for u in uv if len(u)]) if any(len(u) for u in uv) else np.zeros((1, 2))
+    lo, hi = allv.min(axis=0), allv.max(axis=0)
+    span = np.maximum(hi - lo, 1e-12)
+    x0, y0, x1, y1 = box
+    width, height = (x1 - x0) * (1 - 2 * margin), (y1 - y0) * (1 - 2 * margin)
+    scale = float(min(width / span[0], height / span[1]))
+    mid = (lo + hi) / 2
+    return Camera(view, scale, (x0 + x1) / 2, (y0 + y1) / 2, float(mid[0]), float(mid[1]))
+
+
+# --------------------------------------------------------------------------------------------
+# Mesh rasterization
+# --------------------------------------------------------------------------------------------
+
+_MAX_CANDIDATES = 1 << 22
+"""Candidate pixels per rasterization batch (bounds the temporaries)."""
+
+
+def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.integer],
+              size: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """Flat-shaded z-buffered rendering of a triangle mesh.
+
+    Parameters
+    ----------
+    camera : Camera
+    points : (n, 3) float
+        Rig-space points.
+    tris : (t, 3) int
+    size : (width, height)
+
+    Returns
+    -------
+    rgb : (height, width, 3) uint8
+        Shaded mesh over :data:`BACKGROUND`.
+    covered : (height, width) bool
+        Pixels the mesh covers.
+    """
+    width, height = size
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(tris, dtype=np.int64)
+    rgb = np.full((height, width, 3), BACKGROUND, dtype=np.uint8)
+    covered = np.zeros((height, width), dtype=bool)
+    if len(tri) == 0 or len(pts) == 0:
+        return rgb, covered
+    xy = camera.project(pts)
+    z = camera.depth(pts)
+    corners = xy[tri]  # (t, 3, 2)
+    tz = z[tri]
+    # Flat shading: |n . light| (two-sided), light from the viewer, a little up and left.
+    p3 = pts[tri]
+    normal = np.cross(p3[:, 1] - p3[:, 0], p3[:, 2] - p3[:, 0])
+    norm = np.linalg.norm(normal, axis=1)
+    normal /= np.where(norm > 0, norm, 1.0)[:, None]
+    light = (np.array(camera.view.toward) + 0.45 * np.array(camera.view.up)
+             - 0.3 * np.array(camera.view.right))
+    light /= np.linalg.norm(light)
+    shade = 0.42 + 0.58 * np.abs(normal @ light)
+
+    # Pixel i's centre is at i + 0.5: the pixels whose centres can lie in a triangle.
+    lo_xy = np.ceil(corners.min(axis=1) - 0.5)
+    hi_xy = np.floor(corners.max(axis=1) - 0.5)
+    xmin = np.clip(lo_xy[:, 0], 0, width - 1).astype(np.int64)
+    xmax = np.clip(hi_xy[:, 0], -1, width - 1).astype(np.int64)
+    ymin = np.clip(lo_xy[:, 1], 0, height - 1).astype(np.int64)
+    ymax = np.clip(hi_xy[:, 1], -1, height - 1).astype(np.int64)
+    area = ((corners[:, 1, 0] - corners[:, 0, 0]) * (corners[:, 2, 1] - corners[:, 0, 1])
+            - (corners[:, 1, 1] - corners[:, 0, 1]) * (corners[:, 2, 0] - corners[:, 0, 0]))
+    # Clockwise triangles get two corners swapped, so every edge function is >= 0 inside.
+    flip = area < 0
+    corners[flip] = corners[flip][:, [0, 2, 1]]
+    tz[flip] = tz[flip][:, [0, 2, 1]]
+    area = np.abs(area)
+    a = corners[:, 0]
+    b = corners[:, 1]
+    c = corners[:, 2]
+    visible = (area > 1e-12) & (xmax >= xmin) & (ymax >= ymin)
+    ids = np.nonzero(visible)[0]
+    bw = xmax[ids] - xmin[ids] + 1
+    bh = ymax[ids] - ymin[ids] + 1
+    counts = bw * bh
+    zlo, zhi = float(z.min()), float(z.max())
+    zscale = (2 ** 30 - 1) / max(zhi - zlo, 1e-300)
+    zbuf = np.full(width * height, np.iinfo(np.int64).max, dtype=np.int64)
+    ends = np.cumsum(counts)
+    # Edge functions in float32 (pixel coordinates are small numbers): half the traffic.
+    a32, b32, c32 = a.astype(np.float32), b.astype(np.float32), c.astype(np.float32)
+    start = 0
+    while start < len(ids):
+        # A batch of whole triangles with at most _MAX_CANDIDATES candidate pixels.
+        stop = int(np.searchsorted(ends, (ends[start - 1] if start else 0) + _MAX_CANDIDATES,
+                                   side="right"))
+        stop = max(stop, start + 1)
+        sel = ids[start:stop]
+        cnt = counts[start:stop]
+        owner = np.repeat(np.arange(len(sel), dtype=np.int32), cnt)
+        local = np.arange(int(cnt.sum()), dtype=np.int32) - np.repeat(
+            (np.cumsum(cnt) - cnt).astype(np.int32), cnt)
+        w = bw[start:stop].astype(np.int32)[owner]
+        px = xmin[sel].astype(np.int32)[owner] + local % w
+        py = ymin[sel].astype(np.int32)[owner] + local // w
+        t = sel[owner]
+        fx, fy = px.astype(np.float32) + 0.5, py.astype(np.float32) + 0.5
+        ax, ay = a32[t, 0] - fx, a32[t, 1] - fy
+        bx, by = b32[t, 0] - fx, b32[t, 1] - fy
+        cx, cy = c32[t, 0] - fx, c32[t, 1] - fy
+        w0 = bx * cy - by * cx
+        w1 = cx * ay - cy * ax
+        w2 = ax * by - ay * bx
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+        t, px, py = t[inside], px[inside], py[inside]
+        depth = (w0[inside] * tz[t, 0] + w1[inside] * tz[t, 1] + w2[inside] * tz[t, 2]) / area[t]
+        # Nearest first: key = quantized (far - depth), then the triangle id.
+        key = (np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64) << 32) | t
+        np.minimum.at(zbuf, py.astype(np.int64) * width + px, key)
+        start = stop
+    hit = zbuf != np.iinfo(np.int64).max
+    tri_at = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
+    flat = rgb.reshape(-1, 3)
+    flat[hit] = np.clip(MESH_COLOUR[None, :] * shade[tri_at, None], 0, 255).astype(np.uint8)
+    covered.reshape(-1)[hit] = True
+    return rgb, covered
+
+
+# --------------------------------------------------------------------------------------------
+# Capsules and text
+# --------------------------------------------------------------------------------------------
+
+
+def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):  # Pillow without FreeType: the bitmap font
+        return ImageFont.load_default()
+
+
+def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, steps: int = 14
+            ) -> list[tuple[float, float]]:
+    """Outline of the stadium ``{p : dist(p, segment ab) <= radius}`` in 2D (a circle when
+    ``a == b``), as a closed polygon."""
+    a2, b2 = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    d = b2 - a2
+    length = float(np.hypot(d[0], d[1]))
+    if length < 1e-9:
+        angles = np.linspace(0, 2 * np.pi, 4 * steps, endpoint=False)
+        return [(float(a2[0] + radius * math.cos(t)), float(a2[1] + radius * math.sin(t)))
+                for t in angles]
+    base = math.atan2(d[1], d[0])
+    out = []
+    for centre, offset in ((b2, -np.pi / 2), (a2, np.pi / 2)):
+        for t in np.linspace(offset, offset + np.pi, steps + 1):
+            angle = base + t
+            out.append((float(centre[0] + radius * math.cos(angle)),
+                        float(centre[1] + radius * math.sin(angle))))
+    return out
+
+
+def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.float64],
+                   ends: NDArray[np.float64], radii: NDArray[np.float64],
+                   severities: Sequence[str], labels: Sequence[str] | None,
+                   outline: float = 2.0) -> None:
+    """Capsules over ``image`` (drawn at :data:`_SUPERSAMPLE` times the camera's scale)."""
+    from PIL import ImageDraw
+
+    ss = _SUPERSAMPLE
+    draw = ImageDraw.Draw(image, "RGBA")
+    a2 = camera.project(starts) * ss
+    b2 = camera.project(ends) * ss
+    r2 = np.asarray(radii) * camera.scale * ss
+    order = sorted(range(len(radii)), key=lambda i: (_RANK.get(severities[i], 0), -r2[i]))
+    for i in order:
+        colour = COLOURS.get(severities[i], COLOURS["ok"])
+        flagged = severities[i] != "ok"
+        poly = stadium(a2[i], b2[i], max(float(r2[i]), 1.5 * ss))
+        draw.polygon(poly, fill=(*colour, 92 if flagged else 52))
+        draw.line([*poly, poly[0]], fill=(*colour, 255),
+                  width=max(1, round(outline * ss * (1.6 if flagged else 1.0))), joint="curve")
+        draw.line([tuple(a2[i]), tuple(b2[i])], fill=(*colour, 200), width=max(1, ss))
+    if labels is None:
+        return
+    font = _font(13 * ss)
+    taken: list[tuple[float, float, float, float]] = []
+    for i in reversed(order):  # errors first: they get the best spots
+        if severities[i] == "ok" or not labels[i]:
+            continue
+        colour = _darker(COLOURS[severities[i]], 0.7)
+        text_w = draw.textlength(labels[i], font=font)
+        text_h = 15 * ss
+        mid = (a2[i] + b2[i]) / 2
+        gap = float(r2[i]) + 4 * ss
+        candidates = [(mid[0] + gap, mid[1] - text_h / 2), (mid[0] - gap - text_w, mid[1] - text_h / 2),
+                      (mid[0] - text_w / 2, mid[1] - gap - text_h), (mid[0] - text_w / 2, mid[1] + gap)]
+        candidates += [(x, y + k * text_h) for k in (-1, 1, -2, 2) for x, y in candidates[:2]]
+        best = None
+        for x, y in candidates:
+            x = float(np.clip(x, 2 * ss, image.width - text_w - 2 * ss))
+            y = float(np.clip(y, 2 * ss, image.height - text_h - 2 * ss))
+            box = (x, y, x + text_w, y + text_h)
+            if not any(box[0] < o[2] and o[0] < box[2] and box[1] < o[3] and o[1] < box[3]
+                       for o in taken):
+                best = box
+                break
+        if best is None:
+            continue  # no free spot: the footer lists it anyway
+        taken.append(best)
+        draw.text((best[0], best[1]), labels[i], fill=(*colour, 255), font=font,
+                  stroke_width=3 * ss // 2, stroke_fill=(255, 255, 255, 255))
+
+
+def _compose(mesh_rgb: NDArray[np.uint8], camera: Camera, starts: NDArray[np.float64],
+             ends: NDArray[np.float64], radii: NDArray[np.float64], severities: Sequence[str],
+             labels: Sequence[str] | None) -> PILImage.Image:
+    """Mesh picture + capsules, supersampled and reduced back (antialiased outlines)."""
+    from PIL import Image
+
+    base = Image.fromarray(mesh_rgb, "RGB")
+    big = base.resize((base.width * _SUPERSAMPLE, base.height * _SUPERSAMPLE), Image.Resampling.NEAREST)
+    _draw_capsules(big, camera, starts, ends, radii, severities, labels)
+    return big.reduce(_SUPERSAMPLE)
+
+
+# --------------------------------------------------------------------------------------------
+# Scene data
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Scene:
+    points: NDArray[np.float64]
+    """(n, 3) bind-pose points of all meshes."""
+    tris: NDArray[np.int64]
+    """(t, 3) into ``points``."""
+
+
+def _scene(rig: Rig) -> _Scene:
+    offset = 0
+    tris = []
+    for mesh in rig.meshes:
+        tris.append(triangles(mesh) + offset)
+        offset += mesh.vertex_count
+    return _Scene(rig.bind_points(),
+                  np.concatenate(tris) if tris else np.zeros((0, 3), dtype=np.int64))
+
+
+def _capsule_geometry(fits: Sequence[CapsuleFit]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    if not fits:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    placements = np.stack([f.bind_transform for f in fits])
+    lengths = np.array([f.spine_length for f in fits])
+    start, end = capsule_endpoints(placements, lengths)
+    return start, end, np.array([f.radius for f in fits])
+
+
+def view_camera(rig: Rig, fits: Sequence[CapsuleFit], view: str) -> Camera:
+    """The camera of ``preview_<view>.png`` (``front`` or ``side``), for locating things in it."""
+    start, end, radii = _capsule_geometry(fits)
+    width, height = PREVIEW_SIZE
+    return frame_camera(views(rig.up_axis)[view], rig.bind_points(), start, end, radii,
+                        (0, HEADER, width, height - FOOTER))
+
+
+# --------------------------------------------------------------------------------------------
+# Pictures
+# --------------------------------------------------------------------------------------------
+
+
+def _counts_text(severities: Sequence[str]) -> str:
+    n = {k: sum(1 for s in severities if s == k) for k in COLOURS}
+    return f"{n['ok']} ok · {n['warning']} warning · {n['error']} error"
+
+
+def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, str],
+                view: str, title: str = "", codes: Mapping[str, Sequence[str]] | None = None
+                ) -> PILImage.Image:
+    """``preview_front.png`` / ``preview_side.png`` as a Pillow image (:data:`PREVIEW_SIZE`).
+
+    Parameters
+    ----------
+    rig, fits
+    severities : mapping
+        Part -> ``ok`` / ``warning`` / ``error`` (parts not listed: ``ok``).
+    view : {"front", "side"}
+    title : str
+    codes : mapping, optional
+        Part -> issue codes, listed in the footer for flagged parts.
+    """
+    from PIL import ImageDraw
+
+    width, height = PREVIEW_SIZE
+    scene = _scene(rig)
+    start, end, radii = _capsule_geometry(fits)
+    camera = view_camera(rig, fits, view)
+    rgb, _ = rasterize(camera, scene.points, scene.tris, PREVIEW_SIZE)
+    sev = [severities.get(f.part, "ok") for f in fits]
+    image = _compose(rgb, camera, start, end, radii, sev, [f.part for f in fits])
+    draw = ImageDraw.Draw(image)
+    head_font, small = _font(15), _font(12)
+    draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
+    draw.line((0, HEADER - 1, width, HEADER - 1), fill=(210, 210, 210))
+    draw.text((10, 8), f"{title}  ·  {views(rig.up_axis)[view].label}", fill=(30, 30, 30),
+              font=head_font)
+    counts = _counts_text(sev)
+    draw.text((width - 10 - draw.textlength(counts, font=small), 11), counts, fill=(80, 80, 80),
+              font=small)
+    _footer(draw, (0, height - FOOTER, width, height), fits, sev, codes or {}, small)
+    return image
+
+
+def _footer(draw: object, box: tuple[int, int, int, int], fits: Sequence[CapsuleFit],
+            sev: Sequence[str], codes: Mapping[str, Sequence[str]],
+            font: ImageFont.FreeTypeFont | ImageFont.ImageFont) -> None:
+    from PIL import ImageDraw
+
+    assert isinstance(draw, ImageDraw.ImageDraw)
+    x0, y0, x1, y1 = box
+    draw.rectangle((x0, y0, x1, y1), fill=(255, 255, 255))
+    draw.line((x0, y0, x1, y0), fill=(210, 210, 210))
+    x = x0 + 10
+    for name, colour in COLOURS.items():
+        draw.rectangle((x, y0 + 10, x + 14, y0 + 22), fill=colour)
+        draw.text((x + 19, y0 + 9), name, fill=(40, 40, 40), font=font)
+        x += 30 + int(draw.textlength(name, font=font))
+    flagged = sorted((i for i, s in enumerate(sev) if s != "ok"),
+                     key=lambda i: (-_RANK[sev[i]], fits[i].part))
+    line_h, top = 16, y0 + 30
+    rows = max((y1 - top - 2) // line_h, 1)
+    columns = 2
+    col_w = (x1 - x0 - 20) // columns
+    if not flagged:
+        draw.text((x0 + 10, top), "no warnings", fill=(60, 60, 60), font=font)
+    capacity = rows * columns
+    for n, i in enumerate(flagged):
+        x, y = x0 + 10 + (n // rows) * col_w, top + (n % rows) * line_h
+        if n == capacity - 1 and len(flagged) > capacity:
+            draw.text((x, y), f"… and {len(flagged) - n} more (report.json)", fill=(60, 60, 60),
+                      font=font)
+            break
+        text = f"{fits[i].part}: {', '.join(codes.get(fits[i].part, [])) or sev[i]}"
+        while draw.textlength(text, font=font) > col_w - 8 and len(text) > 10:
+            text = text[:-2] + "…" if not text.endswith("…") else text[:-3] + "…"
+        draw.text((x, y), text, fill=_darker(COLOURS[sev[i]], 0.75), font=font)
+
+
+def _darker(colour: tuple[int, int, int], factor: float) -> tuple[int, int, int]:
+    return (int(colour[0] * factor), int(colour[1] * factor), int(colour[2] * factor))
+
+
+def _sheet_clips(rig: Rig, qa: QAResult | None) -> list[int]:
+    """Clips for the contact sheet: those that QA issues name first, then file order."""
+    named: dict[str, int] = {}
+    if qa is not None:
+        for item in qa.issues:
+            clip = item.args.get("clip")
+            if clip:
+                named[str(clip)] = named.get(str(clip), 0) + 1
+    order = sorted(range(len(rig.animations)),
+                   key=lambda i: (-named.get(rig.animations[i].name, 0), i))
+    return sorted(order[:SHEET_ROWS])
+
+
+def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, str],
+                 title: str = "", qa: QAResult | None = None,
+                 animations: Sequence[Animation] | None = None) -> PILImage.Image | None:
+    """``preview_frames.png`` as a Pillow image (:func:`sheet_size`), ``None`` without clips.
+
+    ``animations``: the clips as stored (default :func:`~worker.core.precision.
+    stored_animations`), so the pictures show what UsdSkel computes from the file.
+    """
+    from PIL import Image, ImageDraw
+
+    from worker.core.precision import stored_animations
+
+    clips = _sheet_clips(rig, qa)
+    if not clips or not fits:
+        return None
+    stored = list(animations) if animations is not None else stored_animations(rig)
+    scene = _scene(rig)
+    points, idx, wts = rig_influences(rig)
+    blend = BlendMatrix(points, idx, wts)
+    inv_bind = tf.invert_affine(rig.skeleton.bind_world)
+    lengths = np.array([f.spine_length for f in fits])
+    radii = np.array([f.radius for f in fits])
+    sev = [severities.get(f.part, "ok") for f in fits]
+    view = views(rig.up_axis)["front"]
+    width, height = sheet_size(len(clips))
+    sheet = Image.new("RGB", (width, height), BACKGROUND)
+    draw = ImageDraw.Draw(sheet)
+    head_font, small = _font(15), _font(11)
+    draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
+    draw.text((10, 8), f"{title}  ·  animation, {view.label}", fill=(30, 30, 30), font=head_font)
+    counts = _counts_text(sev)
+    draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
+              font=small)
+    tw, th = TILE_SIZE
+    for row, clip_index in enumerate(clips):
+        anim = stored[clip_index]
+        samples = sample_frames(anim.frame_count, SHEET_COLUMNS)
+        world = anim.world_matrices(rig.skeleton.parents, samples.tolist())
+        skinned = blend.skin(world @ inv_bind)
+        start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
+        for col in range(len(samples)):
+            camera = frame_camera(view, skinned[col], start[col], end[col], radii,
+                                  (0, 16, tw, th), margin=0.05)
+            rgb, _ = rasterize(camera, skinned[col], scene.tris, TILE_SIZE)
+            tile = _compose(rgb, camera, start[col], end[col], radii, sev, None)
+            tile_draw = ImageDraw.Draw(tile)
+            label = f"{anim.name}  ·  frame {anim.start_frame + samples[col]:g}"
+            while tile_draw.textlength(label, font=small) > tw - 8 and len(label) > 8:
+                label = label[:-2]
+            tile_draw.text((4, 2), label, fill=(50, 50, 50), font=small)
+            x, y = col * tw, HEADER + row * th
+            sheet.paste(tile, (x, y))
+            draw.rectangle((x, y, x + tw - 1, y + th - 1), outline=(215, 215, 215))
+    return sheet
+
+
+def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QAResult | None,
+                   asset_name: str, animations: Sequence[Animation] | None = None
+                   ) -> dict[str, Path]:
+    """Write the previews into ``folder``; returns ``{"front"|"side"|"frames": path}``."""
+    severities = qa.severities if qa is not None else {}
+    codes = {p.part: p.codes for p in qa.parts} if qa is not None else {}
+    written: dict[str, Path] = {}
+    for view in ("front", "side"):
+        image = render_view(rig, fits, severities, view, asset_name, codes)
+        path = folder / FILES[view]
+        image.save(path, format="PNG", compress_level=3)
+        written[view] = path
+    sheet = render_sheet(rig, fits, severities, asset_name, qa, animations)
+    if sheet is not None:
+        path = folder / FILES["frames"]
+        sheet.save(path, format="PNG", compress_level=3)
+        written["frames"] = path
+    return written
