@@ -155,6 +155,8 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("QA_ASYMMETRIC", W,
      "mirrored parts '{part}' and '{other}' differ: radius ratio {radius_ratio}, length ratio "
      "{length_ratio} (maximum {maximum})"),
+    ("QA_CAPSULE_OUTSIDE_MESH", W,
+     "part '{part}': {share} of the capsule is outside the mesh (maximum {maximum}); too fat?"),
     ("QA_MISSING_PART", W, "part '{part}' has no collider: {why}"),
     ("QA_VOLUME_RATIO", W, "colliders have {ratio} times the mesh volume (expected {minimum}..{maximum})"),
     ("QA_VOLUME_ESTIMATED", I,

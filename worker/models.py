@@ -81,6 +81,9 @@ class ColliderQA(_Model):
                              description="Codes of the warnings/errors about this collider")
     vertex_count: int = Field(description="Member vertices")
     bind: OutsideQA = Field(description="At bind pose")
+    outside_mesh_fraction: float | None = Field(
+        None, description="Share of the capsule's volume outside the mesh solid at bind pose "
+                          "(voxel estimate; None when not measured)")
     bind_overlap: OverlapQA | None = Field(
         None, description="Deepest overlap with a non-adjacent collider at bind pose")
     animation: FrameOutsideQA | None = Field(

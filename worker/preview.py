@@ -217,7 +217,7 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
     bh = ymax[ids] - ymin[ids] + 1
     counts = bw * bh
     zlo, zhi = float(z.min()), float(z.max())
-    zscale = (2 ** 30 - 1) / max(zhi - zlo, 1e-300)
+    zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
     zbuf = np.full(width * height, np.iinfo(np.int64).max, dtype=np.int64)
     ends = np.cumsum(counts)
     # Edge functions in float32 (pixel coordinates are small numbers): half the traffic.

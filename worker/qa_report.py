@@ -39,6 +39,7 @@ def collider_qa(part: PartQA, mpu: float) -> ColliderQA:
     return ColliderQA(
         severity=part.severity, codes=part.codes, vertex_count=part.vertex_count,
         bind=OutsideQA(**_outside(part.bind, mpu)),
+        outside_mesh_fraction=part.outside_mesh,
         bind_overlap=_overlap(part.bind_overlap, mpu) if part.bind_overlap else None,
         animation=(_frame(part.animation, part.animation_clip or "", mpu)
                    if part.animation is not None else None))

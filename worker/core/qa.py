@@ -40,11 +40,17 @@ positive; relative to the smaller radius.
 a separate token: ``LeftArm``/``RightArm``, ``thigh_l``/``thigh_r``, ``Leg.L``/``Leg.R``);
 ratios are left / right of the radius and the segment length.
 
-**Volume.** The union of the capsules (voxel grid, ``height / 96``; the plain sum of capsule
-volumes, overlaps counted twice, is reported too) against the volume of the mesh solid at
-bind pose: exact (trimesh, after welding coincident vertices) when every mesh is
-closed and consistently wound; otherwise estimated on a voxel grid (:func:`voxel_volume`) for
-all meshes together, with a ``QA_VOLUME_ESTIMATED`` note.
+**Volume.** The mesh solid at bind pose is voxelized (96 cells along the longest side of the
+box around meshes and capsules, :func:`voxelize`; all
+meshes together, holes tolerated). Its volume is exact instead (trimesh, after welding
+coincident vertices) for a single closed, consistently wound mesh; otherwise a
+``QA_VOLUME_ESTIMATED`` note says why the voxel figure is used. Against it: the union of the
+capsules on the same grid (the plain sum of capsule volumes, overlaps counted twice, is
+reported too), and per capsule the share of its volume outside the mesh solid.
+
+**Blame.** An overlap issue names both colliders, but counts (for the per-collider severity
+and the preview colour) against the larger one -- a capsule swallowing a non-adjacent
+neighbour is usually the one that is too fat -- or both when their radii are within 5 %.
 
 Thresholds
 ----------
@@ -102,6 +108,9 @@ class QAThresholds:
     """QA_ANIMATION_OVERLAP when non-adjacent capsules overlap deeper than this (in smaller
     radii) on a sampled frame -- one passes through the other -- and the pair is not already
     a bind-pose QA_OVERLAP."""
+    capsule_outside_mesh_max: float = 0.6
+    """QA_CAPSULE_OUTSIDE_MESH when more than this share of a capsule's volume is outside the
+    mesh solid (a capsule far too fat for its part; a median fit is typically 5-40 % out)."""
     symmetry_ratio_max: float = 1.15
     """QA_ASYMMETRIC when the larger / smaller radius or length of mirrored parts exceeds
     this."""
@@ -120,7 +129,7 @@ THRESHOLD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(QAThresholds))
 PART_THRESHOLDS: tuple[str, ...] = (
     "inside_fraction_min", "outside_p90_rel_max", "miss_inside_fraction_max",
     "miss_outside_p50_rel_min", "overlap_rel_max", "animation_outside_growth_max",
-    "animation_overlap_rel_max")
+    "animation_overlap_rel_max", "capsule_outside_mesh_max")
 """Thresholds that may be set per part (``# qa.<Part>.<name>: value``)."""
 
 _QA_KEY = re.compile(r"^(?:(?P<part>[^.\s]+)\.)?(?P<name>[a-z0-9_]+)$")
@@ -594,14 +603,49 @@ def _triangle_samples(corners: NDArray[np.float64], spacing: float) -> NDArray[n
     return np.concatenate(out)
 
 
-def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
-    """Solid volume of a (possibly open) triangle soup, estimated on a voxel grid.
+@dataclass
+class VoxelGrid:
+    """A mesh solid on a voxel grid (:func:`voxelize`)."""
 
-    The surface is voxelized (triangles sampled at half the pitch). A voxel is solid when, along
-    each of the three grid axes, it lies between the first and the last surface voxel of its
-    grid line: holes in the surface do not leak (unlike a flood fill or ray parity), only
-    cavities that no axis-aligned line can see are filled in. Surface voxels count half, as the
-    surface passes through them.
+    origin: NDArray[np.float64]
+    """(3,) corner of voxel (0, 0, 0), rig space."""
+    pitch: float
+    surface: NDArray[np.bool_]
+    """Voxels the surface passes through."""
+    solid: NDArray[np.bool_]
+    """Surface voxels and the voxels judged inside."""
+
+    @property
+    def volume(self) -> float:
+        """Solid volume, surface voxels counted half (the surface passes through them)."""
+        shell = int(np.count_nonzero(self.surface))
+        return (int(np.count_nonzero(self.solid)) - 0.5 * shell) * self.pitch ** 3
+
+    def capsule_cells(self, start: NDArray[np.floating], end: NDArray[np.floating],
+                      radius: float) -> tuple[tuple[slice, slice, slice], NDArray[np.bool_]]:
+        """The grid cells whose centres lie in a capsule: (slices of its box, mask in it)."""
+        a, b = np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)
+        dims = np.array(self.solid.shape)
+        c0 = np.clip(np.floor((np.minimum(a, b) - radius - self.origin) / self.pitch), 0, dims)
+        c1 = np.clip(np.ceil((np.maximum(a, b) + radius - self.origin) / self.pitch) + 1, 0, dims)
+        lo, hi = c0.astype(np.int64), c1.astype(np.int64)
+        axes = [self.origin[k] + (np.arange(lo[k], hi[k]) + 0.5) * self.pitch for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(1, -1, 3)
+        inside = point_segment_distances(grid.astype(np.float32), a[None], b[None])[0] <= radius
+        box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
+        return box, inside.reshape(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2])
+
+
+def voxelize(corners: NDArray[np.floating], pitch: float,
+             bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None) -> VoxelGrid:
+    """The solid of a (possibly open) triangle soup on a voxel grid.
+
+    The surface is voxelized (triangles sampled at half the pitch). A voxel is solid when,
+    along at least two of the three grid axes, it lies between the first and the last surface
+    voxel of its grid line. Holes in the surface do not leak (unlike a flood fill or ray
+    parity), and an open tube (a sleeve without a cap) is still solid across its two other
+    axes; the price is that cavities seen along one axis only are filled in (within 1-6 % of
+    the exact volume on the closed shared rigs).
 
     Parameters
     ----------
@@ -609,22 +653,23 @@ def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
         Triangle corners, rig space.
     pitch : float
         Voxel edge, rig units.
-
-    Returns
-    -------
-    volume : float
-        Rig units cubed.
+    bounds : ((3,), (3,)), optional
+        A box the grid must cover too (e.g. the capsules).
     """
     tri = np.asarray(corners, dtype=np.float64)
-    if len(tri) == 0 or pitch <= 0:
-        return 0.0
-    samples = _triangle_samples(tri, pitch / 2)
-    lo = samples.min(axis=0) - pitch
-    cells = np.floor((samples - lo) / pitch).astype(np.int64)
-    dims = cells.max(axis=0) + 2
+    samples = _triangle_samples(tri, pitch / 2) if len(tri) else np.zeros((0, 3))
+    boxes = [samples] if len(samples) else []
+    if bounds is not None:
+        boxes.append(np.stack([np.asarray(bounds[0], dtype=np.float64),
+                               np.asarray(bounds[1], dtype=np.float64)]))
+    everything = np.concatenate(boxes) if boxes else np.zeros((1, 3))
+    lo = everything.min(axis=0) - pitch
+    dims = np.floor((everything.max(axis=0) - lo) / pitch).astype(np.int64) + 2
     surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
-    surface[cells[:, 0], cells[:, 1], cells[:, 2]] = True
-    solid = np.ones_like(surface)
+    if len(samples):
+        cells = np.floor((samples - lo) / pitch).astype(np.int64)
+        surface[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    votes = np.zeros(surface.shape, dtype=np.int8)
     for axis in range(3):
         first = np.expand_dims(np.argmax(surface, axis=axis), axis)
         last = surface.shape[axis] - 1 - np.expand_dims(
@@ -634,74 +679,84 @@ def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
         shape = [1, 1, 1]
         shape[axis] = surface.shape[axis]
         ramp = np.arange(surface.shape[axis]).reshape(shape)
-        solid &= hit & (ramp >= first) & (ramp <= last)
-    interior = int(np.count_nonzero(solid & ~surface))
-    shell = int(np.count_nonzero(surface))
-    return (interior + 0.5 * shell) * pitch ** 3
+        votes += hit & (ramp >= first) & (ramp <= last)
+    return VoxelGrid(lo, pitch, surface, (votes >= 2) | surface)
 
 
-def capsule_union_volume(start: NDArray[np.floating], end: NDArray[np.floating],
-                         radii: NDArray[np.floating], pitch: float) -> float:
-    """Volume of the union of capsules (overlaps counted once), on a voxel grid.
-
-    Parameters
-    ----------
-    start, end : (p, 3) float
-        Cap centres.
-    radii : (p,) float
-    pitch : float
-        Voxel edge; a voxel counts when its centre is inside a capsule.
-
-    Returns
-    -------
-    volume : float
-    """
-    a = np.asarray(start, dtype=np.float64)
-    b = np.asarray(end, dtype=np.float64)
-    r = np.asarray(radii, dtype=np.float64)
-    if len(r) == 0 or pitch <= 0:
+def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
+    """Solid volume of a (possibly open) triangle soup (:func:`voxelize`), rig units cubed."""
+    if len(corners) == 0 or pitch <= 0:
         return 0.0
-    lo = np.minimum(a, b).min(axis=0) - r.max() - pitch
-    hi = np.maximum(a, b).max(axis=0) + r.max() + pitch
-    dims = np.ceil((hi - lo) / pitch).astype(np.int64) + 1
-    occupied = np.zeros(tuple(int(d) for d in dims), dtype=bool)
-    for i in range(len(r)):
-        # Only the capsule's own bounding box of voxels is tested.
-        c0 = np.maximum(np.floor((np.minimum(a[i], b[i]) - r[i] - lo) / pitch), 0).astype(np.int64)
-        c1 = np.minimum(np.ceil((np.maximum(a[i], b[i]) + r[i] - lo) / pitch) + 1, dims).astype(np.int64)
-        axes = [lo[k] + (np.arange(c0[k], c1[k]) + 0.5) * pitch for k in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(1, -1, 3)
-        inside = point_segment_distances(grid.astype(np.float32), a[i][None], b[i][None])[0] <= r[i]
-        occupied[c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]] |= inside.reshape(
-            c1[0] - c0[0], c1[1] - c0[1], c1[2] - c0[2])
-    return float(np.count_nonzero(occupied)) * pitch ** 3
+    return voxelize(corners, pitch).volume
 
 
 VOXELS_ALONG_HEIGHT = 96
-"""Voxel grid resolution of the volume figures (within ~2 % of exact on the shared rigs)."""
+"""Voxel grid resolution of the volume figures: the longest side of the box around the
+meshes and capsules is this many voxels (the rig height, for a standing character)."""
+MAX_VOXELS = 1 << 22
+"""A grid never has more cells than this (the pitch grows instead)."""
 
 
-def mesh_volume(rig: Rig, voxels_along_height: int = VOXELS_ALONG_HEIGHT) -> MeshVolume:
+def _pitch(points: NDArray[np.float64],
+           bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None) -> float:
+    boxes = [points] if len(points) else []
+    if bounds is not None:
+        boxes.append(np.stack([np.asarray(b, dtype=np.float64) for b in bounds]))
+    if not boxes:
+        return 1.0
+    everything = np.concatenate(boxes)
+    extent = np.maximum(np.ptp(everything, axis=0), 1e-12)
+    pitch = float(extent.max()) / VOXELS_ALONG_HEIGHT
+    cells = float(np.prod(extent / pitch + 3))
+    if cells > MAX_VOXELS:
+        pitch *= (cells / MAX_VOXELS) ** (1 / 3)
+    return pitch
+
+
+@dataclass
+class _Solids:
+    mesh: MeshVolume
+    union: float
+    outside: list[float | None]
+
+
+def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
+            radii: NDArray[np.float64]) -> _Solids:
+    """Mesh volume, the capsules' union volume and each capsule's share outside the mesh."""
+    bind = [(m, m.bind_points(), triangles(m)) for m in rig.meshes]
+    corners = np.concatenate([pts[tris] for _, pts, tris in bind if len(tris)]) \
+        if any(len(t) for _, _, t in bind) else np.zeros((0, 3, 3))
+    bounds = (np.minimum(start, end).min(axis=0) - radii.max(initial=0.0),
+              np.maximum(start, end).max(axis=0) + radii.max(initial=0.0)) if len(radii) else None
+    pitch = _pitch(corners.reshape(-1, 3), bounds)
+    grid = voxelize(corners, pitch, bounds)
+    union = np.zeros_like(grid.solid)
+    outside: list[float | None] = []
+    for i in range(len(radii)):
+        box, cells = grid.capsule_cells(start[i], end[i], float(radii[i]))
+        union[box] |= cells
+        count = int(np.count_nonzero(cells))
+        # Too few voxels for a meaningful share (a capsule only ~3 voxels across).
+        outside.append(float(np.count_nonzero(cells & ~grid.solid[box])) / count
+                       if count >= 27 else None)
+    mesh: MeshVolume
+    closed = _closed_volume(bind[0][1], bind[0][2]) if len(bind) == 1 else None
+    if closed is not None:
+        mesh = MeshVolume(closed, "exact")
+    else:
+        mesh = MeshVolume(grid.volume, "voxel", pitch, [bind[0][0].name] if len(bind) == 1 else [])
+    return _Solids(mesh, float(np.count_nonzero(union)) * pitch ** 3, outside)
+
+
+def mesh_volume(rig: Rig) -> MeshVolume:
     """Volume of the rig's mesh solid at bind pose.
 
     Exact (trimesh) for a single closed, consistently wound mesh. Otherwise -- an open mesh,
     or several meshes, which may overlap (a body inside clothes, joint pieces inside a
-    shell: their volumes do not add up) -- the union of all meshes on a voxel grid of
-    ``height / voxels_along_height`` (:func:`voxel_volume`; within about 1 % of the exact
-    volume on the closed shared rigs).
+    shell: their volumes do not add up) -- the union of all meshes on a voxel grid
+    (:data:`VOXELS_ALONG_HEIGHT` cells along the longest side, :func:`voxelize`).
     """
-    bind = [(m, m.bind_points(), triangles(m)) for m in rig.meshes]
-    if len(bind) == 1:
-        closed = _closed_volume(bind[0][1], bind[0][2])
-        if closed is not None:
-            return MeshVolume(closed, "exact")
-        open_meshes = [bind[0][0].name]
-    else:
-        open_meshes = []  # not checked: the union is voxelized either way
-    corners = np.concatenate([pts[tris] for _, pts, tris in bind if len(tris)]) \
-        if any(len(t) for _, _, t in bind) else np.zeros((0, 3, 3))
-    pitch = max(rig.height(), 1e-12) / voxels_along_height
-    return MeshVolume(voxel_volume(corners, pitch), "voxel", pitch, open_meshes)
+    return _solids(rig, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)).mesh
 
 
 # --------------------------------------------------------------------------------------------
@@ -793,7 +848,7 @@ class VolumeQA:
     colliders: float
     """Sum of capsule volumes (overlaps counted twice), rig units cubed."""
     union: float
-    """Volume of the union of the capsules (voxel grid, :func:`capsule_union_volume`)."""
+    """Volume of the union of the capsules (voxel cells whose centre is in a capsule)."""
     mesh: MeshVolume
 
     @property
@@ -812,6 +867,9 @@ class PartQA:
     animation: ClipPart | None = None
     animation_clip: str | None = None
     """Worst clip (largest p90 over the sampled frames), its frame and figures."""
+    outside_mesh: float | None = None
+    """Share of the capsule's volume outside the mesh solid at bind pose (voxel estimate;
+    ``None`` when not measured or the capsule covers fewer than 27 voxels)."""
     severity: SeverityName = "ok"
     codes: list[str] = field(default_factory=list)
 
@@ -852,12 +910,15 @@ class QAResult:
 # --------------------------------------------------------------------------------------------
 
 
-def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float
+def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float, slack: float = 0.0
                   ) -> tuple[NDArray[np.float64], ...]:
-    """Per row of (f, m) distances: inside fraction, outside p50, p90, max (rig units)."""
+    """Per row of (f, m) distances: inside fraction, outside p50, p90, max (rig units).
+
+    A distance counts as inside up to ``radius * (1 + tolerance) + slack`` (``slack``: the
+    rounding of float32 skinning, so vertices exactly on the surface stay inside)."""
     d = np.sort(dist, axis=1).astype(np.float64)
     m = d.shape[1]
-    inside = (d <= radius * (1.0 + tolerance)).sum(axis=1) / m
+    inside = (d <= radius * (1.0 + tolerance) + slack).sum(axis=1) / m
     out = np.maximum(d - radius, 0.0)
 
     def pct(q: float) -> NDArray[np.float64]:
@@ -965,7 +1026,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
             if ov.rel > limit:
                 add(issue("QA_OVERLAP", f"part {names[i]}, part {names[k]}", part=names[i],
                           other=names[k], depth_rel=f"{ov.rel:.2f}", maximum=f"{limit:g}"),
-                    names[i], names[k])
+                    *_blamed(names[i], names[k], radii[i], radii[k]))
 
     # --- animation ----------------------------------------------------------------------------
     clips: list[ClipQA] = []
@@ -1003,7 +1064,8 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
             if ov.rel > limit and (a, b) not in at_bind:
                 add(issue("QA_ANIMATION_OVERLAP", f"part {a}, part {b}", part=a, other=b,
                           clip=ov.clip, frame=f"{ov.frame:g}", depth_rel=f"{ov.rel:.2f}",
-                          maximum=f"{limit:g}"), a, b)
+                          maximum=f"{limit:g}"),
+                    *_blamed(a, b, radii[names.index(a)], radii[names.index(b)]))
 
     # --- symmetry -----------------------------------------------------------------------------
     symmetry: list[Symmetry] = []
@@ -1046,16 +1108,20 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     # --- volume -------------------------------------------------------------------------------
     vol: VolumeQA | None = None
     if volume and fits and rig.meshes:
-        mv = mesh_volume(rig)
         start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
-        pitch = max(rig.height(), 1e-12) / VOXELS_ALONG_HEIGHT
-        vol = VolumeQA(float(capsule_volume(radii, lengths).sum()),
-                       capsule_union_volume(start, end, radii, pitch), mv)
+        solids = _solids(rig, start, end, radii)
+        mv = solids.mesh
+        vol = VolumeQA(float(capsule_volume(radii, lengths).sum()), solids.union, mv)
+        for pq, share in zip(parts, solids.outside, strict=True):
+            pq.outside_mesh = share
+            lim = cfg.of(pq.part)
+            if share is not None and share > lim.capsule_outside_mesh_max:
+                add(issue("QA_CAPSULE_OUTSIDE_MESH", f"part {pq.part}", part=pq.part,
+                          share=f"{share:.0%}", maximum=f"{lim.capsule_outside_mesh_max:.0%}"),
+                    pq.part)
         if mv.method == "voxel":
-            names_ = ", ".join(mv.open_meshes[:4]) + (", ..." if len(mv.open_meshes) > 4 else "")
-            why = (f"not closed: {names_}" if mv.open_meshes else "")
-            if len(rig.meshes) > 1:
-                why = f"{len(rig.meshes)} meshes (their union)" + (f"; {why}" if why else "")
+            why = (f"{len(rig.meshes)} meshes (their union)" if len(rig.meshes) > 1
+                   else f"mesh '{rig.meshes[0].name}' is not closed")
             add(issue("QA_VOLUME_ESTIMATED", "", why=why,
                       pitch=f"{mv.pitch * rig.meters_per_unit:.4g}"))
         if mv.volume > 0 and not base.volume_ratio_min <= vol.ratio <= base.volume_ratio_max:
@@ -1069,6 +1135,17 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
         pq.codes = list(dict.fromkeys(i.code for i in concerns.get(pq.part, [])
                                       if i.severity is not Severity.INFO))
     return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues)
+
+
+def _blamed(a: str, b: str, radius_a: float, radius_b: float) -> tuple[str, ...]:
+    """The collider an overlap counts against: the larger one (a capsule swallowing a
+    non-adjacent neighbour is usually the one that is too fat); both when the radii are
+    within 5 % of each other."""
+    if radius_a > 1.05 * radius_b:
+        return (a,)
+    if radius_b > 1.05 * radius_a:
+        return (b,)
+    return (a, b)
 
 
 def _spread(ratio: float | None) -> float:
@@ -1110,9 +1187,11 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         clip_parts: list[ClipPart] = []
         if blend is not None:
             skinned = blend.skin(world @ inv_bind)
+            # float32 rounding of the skinned points (~1e-7 of their magnitude, 16 ulps here).
+            slack = 1e-6 * float(np.abs(skinned).max(initial=0.0))
             for i in with_members:
                 dist = point_segment_distances(skinned[:, position[i]], start[:, i], end[:, i])
-                inside, p50, p90, mx = _outside_rows(dist, float(radii[i]), tolerance)
+                inside, p50, p90, mx = _outside_rows(dist, float(radii[i]), tolerance, slack)
                 worst = int(np.lexsort((mx, p90))[-1])
                 clip_parts.append(ClipPart(names[i], frames[worst], Outside(
                     float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),

@@ -1,0 +1,162 @@
+"""PNG previews written by fit_asset: files, sizes, content, and the severity colours."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from worker import preview
+from worker.core.synthetic import make_humanoid
+from worker.pipeline import FitRequest, fit_asset
+from worker.usd.skel import write_rig
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def shrunk(tmp_path_factory: pytest.TempPathFactory):
+    """The synthetic humanoid fitted with its LeftArm capsule at half the radius."""
+    folder = tmp_path_factory.mktemp("shrunk")
+    source = folder / "synth.usda"
+    write_rig(make_humanoid(frames=30).rig, source)
+    (folder / "synth.capfit.yaml").write_text(
+        "schema_version: 1\nparts:\n  LeftArm: {radius_scale: 0.5}\n")
+    out = folder / "out" / "synth"
+    return out, fit_asset(FitRequest(input_path=source, output_dir=out))
+
+
+def _image(path: Path) -> np.ndarray:
+    assert path.read_bytes()[:8] == PNG_SIGNATURE
+    with Image.open(path) as img:
+        img.verify()
+    with Image.open(path) as img:
+        assert img.mode == "RGB"
+        return np.asarray(img.convert("RGB")).astype(np.int64)
+
+
+def test_preview_files_exist_and_are_listed(shrunk) -> None:
+    out, result = shrunk
+    report = json.loads((out / "report.json").read_text())
+    listed = report["outputs"]["previews"]
+    assert set(listed) == {"front", "side", "frames"}
+    for key, name in preview.FILES.items():
+        assert listed[key] == str(out / name)
+        assert (out / name).is_file()
+    assert "preview_s" in report["timings"]
+    assert result.qa is not None
+
+
+def test_previews_have_the_expected_size_and_are_not_blank(shrunk) -> None:
+    out, _ = shrunk
+    for view in ("front", "side"):
+        pixels = _image(out / preview.FILES[view])
+        assert pixels.shape == (preview.PREVIEW_SIZE[1], preview.PREVIEW_SIZE[0], 3)
+        assert pixels.std() > 20
+        # The mesh covers a good part of the picture area, not a dot nor everything.
+        body = pixels[preview.HEADER:-preview.FOOTER]
+        not_background = (np.abs(body - np.array(preview.BACKGROUND)).sum(axis=2) > 30).mean()
+        assert 0.05 < not_background < 0.9, view
+    sheet = _image(out / preview.FILES["frames"])
+    width, height = preview.sheet_size(1)
+    assert sheet.shape == (height, width, 3)
+    # Each of the four tiles shows something, and the frames differ (the body moves).
+    tiles = [sheet[preview.HEADER + 20:, c * preview.TILE_SIZE[0]:(c + 1) * preview.TILE_SIZE[0]]
+             for c in range(preview.SHEET_COLUMNS)]
+    assert all(t.std() > 20 for t in tiles)
+    assert np.abs(tiles[0] - tiles[1]).mean() > 1
+
+
+def _near(pixels: np.ndarray, xy: np.ndarray, radius: int = 3) -> np.ndarray:
+    x, y = (round(float(v)) for v in xy)
+    return pixels[y - radius:y + radius + 1, x - radius:x + radius + 1].reshape(-1, 3)
+
+
+def _colour_distance(window: np.ndarray, colour: tuple[int, int, int]) -> float:
+    return float(np.linalg.norm(window - np.array(colour), axis=1).min())
+
+
+def test_shrunk_collider_is_drawn_in_the_warning_colour(shrunk) -> None:
+    out, result = shrunk
+    severities = result.qa.severities
+    assert severities["LeftArm"] == "warning"
+    assert severities["LeftElbow"] == "ok"
+    fits = {f.part: f for f in result.fits}
+    pixels = _image(out / preview.FILES["front"])
+    camera = preview.view_camera(result.rig, result.fits, "front")
+    for part, expected, other in (("LeftArm", "warning", "ok"), ("LeftElbow", "ok", "warning")):
+        fit = fits[part]
+        centre = fit.bind_transform[:3, 3]
+        # The outline crosses the shaft's middle one radius off the axis (perpendicular to the
+        # arm, i.e. along the up axis of this view).
+        edge = camera.project(centre + np.array([0.0, fit.radius, 0.0]))
+        window = _near(pixels, edge)
+        assert _colour_distance(window, preview.COLOURS[expected]) < 40, part
+        assert _colour_distance(window, preview.COLOURS[other]) > 60, part
+    # The translucent fill tints the middle of the capsule: amber has far more red than blue.
+    r, g, b = _near(pixels, camera.project(fits["LeftArm"].bind_transform[:3, 3]), 1).mean(axis=0)
+    assert r > b + 40 and r >= g
+
+
+def test_error_collider_is_drawn_red(tmp_path: Path) -> None:
+    rig = make_humanoid(frames=0).rig
+    from worker.core.fitting import fit_rig
+    from worker.pipeline import resolve_parts
+
+    parts, _, _ = resolve_parts(rig, FitRequest(Path("x.usda"), tmp_path))
+    fits, _ = fit_rig(rig, parts)
+    image = preview.render_view(rig, fits, {"RightKnee": "error"}, "front", "t")
+    pixels = np.asarray(image.convert("RGB")).astype(np.int64)
+    knee = next(f for f in fits if f.part == "RightKnee")
+    camera = preview.view_camera(rig, fits, "front")
+    edge = camera.project(knee.bind_transform[:3, 3] + np.array([knee.radius, 0.0, 0.0]))
+    assert _colour_distance(_near(pixels, edge), preview.COLOURS["error"]) < 40
+    assert image.size == preview.PREVIEW_SIZE
+
+
+def test_no_animation_no_contact_sheet(tmp_path: Path) -> None:
+    source = tmp_path / "still.usda"
+    write_rig(make_humanoid(frames=0).rig, source)
+    out = tmp_path / "out" / "still"
+    result = fit_asset(FitRequest(input_path=source, output_dir=out))
+    assert set(result.report.outputs.previews) == {"front", "side"}
+    assert not (out / preview.FILES["frames"]).exists()
+    off = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "off", previews=False))
+    assert off.report.outputs.previews == {}
+    assert not list((tmp_path / "off").glob("*.png"))
+
+
+def test_rasterizer_covers_triangles_and_keeps_the_nearest(tmp_path: Path) -> None:
+    view = preview.views("Y")["front"]
+    camera = preview.Camera(view, scale=10.0, cx=50.0, cy=50.0, mid_u=0.0, mid_v=0.0)
+    # A 4 x 4 square (two triangles) in the z = 0 plane: 40 x 40 pixels at scale 10.
+    square = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], dtype=float)
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    rgb, covered = preview.rasterize(camera, square, tris, (100, 100))
+    assert covered.sum() == 40 * 40
+    assert covered[50, 50] and not covered[5, 5]
+    # A second, tilted (so differently shaded) triangle in front of the square's centre.
+    front = np.array([[-1, -1, 1], [1, -1, 2], [0, 1, 1]], dtype=float)
+    both = np.concatenate([square, front])
+    rgb2, _ = preview.rasterize(camera, both, np.concatenate([tris, [[4, 5, 6]]]), (100, 100))
+    assert (rgb2[50, 50] != rgb[50, 50]).any()  # the nearer triangle wins at the centre
+    assert (rgb2[15, 15] == rgb[15, 15]).all()  # and only where it covers the square
+    # The same tilted triangle *behind* the square is hidden.
+    behind = both.copy()
+    behind[4:, 2] -= 5
+    rgb3, _ = preview.rasterize(camera, behind, np.concatenate([tris, [[4, 5, 6]]]), (100, 100))
+    assert (rgb3 == rgb).all()
+
+
+def test_stadium_outline_is_at_the_radius() -> None:
+    a, b = np.array([10.0, 10.0]), np.array([30.0, 20.0])
+    poly = np.array(preview.stadium(a, b, 5.0))
+    d = b - a
+    t = np.clip(((poly - a) @ d) / (d @ d), 0, 1)
+    dist = np.linalg.norm(poly - (a + t[:, None] * d), axis=1)
+    assert np.allclose(dist, 5.0)
+    circle = np.array(preview.stadium(a, a, 3.0))
+    assert np.allclose(np.linalg.norm(circle - a, axis=1), 3.0)

@@ -1,0 +1,423 @@
+"""Fit-quality metrics (worker/core/qa.py): known answers on the synthetic humanoid and on
+hand-built rigs, the geometry against brute force, and every collider of the real rigs."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import shared_rig, shared_rigs_with_suffix
+
+from worker.core import qa
+from worker.core.fitting import FitOptions, PartSpec, fit_rig
+from worker.core.precision import stored_animations
+from worker.core.rig import Animation, Mesh, Rig, build_skeleton
+from worker.core.skinning import skin_points
+from worker.core.synthetic import make_humanoid
+from worker.issues import Severity
+from worker.pipeline import FitRequest, load_normalized, resolve_parts
+from worker.profiles import parse_profile
+
+KEEP = FitOptions(keep_members=True)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return make_humanoid(frames=30)
+
+
+def _parts(rig: Rig, **changes: dict) -> list[PartSpec]:
+    parts, _, _ = resolve_parts(rig, FitRequest(Path("synthetic.usda"), Path("/nonexistent")))
+    return [replace(p, **changes.get(p.name, {})) for p in parts]
+
+
+def _evaluate(rig: Rig, parts: list[PartSpec], settings: qa.QASettings | None = None,
+              **kwargs) -> tuple[list, qa.QAResult]:
+    fits, _ = fit_rig(rig, parts, KEEP)
+    return fits, qa.evaluate(rig, fits, settings, **kwargs)
+
+
+def _codes(result: qa.QAResult, part: str) -> set[str]:
+    return {i.code for i in result.issues
+            if part in (i.args.get("part"), i.args.get("other"))}
+
+
+# --------------------------------------------------------------------------------------------
+# Known answers on the synthetic humanoid (cylinders of known radius, rigid weights)
+# --------------------------------------------------------------------------------------------
+
+
+def test_well_fitted_synthetic_rig_has_no_warnings(synthetic) -> None:
+    fits, result = _evaluate(synthetic.rig, _parts(synthetic.rig))
+    assert result.severity == "ok", [i.line() for i in result.issues]
+    assert [p.part for p in result.parts] == [f.part for f in fits]
+    assert all(p.severity == "ok" and p.codes == [] for p in result.parts)
+    # Mirrored parts of the symmetric rig: ratios exactly 1.
+    assert {s.left for s in result.symmetry} >= {"LeftArm", "LeftHips", "LeftFoot"}
+    for sym in result.symmetry:
+        assert sym.radius_ratio == pytest.approx(1.0, abs=1e-12)
+        assert sym.length_ratio == pytest.approx(1.0, abs=1e-12)
+
+
+def test_perfect_cylinder_limb_has_no_outside_distance(synthetic) -> None:
+    """The arm's own vertices lie exactly on a cylinder around the bone: with `cover` every
+    figure is ~0, at bind pose and on every sampled frame (the weights are rigid)."""
+    rig = synthetic.rig
+    parts = _parts(rig, LeftArm={"membership": "dominant", "radius_mode": "cover"},
+                   RightArm={"radius_mode": "cover"})
+    _, result = _evaluate(rig, parts)
+    by = {p.part: p for p in result.parts}
+    arm = by["LeftArm"]
+    radius = synthetic.radii["mixamorig:LeftArm"]
+    assert arm.bind.radius == pytest.approx(radius, rel=1e-12)
+    assert arm.bind.inside_fraction == 1.0
+    assert arm.bind.p90 == pytest.approx(0.0, abs=1e-12)
+    assert arm.bind.max == pytest.approx(0.0, abs=1e-12)
+    assert arm.animation is not None and arm.animation_clip == "Wave"
+    # float32 skinning: ~1e-6 relative noise on a rigid motion.
+    assert arm.animation.outside.max_rel < 1e-4
+    assert arm.animation.outside.inside_fraction == 1.0
+    # `any` membership + cover 0.95: the p90 is inside by construction.
+    assert by["RightArm"].bind.p90 == pytest.approx(0.0, abs=1e-12)
+    assert by["RightArm"].bind.inside_fraction >= 0.95
+
+
+def test_shrunk_radius_is_flagged(synthetic) -> None:
+    rig = synthetic.rig
+    _, result = _evaluate(rig, _parts(rig, LeftArm={"radius_scale": 0.5}))
+    by = {p.part: p for p in result.parts}
+    arm = by["LeftArm"]
+    assert arm.bind.inside_fraction == 0.0
+    # Head-bone vertices at r, capsule at r / 2: they stick out exactly one capsule radius.
+    assert arm.bind.p50_rel == pytest.approx(1.0, rel=1e-9)
+    assert {"QA_LOW_COVERAGE", "QA_OUTSIDE_FAR", "QA_ASYMMETRIC"} <= set(arm.codes)
+    assert "QA_CAPSULE_MISSES_PART" not in arm.codes
+    assert arm.severity == "warning"
+    assert by["RightArm"].severity == "warning"  # the mirror of an asymmetric pair
+    assert by["RightArm"].codes == ["QA_ASYMMETRIC"]
+    assert by["LeftElbow"].severity == "ok"
+    sym = next(s for s in result.symmetry if s.left == "LeftArm")
+    assert sym.radius_ratio == pytest.approx(0.5, rel=1e-12)
+
+
+def test_displaced_capsule_is_an_error(synthetic) -> None:
+    rig = synthetic.rig
+    _, result = _evaluate(rig, _parts(rig, LeftElbow={"offset": (0.0, 0.5, 0.0)}))
+    elbow = next(p for p in result.parts if p.part == "LeftElbow")
+    assert elbow.codes[0] == "QA_CAPSULE_MISSES_PART"
+    assert "QA_LOW_COVERAGE" not in elbow.codes  # the error says it all
+    assert elbow.severity == "error" and result.severity == "error"
+
+
+def test_fat_capsule_overlaps_and_sticks_out_of_the_mesh(synthetic) -> None:
+    rig = synthetic.rig
+    _, result = _evaluate(rig, _parts(rig, LeftHips={"radius_scale": 4.0}))
+    by = {p.part: p for p in result.parts}
+    overlap = next(i for i in result.issues if i.code == "QA_OVERLAP"
+                   and {i.args["part"], i.args["other"]} == {"LeftHips", "RightHips"})
+    assert float(overlap.args["depth_rel"]) > 1.5
+    # The overlap counts against the larger capsule only.
+    assert "QA_OVERLAP" in by["LeftHips"].codes and "QA_OVERLAP" not in by["RightHips"].codes
+    assert "QA_CAPSULE_OUTSIDE_MESH" in by["LeftHips"].codes
+    assert by["LeftHips"].outside_mesh is not None and by["LeftHips"].outside_mesh > 0.6
+    assert by["RightHips"].outside_mesh is not None and by["RightHips"].outside_mesh < 0.3
+    assert result.overlaps[0].rel == max(o.rel for o in result.overlaps)
+
+
+def test_missing_parts(synthetic) -> None:
+    rig = synthetic.rig
+    parts = [p for p in _parts(rig) if p.name not in ("RightHand", "Neck")]
+    _, result = _evaluate(rig, parts, requested=[p.name for p in parts] + ["Neck"],
+                          required=["Neck", "Head"], missing_reasons={"Neck": "FIT_NO_VERTICES"})
+    missing = {m.part: m for m in result.missing}
+    assert missing["Neck"].reason == "FIT_NO_VERTICES" and missing["Neck"].required
+    assert "mirror of LeftHand" in missing["RightHand"].reason
+    assert not missing["RightHand"].required
+    assert {i.args["part"] for i in result.issues if i.code == "QA_MISSING_PART"} == {
+        "Neck", "RightHand"}
+
+
+def test_profile_thresholds_apply(synthetic) -> None:
+    text = ("# type: Humanoid\n# qa.inside_fraction_min: 0.9\n# qa.LeftArm.inside_fraction_min: 0\n"
+            "Part Name,HeadBone,TailBone\nLeftArm,mixamorig:LeftArm,mixamorig:LeftForeArm\n"
+            "RightArm,mixamorig:RightArm,mixamorig:RightForeArm\n")
+    profile = parse_profile(text, "t", types={"Humanoid": ()})
+    assert profile.issues == ()
+    assert dict(profile.qa) == {"inside_fraction_min": 0.9, "LeftArm.inside_fraction_min": 0.0}
+    settings = qa.QASettings.from_pairs(profile.qa)
+    assert settings.of("RightArm").inside_fraction_min == 0.9
+    assert settings.of("LeftArm").inside_fraction_min == 0.0
+    rig = synthetic.rig
+    parts = [p for p in _parts(rig) if p.name in ("LeftArm", "RightArm")]
+    _, result = _evaluate(rig, parts, settings)
+    flagged = {i.args["part"] for i in result.issues if i.code == "QA_LOW_COVERAGE"}
+    assert flagged == {"RightArm"}
+
+
+@pytest.mark.parametrize(("line", "why"), [
+    ("# qa.inside_fraction_mni: 0.4", "unknown threshold"),
+    ("# qa.inside_fraction_min: 1.5", "fraction"),
+    ("# qa.volume_ratio_max: many", "not a number"),
+    ("# qa.Head.volume_ratio_max: 2", "per part"),
+    ("# qa.frames_per_clip: 0", "at least one frame"),
+])
+def test_bad_profile_thresholds_are_syntax_errors(line: str, why: str) -> None:
+    text = f"Part Name,HeadBone,TailBone\n{line}\nHead,Neck,Head\n"
+    profile = parse_profile(text, "t", "t.csv", types={})
+    assert [i.code for i in profile.issues] == ["PROFILE_SYNTAX"]
+    assert profile.issues[0].pointer == "line 2" and why in profile.issues[0].message
+    assert profile.qa == ()
+
+
+# --------------------------------------------------------------------------------------------
+# Animation on a hand-built rig: known motion, known answers
+# --------------------------------------------------------------------------------------------
+
+
+def _two_sticks(frames: int = 11) -> tuple[Rig, list[PartSpec]]:
+    """Two vertical sticks (roots A at x=0 and B at x=2, 1 unit long, radius 0.1 cylinders).
+    Over the clip, B slides onto A, and a third joint C (carrying half the weight of A's
+    vertices) moves 0.4 along +Z."""
+    names = ["A", "A_end", "B", "B_end", "C"]
+    parents = [-1, 0, -1, 2, -1]
+    pos = np.array([[0, 0, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0], [0, 0, 0]], dtype=float)
+    rest = np.tile(np.eye(4), (5, 1, 1))
+    for j, p in enumerate(parents):
+        rest[j, :3, 3] = pos[j] - (pos[p] if p >= 0 else 0)
+    skel, _, _ = build_skeleton(names, parents, rest, None)
+    theta = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = 0.1 * np.stack([np.cos(theta), np.zeros(16), np.sin(theta)], axis=1)
+    heights = np.linspace(0.1, 0.9, 9)
+    stick = (ring[None] + heights[:, None, None] * np.array([0, 1, 0])).reshape(-1, 3)
+    points = np.concatenate([stick, stick + np.array([2, 0, 0])])
+    n = len(stick)
+    idx = np.zeros((2 * n, 2), dtype=np.int32)
+    wts = np.zeros((2 * n, 2))
+    idx[:n] = [0, 4]
+    wts[:n] = [0.5, 0.5]
+    idx[n:, 0], wts[n:, 0] = 2, 1.0
+    mesh = Mesh("sticks", points, np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int32),
+                idx, wts)
+    t = np.linspace(0, 1, frames)
+    translations = np.repeat(rest[None, :, :3, 3], frames, axis=0)
+    translations[:, 2, 0] = 2 - 2 * t  # B slides onto A
+    translations[:, 4, 2] = 0.4 * t  # C drags half of A's vertices along +Z
+    rotations = np.tile([0.0, 0.0, 0.0, 1.0], (frames, 5, 1))
+    anim = Animation("slide", 10.0, 1.0, translations, rotations, np.ones((frames, 5, 3)))
+    rig = Rig(skel, [mesh], [anim], source_path="<sticks>")
+    parts = [PartSpec("A", 0, 1, radius_mode="max"), PartSpec("B", 2, 3, radius_mode="max")]
+    return rig, parts
+
+
+def test_animation_overlap_and_drift_on_known_motion() -> None:
+    rig, parts = _two_sticks()
+    settings = qa.QASettings(replace(qa.QAThresholds(), animation_overlap_rel_max=1.0))
+    fits, result = _evaluate(rig, parts, settings, animations=rig.animations, volume=False)
+    assert [f.radius for f in fits] == pytest.approx([0.1, 0.1])
+    assert result.overlaps == []  # 2 apart at bind
+    (clip,) = result.clips
+    assert clip.sampled_frames == [1.0 + k for k in range(11)]
+    # Last frame: B coincides with A -> depth = r + r, relative 2.
+    worst = clip.worst_overlap
+    assert worst is not None and (worst.a, worst.b) == ("A", "B")
+    assert worst.frame == 11.0 and worst.rel == pytest.approx(2.0, abs=1e-6)
+    assert worst.depth == pytest.approx(0.2, abs=1e-6)
+    assert any(i.code == "QA_ANIMATION_OVERLAP" for i in result.issues)
+    # A's vertices move 0.2 along +Z (half of C's 0.4) while A's capsule stays: on the last
+    # frame the ring point farthest along +Z is 0.3 from the axis, 0.2 = 2 radii outside.
+    a = next(p for p in result.parts if p.part == "A")
+    assert a.animation is not None and a.animation.frame == 11.0
+    assert a.animation.outside.max == pytest.approx(0.2, abs=1e-5)
+    assert a.animation.outside.inside_fraction < 0.5
+    assert "QA_ANIMATION_OUTSIDE" in a.codes
+    b = next(p for p in result.parts if p.part == "B")
+    assert b.animation is not None and b.animation.outside.max < 1e-5  # B is rigid
+
+
+def test_blend_matrix_matches_skin_points(synthetic) -> None:
+    rig = make_humanoid(blend=0.4, frames=12).rig
+    anim = rig.animations[0]
+    world = anim.world_matrices(rig.skeleton.parents)
+    mesh = rig.meshes[0]
+    got = qa.skin_points_batch(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
+                               world @ np.linalg.inv(rig.skeleton.bind_world))
+    for f in (0, 5, 11):
+        ref = skin_points(mesh, rig.skeleton, world[f])
+        assert np.abs(got[f] - ref).max() < 1e-12
+    f32 = qa.BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
+                         np.float32).skin(world @ np.linalg.inv(rig.skeleton.bind_world))
+    assert np.abs(f32 - got).max() < 1e-5 * rig.height()
+
+
+def test_collider_transforms_match_the_usd_writer(synthetic) -> None:
+    from worker.usd.colliders import collider_world_transforms
+
+    rig = synthetic.rig
+    fits, _ = fit_rig(rig, _parts(rig))
+    anim = stored_animations(rig)[0]
+    world = anim.world_matrices(rig.skeleton.parents)
+    assert np.array_equal(qa.collider_transforms(rig, fits, world),
+                          collider_world_transforms(rig.skeleton, fits, anim))
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _brute_segment_distance(p0, p1, q0, q1, n: int = 801) -> float:
+    s = np.linspace(0, 1, n)
+    a = p0 + s[:, None] * (p1 - p0)
+    b = q0 + s[:, None] * (q1 - q0)
+    # Refine: distance of each sample of one segment to the other segment, exactly.
+    def point_seg(pts, u, v):
+        d = v - u
+        t = np.clip((pts - u) @ d / max(d @ d, 1e-300), 0, 1)
+        return np.linalg.norm(pts - u - t[:, None] * d, axis=1).min()
+    return min(point_seg(a, q0, q1), point_seg(b, p0, p1))
+
+
+def test_segment_segment_distance_against_brute_force() -> None:
+    rng = np.random.default_rng(7)
+    cases = [rng.normal(size=(4, 3)) for _ in range(200)]
+    base = rng.normal(size=3)
+    d = rng.normal(size=3)
+    cases += [
+        np.array([base, base + d, base + np.array([1, 0, 0]), base + np.array([1, 0, 0]) + d]),  # parallel
+        np.array([base, base + d, base + 0.5 * d, base + 2 * d]),  # collinear, overlapping
+        # a point against a segment
+        np.array([base, base, base + np.array([0, 1, 0]), base + np.array([1, 1, 0])]),
+        # the other one a point; then two points
+        np.array([base, base + d, base + np.array([0, 0, 3]), base + np.array([0, 0, 3])]),
+        np.array([base, base, base + np.array([3, 4, 0]), base + np.array([3, 4, 0])]),
+    ]
+    got = qa.segment_segment_distance(*np.stack(cases).transpose(1, 0, 2))
+    for case, value in zip(cases, got, strict=True):
+        ref = _brute_segment_distance(*case)
+        # The brute force samples one segment: it is an upper bound, close to exact.
+        assert value <= ref + 1e-12
+        assert value == pytest.approx(ref, abs=2e-3 * np.abs(case).max())
+    assert got[-1] == pytest.approx(5.0)
+
+
+def test_adjacency_definition(synthetic) -> None:
+    rig = synthetic.rig
+    fits, _ = fit_rig(rig, _parts(rig))
+    names = [f.part for f in fits]
+    adj = qa.adjacency(fits, rig.skeleton.parents)
+
+    def adjacent(a: str, b: str) -> bool:
+        return bool(adj[names.index(a), names.index(b)])
+
+    assert adjacent("Spine", "Neck")  # share Spine2
+    assert adjacent("LeftArm", "LeftElbow")  # share LeftForeArm
+    assert adjacent("LeftShoulder", "Spine")  # LeftShoulder's parent Spine2 ends Spine
+    assert adjacent("Spine", "Hips")
+    assert adjacent("LeftShoulder", "Neck")  # Spine2 heads Neck
+    assert not adjacent("LeftHips", "RightHips")  # siblings under Hips
+    assert not adjacent("Head", "LeftShoulder")  # Neck and LeftShoulder: siblings
+    assert not adjacent("LeftArm", "Spine")  # two joints apart
+    assert adjacent("LeftHand", "LeftArm")  # LeftArm's tail LeftForeArm is LeftHand's parent
+    assert not adjacent("LeftHand", "LeftShoulder")
+    pairs = qa.non_adjacent_pairs(fits, rig.skeleton.parents)
+    assert len(pairs) == int((~adj).sum()) // 2
+    assert (pairs[:, 0] < pairs[:, 1]).all()
+
+
+def test_mirror_names() -> None:
+    assert qa.mirror_name("LeftArm") == "RightArm"
+    assert qa.mirror_name("HindRightPaw") == "HindLeftPaw"
+    assert qa.mirror_name("thigh_l") == "thigh_r"
+    assert qa.mirror_name("Leg.R") == "Leg.L"
+    assert qa.mirror_name("Head") is None and qa.mirror_name("LLeg") is None
+    assert qa.is_left("FrontLeftFoot") and not qa.is_left("clavicle_r")
+
+
+def test_frame_sampling() -> None:
+    assert qa.sample_frames(10, 24).tolist() == list(range(10))
+    picked = qa.sample_frames(547, 24)
+    assert len(picked) == 24 and picked[0] == 0 and picked[-1] == 546
+    assert np.all(np.diff(picked) > 0)
+    assert qa.frame_budget([33, 29, 36, 6], 24, 1000) == [24, 24, 24, 6]
+    budget = qa.frame_budget([33, 29, 36, 6, 2], 24, 40)
+    assert sum(budget) <= 40 and min(budget) >= 1
+
+
+def test_voxel_volume_of_closed_and_open_solids() -> None:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    exact = 4 / 3 * np.pi
+    assert qa.voxel_volume(sphere.vertices[sphere.faces], 2 / 96) == pytest.approx(exact, rel=0.03)
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    corners = box.vertices[box.faces]
+    open_box = corners[np.abs(box.face_normals[:, 2] - 1) > 1e-9]  # the top removed
+    assert len(open_box) == len(corners) - 2
+    for soup in (corners, open_box):
+        assert qa.voxel_volume(soup, 3 / 96) == pytest.approx(6.0, rel=0.05)
+    assert qa.capsule_volume(1.0, 2.0) == pytest.approx(2 * np.pi + 4 / 3 * np.pi)
+
+
+def test_mesh_volume_exact_for_one_closed_mesh() -> None:
+    import trimesh
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    skel, _, _ = build_skeleton(["root"], [-1], np.eye(4)[None], None)
+    # Split every face's vertices (as exporters do along seams): still closed after welding.
+    pts = box.vertices[box.faces].reshape(-1, 3)
+    mesh = Mesh("box", pts, np.full(len(box.faces), 3, dtype=np.int32),
+                np.arange(len(pts), dtype=np.int32), np.zeros((len(pts), 1), dtype=np.int32),
+                np.ones((len(pts), 1)))
+    volume = qa.mesh_volume(Rig(skel, [mesh]))
+    assert volume.method == "exact" and volume.volume == pytest.approx(6.0, rel=1e-9)
+    opened = replace(mesh, face_vertex_counts=mesh.face_vertex_counts[:-2],
+                     face_vertex_indices=mesh.face_vertex_indices[:-6])
+    estimate = qa.mesh_volume(Rig(skel, [opened]))
+    assert estimate.method == "voxel" and estimate.open_meshes == ["box"]
+    assert estimate.volume == pytest.approx(6.0, rel=0.06)
+
+
+# --------------------------------------------------------------------------------------------
+# Real rigs: every collider gets its metrics
+# --------------------------------------------------------------------------------------------
+
+RIGS = shared_rigs_with_suffix(".fbx", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".usdz")
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("name", RIGS)
+def test_metrics_for_every_collider_of_real_rigs(name: str) -> None:
+    from worker.issues import CapfitError
+
+    rig = load_normalized(shared_rig(name))
+    try:
+        parts, _, _ = resolve_parts(rig, FitRequest(Path(name), Path("/nonexistent")))
+    except CapfitError as err:
+        if err.code == "PROFILE_NO_MATCH":
+            pytest.skip(f"{name}: no profile matches")
+        raise
+    fits, _ = fit_rig(rig, parts, KEEP)
+    if not fits:
+        pytest.skip(f"{name}: nothing fitted")
+    result = qa.evaluate(rig, fits, requested=[p.name for p in parts])
+    assert [p.part for p in result.parts] == [f.part for f in fits]
+    sampled = sum(len(c.sampled_frames) for c in result.clips)
+    assert sampled <= qa.QAThresholds().max_frames + len(rig.animations)
+    for part, fit in zip(result.parts, fits, strict=True):
+        assert part.vertex_count == fit.vertex_count > 0
+        figures = part.bind
+        assert 0.0 <= figures.inside_fraction <= 1.0
+        assert 0.0 <= figures.p50 <= figures.p90 <= figures.max < np.inf
+        assert part.severity in ("ok", "warning", "error")
+        if rig.animations:
+            assert part.animation is not None, part.part
+            assert np.isfinite(part.animation.outside.p90_rel)
+    for clip in result.clips:
+        assert {c.part for c in clip.parts} == {f.part for f in fits}
+        assert 1 <= len(clip.sampled_frames) <= qa.QAThresholds().frames_per_clip
+    assert result.volume is not None and result.volume.mesh.volume > 0
+    assert result.volume.union > 0 and np.isfinite(result.volume.ratio)
+    for item in result.issues:
+        assert item.code.startswith("QA_") and item.severity in Severity
