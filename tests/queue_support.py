@@ -120,10 +120,12 @@ class Service:
         self.env = env
         self.log = log
         self.proc: subprocess.Popen[bytes] | None = None
+        self.log_offset = 0
 
     def start(self) -> Service:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log.open("ab")
+        self.log_offset = handle.tell()  # what this run writes comes after
         self.proc = subprocess.Popen([CAPFIT, *self.args], env=self.env, stdout=handle,
                                      stderr=subprocess.STDOUT, start_new_session=True)
         return self
@@ -147,6 +149,16 @@ class Service:
         self.proc = None
 
 
+def stop_all(services: list[Service]) -> None:
+    """SIGTERM every service at once, then wait for each (warm shutdowns overlap)."""
+    for service in services:
+        if service.alive():
+            assert service.proc is not None
+            service.proc.send_signal(signal.SIGTERM)
+    for service in services:
+        service.stop()
+
+
 class Worker(Service):
     def __init__(self, env: dict[str, str], name: str, log: Path, concurrency: int = 1) -> None:
         super().__init__(["worker", "-c", str(concurrency), "-n", f"{name}@%h", "-l", "INFO"],
@@ -154,11 +166,9 @@ class Worker(Service):
         self.name = name
 
     def wait_ready(self, timeout: float = 60.0) -> Worker:
-        start = self.log.stat().st_size if self.log.exists() else 0
-
         def ready() -> bool:
             assert self.alive(), f"worker {self.name} exited:\n{self.text()[-3000:]}"
-            return " ready." in self.text()[start:]
+            return " ready." in self.text()[self.log_offset:]
 
         wait_for(ready, timeout, what=f"worker {self.name}")
         return self

@@ -22,6 +22,7 @@ from queue_support import (
     flush_db,
     free_port,
     redis_url,
+    stop_all,
     synthetic,
     wait_for,
 )
@@ -171,7 +172,7 @@ def test_uploads_are_checked_for_size_and_type_before_queueing(client: TestClien
                                headers=AUTH), 415, "IMPORT_UNSUPPORTED_FORMAT")
     doc = assert_problem(client.post("/v1/checkins", files={"file": ("fake.glb", b"{}" * 50)},
                                      headers=AUTH), 415, "IMPORT_FORMAT_MISMATCH")
-    assert "binary glTF" in doc["detail"]
+    assert "binary glTF" in doc["detail"] and doc["issues"][0]["file"] == "fake.glb"
     assert_problem(client.post("/v1/checkins", files={"file": ("fake.fbx", b"PK\x03\x04zip")},
                                headers=AUTH), 415, "IMPORT_FORMAT_MISMATCH")
     assert_problem(client.post("/v1/checkins", files={"file": ("empty.usda", b"")},
@@ -300,12 +301,11 @@ def live(area: dict[str, Any]) -> Iterator[ApiServer]:
         worker.wait_ready()
         yield server.wait_ready()
     finally:
-        server.stop()
-        worker.stop()
+        stop_all([server, worker])
 
 
 def test_real_server_status_follows_the_worker(live: ApiServer, area: dict[str, Any]) -> None:
-    slow = synthetic(area["assets"], "api_slow", ".usdc", frames=12000, sides=16)
+    slow = synthetic(area["assets"], "api_slow", ".usdc", frames=6000, sides=16)
     r = httpx.post(live.url + "/v1/jobs", json={"input": str(slow), "profile": "auto"},
                    headers=AUTH)
     assert r.status_code == 202, r.text

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import signal
+import subprocess
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -16,12 +17,14 @@ from pathlib import Path
 import pytest
 from conftest import SHARED_RIGS, shared_rig
 from queue_support import (
+    CAPFIT,
     RedisServer,
     Worker,
     assert_same_asset,
     cli_fit,
     flush_db,
     redis_url,
+    stop_all,
     synthetic,
     wait_for,
 )
@@ -105,8 +108,7 @@ def pair(qenv: Env) -> Iterator[list[Worker]]:
     try:
         yield [w.wait_ready() for w in workers]
     finally:
-        for w in workers:
-            w.stop()
+        stop_all(workers)
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +121,9 @@ def solo(qenv: Env) -> Iterator[Worker]:
 
 
 def _slow_rig(qenv: Env) -> Path:
-    # 12000 frames: reading and writing the animation takes ~1 s each, long enough to kill
+    # 6000 frames: reading and writing the animation take ~0.5 s each, long enough to kill
     # the pool process reliably in the middle of the write.
-    return synthetic(qenv.assets, "slow_walker", ".usdc", frames=12000, sides=16)
+    return synthetic(qenv.assets, "slow_walker", ".usdc", frames=6000, sides=16)
 
 
 # --------------------------------------------------------------------------------------------
@@ -192,7 +194,7 @@ def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Wor
         s = client.get(job.id)
         return s if s.state is JobState.RUNNING and s.progress.stage == "write" else None
 
-    running = wait_for(writing, 60, interval=0.005, what="the job to reach the write stage")
+    running = wait_for(writing, 60, interval=0.01, what="the job to reach the write stage")
     victim = running.worker_pid
     assert victim in solo.pool_pids()
     os.kill(victim, signal.SIGKILL)
@@ -346,7 +348,7 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
         remount(healthy)
         final = client.wait(job.id, 60)
         assert final.state is JobState.SUCCEEDED and final.retries >= 1, final.issues
-        assert Path(final.output.root_layer).is_relative_to(mount / "out")
+        assert Path(final.output.root_layer).is_relative_to(healthy / "out")  # resolved
 
         remount(broken)
         doomed = client.wait(client.submit(synthetic(qenv.assets, "flaky_two")).status.id, 90)
@@ -360,7 +362,7 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
 
 def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
     worker = qenv.worker("limited", "q-limited", CAPFIT_JOB_SOFT_LIMIT="1.5",
-                         CAPFIT_JOB_HARD_LIMIT="20").start()
+                         CAPFIT_JOB_HARD_LIMIT="20", CAPFIT_MAX_TASKS_PER_CHILD="1").start()
     try:
         worker.wait_ready()
         client = Client(qenv.settings("q-limited"))
@@ -370,6 +372,8 @@ def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
         assert not list(slow.output_dir(qenv.out).parent.glob(".*tmp-*")), "temp folder left"
         quick = client.wait(client.submit(synthetic(qenv.assets, "quick_one")).status.id)
         assert quick.state is JobState.SUCCEEDED
+        # CAPFIT_MAX_TASKS_PER_CHILD=1: every job gets a fresh pool process.
+        assert quick.worker_pid != slow.worker_pid
     finally:
         worker.stop()
 
@@ -419,8 +423,10 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
         # A folder fitted elsewhere (report, no record) gets a synthesized record.
         elsewhere = cli_fit(synthetic(qenv.assets, "fitted_elsewhere"),
                             qenv.root / "aof-out" / "fitted_elsewhere")
-        report = jobs.rebuild_index(settings, client.store)
-        assert report.synthesized == 1 and report.errors == []
+        reindex = subprocess.run([CAPFIT, "reindex"], env=qenv.env("q-aof", **env),
+                                 capture_output=True, text=True, timeout=60)
+        assert reindex.returncode == 0, reindex.stderr
+        assert "synthesized 1," in reindex.stdout and "errors 0" in reindex.stdout
         found, _ = client.store.list_jobs(asset="fitted_elsewhere")
         assert found[0].output is not None and found[0].output.folder == str(elsewhere)
     finally:
@@ -429,10 +435,6 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
 
 def test_watch_submits_each_file_once_when_complete(qenv: Env) -> None:
     """``capfit watch`` (straight to the broker; no worker on its queue: the jobs stay queued)."""
-    import subprocess
-
-    from queue_support import CAPFIT
-
     drop = qenv.root / "drop"
     drop.mkdir()
     env = qenv.env("q-watch", CAPFIT_ASSET_ROOTS=f"{qenv.assets}:{drop}")

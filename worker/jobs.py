@@ -903,6 +903,7 @@ def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
     settings, store = ctx.settings, ctx.store
     lost_box: list[int] = []
     stamp = now_iso()
+    began = time.monotonic()
 
     def start(s: JobStatus) -> JobStatus | None:
         if s.state in TERMINAL_STATES:
@@ -934,21 +935,32 @@ def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
         return fail(issue("JOB_WORKER_LOST", count=lost))
     try:
         return _fit(status, ctx)
-    except TransientJobError:
-        raise
-    except ctx.timeout_errors:
-        return fail(issue("JOB_TIMEOUT", seconds=round(settings.soft_time_limit, 1)))
-    except CapfitError as err:
-        if err.code in TRANSIENT_CODES:
-            raise TransientJobError(err.issue) from None
-        return fail(err.issue)
-    except redis.RedisError:
-        raise
-    except OSError as err:
-        raise TransientJobError(issue("JOB_STORAGE", file=getattr(err, "filename", "") or "",
-                                      detail=f"{type(err).__name__}: {err}")) from None
-    except Exception as err:  # a bug: coded, not retried
-        return fail(issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"))
+    except Exception as err:
+        if _timed_out(err, began, settings, ctx):
+            # The soft limit can strike anywhere, also inside a library that re-raises it
+            # as its own error (a Redis call, a file write): it is a timeout, not a retry.
+            return fail(issue("JOB_TIMEOUT", seconds=round(settings.soft_time_limit, 1)))
+        if isinstance(err, TransientJobError | redis.RedisError):
+            raise
+        if isinstance(err, CapfitError):
+            if err.code in TRANSIENT_CODES:
+                raise TransientJobError(err.issue) from None
+            return fail(err.issue)
+        if isinstance(err, OSError):
+            raise TransientJobError(issue("JOB_STORAGE", file=getattr(err, "filename", "") or "",
+                                          detail=f"{type(err).__name__}: {err}")) from None
+        return fail(issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"))  # a bug
+
+
+def _timed_out(err: BaseException, began: float, settings: Settings, ctx: RunContext) -> bool:
+    seen: set[int] = set()
+    link: BaseException | None = err
+    while link is not None and id(link) not in seen:
+        if ctx.timeout_errors and isinstance(link, ctx.timeout_errors):
+            return True
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return bool(ctx.timeout_errors) and time.monotonic() - began >= settings.soft_time_limit
 
 
 def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:

@@ -387,10 +387,11 @@ def _store_upload(upload: UploadFile, settings: Settings) -> tuple[Path, bool]:
         raise CapfitError("JOB_STORAGE", detail=f"{type(err).__name__}: {err}") from None
     try:
         jobs.sniff_format(final)
-    except CapfitError:
+    except CapfitError as err:
         if fresh:
             _remove_upload(final)
-        raise
+        # Name the file as the client sent it, not where the server keeps it.
+        raise CapfitError(err.code, "file", name, **err.issue.args) from None
     return final, fresh
 
 

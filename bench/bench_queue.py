@@ -1,0 +1,237 @@
+"""Queue benchmark: overhead, 1- vs 2-worker throughput, worker RSS over many jobs.
+
+Runs a private redis-server and real ``capfit worker`` processes (nothing is mocked):
+
+- **overhead**: jobs one at a time on one idle worker; "submit -> start" is the job's
+  ``started_at - created_at`` (message hop, reservation, the worker's start record), "end ->
+  visible" is when a client polling every 2 ms first sees the final state, minus the
+  worker's ``finished_at``. Median and p95.
+- **throughput**: the same batch of jobs on 1 worker process, then on 2 (fresh Redis database
+  and output root each time, so nothing is deduplicated); wall time from the first submission
+  to the last result. Target: 2 workers >= 1.7x on 2 cores.
+- **RSS**: resident memory of one worker (main process + pool process, read from /proc after
+  every job) over N distinct jobs, a quarter of them real FBX files. Target: flat within 10 %
+  (after warm-up: the first pool process imports USD on its first job).
+
+Writes the ``queue`` section of BENCHMARKS.md. Usage: ``python bench/bench_queue.py
+[--jobs 100] [--batch 24] [--overhead 40]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _report import SHARED_RIGS, machine, table, update_section
+from queue_support import RedisServer, Worker, children_of, flush_db, synthetic
+
+from worker import jobs
+from worker.celery_app import enqueuer, make_celery
+from worker.config import load_settings
+from worker.jobs import JobRequest, JobState, JobStore
+
+
+def p95(values: list[float]) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(0.95 * (len(ordered) - 1)))]
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+class Bench:
+    def __init__(self, root: Path, redis_url: str) -> None:
+        self.root = root
+        self.redis_url = redis_url
+        self.assets = root / "assets"
+        self.assets.mkdir(exist_ok=True)
+        self.run = 0
+
+    def env(self, db: int, out: Path) -> dict[str, str]:
+        env = {**os.environ, "CAPFIT_BROKER_URL": f"{self.redis_url}/{db}",
+               "CAPFIT_OUTPUT_ROOT": str(out), "CAPFIT_ASSET_ROOTS": f"{self.assets}:{SHARED_RIGS}",
+               "CAPFIT_QUEUE": "bench"}
+        for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
+            env.pop(key, None)
+        return env
+
+    def fresh(self, workers: int) -> tuple[list[Worker], Any, JobStore, Any]:
+        """Workers on a fresh database and output root."""
+        self.run += 1
+        db, out = self.run, self.root / f"out{self.run}"
+        flush_db(f"{self.redis_url}/{db}")
+        env = self.env(db, out)
+        started = [Worker(env, f"bench{self.run}-{i}", self.root / "logs" / f"w{self.run}-{i}.log"
+                          ).start() for i in range(workers)]
+        for w in started:
+            w.wait_ready()
+        settings = load_settings(env)
+        store = JobStore.from_url(settings.store_url)
+        return started, settings, store, enqueuer(make_celery(settings), settings)
+
+    @staticmethod
+    def submit(settings: Any, store: JobStore, enqueue: Any, path: Path,
+               **fields: Any) -> jobs.JobStatus:
+        request = JobRequest.model_validate({"input": str(path), **fields})
+        return jobs.submit(request, settings, store, enqueue, source="cli").status
+
+    @staticmethod
+    def wait(store: JobStore, job_id: str, interval: float = 0.002) -> tuple[jobs.JobStatus, float]:
+        while True:
+            status = store.get(job_id)
+            if status is not None and status.state in jobs.TERMINAL_STATES:
+                return status, time.time()
+            time.sleep(interval)
+
+
+def _stamp(iso: str | None) -> float:
+    from datetime import datetime
+
+    assert iso is not None
+    return datetime.fromisoformat(iso).timestamp()
+
+
+def overhead(bench: Bench, count: int) -> dict[str, float]:
+    workers, settings, store, enqueue = bench.fresh(1)
+    try:
+        small = [synthetic(bench.assets, f"ovh_{i:03d}", scale=1.0 + i / 1000, frames=5)
+                 for i in range(count + 3)]
+        for path in small[:3]:  # warm-up: the pool process imports USD on its first job
+            bench.wait(store, bench.submit(settings, store, enqueue, path).id)
+        to_start, to_visible, total = [], [], []
+        for path in small[3:]:
+            t0 = time.time()
+            job = bench.submit(settings, store, enqueue, path)
+            final, seen = bench.wait(store, job.id)
+            assert final.state is JobState.SUCCEEDED, final.issues
+            to_start.append(_stamp(final.started_at) - _stamp(final.created_at))
+            to_visible.append(seen - _stamp(final.finished_at))
+            total.append(seen - t0)
+    finally:
+        for w in workers:
+            w.stop()
+    return {"start_med": statistics.median(to_start), "start_p95": p95(to_start),
+            "visible_med": statistics.median(to_visible), "visible_p95": p95(to_visible),
+            "roundtrip_med": statistics.median(total)}
+
+
+def throughput(bench: Bench, batch: int) -> dict[str, float]:
+    inputs = [synthetic(bench.assets, f"tp_{i:03d}", scale=1.0 + i / 1000, ring_factor=3,
+                        frames=240) for i in range(batch)]
+    result = {}
+    for count in (1, 2):
+        workers, settings, store, enqueue = bench.fresh(count)
+        try:
+            warm = synthetic(bench.assets, f"tp_warm_{count}", frames=5)
+            bench.wait(store, bench.submit(settings, store, enqueue, warm).id)
+            if count == 2:
+                warm2 = synthetic(bench.assets, "tp_warm_2b", frames=5, scale=0.9)
+                bench.wait(store, bench.submit(settings, store, enqueue, warm2).id)
+            t0 = time.perf_counter()
+            submitted = [bench.submit(settings, store, enqueue, p) for p in inputs]
+            finals = [bench.wait(store, j.id, 0.01)[0] for j in submitted]
+            wall = time.perf_counter() - t0
+            assert all(f.state is JobState.SUCCEEDED for f in finals)
+            result[f"wall_{count}"] = wall
+            result[f"fit_{count}"] = statistics.median(f.durations.pipeline_s or 0 for f in finals)
+        finally:
+            for w in workers:
+                w.stop()
+    result["ratio"] = result["wall_1"] / result["wall_2"]
+    return result
+
+
+def rss(bench: Bench, count: int) -> dict[str, Any]:
+    workers, settings, store, enqueue = bench.fresh(1)
+    (worker,) = workers
+    assert worker.proc is not None
+    fbx = [SHARED_RIGS / n for n in ("ufbx_maya_kenney_character_7700_binary.fbx",
+                                      "quaternius_AnimatedHuman.fbx", "mixamo_ybot.fbx")
+           if (SHARED_RIGS / n).exists()]
+    samples: list[int] = []
+    recycled = 0
+    try:
+        pool_before = children_of(worker.proc.pid)
+        for i in range(count):
+            if fbx and i % 4 == 3:  # a real FBX; options differ so that no job is a duplicate
+                path, fields = fbx[i % len(fbx)], {"options": {"max_influences": 1 + i // 4}}
+            else:
+                path, fields = synthetic(bench.assets, f"rss_{i:03d}", scale=1.0 + i / 1000,
+                                         frames=30), {}
+            final, _ = bench.wait(store, bench.submit(settings, store, enqueue, path,
+                                                      **fields).id)
+            assert final.state is JobState.SUCCEEDED, (path, final.issues)
+            pool = children_of(worker.proc.pid)
+            if pool != pool_before:
+                recycled += 1
+                pool_before = pool
+            samples.append(rss_kib(worker.proc.pid) + sum(rss_kib(p) for p in pool))
+    finally:
+        worker.stop()
+    warm = samples[count // 10:]
+    low, high = min(warm), max(warm)
+    first, last = statistics.median(warm[: len(warm) // 4]), statistics.median(
+        warm[-(len(warm) // 4):])
+    return {"samples": samples, "min": low, "max": high, "spread": (high - low) / low,
+            "drift": (last - first) / first, "recycled": recycled}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--jobs", type=int, default=100, help="jobs for the RSS run")
+    parser.add_argument("--batch", type=int, default=24, help="jobs for the throughput run")
+    parser.add_argument("--overhead", type=int, default=40, help="jobs for the overhead run")
+    parser.add_argument("--no-write", action="store_true", help="do not touch BENCHMARKS.md")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
+        root = Path(tmp)
+        server = RedisServer(root / "redis").start()
+        try:
+            bench = Bench(root, server.url)
+            o = overhead(bench, args.overhead)
+            t = throughput(bench, args.batch)
+            r = rss(bench, args.jobs)
+        finally:
+            server.stop()
+
+    rows = [
+        ["submit -> start (median / p95)", f"{o['start_med'] * 1000:.1f} / "
+         f"{o['start_p95'] * 1000:.1f} ms", f"{args.overhead} jobs, one at a time, idle worker"],
+        ["end -> status visible (median / p95)", f"{o['visible_med'] * 1000:.1f} / "
+         f"{o['visible_p95'] * 1000:.1f} ms", "client polling every 2 ms"],
+        ["submit -> final state seen, small rig (median)", f"{o['roundtrip_med'] * 1000:.0f} ms",
+         "includes the fit"],
+        ["batch wall time, 1 worker", f"{t['wall_1']:.2f} s",
+         f"{args.batch} jobs, median fit {t['fit_1']:.2f} s"],
+        ["batch wall time, 2 workers", f"{t['wall_2']:.2f} s",
+         f"median fit {t['fit_2']:.2f} s"],
+        ["throughput 2 workers / 1 worker", f"{t['ratio']:.2f}x", "target >= 1.7x on 2 cores"],
+        [f"worker RSS over {args.jobs} jobs (after warm-up)",
+         f"{r['min'] / 1024:.0f}-{r['max'] / 1024:.0f} MiB",
+         f"spread {r['spread']:.1%}, drift first->last quarter {r['drift']:+.1%}; "
+         f"pool process replaced {r['recycled']}x (max tasks per child); target flat within 10 %"],
+    ]
+    text = table(["measure", "value", "notes"], rows)
+    print(text)
+    if not args.no_write:
+        update_section("queue", "## Queue (Celery + Redis)\n\n"
+                       f"`bench/bench_queue.py` on {machine()}, a private redis-server and real "
+                       "`capfit worker` processes (concurrency 1 each; synthetic rigs, a quarter "
+                       "of the RSS run real FBX files).\n\n" + text + "\n")
+
+
+if __name__ == "__main__":
+    main()
