@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, check against a rig.")
+profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, check against a rig, "
+                           "Excel templates for planners, export to CSV.")
 
 
 @profiles_app.command("list")
@@ -53,6 +54,82 @@ def check_command(
         issues = [*notes, *match.issues]
         print_issues(issues, show_info=verbose or profile == "auto")
         out_console.print(f"{chosen.name}: {match.summary()}", markup=False)
+        return EXIT_ERROR if has_errors(issues) else 0
+
+    run_guarded(body)
+
+
+@profiles_app.command("template")
+def template_command(
+    rig: Annotated[Path, typer.Option("--rig", help="Rig whose bone names fill the drop-downs")],
+    character_type: Annotated[str, typer.Option("--type", help="Character type (types.csv): "
+                                                "its required parts get rows")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Workbook to write (.xlsx)")],
+) -> None:
+    """Write an Excel profile workbook for planners: Editor sheet (parts, bone drop-downs),
+    Bones sheet (the rig's bones), Profile sheet (required parts per type). Bones are
+    pre-filled from the best-matching shipped profile of that type, if any."""
+    from worker import profiles
+    from worker.cli import out_console, run_guarded
+    from worker.issues import CapfitError
+    from worker.pipeline import load_normalized
+    from worker.profile_xlsx import write_template
+
+    def body() -> int:
+        if output.suffix.lower() != ".xlsx":
+            raise CapfitError("JOB_BAD_REQUEST", detail=f"-o must name a .xlsx file, not {output}")
+        types = profiles.load_types()
+        kind = next((t for t in types if t.lower() == character_type.lower()), None)
+        if kind is None:
+            raise CapfitError("PROFILE_UNKNOWN_TYPE", type=character_type,
+                              known=", ".join(sorted(types)) or "none")
+        loaded = load_normalized(rig)
+        skeleton = loaded.skeleton
+        best: profiles.Match | None = None
+        for info in profiles.list_profiles():
+            if info.shadowed or info.error or (info.type or "").lower() != kind.lower():
+                continue
+            match = profiles.match_profile(profiles.load_profile(info.path), skeleton)
+            if best is None or match.score() > best.score():
+                best = match
+        prefill: list[profiles.PartRow] = []
+        if best is not None and best.bones_found:
+            resolved = {spec.name: spec for spec in best.parts}
+            for row in best.profile.parts:
+                spec = resolved.get(row.name)
+                if spec is None:
+                    prefill.append(profiles.PartRow(row.name, "", "", dict(row.options)))
+                else:
+                    prefill.append(profiles.PartRow(row.name, skeleton.names[spec.head],
+                                                    skeleton.names[spec.tail], dict(row.options)))
+        write_template(output, loaded, kind, types, prefill)
+        source = (f", bones pre-filled from '{best.profile.name}' ({best.summary()})"
+                  if prefill and best is not None else ", bones to fill in")
+        out_console.print(f"wrote {output}: {kind}, {skeleton.joint_count} bones in the "
+                          f"drop-downs{source}", markup=False)
+        return 0
+
+    run_guarded(body)
+
+
+@profiles_app.command("export")
+def export_command(
+    profile: Annotated[str, typer.Argument(help="A profile name or file (.xlsx or .csv)")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="CSV file to write")],
+) -> None:
+    """Export a profile (e.g. a planner's workbook) as CSV; exit 1 if it has errors."""
+    from worker import profiles
+    from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
+    from worker.issues import has_errors
+    from worker.profile_xlsx import profile_to_csv
+
+    def body() -> int:
+        loaded = profiles.load_profile(profile)
+        issues = list(loaded.issues)
+        print_issues(issues)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(profile_to_csv(loaded), encoding="utf-8")
+        out_console.print(f"wrote {output}: {len(loaded.parts)} parts", markup=False)
         return EXIT_ERROR if has_errors(issues) else 0
 
     run_guarded(body)

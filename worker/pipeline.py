@@ -247,8 +247,9 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         overrides = ovr.load_overrides(overrides_path)
         profile, override_issues = ovr.apply_overrides(profile, overrides, skeleton)
         issues += override_issues
+    resolve_issues: list[Issue] = []
     if auto is not None and overrides_path is None:
-        parts, resolve_issues = list(auto.parts), []  # already joint indices: nothing to resolve
+        parts = list(auto.parts)  # already joint indices: nothing to resolve
     else:
         parts, resolve_issues = profiles.resolve(profile, skeleton)
         if auto is not None:

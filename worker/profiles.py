@@ -22,7 +22,10 @@ Header cells are matched ignoring case, spaces, ``_`` and ``-`` (``Part Name`` =
 Optional per-part columns map to :class:`PartSpec` fields; an empty cell keeps the default:
 ``RadiusScale``, ``OffsetX``/``OffsetY``/``OffsetZ`` (head-joint frame, rig units),
 ``FixedRadius``, ``Membership`` (``any``/``dominant``), ``MinWeight``, ``RadiusMode``
-(``median``/``percentile``/``cover``/``mean``/``max``), ``Percentile``, ``CoverFraction``.
+(``median``/``percentile``/``cover``/``mean``/``max``), ``Percentile``, ``CoverFraction``;
+ragdoll joints (``--physics ragdoll``): ``Joint`` (``auto``/``spherical``/``revolute``/``fixed``/
+``none``), ``ConeLimit``, ``HingeLower``, ``HingeUpper`` (degrees). A profile may also be an
+Excel workbook (``.xlsx``, :mod:`worker.profile_xlsx`): its "Editor" sheet holds the same rows.
 The delimiter is ``,`` (``;`` or tab are detected from the header line). Text is UTF-8 (with or
 without BOM), falling back to cp932 (Excel on Japanese Windows).
 
@@ -126,6 +129,14 @@ class PartOptions(BaseModel):
     radius_mode: Literal["median", "percentile", "cover", "mean", "max"] | None = None
     percentile: float | None = Field(None, ge=0, le=100)
     cover_fraction: float | None = Field(None, gt=0, le=1)
+    joint: Literal["auto", "spherical", "revolute", "fixed", "none"] | None = Field(
+        None, description="Ragdoll joint to the parent part (--physics ragdoll).")
+    cone_limit: float | None = Field(
+        None, gt=0, le=180, description="Swing limit of a spherical ragdoll joint, degrees.")
+    hinge_lower: float | None = Field(
+        None, ge=-360, le=360, description="Lower limit of a revolute ragdoll joint, degrees.")
+    hinge_upper: float | None = Field(
+        None, ge=-360, le=360, description="Upper limit of a revolute ragdoll joint, degrees.")
 
     def spec_kwargs(self) -> dict[str, Any]:
         """The options that are set, as :class:`PartSpec` keyword arguments."""
@@ -142,9 +153,13 @@ _OPTION_COLUMNS = {
     "radiusmode": "radius_mode",
     "percentile": "percentile",
     "coverfraction": "cover_fraction",
+    "joint": "joint",
+    "conelimit": "cone_limit",
+    "hingelower": "hinge_lower",
+    "hingeupper": "hinge_upper",
 }
 _OFFSET_COLUMNS = {"offsetx": 0, "offsety": 1, "offsetz": 2}
-_LOWERCASE_VALUES = {"membership", "radius_mode"}
+_LOWERCASE_VALUES = {"membership", "radius_mode", "joint"}
 
 # --------------------------------------------------------------------------------------------
 # Data model
@@ -385,7 +400,8 @@ def parse_profile(text: str, name: str = "profile", path: str = "",
     if unknown:
         syntax(header_line, "unknown column(s) " + ", ".join(unknown) + " (ignored); known: "
                "Part Name, HeadBone, TailBone, Type, RadiusScale, OffsetX/Y/Z, FixedRadius, "
-               "Membership, MinWeight, RadiusMode, Percentile, CoverFraction")
+               "Membership, MinWeight, RadiusMode, Percentile, CoverFraction, Joint, ConeLimit, "
+               "HingeLower, HingeUpper")
 
     def cell(row: list[str], key: str) -> str:
         i = columns.get(key)
@@ -580,6 +596,10 @@ def _load_path(path: Path) -> Profile:
     types = load_types()
 
     def build(p: Path) -> tuple[dict[str, tuple[str, ...]], Profile]:
+        if p.suffix.lower() == ".xlsx":  # a planner's workbook (worker.profile_xlsx)
+            from worker.profile_xlsx import read_xlsx_profile
+
+            return types, read_xlsx_profile(p, types)
         text = _decode(_read_bytes(p), str(p))
         return types, parse_profile(text, p.stem, str(p), types)
 
@@ -621,7 +641,7 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> Profile:
     text = os.fspath(name_or_path)
     as_path = Path(text).expanduser()
     looks_like_path = (isinstance(name_or_path, os.PathLike) or os.sep in text
-                       or "/" in text or text.lower().endswith(".csv"))
+                       or "/" in text or text.lower().endswith((".csv", ".xlsx")))
     if looks_like_path or as_path.is_file():
         if not as_path.is_file():
             raise CapfitError("PROFILE_NOT_FOUND", name=text, known=_known_names())

@@ -57,7 +57,7 @@ _SEPARATORS = re.compile(r"[:/|]")
 class AutoOptions:
     """Settings of :func:`auto_parts` (the defaults work on every rig in the shared set)."""
 
-    min_bone_size: float = 0.04
+    min_bone_size: float = 0.03
     """Bones whose vertex box half-diagonal is below this fraction of the rig height merge."""
     min_bone_size_m: float = 0.0
     """An absolute floor in metres (0: none); the larger of the two thresholds applies."""

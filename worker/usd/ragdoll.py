@@ -177,15 +177,19 @@ def _frame_with_x(x: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def lateral_axis(points: NDArray[np.float64], up: int) -> NDArray[np.float64]:
     """The world axis normal to the plane the ``points`` (m, 3) are most mirror-symmetric about
-    (a character's left-right axis), among the two axes other than ``up``."""
+    (a character's left-right axis), among the two axes other than ``up``.
+
+    The mirror error is taken relative to the points' spread along the axis: a flat skeleton
+    is trivially symmetric about its own plane, but its left and right are apart."""
     best, best_err = np.eye(3)[(up + 1) % 3], math.inf
+    extent = float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
     for axis in range(3):
-        if axis == up:
+        if axis == up or float(points[:, axis].std()) <= 1e-6 * extent:
             continue
         mirrored = points.copy()
         mirrored[:, axis] = 2 * points[:, axis].mean() - points[:, axis]
         gaps = np.linalg.norm(mirrored[:, None, :] - points[None, :, :], axis=2).min(axis=1)
-        err = float(gaps.mean())
+        err = float(gaps.mean()) / max(float(points[:, axis].std()), 1e-300)
         if err < best_err:
             best, best_err = np.eye(3)[axis], err
     return best

@@ -1,0 +1,367 @@
+"""Drop capfit ragdolls onto a ground plane in a physics engine that nobody here wrote (Newton).
+
+Two halves, two environments:
+
+1. **fit** (the project's venv): ``capfit fit --physics ragdoll`` of each rig into
+   ``--out`` (default ``bench/out/ragdoll``).
+2. **simulate** (``.venv-physics``, its own venv: Newton's USD import pins ``usd-core<26.9``
+   while capfit pins 26.11): this same file is run there with ``--simulate STAGE``. It reads
+   the asset's ``<SkelRoot>/Ragdoll`` with usd-core, makes a metre-scale copy of it (Newton
+   warns that it does not support ``metersPerUnit != 1``; bodies, shapes, masses, inertia and
+   joint frames are scaled, nothing else is touched) lifted so its lowest point is 10 % of its
+   height above the ground, imports that with ``newton.ModelBuilder.add_usd`` (its UsdPhysics
+   importer), adds a ground plane and steps its MuJoCo solver (CPU). It prints one JSON line.
+
+Checks (``passed``): the ragdoll does not explode (the largest body speed stays below twice
+the free-fall speed from the top of the ragdoll's drop), comes to rest (every body slower than
+2 % of ``sqrt(g * height)`` at the end, the lowest point within 2 % of the height of the
+ground), and the joints stay connected (the largest gap between a joint's anchor in its two
+bodies <= 1 % of the height, measured every frame).
+
+Newton's USD importer turns ``SphericalJoint`` into a ball joint *without* its cone limits
+(revolute limits are imported); a ball-jointed ragdoll is floppier than the authored one.
+
+Usage::
+
+    python bench/ragdoll_engine_check.py --setup          # create .venv-physics (newton)
+    python bench/ragdoll_engine_check.py [RIG ...] [--profile auto|auto-bones] [--json out.json]
+
+With no RIG: the synthetic humanoid, the shared humanoids and Fox.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+VENV = ROOT / ".venv-physics"
+SHARED = Path(os.environ.get("CAPFIT_SHARED_RIGS", ROOT.parent / "shared" / "rigs"))
+DEFAULT_RIGS = ["mixamo_ybot.fbx", "mixamo_Michelle.glb", "AnimLabSimpleMale.fbx",
+                "AnimLabSimpleMale.usd", "mannequiny.glb", "quaternius_AnimatedHuman.fbx",
+                "ufbx_maya_kenney_character_7700_binary.fbx", "CesiumMan.glb", "Fox.glb"]
+REQUIREMENTS = ["newton==1.8.0", "newton-usd-schemas==0.6.0", "usd-core>=26.8,<26.9",
+                "mujoco==4.0.0", "mujoco-warp==4.0.0"]
+GRAVITY = 9.81
+
+
+def venv_python(venv: Path = VENV) -> Path:
+    return venv / "bin" / "python"
+
+
+def setup(venv: Path = VENV) -> None:
+    """Create the physics venv (Newton without its [importers] extra: usd-core is enough)."""
+    if not venv_python(venv).exists():
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    subprocess.run([str(venv_python(venv)), "-m", "pip", "install", "-q", *REQUIREMENTS],
+                   check=True)
+
+
+# --------------------------------------------------------------------------------------------
+# simulate (runs in the physics venv: usd-core + newton only, no capfit imports)
+# --------------------------------------------------------------------------------------------
+
+
+def metre_copy(stage_path: str, height: float | None = None):  # type: ignore[no-untyped-def]
+    """The ragdoll of ``stage_path`` as a new in-memory stage in metres, lifted for the drop.
+
+    ``height``: also scale it geometrically (lengths x k, masses x k^3 at the same density) to
+    this height in metres. Returns (stage, height_m, up_index, drop_m, k).
+    """
+    import numpy as np
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
+
+    source = Usd.Stage.Open(stage_path)
+    root = source.GetDefaultPrim()
+    ragdoll = root.GetPath().AppendChild("Ragdoll")
+    if not source.GetPrimAtPath(ragdoll):
+        raise SystemExit(f"{stage_path}: no {ragdoll} (was it fitted with --physics ragdoll?)")
+    mpu = UsdGeom.GetStageMetersPerUnit(source)
+    k = 1.0
+    if height is not None:
+        bodies = [p for p in source.Traverse() if p.HasAPI(UsdPhysics.RigidBodyAPI)
+                  and p.GetPath().HasPrefix(ragdoll)]
+        bound = UsdGeom.BBoxCache(Usd.TimeCode.Default(), ["default", "render", "proxy", "guide"])
+        box = Gf.Range3d()
+        for prim in bodies:
+            box.UnionWith(bound.ComputeWorldBound(prim).ComputeAlignedRange())
+        k = height / (box.GetSize()[{"X": 0, "Y": 1, "Z": 2}[str(UsdGeom.GetStageUpAxis(source))]]
+                      * mpu)
+    mpu *= k
+    up_token = UsdGeom.GetStageUpAxis(source)
+    up = {"X": 0, "Y": 1, "Z": 2}[str(up_token)]
+    flat = source.Flatten()
+    layer = Sdf.Layer.CreateAnonymous("ragdoll_m.usda")
+    Sdf.CreatePrimInLayer(layer, root.GetPath())
+    layer.GetPrimAtPath(root.GetPath()).specifier = Sdf.SpecifierDef
+    layer.GetPrimAtPath(root.GetPath()).typeName = "Xform"
+    Sdf.CopySpec(flat, ragdoll, layer, ragdoll)
+    groups = layer.GetPrimAtPath(ragdoll.AppendChild("CollisionGroups"))
+    if groups:  # they name the hit boxes, which are not copied
+        del layer.GetPrimAtPath(ragdoll).nameChildren["CollisionGroups"]
+    stage = Usd.Stage.Open(layer)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    UsdGeom.SetStageUpAxis(stage, up_token)
+    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+    bodies = [p for p in stage.Traverse() if p.HasAPI(UsdPhysics.RigidBodyAPI)]
+    low, high = math.inf, -math.inf
+    for prim in bodies:
+        capsule = UsdGeom.Capsule(prim)
+        r = capsule.GetRadiusAttr().Get() * mpu
+        h = capsule.GetHeightAttr().Get() * mpu
+        capsule.GetRadiusAttr().Set(r)
+        capsule.GetHeightAttr().Set(h)
+        capsule.GetExtentAttr().Set([Gf.Vec3f(-r, -r, -h / 2 - r), Gf.Vec3f(r, r, h / 2 + r)])
+        op = UsdGeom.Xformable(prim).GetOrderedXformOps()[0]
+        m = np.array(op.Get(), dtype=np.float64)  # row-vector: translation in row 3
+        m[3, :3] *= mpu
+        op.Set(Gf.Matrix4d(m.tolist()))
+        axis = m[2, :3] / np.linalg.norm(m[2, :3])
+        reach = abs(axis[up]) * h / 2 + r
+        low, high = min(low, m[3, up] - reach), max(high, m[3, up] + reach)
+        mass = UsdPhysics.MassAPI(prim)
+        mass.GetMassAttr().Set(mass.GetMassAttr().Get() * k ** 3)
+        inertia = mass.GetDiagonalInertiaAttr().Get()
+        mass.GetDiagonalInertiaAttr().Set(Gf.Vec3f(*(float(v) * mpu * mpu * k ** 3
+                                                      for v in inertia)))
+    for prim in stage.Traverse():
+        if prim.IsA(UsdPhysics.Joint):
+            joint = UsdPhysics.Joint(prim)
+            for attr in (joint.GetLocalPos0Attr(), joint.GetLocalPos1Attr()):
+                attr.Set(attr.Get() * mpu)
+    height = high - low
+    drop = 0.1 * height
+    for prim in bodies:
+        op = UsdGeom.Xformable(prim).GetOrderedXformOps()[0]
+        m = np.array(op.Get(), dtype=np.float64)
+        m[3, up] += drop - low
+        op.Set(Gf.Matrix4d(m.tolist()))
+    return stage, height, up, drop, k
+
+
+REFERENCE_MASS, REFERENCE_HEIGHT = 137.8, 1.935
+"""The synthetic humanoid's ragdoll (kg, m): joint armature and damping are set for it and
+scaled to other ragdolls (armature ~ mass x length^2, damping ~ mass x length^1.5)."""
+ARMATURE, DAMPING = 0.01, 1.0
+SELF_COLLISIONS = True
+SOLVER_OPTIONS: dict[str, object] = {}
+TARGET_HEIGHT = 1.8
+"""Ragdolls are simulated as a geometrically similar copy this tall (m), same density: Fox is
+77.6 m tall in its file, and at that size MuJoCo (Newton keeps float32 states) never settles
+(``--true-scale`` adds the unscaled run to the results)."""
+
+
+def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: int = 4,
+             height: float | None = None) -> dict[str, object]:
+    import newton
+    import numpy as np
+    import warp as wp
+
+    wp.config.quiet = True
+    stage, height, _up, drop, k = metre_copy(stage_path, height)
+    fall = math.sqrt(2 * (drop + height) / GRAVITY)
+    seconds = seconds or max(8.0, 8 * fall)
+    builder = newton.ModelBuilder()  # Z up; add_usd rotates a Y-up stage onto it
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    builder.add_ground_plane()
+    started = time.perf_counter()
+    builder.add_usd(stage, load_visual_shapes=False, enable_self_collisions=SELF_COLLISIONS)
+    # Engine settings, not asset data: UsdPhysics has no passive joint damping or armature
+    # for spherical joints. Without them a ragdoll of thin capsules on free ball joints
+    # (Newton imports SphericalJoint without its cone limits) spins up about the capsules'
+    # axes until MuJoCo reports an unstable QACC (XPBD flails the same way).
+    mass = float(sum(builder.body_mass))
+    scale = mass / REFERENCE_MASS
+    builder.joint_armature = [ARMATURE * scale * (height / REFERENCE_HEIGHT) ** 2
+                              ] * len(builder.joint_armature)
+    builder.joint_damping = [DAMPING * scale * (height / REFERENCE_HEIGHT) ** 1.5
+                             ] * len(builder.joint_damping)
+    model = builder.finalize()
+    solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True, **SOLVER_OPTIONS)
+    state_0, state_1 = model.state(), model.state()
+    control = model.control()
+    newton.eval_fk(model, model.joint_q, model.joint_qd, state_0)
+
+    parents = model.joint_parent.numpy()
+    children = model.joint_child.numpy()
+    x_p = model.joint_X_p.numpy()
+    x_c = model.joint_X_c.numpy()
+    jointed = parents >= 0
+    shape_body = model.shape_body.numpy()
+    shape_scale = model.shape_scale.numpy()  # capsule: (radius, half height, -)
+    shape_xform = model.shape_transform.numpy()
+    body_shapes = [i for i in range(model.shape_count) if shape_body[i] >= 0]
+
+    def lowest(body_q: np.ndarray) -> float:
+        """Lowest point (z) of every body's capsules."""
+        world = _compose(body_q[shape_body[body_shapes]], shape_xform[body_shapes])
+        axis_z = _rotate(world[:, 3:], np.array([0.0, 0.0, 1.0]))[:, 2]
+        radius, half = shape_scale[body_shapes, 0], shape_scale[body_shapes, 1]
+        return float((world[:, 2] - np.abs(axis_z) * half - radius).min())
+
+    start_lowest = lowest(state_0.body_q.numpy())
+    frames = int(seconds * fps)
+    dt = 1.0 / fps / substeps
+    max_speed, max_gap, final_speed, fastest = 0.0, 0.0, 0.0, 0
+    for _frame in range(frames):
+        for _ in range(substeps):
+            state_0.clear_forces()
+            solver.step(state_0, state_1, control, None, dt)  # MuJoCo does its own contacts
+            state_0, state_1 = state_1, state_0
+        body_q = state_0.body_q.numpy()
+        body_qd = state_0.body_qd.numpy()
+        if not np.isfinite(body_q).all():
+            max_speed = math.inf
+            break
+        speeds = np.linalg.norm(body_qd[:, :3], axis=1)
+        max_speed = max(max_speed, float(speeds.max()))
+        final_speed = float(speeds.max())
+        fastest = int(speeds.argmax())
+        if jointed.any():
+            gaps = np.linalg.norm(_compose(body_q[parents[jointed]], x_p[jointed])[:, :3]
+                                  - _compose(body_q[children[jointed]], x_c[jointed])[:, :3],
+                                  axis=1)
+            max_gap = max(max_gap, float(gaps.max()))
+    body_q = state_0.body_q.numpy()
+    rest = lowest(body_q) if np.isfinite(body_q).all() else math.nan
+    free_fall = math.sqrt(2 * GRAVITY * (drop + height))
+    result = {
+        "stage": stage_path, "engine": f"newton {newton.__version__} SolverMuJoCo (CPU)",
+        "scaled_by": k, "bodies": int(model.body_count), "joints": int(jointed.sum()),
+        "mass_kg": mass, "start_lowest_m": start_lowest, "height_m": height, "drop_m": drop,
+        "seconds": seconds, "wall_s": time.perf_counter() - started,
+        "max_speed": max_speed, "max_speed_bound": 2 * free_fall, "final_speed": final_speed,
+        "final_fastest_body": str(model.body_label[fastest]),
+        "rest_speed_bound": 0.02 * math.sqrt(GRAVITY * height),
+        "rest_lowest_m": rest, "rest_lowest_rel": rest / height,
+        "max_joint_gap_m": max_gap, "max_joint_gap_rel": max_gap / height,
+    }
+    result["passed"] = bool(
+        max_speed <= 2 * free_fall and final_speed <= 0.02 * math.sqrt(GRAVITY * height)
+        and abs(rest) <= 0.02 * height and max_gap <= 0.01 * height)
+    return result
+
+
+def _rotate(quat, v):  # type: ignore[no-untyped-def]
+    """Rotate v (..., 3) by unit quaternions (..., 4: x, y, z, w)."""
+    import numpy as np
+
+    xyz, w = quat[..., :3], quat[..., 3:4]
+    t = 2 * np.cross(xyz, v)
+    return v + w * t + np.cross(xyz, t)
+
+
+def _compose(a, b):  # type: ignore[no-untyped-def]
+    """Transforms a * b, both (..., 7: p, quat x y z w)."""
+    import numpy as np
+
+    pos = a[..., :3] + _rotate(a[..., 3:], b[..., :3])
+    x1, y1, z1, w1 = (a[..., i] for i in (3, 4, 5, 6))
+    x2, y2, z2, w2 = (b[..., i] for i in (3, 4, 5, 6))
+    quat = np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2],
+                    axis=-1)
+    return np.concatenate([pos, quat], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# fit (runs in the project's venv)
+# --------------------------------------------------------------------------------------------
+
+
+def fit(rig: Path, out: Path, profile: str) -> Path:
+    sys.path.insert(0, str(ROOT))
+    from worker.pipeline import FitRequest, fit_asset
+
+    result = fit_asset(FitRequest(input_path=rig, output_dir=out / f"{rig.stem}-{profile}",
+                                  profile=profile, physics="ragdoll", find_overrides=False))
+    if not result.ok:
+        raise SystemExit(f"{rig}: fit failed: " + "; ".join(i.line() for i in result.issues))
+    return result.output_dir / Path(result.report.outputs.root_layer).name
+
+
+def synthetic(out: Path) -> Path:
+    sys.path.insert(0, str(ROOT))
+    from worker.core.synthetic import make_humanoid
+    from worker.usd.skel import write_rig
+
+    path = out / "synthetic_humanoid.usda"
+    out.mkdir(parents=True, exist_ok=True)
+    write_rig(make_humanoid().rig, path)
+    return path
+
+
+def run_engine(stage: Path, venv: Path = VENV, height: float | None = TARGET_HEIGHT,
+               timeout: float = 1200) -> dict[str, object]:
+    command = [str(venv_python(venv)), str(Path(__file__).resolve()), "--simulate", str(stage)]
+    if height is not None:
+        command += ["--height", str(height)]
+    # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when it complains.
+    done = subprocess.run(command, capture_output=True, text=True, timeout=timeout,
+                          cwd=stage.parent)
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if done.returncode != 0 or not lines:
+        return {"stage": str(stage), "passed": False,
+                "error": (done.stderr or done.stdout).strip().splitlines()[-5:]}
+    return dict(json.loads(lines[-1]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("rigs", nargs="*", help="rig files or names in ../shared/rigs")
+    parser.add_argument("--profile", action="append", help="auto (default) and/or auto-bones")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "ragdoll")
+    parser.add_argument("--json", type=Path, help="write all results here")
+    parser.add_argument("--venv", type=Path, default=VENV)
+    parser.add_argument("--setup", action="store_true", help="create the physics venv first")
+    parser.add_argument("--no-synthetic", action="store_true")
+    parser.add_argument("--true-scale", action="store_true",
+                        help="also simulate each ragdoll at its own size (reported, not checked)")
+    parser.add_argument("--simulate", help=argparse.SUPPRESS)
+    parser.add_argument("--height", type=float, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.simulate:
+        print(json.dumps(simulate(args.simulate, height=args.height)))
+        return 0
+    if args.setup:
+        setup(args.venv)
+    if not venv_python(args.venv).exists():
+        print(f"no physics venv at {args.venv}: run with --setup", file=sys.stderr)
+        return 2
+    rigs = [Path(r) if Path(r).exists() else SHARED / r for r in (args.rigs or DEFAULT_RIGS)]
+    rigs = [r for r in rigs if r.exists()]
+    profiles = args.profile or ["auto"]
+    jobs = [] if args.no_synthetic or args.rigs else [synthetic(args.out)]
+    jobs += rigs
+    results = []
+    for rig in jobs:
+        for profile in profiles:
+            stage = fit(rig, args.out, profile)
+            result = run_engine(stage, args.venv)
+            result.update(rig=rig.name, profile=profile)
+            if args.true_scale:
+                true = run_engine(stage, args.venv, height=None)
+                result["true_scale"] = {k: true.get(k) for k in (
+                    "height_m", "max_speed", "final_speed", "rest_speed_bound",
+                    "rest_lowest_rel", "max_joint_gap_rel", "passed")}
+            results.append(result)
+            keys = ("bodies", "joints", "scaled_by", "max_speed", "final_speed", "rest_lowest_rel",
+                    "max_joint_gap_rel", "wall_s")
+            shown = " ".join(f"{k}={result[k]:.4g}" if isinstance(result.get(k), float)
+                             else f"{k}={result.get(k)}" for k in keys)
+            print(f"{'PASS' if result['passed'] else 'FAIL'} {rig.name} [{profile}] {shown}"
+                  + (f" error={result['error']}" if "error" in result else ""), flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0 if all(r["passed"] for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,223 @@
+"""Auto-bones: parts from any skeleton, the fitter's merged joints / virtual tails, the fallback."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import shared_rig, shared_rig_names
+
+from worker.core.autobones import AutoOptions, auto_parts, auto_parts_for_rig, part_name
+from worker.core.fitting import PartSpec, fit_parts, fit_rig
+from worker.core.rig import Rig, build_skeleton
+from worker.core.synthetic import make_humanoid
+from worker.pipeline import FitRequest, fit_asset, load_normalized
+from worker.usd.skel import write_rig
+
+
+@pytest.fixture(scope="module")
+def humanoid() -> Rig:
+    return make_humanoid().rig
+
+
+def by_name(result) -> dict[str, PartSpec]:
+    return {p.name: p for p in result.parts}
+
+
+def test_humanoid_parts_merges_and_skips(humanoid: Rig) -> None:
+    result = auto_parts_for_rig(humanoid)
+    parts = by_name(result)
+    names = humanoid.skeleton.names
+    local = [part_name(n) for n in names]
+    decisions = {local[d.joint]: d for d in result.decisions}
+    assert len(result.decisions) == humanoid.skeleton.joint_count  # one per joint
+    # Toes are merged into the foot, whose capsule covers their vertices.
+    for digit, owner in (("LeftToeBase", "LeftFoot"), ("RightToeBase", "RightFoot")):
+        assert decisions[digit].action == "merged" and decisions[digit].part == owner
+        assert "finger/toe" in decisions[digit].reason
+        assert local.index(digit) in parts[owner].extra_joints
+    # End bones that deform nothing are skipped, with the reason.
+    assert decisions["HeadTop_End"].action == "skipped"
+    assert "end bone" in decisions["HeadTop_End"].reason
+    assert "leaf bone" in decisions["LeftHandMiddle1"].reason  # no vertices in the synthetic
+    # Main children: the spine continues up the spine, not into a shoulder or a leg.
+    assert local[parts["Hips"].tail] == "Spine"
+    assert local[parts["Spine2"].tail] == "Neck"
+    # End parts get a virtual tip along their vertices: the head's points up, the hand's out.
+    head = parts["Head"]
+    assert head.tail == head.head and head.tail_point is not None
+    head_pos = humanoid.skeleton.bind_world[head.head, :3, 3]
+    assert head.tail_point[1] > head_pos[1] + 0.05
+    hand = parts["LeftHand"]
+    assert hand.tail_point is not None
+    assert hand.tail_point[0] > humanoid.skeleton.bind_world[hand.head, 0, 3]
+    codes = [i.code for i in result.issues()]
+    assert codes.count("FIT_AUTO_MERGED") == sum(d.action == "merged" for d in result.decisions)
+    assert codes.count("FIT_AUTO_SKIPPED") == sum(d.action == "skipped" for d in result.decisions)
+    assert codes[0] == "FIT_AUTO_PARTS"
+
+
+def test_min_bone_size_is_relative_and_unit_aware(humanoid: Rig) -> None:
+    default = auto_parts_for_rig(humanoid)
+    # The same rig in centimetres gives the same parts (the threshold follows the height).
+    scale = np.diag([100.0, 100.0, 100.0, 1.0])
+    cm = replace(humanoid, meters_per_unit=0.01,
+                 skeleton=replace(humanoid.skeleton, bind_world=scale @ humanoid.skeleton.bind_world),
+                 meshes=[replace(m, geom_bind=scale @ m.geom_bind) for m in humanoid.meshes])
+    in_cm = auto_parts_for_rig(cm)
+    assert [p.name for p in in_cm.parts] == [p.name for p in default.parts]
+    assert in_cm.min_size == pytest.approx(100 * default.min_size)
+    # An absolute floor in metres merges more, whatever the units.
+    coarse = AutoOptions(min_bone_size_m=0.3)
+    assert (len(auto_parts_for_rig(cm, coarse).parts) == len(auto_parts_for_rig(humanoid, coarse).parts)
+            < len(default.parts))
+    # A larger relative threshold merges the (small, finger-less) synthetic hand.
+    bigger = auto_parts_for_rig(humanoid, AutoOptions(min_bone_size=0.04))
+    hand = next(d for d in bigger.decisions if humanoid.skeleton.names[d.joint].endswith("LeftHand"))
+    assert hand.action == "merged" and hand.reason.startswith("small")
+    assert len(bigger.parts) == len(default.parts) - 2
+
+
+def test_extra_joints_and_tail_point_in_the_fitter() -> None:
+    # Three joints on the X axis; vertices on a ring around each joint segment.
+    skeleton, _, _ = build_skeleton(["a", "b", "c"], [-1, 0, 1], np.stack([
+        np.eye(4), *(np.block([[np.eye(3), np.array([[1.0], [0], [0]])], [np.zeros((1, 3)), 1]])
+                     for _ in range(2))]))
+    ring = np.array([[0, np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+    points = np.concatenate([ring * 0.2 + [x, 0, 0] for x in (0.25, 0.75, 1.25, 1.75, 2.5)])
+    owner = np.repeat([0, 0, 1, 1, 2], 8)
+    idx = np.stack([owner, np.zeros_like(owner)], axis=1).astype(np.int32)
+    wts = np.stack([np.ones(len(owner)), np.zeros(len(owner))], axis=1)
+    for membership in ("any", "dominant"):
+        plain = PartSpec("A", 0, 1, membership=membership)
+        merged = replace(plain, extra_joints=(1, 2))
+        fits, issues = fit_parts(points, idx, wts, skeleton, [plain, merged])
+        assert not issues
+        assert fits[1].vertex_count == 40  # every vertex once
+        assert fits[0].vertex_count == (32 if membership == "any" else 16)
+    # A virtual tail replaces the tail joint's position; head == tail with a tail_point is a
+    # capsule, not a sphere, and no FIT_DEGENERATE_SEGMENT.
+    tip = PartSpec("C", 2, 2, tail_point=(2.75, 0.0, 0.0))
+    sphere = PartSpec("S", 2, 2)
+    fits, issues = fit_parts(points, idx, wts, skeleton, [tip, sphere])
+    assert not issues and not fits[0].issues
+    assert fits[0].spine_length == pytest.approx(0.75)
+    assert fits[0].bind_transform[:3, 3] == pytest.approx([2.375, 0, 0])
+    assert fits[0].radius == pytest.approx(0.2)
+    assert fits[1].spine_length == 0.0
+    bad = [PartSpec("X", 0, 1, extra_joints=(7,)), PartSpec("Y", 0, 1, tail_point=(np.nan, 0, 0)),
+           PartSpec("Z", 0, 1, joint="hinge")]  # type: ignore[arg-type]
+    fits, issues = fit_parts(points, idx, wts, skeleton, bad)
+    assert not fits and [i.code for i in issues] == ["FIT_BAD_PART"] * 3
+
+
+def _all_rigs() -> list[str]:
+    return shared_rig_names() or ["<shared rigs absent>"]
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("name", _all_rigs())
+def test_auto_bones_on_every_shared_rig(name: str) -> None:
+    rig = load_normalized(shared_rig(name))
+    result = auto_parts_for_rig(rig)
+    fits, issues = fit_rig(rig, result.parts)
+    assert [i.code for i in issues] == [], [i.line() for i in issues]
+    assert len(fits) == len(result.parts) >= 1
+    points = rig.bind_points()
+    diagonal = float(np.linalg.norm(np.ptp(points, axis=0)))
+    for fit in fits:
+        assert fit.vertex_count >= 1
+        assert fit.spine_length + 2 * fit.radius <= diagonal * (1 + 1e-9), fit.part
+    # A sensible number: at least one capsule, never more than the deforming bones.
+    deforming = sum(d.action != "skipped" for d in result.decisions)
+    assert len(fits) <= deforming
+    for d in result.decisions:
+        assert d.reason, d
+    explained = {i.pointer for i in result.issues() if i.code in ("FIT_AUTO_MERGED",
+                                                                  "FIT_AUTO_SKIPPED")}
+    assert explained == {rig.skeleton.names[d.joint] for d in result.decisions
+                         if d.action != "part"}
+
+
+EXPECTED_COUNTS = {  # measured; a change here is a change of behaviour to look at
+    "Fox.glb": 20, "mixamo_ybot.fbx": 20, "mixamo_Michelle.glb": 19,
+    "ufbx_maya_kenney_character_7700_binary.fbx": 18,
+    "quaternius_Stegosaurus.fbx": 26, "quad_skin.glb": 1, "CesiumMan.glb": 19,
+}
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("name", sorted(EXPECTED_COUNTS))
+def test_capsule_counts(name: str) -> None:
+    result = auto_parts_for_rig(load_normalized(shared_rig(name)))
+    assert len(result.parts) == EXPECTED_COUNTS[name]
+
+
+@pytest.mark.shared
+def test_kenney_control_bones_are_skipped() -> None:
+    rig = load_normalized(shared_rig("ufbx_maya_kenney_character_7700_binary.fbx"))
+    result = auto_parts_for_rig(rig)
+    names = rig.skeleton.names
+    skipped = {names[d.joint]: d.reason for d in result.decisions if d.action == "skipped"}
+    assert "IK/control" in skipped["LeftFootIK"] and "IK/control" in skipped["HipsCtrl"]
+    assert "twist/roll" in skipped["LeftHeelRoll"]
+    assert {p.name for p in result.parts} >= {"Hips", "Head", "LeftHand", "LeftFoot"}
+    # merge_digits off (and no size threshold) keeps a finger as its own part.
+    kept = auto_parts_for_rig(rig, AutoOptions(merge_digits=False, min_vertices=1,
+                                               min_bone_size=0.0))
+    assert "LeftHandIndex1" in {p.name for p in kept.parts}
+    assert "LeftHandIndex1" not in {p.name for p in result.parts}
+
+
+def test_profile_auto_falls_back_to_auto_bones(tmp_path: Path) -> None:
+    """A skeleton no shipped profile knows: --profile auto reports it and generates parts."""
+    rig = make_humanoid().rig
+    renamed = replace(rig.skeleton, names=[f"bone{j:02d}" for j in range(rig.skeleton.joint_count)],
+                      paths=[p.replace("Hips", "Root") for p in rig.skeleton.paths])
+    source = tmp_path / "nameless.usda"
+    write_rig(replace(rig, skeleton=renamed, animations=[]), source)
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out",
+                                  find_overrides=False))
+    codes = [i.code for i in result.issues]
+    assert "PROFILE_AUTO_BONES_FALLBACK" in codes and "FIT_AUTO_PARTS" in codes
+    fallback = next(i for i in result.issues if i.code == "PROFILE_AUTO_BONES_FALLBACK")
+    assert fallback.severity.value == "warning"
+    assert result.ok and len(result.fits) >= 10
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["profile"]["name"] == "auto-bones"
+    assert any(i["code"] == "FIT_AUTO_MERGED" for i in report["issues"])
+
+
+def test_overrides_apply_to_auto_bones(tmp_path: Path) -> None:
+    source = tmp_path / "synth.usda"
+    write_rig(make_humanoid().rig, source)
+    plain = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "a", profile="auto-bones",
+                                 find_overrides=False, previews=False))
+    overrides = tmp_path / "o.json"
+    overrides.write_text(json.dumps({"schema_version": 1, "parts": {"Head": {"radius_scale": 2.0},
+                                                                     "LeftFoot": {"delete": True}}}))
+    changed = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "b",
+                                   profile="auto-bones", overrides=overrides, previews=False))
+    a = {f.part: f for f in plain.fits}
+    b = {f.part: f for f in changed.fits}
+    assert b["Head"].radius == pytest.approx(2 * a["Head"].radius)
+    assert b["Head"].spine_length == pytest.approx(a["Head"].spine_length)  # tip kept
+    assert b["LeftHand"].radius == pytest.approx(a["LeftHand"].radius)
+    assert "LeftFoot" not in b and "LeftFoot" in a
+
+
+def test_auto_parts_without_any_weight_on_a_root() -> None:
+    """quad_skin-like input: many roots, few vertices -> one part, nothing empty."""
+    count = 4
+    skeleton, _, _ = build_skeleton([f"r{i}" for i in range(count)], [-1] * count,
+                                    np.stack([np.eye(4)] * count))
+    points = np.array([[1.0, 1, 0], [-1, 1, 0], [1, -1, 0], [-1, -1, 0]])
+    idx = np.array([[0, 1], [0, 1], [2, 0], [0, 0]], dtype=np.int32)
+    wts = np.array([[0.6, 0.4], [0.7, 0.3], [1.0, 0], [1.0, 0]])
+    result = auto_parts(skeleton, points, idx, wts, height=2.0)
+    assert [p.name for p in result.parts] == ["r0"]
+    assert set(result.parts[0].extra_joints) == {2}
+    assert {d.action for d in result.decisions} == {"part", "merged", "skipped"}
