@@ -249,6 +249,9 @@ def test_blend_matrix_matches_skin_points(synthetic) -> None:
     f32 = qa.BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
                          np.float32).skin(world @ np.linalg.inv(rig.skeleton.bind_world))
     assert np.abs(f32 - got).max() < 1e-5 * rig.height()
+    columns = qa.BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights).skin_columns(
+        world @ np.linalg.inv(rig.skeleton.bind_world))
+    assert np.array_equal(columns.transpose(2, 0, 1), got)
 
 
 def test_collider_transforms_match_the_usd_writer(synthetic) -> None:

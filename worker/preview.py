@@ -15,9 +15,10 @@ Three files next to ``report.json`` (:func:`write_previews`):
 Views: ``front`` looks at the character from +Z for a Y-up rig, from -Y for a Z-up rig (the
 glTF / Mixamo and Blender conventions for the side a character faces); ``side`` from +X.
 
-Rendering is headless numpy + Pillow: triangles are rasterized into a z-buffer (flat Lambert
-shading, both faces lit, so inconsistent winding does not matter), then the capsules are drawn
-with Pillow at twice the resolution and box-filtered down (antialiased outlines).
+Rendering is headless numpy + Pillow: triangles are scan-converted (spans per pixel row,
+depth from each triangle's plane) into a z-buffer, flat Lambert shading with both faces lit
+(inconsistent winding does not matter); then the capsules are drawn with Pillow at twice the
+resolution and box-filtered down (antialiased outlines).
 """
 
 from __future__ import annotations
@@ -194,62 +195,58 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
     light /= np.linalg.norm(light)
     shade = 0.42 + 0.58 * np.abs(normal @ light)
 
-    # Pixel i's centre is at i + 0.5: the pixels whose centres can lie in a triangle.
-    lo_xy = np.ceil(corners.min(axis=1) - 0.5)
-    hi_xy = np.floor(corners.max(axis=1) - 0.5)
-    xmin = np.clip(lo_xy[:, 0], 0, width - 1).astype(np.int64)
-    xmax = np.clip(hi_xy[:, 0], -1, width - 1).astype(np.int64)
-    ymin = np.clip(lo_xy[:, 1], 0, height - 1).astype(np.int64)
-    ymax = np.clip(hi_xy[:, 1], -1, height - 1).astype(np.int64)
-    area = ((corners[:, 1, 0] - corners[:, 0, 0]) * (corners[:, 2, 1] - corners[:, 0, 1])
-            - (corners[:, 1, 1] - corners[:, 0, 1]) * (corners[:, 2, 0] - corners[:, 0, 0]))
-    # Clockwise triangles get two corners swapped, so every edge function is >= 0 inside.
-    flip = area < 0
-    corners[flip] = corners[flip][:, [0, 2, 1]]
-    tz[flip] = tz[flip][:, [0, 2, 1]]
-    area = np.abs(area)
-    a = corners[:, 0]
-    b = corners[:, 1]
-    c = corners[:, 2]
-    visible = (area > 1e-12) & (xmax >= xmin) & (ymax >= ymin)
-    ids = np.nonzero(visible)[0]
-    bw = xmax[ids] - xmin[ids] + 1
-    bh = ymax[ids] - ymin[ids] + 1
-    counts = bw * bh
+    # Scanline spans: for every (triangle, pixel row) pair, the x-interval where the row's
+    # centre line crosses the triangle; then only the covered pixels are generated, and the
+    # depth comes from the triangle's plane z = A x + B y + C (no per-pixel edge functions).
+    x0, y0 = corners[:, 0, 0], corners[:, 0, 1]
+    ex1, ey1, ez1 = corners[:, 1, 0] - x0, corners[:, 1, 1] - y0, tz[:, 1] - tz[:, 0]
+    ex2, ey2, ez2 = corners[:, 2, 0] - x0, corners[:, 2, 1] - y0, tz[:, 2] - tz[:, 0]
+    nz = ex1 * ey2 - ey1 * ex2  # twice the signed screen area
+    usable = np.abs(nz) > 1e-12
+    safe = np.where(usable, nz, 1.0)
+    plane_a = -(ey1 * ez2 - ez1 * ey2) / safe
+    plane_b = -(ez1 * ex2 - ex1 * ez2) / safe
+    plane_c = tz[:, 0] - plane_a * x0 - plane_b * y0
+    row_lo = np.clip(np.ceil(corners[..., 1].min(axis=1) - 0.5), 0, height).astype(np.int64)
+    row_hi = np.clip(np.floor(corners[..., 1].max(axis=1) - 0.5), -1, height - 1).astype(np.int64)
+    rows = np.where(usable, np.maximum(row_hi - row_lo + 1, 0), 0)
+    ids = np.nonzero(rows)[0]
+    rows = rows[ids]
     zlo, zhi = float(z.min()), float(z.max())
     zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
     zbuf = np.full(width * height, np.iinfo(np.int64).max, dtype=np.int64)
-    ends = np.cumsum(counts)
-    # Edge functions in float32 (pixel coordinates are small numbers): half the traffic.
-    a32, b32, c32 = a.astype(np.float32), b.astype(np.float32), c.astype(np.float32)
+    t = np.repeat(ids, rows)
+    row = row_lo[t] + (np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows, rows))
+    yc = row + 0.5
+    left = np.full(len(t), np.inf)
+    right = np.full(len(t), -np.inf)
+    for i, k in ((0, 1), (1, 2), (2, 0)):
+        xa, ya = corners[t, i, 0], corners[t, i, 1]
+        xb, yb = corners[t, k, 0], corners[t, k, 1]
+        dy = yb - ya
+        crosses = ((yc >= np.minimum(ya, yb)) & (yc <= np.maximum(ya, yb))) & (dy != 0)
+        x = xa + (yc - ya) * (xb - xa) / np.where(dy != 0, dy, 1.0)
+        left = np.where(crosses, np.minimum(left, x), left)
+        right = np.where(crosses, np.maximum(right, x), right)
+    col_lo = np.clip(np.ceil(left - 0.5), 0, width).astype(np.int64)
+    col_hi = np.clip(np.floor(right - 0.5), -1, width - 1).astype(np.int64)
+    runs = np.maximum(col_hi - col_lo + 1, 0)
+    ends = np.cumsum(runs)
     start = 0
-    while start < len(ids):
-        # A batch of whole triangles with at most _MAX_CANDIDATES candidate pixels.
+    while start < len(runs):
+        # A batch of whole spans with at most _MAX_CANDIDATES pixels.
         stop = int(np.searchsorted(ends, (ends[start - 1] if start else 0) + _MAX_CANDIDATES,
                                    side="right"))
         stop = max(stop, start + 1)
-        sel = ids[start:stop]
-        cnt = counts[start:stop]
-        owner = np.repeat(np.arange(len(sel), dtype=np.int32), cnt)
-        local = np.arange(int(cnt.sum()), dtype=np.int32) - np.repeat(
-            (np.cumsum(cnt) - cnt).astype(np.int32), cnt)
-        w = bw[start:stop].astype(np.int32)[owner]
-        px = xmin[sel].astype(np.int32)[owner] + local % w
-        py = ymin[sel].astype(np.int32)[owner] + local // w
-        t = sel[owner]
-        fx, fy = px.astype(np.float32) + 0.5, py.astype(np.float32) + 0.5
-        ax, ay = a32[t, 0] - fx, a32[t, 1] - fy
-        bx, by = b32[t, 0] - fx, b32[t, 1] - fy
-        cx, cy = c32[t, 0] - fx, c32[t, 1] - fy
-        w0 = bx * cy - by * cx
-        w1 = cx * ay - cy * ax
-        w2 = ax * by - ay * bx
-        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
-        t, px, py = t[inside], px[inside], py[inside]
-        depth = (w0[inside] * tz[t, 0] + w1[inside] * tz[t, 1] + w2[inside] * tz[t, 2]) / area[t]
+        cnt = runs[start:stop]
+        span = np.repeat(np.arange(start, stop), cnt)
+        px = col_lo[span] + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        py = row[span]
+        tri_id = t[span]
+        depth = plane_a[tri_id] * (px + 0.5) + plane_b[tri_id] * yc[span] + plane_c[tri_id]
         # Nearest first: key = quantized (far - depth), then the triangle id.
-        key = (np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64) << 32) | t
-        np.minimum.at(zbuf, py.astype(np.int64) * width + px, key)
+        key = (np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64) << 32) | tri_id
+        np.minimum.at(zbuf, py * width + px, key)
         start = stop
     hit = zbuf != np.iinfo(np.int64).max
     tri_at = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
@@ -282,16 +279,14 @@ def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, ste
     length = float(np.hypot(d[0], d[1]))
     if length < 1e-9:
         angles = np.linspace(0, 2 * np.pi, 4 * steps, endpoint=False)
-        return [(float(a2[0] + radius * math.cos(t)), float(a2[1] + radius * math.sin(t)))
-                for t in angles]
+        ring = a2 + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        return [(float(x), float(y)) for x, y in ring]
     base = math.atan2(d[1], d[0])
-    out = []
-    for centre, offset in ((b2, -np.pi / 2), (a2, np.pi / 2)):
-        for t in np.linspace(offset, offset + np.pi, steps + 1):
-            angle = base + t
-            out.append((float(centre[0] + radius * math.cos(angle)),
-                        float(centre[1] + radius * math.sin(angle))))
-    return out
+    half = np.linspace(-np.pi / 2, np.pi / 2, steps + 1)
+    caps = []
+    for centre, angles in ((b2, base + half), (a2, base + half + np.pi)):
+        caps.append(centre + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1))
+    return [(float(x), float(y)) for x, y in np.concatenate(caps)]
 
 
 def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.float64],
@@ -313,7 +308,7 @@ def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.flo
         poly = stadium(a2[i], b2[i], max(float(r2[i]), 1.5 * ss))
         draw.polygon(poly, fill=(*colour, 92 if flagged else 52))
         draw.line([*poly, poly[0]], fill=(*colour, 255),
-                  width=max(1, round(outline * ss * (1.6 if flagged else 1.0))), joint="curve")
+                  width=max(1, round(outline * ss * (1.6 if flagged else 1.0))))
         draw.line([tuple(a2[i]), tuple(b2[i])], fill=(*colour, 200), width=max(1, ss))
     if labels is None:
         return
@@ -564,11 +559,11 @@ def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QARes
     for view in ("front", "side"):
         image = render_view(rig, fits, severities, view, asset_name, codes)
         path = folder / FILES[view]
-        image.save(path, format="PNG", compress_level=3)
+        image.save(path, format="PNG", compress_level=1)
         written[view] = path
     sheet = render_sheet(rig, fits, severities, asset_name, qa, animations)
     if sheet is not None:
         path = folder / FILES["frames"]
-        sheet.save(path, format="PNG", compress_level=3)
+        sheet.save(path, format="PNG", compress_level=1)
         written["frames"] = path
     return written

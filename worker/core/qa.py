@@ -295,6 +295,36 @@ def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floa
     return np.sqrt(d2, out=d2)
 
 
+def _column_distances(block: NDArray[np.floating], start: NDArray[np.floating],
+                      end: NDArray[np.floating]) -> NDArray[np.floating]:
+    """(f, m) distances of gathered skinned points ``block`` (m, 3, f) to per-frame segments
+    (f, 3): the same closed form as :func:`point_segment_distances`, on contiguous (m, f)
+    planes of each coordinate."""
+    dtype = block.dtype
+    a = np.asarray(start, dtype=np.float64)
+    axis = np.asarray(end, dtype=np.float64) - a
+    length2 = np.einsum("fi,fi->f", axis, axis)
+    inv = (0.5 / np.where(length2 > 0, length2, 1.0)).astype(dtype)
+    rx = block[:, 0, :] - a[:, 0].astype(dtype)
+    ry = block[:, 1, :] - a[:, 1].astype(dtype)
+    rz = block[:, 2, :] - a[:, 2].astype(dtype)
+    ax, ay, az = ((2 * axis[:, k]).astype(dtype) for k in range(3))
+    s2 = rx * ax
+    s2 += ry * ay
+    s2 += rz * az
+    d2 = rx * rx
+    d2 += ry * ry
+    d2 += rz * rz
+    t = s2 * inv
+    np.clip(t, 0.0, 1.0, out=t)
+    s2 -= t * length2.astype(dtype)
+    s2 *= t
+    d2 -= s2
+    np.maximum(d2, 0, out=d2)
+    np.sqrt(d2, out=d2)
+    return np.ascontiguousarray(d2.T)
+
+
 def capsule_endpoints(transforms: NDArray[np.floating], lengths: NDArray[np.floating]
                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Cap centres of capsules placed by ``transforms`` (local Z axis, centred).
@@ -448,10 +478,15 @@ class BlendMatrix:
             vals = wts[lo:hi][rows, slots]
             base = rows * width + 4 * column[idx[lo:hi][rows, slots]]
             homog = np.concatenate([pts[lo:hi][rows], np.ones((len(rows), 1))], axis=1)
-            # bincount sums the entries of a joint listed twice in one row, as LBS does.
-            flat = np.bincount((base[:, None] + np.arange(4)).ravel(),
-                               (vals[:, None] * homog).ravel(), minlength=(hi - lo) * width)
-            self.blocks.append((lo, hi, flat.reshape(hi - lo, width).astype(self.dtype)))
+            flat = (base[:, None] + np.arange(4)).ravel()
+            contrib = (vals[:, None] * homog).ravel()
+            left = np.zeros((hi - lo) * width, dtype=self.dtype)
+            # A joint listed twice in one row: its weights add up, as in LBS.
+            if len(np.unique(base)) == len(base):
+                left[flat] = contrib
+            else:
+                np.add.at(left, flat, contrib)
+            self.blocks.append((lo, hi, left.reshape(hi - lo, width)))
 
     def skin(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
         """Skinned points for each pose.
@@ -476,6 +511,21 @@ class BlendMatrix:
             4 * len(self.joints), 3 * frames).astype(self.dtype)
         for lo, hi, left in self.blocks:
             out[:, lo:hi, :] = (left @ right).reshape(hi - lo, 3, frames).transpose(2, 0, 1)
+        return out
+
+
+    def skin_columns(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
+        """Like :meth:`skin`, laid out ``(n, 3, f)`` (the product's own layout, no transpose):
+        a vertex's coordinates over all frames are contiguous, for gathering vertices."""
+        skin = np.asarray(skinning, dtype=np.float64)
+        frames = skin.shape[0]
+        out = np.zeros((self.count, 3, frames), dtype=self.dtype)
+        if frames == 0 or len(self.joints) == 0:
+            return out
+        right = skin[:, self.joints, :3, :].transpose(1, 3, 2, 0).reshape(
+            4 * len(self.joints), 3 * frames).astype(self.dtype)
+        for lo, hi, left in self.blocks:
+            np.matmul(left, right, out=out[lo:hi].reshape(hi - lo, 3 * frames))
         return out
 
 
@@ -1175,36 +1225,54 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     inv_bind = tf.invert_affine(skel.bind_world)
     budget = frame_budget([a.frame_count for a in anims], int(cfg.base.frames_per_clip),
                           int(cfg.base.max_frames))
-    out: list[ClipQA] = []
-    for anim, count in zip(anims, budget, strict=True):
-        samples = sample_frames(anim.frame_count, count)
-        if len(samples) == 0:
-            continue
-        frames = [float(anim.start_frame + s) for s in samples]
-        world = anim.world_matrices(skel.parents, samples.tolist())
-        placed = collider_transforms(rig, fits, world)
-        start, end = capsule_endpoints(placed, lengths)
-        clip_parts: list[ClipPart] = []
-        if blend is not None:
-            skinned = blend.skin(world @ inv_bind)
+    # Poses of every sampled frame of every clip, then the vertex work in a few big batches
+    # (fewer, larger numpy calls than clip by clip), at most ~4M skinned floats at a time.
+    samples = [sample_frames(anim.frame_count, count) for anim, count in zip(anims, budget,
+                                                                             strict=True)]
+    clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)]) \
+        if samples else np.zeros(0, dtype=np.int64)
+    if len(clip_of) == 0:
+        return []
+    world = np.concatenate([anim.world_matrices(skel.parents, sm.tolist())
+                            for anim, sm in zip(anims, samples, strict=True) if len(sm)])
+    start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
+    total = len(world)
+    figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
+    if blend is not None:
+        step = max(1, (1 << 22) // max(3 * len(union), 1))
+        for lo in range(0, total, step):
+            hi = min(lo + step, total)
+            skinned = blend.skin_columns(world[lo:hi] @ inv_bind)
             # float32 rounding of the skinned points (~1e-7 of their magnitude, 16 ulps here).
             slack = 1e-6 * float(np.abs(skinned).max(initial=0.0))
             for i in with_members:
-                dist = point_segment_distances(skinned[:, position[i]], start[:, i], end[:, i])
-                inside, p50, p90, mx = _outside_rows(dist, float(radii[i]), tolerance, slack)
-                worst = int(np.lexsort((mx, p90))[-1])
-                clip_parts.append(ClipPart(names[i], frames[worst], Outside(
-                    float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
-                    float(radii[i]))))
+                dist = _column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
+                figures[i][:, lo:hi] = np.stack(
+                    _outside_rows(dist, float(radii[i]), tolerance, slack))
+    depth, rel = (overlap_depths(start, end, radii, pairs) if len(pairs)
+                  else (np.zeros((total, 0)), np.zeros((total, 0))))
+    out: list[ClipQA] = []
+    for c, (anim, sm) in enumerate(zip(anims, samples, strict=True)):
+        if len(sm) == 0:
+            continue
+        rows = np.nonzero(clip_of == c)[0]
+        frames = [float(anim.start_frame + k) for k in sm]
+        clip_parts: list[ClipPart] = []
+        for i in with_members:
+            inside, p50, p90, mx = figures[i][:, rows]
+            worst = int(np.lexsort((mx, p90))[-1])
+            clip_parts.append(ClipPart(names[i], frames[worst], Outside(
+                float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
+                float(radii[i]))))
         clip_pairs: list[Overlap] = []
         if len(pairs):
-            depth, rel = overlap_depths(start, end, radii, pairs)  # (f, q)
-            best_frame = np.argmax(rel, axis=0)
+            best_frame = np.argmax(rel[rows], axis=0)
             for q, fr in enumerate(best_frame):
-                if depth[fr, q] > 0:
+                if depth[rows[fr], q] > 0:
                     i, k = (int(x) for x in pairs[q])
-                    clip_pairs.append(Overlap(names[i], names[k], float(depth[fr, q]),
-                                              float(rel[fr, q]), anim.name, frames[int(fr)]))
+                    clip_pairs.append(Overlap(names[i], names[k], float(depth[rows[fr], q]),
+                                              float(rel[rows[fr], q]), anim.name,
+                                              frames[int(fr)]))
         clip_pairs.sort(key=lambda o: -o.rel)
         out.append(ClipQA(anim.name, anim.frame_count, frames, clip_parts, clip_pairs))
     return out
