@@ -211,7 +211,9 @@ def test_bad_requests_are_coded_problems(client: TestClient, area: dict[str, Any
                                                                "application/json"})
     assert_problem(r, 422, "JOB_BAD_REQUEST")
     assert_problem(client.get("/v1/jobs/nope"), 404, "JOB_NOT_FOUND")
-    assert_problem(client.get("/v1/nowhere"), 404, "JOB_NOT_FOUND")
+    assert "no such endpoint" in assert_problem(client.get("/v1/nowhere"), 404,
+                                                "JOB_BAD_REQUEST")["detail"]
+    assert_problem(client.put("/v1/jobs", headers=AUTH), 405, "JOB_BAD_REQUEST")
     assert client.get("/v1/issues/JOB_UNAUTHORIZED").json()["severity"] == "error"
 
 

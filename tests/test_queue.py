@@ -192,6 +192,7 @@ def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Wor
 
     def writing() -> JobStatus | None:
         s = client.get(job.id)
+        assert s.state not in jobs.TERMINAL_STATES, ("ended before the kill", s.issues)
         return s if s.state is JobState.RUNNING and s.progress.stage == "write" else None
 
     running = wait_for(writing, 60, interval=0.01, what="the job to reach the write stage")

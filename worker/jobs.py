@@ -817,7 +817,7 @@ def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
             return None  # already ended (cancelled, or a previous delivery finished it)
         s.state = state
         s.issues = list(issues)
-        s.finished_at = s.finished_at if s.state in TERMINAL_STATES and s.finished_at else stamp
+        s.finished_at = stamp
         s.progress = JobProgress(stage="done", fraction=1.0)
         s.reused = reused
         s.ok = not any(i.severity == "error" for i in issues)

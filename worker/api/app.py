@@ -193,10 +193,11 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, err: StarletteHTTPException) -> JSONResponse:
-        code = "JOB_NOT_FOUND" if err.status_code == 404 else "JOB_BAD_REQUEST"
-        item = (issue("JOB_NOT_FOUND", id=request.url.path) if code == "JOB_NOT_FOUND"
-                else bad_request(str(err.detail)))
-        return problem_response(item, err.status_code, str(request.url.path))
+        if err.status_code == 404:
+            detail = f"no such endpoint: {request.method} {request.url.path}"
+        else:
+            detail = str(err.detail)
+        return problem_response(bad_request(detail), err.status_code, str(request.url.path))
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, err: Exception) -> JSONResponse:
