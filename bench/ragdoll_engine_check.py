@@ -2,15 +2,21 @@
 
 Two halves, two environments:
 
-1. **fit** (the project's venv): ``capfit fit --physics ragdoll`` of each rig into
-   ``--out`` (default ``bench/out/ragdoll``).
+1. **fit** (the project's venv): ``fit_asset(physics="ragdoll")`` of each rig into ``--out``
+   (default ``bench/out/ragdoll``), with the shipped-profile choice (``auto``) and/or
+   ``auto-bones``.
 2. **simulate** (``.venv-physics``, its own venv: Newton's USD import pins ``usd-core<26.9``
-   while capfit pins 26.11): this same file is run there with ``--simulate STAGE``. It reads
-   the asset's ``<SkelRoot>/Ragdoll`` with usd-core, makes a metre-scale copy of it (Newton
-   warns that it does not support ``metersPerUnit != 1``; bodies, shapes, masses, inertia and
-   joint frames are scaled, nothing else is touched) lifted so its lowest point is 10 % of its
-   height above the ground, imports that with ``newton.ModelBuilder.add_usd`` (its UsdPhysics
-   importer), adds a ground plane and steps its MuJoCo solver (CPU). It prints one JSON line.
+   while capfit pins 26.11; ``--setup`` creates it with Newton *without* its 2 GB
+   ``[importers]`` extra -- usd-core 26.8 and ``newton-usd-schemas`` are enough -- plus
+   ``mujoco`` / ``mujoco-warp`` for the solver): this same file is run there with
+   ``--simulate STAGE``. It reads the asset's ``<SkelRoot>/Ragdoll`` with usd-core and makes a
+   copy in metres (Newton does not support ``metersPerUnit != 1``), scaled geometrically to
+   1.8 m tall at the same density (:data:`TARGET_HEIGHT`; Fox is 77.6 m in its file, and at
+   that size MuJoCo does not settle: ``--true-scale`` reports the unscaled run too), lifted so
+   its lowest point is 10 % of its height above the ground. Bodies, shapes, masses, inertia
+   and joint frames are converted; nothing else is touched. Newton imports it with
+   ``ModelBuilder.add_usd`` (its UsdPhysics importer), a ground plane is added, and Newton's
+   MuJoCo solver (CPU) steps it for ``max(16 s, 10 x the fall time)``. One JSON line out.
 
 Checks (``passed``): the ragdoll does not explode (the largest body speed stays below twice
 the free-fall speed from the top of the ragdoll's drop), comes to rest (every body slower than
@@ -18,12 +24,16 @@ the free-fall speed from the top of the ragdoll's drop), comes to rest (every bo
 ground), and the joints stay connected (the largest gap between a joint's anchor in its two
 bodies <= 1 % of the height, measured every frame).
 
-Newton's USD importer turns ``SphericalJoint`` into a ball joint *without* its cone limits
-(revolute limits are imported); a ball-jointed ragdoll is floppier than the authored one.
+Engine notes: Newton's importer turns ``SphericalJoint`` into a ball joint *without* its cone
+limits (revolute limits are imported), so the engine's ragdoll is floppier than the authored
+one. Passive joint armature and damping (engine settings: UsdPhysics has none for spherical
+joints) are set, scaled with the ragdoll's mass and size; without them thin capsules on free
+ball joints spin up about their axes until MuJoCo reports an unstable QACC (Newton's XPBD
+solver flails the same way).
 
 Usage::
 
-    python bench/ragdoll_engine_check.py --setup          # create .venv-physics (newton)
+    python bench/ragdoll_engine_check.py --setup          # create .venv-physics
     python bench/ragdoll_engine_check.py [RIG ...] [--profile auto|auto-bones] [--json out.json]
 
 With no RIG: the synthetic humanoid, the shared humanoids and Fox.
@@ -158,7 +168,7 @@ TARGET_HEIGHT = 1.8
 
 
 def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: int = 4,
-             height: float | None = None) -> dict[str, object]:
+             height: float | None = None, dump: str | None = None) -> dict[str, object]:
     import newton
     import numpy as np
     import warp as wp
@@ -166,7 +176,7 @@ def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: in
     wp.config.quiet = True
     stage, height, _up, drop, k = metre_copy(stage_path, height)
     fall = math.sqrt(2 * (drop + height) / GRAVITY)
-    seconds = seconds or max(8.0, 8 * fall)
+    seconds = seconds or max(16.0, 10 * fall)
     builder = newton.ModelBuilder()  # Z up; add_usd rotates a Y-up stage onto it
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
     builder.add_ground_plane()
@@ -205,7 +215,8 @@ def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: in
         radius, half = shape_scale[body_shapes, 0], shape_scale[body_shapes, 1]
         return float((world[:, 2] - np.abs(axis_z) * half - radius).min())
 
-    start_lowest = lowest(state_0.body_q.numpy())
+    start_q = state_0.body_q.numpy().copy()
+    start_lowest = lowest(start_q)
     frames = int(seconds * fps)
     dt = 1.0 / fps / substeps
     max_speed, max_gap, final_speed, fastest = 0.0, 0.0, 0.0, 0
@@ -242,6 +253,13 @@ def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: in
         "rest_lowest_m": rest, "rest_lowest_rel": rest / height,
         "max_joint_gap_m": max_gap, "max_joint_gap_rel": max_gap / height,
     }
+    if dump:  # body poses and capsule shapes for bench/ragdoll_picture.py (Z up, metres)
+        Path(dump).write_text(json.dumps({
+            "shapes": [{"body": int(shape_body[i]), "radius": float(shape_scale[i, 0]),
+                        "half_height": float(shape_scale[i, 1]),
+                        "xform": [float(v) for v in shape_xform[i]]} for i in body_shapes],
+            "labels": [str(label) for label in model.body_label],
+            "start": start_q.tolist(), "end": body_q.tolist()}))
     result["passed"] = bool(
         max_speed <= 2 * free_fall and final_speed <= 0.02 * math.sqrt(GRAVITY * height)
         and abs(rest) <= 0.02 * height and max_gap <= 0.01 * height)
@@ -298,10 +316,12 @@ def synthetic(out: Path) -> Path:
 
 
 def run_engine(stage: Path, venv: Path = VENV, height: float | None = TARGET_HEIGHT,
-               timeout: float = 1200) -> dict[str, object]:
+               timeout: float = 1200, dump: Path | None = None) -> dict[str, object]:
     command = [str(venv_python(venv)), str(Path(__file__).resolve()), "--simulate", str(stage)]
     if height is not None:
         command += ["--height", str(height)]
+    if dump is not None:
+        command += ["--dump", str(dump)]
     # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when it complains.
     done = subprocess.run(command, capture_output=True, text=True, timeout=timeout,
                           cwd=stage.parent)
@@ -325,9 +345,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="also simulate each ragdoll at its own size (reported, not checked)")
     parser.add_argument("--simulate", help=argparse.SUPPRESS)
     parser.add_argument("--height", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--dump", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.simulate:
-        print(json.dumps(simulate(args.simulate, height=args.height)))
+        print(json.dumps(simulate(args.simulate, height=args.height, dump=args.dump)))
         return 0
     if args.setup:
         setup(args.venv)
