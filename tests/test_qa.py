@@ -95,8 +95,9 @@ def test_shrunk_radius_is_flagged(synthetic) -> None:
     assert {"QA_LOW_COVERAGE", "QA_OUTSIDE_FAR", "QA_ASYMMETRIC"} <= set(arm.codes)
     assert "QA_CAPSULE_MISSES_PART" not in arm.codes
     assert arm.severity == "warning"
-    assert by["RightArm"].severity == "warning"  # the mirror of an asymmetric pair
-    assert by["RightArm"].codes == ["QA_ASYMMETRIC"]
+    # The asymmetric pair is blamed on the side with its own findings.
+    assert by["RightArm"].severity == "ok" and by["RightArm"].codes == []
+    assert any(i.code == "QA_ASYMMETRIC" and i.args["other"] == "RightArm" for i in result.issues)
     assert by["LeftElbow"].severity == "ok"
     sym = next(s for s in result.symmetry if s.left == "LeftArm")
     assert sym.radius_ratio == pytest.approx(0.5, rel=1e-12)
@@ -363,6 +364,24 @@ def test_voxel_volume_of_closed_and_open_solids() -> None:
     assert qa.capsule_volume(1.0, 2.0) == pytest.approx(2 * np.pi + 4 / 3 * np.pi)
 
 
+@pytest.mark.shared
+@pytest.mark.parametrize("name", ["mixamo_ybot.fbx", "Fox.glb", "quaternius_AnimatedHuman.fbx",
+                                  "CesiumMan.glb", "mixamo_Michelle.glb", "mannequiny.glb"])
+def test_closed_volume_agrees_with_trimesh(name: str) -> None:
+    import trimesh
+
+    rig = load_normalized(shared_rig(name))
+    for mesh in rig.meshes:
+        pts, tris = mesh.bind_points(), qa.triangles(mesh)
+        reference = trimesh.Trimesh(vertices=pts, faces=tris, process=False)
+        reference.merge_vertices()
+        closed = reference.is_watertight and reference.is_winding_consistent
+        got = qa.closed_volume(pts, tris)
+        assert (got is not None) == closed, mesh.name
+        if got is not None:
+            assert got == pytest.approx(abs(reference.volume), rel=1e-9)
+
+
 def test_mesh_volume_exact_for_one_closed_mesh() -> None:
     import trimesh
 
@@ -424,3 +443,11 @@ def test_metrics_for_every_collider_of_real_rigs(name: str) -> None:
     assert result.volume.union > 0 and np.isfinite(result.volume.ratio)
     for item in result.issues:
         assert item.code.startswith("QA_") and item.severity in Severity
+
+
+def test_asymmetry_without_other_findings_counts_against_both_sides(synthetic) -> None:
+    rig = synthetic.rig
+    _, result = _evaluate(rig, _parts(rig, LeftArm={"radius_scale": 1.3}))
+    by = {p.part: p for p in result.parts}
+    assert by["LeftArm"].codes == ["QA_ASYMMETRIC"] == by["RightArm"].codes
+    assert by["LeftElbow"].codes == []

@@ -459,7 +459,7 @@ def _footer(draw: object, box: tuple[int, int, int, int], fits: Sequence[Capsule
                      key=lambda i: (-_RANK[sev[i]], fits[i].part))
     line_h, top = 16, y0 + 30
     rows = max((y1 - top - 2) // line_h, 1)
-    columns = 2
+    columns = 1 if len(flagged) <= rows else 2
     col_w = (x1 - x0 - 20) // columns
     if not flagged:
         draw.text((x0 + 10, top), "no warnings", fill=(60, 60, 60), font=font)

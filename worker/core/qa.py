@@ -1,7 +1,6 @@
 """Fit-quality (QA) metrics of fitted capsules, and the thresholds that turn them into issues.
 
-Pure numpy (trimesh only checks whether a mesh is closed and measures its volume). The
-pipeline calls :func:`evaluate` after fitting; the report and the previews read its
+Pure numpy. The pipeline calls :func:`evaluate` after fitting; the report and the previews read its
 :class:`QAResult`.
 
 Definitions
@@ -41,16 +40,17 @@ a separate token: ``LeftArm``/``RightArm``, ``thigh_l``/``thigh_r``, ``Leg.L``/`
 ratios are left / right of the radius and the segment length.
 
 **Volume.** The mesh solid at bind pose is voxelized (96 cells along the longest side of the
-box around meshes and capsules, :func:`voxelize`; all
-meshes together, holes tolerated). Its volume is exact instead (trimesh, after welding
-coincident vertices) for a single closed, consistently wound mesh; otherwise a
+box around meshes and capsules, :func:`voxelize`; all meshes together, holes tolerated). Its
+volume is exact instead (:func:`closed_volume`, after welding coincident vertices) for a
+single closed, consistently wound mesh; otherwise a
 ``QA_VOLUME_ESTIMATED`` note says why the voxel figure is used. Against it: the union of the
 capsules on the same grid (the plain sum of capsule volumes, overlaps counted twice, is
 reported too), and per capsule the share of its volume outside the mesh solid.
 
 **Blame.** An overlap issue names both colliders, but counts (for the per-collider severity
 and the preview colour) against the larger one -- a capsule swallowing a non-adjacent
-neighbour is usually the one that is too fat -- or both when their radii are within 5 %.
+neighbour is usually the one that is too fat -- or both when their radii are within 5 %. An
+asymmetric pair counts against the side that has other findings, or both.
 
 Thresholds
 ----------
@@ -623,17 +623,39 @@ class MeshVolume:
     """The single mesh, when it is not closed (several meshes are not checked)."""
 
 
-def _closed_volume(points: NDArray[np.float64], tris: NDArray[np.int64]) -> float | None:
-    """Volume of a closed, consistently wound triangle mesh, or ``None`` if it is not one."""
-    import trimesh
+def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> float | None:
+    """Volume of a closed, consistently wound triangle mesh, or ``None`` if it is not one.
 
-    if len(tris) == 0:
+    Vertices at the same position are welded first (exporters split them along UV seams and
+    normal creases). Closed and consistently wound means: every directed edge occurs exactly
+    once and so does its reverse. The volume is the divergence-theorem sum of signed
+    tetrahedra, ``|sum p0 . (p1 x p2)| / 6`` (what trimesh computes; checked in the tests).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(tris, dtype=np.int64)
+    if len(tri) == 0 or len(pts) == 0:
         return None
-    tm = trimesh.Trimesh(vertices=points, faces=tris, process=False)
-    tm.merge_vertices()  # exporters split vertices along UV seams: weld them first
-    if not (tm.is_watertight and tm.is_winding_consistent):
+    extent = float(np.linalg.norm(np.ptp(pts, axis=0)))
+    quantum = max(extent, 1e-300) * 1e-9
+    _, weld = np.unique(np.round(pts / quantum).astype(np.int64), axis=0, return_inverse=True)
+    t = weld.reshape(-1)[tri]
+    t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])]
+    if len(t) == 0:
         return None
-    return abs(float(tm.volume))
+    count = int(t.max()) + 1
+    heads = t.reshape(-1)
+    tails = t[:, [1, 2, 0]].reshape(-1)
+    edges = heads * count + tails
+    unique_edges, occurrences = np.unique(edges, return_counts=True)
+    if (occurrences != 1).any():
+        return None
+    reverse = np.sort(tails * count + heads)
+    if not np.array_equal(reverse, unique_edges):
+        return None
+    welded = np.zeros((count, 3))
+    welded[weld.reshape(-1)] = pts  # one representative position per welded vertex
+    p0, p1, p2 = welded[t[:, 0]], welded[t[:, 1]], welded[t[:, 2]]
+    return abs(float(np.einsum("ij,ij->", p0, np.cross(p1, p2)))) / 6.0
 
 
 def _triangle_samples(corners: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
@@ -790,7 +812,7 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
         outside.append(float(np.count_nonzero(cells & ~grid.solid[box])) / count
                        if count >= 27 else None)
     mesh: MeshVolume
-    closed = _closed_volume(bind[0][1], bind[0][2]) if len(bind) == 1 else None
+    closed = closed_volume(bind[0][1], bind[0][2]) if len(bind) == 1 else None
     if closed is not None:
         mesh = MeshVolume(closed, "exact")
     else:
@@ -801,7 +823,7 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
 def mesh_volume(rig: Rig) -> MeshVolume:
     """Volume of the rig's mesh solid at bind pose.
 
-    Exact (trimesh) for a single closed, consistently wound mesh. Otherwise -- an open mesh,
+    Exact (:func:`closed_volume`) for a single closed, consistently wound mesh. Otherwise -- an open mesh,
     or several meshes, which may overlap (a body inside clothes, joint pieces inside a
     shell: their volumes do not add up) -- the union of all meshes on a voxel grid
     (:data:`VOXELS_ALONG_HEIGHT` cells along the longest side, :func:`voxelize`).
@@ -1119,6 +1141,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
 
     # --- symmetry -----------------------------------------------------------------------------
     symmetry: list[Symmetry] = []
+    asymmetric: list[tuple[Issue, str, str]] = []  # blamed at the end (see below)
     by_name = {f.part: f for f in fits}
     for f in fits:
         twin = mirror_name(f.part)
@@ -1131,10 +1154,12 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
         symmetry.append(sym)
         worst = max(_spread(sym.radius_ratio), _spread(sym.length_ratio))
         if worst > base.symmetry_ratio_max:
-            add(issue("QA_ASYMMETRIC", f"part {f.part}, part {g.part}", part=f.part, other=g.part,
-                      radius_ratio=f"{sym.radius_ratio:.3f}",
-                      length_ratio="-" if length_ratio is None else f"{length_ratio:.3f}",
-                      maximum=f"{base.symmetry_ratio_max:g}"), f.part, g.part)
+            item = issue("QA_ASYMMETRIC", f"part {f.part}, part {g.part}", part=f.part,
+                         other=g.part, radius_ratio=f"{sym.radius_ratio:.3f}",
+                         length_ratio="-" if length_ratio is None else f"{length_ratio:.3f}",
+                         maximum=f"{base.symmetry_ratio_max:g}")
+            add(item)
+            asymmetric.append((item, f.part, g.part))
 
     # --- missing parts ------------------------------------------------------------------------
     missing: list[MissingPart] = []
@@ -1177,6 +1202,14 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
         if mv.volume > 0 and not base.volume_ratio_min <= vol.ratio <= base.volume_ratio_max:
             add(issue("QA_VOLUME_RATIO", "", ratio=f"{vol.ratio:.2f}",
                       minimum=f"{base.volume_ratio_min:g}", maximum=f"{base.volume_ratio_max:g}"))
+
+    # An asymmetric pair counts against the side that has other findings (its own problem
+    # explains the difference), against both when neither or both have.
+    for item, left, right in asymmetric:
+        flagged = [p for p in (left, right)
+                   if any(i.severity is not Severity.INFO for i in concerns.get(p, []))]
+        for p in flagged if len(flagged) == 1 else (left, right):
+            concerns.setdefault(p, []).append(item)
 
     for pq in parts:
         worst_sev = max((i.severity for i in concerns.get(pq.part, [])), key=lambda s: s.rank,
