@@ -159,6 +159,8 @@ CATALOGUE: dict[str, IssueType] = _types(
      "part '{part}': {share} of the capsule is outside the mesh (maximum {maximum}); too fat?"),
     ("QA_MISSING_PART", W, "part '{part}' has no collider: {why}"),
     ("QA_VOLUME_RATIO", W, "colliders have {ratio} times the mesh volume (expected {minimum}..{maximum})"),
+    ("QA_FAILED", W, "fit QA could not run (the colliders are written): {detail}"),
+    ("QA_PREVIEW_FAILED", W, "the preview pictures could not be drawn: {detail}"),
     ("QA_VOLUME_ESTIMATED", I,
      "mesh volume estimated on a voxel grid (pitch {pitch} m): {why}"),
 )

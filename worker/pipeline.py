@@ -143,8 +143,14 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
     from worker.core.precision import stored_animations
 
     stored = stored_animations(rig)  # the clips as written: QA and previews see what USD has
-    qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
-    issues += qa_result.issues
+    qa_result: QAResult | None = None
+    try:
+        qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
+        issues += qa_result.issues
+    except Exception as err:  # QA reports on the fit; a bug in it must not cost the colliders
+        if os.environ.get("CAPFIT_DEBUG"):
+            raise
+        issues.append(issue("QA_FAILED", detail=f"{type(err).__name__}: {err}"))
     timings["qa_s"] = time.perf_counter() - mark
 
     progress("write", 0.6)
@@ -162,12 +168,19 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
         issues += validate_asset(layers.root_layer)
         timings["validate_s"] = time.perf_counter() - mark
         previews: dict[str, Path] = {}
-        if request.previews:
+        if request.previews and qa_result is not None:
             from worker.preview import write_previews
 
             progress("preview", 0.9)
             mark = time.perf_counter()
-            previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
+            try:
+                previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
+            except OSError:
+                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED below)
+            except Exception as err:  # pictures must not cost the asset either
+                if os.environ.get("CAPFIT_DEBUG"):
+                    raise
+                issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
             timings["preview_s"] = time.perf_counter() - mark
         timings["total_s"] = time.perf_counter() - started
         report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
