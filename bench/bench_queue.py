@@ -196,6 +196,7 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true", help="do not touch BENCHMARKS.md")
     args = parser.parse_args()
 
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
         root = Path(tmp)
         server = RedisServer(root / "redis").start()
@@ -224,13 +225,17 @@ def main() -> None:
          f"spread {r['spread']:.1%}, drift first->last quarter {r['drift']:+.1%}; "
          f"pool process replaced {r['recycled']}x (max tasks per child); target flat within 10 %"],
     ]
+    load = f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
     text = table(["measure", "value", "notes"], rows)
     print(text)
+    print(load)
     if not args.no_write:
         update_section("queue", "## Queue (Celery + Redis)\n\n"
                        f"`bench/bench_queue.py` on {machine()}, a private redis-server and real "
                        "`capfit worker` processes (concurrency 1 each; synthetic rigs, a quarter "
-                       "of the RSS run real FBX files).\n\n" + text + "\n")
+                       f"of the RSS run real FBX files); {load} (other processes share the "
+                       "cores: the 2-worker ratio is only as good as the idle CPU).\n\n"
+                       + text + "\n")
 
 
 if __name__ == "__main__":

@@ -516,7 +516,10 @@ def watch_command(
     once: Annotated[bool, typer.Option("--once", help="Scan until nothing is settling, then "
                                        "exit")] = False,
 ) -> None:
-    """Watch a drop folder: check in each new rig file once it is completely written."""
+    """Watch a drop folder: check in each new rig file once it is completely written.
+
+    Uploads (with an API) leave out overrides files beside the rigs; --by-path keeps them.
+    """
 
     def body() -> int:
         if not folder.is_dir():
