@@ -145,8 +145,11 @@ def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Wor
         options = {"bake": True} if i % 5 == 0 else {}
         inputs.append((path, {"options": options} if options else {},
                        ["--bake"] if options else []))
-    for name in REAL_RIGS:
-        inputs.append((shared_rig(name), {}, []))
+    real = [SHARED_RIGS / name for name in REAL_RIGS if (SHARED_RIGS / name).is_file()]
+    inputs += [(path, {}, []) for path in real]
+    for i in range(len(variants), 20 - len(real)):  # without ../shared: synthetic only
+        inputs.append((synthetic(qenv.assets, f"synth_{i:02d}", frames=10, scale=0.5 + i / 50),
+                       {}, []))
     assert len(inputs) == 20
 
     submitted = [client.submit(path, **fields) for path, fields, _ in inputs]
