@@ -346,9 +346,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--simulate", help=argparse.SUPPRESS)
     parser.add_argument("--height", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--dump", help=argparse.SUPPRESS)
+    parser.add_argument("--seconds", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.simulate:
-        print(json.dumps(simulate(args.simulate, height=args.height, dump=args.dump)))
+        print(json.dumps(simulate(args.simulate, seconds=args.seconds, height=args.height,
+                                  dump=args.dump)))
         return 0
     if args.setup:
         setup(args.venv)

@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,6 +215,23 @@ def test_secondary_roots_hang_from_the_nearest_body() -> None:
                     "FrontFoot.R": "FrontLowLeg.R", "FrontFoot.L": "FrontLowLeg.L"}
 
 
+@pytest.mark.shared
+@pytest.mark.parametrize(("name", "profile"), [("Fox.glb", "auto"), ("mixamo_ybot.fbx", "auto-bones")])
+def test_shared_rig_ragdolls_validate_and_parse(name: str, profile: str, tmp_path) -> None:
+    result = fit_asset(FitRequest(input_path=shared_rig(name), output_dir=tmp_path / "a",
+                                  profile=profile, physics="ragdoll", previews=False,
+                                  find_overrides=False))
+    assert result.ok, [i.line() for i in result.issues if i.severity.value == "error"]
+    stage = Usd.Stage.Open(str(result.output_dir / Path(result.report.outputs.root_layer).name))
+    assert validation_errors(stage) == []
+    parsed = PARSE(stage, ["/"])
+    scope = stage.GetDefaultPrim().GetPath().AppendChild("Ragdoll")
+    bodies = [p for p in parsed[UsdPhysics.ObjectType.RigidBody][0] if p.HasPrefix(scope)]
+    joints = sum(len(parsed[k][0]) for k in (UsdPhysics.ObjectType.SphericalJoint,
+                                             UsdPhysics.ObjectType.RevoluteJoint) if k in parsed)
+    assert len(bodies) == len(result.fits) and joints == len(bodies) - 1
+
+
 PHYSICS_PYTHON = ROOT / ".venv-physics" / "bin" / "python"
 
 
@@ -229,7 +247,8 @@ def test_engine_drop(ragdoll) -> None:
                     "runs both profiles on every rig)")
     root = result.output_dir / "synth.usda"
     done = subprocess.run([str(PHYSICS_PYTHON), str(ROOT / "bench" / "ragdoll_engine_check.py"),
-                           "--simulate", str(root), "--height", "1.8"], capture_output=True,
+                           "--simulate", str(root), "--height", "1.8", "--seconds", "8"],
+                          capture_output=True,
                           text=True, timeout=900, cwd=result.output_dir)
     assert done.returncode == 0, done.stderr[-2000:]
     found = json.loads([line for line in done.stdout.splitlines() if line.startswith("{")][-1])
