@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -60,6 +61,16 @@ def test_asset_folder_layout(fitted) -> None:
         assert UsdGeom.GetStageUpAxis(stage) == "Y"
         assert UsdPhysics.GetStageKilogramsPerUnit(stage) == 1.0
         assert stage.GetTimeCodesPerSecond() == stage.GetFramesPerSecond()
+
+
+def test_asset_is_readable_by_other_users(fitted) -> None:
+    """Workers, API and readers may run as different users (umask decides, not mkdtemp)."""
+    out, _ = fitted
+    mask = os.umask(0)
+    os.umask(mask)
+    for path in [out, *out.rglob("*")]:
+        expected = (0o777 if path.is_dir() else 0o666) & ~mask
+        assert path.stat().st_mode & 0o777 == expected, path
 
 
 def test_report_keys_and_required_parts(fitted) -> None:

@@ -43,6 +43,7 @@ from worker.config import Settings
 from worker.issues import CapfitError, Issue, issue
 from worker.models import FitReport, IssueModel
 from worker.overrides import Overrides
+from worker.review import Review
 
 if TYPE_CHECKING:
     import redis
@@ -87,9 +88,10 @@ class JobOptions(_Model):
     min_vertices: int = Field(default=8, ge=0, description="Fewer member vertices -> a warning")
     bake: bool = Field(default=False,
                        description="Also write time-sampled collider transforms per clip")
-    physics: Literal["kinematic", "none"] = Field(
+    physics: Literal["kinematic", "none", "ragdoll"] = Field(
         default="kinematic",
-        description="kinematic: animated kinematic bodies; none: colliders only")
+        description="kinematic: animated kinematic bodies; none: colliders only; ragdoll: "
+        "also a ragdoll layer (dynamic bodies and joints)")
 
 
 class JobRequest(_Model):
@@ -161,6 +163,8 @@ class JobStatus(_Model):
     finished_at: str | None = None
     updated_at: str
     durations: JobDurations = Field(default_factory=lambda: JobDurations())
+    review: Review | None = Field(default=None, description="The reviewer's decision on this "
+                                  "fit (also in its colliders layer); None: needs review")
 
     @property
     def ref(self) -> str:
@@ -1083,6 +1087,14 @@ class RebuildReport:
     errors: list[str] = field(default_factory=list)
 
 
+
+def _physics_of(value: str) -> Literal["kinematic", "none", "ragdoll"]:
+    if value == "none":
+        return "none"
+    if value == "ragdoll":
+        return "ragdoll"
+    return "kinematic"
+
 def _synthesized(report: FitReport, folder: Path) -> JobStatus:
     """A record for an asset folder that has a report but no job record (fitted elsewhere)."""
     asset, key16 = folder.parent.name, folder.name
@@ -1092,8 +1104,7 @@ def _synthesized(report: FitReport, folder: Path) -> JobStatus:
                          options=JobOptions(max_influences=report.options.max_influences,
                                             min_vertices=report.options.min_vertices,
                                             bake=report.options.bake,
-                                            physics="none" if report.options.physics == "none"
-                                            else "kinematic"))
+                                            physics=_physics_of(report.options.physics)))
     out = report.outputs
     return JobStatus(
         id="r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31],

@@ -457,10 +457,19 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
 def _private_folder_beside(destination: Path) -> Path:
     try:
         destination.parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{destination.name}.tmp-", dir=destination.parent))
+        folder = Path(tempfile.mkdtemp(prefix=f".{destination.name}.tmp-", dir=destination.parent))
+        # mkdtemp makes 0700; the asset is for readers running as other users too.
+        folder.chmod(0o777 & ~_umask())
+        return folder
     except OSError as err:
         raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
                           detail=f"{type(err).__name__}: {err}") from None
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _replace_folder(tmp: Path, destination: Path) -> None:

@@ -201,6 +201,10 @@ def export_atomically(layer: Sdf.Layer, path: str | Path) -> None:
         raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
                           detail=f"{type(err).__name__}: {err}") from None
     try:
+        # mkstemp makes 0600; the layer is for readers running as other users too.
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         if not layer.Export(tmp):
             raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
                               detail="Sdf.Layer.Export returned false")
