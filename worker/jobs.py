@@ -230,11 +230,10 @@ def asset_id_for(path: Path) -> str:
 
 
 def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+    """The input fingerprint: the same helper the report's ``input.sha256`` uses."""
+    from worker.pipeline import sha256_of
+
+    return sha256_of(path)
 
 
 def _canonical(doc: Any) -> bytes:

@@ -31,7 +31,6 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import ufbx
@@ -41,7 +40,8 @@ from worker.core import transforms as tf
 from worker.core.limits import Limits
 from worker.core.rig import Animation, Mesh, Rig, build_skeleton, parents_first_order
 from worker.exchange import _ufbx_safe as us
-from worker.issues import CapfitError, Issue, issue
+from worker.exchange.context import ReaderContext
+from worker.issues import CapfitError
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -360,22 +360,12 @@ class _Joints:
     """(j,) the joint's node parent is its parent joint (local = node local transform)."""
 
 
-class _SceneReader:
+class _SceneReader(ReaderContext):
     """Turns one pinned ufbx scene into plain arrays."""
 
     def __init__(self, scene: ufbx.Scene, file: str, limits: Limits) -> None:
+        super().__init__(file, limits)
         self.scene = scene
-        self.file = file
-        self.limits = limits
-        self.notes: list[Issue] = []
-
-    # -- helpers ------------------------------------------------------------------------------
-
-    def note(self, code: str, pointer: str = "", **args: Any) -> None:
-        self.notes.append(issue(code, pointer, self.file, **args))
-
-    def fail(self, code: str, pointer: str = "", **args: Any) -> CapfitError:
-        return CapfitError(code, pointer, self.file, **args)
 
     # -- main -----------------------------------------------------------------------------------
 

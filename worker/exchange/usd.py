@@ -44,7 +44,8 @@ from numpy.typing import NDArray
 from worker.core import transforms as tf
 from worker.core.limits import Limits
 from worker.core.rig import Animation, Mesh, Rig, Skeleton, build_skeleton
-from worker.issues import CapfitError, Issue, issue
+from worker.exchange.context import ReaderContext
+from worker.issues import CapfitError, issue
 
 FloatArray = NDArray[np.float64]
 
@@ -151,21 +152,12 @@ class _SkelCandidate:
     points: int
 
 
-class _UsdReader:
+class _UsdReader(ReaderContext):
     """One import: the stage, the chosen skeleton and the collected notes."""
 
     def __init__(self, path: Path, limits: Limits) -> None:
+        super().__init__(str(path), limits)
         self.path = path
-        self.file = str(path)
-        self.limits = limits
-        self.notes: list[Issue] = []
-
-    # ---------------------------------------------------------------------------------------
-    def note(self, code: str, pointer: str = "", **args: Any) -> None:
-        self.notes.append(issue(code, pointer, self.file, **args))
-
-    def fail(self, code: str, pointer: str = "", **args: Any) -> CapfitError:
-        return CapfitError(code, pointer, self.file, **args)
 
     # ---------------------------------------------------------------------------------------
     def read(self) -> Rig:
