@@ -102,13 +102,16 @@ def _print_fit_summary(result: Any) -> None:
 
 
 def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
-         physics: str, max_influences: int, quiet: bool, verbose: bool) -> int:
+         physics: str, max_influences: int, quiet: bool, verbose: bool,
+         limits: dict[str, float | None] | None = None) -> int:
+    from worker.config import load_limits
     from worker.core.fitting import FitOptions
     from worker.pipeline import FitRequest, fit_asset
 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,
-                         options=FitOptions(max_influences=max_influences))
+                         options=FitOptions(max_influences=max_influences),
+                         limits=load_limits(limits))
     result = fit_asset(request)
     print_issues(result.issues, show_info=verbose)
     if not quiet:
@@ -135,14 +138,37 @@ def fit(
                                                 help="Influences kept per vertex")] = 4,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
+    max_file_bytes: Annotated[int | None, typer.Option(
+        "--max-file-bytes", help="Largest input file (default $CAPFIT_MAX_FILE_BYTES or "
+        "512 MiB)")] = None,
+    max_vertices: Annotated[int | None, typer.Option(
+        "--max-vertices", help="Most vertices (default $CAPFIT_MAX_VERTICES or 5000000)")] = None,
+    max_joints: Annotated[int | None, typer.Option(
+        "--max-joints", help="Most joints (default $CAPFIT_MAX_JOINTS or 4096)")] = None,
+    max_animation_samples: Annotated[int | None, typer.Option(
+        "--max-animation-samples", help="Most frames x joints over all clips (default "
+        "$CAPFIT_MAX_ANIMATION_SAMPLES or 50000000)")] = None,
+    load_seconds: Annotated[float | None, typer.Option(
+        "--load-seconds", help="Wall time of the process reading the file (default "
+        "$CAPFIT_LOAD_SECONDS or 300)")] = None,
+    load_memory_bytes: Annotated[int | None, typer.Option(
+        "--load-memory-bytes", help="Address-space limit of that process (default "
+        "$CAPFIT_LOAD_MEMORY_BYTES or 8 GiB)")] = None,
 ) -> None:
-    """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report)."""
+    """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report).
+
+    Exceeding a limit is the coded error IMPORT_LIMIT_EXCEEDED (IMPORT_LOADER_TIMEOUT for time).
+    """
     if physics not in ("kinematic", "none", "ragdoll"):
         print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic, none or "
                             f"ragdoll, not {physics!r}")])
         raise typer.Exit(EXIT_USAGE)
+    limits: dict[str, float | None] = {
+        "max_file_bytes": max_file_bytes, "max_vertices": max_vertices, "max_joints": max_joints,
+        "max_animation_samples": max_animation_samples, "load_seconds": load_seconds,
+        "load_memory_bytes": load_memory_bytes}
     run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
-                             quiet, verbose))
+                             quiet, verbose, limits))
 
 
 @app.command()

@@ -18,7 +18,17 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_MAX_TASKS_PER_CHILD`` jobs per pool process before it is replaced (default 25)
 ``CAPFIT_MAX_RETRIES``      retries of a transient failure (default 3)
 ``CAPFIT_QUEUE``            queue name (default ``capfit``)
+``CAPFIT_MAX_FILE_BYTES``   largest rig file a job reads (default 512 MiB)
+``CAPFIT_MAX_VERTICES``     most vertices in one rig (default 5 000 000)
+``CAPFIT_MAX_JOINTS``       most joints in one rig (default 4096)
+``CAPFIT_MAX_ANIMATION_SAMPLES`` most frames x joints over all clips (default 50 000 000)
+``CAPFIT_LOAD_SECONDS``     wall time of the process that reads a file (default: 80 % of the
+                            soft job limit, at most 300 s)
+``CAPFIT_LOAD_MEMORY_BYTES`` address-space limit of that process (default 8 GiB)
 =========================== =================================================================
+
+The limit variables are read by ``capfit fit`` too (its ``--max-...`` options win); exceeding
+one is the coded error ``IMPORT_LIMIT_EXCEEDED`` (time: ``IMPORT_LOADER_TIMEOUT``).
 
 Nothing here is cached: :func:`load_settings` reads the environment each time it is called.
 """
@@ -30,6 +40,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from worker.core.limits import Limits
 from worker.issues import CapfitError
 
 DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
@@ -50,6 +61,12 @@ ENV_VARS = (
     "CAPFIT_MAX_TASKS_PER_CHILD",
     "CAPFIT_MAX_RETRIES",
     "CAPFIT_QUEUE",
+    "CAPFIT_MAX_FILE_BYTES",
+    "CAPFIT_MAX_VERTICES",
+    "CAPFIT_MAX_JOINTS",
+    "CAPFIT_MAX_ANIMATION_SAMPLES",
+    "CAPFIT_LOAD_SECONDS",
+    "CAPFIT_LOAD_MEMORY_BYTES",
 )
 """Every variable this module reads (the deploy tests check the manifests against it)."""
 
@@ -77,6 +94,8 @@ class Settings:
     queue: str = "capfit"
     key_prefix: str = "capfit"
     """Prefix of the job-store keys in Redis."""
+    limits: Limits = field(default_factory=Limits)
+    """Resource limits of every job (``load_seconds`` already fitted to the soft limit)."""
 
     @property
     def store_url(self) -> str:
@@ -85,8 +104,8 @@ class Settings:
 
     @property
     def load_seconds(self) -> float:
-        """Wall time allowed to the file loader: well inside the job's soft limit."""
-        return max(1.0, min(300.0, self.soft_time_limit * 0.8))
+        """Wall time allowed to the file loader (by default well inside the soft limit)."""
+        return self.limits.load_seconds
 
     def check(self) -> Settings:
         """Raise ``JOB_CONFIG`` for settings that would lose or duplicate jobs."""
@@ -124,6 +143,45 @@ def _roots(raw: str) -> tuple[Path, ...]:
     return tuple(Path(p).expanduser().resolve() for p in raw.split(":") if p.strip())
 
 
+_LIMIT_VARS = {
+    "max_file_bytes": "CAPFIT_MAX_FILE_BYTES",
+    "max_vertices": "CAPFIT_MAX_VERTICES",
+    "max_joints": "CAPFIT_MAX_JOINTS",
+    "max_animation_samples": "CAPFIT_MAX_ANIMATION_SAMPLES",
+    "load_seconds": "CAPFIT_LOAD_SECONDS",
+    "load_memory_bytes": "CAPFIT_LOAD_MEMORY_BYTES",
+}
+
+
+def load_limits(given: Mapping[str, float | None] | None = None,
+                env: Mapping[str, str] | None = None,
+                default_load_seconds: float | None = None) -> Limits:
+    """Job limits: ``given`` values (CLI options; None = not given), then the ``CAPFIT_MAX_...``
+    variables of ``env``, then :class:`Limits`' defaults.
+
+    Raises
+    ------
+    CapfitError
+        ``JOB_CONFIG`` for a value that is not a positive number.
+    """
+    env = os.environ if env is None else env
+    given = given or {}
+    defaults = Limits()
+    values: dict[str, float] = {}
+    for name, var in _LIMIT_VARS.items():
+        default = getattr(defaults, name)
+        if name == "load_seconds" and default_load_seconds is not None:
+            default = default_load_seconds
+        value = given.get(name)
+        source = f"--{name.replace('_', '-')}"
+        if value is None:
+            value, source = _number(env, var, default), var
+        if not value > 0:
+            _bad(f"{source} must be positive, not {value:g}")
+        values[name] = value if name == "load_seconds" else int(value)
+    return Limits(**values)  # type: ignore[arg-type]  # ints and a float, by name
+
+
 def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     """Settings from ``env`` (default: ``os.environ``), validated with :meth:`Settings.check`."""
     env = os.environ if env is None else env
@@ -133,6 +191,8 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     upload = env.get("CAPFIT_UPLOAD_DIR", "").strip()
     soft = _number(env, "CAPFIT_JOB_SOFT_LIMIT", 600.0)
     hard = _number(env, "CAPFIT_JOB_HARD_LIMIT", soft + 60.0)
+    # The file loader must give up well inside the job's soft limit.
+    limits = load_limits(env=env, default_load_seconds=max(1.0, min(300.0, soft * 0.8)))
     return Settings(
         broker_url=broker,
         result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
@@ -149,4 +209,5 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         max_tasks_per_child=int(_number(env, "CAPFIT_MAX_TASKS_PER_CHILD", 25)),
         max_retries=int(_number(env, "CAPFIT_MAX_RETRIES", 3)),
         queue=env.get("CAPFIT_QUEUE", "").strip() or "capfit",
+        limits=limits,
     ).check()

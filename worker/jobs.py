@@ -426,7 +426,6 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
         The input's hash when the caller has just computed it.
     """
     from worker import profiles
-    from worker.core.limits import Limits
     from worker.exchange import check_input_path
     from worker.overrides import find_overrides, load_overrides
 
@@ -438,7 +437,8 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
         return Path(raw).expanduser().resolve()
 
     path = input_path if input_path is not None else resolve(request.input, "input")
-    check_input_path(path, Limits())  # the upload limit is for HTTP bodies, not files
+    # The job's file-size limit (the upload limit is for HTTP bodies): refused before queueing.
+    check_input_path(path, settings.limits)
     sniff_format(path)
 
     profile_path: Path | None = None
@@ -968,7 +968,6 @@ def _timed_out(err: BaseException, began: float, settings: Settings, ctx: RunCon
 
 def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     from worker.core.fitting import FitOptions
-    from worker.core.limits import Limits
     from worker.exchange import check_input_path
     from worker.pipeline import FitRequest, fit_asset
 
@@ -979,7 +978,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     confine = bool(settings.asset_roots)
     if confine:  # defence in depth: the submitter checked too
         confine_path(str(path), _roots_for(settings))
-    check_input_path(path, Limits())
+    check_input_path(path, settings.limits)
     sha = sha256_file(path)
     if sha != status.input_sha256:
         raise CapfitError("JOB_INPUT_CHANGED", file=str(path), expected=status.input_sha256[:12],
@@ -1035,7 +1034,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         physics=options.physics,
         options=FitOptions(max_influences=options.max_influences,
                            min_vertices=options.min_vertices),
-        limits=Limits(load_seconds=settings.load_seconds),
+        limits=settings.limits,
         asset_name=request.asset)
     began = time.perf_counter()
     result = fit_asset(fit_request, progress=progress)
