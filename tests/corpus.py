@@ -287,7 +287,7 @@ def _edit_usd(source: Path, target: Path, edit: Callable[[Any], None]) -> None:
 
     stage = Usd.Stage.Open(str(source))
     edit(stage)
-    stage.Export(str(target))
+    stage.GetRootLayer().Export(str(target))  # not stage.Export: that records the source path
 
 
 def _prims(stage: Any, type_name: str) -> list[Any]:
@@ -362,8 +362,9 @@ def _usdz_cases(folder: Path, base: Path) -> list[Case]:
                          ("usdz_member_absolute", "/tmp/capfit-absolute.usda")):
         path = folder / f"{name}.usdz"
         with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as archive:
-            archive.write(base, "rig.usda")
-            archive.writestr(member, base.read_text())
+            for member_name in ("rig.usda", member):  # fixed dates: the same bytes every time
+                archive.writestr(zipfile.ZipInfo(member_name, (2020, 1, 1, 0, 0, 0)),
+                                 base.read_text())
         cases.append(Case(name, path, "crafted", "synthetic", f"member {member}"))
     path = folder / "usdz_not_a_zip.usdz"
     path.write_bytes(b"PK\x03\x04" + bytes(200))
