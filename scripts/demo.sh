@@ -10,4 +10,11 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null
 "$VENV/bin/python" -m pip install -q -e .
+# The QA dashboard's browser library (three.js, for `capfit serve` at /qa), from the npm
+# registry -- served from node_modules, never from a CDN. Optional: without npm the dashboard
+# works, but without its 3D view.
+if command -v npm >/dev/null 2>&1; then
+  (cd worker/qa_web && npm ci --no-audit --no-fund --loglevel=error >/dev/null) \
+    || echo "warning: npm ci failed in worker/qa_web: the dashboard has no 3D view" >&2
+fi
 exec "$VENV/bin/capfit" demo -o "${1:-capfit-out}"

@@ -12,6 +12,21 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null
 "$VENV/bin/python" -m pip install -q -e '.[dev]'
+# The dashboard's browser libraries and the Khronos glTF-Validator (worker/qa_web/package.json)
+# from the npm registry, and Debian's Chromium for the browser tests (driven by Playwright;
+# no browser download): installed when missing, as redis-server is below.
+if command -v npm >/dev/null 2>&1; then
+  (cd worker/qa_web && npm ci --no-audit --no-fund --loglevel=error >/dev/null) \
+    || echo "warning: npm ci failed in worker/qa_web: 3D view and validator tests skip" >&2
+fi
+if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+  SUDO=""
+  if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo -n"; fi
+  echo "chromium is missing: installing it with apt-get" >&2
+  { $SUDO apt-get update -qq && \
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
+    >/dev/null 2>&1 || echo "warning: could not install chromium: the dashboard tests skip" >&2
+fi
 "$VENV/bin/ruff" check worker tests bench
 "$VENV/bin/mypy"
 

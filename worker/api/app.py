@@ -319,6 +319,9 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
         body, content_type = render(store, broker_client, settings.queue)
         return Response(body, media_type=content_type)
 
+    from worker.api.qa import router as qa_router  # the QA dashboard (/qa)
+
+    app.include_router(qa_router)
     return app
 
 
