@@ -113,6 +113,7 @@ function lightbox(src) {
 async function initViewer() {
   const status = $("viewer-status");
   if (viewerJob === detail.job.id) return;
+  $("stage").classList.toggle("empty", !detail.glb);
   if (!detail.glb) {
     status.textContent = detail.row.state === "queued" || detail.row.state === "running"
       ? "The 3D view appears when the fit has finished." : "No fitted asset to show.";
@@ -366,11 +367,12 @@ function renderDecision() {
       el("div", { class: "small" }, `by ${review.reviewer} · ${formatTime(review.time)}`),
       review.comment ? el("div", { class: "comment" }, review.comment) : ""));
   } else {
-    box.replaceChildren(el("div", { class: "decision none", "data-review": "none" },
+    box.replaceChildren(el("div", { class: `decision ${reviewable ? "none" : "na"}`, "data-review": "none" },
       el("div", { class: "what" }, reviewable ? "Needs review" : STATE_LABELS[detail.row.state] || detail.row.state),
       el("div", { class: "small" }, reviewable ? "No decision yet for this fit." : "There is no fitted asset to review yet.")));
   }
   for (const id of ["approve", "reject"]) $(id).disabled = !reviewable;
+  $("review-form").hidden = !reviewable;
   const saved = !!token.get();
   $("token-row").hidden = saved;
   $("token-saved").hidden = !saved;
