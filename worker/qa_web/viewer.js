@@ -80,7 +80,9 @@ export async function createViewer(stage, bar, url, { onSelect = () => {}, onSta
   const distance = (extent / 2) / Math.tan(THREE.MathUtils.degToRad(camera.fov / 2)) * 1.35;
   camera.near = extent / 500;
   camera.far = extent * 50;
-  camera.position.set(centre.x + extent * 0.12, centre.y + extent * 0.08, centre.z + distance);
+  // A three-quarter view from the front (+Z in glTF): width and depth at once.
+  const home = new THREE.Vector3(Math.sin(0.5) * distance, extent * 0.12, Math.cos(0.5) * distance).add(centre);
+  camera.position.copy(home);
   camera.updateProjectionMatrix();
   controls.target.copy(centre);
   controls.update();
@@ -129,7 +131,7 @@ export async function createViewer(stage, bar, url, { onSelect = () => {}, onSta
     onclick: () => viewer.setBodyMode(mode),
   }, { xray: "X-ray", solid: "Solid", hidden: "No mesh" }[mode]));
   const capsToggle = el("label", { class: "small" }, el("input", { type: "checkbox", checked: true, id: "show-capsules" }), " capsules");
-  const resetView = el("button", { title: "Front view" }, "⟲ View");
+  const resetView = el("button", { title: "Back to the three-quarter front view" }, "⟲ Reset view");
   bar.replaceChildren(clipSelect, playButton, slider, frameText, speed, el("span", { class: "seg" }, modeButtons), capsToggle, resetView);
   if (!clips.length) {
     clipSelect.disabled = true;
@@ -217,8 +219,8 @@ export async function createViewer(stage, bar, url, { onSelect = () => {}, onSta
     for (const b of modeButtons) b.classList.toggle("on", b.dataset.mode === mode);
     dirty = true;
   };
-  viewer.frontView = () => {
-    camera.position.set(centre.x + extent * 0.12, centre.y + extent * 0.08, centre.z + distance);
+  viewer.homeView = () => {
+    camera.position.copy(home);
     controls.target.copy(centre);
     controls.update();
     dirty = true;
@@ -232,7 +234,7 @@ export async function createViewer(stage, bar, url, { onSelect = () => {}, onSta
     for (const mesh of capsules.values()) mesh.visible = e.target.checked;
     dirty = true;
   });
-  resetView.addEventListener("click", () => viewer.frontView());
+  resetView.addEventListener("click", () => viewer.homeView());
   canvas.addEventListener("keydown", (e) => {
     if (!current) return;
     if (e.key === " ") { e.preventDefault(); state.playing ? viewer.pause() : viewer.play(); }
@@ -283,9 +285,10 @@ export async function createViewer(stage, bar, url, { onSelect = () => {}, onSta
   }
   new ResizeObserver(resize).observe(stage);
   resize();
-  const clock = new THREE.Clock();
-  function frame() {
-    const dt = clock.getDelta();
+  let last = performance.now();
+  function frame(now) {
+    const dt = Math.min(Math.max((now - last) / 1000, 0), 0.25);  // seconds since the last frame
+    last = now;
     if (state.playing && current) {
       state.time = (state.time + dt * state.speed) % Math.max(current.clip.duration, 1e-6);
       action.time = state.time;
