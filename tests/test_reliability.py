@@ -390,8 +390,8 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
         worker.wait_ready()
         marker = tmp_path / "pickled-ran"
         send_pickled(settings.broker_url, settings.queue, "pickled-job", marker)
-        wait_for(lambda: "pickle" in worker.text().lower() or "disallowed" in worker.text(),
-                 20, what="the worker to refuse the pickled message")
+        wait_for(lambda: "Refusing to deserialize untrusted content of type pickle" in
+                 worker.text(), 20, what="the worker to refuse the pickled message")
         assert worker.alive() and not marker.exists() and store.get("pickled-job") is None
 
         rng = random.Random(SEED)
