@@ -189,7 +189,7 @@ def run_corpus(area: Area, seed: int, results: dict[str, Any]) -> None:
     results["worker_bad"] = bad
     results["worker_alive"] = alive and after_state is not None and \
         after_state.state.value == "succeeded"
-    results["worker_leftovers"] = leftovers(area.out)
+    results["worker_leftovers"] = leftovers(area.out, cli_layout=False)
 
 
 def run_fuzz(area: Area, seconds: float, results: dict[str, Any]) -> None:
@@ -212,12 +212,13 @@ def run_kill(area: Area, seed: int, results: dict[str, Any], count: int = 10) ->
     killed = 0
     try:
         for n in range(count):
-            source = synthetic(area.assets, f"kill_{n}", ".usdc", frames=2500 + 100 * n, sides=12)
+            # ~3 s per attempt: a random moment in [0, 1.5 s) after the start lands mid-job.
+            source = synthetic(area.assets, f"kill_{n}", ".usdc", frames=6000 + 100 * n, sides=16)
             job_id = submit(area, "q-kill", source)[0]
             assert job_id is not None
             s = wait_for(lambda j=job_id: (x := store.get(j)) and x.state is JobState.RUNNING
                          and x.worker_pid and x, 60, interval=0.01, what="start")
-            time.sleep(rng.uniform(0.0, 1.2))
+            time.sleep(rng.uniform(0.0, 1.5))
             now = store.get(job_id)
             if now.state is JobState.RUNNING:
                 os.kill(s.worker_pid, signal.SIGKILL)
@@ -234,7 +235,7 @@ def run_kill(area: Area, seed: int, results: dict[str, Any], count: int = 10) ->
     finally:
         worker.stop()
     results["kill"] = {"jobs": count, "killed": killed, "succeeded": ok, "identical": identical,
-                       "duplicate_jobs": duplicates, "leftovers": len(leftovers(area.out))}
+                       "duplicate_jobs": duplicates, "leftovers": len(leftovers(area.out, cli_layout=False))}
 
 
 def run_redis_restart(area: Area, results: dict[str, Any]) -> None:
@@ -280,7 +281,7 @@ def run_redis_restart(area: Area, results: dict[str, Any]) -> None:
 
 
 def run_disk(area: Area, results: dict[str, Any]) -> None:
-    rig = synthetic(area.assets, "disk_rig", frames=200)
+    rig = synthetic(area.assets, "disk_rig", frames=3000, sides=16)  # ~3 MB of layers
     mnt = area.root / "tmpfs"
     mnt.mkdir()
     out: dict[str, Any] = {}
@@ -463,8 +464,7 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
             lines.append(f"  - **Not finished 4 min later** (state, last stage): {r['stuck']}. "
                          "These jobs were running when Redis went away: their end could not "
                          "be recorded and their message was neither acknowledged-with-result "
-                         "nor requeued, so nothing redelivers them (see the report's open "
-                         "issues).")
+                         "nor requeued, so nothing redelivers them (open problem, below).")
     if "disk" in results:
         d = results["disk"]
         if "skipped" in d:
@@ -514,6 +514,16 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "members escaping, glTF buffer URIs escaping) and upload names are covered "
                   "by `tests/test_api.py`, `tests/test_queue_units.py` and "
                   "`tests/test_reliability.py`; no shell is invoked anywhere in `worker/`.", ""]
+    if results.get("redis", {}).get("stuck"):
+        lines += ["## Open problems", "",
+                  "- A job whose pool process is mid-fit when Redis goes away stays `running`: "
+                  "Celery cannot cancel it (`Failed to cancel active request ... after "
+                  "connection loss` in the worker log), the fit goes on, and its message is "
+                  "acknowledged or restored while Redis is down, so after the restart no "
+                  "message is left to redeliver it and the record never ends (whether `capfit "
+                  "reindex` recovers it was not checked). A fix is still to be made (e.g. a sweeper that requeues `running` jobs whose "
+                  "worker pid is gone, or acknowledging only after the record is written).",
+                  ""]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -545,7 +555,15 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=ROOT / "RELIABILITY.md")
     args = parser.parse_args()
     only = [s for s in args.only.split(",") if s]
+    import json
+
+    # A subset run keeps the other sections' last figures (same seed only).
+    saved = ROOT / "bench" / "out" / "reliability.json"
     results: dict[str, Any] = {}
+    if saved.is_file() and set(only) != set(SECTIONS):
+        previous = json.loads(saved.read_text())
+        if previous.get("seed") == args.seed:
+            results = previous
     with tempfile.TemporaryDirectory(prefix="capfit-reliability-") as tmp:
         root = Path(tmp)
         redis = RedisServer(root / "redis").start()
@@ -560,8 +578,9 @@ def main() -> None:
                 print(f"[{section}] {time.perf_counter() - t:.0f} s", flush=True)
         finally:
             redis.stop()
-    import json
-
+    results["seed"] = args.seed
+    saved.parent.mkdir(parents=True, exist_ok=True)
+    saved.write_text(json.dumps(results, indent=1, default=str) + "\n")
     print(json.dumps(results, indent=1, default=str)[:20000])
     write_report(results, args.seed, args.output)
 

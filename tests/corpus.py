@@ -467,10 +467,12 @@ OUTCOMES = ("valid", "coded", "traceback", "uncoded", "hang", "partial", "crash"
 (an asset with per-part errors counts here when complete). The rest are failures."""
 
 
-def leftovers(out: Path) -> list[str]:
-    """Temp or half-written folders anywhere under ``out`` (a partial output)."""
+def leftovers(out: Path, cli_layout: bool = True) -> list[str]:
+    """Temp or half-written folders anywhere under ``out`` (a partial output). With
+    ``cli_layout`` (``capfit fit -o OUT``: ``OUT/<asset>/report.json``) a top-level folder
+    without a report counts too; the queue's layout (``<asset>/<key>/``) is not checked so."""
     found = [str(p) for p in out.rglob(".*.tmp-*")] + [str(p) for p in out.rglob(".*.old-*")]
-    for report_parent in out.iterdir() if out.is_dir() else []:
+    for report_parent in out.iterdir() if out.is_dir() and cli_layout else []:
         if report_parent.is_dir() and not report_parent.name.startswith(".") and not (
                 report_parent / "report.json").is_file():
             found.append(str(report_parent))
