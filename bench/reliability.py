@@ -521,8 +521,9 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "connection loss` in the worker log), the fit goes on, and its message is "
                   "acknowledged or restored while Redis is down, so after the restart no "
                   "message is left to redeliver it and the record never ends (whether `capfit "
-                  "reindex` recovers it was not checked). A fix is still to be made (e.g. a sweeper that requeues `running` jobs whose "
-                  "worker pid is gone, or acknowledging only after the record is written).",
+                  "reindex` recovers it was not checked). A fix is still to be made (e.g. a "
+                  "sweeper that requeues `running` jobs whose worker pid is gone, or "
+                  "acknowledging only after the record is written).",
                   ""]
     path.write_text("\n".join(lines) + "\n")
 
