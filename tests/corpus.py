@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from worker.exchange.glb_export import pack_glb
+
 TRUNCATE_AT = (0.0005, 0.01, 0.1, 0.33, 0.5, 0.75, 0.9, 0.999)
 """Fractions of the file kept by the truncation cases."""
 RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".usdz")
@@ -100,13 +102,6 @@ def bitflips(rigs: Iterable[Path], folder: Path, seed: int, per_rig: int = 5,
 # --------------------------------------------------------------------------------------------
 
 
-def glb_bytes(doc: dict[str, Any], binary: bytes) -> bytes:
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    binary = binary + b"\0" * (-len(binary) % 4)
-    body = (struct.pack("<II", len(text), 0x4E4F534A) + text
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
 def tiny_gltf() -> tuple[dict[str, Any], bytearray]:
@@ -252,13 +247,13 @@ def crafted_gltf(folder: Path) -> list[Case]:
     cases = []
     doc, binary = tiny_gltf()
     good = folder / "gltf_valid_control.glb"
-    good.write_bytes(glb_bytes(doc, bytes(binary)))
+    good.write_bytes(pack_glb(doc, bytes(binary)))
     cases.append(Case("gltf_valid_control", good, "crafted", "synthetic", "the unmodified quad"))
     for name, (detail, edit) in _gltf_variants().items():
         d, b = copy.deepcopy(doc), bytearray(binary)
         edit(d, b)
         path = folder / f"{name}.glb"
-        path.write_bytes(glb_bytes(d, bytes(b)))
+        path.write_bytes(pack_glb(d, bytes(b)))
         cases.append(Case(name, path, "crafted", "synthetic", detail))
     # A .gltf whose buffer is a file outside its folder.
     d = copy.deepcopy(doc)

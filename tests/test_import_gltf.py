@@ -28,6 +28,7 @@ from worker.core.limits import Limits
 from worker.core.rig import Rig, validate_rig
 from worker.core.skinning import skin_points
 from worker.exchange import load_rig
+from worker.exchange.glb_export import pack_glb
 from worker.exchange.gltf import GltfReader, choose_fps, read_rig_bytes, sample_channel
 from worker.issues import CapfitError
 
@@ -539,20 +540,13 @@ def synthetic(joints0: np.ndarray | None = None, weights1: np.ndarray | None = N
     return doc, bytes(b.data)
 
 
-def glb_bytes(doc: dict[str, Any], binary: bytes) -> bytes:
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    binary = binary + b"\0" * (-len(binary) % 4)
-    body = (struct.pack("<II", len(text), 0x4E4F534A) + text
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
 def write_variants(tmp_path: Path) -> dict[str, Path]:
     doc, binary = synthetic()
     paths = {"glb": tmp_path / "synth.glb", "external": tmp_path / "synth.gltf",
              "data_uri": tmp_path / "inline.gltf"}
-    paths["glb"].write_bytes(glb_bytes(doc, binary))
+    paths["glb"].write_bytes(pack_glb(doc, binary))
     ext = copy.deepcopy(doc)
     ext["buffers"][0]["uri"] = "bin%20files/synth.bin"  # percent-encoded, in a subfolder
     (tmp_path / "bin files").mkdir()
@@ -705,12 +699,12 @@ def expect(path: Path, code: str, pointer: str | None = None, **limits: int) -> 
 
 def write_glb(tmp_path: Path, doc: dict[str, Any], binary: bytes, name: str = "bad.glb") -> Path:
     path = tmp_path / name
-    path.write_bytes(glb_bytes(doc, binary))
+    path.write_bytes(pack_glb(doc, binary))
     return path
 
 
 def test_truncated_and_bad_chunks(tmp_path: Path) -> None:
-    data = glb_bytes(*synthetic())
+    data = pack_glb(*synthetic())
     cut = tmp_path / "cut.glb"
     cut.write_bytes(data[: len(data) // 2])
     expect(cut, "IMPORT_TRUNCATED")
@@ -732,7 +726,7 @@ def test_wrong_content(tmp_path: Path) -> None:
     err = expect(png, "IMPORT_FORMAT_MISMATCH")
     assert "PNG" in str(err)
     as_gltf = tmp_path / "binary.gltf"
-    as_gltf.write_bytes(glb_bytes(*synthetic()))
+    as_gltf.write_bytes(pack_glb(*synthetic()))
     assert "GLB" in str(expect(as_gltf, "IMPORT_FORMAT_MISMATCH"))
     broken = tmp_path / "broken.gltf"
     broken.write_text('{"asset": {"version": "2.0"}, "nodes": [')
@@ -870,7 +864,7 @@ def test_external_uris_stay_in_the_folder(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 _DOC, _BIN = synthetic()
-_GLB = glb_bytes(_DOC, _BIN)
+_GLB = pack_glb(_DOC, _BIN)
 
 
 def _json_paths(value: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
@@ -910,7 +904,7 @@ def test_fuzz_json_edits(edits: list[tuple[tuple[Any, ...], Any]]) -> None:
             target[path[-1]] = copy.deepcopy(value)
         except (KeyError, IndexError, TypeError):
             continue
-    _only_capfit_errors(glb_bytes(doc, _BIN), binary=True)
+    _only_capfit_errors(pack_glb(doc, _BIN), binary=True)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -447,7 +447,7 @@ def build_glb(rig: Rig, capsules: Sequence[CapsuleShape] = (), asset_name: str =
     }
     if animations:
         doc["animations"] = animations
-    glb = _pack(doc, bytes(b.blob))
+    glb = pack_glb(doc, bytes(b.blob))
     stats.byte_size = len(glb)
     return glb, stats
 
@@ -506,7 +506,8 @@ def _animations(rig: Rig, w: FloatArray, local_bind: FloatArray, b: _Builder,
     return animations, info
 
 
-def _pack(doc: dict[str, Any], blob: bytes) -> bytes:
+def pack_glb(doc: dict[str, Any], blob: bytes) -> bytes:
+    """A binary glTF container: 12-byte header, the JSON chunk, the BIN chunk (4-aligned)."""
     text = json.dumps(doc, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
     text += b" " * (-len(text) % 4)
     blob += b"\0" * (-len(blob) % 4)
