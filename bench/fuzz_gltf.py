@@ -29,11 +29,13 @@ SHARED_SEEDS = ("quad_skin.glb", "Fox.glb")
 def _seed(folder: Path) -> None:
     import json
 
-    from corpus import glb_bytes, tiny_gltf
+    from corpus import tiny_gltf
+
+    from worker.exchange.glb_export import pack_glb
 
     folder.mkdir(parents=True, exist_ok=True)
     doc, binary = tiny_gltf()
-    (folder / "tiny.glb").write_bytes(b"\0" + glb_bytes(doc, bytes(binary)))
+    (folder / "tiny.glb").write_bytes(b"\0" + pack_glb(doc, bytes(binary)))
     import base64
 
     doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
