@@ -31,7 +31,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _report import SHARED_RIGS, machine, table, update_section
-from queue_support import RedisServer, Worker, children_of, flush_db, synthetic
+from queue_support import RedisServer, Worker, flush_db, synthetic
 
 from worker import jobs
 from worker.celery_app import enqueuer, make_celery
@@ -185,7 +185,7 @@ def rss(bench: Bench, count: int) -> dict[str, Any]:
     segments: list[list[int]] = [[]]  # RSS samples per pool process
     recycled = 0
     try:
-        pool_before = children_of(worker.proc.pid)
+        pool_before = worker.pool_pids()
         for i in range(count):
             if fbx and i % 4 == 3:  # a real FBX; options differ so that no job is a duplicate
                 path, fields = fbx[i % len(fbx)], {"options": {"max_influences": 1 + i // 4}}
@@ -195,7 +195,7 @@ def rss(bench: Bench, count: int) -> dict[str, Any]:
             final, _ = bench.wait(store, bench.submit(settings, store, enqueue, path,
                                                       **fields).id)
             assert final.state is JobState.SUCCEEDED, (path, final.issues)
-            pool = children_of(worker.proc.pid)
+            pool = worker.pool_pids()
             if pool != pool_before:
                 recycled += 1
                 pool_before = pool

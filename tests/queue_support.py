@@ -174,8 +174,20 @@ class Worker(Service):
         return self
 
     def pool_pids(self) -> list[int]:
+        """The pool processes (not the sweeper, the worker's other child)."""
         assert self.proc is not None
-        return children_of(self.proc.pid)
+        return [pid for pid in children_of(self.proc.pid) if not _is_sweeper(pid)]
+
+    def sweeper_pids(self) -> list[int]:
+        assert self.proc is not None
+        return [pid for pid in children_of(self.proc.pid) if _is_sweeper(pid)]
+
+
+def _is_sweeper(pid: int) -> bool:
+    try:
+        return b"worker.sweeper" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 class ApiServer(Service):

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_process_init, worker_ready, worker_shutdown
 
 from worker.config import Settings, load_settings
 
@@ -93,3 +93,33 @@ def _warm_up(**_: Any) -> None:
     """Import the heavy modules once per pool process, before its first job arrives."""
     import worker.pipeline
     import worker.usd.asset  # noqa: F401
+
+
+_sweeper: list[Any] = []
+
+
+@worker_ready.connect
+def _start_sweeper(**_: Any) -> None:
+    """Start the sweeper (:mod:`worker.sweeper`) beside this worker, as its own process: no
+    thread of it lives in the process that forks the pool. It exits with the worker."""
+    import os
+    import subprocess
+    import sys
+
+    settings = load_settings()
+    if settings.sweep_interval <= 0 or _sweeper:
+        return
+    _sweeper.append(subprocess.Popen(
+        [sys.executable, "-m", "worker.sweeper", "--parent", str(os.getpid())],
+        stdin=subprocess.DEVNULL))
+
+
+@worker_shutdown.connect
+def _stop_sweeper(**_: Any) -> None:
+    while _sweeper:
+        proc = _sweeper.pop()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except Exception:
+            proc.kill()

@@ -592,6 +592,23 @@ def reindex_command(
     run_guarded(body)
 
 
+def sweep_command() -> None:
+    """Queue again the jobs no worker will finish: ``running`` with a lapsed lease, ``queued``
+    with no message (workers run this every CAPFIT_SWEEP_INTERVAL seconds by themselves)."""
+
+    def body() -> int:
+        from worker.config import load_settings
+        from worker.sweeper import sweep_once
+
+        report = sweep_once(load_settings())
+        typer.echo(report.line())
+        for job_id in report.requeued:
+            typer.echo(f"requeued {job_id}")
+        return 0
+
+    run_guarded(body)
+
+
 def register(app: typer.Typer) -> None:
     app.command("worker")(worker_command)
     app.command("serve")(serve_command)
@@ -599,4 +616,5 @@ def register(app: typer.Typer) -> None:
     app.command("watch")(watch_command)
     app.command("schemas")(schemas_command)
     app.command("reindex")(reindex_command)
+    app.command("sweep")(sweep_command)
 

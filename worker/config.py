@@ -17,6 +17,11 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_VISIBILITY_TIMEOUT`` seconds an unacknowledged message stays invisible (default 3600)
 ``CAPFIT_MAX_TASKS_PER_CHILD`` jobs per pool process before it is replaced (default 25)
 ``CAPFIT_MAX_RETRIES``      retries of a transient failure (default 3)
+``CAPFIT_LEASE_SECONDS``    a running job's lease: renewed every quarter of it by the job's
+                            process; a ``running`` job whose lease lapsed is queued again by the
+                            sweeper (default 60)
+``CAPFIT_SWEEP_INTERVAL``   seconds between two sweeps for orphaned jobs (default 30; 0: no
+                            sweeper process beside the worker)
 ``CAPFIT_QUEUE``            queue name (default ``capfit``)
 ``CAPFIT_MAX_FILE_BYTES``   largest rig file a job reads (default 512 MiB)
 ``CAPFIT_MAX_VERTICES``     most vertices in one rig (default 5 000 000)
@@ -60,6 +65,8 @@ ENV_VARS = (
     "CAPFIT_VISIBILITY_TIMEOUT",
     "CAPFIT_MAX_TASKS_PER_CHILD",
     "CAPFIT_MAX_RETRIES",
+    "CAPFIT_LEASE_SECONDS",
+    "CAPFIT_SWEEP_INTERVAL",
     "CAPFIT_QUEUE",
     "CAPFIT_MAX_FILE_BYTES",
     "CAPFIT_MAX_VERTICES",
@@ -89,6 +96,10 @@ class Settings:
     visibility_timeout: float = 3600.0
     max_tasks_per_child: int = 25
     max_retries: int = 3
+    lease_seconds: float = 60.0
+    """A running job's lease (renewed every quarter of it); lapsed: the sweeper requeues it."""
+    sweep_interval: float = 30.0
+    """Seconds between sweeps for orphaned jobs; 0 disables the worker's sweeper process."""
     max_worker_lost: int = 2
     """Deliveries whose worker process died before this job is failed (``JOB_WORKER_LOST``)."""
     queue: str = "capfit"
@@ -120,6 +131,10 @@ class Settings:
                  f"hard job limit plus the longest retry wait ({needed:g} s)")
         if self.max_upload_bytes <= 0:
             _bad("CAPFIT_MAX_UPLOAD_BYTES must be positive")
+        if self.lease_seconds < 2:
+            _bad(f"CAPFIT_LEASE_SECONDS ({self.lease_seconds:g} s) must be at least 2")
+        if self.sweep_interval < 0:
+            _bad("CAPFIT_SWEEP_INTERVAL must not be negative")
         if self.max_tasks_per_child < 1:
             _bad("CAPFIT_MAX_TASKS_PER_CHILD must be at least 1")
         return self
@@ -208,6 +223,8 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
                                    max(3600.0, 2 * hard + 2 * RETRY_BACKOFF_MAX)),
         max_tasks_per_child=int(_number(env, "CAPFIT_MAX_TASKS_PER_CHILD", 25)),
         max_retries=int(_number(env, "CAPFIT_MAX_RETRIES", 3)),
+        lease_seconds=_number(env, "CAPFIT_LEASE_SECONDS", 60.0),
+        sweep_interval=_number(env, "CAPFIT_SWEEP_INTERVAL", 30.0),
         queue=env.get("CAPFIT_QUEUE", "").strip() or "capfit",
         limits=limits,
     ).check()

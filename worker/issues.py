@@ -133,6 +133,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("JOB_CONFIG", E, "bad configuration: {detail}"),
     ("JOB_UNAVAILABLE", E, "the job store or broker is unreachable: {detail}"),
     ("JOB_WORKER_LOST", E, "the worker process died {count} times while running this job"),
+    ("JOB_REQUEUED", W, "queued again by the sweeper: {reason}"),
     ("JOB_RESULT_REUSED", I, "an identical check-in was already fitted; its result is reused"),
     ("JOB_INPUT_CHANGED", E,
      "the input changed after check-in (sha256 {expected} then, {actual} now); check it in again"),

@@ -148,6 +148,8 @@ class JobStatus(_Model):
     input_sha256: str
     request: JobRequest
     source: str = Field(default="api", description="api, upload, cli, watch or rebuild")
+    queue: str = Field(default="", description="The queue its message went to ('' in "
+                       "records written before queues were recorded)")
     issues: list[IssueModel] = Field(default_factory=list)
     last_error: IssueModel | None = Field(default=None, description="Latest transient failure (retried)")
     output: JobOutput | None = None
@@ -521,6 +523,137 @@ redis.call('ZADD', ARGV[6] .. ':asset:' .. ARGV[5], ARGV[4], ARGV[1])
 return rev
 """
 
+_LEASE_TAKE = """
+-- KEYS[1] lease key; ARGV value, ttl ms, value to replace ('' : only if free)
+if ARGV[3] == '' then
+  if redis.call('SET', KEYS[1], ARGV[1], 'NX', 'PX', ARGV[2]) then return '' end
+  return redis.call('GET', KEYS[1]) or ''
+end
+local held = redis.call('GET', KEYS[1])
+if held == false or held == ARGV[3] then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
+  return ''
+end
+return held
+"""
+
+_LEASE_RENEW = """
+-- KEYS[1] lease key; ARGV value, ttl ms: renew our own lease, or take it back if it lapsed
+-- (Redis was away longer than the lease) and nobody else took it
+local held = redis.call('GET', KEYS[1])
+if held == ARGV[1] or held == false then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
+  return 1
+end
+return 0
+"""
+
+_LEASE_DROP = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
+
+def _process_start(pid: int) -> str:
+    """The kernel's start time of ``pid`` (clock ticks since boot), '' if there is none: with
+    the pid it tells a live process from a later one that reuses the number."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return ""
+    return stat.rsplit(")", 1)[-1].split()[19]
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Who runs a job: held in Redis with a time to live, renewed while the job runs.
+
+    A delivery that finds the lease held stands down (the holder finishes the job) unless the
+    holder is a process of this machine that is gone (a SIGKILLed pool process): then it takes
+    over at once. A holder on another machine that stops renewing loses the lease after
+    ``lease_seconds``; the sweeper then queues its ``running`` job again.
+    """
+
+    host: str
+    pid: int
+    started: str
+    node: str = ""
+    token: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+
+    @classmethod
+    def mine(cls, node: str = "") -> Lease:
+        pid = os.getpid()
+        return cls(host=socket.gethostname(), pid=pid, started=_process_start(pid), node=node)
+
+    def value(self) -> str:
+        return json.dumps({"host": self.host, "pid": self.pid, "started": self.started,
+                           "node": self.node, "token": self.token}, sort_keys=True)
+
+    @classmethod
+    def parse(cls, value: str) -> Lease | None:
+        try:
+            doc = json.loads(value)
+            return cls(host=str(doc["host"]), pid=int(doc["pid"]), started=str(doc["started"]),
+                       node=str(doc.get("node", "")), token=str(doc["token"]))
+        except (ValueError, KeyError, TypeError):
+            return None
+
+    def stale(self) -> bool:
+        """True only when the holder is known to have ended: this very process (it runs one job
+        at a time, so that delivery is over), or a process of this machine whose pid is free or
+        now belongs to a later process. A holder on another machine is never stale here."""
+        if self.host != socket.gethostname():
+            return False
+        if self.pid == os.getpid() and self.started == _process_start(self.pid):
+            return True
+        return not self.started or _process_start(self.pid) != self.started
+
+    def describe(self) -> str:
+        return f"{self.node or self.host} pid {self.pid}"
+
+
+class LeaseLost(Exception):
+    """Another delivery took this job's lease: this one stops without recording an end."""
+
+
+class Heartbeat:
+    """Renews a job's lease from a daemon thread every quarter of ``seconds`` while the job
+    runs; :meth:`check` (called at every progress step) raises :class:`LeaseLost` once another
+    delivery holds the lease. Redis being away only skips renewals."""
+
+    def __init__(self, store: JobStore, job_id: str, lease: Lease, seconds: float) -> None:
+        import threading
+
+        self.store, self.job_id, self.lease, self.seconds = store, job_id, lease, seconds
+        self._stop = threading.Event()
+        self._lost = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"lease-{job_id[:8]}",
+                                        daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.seconds / 4):
+            try:
+                if not self.store.renew_lease(self.job_id, self.lease, self.seconds):
+                    self._lost.set()
+                    return
+            except Exception:
+                continue
+
+    def check(self) -> None:
+        if self._lost.is_set():
+            raise LeaseLost(self.job_id)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        with contextlib.suppress(Exception):  # Redis away: the lease lapses by itself
+            self.store.drop_lease(self.job_id, self.lease)
+
+
 FIT_SECONDS_BUCKETS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
 
 
@@ -542,6 +675,9 @@ class JobStore:
         self._create = client.register_script(_CREATE)
         self._update = client.register_script(_UPDATE)
         self._put = client.register_script(_PUT)
+        self._lease_take = client.register_script(_LEASE_TAKE)
+        self._lease_renew = client.register_script(_LEASE_RENEW)
+        self._lease_drop = client.register_script(_LEASE_DROP)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "capfit") -> JobStore:
@@ -650,6 +786,45 @@ class JobStore:
                   args=[status.id, status.model_dump_json(), status.state.value, _score(status),
                         status.asset, self.prefix])
 
+    # --- leases (who runs a job) ----------------------------------------------------------
+
+    def lease_key(self, job_id: str) -> str:
+        return self._k("lease", job_id)
+
+    def take_lease(self, job_id: str, lease: Lease, seconds: float,
+                   replacing: Lease | None = None) -> Lease | None:
+        """Take the job's lease; returns None when taken, else the current holder.
+
+        ``replacing``: take it over from that (dead) holder, atomically, unless someone else
+        took it in between.
+        """
+        held = self._lease_take(keys=[self.lease_key(job_id)],
+                                args=[lease.value(), int(seconds * 1000),
+                                      replacing.value() if replacing else ""])
+        if not held:
+            return None
+        return Lease.parse(str(held)) or Lease(host="?", pid=0, started="", token=str(held))
+
+    def renew_lease(self, job_id: str, lease: Lease, seconds: float) -> bool:
+        return bool(self._lease_renew(keys=[self.lease_key(job_id)],
+                                      args=[lease.value(), int(seconds * 1000)]))
+
+    def drop_lease(self, job_id: str, lease: Lease) -> None:
+        self._lease_drop(keys=[self.lease_key(job_id)], args=[lease.value()])
+
+    def leased(self, job_ids: list[str]) -> list[bool]:
+        pipe = self.client.pipeline()
+        for job_id in job_ids:
+            pipe.exists(self.lease_key(job_id))
+        return [bool(n) for n in pipe.execute()] if job_ids else []
+
+    def state_ids(self, state: JobState) -> list[str]:
+        return [str(i) for i in self.client.zrange(self._k("state", state.value), 0, -1)]
+
+    def revision(self, job_id: str) -> str | None:
+        rev = self.client.hget(self._k("job", job_id), "rev")
+        return None if rev is None else str(rev)
+
     # --- metrics -------------------------------------------------------------------------
 
     def record_fit_seconds(self, seconds: float) -> None:
@@ -736,7 +911,7 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
     status = JobStatus(id=new_job_id(), state=JobState.QUEUED, asset=prepared.asset,
                        key=prepared.key, input=str(prepared.input),
                        input_sha256=prepared.input_sha256, request=request, source=source,
-                       created_at=stamp, updated_at=stamp)
+                       queue=settings.queue, created_at=stamp, updated_at=stamp)
     try:
         owner, created = store.create_or_get(status)
         if not created and owner.state is JobState.SUCCEEDED and not (
@@ -807,6 +982,8 @@ class RunContext:
     pid: int = field(default_factory=os.getpid)
     timeout_errors: tuple[type[BaseException], ...] = ()
     """Exceptions that mean the job ran out of time (Celery's ``SoftTimeLimitExceeded``)."""
+    heartbeat: Heartbeat | None = None
+    """Set while this delivery holds the job's lease."""
 
 
 def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
@@ -901,6 +1078,27 @@ def run_job(job_id: str, message: Mapping[str, Any], ctx: RunContext) -> JobStat
 
 
 def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
+    """Take the job's lease (or stand down for the delivery that holds it), then run it."""
+    store, seconds = ctx.store, ctx.settings.lease_seconds
+    lease = Lease.mine(ctx.host)
+    holder = store.take_lease(job_id, lease, seconds)
+    if holder is not None and holder.stale():
+        holder = store.take_lease(job_id, lease, seconds, replacing=holder)
+    if holder is not None:
+        # The holder finishes the job; if it dies without a trace, its lease lapses and the
+        # sweeper queues the job again.
+        return store.get(job_id) or template
+    try:
+        with Heartbeat(store, job_id, lease, seconds) as beat:
+            ctx.heartbeat = beat
+            return _run_leased(job_id, template, ctx)
+    except LeaseLost:
+        return store.get(job_id) or template
+    finally:
+        ctx.heartbeat = None
+
+
+def _run_leased(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
     import redis
 
     settings, store = ctx.settings, ctx.store
@@ -938,6 +1136,8 @@ def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
         return fail(issue("JOB_WORKER_LOST", count=lost))
     try:
         return _fit(status, ctx)
+    except LeaseLost:
+        raise
     except Exception as err:
         if _timed_out(err, began, settings, ctx):
             # The soft limit can strike anywhere, also inside a library that re-raises it
@@ -1017,6 +1217,9 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         overrides_path = prepared.overrides
 
     def progress(stage: str, fraction: float) -> None:
+        if ctx.heartbeat is not None:
+            ctx.heartbeat.check()  # another delivery took over: stop before writing more
+
         def change(s: JobStatus) -> JobStatus | None:
             if s.state is not JobState.RUNNING:
                 return None

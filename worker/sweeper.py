@@ -1,0 +1,275 @@
+"""The sweeper: queues again the jobs that no message and no live process will finish.
+
+Why it exists: a job's message can vanish while its record still says ``queued`` or
+``running``. Measured case: Redis restarts while a pool process is mid-fit; Celery (with
+``worker_cancel_long_running_tasks_on_connection_loss``) terminates the task, marks it revoked
+and, after reconnecting, acknowledges its message, so nothing redelivers it. Other cases: a
+retry whose new message could not be published, a whole machine lost with its prefetched
+messages, a message lost in the AOF's last second.
+
+What it does, every ``CAPFIT_SWEEP_INTERVAL`` seconds (one sweeper at a time across all
+workers, by a Redis lock):
+
+- ``running`` jobs whose lease lapsed (no process renewed it for ``CAPFIT_LEASE_SECONDS``) are
+  queued again;
+- ``queued`` jobs older than the lease whose message is in no queue list and no worker's
+  unacknowledged set (Redis broker only), in two looks a moment apart, are queued again.
+
+Queuing again is always safe: a delivery of a job that already ended returns at once, and
+two deliveries never run one job at the same time (the lease), so the worst outcome of a
+needless requeue is a message that does nothing.
+
+The worker starts it as a separate process (``python -m worker.sweeper``) when it is ready,
+so no thread of it lives in the process that forks the pool; ``capfit sweep`` runs one sweep
+by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import TYPE_CHECKING, Any
+
+from worker import jobs
+from worker.config import Settings, load_settings
+from worker.issues import issue
+from worker.models import IssueModel
+
+if TYPE_CHECKING:
+    import redis
+
+UNACKED_KEY = "unacked"
+"""kombu's Redis transport keeps delivered, unacknowledged messages in this hash."""
+
+
+@dataclass
+class SweepReport:
+    running_checked: int = 0
+    queued_checked: int = 0
+    requeued: list[str] = field(default_factory=list)
+    """Job ids queued again."""
+    broker_checked: bool = False
+    """False when the broker is not Redis: queued jobs were not checked against it."""
+
+    def line(self) -> str:
+        return (f"running checked {self.running_checked}, queued checked "
+                f"{self.queued_checked}{'' if self.broker_checked else ' (broker not read)'}, "
+                f"requeued {len(self.requeued)}")
+
+
+def _message_id(raw: bytes | str) -> str | None:
+    try:
+        doc = json.loads(raw)
+    except ValueError:
+        return None
+    if isinstance(doc, list) and doc:  # unacked entries: [message, exchange, routing key]
+        doc = doc[0]
+    if not isinstance(doc, dict):
+        return None
+    headers = doc.get("headers") or {}
+    found = headers.get("id") if isinstance(headers, dict) else None
+    return str(found) if found else None
+
+
+def broker_job_ids(client: redis.Redis, queue: str) -> set[str]:
+    """Task ids of every message in ``queue`` (all priority sub-lists) and in the
+    unacknowledged hash of a kombu Redis broker."""
+    names = [queue, *(f"{queue}\x06\x16{p}" for p in range(1, 10))]
+    pipe = client.pipeline()
+    for name in names:
+        pipe.lrange(name, 0, -1)
+    pipe.hvals(UNACKED_KEY)
+    found: set[str] = set()
+    for items in pipe.execute():
+        for raw in items:
+            job_id = _message_id(raw)
+            if job_id:
+                found.add(job_id)
+    return found
+
+
+def _age_seconds(stamp: str) -> float:
+    try:
+        return (datetime.now(UTC) - datetime.fromisoformat(stamp)).total_seconds()
+    except ValueError:
+        return float("inf")
+
+
+def requeue(job_id: str, reason: str, settings: Settings, store: jobs.JobStore,
+            enqueue: jobs.Enqueue, expect: Callable[[jobs.JobStatus], bool]) -> bool:
+    """Put the job back to ``queued`` (if ``expect`` still holds) and send its message."""
+    note = IssueModel.of(issue("JOB_REQUEUED", reason=reason))
+    changed: list[bool] = []
+
+    def change(s: jobs.JobStatus) -> jobs.JobStatus | None:
+        changed.clear()
+        if s.state in jobs.TERMINAL_STATES or not expect(s):
+            return None
+        s.state = jobs.JobState.QUEUED
+        s.last_error = note
+        s.progress = jobs.JobProgress(stage="requeued", fraction=0.0)
+        changed.append(True)
+        return s
+
+    status = store.update(job_id, change)
+    if status is None or not changed:
+        return False  # gone, ended or changed in between: nothing to do
+    with contextlib.suppress(Exception):
+        jobs._save_record(status, settings)
+    enqueue(status)
+    return True
+
+
+def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
+          broker: redis.Redis | None = None, second_look: float = 1.0) -> SweepReport:
+    """One sweep (see the module text). ``broker``: a client of the Redis broker, to check
+    queued jobs against the messages; None skips that check."""
+    report = SweepReport(broker_checked=broker is not None)
+    grace = settings.lease_seconds
+
+    def ours(s: jobs.JobStatus) -> bool:  # several queues may share one job store
+        return s.queue in ("", settings.queue)
+
+    running = store.state_ids(jobs.JobState.RUNNING)
+    report.running_checked = len(running)
+    for job_id, leased in zip(running, store.leased(running), strict=True):
+        if leased:
+            continue
+        status = store.get(job_id)
+        if status is None or status.state is not jobs.JobState.RUNNING or not ours(status):
+            continue
+        if _age_seconds(status.updated_at) < grace:
+            continue  # a lease renewed within the last beat may just have been dropped
+        stamp = status.updated_at
+
+        def still_orphaned(s: jobs.JobStatus, stamp: str = stamp) -> bool:
+            return s.state is jobs.JobState.RUNNING and s.updated_at == stamp
+
+        if not store.leased([job_id])[0] and requeue(
+                job_id, f"it was running with no live worker (no lease renewal for "
+                f"{grace:g} s)", settings, store, enqueue, still_orphaned):
+            report.requeued.append(job_id)
+
+    if broker is None:
+        return report
+    queued = store.state_ids(jobs.JobState.QUEUED)
+    report.queued_checked = len(queued)
+    candidates: dict[str, str] = {}
+    if queued:
+        present = broker_job_ids(broker, settings.queue)
+        for job_id in queued:
+            if job_id in present:
+                continue
+            status = store.get(job_id)
+            if status is None or status.state is not jobs.JobState.QUEUED or not ours(status):
+                continue
+            if _age_seconds(status.updated_at) >= grace:
+                candidates[job_id] = status.updated_at
+    if candidates:
+        # A message moves from the queue list to the unacknowledged hash in two steps: look
+        # again after a moment, so one caught in between is not taken for lost.
+        time.sleep(second_look)
+        present = broker_job_ids(broker, settings.queue)
+        for job_id, stamp in candidates.items():
+            if job_id in present or store.leased([job_id])[0]:
+                continue
+
+            def unchanged(s: jobs.JobStatus, stamp: str = stamp) -> bool:
+                return s.state is jobs.JobState.QUEUED and s.updated_at == stamp
+
+            if requeue(job_id, "it was queued but its message was in no queue and with no "
+                       "worker", settings, store, enqueue, unchanged):
+                report.requeued.append(job_id)
+    return report
+
+
+def broker_client(settings: Settings) -> redis.Redis | None:
+    """A client of the broker when it is Redis (the only broker whose messages we can read)."""
+    import redis
+
+    if not settings.broker_url.startswith(("redis://", "rediss://", "unix://")):
+        return None
+    return redis.Redis.from_url(settings.broker_url, socket_timeout=10, socket_connect_timeout=5)
+
+
+def sweep_once(settings: Settings) -> SweepReport:
+    """One sweep with fresh connections (``capfit sweep``)."""
+    from worker.celery_app import enqueuer, make_celery
+
+    store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
+    return sweep(settings, store, enqueuer(make_celery(settings), settings),
+                 broker_client(settings))
+
+
+def _to_stderr(line: str) -> None:
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+def run_forever(settings: Settings, parent_pid: int | None = None,
+                log: Callable[[str], Any] = _to_stderr) -> None:
+    """Sweep every ``settings.sweep_interval`` seconds while ``parent_pid`` lives.
+
+    One sweeper per queue at a time: the lock ``<prefix>:sweeper:<queue>`` lasts a little less than the
+    interval, so the workers' sweepers take turns and a dead one is replaced at the next tick.
+    """
+    import redis as redislib
+
+    from worker.celery_app import enqueuer, make_celery
+
+    store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
+    enqueue = enqueuer(make_celery(settings), settings)
+    broker = broker_client(settings)
+    interval = settings.sweep_interval
+    me = f"{os.uname().nodename}:{os.getpid()}"
+    lock = f"{settings.key_prefix}:sweeper:{settings.queue}"
+    while parent_pid is None or _alive(parent_pid):
+        try:
+            if store.client.set(lock, me, nx=True, px=int(interval * 900)):
+                report = sweep(settings, store, enqueue, broker)
+                if report.requeued:
+                    log(f"capfit sweeper: {report.line()}: {', '.join(report.requeued)}")
+        except redislib.RedisError as err:
+            log(f"capfit sweeper: Redis unavailable ({type(err).__name__}); next try in "
+                f"{interval:g} s")
+        except Exception as err:
+            log(f"capfit sweeper: sweep failed: {type(err).__name__}: {err}")
+        _sleep_watching(interval, parent_pid)
+
+
+def _alive(pid: int) -> bool:
+    return os.getppid() == pid  # re-parented to init (or a subreaper): the worker is gone
+
+
+def _sleep_watching(seconds: float, parent_pid: int | None) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if parent_pid is not None and not _alive(parent_pid):
+            return
+        time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m worker.sweeper")
+    parser.add_argument("--parent", type=int, default=None,
+                        help="exit when this process (the worker) is gone")
+    args = parser.parse_args(argv)
+    settings = load_settings()
+    if settings.sweep_interval <= 0:
+        return 0
+    try:
+        run_forever(settings, args.parent)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
