@@ -310,5 +310,6 @@ def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path) -> None:
     assert final.state is JobState.SUCCEEDED, final.issues
     assert final.last_error is not None and final.last_error.code == "JOB_REQUEUED"
     assert final.attempts == 2
+    print(f"lost worker: job done by the second worker {recovered_s:.1f} s after the kill")
     assert recovered_s < 60
     assert_same_asset(Path(final.output.folder), cli_fit(source, tmp_path / "reference"))
