@@ -178,6 +178,45 @@ def test_the_loader_child_enforces_time_and_memory(tmp_path: Path) -> None:
         "IMPORT_LIMIT_EXCEEDED", "IMPORT_LOADER_CRASHED"), text
 
 
+def test_usd_and_gltf_are_read_in_children_with_the_limits(tmp_path: Path) -> None:
+    """USD is read in a fresh interpreter, glTF in a fork: both honour the wall-time and
+    memory budgets with coded errors, give the same rig as an in-process read, and leave
+    no child behind."""
+    import numpy as np
+
+    from worker.core.limits import Limits
+    from worker.core.synthetic import make_humanoid
+    from worker.exchange import load_rig
+    from worker.exchange.glb_export import build_glb
+    from worker.issues import CapfitError
+    from worker.usd.skel import write_rig
+
+    rig = make_humanoid(frames=2000).rig  # ~10 MB of animation: more than a starved child has
+    usd = tmp_path / "child_rig.usda"
+    write_rig(rig, usd)
+    glb = tmp_path / "child_rig.glb"
+    glb.write_bytes(build_glb(rig)[0])
+    for path in (usd, glb):
+        isolated, local = load_rig(path), load_rig(path, isolate=False)
+        assert list(isolated.skeleton.names) == list(local.skeleton.names)
+        assert np.array_equal(isolated.meshes[0].points, local.meshes[0].points)
+        with pytest.raises(CapfitError) as timed:
+            load_rig(path, Limits(load_seconds=0.001))
+        assert timed.value.code == "IMPORT_LOADER_TIMEOUT" and timed.value.issue.file == str(path)
+    # A fresh interpreter starts with a clean heap, so a starved budget is felt at once (pxr
+    # dies by SIGSEGV when an allocation fails). A fork inherits this process's free heap:
+    # its memory limit is checked with FBX above, on a file larger than that.
+    with pytest.raises(CapfitError) as starved:
+        load_rig(usd, Limits(load_memory_bytes=48 << 20))
+    assert starved.value.code in ("IMPORT_LIMIT_EXCEEDED", "IMPORT_LOADER_CRASHED")
+    assert "memory limit" in str(starved.value) or starved.value.code == "IMPORT_LIMIT_EXCEEDED"
+    own = os.getpid()
+    assert not [c for c in Path(f"/proc/{own}/task").glob("*/children") if c.read_text().split()]
+    case = Case("child_rig", usd, "crafted", usd.name)
+    outcome, reason, text = run_fit(case, tmp_path / "t", "--load-seconds", "0.01")
+    assert outcome == "coded" and reason.startswith("IMPORT_LOADER_TIMEOUT:"), text
+
+
 # --------------------------------------------------------------------------------------------
 # Disk full, unwritable output
 # --------------------------------------------------------------------------------------------

@@ -162,16 +162,15 @@ def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
     queued = store.state_ids(jobs.JobState.QUEUED)
     report.queued_checked = len(queued)
     candidates: dict[str, str] = {}
-    if queued:
+    for job_id in queued:
+        status = store.get(job_id)
+        if status is None or status.state is not jobs.JobState.QUEUED or not ours(status):
+            continue
+        if _age_seconds(status.updated_at) >= grace:
+            candidates[job_id] = status.updated_at
+    if candidates:  # the broker is read only when some queued job is old enough to check
         present = broker_job_ids(broker, settings.queue)
-        for job_id in queued:
-            if job_id in present:
-                continue
-            status = store.get(job_id)
-            if status is None or status.state is not jobs.JobState.QUEUED or not ours(status):
-                continue
-            if _age_seconds(status.updated_at) >= grace:
-                candidates[job_id] = status.updated_at
+        candidates = {i: stamp for i, stamp in candidates.items() if i not in present}
     if candidates:
         # A message moves from the queue list to the unacknowledged hash in two steps: look
         # again after a moment, so one caught in between is not taken for lost.

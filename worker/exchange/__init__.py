@@ -32,8 +32,11 @@ _BUILTIN_MODULES = {
     "usdz": "worker.exchange.usd",
 }
 
-# Loaders that run natively and may crash or leak run in a forked child process.
-ISOLATED_SUFFIXES = {"fbx"}
+# Built-in loaders run in a child process with the job's time and memory limits: a forked
+# one for FBX (native code that may crash or leak) and glTF, a fresh interpreter for USD
+# (OpenUSD's thread pool does not survive a fork; see worker.exchange.sandbox).
+ISOLATED_SUFFIXES = {"fbx", "glb", "gltf"}
+SPAWNED_SUFFIXES = {"usd", "usda", "usdc", "usdz"}
 
 
 def supported_suffixes() -> list[str]:
@@ -88,15 +91,16 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     path : str or Path
     limits : Limits, optional
     isolate : bool, optional
-        Run the loader in a child process. Default: only for loaders in
-        :data:`ISOLATED_SUFFIXES`.
+        Run the loader in a child process (forked, or a fresh interpreter for the suffixes in
+        :data:`SPAWNED_SUFFIXES`). Default: for every built-in loader; False reads in this
+        process (tests, tools that trust their input).
 
     Raises
     ------
     CapfitError
         With an ``IMPORT_...`` or ``SKIN_...`` code that names the file.
     """
-    from worker.exchange.sandbox import run_isolated
+    from worker.exchange.sandbox import run_isolated, run_spawned
 
     limits = limits or Limits()
     path = Path(path)
@@ -104,9 +108,14 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     check_input_path(path, limits)
     suffix = path.suffix.lower().lstrip(".")
     loader = get_loader(suffix, file)
-    use_child = suffix in ISOLATED_SUFFIXES if isolate is None else isolate
+    builtin = suffix in ISOLATED_SUFFIXES | SPAWNED_SUFFIXES
+    use_child = builtin if isolate is None else isolate
     try:
-        if use_child:
+        if use_child and suffix in SPAWNED_SUFFIXES and builtin:
+            rig = run_spawned(f"{loader.__module__}:{loader.__qualname__}", path, limits,
+                              timeout=limits.load_seconds,
+                              memory_bytes=limits.load_memory_bytes, file=file)
+        elif use_child:
             rig = run_isolated(loader, path, limits, timeout=limits.load_seconds,
                                memory_bytes=limits.load_memory_bytes, file=file)
         else:

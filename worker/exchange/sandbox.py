@@ -1,20 +1,32 @@
-"""Run a loader in a forked child process with time and memory limits.
+"""Run a loader in a child process with time and memory limits.
 
 Why a child: native loaders (ufbx's Python bindings) can segfault on corrupt files and leak
-memory by design (see :mod:`worker.exchange._ufbx_safe`). In a child, a crash becomes
-``IMPORT_LOADER_CRASHED``, a hang ``IMPORT_LOADER_TIMEOUT``, and leaked memory goes back to
-the OS when the child exits. ``os.fork`` is used directly (not :mod:`multiprocessing`) because
-Celery's prefork pool children are daemonic and may not start ``multiprocessing`` children.
+memory by design (see :mod:`worker.exchange._ufbx_safe`), and any loader can be made to run
+long or allocate much by a hostile file. In a child, a crash becomes ``IMPORT_LOADER_CRASHED``,
+a hang ``IMPORT_LOADER_TIMEOUT``, too much memory ``IMPORT_LIMIT_EXCEEDED``, and leaked memory
+goes back to the OS when the child exits.
+
+Two kinds of child:
+
+- :func:`run_isolated` forks (fast; FBX and glTF). ``os.fork`` is used directly (not
+  :mod:`multiprocessing`) because Celery's prefork pool children are daemonic and may not
+  start ``multiprocessing`` children.
+- :func:`run_spawned` starts a fresh interpreter (``python -m worker.exchange.sandbox``; USD):
+  OpenUSD runs its work on a TBB thread pool, which a forked child inherits in a broken state,
+  so a USD read must not happen in a fork of a process that has used USD. Costs about 0.25 s.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import pickle
 import resource
 import select
 import signal
 import struct
+import subprocess
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -70,10 +82,89 @@ def run_isolated(
             os._exit(status)
     os.close(write_fd)
     try:
-        data = _read_until_exit(read_fd, pid, timeout, file)
+        data = _read_until_exit(read_fd, pid, timeout, file, memory_bytes)
     finally:
         os.close(read_fd)
     return _decode(data, file, memory_bytes)
+
+
+def run_spawned(
+    target: str,
+    *args: Any,
+    timeout: float = 300.0,
+    memory_bytes: int | None = None,
+    file: str = "",
+) -> Any:
+    """Call ``target`` (``"package.module:function"``) with ``args`` in a fresh interpreter.
+
+    Same outcomes as :func:`run_isolated`. The request goes to the child as a pickle on its
+    stdin and the answer comes back the same way on a private pipe; both ends are this
+    package, and the child's own stdout and stderr are discarded (a library's chatter must
+    not corrupt the answer or fill a log per job).
+    """
+    read_fd, write_fd = os.pipe()
+    request = pickle.dumps((target, args, memory_bytes, write_fd),
+                           protocol=pickle.HIGHEST_PROTOCOL)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "worker.exchange.sandbox"], stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, pass_fds=(write_fd,),
+            close_fds=True)
+    except OSError as err:
+        os.close(read_fd)
+        os.close(write_fd)
+        raise CapfitError("IMPORT_LOADER_CRASHED", file=file,
+                          detail=f"could not start the loader process: {err}") from None
+    os.close(write_fd)
+    try:
+        assert proc.stdin is not None
+        try:
+            proc.stdin.write(request)
+            proc.stdin.close()
+        except BrokenPipeError:
+            pass  # the child died at once: the exit status below tells
+        data = _read_until_exit(read_fd, proc.pid, timeout, file, memory_bytes)
+    finally:
+        os.close(read_fd)
+        proc.returncode = proc.returncode if proc.returncode is not None else 0  # reaped above
+    return _decode(data, file, memory_bytes)
+
+
+def _spawned_child() -> None:
+    """The child side of :func:`run_spawned`."""
+    target, args, memory_bytes, answer_fd = pickle.loads(sys.stdin.buffer.read())
+    status = 0
+    try:
+        # The loader's own code (pxr and all) is imported before the limit: the limit is for
+        # what the file makes it do.
+        module_name, func_name = target.split(":")
+        module = importlib.import_module(module_name)
+        for name in getattr(module, "CHILD_PRELOAD", ()):  # what the loader imports lazily
+            importlib.import_module(name)
+        func = getattr(module, func_name)
+        if memory_bytes:
+            resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+        try:
+            payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
+            kind = 0
+        except CapfitError as err:
+            payload, kind = pickle.dumps(err.issue), 1
+        except MemoryError:
+            payload, kind = pickle.dumps(("MemoryError", "")), 2
+        except ImportError as err:  # a library that could not be mapped under the limit
+            starved = bool(memory_bytes) and "map segment" in str(err)
+            payload = pickle.dumps(("MemoryError", "") if starved else
+                                   (f"{type(err).__name__}: {err}", ""))
+            kind = 2
+        except BaseException as err:
+            payload = pickle.dumps((f"{type(err).__name__}: {err}",
+                                    traceback.format_exc(limit=3)))
+            kind = 2
+        _write_all(answer_fd, _HEADER.pack(kind, len(payload)) + payload)
+    except BaseException:
+        status = 3
+    finally:
+        os._exit(status)
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -83,7 +174,8 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[written:]
 
 
-def _read_until_exit(fd: int, pid: int, timeout: float, file: str) -> bytes:
+def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
+                     memory_bytes: int | None = None) -> bytes:
     chunks: list[bytes] = []
     deadline = time.monotonic() + timeout
     while True:
@@ -102,7 +194,9 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str) -> bytes:
     _, status = os.waitpid(pid, 0)
     if os.WIFSIGNALED(status):
         sig = signal.Signals(os.WTERMSIG(status)).name
-        raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"signal {sig}")
+        # Native code may die rather than report a failed allocation: name the limit too.
+        limit = f"; its memory limit was {memory_bytes / 2**20:.0f} MiB" if memory_bytes else ""
+        raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"signal {sig}{limit}")
     data = b"".join(chunks)
     if os.WEXITSTATUS(status) != 0 or len(data) < _HEADER.size:
         raise CapfitError("IMPORT_LOADER_CRASHED", file=file,
@@ -132,3 +226,7 @@ def _decode(data: bytes, file: str, memory_bytes: int | None) -> Any:
 
 def _raise(err: BaseException) -> Any:
     raise err
+
+
+if __name__ == "__main__":
+    _spawned_child()

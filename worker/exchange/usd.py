@@ -47,6 +47,10 @@ from worker.core.rig import Animation, Mesh, Rig, Skeleton, build_skeleton
 from worker.exchange.context import ReaderContext
 from worker.issues import CapfitError, issue
 
+CHILD_PRELOAD = ("pxr.Tf", "pxr.Gf", "pxr.Vt", "pxr.Sdf", "pxr.Usd", "pxr.UsdGeom", "pxr.UsdSkel")
+"""Imported by the loader process (:func:`worker.exchange.sandbox.run_spawned`) before its
+memory limit applies: pxr is imported lazily here, and its libraries are not the file's doing."""
+
 FloatArray = NDArray[np.float64]
 
 # Notes built from Tf warnings: enough to diagnose, not a flood for a file that warns per prim.
