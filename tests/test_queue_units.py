@@ -40,6 +40,8 @@ def test_settings_from_the_environment(tmp_path: Path) -> None:
     {"CAPFIT_JOB_HARD_LIMIT": "4000", "CAPFIT_VISIBILITY_TIMEOUT": "3600"},
     {"CAPFIT_JOB_SOFT_LIMIT": "ten"},
     {"CAPFIT_MAX_TASKS_PER_CHILD": "0"},
+    {"CAPFIT_LEASE_SECONDS": "1"},
+    {"CAPFIT_SWEEP_INTERVAL": "-1"},
 ])
 def test_settings_that_would_lose_or_duplicate_jobs_are_refused(env: dict[str, str]) -> None:
     with pytest.raises(CapfitError) as err:

@@ -148,6 +148,37 @@ def test_a_delivery_takes_over_from_a_dead_local_holder(store: tuple[Settings, J
     assert s.leased([job.id]) == [False]  # dropped when the delivery ended
 
 
+def test_the_hard_time_limit_fails_the_job_with_job_timeout(
+        store: tuple[Settings, JobStore], monkeypatch: pytest.MonkeyPatch) -> None:
+    """When Celery's hard limit kills the pool process, the worker's main process runs the
+    task's ``on_failure`` with ``TimeLimitExceeded``: the job must end ``failed`` with
+    ``JOB_TIMEOUT`` instead of staying ``running`` (Celery calls the handler; here we do)."""
+    from celery.exceptions import TimeLimitExceeded
+
+    from worker.tasks import process_checkin
+
+    settings, s = store
+    for name, value in (("CAPFIT_BROKER_URL", settings.broker_url), ("CAPFIT_OUTPUT_ROOT",
+                        str(settings.output_root)), ("CAPFIT_JOB_SOFT_LIMIT", "5"),
+                        ("CAPFIT_JOB_HARD_LIMIT", "7")):
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv("CAPFIT_RESULT_BACKEND", raising=False)
+    job = _record(settings, JobState.RUNNING, 8, "hard_limited")
+    s.put(job)
+    process_checkin.on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
+        mode="json")], {}, None)
+    final = s.get(job.id)
+    assert final is not None and final.state is JobState.FAILED
+    assert [i.code for i in final.issues] == ["JOB_TIMEOUT"]
+    assert "7" in final.issues[0].message
+    record = json.loads(final.record_path(settings.output_root).read_text())
+    assert record["state"] == "failed"
+    # A job that had already ended is left alone (a late or repeated report).
+    process_checkin.on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
+        mode="json")], {}, None)
+    assert s.get(job.id) == final
+
+
 # --------------------------------------------------------------------------------------------
 # The sweep
 # --------------------------------------------------------------------------------------------
