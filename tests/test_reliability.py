@@ -217,6 +217,35 @@ def test_usd_and_gltf_are_read_in_children_with_the_limits(tmp_path: Path) -> No
     assert outcome == "coded" and reason.startswith("IMPORT_LOADER_TIMEOUT:"), text
 
 
+def test_workers_keep_a_started_usd_loader_in_reserve(tmp_path: Path) -> None:
+    """With spares on (queue workers), each USD load uses a loader process started during the
+    previous job and starts the next; a spare whose parent goes away exits by itself."""
+    from worker.core.synthetic import make_humanoid
+    from worker.exchange import load_rig, sandbox
+    from worker.usd.skel import write_rig
+
+    usd = tmp_path / "spare_rig.usda"
+    write_rig(make_humanoid(frames=10).rig, usd)
+    reference = load_rig(usd, isolate=False)
+    sandbox.keep_spares()
+    try:
+        first = load_rig(usd)
+        spare, _ = sandbox._spares["worker.exchange.usd"]
+        second = load_rig(usd)
+        assert spare.returncode is not None  # the second load ran in the spare
+        replacement, read_fd = sandbox._spares["worker.exchange.usd"]
+        assert replacement is not spare and replacement.poll() is None
+        for rig in (first, second):
+            assert list(rig.skeleton.names) == list(reference.skeleton.names)
+        assert replacement.stdin is not None
+        replacement.stdin.close()  # what the spare sees when its pool process exits
+        assert replacement.wait(30) == 0
+        os.close(read_fd)
+    finally:
+        sandbox.keep_spares(False)
+        sandbox._spares.clear()
+
+
 # --------------------------------------------------------------------------------------------
 # Disk full, unwritable output
 # --------------------------------------------------------------------------------------------

@@ -93,6 +93,9 @@ def _warm_up(**_: Any) -> None:
     """Import the heavy modules once per pool process, before its first job arrives."""
     import worker.pipeline
     import worker.usd.asset  # noqa: F401
+    from worker.exchange import sandbox
+
+    sandbox.keep_spares()  # USD loads then find a loader process already started
 
 
 _sweeper: list[Any] = []

@@ -195,14 +195,29 @@ class Issue:
         }
 
 
+DETAIL_CHARS = 400
+"""Longest ``detail`` shown in an issue's message (the full text stays in ``args``)."""
+
+
+def _shorten(value: Any) -> Any:
+    if not isinstance(value, str):
+        return value
+    text = " ".join(value.split())
+    if len(text) <= DETAIL_CHARS:
+        return text
+    return f"{text[:DETAIL_CHARS]}… ({len(text) - DETAIL_CHARS} more characters)"
+
+
 def issue(code: str, pointer: str = "", file: str = "", **args: Any) -> Issue:
     """Build an :class:`Issue` from the catalogue; unknown codes are a programming error."""
     kind = CATALOGUE[code]
     missing = kind.fields() - args.keys()
     if missing:
         raise KeyError(f"{code} needs {sorted(missing)}")
-    # One issue is one terminal line: fold any newlines a library put into a detail.
-    message = " ".join(kind.template.format(**args).split())
+    # One issue is one terminal line: fold any newlines a library put into a detail, and cut
+    # a library's message that repeats itself (pxr reports every failed write) to its start.
+    shown = {k: _shorten(v) if k == "detail" else v for k, v in args.items()}
+    message = " ".join(kind.template.format(**shown).split())
     return Issue(code, message, kind.severity, " ".join(pointer.split()), file, dict(args))
 
 

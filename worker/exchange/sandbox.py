@@ -18,6 +18,7 @@ Two kinds of child:
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import pickle
@@ -88,6 +89,46 @@ def run_isolated(
     return _decode(data, file, memory_bytes)
 
 
+_spares: dict[str, tuple[subprocess.Popen[bytes], int]] = {}
+"""Loader processes started ahead of need, by module: (process, read end of its answer pipe)."""
+_keep_spares = False
+
+
+def keep_spares(on: bool = True) -> None:
+    """Keep one started loader process in reserve per loader module (queue workers): the next
+    USD job then does not wait the ~0.3 s it takes a fresh interpreter to import pxr."""
+    global _keep_spares
+    _keep_spares = on
+
+
+def _start_child(module_name: str, file: str) -> tuple[subprocess.Popen[bytes], int]:
+    read_fd, write_fd = os.pipe()
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "worker.exchange.sandbox", module_name, str(write_fd)],
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            pass_fds=(write_fd,), close_fds=True)
+    except OSError as err:
+        os.close(read_fd)
+        raise CapfitError("IMPORT_LOADER_CRASHED", file=file,
+                          detail=f"could not start the loader process: {err}") from None
+    finally:
+        os.close(write_fd)
+    return proc, read_fd
+
+
+def _take_child(module_name: str, file: str) -> tuple[subprocess.Popen[bytes], int]:
+    spare = _spares.pop(module_name, None)
+    if spare is not None and spare[0].poll() is not None:  # it died waiting: start another
+        os.close(spare[1])
+        spare = None
+    child = spare or _start_child(module_name, file)
+    if _keep_spares:
+        with contextlib.suppress(CapfitError):
+            _spares[module_name] = _start_child(module_name, file)
+    return child
+
+
 def run_spawned(
     target: str,
     *args: Any,
@@ -97,55 +138,46 @@ def run_spawned(
 ) -> Any:
     """Call ``target`` (``"package.module:function"``) with ``args`` in a fresh interpreter.
 
-    Same outcomes as :func:`run_isolated`. The request goes to the child as a pickle on its
-    stdin and the answer comes back the same way on a private pipe; both ends are this
-    package, and the child's own stdout and stderr are discarded (a library's chatter must
-    not corrupt the answer or fill a log per job).
+    Same outcomes as :func:`run_isolated`. The child imports the module first (and its
+    ``CHILD_PRELOAD`` modules), then reads the request, a pickle, from its stdin, applies the
+    memory limit and answers on a private pipe; both ends are this package. The child's own
+    stdout and stderr are discarded: a library's chatter must not corrupt the answer or fill a
+    log per job.
     """
-    read_fd, write_fd = os.pipe()
-    request = pickle.dumps((target, args, memory_bytes, write_fd),
-                           protocol=pickle.HIGHEST_PROTOCOL)
-    try:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "worker.exchange.sandbox"], stdin=subprocess.PIPE,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, pass_fds=(write_fd,),
-            close_fds=True)
-    except OSError as err:
-        os.close(read_fd)
-        os.close(write_fd)
-        raise CapfitError("IMPORT_LOADER_CRASHED", file=file,
-                          detail=f"could not start the loader process: {err}") from None
-    os.close(write_fd)
+    module_name, func_name = target.split(":")
+    proc, read_fd = _take_child(module_name, file)
     try:
         assert proc.stdin is not None
-        try:
-            proc.stdin.write(request)
+        with contextlib.suppress(BrokenPipeError):  # it died at once: its exit status tells
+            proc.stdin.write(pickle.dumps((func_name, args, memory_bytes),
+                                          protocol=pickle.HIGHEST_PROTOCOL))
             proc.stdin.close()
-        except BrokenPipeError:
-            pass  # the child died at once: the exit status below tells
         data = _read_until_exit(read_fd, proc.pid, timeout, file, memory_bytes)
     finally:
         os.close(read_fd)
-        proc.returncode = proc.returncode if proc.returncode is not None else 0  # reaped above
+        if proc.returncode is None:
+            proc.returncode = 0  # reaped by _read_until_exit; Popen must not wait again
     return _decode(data, file, memory_bytes)
 
 
-def _spawned_child() -> None:
+def _spawned_child(module_name: str, answer_fd: int) -> None:
     """The child side of :func:`run_spawned`."""
-    target, args, memory_bytes, answer_fd = pickle.loads(sys.stdin.buffer.read())
     status = 0
     try:
         # The loader's own code (pxr and all) is imported before the limit: the limit is for
         # what the file makes it do.
-        module_name, func_name = target.split(":")
         module = importlib.import_module(module_name)
         for name in getattr(module, "CHILD_PRELOAD", ()):  # what the loader imports lazily
             importlib.import_module(name)
-        func = getattr(module, func_name)
+        request = sys.stdin.buffer.read()
+        if not request:
+            os._exit(0)  # a spare whose parent went away
+        func_name, args, memory_bytes = pickle.loads(request)
         if memory_bytes:
             resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
         try:
-            payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
+            payload = pickle.dumps(getattr(module, func_name)(*args),
+                                   protocol=pickle.HIGHEST_PROTOCOL)
             kind = 0
         except CapfitError as err:
             payload, kind = pickle.dumps(err.issue), 1
@@ -229,4 +261,4 @@ def _raise(err: BaseException) -> Any:
 
 
 if __name__ == "__main__":
-    _spawned_child()
+    _spawned_child(sys.argv[1], int(sys.argv[2]))
