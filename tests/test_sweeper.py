@@ -228,6 +228,29 @@ def test_sweep_requeues_exactly_the_orphans(store: tuple[Settings, JobStore]) ->
     assert not report.broker_checked and report.queued_checked == 0
 
 
+def test_capfit_sweep_requeues_and_reports_an_outage(store: tuple[Settings, JobStore],
+                                                     tmp_path: Path) -> None:
+    from queue_support import CAPFIT, free_port
+
+    settings, s = store
+    orphan = _record(settings, JobState.RUNNING, 10, "cli_orphan")
+    s.put(orphan)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAPFIT_")}
+    env.update(CAPFIT_BROKER_URL=settings.broker_url, CAPFIT_QUEUE=settings.queue,
+               CAPFIT_LEASE_SECONDS="2", CAPFIT_OUTPUT_ROOT=str(tmp_path / "out"))
+    done = subprocess.run([CAPFIT, "sweep"], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == [
+        "running checked 1, queued checked 1, requeued 1", f"requeued {orphan.id}"]
+    assert s.client.llen(settings.queue) == 1  # its message, sent through Celery
+    env["CAPFIT_BROKER_URL"] = f"redis://127.0.0.1:{free_port()}/0"
+    down = subprocess.run([CAPFIT, "sweep"], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert down.returncode == 1 and down.stderr.startswith("JOB_UNAVAILABLE:"), down.stderr
+    assert "Traceback" not in down.stderr
+
+
 # --------------------------------------------------------------------------------------------
 # End to end: real workers, their sweepers, a Redis restart, a lost worker
 # --------------------------------------------------------------------------------------------

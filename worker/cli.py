@@ -55,7 +55,10 @@ def run_guarded(action: Callable[[], int]) -> None:
     except Exception as err:
         if os.environ.get("CAPFIT_DEBUG"):
             raise
-        print_issues([issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}")])
+        # Redis (or a broker) out of reach is an outage, not a bug of ours.
+        unreachable = type(err).__module__.split(".")[0] in ("redis", "kombu", "amqp")
+        print_issues([issue("JOB_UNAVAILABLE" if unreachable else "JOB_INTERNAL",
+                            detail=f"{type(err).__name__}: {err}")])
         raise typer.Exit(EXIT_ERROR) from None
     raise typer.Exit(code)
 
