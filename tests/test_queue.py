@@ -268,12 +268,22 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
 
 
 def _children(pid: int) -> list[int]:
+    """The pool process's forked loader children (not its spare USD loader, a fresh
+    interpreter that waits for the next USD job)."""
     from queue_support import children_of
 
     try:
-        return children_of(pid)
+        found = children_of(pid)
     except OSError:
         return []
+    spare = []
+    for child in found:
+        try:
+            if b"worker.exchange.sandbox" in Path(f"/proc/{child}/cmdline").read_bytes():
+                spare.append(child)
+        except OSError:
+            spare.append(child)
+    return [c for c in found if c not in spare]
 
 
 def test_cancel_a_queued_job(qenv: Env, solo: Worker) -> None:

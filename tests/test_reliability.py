@@ -217,33 +217,46 @@ def test_usd_and_gltf_are_read_in_children_with_the_limits(tmp_path: Path) -> No
     assert outcome == "coded" and reason.startswith("IMPORT_LOADER_TIMEOUT:"), text
 
 
-def test_workers_keep_a_started_usd_loader_in_reserve(tmp_path: Path) -> None:
-    """With spares on (queue workers), each USD load uses a loader process started during the
-    previous job and starts the next; a spare whose parent goes away exits by itself."""
+def test_workers_reuse_the_usd_loader_process_within_limits(tmp_path: Path) -> None:
+    """With reuse on (queue workers), USD loads share one loader process until it has served
+    MAX_LOADS_PER_PROCESS loads; a load over its time is killed with its process and the next
+    load gets a fresh one; a loader that died between loads is replaced without an error."""
+    from worker.core.limits import Limits
     from worker.core.synthetic import make_humanoid
     from worker.exchange import load_rig, sandbox
+    from worker.issues import CapfitError
     from worker.usd.skel import write_rig
 
-    usd = tmp_path / "spare_rig.usda"
+    usd = tmp_path / "reused_rig.usda"
     write_rig(make_humanoid(frames=10).rig, usd)
     reference = load_rig(usd, isolate=False)
-    sandbox.keep_spares()
+    sandbox.reuse_loaders()
     try:
         first = load_rig(usd)
-        spare, _ = sandbox._spares["worker.exchange.usd"]
-        second = load_rig(usd)
-        assert spare.returncode is not None  # the second load ran in the spare
-        replacement, read_fd = sandbox._spares["worker.exchange.usd"]
-        assert replacement is not spare and replacement.poll() is None
-        for rig in (first, second):
+        loader = sandbox._loaders["worker.exchange.usd"]
+        pids = {loader.proc.pid}
+        for _ in range(sandbox.MAX_LOADS_PER_PROCESS + 2):
+            rig = load_rig(usd)
             assert list(rig.skeleton.names) == list(reference.skeleton.names)
-        assert replacement.stdin is not None
-        replacement.stdin.close()  # what the spare sees when its pool process exits
-        assert replacement.wait(30) == 0
-        os.close(read_fd)
+            if (kept := sandbox._loaders.get("worker.exchange.usd")) is not None:
+                pids.add(kept.proc.pid)  # absent right after the retiring load
+        assert len(pids) == 2 and loader.proc.returncode == 0  # replaced once, cleanly
+        assert list(first.skeleton.names) == list(reference.skeleton.names)
+
+        current = sandbox._loaders["worker.exchange.usd"]
+        with pytest.raises(CapfitError) as timed:
+            load_rig(usd, Limits(load_seconds=0.0005))
+        assert timed.value.code == "IMPORT_LOADER_TIMEOUT"
+        assert current.proc.returncode is not None  # killed with the load
+        assert "worker.exchange.usd" not in sandbox._loaders
+
+        load_rig(usd)
+        os.kill(sandbox._loaders["worker.exchange.usd"].proc.pid, signal.SIGKILL)
+        time.sleep(0.2)
+        assert list(load_rig(usd).skeleton.names) == list(reference.skeleton.names)
     finally:
-        sandbox.keep_spares(False)
-        sandbox._spares.clear()
+        sandbox.reuse_loaders(False)
+    assert not sandbox._loaders
 
 
 # --------------------------------------------------------------------------------------------

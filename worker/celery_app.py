@@ -95,7 +95,7 @@ def _warm_up(**_: Any) -> None:
     import worker.usd.asset  # noqa: F401
     from worker.exchange import sandbox
 
-    sandbox.keep_spares()  # USD loads then find a loader process already started
+    sandbox.reuse_loaders()  # USD loads then do not start an interpreter each
 
 
 _sweeper: list[Any] = []

@@ -31,6 +31,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from worker.issues import CapfitError
@@ -89,23 +90,43 @@ def run_isolated(
     return _decode(data, file, memory_bytes)
 
 
-_spares: dict[str, tuple[subprocess.Popen[bytes], int]] = {}
-"""Loader processes started ahead of need, by module: (process, read end of its answer pipe)."""
-_keep_spares = False
+MAX_LOADS_PER_PROCESS = 25
+"""A reused loader process is replaced after this many loads (what a load leaves behind goes
+back to the OS), as Celery replaces pool processes."""
 
 
-def keep_spares(on: bool = True) -> None:
-    """Keep one started loader process in reserve per loader module (queue workers): the next
-    USD job then does not wait the ~0.3 s it takes a fresh interpreter to import pxr."""
-    global _keep_spares
-    _keep_spares = on
+@dataclass
+class _Loader:
+    proc: subprocess.Popen[bytes]
+    answers: int
+    """Read end of the pipe the child answers on."""
+    memory_bytes: int | None
+    served: int = 0
 
 
-def _start_child(module_name: str, file: str) -> tuple[subprocess.Popen[bytes], int]:
+_loaders: dict[str, _Loader] = {}
+_reuse = False
+
+
+def reuse_loaders(on: bool = True) -> None:
+    """Keep each loader process for the next loads (queue workers): a USD job then does not pay
+    the ~0.3 s of CPU a fresh interpreter needs to import pxr. Each load still has its own
+    wall-time limit (the process is killed and replaced when it runs over); the memory limit
+    covers the process, which is replaced after :data:`MAX_LOADS_PER_PROCESS` loads, and a
+    load that fails for memory or dies in a reused process is tried once in a fresh one."""
+    global _reuse
+    _reuse = on
+    if not on:
+        while _loaders:
+            _retire(_loaders.popitem()[1])
+
+
+def _start_loader(module_name: str, memory_bytes: int | None, file: str) -> _Loader:
     read_fd, write_fd = os.pipe()
     try:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "worker.exchange.sandbox", module_name, str(write_fd)],
+            [sys.executable, "-m", "worker.exchange.sandbox", module_name, str(write_fd),
+             str(memory_bytes or 0)],
             stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             pass_fds=(write_fd,), close_fds=True)
     except OSError as err:
@@ -114,19 +135,63 @@ def _start_child(module_name: str, file: str) -> tuple[subprocess.Popen[bytes], 
                           detail=f"could not start the loader process: {err}") from None
     finally:
         os.close(write_fd)
-    return proc, read_fd
+    return _Loader(proc, read_fd, memory_bytes)
 
 
-def _take_child(module_name: str, file: str) -> tuple[subprocess.Popen[bytes], int]:
-    spare = _spares.pop(module_name, None)
-    if spare is not None and spare[0].poll() is not None:  # it died waiting: start another
-        os.close(spare[1])
-        spare = None
-    child = spare or _start_child(module_name, file)
-    if _keep_spares:
-        with contextlib.suppress(CapfitError):
-            _spares[module_name] = _start_child(module_name, file)
-    return child
+def _retire(loader: _Loader) -> None:
+    """Close its stdin (it exits at the end of its input), or kill it if it will not."""
+    with contextlib.suppress(OSError):
+        if loader.proc.stdin is not None:
+            loader.proc.stdin.close()
+    try:
+        loader.proc.wait(5)
+    except subprocess.TimeoutExpired:
+        loader.proc.kill()
+        loader.proc.wait()
+    with contextlib.suppress(OSError):
+        os.close(loader.answers)
+
+
+def _exit_error(status: int, file: str, memory_bytes: int | None) -> CapfitError:
+    if status < 0:
+        sig = signal.Signals(-status).name
+        # Native code may die rather than report a failed allocation: name the limit too.
+        limit = f"; its memory limit was {memory_bytes / 2**20:.0f} MiB" if memory_bytes else ""
+        return CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"signal {sig}{limit}")
+    return CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"exit status {status}")
+
+
+def _ask(loader: _Loader, request: bytes, timeout: float, file: str) -> bytes:
+    """Send one request and read its whole answer; on a timeout or a death the loader is
+    retired and a coded error raised."""
+    assert loader.proc.stdin is not None
+    try:
+        loader.proc.stdin.write(_HEADER.pack(0, len(request)) + request)
+        loader.proc.stdin.flush()
+    except BrokenPipeError:
+        pass  # it died: reading finds the end at once
+    chunks: list[bytes] = []
+    have, need = 0, _HEADER.size
+    deadline = time.monotonic() + timeout
+    while have < need:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            loader.proc.kill()
+            _retire(loader)
+            raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
+        ready, _, _ = select.select([loader.answers], [], [], min(remaining, 1.0))
+        if not ready:
+            continue
+        chunk = os.read(loader.answers, min(1 << 20, need - have))
+        if not chunk:
+            status = loader.proc.wait()
+            _retire(loader)
+            raise _exit_error(status, file, loader.memory_bytes)
+        chunks.append(chunk)
+        have += len(chunk)
+        if have == _HEADER.size and need == _HEADER.size:
+            need += _HEADER.unpack(b"".join(chunks))[1]
+    return b"".join(chunks)
 
 
 def run_spawned(
@@ -136,63 +201,92 @@ def run_spawned(
     memory_bytes: int | None = None,
     file: str = "",
 ) -> Any:
-    """Call ``target`` (``"package.module:function"``) with ``args`` in a fresh interpreter.
+    """Call ``target`` (``"package.module:function"``) with ``args`` in a separate interpreter.
 
-    Same outcomes as :func:`run_isolated`. The child imports the module first (and its
-    ``CHILD_PRELOAD`` modules), then reads the request, a pickle, from its stdin, applies the
-    memory limit and answers on a private pipe; both ends are this package. The child's own
-    stdout and stderr are discarded: a library's chatter must not corrupt the answer or fill a
-    log per job.
+    Same outcomes as :func:`run_isolated`. The child imports the module (and its
+    ``CHILD_PRELOAD`` modules) before its memory limit applies, then answers requests read
+    from its stdin on a private pipe, pickles both ways; both ends are this package. Its own
+    stdout and stderr are discarded: a library's chatter must not corrupt an answer or fill
+    a log per job. See :func:`reuse_loaders` for keeping the child between loads.
     """
     module_name, func_name = target.split(":")
-    proc, read_fd = _take_child(module_name, file)
-    try:
-        assert proc.stdin is not None
-        with contextlib.suppress(BrokenPipeError):  # it died at once: its exit status tells
-            proc.stdin.write(pickle.dumps((func_name, args, memory_bytes),
-                                          protocol=pickle.HIGHEST_PROTOCOL))
-            proc.stdin.close()
-        data = _read_until_exit(read_fd, proc.pid, timeout, file, memory_bytes)
-    finally:
-        os.close(read_fd)
-        if proc.returncode is None:
-            proc.returncode = 0  # reaped by _read_until_exit; Popen must not wait again
-    return _decode(data, file, memory_bytes)
+    request = pickle.dumps((func_name, args), protocol=pickle.HIGHEST_PROTOCOL)
+    for attempt in (0, 1):
+        loader = _loaders.pop(module_name, None)
+        if loader is not None and (loader.proc.poll() is not None
+                                   or loader.memory_bytes != memory_bytes):
+            _retire(loader)
+            loader = None
+        reused = loader is not None
+        loader = loader or _start_loader(module_name, memory_bytes, file)
+        try:
+            data = _ask(loader, request, timeout, file)
+        except CapfitError as err:
+            if reused and attempt == 0 and err.code == "IMPORT_LOADER_CRASHED":
+                continue  # maybe what earlier loads left behind: once more, fresh
+            raise
+        loader.served += 1
+        if _reuse and loader.served < MAX_LOADS_PER_PROCESS:
+            _loaders[module_name] = loader
+        else:
+            _retire(loader)
+        try:
+            return _decode(data, file, memory_bytes)
+        except CapfitError as err:
+            if reused and attempt == 0 and err.code == "IMPORT_LIMIT_EXCEEDED":
+                stale = _loaders.pop(module_name, None)
+                if stale is not None:
+                    _retire(stale)
+                continue
+            raise
+    raise AssertionError("unreachable")  # the second attempt returns or raises
 
 
-def _spawned_child(module_name: str, answer_fd: int) -> None:
-    """The child side of :func:`run_spawned`."""
+def _read_exactly(stream: Any, size: int) -> bytes | None:
+    data = b""
+    while len(data) < size:
+        chunk = stream.read(size - len(data))
+        if not chunk:
+            return None
+        data += chunk
+    return data
+
+
+def _spawned_child(module_name: str, answer_fd: int, memory_bytes: int) -> None:
+    """The child side of :func:`run_spawned`: answer requests until stdin ends."""
     status = 0
     try:
         # The loader's own code (pxr and all) is imported before the limit: the limit is for
-        # what the file makes it do.
+        # what the files make it do.
         module = importlib.import_module(module_name)
         for name in getattr(module, "CHILD_PRELOAD", ()):  # what the loader imports lazily
             importlib.import_module(name)
-        request = sys.stdin.buffer.read()
-        if not request:
-            os._exit(0)  # a spare whose parent went away
-        func_name, args, memory_bytes = pickle.loads(request)
         if memory_bytes:
             resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
-        try:
-            payload = pickle.dumps(getattr(module, func_name)(*args),
-                                   protocol=pickle.HIGHEST_PROTOCOL)
-            kind = 0
-        except CapfitError as err:
-            payload, kind = pickle.dumps(err.issue), 1
-        except MemoryError:
-            payload, kind = pickle.dumps(("MemoryError", "")), 2
-        except ImportError as err:  # a library that could not be mapped under the limit
-            starved = bool(memory_bytes) and "map segment" in str(err)
-            payload = pickle.dumps(("MemoryError", "") if starved else
-                                   (f"{type(err).__name__}: {err}", ""))
-            kind = 2
-        except BaseException as err:
-            payload = pickle.dumps((f"{type(err).__name__}: {err}",
-                                    traceback.format_exc(limit=3)))
-            kind = 2
-        _write_all(answer_fd, _HEADER.pack(kind, len(payload)) + payload)
+        stdin = sys.stdin.buffer
+        while (header := _read_exactly(stdin, _HEADER.size)) is not None:
+            body = _read_exactly(stdin, _HEADER.unpack(header)[1])
+            if body is None:
+                break
+            func_name, args = pickle.loads(body)
+            try:
+                payload = pickle.dumps(getattr(module, func_name)(*args),
+                                       protocol=pickle.HIGHEST_PROTOCOL)
+                kind = 0
+            except CapfitError as err:
+                payload, kind = pickle.dumps(err.issue), 1
+            except MemoryError:
+                payload, kind = pickle.dumps(("MemoryError", "")), 2
+            except ImportError as err:  # a library that could not be mapped under the limit
+                starved = bool(memory_bytes) and "map segment" in str(err)
+                payload = pickle.dumps(("MemoryError", "") if starved else
+                                       (f"{type(err).__name__}: {err}", ""))
+                kind = 2
+            except BaseException as err:
+                payload = pickle.dumps((f"{type(err).__name__}: {err}",
+                                        traceback.format_exc(limit=3)))
+                kind = 2
+            _write_all(answer_fd, _HEADER.pack(kind, len(payload)) + payload)
     except BaseException:
         status = 3
     finally:
@@ -261,4 +355,4 @@ def _raise(err: BaseException) -> Any:
 
 
 if __name__ == "__main__":
-    _spawned_child(sys.argv[1], int(sys.argv[2]))
+    _spawned_child(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))
