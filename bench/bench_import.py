@@ -95,7 +95,9 @@ def main() -> None:
     ]
     body = ("## Import and convert\n\n"
             f"`bench/bench_import.py` on {machine()}; medians of 3 runs (import includes the "
-            "FBX child process).\n\n" + text + "\n\n" + "\n".join(summary) + "\n")
+            "loader child process: a fork for FBX and glTF, a separate interpreter for USD, "
+            "started for each load as in `capfit fit`; queue workers reuse it).\n\n"
+            + text + "\n\n" + "\n".join(summary) + "\n")
     print(body)
     update_section("import", body)
 
