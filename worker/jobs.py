@@ -608,9 +608,6 @@ class Lease:
             return True
         return not self.started or _process_start(self.pid) != self.started
 
-    def describe(self) -> str:
-        return f"{self.node or self.host} pid {self.pid}"
-
 
 class LeaseLost(Exception):
     """Another delivery took this job's lease: this one stops without recording an end."""
@@ -636,7 +633,7 @@ class Heartbeat:
                 if not self.store.renew_lease(self.job_id, self.lease, self.seconds):
                     self._lost.set()
                     return
-            except Exception:
+            except Exception:  # Redis away: try again at the next beat
                 continue
 
     def check(self) -> None:
@@ -820,10 +817,6 @@ class JobStore:
 
     def state_ids(self, state: JobState) -> list[str]:
         return [str(i) for i in self.client.zrange(self._k("state", state.value), 0, -1)]
-
-    def revision(self, job_id: str) -> str | None:
-        rev = self.client.hget(self._k("job", job_id), "rev")
-        return None if rev is None else str(rev)
 
     # --- metrics -------------------------------------------------------------------------
 
