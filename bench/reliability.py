@@ -1,11 +1,12 @@
 """Reliability run: bad-input corpus, faults, load, security; writes RELIABILITY.md.
 
-    python bench/reliability.py                 # everything (~15 min on 2 cores)
+    python bench/reliability.py                 # everything (~20 min on 2 cores)
     python bench/reliability.py --only corpus,security --seed 7
 
 Sections: ``corpus`` (every case through ``capfit fit`` and through a real worker),
 ``fuzz`` (atheris on the glTF reader), ``kill`` (10 jobs, each pool process SIGKILLed at a
 random moment), ``redis`` (Redis restarted with AOF while jobs are queued and running),
+``lost`` (a whole worker SIGKILLed mid-job: its job is finished by the other worker),
 ``disk`` (a 1 MiB tmpfs as output root, and a read-only mount), ``burst`` (500 check-ins
 through the API against 2 workers), ``security`` (write-auth matrix, pickled message).
 Needs redis-server; ``disk`` needs root (mount). Traffic stays on 127.0.0.1.
@@ -47,7 +48,7 @@ from queue_support import (  # noqa: E402
 
 SHARED_RIGS = ROOT.parent / "shared" / "rigs"
 TOKEN = "reliability-bench-token"
-SECTIONS = ("corpus", "fuzz", "kill", "redis", "disk", "burst", "security")
+SECTIONS = ("corpus", "fuzz", "kill", "redis", "disk", "burst", "security", "lost")
 
 
 def rss_mb(pid: int) -> float:
@@ -236,6 +237,59 @@ def run_kill(area: Area, seed: int, results: dict[str, Any], count: int = 10) ->
         worker.stop()
     results["kill"] = {"jobs": count, "killed": killed, "succeeded": ok, "identical": identical,
                        "duplicate_jobs": duplicates, "leftovers": len(leftovers(area.out, cli_layout=False))}
+
+
+def run_lost_worker(area: Area, results: dict[str, Any], count: int = 3) -> None:
+    """A whole worker (main process, pool, sweeper) SIGKILLed while its pool runs a job, as
+    when its machine goes away; a second worker is running all along. Default lease and sweep
+    interval."""
+    from worker.jobs import JobState
+
+    queue = "q-lost"
+    _, store, _ = area.client(queue)
+    survivor = area.worker("lost-survivor", queue).start().wait_ready()
+    outcomes: list[dict[str, Any]] = []
+    try:
+        for n in range(count):
+            victim = area.worker(f"lost-victim{n}", queue).start().wait_ready()
+            victim_pool = set(victim.pool_pids())
+            # Two slow jobs, one per worker: the one the victim runs is the one it loses.
+            sources = [synthetic(area.assets, f"lost_{n}_{k}", ".usdc", frames=6000 + 100 * n,
+                                 sides=16) for k in (0, 1)]
+            ids = [submit(area, queue, src)[0] for src in sources]
+            assert all(ids)
+            running = wait_for(lambda ids=ids: all(
+                (x := store.get(j)) and x.state is JobState.RUNNING and x.worker_pid
+                for j in ids) and [store.get(j) for j in ids], 120, interval=0.01,
+                what="both jobs to run")
+            lost = [k for k, x in enumerate(running) if x.worker_pid in victim_pool]
+            assert victim.proc is not None
+            os.killpg(victim.proc.pid, signal.SIGKILL)
+            victim.proc.wait()
+            killed_at = time.monotonic()
+            if not lost:
+                continue
+            k = lost[0]
+            final = wait_jobs(store, [ids[k]], 600).get(ids[k])
+            recovered = time.monotonic() - killed_at
+            same = False
+            if final is not None and final.state is JobState.SUCCEEDED:
+                with contextlib.suppress(AssertionError):
+                    assert_same_asset(Path(final.output.folder),
+                                      cli_fit(sources[k], area.root / "lost-ref"))
+                    same = True
+            _, total = store.list_jobs(asset=f"lost_{n}_{k}")
+            outcomes.append({"state": final.state.value if final else "unfinished",
+                             "recovered_s": round(recovered, 1),
+                             "requeued": bool(final and final.last_error and
+                                              final.last_error.code == "JOB_REQUEUED"),
+                             "identical": same, "jobs_for_asset": total})
+            wait_jobs(store, ids, 600)
+    finally:
+        survivor.stop()
+    settings = area.client(queue)[0]
+    results["lost"] = {"kills": count, "outcomes": outcomes, "lease_s": settings.lease_seconds,
+                       "sweep_interval_s": settings.sweep_interval}
 
 
 def run_redis_restart(area: Area, results: dict[str, Any]) -> None:
@@ -427,7 +481,7 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
     lines = ["# Reliability", "",
              f"Produced by `python bench/reliability.py --seed {seed}` on {machine()}, "
              f"{time.strftime('%Y-%m-%d')}. Re-run it to refresh these figures (options: "
-             "`--only corpus,fuzz,kill,redis,disk,burst,security`).", ""]
+             "`--only corpus,fuzz,kill,redis,disk,burst,security,lost`).", ""]
     if "corpus_cases" in results:
         fam = results["corpus_families"]
         lines += ["## Bad input", "",
@@ -466,6 +520,19 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                      f"killed at a random moment; {k['succeeded']}/{k['jobs']} succeeded, "
                      f"{k['identical']}/{k['jobs']} identical to an undisturbed `capfit fit`, "
                      f"{k['duplicate_jobs']} duplicate jobs, {k['leftovers']} leftover folders.")
+    if "lost" in results:
+        lost = results["lost"]
+        outs = lost["outcomes"]
+        lines.append(
+            f"- A whole worker (main process, pool, sweeper) SIGKILLed mid-job, {lost['kills']} "
+            f"times, with a second worker running: {len(outs)} job(s) lost with it; "
+            f"{sum(o['state'] == 'succeeded' for o in outs)}/{len(outs)} succeeded, "
+            f"{sum(o['identical'] for o in outs)}/{len(outs)} identical to `capfit fit`, "
+            f"{sum(o['jobs_for_asset'] - 1 for o in outs)} duplicate jobs, "
+            f"{sum(o['requeued'] for o in outs)}/{len(outs)} queued again by the survivor's "
+            f"sweeper, done {', '.join(str(o['recovered_s']) for o in outs)} s after the kill "
+            f"(lease {lost['lease_s']:g} s, sweep every {lost['sweep_interval_s']:g} s, the "
+            "defaults; the message itself comes back only after the visibility timeout, 1 h).")
     if "redis" in results:
         r = results["redis"]
         lines.append(f"- Redis (AOF) stopped for 3 s and restarted with {r['accepted']} jobs "
@@ -550,6 +617,8 @@ def run_section(section: str, area: Area, args: argparse.Namespace,
         run_kill(area, args.seed, results)
     elif section == "redis":
         run_redis_restart(area, results)
+    elif section == "lost":
+        run_lost_worker(area, results)
     elif section == "disk":
         run_disk(area, results)
     elif section == "burst":
