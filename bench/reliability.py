@@ -510,8 +510,9 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   f"atheris (libFuzzer) on `read_rig_bytes` for {results['fuzz_seconds']:.0f} s: "
                   f"{st.get('number_of_executed_units', 0)} inputs, "
                   f"{st.get('average_exec_per_sec', 0)}/s, {st.get('coverage_edges', 0)} "
-                  f"coverage edges, crashes: {len(results['fuzz_crashes'])} "
-                  f"{results['fuzz_crashes'] or ''}. CI runs 15 s of the same "
+                  f"coverage edges, crashes: {len(results['fuzz_crashes'])}"
+                  f"{' ' + str(results['fuzz_crashes']) if results['fuzz_crashes'] else ''}. "
+                  "CI runs 15 s of the same "
                   "(`tests/test_reliability.py`).", ""]
     lines += ["## Faults", ""]
     if "kill" in results:
