@@ -3,7 +3,8 @@
 Why it exists: a job's message can vanish while its record still says ``queued`` or
 ``running``. Measured case: Redis restarts while a pool process is mid-fit; Celery (with
 ``worker_cancel_long_running_tasks_on_connection_loss``) terminates the task, marks it revoked
-and, after reconnecting, acknowledges its message, so nothing redelivers it. Other cases: a
+and, after reconnecting, acknowledges its message, so nothing redelivers it (the cancel path
+of celery/celery#7185; Celery 5.7, kombu's Redis transport). Other cases: a
 retry whose new message could not be published, a whole machine lost with its prefetched
 messages, a message lost in the AOF's last second.
 
