@@ -367,3 +367,30 @@ def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path) -> None:
     print(f"lost worker: job done by the second worker {recovered_s:.1f} s after the kill")
     assert recovered_s < 60
     assert_same_asset(Path(final.output.folder), cli_fit(source, tmp_path / "reference"))
+
+
+@pytest.mark.slow
+def test_queued_jobs_whose_messages_vanished_are_run(tmp_path: Path) -> None:
+    """The messages of accepted jobs are gone from the broker (the AOF's last second, a flushed
+    list): the worker's sweeper finds the queued records without a message once they are
+    older than the lease and queues them again; each runs once."""
+    with redis_url(tmp_path / "redis") as base:
+        url = f"{base}/{DB + 2}"
+        flush_db(url)
+        area = _Area(tmp_path, url)
+        _, s, _ = area.client("q-vanish")
+        ids = [area.submit("q-vanish", synthetic(area.assets, f"vanish_{i}")).id
+               for i in range(3)]
+        assert s.client.llen("q-vanish") == 3
+        s.client.delete("q-vanish")  # every message lost; the records say queued
+        worker = area.worker("vanish", "q-vanish").start().wait_ready()
+        try:
+            done = _wait_all(s, ids, 90)
+        finally:
+            worker.stop()
+            flush_db(url)
+    assert {d.state for d in done.values()} == {JobState.SUCCEEDED}
+    for d in done.values():
+        assert d.last_error is not None and d.last_error.code == "JOB_REQUEUED"
+        assert d.attempts == 1  # queued again once, run once
+        assert "no queue" in d.last_error.message
