@@ -183,11 +183,16 @@ class Worker(Service):
         return [pid for pid in children_of(self.proc.pid) if _is_sweeper(pid)]
 
 
-def _is_sweeper(pid: int) -> bool:
+def runs_module(pid: int, module: str) -> bool:
+    """Whether process ``pid`` was started as ``python -m <module>``."""
     try:
-        return b"worker.sweeper" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        return module.encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return False
+
+
+def _is_sweeper(pid: int) -> bool:
+    return runs_module(pid, "worker.sweeper")
 
 
 class ApiServer(Service):

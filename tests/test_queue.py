@@ -268,22 +268,16 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
 
 
 def _children(pid: int) -> list[int]:
-    """The pool process's forked loader children (not its spare USD loader, a fresh
-    interpreter that waits for the next USD job)."""
-    from queue_support import children_of
+    """The pool process's forked loader children (not its reused USD loader, a separate
+    interpreter that waits for the next USD job; not children already gone)."""
+    from queue_support import children_of, runs_module
 
     try:
         found = children_of(pid)
     except OSError:
         return []
-    spare = []
-    for child in found:
-        try:
-            if b"worker.exchange.sandbox" in Path(f"/proc/{child}/cmdline").read_bytes():
-                spare.append(child)
-        except OSError:
-            spare.append(child)
-    return [c for c in found if c not in spare]
+    return [c for c in found if Path(f"/proc/{c}").exists()
+            and not runs_module(c, "worker.exchange.sandbox")]
 
 
 def test_cancel_a_queued_job(qenv: Env, solo: Worker) -> None:

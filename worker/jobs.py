@@ -839,11 +839,15 @@ class JobStore:
         return cumulative, float(raw.get("sum", 0.0)), int(raw.get("count", 0))
 
 
+def queue_lists(queue: str) -> list[str]:
+    """The Redis lists a kombu Redis queue is made of: the queue and its priority sub-lists."""
+    return [queue, *(f"{queue}\x06\x16{p}" for p in range(1, 10))]
+
+
 def queue_depth(client: redis.Redis, queue: str) -> int:
     """Messages waiting in a kombu Redis queue (all priority sub-lists)."""
     pipe = client.pipeline()
-    names = [queue, *(f"{queue}\x06\x16{p}" for p in range(1, 10))]
-    for name in names:
+    for name in queue_lists(queue):
         pipe.llen(name)
     return sum(int(n) for n in pipe.execute())
 

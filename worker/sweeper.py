@@ -82,9 +82,8 @@ def _message_id(raw: bytes | str) -> str | None:
 def broker_job_ids(client: redis.Redis, queue: str) -> set[str]:
     """Task ids of every message in ``queue`` (all priority sub-lists) and in the
     unacknowledged hash of a kombu Redis broker."""
-    names = [queue, *(f"{queue}\x06\x16{p}" for p in range(1, 10))]
     pipe = client.pipeline()
-    for name in names:
+    for name in jobs.queue_lists(queue):
         pipe.lrange(name, 0, -1)
     pipe.hvals(UNACKED_KEY)
     found: set[str] = set()

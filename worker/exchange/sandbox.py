@@ -66,18 +66,7 @@ def run_isolated(
             signal.signal(signal.SIGINT, signal.SIG_DFL)
             if memory_bytes:
                 resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
-            try:
-                payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
-                kind = 0
-            except CapfitError as err:
-                payload, kind = pickle.dumps(err.issue), 1
-            except MemoryError:
-                payload, kind = pickle.dumps(("MemoryError", "")), 2
-            except BaseException as err:
-                detail = f"{type(err).__name__}: {err}"
-                payload = pickle.dumps((detail, traceback.format_exc(limit=3)))
-                kind = 2
-            _write_all(write_fd, _HEADER.pack(kind, len(payload)) + payload)
+            _write_all(write_fd, _answer(func, args, memory_bytes))
         except BaseException:
             status = 3
         finally:
@@ -269,28 +258,31 @@ def _spawned_child(module_name: str, answer_fd: int, memory_bytes: int) -> None:
             if body is None:
                 break
             func_name, args = pickle.loads(body)
-            try:
-                payload = pickle.dumps(getattr(module, func_name)(*args),
-                                       protocol=pickle.HIGHEST_PROTOCOL)
-                kind = 0
-            except CapfitError as err:
-                payload, kind = pickle.dumps(err.issue), 1
-            except MemoryError:
-                payload, kind = pickle.dumps(("MemoryError", "")), 2
-            except ImportError as err:  # a library that could not be mapped under the limit
-                starved = bool(memory_bytes) and "map segment" in str(err)
-                payload = pickle.dumps(("MemoryError", "") if starved else
-                                       (f"{type(err).__name__}: {err}", ""))
-                kind = 2
-            except BaseException as err:
-                payload = pickle.dumps((f"{type(err).__name__}: {err}",
-                                        traceback.format_exc(limit=3)))
-                kind = 2
-            _write_all(answer_fd, _HEADER.pack(kind, len(payload)) + payload)
+            _write_all(answer_fd, _answer(getattr(module, func_name), args, memory_bytes))
     except BaseException:
         status = 3
     finally:
         os._exit(status)
+
+
+def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int | None) -> bytes:
+    """The child's framed answer to one call: the result, a coded error or another error."""
+    try:
+        payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
+        kind = 0
+    except CapfitError as err:
+        payload, kind = pickle.dumps(err.issue), 1
+    except MemoryError:
+        payload, kind = pickle.dumps(("MemoryError", "")), 2
+    except ImportError as err:  # a library that could not be mapped under the limit
+        starved = bool(memory_bytes) and "map segment" in str(err)
+        payload = pickle.dumps(("MemoryError", "") if starved else
+                               (f"{type(err).__name__}: {err}", ""))
+        kind = 2
+    except BaseException as err:
+        payload = pickle.dumps((f"{type(err).__name__}: {err}", traceback.format_exc(limit=3)))
+        kind = 2
+    return _HEADER.pack(kind, len(payload)) + payload
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -318,15 +310,10 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
             break
         chunks.append(chunk)
     _, status = os.waitpid(pid, 0)
-    if os.WIFSIGNALED(status):
-        sig = signal.Signals(os.WTERMSIG(status)).name
-        # Native code may die rather than report a failed allocation: name the limit too.
-        limit = f"; its memory limit was {memory_bytes / 2**20:.0f} MiB" if memory_bytes else ""
-        raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"signal {sig}{limit}")
+    code = os.waitstatus_to_exitcode(status)  # negative: the signal that killed it
     data = b"".join(chunks)
-    if os.WEXITSTATUS(status) != 0 or len(data) < _HEADER.size:
-        raise CapfitError("IMPORT_LOADER_CRASHED", file=file,
-                          detail=f"exit status {os.WEXITSTATUS(status)}")
+    if code != 0 or len(data) < _HEADER.size:
+        raise _exit_error(code, file, memory_bytes)
     return data
 
 
