@@ -882,7 +882,8 @@ class Submission:
     """False: an identical check-in exists and ``status`` is that job."""
 
 
-def _save_record(status: JobStatus, settings: Settings) -> None:
+def save_record(status: JobStatus, settings: Settings) -> None:
+    """Write the job's durable record next to its output (``JOB_STORAGE`` if the disk refuses)."""
     try:
         write_atomically(status.record_path(settings.output_root),
                          status.model_dump_json(indent=2) + "\n")
@@ -919,7 +920,7 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
     if not created:
         return Submission(owner, False)
     try:
-        _save_record(status, settings)
+        save_record(status, settings)
         enqueue(status)
     except Exception as err:
         failure = err.issue if isinstance(err, CapfitError) else _unavailable(err).issue
@@ -949,7 +950,7 @@ def cancel(job_id: str, settings: Settings, store: JobStore,
     if refusal:
         raise CapfitError("JOB_NOT_CANCELLABLE", id=job_id, state=refusal[0].value)
     with contextlib.suppress(CapfitError):
-        _save_record(result, settings)
+        save_record(result, settings)
     if revoke is not None:
         with contextlib.suppress(Exception):
             revoke(job_id)  # best effort: the worker re-checks the record before starting
@@ -1019,7 +1020,7 @@ def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
         return current
     final.updated_at = stamp
     try:
-        _save_record(final, settings)
+        save_record(final, settings)
     except CapfitError as err:
         if state is JobState.SUCCEEDED:
             raise TransientJobError(err.issue) from None  # the retry reuses the output
@@ -1194,7 +1195,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         with contextlib.suppress(OSError):
             if JobStatus.model_validate_json(old_record.read_bytes()).id == job_id:
                 old_record.unlink()
-        _save_record(status, settings)
+        save_record(status, settings)
 
     destination = status.output_dir(settings.output_root)
     existing = _read_report(destination / "report.json")

@@ -122,7 +122,7 @@ def requeue(job_id: str, reason: str, settings: Settings, store: jobs.JobStore,
     if status is None or not changed:
         return False  # gone, ended or changed in between: nothing to do
     with contextlib.suppress(Exception):
-        jobs._save_record(status, settings)
+        jobs.save_record(status, settings)
     enqueue(status)
     return True
 
