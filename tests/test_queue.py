@@ -369,8 +369,11 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
 
 
 def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
+    # The loader gets its own generous budget: left to its default (80 % of the soft limit,
+    # 1.2 s) a busy machine's read of the 6000-frame rig ends as IMPORT_LOADER_TIMEOUT instead.
     worker = qenv.worker("limited", "q-limited", CAPFIT_JOB_SOFT_LIMIT="1.5",
-                         CAPFIT_JOB_HARD_LIMIT="20", CAPFIT_MAX_TASKS_PER_CHILD="1").start()
+                         CAPFIT_JOB_HARD_LIMIT="20", CAPFIT_MAX_TASKS_PER_CHILD="1",
+                         CAPFIT_LOAD_SECONDS="15").start()
     try:
         worker.wait_ready()
         client = Client(qenv.settings("q-limited"))
