@@ -173,7 +173,7 @@ def test_the_loader_child_enforces_time_and_memory(tmp_path: Path) -> None:
     case = Case("mixamo_ybot", fbx, "crafted", fbx.name)
     outcome, reason, text = run_fit(case, tmp_path / "t", "--load-seconds", "0.01")
     assert outcome == "coded" and reason.startswith("IMPORT_LOADER_TIMEOUT:"), text
-    outcome, reason, text = run_fit(case, tmp_path / "m", "--load-memory-bytes", str(64 << 20))
+    outcome, reason, text = run_fit(case, tmp_path / "m", "--load-memory-bytes", str(4 << 20))
     assert outcome == "coded" and reason.split(":")[0] in (
         "IMPORT_LIMIT_EXCEEDED", "IMPORT_LOADER_CRASHED"), text
 
@@ -203,13 +203,17 @@ def test_usd_and_gltf_are_read_in_children_with_the_limits(tmp_path: Path) -> No
         with pytest.raises(CapfitError) as timed:
             load_rig(path, Limits(load_seconds=0.001))
         assert timed.value.code == "IMPORT_LOADER_TIMEOUT" and timed.value.issue.file == str(path)
-    # A fresh interpreter starts with a clean heap, so a starved budget is felt at once (pxr
-    # dies by SIGSEGV when an allocation fails). A fork inherits this process's free heap:
-    # its memory limit is checked with FBX above, on a file larger than that.
+    # The budget is what a load may add to the loader's own footprint (usd-core's libraries,
+    # plugins and threads: ~1.2 GB of address space, warmed up before the limit): 64 MiB
+    # reads this rig, 8 MiB is refused with a coded error, soon (a starved usd-core once hung
+    # until the time limit; a short one here makes a hang fail as IMPORT_LOADER_TIMEOUT).
+    assert load_rig(usd, Limits(load_memory_bytes=64 << 20)).skeleton.joint_count > 0
+    started = time.monotonic()
     with pytest.raises(CapfitError) as starved:
-        load_rig(usd, Limits(load_memory_bytes=48 << 20))
-    assert starved.value.code in ("IMPORT_LIMIT_EXCEEDED", "IMPORT_LOADER_CRASHED")
+        load_rig(usd, Limits(load_memory_bytes=8 << 20, load_seconds=30))
+    assert starved.value.code in ("IMPORT_LIMIT_EXCEEDED", "IMPORT_LOADER_CRASHED"), starved.value
     assert "memory limit" in str(starved.value) or starved.value.code == "IMPORT_LIMIT_EXCEEDED"
+    assert time.monotonic() - started < 10
     own = os.getpid()
     assert not [c for c in Path(f"/proc/{own}/task").glob("*/children") if c.read_text().split()]
     case = Case("child_rig", usd, "crafted", usd.name)
@@ -257,6 +261,48 @@ def test_workers_reuse_the_usd_loader_process_within_limits(tmp_path: Path) -> N
     finally:
         sandbox.reuse_loaders(False)
     assert not sandbox._loaders
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _children() -> list[str]:
+    return [pid for c in Path(f"/proc/{os.getpid()}/task").glob("*/children")
+            for pid in c.read_text().split()]
+
+
+def test_a_load_interrupted_by_the_job_kills_its_child(tmp_path: Path) -> None:
+    """The job's soft time limit arrives as an exception in the waiting parent: the forked or
+    spawned child (reused or not) is killed then, not left loading for nobody, and a reused
+    loader that still owes that answer is not handed the next load."""
+    from worker.exchange import sandbox
+
+    def interrupt(_signum: int, _frame: Any) -> None:
+        raise _Interrupted
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    try:
+        for reuse in (False, True):
+            sandbox.reuse_loaders(reuse)
+            for call in (lambda: sandbox.run_isolated(time.sleep, 30),
+                         lambda: sandbox.run_spawned("time:sleep", 30)):
+                if reuse:
+                    assert sandbox.run_spawned("time:monotonic") > 0  # a loader kept warm
+                signal.setitimer(signal.ITIMER_REAL, 0.5)
+                started = time.monotonic()
+                with pytest.raises(_Interrupted):
+                    call()
+                assert time.monotonic() - started < 5
+                kept = {str(loader.proc.pid) for loader in sandbox._loaders.values()}
+                assert set(_children()) == kept, "a child outlived the interrupted call"
+                assert sandbox.run_spawned("time:sleep", 0) is None  # the next call is served
+                sandbox.reuse_loaders(False)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+        sandbox.reuse_loaders(False)
+    assert not _children()
 
 
 # --------------------------------------------------------------------------------------------

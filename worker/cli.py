@@ -155,8 +155,8 @@ def fit(
         "--load-seconds", help="Wall time of the process reading the file (default "
         "$CAPFIT_LOAD_SECONDS or 300)")] = None,
     load_memory_bytes: Annotated[int | None, typer.Option(
-        "--load-memory-bytes", help="Address-space limit of that process (default "
-        "$CAPFIT_LOAD_MEMORY_BYTES or 8 GiB)")] = None,
+        "--load-memory-bytes", help="Address space that process may add to "
+        "its own start-up footprint (default $CAPFIT_LOAD_MEMORY_BYTES or 8 GiB)")] = None,
 ) -> None:
     """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report).
 

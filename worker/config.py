@@ -29,7 +29,8 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_MAX_ANIMATION_SAMPLES`` most frames x joints over all clips (default 50 000 000)
 ``CAPFIT_LOAD_SECONDS``     wall time of the process that reads a file (default: 80 % of the
                             soft job limit, at most 300 s)
-``CAPFIT_LOAD_MEMORY_BYTES`` address-space limit of that process (default 8 GiB)
+``CAPFIT_LOAD_MEMORY_BYTES`` address space that process may add to what it maps before it
+                            reads (its libraries, threads; default 8 GiB)
 =========================== =================================================================
 
 The limit variables are read by ``capfit fit`` too (its ``--max-...`` options win); exceeding

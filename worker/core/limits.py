@@ -15,7 +15,8 @@ class Limits:
     load_seconds: float = 300.0
     """Wall time allowed to the child process that reads a file."""
     load_memory_bytes: int = 8 * 1024 * 1024 * 1024
-    """Address-space limit of that child process."""
+    """Address space that child process may map beyond what it had when it started reading
+    (its libraries and threads, and the heap a fork inherits, are not the file's doing)."""
 
     def check(self, what: str, value: int, limit: int, pointer: str = "", file: str = "") -> None:
         from worker.issues import CapfitError

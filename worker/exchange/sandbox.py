@@ -53,8 +53,9 @@ def run_isolated(
     A :class:`CapfitError` raised in the child is re-raised here. Any other exception in the
     child becomes ``IMPORT_PARSE_FAILED`` with its message; death by a signal becomes
     ``IMPORT_LOADER_CRASHED``; exceeding ``timeout`` kills the child and raises
-    ``IMPORT_LOADER_TIMEOUT``; running out of the ``memory_bytes`` address space raises
-    ``IMPORT_LIMIT_EXCEEDED``.
+    ``IMPORT_LOADER_TIMEOUT``; mapping more than ``memory_bytes`` of address space beyond
+    what the child had at the fork raises ``IMPORT_LIMIT_EXCEEDED``. An exception that
+    interrupts the wait (the job's soft time limit) kills the child.
     """
     read_fd, write_fd = os.pipe()
     pid = os.fork()
@@ -64,8 +65,7 @@ def run_isolated(
             os.close(read_fd)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             signal.signal(signal.SIGINT, signal.SIG_DFL)
-            if memory_bytes:
-                resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+            _limit_child(memory_bytes)
             _write_all(write_fd, _answer(func, args, memory_bytes))
         except BaseException:
             status = 3
@@ -74,6 +74,12 @@ def run_isolated(
     os.close(write_fd)
     try:
         data = _read_until_exit(read_fd, pid, timeout, file, memory_bytes)
+    except BaseException as err:
+        # Interrupted here (the job's soft time limit, a shutdown): the child must not outlive
+        # the call and keep loading for nobody.
+        if not isinstance(err, CapfitError):
+            _kill_child(pid)
+        raise
     finally:
         os.close(read_fd)
     return _decode(data, file, memory_bytes)
@@ -193,7 +199,8 @@ def run_spawned(
     """Call ``target`` (``"package.module:function"``) with ``args`` in a separate interpreter.
 
     Same outcomes as :func:`run_isolated`. The child imports the module (and its
-    ``CHILD_PRELOAD`` modules) before its memory limit applies, then answers requests read
+    ``CHILD_PRELOAD`` modules) and calls the module's ``CHILD_WARM_UP`` function, if it names
+    one, before its memory limit applies (the limit counts from there), then answers requests read
     from its stdin on a private pipe, pickles both ways; both ends are this package. Its own
     stdout and stderr are discarded: a library's chatter must not corrupt an answer or fill
     a log per job. See :func:`reuse_loaders` for keeping the child between loads.
@@ -213,6 +220,12 @@ def run_spawned(
         except CapfitError as err:
             if reused and attempt == 0 and err.code == "IMPORT_LOADER_CRASHED":
                 continue  # maybe what earlier loads left behind: once more, fresh
+            raise
+        except BaseException:
+            # Interrupted mid-answer (the job's soft time limit, a shutdown): the loader still
+            # owes that answer, so it can serve no later load; it goes now, not when collected.
+            loader.proc.kill()
+            _retire(loader)
             raise
         loader.served += 1
         if _reuse and loader.served < MAX_LOADS_PER_PROCESS:
@@ -250,8 +263,9 @@ def _spawned_child(module_name: str, answer_fd: int, memory_bytes: int) -> None:
         module = importlib.import_module(module_name)
         for name in getattr(module, "CHILD_PRELOAD", ()):  # what the loader imports lazily
             importlib.import_module(name)
-        if memory_bytes:
-            resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+        if warm_up := getattr(module, "CHILD_WARM_UP", None):
+            getattr(module, warm_up)()
+        _limit_child(memory_bytes)
         stdin = sys.stdin.buffer
         while (header := _read_exactly(stdin, _HEADER.size)) is not None:
             body = _read_exactly(stdin, _HEADER.unpack(header)[1])
@@ -263,6 +277,21 @@ def _spawned_child(module_name: str, answer_fd: int, memory_bytes: int) -> None:
         status = 3
     finally:
         os._exit(status)
+
+
+def _limit_child(memory_bytes: int | None) -> None:
+    """Apply a loader child's limits: ``memory_bytes`` more address space than it has now (its
+    libraries, threads and the parent's heap a fork inherits are not the file's doing), and no
+    core dump (a crash on a corrupt file would write one into the worker's folder each time)."""
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+    if memory_bytes:
+        try:
+            with open("/proc/self/statm") as statm:
+                mapped = int(statm.read().split()[0]) * resource.getpagesize()
+        except (OSError, ValueError, IndexError):
+            mapped = 0  # no /proc: the limit is absolute, which is only stricter
+        limit = mapped + memory_bytes
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
 
 def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int | None) -> bytes:
@@ -299,8 +328,7 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
     while True:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
+            _kill_child(pid)
             raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
         ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
         if not ready:
@@ -315,6 +343,12 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
     if code != 0 or len(data) < _HEADER.size:
         raise _exit_error(code, file, memory_bytes)
     return data
+
+
+def _kill_child(pid: int) -> None:
+    with contextlib.suppress(ProcessLookupError, ChildProcessError):
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
 
 
 def _decode(data: bytes, file: str, memory_bytes: int | None) -> Any:

@@ -88,6 +88,9 @@ def load_usd(path: Path, limits: Limits) -> Rig:
             warnings = [d.commentary for d in (*trap.GetErrors(), *trap.GetWarnings())]
         except Tf.ErrorException as err:
             detail = "; ".join(_tf_commentaries(err)) or str(err).strip()
+            if "std::bad_alloc" in detail:  # usd-core reports a failed allocation as an error
+                raise CapfitError("IMPORT_LIMIT_EXCEEDED", "", file, what="loader memory",
+                                  value="more", limit=limits.load_memory_bytes) from None
             raise CapfitError("IMPORT_PARSE_FAILED", "", file, detail=detail) from None
         finally:
             # Cleared diagnostics are not re-posted (printed) when the trap closes.
@@ -102,6 +105,88 @@ def load_usd(path: Path, limits: Limits) -> Rig:
 
 
 LOADERS = {"usd": load_usd, "usda": load_usd, "usdc": load_usd, "usdz": load_usd}
+
+_WARM_UP_RIG = """#usda 1.0
+(
+    defaultPrim = "Rig"
+    endTimeCode = 1
+    startTimeCode = 0
+)
+
+def SkelRoot "Rig" (
+    prepend apiSchemas = ["SkelBindingAPI"]
+)
+{
+    rel skel:skeleton = </Rig/Skel>
+    rel skel:animationSource = </Rig/Anim>
+
+    def Skeleton "Skel"
+    {
+        uniform token[] joints = ["Hips", "Hips/Spine"]
+        uniform matrix4d[] bindTransforms = [( (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0),
+            (0, 0, 0, 1) ), ( (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 1, 0, 1) )]
+        uniform matrix4d[] restTransforms = [( (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0),
+            (0, 0, 0, 1) ), ( (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 1, 0, 1) )]
+    }
+
+    def SkelAnimation "Anim"
+    {
+        uniform token[] joints = ["Hips", "Hips/Spine"]
+        float3[] translations.timeSamples = {0: [(0, 0, 0), (0, 1, 0)], 1: [(0, 0, 1), (0, 1, 0)]}
+        quatf[] rotations = [(1, 0, 0, 0), (1, 0, 0, 0)]
+        half3[] scales = [(1, 1, 1), (1, 1, 1)]
+    }
+
+    def Mesh "Body" (
+        prepend apiSchemas = ["SkelBindingAPI"]
+    )
+    {
+        int[] faceVertexCounts = [3]
+        int[] faceVertexIndices = [0, 1, 2]
+        point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 2, 0)]
+        int[] primvars:skel:jointIndices = [0, 0, 1] (
+            elementSize = 1
+            interpolation = "vertex"
+        )
+        float[] primvars:skel:jointWeights = [1, 1, 1] (
+            elementSize = 1
+            interpolation = "vertex"
+        )
+        matrix4d primvars:skel:geomBindTransform = ( (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0),
+            (0, 0, 0, 1) )
+    }
+}
+"""
+
+
+def warm_up() -> None:
+    """Read a tiny rig as ``.usda`` and ``.usdc`` once, before a loader process's memory
+    limit applies (``CHILD_WARM_UP``).
+
+    usd-core registers its plugins, file formats and schemas and starts its TBB worker
+    threads (stacks and malloc arenas: ~0.55 GB of address space) on the first stage opened.
+    Under a tight limit that one-time set-up failed part-way (seen: SIGSEGV in plugin
+    registration, SIGABRT from a thread that could not start, and once in CI a loader that hung
+    until its 300 s time limit). None of it is the file's doing, so it happens here, and the
+    limit counts from after it.
+    """
+    import tempfile
+
+    from pxr import Sdf
+
+    try:
+        with tempfile.TemporaryDirectory(prefix="capfit-warm-") as folder:
+            text = Path(folder) / "warm.usda"
+            text.write_text(_WARM_UP_RIG)
+            Sdf.Layer.FindOrOpen(str(text)).Export(str(Path(folder) / "warm.usdc"))
+            for name in ("warm.usda", "warm.usdc"):
+                load_usd(Path(folder) / name, Limits())
+    except OSError:
+        pass  # no room for two small files (a full temp disk): the first real load sets up
+
+
+CHILD_WARM_UP = "warm_up"
+"""Called by the loader process after ``CHILD_PRELOAD``, before its memory limit applies."""
 
 
 def check_usdz_archive(path: Path) -> None:
