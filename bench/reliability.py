@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -89,6 +90,23 @@ class Area:
 
     def worker(self, name: str, queue: str, **extra: str) -> Worker:
         return Worker(self.env(queue, **extra), name, self.root / "logs" / f"{name}.log")
+
+    @contextlib.contextmanager
+    def two_workers_and_api(self, name: str, queue: str) -> Iterator[tuple[list[Worker],
+                                                                          ApiServer]]:
+        """Two workers on ``queue`` and the check-in API in front of them, ready; stopped
+        on the way out."""
+        workers = [self.worker(f"{name}{i}", queue).start() for i in (1, 2)]
+        api = ApiServer(self.env(queue), self.root / "logs" / f"api-{name}.log").start()
+        try:
+            for w in workers:
+                w.wait_ready()
+            api.wait_ready()
+            yield workers, api
+        finally:
+            api.stop()
+            for w in workers:
+                w.stop()
 
 
 def submit(area: Area, queue: str, path: Path) -> tuple[str | None, str]:
@@ -296,12 +314,7 @@ def run_redis_restart(area: Area, results: dict[str, Any]) -> None:
     import httpx
 
     queue = "q-restart"
-    workers = [area.worker(f"restart{i}", queue).start() for i in (1, 2)]
-    api = ApiServer(area.env(queue), area.root / "logs" / "api-restart.log").start()
-    try:
-        for w in workers:
-            w.wait_ready()
-        api.wait_ready()
+    with area.two_workers_and_api("restart", queue) as (workers, api):
         _, store, _ = area.client(queue)
         ids = [submit(area, queue, synthetic(area.assets, f"restart_{i}", frames=300))[0]
                for i in range(20)]
@@ -333,10 +346,6 @@ def run_redis_restart(area: Area, results: dict[str, Any]) -> None:
         stuck = {i: (s.state.value, s.progress.stage) for i in ids if i and i not in done
                  and (s := store.get(i)) is not None}
         alive = all(w.alive() for w in workers)
-    finally:
-        api.stop()
-        for w in workers:
-            w.stop()
     settings = area.client(queue)[0]
     results["redis"] = {"accepted": len(ids), "finished": len(done), "states": dict(states),
                         "healthz_while_down": down, "healthz_recovered_s": recovered_after,
@@ -393,12 +402,7 @@ def run_burst(area: Area, results: dict[str, Any], count: int = 500) -> None:
     queue = "q-burst"
     inputs = [synthetic(area.assets, f"burst_{i:03d}", frames=2, sides=4, scale=0.5 + i / 1000)
               for i in range(count)]
-    workers = [area.worker(f"burst{i}", queue).start() for i in (1, 2)]
-    api = ApiServer(area.env(queue), area.root / "logs" / "api-burst.log").start()
-    try:
-        for w in workers:
-            w.wait_ready()
-        api.wait_ready()
+    with area.two_workers_and_api("burst", queue) as (workers, api):
         # Warm-up (not counted): each pool process imports USD on its first job.
         _, store, _ = area.client(queue)
         rss_before = {"api": rss_mb(api.proc.pid),
@@ -421,10 +425,6 @@ def run_burst(area: Area, results: dict[str, Any], count: int = 500) -> None:
         drain_s = time.perf_counter() - started
         rss_after = {"api": rss_mb(api.proc.pid),
                      **{w.name: rss_mb(w.proc.pid) for w in workers}}
-    finally:
-        api.stop()
-        for w in workers:
-            w.stop()
     folders = [p for p in area.out.glob("burst_*/*") if p.is_dir()]
     states = Counter(s.state.value for s in done.values())
     latencies.sort()
