@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -177,6 +177,54 @@ def test_the_hard_time_limit_fails_the_job_with_job_timeout(
     process_checkin.on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
         mode="json")], {}, None)
     assert s.get(job.id) == final
+
+
+class _SoftLimit(Exception):
+    """Stands in for Celery's SoftTimeLimitExceeded, which also derives from Exception."""
+
+
+@pytest.mark.parametrize("where", ["qa", "previews", "progress"])
+def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_errors(
+        where: str, store: tuple[Settings, JobStore], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The soft limit strikes wherever the job is. QA and previews turn their own failures
+    into issues and the progress write shrugs off Redis errors: none of them may turn the
+    limit into a finished job (seen under load: a 1.5 s job succeeding after 3.7 s)."""
+    import worker.preview
+    from worker import pipeline
+
+    settings, s = store
+
+    def strike(*_: object, **__: object) -> None:
+        raise _SoftLimit
+
+    if where == "qa":
+        monkeypatch.setattr(pipeline, "run_qa", strike)
+    elif where == "previews":
+        monkeypatch.setattr(worker.preview, "write_previews", strike)
+    else:
+        update = s.update
+
+        def update_unless_writing(job_id: str,
+                                  change: Callable[[JobStatus], JobStatus | None]
+                                  ) -> JobStatus | None:
+            probe = s.get(job_id)
+            if probe is not None and (changed := change(probe)) is not None \
+                    and changed.progress.stage == "write":
+                strike()
+            return update(job_id, change)
+
+        monkeypatch.setattr(s, "update", update_unless_writing)
+    enqueued: list[JobStatus] = []
+    job = jobs.submit(JobRequest(input=str(synthetic(tmp_path, f"soft_{where}"))), settings, s,
+                      enqueued.append, confine=False).status
+    final = jobs.run_job(job.id, enqueued[0].model_dump(mode="json"),
+                         jobs.RunContext(settings=settings, store=s, timeout_errors=(_SoftLimit,)))
+    assert final.state is JobState.FAILED, final.issues
+    assert [i.code for i in final.issues] == ["JOB_TIMEOUT"]
+    asset = job.output_dir(settings.output_root).parent
+    assert not asset.exists() or not [p for p in asset.iterdir() if p.is_dir()], \
+        "an asset folder (or a temp folder) was left"
 
 
 # --------------------------------------------------------------------------------------------

@@ -1224,8 +1224,12 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
             s.progress = JobProgress(stage=stage, fraction=min(max(fraction, 0.0), 1.0))
             return s
 
-        with contextlib.suppress(Exception):  # a Redis hiccup must not cost the fit
+        try:
             store.update(job_id, change)
+        except ctx.timeout_errors:
+            raise
+        except Exception:  # a Redis hiccup must not cost the fit
+            pass
 
     options = request.options
     fit_request = FitRequest(
@@ -1238,10 +1242,14 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         limits=settings.limits,
         asset_name=request.asset)
     began = time.perf_counter()
-    result = fit_asset(fit_request, progress=progress)
+    result = fit_asset(fit_request, progress=progress, interruptions=ctx.timeout_errors)
     pipeline_s = time.perf_counter() - began
-    with contextlib.suppress(Exception):
+    try:
         store.record_fit_seconds(pipeline_s)
+    except ctx.timeout_errors:
+        raise
+    except Exception:  # only feeds the queue's time estimates
+        pass
     state = JobState.SUCCEEDED if result.ok else JobState.FAILED
     return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
                   result.report, pipeline_s=pipeline_s, template=status)

@@ -109,10 +109,15 @@ def sha256_of(path: Path) -> str:
     return digest.hexdigest()
 
 
-def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResult:
+def fit_asset(request: FitRequest, progress: Progress = _no_progress,
+              interruptions: tuple[type[BaseException], ...] = ()) -> FitResult:
     """Run one fit job end to end. Raises :class:`CapfitError` only for fatal problems
     (unreadable input, unusable profile or overrides, unwritable output); per-part problems
-    are in the result's issues and the report, and the other parts are still written."""
+    are in the result's issues and the report, and the other parts are still written.
+
+    ``interruptions`` are exceptions that stop the job from outside wherever it is (Celery's
+    soft time limit): the steps that turn their own failures into issues (QA, previews) let
+    these through, so an interrupted job is not reported as a finished one."""
     from worker.usd.asset import write_asset
 
     timings: dict[str, float] = {}
@@ -148,7 +153,7 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
         qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
         issues += qa_result.issues
     except Exception as err:  # QA reports on the fit; a bug in it must not cost the colliders
-        if os.environ.get("CAPFIT_DEBUG"):
+        if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
             raise
         issues.append(issue("QA_FAILED", detail=f"{type(err).__name__}: {err}"))
     timings["qa_s"] = time.perf_counter() - mark
@@ -178,7 +183,7 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress) -> FitResu
             except OSError:
                 raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED below)
             except Exception as err:  # pictures must not cost the asset either
-                if os.environ.get("CAPFIT_DEBUG"):
+                if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
                     raise
                 issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
             timings["preview_s"] = time.perf_counter() - mark
