@@ -1164,6 +1164,17 @@ def _timed_out(err: BaseException, began: float, settings: Settings, ctx: RunCon
     return bool(ctx.timeout_errors) and time.monotonic() - began >= settings.soft_time_limit
 
 
+def _spare(write: Callable[[], object], ctx: RunContext) -> None:
+    """A Redis write the job can do without: a hiccup there must not cost the fit, but the
+    job's own timeout (``ctx.timeout_errors``) still goes through."""
+    try:
+        write()
+    except ctx.timeout_errors:
+        raise
+    except Exception:
+        pass
+
+
 def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     from worker.core.fitting import FitOptions
     from worker.exchange import check_input_path
@@ -1224,12 +1235,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
             s.progress = JobProgress(stage=stage, fraction=min(max(fraction, 0.0), 1.0))
             return s
 
-        try:
-            store.update(job_id, change)
-        except ctx.timeout_errors:
-            raise
-        except Exception:  # a Redis hiccup must not cost the fit
-            pass
+        _spare(lambda: store.update(job_id, change), ctx)
 
     options = request.options
     fit_request = FitRequest(
@@ -1244,12 +1250,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     began = time.perf_counter()
     result = fit_asset(fit_request, progress=progress, interruptions=ctx.timeout_errors)
     pipeline_s = time.perf_counter() - began
-    try:
-        store.record_fit_seconds(pipeline_s)
-    except ctx.timeout_errors:
-        raise
-    except Exception:  # only feeds the queue's time estimates
-        pass
+    _spare(lambda: store.record_fit_seconds(pipeline_s), ctx)  # feeds the time estimates
     state = JobState.SUCCEEDED if result.ok else JobState.FAILED
     return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
                   result.report, pipeline_s=pipeline_s, template=status)
