@@ -369,15 +369,18 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
 
 
 def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
-    # The loader gets its own generous budget: left to its default (80 % of the soft limit,
-    # 1.2 s) a busy machine's read of the 6000-frame rig ends as IMPORT_LOADER_TIMEOUT instead.
-    worker = qenv.worker("limited", "q-limited", CAPFIT_JOB_SOFT_LIMIT="1.5",
-                         CAPFIT_JOB_HARD_LIMIT="20", CAPFIT_MAX_TASKS_PER_CHILD="1",
-                         CAPFIT_LOAD_SECONDS="15").start()
+    # The soft limit leaves room for the quick job on a busy machine (2.5 s seen with every
+    # core taken); the slow one is 12,000 baked frames (about 3x that limit on an idle machine).
+    # The loader gets its own generous budget: left to its default (80 % of the soft limit)
+    # a busy machine's read of the long rig could end as IMPORT_LOADER_TIMEOUT instead.
+    worker = qenv.worker("limited", "q-limited", CAPFIT_JOB_SOFT_LIMIT="5",
+                         CAPFIT_JOB_HARD_LIMIT="60", CAPFIT_MAX_TASKS_PER_CHILD="1",
+                         CAPFIT_LOAD_SECONDS="40").start()
     try:
         worker.wait_ready()
         client = Client(qenv.settings("q-limited"))
-        slow = client.wait(client.submit(_slow_rig(qenv), options={"bake": True}).status.id)
+        longest = synthetic(qenv.assets, "slower_walker", ".usdc", frames=12000, sides=16)
+        slow = client.wait(client.submit(longest, options={"bake": True}).status.id, 120)
         assert slow.state is JobState.FAILED
         assert [i.code for i in slow.issues] == ["JOB_TIMEOUT"] and slow.attempts == 1
         assert not list(slow.output_dir(qenv.out).parent.glob(".*tmp-*")), "temp folder left"
