@@ -187,6 +187,20 @@ def _gltf_variants() -> dict[str, tuple[str, Callable[[dict[str, Any], bytearray
     def zero_weights(d: dict[str, Any], b: bytearray) -> None:
         _put_f32(d, b, 2, np.zeros((4, 4)))
 
+    # The tolerant-weight rules (worker.core.rig.validate_rig): float noise down to -1e-3 is
+    # clamped, a minority of unweighted vertices is bound rigidly; both are valid output.
+    def tiny_negative_weight(d: dict[str, Any], b: bytearray) -> None:
+        _put_f32(d, b, 2, np.array([[1.000056, -5.6e-5, 0, 0]]))
+
+    def negative_beyond_tolerance(d: dict[str, Any], b: bytearray) -> None:
+        _put_f32(d, b, 2, np.array([[1.002, -2e-3, 0, 0]]))
+
+    def one_unweighted(d: dict[str, Any], b: bytearray) -> None:
+        _put_f32(d, b, 2, np.zeros((1, 4)))  # vertex 0 of 4
+
+    def mostly_unweighted(d: dict[str, Any], b: bytearray) -> None:
+        _put_f32(d, b, 2, np.zeros((3, 4)))  # vertices 0..2 of 4
+
     def accessor_outside(d: dict[str, Any], b: bytearray) -> None:
         d["accessors"][0]["byteOffset"] = 1 << 20
 
@@ -229,6 +243,12 @@ def _gltf_variants() -> dict[str, tuple[str, Callable[[dict[str, Any], bytearray
                                       nan_node_matrix_number),
         "gltf_negative_weights": ("a negative weight", negative_weights),
         "gltf_zero_weights": ("all weights zero", zero_weights),
+        "gltf_tiny_negative_weight": ("a weight of -5.6e-5 (clamped: valid)",
+                                      tiny_negative_weight),
+        "gltf_negative_beyond_tolerance": ("a weight of -2e-3", negative_beyond_tolerance),
+        "gltf_one_unweighted_vertex": ("1 of 4 vertices unweighted (bound rigidly: valid)",
+                                       one_unweighted),
+        "gltf_mostly_unweighted": ("3 of 4 vertices unweighted", mostly_unweighted),
         "gltf_accessor_outside_buffer": ("accessor byteOffset 1 MiB in a tiny buffer",
                                          accessor_outside),
         "gltf_view_outside_buffer": ("bufferView 1 GiB long", view_outside),

@@ -101,6 +101,8 @@ def test_every_corpus_case_ends_coded_or_valid(ci_corpus: list[Case], tmp_path: 
         "gltf_joint_index_out_of_range": "SKIN_JOINT_INDEX_OUT_OF_RANGE",
         "gltf_nan_positions": "IMPORT_NON_FINITE", "gltf_inf_inverse_bind": "IMPORT_NON_FINITE",
         "gltf_negative_weights": "SKIN_NEGATIVE_WEIGHT", "gltf_zero_weights": "SKIN_ZERO_WEIGHTS",
+        "gltf_negative_beyond_tolerance": "SKIN_NEGATIVE_WEIGHT",
+        "gltf_mostly_unweighted": "SKIN_ZERO_WEIGHTS",
         "gltf_accessor_outside_buffer": "IMPORT_BAD_REFERENCE",
         "gltf_node_cycle": "IMPORT_BAD_REFERENCE", "gltf_missing_joint_node":
         "IMPORT_BAD_REFERENCE", "gltf_millions_of_vertices": "IMPORT_LIMIT_EXCEEDED",
@@ -114,7 +116,9 @@ def test_every_corpus_case_ends_coded_or_valid(ci_corpus: list[Case], tmp_path: 
     for name, code in expected.items():
         assert by_name[name][0] == "coded" and by_name[name][1].startswith(code + ":"), (
             name, by_name[name])
-    assert by_name["gltf_valid_control"][0] == "valid"
+    # Tolerated weight defects (float-noise negatives, a minority of unweighted vertices).
+    for name in ("gltf_valid_control", "gltf_tiny_negative_weight", "gltf_one_unweighted_vertex"):
+        assert by_name[name][0] == "valid", (name, by_name[name])
     if (SHARED_RIGS / "ufbx_blender_279_sausage_6100_ascii.fbx").is_file():
         assert by_name["fbx_cluster_missing_bone"][1].startswith("IMPORT_BAD_REFERENCE:")
     assert not (Path("/tmp") / "capfit-absolute.usda").exists()

@@ -71,8 +71,16 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("SKIN_NO_SKELETON", E, "the file has no skeleton (no joints)"),
     ("SKIN_NO_SKINNED_MESH", E, "the file has no mesh bound to the skeleton"),
     ("SKIN_JOINT_INDEX_OUT_OF_RANGE", E, "joint index {index} out of range (skeleton has {count} joints)"),
-    ("SKIN_NEGATIVE_WEIGHT", E, "negative skin weight {value}"),
-    ("SKIN_ZERO_WEIGHTS", E, "{count} vertices have all-zero skin weights"),
+    ("SKIN_NEGATIVE_WEIGHT", E,
+     "negative skin weight {value} (below -{tolerance}; weights down to it are clamped to 0)"),
+    ("SKIN_NEGATIVE_WEIGHT_CLAMPED", W,
+     "{count} slightly negative skin weights (down to {worst}, tolerance -{tolerance}) clamped "
+     "to 0"),
+    ("SKIN_ZERO_WEIGHTS", E,
+     "{count} of the mesh's {total} vertices have all-zero skin weights (more than half)"),
+    ("SKIN_UNWEIGHTED_VERTICES", W,
+     "{count} vertices have no skin weight (meshes {meshes}); bound rigidly to {joints} and "
+     "left out of fitting"),
     ("SKIN_WEIGHTS_NOT_NORMALIZED", I, "{count} vertices had weights not summing to 1 (renormalized)"),
     ("SKIN_INFLUENCE_SHAPE", E, "influence arrays have shape {shape}, expected {expected}"),
     ("SKIN_SKELETON_CYCLE", E, "the joint hierarchy has a cycle"),

@@ -385,6 +385,6 @@ def auto_parts_for_rig(rig: Rig, options: AutoOptions | None = None) -> AutoResu
     """:func:`auto_parts` on a whole rig (all meshes' bind points and influences)."""
     from worker.core.fitting import rig_influences
 
-    points, idx, wts = rig_influences(rig)
+    points, idx, wts = rig_influences(rig, fitting=True)
     return auto_parts(rig.skeleton, points, idx, wts, rig.height(), rig.meters_per_unit,
                       rig.up_axis, options)

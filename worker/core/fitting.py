@@ -780,9 +780,17 @@ def _finish(plan: _Plan, dist: NDArray[np.float64], pts: NDArray[np.float64],
     )
 
 
-def rig_influences(rig: Rig) -> tuple[NDArray[np.float64], NDArray[np.int32],
-                                          NDArray[np.float64]]:
+def rig_influences(rig: Rig, fitting: bool = False
+                   ) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.float64]]:
     """All meshes' bind points and influences, concatenated (influences padded to one k).
+
+    Parameters
+    ----------
+    rig : Rig
+    fitting : bool
+        Zero the weights of the vertices the source left unweighted (:attr:`Mesh.unweighted`,
+        bound rigidly by ``validate_rig``), so that they are no member of any part. Without
+        it the weights are the skinning ones (previews, posed vertices).
 
     Returns
     -------
@@ -790,13 +798,16 @@ def rig_influences(rig: Rig) -> tuple[NDArray[np.float64], NDArray[np.int32],
     joint_indices : (n, k) int32
     joint_weights : (n, k) float64
     """
-    idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
+    idx, wts = concatenate_influences(
+        [(m.joint_indices, m.fitting_weights() if fitting else m.joint_weights)
+         for m in rig.meshes])
     return rig.bind_points(), idx, wts
 
 
 def fit_rig(rig: Rig, parts: Sequence[PartSpec], options: FitOptions | None = None
             ) -> tuple[list[CapsuleFit], list[Issue]]:
-    """:func:`fit_parts` on a whole rig: every mesh's bind points and influences."""
-    points, idx, wts = rig_influences(rig)
+    """:func:`fit_parts` on a whole rig: every mesh's bind points and influences (vertices
+    without a source weight left out)."""
+    points, idx, wts = rig_influences(rig, fitting=True)
     return fit_parts(points, idx, wts, rig.skeleton, parts, options)
 

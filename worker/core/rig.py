@@ -101,6 +101,15 @@ class Mesh:
     rigid_joint : int or None
         Set for a mesh with no skin that is parented to a joint: it is bound rigidly to that
         joint (``k == 1``, weight 1), as robots and props are built.
+    parent_joint : int or None
+        The nearest joint above the mesh's node in the source hierarchy (a skinned mesh
+        parented under a bone), where the importer knows one. :func:`validate_rig` binds the
+        vertices that have no skin weight to it.
+    unweighted : (n,) bool or None
+        Set by :func:`validate_rig`: vertices the source left without any skin weight. They are
+        bound rigidly (weight 1 on ``parent_joint`` or on their nearest joint at bind) so the
+        stage deforms them, but they are no evidence of the artist's intent: the fitter
+        leaves them out (:func:`fitting_weights`). ``None`` when every vertex is weighted.
     """
 
     name: str
@@ -111,6 +120,8 @@ class Mesh:
     joint_weights: FloatArray
     geom_bind: FloatArray = field(default_factory=lambda: np.eye(4))
     rigid_joint: int | None = None
+    parent_joint: int | None = None
+    unweighted: NDArray[np.bool_] | None = None
 
     @property
     def vertex_count(self) -> int:
@@ -123,6 +134,16 @@ class Mesh:
     def bind_points(self) -> FloatArray:
         """(n, 3) points in rig space at bind pose."""
         return tf.transform_points(self.geom_bind, self.points)
+
+    def fitting_weights(self) -> FloatArray:
+        """(n, k) :attr:`joint_weights` with the :attr:`unweighted` rows zeroed.
+
+        The fitter, auto-bones and QA pick members by ``weight > 0``: a zero row belongs to no
+        part, while skinning (the stage, previews) keeps the rigid binding.
+        """
+        if self.unweighted is None or not self.unweighted.any():
+            return self.joint_weights
+        return np.where(self.unweighted[:, None], 0.0, self.joint_weights)
 
 
 @dataclass
@@ -329,13 +350,102 @@ def build_skeleton(
 # --------------------------------------------------------------------------------------------
 
 
+NEGATIVE_WEIGHT_TOLERANCE = 1e-3
+"""Negative skin weights down to ``-NEGATIVE_WEIGHT_TOLERANCE`` are float noise of an exporter
+(-5.6e-5 is typical) and are clamped to 0 with one ``SKIN_NEGATIVE_WEIGHT_CLAMPED`` warning;
+a weight below it is ``SKIN_NEGATIVE_WEIGHT``."""
+
+UNWEIGHTED_MAX_SHARE = 0.5
+"""A mesh with more than this share of its vertices without any skin weight is
+``SKIN_ZERO_WEIGHTS``; fewer are bound rigidly (``SKIN_UNWEIGHTED_VERTICES``)."""
+
+
+def check_negative_weights(weights: NDArray[np.floating], pointer: str, file: str = "",
+                           vertex_offset: int = 0) -> None:
+    """Raise ``SKIN_NEGATIVE_WEIGHT`` for the first weight below the clamping tolerance.
+
+    The one rule every importer shares (an importer calls it where it can point at the source
+    data, e.g. a glTF accessor); tolerated values are left for :func:`validate_rig` to clamp.
+
+    Parameters
+    ----------
+    weights : (n, k) float
+    pointer : str
+        Where the weights are; the vertex is added as the ``vertex`` argument.
+    vertex_offset : int
+        Added to the row number (weights read in blocks).
+    """
+    bad = weights < -NEGATIVE_WEIGHT_TOLERANCE
+    if bad.any():
+        v, c = (int(a[0]) for a in np.nonzero(bad))
+        raise CapfitError("SKIN_NEGATIVE_WEIGHT", pointer, file, value=float(weights[v, c]),
+                          tolerance=NEGATIVE_WEIGHT_TOLERANCE, vertex=v + vertex_offset)
+
+
+def nearest_joints(points: NDArray[np.floating], joint_positions: NDArray[np.floating],
+                   candidates: NDArray[np.integer], block: int = 4096) -> IntArray:
+    """(n,) for every point the candidate joint whose origin is nearest (ties: first).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    joint_positions : (j, 3) float
+    candidates : (c,) int, c >= 1
+        Joint indices to choose from.
+    block : int
+        Points per distance block (keeps the (block, c) matrix small on big meshes).
+    """
+    cand = np.asarray(candidates, dtype=np.int64)
+    pos = np.asarray(joint_positions, dtype=np.float64)[cand]
+    out = np.zeros(len(points), dtype=np.int32)
+    for lo in range(0, len(points), block):
+        chunk = np.asarray(points[lo:lo + block], dtype=np.float64)
+        d2 = ((chunk[:, None, :] - pos[None, :, :]) ** 2).sum(axis=2)
+        out[lo:lo + len(chunk)] = cand[np.argmin(d2, axis=1)]
+    return out
+
+
+def _bind_unweighted(mesh: Mesh, idx: IntArray, wts: FloatArray, zero: NDArray[np.bool_],
+                     skel: Skeleton) -> tuple[IntArray, FloatArray, NDArray[np.int32]]:
+    """Weight 1 on the mesh's parent joint (or each vertex's nearest joint) for ``zero`` rows.
+
+    The nearest joint is looked for among the joints that deform this mesh (so an IK target or
+    a control bone sitting on the skin does not capture it), all joints when none does.
+
+    Returns
+    -------
+    indices, weights : (n, max(k, 1))
+    chosen : (z,) int32
+        The joint of every ``zero`` row.
+    """
+    if idx.shape[1] == 0:
+        idx = np.zeros((len(idx), 1), dtype=np.int32)
+        wts = np.zeros((len(wts), 1))
+    if mesh.parent_joint is not None and 0 <= mesh.parent_joint < skel.joint_count:
+        chosen = np.full(int(zero.sum()), mesh.parent_joint, dtype=np.int32)
+    else:
+        live = wts > 0
+        deforming = np.unique(idx[live]) if live.any() else np.arange(skel.joint_count)
+        chosen = nearest_joints(mesh.bind_points()[zero], skel.bind_positions(), deforming)
+    idx, wts = idx.copy(), wts.copy()
+    idx[zero] = 0
+    wts[zero] = 0.0
+    idx[zero, 0] = chosen
+    wts[zero, 0] = 1.0
+    return idx, wts, chosen
+
+
 def validate_rig(rig: Rig) -> Rig:
     """Check a freshly imported rig; raise coded errors, renormalize weights.
 
     Raises ``SKIN_NO_SKELETON``, ``SKIN_NO_SKINNED_MESH``, ``IMPORT_NON_FINITE``,
-    ``SKIN_JOINT_INDEX_OUT_OF_RANGE``, ``SKIN_NEGATIVE_WEIGHT``, ``SKIN_ZERO_WEIGHTS``,
-    ``SKIN_BAD_BIND_TRANSFORM``. Returns the rig with weights renormalized (a note says how
-    many rows needed it).
+    ``SKIN_JOINT_INDEX_OUT_OF_RANGE``, ``SKIN_NEGATIVE_WEIGHT`` (below
+    ``-NEGATIVE_WEIGHT_TOLERANCE``), ``SKIN_ZERO_WEIGHTS`` (more than ``UNWEIGHTED_MAX_SHARE``
+    of a mesh's vertices without weight), ``SKIN_BAD_BIND_TRANSFORM``. Returns the rig with
+    weights renormalized (a note says how many rows needed it), tiny negative weights clamped
+    to 0 (one ``SKIN_NEGATIVE_WEIGHT_CLAMPED`` warning) and vertices without any weight bound
+    rigidly and marked in :attr:`Mesh.unweighted` (one ``SKIN_UNWEIGHTED_VERTICES`` warning),
+    as Blender keeps such files and Unity drops tiny weights and renormalizes.
     """
     skel = rig.skeleton
     file = rig.source_path
@@ -359,6 +469,8 @@ def validate_rig(rig: Rig) -> Rig:
                                   what=f"animation {what}")
     meshes = []
     renormalized = 0
+    clamped, worst, worst_where = 0, 0.0, ""
+    unweighted: list[tuple[str, int, int, NDArray[np.int32]]] = []  # mesh, count, first, joints
     for mesh in rig.meshes:
         where = f"mesh {mesh.name}"
         if not np.isfinite(mesh.points).all():
@@ -378,25 +490,63 @@ def validate_rig(rig: Rig) -> Rig:
             v, c = (int(a[0]) for a in np.nonzero(out_of_range))
             raise CapfitError("SKIN_JOINT_INDEX_OUT_OF_RANGE", f"{where} vertex {v}", file,
                               index=int(idx[v, c]), count=skel.joint_count)
-        if (wts < 0).any():
-            v, c = (int(a[0]) for a in np.nonzero(wts < 0))
-            raise CapfitError("SKIN_NEGATIVE_WEIGHT", f"{where} vertex {v}", file,
-                              value=float(wts[v, c]))
+        negative = wts < 0
+        if negative.any():
+            beyond = wts < -NEGATIVE_WEIGHT_TOLERANCE
+            if beyond.any():
+                v, c = (int(a[0]) for a in np.nonzero(beyond))
+                raise CapfitError("SKIN_NEGATIVE_WEIGHT", f"{where} vertex {v}", file,
+                                  value=float(wts[v, c]), tolerance=NEGATIVE_WEIGHT_TOLERANCE)
+            clamped += int(negative.sum())
+            low = int(np.argmin(wts))
+            if float(wts.flat[low]) < worst:
+                worst = float(wts.flat[low])
+                worst_where = f"{where} vertex {low // wts.shape[1]}"
+            wts = np.where(negative, 0.0, wts)
+            used = wts != 0
         sums = wts.sum(axis=1)
         zero = sums <= 0
+        clean_idx = np.where(used, idx, 0).astype(np.int32)
+        lonely = mesh.unweighted
         if zero.any():
             first = int(np.nonzero(zero)[0][0])
-            raise CapfitError("SKIN_ZERO_WEIGHTS", f"{where} vertex {first}", file,
-                              count=int(zero.sum()))
+            count = int(zero.sum())
+            if count > UNWEIGHTED_MAX_SHARE * len(zero):
+                raise CapfitError("SKIN_ZERO_WEIGHTS", f"{where} vertex {first}", file,
+                                  count=count, total=len(zero))
+            clean_idx, wts, chosen = _bind_unweighted(mesh, clean_idx, wts, zero, skel)
+            sums = np.where(zero, 1.0, sums)
+            unweighted.append((mesh.name, count, first, chosen))
+            lonely = zero if lonely is None else lonely | zero
         off = np.abs(sums - 1.0) > 1e-6
         renormalized += int(off.sum())
-        clean_idx = np.where(used, idx, 0).astype(np.int32)
-        meshes.append(replace(mesh, joint_indices=clean_idx,
+        meshes.append(replace(mesh, joint_indices=clean_idx, unweighted=lonely,
                               joint_weights=(wts / sums[:, None]).astype(np.float64)))
     notes = list(rig.notes)
+    if clamped:
+        notes.append(issue("SKIN_NEGATIVE_WEIGHT_CLAMPED", worst_where, file, count=clamped,
+                           worst=f"{worst:.3g}", tolerance=NEGATIVE_WEIGHT_TOLERANCE))
+    if unweighted:
+        notes.append(_unweighted_note(unweighted, skel, file))
     if renormalized:
         notes.append(issue("SKIN_WEIGHTS_NOT_NORMALIZED", count=renormalized, file=file))
     return replace(rig, meshes=meshes, notes=notes)
+
+
+def _unweighted_note(found: list[tuple[str, int, int, NDArray[np.int32]]], skel: Skeleton,
+                     file: str) -> Issue:
+    """The one ``SKIN_UNWEIGHTED_VERTICES`` warning of a rig: count, meshes, chosen joints."""
+    count = sum(n for _, n, _, _ in found)
+    meshes = ", ".join(f"'{name}' ({n})" for name, n, _, _ in found[:5])
+    if len(found) > 5:
+        meshes += f" and {len(found) - 5} more"
+    joints, times = np.unique(np.concatenate([c for *_, c in found]), return_counts=True)
+    ranked = [skel.names[int(j)] for j in joints[np.argsort(-times, kind="stable")]]
+    shown = ", ".join(f"'{n}'" for n in ranked[:5]) + (
+        f" and {len(ranked) - 5} more" if len(ranked) > 5 else "")
+    name, _, first, _ = found[0]
+    return issue("SKIN_UNWEIGHTED_VERTICES", f"mesh {name} vertex {first}", file, count=count,
+                 meshes=meshes, joints=shown)
 
 
 def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:

@@ -552,7 +552,11 @@ class _SceneReader(ReaderContext):
         out: list[Mesh] = []
         for mesh, node, name in planned:
             if len(mesh.skin_deformers):
-                out.append(self._skinned_mesh(mesh, name, joint_of_node, new_index))
+                skinned = self._skinned_mesh(mesh, name, joint_of_node, new_index)
+                above = self._joint_above(node, joint_of_node)
+                # Vertices the skin leaves without weight follow the bone the mesh is under.
+                skinned.parent_joint = int(new_index[above]) if above >= 0 else None
+                out.append(skinned)
                 continue
             joint = self._joint_above(node, joint_of_node)
             if joint < 0:

@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 
 from worker.core import transforms as tf
 from worker.core.limits import Limits
-from worker.core.rig import Animation, Mesh, Rig, build_skeleton
+from worker.core.rig import Animation, Mesh, Rig, build_skeleton, check_negative_weights
 from worker.issues import CapfitError, Issue, issue
 
 FloatArray = NDArray[np.float64]
@@ -1137,6 +1137,10 @@ class _RigBuilder:
             unique = f"{name}_{k}"
             k += 1
         self._mesh_names.add(unique)
+        # Vertices a skin leaves without weight follow the joint the mesh node hangs under.
+        parent_joint = rigid_joint if skin is None else next(
+            (self.joint_of_node[a] for a in [n, *self.ancestors(n)] if a in self.joint_node_set),
+            None)
         return Mesh(
             name=unique,
             points=points,
@@ -1146,6 +1150,7 @@ class _RigBuilder:
             joint_weights=weights,
             geom_bind=geom_bind,
             rigid_joint=rigid_joint,
+            parent_joint=parent_joint,
         )
 
     def _rigid_bind(self, n: int, joint: int) -> FloatArray:
@@ -1203,10 +1208,8 @@ class _RigBuilder:
             joints = self.r.ints(j_acc, j_use, ("VEC4",), JOINT_INDEX_TYPES)
             weights = self.r.floats(w_acc, w_use, ("VEC4",), (FLOAT, 5121, 5123),
                                     require_normalized=True)
-            if (weights < 0).any():
-                v, c = (int(a[0]) for a in np.nonzero(weights < 0))
-                raise CapfitError("SKIN_NEGATIVE_WEIGHT", w_use, value=float(weights[v, c]),
-                                  vertex=v)
+            # The shared rule: float noise down to -1e-3 is clamped by validate_rig.
+            check_negative_weights(weights, w_use)
             used = weights != 0
             bad = used & (joints >= len(skin.joints))
             if bad.any():
