@@ -54,6 +54,8 @@ JOB_LIST_SCHEMA = "JobList.1"
 KEY_DIGITS = 16
 """Hex digits of the content key used in folder names (64 bits)."""
 ASSET_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+JOB_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,127}$"
+"""Job ids (uuid4 hex when capfit makes them): also a Redis key part and a Celery task id."""
 RECORD_SUFFIX = ".job.json"
 
 TRANSIENT_CODES = frozenset({"USD_WRITE_FAILED", "JOB_STORAGE", "JOB_UNAVAILABLE"})
@@ -140,10 +142,12 @@ class JobStatus(_Model):
     """A job's record: its request, state, progress, result and every issue."""
 
     schema_version: Literal["JobStatus.1"] = "JobStatus.1"
-    id: str
+    id: str = Field(pattern=JOB_ID_PATTERN)
     state: JobState
-    asset: str
-    key: str = Field(description="Content hash of input bytes, profiles, overrides, options")
+    asset: str = Field(pattern=ASSET_PATTERN, description="Asset id: the output folder name "
+                       "(validated: a message naming '../x' is refused before any path is built)")
+    key: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]{15,127}$",
+                     description="Content hash of input bytes, profiles, overrides, options")
     input: str = Field(description="Resolved input path")
     input_sha256: str
     request: JobRequest
@@ -262,11 +266,141 @@ def write_atomically(path: Path, text: str) -> None:
 # ============================================================================================
 
 
+# ============================================================================================
+# Forward-compatible reads, malformed queue messages
+# ============================================================================================
+
+
+def read_status(doc: str | bytes | Mapping[str, Any]) -> JobStatus:
+    """A :class:`JobStatus` from a stored record or a task message, tolerating fields this
+    version does not know.
+
+    During a rolling upgrade a newer API or worker may write records with fields an older
+    worker lacks. Those are dropped (wherever they are nested), so the older worker runs the
+    job instead of refusing it forever; anything else that does not validate still raises.
+    The record it writes back then lacks them: a newer field must have a default.
+
+    Raises
+    ------
+    pydantic.ValidationError
+    """
+    if isinstance(doc, str | bytes | bytearray):
+        try:
+            return JobStatus.model_validate_json(doc)
+        except ValidationError as err:
+            if not any(e["type"] == "extra_forbidden" for e in err.errors()):
+                raise
+        data: Any = json.loads(doc)
+    else:
+        data = doc
+        try:
+            return JobStatus.model_validate(dict(data))
+        except ValidationError as err:
+            if not any(e["type"] == "extra_forbidden" for e in err.errors()):
+                raise
+    return JobStatus.model_validate(_known_fields(JobStatus, data))
+
+
+def _known_fields(annotation: Any, value: Any) -> Any:
+    """``value`` without the mapping keys the (model) type ``annotation`` has no field for."""
+    import types
+    import typing
+
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        if not isinstance(value, Mapping) or annotation.model_config.get("extra") != "forbid":
+            return value
+        fields = annotation.model_fields
+        return {k: _known_fields(fields[k].annotation, v) for k, v in value.items()
+                if k in fields}
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        models = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+        if isinstance(value, Mapping) and len(models) == 1:
+            return _known_fields(models[0], value)
+        return value
+    if origin is typing.Annotated:
+        return _known_fields(args[0], value)
+    if origin in (list, tuple) and isinstance(value, list) and args:
+        return [_known_fields(args[0], v) for v in value]
+    if origin is dict and isinstance(value, Mapping) and len(args) == 2:
+        return {k: _known_fields(args[1], v) for k, v in value.items()}
+    return value
+
+
+class MalformedMessage(Exception):
+    """A task message that does not validate: it is dead-lettered, never run or requeued."""
+
+
+MAX_MESSAGE_CHARS = 1024 * 1024
+"""Longest message body kept in a dead letter (the rest is cut)."""
+MAX_DEAD_LETTERS = 10_000
+"""Dead letters kept (the oldest go first)."""
+
+
+def parse_message(args: tuple[Any, ...] | list[Any], kwargs: Mapping[str, Any]
+                  ) -> tuple[str, JobStatus]:
+    """(job id, record as accepted) from a task message's arguments, or
+    :class:`MalformedMessage` saying why not. Nothing is looked up or written here: a message
+    that fails names no job record it may touch."""
+    values = list(args)
+    for name in ("job_id", "job"):
+        if name in kwargs:
+            values.append(kwargs[name])
+    unexpected = sorted(set(kwargs) - {"job_id", "job"})
+    if unexpected or len(values) != 2:
+        raise MalformedMessage(f"expected (job_id, job), got {len(values)} argument(s)"
+                               + (f" and keyword(s) {', '.join(unexpected)}" if unexpected
+                                  else ""))
+    job_id, job = values
+    if not isinstance(job_id, str) or not re.fullmatch(JOB_ID_PATTERN, job_id):
+        raise MalformedMessage("job_id is not a job id")
+    if not isinstance(job, Mapping):
+        raise MalformedMessage("job is not an object")
+    try:
+        status = read_status(job)
+    except ValidationError as err:
+        where = "; ".join(f"{'.'.join(str(x) for x in e['loc']) or '(job)'}: {e['msg']}"
+                          for e in err.errors()[:5])
+        raise MalformedMessage(f"job record does not validate: {where}") from None
+    if status.id != job_id:
+        raise MalformedMessage("job_id differs from the record's id")
+    return job_id, status
+
+
+def dead_letter(store: JobStore, body: str, reason: str) -> None:
+    """Keep a refused message once: ``<prefix>:dead`` (newest first: the body, the reason and
+    when), and count it (``capfit_dead_letters_total``).
+
+    Raises
+    ------
+    redis.RedisError
+        The store is unreachable (then the message is given back, as for any outage).
+    """
+    entry = json.dumps({"at": now_iso(), "reason": reason, "body": body[:MAX_MESSAGE_CHARS],
+                        "truncated": len(body) > MAX_MESSAGE_CHARS})
+    pipe = store.client.pipeline()
+    pipe.lpush(store.dead_key, entry)
+    pipe.ltrim(store.dead_key, 0, MAX_DEAD_LETTERS - 1)
+    pipe.incr(store.dead_count_key)
+    pipe.execute()
+
+
 def _looks_like_path(text: str) -> bool:
     return "/" in text or os.sep in text or text.lower().endswith(".csv")
 
 
 def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
+def inside_output(path: Path, settings: Settings) -> Path:
+    """``path`` if it lies inside the output root once resolved (symlinks too), else
+    ``JOB_PATH_OUTSIDE_ROOTS``: checked where a job writes, whatever built the path."""
+    root = settings.output_root.resolve()
+    resolved = path.resolve()
+    if resolved == root or not resolved.is_relative_to(root):
+        raise CapfitError("JOB_PATH_OUTSIDE_ROOTS", "output", path=str(path))
+    return path
+
+
     """Resolve ``raw`` (absolute, or relative to a root) and require it inside ``roots``.
 
     ``..`` components are refused outright; symlinks are resolved before the check, so a
@@ -443,13 +577,12 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
     check_input_path(path, settings.limits)
     sniff_format(path)
 
-    profile_path: Path | None = None
-    if request.profile not in ("", "auto"):
-        if _looks_like_path(request.profile):
-            profile_path = resolve(request.profile, "profile")
-            profiles.load_profile(profile_path)
-        else:
-            profiles.load_profile(request.profile)  # PROFILE_NOT_FOUND / PROFILE_SYNTAX now
+    # auto, auto-bones, a profile folder's profile by name (never a file of the working
+    # folder), or a profile file by path: inside the asset or profile roots for the API.
+    profile_roots = [*roots, *profiles.profile_dirs()]
+    profile_path = profiles.load_request_profile(
+        request.profile,
+        (lambda raw: confine_path(raw, profile_roots, "profile")) if confine else None)
 
     overrides: Overrides | Path | None
     if isinstance(request.overrides, Overrides):
@@ -663,7 +796,8 @@ class JobStore:
 
     Keys (prefix ``capfit``): ``job:<id>`` (doc, state, rev), ``jobs`` (all, by check-in
     time), ``state:<state>``, ``asset:<asset>``, ``ref:<asset>/<key16>`` (the job that owns an
-    output location; deduplicates check-ins) and ``metrics:fit_seconds``.
+    output location; deduplicates check-ins), ``metrics:fit_seconds``, ``dead`` (dead-lettered
+    task messages, newest first) and ``metrics:dead_letters``.
     """
 
     def __init__(self, client: redis.Redis, prefix: str = "capfit") -> None:
@@ -693,6 +827,18 @@ class JobStore:
 
     # --- reading -------------------------------------------------------------------------
 
+    @property
+    def dead_key(self) -> str:
+        return self._k("dead")
+
+    @property
+    def dead_count_key(self) -> str:
+        return self._k("metrics", "dead_letters")
+
+    def dead_letters(self) -> int:
+        """Task messages dead-lettered since the store began (``capfit_dead_letters_total``)."""
+        return int(self.client.get(self.dead_count_key) or 0)
+
     def get(self, job_id: str) -> JobStatus | None:
         found = self._get(job_id)
         return found[0] if found else None
@@ -701,7 +847,7 @@ class JobStore:
         doc, rev = self.client.hmget(self._k("job", job_id), ["doc", "rev"])
         if doc is None:
             return None
-        return JobStatus.model_validate_json(doc), str(rev)
+        return read_status(doc), str(rev)
 
     def find_ref(self, ref: str) -> str | None:
         value = self.client.get(self._k("ref", ref))
@@ -728,7 +874,7 @@ class JobStore:
         for job_id in page:
             pipe.hget(self._k("job", job_id), "doc")
         docs = pipe.execute() if page else []
-        return [JobStatus.model_validate_json(d) for d in docs if d is not None], total
+        return [read_status(d) for d in docs if d is not None], total
 
     def counts(self) -> dict[str, int]:
         pipe = self.client.pipeline()
@@ -889,6 +1035,7 @@ def save_record(status: JobStatus, settings: Settings) -> None:
                          status.model_dump_json(indent=2) + "\n")
     except OSError as err:
         raise CapfitError("JOB_STORAGE", file=str(status.record_path(settings.output_root)),
+    inside_output(status.record_path(settings.output_root), settings)
                           detail=f"{type(err).__name__}: {err}") from None
 
 
@@ -1054,7 +1201,8 @@ def _clean_stale(destination: Path) -> None:
             shutil.rmtree(stale, ignore_errors=True)
 
 
-def run_job(job_id: str, message: Mapping[str, Any], ctx: RunContext) -> JobStatus:
+def run_job(job_id: str, message: Mapping[str, Any] | JobStatus, ctx: RunContext
+            ) -> JobStatus:
     """Run one delivery of a job and return its final record.
 
     ``message`` is the job's record as accepted (the task message carries it, so a job whose
@@ -1070,7 +1218,8 @@ def run_job(job_id: str, message: Mapping[str, Any], ctx: RunContext) -> JobStat
     import redis
 
     try:
-        return _run_job(job_id, JobStatus.model_validate(dict(message)), ctx)
+        template = message if isinstance(message, JobStatus) else read_status(message)
+        return _run_job(job_id, template, ctx)
     except redis.RedisError as err:
         raise TransientJobError(_unavailable(err).issue) from None
 
@@ -1204,11 +1353,11 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
 
         status = store.update(job_id, rekey) or rekey(status)
         with contextlib.suppress(OSError):
-            if JobStatus.model_validate_json(old_record.read_bytes()).id == job_id:
+            if read_status(old_record.read_bytes()).id == job_id:
                 old_record.unlink()
         save_record(status, settings)
 
-    destination = status.output_dir(settings.output_root)
+    destination = inside_output(status.output_dir(settings.output_root), settings)
     existing = _read_report(destination / "report.json")
     if existing is not None:
         issues = [IssueModel.of(issue("JOB_RESULT_REUSED")), *existing.issues]
@@ -1219,7 +1368,8 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
 
     overrides_path: Path | None = None
     if isinstance(prepared.overrides, Overrides):
-        overrides_path = destination.parent / f"{destination.name}.overrides.json"
+        overrides_path = inside_output(
+            destination.parent / f"{destination.name}.overrides.json", settings)
         write_atomically(overrides_path, json.dumps(
             prepared.overrides.model_dump(mode="json", exclude_unset=True), indent=2) + "\n")
     elif isinstance(prepared.overrides, Path):
@@ -1242,7 +1392,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         input_path=path, output_dir=destination,
         profile=str(prepared.profile_path) if prepared.profile_path else request.profile,
         overrides=overrides_path, find_overrides=False, bake=options.bake,
-        physics=options.physics,
+        physics=options.physics, clip=options.clip,
         options=FitOptions(max_influences=options.max_influences,
                            min_vertices=options.min_vertices),
         limits=settings.limits,
@@ -1312,7 +1462,8 @@ def _synthesized(report: FitReport, folder: Path) -> JobStatus:
                          options=JobOptions(max_influences=report.options.max_influences,
                                             min_vertices=report.options.min_vertices,
                                             bake=report.options.bake,
-                                            physics=_physics_of(report.options.physics)))
+                                            physics=_physics_of(report.options.physics),
+                                            clip=report.options.clip))
     out = report.outputs
     return JobStatus(
         id="r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31],
@@ -1344,7 +1495,7 @@ def rebuild_index(settings: Settings, store: JobStore, enqueue: Enqueue | None =
         if record.name.startswith(".") or record.parent.name.startswith("."):
             continue
         try:
-            saved = JobStatus.model_validate_json(record.read_bytes())
+            saved = read_status(record.read_bytes())
         except (OSError, ValidationError, ValueError) as err:
             result.errors.append(f"{record}: {type(err).__name__}: {err}")
             continue

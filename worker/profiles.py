@@ -70,7 +70,7 @@ import io
 import os
 import re
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -642,16 +642,81 @@ def load_profile(name_or_path: str | os.PathLike[str]) -> Profile:
     as_path = Path(text).expanduser()
     looks_like_path = (isinstance(name_or_path, os.PathLike) or os.sep in text
                        or "/" in text or text.lower().endswith((".csv", ".xlsx")))
+    if not looks_like_path:
+        # A name is looked up in the profile folders first: a file of that name in the
+        # working folder must not shadow it (the worker runs jobs from the API there).
+        named = named_profile_path(text)
+        if named is not None:
+            return _load_path(named)
     if looks_like_path or as_path.is_file():
         if not as_path.is_file():
             raise CapfitError("PROFILE_NOT_FOUND", name=text, known=_known_names())
         return _load_path(as_path)
+    raise CapfitError("PROFILE_NOT_FOUND", name=text, known=_known_names())
+
+
+def named_profile_path(name: str) -> Path | None:
+    """The file of the profile called ``name`` in :func:`profile_dirs` (exact stem first, then
+    case-insensitive), or None. Only those folders are looked in: never the working folder."""
     files = _profile_files()
-    for wanted in (lambda p: p.stem == text, lambda p: p.stem.lower() == text.lower()):
+    for wanted in (lambda p: p.stem == name, lambda p: p.stem.lower() == name.lower()):
         for path, _ in files:
             if wanted(path):
-                return _load_path(path)
-    raise CapfitError("PROFILE_NOT_FOUND", name=text, known=_known_names())
+                return path
+    return None
+
+
+PROFILE_SUFFIXES = (".csv", ".xlsx")
+"""What a profile file given by path may be called (the API refuses other files unread)."""
+
+
+def load_request_profile(spec: str, confine: Callable[[str], Path] | None = None
+                         ) -> Path | None:
+    """Check a job request's ``profile`` before the job is accepted; return its file when
+    ``spec`` is a path.
+
+    ``spec`` is ``auto``, ``auto-bones``, the name of a profile in :func:`profile_dirs`, or a
+    path to a ``.csv`` / ``.xlsx`` profile. A name is never looked up as a file in the working
+    folder. With ``confine`` (the API), a path goes through it (``JOB_PATH_OUTSIDE_ROOTS``
+    outside the roots), must end in a profile suffix, and a file that does not parse is
+    refused with a ``PROFILE_SYNTAX`` that quotes nothing of it: a job record is readable
+    by anyone who can reach the API, and the file may not be a profile at all.
+
+    Raises
+    ------
+    CapfitError
+        ``PROFILE_NOT_FOUND``, ``PROFILE_SYNTAX``, ``JOB_PATH_OUTSIDE_ROOTS``.
+    """
+    from worker.core.autobones import AUTO_PROFILE_NAME
+
+    if spec in ("", "auto", AUTO_PROFILE_NAME):
+        return None
+    looks_like_path = "/" in spec or os.sep in spec or spec.lower().endswith(PROFILE_SUFFIXES)
+    if not looks_like_path:
+        named = named_profile_path(spec)
+        if named is None:
+            raise CapfitError("PROFILE_NOT_FOUND", name=spec, known=_known_names())
+        _load_path(named)  # PROFILE_SYNTAX now: a profile folder's file, the operator's own
+        return None
+    if confine is None:
+        path = Path(spec).expanduser().resolve()
+        load_profile(path)
+        return path
+    path = confine(spec)
+    if path.suffix.lower() not in PROFILE_SUFFIXES:
+        raise CapfitError("PROFILE_NOT_FOUND", name=spec, known=_known_names())
+    if not path.is_file():
+        raise CapfitError("PROFILE_NOT_FOUND", name=spec, known=_known_names())
+    try:
+        load_profile(path)
+    except CapfitError as err:
+        if err.code != "PROFILE_SYNTAX":
+            raise
+        raise CapfitError("PROFILE_SYNTAX", "", spec,
+                          detail="not a capfit profile (a CSV or xlsx with Part Name, HeadBone "
+                                 "and TailBone columns); `capfit profiles check` on the file "
+                                 "says why") from None
+    return path
 
 
 def _known_names() -> str:

@@ -3,17 +3,22 @@ logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_ass
 
 from __future__ import annotations
 
+import json
+import logging
 import random
 import time
 from typing import Any, NoReturn
 
 from celery import Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded, TimeLimitExceeded
+from pydantic import ValidationError
 
 from worker import jobs
 from worker.celery_app import TASK_NAME, app
 from worker.config import RETRY_BACKOFF_MAX, load_settings
 from worker.issues import issue
+
+log = logging.getLogger("capfit.worker")
 
 
 def backoff(retries: int) -> float:
@@ -31,29 +36,42 @@ class CheckinTask(Task):
         the job gets its coded failure instead of staying 'running' forever."""
         if isinstance(exc, TimeLimitExceeded):
             settings = load_settings()
-            template = jobs.JobStatus.model_validate(args[1]) if len(args) > 1 else None
-            jobs.fail_if_active(task_id, issue("JOB_TIMEOUT",
+            try:
+                job_id, template = jobs.parse_message(args, kwargs)
+            except jobs.MalformedMessage:
+                return  # it never ran: the task dead-lettered it
+            jobs.fail_if_active(job_id, issue("JOB_TIMEOUT",
                                                seconds=round(settings.hard_time_limit, 1)),
                                 settings, jobs.store_for(settings), template)
 
 
 @app.task(bind=True, base=CheckinTask, name=TASK_NAME, acks_late=True,
           reject_on_worker_lost=True)
-def process_checkin(self: Task, job_id: str, job: dict[str, Any]) -> dict[str, Any]:
-    """Convert, fit, write the USD layers and the report, record the result."""
+def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
+    """Convert, fit, write the USD layers and the report, record the result.
+
+    The arguments are ``(job_id, job)``: the job's id and its record as accepted. They are
+    taken as ``*args`` so that a message with other arguments reaches this function (Celery
+    would otherwise fail it, or a validation error would give it back forever) and is
+    dead-lettered once: kept in ``capfit:dead``, counted, logged, acknowledged, and no job
+    record is touched.
+    """
     settings = load_settings()
     store = jobs.store_for(settings)
+    try:
+        job_id, template = jobs.parse_message(args, kwargs)
+    except jobs.MalformedMessage as err:
+        return _dead_letter(self, store, args, kwargs, str(err))
     retries = int(self.request.retries or 0)
     ctx = jobs.RunContext(settings=settings, store=store, retries=retries,
                           host=str(self.request.hostname or ""),
                           timeout_errors=(SoftTimeLimitExceeded,))
     try:
-        status = jobs.run_job(job_id, job, ctx)
+        status = jobs.run_job(job_id, template, ctx)
     except jobs.TransientJobError as err:
         try:
             if retries >= settings.max_retries:
-                status = jobs.fail_if_active(job_id, err.issue, settings, store) or \
-                    jobs.JobStatus.model_validate(job)
+                status = jobs.fail_if_active(job_id, err.issue, settings, store) or template
                 return {"id": job_id, "state": status.state.value}
             countdown = backoff(retries)
             jobs.mark_retrying(job_id, err.issue, store, retries + 1)
@@ -64,10 +82,27 @@ def process_checkin(self: Task, job_id: str, job: dict[str, Any]) -> dict[str, A
         try:
             status = jobs.fail_if_active(
                 job_id, issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"), settings,
-                store) or jobs.JobStatus.model_validate(job)
+                store) or template
+        except ValidationError as bad:  # the stored record itself does not validate
+            return _dead_letter(self, store, args, kwargs,
+                                f"the stored record of job {job_id} does not validate "
+                                f"({bad.error_count()} error(s))")
         except Exception:
             _give_back(err)
     return {"id": job_id, "state": status.state.value}
+
+
+def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
+                 reason: str) -> dict[str, Any]:
+    """Keep the message in ``capfit:dead`` and acknowledge it (it is not requeued)."""
+    body = json.dumps({"id": task.request.id, "task": task.request.name, "args": args,
+                       "kwargs": kwargs}, default=repr)
+    try:
+        jobs.dead_letter(store, body, reason)
+    except Exception as err:  # the store is down: give it back, as for any outage
+        _give_back(err)
+    log.warning("dead-lettered task message %s: %s", task.request.id, reason)
+    return {"id": str(task.request.id), "state": "dead-lettered", "reason": reason}
 
 
 def _give_back(err: BaseException) -> NoReturn:

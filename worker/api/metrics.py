@@ -10,7 +10,12 @@ from collections.abc import Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, generate_latest
-from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    HistogramMetricFamily,
+    Metric,
+)
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from prometheus_client.registry import Collector
 
@@ -32,6 +37,9 @@ class JobCollector(Collector):
                                   labels=["queue"])
         depth.add_metric([self.queue], queue_depth(self.broker, self.queue))
         yield depth
+        yield CounterMetricFamily("capfit_dead_letters", "Malformed task messages kept in "
+                                  "capfit:dead instead of being run or requeued",
+                                  value=self.store.dead_letters())
         buckets, total, _count = self.store.fit_seconds()
         yield HistogramMetricFamily("capfit_fit_duration_seconds",
                                     "Wall time of fits run by the workers",

@@ -32,6 +32,7 @@ warnings become ``IMPORT_WARNING`` notes.
 from __future__ import annotations
 
 import math
+import os
 import re
 import zipfile
 from dataclasses import dataclass
@@ -218,6 +219,152 @@ def check_usdz_archive(path: Path) -> None:
                               detail=f"member path '{name}' escapes the package")
 
 
+_MAX_LAYERS = 10_000
+"""Most layers one file may compose (a fan-out bomb of tiny layers stops here)."""
+
+
+@dataclass
+class ConfinedLayers:
+    """The layers a file composes, each opened only after it was found inside the file's folder.
+
+    ``layers`` keeps them alive, so the stage opened afterwards composes these very layers
+    (Sdf's layer registry hands them back) instead of reading any file again.
+    """
+
+    root: Any  # Sdf.Layer
+    context: Any  # Ar.ResolverContext
+    layers: dict[str, Any]  # identifier -> Sdf.Layer
+    folder: Path
+
+
+def open_confined(path: Path) -> ConfinedLayers:
+    """Open ``path``'s root layer and, recursively, every layer it names, refusing any that
+    is outside the file's own folder (or, in a ``.usdz``, outside the package) *before*
+    opening it.
+
+    What a stage reads on ``Usd.Stage.Open``: the layers named by ``subLayers``, references
+    and payloads (also inside variants; :meth:`Sdf.Layer.GetCompositionAssetDependencies`
+    lists them all), and later, when values are read, the layers of value clips
+    (``clips`` metadata: ``assetPaths``, ``manifestAssetPath``, ``templateAssetPath``).
+    Each is anchored to the layer that names it, as usd-core anchors it, resolved under a
+    resolver context whose only search path is the file's folder, and must lie inside that
+    folder both as written (no ``..`` out of it, no absolute path elsewhere: so the answer
+    does not depend on whether a file outside exists) and after symlinks are followed.
+    Asset-valued attributes (textures) are not layers: nothing here opens them.
+
+    Raises
+    ------
+    CapfitError
+        ``IMPORT_REFERENCE_OUTSIDE_ROOTS`` (pointer: the prim or layer naming it),
+        ``IMPORT_PARSE_FAILED``, ``IMPORT_LIMIT_EXCEEDED`` (layer count).
+    """
+    from pxr import Ar, Sdf
+
+    file = str(path)
+    folder = Path(os.path.realpath(path)).parent
+    context = Ar.ResolverContext(Ar.DefaultResolverContext([str(folder)]))
+    with Ar.ResolverContextBinder(context):
+        root = Sdf.Layer.FindOrOpen(file)
+        if root is None:
+            raise CapfitError("IMPORT_PARSE_FAILED", "", file,
+                              detail="usd-core could not open the root layer")
+        layers: dict[str, Any] = {root.identifier: root}
+        pending = [root]
+        while pending:
+            layer = pending.pop()
+            for asset, pointer, opens in _named_layers(layer):
+                identifier = _confine_asset(layer, asset, pointer, folder, file)
+                if not opens or identifier in layers:
+                    continue
+                if len(layers) >= _MAX_LAYERS:
+                    raise CapfitError("IMPORT_LIMIT_EXCEEDED", pointer, file,
+                                      what="layer count", value="more", limit=_MAX_LAYERS)
+                try:
+                    sub = Sdf.Layer.FindOrOpen(identifier)
+                except Exception:  # Tf.ErrorException: the stage reports it as before
+                    sub = None
+                if sub is not None:
+                    layers[identifier] = sub
+                    pending.append(sub)
+    return ConfinedLayers(root, context, layers, folder)
+
+
+def _named_layers(layer: Any) -> list[tuple[str, str, bool]]:
+    """(asset path, pointer, whether it names one layer to open) for every layer ``layer``
+    makes a stage read: composition arcs, then value clips (a clip template names a folder
+    of layers: it is confined but not opened here)."""
+    from pxr import Sdf
+
+    found = [(str(a), layer.identifier, True) for a in layer.GetCompositionAssetDependencies()]
+    clip_prims: list[Any] = []
+
+    def visit(spec_path: Any) -> None:
+        if spec_path.IsPrimPath() or spec_path.IsPrimVariantSelectionPath():
+            clip_prims.append(spec_path)
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    for spec_path in clip_prims:
+        spec = layer.GetObjectAtPath(spec_path)
+        if spec is None:
+            continue
+        keys = set(spec.ListInfoKeys())
+        pointer = str(spec_path)
+        sets: list[dict[str, Any]] = []
+        if "clips" in keys:
+            sets.extend(dict(v) for v in dict(spec.GetInfo("clips")).values()
+                        if hasattr(v, "items"))
+        legacy = {k[4].lower() + k[5:]: spec.GetInfo(k) for k in
+                  ("clipAssetPaths", "clipManifestAssetPath", "clipTemplateAssetPath")
+                  if k in keys}
+        if legacy:
+            sets.append(legacy)
+        for clip_set in sets:
+            for value in clip_set.get("assetPaths") or []:
+                found.append((_authored(value), pointer, True))
+            if clip_set.get("manifestAssetPath"):
+                found.append((_authored(clip_set["manifestAssetPath"]), pointer, True))
+            if clip_set.get("templateAssetPath"):
+                found.append((_authored(clip_set["templateAssetPath"]).replace("#", "0"),
+                              pointer, False))
+    return found
+
+
+def _authored(value: Any) -> str:
+    return str(getattr(value, "path", value))
+
+
+def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str) -> str:
+    """The anchored identifier of ``asset`` named in ``layer``, or the coded refusal."""
+    from pxr import Ar, Sdf
+
+    def refuse(shown: str = asset) -> CapfitError:
+        return CapfitError("IMPORT_REFERENCE_OUTSIDE_ROOTS", pointer, file, asset=shown,
+                           folder=str(folder))
+
+    if not asset.strip() or asset.lstrip().startswith("`") or "\x00" in asset:
+        raise refuse()  # an expression's value depends on variables: not confinable here
+    anchored = str(Sdf.ComputeAssetPathRelativeToLayer(layer, asset))
+    path_part, _args = Sdf.Layer.SplitIdentifier(anchored)
+    outer, inner = (Ar.SplitPackageRelativePathOuter(path_part)
+                    if Ar.IsPackageRelativePath(path_part) else (path_part, ""))
+    if inner:
+        parts = inner.replace("\\", "/").split("/")
+        if inner.startswith("/") or ".." in parts:
+            raise refuse()  # out of the package
+    # As written: an absolute path inside the folder (not "../x", not a URI, not "anon:").
+    if not os.path.isabs(outer) or not _inside(os.path.normpath(outer), folder):
+        raise refuse()
+    # As resolved (search paths, symlinks): still inside.
+    resolved = str(Ar.GetResolver().Resolve(outer))
+    if resolved and not _inside(os.path.realpath(resolved), folder):
+        raise refuse()
+    return anchored
+
+
+def _inside(path: str, folder: Path) -> bool:
+    return Path(path) == folder or Path(path).is_relative_to(folder)
+
+
 def _tf_commentaries(err: BaseException) -> list[str]:
     return [str(getattr(a, "commentary", a)) for a in err.args]
 
@@ -252,11 +399,15 @@ class _UsdReader(ReaderContext):
     def read(self) -> Rig:
         from pxr import Usd, UsdGeom, UsdSkel
 
-        stage = Usd.Stage.Open(self.file, Usd.Stage.LoadAll)
+        # Every layer the stage will compose is confined and opened first, then the stage is
+        # composed from those very layers under the same confined resolver context.
+        confined = open_confined(self.path)
+        self.confined = confined
+        stage = Usd.Stage.Open(confined.root, confined.context, Usd.Stage.LoadAll)
         if stage is None:  # usd-core raises for unreadable files; this is belt and braces
             raise self.fail("IMPORT_PARSE_FAILED", detail="usd-core could not open the stage")
         self.stage = stage
-        self._note_outside_layers()
+        self._check_used_layers()
         predicate = Usd.TraverseInstanceProxies()
         prims = list(Usd.PrimRange.Stage(stage, predicate))
         skeleton_prims = [p for p in prims if p.IsA(UsdSkel.Skeleton)]
@@ -286,21 +437,14 @@ class _UsdReader(ReaderContext):
         )
 
     # ---------------------------------------------------------------------------------------
-    def _note_outside_layers(self) -> None:
-        """Note layers the stage pulled in from outside the file's folder (or package)."""
-        base = self.path.resolve().parent
-        outside = []
+    def _check_used_layers(self) -> None:
+        """Belt and braces: the stage composed no layer that :func:`open_confined` did not
+        approve (it resolves as usd-core does; this catches a resolver that does not)."""
         for layer in self.stage.GetUsedLayers():
-            real = str(layer.realPath or "")
-            if layer.anonymous or not real:
+            if layer.anonymous or layer.identifier in self.confined.layers:
                 continue
-            # Layers inside a usdz report "pkg.usdz[member]"; the package path is what counts.
-            resolved = Path(real.split("[", 1)[0]).resolve()
-            if not resolved.is_relative_to(base):
-                outside.append(str(resolved))
-        if outside:
-            self.note("IMPORT_WARNING", "layers",
-                      detail="layers read from outside the file's folder: " + ", ".join(outside[:5]))
+            raise CapfitError("IMPORT_REFERENCE_OUTSIDE_ROOTS", layer.identifier, self.file,
+                              asset=layer.identifier, folder=str(self.confined.folder))
 
     def _source_app(self) -> str:
         layer = self.stage.GetRootLayer()
