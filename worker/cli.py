@@ -26,6 +26,9 @@ out_console = Console(highlight=False, soft_wrap=True)
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
+CLIP_HELP = ("The default clip by name: the stage's time range, the selected animationClip "
+             "variant, the colliders' time samples (default: the file's active clip, else the "
+             "one with the most joint motion)")
 
 
 @app.callback()
@@ -68,6 +71,7 @@ def convert(
     input: Annotated[Path, typer.Argument(help="Rig file: .fbx .glb .gltf .usd .usda .usdc .usdz")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Output stage (.usd/.usda/.usdc)")],
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
+    clip: Annotated[str | None, typer.Option("--clip", help=CLIP_HELP)] = None,
 ) -> None:
     """Convert a rig to a UsdSkel stage."""
 
@@ -75,7 +79,7 @@ def convert(
         from worker.pipeline import convert_file
 
         started = time.perf_counter()
-        result = convert_file(input, output)
+        result = convert_file(input, output, clip=clip)
         print_issues(result.issues, show_info=verbose)
         rig = result.rig
         out_console.print(
@@ -106,7 +110,7 @@ def _print_fit_summary(result: Any) -> None:
 
 def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
          physics: str, max_influences: int, quiet: bool, verbose: bool,
-         limits: dict[str, float | None] | None = None) -> int:
+         limits: dict[str, float | None] | None = None, clip: str | None = None) -> int:
     from worker.config import load_limits
     from worker.core.fitting import FitOptions
     from worker.pipeline import FitRequest, fit_asset
@@ -114,7 +118,7 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,
                          options=FitOptions(max_influences=max_influences),
-                         limits=load_limits(limits))
+                         limits=load_limits(limits), clip=clip)
     result = fit_asset(request)
     print_issues(result.issues, show_info=verbose)
     if not quiet:
@@ -132,8 +136,10 @@ def fit(
                                          "CSV / XLSX profile")] = "auto",
     overrides: Annotated[Path | None, typer.Option("--overrides", help="Per-asset overrides "
                          "(JSON/YAML); default: <input>.capfit.yaml|json if present")] = None,
-    bake: Annotated[bool, typer.Option("--bake", help="Also write time-sampled collider "
-                                       "transforms per clip (for physics engines)")] = False,
+    bake: Annotated[bool, typer.Option("--bake", help="Also write a layer of time-sampled "
+                                       "collider transforms per clip (baked/<clip>.usda; the "
+                                       "default clip's are in colliders.usda anyway)")] = False,
+    clip: Annotated[str | None, typer.Option("--clip", help=CLIP_HELP)] = None,
     physics: Annotated[str, typer.Option("--physics", help="kinematic (animated kinematic "
                                          "bodies), none (colliders only) or ragdoll (kinematic "
                                          "hit boxes + a dynamic ragdoll layer)")] = "kinematic",
@@ -171,7 +177,7 @@ def fit(
         "max_animation_samples": max_animation_samples, "load_seconds": load_seconds,
         "load_memory_bytes": load_memory_bytes}
     run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
-                             quiet, verbose, limits))
+                             quiet, verbose, limits, clip))
 
 
 @app.command()

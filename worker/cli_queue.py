@@ -198,7 +198,7 @@ def _celery() -> Any:
 
 def _make_submitter(api: str | None, token: str | None, broker: bool, by_path: bool,
                     profile: str, overrides: Path | None, bake: bool, physics: str,
-                    max_influences: int, source: str) -> Submitter:
+                    max_influences: int, source: str, clip: str | None = None) -> Submitter:
     url = None if broker else (api or os.environ.get("CAPFIT_API_URL") or None)
     client = ApiClient(url, token or os.environ.get("CAPFIT_API_TOKEN")) if url else None
     inline = None
@@ -206,7 +206,10 @@ def _make_submitter(api: str | None, token: str | None, broker: bool, by_path: b
         from worker.overrides import load_overrides
 
         inline = load_overrides(overrides).model_dump(mode="json", exclude_unset=True)
-    options = {"max_influences": max_influences, "bake": bake, "physics": physics}
+    options: dict[str, Any] = {"max_influences": max_influences, "bake": bake,
+                               "physics": physics}
+    if clip is not None:
+        options["clip"] = clip
     return Submitter(client, by_path, profile, inline, options, source)
 
 
@@ -331,6 +334,9 @@ def submit_command(
     bake: Annotated[bool, typer.Option("--bake")] = False,
     physics: Annotated[str, typer.Option("--physics")] = "kinematic",
     max_influences: Annotated[int, typer.Option("-k", "--max-influences")] = 4,
+    clip: Annotated[str | None, typer.Option("--clip", help="The default clip by name "
+                    "(default: the file's active clip, else the one with the most "
+                    "motion)")] = None,
     timeout: Annotated[float, typer.Option("--timeout", help="--wait gives up after this "
                                            "many seconds")] = 3600.0,
 ) -> None:
@@ -338,7 +344,7 @@ def submit_command(
 
     def body() -> int:
         submitter = _make_submitter(api, token, broker, by_path, profile, overrides, bake,
-                                    physics, max_influences, "cli")
+                                    physics, max_influences, "cli", clip)
         failed = 0
         submitted: dict[str, str] = {}
         for path in files:

@@ -7,7 +7,7 @@ Every problem capfit reports, fatal or not, is an :class:`Issue` whose ``code`` 
 - ``SKIN_`` the skin / skeleton data inside an otherwise readable file;
 - ``PROFILE_`` bone profiles; ``OVERRIDE_`` per-asset overrides;
 - ``FIT_`` capsule fitting; ``USD_`` writing / validating the stage;
-- ``JOB_`` queue and API; ``QA_`` fit-quality checks.
+- ``JOB_`` queue and API; ``QA_`` fit-quality checks; ``CLIP_`` the default clip.
 
 Fatal problems are raised as :class:`CapfitError` (which carries an :class:`Issue`);
 survivable ones are collected into the report. This module has no dependencies.
@@ -131,6 +131,10 @@ CATALOGUE: dict[str, IssueType] = _types(
      "ragdoll: {bodies} bodies, {joints} joints ({detail}), {filtered} filtered pairs, {mass} kg"),
     ("USD_RAGDOLL_FREE_BODY", W,
      "ragdoll part '{part}' has no body to hang from within reach; it is a free body"),
+    # --- clips (worker/core/clips.py) ---------------------------------------------------------
+    ("CLIP_DEFAULT", I, "default clip '{clip}': {reason}"),
+    ("CLIP_STATIC", I, "no joint moves in clip '{clip}'; it is not chosen as the default clip"),
+    ("CLIP_UNKNOWN", E, "no clip named '{clip}' in the file (clips: {clips})"),
     # --- jobs / API --------------------------------------------------------------------------------
     ("JOB_BAD_REQUEST", E, "{detail}"),
     ("JOB_PATH_OUTSIDE_ROOTS", E, "path '{path}' is outside the configured asset roots"),

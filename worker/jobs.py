@@ -94,6 +94,11 @@ class JobOptions(_Model):
         default="kinematic",
         description="kinematic: animated kinematic bodies; none: colliders only; ragdoll: "
         "also a ragdoll layer (dynamic bodies and joints)")
+    clip: str | None = Field(
+        default=None, min_length=1, max_length=1024,
+        description="The default clip by name (the stage's time range, the selected "
+        "animationClip variant, the colliders' time samples); default: the file's active "
+        "clip, else the clip with the most joint motion. An unknown name is CLIP_UNKNOWN")
 
 
 class JobRequest(_Model):

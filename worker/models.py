@@ -198,6 +198,12 @@ class ClipReport(_Model):
     fps: float
     frames: int
     prim_path: str = ""
+    default: bool = Field(False, description="The default clip: the stage's time range, the "
+                          "animationClip variant selected, the colliders' time samples")
+    static: bool | None = Field(None, description="No joint moves in the clip (CLIP_STATIC)")
+    motion: float | None = Field(None, description="Joint motion over the clip, in rig "
+                                 "heights (worker/core/clips.py); the most motion is the "
+                                 "default unless the file declares an active clip")
 
 
 class StageReport(_Model):
@@ -208,6 +214,8 @@ class StageReport(_Model):
     mesh_count: int
     vertex_count: int
     clips: list[ClipReport] = Field(default_factory=list)
+    default_clip: str | None = Field(None, description="Name of the default clip (listed first)")
+    default_clip_reason: str = Field("", description="Why it is the default (CLIP_DEFAULT)")
 
 
 class OutputReport(_Model):
@@ -226,6 +234,8 @@ class FitOptionsReport(_Model):
     min_vertices: int
     bake: bool
     physics: str
+    clip: str | None = Field(None, description="The default clip asked for (--clip / the job "
+                             "option clip); None: chosen automatically")
 
 
 class FitReport(_Model):

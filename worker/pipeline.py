@@ -28,6 +28,7 @@ from worker.issues import CapfitError, Issue, Severity, has_errors, issue
 
 if TYPE_CHECKING:
     from worker.core.autobones import AutoResult
+    from worker.core.clips import ClipChoice
     from worker.core.fitting import PartSpec
     from worker.core.qa import QAResult
     from worker.models import FitReport
@@ -56,14 +57,31 @@ def load_normalized(path: str | Path, limits: Limits | None = None) -> Rig:
     return normalize_unit_scale(load_rig(path, limits))
 
 
-def convert_file(input_path: str | Path, output: str | Path, limits: Limits | None = None
-                 ) -> ConvertResult:
-    """``capfit convert``: rig file -> standalone UsdSkel stage (written atomically)."""
+def convert_file(input_path: str | Path, output: str | Path, limits: Limits | None = None,
+                 clip: str | None = None) -> ConvertResult:
+    """``capfit convert``: rig file -> standalone UsdSkel stage (written atomically).
+
+    ``clip``: the default clip by name (default: :func:`worker.core.clips.choose_default_clip`).
+    """
     from worker.usd.skel import write_rig
 
     rig = load_normalized(input_path, limits)
+    rig, choice = with_default_clip(rig, clip)
     write_rig(rig, output, asset_name=Path(input_path).stem)
-    return ConvertResult(rig=rig, output=Path(output), issues=list(rig.notes))
+    return ConvertResult(rig=rig, output=Path(output),
+                         issues=[*rig.notes, *choice.issues(rig.source_path)])
+
+
+def with_default_clip(rig: Rig, requested: str | None = None) -> tuple[Rig, ClipChoice]:
+    """``rig`` with its default clip first (the writer, previews and GLB export take the
+    first clip as the default) and the choice (its ``issues()`` are the ``CLIP_`` notes).
+
+    Raises ``CLIP_UNKNOWN`` when ``requested`` names no clip of the rig.
+    """
+    from worker.core.clips import choose_default_clip, default_first
+
+    choice = choose_default_clip(rig, requested)
+    return replace(rig, animations=default_first(rig.animations, choice.index)), choice
 
 
 @dataclass
@@ -85,6 +103,9 @@ class FitRequest:
     asset_name: str | None = None
     previews: bool = True
     """Write PNG previews next to the report (front, side, animation contact sheet)."""
+    clip: str | None = None
+    """The default clip by name; None: :func:`worker.core.clips.choose_default_clip` picks it
+    (the file's active clip, else the one with the most joint motion)."""
 
 
 @dataclass
@@ -127,8 +148,9 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 
     progress("import", 0.0)
     rig = load_normalized(input_path, request.limits)
+    rig, clip_choice = with_default_clip(rig, request.clip)
     timings["import_s"] = time.perf_counter() - started
-    issues: list[Issue] = list(rig.notes)
+    issues: list[Issue] = [*rig.notes, *clip_choice.issues(str(input_path))]
 
     progress("profile", 0.3)
     mark = time.perf_counter()
@@ -189,7 +211,8 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
             timings["preview_s"] = time.perf_counter() - mark
         timings["total_s"] = time.perf_counter() - started
         report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
-                              profile_info, issues, timings, qa=qa_result, previews=previews)
+                              profile_info, issues, timings, qa=qa_result, previews=previews,
+                              clip_choice=clip_choice)
         (tmp / "report.json").write_text(report.model_dump_json(indent=2) + "\n")
         _replace_folder(tmp, destination)
     except CapfitError:
@@ -377,8 +400,8 @@ def validate_asset(root_layer: Path) -> list[Issue]:
 def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Path,
                  destination: Path, layers: AssetLayers, fits: list[CapsuleFit],
                  profile: ProfileInfo, issues: list[Issue], timings: dict[str, float],
-                 qa: QAResult | None = None, previews: dict[str, Path] | None = None
-                 ) -> FitReport:
+                 qa: QAResult | None = None, previews: dict[str, Path] | None = None,
+                 clip_choice: ClipChoice | None = None) -> FitReport:
     from worker.models import (
         ClipReport,
         ColliderReport,
@@ -420,9 +443,16 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
                       or any(spec.offset)),
             qa=collider_qa.get(fit.part)))
     prims = layers.prims
+    # rig.animations has the default clip first; clip_choice.clips are in file order.
+    from worker.core.clips import default_first
+
+    motions = default_first(list(clip_choice.clips), clip_choice.index) if clip_choice else []
     clips = [ClipReport(name=a.name, fps=a.fps, frames=a.frame_count,
-                        prim_path=str(prims.animations.get(a.name, "")) if prims else "")
-             for a in rig.animations]
+                        prim_path=str(prims.animations.get(a.name, "")) if prims else "",
+                        default=n == 0,
+                        static=motions[n].static if n < len(motions) else None,
+                        motion=motions[n].motion if n < len(motions) else None)
+             for n, a in enumerate(rig.animations)]
     rel = {k: str(v) for k, v in layers.baked_layers.items()}
     folder = destination
     return FitReport(
@@ -435,13 +465,15 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
         stage=StageReport(up_axis="Z" if rig.up_axis == "Z" else "Y", meters_per_unit=mpu,
                           height=rig.height(), joint_count=rig.skeleton.joint_count,
                           mesh_count=len(rig.meshes),
-                          vertex_count=sum(m.vertex_count for m in rig.meshes), clips=clips),
+                          vertex_count=sum(m.vertex_count for m in rig.meshes), clips=clips,
+                          default_clip=rig.animations[0].name if rig.animations else None,
+                          default_clip_reason=clip_choice.reason if clip_choice else ""),
         profile=ProfileReport(name=profile.name, path=profile.path,
                               character_type=profile.character_type, reason=profile.reason,
                               parts_requested=profile.parts_requested, parts_fitted=len(fits)),
         options=FitOptionsReport(max_influences=request.options.max_influences,
                                  min_vertices=request.options.min_vertices, bake=request.bake,
-                                 physics=request.physics),
+                                 physics=request.physics, clip=request.clip),
         colliders=colliders,
         issues=[IssueModel.of(i) for i in issues],
         outputs=OutputReport(

@@ -481,7 +481,8 @@ def _darker(colour: tuple[int, int, int], factor: float) -> tuple[int, int, int]
 
 
 def _sheet_clips(rig: Rig, qa: QAResult | None) -> list[int]:
-    """Clips for the contact sheet: those that QA issues name first, then file order."""
+    """Clips for the contact sheet: the default clip (the rig's first) in the first row, then
+    those that QA issues name most, then stage order."""
     named: dict[str, int] = {}
     if qa is not None:
         for item in qa.issues:
@@ -489,7 +490,7 @@ def _sheet_clips(rig: Rig, qa: QAResult | None) -> list[int]:
             if clip:
                 named[str(clip)] = named.get(str(clip), 0) + 1
     order = sorted(range(len(rig.animations)),
-                   key=lambda i: (-named.get(rig.animations[i].name, 0), i))
+                   key=lambda i: (i != 0, -named.get(rig.animations[i].name, 0), i))
     return sorted(order[:SHEET_ROWS])
 
 

@@ -51,6 +51,7 @@ def issues_markdown() -> str:
         "OVERRIDE": "Per-asset overrides",
         "FIT": "Capsule fitting",
         "USD": "Writing and validating the stage",
+        "CLIP": "The default clip",
         "JOB": "Queue, jobs and the check-in API",
         "QA": "Fit-quality checks",
     }

@@ -200,6 +200,10 @@ class Rig:
     source_path: str = ""
     source_format: str = ""
     source_app: str = ""
+    active_clip: str | None = None
+    """Name of the clip the file declares active (FBX ``ActiveAnimStackName``, USD's bound
+    ``skel:animationSource``); None when the format has no such notion or the file names none.
+    :func:`worker.core.clips.choose_default_clip` prefers it unless nothing moves in it."""
     notes: list[Issue] = field(default_factory=list)
     """Non-fatal findings of the importer (coded issues)."""
 

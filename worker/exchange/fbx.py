@@ -268,6 +268,86 @@ def _scan_ascii(data: bytes, deep: bool) -> _Problem | None:
     return None
 
 
+# -- the declared active animation stack (ufbx 0.0.5 reads only the Document's RootNode) ------
+
+_ASCII_ACTIVE_STACK = re.compile(
+    rb'P:\s*"ActiveAnimStackName"\s*,\s*"KString"\s*,\s*"[^"\n]*"\s*,\s*"[^"\n]*"\s*,'
+    rb'\s*"([^"\n]*)"')
+_ASCII_CURRENT_TAKE = re.compile(rb'^\s*Takes\s*:\s*\{\s*(?:;[^\n]*\s*)*Current\s*:\s*"([^"\n]*)"',
+                                 re.MULTILINE)
+
+
+def _declared_stack(data: bytes, kind: str) -> str | None:
+    """The animation stack the file declares active, or None.
+
+    FBX 7 files name it in ``Documents > Document > Properties70 > P "ActiveAnimStackName"``
+    (Mixamo writes ``mixamo.com`` beside a static ``Take 001``; Blender writes ""); FBX 6
+    files in ``Takes > Current``. The first non-empty of the two wins. Read from the bytes
+    because ufbx does not expose it; a malformed spot gives None (the scene already loaded).
+    """
+    try:
+        if kind == "ascii":
+            for pattern in (_ASCII_ACTIVE_STACK, _ASCII_CURRENT_TAKE):
+                match = pattern.search(data)
+                if match and match.group(1):
+                    return match.group(1).decode("utf-8", "replace")
+            return None
+        return _binary_declared_stack(data)
+    except (struct.error, IndexError, ValueError):
+        return None
+
+
+def _binary_declared_stack(data: bytes) -> str | None:
+    version = int.from_bytes(data[23:27], "little")
+    head = struct.Struct("<QQQB" if version >= 7500 else "<IIIB")
+
+    def records(pos: int, end: int) -> list[tuple[str, int, int, int, int]]:
+        """(name, properties start, property count, children start, record end) per record."""
+        out = []
+        while pos + head.size <= end:
+            rec_end, nprops, plen, nlen = head.unpack_from(data, pos)
+            if rec_end == 0 or rec_end <= pos or rec_end > end:
+                break
+            props = pos + head.size + nlen
+            out.append((data[pos + head.size:props].decode("latin-1"), props, nprops,
+                        props + plen, rec_end))
+            pos = rec_end
+        return out
+
+    def strings(pos: int, count: int) -> list[str]:
+        """The leading string properties of a record (stops at the first other type)."""
+        out = []
+        for _ in range(count):
+            if data[pos] != ord("S"):
+                break
+            length = int.from_bytes(data[pos + 1:pos + 5], "little")
+            out.append(data[pos + 5:pos + 5 + length].decode("utf-8", "replace"))
+            pos += 5 + length
+        return out
+
+    top = records(_HEADER_BYTES, len(data))
+    for name, _, _, children, end in top:
+        if name != "Documents":
+            continue
+        for doc, _, _, doc_children, doc_end in records(children, end):
+            if doc != "Document":
+                continue
+            for section, _, _, p_start, p_end in records(doc_children, doc_end):
+                if section != "Properties70":
+                    continue
+                for prop, start, count, _, _ in records(p_start, p_end):
+                    values = strings(start, count) if prop == "P" else []
+                    if len(values) >= 5 and values[0] == "ActiveAnimStackName" and values[4]:
+                        return values[4]
+    for name, _, _, children, end in top:
+        if name == "Takes":
+            for child, start, count, _, _ in records(children, end):
+                values = strings(start, count) if child == "Current" else []
+                if values and values[0]:
+                    return values[0]
+    return None
+
+
 def _diagnose(data: bytes, kind: str) -> _Problem | None:
     return _scan_binary(data, deep=True) if kind == "binary" else _scan_ascii(data, deep=True)
 
@@ -337,8 +417,12 @@ def load_fbx(path: Path, limits: Limits) -> Rig:
         raise
     except Exception as err:  # ufbx.UfbxError and anything else the bindings raise
         raise _load_error(err, path, data, kind, limits) from None
+    declared = _declared_stack(data, kind)
     del data
-    return _SceneReader(scene, file, limits).read()
+    rig = _SceneReader(scene, file, limits).read()
+    if declared is not None and any(a.name == declared for a in rig.animations):
+        rig.active_clip = declared
+    return rig
 
 
 @dataclass

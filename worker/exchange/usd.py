@@ -433,6 +433,7 @@ class _UsdReader(ReaderContext):
             source_path=self.file,
             source_format=self.path.suffix.lower().lstrip("."),
             source_app=self._source_app(),
+            active_clip=self.bound_clip,
             notes=self.notes,
         )
 
@@ -776,6 +777,7 @@ class _UsdReader(ReaderContext):
         from pxr import Usd, UsdSkel
 
         self.sample_budget = self.limits.max_animation_samples
+        self.bound_clip: str | None = None  # the file's active clip (Rig.active_clip)
         clips: list[Animation] = []
         sampled: set[str] = set()
         token_index = {t: i for i, t in enumerate(tokens)}
@@ -785,6 +787,7 @@ class _UsdReader(ReaderContext):
             clip = self._sample_clip(bound, anim_prim, new_index, token_index, use_skel_query=True)
             if clip is not None:
                 clips.append(clip)
+                self.bound_clip = clip.name
                 sampled.add(str(anim_prim.GetPath()))
                 self.note("IMPORT_NOTE", str(anim_prim.GetPath()),
                           detail=f"animation source {anim_prim.GetPath()}")

@@ -2,7 +2,11 @@
 
 ``<dir>/<asset>.usda`` is the root layer: stage metadata, default prim, and sublayers
 ``colliders.usda`` (stronger) over ``rig.usdc``, so pipelines can take the rig, the colliders
-or both. ``--bake`` adds ``baked/<clip>.usda`` per clip and sublayers the default clip's on top.
+or both. ``colliders.usda`` also time-samples every collider's transform over the default clip
+(the rig's first; :func:`worker.usd.colliders.author_baked_transforms`), so readers that ignore
+UsdSkel rigid bindings (Blender, physics engines driving kinematic bodies) see the colliders
+follow; UsdSkel-aware readers replace that transform by the skinned one, which is the same.
+``--bake`` adds ``baked/<clip>.usda`` per clip and sublayers the default clip's on top.
 ``--physics ragdoll`` adds ``ragdoll.usda`` (dynamic bodies and joints under
 ``<SkelRoot>/Ragdoll``, :mod:`worker.usd.ragdoll`), sublayered over ``colliders.usda``.
 The caller writes into a temporary folder and renames it into place.
@@ -71,11 +75,13 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     col_layer.subLayerPaths = [str(rig_path)]
     colliders = author_colliders(col_stage, rig, prims, fits, kinematic=kinematic)
     col_layer.subLayerPaths = []
+    stored = stored_animations(rig) if rig.animations and colliders else []
+    if stored:
+        author_baked_transforms(col_stage, rig.skeleton, prims, colliders, stored[0])
     export_atomically(col_layer, colliders_path)
 
     baked: dict[str, Path] = {}
-    if bake and rig.animations and colliders:
-        stored = stored_animations(rig)
+    if bake and stored:
         for index, (clip, clip_path) in enumerate(prims.animations.items()):
             path = folder / BAKED_FOLDER / f"{clip_path.name}.usda"
             stage, layer = _sublayer_stage(path.name, rig, prims)

@@ -8,11 +8,20 @@ Each collider is a plain ``UsdGeom.Capsule`` (physics importers we tried drop or
 - ``UsdPhysics.CollisionAPI``; by default a kinematic ``RigidBodyAPI`` (animated hit boxes);
 - ``UsdSkelBindingAPI`` with constant ``jointIndices = [head]``, ``jointWeights = [1]`` and
   ``geomBindTransform`` = the bind placement, so UsdSkel moves it rigidly with the joint;
+- time samples of that ``xformOp:transform`` over the default clip
+  (:func:`author_baked_transforms`, written by :func:`worker.usd.asset.write_asset`);
 - ``capfit:*`` attributes recording the part, joints and fit parameters;
 - ``FilteredPairsAPI`` between colliders whose parts share a joint (neighbours touch at rest).
 
-Physics engines read authored transforms only, so :func:`author_baked_transforms` can write
-time-sampled transforms of a clip for them.
+Two kinds of readers, one place. Readers that ignore UsdSkel rigid bindings of gprims (Blender
+5.0's USD import, physics engines driving kinematic bodies) read the authored transform only:
+its time samples move the capsule over the default clip, and its default value (the bind
+placement) is what a reader asking for the default time gets. UsdSkel-aware readers compute a
+rigidly bound prim's transform as ``geomBindTransform`` x the joint's skinning transform, in
+skeleton space, and *replace* the prim's own transform with it (``UsdSkel.BakeSkinning`` gives
+the same result whatever the authored samples are; the tests check it): no double transform,
+and both kinds of readers put the capsule at :func:`collider_world_transforms`. The samples
+cover the default clip only; another clip's come from its ``--bake`` layer.
 """
 
 from __future__ import annotations
@@ -139,8 +148,10 @@ def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrim
 
     ``stored`` is the clip as written (:func:`worker.core.precision.stored_animations`).
     Local opinions beat variant opinions in USD's strength order, so a baked clip cannot live
-    inside the clip variant (the bind placement in ``colliders.usda`` would shadow it); each
-    clip gets its own baked layer instead, and the root layer sublayers the default clip's.
+    inside the clip variant (the samples in ``colliders.usda`` would shadow it); the default
+    clip's samples live in ``colliders.usda`` itself, and ``--bake`` gives each clip its own
+    layer, of which the root layer sublayers the default clip's (stronger, the same values).
+    The attribute's default value, if authored in the edit target, is left as it is.
     """
     if not colliders:
         return
