@@ -156,6 +156,14 @@ class Reference:
         return out
 
 
+def ancestors(ref: Reference, node: int) -> list[int]:
+    chain = []
+    while node in ref.parent:
+        node = ref.parent[node]
+        chain.append(node)
+    return chain
+
+
 def trs_matrix(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
     """T @ R @ S written out (not tf.compose_trs), quaternion (x, y, z, w)."""
     x, y, z, w = np.asarray(r, dtype=np.float64) / np.linalg.norm(r)
@@ -250,7 +258,8 @@ def test_shared_rig_imports_with_manifest_counts(name: str) -> None:
         assert 24 <= anim.fps <= 120 and anim.frame_count >= 2
     assert all(m.face_vertex_counts.size > 0 for m in rig.meshes)
     assert len(set(rig.skeleton.names)) == rig.skeleton.joint_count
-    assert 0.5 < rig.height() < 200
+    # The assimp quad is 200 m across: its Armature matrix scales by 100 (Blender agrees).
+    assert 0.5 < rig.height() < 300
 
 
 @pytest.mark.shared
@@ -299,15 +308,30 @@ def test_accessors_match_pygltflib(name: str) -> None:
 @pytest.mark.shared
 @pytest.mark.parametrize("name", GLB_RIGS)
 def test_rig_matches_pygltflib_skin_data(name: str) -> None:
-    """Names, bind transforms (inverse IBMs), points and per-vertex influences vs pygltflib."""
+    """Names, bind transforms (inverse IBMs placed where the rest pose puts the skin's root),
+    points and per-vertex influences vs pygltflib."""
     path = shared_rig(name)
     rig = load_rig(path)
     ref = Reference(path)
     skel = rig.skeleton
+    world = ref.world()
+    anchors = {}
     for s, skin in enumerate(ref.g.skins):
-        for node, ibm in zip(skin.joints, ref.ibms(s), strict=True):
+        ibms = ref.ibms(s)
+        # The spec's skinning matrix world(root) @ IBM(root) of the root joints at rest (they
+        # agree in these files): the ancestors the IBMs leave out (CesiumMan's Z-up matrix, the
+        # quad's Armature at scale 100), identity where the IBMs include them.
+        roots = [k for k, n in enumerate(skin.joints)
+                 if not set(ancestors(ref, n)) & set(skin.joints)]
+        at_rest = [world[skin.joints[k]] @ ibms[k] for k in roots]
+        anchor = at_rest[0] if np.abs(at_rest[0] - np.eye(4)).max() > 1e-5 else np.eye(4)
+        size = max(1.0, float(np.abs(anchor).max()))
+        for m in at_rest:
+            np.testing.assert_allclose(m, anchor, atol=2e-5 * size)
+        anchors[s] = anchor
+        for node, ibm in zip(skin.joints, ibms, strict=True):
             j = skel.index(ref.joint_name(node))
-            np.testing.assert_allclose(skel.bind_world[j] @ ibm, np.eye(4), atol=1e-9)
+            np.testing.assert_allclose(skel.bind_world[j] @ ibm, anchor, atol=1e-9 * size)
     for m, node, attrs in match_meshes(rig, ref):
         mesh = rig.meshes[m]
         joints, weights = ref.influences(attrs)
@@ -322,15 +346,23 @@ def test_rig_matches_pygltflib_skin_data(name: str) -> None:
         for c in range(mesh.influences_per_vertex):
             np.add.at(dense_rig, (rows, mesh.joint_indices[:, c]), mesh.joint_weights[:, c])
         np.testing.assert_allclose(dense_rig, dense_ref, atol=1e-12)
-        np.testing.assert_array_equal(mesh.geom_bind, np.eye(4))
+        np.testing.assert_allclose(mesh.geom_bind, anchors[ref.g.nodes[node].skin], atol=1e-12)
 
 
 @pytest.mark.shared
-def test_bind_is_not_the_rest_pose_where_files_say_so() -> None:
-    """quad_skin's IBMs disagree with its node rest pose: the importer must follow the IBMs."""
-    rig = load_rig(shared_rig("quad_skin.glb"))
-    gap = np.abs(rig.skeleton.bind_world - rig.skeleton.rest_world()).max()
-    assert gap > 1.0
+def test_bind_pose_stands_under_the_ancestors_the_ibms_leave_out() -> None:
+    """quad_skin's IBMs are relative to its Armature node (matrix: scale 100, Z up -> Y up), so
+    ``inverse(IBM)`` alone is 100x off its rest pose; placed under the Armature, as the spec's
+    rest pose and Blender put it, bind and rest agree. (The synthetic file's skin 1 checks that
+    the bind follows the IBMs where they do differ from the rest pose.)"""
+    path = shared_rig("quad_skin.glb")
+    rig = load_rig(path)
+    ref = Reference(path)
+    skel = rig.skeleton
+    unplaced = np.array([np.linalg.inv(ibm) for ibm in ref.ibms(0)])
+    order = [skel.index(ref.joint_name(n)) for n in ref.g.skins[0].joints]
+    assert np.abs(skel.bind_world[order] - unplaced).max() > 50.0
+    assert np.abs(skel.bind_world - skel.rest_world()).max() < 1e-9 * 100
 
 
 def frames_to_check(count: int) -> list[int]:

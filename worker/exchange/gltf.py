@@ -12,13 +12,26 @@ What becomes of the file:
   node tree, in one :class:`~worker.core.rig.Skeleton` (several roots allowed). Names are the
   node names, ``joint_<node index>`` for unnamed nodes. Root joints' rest transforms include
   the world transform of their non-joint ancestors (Blender's ``Armature`` with scale 0.01).
-- **Bind transforms**: ``inverse(inverseBindMatrices)`` -- not the node rest pose, which
-  differs in many files. A joint listed by several skins keeps the first skin's bind; a later
-  skin whose bind matrices differ from the kept ones by one common transform gets that
-  transform as its meshes' ``geom_bind`` (exact); otherwise a warning says so.
+- **Bind transforms**: ``X @ inverse(inverseBindMatrices)`` -- from the IBMs, not the node rest
+  pose, which can differ. The IBMs map mesh space to joint space but do not say where the
+  bind pose stands in the scene: some files make them from the joints' world transforms
+  (Blender's exporter: mannequiny, Michelle; ``X`` is identity), others relative to the skeleton's parent,
+  leaving out the nodes above it (COLLADA2GLTF's Z-up -> Y-up ``matrix`` node in CesiumMan,
+  an ``Armature`` at -90 degrees X and scale 0.01 or 100). ``X`` is the spec's skinning matrix
+  ``world(r) @ IBM(r)`` of the skin's root joint ``r`` in the rest pose (every ancestor
+  included; the root with the most joints when there are several, with a note if they
+  disagree), which is how Blender's importer places the bind pose: the bind pose then stands
+  where the file's rest pose does, upright and at the file's size (a uniform scale there goes
+  to ``meters_per_unit`` in :func:`~worker.core.rig.normalize_unit_scale`). Any ``X`` skins
+  exactly as the spec does (``world(j, t) @ inverse(bind(j)) @ X == world(j, t) @ IBM(j)``);
+  ``X`` only decides where capsules are fitted and what ``Mesh.bind_points`` returns. A joint
+  listed by several skins keeps the first skin's bind; a later skin whose bind matrices differ
+  from the kept ones by one common transform gets that transform as its meshes' ``geom_bind``
+  (exact); otherwise a warning says so.
 - **Meshes**: each primitive of a skinned mesh node (primitives sharing one vertex buffer are
   merged) becomes a :class:`~worker.core.rig.Mesh` in the space the inverse bind matrices
-  expect, ``geom_bind`` identity (the glTF spec ignores the skinned node's own transform).
+  expect, ``geom_bind`` = the skin's ``X``; the skinned node's own transform and its ancestors
+  play no part (the glTF spec ignores them).
   All ``JOINTS_n`` / ``WEIGHTS_n`` sets are kept (non-zero influences first, columns that
   are zero everywhere dropped). An unskinned mesh under a joint is bound rigidly to the
   nearest joint with ``geom_bind = bind(joint) @ (joint -> node, rest pose)``, which is the
@@ -989,11 +1002,55 @@ class _RigBuilder:
                         "transform; it is used as the mesh bind transform"))
                 skin.geom_bind = geom
                 binds = geom @ binds
+            else:
+                # Where the bind pose stands: the IBMs map mesh space to joint space, but
+                # say nothing of the nodes above the skeleton (a Z-up -> Y-up matrix, an
+                # Armature at -90 degrees X and scale 0.01), which the file's rest pose
+                # includes. Anchored at a root joint, as Blender's importer does.
+                anchor = self._bind_anchor(skin)
+                skin.geom_bind = anchor
+                binds = anchor @ binds
             for k, node in enumerate(skin.joints):
                 if not has_bind[slot[node]]:
                     bind[slot[node]] = binds[k]
                     has_bind[slot[node]] = True
         return bind, has_bind
+
+    def _bind_anchor(self, skin: _Skin) -> FloatArray:
+        """(4, 4) mesh space -> scene at bind: ``world_rest(r) @ IBM(r)`` for a root joint ``r``.
+
+        This is the spec's skinning matrix of ``r`` in the file's rest pose (node TRS, every
+        ancestor included): where the skinned mesh stands when nothing is animated, and, for
+        every joint, when the rest pose is the bind pose. Blender's importer does the same
+        (``vnode.py``: the armature object at the world transform of the joints' common parent
+        node, the root bone at its rest translation and rotation -- Blender drops a root joint's
+        own scale --, the mesh skinned into that bind pose). With several roots, the one
+        with the most skin joints below it decides (a rest pose that strays from the bind pose
+        at one root then moves only that root's part, not the whole character).
+        """
+        position = {node: k for k, node in enumerate(skin.joints)}
+        size: dict[int, int] = {}  # skin index of each root -> skin joints at or below it
+        for node in skin.joints:
+            top = [a for a in (node, *self.ancestors(node)) if a in position][-1]
+            size[position[top]] = size.get(position[top], 0) + 1
+        # Most joints first; dict order (the skin's order of first appearance) breaks ties.
+        roots = sorted(size, key=lambda k: -size[k])
+        anchors = [(k, self.world[skin.joints[k]] @ skin.inverse_binds[k]) for k in roots]
+        usable = [(k, m) for k, m in anchors if abs(float(np.linalg.det(m[:3, :3]))) > 1e-12]
+        if not usable:  # roots hidden by zero scale in the rest pose: no placement to take
+            return np.eye(4)
+        chosen, anchor = usable[0]
+        anchor[3] = [0.0, 0.0, 0.0, 1.0]
+        scale = max(1.0, float(np.abs(anchor).max()))
+        if any(float(np.abs(m - anchor).max()) > 1e-4 * scale for _k, m in usable[1:]):
+            self.note("IMPORT_NOTE", pointer("skins", skin.index, "inverseBindMatrices"),
+                      detail=(f"the root joints of skin {skin.index} do not all stand at their "
+                              "bind pose in the rest pose; the bind pose is placed by root node "
+                              f"{skin.joints[chosen]}"))
+        if float(np.abs(anchor - np.eye(4)).max()) <= 1e-5:
+            # IBMs made from world transforms (Blender's exporter): float32 noise only.
+            return np.eye(4)
+        return anchor
 
     # -- meshes ---------------------------------------------------------------------------
 
