@@ -178,6 +178,16 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("QA_VOLUME_RATIO", W, "colliders have {ratio} times the mesh volume (expected {minimum}..{maximum})"),
     ("QA_FAILED", W, "fit QA could not run (the colliders are written): {detail}"),
     ("QA_PREVIEW_FAILED", W, "the preview pictures could not be drawn: {detail}"),
+    ("QA_ORIENTATION", W,
+     "the character seems to lie {how}: its spine ({hips} -> {chest}) is {tilt} degrees from "
+     "the up axis {up} and no leg runs down (up extent {up_extent} m, horizontal "
+     "{horizontal} m); wrong up axis or a lost node rotation?"),
+    ("QA_UNUSUAL_SIZE", I,
+     "the character measures {size} m along its largest extent ({height} m along the up axis "
+     "{up}); expected {minimum}..{maximum} m: wrong units or scale?"),
+    ("QA_CAPSULE_OVERSIZE", W,
+     "part '{part}': capsule radius {radius} m is {share} of the body's largest extent "
+     "{extent} m (maximum {maximum})"),
     ("QA_VOLUME_ESTIMATED", I,
      "mesh volume estimated on a voxel grid (pitch {pitch} m): {why}"),
 )

@@ -47,6 +47,18 @@ single closed, consistently wound mesh; otherwise a
 capsules on the same grid (the plain sum of capsule volumes, overlaps counted twice, is
 reported too), and per capsule the share of its volume outside the mesh solid.
 
+**Plausibility** (:func:`plausibility`). The body is the bind-pose mesh; its extents are
+along the rig axes, in metres (``meters_per_unit`` applied). *Size*: its largest extent.
+*Spine*: on the tree of deforming joints (those with a skin weight; each hangs under its
+nearest deforming ancestor), the *hips* are the first joint with three or more children
+(legs and spine, tail for animals), the spine runs from the hips through the child with
+the largest subtree down to the next joint with three or more children (the chest:
+neck and arms) or a leaf; the other children of the hips are *limbs*, each ending at its
+joint farthest from the hips. A skeleton without such a joint (a chain, a grid of roots)
+has no spine and its orientation is not judged. The character *lies* when its spine tilts
+``spine_tilt_min`` or more from the up axis and no limb runs down (a standing quadruped's
+spine is horizontal too, but its legs point down), or when the spine points down.
+
 **Blame.** An overlap issue names both colliders, but counts (for the per-collider severity
 and the preview colour) against the larger one -- a capsule swallowing a non-adjacent
 neighbour is usually the one that is too fat -- or both when their radii are within 5 %. An
@@ -123,13 +135,27 @@ class QAThresholds:
     """Animation samples per clip (at most)."""
     max_frames: float = 120
     """Animation samples over all clips (at most)."""
+    spine_tilt_min: float = 60
+    """QA_ORIENTATION: degrees between the spine and the up axis from which the spine counts
+    as horizontal (upright humanoids measure 0-7 degrees, the standing Fox 68: see
+    :func:`plausibility`) ..."""
+    limb_down_tilt_max: float = 45
+    """... unless a limb of the hips runs down: within this many degrees of -up (legs
+    measure 5-15 degrees on the shared rigs, the Fox's included)."""
+    size_min_m: float = 0.05
+    """QA_UNUSUAL_SIZE below this largest extent of the body, in metres ..."""
+    size_max_m: float = 20
+    """... or above this (a 184 m character: wrong units)."""
+    capsule_radius_fraction_max: float = 0.25
+    """QA_CAPSULE_OVERSIZE when a capsule's radius exceeds this share of the body's largest
+    extent (median fits on the shared rigs stay under 0.12)."""
 
 
 THRESHOLD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(QAThresholds))
 PART_THRESHOLDS: tuple[str, ...] = (
     "inside_fraction_min", "outside_p90_rel_max", "miss_inside_fraction_max",
     "miss_outside_p50_rel_min", "overlap_rel_max", "animation_outside_growth_max",
-    "animation_overlap_rel_max", "capsule_outside_mesh_max")
+    "animation_overlap_rel_max", "capsule_outside_mesh_max", "capsule_radius_fraction_max")
 """Thresholds that may be set per part (``# qa.<Part>.<name>: value``)."""
 
 _QA_KEY = re.compile(r"^(?:(?P<part>[^.\s]+)\.)?(?P<name>[a-z0-9_]+)$")
@@ -832,6 +858,169 @@ def mesh_volume(rig: Rig) -> MeshVolume:
 
 
 # --------------------------------------------------------------------------------------------
+# Plausibility: size, orientation, capsule size against the body
+# --------------------------------------------------------------------------------------------
+
+_AXES = {"X": 0, "Y": 1, "Z": 2}
+
+
+@dataclass
+class Spine:
+    """The skeleton's spine and limbs (see the module docstring), bind pose."""
+
+    hips: int
+    chest: int
+    """Joint indices (``chest`` is a leaf for a spine without a second branching)."""
+    tilt: float
+    """Degrees between the hips -> chest direction and the up axis (0 upright, 90
+    horizontal, 180 upside down)."""
+    limb_tilts: list[float]
+    """Per limb of the hips, degrees between hips -> its farthest joint and -up (0: it
+    runs straight down)."""
+
+
+@dataclass
+class Plausibility:
+    """Whole-character figures of :func:`plausibility` (metres)."""
+
+    extents: tuple[float, float, float]
+    """Bind-pose mesh extent along the rig's X, Y, Z."""
+    up_axis: str
+    spine: Spine | None
+    lying: bool
+
+    @property
+    def size(self) -> float:
+        return max(self.extents)
+
+    @property
+    def up_extent(self) -> float:
+        return self.extents[_AXES[self.up_axis]]
+
+    @property
+    def horizontal_extent(self) -> float:
+        return max(e for a, e in enumerate(self.extents) if a != _AXES[self.up_axis])
+
+
+def deforming_tree(rig: Rig) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+    """The joints with a skin weight, each under its nearest deforming ancestor.
+
+    Returns
+    -------
+    deforming : (j,) bool
+    parent : (j,) int64
+        Nearest deforming ancestor, ``-1`` for none (also for non-deforming joints).
+    """
+    skel = rig.skeleton
+    deforming = np.zeros(skel.joint_count, dtype=bool)
+    for mesh in rig.meshes:
+        live = mesh.fitting_weights() > 0
+        deforming[np.unique(mesh.joint_indices[live])] = True
+    parent = np.full(skel.joint_count, -1, dtype=np.int64)
+    for j in range(skel.joint_count):  # parents first: a parent's answer is known
+        p = int(skel.parents[j])
+        while p >= 0 and not deforming[p]:
+            p = int(skel.parents[p])
+        parent[j] = p if deforming[j] else -1
+    return deforming, parent
+
+
+def _tilt(direction: NDArray[np.float64], axis: NDArray[np.float64]) -> float:
+    """Degrees between ``direction`` and the unit ``axis``."""
+    norm = float(np.linalg.norm(direction))
+    if norm <= 0:
+        return float("nan")
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(direction @ axis) / norm))))
+
+
+def find_spine(rig: Rig) -> Spine | None:
+    """Hips, chest and limb directions of the deforming skeleton, or ``None`` when no
+    deforming joint has three children (see the module docstring)."""
+    skel = rig.skeleton
+    deforming, parent = deforming_tree(rig)
+    kids: list[list[int]] = [[] for _ in range(skel.joint_count)]
+    for child in np.flatnonzero(parent >= 0).tolist():
+        kids[int(parent[child])].append(child)
+    hips = next((j for j in range(skel.joint_count) if deforming[j] and len(kids[j]) >= 3), None)
+    if hips is None:
+        return None
+    size = np.zeros(skel.joint_count, dtype=np.int64)
+    for j in range(skel.joint_count - 1, -1, -1):  # children first
+        size[j] = 1 + sum(int(size[c]) for c in kids[j])
+    pos = skel.bind_positions()
+    up = np.eye(3)[_AXES[rig.up_axis]]
+    first = max(kids[hips], key=lambda c: int(size[c]))  # ties: the first child
+    chest = first
+    while len(kids[chest]) in (1, 2):
+        chest = max(kids[chest], key=lambda c: int(size[c]))
+    tilt = _tilt(pos[chest] - pos[hips], up)
+    limb_tilts = []
+    for c in kids[hips]:
+        if c == first:
+            continue
+        stack, members = [c], []
+        while stack:
+            k = stack.pop()
+            members.append(k)
+            stack.extend(kids[k])
+        far = max(members, key=lambda k: float(np.linalg.norm(pos[k] - pos[hips])))
+        limb_tilts.append(_tilt(pos[far] - pos[hips], -up))
+    if math.isnan(tilt):
+        return None
+    return Spine(hips, chest, tilt, [t for t in limb_tilts if not math.isnan(t)])
+
+
+def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings
+                 ) -> tuple[Plausibility | None, list[tuple[Issue, str | None]]]:
+    """Size, orientation and capsule-size checks of a fitted character.
+
+    Returns
+    -------
+    figures : Plausibility or None
+        ``None`` for a rig without mesh points.
+    issues : list of (Issue, part or None)
+        ``QA_UNUSUAL_SIZE`` (info), ``QA_ORIENTATION`` (warning), ``QA_CAPSULE_OVERSIZE``
+        (warning, with the part it counts against).
+    """
+    base = cfg.base
+    pts = rig.bind_points()
+    if len(pts) == 0:
+        return None, []
+    mpu = rig.meters_per_unit
+    ext = np.ptp(pts, axis=0)
+    extents = (float(ext[0] * mpu), float(ext[1] * mpu), float(ext[2] * mpu))
+    spine = find_spine(rig)
+    figures = Plausibility(extents, rig.up_axis, spine, False)
+    out: list[tuple[Issue, str | None]] = []
+    if not base.size_min_m <= figures.size <= base.size_max_m:
+        out.append((issue("QA_UNUSUAL_SIZE", "", size=f"{figures.size:.4g}",
+                          height=f"{figures.up_extent:.4g}", up=rig.up_axis,
+                          minimum=f"{base.size_min_m:g}", maximum=f"{base.size_max_m:g}"), None))
+    if spine is not None:
+        down = any(t <= base.limb_down_tilt_max for t in spine.limb_tilts)
+        flat = spine.tilt >= base.spine_tilt_min and not down and \
+            figures.up_extent < figures.horizontal_extent
+        upside_down = spine.tilt > 180 - base.spine_tilt_min
+        figures.lying = flat or upside_down
+        if figures.lying:
+            names = rig.skeleton.names
+            out.append((issue(
+                "QA_ORIENTATION", f"joint {names[spine.hips]}, joint {names[spine.chest]}",
+                how="upside down" if upside_down else "on its side or back",
+                hips=names[spine.hips], chest=names[spine.chest], tilt=f"{spine.tilt:.0f}",
+                up=rig.up_axis, up_extent=f"{figures.up_extent:.3g}",
+                horizontal=f"{figures.horizontal_extent:.3g}"), None))
+    size = max(float(ext.max()), 1e-300)
+    for f in fits:
+        limit = cfg.of(f.part).capsule_radius_fraction_max
+        if f.radius > limit * size:
+            out.append((issue("QA_CAPSULE_OVERSIZE", f"part {f.part}", part=f.part,
+                              radius=f"{f.radius * mpu:.3g}", share=f"{f.radius / size:.0%}",
+                              extent=f"{size * mpu:.3g}", maximum=f"{limit:.0%}"), f.part))
+    return figures, out
+
+
+# --------------------------------------------------------------------------------------------
 # Results
 # --------------------------------------------------------------------------------------------
 
@@ -957,6 +1146,8 @@ class QAResult:
     missing: list[MissingPart]
     volume: VolumeQA | None
     issues: list[Issue]
+    plausibility: Plausibility | None = None
+    """Size, orientation and spine of the character (:func:`plausibility`)."""
 
     @property
     def severities(self) -> dict[str, SeverityName]:
@@ -1203,6 +1394,11 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
             add(issue("QA_VOLUME_RATIO", "", ratio=f"{vol.ratio:.2f}",
                       minimum=f"{base.volume_ratio_min:g}", maximum=f"{base.volume_ratio_max:g}"))
 
+    # --- plausibility: size, orientation, capsules against the body ------------------------
+    figures, found = plausibility(rig, fits, cfg)
+    for item, blamed in found:
+        add(item, *([blamed] if blamed else []))
+
     # An asymmetric pair counts against the side that has other findings (its own problem
     # explains the difference), against both when neither or both have.
     for item, left, right in asymmetric:
@@ -1217,7 +1413,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
         pq.severity = _severity_name(worst_sev)
         pq.codes = list(dict.fromkeys(i.code for i in concerns.get(pq.part, [])
                                       if i.severity is not Severity.INFO))
-    return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues)
+    return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues, figures)
 
 
 def _blamed(a: str, b: str, radius_a: float, radius_b: float) -> tuple[str, ...]:
