@@ -155,7 +155,10 @@ class Case:
     an int puts the mesh node under that ``skeleton_above`` node, a list gives it its own branch
     of ancestors at the scene root. ``ibms``: ``"parent"`` (relative to the skeleton's parent:
     the ancestors excluded) or ``"world"`` (the ancestors included). ``animate``: index into
-    ``skeleton_above`` of an ancestor whose translation the clip animates.
+    ``skeleton_above`` of an ancestor whose translation the clip animates. ``skeleton_hint``:
+    write ``skin.skeleton`` (default: with ``"parent"`` IBMs, as COLLADA2GLTF does).
+    ``on_root``: put the one TRS ``skeleton_above`` node's transform on the root joint itself
+    instead of on an ancestor.
     """
 
     name: str
@@ -166,6 +169,8 @@ class Case:
     animate: int | None = None
     meters_per_unit: float = 1.0
     """What capfit's stage should say (a uniform ancestor scale goes there)."""
+    skeleton_hint: bool | None = None
+    on_root: bool = False
 
 
 CASES = [
@@ -191,7 +196,15 @@ CASES = [
          animate=1, meters_per_unit=0.01),
 ]
 ALL = [Case(c.name + "_" + ibms, c.skeleton_above, c.mesh_above, c.mesh_node, ibms, c.animate,
-            c.meters_per_unit) for c in CASES for ibms in ("parent", "world")]
+            c.meters_per_unit) for c in CASES for ibms in ("parent", "world")] + [
+    # Two layouts where Blender's importer departs from the spec (measured with bpy 5.0.1):
+    # world IBMs plus skin.skeleton make it take the IBMs as relative to the Armature and lay
+    # the character down; a root joint's own scale is dropped from Blender's bind pose (1.8 cm).
+    Case("armature_cm_world_skeleton_hint", CASES[1].skeleton_above, 0, ibms="world",
+         animate=0, meters_per_unit=0.01, skeleton_hint=True),
+    Case("root_joint_x100", CASES[2].skeleton_above, [], ibms="world", meters_per_unit=100.0,
+         on_root=True),
+]
 
 
 def column() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -263,8 +276,9 @@ def build_case(case: Case) -> tuple[dict[str, Any], bytes]:
     above = np.eye(4)
     above_nodes = []
     for node in case.skeleton_above:
-        parent = add(node, parent)
-        above_nodes.append(parent)
+        if not case.on_root:
+            parent = add(node, parent)
+            above_nodes.append(parent)
         above = above @ node_local(node)
     inv_above = np.linalg.inv(above)
     # Joints are plain translations in content space (as exporters write them), at the
@@ -274,7 +288,11 @@ def build_case(case: Case) -> tuple[dict[str, Any], bytes]:
     joint_nodes = []
     for k, name in enumerate(JOINT_NAMES):
         offset = content_joints[k] - (content_joints[k - 1] if k else 0.0)
-        parent = add({"name": name, "translation": offset.tolist()}, parent)
+        joint: dict[str, Any] = {"name": name, "translation": offset.tolist()}
+        if k == 0 and case.on_root:  # A @ T(c) = T(A c) R S for one TRS node with uniform S
+            (only,) = case.skeleton_above
+            joint = dict(only, name=name, translation=(above @ [*offset, 1.0])[:3].tolist())
+        parent = add(joint, parent)
         joint_nodes.append(parent)
     # The rigid hat under the head joint: its node carries the offset, its points the shape.
     lin_inv = inv_above[:3, :3]
@@ -302,7 +320,7 @@ def build_case(case: Case) -> tuple[dict[str, Any], bytes]:
     skin: dict[str, Any] = {"joints": joint_nodes,
                             "inverseBindMatrices": accessor(
                                 ibms.transpose(0, 2, 1).reshape(-1, 16), 5126, "MAT4")}
-    if case.ibms == "parent":
+    if case.skeleton_hint if case.skeleton_hint is not None else case.ibms == "parent":
         skin["skeleton"] = joint_nodes[0]  # COLLADA2GLTF writes it; Blender's exporter not
     mesh_parent: int | None
     if isinstance(case.mesh_above, int):
