@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_rig
 from pxr import Sdf, Usd, UsdSkel
 
-from conftest import shared_rig
 from worker.core import transforms as tf
 from worker.core.clips import STATIC_TOLERANCE, choose_default_clip, clip_motion
 from worker.core.rig import Animation, Rig
@@ -226,7 +226,7 @@ def test_clip_option_chooses_another_clip(glb_static_first: Path, tmp_path: Path
     # --bake keeps its meaning: one layer per clip, the default clip's sublayered on top.
     assert sorted(report["outputs"]["baked_layers"]) == ["Take 001", "Wave"]
     layer = Sdf.Layer.FindOrOpen(str(root))
-    assert list(layer.subLayerPaths)[0] == "./baked/Take_001.usda"
+    assert layer.subLayerPaths[0] == "./baked/Take_001.usda"
 
 
 def test_unknown_clip_is_coded_and_writes_nothing(glb_static_first: Path, tmp_path: Path
