@@ -141,14 +141,15 @@ class QAThresholds:
     :func:`plausibility`) ..."""
     limb_down_tilt_max: float = 45
     """... unless a limb of the hips runs down: within this many degrees of -up (legs
-    measure 5-15 degrees on the shared rigs, the Fox's included)."""
+    measure 7-16 degrees on the shared rigs, the Fox's included)."""
     size_min_m: float = 0.05
     """QA_UNUSUAL_SIZE below this largest extent of the body, in metres ..."""
     size_max_m: float = 20
     """... or above this (a 184 m character: wrong units)."""
     capsule_radius_fraction_max: float = 0.25
     """QA_CAPSULE_OVERSIZE when a capsule's radius exceeds this share of the body's largest
-    extent (median fits on the shared rigs stay under 0.12)."""
+    extent (the shared characters' largest capsules measure 0.08-0.17 of it; Michelle's
+    0.47 m thighs, 0.28, are too fat; flat test grids exceed it by nature)."""
 
 
 THRESHOLD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(QAThresholds))

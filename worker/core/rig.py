@@ -418,13 +418,12 @@ def _bind_unweighted(mesh: Mesh, idx: IntArray, wts: FloatArray, zero: NDArray[n
 
     Returns
     -------
-    indices, weights : (n, max(k, 1))
+    indices, weights : (n, k)
+        ``k >= 1``: a mesh without influence columns has no weighted vertex, which
+        :func:`validate_rig` rejects before.
     chosen : (z,) int32
         The joint of every ``zero`` row.
     """
-    if idx.shape[1] == 0:
-        idx = np.zeros((len(idx), 1), dtype=np.int32)
-        wts = np.zeros((len(wts), 1))
     if mesh.parent_joint is not None and 0 <= mesh.parent_joint < skel.joint_count:
         chosen = np.full(int(zero.sum()), mesh.parent_joint, dtype=np.int32)
     else:
