@@ -95,7 +95,7 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
 def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
                  reason: str) -> dict[str, Any]:
     """Keep the message in ``capfit:dead`` and acknowledge it (it is not requeued)."""
-    body = json.dumps({"id": task.request.id, "task": task.request.name, "args": args,
+    body = json.dumps({"id": task.request.id, "task": task.name, "args": args,
                        "kwargs": kwargs}, default=repr)
     try:
         jobs.dead_letter(store, body, reason)
