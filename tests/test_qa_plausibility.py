@@ -183,6 +183,12 @@ def test_the_findings_reach_report_json(tmp_path: Path) -> None:
     assert found["QA_CAPSULE_OVERSIZE"]["pointer"] == "part Spine"
     assert result.qa is not None and result.qa.plausibility is not None
     assert result.qa.plausibility.size == pytest.approx(180, rel=0.02)
+    body = report["qa"]["body"]
+    assert body["lying"] is True and body["up_axis"] == "Y"
+    assert body["size_m"] == pytest.approx(180, rel=0.02)
+    assert body["spine"]["hips"] == "mixamorig:Hips" and body["spine"]["chest"] == "mixamorig:Spine2"
+    assert body["spine"]["tilt_deg"] == pytest.approx(90, abs=1e-3)
+    assert report["qa"]["thresholds"]["size_max_m"] == 20
 
 
 @pytest.mark.parametrize("name", ["mixamo_ybot.fbx", "Fox.glb", "quaternius_Stegosaurus.fbx",

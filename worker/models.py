@@ -133,6 +133,28 @@ class VolumeQA(_Model):
     open_meshes: list[str] = Field(default_factory=list)
 
 
+class SpineQA(_Model):
+    hips: str = Field(description="Joint where the spine starts: the first deforming joint "
+                                  "with three or more deforming children")
+    chest: str = Field(description="Joint where it ends: the next such joint (or a leaf)")
+    tilt_deg: float = Field(description="Angle between hips -> chest and the up axis "
+                                        "(0 upright, 90 horizontal, 180 upside down)")
+    limb_tilts_deg: list[float] = Field(
+        default_factory=list, description="Per other child of the hips: angle between hips -> "
+                                          "its farthest joint and the downward axis")
+
+
+class BodyQA(_Model):
+    """Plausibility figures of the character (QA_UNUSUAL_SIZE, QA_ORIENTATION)."""
+
+    extents_m: list[float] = Field(description="Bind-pose mesh extent along the rig's X, Y, Z")
+    size_m: float = Field(description="The largest extent")
+    up_axis: str
+    spine: SpineQA | None = Field(None, description="None: no joint with three children "
+                                                    "(a chain, a grid): orientation not judged")
+    lying: bool = Field(description="QA_ORIENTATION was raised")
+
+
 class QAReport(_Model):
     """Top-level QA block (``qa``): per clip, symmetry, missing parts, volume, severities."""
 
@@ -149,6 +171,7 @@ class QAReport(_Model):
     symmetry: list[SymmetryQA] = Field(default_factory=list)
     missing_parts: list[MissingPartQA] = Field(default_factory=list)
     volume: VolumeQA | None = None
+    body: BodyQA | None = None
 
 
 class ColliderReport(_Model):

@@ -6,6 +6,7 @@ from dataclasses import asdict
 
 from worker.core.qa import ClipPart, Outside, Overlap, PartQA, QAResult
 from worker.models import (
+    BodyQA,
     ClipColliderQA,
     ClipQA,
     ColliderQA,
@@ -14,6 +15,7 @@ from worker.models import (
     OutsideQA,
     OverlapQA,
     QAReport,
+    SpineQA,
     SymmetryQA,
     VolumeQA,
 )
@@ -72,6 +74,14 @@ def qa_report_model(result: QAResult, mpu: float) -> QAReport:
                           ratio=v.ratio, method=v.mesh.method,
                           voxel_pitch_m=v.mesh.pitch * mpu if v.mesh.method == "voxel" else None,
                           open_meshes=v.mesh.open_meshes)
+    body = None
+    if result.plausibility is not None:
+        b = result.plausibility
+        sp = b.spine
+        body = BodyQA(extents_m=list(b.extents), size_m=b.size, up_axis=b.up_axis, lying=b.lying,
+                      spine=None if sp is None else SpineQA(
+                          hips=sp.hips_name, chest=sp.chest_name, tilt_deg=sp.tilt,
+                          limb_tilts_deg=sp.limb_tilts))
     return QAReport(
         severity=result.severity, severities=result.severities,
         thresholds={k: float(v) for k, v in base.items()}, part_thresholds=part_limits,
@@ -80,4 +90,4 @@ def qa_report_model(result: QAResult, mpu: float) -> QAReport:
                              length_ratio=s.length_ratio) for s in result.symmetry],
         missing_parts=[MissingPartQA(part=m.part, reason=m.reason, required=m.required)
                        for m in result.missing],
-        volume=volume)
+        volume=volume, body=body)

@@ -878,6 +878,8 @@ class Spine:
     limb_tilts: list[float]
     """Per limb of the hips, degrees between hips -> its farthest joint and -up (0: it
     runs straight down)."""
+    hips_name: str = ""
+    chest_name: str = ""
 
 
 @dataclass
@@ -968,7 +970,8 @@ def find_spine(rig: Rig) -> Spine | None:
         limb_tilts.append(_tilt(pos[far] - pos[hips], -up))
     if math.isnan(tilt):
         return None
-    return Spine(hips, chest, tilt, [t for t in limb_tilts if not math.isnan(t)])
+    return Spine(hips, chest, tilt, [t for t in limb_tilts if not math.isnan(t)],
+                 skel.names[hips], skel.names[chest])
 
 
 def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings
