@@ -98,6 +98,7 @@ def setup(venv: Path = VENV) -> None:
                            "print(m.version('bpy'))"], capture_output=True, text=True)
     if have.returncode == 0 and have.stdout.strip() == REQUIREMENTS[0].split("==")[1]:
         return
+    print(f"installing {' '.join(REQUIREMENTS)} into {venv} (about 375 MB)", file=sys.stderr)
     subprocess.run([str(venv_python(venv)), "-m", "pip", "install", "-q", *REQUIREMENTS],
                    check=True)
 

@@ -27,6 +27,17 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; 
     $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
     >/dev/null 2>&1 || echo "warning: could not install chromium: the dashboard tests skip" >&2
 fi
+# Blender 5.0.1 as a Python module (PyPI bpy, CPython 3.11, about 375 MB) in its own venv, the
+# independent reader of tests/test_blender_peer.py: created (or completed) when bpy is missing
+# from .venv-blender; a no-op when it is there. In CI (CI=true) those tests must not skip, so a
+# failed set-up stops here; elsewhere they skip and say how to set it up.
+if ! "$VENV/bin/python" bench/blender_peer.py --setup; then
+  if [ "${CI:-}" = "true" ]; then
+    echo "error: could not set up .venv-blender (bpy 5.0.1): the Blender peer tests cannot run" >&2
+    exit 1
+  fi
+  echo "warning: could not set up .venv-blender: the Blender peer tests skip" >&2
+fi
 "$VENV/bin/ruff" check worker tests bench
 "$VENV/bin/mypy"
 
