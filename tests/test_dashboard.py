@@ -85,7 +85,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         flush_db(url)
         env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
                "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-dashboard"}
+               "CAPFIT_QUEUE": "q-dashboard",
+               # The page is tested before a token is saved; token-gated files (the default):
+               # tests/test_security_api.py.
+               "CAPFIT_READ_TOKEN_REQUIRED": "0"}
         for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
             env.pop(key, None)
         worker = Worker(env, "qaw", root / "logs" / "worker.log").start()

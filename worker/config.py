@@ -6,6 +6,9 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_BROKER_URL``       Celery broker (default ``redis://127.0.0.1:6379/0``)
 ``CAPFIT_RESULT_BACKEND``   Celery result backend *and* the job store (default: the broker URL)
 ``CAPFIT_API_TOKEN``        bearer token required for every write to the API
+``CAPFIT_READ_TOKEN_REQUIRED`` ``1``/``0``: the fitted asset's files (``/qa/files/...``: layers,
+                            report, previews, GLB, zip) need the token too (default: on for
+                            ``capfit serve``, off with ``--insecure-dev``)
 ``CAPFIT_API_URL``          where ``capfit submit`` / ``capfit watch`` reach the API (optional)
 ``CAPFIT_ASSET_ROOTS``      ``:``-separated folders that job inputs may come from
 ``CAPFIT_OUTPUT_ROOT``      where asset folders are written (default ``./capfit-out``)
@@ -55,6 +58,7 @@ ENV_VARS = (
     "CAPFIT_BROKER_URL",
     "CAPFIT_RESULT_BACKEND",
     "CAPFIT_API_TOKEN",
+    "CAPFIT_READ_TOKEN_REQUIRED",
     "CAPFIT_API_URL",
     "CAPFIT_ASSET_ROOTS",
     "CAPFIT_OUTPUT_ROOT",
@@ -87,6 +91,9 @@ class Settings:
     broker_url: str = DEFAULT_BROKER_URL
     result_backend: str = DEFAULT_BROKER_URL
     api_token: str | None = None
+    read_token_required: bool | None = None
+    """Whether reads of asset files need the token; None: the server decides (on unless
+    ``--insecure-dev``)."""
     api_url: str | None = None
     asset_roots: tuple[Path, ...] = ()
     output_root: Path = field(default_factory=lambda: Path("capfit-out").resolve())
@@ -155,6 +162,17 @@ def _number(env: Mapping[str, str], name: str, default: float) -> float:
         raise CapfitError("JOB_CONFIG", detail=f"{name}={raw!r} is not a number") from None
 
 
+def _flag(env: Mapping[str, str], name: str) -> bool | None:
+    raw = env.get(name, "").strip().lower()
+    if not raw:
+        return None
+    if raw in ("1", "true", "yes", "on"):
+        return True
+    if raw in ("0", "false", "no", "off"):
+        return False
+    raise CapfitError("JOB_CONFIG", detail=f"{name}={raw!r} is not 1/0, true/false, yes/no or on/off")
+
+
 def _roots(raw: str) -> tuple[Path, ...]:
     return tuple(Path(p).expanduser().resolve() for p in raw.split(":") if p.strip())
 
@@ -213,6 +231,7 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         broker_url=broker,
         result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
         api_token=env.get("CAPFIT_API_TOKEN", "").strip() or None,
+        read_token_required=_flag(env, "CAPFIT_READ_TOKEN_REQUIRED"),
         api_url=env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None,
         asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
         output_root=output_root,

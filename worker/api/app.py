@@ -14,6 +14,7 @@ import hmac
 import json
 import logging
 import os
+import urllib.parse
 import uuid
 from pathlib import Path
 from typing import Annotated, Any
@@ -135,6 +136,27 @@ def require_token(
         raise CapfitError("JOB_UNAUTHORIZED")
 
 
+READ_COOKIE = "capfit_token"
+"""Cookie the dashboard sets (path ``/qa/files``, ``SameSite=Strict``) so that ``<img>`` and
+download links, which cannot send a header, carry the token to the asset files."""
+
+
+def require_read_token(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """Reads of asset files need the token when ``CAPFIT_READ_TOKEN_REQUIRED`` is on: the
+    bearer header or the dashboard's cookie (a cookie is not accepted for writes, so it adds
+    no cross-site write)."""
+    if not request.app.state.read_token_required:
+        return
+    expected = request.app.state.settings.api_token or ""
+    given = credentials.credentials if credentials is not None else \
+        urllib.parse.unquote(request.cookies.get(READ_COOKIE, ""))  # the page encodes it
+    if not expected or not hmac.compare_digest(given.encode(), expected.encode()):
+        raise CapfitError("JOB_UNAUTHORIZED")
+
+
 def create_app(settings: Settings | None = None, insecure: bool = False) -> FastAPI:
     """Build the API for ``settings`` (default: from the environment).
 
@@ -169,6 +191,12 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
     app.state.settings = settings
     app.state.store = store
     app.state.insecure = insecure
+    # The fitted asset's files are the asset itself: by default only token holders read them.
+    read_token = settings.read_token_required
+    app.state.read_token_required = (not insecure) if read_token is None else read_token
+    if app.state.read_token_required and not settings.api_token:
+        raise CapfitError("JOB_CONFIG", detail="CAPFIT_READ_TOKEN_REQUIRED is on but "
+                          "CAPFIT_API_TOKEN is not set")
     app.add_middleware(BodyLimit, upload_limit=settings.max_upload_bytes)
 
     write_access = [Depends(require_token)]

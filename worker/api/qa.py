@@ -12,7 +12,11 @@ Pages (static files of ``worker/qa_web``, no build step):
 
 JSON: ``GET /qa/api/assets``, ``GET /qa/api/assets/<asset>``, ``POST
 /qa/api/jobs/<id>/review`` (bearer token, like every write; :mod:`worker.review` records the
-decision in the colliders layer and the job record). Reads are open, as the rest of the API's.
+decision in the colliders layer and the job record). The JSON reads are open, as the rest of
+the API's; the fitted asset's files (``/qa/files/...``) need the token too unless
+``CAPFIT_READ_TOKEN_REQUIRED=0`` (``--insecure-dev``: off): the bearer header, or the
+``capfit_token`` cookie the dashboard sets when a token is saved, since ``<img>`` and download
+links cannot send a header.
 
 Which fit is "the latest" of an asset: its most recent check-in that was not cancelled (a new
 check-in of changed content is a new job with a new content key, so it has no decision and
@@ -45,7 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.background import BackgroundTask
 
 from worker import jobs
-from worker.api.app import require_token
+from worker.api.app import require_read_token, require_token
 from worker.api.problems import problem_response
 from worker.config import Settings
 from worker.issues import CATALOGUE, CapfitError, issue
@@ -493,7 +497,9 @@ def _zip_stream(folder: Path, prefix: str) -> tuple[Iterator[bytes], Any]:
 
 
 @router.get("/files/{job_id}/{name:path}", summary="QA: a file of a fit (USD layers, report, "
-            "previews), its GLB (<asset>.glb) or a zip of its folder (<asset>.zip)")
+            "previews), its GLB (<asset>.glb) or a zip of its folder (<asset>.zip); the "
+            "bearer token (or the dashboard's cookie) unless CAPFIT_READ_TOKEN_REQUIRED=0",
+            dependencies=[Depends(require_read_token)])
 def qa_file(request: Request, job_id: str, name: str,
             download: Annotated[bool, Query()] = False) -> Response:
     settings, store = _settings(request), _store(request)

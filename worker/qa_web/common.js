@@ -113,10 +113,19 @@ export function formatBytes(n) {
 // The bearer token lives in sessionStorage (this tab only); the reviewer's name in localStorage.
 const TOKEN_KEY = "capfit.qa.token";
 const REVIEWER_KEY = "capfit.qa.reviewer";
+// The asset files (/qa/files/...) may need the token too (CAPFIT_READ_TOKEN_REQUIRED): <img>
+// and download links cannot send a header, so a saved token is also a cookie for that path only
+// (SameSite=Strict: no other site's page sends it; the server never takes it for a write).
+const READ_COOKIE = "capfit_token";
+function setReadCookie(value) {
+  const attrs = "; path=/qa/files; SameSite=Strict" + (location.protocol === "https:" ? "; Secure" : "");
+  document.cookie = value ? `${READ_COOKIE}=${encodeURIComponent(value)}${attrs}`
+    : `${READ_COOKIE}=; Max-Age=0${attrs}`;
+}
 export const token = {
   get: () => sessionStorage.getItem(TOKEN_KEY) || "",
-  set: (value) => sessionStorage.setItem(TOKEN_KEY, value),
-  clear: () => sessionStorage.removeItem(TOKEN_KEY),
+  set: (value) => { sessionStorage.setItem(TOKEN_KEY, value); setReadCookie(value); },
+  clear: () => { sessionStorage.removeItem(TOKEN_KEY); setReadCookie(""); },
 };
 export const reviewerName = {
   get: () => localStorage.getItem(REVIEWER_KEY) || "",
