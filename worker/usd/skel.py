@@ -7,6 +7,10 @@ Layout (``<Asset>`` is the valid-identifier form of the asset name, also the def
         Geometry/<Mesh>         Mesh with UsdSkelBindingAPI (jointIndices/Weights, geomBind)
         Animations/<Clip>       SkelAnimation, one per clip
 
+The first clip of the rig is the default clip (the pipeline puts it there,
+:func:`worker.core.clips.choose_default_clip`): its variant is the one selected and the stage's
+start/end time codes and time codes per second are its own.
+
 Rig-space matrices are column-vector; Gf matrices are row-vector, so every matrix is
 transposed on the way out. Unit scale is kept out of joint scales (SkelAnimation ``scales``
 are half precision): call :func:`worker.core.rig.normalize_unit_scale` first (the pipeline does).
