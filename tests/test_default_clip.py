@@ -112,7 +112,7 @@ def test_static_clip_is_never_the_default_and_most_motion_wins() -> None:
     rig = humanoid(["Take 001", "Small", "Wave"])
     choice = choose_default_clip(rig)
     assert (choice.name, choice.rule) == ("Wave", "most_motion")
-    assert "next 'Small'" in choice.reason
+    assert "(next: 'Small'" in choice.reason
     motions = {c.name: c for c in choice.clips}
     assert motions["Take 001"].static and motions["Take 001"].motion == 0.0
     assert motions["Wave"].motion > motions["Small"].motion > 0

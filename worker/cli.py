@@ -104,6 +104,9 @@ def _print_fit_summary(result: Any) -> None:
         table.add_row(c.part, f"{c.head_joint} -> {c.tail_joint}", f"{c.radius_m:.4f}",
                       f"{c.height_m:.4f}", str(c.vertex_count), f"{c.inside_fraction:.0%}")
     out_console.print(table)
+    if report.stage.default_clip is not None:
+        out_console.print(f"clip:       {report.stage.default_clip} "
+                          f"({report.stage.default_clip_reason})", markup=False)
     out_console.print(f"root layer: {report.outputs.root_layer}", markup=False)
     out_console.print(f"report:     {report.outputs.report}", markup=False)
 

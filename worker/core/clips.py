@@ -208,10 +208,9 @@ def choose_default_clip(rig: Rig, requested: str | None = None) -> ClipChoice:
     if moving:
         index = max(moving, key=lambda i: (clips[i].motion, -i))
         runner = sorted((i for i in moving if i != index), key=lambda i: -clips[i].motion)
-        reason = f"the most joint motion ({clips[index].motion:.3g} x height"
+        reason = f"the most joint motion, {clips[index].motion:.3g} x height"
         if runner:
-            reason += f"; next '{names[runner[0]]}' {clips[runner[0]].motion:.3g}"
-        reason += ")"
+            reason += f" (next: '{names[runner[0]]}', {clips[runner[0]].motion:.3g})"
         if declared is not None:
             reason += f"; {by} '{names[declared]}' is static"
         return ClipChoice(index, names[index], reason, "most_motion", clips)
