@@ -167,6 +167,9 @@ def run_corpus(area: Area, seed: int, results: dict[str, Any]) -> None:
     results["cli_bad"] = [(c.name, o, r) for c, o, r, _ in cli if o not in ("valid", "coded")]
     results["cli_codes"] = dict(Counter(r.split(":")[0] for _, o, r, _ in cli if o == "coded"))
     results["cli_slowest"] = max((t, c.name) for c, _, _, t in cli)
+    # Crafted defects that are valid output on purpose (tolerated skin weights, issue 11).
+    results["crafted_valid"] = [(c.name, c.detail) for c, o, _, _ in cli
+                                if c.family == "crafted" and o == "valid"]
 
     # Through a real worker (2 workers, same cases, submitted like the API does).
     workers = [area.worker(f"corpus{i}", "q-corpus").start() for i in (1, 2)]
@@ -502,6 +505,9 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "Codes returned by `capfit fit`: " + ", ".join(
                       f"{k} {v}" for k, v in sorted(results["cli_codes"].items(),
                                                      key=lambda kv: -kv[1])) + ".", ""]
+        if results.get("crafted_valid"):
+            lines += ["Crafted cases with valid output through `capfit fit`: " + ", ".join(
+                f"{name} ({detail})" for name, detail in results["crafted_valid"]) + ".", ""]
         for name, outcome, reason in results["cli_bad"] + results["worker_bad"]:
             lines.append(f"- FAILED {name}: {outcome} {reason}")
     if "fuzz_stats" in results:
