@@ -356,3 +356,67 @@ def test_job_option_clip(job_store: tuple[object, object], glb_static_first: Pat
     failed = results["nope"]
     assert failed.state is JobState.FAILED
     assert [i.code for i in failed.issues] == ["CLIP_UNKNOWN"]
+
+
+# --------------------------------------------------------------------------------------------
+# FBX: where the active stack is declared (read from the bytes: ufbx 0.0.5 does not expose it)
+# --------------------------------------------------------------------------------------------
+
+
+def fbx_binary(version: int, records: list[tuple[str, list[str], list]]) -> bytes:
+    """A minimal binary FBX: header, top-level ``(name, string properties, children)``."""
+    import struct
+
+    head = struct.Struct("<QQQB" if version >= 7500 else "<IIIB")
+
+    def record(offset: int, name: str, props: list[str], children: list) -> bytes:
+        body = b"".join(b"S" + struct.pack("<I", len(p.encode())) + p.encode() for p in props)
+        start = offset + head.size + len(name) + len(body)
+        nested = b""
+        for child in children:
+            nested += record(start + len(nested), *child)
+        if children:
+            nested += b"\0" * head.size
+        end = start + len(nested)
+        return head.pack(end, len(props), len(body), len(name)) + name.encode() + body + nested
+
+    out = b"Kaydara FBX Binary  \x00\x1a\x00" + struct.pack("<I", version)
+    for item in records:
+        out += record(len(out), *item)
+    return out + b"\0" * head.size
+
+
+@pytest.mark.parametrize("version", [7400, 7500])
+def test_fbx_binary_active_stack_and_current_take(version: int) -> None:
+    from worker.exchange.fbx import _declared_stack
+
+    def document(active: str) -> tuple[str, list[str], list]:
+        prop = ("P", ["ActiveAnimStackName", "KString", "", "", active], [])
+        return ("Documents", [], [("Document", ["", "Scene"], [
+            ("Properties70", [], [("P", ["SourceObject", "object", "", ""], []), prop])])])
+
+    takes = ("Takes", [], [("Current", ["Take 001"], [])])
+    assert _declared_stack(fbx_binary(version, [document("mixamo.com"), takes]),
+                           "binary") == "mixamo.com"
+    # Blender writes an empty name: the legacy Takes section is next, else nothing.
+    assert _declared_stack(fbx_binary(version, [document(""), takes]), "binary") == "Take 001"
+    assert _declared_stack(fbx_binary(version, [document("")]), "binary") is None
+    # A cut file (the scene loaded, the bytes are odd) gives no name rather than an error.
+    assert _declared_stack(fbx_binary(version, [document("x")])[:60], "binary") is None
+
+
+def test_fbx_ascii_active_stack_and_current_take() -> None:
+    import time
+
+    from worker.exchange.fbx import _declared_stack
+
+    fbx7 = (b'; FBX 7.5.0 project file\nDocuments:  {\n\tDocument: 1, "Scene", "Scene" {\n'
+            b'\t\tProperties70:  {\n\t\t\tP: "ActiveAnimStackName", "KString", "", "", "Walk"\n'
+            b'\t\t}\n\t}\n}\nTakes:  {\n\tCurrent: "Take 001"\n}\n')
+    assert _declared_stack(fbx7, "ascii") == "Walk"
+    assert _declared_stack(fbx7.replace(b'"Walk"', b'""'), "ascii") == "Take 001"
+    fbx6 = b'Takes:  {\n\t; the current take\n\tCurrent: "Default Take"\n\tTake: "Base" {\n\t}\n}\n'
+    assert _declared_stack(fbx6, "ascii") == "Default Take"
+    started = time.perf_counter()  # no catastrophic backtracking on a hostile file
+    assert _declared_stack(b"Takes: {" + b";" * 200_000 + b"\n" * 200_000, "ascii") is None
+    assert time.perf_counter() - started < 2.0

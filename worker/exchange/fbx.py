@@ -273,8 +273,9 @@ def _scan_ascii(data: bytes, deep: bool) -> _Problem | None:
 _ASCII_ACTIVE_STACK = re.compile(
     rb'P:\s*"ActiveAnimStackName"\s*,\s*"KString"\s*,\s*"[^"\n]*"\s*,\s*"[^"\n]*"\s*,'
     rb'\s*"([^"\n]*)"')
-_ASCII_CURRENT_TAKE = re.compile(rb'^\s*Takes\s*:\s*\{\s*(?:;[^\n]*\s*)*Current\s*:\s*"([^"\n]*)"',
-                                 re.MULTILINE)
+# Comment lines end at their newline, so the pattern cannot backtrack through a run of ';'.
+_ASCII_CURRENT_TAKE = re.compile(
+    rb'^[ \t]*Takes\s*:\s*\{\s*(?:;[^\n]*\n\s*)*Current\s*:\s*"([^"\n]*)"', re.MULTILINE)
 
 
 def _declared_stack(data: bytes, kind: str) -> str | None:
