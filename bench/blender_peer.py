@@ -308,13 +308,14 @@ def blender_version(venv: Path = VENV) -> str:
     return done.stdout.strip().splitlines()[-1] if done.returncode == 0 else "unavailable"
 
 
-def fit(rig: Path, out: Path) -> Path:
-    """capfit's asset for ``rig`` (baked collider layers included); returns the root layer."""
+def fit(rig: Path, out: Path, bake: bool = False) -> Path:
+    """capfit's asset for ``rig`` as ``capfit fit`` makes it (``bake``: with ``--bake``'s
+    ``baked/<clip>.usda`` layers); returns the root layer."""
     sys.path.insert(0, str(ROOT))
     from worker.pipeline import FitRequest, fit_asset
 
     result = fit_asset(FitRequest(input_path=rig, output_dir=out, find_overrides=False,
-                                  previews=False, bake=True))
+                                  previews=False, bake=bake))
     if not result.ok:
         raise RuntimeError("fit failed: " + "; ".join(i.line() for i in result.issues))
     return result.output_dir / Path(result.report.outputs.root_layer).name
@@ -540,9 +541,17 @@ def check_rig(rig: Path, work: Path, venv: Path = VENV) -> dict[str, Any]:
         result.update(_check_bind(source, arrays, bind, capfit))
         result.update(_check_animation(source, arrays, capfit, codes, clip, height, rig))
     result.update(_check_round_trip(stage, arrays, capfit, codes, clip, clip_codes, height,
-                                    root_layer))
+                                    baked_reference(rig, work, clip)))
     result["wall_s"] = time.perf_counter() - started
     return result
+
+
+def baked_reference(rig: Path, work: Path, clip: str | None) -> tuple[Path, Path | None]:
+    """A second fit with ``--bake``: its root layer and the default clip's baked layer (the
+    collider transforms capfit itself computes for every frame). Blender reads the first
+    fit, without ``--bake``, because that is capfit's default output."""
+    root = fit(rig, work / "capfit-baked", bake=True)
+    return root, (None if clip is None else root.parent / "baked" / f"{clip}.usda")
 
 
 def _check_bind(source: dict[str, Any], arrays: dict[str, Any], bind: Any,
@@ -598,7 +607,7 @@ def _check_animation(source: dict[str, Any], arrays: dict[str, Any], capfit: Cap
 
 def _check_round_trip(stage: dict[str, Any], arrays: dict[str, Any], capfit: CapfitStage,
                       codes: list[float | None], clip: str | None, clip_codes: list[float],
-                      height: float, root_layer: Path) -> dict[str, Any]:
+                      height: float, reference: tuple[Path, Path | None]) -> dict[str, Any]:
     import numpy as np
 
     figures: dict[str, Any] = {}
@@ -612,13 +621,11 @@ def _check_round_trip(stage: dict[str, Any], arrays: dict[str, Any], capfit: Cap
         start, end = stage["frame_range"]
         range_ok = abs(start - clip_codes[0]) < 1 and abs(end - clip_codes[-1]) < 1
     figures["frame_range_ok"] = bool(range_ok)
-    baked = None
-    if clip is not None:
-        baked = root_layer.parent / "baked" / f"{clip}.usda"
-        if not baked.exists():
-            figures.update(passed=False, why=f"no baked layer {baked.name}")
-            return {"round_trip": figures}
-    ours = capfit.collider_centres(baked, codes)
+    baked_root, baked = reference
+    if baked is not None and not baked.exists():
+        figures.update(passed=False, why=f"capfit --bake wrote no baked/{baked.name}")
+        return {"round_trip": figures}
+    ours = CapfitStage(baked_root).collider_centres(baked, codes)
     theirs = {name: np.array(rows) for name, rows in stage["collider_centres"].items()}
     missing = sorted(set(ours) - set(theirs))
     figures["colliders"] = len(ours)
@@ -707,7 +714,8 @@ def markdown(results: list[dict[str, Any]], version: str) -> str:
             continue
         clip = f"{r['clip']} ({len(r['sample_codes'])})" if r["clip"] else "none (rest pose)"
         if "blender_error" in r:
-            first = second = f"skipped: Blender cannot read it ({r['blender_error']})"
+            first = f"skipped: Blender cannot read it ({r['blender_error']})"
+            second = "skipped"
         else:
             first = f"{_verdict(r['bind'])} {_small(r['bind'].get('max_extent_error'))}"
             a = r["animation"]
@@ -841,13 +849,26 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(results, indent=2, default=float) + "\n")
     if args.report:
         version = next((r["blender"] for r in results if "blender" in r), blender_version())
-        RESULTS_PAGE.write_text(markdown(results, version))
+        write_page(markdown(results, version))
         sys.path.insert(0, str(ROOT / "bench"))
         from _report import update_section
 
         update_section("blender", benchmarks_section(results, version))
     readable = [r for r in results if "blender_error" not in r]
     return 0 if all(passed(r) for r in readable) else 1
+
+
+def write_page(body: str, page: Path = RESULTS_PAGE) -> None:
+    """Replace the generated part of the results page; hand-written findings below it stay."""
+    begin, end = "<!-- generated:begin -->", "<!-- generated:end -->"
+    block = f"{begin}\n{body.rstrip()}\n{end}"
+    text = page.read_text() if page.exists() else ""
+    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: block, text)
+    else:
+        text = block + "\n\n## Findings\n\n(Hand-written: what the figures mean.)\n"
+    page.write_text(text)
 
 
 def passed(result: dict[str, Any]) -> bool:
@@ -860,12 +881,14 @@ def summary_line(r: dict[str, Any]) -> str:
         return f"FAIL {r['rig']}: {r['fit_error']}"
     if "blender_error" in r:
         return (f"SKIP {r['rig']}: Blender cannot read it ({r['blender_error']}); round trip "
-                f"{_verdict(r['round_trip'])} {_pct(r['round_trip'].get('max_centre_error_rel'))}")
+                f"{_verdict(r['round_trip'])} "
+                f"{_small(r['round_trip'].get('max_centre_error_rel'))}")
+    why = [f"{k}: {r[k]['why']}" for k in ("bind", "animation", "round_trip") if "why" in r[k]]
     return (f"{'PASS' if passed(r) else 'FAIL'} {r['rig']}: bind "
-            f"{_pct(r['bind'].get('max_extent_error'))}, animation "
-            f"{_pct(r['animation'].get('max_chamfer_rel'))}, round trip "
-            f"{_pct(r['round_trip'].get('max_centre_error_rel'))} "
-            f"({r['wall_s']:.1f} s)")
+            f"{_small(r['bind'].get('max_extent_error'))}, animation "
+            f"{_small(r['animation'].get('max_chamfer_rel'))}, round trip "
+            f"{_small(r['round_trip'].get('max_centre_error_rel'))} "
+            f"({r['wall_s']:.1f} s)" + "".join(f"; {w}" for w in why))
 
 
 def benchmarks_section(results: list[dict[str, Any]], version: str) -> str:
@@ -873,6 +896,8 @@ def benchmarks_section(results: list[dict[str, Any]], version: str) -> str:
     counts = {k: sum(1 for r in readable if r.get(k, {}).get("passed")) for k in
               ("bind", "animation", "round_trip")}
     unread = [r["rig"] for r in results if "blender_error" in r]
+    skinning = [f"{r['rig']} ({_pct(r['round_trip']['mesh_chamfer_rel'])})" for r in results
+                if (r.get("round_trip", {}).get("mesh_chamfer_rel") or 0) > TOLERANCE]
     return "\n".join([
         "## Blender as an independent reader",
         "",
@@ -881,7 +906,10 @@ def benchmarks_section(results: list[dict[str, Any]], version: str) -> str:
         "`python bench/blender_peer.py --report` compares them (1 % bounds). Of "
         f"{len(readable)} rigs Blender reads: bind pose {counts['bind']} pass, animation "
         f"{counts['animation']} pass, round trip {counts['round_trip']} pass. Blender cannot "
-        f"read {len(unread)}: {', '.join(unread) or 'none'}. Per-rig figures: "
+        f"read {len(unread)}: {', '.join(unread) or 'none'} (the round trip of capfit's "
+        "output is checked for them too). Blender's own skinning of capfit's stage (reported, "
+        "not checked) differs from UsdSkel's by more than 1 % of the height for: "
+        f"{', '.join(skinning) or 'none'}. Per-rig figures: "
         "[docs/blender_peer_results.md](docs/blender_peer_results.md).",
     ])
 

@@ -188,3 +188,14 @@ def test_script_compiles() -> None:
     import py_compile
 
     py_compile.compile(str(ROOT / "bench" / "blender_peer.py"), doraise=True)
+
+
+def test_results_page_keeps_its_hand_written_findings(tmp_path: Path) -> None:
+    page = tmp_path / "results.md"
+    peer.write_page("# old figures", page)
+    page.write_text(page.read_text().replace("(Hand-written: what the figures mean.)",
+                                             "quaternius: the root joint's scale"))
+    peer.write_page("# new figures", page)
+    text = page.read_text()
+    assert "# new figures" in text and "# old figures" not in text
+    assert "quaternius: the root joint's scale" in text
