@@ -119,7 +119,6 @@ def test_a_standing_quadruped_is_not_lying() -> None:
     figures, found = qa.plausibility(rig, [], qa.QASettings())
     assert figures is not None and figures.spine is not None
     assert figures.spine.tilt == pytest.approx(80, abs=1e-6)
-    assert figures.up_extent < figures.horizontal_extent
     assert found == [] and not figures.lying
 
 
@@ -200,3 +199,13 @@ def test_shared_rigs_standing_correctly_are_not_lying(name: str) -> None:
     figures, found = qa.plausibility(rig, [], qa.QASettings())
     assert figures is not None and not figures.lying
     assert "QA_ORIENTATION" not in [i.code for i, _ in found]
+
+
+@pytest.mark.parametrize(("name", "axis", "degrees"), [
+    ("CesiumMan.glb", "X", -90),  # how it lay before the glTF ancestors fix (Z up read as Y up)
+    ("mixamo_ybot.fbx", "Z", 90), ("Fox.glb", "Z", 90), ("quaternius_Stegosaurus.fbx", "X", 180)])
+def test_shared_rigs_turned_over_are_lying(name: str, axis: str, degrees: float) -> None:
+    rig = replace(load_normalized(shared_rig(name)), animations=[])
+    figures, found = qa.plausibility(turned(rig, rotation(axis, degrees)), [], qa.QASettings())
+    assert figures is not None and figures.lying
+    assert [i.code for i, _ in found if i.code == "QA_ORIENTATION"] == ["QA_ORIENTATION"]

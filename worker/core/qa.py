@@ -1002,8 +1002,9 @@ def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings
                           minimum=f"{base.size_min_m:g}", maximum=f"{base.size_max_m:g}"), None))
     if spine is not None:
         down = any(t <= base.limb_down_tilt_max for t in spine.limb_tilts)
-        flat = spine.tilt >= base.spine_tilt_min and not down and \
-            figures.up_extent < figures.horizontal_extent
+        # No test on the extents themselves: a T-posed character on its side is as tall as
+        # it is long (the arm span upright), and T-posed ones standing are as wide as tall.
+        flat = spine.tilt >= base.spine_tilt_min and not down
         upside_down = spine.tilt > 180 - base.spine_tilt_min
         figures.lying = flat or upside_down
         if figures.lying:
