@@ -465,6 +465,8 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         after = submit(area, "q-sec", synthetic(area.assets, "sec_after"))[0]
         _, store, _ = area.client("q-sec")
         ok = wait_jobs(store, [after], 120).get(after)
+        with TestClient(app) as client:
+            probes = security_probes(area, settings, client, worker)
     finally:
         worker.stop()
     results["security"] = {
@@ -472,7 +474,124 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         "routes": sorted({f"{m} {p}" for m, p, _, _ in rows}), "credentials": len(BAD_AUTH),
         "reads": [f"{m} {p}" for m, p in reads], "pickle_refused": refused,
         "pickle_ran": marker.exists(), "worker_after_pickle": ok is not None and
-        ok.state.value == "succeeded"}
+        ok.state.value == "succeeded", "probes": probes}
+
+
+def security_probes(area: Area, settings: Any, client: Any, worker: Worker
+                    ) -> list[tuple[str, str, str]]:
+    """The adversarial probes of issue 12 (items 1-4) against the API app and a real worker:
+    (probe, expected, got)."""
+    import json
+    import zipfile
+
+    from worker import jobs
+    from worker.celery_app import TASK_NAME, make_celery
+
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    secret = "s3cr3t-probe-line"
+    _, store, _ = area.client("q-sec")
+    celery = make_celery(settings)
+    rows: list[tuple[str, str, str]] = []
+
+    def upload(name: str, data: bytes) -> str:
+        r = client.post("/v1/checkins", headers=auth, files={"file": (name, data)})
+        if r.status_code not in (200, 202):
+            return f"{r.status_code} {r.json().get('code')}"
+        final = wait_jobs(store, [r.json()["id"]], 120).get(r.json()["id"])
+        if final is None:
+            return "not finished"
+        codes = [i.code for i in final.issues if i.severity == "error"] or [final.state.value]
+        return f"{final.state.value} {codes[0]}"
+
+    # 1. USD composition escaping the asset roots (uploads: the file's folder is its own).
+    private = synthetic(area.root / "private", "private_rig")
+    body = f'#usda 1.0\n(\n    subLayers = [@{private}@]\n)\n'.encode()
+    rows.append(("usda subLayers = [@/abs/private_rig.usda@] (upload)",
+                 "failed IMPORT_REFERENCE_OUTSIDE_ROOTS", upload("exfil.usda", body)))
+    rel = b'#usda 1.0\n(\n    subLayers = [@../../../../private/private_rig.usda@]\n)\n'
+    rows.append(("usda subLayers = [@../../x.usda@] (upload)",
+                 "failed IMPORT_REFERENCE_OUTSIDE_ROOTS", upload("exfil_rel.usda", rel)))
+    packed = area.root / "exfil.usdz"
+    with zipfile.ZipFile(packed, "w", zipfile.ZIP_STORED) as archive:
+        archive.writestr("root.usda", body.decode())
+    rows.append(("usdz whose layer sublayers /abs/private_rig.usda (upload)",
+                 "failed IMPORT_REFERENCE_OUTSIDE_ROOTS", upload("exfil.usdz",
+                                                                 packed.read_bytes())))
+    done = submit(area, "q-sec", synthetic(area.assets, "sec_files"))[0]
+    wait_jobs(store, [done], 120)
+    files = f"/qa/files/{done}/report.json"
+    rows.append(("GET /qa/files/<job>/report.json without a token", "401 JOB_UNAUTHORIZED",
+                 f"{client.get(files).status_code} {client.get(files).json().get('code', '')}"))
+    rows.append(("GET /qa/files/<job>/report.json with the token", "200",
+                 str(client.get(files, headers=auth).status_code)))
+    # 2. The profile field and the working folder.
+    cwd = area.root / "cwd"
+    cwd.mkdir(exist_ok=True)
+    (cwd / ".env").write_text(f"PASSWORD={secret}\n")
+    (cwd / "leaky").write_text(f"Part Name,HeadBone,TailBone\n{secret},Hips,Spine\n")
+    here = Path.cwd()
+    os.chdir(cwd)
+    try:
+        rig = synthetic(area.assets, "sec_profile")
+        for spec, expected in ((".env", "422 PROFILE_NOT_FOUND"),
+                               (".no-such-file", "422 PROFILE_NOT_FOUND"),
+                               ("leaky", "422 PROFILE_NOT_FOUND"),
+                               ("auto-bones", "202")):
+            r = client.post("/v1/jobs", headers=auth, json={
+                "input": str(rig), "profile": spec, "asset": f"prof_{len(rows)}"})
+            got = f"{r.status_code} {r.json().get('code', '') if r.status_code >= 400 else ''}"
+            leaked = " (file content quoted!)" if secret in r.text else ""
+            where = {"auto-bones": "", ".no-such-file": " (no such file)"}.get(
+                spec, " (a file in the working folder)")
+            rows.append((f'profile "{spec}"{where}', expected, got.strip() + leaked))
+    finally:
+        os.chdir(here)
+    # 3. Malformed messages: dead-lettered once, no job touched, real jobs not delayed.
+    victim = jobs.submit(jobs.JobRequest.model_validate(
+        {"input": str(synthetic(area.assets, "sec_victim"))}), settings, store,
+        lambda s: None, source="cli").status
+    before = store.dead_letters()
+    celery.send_task(TASK_NAME, args=[victim.id, {"id": victim.id, "garbage": 1}],
+                     task_id=victim.id, queue="q-sec")
+    ghost = jobs.new_job_id()
+    celery.send_task(TASK_NAME, args=[ghost, {"not": "a job"}], task_id=ghost, queue="q-sec")
+    wait_for(lambda: store.dead_letters() >= before + 2, 30, what="dead letters")
+    time.sleep(6)  # the old code gave a malformed message back every 5 s
+    state = store.get(victim.id)
+    rows.append(("malformed copy of a queued job's message", "dead-lettered, job still queued",
+                 f"{'dead-lettered' if store.dead_letters() > before else 'not dead-lettered'}, "
+                 f"job {state.state.value if state else 'gone'}"))
+    deliveries = worker.text().count(f"[{ghost}] received")
+    rows.append(("malformed message for no job", "dead-lettered once, delivered once",
+                 f"{store.dead_letters() - before - 1} dead letter(s), delivered {deliveries}"))
+    newer = submit(area, "q-sec", synthetic(area.assets, "sec_newer"))[0]
+    assert newer is not None
+    wait_jobs(store, [newer], 120)
+    fresh = jobs.submit(jobs.JobRequest.model_validate(
+        {"input": str(synthetic(area.assets, "sec_future"))}), settings, store,
+        lambda s: None, source="cli").status
+    doc = fresh.model_dump(mode="json")
+    doc["field_from_a_newer_version"] = 1
+    celery.send_task(TASK_NAME, args=[fresh.id, doc], task_id=fresh.id, queue="q-sec")
+    ended = wait_jobs(store, [fresh.id], 120).get(fresh.id)
+    rows.append(("message with a field this worker does not know", "succeeded",
+                 ended.state.value if ended else "not finished"))
+    # 4. The asset name in a message.
+    climb = jobs.submit(jobs.JobRequest.model_validate(
+        {"input": str(synthetic(area.assets, "sec_climb"))}), settings, store,
+        lambda s: None, source="cli").status
+    forged = climb.model_dump(mode="json")
+    forged["asset"] = "../../outside/pwned"
+    store.client.delete(store._k("job", climb.id))  # its record lost: the message is all
+    count = store.dead_letters()
+    celery.send_task(TASK_NAME, args=[climb.id, forged], task_id=climb.id, queue="q-sec")
+    wait_for(lambda: store.dead_letters() > count, 30, what="dead letter")
+    outside = (area.out / "../../outside").resolve()
+    rows.append(('message with asset "../../outside/pwned"', "dead-lettered, nothing written",
+                 f"dead-lettered, written outside: {outside.exists()}"))
+    reasons = [json.loads(e)["reason"][:60] for e in store.client.lrange(store.dead_key, 0, 2)]
+    rows.append(("capfit:dead holds body and reason", "yes", "yes" if reasons else "no"))
+    return rows
 
 
 # --------------------------------------------------------------------------------------------
@@ -595,18 +714,33 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   f"{s['credentials']} bad credentials: none, wrong, truncated, extended, no "
                   "`Bearer`, `Basic`, empty, case-changed, another header). Routes: "
                   + ", ".join(f"`{r}`" for r in s["routes"]) + ".",
-                  "- Read endpoints are open to anyone who can reach the port (bind to "
-                  "127.0.0.1 or put them behind a proxy): "
-                  + ", ".join(f"`{r}`" for r in s["reads"]) + ". They expose job records "
-                  "(input paths, issue lines, output paths), the issue catalogue, health and "
-                  "metrics; never file contents.",
+                  "- Read endpoints (bind to 127.0.0.1 or put them behind a proxy): "
+                  + ", ".join(f"`{r}`" for r in s["reads"]) + ". The job records (input "
+                  "paths, issue lines, output paths), the QA JSON (with the fit report's "
+                  "numbers), the issue catalogue, health and metrics are open to anyone who "
+                  "can reach the port; the fitted asset's files (`/qa/files/...`: layers, "
+                  "report, previews, GLB, zip) need the token (`CAPFIT_READ_TOKEN_REQUIRED`, "
+                  "on unless `--insecure-dev`). Error messages quote no file content of a "
+                  "profile given to the API.",
                   f"- A pickled task message sent straight to the broker: refused by the "
                   f"worker ({s['pickle_refused']}), its payload ran: {s['pickle_ran']}, worker "
                   f"served the next job: {s['worker_after_pickle']}.",
-                  "- Path confinement (`..`, absolute paths, symlinks out of the roots, usdz "
-                  "members escaping, glTF buffer URIs escaping) and upload names are covered "
-                  "by `tests/test_api.py`, `tests/test_queue_units.py` and "
-                  "`tests/test_reliability.py`; no shell is invoked anywhere in `worker/`.", ""]
+                  "- Path confinement of job inputs (`..`, absolute paths, symlinks out of "
+                  "the roots), usdz members escaping, glTF buffer URIs escaping and upload "
+                  "names: `tests/test_api.py`, `tests/test_queue_units.py`, "
+                  "`tests/test_reliability.py`. USD composition (subLayers, references, "
+                  "payloads, value clips, also in variants and in .usdz) is confined to the "
+                  "file's own folder before any layer is opened: "
+                  "`tests/test_security_usd.py`; the profile field and the read token: "
+                  "`tests/test_security_api.py`; malformed messages (dead letters in "
+                  "`capfit:dead`), forward-compatible records and the asset name: "
+                  "`tests/test_security_queue.py`. Not yet fixed (issue 12 items 5-9): FBX "
+                  "array inflation before the limit check, the overrides file found next to "
+                  "the input, reviews lost on re-check-in, uncoded 500s, security headers. "
+                  "No shell is invoked anywhere in `worker/`.", ""]
+        if s.get("probes"):
+            lines += ["| probe (issue 12) | expected | got |", "| --- | --- | --- |",
+                      *(f"| {a} | {b} | {c} |" for a, b, c in s["probes"]), ""]
     if results.get("redis", {}).get("stuck"):
         lines += ["## Open problems", "",
                   "- Jobs still unfinished 4 min after a Redis restart (see Faults): the "
