@@ -163,3 +163,18 @@ def test_the_outside_layer_is_never_opened(place: Path, fifo: tuple[Path, list[b
     time.sleep(0.05)
     assert code == "IMPORT_REFERENCE_OUTSIDE_ROOTS", (code, message)
     assert not seen, "the loader opened the layer outside the folder before refusing it"
+
+
+def test_a_search_path_that_resolves_outside_is_refused(place: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    # usd-core looks a bare "name.usda" up in PXR_AR_DEFAULT_SEARCH_PATH when it is not next
+    # to the layer (the loader child inherits the variable).
+    monkeypatch.setenv("PXR_AR_DEFAULT_SEARCH_PATH", str(place / "outside"))
+    path = _layer(place / "assets", "exfil_search.usda",
+                  "(\n    subLayers = [@private_rig.usda@]\n)\n")
+    assert _code(path)[0] == "IMPORT_REFERENCE_OUTSIDE_ROOTS"
+    # A bare name that resolves nowhere reads nothing: the stage's warning, as before.
+    missing = _layer(place / "assets", "missing_sub.usda",
+                     "(\n    subLayers = [@no_such_layer.usda@, @./parts/own_rig.usda@]\n)\n")
+    rig = load_rig(missing, LIMITS)
+    assert any("no_such_layer" in n.message for n in rig.notes if n.code == "IMPORT_WARNING")

@@ -274,7 +274,7 @@ def open_confined(path: Path) -> ConfinedLayers:
             layer = pending.pop()
             for asset, pointer, opens in _named_layers(layer):
                 identifier = _confine_asset(layer, asset, pointer, folder, file)
-                if not opens or identifier in layers:
+                if not opens or not identifier or identifier in layers:
                     continue
                 if len(layers) >= _MAX_LAYERS:
                     raise CapfitError("IMPORT_LIMIT_EXCEEDED", pointer, file,
@@ -284,7 +284,8 @@ def open_confined(path: Path) -> ConfinedLayers:
                 except Exception:  # Tf.ErrorException: the stage reports it as before
                     sub = None
                 if sub is not None:
-                    layers[identifier] = sub
+                    # Under both names: as anchored here and as the stage will list it.
+                    layers[identifier] = layers[sub.identifier] = sub
                     pending.append(sub)
     return ConfinedLayers(root, context, layers, folder)
 
@@ -334,7 +335,8 @@ def _authored(value: Any) -> str:
 
 
 def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str) -> str:
-    """The anchored identifier of ``asset`` named in ``layer``, or the coded refusal."""
+    """The anchored identifier of ``asset`` named in ``layer`` ("" when it names no file at
+    all), or the coded refusal."""
     from pxr import Ar, Sdf
 
     def refuse(shown: str = asset) -> CapfitError:
@@ -351,11 +353,17 @@ def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str
         parts = inner.replace("\\", "/").split("/")
         if inner.startswith("/") or ".." in parts:
             raise refuse()  # out of the package
-    # As written: an absolute path inside the folder (not "../x", not a URI, not "anon:").
-    if not os.path.isabs(outer) or not _inside(os.path.normpath(outer), folder):
-        raise refuse()
-    # As resolved (search paths, symlinks): still inside.
+    if outer.startswith("anon:"):
+        raise refuse()  # an in-memory layer of this process, not a file of the asset
     resolved = str(Ar.GetResolver().Resolve(outer))
+    if os.path.isabs(outer):
+        # As written (anchored): inside the folder, whether or not the file exists, so the
+        # answer tells nothing about files elsewhere.
+        if not _inside(os.path.normpath(outer), folder):
+            raise refuse()
+    elif not resolved:
+        return ""  # a search path (or URI) that names no file anywhere: nothing is read
+    # As resolved (search paths, symlinks): still inside.
     if resolved and not _inside(os.path.realpath(resolved), folder):
         raise refuse()
     return anchored
