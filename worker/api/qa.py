@@ -257,7 +257,7 @@ def latest_per_asset(store: JobStore) -> list[tuple[JobStatus, int]]:
             continue
         doc = next(docs)
         if doc is not None:
-            out.append((JobStatus.model_validate_json(doc), total))
+            out.append((jobs.read_status(doc), total))
     return out
 
 
