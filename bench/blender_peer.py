@@ -688,6 +688,11 @@ def _vector(v: list[float] | None) -> str:
     return "–" if v is None else ", ".join(f"{x:.4g}" for x in v)
 
 
+def _cell(text: str) -> str:
+    """Table-safe: Blender's FBX action names are ``object|stack|layer``."""
+    return text.replace("|", "\\|")
+
+
 def _codes(codes: list[float | None]) -> str:
     return ", ".join("rest" if c is None else f"{c:g}" for c in codes)
 
@@ -720,7 +725,7 @@ def markdown(results: list[dict[str, Any]], version: str) -> str:
             first = f"{_verdict(r['bind'])} {_small(r['bind'].get('max_extent_error'))}"
             a = r["animation"]
             second = (f"{_verdict(a)} {_small(a.get('max_chamfer_rel'))}"
-                      if "max_chamfer_rel" in a else f"{_verdict(a)}: {a.get('why')}")
+                      if "max_chamfer_rel" in a else f"{_verdict(a)}: {_cell(a['why'])}")
         t = r["round_trip"]
         third = (f"{_verdict(t)}: {t['why']}" if "why" in t
                  else f"{_verdict(t)} {_small(t.get('max_centre_error_rel'))}")
@@ -772,9 +777,9 @@ def markdown(results: list[dict[str, Any]], version: str) -> str:
                      f"{start['capfit']:.4g}, {start['blender_first_key']:.4g}")
         frames = ", ".join(f"{f:g}" for f in a["frames"])
         lines.append(
-            f"| {r['rig']} | {r['clip'] or 'none'} → {a.get('action') or 'none'} | "
+            f"| {r['rig']} | {r['clip'] or 'none'} → {_cell(a.get('action') or 'none')} | "
             f"{_codes(r['sample_codes'])} → {frames} | {first_key} | "
-            f"{_small(a.get('max_chamfer_rel')) if 'max_chamfer_rel' in a else a.get('why')} | "
+            f"{_small(a.get('max_chamfer_rel')) if 'max_chamfer_rel' in a else _cell(a['why'])} | "
             f"{_small(a.get('reversed_chamfer_rel'))} |")
     lines += [
         "",
@@ -821,6 +826,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write all results here")
     parser.add_argument("--report", action="store_true",
                         help=f"write {RESULTS_PAGE.relative_to(ROOT)} and BENCHMARKS.md's section")
+    parser.add_argument("--from-json", type=Path,
+                        help="with --report: render the page from saved --json results")
     parser.add_argument("--read", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.read:
@@ -836,6 +843,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rigs = [Path(r) if Path(r).exists() else SHARED / r for r in args.rigs] or shared_rigs()
     results = []
+    if args.from_json:
+        results, rigs = json.loads(args.from_json.read_text()), []
     for rig in rigs:
         with tempfile.TemporaryDirectory(prefix="capfit-blender-") as tmp:
             try:
