@@ -85,8 +85,9 @@ subset estimates the mean over all within a small fraction of the 1 % bound, and
 ybot's 27,850 x 27,850 pairs from costing seconds per frame."""
 
 
-def venv_python(venv: Path = VENV) -> Path:
-    return venv / "bin" / "python"
+def venv_python(venv: Path | None = None) -> Path:
+    """The Blender venv's interpreter (``venv`` None: :data:`VENV`, read at call time)."""
+    return (VENV if venv is None else venv) / "bin" / "python"
 
 
 def setup(venv: Path = VENV) -> None:

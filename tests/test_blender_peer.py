@@ -184,6 +184,16 @@ def test_y_up_centimetres_become_z_up_metres(tmp_path: Path) -> None:
     assert converted.tolist() == [[0.01, -0.2, 1.8]]
 
 
+def test_missing_blender_venv_fails_in_ci_and_skips_elsewhere(monkeypatch, tmp_path) -> None:
+    monkeypatch.setattr(peer, "VENV", tmp_path / "no-venv")
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="must not skip"):
+        _need_blender()
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception, match=r"blender_peer\.py --setup"):
+        _need_blender()
+
+
 def test_script_compiles() -> None:
     import py_compile
 
