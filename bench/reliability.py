@@ -732,11 +732,13 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "payloads, value clips, also in variants and in .usdz) is confined to the "
                   "file's own folder before any layer is opened: "
                   "`tests/test_security_usd.py`; the profile field and the read token: "
-                  "`tests/test_security_api.py`; malformed messages (dead letters in "
-                  "`capfit:dead`), forward-compatible records and the asset name: "
-                  "`tests/test_security_queue.py`. Not yet fixed (issue 12 items 5-9): FBX "
-                  "array inflation before the limit check, the overrides file found next to "
-                  "the input, reviews lost on re-check-in, uncoded 500s, security headers. "
+                  "`tests/test_security_api.py`, `tests/test_security_dashboard.py` (a real "
+                  "browser); malformed messages (dead letters in `capfit:dead`), "
+                  "forward-compatible records and the asset name: "
+                  "`tests/test_security_queue.py`, `tests/test_security_units.py`. Not yet "
+                  "fixed (issue 12 items 5-9): FBX array inflation before the limit check, "
+                  "the overrides file found next to the input, reviews lost on re-check-in, "
+                  "uncoded 500s, security headers. "
                   "No shell is invoked anywhere in `worker/`.", ""]
         if s.get("probes"):
             lines += ["| probe (issue 12) | expected | got |", "| --- | --- | --- |",
