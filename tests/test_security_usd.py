@@ -119,8 +119,11 @@ def test_a_usdz_whose_layer_names_a_file_outside_is_refused(place: Path, target:
 
 
 def test_layers_inside_the_folder_still_compose(place: Path) -> None:
+    # With an internal reference and an inherit too (the same layer: no asset path).
     wrapper = _layer(place / "assets", "wrapper.usda",
-                     '(\n    subLayers = [@./parts/own_rig.usda@]\n)\n')
+                     '(\n    subLayers = [@./parts/own_rig.usda@]\n)\n'
+                     'def Xform "A"\n{\n}\n'
+                     'def Xform "C" (\n    references = </A>\n    inherits = </A>\n)\n{\n}\n')
     composed = load_rig(wrapper, LIMITS)
     direct = load_rig(place / "assets" / "parts" / "own_rig.usda", LIMITS)
     assert composed.skeleton.names == direct.skeleton.names

@@ -343,7 +343,9 @@ def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str
         return CapfitError("IMPORT_REFERENCE_OUTSIDE_ROOTS", pointer, file, asset=shown,
                            folder=str(folder))
 
-    if not asset.strip() or asset.lstrip().startswith("`") or "\x00" in asset:
+    if not asset.strip():
+        return ""  # an internal reference (``</Prim>``): the same layer
+    if asset.lstrip().startswith("`") or "\x00" in asset:
         raise refuse()  # an expression's value depends on variables: not confinable here
     anchored = str(Sdf.ComputeAssetPathRelativeToLayer(layer, asset))
     path_part, _args = Sdf.Layer.SplitIdentifier(anchored)
