@@ -702,11 +702,13 @@ def load_request_profile(spec: str, confine: Callable[[str], Path] | None = None
         path = Path(spec).expanduser().resolve()
         load_profile(path)
         return path
-    path = confine(spec)
-    if path.suffix.lower() not in PROFILE_SUFFIXES:
-        raise CapfitError("PROFILE_NOT_FOUND", name=spec, known=_known_names())
-    if not path.is_file():
-        raise CapfitError("PROFILE_NOT_FOUND", name=spec, known=_known_names())
+    try:
+        path = confine(spec)
+        found = path.suffix.lower() in PROFILE_SUFFIXES and path.is_file()
+    except OSError:  # a name too long for the file system, say: no such profile either
+        found = False
+    if not found:
+        raise CapfitError("PROFILE_NOT_FOUND", name=spec[:200], known=_known_names())
     try:
         load_profile(path)
     except CapfitError as err:
