@@ -11,8 +11,9 @@ Two halves, two environments:
    bind bounds (``matrix_world @ v.co``, armature modifier not applied), and per collider the
    world centre at each requested frame. Big arrays go to an ``.npz`` next to the spec: the
    bind vertices and the evaluated (armature-deformed) vertices at each requested frame.
-2. **compare** (the project's venv): capfit fits the rig (``worker.pipeline.fit_asset``,
-   ``bake=True``, into a temporary folder); its output stage is then read with usd-core alone
+2. **compare** (the project's venv): capfit fits the rig twice (``worker.pipeline.fit_asset``
+   into a temporary folder: the default output, which Blender reads, and one with
+   ``bake=True`` for the reference collider transforms); its output stage is then read with usd-core alone
    (``UsdSkel.Cache`` / ``SkinningQuery`` for skinned points, ``UsdGeom.XformCache`` for the
    baked collider transforms; none of capfit's reader code), converted to metres
    (``metersPerUnit``) and Z up (``upAxis``: Y up turns ``(x, y, z)`` into ``(x, -z, y)``,
@@ -648,12 +649,15 @@ def _check_round_trip(stage: dict[str, Any], arrays: dict[str, Any], capfit: Cap
                    moving_in_capfit=moving, frozen_in_blender=frozen,
                    reversed_centre_error_rel=control if len(codes) > 1 else None,
                    stage_tcps=capfit.tcps)
-    # Blender evaluating capfit's own skinned meshes: reported, not checked (not in the issue).
+    # Blender playing capfit's own skinned meshes: the character a consumer sees must move
+    # with its colliders (a scaled root joint once made Blender's mesh drift 53 % away).
     mesh_distances = [chamfer(capfit.skinned_points(code), arrays[f"job1_frame{i}"]) / height
                       for i, code in enumerate(codes)]
-    figures["mesh_chamfer_rel"] = max(mesh_distances) if mesh_distances else None
+    mesh_error = max(mesh_distances) if mesh_distances else None
+    figures["mesh_chamfer_rel"] = mesh_error
     figures["passed"] = bool(range_ok and not missing and worst is not None
-                             and errors[worst] <= TOLERANCE and not frozen)
+                             and errors[worst] <= TOLERANCE and not frozen
+                             and (mesh_error is None or mesh_error <= TOLERANCE))
     return {"round_trip": figures}
 
 
@@ -794,7 +798,8 @@ def markdown(results: list[dict[str, Any]], version: str) -> str:
         "(`baked/<clip>.usda` over the root layer, usd-core's XformCache) against the centre "
         "of each capsule's evaluated mesh in Blender. *Moving*: colliders that travel more "
         "than 2 % of the height in capfit's bake. *Skinning*: Blender's own evaluation of "
-        "capfit's skinned meshes against UsdSkel's (reported, not checked).",
+        "capfit's skinned meshes against UsdSkel's (Chamfer, within 1 % of the height: part of "
+        "the check).",
         "",
         "| rig | clip range (tcps) | Blender range (fps) | colliders (moving) | worst centre "
         "error / height | reversed | frozen in Blender | Blender's skinning of capfit's "
@@ -917,8 +922,8 @@ def benchmarks_section(results: list[dict[str, Any]], version: str) -> str:
         f"{len(readable)} rigs Blender reads: bind pose {counts['bind']} pass, animation "
         f"{counts['animation']} pass, round trip {counts['round_trip']} pass. Blender cannot "
         f"read {len(unread)}: {', '.join(unread) or 'none'} (the round trip of capfit's "
-        "output is checked for them too). Blender's own skinning of capfit's stage (reported, "
-        "not checked) differs from UsdSkel's by more than 1 % of the height for: "
+        "output is checked for them too). Blender's own skinning of capfit's stage (part of the "
+        "round trip) differs from UsdSkel's by more than 1 % of the height for: "
         f"{', '.join(skinning) or 'none'}. Per-rig figures: "
         "[docs/blender_peer_results.md](docs/blender_peer_results.md).",
     ])

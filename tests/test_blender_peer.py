@@ -125,6 +125,10 @@ def test_round_trip_colliders_follow_in_blender(name: str, tmp_path_factory) -> 
     assert trip["max_centre_error_rel"] <= peer.TOLERANCE, (
         f"{trip['worst_collider']}: {trip['max_centre_error_rel']:.3g} of the height")
     assert not trip["frozen_in_blender"], "these colliders move in capfit but not in Blender"
+    if trip["mesh_chamfer_rel"] is not None:  # and the character moves with them
+        assert trip["mesh_chamfer_rel"] <= peer.TOLERANCE, (
+            f"Blender plays capfit's skinned meshes {trip['mesh_chamfer_rel']:.3g} of the "
+            "height away from UsdSkel's skinning of them")
 
 
 @pytest.mark.slow

@@ -193,6 +193,36 @@ def test_normalize_unit_scale_moves_scale_to_units(scale: float) -> None:
         assert np.abs(before - after).max() < 1e-9
 
 
+@pytest.mark.parametrize(("jitter", "folded"), [(2.2e-5, True), (1e-3, False)])
+def test_normalize_unit_scale_takes_float32_noise_as_one_scale(jitter: float, folded: bool
+                                                                ) -> None:
+    """quaternius_AnimatedHuman.fbx's joints carry its armature's 69.18 with 4.4e-5 of noise;
+    left in the root joint, Blender's USD importer plays the rig 53 % of its height off."""
+    base = make_humanoid(frames=3).rig
+    skel = base.skeleton
+    scale = 69.18
+    noise = 1 + jitter * np.linspace(-1, 1, skel.joint_count)
+    bind = skel.bind_world.copy()
+    bind[:, :3, :3] *= (scale * noise)[:, None, None]
+    bind[:, :3, 3] *= scale
+    rest = skel.rest_local.copy()
+    roots = skel.parents < 0
+    rest[roots] = np.diag([scale, scale, scale, 1.0]) @ rest[roots]
+    anim = base.animations[0]
+    t, sc = anim.translations.copy(), anim.scales.copy()
+    t[:, roots] *= scale
+    sc[:, roots] *= scale
+    scaled = replace(base, skeleton=replace(skel, bind_world=bind, rest_local=rest),
+                     meshes=[replace(m, geom_bind=np.diag([scale] * 3 + [1.0]) @ m.geom_bind)
+                             for m in base.meshes],
+                     animations=[replace(anim, translations=t, scales=sc)])
+    out = normalize_unit_scale(scaled)
+    assert (out is not scaled) is folded
+    if folded:
+        assert out.meters_per_unit == pytest.approx(scale, rel=1e-4)
+        assert np.allclose(out.animations[0].scales, 1.0, rtol=1e-4)
+
+
 def test_normalize_unit_scale_leaves_unit_rig_alone() -> None:
     rig = make_humanoid().rig
     assert normalize_unit_scale(rig) is rig

@@ -552,6 +552,13 @@ def _unweighted_note(found: list[tuple[str, int, int, NDArray[np.int32]]], skel:
                  meshes=meshes, joints=shown)
 
 
+SHARED_SCALE_RTOL = 1e-4
+"""How far joints' uniform scales may differ and still count as one shared scale: float32
+files carry the armature's scale with noise (quaternius_AnimatedHuman.fbx: 69.1797 to 69.1827
+over its joints, 4.4e-5 apart); left in the root joint, Blender's USD importer plays such a
+scaled root wrong (it divides the root's animated translation by the scale)."""
+
+
 def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:
     """Move a uniform scale shared by every joint out of the joints and into the stage units.
 
@@ -564,14 +571,14 @@ def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:
     skel = rig.skeleton
     scale = tf.uniform_scale_of(skel.bind_world)
     s = float(np.median(scale))
-    if abs(s - 1.0) < tolerance or not np.allclose(scale, s, rtol=1e-5):
+    if abs(s - 1.0) < tolerance or not np.allclose(scale, s, rtol=SHARED_SCALE_RTOL):
         return rig
     roots = skel.parents < 0
     root_rest_scale = tf.uniform_scale_of(skel.rest_local[roots])
-    if not np.allclose(root_rest_scale, s, rtol=1e-5):
+    if not np.allclose(root_rest_scale, s, rtol=SHARED_SCALE_RTOL):
         return rig
     for anim in rig.animations:
-        if not np.allclose(np.abs(anim.scales[:, roots]), s, rtol=1e-4):
+        if not np.allclose(np.abs(anim.scales[:, roots]), s, rtol=SHARED_SCALE_RTOL):
             return rig
     inv = np.diag([1 / s, 1 / s, 1 / s, 1.0])
     rest = skel.rest_local.copy()
