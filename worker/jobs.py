@@ -267,11 +267,6 @@ def write_atomically(path: Path, text: str) -> None:
 
 
 # ============================================================================================
-# Paths: confinement to the asset roots, file-type sniffing
-# ============================================================================================
-
-
-# ============================================================================================
 # Forward-compatible reads, malformed queue messages
 # ============================================================================================
 
@@ -391,11 +386,11 @@ def dead_letter(store: JobStore, body: str, reason: str) -> None:
     pipe.execute()
 
 
-def _looks_like_path(text: str) -> bool:
-    return "/" in text or os.sep in text or text.lower().endswith(".csv")
+# ============================================================================================
+# Paths: confinement to the asset roots, file-type sniffing
+# ============================================================================================
 
 
-def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
 def inside_output(path: Path, settings: Settings) -> Path:
     """``path`` if it lies inside the output root once resolved (symlinks too), else
     ``JOB_PATH_OUTSIDE_ROOTS``: checked where a job writes, whatever built the path."""
@@ -406,6 +401,11 @@ def inside_output(path: Path, settings: Settings) -> Path:
     return path
 
 
+def _looks_like_path(text: str) -> bool:
+    return "/" in text or os.sep in text or text.lower().endswith(".csv")
+
+
+def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
     """Resolve ``raw`` (absolute, or relative to a root) and require it inside ``roots``.
 
     ``..`` components are refused outright; symlinks are resolved before the check, so a
@@ -827,11 +827,6 @@ class JobStore:
     def _k(self, *parts: str) -> str:
         return ":".join([self.prefix, *parts])
 
-    def ping(self) -> bool:
-        return bool(self.client.ping())
-
-    # --- reading -------------------------------------------------------------------------
-
     @property
     def dead_key(self) -> str:
         return self._k("dead")
@@ -843,6 +838,11 @@ class JobStore:
     def dead_letters(self) -> int:
         """Task messages dead-lettered since the store began (``capfit_dead_letters_total``)."""
         return int(self.client.get(self.dead_count_key) or 0)
+
+    def ping(self) -> bool:
+        return bool(self.client.ping())
+
+    # --- reading -------------------------------------------------------------------------
 
     def get(self, job_id: str) -> JobStatus | None:
         found = self._get(job_id)
@@ -1035,12 +1035,12 @@ class Submission:
 
 def save_record(status: JobStatus, settings: Settings) -> None:
     """Write the job's durable record next to its output (``JOB_STORAGE`` if the disk refuses)."""
+    inside_output(status.record_path(settings.output_root), settings)
     try:
         write_atomically(status.record_path(settings.output_root),
                          status.model_dump_json(indent=2) + "\n")
     except OSError as err:
         raise CapfitError("JOB_STORAGE", file=str(status.record_path(settings.output_root)),
-    inside_output(status.record_path(settings.output_root), settings)
                           detail=f"{type(err).__name__}: {err}") from None
 
 
