@@ -24,6 +24,11 @@ and their meshes are listed in ``rig.notes``. The imported skeleton's prim path 
 path are recorded as ``IMPORT_NOTE`` issues (pointer = prim path, detail ``skeleton /path`` and
 ``skel root /path``).
 
+Composition is confined: the stage is composed only from layers inside the file's own folder
+(or ``.usdz`` package), each found and opened by :func:`open_confined` before the stage is;
+a subLayer, reference, payload or value clip naming anything else is
+``IMPORT_REFERENCE_OUTSIDE_ROOTS`` and that layer is never opened.
+
 usd-core reports problems through Tf diagnostics; everything here runs inside a
 ``Tf.DiagnosticTrap`` so nothing is printed: errors become coded :class:`CapfitError` s and
 warnings become ``IMPORT_WARNING`` notes.
