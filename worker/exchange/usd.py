@@ -80,7 +80,8 @@ def load_usd(path: Path, limits: Limits) -> Rig:
         ``IMPORT_PARSE_FAILED`` (not USD, or Sdf/Tf errors), ``IMPORT_UNSAFE_ARCHIVE``,
         ``SKIN_NO_SKELETON``, ``SKIN_NO_SKINNED_MESH``, ``SKIN_BAD_JOINT_TOPOLOGY``,
         ``SKIN_INFLUENCE_SHAPE``, ``SKIN_JOINT_INDEX_OUT_OF_RANGE``, ``IMPORT_NON_FINITE``,
-        ``IMPORT_BAD_REFERENCE``, ``IMPORT_LIMIT_EXCEEDED``; the pointer is a prim path.
+        ``IMPORT_BAD_REFERENCE``, ``IMPORT_LIMIT_EXCEEDED``, ``IMPORT_REFERENCE_OUTSIDE_ROOTS``;
+        the pointer is a prim path (or the layer naming an outside one).
     """
     from pxr import Tf
 
