@@ -730,7 +730,7 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "names: `tests/test_api.py`, `tests/test_queue_units.py`, "
                   "`tests/test_reliability.py`. USD composition (subLayers, references, "
                   "payloads, value clips, also in variants and in .usdz) is confined to the "
-                  "file's own folder before any layer is opened: "
+                  "file's own folder and the asset roots before any layer is opened: "
                   "`tests/test_security_usd.py`; the profile field and the read token: "
                   "`tests/test_security_api.py`, `tests/test_security_dashboard.py` (a real "
                   "browser); malformed messages (dead letters in `capfit:dead`), "

@@ -131,6 +131,32 @@ def test_layers_inside_the_folder_still_compose(place: Path) -> None:
     assert not [n for n in composed.notes if n.code == "IMPORT_WARNING"]
 
 
+@pytest.mark.parametrize("case", ["sublayer_absolute", "sublayer_dotdot", "reference"])
+def test_a_layer_in_an_asset_root_composes(place: Path, case: str, tmp_path: Path) -> None:
+    """A studio's shared library beside the asset (``CAPFIT_ASSET_ROOTS``) may be composed;
+    a folder that is neither the file's nor an asset root still may not."""
+    body = CASES[case].replace("{abs}", str(place / "outside" / "private_rig.usda"))
+    path = _layer(place / "assets", f"library_{case}.usda", body)
+    library = Limits(load_seconds=60, layer_roots=(str(place / "outside"),))
+    composed = load_rig(path, library)
+    assert composed.skeleton.joint_count > 0 and composed.meshes
+    elsewhere = Limits(load_seconds=60, layer_roots=(str(tmp_path),))
+    with pytest.raises(CapfitError) as err:
+        load_rig(path, elsewhere)
+    assert err.value.code == "IMPORT_REFERENCE_OUTSIDE_ROOTS"
+    assert str(tmp_path) in err.value.issue.message
+
+
+def test_asset_roots_reach_the_loader_from_the_environment(place: Path) -> None:
+    from worker.config import load_limits
+
+    roots = f"{place / 'outside'}:{place / 'assets'}"
+    limits = load_limits(env={"CAPFIT_ASSET_ROOTS": roots})
+    assert limits.layer_roots == (str((place / "outside").resolve()),
+                                  str((place / "assets").resolve()))
+    assert load_limits(env={}).layer_roots == ()
+
+
 @pytest.fixture
 def fifo(place: Path) -> Iterator[tuple[Path, list[bool]]]:
     """A named pipe outside the folder and a thread that notices any process opening it for

@@ -213,7 +213,8 @@ def load_limits(given: Mapping[str, float | None] | None = None,
         if not value > 0:
             _bad(f"{source} must be positive, not {value:g}")
         values[name] = value if name == "load_seconds" else int(value)
-    return Limits(**values)  # type: ignore[arg-type]  # ints and a float, by name
+    layer_roots = tuple(str(p) for p in _roots(env.get("CAPFIT_ASSET_ROOTS", "")))
+    return Limits(**values, layer_roots=layer_roots)  # type: ignore[arg-type]  # by name
 
 
 def load_settings(env: Mapping[str, str] | None = None) -> Settings:

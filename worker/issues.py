@@ -69,7 +69,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("IMPORT_UNSAFE_ARCHIVE", E, "unsafe archive: {detail}"),
     ("IMPORT_REFERENCE_OUTSIDE_ROOTS", E,
      "the file names the layer or clip '{asset}', which is outside {folder}; "
-     "only layers inside the file's own folder (or package) are read"),
+     "only layers inside the file's own folder (or package) or an asset root are read"),
     # --- skin data ---------------------------------------------------------------------------
     ("SKIN_NO_SKELETON", E, "the file has no skeleton (no joints)"),
     ("SKIN_NO_SKINNED_MESH", E, "the file has no mesh bound to the skeleton"),

@@ -17,6 +17,9 @@ class Limits:
     load_memory_bytes: int = 8 * 1024 * 1024 * 1024
     """Address space that child process may map beyond what it had when it started reading
     (its libraries and threads, and the heap a fork inherits, are not the file's doing)."""
+    layer_roots: tuple[str, ...] = ()
+    """Folders besides the file's own that the layers a USD file composes may come from (the
+    asset roots, ``CAPFIT_ASSET_ROOTS``: a studio's shared skeleton or geometry library)."""
 
     def check(self, what: str, value: int, limit: int, pointer: str = "", file: str = "") -> None:
         from worker.issues import CapfitError

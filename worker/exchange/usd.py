@@ -25,7 +25,8 @@ path are recorded as ``IMPORT_NOTE`` issues (pointer = prim path, detail ``skele
 ``skel root /path``).
 
 Composition is confined: the stage is composed only from layers inside the file's own folder
-(or ``.usdz`` package), each found and opened by :func:`open_confined` before the stage is;
+(or ``.usdz`` package) or an asset root (``CAPFIT_ASSET_ROOTS``, :attr:`Limits.layer_roots`),
+each found and opened by :func:`open_confined` before the stage is;
 a subLayer, reference, payload or value clip naming anything else is
 ``IMPORT_REFERENCE_OUTSIDE_ROOTS`` and that layer is never opened.
 
@@ -40,6 +41,7 @@ import math
 import os
 import re
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -243,10 +245,10 @@ class ConfinedLayers:
     folder: Path
 
 
-def open_confined(path: Path) -> ConfinedLayers:
+def open_confined(path: Path, roots: Sequence[str] = ()) -> ConfinedLayers:
     """Open ``path``'s root layer and, recursively, every layer it names, refusing any that
-    is outside the file's own folder (or, in a ``.usdz``, outside the package) *before*
-    opening it.
+    is outside the file's own folder and the folders ``roots`` (or, in a ``.usdz``, outside
+    the package) *before* opening it.
 
     What a stage reads on ``Usd.Stage.Open``: the layers named by ``subLayers``, references
     and payloads (also inside variants; :meth:`Sdf.Layer.GetCompositionAssetDependencies`
@@ -254,8 +256,9 @@ def open_confined(path: Path) -> ConfinedLayers:
     (``clips`` metadata: ``assetPaths``, ``manifestAssetPath``, ``templateAssetPath``).
     Each is anchored to the layer that names it, as usd-core anchors it, resolved under a
     resolver context whose only search path is the file's folder, and must lie inside that
-    folder both as written (no ``..`` out of it, no absolute path elsewhere: so the answer
-    does not depend on whether a file outside exists) and after symlinks are followed.
+    folder or one of ``roots`` both as written (no ``..`` out of them, no absolute path
+    elsewhere: so the answer does not depend on whether a file outside exists) and after
+    symlinks are followed.
     Asset-valued attributes (textures) are not layers: nothing here opens them.
 
     Raises
@@ -268,6 +271,7 @@ def open_confined(path: Path) -> ConfinedLayers:
 
     file = str(path)
     folder = Path(os.path.realpath(path)).parent
+    allowed = (folder, *(Path(os.path.realpath(r)) for r in roots))
     context = Ar.ResolverContext(Ar.DefaultResolverContext([str(folder)]))
     with Ar.ResolverContextBinder(context):
         root = Sdf.Layer.FindOrOpen(file)
@@ -279,7 +283,7 @@ def open_confined(path: Path) -> ConfinedLayers:
         while pending:
             layer = pending.pop()
             for asset, pointer, opens in _named_layers(layer):
-                identifier = _confine_asset(layer, asset, pointer, folder, file)
+                identifier = _confine_asset(layer, asset, pointer, allowed, file)
                 if not opens or not identifier or identifier in layers:
                     continue
                 if len(layers) >= _MAX_LAYERS:
@@ -340,14 +344,15 @@ def _authored(value: Any) -> str:
     return str(getattr(value, "path", value))
 
 
-def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str) -> str:
+def _confine_asset(layer: Any, asset: str, pointer: str, allowed: Sequence[Path], file: str
+                   ) -> str:
     """The anchored identifier of ``asset`` named in ``layer`` ("" when it names no file at
-    all), or the coded refusal."""
+    all), or the coded refusal. ``allowed``: the file's folder, then the asset roots."""
     from pxr import Ar, Sdf
 
     def refuse(shown: str = asset) -> CapfitError:
         return CapfitError("IMPORT_REFERENCE_OUTSIDE_ROOTS", pointer, file, asset=shown,
-                           folder=str(folder))
+                           folder=" or ".join(str(f) for f in allowed))
 
     if not asset.strip():
         return ""  # an internal reference (``</Prim>``): the same layer
@@ -367,18 +372,18 @@ def _confine_asset(layer: Any, asset: str, pointer: str, folder: Path, file: str
     if os.path.isabs(outer):
         # As written (anchored): inside the folder, whether or not the file exists, so the
         # answer tells nothing about files elsewhere.
-        if not _inside(os.path.normpath(outer), folder):
+        if not _inside(os.path.normpath(outer), allowed):
             raise refuse()
     elif not resolved:
         return ""  # a search path (or URI) that names no file anywhere: nothing is read
     # As resolved (search paths, symlinks): still inside.
-    if resolved and not _inside(os.path.realpath(resolved), folder):
+    if resolved and not _inside(os.path.realpath(resolved), allowed):
         raise refuse()
     return anchored
 
 
-def _inside(path: str, folder: Path) -> bool:
-    return Path(path) == folder or Path(path).is_relative_to(folder)
+def _inside(path: str, folders: Sequence[Path]) -> bool:
+    return any(Path(path) == f or Path(path).is_relative_to(f) for f in folders)
 
 
 def _tf_commentaries(err: BaseException) -> list[str]:
@@ -417,7 +422,7 @@ class _UsdReader(ReaderContext):
 
         # Every layer the stage will compose is confined and opened first, then the stage is
         # composed from those very layers under the same confined resolver context.
-        confined = open_confined(self.path)
+        confined = open_confined(self.path, self.limits.layer_roots)
         self.confined = confined
         stage = Usd.Stage.Open(confined.root, confined.context, Usd.Stage.LoadAll)
         if stage is None:  # usd-core raises for unreadable files; this is belt and braces
