@@ -442,6 +442,7 @@ def run_burst(area: Area, results: dict[str, Any], count: int = 500) -> None:
 
 
 def run_security(area: Area, results: dict[str, Any]) -> None:
+    import httpx
     from fastapi.routing import APIRoute
     from fastapi.testclient import TestClient
     from test_reliability import BAD_AUTH, auth_matrix, send_pickled
@@ -457,7 +458,9 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
     reads = sorted({(m, r.path) for r in app.routes if isinstance(r, APIRoute)
                     for m in r.methods if m in ("GET", "HEAD")})
     worker = area.worker("sec", "q-sec").start().wait_ready()
+    api = ApiServer(area.env("q-sec"), area.root / "logs" / "api-sec.log").start()
     try:
+        api.wait_ready()
         marker = area.root / "pickled-ran"
         send_pickled(settings.broker_url, "q-sec", "pickled-job", marker)
         refused = bool(wait_for(lambda: "Refusing to deserialize untrusted content of type "
@@ -465,9 +468,14 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         after = submit(area, "q-sec", synthetic(area.assets, "sec_after"))[0]
         _, store, _ = area.client("q-sec")
         ok = wait_jobs(store, [after], 120).get(after)
-        with TestClient(app) as client:
-            probes = security_probes(area, settings, client, worker)
+        probes: list[tuple[str, str, str, str]] = []
+        with TestClient(app) as client, httpx.Client(base_url=api.url, timeout=120) as http:
+            env = ProbeEnv(area, settings, client, http, worker, store)
+            for item, probe_set in SECURITY_PROBES:
+                print(f"[security] probes of issue 12 item {item}", flush=True)
+                probes += [(item, *row) for row in probe_set(env)]
     finally:
+        api.stop()
         worker.stop()
     results["security"] = {
         "write_cases": len(rows), "refused_401": sum(r[2] == 401 for r in rows),
@@ -477,31 +485,73 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         ok.state.value == "succeeded", "probes": probes}
 
 
-def security_probes(area: Area, settings: Any, client: Any, worker: Worker
-                    ) -> list[tuple[str, str, str]]:
-    """The adversarial probes of issue 12 (items 1-4) against the API app and a real worker:
-    (probe, expected, got)."""
+Row = tuple[str, str, str]
+"""One line of the security table: (probe, expected, got)."""
+
+
+class ProbeEnv:
+    """What a probe set gets: the bench area, the settings, an in-process client of the API
+    app (``client``), an HTTP client of a real ``capfit serve`` on loopback (``http``), the
+    real worker on queue ``q-sec`` and the job store (both on the bench's Redis)."""
+
+    def __init__(self, area: Area, settings: Any, client: Any, http: Any, worker: Worker,
+                 store: Any) -> None:
+        self.area, self.settings, self.client, self.http = area, settings, client, http
+        self.worker, self.store = worker, store
+        self.auth = {"Authorization": f"Bearer {TOKEN}"}
+
+    def upload(self, name: str, data: bytes, **form: str) -> str:
+        """Check ``data`` in as an upload through the real server, wait for the job:
+        '<state> <first error code or state>', or '<HTTP status> <code>' when refused."""
+        r = self.http.post("/v1/checkins", headers=self.auth, files={"file": (name, data)},
+                           data=form)
+        if r.status_code not in (200, 202):
+            return f"{r.status_code} {problem_code(r)}"
+        return self.outcome(r.json()["id"])
+
+    def outcome(self, job_id: str, timeout: float = 120) -> str:
+        final = wait_jobs(self.store, [job_id], timeout).get(job_id)
+        if final is None:
+            return "not finished"
+        codes = [i.code for i in final.issues if i.severity == "error"] or [final.state.value]
+        return f"{final.state.value} {codes[0]}"
+
+    def fitted_job(self, name: str) -> str:
+        """The id of a succeeded job of a synthetic rig (checked in by path)."""
+        job_id = submit(self.area, "q-sec", synthetic(self.area.assets, name))[0]
+        assert job_id is not None
+        wait_jobs(self.store, [job_id], 120)
+        return job_id
+
+
+def problem_code(response: Any) -> str:
+    """The ``code`` of a problem document, '' for any other body."""
+    try:
+        doc = response.json()
+    except ValueError:
+        return ""
+    return str(doc.get("code", "")) if isinstance(doc, dict) else ""
+
+
+def answer(response: Any) -> str:
+    """'<HTTP status> <problem code>' (just the status for a success)."""
+    return f"{response.status_code} {problem_code(response)}".strip()
+
+
+def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
+    """USD composition, the profile field, malformed messages, the asset name in a message."""
     import json
     import zipfile
 
     from worker import jobs
     from worker.celery_app import TASK_NAME, make_celery
 
-    auth = {"Authorization": f"Bearer {TOKEN}"}
+    area, settings, client, worker = env.area, env.settings, env.client, env.worker
+    auth, store = env.auth, env.store
     secret = "s3cr3t-probe-line"
-    _, store, _ = area.client("q-sec")
     celery = make_celery(settings)
-    rows: list[tuple[str, str, str]] = []
-
-    def upload(name: str, data: bytes) -> str:
-        r = client.post("/v1/checkins", headers=auth, files={"file": (name, data)})
-        if r.status_code not in (200, 202):
-            return f"{r.status_code} {r.json().get('code')}"
-        final = wait_jobs(store, [r.json()["id"]], 120).get(r.json()["id"])
-        if final is None:
-            return "not finished"
-        codes = [i.code for i in final.issues if i.severity == "error"] or [final.state.value]
-        return f"{final.state.value} {codes[0]}"
+    rows: list[Row] = []
+    upload = env.upload
 
     # 1. USD composition escaping the asset roots (uploads: the file's folder is its own).
     private = synthetic(area.root / "private", "private_rig")
@@ -517,9 +567,7 @@ def security_probes(area: Area, settings: Any, client: Any, worker: Worker
     rows.append(("usdz whose layer sublayers /abs/private_rig.usda (upload)",
                  "failed IMPORT_REFERENCE_OUTSIDE_ROOTS", upload("exfil.usdz",
                                                                  packed.read_bytes())))
-    done = submit(area, "q-sec", synthetic(area.assets, "sec_files"))[0]
-    wait_jobs(store, [done], 120)
-    files = f"/qa/files/{done}/report.json"
+    files = f"/qa/files/{env.fitted_job('sec_files')}/report.json"
     rows.append(("GET /qa/files/<job>/report.json without a token", "401 JOB_UNAUTHORIZED",
                  f"{client.get(files).status_code} {client.get(files).json().get('code', '')}"))
     rows.append(("GET /qa/files/<job>/report.json with the token", "200",
@@ -594,7 +642,19 @@ def security_probes(area: Area, settings: Any, client: Any, worker: Worker
     return rows
 
 
+SECURITY_PROBES: list[tuple[str, Any]] = [
+    ("1-4", probes_items_1_to_4),
+]
+"""The probe sets of the security table, in table order: (issue 12 item, function of a
+:class:`ProbeEnv` returning rows). A new set is a function here and a line in this list."""
+
+
 # --------------------------------------------------------------------------------------------
+
+
+def table_line(cells: Any) -> str:
+    """A Markdown table row; a ``|`` inside a cell is escaped."""
+    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
 
 
 def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
@@ -741,8 +801,9 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "uncoded 500s, security headers. "
                   "No shell is invoked anywhere in `worker/`.", ""]
         if s.get("probes"):
-            lines += ["| probe (issue 12) | expected | got |", "| --- | --- | --- |",
-                      *(f"| {a} | {b} | {c} |" for a, b, c in s["probes"]), ""]
+            lines += ["| item | probe (issue 12) | expected | got |", "| --- | --- | --- | --- |",
+                      *(table_line(row if len(row) == 4 else ["", *row]) for row in s["probes"]),
+                      ""]
     if results.get("redis", {}).get("stuck"):
         lines += ["## Open problems", "",
                   "- Jobs still unfinished 4 min after a Redis restart (see Faults): the "
