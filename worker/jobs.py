@@ -597,7 +597,11 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
         overrides = resolve(request.overrides, "overrides")
         named = load_overrides(overrides).profile
     else:
-        overrides = find_overrides(path) if request.find_overrides else None
+        # The file found next to the input gets the explicit path's confinement: a link out
+        # of the roots is refused before it is read (issue 12, item 6).
+        overrides = find_overrides(
+            path, (lambda raw: confine_path(raw, roots, "overrides")) if confine else None
+        ) if request.find_overrides else None
         named = load_overrides(overrides).profile if overrides is not None else None
     if named and _looks_like_path(named) and confine:
         confine_path(named, roots, "overrides.profile")  # no reading files outside the roots
