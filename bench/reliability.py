@@ -642,8 +642,112 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     return rows
 
 
+def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
+    """The overrides file next to the input; records, reviews, reindex and the latest fit."""
+    from worker import jobs
+    from worker.core.synthetic import make_humanoid
+    from worker.usd.skel import write_rig
+
+    area, http, auth, store = env.area, env.http, env.auth, env.store
+    rows: list[Row] = []
+
+    def checkin(body: dict[str, Any]) -> dict[str, Any]:
+        r = http.post("/v1/jobs", headers=auth, json=body)
+        assert r.status_code in (200, 202), r.text
+        doc: dict[str, Any] = r.json()
+        return doc
+
+    def ended(job_id: str) -> Any:
+        return wait_jobs(store, [job_id], 120).get(job_id)
+
+    def approve(job_id: str) -> None:
+        r = http.post(f"/qa/api/jobs/{job_id}/review", headers=auth,
+                      json={"status": "approved", "reviewer": "bench", "comment": ""})
+        assert r.status_code == 200, r.text
+
+    # 6. A symlink next to the input, named like its overrides file, pointing out of the roots.
+    keys = ("AWS_SECRET_ACCESS_KEY", "db_password")
+    secret = area.root / "outside" / "secrets.yaml"
+    secret.parent.mkdir(exist_ok=True)
+    secret.write_text("".join(f"{k}: x\n" for k in keys))
+    synthetic(area.assets, "sec_ovr")
+    link = area.assets / "sec_ovr.capfit.yaml"
+    link.unlink(missing_ok=True)
+    link.symlink_to(secret)
+    r = http.post("/v1/jobs", headers=auth, json={"input": "sec_ovr.usda"})
+    leaked = " (key names quoted!)" if any(k in r.text for k in keys) else ""
+    rows.append(("sec_ovr.capfit.yaml next to the input -> a file outside the roots",
+                 "403 JOB_PATH_OUTSIDE_ROOTS", answer(r) + leaked))
+
+    # 7. An identical re-check-in that makes a new job (the first failed: QA errors).
+    synthetic(area.assets, "sec_again")
+    bad = {"schema_version": 1, "parts": {"Spine": {"radius_scale": 3.0},
+                                          "LeftArm": {"offset": [0, 0.25, 0]},
+                                          "Head": {"fixed_radius": 0.02}}}
+    body = {"input": "sec_again.usda", "overrides": bad}
+    first = ended(checkin(body)["id"])
+    approve(first.id)
+    second = ended(checkin(body)["id"])
+    kept = first.record_path(area.out)
+    on_disk = jobs.read_status(kept.read_bytes()) if kept.is_file() else None
+
+    def decisions(job_id: str) -> str:
+        api = http.get(f"/v1/jobs/{job_id}").json().get("review") or {}
+        qa = http.get("/qa/api/assets/sec_again", params={"job": job_id}).json()
+        return f"{api.get('status', 'none')}/{(qa.get('review') or {}).get('status', 'none')}"
+
+    rows.append(("identical re-check-in making a new job: the first job's record on disk",
+                 "kept, approved",
+                 ("kept, " + (on_disk.review.status if on_disk.review else "no review"))
+                 if on_disk is not None and on_disk.id == first.id
+                 else "overwritten by the new job's"))
+    rows.append(("review of the first / the new job (job API/dashboard JSON)",
+                 "approved/approved, none/none",
+                 f"{decisions(first.id)}, {decisions(second.id)}"))
+
+    # 7. approve v1 -> check in v2 -> check in v1's bytes again: the asset's latest fit.
+    rig = area.assets / "sec_vv.usda"
+    v1 = area.root / "sec_vv_v1.usda"
+    if not v1.exists():
+        write_rig(make_humanoid(frames=3, sides=6).rig, v1)
+    v2 = area.root / "sec_vv_v2.usda"
+    if not v2.exists():
+        write_rig(make_humanoid(frames=4, sides=6).rig, v2)
+    rig.write_bytes(v1.read_bytes())
+    job_v1 = ended(checkin({"input": "sec_vv.usda"})["id"])
+    approve(job_v1.id)
+    rig.write_bytes(v2.read_bytes())
+    job_v2 = ended(checkin({"input": "sec_vv.usda"})["id"])
+    rig.write_bytes(v1.read_bytes())
+    checkin({"input": "sec_vv.usda"})
+    listed = [row for row in http.get("/qa/api/assets").json()["items"]
+              if row["asset"] == "sec_vv"]
+    names = {job_v1.id: "v1", job_v2.id: "v2"}
+    got = (f"{names.get(listed[0]['job_id'], 'another')}, {listed[0]['state']}" if listed
+           else "not listed")
+    rows.append(("approve v1, check in v2, then v1's bytes again: /qa/api/assets lists",
+                 "v1, approved", got))
+
+    # 7. Reindex into an empty index (a fresh key prefix: the bench's own index stays).
+    known = {s.id for s in store.list_jobs(limit=100_000)[0]}
+    fresh = jobs.JobStore(store.client, prefix="capfit-reindex-probe")
+    try:
+        report = jobs.rebuild_index(env.settings, fresh)
+        rebuilt = {s.id for s in fresh.list_jobs(limit=100_000)[0]}
+    finally:
+        doomed = list(store.client.scan_iter(match="capfit-reindex-probe:*", count=1000))
+        if doomed:
+            store.client.delete(*doomed)
+    rows.append(("reindex from the records into an empty index: jobs of the index restored",
+                 f"{len(known)}/{len(known)}",
+                 f"{len(known & rebuilt)}/{len(known)}" + (f" ({len(report.errors)} errors)"
+                                                          if report.errors else "")))
+    return rows
+
+
 SECURITY_PROBES: list[tuple[str, Any]] = [
     ("1-4", probes_items_1_to_4),
+    ("6-7", probes_items_6_and_7),
 ]
 """The probe sets of the security table, in table order: (issue 12 item, function of a
 :class:`ProbeEnv` returning rows). A new set is a function here and a line in this list."""

@@ -214,7 +214,7 @@ def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Wor
     listed, total = client.store.list_jobs(asset=job.asset)
     assert total == 1 and listed[0].id == job.id
     assert sorted(p.name for p in asset_dir.iterdir()) == [
-        job.key[:16], job.key[:16] + ".job.json"]
+        job.key[:16], f"{job.key[:16]}.{job.id}.job.json"]
     assert json.loads(Path(final.output.record).read_text())["state"] == "succeeded"
 
 

@@ -555,7 +555,7 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
         assert_same_asset(Path(final.output.folder), reference)
         asset_dir = job.output_dir(settings.output_root).parent
         assert sorted(p.name for p in asset_dir.iterdir()) == [
-            job.key[:16], job.key[:16] + ".job.json"]
+            job.key[:16], f"{job.key[:16]}.{job.id}.job.json"]
         _, total = store.list_jobs(asset=job.asset)
         assert total == 1
         assert json.loads(job.record_path(settings.output_root).read_text())["id"] == job.id

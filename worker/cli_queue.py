@@ -589,7 +589,8 @@ def reindex_command(
         report = jobs.rebuild_index(settings, store,
                                     enqueuer(_celery(), settings) if requeue else None)
         typer.echo(f"restored {report.restored}, requeued {report.requeued}, synthesized "
-                   f"{report.synthesized}, unchanged {report.unchanged}, errors "
+                   f"{report.synthesized}, unchanged {report.unchanged}, migrated "
+                   f"{report.migrated}, errors "
                    f"{len(report.errors)}")
         for line in report.errors:
             err_console.print(line, markup=False)

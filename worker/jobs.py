@@ -11,9 +11,13 @@ Where things live
   the input bytes, every profile file, the overrides and the options. The same check-in
   therefore always lands in the same folder, and a folder that holds a ``report.json`` is a
   finished result: a re-submitted or redelivered job reuses it without refitting.
-- **Job record, durable**: ``<output root>/<asset>/<key16>.job.json`` (a :class:`JobStatus`),
-  written atomically when the job is accepted and again when it ends. :func:`rebuild_index`
-  restores the Redis index from these files (and from bare ``report.json`` folders).
+- **Job record, durable**: ``<output root>/<asset>/<key16>.<job id>.job.json`` (a
+  :class:`JobStatus`), one per job, written atomically when the job is accepted and again when
+  it ends (or is reviewed). One per job, not per content key: an identical check-in that
+  makes a new job (the earlier one failed or was cancelled) must not overwrite the earlier
+  job's record and its review. :func:`rebuild_index` restores the Redis index from these
+  files, from records of the old per-key layout (``<key16>.job.json``, moved to the per-job
+  name on the way), and from bare ``report.json`` folders.
 - **Job record, live**: Redis (the result-backend URL) under ``capfit:``; updates are
   compare-and-set on a revision number, so a cancel and a worker start cannot both win.
 """
@@ -175,7 +179,14 @@ class JobStatus(_Model):
     updated_at: str
     durations: JobDurations = Field(default_factory=lambda: JobDurations())
     review: Review | None = Field(default=None, description="The reviewer's decision on this "
-                                  "fit (also in its colliders layer); None: needs review")
+                                  "job's fit: the source of truth (its colliders layer keeps a "
+                                  "copy that travels with the asset); None: needs review")
+    last_checkin_at: str | None = Field(
+        default=None, description="ISO 8601 UTC, the latest check-in of identical content "
+        "that this job answered (None: only the first, created_at); it orders the asset's "
+        "history, so a re-check-in of earlier content makes this job the latest again")
+    checkins: int = Field(default=1, ge=1, description="Check-ins this job answered (an "
+                          "identical check-in returns the job instead of a new one)")
 
     @property
     def ref(self) -> str:
@@ -183,6 +194,12 @@ class JobStatus(_Model):
         return f"{self.asset}/{self.key[:KEY_DIGITS]}"
 
     def record_path(self, output_root: Path) -> Path:
+        """``<asset>/<key16>.<id>.job.json``: one durable record per job."""
+        return output_root / self.asset / f"{self.key[:KEY_DIGITS]}.{self.id}{RECORD_SUFFIX}"
+
+    def legacy_record_path(self, output_root: Path) -> Path:
+        """``<asset>/<key16>.job.json``: where versions before one record per job wrote it
+        (read by :func:`rebuild_index`, removed once the per-job record is written)."""
         return output_root / self.asset / f"{self.key[:KEY_DIGITS]}{RECORD_SUFFIX}"
 
     def output_dir(self, output_root: Path) -> Path:
@@ -592,19 +609,17 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
     overrides: Overrides | Path | None
     if isinstance(request.overrides, Overrides):
         overrides = request.overrides
-        named = overrides.profile
     elif isinstance(request.overrides, str):
         overrides = resolve(request.overrides, "overrides")
-        named = load_overrides(overrides).profile
+        load_overrides(overrides)  # a bad file is refused at check-in, not by the worker
     else:
         # The file found next to the input gets the explicit path's confinement: a link out
         # of the roots is refused before it is read (issue 12, item 6).
         overrides = find_overrides(
             path, (lambda raw: confine_path(raw, roots, "overrides")) if confine else None
         ) if request.find_overrides else None
-        named = load_overrides(overrides).profile if overrides is not None else None
-    if named and _looks_like_path(named) and confine:
-        confine_path(named, roots, "overrides.profile")  # no reading files outside the roots
+        if overrides is not None:
+            load_overrides(overrides)
 
     sha = input_sha256 or sha256_file(path)
     asset = request.asset or asset_id_for(path)
@@ -663,6 +678,18 @@ redis.call('ZADD', ARGV[6] .. ':state:' .. ARGV[3], ARGV[4], ARGV[1])
 redis.call('ZADD', ARGV[6] .. ':jobs', ARGV[4], ARGV[1])
 redis.call('ZADD', ARGV[6] .. ':asset:' .. ARGV[5], ARGV[4], ARGV[1])
 return rev
+"""
+
+_RESCORE = """
+-- KEYS[1] job hash; ARGV id, score, prefix: move the job in every index it is in
+local state = redis.call('HGET', KEYS[1], 'state')
+if not state then return 0 end
+local asset = redis.call('HGET', KEYS[1], 'asset')
+redis.call('HSET', KEYS[1], 'score', ARGV[2])
+redis.call('ZADD', ARGV[3] .. ':jobs', ARGV[2], ARGV[1])
+redis.call('ZADD', ARGV[3] .. ':state:' .. state, ARGV[2], ARGV[1])
+if asset then redis.call('ZADD', ARGV[3] .. ':asset:' .. asset, ARGV[2], ARGV[1]) end
+return 1
 """
 
 _LEASE_TAKE = """
@@ -797,7 +824,8 @@ FIT_SECONDS_BUCKETS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0,
 
 
 def _score(status: JobStatus) -> float:
-    return datetime.fromisoformat(status.created_at).timestamp()
+    """Index order: the job's latest check-in (a re-check-in of identical content moves it)."""
+    return datetime.fromisoformat(status.last_checkin_at or status.created_at).timestamp()
 
 
 class JobStore:
@@ -815,6 +843,7 @@ class JobStore:
         self._create = client.register_script(_CREATE)
         self._update = client.register_script(_UPDATE)
         self._put = client.register_script(_PUT)
+        self._rescore = client.register_script(_RESCORE)
         self._lease_take = client.register_script(_LEASE_TAKE)
         self._lease_renew = client.register_script(_LEASE_RENEW)
         self._lease_drop = client.register_script(_LEASE_DROP)
@@ -938,6 +967,22 @@ class JobStore:
                   args=[status.id, status.model_dump_json(), status.state.value, _score(status),
                         status.asset, self.prefix])
 
+    def checked_in_again(self, job_id: str, stamp: str) -> JobStatus | None:
+        """Note an identical check-in that ``job_id`` answers: ``last_checkin_at``,
+        ``checkins``, and its place in the indices (so the asset's latest is this job
+        again). Returns the updated record, or None when there is no such job."""
+
+        def change(s: JobStatus) -> JobStatus:
+            s.last_checkin_at = stamp
+            s.checkins += 1
+            return s
+
+        updated = self.update(job_id, change)
+        if updated is not None:
+            self._rescore(keys=[self._k("job", job_id)],
+                          args=[job_id, _score(updated), self.prefix])
+        return updated
+
     # --- leases (who runs a job) ----------------------------------------------------------
 
     def lease_key(self, job_id: str) -> str:
@@ -1038,14 +1083,33 @@ class Submission:
 
 
 def save_record(status: JobStatus, settings: Settings) -> None:
-    """Write the job's durable record next to its output (``JOB_STORAGE`` if the disk refuses)."""
-    inside_output(status.record_path(settings.output_root), settings)
+    """Write the job's durable record next to its output (``JOB_STORAGE`` if the disk refuses).
+
+    One file per job (:meth:`JobStatus.record_path`). A record of the old per-key layout that
+    holds this same job is removed once the new one is written (it would only be older).
+    """
+    path = inside_output(status.record_path(settings.output_root), settings)
     try:
-        write_atomically(status.record_path(settings.output_root),
-                         status.model_dump_json(indent=2) + "\n")
+        write_atomically(path, status.model_dump_json(indent=2) + "\n")
     except OSError as err:
-        raise CapfitError("JOB_STORAGE", file=str(status.record_path(settings.output_root)),
+        raise CapfitError("JOB_STORAGE", file=str(path),
                           detail=f"{type(err).__name__}: {err}") from None
+    _drop_legacy_record(status, settings.output_root)
+
+
+def _drop_legacy_record(status: JobStatus, output_root: Path) -> None:
+    """Remove ``<key16>.job.json`` if it is this job's (another job's stays: it is history)."""
+    legacy = status.legacy_record_path(output_root)
+    with contextlib.suppress(OSError, ValidationError, ValueError):
+        if legacy.is_file() and read_status(legacy.read_bytes()).id == status.id:
+            legacy.unlink()
+
+
+def _remove_record(status: JobStatus, output_root: Path) -> None:
+    """Remove this job's record files under its current key (before it moves to another)."""
+    with contextlib.suppress(OSError):
+        status.record_path(output_root).unlink(missing_ok=True)
+    _drop_legacy_record(status, output_root)
 
 
 def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: Enqueue,
@@ -1074,7 +1138,7 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
     except redis.RedisError as err:
         raise _unavailable(err) from None
     if not created:
-        return Submission(owner, False)
+        return Submission(_checked_in_again(owner, settings, store), False)
     try:
         save_record(status, settings)
         enqueue(status)
@@ -1084,6 +1148,27 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
             finish(status.id, settings, store, JobState.FAILED, [IssueModel.of(failure)])
         raise CapfitError(failure.code, failure.pointer, failure.file, **failure.args) from None
     return Submission(status, True)
+
+
+def _checked_in_again(owner: JobStatus, settings: Settings, store: JobStore) -> JobStatus:
+    """An identical check-in returned ``owner``: record it, so the asset's latest check-in is
+    this job again (approve v1, check in v2, check in v1's bytes again: v1 is the latest).
+
+    The durable record is written here only for a job that has ended; a queued or running
+    job's worker writes it when the job ends, from the Redis record that has the change.
+    """
+    import redis
+
+    try:
+        updated = store.checked_in_again(owner.id, now_iso())
+    except redis.RedisError as err:
+        raise _unavailable(err) from None
+    if updated is None:
+        return owner
+    if updated.state in TERMINAL_STATES:
+        with contextlib.suppress(CapfitError):  # the order in Redis is what matters now
+            save_record(updated, settings)
+    return updated
 
 
 def cancel(job_id: str, settings: Settings, store: JobStore,
@@ -1354,16 +1439,14 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     if prepared.key != status.key:
         # A profile or overrides file changed since the check-in: the output goes where the
         # content it is made from says, and the record follows it.
-        old_record = status.record_path(settings.output_root)
+        before = status.model_copy()
 
         def rekey(s: JobStatus) -> JobStatus:
             s.key = prepared.key
             return s
 
         status = store.update(job_id, rekey) or rekey(status)
-        with contextlib.suppress(OSError):
-            if read_status(old_record.read_bytes()).id == job_id:
-                old_record.unlink()
+        _remove_record(before, settings.output_root)
         save_record(status, settings)
 
     destination = inside_output(status.output_dir(settings.output_root), settings)
@@ -1451,6 +1534,8 @@ class RebuildReport:
     requeued: int = 0
     synthesized: int = 0
     unchanged: int = 0
+    migrated: int = 0
+    """Records of the old per-key layout rewritten under their per-job name."""
     errors: list[str] = field(default_factory=list)
 
 
@@ -1474,40 +1559,75 @@ def _synthesized(report: FitReport, folder: Path) -> JobStatus:
                                             physics=_physics_of(report.options.physics),
                                             clip=report.options.clip))
     out = report.outputs
+    job_id = "r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31]
     return JobStatus(
-        id="r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31],
+        id=job_id,
         state=JobState.SUCCEEDED if report.ok else JobState.FAILED, asset=asset, key=key16,
         input=report.input.path, input_sha256=report.input.sha256, request=request,
         source="rebuild", issues=list(report.issues), ok=report.ok,
         output=JobOutput(folder=str(folder), root_layer=out.root_layer, rig_layer=out.rig_layer,
                          colliders_layer=out.colliders_layer, report=out.report,
                          baked_layers=dict(out.baked_layers),
-                         record=str(folder.parent / f"{key16}{RECORD_SUFFIX}")),
+                         record=str(folder.parent / f"{key16}.{job_id}{RECORD_SUFFIX}")),
         progress=JobProgress(stage="done", fraction=1.0), created_at=created,
         started_at=created, finished_at=created, updated_at=now_iso())
+
+
+def _record_files(root: Path) -> list[Path]:
+    """Every durable record under ``root`` (both layouts), hidden folders and files left out."""
+    return [p for p in sorted(root.glob(f"*/*{RECORD_SUFFIX}"))
+            if not p.name.startswith(".") and not p.parent.name.startswith(".")]
+
+
+def _has_record(folder: Path) -> bool:
+    """Whether any job (either layout) has a record for the output folder ``folder``."""
+    parent, key16 = folder.parent, folder.name
+    return (parent / f"{key16}{RECORD_SUFFIX}").exists() or any(
+        parent.glob(f"{key16}.*{RECORD_SUFFIX}"))
 
 
 def rebuild_index(settings: Settings, store: JobStore, enqueue: Enqueue | None = None
                   ) -> RebuildReport:
     """Restore the Redis records from the durable files under the output root.
 
-    Every ``<asset>/<key16>.job.json`` whose job Redis does not know (or knows in an older,
-    unfinished state) is restored; jobs whose file says queued or running are queued again
-    (sent with ``enqueue``; they resume idempotently). An asset folder with a ``report.json``
-    and no job record gets a synthesized succeeded/failed record.
+    Every job record (``<asset>/<key16>.<id>.job.json``, and the old per-key
+    ``<asset>/<key16>.job.json``) whose job Redis does not know (or knows in an older,
+    unfinished state) is restored, its review with it; jobs whose file says queued or running
+    are queued again (sent with ``enqueue``; they resume idempotently). When two files hold
+    the same job (an old-layout copy beside the per-job one), the ended or else the later one
+    counts, and an old-layout record is rewritten under its per-job name (``migrated``). Jobs
+    are restored oldest check-in first, so the newest job of an output location owns it for
+    deduplication. An asset folder with a ``report.json`` and no job record gets a
+    synthesized succeeded/failed record.
     """
     result = RebuildReport()
     root = settings.output_root
     if not root.is_dir():
         return result
-    for record in sorted(root.glob(f"*/*{RECORD_SUFFIX}")):
-        if record.name.startswith(".") or record.parent.name.startswith("."):
-            continue
+    found: dict[str, tuple[JobStatus, list[Path]]] = {}
+    for record in _record_files(root):
         try:
             saved = read_status(record.read_bytes())
         except (OSError, ValidationError, ValueError) as err:
             result.errors.append(f"{record}: {type(err).__name__}: {err}")
             continue
+        seen = found.get(saved.id)
+        if seen is None:
+            found[saved.id] = (saved, [record])
+            continue
+        rank = (saved.state in TERMINAL_STATES, saved.updated_at)
+        best = seen[0] if (seen[0].state in TERMINAL_STATES, seen[0].updated_at) >= rank \
+            else saved
+        found[saved.id] = (best, [*seen[1], record])
+    for saved, paths in sorted(found.values(), key=lambda f: (_score(f[0]), f[0].id)):
+        if any(p != saved.record_path(root) for p in paths):
+            try:  # old layout: one file per job from now on (the old file goes)
+                if saved.output is not None:
+                    saved.output.record = str(saved.record_path(root))
+                save_record(saved, settings)
+                result.migrated += 1
+            except CapfitError as err:
+                result.errors.append(f"{paths[0]}: {err.issue.line()}")
         current = store.get(saved.id)
         if current is not None and (current.state in TERMINAL_STATES
                                     or saved.state not in TERMINAL_STATES):
@@ -1529,7 +1649,7 @@ def rebuild_index(settings: Settings, store: JobStore, enqueue: Enqueue | None =
         folder = report_path.parent
         if folder.name.startswith(".") or folder.parent.name.startswith("."):
             continue
-        if (folder.parent / f"{folder.name}{RECORD_SUFFIX}").exists():
+        if _has_record(folder):
             continue
         report = _read_report(report_path)
         if report is None:

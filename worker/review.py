@@ -1,19 +1,26 @@
 """Reviewer decisions (approve / reject with a comment) on fitted assets.
 
-A decision lives in two places, written in this order:
+A decision is about one job's fit, and lives in two places, written in this order:
 
 1. the asset's **colliders layer** (``<asset folder>/colliders.usda``), in its
    ``customLayerData["capfit"]["review"]`` dictionary (``status``, ``reviewer``, ``time``,
-   ``comment``, ``job_id``, ``key``) -- so it travels with the asset wherever the layer goes
-   and survives the loss of every database. The layer is read with ``Sdf.Layer.OpenAsAnonymous``
-   (never the process-wide layer registry, which would hand back a stale copy), changed, and
-   exported to a temporary file in the same folder that is renamed over the original, under
-   an exclusive ``flock`` so that two decisions at once cannot lose one another;
-2. the **job record** (``JobStatus.review``): Redis, then the durable ``<key16>.job.json``.
+   ``comment``, ``job_id``, ``key``) -- a copy that travels with the asset wherever the layer
+   goes. The layer is read with ``Sdf.Layer.OpenAsAnonymous`` (never the process-wide layer
+   registry, which would hand back a stale copy), changed, and exported to a temporary file
+   in the same folder that is renamed over the original, under an exclusive ``flock`` so that
+   two decisions at once cannot lose one another;
+2. the **job record** (``JobStatus.review``): Redis, then the job's own durable record
+   (``<key16>.<job id>.job.json``), which ``capfit reindex`` restores.
 
-The layer is the source of truth: :func:`read_review` is what the dashboard shows. A re-fit of
-a changed asset has a new content key, hence a new folder with a fresh colliders layer and no
-decision: it needs review again. Nothing here imports pxr at module level.
+**The job record is the source of truth**: ``/v1/jobs/<id>``, the QA JSON and therefore the
+dashboard all read ``JobStatus.review``, never the layer. The layer is one per output folder
+(per content key) while records are one per job, so the two can differ: an identical
+check-in that makes a new job (the earlier one failed or was cancelled) reuses the folder,
+whose layer still names the earlier job's decision (``job_id``); the new job has no decision
+until a reviewer makes one, and the earlier job keeps its own. Writing the layer first means
+that a decision the record holds is in the layer too. A re-fit of a changed asset has a new
+content key, hence a new folder with a fresh colliders layer and no decision: it needs review
+again. Nothing here imports pxr at module level.
 """
 
 from __future__ import annotations
@@ -93,7 +100,10 @@ def _signature(path: Path) -> tuple[int, int, int]:
 
 
 def read_review(colliders_layer: Path) -> Review | None:
-    """The decision recorded in ``colliders_layer``, or None (no decision, or no layer).
+    """The decision copied into ``colliders_layer``, or None (no decision, or no layer).
+
+    This is the asset's travelling copy (its ``job_id`` says whose decision it is); what a
+    job's decision *is* comes from its record (``JobStatus.review``).
 
     Cached per file identity (inode, mtime, size): the rename of a new decision changes it.
     """
@@ -206,14 +216,16 @@ def _fsync_dir(folder: Path) -> None:
 
 def record_review(job_id: str, review: Review | None, settings: Settings, store: JobStore
                   ) -> JobStatus:
-    """Copy the decision into the job record (Redis, then its durable file).
+    """Record the decision in the job record, the source of truth (Redis, then the job's own
+    durable file, so ``capfit reindex`` brings it back).
 
     Raises
     ------
     CapfitError
-        ``JOB_NOT_FOUND``; ``JOB_STORAGE`` when the durable file cannot be written.
+        ``JOB_NOT_FOUND``; ``JOB_STORAGE`` when the durable file cannot be written (or lies
+        outside the output root).
     """
-    from worker.jobs import write_atomically
+    from worker.jobs import save_record
 
     def change(status: JobStatus) -> JobStatus:
         status.review = review
@@ -222,10 +234,5 @@ def record_review(job_id: str, review: Review | None, settings: Settings, store:
     updated = store.update(job_id, change)
     if updated is None:
         raise CapfitError("JOB_NOT_FOUND", job_id, id=job_id)
-    record = updated.record_path(settings.output_root)
-    try:
-        write_atomically(record, updated.model_dump_json(indent=2) + "\n")
-    except OSError as err:
-        raise CapfitError("JOB_STORAGE", file=str(record),
-                          detail=f"{type(err).__name__}: {err}") from None
+    save_record(updated, settings)
     return updated

@@ -20,7 +20,10 @@ links cannot send a header.
 
 Which fit is "the latest" of an asset: its most recent check-in that was not cancelled (a new
 check-in of changed content is a new job with a new content key, so it has no decision and
-the asset needs review again).
+the asset needs review again). A check-in of content that an earlier job still answers (v1's
+bytes again after v2) is that job's latest check-in (``JobStatus.last_checkin_at``), so that
+job, with its decision, is the latest again. Decisions are read from the job record only
+(:mod:`worker.review`), as ``/v1/jobs`` reads them.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ from worker.api.problems import problem_response
 from worker.config import Settings
 from worker.issues import CATALOGUE, CapfitError, issue
 from worker.jobs import JobState, JobStatus, JobStore
-from worker.review import Review, read_review, record_review, write_review
+from worker.review import Review, record_review, write_review
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
 STATIC_FILES = frozenset({"qa.css", "common.js", "list.js", "asset.js", "viewer.js",
@@ -158,11 +161,9 @@ def _colliders_layer(job: JobStatus, settings: Settings, report: dict[str, Any] 
 
 def _review(job: JobStatus, settings: Settings, report: dict[str, Any] | None
             ) -> Review | None:
-    """The layer's decision (the source of truth), else the record's."""
-    if report is not None:
-        found = read_review(_colliders_layer(job, settings, report))
-        if found is not None:
-            return found
+    """The job's decision: its record's, the one source of truth (the same ``/v1/jobs``
+    answers). The colliders layer's copy is per folder, so after an identical re-check-in it
+    may name an earlier job's decision (:mod:`worker.review`)."""
     return job.review
 
 
