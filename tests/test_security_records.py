@@ -29,7 +29,7 @@ from queue_support import CAPFIT, flush_db, redis_url, synthetic
 from worker import jobs
 from worker.api import create_app
 from worker.config import Settings, load_settings
-from worker.jobs import JobStatus
+from worker.jobs import JobState, JobStatus
 
 pytestmark = pytest.mark.slow
 
@@ -265,3 +265,33 @@ def test_a_recheckin_of_earlier_content_is_the_assets_latest(
     assert latest()["job_id"] == v1["id"]
     record = JobStatus.model_validate(again).record_path(area["out"])
     assert json.loads(record.read_text())["last_checkin_at"]
+
+
+def test_a_record_of_the_old_layout_moves_when_its_job_is_saved_and_only_its_own(
+        settings: Settings, area: dict[str, Any]) -> None:
+    out = area["out"]
+
+    def legacy_record(asset: str) -> JobStatus:
+        stamp = jobs.now_iso()
+        job = JobStatus(id=jobs.new_job_id(), state=JobState.SUCCEEDED, asset=asset,
+                        key="cd" * 32, input="/assets/x.usda", input_sha256="0" * 64,
+                        request=jobs.JobRequest(input="/assets/x.usda"), created_at=stamp,
+                        updated_at=stamp)
+        path = job.legacy_record_path(out)
+        folder = str(path.with_name(job.key[:jobs.KEY_DIGITS]))
+        job.output = jobs.JobOutput(folder=folder, root_layer="", rig_layer="",
+                                    colliders_layer="", report="", record=str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(job.model_dump_json())
+        return job
+
+    mine = legacy_record("moved")
+    jobs.save_record(mine, settings)
+    assert not mine.legacy_record_path(out).exists()
+    saved = JobStatus.model_validate_json(mine.record_path(out).read_bytes())
+    assert saved.output is not None and saved.output.record == str(mine.record_path(out))
+    # Another job's record under the same content key is history: it stays.
+    other = legacy_record("kept")
+    newer = other.model_copy(update={"id": jobs.new_job_id()})
+    jobs.save_record(newer, settings)
+    assert other.legacy_record_path(out).exists() and newer.record_path(out).exists()

@@ -1086,11 +1086,16 @@ def save_record(status: JobStatus, settings: Settings) -> None:
     """Write the job's durable record next to its output (``JOB_STORAGE`` if the disk refuses).
 
     One file per job (:meth:`JobStatus.record_path`). A record of the old per-key layout that
-    holds this same job is removed once the new one is written (it would only be older).
+    holds this same job is removed once the new one is written (it would only be older), and
+    the ``output.record`` written says where the record now is.
     """
     path = inside_output(status.record_path(settings.output_root), settings)
+    doc = status
+    if status.output is not None and status.output.record != str(path):
+        doc = status.model_copy(update={"output": status.output.model_copy(
+            update={"record": str(path)})})
     try:
-        write_atomically(path, status.model_dump_json(indent=2) + "\n")
+        write_atomically(path, doc.model_dump_json(indent=2) + "\n")
     except OSError as err:
         raise CapfitError("JOB_STORAGE", file=str(path),
                           detail=f"{type(err).__name__}: {err}") from None

@@ -229,6 +229,8 @@ def record_review(job_id: str, review: Review | None, settings: Settings, store:
 
     def change(status: JobStatus) -> JobStatus:
         status.review = review
+        if status.output is not None:  # a record of the old per-key layout moves on save
+            status.output.record = str(status.record_path(settings.output_root))
         return status
 
     updated = store.update(job_id, change)
