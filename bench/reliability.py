@@ -643,7 +643,14 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
 
 
 def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
-    """The overrides file next to the input; records, reviews, reindex and the latest fit."""
+    """The overrides file next to the input; records, reviews, reindex and the latest fit.
+
+    The same probes against the code before these fixes (commit b21572a; measured with this
+    function): ``422 OVERRIDE_SYNTAX`` quoting the outside file's key names; the first job's
+    record overwritten by the new job's; reviews ``approved/approved, none/approved`` (the
+    dashboard's JSON read the folder's layer); ``v2, fitted`` listed as latest; reindex
+    restored 12 of 13 jobs.
+    """
     from worker import jobs
     from worker.core.synthetic import make_humanoid
     from worker.usd.skel import write_rig
