@@ -133,9 +133,10 @@ def test_paths_are_confined_to_the_asset_roots(client: TestClient, area: dict[st
         doc = assert_problem(client.post("/v1/jobs", json={"input": str(inside), field: value},
                                          headers=AUTH), 403, "JOB_PATH_OUTSIDE_ROOTS")
         assert doc["issues"][0]["pointer"] == field
+    # Overrides name no profile at all (issue 12, item 9): the key is refused, nothing opened.
     inline = {"schema_version": 1, "profile": str(outside / "evil.csv")}
     assert_problem(client.post("/v1/jobs", json={"input": str(inside), "overrides": inline},
-                               headers=AUTH), 403, "JOB_PATH_OUTSIDE_ROOTS")
+                               headers=AUTH), 422, "OVERRIDE_SYNTAX")
     # Relative paths resolve against the roots; the shared rigs are a root too.
     assert client.post("/v1/jobs", json={"input": "inside.usda"}, headers=AUTH
                        ).status_code == 202
@@ -268,7 +269,7 @@ def test_health_metrics_and_openapi(client: TestClient, settings: Settings) -> N
         spec["paths"])
     assert spec["paths"]["/v1/jobs"]["post"]["operationId"] == "create_job"
     assert "bearer" in json.dumps(spec["components"]["securitySchemes"]).lower()
-    assert client.get("/docs").status_code == 200
+    assert client.get("/docs").status_code == 404  # off unless CAPFIT_API_DOCS=1 (issue 12)
 
 
 def test_healthz_and_writes_report_an_unreachable_redis(settings: Settings,

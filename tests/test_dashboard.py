@@ -152,7 +152,9 @@ def rows_of(page: Any) -> list[tuple[str, str]]:
 
 
 def wait_viewer(page: Any) -> None:
-    page.wait_for_function("window.capfitViewer && (window.capfitViewer.ready || "
+    # A function, not an expression string: Playwright runs a string through eval(), which
+    # the pages' Content-Security-Policy refuses.
+    page.wait_for_function("() => window.capfitViewer && (window.capfitViewer.ready || "
                            "window.capfitViewer.error)", timeout=30_000)
     error = page.evaluate("window.capfitViewer.error || ''")
     if error == "three.js missing":

@@ -150,7 +150,6 @@ def test_add_a_part_the_profile_has(skel) -> None:
 
 YAML_TEXT = """\
 schema_version: 1
-profile: mixamo
 parts:
   LeftArm: {radius_scale: 1.1}
   Head:
@@ -165,7 +164,7 @@ def test_yaml_and_json_give_the_same_overrides(tmp_path: Path) -> None:
     y = tmp_path / "hero.fbx.capfit.yaml"
     y.write_text(YAML_TEXT)
     j = tmp_path / "hero.fbx.capfit.json"
-    j.write_text(json.dumps({"schema_version": 1, "profile": "mixamo",
+    j.write_text(json.dumps({"schema_version": 1,
                              "parts": {"LeftArm": {"radius_scale": 1.1},
                                        "Head": {"offset": [0, 0.04, 0]},
                                        "Chest": {"delete": True}},
@@ -242,17 +241,16 @@ def test_find_overrides(tmp_path: Path) -> None:
     assert O.find_overrides(tmp_path / "other.glb") is None
 
 
-def test_resolve_asset_uses_the_overrides_profile(skel) -> None:
-    ov = O.parse_overrides({"schema_version": 1, "profile": "mixamo_monster",
-                            "parts": {"Body": {"radius_scale": 1.2}}})
-    prof, parts, issues = O.resolve_asset(skel, overrides=ov)
-    assert prof.name == "mixamo_monster" and len(parts) == 6
-    assert codes(issues) == ["OVERRIDE_APPLIED"]
-    prof, parts, issues = O.resolve_asset(skel, profile="auto", overrides=ov)
-    assert prof.name == "mixamo"  # an explicit --profile wins over the file's
-    assert codes(issues) == ["PROFILE_AUTO_CHOICE", "OVERRIDE_UNKNOWN_PART"]
-    prof, parts, issues = O.resolve_asset(skel)
-    assert prof.name == "mixamo" and codes(issues) == ["PROFILE_AUTO_CHOICE"]
+def test_a_profile_key_is_refused_with_the_reason(tmp_path: Path) -> None:
+    """The overrides file never chooses the profile (issue 12, item 9): the key that once was
+    in the schema, and chose nothing, is refused, saying where the profile is chosen."""
+    path = tmp_path / "hero.fbx.capfit.yaml"
+    path.write_text("schema_version: 1\nprofile: mixamo_monster\n")
+    with pytest.raises(CapfitError) as err:
+        O.load_overrides(path)
+    assert err.value.code == "OVERRIDE_SYNTAX"
+    assert "--profile" in err.value.issue.message
+    assert "profile" not in O.overrides_schema()["properties"]
 
 
 def test_schema_file_is_up_to_date() -> None:

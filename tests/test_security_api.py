@@ -93,7 +93,9 @@ def test_a_profile_name_never_opens_a_file_of_the_working_folder(
     ("/etc/passwd", "JOB_PATH_OUTSIDE_ROOTS"),
     ("/etc/no-such-file.csv", "JOB_PATH_OUTSIDE_ROOTS"),
     ("../cwd/.env", "JOB_PATH_OUTSIDE_ROOTS"),
-    ("a" * 300 + ".csv", "PROFILE_NOT_FOUND"),  # longer than a file name may be: still coded
+    # Longer than a file name may be: coded like every path field (issue 12, item 8), from the
+    # text alone, so it tells nothing about which files exist.
+    ("a" * 300 + ".csv", "JOB_PATH_INVALID"),
 ])
 def test_a_profile_path_is_confined_and_quoted_from_nothing(
         client: TestClient, area: dict[str, Any], profile: str, code: str) -> None:

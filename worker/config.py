@@ -9,6 +9,9 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_READ_TOKEN_REQUIRED`` ``1``/``0``: the fitted asset's files (``/qa/files/...``: layers,
                             report, previews, GLB, zip) need the token too (default: on for
                             ``capfit serve``, off with ``--insecure-dev``)
+``CAPFIT_API_DOCS``         ``1``: serve the interactive API page at ``/docs`` (Swagger UI from
+                            the dashboard's ``node_modules``, never a CDN; default off;
+                            ``/openapi.json`` is always served)
 ``CAPFIT_API_URL``          where ``capfit submit`` / ``capfit watch`` reach the API (optional)
 ``CAPFIT_ASSET_ROOTS``      ``:``-separated folders that job inputs may come from
 ``CAPFIT_OUTPUT_ROOT``      where asset folders are written (default ``./capfit-out``)
@@ -94,6 +97,8 @@ class Settings:
     read_token_required: bool | None = None
     """Whether reads of asset files need the token; None: the server decides (on unless
     ``--insecure-dev``)."""
+    api_docs: bool = False
+    """Serve ``/docs`` (Swagger UI from local files)."""
     api_url: str | None = None
     asset_roots: tuple[Path, ...] = ()
     output_root: Path = field(default_factory=lambda: Path("capfit-out").resolve())
@@ -233,6 +238,7 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
         api_token=env.get("CAPFIT_API_TOKEN", "").strip() or None,
         read_token_required=_flag(env, "CAPFIT_READ_TOKEN_REQUIRED"),
+        api_docs=bool(_flag(env, "CAPFIT_API_DOCS")),
         api_url=env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None,
         asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
         output_root=output_root,

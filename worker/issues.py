@@ -138,6 +138,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     # --- jobs / API --------------------------------------------------------------------------------
     ("JOB_BAD_REQUEST", E, "{detail}"),
     ("JOB_PATH_OUTSIDE_ROOTS", E, "path '{path}' is outside the configured asset roots"),
+    ("JOB_PATH_INVALID", E, "{what} path '{path}' cannot be used: {detail}"),
     ("JOB_UNAUTHORIZED", E, "missing or wrong bearer token"),
     ("JOB_UPLOAD_TOO_LARGE", E, "upload is {size} bytes, over the limit of {limit}"),
     ("JOB_NOT_FOUND", E, "no job with id {id}"),

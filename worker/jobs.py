@@ -418,8 +418,43 @@ def inside_output(path: Path, settings: Settings) -> Path:
     return path
 
 
-def _looks_like_path(text: str) -> bool:
-    return "/" in text or os.sep in text or text.lower().endswith(".csv")
+NAME_MAX = 255
+"""Longest file-name component in bytes (Linux file systems)."""
+PATH_MAX = 4096
+"""Longest path in bytes the kernel takes (Linux)."""
+
+
+def _shown(raw: str, width: int = 80) -> str:
+    return raw if len(raw) <= width else f"{raw[:width]}... ({len(raw)} characters)"
+
+
+def check_path_text(raw: str, what: str = "input") -> None:
+    """Refuse a path the file system cannot take, before any file-system call sees it (which
+    would raise ``OSError: File name too long`` or ``ValueError: embedded null byte``).
+
+    Raises
+    ------
+    CapfitError
+        ``JOB_BAD_REQUEST`` for a NUL byte; ``JOB_PATH_INVALID`` for a path longer than
+        :data:`PATH_MAX` bytes, a component longer than :data:`NAME_MAX` bytes, or text that
+        is no file name (a lone surrogate).
+    """
+    if "\x00" in raw:
+        raise CapfitError("JOB_BAD_REQUEST", what, detail=f"{what} path contains a NUL byte")
+    try:
+        encoded = os.fsencode(raw)
+    except UnicodeError:
+        raise CapfitError("JOB_PATH_INVALID", what, path=_shown(raw), what=what,
+                          detail="it is not encodable as a file name") from None
+    if len(encoded) > PATH_MAX:
+        raise CapfitError("JOB_PATH_INVALID", what, path=_shown(raw), what=what,
+                          detail=f"{len(encoded)} bytes, longer than a path may be "
+                          f"({PATH_MAX})")
+    longest = max((len(os.fsencode(part)) for part in Path(raw).parts), default=0)
+    if longest > NAME_MAX:
+        raise CapfitError("JOB_PATH_INVALID", what, path=_shown(raw), what=what,
+                          detail=f"a component of {longest} bytes, longer than a file name "
+                          f"may be ({NAME_MAX})")
 
 
 def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
@@ -431,11 +466,11 @@ def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
     Raises
     ------
     CapfitError
-        ``JOB_PATH_OUTSIDE_ROOTS`` (``pointer`` names the field), ``JOB_BAD_REQUEST``.
+        ``JOB_PATH_OUTSIDE_ROOTS`` (``pointer`` names the field), ``JOB_BAD_REQUEST``,
+        ``JOB_PATH_INVALID`` (:func:`check_path_text`, or the file system refusing the path).
     """
     roots = [Path(r).resolve() for r in roots]
-    if "\x00" in raw:
-        raise CapfitError("JOB_BAD_REQUEST", what, detail=f"{what} path contains a NUL byte")
+    check_path_text(raw, what)
     candidate = Path(raw).expanduser()
     if not roots or ".." in candidate.parts:
         raise CapfitError("JOB_PATH_OUTSIDE_ROOTS", what, path=raw)
@@ -444,7 +479,11 @@ def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
     else:
         options = [root / candidate for root in roots]
         # The first root that has the file wins; otherwise report against the first root.
-        options = [p for p in options if p.exists()] or options[:1]
+        try:
+            options = [p for p in options if p.exists()] or options[:1]
+        except OSError as err:  # a root plus the relative path past PATH_MAX
+            raise CapfitError("JOB_PATH_INVALID", what, path=_shown(raw), what=what,
+                              detail=err.strerror or type(err).__name__) from None
     resolved = options[0].resolve()
     if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
         raise CapfitError("JOB_PATH_OUTSIDE_ROOTS", what, path=raw)
@@ -592,6 +631,7 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
     def resolve(raw: str, what: str) -> Path:
         if confine:
             return confine_path(raw, roots, what)
+        check_path_text(raw, what)
         return Path(raw).expanduser().resolve()
 
     path = input_path if input_path is not None else resolve(request.input, "input")

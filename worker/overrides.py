@@ -4,7 +4,6 @@ An overrides file sits next to the asset (``hero.fbx.capfit.yaml``, see :func:`f
 and is applied to the profile's part list *before* resolution::
 
     schema_version: 1
-    profile: mixamo            # optional: use this profile instead of --profile / auto
     parts:
       LeftArm:  {radius_scale: 1.1}
       Head:     {offset: [0, 0.04, 0], fixed_radius: 0.11}   # head-joint frame, rig units
@@ -12,6 +11,11 @@ and is applied to the profile's part list *before* resolution::
       Chest:    {delete: true}
     add:
       Tail: {head: b_Tail01_012, tail: b_Tail03_014, radius_mode: percentile, percentile: 75}
+
+The profile is the request's (``capfit fit --profile``, the job's ``profile`` field), never the
+file's: an overrides file holding a ``profile`` key is refused (``OVERRIDE_SYNTAX``), since the
+key once in the schema never chose anything, and a profile named by a file beside the input
+would be a second, unrecorded way to open profile files.
 
 JSON with the same structure is accepted. The JSON Schema of the format is
 ``schemas/overrides.schema.json``, generated from :class:`Overrides` by :func:`write_schema`
@@ -35,15 +39,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
-from worker.core.fitting import PartSpec
 from worker.core.rig import Skeleton
 from worker.issues import CapfitError, Issue, issue
 from worker.profiles import (
     PartOptions,
     PartRow,
     Profile,
-    match_profile,
-    select_profile,
     with_parts,
 )
 
@@ -59,7 +60,6 @@ __all__ = [
     "load_overrides",
     "overrides_schema",
     "parse_overrides",
-    "resolve_asset",
     "schema_text",
     "write_schema",
 ]
@@ -100,14 +100,21 @@ class Overrides(BaseModel):
     model_config = ConfigDict(extra="forbid", title="capfit overrides")
 
     schema_version: Literal[1] = Field(description="Format version; 1.")
-    profile: str | None = Field(
-        None, description="Profile name or path to use for this asset instead of the default.")
     parts: dict[str, PartOverride] = Field(
         default_factory=dict, description="Part name -> changes to that part of the profile.")
     add: dict[str, NewPart] = Field(
         default_factory=dict, description="Part name -> a new part.")
 
     _source: str = PrivateAttr("")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_profile_key(cls, data: Any) -> Any:
+        if isinstance(data, Mapping) and "profile" in data:
+            raise ValueError("'profile' is not an overrides key: the profile is chosen by the "
+                             "request (capfit fit --profile, the job's profile field), never "
+                             "by the overrides file; remove the line")
+        return data
 
     @property
     def source(self) -> str:
@@ -333,37 +340,6 @@ def apply_overrides(profile: Profile, overrides: Overrides, skeleton: Skeleton |
         issues.append(issue("OVERRIDE_APPLIED", pointer, file,
                             detail=f"added part {name}: {new.head} -> {new.tail}{extra}"))
     return with_parts(profile, rows, exempt=[d for d in deleted if d not in current]), issues
-
-
-def resolve_asset(skeleton: Skeleton, profile: str | os.PathLike[str] | None = None,
-                  overrides: Overrides | None = None
-                  ) -> tuple[Profile, list[PartSpec], list[Issue]]:
-    """The whole part-resolution step for one asset.
-
-    The profile is ``profile`` if given, else ``overrides.profile``, else the auto choice; the
-    overrides are applied to it, then it is resolved against ``skeleton``.
-
-    Returns
-    -------
-    profile : Profile
-        The profile used, with the overrides applied.
-    parts : list of PartSpec
-    issues : list of Issue
-        Choice, override notes and resolution issues, in that order.
-
-    Raises
-    ------
-    CapfitError
-        ``PROFILE_NOT_FOUND`` / ``PROFILE_SYNTAX`` for an unusable profile file,
-        ``PROFILE_NO_MATCH`` when auto choice finds nothing.
-    """
-    wanted = profile if profile is not None else (overrides.profile if overrides else None)
-    chosen, issues = select_profile(wanted, skeleton)
-    if overrides is not None:
-        chosen, notes = apply_overrides(chosen, overrides)
-        issues += notes
-    m = match_profile(chosen, skeleton)
-    return chosen, m.parts, issues + m.issues
 
 
 # --------------------------------------------------------------------------------------------

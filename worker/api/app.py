@@ -14,6 +14,7 @@ import hmac
 import json
 import logging
 import os
+import sys
 import urllib.parse
 import uuid
 from pathlib import Path
@@ -54,6 +55,10 @@ class _TooLarge(Exception):
     pass
 
 
+def upload_limit_text(limit: int) -> str:
+    return f"{limit} (CAPFIT_MAX_UPLOAD_BYTES)"
+
+
 class BodyLimit:
     """Refuse request bodies over a limit with 413 while they stream in, not after.
 
@@ -69,6 +74,13 @@ class BodyLimit:
     def _limit_for(self, path: str) -> int:
         return self.upload_limit + MULTIPART_SLACK if path == UPLOAD_PATH else JSON_BODY_LIMIT
 
+    def _limit_text(self, path: str) -> str:
+        """The limit as the message states it: the setting's value, not the value plus the
+        room for the multipart framing that the body check allows."""
+        if path == UPLOAD_PATH:
+            return upload_limit_text(self.upload_limit)
+        return f"{JSON_BODY_LIMIT} (a JSON request body)"
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "DELETE"):
             await self.app(scope, receive, send)
@@ -76,7 +88,7 @@ class BodyLimit:
         limit = self._limit_for(scope.get("path", ""))
         declared = dict(scope.get("headers") or []).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
-            await self._send_413(send, int(declared), limit)
+            await self._send_413(send, int(declared), self._limit_text(scope.get("path", "")))
             return
         seen = 0
         exceeded = False
@@ -97,7 +109,7 @@ class BodyLimit:
             if exceeded:
                 if not replaced:
                     replaced = True
-                    await self._send_413(send, seen, limit)
+                    await self._send_413(send, seen, self._limit_text(scope.get("path", "")))
                 return
             await send(message)
 
@@ -105,15 +117,98 @@ class BodyLimit:
             await self.app(scope, counted, guarded_send)
         except _TooLarge:
             if not replaced:
-                await self._send_413(send, seen, limit)
+                await self._send_413(send, seen, self._limit_text(scope.get("path", "")))
 
-    async def _send_413(self, send: Send, size: int, limit: int) -> None:
+    async def _send_413(self, send: Send, size: int, limit: str) -> None:
         response = problem_response(issue("JOB_UPLOAD_TOO_LARGE", size=f"at least {size}"
                                           if size else "more", limit=limit))
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(k.encode("latin-1"), v.encode("latin-1"))
                                 for k, v in response.headers.items()]})
         await send({"type": "http.response.body", "body": response.body})
+
+
+def security_headers(script_hashes: tuple[str, ...] = ()) -> dict[str, str]:
+    """The headers every response carries (issue 12, item 9).
+
+    The Content-Security-Policy lets a page run only the server's own scripts (and the inline
+    scripts whose sha256 is in ``script_hashes``: the dashboard's import map), load styles,
+    images and data from the server only, post forms nowhere else, and be framed by no one.
+    """
+    scripts = " ".join(["'self'", *(f"'sha256-{h}'" for h in script_hashes)])
+    policy = ("default-src 'none'; "
+              f"script-src {scripts}; "
+              "style-src 'self'; "
+              "img-src 'self' data: blob:; "  # the 3D view's textures, if a GLB has any
+              "connect-src 'self'; "
+              "font-src 'self'; "
+              "manifest-src 'self'; "
+              "base-uri 'none'; "
+              "form-action 'self'; "
+              "frame-ancestors 'none'")
+    return {"Content-Security-Policy": policy,
+            "X-Content-Type-Options": "nosniff",
+            "X-Frame-Options": "DENY",  # frame-ancestors for browsers that predate CSP 2
+            "Referrer-Policy": "no-referrer",
+            "Cross-Origin-Opener-Policy": "same-origin",
+            "Cross-Origin-Resource-Policy": "same-origin"}
+
+
+class SecurityHeaders:
+    """Add :func:`security_headers` to every response that does not set them itself."""
+
+    def __init__(self, app: ASGIApp, headers: dict[str, str]) -> None:
+        self.app = app
+        self.headers = [(k.lower().encode("latin-1"), v.encode("latin-1"))
+                        for k, v in headers.items()]
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                present = {k.lower() for k, _ in message.get("headers", [])}
+                extra = [(k, v) for k, v in self.headers if k not in present]
+                message = {**message, "headers": [*message.get("headers", []), *extra]}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
+class HeadAsGet:
+    """Answer ``HEAD`` on every ``GET`` route (FastAPI's routes answer only the methods they
+    declare): the request runs as ``GET`` and its body is dropped, headers kept."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") != "HEAD":
+            await self.app(scope, receive, send)
+            return
+        ended = False
+
+        async def headers_only(message: Message) -> None:
+            nonlocal ended
+            if message["type"] != "http.response.body":
+                await send(message)
+            elif not message.get("more_body", False) and not ended:
+                ended = True
+                await send({"type": "http.response.body", "body": b"", "more_body": False})
+
+        await self.app({**scope, "method": "GET"}, receive, headers_only)
+
+
+class _CapfitAPI(FastAPI):
+    """FastAPI with :class:`SecurityHeaders` and :class:`HeadAsGet` outside everything, so the
+    500 answer of the outermost error handler carries the headers too."""
+
+    security: dict[str, str]
+
+    def build_middleware_stack(self) -> ASGIApp:
+        return SecurityHeaders(HeadAsGet(super().build_middleware_stack()), self.security)
 
 
 def _route_id(route: APIRoute) -> str:
@@ -180,14 +275,20 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
     revoke = revoker(celery)
     broker_client = _broker_client(settings)
 
-    app = FastAPI(
+    from worker.api.qa import inline_script_hashes
+
+    app = _CapfitAPI(
         title="capfit check-in API",
         version=__version__,
         description="Check in skinned rigs; capfit workers fit capsule colliders and write USD. "
                     "Writes need a bearer token. Errors are RFC 9457 problem documents whose "
                     "`code` is a capfit issue code (GET /v1/issues).",
         generate_unique_id_function=_route_id,
+        # FastAPI's /docs and /redoc load their scripts from a CDN: off; the local /docs
+        # below when CAPFIT_API_DOCS=1. /openapi.json stays.
+        docs_url=None, redoc_url=None, swagger_ui_oauth2_redirect_url=None,
     )
+    app.security = security_headers(inline_script_hashes())
     app.state.settings = settings
     app.state.store = store
     app.state.insecure = insecure
@@ -347,10 +448,60 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
         body, content_type = render(store, broker_client, settings.queue)
         return Response(body, media_type=content_type)
 
+    if settings.api_docs:
+        _add_docs(app)
+
     from worker.api.qa import router as qa_router  # the QA dashboard (/qa)
 
     app.include_router(qa_router)
     return app
+
+
+DOCS_ASSETS = {"swagger-ui.css": "text/css", "swagger-ui-bundle.js": "text/javascript"}
+"""Files of the npm package ``swagger-ui-dist`` that ``/docs`` serves (from the dashboard's
+``node_modules``, like three.js)."""
+DOCS_PAGE = """<!doctype html>
+<html lang="en">
+<head>
+  <meta charset="utf-8">
+  <title>capfit check-in API</title>
+  <link rel="icon" href="/qa/static/favicon.svg" type="image/svg+xml">
+  <link rel="stylesheet" href="/docs/assets/swagger-ui.css">
+</head>
+<body>
+  <div id="swagger-ui"></div>
+  <script src="/docs/assets/swagger-ui-bundle.js"></script>
+  <script src="/qa/static/docs.js"></script>
+</body>
+</html>
+"""
+
+
+def _add_docs(app: FastAPI) -> None:
+    """``/docs``: Swagger UI from local files only (no inline script, no CDN)."""
+    from fastapi.responses import FileResponse, HTMLResponse
+
+    from worker.api.qa import vendor_root
+
+    def swagger_dir() -> Path:
+        root = vendor_root()
+        folder = root / "swagger-ui-dist" if root is not None else None
+        if folder is None or not (folder / "swagger-ui-bundle.js").is_file():
+            raise CapfitError("JOB_NOT_FOUND", "docs", id="swagger-ui-dist (run npm ci in "
+                              "worker/qa_web)")
+        return folder
+
+    @app.get("/docs", include_in_schema=False)
+    def docs_page() -> HTMLResponse:
+        swagger_dir()
+        return HTMLResponse(DOCS_PAGE, headers={"Cache-Control": "no-cache"})
+
+    @app.get("/docs/assets/{name}", include_in_schema=False)
+    def docs_asset(name: str) -> FileResponse:
+        if name not in DOCS_ASSETS:
+            raise CapfitError("JOB_NOT_FOUND", name, id=name)
+        return FileResponse(swagger_dir() / name, media_type=DOCS_ASSETS[name],
+                            headers={"Cache-Control": "public, max-age=3600"})
 
 
 def _broker_client(settings: Settings) -> Any:
@@ -360,11 +511,14 @@ def _broker_client(settings: Settings) -> Any:
 
 
 def _json_field(text: str, name: str) -> Any:
+    code = "OVERRIDE_SYNTAX" if name == "overrides" else "JOB_BAD_REQUEST"
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
-        code = "OVERRIDE_SYNTAX" if name == "overrides" else "JOB_BAD_REQUEST"
         raise CapfitError(code, name, detail=f"{name} is not valid JSON: {err}") from None
+    except RecursionError:  # the decoder recurses once per nested [ or {
+        raise CapfitError(code, name, detail=f"{name} is nested too deeply (over "
+                          f"{sys.getrecursionlimit()} levels)") from None
 
 
 def _safe_name(name: str) -> str:
@@ -399,7 +553,7 @@ def _store_upload(upload: UploadFile, settings: Settings) -> tuple[Path, bool]:
                     out.close()
                     tmp.unlink(missing_ok=True)
                     raise CapfitError("JOB_UPLOAD_TOO_LARGE", "file", size=f"at least {size}",
-                                      limit=limit)
+                                      limit=upload_limit_text(limit))
                 digest.update(chunk)
                 out.write(chunk)
             out.flush()

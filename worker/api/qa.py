@@ -28,10 +28,12 @@ job, with its decision, is the latest again. Decisions are read from the job rec
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import mimetypes
 import os
+import re
 import tempfile
 import threading
 import zipfile
@@ -61,7 +63,7 @@ from worker.review import Review, record_review, write_review
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
 STATIC_FILES = frozenset({"qa.css", "common.js", "list.js", "asset.js", "viewer.js",
-                          "favicon.svg"})
+                          "favicon.svg", "docs.js"})
 VIEWER_MAX_FRAMES = 2000
 """Keys per clip in the dashboard's GLB (longer clips keep evenly spaced frames)."""
 CACHE_DIR = ".qa-cache"
@@ -113,6 +115,19 @@ def vendor_root() -> Path | None:
         if raw and (Path(raw) / "three" / "build" / "three.module.js").is_file():
             return Path(raw).resolve()
     return None
+
+
+_INLINE_SCRIPT = re.compile(r"<script(?![^>]*\bsrc=)[^>]*>(.*?)</script>", re.S)
+
+
+def inline_script_hashes() -> tuple[str, ...]:
+    """base64 sha256 of every inline ``<script>`` of the pages (the asset page's import map,
+    which cannot be a file): the Content-Security-Policy allows exactly these."""
+    found = []
+    for page in sorted(WEB_DIR.glob("*.html")):
+        for body in _INLINE_SCRIPT.findall(page.read_text(encoding="utf-8")):
+            found.append(base64.b64encode(hashlib.sha256(body.encode()).digest()).decode())
+    return tuple(found)
 
 
 _json_cache: dict[str, tuple[tuple[int, int, int], Any]] = {}
@@ -286,13 +301,19 @@ def _job(store: JobStore, job_id: str) -> JobStatus:
 
 
 def _confined(folder: Path, name: str) -> Path | None:
-    """``folder/name`` if it is a regular file inside ``folder`` (no hidden parts)."""
+    """``folder/name`` if it is a regular file inside ``folder`` (no hidden parts); None too
+    for a name no file can have (a NUL byte, too long), which the file system would answer
+    with ``ValueError`` or ``OSError`` rather than "no such file"."""
     parts = Path(name).parts
     if not parts or any(p.startswith(".") or p in ("..", "/") for p in parts):
         return None
-    path = (folder / name).resolve()
-    root = folder.resolve()
-    if not path.is_relative_to(root) or not path.is_file():
+    try:
+        jobs.check_path_text(name, "file")
+        path = (folder / name).resolve()
+        root = folder.resolve()
+        if not path.is_relative_to(root) or not path.is_file():
+            return None
+    except (CapfitError, OSError, ValueError):
         return None
     return path
 
