@@ -443,9 +443,9 @@ def run_burst(area: Area, results: dict[str, Any], count: int = 500) -> None:
 
 def run_security(area: Area, results: dict[str, Any]) -> None:
     import httpx
-    from fastapi.routing import APIRoute
     from fastapi.testclient import TestClient
     from test_reliability import BAD_AUTH, auth_matrix, send_pickled
+    from test_security_http import api_routes
 
     from worker.api import create_app
     from worker.config import load_settings
@@ -455,8 +455,8 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
     sample = synthetic(area.assets, "sec_sample")
     with TestClient(app) as client:
         rows = auth_matrix(client, app, sample)
-    reads = sorted({(m, r.path) for r in app.routes if isinstance(r, APIRoute)
-                    for m in r.methods if m in ("GET", "HEAD")})
+    reads = sorted({(m, r.path) for r in api_routes(app) if r.include_in_schema
+                    for m in r.methods if m == "GET"})  # HEAD too, on each (HeadAsGet)
     worker = area.worker("sec", "q-sec").start().wait_ready()
     api = ApiServer(area.env("q-sec"), area.root / "logs" / "api-sec.log").start()
     try:
@@ -478,6 +478,9 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         api.stop()
         worker.stop()
     results["security"] = {
+        "date": time.strftime("%Y-%m-%d"), "items": [item for item, _ in SECURITY_PROBES],
+        "before": [(item, before_fixes(fn)) for item, fn in SECURITY_PROBES
+                   if before_fixes(fn)],
         "write_cases": len(rows), "refused_401": sum(r[2] == 401 for r in rows),
         "routes": sorted({f"{m} {p}" for m, p, _, _ in rows}), "credentials": len(BAD_AUTH),
         "reads": [f"{m} {p}" for m, p in reads], "pickle_refused": refused,
@@ -538,8 +541,30 @@ def answer(response: Any) -> str:
     return f"{response.status_code} {problem_code(response)}".strip()
 
 
+def asked(request: Any) -> str:
+    """:func:`answer` of ``request()``, or what went wrong on the connection."""
+    import httpx
+
+    try:
+        return answer(request())
+    except httpx.HTTPError as err:
+        return f"no answer ({type(err).__name__}: {err})"
+
+
 def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
-    """USD composition, the profile field, malformed messages, the asset name in a message."""
+    """USD composition, the profile field, malformed messages, the asset name in a message.
+
+    The same probes against the code before these fixes (commit 7179834): the USD files
+    composed the rig outside every root (the loader imported it; the old stage open read the
+    layer, which a named pipe in ``tests/test_security_usd.py`` shows), ``/qa/files`` answered
+    200 without a token, ``".env"`` gave 422 ``PROFILE_SYNTAX`` quoting the file and a missing
+    name ``PROFILE_NOT_FOUND`` (an existence oracle), ``"leaky"`` was accepted (202),
+    ``"auto-bones"`` was ``PROFILE_NOT_FOUND``; the malformed copy failed the queued job with
+    ``JOB_INTERNAL``, the message for no job was delivered 5 times in 25 s (given back every
+    5 s, forever), the message with an unknown field failed its job with ``JOB_INTERNAL``,
+    and the climbing asset name wrote ``outside/pwned/<key16>/`` and its record beside the
+    output root.
+    """
     import json
     import zipfile
 
@@ -752,15 +777,178 @@ def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
     return rows
 
 
+def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
+    """Uncoded 500s (item 8) and hardening (item 9): paths the file system cannot take, file
+    names no file can have, deep JSON nesting; security headers, HEAD, /docs, the 413
+    message, the overrides ``profile:`` key.
+
+    The same probes against the code before these fixes (commit 874a15c; measured with this
+    function through a real ``capfit serve``): the two long input paths ``500 JOB_INTERNAL``
+    (OSError) or the connection reset; the NUL and 300-character file names ``500
+    JOB_INTERNAL`` with the token (ValueError, OSError; without the token 401 since item 1,
+    500 before it); the nested options ``500 JOB_INTERNAL`` (RecursionError), the nested
+    overrides the connection reset; 5 of 96 strange-parameter requests answered 5xx or not
+    at all; no security header on any of the 6 responses; HEAD on 0 of 14 GET routes (405);
+    ``/docs`` 200 with 3 outside URLs (cdn.jsdelivr.net, fastapi.tiangolo.com); the 413
+    message quoted 536936448 (the limit plus 65536); the overrides ``profile`` key accepted
+    (202) and then ignored by the fit.
+    """
+    import dataclasses
+    import itertools
+    import re
+    import socket
+    import urllib.parse
+
+    from fastapi.testclient import TestClient
+    from test_security_http import api_routes
+
+    from worker.api import create_app
+
+    http, auth, settings = env.http, env.auth, env.settings
+    rows: list[Row] = []
+    job = env.fitted_job("sec_http")
+    asset = env.store.get(job).asset
+
+    # 8. Paths the file system cannot take; file names no file can have; deep nesting.
+    for label, raw in (('input "a/" x 5000 + "x.glb" (10,005 bytes)', "a/" * 5000 + "x.glb"),
+                       ('input with a 300-character component', "a" * 300 + ".glb")):
+        rows.append((label, "422 JOB_PATH_INVALID", asked(
+            lambda raw=raw: http.post("/v1/jobs", headers=auth, json={"input": raw}))))
+    for label, name in (("report.json%00.png", "report.json\x00.png"),
+                        ("<300 characters>.json", "a" * 300 + ".json")):
+        url = f"/qa/files/{job}/{urllib.parse.quote(name)}"
+        rows.append((f"GET /qa/files/<job>/{label} without a token", "401 JOB_UNAUTHORIZED",
+                     asked(lambda url=url: http.get(url))))
+        rows.append((f"GET /qa/files/<job>/{label} with the token", "404 JOB_NOT_FOUND",
+                     asked(lambda url=url: http.get(url, headers=auth))))
+    rig = synthetic(env.area.assets, "sec_http").read_bytes()
+    for field, code in (("options", "JOB_BAD_REQUEST"), ("overrides", "OVERRIDE_SYNTAX")):
+        rows.append((f"multipart {field} = 100,000 nested [", f"422 {code}", asked(
+            lambda field=field: http.post("/v1/checkins", headers=auth, data={
+                field: "[" * 100_000}, files={"file": ("nest.usda", rig)}))))
+    app = create_app(settings)
+    gets = sorted({r.path for r in api_routes(app) if "GET" in r.methods})
+    real = {"job_id": job, "asset": asset, "code": "JOB_NOT_FOUND", "name": "report.json",
+            "path": "build/three.module.js"}
+
+    def filled(path: str, given: dict[str, str]) -> str:
+        values = {**real, **given}
+        return re.sub(r"\{(\w+)(:path)?\}", lambda m: values[m.group(1)], path)
+
+    strange = ["%00", "a%00b", "x" * 300, "%2e%2e", "%ff%fe", "y/" * 2500 + "z"]
+    sent = crashed = 0
+    for path in gets:
+        for param in re.findall(r"\{(\w+)", path):
+            for value, headers in itertools.product(strange, ({}, auth)):
+                sent += 1
+                url = filled(path, {param: value})
+                got = asked(lambda url=url, headers=headers: http.get(url, headers=headers))
+                crashed += not got[:1].isdigit() or got >= "500"
+    rows.append((f"every GET route, one parameter strange (NUL, 300 and 5,000 characters, "
+                 f"%ff, ..), with and without the token: {sent} requests",
+                 "0 answered 5xx or not at all", f"{crashed} answered 5xx or not at all"))
+
+    # 9. Security headers on every kind of response.
+    wanted = ("content-security-policy", "x-content-type-options", "referrer-policy")
+    answers = {"API JSON": http.get(f"/v1/jobs/{job}"), "dashboard page": http.get("/qa/"),
+               "asset file": http.get(f"/qa/files/{job}/report.json", headers=auth),
+               "401": http.get(f"/qa/files/{job}/report.json"),
+               "404": http.get("/no/such/route"),
+               "422": http.post("/v1/jobs", headers=auth, json={"input": 3})}
+    with_all = [k for k, r in answers.items() if all(h in r.headers for h in wanted)]
+    rows.append(("CSP, X-Content-Type-Options, Referrer-Policy on: " + ", ".join(answers),
+                 f"on {len(answers)}/{len(answers)}", f"on {len(with_all)}/{len(answers)}"))
+    policy = answers["dashboard page"].headers.get("content-security-policy", "")
+    scripts = next((d.strip() for d in policy.split(";") if d.strip().startswith(
+        "script-src")), "none")
+    rows.append(("CSP script-src of the dashboard", "'self' + the import map's sha256",
+                 re.sub(r"'sha256-[^']+'", "'sha256-...'", scripts)))
+    frames = next((d.strip().split(" ", 1)[1] for d in policy.split(";")
+                   if d.strip().startswith("frame-ancestors ")), "absent")
+    sniff = answers["API JSON"].headers.get("x-content-type-options", "absent")
+    rows.append(("CSP frame-ancestors; X-Content-Type-Options", "'none'; nosniff",
+                 f"{frames}; {sniff}"))
+    ok = 0
+    for path in gets:
+        url = filled(path, {})
+        got, head = http.get(url, headers=auth), http.head(url, headers=auth)
+        ok += head.status_code == got.status_code and head.content == b""
+    rows.append((f"HEAD on every GET route ({len(gets)})", f"{len(gets)}/{len(gets)} as GET, "
+                 "no body", f"{ok}/{len(gets)}"))
+    page = http.get("/docs")
+    rows.append(("GET /docs (default settings)", "404 (off; CAPFIT_API_DOCS=1 turns it on)",
+                 str(page.status_code) + (f", {len(re.findall(r'https?://', page.text))} "
+                                          "outside URLs" if page.status_code == 200 else "")))
+    with TestClient(create_app(dataclasses.replace(settings, api_docs=True))) as client:
+        docs = client.get("/docs")
+        refs = re.findall(r"""(?:src|href)=["']([^"']+)""", docs.text)
+        served = sum(client.get(ref).status_code == 200 for ref in refs if ref.startswith("/"))
+    outside = [ref for ref in refs if not ref.startswith("/") or ref.startswith("//")]
+    rows.append(("GET /docs with CAPFIT_API_DOCS=1: page, outside URLs, own files served",
+                 f"200, 0, {len(refs)}/{len(refs)}" if refs else "200, 0",
+                 f"{docs.status_code}, {len(outside)}, {served}/{len(refs)}"))
+    # A declared body over the limit (not sent: the server answers before reading it).
+    host, port = http.base_url.host, http.base_url.port
+    declared = settings.max_upload_bytes + 10 * 1024 * 1024
+    with socket.create_connection((host, port), timeout=30) as sock:
+        sock.sendall((f"POST /v1/checkins HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer "
+                      f"{TOKEN}\r\nContent-Type: multipart/form-data; boundary=x\r\n"
+                      f"Content-Length: {declared}\r\nConnection: close\r\n\r\n").encode())
+        reply = b""
+        while chunk := sock.recv(65536):
+            reply += chunk
+    said = re.search(rb"over the limit of ([^\"]+?)\"", reply)
+    rows.append((f"413 message for a {declared:,}-byte upload",
+                 f"quotes {settings.max_upload_bytes} (CAPFIT_MAX_UPLOAD_BYTES)",
+                 "quotes " + (said.group(1).decode() if said else reply[:60].decode())))
+    r = http.post("/v1/jobs", headers=auth, json={
+        "input": "sec_http.usda", "asset": "sec_http_profile",
+        "overrides": {"schema_version": 1, "profile": "fox"}})
+    rows.append(("overrides with a profile: key (never used by the fit)",
+                 "422 OVERRIDE_SYNTAX (not in the schema)", answer(r)))
+    return rows
+
+
 SECURITY_PROBES: list[tuple[str, Any]] = [
     ("1-4", probes_items_1_to_4),
     ("6-7", probes_items_6_and_7),
+    ("8-9", probes_items_8_and_9),
 ]
 """The probe sets of the security table, in table order: (issue 12 item, function of a
 :class:`ProbeEnv` returning rows). A new set is a function here and a line in this list."""
 
 
 # --------------------------------------------------------------------------------------------
+
+
+ITEMS = {"1": "USD composition escaping the asset roots", "2": "the profile field reading the "
+         "working folder", "3": "malformed queue messages", "4": "the asset name in a message",
+         "5": "compressed FBX arrays inflating before the limit check", "6": "the overrides "
+         "file next to the input", "7": "reviews and history lost on re-check-in",
+         "8": "uncoded 500s", "9": "security headers, /docs from a CDN, HEAD, the 413 "
+         "message, the overrides profile key"}
+"""Issue 12's items, for the sentence that names those without probes yet."""
+
+
+def before_fixes(probe_set: Any) -> str:
+    """The paragraph of a probe set's docstring that starts 'The same probes against the code
+    before', as one Markdown line ('' when there is none)."""
+    import inspect
+
+    doc = inspect.getdoc(probe_set) or ""
+    for paragraph in doc.split("\n\n"):
+        if paragraph.startswith("The same probes against the code before"):
+            return " ".join(paragraph.split()).replace("``", "`")
+    return ""
+
+
+def covered_items(items: list[str]) -> set[str]:
+    """'1-4' -> {'1', '2', '3', '4'}; '8' -> {'8'}."""
+    found: set[str] = set()
+    for item in items:
+        first, _, last = item.partition("-")
+        found |= {str(n) for n in range(int(first), int(last or first) + 1)}
+    return found
 
 
 def table_line(cells: Any) -> str:
@@ -906,15 +1094,27 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                   "`tests/test_security_api.py`, `tests/test_security_dashboard.py` (a real "
                   "browser); malformed messages (dead letters in `capfit:dead`), "
                   "forward-compatible records and the asset name: "
-                  "`tests/test_security_queue.py`, `tests/test_security_units.py`. Not yet "
-                  "fixed (issue 12 items 5-9): FBX array inflation before the limit check, "
-                  "the overrides file found next to the input, reviews lost on re-check-in, "
-                  "uncoded 500s, security headers. "
+                  "`tests/test_security_queue.py`, `tests/test_security_units.py`; FBX array "
+                  "lengths and the loader's memory cap: `tests/test_security_fbx.py`; the "
+                  "overrides file next to the input, one record per job, reindex and the "
+                  "latest fit: `tests/test_security_records.py`; coded 4xx instead of 500s, "
+                  "security headers and the Content-Security-Policy (also in Chromium: the "
+                  "dashboard, its 3D view and `/docs` with no violation, no request leaving "
+                  "127.0.0.1), HEAD, `/docs`, the 413 message: `tests/test_security_http.py`. "
                   "No shell is invoked anywhere in `worker/`.", ""]
+        missing = [f"{n} ({title})" for n, title in ITEMS.items()
+                   if n not in covered_items(s.get("items", []))]
         if s.get("probes"):
-            lines += ["| item | probe (issue 12) | expected | got |", "| --- | --- | --- | --- |",
+            lines += [f"Every probe of issue 12 against `capfit serve` + `capfit worker` + Redis "
+                      f"(run alone with `--only security` on {s.get('date', '?')}):", "",
+                      "| item | probe (issue 12) | expected | got |", "| --- | --- | --- | --- |",
                       *(table_line(row if len(row) == 4 else ["", *row]) for row in s["probes"]),
                       ""]
+        if missing:
+            lines += ["Items with no probe in this run: " + "; ".join(missing) + ".", ""]
+        if s.get("before"):
+            lines += ["Before the fixes:", "",
+                      *(f"- Items {item}: {text}" for item, text in s["before"]), ""]
     if results.get("redis", {}).get("stuck"):
         lines += ["## Open problems", "",
                   "- Jobs still unfinished 4 min after a Redis restart (see Faults): the "
