@@ -159,13 +159,14 @@ def fit(
         "--max-joints", help="Most joints (default $CAPFIT_MAX_JOINTS or 4096)")] = None,
     max_animation_samples: Annotated[int | None, typer.Option(
         "--max-animation-samples", help="Most frames x joints over all clips (default "
-        "$CAPFIT_MAX_ANIMATION_SAMPLES or 50000000)")] = None,
+        "$CAPFIT_MAX_ANIMATION_SAMPLES or 2000000)")] = None,
     load_seconds: Annotated[float | None, typer.Option(
         "--load-seconds", help="Wall time of the process reading the file (default "
         "$CAPFIT_LOAD_SECONDS or 300)")] = None,
     load_memory_bytes: Annotated[int | None, typer.Option(
         "--load-memory-bytes", help="Address space that process may add to "
-        "its own start-up footprint (default $CAPFIT_LOAD_MEMORY_BYTES or 8 GiB)")] = None,
+        "its own start-up footprint (default $CAPFIT_LOAD_MEMORY_BYTES, else derived from the "
+        "other limits: 256 MiB + file size + 1 KiB per vertex and per animation sample)")] = None,
 ) -> None:
     """Fit capsule colliders and write OUTPUT/<asset>/ (root layer, rig, colliders, report).
 

@@ -32,11 +32,14 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_MAX_FILE_BYTES``   largest rig file a job reads (default 512 MiB)
 ``CAPFIT_MAX_VERTICES``     most vertices in one rig (default 5 000 000)
 ``CAPFIT_MAX_JOINTS``       most joints in one rig (default 4096)
-``CAPFIT_MAX_ANIMATION_SAMPLES`` most frames x joints over all clips (default 50 000 000)
+``CAPFIT_MAX_ANIMATION_SAMPLES`` most frames x joints over all clips (default 2 000 000)
 ``CAPFIT_LOAD_SECONDS``     wall time of the process that reads a file (default: 80 % of the
                             soft job limit, at most 300 s)
 ``CAPFIT_LOAD_MEMORY_BYTES`` address space that process may add to what it maps before it
-                            reads (its libraries, threads; default 8 GiB)
+                            reads (its libraries, threads). Default: derived from the limits
+                            above, 256 MiB + the file size limit + 1 KiB per allowed vertex
+                            + 1 KiB per allowed animation sample (7.4 GiB with the defaults;
+                            :func:`worker.core.limits.derived_load_memory`); set it to override
 =========================== =================================================================
 
 The limit variables are read by ``capfit fit`` too (its ``--max-...`` options win); exceeding
@@ -211,10 +214,14 @@ def load_limits(given: Mapping[str, float | None] | None = None,
         default = getattr(defaults, name)
         if name == "load_seconds" and default_load_seconds is not None:
             default = default_load_seconds
+        if name == "load_memory_bytes":
+            default = 0  # derived by Limits from the limits read here
         value = given.get(name)
         source = f"--{name.replace('_', '-')}"
         if value is None:
             value, source = _number(env, var, default), var
+            if name == "load_memory_bytes" and not env.get(var, "").strip():
+                continue
         if not value > 0:
             _bad(f"{source} must be positive, not {value:g}")
         values[name] = value if name == "load_seconds" else int(value)

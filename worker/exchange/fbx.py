@@ -41,6 +41,7 @@ from worker.core.limits import Limits
 from worker.core.rig import Animation, Mesh, Rig, build_skeleton, parents_first_order
 from worker.exchange import _ufbx_safe as us
 from worker.exchange.context import ReaderContext
+from worker.exchange.fbx_scan import check_declared_arrays
 from worker.issues import CapfitError
 
 FloatArray = NDArray[np.float64]
@@ -216,12 +217,13 @@ def _scan_properties(data: bytes, pos: int, end: int, count: int) -> tuple[str, 
                 return label, f"property {index}: array of {items} items stored in {stored} bytes"
             if encoding == 1:
                 try:
-                    raw = zlib.decompress(data[pos:pos + stored])
+                    inflated = _inflated_size(data[pos:pos + stored], expected)
                 except zlib.error as err:
                     return label, f"property {index}: compressed array is corrupt ({err})"
-                if len(raw) != expected:
-                    return label, (f"property {index}: array inflates to {len(raw)} bytes, "
-                                   f"expected {expected}")
+                if inflated != expected:
+                    more = "more than " if inflated > expected else ""
+                    return label, (f"property {index}: array inflates to {more}{inflated} "
+                                   f"bytes, expected {expected}")
             elif encoding != 0:
                 return label, f"property {index}: unknown array encoding {encoding}"
             pos += stored
@@ -230,6 +232,21 @@ def _scan_properties(data: bytes, pos: int, end: int, count: int) -> tuple[str, 
     if pos != end:
         return label, f"property list is {end - pos} bytes longer than its properties"
     return label, ""
+
+
+def _inflated_size(stream: bytes, expected: int, chunk: int = 1 << 22) -> int:
+    """Bytes ``stream`` inflates to, read in 4 MiB pieces and never more than ``expected``
+    plus one piece: the array itself is never held, and a stream that inflates beyond what
+    its header declares stops there (the diagnosis must not be a decompression bomb)."""
+    inflater = zlib.decompressobj()
+    total = len(inflater.decompress(stream, chunk))
+    while inflater.unconsumed_tail and total <= expected:
+        total += len(inflater.decompress(inflater.unconsumed_tail, chunk))
+    if total <= expected:
+        total += len(inflater.flush())
+        if not inflater.eof:
+            raise zlib.error("the stream ends before its end marker")
+    return total
 
 
 def _printable(raw: bytes, limit: int = 48) -> str:
@@ -412,6 +429,9 @@ def load_fbx(path: Path, limits: Limits) -> Rig:
         raise fault.problem.error(file) from None
     if quick is not None:
         raise quick.error(file)
+    # Before ufbx inflates a byte: what the arrays declare, against the limits (a few MB of
+    # deflated zeros can declare gigabytes; see worker.exchange.fbx_scan).
+    check_declared_arrays(data, kind, limits, file)
     try:
         scene = us.load_scene(path)
     except MemoryError:
