@@ -389,3 +389,14 @@ def test_dashboard_and_docs_work_under_the_policy_in_a_browser(stack: Stack,
     violations = [m for m in console if "Content Security Policy" in m
                   and "window.__ran" not in m]
     assert len(violations) <= 1, violations  # only the injected script's refusal
+
+
+@pytest.mark.parametrize("raw", ["a" * 300 + ".glb", "a/" * 3000 + "x.glb"])
+def test_capfit_fit_codes_a_path_the_file_system_cannot_take(tmp_path: Path, raw: str) -> None:
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    result = CliRunner().invoke(app, ["fit", raw, "-o", str(tmp_path)])
+    assert result.exit_code == 1, result.output
+    assert "IMPORT_FILE_NOT_FOUND" in result.output and "JOB_INTERNAL" not in result.output

@@ -73,11 +73,16 @@ def get_loader(suffix: str, file: str = "") -> Loader:
 def check_input_path(path: Path, limits: Limits) -> None:
     """Raise the coded error for a path that is missing, not a file, empty or too big."""
     file = str(path)
-    if not path.exists():
-        raise CapfitError("IMPORT_FILE_NOT_FOUND", file=file, path=file)
-    if not path.is_file():
-        raise CapfitError("IMPORT_NOT_A_FILE", file=file, path=file)
-    size = path.stat().st_size
+    try:
+        if not path.exists():
+            raise CapfitError("IMPORT_FILE_NOT_FOUND", file=file, path=file)
+        if not path.is_file():
+            raise CapfitError("IMPORT_NOT_A_FILE", file=file, path=file)
+        size = path.stat().st_size
+    except (OSError, ValueError) as err:  # a name too long or with a NUL: no such file can be
+        shown = file if len(file) <= 120 else f"{file[:120]}... ({len(file)} characters)"
+        raise CapfitError("IMPORT_FILE_NOT_FOUND", file=shown,
+                          path=f"{shown} ({getattr(err, 'strerror', None) or err})") from None
     if size == 0:
         raise CapfitError("IMPORT_EMPTY_FILE", file=file)
     limits.check("file size (bytes)", size, limits.max_file_bytes, file=file)
