@@ -471,7 +471,8 @@ def run_security(area: Area, results: dict[str, Any]) -> None:
         probes: list[tuple[str, str, str, str]] = []
         with TestClient(app) as client, httpx.Client(base_url=api.url, timeout=120) as http:
             env = ProbeEnv(area, settings, client, http, worker, store)
-            for item, probe_set in SECURITY_PROBES:
+            for item, probe_set in sorted(SECURITY_PROBES,  # in the issue's order
+                                          key=lambda p: int(p[0].split("-")[0])):
                 print(f"[security] probes of issue 12 item {item}", flush=True)
                 probes += [(item, *row) for row in probe_set(env)]
     finally:
@@ -1106,7 +1107,7 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
                    if n not in covered_items(s.get("items", []))]
         if s.get("probes"):
             lines += [f"Every probe of issue 12 against `capfit serve` + `capfit worker` + Redis "
-                      f"(run alone with `--only security` on {s.get('date', '?')}):", "",
+                      f"(this section run on {s.get('date', '?')}):", "",
                       "| item | probe (issue 12) | expected | got |", "| --- | --- | --- | --- |",
                       *(table_line(row if len(row) == 4 else ["", *row]) for row in s["probes"]),
                       ""]
@@ -1179,7 +1180,43 @@ def main() -> None:
     saved.parent.mkdir(parents=True, exist_ok=True)
     saved.write_text(json.dumps(results, indent=1, default=str) + "\n")
     print(json.dumps(results, indent=1, default=str)[:20000])
-    write_report(results, args.seed, args.output)
+    lacking = [s for s in SECTIONS if s not in only and not has_figures(results, s)]
+    if only == ["security"] and lacking and args.output.is_file():
+        # No saved figures of the other sections (a fresh work tree): keep their text as it
+        # is in the report and replace the Security section only.
+        scratch = args.output.with_name(args.output.name + ".new")
+        write_report(results, args.seed, scratch)
+        args.output.write_text(splice_section(args.output.read_text(), scratch.read_text(),
+                                              "## Security"))
+        scratch.unlink()
+    else:
+        write_report(results, args.seed, args.output)
+
+
+def has_figures(results: dict[str, Any], section: str) -> bool:
+    """Whether ``results`` holds the figures :func:`write_report` prints for ``section``."""
+    keys = {"corpus": "corpus_cases", "fuzz": "fuzz_stats"}
+    return keys.get(section, section) in results
+
+
+def splice_section(old: str, new: str, heading: str) -> str:
+    """``old`` with its ``heading`` section (up to the next ``## `` heading) replaced by
+    ``new``'s; appended when ``old`` has none."""
+
+    def block(text: str) -> tuple[int, int]:
+        start = text.find(f"\n{heading}\n")
+        if start < 0:
+            return -1, -1
+        end = text.find("\n## ", start + 1)
+        return start + 1, (end + 1 if end >= 0 else len(text))
+
+    a, b = block(new)
+    if a < 0:
+        return old
+    c, d = block(old)
+    if c < 0:
+        return old.rstrip("\n") + "\n\n" + new[a:b]
+    return old[:c] + new[a:b] + old[d:]
 
 
 if __name__ == "__main__":
