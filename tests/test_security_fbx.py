@@ -5,7 +5,7 @@ The files are written here (``tests/fbx_craft.py``): a 2.3 MB binary FBX whose `
 declares 300 M doubles (deflated zeros, ~1000:1), the same with a 500 M-int
 ``PolygonVertexIndex`` (4.3 MB), cluster weights, curve keys, normals, a stream that inflates
 far beyond its header, and ASCII files declaring such counts. Before the pre-scan the loader
-inflated them: 15-55 s and 2.5-4.6 GB per file (RELIABILITY.md, security section).
+inflated them: 15-55 s and 2.5-6.1 GB per file (RELIABILITY.md, security section).
 """
 
 from __future__ import annotations

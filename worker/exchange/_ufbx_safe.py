@@ -20,6 +20,15 @@ That is why :mod:`worker.exchange` runs the FBX loader in a forked child process
 (``ISOLATED_SUFFIXES``): the memory goes back to the OS when the child exits. Nothing returned
 from this module references ufbx objects: results are plain numpy arrays.
 
+Memory: ufbx's C API can cap its own allocations (``ufbx_load_opts.temp_allocator`` /
+``result_allocator``, ``ufbx_allocator_opts.memory_limit``), but this binding exposes neither
+(its ``LoadOpts`` has no allocator fields, and ``load_file`` silently ignores keywords it does
+not know). So the loader's memory is capped from outside, by the child process's address-space
+limit (:mod:`worker.exchange.sandbox`), and what a file may make ufbx allocate is checked
+before the load from the arrays' declared sizes (:mod:`worker.exchange.fbx_scan`).
+:data:`LOAD_OPTIONS` is checked against ``LoadOpts`` at import, since a misspelt option would
+be ignored as silently.
+
 Never call ``ufbx.evaluate_scene`` on the loaded scene in the loader: the evaluated scene is a
 new scene whose elements would need pinning too (163 MB leaked over 300 frames). Animation is
 sampled with ``evaluate_transform`` instead (:func:`sample_local_transforms`).
@@ -72,6 +81,11 @@ LOAD_OPTIONS: dict[str, Any] = {
     "load_external_files": False,
     "ignore_embedded": True,
 }
+
+
+_UNKNOWN_OPTIONS = set(LOAD_OPTIONS) - set(ufbx.LoadOpts.__annotations__)
+if _UNKNOWN_OPTIONS:  # the binding would ignore them without a word
+    raise ImportError(f"ufbx.load_file does not know the options {sorted(_UNKNOWN_OPTIONS)}")
 
 
 def pin(obj: object) -> None:

@@ -185,6 +185,8 @@ def _object_label(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, st
 
 
 def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
+    """Walk the records, read each first property's array header; sums kept in locals (this
+    loop visits 30,000 records of a file with 2,500 animation curves)."""
     size = len(data)
     if size < _HEADER_BYTES:
         return  # the importer's structural scan reports it
@@ -192,61 +194,82 @@ def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
     head = struct.Struct("<QQQB" if version >= 7500 else "<IIIB")
     unpack, hsize = head.unpack_from, head.size
     count_of = struct.Struct("<I").unpack_from
-    item_bytes, leaves, watched, add = _ITEM_BYTES, _LEAF_NAMES, _WATCHED, budget.add
-    found = budget.found
-    # Arrays the limits say nothing about by name only add bytes: summed here, the sum is
-    # handed to the budget when a watched array comes or the share of memory is passed.
-    unwatched, max_bytes = 0, budget.max_bytes
+    item_bytes, leaves, watched = _ITEM_BYTES, _LEAF_NAMES, _WATCHED
+    max_vertices, max_indices = budget.max_vertices, budget.max_indices
+    max_weights, max_keys, max_bytes = budget.max_weights, budget.max_keys, budget.max_bytes
+    vertices = indices = weights = keys = total = arrays = 0
     # (pos, end, path, the object record's (properties start, end, count) or None)
     Owner = tuple[int, int, int] | None
     stack: list[tuple[int, int, str, Owner]] = [(_HEADER_BYTES, size, "", None)]
     while stack:
         pos, end, parent, owner = stack.pop()
-        subclass = partial(_subclass, data, owner)
         while pos + hsize <= end:
             rec_end, nprops, plen, nlen = unpack(data, pos)
-            if rec_end == 0:
-                break  # the null record closing a child list (or the file)
             if rec_end <= pos or rec_end > end:
-                return  # inconsistent: the importer's structural scan says where
-            name_at = pos + hsize
-            props = name_at + nlen
-            if nprops > plen >> 1:  # every property takes at least 2 bytes (type, value)
-                here = _path(parent, data, name_at, props)
-                raise CapfitError("IMPORT_PARSE_FAILED", f"{here} (byte {pos})", file, detail=(
-                    f"the record declares {nprops} values in {plen} bytes"))
-            if nprops and props + 13 <= size:
-                code = data[props]
-                items = 0
-                if code in item_bytes:
-                    items, width = count_of(data, props + 1)[0], item_bytes[code]
+                if rec_end:
+                    return  # inconsistent: the importer's structural scan says where
+                break  # the null record closing a child list (or the file)
+            props = pos + hsize + nlen
+            if nprops:
+                if nprops > plen >> 1:  # every property takes at least 2 bytes
+                    here = _path(parent, data, pos + hsize, props)
+                    raise CapfitError("IMPORT_PARSE_FAILED", f"{here} (byte {pos})", file,
+                                      detail=f"the record declares {nprops} values in {plen} "
+                                      "bytes")
+                width = item_bytes.get(data[props], 0) if props < size else 0
+                if width:
+                    items = count_of(data, props + 1)[0] if props + 5 <= size else 0
                 elif nprops > 8:  # a pre-7000 array record: a run of scalar values
                     items, width = nprops, 8
+                else:
+                    items = 0
                 if items:
-                    raw = data[name_at:props]
-                    if raw in watched or unwatched + found.array_bytes + items * width > max_bytes:
-                        found.array_bytes += unwatched
-                        found.arrays -= 1  # counted again by add
-                        unwatched = 0
-                        over = add(raw.decode("latin-1"), items, width, subclass)
-                        if over is not None:
-                            label = _object_label(data, *owner)[0] if owner else ""
-                            here = _path(parent, data, name_at, props)
-                            raise budget.refuse(over, _pointer(here, label))
-                    else:
-                        unwatched += items * width
-                    found.arrays += 1
+                    arrays += 1
+                    total += items * width
+                    over: tuple[str, int, int] | None = None
+                    raw = data[pos + hsize:props]
+                    if raw in watched:
+                        if raw == b"KeyTime":
+                            keys += items
+                            if keys > max_keys:
+                                over = ("animation curve keys (declared)", keys, max_keys)
+                        elif raw == b"PolygonVertexIndex":
+                            indices += items
+                            if indices > max_indices:
+                                over = ("polygon-vertex indices (declared)", indices,
+                                        max_indices)
+                        elif raw == b"Vertices":
+                            if _subclass(data, owner) != "Shape":  # blend-shape targets
+                                vertices += items // 3
+                                if vertices > max_vertices:
+                                    over = ("vertex count (declared by the file's Vertices "
+                                            "arrays)", vertices, max_vertices)
+                        elif _subclass(data, owner) == "Cluster":  # Weights
+                            weights += items
+                            if weights > max_weights:
+                                over = ("skin cluster weights (declared)", weights,
+                                        max_weights)
+                    if over is None and total > max_bytes:
+                        over = ("array data once inflated (declared, bytes)", total, max_bytes)
+                    if over is not None:
+                        label = _object_label(data, *owner)[0] if owner else ""
+                        here = _path(parent, data, pos + hsize, props)
+                        raise budget.refuse(over, _pointer(here, label))
             children = props + plen
-            if children < rec_end and data[name_at:props] not in leaves:
-                stack.append((rec_end, end, parent, owner))
-                name = data[name_at:props].decode("latin-1")
-                if parent == "Objects":  # an object: it owns the records below it
-                    owner = (props, children, nprops)
-                    subclass = partial(_subclass, data, owner)
-                pos, end, parent = children, rec_end, f"{parent}/{name}" if parent else name
-                continue
+            if children < rec_end:
+                raw = data[pos + hsize:props]
+                if raw not in leaves:
+                    stack.append((rec_end, end, parent, owner))
+                    name = raw.decode("latin-1")
+                    if parent == "Objects":  # an object: it owns the records below it
+                        owner = (props, children, nprops)
+                    pos, end = children, rec_end
+                    parent = f"{parent}/{name}" if parent else name
+                    continue
             pos = rec_end
-    found.array_bytes += unwatched
+    found = budget.found
+    found.vertices, found.indices, found.weights, found.keys = vertices, indices, weights, keys
+    found.array_bytes, found.arrays = total, arrays
 
 
 def _subclass(data: bytes, owner: tuple[int, int, int] | None) -> str:
