@@ -778,6 +778,112 @@ def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
     return rows
 
 
+def _fbx_load_measured(path: Path, limits: Any) -> tuple[str, float, float]:
+    """In the loader's forked child (as a job runs it): the coded outcome of ``load_fbx``, its
+    seconds and how far the child's peak RSS rose above its start (MiB)."""
+    from worker.exchange.fbx import load_fbx
+    from worker.issues import CapfitError
+
+    def status(key: str) -> int:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+        return 0
+
+    start, began = status("VmRSS"), time.perf_counter()
+    try:
+        load_fbx(path, limits)
+        outcome = "loaded"
+    except CapfitError as err:
+        outcome = f"{err.issue.code} at {err.issue.pointer}"
+    return outcome, time.perf_counter() - began, (status("VmHWM") - start) / 1024
+
+
+def probes_item_5(env: ProbeEnv) -> list[Row]:
+    """Compressed FBX arrays that inflate to gigabytes (the files of ``tests/fbx_craft.py``)
+    through the real server and worker, the same files in a loader child (time, peak RSS),
+    the pre-scan's cost on every shared FBX, and the default loader memory limit.
+
+    The same probes against the code before these fixes (commit 6bd5c1c; measured with
+    ``load_rig``, default limits, in its forked child): the 2.3 MB file declaring 300 M
+    doubles 31 s, the child's peak RSS 4.6 GB, then ``IMPORT_PARSE_FAILED`` (ufbx gave up and
+    the diagnosis inflated the arrays again); with 60 M vertices 15 s, 2.5 GB, then
+    ``IMPORT_LIMIT_EXCEEDED`` (the vertex count, after the load); the 4.3 MB file with the
+    500 M-int index 55 s, 4.6 GB, ``IMPORT_PARSE_FAILED``; the cluster-weights and curve-key
+    files ran the loader into its 8 GiB address-space limit (``IMPORT_LIMIT_EXCEEDED: loader
+    memory``, 47 s and 40 s, peak RSS 6.1 GB); the ASCII file declaring ``*300000000`` was
+    read (ufbx does not allocate by the count) and failed on its content; the loader memory
+    limit was 8 GiB whatever the input limits.
+    """
+    import fbx_craft
+
+    from worker.exchange.fbx import _sniff
+    from worker.exchange.fbx_scan import check_declared_arrays
+    from worker.exchange.sandbox import run_isolated
+    from worker.issues import CapfitError
+
+    http, auth, limits = env.http, env.auth, env.settings.limits
+    rows: list[Row] = []
+    files = {
+        "binary FBX, Vertices 300 M doubles + PolygonVertexIndex 500 M ints, deflated":
+            (fbx_craft.bomb_binary(vertices=100_000_000, indices=500_000_000),
+             "Objects/Geometry/Vertices"),
+        "binary FBX 7500, cluster Weights/Indexes 400 M each, deflated":
+            (fbx_craft.bomb_binary(7500, weights=400_000_000), "Objects/Deformer/Indexes"),
+        "binary FBX, curve KeyTime/KeyValueFloat 300 M each, deflated":
+            (fbx_craft.bomb_binary(keys=300_000_000), "Objects/AnimationCurve/KeyTime"),
+        "ASCII FBX declaring Vertices: *300000000":
+            (fbx_craft.bomb_ascii(vertices=100_000_000, indices=500_000_000), "Vertices"),
+    }
+    for label, (data, pointer) in files.items():
+        began = time.perf_counter()
+        r = http.post("/v1/checkins", headers=auth, files={"file": ("sec_fbx.fbx", data)})
+        got = f"{r.status_code} {problem_code(r)}"
+        if r.status_code in (200, 202):
+            final = wait_jobs(env.store, [r.json()["id"]], 300).get(r.json()["id"])
+            got = "not finished"
+            if final is not None:
+                errors = [i for i in final.issues if i.severity == "error"]
+                got = (f"{final.state.value} {errors[0].code} at {errors[0].pointer}"
+                       if errors else final.state.value)
+        seconds = time.perf_counter() - began
+        rows.append((f"{label} ({len(data) / 1e6:.1f} MB upload)",
+                     f"failed IMPORT_LIMIT_EXCEEDED at {pointer}..., within 2 s",
+                     f"{got}, {seconds:.1f} s"))
+        path = env.area.root / "sec_fbx_bomb.fbx"
+        path.write_bytes(data)
+        outcome, spent, grew = run_isolated(_fbx_load_measured, path, limits, timeout=300,
+                                            memory_bytes=limits.load_memory_bytes)
+        rows.append(("  the same file in a loader child: outcome, time, peak RSS growth",
+                     "IMPORT_LIMIT_EXCEEDED, < 2 s, < 64 MiB",
+                     f"{outcome.split(' at ')[0]}, {spent:.2f} s, +{grew:.0f} MiB"))
+    timings: list[tuple[float, str]] = []
+    accepted = 0
+    shared = sorted(SHARED_RIGS.glob("*.fbx"))
+    for path in shared:
+        data = path.read_bytes()
+        kind = _sniff(data[:4096])
+        best = float("inf")
+        for _ in range(5):
+            began = time.perf_counter()
+            try:
+                check_declared_arrays(data, kind, limits, path.name)
+                ok = True
+            except CapfitError:
+                ok = False
+            best = min(best, time.perf_counter() - began)
+        accepted += ok
+        timings.append((best * 1000, path.name))
+    timings.sort()
+    spread = ", ".join(f"{name} {ms:.1f}" for ms, name in timings)
+    rows.append((f"pre-scan of every shared FBX ({len(shared)} files), ms (best of 5)",
+                 "all accepted, a few ms", f"{accepted}/{len(shared)} accepted: {spread}"))
+    rows.append(("loader memory limit with the default input limits",
+                 "derived: 256 MiB + file size + 1 KiB x (vertices + animation samples)",
+                 f"{limits.load_memory_bytes / 2**30:.2f} GiB"))
+    return rows
+
+
 def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
     """Uncoded 500s (item 8) and hardening (item 9): paths the file system cannot take, file
     names no file can have, deep JSON nesting; security headers, HEAD, /docs, the 413
@@ -912,6 +1018,7 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
 
 SECURITY_PROBES: list[tuple[str, Any]] = [
     ("1-4", probes_items_1_to_4),
+    ("5", probes_item_5),
     ("6-7", probes_items_6_and_7),
     ("8-9", probes_items_8_and_9),
 ]
