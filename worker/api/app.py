@@ -192,11 +192,14 @@ class HeadAsGet:
 
         async def headers_only(message: Message) -> None:
             nonlocal ended
-            if message["type"] != "http.response.body":
+            kind = message["type"]
+            if kind == "http.response.pathsend" or (  # a file sent by path: its end too
+                    kind == "http.response.body" and not message.get("more_body", False)):
+                if not ended:
+                    ended = True
+                    await send({"type": "http.response.body", "body": b"", "more_body": False})
+            elif kind != "http.response.body":
                 await send(message)
-            elif not message.get("more_body", False) and not ended:
-                ended = True
-                await send({"type": "http.response.body", "body": b"", "more_body": False})
 
         await self.app({**scope, "method": "GET"}, receive, headers_only)
 
