@@ -15,7 +15,7 @@ import shutil
 import tempfile
 import urllib.parse
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -126,6 +126,10 @@ def test_a_file_name_no_file_can_have_is_404(stack: Stack, name: str) -> None:
     url = f"/qa/files/{stack.job['id']}/{urllib.parse.quote(name)}"
     _problem(stack.get(url), 401, "JOB_UNAUTHORIZED")  # the token gate comes first
     _problem(stack.get(url, headers=AUTH), 404, "JOB_NOT_FOUND")
+    # With the gate off (CAPFIT_READ_TOKEN_REQUIRED=0), as the issue found it: no token.
+    open_reads = replace(load_settings(stack.env), read_token_required=False)
+    with TestClient(create_app(open_reads)) as client:
+        _problem(client.get(url), 404, "JOB_NOT_FOUND")
 
 
 @pytest.mark.parametrize("field,code", [("options", "JOB_BAD_REQUEST"),
