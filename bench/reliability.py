@@ -857,6 +857,19 @@ def probes_item_5(env: ProbeEnv) -> list[Row]:
         rows.append(("  the same file in a loader child: outcome, time, peak RSS growth",
                      "IMPORT_LIMIT_EXCEEDED, < 2 s, < 64 MiB",
                      f"{outcome.split(' at ')[0]}, {spent:.2f} s, +{grew:.0f} MiB"))
+    # The most a ~4 MB upload may declare (64 MiB + 64 x its size): padded with a 4 MB string,
+    # 4.4 M vertices and 50 M indices of zeros (306 MB inflated) pass and are read.
+    import os
+
+    records = fbx_craft.bomb_records(vertices=4_400_000, indices=50_000_000)
+    records.insert(1, ("Padding", [os.urandom(2_000_000).hex()], []))
+    path = env.area.root / "sec_fbx_largest.fbx"
+    path.write_bytes(fbx_craft.fbx_binary(7400, records))
+    outcome, spent, grew = run_isolated(_fbx_load_measured, path, limits, timeout=300,
+                                        memory_bytes=limits.load_memory_bytes)
+    rows.append((f"the most a {path.stat().st_size / 1e6:.1f} MB file may declare: 4.4 M vertices"
+                 " + 50 M indices of zeros, in a loader child", "read: time, peak RSS growth",
+                 f"{outcome}, {spent:.1f} s, +{grew:.0f} MiB"))
     timings: list[tuple[float, str]] = []
     accepted = 0
     shared = sorted(SHARED_RIGS.glob("*.fbx"))
