@@ -8,7 +8,8 @@ Sections: ``corpus`` (every case through ``capfit fit`` and through a real worke
 random moment), ``redis`` (Redis restarted with AOF while jobs are queued and running),
 ``lost`` (a whole worker SIGKILLed mid-job: its job is finished by the other worker),
 ``disk`` (a 1 MiB tmpfs as output root, and a read-only mount), ``burst`` (500 check-ins
-through the API against 2 workers), ``security`` (write-auth matrix, pickled message).
+through the API against 2 workers), ``security`` (write-auth matrix, pickled message, and
+every probe of issue 12 against a real serve + worker + Redis: :data:`SECURITY_PROBES`).
 Needs redis-server; ``disk`` needs root (mount). Traffic stays on 127.0.0.1.
 """
 
