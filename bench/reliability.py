@@ -903,8 +903,8 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
     names no file can have, deep JSON nesting; security headers, HEAD, /docs, the 413
     message, the overrides ``profile:`` key.
 
-    The same probes against the code before these fixes (commit 874a15c; measured with this
-    function through a real ``capfit serve``): the two long input paths ``500 JOB_INTERNAL``
+    The same probes against the code before these fixes (commit 874a15c, through a real
+    ``capfit serve`` as here): the two long input paths ``500 JOB_INTERNAL``
     (OSError) or the connection reset; the NUL and 300-character file names ``500
     JOB_INTERNAL`` with the token (ValueError, OSError; without the token 401 since item 1,
     500 before it); the nested options ``500 JOB_INTERNAL`` (RecursionError), the nested
@@ -982,7 +982,8 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
     policy = answers["dashboard page"].headers.get("content-security-policy", "")
     scripts = next((d.strip() for d in policy.split(";") if d.strip().startswith(
         "script-src")), "none")
-    rows.append(("CSP script-src of the dashboard", "'self' + the import map's sha256",
+    rows.append(("CSP script-src of the dashboard (the one hash: the asset page's import map)",
+                 "script-src 'self' 'sha256-...'",
                  re.sub(r"'sha256-[^']+'", "'sha256-...'", scripts)))
     frames = next((d.strip().split(" ", 1)[1] for d in policy.split(";")
                    if d.strip().startswith("frame-ancestors ")), "absent")
@@ -994,10 +995,10 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
         url = filled(path, {})
         got, head = http.get(url, headers=auth), http.head(url, headers=auth)
         ok += head.status_code == got.status_code and head.content == b""
-    rows.append((f"HEAD on every GET route ({len(gets)})", f"{len(gets)}/{len(gets)} as GET, "
-                 "no body", f"{ok}/{len(gets)}"))
+    rows.append((f"HEAD on every GET route: the status of GET, no body ({len(gets)} routes)",
+                 f"{len(gets)}/{len(gets)}", f"{ok}/{len(gets)}"))
     page = http.get("/docs")
-    rows.append(("GET /docs (default settings)", "404 (off; CAPFIT_API_DOCS=1 turns it on)",
+    rows.append(("GET /docs (default settings; CAPFIT_API_DOCS=1 turns it on)", "404",
                  str(page.status_code) + (f", {len(re.findall(r'https?://', page.text))} "
                                           "outside URLs" if page.status_code == 200 else "")))
     with TestClient(create_app(dataclasses.replace(settings, api_docs=True))) as client:
@@ -1025,8 +1026,8 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
     r = http.post("/v1/jobs", headers=auth, json={
         "input": "sec_http.usda", "asset": "sec_http_profile",
         "overrides": {"schema_version": 1, "profile": "fox"}})
-    rows.append(("overrides with a profile: key (never used by the fit)",
-                 "422 OVERRIDE_SYNTAX (not in the schema)", answer(r)))
+    rows.append(("overrides with a profile: key (never used by the fit; removed from the "
+                 "schema)", "422 OVERRIDE_SYNTAX", answer(r)))
     return rows
 
 
@@ -1074,8 +1075,10 @@ def covered_items(items: list[str]) -> set[str]:
 
 
 def table_line(cells: Any) -> str:
-    """A Markdown table row; a ``|`` inside a cell is escaped."""
-    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+    """A Markdown table row; a ``|`` inside a cell is escaped, and ``<`` (``<job>`` would be
+    read as an HTML tag and dropped)."""
+    return "| " + " | ".join(str(c).replace("|", "\\|").replace("<", "&lt;")
+                             for c in cells) + " |"
 
 
 def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
@@ -1236,7 +1239,8 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
             lines += ["Items with no probe in this run: " + "; ".join(missing) + ".", ""]
         if s.get("before"):
             lines += ["Before the fixes:", "",
-                      *(f"- Items {item}: {text}" for item, text in s["before"]), ""]
+                      *(f"- Item{'s' if '-' in item else ''} {item}: {text}"
+                        for item, text in s["before"]), ""]
     if results.get("redis", {}).get("stuck"):
         lines += ["## Open problems", "",
                   "- Jobs still unfinished 4 min after a Redis restart (see Faults): the "
