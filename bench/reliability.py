@@ -1306,16 +1306,25 @@ def main() -> None:
     saved.write_text(json.dumps(results, indent=1, default=str) + "\n")
     print(json.dumps(results, indent=1, default=str)[:20000])
     lacking = [s for s in SECTIONS if s not in only and not has_figures(results, s)]
-    if only == ["security"] and lacking and args.output.is_file():
-        # No saved figures of the other sections (a fresh work tree): keep their text as it
-        # is in the report and replace the Security section only.
+    if lacking and args.output.is_file():
+        # No saved figures of some other sections (a fresh work tree): keep the report's text
+        # of those and replace the headings this run has all the figures of.
         scratch = args.output.with_name(args.output.name + ".new")
         write_report(results, args.seed, scratch)
-        args.output.write_text(splice_section(args.output.read_text(), scratch.read_text(),
-                                              "## Security"))
+        text = args.output.read_text()
+        for heading, parts in HEADINGS.items():
+            if set(parts) & set(only) and all(has_figures(results, p) for p in parts):
+                text = splice_section(text, scratch.read_text(), heading)
+        args.output.write_text(text)
         scratch.unlink()
     else:
         write_report(results, args.seed, args.output)
+
+
+HEADINGS = {"## Bad input": ("corpus",), "## Fuzzing": ("fuzz",),
+            "## Faults": ("kill", "lost", "redis", "disk"), "## Load": ("burst",),
+            "## Security": ("security",)}
+"""The report's sections and the run sections whose figures each one prints."""
 
 
 def has_figures(results: dict[str, Any], section: str) -> bool:
