@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import pytest
+
+if TYPE_CHECKING:
+    from fastapi.testclient import TestClient
+
+    from worker.config import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_RIGS = Path(os.environ.get("CAPFIT_SHARED_RIGS", ROOT.parent / "shared" / "rigs"))
@@ -33,3 +40,26 @@ def shared_rigs_with_suffix(*suffixes: str) -> list[str]:
     names = [n for n in shared_rig_names() if n.lower().endswith(suffixes)]
     # One placeholder param keeps the test visible (and skipped with a reason) without ../shared.
     return names or ["<shared rigs absent>"]
+
+
+# --------------------------------------------------------------------------------------------
+# The HTTP API on a module's test area: a module defines an ``area`` fixture whose "env" holds
+# its CAPFIT_* settings (Redis URL, roots, token); these build the app on it.
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def settings(area: dict[str, Any]) -> Settings:
+    from worker.config import load_settings
+
+    return load_settings(area["env"])
+
+
+@pytest.fixture(scope="module")
+def client(settings: Settings) -> Iterator[TestClient]:
+    from fastapi.testclient import TestClient
+
+    from worker.api.app import create_app
+
+    with TestClient(create_app(settings)) as c:
+        yield c

@@ -28,7 +28,7 @@ from queue_support import (
 )
 
 from worker.api import create_app
-from worker.config import Settings, load_settings
+from worker.config import Settings
 from worker.issues import CapfitError
 
 pytestmark = pytest.mark.slow
@@ -55,17 +55,6 @@ def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             env.pop(key, None)
         yield {"root": root, "assets": assets, "out": out, "outside": outside, "env": env,
                "url": url}
-
-
-@pytest.fixture(scope="module")
-def settings(area: dict[str, Any]) -> Settings:
-    return load_settings(area["env"])
-
-
-@pytest.fixture(scope="module")
-def client(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def assert_problem(response: httpx.Response, status: int, code: str) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import shared_rig
+from fbx_craft import fbx_binary
 from pxr import Sdf, Usd, UsdSkel
 
 from worker.core import transforms as tf
@@ -361,29 +362,6 @@ def test_job_option_clip(job_store: tuple[object, object], glb_static_first: Pat
 # --------------------------------------------------------------------------------------------
 # FBX: where the active stack is declared (read from the bytes: ufbx 0.0.5 does not expose it)
 # --------------------------------------------------------------------------------------------
-
-
-def fbx_binary(version: int, records: list[tuple[str, list[str], list]]) -> bytes:
-    """A minimal binary FBX: header, top-level ``(name, string properties, children)``."""
-    import struct
-
-    head = struct.Struct("<QQQB" if version >= 7500 else "<IIIB")
-
-    def record(offset: int, name: str, props: list[str], children: list) -> bytes:
-        body = b"".join(b"S" + struct.pack("<I", len(p.encode())) + p.encode() for p in props)
-        start = offset + head.size + len(name) + len(body)
-        nested = b""
-        for child in children:
-            nested += record(start + len(nested), *child)
-        if children:
-            nested += b"\0" * head.size
-        end = start + len(nested)
-        return head.pack(end, len(props), len(body), len(name)) + name.encode() + body + nested
-
-    out = b"Kaydara FBX Binary  \x00\x1a\x00" + struct.pack("<I", version)
-    for item in records:
-        out += record(len(out), *item)
-    return out + b"\0" * head.size
 
 
 @pytest.mark.parametrize("version", [7400, 7500])

@@ -59,17 +59,6 @@ def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                "env": env, "rig": synthetic(assets, "sec_rig", frames=3, sides=6)}
 
 
-@pytest.fixture(scope="module")
-def settings(area: dict[str, Any]) -> Settings:
-    return load_settings(area["env"])
-
-
-@pytest.fixture(scope="module")
-def client(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as c:
-        yield c
-
-
 def _post(client: TestClient, area: dict[str, Any], profile: str) -> httpx.Response:
     # A distinct asset per call: an identical earlier check-in would answer instead.
     asset = "p_" + "".join(c if c.isalnum() else "_" for c in profile)[-60:]

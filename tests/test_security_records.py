@@ -27,8 +27,7 @@ from fastapi.testclient import TestClient
 from queue_support import CAPFIT, flush_db, redis_url, synthetic
 
 from worker import jobs
-from worker.api import create_app
-from worker.config import Settings, load_settings
+from worker.config import Settings
 from worker.jobs import JobState, JobStatus
 
 pytestmark = pytest.mark.slow
@@ -61,17 +60,6 @@ def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         yield {"root": root, "assets": assets, "out": out, "outside": outside,
                "secret": secret, "env": env, "url": url}
         flush_db(url)
-
-
-@pytest.fixture(scope="module")
-def settings(area: dict[str, Any]) -> Settings:
-    return load_settings(area["env"])
-
-
-@pytest.fixture(scope="module")
-def client(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def _rig(folder: Path, name: str, frames: int = 3) -> Path:
