@@ -282,3 +282,30 @@ def cli_fit(input_path: Path, out: Path, *args: str) -> Path:
     result = CliRunner().invoke(app, ["fit", str(input_path), "-o", str(out), "-q", *args])
     assert result.exit_code in (0, 1), result.output
     return out / input_path.stem
+
+
+@contextmanager
+def fitted_behind_api(env: dict[str, str], name: str, logs: Path, rig: Path,
+                      headers: dict[str, str]) -> Iterator[tuple[ApiServer, dict[str, Any]]]:
+    """A worker and ``capfit serve`` on ``env``, one job of ``rig`` checked in through the API
+    and finished: yields the server and the job's record (as the API returns it)."""
+    import httpx
+
+    worker = Worker(env, name, logs / "worker.log").start()
+    server = ApiServer(env, logs / "api.log").start()
+    try:
+        worker.wait_ready()
+        server.wait_ready()
+        r = httpx.post(server.url + "/v1/jobs", json={"input": str(rig)}, headers=headers)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+
+        def ended() -> dict[str, Any] | None:
+            doc: dict[str, Any] = httpx.get(f"{server.url}/v1/jobs/{job_id}").json()
+            return doc if doc["state"] in ("succeeded", "failed") else None
+
+        job = wait_for(ended, 120, interval=0.2, what="the fit")
+        assert job["state"] == "succeeded", job["issues"]
+        yield server, job
+    finally:
+        stop_all([server, worker])

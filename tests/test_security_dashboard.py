@@ -13,7 +13,13 @@ from typing import Any
 
 import httpx
 import pytest
-from queue_support import ApiServer, Worker, flush_db, redis_url, stop_all, synthetic, wait_for
+from queue_support import (
+    fitted_behind_api,
+    flush_db,
+    redis_url,
+    synthetic,
+    wait_for,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -40,24 +46,8 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict
         for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS",
                     "CAPFIT_READ_TOKEN_REQUIRED"):
             env.pop(key, None)
-        worker = Worker(env, "secdash", root / "logs" / "worker.log").start()
-        server = ApiServer(env, root / "logs" / "api.log").start()
-        try:
-            worker.wait_ready()
-            server.wait_ready()
-            r = httpx.post(server.url + "/v1/jobs", json={"input": str(rig)}, headers=AUTH)
-            assert r.status_code == 202, r.text
-            job_id = r.json()["id"]
-
-            def ended() -> dict[str, Any] | None:
-                doc: dict[str, Any] = httpx.get(f"{server.url}/v1/jobs/{job_id}").json()
-                return doc if doc["state"] in ("succeeded", "failed") else None
-
-            job = wait_for(ended, 120, interval=0.2, what="the fit")
-            assert job["state"] == "succeeded", job["issues"]
+        with fitted_behind_api(env, "secdash", root / "logs", rig, AUTH) as (server, job):
             yield server.url, job
-        finally:
-            stop_all([server, worker])
 
 
 @pytest.fixture(scope="module")

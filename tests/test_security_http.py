@@ -23,7 +23,12 @@ import httpx
 import pytest
 from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
-from queue_support import ApiServer, Worker, flush_db, redis_url, stop_all, synthetic, wait_for
+from queue_support import (
+    fitted_behind_api,
+    flush_db,
+    redis_url,
+    synthetic,
+)
 
 from worker.api import create_app
 from worker.config import load_settings
@@ -67,24 +72,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
                "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
                "CAPFIT_QUEUE": "q-sec-http", "CAPFIT_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT),
                "CAPFIT_API_DOCS": "1"}
-        worker = Worker(env, "sechttp", root / "logs" / "worker.log").start()
-        server = ApiServer(env, root / "logs" / "api.log").start()
-        try:
-            worker.wait_ready()
-            server.wait_ready()
-            r = httpx.post(server.url + "/v1/jobs", json={"input": str(rig)}, headers=AUTH)
-            assert r.status_code == 202, r.text
-            job_id = r.json()["id"]
-
-            def ended() -> dict[str, Any] | None:
-                doc: dict[str, Any] = httpx.get(f"{server.url}/v1/jobs/{job_id}").json()
-                return doc if doc["state"] in ("succeeded", "failed") else None
-
-            job = wait_for(ended, 120, interval=0.2, what="the fit")
-            assert job["state"] == "succeeded", job["issues"]
+        with fitted_behind_api(env, "sechttp", root / "logs", rig, AUTH) as (server, job):
             yield Stack(server.url, env, assets, job)
-        finally:
-            stop_all([server, worker])
 
 
 def _problem(r: httpx.Response, status: int, code: str) -> dict[str, Any]:
