@@ -15,6 +15,18 @@ Runs a private redis-server and real ``capfit worker`` processes (nothing is moc
 
 Writes the ``queue`` section of BENCHMARKS.md. Usage: ``python bench/bench_queue.py
 [--jobs 100] [--batch 24] [--overhead 40]``.
+
+``--warm [N]`` runs only the warm-worker turnaround instead (``warm_worker`` section): one
+``capfit worker`` (concurrency 1), a few warm-up jobs, then N jobs of
+``../shared/rigs/mixamo_Michelle.glb`` one at a time (previews, QA and validation on, as by
+default). Each job has its own asset name, so each is a new job and a new output folder (no
+result reuse). Per job: the worker's own breakdown (the ``job stages:`` line it logs, from the
+task receiving the message to the status ``succeeded`` set in Redis), the hop from the
+client's submission to the task, what the client sees (submission returned -> ``succeeded``
+read, polling every 2 ms), and the pool process's CPU seconds (its own plus its loader
+children's). ``--distinct-inputs`` makes every job's input bytes differ too (a copy of the
+file with its JSON chunk padded differently), so no cache keyed by the input's content can
+answer it.
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _report import SHARED_RIGS, machine, table, update_section
-from queue_support import RedisServer, Worker, flush_db, synthetic
+from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 
 from worker import jobs
 from worker.celery_app import enqueuer, make_celery
@@ -39,9 +51,20 @@ from worker.config import load_settings
 from worker.jobs import JobRequest, JobState, JobStore
 
 
+def quantile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+
+
 def p95(values: list[float]) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(0.95 * (len(ordered) - 1)))]
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU of ``pid`` and of its children it has waited for (loader forks)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_kib(pid: int) -> int:
@@ -216,13 +239,152 @@ def rss(bench: Bench, count: int) -> dict[str, Any]:
             "peak_spread": (max(peaks) - min(peaks)) / min(peaks) if peaks else 0.0}
 
 
+WARM_RIG = "mixamo_Michelle.glb"
+WORKER_STAGES = ["message", "lease", "started", "staged", "pipeline", "metrics", "record",
+                 "status"]
+"""The worker's stages from the task receiving the message to the status set, in order."""
+PIPELINE_STAGES = ["import_s", "profile_s", "fit_s", "qa_s", "write_s", "validate_s",
+                   "preview_s"]
+STAGE_NOTES = {
+    "message": "settings, store, message parsed",
+    "lease": "lease taken (one Lua call)",
+    "started": "record set `running` (read + compare-and-set)",
+    "staged": "input confined, size checked, sha256, profiles fingerprinted, content key",
+    "pipeline": "`fit_asset`, the rows below",
+    "metrics": "fit-seconds histogram",
+    "record": "durable job record written (disk)",
+    "status": "record set `succeeded` in Redis",
+    "import_s": "loader child (fork, glTF read, arrays back) + unit scale + default clip",
+    "profile_s": "profile chosen and resolved",
+    "fit_s": "capsule fit",
+    "qa_s": "QA (stored-precision clips, metrics)",
+    "write_s": "USD layers written",
+    "validate_s": "stage opened and validated",
+    "preview_s": "3 preview PNGs",
+    "report": "report built, written, folder renamed into place",
+    "progress": "progress writes to Redis (inside the pipeline)",
+    "released": "heartbeat stopped, lease dropped (after the status: not in the turnaround)",
+}
+
+
+def _padded_copy(src: Path, dst: Path, pad: int) -> Path:
+    """``src`` (a GLB) with ``pad`` more spaces of JSON-chunk padding: other bytes, the same
+    scene."""
+    import struct
+
+    data = src.read_bytes()
+    json_len = struct.unpack_from("<I", data, 12)[0]
+    extra = b" " * (4 * pad)
+    body = data[20:20 + json_len] + extra
+    out = (data[:8] + struct.pack("<I", len(data) + len(extra)) + struct.pack("<I", len(body))
+           + data[16:20] + body + data[20 + json_len:])
+    dst.write_bytes(out)
+    return dst
+
+
+def worker_stages(log_text: str) -> dict[str, dict[str, Any]]:
+    """The ``job stages:`` documents of a worker log, by job id."""
+    import json
+
+    from worker.tasks import STAGES_LOG_PREFIX
+
+    found = {}
+    for line in log_text.splitlines():
+        at = line.find(STAGES_LOG_PREFIX)
+        if at >= 0:
+            doc = json.loads(line[at + len(STAGES_LOG_PREFIX):])
+            found[doc["id"]] = doc
+    return found
+
+
+def warm(bench: Bench, count: int, warmup: int, distinct: bool) -> dict[str, Any]:
+    """``count`` Michelle jobs one at a time on one warm worker; per-stage seconds per job."""
+    rig = SHARED_RIGS / WARM_RIG
+    if not rig.exists():
+        raise SystemExit(f"{rig} is missing: the warm-worker run needs the shared rigs")
+    workers, settings, store, enqueue = bench.fresh(1)
+    (worker,) = workers
+    assert worker.proc is not None
+    rows: list[dict[str, Any]] = []
+    try:
+        (pool_pid,) = worker.pool_pids()
+        for i in range(warmup + count):
+            path = _padded_copy(rig, bench.assets / f"michelle_{bench.run}_{i:02d}.glb", i + 1) \
+                if distinct else rig
+            cpu0 = cpu_seconds(pool_pid)
+            job = bench.submit(settings, store, enqueue, path, asset=f"michelle_{i:02d}")
+            submitted = time.time()
+            final, seen = bench.wait(store, job.id)
+            assert final.state is JobState.SUCCEEDED, final.issues
+            assert not final.reused
+            assert worker.pool_pids() == [pool_pid], "the pool process was replaced mid-run"
+            report = Path(final.output.report) if final.output else None
+            assert report is not None and report.is_file()
+            previews = list(report.parent.glob("preview_*.png"))
+            assert len(previews) == 3, previews
+            doc = wait_for(lambda id=job.id: worker_stages(worker.text()).get(id), 10,
+                           what="the job's stage line")
+            if i < warmup:
+                continue
+            time.sleep(0.05)  # the released stage and the CPU of the job's tail
+            stages = dict(doc["stages"])
+            pipe = doc["pipeline"]
+            stages.update({k: pipe.get(k, 0.0) for k in PIPELINE_STAGES})
+            stages["report"] = stages["pipeline"] - sum(pipe.get(k, 0.0) for k in
+                                                        PIPELINE_STAGES) - doc["progress_s"]
+            stages["progress"] = doc["progress_s"]
+            rows.append({"stages": stages, "hop": doc["received_at"] - submitted,
+                         "worker": sum(doc["stages"][k] for k in WORKER_STAGES),
+                         "client": seen - submitted,
+                         "cpu": cpu_seconds(pool_pid) - cpu0})
+    finally:
+        worker.stop()
+    return {"rows": rows, "distinct": distinct}
+
+
+def warm_table(result: dict[str, Any]) -> str:
+    rows = result["rows"]
+
+    def ms(values: list[float]) -> list[str]:
+        return [f"{statistics.median(values) * 1000:.1f}", f"{quantile(values, 0.9) * 1000:.1f}"]
+
+    out = [["submission returned -> task began (queue hop)", *ms([r["hop"] for r in rows]),
+            "broker, worker main process, pool pipe"]]
+    for name in WORKER_STAGES[:4]:
+        out.append([name, *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
+    out.append(["pipeline", *ms([r["stages"]["pipeline"] for r in rows]),
+                STAGE_NOTES["pipeline"]])
+    for name in [*PIPELINE_STAGES, "report", "progress"]:
+        out.append([f"&nbsp;&nbsp;{name.removesuffix('_s')}",
+                    *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
+    for name in WORKER_STAGES[5:]:
+        out.append([name, *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
+    out.append(["**turnaround: task began -> `succeeded` set**",
+                *[f"**{v}**" for v in ms([r["worker"] for r in rows])],
+                "the sum of the worker stages above"])
+    out.append(["client: submission returned -> `succeeded` read", *ms([r["client"] for r in rows]),
+                "polling every 2 ms"])
+    out.append(["released", *ms([r["stages"].get("released", 0.0) for r in rows]),
+                STAGE_NOTES["released"]])
+    cpu = [r["cpu"] for r in rows]
+    out.append(["pool process CPU per job", *ms(cpu), "user + system, loader children included"])
+    return table(["stage", "median ms", "p90 ms", "what"], out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=100, help="jobs for the RSS run")
     parser.add_argument("--batch", type=int, default=24, help="jobs for the throughput run")
     parser.add_argument("--overhead", type=int, default=40, help="jobs for the overhead run")
     parser.add_argument("--no-write", action="store_true", help="do not touch BENCHMARKS.md")
+    parser.add_argument("--warm", type=int, nargs="?", const=10, default=0, metavar="N",
+                        help="only the warm-worker turnaround: N Michelle jobs (default 10)")
+    parser.add_argument("--warmup", type=int, default=3, help="warm-up jobs before --warm's N")
+    parser.add_argument("--distinct-inputs", action="store_true",
+                        help="--warm: every job's input bytes differ (no content cache hit)")
     args = parser.parse_args()
+    if args.warm:
+        return warm_main(args)
 
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
@@ -269,6 +431,40 @@ def main() -> None:
                        f"of the RSS run real FBX files); {load} (other processes share the "
                        "cores: the 2-worker ratio is only as good as the idle CPU).\n\n"
                        + text + "\n")
+
+
+def warm_main(args: argparse.Namespace) -> None:
+    load_before = os.getloadavg()[0]
+    results = []
+    with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
+        root = Path(tmp)
+        server = RedisServer(root / "redis").start()
+        try:
+            bench = Bench(root, server.url)
+            for distinct in ([False, True] if args.distinct_inputs else [False]):
+                results.append(warm(bench, args.warm, args.warmup, distinct))
+        finally:
+            server.stop()
+    load = f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
+    parts = []
+    for result in results:
+        what = ("every input a different file (padded copies)" if result["distinct"] else
+                "the same input file, a new asset name each")
+        text = warm_table(result)
+        turnaround = [r["worker"] for r in result["rows"]]
+        print(f"\n{what}:\n{text}")
+        print(f"turnaround median {statistics.median(turnaround):.3f} s, p90 "
+              f"{quantile(turnaround, 0.9):.3f} s over {len(turnaround)} jobs")
+        parts.append(f"{len(turnaround)} jobs, {what}:\n\n{text}\n")
+    print(load)
+    if not args.no_write:
+        update_section("warm_worker", "## Warm worker turnaround (Michelle)\n\n"
+                       f"`bench/bench_queue.py --warm {args.warm}"
+                       f"{' --distinct-inputs' if args.distinct_inputs else ''}` on {machine()}: "
+                       f"a private redis-server, one `capfit worker -c 1`, {args.warmup} warm-up "
+                       f"jobs, then {WARM_RIG} ({args.warm} jobs, one at a time; previews, QA and "
+                       f"validation on); {load}. Times are wall clock on a shared machine; the "
+                       "CPU row is what the job cost the worker.\n\n" + "\n".join(parts))
 
 
 if __name__ == "__main__":

@@ -1256,6 +1256,38 @@ class TransientJobError(Exception):
         self.issue = item
 
 
+class StageClock:
+    """Where one delivery's time goes on the worker: wall seconds per stage, in order.
+
+    :meth:`mark` closes the stage that ran since the previous mark (or since the message
+    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit_asset`'s own timings and
+    ``progress_s`` the time spent writing progress to the store from inside it.
+    """
+
+    def __init__(self) -> None:
+        self.received_at = time.time()
+        """Wall-clock time (epoch seconds) the task began: comparable to a client's clock."""
+        self._start = self._last = time.perf_counter()
+        self.stages: dict[str, float] = {}
+        self.pipeline: dict[str, float] = {}
+        self.progress_s = 0.0
+
+    def mark(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.stages[stage] = self.stages.get(stage, 0.0) + now - self._last
+        self._last = now
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._start
+
+    def summary(self, job_id: str, state: str) -> dict[str, Any]:
+        """The breakdown as one JSON-able document (the worker logs it after each job)."""
+        return {"id": job_id, "state": state, "received_at": round(self.received_at, 6),
+                "total_s": round(self.elapsed(), 6),
+                "stages": {k: round(v, 6) for k, v in self.stages.items()},
+                "pipeline": dict(self.pipeline), "progress_s": round(self.progress_s, 6)}
+
+
 @dataclass
 class RunContext:
     settings: Settings
@@ -1268,11 +1300,14 @@ class RunContext:
     """Exceptions that mean the job ran out of time (Celery's ``SoftTimeLimitExceeded``)."""
     heartbeat: Heartbeat | None = None
     """Set while this delivery holds the job's lease."""
+    clock: StageClock = field(default_factory=StageClock)
+    """This delivery's time per stage."""
 
 
 def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
            issues: list[IssueModel], result: FitReport | None = None, reused: bool = False,
-           pipeline_s: float | None = None, template: JobStatus | None = None) -> JobStatus:
+           pipeline_s: float | None = None, template: JobStatus | None = None,
+           clock: StageClock | None = None) -> JobStatus:
     """Record a job's end: the durable file first, then Redis."""
     stamp = now_iso()
 
@@ -1313,7 +1348,11 @@ def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
         # A failure is still recorded (in Redis) when the disk will not take the record.
         issues = [*issues, IssueModel.of(err.issue)]
         final = change(current.model_copy(deep=True)) or final
+    if clock is not None:
+        clock.mark("record")
     stored = store.update(job_id, change)
+    if clock is not None:
+        clock.mark("status")
     if stored is None:  # the record vanished from Redis: restore it from what we know
         store.put(final)
         return final
@@ -1370,6 +1409,7 @@ def _run_job(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
     holder = store.take_lease(job_id, lease, seconds)
     if holder is not None and holder.stale():
         holder = store.take_lease(job_id, lease, seconds, replacing=holder)
+    ctx.clock.mark("lease")
     if holder is not None:
         # The holder finishes the job; if it dies without a trace, its lease lapses and the
         # sweeper queues the job again.
@@ -1410,13 +1450,14 @@ def _run_leased(job_id: str, template: JobStatus, ctx: RunContext) -> JobStatus:
     if status is None:  # the record is gone (Redis lost and not rebuilt): recreate it
         store.put(template)
         status = store.update(job_id, start)
+    ctx.clock.mark("started")
     if status is None or not lost_box:
         return status or template
     lost = lost_box[-1]
 
     def fail(item: Issue) -> JobStatus:
         return finish(job_id, settings, store, JobState.FAILED, [IssueModel.of(item)],
-                      template=template)
+                      template=template, clock=ctx.clock)
 
     if lost > settings.max_worker_lost:
         return fail(issue("JOB_WORKER_LOST", count=lost))
@@ -1499,8 +1540,9 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     if existing is not None:
         issues = [IssueModel.of(issue("JOB_RESULT_REUSED")), *existing.issues]
         state = JobState.SUCCEEDED if existing.ok else JobState.FAILED
+        ctx.clock.mark("staged")
         return finish(job_id, settings, store, state, issues, existing, reused=True,
-                      template=status)
+                      template=status, clock=ctx.clock)
     _clean_stale(destination)
 
     overrides_path: Path | None = None
@@ -1513,6 +1555,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         overrides_path = prepared.overrides
 
     def progress(stage: str, fraction: float) -> None:
+        mark = time.perf_counter()
         if ctx.heartbeat is not None:
             ctx.heartbeat.check()  # another delivery took over: stop before writing more
 
@@ -1523,6 +1566,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
             return s
 
         _spare(lambda: store.update(job_id, change), ctx)
+        ctx.clock.progress_s += time.perf_counter() - mark
 
     options = request.options
     fit_request = FitRequest(
@@ -1534,13 +1578,17 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
                            min_vertices=options.min_vertices),
         limits=settings.limits,
         asset_name=request.asset)
+    ctx.clock.mark("staged")
     began = time.perf_counter()
     result = fit_asset(fit_request, progress=progress, interruptions=ctx.timeout_errors)
     pipeline_s = time.perf_counter() - began
+    ctx.clock.mark("pipeline")
+    ctx.clock.pipeline = dict(result.report.timings)
     _spare(lambda: store.record_fit_seconds(pipeline_s), ctx)  # feeds the time estimates
+    ctx.clock.mark("metrics")
     state = JobState.SUCCEEDED if result.ok else JobState.FAILED
     return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
-                  result.report, pipeline_s=pipeline_s, template=status)
+                  result.report, pipeline_s=pipeline_s, template=status, clock=ctx.clock)
 
 
 def mark_retrying(job_id: str, item: Issue, store: JobStore, retries: int) -> None:

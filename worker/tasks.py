@@ -19,6 +19,9 @@ from worker.config import RETRY_BACKOFF_MAX, load_settings
 from worker.issues import issue
 
 log = logging.getLogger("capfit.worker")
+STAGES_LOG_PREFIX = "job stages:"
+"""After each delivery the worker logs this and :meth:`worker.jobs.StageClock.summary` as
+JSON: where the job's time went, stage by stage (``bench/bench_queue.py --warm`` reads it)."""
 
 
 def backoff(retries: int) -> float:
@@ -56,6 +59,7 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     dead-lettered once: kept in ``capfit:dead``, counted, logged, acknowledged, and no job
     record is touched.
     """
+    clock = jobs.StageClock()
     settings = load_settings()
     store = jobs.store_for(settings)
     try:
@@ -65,9 +69,13 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     retries = int(self.request.retries or 0)
     ctx = jobs.RunContext(settings=settings, store=store, retries=retries,
                           host=str(self.request.hostname or ""),
-                          timeout_errors=(SoftTimeLimitExceeded,))
+                          timeout_errors=(SoftTimeLimitExceeded,), clock=clock)
+    clock.mark("message")
     try:
         status = jobs.run_job(job_id, template, ctx)
+        clock.mark("released")
+        log.info("%s %s", STAGES_LOG_PREFIX,
+                 json.dumps(clock.summary(job_id, status.state.value), sort_keys=True))
     except jobs.TransientJobError as err:
         try:
             if retries >= settings.max_retries:
