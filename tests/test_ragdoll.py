@@ -3,22 +3,28 @@ UsdValidation; joint frames, masses, filtering; the optional engine drop test.""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from conftest import ROOT, shared_rig
 from pxr import Gf, Usd, UsdGeom, UsdPhysics, UsdSkel
 
+from worker.core import synthetic
 from worker.core.autobones import auto_parts_for_rig
 from worker.core.fitting import fit_rig
-from worker.core.synthetic import make_humanoid
+from worker.core.mass import capsule_volumes, distribute_mass, rig_mass_shares
+from worker.core.rig import Mesh, Rig, Skeleton, build_skeleton
+from worker.core.synthetic import SyntheticRig, make_humanoid
 from worker.pipeline import FitRequest, fit_asset, load_normalized
-from worker.usd.ragdoll import capsule_mass, plan_ragdoll, segment_distance
+from worker.profiles import load_profile, resolve
+from worker.usd.ragdoll import capsule_mass, capsule_segment, forward_side, plan_ragdoll, segment_distance
 from worker.usd.skel import write_rig
 from worker.usd.validate import validation_errors
 
@@ -141,9 +147,18 @@ def test_bodies_are_dynamic_unbound_unnested_with_mass(ragdoll) -> None:
             parent = parent.GetParent()
         capsule = UsdGeom.Capsule(prim)
         r, h = capsule.GetRadiusAttr().Get(), capsule.GetHeightAttr().Get()
-        mass = UsdPhysics.MassAPI(prim).GetMassAttr().Get()
-        assert mass == pytest.approx(1000 * (math.pi * r * r * h + 4 / 3 * math.pi * r ** 3),
-                                     rel=1e-6)
+        mass_api = UsdPhysics.MassAPI(prim)
+        mass = mass_api.GetMassAttr().Get()
+        assert mass > 0
+        # Inertia: a uniform capsule of the body's mass (the capsule's, scaled by the mass).
+        own, own_inertia = capsule_mass(r, h, 1000.0)
+        assert np.array(mass_api.GetDiagonalInertiaAttr().Get()) == pytest.approx(
+            own_inertia * mass / own, rel=1e-5)
+    ragdoll_scope = stage.GetPrimAtPath(scope)
+    assert ragdoll_scope.GetAttribute("capfit:massRule").Get() == "mesh-voxel"  # open tubes
+    total = sum(UsdPhysics.MassAPI(p).GetMassAttr().Get() for p in bodies)
+    assert total == pytest.approx(ragdoll_scope.GetAttribute("capfit:meshMass").Get(), rel=1e-5)
+    assert total == pytest.approx(1000 * synthetic_volume(make_humanoid()), rel=0.10)
     roots = [p for p in bodies if p.HasAPI(UsdPhysics.ArticulationRootAPI)]
     assert len(roots) == 1
 
@@ -180,8 +195,6 @@ def test_segment_distance() -> None:
 
 def test_hinges_and_profile_limits() -> None:
     rig = make_humanoid().rig
-    from worker.profiles import load_profile, resolve
-
     parts, _ = resolve(load_profile("mixamo"), rig.skeleton)
     parts = [p if p.name != "LeftKnee" else
              type(p)(**{**p.__dict__, "hinge_lower": -3.0, "hinge_upper": 120.0}) for p in parts]
@@ -230,6 +243,299 @@ def test_shared_rig_ragdolls_validate_and_parse(name: str, profile: str, tmp_pat
     joints = sum(len(parsed[k][0]) for k in (UsdPhysics.ObjectType.SphericalJoint,
                                              UsdPhysics.ObjectType.RevoluteJoint) if k in parsed)
     assert len(bodies) == len(result.fits) and joints == len(bodies) - 1
+
+
+# --------------------------------------------------------------------------------------------
+# Mass: the mesh's mass shared over the bodies
+# --------------------------------------------------------------------------------------------
+
+
+def synthetic_volume(built: SyntheticRig, samples: int = 600_000) -> float:
+    """The synthetic humanoid's solid volume (rig units^3), by Monte Carlo over the union of
+    its tubes: each bone's cylinder from its first ring to its last (at 0.5 / rings and
+    1 - 0.5 / rings of the segment) with the bone's radius. Independent of the voxelizer."""
+    unit = 1.0 / built.rig.meters_per_unit
+    joints = {name: np.array(p) * unit for name, _, p in synthetic._JOINTS}
+    tubes = []
+    for bone, (end, radius, rings) in synthetic._SEGMENTS.items():
+        a, b = joints[bone], joints[end]
+        tubes.append((a + (b - a) * 0.5 / rings, a + (b - a) * (1 - 0.5 / rings), radius * unit))
+    lo = np.min([np.minimum(a, b) - r for a, b, r in tubes], axis=0)
+    hi = np.max([np.maximum(a, b) + r for a, b, r in tubes], axis=0)
+    pts = np.random.default_rng(11).uniform(lo, hi, size=(samples, 3))
+    inside = np.zeros(samples, dtype=bool)
+    for a, b, r in tubes:
+        axis = b - a
+        t = (pts - a) @ axis / (axis @ axis)
+        radial = np.linalg.norm(pts - a - t[:, None] * axis, axis=1)
+        inside |= (t >= 0) & (t <= 1) & (radial <= r)
+    return float(np.prod(hi - lo) * inside.mean())
+
+
+def mixamo_fits(rig: Rig):
+    parts, _ = resolve(load_profile("mixamo"), rig.skeleton)
+    fits, _ = fit_rig(rig, parts)
+    return fits
+
+
+def test_mass_is_the_mesh_volume_shared_by_the_capsules() -> None:
+    built = make_humanoid(frames=0)
+    fits = mixamo_fits(built.rig)
+    plan = plan_ragdoll(built.rig.skeleton, fits, 1.0, "Y", rig=built.rig)
+    truth = 1000 * synthetic_volume(built)
+    assert plan.mass_rule == "mesh-voxel"  # open tubes: no exact volume
+    assert float(plan.masses.sum()) == pytest.approx(truth, rel=0.10)
+    assert plan.mesh_mass == pytest.approx(float(plan.masses.sum()))
+    # The old rule (each capsule's own volume) double-counts the overlaps: far above.
+    old = plan_ragdoll(built.rig.skeleton, fits, 1.0, "Y")
+    assert old.mass_rule == "capsules" and old.mass_reason == "no mesh given"
+    assert float(old.masses.sum()) > 1.5 * truth
+    mass = {f.part: float(m) for f, m in zip(fits, plan.masses, strict=True)}
+    assert mass["LeftHips"] > 3 * mass["LeftElbow"]  # thigh vs forearm
+    # Mirror images weigh alike, up to the voxels' aliasing: an arm's radius is 2.6 voxels
+    # and equals its capsule's, so its surface voxels fall in or out by the grid's offset.
+    for left in ("LeftHips", "LeftKnee", "LeftFoot"):
+        assert mass[left] == pytest.approx(mass[left.replace("Left", "Right")], rel=0.02)
+    for left in ("LeftShoulder", "LeftArm", "LeftElbow", "LeftHand"):
+        assert mass[left] == pytest.approx(mass[left.replace("Left", "Right")], rel=0.08)
+    # A limb's own tube is what its capsule carries (the tube's mass, within 25 %).
+    joints = {n: p for n, _, p in synthetic._JOINTS}
+    for part, bone in (("LeftHips", "LeftUpLeg"), ("LeftKnee", "LeftLeg"),
+                       ("LeftElbow", "LeftForeArm")):
+        end, radius, rings = synthetic._SEGMENTS[bone]
+        length = float(np.linalg.norm(np.subtract(joints[end], joints[bone])))
+        tube = 1000 * math.pi * radius ** 2 * length * (1 - 1 / rings)
+        assert mass[part] == pytest.approx(tube, rel=0.25), part
+    # Same answer in centimetres: masses in kg do not depend on the stage unit.
+    cm = make_humanoid(frames=0, meters_per_unit=0.01).rig
+    plan_cm = plan_ragdoll(cm.skeleton, mixamo_fits(cm), 0.01, "Y", rig=cm)
+    assert plan_cm.masses == pytest.approx(plan.masses, rel=0.03)
+
+
+def closed_tube_rig(sides: int = 24, radius: float = 0.1) -> Rig:
+    """Two bones along +Y (0 -> 0.5 -> 1 m) in one closed, capped tube of ``radius``."""
+    names, parents = ["Root", "Mid", "Tip"], [-1, 0, 1]
+    bind = np.tile(np.eye(4), (3, 1, 1))
+    bind[:, 1, 3] = [0.0, 0.5, 1.0]
+    rest = bind.copy()
+    rest[1:, 1, 3] = 0.5
+    skeleton, _, _ = build_skeleton(names, parents, rest, bind)
+    theta = 2 * np.pi * np.arange(sides) / sides
+    rings = np.linspace(0.0, 1.0, 11)
+    ring_pts = np.stack([np.stack([radius * np.cos(theta), np.full(sides, y),
+                                   radius * np.sin(theta)], axis=1) for y in rings])
+    points = np.concatenate([ring_pts.reshape(-1, 3), [[0, 0, 0], [0, 1, 0]]])
+    bottom, top = len(points) - 2, len(points) - 1
+    faces, counts = [], []
+    ring = np.arange(sides)
+    for k in range(len(rings) - 1):
+        a, b = k * sides + ring, k * sides + (ring + 1) % sides
+        faces += list(np.stack([a, a + sides, b + sides, b], axis=1).reshape(-1))
+        counts += [4] * sides
+    last = (len(rings) - 1) * sides
+    faces += list(np.stack([np.full(sides, bottom), ring, (ring + 1) % sides], axis=1).reshape(-1))
+    faces += list(np.stack([np.full(sides, top), last + (ring + 1) % sides, last + ring],
+                           axis=1).reshape(-1))
+    counts += [3] * (2 * sides)
+    joint = (points[:, 1] >= 0.5).astype(np.int32)
+    mesh = Mesh("Tube", points, np.array(counts, dtype=np.int32), np.array(faces, dtype=np.int32),
+                joint[:, None], np.ones((len(points), 1)))
+    return Rig(skeleton, [mesh], source_path="<closed tube>")
+
+
+def test_mass_of_a_closed_mesh_is_its_exact_volume() -> None:
+    rig = closed_tube_rig()
+    sides, r = 24, 0.1
+    exact = 0.5 * sides * r * r * math.sin(2 * math.pi / sides) * 1.0  # prism, 1 m long
+    starts = np.array([[0.0, 0.1, 0.0], [0.0, 0.6, 0.0]])
+    ends = np.array([[0.0, 0.4, 0.0], [0.0, 0.9, 0.0]])
+    shares = rig_mass_shares(rig, starts, ends, [0.1, 0.1], 1000.0)
+    assert shares.rule == "mesh-exact" and not shares.raised
+    assert float(shares.masses.sum()) == pytest.approx(1000 * exact, rel=1e-9)
+    assert shares.masses[0] == pytest.approx(shares.masses[1], rel=0.02)  # the two halves
+    # The same capsules, one overlapping the other by half: the shared half is split.
+    wide = rig_mass_shares(rig, starts, np.array([[0.0, 0.9, 0.0], [0.0, 0.9, 0.0]]),
+                           [0.1, 0.1], 1000.0)
+    assert float(wide.masses.sum()) == pytest.approx(1000 * exact, rel=1e-9)
+    assert wide.masses[0] > 2 * wide.masses[1]
+
+
+def test_mass_falls_back_to_capsules_without_a_solid() -> None:
+    starts, ends = np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
+    own = 1000 * capsule_volumes(np.array([0.1]), np.array([1.0]))
+    none = distribute_mass(np.zeros((0, 3, 3)), starts, ends, np.array([0.1]), 1000.0)
+    assert none.rule == "capsules" and none.reason == "no mesh triangles"
+    assert none.masses == pytest.approx(own)
+    # A flat sheet (a grid of triangles in the plane z = 0) encloses nothing.
+    u, v = np.meshgrid(np.linspace(-0.5, 0.5, 21), np.linspace(-0.2, 1.2, 29), indexing="ij")
+    grid = np.stack([u, v, 0 * u], axis=-1)
+    quads = np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2)
+    tris = np.concatenate([quads[:, :, [0, 1, 2]], quads[:, :, [0, 2, 3]]]).reshape(-1, 3, 3)
+    sheet = distribute_mass(tris, starts, ends, np.array([0.1]), 1000.0)
+    assert sheet.rule == "capsules" and "encloses no volume" in sheet.reason
+    assert sheet.masses == pytest.approx(own)
+
+
+def test_a_capsule_far_from_the_flesh_keeps_a_floor_mass() -> None:
+    rig = closed_tube_rig()
+    starts = np.array([[0.0, 0.1, 0.0], [3.0, 0.5, 0.0]])
+    ends = np.array([[0.0, 0.9, 0.0], [3.0, 0.6, 0.0]])
+    shares = rig_mass_shares(rig, starts, ends, [0.1, 0.05], 1000.0)
+    assert shares.raised == [1]
+    own = 1000 * capsule_volumes(np.array([0.05]), np.array([0.1]))[0]
+    assert shares.masses[1] == pytest.approx(0.05 * own)
+
+
+# --------------------------------------------------------------------------------------------
+# Hinges: one-sided, flexing the right way, whichever way the character faces
+# --------------------------------------------------------------------------------------------
+
+
+def turned(rig: Rig, rotation: np.ndarray, up_axis: str) -> Rig:
+    """The rig rotated rigidly by ``rotation`` (3, 3) at bind and rest, with ``up_axis``."""
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    sk = rig.skeleton
+    rest = sk.rest_local.copy()
+    roots = np.asarray(sk.parents) < 0
+    rest[roots] = m @ rest[roots]
+    skeleton = Skeleton(sk.names, sk.paths, sk.parents, m @ sk.bind_world, rest)
+    meshes = [dataclasses.replace(mesh, geom_bind=m @ mesh.geom_bind) for mesh in rig.meshes]
+    return dataclasses.replace(rig, skeleton=skeleton, meshes=meshes, animations=[],
+                               up_axis=up_axis)
+
+
+def _about(axis: np.ndarray, degrees: float) -> np.ndarray:
+    """Rotation matrix about a unit axis (Rodrigues)."""
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = math.radians(degrees)
+    return np.eye(3) + math.sin(a) * k + (1 - math.cos(a)) * k @ k
+
+
+# (name, rotation of the Y-up, +Z-facing synthetic humanoid, up axis, its forward afterwards)
+FACINGS = [
+    ("Y-up, faces +Z", np.eye(3), "Y", (0, 0, 1)),
+    ("Y-up, faces -Z", _about(np.array([0.0, 1, 0]), 180), "Y", (0, 0, -1)),
+    ("Y-up, faces +X", _about(np.array([0.0, 1, 0]), 90), "Y", (1, 0, 0)),
+    ("Z-up, faces -Y", _about(np.array([1.0, 0, 0]), 90), "Z", (0, -1, 0)),
+    ("Z-up, faces +Y", _about(np.array([0.0, 0, 1]), 180) @ _about(np.array([1.0, 0, 0]), 90),
+     "Z", (0, 1, 0)),
+]
+
+
+@pytest.fixture(scope="module", params=FACINGS, ids=[f[0] for f in FACINGS])
+def facing_ragdoll(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    _name, rotation, up_axis, forward = request.param
+    rig = turned(make_humanoid(frames=0).rig, rotation, up_axis)
+    folder = tmp_path_factory.mktemp("facing")
+    write_rig(rig, folder / "turned.usda")
+    result = fit_asset(FitRequest(input_path=folder / "turned.usda", output_dir=folder / "out",
+                                  profile="auto", physics="ragdoll", previews=False,
+                                  find_overrides=False))
+    assert result.ok, [i.line() for i in result.issues]
+    stage = Usd.Stage.Open(str(result.output_dir / "turned.usda"))
+    assert str(UsdGeom.GetStageUpAxis(stage)) == up_axis
+    return result, stage, np.array(forward, dtype=np.float64)
+
+
+def _rotation(q) -> np.ndarray:  # type: ignore[no-untyped-def]
+    return np.array(Gf.Matrix3d(Gf.Rotation(q))).T  # Gf is row-vector
+
+
+def _hinges(stage: Usd.Stage) -> dict[str, dict[str, Any]]:
+    """Every revolute joint as usd-core's UsdPhysics parser reads it, in world space: the
+    hinge axis, the anchor, the child's far cap centre and the parent's far cap centre."""
+    parsed = PARSE(stage, ["/"])
+    out: dict[str, dict[str, Any]] = {}
+    for path, d in zip(*parsed[UsdPhysics.ObjectType.RevoluteJoint], strict=True):
+        assert d.axis == UsdPhysics.Axis.X and d.limit.enabled
+        w0, w1 = world(stage, d.body0), world(stage, d.body1)
+        axis = w0[:3, :3] @ _rotation(d.localPose0Orientation) @ np.array([1.0, 0, 0])
+        anchor = (w0 @ np.array([*d.localPose0Position, 1.0]))[:3]
+
+        def far_cap(w: np.ndarray, body, anchor: np.ndarray = anchor  # type: ignore[no-untyped-def]
+                    ) -> np.ndarray:
+            h = UsdGeom.Capsule(stage.GetPrimAtPath(body)).GetHeightAttr().Get()
+            caps = [(w @ np.array([0, 0, s * h / 2, 1.0]))[:3] for s in (-1, 1)]
+            return max(caps, key=lambda c: float(np.linalg.norm(c - anchor)))
+
+        part = stage.GetPrimAtPath(d.body1).GetAttribute("capfit:part").Get()
+        out[part] = {"axis": axis, "anchor": anchor, "lower": d.limit.lower,
+                     "upper": d.limit.upper, "far": far_cap(w1, d.body1),
+                     "parent_far": far_cap(w0, d.body0),
+                     "rule": stage.GetPrimAtPath(path).GetAttribute("capfit:hingeRule").Get()}
+    return out
+
+
+def test_hinges_flex_the_right_way_whichever_way_the_rig_faces(facing_ragdoll) -> None:
+    """Pose each knee and elbow at its limits (turning the child about the authored axis by
+    the authored angle): a knee at its upper limit brings the ankle behind the knee and
+    toward the hip, an elbow brings the wrist in front; at the lower limit at most a few
+    degrees of hyperextension."""
+    result, stage, forward = facing_ragdoll
+    hinges = _hinges(stage)
+    assert sorted(hinges) == ["LeftElbow", "LeftKnee", "RightElbow", "RightKnee"]
+    scope = stage.GetDefaultPrim().GetPath().AppendChild("Ragdoll")
+    found = np.array(stage.GetPrimAtPath(scope).GetAttribute("capfit:forward").Get())
+    assert found == pytest.approx(forward, abs=1e-6)
+    assert "USD_RAGDOLL_HINGE_GUESSED" not in [i.code for i in result.issues]
+    for part, h in hinges.items():
+        assert h["rule"] == "forward"  # straight at bind
+        assert -10.0 <= h["lower"] <= 0.0 and h["upper"] == pytest.approx(140.0)
+        anchor, far = h["anchor"], h["far"]
+        length = float(np.linalg.norm(far - anchor))
+        sign = -1.0 if "Knee" in part else 1.0  # knees flex backward, elbows forward
+
+        def posed(angle: float) -> np.ndarray:
+            return anchor + _about(h["axis"], angle) @ (far - anchor)  # noqa: B023
+
+        assert sign * float((posed(h["upper"]) - anchor) @ forward) > 0.6 * length, part
+        assert sign * float((posed(90.0) - anchor) @ forward) > 0.99 * length, part
+        assert sign * float((posed(h["lower"]) - anchor) @ forward) > -0.1 * length, part
+        if "Knee" in part:  # the heel toward the buttock
+            hip = h["parent_far"]
+            assert np.linalg.norm(posed(h["upper"]) - hip) < 0.5 * np.linalg.norm(far - hip)
+
+
+def test_a_hinge_bent_at_bind_flexes_the_way_it_is_bent() -> None:
+    """Knees bent forward at bind (the knee joint 8 cm in front of the hip-ankle line): the
+    bend at bind is flexion already, the range counts from straight."""
+    rig = make_humanoid(frames=0).rig
+    bind = rig.skeleton.bind_world.copy()
+    for knee in ("mixamorig:LeftLeg", "mixamorig:RightLeg"):
+        bind[rig.skeleton.index(knee), 2, 3] += 0.08
+    rig = dataclasses.replace(rig, skeleton=dataclasses.replace(rig.skeleton, bind_world=bind))
+    fits = mixamo_fits(rig)
+    plan = plan_ragdoll(rig.skeleton, fits, 1.0, "Y", rig=rig)
+    for joint in plan.joints:
+        part = fits[joint.child].part
+        if "Knee" not in part:
+            continue
+        parent_axis = np.subtract(*capsule_segment(fits[joint.parent])[::-1])
+        child_axis = np.subtract(*capsule_segment(fits[joint.child])[::-1])
+        bend = math.degrees(math.acos(abs(parent_axis @ child_axis)
+                                      / np.linalg.norm(parent_axis) / np.linalg.norm(child_axis)))
+        assert joint.hinge_rule == "bind-bend" and bend > 15
+        assert joint.lower == pytest.approx(-bend - 5) and joint.upper == pytest.approx(140 - bend)
+        ankle = rig.skeleton.bind_world[fits[joint.child].tail, :3, 3]
+        shin = ankle - joint.anchor
+        flexed = _about(joint.frame[:, 0], 30.0) @ shin
+        assert flexed[2] < shin[2] - 0.1 * np.linalg.norm(shin)  # further back (-Z)
+
+
+def test_no_forward_evidence_keeps_both_ways_and_says_so() -> None:
+    from worker.usd.ragdoll import _Hinge
+
+    rig = make_humanoid(frames=0).rig
+    straight = _Hinge(0, 1, "leg", np.zeros(3), -1, np.array([0.0, -1, 0]), np.array([0.0, -1, 0]))
+    forward, source = forward_side(rig.skeleton, [straight], np.array([1.0, 0, 0]),
+                                   np.array([0.0, 1, 0]))
+    assert forward is None and source == ""
+    # The toe joints alone (no mesh given) show the synthetic humanoid's +Z.
+    fits = mixamo_fits(rig)
+    plan = plan_ragdoll(rig.skeleton, fits, 1.0, "Y")
+    assert plan.forward_source == "toe joints"
+    assert plan.forward == pytest.approx([0, 0, 1])
 
 
 PHYSICS_PYTHON = ROOT / ".venv-physics" / "bin" / "python"

@@ -114,6 +114,9 @@ CATALOGUE: dict[str, IssueType] = _types(
     # --- fitting ---------------------------------------------------------------------------------
     ("FIT_NO_VERTICES", E, "part '{part}' has no member vertices; no collider written"),
     ("FIT_TOO_FEW_VERTICES", W, "part '{part}' has only {count} member vertices (fewer than {minimum})"),
+    ("FIT_MEMBERSHIP_FALLBACK", I,
+     "part '{part}' has {count} vertices of its own segment (fewer than {minimum}); fitted "
+     "with {rule} membership ({members} vertices)"),
     ("FIT_DEGENERATE_SEGMENT", W, "part '{part}' has a zero-length segment; fitted as a sphere"),
     ("FIT_RADIUS_NOT_POSITIVE", E, "part '{part}' fitted radius {radius} is not positive"),
     ("FIT_BAD_PART", E, "part '{part}' cannot be fitted: {detail}"),
@@ -122,6 +125,17 @@ CATALOGUE: dict[str, IssueType] = _types(
      "minimum bone size {min_size})"),
     ("FIT_AUTO_MERGED", I, "bone '{bone}' merged into part '{part}': {reason}"),
     ("FIT_AUTO_SKIPPED", I, "bone '{bone}' skipped: {reason}"),
+    ("FIT_END_PART", I,
+     "part '{part}' is an end part ({why}): its capsule runs along its vertices to their extent "
+     "({length} of the height long, radius {before} -> {radius} of the height; {added} vertices "
+     "of bones without a part added)"),
+    ("FIT_FLAT_PART", I,
+     "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
+     "bounded by its thickness, {before} -> {radius} of the height"),
+    ("FIT_FLAT_PART_SPLIT", I,
+     "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
+     "bounded by its thickness ({before} -> {radius} of the height), split into {count} "
+     "capsules across it ({parts})"),
     # --- USD ---------------------------------------------------------------------------------------
     ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
     ("USD_VALIDATION", W, "{validator}: {detail}"),
@@ -131,6 +145,12 @@ CATALOGUE: dict[str, IssueType] = _types(
      "ragdoll: {bodies} bodies, {joints} joints ({detail}), {filtered} filtered pairs, {mass} kg"),
     ("USD_RAGDOLL_FREE_BODY", W,
      "ragdoll part '{part}' has no body to hang from within reach; it is a free body"),
+    ("USD_RAGDOLL_MASS", I,
+     "ragdoll mass {mass} kg by rule {rule}; mesh volume x {density} kg/m3 = {mesh_mass} kg"
+     "{detail}"),
+    ("USD_RAGDOLL_HINGE_GUESSED", W,
+     "ragdoll hinge '{part}' is straight at bind and the character's forward side is unknown: "
+     "it bends both ways ({lower}..{upper} deg)"),
     # --- clips (worker/core/clips.py) ---------------------------------------------------------
     ("CLIP_DEFAULT", I, "default clip '{clip}': {reason}"),
     ("CLIP_STATIC", I, "no joint moves in clip '{clip}'; it is not chosen as the default clip"),

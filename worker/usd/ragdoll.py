@@ -22,9 +22,16 @@ are left out of UsdSkel entirely.
 
 Bodies, joints, filtering
 -------------------------
-- **Mass** = capsule volume x ``density`` (default 1000 kg/m3, stage units converted with
-  ``metersPerUnit``; ``kilogramsPerUnit`` is 1), authored with the capsule's exact diagonal
-  inertia (cylinder + two hemispheres) and centre of mass at the capsule centre.
+- **Mass**: the mesh's mass, mesh volume x ``density`` (default 1000 kg/m3, stage units
+  converted with ``metersPerUnit``; ``kilogramsPerUnit`` is 1), shared over the bodies by the
+  mesh volume each capsule covers (:mod:`worker.core.mass`: voxels of the mesh solid go to
+  the capsules containing them, equally, or to the nearest capsule). The rule used --
+  ``mesh-exact`` (one closed mesh), ``mesh-voxel`` (open or several meshes) or the fallback
+  ``capsules`` (no mesh, or one enclosing no volume: each body weighs its capsule's volume) --
+  is the scope's ``capfit:massRule``, with the mesh's mass in ``capfit:meshMass`` (kg) and the
+  ``USD_RAGDOLL_MASS`` note. Inertia: the capsule's exact diagonal inertia (cylinder + two
+  hemispheres) scaled by the body's mass over its capsule's mass (a uniform capsule of that
+  mass), centre of mass at the capsule centre.
 - **Parent body** of a part: walking up the skeleton from the part's top joint (the shallower
   of head and tail), the first part that owns the joint (its head, a joint between its head and
   tail, or a merged joint), else a part ending there (``tail``). A part with none is a root;
@@ -34,12 +41,21 @@ Bodies, joints, filtering
   contains knee, elbow, forearm, lower arm/leg, calf, shin) and a spherical joint otherwise.
 - **Joint frame** at the child's top joint, the same world frame in both bodies' local frames
   (``localPos0/1``, ``localRot0/1``); its X axis is the child capsule's axis (spherical: the
-  cone's axis) or the hinge axis (revolute). Hinge axis: perpendicular to the two capsules
-  when they are bent at bind (> 10 deg), else the rig's left-right axis (found from the
-  skeleton's mirror symmetry), else the up axis. Limits: spherical cones ``cone_limit``
-  (default 45 deg); revolute ``hinge_lower/upper``; by default, for a bent hinge, from
-  straight (-5 deg) to 140 deg of flexion, in the direction it is bent; for a straight one,
-  whose bending direction is unknown, +-140 deg.
+  cone's axis) or the hinge axis (revolute). Limits: spherical cones ``cone_limit`` (default
+  45 deg); revolute ``hinge_lower/upper``, by default one-sided: from 5 deg of
+  hyperextension past straight to 140 deg of flexion, the positive angle being flexion.
+- **Flexion direction** of a hinge (``capfit:hingeRule`` on the joint): bent at bind
+  (> 10 deg) -- it flexes the way it is bent (``bind-bend``); straight -- knees flex toward
+  the character's back, elbows toward its front (``forward``; a hinge is a leg or an arm by
+  its names: knee, calf, shin, leg / elbow, forearm, arm; else by lying in the lower or upper
+  half of the skeleton). The forward side (``capfit:forward`` on the scope, rig space) is
+  perpendicular to the up axis and to the left-right axis (found from the skeleton's mirror
+  symmetry); its sign is where the feet point (the vertices whose strongest bone is below a
+  knee hinge lie forward of the ankle; without a mesh, the joints below it), else where the
+  bent knees point (or, opposite, the bent elbows). A straight hinge with no forward side
+  found keeps +-140 deg about the left-right axis (``unknown``,
+  ``USD_RAGDOLL_HINGE_GUESSED``). The hinge axis of a flexion direction ``d`` is
+  ``child axis x d``, so a positive rotation about it moves the child toward ``d``.
 - **Filtered pairs** (``FilteredPairsAPI``, one-way): every jointed pair (joints disable
   their pair's collision anyway; the filter says so to every engine) and every pair of
   capsules that overlap at rest.
@@ -58,6 +74,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit, dominant_chain
+from worker.core.mass import MassRule, rig_mass_shares
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
 from worker.usd.names import NameCache
@@ -75,6 +92,10 @@ ATTACH_REACH = 0.05
 """A secondary root hangs from a body within this fraction of the rig's size."""
 
 _HINGE = re.compile(r"(?i)knee|elbow|fore_?arm|lower_?arm|low_?arm|lower_?leg|low_?leg|calf|shin")
+_LEG = re.compile(r"(?i)knee|calf|shin|leg|thigh|shank")
+_ARM = re.compile(r"(?i)elbow|arm|ulna")
+BENT = 10.0
+"""A hinge bent more than this at bind (degrees) flexes the way it is bent."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,6 +118,11 @@ class RagdollJoint:
     cone: float = DEFAULT_CONE_LIMIT
     lower: float = -DEFAULT_FLEXION
     upper: float = DEFAULT_FLEXION
+    hinge_rule: str = ""
+    """Revolute: where the flexion direction came from (``bind-bend``, ``forward``,
+    ``unknown``)."""
+    limb: str = ""
+    """Revolute: ``leg`` or ``arm``."""
 
 
 @dataclass
@@ -112,6 +138,15 @@ class RagdollPlan:
     """Pairs (i < j) whose collisions are filtered."""
     free: list[int] = field(default_factory=list)
     """Secondary roots that found no body to hang from."""
+    mass_rule: MassRule = "capsules"
+    mesh_mass: float = 0.0
+    """Mesh volume x density, kg (0 when unknown)."""
+    mass_reason: str = ""
+    """Why the ``capsules`` fallback was taken."""
+    forward: NDArray[np.float64] | None = None
+    """(3,) the character's forward side, rig space, when found."""
+    forward_source: str = ""
+    """``feet``, ``toe joints``, ``bent knees``, ``bent elbows`` or empty."""
 
 
 def capsule_mass(radius: float, height: float, density: float) -> tuple[float, NDArray[np.float64]]:
@@ -207,25 +242,149 @@ def _top(fit: CapsuleFit, depth: NDArray[np.int64]) -> int:
     return fit.tail
 
 
+def hinge_limb(names: str, anchor_height: float, middle_height: float) -> str:
+    """``leg`` or ``arm``: by the names (part and bone), else by the anchor's height against
+    the middle of the skeleton's height range (up-axis coordinates)."""
+    leg, arm = bool(_LEG.search(names)), bool(_ARM.search(names))
+    if leg != arm:
+        return "leg" if leg else "arm"
+    return "leg" if anchor_height < middle_height else "arm"
+
+
+def _bend(parent_axis: NDArray[np.float64], child_axis: NDArray[np.float64]) -> float:
+    """Unsigned angle between two unit axes, degrees."""
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(parent_axis, child_axis))),
+                                   float(parent_axis @ child_axis)))
+
+
+def _subtree(parents: NDArray[np.integer], joint: int) -> NDArray[np.bool_]:
+    """(j,) mask of ``joint`` and its descendants (parents-first order)."""
+    inside = np.zeros(len(parents), dtype=bool)
+    inside[joint] = True
+    for j in range(joint + 1, len(parents)):
+        if parents[j] >= 0 and inside[parents[j]]:
+            inside[j] = True
+    return inside
+
+
+def _pointing(fit: CapsuleFit, anchor: NDArray[np.float64], toward: bool) -> NDArray[np.float64]:
+    """The capsule's unit axis, signed to point toward ``anchor`` (a parent's axis, down the
+    limb) or away from it (a child's)."""
+    axis = _unit(fit.bind_transform[:3, 2])
+    ahead = float((anchor - fit.bind_transform[:3, 3]) @ axis)
+    return axis if (ahead >= 0) == toward else -axis
+
+
+@dataclass
+class _Hinge:
+    child: int
+    parent: int
+    limb: str
+    anchor: NDArray[np.float64]
+    distal: int
+    """The child part's far joint (an ankle, a wrist), -1 for an end part."""
+    parent_axis: NDArray[np.float64]
+    child_axis: NDArray[np.float64]
+
+
+def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[np.float64],
+                 up: NDArray[np.float64], dominant: NDArray[np.int64] | None = None,
+                 points: NDArray[np.float64] | None = None
+                 ) -> tuple[NDArray[np.float64] | None, str]:
+    """The character's forward direction (unit, rig space) and what showed it, or ``None``.
+
+    Forward is ``+-(lateral x up)``; the sign comes from, in order: the feet (vertices whose
+    strongest joint is a leg hinge's far joint or below it lie forward of that joint on
+    average; ``dominant`` (n,) and ``points`` (n, 3) are every vertex's strongest joint and
+    bind position), the joints below the legs' far joints (toes), the legs bent at bind (the
+    knee lies forward of the hip-ankle line), the arms bent at bind (the elbow lies behind).
+    A source counts when its mean offset along the axis is at least a fifth of the mean
+    offset's length across the up axis (feet, toes) or when a hinge is bent more than
+    :data:`BENT` (knees, elbows).
+    """
+    axis = np.cross(lateral, up)
+    if float(np.linalg.norm(axis)) < 1e-9:
+        return None, ""
+    axis = _unit(axis)
+    parents = np.asarray(skeleton.parents)
+    pos = skeleton.bind_world[:, :3, 3]
+    legs = [h for h in hinges if h.limb == "leg" and h.distal >= 0]
+
+    def vote(offsets: list[NDArray[np.float64]]) -> float | None:
+        if not offsets:
+            return None
+        mean = np.mean(offsets, axis=0)
+        across = mean - float(mean @ up) * up
+        along = float(mean @ axis)
+        return along if abs(along) >= 0.2 * float(np.linalg.norm(across)) and along else None
+
+    if dominant is not None and points is not None and legs:
+        feet = []
+        for h in legs:
+            below = _subtree(parents, h.distal)[dominant]
+            if below.any():
+                feet.append(points[below].mean(axis=0) - pos[h.distal])
+        found = vote(feet)
+        if found is not None:
+            return axis * math.copysign(1.0, found), "feet"
+    toes = []
+    for h in legs:
+        below = _subtree(parents, h.distal)
+        below[h.distal] = False
+        if below.any():
+            toes.append(pos[below].mean(axis=0) - pos[h.distal])
+    found = vote(toes)
+    if found is not None:
+        return axis * math.copysign(1.0, found), "toe joints"
+    for limb, sign, source in (("leg", 1.0, "bent knees"), ("arm", -1.0, "bent elbows")):
+        total = 0.0
+        for h in hinges:
+            if h.limb == limb and BENT < _bend(h.parent_axis, h.child_axis) < 180.0 - BENT:
+                # A bent knee's shin turns toward the back, a bent elbow's forearm toward
+                # the front.
+                towards = h.child_axis - float(h.child_axis @ h.parent_axis) * h.parent_axis
+                total -= sign * float(_unit(towards) @ axis)
+        if abs(total) > 1e-6:
+            return axis * math.copysign(1.0, total), source
+    return None, ""
+
+
 def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit: float = 1.0,
-                 up_axis: str = "Y", density: float = DEFAULT_DENSITY) -> RagdollPlan:
-    """Bodies' masses, the joint tree and the filtered pairs (see the module docstring)."""
+                 up_axis: str = "Y", density: float = DEFAULT_DENSITY, rig: Rig | None = None
+                 ) -> RagdollPlan:
+    """Bodies' masses, the joint tree and the filtered pairs (see the module docstring).
+
+    ``rig``: its meshes weigh the bodies and show the forward side; without it every body
+    weighs its capsule's volume and the forward side comes from the joints alone.
+    """
     count = len(fits)
     parents = np.asarray(skeleton.parents)
     depth = tf.joint_depths(parents)
     pos = skeleton.bind_world[:, :3, 3]
     up = {"X": 0, "Y": 1, "Z": 2}.get(up_axis, 1)
     density_units = density * meters_per_unit ** 3  # kg per stage unit^3
-    masses = np.zeros(count)
+    own_mass = np.zeros(count)
     inertia = np.zeros((count, 3))
     for i, fit in enumerate(fits):
-        masses[i], inertia[i] = capsule_mass(fit.radius, fit.spine_length, density_units)
-    plan = RagdollPlan(masses, inertia)
+        own_mass[i], inertia[i] = capsule_mass(fit.radius, fit.spine_length, density_units)
+    plan = RagdollPlan(own_mass.copy(), inertia)
     if count == 0:
         return plan
+    segments = [capsule_segment(f) for f in fits]
+    if rig is not None:
+        shares = rig_mass_shares(rig, np.stack([s[0] for s in segments]),
+                                 np.stack([s[1] for s in segments]),
+                                 [f.radius for f in fits], density_units)
+        plan.masses = shares.masses
+        plan.mass_rule, plan.mesh_mass, plan.mass_reason = (shares.rule, shares.mesh_mass,
+                                                            shares.reason)
+    else:
+        plan.mass_reason = "no mesh given"
+    # A uniform capsule of the body's mass: the capsule's inertia scaled by the mass ratio.
+    plan.inertia = inertia * (plan.masses / np.maximum(own_mass, 1e-300))[:, None]
+    masses = plan.masses
     owned = [_owned(f, parents) for f in fits]
     tops = [_top(f, depth) for f in fits]
-    segments = [capsule_segment(f) for f in fits]
 
     parent_of = [-1] * count
     for i in range(count):
@@ -273,35 +432,71 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
 
     lateral = lateral_axis(pos[list(tops)], up) if count > 1 else np.eye(3)[0]
     up_vec = np.eye(3)[up]
+    middle = float(pos[:, up].min() + pos[:, up].max()) / 2
+    kinds: list[str] = []
+    hinges: list[_Hinge] = []
     for i, p in enumerate(parent_of):
-        if p < 0:
-            continue
-        spec = fits[i].spec
-        kind = spec.joint
-        if kind == "none":
-            continue
-        if kind == "auto":
+        kind: str = fits[i].spec.joint
+        if p >= 0 and kind == "auto":
             names = f"{fits[i].part} {skeleton.names[fits[i].head]}"
             kind = "revolute" if _HINGE.search(names) else "spherical"
-        child_axis = _unit(fits[i].bind_transform[:3, 2])
-        parent_axis = _unit(fits[p].bind_transform[:3, 2])
-        joint = RagdollJoint(p, i, kind, pos[tops[i]].copy(), _frame_with_x(child_axis))
+        kinds.append(kind)
+        if p >= 0 and kind == "revolute":
+            names = f"{fits[i].part} {skeleton.names[fits[i].head]} {skeleton.names[fits[i].tail]}"
+            far = fits[i].tail if tops[i] == fits[i].head else fits[i].head
+            distal = -1 if fits[i].spec.tail_point is not None or far == tops[i] else far
+            anchor = pos[tops[i]].copy()
+            hinges.append(_Hinge(i, p, hinge_limb(names, float(anchor[up]), middle), anchor,
+                                 distal, _pointing(fits[p], anchor, toward=True),
+                                 _pointing(fits[i], anchor, toward=False)))
+    dominant = points = None
+    if rig is not None and rig.meshes:
+        points = np.concatenate([m.bind_points() for m in rig.meshes])
+        dominant = np.concatenate([
+            m.joint_indices[np.arange(m.vertex_count), np.argmax(m.fitting_weights(), axis=1)]
+            for m in rig.meshes]).astype(np.int64)
+    plan.forward, plan.forward_source = forward_side(skeleton, hinges, lateral, up_vec,
+                                                     dominant, points) if hinges else (None, "")
+    by_child = {h.child: h for h in hinges}
+    for i, p in enumerate(parent_of):
+        if p < 0 or kinds[i] == "none":
+            continue
+        spec = fits[i].spec
+        kind = kinds[i]
+        joint = RagdollJoint(p, i, kind, pos[tops[i]].copy(),
+                             _frame_with_x(_unit(fits[i].bind_transform[:3, 2])))
         if kind == "spherical":
             joint.cone = DEFAULT_CONE_LIMIT if spec.cone_limit is None else float(spec.cone_limit)
         elif kind == "revolute":
+            hinge_info = by_child[i]
+            parent_axis, child_axis = hinge_info.parent_axis, hinge_info.child_axis
+            joint.limb = hinge_info.limb
             normal = np.cross(parent_axis, child_axis)
-            bend = math.degrees(math.atan2(float(np.linalg.norm(normal)),
-                                           float(parent_axis @ child_axis)))
-            if bend > 10.0 and bend < 170.0:
-                hinge = _unit(normal)
-                lower, upper = -bend - HYPEREXTENSION, DEFAULT_FLEXION - bend
+            flexion = None
+            if plan.forward is not None:
+                flexion = plan.forward if hinge_info.limb == "arm" else -plan.forward
+                flexion = flexion - float(flexion @ child_axis) * child_axis
+                if float(np.linalg.norm(flexion)) < 0.3:  # the limb points forward
+                    flexion = None
+            if BENT < _bend(parent_axis, child_axis) < 180.0 - BENT:
+                hinge, joint.hinge_rule = _unit(normal), "bind-bend"
+            elif flexion is not None:
+                # A positive turn about child x flexion moves the child toward the flexion side.
+                hinge, joint.hinge_rule = _unit(np.cross(child_axis, _unit(flexion))), "forward"
             else:
                 side = lateral if abs(float(lateral @ child_axis)) < 0.7 else up_vec
                 hinge = side - float(side @ child_axis) * child_axis
                 if float(np.linalg.norm(hinge)) < 1e-6:
                     hinge = _frame_with_x(child_axis)[:, 1]
-                hinge = _unit(hinge)
+                hinge, joint.hinge_rule = _unit(hinge), "unknown"
+            if joint.hinge_rule == "unknown":
                 lower, upper = -DEFAULT_FLEXION, DEFAULT_FLEXION
+            else:
+                # The bind pose's flexion about the hinge (0 for a straight limb): the limits
+                # count from straight.
+                bind = math.degrees(math.atan2(float(normal @ hinge),
+                                               float(parent_axis @ child_axis)))
+                lower, upper = -bind - HYPEREXTENSION, DEFAULT_FLEXION - bind
             joint.frame = _frame_with_x(hinge)
             joint.lower = lower if spec.hinge_lower is None else float(spec.hinge_lower)
             joint.upper = upper if spec.hinge_upper is None else float(spec.hinge_upper)
@@ -330,6 +525,12 @@ class RagdollPrims:
     issues: list[Issue] = field(default_factory=list)
 
 
+def _uniform(prim: Usd.Prim, name: str, kind: Sdf.ValueTypeName, value: object) -> None:
+    attr = prim.CreateAttribute(name, kind, custom=True)
+    attr.SetVariability(Sdf.VariabilityUniform)
+    attr.Set(value)
+
+
 def _gf_quat(rotation: NDArray[np.float64]) -> Gf.Quatf:
     x, y, z, w = tf.matrix3_to_quat(rotation)
     return Gf.Quatf(float(w), float(x), float(y), float(z))
@@ -343,9 +544,16 @@ def author_ragdoll(stage: Usd.Stage, rig: Rig, prims: RigPrims, fits: Sequence[C
     ``hit_boxes`` is the kinematic colliders' scope, put in a collision group that the ragdoll
     does not collide with.
     """
-    plan = plan_ragdoll(rig.skeleton, fits, rig.meters_per_unit, rig.up_axis, density)
+    plan = plan_ragdoll(rig.skeleton, fits, rig.meters_per_unit, rig.up_axis, density, rig=rig)
     scope = prims.skel_root.AppendChild(RAGDOLL_SCOPE)
-    UsdGeom.Scope.Define(stage, scope)
+    scope_prim = UsdGeom.Scope.Define(stage, scope).GetPrim()
+    _uniform(scope_prim, "capfit:massRule", Sdf.ValueTypeNames.Token, plan.mass_rule)
+    _uniform(scope_prim, "capfit:meshMass", Sdf.ValueTypeNames.Double, float(plan.mesh_mass))
+    if plan.forward is not None:
+        _uniform(scope_prim, "capfit:forward", Sdf.ValueTypeNames.Vector3f,
+                 Gf.Vec3f(*(float(v) for v in plan.forward)))
+        _uniform(scope_prim, "capfit:forwardSource", Sdf.ValueTypeNames.String,
+                 plan.forward_source)
     names = NameCache()
     names.claim(JOINTS_SCOPE)
     names.claim(GROUPS_SCOPE)
@@ -389,6 +597,9 @@ def author_ragdoll(stage: Usd.Stage, rig: Rig, prims: RigPrims, fits: Sequence[C
             revolute.CreateAxisAttr(UsdPhysics.Tokens.x)
             revolute.CreateLowerLimitAttr(float(joint.lower))
             revolute.CreateUpperLimitAttr(float(joint.upper))
+            _uniform(revolute.GetPrim(), "capfit:hingeRule", Sdf.ValueTypeNames.Token,
+                     joint.hinge_rule)
+            _uniform(revolute.GetPrim(), "capfit:limb", Sdf.ValueTypeNames.Token, joint.limb)
             usd_joint: UsdPhysics.Joint = revolute
         elif joint.kind == "fixed":
             usd_joint = UsdPhysics.FixedJoint.Define(stage, path)
@@ -428,6 +639,13 @@ def author_ragdoll(stage: Usd.Stage, rig: Rig, prims: RigPrims, fits: Sequence[C
 
     found = [issue("USD_RAGDOLL_FREE_BODY", str(bodies[r]), part=fits[r].part)
              for r in plan.free]
+    found += [issue("USD_RAGDOLL_HINGE_GUESSED", str(joint_paths[n]), part=fits[j.child].part,
+                    lower=f"{j.lower:g}", upper=f"{j.upper:g}")
+              for n, j in enumerate(plan.joints) if j.hinge_rule == "unknown"]
+    found.append(issue(
+        "USD_RAGDOLL_MASS", str(scope), mass=f"{float(plan.masses.sum()):.4g}",
+        rule=plan.mass_rule, density=f"{density:g}", mesh_mass=f"{plan.mesh_mass:.4g}",
+        detail=f" ({plan.mass_reason})" if plan.mass_reason else ""))
     kinds = {k: sum(1 for j in plan.joints if j.kind == k)
              for k in ("spherical", "revolute", "fixed")}
     found.append(issue(

@@ -1,0 +1,206 @@
+"""The mesh's mass shared out over the ragdoll's bodies (``--physics ragdoll``).
+
+Capsules overlap at every joint and stick out of the flesh, so the sum of their volumes is
+not the body's volume (1.7x a humanoid's, 5x a dragon's). Here the *mesh* decides the total
+and the capsules decide who carries it:
+
+1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.voxelize`,
+   the grid the QA volume figures use: :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells along
+   the longest side of the box around meshes and capsules). Surface voxels count half, as in
+   :attr:`~worker.core.qa.VoxelGrid.volume`.
+2. Every solid voxel goes to the capsules whose solid contains its centre, shared equally
+   when several do; a voxel in no capsule goes to the capsule whose surface is nearest.
+3. The total is the mesh volume x density: the exact volume (divergence theorem,
+   :func:`worker.core.qa.closed_volume`) when the rig has a single closed mesh (the voxel
+   shares are scaled to it: rule ``mesh-exact``), else the voxel solid's volume (open or
+   several possibly overlapping meshes: rule ``mesh-voxel``, the figure QA reports).
+4. Fallback (rule ``capsules``): no triangles, or a mesh that encloses no volume (a flat
+   sheet, a line mesh: fewer than :data:`MIN_INTERIOR_SHARE` of its solid voxels are interior)
+   -- each body weighs its own capsule volume x density, as before this rule existed.
+
+A body that ends up lighter than :data:`MIN_CAPSULE_SHARE` of its own capsule's mass (a
+capsule far from any flesh) is raised to that, so no body is massless; the total then exceeds
+the mesh's by that little.
+
+Pure numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core.qa import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, triangles, voxelize
+from worker.core.rig import Rig
+
+MassRule = Literal["mesh-exact", "mesh-voxel", "capsules"]
+
+MIN_INTERIOR_SHARE = 0.1
+"""A mesh whose interior (non-surface) voxels are fewer than this share of its solid voxels
+encloses no volume worth weighing (a sheet): the capsules' volumes are used instead."""
+MIN_CAPSULE_SHARE = 0.05
+"""No body weighs less than this fraction of its own capsule volume x density."""
+_CHUNK = 1 << 16
+
+
+@dataclass
+class MassShares:
+    """Each body's share of the mesh's mass (:func:`distribute_mass`).
+
+    Attributes
+    ----------
+    masses : (parts,) float64
+        Mass of each body, in the unit of ``density`` x rig unit^3 (kg).
+    volumes : (parts,) float64
+        Mesh volume each body carries, rig units^3 (after the scaling to the exact volume).
+    rule : str
+        ``mesh-exact``, ``mesh-voxel`` or ``capsules`` (see the module docstring).
+    mesh_mass : float
+        Mesh volume x density (0 for ``capsules`` when no mesh volume is known).
+    pitch : float
+        Voxel edge, rig units (0 for ``capsules`` without a grid).
+    reason : str
+        Why the fallback was taken (empty otherwise).
+    raised : list of int
+        Bodies raised to :data:`MIN_CAPSULE_SHARE` of their capsule's mass.
+    """
+
+    masses: NDArray[np.float64]
+    volumes: NDArray[np.float64]
+    rule: MassRule
+    mesh_mass: float
+    pitch: float = 0.0
+    reason: str = ""
+    raised: list[int] | None = None
+
+
+def capsule_volumes(radii: NDArray[np.floating], lengths: NDArray[np.floating]
+                    ) -> NDArray[np.float64]:
+    """(parts,) solid capsule volumes, ``pi r^2 L + 4/3 pi r^3``."""
+    r = np.asarray(radii, dtype=np.float64)
+    return np.pi * r * r * np.asarray(lengths, dtype=np.float64) + 4.0 / 3.0 * np.pi * r ** 3
+
+
+def _segment_distances(points: NDArray[np.float64], start: NDArray[np.float64],
+                       end: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(m,) exact distances of points (m, 3) to the segment ``start -> end`` (float64)."""
+    axis = end - start
+    length2 = float(axis @ axis)
+    rel = points - start
+    t = np.clip(rel @ axis / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(points))
+    gap = rel - t[:, None] * axis
+    return np.sqrt(np.einsum("ij,ij->i", gap, gap))
+
+
+def grid_pitch(points: NDArray[np.floating], starts: NDArray[np.floating],
+               ends: NDArray[np.floating], radii: NDArray[np.floating]) -> float:
+    """Voxel edge for the box around ``points`` (n, 3) and the capsules: the QA grid's rule
+    (the longest side in :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells, at most
+    :data:`~worker.core.qa.MAX_VOXELS` cells)."""
+    r = np.asarray(radii, dtype=np.float64)
+    boxes = [np.asarray(points, dtype=np.float64).reshape(-1, 3)]
+    if len(r):
+        boxes += [np.minimum(starts, ends) - r[:, None], np.maximum(starts, ends) + r[:, None]]
+    everything = np.concatenate(boxes)
+    if len(everything) == 0:
+        return 1.0
+    extent = np.maximum(np.ptp(everything, axis=0), 1e-12)
+    pitch = float(extent.max()) / VOXELS_ALONG_HEIGHT
+    cells = float(np.prod(extent / pitch + 3))
+    if cells > MAX_VOXELS:
+        pitch *= (cells / MAX_VOXELS) ** (1 / 3)
+    return pitch
+
+
+def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
+                    ends: NDArray[np.floating], radii: NDArray[np.floating], density: float,
+                    exact_volume: float | None = None, pitch: float | None = None) -> MassShares:
+    """Share the mass of a triangle soup's solid over capsules (see the module docstring).
+
+    Parameters
+    ----------
+    corners : (t, 3, 3) float
+        Triangle corners of every mesh at bind pose, rig space.
+    starts, ends : (parts, 3) float
+        Cap centres of each capsule, rig space.
+    radii : (parts,) float
+    density : float
+        Mass per rig unit^3.
+    exact_volume : float, optional
+        The mesh's exact volume (a single closed mesh), rig units^3: the total is scaled to it.
+    pitch : float, optional
+        Voxel edge; default :func:`grid_pitch`.
+
+    Returns
+    -------
+    MassShares
+    """
+    a = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    count = len(r)
+    own = capsule_volumes(r, np.linalg.norm(b - a, axis=1))
+    tri = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
+
+    def fallback(reason: str, mesh_mass: float = 0.0, step: float = 0.0) -> MassShares:
+        return MassShares(own * density, own.copy(), "capsules", mesh_mass, step, reason, [])
+
+    if count == 0:
+        return MassShares(np.zeros(0), np.zeros(0), "capsules", 0.0, 0.0, "no bodies", [])
+    if len(tri) == 0:
+        return fallback("no mesh triangles")
+    step = pitch if pitch is not None else grid_pitch(tri.reshape(-1, 3), a, b, r)
+    bounds = (np.minimum(a, b).min(axis=0) - r.max(), np.maximum(a, b).max(axis=0) + r.max())
+    grid = voxelize(tri, step, bounds)
+    solid = np.argwhere(grid.solid)
+    surface = grid.surface[tuple(solid.T)]
+    interior = int(np.count_nonzero(~surface))
+    voxel_volume = grid.volume
+    if len(solid) == 0 or voxel_volume <= 0 or interior < MIN_INTERIOR_SHARE * len(solid):
+        return fallback(f"the mesh encloses no volume ({interior} of {len(solid)} solid voxels "
+                        "are interior)", voxel_volume * density, step)
+    weight = np.where(surface, 0.5, 1.0)
+    centres = grid.origin + (solid + 0.5) * step
+    volumes = np.zeros(count)
+    for lo in range(0, len(centres), _CHUNK):
+        block = centres[lo:lo + _CHUNK]
+        gap = np.stack([_segment_distances(block, a[i], b[i]) for i in range(count)],
+                       axis=1) - r[None, :]
+        inside = gap <= 0.0
+        holders = inside.sum(axis=1)
+        share = np.where(inside, 1.0 / np.maximum(holders, 1)[:, None], 0.0)
+        nobody = holders == 0
+        share[np.flatnonzero(nobody), np.argmin(gap[nobody], axis=1)] = 1.0
+        volumes += (weight[lo:lo + _CHUNK, None] * share).sum(axis=0)
+    volumes *= step ** 3
+    rule: MassRule = "mesh-voxel"
+    if exact_volume is not None and exact_volume > 0:
+        volumes *= exact_volume / volumes.sum()
+        rule = "mesh-exact"
+    mesh_mass = float(volumes.sum()) * density
+    floor = MIN_CAPSULE_SHARE * own
+    raised = [int(i) for i in np.flatnonzero(volumes < floor)]
+    volumes = np.maximum(volumes, floor)
+    return MassShares(volumes * density, volumes, rule, mesh_mass, step, "", raised)
+
+
+def rig_corners(rig: Rig) -> tuple[NDArray[np.float64], float | None]:
+    """Every mesh's triangle corners at bind pose (t, 3, 3), rig space, and the exact volume
+    when the rig has a single closed mesh (else ``None``)."""
+    bind = [(m.bind_points(), triangles(m)) for m in rig.meshes]
+    parts = [pts[tris] for pts, tris in bind if len(tris)]
+    corners = np.concatenate(parts) if parts else np.zeros((0, 3, 3))
+    exact = closed_volume(*bind[0]) if len(bind) == 1 else None
+    return corners, exact
+
+
+def rig_mass_shares(rig: Rig, starts: NDArray[np.floating], ends: NDArray[np.floating],
+                    radii: Sequence[float] | NDArray[np.floating], density: float) -> MassShares:
+    """:func:`distribute_mass` of the rig's meshes (``density`` per rig unit^3)."""
+    corners, exact = rig_corners(rig)
+    return distribute_mass(corners, starts, ends, np.asarray(radii, dtype=np.float64), density,
+                           exact_volume=exact)
