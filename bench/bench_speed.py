@@ -1,0 +1,345 @@
+"""One ``capfit fit`` process against Blender converting the same file to USD, side by side.
+
+Each measurement is a whole process, interpreter start included:
+
+- capfit: ``python -m worker fit RIG -o OUT -q`` (import, profile, fit, QA, USD layers,
+  validation, previews: everything it does by default);
+- Blender 5.0.1 as a module (the peer venv ``.venv-blender``, ``python bench/blender_peer.py
+  --setup``): this file run there with ``--blender-convert RIG OUT.usdc``: ``import bpy``, an
+  empty scene, the file's own importer (FBX / glTF), the scene's frame range set to the span
+  of the armature's active action (the clip the USD exporter writes), then ``wm.usd_export``
+  with animation and armatures. Blender only converts.
+
+The commands run alternately (capfit, Blender, capfit, ...) ``--runs`` times per rig, so both
+see the same load on the machine; the table gives medians of wall time, CPU time (user + sys
+of the process and every child it waited for: ``os.wait4``'s rusage, cross-checked against the
+``RUSAGE_CHILDREN`` delta) and peak RSS (``ru_maxrss``: the largest of the process and its
+children, the FBX / glTF loader child included). Target (issue 14): capfit <= 0.5 x Blender,
+wall and CPU, and <= 250 MiB peak, on each rig.
+
+``--baseline DIR`` also times another checkout of capfit (same interpreter, ``DIR`` first on
+``sys.path``) in the same alternation: a before/after table from one run.
+
+Rigs: mixamo_Michelle.glb, mixamo_ybot.fbx, quaternius_AnimatedHuman.fbx from ../shared/rigs,
+and a synthetic FBX-sized rig with a 20 s clip: capfit's synthetic humanoid
+(``make_humanoid(sides=28, ring_factor=3, frames=600)``: 27 joints, 24.6k vertices, 600 frames
+at 30 fps) written as GLB (``build_glb``) and turned into a binary FBX by Blender's FBX
+exporter (made once into bench/out/speed/, not part of the timing).
+
+Usage::
+
+    python bench/bench_speed.py [--runs 5] [--rigs NAME ...] [--baseline DIR] [--no-write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "speed"
+BLENDER_VENV = ROOT / ".venv-blender"
+RIGS = ["mixamo_Michelle.glb", "mixamo_ybot.fbx", "quaternius_AnimatedHuman.fbx",
+        "synthetic_humanoid_20s.fbx"]
+SYNTHETIC = "synthetic_humanoid_20s.fbx"
+SYNTHETIC_SHAPE = {"sides": 28, "ring_factor": 3, "frames": 600, "fps": 30.0}
+WALL_TARGET, CPU_TARGET, PEAK_TARGET_MIB = 0.5, 0.5, 250.0
+
+
+# --------------------------------------------------------------------------------------------
+# Blender side (runs in .venv-blender: bpy and the standard library only)
+# --------------------------------------------------------------------------------------------
+
+
+def blender_convert(source: str, target: str) -> None:
+    """Import ``source`` with Blender's own importer and export it with ``wm.usd_export``."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    lower = source.lower()
+    if lower.endswith(".fbx"):
+        bpy.ops.import_scene.fbx(filepath=source)
+    else:
+        bpy.ops.import_scene.gltf(filepath=source)
+    scene = bpy.context.scene
+    actions = [ob.animation_data.action for ob in scene.objects
+               if ob.type == "ARMATURE" and ob.animation_data and ob.animation_data.action]
+    spans = [a.frame_range for a in (actions or list(bpy.data.actions))]
+    if spans:
+        scene.frame_start = int(min(s[0] for s in spans))
+        scene.frame_end = int(max(s[1] for s in spans) + 0.999)
+    bpy.ops.wm.usd_export(filepath=target, export_animation=True, export_armatures=True)
+
+
+def blender_make_fbx(glb: str, fbx: str) -> None:
+    """The synthetic GLB as a binary FBX written by Blender's FBX exporter (baked animation)."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps = 30  # the glTF importer keys at the scene rate: keep the 600 frames
+    bpy.ops.import_scene.gltf(filepath=glb)
+    actions = list(bpy.data.actions)
+    if actions:
+        start, end = actions[0].frame_range
+        scene.frame_start, scene.frame_end = int(start), int(end + 0.999)
+    bpy.ops.export_scene.fbx(filepath=fbx, bake_anim=True, bake_anim_use_all_actions=False,
+                             bake_anim_use_nla_strips=False, add_leaf_bones=False)
+
+
+# --------------------------------------------------------------------------------------------
+# measuring
+# --------------------------------------------------------------------------------------------
+
+
+def blender_python() -> Path:
+    return BLENDER_VENV / "bin" / "python"
+
+
+def synthetic_rig() -> Path:
+    """bench/out/speed/synthetic_humanoid_20s.fbx (made once; see the module docstring)."""
+    target = OUT / SYNTHETIC
+    if target.exists():
+        return target
+    sys.path.insert(0, str(ROOT))
+    from worker.core.synthetic import make_humanoid
+    from worker.exchange.glb_export import build_glb
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    rig = make_humanoid(**SYNTHETIC_SHAPE).rig  # type: ignore[arg-type]
+    glb = OUT / "synthetic_humanoid_20s.glb"
+    glb.write_bytes(build_glb(rig, asset_name="synthetic_humanoid_20s")[0])
+    subprocess.run([str(blender_python()), str(Path(__file__).resolve()), "--blender-make-fbx",
+                    str(glb), str(target)], check=True, capture_output=True)
+    return target
+
+
+def measure(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> dict[str, float]:
+    """Wall, CPU (user + sys, children included) and peak RSS of one whole process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    with tempfile.TemporaryFile() as err:
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        err.seek(0)
+        message = err.read().decode(errors="replace")
+    cpu = usage.ru_utime + usage.ru_stime
+    delta = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    if abs(delta - cpu) > 0.05:
+        raise SystemExit(f"rusage disagrees: wait4 {cpu:.3f} s, RUSAGE_CHILDREN delta {delta:.3f} s")
+    # capfit exits 1 when the fit has error issues (a QA finding on a real rig): still a run
+    # (the caller checks that it wrote its report).
+    if proc.returncode not in (0, 1) or "Traceback" in message:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{message[-2000:]}")
+    return {"wall": wall, "cpu": cpu, "peak_mib": usage.ru_maxrss / 1024}
+
+
+def capfit_cmd(rig: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "worker", "fit", str(rig), "-o", str(out), "-q"]
+
+
+def stage_timings(out: Path) -> dict[str, float]:
+    reports = list(out.glob("*/report.json"))
+    if not reports:
+        return {}
+    timings: dict[str, float] = json.loads(reports[0].read_text())["timings"]
+    return timings
+
+
+def median_of(samples: list[dict[str, float]]) -> dict[str, float]:
+    keys = samples[0].keys()
+    return {k: statistics.median(s[k] for s in samples if k in s) for k in keys}
+
+
+def process_env(pycache: Path, baseline: Path | None = None) -> dict[str, str]:
+    """The environment of the timed processes: bytecode cached (in ``pycache``, outside the
+    source tree) as an installed package has it, whatever PYTHONDONTWRITEBYTECODE this shell
+    has; ``baseline`` first on ``sys.path``."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(pycache)
+    if baseline is not None:
+        env["PYTHONPATH"] = str(baseline)
+    return env
+
+
+def bench_rig(rig: Path, runs: int, work: Path, baseline: Path | None) -> dict[str, Any]:
+    sides: dict[str, list[dict[str, float]]] = {"capfit": [], "blender": []}
+    if baseline is not None:
+        sides["baseline"] = []
+    stages: list[dict[str, float]] = []
+    usd = work / "blender.usdc"
+    blender = [str(blender_python()), str(Path(__file__).resolve()), "--blender-convert",
+               str(rig), str(usd)]
+    env = process_env(OUT / "pycache")
+    base_env = process_env(OUT / "pycache-baseline", baseline) if baseline else None
+
+    def capfit_run(name: str, cwd: Path, environ: dict[str, str] | None) -> dict[str, float]:
+        out = work / name
+        shutil.rmtree(out, ignore_errors=True)
+        figures = measure(capfit_cmd(rig, out), cwd, environ)
+        timings = stage_timings(out)
+        if not timings:
+            raise SystemExit(f"capfit ({name}) wrote no report for {rig}")
+        if name == "capfit":
+            stages.append(timings)
+        return figures
+
+    # One untimed round first: bytecode written, files in the page cache.
+    capfit_run("capfit", ROOT, env)
+    stages.clear()
+    measure(blender, ROOT, env)
+    if baseline is not None:
+        capfit_run("baseline", baseline, base_env)
+    for _ in range(runs):
+        sides["capfit"].append(capfit_run("capfit", ROOT, env))
+        sides["blender"].append(measure(blender, ROOT, env))
+        if baseline is not None:
+            sides["baseline"].append(capfit_run("baseline", baseline, base_env))
+    result: dict[str, Any] = {name: median_of(s) for name, s in sides.items()}
+    result["runs"] = dict(sides)
+    result["stages"] = median_of(stages) if stages and stages[0] else {}
+    result["shape"] = rig_shape(rig)
+    return result
+
+
+def rig_shape(rig: Path) -> str:
+    sys.path.insert(0, str(ROOT))
+    from worker.pipeline import load_normalized
+
+    loaded = load_normalized(rig)
+    frames = sum(a.frame_count for a in loaded.animations)
+    return (f"{loaded.skeleton.joint_count} joints, "
+            f"{sum(m.vertex_count for m in loaded.meshes):,} vertices, "
+            f"{len(loaded.animations)} clips / {frames} frames")
+
+
+# --------------------------------------------------------------------------------------------
+# report
+# --------------------------------------------------------------------------------------------
+
+
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.2f}" if b else "—"
+
+
+def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _report import machine, table
+
+    has_base = any("baseline" in r for r in results.values())
+    rows = []
+    for name, r in results.items():
+        c, b = r["capfit"], r["blender"]
+        row = [f"`{name}` ({r['shape']})", f"{c['wall']:.2f} / {c['cpu']:.2f} / {c['peak_mib']:.0f}",
+               f"{b['wall']:.2f} / {b['cpu']:.2f} / {b['peak_mib']:.0f}",
+               f"{_ratio(c['wall'], b['wall'])} / {_ratio(c['cpu'], b['cpu'])}"]
+        if has_base:
+            a = r.get("baseline")
+            row[1:1] = [f"{a['wall']:.2f} / {a['cpu']:.2f} / {a['peak_mib']:.0f}" if a else "—",
+                        f"{_ratio(a['wall'], b['wall'])} / {_ratio(a['cpu'], b['cpu'])}"
+                        if a else "—"]
+        met = (c["wall"] <= WALL_TARGET * b["wall"] and c["cpu"] <= CPU_TARGET * b["cpu"]
+               and c["peak_mib"] <= PEAK_TARGET_MIB)
+        row.append("yes" if met else "no")
+        rows.append(row)
+    headers = ["rig", "capfit wall s / CPU s / peak MiB", "Blender wall s / CPU s / peak MiB",
+               "capfit / Blender (wall / CPU)", "target met"]
+    if has_base:
+        headers[1:1] = ["before: capfit wall s / CPU s / peak MiB",
+                        "before / Blender (wall / CPU)"]
+        headers[3] = "after: capfit wall s / CPU s / peak MiB"
+        headers[5] = "after / Blender (wall / CPU)"
+    stage_rows = []
+    stage_keys = ["import_s", "profile_s", "fit_s", "qa_s", "write_s", "validate_s",
+                  "preview_s", "total_s"]
+    for name, r in results.items():
+        s = r["stages"]
+        stage_rows.append([f"`{name}`"] + [f"{s[k]:.3f}" if k in s else "—" for k in stage_keys])
+    return ("## One `capfit fit` process vs Blender's conversion\n\n"
+            f"`python bench/bench_speed.py --runs {runs}` on {machine()}; Blender {blender} as a "
+            "module (`.venv-blender`). Whole processes, interpreter start included, run "
+            "alternately, medians of "
+            f"{runs}: wall, CPU (user + sys, children included: `os.wait4`) and peak RSS "
+            "(`ru_maxrss` of the process and its children, the loader child included); "
+            "bytecode cached for both (as an installed package has it; one untimed round "
+            "first). "
+            "capfit: `capfit fit RIG -o OUT -q` (import, profile, fit, QA, USD layers, "
+            "validation, previews). Blender: `import bpy`, FBX / glTF import, `wm.usd_export` "
+            "with animation and armatures over the active action's frame range. Target: "
+            f"capfit <= {WALL_TARGET} x Blender wall and CPU, peak <= {PEAK_TARGET_MIB:.0f} MiB."
+            "\n\n" + table(headers, rows) + "\n\n"
+            "capfit's stages in the same runs (report `timings`, medians, seconds; "
+            "`import_s` is the rig load, interpreter start and module imports come before "
+            "it):\n\n" + table(["rig", *stage_keys], stage_rows) + "\n")
+
+
+def blender_version() -> str:
+    done = subprocess.run([str(blender_python()), "-c",
+                           "import bpy; print(bpy.app.version_string)"],
+                          capture_output=True, text=True)
+    return done.stdout.strip().splitlines()[-1] if done.returncode == 0 else "?"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--rigs", nargs="*", default=RIGS)
+    parser.add_argument("--baseline", type=Path, help="another capfit checkout to time too")
+    parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
+    parser.add_argument("--json", type=Path, help="also write the raw figures here")
+    parser.add_argument("--blender-convert", nargs=2, metavar=("RIG", "USD"),
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--blender-make-fbx", nargs=2, metavar=("GLB", "FBX"),
+                        help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.blender_convert:
+        blender_convert(*args.blender_convert)
+        return 0
+    if args.blender_make_fbx:
+        blender_make_fbx(*args.blender_make_fbx)
+        return 0
+    if not blender_python().exists():
+        raise SystemExit("no .venv-blender: run python bench/blender_peer.py --setup")
+    shared = ROOT.parent / "shared" / "rigs"
+    results: dict[str, dict[str, Any]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.rigs:
+            path = synthetic_rig() if name == SYNTHETIC else shared / name
+            if not path.exists():
+                print(f"skipped {name}: {path} is absent", file=sys.stderr)
+                continue
+            work = Path(tmp) / path.stem
+            work.mkdir()
+            results[name] = bench_rig(path, args.runs, work, args.baseline)
+            r = results[name]
+            print(f"{name}: capfit {r['capfit']}  blender {r['blender']}"
+                  + (f"  baseline {r['baseline']}" if "baseline" in r else ""), file=sys.stderr)
+    if not results:
+        raise SystemExit("no rigs found")
+    body = report(results, args.runs, blender_version())
+    print(body)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    if not args.no_write:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from _report import update_section
+
+        update_section("speed", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
