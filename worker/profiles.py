@@ -21,7 +21,8 @@ Two layouts are accepted, and may be mixed:
 Header cells are matched ignoring case, spaces, ``_`` and ``-`` (``Part Name`` = ``part_name``).
 Optional per-part columns map to :class:`PartSpec` fields; an empty cell keeps the default:
 ``RadiusScale``, ``OffsetX``/``OffsetY``/``OffsetZ`` (head-joint frame, rig units),
-``FixedRadius``, ``Membership`` (``any``/``dominant``), ``MinWeight``, ``RadiusMode``
+``FixedRadius``, ``Membership`` (``segment``/``seed``/``dominant``; ``any`` is ``seed``; an
+empty cell: ``capfit fit --membership``, else ``segment``), ``MinWeight``, ``RadiusMode``
 (``median``/``percentile``/``cover``/``mean``/``max``), ``Percentile``, ``CoverFraction``;
 ragdoll joints (``--physics ragdoll``): ``Joint`` (``auto``/``spherical``/``revolute``/``fixed``/
 ``none``), ``ConeLimit``, ``HingeLower``, ``HingeUpper`` (degrees). A profile may also be an
@@ -122,8 +123,10 @@ class PartOptions(BaseModel):
     fixed_radius: float | None = Field(
         None, gt=0, description="Radius in rig units instead of the fitted one.")
     radius_scale: float | None = Field(None, gt=0, description="Multiplies the radius.")
-    membership: Literal["any", "dominant"] | None = Field(
-        None, description="Which vertices belong to the part (see PartSpec).")
+    membership: Literal["segment", "seed", "any", "dominant"] | None = Field(
+        None, description="Which vertices belong to the part (see PartSpec): segment (the "
+        "default: the part's own segment), seed (the seed tool's rule; 'any' is the same), "
+        "dominant. Set here it wins over the fit's --membership option.")
     min_weight: float | None = Field(
         None, ge=0, le=1, description="Smallest influence weight that counts for membership.")
     radius_mode: Literal["median", "percentile", "cover", "mean", "max"] | None = None
@@ -790,7 +793,7 @@ class _BoneIndex:
                 self.leaf.setdefault(n.rsplit("/", 1)[-1], []).append(j)
             self.local.setdefault(local_name(n), []).append(j)
 
-    def find(self, cell: str) -> BoneMatch:
+    def find(self, cell: str, suggestions: bool = True) -> BoneMatch:
         alternatives = [a.strip() for a in cell.split("|") if a.strip()] or [cell]
         for bone in alternatives:
             if bone in self.exact:
@@ -804,7 +807,7 @@ class _BoneIndex:
                 return BoneMatch(cell, "ambiguous", None, bone,
                                  tuple(self.names[j] for j in hits))
         return BoneMatch(cell, "unknown", None, alternatives[0],
-                         tuple(self.suggest(alternatives[0])))
+                         tuple(self.suggest(alternatives[0])) if suggestions else ())
 
     def suggest(self, bone: str, count: int = 3) -> list[str]:
         """Closest joint names: by full name, then by local name."""
@@ -906,10 +909,13 @@ def _namespace_of(name: str) -> str:
     return leaf[: len(leaf) - len(local)] if leaf.endswith(local) else leaf
 
 
-def match_profile(profile: Profile, skeleton: Skeleton) -> Match:
+def match_profile(profile: Profile, skeleton: Skeleton, suggestions: bool = True) -> Match:
     """Resolve ``profile`` against ``skeleton``, keeping the match statistics.
 
     Never raises for per-part problems: each becomes an issue and the other parts resolve.
+    ``suggestions=False`` leaves the closest-name suggestions of unknown bones out of the
+    issues (the statistics are the same; ranking needs only those, and fuzzy matching every
+    unknown bone of every candidate profile was most of the time ``--profile auto`` took).
     """
     index = _BoneIndex(skeleton.names)
     result = Match(profile, issues=list(profile.issues))
@@ -919,7 +925,7 @@ def match_profile(profile: Profile, skeleton: Skeleton) -> Match:
         ok = True
         joints: list[int] = []
         for cell, origin in zip((row.head, row.tail), row.bones_from, strict=True):
-            found = index.find(cell)
+            found = index.find(cell, suggestions)
             result.bones_total += 1
             code_family = "OVERRIDE" if origin == "override" else "PROFILE"
             if found.kind in ("exact", "namespace") and found.joint is not None:
@@ -1033,7 +1039,7 @@ def choose_profile(skeleton: Skeleton, profiles: Iterable[Profile] | None = None
         ``PROFILE_NO_MATCH`` when no candidate is :attr:`Match.acceptable`; the detail
         describes the best candidate.
     """
-    matches = [match_profile(p, skeleton) for p in _candidates(profiles)]
+    matches = [match_profile(p, skeleton, suggestions=False) for p in _candidates(profiles)]
     if not matches:
         raise CapfitError("PROFILE_NO_MATCH", detail="there are no profiles")
     best = max(matches, key=lambda m: m.score())  # max keeps the first of equal scores

@@ -14,6 +14,9 @@ the centre of the joint's vertices, halving the largest error.
 
 from __future__ import annotations
 
+import threading
+import weakref
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -96,13 +99,47 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
     return Animation(anim.name, anim.fps, anim.start_frame, translations, rotations, scales)
 
 
+_stored_lock = threading.Lock()
+_stored: dict[tuple[int, ...], tuple[list[weakref.ref[object]], list[Animation]]] = {}
+"""The last results of :func:`stored_animations`, by the identity of what they depend on (the
+skeleton, the meshes, the clips); an entry goes when any of those objects does."""
+
+
 def stored_animations(rig: Rig) -> list[Animation]:
     """Every clip exactly as the USD writer stores it: scales fitted to float16 with error
     feedback, translations and rotations rounded to float32 (SkelAnimation's value types).
 
     Anything derived from the written stage's animation (baked collider transforms, QA over
-    animation) uses these, so it matches what UsdSkel computes from the file.
+    animation, previews) uses these, so it matches what UsdSkel computes from the file.
+
+    One fit asks for them several times (the rig writer, the baked collider transforms, QA,
+    previews): the result is remembered for as long as the rig's skeleton, meshes and clips
+    live, and computed once. Rig arrays are values (the pipeline makes new rigs with
+    ``dataclasses.replace``, it never writes into a loaded rig's arrays), so the objects'
+    identity is their content. The returned list is new; its clips are shared, read-only.
     """
+    owners: list[object] = [rig.skeleton, *rig.meshes, *rig.animations]
+    key = tuple(id(o) for o in owners)
+    with _stored_lock:
+        hit = _stored.get(key)
+    if hit is not None and all(ref() is o for ref, o in zip(hit[0], owners, strict=True)):
+        return list(hit[1])
+    out = _stored_animations(rig)
+    for anim in out:
+        for array in (anim.translations, anim.rotations, anim.scales):
+            array.flags.writeable = False
+
+    def forget(_: object, key: tuple[int, ...] = key) -> None:
+        with _stored_lock:
+            _stored.pop(key, None)
+
+    refs: list[weakref.ref[object]] = [weakref.ref(o, forget) for o in owners]
+    with _stored_lock:
+        _stored[key] = (refs, out)
+    return list(out)
+
+
+def _stored_animations(rig: Rig) -> list[Animation]:
     needs_pivots = not all(half_exact(a.scales) for a in rig.animations)
     pivots = scale_pivots(rig) if needs_pivots else None
     out = []
