@@ -349,12 +349,17 @@ def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
     from worker.core.fitting import fit_rig
+    from worker.core.shaping import shape_rig_fits
 
-    fits, fit_issues = fit_rig(rig, parts, options)
+    fits, fit_issues = fit_rig(rig, parts, replace(options, keep_members=True))
+    # End parts along their own vertices, flat parts bounded by their thickness.
+    fits, shape_issues = shape_rig_fits(rig, fits, options)
     all_issues = list(fit_issues)
     for fit in fits:
         all_issues += fit.issues
-    return fits, all_issues
+        if not options.keep_members:
+            fit.member_vertices = None
+    return fits, all_issues + shape_issues
 
 
 def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[Issue],

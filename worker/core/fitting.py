@@ -112,6 +112,13 @@ class PartSpec:
         Rig-space bind position of the segment's end, replacing ``tail``'s (a virtual tip for
         an end bone, estimated from its vertices). ``tail`` still names a joint (the head, for
         an end bone) for membership and reports.
+    head_point : (3,) float or None
+        Rig-space bind position of the segment's start, replacing ``head``'s (an end part or
+        a piece of a flat part placed on its vertices, :mod:`worker.core.shaping`). The
+        collider stays bound to ``head``.
+    split_of : str or None
+        The part this capsule is one of several of (a flat part split across its width by
+        :mod:`worker.core.shaping`); None for a whole part.
     joint : {"auto", "spherical", "revolute", "fixed", "none"}
         Ragdoll joint to the parent part (``--physics ragdoll``); ``auto``: revolute for hinge
         parts (knees, elbows), spherical otherwise. Not used by the fit.
@@ -134,6 +141,8 @@ class PartSpec:
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     extra_joints: tuple[int, ...] = ()
     tail_point: tuple[float, float, float] | None = None
+    head_point: tuple[float, float, float] | None = None
+    split_of: str | None = None
     joint: JointKind = "auto"
     cone_limit: float | None = None
     hinge_lower: float | None = None
@@ -559,6 +568,9 @@ def _check_spec(spec: PartSpec, joint_count: int) -> str:
     if spec.tail_point is not None and (
             len(spec.tail_point) != 3 or not all(math.isfinite(v) for v in spec.tail_point)):
         return f"tail_point {spec.tail_point} is not three finite numbers"
+    if spec.head_point is not None and (
+            len(spec.head_point) != 3 or not all(math.isfinite(v) for v in spec.head_point)):
+        return f"head_point {spec.head_point} is not three finite numbers"
     if spec.joint not in _JOINT_KINDS:
         return f"unknown joint '{spec.joint}'"
     return ""
@@ -730,12 +742,13 @@ class _Plan:
 
 def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
           bind: NDArray[np.float64], extent: float) -> _Plan:
-    start = bind[spec.head, :3, 3]
+    start = (bind[spec.head, :3, 3] if spec.head_point is None
+             else np.asarray(spec.head_point, dtype=np.float64))
     end = (bind[spec.tail, :3, 3] if spec.tail_point is None
            else np.asarray(spec.tail_point, dtype=np.float64))
     length = float(np.linalg.norm(end - start))
     part_issues: list[Issue] = []
-    sphere = spec.head == spec.tail and spec.tail_point is None
+    sphere = spec.head == spec.tail and spec.tail_point is None and spec.head_point is None
     if sphere or length <= 1e-9 * extent:
         if not sphere:  # head == tail asks for a sphere: nothing to warn about
             part_issues.append(issue("FIT_DEGENERATE_SEGMENT", f"part {spec.name}",

@@ -1,0 +1,740 @@
+"""Capsule shapes that follow the part's own vertices: end parts and flat parts (pure numpy).
+
+The fitter (:mod:`worker.core.fitting`) puts every capsule on its bone segment, head joint ->
+tail joint, with a radius from the members' distances to it. Two kinds of part are badly served
+by that, and :func:`shape_fits` re-shapes them from their member vertices after the fit:
+
+**End parts** (a head, hand, foot, paw, tail tip): the part is a sphere (``head == tail``),
+has a virtual tip (:attr:`PartSpec.tail_point`, auto-bones), its tail is a leaf joint
+(``HeadTop_End``, ``*_end``, ``*_Nub``, a fox's head bone), or no part of the profile starts
+at its tail or below it (``Foot -> ToeBase``). Such a part also takes the vertices of the bones
+below it that no part covers (:func:`orphan_joints`: a hand's fingers, a foot's toes). On the
+bone an end part is a sphere around the joint (a fox's head: the snout bare) or a segment
+that stops at, or runs past, an end bone placed anywhere (a ``HeadTop_End`` 10 cm above the
+skull). Re-shaped, the capsule lies on the members' principal axis (the bone's
+direction when they are not elongated), from the joint's projection onto it to the
+:attr:`ShapeOptions.tip_percentile` extent of the members less the radius, so the cap ends at
+the surface; behind the joint it reaches back to their extent too where that side is not the
+parent's (a heel behind the ankle), never into the parent part (a skull base's neck). The
+line is centred across the members' cross-section. The radius is the part's own statistic
+(median by default) of the distances to the new segment, at most half the members' narrowest
+p5..p95 spread across the line (a foot's height: it does not sink below the sole); the tip and
+the radius are iterated to agree. :func:`end_tip` is the same tip for a part still
+to be fitted (auto-bones' virtual tails).
+
+**Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
+smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
+radius from distances to a segment is set by the part's width, not its thickness. The radius
+is bounded by the thickness: ``flat_cover`` (sqrt 2) times the p90 half-thickness ``h``, the
+smallest radius that covers a square of side ``2 h`` across a strip of the slab. Where one
+such capsule cannot cover the part's width, it becomes several (at most ``max_split``),
+side by side across the middle axis, each along the long axis in the slab's mid-plane over its
+own strip of the members; all stay bound to the part's head joint, so they follow it in
+animation. A part already fitted within the bound is left alone.
+
+A part the profile or overrides adjusted (``offset``, ``fixed_radius``, ``radius_scale``) is
+the artist's and is not re-shaped, and neither is one whose membership is the seed's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from worker.core.fitting import (
+    CapsuleFit,
+    FitOptions,
+    PartSpec,
+    capsule_frame,
+    dominant_chain,
+    dominant_joints,
+    member_distances,
+    orthonormal_frame,
+    radius_statistic,
+)
+from worker.core.influences import keep_strongest
+from worker.core.rig import Rig, Skeleton
+from worker.issues import Issue, issue
+
+EndReason = Literal["sphere", "virtual tip", "leaf tail", "no part after the tail"]
+
+
+@dataclass(frozen=True)
+class ShapeOptions:
+    """Settings of :func:`shape_fits` (the defaults were measured on the shared rigs)."""
+
+    end_parts: bool = True
+    """Re-shape end parts along their vertices."""
+    flat_parts: bool = True
+    """Bound the radius of flat parts by their thickness (and split them across)."""
+    tip_percentile: float = 99.0
+    """The extent of an end part's members its cap reaches (percentile of their projections;
+    95 leaves a tapering tail tip or a hair bun 5-7 % of the height bare)."""
+    width_percentile: float = 95.0
+    """An end part's radius is at most half its members' spread across its axis between this
+    percentile and its complement."""
+    elongated_ratio: float = 2.0
+    """Members are *elongated* when the largest principal variance exceeds this times the
+    middle one; then the capsule lies on their principal axis, otherwise on the bone."""
+    flat_ratio: float = 0.3
+    """Flat: smallest principal spread (standard deviation) below this times the middle one."""
+    flat_across: float = 0.7
+    """Flat only when the thin axis is this far from the bone (``|cos|`` below it): a slab
+    lies along its bone; members thin along the bone are one cross-section loop."""
+    flat_hollow: float = 0.6
+    """Flat only when the members fill their plane (:attr:`Slab.hollow` below this)."""
+    thickness_percentile: float = 90.0
+    """The half-thickness ``h`` of a flat part: this percentile of the members' distances to
+    their mid-plane."""
+    flat_cover: float = math.sqrt(2.0)
+    """A flat part's radius is at most this times ``h``: sqrt 2 covers a ``2h x 2h`` cross
+    section per capsule."""
+    max_split: int = 8
+    """Most capsules one flat part becomes."""
+    min_piece_vertices: int = 8
+    """Fewest members per capsule of a split part."""
+    iterations: int = 4
+    """Tip / radius rounds for an end part (they agree to well under 1 % after 3)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry of one part's vertices
+# --------------------------------------------------------------------------------------------
+
+
+def principal_axes(points: NDArray[np.floating]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Mean, principal variances (ascending) and axes (columns) of a point set.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+
+    Returns
+    -------
+    mean : (3,) float64
+    variances : (3,) float64
+        Ascending.
+    axes : (3, 3) float64
+        Column ``i`` is the unit axis of ``variances[i]``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    mean = pts.mean(axis=0)
+    centred = pts - mean
+    values, vectors = np.linalg.eigh(centred.T @ centred / max(len(pts), 1))
+    return mean, np.maximum(values, 0.0), vectors
+
+
+def _unit(v: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    if v is None:
+        return None
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 and math.isfinite(n) else None
+
+
+@dataclass(frozen=True)
+class EndAxis:
+    """The line an end part's capsule lies on.
+
+    Attributes
+    ----------
+    origin : (3,) float64
+        The joint's projection onto the line (where ``along`` is 0).
+    direction : (3,) float64
+        Unit, pointing from the joint towards the part's far end.
+    back_allowed : bool
+        The side behind the joint is not the parent's: the capsule may reach back over the
+        vertices there (a heel).
+    elongated : bool
+        The line is the members' principal axis (otherwise the bone's direction).
+    half_width : float
+        Half the members' narrowest spread across the line (p5..p95 along the principal
+        directions perpendicular to it): the largest radius that stays inside them.
+    """
+
+    origin: NDArray[np.float64]
+    direction: NDArray[np.float64]
+    back_allowed: bool
+    elongated: bool
+    half_width: float
+
+
+def end_axis(points: NDArray[np.floating], joint: NDArray[np.floating],
+             bone_dir: NDArray[np.floating] | None, parent_dir: NDArray[np.floating] | None,
+             up: NDArray[np.floating], elongated_ratio: float = 2.0,
+             percentile: float = 99.0, width_percentile: float = 95.0) -> EndAxis:
+    """The axis of an end part from its member vertices.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The part's member vertices, bind pose, rig space (m >= 1).
+    joint : (3,) float
+        The part's head joint.
+    bone_dir : (3,) float or None
+        Direction the part runs along the skeleton (head -> tail, or parent -> joint for a
+        sphere); None when unknown.
+    parent_dir : (3,) float or None
+        From the joint towards its parent joint (None for a root).
+    up : (3,) float
+        The rig's up axis, the last resort for a direction.
+    elongated_ratio : float
+        See :attr:`ShapeOptions.elongated_ratio`.
+    percentile : float
+        Of the projections, for choosing the side the vertices reach furthest.
+    width_percentile : float
+        Of the spread across the line (:attr:`EndAxis.half_width`).
+
+    Returns
+    -------
+    EndAxis
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    head = np.asarray(joint, dtype=np.float64)
+    bone = _unit(None if bone_dir is None else np.asarray(bone_dir, dtype=np.float64))
+    parent = _unit(None if parent_dir is None else np.asarray(parent_dir, dtype=np.float64))
+    mean, values, vectors = principal_axes(pts)
+    elongated = len(pts) >= 3 and values[2] > elongated_ratio * values[1]
+    if elongated:
+        direction = vectors[:, 2]
+        origin = mean + float((head - mean) @ direction) * direction
+        along = (pts - origin) @ direction
+        ahead = float(np.percentile(along, percentile))
+        behind = float(np.percentile(-along, percentile))
+        # The side the vertices reach furthest is the part's far end (toes, not heel; the
+        # crown, not the neck); when the two are close the skeleton decides.
+        if ahead < 0.8 * behind or (abs(ahead - behind) <= 0.2 * max(ahead, behind)
+                                    and _points_back(direction, bone, parent)):
+            direction = -direction
+    else:
+        towards = _unit(mean - head)
+        direction = next((d for d in (bone, towards, _unit(np.asarray(up, dtype=np.float64)))
+                          if d is not None), np.array([0.0, 1.0, 0.0]))
+        origin = head
+    back_allowed = parent is None or float(-direction @ parent) < 0.5
+    # Centred across: the line runs through the middle of the members' cross-section (a foot's
+    # axis halfway between instep and sole, not at the ankle's height).
+    rel = pts - origin
+    across = rel - np.outer(rel @ direction, direction)
+    _, _, cross_axes = principal_axes(across)
+    half_width = math.inf
+    for w in (cross_axes[:, 1], cross_axes[:, 2]):  # [:, 0] is ~ direction (no spread)
+        lo, hi = (float(v) for v in np.percentile(across @ w, [100 - width_percentile,
+                                                                width_percentile]))
+        origin = origin + 0.5 * (lo + hi) * w
+        half_width = min(half_width, 0.5 * (hi - lo))
+    return EndAxis(origin=origin, direction=direction, back_allowed=bool(back_allowed),
+                   elongated=bool(elongated), half_width=half_width)
+
+
+def _points_back(direction: NDArray[np.float64], bone: NDArray[np.float64] | None,
+                 parent: NDArray[np.float64] | None) -> bool:
+    """Does ``direction`` run against the bone / towards the parent?"""
+    if bone is not None and abs(float(direction @ bone)) > 0.3:
+        return float(direction @ bone) < 0
+    if parent is not None and abs(float(direction @ parent)) > 0.3:
+        return float(direction @ parent) > 0
+    return False
+
+
+def end_segment(points: NDArray[np.floating], axis: EndAxis, radius: float,
+                percentile: float = 99.0) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Start and end of an end part's segment: caps end at the members' extents.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    axis : EndAxis
+    radius : float
+        The capsule's radius (the cap's length beyond each segment end).
+    percentile : float
+        The extent reached, as a percentile of the members' projections onto the axis.
+
+    Returns
+    -------
+    start, end : (3,) float64
+        ``start`` is the joint's projection, or behind it over the vertices there when
+        ``axis.back_allowed``; ``end`` is ahead of it (or equal: a sphere).
+    """
+    along = (np.asarray(points, dtype=np.float64) - axis.origin) @ axis.direction
+    ahead = max(float(np.percentile(along, percentile)) - radius, 0.0)
+    behind = (max(float(np.percentile(-along, percentile)) - radius, 0.0)
+              if axis.back_allowed else 0.0)
+    return axis.origin - behind * axis.direction, axis.origin + ahead * axis.direction
+
+
+def end_tip(points: NDArray[np.floating], head: NDArray[np.floating],
+            bone_dir: NDArray[np.floating] | None, up: NDArray[np.floating], scale: float,
+            radius: float | None = None, parent_dir: NDArray[np.floating] | None = None,
+            percentile: float = 99.0, elongated_ratio: float = 2.0
+            ) -> tuple[float, float, float] | None:
+    """The virtual tail of an end part still to be fitted (auto-bones), or None for a sphere.
+
+    The far end of :func:`end_segment` on :func:`end_axis`, with ``radius`` (default: the
+    members' median distance to the axis, what a median fit will give).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The part's vertices.
+    head : (3,) float
+        The part's joint.
+    bone_dir : (3,) float or None
+    up : (3,) float
+    scale : float
+        The rig's size (its height): a tip closer than ``1e-6 * scale`` to the joint is None.
+    radius : float, optional
+    parent_dir : (3,) float or None
+    percentile, elongated_ratio : float
+        As in :class:`ShapeOptions`.
+
+    Returns
+    -------
+    tip : (float, float, float) or None
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 2:
+        return None
+    axis = end_axis(pts, np.asarray(head, dtype=np.float64), bone_dir, parent_dir, up,
+                    elongated_ratio, percentile)
+    if radius is None:
+        rel = pts - axis.origin
+        along = rel @ axis.direction
+        radius = float(np.median(np.linalg.norm(rel - along[:, None] * axis.direction, axis=1)))
+    _, end = end_segment(pts, axis, radius, percentile)
+    if float(np.linalg.norm(end - np.asarray(head, dtype=np.float64))) <= 1e-6 * scale:
+        return None
+    return (float(end[0]), float(end[1]), float(end[2]))
+
+
+@dataclass(frozen=True)
+class Slab:
+    """A flat point set's frame.
+
+    Attributes
+    ----------
+    centre : (3,) float64
+        On the mid-plane.
+    thin, middle, long : (3,) float64
+        Principal axes, smallest spread first.
+    half_thickness : float
+        The ``thickness_percentile`` of the distances to the mid-plane.
+    ratio : float
+        Smallest principal spread over the middle one (standard deviations).
+    hollow : float
+        p10 over p50 of the in-plane distances from the centre, in units of each in-plane
+        axis's spread: about 0.3 for a filled rectangle, 0.45 a filled disc, 1 for a ring
+        (one edge loop of a limb, which is flat but is no flat part).
+    """
+
+    centre: NDArray[np.float64]
+    thin: NDArray[np.float64]
+    middle: NDArray[np.float64]
+    long: NDArray[np.float64]
+    half_thickness: float
+    ratio: float
+    hollow: float
+
+
+def slab_of(points: NDArray[np.floating], thickness_percentile: float = 90.0) -> Slab:
+    """Principal frame and thickness of a point set (flat or not: see :attr:`Slab.ratio`).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    thickness_percentile : float
+
+    Returns
+    -------
+    Slab
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    mean, values, vectors = principal_axes(pts)
+    ratio = math.sqrt(values[0] / values[1]) if values[1] > 0 else 1.0
+    thin = vectors[:, 0]
+    height = (pts - mean) @ thin
+    mid = float(np.median(height))
+    half = float(np.percentile(np.abs(height - mid), thickness_percentile))
+    spread = np.sqrt(np.maximum(values[1:], 1e-300))
+    rho = np.linalg.norm(((pts - mean) @ vectors[:, 1:]) / spread, axis=1)
+    p10, p50 = (float(v) for v in np.percentile(rho, [10, 50]))
+    return Slab(centre=mean + mid * thin, thin=thin, middle=vectors[:, 1], long=vectors[:, 2],
+                half_thickness=half, ratio=ratio, hollow=p10 / p50 if p50 > 0 else 1.0)
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One capsule of a flat part.
+
+    Attributes
+    ----------
+    start, end : (3,) float64
+    radius : float
+    members : (k,) int
+        Positions into the part's member array (not vertex ids).
+    """
+
+    start: NDArray[np.float64]
+    end: NDArray[np.float64]
+    radius: float
+    members: NDArray[np.intp]
+
+
+def flat_pieces(points: NDArray[np.floating], slab: Slab, options: ShapeOptions | None = None
+                ) -> list[Piece]:
+    """Capsules of radius at most ``flat_cover * h`` across a slab, each along its long axis.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The part's member vertices.
+    slab : Slab
+        :func:`slab_of` of them.
+    options : ShapeOptions, optional
+
+    Returns
+    -------
+    pieces : list of Piece
+        Side by side across ``slab.middle``; one piece when the part is narrow enough.
+    """
+    opts = options or ShapeOptions()
+    pts = np.asarray(points, dtype=np.float64)
+    h = max(slab.half_thickness, 1e-12)
+    radius = opts.flat_cover * h
+    u = (pts - slab.centre) @ slab.middle
+    v = (pts - slab.centre) @ slab.long
+    lo, hi = float(u.min()), float(u.max())
+    # Half the strip a capsule covers at the faces (|height| = h): sqrt(r^2 - h^2).
+    half_strip = math.sqrt(max(radius * radius - h * h, 0.0)) or h
+    count = max(1, math.ceil((hi - lo) / (2 * half_strip) - 1e-9))
+    most = max(1, min(opts.max_split, len(pts) // max(opts.min_piece_vertices, 1)))
+    if count > most:  # wider strips, so a bigger radius: still bounded, fewer capsules
+        count = most
+        half_strip = (hi - lo) / (2 * count)
+        radius = math.sqrt(h * h + half_strip * half_strip)
+    edges = np.linspace(lo, hi, count + 1)
+    strip = np.clip(np.searchsorted(edges, u, side="right") - 1, 0, count - 1)
+    pieces = []
+    for i in range(count):
+        members = np.flatnonzero(strip == i)
+        if len(members) == 0:
+            continue
+        centre = slab.centre + 0.5 * (edges[i] + edges[i + 1]) * slab.middle
+        first, last = float(v[members].min()), float(v[members].max())
+        a, b = first + radius, last - radius
+        if a > b:
+            a = b = 0.5 * (first + last)
+        pieces.append(Piece(start=centre + a * slab.long, end=centre + b * slab.long,
+                            radius=radius, members=members))
+    return pieces
+
+
+# --------------------------------------------------------------------------------------------
+# Re-shaping fitted parts
+# --------------------------------------------------------------------------------------------
+
+
+def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float64],
+             end: NDArray[np.float64], radius: float | None, points: NDArray[np.float64],
+             joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit
+             ) -> CapsuleFit:
+    """A :class:`CapsuleFit` on segment ``start -> end`` over ``members`` (distinct vertex ids).
+
+    ``radius`` None: the spec's statistic of the distances (times ``radius_scale``), as the
+    fitter computes it; the metrics are the fitter's (inside share, outside percentiles)."""
+    dist = member_distances(points, [members], start, end)
+    dist.sort()
+    fitted = radius_statistic(dist, spec, fitting.median)
+    r = fitted * float(spec.radius_scale) if radius is None else float(radius)
+    axis = end - start
+    length = float(np.linalg.norm(axis))
+    z = axis / length if length > 0 else joint_rot[:, 2]
+    transform = np.eye(4)
+    transform[:3, :3] = capsule_frame(z, joint_rot)
+    transform[:3, 3] = (start + end) / 2
+    inside = int(np.searchsorted(dist, r * (1.0 + fitting.inside_tolerance), side="right"))
+
+    def outside(fraction: float) -> float:
+        # max(d - r, 0) is monotone in d: its linear percentiles are those of d, mapped.
+        h = (len(dist) - 1) * fraction
+        lo = math.floor(h)
+        hi = min(lo + 1, len(dist) - 1)
+        a, b = max(dist[lo] - r, 0.0), max(dist[hi] - r, 0.0)
+        return float(a + (h - lo) * (b - a))
+
+    return replace(
+        base, part=spec.name, radius=r, spine_length=length, bind_transform=transform,
+        vertex_count=len(members), inside_fraction=inside / len(dist),
+        outside_p50=outside(0.5), outside_p90=outside(0.9),
+        outside_max=outside(1.0), spec=spec, issues=list(base.issues),
+        sample_count=len(dist), fitted_radius=fitted,
+        member_vertices=members if fitting.keep_members else None)
+
+
+def _tuple(p: NDArray[np.float64]) -> tuple[float, float, float]:
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int]) -> EndReason | None:
+    """Why ``spec`` is an end part, or None (see the module docstring).
+
+    Parameters
+    ----------
+    spec : PartSpec
+    skeleton : Skeleton
+    headed : set of int
+        Joints that head a part of the profile.
+    """
+    if spec.tail_point is not None:
+        return "virtual tip"
+    if spec.head == spec.tail:
+        return "sphere"
+    children = skeleton.children()
+    if not children[spec.tail]:
+        return "leaf tail"
+    stack = [spec.tail]
+    while stack:  # a part starting at the tail or below it continues the chain
+        j = stack.pop()
+        if j in headed:
+            return None
+        stack.extend(children[j])
+    return "no part after the tail"
+
+
+def _left_alone(spec: PartSpec) -> bool:
+    """Adjusted by the artist, or fitted by the seed's rule (which stays the seed's)."""
+    return (spec.fixed_radius is not None or spec.radius_scale != 1.0 or any(spec.offset)
+            or spec.head_point is not None or spec.membership not in ("segment", "dominant"))
+
+
+def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int]) -> list[int]:
+    """Joints below ``spec``'s own joints that no part covers (a hand's fingers, a foot's toes,
+    the bones past an end part's tail when the profile has no part for them).
+
+    Parameters
+    ----------
+    spec : PartSpec
+    skeleton : Skeleton
+    owned : set of int
+        Every part's head, the joints between its head and tail, its extra joints, and its
+        tail where that heads a part.
+
+    Returns
+    -------
+    joints : list of int
+        Reached from the part's own joints through joints nobody owns.
+    """
+    children = skeleton.children()
+    mine = {spec.head, *spec.extra_joints,
+            *dominant_chain(np.asarray(skeleton.parents), spec.head, spec.tail)}
+    stack = [c for j in mine for c in children[j] if c not in owned]
+    found: list[int] = []
+    seen: set[int] = set()
+    while stack:
+        j = stack.pop()
+        if j in seen:
+            continue
+        seen.add(j)
+        found.append(j)
+        stack.extend(c for c in children[j] if c not in owned)
+    return found
+
+
+def shape_fits(
+    points: NDArray[np.floating],
+    joint_indices: NDArray[np.integer],
+    joint_weights: NDArray[np.floating],
+    skeleton: Skeleton,
+    fits: Sequence[CapsuleFit],
+    height: float,
+    up_axis: str = "Y",
+    fitting: FitOptions | None = None,
+    options: ShapeOptions | None = None,
+) -> tuple[list[CapsuleFit], list[Issue]]:
+    """End parts along their vertices, flat parts bounded by their thickness.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Bind-pose points, rig space, as given to the fitter.
+    joint_indices, joint_weights : (n, k)
+        The influences given to the fitter (only which joints deform anything is read).
+    skeleton : Skeleton
+    fits : sequence of CapsuleFit
+        :func:`worker.core.fitting.fit_parts` output, fitted with
+        ``FitOptions.keep_members`` (a fit without members is passed through).
+    height : float
+        The rig's height, rig units.
+    up_axis : {"X", "Y", "Z"}
+    fitting : FitOptions, optional
+        The fit's options (median rule, tolerance, whether to keep members in the result).
+    options : ShapeOptions, optional
+
+    Returns
+    -------
+    fits : list of CapsuleFit
+        In the input order; a split part's capsules in its place, the first under the part's
+        name, the others ``<part>_2`` ... (their ``spec.split_of`` is the part).
+    issues : list of Issue
+        ``FIT_END_PART`` / ``FIT_FLAT_PART`` / ``FIT_FLAT_PART_SPLIT`` (info), one per
+        re-shaped part.
+    """
+    opts = options or ShapeOptions()
+    fit_opts = fitting or FitOptions(keep_members=True)
+    pts = np.asarray(points, dtype=np.float64)
+    bind = np.asarray(skeleton.bind_world, dtype=np.float64)
+    pos = bind[:, :3, 3]
+    parents = np.asarray(skeleton.parents)
+    count = skeleton.joint_count
+    idx = np.asarray(joint_indices)
+    wts = np.asarray(joint_weights, dtype=np.float64)
+    if idx.ndim == 1:
+        idx, wts = idx[:, None], wts[:, None]
+    # Each vertex's strongest kept influence: the vertices of joints no part covers.
+    kept_i, kept_w = keep_strongest(idx, wts, fit_opts.max_influences, renormalize=False)
+    dom, _ = dominant_joints(kept_i, kept_w)
+    order = np.argsort(dom, kind="stable")
+    bounds = np.searchsorted(dom[order], np.arange(count + 1))
+    headed = {f.spec.head for f in fits}
+    owned: set[int] = set()
+    for f in fits:
+        s = f.spec
+        owned |= {s.head, *s.extra_joints, *dominant_chain(parents, s.head, s.tail)}
+        if s.tail in headed:
+            owned.add(s.tail)
+    up = np.zeros(3)
+    up[{"X": 0, "Y": 1, "Z": 2}.get(up_axis, 1)] = 1.0
+    scale = max(float(height), 1e-12)
+    taken = {f.part for f in fits}
+
+    out: list[CapsuleFit] = []
+    issues: list[Issue] = []
+    for fit in fits:
+        spec = fit.spec
+        if fit.member_vertices is None or len(fit.member_vertices) < 2 or _left_alone(spec):
+            out.append(fit)
+            continue
+        members = fit.member_vertices  # one sample per vertex for the geometry
+        if len(members) > 1 and not bool(np.all(members[1:] > members[:-1])):
+            members = np.unique(members)
+        head = pos[spec.head]
+        parent = int(parents[spec.head])
+        parent_dir = None
+        if parent >= 0 and float(np.linalg.norm(pos[parent] - head)) > 1e-6 * scale:
+            parent_dir = _unit(pos[parent] - head)
+        sphere = spec.head == spec.tail and spec.tail_point is None
+        tail = head if sphere else (pos[spec.tail] if spec.tail_point is None
+                                    else np.asarray(spec.tail_point, dtype=np.float64))
+        seg = tail - head
+        seg2 = float(seg @ seg)
+        if sphere or seg2 <= (1e-6 * scale) ** 2:
+            bone_dir = None if parent_dir is None else -parent_dir
+        else:
+            bone_dir = _unit(seg)
+
+        if opts.flat_parts and len(members) >= 2 * opts.min_piece_vertices:
+            part_pts = pts[members]
+            slab = slab_of(part_pts, opts.thickness_percentile)
+            bound = opts.flat_cover * slab.half_thickness
+            # A wing is thin across its bone; members thin *along* the bone are one edge loop
+            # of a low-poly limb (a cross-section), not a flat part.
+            across = bone_dir is None or abs(float(slab.thin @ bone_dir)) < opts.flat_across
+            if (slab.ratio < opts.flat_ratio and across and slab.hollow < opts.flat_hollow
+                    and fit.radius > bound * (1 + 1e-9)):
+                pieces = flat_pieces(part_pts, slab, opts)
+                joint_rot = orthonormal_frame(bind[spec.head])
+                out.extend(_split(fit, pieces, members, pts, joint_rot, fit_opts, taken,
+                                  slab, issues, height))
+                continue
+        if not opts.end_parts:
+            out.append(fit)
+            continue
+        reason = end_reason(spec, skeleton, headed)
+        if reason is None:
+            out.append(fit)
+            continue
+        # An end part also covers the vertices of the bones below it that no part has.
+        extra = [order[bounds[j]:bounds[j + 1]] for j in orphan_joints(spec, skeleton, owned)]
+        extended = np.unique(np.concatenate([members, *extra])) if extra else members
+        out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
+                                opts, reason, issues, scale))
+    return out, issues
+
+
+def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
+                 bind: NDArray[np.float64], bone_dir: NDArray[np.float64] | None,
+                 parent_dir: NDArray[np.float64] | None, up: NDArray[np.float64],
+                 fit_opts: FitOptions, opts: ShapeOptions, reason: EndReason,
+                 issues: list[Issue], scale: float) -> CapsuleFit:
+    """An end part's capsule along its vertices, tip and radius iterated to agree."""
+    spec = fit.spec
+    part_pts = pts[members]
+    joint_rot = orthonormal_frame(bind[spec.head])
+    axis = end_axis(part_pts, bind[spec.head, :3, 3], bone_dir, parent_dir, up,
+                    opts.elongated_ratio, opts.tip_percentile, opts.width_percentile)
+    radius = fit.radius
+    shaped = fit
+    for _ in range(max(opts.iterations, 1)):
+        start, end = end_segment(part_pts, axis, radius, opts.tip_percentile)
+        new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
+        shaped = _capsule(new_spec, members, start, end, None, pts, joint_rot, fit_opts, fit)
+        if shaped.radius > axis.half_width > 0:  # stays inside across too (a foot's sole)
+            shaped = _capsule(new_spec, members, start, end, axis.half_width, pts, joint_rot,
+                              fit_opts, fit)
+        settled = abs(shaped.radius - radius) <= 1e-3 * max(radius, 1e-12)
+        radius = shaped.radius
+        if settled:
+            break
+    issues.append(issue("FIT_END_PART", f"part {spec.name}", part=spec.name, why=reason,
+                        length=f"{shaped.spine_length / scale:.3f}",
+                        before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
+                        added=len(members) - fit.vertex_count))
+    return shaped
+
+
+def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
+           pts: NDArray[np.float64], joint_rot: NDArray[np.float64], fit_opts: FitOptions,
+           taken: set[str], slab: Slab, issues: list[Issue], height: float) -> list[CapsuleFit]:
+    """The capsules of a flat part (its name on the first, ``<part>_2`` ... on the others)."""
+    spec = fit.spec
+    names = []
+    for n in range(len(pieces)):
+        name = spec.name if n == 0 else f"{spec.name}_{n + 1}"
+        k = n + 1
+        while n > 0 and name in taken:  # a profile part already has that name
+            k += 1
+            name = f"{spec.name}_{k}"
+        taken.add(name)
+        names.append(name)
+    out = []
+    for name, piece in zip(names, pieces, strict=True):
+        piece_spec = replace(spec, name=name, head_point=_tuple(piece.start),
+                             tail_point=_tuple(piece.end),
+                             split_of=spec.name if len(pieces) > 1 else None)
+        out.append(_capsule(piece_spec, members[piece.members], piece.start, piece.end,
+                            piece.radius, pts, joint_rot, fit_opts, fit))
+    scale = max(height, 1e-12)
+    args = {"part": spec.name, "thickness": f"{2 * slab.half_thickness / scale:.3f}",
+            "ratio": f"{slab.ratio:.2f}", "before": f"{fit.radius / scale:.3f}",
+            "radius": f"{pieces[0].radius / scale:.3f}"}
+    if len(pieces) > 1:
+        issues.append(issue("FIT_FLAT_PART_SPLIT", f"part {spec.name}", count=len(pieces),
+                            parts=", ".join(names), **args))
+    else:
+        issues.append(issue("FIT_FLAT_PART", f"part {spec.name}", **args))
+    return out
+
+
+def shape_rig_fits(rig: Rig, fits: Sequence[CapsuleFit], fitting: FitOptions | None = None,
+                   options: ShapeOptions | None = None) -> tuple[list[CapsuleFit], list[Issue]]:
+    """:func:`shape_fits` on a whole rig (every mesh's bind points and fitting influences)."""
+    from worker.core.fitting import rig_influences
+
+    points, idx, wts = rig_influences(rig, fitting=True)
+    return shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(), rig.up_axis, fitting,
+                      options)
