@@ -90,9 +90,12 @@ def test_shrunk_radius_is_flagged(synthetic) -> None:
     by = {p.part: p for p in result.parts}
     arm = by["LeftArm"]
     assert arm.bind.inside_fraction == 0.0
-    # Head-bone vertices at r, capsule at r / 2: they stick out exactly one capsule radius.
+    # The arm's own vertices (segment membership) at r, capsule at r / 2: every one sticks
+    # out exactly one capsule radius, not far enough for QA_OUTSIDE_FAR (4.5 radii).
     assert arm.bind.p50_rel == pytest.approx(1.0, rel=1e-9)
-    assert {"QA_LOW_COVERAGE", "QA_OUTSIDE_FAR", "QA_ASYMMETRIC"} <= set(arm.codes)
+    assert arm.bind.p90_rel == pytest.approx(1.0, rel=1e-9)
+    assert {"QA_LOW_COVERAGE", "QA_ASYMMETRIC"} <= set(arm.codes)
+    assert "QA_OUTSIDE_FAR" not in arm.codes
     assert "QA_CAPSULE_MISSES_PART" not in arm.codes
     assert arm.severity == "warning"
     # The asymmetric pair is blamed on the side with its own findings.
@@ -151,7 +154,10 @@ def test_profile_thresholds_apply(synthetic) -> None:
     assert settings.of("RightArm").inside_fraction_min == 0.9
     assert settings.of("LeftArm").inside_fraction_min == 0.0
     rig = synthetic.rig
-    parts = [p for p in _parts(rig) if p.name in ("LeftArm", "RightArm")]
+    # Seed membership: the forearm's vertices are members too, so only about half of them
+    # are inside (with segment membership every arm vertex is on the capsule).
+    parts = [replace(p, membership="seed") for p in _parts(rig)
+             if p.name in ("LeftArm", "RightArm")]
     _, result = _evaluate(rig, parts, settings)
     flagged = {i.args["part"] for i in result.issues if i.code == "QA_LOW_COVERAGE"}
     assert flagged == {"RightArm"}

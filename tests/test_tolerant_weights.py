@@ -184,7 +184,7 @@ def _hair_offset(rig: Rig) -> int:
 
 def _check_unweighted_fit(result: FitResult) -> None:
     """Fitted; one warning with count 2; the lonely vertices on Head with weight 1, in no
-    part's members (the other hair vertices are the Head part's)."""
+    part's members (the other hair vertices are the HeadTop part's)."""
     assert result.ok, [i.line() for i in result.issues if i.severity == "error"]
     found = [i for i in result.issues if i.code == "SKIN_UNWEIGHTED_VERTICES"]
     assert len(found) == 1 and found[0].args["count"] == 2
@@ -201,7 +201,10 @@ def _check_unweighted_fit(result: FitResult) -> None:
     assert all(not (m & lonely) for m in members.values()), {
         p: sorted(m & lonely) for p, m in members.items() if m & lonely}
     other_hair = set(range(offset, offset + HAIR_VERTICES)) - lonely
-    assert other_hair <= members["Head"]
+    # The hair is above the Head joint: the skull part's (Head -> HeadTop_End), not the
+    # Neck -> Head part's, whose segment it lies beyond.
+    assert other_hair <= members["HeadTop"]
+    assert not other_hair & members["Head"]
 
 
 def _check_lonely_follow_head(result: FitResult) -> None:

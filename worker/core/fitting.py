@@ -9,15 +9,28 @@ The algorithm is the seed tool's, made exact, vectorized and configurable:
 
 1. **Pruning.** Each vertex keeps its K strongest influences (ties: lower joint index),
    renormalized -- :mod:`worker.core.influences`.
-2. **Membership.** ``any`` (the seed): a vertex is a member if one of its kept influences is
-   the head or the tail joint. ``dominant``: its strongest kept influence is the head, or a
-   joint strictly between head and tail on their ancestor chain (never the tail: the tail's
-   own vertices belong to the *next* bone and lie beyond the segment's end). Both honour
-   ``min_weight``.
+2. **Membership** (:data:`Membership`). ``segment`` (the default): the part's own flesh -- a
+   vertex whose strongest kept influence is the head, a joint strictly between head and tail
+   on their ancestor chain or an extra joint, plus the vertices whose strongest influence is
+   the tail *and* that project inside the segment (``0 <= t <= 1`` along head -> tail: the
+   blend zone before the joint, not the next bone). Influences within
+   :data:`SEGMENT_TIE_TOLERANCE` of the strongest count as strongest too, so a vertex on the
+   mirror plane tied between a left and a right bone belongs to both (the lower-index rule
+   would give every such vertex to one side). A part left with fewer than
+   ``FitOptions.min_vertices`` members widens to the vertices whose *kept* influences include
+   those joints (tail vertices still only inside the segment), and a part still empty takes
+   the seed's members; either is reported (``FIT_MEMBERSHIP_FALLBACK``, info). ``seed``
+   (alias ``any``, the seed tool's rule): a vertex is a member if one of its kept influences
+   is the head or the tail joint -- on a limb that takes the whole next bone (a thigh part
+   takes the shin). ``dominant``: its strongest kept influence is the head or a joint strictly
+   between head and tail (never the tail: the tail's own vertices belong to the *next*
+   bone), ties to the lower joint index; a bone that dominates no vertex (a shoulder, a neck)
+   leaves its part empty. All honour ``min_weight``.
 3. **Counting.** A vertex that is influenced by both head and tail is one sample of the
    surface, so by default (``FitOptions.count == "vertex"``) it counts **once**. The seed's
    loop appends a distance per matching kept bone, i.e. twice for such a vertex; that is
-   ``count == "influence"``. The seed's rule over-weights the blend zone at the joints, which
+   ``count == "influence"`` (it applies to ``seed`` membership; the other rules count each
+   member vertex once). The seed's rule over-weights the blend zone at the joints, which
    is exactly where the surface is furthest from a straight segment.
 4. **Radius.** Distances from the member vertices (bind pose, rig space) to the segment
    head -> tail; the radius is a statistic of them (:data:`RadiusMode`).
@@ -61,13 +74,19 @@ from worker.core.influences import concatenate_influences, keep_strongest
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
 
-Membership = Literal["any", "dominant"]
+Membership = Literal["segment", "seed", "any", "dominant"]
+"""``segment`` (default), ``seed`` (the seed tool's rule; ``any`` is the same rule under its
+earlier name), ``dominant``; see the module docstring."""
 RadiusMode = Literal["median", "percentile", "cover", "mean", "max"]
 CountMode = Literal["vertex", "influence"]
 MedianMode = Literal["interpolate", "upper"]
 JointKind = Literal["auto", "spherical", "revolute", "fixed", "none"]
 
-_MEMBERSHIPS = ("any", "dominant")
+_MEMBERSHIPS = ("segment", "seed", "any", "dominant")
+_SEED_RULES = ("seed", "any")
+SEGMENT_TIE_TOLERANCE = 1e-4
+"""``segment`` membership: a kept influence within this of a vertex's strongest one counts as
+strongest too (weights as stored; exporters write mirror-plane ties with float noise)."""
 _RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
 _JOINT_KINDS = ("auto", "spherical", "revolute", "fixed", "none")
 
@@ -83,11 +102,16 @@ class PartSpec:
     head, tail : int
         Skeleton joint indices; the segment runs from ``head``'s bind position to ``tail``'s.
         ``head == tail`` is allowed (a sphere around one joint).
-    membership : {"any", "dominant"}
-        ``any`` (the seed's rule): vertices whose kept influences include head or tail.
-        ``dominant``: vertices whose strongest kept influence is the head, or a joint strictly
-        between head and tail on their ancestor chain (not the tail itself: its vertices are
-        the next bone's). Ties between equal strongest weights go to the lower joint index.
+    membership : {"segment", "seed", "any", "dominant"}
+        ``segment`` (default): vertices whose strongest kept influence (or one within
+        :data:`SEGMENT_TIE_TOLERANCE` of it) is the head, a joint strictly between head and
+        tail on their ancestor chain or an extra joint, plus the tail's such vertices that
+        project inside the segment; fewer than ``FitOptions.min_vertices`` widens to kept
+        influences, none at all falls back to ``seed`` (``FIT_MEMBERSHIP_FALLBACK``).
+        ``seed`` / ``any`` (the seed's rule): vertices whose kept influences include head or
+        tail. ``dominant``: vertices whose strongest kept influence is the head, or a joint
+        strictly between head and tail on their ancestor chain (not the tail itself: its
+        vertices are the next bone's); ties go to the lower joint index.
     min_weight : float
         A kept influence counts for membership only if its (renormalized) weight is at least
         this. Zero weights never count.
@@ -106,8 +130,8 @@ class PartSpec:
     extra_joints : tuple of int
         More member joints, for a part that covers several bones (bones merged into it,
         fingers into the hand): with ``any``, a vertex whose kept influences include one of
-        them is a member too; with ``dominant``, a vertex whose strongest kept influence is one
-        of them. A vertex is counted once however many of the part's joints it has.
+        them is a member too; with ``dominant`` and ``segment``, a vertex whose strongest kept
+        influence is one of them. A vertex is counted once however many of the part's joints it has.
     tail_point : (3,) float or None
         Rig-space bind position of the segment's end, replacing ``tail``'s (a virtual tip for
         an end bone, estimated from its vertices). ``tail`` still names a joint (the head, for
@@ -131,7 +155,7 @@ class PartSpec:
     name: str
     head: int
     tail: int
-    membership: Membership = "any"
+    membership: Membership = "segment"
     min_weight: float = 0.0
     radius_mode: RadiusMode = "median"
     percentile: float = 50.0
@@ -159,7 +183,8 @@ class FitOptions:
     max_influences: int = 4
     """K: each vertex keeps its K strongest influences (the seed keeps 4)."""
     min_vertices: int = 8
-    """Fewer member vertices than this gives ``FIT_TOO_FEW_VERTICES`` (a warning)."""
+    """Fewer member vertices than this gives ``FIT_TOO_FEW_VERTICES`` (a warning); a
+    ``segment`` part with fewer widens first (``FIT_MEMBERSHIP_FALLBACK``)."""
     count: CountMode = "vertex"
     """``vertex``: a member vertex is one distance sample, even when both head and tail
     influence it. ``influence``: one sample per matching kept influence (the seed's loop)."""
@@ -578,7 +603,7 @@ def _check_spec(spec: PartSpec, joint_count: int) -> str:
 
 def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
                  ) -> tuple[list[NDArray[np.int64]], int]:
-    """Sample vertices of an ``any`` part (as chunks) and the number of distinct vertices."""
+    """Sample vertices of a ``seed`` part (as chunks) and the number of distinct vertices."""
     if spec.extra_joints:
         chunks = [pairs.vertices(j, spec.min_weight) for j in spec.member_joints]
         union = np.unique(np.concatenate(chunks))
@@ -597,6 +622,45 @@ def _members_any(spec: PartSpec, pairs: _Grouped, count: CountMode
         tail_only = tv
     distinct = len(hv) + len(tail_only)
     return [hv, tv if count == "influence" else tail_only], distinct
+
+
+def _members_segment(spec: PartSpec, grouped: _Grouped, parents: NDArray[np.integer],
+                     points: NDArray[np.float64], start: NDArray[np.float64],
+                     end: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Member vertices of a ``segment`` part, ascending and distinct.
+
+    ``grouped`` holds, per joint, the vertices on which it is (within the tie tolerance) the
+    strongest kept influence -- or, for the widened fallback, any kept influence. The head,
+    the joints between head and tail and the extra joints contribute all their vertices; the
+    tail only those that project inside the segment ``start -> end``.
+    """
+    chunks = [grouped.vertices(j, spec.min_weight) for j in _dominant_joints_of(spec, parents)]
+    axis = end - start
+    length2 = float(axis @ axis)
+    if spec.tail != spec.head and spec.tail not in spec.extra_joints and length2 > 0:
+        tail = grouped.vertices(spec.tail, spec.min_weight)
+        if len(tail):
+            # t = (p - start) . axis / |axis|^2; inside when 0 <= t <= 1 (scaled by |axis|^2).
+            s = (np.take(points, tail, axis=0) - start) @ axis
+            chunks.append(tail[(s >= 0.0) & (s <= length2)])
+    chunks = [c for c in chunks if len(c)]
+    if not chunks:
+        return np.zeros(0, dtype=np.int64)
+    if len(chunks) == 1:
+        return chunks[0]
+    # A tied vertex is in the slices of several of the part's joints: count it once.
+    return np.unique(np.concatenate(chunks))
+
+
+def _segment_joints_of(spec: PartSpec, parents: NDArray[np.integer]) -> set[int]:
+    return {*_dominant_joints_of(spec, parents), spec.tail}
+
+
+def _strongest_within_tolerance(kept_w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``kept_w`` (n, k) with every weight below the row's strongest (less the relative tie
+    tolerance) set to 0: the items ``segment`` membership counts as a vertex's strongest."""
+    best = kept_w.max(axis=1, initial=0.0)
+    return np.where(kept_w >= (best * (1.0 - SEGMENT_TIE_TOLERANCE))[:, None], kept_w, 0.0)
 
 
 def _members_dominant(spec: PartSpec, dominant: _Grouped, parents: NDArray[np.integer]
@@ -639,7 +703,8 @@ def fit_parts(
     issues : list of Issue
         The errors of the parts that got no capsule (``FIT_NO_VERTICES``,
         ``FIT_RADIUS_NOT_POSITIVE``, ``FIT_BAD_PART``), pointer ``part <name>``. Warnings about
-        a fitted part (``FIT_TOO_FEW_VERTICES``, ``FIT_DEGENERATE_SEGMENT``) are only in its
+        a fitted part (``FIT_TOO_FEW_VERTICES``, ``FIT_DEGENERATE_SEGMENT``, and the info
+        ``FIT_MEMBERSHIP_FALLBACK``) are only in its
         :attr:`CapsuleFit.issues`, so ``issues + [i for f in fits for i in f.issues]`` lists
         every finding exactly once.
     """
@@ -677,23 +742,59 @@ def fit_parts(
     renormalize = any(s.min_weight > 0 for s in valid)
     kept_i, kept_w = keep_strongest(idx_in, wts_in, opts.max_influences, renormalize)
     k_eff = kept_i.shape[1]
-    any_joints = {j for s in valid if s.membership == "any" for j in s.member_joints}
+    any_joints = {j for s in valid if s.membership in _SEED_RULES for j in s.member_joints}
     dom_joints = {j for s in valid if s.membership == "dominant"
                   for j in _dominant_joints_of(s, parents)}
-    pairs = (_group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), any_joints, joint_count,
-                             k_eff, keep_items=renormalize) if any_joints else None)
+    seg_joints = {j for s in valid if s.membership == "segment"
+                  for j in _segment_joints_of(s, parents)}
     dominant = None
     if dom_joints:
         dj, dw = dominant_joints(kept_i, kept_w)
         dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1, keep_items=renormalize)
+    strongest = None
+    if seg_joints:
+        strongest = _group_by_joint(kept_i.reshape(-1),
+                                    _strongest_within_tolerance(kept_w).reshape(-1), seg_joints,
+                                    joint_count, k_eff, keep_items=renormalize)
+
+    # Segment members first: the parts that must widen to kept influences decide which
+    # joints the kept-influence grouping needs (usually only the seed parts').
+    own: dict[int, NDArray[np.int64]] = {}
+    short: list[int] = []
+    for n, spec in enumerate(valid):
+        if spec.membership == "segment":
+            assert strongest is not None
+            start, end = _segment_ends(spec, bind)
+            own[n] = _members_segment(spec, strongest, parents, pts, start, end)
+            if len(own[n]) < max(opts.min_vertices, 1):
+                short.append(n)
+    kept_joints = any_joints | {j for n in short for j in _segment_joints_of(valid[n], parents)}
+    pairs = (_group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), kept_joints, joint_count,
+                             k_eff, keep_items=renormalize) if kept_joints else None)
+    fallbacks: dict[int, Issue] = {}
+    for n in short:
+        assert pairs is not None
+        spec, found = valid[n], len(own[n])
+        start, end = _segment_ends(spec, bind)
+        wide, rule = _members_segment(spec, pairs, parents, pts, start, end), "kept-influence"
+        if len(wide) == 0:
+            seed_members, _ = _members_any(spec, pairs, "vertex")
+            wide, rule = seed_members[0], "seed"
+        if len(wide) > found:
+            own[n] = wide
+            fallbacks[n] = issue("FIT_MEMBERSHIP_FALLBACK", f"part {spec.name}", part=spec.name,
+                                 count=found, minimum=opts.min_vertices, rule=rule,
+                                 members=len(wide))
 
     heads = sorted({s.head for s in valid})
     rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
 
     plans: list[_Plan] = []
-    for spec in valid:
+    for n, spec in enumerate(valid):
         pointer = f"part {spec.name}"
-        if spec.membership == "any":
+        if spec.membership == "segment":
+            members, distinct = [own[n]], len(own[n])
+        elif spec.membership in _SEED_RULES:
             assert pairs is not None
             members, distinct = _members_any(spec, pairs, opts.count)
         else:
@@ -703,7 +804,10 @@ def fit_parts(
         if sum(len(m) for m in members) == 0:
             issues.append(issue("FIT_NO_VERTICES", pointer, part=spec.name))
             continue
-        plans.append(_plan(spec, members, distinct, bind, extent))
+        plan = _plan(spec, members, distinct, bind, extent)
+        if n in fallbacks:
+            plan.issues.append(fallbacks[n])
+        plans.append(plan)
 
     fits: list[CapsuleFit] = []
     for plan in plans:
@@ -740,12 +844,19 @@ class _Plan:
         return sum(len(m) for m in self.members)
 
 
-def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
-          bind: NDArray[np.float64], extent: float) -> _Plan:
+def _segment_ends(spec: PartSpec, bind: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Bind positions of the segment's start (head or head_point) and end (tail or tail_point)."""
     start = (bind[spec.head, :3, 3] if spec.head_point is None
              else np.asarray(spec.head_point, dtype=np.float64))
     end = (bind[spec.tail, :3, 3] if spec.tail_point is None
            else np.asarray(spec.tail_point, dtype=np.float64))
+    return start, end
+
+
+def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
+          bind: NDArray[np.float64], extent: float) -> _Plan:
+    start, end = _segment_ends(spec, bind)
     length = float(np.linalg.norm(end - start))
     part_issues: list[Issue] = []
     sphere = spec.head == spec.tail and spec.tail_point is None and spec.head_point is None
