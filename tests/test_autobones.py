@@ -9,9 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import shared_rig, shared_rig_names
+from creatures import make_quadruped, make_robot, make_spider
 
-from worker.core.autobones import AutoOptions, auto_parts, auto_parts_for_rig, part_name
-from worker.core.fitting import PartSpec, fit_parts, fit_rig
+from worker.core.autobones import (
+    AutoOptions,
+    AutoResult,
+    auto_parts,
+    auto_parts_for_rig,
+    part_name,
+)
+from worker.core.fitting import CapsuleFit, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, build_skeleton
 from worker.core.synthetic import make_humanoid
 from worker.pipeline import FitRequest, fit_asset, load_normalized
@@ -23,7 +30,7 @@ def humanoid() -> Rig:
     return make_humanoid().rig
 
 
-def by_name(result) -> dict[str, PartSpec]:
+def by_name(result: AutoResult) -> dict[str, PartSpec]:
     return {p.name: p for p in result.parts}
 
 
@@ -140,12 +147,21 @@ def test_auto_bones_on_every_shared_rig(name: str) -> None:
                                                                   "FIT_AUTO_SKIPPED")}
     assert explained == {rig.skeleton.names[d.joint] for d in result.decisions
                          if d.action != "part"}
+    # Mirrored bones get the same decision (the Stegosaurus's FrontLeg.L / .R once did not).
+    from worker.core.autobones import mirror_joints
+
+    mirror = mirror_joints(rig.skeleton, rig.up_axis, rig.height())
+    action = {d.joint: d.action for d in result.decisions}
+    for j, k in enumerate(mirror):
+        if k >= 0:
+            assert action[j] == action[int(k)], (rig.skeleton.names[j], rig.skeleton.names[k])
 
 
 EXPECTED_COUNTS = {  # measured; a change here is a change of behaviour to look at
     "Fox.glb": 20, "mixamo_ybot.fbx": 20, "mixamo_Michelle.glb": 19,
     "ufbx_maya_kenney_character_7700_binary.fbx": 18,
-    "quaternius_Stegosaurus.fbx": 26, "quad_skin.glb": 1, "CesiumMan.glb": 19,
+    "quaternius_Stegosaurus.fbx": 27,  # 26 before FrontLeg.R followed FrontLeg.L
+    "quad_skin.glb": 1, "CesiumMan.glb": 19,
 }
 
 
@@ -221,3 +237,186 @@ def test_auto_parts_without_any_weight_on_a_root() -> None:
     assert [p.name for p in result.parts] == ["r0"]
     assert set(result.parts[0].extra_joints) == {2}
     assert {d.action for d in result.decisions} == {"part", "merged", "skipped"}
+
+
+# --------------------------------------------------------------------------------------------
+# Creatures: root chains, mirrored chains, digits by shape (tests/creatures.py)
+# --------------------------------------------------------------------------------------------
+
+
+def _owners(result: AutoResult) -> dict[str, str]:
+    """Bone name -> the part whose capsule covers its vertices ("" for skipped bones)."""
+    names = result.skeleton.names
+    return {names[d.joint]: d.part for d in result.decisions}
+
+
+def _capsule_bottom(fit: CapsuleFit) -> float:
+    """Lowest Y of a fitted capsule (rig space, Y up)."""
+    centre, axis = fit.bind_transform[:3, 3], fit.bind_transform[:3, 2]
+    ends = (centre + axis * fit.spine_length / 2, centre - axis * fit.spine_length / 2)
+    return min(float(e[1]) for e in ends) - fit.radius
+
+
+def _assert_mirrored(result: AutoResult, mirrors: dict[str, str]) -> None:
+    """The same decision for a bone and its mirror, and their parts mirror each other."""
+    names = result.skeleton.names
+    decision = {names[d.joint]: d for d in result.decisions}
+    heads = {p.name: names[p.head] for p in result.parts}
+    for bone, other in mirrors.items():
+        a, b = decision[bone], decision[other]
+        assert a.action == b.action, (bone, a, other, b)
+        if a.part:
+            assert mirrors.get(heads[a.part], heads[a.part]) == heads[b.part], (bone, a, b)
+
+
+@pytest.mark.parametrize("leg_roots", ["separate", "under_root", "body"])
+@pytest.mark.parametrize("sided_names", [True, False])
+def test_spider_leg_chains_get_their_own_mirrored_parts(leg_roots: str, sided_names: bool) -> None:
+    spider = make_spider(leg_roots, sided_names=sided_names)
+    rig = spider.rig
+    result = auto_parts_for_rig(rig)
+    owners = _owners(result)
+    heads = {p.name: rig.skeleton.names[p.head] for p in result.parts}
+    assert len(spider.chains) == 8
+    for chain, bones in spider.chains.items():
+        own = {heads[p] for p in {owners[b] for b in bones}}
+        # Below the coxa every leg bone is covered by a part of its own leg; a coxa that is a
+        # root (or under a non-deforming root) goes to its leg too, not to the body.
+        covered = bones if leg_roots != "body" else bones[1:]
+        assert all(heads[owners[b]] in bones for b in covered), (chain, owners)
+        assert len(own & set(bones)) >= 3, chain
+    _assert_mirrored(result, spider.mirrors)
+    assert {heads[p.name] for p in result.parts} >= {"Body", "Abdomen"}
+    fits, issues = fit_rig(rig, result.parts)
+    assert not issues and len(fits) == len(result.parts)
+    points = rig.bind_points()
+    largest = float(np.ptp(points, axis=0).max())
+    height = rig.height()
+    ground = float(points[:, 1].min())
+    for fit in fits:
+        assert fit.radius <= largest / 4, fit.part
+        assert _capsule_bottom(fit) >= ground - 0.03 * height, fit.part
+    # The body keeps a body-sized radius: no leg vertices were merged into it.
+    body = next(f for f in fits if heads[f.part] == "Body")
+    assert body.radius < 0.3
+
+
+def test_spider_mirrors_found_from_the_geometry() -> None:
+    from worker.core.autobones import mirror_joints
+
+    for sided in (True, False):
+        spider = make_spider("under_root", sided_names=sided)
+        skeleton = spider.rig.skeleton
+        names = skeleton.names
+        mirror = mirror_joints(skeleton, "Y", spider.rig.height())
+        for bone, other in spider.mirrors.items():
+            assert names[mirror[names.index(bone)]] == other
+        for centre in ("Armature", "Body", "Abdomen"):
+            assert mirror[names.index(centre)] == names.index(centre)
+
+
+def test_mirror_names_with_serial_numbers() -> None:
+    """Fox-style names: the side is in the name but the serial numbers differ (and the
+    geometry alone, 5 % of the height off, would not pair the lower legs)."""
+    from worker.core.autobones import mirror_joints
+
+    names = ["b_Root_00", "b_Hip_01", "b_LeftLeg01_015", "b_LeftLeg02_016", "b_RightLeg01_019",
+             "b_RightLeg02_020"]
+    parents = [-1, 0, 1, 2, 1, 4]
+    positions = [(0, 0, 0), (0, 1, 0), (0.2, 1, 0), (0.2, 0.5, 0), (-0.21, 1, 0), (-0.2, 0.5, 0.1)]
+    bind = np.tile(np.eye(4), (len(names), 1, 1))
+    bind[:, :3, 3] = positions
+    skeleton, _, _ = build_skeleton(names, parents, bind, bind)
+    mirror = mirror_joints(skeleton, "Y", 1.0)
+    got = {skeleton.names[j]: skeleton.names[m] for j, m in enumerate(mirror)}
+    assert got["b_LeftLeg01_015"] == "b_RightLeg01_019"
+    assert got["b_RightLeg02_020"] == "b_LeftLeg02_016"
+    assert got["b_Hip_01"] == "b_Hip_01"
+    # Without the side in the names, the geometry pairs the upper legs only.
+    plain = replace(skeleton, names=[n.replace("Left", "A").replace("Right", "B")
+                                     for n in skeleton.names])
+    mirror = mirror_joints(plain, "Y", 1.0)
+    got = {plain.names[j]: (plain.names[m] if m >= 0 else None) for j, m in enumerate(mirror)}
+    assert got["b_ALeg01_015"] == "b_BLeg01_019" and got["b_ALeg02_016"] is None
+
+
+def test_mirrored_pair_is_decided_together() -> None:
+    """The right claws are 15 % smaller, below the size threshold on their own: they keep a
+    part because the left ones do (and an exactly mirrored spider gives the same parts)."""
+    spider = make_spider(right_claw_scale=0.85)
+    result = auto_parts_for_rig(spider.rig)
+    names = result.skeleton.names
+    decision = {names[d.joint]: d for d in result.decisions}
+    assert decision["Leg1_R_Pretarsus"].action == decision["Leg1_L_Pretarsus"].action == "part"
+    exact = auto_parts_for_rig(make_spider(right_claw_scale=1.0).rig)
+    assert [p.name for p in exact.parts] == [p.name for p in result.parts]
+    # Both smaller than the threshold: both merge.
+    tiny = make_spider(right_claw_scale=0.85)
+    merged = auto_parts_for_rig(tiny.rig, AutoOptions(min_bone_size=0.04))
+    decision = {names[d.joint]: d for d in merged.decisions}
+    assert decision["Leg1_R_Pretarsus"].action == decision["Leg1_L_Pretarsus"].action == "merged"
+
+
+def test_robot_fingers_merge_into_the_hands() -> None:
+    robot = make_robot()
+    rig = robot.rig
+    result = auto_parts_for_rig(rig)
+    names = rig.skeleton.names
+    owners = _owners(result)
+    decision = {names[d.joint]: d for d in result.decisions}
+    heads = {p.name: names[p.head] for p in result.parts}
+    for hand, fingers in robot.digits.items():
+        on_hand = {owners[b] for b in [hand, *fingers]}
+        assert len(on_hand) <= 2, (hand, on_hand)
+        assert heads[owners[hand]] == hand
+        for finger in fingers:
+            assert decision[finger].action == "merged", finger
+            assert decision[finger].reason.startswith("digit"), decision[finger]
+    _assert_mirrored(result, robot.mirrors)
+    assert len(result.parts) == 19  # pelvis, torso, chest, neck, head; 2 x (4 arm + 3 leg)
+    fits, issues = fit_rig(rig, result.parts)
+    assert not issues
+    hand_fit = next(f for f in fits if heads[f.part] == "HandL")
+    assert hand_fit.radius < 0.08  # the palm and fingers' size, not the arm's
+    # Merging digits is an option: off, the fingers are parts of their own.
+    kept = auto_parts_for_rig(rig, AutoOptions(merge_digits=False))
+    kept_heads = {names[p.head] for p in kept.parts}
+    assert {f"HandL_0{f}_01" for f in range(1, 6)} <= kept_heads
+    assert len(kept.parts) > len(result.parts) + 8
+
+
+def test_digit_shape_spares_limbs_and_tails() -> None:
+    """Legs under a spider's body, a humanoid's arms and neck, a tail: not digits."""
+    for rig in (make_spider("body").rig, make_humanoid().rig, make_quadruped().rig):
+        result = auto_parts_for_rig(rig)
+        assert not [d for d in result.decisions if d.reason.startswith("digit")], rig.source_path
+    quadruped = make_quadruped()
+    result = auto_parts_for_rig(quadruped.rig)
+    heads = {quadruped.rig.skeleton.names[p.head] for p in result.parts}
+    assert {"Tail1", "Tail4", "Head", "FrontPaw.L", "FrontPaw.R", "BackPaw.L"} <= heads
+    _assert_mirrored(result, quadruped.mirrors)
+
+
+def test_small_root_chain_merges_into_the_nearest_part() -> None:
+    """A small prop bone that is a root of its own goes to the part its vertices touch, not
+    to the largest root part."""
+    robot = make_robot()
+    rig = robot.rig
+    skeleton = rig.skeleton
+    names = [*skeleton.names, "Badge"]
+    parents = [*skeleton.parents.tolist(), -1]
+    bind = np.concatenate([skeleton.bind_world, np.eye(4)[None]])
+    bind[-1, :3, 3] = (0.0, 0.52, 0.07)  # on the front of the right shin... in front of ShinR
+    bind[-1, 0, 3] = -0.1
+    new_skeleton, _, _ = build_skeleton(names, parents, bind, bind)
+    mesh = rig.meshes[0]
+    badge = np.array([[-0.1 + dx, 0.52 + dy, 0.065] for dx in (-0.01, 0.01) for dy in
+                      (-0.02, -0.01, 0.0, 0.01, 0.02)])
+    points = np.concatenate([mesh.points, badge])
+    joint = new_skeleton.names.index("Badge")
+    idx = np.concatenate([mesh.joint_indices, np.full((len(badge), 2), joint)])
+    wts = np.concatenate([mesh.joint_weights, np.tile([1.0, 0.0], (len(badge), 1))])
+    result = auto_parts(new_skeleton, points, idx, wts, rig.height())
+    decision = next(d for d in result.decisions if d.joint == joint)
+    assert decision.action == "merged" and decision.part == "ShinR", decision
+    assert "nearest part" in decision.reason

@@ -2,27 +2,47 @@
 
 In the manner of Unreal's physics-asset generator (``FPhysAssetCreateParams``: dominant-weight
 vertex assignment, small bones merged into their parent, child bones' vertices included), made
-unit-aware and explained bone by bone:
+unit-aware, mirror-consistent and explained bone by bone:
 
 1. **Assignment.** Each vertex goes to its strongest kept influence (the fitter's K-strongest
    pruning, ties to the lower joint index): the bone's *own* vertices.
 2. **Skipping.** A bone that no vertex has any weight on deforms nothing: end bones
    (``*_end``, ``*_Nub``), IK / control / pole / roll helpers and plain leaves are skipped
    (reason by name).
-3. **Merging**, leaves first: a deforming bone is merged into its nearest deforming ancestor
-   when it is a twist / roll bone, a finger or toe (``merge_digits``), owns no vertex, owns
-   fewer than ``min_vertices``, or is *small*: the half-diagonal of its vertices' box in its
-   bind frame (its merged children's vertices included) is below ``min_bone_size`` times the
-   rig's height (and below ``min_bone_size_m`` metres, when set). A merged bone's vertices
-   count for the part it was merged into (:attr:`PartSpec.extra_joints`). A small root that
-   has no ancestor to merge into is merged into the largest root part.
-4. **Segments.** A part's head is its bone; its tail is its *main* child part: among the child
+3. **Mirrors.** Every joint gets its mirror joint (itself for a joint on the plane of symmetry)
+   where one exists: by name (:func:`worker.core.qa.mirror_name`, also with a trailing
+   serial number dropped: ``b_LeftFoot01_017`` / ``b_RightFoot01_021``), else by geometry
+   (the joint's bind position reflected in the skeleton's plane of symmetry lands on a child
+   of its parent's mirror). Mirrored joints are decided together, so both sides of a
+   character get the same parts.
+4. **Digits.** Fingers and toes are found by name (``finger``, ``thumb``, ``toe``, ...) and by
+   shape: three or more unbranched chains of at most four bones under one bone, each reaching
+   less than ``digit_reach`` times the length of the limb that bone ends (the path from the
+   skeleton's root to it): the fingers of ``HandL_01_01`` ... ``HandL_05_03``.
+5. **Merging**, leaves first: a deforming bone is merged into its nearest deforming ancestor
+   when it is a twist / roll bone, a digit (``merge_digits``), owns no vertex, owns fewer than
+   ``min_vertices``, or is *small*: the half-diagonal of its vertices' box in its bind frame
+   (its merged children's vertices included) is below ``min_bone_size`` times the rig's height
+   (and below ``min_bone_size_m`` metres, when set). A mirrored pair merges only when both
+   sides would: where one side is significant, both keep a part. A merged bone's vertices
+   count for the part it was merged into (:attr:`PartSpec.extra_joints`).
+6. **Root chains.** A deforming bone with no deforming ancestor heads a *root chain* (a
+   spider's leg whose coxa is a root bone, or a child of a non-deforming root). When a rig has
+   several, a small root bone merges into its chain's main child part (the coxa into the
+   femur), so each significant chain keeps its own parts; a root chain that is small as a
+   whole merges into the part nearest to its vertices (its mirror into that part's mirror).
+   A rig's only root part stays, whatever its size.
+7. **Segments.** A part's head is its bone; its tail is its *main* child part: among the child
    parts that are not one of a mirrored pair (left/right legs, arms), the one heading the most
    vertices -- the spine rather than a leg, the neck rather than a shoulder. A part with no
    such child (head, hand, foot, tail tip) is an *end* part: its tail is a virtual point
    (:attr:`PartSpec.tail_point`) along the principal axis of its vertices (or the bone's own
    direction when they are not elongated), at the far extent of its vertices less their
    median distance to that axis, so the capsule's cap ends where the vertices end.
+
+A profile that names finger bones fits them as parts of their own: merging is auto-bones' way
+of generating parts, not a rule of the fitter (``AutoOptions(merge_digits=False)`` keeps them
+here too).
 
 Everything is pure numpy; the caller turns :attr:`AutoResult.decisions` into report issues
 (:meth:`AutoResult.issues`).
@@ -31,6 +51,7 @@ Everything is pure numpy; the caller turns :attr:`AutoResult.decisions` into rep
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -39,6 +60,7 @@ from numpy.typing import NDArray
 
 from worker.core.fitting import Membership, PartSpec, dominant_joints, orthonormal_frame
 from worker.core.influences import keep_strongest
+from worker.core.qa import mirror_name
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
 
@@ -51,6 +73,7 @@ _TWIST = re.compile(r"(?i)twist|roll")
 _DIGIT_STRONG = re.compile(r"(?i)finger|thumb|toe|pinky|digit|phalan|claw")
 _DIGIT_WEAK = re.compile(r"(?i)index|middle|ring|little")
 _SEPARATORS = re.compile(r"[:/|]")
+_SERIAL = re.compile(r"[_.]?\d+$")
 
 
 @dataclass(frozen=True)
@@ -64,7 +87,10 @@ class AutoOptions:
     min_vertices: int = 8
     """Bones owning fewer vertices than this merge into their parent."""
     merge_digits: bool = True
-    """Merge fingers and toes into the hand / foot whatever their size."""
+    """Merge fingers and toes (by name or by shape) into the hand / foot whatever their size."""
+    digit_reach: float = 0.35
+    """A chain is a digit by shape when it reaches less than this fraction of the length of
+    the limb it hangs from (the bone path from the skeleton's root)."""
     max_influences: int = 4
     """K strongest influences kept per vertex (as the fitter's ``FitOptions.max_influences``)."""
     membership: Membership = "dominant"
@@ -158,6 +184,176 @@ def _is_digit(j: int, names: list[str], parents: NDArray[np.integer],
     return a >= 0 and len(children[a]) >= 3
 
 
+def _name_mirrors(names: list[str]) -> dict[int, int]:
+    """Joint -> the joint its name mirrors (``LeftArm`` / ``RightArm``; with a trailing serial
+    number dropped when that makes the match unique: ``b_LeftHand_011`` / ``b_RightHand_08``)."""
+    index = {n: j for j, n in enumerate(names)}
+    stems: dict[str, list[int]] = {}
+    for j, n in enumerate(names):
+        stems.setdefault(_SERIAL.sub("", n), []).append(j)
+    out: dict[int, int] = {}
+    for j, n in enumerate(names):
+        other = mirror_name(n)
+        if other is not None and other != n and other in index:
+            out[j] = index[other]
+            continue
+        stem = _SERIAL.sub("", n)
+        other_stem = mirror_name(stem)
+        if (other_stem is not None and other_stem != stem and len(stems[stem]) == 1
+                and len(stems.get(other_stem, ())) == 1):
+            out[j] = stems[other_stem][0]
+    return out
+
+
+def _reflect(points: NDArray[np.float64], normal: NDArray[np.float64], centre: float
+             ) -> NDArray[np.float64]:
+    """``points`` (..., 3) reflected in the plane ``x . normal == centre``."""
+    return points - 2 * ((points @ normal) - centre)[..., None] * normal
+
+
+def mirror_joints(skeleton: Skeleton, up_axis: str = "Y", scale: float = 1.0) -> NDArray[np.int64]:
+    """Each joint's mirror joint: ``m[j] == j`` on the plane of symmetry, ``-1`` for none.
+
+    Pairs are mutual and consistent with the hierarchy: the mirror of a joint's parent is the
+    parent of its mirror (roots pair with roots). Names decide first (see :func:`_name_mirrors`),
+    then, for joints without a name pair the hierarchy accepts, geometry: the bind position
+    reflected in the plane of symmetry must land within ``max(2 % of scale, 15 % of the
+    bone's length)`` of a child of the parent's mirror. The
+    plane's normal comes from the name pairs when there are any (the plane through their
+    midpoints), else it is the horizontal rig axis that pairs the most joints (the plane through
+    the joints' median).
+
+    Parameters
+    ----------
+    skeleton : Skeleton
+    up_axis : {"X", "Y", "Z"}
+    scale : float
+        The rig's size (height), rig units: the geometric tolerance is relative to it.
+
+    Returns
+    -------
+    (j,) int64
+    """
+    count = skeleton.joint_count
+    names = skeleton.names
+    parents = np.asarray(skeleton.parents)
+    pos = np.asarray(skeleton.bind_world, dtype=np.float64)[:, :3, 3]
+    children = skeleton.children()
+    roots = [j for j in range(count) if parents[j] < 0]
+    by_name = _name_mirrors(names)
+    up = {"X": 0, "Y": 1, "Z": 2}.get(up_axis, 1)
+    pairs = [(a, b) for a, b in by_name.items()
+             if float(np.linalg.norm(pos[a] - pos[b])) > 1e-6 * scale]
+    midpoints = None
+    if pairs:
+        offsets = np.array([pos[a] - pos[b] for a, b in pairs])
+        _, vectors = np.linalg.eigh(offsets.T @ offsets)
+        normals = [vectors[:, 2]]
+        midpoints = np.array([(pos[a] + pos[b]) / 2 for a, b in pairs])
+    else:
+        normals = [np.eye(3)[axis] for axis in range(3) if axis != up]
+
+    def pair_up(normal: NDArray[np.float64]) -> NDArray[np.int64]:
+        # The plane through the name pairs' midpoints, else through the joints' median (an
+        # extra bone on one side moves a median less than a mean).
+        if midpoints is not None:
+            centre = float(np.median(midpoints @ normal))
+        else:
+            centre = float(np.median(pos @ normal)) if count else 0.0
+        mirrored = _reflect(pos, normal, centre)
+        m = np.full(count, -1, dtype=np.int64)
+        for j in range(count):  # parents first: a parent's mirror is known before its children
+            if m[j] >= 0:
+                continue
+            p = int(parents[j])
+            if p >= 0 and m[p] < 0:
+                continue
+            pool = roots if p < 0 else children[int(m[p])]
+            free = [k for k in pool if m[k] < 0]
+            named = by_name.get(j, -1)
+            if named in free and by_name.get(named) == j:
+                m[j], m[named] = named, j
+                continue
+            if not free:  # a name pair the hierarchy refuses falls back to the geometry
+                continue
+            dist = np.linalg.norm(pos[free] - mirrored[j], axis=1)
+            k = free[int(np.argmin(dist))]
+            bone = float(np.linalg.norm(pos[j] - pos[p])) if p >= 0 else 0.0
+            if float(dist.min()) > max(0.02 * scale, 0.15 * bone):
+                continue
+            # Mutual: j is also the free joint nearest to k's reflection.
+            back = [i for i in (roots if p < 0 else children[p]) if m[i] < 0 or i == j]
+            if back[int(np.argmin(np.linalg.norm(pos[back] - mirrored[k], axis=1)))] != j:
+                continue
+            m[j], m[k] = k, j
+        return m
+
+    found = [pair_up(n) for n in normals]
+    # The plane that pairs the most joints with another joint (any plane pairs a flat row of
+    # joints with themselves), then the most joints at all.
+    return max(found, key=lambda m: (int((m >= 0).sum() - (m == np.arange(count)).sum()),
+                                     int((m >= 0).sum())))
+
+
+def _digit_joints(names: list[str], parents: NDArray[np.integer], children: list[list[int]],
+                  deforms: NDArray[np.bool_], pos: NDArray[np.float64],
+                  own_points: list[NDArray[np.float64]], reach_fraction: float
+                  ) -> dict[int, str]:
+    """Joints of finger-like chains found by shape (see the module docstring), with the reason.
+
+    ``own_points[j]`` (m, 3): the vertices whose strongest influence is ``j``."""
+    count = len(names)
+    limb = np.zeros(count)
+    for j in range(count):  # parents first
+        p = int(parents[j])
+        if p >= 0:
+            limb[j] = limb[p] + float(np.linalg.norm(pos[j] - pos[p]))
+
+    def chain(c: int) -> list[int] | None:
+        """The deforming joints of an unbranched chain from ``c`` (non-deforming leaves
+        allowed), or None."""
+        out: list[int] = []
+        j = c
+        while True:
+            if not deforms[j]:
+                return out if out and not children[j] else None
+            out.append(j)
+            nxt = [k for k in children[j] if deforms[k] or children[k]]
+            if len(out) > 4 or len(nxt) > 1:
+                return None
+            if not nxt:
+                return out
+            j = nxt[0]
+
+    found: dict[int, str] = {}
+    for h in range(count):
+        if limb[h] <= 0:
+            continue
+        chains = []
+        for c in children[h]:
+            bones = chain(c)
+            if bones is None:
+                continue
+            stack, reach = [c], 0.0
+            while stack:  # the chain's joints and end bones
+                k = stack.pop()
+                reach = max(reach, float(np.linalg.norm(pos[k] - pos[h])))
+                stack += children[k]
+            for b in bones:
+                if len(own_points[b]):
+                    far = np.linalg.norm(own_points[b] - pos[h], axis=1)
+                    reach = max(reach, float(np.percentile(far, 95)))
+            if reach < reach_fraction * limb[h]:
+                chains.append((c, bones))
+        if len(chains) >= 3:
+            why = (f"digit: one of {len(chains)} small unbranched chains under "
+                   f"{part_name(names[h])} (merge_digits)")
+            for _, bones in chains:
+                for b in bones:
+                    found[b] = why
+    return found
+
+
 def _mirrored(a: NDArray[np.float64], b: NDArray[np.float64], up: NDArray[np.float64]) -> bool:
     """Are offsets ``a``, ``b`` (3,) from a common parent a left/right pair?"""
     length = max(float(np.linalg.norm(a)), float(np.linalg.norm(b)))
@@ -194,6 +390,81 @@ def _end_tail(points: NDArray[np.float64], head: NDArray[np.float64],
         return None
     tip = head + length * direction
     return (float(tip[0]), float(tip[1]), float(tip[2]))
+
+
+def _gap(pts: NDArray[np.float64], member_lists: list[NDArray[np.int64]],
+         centre: NDArray[np.float64]) -> float:
+    """Distance from ``centre`` (3,) to the nearest of the vertices listed."""
+    ids = np.concatenate(member_lists) if member_lists else np.zeros(0, dtype=np.int64)
+    if not len(ids):
+        return float("inf")
+    return float(np.linalg.norm(pts[ids] - centre, axis=1).min())
+
+
+def _settle_roots(count: int, parents: NDArray[np.integer], deforms: NDArray[np.bool_],
+                  action: list[Action | None], reason: list[str],
+                  members: list[list[NDArray[np.int64]]], mirror: NDArray[np.int64],
+                  pts: NDArray[np.float64], merge: Callable[[int, int, str], None],
+                  deforming_ancestor: Callable[[int], int]) -> None:
+    """Small root parts (see the module docstring, root chains): into their chain's main child
+    part, or, a chain small as a whole, into the nearest part. ``action``, ``reason`` and
+    ``members`` are updated in place through ``merge``."""
+    roots = [j for j in range(count) if action[j] == "part" and deforming_ancestor(j) < 0]
+    small = [j for j in roots if reason[j]]
+    if len(roots) < 2 or not small:
+        return
+
+    def child_parts(r: int) -> list[int]:
+        """Part joints whose nearest part ancestor is ``r``."""
+        out = []
+        for j in range(r + 1, count):
+            if action[j] != "part":
+                continue
+            a = int(parents[j])
+            while a >= 0 and action[a] != "part":
+                a = int(parents[a])
+            if a == r:
+                out.append(j)
+        return out
+
+    def subtree_vertices(r: int) -> int:
+        total, stack = 0, [r]
+        seen = set()
+        while stack:
+            j = stack.pop()
+            if j in seen:
+                continue
+            seen.add(j)
+            total += sum(len(m) for m in members[j])
+            stack += [k for k in range(j + 1, count) if int(parents[k]) == j]
+        return total
+
+    isolated = []
+    for r in small:
+        kids = child_parts(r)
+        # The main child: not one of a mirrored pair of children, the most vertices below it.
+        single = [c for c in kids if mirror[c] < 0 or mirror[c] == c or mirror[c] not in kids]
+        if single:
+            main = max(single, key=lambda c: (subtree_vertices(c), -c))
+            merge(r, main, f"{reason[r]} (a root: merged into its chain's main child)")
+        elif not kids:
+            isolated.append(r)
+    anchors = [j for j in range(count) if action[j] == "part" and j not in isolated]
+    if not anchors and isolated:  # every root chain is small: the biggest stays
+        biggest = max(isolated, key=lambda j: (sum(len(m) for m in members[j]), -j))
+        isolated.remove(biggest)
+        anchors = [biggest]
+    chosen: dict[int, int] = {}
+    for r in sorted(isolated, key=lambda j: (mirror[j] >= 0 and mirror[j] < j, j)):
+        k = int(mirror[r])
+        if 0 <= k < r and k in chosen and int(mirror[chosen[k]]) in anchors:
+            target = int(mirror[chosen[k]])
+        else:
+            centre = pts[np.concatenate(members[r])].mean(axis=0)
+
+            target = min(anchors, key=lambda a: (_gap(pts, members[a], centre), a))
+        chosen[r] = target
+        merge(r, target, f"{reason[r]} (a root chain: merged into the nearest part)")
 
 
 def auto_parts(
@@ -259,6 +530,10 @@ def auto_parts(
     action: list[Action | None] = [None] * count
     reason = [""] * count
     merged_into = [-1] * count
+    mirror = mirror_joints(skeleton, up_axis, scale)
+    shaped_digits = (_digit_joints(names, parents, children, deforms, pos,
+                                   [pts[own[j]] for j in range(count)], opts.digit_reach)
+                     if opts.merge_digits else {})
 
     def deforming_ancestor(j: int) -> int:
         a = int(parents[j])
@@ -266,49 +541,81 @@ def auto_parts(
             a = int(parents[a])
         return a
 
-    # Leaves first: parents precede children, so a reverse scan sees every child first.
-    for j in range(count - 1, -1, -1):
-        n_members = sum(len(m) for m in members[j])
-        if not deforms[j]:
-            action[j], reason[j] = "skipped", _skip_reason(names[j], not children[j])
-            continue
-        why = ""
+    def size_of(j: int) -> int:
+        return sum(len(m) for m in members[j])
+
+    def merge(j: int, target: int, why: str) -> None:
+        action[j], reason[j], merged_into[j] = "merged", why, target
+        members[target].extend(members[j])
+        member_joints[target] |= member_joints[j]
+        members[j] = []
+
+    def named_reason(j: int) -> str:
         local = part_name(names[j])
         if _TWIST.search(local):
-            why = "twist/roll bone"
-        elif opts.merge_digits and _is_digit(j, names, parents, children):
-            why = "finger/toe bone (merge_digits)"
-        elif n_members == 0:
-            why = "no vertex has it as strongest influence"
-        elif n_members < opts.min_vertices:
-            why = f"only {n_members} vertices (fewer than {opts.min_vertices})"
-        else:
-            size = _half_diagonal(pts[np.concatenate(members[j])], bind[j])
-            if size < min_size:
-                why = f"small: vertex box half-diagonal {size:.4g} < minimum {min_size:.4g}"
-        target = deforming_ancestor(j) if why else -1
-        if target >= 0:
-            action[j], reason[j], merged_into[j] = "merged", why, target
-            members[target].extend(members[j])
-            member_joints[target] |= member_joints[j]
-        elif n_members == 0:
-            action[j], reason[j] = "skipped", "no vertex has it as strongest influence (a root)"
-        else:
-            action[j] = "part"
-            reason[j] = why  # a small root keeps a part; it may merge into the largest root
+            return "twist/roll bone"
+        if opts.merge_digits and _is_digit(j, names, parents, children):
+            return "finger/toe bone (merge_digits)"
+        return shaped_digits.get(j, "")
 
-    # Small roots (nothing to merge into) go to the largest root part, as Unreal forces one
-    # root body; a root big enough stays (the Stegosaurus's feet are root bones).
-    roots = [j for j in range(count) if action[j] == "part" and deforming_ancestor(j) < 0]
-    if len(roots) > 1:
-        sizes = {j: sum(len(m) for m in members[j]) for j in roots}
-        biggest = max(roots, key=lambda j: (sizes[j], -j))
-        for j in roots:
-            if j != biggest and reason[j]:
-                action[j], merged_into[j] = "merged", biggest
-                reason[j] += " (a root: merged into the largest root part)"
-                members[biggest].extend(members[j])
-                member_joints[biggest] |= member_joints[j]
+    def size_reason(j: int) -> str:
+        n_members = size_of(j)
+        if n_members == 0:
+            return "no vertex has it as strongest influence"
+        if n_members < opts.min_vertices:
+            return f"only {n_members} vertices (fewer than {opts.min_vertices})"
+        size = _half_diagonal(pts[np.concatenate(members[j])], bind[j])
+        if size < min_size:
+            return f"small: vertex box half-diagonal {size:.4g} < minimum {min_size:.4g}"
+        return ""
+
+    # Leaves first, a mirrored pair together: a joint's subtree height orders the groups (the
+    # higher of the pair's two), so every child is decided before its parent.
+    subtree_height = np.zeros(count, dtype=np.int64)
+    for j in range(count - 1, -1, -1):  # parents precede children
+        p = int(parents[j])
+        if p >= 0:
+            subtree_height[p] = max(subtree_height[p], subtree_height[j] + 1)
+    groups: dict[int, list[int]] = {}
+    for j in range(count):
+        k = int(mirror[j])
+        if 0 <= k < j:
+            continue
+        group = [j] if k < 0 or k == j else [j, k]
+        groups[j] = group
+    decide_order = sorted(groups, key=lambda j: (max(int(subtree_height[g]) for g in groups[j]),
+                                                 -j))
+    for key in decide_order:
+        group = groups[key]
+        whys = {}
+        for j in group:
+            if not deforms[j]:
+                action[j], reason[j] = "skipped", _skip_reason(names[j], not children[j])
+            else:
+                whys[j] = named_reason(j) or size_reason(j)
+        if len(whys) == 2:
+            a, b = whys
+            # The same decision on both sides: a pair keeps two parts when one side is
+            # significant and the other only falls short of a size or count threshold.
+            if bool(whys[a]) != bool(whys[b]):
+                weak = a if whys[a] else b
+                strong = b if weak == a else a
+                if named_reason(weak) or size_of(weak) == 0:
+                    whys[strong] = f"its mirror {part_name(names[weak])} merges: {whys[weak]}"
+                else:
+                    whys[weak] = ""
+        for j, why in whys.items():
+            target = deforming_ancestor(j) if why else -1
+            if target >= 0:
+                merge(j, target, why)
+            elif size_of(j) == 0:
+                action[j], reason[j] = "skipped", "no vertex has it as strongest influence (a root)"
+            else:
+                action[j] = "part"
+                reason[j] = why  # a small root keeps a part for now: see the root chains
+
+    _settle_roots(count, parents, deforms, action, reason, members, mirror, pts, merge,
+                  deforming_ancestor)
     for j in range(count):
         if action[j] == "part":
             reason[j] = "significant deforming bone"
