@@ -247,7 +247,7 @@ def test_vertex_on_head_and_tail_counts_once_seed_counts_twice() -> None:
     pts = np.array([[2.0, 0, 5], [0, 1.0, 5], [-3.0, 0, 5]])
     idx = np.array([[0, 0], [0, 1], [1, 0]], dtype=np.int32)
     wts = np.array([[1.0, 0.0], [0.5, 0.5], [1.0, 0.0]])
-    part = [PartSpec("p", 0, 1, membership="seed")]
+    part = [PartSpec("p", 0, 1, membership="any")]
     once, _ = fit_parts(pts, idx, wts, skeleton, part, FitOptions(min_vertices=1))
     twice, _ = fit_parts(pts, idx, wts, skeleton, part, FitOptions(min_vertices=1, count="influence"))
     seed_twice, _ = fit_parts(pts, idx, wts, skeleton, part,
@@ -274,7 +274,7 @@ def test_min_weight_and_dominant_membership() -> None:
     wts = np.array([[0.9, 0.1], [0.5, 0.5], [0.7, 0.3], [0.95, 0.05]])
 
     def members(**kw: object) -> list[int]:
-        spec = PartSpec("p", 0, 1, **{"membership": "seed", **kw})  # type: ignore[arg-type]
+        spec = PartSpec("p", 0, 1, **{"membership": "any", **kw})  # type: ignore[arg-type]
         fits, _ = fit_parts(pts, idx, wts, skeleton, [spec],
                             FitOptions(min_vertices=1, keep_members=True))
         return sorted(fits[0].member_vertices.tolist())
@@ -674,7 +674,7 @@ def _compare_with_port(rig: Rig, parts: list[PartSpec]) -> dict[str, tuple[float
 @pytest.mark.parametrize("blend", [0.0, 0.3])
 def test_matches_the_seed_port_on_the_synthetic_rig(blend: float) -> None:
     rig = make_humanoid(blend=blend, frames=0).rig
-    diffs = _compare_with_port(rig, segment_parts(rig.skeleton, membership="seed"))
+    diffs = _compare_with_port(rig, segment_parts(rig.skeleton, membership="any"))
     for part, (seed_convention, default) in diffs.items():
         assert seed_convention < 1e-12, part
         if part in HEAD_MAJORITY and any(k in part for k in LIMB_WORDS):
@@ -700,6 +700,6 @@ def _load_real(name: str) -> Rig:
 @pytest.mark.parametrize("name", ["mixamo_ybot.fbx", "mixamo_Michelle.glb"])
 def test_matches_the_seed_port_on_real_rigs(name: str) -> None:
     rig = _load_real(name)
-    diffs = _compare_with_port(rig, mixamo_parts(rig.skeleton, membership="seed"))
+    diffs = _compare_with_port(rig, mixamo_parts(rig.skeleton, membership="any"))
     for part, (seed_convention, _) in diffs.items():
         assert seed_convention < 1e-9, part

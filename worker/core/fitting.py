@@ -10,28 +10,31 @@ The algorithm is the seed tool's, made exact, vectorized and configurable:
 1. **Pruning.** Each vertex keeps its K strongest influences (ties: lower joint index),
    renormalized -- :mod:`worker.core.influences`.
 2. **Membership** (:data:`Membership`). ``segment`` (the default): the part's own flesh -- a
-   vertex whose strongest kept influence is the head, a joint strictly between head and tail
-   on their ancestor chain or an extra joint, plus the vertices whose strongest influence is
-   the tail *and* that project inside the segment (``0 <= t <= 1`` along head -> tail: the
-   blend zone before the joint, not the next bone). Influences within
-   :data:`SEGMENT_TIE_TOLERANCE` of the strongest count as strongest too, so a vertex on the
-   mirror plane tied between a left and a right bone belongs to both (the lower-index rule
-   would give every such vertex to one side). A part left with fewer than
-   ``FitOptions.min_vertices`` members widens to the vertices whose *kept* influences include
-   those joints (tail vertices still only inside the segment), and a part still empty takes
-   the seed's members; either is reported (``FIT_MEMBERSHIP_FALLBACK``, info). ``seed``
-   (alias ``any``, the seed tool's rule): a vertex is a member if one of its kept influences
-   is the head or the tail joint -- on a limb that takes the whole next bone (a thigh part
-   takes the shin). ``dominant``: its strongest kept influence is the head or a joint strictly
-   between head and tail (never the tail: the tail's own vertices belong to the *next*
-   bone), ties to the lower joint index; a bone that dominates no vertex (a shoulder, a neck)
-   leaves its part empty. All honour ``min_weight``.
+   vertex whose strongest kept influence is the head, a joint strictly between head and tail on
+   their ancestor chain or an extra joint, plus the vertices whose strongest influence is the
+   tail *and* that project inside the segment (``0 <= t <= 1`` along head -> tail: the blend
+   zone before the joint, not the next bone). Influences within :data:`SEGMENT_TIE_TOLERANCE`
+   of the strongest count as strongest too, so a vertex on the mirror plane tied between a left
+   and a right bone belongs to both (the lower-index rule would give every such vertex to one
+   side). A part left with fewer than ``FitOptions.min_vertices`` members widens to the
+   vertices whose *kept* influences include those joints (tail vertices still only inside the
+   segment), and a part still empty takes the seed's members; either is reported
+   (``FIT_MEMBERSHIP_FALLBACK``, info). ``seed`` (the seed tool's rule, whole): a vertex is a
+   member if one of its kept influences is the head or the tail joint -- on a limb that takes
+   the whole next bone (a thigh part takes the shin) -- counted once per such influence, the
+   median being the seed's upper one (whatever ``FitOptions.count`` / ``median`` say). ``any``:
+   the same members, counted as ``FitOptions`` says (capfit's earlier default). ``dominant``:
+   its strongest kept influence is the head or a joint strictly between head and tail (never
+   the tail: the tail's own vertices belong to the *next* bone), ties to the lower joint index;
+   a bone that dominates no vertex (a shoulder, a neck) leaves its part empty. All honour
+   ``min_weight``.
 3. **Counting.** A vertex that is influenced by both head and tail is one sample of the
    surface, so by default (``FitOptions.count == "vertex"``) it counts **once**. The seed's
    loop appends a distance per matching kept bone, i.e. twice for such a vertex; that is
-   ``count == "influence"`` (it applies to ``seed`` membership; the other rules count each
-   member vertex once). The seed's rule over-weights the blend zone at the joints, which
-   is exactly where the surface is furthest from a straight segment.
+   ``count == "influence"`` (it applies to ``any`` membership; ``seed`` always counts the
+   seed's way, the other rules count each member vertex once). The seed's rule over-weights the
+   blend zone at the joints, which is exactly where the surface is furthest from a straight
+   segment.
 4. **Radius.** Distances from the member vertices (bind pose, rig space) to the segment
    head -> tail; the radius is a statistic of them (:data:`RadiusMode`).
 5. **Capsule** along head -> tail, centred at the midpoint, then the part's adjustments
@@ -64,7 +67,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -75,8 +78,8 @@ from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
 
 Membership = Literal["segment", "seed", "any", "dominant"]
-"""``segment`` (default), ``seed`` (the seed tool's rule; ``any`` is the same rule under its
-earlier name), ``dominant``; see the module docstring."""
+"""``segment`` (default), ``seed`` (the seed tool's rule and counting), ``any`` (the seed's
+members, ``FitOptions`` counting), ``dominant``; see the module docstring."""
 RadiusMode = Literal["median", "percentile", "cover", "mean", "max"]
 CountMode = Literal["vertex", "influence"]
 MedianMode = Literal["interpolate", "upper"]
@@ -85,8 +88,8 @@ JointKind = Literal["auto", "spherical", "revolute", "fixed", "none"]
 _MEMBERSHIPS = ("segment", "seed", "any", "dominant")
 _SEED_RULES = ("seed", "any")
 SEGMENT_TIE_TOLERANCE = 1e-4
-"""``segment`` membership: a kept influence within this of a vertex's strongest one counts as
-strongest too (weights as stored; exporters write mirror-plane ties with float noise)."""
+"""``segment`` membership: a kept influence within this fraction of a vertex's strongest one
+counts as strongest too (exporters write mirror-plane ties with float noise)."""
 _RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
 _JOINT_KINDS = ("auto", "spherical", "revolute", "fixed", "none")
 
@@ -108,10 +111,12 @@ class PartSpec:
         tail on their ancestor chain or an extra joint, plus the tail's such vertices that
         project inside the segment; fewer than ``FitOptions.min_vertices`` widens to kept
         influences, none at all falls back to ``seed`` (``FIT_MEMBERSHIP_FALLBACK``).
-        ``seed`` / ``any`` (the seed's rule): vertices whose kept influences include head or
-        tail. ``dominant``: vertices whose strongest kept influence is the head, or a joint
-        strictly between head and tail on their ancestor chain (not the tail itself: its
-        vertices are the next bone's); ties go to the lower joint index.
+        ``seed`` (the seed's rule): vertices whose kept influences include head or tail, one
+        sample per such influence, the upper median. ``any``: the same vertices, counted as
+        ``FitOptions.count`` / ``median`` say. ``dominant``: vertices whose strongest kept
+        influence is the head, or a joint strictly between head and tail on their ancestor
+        chain (not the tail itself: its vertices are the next bone's); ties go to the lower
+        joint index.
     min_weight : float
         A kept influence counts for membership only if its (renormalized) weight is at least
         this. Zero weights never count.
@@ -786,6 +791,7 @@ def fit_parts(
                                  count=found, minimum=opts.min_vertices, rule=rule,
                                  members=len(wide))
 
+    seed_options = replace(opts, count="influence", median="upper")
     heads = sorted({s.head for s in valid})
     rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
 
@@ -796,7 +802,10 @@ def fit_parts(
             members, distinct = [own[n]], len(own[n])
         elif spec.membership in _SEED_RULES:
             assert pairs is not None
-            members, distinct = _members_any(spec, pairs, opts.count)
+            # ``seed`` is the seed tool's whole rule: one distance per matching kept
+            # influence; ``any`` keeps the fit's counting option.
+            members, distinct = _members_any(
+                spec, pairs, "influence" if spec.membership == "seed" else opts.count)
         else:
             assert dominant is not None
             members = _members_dominant(spec, dominant, parents)
@@ -814,7 +823,8 @@ def fit_parts(
         spec = plan.spec
         pointer = f"part {spec.name}"
         dist = member_distances(pts, plan.members, plan.start, plan.end)
-        fit = _finish(plan, dist, pts, rotations[spec.head], opts)
+        fit = _finish(plan, dist, pts, rotations[spec.head],
+                      seed_options if spec.membership == "seed" else opts)
         if fit.radius <= 0 or not math.isfinite(fit.radius):
             issues.append(issue("FIT_RADIUS_NOT_POSITIVE", pointer, part=spec.name,
                                 radius=f"{fit.radius:.6g}"))
