@@ -14,11 +14,12 @@ that stops at, or runs past, an end bone placed anywhere (a ``HeadTop_End`` 10 c
 skull). Re-shaped, the capsule lies on the members' principal axis (the bone's
 direction when they are not elongated), from the joint's projection onto it to the
 :attr:`ShapeOptions.tip_percentile` extent of the members less the radius, so the cap ends at
-the surface; behind the joint it reaches back to their extent too where that side is not the
-parent's (a heel behind the ankle), never into the parent part (a skull base's neck). The
+the surface; behind the joint its other cap ends at their extent too (a heel behind the
+ankle; a round head becomes a sphere in its middle), but never past the joint where that
+side is the parent's (the neck below a skull base). The
 line is centred across the members' cross-section. The radius is the part's own statistic
 (median by default) of the distances to the new segment, at most half the members' narrowest
-p5..p95 spread across the line (a foot's height: it does not sink below the sole); the tip and
+p1..p99 spread across the line (a foot's height: it does not sink below the sole); the tip and
 the radius are iterated to agree. :func:`end_tip` is the same tip for a part still
 to be fitted (auto-bones' virtual tails).
 
@@ -75,7 +76,7 @@ class ShapeOptions:
     tip_percentile: float = 99.0
     """The extent of an end part's members its cap reaches (percentile of their projections;
     95 leaves a tapering tail tip or a hair bun 5-7 % of the height bare)."""
-    width_percentile: float = 95.0
+    width_percentile: float = 99.0
     """An end part's radius is at most half its members' spread across its axis between this
     percentile and its complement."""
     elongated_ratio: float = 2.0
@@ -153,7 +154,7 @@ class EndAxis:
     elongated : bool
         The line is the members' principal axis (otherwise the bone's direction).
     half_width : float
-        Half the members' narrowest spread across the line (p5..p95 along the principal
+        Half the members' narrowest spread across the line (p1..p99 along the principal
         directions perpendicular to it): the largest radius that stays inside them.
     """
 
@@ -167,7 +168,7 @@ class EndAxis:
 def end_axis(points: NDArray[np.floating], joint: NDArray[np.floating],
              bone_dir: NDArray[np.floating] | None, parent_dir: NDArray[np.floating] | None,
              up: NDArray[np.floating], elongated_ratio: float = 2.0,
-             percentile: float = 99.0, width_percentile: float = 95.0) -> EndAxis:
+             percentile: float = 99.0, width_percentile: float = 99.0) -> EndAxis:
     """The axis of an end part from its member vertices.
 
     Parameters
@@ -258,14 +259,19 @@ def end_segment(points: NDArray[np.floating], axis: EndAxis, radius: float,
     Returns
     -------
     start, end : (3,) float64
-        ``start`` is the joint's projection, or behind it over the vertices there when
-        ``axis.back_allowed``; ``end`` is ahead of it (or equal: a sphere).
+        The caps end at the members' extents along the axis: ahead of the joint's
+        projection, and behind it only where ``axis.back_allowed`` (else the cap ends at the
+        joint); equal (a sphere in the middle) when the members are shorter than ``2 r``.
     """
     along = (np.asarray(points, dtype=np.float64) - axis.origin) @ axis.direction
-    ahead = max(float(np.percentile(along, percentile)) - radius, 0.0)
-    behind = (max(float(np.percentile(-along, percentile)) - radius, 0.0)
-              if axis.back_allowed else 0.0)
-    return axis.origin - behind * axis.direction, axis.origin + ahead * axis.direction
+    far = float(np.percentile(along, percentile))
+    near = -float(np.percentile(-along, percentile))
+    if not axis.back_allowed:  # the parent's side: the cap stops at the joint
+        near = max(near, 0.0)
+    first, last = near + radius, far - radius
+    if first > last:  # shorter than its width: a sphere in the middle
+        first = last = 0.5 * (near + far)
+    return axis.origin + first * axis.direction, axis.origin + last * axis.direction
 
 
 def end_tip(points: NDArray[np.floating], head: NDArray[np.floating],
@@ -358,7 +364,10 @@ def slab_of(points: NDArray[np.floating], thickness_percentile: float = 90.0) ->
     ratio = math.sqrt(values[0] / values[1]) if values[1] > 0 else 1.0
     thin = vectors[:, 0]
     height = (pts - mean) @ thin
-    mid = float(np.median(height))
+    # The mid-plane halfway between the faces (a median would sit on whichever face has more
+    # vertices).
+    low, high = (float(v) for v in np.percentile(height, [1, 99]))
+    mid = 0.5 * (low + high)
     half = float(np.percentile(np.abs(height - mid), thickness_percentile))
     spread = np.sqrt(np.maximum(values[1:], 1e-300))
     rho = np.linalg.norm(((pts - mean) @ vectors[:, 1:]) / spread, axis=1)

@@ -1,0 +1,341 @@
+"""End parts and flat parts (worker/core/shaping.py) on synthetic rigs with known extents, and
+the end-part tips of a real Mixamo rig."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from conftest import shared_rig
+
+from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts, segment_distances
+from worker.core.rig import Skeleton, build_skeleton
+from worker.core.shaping import ShapeOptions, end_tip, shape_fits, slab_of
+
+KEEP = FitOptions(keep_members=True)
+RNG = np.random.default_rng(20261217)
+
+
+def skeleton_of(joints: list[tuple[str, int, tuple[float, float, float]]]) -> Skeleton:
+    """Joints (name, parent, rig-space position), no rotation; parents first."""
+    rest = np.repeat(np.eye(4)[None], len(joints), axis=0)
+    for j, (_, parent, p) in enumerate(joints):
+        base = np.zeros(3) if parent < 0 else np.array(joints[parent][2])
+        rest[j, :3, 3] = np.array(p) - base
+    world = rest.copy()
+    for j, (_, parent, _) in enumerate(joints):
+        if parent >= 0:
+            world[j] = world[parent] @ rest[j]
+    skeleton, _, _ = build_skeleton([n for n, _, _ in joints], [p for _, p, _ in joints], rest,
+                                    world, np.ones(len(joints), dtype=bool))
+    return skeleton
+
+
+def rigid(joint_of_vertex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One influence per vertex, weight 1."""
+    return joint_of_vertex.astype(np.int32)[:, None], np.ones((len(joint_of_vertex), 1))
+
+
+def sphere_points(centre: tuple[float, float, float], radius: float, n: int) -> np.ndarray:
+    v = RNG.normal(size=(n, 3))
+    return np.array(centre) + radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def cylinder_points(a: tuple[float, float, float], b: tuple[float, float, float], radius: float,
+                    n: int) -> np.ndarray:
+    start, end = np.array(a), np.array(b)
+    axis = (end - start) / np.linalg.norm(end - start)
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    t = RNG.uniform(0, 1, n)
+    phi = RNG.uniform(0, 2 * np.pi, n)
+    return (start + t[:, None] * (end - start)
+            + radius * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w))
+
+
+def box_surface(lo: tuple[float, float, float], hi: tuple[float, float, float], n: int
+                ) -> np.ndarray:
+    """Points on the six faces of an axis-aligned box, by area."""
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    size = hi_a - lo_a
+    areas = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
+    pts = []
+    for axis in range(3):
+        k = round(n * areas[axis] / areas.sum() / 2)
+        for side in (lo_a[axis], hi_a[axis]):
+            p = lo_a + RNG.uniform(0, 1, (k, 3)) * size
+            p[:, axis] = side
+            pts.append(p)
+    return np.concatenate(pts)
+
+
+def far_reach(fit: CapsuleFit, direction: np.ndarray) -> float:
+    """The capsule's furthest point along ``direction`` (unit)."""
+    z = fit.bind_transform[:3, 2]
+    c = fit.bind_transform[:3, 3]
+    ends = (c - z * fit.spine_length / 2, c + z * fit.spine_length / 2)
+    return max(float(e @ direction) for e in ends) + fit.radius
+
+
+def fit_and_shape(points: np.ndarray, joints: np.ndarray, skeleton: Skeleton,
+                  parts: list[PartSpec], options: ShapeOptions | None = None
+                  ) -> tuple[list[CapsuleFit], list[CapsuleFit], list]:
+    idx, wts = rigid(joints)
+    fits, issues = fit_parts(points, idx, wts, skeleton, parts, KEEP)
+    assert not issues
+    height = float(np.ptp(points[:, 1]))
+    shaped, notes = shape_fits(points, idx, wts, skeleton, fits, height, "Y", KEEP, options)
+    return fits, shaped, notes
+
+
+# --------------------------------------------------------------------------------------------
+# A figure: body, neck, head (with an end bone far above the skull), one foot with toes
+# --------------------------------------------------------------------------------------------
+
+HEAD_TOP = 1.45  # the skull's crown; HeadTop_End sits 0.15 above it
+TOE_TIP = 0.25
+
+
+def figure(head_sphere: bool = False
+           ) -> tuple[Skeleton, np.ndarray, np.ndarray, list[PartSpec]]:
+    skeleton = skeleton_of([
+        ("Hips", -1, (0.0, 0.6, 0.0)),
+        ("Neck", 0, (0.0, 1.15, 0.0)),
+        ("Head", 1, (0.0, 1.21, 0.0)),
+        ("HeadTop_End", 2, (0.0, 1.6, 0.0)),
+        ("Leg", 0, (0.0, 0.6, 0.0)),
+        ("Foot", 4, (0.0, 0.1, 0.0)),
+        ("ToeBase", 5, (0.0, 0.03, 0.12)),
+        ("Toe_End", 6, (0.0, 0.03, 0.3)),
+    ])
+    body = cylinder_points((0, 0.6, 0), (0, 1.15, 0), 0.15, 3000)
+    neck = cylinder_points((0, 1.15, 0), (0, 1.21, 0), 0.06, 300)
+    head = sphere_points((0.0, 1.33, 0.0), 0.12, 2000)
+    leg = cylinder_points((0, 0.6, 0), (0, 0.1, 0), 0.06, 1500)
+    foot = box_surface((-0.04, 0.0, -0.05), (0.04, 0.08, TOE_TIP), 2000)
+    toes = foot[:, 2] >= 0.12
+    points = np.concatenate([body, neck, head, leg, foot])
+    joints = np.concatenate([np.full(len(body), 0), np.full(len(neck), 1), np.full(len(head), 2),
+                             np.full(len(leg), 4), np.where(toes, 6, 5)])
+    names = skeleton.names
+    j = names.index
+    head_part = (PartSpec("Head", j("Head"), j("Head")) if head_sphere
+                 else PartSpec("HeadTop", j("Head"), j("HeadTop_End")))
+    parts = [PartSpec("Body", j("Hips"), j("Neck")), PartSpec("Neck", j("Neck"), j("Head")),
+             head_part, PartSpec("Leg", j("Leg"), j("Foot")),
+             PartSpec("Foot", j("Foot"), j("ToeBase"))]
+    return skeleton, points, joints, parts
+
+
+def test_end_part_tip_stops_at_the_skull():
+    skeleton, points, joints, parts = figure()
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, parts)
+    height = float(np.ptp(points[:, 1]))
+    up = np.array([0.0, 1.0, 0.0])
+    before = {f.part: f for f in fits}["HeadTop"]
+    after = {f.part: f for f in shaped}["HeadTop"]
+    # On the bone the cap pokes above the crown (the end bone is 0.15 above it).
+    assert far_reach(before, up) - HEAD_TOP > 0.1 * height
+    assert abs(far_reach(after, up) - HEAD_TOP) < 0.03 * height
+    assert after.head == before.head  # still bound to the head joint
+    assert "FIT_END_PART" in [n.code for n in notes]
+    # The skull is a ball of radius 0.12 around (0, 1.33, 0): so is the capsule.
+    assert abs(after.radius - 0.12) < 0.05 * 0.12
+    assert float(np.linalg.norm(after.bind_transform[:3, 3] - [0.0, 1.33, 0.0])) < 0.01
+    head_pts = points[joints == 2]
+    dist = segment_distances(head_pts, *capsule_ends(after))
+    assert np.mean(dist <= after.radius * 1.05) > 0.9
+
+
+def capsule_ends(fit: CapsuleFit) -> tuple[np.ndarray, np.ndarray]:
+    z = fit.bind_transform[:3, 2]
+    c = fit.bind_transform[:3, 3]
+    return c - z * fit.spine_length / 2, c + z * fit.spine_length / 2
+
+
+def test_sphere_end_part_leaves_the_joint():
+    skeleton, points, joints, parts = figure(head_sphere=True)
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    height = float(np.ptp(points[:, 1]))
+    up = np.array([0.0, 1.0, 0.0])
+    joint = skeleton.bind_world[skeleton.names.index("Head"), :3, 3]
+    before = {f.part: f for f in fits}["Head"]
+    after = {f.part: f for f in shaped}["Head"]
+    assert np.allclose(before.bind_transform[:3, 3], joint)  # the seed's sphere on the joint
+    assert HEAD_TOP - far_reach(before, up) > 0.03 * height  # crown bare
+    assert float(np.linalg.norm(after.bind_transform[:3, 3] - joint)) > 0.05
+    assert abs(far_reach(after, up) - HEAD_TOP) < 0.03 * height
+    # It does not reach down over the neck and chest: not below the head joint by more
+    # than the neck's length.
+    assert far_reach(after, -up) < -(1.21 - 0.1)
+
+
+def test_foot_reaches_the_toes_and_does_not_sink():
+    skeleton, points, joints, parts = figure()
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    height = float(np.ptp(points[:, 1]))
+    forward = np.array([0.0, 0.0, 1.0])
+    down = np.array([0.0, -1.0, 0.0])
+    before = {f.part: f for f in fits}["Foot"]
+    after = {f.part: f for f in shaped}["Foot"]
+    assert TOE_TIP - far_reach(before, forward) > 0.03 * height  # ToeBase's toes bare
+    assert abs(far_reach(after, forward) - TOE_TIP) < 0.03 * height
+    assert far_reach(after, down) < 0.03 * height  # the sole is at y = 0
+    # The toes (ToeBase heads no part) count as the foot's vertices now.
+    assert after.vertex_count == int(np.sum((joints == 5) | (joints == 6)))
+
+
+def test_end_tip_for_a_part_still_to_fit():
+    skeleton, points, joints, _ = figure()
+    head = skeleton.bind_world[skeleton.names.index("Head"), :3, 3]
+    tip = end_tip(points[joints == 2], head, np.array([0.0, 1.0, 0.0]), np.array([0, 1.0, 0]),
+                  1.45)
+    assert tip is not None
+    radius_guess = 0.12
+    assert abs(tip[1] + radius_guess - HEAD_TOP) < 0.03 * 1.45
+
+
+def test_middle_parts_are_not_end_parts():
+    skeleton, points, joints, parts = figure()
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    for before, after in zip(fits, shaped, strict=True):
+        if before.part in ("Body", "Neck", "Leg"):
+            assert after is before
+
+
+# --------------------------------------------------------------------------------------------
+# A bird: a round body and two flat wings of known thickness
+# --------------------------------------------------------------------------------------------
+
+WING_HALF_THICKNESS = 0.02
+WING_SPAN, WING_CHORD = 0.7, 0.3
+
+
+def bird() -> tuple[Skeleton, np.ndarray, np.ndarray, list[PartSpec]]:
+    skeleton = skeleton_of([
+        ("Body", -1, (0.0, 1.0, -0.3)),
+        ("Neck", 0, (0.0, 1.0, 0.3)),
+        ("LeftWing", 0, (0.15, 1.0, 0.0)),
+        ("LeftWingTip", 2, (0.15 + WING_SPAN, 1.0, 0.0)),
+        ("RightWing", 0, (-0.15, 1.0, 0.0)),
+        ("RightWingTip", 4, (-0.15 - WING_SPAN, 1.0, 0.0)),
+    ])
+    body = cylinder_points((0, 1.0, -0.3), (0, 1.0, 0.3), 0.15, 3000)
+    h, c = WING_HALF_THICKNESS, WING_CHORD / 2
+    left = box_surface((0.15, 1.0 - h, -c), (0.15 + WING_SPAN, 1.0 + h, c), 4000)
+    right = left * np.array([-1.0, 1.0, 1.0])
+    points = np.concatenate([body, left, right])
+    joints = np.concatenate([np.zeros(len(body)), np.full(len(left), 2), np.full(len(right), 4)])
+    j = skeleton.names.index
+    parts = [PartSpec("Body", j("Body"), j("Neck")),
+             PartSpec("LeftWing", j("LeftWing"), j("LeftWingTip")),
+             PartSpec("RightWing", j("RightWing"), j("RightWingTip"))]
+    return skeleton, points, joints.astype(int), parts
+
+
+def test_flat_wing_gets_its_thickness_and_enough_capsules():
+    skeleton, points, joints, parts = bird()
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, parts)
+    before = {f.part: f for f in fits}["LeftWing"]
+    assert before.radius > 4 * WING_HALF_THICKNESS  # balloons: set by the chord
+    wing = [f for f in shaped if f.part == "LeftWing" or f.spec.split_of == "LeftWing"]
+    assert len(wing) >= 2
+    names = [f.part for f in shaped]
+    assert len(set(names)) == len(names)
+    for f in wing:
+        assert f.head == before.head  # bound to the wing's joint: follows its animation
+        assert f.radius <= 1.5 * WING_HALF_THICKNESS
+        assert f.radius >= 0.9 * WING_HALF_THICKNESS
+    wing_pts = points[joints == 2]
+    covered = np.zeros(len(wing_pts), dtype=bool)
+    for f in wing:
+        covered |= segment_distances(wing_pts, *capsule_ends(f)) <= f.radius * (1 + 1e-9)
+    assert covered.mean() >= 0.9
+    split = [n for n in notes if n.code == "FIT_FLAT_PART_SPLIT"]
+    assert {n.args["part"] for n in split} == {"LeftWing", "RightWing"}
+    assert int(split[0].args["count"]) == len(wing)
+    # Mirrored wings stay mirrored.
+    right = [f for f in shaped if f.part == "RightWing" or f.spec.split_of == "RightWing"]
+    assert sorted(round(f.radius, 9) for f in right) == sorted(round(f.radius, 9) for f in wing)
+    # The body is round: one capsule of its own radius (Neck is a leaf: an end part, so its
+    # caps end at the body's ends).
+    body = [f for f in shaped if f.part == "Body" or f.spec.split_of == "Body"]
+    assert len(body) == 1 and abs(body[0].radius - 0.15) < 0.01
+    assert abs(body[0].spine_length + 2 * body[0].radius - 0.6) < 0.02
+
+
+def test_slab_measure_of_a_wing_and_a_limb():
+    _, points, joints, _ = bird()
+    slab = slab_of(points[joints == 2])
+    assert slab.ratio < 0.3
+    assert abs(slab.half_thickness - WING_HALF_THICKNESS) < 0.1 * WING_HALF_THICKNESS
+    assert abs(abs(float(slab.thin[1])) - 1.0) < 1e-3
+    limb = slab_of(cylinder_points((0, 0, 0), (0, 0.5, 0), 0.05, 2000))
+    assert limb.ratio > 0.8
+
+
+def test_round_limb_is_not_flat():
+    skeleton = skeleton_of([("Arm", -1, (0.0, 1.0, 0.0)), ("ForeArm", 0, (0.4, 1.0, 0.0)),
+                            ("Hand", 1, (0.8, 1.0, 0.0)), ("Hand_End", 2, (0.9, 1.0, 0.0))])
+    arm = cylinder_points((0, 1.0, 0), (0.4, 1.0, 0), 0.05, 1500)
+    fore = cylinder_points((0.4, 1.0, 0), (0.8, 1.0, 0), 0.04, 1500)
+    floor = np.array([[0.0, 0.0, 0.0], [0.0, 1.1, 0.0]])  # sets the height; no part's
+    points = np.concatenate([arm, fore, floor])
+    joints = np.concatenate([np.zeros(len(arm)), np.ones(len(fore)), [0, 0]]).astype(int)
+    parts = [PartSpec("Arm", 0, 1), PartSpec("ForeArm", 1, 2)]
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, parts)
+    assert not [n for n in notes if n.code.startswith("FIT_FLAT")]
+    assert shaped[0] is fits[0]
+    assert abs(shaped[1].radius - 0.04) < 0.004
+
+
+def test_seed_membership_and_adjusted_parts_are_left_alone():
+    skeleton, points, joints, parts = figure()
+    seed = [PartSpec(p.name, p.head, p.tail, membership="seed") for p in parts]
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, seed)
+    assert all(a is b for a, b in zip(fits, shaped, strict=True)) and not notes
+    fixed = [PartSpec(p.name, p.head, p.tail, fixed_radius=0.1) for p in parts]
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, fixed)
+    assert all(a is b for a, b in zip(fits, shaped, strict=True)) and not notes
+
+
+def test_flat_split_off_keeps_the_one_capsule():
+    skeleton, points, joints, parts = bird()
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, parts,
+                                        ShapeOptions(flat_parts=False))
+    assert len(shaped) == len(fits)
+    assert not [n for n in notes if n.code.startswith("FIT_FLAT")]
+
+
+# --------------------------------------------------------------------------------------------
+# A real rig: Mixamo Y Bot's feet, hands and head top
+# --------------------------------------------------------------------------------------------
+
+
+def test_mixamo_end_parts_reach_their_vertices():
+    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts
+
+    path = shared_rig("mixamo_ybot.fbx")
+    rig = load_normalized(path)
+    parts, _, _ = resolve_parts(rig, FitRequest(Path(path), Path("/nonexistent")))
+    fits, issues = fit_parts_of(rig, parts, KEEP)
+    height = rig.height()
+    pts = rig.bind_points()
+    pos = rig.skeleton.bind_positions()
+    shaped = {i.args["part"] for i in issues if i.code == "FIT_END_PART"}
+    assert {"HeadTop", "LeftFoot", "RightFoot", "LeftHand", "RightHand"} <= shaped
+    by_name = {f.part: f for f in fits}
+    for name in ("HeadTop", "LeftFoot", "RightFoot", "LeftHand", "RightHand"):
+        fit = by_name[name]
+        start, end = capsule_ends(fit)
+        if np.linalg.norm(start - pos[fit.head]) > np.linalg.norm(end - pos[fit.head]):
+            start, end = end, start
+        u = (end - start) / np.linalg.norm(end - start)
+        assert fit.member_vertices is not None
+        tip_of_vertices = float((pts[np.unique(fit.member_vertices)] @ u).max())
+        assert abs(far_reach(fit, u) - tip_of_vertices) <= 0.03 * height, name
+    floor = float(pts[:, 1].min())
+    for name in ("LeftFoot", "RightFoot"):
+        assert floor - (-far_reach(by_name[name], np.array([0.0, -1.0, 0.0]))) <= 0.03 * height
