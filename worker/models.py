@@ -196,6 +196,8 @@ class ColliderReport(_Model):
     membership: str
     radius_mode: str
     adjusted: bool = Field(False, description="An override or profile option changed the fit")
+    split_of: str | None = Field(None, description="The part this capsule is one of several "
+                                 "of: a flat part split across its width (FIT_FLAT_PART_SPLIT)")
     qa: ColliderQA | None = Field(None, description="Fit-quality metrics and severity")
 
 

@@ -446,7 +446,7 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
             membership=spec.membership, radius_mode=spec.radius_mode,
             adjusted=(spec.radius_scale != 1.0 or spec.fixed_radius is not None
                       or any(spec.offset)),
-            qa=collider_qa.get(fit.part)))
+            split_of=spec.split_of, qa=collider_qa.get(fit.part)))
     prims = layers.prims
     # rig.animations has the default clip first; clip_choice.clips are in file order.
     from worker.core.clips import default_first
