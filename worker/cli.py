@@ -26,6 +26,7 @@ out_console = Console(highlight=False, soft_wrap=True)
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
+MEMBERSHIPS = ("segment", "seed", "any", "dominant")
 CLIP_HELP = ("The default clip by name: the stage's time range, the selected animationClip "
              "variant, the colliders' time samples (default: the file's active clip, else the "
              "one with the most joint motion)")
@@ -113,7 +114,8 @@ def _print_fit_summary(result: Any) -> None:
 
 def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
          physics: str, max_influences: int, quiet: bool, verbose: bool,
-         limits: dict[str, float | None] | None = None, clip: str | None = None) -> int:
+         limits: dict[str, float | None] | None = None, clip: str | None = None,
+         membership: str | None = None) -> int:
     from worker.config import load_limits
     from worker.core.fitting import FitOptions
     from worker.pipeline import FitRequest, fit_asset
@@ -121,7 +123,8 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,
                          options=FitOptions(max_influences=max_influences),
-                         limits=load_limits(limits), clip=clip)
+                         limits=load_limits(limits), clip=clip,
+                         membership=membership)  # type: ignore[arg-type]  # checked in fit()
     result = fit_asset(request)
     print_issues(result.issues, show_info=verbose)
     if not quiet:
@@ -148,6 +151,11 @@ def fit(
                                          "hit boxes + a dynamic ragdoll layer)")] = "kinematic",
     max_influences: Annotated[int, typer.Option("-k", "--max-influences",
                                                 help="Influences kept per vertex")] = 4,
+    membership: Annotated[str | None, typer.Option(
+        "--membership", help="Which vertices measure a part, for every part whose profile "
+        "row does not set Membership: segment (the part's own segment; the default), seed "
+        "(the seed tool's rule: any kept influence on the head or tail bone; 'any' is the "
+        "same), dominant (strongest influence only)")] = None,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
     max_file_bytes: Annotated[int | None, typer.Option(
@@ -176,12 +184,16 @@ def fit(
         print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic, none or "
                             f"ragdoll, not {physics!r}")])
         raise typer.Exit(EXIT_USAGE)
+    if membership is not None and membership not in MEMBERSHIPS:
+        print_issues([issue("JOB_BAD_REQUEST", detail=f"--membership must be one of "
+                            f"{', '.join(MEMBERSHIPS)}, not {membership!r}")])
+        raise typer.Exit(EXIT_USAGE)
     limits: dict[str, float | None] = {
         "max_file_bytes": max_file_bytes, "max_vertices": max_vertices, "max_joints": max_joints,
         "max_animation_samples": max_animation_samples, "load_seconds": load_seconds,
         "load_memory_bytes": load_memory_bytes}
     run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
-                             quiet, verbose, limits, clip))
+                             quiet, verbose, limits, clip, membership))
 
 
 @app.command()

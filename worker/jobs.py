@@ -103,6 +103,11 @@ class JobOptions(_Model):
         description="The default clip by name (the stage's time range, the selected "
         "animationClip variant, the colliders' time samples); default: the file's active "
         "clip, else the clip with the most joint motion. An unknown name is CLIP_UNKNOWN")
+    membership: Literal["segment", "seed", "any", "dominant"] | None = Field(
+        default=None,
+        description="Membership rule of the parts whose profile row does not set one: "
+        "segment (the part's own segment), seed (the seed tool's rule; 'any' is the same), "
+        "dominant; default: segment (dominant for auto-bones parts)")
 
 
 class JobRequest(_Model):
@@ -1573,7 +1578,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         input_path=path, output_dir=destination,
         profile=str(prepared.profile_path) if prepared.profile_path else request.profile,
         overrides=overrides_path, find_overrides=False, bake=options.bake,
-        physics=options.physics, clip=options.clip,
+        physics=options.physics, clip=options.clip, membership=options.membership,
         options=FitOptions(max_influences=options.max_influences,
                            min_vertices=options.min_vertices),
         limits=settings.limits,
@@ -1640,6 +1645,13 @@ def _physics_of(value: str) -> Literal["kinematic", "none", "ragdoll"]:
         return "ragdoll"
     return "kinematic"
 
+
+def _membership_of(value: str | None) -> Literal["segment", "seed", "any", "dominant"] | None:
+    for rule in ("segment", "seed", "any", "dominant"):
+        if value == rule:
+            return rule
+    return None
+
 def _synthesized(report: FitReport, folder: Path) -> JobStatus:
     """A record for an asset folder that has a report but no job record (fitted elsewhere)."""
     asset, key16 = folder.parent.name, folder.name
@@ -1650,7 +1662,9 @@ def _synthesized(report: FitReport, folder: Path) -> JobStatus:
                                             min_vertices=report.options.min_vertices,
                                             bake=report.options.bake,
                                             physics=_physics_of(report.options.physics),
-                                            clip=report.options.clip))
+                                            clip=report.options.clip,
+                                            membership=_membership_of(
+                                                report.options.membership)))
     out = report.outputs
     job_id = "r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31]
     return JobStatus(

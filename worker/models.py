@@ -261,6 +261,10 @@ class FitOptionsReport(_Model):
     physics: str
     clip: str | None = Field(None, description="The default clip asked for (--clip / the job "
                              "option clip); None: chosen automatically")
+    membership: str | None = Field(
+        None, description="The membership rule asked for (--membership / the job option "
+        "membership) for parts whose profile row does not set one; None: each part's default "
+        "(segment; dominant for auto-bones parts). Each collider's rule is its 'membership'")
 
 
 class FitReport(_Model):

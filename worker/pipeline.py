@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from worker import __version__
-from worker.core.fitting import CapsuleFit, FitOptions
+from worker.core.fitting import CapsuleFit, FitOptions, Membership
 from worker.core.limits import Limits
 from worker.core.rig import Animation, Rig, normalize_unit_scale
 from worker.issues import CapfitError, Issue, Severity, has_errors, issue
@@ -106,6 +106,10 @@ class FitRequest:
     clip: str | None = None
     """The default clip by name; None: :func:`worker.core.clips.choose_default_clip` picks it
     (the file's active clip, else the one with the most joint motion)."""
+    membership: Membership | None = None
+    """Membership rule of every part whose profile row (or overrides) does not set one
+    (``segment``, ``seed``, ``any`` = ``seed``, ``dominant``); None: each part's default
+    (``segment`` for profile parts, ``dominant`` for auto-bones parts)."""
 
 
 @dataclass
@@ -296,6 +300,17 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         if auto is not None:
             parts = _keep_auto_tips(parts, auto)
     issues += resolve_issues
+    if request.membership is not None:
+        # A membership set per part (profile column, overrides) wins over the fit's option.
+        # The rows of generated parts carry the generator's rule, not a choice: there only
+        # the overrides' count.
+        if auto is None:
+            explicit = {r.name for r in profile.parts if "membership" in r.options}
+        else:
+            changes = {**overrides.parts, **overrides.add} if overrides_path is not None else {}
+            explicit = {n for n, o in changes.items() if o.membership is not None}
+        parts = [p if p.name in explicit else replace(p, membership=request.membership)
+                 for p in parts]
     info = ProfileInfo(name=profile.name, path=str(profile.path or ""),
                        character_type=profile.character_type, reason=reason,
                        parts_requested=len(profile.parts), part_names=profile.part_names,
@@ -478,7 +493,8 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
                               parts_requested=profile.parts_requested, parts_fitted=len(fits)),
         options=FitOptionsReport(max_influences=request.options.max_influences,
                                  min_vertices=request.options.min_vertices, bake=request.bake,
-                                 physics=request.physics, clip=request.clip),
+                                 physics=request.physics, clip=request.clip,
+                                 membership=request.membership),
         colliders=colliders,
         issues=[IssueModel.of(i) for i in issues],
         outputs=OutputReport(
