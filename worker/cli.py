@@ -154,8 +154,9 @@ def fit(
     membership: Annotated[str | None, typer.Option(
         "--membership", help="Which vertices measure a part, for every part whose profile "
         "row does not set Membership: segment (the part's own segment; the default), seed "
-        "(the seed tool's rule: any kept influence on the head or tail bone; 'any' is the "
-        "same), dominant (strongest influence only)")] = None,
+        "(the seed tool's rule: any kept influence on the head or tail bone, counted as the "
+        "seed counts), any (the seed's members, each vertex once), dominant (strongest "
+        "influence only)")] = None,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
     max_file_bytes: Annotated[int | None, typer.Option(

@@ -106,7 +106,8 @@ class JobOptions(_Model):
     membership: Literal["segment", "seed", "any", "dominant"] | None = Field(
         default=None,
         description="Membership rule of the parts whose profile row does not set one: "
-        "segment (the part's own segment), seed (the seed tool's rule; 'any' is the same), "
+        "segment (the part's own segment), seed (the seed tool's rule and counting), any (the "
+        "seed's members, each vertex counted once), "
         "dominant; default: segment (dominant for auto-bones parts)")
 
 

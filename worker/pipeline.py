@@ -108,8 +108,9 @@ class FitRequest:
     (the file's active clip, else the one with the most joint motion)."""
     membership: Membership | None = None
     """Membership rule of every part whose profile row (or overrides) does not set one
-    (``segment``, ``seed``, ``any`` = ``seed``, ``dominant``); None: each part's default
-    (``segment`` for profile parts, ``dominant`` for auto-bones parts)."""
+    (``segment``, ``seed``, ``any``, ``dominant``: :class:`~worker.core.fitting.PartSpec`);
+    None: each part's default (``segment`` for profile parts, ``dominant`` for auto-bones
+    parts)."""
 
 
 @dataclass

@@ -21,12 +21,13 @@ Two layouts are accepted, and may be mixed:
 Header cells are matched ignoring case, spaces, ``_`` and ``-`` (``Part Name`` = ``part_name``).
 Optional per-part columns map to :class:`PartSpec` fields; an empty cell keeps the default:
 ``RadiusScale``, ``OffsetX``/``OffsetY``/``OffsetZ`` (head-joint frame, rig units),
-``FixedRadius``, ``Membership`` (``segment``/``seed``/``dominant``; ``any`` is ``seed``; an
-empty cell: ``capfit fit --membership``, else ``segment``), ``MinWeight``, ``RadiusMode``
-(``median``/``percentile``/``cover``/``mean``/``max``), ``Percentile``, ``CoverFraction``;
-ragdoll joints (``--physics ragdoll``): ``Joint`` (``auto``/``spherical``/``revolute``/``fixed``/
-``none``), ``ConeLimit``, ``HingeLower``, ``HingeUpper`` (degrees). A profile may also be an
-Excel workbook (``.xlsx``, :mod:`worker.profile_xlsx`): its "Editor" sheet holds the same rows.
+``FixedRadius``, ``Membership`` (``segment``/``seed``/``any``/``dominant``, see
+:class:`PartSpec`; an empty cell: ``capfit fit --membership``, else ``segment``),
+``MinWeight``, ``RadiusMode`` (``median``/``percentile``/``cover``/``mean``/``max``),
+``Percentile``, ``CoverFraction``; ragdoll joints (``--physics ragdoll``): ``Joint``
+(``auto``/``spherical``/``revolute``/``fixed``/``none``), ``ConeLimit``, ``HingeLower``,
+``HingeUpper`` (degrees). A profile may also be an Excel workbook (``.xlsx``,
+:mod:`worker.profile_xlsx`): its "Editor" sheet holds the same rows.
 The delimiter is ``,`` (``;`` or tab are detected from the header line). Text is UTF-8 (with or
 without BOM), falling back to cp932 (Excel on Japanese Windows).
 
@@ -125,7 +126,8 @@ class PartOptions(BaseModel):
     radius_scale: float | None = Field(None, gt=0, description="Multiplies the radius.")
     membership: Literal["segment", "seed", "any", "dominant"] | None = Field(
         None, description="Which vertices belong to the part (see PartSpec): segment (the "
-        "default: the part's own segment), seed (the seed tool's rule; 'any' is the same), "
+        "default: the part's own segment), seed (the seed tool's rule and counting), any (the "
+        "seed's members, each vertex counted once), "
         "dominant. Set here it wins over the fit's --membership option.")
     min_weight: float | None = Field(
         None, ge=0, le=1, description="Smallest influence weight that counts for membership.")
