@@ -12,6 +12,9 @@ it (the leg chains, which bones are fingers, the ground height).
 - :func:`make_robot`: a humanoid with chunky 5-finger hands whose bone names say nothing of
   fingers (``HandL_03_02``) nor of sides in a form names can be mirrored by (``UpperArmL``).
 - :func:`make_quadruped`: a dog-like body with 4 legs, a neck, a head and a tail of 4 bones.
+- :func:`make_dragon`: a 2.6 m tall dragon with wings whose fingers (``WingFinger1.L``) are
+  as long as the arm and carry flat membranes, and 3-toed feet.
+- :func:`make_bird`: a 1.5 m bird with flat feathered wings, a flat tail fan and 4-toed feet.
 """
 
 from __future__ import annotations
@@ -99,16 +102,36 @@ class _Builder:
             rows.append(b + radius * np.sin(phi) * axis + radius * np.cos(phi) * circle)
         self._add(bone, np.stack(rows))
 
-    def ellipsoid(self, bone: str, centre: Vec, radii: Vec, rings: int = 12,
-                  sides: int = 16) -> None:
+    def ellipsoid(self, bone: str, centre: Vec | NDArray[np.float64], radii: Vec, rings: int = 12,
+                  sides: int = 16, axes: NDArray[np.float64] | None = None) -> None:
+        """An ellipsoid with semi-axes ``radii`` along the columns of ``axes`` (3, 3)
+        (default: the rig axes X, Y, Z)."""
         c, r = np.asarray(centre, dtype=np.float64), np.asarray(radii, dtype=np.float64)
+        frame = np.eye(3) if axes is None else np.asarray(axes, dtype=np.float64)
         theta = 2 * np.pi * np.arange(sides) / sides
         rows = []
         for phi in np.linspace(-np.pi / 2, np.pi / 2, rings):
             unit = np.stack([np.cos(phi) * np.cos(theta), np.full(sides, np.sin(phi)),
                              np.cos(phi) * np.sin(theta)], axis=1)
-            rows.append(c + unit * r)
+            rows.append(c + (unit * r) @ frame.T)
         self._add(bone, np.stack(rows))
+
+    def membrane(self, bone: str, start: Vec | NDArray[np.float64],
+                 stop: Vec | NDArray[np.float64], chord: float, thickness: float,
+                 back: Vec = (0.0, 0.0, -1.0)) -> None:
+        """A flat sheet (a thin ellipsoid) along the bone from ``start`` to ``stop``, reaching
+        ``chord`` behind it (towards ``back``, made perpendicular to the bone), ``thickness``
+        thick: a wing's membrane or feathers."""
+        a, b = np.asarray(start, dtype=np.float64), np.asarray(stop, dtype=np.float64)
+        along = (b - a) / np.linalg.norm(b - a)
+        behind = np.asarray(back, dtype=np.float64)
+        behind = behind - (behind @ along) * along
+        behind /= np.linalg.norm(behind)
+        normal = np.cross(along, behind)
+        centre = (a + b) / 2 + behind * chord / 2
+        length = float(np.linalg.norm(b - a))
+        self.ellipsoid(bone, centre, (length / 2, thickness / 2, chord / 2), rings=10, sides=20,
+                       axes=np.stack([along, normal, behind], axis=1))
 
     def rig(self, source: str) -> Rig:
         names = [n for n, _, _ in self.joints]
@@ -302,4 +325,139 @@ def make_quadruped() -> Creature:
         for a, c in zip(creature.chains[f"{end}_L"], creature.chains[f"{end}_R"], strict=True):
             creature.mirrors[a], creature.mirrors[c] = c, a
     creature.rig = b.rig("quadruped")
+    return creature
+
+
+def _leg(b: _Builder, creature: Creature, prefix: str, parent: str, side: str, hip: Vec,
+         knee: Vec, ankle: Vec, radii: tuple[float, float, float], toes: list[Vec],
+         toe_radius: float) -> None:
+    """A 3-bone leg (``<prefix>UpLeg.L``, ``Leg``, ``Foot``) with toes of 2 bones each
+    (``<prefix>Toe1.L``, ``<prefix>Toe1_2.L``) towards the points ``toes``."""
+    upper = b.joint(f"{prefix}UpLeg.{side}", parent, hip)
+    leg = b.joint(f"{prefix}Leg.{side}", upper, knee)
+    foot = b.joint(f"{prefix}Foot.{side}", leg, ankle)
+    b.tube(upper, hip, knee, radii[0])
+    b.tube(leg, knee, ankle, radii[1])
+    b.ellipsoid(foot, ankle, (radii[2], radii[2] * 0.7, radii[2]), rings=8, sides=12)
+    creature.chains[f"{prefix.lower()}leg_{side}"] = [upper, leg, foot]
+    fingers = []
+    for t, tip in enumerate(toes):
+        a = np.asarray(ankle, dtype=np.float64)
+        end = np.asarray(tip, dtype=np.float64)
+        mid = a + 0.5 * (end - a)
+        first = b.joint(f"{prefix}Toe{t + 1}.{side}", foot, a)
+        second = b.joint(f"{prefix}Toe{t + 1}_2.{side}", first, mid)
+        b.joint(f"{prefix}Toe{t + 1}_end.{side}", second, end)
+        b.tube(first, a, mid, toe_radius, rings=4, sides=8)
+        b.tube(second, mid, end, toe_radius * 0.8, rings=4, sides=8)
+        fingers += [first, second]
+    creature.digits[foot] = fingers
+
+
+def _mirror_sides(creature: Creature, skeleton_names: list[str]) -> None:
+    """Fill :attr:`Creature.mirrors` from ``.L`` / ``.R`` names."""
+    names = set(skeleton_names)
+    for n in skeleton_names:
+        if n.endswith(".L") and n[:-2] + ".R" in names:
+            creature.mirrors[n], creature.mirrors[n[:-2] + ".R"] = n[:-2] + ".R", n
+
+
+def make_dragon() -> Creature:
+    """A 2.6 m tall, 7 m wide dragon: a body on 4 legs with 3-toed feet, a 5-bone tail, a neck
+    of 2 bones, and wings of an arm, a forearm, a hand and 3 fingers of 2 bones each; the
+    forearm and every finger carry a flat membrane (4 cm thick, 0.5-0.9 m wide).
+    :attr:`Creature.chains` names ``wing_L`` (arm to hand) and ``wing_L_finger1`` ..."""
+    b = _Builder()
+    creature = Creature(rig=None)  # type: ignore[arg-type]
+    hips = b.joint("Hips", None, (0, 1.4, -0.6))
+    spine = b.joint("Spine", hips, (0, 1.45, 0.0))
+    chest = b.joint("Chest", spine, (0, 1.5, 0.6))
+    neck1 = b.joint("Neck1", chest, (0, 1.7, 1.05))
+    neck2 = b.joint("Neck2", neck1, (0, 2.0, 1.35))
+    head = b.joint("Head", neck2, (0, 2.25, 1.55))
+    b.joint("Head_end", head, (0, 2.25, 2.1))
+    b.tube(hips, (0, 1.4, -0.7), (0, 1.45, -0.05), 0.45)
+    b.tube(spine, (0, 1.45, 0.0), (0, 1.5, 0.55), 0.5)
+    b.tube(chest, (0, 1.5, 0.6), (0, 1.65, 1.0), 0.42)
+    b.tube(neck1, (0, 1.7, 1.05), (0, 1.98, 1.33), 0.2)
+    b.tube(neck2, (0, 2.0, 1.35), (0, 2.23, 1.53), 0.17)
+    b.ellipsoid(head, (0, 2.3, 1.8), (0.18, 0.2, 0.35))
+    parent, z, y = hips, -1.1, 1.35
+    for k in range(5):
+        tail = b.joint(f"Tail{k + 1}", parent, (0, y, z))
+        b.tube(tail, (0, y, z), (0, y - 0.12, z - 0.55), 0.3 * (1 - 0.17 * k), rings=6)
+        parent, z, y = tail, z - 0.55, y - 0.12
+    b.joint("Tail_end", parent, (0, y, z))
+    creature.chains["tail"] = [f"Tail{k + 1}" for k in range(5)]
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        for prefix, parent_bone, z0 in (("Front", chest, 0.7), ("Back", hips, -0.6)):
+            x = 0.38 * sign
+            _leg(b, creature, prefix, parent_bone, side, (x, 1.25, z0), (x, 0.7, z0 + 0.12),
+                 (x, 0.16, z0), (0.17, 0.13, 0.16),
+                 [(x + 0.12 * sign, 0.04, z0 + 0.35), (x, 0.04, z0 + 0.4),
+                  (x - 0.12 * sign, 0.04, z0 + 0.35)], 0.045)
+        arm = b.joint(f"WingArm.{side}", chest, (0.4 * sign, 1.85, 0.7))
+        fore = b.joint(f"WingForeArm.{side}", arm, (1.4 * sign, 2.15, 0.6))
+        hand = b.joint(f"WingHand.{side}", fore, (2.6 * sign, 2.1, 0.4))
+        b.tube(arm, (0.4 * sign, 1.85, 0.7), (1.38 * sign, 2.14, 0.6), 0.12)
+        b.tube(fore, (1.4 * sign, 2.15, 0.6), (2.58 * sign, 2.1, 0.4), 0.09)
+        b.membrane(fore, (1.4 * sign, 2.12, 0.55), (2.58 * sign, 2.08, 0.35), 0.9, 0.04)
+        b.ellipsoid(hand, (2.7 * sign, 2.1, 0.38), (0.12, 0.07, 0.08))
+        creature.chains[f"wing_{side}"] = [arm, fore, hand]
+        tips = [(3.5 * sign, 2.0, -0.4), (3.0 * sign, 1.95, -1.3), (2.1 * sign, 1.9, -1.7)]
+        for f, tip in enumerate(tips):
+            h = np.array([2.6 * sign, 2.1, 0.4])
+            mid = h + 0.5 * (np.asarray(tip) - h)
+            first = b.joint(f"WingFinger{f + 1}.{side}", hand, h)
+            second = b.joint(f"WingFinger{f + 1}_2.{side}", first, mid)
+            b.joint(f"WingFinger{f + 1}_end.{side}", second, tip)
+            for bone, start, stop in ((first, h, mid), (second, mid, np.asarray(tip))):
+                b.tube(bone, start, stop, 0.04, rings=6, sides=8)
+                b.membrane(bone, start, stop, 0.5, 0.04, back=(-sign, 0.0, -1.0))
+            creature.chains[f"wing_{side}_finger{f + 1}"] = [first, second]
+    creature.rig = b.rig("dragon")
+    _mirror_sides(creature, creature.rig.skeleton.names)
+    return creature
+
+
+def make_bird() -> Creature:
+    """A 1.5 m tall bird: a body, a 2-bone neck, a head with a beak, legs with long tarsi and
+    4 toes of 2 bones (3 forwards, 1 back), wings of an arm, a forearm and a hand each carrying
+    flat feathers (3 cm thick), a flat tail fan."""
+    b = _Builder()
+    creature = Creature(rig=None)  # type: ignore[arg-type]
+    hips = b.joint("Hips", None, (0, 0.8, -0.1))
+    chest = b.joint("Chest", hips, (0, 0.9, 0.15))
+    neck1 = b.joint("Neck1", chest, (0, 1.05, 0.3))
+    neck2 = b.joint("Neck2", neck1, (0, 1.25, 0.35))
+    head = b.joint("Head", neck2, (0, 1.38, 0.38))
+    b.joint("Head_end", head, (0, 1.4, 0.62))
+    b.ellipsoid(hips, (0, 0.82, -0.08), (0.2, 0.2, 0.26))
+    b.ellipsoid(chest, (0, 0.93, 0.16), (0.2, 0.2, 0.2))
+    b.tube(neck1, (0, 1.05, 0.3), (0, 1.23, 0.35), 0.07)
+    b.tube(neck2, (0, 1.25, 0.35), (0, 1.37, 0.38), 0.06)
+    b.ellipsoid(head, (0, 1.41, 0.42), (0.07, 0.07, 0.09))
+    b.tube(head, (0, 1.4, 0.5), (0, 1.38, 0.6), 0.02, rings=4, sides=8)  # the beak
+    tail = b.joint("TailFeathers", hips, (0, 0.78, -0.35))
+    b.joint("TailFeathers_end", tail, (0, 0.7, -0.75))
+    b.membrane(tail, (0, 0.78, -0.35), (0, 0.7, -0.75), 0.3, 0.03, back=(1.0, 0.0, 0.0))
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        x = 0.1 * sign
+        _leg(b, creature, "", hips, side, (x, 0.72, 0.0), (x, 0.45, 0.08), (x, 0.06, 0.02),
+             (0.07, 0.04, 0.03),
+             [(x + 0.06 * sign, 0.015, 0.14), (x, 0.015, 0.16), (x - 0.06 * sign, 0.015, 0.14),
+              (x, 0.015, -0.08)], 0.012)
+        arm = b.joint(f"Wing1.{side}", chest, (0.18 * sign, 1.0, 0.15))
+        fore = b.joint(f"Wing2.{side}", arm, (0.45 * sign, 1.02, 0.1))
+        hand = b.joint(f"Wing3.{side}", fore, (0.75 * sign, 1.0, 0.05))
+        b.joint(f"Wing3_end.{side}", hand, (1.0 * sign, 0.98, 0.0))
+        for bone, start, stop, chord in ((arm, 0.18, 0.45, 0.25), (fore, 0.45, 0.75, 0.3),
+                                         (hand, 0.75, 1.0, 0.28)):
+            a = (start * sign, 1.0, 0.15 - (start - 0.18) / 6)
+            c = (stop * sign, 1.0, 0.15 - (stop - 0.18) / 6)
+            b.tube(bone, a, c, 0.03, rings=5, sides=8)
+            b.membrane(bone, a, c, chord, 0.03)
+        creature.chains[f"wing_{side}"] = [arm, fore, hand]
+    creature.rig = b.rig("bird")
+    _mirror_sides(creature, creature.rig.skeleton.names)
     return creature

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import shared_rig, shared_rig_names
-from creatures import make_quadruped, make_robot, make_spider
+from creatures import Creature, make_bird, make_dragon, make_quadruped, make_robot, make_spider
 
 from worker.core.autobones import (
     AutoOptions,
@@ -420,3 +420,63 @@ def test_small_root_chain_merges_into_the_nearest_part() -> None:
     decision = next(d for d in result.decisions if d.joint == joint)
     assert decision.action == "merged" and decision.part == "ShinR", decision
     assert "nearest part" in decision.reason
+
+
+def test_a_profile_that_names_finger_bones_fits_them() -> None:
+    """Merging digits is how auto-bones generates parts; a profile asks for fingers by naming
+    them, and gets finger-sized capsules."""
+    from worker.profiles import parse_profile, resolve
+
+    robot = make_robot()
+    rig = robot.rig
+    rows = ["Part Name,HeadBone,TailBone", "LeftHand,HandL,HandL",
+            *(f"LeftFinger{f},HandL_0{f}_01,HandL_0{f}_03" for f in range(1, 6))]
+    profile = parse_profile("\n".join(rows), name="robot_fingers")
+    parts, issues = resolve(profile, rig.skeleton)
+    assert not issues and len(parts) == 6
+    fits, fit_issues = fit_rig(rig, parts)
+    assert not fit_issues
+    fingers = [f for f in fits if f.part.startswith("LeftFinger")]
+    assert len(fingers) == 5
+    assert all(f.radius == pytest.approx(0.011, rel=0.1) for f in fingers)
+
+
+CREATURES = {"spider": make_spider, "robot": make_robot, "quadruped": make_quadruped,
+             "dragon": make_dragon, "bird": make_bird}
+
+
+@pytest.mark.parametrize("kind", sorted(CREATURES))
+def test_creatures_mirrored_bounded_and_above_ground(kind: str) -> None:
+    """Every creature: mirrored bones decided alike, every chain with a part of its own, no
+    radius above a quarter of the largest extent, nothing 3 % of the height below the ground,
+    toes and fingers (where they are digits) merged."""
+    creature: Creature = CREATURES[kind]()
+    rig = creature.rig
+    result = auto_parts_for_rig(rig)
+    assert creature.mirrors
+    _assert_mirrored(result, creature.mirrors)
+    owners = _owners(result)
+    heads = {p.name: rig.skeleton.names[p.head] for p in result.parts}
+    for chain, bones in creature.chains.items():
+        assert {heads[owners[b]] for b in bones} & set(bones), chain
+    for hand, digits in creature.digits.items():
+        assert {owners[d] for d in digits} == {owners[hand]}, hand
+    fits, issues = fit_rig(rig, result.parts)
+    assert not issues and len(fits) == len(result.parts)
+    points = rig.bind_points()
+    largest, height = float(np.ptp(points, axis=0).max()), rig.height()
+    ground = float(points[:, 1].min())
+    for fit in fits:
+        assert fit.radius <= largest / 4, fit.part
+        assert _capsule_bottom(fit) >= ground - 0.03 * height, fit.part
+
+
+def test_dragon_wing_fingers_are_not_digits() -> None:
+    """Named fingers as long as the wing keep their own parts; the toes merge into the feet."""
+    dragon = make_dragon()
+    result = auto_parts_for_rig(dragon.rig)
+    heads = {dragon.rig.skeleton.names[p.head] for p in result.parts}
+    for side in ("L", "R"):
+        for f in (1, 2, 3):
+            assert set(dragon.chains[f"wing_{side}_finger{f}"]) <= heads
+        assert f"WingHand.{side}" in heads and f"FrontToe1.{side}" not in heads

@@ -17,8 +17,11 @@ unit-aware, mirror-consistent and explained bone by bone:
    character get the same parts.
 4. **Digits.** Fingers and toes are found by name (``finger``, ``thumb``, ``toe``, ...) and by
    shape: three or more unbranched chains of at most four bones under one bone, each reaching
-   less than ``digit_reach`` times the length of the limb that bone ends (the path from the
-   skeleton's root to it): the fingers of ``HandL_01_01`` ... ``HandL_05_03``.
+   less than ``digit_reach`` times the length of the limb that bone ends (the bone path from
+   the nearest joint where the skeleton branches: the chest for a hand) and less than a
+   quarter of the rig's height: the fingers of ``HandL_01_01`` ... ``HandL_05_03``. A bone
+   named as a digit whose chain reaches 60 % of its limb or a quarter of the height (a
+   dragon's wing finger) is not one.
 5. **Merging**, leaves first: a deforming bone is merged into its nearest deforming ancestor
    when it is a twist / roll bone, a digit (``merge_digits``), owns no vertex, owns fewer than
    ``min_vertices``, or is *small*: the half-diagonal of its vertices' box in its bind frame
@@ -74,6 +77,10 @@ _DIGIT_STRONG = re.compile(r"(?i)finger|thumb|toe|pinky|digit|phalan|claw")
 _DIGIT_WEAK = re.compile(r"(?i)index|middle|ring|little")
 _SEPARATORS = re.compile(r"[:/|]")
 _SERIAL = re.compile(r"[_.]?\d+$")
+_NAMED_DIGIT_REACH = 0.6
+"""A bone named as a digit merges when its chain reaches less than this fraction of its limb."""
+_DIGIT_MAX_HEIGHT = 0.25
+"""... and less than this fraction of the rig's height (a dragon's wing fingers reach more)."""
 
 
 @dataclass(frozen=True)
@@ -88,9 +95,10 @@ class AutoOptions:
     """Bones owning fewer vertices than this merge into their parent."""
     merge_digits: bool = True
     """Merge fingers and toes (by name or by shape) into the hand / foot whatever their size."""
-    digit_reach: float = 0.35
+    digit_reach: float = 0.45
     """A chain is a digit by shape when it reaches less than this fraction of the length of
-    the limb it hangs from (the bone path from the skeleton's root)."""
+    the limb it hangs from (the bone path from where the skeleton branches: the chest for a
+    hand) and less than a quarter of the rig's height."""
     max_influences: int = 4
     """K strongest influences kept per vertex (as the fitter's ``FitOptions.max_influences``)."""
     membership: Membership = "dominant"
@@ -295,63 +303,88 @@ def mirror_joints(skeleton: Skeleton, up_axis: str = "Y", scale: float = 1.0) ->
                                      int((m >= 0).sum())))
 
 
-def _digit_joints(names: list[str], parents: NDArray[np.integer], children: list[list[int]],
-                  deforms: NDArray[np.bool_], pos: NDArray[np.float64],
-                  own_points: list[NDArray[np.float64]], reach_fraction: float
-                  ) -> dict[int, str]:
-    """Joints of finger-like chains found by shape (see the module docstring), with the reason.
+class _DigitShape:
+    """Limb lengths and chain reaches, to tell digits by shape (see the module docstring)."""
 
-    ``own_points[j]`` (m, 3): the vertices whose strongest influence is ``j``."""
-    count = len(names)
-    limb = np.zeros(count)
-    for j in range(count):  # parents first
-        p = int(parents[j])
-        if p >= 0:
-            limb[j] = limb[p] + float(np.linalg.norm(pos[j] - pos[p]))
+    def __init__(self, parents: NDArray[np.integer], children: list[list[int]],
+                 deforms: NDArray[np.bool_], pos: NDArray[np.float64],
+                 own_points: list[NDArray[np.float64]], scale: float) -> None:
+        """``own_points[j]`` (m, 3): the vertices whose strongest influence is ``j``;
+        ``scale``: the rig's height."""
+        self.parents, self.children, self.deforms, self.pos = parents, children, deforms, pos
+        self.own_points, self.scale = own_points, scale
+        count = len(parents)
+        deforming_below = deforms.copy()
+        for j in range(count - 1, -1, -1):  # children first
+            p = int(parents[j])
+            if p >= 0 and deforming_below[j]:
+                deforming_below[p] = True
+        branches = np.array([sum(bool(deforming_below[c]) for c in children[j]) >= 2
+                             for j in range(count)], dtype=bool)
+        self.limb = np.zeros(count)
+        """Bone-path length to each joint from the nearest ancestor where the skeleton
+        branches (the chest for a hand, the hips for a foot), rig units."""
+        for j in range(count):  # parents first
+            p = int(parents[j])
+            if p >= 0:
+                self.limb[j] = (float(np.linalg.norm(pos[j] - pos[p]))
+                                + (0.0 if branches[p] else self.limb[p]))
 
-    def chain(c: int) -> list[int] | None:
-        """The deforming joints of an unbranched chain from ``c`` (non-deforming leaves
-        allowed), or None."""
+    def chain(self, c: int) -> list[int] | None:
+        """The deforming joints of an unbranched chain of at most 4 bones from ``c``
+        (non-deforming leaves allowed), or None."""
         out: list[int] = []
         j = c
         while True:
-            if not deforms[j]:
-                return out if out and not children[j] else None
+            if not self.deforms[j]:
+                return out if out and not self.children[j] else None
             out.append(j)
-            nxt = [k for k in children[j] if deforms[k] or children[k]]
+            nxt = [k for k in self.children[j] if self.deforms[k] or self.children[k]]
             if len(out) > 4 or len(nxt) > 1:
                 return None
             if not nxt:
                 return out
             j = nxt[0]
 
-    found: dict[int, str] = {}
-    for h in range(count):
-        if limb[h] <= 0:
-            continue
-        chains = []
-        for c in children[h]:
-            bones = chain(c)
-            if bones is None:
+    def reach(self, h: int, c: int) -> float:
+        """How far the subtree of ``c`` (a child of ``h``) reaches from ``h``: its joints and
+        the 95th percentile of its deforming bones' own vertices, rig units."""
+        stack, reach = [c], 0.0
+        while stack:
+            k = stack.pop()
+            reach = max(reach, float(np.linalg.norm(self.pos[k] - self.pos[h])))
+            if len(self.own_points[k]):
+                far = np.linalg.norm(self.own_points[k] - self.pos[h], axis=1)
+                reach = max(reach, float(np.percentile(far, 95)))
+            stack += self.children[k]
+        return reach
+
+    def relative_reach(self, h: int, c: int) -> float:
+        """:meth:`reach` over the length of the limb ``h`` ends (inf for a root, and for a
+        chain reaching beyond a quarter of the rig's height: no hand's finger does)."""
+        reach = self.reach(h, c)
+        if self.limb[h] <= 0 or reach >= _DIGIT_MAX_HEIGHT * self.scale:
+            return float("inf")
+        return reach / self.limb[h]
+
+    def digits(self, names: list[str], reach_fraction: float) -> dict[int, str]:
+        """Joints of finger-like chains found by shape, with the reason."""
+        found: dict[int, str] = {}
+        for h in range(len(names)):
+            if self.limb[h] <= 0:
                 continue
-            stack, reach = [c], 0.0
-            while stack:  # the chain's joints and end bones
-                k = stack.pop()
-                reach = max(reach, float(np.linalg.norm(pos[k] - pos[h])))
-                stack += children[k]
-            for b in bones:
-                if len(own_points[b]):
-                    far = np.linalg.norm(own_points[b] - pos[h], axis=1)
-                    reach = max(reach, float(np.percentile(far, 95)))
-            if reach < reach_fraction * limb[h]:
-                chains.append((c, bones))
-        if len(chains) >= 3:
-            why = (f"digit: one of {len(chains)} small unbranched chains under "
-                   f"{part_name(names[h])} (merge_digits)")
-            for _, bones in chains:
-                for b in bones:
-                    found[b] = why
-    return found
+            chains = []
+            for c in self.children[h]:
+                bones = self.chain(c)
+                if bones is not None and self.relative_reach(h, c) < reach_fraction:
+                    chains.append(bones)
+            if len(chains) >= 3:
+                why = (f"digit: one of {len(chains)} small unbranched chains under "
+                       f"{part_name(names[h])} (merge_digits)")
+                for bones in chains:
+                    for b in bones:
+                        found[b] = why
+        return found
 
 
 def _mirrored(a: NDArray[np.float64], b: NDArray[np.float64], up: NDArray[np.float64]) -> bool:
@@ -531,9 +564,9 @@ def auto_parts(
     reason = [""] * count
     merged_into = [-1] * count
     mirror = mirror_joints(skeleton, up_axis, scale)
-    shaped_digits = (_digit_joints(names, parents, children, deforms, pos,
-                                   [pts[own[j]] for j in range(count)], opts.digit_reach)
-                     if opts.merge_digits else {})
+    shape = _DigitShape(parents, children, deforms, pos, [pts[own[j]] for j in range(count)],
+                        scale)
+    shaped_digits = shape.digits(names, opts.digit_reach) if opts.merge_digits else {}
 
     def deforming_ancestor(j: int) -> int:
         a = int(parents[j])
@@ -555,7 +588,14 @@ def auto_parts(
         if _TWIST.search(local):
             return "twist/roll bone"
         if opts.merge_digits and _is_digit(j, names, parents, children):
-            return "finger/toe bone (merge_digits)"
+            # A named digit as long as its limb is a wing's finger, not a hand's: it stays.
+            top = j
+            while int(parents[top]) >= 0 and _is_digit(int(parents[top]), names, parents,
+                                                       children):
+                top = int(parents[top])
+            hand = int(parents[top])
+            if hand < 0 or shape.relative_reach(hand, top) < _NAMED_DIGIT_REACH:
+                return "finger/toe bone (merge_digits)"
         return shaped_digits.get(j, "")
 
     def size_reason(j: int) -> str:
