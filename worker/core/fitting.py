@@ -783,8 +783,8 @@ def fit_parts(
         start, end = _segment_ends(spec, bind)
         wide, rule = _members_segment(spec, pairs, parents, pts, start, end), "kept-influence"
         if len(wide) == 0:
-            seed_members, _ = _members_any(spec, pairs, "vertex")
-            wide, rule = seed_members[0], "seed"
+            seed_members, _ = _members_any(spec, pairs, "vertex")  # disjoint chunks
+            wide, rule = np.concatenate(seed_members), "seed"
         if len(wide) > found:
             own[n] = wide
             fallbacks[n] = issue("FIT_MEMBERSHIP_FALLBACK", f"part {spec.name}", part=spec.name,
