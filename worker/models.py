@@ -155,6 +155,27 @@ class BodyQA(_Model):
     lying: bool = Field(description="QA_ORIENTATION was raised")
 
 
+class SamplingQA(_Model):
+    """What the animation figures of ``qa.clips`` were computed from (worker/core/qa.py,
+    QASampling): each part's worst frame of a clip is chosen on an even sample of its member
+    vertices skinned on every sampled frame, then measured on all its member vertices."""
+
+    vertices_per_part: int = Field(description="Most member vertices per part skinned on "
+                                               "every sampled frame (0: all)")
+    parts: int = Field(description="Parts with member vertices")
+    member_vertices: int = Field(description="Member vertices summed over those parts")
+    selection_vertices: int = Field(description="Of them, skinned on every sampled frame to "
+                                                "choose each part's worst frame")
+    frames: int = Field(description="Frames of all clips")
+    sampled_frames: int = Field(description="Frames sampled over all clips")
+    vertex_frames_full: int = Field(description="member_vertices x sampled_frames: the "
+                                                "skinning of the full computation")
+    vertex_frames_skinned: int = Field(description="Vertex-frames skinned")
+    sampled: bool = Field(description="The worst frames were chosen on a sample")
+    exact: bool = Field(description="Every reported figure was measured on all member "
+                                    "vertices of its frame")
+
+
 class QAReport(_Model):
     """Top-level QA block (``qa``): per clip, symmetry, missing parts, volume, severities."""
 
@@ -172,6 +193,8 @@ class QAReport(_Model):
     missing_parts: list[MissingPartQA] = Field(default_factory=list)
     volume: VolumeQA | None = None
     body: BodyQA | None = None
+    sampling: SamplingQA | None = Field(None, description="How the animation figures were "
+                                                          "sampled (None: no animation)")
 
 
 class ColliderReport(_Model):

@@ -33,7 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core import transforms as tf
-from worker.core.fitting import CapsuleFit, rig_influences
+from worker.core.fitting import CapsuleFit
+from worker.core.influences import concatenate_influences
 from worker.core.qa import BlendMatrix, capsule_endpoints, collider_transforms, sample_frames, triangles
 from worker.core.rig import Animation, Rig
 
@@ -364,6 +365,10 @@ class _Scene:
     """(n, 3) bind-pose points of all meshes."""
     tris: NDArray[np.int64]
     """(t, 3) into ``points``."""
+    vertices: NDArray[np.int64] | None = None
+    """Per point, the row of the rig's (all meshes') vertices whose skin weights it takes,
+    when the scene is a decimated one (:func:`decimate`); ``None``: the points are the rig's
+    vertices, in order."""
 
 
 def _scene(rig: Rig) -> _Scene:
@@ -376,6 +381,52 @@ def _scene(rig: Rig) -> _Scene:
                   np.concatenate(tris) if tris else np.zeros((0, 3), dtype=np.int64))
 
 
+DECIMATE_PIXELS = 1.0
+"""Cell size of the vertex clustering of :func:`decimate`, in pixels of the picture drawn."""
+
+
+def decimate(scene: _Scene, cell: float) -> _Scene:
+    """The scene for drawing at ``cell`` rig units per pixel: vertex clustering.
+
+    Vertices are grouped by the cube of edge ``cell`` they fall in (Rossignac-Borrel); each
+    group becomes one vertex at the cube's centre, skinned with the weights of the group's
+    first vertex (:attr:`_Scene.vertices`); triangles are re-pointed to the groups and the
+    collapsed ones dropped. The surface moves by at most half a cube's diagonal (under a
+    pixel at ``cell`` of one pixel), and a 600k-vertex character keeps about one vertex per
+    covered pixel instead of dozens (a picture of 0.5 MP does not need 1.2M triangles). A
+    scene already about as coarse as the cells is returned as it is.
+    """
+    pts = scene.points
+    if len(scene.tris) == 0 or cell <= 0 or not np.isfinite(cell):
+        return scene
+    lo = pts.min(axis=0)
+    cells = np.floor((pts - lo) / cell).astype(np.int64)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
+        return scene
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    # Only the vertices the triangles use (np.unique sorts: the first of each run is the
+    # group's lowest vertex index, its representative).
+    used = np.zeros(len(pts), dtype=bool)
+    used[scene.tris.reshape(-1)] = True
+    ids = np.flatnonzero(used)
+    groups, first, inverse = np.unique(key[ids], return_index=True, return_inverse=True)
+    if len(groups) > 0.7 * len(ids):
+        return scene  # not worth it: the mesh is about as coarse as the pixels
+    remap = np.zeros(len(pts), dtype=np.int64)
+    remap[ids] = inverse.reshape(-1)
+    tris = remap[scene.tris]
+    keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])
+    reps = ids[first]
+    base = scene.vertices
+    # Drawn at the cell's centre: two pieces that end within a cell of each other (a sleeve
+    # over an arm, segments of a limb) meet at the same grid points, so clustering closes
+    # sub-pixel gaps instead of widening them (the representative's own position could move
+    # each side inwards by a cell).
+    centres = lo + (cells[reps] + 0.5) * cell
+    return _Scene(centres, tris[keep], reps if base is None else base[reps])
+
+
 def _capsule_geometry(fits: Sequence[CapsuleFit]
                       ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     if not fits:
@@ -386,11 +437,14 @@ def _capsule_geometry(fits: Sequence[CapsuleFit]
     return start, end, np.array([f.radius for f in fits])
 
 
-def view_camera(rig: Rig, fits: Sequence[CapsuleFit], view: str) -> Camera:
-    """The camera of ``preview_<view>.png`` (``front`` or ``side``), for locating things in it."""
+def view_camera(rig: Rig, fits: Sequence[CapsuleFit], view: str,
+                points: NDArray[np.floating] | None = None) -> Camera:
+    """The camera of ``preview_<view>.png`` (``front`` or ``side``), for locating things in it
+    (``points``: the rig's bind points, when already at hand)."""
     start, end, radii = _capsule_geometry(fits)
     width, height = PREVIEW_SIZE
-    return frame_camera(views(rig.up_axis)[view], rig.bind_points(), start, end, radii,
+    return frame_camera(views(rig.up_axis)[view],
+                        rig.bind_points() if points is None else points, start, end, radii,
                         (0, HEADER, width, height - FOOTER))
 
 
@@ -405,7 +459,8 @@ def _counts_text(severities: Sequence[str]) -> str:
 
 
 def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, str],
-                view: str, title: str = "", codes: Mapping[str, Sequence[str]] | None = None
+                view: str, title: str = "", codes: Mapping[str, Sequence[str]] | None = None,
+                scene: _Scene | None = None, camera: Camera | None = None
                 ) -> PILImage.Image:
     """``preview_front.png`` / ``preview_side.png`` as a Pillow image (:data:`PREVIEW_SIZE`).
 
@@ -418,13 +473,19 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
     title : str
     codes : mapping, optional
         Part -> issue codes, listed in the footer for flagged parts.
+    scene : optional
+        The mesh to draw (default: the rig's mesh, :func:`decimate` to the picture's pixels).
+    camera : Camera, optional
+        :func:`view_camera` of this view, when already at hand.
     """
     from PIL import ImageDraw
 
     width, height = PREVIEW_SIZE
-    scene = _scene(rig)
     start, end, radii = _capsule_geometry(fits)
-    camera = view_camera(rig, fits, view)
+    if camera is None:
+        camera = view_camera(rig, fits, view)
+    if scene is None:
+        scene = decimate(_scene(rig), DECIMATE_PIXELS / camera.scale)
     rgb, _ = rasterize(camera, scene.points, scene.tris, PREVIEW_SIZE)
     sev = [severities.get(f.part, "ok") for f in fits]
     image = _compose(rgb, camera, start, end, radii, sev, [f.part for f in fits])
@@ -494,13 +555,22 @@ def _sheet_clips(rig: Rig, qa: QAResult | None) -> list[int]:
     return sorted(order[:SHEET_ROWS])
 
 
+def _sheet_scene(scene: _Scene) -> _Scene:
+    """``scene`` decimated to a contact-sheet tile's pixel (about the bind pose's framing)."""
+    height_px = (TILE_SIZE[1] - 16) * 0.9
+    extent = float(np.ptp(scene.points, axis=0).max()) if len(scene.points) else 0.0
+    return decimate(scene, DECIMATE_PIXELS * extent / height_px if extent > 0 else 0.0)
+
+
 def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, str],
                  title: str = "", qa: QAResult | None = None,
-                 animations: Sequence[Animation] | None = None) -> PILImage.Image | None:
+                 animations: Sequence[Animation] | None = None, scene: _Scene | None = None
+                 ) -> PILImage.Image | None:
     """``preview_frames.png`` as a Pillow image (:func:`sheet_size`), ``None`` without clips.
 
     ``animations``: the clips as stored (default :func:`~worker.core.precision.
-    stored_animations`), so the pictures show what UsdSkel computes from the file.
+    stored_animations`), so the pictures show what UsdSkel computes from the file. ``scene``:
+    the rig's mesh (or a finer decimation of it) when already at hand.
     """
     from PIL import Image, ImageDraw
 
@@ -510,9 +580,13 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     if not clips or not fits:
         return None
     stored = list(animations) if animations is not None else stored_animations(rig)
-    scene = _scene(rig)
-    points, idx, wts = rig_influences(rig)
-    blend = BlendMatrix(points, idx, wts)
+    # Tiles are small: cluster the bind-pose mesh at a tile pixel (the framing of a posed
+    # frame is about that of the bind pose) and skin only the representatives.
+    scene = _sheet_scene(scene if scene is not None else _scene(rig))
+    idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
+    if scene.vertices is not None:
+        idx, wts = idx[scene.vertices], wts[scene.vertices]
+    blend = BlendMatrix(scene.points, idx, wts, dtype=np.float32)
     inv_bind = tf.invert_affine(rig.skeleton.bind_world)
     lengths = np.array([f.spine_length for f in fits])
     radii = np.array([f.radius for f in fits])
@@ -557,12 +631,17 @@ def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QARes
     severities = qa.severities if qa is not None else {}
     codes = {p.part: p.codes for p in qa.parts} if qa is not None else {}
     written: dict[str, Path] = {}
+    # One decimated mesh for both views, at the finer of their pixels; the sheet's from it.
+    full = _scene(rig)
+    cameras = {v: view_camera(rig, fits, v, full.points) for v in ("front", "side")}
+    scene = decimate(full, DECIMATE_PIXELS / max(c.scale for c in cameras.values()))
     for view in ("front", "side"):
-        image = render_view(rig, fits, severities, view, asset_name, codes)
+        image = render_view(rig, fits, severities, view, asset_name, codes, scene,
+                            cameras[view])
         path = folder / FILES[view]
         image.save(path, format="PNG", compress_level=1)
         written[view] = path
-    sheet = render_sheet(rig, fits, severities, asset_name, qa, animations)
+    sheet = render_sheet(rig, fits, severities, asset_name, qa, animations, scene)
     if sheet is not None:
         path = folder / FILES["frames"]
         sheet.save(path, format="PNG", compress_level=1)

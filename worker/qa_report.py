@@ -15,6 +15,7 @@ from worker.models import (
     OutsideQA,
     OverlapQA,
     QAReport,
+    SamplingQA,
     SpineQA,
     SymmetryQA,
     VolumeQA,
@@ -90,4 +91,17 @@ def qa_report_model(result: QAResult, mpu: float) -> QAReport:
                              length_ratio=s.length_ratio) for s in result.symmetry],
         missing_parts=[MissingPartQA(part=m.part, reason=m.reason, required=m.required)
                        for m in result.missing],
-        volume=volume, body=body)
+        volume=volume, body=body, sampling=_sampling(result))
+
+
+def _sampling(result: QAResult) -> SamplingQA | None:
+    used = result.sampling
+    if used is None:
+        return None
+    return SamplingQA(
+        vertices_per_part=used.vertices_per_part, parts=used.parts,
+        member_vertices=used.member_vertices, selection_vertices=used.selection_vertices,
+        frames=used.frames, sampled_frames=used.sampled_frames,
+        vertex_frames_full=used.vertex_frames_full,
+        vertex_frames_skinned=used.vertex_frames_skinned, sampled=used.sampled,
+        exact=used.exact)

@@ -26,6 +26,18 @@ product (:func:`skin_points_batch`); capsules move rigidly with their head joint
 :func:`worker.usd.colliders.collider_world_transforms` (and UsdSkel) move them. Frames are
 reported as the clip's own frame numbers (``start_frame + sample index``).
 
+**Sampling** (:class:`QASampling`, reported as ``qa.sampling``). A part's figures of a clip
+are those of its worst sampled frame (largest p90, then max). The frame is chosen on at most
+``vertices_per_part`` of its member vertices (an even stride through them, which follows the
+mesh's own order of rings and patches), skinned on every sampled frame; then the part is
+measured again on that frame over all its member vertices (sparse skinning of one pose,
+:func:`skin_frame`), so every reported figure is exact for a real frame and only the choice
+of the frame is sampled (``exact_vertex_frames`` bounds that second pass; beyond it an even
+share of the members is used and ``qa.sampling.exact`` is false). Parts with fewer members
+than the bound are computed in full. The cost per part is then bounded on the frame axis
+and linear in its members on one frame per clip. ``bench/bench_scale.py --sampling``
+compares it with :meth:`QASampling.full` on the shared rigs.
+
 **Chain** of a part: its head, its tail, the joints between them on their ancestor chain and
 its ``extra_joints`` (bones merged into it).
 Two parts are **adjacent** when a joint of one chain equals, or is the parent or a child of, a
@@ -40,7 +52,9 @@ a separate token: ``LeftArm``/``RightArm``, ``thigh_l``/``thigh_r``, ``Leg.L``/`
 ratios are left / right of the radius and the segment length.
 
 **Volume.** The mesh solid at bind pose is voxelized (96 cells along the longest side of the
-box around meshes and capsules, :func:`voxelize`; all meshes together, holes tolerated). Its
+box around meshes and capsules, at most :data:`MAX_VOXELS` cells, :func:`voxelize`; all meshes
+together, holes tolerated; the surface sampled from the shared vertices plus rows along long
+triangle edges, :func:`surface_samples`). Its
 volume is exact instead (:func:`closed_volume`, after welding coincident vertices) for a
 single closed, consistently wound mesh; otherwise a
 ``QA_VOLUME_ESTIMATED`` note says why the voxel figure is used. Against it: the union of the
@@ -489,22 +503,27 @@ class BlendMatrix:
     def __init__(self, points: NDArray[np.floating], joint_indices: NDArray[np.integer],
                  joint_weights: NDArray[np.floating], dtype: type = np.float64) -> None:
         self.dtype = np.dtype(dtype)
-        pts = np.asarray(points, dtype=np.float64)
+        pts = np.asarray(points)
         idx = np.asarray(joint_indices, dtype=np.int64)
-        wts = np.asarray(joint_weights, dtype=np.float64)
+        wts = np.asarray(joint_weights)
         self.count = len(pts)
         live = wts > 0
         self.joints = np.unique(idx[live])
         column = np.zeros(int(idx.max(initial=0)) + 1, dtype=np.int64)
         column[self.joints] = np.arange(len(self.joints))
-        width = 4 * len(self.joints)
-        self.blocks: list[tuple[int, int, NDArray[np.floating]]] = []
+        # Per block only the joints its vertices use: a block of a 1,000-joint rig touches a
+        # few of them, and the left factor stays (block, 4 * joints of the block).
+        self.blocks: list[tuple[int, int, NDArray[np.int64], NDArray[np.floating]]] = []
         for lo in range(0, self.count, _BLOCK):
             hi = min(lo + _BLOCK, self.count)
             rows, slots = np.nonzero(live[lo:hi])
-            vals = wts[lo:hi][rows, slots]
-            base = rows * width + 4 * column[idx[lo:hi][rows, slots]]
-            homog = np.concatenate([pts[lo:hi][rows], np.ones((len(rows), 1))], axis=1)
+            vals = wts[lo:hi][rows, slots].astype(np.float64)
+            used = column[idx[lo:hi][rows, slots]]
+            cols, local = np.unique(used, return_inverse=True)
+            width = 4 * len(cols)
+            base = rows * width + 4 * local.reshape(-1)
+            homog = np.concatenate([pts[lo:hi][rows].astype(np.float64),
+                                    np.ones((len(rows), 1))], axis=1)
             flat = (base[:, None] + np.arange(4)).ravel()
             contrib = (vals[:, None] * homog).ravel()
             left = np.zeros((hi - lo) * width, dtype=self.dtype)
@@ -513,7 +532,15 @@ class BlendMatrix:
                 left[flat] = contrib
             else:
                 np.add.at(left, flat, contrib)
-            self.blocks.append((lo, hi, left.reshape(hi - lo, width)))
+            right_rows = (4 * cols[:, None] + np.arange(4)).reshape(-1)
+            self.blocks.append((lo, hi, right_rows, left.reshape(hi - lo, width)))
+
+    def _right(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
+        """(4 J, 3 f): row (joint, c), column (i, frame) = S_frame[joint, i, c]."""
+        skin = np.asarray(skinning)
+        frames = skin.shape[0]
+        return np.ascontiguousarray(skin[:, self.joints, :3, :].transpose(1, 3, 2, 0).reshape(
+            4 * len(self.joints), 3 * frames), dtype=self.dtype)
 
     def skin(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
         """Skinned points for each pose.
@@ -528,32 +555,52 @@ class BlendMatrix:
         -------
         points : (f, n, 3) of ``dtype``
         """
-        skin = np.asarray(skinning, dtype=np.float64)
-        frames = skin.shape[0]
+        frames = np.asarray(skinning).shape[0]
         out = np.zeros((frames, self.count, 3), dtype=self.dtype)
         if frames == 0 or len(self.joints) == 0:
             return out
-        # (4 J, 3 f): row (joint, c), column (i, frame) = S_frame[joint, i, c].
-        right = skin[:, self.joints, :3, :].transpose(1, 3, 2, 0).reshape(
-            4 * len(self.joints), 3 * frames).astype(self.dtype)
-        for lo, hi, left in self.blocks:
-            out[:, lo:hi, :] = (left @ right).reshape(hi - lo, 3, frames).transpose(2, 0, 1)
+        right = self._right(skinning)
+        for lo, hi, rows, left in self.blocks:
+            out[:, lo:hi, :] = (left @ right[rows]).reshape(hi - lo, 3, frames).transpose(2, 0, 1)
         return out
-
 
     def skin_columns(self, skinning: NDArray[np.floating]) -> NDArray[np.floating]:
         """Like :meth:`skin`, laid out ``(n, 3, f)`` (the product's own layout, no transpose):
         a vertex's coordinates over all frames are contiguous, for gathering vertices."""
-        skin = np.asarray(skinning, dtype=np.float64)
-        frames = skin.shape[0]
+        frames = np.asarray(skinning).shape[0]
         out = np.zeros((self.count, 3, frames), dtype=self.dtype)
         if frames == 0 or len(self.joints) == 0:
             return out
-        right = skin[:, self.joints, :3, :].transpose(1, 3, 2, 0).reshape(
-            4 * len(self.joints), 3 * frames).astype(self.dtype)
-        for lo, hi, left in self.blocks:
-            np.matmul(left, right, out=out[lo:hi].reshape(hi - lo, 3 * frames))
+        right = self._right(skinning)
+        for lo, hi, rows, left in self.blocks:
+            np.matmul(left, right[rows], out=out[lo:hi].reshape(hi - lo, 3 * frames))
         return out
+
+
+def skin_frame(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+               joint_weights: NDArray[np.floating], skinning: NDArray[np.floating],
+               block: int = 1 << 16) -> NDArray[np.float64]:
+    """(n, 3) float64 linear blend skinning of ``points`` for one pose ``skinning`` (j, 4, 4).
+
+    Sparse: each vertex blends only its own ``k`` matrices (``sum_k w_k S[j_k]``, then applied
+    to the point), in blocks of ``block`` vertices, so the cost and the temporaries grow with
+    ``n * k`` whatever the number of joints (the dense :class:`BlendMatrix` pays for every
+    joint of its block; it wins for many frames at once).
+    """
+    pts = np.asarray(points)
+    idx = np.asarray(joint_indices)
+    wts = np.asarray(joint_weights)
+    mats = np.ascontiguousarray(np.asarray(skinning, dtype=np.float64)[:, :3, :])
+    out = np.zeros((len(pts), 3), dtype=np.float64)
+    for lo in range(0, len(pts), block):
+        hi = min(lo + block, len(pts))
+        blended = np.zeros((hi - lo, 3, 4))
+        for k in range(idx.shape[1]):
+            w = wts[lo:hi, k].astype(np.float64)
+            blended += w[:, None, None] * mats[idx[lo:hi, k]]
+        p = pts[lo:hi].astype(np.float64)
+        out[lo:hi] = np.einsum("nij,nj->ni", blended[:, :, :3], p) + blended[:, :, 3]
+    return out
 
 
 def skin_points_batch(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
@@ -650,6 +697,15 @@ class MeshVolume:
     """The single mesh, when it is not closed (several meshes are not checked)."""
 
 
+def _edge_hash(heads: NDArray[np.int64], tails: NDArray[np.int64], count: int) -> int:
+    """Wrapping sum of a multiplicative hash of the directed edges (splitmix-like mixing)."""
+    key = (heads * count + tails).astype(np.uint64)
+    key ^= key >> np.uint64(31)
+    key *= np.uint64(0x9E3779B97F4A7C15)
+    key ^= key >> np.uint64(29)
+    return int(key.sum(dtype=np.uint64))
+
+
 def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> float | None:
     """Volume of a closed, consistently wound triangle mesh, or ``None`` if it is not one.
 
@@ -664,23 +720,41 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
         return None
     extent = float(np.linalg.norm(np.ptp(pts, axis=0)))
     quantum = max(extent, 1e-300) * 1e-9
-    _, weld = np.unique(np.round(pts / quantum).astype(np.int64), axis=0, return_inverse=True)
-    t = weld.reshape(-1)[tri]
+    # Weld: sort the quantized positions (three integer keys) and number the runs; the same
+    # grouping as ``np.unique(axis=0)``, without its slow row comparison.
+    cells = np.round(pts / quantum).astype(np.int64)
+    order = np.lexsort((cells[:, 2], cells[:, 1], cells[:, 0]))
+    ordered = cells[order]
+    starts = np.ones(len(ordered), dtype=bool)
+    starts[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    weld = np.zeros(len(pts), dtype=np.int64)
+    weld[order] = np.cumsum(starts) - 1
+    t = weld[tri]
     t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])]
     if len(t) == 0:
         return None
     count = int(t.max()) + 1
     heads = t.reshape(-1)
     tails = t[:, [1, 2, 0]].reshape(-1)
-    edges = heads * count + tails
-    unique_edges, occurrences = np.unique(edges, return_counts=True)
-    if (occurrences != 1).any():
+    # Every directed edge once and its reverse once <=> every undirected edge exactly twice,
+    # once in each direction: one sort of (edge, direction) keys.
+    # Closed under reversal => the sum of any function of (head, tail) equals its sum over
+    # (tail, head): a wrapping hash sum tells most open meshes apart without the sort.
+    with np.errstate(over="ignore"):
+        forward = _edge_hash(heads, tails, count)
+        backward = _edge_hash(tails, heads, count)
+    if forward != backward:
         return None
-    reverse = np.sort(tails * count + heads)
-    if not np.array_equal(reverse, unique_edges):
+    low, high = np.minimum(heads, tails), np.maximum(heads, tails)
+    keys = np.sort((low * count + high) * 2 + (heads > tails))
+    if len(keys) % 2:
+        return None
+    first, second = keys[0::2], keys[1::2]
+    if not (np.array_equal(first >> 1, second >> 1) and not (first & 1).any()
+            and (second & 1).all() and (np.diff(first >> 1) > 0).all()):
         return None
     welded = np.zeros((count, 3))
-    welded[weld.reshape(-1)] = pts  # one representative position per welded vertex
+    welded[weld] = pts  # one representative position per welded vertex
     p0, p1, p2 = welded[t[:, 0]], welded[t[:, 1]], welded[t[:, 2]]
     return abs(float(np.einsum("ij,ij->", p0, np.cross(p1, p2)))) / 6.0
 
@@ -757,7 +831,68 @@ def voxelize(corners: NDArray[np.floating], pitch: float,
     """
     tri = np.asarray(corners, dtype=np.float64)
     samples = _triangle_samples(tri, pitch / 2) if len(tri) else np.zeros((0, 3))
-    boxes = [samples] if len(samples) else []
+    return _voxelize_samples(samples, pitch, bounds)
+
+
+def surface_samples(points: NDArray[np.floating], tris: NDArray[np.integer], spacing: float,
+                    block: int = 1 << 17) -> NDArray[np.float64]:
+    """Points on a mesh's surface no farther than about ``spacing`` apart, from shared vertices.
+
+    The referenced vertices once each, then per triangle whose longest edge exceeds
+    ``spacing`` a lattice of rows parallel to that edge: ``ceil(height / spacing)`` rows of
+    ``ceil(longest / spacing)`` steps (corners left out: they are vertices). On a dense mesh
+    most triangles add nothing, and a long thin one (a strip of rings) only points along its
+    long edge -- where :func:`_triangle_samples`' barycentric lattice, with the longest edge's
+    step in both directions, would add a square lattice. Computed in blocks of triangles; no
+    (t, 3, 3) corner array of the whole mesh is formed.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(tris, dtype=np.int64)
+    if len(tri) == 0:
+        return np.zeros((0, 3))
+    used = np.zeros(len(pts), dtype=bool)
+    used[tri.reshape(-1)] = True
+    out = [pts[used]]
+    for lo in range(0, len(tri), block):
+        t = tri[lo:lo + block]
+        corner = pts[t]  # (b, 3, 3)
+        edges = corner[:, [1, 2, 0]] - corner  # edge i runs from corner i to corner i + 1
+        length2 = np.einsum("tei,tei->te", edges, edges)
+        longest = np.argmax(length2, axis=1)
+        big = length2[np.arange(len(t)), longest] > spacing * spacing
+        if not big.any():
+            continue
+        corner, longest = corner[big], longest[big]
+        rows = np.arange(len(corner))
+        p = corner[rows, longest]
+        q = corner[rows, (longest + 1) % 3]
+        r = corner[rows, (longest + 2) % 3]
+        length = np.linalg.norm(q - p, axis=1)
+        area2 = np.linalg.norm(np.cross(q - p, r - p), axis=1)
+        height = area2 / np.maximum(length, 1e-300)
+        steps = np.ceil(length / spacing).astype(np.int64)
+        layers = np.maximum(np.ceil(height / spacing), 1).astype(np.int64)
+        for k, m in set(zip(steps.tolist(), layers.tolist(), strict=True)):
+            pick = (steps == k) & (layers == m)
+            # Row v (0 .. m - 1) runs from p + v/m (r - p) to q + v/m (r - q); point u on it.
+            u = np.arange(k + 1) / k
+            v = np.arange(m) / m
+            uu, vv = (a.reshape(-1) for a in np.meshgrid(u, v, indexing="xy"))
+            inner = ~(((uu == 0) | (uu == 1)) & (vv == 0))  # p and q are vertices
+            uu, vv = uu[inner], vv[inner]
+            pp, qq, rr = p[pick][:, None], q[pick][:, None], r[pick][:, None]
+            start = pp + vv[None, :, None] * (rr - pp)
+            stop = qq + vv[None, :, None] * (rr - qq)
+            out.append((start + uu[None, :, None] * (stop - start)).reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
+                      bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None
+                      ) -> VoxelGrid:
+    """:func:`voxelize` from the surface samples on."""
+    boxes = [samples.min(axis=0, keepdims=True), samples.max(axis=0, keepdims=True)] \
+        if len(samples) else []
     if bounds is not None:
         boxes.append(np.stack([np.asarray(bounds[0], dtype=np.float64),
                                np.asarray(bounds[1], dtype=np.float64)]))
@@ -820,15 +955,27 @@ class _Solids:
 
 
 def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
-            radii: NDArray[np.float64]) -> _Solids:
+            radii: NDArray[np.float64], surface_rows: bool = True) -> _Solids:
     """Mesh volume, the capsules' union volume and each capsule's share outside the mesh."""
     bind = [(m, m.bind_points(), triangles(m)) for m in rig.meshes]
-    corners = np.concatenate([pts[tris] for _, pts, tris in bind if len(tris)]) \
-        if any(len(t) for _, _, t in bind) else np.zeros((0, 3, 3))
     bounds = (np.minimum(start, end).min(axis=0) - radii.max(initial=0.0),
               np.maximum(start, end).max(axis=0) + radii.max(initial=0.0)) if len(radii) else None
-    pitch = _pitch(corners.reshape(-1, 3), bounds)
-    grid = voxelize(corners, pitch, bounds)
+    # The grid from shared vertices (surface_samples), not a (t, 3, 3) corner soup: the same
+    # surface cells as voxelize() of the triangles, at a fraction of the memory.
+    corner_boxes = []
+    for _, pts, tris in bind:
+        if len(tris):
+            used = np.zeros(len(pts), dtype=bool)
+            used[tris.reshape(-1)] = True
+            corner_boxes.append(np.stack([pts[used].min(axis=0), pts[used].max(axis=0)]))
+    pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
+    if surface_rows:
+        samples = [surface_samples(pts, tris, pitch / 2) for _, pts, tris in bind if len(tris)]
+        grid = _voxelize_samples(np.concatenate(samples) if samples else np.zeros((0, 3)), pitch,
+                                 bounds)
+    else:
+        corners = [pts[tris] for _, pts, tris in bind if len(tris)]
+        grid = voxelize(np.concatenate(corners) if corners else np.zeros((0, 3, 3)), pitch, bounds)
     union = np.zeros_like(grid.solid)
     outside: list[float | None] = []
     for i in range(len(radii)):
@@ -918,7 +1065,7 @@ def deforming_tree(rig: Rig) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
     deforming = np.zeros(skel.joint_count, dtype=bool)
     for mesh in rig.meshes:
         live = mesh.fitting_weights() > 0
-        deforming[np.unique(mesh.joint_indices[live])] = True
+        deforming[mesh.joint_indices[live]] = True
     parent = np.full(skel.joint_count, -1, dtype=np.int64)
     for j in range(skel.joint_count):  # parents first: a parent's answer is known
         p = int(skel.parents[j])
@@ -1140,6 +1287,63 @@ class PartQA:
     codes: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class QASampling:
+    """How much of the animation work QA samples (see the module docstring, *Sampling*).
+
+    The defaults keep QA within a fixed cost per part whatever the mesh size; the figures of
+    the shared rigs stay within 1 % of :meth:`full` (``bench/bench_scale.py --sampling``).
+    """
+
+    vertices_per_part: int = 2048
+    """Member vertices per part skinned on every sampled frame to choose the part's worst
+    frame of each clip (an even stride through the part's vertices); 0: all of them."""
+    exact_vertex_frames: int = 4_000_000
+    """Vertex-frames allowed for measuring each sampled part on its chosen frames over all
+    its member vertices; beyond it an even share of them is used; 0: no limit."""
+    surface_rows: bool = True
+    """Voxelize the mesh surface from its vertices plus rows along long triangle edges
+    (:func:`surface_samples`); ``False``: every triangle's full barycentric lattice
+    (:func:`voxelize`), the reference."""
+
+    @classmethod
+    def full(cls) -> QASampling:
+        """No sampling: every member vertex on every sampled frame, every triangle's full
+        surface lattice (the reference)."""
+        return cls(vertices_per_part=0, exact_vertex_frames=0, surface_rows=False)
+
+
+@dataclass
+class SamplingUsed:
+    """What the animation figures were computed from (the report's ``qa.sampling``)."""
+
+    vertices_per_part: int
+    """:attr:`QASampling.vertices_per_part` (0: all)."""
+    parts: int
+    """Parts with member vertices."""
+    member_vertices: int
+    """Member vertices summed over those parts."""
+    selection_vertices: int
+    """Of them, skinned on every sampled frame to choose each part's worst frame."""
+    frames: int
+    """Frames of all clips."""
+    sampled_frames: int
+    """Frames sampled over all clips (:attr:`QAThresholds.frames_per_clip`, ``max_frames``)."""
+    vertex_frames_full: int
+    """Member vertices x sampled frames: the skinning of the full computation."""
+    vertex_frames_skinned: int = 0
+    """Vertex-frames actually skinned (the selection on every frame, then the chosen ones)."""
+    exact_vertices: int = 0
+    """Vertex-frames measured again on the chosen frames (all members of sampled parts)."""
+    exact: bool = True
+    """Every reported figure was measured on all member vertices of its frame (only the
+    choice of the worst frame was sampled); ``False`` when the budget cut that too."""
+
+    @property
+    def sampled(self) -> bool:
+        return self.selection_vertices < self.member_vertices
+
+
 @dataclass
 class QAResult:
     settings: QASettings
@@ -1153,6 +1357,8 @@ class QAResult:
     issues: list[Issue]
     plausibility: Plausibility | None = None
     """Size, orientation and spine of the character (:func:`plausibility`)."""
+    sampling: SamplingUsed | None = None
+    """What the animation figures were computed from (``None``: no animation figures)."""
 
     @property
     def severities(self) -> dict[str, SeverityName]:
@@ -1210,7 +1416,8 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
              animations: Sequence[Animation] | None = None,
              requested: Sequence[str] = (), required: Sequence[str] = (),
              missing_reasons: Mapping[str, str] | None = None,
-             inside_tolerance: float = 1e-9, volume: bool = True) -> QAResult:
+             inside_tolerance: float = 1e-9, volume: bool = True,
+             sampling: QASampling | None = None) -> QAResult:
     """Every QA metric of a fitted character, and the ``QA_`` issues its thresholds raise.
 
     Parameters
@@ -1231,7 +1438,10 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     inside_tolerance : float
         As :attr:`FitOptions.inside_tolerance`.
     volume : bool
-        Measure the mesh volume (the slowest part on big meshes).
+        Measure the mesh volume.
+    sampling : QASampling, optional
+        How much of the animation work is sampled (default :class:`QASampling`;
+        :meth:`QASampling.full` for none).
 
     Returns
     -------
@@ -1301,8 +1511,10 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     anims = list(stored_animations(rig) if animations is None else animations)
     with_members = [i for i, f in enumerate(fits) if f.member_vertices is not None
                     and len(f.member_vertices)]
+    used: SamplingUsed | None = None
     if anims and fits:
-        clips = _animation_qa(rig, fits, anims, cfg, pairs, with_members, inside_tolerance)
+        clips, used = _animation_qa(rig, fits, anims, cfg, pairs, with_members, inside_tolerance,
+                                    sampling or QASampling())
         anim_overlap: dict[tuple[str, str], Overlap] = {}
         for clip in clips:
             for cp in clip.parts:
@@ -1380,7 +1592,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     vol: VolumeQA | None = None
     if volume and fits and rig.meshes:
         start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
-        solids = _solids(rig, start, end, radii)
+        solids = _solids(rig, start, end, radii, (sampling or QASampling()).surface_rows)
         mv = solids.mesh
         vol = VolumeQA(float(capsule_volume(radii, lengths).sum()), solids.union, mv)
         for pq, share in zip(parts, solids.outside, strict=True):
@@ -1418,7 +1630,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
         pq.severity = _severity_name(worst_sev)
         pq.codes = list(dict.fromkeys(i.code for i in concerns.get(pq.part, [])
                                       if i.severity is not Severity.INFO))
-    return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues, figures)
+    return QAResult(cfg, parts, overlaps, clips, symmetry, missing, vol, issues, figures, used)
 
 
 def _blamed(a: str, b: str, radius_a: float, radius_b: float) -> tuple[str, ...]:
@@ -1441,36 +1653,61 @@ def _spread(ratio: float | None) -> float:
     return max(ratio, 1.0 / ratio)
 
 
+def _distinct(vertices: NDArray[np.integer], count: int) -> NDArray[np.int64]:
+    """Sorted distinct vertex indices (a mask, not a sort: linear in ``count``)."""
+    mask = np.zeros(count, dtype=bool)
+    mask[np.asarray(vertices, dtype=np.int64)] = True
+    return np.flatnonzero(mask)
+
+
+def _spread_sample(vertices: NDArray[np.int64], limit: int) -> NDArray[np.int64]:
+    """At most ``limit`` of sorted ``vertices``, evenly spaced through them (first and last
+    kept). Vertex order follows the mesh (rings, strips, patches), so an even stride through
+    it is a spatially stratified sample of the part."""
+    if limit <= 0 or len(vertices) <= limit:
+        return vertices
+    return vertices[np.unique(np.round(np.linspace(0, len(vertices) - 1, limit)).astype(np.int64))]
+
+
 def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
-                  tolerance: float) -> list[ClipQA]:
+                  tolerance: float, sampling: QASampling
+                  ) -> tuple[list[ClipQA], SamplingUsed]:
     skel = rig.skeleton
     names = [f.part for f in fits]
     radii = np.array([f.radius for f in fits], dtype=np.float64)
     lengths = np.array([f.spine_length for f in fits], dtype=np.float64)
-    members = {i: np.unique(np.asarray(fits[i].member_vertices)) for i in with_members}
-    union = (np.unique(np.concatenate(list(members.values()))) if members
+    vertex_count = sum(m.vertex_count for m in rig.meshes)
+    members = {i: _distinct(np.asarray(fits[i].member_vertices), vertex_count)
+               for i in with_members}
+    limit = int(sampling.vertices_per_part)
+    chosen = {i: _spread_sample(m, limit) for i, m in members.items()}
+    union = (_distinct(np.concatenate(list(chosen.values())), vertex_count) if chosen
              else np.zeros(0, dtype=np.int64))
-    position = {i: np.searchsorted(union, m) for i, m in members.items()}
-    blend = None
-    if len(union):
-        points, idx, wts = rig_influences(rig)
-        blend = BlendMatrix(points[union], idx[union], wts[union], dtype=np.float32)
+    position = {i: np.searchsorted(union, m) for i, m in chosen.items()}
     inv_bind = tf.invert_affine(skel.bind_world)
     budget = frame_budget([a.frame_count for a in anims], int(cfg.base.frames_per_clip),
                           int(cfg.base.max_frames))
-    # Poses of every sampled frame of every clip, then the vertex work in a few big batches
-    # (fewer, larger numpy calls than clip by clip), at most ~4M skinned floats at a time.
     samples = [sample_frames(anim.frame_count, count) for anim, count in zip(anims, budget,
                                                                              strict=True)]
-    clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)]) \
-        if samples else np.zeros(0, dtype=np.int64)
-    if len(clip_of) == 0:
-        return []
+    total = sum(len(sm) for sm in samples)
+    used = SamplingUsed(
+        vertices_per_part=limit, parts=len(members),
+        member_vertices=sum(len(m) for m in members.values()),
+        selection_vertices=sum(len(m) for m in chosen.values()),
+        frames=sum(a.frame_count for a in anims), sampled_frames=total,
+        vertex_frames_full=sum(len(m) for m in members.values()) * total)
+    if total == 0:
+        return [], used
+    points, idx, wts = rig_influences(rig)
+    blend = (BlendMatrix(points[union], idx[union], wts[union], dtype=np.float32)
+             if len(union) else None)
+    clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)])
+    # Poses of every sampled frame of every clip, then the vertex work in a few big batches
+    # (fewer, larger numpy calls than clip by clip), at most ~4M skinned floats at a time.
     world = np.concatenate([anim.world_matrices(skel.parents, sm.tolist())
                             for anim, sm in zip(anims, samples, strict=True) if len(sm)])
     start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
-    total = len(world)
     figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
     if blend is not None:
         step = max(1, (1 << 22) // max(3 * len(union), 1))
@@ -1483,6 +1720,34 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
                 dist = _column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
                 figures[i][:, lo:hi] = np.stack(
                     _outside_rows(dist, float(radii[i]), tolerance, slack))
+    used.vertex_frames_skinned = len(union) * total
+    # Each sampled part's worst frame of each clip, chosen on its sample, is measured again
+    # on every member vertex (or, over the budget, on an even share of them): the reported
+    # figures are those of a real frame, exact, and only the choice of the frame is sampled.
+    worst_rows: dict[tuple[int, int], int] = {}
+    for c in range(len(anims)):
+        rows = np.nonzero(clip_of == c)[0]
+        if len(rows) == 0:
+            continue
+        for i in with_members:
+            inside, p50, p90, mx = figures[i][:, rows]
+            worst_rows[c, i] = int(rows[int(np.lexsort((mx, p90))[-1])])
+    again = [(c, i) for (c, i) in worst_rows if len(chosen[i]) < len(members[i])]
+    wanted = sum(len(members[i]) for _, i in again)
+    share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
+        else sampling.exact_vertex_frames / wanted
+    exact_at: dict[tuple[int, int], NDArray[np.float64]] = {}
+    for c, i in again:
+        verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
+        row = worst_rows[c, i]
+        posed = skin_frame(points[verts], idx[verts], wts[verts], world[row] @ inv_bind)
+        slack = 1e-6 * float(np.abs(posed).max(initial=0.0))
+        dist = point_segment_distances(posed[None], start[row:row + 1, i], end[row:row + 1, i])
+        exact_at[c, i] = np.array([x[0] for x in _outside_rows(dist, float(radii[i]), tolerance,
+                                                                  slack)])
+        used.vertex_frames_skinned += len(verts)
+        used.exact_vertices += len(verts)
+    used.exact = share >= 1.0
     depth, rel = (overlap_depths(start, end, radii, pairs) if len(pairs)
                   else (np.zeros((total, 0)), np.zeros((total, 0))))
     out: list[ClipQA] = []
@@ -1493,11 +1758,10 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         frames = [float(anim.start_frame + k) for k in sm]
         clip_parts: list[ClipPart] = []
         for i in with_members:
-            inside, p50, p90, mx = figures[i][:, rows]
-            worst = int(np.lexsort((mx, p90))[-1])
-            clip_parts.append(ClipPart(names[i], frames[worst], Outside(
-                float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
-                float(radii[i]))))
+            row = worst_rows[c, i]
+            inside, p50, p90, mx = exact_at.get((c, i), figures[i][:, row])
+            clip_parts.append(ClipPart(names[i], frames[row - int(rows[0])], Outside(
+                float(inside), float(p50), float(p90), float(mx), float(radii[i]))))
         clip_pairs: list[Overlap] = []
         if len(pairs):
             best_frame = np.argmax(rel[rows], axis=0)
@@ -1509,4 +1773,4 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
                                               frames[int(fr)]))
         clip_pairs.sort(key=lambda o: -o.rel)
         out.append(ClipQA(anim.name, anim.frame_count, frames, clip_parts, clip_pairs))
-    return out
+    return out, used

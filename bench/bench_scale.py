@@ -1,0 +1,485 @@
+"""Benchmark: cost of a whole ``capfit fit`` process as the work grows.
+
+Run from the project root::
+
+    python bench/bench_scale.py                 # the three sweeps, BENCHMARKS.md "scale" section
+    python bench/bench_scale.py --quick         # fewer, smaller points (no BENCHMARKS.md update)
+    python bench/bench_scale.py --sweep vertices --sizes 600000
+    python bench/bench_scale.py --sampling      # QA sampling against the full computation only
+
+The rigs are capfit's own synthetic humanoid (:func:`worker.core.synthetic.make_humanoid`)
+written as GLB (:func:`worker.exchange.glb_export.build_glb`), in three sweeps:
+
+- **vertices** (10k -> 2M): ``sides`` x ``ring_factor`` grown, 27 joints, a 2 s clip (60 frames);
+- **joints** (27 -> 1,000): a tail of many small bones under the hips (a chain of equal
+  segments 0.6 m long in all, one ring of 16 vertices per bone, swaying), on an 18.8k-vertex
+  humanoid; the Mixamo profile is chosen (``auto``), so the tail is skinned, written, checked
+  and drawn but gets no collider;
+- **animation length** (1 s -> 10 min at 30 fps) on the 4.7k-vertex humanoid.
+
+Each point is one whole ``capfit fit X.glb -o out -q`` process: wall time, peak RSS (``wait4``
+of that process: the maximum over it and its loader child), and the report's per-stage
+``timings``. The slope of each stage is the least-squares line through its times against the
+swept quantity; ``R²`` says how well a straight line explains them, and the exponent ``k`` of a
+least-squares power law ``t ~ x^k`` over the larger half of the points says whether the growth
+is linear (``k`` near 1) rather than faster.
+
+``--sampling`` compares the QA figures of the default (sampled) computation with the full one
+(every member vertex skinned on every sampled frame, volume surface sampled densely) on each
+shared rig and on the synthetic 600k rig: per rig, the worst relative difference over the
+reported figures (see :func:`compare_qa`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from worker.core.rig import Animation, Mesh, Rig, build_skeleton  # noqa: E402
+from worker.core.synthetic import make_humanoid  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "rigs"
+FPS = 30.0
+STAGES = ("import_s", "profile_s", "fit_s", "qa_s", "write_s", "validate_s", "preview_s")
+TARGET_600K_S = 2.5
+TARGET_600K_MB = 600.0
+TARGET_STAGE_S = 0.5
+
+# (sides, ring_factor): 293 rings x ring_factor, sides vertices each.
+VERTEX_POINTS = {10_000: (16, 2), 50_000: (32, 5), 150_000: (32, 16), 300_000: (32, 32),
+                 600_000: (32, 64), 1_000_000: (32, 107), 2_000_000: (64, 107)}
+JOINT_POINTS = (27, 100, 300, 1000)
+SECONDS_POINTS = (1, 10, 60, 180, 600)
+
+
+# --------------------------------------------------------------------------------------------
+# Rigs
+# --------------------------------------------------------------------------------------------
+
+
+def with_tail(rig: Rig, bones: int, sides: int = 16, length: float = 0.6,
+              radius: float = 0.025) -> Rig:
+    """``rig`` (the synthetic humanoid) with a tail of ``bones`` small bones under its hips.
+
+    The tail runs from behind the hips backwards and down, ``length`` in all; each bone gets
+    one ring of ``sides`` vertices (weight 1 on the bone) joined to the next ring by quads, and
+    sways about the up axis in the one clip, the phase travelling down the tail.
+    """
+    if bones <= 0:
+        return rig
+    skel = rig.skeleton
+    hips = next(j for j, n in enumerate(skel.names) if n.endswith("Hips"))
+    origin = skel.bind_world[hips, :3, 3] + np.array([0.0, -0.05, -0.12])
+    direction = np.array([0.0, -0.5, -1.0]) / math.sqrt(1.25)
+    step = length / bones
+    count = skel.joint_count
+    names = [*skel.names, *(f"Tail{i:04d}" for i in range(bones))]
+    parents = [*skel.parents.tolist(), hips, *range(count, count + bones - 1)]
+    positions = origin + np.arange(bones)[:, None] * step * direction
+    rest = np.concatenate([skel.rest_local, np.tile(np.eye(4), (bones, 1, 1))])
+    bind = np.concatenate([skel.bind_world, np.tile(np.eye(4), (bones, 1, 1))])
+    bind[count:, :3, 3] = positions
+    rest[count, :3, 3] = positions[0] - skel.bind_world[hips, :3, 3]
+    rest[count + 1:, :3, 3] = step * direction
+    new_skel, new_index, _ = build_skeleton(names, parents, rest, bind)
+
+    # One ring per bone, around the tail's axis.
+    u = np.array([1.0, 0.0, 0.0])
+    v = np.cross(direction, u)
+    theta = 2 * np.pi * np.arange(sides) / sides
+    circle = radius * (np.cos(theta)[:, None] * u + np.sin(theta)[:, None] * v)
+    centres = positions + 0.5 * step * direction
+    ring_pts = (centres[:, None, :] + circle[None]).reshape(-1, 3)
+    body = rig.meshes[0]
+    offset = body.vertex_count
+    ring = np.arange(sides)
+    k = np.arange(bones - 1)[:, None]
+    a = offset + k * sides + ring
+    b = offset + k * sides + (ring + 1) % sides
+    quads = np.stack([a, b, b + sides, a + sides], axis=-1).reshape(-1, 4)
+    old_idx = np.concatenate([body.joint_indices,
+                              np.stack([np.repeat(np.arange(count, count + bones), sides),
+                                        np.repeat(np.arange(count, count + bones), sides)], 1)])
+    mesh = Mesh(
+        name=body.name,
+        points=np.concatenate([body.points, ring_pts]),
+        face_vertex_counts=np.concatenate([body.face_vertex_counts,
+                                           np.full(len(quads), 4, dtype=np.int32)]),
+        face_vertex_indices=np.concatenate([body.face_vertex_indices,
+                                            quads.reshape(-1).astype(np.int32)]),
+        joint_indices=new_index[old_idx].astype(np.int32),
+        joint_weights=np.concatenate([body.joint_weights,
+                                      np.tile([1.0, 0.0], (bones * sides, 1))]),
+    )
+    anims = []
+    order = np.argsort(new_index)  # new position -> old joint
+    for anim in rig.animations:
+        frames = anim.frame_count
+        t = np.arange(frames) / anim.fps
+        phase = 2 * np.pi * t / max(t[-1], 1e-9)
+        angle = 0.6 / math.sqrt(bones) * np.sin(phase[:, None] - np.arange(bones)[None] * 6.0 / bones)
+        quats = np.zeros((frames, bones, 4))
+        quats[..., 1] = np.sin(angle / 2)
+        quats[..., 3] = np.cos(angle / 2)
+        trans = np.concatenate([anim.translations,
+                                np.broadcast_to(rest[count:, :3, 3], (frames, bones, 3))], axis=1)
+        rots = np.concatenate([anim.rotations, quats], axis=1)
+        scales = np.concatenate([anim.scales, np.ones((frames, bones, 3))], axis=1)
+        anims.append(Animation(anim.name, anim.fps, anim.start_frame, trans[:, order],
+                               rots[:, order], scales[:, order]))
+    return replace(rig, skeleton=new_skel, meshes=[mesh], animations=anims)
+
+
+@dataclass
+class Point:
+    sweep: str
+    x: float
+    """The swept quantity: vertices, joints or seconds of animation."""
+    vertices: int
+    joints: int
+    frames: int
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+    """User + system CPU of the process and its loader child."""
+    peak_mb: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+    sampling: dict[str, object] = field(default_factory=dict)
+
+
+def write_rig(folder: Path, sweep: str, x: int) -> Point:
+    """The GLB of one sweep point in ``folder``; the point (before it is measured)."""
+    if sweep == "vertices":
+        sides, factor = VERTEX_POINTS[x]
+        rig = make_humanoid(sides=sides, ring_factor=factor, frames=60, fps=FPS).rig
+    elif sweep == "joints":
+        rig = with_tail(make_humanoid(sides=16, ring_factor=4, frames=60, fps=FPS).rig,
+                        x - 27)
+    else:
+        rig = make_humanoid(sides=16, ring_factor=1, frames=int(x * FPS), fps=FPS).rig
+    from worker.exchange.glb_export import build_glb
+
+    (folder / "rig.glb").write_bytes(build_glb(rig, asset_name=f"{sweep}_{x}")[0])
+    return Point(sweep, float(x), rig.meshes[0].vertex_count, rig.skeleton.joint_count,
+                 rig.animations[0].frame_count if rig.animations else 0)
+
+
+def run_fit(glb: Path, out: Path, code_root: Path = ROOT
+            ) -> tuple[float, float, float, dict[str, Any]]:
+    """One whole ``capfit fit`` process on ``glb`` with the code under ``code_root``.
+
+    Returns wall seconds, CPU seconds (user + system, with the children it waited for), the
+    process's peak RSS in MB (``wait4``: the maximum over it and its loader child), and the
+    report.
+    """
+    cmd = [sys.executable, "-c",
+           "import sys; from worker.cli import main; sys.argv[0] = 'capfit'; sys.exit(main())",
+           "fit", str(glb), "-o", str(out), "-q"]
+    env = dict(os.environ, PYTHONPATH=str(code_root))
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=code_root, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - start
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    if proc.returncode not in (0, 1):  # 1: the fit has error-severity issues (still written)
+        raise RuntimeError(f"capfit fit {glb} failed ({proc.returncode}): {err[-2000:]}")
+    reports = list(out.rglob("report.json"))
+    if not reports:
+        raise RuntimeError(f"capfit fit {glb} wrote no report: {err[-2000:]}")
+    cpu = usage.ru_utime + usage.ru_stime
+    return wall, cpu, usage.ru_maxrss / 1024.0, json.loads(reports[0].read_text())
+
+
+def measure(sweep: str, x: int, code_root: Path = ROOT) -> Point:
+    with tempfile.TemporaryDirectory(prefix="capfit-scale-") as tmp:
+        folder = Path(tmp)
+        point = write_rig(folder, sweep, x)
+        wall, cpu, peak, report = run_fit(folder / "rig.glb", folder / "out", code_root)
+    point.wall_s, point.cpu_s, point.peak_mb = wall, cpu, peak
+    point.timings = {k: float(v) for k, v in report.get("timings", {}).items()}
+    point.sampling = dict((report.get("qa") or {}).get("sampling") or {})
+    return point
+
+
+# --------------------------------------------------------------------------------------------
+# Slopes
+# --------------------------------------------------------------------------------------------
+
+
+def line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares ``y = a + b x``: (a, b, R²)."""
+    design = np.stack([np.ones_like(x), x], axis=1)
+    (a, b), *_ = np.linalg.lstsq(design, y, rcond=None)
+    residual = y - (a + b * x)
+    total = float(((y - y.mean()) ** 2).sum())
+    r2 = 1.0 - float((residual ** 2).sum()) / total if total > 0 else 1.0
+    return float(a), float(b), r2
+
+
+def power_exponent(x: np.ndarray, y: np.ndarray) -> float:
+    """Exponent ``k`` of the least-squares ``log y = c + k log x`` over the larger half of the
+    points (at least three): the growth rate once fixed costs no longer dominate."""
+    keep = max(3, (len(x) + 1) // 2)
+    xs, ys = x[-keep:], np.maximum(y[-keep:], 1e-4)
+    if len(xs) < 2 or np.ptp(np.log(xs)) == 0:
+        return float("nan")
+    return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
+
+
+UNITS = {"vertices": (1e5, "per 100k vertices"), "joints": (100.0, "per 100 joints"),
+         "seconds": (60.0, "per minute of animation")}
+
+
+def slope_rows(points: list[Point]) -> list[list[str]]:
+    x = np.array([p.x for p in points])
+    unit, _ = UNITS[points[0].sweep]
+    series = {"wall": [p.wall_s for p in points], "CPU": [p.cpu_s for p in points],
+              "peak RSS (MB)": [p.peak_mb for p in points]}
+    for stage in STAGES:
+        series[stage.removesuffix("_s")] = [p.timings.get(stage, 0.0) for p in points]
+    rows = []
+    for name, values in series.items():
+        y = np.array(values)
+        a, b, r2 = line_fit(x / unit, y)
+        scale = 1.0 if name.startswith("peak") else 1e3
+        rows.append([name, f"{a * scale:,.0f}", f"{b * scale:,.1f}", f"{r2:.3f}",
+                     f"{power_exponent(x, y):.2f}"])
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+# --------------------------------------------------------------------------------------------
+
+
+def point_row(p: Point) -> list[str]:
+    t = p.timings
+    return [f"{p.vertices:,}", f"{p.joints:,}", f"{p.frames:,}", f"{p.wall_s:.2f}",
+            f"{p.cpu_s:.2f}", f"{p.peak_mb:,.0f}",
+            *[f"{t.get(s, 0.0) * 1e3:,.0f}" for s in STAGES]]
+
+
+POINT_HEADERS = ["vertices", "joints", "frames", "wall s", "CPU s", "peak MB",
+                 *[f"{s.removesuffix('_s')} ms" for s in STAGES]]
+SLOPE_HEADERS = ["series", "intercept (ms; MB)", "slope (ms; MB)", "R²", "exponent k"]
+
+
+def sweep_block(title: str, points: list[Point]) -> str:
+    from _report import table
+
+    _, unit_name = UNITS[points[0].sweep]
+    return (f"**{title}**\n\n" + table(POINT_HEADERS, [point_row(p) for p in points])
+            + f"\n\nSlopes ({unit_name}):\n\n" + table(SLOPE_HEADERS, slope_rows(points)) + "\n")
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling error
+# --------------------------------------------------------------------------------------------
+
+
+def qa_figures(result: object) -> dict[str, float]:
+    """The QA figures sampling can change, flattened: per clip and part the worst frame's
+    inside share and outside p50 / p90 / max (relative to the radius); the mesh and union
+    volumes; per part the share of its capsule outside the mesh."""
+    from worker.core.qa import QAResult
+
+    assert isinstance(result, QAResult)
+    out: dict[str, float] = {}
+    for clip in result.clips:
+        for cp in clip.parts:
+            o = cp.outside
+            key = f"{clip.name}/{cp.part}"
+            out[f"{key}/inside"] = o.inside_fraction
+            out[f"{key}/p50_rel"] = o.p50_rel
+            out[f"{key}/p90_rel"] = o.p90_rel
+            out[f"{key}/max_rel"] = o.max_rel
+    if result.volume is not None:
+        out["volume/mesh"] = result.volume.mesh.volume
+        out["volume/union"] = result.volume.union
+    for part in result.parts:
+        if part.outside_mesh is not None:
+            out[f"{part.part}/outside_mesh"] = part.outside_mesh
+    return out
+
+
+def compare_qa(full: dict[str, float], sampled: dict[str, float]
+               ) -> tuple[float, str, int, int]:
+    """Worst relative difference of the sampled figures against the full ones.
+
+    The difference of a figure is ``|s - f| / max(|f|, floor)`` with a floor of 0.01 for shares
+    (inside, outside-mesh) and 0.01 radii for relative outside distances (a p50 of 1e-9 radii
+    against 0 is no error); volumes are divided by the full value. Returns the worst
+    difference, the figure it belongs to, how many figures differ at all, and how many there are.
+    """
+    worst, where, differing = 0.0, "-", 0
+    for key, f in full.items():
+        s = sampled.get(key, math.nan)
+        diff = abs(s - f) / max(abs(f), 0.0 if key.startswith("volume/") else 0.01)
+        if math.isnan(diff):
+            diff = math.inf
+        if diff > 1e-12:
+            differing += 1
+        if diff > worst:
+            worst, where = diff, key
+    return worst, where, differing, len(full)
+
+
+def sampling_rows(rigs: list[tuple[str, Rig]]) -> list[list[str]]:
+    """Per rig: the default QA against the full computation, and timings of both."""
+    from worker.core.precision import stored_animations
+    from worker.core.qa import QASampling, QASettings, evaluate
+    from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
+
+    rows = []
+    for name, rig in rigs:
+        request = FitRequest(input_path=Path(name), output_dir=Path("unused"))
+        parts, info, _ = resolve_parts(rig, request)
+        fits, _ = fit_parts_of(rig, parts, replace(request.options, keep_members=True))
+        stored = stored_animations(rig)
+        timings, results = {}, {}
+        for label, sampling in (("full", QASampling.full()), ("sampled", QASampling())):
+            start = time.perf_counter()
+            results[label] = evaluate(
+                rig, fits, QASettings.from_pairs(info.qa_settings), animations=stored,
+                requested=info.part_names, required=info.required,
+                inside_tolerance=request.options.inside_tolerance, sampling=sampling)
+            timings[label] = time.perf_counter() - start
+        worst, where, differing, total = compare_qa(qa_figures(results["full"]),
+                                                    qa_figures(results["sampled"]))
+        used = results["sampled"].sampling
+        counts = ("-", "-") if used is None else (
+            f"{used.selection_vertices:,} / {used.member_vertices:,}",
+            f"{used.vertex_frames_skinned:,} / {used.vertex_frames_full:,}")
+        rows.append([name, f"{sum(m.vertex_count for m in rig.meshes):,}", *counts,
+                     f"{differing} / {total}", f"{worst:.2%}", where,
+                     f"{timings['full'] * 1e3:,.0f}", f"{timings['sampled'] * 1e3:,.0f}"])
+    return rows
+
+
+SAMPLING_HEADERS = ["rig", "vertices", "frame-selection vertices used / members",
+                    "skinned vertex-frames used / full", "figures that differ", "worst difference",
+                    "worst figure", "full QA ms", "sampled QA ms"]
+
+
+def sampling_rigs(include_synthetic: bool = True) -> list[tuple[str, Rig]]:
+    from worker.pipeline import load_normalized, with_default_clip
+
+    rigs: list[tuple[str, Rig]] = []
+    if SHARED.is_dir():
+        for path in sorted(SHARED.iterdir()):
+            if path.suffix.lower() not in (".fbx", ".glb", ".gltf", ".usd", ".usda", ".usdz"):
+                continue
+            try:
+                rig, _ = with_default_clip(load_normalized(path))
+            except Exception:  # a rig capfit refuses has no QA to compare
+                continue
+            rigs.append((path.name, rig))
+    if include_synthetic:
+        rigs.append(("synthetic 600k", make_humanoid(sides=32, ring_factor=64, frames=60).rig))
+    return rigs
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="small points only; BENCHMARKS.md is not updated")
+    parser.add_argument("--sweep", choices=("vertices", "joints", "seconds"), action="append")
+    parser.add_argument("--sizes", type=int, nargs="*", help="points of the chosen sweep")
+    parser.add_argument("--sampling", action="store_true", help="only the sampling comparison")
+    parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
+    parser.add_argument("--code", type=Path, default=ROOT,
+                        help="run capfit from this source tree (e.g. an earlier commit's)")
+    parser.add_argument("--json", type=Path, help="also save the points here")
+    args = parser.parse_args()
+    from _report import machine, table, update_section
+
+    sweeps = args.sweep or ([] if args.sampling else ["vertices", "joints", "seconds"])
+    points: dict[str, list[Point]] = {}
+    for sweep in sweeps:
+        if args.sizes:
+            xs = list(args.sizes)
+        elif sweep == "vertices":
+            xs = [10_000, 50_000, 150_000] if args.quick else list(VERTEX_POINTS)
+        elif sweep == "joints":
+            xs = [27, 100] if args.quick else list(JOINT_POINTS)
+        else:
+            xs = [1, 10] if args.quick else list(SECONDS_POINTS)
+        points[sweep] = []
+        for x in xs:
+            p = measure(sweep, x, args.code)
+            points[sweep].append(p)
+            t = p.timings
+            print(f"{sweep:8s} {x:>9,}: {p.vertices:>9,} v {p.joints:>5} j {p.frames:>6} f  "
+                  f"wall {p.wall_s:6.2f} s  cpu {p.cpu_s:6.2f} s  peak {p.peak_mb:7.0f} MB  "
+                  + " ".join(f"{s.removesuffix('_s')} {t.get(s, 0.0):.2f}" for s in STAGES),
+                  flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({k: [vars(p) for p in v] for k, v in points.items()},
+                                        indent=1))
+
+    sampling_block = ""
+    if args.sampling or not (args.quick or args.sizes or args.sweep):
+        rows = sampling_rows(sampling_rigs())
+        for row in rows:
+            print(" | ".join(row), flush=True)
+        worst = max((float(r[5].rstrip("%")) for r in rows), default=0.0)
+        sampling_block = (
+            "**QA sampling against the full computation** (`python bench/bench_scale.py "
+            "--sampling`; in-process `run_qa` after the fit, the default `QASampling()` against "
+            "`QASampling.full()`):\n\n" + table(SAMPLING_HEADERS, rows)
+            + f"\n\nWorst relative difference over all rigs: {worst:.2f} % (target <= 1 %).\n")
+        print(f"worst sampled-vs-full difference: {worst:.2f} %")
+
+    for sweep, pts in points.items():
+        for row in slope_rows(pts):
+            print(f"  {sweep} slope {row[0]:>14s}: intercept {row[1]:>8s}  slope {row[2]:>8s}"
+                  f"  R2 {row[3]}  k {row[4]}")
+    big = [p for p in points.get("vertices", []) if p.x == 600_000]
+    verdict = ""
+    if big:
+        p = big[0]
+        ok = (p.wall_s <= TARGET_600K_S and p.peak_mb <= TARGET_600K_MB
+              and p.timings.get("qa_s", 9) <= TARGET_STAGE_S
+              and p.timings.get("preview_s", 9) <= TARGET_STAGE_S)
+        verdict = (f"- 600k vertices: {p.wall_s:.2f} s wall, {p.peak_mb:,.0f} MB peak, QA "
+                   f"{p.timings.get('qa_s', 0):.2f} s, previews {p.timings.get('preview_s', 0):.2f}"
+                   f" s (targets <= {TARGET_600K_S} s, <= {TARGET_600K_MB:.0f} MB, QA and "
+                   f"previews <= {TARGET_STAGE_S} s each): {'PASS' if ok else 'FAIL'}\n")
+        print(verdict, end="")
+    if args.quick or args.no_write or args.sizes or set(sweeps) != {"vertices", "joints", "seconds"}:
+        return 0
+    body = (
+        "## Cost as work grows\n\n"
+        f"`python bench/bench_scale.py` on {machine()}: one whole `capfit fit X.glb -o out -q` "
+        "process per point on capfit's synthetic humanoid written as GLB (see the script's "
+        "docstring for the rigs); wall time, peak RSS of the process and its loader child "
+        "(`wait4`), and the report's stage timings. One run per point on a shared machine.\n\n"
+        + sweep_block("Vertices", points["vertices"]) + "\n"
+        + sweep_block("Joints", points["joints"]) + "\n"
+        + sweep_block("Animation length (4.7k vertices, 30 fps)", points["seconds"]) + "\n"
+        + verdict + "\n" + sampling_block)
+    update_section("scale", body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
