@@ -332,7 +332,9 @@ def test_mixamo_end_parts_reach_their_vertices():
         start, end = capsule_ends(fit)
         if np.linalg.norm(start - pos[fit.head]) > np.linalg.norm(end - pos[fit.head]):
             start, end = end, start
-        u = (end - start) / np.linalg.norm(end - start)
+        # Along the capsule, away from the joint (a ball: from the joint to its centre).
+        u = end - start if fit.spine_length > 0 else end - pos[fit.head]
+        u = u / np.linalg.norm(u)
         assert fit.member_vertices is not None
         tip_of_vertices = float((pts[np.unique(fit.member_vertices)] @ u).max())
         assert abs(far_reach(fit, u) - tip_of_vertices) <= 0.03 * height, name

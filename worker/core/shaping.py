@@ -17,11 +17,13 @@ direction when they are not elongated), from the joint's projection onto it to t
 the surface; behind the joint its other cap ends at their extent too (a heel behind the
 ankle; a round head becomes a sphere in its middle), but never past the joint where that
 side is the parent's (the neck below a skull base). The
-line is centred across the members' cross-section. The radius is the part's own statistic
-(median by default) of the distances to the new segment, at most half the members' narrowest
-p1..p99 spread across the line (a foot's height: it does not sink below the sole); the tip and
-the radius are iterated to agree. :func:`end_tip` is the same tip for a part still
-to be fitted (auto-bones' virtual tails).
+line is centred across the members' cross-section (p1..p99), except that a capsule wider than
+them across bulges on the parent's side (a foot's capsule touches the sole and rises into the
+ankle rather than sinking into the ground). The radius is the part's own statistic (median by
+default) of the distances to the new segment; the tip and the radius are iterated to agree
+(a part shorter than its width is a ball no longer than it, where that keeps 40 % of its
+vertices inside). :func:`end_tip` is the same tip for a part still to be fitted (auto-bones'
+virtual tails).
 
 **Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
 smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
@@ -77,8 +79,8 @@ class ShapeOptions:
     """The extent of an end part's members its cap reaches (percentile of their projections;
     95 leaves a tapering tail tip or a hair bun 5-7 % of the height bare)."""
     width_percentile: float = 99.0
-    """An end part's radius is at most half its members' spread across its axis between this
-    percentile and its complement."""
+    """An end part's axis is centred between this percentile of its members' spread across it
+    and its complement."""
     elongated_ratio: float = 2.0
     """Members are *elongated* when the largest principal variance exceeds this times the
     middle one; then the capsule lies on their principal axis, otherwise on the bone."""
@@ -99,6 +101,9 @@ class ShapeOptions:
     """Most capsules one flat part becomes."""
     min_piece_vertices: int = 8
     """Fewest members per capsule of a split part."""
+    min_inside: float = 0.4
+    """A ball end part is cut to its members' length only if this share of them stays
+    inside (QA's ``QA_LOW_COVERAGE`` minimum)."""
     iterations: int = 4
     """Tip / radius rounds for an end part (they agree to well under 1 % after 3)."""
 
@@ -153,16 +158,31 @@ class EndAxis:
         vertices there (a heel).
     elongated : bool
         The line is the members' principal axis (otherwise the bone's direction).
-    half_width : float
-        Half the members' narrowest spread across the line (p1..p99 along the principal
-        directions perpendicular to it): the largest radius that stays inside them.
+    cross : (2, 3) float64
+        The members' principal directions across the line.
+    half_widths : (2,) float64
+        Half their p1..p99 spread along ``cross`` (the line runs through the middle).
     """
 
     origin: NDArray[np.float64]
     direction: NDArray[np.float64]
     back_allowed: bool
     elongated: bool
-    half_width: float
+    cross: NDArray[np.float64]
+    half_widths: NDArray[np.float64]
+
+    def towards_parent(self, radius: float, parent_dir: NDArray[np.float64] | None) -> EndAxis:
+        """The line moved across so that a capsule of ``radius`` wider than the members
+        bulges on the parent's side, its other side touching their extent: a foot's capsule
+        rises into the ankle instead of sinking below the sole."""
+        if parent_dir is None:
+            return self
+        origin = self.origin.copy()
+        for w, half in zip(self.cross, self.half_widths, strict=True):
+            toward = float(w @ parent_dir)
+            if radius > half and abs(toward) > 0.3:
+                origin += math.copysign(radius - half, toward) * w
+        return replace(self, origin=origin)
 
 
 def end_axis(points: NDArray[np.floating], joint: NDArray[np.floating],
@@ -189,7 +209,8 @@ def end_axis(points: NDArray[np.floating], joint: NDArray[np.floating],
     percentile : float
         Of the projections, for choosing the side the vertices reach furthest.
     width_percentile : float
-        Of the spread across the line (:attr:`EndAxis.half_width`).
+        The line is centred between this percentile of the members' spread across it and
+        its complement.
 
     Returns
     -------
@@ -223,14 +244,15 @@ def end_axis(points: NDArray[np.floating], joint: NDArray[np.floating],
     rel = pts - origin
     across = rel - np.outer(rel @ direction, direction)
     _, _, cross_axes = principal_axes(across)
-    half_width = math.inf
-    for w in (cross_axes[:, 1], cross_axes[:, 2]):  # [:, 0] is ~ direction (no spread)
+    cross = cross_axes[:, 1:].T.copy()  # [:, 0] is ~ direction (no spread across)
+    halves = np.zeros(2)
+    for n, w in enumerate(cross):
         lo, hi = (float(v) for v in np.percentile(across @ w, [100 - width_percentile,
                                                                 width_percentile]))
         origin = origin + 0.5 * (lo + hi) * w
-        half_width = min(half_width, 0.5 * (hi - lo))
+        halves[n] = 0.5 * (hi - lo)
     return EndAxis(origin=origin, direction=direction, back_allowed=bool(back_allowed),
-                   elongated=bool(elongated), half_width=half_width)
+                   elongated=bool(elongated), cross=cross, half_widths=halves)
 
 
 def _points_back(direction: NDArray[np.float64], bone: NDArray[np.float64] | None,
@@ -263,11 +285,22 @@ def end_segment(points: NDArray[np.floating], axis: EndAxis, radius: float,
         projection, and behind it only where ``axis.back_allowed`` (else the cap ends at the
         joint); equal (a sphere in the middle) when the members are shorter than ``2 r``.
     """
-    along = (np.asarray(points, dtype=np.float64) - axis.origin) @ axis.direction
-    far = float(np.percentile(along, percentile))
-    near = -float(np.percentile(-along, percentile))
-    if not axis.back_allowed:  # the parent's side: the cap stops at the joint
-        near = max(near, 0.0)
+    near, far = _extents(np.asarray(points, dtype=np.float64), axis, percentile)
+    return _segment(axis, near, far, radius)
+
+
+def _extents(points: NDArray[np.float64], axis: EndAxis, percentile: float
+             ) -> tuple[float, float]:
+    """The members' extents along the axis from the joint's projection (behind: <= 0 only
+    where the back is allowed). Moving the line across does not change them."""
+    along = (points - axis.origin) @ axis.direction
+    low, far = (float(v) for v in np.percentile(along, [100 - percentile, percentile]))
+    near = low if axis.back_allowed else max(low, 0.0)  # parent's side: the cap stops at the joint
+    return near, far
+
+
+def _segment(axis: EndAxis, near: float, far: float, radius: float
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     first, last = near + radius, far - radius
     if first > last:  # shorter than its width: a sphere in the middle
         first = last = 0.5 * (near + far)
@@ -604,11 +637,17 @@ def shape_fits(
     wts = np.asarray(joint_weights, dtype=np.float64)
     if idx.ndim == 1:
         idx, wts = idx[:, None], wts[:, None]
-    # Each vertex's strongest kept influence: the vertices of joints no part covers.
-    kept_i, kept_w = keep_strongest(idx, wts, fit_opts.max_influences, renormalize=False)
-    dom, _ = dominant_joints(kept_i, kept_w)
-    order = np.argsort(dom, kind="stable")
-    bounds = np.searchsorted(dom[order], np.arange(count + 1))
+    by_joint: list[NDArray[np.int64]] = []
+
+    def own_vertices(joint: int) -> NDArray[np.int64]:
+        """Vertices whose strongest kept influence is ``joint`` (grouped once, on demand)."""
+        if not by_joint:
+            kept_i, kept_w = keep_strongest(idx, wts, fit_opts.max_influences, renormalize=False)
+            dom, _ = dominant_joints(kept_i, kept_w)
+            order = np.argsort(dom, kind="stable")
+            bounds = np.searchsorted(dom[order], np.arange(count + 1))
+            by_joint.extend(order[bounds[j]:bounds[j + 1]] for j in range(count))
+        return by_joint[joint]
     headed = {f.spec.head for f in fits}
     owned: set[int] = set()
     for f in fits:
@@ -648,13 +687,16 @@ def shape_fits(
 
         if opts.flat_parts and len(members) >= 2 * opts.min_piece_vertices:
             part_pts = pts[members]
-            slab = slab_of(part_pts, opts.thickness_percentile)
-            bound = opts.flat_cover * slab.half_thickness
+            _, variances, axes = principal_axes(part_pts)
             # A wing is thin across its bone; members thin *along* the bone are one edge loop
             # of a low-poly limb (a cross-section), not a flat part.
-            across = bone_dir is None or abs(float(slab.thin @ bone_dir)) < opts.flat_across
-            if (slab.ratio < opts.flat_ratio and across and slab.hollow < opts.flat_hollow
-                    and fit.radius > bound * (1 + 1e-9)):
+            thin_enough = variances[0] < opts.flat_ratio ** 2 * variances[1]
+            across = bone_dir is None or abs(float(axes[:, 0] @ bone_dir)) < opts.flat_across
+            slab = slab_of(part_pts, opts.thickness_percentile) if thin_enough and across else None
+            if (slab is not None and slab.hollow < opts.flat_hollow
+                    and fit.radius > opts.flat_cover * slab.half_thickness * (1 + 1e-9)
+                    # Split vertices (UV seams) repeat positions: 24 members may be 4 points.
+                    and len(np.unique(part_pts, axis=0)) >= 2 * opts.min_piece_vertices):
                 pieces = flat_pieces(part_pts, slab, opts)
                 joint_rot = orthonormal_frame(bind[spec.head])
                 out.extend(_split(fit, pieces, members, pts, joint_rot, fit_opts, taken,
@@ -668,7 +710,7 @@ def shape_fits(
             out.append(fit)
             continue
         # An end part also covers the vertices of the bones below it that no part has.
-        extra = [order[bounds[j]:bounds[j + 1]] for j in orphan_joints(spec, skeleton, owned)]
+        extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned)]
         extended = np.unique(np.concatenate([members, *extra])) if extra else members
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale))
@@ -686,15 +728,20 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     joint_rot = orthonormal_frame(bind[spec.head])
     axis = end_axis(part_pts, bind[spec.head, :3, 3], bone_dir, parent_dir, up,
                     opts.elongated_ratio, opts.tip_percentile, opts.width_percentile)
+    near, far = _extents(part_pts, axis, opts.tip_percentile)
+    ball = 0.5 * (far - near)
     radius = fit.radius
     shaped = fit
     for _ in range(max(opts.iterations, 1)):
-        start, end = end_segment(part_pts, axis, radius, opts.tip_percentile)
+        start, end = _segment(axis.towards_parent(radius, parent_dir), near, far, radius)
         new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
         shaped = _capsule(new_spec, members, start, end, None, pts, joint_rot, fit_opts, fit)
-        if shaped.radius > axis.half_width > 0:  # stays inside across too (a foot's sole)
-            shaped = _capsule(new_spec, members, start, end, axis.half_width, pts, joint_rot,
-                              fit_opts, fit)
+        if np.allclose(start, end) and shaped.radius > ball > 0:
+            # Shorter than its width: a ball no longer than the members (a paw's pad), unless
+            # that leaves them uncovered (one edge loop of a neck: a ring around the ball).
+            small = _capsule(new_spec, members, start, end, ball, pts, joint_rot, fit_opts, fit)
+            if small.inside_fraction >= opts.min_inside:
+                shaped = small
         settled = abs(shaped.radius - radius) <= 1e-3 * max(radius, 1e-12)
         radius = shaped.radius
         if settled:
