@@ -348,6 +348,8 @@ def test_mirrored_pair_is_decided_together() -> None:
     names = result.skeleton.names
     decision = {names[d.joint]: d for d in result.decisions}
     assert decision["Leg1_R_Pretarsus"].action == decision["Leg1_L_Pretarsus"].action == "part"
+    assert decision["Leg1_R_Pretarsus"].reason.startswith("kept as the mirror of Leg1_L_Pretarsus")
+    assert decision["Leg1_L_Pretarsus"].reason == "significant deforming bone"
     exact = auto_parts_for_rig(make_spider(right_claw_scale=1.0).rig)
     assert [p.name for p in exact.parts] == [p.name for p in result.parts]
     # Both smaller than the threshold: both merge.

@@ -41,7 +41,8 @@ unit-aware, mirror-consistent and explained bone by bone:
    such child (head, hand, foot, tail tip) is an *end* part: its tail is a virtual point
    (:attr:`PartSpec.tail_point`) along the principal axis of its vertices (or the bone's own
    direction when they are not elongated), at the far extent of its vertices less their
-   median distance to that axis, so the capsule's cap ends where the vertices end.
+   median distance to that axis, so the capsule's cap ends where the vertices end
+   (:func:`worker.core.shaping.end_tip`, the tip the pipeline's shaping step refines).
 
 A profile that names finger bones fits them as parts of their own: merging is auto-bones' way
 of generating parts, not a rule of the fitter (``AutoOptions(merge_digits=False)`` keeps them
@@ -65,6 +66,7 @@ from worker.core.fitting import Membership, PartSpec, dominant_joints, orthonorm
 from worker.core.influences import keep_strongest
 from worker.core.qa import mirror_name
 from worker.core.rig import Rig, Skeleton
+from worker.core.shaping import end_tip
 from worker.issues import Issue, issue
 
 AUTO_PROFILE_NAME = "auto-bones"
@@ -397,34 +399,6 @@ def _mirrored(a: NDArray[np.float64], b: NDArray[np.float64], up: NDArray[np.flo
             and float(np.linalg.norm(a - b)) > 0.2 * length)
 
 
-def _end_tail(points: NDArray[np.float64], head: NDArray[np.float64],
-              bone_dir: NDArray[np.float64] | None, up: NDArray[np.float64], scale: float
-              ) -> tuple[float, float, float] | None:
-    """The virtual tail of an end part, or ``None`` for a sphere (see the module docstring)."""
-    if len(points) < 2:
-        return None
-    centred = points - points.mean(axis=0)
-    values, vectors = np.linalg.eigh(centred.T @ centred / len(points))
-    principal = vectors[:, 2]
-    towards = points.mean(axis=0) - head
-    if values[2] > 2.0 * values[1]:  # elongated: the vertices say which way the part runs
-        direction = principal if float(principal @ towards) >= 0 else -principal
-    elif bone_dir is not None:
-        direction = bone_dir
-    elif float(np.linalg.norm(towards)) > 1e-9 * scale:
-        direction = towards / np.linalg.norm(towards)
-    else:
-        direction = up
-    rel = points - head
-    along = rel @ direction
-    perp = np.linalg.norm(rel - along[:, None] * direction, axis=1)
-    length = float(np.percentile(along, 98)) - float(np.median(perp))
-    if length <= 1e-6 * scale:
-        return None
-    tip = head + length * direction
-    return (float(tip[0]), float(tip[1]), float(tip[2]))
-
-
 def _gap(pts: NDArray[np.float64], member_lists: list[NDArray[np.int64]],
          centre: NDArray[np.float64]) -> float:
     """Distance from ``centre`` (3,) to the nearest of the vertices listed."""
@@ -625,6 +599,7 @@ def auto_parts(
         groups[j] = group
     decide_order = sorted(groups, key=lambda j: (max(int(subtree_height[g]) for g in groups[j]),
                                                  -j))
+    kept_as_mirror: dict[int, str] = {}
     for key in decide_order:
         group = groups[key]
         whys = {}
@@ -643,6 +618,8 @@ def auto_parts(
                 if named_reason(weak) or size_of(weak) == 0:
                     whys[strong] = f"its mirror {part_name(names[weak])} merges: {whys[weak]}"
                 else:
+                    kept_as_mirror[weak] = (f"kept as the mirror of {part_name(names[strong])} "
+                                            f"(alone: {whys[weak]})")
                     whys[weak] = ""
         for j, why in whys.items():
             target = deforming_ancestor(j) if why else -1
@@ -658,7 +635,7 @@ def auto_parts(
                   deforming_ancestor)
     for j in range(count):
         if action[j] == "part":
-            reason[j] = "significant deforming bone"
+            reason[j] = kept_as_mirror.get(j, "significant deforming bone")
 
     part_joints = [j for j in range(count) if action[j] == "part"]
     part_set = set(part_joints)
@@ -712,7 +689,8 @@ def auto_parts(
             bone_len = float(np.linalg.norm(bone))
             bone_dir = bone / bone_len if bone_len > 1e-6 * scale else None
             vertices = pts[np.concatenate(members[j])]
-            tail_point = _end_tail(vertices, pos[j], bone_dir, up, scale)
+            tail_point = end_tip(vertices, pos[j], bone_dir, up, scale,
+                                 parent_dir=None if bone_dir is None else -bone_dir)
         extra = tuple(sorted(member_joints[j] - {j}))
         parts.append(PartSpec(labels[j], j, tail, membership=opts.membership,
                               extra_joints=extra, tail_point=tail_point))
