@@ -238,28 +238,35 @@ def test_corrupt_file_fails_with_its_code_and_the_worker_goes_on(qenv: Env, solo
 
 def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
     """SIGKILL the forked loader process (the ufbx sandbox) while it reads an FBX: the job
-    fails with IMPORT_LOADER_CRASHED at once; the pool process survives and goes on."""
+    fails with IMPORT_LOADER_CRASHED at once; the pool process survives and goes on. A kill
+    that finds only the child the worker keeps in reserve (forked, waiting for the next load)
+    costs nothing: that job loads in a fresh fork and succeeds."""
     client = Client(qenv.settings("q-solo"))
-    source = shared_rig("AnimLabSimpleMale.fbx")
     crashed: list[JobStatus] = []
-    for k in range(1, 9):  # the load takes ~0.1 s: try a few (differently keyed) jobs
+    spared = 0
+    for k in range(1, 13):  # the load takes ~0.1 s: try a few (different) inputs
+        # Different bytes each time: the worker keeps rigs it loaded by content.
+        source = qenv.assets / f"crash_{k}.fbx"
+        source.write_bytes(shared_rig("AnimLabSimpleMale.fbx").read_bytes() + b"\0" * k)
         (pool,) = solo.pool_pids()
-        job = client.submit(source, options={"max_influences": k}).status
+        job = client.submit(source).status
         deadline = time.monotonic() + 20
         killed = False
         while time.monotonic() < deadline and not killed:
-            for child in _children(pool):
-                os.kill(child, signal.SIGKILL)
-                killed = True
+            if client.get(job.id).state is JobState.RUNNING:
+                for child in _children(pool):
+                    os.kill(child, signal.SIGKILL)
+                    killed = True
             if not killed and client.get(job.id).state in jobs.TERMINAL_STATES:
                 break
         final = client.wait(job.id)
-        if killed:
+        assert solo.pool_pids() == [pool], "the pool process itself must survive"
+        if killed and final.state is JobState.FAILED:
             crashed.append(final)
-            assert solo.pool_pids() == [pool], "the pool process itself must survive"
             break
-        assert final.state is JobState.SUCCEEDED
-    assert crashed, "could not catch the loader process in 8 tries"
+        assert final.state is JobState.SUCCEEDED, final.issues
+        spared += killed
+    assert crashed, f"could not catch the loader process in 12 tries ({spared} spared)"
     final = crashed[0]
     assert final.state is JobState.FAILED and final.attempts == 1
     assert [i.code for i in final.issues] == ["IMPORT_LOADER_CRASHED"]
@@ -276,8 +283,15 @@ def _children(pid: int) -> list[int]:
         found = children_of(pid)
     except OSError:
         return []
-    return [c for c in found if Path(f"/proc/{c}").exists()
-            and not runs_module(c, "worker.exchange.sandbox")]
+    return [c for c in found if _alive(c) and not runs_module(c, "worker.exchange.sandbox")]
+
+
+def _alive(pid: int) -> bool:
+    """Running, not a zombie the pool process has yet to reap."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def test_cancel_a_queued_job(qenv: Env, solo: Worker) -> None:

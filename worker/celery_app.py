@@ -20,7 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init, worker_ready, worker_shutdown
+from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 
 from worker.config import Settings, load_settings
 
@@ -88,14 +88,22 @@ def revoker(celery: Celery) -> Callable[[str], None]:
     return revoke
 
 
+@worker_init.connect
+def _preload(**_: Any) -> None:
+    """Import what every job uses and is safe before a fork (no usd-core) in the main process:
+    each pool process, also a replacement for a recycled one, starts with it."""
+    from worker.warmup import preload_parent
+
+    preload_parent()
+
+
 @worker_process_init.connect
 def _warm_up(**_: Any) -> None:
-    """Import the heavy modules once per pool process, before its first job arrives."""
-    import worker.pipeline
-    import worker.usd.asset  # noqa: F401
-    from worker.exchange import sandbox
+    """Warm each pool process before its first job arrives: imports, one small real fit, the
+    reused USD loader and a forked loader child in reserve (:mod:`worker.warmup`)."""
+    from worker.warmup import warm_pool_process
 
-    sandbox.reuse_loaders()  # USD loads then do not start an interpreter each
+    warm_pool_process()
 
 
 _sweeper: list[Any] = []

@@ -499,6 +499,10 @@ def confine_path(raw: str, roots: Iterable[Path], what: str = "input") -> Path:
 _TEXT_FBX = re.compile(rb"^\s*(;|FBXHeaderExtension\s*:)")
 
 
+_SNIFFED = frozenset({"fbx", "glb", "gltf", "usdc", "usda", "usd", "usdz"})
+"""The built-in suffixes :func:`sniff_format` checks the first bytes of."""
+
+
 def sniff_format(path: Path, suffix: str | None = None) -> None:
     """Check that the file's first bytes match its suffix (before anything is queued).
 
@@ -512,7 +516,9 @@ def sniff_format(path: Path, suffix: str | None = None) -> None:
 
     file = str(path)
     key = (suffix if suffix is not None else path.suffix).lower().lstrip(".")
-    if key not in supported_suffixes():
+    # Built-in suffixes first: listing the plugins scans every installed distribution's
+    # entry points (tens of ms per job).
+    if key not in _SNIFFED and key not in supported_suffixes():
         raise CapfitError("IMPORT_UNSUPPORTED_FORMAT", file=file, suffix=f".{key}" if key else "",
                           supported=", ".join("." + s for s in supported_suffixes()))
     with path.open("rb") as handle:
@@ -527,6 +533,7 @@ def sniff_format(path: Path, suffix: str | None = None) -> None:
         "usd": ("USD", lambda h: h.startswith((b"PXR-USDC", b"#usda"))),
         "usdz": ("USDZ (zip)", lambda h: h.startswith(b"PK\x03\x04")),
     }
+    assert set(checks) == _SNIFFED
     if key in checks:
         expected, ok = checks[key]
         if not ok(head):
@@ -866,6 +873,63 @@ class Heartbeat:
             self.store.drop_lease(self.job_id, self.lease)
 
 
+class ProgressWriter:
+    """Writes a running job's progress to the store from a daemon thread, the latest value
+    only: the pipeline hands a stage over and goes on, instead of waiting for a read and a
+    compare-and-set per stage. A write fails quietly (progress is not worth a job);
+    :meth:`close` drops what is still pending (the job's end record follows) and waits for a
+    write in flight, so it cannot race the end record's compare-and-set."""
+
+    def __init__(self, store: JobStore, job_id: str) -> None:
+        import threading
+
+        self.store, self.job_id = store, job_id
+        self._cond = threading.Condition()
+        self._pending: tuple[str, float] | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"progress-{job_id[:8]}",
+                                        daemon=True)
+
+    def set(self, stage: str, fraction: float) -> None:
+        with self._cond:
+            self._pending = (stage, min(max(fraction, 0.0), 1.0))
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                assert self._pending is not None
+                (stage, fraction), self._pending = self._pending, None
+
+            def change(s: JobStatus, stage: str = stage, fraction: float = fraction
+                       ) -> JobStatus | None:
+                if s.state is not JobState.RUNNING:
+                    return None
+                s.progress = JobProgress(stage=stage, fraction=fraction)
+                return s
+
+            with contextlib.suppress(Exception):
+                self.store.update(self.job_id, change)
+
+    def __enter__(self) -> ProgressWriter:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+
+
 FIT_SECONDS_BUCKETS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
 
 
@@ -927,6 +991,10 @@ class JobStore:
         found = self._get(job_id)
         return found[0] if found else None
 
+    def read(self, job_id: str) -> tuple[JobStatus, str] | None:
+        """The record and its revision (for :meth:`update`'s ``known``)."""
+        return self._get(job_id)
+
     def _get(self, job_id: str) -> tuple[JobStatus, str] | None:
         doc, rev = self.client.hmget(self._k("job", job_id), ["doc", "rev"])
         if doc is None:
@@ -982,14 +1050,16 @@ class JobStore:
         return existing, False
 
     def update(self, job_id: str, change: Callable[[JobStatus], JobStatus | None],
-               attempts: int = 100) -> JobStatus | None:
+               attempts: int = 100, known: tuple[JobStatus, str] | None = None
+               ) -> JobStatus | None:
         """Compare-and-set ``change(current)``; ``change`` returns None to leave it alone.
 
         Returns the stored result (the unchanged record when ``change`` declined), or None when
-        there is no such job.
+        there is no such job. ``known``: the record and revision the caller has just read
+        (:meth:`read`), tried first instead of reading again; a stale one only costs a retry.
         """
-        for _ in range(attempts):
-            found = self._get(job_id)
+        for attempt in range(attempts):
+            found = known if attempt == 0 and known is not None else self._get(job_id)
             if found is None:
                 return None
             current, rev = found
@@ -1339,7 +1409,8 @@ def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
             total_s=_seconds_between(s.created_at, s.finished_at))
         return s
 
-    current = store.get(job_id) or template
+    found = store.read(job_id)
+    current = found[0] if found is not None else template
     if current is None:
         raise CapfitError("JOB_NOT_FOUND", id=job_id)
     final = change(current.model_copy(deep=True))
@@ -1356,7 +1427,7 @@ def finish(job_id: str, settings: Settings, store: JobStore, state: JobState,
         final = change(current.model_copy(deep=True)) or final
     if clock is not None:
         clock.mark("record")
-    stored = store.update(job_id, change)
+    stored = store.update(job_id, change, known=found)  # one read for the record and the CAS
     if clock is not None:
         clock.mark("status")
     if stored is None:  # the record vanished from Redis: restore it from what we know
@@ -1560,18 +1631,13 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     elif isinstance(prepared.overrides, Path):
         overrides_path = prepared.overrides
 
+    writer = ProgressWriter(store, job_id)
+
     def progress(stage: str, fraction: float) -> None:
         mark = time.perf_counter()
         if ctx.heartbeat is not None:
             ctx.heartbeat.check()  # another delivery took over: stop before writing more
-
-        def change(s: JobStatus) -> JobStatus | None:
-            if s.state is not JobState.RUNNING:
-                return None
-            s.progress = JobProgress(stage=stage, fraction=min(max(fraction, 0.0), 1.0))
-            return s
-
-        _spare(lambda: store.update(job_id, change), ctx)
+        writer.set(stage, fraction)
         ctx.clock.progress_s += time.perf_counter() - mark
 
     options = request.options
@@ -1586,7 +1652,8 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         asset_name=request.asset)
     ctx.clock.mark("staged")
     began = time.perf_counter()
-    result = fit_asset(fit_request, progress=progress, interruptions=ctx.timeout_errors)
+    with writer:
+        result = fit_asset(fit_request, progress=progress, interruptions=ctx.timeout_errors)
     pipeline_s = time.perf_counter() - began
     ctx.clock.mark("pipeline")
     ctx.clock.pipeline = dict(result.report.timings)

@@ -52,9 +52,10 @@ class ConvertResult:
 
 def load_normalized(path: str | Path, limits: Limits | None = None) -> Rig:
     """Import a rig file and move any shared unit scale out of the joints."""
-    from worker.exchange import load_rig
+    from worker.exchange import load_rig, rig_cache
 
-    return normalize_unit_scale(load_rig(path, limits))
+    # A worker that kept these bytes' rig also keeps its normalized form (same objects).
+    return rig_cache.derived(load_rig(path, limits), normalize_unit_scale)
 
 
 def convert_file(input_path: str | Path, output: str | Path, limits: Limits | None = None,

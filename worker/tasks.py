@@ -16,6 +16,7 @@ from pydantic import ValidationError
 from worker import jobs
 from worker.celery_app import TASK_NAME, app
 from worker.config import RETRY_BACKOFF_MAX, load_settings
+from worker.exchange import sandbox
 from worker.issues import issue
 
 log = logging.getLogger("capfit.worker")
@@ -76,6 +77,7 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
         clock.mark("released")
         log.info("%s %s", STAGES_LOG_PREFIX,
                  json.dumps(clock.summary(job_id, status.state.value), sort_keys=True))
+        sandbox.refill_reserve()  # the next job's loader child, forked while nobody waits
     except jobs.TransientJobError as err:
         try:
             if retries >= settings.max_retries:

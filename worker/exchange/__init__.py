@@ -16,6 +16,7 @@ from pathlib import Path
 
 from worker.core.limits import Limits
 from worker.core.rig import Rig, validate_rig
+from worker.exchange import rig_cache
 from worker.issues import CapfitError
 
 Loader = Callable[[Path, Limits], Rig]
@@ -115,6 +116,14 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     loader = get_loader(suffix, file)
     builtin = suffix in ISOLATED_SUFFIXES | SPAWNED_SUFFIXES
     use_child = builtin if isolate is None else isolate
+    cached = None
+    if builtin and rig_cache.enabled():  # a worker: the same bytes may have been loaded
+        try:
+            cached = rig_cache.key_for(path, suffix, limits)
+        except OSError:
+            cached = None  # unreadable: the loader says so with its code
+        if cached is not None and (hit := rig_cache.get(cached[0])) is not None:
+            return hit
     try:
         if use_child and suffix in SPAWNED_SUFFIXES and builtin:
             rig = run_spawned(f"{loader.__module__}:{loader.__qualname__}", path, limits,
@@ -137,4 +146,6 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     limits.check("vertex count", sum(m.vertex_count for m in rig.meshes), limits.max_vertices,
                  file=file)
     limits.check("joint count", rig.skeleton.joint_count, limits.max_joints, file=file)
+    if cached is not None:
+        rig = rig_cache.put(*cached, path, rig)
     return rig

@@ -57,6 +57,9 @@ def run_isolated(
     what the child had at the fork raises ``IMPORT_LIMIT_EXCEEDED``. An exception that
     interrupts the wait (the job's soft time limit) kills the child.
     """
+    reserved = _send_to_reserve(func, args, memory_bytes)
+    if reserved is not None:
+        return _answer_of_reserve(reserved, timeout, file, memory_bytes)
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child
@@ -83,6 +86,166 @@ def run_isolated(
     finally:
         os.close(read_fd)
     return _decode(data, file, memory_bytes)
+
+
+# --- a forked child in reserve (queue workers) -------------------------------------------
+#
+# Forking a warm worker (hundreds of MiB mapped) costs tens of ms, and so does tearing the
+# child down when it exits; a job waited for both. With a reserve, the child is forked between
+# jobs (:func:`refill_reserve`) and waits for its one call on a pipe; the answer is read as soon
+# as it is complete and the child is reaped later. Each load still gets a child of its own, with
+# the same limits and outcomes as a direct fork.
+
+
+@dataclass
+class _Reserved:
+    pid: int
+    requests: int
+    """Write end of the pipe the child reads its call from (closing it lets the child go)."""
+    answers: int
+
+
+_reserved: _Reserved | None = None
+_reserving = False
+_unreaped: list[int] = []
+
+
+def reserve_forks(on: bool = True) -> None:
+    """Keep one forked loader child ready for the next :func:`run_isolated` call (a queue
+    worker's pool process turns this on; :func:`refill_reserve` forks the next one)."""
+    global _reserving, _reserved
+    _reserving = on
+    if on:
+        refill_reserve()
+    elif _reserved is not None:
+        old, _reserved = _reserved, None
+        _release(old)
+
+
+def refill_reserve() -> None:
+    """Fork the reserve child now if there is none (call it between jobs, while idle), and
+    reap children whose answers were read earlier."""
+    global _reserved
+    _reap_finished()
+    if not _reserving:
+        return
+    if _reserved is not None:
+        try:
+            done, _ = os.waitpid(_reserved.pid, os.WNOHANG)
+        except ChildProcessError:
+            done = _reserved.pid
+        if not done:
+            return
+        with contextlib.suppress(OSError):
+            os.close(_reserved.requests)
+            os.close(_reserved.answers)
+        _reserved = None
+    _reserved = _fork_reserve()
+
+
+def _fork_reserve() -> _Reserved:
+    request_read, request_write = os.pipe()
+    answer_read, answer_write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: wait for the call, then behave as a directly forked child
+        status = 0
+        try:
+            os.close(request_write)
+            os.close(answer_read)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            with os.fdopen(request_read, "rb") as stream:
+                header = _read_exactly(stream, _HEADER.size)
+                body = _read_exactly(stream, _HEADER.unpack(header)[1]) if header else None
+            if body is not None:  # None: the parent let it go (or died)
+                func, args, memory_bytes = pickle.loads(body)
+                _limit_child(memory_bytes)
+                _write_all(answer_write, _answer(func, args, memory_bytes))
+        except BaseException:
+            status = 3
+        finally:
+            os._exit(status)
+    os.close(request_read)
+    os.close(answer_write)
+    return _Reserved(pid, request_write, answer_read)
+
+
+def _release(reserved: _Reserved) -> None:
+    """Let an unused reserve child go: it reads the end of its pipe and exits."""
+    with contextlib.suppress(OSError):
+        os.close(reserved.requests)
+    with contextlib.suppress(OSError):
+        os.close(reserved.answers)
+    _unreaped.append(reserved.pid)
+
+
+def _reap_finished() -> None:
+    for pid in list(_unreaped):
+        try:
+            done, _ = os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            done = pid
+        if done:
+            _unreaped.remove(pid)
+
+
+def _send_to_reserve(func: Callable[..., Any], args: tuple[Any, ...],
+                     memory_bytes: int | None) -> _Reserved | None:
+    """Hand the call to the reserve child; None when there is none (or the call cannot be
+    pickled, a function defined in a test, say): then the caller forks as usual."""
+    global _reserved
+    reserved, _reserved = _reserved, None
+    if reserved is None:
+        return None
+    try:
+        body = pickle.dumps((func, args, memory_bytes), protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:
+        _release(reserved)
+        return None
+    try:
+        _write_all(reserved.requests, _HEADER.pack(0, len(body)) + body)
+    except OSError:  # it died while waiting: fork one now
+        _release(reserved)
+        return None
+    with contextlib.suppress(OSError):
+        os.close(reserved.requests)
+    return reserved
+
+
+def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
+                       memory_bytes: int | None) -> Any:
+    """Read the reserve child's framed answer as soon as it is whole (its exit, which
+    unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it)."""
+    chunks: list[bytes] = []
+    have, need = 0, _HEADER.size
+    deadline = time.monotonic() + timeout
+    pid, fd = reserved.pid, reserved.answers
+    try:
+        while have < need:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                _kill_child(pid)
+                raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
+            ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
+            if not ready:
+                continue
+            chunk = os.read(fd, min(1 << 20, need - have))
+            if not chunk:  # it ended without a whole answer: how it ended is the error
+                _, status = os.waitpid(pid, 0)
+                raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
+            chunks.append(chunk)
+            have += len(chunk)
+            if have == _HEADER.size and need == _HEADER.size:
+                need += _HEADER.unpack(b"".join(chunks))[1]
+    except BaseException as err:
+        if not isinstance(err, CapfitError):
+            _kill_child(pid)  # interrupted (the job's soft time limit): it must not load on
+        raise
+    else:
+        _unreaped.append(pid)
+    finally:
+        os.close(fd)
+    return _decode(b"".join(chunks), file, memory_bytes)
 
 
 MAX_LOADS_PER_PROCESS = 25
