@@ -408,7 +408,7 @@ def _gap(pts: NDArray[np.float64], member_lists: list[NDArray[np.int64]],
     return float(np.linalg.norm(pts[ids] - centre, axis=1).min())
 
 
-def _settle_roots(count: int, parents: NDArray[np.integer], deforms: NDArray[np.bool_],
+def _settle_roots(count: int, parents: NDArray[np.integer], children: list[list[int]],
                   action: list[Action | None], reason: list[str],
                   members: list[list[NDArray[np.int64]]], mirror: NDArray[np.int64],
                   pts: NDArray[np.float64], merge: Callable[[int, int, str], None],
@@ -436,14 +436,10 @@ def _settle_roots(count: int, parents: NDArray[np.integer], deforms: NDArray[np.
 
     def subtree_vertices(r: int) -> int:
         total, stack = 0, [r]
-        seen = set()
         while stack:
             j = stack.pop()
-            if j in seen:
-                continue
-            seen.add(j)
             total += sum(len(m) for m in members[j])
-            stack += [k for k in range(j + 1, count) if int(parents[k]) == j]
+            stack += children[j]
         return total
 
     isolated = []
@@ -631,7 +627,7 @@ def auto_parts(
                 action[j] = "part"
                 reason[j] = why  # a small root keeps a part for now: see the root chains
 
-    _settle_roots(count, parents, deforms, action, reason, members, mirror, pts, merge,
+    _settle_roots(count, parents, children, action, reason, members, mirror, pts, merge,
                   deforming_ancestor)
     for j in range(count):
         if action[j] == "part":

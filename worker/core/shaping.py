@@ -35,8 +35,9 @@ side by side across the middle axis, each along the long axis in the slab's mid-
 own strip of the members; all stay bound to the part's head joint, so they follow it in
 animation. A part already fitted within the bound is left alone.
 
-A part the profile or overrides adjusted (``offset``, ``fixed_radius``, ``radius_scale``) is
-the artist's and is not re-shaped, and neither is one whose membership is the seed's.
+A part the profile or overrides placed (``offset``, ``fixed_radius``) is the artist's and is
+not re-shaped, and neither is one whose membership is the seed's; ``radius_scale`` scales the
+shaped radius (the shape itself, the tip included, comes from the unscaled one).
 """
 
 from __future__ import annotations
@@ -518,6 +519,13 @@ def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float
         member_vertices=members if fitting.keep_members else None)
 
 
+def capsule_segment(fit: CapsuleFit) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The two cap centres of a fitted capsule, (3,) each (equal for a sphere)."""
+    z = fit.bind_transform[:3, 2]
+    centre = fit.bind_transform[:3, 3]
+    return centre - z * fit.spine_length / 2, centre + z * fit.spine_length / 2
+
+
 def _tuple(p: NDArray[np.float64]) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
@@ -550,7 +558,7 @@ def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int]) -> EndReaso
 
 def _left_alone(spec: PartSpec) -> bool:
     """Adjusted by the artist, or fitted by the seed's rule (which stays the seed's)."""
-    return (spec.fixed_radius is not None or spec.radius_scale != 1.0 or any(spec.offset)
+    return (spec.fixed_radius is not None or any(spec.offset)
             or spec.head_point is not None or spec.membership not in ("segment", "dominant"))
 
 
@@ -730,11 +738,13 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                     opts.elongated_ratio, opts.tip_percentile, opts.width_percentile)
     near, far = _extents(part_pts, axis, opts.tip_percentile)
     ball = 0.5 * (far - near)
-    radius = fit.radius
+    # The shape comes from the unscaled radius; radius_scale then scales it (the tip stays).
+    unscaled = replace(spec, radius_scale=1.0)
+    radius = fit.fitted_radius
     shaped = fit
     for _ in range(max(opts.iterations, 1)):
         start, end = _segment(axis.towards_parent(radius, parent_dir), near, far, radius)
-        new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
+        new_spec = replace(unscaled, head_point=_tuple(start), tail_point=_tuple(end))
         shaped = _capsule(new_spec, members, start, end, None, pts, joint_rot, fit_opts, fit)
         if np.allclose(start, end) and shaped.radius > ball > 0:
             # Shorter than its width: a ball no longer than the members (a paw's pad), unless
@@ -746,6 +756,13 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
         radius = shaped.radius
         if settled:
             break
+    if spec.radius_scale != 1.0:
+        start, end = capsule_segment(shaped)
+        shaped = _capsule(replace(shaped.spec, radius_scale=spec.radius_scale), members, start,
+                          end, shaped.radius * float(spec.radius_scale), pts, joint_rot,
+                          fit_opts, fit)
+    else:
+        shaped.spec = replace(shaped.spec, radius_scale=spec.radius_scale)
     issues.append(issue("FIT_END_PART", f"part {spec.name}", part=spec.name, why=reason,
                         length=f"{shaped.spine_length / scale:.3f}",
                         before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
@@ -773,7 +790,8 @@ def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
                              tail_point=_tuple(piece.end),
                              split_of=spec.name if len(pieces) > 1 else None)
         out.append(_capsule(piece_spec, members[piece.members], piece.start, piece.end,
-                            piece.radius, pts, joint_rot, fit_opts, fit))
+                            piece.radius * float(spec.radius_scale), pts, joint_rot, fit_opts,
+                            fit))
     scale = max(height, 1e-12)
     args = {"part": spec.name, "thickness": f"{2 * slab.half_thickness / scale:.3f}",
             "ratio": f"{slab.ratio:.2f}", "before": f"{fit.radius / scale:.3f}",
