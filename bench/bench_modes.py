@@ -4,15 +4,18 @@ Run from the project root::
 
     python bench/bench_modes.py            # writes the modes and qa sections of BENCHMARKS.md
     python bench/bench_modes.py --quick    # fewer timing repetitions
+    python bench/bench_modes.py --modes    # the modes section only (and the README summary)
 
 **Modes table** (``<!-- modes:begin -->``): every character fitted with its auto profile, all
-parts switched to one membership rule (``any``, the seed's, and ``dominant``) and one radius
-mode -- ``median`` (the seed's), ``percentile`` 90, ``cover`` (95 % of member vertices
-inside) -- and measured with :func:`worker.core.qa.evaluate`.
+parts switched to one membership rule (``seed``, the seed tool's; ``segment``, the default;
+``dominant``) and one radius mode -- ``median`` (the seed's), ``percentile`` 90, ``cover``
+(95 % of member vertices inside) -- and measured with :func:`worker.core.qa.evaluate`.
 Aggregated over the colliders of a character: the median and the minimum share of member
 vertices inside; the median and the maximum p90 outside distance in radii; the median share
 of capsule volume outside the mesh; the union of the capsules over the mesh volume; the
-number of QA warnings/errors with the default thresholds.
+number of QA warnings/errors with the default thresholds. The summary printed after it (per
+rule and mode over all characters: median share inside, median capsule share outside the
+mesh, range of union / mesh) is the README's modes table.
 
 **QA time** (``<!-- qa:begin -->``): the stages fit QA adds to ``fit_asset`` -- the metrics
 (``qa_s``: bind, every clip sampled, volumes) and the PNG previews (``preview_s``) -- as
@@ -29,7 +32,9 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import SHARED_RIGS, machine, table, update_section  # noqa: E402
 
 from worker.core import qa  # noqa: E402
-from worker.core.fitting import FitOptions, fit_rig  # noqa: E402
+from worker.core.fitting import FitOptions, Membership, fit_rig  # noqa: E402
 from worker.core.precision import stored_animations  # noqa: E402
 from worker.core.rig import Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
@@ -49,8 +54,8 @@ from worker.pipeline import FitRequest, fit_asset, load_normalized, resolve_part
 
 CHARACTERS = ["mixamo_ybot.fbx", "mixamo_Michelle.glb", "mannequiny.glb",
               "quaternius_AnimatedHuman.fbx", "Fox.glb"]
-MEMBERSHIPS = ("any", "dominant")
-MODES = {
+MEMBERSHIPS: tuple[Membership, ...] = ("seed", "segment", "dominant")
+MODES: dict[str, dict[str, Any]] = {
     "median": {"radius_mode": "median"},
     "p90": {"radius_mode": "percentile", "percentile": 90.0},
     "cover 95%": {"radius_mode": "cover", "cover_fraction": 0.95},
@@ -67,8 +72,10 @@ def _characters() -> list[tuple[str, Rig]]:
     return out
 
 
-def modes_table() -> str:
+def modes_table() -> tuple[str, str]:
+    """The BENCHMARKS.md section, and the README summary table."""
     rows = []
+    summary: dict[tuple[str, str], dict[str, list[float]]] = {}
     for name, rig in _characters():
         parts, _, _ = resolve_parts(rig, FitRequest(Path(name), Path("/nonexistent")))
         for membership, (mode, change) in ((m, c) for m in MEMBERSHIPS for c in MODES.items()):
@@ -80,6 +87,12 @@ def modes_table() -> str:
             outside = [p.outside_mesh for p in result.parts if p.outside_mesh is not None]
             flagged = sum(1 for i in result.issues if i.severity is not Severity.INFO)
             ratio = result.volume.ratio if result.volume else float("nan")
+            pooled = summary.setdefault((membership, mode), {"inside": [], "outside": [],
+                                                             "ratio": []})
+            if name != "synthetic humanoid":
+                pooled["inside"] += inside
+                pooled["outside"] += outside
+                pooled["ratio"].append(ratio)
             first = mode == "median" and membership == MEMBERSHIPS[0]
             rows.append([name if first else "", membership if mode == "median" else "", mode,
                          str(len(fits)),
@@ -90,13 +103,23 @@ def modes_table() -> str:
     headers = ["character", "membership", "radius mode", "colliders", "inside (median)", "inside (min)",
                "outside p90 / r (median)", "outside p90 / r (max)",
                "capsule outside mesh (median)", "capsule union / mesh volume", "QA issues"]
-    return (f"## Radius modes\n\n`bench/bench_modes.py` on {machine()}: each character's auto "
-            "profile with every part switched to one membership rule and one radius mode, "
-            "measured at bind pose by `worker.core.qa` (QA issues: warnings and errors with "
-            "the default thresholds). With `any` membership (the seed's) the tail bone's "
-            "vertices are members too, so a limb's p90 outside distance is several radii even "
-            "when it fits, and a high percentile reaches into the next bone: capsules "
-            "balloon.\n\n" + table(headers, rows) + "\n")
+    short = [[("segment (default)" if m == "segment" else m) if mode == "median" else "", mode,
+              f"{statistics.median(v['inside']):.0%}", f"{statistics.median(v['outside']):.0%}",
+              f"{min(v['ratio']):.2f}–{max(v['ratio']):.2f}"]
+             for (m, mode), v in summary.items() if v["inside"]]
+    readme = table(["membership", "radius mode", "inside (median)", "capsule outside mesh",
+                    "capsule union / mesh volume"], short)
+    section = (f"## Radius modes\n\n`bench/bench_modes.py` on {machine()}: each character's "
+               "auto profile with every part switched to one membership rule and one radius "
+               "mode, measured at bind pose by `worker.core.qa` at the fitting stage (no "
+               "end-part or flat-part shaping; QA issues: warnings and errors with the default "
+               "thresholds). With `seed` membership (the seed tool's rule) the tail bone's "
+               "vertices are members too, so a limb's p90 outside distance is several radii "
+               "even when it fits, and a high percentile reaches into the next bone: capsules "
+               "balloon. `segment` (the default) measures each part's own segment; the "
+               "membership section below compares the candidate rules.\n\n"
+               + table(headers, rows) + "\n")
+    return section, readme
 
 
 def _best(func: Callable[[], object], repeat: int) -> float:
@@ -119,17 +142,16 @@ def qa_timings(repeat: int) -> str:
         fits, _ = fit_rig(rig, parts, FitOptions(keep_members=True))
         stored = stored_animations(rig)
         frames = sum(a.frame_count for a in rig.animations)
-        metrics = _best(lambda r=rig, f=fits, s=stored: qa.evaluate(r, f, animations=s), repeat)
-        bind_only = _best(lambda r=rig, f=fits: qa.evaluate(r, f, animations=[], volume=False),
-                          repeat)
-        volume = _best(lambda r=rig, f=fits: qa.evaluate(r, f, animations=[]), repeat) - bind_only
+        metrics = _best(partial(qa.evaluate, rig, fits, animations=stored), repeat)
+        bind_only = _best(partial(qa.evaluate, rig, fits, animations=[], volume=False), repeat)
+        volume = _best(partial(qa.evaluate, rig, fits, animations=[]), repeat) - bind_only
         result = qa.evaluate(rig, fits, animations=stored)
         sampled = sum(len(c.sampled_frames) for c in result.clips)
         from worker.preview import write_previews
 
         with tempfile.TemporaryDirectory() as tmp:
-            pictures = _best(lambda r=rig, f=fits, q=result, n=path.stem, s=stored, d=tmp:
-                             write_previews(Path(d), r, f, q, n, s), repeat)
+            pictures = _best(partial(write_previews, Path(tmp), rig, fits, result, path.stem,
+                                     stored), repeat)
             totals = []
             for _ in range(repeat):
                 report = fit_asset(FitRequest(input_path=path, output_dir=Path(tmp) / "a")).report
@@ -155,11 +177,15 @@ def qa_timings(repeat: int) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer timing repetitions")
+    parser.add_argument("--modes", action="store_true", help="the modes section only")
     args = parser.parse_args()
     np.seterr(all="ignore")
-    modes = modes_table()
+    modes, readme = modes_table()
     print(modes)
+    print("README summary (five real characters):\n\n" + readme)
     update_section("modes", modes)
+    if args.modes:
+        return
     timings = qa_timings(3 if args.quick else 7)
     print(timings)
     update_section("qa", timings)

@@ -28,6 +28,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from worker.core.rig import Rig
 
 SLOTS = 4
 
@@ -53,7 +57,7 @@ class SeedInput:
     """Bone name -> bind position (rig space)."""
 
 
-def prepare(rig, bone_order: list[int] | None = None) -> SeedInput:
+def prepare(rig: Rig, bone_order: list[int] | None = None) -> SeedInput:
     """Convert a :class:`worker.core.rig.Rig` to the seed's data layout (not timed).
 
     ``bone_order`` lists joint indices in the order the "file" lists its bones (default:
