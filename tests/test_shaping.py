@@ -341,3 +341,40 @@ def test_mixamo_end_parts_reach_their_vertices():
     floor = float(pts[:, 1].min())
     for name in ("LeftFoot", "RightFoot"):
         assert floor - (-far_reach(by_name[name], np.array([0.0, -1.0, 0.0]))) <= 0.03 * height
+
+
+# --------------------------------------------------------------------------------------------
+# A split part through the whole pipeline: USD writer, QA, previews, report
+# --------------------------------------------------------------------------------------------
+
+
+def test_split_wings_through_fit_asset(tmp_path: Path) -> None:
+    import json
+
+    from creatures import make_bird
+    from pxr import Usd, UsdGeom
+
+    from worker.pipeline import FitRequest, fit_asset
+    from worker.usd.skel import write_rig
+
+    source = tmp_path / "bird.usda"
+    write_rig(make_bird().rig, source)
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out",
+                                  profile="auto-bones", find_overrides=False))
+    codes = [i.code for i in result.issues]
+    assert result.ok and "QA_FAILED" not in codes and "QA_PREVIEW_FAILED" not in codes
+    assert "FIT_FLAT_PART_SPLIT" in codes
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    pieces = [c for c in report["colliders"] if c["split_of"]]
+    assert pieces and {c["split_of"] for c in pieces} >= {"Wing2.L", "Wing2.R"}
+    assert len({c["prim_path"] for c in report["colliders"]}) == len(report["colliders"])
+    # Every piece of a wing bone is bound to that bone, as its whole part would be.
+    heads = {c["part"]: c["head_joint"] for c in report["colliders"]}
+    for c in pieces:
+        assert c["head_joint"] == heads[c["split_of"]]
+    stage = Usd.Stage.Open(str(tmp_path / "out" / "colliders.usda"))
+    for c in pieces:
+        prim = stage.GetPrimAtPath(c["prim_path"])
+        assert prim.IsValid() and prim.IsA(UsdGeom.Capsule)
+        assert prim.GetAttribute("capfit:headJoint").Get() == c["head_joint"]
+    assert set(report["outputs"]["previews"]) >= {"front", "side"}
