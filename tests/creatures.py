@@ -173,8 +173,8 @@ def make_spider(leg_roots: str = "separate", sided_names: bool = True,
     ----------
     leg_roots : {"separate", "under_root", "body"}
         ``separate``: every leg's coxa is a root bone (no parent), as is the body;
-        ``under_root``: the body and the 8 coxae are children of a non-deforming ``Armature``
-        bone at the origin; ``body``: the coxae are children of the body bone.
+        ``under_root``: the body, the abdomen and the 8 coxae are children of a non-deforming
+        ``Armature`` bone at the origin; ``body``: the coxae are children of the body bone.
     sided_names : bool
         ``Leg1_L_Coxa`` / ``Leg1_R_Coxa`` when true; ``leg_a_coxa`` ... ``leg_h_coxa`` (no side
         in the name: mirrors must be found from the geometry) when false.
@@ -184,7 +184,8 @@ def make_spider(leg_roots: str = "separate", sided_names: bool = True,
     b = _Builder()
     root = b.joint("Armature", None, (0, 0, 0)) if leg_roots == "under_root" else None
     body = b.joint("Body", root, (0.0, 0.55, 0.25))
-    abdomen = b.joint("Abdomen", body, (0.0, 0.6, -0.1))
+    # Under a non-deforming root the abdomen is a sibling of the body, as in many spider rigs.
+    abdomen = b.joint("Abdomen", root if root else body, (0.0, 0.6, -0.1))
     b.joint("Abdomen_end", abdomen, (0.0, 0.6, -1.0))
     b.ellipsoid(body, (0.0, 0.55, 0.3), (0.25, 0.16, 0.3))
     b.ellipsoid(abdomen, (0.0, 0.62, -0.5), (0.32, 0.26, 0.42))

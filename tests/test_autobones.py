@@ -296,9 +296,12 @@ def test_spider_leg_chains_get_their_own_mirrored_parts(leg_roots: str, sided_na
     for fit in fits:
         assert fit.radius <= largest / 4, fit.part
         assert _capsule_bottom(fit) >= ground - 0.03 * height, fit.part
-    # The body keeps a body-sized radius: no leg vertices were merged into it.
+    # The body and the abdomen keep their own sizes: no leg vertices were merged into them (the
+    # abdomen, a root part as big as the body under a non-deforming root, was a 0.5 m sphere
+    # holding the 8 coxae; its ellipsoid's semi-axes are 0.26-0.42 m).
     body = next(f for f in fits if heads[f.part] == "Body")
-    assert body.radius < 0.3
+    abdomen = next(f for f in fits if heads[f.part] == "Abdomen")
+    assert body.radius < 0.25 and abdomen.radius < 0.35
 
 
 def test_spider_mirrors_found_from_the_geometry() -> None:
