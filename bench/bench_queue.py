@@ -32,6 +32,7 @@ answer it.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -43,7 +44,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _report import SHARED_RIGS, machine, table, update_section
-from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
+from queue_support import RedisServer, Worker, flush_db, synthetic
 
 from worker import jobs
 from worker.celery_app import enqueuer, make_celery
@@ -240,8 +241,7 @@ def rss(bench: Bench, count: int) -> dict[str, Any]:
 
 
 WARM_RIG = "mixamo_Michelle.glb"
-WORKER_STAGES = ["message", "lease", "started", "staged", "pipeline", "metrics", "record",
-                 "status"]
+WORKER_STAGES = ["message", "lease", "started", "staged", "pipeline", "record", "status"]
 """The worker's stages from the task receiving the message to the status set, in order."""
 PIPELINE_STAGES = ["import_s", "profile_s", "fit_s", "qa_s", "write_s", "validate_s",
                    "preview_s"]
@@ -250,8 +250,9 @@ STAGE_NOTES = {
     "lease": "lease taken (one Lua call)",
     "started": "record set `running` (read + compare-and-set)",
     "staged": "input confined, size checked, sha256, profiles fingerprinted, content key",
-    "pipeline": "`fit_asset`, the rows below",
-    "metrics": "fit-seconds histogram",
+    "pipeline": "`fit_asset`, the rows below (QA and previews run beside write and validate: "
+                "those rows overlap)",
+    "metrics": "fit-seconds histogram (after the status: not in the turnaround)",
     "record": "durable job record written (disk)",
     "status": "record set `succeeded` in Redis",
     "import_s": "loader child (fork, glTF read, arrays back) + unit scale + default clip",
@@ -284,8 +285,6 @@ def _padded_copy(src: Path, dst: Path, pad: int) -> Path:
 
 def worker_stages(log_text: str) -> dict[str, dict[str, Any]]:
     """The ``job stages:`` documents of a worker log, by job id."""
-    import json
-
     from worker.tasks import STAGES_LOG_PREFIX
 
     found = {}
@@ -297,78 +296,121 @@ def worker_stages(log_text: str) -> dict[str, dict[str, Any]]:
     return found
 
 
-def warm(bench: Bench, count: int, warmup: int, distinct: bool) -> dict[str, Any]:
-    """``count`` Michelle jobs one at a time on one warm worker; per-stage seconds per job."""
+class WarmWorker:
+    """One warm ``capfit worker -c 1`` on its own database, queue and output root; ``code``:
+    another checkout of capfit to run instead of this one (first on ``PYTHONPATH``)."""
+
+    def __init__(self, bench: Bench, label: str, code: Path | None) -> None:
+        self.label = label
+        bench.run += 1
+        db, out = bench.run, bench.root / f"out{bench.run}"
+        flush_db(f"{bench.redis_url}/{db}")
+        env = bench.env(db, out)
+        env["CAPFIT_QUEUE"] = f"bench-{bench.run}"
+        if code is not None:
+            env["PYTHONPATH"] = str(code)
+        self.worker = Worker(env, f"{label}{bench.run}", bench.root / "logs" / f"{label}.log")
+        self.worker.start()
+        self.settings = load_settings(env)
+        self.store = JobStore.from_url(self.settings.store_url)
+        self.enqueue = enqueuer(make_celery(self.settings), self.settings)
+        self.rows: list[dict[str, Any]] = []
+        self.pool_pid = 0
+
+    def ready(self) -> None:
+        self.worker.wait_ready()
+        (self.pool_pid,) = self.worker.pool_pids()
+
+    def one(self, path: Path, asset: str, keep: bool) -> None:
+        """One job of ``path``, submitted and waited for; its figures kept when ``keep``."""
+        cpu0 = cpu_seconds(self.pool_pid)
+        job = Bench.submit(self.settings, self.store, self.enqueue, path, asset=asset)
+        submitted = time.time()
+        final, seen = Bench.wait(self.store, job.id)
+        assert final.state is JobState.SUCCEEDED, final.issues
+        assert not final.reused
+        assert self.worker.pool_pids() == [self.pool_pid], "the pool process was replaced"
+        assert final.output is not None
+        report_path = Path(final.output.report)
+        report = json.loads(report_path.read_text())
+        assert report["qa"] is not None, "QA did not run"
+        assert len(list(report_path.parent.glob("preview_*.png"))) == 3, "previews missing"
+        time.sleep(0.05)  # the job's tail (released stage, reaping) is in its CPU too
+        doc = worker_stages(self.worker.text()).get(job.id)
+        if not keep:
+            return
+        pipe = report["timings"]
+        stages: dict[str, float] = {k: pipe.get(k, 0.0) for k in PIPELINE_STAGES}
+        row: dict[str, Any] = {"client": seen - submitted, "cpu": cpu_seconds(self.pool_pid) - cpu0,
+                               "pipeline_total": pipe.get("total_s", 0.0)}
+        if doc is not None:  # a checkout that logs its stages
+            stages.update(doc["stages"])
+            stages["report"] = doc["stages"]["pipeline"] - pipe.get("total_s", 0.0)
+            stages["progress"] = doc["progress_s"]
+            row["hop"] = doc["received_at"] - submitted
+            row["worker"] = sum(doc["stages"][k] for k in WORKER_STAGES)
+        row["stages"] = stages
+        self.rows.append(row)
+
+    def stop(self) -> None:
+        self.worker.stop()
+
+
+def warm(bench: Bench, count: int, warmup: int, distinct: bool,
+         baseline: Path | None = None) -> list[WarmWorker]:
+    """``count`` Michelle jobs one at a time on a warm worker (and, with ``baseline``, on a
+    warm worker of that checkout too, the two taking turns job by job)."""
     rig = SHARED_RIGS / WARM_RIG
     if not rig.exists():
         raise SystemExit(f"{rig} is missing: the warm-worker run needs the shared rigs")
-    workers, settings, store, enqueue = bench.fresh(1)
-    (worker,) = workers
-    assert worker.proc is not None
-    rows: list[dict[str, Any]] = []
+    sides = [WarmWorker(bench, "current", None)]
+    if baseline is not None:
+        sides.append(WarmWorker(bench, "baseline", baseline))
     try:
-        (pool_pid,) = worker.pool_pids()
+        for side in sides:
+            side.ready()
         for i in range(warmup + count):
-            path = _padded_copy(rig, bench.assets / f"michelle_{bench.run}_{i:02d}.glb", i + 1) \
-                if distinct else rig
-            cpu0 = cpu_seconds(pool_pid)
-            job = bench.submit(settings, store, enqueue, path, asset=f"michelle_{i:02d}")
-            submitted = time.time()
-            final, seen = bench.wait(store, job.id)
-            assert final.state is JobState.SUCCEEDED, final.issues
-            assert not final.reused
-            assert worker.pool_pids() == [pool_pid], "the pool process was replaced mid-run"
-            report = Path(final.output.report) if final.output else None
-            assert report is not None and report.is_file()
-            previews = list(report.parent.glob("preview_*.png"))
-            assert len(previews) == 3, previews
-            doc = wait_for(lambda id=job.id: worker_stages(worker.text()).get(id), 10,
-                           what="the job's stage line")
-            if i < warmup:
-                continue
-            time.sleep(0.05)  # the released stage and the CPU of the job's tail
-            stages = dict(doc["stages"])
-            pipe = doc["pipeline"]
-            stages.update({k: pipe.get(k, 0.0) for k in PIPELINE_STAGES})
-            stages["report"] = stages["pipeline"] - sum(pipe.get(k, 0.0) for k in
-                                                        PIPELINE_STAGES) - doc["progress_s"]
-            stages["progress"] = doc["progress_s"]
-            rows.append({"stages": stages, "hop": doc["received_at"] - submitted,
-                         "worker": sum(doc["stages"][k] for k in WORKER_STAGES),
-                         "client": seen - submitted,
-                         "cpu": cpu_seconds(pool_pid) - cpu0})
+            path = (_padded_copy(rig, bench.assets / f"michelle_{i:02d}.glb", i + 1)
+                    if distinct else rig)
+            for side in sides:
+                side.one(path, f"michelle_{i:02d}", keep=i >= warmup)
     finally:
-        worker.stop()
-    return {"rows": rows, "distinct": distinct}
+        for side in sides:
+            side.stop()
+    return sides
 
 
-def warm_table(result: dict[str, Any]) -> str:
-    rows = result["rows"]
+def _ms(values: list[float]) -> str:
+    if not values:
+        return "-"
+    return f"{statistics.median(values) * 1000:.1f} / {quantile(values, 0.9) * 1000:.1f}"
 
-    def ms(values: list[float]) -> list[str]:
-        return [f"{statistics.median(values) * 1000:.1f}", f"{quantile(values, 0.9) * 1000:.1f}"]
 
-    out = [["submission returned -> task began (queue hop)", *ms([r["hop"] for r in rows]),
+def warm_table(sides: list[WarmWorker]) -> str:
+    """Per stage, median / p90 ms for each side (current, then baseline if any)."""
+
+    def col(key: str, stage: bool = True) -> list[str]:
+        return [_ms([r["stages"][key] for r in side.rows if key in r["stages"]] if stage else
+                    [r[key] for r in side.rows if key in r]) for side in sides]
+
+    out = [["submission returned -> task began (queue hop)", *col("hop", False),
             "broker, worker main process, pool pipe"]]
-    for name in WORKER_STAGES[:4]:
-        out.append([name, *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
-    out.append(["pipeline", *ms([r["stages"]["pipeline"] for r in rows]),
-                STAGE_NOTES["pipeline"]])
+    for name in WORKER_STAGES[:5]:
+        out.append([name, *col(name), STAGE_NOTES[name]])
     for name in [*PIPELINE_STAGES, "report", "progress"]:
-        out.append([f"&nbsp;&nbsp;{name.removesuffix('_s')}",
-                    *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
+        out.append([f"&nbsp;&nbsp;{name.removesuffix('_s')}", *col(name), STAGE_NOTES[name]])
     for name in WORKER_STAGES[5:]:
-        out.append([name, *ms([r["stages"][name] for r in rows]), STAGE_NOTES[name]])
+        out.append([name, *col(name), STAGE_NOTES[name]])
     out.append(["**turnaround: task began -> `succeeded` set**",
-                *[f"**{v}**" for v in ms([r["worker"] for r in rows])],
-                "the sum of the worker stages above"])
-    out.append(["client: submission returned -> `succeeded` read", *ms([r["client"] for r in rows]),
+                *[f"**{v}**" for v in col("worker", False)], "the worker stages above, summed"])
+    out.append(["client: submission returned -> `succeeded` read", *col("client", False),
                 "polling every 2 ms"])
-    out.append(["released", *ms([r["stages"].get("released", 0.0) for r in rows]),
-                STAGE_NOTES["released"]])
-    cpu = [r["cpu"] for r in rows]
-    out.append(["pool process CPU per job", *ms(cpu), "user + system, loader children included"])
-    return table(["stage", "median ms", "p90 ms", "what"], out)
+    out.append(["metrics", *col("metrics"), STAGE_NOTES["metrics"]])
+    out.append(["released", *col("released"), STAGE_NOTES["released"]])
+    out.append(["pool process CPU per job", *col("cpu", False),
+                "user + system, loader children included"])
+    heads = ["stage", *[f"{side.label} median / p90 ms" for side in sides], "what"]
+    return table(heads, out)
 
 
 def main() -> None:
@@ -381,7 +423,10 @@ def main() -> None:
                         help="only the warm-worker turnaround: N Michelle jobs (default 10)")
     parser.add_argument("--warmup", type=int, default=3, help="warm-up jobs before --warm's N")
     parser.add_argument("--distinct-inputs", action="store_true",
-                        help="--warm: every job's input bytes differ (no content cache hit)")
+                        help="--warm: also a run where every job's input bytes differ")
+    parser.add_argument("--baseline", type=Path, default=None, metavar="DIR",
+                        help="--warm: also a worker running the capfit checkout in DIR, "
+                        "taking turns with this one")
     args = parser.parse_args()
     if args.warm:
         return warm_main(args)
@@ -435,36 +480,50 @@ def main() -> None:
 
 def warm_main(args: argparse.Namespace) -> None:
     load_before = os.getloadavg()[0]
-    results = []
+    results: list[tuple[bool, list[WarmWorker]]] = []
     with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
         root = Path(tmp)
         server = RedisServer(root / "redis").start()
         try:
             bench = Bench(root, server.url)
             for distinct in ([False, True] if args.distinct_inputs else [False]):
-                results.append(warm(bench, args.warm, args.warmup, distinct))
+                results.append((distinct, warm(bench, args.warm, args.warmup, distinct,
+                                               args.baseline)))
         finally:
             server.stop()
     load = f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
     parts = []
-    for result in results:
-        what = ("every input a different file (padded copies)" if result["distinct"] else
+    for distinct, sides in results:
+        what = ("every input a different file (padded copies of it)" if distinct else
                 "the same input file, a new asset name each")
-        text = warm_table(result)
-        turnaround = [r["worker"] for r in result["rows"]]
+        text = warm_table(sides)
         print(f"\n{what}:\n{text}")
-        print(f"turnaround median {statistics.median(turnaround):.3f} s, p90 "
-              f"{quantile(turnaround, 0.9):.3f} s over {len(turnaround)} jobs")
-        parts.append(f"{len(turnaround)} jobs, {what}:\n\n{text}\n")
+        parts.append(f"{len(sides[0].rows)} jobs, {what}:\n\n{text}\n")
+        for side in sides:
+            key = "worker" if side.rows and "worker" in side.rows[0] else "client"
+            values = [r[key] for r in side.rows]
+            cpu = [r["cpu"] for r in side.rows]
+            line = (f"{side.label}: turnaround ({'task began' if key == 'worker' else 'client'}"
+                    f" -> succeeded) median {statistics.median(values):.3f} s, p90 "
+                    f"{quantile(values, 0.9):.3f} s; CPU per job median "
+                    f"{statistics.median(cpu):.3f} s ({len(values)} jobs)")
+            print(line)
+            parts.append(f"- {line}")
+        parts.append("")
     print(load)
     if not args.no_write:
+        base = ("; `baseline` is the checkout given by `--baseline`, warm in the same way as "
+                "its own code warms a worker, taking turns with `current` job by job"
+                if args.baseline else "")
         update_section("warm_worker", "## Warm worker turnaround (Michelle)\n\n"
                        f"`bench/bench_queue.py --warm {args.warm}"
-                       f"{' --distinct-inputs' if args.distinct_inputs else ''}` on {machine()}: "
-                       f"a private redis-server, one `capfit worker -c 1`, {args.warmup} warm-up "
-                       f"jobs, then {WARM_RIG} ({args.warm} jobs, one at a time; previews, QA and "
-                       f"validation on); {load}. Times are wall clock on a shared machine; the "
-                       "CPU row is what the job cost the worker.\n\n" + "\n".join(parts))
+                       f"{' --distinct-inputs' if args.distinct_inputs else ''}"
+                       f"{' --baseline DIR' if args.baseline else ''}` on {machine()}: a private "
+                       f"redis-server, `capfit worker -c 1`, {args.warmup} warm-up jobs, then "
+                       f"{WARM_RIG} ({args.warm} jobs, one at a time; previews, QA and "
+                       f"validation on){base}; {load}. Wall times are from a machine other work "
+                       "shares; the CPU row is what a job cost the worker.\n\n"
+                       + "\n".join(parts) + "\n")
 
 
 if __name__ == "__main__":

@@ -1657,11 +1657,13 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     pipeline_s = time.perf_counter() - began
     ctx.clock.mark("pipeline")
     ctx.clock.pipeline = dict(result.report.timings)
-    _spare(lambda: store.record_fit_seconds(pipeline_s), ctx)  # feeds the time estimates
-    ctx.clock.mark("metrics")
     state = JobState.SUCCEEDED if result.ok else JobState.FAILED
-    return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
-                  result.report, pipeline_s=pipeline_s, template=status, clock=ctx.clock)
+    try:
+        return finish(job_id, settings, store, state, [IssueModel.of(i) for i in result.issues],
+                      result.report, pipeline_s=pipeline_s, template=status, clock=ctx.clock)
+    finally:  # after the end is recorded: nobody waits for the time estimates' histogram
+        _spare(lambda: store.record_fit_seconds(pipeline_s), ctx)
+        ctx.clock.mark("metrics")
 
 
 def mark_retrying(job_id: str, item: Issue, store: JobStore, retries: int) -> None:

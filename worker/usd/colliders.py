@@ -164,8 +164,11 @@ def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrim
              for c in colliders]
     layer = stage.GetEditTarget().GetLayer()
     # Sdf-level writes inside one change block: no recomposition per sample.
+    # The matrices go to Gf in one array per part (Vt.Matrix4dArray.FromNumpy, a copy of the
+    # same doubles): building each Gf.Matrix4d from nested lists cost 3x the writes.
     with Sdf.ChangeBlock():
         for part, attr in enumerate(attrs):
             attr_path = attr.GetPath()
-            for frame, time in enumerate(times):
-                layer.SetTimeSample(attr_path, float(time), Gf.Matrix4d(rows[frame, part].tolist()))
+            matrices = Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(rows[:, part]))
+            for time, matrix in zip(times.tolist(), matrices, strict=True):
+                layer.SetTimeSample(attr_path, float(time), matrix)
