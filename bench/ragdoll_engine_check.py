@@ -22,7 +22,14 @@ Checks (``passed``): the ragdoll does not explode (the largest body speed stays 
 the free-fall speed from the top of the ragdoll's drop), comes to rest (every body slower than
 2 % of ``sqrt(g * height)`` at the end, the lowest point within 2 % of the height of the
 ground), and the joints stay connected (the largest gap between a joint's anchor in its two
-bodies <= 1 % of the height, measured every frame).
+bodies <= 1 % of the height, measured every frame). Then every revolute joint on its own
+(``--hinges``, :func:`hinge_checks`; ``--no-hinges`` skips it): its parent pinned to the world,
+its child hanging across gravity, once pulled toward the authored positive (flexion) side --
+it must swing the full 90 deg -- and once toward the other -- it must stop at the authored
+lower limit (5 deg of hyperextension for a straight limb), within 5 deg; and a knee must flex
+toward the back, an elbow toward the front, of the ragdoll's ``capfit:forward``. The JSON
+also carries the ragdoll's mass at its own size next to the mesh volume x density it was
+shared from.
 
 Engine notes: Newton's importer turns ``SphericalJoint`` into a ball joint *without* its cone
 limits (revolute limits are imported), so the engine's ragdoll is floppier than the authored
@@ -243,6 +250,7 @@ def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: in
     rest = lowest(body_q) if np.isfinite(body_q).all() else math.nan
     free_fall = math.sqrt(2 * GRAVITY * (drop + height))
     result = {
+        **_masses(stage_path),
         "stage": stage_path, "engine": f"newton {newton.__version__} SolverMuJoCo (CPU)",
         "scaled_by": k, "bodies": int(model.body_count), "joints": int(jointed.sum()),
         "mass_kg": mass, "start_lowest_m": start_lowest, "height_m": height, "drop_m": drop,
@@ -264,6 +272,184 @@ def simulate(stage_path: str, seconds: float = 0.0, fps: int = 120, substeps: in
         max_speed <= 2 * free_fall and final_speed <= 0.02 * math.sqrt(GRAVITY * height)
         and abs(rest) <= 0.02 * height and max_gap <= 0.01 * height)
     return result
+
+
+HINGE_SECONDS = 4.0
+HINGE_TOLERANCE = 5.0
+"""Degrees: how close a hinge must come to where gravity and its limits put it."""
+
+
+def _signed_angle(v0, v1, axis) -> float:  # type: ignore[no-untyped-def]
+    """Degrees that turn v0 onto v1 about the unit axis (their parts across it)."""
+    import numpy as np
+
+    a = v0 - (v0 @ axis) * axis
+    b = v1 - (v1 @ axis) * axis
+    return math.degrees(math.atan2(float(np.cross(a, b) @ axis), float(a @ b)))
+
+
+def hinge_checks(stage_path: str, height: float | None = None) -> list[dict[str, object]]:
+    """Each revolute joint in the engine on its own, in two runs: its two bodies alone, the
+    parent fixed to the world (the articulation root, ``floating=False``), the child hanging
+    from the hinge with gravity across it, once toward the side the authored positive angle
+    turns it to, once toward the other (the scene is turned so that gravity is -Z).
+
+    The first run must turn the child by +90 deg (it hangs along gravity: the hinge lets it
+    flex that far), the second must stop it at the authored lower limit (a few degrees past
+    straight for a straight limb): the engine reads the axis, its sign and the one-sided
+    limits as authored. Angles are measured from the bodies' poses, not the engine's joint
+    coordinate. The side the child flexes to is reported against the ragdoll's
+    ``capfit:forward`` (knees must flex toward the back, elbows toward the front).
+    """
+    import newton
+    import numpy as np
+    import warp as wp
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
+
+    wp.config.quiet = True
+    stage, _height, _up, _drop, _k = metre_copy(stage_path, height)
+    source = Usd.Stage.Open(stage_path)
+    scope = source.GetPrimAtPath(source.GetDefaultPrim().GetPath().AppendChild("Ragdoll"))
+    forward_attr = scope.GetAttribute("capfit:forward")
+    forward = np.array(forward_attr.Get(), dtype=np.float64) if forward_attr.HasValue() else None
+
+    def world(prim) -> np.ndarray:  # type: ignore[no-untyped-def]
+        """Column-vector 4x4 of a body (its one transform op; no parents move it)."""
+        return np.array(UsdGeom.Xformable(prim).GetOrderedXformOps()[0].Get(), dtype=np.float64).T
+
+    def rotation(q) -> np.ndarray:  # type: ignore[no-untyped-def]
+        quat = Gf.Quatd(float(q.GetReal()), Gf.Vec3d(*(float(v) for v in q.GetImaginary())))
+        return np.array(Gf.Matrix3d(Gf.Rotation(quat)), dtype=np.float64).T
+
+    results: list[dict[str, object]] = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdPhysics.RevoluteJoint):
+            continue
+        joint = UsdPhysics.RevoluteJoint(prim)
+        parent = stage.GetPrimAtPath(joint.GetBody0Rel().GetTargets()[0])
+        child = stage.GetPrimAtPath(joint.GetBody1Rel().GetTargets()[0])
+        lower, upper = joint.GetLowerLimitAttr().Get(), joint.GetUpperLimitAttr().Get()
+        w_parent, w_child = world(parent), world(child)
+        frame = w_parent[:3, :3] @ rotation(joint.GetLocalRot0Attr().Get())
+        anchor = (w_parent @ np.array([*joint.GetLocalPos0Attr().Get(), 1.0]))[:3]
+        axis = frame[:, 0]
+        capsule = UsdGeom.Capsule(child)
+        half = capsule.GetHeightAttr().Get() / 2
+        ends = [(w_child @ np.array([0.0, 0.0, s * half, 1.0]))[:3] for s in (-1.0, 1.0)]
+        far_local = np.array([0.0, 0.0, half if np.linalg.norm(ends[1] - anchor)
+                              >= np.linalg.norm(ends[0] - anchor) else -half])
+        lever = (w_child @ np.array([*far_local, 1.0]))[:3] - anchor
+        flex_side = np.cross(axis, lever)
+        flex_side /= np.linalg.norm(flex_side)
+        row: dict[str, object] = {
+            "joint": prim.GetName(), "lower": lower, "upper": upper,
+            "limb": str(prim.GetAttribute("capfit:limb").Get() or ""),
+            "rule": str(prim.GetAttribute("capfit:hingeRule").Get() or "")}
+        if forward is not None:
+            row["flexes_toward_forward"] = float(flex_side @ forward)
+        mass_api = UsdPhysics.MassAPI(child)
+        mass = float(mass_api.GetMassAttr().Get())
+        length = float(np.linalg.norm(lever))
+        for run, gravity_dir in (("flex", flex_side), ("extend", -flex_side)):
+            # Rotate the scene so that this run's gravity is the engine's -Z.
+            turn = _rotation_between(gravity_dir, np.array([0.0, 0.0, -1.0]))
+            layer = Sdf.Layer.CreateAnonymous("hinge.usda")
+            test = Usd.Stage.Open(layer)
+            UsdGeom.SetStageUpAxis(test, UsdGeom.Tokens.z)
+            UsdGeom.SetStageMetersPerUnit(test, 1.0)
+            UsdPhysics.SetStageKilogramsPerUnit(test, 1.0)
+            root = UsdGeom.Xform.Define(test, "/World")
+            test.SetDefaultPrim(root.GetPrim())
+            placed = np.eye(4)
+            placed[:3, :3] = turn
+            copies = {}
+            for name, original in (("Parent", parent), ("Child", child)):
+                body = UsdGeom.Capsule.Define(test, f"/World/{name}")
+                for attr in ("radius", "height", "axis", "extent"):
+                    body.GetPrim().CreateAttribute(
+                        attr, original.GetAttribute(attr).GetTypeName()).Set(
+                        original.GetAttribute(attr).Get())
+                body.AddTransformOp().Set(Gf.Matrix4d((placed @ world(original)).T.tolist()))
+                UsdPhysics.CollisionAPI.Apply(body.GetPrim())
+                UsdPhysics.RigidBodyAPI.Apply(body.GetPrim())
+                source_mass = UsdPhysics.MassAPI(original)
+                copy = UsdPhysics.MassAPI.Apply(body.GetPrim())
+                for attr in ("Mass", "DiagonalInertia", "PrincipalAxes", "CenterOfMass"):
+                    getattr(copy, f"Create{attr}Attr")(getattr(source_mass, f"Get{attr}Attr")().Get())
+                copies[name] = body.GetPath()
+            # The parent is the articulation's root, fixed to the world (floating=False below).
+            UsdPhysics.ArticulationRootAPI.Apply(test.GetPrimAtPath(copies["Parent"]))
+            UsdPhysics.FilteredPairsAPI.Apply(test.GetPrimAtPath(copies["Parent"])) \
+                .CreateFilteredPairsRel().SetTargets([copies["Child"]])
+            hinge = UsdPhysics.RevoluteJoint.Define(test, "/World/Hinge")
+            hinge.CreateAxisAttr(UsdPhysics.Tokens.x)
+            hinge.CreateLowerLimitAttr(lower)
+            hinge.CreateUpperLimitAttr(upper)
+            hinge.CreateBody0Rel().SetTargets([copies["Parent"]])
+            hinge.CreateBody1Rel().SetTargets([copies["Child"]])
+            for attr in ("LocalPos0", "LocalRot0", "LocalPos1", "LocalRot1"):
+                getattr(hinge, f"Create{attr}Attr")(getattr(joint, f"Get{attr}Attr")().Get())
+            builder = newton.ModelBuilder()
+            newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+            builder.add_usd(test, load_visual_shapes=False, floating=False)
+            # Near-critical passive damping for a pendulum of this size, so it settles.
+            inertia = mass * length * length / 3 + mass * length * length / 4
+            omega = math.sqrt(GRAVITY / max(length, 1e-6))
+            builder.joint_damping = [2 * inertia * omega] * len(builder.joint_damping)
+            model = builder.finalize()
+            solver = newton.solvers.SolverMuJoCo(model, use_mujoco_cpu=True)
+            state_0, state_1 = model.state(), model.state()
+            control = model.control()
+            newton.eval_fk(model, model.joint_q, model.joint_qd, state_0)
+            fps, substeps = 120, 2
+            for _ in range(int(HINGE_SECONDS * fps) * substeps):
+                state_0.clear_forces()
+                solver.step(state_0, state_1, control, None, 1.0 / fps / substeps)
+                state_0, state_1 = state_1, state_0
+            child_index = [str(label) for label in model.body_label].index(str(copies["Child"]))
+            pose = state_0.body_q.numpy()[child_index]
+            far = pose[:3] + _rotate(pose[3:], far_local)
+            start = turn @ lever
+            turned = _signed_angle(start, far - turn @ anchor, turn @ axis)
+            row[f"{run}_deg"] = turned
+            row[f"{run}_joint_q_deg"] = math.degrees(float(state_0.joint_q.numpy()[0]))
+        expected_extend = max(lower, -90.0)
+        row["passed"] = bool(
+            abs(float(row["flex_deg"]) - min(90.0, upper)) <= HINGE_TOLERANCE  # type: ignore[arg-type]
+            and abs(float(row["extend_deg"]) - expected_extend) <= HINGE_TOLERANCE  # type: ignore[arg-type]
+            and (forward is None or row["limb"] not in ("leg", "arm")
+                 or (float(row["flexes_toward_forward"]) < 0) == (row["limb"] == "leg")))  # type: ignore[arg-type]
+        results.append(row)
+    return results
+
+
+def _rotation_between(a, b):  # type: ignore[no-untyped-def]
+    """The rotation matrix turning unit vector a onto unit vector b."""
+    import numpy as np
+
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-9:  # opposite: a half turn about any axis across a
+        helper = np.eye(3)[int(np.argmin(np.abs(a)))]
+        k = np.cross(a, helper)
+        k /= np.linalg.norm(k)
+        return 2 * np.outer(k, k) - np.eye(3)
+    skew = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + skew + skew @ skew / (1 + c)
+
+
+def _masses(stage_path: str) -> dict[str, object]:
+    """The ragdoll's mass at the rig's own size (kg), the mesh volume x density it was shared
+    from (``capfit:meshMass``) and the rule (``capfit:massRule``)."""
+    from pxr import Usd, UsdPhysics
+
+    stage = Usd.Stage.Open(stage_path)
+    scope = stage.GetPrimAtPath(stage.GetDefaultPrim().GetPath().AppendChild("Ragdoll"))
+    bodies = [p for p in Usd.PrimRange(scope) if p.HasAPI(UsdPhysics.MassAPI)]
+    mesh = scope.GetAttribute("capfit:meshMass")
+    rule = scope.GetAttribute("capfit:massRule")
+    return {"own_mass_kg": float(sum(UsdPhysics.MassAPI(p).GetMassAttr().Get() for p in bodies)),
+            "mesh_mass_kg": float(mesh.Get()) if mesh.HasValue() else None,
+            "mass_rule": str(rule.Get()) if rule.HasValue() else None}
 
 
 def _rotate(quat, v):  # type: ignore[no-untyped-def]
@@ -316,12 +502,17 @@ def synthetic(out: Path) -> Path:
 
 
 def run_engine(stage: Path, venv: Path = VENV, height: float | None = TARGET_HEIGHT,
-               timeout: float = 1200, dump: Path | None = None) -> dict[str, object]:
+               timeout: float = 1200, dump: Path | None = None, hinges: bool = False
+               ) -> dict[str, object]:
+    """The drop (:func:`simulate`) in the physics venv; with ``hinges``, the revolute joints'
+    check (:func:`hinge_checks`) instead, as ``{"hinges": [...], "passed": ...}``."""
     command = [str(venv_python(venv)), str(Path(__file__).resolve()), "--simulate", str(stage)]
     if height is not None:
         command += ["--height", str(height)]
     if dump is not None:
         command += ["--dump", str(dump)]
+    if hinges:
+        command += ["--hinges"]
     # cwd: MuJoCo writes MUJOCO_LOG.TXT into the working directory when it complains.
     done = subprocess.run(command, capture_output=True, text=True, timeout=timeout,
                           cwd=stage.parent)
@@ -347,7 +538,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=float, help=argparse.SUPPRESS)
     parser.add_argument("--dump", help=argparse.SUPPRESS)
     parser.add_argument("--seconds", type=float, default=0.0, help=argparse.SUPPRESS)
+    parser.add_argument("--hinges", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--no-hinges", action="store_true",
+                        help="skip the per-hinge gravity check (the drop only)")
     args = parser.parse_args(argv)
+    if args.simulate and args.hinges:
+        rows = hinge_checks(args.simulate, height=args.height)
+        print(json.dumps({"hinges": rows, "passed": all(r["passed"] for r in rows)}))
+        return 0
     if args.simulate:
         print(json.dumps(simulate(args.simulate, seconds=args.seconds, height=args.height,
                                   dump=args.dump)))
@@ -368,14 +566,20 @@ def main(argv: list[str] | None = None) -> int:
             stage = fit(rig, args.out, profile)
             result = run_engine(stage, args.venv)
             result.update(rig=rig.name, profile=profile)
+            if not args.no_hinges:
+                hinge = run_engine(stage, args.venv, hinges=True)
+                result["hinges"] = hinge.get("hinges", hinge.get("error"))
+                result["hinges_passed"] = bool(hinge["passed"])
+                result["passed"] = bool(result["passed"]) and bool(hinge["passed"])
             if args.true_scale:
                 true = run_engine(stage, args.venv, height=None)
                 result["true_scale"] = {k: true.get(k) for k in (
                     "height_m", "max_speed", "final_speed", "rest_speed_bound",
                     "rest_lowest_rel", "max_joint_gap_rel", "passed")}
             results.append(result)
-            keys = ("bodies", "joints", "scaled_by", "max_speed", "final_speed", "rest_lowest_rel",
-                    "max_joint_gap_rel", "wall_s")
+            keys = ("bodies", "joints", "own_mass_kg", "mesh_mass_kg", "mass_rule", "scaled_by",
+                    "max_speed", "final_speed", "rest_lowest_rel", "max_joint_gap_rel",
+                    "hinges_passed", "wall_s")
             shown = " ".join(f"{k}={result[k]:.4g}" if isinstance(result.get(k), float)
                              else f"{k}={result.get(k)}" for k in keys)
             print(f"{'PASS' if result['passed'] else 'FAIL'} {rig.name} [{profile}] {shown}"

@@ -292,12 +292,10 @@ def test_mass_is_the_mesh_volume_shared_by_the_capsules() -> None:
     assert float(old.masses.sum()) > 1.5 * truth
     mass = {f.part: float(m) for f, m in zip(fits, plan.masses, strict=True)}
     assert mass["LeftHips"] > 3 * mass["LeftElbow"]  # thigh vs forearm
-    # Mirror images weigh alike, up to the voxels' aliasing: an arm's radius is 2.6 voxels
-    # and equals its capsule's, so its surface voxels fall in or out by the grid's offset.
-    for left in ("LeftHips", "LeftKnee", "LeftFoot"):
-        assert mass[left] == pytest.approx(mass[left.replace("Left", "Right")], rel=0.02)
-    for left in ("LeftShoulder", "LeftArm", "LeftElbow", "LeftHand"):
-        assert mass[left] == pytest.approx(mass[left.replace("Left", "Right")], rel=0.08)
+    # Mirror images weigh alike (the grid is centred on the mesh's box, so it is mirrored too).
+    for left in ("LeftShoulder", "LeftArm", "LeftElbow", "LeftHand", "LeftHips", "LeftKnee",
+                 "LeftFoot"):
+        assert mass[left] == pytest.approx(mass[left.replace("Left", "Right")], rel=0.01)
     # A limb's own tube is what its capsule carries (the tube's mass, within 25 %).
     joints = {n: p for n, _, p in synthetic._JOINTS}
     for part, bone in (("LeftHips", "LeftUpLeg"), ("LeftKnee", "LeftLeg"),

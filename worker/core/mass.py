@@ -5,8 +5,9 @@ not the body's volume (1.7x a humanoid's, 5x a dragon's). Here the *mesh* decide
 and the capsules decide who carries it:
 
 1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.voxelize`,
-   the grid the QA volume figures use: :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells along
-   the longest side of the box around meshes and capsules). Surface voxels count half, as in
+   at the QA volume figures' resolution: :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells
+   along the longest side of the box around the meshes, the grid centred on that box so a
+   mirror-symmetric mesh voxelizes symmetrically). Surface voxels count half, as in
    :attr:`~worker.core.qa.VoxelGrid.volume`.
 2. Every solid voxel goes to the capsules whose solid contains its centre, shared equally
    when several do; a voxel in no capsule goes to the capsule whose surface is nearest.
@@ -96,24 +97,33 @@ def _segment_distances(points: NDArray[np.float64], start: NDArray[np.float64],
     return np.sqrt(np.einsum("ij,ij->i", gap, gap))
 
 
-def grid_pitch(points: NDArray[np.floating], starts: NDArray[np.floating],
-               ends: NDArray[np.floating], radii: NDArray[np.floating]) -> float:
-    """Voxel edge for the box around ``points`` (n, 3) and the capsules: the QA grid's rule
-    (the longest side in :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells, at most
-    :data:`~worker.core.qa.MAX_VOXELS` cells)."""
-    r = np.asarray(radii, dtype=np.float64)
-    boxes = [np.asarray(points, dtype=np.float64).reshape(-1, 3)]
-    if len(r):
-        boxes += [np.minimum(starts, ends) - r[:, None], np.maximum(starts, ends) + r[:, None]]
-    everything = np.concatenate(boxes)
-    if len(everything) == 0:
+def grid_pitch(points: NDArray[np.floating]) -> float:
+    """Voxel edge for the box around the mesh ``points`` (n, 3): the QA grid's rule (the
+    longest side in :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells, at most
+    :data:`~worker.core.qa.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
+    does not depend on the fit."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
         return 1.0
-    extent = np.maximum(np.ptp(everything, axis=0), 1e-12)
+    extent = np.maximum(np.ptp(pts, axis=0), 1e-12)
     pitch = float(extent.max()) / VOXELS_ALONG_HEIGHT
     cells = float(np.prod(extent / pitch + 3))
     if cells > MAX_VOXELS:
         pitch *= (cells / MAX_VOXELS) ** (1 / 3)
     return pitch
+
+
+def centred_box(points: NDArray[np.floating], pitch: float
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A box around ``points`` (n, 3), centred on theirs, a whole number of ``pitch`` from the
+    centre to each side: the voxel grid built on it has a cell boundary on each of the
+    box's mid-planes, so a mesh mirrored about one of them voxelizes mirrored (without it a
+    thigh came out 9 % heavier than its mirror image)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2
+    half = (np.ceil((hi - lo) / 2 / pitch) + 1) * pitch
+    return centre - half, centre + half
 
 
 def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
@@ -133,7 +143,7 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     exact_volume : float, optional
         The mesh's exact volume (a single closed mesh), rig units^3: the total is scaled to it.
     pitch : float, optional
-        Voxel edge; default :func:`grid_pitch`.
+        Voxel edge; default :func:`grid_pitch` of the corners.
 
     Returns
     -------
@@ -153,9 +163,8 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
         return MassShares(np.zeros(0), np.zeros(0), "capsules", 0.0, 0.0, "no bodies", [])
     if len(tri) == 0:
         return fallback("no mesh triangles")
-    step = pitch if pitch is not None else grid_pitch(tri.reshape(-1, 3), a, b, r)
-    bounds = (np.minimum(a, b).min(axis=0) - r.max(), np.maximum(a, b).max(axis=0) + r.max())
-    grid = voxelize(tri, step, bounds)
+    step = pitch if pitch is not None else grid_pitch(tri.reshape(-1, 3))
+    grid = voxelize(tri, step, centred_box(tri.reshape(-1, 3), step))
     solid = np.argwhere(grid.solid)
     surface = grid.surface[tuple(solid.T)]
     interior = int(np.count_nonzero(~surface))
