@@ -391,6 +391,36 @@ def test_job_option_membership() -> None:
         JobOptions(membership="most")  # type: ignore[arg-type]
 
 
+def test_job_option_membership_reaches_the_fit(tmp_path: Path) -> None:
+    """Through a real Redis and the job runner, as a check-in would: the report says which
+    rule was asked for, every collider was fitted with it."""
+    from queue_support import flush_db, redis_url
+
+    from worker import jobs
+    from worker.config import load_settings
+    from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+
+    source = _synthetic_input(tmp_path)
+    with redis_url(tmp_path / "redis") as base:
+        url = f"{base}/7"
+        flush_db(url)
+        settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
+                                  str(tmp_path / "out"), "CAPFIT_QUEUE": "q-membership"})
+        store = JobStore.from_url(settings.store_url)
+        request = JobRequest.model_validate({"input": str(source),
+                                             "options": {"membership": "seed"}})
+        queued: list[JobStatus] = []
+        job = jobs.submit(request, settings, store, queued.append, confine=False).status
+        done = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
+                            jobs.RunContext(settings=settings, store=store))
+        flush_db(url)
+    assert done.state is JobState.SUCCEEDED, done.issues
+    assert done.output is not None
+    report = json.loads(Path(done.output.report).read_text())
+    assert report["options"]["membership"] == "seed"
+    assert report["colliders"] and {c["membership"] for c in report["colliders"]} == {"seed"}
+
+
 # --------------------------------------------------------------------------------------------
 # Real rigs: never emptier than the seed, mirrored parts mirrored
 # --------------------------------------------------------------------------------------------
