@@ -341,6 +341,14 @@ def test_mirror_names_with_serial_numbers() -> None:
     mirror = mirror_joints(plain, "Y", 1.0)
     got = {plain.names[j]: (plain.names[m] if m >= 0 else None) for j, m in enumerate(mirror)}
     assert got["b_ALeg01_015"] == "b_BLeg01_019" and got["b_ALeg02_016"] is None
+    # A side letter glued to a word (the robot's UpperArmL) names the mirror too.
+    glued = replace(skeleton, names=[n.replace("Left", "").replace("Right", "")
+                                     .replace("Leg01_015", "LegL_01").replace("Leg02_016", "LegL_02")
+                                     .replace("Leg01_019", "LegR_01").replace("Leg02_020", "LegR_02")
+                                     for n in skeleton.names])
+    mirror = mirror_joints(glued, "Y", 1.0)
+    got = {glued.names[j]: (glued.names[m] if m >= 0 else None) for j, m in enumerate(mirror)}
+    assert got["b_LegL_01"] == "b_LegR_01" and got["b_LegL_02"] == "b_LegR_02"
 
 
 def test_mirrored_pair_is_decided_together() -> None:

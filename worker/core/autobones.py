@@ -10,8 +10,9 @@ unit-aware, mirror-consistent and explained bone by bone:
    (``*_end``, ``*_Nub``), IK / control / pole / roll helpers and plain leaves are skipped
    (reason by name).
 3. **Mirrors.** Every joint gets its mirror joint (itself for a joint on the plane of symmetry)
-   where one exists: by name (:func:`worker.core.qa.mirror_name`, also with a trailing
-   serial number dropped: ``b_LeftFoot01_017`` / ``b_RightFoot01_021``), else by geometry
+   where one exists: by name (:func:`worker.core.qa.mirror_name`, a side letter glued to a
+   word: ``UpperArmL``, also with a trailing serial number dropped: ``b_LeftFoot01_017`` /
+   ``b_RightFoot01_021``), else by geometry
    (the joint's bind position reflected in the skeleton's plane of symmetry lands on a child
    of its parent's mirror). Mirrored joints are decided together, so both sides of a
    character get the same parts.
@@ -79,6 +80,7 @@ _DIGIT_STRONG = re.compile(r"(?i)finger|thumb|toe|pinky|digit|phalan|claw")
 _DIGIT_WEAK = re.compile(r"(?i)index|middle|ring|little")
 _SEPARATORS = re.compile(r"[:/|]")
 _SERIAL = re.compile(r"[_.]?\d+$")
+_GLUED_SIDE = re.compile(r"(?<=[a-z])[LR](?=$|[_.\d])")
 _NAMED_DIGIT_REACH = 0.6
 """A bone named as a digit merges when its chain reaches less than this fraction of its limb."""
 _DIGIT_MAX_HEIGHT = 0.25
@@ -194,9 +196,21 @@ def _is_digit(j: int, names: list[str], parents: NDArray[np.integer],
     return a >= 0 and len(children[a]) >= 3
 
 
+def _glued_side_mirror(name: str) -> str | None:
+    """``UpperArmL`` -> ``UpperArmR``, ``HandL_01_02`` -> ``HandR_01_02``: a capital L or R
+    glued to the end of a word (after a lower-case letter, before the end, ``_``, ``.`` or a
+    digit), or ``None``."""
+    found = list(_GLUED_SIDE.finditer(name))
+    if len(found) != 1:
+        return None
+    m = found[0]
+    return name[:m.start()] + ("R" if m.group(0) == "L" else "L") + name[m.end():]
+
+
 def _name_mirrors(names: list[str]) -> dict[int, int]:
-    """Joint -> the joint its name mirrors (``LeftArm`` / ``RightArm``; with a trailing serial
-    number dropped when that makes the match unique: ``b_LeftHand_011`` / ``b_RightHand_08``)."""
+    """Joint -> the joint its name mirrors (``LeftArm`` / ``RightArm``, ``thigh_l`` / ``thigh_r``,
+    ``UpperArmL`` / ``UpperArmR``; with a trailing serial number dropped when that makes the
+    match unique: ``b_LeftHand_011`` / ``b_RightHand_08``)."""
     index = {n: j for j, n in enumerate(names)}
     stems: dict[str, list[int]] = {}
     for j, n in enumerate(names):
@@ -204,6 +218,8 @@ def _name_mirrors(names: list[str]) -> dict[int, int]:
     out: dict[int, int] = {}
     for j, n in enumerate(names):
         other = mirror_name(n)
+        if other is None:
+            other = _glued_side_mirror(n)
         if other is not None and other != n and other in index:
             out[j] = index[other]
             continue
