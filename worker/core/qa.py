@@ -27,36 +27,26 @@ product (:func:`skin_points_batch`); capsules move rigidly with their head joint
 reported as the clip's own frame numbers (``start_frame + sample index``).
 
 **Sampling** (:class:`QASampling`, reported as ``qa.sampling``). A part's figures of a clip
-are those of its worst sampled frame (largest p90, then max). The frame is chosen on at most
+are those of its worst sampled frame (largest p90, then max, then the smallest inside
+share: a rigid limb's frames tie on the first two). Frames are ranked on at most
 ``vertices_per_part`` of its member vertices (an even stride through them, which follows the
-mesh's own order of rings and patches), skinned on every sampled frame; then the part is
-measured again on that frame over all its member vertices (sparse skinning of one pose,
-:func:`skin_frame`), so every reported figure is exact for a real frame and only the choice
-of the frame is sampled (``exact_vertex_frames`` bounds that second pass; beyond it an even
-share of the members is used and ``qa.sampling.exact`` is false). Parts with fewer members
-than the bound are computed in full. The cost per part is then bounded on the frame axis
-and linear in its members on one frame per clip. ``bench/bench_scale.py --sampling``
-compares it with :meth:`QASampling.full` on the shared rigs.
-
-**Chain** of a part: its head, its tail, the joints between them on their ancestor chain and
-its ``extra_joints`` (bones merged into it).
-Two parts are **adjacent** when a joint of one chain equals, or is the parent or a child of, a
-joint of the other chain (they share a joint, or one continues the other). All other pairs are
-**non-adjacent** -- siblings such as the left and right thigh included.
-
-**Overlap depth** of two capsules: ``r_a + r_b - (distance between their segments)``, when
-positive; relative to the smaller radius.
-
-**Symmetry.** Mirrored parts are found by name (``Left``/``Right`` anywhere, ``l``/``r`` as
-a separate token: ``LeftArm``/``RightArm``, ``thigh_l``/``thigh_r``, ``Leg.L``/``Leg.R``);
-ratios are left / right of the radius and the segment length.
+mesh's own order of rings and patches) skinned on every sampled frame; the
+:data:`CANDIDATE_FRAMES` worst are measured again over all its member vertices (sparse
+skinning of one pose, :func:`skin_frame`) and the worst of those is reported: every figure is
+exact for a real frame, only the short list of frames comes from the sample
+(``exact_vertex_frames`` bounds the second pass; beyond it an even share of the members is
+used and ``qa.sampling.exact`` is false). Parts with no more members than the bound are
+ranked on all of them; the second pass is float64 for every part (the ranking is float32).
+The cost per part is then bounded on the frame axis and linear in its members on a few
+frames per clip. ``bench/bench_scale.py --sampling`` compares it with :meth:`QASampling.full`
+on the shared rigs.
 
 **Volume.** The mesh solid at bind pose is voxelized (96 cells along the longest side of the
 box around meshes and capsules, at most :data:`MAX_VOXELS` cells, :func:`voxelize`; all meshes
-together, holes tolerated; the surface sampled from the shared vertices plus rows along long
-triangle edges, :func:`surface_samples`). Its
-volume is exact instead (:func:`closed_volume`, after welding coincident vertices) for a
-single closed, consistently wound mesh; otherwise a
+together, holes tolerated; a mesh of more than :data:`CLUSTER_TRIANGLES` triangles is
+vertex-clustered at a sixteenth of a voxel first, :func:`cluster_vertices`). Its volume is
+exact instead (:func:`closed_volume`, after welding coincident vertices) for a single closed,
+consistently wound mesh; otherwise a
 ``QA_VOLUME_ESTIMATED`` note says why the voxel figure is used. Against it: the union of the
 capsules on the same grid (the plain sum of capsule volumes, overlaps counted twice, is
 reported too), and per capsule the share of its volume outside the mesh solid.
@@ -98,7 +88,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core import transforms as tf
-from worker.core.fitting import CapsuleFit, rig_influences
+from worker.core.fitting import CapsuleFit
+from worker.core.influences import concatenate_influences
 from worker.core.rig import Animation, Mesh, Rig
 from worker.issues import Issue, Severity, issue
 
@@ -720,13 +711,26 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
         return None
     extent = float(np.linalg.norm(np.ptp(pts, axis=0)))
     quantum = max(extent, 1e-300) * 1e-9
-    # Weld: sort the quantized positions (three integer keys) and number the runs; the same
-    # grouping as ``np.unique(axis=0)``, without its slow row comparison.
+    # Weld: sort the quantized positions and number the runs of equal ones (the grouping of
+    # ``np.unique(axis=0)``, without its slow row comparison).
     cells = np.round(pts / quantum).astype(np.int64)
-    order = np.lexsort((cells[:, 2], cells[:, 1], cells[:, 0]))
+    # One sort of a 64-bit hash of the cell instead of three keys; equal hashes of unequal
+    # cells (a collision) fall back to the lexicographic sort.
+    with np.errstate(over="ignore"):
+        mixed = cells.astype(np.uint64) * np.array(
+            [0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+        hashed = mixed[:, 0] ^ (mixed[:, 1] >> np.uint64(7)) ^ (mixed[:, 2] << np.uint64(5)) \
+            ^ mixed[:, 1] ^ mixed[:, 2]
+    order = np.argsort(hashed, kind="stable")
     ordered = cells[order]
+    same_hash = hashed[order][1:] == hashed[order][:-1]
+    same_cell = (ordered[1:] == ordered[:-1]).all(axis=1)
+    if (same_hash & ~same_cell).any():
+        order = np.lexsort((cells[:, 2], cells[:, 1], cells[:, 0]))
+        ordered = cells[order]
+        same_cell = (ordered[1:] == ordered[:-1]).all(axis=1)
     starts = np.ones(len(ordered), dtype=bool)
-    starts[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    starts[1:] = ~same_cell
     weld = np.zeros(len(pts), dtype=np.int64)
     weld[order] = np.cumsum(starts) - 1
     t = weld[tri]
@@ -834,57 +838,53 @@ def voxelize(corners: NDArray[np.floating], pitch: float,
     return _voxelize_samples(samples, pitch, bounds)
 
 
-def surface_samples(points: NDArray[np.floating], tris: NDArray[np.integer], spacing: float,
-                    block: int = 1 << 17) -> NDArray[np.float64]:
-    """Points on a mesh's surface no farther than about ``spacing`` apart, from shared vertices.
+def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], cell: float
+                     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """Vertex clustering (Rossignac-Borrel) of a triangle mesh on a grid of cubes ``cell``.
 
-    The referenced vertices once each, then per triangle whose longest edge exceeds
-    ``spacing`` a lattice of rows parallel to that edge: ``ceil(height / spacing)`` rows of
-    ``ceil(longest / spacing)`` steps (corners left out: they are vertices). On a dense mesh
-    most triangles add nothing, and a long thin one (a strip of rings) only points along its
-    long edge -- where :func:`_triangle_samples`' barycentric lattice, with the longest edge's
-    step in both directions, would add a square lattice. Computed in blocks of triangles; no
-    (t, 3, 3) corner array of the whole mesh is formed.
+    The vertices the triangles use are grouped by the cube they fall in; each group becomes
+    one vertex at the cube's centre, triangles are re-pointed to the groups and those that
+    collapse are dropped. The surface moves by at most half a cube's diagonal; two pieces
+    ending within a cube of each other meet at the same grid points (gaps close, not open).
+
+    Returns
+    -------
+    centres : (g, 3) float64
+        One point per group.
+    tris : (t', 3) int64
+        Into ``centres``.
+    first : (g,) int64
+        Per group, its lowest vertex index (whose skin weights a drawing of it may take).
     """
     pts = np.asarray(points, dtype=np.float64)
     tri = np.asarray(tris, dtype=np.int64)
-    if len(tri) == 0:
-        return np.zeros((0, 3))
     used = np.zeros(len(pts), dtype=bool)
     used[tri.reshape(-1)] = True
-    out = [pts[used]]
-    for lo in range(0, len(tri), block):
-        t = tri[lo:lo + block]
-        corner = pts[t]  # (b, 3, 3)
-        edges = corner[:, [1, 2, 0]] - corner  # edge i runs from corner i to corner i + 1
-        length2 = np.einsum("tei,tei->te", edges, edges)
-        longest = np.argmax(length2, axis=1)
-        big = length2[np.arange(len(t)), longest] > spacing * spacing
-        if not big.any():
-            continue
-        corner, longest = corner[big], longest[big]
-        rows = np.arange(len(corner))
-        p = corner[rows, longest]
-        q = corner[rows, (longest + 1) % 3]
-        r = corner[rows, (longest + 2) % 3]
-        length = np.linalg.norm(q - p, axis=1)
-        area2 = np.linalg.norm(np.cross(q - p, r - p), axis=1)
-        height = area2 / np.maximum(length, 1e-300)
-        steps = np.ceil(length / spacing).astype(np.int64)
-        layers = np.maximum(np.ceil(height / spacing), 1).astype(np.int64)
-        for k, m in set(zip(steps.tolist(), layers.tolist(), strict=True)):
-            pick = (steps == k) & (layers == m)
-            # Row v (0 .. m - 1) runs from p + v/m (r - p) to q + v/m (r - q); point u on it.
-            u = np.arange(k + 1) / k
-            v = np.arange(m) / m
-            uu, vv = (a.reshape(-1) for a in np.meshgrid(u, v, indexing="xy"))
-            inner = ~(((uu == 0) | (uu == 1)) & (vv == 0))  # p and q are vertices
-            uu, vv = uu[inner], vv[inner]
-            pp, qq, rr = p[pick][:, None], q[pick][:, None], r[pick][:, None]
-            start = pp + vv[None, :, None] * (rr - pp)
-            stop = qq + vv[None, :, None] * (rr - qq)
-            out.append((start + uu[None, :, None] * (stop - start)).reshape(-1, 3))
-    return np.concatenate(out)
+    ids = np.flatnonzero(used)
+    if len(ids) == 0 or not cell > 0:
+        return pts[ids], np.zeros((0, 3), dtype=np.int64), ids
+    lo = pts[ids].min(axis=0)
+    cells = np.floor((pts[ids] - lo) / cell).astype(np.int64)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
+        raise ValueError(f"cluster_vertices: cell {cell:g} is too small for the mesh")
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    # np.unique sorts: the first of each run is the group's lowest vertex index.
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    remap = np.zeros(len(pts), dtype=np.int64)
+    remap[ids] = inverse.reshape(-1)
+    out = remap[tri]
+    keep = (out[:, 0] != out[:, 1]) & (out[:, 1] != out[:, 2]) & (out[:, 2] != out[:, 0])
+    centres = lo + (cells[first] + 0.5) * cell
+    return centres, out[keep], ids[first]
+
+
+CANDIDATE_FRAMES = 3
+"""A sampled part's worst frame of a clip is the worst, measured on all its member vertices,
+of the frames that are worst on its sample (:func:`evaluate`, *Sampling*)."""
+CLUSTER_TRIANGLES = 200_000
+"""Meshes with more triangles are vertex-clustered (:func:`cluster_vertices`) at a sixteenth of
+the voxel pitch before their surface is voxelized (:attr:`QASampling.surface_triangles`)."""
 
 
 def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
@@ -955,13 +955,14 @@ class _Solids:
 
 
 def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
-            radii: NDArray[np.float64], surface_rows: bool = True) -> _Solids:
-    """Mesh volume, the capsules' union volume and each capsule's share outside the mesh."""
-    bind = [(m, m.bind_points(), triangles(m)) for m in rig.meshes]
+            radii: NDArray[np.float64], surface_triangles: int = 0,
+            bind_points: Sequence[NDArray[np.float64]] | None = None) -> _Solids:
+    """Mesh volume, the capsules' union volume and each capsule's share outside the mesh
+    (``bind_points``: each mesh's, when already at hand)."""
+    points = list(bind_points) if bind_points is not None else [m.bind_points() for m in rig.meshes]
+    bind = [(m, pts, triangles(m)) for m, pts in zip(rig.meshes, points, strict=True)]
     bounds = (np.minimum(start, end).min(axis=0) - radii.max(initial=0.0),
               np.maximum(start, end).max(axis=0) + radii.max(initial=0.0)) if len(radii) else None
-    # The grid from shared vertices (surface_samples), not a (t, 3, 3) corner soup: the same
-    # surface cells as voxelize() of the triangles, at a fraction of the memory.
     corner_boxes = []
     for _, pts, tris in bind:
         if len(tris):
@@ -969,13 +970,16 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
             used[tris.reshape(-1)] = True
             corner_boxes.append(np.stack([pts[used].min(axis=0), pts[used].max(axis=0)]))
     pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
-    if surface_rows:
-        samples = [surface_samples(pts, tris, pitch / 2) for _, pts, tris in bind if len(tris)]
-        grid = _voxelize_samples(np.concatenate(samples) if samples else np.zeros((0, 3)), pitch,
-                                 bounds)
-    else:
-        corners = [pts[tris] for _, pts, tris in bind if len(tris)]
-        grid = voxelize(np.concatenate(corners) if corners else np.zeros((0, 3, 3)), pitch, bounds)
+    corners = []
+    for _, pts, tris in bind:
+        if len(tris) == 0:
+            continue
+        if 0 < surface_triangles < len(tris):
+            centres, coarse, _ = cluster_vertices(pts, tris, pitch / 16)
+            corners.append(centres[coarse])
+        else:
+            corners.append(pts[tris])
+    grid = voxelize(np.concatenate(corners) if corners else np.zeros((0, 3, 3)), pitch, bounds)
     union = np.zeros_like(grid.solid)
     outside: list[float | None] = []
     for i in range(len(radii)):
@@ -1121,7 +1125,8 @@ def find_spine(rig: Rig) -> Spine | None:
                  skel.names[hips], skel.names[chest])
 
 
-def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings
+def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings,
+                 points: NDArray[np.floating] | None = None
                  ) -> tuple[Plausibility | None, list[tuple[Issue, str | None]]]:
     """Size, orientation and capsule-size checks of a fitted character.
 
@@ -1132,9 +1137,11 @@ def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings
     issues : list of (Issue, part or None)
         ``QA_UNUSUAL_SIZE`` (info), ``QA_ORIENTATION`` (warning), ``QA_CAPSULE_OVERSIZE``
         (warning, with the part it counts against).
+
+    ``points``: the rig's bind points, when already at hand.
     """
     base = cfg.base
-    pts = rig.bind_points()
+    pts = rig.bind_points() if points is None else np.asarray(points)
     if len(pts) == 0:
         return None, []
     mpu = rig.meters_per_unit
@@ -1216,7 +1223,8 @@ class Overlap:
 
 @dataclass
 class ClipPart:
-    """A part's worst sampled frame of one clip (by p90, then max outside distance)."""
+    """A part's worst sampled frame of one clip (by p90, then max outside distance, then the
+    smallest inside share)."""
 
     part: str
     frame: float
@@ -1301,16 +1309,16 @@ class QASampling:
     exact_vertex_frames: int = 4_000_000
     """Vertex-frames allowed for measuring each sampled part on its chosen frames over all
     its member vertices; beyond it an even share of them is used; 0: no limit."""
-    surface_rows: bool = True
-    """Voxelize the mesh surface from its vertices plus rows along long triangle edges
-    (:func:`surface_samples`); ``False``: every triangle's full barycentric lattice
-    (:func:`voxelize`), the reference."""
+    surface_triangles: int = CLUSTER_TRIANGLES
+    """A mesh with more triangles is vertex-clustered at a sixteenth of the voxel pitch
+    (:func:`cluster_vertices`) before its surface is voxelized (a 600k-vertex mesh has dozens
+    of triangles per voxel); 0: never."""
 
     @classmethod
     def full(cls) -> QASampling:
         """No sampling: every member vertex on every sampled frame, every triangle's full
         surface lattice (the reference)."""
-        return cls(vertices_per_part=0, exact_vertex_frames=0, surface_rows=False)
+        return cls(vertices_per_part=0, exact_vertex_frames=0, surface_triangles=0)
 
 
 @dataclass
@@ -1334,7 +1342,7 @@ class SamplingUsed:
     vertex_frames_skinned: int = 0
     """Vertex-frames actually skinned (the selection on every frame, then the chosen ones)."""
     exact_vertices: int = 0
-    """Vertex-frames measured again on the chosen frames (all members of sampled parts)."""
+    """Vertex-frames measured again (float64, all members) on each part's candidate frames."""
     exact: bool = True
     """Every reported figure was measured on all member vertices of its frame (only the
     choice of the worst frame was sampled); ``False`` when the budget cut that too."""
@@ -1452,6 +1460,8 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
 
     cfg = settings or QASettings()
     base = cfg.base
+    bind_points = [m.bind_points() for m in rig.meshes]  # once: QA's steps all need them
+    all_points = np.concatenate(bind_points) if bind_points else np.zeros((0, 3))
     names = [f.part for f in fits]
     radii = np.array([f.radius for f in fits], dtype=np.float64)
     lengths = np.array([f.spine_length for f in fits], dtype=np.float64)
@@ -1514,7 +1524,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     used: SamplingUsed | None = None
     if anims and fits:
         clips, used = _animation_qa(rig, fits, anims, cfg, pairs, with_members, inside_tolerance,
-                                    sampling or QASampling())
+                                    sampling or QASampling(), all_points)
         anim_overlap: dict[tuple[str, str], Overlap] = {}
         for clip in clips:
             for cp in clip.parts:
@@ -1592,7 +1602,8 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     vol: VolumeQA | None = None
     if volume and fits and rig.meshes:
         start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
-        solids = _solids(rig, start, end, radii, (sampling or QASampling()).surface_rows)
+        solids = _solids(rig, start, end, radii, (sampling or QASampling()).surface_triangles,
+                         bind_points)
         mv = solids.mesh
         vol = VolumeQA(float(capsule_volume(radii, lengths).sum()), solids.union, mv)
         for pq, share in zip(parts, solids.outside, strict=True):
@@ -1612,7 +1623,7 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
                       minimum=f"{base.volume_ratio_min:g}", maximum=f"{base.volume_ratio_max:g}"))
 
     # --- plausibility: size, orientation, capsules against the body ------------------------
-    figures, found = plausibility(rig, fits, cfg)
+    figures, found = plausibility(rig, fits, cfg, all_points)
     for item, blamed in found:
         add(item, *([blamed] if blamed else []))
 
@@ -1671,7 +1682,7 @@ def _spread_sample(vertices: NDArray[np.int64], limit: int) -> NDArray[np.int64]
 
 def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
-                  tolerance: float, sampling: QASampling
+                  tolerance: float, sampling: QASampling, points: NDArray[np.float64]
                   ) -> tuple[list[ClipQA], SamplingUsed]:
     skel = rig.skeleton
     names = [f.part for f in fits]
@@ -1699,7 +1710,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         vertex_frames_full=sum(len(m) for m in members.values()) * total)
     if total == 0:
         return [], used
-    points, idx, wts = rig_influences(rig)
+    idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
     blend = (BlendMatrix(points[union], idx[union], wts[union], dtype=np.float32)
              if len(union) else None)
     clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)])
@@ -1721,32 +1732,49 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
                 figures[i][:, lo:hi] = np.stack(
                     _outside_rows(dist, float(radii[i]), tolerance, slack))
     used.vertex_frames_skinned = len(union) * total
-    # Each sampled part's worst frame of each clip, chosen on its sample, is measured again
-    # on every member vertex (or, over the budget, on an even share of them): the reported
-    # figures are those of a real frame, exact, and only the choice of the frame is sampled.
+    # A part's worst frame of each clip is chosen among the CANDIDATE_FRAMES worst on its
+    # sample (float32), each measured again in float64 on every member vertex (or, over the
+    # budget, on an even share of them): the reported figures are those of a real frame,
+    # exact, and only the short list of frames comes from the sample. (Also for parts not
+    # sampled: float32 noise must not pick among tied frames -- a rigid limb's frames tie --
+    # nor decide which vertices on the capsule's surface count as inside.)
     worst_rows: dict[tuple[int, int], int] = {}
+    candidates: dict[tuple[int, int], list[int]] = {}
     for c in range(len(anims)):
         rows = np.nonzero(clip_of == c)[0]
         if len(rows) == 0:
             continue
         for i in with_members:
             inside, p50, p90, mx = figures[i][:, rows]
-            worst_rows[c, i] = int(rows[int(np.lexsort((mx, p90))[-1])])
-    again = [(c, i) for (c, i) in worst_rows if len(chosen[i]) < len(members[i])]
-    wanted = sum(len(members[i]) for _, i in again)
+            # Worst first: p90, then max, then the smallest inside share; equal within the
+            # float32 noise of the skinning (1e-4 radii) counts as a tie.
+            quantum = 1e-4 * float(radii[i])
+            ranked = np.lexsort((inside, -np.round(mx / quantum), -np.round(p90 / quantum)))
+            worst_rows[c, i] = int(rows[int(ranked[0])])
+            candidates[c, i] = [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]]
+    wanted = sum(len(members[i]) * len(rows) for (_, i), rows in candidates.items())
     share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
         else sampling.exact_vertex_frames / wanted
     exact_at: dict[tuple[int, int], NDArray[np.float64]] = {}
-    for c, i in again:
+    for (c, i), rows_of in candidates.items():
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
-        row = worst_rows[c, i]
-        posed = skin_frame(points[verts], idx[verts], wts[verts], world[row] @ inv_bind)
-        slack = 1e-6 * float(np.abs(posed).max(initial=0.0))
-        dist = point_segment_distances(posed[None], start[row:row + 1, i], end[row:row + 1, i])
-        exact_at[c, i] = np.array([x[0] for x in _outside_rows(dist, float(radii[i]), tolerance,
-                                                                  slack)])
-        used.vertex_frames_skinned += len(verts)
-        used.exact_vertices += len(verts)
+        best: tuple[float, float, float] | None = None
+        quantum = 1e-9 * float(radii[i])  # float64: ties are ties
+        for row in rows_of:
+            posed = skin_frame(points[verts], idx[verts], wts[verts], world[row] @ inv_bind)
+            # float64 rounding of the skinned points, well inside inside_tolerance's reach.
+            slack = 1e-12 * float(np.abs(posed).max(initial=0.0))
+            dist = point_segment_distances(posed[None], start[row:row + 1, i],
+                                           end[row:row + 1, i])
+            got = np.array([x[0] for x in _outside_rows(dist, float(radii[i]), tolerance, slack)])
+            used.vertex_frames_skinned += len(verts)
+            used.exact_vertices += len(verts)
+            key = (round(float(got[2]) / quantum), round(float(got[3]) / quantum),
+                   -float(got[0]))
+            if best is None or key > best:
+                best = key
+                exact_at[c, i] = got
+                worst_rows[c, i] = row
     used.exact = share >= 1.0
     depth, rel = (overlap_depths(start, end, radii, pairs) if len(pairs)
                   else (np.zeros((total, 0)), np.zeros((total, 0))))
