@@ -12,10 +12,9 @@ unit-aware, mirror-consistent and explained bone by bone:
 3. **Mirrors.** Every joint gets its mirror joint (itself for a joint on the plane of symmetry)
    where one exists: by name (:func:`worker.core.qa.mirror_name`, a side letter glued to a
    word: ``UpperArmL``, also with a trailing serial number dropped: ``b_LeftFoot01_017`` /
-   ``b_RightFoot01_021``), else by geometry
-   (the joint's bind position reflected in the skeleton's plane of symmetry lands on a child
-   of its parent's mirror). Mirrored joints are decided together, so both sides of a
-   character get the same parts.
+   ``b_RightFoot01_021``), else by geometry (the joint's bind position reflected in the
+   skeleton's plane of symmetry lands on a child of its parent's mirror). Mirrored joints are
+   decided together, so both sides of a character get the same parts.
 4. **Digits.** Fingers and toes are found by name (``finger``, ``thumb``, ``toe``, ...) and by
    shape: three or more unbranched chains of at most four bones under one bone, each reaching
    less than ``digit_reach`` times the length of the limb that bone ends (the bone path from
@@ -689,7 +688,7 @@ def auto_parts(
     for j in part_joints:
         offsets = {c: pos[c] - pos[j] for c in kids[j]}
         paired = {a for a in kids[j] for b in kids[j]
-                  if a != b and _mirrored(offsets[a], offsets[b], up)}
+                  if a != b and (_mirrored(offsets[a], offsets[b], up) or mirror[a] == b)}
         candidates = [c for c in kids[j] if c not in paired
                       and float(np.linalg.norm(offsets[c])) > 1e-6 * scale]
         tail, tail_point = j, None
