@@ -192,9 +192,12 @@ class FitOptions:
     ``segment`` part with fewer widens first (``FIT_MEMBERSHIP_FALLBACK``)."""
     count: CountMode = "vertex"
     """``vertex``: a member vertex is one distance sample, even when both head and tail
-    influence it. ``influence``: one sample per matching kept influence (the seed's loop)."""
+    influence it. ``influence``: one sample per matching kept influence (the seed's loop).
+    Read by ``any`` parts only: ``seed`` always counts per influence, ``segment`` and
+    ``dominant`` per vertex."""
     median: MedianMode = "interpolate"
-    """``interpolate``: numpy's median. ``upper``: the seed's ``nth_element(size / 2)``."""
+    """``interpolate``: numpy's median. ``upper``: the seed's ``nth_element(size / 2)`` (what
+    ``seed`` parts always use)."""
     inside_tolerance: float = 1e-9
     """A sample counts as inside when its distance is at most ``radius * (1 + tolerance)``,
     so vertices exactly on the surface are not lost to rounding."""
@@ -653,8 +656,12 @@ def _members_segment(spec: PartSpec, grouped: _Grouped, parents: NDArray[np.inte
         return np.zeros(0, dtype=np.int64)
     if len(chunks) == 1:
         return chunks[0]
-    # A tied vertex is in the slices of several of the part's joints: count it once.
-    return np.unique(np.concatenate(chunks))
+    # A tied vertex is in the slices of several of the part's joints: count it once. (Sort
+    # and drop repeats: numpy's hash-based np.unique is several times slower on these.)
+    merged = np.sort(np.concatenate(chunks))
+    repeat = np.zeros(len(merged), dtype=bool)
+    np.equal(merged[1:], merged[:-1], out=repeat[1:])
+    return merged[~repeat] if repeat.any() else merged
 
 
 def _segment_joints_of(spec: PartSpec, parents: NDArray[np.integer]) -> set[int]:
