@@ -133,7 +133,14 @@ def frame_camera(view: View, points: NDArray[np.floating], starts: NDArray[np.fl
                  ends: NDArray[np.floating], radii: NDArray[np.floating],
                  box: tuple[int, int, int, int], margin: float = 0.04) -> Camera:
     """The camera that fits the mesh and every capsule into pixel box ``(x0, y0, x1, y1)``."""
-    uv = [Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(points, dtype=np.float64).reshape(-1, 3))]
+    pts = np.asarray(points).reshape(-1, 3)
+    basis = np.array([view.right, view.up], dtype=np.float64)
+    if len(pts) and (np.count_nonzero(basis, axis=1) == 1).all():
+        # Screen axes along rig axes: the extremes of the projection are the projections of
+        # the extremes of the box (a few corners instead of every point).
+        box_lo, box_hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
+        pts = np.array([[(box_lo, box_hi)[(c >> k) & 1][k] for k in range(3)] for c in range(8)])
+    uv = [Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(pts, dtype=np.float64))]
     r = np.asarray(radii, dtype=np.float64)[:, None]
     for ends_ in (starts, ends):
         s = Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(ends_, dtype=np.float64).reshape(-1, 3))
@@ -208,8 +215,10 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
     plane_a = -(ey1 * ez2 - ez1 * ey2) / safe
     plane_b = -(ez1 * ex2 - ex1 * ez2) / safe
     plane_c = tz[:, 0] - plane_a * x0 - plane_b * y0
-    row_lo = np.clip(np.ceil(corners[..., 1].min(axis=1) - 0.5), 0, height).astype(np.int64)
-    row_hi = np.clip(np.floor(corners[..., 1].max(axis=1) - 0.5), -1, height - 1).astype(np.int64)
+    cy0, cy1, cy2 = corners[:, 0, 1], corners[:, 1, 1], corners[:, 2, 1]
+    row_lo = np.clip(np.ceil(np.minimum(np.minimum(cy0, cy1), cy2) - 0.5), 0, height).astype(np.int64)
+    row_hi = np.clip(np.floor(np.maximum(np.maximum(cy0, cy1), cy2) - 0.5), -1,
+                     height - 1).astype(np.int64)
     rows = np.where(usable, np.maximum(row_hi - row_lo + 1, 0), 0)
     ids = np.nonzero(rows)[0]
     rows = rows[ids]
