@@ -261,6 +261,8 @@ def mirror_joints(skeleton: Skeleton, up_axis: str = "Y", scale: float = 1.0) ->
     (j,) int64
     """
     count = skeleton.joint_count
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
     names = skeleton.names
     parents = np.asarray(skeleton.parents)
     pos = np.asarray(skeleton.bind_world, dtype=np.float64)[:, :3, 3]
@@ -285,7 +287,7 @@ def mirror_joints(skeleton: Skeleton, up_axis: str = "Y", scale: float = 1.0) ->
         if midpoints is not None:
             centre = float(np.median(midpoints @ normal))
         else:
-            centre = float(np.median(pos @ normal)) if count else 0.0
+            centre = float(np.median(pos @ normal))
         mirrored = _reflect(pos, normal, centre)
         m = np.full(count, -1, dtype=np.int64)
         for j in range(count):  # parents first: a parent's mirror is known before its children
