@@ -7,7 +7,6 @@ otherwise straight to the broker (the same :func:`worker.jobs.submit` the API ca
 
 from __future__ import annotations
 
-import http.client
 import json
 import os
 import socket
@@ -17,12 +16,15 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from worker.cli import EXIT_ERROR, EXIT_USAGE, err_console, print_issues, run_guarded
 from worker.issues import CapfitError, Issue, Severity, issue
+
+if TYPE_CHECKING:
+    import http.client
 
 WATCH_STATE_FILE = ".capfit-watch.json"
 WATCH_SCHEMA = "WatchState.1"
@@ -65,6 +67,8 @@ class ApiClient:
         self.timeout = timeout
 
     def _connection(self) -> http.client.HTTPConnection:
+        import http.client  # only the queue commands talk HTTP: `capfit fit` need not load it
+
         cls = (http.client.HTTPSConnection if self.parsed.scheme == "https"
                else http.client.HTTPConnection)
         return cls(self.parsed.hostname or "", self.parsed.port, timeout=self.timeout)

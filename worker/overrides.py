@@ -29,14 +29,14 @@ missing (the artist removed it on purpose; an ``OVERRIDE_APPLIED`` note says so)
 from __future__ import annotations
 
 import difflib
+import functools
 import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 from worker.core.rig import Skeleton
@@ -47,6 +47,9 @@ from worker.profiles import (
     Profile,
     with_parts,
 )
+
+if TYPE_CHECKING:
+    import yaml
 
 __all__ = [
     "OVERRIDE_SUFFIXES",
@@ -127,22 +130,30 @@ class Overrides(BaseModel):
 # --------------------------------------------------------------------------------------------
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects duplicate mapping keys (YAML would keep the last silently)."""
+@functools.cache
+def _unique_key_loader() -> type[yaml.SafeLoader]:
+    """SafeLoader that rejects duplicate mapping keys (YAML would keep the last silently).
 
+    Made on first use: most fits have no overrides file, and PyYAML is a noticeable part of
+    a ``capfit fit`` process's start-up."""
+    import yaml
 
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
-    seen: set[Any] = set()
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node)
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r}", key_node.start_mark)
-        seen.add(key)
-    return loader.construct_mapping(node)
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
 
+    def construct_mapping(loader: UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", key_node.start_mark)
+            seen.add(key)
+        return loader.construct_mapping(node)
 
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+                                    construct_mapping)
+    return UniqueKeyLoader
 
 
 def _json_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
@@ -163,8 +174,10 @@ def _parse_text(text: str, file: str, as_json: bool) -> Any:
                               ) from None
         except ValueError as err:
             raise CapfitError("OVERRIDE_SYNTAX", "", file, detail=str(err)) from None
+    import yaml
+
     try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass
+        return yaml.load(text, Loader=_unique_key_loader())  # a SafeLoader subclass
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
         pointer = f"line {mark.line + 1}" if mark is not None else ""

@@ -89,7 +89,8 @@ def check_input_path(path: Path, limits: Limits) -> None:
     limits.check("file size (bytes)", size, limits.max_file_bytes, file=file)
 
 
-def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | None = None) -> Rig:
+def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | None = None,
+             meanwhile: Callable[[], object] | None = None) -> Rig:
     """Read any supported rig file into a validated :class:`Rig`.
 
     Parameters
@@ -100,6 +101,9 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
         Run the loader in a child process (forked, or a fresh interpreter for the suffixes in
         :data:`SPAWNED_SUFFIXES`). Default: for every built-in loader; False reads in this
         process (tests, tools that trust their input).
+    meanwhile : callable, optional
+        Work for this process while a forked loader child reads the file
+        (:func:`worker.exchange.sandbox.run_isolated`); not called otherwise.
 
     Raises
     ------
@@ -131,7 +135,8 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
                               memory_bytes=limits.load_memory_bytes, file=file)
         elif use_child:
             rig = run_isolated(loader, path, limits, timeout=limits.load_seconds,
-                               memory_bytes=limits.load_memory_bytes, file=file)
+                               memory_bytes=limits.load_memory_bytes, file=file,
+                               meanwhile=meanwhile)
         else:
             rig = loader(path, limits)
         rig = validate_rig(rig)

@@ -47,6 +47,7 @@ def run_isolated(
     timeout: float = 300.0,
     memory_bytes: int | None = None,
     file: str = "",
+    meanwhile: Callable[[], object] | None = None,
 ) -> T:
     """Call ``func(*args)`` in a forked child and return its (picklable) result.
 
@@ -56,6 +57,11 @@ def run_isolated(
     ``IMPORT_LOADER_TIMEOUT``; mapping more than ``memory_bytes`` of address space beyond
     what the child had at the fork raises ``IMPORT_LIMIT_EXCEEDED``. An exception that
     interrupts the wait (the job's soft time limit) kills the child.
+
+    ``meanwhile``: work for this process while the child loads (``capfit fit`` imports the
+    USD writer then: the two overlap instead of adding up); what it raises is ignored (it is
+    preparation: whatever failed fails again where it is needed). The child's ``timeout``
+    counts from the end of it.
     """
     reserved = _send_to_reserve(func, args, memory_bytes)
     if reserved is not None:
@@ -76,6 +82,9 @@ def run_isolated(
             os._exit(status)
     os.close(write_fd)
     try:
+        if meanwhile is not None:
+            with contextlib.suppress(Exception):
+                meanwhile()
         data = _read_until_exit(read_fd, pid, timeout, file, memory_bytes)
     except BaseException as err:
         # Interrupted here (the job's soft time limit, a shutdown): the child must not outlive

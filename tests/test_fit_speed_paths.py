@@ -1,0 +1,151 @@
+"""The speed paths of one fit keep its results: half-precision clips computed once (and, for
+several clips, in one pass), QA and previews on their own thread while the USD layers are
+written, and the same coded outcomes when QA, the previews or the job itself fail."""
+
+from __future__ import annotations
+
+import gc
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import worker.core.precision as precision
+import worker.pipeline as pipeline
+from worker.core.rig import Animation, validate_rig
+from worker.core.synthetic import make_humanoid
+from worker.issues import CapfitError
+from worker.pipeline import FitRequest, fit_asset
+from worker.usd.skel import write_rig
+
+
+def clips_with_off_scales():
+    """The synthetic humanoid with three clips of different lengths whose scales are not
+    float16-exact (as FBX files store 1 +- 1e-7) and one that is."""
+    rig = validate_rig(make_humanoid(frames=30).rig)
+    base = rig.animations[0]
+    clips = []
+    for n, frames in enumerate((30, 17, 5)):
+        scales = base.scales[:frames].copy()
+        phase = np.linspace(0, 2 * np.pi, frames)[:, None]
+        scales[:, :, n % 3] = 1.0 + 0.027 * np.sin(phase + np.arange(scales.shape[1])[None])
+        clips.append(Animation(f"clip{n}", base.fps, float(n), base.translations[:frames],
+                               base.rotations[:frames], scales))
+    clips.append(replace(base, name="exact"))
+    return replace(rig, animations=clips)
+
+
+def test_clips_in_one_pass_equal_clip_by_clip() -> None:
+    rig = clips_with_off_scales()
+    together = precision.stored_animations(rig)
+    pivots = precision.scale_pivots(rig)
+    for anim, stored in zip(rig.animations, together, strict=True):
+        alone = precision.fit_to_half_scales(anim, rig.skeleton.parents, pivots)
+        assert (stored.name, stored.fps, stored.start_frame) == (anim.name, anim.fps,
+                                                                 anim.start_frame)
+        assert np.array_equal(stored.translations,
+                              alone.translations.astype(np.float32).astype(np.float64))
+        assert np.array_equal(stored.rotations,
+                              alone.rotations.astype(np.float32).astype(np.float64))
+        assert np.array_equal(stored.scales, alone.scales.astype(np.float16).astype(np.float64))
+        assert precision.half_exact(stored.scales)
+
+
+def test_stored_clips_are_computed_once_per_rig(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = precision._stored_animations
+    monkeypatch.setattr(precision, "_stored_animations",
+                        lambda rig: calls.append(1) or real(rig))
+    rig = clips_with_off_scales()
+    first = precision.stored_animations(rig)
+    again = precision.stored_animations(rig)
+    assert len(calls) == 1 and first == again and first is not again
+    assert all(not a.scales.flags.writeable for a in first)  # shared: read-only
+    # Another rig with other clips (same skeleton and meshes) is computed for itself.
+    other = replace(rig, animations=rig.animations[:1])
+    assert len(precision.stored_animations(other)) == 1 and len(calls) == 2
+    # The entry goes with the rig's objects.
+    entries = len(precision._stored)
+    del rig, other, first, again
+    gc.collect()
+    assert len(precision._stored) < entries
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("speed") / "synth_man.usda"
+    write_rig(make_humanoid(frames=24, bind_differs_from_rest=True).rig, path)
+    return path
+
+
+def codes(result) -> list[str]:
+    return [i.code for i in result.issues]
+
+
+def test_qa_failure_is_an_issue_and_the_asset_is_written(source: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken_qa(*args, **kwargs):
+        raise RuntimeError("qa exploded")
+
+    monkeypatch.setattr(pipeline, "run_qa", broken_qa)
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    assert "QA_FAILED" in codes(result) and result.qa is None
+    assert (tmp_path / "out" / "report.json").is_file()
+    assert result.report.outputs.previews == {}  # no QA result, no pictures (as before)
+
+
+def test_preview_failure_is_an_issue(source: Path, tmp_path: Path,
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.preview
+
+    def broken(*args, **kwargs):
+        raise ValueError("no pictures today")
+
+    monkeypatch.setattr(worker.preview, "write_previews", broken)
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    assert codes(result)[-1] == "QA_PREVIEW_FAILED"  # after validation, as when sequential
+    assert result.qa is not None and (tmp_path / "out" / "colliders.usda").is_file()
+
+
+def test_unwritable_previews_are_a_write_failure_and_leave_nothing(
+        source: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.preview
+
+    def unwritable(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(worker.preview, "write_previews", unwritable)
+    with pytest.raises(CapfitError) as caught:
+        fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    assert caught.value.code == "USD_WRITE_FAILED"
+    assert list(tmp_path.iterdir()) == []
+
+
+class Stop(Exception):
+    """Stands for Celery's soft time limit: raised on the job's thread from outside."""
+
+
+@pytest.mark.parametrize("stage", ["write", "validate", "preview"])
+def test_interrupted_job_leaves_nothing_and_no_thread(source: Path, tmp_path: Path,
+                                                      stage: str) -> None:
+    def progress(name: str, fraction: float) -> None:
+        if name == stage:
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"), progress,
+                  interruptions=(Stop,))
+    assert list(tmp_path.iterdir()) == []
+    assert not [t for t in threading.enumerate() if t.name == "capfit-qa"]
+
+
+def test_progress_stages_keep_their_order(source: Path, tmp_path: Path) -> None:
+    seen: list[str] = []
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"),
+                       lambda name, fraction: seen.append(name))
+    assert seen == ["import", "profile", "fit", "qa", "write", "validate", "preview", "done"]
+    assert list(result.report.timings) == ["import_s", "profile_s", "fit_s", "qa_s", "write_s",
+                                           "validate_s", "preview_s", "total_s"]
+    assert set(result.report.outputs.previews) == {"front", "side", "frames"}
