@@ -11,19 +11,19 @@ at its tail or below it (``Foot -> ToeBase``). Such a part also takes the vertic
 below it that no part covers (:func:`orphan_joints`: a hand's fingers, a foot's toes). On the
 bone an end part is a sphere around the joint (a fox's head: the snout bare) or a segment
 that stops at, or runs past, an end bone placed anywhere (a ``HeadTop_End`` 10 cm above the
-skull). Re-shaped, the capsule lies on the members' principal axis (the bone's
-direction when they are not elongated), from the joint's projection onto it to the
+skull). Re-shaped, the capsule lies on the members' principal axis (the bone's direction when
+they are not elongated), from the joint's projection onto it to the
 :attr:`ShapeOptions.tip_percentile` extent of the members less the radius, so the cap ends at
 the surface; behind the joint its other cap ends at their extent too (a heel behind the
 ankle; a round head becomes a sphere in its middle), but never past the joint where that
-side is the parent's (the neck below a skull base). The
-line is centred across the members' cross-section (p1..p99), except that a capsule wider than
-them across bulges on the parent's side (a foot's capsule touches the sole and rises into the
+side is the parent's (the neck below a skull base). The line is centred across the members'
+cross-section (p1..p99), except that a capsule wider than them across bulges on the parent's
+side (a foot's capsule touches the sole and rises into the
 ankle rather than sinking into the ground). The radius is the part's own statistic (median by
-default) of the distances to the new segment; the tip and the radius are iterated to agree
-(a part shorter than its width is a ball no longer than it, where that keeps 40 % of its
-vertices inside). :func:`end_tip` is the same tip for a part still to be fitted (auto-bones'
-virtual tails).
+default) of the members' distances to that line when they are elongated (its cross-section),
+else to the new segment, iterated with the tip; a part shorter than its width is a ball no
+longer than it, where that keeps 40 % of its vertices inside. :func:`end_tip` is the same tip
+for a part still to be fitted (auto-bones' virtual tails).
 
 **Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
 smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
@@ -484,15 +484,18 @@ def flat_pieces(points: NDArray[np.floating], slab: Slab, options: ShapeOptions 
 
 def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float64],
              end: NDArray[np.float64], radius: float | None, points: NDArray[np.float64],
-             joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit
-             ) -> CapsuleFit:
+             joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit,
+             fitted: float | None = None) -> CapsuleFit:
     """A :class:`CapsuleFit` on segment ``start -> end`` over ``members`` (distinct vertex ids).
 
     ``radius`` None: the spec's statistic of the distances (times ``radius_scale``), as the
-    fitter computes it; the metrics are the fitter's (inside share, outside percentiles)."""
+    fitter computes it; the metrics are the fitter's (inside share, outside percentiles).
+    ``fitted``: the statistic reported as :attr:`CapsuleFit.fitted_radius` (default: over
+    the distances to the segment)."""
     dist = member_distances(points, [members], start, end)
     dist.sort()
-    fitted = radius_statistic(dist, spec, fitting.median)
+    if fitted is None:
+        fitted = radius_statistic(dist, spec, fitting.median)
     r = fitted * float(spec.radius_scale) if radius is None else float(radius)
     axis = end - start
     length = float(np.linalg.norm(axis))
@@ -517,13 +520,6 @@ def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float
         outside_max=outside(1.0), spec=spec, issues=list(base.issues),
         sample_count=len(dist), fitted_radius=fitted,
         member_vertices=members if fitting.keep_members else None)
-
-
-def capsule_segment(fit: CapsuleFit) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The two cap centres of a fitted capsule, (3,) each (equal for a sphere)."""
-    z = fit.bind_transform[:3, 2]
-    centre = fit.bind_transform[:3, 3]
-    return centre - z * fit.spine_length / 2, centre + z * fit.spine_length / 2
 
 
 def _tuple(p: NDArray[np.float64]) -> tuple[float, float, float]:
@@ -737,32 +733,37 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     axis = end_axis(part_pts, bind[spec.head, :3, 3], bone_dir, parent_dir, up,
                     opts.elongated_ratio, opts.tip_percentile, opts.width_percentile)
     near, far = _extents(part_pts, axis, opts.tip_percentile)
-    ball = 0.5 * (far - near)
+    # An elongated part's radius is its statistic of the distances to the *line*, its
+    # cross-section: distances to the segment count the caps' reach along it too, so a wider
+    # radius shortens the segment, which lengthens them again (a paw became a ball). A round
+    # part's is that of the distances to the segment (a ball's to its centre).
     # The shape comes from the unscaled radius; radius_scale then scales it (the tip stays).
     unscaled = replace(spec, radius_scale=1.0)
     radius = fit.fitted_radius
-    shaped = fit
     for _ in range(max(opts.iterations, 1)):
-        start, end = _segment(axis.towards_parent(radius, parent_dir), near, far, radius)
-        new_spec = replace(unscaled, head_point=_tuple(start), tail_point=_tuple(end))
-        shaped = _capsule(new_spec, members, start, end, None, pts, joint_rot, fit_opts, fit)
-        if np.allclose(start, end) and shaped.radius > ball > 0:
-            # Shorter than its width: a ball no longer than the members (a paw's pad), unless
-            # that leaves them uncovered (one edge loop of a neck: a ring around the ball).
-            small = _capsule(new_spec, members, start, end, ball, pts, joint_rot, fit_opts, fit)
-            if small.inside_fraction >= opts.min_inside:
-                shaped = small
-        settled = abs(shaped.radius - radius) <= 1e-3 * max(radius, 1e-12)
-        radius = shaped.radius
+        line = axis.towards_parent(radius, parent_dir)
+        if axis.elongated:
+            rel = part_pts - line.origin
+            dist = np.linalg.norm(rel - np.outer(rel @ line.direction, line.direction), axis=1)
+        else:
+            dist = member_distances(pts, [members], *_segment(line, near, far, radius))
+        fitted = radius_statistic(dist, unscaled, fit_opts.median)
+        settled = abs(fitted - radius) <= 1e-3 * max(radius, 1e-12)
+        radius = fitted
         if settled:
             break
-    if spec.radius_scale != 1.0:
-        start, end = capsule_segment(shaped)
-        shaped = _capsule(replace(shaped.spec, radius_scale=spec.radius_scale), members, start,
-                          end, shaped.radius * float(spec.radius_scale), pts, joint_rot,
-                          fit_opts, fit)
-    else:
-        shaped.spec = replace(shaped.spec, radius_scale=spec.radius_scale)
+    line = axis.towards_parent(radius, parent_dir)
+    start, end = _segment(line, near, far, radius)
+    ball = 0.5 * (far - near)
+    if np.allclose(start, end) and radius > ball > 0:
+        # Shorter than its width: a ball no longer than the members (a paw's pad), unless
+        # that leaves them uncovered (one edge loop of a neck: a ring around the ball).
+        small = _capsule(unscaled, members, start, end, ball, pts, joint_rot, fit_opts, fit)
+        if small.inside_fraction >= opts.min_inside:
+            radius = ball
+    new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
+    shaped = _capsule(new_spec, members, start, end, radius * float(spec.radius_scale), pts,
+                      joint_rot, fit_opts, fit, fitted=radius)
     issues.append(issue("FIT_END_PART", f"part {spec.name}", part=spec.name, why=reason,
                         length=f"{shaped.spine_length / scale:.3f}",
                         before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
