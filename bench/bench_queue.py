@@ -268,6 +268,37 @@ STAGE_NOTES = {
 }
 
 
+WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`worker/warmup.py`,
+`worker/exchange/sandbox.py`, `worker/exchange/rig_cache.py`, `worker/jobs.py`):
+
+- **Imported and warmed**: the main process imports numpy, Pillow and the pipeline's pure
+  modules before the pool forks (shared pages; no usd-core there, a fork of a process that used
+  OpenUSD inherits its thread pool broken); each pool process then runs one real fit of a
+  small synthetic GLB (loader fork, profiles, fit, QA, USD write and validation, previews)
+  before its first job.
+- **A loader child in reserve**: forked between jobs, it waits on a pipe for its one call, so
+  a glTF/FBX load does not wait for a fork of the whole worker (~20 ms) nor for the child's
+  exit (unmapping its copy of the worker, ~20-35 ms): the answer is read as soon as it is
+  whole and the child is reaped later. Each load still has a fresh child with the same time
+  and memory limits and outcomes (crash, timeout, memory) as before; the USD loader process
+  was already reused.
+- **Rigs by content**: a pool process keeps up to 4 loaded rigs (256 MiB of arrays) keyed by
+  the input's sha256, suffix and load limits (kept only when the file did not change while it
+  was read), with their unit-scale-normalized form; their arrays are read-only, so no job can
+  change what a later one gets. The same bytes checked in again (another profile, options,
+  asset name, a retry) skip the load, and the half-precision clips (remembered by the rig
+  objects' identity) are found again. Outputs are byte-identical with and without it (every
+  shared rig checked, `tests/test_warm_worker.py`).
+- **Fewer waits on Redis**: progress goes to Redis from a background thread (latest stage
+  only), the end record does one read instead of two, the fit-seconds histogram is written
+  after the end is recorded, and the input's format check no longer scans every installed
+  package's entry points (~30 ms) for a built-in suffix.
+- **Not dropped**: QA, previews and USD validation run on every job (each job above is
+  checked for its QA block and its 3 previews); QA and previews run on a thread beside the
+  USD write and validation (`worker/pipeline.py`), so those rows overlap.
+"""
+
+
 def _padded_copy(src: Path, dst: Path, pad: int) -> Path:
     """``src`` (a GLB) with ``pad`` more spaces of JSON-chunk padding: other bytes, the same
     scene."""
@@ -523,7 +554,7 @@ def warm_main(args: argparse.Namespace) -> None:
                        f"{WARM_RIG} ({args.warm} jobs, one at a time; previews, QA and "
                        f"validation on){base}; {load}. Wall times are from a machine other work "
                        "shares; the CPU row is what a job cost the worker.\n\n"
-                       + "\n".join(parts) + "\n")
+                       + "\n".join(parts) + "\n" + WARM_NOTES)
 
 
 if __name__ == "__main__":

@@ -263,3 +263,21 @@ def test_warm_up_fit_runs_every_stage(tmp_path: Path) -> None:
     names = {p.name for p in (tmp_path / "out").iterdir()}
     assert {"report.json", "preview_front.png", "preview_side.png",
             "preview_frames.png"} <= names
+
+
+def test_clip_motions_of_a_kept_rig_are_measured_once(cache: None, glb: Path) -> None:
+    from dataclasses import replace
+
+    from worker.core.clips import choose_default_clip, clip_motion, deforming_joints
+    from worker.pipeline import load_normalized
+
+    rig = load_normalized(glb)
+    again = load_normalized(glb)
+    assert again is rig  # the kept rig's normalized form is kept too
+    first = choose_default_clip(rig).clips
+    assert choose_default_clip(again).clips is first
+    joints = deforming_joints(rig)
+    assert first == tuple(clip_motion(rig, a, joints) for a in rig.animations)
+    other = replace(rig, animations=[replace(a) for a in rig.animations])  # new clip objects
+    assert choose_default_clip(other).clips is not first
+    assert choose_default_clip(other).clips == first

@@ -24,6 +24,8 @@ stands still in it.
 
 from __future__ import annotations
 
+import threading
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -170,6 +172,36 @@ def clip_motion(rig: Rig, anim: Animation, joints: NDArray[np.int64] | None = No
     return ClipMotion(anim.name, motion, largest, largest <= STATIC_TOLERANCE)
 
 
+_motions_lock = threading.Lock()
+_motions_kept: dict[tuple[int, ...], tuple[list[weakref.ref[object]], tuple[ClipMotion, ...]]] = {}
+"""Clip motions by the identity of what they are measured on (skeleton, meshes, clips); an
+entry goes when any of those objects does."""
+
+
+def _motions(rig: Rig) -> tuple[ClipMotion, ...]:
+    """:func:`clip_motion` of every clip on the deforming joints, measured once for as long as
+    the rig's skeleton, meshes and clips live: rig arrays are values (the pipeline builds new
+    rigs, it never writes into a loaded rig's arrays), so a queue worker that kept a loaded rig
+    (:mod:`worker.exchange.rig_cache`) does not measure it again for the next job."""
+    owners: list[object] = [rig.skeleton, *rig.meshes, *rig.animations]
+    key = (hash(rig.up_axis), *(id(o) for o in owners))  # the height is along the up axis
+    with _motions_lock:
+        hit = _motions_kept.get(key)
+    if hit is not None and all(ref() is o for ref, o in zip(hit[0], owners, strict=True)):
+        return hit[1]
+    joints = deforming_joints(rig)
+    clips = tuple(clip_motion(rig, a, joints) for a in rig.animations)
+
+    def forget(_: object, key: tuple[int, ...] = key) -> None:
+        with _motions_lock:
+            _motions_kept.pop(key, None)
+
+    refs: list[weakref.ref[object]] = [weakref.ref(o, forget) for o in owners]
+    with _motions_lock:
+        _motions_kept[key] = (refs, clips)
+    return clips
+
+
 def choose_default_clip(rig: Rig, requested: str | None = None) -> ClipChoice:
     """The default clip of ``rig`` (see the module docstring for the rules).
 
@@ -192,8 +224,7 @@ def choose_default_clip(rig: Rig, requested: str | None = None) -> ClipChoice:
                           clips=_listing(names))
     if not anims:
         return ClipChoice(None, None, "the file has no clip", "none")
-    joints = deforming_joints(rig)
-    clips = tuple(clip_motion(rig, a, joints) for a in anims)
+    clips = _motions(rig)
     declared = names.index(rig.active_clip) if rig.active_clip in names else None
     kind = "usd" if rig.source_format.startswith("usd") else rig.source_format
     by = DECLARED_BY.get(kind, "the file's active clip")

@@ -31,8 +31,8 @@ from worker.core.limits import Limits
 from worker.core.rig import Rig
 
 MAX_ENTRIES = 4
-MAX_BYTES = 512 * 2**20
-"""The arrays of kept rigs together (a 600k-vertex rig with a long clip is ~300 MiB)."""
+MAX_BYTES = 256 * 2**20
+"""The arrays of kept rigs together, per process; a bigger rig is not kept."""
 
 Key = tuple[str, str, str]
 
