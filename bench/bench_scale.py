@@ -6,6 +6,7 @@ Run from the project root::
     python bench/bench_scale.py --quick         # fewer, smaller points (no BENCHMARKS.md update)
     python bench/bench_scale.py --sweep vertices --sizes 600000
     python bench/bench_scale.py --sampling      # QA sampling against the full computation only
+    python bench/bench_scale.py --points out.json --stage-cpu   # section from saved points
 
 The rigs are capfit's own synthetic humanoid (:func:`worker.core.synthetic.make_humanoid`)
 written as GLB (:func:`worker.exchange.glb_export.build_glb`), in three sweeps:
@@ -217,6 +218,41 @@ def measure(sweep: str, x: int, code_root: Path = ROOT) -> Point:
     return point
 
 
+def stage_cpu(sides: int, factor: int, runs: int = 3) -> dict[str, float]:
+    """CPU seconds (``time.process_time``, median of ``runs``) of QA (``evaluate`` on the
+    stored clips) and of the previews (``write_previews``) in this process, for the humanoid
+    ``sides`` x ``ring_factor`` read back from its GLB as ``capfit fit`` reads it: on a shared
+    machine CPU time says more than the report's wall-clock stage timings."""
+    import statistics
+
+    from worker.core.precision import stored_animations
+    from worker.core.qa import QASettings, evaluate
+    from worker.exchange.glb_export import build_glb
+    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
+    from worker.preview import write_previews
+
+    with tempfile.TemporaryDirectory(prefix="capfit-scale-") as tmp:
+        glb = Path(tmp) / "rig.glb"
+        glb.write_bytes(build_glb(make_humanoid(sides=sides, ring_factor=factor, frames=60,
+                                                fps=FPS).rig, asset_name="stage_cpu")[0])
+        rig, _ = with_default_clip(load_normalized(glb))
+        request = FitRequest(input_path=glb, output_dir=Path(tmp) / "out")
+        parts, info, _ = resolve_parts(rig, request)
+        fits, _ = fit_parts_of(rig, parts, replace(request.options, keep_members=True))
+        stored = stored_animations(rig)
+        qa_cpu, preview_cpu = [], []
+        for _ in range(runs):
+            start = time.process_time()
+            result = evaluate(rig, fits, QASettings.from_pairs(info.qa_settings),
+                              animations=stored, requested=info.part_names,
+                              required=info.required)
+            qa_cpu.append(time.process_time() - start)
+            start = time.process_time()
+            write_previews(Path(tmp), rig, fits, result, "stage_cpu", stored)
+            preview_cpu.append(time.process_time() - start)
+    return {"qa_cpu_s": statistics.median(qa_cpu), "preview_cpu_s": statistics.median(preview_cpu)}
+
+
 # --------------------------------------------------------------------------------------------
 # Slopes
 # --------------------------------------------------------------------------------------------
@@ -409,12 +445,26 @@ def main() -> int:
     parser.add_argument("--code", type=Path, default=ROOT,
                         help="run capfit from this source tree (e.g. an earlier commit's)")
     parser.add_argument("--json", type=Path, help="also save the points here")
+    parser.add_argument("--before", type=Path, nargs="*", default=[],
+                        help="JSON files saved by --json from a run with --code on an earlier "
+                             "tree: their points go into the section as a 'before' table")
+    parser.add_argument("--before-label", default="before",
+                        help="what the --before points were measured on (e.g. a commit)")
+    parser.add_argument("--points", type=Path,
+                        help="take the sweep points from this --json file instead of measuring")
+    parser.add_argument("--stage-cpu", type=int, nargs="*", default=None,
+                        help="vertex points (default 600000) whose QA and preview CPU time is "
+                             "also measured in-process")
     args = parser.parse_args()
     from _report import machine, table, update_section
 
     sweeps = args.sweep or ([] if args.sampling else ["vertices", "joints", "seconds"])
     points: dict[str, list[Point]] = {}
-    for sweep in sweeps:
+    if args.points:
+        points = {k: [Point(**row) for row in v]
+                  for k, v in json.loads(args.points.read_text()).items()}
+        sweeps = list(points)
+    for sweep in [] if args.points else sweeps:
         if args.sizes:
             xs = list(args.sizes)
         elif sweep == "vertices":
@@ -436,6 +486,19 @@ def main() -> int:
         args.json.write_text(json.dumps({k: [vars(p) for p in v] for k, v in points.items()},
                                         indent=1))
 
+    cpu_block = ""
+    cpu_points = [600_000] if args.stage_cpu == [] else (args.stage_cpu or [])
+    if cpu_points:
+        rows = []
+        for x in cpu_points:
+            got = stage_cpu(*VERTEX_POINTS[x])
+            print(f"stage CPU at {x:,} vertices: QA {got['qa_cpu_s']:.3f} s, previews "
+                  f"{got['preview_cpu_s']:.3f} s", flush=True)
+            rows.append([f"{x:,}", f"{got['qa_cpu_s'] * 1e3:,.0f}",
+                         f"{got['preview_cpu_s'] * 1e3:,.0f}"])
+        cpu_block = ("**QA and previews, CPU time in-process** (`--stage-cpu`; "
+                     "`time.process_time`, median of 3, after the same import and fit):\n\n"
+                     + table(["vertices", "QA CPU ms", "previews CPU ms"], rows) + "\n\n")
     sampling_block = ""
     if args.sampling or not (args.quick or args.sizes or args.sweep):
         rows = sampling_rows(sampling_rigs())
@@ -467,16 +530,38 @@ def main() -> int:
         print(verdict, end="")
     if args.quick or args.no_write or args.sizes or set(sweeps) != {"vertices", "joints", "seconds"}:
         return 0
+    verdict += cpu_block
     body = (
         "## Cost as work grows\n\n"
         f"`python bench/bench_scale.py` on {machine()}: one whole `capfit fit X.glb -o out -q` "
         "process per point on capfit's synthetic humanoid written as GLB (see the script's "
         "docstring for the rigs); wall time, peak RSS of the process and its loader child "
-        "(`wait4`), and the report's stage timings. One run per point on a shared machine.\n\n"
+        "(`wait4`), and the report's stage timings. One run per point on a shared machine "
+        "(other jobs ran at the same time: wall times are inflated and noisy, the CPU column "
+        "less so).\n\n"
+        "What keeps QA and previews linear and cheap (nothing is dropped; both still run by "
+        "default): QA ranks each part's sampled frames on at most 2,048 of its member vertices "
+        "(`QASampling`, reported as `qa.sampling`), then measures the 3 worst frames on every "
+        "member in float64 (sparse one-pose skinning), so each reported figure is exact for a "
+        "real frame; the voxel volume of a mesh over 200k triangles is computed from the mesh "
+        "vertex-clustered at 1/16 of the voxel pitch (the grid itself is bounded: 96 cells "
+        "along the longest side, at most 4M cells); the dense skinning matrix keeps only each "
+        "block's joints. Previews draw a vertex-clustered mesh at the picture's pixel (one "
+        "vertex per covered pixel instead of dozens: the 600k humanoid's 1.2M triangles "
+        "become about 1 per pixel), and the contact sheet skins only the cluster vertices.\n\n"
         + sweep_block("Vertices", points["vertices"]) + "\n"
         + sweep_block("Joints", points["joints"]) + "\n"
         + sweep_block("Animation length (4.7k vertices, 30 fps)", points["seconds"]) + "\n"
         + verdict + "\n" + sampling_block)
+    before: dict[str, list[Point]] = {}
+    for path in args.before:
+        for sweep, rows in json.loads(path.read_text()).items():
+            before.setdefault(sweep, []).extend(Point(**row) for row in rows)
+    if before:
+        body += (f"\n**Before** ({args.before_label}; same script, `--code` on that tree, "
+                 "one run per point):\n\n")
+        for sweep, pts in before.items():
+            body += "\n" + sweep_block(f"{sweep.capitalize()}, before", pts)
     update_section("scale", body)
     return 0
 
