@@ -47,8 +47,9 @@ Bodies, joints, filtering
 - **Flexion direction** of a hinge (``capfit:hingeRule`` on the joint): bent at bind
   (> 10 deg) -- it flexes the way it is bent (``bind-bend``); straight -- knees flex toward
   the character's back, elbows toward its front (``forward``; a hinge is a leg or an arm by
-  its names: knee, calf, shin, leg / elbow, forearm, arm; else by lying in the lower or upper
-  half of the skeleton). The forward side (``capfit:forward`` on the scope, rig space) is
+  its bones' names, then its part's: knee, calf, shin, leg / elbow, arm, front, fore -- a
+  quadruped's front leg is an arm; else by lying in the lower or upper half of the
+  skeleton). The forward side (``capfit:forward`` on the scope, rig space) is
   perpendicular to the up axis and to the left-right axis (found from the skeleton's mirror
   symmetry); its sign is where the feet point (the vertices whose strongest bone is below a
   knee hinge lie forward of the ankle; without a mesh, the joints below it), else where the
@@ -94,6 +95,8 @@ ATTACH_REACH = 0.05
 _HINGE = re.compile(r"(?i)knee|elbow|fore_?arm|lower_?arm|low_?arm|lower_?leg|low_?leg|calf|shin")
 _LEG = re.compile(r"(?i)knee|calf|shin|leg|thigh|shank")
 _ARM = re.compile(r"(?i)elbow|arm|ulna")
+_FORELIMB = re.compile(r"(?i)front|fore")
+"""A quadruped's front leg is an arm: its elbow flexes forward."""
 BENT = 10.0
 """A hinge bent more than this at bind (degrees) flexes the way it is bent."""
 
@@ -242,12 +245,16 @@ def _top(fit: CapsuleFit, depth: NDArray[np.int64]) -> int:
     return fit.tail
 
 
-def hinge_limb(names: str, anchor_height: float, middle_height: float) -> str:
-    """``leg`` or ``arm``: by the names (part and bone), else by the anchor's height against
-    the middle of the skeleton's height range (up-axis coordinates)."""
-    leg, arm = bool(_LEG.search(names)), bool(_ARM.search(names))
-    if leg != arm:
-        return "leg" if leg else "arm"
+def hinge_limb(names: Sequence[str], anchor_height: float, middle_height: float) -> str:
+    """``leg`` or ``arm``: by the first of ``names`` (the bones, then the part) that says
+    which alone (a front leg, a forearm: an arm), else by the anchor's height against the
+    middle of the skeleton's height range (up-axis coordinates)."""
+    for name in names:
+        if _FORELIMB.search(name):
+            return "arm"
+        leg, arm = bool(_LEG.search(name)), bool(_ARM.search(name))
+        if leg != arm:
+            return "leg" if leg else "arm"
     return "leg" if anchor_height < middle_height else "arm"
 
 
@@ -285,6 +292,10 @@ class _Hinge:
     """The child part's far joint (an ankle, a wrist), -1 for an end part."""
     parent_axis: NDArray[np.float64]
     child_axis: NDArray[np.float64]
+    below: NDArray[np.bool_] | None = None
+    """(j,) the joints beyond the hinge: ``distal`` and its descendants, and those of the
+    bodies hanging from the child (feet that are root bones of their own); default the
+    first."""
 
 
 def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[np.float64],
@@ -294,10 +305,11 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     """The character's forward direction (unit, rig space) and what showed it, or ``None``.
 
     Forward is ``+-(lateral x up)``; the sign comes from, in order: the feet (vertices whose
-    strongest joint is a leg hinge's far joint or below it lie forward of that joint on
-    average; ``dominant`` (n,) and ``points`` (n, 3) are every vertex's strongest joint and
-    bind position), the joints below the legs' far joints (toes), the legs bent at bind (the
-    knee lies forward of the hip-ankle line), the arms bent at bind (the elbow lies behind).
+    strongest joint is beyond a leg hinge -- its far joint and below, or a body hanging from
+    it -- lie forward of its far joint on average; ``dominant`` (n,) and ``points`` (n, 3) are
+    every vertex's strongest joint and bind position), the joints beyond the legs' far
+    joints (toes), the legs bent at bind (the knee lies forward of the hip-ankle line), the
+    arms bent at bind (the elbow lies behind).
     A source counts when its mean offset along the axis is at least a fifth of the mean
     offset's length across the up axis (feet, toes) or when a hinge is bent more than
     :data:`BENT` (knees, elbows).
@@ -318,10 +330,13 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
         along = float(mean @ axis)
         return along if abs(along) >= 0.2 * float(np.linalg.norm(across)) and along else None
 
+    def beyond(h: _Hinge) -> NDArray[np.bool_]:
+        return (h.below if h.below is not None else _subtree(parents, h.distal)).copy()
+
     if dominant is not None and points is not None and legs:
         feet = []
         for h in legs:
-            below = _subtree(parents, h.distal)[dominant]
+            below = beyond(h)[dominant]
             if below.any():
                 feet.append(points[below].mean(axis=0) - pos[h.distal])
         found = vote(feet)
@@ -329,7 +344,7 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
             return axis * math.copysign(1.0, found), "feet"
     toes = []
     for h in legs:
-        below = _subtree(parents, h.distal)
+        below = beyond(h)
         below[h.distal] = False
         if below.any():
             toes.append(pos[below].mean(axis=0) - pos[h.distal])
@@ -442,13 +457,20 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
             kind = "revolute" if _HINGE.search(names) else "spherical"
         kinds.append(kind)
         if p >= 0 and kind == "revolute":
-            names = f"{fits[i].part} {skeleton.names[fits[i].head]} {skeleton.names[fits[i].tail]}"
+            limb_names = [f"{skeleton.names[fits[i].head]} {skeleton.names[fits[i].tail]}",
+                          fits[i].part]
             far = fits[i].tail if tops[i] == fits[i].head else fits[i].head
             distal = -1 if fits[i].spec.tail_point is not None or far == tops[i] else far
             anchor = pos[tops[i]].copy()
-            hinges.append(_Hinge(i, p, hinge_limb(names, float(anchor[up]), middle), anchor,
+            hinges.append(_Hinge(i, p, hinge_limb(limb_names, float(anchor[up]), middle), anchor,
                                  distal, _pointing(fits[p], anchor, toward=True),
                                  _pointing(fits[i], anchor, toward=False)))
+    for h in hinges:
+        if h.distal >= 0:
+            h.below = _subtree(parents, h.distal)
+            for k in range(count):
+                if parent_of[k] == h.child:
+                    h.below |= _subtree(parents, fits[k].head) | _subtree(parents, fits[k].tail)
     dominant = points = None
     if rig is not None and rig.meshes:
         points = np.concatenate([m.bind_points() for m in rig.meshes])
