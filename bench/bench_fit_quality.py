@@ -14,7 +14,7 @@ the ``qa`` block of report.json) where it has them; the rest is measured here on
 bind-pose rig, with the QA module's geometry helpers.
 
 Figures per character (targets in brackets; ``height`` is the bind-pose mesh's extent along
-the rig's up axis):
+the rig's up axis, its largest extent for a flat rig lying in the ground plane):
 
 - **outside**: per capsule, the share of its volume outside the mesh solid (QA's voxel
   estimate, ``PartQA.outside_mesh``); the count and share of measured capsules with at most
@@ -27,10 +27,11 @@ the rig's up axis):
   mirror-symmetric]. Next to it the mesh's own asymmetry: the bind-pose vertices mirrored
   across the sagittal plane, their distance to the nearest point of the mesh surface (its
   triangles sampled every 1 % of the height, and its vertices), p95 over the vertices, in % of the height;
-  per pair the same over the two parts' member vertices. The plane is fitted to the
+  per pair the same over the two parts' member vertices. The plane is the one fitted to the
   skeleton's left/right joint pairs (names that differ only in the side word or token, a
-  trailing number ignored: Fox's ``b_LeftUpperArm_09`` / ``b_RightUpperArm_06``); without
-  such pairs, the better of the two horizontal rig axes through the joints' mean. A mesh
+  trailing number ignored: Fox's ``b_LeftUpperArm_09`` / ``b_RightUpperArm_06``), or a
+  plane normal to a horizontal rig axis where the mesh is more symmetric about that
+  (:func:`sagittal_plane`). A mesh
   counts as mirror-symmetric when that p95 is at most :data:`SYMMETRIC_MESH_P95` of the
   height.
 - **largest radius** / the body's largest extent (QA's plausibility size) [<= 0.25].
@@ -43,7 +44,9 @@ the rig's up axis):
   the capsule reaches beyond its member vertices (**overreach**), in % of the height
   [<= 3 % each]; also the lowest capsule point below the mesh's lowest point (feet sinking
   into the ground), reported without a target.
-- **seed compatibility**: :mod:`bench.seed_port`'s check, when it provides one.
+- **seed compatibility**: ``bench/bench_membership.py``'s check (a seed-format profile on
+  mixamo_ybot with ``--membership seed`` against ``bench/seed_port.py``, the literal port of
+  the seed's loop) [radius and length within 3 %], when the measured worker has it.
 
 A rig capfit cannot read (or that has no skinned mesh) is listed with the reason.
 """
@@ -57,6 +60,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -110,9 +114,15 @@ def up_vector(rig: Rig) -> NDArray[np.float64]:
 
 
 def height_of(rig: Rig) -> float:
-    """Bind-pose mesh extent along the up axis, rig units (0 without mesh points)."""
+    """The length figures are relative to: the bind-pose mesh's extent along the up axis, or
+    its largest extent when the up extent is below a tenth of that (a flat rig lying in the
+    ground plane); rig units, 0 without mesh points."""
     pts = rig.bind_points()
-    return float(np.ptp(pts @ up_vector(rig))) if len(pts) else 0.0
+    if not len(pts):
+        return 0.0
+    up = float(np.ptp(pts @ up_vector(rig)))
+    size = float(np.ptp(pts, axis=0).max())
+    return up if up >= 0.1 * size else size
 
 
 def _side_key(name: str) -> str:
@@ -166,36 +176,46 @@ class Plane:
 
 
 def sagittal_plane(rig: Rig) -> Plane | None:
-    """The character's mirror plane from its skeleton (see the module docstring).
+    """The character's mirror plane (see the module docstring).
+
+    Candidates: the plane fitted to the skeleton's left/right joint pairs (when it has
+    any), and the planes normal to each horizontal rig axis through the pairs' midpoints (or
+    all joints' mean). The result is the candidate the mesh is most symmetric about
+    (:func:`mesh_asymmetry`), the joint-pair plane on a tie within 5 %: a rig whose side
+    names pair the wrong joints (CesiumMan's ``arm_joint_L__2_`` is not the mirror of
+    ``arm_joint_R__2_``) still gets its true plane.
 
     Returns
     -------
     Plane or None
-        ``None`` for a rig with fewer than two joints and no mesh.
+        ``None`` for a rig without joints or mesh points.
     """
     pos = rig.skeleton.bind_positions()
+    if len(pos) == 0 or not len(rig.bind_points()):
+        return None
     pairs = mirrored_joint_pairs(list(rig.skeleton.names))
     spans = np.array([pos[a] - pos[b] for a, b in pairs]).reshape(-1, 3)
     lengths = np.linalg.norm(spans, axis=1)
     keep = lengths > 1e-9 * max(float(np.ptp(pos, axis=0).max(initial=0.0)), 1e-300)
+    candidates: list[Plane] = []
+    centre = pos.mean(axis=0)
     if keep.any():
         unit = spans[keep] / lengths[keep, None]
         normal = unit.sum(axis=0)
-        normal /= np.linalg.norm(normal)
-        mids = np.array([(pos[a] + pos[b]) / 2 for a, b in pairs])[keep]
-        return Plane(mids.mean(axis=0), normal, "joints")
-    if len(pos) < 2 or not rig.meshes:
-        return None
+        if np.linalg.norm(normal) > 0:
+            mids = np.array([(pos[a] + pos[b]) / 2 for a, b in pairs])[keep]
+            centre = mids.mean(axis=0)
+            candidates.append(Plane(centre, normal / np.linalg.norm(normal), "joints"))
     up = {"X": 0, "Y": 1, "Z": 2}[rig.up_axis]
-    best: tuple[float, Plane] | None = None
-    for axis in range(3):
-        if axis == up:
-            continue
-        plane = Plane(pos.mean(axis=0), np.eye(3)[axis], f"axis {'XYZ'[axis]}")
-        asym = mesh_asymmetry(rig, plane)
-        if best is None or asym < best[0]:
-            best = (asym, plane)
-    return best[1] if best else None
+    candidates += [Plane(centre, np.eye(3)[axis], f"axis {'XYZ'[axis]}")
+                   for axis in range(3) if axis != up]
+    scored = [(mesh_asymmetry(rig, plane), k, plane) for k, plane in enumerate(candidates)]
+    scored = [(a if math.isfinite(a) else math.inf, k, p) for a, k, p in scored]
+    best = min(scored, key=lambda t: (t[0], t[1]))
+    first = scored[0]
+    if first[2].source == "joints" and first[0] <= 1.05 * best[0] + 1e-9:
+        return first[2]
+    return best[2]
 
 
 def surface_samples(rig: Rig, spacing: float) -> NDArray[np.float64]:
@@ -331,7 +351,8 @@ class MirrorDistances:
                 chosen = _subset(mine, MAX_QUERIES // 4)
         if len(chosen) == 0 or self.height <= 0:
             return math.nan
-        return float(np.percentile(self.of(chosen), 95)) / self.height
+        # "higher": an order statistic, so distances past the cap (inf) give inf, not nan.
+        return float(np.percentile(self.of(chosen), 95, method="higher")) / self.height
 
 
 def mesh_asymmetry(rig: Rig, plane: Plane, vertices: NDArray[np.integer] | None = None
@@ -590,21 +611,32 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
 
 
 def seed_compatibility() -> dict[str, Any] | None:
-    """:mod:`seed_port`'s compatibility check (a seed-format profile on mixamo_ybot against
-    the literal port), when it provides one: ``{"ok": bool, "detail": str, ...}``."""
+    """The seed-compatibility check (``bench/bench_membership.py``'s: the seed's sheet layout
+    on mixamo_ybot with ``--membership seed`` against the literal port of the seed's loop,
+    ``bench/seed_port.py``), when the measured worker has it: ``{"ok", "radius", "length",
+    "detail"}`` (worst relative deviations; ok when both are within 3 %), else ``None``."""
+    import re
+
     sys.path.insert(0, str(BENCH))
     try:
-        import seed_port
+        import bench_membership
     except ImportError:
         return None
-    check = getattr(seed_port, "compatibility", None) or getattr(seed_port, "seed_compatibility",
-                                                                  None)
+    check = getattr(bench_membership, "seed_compatibility", None)
     if check is None:
         return None
-    result = check()
-    if isinstance(result, dict):
-        return result
-    return {"ok": bool(result), "detail": str(result)}
+    try:
+        text = str(check())
+    except (TypeError, AttributeError) as err:  # a worker without the seed membership option
+        return {"ok": False, "radius": None, "length": None,
+                "detail": f"not available: {type(err).__name__}: {err}"}
+    if not text:
+        return None
+    found = {k: re.search(rf"worst {k} deviation ([0-9.e+-]+)", text)
+             for k in ("radius", "length")}
+    values = {k: float(m.group(1)) if m else None for k, m in found.items()}
+    ok = all(v is not None and v <= 0.03 for v in values.values())
+    return {"ok": ok, **values, "detail": text.strip()}
 
 
 def measure_rig(path: Path) -> RigQuality:
@@ -617,13 +649,17 @@ def measure_rig(path: Path) -> RigQuality:
             result = fit_asset(FitRequest(input_path=path, output_dir=Path(tmp) / "asset",
                                           previews=False))
         except CapfitError as err:
-            return RigQuality(path.name, skipped=f"{err.code}: {err}")
+            return RigQuality(path.name, skipped=f"capfit fit fails: {err.code}: {err}")
     if not result.rig.meshes or not len(result.rig.bind_points()):
         return RigQuality(path.name, skipped="no skinned mesh")
     if not result.fits:
         return RigQuality(path.name, skipped="no collider fitted")
-    return measure_fit(path.name, result.rig, result.fits, result.qa,
-                       result.report.profile.name if result.report.profile else "")
+    try:
+        return measure_fit(path.name, result.rig, result.fits, result.qa,
+                           result.report.profile.name if result.report.profile else "")
+    except Exception as err:  # one rig's failure must not cost the other rigs' figures
+        traceback.print_exc()
+        return RigQuality(path.name, skipped=f"measurement failed: {type(err).__name__}: {err}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -631,11 +667,11 @@ def measure_rig(path: Path) -> RigQuality:
 # --------------------------------------------------------------------------------------------
 
 
-def _pct(x: float | None, digits: int = 0) -> str:
+def _pct(x: float | None, digits: int = 0, cap: float | None = None) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
     if math.isinf(x):
-        return "inf"
+        return f"> {100 * cap:g} %" if cap is not None else "inf"
     return f"{100 * x:.{digits}f} %"
 
 
@@ -662,7 +698,8 @@ def summary_table(rows: list[RigQuality]) -> str:
             ("-" if r.volume_ratio is None else f"{r.volume_ratio:.2f}") + f" {_mark(v['volume'])}",
             ("-" if pair is None else f"{_pct(pair.radius_asymmetry, 1)} ({pair.left})")
             + f" {_mark(v['symmetry'])}",
-            _pct(r.mesh_asymmetry, 2) + ("" if r.plane in ("joints", "") else f" ({r.plane})"),
+            _pct(r.mesh_asymmetry, 2, ASYMMETRY_CAP)
+            + ("" if r.plane in ("joints", "") else f" ({r.plane})"),
             ("-" if r.radius_fraction is None else f"{r.radius_fraction:.2f} ({r.largest_part})")
             + f" {_mark(v['radius'])}",
             ("-" if unc is None else f"{_pct(unc.uncovered, 1)} ({unc.part})")
@@ -701,7 +738,7 @@ def details(rows: list[RigQuality]) -> str:
         caps = ", ".join(f"{p} {_pct(s)}" + ("*" if p in r.outside_refined else "")
                          for p, s in sorted(r.outside.items(), key=lambda kv: -(kv[1] or 0)))
         pairs = ", ".join(f"{p.left}/{p.right} {_pct(p.radius_asymmetry, 1)} "
-                          f"(mesh {_pct(p.mesh_asymmetry, 2)})" for p in r.pairs) or "-"
+                          f"(mesh {_pct(p.mesh_asymmetry, 2, ASYMMETRY_CAP)})" for p in r.pairs) or "-"
         ends = ", ".join(f"{e.part} {_pct(e.uncovered, 1)} / {_pct(e.overreach, 1)}"
                          for e in r.ends) or "-"
         out.append(f"- **{r.rig}** (height {r.height_m:.2f} m, mesh volume "
@@ -715,10 +752,10 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
     from _report import machine
 
     skipped = [r for r in rows if r.skipped]
-    seed_line = ("- seed compatibility: not checked (bench/seed_port.py has no check)"
-                 if seed is None else
-                 f"- seed compatibility: {'PASS' if seed.get('ok') else '**FAIL**'} "
-                 f"({seed.get('detail', '')})")
+    seed_line = ("- seed compatibility: not checked (no check in bench/bench_membership.py "
+                 "or mixamo_ybot.fbx absent)" if seed is None else
+                 f"- seed compatibility: {'PASS' if seed.get('ok') else '**FAIL**'}: "
+                 f"{seed.get('detail', '')}")
     return (
         f"## Fit quality\n\n`bench/bench_fit_quality.py` on {machine()}, {tree}: every shared "
         "rig capfit reads, fitted as `capfit fit` does (default profile choice and options), "
@@ -734,6 +771,67 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
         + ("".join(f"- skipped {r.rig}: {r.skipped}\n" for r in skipped))
         + "\n<details><summary>Per capsule</summary>\n\n" + details(rows)
         + "\n\n(* measured on a finer grid than QA's)\n\n</details>\n")
+
+
+BASELINE_JSON = ROOT / "docs" / "fit_quality_baseline.json"
+"""Figures of the fits before the fit-quality work (``--commit 60f3799 --save-json``)."""
+README = ROOT / "README.md"
+TARGETS = {
+    "outside": ">= 90 % of capsules <= 35 % outside the mesh",
+    "volume": "capsule union / mesh volume 0.8-1.6",
+    "symmetry": "worst L/R radius asymmetry <= 2 % (mirror-symmetric meshes)",
+    "radius": "largest radius <= 0.25 of the body's extent",
+    "end uncovered": "end parts leave <= 3 % of the height uncovered",
+    "end overreach": "end parts reach <= 3 % past their vertices",
+}
+
+
+def _passing(rows: list[dict[str, Any]], target: str) -> str:
+    judged = [r for r in rows if not r["skipped"] and r["verdicts"][target] is not None]
+    return f"{sum(1 for r in judged if r['verdicts'][target])} of {len(judged)}"
+
+
+def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tree: str) -> str:
+    """The README's table: per target, the rigs passing before and after."""
+    from _report import table
+
+    def capsules(rows: list[dict[str, Any]]) -> str:
+        done = [r for r in rows if not r["skipped"]]
+        within = sum(r["within"] for r in done)
+        total = sum(r["measured"] for r in done)
+        return f"{within} of {total} ({_pct(within / total if total else None)})"
+
+    lines = [["capsules <= 35 % outside the mesh (all rigs)", capsules(before), capsules(after)]]
+    lines += [[f"rigs: {label}", _passing(before, key), _passing(after, key)]
+              for key, label in TARGETS.items()]
+    seed = next((r["seed"] for r in after if r.get("seed")), None)
+    if seed:
+        lines.append(["seed compatibility (Y Bot, `--membership seed`)", "-",
+                      f"{'PASS' if seed['ok'] else 'FAIL'}: radius "
+                      f"{seed.get('radius')}, length {seed.get('length')}"])
+    return (f"The fit-quality targets on the {sum(1 for r in after if not r['skipped'])} "
+            f"shared rigs capfit reads (`python bench/bench_fit_quality.py --readme`; before: "
+            f"commit {BEFORE_COMMIT}, [docs/fit_quality_baseline.md]"
+            f"(docs/fit_quality_baseline.md); after: {tree}; per rig and per capsule in "
+            "[BENCHMARKS.md](BENCHMARKS.md#fit-quality)). The tiny test grids "
+            "(quad_skin, tinyusdz, OpenUSD_lbs, the ufbx skin tests) count too.\n\n"
+            + table(["target", "before", "after"], lines) + "\n")
+
+
+BEFORE_COMMIT = "60f3799"
+
+
+def update_readme(body: str, name: str = "fit_quality_summary") -> None:
+    """Replace the ``<!-- name:begin -->`` ... ``<!-- name:end -->`` block of README.md
+    (which must exist: the README decides where it goes)."""
+    import re
+
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    text = README.read_text()
+    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"README.md has no {begin} ... {end} block")
+    README.write_text(pattern.sub(lambda _: f"{begin}\n{body.rstrip()}\n{end}", text))
 
 
 # --------------------------------------------------------------------------------------------
@@ -776,6 +874,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not write the BENCHMARKS.md section")
     parser.add_argument("--markdown", type=Path,
                         help="also write the report to this file (e.g. a baseline)")
+    parser.add_argument("--save-json", type=Path,
+                        help="also write the rows as a JSON list to this file (the baseline's "
+                        "figures for --readme)")
+    parser.add_argument("--readme", action="store_true",
+                        help="update README.md's fit-quality summary (this run against the "
+                        f"baseline {BASELINE_JSON.relative_to(ROOT)})")
     parser.add_argument("--commit", help="measure the worker of this commit (a temporary "
                         "git worktree) instead of the work tree's; implies --no-write")
     args = parser.parse_args(argv)
@@ -783,6 +887,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.commit:
         i = raw.index("--commit")
         rest = raw[:i] + raw[i + 2:]
+        for flag in ("--markdown", "--save-json"):  # files relative to where it was asked
+            if flag in rest and rest.index(flag) + 1 < len(rest):
+                k = rest.index(flag) + 1
+                rest[k] = str(Path(rest[k]).resolve())
         return _run_at_commit(args.commit, [*rest, "--no-write"])
     sys.path.insert(0, str(BENCH))
     if "PYTHONPATH" not in os.environ:
@@ -806,7 +914,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in paths:
         print(f"  {path.name} ...", file=sys.stderr, flush=True)
         rows.append(measure_rig(path))
-    seed = seed_compatibility()
+    seed = seed_compatibility() if any(r.rig == "mixamo_ybot.fbx" for r in rows) else None
     for r in rows:
         r.seed = seed if r.rig == "mixamo_ybot.fbx" else None
     if args.json:
@@ -817,6 +925,11 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if args.markdown:
         args.markdown.write_text(text)
+    if args.save_json:
+        args.save_json.write_text(json.dumps([r.as_json() for r in rows], indent=1) + "\n")
+    if args.readme:
+        update_readme(readme_summary(json.loads(BASELINE_JSON.read_text()),
+                                     [r.as_json() for r in rows], tree))
     if not args.no_write and not args.rigs:
         from _report import update_section
 
