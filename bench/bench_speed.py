@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import shutil
 import statistics
@@ -54,6 +55,40 @@ RIGS = ["mixamo_Michelle.glb", "mixamo_ybot.fbx", "quaternius_AnimatedHuman.fbx"
 SYNTHETIC = "synthetic_humanoid_20s.fbx"
 SYNTHETIC_SHAPE = {"sides": 28, "ring_factor": 3, "frames": 600, "fps": 30.0}
 WALL_TARGET, CPU_TARGET, PEAK_TARGET_MIB = 0.5, 0.5, 250.0
+
+
+TECHNIQUES = """
+How each part of a fit was made cheaper (nothing is dropped: previews, QA and USD validation
+still run by default and the stage, report and pictures are byte-for-byte those of the
+sequential pipeline apart from timings):
+
+- **Previews and QA: concurrent.** `fit_asset` runs QA and then the previews on a second
+  thread while the main thread writes the USD layers and validates them (numpy and Pillow
+  release the GIL in their array loops); issues, progress stages and timings keep the order
+  of the steps, and a failure in either is the same coded issue as before. (Making QA and
+  the previews themselves cheaper as meshes grow is the scaling section's work.)
+- **Validation: unchanged, concurrent** with QA and the previews (above).
+- **Half-precision clips: computed once.** `stored_animations` remembers its result for as
+  long as the rig's skeleton, meshes and clips live (the rig writer, the baked collider
+  transforms, QA and previews asked for it three times), and fits every clip that needs it
+  in one pass along the frame axis (bitwise the same as clip by clip).
+- **Profile resolution: ranked cheaply.** `--profile auto` ranks the candidate profiles
+  without the closest-name suggestions for their unknown bones (fuzzy matching every unknown
+  bone of every candidate was most of the step); the chosen profile is resolved again with
+  them. Parsed profiles were already cached by file signature (mtime, size) in a process;
+  one `capfit fit` parses the shipped profiles once, a few ms each.
+- **Imports: overlapped and trimmed.** The modules a fit needs after the load (pxr above all)
+  are imported while the loader child reads the file (`run_isolated(meanwhile=...)`; the child
+  is forked before, so it has no USD state); PyYAML (overrides files only) and http.client
+  (queue commands only) are imported when used. What remains is the interpreter, numpy, pxr,
+  typer's pydantic-based argument handling and the report's pydantic models: see the
+  breakdown.
+- **FBX child: measured, kept.** Fork, copy-on-write faults, the pickled rig through a pipe
+  and its unpickling cost the few tens of ms the loader table shows (the pickle of a whole
+  rig is a few MiB and a few ms); shared memory would save part of those ms, not the
+  load itself, which is the per-frame `ufbx.evaluate_transform` sampling and the array
+  pre-scan of the security checks.
+"""
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,6 +261,131 @@ def rig_shape(rig: Path) -> str:
             f"{len(loaded.animations)} clips / {frames} frames")
 
 
+def breakdown_child(rig: str) -> None:
+    """Where one fit's CPU goes (run in a fresh capfit process; prints JSON): the interpreter
+    and the modules a fit imports, then each step called one after the other in this process
+    (the loader too, without its child), CPU seconds (``time.process_time``); and the
+    functions with the most own time over those steps (cProfile)."""
+    import cProfile
+    import io
+    import pstats
+
+    start = time.process_time()
+    sys.path.insert(0, str(ROOT))
+    import importlib
+
+    for name in ("numpy", "pxr.Usd", "worker.cli", "worker.pipeline", "worker.usd.asset",
+                 "worker.usd.validate", "worker.core.qa", "worker.qa_report", "worker.models",
+                 "worker.overrides", "worker.preview", "worker.exchange.fbx",
+                 "worker.exchange.gltf", "PIL.Image", "PIL.ImageDraw", "PIL.PngImagePlugin"):
+        importlib.import_module(name)
+    from dataclasses import replace
+
+    from worker.core.precision import stored_animations
+    from worker.core.rig import normalize_unit_scale
+    from worker.exchange import get_loader
+    from worker.pipeline import (
+        FitRequest,
+        build_report,
+        fit_parts_of,
+        resolve_parts,
+        run_qa,
+        validate_asset,
+        with_default_clip,
+    )
+    from worker.preview import write_previews
+    from worker.usd.asset import write_asset
+
+    figures = {"interpreter + imports": time.process_time() - start}
+    path = Path(rig)
+    request = FitRequest(input_path=path, output_dir=OUT / "breakdown" / path.stem)
+    loader = get_loader(path.suffix.lstrip(".").lower(), rig)
+    profiler = cProfile.Profile(time.process_time)
+
+    def steps(step: Any) -> None:
+        out = Path(tempfile.mkdtemp())
+        loaded = step("load (in this process)", lambda: with_default_clip(
+            normalize_unit_scale(loader(path, request.limits)))[0])
+        parts, info, _ = step("profile", lambda: resolve_parts(loaded, request))
+        fits, _ = step("fit", lambda: fit_parts_of(loaded, parts,
+                                                   replace(request.options, keep_members=True)))
+        stored = step("half-precision clips", lambda: stored_animations(loaded))
+        qa = step("QA", lambda: run_qa(loaded, fits, info, [], request.options, stored))
+        layers = step("write USD", lambda: write_asset(out, loaded, fits, path.stem))
+        step("validate", lambda: validate_asset(layers.root_layer))
+        step("previews", lambda: write_previews(out, loaded, fits, qa, path.stem, stored))
+        step("report", lambda: build_report(loaded, request, path.stem, path, out, layers, fits,
+                                            info, [], {}, qa=qa).model_dump_json(indent=2))
+        shutil.rmtree(out, ignore_errors=True)
+
+    def timed(name: str, call: Any) -> Any:
+        mark = time.process_time()
+        value = call()
+        figures[name] = time.process_time() - mark
+        return value
+
+    def profiled(name: str, call: Any) -> Any:
+        profiler.enable()
+        try:
+            return call()
+        finally:
+            profiler.disable()
+
+    def load() -> Any:
+        return with_default_clip(normalize_unit_scale(loader(path, request.limits)))[0]
+
+    load()  # first use: what the loader imports lazily, the file in the page cache
+    warm = []
+    for _ in range(3):
+        mark = time.process_time()
+        load()
+        warm.append(time.process_time() - mark)
+    steps(timed)  # the figures, without the profiler's own cost
+    figures["load (in this process)"] = statistics.median(warm)
+    steps(profiled)  # a second pass for the functions list
+    # The loader child's own cost: fork, the child's copy-on-write faults and exit, the
+    # pickled rig through the pipe (parent and child CPU against the load in this process).
+    import pickle
+    import resource
+
+    from worker.exchange.sandbox import run_isolated
+
+    child: list[dict[str, float]] = []
+    for _ in range(3):
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+            resource.RUSAGE_CHILDREN)
+        mark = time.perf_counter()
+        loaded = run_isolated(loader, path, request.limits, timeout=request.limits.load_seconds,
+                              memory_bytes=request.limits.load_memory_bytes, file=rig)
+        wall = time.perf_counter() - mark
+        own2, kids2 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+            resource.RUSAGE_CHILDREN)
+        mark = time.process_time()
+        blob = pickle.dumps(loaded, protocol=pickle.HIGHEST_PROTOCOL)
+        dumped = time.process_time() - mark
+        pickle.loads(blob)
+        child.append({"wall": wall,
+                      "parent": own2.ru_utime + own2.ru_stime - own.ru_utime - own.ru_stime,
+                      "child": kids2.ru_utime + kids2.ru_stime - kids.ru_utime - kids.ru_stime,
+                      "pickle_mb": len(blob) / 2**20, "pickle_dump": dumped,
+                      "pickle_load": time.process_time() - mark - dumped})
+    text = io.StringIO()
+    pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(8)
+    top = [line.strip() for line in text.getvalue().splitlines()
+           if line.strip()[:1].isdigit() and ("/" in line or "{" in line)]
+    print(json.dumps({"cpu": figures, "top": top[:8], "child": median_of(child)}))
+
+
+def breakdown(rig: Path) -> dict[str, Any]:
+    done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--breakdown-child",
+                           str(rig)], capture_output=True, text=True, cwd=ROOT,
+                          env=process_env(OUT / "pycache"))
+    if done.returncode != 0:
+        raise SystemExit(f"breakdown of {rig} failed:\n{done.stderr[-2000:]}")
+    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
 # --------------------------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------------------------
@@ -233,6 +393,15 @@ def rig_shape(rig: Path) -> str:
 
 def _ratio(a: float, b: float) -> str:
     return f"{a / b:.2f}" if b else "—"
+
+
+def _where(stats_line: str) -> str:
+    """The function of a pstats line, its path relative to the project or site-packages."""
+    where = " ".join(stats_line.split()[5:])
+    where = where.replace(str(ROOT) + "/", "")
+    where = re.sub(r"\S*/site-packages/", "", where)
+    where = re.sub(r"\S*/lib/python3\.\d+/", "", where)
+    return re.sub(r" at 0x[0-9a-f]+", "", where)
 
 
 def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
@@ -268,6 +437,39 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
     for name, r in results.items():
         s = r["stages"]
         stage_rows.append([f"`{name}`"] + [f"{s[k]:.3f}" if k in s else "—" for k in stage_keys])
+    steps = ["interpreter + imports", "load (in this process)", "profile", "fit",
+             "half-precision clips", "QA", "write USD", "validate", "previews", "report"]
+    cpu_rows, child_rows, top_lines = [], [], []
+    for name, r in results.items():
+        b = r.get("breakdown")
+        if not b:
+            continue
+        cpu = b["cpu"]
+        cpu_rows.append([f"`{name}`"] + [f"{cpu.get(k, 0):.3f}" for k in steps]
+                        + [f"{sum(cpu.values()):.2f}", f"{r['capfit']['cpu']:.2f}"])
+        c = b["child"]
+        load = cpu["load (in this process)"]
+        child_rows.append([f"`{name}`", f"{load:.3f}", f"{c['child']:.3f}", f"{c['parent']:.3f}",
+                           f"{c['child'] + c['parent'] - load:+.3f}", f"{c['wall']:.3f}",
+                           f"{c['pickle_mb']:.1f}",
+                           f"{1000 * c['pickle_dump']:.1f} / {1000 * c['pickle_load']:.1f}"])
+        top_lines.append(f"- `{name}`: " + "; ".join(
+            f"`{_where(line)}` {float(line.split()[1]):.3f} s" for line in b["top"][:5]))
+    breakdown_text = (
+        "\nWhere a fit's CPU goes (`--breakdown-child`: a fresh capfit process imports what a "
+        "fit imports, then calls each step one after the other, the loader in-process; CPU "
+        "seconds, `time.process_time`; the last column is the whole `capfit fit` process "
+        "above, typer's argument handling and the loader child included):\n\n"
+        + table(["rig", *steps, "sum", "capfit fit process"], cpu_rows) + "\n\n"
+        "The loader child (`worker.exchange.sandbox.run_isolated`, medians of 3): CPU of "
+        "the load in this process, of the child, of the parent (fork, reading the pipe, "
+        "unpickling), the child's overhead (child + parent - in-process), the wall time, "
+        "and the rig's pickle (size, dump / load ms):\n\n"
+        + table(["rig", "in-process load s", "child CPU s", "parent CPU s", "overhead s",
+                 "wall s", "pickle MiB", "dump / load ms"], child_rows) + "\n\n"
+        "Functions with the most own CPU over those steps (cProfile, `tottime`; the "
+        "profiler's own cost inflates the many-small-calls ones):\n\n"
+        + "\n".join(top_lines) + "\n") if cpu_rows else ""
     return ("## One `capfit fit` process vs Blender's conversion\n\n"
             f"`python bench/bench_speed.py --runs {runs}` on {machine()}; Blender {blender} as a "
             "module (`.venv-blender`). Whole processes, interpreter start included, run "
@@ -283,7 +485,8 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
             "\n\n" + table(headers, rows) + "\n\n"
             "capfit's stages in the same runs (report `timings`, medians, seconds; "
             "`import_s` is the rig load, interpreter start and module imports come before "
-            "it):\n\n" + table(["rig", *stage_keys], stage_rows) + "\n")
+            "it; QA and previews run beside write and validate):\n\n"
+            + table(["rig", *stage_keys], stage_rows) + "\n" + breakdown_text + TECHNIQUES)
 
 
 def blender_version() -> str:
@@ -304,7 +507,11 @@ def main(argv: list[str] | None = None) -> int:
                         help=argparse.SUPPRESS)
     parser.add_argument("--blender-make-fbx", nargs=2, metavar=("GLB", "FBX"),
                         help=argparse.SUPPRESS)
+    parser.add_argument("--breakdown-child", metavar="RIG", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.breakdown_child:
+        breakdown_child(args.breakdown_child)
+        return 0
     if args.blender_convert:
         blender_convert(*args.blender_convert)
         return 0
@@ -324,6 +531,7 @@ def main(argv: list[str] | None = None) -> int:
             work = Path(tmp) / path.stem
             work.mkdir()
             results[name] = bench_rig(path, args.runs, work, args.baseline)
+            results[name]["breakdown"] = breakdown(path)
             r = results[name]
             print(f"{name}: capfit {r['capfit']}  blender {r['blender']}"
                   + (f"  baseline {r['baseline']}" if "baseline" in r else ""), file=sys.stderr)
