@@ -806,9 +806,13 @@ def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tr
               for key, label in TARGETS.items()]
     seed = next((r["seed"] for r in after if r.get("seed")), None)
     if seed:
-        lines.append(["seed compatibility (Y Bot, `--membership seed`)", "-",
-                      f"{'PASS' if seed['ok'] else 'FAIL'}: radius "
-                      f"{seed.get('radius')}, length {seed.get('length')}"])
+        def dev(x: float | None) -> str:
+            return "-" if x is None else f"{x:.1e}" if x else "0"
+
+        lines.append(["seed compatibility (Y Bot, `--membership seed` against the seed's "
+                      "loop, <= 3 %)", "-",
+                      f"{'PASS' if seed['ok'] else 'FAIL'}: worst radius deviation "
+                      f"{dev(seed.get('radius'))}, length {dev(seed.get('length'))}"])
     return (f"The fit-quality targets on the {sum(1 for r in after if not r['skipped'])} "
             f"shared rigs capfit reads (`python bench/bench_fit_quality.py --readme`; before: "
             f"commit {BEFORE_COMMIT}, [docs/fit_quality_baseline.md]"
@@ -866,6 +870,17 @@ def _run_at_commit(commit: str, argv: list[str]) -> int:
         subprocess.run(["rm", "-rf", str(tmp)], check=False)
 
 
+def _work_tree_state() -> str:
+    """``<short HEAD>``, with `` + uncommitted changes`` when worker/ or profiles/ differ."""
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True)
+        return done.stdout.strip() if done.returncode == 0 else ""
+
+    head = git("rev-parse", "--short", "HEAD") or "unknown commit"
+    dirty = git("status", "--porcelain", "--", "worker", "profiles")
+    return head + (" + uncommitted changes" if dirty else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     parser.add_argument("--rigs", nargs="+", help="rig file names in ../shared/rigs (default: all)")
@@ -898,7 +913,7 @@ def main(argv: list[str] | None = None) -> int:
     np.seterr(all="ignore")
     import worker
 
-    tree = os.environ.get("CAPFIT_BENCH_TREE") or "the work tree"
+    tree = os.environ.get("CAPFIT_BENCH_TREE") or f"the work tree at {_work_tree_state()}"
     print(f"worker from {Path(worker.__file__).parent.parent.name}/ ({tree})", file=sys.stderr)
     paths = shared_rigs()
     if args.rigs:
