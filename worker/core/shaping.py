@@ -21,9 +21,9 @@ cross-section (p1..p99), except that a capsule wider than them across bulges on 
 side (a foot's capsule touches the sole and rises into the
 ankle rather than sinking into the ground). The radius is the part's own statistic (median by
 default) of the members' distances to that line when they are elongated (its cross-section),
-else to the new segment, iterated with the tip; a part shorter than its width is a ball no
-longer than it, where that keeps 40 % of its vertices inside. :func:`end_tip` is the same tip
-for a part still to be fitted (auto-bones' virtual tails).
+else to the new segment, iterated with the tip, and at least 40 % of the members stay inside;
+a part shorter than its width is a ball no longer than it, where that keeps 40 % inside.
+:func:`end_tip` is the same tip for a part still to be fitted (auto-bones' virtual tails).
 
 **Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
 smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
@@ -103,8 +103,8 @@ class ShapeOptions:
     min_piece_vertices: int = 8
     """Fewest members per capsule of a split part."""
     min_inside: float = 0.4
-    """A ball end part is cut to its members' length only if this share of them stays
-    inside (QA's ``QA_LOW_COVERAGE`` minimum)."""
+    """An end part keeps at least this share of its members inside, and a ball is cut to
+    their length only if it does (QA's ``QA_LOW_COVERAGE`` minimum)."""
     iterations: int = 4
     """Tip / radius rounds for an end part (they agree to well under 1 % after 3)."""
 
@@ -754,6 +754,18 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
             break
     line = axis.towards_parent(radius, parent_dir)
     start, end = _segment(line, near, far, radius)
+    # At least min_inside of the members inside (QA's coverage minimum): the vertices behind
+    # the joint on the parent's side, past the caps, count against the line's statistic.
+    # A wider radius shortens the segment: the last round keeps the segment and only widens.
+    for last in range(max(opts.iterations, 1), -1, -1):
+        dist = np.sort(member_distances(pts, [members], start, end))
+        need = float(dist[max(math.ceil(opts.min_inside * len(dist) - 1e-9), 1) - 1])
+        if radius >= need:
+            break
+        radius = need
+        if last:
+            line = axis.towards_parent(radius, parent_dir)
+            start, end = _segment(line, near, far, radius)
     ball = 0.5 * (far - near)
     if np.allclose(start, end) and radius > ball > 0:
         # Shorter than its width: a ball no longer than the members (a paw's pad), unless
