@@ -162,9 +162,10 @@ def metre_copy(stage_path: str, height: float | None = None):  # type: ignore[no
     return stage, height, up, drop, k
 
 
-REFERENCE_MASS, REFERENCE_HEIGHT = 137.8, 1.935
+REFERENCE_MASS, REFERENCE_HEIGHT = 79.1, 1.935
 """The synthetic humanoid's ragdoll (kg, m): joint armature and damping are set for it and
-scaled to other ragdolls (armature ~ mass x length^2, damping ~ mass x length^1.5)."""
+scaled to other ragdolls (armature ~ mass x length^2, damping ~ mass x length^1.5). Its mass
+is its mesh's (137.8 kg while each body weighed its capsule's volume)."""
 ARMATURE, DAMPING = 0.01, 1.0
 SELF_COLLISIONS = True
 SOLVER_OPTIONS: dict[str, object] = {}

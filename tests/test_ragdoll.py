@@ -536,6 +536,89 @@ def test_no_forward_evidence_keeps_both_ways_and_says_so() -> None:
     assert plan.forward == pytest.approx([0, 0, 1])
 
 
+def test_hinge_limb_by_bone_names_then_part_then_height() -> None:
+    from worker.usd.ragdoll import hinge_limb
+
+    assert hinge_limb(["mixamorig:LeftLeg mixamorig:LeftFoot", "LeftKnee"], 0.5, 1.0) == "leg"
+    assert hinge_limb(["mixamorig:LeftForeArm mixamorig:LeftHand", "LeftElbow"], 1.4, 1.0) == "arm"
+    # A quadruped's front leg is a forelimb: an arm, whose elbow flexes forward.
+    assert hinge_limb(["b_LeftForeArm_010 b_LeftHand_011", "FrontLeftLowerLeg"], 0.3, 1.0) == "arm"
+    assert hinge_limb(["FrontLowLeg.L FrontLowLeg.L_end", "FrontLeftLowerLeg"], 0.3, 1.0) == "arm"
+    assert hinge_limb(["BackLowLeg.L BackLowLeg.L_end", "HindLeftLowerLeg"], 0.3, 1.0) == "leg"
+    # Names that say nothing: the lower half of the skeleton holds legs.
+    assert hinge_limb(["joint_3 joint_4", "Part3"], 0.3, 1.0) == "leg"
+    assert hinge_limb(["joint_3 joint_4", "Part3"], 1.3, 1.0) == "arm"
+
+
+def _toes_forward(rig: Rig) -> np.ndarray:
+    """The rig's forward side as its named toe joints show it (toe minus its parent foot,
+    across the up axis): the reference for the shared rigs, read from the names alone."""
+    sk = rig.skeleton
+    up = np.eye(3)["XYZ".index(rig.up_axis)]
+    pos = sk.bind_world[:, :3, 3]
+    offsets = [pos[j] - pos[sk.parents[j]] for j, n in enumerate(sk.names)
+               if ("toe" in n.lower() or "ball" in n.lower()) and "end" not in n.lower()
+               and sk.parents[j] >= 0]
+    assert offsets, "no toe joints"
+    mean = np.mean(offsets, axis=0)
+    mean -= (mean @ up) * up
+    return mean / np.linalg.norm(mean)
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("name", ["mixamo_ybot.fbx", "mixamo_Michelle.glb", "AnimLabSimpleMale.fbx",
+                                  "mannequiny.glb", "quaternius_AnimatedHuman.fbx"])
+def test_shared_humanoids_flex_knees_back_and_elbows_forward(name: str) -> None:
+    """The knees of every shared humanoid flex toward the back, the elbows toward the front,
+    of the side its toes point to (quaternius_AnimatedHuman faces +X, the others +Z)."""
+    from worker.profiles import choose_profile
+
+    rig = load_normalized(shared_rig(name))
+    parts, _ = resolve(choose_profile(rig.skeleton)[0], rig.skeleton)
+    fits, _ = fit_rig(rig, parts)
+    plan = plan_ragdoll(rig.skeleton, fits, rig.meters_per_unit, rig.up_axis, rig=rig)
+    toes = _toes_forward(rig)
+    assert plan.forward is not None and float(plan.forward @ toes) > 0.9
+    limbs = []
+    for joint in plan.joints:
+        if joint.kind != "revolute":
+            continue
+        start, end = capsule_segment(fits[joint.child])
+        far = max((start, end), key=lambda c: float(np.linalg.norm(c - joint.anchor)))
+        lever = far - joint.anchor
+        moved = _about(joint.frame[:, 0], 30.0) @ lever - lever
+        along = float(moved @ toes) / float(np.linalg.norm(moved))
+        assert (along < -0.5) if joint.limb == "leg" else (along > 0.5), (fits[joint.child].part,
+                                                                          along)
+        # 5 deg past straight to 140 deg of flexion, counted from the bind pose.
+        assert -40.0 <= joint.lower <= 0.0 and joint.upper - joint.lower == pytest.approx(145.0)
+        limbs.append(joint.limb)
+    assert sorted(limbs) == ["arm", "arm", "leg", "leg"]
+
+
+@pytest.mark.shared
+def test_stegosaurus_faces_its_head_and_its_legs_flex_like_an_animal_s() -> None:
+    """Its feet are root bones hanging from the lower legs: they still show the forward side
+    (+Z, where its head is); the front legs (forelimbs) flex forward, the hind legs back."""
+    rig = load_normalized(shared_rig("quaternius_Stegosaurus.fbx"))
+    fits, _ = fit_rig(rig, auto_parts_for_rig(rig).parts)
+    plan = plan_ragdoll(rig.skeleton, fits, rig.meters_per_unit, rig.up_axis, rig=rig)
+    head = rig.skeleton.bind_world[rig.skeleton.index("Head"), :3, 3]
+    hips = rig.skeleton.bind_world[rig.skeleton.index("Hips"), :3, 3]
+    assert plan.forward_source == "feet"
+    assert plan.forward == pytest.approx([0, 0, 1]) and (head - hips)[2] > 0
+    for joint in plan.joints:
+        if joint.kind != "revolute":
+            continue
+        part = fits[joint.child].part
+        start, end = capsule_segment(fits[joint.child])
+        far = max((start, end), key=lambda c: float(np.linalg.norm(c - joint.anchor)))
+        moved = _about(joint.frame[:, 0], 30.0) @ (far - joint.anchor) - (far - joint.anchor)
+        front = rig.skeleton.names[fits[joint.child].head].startswith("Front")
+        assert joint.limb == ("arm" if front else "leg"), part
+        assert (moved[2] > 0) == front, part
+
+
 PHYSICS_PYTHON = ROOT / ".venv-physics" / "bin" / "python"
 
 

@@ -296,6 +296,9 @@ class _Hinge:
     """(j,) the joints beyond the hinge: ``distal`` and its descendants, and those of the
     bodies hanging from the child (feet that are root bones of their own); default the
     first."""
+    tip: NDArray[np.float64] | None = None
+    """(3,) where the beyond starts: the ``distal`` joint, or the child capsule's far cap
+    centre for an end part; default the ``distal`` joint."""
 
 
 def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[np.float64],
@@ -320,7 +323,7 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     axis = _unit(axis)
     parents = np.asarray(skeleton.parents)
     pos = skeleton.bind_world[:, :3, 3]
-    legs = [h for h in hinges if h.limb == "leg" and h.distal >= 0]
+    legs = [h for h in hinges if h.limb == "leg" and (h.distal >= 0 or h.below is not None)]
 
     def vote(offsets: list[NDArray[np.float64]]) -> float | None:
         if not offsets:
@@ -333,21 +336,25 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     def beyond(h: _Hinge) -> NDArray[np.bool_]:
         return (h.below if h.below is not None else _subtree(parents, h.distal)).copy()
 
+    def tip(h: _Hinge) -> NDArray[np.float64]:
+        return h.tip if h.tip is not None else pos[h.distal]
+
     if dominant is not None and points is not None and legs:
         feet = []
         for h in legs:
             below = beyond(h)[dominant]
             if below.any():
-                feet.append(points[below].mean(axis=0) - pos[h.distal])
+                feet.append(points[below].mean(axis=0) - tip(h))
         found = vote(feet)
         if found is not None:
             return axis * math.copysign(1.0, found), "feet"
     toes = []
     for h in legs:
         below = beyond(h)
-        below[h.distal] = False
+        if h.distal >= 0:
+            below[h.distal] = False
         if below.any():
-            toes.append(pos[below].mean(axis=0) - pos[h.distal])
+            toes.append(pos[below].mean(axis=0) - tip(h))
     found = vote(toes)
     if found is not None:
         return axis * math.copysign(1.0, found), "toe joints"
@@ -466,11 +473,16 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
                                  distal, _pointing(fits[p], anchor, toward=True),
                                  _pointing(fits[i], anchor, toward=False)))
     for h in hinges:
-        if h.distal >= 0:
-            h.below = _subtree(parents, h.distal)
-            for k in range(count):
-                if parent_of[k] == h.child:
-                    h.below |= _subtree(parents, fits[k].head) | _subtree(parents, fits[k].tail)
+        # An end part (its tip estimated from its vertices) has no far joint: what hangs from
+        # its body, from its far cap on, is beyond it.
+        h.below = _subtree(parents, h.distal) if h.distal >= 0 else np.zeros(len(parents), bool)
+        if h.distal < 0:
+            h.tip = max(segments[h.child], key=lambda c: float(np.linalg.norm(c - h.anchor)))
+        for k in range(count):
+            if parent_of[k] == h.child:
+                h.below |= _subtree(parents, fits[k].head) | _subtree(parents, fits[k].tail)
+        if not h.below.any():
+            h.below = None
     dominant = points = None
     if rig is not None and rig.meshes:
         points = np.concatenate([m.bind_points() for m in rig.meshes])
