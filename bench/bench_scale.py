@@ -210,7 +210,11 @@ def run_fit(glb: Path, out: Path, code_root: Path = ROOT
 def measure(sweep: str, x: int, code_root: Path = ROOT) -> Point:
     with tempfile.TemporaryDirectory(prefix="capfit-scale-") as tmp:
         folder = Path(tmp)
-        point = write_rig(folder, sweep, x)
+        # The rig is built in a child of its own: a process's peak RSS as wait4 reports it
+        # starts from its parent's at the fork, so this process must stay small.
+        made = subprocess.run([sys.executable, __file__, "--write-rig", sweep, str(x), str(folder)],
+                              check=True, capture_output=True, text=True)
+        point = Point(**json.loads(made.stdout.strip().splitlines()[-1]))
         wall, cpu, peak, report = run_fit(folder / "rig.glb", folder / "out", code_root)
     point.wall_s, point.cpu_s, point.peak_mb = wall, cpu, peak
     point.timings = {k: float(v) for k, v in report.get("timings", {}).items()}
@@ -455,7 +459,13 @@ def main() -> int:
     parser.add_argument("--stage-cpu", type=int, nargs="*", default=None,
                         help="vertex points (default 600000) whose QA and preview CPU time is "
                              "also measured in-process")
+    parser.add_argument("--write-rig", nargs=3, metavar=("SWEEP", "X", "FOLDER"),
+                        help=argparse.SUPPRESS)  # the child measure() builds each rig in
     args = parser.parse_args()
+    if args.write_rig:
+        sweep, x, folder = args.write_rig
+        print(json.dumps(vars(write_rig(Path(folder), sweep, int(x)))))
+        return 0
     from _report import machine, table, update_section
 
     sweeps = args.sweep or ([] if args.sampling else ["vertices", "joints", "seconds"])
