@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -188,8 +188,10 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
         where: str, store: tuple[Settings, JobStore], tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The soft limit strikes wherever the job is. QA and previews turn their own failures
-    into issues and the progress write shrugs off Redis errors: none of them may turn the
-    limit into a finished job (seen under load: a 1.5 s job succeeding after 3.7 s)."""
+    into issues and the progress writer shrugs off Redis errors: none of them may turn the
+    limit into a finished job (seen under load: a 1.5 s job succeeding after 3.7 s). The
+    progress goes to Redis from a thread of its own; the limit, a signal, strikes the job's
+    thread, so it is tried where that thread hands a stage over."""
     import worker.preview
     from worker import pipeline
 
@@ -203,18 +205,15 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
     elif where == "previews":
         monkeypatch.setattr(worker.preview, "write_previews", strike)
     else:
-        update = s.update
+        handover = jobs.ProgressWriter.set
 
-        def update_unless_writing(job_id: str,
-                                  change: Callable[[JobStatus], JobStatus | None]
-                                  ) -> JobStatus | None:
-            probe = s.get(job_id)
-            if probe is not None and (changed := change(probe)) is not None \
-                    and changed.progress.stage == "write":
+        def set_unless_writing(writer: jobs.ProgressWriter, stage: str, fraction: float
+                               ) -> None:
+            if stage == "write":
                 strike()
-            return update(job_id, change)
+            handover(writer, stage, fraction)
 
-        monkeypatch.setattr(s, "update", update_unless_writing)
+        monkeypatch.setattr(jobs.ProgressWriter, "set", set_unless_writing)
     enqueued: list[JobStatus] = []
     job = jobs.submit(JobRequest(input=str(synthetic(tmp_path, f"soft_{where}"))), settings, s,
                       enqueued.append, confine=False).status
