@@ -19,15 +19,18 @@ the rig's up axis, its largest extent for a flat rig lying in the ground plane):
 - **outside**: per capsule, the share of its volume outside the mesh solid (QA's voxel
   estimate, ``PartQA.outside_mesh``); the count and share of measured capsules with at most
   35 % outside [>= 90 % of them]. QA leaves a capsule unmeasured when it covers fewer than 27
-  voxels of its grid; such capsules are measured here on a finer grid of the same kind
-  (:func:`worker.core.qa.voxelize`, pitch a sixth of the smallest such radius).
+  voxels of its grid; such capsules (and their mirrored twins, so that a pair is measured
+  alike) are measured here on a finer grid of the same kind (:func:`worker.core.qa.voxelize`,
+  pitch a sixth of the smallest such radius). Surface voxels count as solid (QA's rule), so
+  a capsule on a part only a few voxels thick reads as more inside than it is.
 - **volume**: union of the capsules / mesh volume (``VolumeQA.ratio``) [0.8 - 1.6].
 - **symmetry**: per mirrored pair of parts (QA's ``Symmetry``: ``Left``/``Right`` names), the
   radius asymmetry ``max / min - 1``; the worst pair [<= 2 % where the mesh is
   mirror-symmetric]. Next to it the mesh's own asymmetry: the bind-pose vertices mirrored
   across the sagittal plane, their distance to the nearest point of the mesh surface (its
   triangles sampled every 1 % of the height, and its vertices), p95 over the vertices, in % of the height;
-  per pair the same over the two parts' member vertices. The plane is the one fitted to the
+  per pair the same over the two parts' member vertices, and how much their member counts
+  differ (``max / min - 1``). The plane is the one fitted to the
   skeleton's left/right joint pairs (names that differ only in the side word or token, a
   trailing number ignored: Fox's ``b_LeftUpperArm_09`` / ``b_RightUpperArm_06``), or a
   plane normal to a horizontal rig axis where the mesh is more symmetric about that
@@ -480,7 +483,11 @@ class PairRow:
     left: str
     right: str
     radius_asymmetry: float
+    """max / min - 1 of the two radii."""
     mesh_asymmetry: float
+    """The two parts' member vertices mirrored (:meth:`MirrorDistances.p95`)."""
+    member_asymmetry: float = 0.0
+    """max / min - 1 of the two parts' member vertex counts (inf when one has none)."""
 
 
 @dataclass
@@ -575,8 +582,14 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
         if qa_result.volume is not None:
             row.volume_ratio = float(qa_result.volume.ratio)
             row.mesh_volume_method = qa_result.volume.mesh.method
-    missing = [i for i, f in enumerate(fits) if row.outside.get(f.part) is None]
-    for i, share in refined_outside(rig, fits, missing).items():
+    from worker.core.qa import mirror_name
+
+    missing = {i for i, f in enumerate(fits) if row.outside.get(f.part) is None}
+    # A mirrored pair is measured on one grid: a capsule QA just measured is re-measured on
+    # the finer grid when its twin was not.
+    index = {f.part: i for i, f in enumerate(fits)}
+    twins = {index[t] for i in missing if (t := mirror_name(fits[i].part)) in index}
+    for i, share in refined_outside(rig, fits, sorted(missing | twins)).items():
         row.outside[fits[i].part] = share
         row.outside_refined.append(fits[i].part)
     plane = sagittal_plane(rig)
@@ -594,7 +607,10 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
                 if kept is not None and len(kept):
                     members.append(kept)
             local = mirrored.p95(np.concatenate(members)) if members else math.nan
-            row.pairs.append(PairRow(sym.left, sym.right, asym, local))
+            counts = [by_part[p].vertex_count if p in by_part else 0
+                      for p in (sym.left, sym.right)]
+            count_asym = (max(counts) / min(counts) - 1 if min(counts) > 0 else math.inf)
+            row.pairs.append(PairRow(sym.left, sym.right, asym, local, count_asym))
     size = None
     if qa_result is not None and qa_result.plausibility is not None:
         size = qa_result.plausibility.size
@@ -738,12 +754,13 @@ def details(rows: list[RigQuality]) -> str:
         caps = ", ".join(f"{p} {_pct(s)}" + ("*" if p in r.outside_refined else "")
                          for p, s in sorted(r.outside.items(), key=lambda kv: -(kv[1] or 0)))
         pairs = ", ".join(f"{p.left}/{p.right} {_pct(p.radius_asymmetry, 1)} "
-                          f"(mesh {_pct(p.mesh_asymmetry, 2, ASYMMETRY_CAP)})" for p in r.pairs) or "-"
+                          f"(mesh {_pct(p.mesh_asymmetry, 2, ASYMMETRY_CAP)}, members "
+                          f"{_pct(p.member_asymmetry, 1)})" for p in r.pairs) or "-"
         ends = ", ".join(f"{e.part} {_pct(e.uncovered, 1)} / {_pct(e.overreach, 1)}"
                          for e in r.ends) or "-"
         out.append(f"- **{r.rig}** (height {r.height_m:.2f} m, mesh volume "
                    f"{r.mesh_volume_method or '-'}): outside mesh: {caps}. "
-                   f"Pairs (radius asym., mesh asym.): {pairs}. "
+                   f"Pairs (radius asym.; the mesh's, the member counts'): {pairs}. "
                    f"End parts (uncovered / overreach): {ends}.")
     return "\n".join(out)
 

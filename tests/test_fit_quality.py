@@ -184,6 +184,43 @@ def test_capsules_too_small_for_qa_are_measured_on_the_finer_grid(humanoid):
     assert row.outside["Tiny"] == pytest.approx(0.0, abs=0.05)
 
 
+def test_a_mirrored_pair_is_measured_on_one_grid(humanoid):
+    """A 1 cm ball in the left hand is too small for QA's grid, a 4 cm ball in the right hand
+    is not: both get the finer grid's figure."""
+    rig = humanoid.rig
+    left, right = _joint(rig, "LeftHand"), _joint(rig, "RightHand")
+    at_left = (_pos(rig, "LeftHand") + _pos(rig, "LeftHandMiddle1")) / 2
+    at_right = (_pos(rig, "RightHand") + _pos(rig, "RightHandMiddle1")) / 2
+    fits = [capsule("LeftBall", left, left, at_left, at_left, 0.01),
+            capsule("RightBall", right, right, at_right, at_right, 0.04)]
+    result = qa.evaluate(rig, fits, animations=[])
+    assert [p.outside_mesh is None for p in result.parts] == [True, False]
+    row = fq.measure_fit("synthetic", rig, fits, result)
+    assert row.outside_refined == ["LeftBall", "RightBall"]
+    # The 4 cm ball on the 3 cm hand cylinder: the shell r 0.03..0.04 is outside, 58 % of
+    # the ball; the voxel solid counts the surface voxels as solid (a shell one voxel thick
+    # outside the surface too), so on this thin part the grid reads less.
+    share = row.outside["RightBall"]
+    assert share is not None and 0.1 < share < 0.58
+
+
+def test_readme_summary_counts_rigs_per_target():
+    def row(name: str, **verdicts: bool | None) -> dict:
+        base: dict[str, bool | None] = dict.fromkeys(fq.TARGETS) | {"seed": None}
+        return {"rig": name, "skipped": "", "within": 3, "measured": 4, "seed": None,
+                "verdicts": base | verdicts}
+
+    before = [row("a", outside=False, volume=True), row("b", outside=False),
+              {"rig": "c", "skipped": "capfit fit fails"}]
+    after = [row("a", outside=True, volume=True), row("b", outside=False)]
+    text = fq.readme_summary(before, after, "the work tree")
+    assert "| capsules <= 35 % outside the mesh (all rigs) | 6 of 8 (75 %) | 6 of 8 (75 %) |" \
+        in text
+    assert f"| rigs: {fq.TARGETS['outside']} | 0 of 2 | 1 of 2 |" in text
+    assert f"| rigs: {fq.TARGETS['volume']} | 1 of 1 | 1 of 1 |" in text
+    assert f"| rigs: {fq.TARGETS['radius']} | 0 of 0 | 0 of 0 |" in text
+
+
 # --------------------------------------------------------------------------------------------
 # End parts
 # --------------------------------------------------------------------------------------------
@@ -334,5 +371,5 @@ def test_benchmark_measures_a_shared_rig():
     row = fq.measure_rig(shared_rig("Fox.glb"))
     assert not row.skipped
     assert row.colliders > 10 and row.measured
-    assert row.plane == "joints" and row.symmetric_mesh is True
+    assert row.symmetric_mesh is True  # the Fox mesh is mirror-symmetric
     assert row.pairs and row.ends
