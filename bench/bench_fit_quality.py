@@ -178,15 +178,22 @@ class Plane:
         return np.asarray(p - 2.0 * side[:, None] * self.normal)
 
 
-def sagittal_plane(rig: Rig) -> Plane | None:
+def sagittal_plane(rig: Rig, surface: NDArray[np.float64] | None = None) -> Plane | None:
     """The character's mirror plane (see the module docstring).
 
     Candidates: the plane fitted to the skeleton's left/right joint pairs (when it has
-    any), and the planes normal to each horizontal rig axis through the pairs' midpoints (or
-    all joints' mean). The result is the candidate the mesh is most symmetric about
+    any: normal the mean left - right direction, through the pairs' midpoints), the same
+    normal through the mesh's vertex centroid, and the planes normal to each horizontal rig
+    axis through that centroid. The result is the candidate the mesh is most symmetric about
     (:func:`mesh_asymmetry`), the joint-pair plane on a tie within 5 %: a rig whose side
     names pair the wrong joints (CesiumMan's ``arm_joint_L__2_`` is not the mirror of
     ``arm_joint_R__2_``) still gets its true plane.
+
+    Parameters
+    ----------
+    rig : Rig
+    surface : (s, 3) float, optional
+        :func:`surface_samples` of the rig, when already made.
 
     Returns
     -------
@@ -201,7 +208,6 @@ def sagittal_plane(rig: Rig) -> Plane | None:
     lengths = np.linalg.norm(spans, axis=1)
     keep = lengths > 1e-9 * max(float(np.ptp(pos, axis=0).max(initial=0.0)), 1e-300)
     candidates: list[Plane] = []
-    centre = pos.mean(axis=0)
     if keep.any():
         unit = spans[keep] / lengths[keep, None]
         normal = unit.sum(axis=0)
@@ -209,10 +215,18 @@ def sagittal_plane(rig: Rig) -> Plane | None:
             mids = np.array([(pos[a] + pos[b]) / 2 for a, b in pairs])[keep]
             centre = mids.mean(axis=0)
             candidates.append(Plane(centre, normal / np.linalg.norm(normal), "joints"))
+    # A symmetric mesh's vertex centroid lies on its mirror plane (a skeleton's joints need
+    # not be placed symmetrically about it).
+    centroid = rig.bind_points().astype(np.float64).mean(axis=0)
+    if candidates:
+        candidates.append(Plane(centroid, candidates[0].normal, "joints, mesh centroid"))
     up = {"X": 0, "Y": 1, "Z": 2}[rig.up_axis]
-    candidates += [Plane(centre, np.eye(3)[axis], f"axis {'XYZ'[axis]}")
+    candidates += [Plane(centroid, np.eye(3)[axis], f"axis {'XYZ'[axis]}")
                    for axis in range(3) if axis != up]
-    scored = [(mesh_asymmetry(rig, plane), k, plane) for k, plane in enumerate(candidates)]
+    if surface is None:
+        surface = surface_samples(rig, SURFACE_SPACING * max(height_of(rig), 1e-300))
+    scored = [(mesh_asymmetry(rig, plane, surface=surface), k, plane)
+              for k, plane in enumerate(candidates)]
     scored = [(a if math.isfinite(a) else math.inf, k, p) for a, k, p in scored]
     best = min(scored, key=lambda t: (t[0], t[1]))
     first = scored[0]
@@ -320,12 +334,13 @@ class MirrorDistances:
     """Per bind-pose vertex: distance of its mirror image (across ``plane``) to the mesh
     surface, computed on demand and kept."""
 
-    def __init__(self, rig: Rig, plane: Plane, spacing: float | None = None) -> None:
+    def __init__(self, rig: Rig, plane: Plane, surface: NDArray[np.float64] | None = None
+                 ) -> None:
         self.points = rig.bind_points().astype(np.float64)
         self.height = height_of(rig)
         self.plane = plane
-        self.surface = surface_samples(rig, (spacing if spacing is not None
-                                             else SURFACE_SPACING) * max(self.height, 1e-300))
+        self.surface = surface if surface is not None else \
+            surface_samples(rig, SURFACE_SPACING * max(self.height, 1e-300))
         self.known = np.full(len(self.points), np.nan)
 
     def of(self, vertices: NDArray[np.integer]) -> NDArray[np.float64]:
@@ -358,12 +373,13 @@ class MirrorDistances:
         return float(np.percentile(self.of(chosen), 95, method="higher")) / self.height
 
 
-def mesh_asymmetry(rig: Rig, plane: Plane, vertices: NDArray[np.integer] | None = None
-                   ) -> float:
+def mesh_asymmetry(rig: Rig, plane: Plane, vertices: NDArray[np.integer] | None = None,
+                   surface: NDArray[np.float64] | None = None) -> float:
     """p95 distance of mirrored bind-pose vertices to the mesh surface, share of the height
     (:class:`MirrorDistances`; ``vertices``: indices into the concatenated bind points,
-    default all). 0 for a mirror-symmetric mesh, ``nan`` without vertices."""
-    return MirrorDistances(rig, plane).p95(vertices)
+    default all; ``surface``: :func:`surface_samples`, when already made). 0 for a
+    mirror-symmetric mesh, ``nan`` without vertices."""
+    return MirrorDistances(rig, plane, surface).p95(vertices)
 
 
 def end_part_indices(rig: Rig, fits: list[CapsuleFit]) -> list[int]:
@@ -564,11 +580,22 @@ class RigQuality:
         }
 
     def as_json(self) -> dict[str, Any]:
+        """The row as strict JSON values (``nan`` -> null, infinities -> "inf" / "-inf")."""
         row = asdict(self)
         row.update(within=self.within, measured=len(self.measured),
                    within_share=self.within_share, symmetric_mesh=self.symmetric_mesh,
                    verdicts=self.verdicts())
-        return row
+        return _finite(row)
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult | None,
@@ -592,11 +619,12 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
     for i, share in refined_outside(rig, fits, sorted(missing | twins)).items():
         row.outside[fits[i].part] = share
         row.outside_refined.append(fits[i].part)
-    plane = sagittal_plane(rig)
+    surface = surface_samples(rig, SURFACE_SPACING * height) if height > 0 else None
+    plane = sagittal_plane(rig, surface)
     by_part = {f.part: f for f in fits}
     if plane is not None and height > 0:
         row.plane = plane.source
-        mirrored = MirrorDistances(rig, plane)
+        mirrored = MirrorDistances(rig, plane, surface)
         row.mesh_asymmetry = mirrored.p95()
         for sym in (qa_result.symmetry if qa_result is not None else []):
             ratio = sym.radius_ratio
@@ -951,14 +979,15 @@ def main(argv: list[str] | None = None) -> int:
         r.seed = seed if r.rig == "mixamo_ybot.fbx" else None
     if args.json:
         for r in rows:
-            print(json.dumps(r.as_json()))
+            print(json.dumps(r.as_json(), allow_nan=False))
         return 0
     text = report(rows, seed, tree)
     print(text)
     if args.markdown:
         args.markdown.write_text(text)
     if args.save_json:
-        args.save_json.write_text(json.dumps([r.as_json() for r in rows], indent=1) + "\n")
+        args.save_json.write_text(json.dumps([r.as_json() for r in rows], indent=1,
+                                             allow_nan=False) + "\n")
     if args.readme:
         update_readme(readme_summary(json.loads(BASELINE_JSON.read_text()),
                                      [r.as_json() for r in rows], tree))
