@@ -526,7 +526,8 @@ def _tuple(p: NDArray[np.float64]) -> tuple[float, float, float]:
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int]) -> EndReason | None:
+def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int],
+               children: list[list[int]] | None = None) -> EndReason | None:
     """Why ``spec`` is an end part, or None (see the module docstring).
 
     Parameters
@@ -535,12 +536,14 @@ def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int]) -> EndReaso
     skeleton : Skeleton
     headed : set of int
         Joints that head a part of the profile.
+    children : list of list of int, optional
+        ``skeleton.children()``, when the caller has it.
     """
     if spec.tail_point is not None:
         return "virtual tip"
     if spec.head == spec.tail:
         return "sphere"
-    children = skeleton.children()
+    children = skeleton.children() if children is None else children
     if not children[spec.tail]:
         return "leaf tail"
     stack = [spec.tail]
@@ -558,7 +561,8 @@ def _left_alone(spec: PartSpec) -> bool:
             or spec.head_point is not None or spec.membership not in ("segment", "dominant"))
 
 
-def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int]) -> list[int]:
+def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int],
+                  children: list[list[int]] | None = None) -> list[int]:
     """Joints below ``spec``'s own joints that no part covers (a hand's fingers, a foot's toes,
     the bones past an end part's tail when the profile has no part for them).
 
@@ -569,13 +573,15 @@ def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int]) -> list[i
     owned : set of int
         Every part's head, the joints between its head and tail, its extra joints, and its
         tail where that heads a part.
+    children : list of list of int, optional
+        ``skeleton.children()``, when the caller has it.
 
     Returns
     -------
     joints : list of int
         Reached from the part's own joints through joints nobody owns.
     """
-    children = skeleton.children()
+    children = skeleton.children() if children is None else children
     mine = {spec.head, *spec.extra_joints,
             *dominant_chain(np.asarray(skeleton.parents), spec.head, spec.tail)}
     stack = [c for j in mine for c in children[j] if c not in owned]
@@ -653,6 +659,7 @@ def shape_fits(
             by_joint.extend(order[bounds[j]:bounds[j + 1]] for j in range(count))
         return by_joint[joint]
     headed = {f.spec.head for f in fits}
+    children = skeleton.children()
     owned: set[int] = set()
     for f in fits:
         s = f.spec
@@ -709,12 +716,12 @@ def shape_fits(
         if not opts.end_parts:
             out.append(fit)
             continue
-        reason = end_reason(spec, skeleton, headed)
+        reason = end_reason(spec, skeleton, headed, children)
         if reason is None:
             out.append(fit)
             continue
         # An end part also covers the vertices of the bones below it that no part has.
-        extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned)]
+        extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned, children)]
         extended = np.unique(np.concatenate([members, *extra])) if extra else members
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale))
