@@ -576,7 +576,8 @@ class RigQuality:
             self.radius_fraction <= RADIUS_FRACTION_MAX,
             "end uncovered": None if unc is None else unc.uncovered <= END_MAX,
             "end overreach": None if over is None else over.overreach <= END_MAX,
-            "seed": None if not self.seed else bool(self.seed.get("ok")),
+            "seed": None if not self.seed or self.seed.get("ok") is None
+            else bool(self.seed["ok"]),
         }
 
     def as_json(self) -> dict[str, Any]:
@@ -672,8 +673,8 @@ def seed_compatibility() -> dict[str, Any] | None:
     try:
         text = str(check())
     except (TypeError, AttributeError) as err:  # a worker without the seed membership option
-        return {"ok": False, "radius": None, "length": None,
-                "detail": f"not available: {type(err).__name__}: {err}"}
+        return {"ok": None, "radius": None, "length": None,
+                "detail": f"not available in this worker ({type(err).__name__}: {err})"}
     if not text:
         return None
     found = {k: re.search(rf"worst {k} deviation ([0-9.e+-]+)", text)
@@ -799,8 +800,7 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
     skipped = [r for r in rows if r.skipped]
     seed_line = ("- seed compatibility: not checked (no check in bench/bench_membership.py "
                  "or mixamo_ybot.fbx absent)" if seed is None else
-                 f"- seed compatibility: {'PASS' if seed.get('ok') else '**FAIL**'}: "
-                 f"{seed.get('detail', '')}")
+                 f"- seed compatibility: {_mark(seed.get('ok'))}: {seed.get('detail', '')}")
     return (
         f"## Fit quality\n\n`bench/bench_fit_quality.py` on {machine()}, {tree}: every shared "
         "rig capfit reads, fitted as `capfit fit` does (default profile choice and options), "
@@ -849,15 +849,19 @@ def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tr
     lines = [["capsules <= 35 % outside the mesh (all rigs)", capsules(before), capsules(after)]]
     lines += [[f"rigs: {label}", _passing(before, key), _passing(after, key)]
               for key, label in TARGETS.items()]
-    seed = next((r["seed"] for r in after if r.get("seed")), None)
-    if seed:
+    def seed_cell(rows: list[dict[str, Any]]) -> str:
+        seed = next((r["seed"] for r in rows if r.get("seed")), None)
+        if not seed or seed.get("ok") is None:
+            return "n/a"
+
         def dev(x: float | None) -> str:
             return "-" if x is None else f"{x:.1e}" if x else "0"
 
-        lines.append(["seed compatibility (Y Bot, `--membership seed` against the seed's "
-                      "loop, <= 3 %)", "-",
-                      f"{'PASS' if seed['ok'] else 'FAIL'}: worst radius deviation "
-                      f"{dev(seed.get('radius'))}, length {dev(seed.get('length'))}"])
+        return (f"{'PASS' if seed['ok'] else 'FAIL'}: worst radius deviation "
+                f"{dev(seed.get('radius'))}, length {dev(seed.get('length'))}")
+
+    lines.append(["seed compatibility (Y Bot, `--membership seed` against the seed's loop, "
+                  "<= 3 %)", seed_cell(before), seed_cell(after)])
     return (f"The fit-quality targets on the {sum(1 for r in after if not r['skipped'])} "
             f"shared rigs capfit reads (`python bench/bench_fit_quality.py --readme`; before: "
             f"commit {BEFORE_COMMIT}, [docs/fit_quality_baseline.md]"
