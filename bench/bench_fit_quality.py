@@ -41,12 +41,15 @@ the rig's up axis, its largest extent for a flat rig lying in the ground plane):
 - **end parts**: parts whose head is their tail (a sphere), whose tail is a virtual tip
   (``tail_point``), or after whose tail no other part of the profile starts: the last part
   of a chain (``HeadTop -> HeadTop_End``, ``LeftFoot -> LeftToeBase``; a leaf tail where
-  another part starts, Fox's ``Neck -> b_Head_05`` before the ``Head`` sphere, is not). Along the part's tip
-  direction (head -> tail; for a sphere, from its centre to its member vertices' centroid):
-  how far its member vertices reach beyond the capsule's tip (**uncovered**), and how far
-  the capsule reaches beyond its member vertices (**overreach**), in % of the height
-  [<= 3 % each]; also the lowest capsule point below the mesh's lowest point (feet sinking
-  into the ground), reported without a target.
+  another part starts, Fox's ``Neck -> b_Head_05`` before the ``Head`` sphere, is not,
+  unless the fit gives it a virtual tip).
+  Along the part's tip direction (head -> tail; for a sphere, from its centre to its member
+  vertices' centroid): how far its member vertices reach beyond the capsule's tip
+  (**uncovered**), and how far the capsule reaches beyond its member vertices
+  (**overreach**), in % of the members' own extent along that direction, "the height of its
+  own vertices" [<= 3 % each] (the details give them in % of the character's height too);
+  also the lowest capsule point below the mesh's lowest point (feet sinking into the
+  ground), in % of the height, without a target.
 - **seed compatibility**: ``bench/bench_membership.py``'s check (a seed-format profile on
   mixamo_ybot with ``--membership seed`` against ``bench/seed_port.py``, the literal port of
   the seed's loop) [radius and length within 3 %], when the measured worker has it.
@@ -408,18 +411,27 @@ def end_part_indices(rig: Rig, fits: list[CapsuleFit]) -> list[int]:
 class EndReach:
     part: str
     uncovered: float
-    """Member vertices beyond the capsule's tip, share of the height (0 when covered)."""
+    """Member vertices beyond the capsule's tip, share of the members' own extent along the
+    tip direction (0 when covered)."""
     overreach: float
-    """Capsule beyond its member vertices along the tip direction, share of the height."""
+    """Capsule beyond its member vertices along the tip direction, share of that extent."""
+    uncovered_of_height: float = 0.0
+    """The same lengths as shares of the character's height."""
+    overreach_of_height: float = 0.0
+    extent_of_height: float = 0.0
+    """The members' extent along the tip direction, share of the character's height."""
 
 
 def end_reach(rig: Rig, fit: CapsuleFit, height: float) -> EndReach | None:
-    """How an end part's capsule ends against its own member vertices (``None``: no members).
+    """How an end part's capsule ends against its own member vertices (``None``: no members,
+    or members without extent along the tip direction).
 
     The tip direction ``u`` is head -> tail of the capsule (its end nearer the head joint to
     the other); for a sphere, from its centre to the member vertices' centroid (the parent
     bone's direction when they coincide). Uncovered = ``max(v . u) - (max(c . u) + r)`` over
-    member vertices ``v`` and cap centres ``c``, clipped at 0; overreach the other way.
+    member vertices ``v`` and cap centres ``c``, clipped at 0; overreach the other way; both
+    divided by the members' extent ``max(v . u) - min(v . u)`` (the "height of its own
+    vertices"), and by the character's height.
     """
     from worker.core.qa import capsule_endpoints
 
@@ -441,10 +453,15 @@ def end_reach(rig: Rig, fit: CapsuleFit, height: float) -> EndReach | None:
     if norm <= 0:
         return None
     u = axis / norm
+    along = pts @ u
+    extent = float(along.max() - along.min())
+    if extent <= 1e-9 * height:
+        return None
     capsule_tip = max(float(start @ u), float(end @ u)) + fit.radius
-    vertex_tip = float((pts @ u).max())
-    return EndReach(fit.part, max(vertex_tip - capsule_tip, 0.0) / height,
-                    max(capsule_tip - vertex_tip, 0.0) / height)
+    vertex_tip = float(along.max())
+    uncovered, over = max(vertex_tip - capsule_tip, 0.0), max(capsule_tip - vertex_tip, 0.0)
+    return EndReach(fit.part, uncovered / extent, over / extent, uncovered / height,
+                    over / height, extent / height)
 
 
 def below_ground(rig: Rig, fits: list[CapsuleFit], height: float) -> float:
@@ -785,12 +802,13 @@ def details(rows: list[RigQuality]) -> str:
         pairs = ", ".join(f"{p.left}/{p.right} {_pct(p.radius_asymmetry, 1)} "
                           f"(mesh {_pct(p.mesh_asymmetry, 2, ASYMMETRY_CAP)}, members "
                           f"{_pct(p.member_asymmetry, 1)})" for p in r.pairs) or "-"
-        ends = ", ".join(f"{e.part} {_pct(e.uncovered, 1)} / {_pct(e.overreach, 1)}"
-                         for e in r.ends) or "-"
+        ends = ", ".join(f"{e.part} {_pct(e.uncovered, 1)} / {_pct(e.overreach, 1)} "
+                         f"({_pct(e.uncovered_of_height, 1)} / {_pct(e.overreach_of_height, 1)}"
+                         " of the height)" for e in r.ends) or "-"
         out.append(f"- **{r.rig}** (height {r.height_m:.2f} m, mesh volume "
                    f"{r.mesh_volume_method or '-'}): outside mesh: {caps}. "
                    f"Pairs (radius asym.; the mesh's, the member counts'): {pairs}. "
-                   f"End parts (uncovered / overreach): {ends}.")
+                   f"End parts (uncovered / overreach, of their own extent): {ends}.")
     return "\n".join(out)
 
 
@@ -810,8 +828,9 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
         f"mirror-symmetric (mirrored vertices' p95 distance to the surface <= "
         f"{SYMMETRIC_MESH_P95:.0%} of the height; n/a otherwise); largest radius <= 0.25 of "
         "the body's largest extent; end parts neither leave uncovered nor reach beyond "
-        "their own vertices by more than 3 % of the height. Percentages of a length are of "
-        "the height (up-axis extent).\n\n"
+        "their own vertices by more than 3 % of those vertices' extent along the part "
+        "(\"the height of its own vertices\"). Other percentages of a length are of the "
+        "character's height (up-axis extent).\n\n"
         + summary_table(rows) + "\n\n**Overall**\n\n" + overall(rows) + "\n" + seed_line + "\n"
         + ("".join(f"- skipped {r.rig}: {r.skipped}\n" for r in skipped))
         + "\n<details><summary>Per capsule</summary>\n\n" + details(rows)
@@ -826,8 +845,8 @@ TARGETS = {
     "volume": "capsule union / mesh volume 0.8-1.6",
     "symmetry": "worst L/R radius asymmetry <= 2 % (mirror-symmetric meshes)",
     "radius": "largest radius <= 0.25 of the body's extent",
-    "end uncovered": "end parts leave <= 3 % of the height uncovered",
-    "end overreach": "end parts reach <= 3 % past their vertices",
+    "end uncovered": "end parts leave <= 3 % of their vertices' extent uncovered",
+    "end overreach": "end parts reach <= 3 % of it past their vertices",
 }
 
 

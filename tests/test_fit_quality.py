@@ -245,35 +245,40 @@ def test_end_parts_are_chain_ends_spheres_and_virtual_tips(humanoid):
 
 
 def test_end_reach_of_the_head(humanoid):
-    """Head cylinder r = 0.10 from y = 1.60 to 1.82, its top ring at 1.60 + 0.22 * 5.5 / 6.
-    A capsule Head -> HeadTop_End with r = 0.10 reaches 1.92: 0.118 past the vertices; one
-    ending 0.05 below the top ring leaves 0.05 uncovered."""
+    """Head cylinder r = 0.10 from y = 1.60 to 1.82, its rings from 1.60 + 0.22 * 0.5 / 6 to
+    1.60 + 0.22 * 5.5 / 6 (0.1833 of extent). A capsule Head -> HeadTop_End with r = 0.10
+    reaches 1.92: 0.118 past the vertices; one ending 0.05 below the top ring leaves 0.05
+    uncovered."""
     rig = humanoid.rig
     height = fq.height_of(rig)
     head, top = _joint(rig, "Head"), _joint(rig, "HeadTop_End")
     members = _members(rig, "Head")
-    crown = 1.60 + 0.22 * 5.5 / 6
+    crown, extent = 1.60 + 0.22 * 5.5 / 6, 0.22 * 5 / 6
     long = capsule("HeadTop", head, top, _pos(rig, "Head"), _pos(rig, "HeadTop_End"), 0.10,
                    members)
     reach = fq.end_reach(rig, long, height)
     assert reach is not None
-    assert reach.uncovered == 0.0
-    assert reach.overreach * height == pytest.approx(1.92 - crown, abs=1e-6)
+    assert reach.uncovered == 0.0 == reach.uncovered_of_height
+    assert reach.overreach * extent == pytest.approx(1.92 - crown, abs=1e-6)
+    assert reach.overreach_of_height * height == pytest.approx(1.92 - crown, abs=1e-6)
+    assert reach.extent_of_height * height == pytest.approx(extent, abs=1e-6)
     short = capsule("HeadTop", head, top, _pos(rig, "Head"), [0, crown - 0.15, 0], 0.10, members)
     reach = fq.end_reach(rig, short, height)
     assert reach is not None
-    assert reach.uncovered * height == pytest.approx(0.05, abs=1e-6)
+    assert reach.uncovered * extent == pytest.approx(0.05, abs=1e-6)
+    assert reach.uncovered_of_height * height == pytest.approx(0.05, abs=1e-6)
     assert reach.overreach == 0.0
     # Reversed end order in the capsule's frame: the end nearer the head joint is its start.
     flipped = capsule("HeadTop", head, top, [0, crown - 0.15, 0], _pos(rig, "Head"), 0.10,
                       members)
     reach = fq.end_reach(rig, flipped, height)
-    assert reach is not None and reach.uncovered * height == pytest.approx(0.05, abs=1e-6)
+    assert reach is not None and reach.uncovered * extent == pytest.approx(0.05, abs=1e-6)
 
 
 def test_end_reach_of_a_sphere_points_at_its_vertices(humanoid):
     """A sphere at the hand joint (x = 0.72), r = 0.03: the hand's vertices run to x =
-    0.72 + 0.10 * 5.5 / 6 along +X (their centroid's side): 0.0617 uncovered."""
+    0.72 + 0.10 * 5.5 / 6 along +X (their centroid's side): 0.0617 uncovered of their
+    0.0833 extent."""
     rig = humanoid.rig
     hand = _joint(rig, "LeftHand")
     members = _members(rig, "LeftHand")
@@ -282,7 +287,7 @@ def test_end_reach_of_a_sphere_points_at_its_vertices(humanoid):
     height = fq.height_of(rig)
     reach = fq.end_reach(rig, ball, height)
     assert reach is not None
-    assert reach.uncovered * height == pytest.approx(0.10 * 5.5 / 6 - 0.03, abs=1e-6)
+    assert reach.uncovered == pytest.approx((0.10 * 5.5 / 6 - 0.03) / (0.10 * 5 / 6), abs=1e-6)
 
 
 def test_below_ground(humanoid):
