@@ -647,6 +647,30 @@ def test_engine_drop(ragdoll) -> None:
     assert found["passed"], found
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not PHYSICS_PYTHON.exists(),
+                    reason="no physics venv: run `python bench/ragdoll_engine_check.py --setup`")
+def test_engine_hinges_flex_one_way(ragdoll) -> None:
+    """In the engine, each knee and elbow pinned by its parent swings 90 deg into flexion
+    under gravity and stops at 5 deg of hyperextension the other way."""
+    result, _stage = ragdoll
+    if result.report.profile.name == "auto-bones":
+        pytest.skip("one engine run is enough for the suite")
+    done = subprocess.run([str(PHYSICS_PYTHON), str(ROOT / "bench" / "ragdoll_engine_check.py"),
+                           "--simulate", str(result.output_dir / "synth.usda"), "--height", "1.8",
+                           "--hinges"], capture_output=True, text=True, timeout=900,
+                          cwd=result.output_dir)
+    assert done.returncode == 0, done.stderr[-2000:]
+    found = json.loads([line for line in done.stdout.splitlines() if line.startswith("{")][-1])
+    rows = {row["joint"]: row for row in found["hinges"]}
+    assert sorted(rows) == ["LeftElbow", "LeftKnee", "RightElbow", "RightKnee"]
+    for name, row in rows.items():
+        assert row["flex_deg"] == pytest.approx(90.0, abs=2.0), name
+        assert row["extend_deg"] == pytest.approx(row["lower"], abs=2.0) and row["lower"] >= -10
+        assert (row["flexes_toward_forward"] < 0) == ("Knee" in name)
+    assert found["passed"]
+
+
 def test_engine_check_script_compiles() -> None:
     subprocess.run([sys.executable, "-m", "py_compile",
                     str(ROOT / "bench" / "ragdoll_engine_check.py")], check=True)

@@ -51,9 +51,10 @@ Bodies, joints, filtering
   quadruped's front leg is an arm; else by lying in the lower or upper half of the
   skeleton). The forward side (``capfit:forward`` on the scope, rig space) is
   perpendicular to the up axis and to the left-right axis (found from the skeleton's mirror
-  symmetry); its sign is where the feet point (the vertices whose strongest bone is below a
-  knee hinge lie forward of the ankle; without a mesh, the joints below it), else where the
-  bent knees point (or, opposite, the bent elbows). A straight hinge with no forward side
+  symmetry); its sign is where the feet point (the vertices whose strongest bone is beyond a
+  knee hinge -- below its ankle, or in a foot body hanging from the shin -- lie forward of
+  the ankle; without a mesh, the joints beyond it), else where the bent knees point (or,
+  opposite, the bent elbows). A straight hinge with no forward side
   found keeps +-140 deg about the left-right axis (``unknown``,
   ``USD_RAGDOLL_HINGE_GUESSED``). The hinge axis of a flexion direction ``d`` is
   ``child axis x d``, so a positive rotation about it moves the child toward ``d``.
@@ -484,11 +485,13 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
         if not h.below.any():
             h.below = None
     dominant = points = None
-    if rig is not None and rig.meshes:
-        points = np.concatenate([m.bind_points() for m in rig.meshes])
+    skinned = [m for m in rig.meshes if m.vertex_count and m.joint_indices.shape[1]] \
+        if rig is not None else []
+    if skinned:
+        points = np.concatenate([m.bind_points() for m in skinned])
         dominant = np.concatenate([
             m.joint_indices[np.arange(m.vertex_count), np.argmax(m.fitting_weights(), axis=1)]
-            for m in rig.meshes]).astype(np.int64)
+            for m in skinned]).astype(np.int64)
     plan.forward, plan.forward_source = forward_side(skeleton, hinges, lateral, up_vec,
                                                      dominant, points) if hinges else (None, "")
     by_child = {h.child: h for h in hinges}
