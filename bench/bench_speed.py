@@ -59,15 +59,20 @@ WALL_TARGET, CPU_TARGET, PEAK_TARGET_MIB = 0.5, 0.5, 250.0
 
 TECHNIQUES = """
 How each part of a fit was made cheaper (nothing is dropped: previews, QA and USD validation
-still run by default and the stage, report and pictures are byte-for-byte those of the
-sequential pipeline apart from timings):
+still run by default, and the stage, report and pictures are byte for byte what they were
+before these changes, apart from timings; checked on mixamo_ybot, quaternius, Michelle,
+CesiumMan.usdz, Fox and the synthetic FBX):
 
-- **Previews and QA: concurrent.** `fit_asset` runs QA and then the previews on a second
-  thread while the main thread writes the USD layers and validates them (numpy and Pillow
-  release the GIL in their array loops); issues, progress stages and timings keep the order
-  of the steps, and a failure in either is the same coded issue as before. (Making QA and
-  the previews themselves cheaper as meshes grow is the scaling section's work.)
-- **Validation: unchanged, concurrent** with QA and the previews (above).
+- **Previews, QA and validation: run where they were, measured concurrent.** QA and then the
+  previews on a second thread while the main thread wrote and validated the USD layers
+  (numpy and Pillow release the GIL in their larger array loops) kept every output the
+  same but did not pay here: in one process on mixamo_Michelle.glb, 7 alternations, wall
+  2.64 s threaded vs 2.70 s one after the other, CPU 1.43 s vs 1.30 s (the steps are many
+  small numpy calls and pxr calls that hold the GIL; the hand-offs cost CPU), and 15 MiB
+  more peak. A 2-core machine with other work gains nothing from a second runnable thread
+  that waits for the GIL, and the target is CPU as much as wall, so they stay sequential;
+  their own cost as meshes grow is the scaling section's work (vertex sampling, a
+  clustered mesh for the pictures).
 - **Half-precision clips: computed once.** `stored_animations` remembers its result for as
   long as the rig's skeleton, meshes and clips live (the rig writer, the baked collider
   transforms, QA and previews asked for it three times), and fits every clip that needs it
@@ -485,7 +490,7 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
             "\n\n" + table(headers, rows) + "\n\n"
             "capfit's stages in the same runs (report `timings`, medians, seconds; "
             "`import_s` is the rig load, interpreter start and module imports come before "
-            "it; QA and previews run beside write and validate):\n\n"
+            "it):\n\n"
             + table(["rig", *stage_keys], stage_rows) + "\n" + breakdown_text + TECHNIQUES)
 
 

@@ -1,6 +1,7 @@
 """The speed paths of one fit keep its results: half-precision clips computed once (and, for
-several clips, in one pass), QA and previews on their own thread while the USD layers are
-written, and the same coded outcomes when QA, the previews or the job itself fail."""
+several clips, in one pass), the writer's modules imported while the loader child reads the
+file, and the coded outcomes when QA, the previews or the job itself fail; no thread or
+temporary folder outlives a failed job."""
 
 from __future__ import annotations
 

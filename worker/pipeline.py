@@ -11,7 +11,6 @@ import hashlib
 import os
 import shutil
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -192,42 +191,49 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     timings["fit_s"] = time.perf_counter() - mark
 
     progress("qa", 0.5)
+    mark = time.perf_counter()
     from worker.core.precision import stored_animations
 
     stored = stored_animations(rig)  # the clips as written: QA and previews see what USD has
+    qa_result: QAResult | None = None
+    try:
+        qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
+        issues += qa_result.issues
+    except Exception as err:  # QA reports on the fit; a bug in it must not cost the colliders
+        if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
+            raise
+        issues.append(issue("QA_FAILED", detail=f"{type(err).__name__}: {err}"))
+    timings["qa_s"] = time.perf_counter() - mark
+
+    progress("write", 0.6)
+    mark = time.perf_counter()
     destination = Path(request.output_dir)
     tmp = _private_folder_beside(destination)
-    # QA and then the previews run on a second thread while this one writes and validates the
-    # USD layers (neither needs the other; numpy and Pillow release the GIL in their array
-    # loops): the job takes less than the sum of the two. Issues, progress stages and timings
-    # keep the order of the steps one after the other.
-    checks = _QAThenPreviews(rig, fits, profile_info, list(issues), request, stored, tmp,
-                             asset_name, interruptions)
     try:
-        checks.start()
-        progress("write", 0.6)
-        mark = time.perf_counter()
         layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
                              kinematic=request.physics in ("kinematic", "ragdoll"),
                              ragdoll=request.physics == "ragdoll")
-        write_s = time.perf_counter() - mark
+        issues += layers.issues
+        timings["write_s"] = time.perf_counter() - mark
         progress("validate", 0.8)
         mark = time.perf_counter()
-        validation = validate_asset(layers.root_layer)
-        validate_s = time.perf_counter() - mark
-        qa_result = checks.qa_result_when_done()
-        issues += checks.qa_issues
-        timings["qa_s"] = checks.qa_s
-        issues += layers.issues
-        timings["write_s"] = write_s
-        issues += validation
-        timings["validate_s"] = validate_s
+        issues += validate_asset(layers.root_layer)
+        timings["validate_s"] = time.perf_counter() - mark
         previews: dict[str, Path] = {}
-        if checks.renders_previews:
+        if request.previews and qa_result is not None:
+            from worker.preview import write_previews
+
             progress("preview", 0.9)
-            previews = checks.previews_when_done()
-            issues += checks.preview_issues
-            timings["preview_s"] = checks.preview_s
+            mark = time.perf_counter()
+            try:
+                previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
+            except OSError:
+                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED below)
+            except Exception as err:  # pictures must not cost the asset either
+                if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
+                    raise
+                issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
+            timings["preview_s"] = time.perf_counter() - mark
         timings["total_s"] = time.perf_counter() - started
         report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
                               profile_info, issues, timings, qa=qa_result, previews=previews,
@@ -235,119 +241,18 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
         (tmp / "report.json").write_text(report.model_dump_json(indent=2) + "\n")
         _replace_folder(tmp, destination)
     except CapfitError:
-        checks.stop()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     except OSError as err:
-        checks.stop()
         shutil.rmtree(tmp, ignore_errors=True)
         raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
                           detail=f"{type(err).__name__}: {err}") from None
     except BaseException:
-        checks.stop()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress("done", 1.0)
     return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
                      qa=qa_result)
-
-
-class _QAThenPreviews:
-    """QA of a fit, then its previews (when the request wants them and QA produced a result),
-    on a thread of their own (:meth:`start`); :func:`fit_asset` collects the results.
-
-    What each step turns into an issue is what it did inline: an exception in QA is
-    ``QA_FAILED``, one in the previews ``QA_PREVIEW_FAILED``, except with ``CAPFIT_DEBUG``
-    set, for ``interruptions`` and for an ``OSError`` of the previews (an unwritable folder
-    is the asset's problem): those are re-raised on the calling thread when it collects
-    that step's result.
-    """
-
-    def __init__(self, rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo,
-                 issues: list[Issue], request: FitRequest, stored: list[Animation],
-                 folder: Path, asset_name: str,
-                 interruptions: tuple[type[BaseException], ...]) -> None:
-        self._args = (rig, fits, profile, issues, request, stored, folder, asset_name)
-        self._interruptions = interruptions
-        self.qa_result: QAResult | None = None
-        self.qa_issues: list[Issue] = []
-        self.qa_s = 0.0
-        self.previews: dict[str, Path] = {}
-        self.preview_issues: list[Issue] = []
-        self.preview_s = 0.0
-        self._errors: dict[str, BaseException] = {}
-        self._qa_done = threading.Event()
-        self._cancelled = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="capfit-qa", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _escapes(self, err: BaseException) -> bool:
-        return bool(os.environ.get("CAPFIT_DEBUG")) or isinstance(err, self._interruptions)
-
-    def _run(self) -> None:
-        rig, fits, profile, issues, request, stored, folder, asset_name = self._args
-        try:
-            mark = time.perf_counter()
-            try:
-                self.qa_result = run_qa(rig, fits, profile, issues, request.options, stored)
-                self.qa_issues = list(self.qa_result.issues)
-            except Exception as err:  # QA reports on the fit; a bug in it must not cost the
-                if self._escapes(err):  # colliders
-                    raise
-                self.qa_issues = [issue("QA_FAILED", detail=f"{type(err).__name__}: {err}")]
-            self.qa_s = time.perf_counter() - mark
-        except BaseException as err:
-            self._errors["qa"] = err
-            return
-        finally:
-            self._qa_done.set()
-        if not self.renders_previews or self._cancelled.is_set():
-            return
-        from worker.preview import write_previews
-
-        try:
-            mark = time.perf_counter()
-            try:
-                self.previews = write_previews(folder, rig, fits, self.qa_result, asset_name,
-                                               stored)
-            except OSError:
-                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
-            except Exception as err:  # pictures must not cost the asset either
-                if self._escapes(err):
-                    raise
-                self.preview_issues.append(
-                    issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
-            self.preview_s = time.perf_counter() - mark
-        except BaseException as err:
-            self._errors["preview"] = err
-
-    @property
-    def renders_previews(self) -> bool:
-        """Previews are (being) made: wanted, and QA has a result (valid once QA is done)."""
-        return bool(self._args[4].previews) and self.qa_result is not None
-
-    def qa_result_when_done(self) -> QAResult | None:
-        """Wait for QA; re-raise what escaped it."""
-        self._qa_done.wait()
-        if "qa" in self._errors:
-            raise self._errors["qa"]
-        return self.qa_result
-
-    def previews_when_done(self) -> dict[str, Path]:
-        """Wait for the previews; re-raise what escaped them."""
-        self._thread.join()
-        if "preview" in self._errors:
-            raise self._errors["preview"]
-        return self.previews
-
-    def stop(self) -> None:
-        """The job failed or was interrupted: no previews after QA, and wait until the thread
-        has stopped writing into the job's folder."""
-        self._cancelled.set()
-        if self._thread.ident is not None:  # started
-            self._thread.join()
 
 
 # --------------------------------------------------------------------------------------------
