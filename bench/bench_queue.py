@@ -44,7 +44,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _report import SHARED_RIGS, machine, table, update_section
-from queue_support import RedisServer, Worker, flush_db, synthetic
+from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 
 from worker import jobs
 from worker.celery_app import enqueuer, make_celery
@@ -348,9 +348,14 @@ class WarmWorker:
         self.rows: list[dict[str, Any]] = []
         self.pool_pid = 0
 
-    def ready(self) -> None:
+    def ready(self, priority: int | None = None) -> None:
         self.worker.wait_ready()
-        (self.pool_pid,) = self.worker.pool_pids()
+        # Just after start the sweeper may not have exec'd yet (it looks like a pool process).
+        (self.pool_pid,) = wait_for(lambda: (pids := self.worker.pool_pids()) and
+                                    len(pids) == 1 and pids, 30, what="one pool process")
+        if priority is not None:  # the worker's process group; its later forks inherit it
+            assert self.worker.proc is not None
+            os.setpriority(os.PRIO_PGRP, self.worker.proc.pid, priority)
 
     def one(self, path: Path, asset: str, keep: bool) -> None:
         """One job of ``path``, submitted and waited for; its figures kept when ``keep``."""
@@ -388,7 +393,7 @@ class WarmWorker:
 
 
 def warm(bench: Bench, count: int, warmup: int, distinct: bool,
-         baseline: Path | None = None) -> list[WarmWorker]:
+         baseline: Path | None = None, priority: int | None = None) -> list[WarmWorker]:
     """``count`` Michelle jobs one at a time on a warm worker (and, with ``baseline``, on a
     warm worker of that checkout too, the two taking turns job by job)."""
     rig = SHARED_RIGS / WARM_RIG
@@ -399,7 +404,7 @@ def warm(bench: Bench, count: int, warmup: int, distinct: bool,
         sides.append(WarmWorker(bench, "baseline", baseline))
     try:
         for side in sides:
-            side.ready()
+            side.ready(priority)
         for i in range(warmup + count):
             path = (_padded_copy(rig, bench.assets / f"michelle_{i:02d}.glb", i + 1)
                     if distinct else rig)
@@ -455,6 +460,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3, help="warm-up jobs before --warm's N")
     parser.add_argument("--distinct-inputs", action="store_true",
                         help="--warm: also a run where every job's input bytes differ")
+    parser.add_argument("--priority", type=int, default=None, metavar="NICE",
+                        help="--warm: run Redis and the workers at this nice value (e.g. -10: "
+                        "the machine's other work yields to them, as on a worker's own host)")
     parser.add_argument("--baseline", type=Path, default=None, metavar="DIR",
                         help="--warm: also a worker running the capfit checkout in DIR, "
                         "taking turns with this one")
@@ -515,11 +523,13 @@ def warm_main(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory(prefix="capfit-bench-") as tmp:
         root = Path(tmp)
         server = RedisServer(root / "redis").start()
+        if args.priority is not None and server.proc is not None:
+            os.setpriority(os.PRIO_PROCESS, server.proc.pid, args.priority)
         try:
             bench = Bench(root, server.url)
             for distinct in ([False, True] if args.distinct_inputs else [False]):
                 results.append((distinct, warm(bench, args.warm, args.warmup, distinct,
-                                               args.baseline)))
+                                               args.baseline, args.priority)))
         finally:
             server.stop()
     load = f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after"
@@ -546,15 +556,21 @@ def warm_main(args: argparse.Namespace) -> None:
         base = ("; `baseline` is the checkout given by `--baseline`, warm in the same way as "
                 "its own code warms a worker, taking turns with `current` job by job"
                 if args.baseline else "")
-        update_section("warm_worker", "## Warm worker turnaround (Michelle)\n\n"
+        name, title = (("warm_worker", "Warm worker turnaround (Michelle)")
+                       if args.priority is None else
+                       ("warm_worker_priority", "Warm worker turnaround (Michelle), the worker "
+                        f"at nice {args.priority}"))
+        update_section(name, f"## {title}\n\n"
                        f"`bench/bench_queue.py --warm {args.warm}"
                        f"{' --distinct-inputs' if args.distinct_inputs else ''}"
-                       f"{' --baseline DIR' if args.baseline else ''}` on {machine()}: a private "
-                       f"redis-server, `capfit worker -c 1`, {args.warmup} warm-up jobs, then "
+                       f"{' --baseline DIR' if args.baseline else ''}"
+                       f"{f' --priority {args.priority}' if args.priority is not None else ''}` "
+                       f"on {machine()}: a private redis-server (AOF, appendfsync always), "
+                       f"`capfit worker -c 1`, {args.warmup} warm-up jobs, then "
                        f"{WARM_RIG} ({args.warm} jobs, one at a time; previews, QA and "
                        f"validation on){base}; {load}. Wall times are from a machine other work "
                        "shares; the CPU row is what a job cost the worker.\n\n"
-                       + "\n".join(parts) + "\n" + WARM_NOTES)
+                       + "\n".join(parts) + "\n" + (WARM_NOTES if args.priority is None else ""))
 
 
 if __name__ == "__main__":
