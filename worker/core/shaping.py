@@ -4,30 +4,33 @@ The fitter (:mod:`worker.core.fitting`) puts every capsule on its bone segment, 
 tail joint, with a radius from the members' distances to it. Two kinds of part are badly served
 by that, and :func:`shape_fits` re-shapes them from their member vertices after the fit:
 
-**End parts** (a head, hand, foot, paw, tail tip): the part is a sphere (``head == tail``),
-has a virtual tip (:attr:`PartSpec.tail_point`, auto-bones), its tail is a leaf joint
-(``HeadTop_End``, ``*_end``, ``*_Nub``, a fox's head bone), or no part of the profile starts
-at its tail or below it (``Foot -> ToeBase``). Such a part also takes the vertices of the bones
-below it that no part covers (:func:`orphan_joints`: a hand's fingers, a foot's toes). On the
-bone an end part is a sphere around the joint (a fox's head: the snout bare) or a segment
-that stops at, or runs past, an end bone placed anywhere (a ``HeadTop_End`` 10 cm above the
-skull). Re-shaped, the capsule lies on the members' principal axis (the bone's direction when
-they are not elongated), from the joint's projection onto it to the
-:attr:`ShapeOptions.tip_percentile` extent of the members less the radius, so the cap ends at
-the surface; behind the joint its other cap ends at their extent too (a heel behind the
-ankle; a round head becomes a sphere in its middle), but never past the joint where that
-side is the parent's (the neck below a skull base). The line is centred across the members'
-cross-section (p1..p99), except that a capsule wider than them across bulges on the parent's
-side (a foot's capsule touches the sole and rises into the
-ankle rather than sinking into the ground). The radius is the part's own statistic (median by
-default) of the members' distances to that line when they are elongated (its cross-section),
-else to the new segment, iterated with the tip, and at least 40 % of the members stay inside;
-a part shorter than its width is a ball no longer than it, where that keeps 40 % inside.
-:func:`end_tip` is the same tip for a part still to be fitted (auto-bones' virtual tails).
+**End parts** (a head, hand, foot, paw, tail tip): the part is a sphere (``head == tail``), has
+a virtual tip (:attr:`PartSpec.tail_point`, auto-bones), its tail is a leaf joint
+(``HeadTop_End``, ``*_end``, ``*_Nub``, a fox's head bone), or no part of the profile starts at
+its tail or below it (``Foot -> ToeBase``). Such a part also takes the vertices of its tail when
+no part has it (:func:`orphan_joints`: a foot's toes). On the bone an end part is a sphere
+around the joint (a fox's head: the snout bare) or a segment that stops at, or runs past, an end
+bone placed anywhere (a ``HeadTop_End`` 10 cm above the skull). Re-shaped, the capsule lies on
+the members' principal axis (the bone's direction when they are not elongated), from the joint's
+projection onto it to the :attr:`ShapeOptions.tip_percentile` extent of the members less the
+radius, so the cap ends at the surface; behind the joint its other cap ends at their extent too
+(a heel behind the ankle; a round head becomes a sphere in its middle), but never past the joint
+where that side is the parent's (the neck below a skull base). The line is centred across the
+members' cross-section (p1..p99), except that a capsule wider than them across bulges on the
+parent's side (a foot's capsule touches the sole and rises into the ankle rather than sinking
+into the ground). The radius is the part's own statistic (median by default) of the members'
+distances to that line when they are elongated (its cross-section), else to the new segment,
+iterated with the tip, and at least 40 % of the members stay inside; a part shorter than its
+width is a ball no longer than it, where that keeps 40 % inside. :func:`end_tip` is the same tip
+for a part still to be fitted (auto-bones' virtual tails).
 
 **Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
 smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
-radius from distances to a segment is set by the part's width, not its thickness. The radius
+radius from distances to a segment is set by the part's width, not its thickness; and the thin
+axis lies across the bone, the members fill their plane and have at least 16 distinct positions
+(one edge loop of a low-poly limb is thin along its bone and hollow: on the shared rigs only
+such loops, Michelle's shoulders and Fox's body, fall below 0.3; other parts are 0.4 or more).
+The radius
 is bounded by the thickness: ``flat_cover`` (sqrt 2) times the p90 half-thickness ``h``, the
 smallest radius that covers a square of side ``2 h`` across a strip of the slab. Where one
 such capsule cannot cover the part's width, it becomes several (at most ``max_split``),
@@ -563,8 +566,11 @@ def _left_alone(spec: PartSpec) -> bool:
 
 def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int],
                   children: list[list[int]] | None = None) -> list[int]:
-    """Joints below ``spec``'s own joints that no part covers (a hand's fingers, a foot's toes,
-    the bones past an end part's tail when the profile has no part for them).
+    """Joints whose vertices an end part covers beyond its own: its tail when no part has it
+    (``ToeBase``'s toes past ``Foot -> ToeBase``, whose segment membership stops at the
+    joint), or, for a sphere, every joint below it that no part covers. Not the bones below
+    the tail: a hand's fingers spread sideways and would make ``Hand -> HandMiddle1`` a
+    paddle (a profile that wants them merged lists them as the part's extra joints).
 
     Parameters
     ----------
@@ -579,12 +585,12 @@ def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int],
     Returns
     -------
     joints : list of int
-        Reached from the part's own joints through joints nobody owns.
+        The tail, or a sphere's joints reached from its head through joints nobody owns.
     """
     children = skeleton.children() if children is None else children
-    mine = {spec.head, *spec.extra_joints,
-            *dominant_chain(np.asarray(skeleton.parents), spec.head, spec.tail)}
-    stack = [c for j in mine for c in children[j] if c not in owned]
+    if spec.head != spec.tail:
+        return [spec.tail] if spec.tail not in owned else []
+    stack = [c for c in children[spec.head] if c not in owned]
     found: list[int] = []
     seen: set[int] = set()
     while stack:
