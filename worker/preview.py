@@ -35,7 +35,14 @@ from numpy.typing import NDArray
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
 from worker.core.influences import concatenate_influences
-from worker.core.qa import BlendMatrix, capsule_endpoints, collider_transforms, sample_frames, triangles
+from worker.core.qa import (
+    BlendMatrix,
+    capsule_endpoints,
+    collider_transforms,
+    column_range,
+    sample_frames,
+    triangles,
+)
 from worker.core.rig import Animation, Rig
 
 if TYPE_CHECKING:
@@ -138,7 +145,7 @@ def frame_camera(view: View, points: NDArray[np.floating], starts: NDArray[np.fl
     if len(pts) and (np.count_nonzero(basis, axis=1) == 1).all():
         # Screen axes along rig axes: the extremes of the projection are the projections of
         # the extremes of the box (a few corners instead of every point).
-        box_lo, box_hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
+        box_lo, box_hi = column_range(pts)
         pts = np.array([[(box_lo, box_hi)[(c >> k) & 1][k] for k in range(3)] for c in range(8)])
     uv = [Camera(view, 1, 0, 0, 0, 0).screen(np.asarray(pts, dtype=np.float64))]
     r = np.asarray(radii, dtype=np.float64)[:, None]
@@ -408,9 +415,9 @@ def decimate(scene: _Scene, cell: float) -> _Scene:
     pts = scene.points
     if len(scene.tris) == 0 or cell <= 0 or not np.isfinite(cell):
         return scene
-    lo = pts.min(axis=0)
+    lo = column_range(pts)[0]
     cells = np.floor((pts - lo) / cell).astype(np.int64)
-    dims = cells.max(axis=0) + 1
+    dims = column_range(cells)[1].astype(np.int64) + 1
     if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
         return scene
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
@@ -567,7 +574,7 @@ def _sheet_clips(rig: Rig, qa: QAResult | None) -> list[int]:
 def _sheet_scene(scene: _Scene) -> _Scene:
     """``scene`` decimated to a contact-sheet tile's pixel (about the bind pose's framing)."""
     height_px = (TILE_SIZE[1] - 16) * 0.9
-    extent = float(np.ptp(scene.points, axis=0).max()) if len(scene.points) else 0.0
+    extent = float(np.subtract(*column_range(scene.points)[::-1]).max()) if len(scene.points) else 0.0
     return decimate(scene, DECIMATE_PIXELS * extent / height_px if extent > 0 else 0.0)
 
 

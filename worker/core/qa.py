@@ -688,13 +688,22 @@ class MeshVolume:
     """The single mesh, when it is not closed (several meshes are not checked)."""
 
 
-def _edge_hash(heads: NDArray[np.int64], tails: NDArray[np.int64], count: int) -> int:
-    """Wrapping sum of a multiplicative hash of the directed edges (splitmix-like mixing)."""
-    key = (heads * count + tails).astype(np.uint64)
-    key ^= key >> np.uint64(31)
-    key *= np.uint64(0x9E3779B97F4A7C15)
-    key ^= key >> np.uint64(29)
-    return int(key.sum(dtype=np.uint64))
+def column_range(values: NDArray[np.floating] | NDArray[np.integer]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-column minimum and maximum of an (n, c) array (column by column: numpy's
+    ``min(axis=0)`` of a tall, narrow array walks it row by row, about 8x slower)."""
+    arr = np.asarray(values)
+    lo = np.array([arr[:, k].min() for k in range(arr.shape[1])], dtype=np.float64)
+    hi = np.array([arr[:, k].max() for k in range(arr.shape[1])], dtype=np.float64)
+    return lo, hi
+
+
+def _mix(x: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """splitmix64's finalizer: a well-mixed 64-bit hash of each value (wrapping)."""
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return np.asarray(x ^ (x >> np.uint64(31)), dtype=np.uint64)
 
 
 def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> float | None:
@@ -709,18 +718,30 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
     tri = np.asarray(tris, dtype=np.int64)
     if len(tri) == 0 or len(pts) == 0:
         return None
-    extent = float(np.linalg.norm(np.ptp(pts, axis=0)))
+    box_lo, box_hi = column_range(pts)
+    extent = float(np.linalg.norm(box_hi - box_lo))
     quantum = max(extent, 1e-300) * 1e-9
     # Weld: sort the quantized positions and number the runs of equal ones (the grouping of
     # ``np.unique(axis=0)``, without its slow row comparison).
     cells = np.round(pts / quantum).astype(np.int64)
-    # One sort of a 64-bit hash of the cell instead of three keys; equal hashes of unequal
-    # cells (a collision) fall back to the lexicographic sort.
     with np.errstate(over="ignore"):
-        mixed = cells.astype(np.uint64) * np.array(
-            [0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
-        hashed = mixed[:, 0] ^ (mixed[:, 1] >> np.uint64(7)) ^ (mixed[:, 2] << np.uint64(5)) \
-            ^ mixed[:, 1] ^ mixed[:, 2]
+        hashed = _mix(_mix(_mix(cells[:, 0].astype(np.uint64)) + cells[:, 1].astype(np.uint64))
+                      + cells[:, 2].astype(np.uint64))
+        # Closed under reversal => the sum of any function of (head, tail) over the directed
+        # edges equals its sum over (tail, head). With the position hash as the vertex (the
+        # weld without its sort) a wrapping hash sum tells open meshes apart in linear time;
+        # only a mesh that passes pays for the exact test below (two positions sharing a
+        # 64-bit hash, odds ~n^2 / 2^64, could make a closed mesh look open).
+        corner = hashed[tri]
+        corner = corner[(corner[:, 0] != corner[:, 1]) & (corner[:, 1] != corner[:, 2])
+                        & (corner[:, 2] != corner[:, 0])]
+        a, b = corner.reshape(-1), corner[:, [1, 2, 0]].reshape(-1)
+        odd = np.uint64(0x9E3779B97F4A7C15)
+        if int(_mix(a * odd + b).sum(dtype=np.uint64)) != int(_mix(b * odd + a).sum(dtype=np.uint64)):
+            return None
+    # Weld: sort the quantized positions and number the runs of equal ones (the grouping of
+    # ``np.unique(axis=0)`` without its slow row comparison): one sort of the 64-bit hash;
+    # equal hashes of unequal cells (a collision) fall back to the lexicographic sort.
     order = np.argsort(hashed, kind="stable")
     ordered = cells[order]
     same_hash = hashed[order][1:] == hashed[order][:-1]
@@ -742,13 +763,6 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
     tails = t[:, [1, 2, 0]].reshape(-1)
     # Every directed edge once and its reverse once <=> every undirected edge exactly twice,
     # once in each direction: one sort of (edge, direction) keys.
-    # Closed under reversal => the sum of any function of (head, tail) equals its sum over
-    # (tail, head): a wrapping hash sum tells most open meshes apart without the sort.
-    with np.errstate(over="ignore"):
-        forward = _edge_hash(heads, tails, count)
-        backward = _edge_hash(tails, heads, count)
-    if forward != backward:
-        return None
     low, high = np.minimum(heads, tails), np.maximum(heads, tails)
     keys = np.sort((low * count + high) * 2 + (heads > tails))
     if len(keys) % 2:
@@ -863,9 +877,9 @@ def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], ce
     ids = np.flatnonzero(used)
     if len(ids) == 0 or not cell > 0:
         return pts[ids], np.zeros((0, 3), dtype=np.int64), ids
-    lo = pts[ids].min(axis=0)
+    lo = column_range(pts[ids])[0]
     cells = np.floor((pts[ids] - lo) / cell).astype(np.int64)
-    dims = cells.max(axis=0) + 1
+    dims = column_range(cells)[1].astype(np.int64) + 1
     if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
         raise ValueError(f"cluster_vertices: cell {cell:g} is too small for the mesh")
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
@@ -891,14 +905,14 @@ def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
                       bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None
                       ) -> VoxelGrid:
     """:func:`voxelize` from the surface samples on."""
-    boxes = [samples.min(axis=0, keepdims=True), samples.max(axis=0, keepdims=True)] \
-        if len(samples) else []
+    boxes = [np.stack(column_range(samples))] if len(samples) else []
     if bounds is not None:
         boxes.append(np.stack([np.asarray(bounds[0], dtype=np.float64),
                                np.asarray(bounds[1], dtype=np.float64)]))
     everything = np.concatenate(boxes) if boxes else np.zeros((1, 3))
-    lo = everything.min(axis=0) - pitch
-    dims = np.floor((everything.max(axis=0) - lo) / pitch).astype(np.int64) + 2
+    box_lo, box_hi = column_range(everything)
+    lo = box_lo - pitch
+    dims = np.floor((box_hi - lo) / pitch).astype(np.int64) + 2
     surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
     if len(samples):
         cells = np.floor((samples - lo) / pitch).astype(np.int64)
@@ -968,7 +982,7 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
         if len(tris):
             used = np.zeros(len(pts), dtype=bool)
             used[tris.reshape(-1)] = True
-            corner_boxes.append(np.stack([pts[used].min(axis=0), pts[used].max(axis=0)]))
+            corner_boxes.append(np.stack(column_range(pts[used])))
     pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
     corners = []
     for _, pts, tris in bind:
@@ -1145,7 +1159,8 @@ def plausibility(rig: Rig, fits: Sequence[CapsuleFit], cfg: QASettings,
     if len(pts) == 0:
         return None, []
     mpu = rig.meters_per_unit
-    ext = np.ptp(pts, axis=0)
+    box_lo, box_hi = column_range(pts)
+    ext = box_hi - box_lo
     extents = (float(ext[0] * mpu), float(ext[1] * mpu), float(ext[2] * mpu))
     spine = find_spine(rig)
     figures = Plausibility(extents, rig.up_axis, spine, False)
