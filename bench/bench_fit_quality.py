@@ -884,7 +884,9 @@ def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tr
     return (f"The fit-quality targets on the {sum(1 for r in after if not r['skipped'])} "
             f"shared rigs capfit reads (`python bench/bench_fit_quality.py --readme`; before: "
             f"commit {BEFORE_COMMIT}, [docs/fit_quality_baseline.md]"
-            f"(docs/fit_quality_baseline.md); after: {tree}; per rig and per capsule in "
+            f"(docs/fit_quality_baseline.md), made by `python bench/bench_fit_quality.py "
+            f"--commit {BEFORE_COMMIT} --markdown docs/fit_quality_baseline.md --save-json "
+            f"docs/fit_quality_baseline.json`; after: {tree}; per rig and per capsule in "
             "[BENCHMARKS.md](BENCHMARKS.md#fit-quality)). The tiny test grids "
             "(quad_skin, tinyusdz, OpenUSD_lbs, the ufbx skin tests) count too.\n\n"
             + table(["target", "before", "after"], lines) + "\n")
@@ -966,6 +968,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--commit", help="measure the worker of this commit (a temporary "
                         "git worktree) instead of the work tree's; implies --no-write")
     args = parser.parse_args(argv)
+    if args.readme and (args.rigs or args.commit):
+        parser.error("--readme compares all rigs of the work tree with the baseline: "
+                     "without --rigs and --commit")
     raw = list(sys.argv[1:] if argv is None else argv)
     if args.commit:
         i = raw.index("--commit")
