@@ -46,7 +46,7 @@ shaped radius (the shape itself, the tip included, comes from the unscaled one).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -103,6 +103,10 @@ class ShapeOptions:
     section per capsule."""
     max_split: int = 8
     """Most capsules one flat part becomes."""
+    flat_rigid: float = 0.75
+    """A flat part is split only when at least this share of its members are its own bones'
+    (strongest influence on the head or its chain to the tail): the pieces are bound to the
+    head joint, so vertices of merged bones (fingers) would animate out of them."""
     min_piece_vertices: int = 8
     """Fewest members per capsule of a split part."""
     min_inside: float = 0.4
@@ -485,6 +489,15 @@ def flat_pieces(points: NDArray[np.floating], slab: Slab, options: ShapeOptions 
 # --------------------------------------------------------------------------------------------
 
 
+def _rigid_share(members: NDArray[np.int64], spec: PartSpec, parents: NDArray[np.integer],
+                 own_vertices: Callable[[int], NDArray[np.int64]]) -> float:
+    """Share of ``members`` (ascending) whose strongest bone is the part's head or a bone on
+    its chain to the tail: the vertices that move with the head joint, not merged bones'."""
+    chain = dominant_chain(parents, spec.head, spec.tail)
+    rigid = np.concatenate([own_vertices(j) for j in chain]) if chain else np.zeros(0, np.int64)
+    return float(np.isin(members, rigid, assume_unique=False).mean()) if len(members) else 0.0
+
+
 def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float64],
              end: NDArray[np.float64], radius: float | None, points: NDArray[np.float64],
              joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit,
@@ -712,6 +725,9 @@ def shape_fits(
             slab = slab_of(part_pts, opts.thickness_percentile) if thin_enough and across else None
             if (slab is not None and slab.hollow < opts.flat_hollow
                     and fit.radius > opts.flat_cover * slab.half_thickness * (1 + 1e-9)
+                    # Pieces are bound to the head joint: only a part that moves with it is
+                    # split (a hand with merged fingers is flat too, but its fingers curl).
+                    and _rigid_share(members, spec, parents, own_vertices) >= opts.flat_rigid
                     # Split vertices (UV seams) repeat positions: 24 members may be 4 points.
                     and len(np.unique(part_pts, axis=0)) >= 2 * opts.min_piece_vertices):
                 pieces = flat_pieces(part_pts, slab, opts)
