@@ -378,3 +378,30 @@ def test_split_wings_through_fit_asset(tmp_path: Path) -> None:
         assert prim.IsValid() and prim.IsA(UsdGeom.Capsule)
         assert prim.GetAttribute("capfit:headJoint").Get() == c["head_joint"]
     assert set(report["outputs"]["previews"]) >= {"front", "side"}
+
+
+def test_hand_with_merged_fingers_is_not_split() -> None:
+    """A robot's palm with merged fingers is flat, but strips bound to the hand joint cannot
+    follow curling fingers: the hand stays one capsule; with every member its own, the same
+    slab would be split."""
+    from creatures import make_robot
+
+    from worker.core.autobones import auto_parts_for_rig
+    from worker.core.fitting import fit_rig
+    from worker.core.shaping import shape_rig_fits
+
+    robot = make_robot()
+    rig = robot.rig
+    names = rig.skeleton.names
+    parts = auto_parts_for_rig(rig).parts
+    fits, _ = fit_rig(rig, parts, FitOptions(keep_members=True))
+    shaped, _ = shape_rig_fits(rig, fits, FitOptions(keep_members=True))
+    for hand in robot.digits:
+        on_hand = [f for f in shaped if names[f.spec.head] == hand]
+        assert len(on_hand) == 1, [f.part for f in on_hand]
+        assert on_hand[0].spec.split_of is None
+    # The rule is the share of the part's own vertices: asked to split anyway (a share of 0),
+    # the same palm becomes several strips.
+    forced, _ = shape_rig_fits(rig, fits, FitOptions(keep_members=True),
+                               ShapeOptions(flat_rigid=0.0))
+    assert any(names[f.spec.head] in robot.digits and f.spec.split_of for f in forced)
