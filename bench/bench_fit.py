@@ -26,7 +26,9 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +68,7 @@ def mixamo_parts(rig: Rig, prefix: str = "mixamorig:") -> list[PartSpec]:
             for name, h, t in MIXAMO_PARTS]
 
 
-def timed(fn: Callable[[], object], runs: int) -> tuple[float, object]:
+def timed(fn: Callable[[], Any], runs: int) -> tuple[float, Any]:
     """Median wall time in ms over ``runs`` calls (after one warm-up call) and the last result."""
     result = fn()
     times = []
@@ -99,6 +101,11 @@ def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs:
     core_ms, (fits, issues) = timed(lambda: fit_parts(points, idx, wts, skeleton, parts), runs)
     row["capfit"] = core_ms
     row["issues"] = [i.code for i in issues]
+    # The seed's own rule (`any` membership: a vertex belongs to every part one of its kept
+    # bones is the head or tail of), the algorithm the seed port and seed numpy run; the
+    # default membership (`segment`) does more work per part.
+    any_parts = [replace(p, membership="any") for p in parts]
+    row["capfit any"], _ = timed(lambda: fit_parts(points, idx, wts, skeleton, any_parts), runs)
     np_ms, _ = timed(lambda: seed_numpy(points, idx, wts, rig, parts), max(3, runs // 3))
     row["seed numpy"] = np_ms
     if port_runs:
@@ -106,7 +113,8 @@ def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs:
         spec = [(p.name, names[p.head], names[p.tail]) for p in parts]
         port_ms, port = timed(lambda: seed_port.fit(data, spec), port_runs)
         row["seed port"] = port_ms
-        same, _ = fit_parts(points, idx, wts, skeleton, parts,
+        same, _ = fit_parts(points, idx, wts, skeleton,
+                            [replace(p, membership="seed") for p in parts],
                             FitOptions(count="influence", median="upper"))
         seed_diff = [abs(f.radius / port[f.part][0] - 1) for f in same
                      if port[f.part][0]]
@@ -133,7 +141,8 @@ def load_real(name: str) -> Rig | None:
 
 def print_table(rows: list[dict]) -> None:
     head = (f"{'rig':<28}{'verts':>9}{'k':>3}{'parts':>6}{'seed port':>11}{'seed numpy':>11}"
-            f"{'capfit':>9}{'x port':>8}{'x numpy':>8}{'|dr|/r seed':>12}{'|dr|/r dflt':>12}")
+            f"{'capfit':>9}{'any':>9}{'x port':>8}{'x numpy':>8}{'|dr|/r seed':>12}"
+            f"{'|dr|/r dflt':>12}")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -145,7 +154,8 @@ def print_table(rows: list[dict]) -> None:
         dr_seed = f"{r['dr seed conv']:.1e}" if port else "-"
         dr_default = f"{r['dr default']:.1%}" if port else "-"
         print(f"{r['rig']:<28}{r['vertices']:>9}{r['k']:>3}{r['parts']:>6}{port_s:>11}"
-              f"{r['seed numpy']:>11.2f}{core:>9.2f}{x_port:>8}{x_numpy:>8}{dr_seed:>12}"
+              f"{r['seed numpy']:>11.2f}{core:>9.2f}{r['capfit any']:>9.2f}{x_port:>8}"
+              f"{x_numpy:>8}{dr_seed:>12}"
               f"{dr_default:>12}")
     print("times in ms (median); x = speedup of capfit")
 
@@ -167,9 +177,9 @@ def main() -> int:
                        ("synthetic blend=0.3", make_humanoid(blend=0.3, frames=0).rig)):
         rows.append(bench_rig(label, rig, mixamo_parts(rig), runs, port_runs))
     for name in ("mixamo_ybot.fbx", "mixamo_Michelle.glb"):
-        rig = load_real(name)
-        if rig is not None:
-            row = bench_rig(name, rig, mixamo_parts(rig), runs, port_runs)
+        real = load_real(name)
+        if real is not None:
+            row = bench_rig(name, real, mixamo_parts(real), runs, port_runs)
             rows.append(row)
             if name == "mixamo_ybot.fbx":
                 speedup = row["seed port"] / row["capfit"]
@@ -196,6 +206,8 @@ def main() -> int:
     big_line = (f"{big_row['vertices']:,}-vertex rig (generated in {generated:.2f} s, not timed): "
                 f"fit_parts {big_row['capfit']:.1f} ms (median; target <= {TARGET_1M_MS:.0f} ms) "
                 f"{'PASS' if within else 'FAIL'}")
+    big_line += (f"; with the seed's `any` membership {big_row['capfit any']:.1f} ms "
+                 f"({'PASS' if big_row['capfit any'] <= TARGET_1M_MS else 'FAIL'})")
     print(big_line)
     write_section(rows, [ybot if "ybot" in locals() else "ybot not available", big_line])
     return 0 if ok else 1
@@ -211,16 +223,21 @@ def write_section(rows: list[dict], lines: list[str]) -> None:
         body_rows.append([
             r["rig"], f"{r['vertices']:,}", str(r["parts"]),
             f"{port:.1f}" if port else "—", f"{r['seed numpy']:.2f}", f"{core:.2f}",
+            f"{r['capfit any']:.2f}",
             f"{port / core:.0f}×" if port else "—", f"{r['seed numpy'] / core:.1f}×",
             f"{r['dr seed conv']:.1e}" if port else "—",
             f"{r['dr default']:.1%}" if port else "—"])
     text = table(["rig", "vertices", "parts", "seed port ms", "seed in numpy ms", "capfit ms",
-                  "× port", "× numpy", "max |Δr|/r, seed conventions",
+                  "capfit `any` ms", "× port", "× numpy", "max |Δr|/r, seed conventions",
                   "max |Δr|/r, capfit defaults"], body_rows)
     update_section("fit", "## Fitting core\n\n"
                    f"`bench/bench_fit.py` on {machine()}: the fitting core (`fit_parts`, Mixamo "
                    "humanoid parts, K = 4) against a faithful per-part port of the seed's loops "
-                   "(`bench/seed_port.py`) and the same algorithm written in numpy; medians.\n\n"
+                   "(`bench/seed_port.py`) and the same algorithm written in numpy; medians. "
+                   "`capfit ms`: the default membership (`segment`); `capfit any ms`: the "
+                   "seed's rule (`any`), the algorithm of both baselines; seed conventions: "
+                   "`membership=seed`, `count=influence`, `median=upper`. A shared machine: "
+                   "other jobs ran at the same time.\n\n"
                    + text + "\n\n" + "\n".join(f"- {line}" for line in lines) + "\n")
 
 
