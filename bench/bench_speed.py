@@ -409,7 +409,14 @@ def _where(stats_line: str) -> str:
     return re.sub(r" at 0x[0-9a-f]+", "", where)
 
 
-def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
+def _head() -> str:
+    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True, cwd=ROOT)
+    return done.stdout.strip() if done.returncode == 0 else "?"
+
+
+def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
+           baseline_label: str = "", head: str = "?") -> str:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _report import machine, table
 
@@ -487,7 +494,10 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str) -> str:
             "validation, previews). Blender: `import bpy`, FBX / glTF import, `wm.usd_export` "
             "with animation and armatures over the active action's frame range. Target: "
             f"capfit <= {WALL_TARGET} x Blender wall and CPU, peak <= {PEAK_TARGET_MIB:.0f} MiB."
-            "\n\n" + table(headers, rows) + "\n\n"
+            + (f" Before: {baseline_label or 'the --baseline checkout'}; after: the work tree "
+               f"at {head} (with what was not committed yet)." if has_base else
+               f" capfit: the work tree at {head}.")
+            + "\n\n" + table(headers, rows) + "\n\n"
             "capfit's stages in the same runs (report `timings`, medians, seconds; "
             "`import_s` is the rig load, interpreter start and module imports come before "
             "it):\n\n"
@@ -507,7 +517,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rigs", nargs="*", default=RIGS)
     parser.add_argument("--baseline", type=Path, help="another capfit checkout to time too")
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
+    parser.add_argument("--baseline-label", default="",
+                        help="what the --baseline checkout is (e.g. its commit)")
     parser.add_argument("--json", type=Path, help="also write the raw figures here")
+    parser.add_argument("--from-json", type=Path,
+                        help="render the report from figures saved with --json (no runs)")
     parser.add_argument("--blender-convert", nargs=2, metavar=("RIG", "USD"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--blender-make-fbx", nargs=2, metavar=("GLB", "FBX"),
@@ -527,8 +541,9 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("no .venv-blender: run python bench/blender_peer.py --setup")
     shared = ROOT.parent / "shared" / "rigs"
     results: dict[str, dict[str, Any]] = {}
+    saved = json.loads(args.from_json.read_text()) if args.from_json else None
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.rigs:
+        for name in args.rigs if saved is None else []:
             path = synthetic_rig() if name == SYNTHETIC else shared / name
             if not path.exists():
                 print(f"skipped {name}: {path} is absent", file=sys.stderr)
@@ -540,12 +555,18 @@ def main(argv: list[str] | None = None) -> int:
             r = results[name]
             print(f"{name}: capfit {r['capfit']}  blender {r['blender']}"
                   + (f"  baseline {r['baseline']}" if "baseline" in r else ""), file=sys.stderr)
+    if saved is not None:
+        results = saved["results"]
+        args.runs, args.baseline_label, head = saved["runs"], saved["baseline_label"], saved["head"]
+    else:
+        head = _head()
     if not results:
         raise SystemExit("no rigs found")
-    body = report(results, args.runs, blender_version())
+    body = report(results, args.runs, blender_version(), args.baseline_label, head)
     print(body)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+        args.json.write_text(json.dumps({"results": results, "runs": args.runs, "head": head,
+                                         "baseline_label": args.baseline_label}, indent=1))
     if not args.no_write:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from _report import update_section
