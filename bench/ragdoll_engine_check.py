@@ -334,12 +334,12 @@ def hinge_checks(stage_path: str, height: float | None = None) -> list[dict[str,
         frame = w_parent[:3, :3] @ rotation(joint.GetLocalRot0Attr().Get())
         anchor = (w_parent @ np.array([*joint.GetLocalPos0Attr().Get(), 1.0]))[:3]
         axis = frame[:, 0]
-        capsule = UsdGeom.Capsule(child)
-        half = capsule.GetHeightAttr().Get() / 2
-        ends = [(w_child @ np.array([0.0, 0.0, s * half, 1.0]))[:3] for s in (-1.0, 1.0)]
-        far_local = np.array([0.0, 0.0, half if np.linalg.norm(ends[1] - anchor)
-                              >= np.linalg.norm(ends[0] - anchor) else -half])
+        # The lever is the anchor -> centre of mass (the capsule's axis need not pass through
+        # the anchor): hanging at rest, it points along gravity.
+        far_local = np.array(UsdPhysics.MassAPI(child).GetCenterOfMassAttr().Get(),
+                             dtype=np.float64)
         lever = (w_child @ np.array([*far_local, 1.0]))[:3] - anchor
+        lever -= float(lever @ axis) * axis
         flex_side = np.cross(axis, lever)
         flex_side /= np.linalg.norm(flex_side)
         row: dict[str, object] = {
@@ -350,7 +350,7 @@ def hinge_checks(stage_path: str, height: float | None = None) -> list[dict[str,
             row["flexes_toward_forward"] = float(flex_side @ forward)
         mass_api = UsdPhysics.MassAPI(child)
         mass = float(mass_api.GetMassAttr().Get())
-        length = float(np.linalg.norm(lever))
+        length = 2 * float(np.linalg.norm(lever))  # about the child capsule's length
         for run, gravity_dir in (("flex", flex_side), ("extend", -flex_side)):
             # Rotate the scene so that this run's gravity is the engine's -Z.
             turn = _rotation_between(gravity_dir, np.array([0.0, 0.0, -1.0]))
