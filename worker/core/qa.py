@@ -1413,8 +1413,11 @@ def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float, s
 
     A distance counts as inside up to ``radius * (1 + tolerance) + slack`` (``slack``: the
     rounding of float32 skinning, so vertices exactly on the surface stay inside)."""
-    d = np.sort(dist, axis=1).astype(np.float64)
-    m = d.shape[1]
+    m = dist.shape[1]
+    # Only five order statistics are read: a partial sort (linear) instead of a full one.
+    ranks = sorted({math.floor((m - 1) * 0.5), min(math.floor((m - 1) * 0.5) + 1, m - 1),
+                    math.floor((m - 1) * 0.9), min(math.floor((m - 1) * 0.9) + 1, m - 1), m - 1})
+    d = np.partition(dist, ranks, axis=1).astype(np.float64)
     inside = (d <= radius * (1.0 + tolerance) + slack).sum(axis=1) / m
     out = np.maximum(d - radius, 0.0)
 
