@@ -122,6 +122,14 @@ class Mesh:
     rigid_joint: int | None = None
     parent_joint: int | None = None
     unweighted: NDArray[np.bool_] | None = None
+    _bind_cache: tuple[FloatArray, FloatArray, FloatArray] | None = field(
+        default=None, init=False, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, object]:
+        # A loader child's pickle carries the source arrays only, not a derived copy.
+        state = self.__dict__.copy()
+        state["_bind_cache"] = None
+        return state
 
     @property
     def vertex_count(self) -> int:
@@ -132,8 +140,19 @@ class Mesh:
         return int(self.joint_indices.shape[1])
 
     def bind_points(self) -> FloatArray:
-        """(n, 3) points in rig space at bind pose."""
-        return tf.transform_points(self.geom_bind, self.points)
+        """(n, 3) points in rig space at bind pose (a new array on every call).
+
+        One fit asks several times (height, fitting, shaping, QA); on a 600k-vertex mesh each
+        transform costs tens of milliseconds, so the result is kept while ``points`` and
+        ``geom_bind`` are the same arrays (the pipeline replaces arrays, it never writes into
+        a loaded mesh's) and handed out as a copy.
+        """
+        cached = self._bind_cache
+        if cached is None or cached[0] is not self.points or cached[1] is not self.geom_bind:
+            cached = (self.points, self.geom_bind,
+                      tf.transform_points(self.geom_bind, self.points))
+            self._bind_cache = cached
+        return cached[2].copy()
 
     def fitting_weights(self) -> FloatArray:
         """(n, k) :attr:`joint_weights` with the :attr:`unweighted` rows zeroed.
