@@ -304,7 +304,8 @@ class _Hinge:
 
 def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[np.float64],
                  up: NDArray[np.float64], dominant: NDArray[np.int64] | None = None,
-                 points: NDArray[np.float64] | None = None
+                 points: NDArray[np.float64] | None = None,
+                 legs: Sequence[_Hinge] | None = None
                  ) -> tuple[NDArray[np.float64] | None, str]:
     """The character's forward direction (unit, rig space) and what showed it, or ``None``.
 
@@ -316,7 +317,8 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     arms bent at bind (the elbow lies behind).
     A source counts when its mean offset along the axis is at least a fifth of the mean
     offset's length across the up axis (feet, toes) or when a hinge is bent more than
-    :data:`BENT` (knees, elbows).
+    :data:`BENT` (knees, elbows). ``legs``: the leg segments whose feet count (default the
+    leg hinges; a leg on a spherical joint shows its feet too).
     """
     axis = np.cross(lateral, up)
     if float(np.linalg.norm(axis)) < 1e-9:
@@ -324,7 +326,8 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     axis = _unit(axis)
     parents = np.asarray(skeleton.parents)
     pos = skeleton.bind_world[:, :3, 3]
-    legs = [h for h in hinges if h.limb == "leg" and (h.distal >= 0 or h.below is not None)]
+    legs = [h for h in (hinges if legs is None else legs)
+            if h.limb == "leg" and (h.distal >= 0 or h.below is not None)]
 
     def vote(offsets: list[NDArray[np.float64]]) -> float | None:
         if not offsets:
@@ -457,7 +460,39 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
     up_vec = np.eye(3)[up]
     middle = float(pos[:, up].min() + pos[:, up].max()) / 2
     kinds: list[str] = []
+    tiny = 1e-6 * max(size, 1e-300)
+
+    def limb(i: int, p: int) -> _Hinge:
+        """Part ``i`` below part ``p`` as a limb segment (its bones' directions, what lies
+        beyond it)."""
+        limb_names = [f"{skeleton.names[fits[i].head]} {skeleton.names[fits[i].tail]}",
+                      fits[i].part]
+        far = fits[i].tail if tops[i] == fits[i].head else fits[i].head
+        distal = -1 if fits[i].spec.tail_point is not None or far == tops[i] else far
+        anchor = pos[tops[i]].copy()
+        # The limb's bones say how it is bent (a capsule's axis follows its vertices and may
+        # not: an auto-bones upper arm merged with its shoulder lies across the limb).
+        above = int(parents[tops[i]])
+        upper_bone = anchor - pos[above] if above >= 0 else np.zeros(3)
+        lower_bone = pos[distal] - anchor if distal >= 0 else np.zeros(3)
+        h = _Hinge(i, p, hinge_limb(limb_names, float(anchor[up]), middle), anchor, distal,
+                   _unit(upper_bone) if float(np.linalg.norm(upper_bone)) > tiny
+                   else _pointing(fits[p], anchor, toward=True),
+                   _unit(lower_bone) if float(np.linalg.norm(lower_bone)) > tiny
+                   else _pointing(fits[i], anchor, toward=False))
+        # An end part (its tip estimated from its vertices) has no far joint: what hangs from
+        # its body, from its far cap on, is beyond it.
+        below = _subtree(parents, distal) if distal >= 0 else np.zeros(len(parents), bool)
+        if distal < 0:
+            h.tip = max(segments[i], key=lambda c: float(np.linalg.norm(c - anchor)))
+        for k in range(count):
+            if parent_of[k] == i:
+                below |= _subtree(parents, fits[k].head) | _subtree(parents, fits[k].tail)
+        h.below = below if below.any() else None
+        return h
+
     hinges: list[_Hinge] = []
+    legs: list[_Hinge] = []
     for i, p in enumerate(parent_of):
         kind: str = fits[i].spec.joint
         if p >= 0 and kind == "auto":
@@ -465,25 +500,10 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
             kind = "revolute" if _HINGE.search(names) else "spherical"
         kinds.append(kind)
         if p >= 0 and kind == "revolute":
-            limb_names = [f"{skeleton.names[fits[i].head]} {skeleton.names[fits[i].tail]}",
-                          fits[i].part]
-            far = fits[i].tail if tops[i] == fits[i].head else fits[i].head
-            distal = -1 if fits[i].spec.tail_point is not None or far == tops[i] else far
-            anchor = pos[tops[i]].copy()
-            hinges.append(_Hinge(i, p, hinge_limb(limb_names, float(anchor[up]), middle), anchor,
-                                 distal, _pointing(fits[p], anchor, toward=True),
-                                 _pointing(fits[i], anchor, toward=False)))
-    for h in hinges:
-        # An end part (its tip estimated from its vertices) has no far joint: what hangs from
-        # its body, from its far cap on, is beyond it.
-        h.below = _subtree(parents, h.distal) if h.distal >= 0 else np.zeros(len(parents), bool)
-        if h.distal < 0:
-            h.tip = max(segments[h.child], key=lambda c: float(np.linalg.norm(c - h.anchor)))
-        for k in range(count):
-            if parent_of[k] == h.child:
-                h.below |= _subtree(parents, fits[k].head) | _subtree(parents, fits[k].tail)
-        if not h.below.any():
-            h.below = None
+            hinges.append(limb(i, p))
+        elif p >= 0 and any(_LEG.search(n) and not _FORELIMB.search(n) for n in (
+                fits[i].part, skeleton.names[fits[i].head])):
+            legs.append(limb(i, p))  # a leg part on a spherical joint still shows the feet
     dominant = points = None
     skinned = [m for m in rig.meshes if m.vertex_count and m.joint_indices.shape[1]] \
         if rig is not None else []
@@ -492,8 +512,22 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
         dominant = np.concatenate([
             m.joint_indices[np.arange(m.vertex_count), np.argmax(m.fitting_weights(), axis=1)]
             for m in skinned]).astype(np.int64)
-    plan.forward, plan.forward_source = forward_side(skeleton, hinges, lateral, up_vec,
-                                                     dominant, points) if hinges else (None, "")
+    # The feet are beyond the last leg segment of each chain (beyond a thigh lies the shin,
+    # which leans back from the knee).
+    leg_parts = [h for h in hinges + legs if h.limb == "leg"]
+
+    def above_another(h: _Hinge) -> bool:
+        for other in leg_parts:
+            k = parent_of[other.child]
+            while k >= 0:
+                if k == h.child:
+                    return True
+                k = parent_of[k]
+        return False
+
+    plan.forward, plan.forward_source = forward_side(
+        skeleton, hinges, lateral, up_vec, dominant, points,
+        legs=[h for h in leg_parts if not above_another(h)]) if hinges else (None, "")
     by_child = {h.child: h for h in hinges}
     for i, p in enumerate(parent_of):
         if p < 0 or kinds[i] == "none":
