@@ -521,6 +521,22 @@ def test_a_hinge_bent_at_bind_flexes_the_way_it_is_bent() -> None:
         assert flexed[2] < shin[2] - 0.1 * np.linalg.norm(shin)  # further back (-Z)
 
 
+def test_auto_bones_legs_on_ball_joints_still_show_the_feet() -> None:
+    """auto-bones names the shin part after its bone (LeftLeg: a ball joint, no hinge); the
+    forearm hinges still learn the front from the feet, and flex toward it."""
+    rig = make_humanoid(frames=0).rig
+    fits, _ = fit_rig(rig, auto_parts_for_rig(rig).parts)
+    plan = plan_ragdoll(rig.skeleton, fits, 1.0, "Y", rig=rig)
+    assert plan.forward_source == "feet" and plan.forward == pytest.approx([0, 0, 1])
+    hinges = [j for j in plan.joints if j.kind == "revolute"]
+    assert hinges and all(j.limb == "arm" and j.hinge_rule == "forward" for j in hinges)
+    for joint in hinges:
+        start, end = capsule_segment(fits[joint.child])
+        far = max((start, end), key=lambda c: float(np.linalg.norm(c - joint.anchor)))
+        lever = far - joint.anchor
+        assert (_about(joint.frame[:, 0], 90.0) @ lever)[2] > 0.9 * np.linalg.norm(lever)
+
+
 def test_no_forward_evidence_keeps_both_ways_and_says_so() -> None:
     from worker.usd.ragdoll import _Hinge
 
