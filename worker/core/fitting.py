@@ -419,15 +419,17 @@ class _Grouped:
 
 
 def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joints: set[int],
-                    joint_count: int, items_per_vertex: int, keep_items: bool = True
-                    ) -> _Grouped:
+                    joint_count: int, items_per_vertex: int, keep_items: bool = True,
+                    live: NDArray[np.bool_] | None = None) -> _Grouped:
     """Group the items whose key is one of ``joints`` (and weight > 0) by key.
 
     ``keys`` / ``weights`` are flat ``(n * items_per_vertex,)``; item ``i`` belongs to vertex
     ``i // items_per_vertex``. One stable sort over the selected items, so vertices stay in
     ascending order inside every group (:func:`_members_any` relies on it). Without
     ``keep_items`` the weights cannot be looked up later (no ``min_weight``), which saves an
-    array as big as the selection (on big meshes fresh memory costs page faults).
+    array as big as the selection (on big meshes fresh memory costs page faults). ``live``
+    (flat, like ``keys``): the items that count, instead of ``weights > 0`` (it must imply
+    it).
     """
     wanted = sorted(joints)
     compact = {j: c for c, j in enumerate(wanted)}
@@ -437,7 +439,7 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
         # is cheaper than first filtering by a lookup table); unwanted groups are never read.
         compact = {j: j for j in wanted}
         groups = joint_count
-        sel = np.flatnonzero(weights > 0)
+        sel = np.flatnonzero(weights > 0 if live is None else live)
         code: NDArray[np.integer] = keys.astype(np.uint8)[sel]
     else:
         lut = np.full(joint_count + 1, len(wanted), dtype=np.int32)
@@ -446,7 +448,7 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
                                               joint_count)
         code_all = np.take(lut, safe)
         groups = len(wanted)
-        sel = np.flatnonzero((code_all < groups) & (weights > 0))
+        sel = np.flatnonzero((code_all < groups) & (weights > 0 if live is None else live))
         code = code_all[sel].astype(np.uint8 if groups <= 255 else np.int32)
     order = np.argsort(code, kind="stable")
     sel = sel[order]
@@ -478,11 +480,26 @@ def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
     wts = np.asarray(weights, dtype=np.float64)
     if idx.shape[1] == 0:
         return np.full(len(idx), -1, dtype=np.int32), np.zeros(len(idx))
-    best = wts.max(axis=1)
-    big = np.iinfo(np.int32).max
-    joint = np.where(wts == best[:, None], idx, big).min(axis=1)
-    joint = np.where(best > 0, joint, -1).astype(np.int32)
-    return joint, best
+    best = _row_max(wts)
+    # Column by column: numpy's min/max over axis 1 of an (n, k) array runs a k-long inner
+    # loop per row, ~8x slower than k passes over strided columns (same values).
+    joint = np.full(len(idx), np.iinfo(np.int32).max, dtype=np.int64)
+    for c in range(idx.shape[1]):
+        np.minimum(joint, np.where(wts[:, c] == best, idx[:, c], joint), out=joint)
+    joint[~(best > 0)] = -1
+    return joint.astype(np.int32), best
+
+
+def _row_max(values: NDArray[np.float64], initial: float | None = None) -> NDArray[np.float64]:
+    """``values.max(axis=1)`` (with ``initial``) of an (n, k) array, by k column passes."""
+    if initial is None:
+        best = values[:, 0].copy()
+    else:
+        best = np.full(len(values), initial, dtype=np.float64)
+        np.maximum(best, values[:, 0], out=best)
+    for c in range(1, values.shape[1]):
+        np.maximum(best, values[:, c], out=best)
+    return best
 
 
 def dominant_chain(parents: NDArray[np.integer], head: int, tail: int) -> list[int]:
@@ -649,7 +666,9 @@ def _members_segment(spec: PartSpec, grouped: _Grouped, parents: NDArray[np.inte
         tail = grouped.vertices(spec.tail, spec.min_weight)
         if len(tail):
             # t = (p - start) . axis / |axis|^2; inside when 0 <= t <= 1 (scaled by |axis|^2).
-            s = (np.take(points, tail, axis=0) - start) @ axis
+            rel = np.take(points, tail, axis=0)
+            rel -= start  # in place: a fresh (m, 3) array costs more than the product
+            s = rel @ axis
             chunks.append(tail[(s >= 0.0) & (s <= length2)])
     chunks = [c for c in chunks if len(c)]
     if not chunks:
@@ -658,7 +677,7 @@ def _members_segment(spec: PartSpec, grouped: _Grouped, parents: NDArray[np.inte
         return chunks[0]
     # A tied vertex is in the slices of several of the part's joints: count it once. (Sort
     # and drop repeats: numpy's hash-based np.unique is several times slower on these.)
-    merged = np.sort(np.concatenate(chunks))
+    merged = np.sort(np.concatenate(chunks), kind="stable")  # timsort merges the sorted runs
     repeat = np.zeros(len(merged), dtype=bool)
     np.equal(merged[1:], merged[:-1], out=repeat[1:])
     return merged[~repeat] if repeat.any() else merged
@@ -668,11 +687,16 @@ def _segment_joints_of(spec: PartSpec, parents: NDArray[np.integer]) -> set[int]
     return {*_dominant_joints_of(spec, parents), spec.tail}
 
 
-def _strongest_within_tolerance(kept_w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``kept_w`` (n, k) with every weight below the row's strongest (less the relative tie
-    tolerance) set to 0: the items ``segment`` membership counts as a vertex's strongest."""
-    best = kept_w.max(axis=1, initial=0.0)
-    return np.where(kept_w >= (best * (1.0 - SEGMENT_TIE_TOLERANCE))[:, None], kept_w, 0.0)
+def _strongest_within_tolerance(kept_w: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(n, k) mask of the items ``segment`` membership counts as a vertex's strongest: a
+    positive weight within the relative tie tolerance of the row's strongest."""
+    threshold = _row_max(kept_w, initial=0.0)
+    threshold *= 1.0 - SEGMENT_TIE_TOLERANCE
+    live = np.zeros(kept_w.shape, dtype=bool)
+    for c in range(kept_w.shape[1]):  # column passes (see dominant_joints)
+        np.greater_equal(kept_w[:, c], threshold, out=live[:, c])
+    live &= kept_w > 0
+    return live
 
 
 def _members_dominant(spec: PartSpec, dominant: _Grouped, parents: NDArray[np.integer]
@@ -765,9 +789,9 @@ def fit_parts(
         dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1, keep_items=renormalize)
     strongest = None
     if seg_joints:
-        strongest = _group_by_joint(kept_i.reshape(-1),
-                                    _strongest_within_tolerance(kept_w).reshape(-1), seg_joints,
-                                    joint_count, k_eff, keep_items=renormalize)
+        strongest = _group_by_joint(kept_i.reshape(-1), kept_w.reshape(-1), seg_joints,
+                                    joint_count, k_eff, keep_items=renormalize,
+                                    live=_strongest_within_tolerance(kept_w).reshape(-1))
 
     # Segment members first: the parts that must widen to kept influences decide which
     # joints the kept-influence grouping needs (usually only the seed parts').
