@@ -10,6 +10,12 @@ follow; UsdSkel-aware readers replace that transform by the skinned one, which i
 ``--physics ragdoll`` adds ``ragdoll.usda`` (dynamic bodies and joints under
 ``<SkelRoot>/Ragdoll``, :mod:`worker.usd.ragdoll`), sublayered over ``colliders.usda``.
 The caller writes into a temporary folder and renames it into place.
+
+The text layers written (colliders, baked clips, ragdoll) stay open under their file paths
+for as long as the returned :class:`AssetLayers` lives (``AssetLayers.open_layers``): a stage
+opened on the root layer meanwhile (the validation, the ragdoll's authoring stage) composes
+those very layers instead of parsing the bytes just exported from them again (3 MB of
+``colliders.usda`` text for a 20 s clip: tens of ms to parse).
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pxr import Sdf, Usd
+from pxr import Sdf, Tf, Usd
 
 from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
@@ -45,12 +51,29 @@ class AssetLayers:
     ragdoll_layer: Path | None = None
     issues: list[Issue] = field(default_factory=list)
     """Findings while writing (the ragdoll's summary, free bodies)."""
+    open_layers: list[Sdf.Layer] = field(default_factory=list, repr=False)
+    """The exported text layers, open under their files' paths while this object lives, so
+    stages opened on the asset meanwhile use them rather than parse the files again."""
 
 
-def _sublayer_stage(name: str, rig: Rig, prims: RigPrims) -> tuple[Usd.Stage, Sdf.Layer]:
+def _layer_for(path: Path) -> Sdf.Layer:
+    """An empty in-memory layer whose identifier is ``path`` (the file it will be exported to):
+    once the file exists, stages that reach ``path`` find this layer open and compose it
+    without reading the file. Anonymous if a layer with that identifier is already open."""
+    try:
+        layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")),
+                              str(path.absolute()))
+    except Tf.ErrorException:
+        layer = None
+    return layer if layer is not None else Sdf.Layer.CreateAnonymous(path.name)
+
+
+def _sublayer_stage(path: Path, rig: Rig, prims: RigPrims, named: bool = False
+                    ) -> tuple[Usd.Stage, Sdf.Layer]:
     """An in-memory layer with the stage metadata authored on it too (each layer of the asset
-    carries them, so any one of them opened alone still has the right units and rate)."""
-    layer = Sdf.Layer.CreateAnonymous(name)
+    carries them, so any one of them opened alone still has the right units and rate);
+    ``named``: identified by ``path`` (:func:`_layer_for`), else anonymous."""
+    layer = _layer_for(path) if named else Sdf.Layer.CreateAnonymous(path.name)
     stage = Usd.Stage.Open(layer)
     root = stage.OverridePrim(prims.skel_root)
     set_stage_metadata(stage, rig, root)
@@ -71,7 +94,7 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
 
     # The colliders layer is authored on a stage that sees the rig (to resolve prim types),
     # with the colliders layer as edit target, then exported on its own.
-    col_stage, col_layer = _sublayer_stage(COLLIDERS_LAYER, rig, prims)
+    col_stage, col_layer = _sublayer_stage(colliders_path, rig, prims, named=True)
     col_layer.subLayerPaths = [str(rig_path)]
     colliders = author_colliders(col_stage, rig, prims, fits, kinematic=kinematic)
     col_layer.subLayerPaths = []
@@ -79,14 +102,16 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     if stored:
         author_baked_transforms(col_stage, rig.skeleton, prims, colliders, stored[0])
     export_atomically(col_layer, colliders_path)
+    written = [col_layer]
 
     baked: dict[str, Path] = {}
     if bake and stored:
         for index, (clip, clip_path) in enumerate(prims.animations.items()):
             path = folder / BAKED_FOLDER / f"{clip_path.name}.usda"
-            stage, layer = _sublayer_stage(path.name, rig, prims)
+            stage, layer = _sublayer_stage(path, rig, prims, named=True)
             author_baked_transforms(stage, rig.skeleton, prims, colliders, stored[index])
             export_atomically(layer, path)
+            written.append(layer)
             baked[clip] = path
 
     ragdoll_path: Path | None = None
@@ -95,12 +120,13 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
         from worker.usd.ragdoll import author_ragdoll
 
         ragdoll_path = folder / RAGDOLL_LAYER
-        rd_stage, rd_layer = _sublayer_stage(RAGDOLL_LAYER, rig, prims)
+        rd_stage, rd_layer = _sublayer_stage(ragdoll_path, rig, prims, named=True)
         rd_layer.subLayerPaths = [str(colliders_path), str(rig_path)]
         hit_boxes = colliders[0].path.GetParentPath() if colliders else None
         found += author_ragdoll(rd_stage, rig, prims, fits, hit_boxes).issues
         rd_layer.subLayerPaths = []
         export_atomically(rd_layer, ragdoll_path)
+        written.append(rd_layer)
 
     sublayers = [f"./{COLLIDERS_LAYER}", f"./{RIG_LAYER}"]
     if ragdoll_path is not None:
@@ -108,7 +134,7 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     if baked:
         default_clip = next(iter(baked.values()))
         sublayers.insert(0, f"./{BAKED_FOLDER}/{default_clip.name}")
-    root_stage, root_layer = _sublayer_stage(root_path.name, rig, prims)
+    root_stage, root_layer = _sublayer_stage(root_path, rig, prims)
     del root_stage  # set the sublayers without a live stage: relative paths can't resolve yet
     root_layer.subLayerPaths = sublayers
     root_layer.documentation = (
@@ -119,4 +145,4 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
         raise CapfitError("USD_WRITE_FAILED", file=str(root_path), path=str(root_path),
                           detail="root layer missing after export")
     return AssetLayers(root_path, rig_path, colliders_path, baked, colliders, prims,
-                       ragdoll_path, found)
+                       ragdoll_path, found, written)

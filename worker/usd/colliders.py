@@ -9,7 +9,8 @@ Each collider is a plain ``UsdGeom.Capsule`` (physics importers we tried drop or
 - ``UsdSkelBindingAPI`` with constant ``jointIndices = [head]``, ``jointWeights = [1]`` and
   ``geomBindTransform`` = the bind placement, so UsdSkel moves it rigidly with the joint;
 - time samples of that ``xformOp:transform`` over the default clip
-  (:func:`author_baked_transforms`, written by :func:`worker.usd.asset.write_asset`);
+  (:func:`author_baked_transforms`, written by :func:`worker.usd.asset.write_asset`; one
+  sample when the capsule holds still over the whole clip);
 - ``capfit:*`` attributes recording the part, joints and fit parameters;
 - ``FilteredPairsAPI`` between colliders whose parts share a joint (neighbours touch at rest).
 
@@ -135,11 +136,32 @@ def collider_world_transforms(skeleton: Skeleton, fits: Sequence[CapsuleFit], an
     rigid skinning computes -- when ``anim`` is the clip as stored in the file
     (:func:`worker.core.precision.stored_animations`).
     """
-    world = anim.world_matrices(skeleton.parents)
     heads = np.array([f.head for f in fits], dtype=np.int64)
+    # Only the heads and their ancestors (a joint's world transform is its chain's product):
+    # the same products as over the whole skeleton, without the fingers and ends no capsule
+    # hangs from (a third of a Mixamo skeleton's joints).
+    chain = _with_ancestors(skeleton.parents, heads)
+    remap = np.full(len(skeleton.parents), -1, dtype=np.int64)
+    remap[chain] = np.arange(len(chain))
+    parents = skeleton.parents[chain]
+    sub_parents = np.where(parents >= 0, remap[np.maximum(parents, 0)], -1)
+    local = tf.compose_trs(anim.translations[:, chain], anim.rotations[:, chain],
+                           anim.scales[:, chain])
+    world = tf.world_from_local(local, sub_parents)[:, remap[heads]]
     placements = np.stack([f.bind_transform for f in fits])
     inv_bind = tf.invert_affine(skeleton.bind_world[heads])
-    return np.asarray(world[:, heads] @ (inv_bind @ placements)[None], dtype=np.float64)
+    return np.asarray(world @ (inv_bind @ placements)[None], dtype=np.float64)
+
+
+def _with_ancestors(parents: NDArray[np.integer], joints: NDArray[np.integer]
+                    ) -> NDArray[np.int64]:
+    """(k,) sorted indices of ``joints`` and all their ancestors (parents-first order kept)."""
+    keep = np.zeros(len(parents), dtype=bool)
+    for joint in joints.tolist():
+        while joint >= 0 and not keep[joint]:
+            keep[joint] = True
+            joint = int(parents[joint])
+    return np.nonzero(keep)[0]
 
 
 def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrims,
@@ -163,12 +185,18 @@ def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrim
                                                         Sdf.ValueTypeNames.Matrix4d)
              for c in colliders]
     layer = stage.GetEditTarget().GetLayer()
+    # A capsule whose placement is the same at every frame (its joint chain holds still in
+    # this clip) gets one sample: USD holds a lone sample for all time, so every time reads
+    # exactly the value the full run of equal samples gave.
+    still = (rows == rows[:1]).all(axis=(0, 2, 3)) if len(rows) else np.zeros(len(attrs), bool)
+    time_list = times.tolist()
     # Sdf-level writes inside one change block: no recomposition per sample.
     # The matrices go to Gf in one array per part (Vt.Matrix4dArray.FromNumpy, a copy of the
     # same doubles): building each Gf.Matrix4d from nested lists cost 3x the writes.
     with Sdf.ChangeBlock():
         for part, attr in enumerate(attrs):
             attr_path = attr.GetPath()
-            matrices = Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(rows[:, part]))
-            for time, matrix in zip(times.tolist(), matrices, strict=True):
+            frames = rows[:1, part] if still[part] else rows[:, part]
+            matrices = Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(frames))
+            for time, matrix in zip(time_list, matrices, strict=False):
                 layer.SetTimeSample(attr_path, float(time), matrix)
