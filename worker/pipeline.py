@@ -384,12 +384,15 @@ def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
 
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
-    from worker.core.fitting import fit_rig
-    from worker.core.shaping import shape_rig_fits
+    from worker.core.fitting import fit_parts, rig_influences
+    from worker.core.shaping import shape_fits
 
-    fits, fit_issues = fit_rig(rig, parts, replace(options, keep_members=True))
+    points, idx, wts = rig_influences(rig, fitting=True)  # once for the fit and the shaping
+    fits, fit_issues = fit_parts(points, idx, wts, rig.skeleton, parts,
+                                 replace(options, keep_members=True))
     # End parts along their own vertices, flat parts bounded by their thickness.
-    fits, shape_issues = shape_rig_fits(rig, fits, options)
+    fits, shape_issues = shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(),
+                                    rig.up_axis, options)
     all_issues = list(fit_issues)
     for fit in fits:
         all_issues += fit.issues

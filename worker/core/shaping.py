@@ -144,6 +144,28 @@ def principal_axes(points: NDArray[np.floating]
     return mean, np.maximum(values, 0.0), vectors
 
 
+def _row_norms(vectors: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(vectors, axis=1)`` of (m, 3) vectors, the same values: the squares
+    summed column by column in numpy's order (its axis-1 reduction of a 3-wide array runs a
+    3-long inner loop per row, several times slower)."""
+    squares = vectors[:, 0] * vectors[:, 0]
+    squares += vectors[:, 1] * vectors[:, 1]
+    squares += vectors[:, 2] * vectors[:, 2]
+    return np.sqrt(squares, out=squares)
+
+
+def _sorted_distinct(chunks: Sequence[NDArray[np.int64]]) -> NDArray[np.int64]:
+    """``np.unique(np.concatenate(chunks))`` of index arrays: a stable sort (timsort, which
+    merges the chunks in linear time when each is ascending, as members are), then repeats
+    dropped (numpy's hash-based unique is several times slower on these)."""
+    merged = np.sort(np.concatenate(chunks), kind="stable")
+    if len(merged) < 2:
+        return merged
+    repeat = np.zeros(len(merged), dtype=bool)
+    np.equal(merged[1:], merged[:-1], out=repeat[1:])
+    return merged[~repeat] if repeat.any() else merged
+
+
 def _unit(v: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
     if v is None:
         return None
@@ -352,7 +374,7 @@ def end_tip(points: NDArray[np.floating], head: NDArray[np.floating],
     if radius is None:
         rel = pts - axis.origin
         along = rel @ axis.direction
-        radius = float(np.median(np.linalg.norm(rel - along[:, None] * axis.direction, axis=1)))
+        radius = float(np.median(_row_norms(rel - along[:, None] * axis.direction)))
     _, end = end_segment(pts, axis, radius, percentile)
     if float(np.linalg.norm(end - np.asarray(head, dtype=np.float64))) <= 1e-6 * scale:
         return None
@@ -661,21 +683,21 @@ def shape_fits(
     bind = np.asarray(skeleton.bind_world, dtype=np.float64)
     pos = bind[:, :3, 3]
     parents = np.asarray(skeleton.parents)
-    count = skeleton.joint_count
     idx = np.asarray(joint_indices)
     wts = np.asarray(joint_weights, dtype=np.float64)
     if idx.ndim == 1:
         idx, wts = idx[:, None], wts[:, None]
-    by_joint: list[NDArray[np.int64]] = []
+    strongest: list[NDArray[np.int32]] = []
+    by_joint: dict[int, NDArray[np.int64]] = {}
 
     def own_vertices(joint: int) -> NDArray[np.int64]:
-        """Vertices whose strongest kept influence is ``joint`` (grouped once, on demand)."""
-        if not by_joint:
+        """Vertices whose strongest kept influence is ``joint``, ascending (on demand: a few
+        joints are asked for, so one comparison each beats sorting every vertex)."""
+        if not strongest:
             kept_i, kept_w = keep_strongest(idx, wts, fit_opts.max_influences, renormalize=False)
-            dom, _ = dominant_joints(kept_i, kept_w)
-            order = np.argsort(dom, kind="stable")
-            bounds = np.searchsorted(dom[order], np.arange(count + 1))
-            by_joint.extend(order[bounds[j]:bounds[j + 1]] for j in range(count))
+            strongest.append(dominant_joints(kept_i, kept_w)[0])
+        if joint not in by_joint:
+            by_joint[joint] = np.flatnonzero(strongest[0] == joint)
         return by_joint[joint]
     headed = {f.spec.head for f in fits}
     children = skeleton.children()
@@ -699,7 +721,7 @@ def shape_fits(
             continue
         members = fit.member_vertices  # one sample per vertex for the geometry
         if len(members) > 1 and not bool(np.all(members[1:] > members[:-1])):
-            members = np.unique(members)
+            members = _sorted_distinct([members])
         head = pos[spec.head]
         parent = int(parents[spec.head])
         parent_dir = None
@@ -716,7 +738,7 @@ def shape_fits(
             bone_dir = _unit(seg)
 
         if opts.flat_parts and len(members) >= 2 * opts.min_piece_vertices:
-            part_pts = pts[members]
+            part_pts = np.take(pts, members, axis=0)  # take: ~6x faster than pts[members]
             _, variances, axes = principal_axes(part_pts)
             # A wing is thin across its bone; members thin *along* the bone are one edge loop
             # of a low-poly limb (a cross-section), not a flat part.
@@ -744,7 +766,7 @@ def shape_fits(
             continue
         # An end part also covers the vertices of the bones below it that no part has.
         extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned, children)]
-        extended = np.unique(np.concatenate([members, *extra])) if extra else members
+        extended = _sorted_distinct([members, *extra]) if extra else members
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale))
     return out, issues
@@ -757,7 +779,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                  issues: list[Issue], scale: float) -> CapsuleFit:
     """An end part's capsule along its vertices, tip and radius iterated to agree."""
     spec = fit.spec
-    part_pts = pts[members]
+    part_pts = np.take(pts, members, axis=0)
     joint_rot = orthonormal_frame(bind[spec.head])
     axis = end_axis(part_pts, bind[spec.head, :3, 3], bone_dir, parent_dir, up,
                     opts.elongated_ratio, opts.tip_percentile, opts.width_percentile)
@@ -773,7 +795,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
         line = axis.towards_parent(radius, parent_dir)
         if axis.elongated:
             rel = part_pts - line.origin
-            dist = np.linalg.norm(rel - np.outer(rel @ line.direction, line.direction), axis=1)
+            dist = _row_norms(rel - np.outer(rel @ line.direction, line.direction))
         else:
             dist = member_distances(pts, [members], *_segment(line, near, far, radius))
         fitted = radius_statistic(dist, unscaled, fit_opts.median)
