@@ -7,22 +7,43 @@ traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
 
 from __future__ import annotations
 
+import errno
 import os
 import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, cast
 
 import typer
-from rich.console import Console
 
 from worker.issues import CapfitError, Issue, Severity, issue
 
+if TYPE_CHECKING:
+    from rich.console import Console
+
+
+class _ConsoleOnFirstUse:
+    """A ``rich.console.Console`` made when first used: importing rich costs about 0.06 s of
+    CPU, and a quiet fit with nothing to report prints nothing. (Console looks ``sys.stdout``
+    / ``sys.stderr`` up when it writes, so making it later changes nothing.)"""
+
+    def __init__(self, **options: Any) -> None:
+        self._options = options
+        self._console: Console | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        if self._console is None:
+            from rich.console import Console
+
+            self._console = Console(**self._options)
+        return getattr(self._console, name)
+
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Fit capsule colliders to skinned characters and write them into USD.")
-err_console = Console(stderr=True, highlight=False, soft_wrap=True)
-out_console = Console(highlight=False, soft_wrap=True)
+err_console = cast("Console", _ConsoleOnFirstUse(stderr=True, highlight=False, soft_wrap=True))
+out_console = cast("Console", _ConsoleOnFirstUse(highlight=False, soft_wrap=True))
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -234,8 +255,27 @@ _register_extensions()
 
 
 def main(argv: list[str] | None = None) -> Any:
-    """Console-script entry point."""
-    return app(args=argv if argv is not None else sys.argv[1:], prog_name="capfit")
+    """Console-script entry point.
+
+    A plain ``fit`` or ``convert`` call runs its command directly (see
+    :mod:`worker.cli_fastpath`: typer's argument handling costs more CPU than a small fit);
+    everything else, help and errors included, goes through typer.
+    """
+    args = list(argv if argv is not None else sys.argv[1:])
+    from worker.cli_fastpath import direct_call
+
+    call = direct_call(args, {"fit": fit, "convert": convert})
+    if call is None:
+        return app(args=args, prog_name="capfit")
+    try:
+        call()
+    except typer.Exit as done:
+        sys.exit(done.exit_code)
+    except OSError as err:  # as click does: a closed pipe (capfit fit ... | head) is exit 1
+        if err.errno != errno.EPIPE:
+            raise
+        sys.exit(1)
+    sys.exit(0)
 
 
 if __name__ == "__main__":
