@@ -166,12 +166,15 @@ def author_animation(stage: Usd.Stage, path: Sdf.Path, anim: Animation, joints: 
     translations = np.ascontiguousarray(anim.translations, dtype=np.float32)
     rotations = np.ascontiguousarray(anim.rotations, dtype=np.float32)
     scales = np.ascontiguousarray(anim.scales, dtype=np.float16)
+    # Sdf-level writes into the edit target inside one change block (the Usd API's per-call
+    # edit-target mapping and value checks cost more than the copies of the arrays).
+    layer = stage.GetEditTarget().GetLayer()
+    t_path, r_path, s_path = t_attr.GetPath(), r_attr.GetPath(), s_attr.GetPath()
     with Sdf.ChangeBlock():
-        for frame, time in enumerate(clip_time_codes(anim, tcps)):
-            code = Usd.TimeCode(float(time))
-            t_attr.Set(Vt.Vec3fArray.FromNumpy(translations[frame]), code)
-            r_attr.Set(Vt.QuatfArray.FromNumpy(rotations[frame]), code)
-            s_attr.Set(Vt.Vec3hArray.FromNumpy(scales[frame]), code)
+        for frame, time in enumerate(clip_time_codes(anim, tcps).tolist()):
+            layer.SetTimeSample(t_path, time, Vt.Vec3fArray.FromNumpy(translations[frame]))
+            layer.SetTimeSample(r_path, time, Vt.QuatfArray.FromNumpy(rotations[frame]))
+            layer.SetTimeSample(s_path, time, Vt.Vec3hArray.FromNumpy(scales[frame]))
     return skel_anim
 
 
