@@ -474,7 +474,9 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
         # not: an auto-bones upper arm merged with its shoulder lies across the limb).
         above = int(parents[tops[i]])
         upper_bone = anchor - pos[above] if above >= 0 else np.zeros(3)
-        lower_bone = pos[distal] - anchor if distal >= 0 else np.zeros(3)
+        # An end part's far joint still gives its bone's direction (a forearm with the paw
+        # merged into it points at the paw's joint).
+        lower_bone = pos[far] - anchor if far != tops[i] else np.zeros(3)
         h = _Hinge(i, p, hinge_limb(limb_names, float(anchor[up]), middle), anchor, distal,
                    _unit(upper_bone) if float(np.linalg.norm(upper_bone)) > tiny
                    else _pointing(fits[p], anchor, toward=True),
