@@ -23,6 +23,7 @@ resolution and box-filtered down (antialiased outlines).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -192,62 +193,81 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
     width, height = size
     pts = np.asarray(points, dtype=np.float64)
     tri = np.asarray(tris, dtype=np.int64)
-    rgb = np.full((height, width, 3), BACKGROUND, dtype=np.uint8)
+    rgb = np.zeros((height, width, 3), dtype=np.uint8)
+    for channel in range(3):  # a channel at a time: numpy fills an (r, g, b) pattern slowly
+        rgb[:, :, channel] = BACKGROUND[channel]
     covered = np.zeros((height, width), dtype=bool)
     if len(tri) == 0 or len(pts) == 0:
         return rgb, covered
     xy = camera.project(pts)
     z = camera.depth(pts)
-    corners = xy[tri]  # (t, 3, 2)
-    tz = z[tri]
+    # (3, t) corner arrays (row k: corner k of every triangle): 1-D gathers, contiguous rows.
+    corner = np.ascontiguousarray(tri.T)
+    cx = np.take(np.ascontiguousarray(xy[:, 0]), corner)
+    cy = np.take(np.ascontiguousarray(xy[:, 1]), corner)
+    # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
+    # per pixel, most triangles of a dense mesh are such slivers), nor does a flat one.
+    row_lo = np.maximum(np.ceil(np.minimum(np.minimum(cy[0], cy[1]), cy[2]) - 0.5), 0)
+    row_hi = np.minimum(np.floor(np.maximum(np.maximum(cy[0], cy[1]), cy[2]) - 0.5), height - 1)
+    col_lo = np.maximum(np.ceil(np.minimum(np.minimum(cx[0], cx[1]), cx[2]) - 0.5), 0)
+    col_hi = np.minimum(np.floor(np.maximum(np.maximum(cx[0], cx[1]), cx[2]) - 0.5), width - 1)
+    area2 = (cx[1] - cx[0]) * (cy[2] - cy[0]) - (cy[1] - cy[0]) * (cx[2] - cx[0])
+    live = np.flatnonzero((row_hi >= row_lo) & (col_hi >= col_lo) & (np.abs(area2) > 1e-12))
+    if len(live) == 0:
+        return rgb, covered
+    corner = corner[:, live]
+    cx, cy, cz, area2 = cx[:, live], cy[:, live], np.take(z, corner), area2[live]
     # Flat shading: |n . light| (two-sided), light from the viewer, a little up and left.
-    p3 = pts[tri]
-    normal = np.cross(p3[:, 1] - p3[:, 0], p3[:, 2] - p3[:, 0])
-    norm = np.linalg.norm(normal, axis=1)
-    normal /= np.where(norm > 0, norm, 1.0)[:, None]
+    p0, p1, p2 = (np.take(pts, corner[k], axis=0) for k in range(3))
+    e1, e2 = p1 - p0, p2 - p0
+    normal = np.stack([e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1],
+                       e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2],
+                       e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]], axis=1)
+    norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
     light = (np.array(camera.view.toward) + 0.45 * np.array(camera.view.up)
              - 0.3 * np.array(camera.view.right))
     light /= np.linalg.norm(light)
-    shade = 0.42 + 0.58 * np.abs(normal @ light)
+    shade = 0.42 + 0.58 * np.abs(normal @ light) / np.where(norm > 0, norm, 1.0)
+    colour = np.clip(MESH_COLOUR[None, :] * shade[:, None], 0, 255).astype(np.uint8)
+    # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
+    ex1, ey1, ez1 = cx[1] - cx[0], cy[1] - cy[0], cz[1] - cz[0]
+    ex2, ey2, ez2 = cx[2] - cx[0], cy[2] - cy[0], cz[2] - cz[0]
+    plane_a = -(ey1 * ez2 - ez1 * ey2) / area2
+    plane_b = -(ez1 * ex2 - ex1 * ez2) / area2
+    plane_c = cz[0] - plane_a * cx[0] - plane_b * cy[0]
 
-    # Scanline spans: for every (triangle, pixel row) pair, the x-interval where the row's
-    # centre line crosses the triangle; then only the covered pixels are generated, and the
-    # depth comes from the triangle's plane z = A x + B y + C (no per-pixel edge functions).
-    x0, y0 = corners[:, 0, 0], corners[:, 0, 1]
-    ex1, ey1, ez1 = corners[:, 1, 0] - x0, corners[:, 1, 1] - y0, tz[:, 1] - tz[:, 0]
-    ex2, ey2, ez2 = corners[:, 2, 0] - x0, corners[:, 2, 1] - y0, tz[:, 2] - tz[:, 0]
-    nz = ex1 * ey2 - ey1 * ex2  # twice the signed screen area
-    usable = np.abs(nz) > 1e-12
-    safe = np.where(usable, nz, 1.0)
-    plane_a = -(ey1 * ez2 - ez1 * ey2) / safe
-    plane_b = -(ez1 * ex2 - ex1 * ez2) / safe
-    plane_c = tz[:, 0] - plane_a * x0 - plane_b * y0
-    cy0, cy1, cy2 = corners[:, 0, 1], corners[:, 1, 1], corners[:, 2, 1]
-    row_lo = np.clip(np.ceil(np.minimum(np.minimum(cy0, cy1), cy2) - 0.5), 0, height).astype(np.int64)
-    row_hi = np.clip(np.floor(np.maximum(np.maximum(cy0, cy1), cy2) - 0.5), -1,
-                     height - 1).astype(np.int64)
-    rows = np.where(usable, np.maximum(row_hi - row_lo + 1, 0), 0)
-    ids = np.nonzero(rows)[0]
-    rows = rows[ids]
+    # Scanline spans: corners sorted by y (top 0, middle 1, bottom 2); on every pixel row
+    # the long edge 0-2 bounds the span on one side, edge 0-1 (above the middle corner) or
+    # 1-2 (below) on the other; only the covered pixels are generated then.
+    order = np.argsort(cy, axis=0, kind="stable")
+    sx = np.take_along_axis(cx, order, axis=0)
+    sy = np.take_along_axis(cy, order, axis=0)
+
+    def slope(k: int, m: int) -> NDArray[np.float64]:
+        dy = sy[m] - sy[k]
+        flat = dy == 0  # a horizontal edge: only its own row, where the other edges bound
+        return np.where(flat, 0.0, (sx[m] - sx[k]) / np.where(flat, 1.0, dy))
+
+    s02, s01, s12 = slope(0, 2), slope(0, 1), slope(1, 2)
+    first_row = row_lo[live].astype(np.int64)
+    rows = row_hi[live].astype(np.int64) - first_row + 1
+    t = np.repeat(np.arange(len(live)), rows)
+    row = np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows - first_row, rows)
+    yc = row + 0.5
+    below_top = yc - sy[0][t]
+    x_long = sx[0][t] + below_top * s02[t]
+    middle = sy[1][t]
+    x_short = np.where(yc < middle, sx[0][t] + below_top * s01[t],
+                       sx[1][t] + (yc - middle) * s12[t])
+    span_lo = np.maximum(np.ceil(np.minimum(x_long, x_short) - 0.5), 0).astype(np.int64)
+    span_hi = np.minimum(np.floor(np.maximum(x_long, x_short) - 0.5), width - 1).astype(np.int64)
+    runs = np.maximum(span_hi - span_lo + 1, 0)
+    # Per span its first pixel and that pixel's depth; a pixel is a step along its span.
+    base = row * width + span_lo
+    base_depth = plane_a[t] * (span_lo + 0.5) + plane_b[t] * yc + plane_c[t]
     zlo, zhi = float(z.min()), float(z.max())
     zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
     zbuf = np.full(width * height, np.iinfo(np.int64).max, dtype=np.int64)
-    t = np.repeat(ids, rows)
-    row = row_lo[t] + (np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows, rows))
-    yc = row + 0.5
-    left = np.full(len(t), np.inf)
-    right = np.full(len(t), -np.inf)
-    for i, k in ((0, 1), (1, 2), (2, 0)):
-        xa, ya = corners[t, i, 0], corners[t, i, 1]
-        xb, yb = corners[t, k, 0], corners[t, k, 1]
-        dy = yb - ya
-        crosses = ((yc >= np.minimum(ya, yb)) & (yc <= np.maximum(ya, yb))) & (dy != 0)
-        x = xa + (yc - ya) * (xb - xa) / np.where(dy != 0, dy, 1.0)
-        left = np.where(crosses, np.minimum(left, x), left)
-        right = np.where(crosses, np.maximum(right, x), right)
-    col_lo = np.clip(np.ceil(left - 0.5), 0, width).astype(np.int64)
-    col_hi = np.clip(np.floor(right - 0.5), -1, width - 1).astype(np.int64)
-    runs = np.maximum(col_hi - col_lo + 1, 0)
     ends = np.cumsum(runs)
     start = 0
     while start < len(runs):
@@ -256,19 +276,17 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
                                    side="right"))
         stop = max(stop, start + 1)
         cnt = runs[start:stop]
-        span = np.repeat(np.arange(start, stop), cnt)
-        px = col_lo[span] + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        py = row[span]
-        tri_id = t[span]
-        depth = plane_a[tri_id] * (px + 0.5) + plane_b[tri_id] * yc[span] + plane_c[tri_id]
+        step = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        tri_id = np.repeat(t[start:stop], cnt)
+        depth = np.repeat(base_depth[start:stop], cnt) + np.take(plane_a, tri_id) * step
         # Nearest first: key = quantized (far - depth), then the triangle id.
-        key = (np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64) << 32) | tri_id
-        np.minimum.at(zbuf, py * width + px, key)
+        key = np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64)
+        key <<= 32
+        key |= tri_id
+        np.minimum.at(zbuf, np.repeat(base[start:stop], cnt) + step, key)
         start = stop
-    hit = zbuf != np.iinfo(np.int64).max
-    tri_at = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
-    flat = rgb.reshape(-1, 3)
-    flat[hit] = np.clip(MESH_COLOUR[None, :] * shade[tri_at, None], 0, 255).astype(np.uint8)
+    hit = np.flatnonzero(zbuf != np.iinfo(np.int64).max)
+    rgb.reshape(-1, 3)[hit] = np.take(colour, zbuf[hit] & 0xFFFFFFFF, axis=0)
     covered.reshape(-1)[hit] = True
     return rgb, covered
 
@@ -278,7 +296,10 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
 # --------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=16)
 def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
+    """Pillow's default font at ``size`` (loaded once per process: Pillow decodes the
+    embedded font on every ``load_default``)."""
     from PIL import ImageFont
 
     try:
@@ -306,6 +327,29 @@ def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, ste
     return [(float(x), float(y)) for x, y in np.concatenate(caps)]
 
 
+def _stadium_outlines(a: NDArray[np.float64], b: NDArray[np.float64], radii: NDArray[np.float64],
+                      steps: int = 14) -> list[list[float]]:
+    """:func:`stadium` of every capsule at once, each as a flat ``[x0, y0, x1, y1, ...]``
+    list (what Pillow draws without a conversion per point).
+
+    Parameters
+    ----------
+    a, b : (p, 2) float
+    radii : (p,) float
+    """
+    d = b - a
+    base = np.arctan2(d[:, 1], d[:, 0])
+    half = np.linspace(-np.pi / 2, np.pi / 2, steps + 1)
+    angles = np.concatenate([base[:, None] + half, base[:, None] + half + np.pi], axis=1)
+    centres = np.concatenate([np.repeat(b[:, None], steps + 1, axis=1),
+                              np.repeat(a[:, None], steps + 1, axis=1)], axis=1)
+    ring = centres + radii[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], axis=2)
+    flat: list[list[float]] = ring.reshape(len(a), -1).tolist()
+    for i in np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) < 1e-9):  # a sphere: a circle
+        flat[i] = np.asarray(stadium(a[i], b[i], float(radii[i]), steps)).ravel().tolist()
+    return flat
+
+
 def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.float64],
                    ends: NDArray[np.float64], radii: NDArray[np.float64],
                    severities: Sequence[str], labels: Sequence[str] | None,
@@ -319,14 +363,16 @@ def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.flo
     b2 = camera.project(ends) * ss
     r2 = np.asarray(radii) * camera.scale * ss
     order = sorted(range(len(radii)), key=lambda i: (_RANK.get(severities[i], 0), -r2[i]))
+    outlines = _stadium_outlines(a2, b2, np.maximum(r2, 1.5 * ss))
+    axes = np.concatenate([a2, b2], axis=1).tolist()
     for i in order:
         colour = COLOURS.get(severities[i], COLOURS["ok"])
         flagged = severities[i] != "ok"
-        poly = stadium(a2[i], b2[i], max(float(r2[i]), 1.5 * ss))
+        poly = outlines[i]
         draw.polygon(poly, fill=(*colour, 92 if flagged else 52))
-        draw.line([*poly, poly[0]], fill=(*colour, 255),
+        draw.line([*poly, poly[0], poly[1]], fill=(*colour, 255),
                   width=max(1, round(outline * ss * (1.6 if flagged else 1.0))))
-        draw.line([tuple(a2[i]), tuple(b2[i])], fill=(*colour, 200), width=max(1, ss))
+        draw.line(axes[i], fill=(*colour, 200), width=max(1, ss))
     if labels is None:
         return
     font = _font(13 * ss)
@@ -618,12 +664,18 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
               font=small)
     tw, th = TILE_SIZE
+    # Every tile's pose, then the mesh skinned for all of them in one product.
+    samples_of = [sample_frames(stored[c].frame_count, SHEET_COLUMNS) for c in clips]
+    world_all = np.concatenate([stored[c].world_matrices(rig.skeleton.parents, sm.tolist())
+                                for c, sm in zip(clips, samples_of, strict=True)])
+    skinned_all = blend.skin(world_all @ inv_bind)
+    start_all, end_all = capsule_endpoints(collider_transforms(rig, fits, world_all), lengths)
+    first = np.cumsum([0] + [len(sm) for sm in samples_of])
     for row, clip_index in enumerate(clips):
         anim = stored[clip_index]
-        samples = sample_frames(anim.frame_count, SHEET_COLUMNS)
-        world = anim.world_matrices(rig.skeleton.parents, samples.tolist())
-        skinned = blend.skin(world @ inv_bind)
-        start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
+        samples = samples_of[row]
+        tiles = slice(int(first[row]), int(first[row + 1]))
+        skinned, start, end = skinned_all[tiles], start_all[tiles], end_all[tiles]
         for col in range(len(samples)):
             camera = frame_camera(view, skinned[col], start[col], end[col], radii,
                                   (0, 16, tw, th), margin=0.05)
