@@ -757,6 +757,70 @@ def sample_channel(times: FloatArray, values: FloatArray, interpolation: str, pa
     return out
 
 
+def sample_channels(channels: dict[tuple[int, str], tuple[FloatArray, FloatArray, str]],
+                    at: FloatArray) -> dict[tuple[int, str], FloatArray]:
+    """Evaluate every channel at times ``at``, the LINEAR ones that share key times at once.
+
+    Exporters key every channel of a clip on one time accessor (Mixamo: 3 channels x 65
+    joints), so the key search, the fractions and the interpolation run once per group of
+    channels with the same key times and path instead of once per channel. Each sample is
+    computed by the same row-wise operations as :func:`sample_channel`, so the results are
+    the same bit for bit.
+
+    Parameters
+    ----------
+    channels : dict
+        ``(node, path) -> (times (k,), values (k, c), interpolation)``.
+    at : (n,) float64
+        Sample times.
+
+    Returns
+    -------
+    dict
+        ``(node, path) -> (n, c) float64`` samples.
+    """
+    out: dict[tuple[int, str], FloatArray] = {}
+    groups: dict[tuple[int, str], list[tuple[int, str]]] = {}
+    by_times: dict[int, FloatArray] = {}
+    for key, (times, values, interpolation) in channels.items():
+        if interpolation != "LINEAR" or len(times) < 2:
+            out[key] = sample_channel(times, values, interpolation, key[1], at)
+            continue
+        groups.setdefault((id(times), key[1]), []).append(key)
+        by_times[id(times)] = times
+    for (times_id, path), keys in groups.items():
+        if len(keys) == 1:
+            times, values, interpolation = channels[keys[0]]
+            out[keys[0]] = sample_channel(times, values, interpolation, path, at)
+            continue
+        times = by_times[times_id]
+        vals = np.stack([channels[key][1] for key in keys])  # (m, k, c)
+        if path == "rotation":
+            vals = _normalize_quats(vals)
+        count, n, m = len(times), len(at), len(keys)
+        k = np.searchsorted(times, at, side="right") - 1
+        before, after = k < 0, k >= count - 1
+        k = np.clip(k, 0, count - 2)
+        t0, t1 = times[k], times[k + 1]
+        span = t1 - t0
+        s = np.clip((at - t0) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+        width = vals.shape[2]
+        v0 = vals[:, k].reshape(m * n, width)
+        v1 = vals[:, k + 1].reshape(m * n, width)
+        rows = np.tile(s, m)
+        if path == "rotation":
+            sampled = _slerp(v0, v1, rows)
+        else:
+            sampled = v0 + rows[:, None] * (v1 - v0)
+        sampled = sampled.reshape(m, n, width)
+        ends = _normalize_quats(vals[:, [0, -1]]) if path == "rotation" else vals[:, [0, -1]]
+        sampled[:, before] = ends[:, :1]
+        sampled[:, after] = ends[:, 1:]
+        for i, key in enumerate(keys):
+            out[key] = sampled[i]
+    return out
+
+
 def _make_continuous(q: FloatArray) -> None:
     """Flip signs along axis 0, in place, so consecutive quaternions lie in one hemisphere.
 
@@ -1316,6 +1380,7 @@ class _RigBuilder:
         samplers = _list(anim, "samplers", aptr, required=True)
         channels: dict[tuple[int, str], tuple[FloatArray, FloatArray, str]] = {}
         accessors = len(self.r.items("accessors"))
+        key_times: dict[int, FloatArray] = {}
         for c, value in enumerate(_list(anim, "channels", aptr, required=True)):
             cptr = pointer_join(aptr, "channels", c)
             channel = _obj(value, cptr)
@@ -1344,11 +1409,14 @@ class _RigBuilder:
             in_index = _ref(sampler, "input", sptr, accessors, "accessor")
             out_index = _ref(sampler, "output", sptr, accessors, "accessor")
             assert in_index is not None and out_index is not None
-            times = self.r.floats(in_index, pointer_join(sptr, "input"), ("SCALAR",),
-                                  (FLOAT,))[:, 0]
-            if len(times) > 1 and (np.diff(times) < 0).any():
-                raise _parse_error(pointer_join(sptr, "input"),
-                                   f"accessor {in_index}: key times decrease")
+            times = key_times.get(in_index)
+            if times is None:  # one array per accessor: sample_channels groups by it
+                times = self.r.floats(in_index, pointer_join(sptr, "input"), ("SCALAR",),
+                                      (FLOAT,))[:, 0]
+                if len(times) > 1 and (np.diff(times) < 0).any():
+                    raise _parse_error(pointer_join(sptr, "input"),
+                                       f"accessor {in_index}: key times decrease")
+                key_times[in_index] = times
             kind = "VEC4" if path == "rotation" else "VEC3"
             ctypes = (FLOAT, 5120, 5121, 5122, 5123) if path == "rotation" else (FLOAT,)
             values = self.r.floats(out_index, pointer_join(sptr, "output"), (kind,), ctypes,
@@ -1398,14 +1466,14 @@ class _RigBuilder:
         """Fill ``(len(at), j, c)`` views of one chunk of frames."""
         frames = len(at)
         animated = {node for node, _path in channels}
+        sampled = sample_channels(channels, at)
 
         def trs(node: int) -> tuple[FloatArray, FloatArray, FloatArray]:
             out = []
             for path, base in (("translation", self.base_t), ("rotation", self.base_r),
                                ("scale", self.base_s)):
-                if (node, path) in channels:
-                    times, values, interp = channels[(node, path)]
-                    out.append(sample_channel(times, values, interp, path, at))
+                if (node, path) in sampled:
+                    out.append(sampled[(node, path)])
                 else:
                     out.append(np.broadcast_to(base[node], (frames, base.shape[1])))
             return out[0], out[1], out[2]
