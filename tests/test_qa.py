@@ -457,3 +457,38 @@ def test_asymmetry_without_other_findings_counts_against_both_sides(synthetic) -
     by = {p.part: p for p in result.parts}
     assert by["LeftArm"].codes == ["QA_ASYMMETRIC"] == by["RightArm"].codes
     assert by["LeftElbow"].codes == []
+
+
+def test_skin_frames_is_skin_frame_per_pose() -> None:
+    """The batched second-pass skinning gives each pose's :func:`qa.skin_frame` (blocks of
+    vertices smaller than the mesh, a joint listed twice in a row, zero weights)."""
+    rng = np.random.default_rng(7)
+    count, joints, frames = 500, 6, 5
+    points = rng.normal(size=(count, 3))
+    idx = rng.integers(0, joints, size=(count, 4))
+    idx[:10, 1] = idx[:10, 0]
+    wts = rng.random((count, 4))
+    wts[::7, 3] = 0.0
+    wts /= wts.sum(axis=1, keepdims=True)
+    mats = np.tile(np.eye(4), (frames, joints, 1, 1))
+    mats[:, :, :3, :] += 0.3 * rng.normal(size=(frames, joints, 3, 4))
+    batched = qa.skin_frames(points, idx, wts, mats, block=64)
+    assert batched.shape == (frames, count, 3)
+    for f in range(frames):
+        np.testing.assert_allclose(batched[f], qa.skin_frame(points, idx, wts, mats[f]),
+                                   rtol=0, atol=1e-12)
+
+
+def test_surface_samples_voxelize_like_the_triangle_lattice() -> None:
+    """Vertices once plus the lattices of the long triangles fill the same voxels as every
+    triangle's lattice (a dense patch and a few triangles longer than the spacing)."""
+    rig = make_humanoid(frames=0).rig
+    mesh = rig.meshes[0]
+    pts, tris = mesh.bind_points(), qa.triangles(mesh)
+    extent = float(np.ptp(pts, axis=0).max())
+    for pitch in (extent / 96, extent / 20):
+        expected = qa.voxelize(pts[tris], pitch)
+        got = qa._voxelize_samples(qa._surface_samples(pts, tris, pitch / 2), pitch)
+        assert np.array_equal(got.origin, expected.origin)
+        assert np.array_equal(got.surface, expected.surface)
+        assert np.array_equal(got.solid, expected.solid)

@@ -594,6 +594,30 @@ def skin_frame(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
     return out
 
 
+def skin_frames(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                joint_weights: NDArray[np.floating], skinning: NDArray[np.floating],
+                block: int = 1 << 16) -> NDArray[np.float64]:
+    """(f, n, 3) float64 :func:`skin_frame` of ``points`` for each pose of ``skinning``
+    (f, j, 4, 4), the same arithmetic; blocks of vertices keep ``f * block`` blended
+    matrices at a time."""
+    pts = np.asarray(points)
+    idx = np.asarray(joint_indices)
+    wts = np.asarray(joint_weights)
+    mats = np.ascontiguousarray(np.asarray(skinning, dtype=np.float64)[:, :, :3, :])
+    frames = len(mats)
+    out = np.zeros((frames, len(pts), 3), dtype=np.float64)
+    step = max(1, block // max(frames, 1))
+    for lo in range(0, len(pts), step):
+        hi = min(lo + step, len(pts))
+        blended = np.zeros((frames, hi - lo, 3, 4))
+        for k in range(idx.shape[1]):
+            w = wts[lo:hi, k].astype(np.float64)
+            blended += w[None, :, None, None] * mats[:, idx[lo:hi, k]]
+        p = pts[lo:hi].astype(np.float64)
+        out[:, lo:hi] = np.einsum("fnij,nj->fni", blended[..., :3], p) + blended[..., 3]
+    return out
+
+
 def skin_points_batch(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
                       joint_weights: NDArray[np.floating], skinning: NDArray[np.floating]
                       ) -> NDArray[np.float64]:
@@ -794,6 +818,27 @@ def _triangle_samples(corners: NDArray[np.float64], spacing: float) -> NDArray[n
     return np.concatenate(out)
 
 
+def _surface_samples(points: NDArray[np.floating], tris: NDArray[np.integer], spacing: float
+                     ) -> NDArray[np.float64]:
+    """The points of :func:`_triangle_samples` of ``points[tris]``, as a set: the vertices the
+    triangles use (once each, not once per corner) and the lattices of the triangles with
+    an edge longer than ``spacing`` (at a pixel of voxel most triangles of a dense mesh are
+    shorter: their samples are their corners). Voxelized, the same cells."""
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(tris, dtype=np.int64)
+    used = np.zeros(len(pts), dtype=bool)
+    used[tri.reshape(-1)] = True
+    p0, p1, p2 = (np.take(pts, tri[:, k], axis=0) for k in range(3))
+    longest2 = np.maximum(np.maximum(np.einsum("ij,ij->i", p1 - p0, p1 - p0),
+                                     np.einsum("ij,ij->i", p2 - p1, p2 - p1)),
+                          np.einsum("ij,ij->i", p0 - p2, p0 - p2))
+    # A margin below the spacing: which triangles are long is decided exactly as
+    # _triangle_samples decides it (norms), on these candidates only.
+    long = np.flatnonzero(longest2 > (spacing * (1 - 1e-6)) ** 2)
+    lattice = _triangle_samples(pts[tri[long]], spacing) if len(long) else np.zeros((0, 3))
+    return np.concatenate([pts[used], lattice])
+
+
 @dataclass
 class VoxelGrid:
     """A mesh solid on a voxel grid (:func:`voxelize`)."""
@@ -984,16 +1029,17 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
             used[tris.reshape(-1)] = True
             corner_boxes.append(np.stack(column_range(pts[used])))
     pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
-    corners = []
+    samples = []
     for _, pts, tris in bind:
         if len(tris) == 0:
             continue
         if 0 < surface_triangles < len(tris):
             centres, coarse, _ = cluster_vertices(pts, tris, pitch / 16)
-            corners.append(centres[coarse])
+            samples.append(_surface_samples(centres, coarse, pitch / 2))
         else:
-            corners.append(pts[tris])
-    grid = voxelize(np.concatenate(corners) if corners else np.zeros((0, 3, 3)), pitch, bounds)
+            samples.append(_surface_samples(pts, tris, pitch / 2))
+    grid = _voxelize_samples(np.concatenate(samples) if samples else np.zeros((0, 3)), pitch,
+                             bounds)
     union = np.zeros_like(grid.solid)
     outside: list[float | None] = []
     for i in range(len(radii)):
@@ -1407,18 +1453,20 @@ class QAResult:
 # --------------------------------------------------------------------------------------------
 
 
-def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float, slack: float = 0.0
-                  ) -> tuple[NDArray[np.float64], ...]:
+def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float,
+                  slack: float | NDArray[np.floating] = 0.0) -> tuple[NDArray[np.float64], ...]:
     """Per row of (f, m) distances: inside fraction, outside p50, p90, max (rig units).
 
     A distance counts as inside up to ``radius * (1 + tolerance) + slack`` (``slack``: the
-    rounding of float32 skinning, so vertices exactly on the surface stay inside)."""
+    rounding of the skinning, so vertices exactly on the surface stay inside; one value or
+    one per row)."""
     m = dist.shape[1]
     # Only five order statistics are read: a partial sort (linear) instead of a full one.
     ranks = sorted({math.floor((m - 1) * 0.5), min(math.floor((m - 1) * 0.5) + 1, m - 1),
                     math.floor((m - 1) * 0.9), min(math.floor((m - 1) * 0.9) + 1, m - 1), m - 1})
     d = np.partition(dist, ranks, axis=1).astype(np.float64)
-    inside = (d <= radius * (1.0 + tolerance) + slack).sum(axis=1) / m
+    limit = radius * (1.0 + tolerance) + np.asarray(slack, dtype=np.float64).reshape(-1, 1)
+    inside = (d <= limit).sum(axis=1) / m
     out = np.maximum(d - radius, 0.0)
 
     def pct(q: float) -> NDArray[np.float64]:
@@ -1774,25 +1822,34 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
         else sampling.exact_vertex_frames / wanted
     exact_at: dict[tuple[int, int], NDArray[np.float64]] = {}
-    for (c, i), rows_of in candidates.items():
+    # All candidate frames of a part (of every clip) in one sparse skinning and one pass of
+    # distances and order statistics: the same figures as frame by frame, fewer numpy calls.
+    for i in with_members:
+        keys_of = [(c, rows_of) for (c, k), rows_of in candidates.items() if k == i]
+        if not keys_of:
+            continue
+        rows_all = [row for _, rows_of in keys_of for row in rows_of]
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
-        best: tuple[float, float, float] | None = None
+        posed = skin_frames(points[verts], idx[verts], wts[verts], world[rows_all] @ inv_bind)
+        # float64 rounding of the skinned points, well inside inside_tolerance's reach.
+        slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)
+        dist = point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
+        got_all = np.stack(_outside_rows(dist, float(radii[i]), tolerance, slack), axis=1)
+        used.vertex_frames_skinned += len(verts) * len(rows_all)
+        used.exact_vertices += len(verts) * len(rows_all)
         quantum = 1e-9 * float(radii[i])  # float64: ties are ties
-        for row in rows_of:
-            posed = skin_frame(points[verts], idx[verts], wts[verts], world[row] @ inv_bind)
-            # float64 rounding of the skinned points, well inside inside_tolerance's reach.
-            slack = 1e-12 * float(np.abs(posed).max(initial=0.0))
-            dist = point_segment_distances(posed[None], start[row:row + 1, i],
-                                           end[row:row + 1, i])
-            got = np.array([x[0] for x in _outside_rows(dist, float(radii[i]), tolerance, slack)])
-            used.vertex_frames_skinned += len(verts)
-            used.exact_vertices += len(verts)
-            key = (round(float(got[2]) / quantum), round(float(got[3]) / quantum),
-                   -float(got[0]))
-            if best is None or key > best:
-                best = key
-                exact_at[c, i] = got
-                worst_rows[c, i] = row
+        n = 0
+        for c, rows_of in keys_of:
+            best: tuple[float, float, float] | None = None
+            for row in rows_of:
+                got = got_all[n]
+                n += 1
+                key = (round(float(got[2]) / quantum), round(float(got[3]) / quantum),
+                       -float(got[0]))
+                if best is None or key > best:
+                    best = key
+                    exact_at[c, i] = got
+                    worst_rows[c, i] = row
     used.exact = share >= 1.0
     depth, rel = (overlap_depths(start, end, radii, pairs) if len(pairs)
                   else (np.zeros((total, 0)), np.zeros((total, 0))))
