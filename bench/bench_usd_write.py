@@ -2,10 +2,11 @@
 
 For each rig a child process per side (this tree, and ``--baseline DIR``: another checkout,
 ``DIR`` first on ``sys.path``) loads the rig in-process, fits it with the default profile,
-computes the half-precision clips (untimed), writes the asset once untimed (first-use costs),
-then times ``--runs`` rounds of :func:`worker.usd.asset.write_asset` and
-:func:`worker.pipeline.validate_asset` on it in CPU seconds (``time.process_time``), each into
-a fresh folder; it prints medians and the size of each file written. The sides alternate
+computes the half-precision clips (untimed), then times :func:`worker.usd.asset.write_asset`
+and :func:`worker.pipeline.validate_asset` in CPU seconds (``time.process_time``): the first
+call of each (what one ``capfit fit`` process pays: first-use costs of the schemas and
+validators included), then ``--runs`` more, each into a fresh folder (what a warm worker
+pays; medians); it prints those and the size of each file written. The sides alternate
 (this, baseline, this, ... ``--rounds`` times per rig) so both see the same machine load;
 the table gives the medians over the rounds.
 
@@ -59,7 +60,13 @@ def child(rig: str, runs: int) -> None:
         stored_animations(loaded)  # computed before the write in the pipeline (QA asks first)
         first = work / "first"
         first.mkdir()
-        validate_asset(write_asset(first, loaded, fits, path.stem).root_layer)
+        mark = time.process_time()
+        first_layers = write_asset(first, loaded, fits, path.stem)
+        first_write = time.process_time() - mark
+        mark = time.process_time()
+        validate_asset(first_layers.root_layer)
+        first_validate = time.process_time() - mark
+        del first_layers
         writes, validations = [], []
         for run in range(runs):
             folder = work / f"run{run}"
@@ -73,7 +80,8 @@ def child(rig: str, runs: int) -> None:
             del layers
         sizes = {str(p.relative_to(first)): p.stat().st_size
                  for p in sorted(first.rglob("*")) if p.is_file()}
-        print(json.dumps({"write": statistics.median(writes),
+        print(json.dumps({"first_write": first_write, "first_validate": first_validate,
+                          "write": statistics.median(writes),
                           "validate": statistics.median(validations), "sizes": sizes,
                           "frames": loaded.animations[0].frame_count if loaded.animations else 0,
                           "colliders": len(fits)}))
@@ -85,8 +93,9 @@ def run_side(rig: Path, runs: int, checkout: Path | None) -> dict[str, Any]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(checkout or ROOT)
     out = subprocess.run([sys.executable, __file__, "--child", str(rig), "--runs", str(runs)],
-                         env=env, cwd=checkout or ROOT, capture_output=True, text=True,
-                         check=True)
+                         env=env, cwd=checkout or ROOT, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"{checkout or ROOT} on {rig.name} failed:\n{out.stderr[-2000:]}")
     result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
     return result
 
@@ -105,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     sides = ["after"] + (["before"] if args.baseline else [])
     print(f"CPU s (time.process_time), medians of {args.runs} writes x {args.rounds} rounds; "
           f"before = {args.baseline}, after = {ROOT}")
-    print("| rig | frames x colliders | write before | write after | validate before "
-          "| validate after | colliders.usda before / after | rig.usdc |")
+    print("| rig | frames x colliders | first write before / after | first validate before / "
+          "after | warm write before / after | warm validate before / after "
+          "| colliders.usda before / after | rig.usdc |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name in args.rigs:
         rig = SYNTHETIC if name == SYNTHETIC.name else SHARED / name
@@ -128,9 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         kib = {s: r["sizes"].get("colliders.usda", 0) / 1024 for s, r in
                (("before", before), ("after", after))}
         print(f"| `{name}` | {after['frames']} x {after['colliders']} "
-              f"| {med('before', 'write'):.3f} | {med('after', 'write'):.3f} "
-              f"| {med('before', 'validate'):.3f} | {med('after', 'validate'):.3f} "
-              f"| {kib['before']:,.0f} / {kib['after']:,.0f} KiB "
+              + "".join(f"| {med('before', key):.3f} / {med('after', key):.3f} "
+                        for key in ("first_write", "first_validate", "write", "validate"))
+              + f"| {kib['before']:,.0f} / {kib['after']:,.0f} KiB "
               f"| {after['sizes'].get('rig.usdc', 0) / 1024:,.0f} KiB |", flush=True)
     return 0
 

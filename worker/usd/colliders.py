@@ -112,10 +112,15 @@ def _record_fit(prim: Usd.Prim, fit: CapsuleFit, joint_names: list[str]) -> None
     }
     if spec.fixed_radius is not None:
         values["capfit:fixedRadius"] = (Sdf.ValueTypeNames.Double, float(spec.fixed_radius))
-    for name, (type_name, value) in values.items():
-        attr = prim.CreateAttribute(name, type_name, custom=True)
-        attr.SetVariability(Sdf.VariabilityUniform)
-        attr.Set(value)
+    # Specs authored straight into the edit target's layer (the Usd API's per-attribute
+    # edit-target mapping and change processing were most of this function's time).
+    layer = prim.GetStage().GetEditTarget().GetLayer()
+    owner = layer.GetPrimAtPath(prim.GetPath())
+    with Sdf.ChangeBlock():
+        for name, (type_name, value) in values.items():
+            attr = Sdf.AttributeSpec(owner, name, type_name, Sdf.VariabilityUniform,
+                                     declaresCustom=True)
+            attr.default = value
 
 
 def _filter_neighbours(stage: Usd.Stage, colliders: list[ColliderPrim]) -> None:
