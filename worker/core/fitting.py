@@ -485,7 +485,7 @@ def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
     # loop per row, ~8x slower than k passes over strided columns (same values).
     joint = np.full(len(idx), np.iinfo(np.int32).max, dtype=np.int64)
     for c in range(idx.shape[1]):
-        np.minimum(joint, np.where(wts[:, c] == best, idx[:, c], joint), out=joint)
+        np.minimum(joint, idx[:, c], out=joint, where=wts[:, c] == best)
     joint[~(best > 0)] = -1
     return joint.astype(np.int32), best
 
@@ -549,9 +549,11 @@ def _radius_positions(spec: PartSpec, count: int, median: MedianMode) -> tuple[i
 
 
 def radius_statistic(distances: NDArray[np.floating], spec: PartSpec,
-                     median: MedianMode = "interpolate") -> float:
-    """The fitted radius of ``spec.radius_mode`` over ``distances`` (see the module docstring)."""
-    d = np.sort(np.asarray(distances, dtype=np.float64))
+                     median: MedianMode = "interpolate", presorted: bool = False) -> float:
+    """The fitted radius of ``spec.radius_mode`` over ``distances`` (see the module docstring);
+    ``presorted``: they are float64 and ascending already (not sorted again)."""
+    d = (np.asarray(distances, dtype=np.float64) if presorted
+         else np.sort(np.asarray(distances, dtype=np.float64)))
     return _statistic_of_sorted(d, spec, median)
 
 
@@ -677,7 +679,8 @@ def _members_segment(spec: PartSpec, grouped: _Grouped, parents: NDArray[np.inte
         return chunks[0]
     # A tied vertex is in the slices of several of the part's joints: count it once. (Sort
     # and drop repeats: numpy's hash-based np.unique is several times slower on these.)
-    merged = np.sort(np.concatenate(chunks), kind="stable")  # timsort merges the sorted runs
+    merged = np.concatenate(chunks)
+    merged.sort(kind="stable")  # timsort merges the sorted runs
     repeat = np.zeros(len(merged), dtype=bool)
     np.equal(merged[1:], merged[:-1], out=repeat[1:])
     return merged[~repeat] if repeat.any() else merged
