@@ -14,6 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 from pxr import Sdf, Usd, UsdSkel
 from test_default_clip import humanoid
 
@@ -118,3 +119,21 @@ def test_validation_composes_the_written_layers_and_finds_what_parsing_finds(
     parsed = Usd.Stage.Open(str(tmp_path / "hero.usda"))
     assert sorted(f.key() for f in validate_stage(parsed)) == reused
     assert not issues
+
+
+def test_a_second_write_into_the_same_folder_replaces_what_held_layers_say(
+        tmp_path: Path) -> None:
+    rig = humanoid(["Wave"])
+    fits = _fitted(rig)
+    first = write_asset(tmp_path, rig, fits, "hero")
+    smaller = [replace(fit, radius=fit.radius / 2) for fit in fits]
+    second = write_asset(tmp_path, rig, smaller, "hero")
+    capsule = first.colliders[0].path.AppendProperty("radius")
+    for layers in (first, second):  # the layer the first write holds follows the file
+        assert layers.open_layers[0].GetAttributeAtPath(capsule).default == pytest.approx(
+            smaller[0].radius)
+    stage = Usd.Stage.Open(str(second.root_layer))
+    assert stage.GetAttributeAtPath(capsule).Get() == pytest.approx(smaller[0].radius)
+    del stage, first, second
+    parsed = Sdf.Layer.OpenAsAnonymous(str(tmp_path / "colliders.usda"))
+    assert parsed.GetAttributeAtPath(capsule).default == pytest.approx(smaller[0].radius)

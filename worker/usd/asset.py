@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pxr import Sdf, Tf, Usd
+from pxr import Sdf, Usd
 
 from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
@@ -59,13 +59,15 @@ class AssetLayers:
 def _layer_for(path: Path) -> Sdf.Layer:
     """An empty in-memory layer whose identifier is ``path`` (the file it will be exported to):
     once the file exists, stages that reach ``path`` find this layer open and compose it
-    without reading the file. Anonymous if a layer with that identifier is already open."""
-    try:
-        layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")),
-                              str(path.absolute()))
-    except Tf.ErrorException:
-        layer = None
-    return layer if layer is not None else Sdf.Layer.CreateAnonymous(path.name)
+    without reading the file. A layer already open under that path (an earlier write into the
+    same folder whose layers are still held) is emptied and reused: the file is being
+    replaced, and whoever holds that layer then sees what the new file says, not the old."""
+    identifier = str(path.absolute())
+    layer = Sdf.Layer.Find(identifier)
+    if layer is not None:
+        layer.Clear()
+        return layer
+    return Sdf.Layer.New(Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")), identifier)
 
 
 def _sublayer_stage(path: Path, rig: Rig, prims: RigPrims, named: bool = False
