@@ -37,6 +37,9 @@ exact for a real frame, only the short list of frames comes from the sample
 (``exact_vertex_frames`` bounds the second pass; beyond it an even share of the members is
 used and ``qa.sampling.exact`` is false). Parts with no more members than the bound are
 ranked on all of them; the second pass is float64 for every part (the ranking is float32).
+Up to :data:`FLOAT64_VERTEX_FRAMES` (selection x sampled frames: any normal-size rig) the
+first pass is float64 itself, and a part ranked on all its members reports its worst frame
+straight from it (ranked on every sampled frame, ties within 1e-9 radii; no second pass).
 The cost per part is then bounded on the frame axis and linear in its members on a few
 frames per clip. ``bench/bench_scale.py --sampling`` compares it with :meth:`QASampling.full`
 on the shared rigs.
@@ -938,6 +941,9 @@ def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], ce
     return centres, out[keep], ids[first]
 
 
+FLOAT64_VERTEX_FRAMES = 2_000_000
+"""QA's first animation pass skins its vertex selection in float64 up to this many
+vertex-frames (selection x sampled frames), float32 beyond (:func:`evaluate`, *Sampling*)."""
 CANDIDATE_FRAMES = 3
 """A sampled part's worst frame of a clip is the worst, measured on all its member vertices,
 of the frames that are worst on its sample (:func:`evaluate`, *Sampling*)."""
@@ -1777,8 +1783,15 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     if total == 0:
         return [], used
     idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
-    blend = (BlendMatrix(points[union], idx[union], wts[union], dtype=np.float32)
+    # A normal-size rig's selection is skinned in float64 (a few hundred thousand
+    # vertex-frames): a part whose selection is all its members then has exact figures on
+    # every sampled frame and needs no second pass; beyond FLOAT64_VERTEX_FRAMES float32
+    # halves the first pass and the second pass makes the figures exact.
+    exact_first = len(union) * total <= FLOAT64_VERTEX_FRAMES
+    blend = (BlendMatrix(points[union], idx[union], wts[union],
+                         dtype=np.float64 if exact_first else np.float32)
              if len(union) else None)
+    complete = {i for i in with_members if exact_first and len(chosen[i]) == len(members[i])}
     clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)])
     # Poses of every sampled frame of every clip, then the vertex work in a few big batches
     # (fewer, larger numpy calls than clip by clip), at most ~4M skinned floats at a time.
@@ -1791,8 +1804,9 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         for lo in range(0, total, step):
             hi = min(lo + step, total)
             skinned = blend.skin_columns(world[lo:hi] @ inv_bind)
-            # float32 rounding of the skinned points (~1e-7 of their magnitude, 16 ulps here).
-            slack = 1e-6 * float(np.abs(skinned).max(initial=0.0))
+            # Rounding of the skinned points: float32 ~1e-7 of their magnitude (16 ulps here),
+            # float64 well inside inside_tolerance's reach.
+            slack = (1e-12 if exact_first else 1e-6) * float(np.abs(skinned).max(initial=0.0))
             for i in with_members:
                 dist = _column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
                 figures[i][:, lo:hi] = np.stack(
@@ -1803,7 +1817,8 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     # budget, on an even share of them): the reported figures are those of a real frame,
     # exact, and only the short list of frames comes from the sample. (Also for parts not
     # sampled: float32 noise must not pick among tied frames -- a rigid limb's frames tie --
-    # nor decide which vertices on the capsule's surface count as inside.)
+    # nor decide which vertices on the capsule's surface count as inside.) A complete part
+    # (float64 on all its members already) is ranked on its own figures, ties at 1e-9 radii.
     worst_rows: dict[tuple[int, int], int] = {}
     candidates: dict[tuple[int, int], list[int]] = {}
     for c in range(len(anims)):
@@ -1814,10 +1829,11 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
             inside, p50, p90, mx = figures[i][:, rows]
             # Worst first: p90, then max, then the smallest inside share; equal within the
             # float32 noise of the skinning (1e-4 radii) counts as a tie.
-            quantum = 1e-4 * float(radii[i])
+            quantum = (1e-9 if i in complete else 1e-4) * float(radii[i])
             ranked = np.lexsort((inside, -np.round(mx / quantum), -np.round(p90 / quantum)))
             worst_rows[c, i] = int(rows[int(ranked[0])])
-            candidates[c, i] = [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]]
+            if i not in complete:
+                candidates[c, i] = [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]]
     wanted = sum(len(members[i]) * len(rows) for (_, i), rows in candidates.items())
     share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
         else sampling.exact_vertex_frames / wanted
