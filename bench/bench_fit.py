@@ -4,6 +4,7 @@ Run from the project root::
 
     python bench/bench_fit.py            # synthetic rigs + the real Mixamo rigs if present
     python bench/bench_fit.py --quick    # fewer repetitions
+    python bench/bench_fit.py --before 7e6deb9~2   # also that commit vs the work tree
 
 Columns:
 
@@ -14,7 +15,12 @@ Columns:
 - ``capfit``: :func:`worker.core.fitting.fit_parts` (pruning included, bind points and
   influences prepared beforehand, as for the baselines).
 
-Times are medians of several runs, in milliseconds. ``max |dr|/r`` compares capfit in the
+Times are medians of several runs of CPU time (``time.process_time``: on a shared machine
+wall time measures the other jobs too), in milliseconds. ``--before REV`` also measures, side
+by side in the same run (alternating processes, :mod:`_fit_probe`), the fitting core and the
+pipeline's fit stage (``fit_parts_of``: fit and shaping) of commit REV and of the work tree on
+the 1M and 600k synthetic rigs, Michelle and ybot, and checks that the colliders are the same.
+``max |dr|/r`` compares capfit in the
 seed's counting convention (``count="influence", median="upper"``) with the port, and
 capfit's defaults (each vertex counted once, interpolating median) with the port.
 """
@@ -22,8 +28,11 @@ capfit's defaults (each vertex counted once, interpolating median) with the port
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -69,14 +78,61 @@ def mixamo_parts(rig: Rig, prefix: str = "mixamorig:") -> list[PartSpec]:
 
 
 def timed(fn: Callable[[], Any], runs: int) -> tuple[float, Any]:
-    """Median wall time in ms over ``runs`` calls (after one warm-up call) and the last result."""
+    """Median CPU time in ms over ``runs`` calls (after one warm-up call) and the last result."""
     result = fn()
     times = []
     for _ in range(runs):
-        start = time.perf_counter()
+        start = time.process_time()
         result = fn()
-        times.append((time.perf_counter() - start) * 1e3)
+        times.append((time.process_time() - start) * 1e3)
     return statistics.median(times), result
+
+
+BEFORE_RIGS = ("synthetic 1M", "synthetic 600k", "mixamo_Michelle.glb", "mixamo_ybot.fbx")
+
+
+def before_after(rev: str, rounds: int = 2, runs: int = 5) -> tuple[list[list[str]], list[str]]:
+    """Commit ``rev`` against the work tree: CPU ms of ``fit_parts`` and ``fit_parts_of`` per
+    rig (medians over alternating probe processes), and the colliders compared."""
+    with tempfile.TemporaryDirectory(prefix="capfit-before-") as tmp:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "worker", "profiles"],
+                                 check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        names = [n for n in BEFORE_RIGS if n.startswith("synthetic") or (SHARED / n).exists()]
+        trees = {"before": tmp, "after": str(ROOT)}
+        found: dict[str, dict[str, Any]] = {"before": {}, "after": {}}
+        for r in range(rounds):
+            for which in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                probe = subprocess.run(
+                    [sys.executable, str(Path(__file__).with_name("_fit_probe.py")),
+                     trees[which], str(runs), *names],
+                    check=True, capture_output=True, text=True, cwd=trees[which])
+                got = json.loads(probe.stdout.strip().splitlines()[-1])
+                for name, item in got.items():
+                    seen = found[which].setdefault(name, {**item, "core": [], "stage": []})
+                    seen["core"] += item["core"]
+                    seen["stage"] += item["stage"]
+    rows, notes = [], []
+    worst, changed = 0.0, []
+    for name in names:
+        b, a = found["before"][name], found["after"][name]
+        cells = [name, f"{a['vertices']:,}"]
+        for key in ("core", "stage"):
+            tb, ta = (statistics.median(x[key]) * 1e3 for x in (b, a))
+            cells += [f"{tb:.1f}", f"{ta:.1f}", f"{ta / tb:.2f}"]
+        rows.append(cells)
+        if [c[0] for c in b["colliders"]] != [c[0] for c in a["colliders"]]:
+            changed.append(name)
+            continue
+        for cb, ca in zip(b["colliders"], a["colliders"], strict=True):
+            for x, y in zip([cb[1], cb[2], *cb[3]], [ca[1], ca[2], *ca[3]], strict=True):
+                if x != y:
+                    worst = max(worst, abs(x - y) / max(abs(x), 1e-300))
+    notes.append(f"before = `{rev}` (git archive), after = the work tree; {rounds} alternating "
+                 f"processes each, {runs} calls per process; colliders of the fit stage: "
+                 + (f"different parts on {', '.join(changed)}; " if changed else "")
+                 + ("bitwise identical" if worst == 0 else f"max relative difference {worst:.1e}"))
+    return rows, notes
 
 
 def seed_numpy(points: np.ndarray, idx: np.ndarray, wts: np.ndarray, rig: Rig,
@@ -163,6 +219,8 @@ def print_table(rows: list[dict]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    parser.add_argument("--before", metavar="REV", default="",
+                        help="also time commit REV against the work tree, side by side")
     parser.add_argument("--ring-factor", type=int, default=0,
                         help="make_humanoid ring_factor for the big rig (default: the smallest "
                         "giving >= 1,000,000 vertices)")
@@ -209,11 +267,43 @@ def main() -> int:
     big_line += (f"; with the seed's `any` membership {big_row['capfit any']:.1f} ms "
                  f"({'PASS' if big_row['capfit any'] <= TARGET_1M_MS else 'FAIL'})")
     print(big_line)
-    write_section(rows, [ybot if "ybot" in locals() else "ybot not available", big_line])
+    compared: tuple[list[list[str]], list[str]] | None = None
+    if args.before:
+        compared = before_after(args.before, rounds=2 if args.quick else 4)
+        print()
+        print(table_text(BEFORE_HEADERS, compared[0]))
+        print("\n".join(compared[1]))
+    write_section(rows, [ybot if "ybot" in locals() else "ybot not available", big_line],
+                  compared)
     return 0 if ok else 1
 
 
-def write_section(rows: list[dict], lines: list[str]) -> None:
+BEFORE_HEADERS = ["rig", "vertices", "fit_parts before ms", "after ms", "ratio",
+                  "fit stage before ms", "after ms", "ratio"]
+
+
+def table_text(headers: list[str], rows: list[list[str]]) -> str:
+    from _report import table
+
+    return table(headers, rows)
+
+
+SPEED_NOTES = """How the core and the shaping step were made cheaper (results unchanged, bit for bit):
+numpy's reductions over the short axis of an (n, k) or (m, 3) array (`max(axis=1)`,
+`linalg.norm(axis=1)`, `ptp(axis=0)`, `mean(axis=0)`) run a k-long inner loop per row, 5-15x
+slower than k passes over strided columns that add or compare in the same order: the row
+maxima, the dominant joint, `segment`'s tie mask (now a mask, not a weight array), the rig's
+height, row norms and column means (by running sums) use column passes; `pts[members]` is ~6x
+slower than `np.take(pts, members, axis=0)`; a part's member union is a timsort merge of its
+joints' ascending slices (numpy's hash `unique` and quicksort ignore the runs); the tail's
+inside-segment projection is computed in place; shaping asks the dominant joint only of the
+joints it needs (one comparison each, not a sort of every vertex), computes an end part's
+member points and principal axes once for the flat check and the end shape, sorts distances
+in place; the pipeline reads the rig's influences once for fit and shaping."""
+
+
+def write_section(rows: list[dict], lines: list[str],
+                  compared: tuple[list[list[str]], list[str]] | None = None) -> None:
     from _report import machine, table, update_section
 
     body_rows = []
@@ -237,8 +327,17 @@ def write_section(rows: list[dict], lines: list[str]) -> None:
                    "`capfit ms`: the default membership (`segment`); `capfit any ms`: the "
                    "seed's rule (`any`), the algorithm of both baselines; seed conventions: "
                    "`membership=seed`, `count=influence`, `median=upper`. A shared machine: "
-                   "other jobs ran at the same time.\n\n"
-                   + text + "\n\n" + "\n".join(f"- {line}" for line in lines) + "\n")
+                   "other jobs ran at the same time. Times are CPU time (`time.process_time`; "
+                   "wall time on a loaded machine counts the other jobs too).\n\n"
+                   + text + "\n\n" + "\n".join(f"- {line}" for line in lines) + "\n"
+                   + ("" if compared is None else
+                      "\nBefore and after, CPU ms side by side in one run "
+                      "(`python bench/bench_fit.py --before REV`): `fit_parts` as above, and "
+                      "the pipeline's fit stage (`fit_parts_of`: the auto profile's parts, fit "
+                      "and end/flat-part shaping, members kept for QA).\n\n"
+                      + table(BEFORE_HEADERS, compared[0]) + "\n\n"
+                      + "\n".join(f"- {line}" for line in compared[1]) + "\n\n"
+                      + SPEED_NOTES + "\n"))
 
 
 if __name__ == "__main__":

@@ -61,6 +61,11 @@ in-place sort of them per part. The loop is over parts, never over vertices: a b
 over all members of all parts at once (per-sample segment arrays via ``np.repeat``) was
 measured and is no faster -- on a 28k-vertex rig it saves the per-part call overhead but
 pays it back in the repeated segment arrays, and on big rigs it only adds memory traffic.
+Per-row maxima and minima over the k influences (the dominant joint, ``segment``'s tie mask)
+are k passes over strided columns: numpy's ``max(axis=1)`` of an (n, k) array runs a k-long
+inner loop per row and cost 40 ms at 1M vertices, the column passes 5 ms, with the same
+values. A ``segment`` part's members are merged from its joints' ascending slices by a stable
+sort (timsort merges sorted runs in linear time; numpy's default sort does not see them).
 """
 
 from __future__ import annotations
