@@ -734,6 +734,8 @@ def _pct(x: float | None, digits: int = 0, cap: float | None = None) -> str:
         return "-"
     if math.isinf(x):
         return f"> {100 * cap:g} %" if cap is not None else "inf"
+    if x > 9.99:  # a share of a near-zero extent (a flat test grid's end part)
+        return "> 999 %"
     return f"{100 * x:.{digits}f} %"
 
 
