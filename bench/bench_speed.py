@@ -93,6 +93,33 @@ CesiumMan.usdz, Fox and the synthetic FBX):
   rig is a few MiB and a few ms); shared memory would save part of those ms, not the
   load itself, which is the per-frame `ufbx.evaluate_transform` sampling and the array
   pre-scan of the security checks.
+- **USD write and validation: the layers just written are validated in memory, the rest
+  authored at the Sdf level.** `colliders.usda` keeps its name and stays text (the README's
+  layout, the dashboard's download of that file alone, the review record written into it),
+  so its 3 MB of collider samples (Michelle) still cost the text writer ~50 ms; as a crate
+  file it would export in 15 ms instead of 60 ms and open in 0.5 ms instead of 48 ms, but
+  only as another file, which a download of `colliders.usda` would lose. What changed: the
+  text layers (colliders, baked clips, ragdoll) are authored in layers identified by their
+  files' paths and kept open while the job holds them, so the validation's stage (and the
+  ragdoll's authoring stage) composes them instead of parsing the text just exported from
+  them (the same UsdValidation findings as a stage parsing the files; a test checks both);
+  SkelAnimation samples go through `Sdf.Layer.SetTimeSample` (a third of `Usd.Attribute.Set`'s
+  time, `rig.usdc` byte for byte the same); the collider transforms are computed over the
+  capsules' joint chains only (bitwise the same matrices on seven shared rigs); a capsule
+  that holds still over the whole clip gets one sample (USD holds it for all time: the same
+  value at every time; on these rigs only ybot's 2-frame default clip and still or 2-frame
+  baked clips have such capsules). `python bench/bench_usd_write.py --runs 3 --rounds 7
+  --baseline DIR` (DIR: `git archive` of b0c6f5e; CPU s, medians; load average 6-8 on the
+  2 cores, so +-10 %), before -> after: first write | first validation in a process | warm
+  write | warm validation; colliders.usda size:
+  - `mixamo_Michelle.glb` (547 frames x 19 capsules): 0.248 -> 0.220 | 0.056 -> 0.016 |
+    0.212 -> 0.169 | 0.060 -> 0.008; 3,008 KiB, unchanged
+  - `mixamo_ybot.fbx` (2 x 19): 0.078 -> 0.073 | 0.016 -> 0.012 | 0.047 -> 0.043 |
+    0.008 -> 0.005; 57 -> 51 KiB (every capsule still over the 2 frames: one sample each)
+  - `quaternius_AnimatedHuman.fbx` (85 x 19): 0.129 -> 0.103 | 0.025 -> 0.016 |
+    0.093 -> 0.077 | 0.022 -> 0.008; 516 KiB, unchanged
+  - `synthetic_humanoid_20s.fbx` (600 x 19): 0.224 -> 0.205 | 0.070 -> 0.015 |
+    0.171 -> 0.161 | 0.069 -> 0.007; 3,468 KiB, unchanged
 """
 
 
