@@ -49,6 +49,14 @@ def test_dominant_joint_and_tie_mask_equal_numpy_reductions(k: int) -> None:
         assert (reference[5000 // 3:5000 // 2].sum(axis=1) >= 2).any()
 
 
+def test_no_influence_columns() -> None:
+    empty = np.zeros((3, 0))
+    assert np.array_equal(fitting._row_max(empty, initial=0.0), empty.max(axis=1, initial=0.0))
+    assert not fitting._strongest_within_tolerance(empty).any()
+    joint, _ = fitting.dominant_joints(np.zeros((3, 0), dtype=np.int32), empty)
+    assert joint.tolist() == [-1, -1, -1]
+
+
 def test_row_norms_and_column_means_equal_numpy() -> None:
     rng = np.random.default_rng(7)
     for m in (1, 2, 7, 1000, 50_001):

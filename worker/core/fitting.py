@@ -497,12 +497,11 @@ def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
 
 def _row_max(values: NDArray[np.float64], initial: float | None = None) -> NDArray[np.float64]:
     """``values.max(axis=1)`` (with ``initial``) of an (n, k) array, by k column passes."""
-    if initial is None:
-        best = values[:, 0].copy()
-    else:
-        best = np.full(len(values), initial, dtype=np.float64)
-        np.maximum(best, values[:, 0], out=best)
-    for c in range(1, values.shape[1]):
+    if initial is None:  # numpy raises for an empty row here too
+        best, first = values[:, 0].copy(), 1
+    else:  # k = 0 gives ``initial``
+        best, first = np.full(len(values), initial, dtype=np.float64), 0
+    for c in range(first, values.shape[1]):
         np.maximum(best, values[:, c], out=best)
     return best
 
