@@ -459,26 +459,6 @@ def test_asymmetry_without_other_findings_counts_against_both_sides(synthetic) -
     assert by["LeftElbow"].codes == []
 
 
-def test_skin_frames_is_skin_frame_per_pose() -> None:
-    """The batched second-pass skinning gives each pose's :func:`qa.skin_frame` (blocks of
-    vertices smaller than the mesh, a joint listed twice in a row, zero weights)."""
-    rng = np.random.default_rng(7)
-    count, joints, frames = 500, 6, 5
-    points = rng.normal(size=(count, 3))
-    idx = rng.integers(0, joints, size=(count, 4))
-    idx[:10, 1] = idx[:10, 0]
-    wts = rng.random((count, 4))
-    wts[::7, 3] = 0.0
-    wts /= wts.sum(axis=1, keepdims=True)
-    mats = np.tile(np.eye(4), (frames, joints, 1, 1))
-    mats[:, :, :3, :] += 0.3 * rng.normal(size=(frames, joints, 3, 4))
-    batched = qa.skin_frames(points, idx, wts, mats, block=64)
-    assert batched.shape == (frames, count, 3)
-    for f in range(frames):
-        np.testing.assert_allclose(batched[f], qa.skin_frame(points, idx, wts, mats[f]),
-                                   rtol=0, atol=1e-12)
-
-
 def test_surface_samples_voxelize_like_the_triangle_lattice() -> None:
     """Vertices once plus the lattices of the long triangles fill the same voxels as every
     triangle's lattice (a dense patch and a few triangles longer than the spacing)."""

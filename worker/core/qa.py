@@ -31,8 +31,9 @@ are those of its worst sampled frame (largest p90, then max, then the smallest i
 share: a rigid limb's frames tie on the first two). Frames are ranked on at most
 ``vertices_per_part`` of its member vertices (an even stride through them, which follows the
 mesh's own order of rings and patches) skinned on every sampled frame; the
-:data:`CANDIDATE_FRAMES` worst are measured again over all its member vertices (sparse
-skinning of one pose, :func:`skin_frame`) and the worst of those is reported: every figure is
+:data:`CANDIDATE_FRAMES` worst are measured again over all its member vertices (float64
+:class:`BlendMatrix` skinning of those poses, a part's candidates of every clip in one
+product) and the worst of those is reported: every figure is
 exact for a real frame, only the short list of frames comes from the sample
 (``exact_vertex_frames`` bounds the second pass; beyond it an even share of the members is
 used and ``qa.sampling.exact`` is false). Parts with no more members than the bound are
@@ -594,30 +595,6 @@ def skin_frame(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
             blended += w[:, None, None] * mats[idx[lo:hi, k]]
         p = pts[lo:hi].astype(np.float64)
         out[lo:hi] = np.einsum("nij,nj->ni", blended[:, :, :3], p) + blended[:, :, 3]
-    return out
-
-
-def skin_frames(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
-                joint_weights: NDArray[np.floating], skinning: NDArray[np.floating],
-                block: int = 1 << 16) -> NDArray[np.float64]:
-    """(f, n, 3) float64 :func:`skin_frame` of ``points`` for each pose of ``skinning``
-    (f, j, 4, 4), the same arithmetic; blocks of vertices keep ``f * block`` blended
-    matrices at a time."""
-    pts = np.asarray(points)
-    idx = np.asarray(joint_indices)
-    wts = np.asarray(joint_weights)
-    mats = np.ascontiguousarray(np.asarray(skinning, dtype=np.float64)[:, :, :3, :])
-    frames = len(mats)
-    out = np.zeros((frames, len(pts), 3), dtype=np.float64)
-    step = max(1, block // max(frames, 1))
-    for lo in range(0, len(pts), step):
-        hi = min(lo + step, len(pts))
-        blended = np.zeros((frames, hi - lo, 3, 4))
-        for k in range(idx.shape[1]):
-            w = wts[lo:hi, k].astype(np.float64)
-            blended += w[None, :, None, None] * mats[:, idx[lo:hi, k]]
-        p = pts[lo:hi].astype(np.float64)
-        out[:, lo:hi] = np.einsum("fnij,nj->fni", blended[..., :3], p) + blended[..., 3]
     return out
 
 
@@ -1838,15 +1815,16 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
         else sampling.exact_vertex_frames / wanted
     exact_at: dict[tuple[int, int], NDArray[np.float64]] = {}
-    # All candidate frames of a part (of every clip) in one sparse skinning and one pass of
-    # distances and order statistics: the same figures as frame by frame, fewer numpy calls.
+    # All candidate frames of a part (of every clip) in one float64 skinning product (only
+    # the joints its vertices use) and one pass of distances and order statistics.
     for i in with_members:
         keys_of = [(c, rows_of) for (c, k), rows_of in candidates.items() if k == i]
         if not keys_of:
             continue
         rows_all = [row for _, rows_of in keys_of for row in rows_of]
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
-        posed = skin_frames(points[verts], idx[verts], wts[verts], world[rows_all] @ inv_bind)
+        posed = BlendMatrix(points[verts], idx[verts], wts[verts]).skin(
+            world[rows_all] @ inv_bind)
         # float64 rounding of the skinned points, well inside inside_tolerance's reach.
         slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)
         dist = point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
