@@ -690,3 +690,36 @@ def test_engine_hinges_flex_one_way(ragdoll) -> None:
 def test_engine_check_script_compiles() -> None:
     subprocess.run([sys.executable, "-m", "py_compile",
                     str(ROOT / "bench" / "ragdoll_engine_check.py")], check=True)
+
+
+def test_split_flat_part_is_one_rigid_piece() -> None:
+    """The capsules a flat part is split into (a bird's wing) are welded to each other with
+    fixed joints, not hung on ball joints from one another; what hangs below the wing still
+    hangs from its first piece."""
+    from creatures import make_bird
+
+    from worker.core.autobones import auto_parts_for_rig
+    from worker.core.fitting import FitOptions, fit_rig
+    from worker.core.shaping import shape_rig_fits
+    from worker.usd.ragdoll import plan_ragdoll
+
+    rig = make_bird().rig
+    fits, _ = fit_rig(rig, auto_parts_for_rig(rig).parts, FitOptions(keep_members=True))
+    shaped, _ = shape_rig_fits(rig, fits, FitOptions(keep_members=True))
+    groups: dict[str, list[int]] = {}
+    for i, f in enumerate(shaped):
+        if f.spec.split_of:
+            groups.setdefault(f.spec.split_of, []).append(i)
+    assert groups, "the bird's wings are expected to be split"
+    plan = plan_ragdoll(rig.skeleton, shaped, rig=rig)
+    joint_of = {j.child: j for j in plan.joints}
+    for part, pieces in groups.items():
+        first = next((i for i, f in enumerate(shaped) if f.part == part), pieces[0])
+        members = set(pieces) | {first}
+        for i in members - {first}:
+            assert joint_of[i].kind == "fixed", (shaped[i].part, joint_of[i].kind)
+            assert joint_of[i].parent in members
+        # The first piece joins the rest of the body as the whole part would.
+        if first in joint_of:
+            assert joint_of[first].kind != "fixed"
+            assert joint_of[first].parent not in members

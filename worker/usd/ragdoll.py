@@ -375,6 +375,13 @@ def forward_side(skeleton: Skeleton, hinges: Sequence[_Hinge], lateral: NDArray[
     return None, ""
 
 
+def _same_split(a: CapsuleFit, b: CapsuleFit) -> bool:
+    """Whether two capsules are pieces of one flat part split across its width (shaping)."""
+    group_a = a.spec.split_of or a.part
+    group_b = b.spec.split_of or b.part
+    return (a.spec.split_of is not None or b.spec.split_of is not None) and group_a == group_b
+
+
 def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit: float = 1.0,
                  up_axis: str = "Y", density: float = DEFAULT_DENSITY, rig: Rig | None = None
                  ) -> RagdollPlan:
@@ -497,7 +504,10 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
     legs: list[_Hinge] = []
     for i, p in enumerate(parent_of):
         kind: str = fits[i].spec.joint
-        if p >= 0 and kind == "auto":
+        if p >= 0 and kind == "auto" and _same_split(fits[i], fits[p]):
+            # The capsules of one split flat part are one rigid piece of the body.
+            kind = "fixed"
+        elif p >= 0 and kind == "auto":
             names = f"{fits[i].part} {skeleton.names[fits[i].head]}"
             kind = "revolute" if _HINGE.search(names) else "spherical"
         kinds.append(kind)
