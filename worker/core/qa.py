@@ -38,9 +38,10 @@ exact for a real frame, only the short list of frames comes from the sample
 (``exact_vertex_frames`` bounds the second pass; beyond it an even share of the members is
 used and ``qa.sampling.exact`` is false). Parts with no more members than the bound are
 ranked on all of them; the second pass is float64 for every part (the ranking is float32).
-Up to :data:`FLOAT64_VERTEX_FRAMES` (selection x sampled frames: any normal-size rig) the
-first pass is float64 itself, and a part ranked on all its members reports its worst frame
-straight from it (ranked on every sampled frame, ties within 1e-9 radii; no second pass).
+When every part is ranked on all its members and that is at most
+:data:`FLOAT64_VERTEX_FRAMES` vertex-frames (a normal-size rig such as mixamo_ybot), the
+first pass is float64 itself and each part reports its worst frame straight from it
+(ranked on every sampled frame, ties within 1e-9 radii; no second pass).
 The cost per part is then bounded on the frame axis and linear in its members on a few
 frames per clip. ``bench/bench_scale.py --sampling`` compares it with :meth:`QASampling.full`
 on the shared rigs.
@@ -919,8 +920,8 @@ def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], ce
 
 
 FLOAT64_VERTEX_FRAMES = 2_000_000
-"""QA's first animation pass skins its vertex selection in float64 up to this many
-vertex-frames (selection x sampled frames), float32 beyond (:func:`evaluate`, *Sampling*)."""
+"""QA's first animation pass skins in float64 up to this many vertex-frames (selection x
+sampled frames) when no part is sampled, float32 otherwise (:func:`evaluate`, *Sampling*)."""
 CANDIDATE_FRAMES = 3
 """A sampled part's worst frame of a clip is the worst, measured on all its member vertices,
 of the frames that are worst on its sample (:func:`evaluate`, *Sampling*)."""
@@ -1760,11 +1761,12 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     if total == 0:
         return [], used
     idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
-    # A normal-size rig's selection is skinned in float64 (a few hundred thousand
-    # vertex-frames): a part whose selection is all its members then has exact figures on
-    # every sampled frame and needs no second pass; beyond FLOAT64_VERTEX_FRAMES float32
-    # halves the first pass and the second pass makes the figures exact.
-    exact_first = len(union) * total <= FLOAT64_VERTEX_FRAMES
+    # A normal-size rig whose parts are all ranked on all their members is skinned in
+    # float64 (a few hundred thousand vertex-frames): its figures are then exact on every
+    # sampled frame and there is no second pass; otherwise float32 halves the first pass
+    # and the second pass makes the figures exact.
+    exact_first = len(union) * total <= FLOAT64_VERTEX_FRAMES and all(
+        len(chosen[i]) == len(members[i]) for i in with_members)
     blend = (BlendMatrix(points[union], idx[union], wts[union],
                          dtype=np.float64 if exact_first else np.float32)
              if len(union) else None)
@@ -1823,8 +1825,12 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
             continue
         rows_all = [row for _, rows_of in keys_of for row in rows_of]
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
-        posed = BlendMatrix(points[verts], idx[verts], wts[verts]).skin(
-            world[rows_all] @ inv_bind)
+        poses = world[rows_all] @ inv_bind
+        if len(verts) <= _BLOCK:  # one small product over the joints its vertices use
+            posed = BlendMatrix(points[verts], idx[verts], wts[verts]).skin(poses)
+        else:  # a big part: sparse, frame by frame (cost n * k, whatever the joints)
+            posed = np.stack([skin_frame(points[verts], idx[verts], wts[verts], pose)
+                              for pose in poses])
         # float64 rounding of the skinned points, well inside inside_tolerance's reach.
         slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)
         dist = point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
