@@ -88,6 +88,30 @@ CesiumMan.usdz, Fox and the synthetic FBX):
   (queue commands only) are imported when used. What remains is the interpreter, numpy, pxr,
   typer's pydantic-based argument handling and the report's pydantic models: see the
   breakdown.
+- **Argument handling and the console: out of a plain fit's way.** typer built one pydantic
+  `TypeAdapter` per command parameter (16 for `fit`, given or not) before the command ran,
+  about 0.13-0.2 s of CPU per process; a plain well-formed `capfit fit` / `convert` call is
+  now read straight from the command's own typer annotations (`worker/cli_fastpath.py`: the
+  same names, defaults and types) and anything else (help, a bad or unusual value, an unknown
+  or repeated option, `--name=value`, completion, `CAPFIT_DEBUG`) goes through typer as
+  before, so messages and exit codes are typer's (tests/test_cli_fastpath.py compares the
+  two readings). rich (~0.06 s) is imported when something is printed, not at start: a quiet
+  fit with no findings imports none of it. The report's pydantic models stay built at import:
+  `defer_build` only moves the cost (a fit validates every one of them), measured 0.03 s
+  either way after pydantic's own first-model set-up (0.07 s).
+- **glTF animation: channels sampled together.** LINEAR channels that share key times (an
+  exporter keys a clip's channels on one time accessor: Michelle's 390 channels on 2) are
+  interpolated as one array: one key search, one lerp or slerp per group instead of per
+  channel; key times decoded once per accessor. The samples are bit for bit the same on every
+  shared glTF rig; load CPU in-process (min of 5): Michelle 158 -> 86 ms, mannequiny (10
+  clips) 367 -> 135 ms, Fox 25 -> 14 ms.
+
+  These two alone (18cc897 with only them applied, against 18cc897, whole `capfit fit -q`
+  processes alternating on a machine at load average 6-8, medians, CPU s; +-0.15 s between
+  repeats): mixamo_ybot 2.55 -> 2.43 (7 runs), quaternius 2.71 -> 2.48 (7 runs),
+  Michelle 3.15 -> 2.98 (6 runs; a first 7-run round gave 3.13 -> 3.15). The fixed cost
+  from interpreter start to the command's body with the report models built: 0.53 -> 0.45 s
+  (medians of 7; minima 0.51 -> 0.39).
 - **FBX child: measured, kept.** Fork, copy-on-write faults, the pickled rig through a pipe
   and its unpickling cost the few tens of ms the loader table shows (the pickle of a whole
   rig is a few MiB and a few ms); shared memory would save part of those ms, not the
