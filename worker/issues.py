@@ -136,6 +136,10 @@ CATALOGUE: dict[str, IssueType] = _types(
      "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
      "bounded by its thickness ({before} -> {radius} of the height), split into {count} "
      "capsules across it ({parts})"),
+    ("FIT_MIRROR_POOLED", I,
+     "{count} mirrored pairs of parts fitted with one radius each, the member-weighted mean "
+     "of the two sides (their radii differed by at most {difference}, between '{part}' and "
+     "'{mirror}': the noise of the skin weights)"),
     # --- USD ---------------------------------------------------------------------------------------
     ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
     ("USD_VALIDATION", W, "{validator}: {detail}"),

@@ -385,6 +385,7 @@ def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
     from worker.core.fitting import fit_parts, rig_influences
+    from worker.core.mirrored import pool_mirrored
     from worker.core.shaping import shape_fits
 
     points, idx, wts = rig_influences(rig, fitting=True)  # once for the fit and the shaping
@@ -393,6 +394,9 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
     # End parts along their own vertices, flat parts bounded by their thickness.
     fits, shape_issues = shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(),
                                     rig.up_axis, options)
+    # Mirrored parts measure the same anatomy: one radius for both within weight noise.
+    fits, mirror_issues = pool_mirrored(points, fits, options)
+    shape_issues = [*shape_issues, *mirror_issues]
     all_issues = list(fit_issues)
     for fit in fits:
         all_issues += fit.issues
