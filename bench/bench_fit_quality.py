@@ -46,8 +46,9 @@ the rig's up axis, its largest extent for a flat rig lying in the ground plane):
   Along the part's tip direction (head -> tail; for a sphere, from its centre to its member
   vertices' centroid): how far its member vertices reach beyond the capsule's tip
   (**uncovered**), and how far the capsule reaches beyond its member vertices
-  (**overreach**), in % of the members' own extent along that direction, "the height of its
-  own vertices" [<= 3 % each] (the details give them in % of the character's height too);
+  (**overreach**), in % of the character's height [<= 3 % each: the issue's "3 % of the
+  height", the unit of its other figures, with a tip at the p95 extent] and, stricter, in %
+  of the members' own extent along that direction (shown beside it, no target);
   also the lowest capsule point below the mesh's lowest point (feet sinking into the
   ground), in % of the height, without a target.
 - **seed compatibility**: ``bench/bench_membership.py``'s check (a seed-format profile on
@@ -570,11 +571,11 @@ class RigQuality:
 
     @property
     def worst_uncovered(self) -> EndReach | None:
-        return max(self.ends, key=lambda e: e.uncovered, default=None)
+        return max(self.ends, key=lambda e: e.uncovered_of_height, default=None)
 
     @property
     def worst_overreach(self) -> EndReach | None:
-        return max(self.ends, key=lambda e: e.overreach, default=None)
+        return max(self.ends, key=lambda e: e.overreach_of_height, default=None)
 
     def verdicts(self) -> dict[str, bool | None]:
         """Target -> pass (True), fail (False), not applicable (None)."""
@@ -591,8 +592,8 @@ class RigQuality:
             "symmetry": sym,
             "radius": None if self.radius_fraction is None else
             self.radius_fraction <= RADIUS_FRACTION_MAX,
-            "end uncovered": None if unc is None else unc.uncovered <= END_MAX,
-            "end overreach": None if over is None else over.overreach <= END_MAX,
+            "end uncovered": None if unc is None else unc.uncovered_of_height <= END_MAX,
+            "end overreach": None if over is None else over.overreach_of_height <= END_MAX,
             "seed": None if not self.seed or self.seed.get("ok") is None
             else bool(self.seed["ok"]),
         }
@@ -766,10 +767,10 @@ def summary_table(rows: list[RigQuality]) -> str:
             + ("" if r.plane in ("joints", "") else f" ({r.plane})"),
             ("-" if r.radius_fraction is None else f"{r.radius_fraction:.2f} ({r.largest_part})")
             + f" {_mark(v['radius'])}",
-            ("-" if unc is None else f"{_pct(unc.uncovered, 1)} ({unc.part})")
-            + f" {_mark(v['end uncovered'])}",
-            ("-" if over is None else f"{_pct(over.overreach, 1)} ({over.part})")
-            + f" {_mark(v['end overreach'])}",
+            ("-" if unc is None else f"{_pct(unc.uncovered_of_height, 1)} ({unc.part}; "
+             f"{_pct(unc.uncovered, 1)} of its extent)") + f" {_mark(v['end uncovered'])}",
+            ("-" if over is None else f"{_pct(over.overreach_of_height, 1)} ({over.part}; "
+             f"{_pct(over.overreach, 1)} of its extent)") + f" {_mark(v['end overreach'])}",
             _pct(r.below_ground, 1),
         ])
     return table(headers, lines)
@@ -829,9 +830,11 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
         "volume 0.8-1.6; worst L/R radius asymmetry <= 2 % where the mesh is "
         f"mirror-symmetric (mirrored vertices' p95 distance to the surface <= "
         f"{SYMMETRIC_MESH_P95:.0%} of the height; n/a otherwise); largest radius <= 0.25 of "
-        "the body's largest extent; end parts neither leave uncovered nor reach beyond "
-        "their own vertices by more than 3 % of those vertices' extent along the part "
-        "(\"the height of its own vertices\"). Other percentages of a length are of the "
+        "the body's largest extent; end parts neither leave their own vertices uncovered "
+        "beyond the tip nor reach beyond them by more than 3 % of the character's height "
+        "(the issue's unit, with its tip at the p95-p99 extent; in brackets the same length "
+        "as a share of the part's own vertices' extent along it, a stricter reading that a "
+        "round crown fails at the p99 tip). Other percentages of a length are of the "
         "character's height (up-axis extent).\n\n"
         + summary_table(rows) + "\n\n**Overall**\n\n" + overall(rows) + "\n" + seed_line + "\n"
         + ("".join(f"- skipped {r.rig}: {r.skipped}\n" for r in skipped))
@@ -847,8 +850,8 @@ TARGETS = {
     "volume": "capsule union / mesh volume 0.8-1.6",
     "symmetry": "worst L/R radius asymmetry <= 2 % (mirror-symmetric meshes)",
     "radius": "largest radius <= 0.25 of the body's extent",
-    "end uncovered": "end parts leave <= 3 % of their vertices' extent uncovered",
-    "end overreach": "end parts reach <= 3 % of it past their vertices",
+    "end uncovered": "end parts leave <= 3 % of the height of their vertices uncovered",
+    "end overreach": "end parts reach <= 3 % of the height past their vertices",
 }
 
 

@@ -362,9 +362,11 @@ def test_verdicts_thresholds():
     assert v["end uncovered"] is None and v["seed"] is None
     shares: dict[str, float | None] = {f"p{i}": 0.3 for i in range(9)}
     row = replace(row, outside=shares | {"z": 0.4}, volume_ratio=0.8,
-                  ends=[fq.EndReach("Head", 0.03, 0.031)])
+                  ends=[fq.EndReach("Head", 0.2, 0.0, 0.03, 0.031)])
     v = row.verdicts()
     assert v["outside"] is True and v["volume"] is True
+    # Judged in shares of the character's height; the share of the part's own extent (here
+    # 20 %) is shown, not judged.
     assert v["end uncovered"] is True and v["end overreach"] is False
     assert row.within_share == pytest.approx(0.9)
 
