@@ -6,6 +6,7 @@ import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import pytest
@@ -17,6 +18,22 @@ if TYPE_CHECKING:
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_RIGS = Path(os.environ.get("CAPFIT_SHARED_RIGS", ROOT.parent / "shared" / "rigs"))
+
+
+def load_seed_port() -> ModuleType:
+    """``bench/seed_port.py``, the literal port of the seed tool's radius loop (not a package
+    module: loaded from its file, once)."""
+    import importlib.util
+    import sys
+
+    if "seed_port" in sys.modules:
+        return sys.modules["seed_port"]
+    spec = importlib.util.spec_from_file_location("seed_port", ROOT / "bench" / "seed_port.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["seed_port"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def shared_rig_names() -> list[str]:

@@ -6,15 +6,13 @@ a cross-check against a faithful port of the seed's loops, and the coded edge ca
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig
+from conftest import load_seed_port, shared_rig
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -38,16 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 P = "mixamorig:"
 
 
-def _load_seed_port():
-    spec = importlib.util.spec_from_file_location("seed_port", ROOT / "bench" / "seed_port.py")
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["seed_port"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-seed_port = _load_seed_port()
+seed_port = load_seed_port()
 
 # The Mixamo humanoid profile of the seed's spreadsheet (with its LeftHips typo fixed).
 MIXAMO_PARTS = [

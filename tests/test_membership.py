@@ -7,17 +7,15 @@ check on the real Y Bot against the literal port of the seed's loop (``bench/see
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from conftest import shared_rig
+from conftest import load_seed_port, shared_rig
 from pydantic import ValidationError
 
 from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts, fit_rig
@@ -30,16 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 P = "mixamorig:"
 
 
-def _load_seed_port():
-    spec = importlib.util.spec_from_file_location("seed_port", ROOT / "bench" / "seed_port.py")
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["seed_port"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-seed_port = _load_seed_port()
+seed_port = load_seed_port()
 
 
 def chain_skeleton(names: list[str], parents: list[int],

@@ -696,6 +696,32 @@ def _normalize_quats(q: FloatArray) -> FloatArray:
     return q / np.where(norm > 0, norm, 1.0)
 
 
+def _key_weights(times: FloatArray, at: FloatArray
+                 ) -> tuple[NDArray[np.intp], NDArray[np.bool_], NDArray[np.bool_], FloatArray,
+                            FloatArray]:
+    """Where sample times fall between key times (at least two keys).
+
+    Returns
+    -------
+    k : (n,) int
+        The key at or before each sample (clipped to the last interval).
+    before, after : (n,) bool
+        Samples before the first key / at or after the last one (end values held).
+    s : (n,) float64
+        The fraction of the interval ``k -> k + 1`` elapsed, in 0..1.
+    span : (n,) float64
+        The interval's length.
+    """
+    count = len(times)
+    k = np.searchsorted(times, at, side="right") - 1
+    before, after = k < 0, k >= count - 1
+    k = np.clip(k, 0, count - 2)
+    t0, t1 = times[k], times[k + 1]
+    span = t1 - t0
+    s = np.clip((at - t0) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+    return k, before, after, s, span
+
+
 def sample_channel(times: FloatArray, values: FloatArray, interpolation: str, path: str,
                    at: FloatArray) -> FloatArray:
     """Evaluate one glTF animation sampler at times ``at``.
@@ -729,12 +755,7 @@ def sample_channel(times: FloatArray, values: FloatArray, interpolation: str, pa
     if count == 1:
         return _normalize_quats(vals[:1].repeat(len(at), axis=0)) if path == "rotation" \
             else vals[:1].repeat(len(at), axis=0)
-    k = np.searchsorted(times, at, side="right") - 1
-    before, after = k < 0, k >= count - 1
-    k = np.clip(k, 0, count - 2)
-    t0, t1 = times[k], times[k + 1]
-    span = t1 - t0
-    s = np.clip((at - t0) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+    k, before, after, s, span = _key_weights(times, at)
     v0, v1 = vals[k], vals[k + 1]
     if interpolation == "STEP":
         out = v0.copy()
@@ -797,13 +818,8 @@ def sample_channels(channels: dict[tuple[int, str], tuple[FloatArray, FloatArray
         vals = np.stack([channels[key][1] for key in keys])  # (m, k, c)
         if path == "rotation":
             vals = _normalize_quats(vals)
-        count, n, m = len(times), len(at), len(keys)
-        k = np.searchsorted(times, at, side="right") - 1
-        before, after = k < 0, k >= count - 1
-        k = np.clip(k, 0, count - 2)
-        t0, t1 = times[k], times[k + 1]
-        span = t1 - t0
-        s = np.clip((at - t0) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+        n, m = len(at), len(keys)
+        k, before, after, s, _ = _key_weights(times, at)
         width = vals.shape[2]
         v0 = vals[:, k].reshape(m * n, width)
         v1 = vals[:, k + 1].reshape(m * n, width)
