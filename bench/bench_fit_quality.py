@@ -855,9 +855,20 @@ TARGETS = {
 }
 
 
+def _verdict(row: dict[str, Any], target: str) -> bool | None:
+    """A saved row's verdict; end parts judged again from their figures, so rows saved with
+    an earlier definition (shares of the part's own extent) are judged as today's."""
+    if target in ("end uncovered", "end overreach") and "ends" in row:
+        key = "uncovered_of_height" if target == "end uncovered" else "overreach_of_height"
+        values = [e[key] for e in row["ends"]]
+        return None if not values else max(values) <= END_MAX
+    verdict: bool | None = row["verdicts"][target]
+    return verdict
+
+
 def _passing(rows: list[dict[str, Any]], target: str) -> str:
-    judged = [r for r in rows if not r["skipped"] and r["verdicts"][target] is not None]
-    return f"{sum(1 for r in judged if r['verdicts'][target])} of {len(judged)}"
+    judged = [r for r in rows if not r["skipped"] and _verdict(r, target) is not None]
+    return f"{sum(1 for r in judged if _verdict(r, target))} of {len(judged)}"
 
 
 def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tree: str) -> str:
