@@ -39,6 +39,10 @@ from worker.issues import CapfitError
 T = TypeVar("T")
 
 _HEADER = struct.Struct("!BQ")  # kind (0 ok, 1 coded error, 2 other error), payload length
+_ELAPSED = struct.Struct("!d")
+"""An answer's payload starts with the seconds the child spent on the call: a load that took
+longer than its budget is a timeout even when its answer was waiting, read late (the parent
+was busy importing meanwhile)."""
 
 
 def run_isolated(
@@ -60,8 +64,9 @@ def run_isolated(
 
     ``meanwhile``: work for this process while the child loads (``capfit fit`` imports the
     USD writer then: the two overlap instead of adding up); what it raises is ignored (it is
-    preparation: whatever failed fails again where it is needed). The child's ``timeout``
-    counts from the end of it.
+    preparation: whatever failed fails again where it is needed). A child still loading
+    when it ends gets its whole ``timeout`` from then on; one whose call took longer than
+    ``timeout`` is a timeout even if its answer was already waiting.
     """
     reserved = _send_to_reserve(func, args, memory_bytes)
     if reserved is not None:
@@ -94,7 +99,7 @@ def run_isolated(
         raise
     finally:
         os.close(read_fd)
-    return _decode(data, file, memory_bytes)
+    return _decode(data, file, memory_bytes, timeout)
 
 
 # --- a forked child in reserve (queue workers) -------------------------------------------
@@ -254,7 +259,7 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
         _unreaped.append(pid)
     finally:
         os.close(fd)
-    return _decode(b"".join(chunks), file, memory_bytes)
+    return _decode(b"".join(chunks), file, memory_bytes, timeout)
 
 
 MAX_LOADS_PER_PROCESS = 25
@@ -405,7 +410,7 @@ def run_spawned(
         else:
             _retire(loader)
         try:
-            return _decode(data, file, memory_bytes)
+            return _decode(data, file, memory_bytes, timeout)
         except CapfitError as err:
             if reused and attempt == 0 and err.code == "IMPORT_LIMIT_EXCEEDED":
                 stale = _loaders.pop(module_name, None)
@@ -467,7 +472,9 @@ def _limit_child(memory_bytes: int | None) -> None:
 
 
 def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int | None) -> bytes:
-    """The child's framed answer to one call: the result, a coded error or another error."""
+    """The child's framed answer to one call: the result, a coded error or another error,
+    after the seconds it took (:data:`_ELAPSED`)."""
+    started = time.monotonic()
     try:
         payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
         kind = 0
@@ -483,7 +490,8 @@ def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int |
     except BaseException as err:
         payload = pickle.dumps((f"{type(err).__name__}: {err}", traceback.format_exc(limit=3)))
         kind = 2
-    return _HEADER.pack(kind, len(payload)) + payload
+    elapsed = _ELAPSED.pack(time.monotonic() - started)
+    return _HEADER.pack(kind, len(elapsed) + len(payload)) + elapsed + payload
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -523,11 +531,16 @@ def _kill_child(pid: int) -> None:
         os.waitpid(pid, 0)
 
 
-def _decode(data: bytes, file: str, memory_bytes: int | None) -> Any:
+def _decode(data: bytes, file: str, memory_bytes: int | None,
+            timeout: float | None = None) -> Any:
     kind, length = _HEADER.unpack_from(data)
-    payload = data[_HEADER.size:_HEADER.size + length]
-    if len(payload) != length:
+    body = data[_HEADER.size:_HEADER.size + length]
+    if len(body) != length or length < _ELAPSED.size:
         raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail="result was cut short")
+    (elapsed,) = _ELAPSED.unpack_from(body)
+    if timeout is not None and elapsed > timeout:
+        raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
+    payload = body[_ELAPSED.size:]
     value = pickle.loads(payload)
     if kind == 0:
         return value
