@@ -357,6 +357,7 @@ def test_capfit_submit_through_the_api(live: ApiServer, area: dict[str, Any]) ->
     lines = [line.split("\t") for line in run.stdout.splitlines()]
     assert [line[1] for line in lines[:2]] == ["queued", "queued"] or lines[0][1] == "succeeded"
     finals = {line[2]: line for line in lines[2:]}
+    assert "Fox.glb" in finals and "broken.glb" in finals, run.stdout + run.stderr
     assert finals["Fox.glb"][1] == "succeeded" and finals["Fox.glb"][3].endswith("Fox.usda")
     assert finals["broken.glb"][1] == "failed" and finals["broken.glb"][3] == "IMPORT_TRUNCATED"
 
