@@ -229,8 +229,10 @@ def test_asset_page_shows_previews_metrics_and_a_live_3d_view(stack: Stack, page
     assert parts == [c["part"] for c in report["colliders"]]
     flag = "#metrics tr[data-part='{}'] td[data-cell='{}']"
     assert page.get_attribute(flag.format("LeftArm", "inside"), "data-flag") == "error"
+    # 0.05 m of neck in a 0.02 m capsule: none of the part's own vertices inside (a warning),
+    # each 1.5 radii out, within QA_OUTSIDE_FAR's 4.5 (the cell stays unflagged).
     assert page.get_attribute(flag.format("Head", "inside"), "data-flag") == "warning"
-    assert page.get_attribute(flag.format("Head", "p90"), "data-flag") == "warning"
+    assert page.get_attribute(flag.format("Head", "p90"), "data-flag") is None
     assert page.get_attribute(flag.format("Spine", "outmesh"), "data-flag") == "warning"
     assert page.get_attribute(flag.format("Neck", "inside"), "data-flag") is None
     assert "QA_LOW_COVERAGE" in (page.get_attribute(flag.format("Head", "inside"), "title") or "")
