@@ -32,7 +32,7 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from worker.issues import CapfitError
 
@@ -74,17 +74,7 @@ def run_isolated(
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child
-        status = 0
-        try:
-            os.close(read_fd)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
-            _limit_child(memory_bytes)
-            _write_all(write_fd, _answer(func, args, memory_bytes))
-        except BaseException:
-            status = 3
-        finally:
-            os._exit(status)
+        _child_main((read_fd,), lambda: _serve_call(write_fd, func, args, memory_bytes))
     os.close(write_fd)
     try:
         if meanwhile is not None:
@@ -157,28 +147,42 @@ def refill_reserve() -> None:
     _reserved = _fork_reserve()
 
 
+def _child_main(unused_fds: tuple[int, ...], work: Callable[[], None]) -> NoReturn:
+    """A forked child's whole life: the parent's pipe ends closed, default signal handling,
+    ``work``, then exit (status 3 when ``work`` raised: the parent reads no whole answer)."""
+    status = 0
+    try:
+        for fd in unused_fds:
+            os.close(fd)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        work()
+    except BaseException:
+        status = 3
+    finally:
+        os._exit(status)
+
+
+def _serve_call(answer_fd: int, func: Callable[..., Any], args: tuple[Any, ...],
+                memory_bytes: int | None) -> None:
+    """In a child: the memory limit, the call, its framed answer written to ``answer_fd``."""
+    _limit_child(memory_bytes)
+    _write_all(answer_fd, _answer(func, args, memory_bytes))
+
+
 def _fork_reserve() -> _Reserved:
     request_read, request_write = os.pipe()
     answer_read, answer_write = os.pipe()
     pid = os.fork()
     if pid == 0:  # child: wait for the call, then behave as a directly forked child
-        status = 0
-        try:
-            os.close(request_write)
-            os.close(answer_read)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
+        def wait_for_call() -> None:
             with os.fdopen(request_read, "rb") as stream:
                 header = _read_exactly(stream, _HEADER.size)
                 body = _read_exactly(stream, _HEADER.unpack(header)[1]) if header else None
             if body is not None:  # None: the parent let it go (or died)
-                func, args, memory_bytes = pickle.loads(body)
-                _limit_child(memory_bytes)
-                _write_all(answer_write, _answer(func, args, memory_bytes))
-        except BaseException:
-            status = 3
-        finally:
-            os._exit(status)
+                _serve_call(answer_write, *pickle.loads(body))
+
+        _child_main((request_write, answer_read), wait_for_call)
     os.close(request_read)
     os.close(answer_write)
     return _Reserved(pid, request_write, answer_read)
