@@ -91,8 +91,8 @@ def test_rig_height_per_column(up: str) -> None:
 
 
 def test_fit_stage_equals_fit_then_shape() -> None:
-    """One read of the influences for fit and shaping changes nothing (blend zones, an end
-    part's orphan toes, the auto profile's parts)."""
+    """One read of the influences for fit, shaping and mirrored radii changes nothing (blend
+    zones, an end part's orphan toes, the auto profile's parts)."""
     rig = validate_rig(make_humanoid(blend=0.3, frames=0).rig)
     request = FitRequest(input_path=Path("synthetic.glb"), output_dir=Path("unused"))
     parts, _, _ = resolve_parts(rig, request)
@@ -100,6 +100,12 @@ def test_fit_stage_equals_fit_then_shape() -> None:
     fits, issues = fit_parts_of(rig, parts, keep)
     alone, fit_issues = fit_rig(rig, parts, keep)
     shaped, shape_issues = shape_rig_fits(rig, alone, keep)
+    # The stage ends by giving mirrored pairs one radius.
+    from worker.core.fitting import rig_influences
+    from worker.core.mirrored import pool_mirrored
+
+    shaped, mirror_issues = pool_mirrored(rig_influences(rig, fitting=True)[0], shaped, keep)
+    shape_issues = [*shape_issues, *mirror_issues]
     assert [f.part for f in fits] == [f.part for f in shaped]
     assert any(i.code == "FIT_END_PART" for i in shape_issues)
     for a, b in zip(fits, shaped, strict=True):

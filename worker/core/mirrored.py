@@ -99,7 +99,8 @@ def pool_mirrored(points: NDArray[np.floating], fits: Sequence[CapsuleFit],
         if larger <= 0 or abs(r_left - r_right) > opts.max_difference * larger:
             continue
         n_left, n_right = max(left.vertex_count, 1), max(right.vertex_count, 1)
-        pooled = (n_left * r_left + n_right * r_right) / (n_left + n_right)
+        # Written as a step from the left radius, so that equal radii stay bit for bit.
+        pooled = r_left + (r_right - r_left) * (n_right / (n_left + n_right))
         for j, fit in ((i, left), (k, right)):
             radius = pooled * float(fit.spec.radius_scale)
             dist = member_distances(pts, [np.asarray(fit.member_vertices)], *_segment(fit))
