@@ -240,14 +240,7 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
     pid, fd = reserved.pid, reserved.answers
     try:
         while have < need:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                _kill_child(pid)
-                raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
-            ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
-            if not ready:
-                continue
-            chunk = os.read(fd, min(1 << 20, need - have))
+            chunk = _read_before(fd, pid, deadline, timeout, file, min(1 << 20, need - have))
             if not chunk:  # it ended without a whole answer: how it ended is the error
                 _, status = os.waitpid(pid, 0)
                 raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
@@ -510,14 +503,7 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
     chunks: list[bytes] = []
     deadline = time.monotonic() + timeout
     while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            _kill_child(pid)
-            raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
-        ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
-        if not ready:
-            continue
-        chunk = os.read(fd, 1 << 20)
+        chunk = _read_before(fd, pid, deadline, timeout, file, 1 << 20)
         if not chunk:
             break
         chunks.append(chunk)
@@ -527,6 +513,20 @@ def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
     if code != 0 or len(data) < _HEADER.size:
         raise _exit_error(code, file, memory_bytes)
     return data
+
+
+def _read_before(fd: int, pid: int, deadline: float, timeout: float, file: str, size: int
+                 ) -> bytes:
+    """Up to ``size`` bytes of the child's answer, once readable (``b""``: it closed its end);
+    past ``deadline`` the child is killed and the load is ``IMPORT_LOADER_TIMEOUT``."""
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            _kill_child(pid)
+            raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
+        ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
+        if ready:
+            return os.read(fd, size)
 
 
 def _kill_child(pid: int) -> None:
