@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -231,9 +231,19 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
 # --------------------------------------------------------------------------------------------
 
 
-def _kombu_message(job_id: str) -> str:
-    return json.dumps({"body": "", "headers": {"id": job_id, "task": "capfit.process_checkin"},
+def _kombu_message(job_id: str, eta: str | None = None) -> str:
+    return json.dumps({"body": "", "headers": {"id": job_id, "task": "capfit.process_checkin",
+                                               "eta": eta},
                        "properties": {"delivery_tag": job_id}})
+
+
+def _deliver(s: JobStore, tag: str, job_id: str, age_s: float, eta: str | None = None) -> None:
+    """What kombu's Redis QoS writes when a worker takes a message (one transaction)."""
+    pipe = s.client.pipeline()
+    pipe.hset(sweeper.UNACKED_KEY, tag, json.dumps(
+        [json.loads(_kombu_message(job_id, eta)), "", "q"]))
+    pipe.zadd(sweeper.UNACKED_INDEX_KEY, {tag: time.time() - age_s})
+    pipe.execute()
 
 
 def test_sweep_requeues_exactly_the_orphans(store: tuple[Settings, JobStore]) -> None:
@@ -244,30 +254,42 @@ def test_sweep_requeues_exactly_the_orphans(store: tuple[Settings, JobStore]) ->
     orphan_queued = _record(settings, JobState.QUEUED, 10, "orphan_queued")
     listed_queued = _record(settings, JobState.QUEUED, 10, "listed_queued")
     reserved_queued = _record(settings, JobState.QUEUED, 10, "reserved_queued")
+    # Delivered 10 s ago and never started: the worker lost its broker connection and
+    # dropped it (kombu would hand it out again only after the visibility timeout).
+    dropped_queued = _record(settings, JobState.QUEUED, 10, "dropped_queued")
+    # Delivered 10 s ago too, but a retry waiting for its eta 20 s from now.
+    waiting_queued = _record(settings, JobState.QUEUED, 10, "waiting_queued")
     fresh_queued = _record(settings, JobState.QUEUED, 0, "fresh_queued")
     other_queue = _record(settings, JobState.RUNNING, 10, "other_queue", queue="q-other")
     finished = _record(settings, JobState.SUCCEEDED, 10, "finished")
     for record in (orphan_running, leased_running, fresh_running, orphan_queued, listed_queued,
-                   reserved_queued, fresh_queued, other_queue, finished):
+                   reserved_queued, dropped_queued, waiting_queued, fresh_queued, other_queue,
+                   finished):
         s.put(record)
     assert s.take_lease(leased_running.id, Lease(host="elsewhere", pid=1, started="1"),
                         30) is None
     s.client.lpush(settings.queue, _kombu_message(listed_queued.id))
-    s.client.hset(sweeper.UNACKED_KEY, "tag-1",
-                  json.dumps([json.loads(_kombu_message(reserved_queued.id)), "", "q"]))
+    _deliver(s, "tag-1", reserved_queued.id, 0.5)
+    _deliver(s, "tag-2", dropped_queued.id, 10)
+    _deliver(s, "tag-3", waiting_queued.id, 10,
+             eta=(datetime.now(UTC) + timedelta(seconds=20)).isoformat())
 
     sent: list[JobStatus] = []
     report = sweeper.sweep(settings, s, sent.append, s.client, second_look=0.05)
-    assert sorted(report.requeued) == sorted([orphan_running.id, orphan_queued.id])
+    assert sorted(report.requeued) == sorted([orphan_running.id, orphan_queued.id,
+                                              dropped_queued.id])
     assert sorted(j.id for j in sent) == sorted(report.requeued)
     # The running orphan is queued again first, so the queued pass sees it too (as fresh).
-    assert (report.running_checked, report.queued_checked) == (4, 5)
+    assert (report.running_checked, report.queued_checked) == (4, 7)
+    # The dropped delivery is forgotten, so it is not handed out again an hour later.
+    assert sorted(s.client.hkeys(sweeper.UNACKED_KEY)) == ["tag-1", "tag-3"]
+    assert sorted(s.client.zrange(sweeper.UNACKED_INDEX_KEY, 0, -1)) == ["tag-1", "tag-3"]
     for job_id in report.requeued:
         after = s.get(job_id)
         assert after is not None and after.state is JobState.QUEUED
         assert after.last_error is not None and after.last_error.code == "JOB_REQUEUED"
     for untouched in (leased_running, fresh_running, listed_queued, reserved_queued,
-                      fresh_queued, other_queue, finished):
+                      waiting_queued, fresh_queued, other_queue, finished):
         assert s.get(untouched.id) == untouched
 
     # Without a readable broker only running jobs are checked.
@@ -330,14 +352,23 @@ class _Area:
                            confine=False).status
 
 
-def _wait_all(s: JobStore, ids: list[str], timeout: float) -> dict[str, JobStatus]:
+def _wait_all(s: JobStore, ids: list[str], timeout: float,
+              workers: Sequence[Worker] = ()) -> dict[str, JobStatus]:
     def ended() -> dict[str, JobStatus] | None:
         got = {i: s.get(i) for i in ids}
         done = {i: v for i, v in got.items() if v is not None and v.state in
                 jobs.TERMINAL_STATES}
         return done if len(done) == len(ids) else None
 
-    return wait_for(ended, timeout, interval=0.2, what="every job to end")
+    try:
+        return wait_for(ended, timeout, interval=0.2, what="every job to end")
+    except AssertionError as err:  # say where each job stood, and what the workers said last
+        states = {i: (v.state.value, v.progress.stage if v.progress else None,
+                      v.last_error.code if v.last_error else None)
+                  for i in ids if (v := s.get(i)) is not None}
+        tails = "\n".join(f"--- {w.name}\n" + "\n".join(w.text().splitlines()[-25:])
+                          for w in workers)
+        raise AssertionError(f"{err}: {states}\n{tails}") from None
 
 
 @pytest.mark.slow
@@ -363,7 +394,7 @@ def test_redis_restart_mid_job_loses_nothing(tmp_path: Path) -> None:
         time.sleep(2)
         server.start()
         _, s, _ = area.client("q-rs")
-        done = _wait_all(s, ids, 120)
+        done = _wait_all(s, ids, 120, workers)
         assert all(w.alive() for w in workers)
     finally:
         for w in workers:

@@ -14,7 +14,11 @@ workers, by a Redis lock):
 - ``running`` jobs whose lease lapsed (no process renewed it for ``CAPFIT_LEASE_SECONDS``) are
   queued again;
 - ``queued`` jobs older than the lease whose message is in no queue list and no worker's
-  unacknowledged set (Redis broker only), in two looks a moment apart, are queued again.
+  unacknowledged set (Redis broker only), in two looks a moment apart, are queued again; a
+  delivered message older than the lease whose job never started (and whose ``eta``, if any,
+  has passed) counts as lost too: a worker that lost its broker connection dropped it, and
+  kombu would hand it out again only after the visibility timeout. Its stale delivery is
+  removed, so it is not delivered a second time an hour later.
 
 Queuing again is always safe: a delivery of a job that already ended returns at once, and
 two deliveries never run one job at the same time (the lease), so the worst outcome of a
@@ -48,6 +52,8 @@ if TYPE_CHECKING:
 
 UNACKED_KEY = "unacked"
 """kombu's Redis transport keeps delivered, unacknowledged messages in this hash."""
+UNACKED_INDEX_KEY = "unacked_index"
+"""... and the time of each delivery in this sorted set (delivery tag → Unix time)."""
 
 
 @dataclass
@@ -65,34 +71,100 @@ class SweepReport:
                 f"requeued {len(self.requeued)}")
 
 
-def _message_id(raw: bytes | str) -> str | None:
+def _message_doc(raw: bytes | str) -> dict[str, Any] | None:
     try:
         doc = json.loads(raw)
     except ValueError:
         return None
     if isinstance(doc, list) and doc:  # unacked entries: [message, exchange, routing key]
         doc = doc[0]
-    if not isinstance(doc, dict):
-        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _headers(doc: dict[str, Any]) -> dict[str, Any]:
     headers = doc.get("headers") or {}
-    found = headers.get("id") if isinstance(headers, dict) else None
+    return headers if isinstance(headers, dict) else {}
+
+
+def _message_id(raw: bytes | str) -> str | None:
+    doc = _message_doc(raw)
+    found = _headers(doc).get("id") if doc is not None else None
     return str(found) if found else None
 
 
-def broker_job_ids(client: redis.Redis, queue: str) -> set[str]:
-    """Task ids of every message in ``queue`` (all priority sub-lists) and in the
-    unacknowledged hash of a kombu Redis broker."""
+def _eta_seconds(doc: dict[str, Any]) -> float | None:
+    """The message's ``eta`` (a retry's countdown) as a Unix time, or None."""
+    eta = _headers(doc).get("eta")
+    if not isinstance(eta, str):
+        return None
+    try:
+        when = datetime.fromisoformat(eta)
+    except ValueError:
+        return None
+    return (when if when.tzinfo else when.replace(tzinfo=UTC)).timestamp()
+
+
+@dataclass
+class BrokerView:
+    """What the broker holds for a queue, by job id."""
+
+    present: set[str] = field(default_factory=set)
+    """Jobs with a message in a queue list or delivered to a worker that still holds it."""
+    stale: dict[str, list[str]] = field(default_factory=dict)
+    """Jobs whose only messages are delivered ones no worker holds any more: delivery tags."""
+
+
+def broker_view(client: redis.Redis, queue: str, grace: float,
+                now: float | None = None) -> BrokerView:
+    """Read ``queue`` (all priority sub-lists) and the unacknowledged hash of a kombu Redis
+    broker.
+
+    A delivered message counts as held while it is younger than ``grace`` seconds or waits
+    for its ``eta``. Why: a worker that loses its broker connection drops the messages it
+    had reserved but not started (Celery's ``Consumer.on_close``), and kombu puts them back
+    only after the visibility timeout (an hour by default). With a prefetch of one per
+    process, a held message starts at once, so one delivered ``grace`` seconds ago whose job
+    is still queued and unleased is held by nobody.
+    """
+    now = time.time() if now is None else now
     pipe = client.pipeline()
     for name in jobs.queue_lists(queue):
         pipe.lrange(name, 0, -1)
-    pipe.hvals(UNACKED_KEY)
-    found: set[str] = set()
-    for items in pipe.execute():
+    pipe.hgetall(UNACKED_KEY)
+    pipe.zrange(UNACKED_INDEX_KEY, 0, -1, withscores=True)
+    *lists, unacked, index = pipe.execute()
+    view = BrokerView()
+    for items in lists:
         for raw in items:
             job_id = _message_id(raw)
             if job_id:
-                found.add(job_id)
-    return found
+                view.present.add(job_id)
+    delivered_at = {_text(tag): float(score) for tag, score in index}
+    stale: dict[str, list[str]] = {}
+    for raw_tag, raw in unacked.items():
+        doc = _message_doc(raw)
+        found = _headers(doc).get("id") if doc is not None else None
+        if not found:
+            continue
+        job_id, tag = str(found), _text(raw_tag)
+        eta = _eta_seconds(doc) if doc is not None else None
+        since = delivered_at.get(tag)  # kombu writes both in one transaction
+        if since is None or now - since < grace or (eta is not None and now - eta < grace):
+            view.present.add(job_id)
+        else:
+            stale.setdefault(job_id, []).append(tag)
+    view.stale = {i: tags for i, tags in stale.items() if i not in view.present}
+    return view
+
+
+def broker_job_ids(client: redis.Redis, queue: str, grace: float = float("inf")) -> set[str]:
+    """Task ids of every message in ``queue`` and of the delivered ones still held (see
+    :func:`broker_view`; the default ``grace`` counts every delivered message as held)."""
+    return broker_view(client, queue, grace).present
+
+
+def _text(value: bytes | str) -> str:
+    return value.decode() if isinstance(value, bytes) else value
 
 
 def _age_seconds(stamp: str) -> float:
@@ -169,24 +241,36 @@ def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
         if _age_seconds(status.updated_at) >= grace:
             candidates[job_id] = status.updated_at
     if candidates:  # the broker is read only when some queued job is old enough to check
-        present = broker_job_ids(broker, settings.queue)
-        candidates = {i: stamp for i, stamp in candidates.items() if i not in present}
+        view = broker_view(broker, settings.queue, grace)
+        candidates = {i: stamp for i, stamp in candidates.items() if i not in view.present}
     if candidates:
         # A message moves from the queue list to the unacknowledged hash in two steps: look
         # again after a moment, so one caught in between is not taken for lost.
         time.sleep(second_look)
-        present = broker_job_ids(broker, settings.queue)
+        view = broker_view(broker, settings.queue, grace)
         for job_id, stamp in candidates.items():
-            if job_id in present or store.leased([job_id])[0]:
+            if job_id in view.present or store.leased([job_id])[0]:
                 continue
 
             def unchanged(s: jobs.JobStatus, stamp: str = stamp) -> bool:
                 return s.state is jobs.JobState.QUEUED and s.updated_at == stamp
 
-            if requeue(job_id, "it was queued but its message was in no queue and with no "
-                       "worker", settings, store, enqueue, unchanged):
+            stale = view.stale.get(job_id, [])
+            reason = ("its message was delivered to a worker that no longer holds it"
+                      if stale else "it was queued but its message was in no queue and with "
+                      "no worker")
+            if requeue(job_id, reason, settings, store, enqueue, unchanged):
                 report.requeued.append(job_id)
+                if stale:  # kombu would deliver it again after the visibility timeout
+                    _forget_deliveries(broker, stale)
     return report
+
+
+def _forget_deliveries(broker: redis.Redis, tags: list[str]) -> None:
+    pipe = broker.pipeline()
+    pipe.hdel(UNACKED_KEY, *tags)
+    pipe.zrem(UNACKED_INDEX_KEY, *tags)
+    pipe.execute()
 
 
 def broker_client(settings: Settings) -> redis.Redis | None:
