@@ -535,8 +535,10 @@ def test_fit_rig_pads_meshes_with_different_k() -> None:
     split = replace(rig, meshes=[first, second])
     pts, idx, _ = rig_influences(split)
     assert idx.shape == (n, 5) and np.allclose(pts, rig.bind_points())
-    whole, _ = fit_rig(rig, mixamo_parts(rig.skeleton))
-    parts, _ = fit_rig(split, mixamo_parts(rig.skeleton))
+    # Counted per vertex: the second mesh has no faces here, so it has no surface areas.
+    per_vertex = FitOptions(weighting="vertex")
+    whole, _ = fit_rig(rig, mixamo_parts(rig.skeleton), per_vertex)
+    parts, _ = fit_rig(split, mixamo_parts(rig.skeleton), per_vertex)
     for a, b in zip(whole, parts, strict=True):
         assert a.radius == pytest.approx(b.radius, rel=1e-12) and a.vertex_count == b.vertex_count
     assert concatenate_influences([])[0].shape == (0, 1)

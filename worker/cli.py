@@ -59,6 +59,7 @@ out_console = cast("Console", _ConsoleOnFirstUse(highlight=False, soft_wrap=True
 EXIT_ERROR = 1
 EXIT_USAGE = 2
 MEMBERSHIPS = ("segment", "seed", "any", "dominant")
+WEIGHTINGS = ("area", "vertex")
 CLIP_HELP = ("The default clip by name: the stage's time range, the selected animationClip "
              "variant, the colliders' time samples (default: the file's active clip, else the "
              "one with the most joint motion)")
@@ -147,14 +148,15 @@ def _print_fit_summary(result: Any) -> None:
 def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
          physics: str, max_influences: int, quiet: bool, verbose: bool,
          limits: dict[str, float | None] | None = None, clip: str | None = None,
-         membership: str | None = None) -> int:
+         membership: str | None = None, weighting: str = "area") -> int:
     from worker.config import load_limits
     from worker.core.fitting import FitOptions
     from worker.pipeline import FitRequest, fit_asset
 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,
-                         options=FitOptions(max_influences=max_influences),
+                         options=FitOptions(max_influences=max_influences,
+                                            weighting=weighting),  # type: ignore[arg-type]
                          limits=load_limits(limits), clip=clip,
                          membership=membership)  # type: ignore[arg-type]  # checked in fit()
     result = fit_asset(request)
@@ -189,6 +191,11 @@ def fit(
         "(the seed tool's rule: any kept influence on the head or tail bone, counted as the "
         "seed counts), any (the seed's members, each vertex once), dominant (strongest "
         "influence only)")] = None,
+    weighting: Annotated[str, typer.Option(
+        "--weighting", help="How a part's members weigh in its radius median: area (each "
+        "vertex by the surface around it, so dense joint loops do not pull the radius in; "
+        "the default) or vertex (each vertex once, as the seed). Seed and any parts always "
+        "count per vertex")] = "area",
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="No summary table")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
     max_file_bytes: Annotated[int | None, typer.Option(
@@ -221,12 +228,16 @@ def fit(
         print_issues([issue("JOB_BAD_REQUEST", detail=f"--membership must be one of "
                             f"{', '.join(MEMBERSHIPS)}, not {membership!r}")])
         raise typer.Exit(EXIT_USAGE)
+    if weighting not in WEIGHTINGS:
+        print_issues([issue("JOB_BAD_REQUEST", detail=f"--weighting must be one of "
+                            f"{', '.join(WEIGHTINGS)}, not {weighting!r}")])
+        raise typer.Exit(EXIT_USAGE)
     limits: dict[str, float | None] = {
         "max_file_bytes": max_file_bytes, "max_vertices": max_vertices, "max_joints": max_joints,
         "max_animation_samples": max_animation_samples, "load_seconds": load_seconds,
         "load_memory_bytes": load_memory_bytes}
     run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
-                             quiet, verbose, limits, clip, membership))
+                             quiet, verbose, limits, clip, membership, weighting))
 
 
 @app.command()

@@ -109,6 +109,11 @@ class JobOptions(_Model):
         "segment (the part's own segment), seed (the seed tool's rule and counting), any (the "
         "seed's members, each vertex counted once), "
         "dominant; default: segment (dominant for auto-bones parts)")
+    weighting: Literal["area", "vertex"] = Field(
+        default="area",
+        description="How a part's members weigh in its radius median: area (each vertex by "
+        "the surface around it) or vertex (each once, as the seed); seed and any parts always "
+        "count per vertex")
 
 
 class JobRequest(_Model):
@@ -1647,7 +1652,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
         overrides=overrides_path, find_overrides=False, bake=options.bake,
         physics=options.physics, clip=options.clip, membership=options.membership,
         options=FitOptions(max_influences=options.max_influences,
-                           min_vertices=options.min_vertices),
+                           min_vertices=options.min_vertices, weighting=options.weighting),
         limits=settings.limits,
         asset_name=request.asset)
     ctx.clock.mark("staged")
@@ -1734,7 +1739,9 @@ def _synthesized(report: FitReport, folder: Path) -> JobStatus:
                                             physics=_physics_of(report.options.physics),
                                             clip=report.options.clip,
                                             membership=_membership_of(
-                                                report.options.membership)))
+                                                report.options.membership),
+                                            weighting=("vertex" if report.options.weighting
+                                                       == "vertex" else "area")))
     out = report.outputs
     job_id = "r" + hashlib.sha256(f"{asset}/{key16}".encode()).hexdigest()[:31]
     return JobStatus(

@@ -288,6 +288,9 @@ class FitOptionsReport(_Model):
         None, description="The membership rule asked for (--membership / the job option "
         "membership) for parts whose profile row does not set one; None: each part's default "
         "(segment; dominant for auto-bones parts). Each collider's rule is its 'membership'")
+    weighting: str = Field(
+        "vertex", description="How members weighed in the radius medians (--weighting / the job "
+        "option weighting): area or vertex. Reports written before it existed: vertex")
 
 
 class FitReport(_Model):

@@ -384,16 +384,17 @@ def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
 
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
-    from worker.core.fitting import fit_parts, rig_influences
+    from worker.core.fitting import fit_parts, rig_influences, rig_vertex_areas
     from worker.core.mirrored import pool_mirrored
     from worker.core.shaping import shape_fits
 
     points, idx, wts = rig_influences(rig, fitting=True)  # once for the fit and the shaping
+    areas = rig_vertex_areas(rig) if options.weighting == "area" else None
     fits, fit_issues = fit_parts(points, idx, wts, rig.skeleton, parts,
-                                 replace(options, keep_members=True))
+                                 replace(options, keep_members=True), areas)
     # End parts along their own vertices, flat parts bounded by their thickness.
     fits, shape_issues = shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(),
-                                    rig.up_axis, options)
+                                    rig.up_axis, options, vertex_areas=areas)
     # Mirrored parts measure the same anatomy: one radius for both within weight noise.
     fits, mirror_issues = pool_mirrored(points, fits, options)
     shape_issues = [*shape_issues, *mirror_issues]
@@ -522,7 +523,8 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
         options=FitOptionsReport(max_influences=request.options.max_influences,
                                  min_vertices=request.options.min_vertices, bake=request.bake,
                                  physics=request.physics, clip=request.clip,
-                                 membership=request.membership),
+                                 membership=request.membership,
+                                 weighting=request.options.weighting),
         colliders=colliders,
         issues=[IssueModel.of(i) for i in issues],
         outputs=OutputReport(

@@ -79,7 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core.influences import concatenate_influences, keep_strongest
-from worker.core.rig import Rig, Skeleton
+from worker.core.rig import Rig, Skeleton, vertex_areas
 from worker.issues import Issue, issue
 
 Membership = Literal["segment", "seed", "any", "dominant"]
@@ -88,6 +88,8 @@ members, ``FitOptions`` counting), ``dominant``; see the module docstring."""
 RadiusMode = Literal["median", "percentile", "cover", "mean", "max"]
 CountMode = Literal["vertex", "influence"]
 MedianMode = Literal["interpolate", "upper"]
+Weighting = Literal["area", "vertex"]
+"""How member samples are weighted in the radius statistic; see :attr:`FitOptions.weighting`."""
 JointKind = Literal["auto", "spherical", "revolute", "fixed", "none"]
 
 _MEMBERSHIPS = ("segment", "seed", "any", "dominant")
@@ -96,6 +98,9 @@ SEGMENT_TIE_TOLERANCE = 1e-4
 """``segment`` membership: a kept influence within this fraction of a vertex's strongest one
 counts as strongest too (exporters write mirror-plane ties with float noise)."""
 _RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
+_WEIGHTINGS = ("area", "vertex")
+AREA_WEIGHT_CAP = 4.0
+"""``area`` weighting: no member weighs more than this many times the part's median weight."""
 _JOINT_KINDS = ("auto", "spherical", "revolute", "fixed", "none")
 
 
@@ -208,6 +213,16 @@ class FitOptions:
     so vertices exactly on the surface are not lost to rounding."""
     keep_members: bool = False
     """Fill :attr:`CapsuleFit.member_vertices` (costs memory on big meshes)."""
+    weighting: Weighting = "area"
+    """``area``: when the fit is given each point's surface area (``vertex_areas``), a member
+    stands for its share of the surface in the radius statistic (the median is the distance
+    that half the part's *surface* lies within; a member's share is its area times its skin
+    weight on the part's joints, :func:`surface_weights`). ``vertex``: each member counts
+    once (the seed's). ``seed`` and ``any`` parts (the seed's members) always count per
+    vertex. Why area: exporters place vertices densely where the mesh bends (joint loops, an
+    ankle, a wrist) and sparsely over the broad flesh between, so a per-vertex median is
+    pulled towards the narrow ends: Michelle's shin had 181 of its 256 members at the ankle,
+    and the capsules' union was 0.69 of the mesh volume (1.03 with area weights)."""
 
 
 @dataclass
@@ -553,12 +568,55 @@ def _radius_positions(spec: PartSpec, count: int, median: MedianMode) -> tuple[i
 
 
 def radius_statistic(distances: NDArray[np.floating], spec: PartSpec,
-                     median: MedianMode = "interpolate", presorted: bool = False) -> float:
+                     median: MedianMode = "interpolate", presorted: bool = False,
+                     weights: NDArray[np.floating] | None = None) -> float:
     """The fitted radius of ``spec.radius_mode`` over ``distances`` (see the module docstring);
-    ``presorted``: they are float64 and ascending already (not sorted again)."""
+    ``presorted``: they are float64 and ascending already (not sorted again). ``weights``
+    (aligned with ``distances``): a weighted statistic (:func:`weighted_statistic`)."""
+    if weights is not None:
+        return weighted_statistic(distances, weights, spec, median)
     d = (np.asarray(distances, dtype=np.float64) if presorted
          else np.sort(np.asarray(distances, dtype=np.float64)))
     return _statistic_of_sorted(d, spec, median)
+
+
+def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floating],
+                       spec: PartSpec, median: MedianMode = "interpolate") -> float:
+    """``spec.radius_mode`` over ``distances`` with each sample weighted.
+
+    A sample of weight ``w_i`` sits at the middle of its share of the cumulative weight,
+    ``(W_i - w_i / 2) / W``, and the ``q`` quantile interpolates linearly between samples
+    (the median: ``q = 0.5``; ``percentile``: ``q = percentile / 100``); ``mean`` is the
+    weighted mean. ``cover`` and ``max`` stay counts of member vertices (``cover_fraction``
+    promises a share of the vertices inside, which QA's coverage checks). Equal weights give
+    exactly the unweighted median, and zero or non-finite weights in total fall back to it
+    (nothing to weight by).
+
+    Parameters
+    ----------
+    distances : (m,) float
+    weights : (m,) float
+        Non-negative (surface area per sample).
+    """
+    d = np.asarray(distances, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    total = float(w.sum()) if len(w) else 0.0
+    if (spec.radius_mode in ("max", "cover") or not math.isfinite(total) or total <= 0
+            or float(w.min()) == float(w.max())):
+        return _statistic_of_sorted(np.sort(d), spec, median)
+    # A weight counts up to AREA_WEIGHT_CAP times the part's median one: density differences
+    # within a part are a few times; far larger areas are a neighbour's broad blend ring or a
+    # stray big triangle, which must not outvote the part's own surface.
+    w = np.minimum(w, AREA_WEIGHT_CAP * float(np.median(w)))
+    if float(w.sum()) <= 0:
+        return _statistic_of_sorted(np.sort(d), spec, median)
+    if spec.radius_mode == "mean":
+        return float(d @ w / float(w.sum()))
+    order = np.argsort(d, kind="stable")
+    ordered, cum = d[order], np.cumsum(w[order])
+    q = 0.5 if spec.radius_mode == "median" else spec.percentile / 100.0
+    centres = (cum - 0.5 * w[order]) / cum[-1]
+    return float(np.interp(q, centres, ordered))
 
 
 def _statistic_of_sorted(ordered: NDArray[np.float64], spec: PartSpec, median: MedianMode
@@ -724,6 +782,7 @@ def fit_parts(
     skeleton: Skeleton,
     parts: Sequence[PartSpec],
     options: FitOptions | None = None,
+    vertex_areas: NDArray[np.floating] | None = None,
 ) -> tuple[list[CapsuleFit], list[Issue]]:
     """Fit one capsule per part from bind-pose points and skin weights.
 
@@ -738,6 +797,9 @@ def fit_parts(
         Only ``bind_world`` and ``parents`` are used.
     parts : sequence of PartSpec
     options : FitOptions, optional
+    vertex_areas : (n,) float, optional
+        Surface area each point stands for (:func:`vertex_areas`): the radius statistic's
+        weights with ``FitOptions.weighting == "area"``; None counts each member once.
 
     Returns
     -------
@@ -756,7 +818,13 @@ def fit_parts(
         raise ValueError(f"FitOptions.count must be 'vertex' or 'influence', not {opts.count!r}")
     if opts.median not in ("interpolate", "upper"):
         raise ValueError(f"FitOptions.median must be 'interpolate' or 'upper', not {opts.median!r}")
+    if opts.weighting not in _WEIGHTINGS:
+        raise ValueError(f"FitOptions.weighting must be 'area' or 'vertex', not {opts.weighting!r}")
     pts = np.asarray(points, dtype=np.float64)
+    areas = (np.asarray(vertex_areas, dtype=np.float64)
+             if vertex_areas is not None and opts.weighting == "area" else None)
+    if areas is not None and areas.shape != (len(pts),):
+        raise ValueError(f"vertex_areas {areas.shape} does not match points {pts.shape}")
     idx_in = np.asarray(joint_indices)
     wts_in = np.asarray(joint_weights, dtype=np.float64)
     if idx_in.ndim == 1:
@@ -861,8 +929,11 @@ def fit_parts(
         spec = plan.spec
         pointer = f"part {spec.name}"
         dist = member_distances(pts, plan.members, plan.start, plan.end)
+        weights = (None if areas is None or spec.membership in _SEED_RULES else
+                   surface_weights(areas, kept_i, kept_w, np.concatenate(plan.members),
+                                   _segment_joints_of(spec, parents)))
         fit = _finish(plan, dist, pts, rotations[spec.head],
-                      seed_options if spec.membership == "seed" else opts)
+                      seed_options if spec.membership == "seed" else opts, weights)
         if fit.radius <= 0 or not math.isfinite(fit.radius):
             issues.append(issue("FIT_RADIUS_NOT_POSITIVE", pointer, part=spec.name,
                                 radius=f"{fit.radius:.6g}"))
@@ -917,13 +988,17 @@ def _plan(spec: PartSpec, members: list[NDArray[np.int64]], distinct: int,
 
 
 def _finish(plan: _Plan, dist: NDArray[np.float64], pts: NDArray[np.float64],
-            joint_rot: NDArray[np.float64], opts: FitOptions) -> CapsuleFit:
-    """Statistics, placement and metrics of one part (``dist`` is sorted in place)."""
+            joint_rot: NDArray[np.float64], opts: FitOptions,
+            weights: NDArray[np.float64] | None = None) -> CapsuleFit:
+    """Statistics, placement and metrics of one part (``dist`` is sorted in place;
+    ``weights``, aligned with it before, weight the radius statistic)."""
     spec = plan.spec
+    weighted = (weighted_statistic(dist, weights, spec, opts.median)
+                if weights is not None and spec.radius_mode not in ("max", "cover") else None)
     # Sorted in place (numpy's SIMD sort): every statistic and metric is then an index or a
     # binary search, and unlike a multi-kth partition it does not slow down on ties.
     dist.sort()
-    fitted = _statistic_of_sorted(dist, spec, opts.median)
+    fitted = _statistic_of_sorted(dist, spec, opts.median) if weighted is None else weighted
     base = fitted if spec.fixed_radius is None else float(spec.fixed_radius)
     radius = base * float(spec.radius_scale)
     offset = np.asarray(spec.offset, dtype=np.float64)
@@ -976,10 +1051,53 @@ def rig_influences(rig: Rig, fitting: bool = False
     return rig.bind_points(), idx, wts
 
 
+def surface_weights(areas: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                    joint_weights: NDArray[np.floating], members: NDArray[np.integer],
+                    joints: Sequence[int] | set[int]) -> NDArray[np.float64]:
+    """Each member's share of the surface that ``joints`` move: its area times the share of its
+    skin weight on them.
+
+    Why the weight share: a blend ring shared with a neighbour is half the neighbour's
+    surface. A thin neck whose influence reaches onto a broad chest's rings would otherwise
+    be outvoted by their area (on the synthetic humanoid blended over half of each segment:
+    the neck's median 0.16 against its true 0.05; 0.05 with the share).
+
+    Parameters
+    ----------
+    areas : (n,) float
+    joint_indices, joint_weights : (n, k)
+    members : (m,) int
+    joints : the part's joints
+
+    Returns
+    -------
+    weights : (m,) float64
+    """
+    idx = np.asarray(joint_indices)[members]
+    wts = np.asarray(joint_weights, dtype=np.float64)[members]
+    if idx.ndim == 1:
+        idx, wts = idx[:, None], wts[:, None]
+    on = np.isin(idx, np.fromiter(joints, dtype=np.int64)) & (wts > 0)
+    total = wts.sum(axis=1)
+    own = np.where(on, wts, 0.0).sum(axis=1)
+    share = np.divide(own, total, out=np.zeros_like(own), where=total > 0)
+    return np.asarray(areas, dtype=np.float64)[members] * share
+
+
+def rig_vertex_areas(rig: Rig) -> NDArray[np.float64]:
+    """(n,) surface area around each bind point of all meshes, concatenated as
+    :func:`rig_influences` concatenates them (:func:`worker.core.rig.vertex_areas`)."""
+    if not rig.meshes:
+        return np.zeros(0)
+    return np.concatenate([vertex_areas(m) for m in rig.meshes])
+
+
 def fit_rig(rig: Rig, parts: Sequence[PartSpec], options: FitOptions | None = None
             ) -> tuple[list[CapsuleFit], list[Issue]]:
     """:func:`fit_parts` on a whole rig: every mesh's bind points and influences (vertices
-    without a source weight left out)."""
+    without a source weight left out), each weighted by its surface area."""
     points, idx, wts = rig_influences(rig, fitting=True)
-    return fit_parts(points, idx, wts, rig.skeleton, parts, options)
+    area = (options or FitOptions()).weighting == "area"
+    return fit_parts(points, idx, wts, rig.skeleton, parts, options,
+                     rig_vertex_areas(rig) if area else None)
 

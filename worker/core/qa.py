@@ -95,7 +95,7 @@ from numpy.typing import NDArray
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
 from worker.core.influences import concatenate_influences
-from worker.core.rig import Animation, Mesh, Rig
+from worker.core.rig import Animation, Rig, triangles
 from worker.issues import Issue, Severity, issue
 
 SeverityName = Literal["ok", "warning", "error"]
@@ -666,20 +666,6 @@ def is_left(name: str) -> bool:
 # --------------------------------------------------------------------------------------------
 # Volume
 # --------------------------------------------------------------------------------------------
-
-
-def triangles(mesh: Mesh) -> NDArray[np.int64]:
-    """(t, 3) fan triangulation of a mesh's polygons (degenerate polygons dropped)."""
-    counts = np.asarray(mesh.face_vertex_counts, dtype=np.int64)
-    flat = np.asarray(mesh.face_vertex_indices, dtype=np.int64)
-    if len(counts) == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    out = []
-    for k in range(3, int(counts.max()) + 1):
-        s = starts[counts >= k]
-        out.append(np.stack([flat[s], flat[s + k - 2], flat[s + k - 1]], axis=1))
-    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
 
 
 @dataclass

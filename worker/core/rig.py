@@ -614,3 +614,35 @@ def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:
         anims.append(replace(anim, translations=t, scales=sc))
     return replace(rig, skeleton=new_skel, meshes=meshes, animations=anims,
                    meters_per_unit=rig.meters_per_unit * s)
+
+
+def triangles(mesh: Mesh) -> NDArray[np.int64]:
+    """(t, 3) fan triangulation of a mesh's polygons (degenerate polygons dropped)."""
+    counts = np.asarray(mesh.face_vertex_counts, dtype=np.int64)
+    flat = np.asarray(mesh.face_vertex_indices, dtype=np.int64)
+    if len(counts) == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = []
+    for k in range(3, int(counts.max()) + 1):
+        s = starts[counts >= k]
+        out.append(np.stack([flat[s], flat[s + k - 2], flat[s + k - 1]], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+def vertex_areas(mesh: Mesh, points: FloatArray | None = None) -> FloatArray:
+    """(n,) surface area around each point: a third of every triangle's area at each of its
+    corners (:func:`triangles`); points on no face get 0.
+
+    ``points``: the positions to measure at (default: the mesh's bind points).
+    """
+    pts = mesh.bind_points() if points is None else np.asarray(points, dtype=np.float64)
+    tris = triangles(mesh)
+    areas = np.zeros(len(pts))
+    if len(tris):
+        corners = pts[tris]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        third = np.sqrt(np.einsum("ij,ij->i", cross, cross)) / 6.0  # |cross| / 2 / 3
+        for k in range(3):
+            areas += np.bincount(tris[:, k], weights=third, minlength=len(pts))
+    return areas

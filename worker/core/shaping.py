@@ -63,6 +63,7 @@ from worker.core.fitting import (
     member_distances,
     orthonormal_frame,
     radius_statistic,
+    surface_weights,
 )
 from worker.core.influences import keep_strongest
 from worker.core.rig import Rig, Skeleton
@@ -548,14 +549,17 @@ def _rigid_share(members: NDArray[np.int64], spec: PartSpec, parents: NDArray[np
 def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float64],
              end: NDArray[np.float64], radius: float | None, points: NDArray[np.float64],
              joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit,
-             fitted: float | None = None) -> CapsuleFit:
+             fitted: float | None = None, weights: NDArray[np.float64] | None = None
+             ) -> CapsuleFit:
     """A :class:`CapsuleFit` on segment ``start -> end`` over ``members`` (distinct vertex ids).
 
     ``radius`` None: the spec's statistic of the distances (times ``radius_scale``), as the
     fitter computes it; the metrics are the fitter's (inside share, outside percentiles).
     ``fitted``: the statistic reported as :attr:`CapsuleFit.fitted_radius` (default: over
-    the distances to the segment)."""
+    the distances to the segment, ``weights`` per member weighting it)."""
     dist = member_distances(points, [members], start, end)
+    if fitted is None and weights is not None:
+        fitted = radius_statistic(dist, spec, fitting.median, weights=weights)
     dist.sort()
     if fitted is None:
         fitted = radius_statistic(dist, spec, fitting.median, presorted=True)
@@ -673,6 +677,7 @@ def shape_fits(
     up_axis: str = "Y",
     fitting: FitOptions | None = None,
     options: ShapeOptions | None = None,
+    vertex_areas: NDArray[np.floating] | None = None,
 ) -> tuple[list[CapsuleFit], list[Issue]]:
     """End parts along their vertices, flat parts bounded by their thickness.
 
@@ -692,6 +697,9 @@ def shape_fits(
     fitting : FitOptions, optional
         The fit's options (median rule, tolerance, whether to keep members in the result).
     options : ShapeOptions, optional
+    vertex_areas : (n,) float, optional
+        Surface area per point, as given to the fitter: an end part's radius statistic is
+        area-weighted as the fit's is (``FitOptions.weighting``).
 
     Returns
     -------
@@ -705,6 +713,8 @@ def shape_fits(
     opts = options or ShapeOptions()
     fit_opts = fitting or FitOptions(keep_members=True)
     pts = np.asarray(points, dtype=np.float64)
+    areas = (np.asarray(vertex_areas, dtype=np.float64)
+             if vertex_areas is not None and fit_opts.weighting == "area" else None)
     bind = np.asarray(skeleton.bind_world, dtype=np.float64)
     pos = bind[:, :3, 3]
     parents = np.asarray(skeleton.parents)
@@ -797,8 +807,13 @@ def shape_fits(
         extended = _sorted_distinct([members, *extra]) if extra else members
         if len(extended) != len(members):
             known = None
+        weights = (None if areas is None or spec.membership in ("seed", "any") else
+                   surface_weights(areas, idx, wts, extended,
+                                   {*dominant_chain(parents, spec.head, spec.tail), spec.head,
+                                    spec.tail, *spec.extra_joints,
+                                    *orphan_joints(spec, skeleton, owned, children)}))
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
-                                opts, reason, issues, scale, known))
+                                opts, reason, issues, scale, known, weights))
     return out, issues
 
 
@@ -806,10 +821,11 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                  bind: NDArray[np.float64], bone_dir: NDArray[np.float64] | None,
                  parent_dir: NDArray[np.float64] | None, up: NDArray[np.float64],
                  fit_opts: FitOptions, opts: ShapeOptions, reason: EndReason,
-                 issues: list[Issue], scale: float, known: _Known | None = None
-                 ) -> CapsuleFit:
+                 issues: list[Issue], scale: float, known: _Known | None = None,
+                 weights: NDArray[np.float64] | None = None) -> CapsuleFit:
     """An end part's capsule along its vertices, tip and radius iterated to agree
-    (``known``: the members' points and :func:`principal_axes`, when already computed)."""
+    (``known``: the members' points and :func:`principal_axes`, when already computed;
+    ``weights``: per member, the radius statistic's)."""
     spec = fit.spec
     part_pts = np.take(pts, members, axis=0) if known is None else known[0]
     joint_rot = orthonormal_frame(bind[spec.head])
@@ -831,8 +847,9 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
             dist = _row_norms(rel - np.outer(rel @ line.direction, line.direction))
         else:
             dist = member_distances(pts, [members], *_segment(line, near, far, radius))
-        dist.sort()  # a fresh array: sorted in place
-        fitted = radius_statistic(dist, unscaled, fit_opts.median, presorted=True)
+        fitted = (radius_statistic(dist, unscaled, fit_opts.median, weights=weights)
+                  if weights is not None else
+                  radius_statistic(np.sort(dist), unscaled, fit_opts.median, presorted=True))
         settled = abs(fitted - radius) <= 1e-3 * max(radius, 1e-12)
         radius = fitted
         if settled:
@@ -856,7 +873,8 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     if np.allclose(start, end) and radius > ball > 0:
         # Shorter than its width: a ball no longer than the members (a paw's pad), unless
         # that leaves them uncovered (one edge loop of a neck: a ring around the ball).
-        small = _capsule(unscaled, members, start, end, ball, pts, joint_rot, fit_opts, fit)
+        small = _capsule(unscaled, members, start, end, ball, pts, joint_rot, fit_opts, fit,
+                         weights=weights)
         if small.inside_fraction >= opts.min_inside:
             radius = ball
     new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
@@ -905,9 +923,11 @@ def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
 
 def shape_rig_fits(rig: Rig, fits: Sequence[CapsuleFit], fitting: FitOptions | None = None,
                    options: ShapeOptions | None = None) -> tuple[list[CapsuleFit], list[Issue]]:
-    """:func:`shape_fits` on a whole rig (every mesh's bind points and fitting influences)."""
-    from worker.core.fitting import rig_influences
+    """:func:`shape_fits` on a whole rig (every mesh's bind points and fitting influences, the
+    surface areas when ``fitting`` weighs by area, as :func:`worker.core.fitting.fit_rig`)."""
+    from worker.core.fitting import rig_influences, rig_vertex_areas
 
     points, idx, wts = rig_influences(rig, fitting=True)
+    area = (fitting or FitOptions()).weighting == "area"
     return shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(), rig.up_axis, fitting,
-                      options)
+                      options, rig_vertex_areas(rig) if area else None)
