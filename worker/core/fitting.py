@@ -99,8 +99,6 @@ SEGMENT_TIE_TOLERANCE = 1e-4
 counts as strongest too (exporters write mirror-plane ties with float noise)."""
 _RADIUS_MODES = ("median", "percentile", "cover", "mean", "max")
 _WEIGHTINGS = ("area", "vertex")
-AREA_WEIGHT_CAP = 4.0
-"""``area`` weighting: no member weighs more than this many times the part's median weight."""
 _JOINT_KINDS = ("auto", "spherical", "revolute", "fixed", "none")
 
 
@@ -604,14 +602,8 @@ def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floa
     if (spec.radius_mode in ("max", "cover") or not math.isfinite(total) or total <= 0
             or float(w.min()) == float(w.max())):
         return _statistic_of_sorted(np.sort(d), spec, median)
-    # A weight counts up to AREA_WEIGHT_CAP times the part's median one: density differences
-    # within a part are a few times; far larger areas are a neighbour's broad blend ring or a
-    # stray big triangle, which must not outvote the part's own surface.
-    w = np.minimum(w, AREA_WEIGHT_CAP * float(np.median(w)))
-    if float(w.sum()) <= 0:
-        return _statistic_of_sorted(np.sort(d), spec, median)
     if spec.radius_mode == "mean":
-        return float(d @ w / float(w.sum()))
+        return float(d @ w / total)
     order = np.argsort(d, kind="stable")
     ordered, cum = d[order], np.cumsum(w[order])
     q = 0.5 if spec.radius_mode == "median" else spec.percentile / 100.0
