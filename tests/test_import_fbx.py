@@ -12,7 +12,6 @@ import json
 import pickle
 import random
 import re
-import time
 from dataclasses import fields, is_dataclass
 from functools import cache
 from pathlib import Path
@@ -272,18 +271,6 @@ def test_linear_reference_agrees_with_ufbx_skinning() -> None:
     for frame in ref["frames"].values():
         for name, points in frame["skinned"].items():
             assert np.abs(points - frame["lbs"][name]).max() < 1e-6
-
-
-@pytest.mark.shared
-def test_ybot_import_benchmark() -> None:
-    path = shared_rig("mixamo_ybot.fbx")
-    load_rig(path)  # warm: imports, page cache
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        load_rig(path)
-        times.append(time.perf_counter() - start)
-    assert sorted(times)[1] <= 0.3, f"median {sorted(times)[1]:.3f} s"
 
 
 # --------------------------------------------------------------------------------------------

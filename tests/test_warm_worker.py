@@ -227,12 +227,14 @@ def _writer(store: _Store) -> ProgressWriter:
 
 
 def test_progress_writer_writes_the_latest_stage_without_blocking() -> None:
-    store = _Store(_running(), delay=0.05)
+    store = _Store(_running(), delay=1.0)
     with _writer(store) as writer:
         began = time.perf_counter()
         for stage in ("import", "profile", "fit", "qa"):
             writer.set(stage, 0.5)
-        assert time.perf_counter() - began < 0.02  # the caller never waits for the store
+        # The caller never waits for the store: a blocking write would take a whole second
+        # (a wide margin, so a loaded machine's scheduling cannot fail it).
+        assert time.perf_counter() - began < 0.5
         deadline = time.monotonic() + 5
         while store.status.progress.stage != "qa" and time.monotonic() < deadline:
             time.sleep(0.01)
