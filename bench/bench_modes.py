@@ -78,37 +78,47 @@ def modes_table() -> tuple[str, str]:
     summary: dict[tuple[str, str], dict[str, list[float]]] = {}
     for name, rig in _characters():
         parts, _, _ = resolve_parts(rig, FitRequest(Path(name), Path("/nonexistent")))
-        for membership, (mode, change) in ((m, c) for m in MEMBERSHIPS for c in MODES.items()):
+        combos = [(m, w, c) for m in MEMBERSHIPS
+                  for w in (("vertex",) if m in ("seed", "any") else ("area", "vertex"))
+                  for c in MODES.items()]
+        for membership, weighting, (mode, change) in combos:
             fits, _ = fit_rig(rig, [replace(p, membership=membership, **change) for p in parts],
-                              FitOptions(keep_members=True))
+                              FitOptions(keep_members=True,
+                                         weighting=weighting))  # type: ignore[arg-type]
             result = qa.evaluate(rig, fits, animations=[])
             inside = [p.bind.inside_fraction for p in result.parts]
             p90 = [p.bind.p90_rel for p in result.parts]
             outside = [p.outside_mesh for p in result.parts if p.outside_mesh is not None]
             flagged = sum(1 for i in result.issues if i.severity is not Severity.INFO)
             ratio = result.volume.ratio if result.volume else float("nan")
-            pooled = summary.setdefault((membership, mode), {"inside": [], "outside": [],
-                                                             "ratio": []})
+            pooled = summary.setdefault((membership, weighting, mode),
+                                        {"inside": [], "outside": [], "ratio": []})
             if name != "synthetic humanoid":
                 pooled["inside"] += inside
                 pooled["outside"] += outside
                 pooled["ratio"].append(ratio)
             first = mode == "median" and membership == MEMBERSHIPS[0]
-            rows.append([name if first else "", membership if mode == "median" else "", mode,
+            rows.append([name if first else "", membership if mode == "median" else "",
+                         weighting if mode == "median" else "", mode,
                          str(len(fits)),
                          f"{statistics.median(inside):.0%}", f"{min(inside):.0%}",
                          f"{statistics.median(p90):.2f}", f"{max(p90):.2f}",
                          f"{statistics.median(outside):.0%}" if outside else "-",
                          f"{ratio:.2f}", str(flagged)])
-    headers = ["character", "membership", "radius mode", "colliders", "inside (median)", "inside (min)",
+    headers = ["character", "membership", "weighting", "radius mode", "colliders",
+               "inside (median)", "inside (min)",
                "outside p90 / r (median)", "outside p90 / r (max)",
                "capsule outside mesh (median)", "capsule union / mesh volume", "QA issues"]
-    short = [[("segment (default)" if m == "segment" else m) if mode == "median" else "", mode,
+    def label(m: str, w: str) -> str:
+        default = m == "segment" and w == "area"
+        return f"{m}{' (default)' if default else ''}"
+
+    short = [[label(m, w) if mode == "median" else "", w if mode == "median" else "", mode,
               f"{statistics.median(v['inside']):.0%}", f"{statistics.median(v['outside']):.0%}",
               f"{min(v['ratio']):.2f}–{max(v['ratio']):.2f}"]
-             for (m, mode), v in summary.items() if v["inside"]]
-    readme = table(["membership", "radius mode", "inside (median)", "capsule outside mesh",
-                    "capsule union / mesh volume"], short)
+             for (m, w, mode), v in summary.items() if v["inside"]]
+    readme = table(["membership", "weighting", "radius mode", "inside (median)",
+                    "capsule outside mesh", "capsule union / mesh volume"], short)
     section = (f"## Radius modes\n\n`bench/bench_modes.py` on {machine()}: each character's "
                "auto profile with every part switched to one membership rule and one radius "
                "mode, measured at bind pose by `worker.core.qa` at the fitting stage (no "
@@ -117,7 +127,10 @@ def modes_table() -> tuple[str, str]:
                "vertices are members too, so a limb's p90 outside distance is several radii "
                "even when it fits, and a high percentile reaches into the next bone: capsules "
                "balloon. `segment` (the default) measures each part's own segment; the "
-               "membership section below compares the candidate rules.\n\n"
+               "membership section below compares the candidate rules. Weighting: `area` (the "
+               "default) weighs each member by the surface around it times its skin weight on "
+               "the part's joints, `vertex` counts each once (the seed rules always count per "
+               "vertex).\n\n"
                + table(headers, rows) + "\n")
     return section, readme
 
