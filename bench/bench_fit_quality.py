@@ -105,6 +105,10 @@ MAX_QUERIES = 3000
 pair's figure uses its members in that subset, or all its members when fewer than
 :data:`MIN_PAIR_QUERIES` are in it)."""
 MIN_PAIR_QUERIES = 50
+ENCLOSED_MIN = 0.01
+"""A mesh without a closed piece encloses a volume when at least this share of its voxel solid
+lies more than a voxel beyond its surface voxels (:class:`Enclosure`; the shared characters
+without a closed mesh: 13 % to 40 %, a flat sheet 0)."""
 ASYMMETRY_CAP = 0.03
 """Mirrored distances are measured up to this share of the height (larger ones are ``inf``:
 an asymmetry figure above it prints as such)."""
@@ -507,6 +511,103 @@ def refined_outside(rig: Rig, fits: list[CapsuleFit], which: list[int]) -> dict[
     return out
 
 
+@dataclass
+class Enclosure:
+    """Whether the bind-pose mesh encloses a volume: without one, a capsule's share outside
+    the mesh and the capsule-union / mesh volume are undefined (an open single-sided sheet
+    has no inside).
+
+    The mesh encloses a volume when one of its meshes is closed
+    (:func:`worker.core.qa.closed_volume`) or when at least :data:`ENCLOSED_MIN` of its voxel
+    solid (:func:`worker.core.qa.voxelize` at QA's resolution, the mesh's largest extent over
+    ``VOXELS_ALONG_HEIGHT``) lies more than a voxel beyond its surface voxels.
+    """
+
+    meshes: int = 0
+    closed_meshes: int = 0
+    edges: int = 0
+    """Distinct edges of all meshes' triangles, coincident positions welded."""
+    boundary_edges: int = 0
+    """Of them, the edges of a single triangle (an open rim)."""
+    surface_voxels: int = 0
+    solid_voxels: int = 0
+    """Surface voxels and the voxels QA's solid adds to them."""
+    interior_voxels: int = 0
+    """Solid voxels with no surface voxel among their 26 neighbours."""
+    thickness: float = 0.0
+    """The mesh's extent across its best-fitting plane (least principal axis of its points),
+    share of its largest extent."""
+
+    @property
+    def encloses(self) -> bool:
+        return self.closed_meshes > 0 or (
+            self.solid_voxels > 0 and self.interior_voxels >= ENCLOSED_MIN * self.solid_voxels)
+
+    def reason(self) -> str:
+        """Why the volume targets are not applicable ("" when they are)."""
+        if self.encloses:
+            return ""
+        return (f"the mesh encloses no volume: open ({self.boundary_edges} of {self.edges} edges "
+                f"on a rim), {self.thickness:.1e} of its extent thick, its voxel solid only its "
+                f"{self.surface_voxels} surface voxels ({self.interior_voxels} more than a voxel "
+                "beyond them)")
+
+
+def _dilated(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``mask`` grown by one voxel into its 26 neighbours (one axis at a time)."""
+    out = mask.copy()
+    for axis in range(3):
+        grown = out.copy()
+        ahead = [slice(None)] * 3
+        behind = [slice(None)] * 3
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(ahead)] |= out[tuple(behind)]
+        grown[tuple(behind)] |= out[tuple(ahead)]
+        out = grown
+    return out
+
+
+def enclosure(rig: Rig) -> Enclosure:
+    """:class:`Enclosure` of the rig's bind-pose meshes."""
+    from worker.core import qa
+
+    out = Enclosure(meshes=len(rig.meshes))
+    corners, welded_edges = [], []
+    for m in rig.meshes:
+        pts, tris = m.bind_points().astype(np.float64), qa.triangles(m)
+        if not len(tris):
+            continue
+        out.closed_meshes += qa.closed_volume(pts, tris) is not None
+        corners.append(pts[tris])
+    if not corners:
+        return out
+    tri = np.concatenate(corners)
+    flat = tri.reshape(-1, 3)
+    extent = float(np.ptp(flat, axis=0).max())
+    if extent <= 0:
+        return out
+    # Weld coincident positions (exporters split vertices along seams), as closed_volume does.
+    _, ids = np.unique(np.round(flat / (extent * 1e-9)).astype(np.int64), axis=0,
+                       return_inverse=True)
+    ids = ids.reshape(-1, 3)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        welded_edges.append(np.sort(ids[:, [a, b]], axis=1))
+    edges = np.concatenate(welded_edges)
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    out.edges, out.boundary_edges = len(uses), int(np.count_nonzero(uses == 1))
+    grid = qa.voxelize(tri, extent / qa.VOXELS_ALONG_HEIGHT)
+    out.surface_voxels = int(np.count_nonzero(grid.surface))
+    out.solid_voxels = int(np.count_nonzero(grid.solid))
+    # Beyond the voxels next to the surface: a sheet lying on a voxel boundary has its
+    # samples in two layers (rounding), and the solid fills the gaps between them.
+    out.interior_voxels = int(np.count_nonzero(grid.solid & ~_dilated(grid.surface)))
+    centred = flat - flat.mean(axis=0)
+    thin = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    out.thickness = float(np.ptp(centred @ thin)) / extent
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Per character
 # --------------------------------------------------------------------------------------------
@@ -545,6 +646,8 @@ class RigQuality:
     below_ground: float = 0.0
     seed: dict[str, Any] | None = None
     height_m: float = 0.0
+    no_volume: str = ""
+    """Why the outside and volume targets are not applicable (:meth:`Enclosure.reason`), or ""."""
 
     # -- figures the table prints --------------------------------------------------------
     @property
@@ -586,8 +689,8 @@ class RigQuality:
             sym = pair.radius_asymmetry <= ASYMMETRY_MAX
         unc, over = self.worst_uncovered, self.worst_overreach
         return {
-            "outside": None if share is None else share >= OUTSIDE_PASS_SHARE,
-            "volume": None if self.volume_ratio is None else
+            "outside": None if share is None or self.no_volume else share >= OUTSIDE_PASS_SHARE,
+            "volume": None if self.volume_ratio is None or self.no_volume else
             VOLUME_RANGE[0] <= self.volume_ratio <= VOLUME_RANGE[1],
             "symmetry": sym,
             "radius": None if self.radius_fraction is None else
@@ -670,6 +773,7 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
         if reach is not None:
             row.ends.append(reach)
     row.below_ground = below_ground(rig, fits, height)
+    row.no_volume = enclosure(rig).reason()
     return row
 
 
@@ -759,8 +863,10 @@ def summary_table(rows: list[RigQuality]) -> str:
         refined = f", {len(r.outside_refined)} fine grid" if r.outside_refined else ""
         lines.append([
             r.rig, r.profile, str(r.colliders),
-            f"{r.within}/{len(r.measured)} = {_pct(r.within_share)}{refined} {_mark(v['outside'])}",
-            ("-" if r.volume_ratio is None else f"{r.volume_ratio:.2f}") + f" {_mark(v['volume'])}",
+            f"{r.within}/{len(r.measured)} = {_pct(r.within_share)}{refined} {_mark(v['outside'])}"
+            + (" (no enclosed volume)" if r.no_volume else ""),
+            ("-" if r.volume_ratio is None else f"{r.volume_ratio:.2f}") + f" {_mark(v['volume'])}"
+            + (" (no enclosed volume)" if r.no_volume else ""),
             ("-" if pair is None else f"{_pct(pair.radius_asymmetry, 1)} ({pair.left})")
             + f" {_mark(v['symmetry'])}",
             _pct(r.mesh_asymmetry, 2, ASYMMETRY_CAP)
@@ -779,18 +885,25 @@ def summary_table(rows: list[RigQuality]) -> str:
 def overall(rows: list[RigQuality]) -> str:
     """Whole-set figures: capsules within the outside limit, rigs passing each target."""
     done = [r for r in rows if not r.skipped]
-    shares = [s for r in done for s in r.measured]
+    volumes = [r for r in done if not r.no_volume]
+    shares = [s for r in volumes for s in r.measured]
     within = sum(1 for s in shares if s <= OUTSIDE_MAX)
+    empty = [r.rig for r in done if r.no_volume]
     lines = [f"- capsules with <= 35 % of their volume outside the mesh: {within} of "
              f"{len(shares)} ({_pct(within / len(shares) if shares else None)}) over "
-             f"{len(done)} rigs"]
+             f"{len(volumes)} rigs"
+             + (f" (not counted: {', '.join(empty)}, whose mesh encloses no volume)"
+                if empty else "")]
     for target in ("outside", "volume", "symmetry", "radius", "end uncovered", "end overreach",
                    "seed"):
         verdicts = [r.verdicts()[target] for r in done]
         judged = [v for v in verdicts if v is not None]
         failing = [r.rig for r, v in zip(done, verdicts, strict=True) if v is False]
+        notes = [f"fail: {', '.join(failing)}"] if failing else []
+        if target in ("outside", "volume") and empty:
+            notes.append(f"n/a: {', '.join(empty)}, the mesh encloses no volume")
         lines.append(f"- {target}: {sum(judged)} of {len(judged)} rigs pass"
-                     + (f" (fail: {', '.join(failing)})" if failing else ""))
+                     + (f" ({'; '.join(notes)})" if notes else ""))
     return "\n".join(lines)
 
 
@@ -809,7 +922,9 @@ def details(rows: list[RigQuality]) -> str:
                          f"({_pct(e.uncovered_of_height, 1)} / {_pct(e.overreach_of_height, 1)}"
                          " of the height)" for e in r.ends) or "-"
         out.append(f"- **{r.rig}** (height {r.height_m:.2f} m, mesh volume "
-                   f"{r.mesh_volume_method or '-'}): outside mesh: {caps}. "
+                   f"{r.mesh_volume_method or '-'}"
+                   + (f"; outside and volume n/a, {r.no_volume}" if r.no_volume else "")
+                   + f"): outside mesh: {caps}. "
                    f"Pairs (radius asym.; the mesh's, the member counts'): {pairs}. "
                    f"End parts (uncovered / overreach, of their own extent): {ends}.")
     return "\n".join(out)
@@ -827,7 +942,9 @@ def report(rows: list[RigQuality], seed: dict[str, Any] | None, tree: str) -> st
         "rig capfit reads, fitted as `capfit fit` does (default profile choice and options), "
         "measured at bind pose (definitions in the script's docstring). Targets: >= 90 % of "
         "the capsules with <= 35 % of their volume outside the mesh; capsule union / mesh "
-        "volume 0.8-1.6; worst L/R radius asymmetry <= 2 % where the mesh is "
+        "volume 0.8-1.6 (both n/a where the mesh encloses no volume: no closed mesh and "
+        f"less than {ENCLOSED_MIN:.0%} of its voxel solid beyond its surface voxels, an open "
+        "single-sided sheet without an inside); worst L/R radius asymmetry <= 2 % where the mesh is "
         f"mirror-symmetric (mirrored vertices' p95 distance to the surface <= "
         f"{SYMMETRIC_MESH_P95:.0%} of the height; n/a otherwise); largest radius <= 0.25 of "
         "the body's largest extent; end parts neither leave their own vertices uncovered "
@@ -858,6 +975,8 @@ TARGETS = {
 def _verdict(row: dict[str, Any], target: str) -> bool | None:
     """A saved row's verdict; end parts judged again from their figures, so rows saved with
     an earlier definition (shares of the part's own extent) are judged as today's."""
+    if target in ("outside", "volume") and row.get("no_volume"):
+        return None
     if target in ("end uncovered", "end overreach") and "ends" in row:
         key = "uncovered_of_height" if target == "end uncovered" else "overreach_of_height"
         values = [e[key] for e in row["ends"]]
@@ -872,16 +991,24 @@ def _passing(rows: list[dict[str, Any]], target: str) -> str:
 
 
 def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tree: str) -> str:
-    """The README's table: per target, the rigs passing before and after."""
+    """The README's table: per target, the rigs passing before and after.
+
+    Whether a mesh encloses a volume is a property of the file: a rig measured without one
+    now is not applicable for the outside and volume targets before either (rows saved
+    before :class:`Enclosure` was measured do not say)."""
     from _report import table
 
+    empty = {r["rig"]: r["no_volume"] for r in after if r.get("no_volume")}
+    before = [r | {"no_volume": empty[r["rig"]]} if r["rig"] in empty else r for r in before]
+
     def capsules(rows: list[dict[str, Any]]) -> str:
-        done = [r for r in rows if not r["skipped"]]
+        done = [r for r in rows if not r["skipped"] and not r.get("no_volume")]
         within = sum(r["within"] for r in done)
         total = sum(r["measured"] for r in done)
         return f"{within} of {total} ({_pct(within / total if total else None)})"
 
-    lines = [["capsules <= 35 % outside the mesh (all rigs)", capsules(before), capsules(after)]]
+    lines = [["capsules <= 35 % outside the mesh (all rigs whose mesh encloses a volume)",
+              capsules(before), capsules(after)]]
     lines += [[f"rigs: {label}", _passing(before, key), _passing(after, key)]
               for key, label in TARGETS.items()]
     def seed_cell(rows: list[dict[str, Any]]) -> str:
@@ -904,7 +1031,10 @@ def readme_summary(before: list[dict[str, Any]], after: list[dict[str, Any]], tr
             f"--commit {BEFORE_COMMIT} --markdown docs/fit_quality_baseline.md --save-json "
             f"docs/fit_quality_baseline.json`; after: {tree}; per rig and per capsule in "
             "[BENCHMARKS.md](BENCHMARKS.md#fit-quality)). The tiny test grids "
-            "(quad_skin, tinyusdz, OpenUSD_lbs, the ufbx skin tests) count too.\n\n"
+            "(quad_skin, tinyusdz, OpenUSD_lbs, the ufbx skin tests) count too"
+            + (f"; for the outside and volume targets, rigs whose mesh encloses no volume (an "
+               f"open single-sided sheet has no inside: {', '.join(sorted(empty))}) are not "
+               "applicable" if empty else "") + ".\n\n"
             + table(["target", "before", "after"], lines) + "\n")
 
 

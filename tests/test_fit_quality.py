@@ -20,7 +20,7 @@ import bench_fit_quality as fq  # noqa: E402
 
 from worker.core import qa  # noqa: E402
 from worker.core.fitting import CapsuleFit, PartSpec  # noqa: E402
-from worker.core.rig import Rig  # noqa: E402
+from worker.core.rig import Mesh, Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
 
 PREFIX = "mixamorig:"
@@ -214,8 +214,8 @@ def test_readme_summary_counts_rigs_per_target():
               {"rig": "c", "skipped": "capfit fit fails"}]
     after = [row("a", outside=True, volume=True), row("b", outside=False)]
     text = fq.readme_summary(before, after, "the work tree")
-    assert "| capsules <= 35 % outside the mesh (all rigs) | 6 of 8 (75 %) | 6 of 8 (75 %) |" \
-        in text
+    assert ("| capsules <= 35 % outside the mesh (all rigs whose mesh encloses a volume) "
+            "| 6 of 8 (75 %) | 6 of 8 (75 %) |") in text
     assert f"| rigs: {fq.TARGETS['outside']} | 0 of 2 | 1 of 2 |" in text
     assert f"| rigs: {fq.TARGETS['volume']} | 1 of 1 | 1 of 1 |" in text
     assert f"| rigs: {fq.TARGETS['radius']} | 0 of 0 | 0 of 0 |" in text
@@ -380,3 +380,124 @@ def test_benchmark_measures_a_shared_rig():
     assert row.colliders > 10 and row.measured
     assert row.symmetric_mesh is True  # the Fox mesh is mirror-symmetric
     assert row.pairs and row.ends
+
+
+# --------------------------------------------------------------------------------------------
+# Meshes that enclose no volume
+# --------------------------------------------------------------------------------------------
+
+
+def _grid_mesh(points: np.ndarray, quads: np.ndarray) -> Mesh:
+    """A mesh of the given quads, every vertex bound to joint 0."""
+    return Mesh(name="Sheet", points=points.astype(np.float64),
+                face_vertex_counts=np.full(len(quads), 4, dtype=np.int32),
+                face_vertex_indices=quads.reshape(-1).astype(np.int32),
+                joint_indices=np.zeros((len(points), 1), dtype=np.int32),
+                joint_weights=np.ones((len(points), 1)))
+
+
+def _flat_grid(n: int = 11, size: float = 2.0) -> Mesh:
+    """An n x n vertex grid lying in the ground plane (y = 0.5), single-sided and open."""
+    u = np.linspace(-size / 2, size / 2, n)
+    x, z = np.meshgrid(u, u, indexing="ij")
+    points = np.stack([x.ravel(), np.full(n * n, 0.5), z.ravel()], axis=1)
+    k = np.arange(n - 1)
+    i, j = np.meshgrid(k, k, indexing="ij")
+    a = (i * n + j).ravel()
+    return _grid_mesh(points, np.stack([a, a + n, a + n + 1, a + 1], axis=1))
+
+
+def _box(half: Sequence[float], top: bool = True) -> Mesh:
+    """A closed box (or one without its +Y face), outward winding."""
+    hx, hy, hz = half
+    corners = np.array([[sx * hx, sy * hy + 1.0, sz * hz]
+                        for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    # Corner index = 4 * (x > 0) + 2 * (y > 0) + (z > 0).
+    quads = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [0, 2, 6, 4], [1, 5, 7, 3]]
+    if top:
+        quads.append([2, 3, 7, 6])
+    return _grid_mesh(corners, np.array(quads))
+
+
+def test_the_humanoid_encloses_a_volume(humanoid):
+    """Its limbs are open tubes (no mesh is closed), but most of its voxel solid lies beyond
+    the surface voxels."""
+    found = fq.enclosure(humanoid.rig)
+    assert found.closed_meshes == 0 and found.boundary_edges > 0
+    assert found.interior_voxels > 0.1 * found.solid_voxels
+    assert found.encloses and found.reason() == ""
+
+
+def test_a_flat_grid_encloses_no_volume(humanoid):
+    """10 x 10 quads, fan-triangulated: 220 grid edges and 100 diagonals, the 40 on the border
+    used once; no voxel of its solid lies beyond its surface."""
+    rig = replace(humanoid.rig, meshes=[_flat_grid()])
+    found = fq.enclosure(rig)
+    assert (found.meshes, found.closed_meshes) == (1, 0)
+    assert (found.edges, found.boundary_edges) == (320, 40)
+    assert found.surface_voxels > 0 and found.interior_voxels == 0
+    assert found.thickness == pytest.approx(0.0, abs=1e-12)
+    assert not found.encloses
+    assert "encloses no volume" in found.reason() and "40 of 320 edges" in found.reason()
+
+
+def test_a_closed_box_thinner_than_the_voxels_encloses_a_volume(humanoid):
+    """2 % of its extent thick: about two voxels, none beyond the surface; closed, so it has an
+    inside all the same."""
+    rig = replace(humanoid.rig, meshes=[_box((0.5, 0.01, 0.5))])
+    found = fq.enclosure(rig)
+    assert found.closed_meshes == 1 and found.boundary_edges == 0
+    assert found.interior_voxels < fq.ENCLOSED_MIN * found.solid_voxels
+    assert found.encloses
+
+
+def test_an_open_box_encloses_a_volume(humanoid):
+    """A cube without its lid is open, yet the voxels between its walls are solid."""
+    rig = replace(humanoid.rig, meshes=[_box((0.5, 0.5, 0.5), top=False)])
+    found = fq.enclosure(rig)
+    assert found.closed_meshes == 0 and found.boundary_edges == 4
+    assert found.encloses and found.interior_voxels > 0.5 * found.solid_voxels
+
+
+def test_outside_and_volume_are_not_applicable_on_a_flat_grid(humanoid):
+    """A capsule lying on the grid is mostly "outside" a mesh that has no inside: the bench
+    says n/a for both volume targets and still judges the lengths."""
+    rig = replace(humanoid.rig, meshes=[_flat_grid()])
+    members = np.arange(rig.meshes[0].vertex_count, dtype=np.int64)
+    fits = [capsule("Sheet", 0, 0, [-0.9, 0.5, 0.0], [0.9, 0.5, 0.0], 0.1, members)]
+    result = qa.evaluate(rig, fits, animations=[])
+    row = fq.measure_fit("grid", rig, fits, result)
+    share = row.outside["Sheet"]
+    assert share is not None and share > OUTSIDE_SHARE_ON_A_SHEET
+    assert row.no_volume.startswith("the mesh encloses no volume")
+    verdicts = row.verdicts()
+    assert verdicts["outside"] is None and verdicts["volume"] is None
+    assert verdicts["radius"] is True  # 0.1 of a 2-wide grid
+    solid = fq.RigQuality("solid", outside={"A": 0.1}, volume_ratio=1.0)
+    text = fq.overall([solid, row])
+    assert "1 of 1 (100 %) over 1 rigs (not counted: grid, whose mesh encloses no volume)" in text
+    assert "- outside: 1 of 1 rigs pass (n/a: grid, the mesh encloses no volume)" in text
+    assert "- volume: 1 of 1 rigs pass (n/a: grid, the mesh encloses no volume)" in text
+    assert "n/a (no enclosed volume)" in fq.summary_table([row])
+
+
+OUTSIDE_SHARE_ON_A_SHEET = 0.5
+"""A capsule of radius 0.1 across a sheet on a 2/96 grid: the sheet's one voxel layer is a
+small part of it."""
+
+
+def test_readme_summary_applies_a_mesh_without_volume_to_the_baseline_too():
+    """The mesh is the file's: a rig without an enclosed volume now was one before as well."""
+    def row(name: str, outside: bool, within: int, measured: int, no_volume: str = "") -> dict:
+        verdicts: dict[str, bool | None] = dict.fromkeys(fq.TARGETS) | {"seed": None}
+        return {"rig": name, "skipped": "", "within": within, "measured": measured,
+                "seed": None, "verdicts": verdicts | {"outside": outside, "volume": outside},
+                **({"no_volume": no_volume} if no_volume else {})}
+
+    before = [row("body", False, 3, 4), row("sheet", False, 0, 14)]
+    after = [row("body", True, 4, 4), row("sheet", False, 0, 14, "the mesh encloses no volume")]
+    text = fq.readme_summary(before, after, "the work tree")
+    assert "| 3 of 4 (75 %) | 4 of 4 (100 %) |" in text
+    assert f"| rigs: {fq.TARGETS['outside']} | 0 of 1 | 1 of 1 |" in text
+    assert f"| rigs: {fq.TARGETS['volume']} | 0 of 1 | 1 of 1 |" in text
+    assert "encloses no volume (an open single-sided sheet has no inside: sheet)" in text
