@@ -83,9 +83,12 @@ huge value (``_max`` limits) switches that check off.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import re
-from collections.abc import Iterable, Mapping, Sequence
+import sys
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
@@ -236,6 +239,67 @@ class QASettings:
             if p is not None:
                 per_part.setdefault(p, {})[n] = v
         return cls(base, {p: replace(base, **vals) for p, vals in per_part.items()})
+
+
+# --------------------------------------------------------------------------------------------
+# BLAS threads
+# --------------------------------------------------------------------------------------------
+
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_",
+                 "openblas_set_num_threads")
+_BLAS_GETTERS = ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
+                 "openblas_get_num_threads")
+_blas_threads: list[tuple[Callable[[], int], Callable[[int], None]] | None] = []
+"""The loaded OpenBLAS's thread-count getter and setter once looked for (``None``: none)."""
+
+
+def _find_blas_threads() -> tuple[Callable[[], int], Callable[[int], None]] | None:
+    """numpy's OpenBLAS thread controls, from the libraries this process has mapped (Linux;
+    elsewhere, or with another BLAS, ``None``)."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:
+            paths = {line.split(None, 5)[-1].strip() for line in fh if "openblas" in line.lower()}
+    except OSError:
+        return None
+    for path in sorted(p for p in paths if p.startswith("/")):
+        try:
+            lib = ctypes.CDLL(path)  # already mapped: the same handle numpy uses
+        except OSError:
+            continue
+        getter = next((getattr(lib, n) for n in _BLAS_GETTERS if hasattr(lib, n)), None)
+        setter = next((getattr(lib, n) for n in _BLAS_SETTERS if hasattr(lib, n)), None)
+        if getter is not None and setter is not None:
+            getter.restype, getter.argtypes = ctypes.c_int, []
+            setter.restype, setter.argtypes = None, [ctypes.c_int]
+            return getter, setter
+    return None
+
+
+@contextmanager
+def single_thread_blas() -> Iterator[None]:
+    """Run the block with OpenBLAS on one thread, then restore its thread count.
+
+    QA's matrix products are a few milliseconds each: split over threads they gain little
+    wall time, and OpenBLAS's idle threads then spin for a while after each product, which
+    on the shared rigs cost more CPU than QA itself (Michelle 0.21 s with spinning, 0.11 s
+    without; ``bench/bench_qa_speed.py`` counts it). A no-op without OpenBLAS.
+    """
+    if not _blas_threads:
+        _blas_threads.append(_find_blas_threads() if sys.platform.startswith("linux") else None)
+    controls = _blas_threads[0]
+    if controls is None:
+        yield
+        return
+    get, set_ = controls
+    before = int(get())
+    if before <= 1:
+        yield
+        return
+    set_(1)
+    try:
+        yield
+    finally:
+        set_(before)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1492,6 +1556,19 @@ def evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None =
     QAResult
         Issue pointers are ``part <name>`` (two parts: ``part A, part B``).
     """
+    with single_thread_blas():
+        return _evaluate(rig, fits, settings, animations=animations, requested=requested,
+                         required=required, missing_reasons=missing_reasons,
+                         inside_tolerance=inside_tolerance, volume=volume, sampling=sampling)
+
+
+def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None = None, *,
+              animations: Sequence[Animation] | None = None,
+              requested: Sequence[str] = (), required: Sequence[str] = (),
+              missing_reasons: Mapping[str, str] | None = None,
+              inside_tolerance: float = 1e-9, volume: bool = True,
+              sampling: QASampling | None = None) -> QAResult:
+    """The body of :func:`evaluate`."""
     from worker.core.precision import stored_animations
 
     cfg = settings or QASettings()
@@ -1716,6 +1793,52 @@ def _spread_sample(vertices: NDArray[np.int64], limit: int) -> NDArray[np.int64]
     return vertices[np.unique(np.round(np.linspace(0, len(vertices) - 1, limit)).astype(np.int64))]
 
 
+RIGID_MOTION_TOLERANCE = 1e-9
+"""A joint's skinning matrix counts as a rigid motion when its 3 x 3 part is orthonormal
+within this (largest entry of ``R^T R - I``): distances then change by at most this share."""
+MAX_BLEND_JOINTS = 24
+"""A part's float64 second pass uses :class:`BlendMatrix` (one product for all its frames)
+when its vertices use at most this many joints, else :func:`skin_frame` frame by frame."""
+
+
+def _rigid_to(joint_indices: NDArray[np.integer], joint_weights: NDArray[np.floating],
+              joint: int) -> NDArray[np.bool_]:
+    """(n,) vertices skinned to ``joint`` alone with weight exactly 1 (the others' weights
+    zero): LBS moves them by that joint's skinning matrix only."""
+    w = np.asarray(joint_weights)
+    on = np.asarray(joint_indices) == joint
+    alone = ~((w != 0) & ~on).any(axis=1)
+    return np.asarray(((w == 1.0) & on).any(axis=1) & alone)
+
+
+def _is_rigid_motion(skinning: NDArray[np.floating]) -> bool:
+    """Whether every (4, 4) matrix of ``skinning`` (f, 4, 4) is a rotation and translation
+    (within :data:`RIGID_MOTION_TOLERANCE`; a reflection keeps distances too)."""
+    lin = np.asarray(skinning, dtype=np.float64)[:, :3, :3]
+    if not np.isfinite(lin).all():
+        return False
+    gram = np.einsum("fki,fkj->fij", lin, lin) - np.eye(3)
+    return bool(np.abs(gram).max(initial=0.0) <= RIGID_MOTION_TOLERANCE)
+
+
+def _skin_exact(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                joint_weights: NDArray[np.floating], skinning: NDArray[np.floating]
+                ) -> NDArray[np.float64]:
+    """(f, n, 3) float64 skinning of a part's vertices for its few candidate poses
+    ``skinning`` (f, j, 4, 4): one :class:`BlendMatrix` product when they use few joints
+    (:data:`MAX_BLEND_JOINTS`; any count below :data:`_BLOCK` vertices), else sparse, frame
+    by frame (cost ``n * k`` whatever the joints)."""
+    frames = len(skinning)
+    if len(points) == 0:
+        return np.zeros((frames, 0, 3))
+    wts = np.asarray(joint_weights)
+    joints = np.unique(np.asarray(joint_indices)[wts > 0])
+    if len(points) <= _BLOCK or len(joints) <= MAX_BLEND_JOINTS:
+        return np.asarray(BlendMatrix(points, joint_indices, joint_weights).skin(skinning),
+                          dtype=np.float64)
+    return np.stack([skin_frame(points, joint_indices, joint_weights, pose) for pose in skinning])
+
+
 def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
                   tolerance: float, sampling: QASampling, points: NDArray[np.float64]
@@ -1763,6 +1886,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     world = np.concatenate([anim.world_matrices(skel.parents, sm.tolist())
                             for anim, sm in zip(anims, samples, strict=True) if len(sm)])
     start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
+    bind_start, bind_end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
     figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
     if blend is not None:
         step = max(1, (1 << 22) // max(3 * len(union), 1))
@@ -1812,14 +1936,28 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         rows_all = [row for _, rows_of in keys_of for row in rows_of]
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
         poses = world[rows_all] @ inv_bind
-        if len(verts) <= _BLOCK:  # one small product over the joints its vertices use
-            posed = BlendMatrix(points[verts], idx[verts], wts[verts]).skin(poses)
-        else:  # a big part: sparse, frame by frame (cost n * k, whatever the joints)
-            posed = np.stack([skin_frame(points[verts], idx[verts], wts[verts], pose)
-                              for pose in poses])
-        # float64 rounding of the skinned points, well inside inside_tolerance's reach.
+        head = int(fits[i].head)
+        # A vertex bound to the capsule's own joint alone (weight 1) moves rigidly with the
+        # capsule: while that joint's skinning is a rigid motion, its distance to the
+        # segment is its bind-pose distance on every frame (no skinning needed).
+        rigid = (_rigid_to(idx[verts], wts[verts], head) if _is_rigid_motion(poses[:, head])
+                 else np.zeros(len(verts), dtype=bool))
+        moving = verts[~rigid]
+        fixed = verts[rigid]
+        posed = _skin_exact(points[moving], idx[moving], wts[moving], poses)
+        # float64 rounding of the skinned points, well inside inside_tolerance's reach (the
+        # rigid vertices': their bind coordinates plus the joint's travel bound it).
         slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)
+        if len(fixed):
+            travel = np.abs(poses[:, head, :3, 3]).max(axis=1)
+            slack = np.maximum(slack, 1e-12 * (float(np.abs(points[fixed]).max()) + travel))
         dist = point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
+        if len(fixed):
+            still = point_segment_distances(points[fixed][None], bind_start[i][None],
+                                            bind_end[i][None])
+            dist = (np.broadcast_to(still, (len(rows_all), len(fixed))) if not len(moving)
+                    else np.concatenate([np.broadcast_to(still, (len(rows_all), len(fixed))),
+                                         dist], axis=1))
         got_all = np.stack(_outside_rows(dist, float(radii[i]), tolerance, slack), axis=1)
         used.vertex_frames_skinned += len(verts) * len(rows_all)
         used.exact_vertices += len(verts) * len(rows_all)
