@@ -48,13 +48,17 @@ def measure(name: str, runs: int) -> dict[str, Any]:
     """One rig's CPU seconds per call of the core and of the fit stage, and its colliders."""
     from bench_fit import mixamo_parts
 
+    import worker.core.fitting as fitting
     from worker.core.fitting import fit_parts, rig_influences
     from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
 
     rig = build(name)
     points, idx, wts = rig_influences(rig)
     parts = mixamo_parts(rig)
-    core, _ = cpu_times(lambda: fit_parts(points, idx, wts, rig.skeleton, parts), runs)
+    # The surface areas where the tree has area weighting (given like the points).
+    areas_of = getattr(fitting, "rig_vertex_areas", None)
+    extra = () if areas_of is None else (None, areas_of(rig))
+    core, _ = cpu_times(lambda: fit_parts(points, idx, wts, rig.skeleton, parts, *extra), runs)
     request = FitRequest(input_path=Path(name), output_dir=Path("unused"))
     profile_parts, _, _ = resolve_parts(rig, request)
     keep = replace(request.options, keep_members=True)

@@ -52,6 +52,7 @@ from worker.core.fitting import (  # noqa: E402
     PartSpec,
     fit_parts,
     rig_influences,
+    rig_vertex_areas,
     segment_distances,
 )
 from worker.core.influences import keep_strongest  # noqa: E402
@@ -154,8 +155,14 @@ def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs:
     skeleton = rig.skeleton
     names = skeleton.names
     row: dict = {"rig": label, "vertices": len(points), "k": idx.shape[1], "parts": len(parts)}
-    core_ms, (fits, issues) = timed(lambda: fit_parts(points, idx, wts, skeleton, parts), runs)
+    # The surface areas are inputs like the points (the pipeline computes them beside
+    # rig_influences); their cost is its own column.
+    row["areas"], areas = timed(lambda: rig_vertex_areas(rig), max(3, runs // 3))
+    core_ms, (fits, issues) = timed(
+        lambda: fit_parts(points, idx, wts, skeleton, parts, None, areas), runs)
     row["capfit"] = core_ms
+    row["capfit vertex"], _ = timed(lambda: fit_parts(points, idx, wts, skeleton, parts,
+                                                      FitOptions(weighting="vertex")), runs)
     row["issues"] = [i.code for i in issues]
     # The seed's own rule (`any` membership: a vertex belongs to every part one of its kept
     # bones is the head or tail of), the algorithm the seed port and seed numpy run; the
@@ -197,7 +204,7 @@ def load_real(name: str) -> Rig | None:
 
 def print_table(rows: list[dict]) -> None:
     head = (f"{'rig':<28}{'verts':>9}{'k':>3}{'parts':>6}{'seed port':>11}{'seed numpy':>11}"
-            f"{'capfit':>9}{'any':>9}{'x port':>8}{'x numpy':>8}{'|dr|/r seed':>12}"
+            f"{'capfit':>9}{'vertex':>9}{'areas':>8}{'any':>9}{'x port':>8}{'x numpy':>8}{'|dr|/r seed':>12}"
             f"{'|dr|/r dflt':>12}")
     print(head)
     print("-" * len(head))
@@ -210,7 +217,8 @@ def print_table(rows: list[dict]) -> None:
         dr_seed = f"{r['dr seed conv']:.1e}" if port else "-"
         dr_default = f"{r['dr default']:.1%}" if port else "-"
         print(f"{r['rig']:<28}{r['vertices']:>9}{r['k']:>3}{r['parts']:>6}{port_s:>11}"
-              f"{r['seed numpy']:>11.2f}{core:>9.2f}{r['capfit any']:>9.2f}{x_port:>8}"
+              f"{r['seed numpy']:>11.2f}{core:>9.2f}{r['capfit vertex']:>9.2f}"
+              f"{r['areas']:>8.2f}{r['capfit any']:>9.2f}{x_port:>8}"
               f"{x_numpy:>8}{dr_seed:>12}"
               f"{dr_default:>12}")
     print("times in ms (median); x = speedup of capfit")
@@ -264,6 +272,8 @@ def main() -> int:
     big_line = (f"{big_row['vertices']:,}-vertex rig (generated in {generated:.2f} s, not timed): "
                 f"fit_parts {big_row['capfit']:.1f} ms (median; target <= {TARGET_1M_MS:.0f} ms) "
                 f"{'PASS' if within else 'FAIL'}")
+    big_line += (f"; per vertex {big_row['capfit vertex']:.1f} ms; the surface areas "
+                 f"{big_row['areas']:.1f} ms")
     big_line += (f"; with the seed's `any` membership {big_row['capfit any']:.1f} ms "
                  f"({'PASS' if big_row['capfit any'] <= TARGET_1M_MS else 'FAIL'})")
     print(big_line)
@@ -313,18 +323,22 @@ def write_section(rows: list[dict], lines: list[str],
         body_rows.append([
             r["rig"], f"{r['vertices']:,}", str(r["parts"]),
             f"{port:.1f}" if port else "—", f"{r['seed numpy']:.2f}", f"{core:.2f}",
-            f"{r['capfit any']:.2f}",
+            f"{r['capfit vertex']:.2f}", f"{r['areas']:.2f}", f"{r['capfit any']:.2f}",
             f"{port / core:.0f}×" if port else "—", f"{r['seed numpy'] / core:.1f}×",
             f"{r['dr seed conv']:.1e}" if port else "—",
             f"{r['dr default']:.1%}" if port else "—"])
     text = table(["rig", "vertices", "parts", "seed port ms", "seed in numpy ms", "capfit ms",
-                  "capfit `any` ms", "× port", "× numpy", "max |Δr|/r, seed conventions",
+                  "capfit per vertex ms", "surface areas ms", "capfit `any` ms", "× port",
+                  "× numpy", "max |Δr|/r, seed conventions",
                   "max |Δr|/r, capfit defaults"], body_rows)
     update_section("fit", "## Fitting core\n\n"
                    f"`bench/bench_fit.py` on {machine()}: the fitting core (`fit_parts`, Mixamo "
                    "humanoid parts, K = 4) against a faithful per-part port of the seed's loops "
                    "(`bench/seed_port.py`) and the same algorithm written in numpy; medians. "
-                   "`capfit ms`: the default membership (`segment`); `capfit any ms`: the "
+                   "`capfit ms`: the default membership (`segment`) and weighting (`area`, "
+                   "the rig's surface areas given like its points; computing them is the "
+                   "`surface areas ms` column); `capfit per vertex ms`: `--weighting vertex`; "
+                   "`capfit any ms`: the "
                    "seed's rule (`any`), the algorithm of both baselines; seed conventions: "
                    "`membership=seed`, `count=influence`, `median=upper`. A shared machine: "
                    "other jobs ran at the same time. Times are CPU time (`time.process_time`; "

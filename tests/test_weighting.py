@@ -23,6 +23,7 @@ from worker.core.fitting import (
     fit_parts,
     fit_rig,
     surface_weights,
+    weighted_quantile,
     weighted_statistic,
 )
 from worker.core.rig import Mesh, build_skeleton, triangles, vertex_areas
@@ -100,19 +101,42 @@ def test_equal_weights_are_numpys_median(count: int) -> None:
     assert weighted_statistic(d, np.zeros(count), spec) == float(np.median(d))
 
 
-def test_weighted_median_and_percentile_interpolate_between_sample_centres() -> None:
-    d = np.array([1.0, 2.0, 3.0])
-    w = np.array([1.0, 1.0, 2.0])  # centres at 1/8, 3/8, 6/8 of the weight
-    assert weighted_statistic(d, w, PartSpec("P", 0, 0)) == pytest.approx(2.0 + 1 / 3)
+def test_weighted_median_and_percentile_are_lower_weighted_quantiles() -> None:
+    d = np.array([3.0, 1.0, 2.0])
+    w = np.array([2.0, 1.0, 1.0])  # sorted: 1 (1), 2 (1), 3 (2); half the weight at 2
+    assert weighted_statistic(d, w, PartSpec("P", 0, 0)) == 2.0
     p = PartSpec("P", 0, 0, radius_mode="percentile", percentile=75.0)
-    assert weighted_statistic(d, w, p) == pytest.approx(3.0)
+    assert weighted_statistic(d, w, p) == 3.0
+    mean = PartSpec("P", 0, 0, radius_mode="mean")
+    assert weighted_statistic(d, w, mean) == pytest.approx(9.0 / 4.0)
     # cover and max stay counts of vertices (cover promises a share of vertices inside).
     cover = PartSpec("P", 0, 0, radius_mode="cover", cover_fraction=2 / 3)
     assert weighted_statistic(d, np.array([5.0, 1.0, 1.0]), cover) == 2.0
     assert weighted_statistic(d, w, PartSpec("P", 0, 0, radius_mode="max")) == 3.0
     # An outlier weighs what its surface weighs: the seed's example stays at 2.
     seed_example = np.array([1, 2, 2, 3, 2, 3, 2, 3, 1000], dtype=float)
-    assert weighted_statistic(seed_example, np.full(9, 1.0), PartSpec("P", 0, 0)) == 2.0
+    area = np.array([1, 1, 1, 1, 1, 1, 1, 1, 1.5])
+    assert weighted_statistic(seed_example, area, PartSpec("P", 0, 0)) == 2.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_histogram_quantile_is_the_sorted_one(seed: int) -> None:
+    """:func:`weighted_quantile` sorts one bin, not every sample: the same sample as a full
+    sort, on spread, clustered, tied and extreme distributions."""
+    rng = np.random.default_rng(seed)
+    for trial in range(60):
+        n = int(rng.integers(1, 4000))
+        d = rng.random(n) ** float(rng.choice([1.0, 4.0, 0.1])) * float(rng.choice([1, 1e3]))
+        if trial % 3 == 0:
+            d = np.round(d, 2)  # ties
+        if trial % 11 == 0:
+            d[: n // 2] = d[0]  # half the samples on one value
+        w = rng.random(n) ** 2 + 1e-3
+        q = float(rng.choice([0.5, float(rng.random())]))
+        order = np.argsort(d, kind="stable")
+        reached = np.cumsum(w[order])
+        expected = d[order][min(int(np.searchsorted(reached, q * w.sum())), n - 1)]
+        assert weighted_quantile(d, w, q) == expected, (seed, trial)
 
 
 def test_surface_weights_count_a_shared_ring_by_its_skin_weight() -> None:

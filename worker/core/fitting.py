@@ -582,13 +582,12 @@ def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floa
                        spec: PartSpec, median: MedianMode = "interpolate") -> float:
     """``spec.radius_mode`` over ``distances`` with each sample weighted.
 
-    A sample of weight ``w_i`` sits at the middle of its share of the cumulative weight,
-    ``(W_i - w_i / 2) / W``, and the ``q`` quantile interpolates linearly between samples
-    (the median: ``q = 0.5``; ``percentile``: ``q = percentile / 100``); ``mean`` is the
-    weighted mean. ``cover`` and ``max`` stay counts of member vertices (``cover_fraction``
-    promises a share of the vertices inside, which QA's coverage checks). Equal weights give
-    exactly the unweighted median, and zero or non-finite weights in total fall back to it
-    (nothing to weight by).
+    The median is the smallest distance within which half the weight lies, ``percentile``
+    the same at ``percentile / 100`` (:func:`weighted_quantile`: a sample's distance, ties
+    counted together); ``mean`` is the weighted mean. ``cover`` and ``max`` stay counts of
+    member vertices (``cover_fraction`` promises a share of the vertices inside, which QA's
+    coverage checks). Equal weights give exactly the unweighted statistic (numpy's median),
+    and zero or non-finite weights in total fall back to it (nothing to weight by).
 
     Parameters
     ----------
@@ -598,17 +597,62 @@ def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floa
     """
     d = np.asarray(distances, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
-    total = float(w.sum()) if len(w) else 0.0
-    if (spec.radius_mode in ("max", "cover") or not math.isfinite(total) or total <= 0
-            or float(w.min()) == float(w.max())):
+    if _unweighted(spec, w):
         return _statistic_of_sorted(np.sort(d), spec, median)
     if spec.radius_mode == "mean":
-        return float(d @ w / total)
-    order = np.argsort(d, kind="stable")
-    ordered, cum = d[order], np.cumsum(w[order])
+        return float(d @ w / float(w.sum()))
     q = 0.5 if spec.radius_mode == "median" else spec.percentile / 100.0
-    centres = (cum - 0.5 * w[order]) / cum[-1]
-    return float(np.interp(q, centres, ordered))
+    return weighted_quantile(d, w, q)
+
+
+def _unweighted(spec: PartSpec, weights: NDArray[np.float64]) -> bool:
+    """True when the weights change nothing (or cannot weigh): the plain statistic applies."""
+    if spec.radius_mode in ("max", "cover") or len(weights) == 0:
+        return True
+    total = float(weights.sum())
+    return not math.isfinite(total) or total <= 0 or float(weights.min()) == float(weights.max())
+
+
+WEIGHTED_BINS = 4096
+""":func:`weighted_quantile` buckets the samples into this many bins first."""
+
+
+def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
+                      q: float) -> float:
+    """The smallest of ``values`` at which the weight of the values at or below it reaches
+    ``q`` of the total weight (the lower weighted quantile: a sample's value, as the seed's
+    ``nth_element`` median is; equal values count together, so the order of ties does not
+    matter).
+
+    Without sorting every sample: a weighted histogram (:data:`WEIGHTED_BINS` bins over the
+    value range) finds the bin where the cumulative weight reaches ``q``, and only that bin's
+    samples are sorted. The same sample as sorting everything, up to the rounding of the
+    weights' sums (summed per bin here); a full argsort was 40 % of a weighted fit.
+
+    Parameters
+    ----------
+    values : (m,) float64, finite, m >= 1
+    weights : (m,) float64, >= 0, with a positive sum
+    q : float
+        0..1.
+    """
+    target = q * float(weights.sum())
+    low, high = float(values.min()), float(values.max())
+    if high <= low:
+        return low
+    bins = ((values - low) * (WEIGHTED_BINS / (high - low))).astype(np.int64)
+    np.minimum(bins, WEIGHTED_BINS - 1, out=bins)
+    before = np.cumsum(np.bincount(bins, weights=weights, minlength=WEIGHTED_BINS))
+    crossing = min(int(np.searchsorted(before, target, side="left")), WEIGHTED_BINS - 1)
+    in_bin = bins == crossing
+    chosen, chosen_w = values[in_bin], weights[in_bin]
+    if len(chosen) == 0:  # rounding left the target past the last bin's sum
+        return high
+    order = np.argsort(chosen)
+    offset = float(before[crossing - 1]) if crossing > 0 else 0.0
+    reached = offset + np.cumsum(chosen_w[order])
+    k = min(int(np.searchsorted(reached, target, side="left")), len(chosen) - 1)
+    return float(chosen[order][k])
 
 
 def _statistic_of_sorted(ordered: NDArray[np.float64], spec: PartSpec, median: MedianMode
@@ -890,6 +934,9 @@ def fit_parts(
                                  members=len(wide))
 
     seed_options = replace(opts, count="influence", median="upper")
+    surface = (SurfaceWeights(areas, kept_i, kept_w)
+               if areas is not None and any(s.membership not in _SEED_RULES for s in valid)
+               else None)
     heads = sorted({s.head for s in valid})
     rotations = dict(zip(heads, orthonormal_frame(bind[heads]), strict=True)) if heads else {}
 
@@ -921,9 +968,8 @@ def fit_parts(
         spec = plan.spec
         pointer = f"part {spec.name}"
         dist = member_distances(pts, plan.members, plan.start, plan.end)
-        weights = (None if areas is None or spec.membership in _SEED_RULES else
-                   surface_weights(areas, kept_i, kept_w, np.concatenate(plan.members),
-                                   _segment_joints_of(spec, parents)))
+        weights = (None if surface is None or spec.membership in _SEED_RULES else
+                   surface.of(np.concatenate(plan.members), _segment_joints_of(spec, parents)))
         fit = _finish(plan, dist, pts, rotations[spec.head],
                       seed_options if spec.membership == "seed" else opts, weights)
         if fit.radius <= 0 or not math.isfinite(fit.radius):
@@ -985,10 +1031,11 @@ def _finish(plan: _Plan, dist: NDArray[np.float64], pts: NDArray[np.float64],
     """Statistics, placement and metrics of one part (``dist`` is sorted in place;
     ``weights``, aligned with it before, weight the radius statistic)."""
     spec = plan.spec
-    weighted = (weighted_statistic(dist, weights, spec, opts.median)
-                if weights is not None and spec.radius_mode not in ("max", "cover") else None)
     # Sorted in place (numpy's SIMD sort): every statistic and metric is then an index or a
-    # binary search, and unlike a multi-kth partition it does not slow down on ties.
+    # binary search, and unlike a multi-kth partition it does not slow down on ties. With
+    # weights, one argsort orders both (and replaces the sort).
+    weighted = (weighted_statistic(dist, weights, spec, opts.median)
+                if weights is not None and not _unweighted(spec, weights) else None)
     dist.sort()
     fitted = _statistic_of_sorted(dist, spec, opts.median) if weighted is None else weighted
     base = fitted if spec.fixed_radius is None else float(spec.fixed_radius)
@@ -1043,16 +1090,56 @@ def rig_influences(rig: Rig, fitting: bool = False
     return rig.bind_points(), idx, wts
 
 
-def surface_weights(areas: NDArray[np.floating], joint_indices: NDArray[np.integer],
-                    joint_weights: NDArray[np.floating], members: NDArray[np.integer],
-                    joints: Sequence[int] | set[int]) -> NDArray[np.float64]:
-    """Each member's share of the surface that ``joints`` move: its area times the share of its
-    skin weight on them.
+class SurfaceWeights:
+    """Each point's share of the surface that a part's joints move: its area times the share
+    of its skin weight on them (:meth:`of`), prepared once for many parts.
 
     Why the weight share: a blend ring shared with a neighbour is half the neighbour's
     surface. A thin neck whose influence reaches onto a broad chest's rings would otherwise
     be outvoted by their area (on the synthetic humanoid blended over half of each segment:
     the neck's median 0.16 against its true 0.05; 0.05 with the share).
+
+    Parameters
+    ----------
+    areas : (n,) float
+    joint_indices, joint_weights : (n, k)
+    """
+
+    def __init__(self, areas: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                 joint_weights: NDArray[np.floating]) -> None:
+        idx = np.asarray(joint_indices)
+        wts = np.asarray(joint_weights, dtype=np.float64)
+        if idx.ndim == 1:
+            idx, wts = idx[:, None], wts[:, None]
+        # Contiguous columns, once: a take from a strided column copies the whole column, and
+        # a row reduction of an (n, k) array runs a k-long inner loop per row.
+        self._joints = [np.ascontiguousarray(idx[:, c]) for c in range(idx.shape[1])]
+        self._weights = [np.maximum(wts[:, c], 0.0) for c in range(wts.shape[1])]
+        total = np.zeros(len(idx))
+        for column in self._weights:
+            total += column
+        self._per_weight = np.divide(np.asarray(areas, dtype=np.float64), total,
+                                     out=np.zeros(len(idx)), where=total > 0)
+
+    def of(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
+           ) -> NDArray[np.float64]:
+        """(m,) weights of ``members`` for a part whose joints are ``joints``."""
+        wanted = sorted(joints)
+        own = np.zeros(len(members))
+        for joint_column, weight_column in zip(self._joints, self._weights, strict=True):
+            joint = np.take(joint_column, members)
+            hit = np.zeros(len(members), dtype=bool)
+            for j in wanted:
+                hit |= joint == j
+            own += np.where(hit, np.take(weight_column, members), 0.0)
+        own *= np.take(self._per_weight, members)
+        return own
+
+
+def surface_weights(areas: NDArray[np.floating], joint_indices: NDArray[np.integer],
+                    joint_weights: NDArray[np.floating], members: NDArray[np.integer],
+                    joints: Sequence[int] | set[int]) -> NDArray[np.float64]:
+    """:meth:`SurfaceWeights.of` for one part.
 
     Parameters
     ----------
@@ -1065,15 +1152,7 @@ def surface_weights(areas: NDArray[np.floating], joint_indices: NDArray[np.integ
     -------
     weights : (m,) float64
     """
-    idx = np.asarray(joint_indices)[members]
-    wts = np.asarray(joint_weights, dtype=np.float64)[members]
-    if idx.ndim == 1:
-        idx, wts = idx[:, None], wts[:, None]
-    on = np.isin(idx, np.fromiter(joints, dtype=np.int64)) & (wts > 0)
-    total = wts.sum(axis=1)
-    own = np.where(on, wts, 0.0).sum(axis=1)
-    share = np.divide(own, total, out=np.zeros_like(own), where=total > 0)
-    return np.asarray(areas, dtype=np.float64)[members] * share
+    return SurfaceWeights(areas, joint_indices, joint_weights).of(members, joints)
 
 
 def rig_vertex_areas(rig: Rig) -> NDArray[np.float64]:

@@ -124,12 +124,30 @@ class Mesh:
     unweighted: NDArray[np.bool_] | None = None
     _bind_cache: tuple[FloatArray, FloatArray, FloatArray] | None = field(
         default=None, init=False, repr=False, compare=False)
+    _derived: dict[str, tuple[tuple[object, ...], NDArray[np.generic]]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
+    """Arrays derived from this mesh's arrays (:func:`triangles`, :func:`vertex_areas`), each
+    with the source arrays it came from: kept while those are the same objects."""
 
     def __getstate__(self) -> dict[str, object]:
         # A loader child's pickle carries the source arrays only, not a derived copy.
         state = self.__dict__.copy()
         state["_bind_cache"] = None
+        state["_derived"] = {}
         return state
+
+    def _remembered(self, name: str, sources: tuple[object, ...]) -> NDArray[np.generic] | None:
+        found = self._derived.get(name)
+        if found is None or len(found[0]) != len(sources) or any(
+                a is not b for a, b in zip(found[0], sources, strict=True)):
+            return None
+        return found[1]
+
+    def _remember(self, name: str, sources: tuple[object, ...], value: NDArray[np.generic]
+                  ) -> NDArray[np.generic]:
+        value.flags.writeable = False  # shared by every caller
+        self._derived[name] = (sources, value)
+        return value
 
     @property
     def vertex_count(self) -> int:
@@ -617,32 +635,69 @@ def normalize_unit_scale(rig: Rig, tolerance: float = 1e-6) -> Rig:
 
 
 def triangles(mesh: Mesh) -> NDArray[np.int64]:
-    """(t, 3) fan triangulation of a mesh's polygons (degenerate polygons dropped)."""
-    counts = np.asarray(mesh.face_vertex_counts, dtype=np.int64)
-    flat = np.asarray(mesh.face_vertex_indices, dtype=np.int64)
-    if len(counts) == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    out = []
-    for k in range(3, int(counts.max()) + 1):
-        s = starts[counts >= k]
-        out.append(np.stack([flat[s], flat[s + k - 2], flat[s + k - 1]], axis=1))
-    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+    """(t, 3) fan triangulation of a mesh's polygons (degenerate polygons dropped): every
+    polygon's first triangle, then every polygon's second, and so on.
 
-
-def vertex_areas(mesh: Mesh, points: FloatArray | None = None) -> FloatArray:
-    """(n,) surface area around each point: a third of every triangle's area at each of its
-    corners (:func:`triangles`); points on no face get 0.
-
-    ``points``: the positions to measure at (default: the mesh's bind points).
+    Remembered on the mesh while its face arrays are the same objects (fitting, QA and the
+    previews each ask); the array is read-only.
     """
-    pts = mesh.bind_points() if points is None else np.asarray(points, dtype=np.float64)
+    sources = (mesh.face_vertex_counts, mesh.face_vertex_indices)
+    found = mesh._remembered("triangles", sources)
+    if found is not None:
+        return found  # type: ignore[return-value]
+    counts = np.asarray(mesh.face_vertex_counts)
+    if len(counts) == 0:
+        out = np.zeros((0, 3), dtype=np.int64)
+    elif int(counts.min()) == int(counts.max()) and int(counts[0]) >= 3:
+        # One polygon size (all triangles, all quads): the reshaped corners' columns written
+        # into the result (the same triangles in the same order, no index arithmetic and no
+        # int64 copy of the whole index array first).
+        size = int(counts[0])
+        corners = np.asarray(mesh.face_vertex_indices).reshape(-1, size)
+        polygons = len(corners)
+        out = np.zeros((polygons * (size - 2), 3), dtype=np.int64)
+        for k in range(2, size):
+            block = out[(k - 2) * polygons:(k - 1) * polygons]
+            block[:, 0] = corners[:, 0]
+            block[:, 1] = corners[:, k - 1]
+            block[:, 2] = corners[:, k]
+    else:
+        counts = counts.astype(np.int64)
+        flat = np.asarray(mesh.face_vertex_indices, dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pieces = []
+        for k in range(3, int(counts.max()) + 1):
+            s = starts[counts >= k]
+            pieces.append(np.stack([flat[s], flat[s + k - 2], flat[s + k - 1]], axis=1))
+        out = np.concatenate(pieces) if pieces else np.zeros((0, 3), dtype=np.int64)
+    return mesh._remember("triangles", sources, out)  # type: ignore[return-value]
+
+
+_AREA_BLOCK = 1 << 14
+"""Triangles per block in :func:`vertex_areas`."""
+
+
+def vertex_areas(mesh: Mesh) -> FloatArray:
+    """(n,) surface area around each bind point: a third of every triangle's area at each of
+    its corners (:func:`triangles`); points on no face get 0. Remembered on the mesh while its
+    points, bind transform and faces are the same objects (read-only)."""
+    sources = (mesh.points, mesh.geom_bind, mesh.face_vertex_counts, mesh.face_vertex_indices)
+    found = mesh._remembered("vertex_areas", sources)
+    if found is not None:
+        return found  # type: ignore[return-value]
+    pts = mesh.bind_points()
     tris = triangles(mesh)
     areas = np.zeros(len(pts))
-    if len(tris):
-        corners = pts[tris]
-        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        third = np.sqrt(np.einsum("ij,ij->i", cross, cross)) / 6.0  # |cross| / 2 / 3
-        for k in range(3):
-            areas += np.bincount(tris[:, k], weights=third, minlength=len(pts))
-    return areas
+    third = np.zeros(len(tris))
+    # Blocks of triangles: the temporaries stay small enough to be reused from the heap
+    # instead of being mapped (and page-faulted in) afresh for each of the dozen steps.
+    for lo in range(0, len(tris), _AREA_BLOCK):
+        corners = np.take(pts, tris[lo:lo + _AREA_BLOCK], axis=0)  # (b, 3, 3)
+        u = corners[:, 1] - corners[:, 0]
+        v = corners[:, 2] - corners[:, 0]
+        cross = np.cross(u, v)
+        np.sqrt(np.einsum("ij,ij->i", cross, cross), out=third[lo:lo + _AREA_BLOCK])
+    third /= 6.0  # |u x v| / 2 per triangle, a third of it to each corner
+    for c in range(3):
+        areas += np.bincount(tris[:, c], weights=third, minlength=len(pts))
+    return mesh._remember("vertex_areas", sources, areas)

@@ -21,8 +21,13 @@ parent's side (a foot's capsule touches the sole and rises into the ankle rather
 into the ground). The radius is the part's own statistic (median by default) of the members'
 distances to that line when they are elongated (its cross-section), else to the new segment,
 iterated with the tip, and at least 40 % of the members stay inside; a part shorter than its
-width is a ball no longer than it, where that keeps 40 % inside. :func:`end_tip` is the same tip
-for a part still to be fitted (auto-bones' virtual tails).
+width is a ball no longer than it, where that keeps 40 % inside. A part much thinner than wide
+(a low-poly mitten hand, whose palm alone is too thick for the flat-part rule) is no thicker
+than a flat part's bound, ``flat_cover`` times its half-thickness (:func:`thickness_bound`),
+even where that leaves the rim of its slab, and 40 % of its members, outside: the ball of its
+width stuck out of both faces (AnimatedHuman's hands: 54-57 % of the ball outside the mesh on
+a grid of 1/200 of the height, 20 % with the bound). :func:`end_tip` is the same tip for a part
+still to be fitted (auto-bones' virtual tails).
 
 **Flat parts** (wings, fins, plates): the members are thin along one principal axis (the
 smallest principal spread below :attr:`ShapeOptions.flat_ratio` of the middle one), so a
@@ -57,13 +62,13 @@ from worker.core.fitting import (
     CapsuleFit,
     FitOptions,
     PartSpec,
+    SurfaceWeights,
     capsule_frame,
     dominant_chain,
     dominant_joints,
     member_distances,
     orthonormal_frame,
     radius_statistic,
-    surface_weights,
 )
 from worker.core.influences import keep_strongest
 from worker.core.rig import Rig, Skeleton
@@ -113,6 +118,10 @@ class ShapeOptions:
     head joint, so vertices of merged bones (fingers) would animate out of them."""
     min_piece_vertices: int = 8
     """Fewest members per capsule of a split part."""
+    thin_ratio: float = math.sqrt(0.5)
+    """An end part's radius is bounded by its thickness (:func:`thickness_bound`) when its
+    smallest principal spread is below this times the middle one: then it is wider than the
+    ``flat_cover * h`` capsule (Fox's paws, 0.76, and Y Bot's head top, 0.78, are not)."""
     min_inside: float = 0.4
     """An end part keeps at least this share of its members inside, and a ball is cut to
     their length only if it does (QA's ``QA_LOW_COVERAGE`` minimum)."""
@@ -713,8 +722,8 @@ def shape_fits(
     opts = options or ShapeOptions()
     fit_opts = fitting or FitOptions(keep_members=True)
     pts = np.asarray(points, dtype=np.float64)
-    areas = (np.asarray(vertex_areas, dtype=np.float64)
-             if vertex_areas is not None and fit_opts.weighting == "area" else None)
+    surface = (SurfaceWeights(vertex_areas, joint_indices, joint_weights)
+               if vertex_areas is not None and fit_opts.weighting == "area" else None)
     bind = np.asarray(skeleton.bind_world, dtype=np.float64)
     pos = bind[:, :3, 3]
     parents = np.asarray(skeleton.parents)
@@ -807,11 +816,10 @@ def shape_fits(
         extended = _sorted_distinct([members, *extra]) if extra else members
         if len(extended) != len(members):
             known = None
-        weights = (None if areas is None or spec.membership in ("seed", "any") else
-                   surface_weights(areas, idx, wts, extended,
-                                   {*dominant_chain(parents, spec.head, spec.tail), spec.head,
-                                    spec.tail, *spec.extra_joints,
-                                    *orphan_joints(spec, skeleton, owned, children)}))
+        weights = (None if surface is None or spec.membership in ("seed", "any") else
+                   surface.of(extended, {*dominant_chain(parents, spec.head, spec.tail),
+                                         spec.head, spec.tail, *spec.extra_joints,
+                                         *orphan_joints(spec, skeleton, owned, children)}))
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale, known, weights))
     return out, issues
@@ -839,7 +847,8 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     # part's is that of the distances to the segment (a ball's to its centre).
     # The shape comes from the unscaled radius; radius_scale then scales it (the tip stays).
     unscaled = replace(spec, radius_scale=1.0)
-    radius = fit.fitted_radius
+    bound = thickness_bound(part_pts, axis.direction, parent_dir, opts, scale)
+    radius = min(fit.fitted_radius, bound)
     for _ in range(max(opts.iterations, 1)):
         line = axis.towards_parent(radius, parent_dir)
         if axis.elongated:
@@ -847,9 +856,9 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
             dist = _row_norms(rel - np.outer(rel @ line.direction, line.direction))
         else:
             dist = member_distances(pts, [members], *_segment(line, near, far, radius))
-        fitted = (radius_statistic(dist, unscaled, fit_opts.median, weights=weights)
-                  if weights is not None else
-                  radius_statistic(np.sort(dist), unscaled, fit_opts.median, presorted=True))
+        fitted = min(bound, radius_statistic(dist, unscaled, fit_opts.median, weights=weights)
+                     if weights is not None else
+                     radius_statistic(np.sort(dist), unscaled, fit_opts.median, presorted=True))
         settled = abs(fitted - radius) <= 1e-3 * max(radius, 1e-12)
         radius = fitted
         if settled:
@@ -862,7 +871,8 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     for last in range(max(opts.iterations, 1), -1, -1):
         dist = member_distances(pts, [members], start, end)
         dist.sort()
-        need = float(dist[max(math.ceil(opts.min_inside * len(dist) - 1e-9), 1) - 1])
+        # The thickness bound wins: a slab's rim vertices stay outside a capsule as thin as it.
+        need = min(bound, float(dist[max(math.ceil(opts.min_inside * len(dist) - 1e-9), 1) - 1]))
         if radius >= need:
             break
         radius = need
@@ -885,6 +895,56 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                         before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
                         added=len(members) - fit.vertex_count))
     return shaped
+
+
+def thickness_bound(points: NDArray[np.floating], direction: NDArray[np.floating],
+                    parent_dir: NDArray[np.floating] | None, options: ShapeOptions | None = None,
+                    scale: float = 1.0) -> float:
+    """The largest radius an end part's capsule may have: ``flat_cover`` times the members'
+    half-thickness across its line, or inf where that does not bound it.
+
+    A capsule wider than ``sqrt 2`` times a part's half-thickness ``h`` sticks out of both its
+    faces (the flat parts' bound, :func:`flat_pieces`). It applies to parts thinner than
+    :attr:`ShapeOptions.thin_ratio` of their width (a low-poly mitten hand: 0.30; a round part
+    keeps its own radius), but not where the thinnest principal axis runs along the
+    line (the members are a cross-section loop), nor towards the parent (a foot's or a
+    head's members are cut off where the shin or the neck goes on, and a capsule there sinks
+    into that flesh: :meth:`EndAxis.towards_parent`), nor to members without thickness (a
+    plane: no capsule fits it).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The part's member vertices.
+    direction : (3,) float
+        Unit, the capsule's line.
+    parent_dir : (3,) float or None
+        Unit, from the part's joint towards its parent joint.
+    options : ShapeOptions, optional
+        ``thickness_percentile``, ``thin_ratio``, ``flat_cover``, ``flat_across``.
+    scale : float
+        The rig's height: a half-thickness below ``1e-4 * scale`` is none.
+
+    Returns
+    -------
+    bound : float
+        Rig units, or ``math.inf``.
+    """
+    opts = options or ShapeOptions()
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 4:
+        return math.inf
+    slab = slab_of(pts, opts.thickness_percentile)
+    if slab.ratio >= opts.thin_ratio:
+        return math.inf
+    line = np.asarray(direction, dtype=np.float64)
+    if abs(float(slab.thin @ line)) >= opts.flat_across:
+        return math.inf
+    if parent_dir is not None and abs(float(slab.thin @ np.asarray(parent_dir))) > 0.3:
+        return math.inf
+    if slab.half_thickness <= 1e-4 * scale:
+        return math.inf
+    return opts.flat_cover * slab.half_thickness
 
 
 def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
