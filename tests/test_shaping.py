@@ -6,11 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import shared_rig
 
 from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts, segment_distances
 from worker.core.rig import Skeleton, build_skeleton
-from worker.core.shaping import ShapeOptions, end_tip, shape_fits, slab_of
+from worker.core.shaping import ShapeOptions, end_tip, shape_fits, slab_of, thickness_bound
 
 KEEP = FitOptions(keep_members=True)
 RNG = np.random.default_rng(20261217)
@@ -289,6 +290,65 @@ def test_round_limb_is_not_flat():
     assert not [n for n in notes if n.code.startswith("FIT_FLAT")]
     assert shaped[0] is fits[0]
     assert abs(shaped[1].radius - 0.04) < 0.004
+
+
+PALM_HALF_THICKNESS = 0.01
+
+
+def flat_hand() -> tuple[Skeleton, np.ndarray, np.ndarray, list[PartSpec]]:
+    """An arm along +x ending in a flat hand (a box 0.02 thick, 0.08 wide, 0.1 long): the
+    palm on ``Hand``, the merged fingers on ``Fingers``, which no part has (the hand takes
+    them: an end part), as a low-poly mitten is skinned."""
+    skeleton = skeleton_of([("Arm", -1, (0.0, 1.0, 0.0)), ("Hand", 0, (0.5, 1.0, 0.0)),
+                            ("Fingers", 1, (0.55, 1.0, 0.0)), ("Fingers_End", 2, (0.6, 1.0, 0.0))])
+    arm = cylinder_points((0, 1.0, 0), (0.5, 1.0, 0), 0.03, 1500)
+    t = PALM_HALF_THICKNESS
+    hand = box_surface((0.5, 1.0 - t, -0.04), (0.6, 1.0 + t, 0.04), 3000)
+    floor = np.array([[0.0, 0.0, 0.0], [0.0, 1.1, 0.0]])  # sets the height; no part's
+    points = np.concatenate([arm, hand, floor])
+    joints = np.concatenate([np.zeros(len(arm)), np.where(hand[:, 0] < 0.55, 1, 2),
+                             [0, 0]]).astype(int)
+    return skeleton, points, joints, [PartSpec("Arm", 0, 1), PartSpec("Hand", 1, 2)]
+
+
+def test_flat_end_part_is_no_thicker_than_its_thickness_bound():
+    skeleton, points, joints, parts = flat_hand()
+    # Wider than 1.5 times thick: the hand's shape is that of a flat part, but its palm alone
+    # is not flat enough for the flat-part rule (as a low-poly mitten's).
+    assert slab_of(points[joints == 1]).ratio > 0.3
+    unbound = ShapeOptions(flat_cover=np.inf)
+    _, before, _ = fit_and_shape(points, joints, skeleton, parts, unbound)
+    _, shaped, notes = fit_and_shape(points, joints, skeleton, parts)
+    hand_before = {f.part: f for f in before}["Hand"]
+    hand = {f.part: f for f in shaped}["Hand"]
+    assert "FIT_END_PART" in [n.code for n in notes]
+    bound = np.sqrt(2) * PALM_HALF_THICKNESS
+    assert hand_before.radius > 2 * bound  # set by the hand's width: a ball through both faces
+    # sqrt 2 times the p90 half-thickness along the members' thinnest principal axis (which
+    # the box's rim tilts a little): within 5 % of the box's own.
+    assert hand.radius == pytest.approx(bound, rel=0.05)
+    # The capsule still runs to the finger tips and stays in the hand's mid-plane.
+    x = np.array([1.0, 0.0, 0.0])
+    assert abs(far_reach(hand, x) - 0.6) < 0.01
+    a, b = capsule_ends(hand)
+    assert abs(a[1] - 1.0) < 1e-3 and abs(b[1] - 1.0) < 1e-3
+    assert thickness_bound(points[joints >= 1], x, -x) == pytest.approx(bound, rel=0.05)
+
+
+def test_round_end_parts_are_not_bound_by_thickness():
+    # The figure's skull, foot and a sphere head: round across their lines (or thinnest
+    # towards the parent), so the bound leaves them as they were.
+    for head_sphere in (False, True):
+        skeleton, points, joints, parts = figure(head_sphere)
+        _, free, _ = fit_and_shape(points, joints, skeleton, parts,
+                                   ShapeOptions(flat_cover=np.inf))
+        _, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+        for a, b in zip(free, shaped, strict=True):
+            assert a.radius == b.radius, a.part
+            assert np.array_equal(a.bind_transform, b.bind_transform), a.part
+    # A plane has no thickness: no bound (rather than a capsule of radius 0).
+    plane = np.c_[RNG.uniform(0, 1, 200), np.zeros(200), RNG.uniform(0, 1, 200)]
+    assert thickness_bound(plane, np.array([1.0, 0, 0]), None) == np.inf
 
 
 def test_seed_membership_and_adjusted_parts_are_left_alone():
