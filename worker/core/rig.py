@@ -700,4 +700,4 @@ def vertex_areas(mesh: Mesh) -> FloatArray:
     third /= 6.0  # |u x v| / 2 per triangle, a third of it to each corner
     for c in range(3):
         areas += np.bincount(tris[:, c], weights=third, minlength=len(pts))
-    return mesh._remember("vertex_areas", sources, areas)
+    return mesh._remember("vertex_areas", sources, areas)  # type: ignore[return-value]
