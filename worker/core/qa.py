@@ -784,20 +784,25 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
                       + cells[:, 2].astype(np.uint64))
         # Closed under reversal => the sum of any function of (head, tail) over the directed
         # edges equals its sum over (tail, head). With the position hash as the vertex (the
-        # weld without its sort) a wrapping hash sum tells open meshes apart in linear time;
-        # only a mesh that passes pays for the exact test below (two positions sharing a
-        # 64-bit hash, odds ~n^2 / 2^64, could make a closed mesh look open).
-        corner = hashed[tri]
-        corner = corner[(corner[:, 0] != corner[:, 1]) & (corner[:, 1] != corner[:, 2])
-                        & (corner[:, 2] != corner[:, 0])]
-        a, b = corner.reshape(-1), corner[:, [1, 2, 0]].reshape(-1)
-        odd = np.uint64(0x9E3779B97F4A7C15)
-        if int(_mix(a * odd + b).sum(dtype=np.uint64)) != int(_mix(b * odd + a).sum(dtype=np.uint64)):
+        # weld without its sort) a wrapping sum of ``A(head) B(tail)`` (two hashes of the
+        # vertex) tells open meshes apart in linear time; only a mesh that passes pays for
+        # the exact test below. A degenerate triangle's edges are their own reversal, so
+        # they need no filtering; a pass proves nothing (the exact test decides), a failure
+        # is certain but for two positions sharing a 64-bit hash (odds ~n^2 / 2^64).
+        other = _mix(hashed ^ np.uint64(0x9E3779B97F4A7C15))
+        ha, hb = hashed[tri], other[tri]
+        forward = backward = np.uint64(0)
+        for k in range(3):
+            nxt = (k + 1) % 3
+            forward += (ha[:, k] * hb[:, nxt]).sum(dtype=np.uint64)
+            backward += (ha[:, nxt] * hb[:, k]).sum(dtype=np.uint64)
+        if int(forward) != int(backward):
             return None
     # Weld: sort the quantized positions and number the runs of equal ones (the grouping of
-    # ``np.unique(axis=0)`` without its slow row comparison): one sort of the 64-bit hash;
-    # equal hashes of unequal cells (a collision) fall back to the lexicographic sort.
-    order = np.argsort(hashed, kind="stable")
+    # ``np.unique(axis=0)`` without its slow row comparison): one sort of the 64-bit hash
+    # (any order within a run: numbering and representatives do not depend on it); equal
+    # hashes of unequal cells (a collision) fall back to the lexicographic sort.
+    order = np.argsort(hashed)
     ordered = cells[order]
     same_hash = hashed[order][1:] == hashed[order][:-1]
     same_cell = (ordered[1:] == ordered[:-1]).all(axis=1)
@@ -833,28 +838,59 @@ def closed_volume(points: NDArray[np.floating], tris: NDArray[np.integer]) -> fl
 
 
 def _triangle_samples(corners: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
-    """Points on triangles (t, 3, 3) no farther than ``spacing`` apart (barycentric lattice)."""
-    edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    """Points (n, 3) on triangles (t, 3, 3) no farther than ``spacing`` apart (barycentric
+    lattice): the corners, then :func:`_lattice_columns`."""
+    tri = np.asarray(corners, dtype=np.float64)
+    return np.concatenate([tri.reshape(-1, 3), *(c.T for c in _lattice_columns(tri, spacing))])
+
+
+def _lattice_columns(corners: NDArray[np.float64], spacing: float) -> list[NDArray[np.float64]]:
+    """The lattice points of triangles (t, 3, 3) with an edge longer than ``spacing`` other
+    than their corners, coordinate-major: one (3, n) chunk per number of steps.
+
+    Lattice point ``(i, j)`` of a triangle of ``k`` steps is ``w p0 + u p1 + v p2`` with
+    ``u = i / k``, ``v = j / k``, ``w = 1 - u - v``, evaluated in that order (the corners
+    come out exactly as ``p0``, ``p1``, ``p2``, hence are left to the caller's vertices).
+    Each coordinate is one (points, triangles) plane: numpy's loops then run along the
+    triangles, not along a trailing axis of 3.
+    """
+    tri = np.asarray(corners, dtype=np.float64)
+    if len(tri) == 0:
+        return []
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
     steps = np.maximum(np.ceil(edges / spacing), 1).astype(np.int64)
-    out = [corners.reshape(-1, 3)]
-    for k in np.unique(steps[steps > 1]):
-        tri = corners[steps == k]
+    out = []
+    for k in np.unique(steps[steps > 1]).tolist():
+        group = tri[steps == k]
         i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
-        keep = (i + j) <= k
+        corner = ((i == 0) & ((j == 0) | (j == k))) | ((i == k) & (j == 0))
+        keep = ((i + j) <= k) & ~corner
         u, v = i[keep] / k, j[keep] / k
         w = 1.0 - u - v
-        pts = (w[None, :, None] * tri[:, None, 0] + u[None, :, None] * tri[:, None, 1]
-               + v[None, :, None] * tri[:, None, 2])
-        out.append(pts.reshape(-1, 3))
-    return np.concatenate(out)
+        pts = np.empty((3, len(u), len(group)))
+        for c in range(3):
+            plane = pts[c]
+            np.multiply(w[:, None], group[None, :, 0, c], out=plane)
+            plane += u[:, None] * group[None, :, 1, c]
+            plane += v[:, None] * group[None, :, 2, c]
+        out.append(pts.reshape(3, -1))
+    return out
 
 
 def _surface_samples(points: NDArray[np.floating], tris: NDArray[np.integer], spacing: float
                      ) -> NDArray[np.float64]:
-    """The points of :func:`_triangle_samples` of ``points[tris]``, as a set: the vertices the
-    triangles use (once each, not once per corner) and the lattices of the triangles with
-    an edge longer than ``spacing`` (at a pixel of voxel most triangles of a dense mesh are
-    shorter: their samples are their corners). Voxelized, the same cells."""
+    """The points (n, 3) of :func:`_triangle_samples` of ``points[tris]``, as a set
+    (:func:`_surface_columns`)."""
+    return np.concatenate([c.T for c in _surface_columns(points, tris, spacing)])
+
+
+def _surface_columns(points: NDArray[np.floating], tris: NDArray[np.integer], spacing: float
+                     ) -> list[NDArray[np.float64]]:
+    """The points of :func:`_triangle_samples` of ``points[tris]``, as a set, in (3, n)
+    coordinate-major chunks: the vertices the triangles use (once each, not once per corner)
+    and the lattices of the triangles with an edge longer than ``spacing`` without their
+    corners (at a pixel of voxel most triangles of a dense mesh are shorter: their samples
+    are their corners). Voxelized, the same cells."""
     pts = np.asarray(points, dtype=np.float64)
     tri = np.asarray(tris, dtype=np.int64)
     used = np.zeros(len(pts), dtype=bool)
@@ -866,8 +902,8 @@ def _surface_samples(points: NDArray[np.floating], tris: NDArray[np.integer], sp
     # A margin below the spacing: which triangles are long is decided exactly as
     # _triangle_samples decides it (norms), on these candidates only.
     long = np.flatnonzero(longest2 > (spacing * (1 - 1e-6)) ** 2)
-    lattice = _triangle_samples(pts[tri[long]], spacing) if len(long) else np.zeros((0, 3))
-    return np.concatenate([pts[used], lattice])
+    return [np.ascontiguousarray(pts[used].T),
+            *(_lattice_columns(pts[tri[long]], spacing) if len(long) else [])]
 
 
 @dataclass
@@ -959,14 +995,37 @@ def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], ce
     if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
         raise ValueError(f"cluster_vertices: cell {cell:g} is too small for the mesh")
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    # np.unique sorts: the first of each run is the group's lowest vertex index.
-    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    first, inverse = _group_by_key(key)
     remap = np.zeros(len(pts), dtype=np.int64)
-    remap[ids] = inverse.reshape(-1)
+    remap[ids] = inverse
     out = remap[tri]
     keep = (out[:, 0] != out[:, 1]) & (out[:, 1] != out[:, 2]) & (out[:, 2] != out[:, 0])
     centres = lo + (cells[first] + 0.5) * cell
     return centres, out[keep], ids[first]
+
+
+def _group_by_key(key: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``np.unique(key, return_index=True, return_inverse=True)[1:]`` for non-negative keys:
+    groups in increasing key order, each group's lowest position, each position's group.
+
+    Key and position packed into one int64 when they fit (one plain sort, several times
+    faster than the stable argsort ``np.unique`` needs for its first indices; equal keys
+    come out in position order, so the first of a run is its lowest position).
+    """
+    n = len(key)
+    bits = max(int(n - 1).bit_length(), 1)
+    top = int(key.max(initial=0))
+    if n == 0 or int(key.min(initial=0)) < 0 or top >= 1 << (62 - bits):
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        return np.asarray(first, dtype=np.int64), np.asarray(inverse, dtype=np.int64).reshape(-1)
+    packed = np.sort((key << bits) | np.arange(n, dtype=np.int64))
+    position = packed & ((1 << bits) - 1)
+    sorted_key = packed >> bits
+    starts = np.ones(n, dtype=bool)
+    starts[1:] = sorted_key[1:] != sorted_key[:-1]
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[position] = np.cumsum(starts) - 1
+    return position[starts], inverse
 
 
 FLOAT64_VERTEX_FRAMES = 2_000_000
@@ -983,8 +1042,19 @@ the voxel pitch before their surface is voxelized (:attr:`QASampling.surface_tri
 def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
                       bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None
                       ) -> VoxelGrid:
-    """:func:`voxelize` from the surface samples on."""
-    boxes = [np.stack(column_range(samples))] if len(samples) else []
+    """:func:`voxelize` from the surface samples (n, 3) on."""
+    return _voxelize_columns([np.asarray(samples, dtype=np.float64).reshape(-1, 3).T], pitch,
+                             bounds)
+
+
+def _voxelize_columns(columns: Sequence[NDArray[np.float64]], pitch: float,
+                      bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None
+                      ) -> VoxelGrid:
+    """:func:`voxelize` from the surface samples on, given as (3, n) coordinate-major
+    chunks."""
+    chunks = [c for c in columns if c.shape[1]]
+    boxes = [np.stack([np.array([c[k].min() for k in range(3)]),
+                       np.array([c[k].max() for k in range(3)])]) for c in chunks]
     if bounds is not None:
         boxes.append(np.stack([np.asarray(bounds[0], dtype=np.float64),
                                np.asarray(bounds[1], dtype=np.float64)]))
@@ -993,9 +1063,17 @@ def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
     lo = box_lo - pitch
     dims = np.floor((box_hi - lo) / pitch).astype(np.int64) + 2
     surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
-    if len(samples):
-        cells = np.floor((samples - lo) / pitch).astype(np.int64)
-        surface[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    flat = surface.reshape(-1)
+    for chunk in chunks:
+        # floor((p - lo) / pitch) per coordinate, then one flat index per sample (a third of
+        # the gathers of indexing by three arrays).
+        index = np.zeros(chunk.shape[1], dtype=np.int64)
+        for k in range(3):
+            cell = chunk[k] - lo[k]
+            cell /= pitch
+            index *= dims[k]
+            index += np.floor(cell, out=cell).astype(np.int64)
+        flat[index] = True
     votes = np.zeros(surface.shape, dtype=np.int8)
     for axis in range(3):
         first = np.expand_dims(np.argmax(surface, axis=axis), axis)
@@ -1063,17 +1141,16 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
             used[tris.reshape(-1)] = True
             corner_boxes.append(np.stack(column_range(pts[used])))
     pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
-    samples = []
+    samples: list[NDArray[np.float64]] = []
     for _, pts, tris in bind:
         if len(tris) == 0:
             continue
         if 0 < surface_triangles < len(tris):
             centres, coarse, _ = cluster_vertices(pts, tris, pitch / 16)
-            samples.append(_surface_samples(centres, coarse, pitch / 2))
+            samples += _surface_columns(centres, coarse, pitch / 2)
         else:
-            samples.append(_surface_samples(pts, tris, pitch / 2))
-    grid = _voxelize_samples(np.concatenate(samples) if samples else np.zeros((0, 3)), pitch,
-                             bounds)
+            samples += _surface_columns(pts, tris, pitch / 2)
+    grid = _voxelize_columns(samples, pitch, bounds)
     union = np.zeros_like(grid.solid)
     outside: list[float | None] = []
     for i in range(len(radii)):
