@@ -11,6 +11,8 @@ the trees alternating, so both see the same machine load::
     git worktree add /tmp/capfit-before <commit>
     python bench/bench_preview_qa.py --before /tmp/capfit-before
 
+``--synthetic`` adds capfit's synthetic humanoid at 600k vertices (``make_humanoid(sides=32,
+ring_factor=64)``, as ``bench/bench_scale.py`` builds it), written as a GLB first.
 ``--profile`` prints a cProfile of one call of each instead.
 """
 
@@ -90,6 +92,20 @@ def _child(tree: Path, rig: Path, runs: int) -> dict[str, float]:
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
+def synthetic_glb(folder: Path, sides: int = 32, ring_factor: int = 64) -> Path:
+    """The synthetic humanoid (``sides`` x ``ring_factor``: 600k vertices by default, a 2 s
+    clip) written as a GLB in ``folder``, read back as ``capfit fit`` reads it."""
+    sys.path.insert(0, str(ROOT))
+    from worker.core.synthetic import make_humanoid
+    from worker.exchange.glb_export import build_glb
+
+    rig = make_humanoid(sides=sides, ring_factor=ring_factor, frames=60, fps=30.0).rig
+    vertices = sum(m.vertex_count for m in rig.meshes)
+    path = folder / f"synthetic_{round(vertices / 1000)}k.glb"
+    path.write_bytes(build_glb(rig, asset_name=path.stem)[0])
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("rigs", nargs="*", help=f"rig files (default: {', '.join(DEFAULT_RIGS)} "
@@ -99,8 +115,18 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3,
                         help="child processes per tree and rig, alternating (with --before)")
     parser.add_argument("--profile", action="store_true", help="cProfile one call of each")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="add the 600k-vertex synthetic humanoid")
     args = parser.parse_args()
     rigs = [Path(r) for r in args.rigs] or [RIGS / name for name in DEFAULT_RIGS]
+    with tempfile.TemporaryDirectory(prefix="capfit-pq-synth-") as tmp:
+        if args.synthetic:
+            rigs.append(synthetic_glb(Path(tmp)))
+        run(args, rigs)
+
+
+def run(args: argparse.Namespace, rigs: list[Path]) -> None:
+    """Measure ``rigs`` as ``args`` say and print the table."""
     missing = [r for r in rigs if not r.exists()]
     if missing:
         sys.exit(f"missing rig files: {', '.join(map(str, missing))} (../shared/rigs absent?)")
@@ -123,6 +149,10 @@ def main() -> None:
             qa = statistics.median(r["qa_cpu_s"] for r in rows)
             pv = statistics.median(r["preview_cpu_s"] for r in rows)
             cells.append(f"{label}: QA {qa:.3f} previews {pv:.3f}")
+        if len(trees) == 2:
+            pvs = [statistics.median(r["preview_cpu_s"] for r in got[rig.name, label])
+                   for label in trees]
+            cells.append(f"previews after/before {pvs[1] / pvs[0]:.2f}")
         print(f"{rig.name:<24} " + "  |  ".join(cells))
 
 

@@ -160,3 +160,74 @@ def test_stadium_outline_is_at_the_radius() -> None:
     assert np.allclose(dist, 5.0)
     circle = np.array(preview.stadium(a, a, 3.0))
     assert np.allclose(np.linalg.norm(circle - a, axis=1), 3.0)
+
+
+def test_png_writer_round_trips_the_pixels(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    pixels = rng.integers(0, 256, size=(37, 53, 3), dtype=np.uint8)
+    pixels[10:20] = preview.BACKGROUND  # flat runs as well as noise
+    path = tmp_path / "x.png"
+    preview.save_png(Image.fromarray(pixels, "RGB"), path)
+    assert (_image(path) == pixels).all()
+    with Image.open(path) as img:
+        assert img.size == (53, 37)
+
+
+def _humanoid_view():
+    from worker.core.fitting import fit_rig
+    from worker.pipeline import resolve_parts
+
+    rig = make_humanoid(frames=0, sides=24, ring_factor=3).rig
+    parts, _, _ = resolve_parts(rig, FitRequest(Path("x.usda"), Path("out")))
+    fits, _ = fit_rig(rig, parts)
+    scene = preview._scene(rig)
+    return rig, fits, scene, preview.view_camera(rig, fits, "front", scene.points)
+
+
+def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> None:
+    rig, fits, scene, camera = _humanoid_view()
+    rgb, covered = preview.rasterize(camera, scene.points, scene.tris, preview.PREVIEW_SIZE)
+    assert covered.sum() > 10_000
+    # Chunks of a few triangles and batches of a few pixels: the same z-buffer.
+    monkeypatch.setattr(preview, "_CHUNK", 7)
+    monkeypatch.setattr(preview, "_MAX_CANDIDATES", 50)
+    rgb_small, covered_small = preview.rasterize(camera, scene.points, scene.tris,
+                                                 preview.PREVIEW_SIZE)
+    assert (covered_small == covered).all() and (rgb_small == rgb).all()
+    monkeypatch.undo()
+    # The same mesh in the second of two stacked images (the contact sheet's single pass),
+    # a shifted copy in the first: the second image is the picture drawn alone.
+    pts = np.asarray(scene.points, dtype=np.float64)
+    xy = camera.project(pts)
+    n, t = len(pts), len(scene.tris)
+    x = np.concatenate([xy[:, 0] + 40, xy[:, 0]])
+    y = np.concatenate([xy[:, 1], xy[:, 1]])
+    z = np.concatenate([camera.depth(pts), camera.depth(pts)])
+    tris = np.concatenate([scene.tris, scene.tris + n])
+    hits = preview._zbuffer(x, y, z, tris, preview.PREVIEW_SIZE,
+                            np.repeat(np.arange(2), t), 2)
+    stack = preview._canvas(preview.PREVIEW_SIZE, 2)
+    preview._paint(stack, hits, preview._shade(hits, camera.scale))
+    assert (preview._as_rgb(stack[1]) == rgb).all()
+    assert (preview._as_rgb(stack[0]) != rgb).any()
+
+
+def test_supersampling_only_the_capsules_box_changes_nothing() -> None:
+    rig, fits, scene, camera = _humanoid_view()
+    canvas, _ = preview._render(camera, scene.points, scene.tris, preview.PREVIEW_SIZE)
+    start, end, radii = preview._capsule_geometry(fits)
+    severities = ["error" if f.part == "LeftArm" else "ok" for f in fits]
+    overlay = preview._overlay(camera, start, end, radii, severities, [f.part for f in fits],
+                               preview.PREVIEW_SIZE)
+    width, height = preview.PREVIEW_SIZE
+    assert overlay.texts  # the flagged capsule is labelled
+    box = overlay.box
+    assert 0 < box[0] and box[2] < width * 2  # the box is smaller than the picture
+    cropped = preview._image(canvas[0])
+    preview._compose(cropped, overlay)
+    whole = preview._image(canvas[0])
+    overlay.box = (-10.0, -10.0, width * 2 + 10.0, height * 2 + 10.0)
+    preview._compose(whole, overlay)
+    a, b = np.asarray(cropped), np.asarray(whole)
+    assert (a == b).all()
+    assert (a != preview._as_rgb(canvas[0])).any(axis=2).sum() > 1000  # capsules drawn

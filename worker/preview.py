@@ -18,13 +18,20 @@ glTF / Mixamo and Blender conventions for the side a character faces); ``side`` 
 Rendering is headless numpy + Pillow: triangles are scan-converted (spans per pixel row,
 depth from each triangle's plane) into a z-buffer, flat Lambert shading with both faces lit
 (inconsistent winding does not matter); then the capsules are drawn with Pillow at twice the
-resolution and box-filtered down (antialiased outlines).
+resolution and box-filtered down (antialiased outlines). What keeps it cheap (the pictures
+are the same pixels as a straightforward implementation's): the contact sheet's tiles go
+through one z-buffer pass, only the box the capsules touch is supersampled, triangles are
+scanned in chunks whose temporaries glibc reuses instead of page-faulting them in, and the
+PNGs are written with unfiltered rows (:func:`save_png`).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import struct
+import threading
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -167,8 +174,246 @@ def frame_camera(view: View, points: NDArray[np.floating], starts: NDArray[np.fl
 # Mesh rasterization
 # --------------------------------------------------------------------------------------------
 
-_MAX_CANDIDATES = 1 << 22
-"""Candidate pixels per rasterization batch (bounds the temporaries)."""
+_MAX_CANDIDATES = 1 << 16
+"""Candidate pixels per batch of spans (see :data:`_CHUNK`)."""
+_NONE = np.iinfo(np.int64).max
+"""An empty z-buffer cell."""
+_BACKGROUND_RGBX = int(np.array([*BACKGROUND, 255], dtype=np.uint8).view("<u4")[0])
+""":data:`BACKGROUND` as one little-endian RGBX word (how the pictures are assembled)."""
+
+
+@dataclass
+class _Hits:
+    """What a z-buffer pass found: per covered pixel the nearest triangle.
+
+    ``pixels`` index the stacked images (``image * height * width + row * width + column``);
+    ``nearest`` index ``live``, the triangles that reached the span stage, whose depth-plane
+    slopes (depth units per pixel) ``dzdx``/``dzdy`` are kept for the shading.
+    """
+
+    pixels: NDArray[np.int64]
+    """(k,) covered pixels."""
+    nearest: NDArray[np.int64]
+    """(k,) into ``live``."""
+    live: NDArray[np.int64]
+    """(l,) rows of the triangles."""
+    dzdx: NDArray[np.float64]
+    """(l,)"""
+    dzdy: NDArray[np.float64]
+    """(l,)"""
+
+
+def _sort3(ya: NDArray[np.float64], xa: NDArray[np.float64], yb: NDArray[np.float64],
+           xb: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+    """One compare-exchange of a sorting network: the pair ordered by ``y`` (ties keep their
+    order, so three of them sort as a stable argsort would)."""
+    swap = yb < ya
+    return np.minimum(ya, yb), np.where(swap, xb, xa), np.maximum(ya, yb), np.where(swap, xa, xb)
+
+
+_CHUNK = 1 << 13
+"""Triangles scan-converted at a time: the temporaries of a chunk stay a few hundred KiB,
+which glibc keeps on its heap for the next chunk; larger ones it maps fresh and returns on
+free, and the next call page-faults them in again (measured: most of the time of a pass
+over 200k triangles)."""
+
+
+_MEMORY = threading.local()
+
+
+def _zbuffer_memory(size: int) -> NDArray[np.int64]:
+    """A z-buffer of ``size`` empty cells, in memory kept per thread across calls: at most
+    the largest picture's (a contact sheet's, 7 MB), page-faulted in once, not on every
+    picture."""
+    held = getattr(_MEMORY, "zbuf", None)
+    if held is None or len(held) < size:
+        held = np.zeros(size, dtype=np.int64)
+        _MEMORY.zbuf = held
+    zbuf: NDArray[np.int64] = held[:size]
+    zbuf.fill(_NONE)
+    return zbuf
+
+
+def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
+             tris: NDArray[np.integer], size: tuple[int, int],
+             image: NDArray[np.int64] | None = None, images: int = 1) -> _Hits:
+    """Scan-convert triangles into a z-buffer (nearest = largest ``z``).
+
+    Parameters
+    ----------
+    x, y : (n,) float64
+        Pixel coordinates of the points (x right, y down; pixel ``(c, r)`` has its centre at
+        ``(c + 0.5, r + 0.5)``), in the coordinates of the triangle's own image.
+    z : (n,) float64
+        Depth toward the viewer.
+    tris : (t, 3) int
+    size : (width, height)
+        Of every image; a triangle is clipped to its own.
+    image : (t,) int64, optional
+        Which of ``images`` stacked images each triangle is drawn in (default: all in one).
+    """
+    width, height = size
+    tri = np.asarray(tris, dtype=np.int64)
+    none = np.zeros(0, dtype=np.int64)
+    if len(tri) == 0 or len(x) == 0:
+        return _Hits(none, none, none, np.zeros(0), np.zeros(0))
+    zlo, zhi = float(z.min()), float(z.max())
+    zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
+    zbuf = _zbuffer_memory(images * width * height)
+    pieces = []
+    done = 0
+    for lo in range(0, len(tri), _CHUNK):
+        found = _scan(x, y, z, tri[lo:lo + _CHUNK], size,
+                      None if image is None else image[lo:lo + _CHUNK], zbuf, zhi, zscale, done)
+        pieces.append((found[0] + lo, found[1], found[2]))
+        done += len(found[0])
+    pixels = np.flatnonzero(zbuf != _NONE)
+    nearest = np.take(zbuf, pixels)
+    nearest &= 0xFFFFFFFF
+    live, dzdx, dzdy = (np.concatenate([piece[k] for piece in pieces]) for k in range(3))
+    return _Hits(pixels, nearest, live, dzdx, dzdy)
+
+
+def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
+          tri: NDArray[np.int64], size: tuple[int, int], image: NDArray[np.int64] | None,
+          zbuf: NDArray[np.int64], zhi: float, zscale: float, offset: int
+          ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """One chunk of :func:`_zbuffer` into ``zbuf``; its live triangles are numbered from
+    ``offset`` in the keys. Returns the live rows of ``tri`` and their depth-plane slopes."""
+    width, height = size
+    # (3, t) corner arrays (row k: corner k of every triangle): 1-D gathers, contiguous rows.
+    corner = np.ascontiguousarray(tri.T)
+    cx = np.take(x, corner)
+    cy = np.take(y, corner)
+    # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
+    # per pixel, most triangles of a dense mesh are such slivers), nor does a flat one.
+    row_lo = np.maximum(np.ceil(np.minimum(np.minimum(cy[0], cy[1]), cy[2]) - 0.5), 0)
+    row_hi = np.minimum(np.floor(np.maximum(np.maximum(cy[0], cy[1]), cy[2]) - 0.5), height - 1)
+    col_lo = np.maximum(np.ceil(np.minimum(np.minimum(cx[0], cx[1]), cx[2]) - 0.5), 0)
+    col_hi = np.minimum(np.floor(np.maximum(np.maximum(cx[0], cx[1]), cx[2]) - 0.5), width - 1)
+    area2 = (cx[1] - cx[0]) * (cy[2] - cy[0]) - (cy[1] - cy[0]) * (cx[2] - cx[0])
+    live = np.flatnonzero((row_hi >= row_lo) & (col_hi >= col_lo) & (np.abs(area2) > 1e-12))
+    if len(live) == 0:
+        return live, np.zeros(0), np.zeros(0)
+    cx, cy, cz = cx[:, live], cy[:, live], np.take(z, corner[:, live])
+    area2, row_lo, row_hi = area2[live], row_lo[live], row_hi[live]
+    # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
+    ex1, ey1, ez1 = cx[1] - cx[0], cy[1] - cy[0], cz[1] - cz[0]
+    ex2, ey2, ez2 = cx[2] - cx[0], cy[2] - cy[0], cz[2] - cz[0]
+    plane_a = -(ey1 * ez2 - ez1 * ey2) / area2
+    plane_b = -(ez1 * ex2 - ex1 * ez2) / area2
+    plane_c = cz[0] - plane_a * cx[0] - plane_b * cy[0]
+
+    # Corners sorted by y (top 0, middle 1, bottom 2) by a three-exchange network (an
+    # argsort along the short axis costs several times more). On every pixel row the long
+    # edge 0-2 bounds the span on one side, edge 0-1 (rows above the middle corner) or 1-2
+    # (the rest) on the other: each triangle is two trapezoids, an upper and a lower one,
+    # each with one pair of edges, so only the covered pixels are generated.
+    y0, x0, y1, x1 = _sort3(cy[0], cx[0], cy[1], cx[1])
+    y1, x1, y2, x2 = _sort3(y1, x1, cy[2], cx[2])
+    y0, x0, y1, x1 = _sort3(y0, x0, y1, x1)
+
+    def slope(xk: NDArray[np.float64], yk: NDArray[np.float64], xm: NDArray[np.float64],
+              ym: NDArray[np.float64]) -> NDArray[np.float64]:
+        dy = ym - yk
+        flat = dy == 0  # a horizontal edge: only its own row, where the other edges bound
+        return np.where(flat, 0.0, (xm - xk) / np.where(flat, 1.0, dy))
+
+    s02 = slope(x0, y0, x2, y2)
+    count = len(live)
+    # Trapezoid q = 2 * triangle + (0 upper, 1 lower): its short edge (from corner
+    # (ex, ey) with slope es) and its rows. Row r is above the middle corner when
+    # r + 0.5 < y1, i.e. r < ceil(y1 - 0.5).
+    mid_row = np.ceil(y1 - 0.5)
+    edge_x, edge_y, edge_s = (np.zeros(2 * count) for _ in range(3))
+    edge_x[0::2], edge_x[1::2] = x0, x1
+    edge_y[0::2], edge_y[1::2] = y0, y1
+    edge_s[0::2], edge_s[1::2] = slope(x0, y0, x1, y1), slope(x1, y1, x2, y2)
+    first, last = np.zeros(2 * count), np.zeros(2 * count)
+    first[0::2], first[1::2] = row_lo, np.maximum(row_lo, mid_row)
+    last[0::2], last[1::2] = np.minimum(row_hi, mid_row - 1), row_hi
+    rows = np.maximum(last - first + 1, 0).astype(np.int64)
+    spans = int(rows.sum())
+    trap = np.repeat(np.arange(2 * count), rows)
+    owner = trap >> 1
+    row = np.arange(spans) - np.repeat(np.cumsum(rows) - rows - first.astype(np.int64), rows)
+    yc = row + 0.5
+    x_long = np.take(x0, owner) + (yc - np.take(y0, owner)) * np.take(s02, owner)
+    x_short = np.take(edge_x, trap) + (yc - np.take(edge_y, trap)) * np.take(edge_s, trap)
+    span_lo = np.maximum(np.ceil(np.minimum(x_long, x_short) - 0.5), 0).astype(np.int64)
+    span_hi = np.minimum(np.floor(np.maximum(x_long, x_short) - 0.5), width - 1).astype(np.int64)
+    runs = np.maximum(span_hi - span_lo + 1, 0)
+    # Per span its first pixel and that pixel's depth; a pixel is a step along its span.
+    base = row * width + span_lo
+    if image is not None:
+        base += np.take(np.asarray(image, dtype=np.int64)[live], owner) * (width * height)
+    span_a = np.take(plane_a, owner)
+    base_depth = span_a * (span_lo + 0.5) + np.take(plane_b, owner) * yc + np.take(plane_c, owner)
+    ends = np.cumsum(runs)
+    start = 0
+    while start < len(runs):
+        # A batch of whole spans with at most _MAX_CANDIDATES pixels.
+        stop = int(np.searchsorted(ends, (ends[start - 1] if start else 0) + _MAX_CANDIDATES,
+                                   side="right"))
+        stop = max(stop, start + 1)
+        cnt = runs[start:stop]
+        total = int(cnt.sum())
+        step = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        depth = np.repeat(base_depth[start:stop], cnt)
+        depth += np.repeat(span_a[start:stop], cnt) * step
+        # Nearest first: key = quantized (far - depth), then the triangle (index in live).
+        np.subtract(zhi, depth, out=depth)
+        depth *= zscale
+        np.clip(depth, 0, 2 ** 30 - 1, out=depth)
+        key = depth.astype(np.int64)
+        key <<= 32
+        key |= np.repeat(owner[start:stop] + offset, cnt)
+        step += np.repeat(base[start:stop], cnt)
+        np.minimum.at(zbuf, step, key)
+        start = stop
+    return live, plane_a, plane_b
+
+
+
+
+def _shade(hits: _Hits, scale: float | NDArray[np.float64]) -> NDArray[np.uint32]:
+    """(l,) RGBX words of the live triangles: flat Lambert shading ``|n . light|`` (two-sided),
+    the light from the viewer, a little up and left.
+
+    The normal comes from the depth plane: with x = scale * u and y = -scale * v (screen
+    coordinates u, v along ``view.right``/``view.up``), the surface z(u, v) has the normal
+    (-A scale, B scale, 1) in the (right, up, toward) frame, the light there has the
+    components (-0.3, 0.45, 1) -- the views' axes are orthonormal. ``scale``: pixels per rig
+    unit, one per live triangle when they come from differently framed images.
+    """
+    light = np.array([-0.3, 0.45, 1.0])
+    light /= np.linalg.norm(light)
+    du = hits.dzdx * scale
+    dv = hits.dzdy * scale
+    shade = 0.42 + 0.58 * np.abs(light[2] - light[0] * du + light[1] * dv) / np.sqrt(
+        du * du + dv * dv + 1.0)
+    words = np.full(len(shade), 255 << 24, dtype=np.uint32)
+    for channel in range(3):
+        level = np.clip(MESH_COLOUR[channel] * shade, 0, 255).astype(np.uint32)
+        words |= level << (8 * channel)
+    return words
+
+
+def _canvas(size: tuple[int, int], images: int = 1) -> NDArray[np.uint32]:
+    """(images, height, width) little-endian RGBX words, all :data:`BACKGROUND`."""
+    width, height = size
+    return np.full((images, height, width), _BACKGROUND_RGBX, dtype="<u4")
+
+
+def _paint(canvas: NDArray[np.uint32], hits: _Hits, words: NDArray[np.uint32]) -> None:
+    """The nearest triangle's colour into every covered pixel of ``canvas`` (stacked images)."""
+    flat = canvas.reshape(-1)
+    flat[hits.pixels] = np.take(words, hits.nearest)
+
+
+def _as_rgb(canvas: NDArray[np.uint32]) -> NDArray[np.uint8]:
+    """(..., 3) uint8 view of RGBX words."""
+    return canvas.view(np.uint8).reshape(*canvas.shape, 4)[..., :3]
 
 
 def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.integer],
@@ -190,105 +435,23 @@ def rasterize(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.int
     covered : (height, width) bool
         Pixels the mesh covers.
     """
+    canvas, hits = _render(camera, points, tris, size)
     width, height = size
+    covered = np.zeros(width * height, dtype=bool)
+    covered[hits.pixels] = True
+    return _as_rgb(canvas[0]), covered.reshape(height, width)
+
+
+def _render(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.integer],
+            size: tuple[int, int]) -> tuple[NDArray[np.uint32], _Hits]:
+    """:func:`rasterize` as (1, height, width) RGBX words, and the z-buffer's findings."""
     pts = np.asarray(points, dtype=np.float64)
-    tri = np.asarray(tris, dtype=np.int64)
-    rgb = np.zeros((height, width, 3), dtype=np.uint8)
-    for channel in range(3):  # a channel at a time: numpy fills an (r, g, b) pattern slowly
-        rgb[:, :, channel] = BACKGROUND[channel]
-    covered = np.zeros((height, width), dtype=bool)
-    if len(tri) == 0 or len(pts) == 0:
-        return rgb, covered
     xy = camera.project(pts)
-    z = camera.depth(pts)
-    # (3, t) corner arrays (row k: corner k of every triangle): 1-D gathers, contiguous rows.
-    corner = np.ascontiguousarray(tri.T)
-    cx = np.take(np.ascontiguousarray(xy[:, 0]), corner)
-    cy = np.take(np.ascontiguousarray(xy[:, 1]), corner)
-    # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
-    # per pixel, most triangles of a dense mesh are such slivers), nor does a flat one.
-    row_lo = np.maximum(np.ceil(np.minimum(np.minimum(cy[0], cy[1]), cy[2]) - 0.5), 0)
-    row_hi = np.minimum(np.floor(np.maximum(np.maximum(cy[0], cy[1]), cy[2]) - 0.5), height - 1)
-    col_lo = np.maximum(np.ceil(np.minimum(np.minimum(cx[0], cx[1]), cx[2]) - 0.5), 0)
-    col_hi = np.minimum(np.floor(np.maximum(np.maximum(cx[0], cx[1]), cx[2]) - 0.5), width - 1)
-    area2 = (cx[1] - cx[0]) * (cy[2] - cy[0]) - (cy[1] - cy[0]) * (cx[2] - cx[0])
-    live = np.flatnonzero((row_hi >= row_lo) & (col_hi >= col_lo) & (np.abs(area2) > 1e-12))
-    if len(live) == 0:
-        return rgb, covered
-    corner = corner[:, live]
-    cx, cy, cz, area2 = cx[:, live], cy[:, live], np.take(z, corner), area2[live]
-    # Flat shading: |n . light| (two-sided), light from the viewer, a little up and left.
-    p0, p1, p2 = (np.take(pts, corner[k], axis=0) for k in range(3))
-    e1, e2 = p1 - p0, p2 - p0
-    normal = np.stack([e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1],
-                       e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2],
-                       e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]], axis=1)
-    norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
-    light = (np.array(camera.view.toward) + 0.45 * np.array(camera.view.up)
-             - 0.3 * np.array(camera.view.right))
-    light /= np.linalg.norm(light)
-    shade = 0.42 + 0.58 * np.abs(normal @ light) / np.where(norm > 0, norm, 1.0)
-    colour = np.clip(MESH_COLOUR[None, :] * shade[:, None], 0, 255).astype(np.uint8)
-    # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
-    ex1, ey1, ez1 = cx[1] - cx[0], cy[1] - cy[0], cz[1] - cz[0]
-    ex2, ey2, ez2 = cx[2] - cx[0], cy[2] - cy[0], cz[2] - cz[0]
-    plane_a = -(ey1 * ez2 - ez1 * ey2) / area2
-    plane_b = -(ez1 * ex2 - ex1 * ez2) / area2
-    plane_c = cz[0] - plane_a * cx[0] - plane_b * cy[0]
-
-    # Scanline spans: corners sorted by y (top 0, middle 1, bottom 2); on every pixel row
-    # the long edge 0-2 bounds the span on one side, edge 0-1 (above the middle corner) or
-    # 1-2 (below) on the other; only the covered pixels are generated then.
-    order = np.argsort(cy, axis=0, kind="stable")
-    sx = np.take_along_axis(cx, order, axis=0)
-    sy = np.take_along_axis(cy, order, axis=0)
-
-    def slope(k: int, m: int) -> NDArray[np.float64]:
-        dy = sy[m] - sy[k]
-        flat = dy == 0  # a horizontal edge: only its own row, where the other edges bound
-        return np.where(flat, 0.0, (sx[m] - sx[k]) / np.where(flat, 1.0, dy))
-
-    s02, s01, s12 = slope(0, 2), slope(0, 1), slope(1, 2)
-    first_row = row_lo[live].astype(np.int64)
-    rows = row_hi[live].astype(np.int64) - first_row + 1
-    t = np.repeat(np.arange(len(live)), rows)
-    row = np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows - first_row, rows)
-    yc = row + 0.5
-    below_top = yc - sy[0][t]
-    x_long = sx[0][t] + below_top * s02[t]
-    middle = sy[1][t]
-    x_short = np.where(yc < middle, sx[0][t] + below_top * s01[t],
-                       sx[1][t] + (yc - middle) * s12[t])
-    span_lo = np.maximum(np.ceil(np.minimum(x_long, x_short) - 0.5), 0).astype(np.int64)
-    span_hi = np.minimum(np.floor(np.maximum(x_long, x_short) - 0.5), width - 1).astype(np.int64)
-    runs = np.maximum(span_hi - span_lo + 1, 0)
-    # Per span its first pixel and that pixel's depth; a pixel is a step along its span.
-    base = row * width + span_lo
-    base_depth = plane_a[t] * (span_lo + 0.5) + plane_b[t] * yc + plane_c[t]
-    zlo, zhi = float(z.min()), float(z.max())
-    zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
-    zbuf = np.full(width * height, np.iinfo(np.int64).max, dtype=np.int64)
-    ends = np.cumsum(runs)
-    start = 0
-    while start < len(runs):
-        # A batch of whole spans with at most _MAX_CANDIDATES pixels.
-        stop = int(np.searchsorted(ends, (ends[start - 1] if start else 0) + _MAX_CANDIDATES,
-                                   side="right"))
-        stop = max(stop, start + 1)
-        cnt = runs[start:stop]
-        step = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        tri_id = np.repeat(t[start:stop], cnt)
-        depth = np.repeat(base_depth[start:stop], cnt) + np.take(plane_a, tri_id) * step
-        # Nearest first: key = quantized (far - depth), then the triangle id.
-        key = np.clip((zhi - depth) * zscale, 0, 2 ** 30 - 1).astype(np.int64)
-        key <<= 32
-        key |= tri_id
-        np.minimum.at(zbuf, np.repeat(base[start:stop], cnt) + step, key)
-        start = stop
-    hit = np.flatnonzero(zbuf != np.iinfo(np.int64).max)
-    rgb.reshape(-1, 3)[hit] = np.take(colour, zbuf[hit] & 0xFFFFFFFF, axis=0)
-    covered.reshape(-1)[hit] = True
-    return rgb, covered
+    hits = _zbuffer(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                    camera.depth(pts), tris, size)
+    canvas = _canvas(size)
+    _paint(canvas, hits, _shade(hits, camera.scale))
+    return canvas, hits
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,9 +491,9 @@ def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, ste
 
 
 def _stadium_outlines(a: NDArray[np.float64], b: NDArray[np.float64], radii: NDArray[np.float64],
-                      steps: int = 14) -> list[list[float]]:
+                      steps: int = 14) -> list[NDArray[np.float64]]:
     """:func:`stadium` of every capsule at once, each as a flat ``[x0, y0, x1, y1, ...]``
-    list (what Pillow draws without a conversion per point).
+    array.
 
     Parameters
     ----------
@@ -344,76 +507,137 @@ def _stadium_outlines(a: NDArray[np.float64], b: NDArray[np.float64], radii: NDA
     centres = np.concatenate([np.repeat(b[:, None], steps + 1, axis=1),
                               np.repeat(a[:, None], steps + 1, axis=1)], axis=1)
     ring = centres + radii[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], axis=2)
-    flat: list[list[float]] = ring.reshape(len(a), -1).tolist()
+    flat = list(ring.reshape(len(a), -1))
     for i in np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) < 1e-9):  # a sphere: a circle
-        flat[i] = np.asarray(stadium(a[i], b[i], float(radii[i]), steps)).ravel().tolist()
+        flat[i] = np.asarray(stadium(a[i], b[i], float(radii[i]), steps)).ravel()
     return flat
 
 
-def _draw_capsules(image: PILImage.Image, camera: Camera, starts: NDArray[np.float64],
-                   ends: NDArray[np.float64], radii: NDArray[np.float64],
-                   severities: Sequence[str], labels: Sequence[str] | None,
-                   outline: float = 2.0) -> None:
-    """Capsules over ``image`` (drawn at :data:`_SUPERSAMPLE` times the camera's scale)."""
-    from PIL import ImageDraw
+@dataclass
+class _Overlay:
+    """The capsules (and labels) of one picture, laid out at :data:`_SUPERSAMPLE` times its
+    pixels, in drawing order, with the box they touch (:func:`_overlay`)."""
+
+    shapes: list[tuple[NDArray[np.float64], NDArray[np.float64], tuple[int, int, int],
+                       bool, int]]
+    """Per capsule: flat outline, (4,) axis segment, colour, flagged, outline width."""
+    texts: list[tuple[float, float, str, tuple[int, int, int]]]
+    """Per placed label: position, text, colour."""
+    box: tuple[float, float, float, float]
+    """(x0, y0, x1, y1), supersampled pixels: nothing is drawn outside."""
+
+
+_LABEL_STROKE = 3 * _SUPERSAMPLE // 2
+
+
+def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float64],
+             radii: NDArray[np.float64], severities: Sequence[str],
+             labels: Sequence[str] | None, size: tuple[int, int], outline: float = 2.0
+             ) -> _Overlay:
+    """Lay out the capsules of a picture of ``size`` (its pixels; ``camera`` maps into it):
+    translucent fills outlined in the severity's colour, flagged ones on top, and the flagged
+    ones' ``labels`` placed where they overlap no other label."""
+    from PIL import Image, ImageDraw
 
     ss = _SUPERSAMPLE
-    draw = ImageDraw.Draw(image, "RGBA")
+    width, height = size[0] * ss, size[1] * ss
     a2 = camera.project(starts) * ss
     b2 = camera.project(ends) * ss
     r2 = np.asarray(radii) * camera.scale * ss
     order = sorted(range(len(radii)), key=lambda i: (_RANK.get(severities[i], 0), -r2[i]))
     outlines = _stadium_outlines(a2, b2, np.maximum(r2, 1.5 * ss))
-    axes = np.concatenate([a2, b2], axis=1).tolist()
+    axes = np.concatenate([a2, b2], axis=1)
+    shapes = []
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
     for i in order:
-        colour = COLOURS.get(severities[i], COLOURS["ok"])
         flagged = severities[i] != "ok"
-        poly = outlines[i]
-        draw.polygon(poly, fill=(*colour, 92 if flagged else 52))
-        draw.line([*poly, poly[0], poly[1]], fill=(*colour, 255),
-                  width=max(1, round(outline * ss * (1.6 if flagged else 1.0))))
-        draw.line(axes[i], fill=(*colour, 200), width=max(1, ss))
-    if labels is None:
+        line = max(1, round(outline * ss * (1.6 if flagged else 1.0)))
+        shapes.append((outlines[i], axes[i], COLOURS.get(severities[i], COLOURS["ok"]),
+                       flagged, line))
+        # A wide line reaches half its width past the outline (plus Pillow's rounding).
+        corners = outlines[i].reshape(-1, 2)
+        lo = np.minimum(lo, corners.min(axis=0) - line - 2)
+        hi = np.maximum(hi, corners.max(axis=0) + line + 2)
+    texts: list[tuple[float, float, str, tuple[int, int, int]]] = []
+    if labels is not None:
+        font = _font(13 * ss)
+        measure = ImageDraw.Draw(Image.new("RGB", (1, 1)), "RGBA")  # the drawing's text mode
+        taken: list[tuple[float, float, float, float]] = []
+        for i in reversed(order):  # errors first: they get the best spots
+            if severities[i] == "ok" or not labels[i]:
+                continue
+            text_w = measure.textlength(labels[i], font=font)
+            text_h = 15 * ss
+            mid = (a2[i] + b2[i]) / 2
+            gap = float(r2[i]) + 4 * ss
+            candidates = [(mid[0] + gap, mid[1] - text_h / 2),
+                          (mid[0] - gap - text_w, mid[1] - text_h / 2),
+                          (mid[0] - text_w / 2, mid[1] - gap - text_h),
+                          (mid[0] - text_w / 2, mid[1] + gap)]
+            candidates += [(x, y + k * text_h) for k in (-1, 1, -2, 2) for x, y in candidates[:2]]
+            best = None
+            for x, y in candidates:
+                x = float(np.clip(x, 2 * ss, width - text_w - 2 * ss))
+                y = float(np.clip(y, 2 * ss, height - text_h - 2 * ss))
+                box = (x, y, x + text_w, y + text_h)
+                if not any(box[0] < o[2] and o[0] < box[2] and box[1] < o[3] and o[1] < box[3]
+                           for o in taken):
+                    best = box
+                    break
+            if best is None:
+                continue  # no free spot: the footer lists it anyway
+            taken.append(best)
+            texts.append((best[0], best[1], labels[i], _darker(COLOURS[severities[i]], 0.7)))
+            inked = measure.textbbox((best[0], best[1]), labels[i], font=font,
+                                     stroke_width=_LABEL_STROKE)
+            lo = np.minimum(lo, np.minimum(np.array(inked[:2], dtype=np.float64), best[:2]) - 2)
+            hi = np.maximum(hi, np.array(inked[2:], dtype=np.float64) + 2)
+    return _Overlay(shapes, texts, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+
+
+def _compose(image: PILImage.Image, overlay: _Overlay, origin: tuple[int, int] = (0, 0),
+             size: tuple[int, int] | None = None) -> None:
+    """Draw ``overlay`` into the picture at ``origin`` (of ``size``, default all of
+    ``image``) in place: supersampled and reduced back (antialiased outlines).
+
+    Only the box the overlay touches is supersampled: a pixel that nothing is drawn on
+    comes back from the nearest-neighbour enlargement and the box filter unchanged, so the
+    result is the same as enlarging the whole picture. The box is cut at whole pixels (even
+    supersampled ones) and every drawn coordinate shifted by it exactly (a positive double
+    minus a smaller integer is exact), so Pillow rounds every point as it would have.
+    """
+    from PIL import Image, ImageDraw
+
+    if not overlay.shapes and not overlay.texts:
         return
+    ss = _SUPERSAMPLE
+    width, height = size if size is not None else image.size
+    x0, y0, x1, y1 = overlay.box
+    left = max(math.floor(x0 / ss) - 1, 0) if math.isfinite(x0) else 0
+    top = max(math.floor(y0 / ss) - 1, 0) if math.isfinite(y0) else 0
+    right = min(math.ceil(x1 / ss) + 1, width) if math.isfinite(x1) else width
+    bottom = min(math.ceil(y1 / ss) + 1, height) if math.isfinite(y1) else height
+    if right <= left or bottom <= top:
+        return
+    ox, oy = origin
+    region = image.crop((ox + left, oy + top, ox + right, oy + bottom))
+    big = region.resize((region.width * ss, region.height * ss), Image.Resampling.NEAREST)
+    draw = ImageDraw.Draw(big, "RGBA")
+    dx, dy = float(left * ss), float(top * ss)
+    for ring, axis, colour, flagged, line in overlay.shapes:
+        poly = ring.copy()
+        poly[0::2] -= dx
+        poly[1::2] -= dy
+        points = poly.tolist()
+        draw.polygon(points, fill=(*colour, 92 if flagged else 52))
+        draw.line([*points, points[0], points[1]], fill=(*colour, 255), width=line)
+        draw.line((axis - np.array([dx, dy, dx, dy])).tolist(), fill=(*colour, 200),
+                  width=max(1, ss))
     font = _font(13 * ss)
-    taken: list[tuple[float, float, float, float]] = []
-    for i in reversed(order):  # errors first: they get the best spots
-        if severities[i] == "ok" or not labels[i]:
-            continue
-        colour = _darker(COLOURS[severities[i]], 0.7)
-        text_w = draw.textlength(labels[i], font=font)
-        text_h = 15 * ss
-        mid = (a2[i] + b2[i]) / 2
-        gap = float(r2[i]) + 4 * ss
-        candidates = [(mid[0] + gap, mid[1] - text_h / 2), (mid[0] - gap - text_w, mid[1] - text_h / 2),
-                      (mid[0] - text_w / 2, mid[1] - gap - text_h), (mid[0] - text_w / 2, mid[1] + gap)]
-        candidates += [(x, y + k * text_h) for k in (-1, 1, -2, 2) for x, y in candidates[:2]]
-        best = None
-        for x, y in candidates:
-            x = float(np.clip(x, 2 * ss, image.width - text_w - 2 * ss))
-            y = float(np.clip(y, 2 * ss, image.height - text_h - 2 * ss))
-            box = (x, y, x + text_w, y + text_h)
-            if not any(box[0] < o[2] and o[0] < box[2] and box[1] < o[3] and o[1] < box[3]
-                       for o in taken):
-                best = box
-                break
-        if best is None:
-            continue  # no free spot: the footer lists it anyway
-        taken.append(best)
-        draw.text((best[0], best[1]), labels[i], fill=(*colour, 255), font=font,
-                  stroke_width=3 * ss // 2, stroke_fill=(255, 255, 255, 255))
-
-
-def _compose(mesh_rgb: NDArray[np.uint8], camera: Camera, starts: NDArray[np.float64],
-             ends: NDArray[np.float64], radii: NDArray[np.float64], severities: Sequence[str],
-             labels: Sequence[str] | None) -> PILImage.Image:
-    """Mesh picture + capsules, supersampled and reduced back (antialiased outlines)."""
-    from PIL import Image
-
-    base = Image.fromarray(mesh_rgb, "RGB")
-    big = base.resize((base.width * _SUPERSAMPLE, base.height * _SUPERSAMPLE), Image.Resampling.NEAREST)
-    _draw_capsules(big, camera, starts, ends, radii, severities, labels)
-    return big.reduce(_SUPERSAMPLE)
+    for x, y, text, colour in overlay.texts:
+        draw.text((x - dx, y - dy), text, fill=(*colour, 255), font=font,
+                  stroke_width=_LABEL_STROKE, stroke_fill=(255, 255, 255, 255))
+    image.paste(big.reduce(ss), (ox + left, oy + top))
 
 
 # --------------------------------------------------------------------------------------------
@@ -548,9 +772,10 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
         camera = view_camera(rig, fits, view)
     if scene is None:
         scene = decimate(_scene(rig), DECIMATE_PIXELS / camera.scale)
-    rgb, _ = rasterize(camera, scene.points, scene.tris, PREVIEW_SIZE)
+    canvas, _ = _render(camera, scene.points, scene.tris, PREVIEW_SIZE)
+    image = _image(canvas[0])
     sev = [severities.get(f.part, "ok") for f in fits]
-    image = _compose(rgb, camera, start, end, radii, sev, [f.part for f in fits])
+    _compose(image, _overlay(camera, start, end, radii, sev, [f.part for f in fits], PREVIEW_SIZE))
     draw = ImageDraw.Draw(image)
     head_font, small = _font(15), _font(12)
     draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
@@ -634,7 +859,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     stored_animations`), so the pictures show what UsdSkel computes from the file. ``scene``:
     the rig's mesh (or a finer decimation of it) when already at hand.
     """
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
     from worker.core.precision import stored_animations
 
@@ -654,15 +879,6 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     radii = np.array([f.radius for f in fits])
     sev = [severities.get(f.part, "ok") for f in fits]
     view = views(rig.up_axis)["front"]
-    width, height = sheet_size(len(clips))
-    sheet = Image.new("RGB", (width, height), BACKGROUND)
-    draw = ImageDraw.Draw(sheet)
-    head_font, small = _font(15), _font(11)
-    draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
-    draw.text((10, 8), f"{title}  ·  animation, {view.label}", fill=(30, 30, 30), font=head_font)
-    counts = _counts_text(sev)
-    draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
-              font=small)
     tw, th = TILE_SIZE
     # Every tile's pose, then the mesh skinned for all of them in one product.
     samples_of = [sample_frames(stored[c].frame_count, SHEET_COLUMNS) for c in clips]
@@ -670,26 +886,82 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
                                 for c, sm in zip(clips, samples_of, strict=True)])
     skinned_all = blend.skin(world_all @ inv_bind)
     start_all, end_all = capsule_endpoints(collider_transforms(rig, fits, world_all), lengths)
+    # One z-buffer pass for all tiles: tile k's triangles are drawn in the k-th of a stack
+    # of tile-sized images (each in its own camera's pixels, clipped to its tile as before).
+    count, npts = len(skinned_all), len(scene.points)
+    cameras = [frame_camera(view, skinned_all[k], start_all[k], end_all[k], radii,
+                            (0, 16, tw, th), margin=0.05) for k in range(count)]
+    x, y, z = (np.zeros(count * npts) for _ in range(3))
+    for k, camera in enumerate(cameras):
+        pts = np.asarray(skinned_all[k], dtype=np.float64)
+        xy = camera.project(pts)
+        x[k * npts:(k + 1) * npts], y[k * npts:(k + 1) * npts] = xy[:, 0], xy[:, 1]
+        z[k * npts:(k + 1) * npts] = camera.depth(pts)
+    tris = (scene.tris[None] + (np.arange(count) * npts)[:, None, None]).reshape(-1, 3)
+    tile_of = np.repeat(np.arange(count), len(scene.tris))
+    hits = _zbuffer(x, y, z, tris, TILE_SIZE, tile_of, count)
+    scales = np.array([c.scale for c in cameras])
+    stack = _canvas(TILE_SIZE, count)
+    _paint(stack, hits, _shade(hits, np.take(scales, np.take(tile_of, hits.live))))
+    width, height = sheet_size(len(clips))
+    pixels = _canvas((width, height))[0]
     first = np.cumsum([0] + [len(sm) for sm in samples_of])
+    places = []
     for row, clip_index in enumerate(clips):
-        anim = stored[clip_index]
-        samples = samples_of[row]
-        tiles = slice(int(first[row]), int(first[row + 1]))
-        skinned, start, end = skinned_all[tiles], start_all[tiles], end_all[tiles]
-        for col in range(len(samples)):
-            camera = frame_camera(view, skinned[col], start[col], end[col], radii,
-                                  (0, 16, tw, th), margin=0.05)
-            rgb, _ = rasterize(camera, skinned[col], scene.tris, TILE_SIZE)
-            tile = _compose(rgb, camera, start[col], end[col], radii, sev, None)
-            tile_draw = ImageDraw.Draw(tile)
-            label = f"{anim.name}  ·  frame {anim.start_frame + samples[col]:g}"
-            while tile_draw.textlength(label, font=small) > tw - 8 and len(label) > 8:
-                label = label[:-2]
-            tile_draw.text((4, 2), label, fill=(50, 50, 50), font=small)
-            x, y = col * tw, HEADER + row * th
-            sheet.paste(tile, (x, y))
-            draw.rectangle((x, y, x + tw - 1, y + th - 1), outline=(215, 215, 215))
+        for col in range(len(samples_of[row])):
+            k = int(first[row]) + col
+            x0, y0 = col * tw, HEADER + row * th
+            pixels[y0:y0 + th, x0:x0 + tw] = stack[k]
+            places.append((k, stored[clip_index], int(samples_of[row][col]), x0, y0))
+    sheet = _image(pixels)
+    draw = ImageDraw.Draw(sheet)
+    head_font, small = _font(15), _font(11)
+    draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
+    draw.text((10, 8), f"{title}  ·  animation, {view.label}", fill=(30, 30, 30), font=head_font)
+    counts = _counts_text(sev)
+    draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
+              font=small)
+    for k, anim, sample, x0, y0 in places:
+        _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
+                                 TILE_SIZE), (x0, y0), TILE_SIZE)
+        label = f"{anim.name}  ·  frame {anim.start_frame + sample:g}"
+        while draw.textlength(label, font=small) > tw - 8 and len(label) > 8:
+            label = label[:-2]
+        draw.text((x0 + 4, y0 + 2), label, fill=(50, 50, 50), font=small)
+        draw.rectangle((x0, y0, x0 + tw - 1, y0 + th - 1), outline=(215, 215, 215))
     return sheet
+
+
+def _image(pixels: NDArray[np.uint32]) -> PILImage.Image:
+    """An RGB Pillow image of (height, width) RGBX words."""
+    from PIL import Image
+
+    height, width = pixels.shape
+    return Image.frombytes("RGB", (width, height), np.ascontiguousarray(pixels), "raw", "RGBX")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+
+def save_png(image: PILImage.Image, path: Path) -> None:
+    """Write an RGB image as a PNG: every row unfiltered, deflated at zlib level 1.
+
+    Pillow's PNG writer tries four row filters on every row and keeps the one whose bytes
+    sum smallest, which costs about as much as the deflate itself; on these pictures (flat
+    colours, mostly background) unfiltered rows deflate as small or smaller, in about half
+    the time. Any PNG reader decodes the same pixels.
+    """
+    width, height = image.size
+    rows = np.zeros((height, 3 * width + 1), dtype=np.uint8)  # column 0: filter type None
+    rows[:, 1:] = np.frombuffer(image.convert("RGB").tobytes(), dtype=np.uint8).reshape(
+        height, 3 * width)
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
+    path.write_bytes(_PNG_SIGNATURE + _png_chunk(b"IHDR", header)
+                     + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)) + _png_chunk(b"IEND", b""))
 
 
 def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QAResult | None,
@@ -707,11 +979,11 @@ def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QARes
         image = render_view(rig, fits, severities, view, asset_name, codes, scene,
                             cameras[view])
         path = folder / FILES[view]
-        image.save(path, format="PNG", compress_level=1)
+        save_png(image, path)
         written[view] = path
     sheet = render_sheet(rig, fits, severities, asset_name, qa, animations, scene)
     if sheet is not None:
         path = folder / FILES["frames"]
-        sheet.save(path, format="PNG", compress_level=1)
+        save_png(sheet, path)
         written["frames"] = path
     return written
