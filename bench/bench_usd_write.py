@@ -6,7 +6,7 @@ computes the half-precision clips (untimed), then times :func:`worker.usd.asset.
 and :func:`worker.pipeline.validate_asset` in CPU seconds (``time.process_time``): the first
 call of each (what one ``capfit fit`` process pays: first-use costs of the schemas and
 validators included), then ``--runs`` more, each into a fresh folder (what a warm worker
-pays; medians); it prints those and the size of each file written. The sides alternate
+pays; medians); it prints those, their sums, and the size of each file written. The sides alternate
 (this, baseline, this, ... ``--rounds`` times per rig) so both see the same machine load;
 the table gives the medians over the rounds.
 
@@ -81,8 +81,11 @@ def child(rig: str, runs: int) -> None:
         sizes = {str(p.relative_to(first)): p.stat().st_size
                  for p in sorted(first.rglob("*")) if p.is_file()}
         print(json.dumps({"first_write": first_write, "first_validate": first_validate,
+                          "first_total": first_write + first_validate,
                           "write": statistics.median(writes),
-                          "validate": statistics.median(validations), "sizes": sizes,
+                          "validate": statistics.median(validations),
+                          "total": statistics.median(w + v for w, v in zip(
+                              writes, validations, strict=True)), "sizes": sizes,
                           "frames": loaded.animations[0].frame_count if loaded.animations else 0,
                           "colliders": len(fits)}))
     finally:
@@ -114,10 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     sides = ["after"] + (["before"] if args.baseline else [])
     print(f"CPU s (time.process_time), medians of {args.runs} writes x {args.rounds} rounds; "
           f"before = {args.baseline}, after = {ROOT}")
+    # Totals too: first-use costs move between the write and the validation (whichever
+    # composes typed prims first pays for their definitions).
     print("| rig | frames x colliders | first write before / after | first validate before / "
-          "after | warm write before / after | warm validate before / after "
-          "| colliders.usda before / after | rig.usdc |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+          "after | first total before / after | warm write before / after | warm validate "
+          "before / after | warm total before / after | colliders.usda before / after "
+          "| rig.usdc |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name in args.rigs:
         rig = SYNTHETIC if name == SYNTHETIC.name else SHARED / name
         if not rig.is_file():
@@ -139,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                (("before", before), ("after", after))}
         print(f"| `{name}` | {after['frames']} x {after['colliders']} "
               + "".join(f"| {med('before', key):.3f} / {med('after', key):.3f} "
-                        for key in ("first_write", "first_validate", "write", "validate"))
+                        for key in ("first_write", "first_validate", "first_total", "write",
+                                    "validate", "total"))
               + f"| {kib['before']:,.0f} / {kib['after']:,.0f} KiB "
               f"| {after['sizes'].get('rig.usdc', 0) / 1024:,.0f} KiB |", flush=True)
     return 0

@@ -30,9 +30,10 @@ from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
 from worker.core.rig import Rig
 from worker.issues import CapfitError, Issue
+from worker.usd import specs
 from worker.usd.colliders import ColliderPrim, author_baked_transforms, author_colliders
 from worker.usd.names import valid_prim_name
-from worker.usd.skel import RigPrims, author_rig, export_atomically, set_stage_metadata
+from worker.usd.skel import RigPrims, author_rig, export_atomically, set_layer_metadata
 
 RIG_LAYER = "rig.usdc"
 COLLIDERS_LAYER = "colliders.usda"
@@ -70,16 +71,21 @@ def _layer_for(path: Path) -> Sdf.Layer:
     return Sdf.Layer.New(Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".")), identifier)
 
 
-def _sublayer_stage(path: Path, rig: Rig, prims: RigPrims, named: bool = False
-                    ) -> tuple[Usd.Stage, Sdf.Layer]:
-    """An in-memory layer with the stage metadata authored on it too (each layer of the asset
-    carries them, so any one of them opened alone still has the right units and rate);
-    ``named``: identified by ``path`` (:func:`_layer_for`), else anonymous."""
+def _text_layer(path: Path, rig: Rig, prims: RigPrims, named: bool = False) -> Sdf.Layer:
+    """An in-memory layer with the stage metadata and an ``over`` of ``<SkelRoot>`` (each layer
+    of the asset carries the metadata, so any one of them opened alone still has the right
+    units and rate); ``named``: identified by ``path`` (:func:`_layer_for`), else anonymous."""
     layer = _layer_for(path) if named else Sdf.Layer.CreateAnonymous(path.name)
-    stage = Usd.Stage.Open(layer)
-    root = stage.OverridePrim(prims.skel_root)
-    set_stage_metadata(stage, rig, root)
-    return stage, layer
+    with Sdf.ChangeBlock():
+        specs.over(layer, prims.skel_root)
+        set_layer_metadata(layer, rig, prims.skel_root.name)
+    return layer
+
+
+def _sublayer_stage(path: Path, rig: Rig, prims: RigPrims) -> tuple[Usd.Stage, Sdf.Layer]:
+    """A stage on a named :func:`_text_layer`, for authoring through the Usd API."""
+    layer = _text_layer(path, rig, prims, named=True)
+    return Usd.Stage.Open(layer), layer
 
 
 def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: str,
@@ -94,15 +100,12 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     prims = author_rig(rig_stage, rig, asset)
     export_atomically(rig_stage.GetRootLayer(), rig_path)
 
-    # The colliders layer is authored on a stage that sees the rig (to resolve prim types),
-    # with the colliders layer as edit target, then exported on its own.
-    col_stage, col_layer = _sublayer_stage(colliders_path, rig, prims, named=True)
-    col_layer.subLayerPaths = [str(rig_path)]
-    colliders = author_colliders(col_stage, rig, prims, fits, kinematic=kinematic)
-    col_layer.subLayerPaths = []
+    # The text layers are authored at the Sdf level (no stage composes them meanwhile).
+    col_layer = _text_layer(colliders_path, rig, prims, named=True)
+    colliders = author_colliders(col_layer, rig, prims, fits, kinematic=kinematic)
     stored = stored_animations(rig) if rig.animations and colliders else []
     if stored:
-        author_baked_transforms(col_stage, rig.skeleton, prims, colliders, stored[0])
+        author_baked_transforms(col_layer, rig.skeleton, prims, colliders, stored[0])
     export_atomically(col_layer, colliders_path)
     written = [col_layer]
 
@@ -110,8 +113,8 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     if bake and stored:
         for index, (clip, clip_path) in enumerate(prims.animations.items()):
             path = folder / BAKED_FOLDER / f"{clip_path.name}.usda"
-            stage, layer = _sublayer_stage(path, rig, prims, named=True)
-            author_baked_transforms(stage, rig.skeleton, prims, colliders, stored[index])
+            layer = _text_layer(path, rig, prims, named=True)
+            author_baked_transforms(layer, rig.skeleton, prims, colliders, stored[index])
             export_atomically(layer, path)
             written.append(layer)
             baked[clip] = path
@@ -122,7 +125,7 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
         from worker.usd.ragdoll import author_ragdoll
 
         ragdoll_path = folder / RAGDOLL_LAYER
-        rd_stage, rd_layer = _sublayer_stage(ragdoll_path, rig, prims, named=True)
+        rd_stage, rd_layer = _sublayer_stage(ragdoll_path, rig, prims)
         rd_layer.subLayerPaths = [str(colliders_path), str(rig_path)]
         hit_boxes = colliders[0].path.GetParentPath() if colliders else None
         found += author_ragdoll(rd_stage, rig, prims, fits, hit_boxes).issues
@@ -136,8 +139,7 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     if baked:
         default_clip = next(iter(baked.values()))
         sublayers.insert(0, f"./{BAKED_FOLDER}/{default_clip.name}")
-    root_stage, root_layer = _sublayer_stage(root_path, rig, prims)
-    del root_stage  # set the sublayers without a live stage: relative paths can't resolve yet
+    root_layer = _text_layer(root_path, rig, prims)
     root_layer.subLayerPaths = sublayers
     root_layer.documentation = (
         f"capfit asset {asset}: colliders.usda (UsdPhysics capsule colliders bound to joints) "

@@ -32,11 +32,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
+from pxr import Gf, Sdf, UsdGeom, Vt
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
 from worker.core.rig import Animation, Rig, Skeleton
+from worker.usd import specs
 from worker.usd.names import NameCache
 from worker.usd.skel import RigPrims, clip_time_codes, matrix_to_gf
 
@@ -50,42 +51,71 @@ class ColliderPrim:
 
 
 def author_colliders(
-    stage: Usd.Stage,
+    layer: Sdf.Layer,
     rig: Rig,
     prims: RigPrims,
     fits: Sequence[CapsuleFit],
     kinematic: bool = True,
 ) -> list[ColliderPrim]:
-    """Author one capsule collider per fit into the stage's current edit target."""
+    """Author one capsule collider per fit into ``layer``, which holds ``<SkelRoot>`` as an
+    ``over`` (defined by the rig layer underneath).
+
+    Sdf specs, field for field what the schema API (``UsdGeom.Capsule.Define``,
+    ``Create*Attr``, ``AddTransformOp``, the physics and skel APIs' ``Apply``) authors on a stage
+    composing the rig below this layer (:mod:`worker.usd.specs`).
+    """
     scope_path = prims.skel_root.AppendChild(COLLIDERS_SCOPE)
-    UsdGeom.Scope.Define(stage, scope_path)
     names = NameCache()
     out: list[ColliderPrim] = []
     joint_names = rig.skeleton.names
-    for fit in fits:
-        path = scope_path.AppendChild(names.claim(fit.part, "Part"))
-        capsule = UsdGeom.Capsule.Define(stage, path)
-        capsule.CreateRadiusAttr(float(fit.radius))
-        capsule.CreateHeightAttr(float(fit.spine_length))
-        capsule.CreateAxisAttr(UsdGeom.Tokens.z)
-        capsule.CreatePurposeAttr(UsdGeom.Tokens.guide)
-        capsule.CreateExtentAttr(_capsule_extent(fit))
-        placement = matrix_to_gf(fit.bind_transform)
-        capsule.AddTransformOp().Set(placement)
-        prim = capsule.GetPrim()
-        UsdPhysics.CollisionAPI.Apply(prim)
-        if kinematic:
-            body = UsdPhysics.RigidBodyAPI.Apply(prim)
-            body.CreateKinematicEnabledAttr(True)
-        binding = UsdSkel.BindingAPI.Apply(prim)
-        binding.CreateSkeletonRel().SetTargets([prims.skeleton])
-        binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([int(fit.head)]))
-        binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
-        binding.CreateGeomBindTransformAttr(placement)
-        _record_fit(prim, fit, joint_names)
-        out.append(ColliderPrim(fit, path))
-    _filter_neighbours(stage, out)
+    skeleton = [prims.skeleton]
+    with Sdf.ChangeBlock():
+        scope = specs.define(specs.over(layer, prims.skel_root), COLLIDERS_SCOPE, "Scope")
+        for fit in fits:
+            name = names.claim(fit.part, "Part")
+            capsule = specs.define(scope, name, "Capsule")
+            schemas = [_COLLISION_API] + ([_RIGID_BODY_API] if kinematic else []) + [_BINDING_API]
+            specs.apply_schemas(capsule, *schemas)
+            placement = matrix_to_gf(fit.bind_transform)
+            attribute = specs.attribute
+            attribute(capsule, "radius", _DOUBLE, float(fit.radius))
+            attribute(capsule, "height", _DOUBLE, float(fit.spine_length))
+            attribute(capsule, "axis", _TOKEN, UsdGeom.Tokens.z, specs.UNIFORM)
+            attribute(capsule, "purpose", _TOKEN, UsdGeom.Tokens.guide, specs.UNIFORM)
+            attribute(capsule, "extent", _FLOAT3_ARRAY, _capsule_extent(fit))
+            attribute(capsule, _TRANSFORM_OP, _MATRIX, placement)
+            attribute(capsule, "xformOpOrder", _TOKEN_ARRAY, _OP_ORDER, specs.UNIFORM)
+            if kinematic:
+                attribute(capsule, "physics:kinematicEnabled", _BOOL, True)
+            specs.relationship(capsule, "skel:skeleton", skeleton)
+            for primvar, type_name, value in (
+                    ("primvars:skel:jointIndices", _INT_ARRAY, Vt.IntArray([int(fit.head)])),
+                    ("primvars:skel:jointWeights", _FLOAT_ARRAY, _UNIT_WEIGHT)):
+                spec = attribute(capsule, primvar, type_name, value)
+                spec.SetInfo("interpolation", UsdGeom.Tokens.constant)
+                spec.SetInfo("elementSize", 1)
+            attribute(capsule, "primvars:skel:geomBindTransform", _MATRIX, placement)
+            _record_fit(capsule, fit, joint_names)
+            out.append(ColliderPrim(fit, scope_path.AppendChild(name)))
+        _filter_neighbours(layer, out)
     return out
+
+
+_COLLISION_API = "PhysicsCollisionAPI"
+_RIGID_BODY_API = "PhysicsRigidBodyAPI"
+_BINDING_API = "SkelBindingAPI"
+_FILTERED_PAIRS_API = "PhysicsFilteredPairsAPI"
+_TRANSFORM_OP = "xformOp:transform"
+_OP_ORDER = Vt.TokenArray([_TRANSFORM_OP])
+_UNIT_WEIGHT = Vt.FloatArray([1.0])
+_DOUBLE = Sdf.ValueTypeNames.Double
+_TOKEN = Sdf.ValueTypeNames.Token
+_BOOL = Sdf.ValueTypeNames.Bool
+_MATRIX = Sdf.ValueTypeNames.Matrix4d
+_TOKEN_ARRAY = Sdf.ValueTypeNames.TokenArray
+_INT_ARRAY = Sdf.ValueTypeNames.IntArray
+_FLOAT_ARRAY = Sdf.ValueTypeNames.FloatArray
+_FLOAT3_ARRAY = Sdf.ValueTypeNames.Float3Array
 
 
 def _capsule_extent(fit: CapsuleFit) -> Vt.Vec3fArray:
@@ -94,7 +124,7 @@ def _capsule_extent(fit: CapsuleFit) -> Vt.Vec3fArray:
                           Gf.Vec3f(fit.radius, fit.radius, half)])
 
 
-def _record_fit(prim: Usd.Prim, fit: CapsuleFit, joint_names: list[str]) -> None:
+def _record_fit(owner: Sdf.PrimSpec, fit: CapsuleFit, joint_names: list[str]) -> None:
     spec = fit.spec
     values: dict[str, tuple[Sdf.ValueTypeName, object]] = {
         "capfit:part": (Sdf.ValueTypeNames.String, fit.part),
@@ -112,25 +142,19 @@ def _record_fit(prim: Usd.Prim, fit: CapsuleFit, joint_names: list[str]) -> None
     }
     if spec.fixed_radius is not None:
         values["capfit:fixedRadius"] = (Sdf.ValueTypeNames.Double, float(spec.fixed_radius))
-    # Specs authored straight into the edit target's layer (the Usd API's per-attribute
-    # edit-target mapping and change processing were most of this function's time).
-    layer = prim.GetStage().GetEditTarget().GetLayer()
-    owner = layer.GetPrimAtPath(prim.GetPath())
-    with Sdf.ChangeBlock():
-        for name, (type_name, value) in values.items():
-            attr = Sdf.AttributeSpec(owner, name, type_name, Sdf.VariabilityUniform,
-                                     declaresCustom=True)
-            attr.default = value
+    for name, (type_name, value) in values.items():
+        specs.attribute(owner, name, type_name, value, specs.UNIFORM, custom=True)
 
 
-def _filter_neighbours(stage: Usd.Stage, colliders: list[ColliderPrim]) -> None:
+def _filter_neighbours(layer: Sdf.Layer, colliders: list[ColliderPrim]) -> None:
     """Filter collisions between colliders whose parts share a joint (one-way is enough)."""
     for i, a in enumerate(colliders):
         joints_a = {a.fit.head, a.fit.tail}
         partners = [b.path for b in colliders[i + 1:] if joints_a & {b.fit.head, b.fit.tail}]
         if partners:
-            api = UsdPhysics.FilteredPairsAPI.Apply(stage.GetPrimAtPath(a.path))
-            api.CreateFilteredPairsRel().SetTargets(partners)
+            owner = layer.GetPrimAtPath(a.path)
+            specs.apply_schemas(owner, _FILTERED_PAIRS_API)
+            specs.relationship(owner, "physics:filteredPairs", partners)
 
 
 def collider_world_transforms(skeleton: Skeleton, fits: Sequence[CapsuleFit], anim: Animation
@@ -169,16 +193,17 @@ def _with_ancestors(parents: NDArray[np.integer], joints: NDArray[np.integer]
     return np.nonzero(keep)[0]
 
 
-def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrims,
+def author_baked_transforms(layer: Sdf.Layer, skeleton: Skeleton, prims: RigPrims,
                             colliders: Sequence[ColliderPrim], stored: Animation) -> None:
-    """Time-sampled collider transforms of one clip, as local opinions in the edit target.
+    """Time-sampled collider transforms of one clip, as local opinions in ``layer``.
 
     ``stored`` is the clip as written (:func:`worker.core.precision.stored_animations`).
     Local opinions beat variant opinions in USD's strength order, so a baked clip cannot live
     inside the clip variant (the samples in ``colliders.usda`` would shadow it); the default
     clip's samples live in ``colliders.usda`` itself, and ``--bake`` gives each clip its own
     layer, of which the root layer sublayers the default clip's (stronger, the same values).
-    The attribute's default value, if authored in the edit target, is left as it is.
+    The attribute's spec in ``layer`` is used as it is (its default value kept) when there is
+    one, else made as ``Usd.Prim.CreateAttribute`` would on an untyped ``over``: custom.
     """
     if not colliders:
         return
@@ -186,22 +211,22 @@ def author_baked_transforms(stage: Usd.Stage, skeleton: Skeleton, prims: RigPrim
     placements = collider_world_transforms(skeleton, fits, stored)
     rows = np.ascontiguousarray(np.swapaxes(placements, -1, -2))  # Gf is row-vector
     times = clip_time_codes(stored, prims.time_codes_per_second)
-    attrs = [stage.OverridePrim(c.path).CreateAttribute("xformOp:transform",
-                                                        Sdf.ValueTypeNames.Matrix4d)
-             for c in colliders]
-    layer = stage.GetEditTarget().GetLayer()
     # A capsule whose placement is the same at every frame (its joint chain holds still in
     # this clip) gets one sample: USD holds a lone sample for all time, so every time reads
     # exactly the value the full run of equal samples gave.
-    still = (rows == rows[:1]).all(axis=(0, 2, 3)) if len(rows) else np.zeros(len(attrs), bool)
+    still = (rows == rows[:1]).all(axis=(0, 2, 3)) if len(rows) else np.zeros(len(fits), bool)
     time_list = times.tolist()
+    set_sample = layer.SetTimeSample
     # Sdf-level writes inside one change block: no recomposition per sample.
     # The matrices go to Gf in one array per part (Vt.Matrix4dArray.FromNumpy, a copy of the
     # same doubles): building each Gf.Matrix4d from nested lists cost 3x the writes.
     with Sdf.ChangeBlock():
-        for part, attr in enumerate(attrs):
-            attr_path = attr.GetPath()
+        for part, collider in enumerate(colliders):
+            attr_path = collider.path.AppendProperty(_TRANSFORM_OP)
+            if not layer.GetAttributeAtPath(attr_path):
+                specs.attribute(specs.over(layer, collider.path), _TRANSFORM_OP, _MATRIX,
+                                custom=True)
             frames = rows[:1, part] if still[part] else rows[:, part]
             matrices = Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(frames))
             for time, matrix in zip(time_list, matrices, strict=False):
-                layer.SetTimeSample(attr_path, float(time), matrix)
+                set_sample(attr_path, time, matrix)

@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
 
 from worker import __version__
 from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Rig
 from worker.issues import CapfitError
+from worker.usd import specs
 from worker.usd.names import NameCache, valid_prim_name
 
 CLIP_VARIANT_SET = "animationClip"
@@ -74,18 +75,25 @@ def clip_time_codes(anim: Animation, tcps: float) -> NDArray[np.float64]:
 
 def set_stage_metadata(stage: Usd.Stage, rig: Rig, default_prim: Usd.Prim) -> None:
     """upAxis, metersPerUnit, kilogramsPerUnit, time codes (== frames) per second, range."""
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if rig.up_axis == "Z" else UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, rig.meters_per_unit)
-    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+    set_layer_metadata(stage.GetRootLayer(), rig, default_prim.GetName())
+
+
+def set_layer_metadata(layer: Sdf.Layer, rig: Rig, default_prim: str) -> None:
+    """The stage metadata of :func:`set_stage_metadata` authored on ``layer`` itself (what
+    ``UsdGeom.SetStageUpAxis`` and the stage's setters write to its root layer, in that order).
+    """
+    root = layer.pseudoRoot
+    root.SetInfo(UsdGeom.Tokens.upAxis, UsdGeom.Tokens.z if rig.up_axis == "Z" else UsdGeom.Tokens.y)
+    root.SetInfo(UsdGeom.Tokens.metersPerUnit, float(rig.meters_per_unit))
+    root.SetInfo(UsdPhysics.Tokens.kilogramsPerUnit, 1.0)
     tcps = time_codes_per_second(rig)
-    stage.SetTimeCodesPerSecond(tcps)
-    stage.SetFramesPerSecond(tcps)  # BakeSkinning and players step by frames: keep them equal
+    layer.timeCodesPerSecond = tcps
+    layer.framesPerSecond = tcps  # BakeSkinning and players step by frames: keep them equal
     if rig.animations:
         times = clip_time_codes(rig.animations[0], tcps)
-        stage.SetStartTimeCode(float(times[0]))
-        stage.SetEndTimeCode(float(times[-1]))
-    stage.SetDefaultPrim(default_prim)
-    layer = stage.GetRootLayer()
+        layer.startTimeCode = float(times[0])
+        layer.endTimeCode = float(times[-1])
+    layer.defaultPrim = default_prim
     data = dict(layer.customLayerData)
     data["capfit"] = {
         "version": __version__,
@@ -97,104 +105,144 @@ def set_stage_metadata(stage: Usd.Stage, rig: Rig, default_prim: Usd.Prim) -> No
 
 
 def author_rig(stage: Usd.Stage, rig: Rig, asset_name: str) -> RigPrims:
-    """Author the rig into ``stage`` (which may be in memory) and set the stage metadata."""
-    root_path = Sdf.Path.absoluteRootPath.AppendChild(valid_prim_name(asset_name, "Asset"))
-    skel_root = UsdSkel.Root.Define(stage, root_path)
+    """Author the rig into ``stage``'s edit target layer (the stage may be in memory) and set
+    the stage metadata.
+
+    Sdf specs in one change block, field for field what the UsdSkel / UsdGeom schema API
+    authors (``Define``, ``Create*Attr``, ``BindingAPI.Apply``, the clip variant set): the
+    stage recomposes once, not after every call.
+    """
+    layer = stage.GetEditTarget().GetLayer()
+    with Sdf.ChangeBlock():
+        prims = _author_rig_specs(layer, rig, asset_name)
+    return prims
+
+
+def _author_rig_specs(layer: Sdf.Layer, rig: Rig, asset_name: str) -> RigPrims:
+    root_name = valid_prim_name(asset_name, "Asset")
+    root_path = Sdf.Path.absoluteRootPath.AppendChild(root_name)
+    root = specs.define(layer.pseudoRoot, root_name, "SkelRoot")
     skel_path = root_path.AppendChild("Skeleton")
-    skel = UsdSkel.Skeleton.Define(stage, skel_path)
+    skel = specs.define(root, "Skeleton", "Skeleton")
     sk = rig.skeleton
-    skel.CreateJointsAttr(Vt.TokenArray(sk.paths))
-    skel.CreateJointNamesAttr(Vt.TokenArray(sk.names))
-    skel.CreateBindTransformsAttr(matrices_to_vt(sk.bind_world))
-    skel.CreateRestTransformsAttr(matrices_to_vt(sk.rest_local))
+    specs.attribute(skel, "joints", _TOKEN_ARRAY, Vt.TokenArray(sk.paths), specs.UNIFORM)
+    specs.attribute(skel, "jointNames", _TOKEN_ARRAY, Vt.TokenArray(sk.names), specs.UNIFORM)
+    specs.attribute(skel, "bindTransforms", _MATRIX_ARRAY, matrices_to_vt(sk.bind_world),
+                    specs.UNIFORM)
+    specs.attribute(skel, "restTransforms", _MATRIX_ARRAY, matrices_to_vt(sk.rest_local),
+                    specs.UNIFORM)
     prims = RigPrims(skel_root=root_path, skeleton=skel_path,
                      time_codes_per_second=time_codes_per_second(rig))
 
     geom_path = root_path.AppendChild("Geometry")
-    UsdGeom.Scope.Define(stage, geom_path)
+    geometry = specs.define(root, "Geometry", "Scope")
     mesh_names = NameCache()
     for mesh in rig.meshes:
-        path = geom_path.AppendChild(mesh_names.claim(mesh.name, "Mesh"))
-        usd_mesh = UsdGeom.Mesh.Define(stage, path)
+        name = mesh_names.claim(mesh.name, "Mesh")
+        spec = specs.define(geometry, name, "Mesh")
         points = np.ascontiguousarray(mesh.points, dtype=np.float32)
-        usd_mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
-        usd_mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(
+        specs.attribute(spec, "points", Sdf.ValueTypeNames.Point3fArray,
+                        Vt.Vec3fArray.FromNumpy(points))
+        specs.attribute(spec, "faceVertexCounts", _INT_ARRAY, Vt.IntArray.FromNumpy(
             np.ascontiguousarray(mesh.face_vertex_counts, dtype=np.int32)))
-        usd_mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(
+        specs.attribute(spec, "faceVertexIndices", _INT_ARRAY, Vt.IntArray.FromNumpy(
             np.ascontiguousarray(mesh.face_vertex_indices, dtype=np.int32)))
-        usd_mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(
-            np.stack([points.min(axis=0), points.max(axis=0)])))
-        usd_mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        binding = UsdSkel.BindingAPI.Apply(usd_mesh.GetPrim())
-        binding.CreateSkeletonRel().SetTargets([skel_path])
+        specs.attribute(spec, "extent", Sdf.ValueTypeNames.Float3Array,
+                        Vt.Vec3fArray.FromNumpy(_extent(points)))
+        specs.attribute(spec, "subdivisionScheme", _TOKEN, UsdGeom.Tokens.none, specs.UNIFORM)
+        specs.apply_schemas(spec, _BINDING_API)
+        specs.relationship(spec, "skel:skeleton", [skel_path])
         k = mesh.influences_per_vertex
         rigid = mesh.rigid_joint is not None
         interp_constant = rigid and k == 1
         indices = mesh.joint_indices[:1] if interp_constant else mesh.joint_indices
         weights = mesh.joint_weights[:1] if interp_constant else mesh.joint_weights
-        binding.CreateJointIndicesPrimvar(interp_constant, k).Set(
-            Vt.IntArray.FromNumpy(np.ascontiguousarray(indices.reshape(-1), dtype=np.int32)))
-        binding.CreateJointWeightsPrimvar(interp_constant, k).Set(
-            Vt.FloatArray.FromNumpy(np.ascontiguousarray(weights.reshape(-1), dtype=np.float32)))
-        binding.CreateGeomBindTransformAttr(matrix_to_gf(mesh.geom_bind))
-        prims.meshes.append(path)
+        interpolation = UsdGeom.Tokens.constant if interp_constant else UsdGeom.Tokens.vertex
+        for primvar, type_name, value in (
+                ("primvars:skel:jointIndices", _INT_ARRAY, Vt.IntArray.FromNumpy(
+                    np.ascontiguousarray(indices.reshape(-1), dtype=np.int32))),
+                ("primvars:skel:jointWeights", Sdf.ValueTypeNames.FloatArray,
+                 Vt.FloatArray.FromNumpy(
+                     np.ascontiguousarray(weights.reshape(-1), dtype=np.float32)))):
+            attr = specs.attribute(spec, primvar, type_name)
+            attr.SetInfo("interpolation", interpolation)
+            attr.SetInfo("elementSize", k)
+            attr.default = value
+        specs.attribute(spec, "primvars:skel:geomBindTransform", Sdf.ValueTypeNames.Matrix4d,
+                        matrix_to_gf(mesh.geom_bind))
+        prims.meshes.append(geom_path.AppendChild(name))
 
     if rig.animations:
         anim_root = root_path.AppendChild("Animations")
-        UsdGeom.Scope.Define(stage, anim_root)
+        animations = specs.define(root, "Animations", "Scope")
         clip_names = NameCache()
         # half3 scales: rounded with error feedback so errors don't accumulate down chains
         for anim, stored in zip(rig.animations, stored_animations(rig), strict=True):
-            path = anim_root.AppendChild(clip_names.claim(anim.name, "Clip"))
-            author_animation(stage, path, stored, sk.paths, prims.time_codes_per_second)
-            prims.animations[anim.name] = path
-        _author_clip_variants(stage, skel_root.GetPrim(), skel_path, prims.animations)
+            name = clip_names.claim(anim.name, "Clip")
+            author_animation(layer, specs.define(animations, name, "SkelAnimation"), stored,
+                             sk.paths, prims.time_codes_per_second)
+            prims.animations[anim.name] = anim_root.AppendChild(name)
+        _author_clip_variants(root, skel, prims.animations)
         prims.default_clip = rig.animations[0].name
 
-    set_stage_metadata(stage, rig, skel_root.GetPrim())
+    set_layer_metadata(layer, rig, root_name)
     return prims
 
 
-def author_animation(stage: Usd.Stage, path: Sdf.Path, anim: Animation, joints: list[str],
-                     tcps: float) -> UsdSkel.Animation:
-    """One SkelAnimation; one Set per attribute per frame (arrays cover all joints at once)."""
-    skel_anim = UsdSkel.Animation.Define(stage, path)
-    skel_anim.CreateJointsAttr(Vt.TokenArray(joints))
-    t_attr = skel_anim.CreateTranslationsAttr()
-    r_attr = skel_anim.CreateRotationsAttr()
-    s_attr = skel_anim.CreateScalesAttr()
+def _extent(points: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(2, 3) per-axis minimum and maximum of ``(n, 3)`` points (``n >= 1``).
+
+    One reduction per column: numpy's ``min(axis=0)`` over three-wide rows runs an inner loop
+    three long per row, 20x slower on a 17k-vertex mesh; the values are the same.
+    """
+    columns = points.T
+    return np.array([[c.min() for c in columns], [c.max() for c in columns]],
+                    dtype=points.dtype)
+
+
+_BINDING_API = "SkelBindingAPI"
+_TOKEN = Sdf.ValueTypeNames.Token
+_TOKEN_ARRAY = Sdf.ValueTypeNames.TokenArray
+_INT_ARRAY = Sdf.ValueTypeNames.IntArray
+_MATRIX_ARRAY = Sdf.ValueTypeNames.Matrix4dArray
+
+
+def author_animation(layer: Sdf.Layer, spec: Sdf.PrimSpec, anim: Animation, joints: list[str],
+                     tcps: float) -> None:
+    """One SkelAnimation's attributes on its prim ``spec``; one time sample per attribute per
+    frame (arrays cover all joints at once)."""
+    specs.attribute(spec, "joints", _TOKEN_ARRAY, Vt.TokenArray(joints), specs.UNIFORM)
+    t_path = specs.attribute(spec, "translations", Sdf.ValueTypeNames.Float3Array).path
+    r_path = specs.attribute(spec, "rotations", Sdf.ValueTypeNames.QuatfArray).path
+    s_path = specs.attribute(spec, "scales", Sdf.ValueTypeNames.Half3Array).path
     translations = np.ascontiguousarray(anim.translations, dtype=np.float32)
     rotations = np.ascontiguousarray(anim.rotations, dtype=np.float32)
     scales = np.ascontiguousarray(anim.scales, dtype=np.float16)
-    # Sdf-level writes into the edit target inside one change block (the Usd API's per-call
-    # edit-target mapping and value checks cost more than the copies of the arrays).
-    layer = stage.GetEditTarget().GetLayer()
-    t_path, r_path, s_path = t_attr.GetPath(), r_attr.GetPath(), s_attr.GetPath()
-    with Sdf.ChangeBlock():
-        for frame, time in enumerate(clip_time_codes(anim, tcps).tolist()):
-            layer.SetTimeSample(t_path, time, Vt.Vec3fArray.FromNumpy(translations[frame]))
-            layer.SetTimeSample(r_path, time, Vt.QuatfArray.FromNumpy(rotations[frame]))
-            layer.SetTimeSample(s_path, time, Vt.Vec3hArray.FromNumpy(scales[frame]))
-    return skel_anim
+    set_sample = layer.SetTimeSample
+    for frame, time in enumerate(clip_time_codes(anim, tcps).tolist()):
+        set_sample(t_path, time, Vt.Vec3fArray.FromNumpy(translations[frame]))
+        set_sample(r_path, time, Vt.QuatfArray.FromNumpy(rotations[frame]))
+        set_sample(s_path, time, Vt.Vec3hArray.FromNumpy(scales[frame]))
 
 
-def _author_clip_variants(stage: Usd.Stage, root: Usd.Prim, skel_path: Sdf.Path,
-                          clips: dict[str, Sdf.Path]) -> None:
-    """A variant per clip that points the Skeleton's animationSource at that clip."""
-    skel_prim = stage.GetPrimAtPath(skel_path)
-    UsdSkel.BindingAPI.Apply(skel_prim)
-    vset = root.GetVariantSets().AddVariantSet(CLIP_VARIANT_SET)
+def _author_clip_variants(root: Sdf.PrimSpec, skel: Sdf.PrimSpec, clips: dict[str, Sdf.Path]
+                          ) -> None:
+    """A variant per clip that points the Skeleton's animationSource at that clip (what
+    ``AddVariantSet``, ``AddVariant`` and a variant edit context author)."""
+    specs.apply_schemas(skel, _BINDING_API)
+    vset = Sdf.VariantSetSpec(root, CLIP_VARIANT_SET)
+    root.variantSetNameList.prependedItems = [CLIP_VARIANT_SET]
     names = NameCache()
     first = None
     for anim_path in clips.values():
         variant = names.claim(anim_path.name, "Clip")
         first = first or variant
-        vset.AddVariant(variant)
-        vset.SetVariantSelection(variant)
-        with vset.GetVariantEditContext():
-            UsdSkel.BindingAPI(skel_prim).CreateAnimationSourceRel().SetTargets([anim_path])
+        spec = Sdf.VariantSpec(vset, variant)
+        root.variantSelections[CLIP_VARIANT_SET] = variant
+        over = Sdf.PrimSpec(spec.primSpec, skel.name, Sdf.SpecifierOver)
+        specs.relationship(over, "skel:animationSource", [anim_path])
     if first:
-        vset.SetVariantSelection(first)
+        root.variantSelections[CLIP_VARIANT_SET] = first
 
 
 def export_atomically(layer: Sdf.Layer, path: str | Path) -> None:
