@@ -231,3 +231,36 @@ def test_supersampling_only_the_capsules_box_changes_nothing() -> None:
     a, b = np.asarray(cropped), np.asarray(whole)
     assert (a == b).all()
     assert (a != preview._as_rgb(canvas[0])).any(axis=2).sum() > 1000  # capsules drawn
+
+
+def test_decimate_groups_by_cube_with_the_lowest_vertex_as_representative() -> None:
+    rig = make_humanoid(frames=0, sides=24, ring_factor=3).rig
+    scene = preview._scene(rig)
+    # One vertex no triangle uses (it must not represent its cube).
+    spare = len(scene.points)
+    points = np.concatenate([scene.points[:1] + 1e-4, scene.points])
+    tris = scene.tris + 1
+    cell = 0.02
+    got = preview.decimate(preview._Scene(points, tris), cell)
+    assert got.vertices is not None and len(got.points) < 0.7 * spare
+    # Reference: np.unique over the used vertices' cubes.
+    from worker.core.qa import column_range
+
+    lo = column_range(points)[0]
+    cells = np.floor((points - lo) / cell).astype(np.int64)
+    used = np.unique(tris)
+    cubes = [tuple(c) for c in cells[used]]
+    order = sorted(set(cubes))
+    rank = {c: i for i, c in enumerate(order)}
+    first: dict[tuple[int, ...], int] = {}
+    for v, c in zip(used.tolist(), cubes, strict=True):
+        first.setdefault(c, v)
+    assert got.vertices.tolist() == [first[c] for c in order]
+    assert 0 not in got.vertices.tolist()
+    group = np.zeros(len(points), dtype=np.int64)
+    group[used] = [rank[c] for c in cubes]
+    expected = group[tris]
+    keep = (expected[:, 0] != expected[:, 1]) & (expected[:, 1] != expected[:, 2]) & (
+        expected[:, 2] != expected[:, 0])
+    assert (got.tris == expected[keep]).all()
+    assert np.allclose(got.points, lo + (cells[got.vertices] + 0.5) * cell)

@@ -295,8 +295,10 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     live = np.flatnonzero((row_hi >= row_lo) & (col_hi >= col_lo) & (np.abs(area2) > 1e-12))
     if len(live) == 0:
         return live, np.zeros(0), np.zeros(0)
-    cx, cy, cz = cx[:, live], cy[:, live], np.take(z, corner[:, live])
-    area2, row_lo, row_hi = area2[live], row_lo[live], row_hi[live]
+    # np.take along an axis: several times faster than cx[:, live] (advanced indexing).
+    cx, cy = np.take(cx, live, axis=1), np.take(cy, live, axis=1)
+    cz = np.take(z, np.take(corner, live, axis=1))
+    area2, row_lo, row_hi = np.take(area2, live), np.take(row_lo, live), np.take(row_hi, live)
     # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
     ex1, ey1, ez1 = cx[1] - cx[0], cy[1] - cy[0], cz[1] - cz[0]
     ex2, ey2, ez2 = cx[2] - cx[0], cy[2] - cy[0], cz[2] - cz[0]
@@ -346,7 +348,8 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     # Per span its first pixel and that pixel's depth; a pixel is a step along its span.
     base = row * width + span_lo
     if image is not None:
-        base += np.take(np.asarray(image, dtype=np.int64)[live], owner) * (width * height)
+        first_pixel = np.take(np.asarray(image, dtype=np.int64), live) * (width * height)
+        base += np.take(first_pixel, owner)
     span_a = np.take(plane_a, owner)
     base_depth = span_a * (span_lo + 0.5) + np.take(plane_b, owner) * yc + np.take(plane_c, owner)
     ends = np.cumsum(runs)
@@ -686,24 +689,43 @@ def decimate(scene: _Scene, cell: float) -> _Scene:
     if len(scene.tris) == 0 or cell <= 0 or not np.isfinite(cell):
         return scene
     lo = column_range(pts)[0]
-    cells = np.floor((pts - lo) / cell).astype(np.int64)
-    dims = column_range(cells)[1].astype(np.int64) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
+    cells = np.floor((pts - lo) / cell)
+    dims = column_range(cells)[1] + 1
+    if float(np.prod(dims)) >= 2.0 ** 62:
         return scene
-    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    # Only the vertices the triangles use (np.unique sorts: the first of each run is the
-    # group's lowest vertex index, its representative).
+    if float(np.prod(dims)) < 2.0 ** 52:  # the cube's number, exact in float64
+        key = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]).astype(np.int64)
+    else:
+        whole, size = cells.astype(np.int64), dims.astype(np.int64)
+        key = (whole[:, 0] * size[1] + whole[:, 1]) * size[2] + whole[:, 2]
+    # Only the vertices the triangles use; the group's representative is its lowest vertex
+    # index. Sorting (cube, vertex) pairs packed in one int64 finds both at once, several
+    # times faster than np.unique's stable argsort with index and inverse.
     used = np.zeros(len(pts), dtype=bool)
     used[scene.tris.reshape(-1)] = True
     ids = np.flatnonzero(used)
-    groups, first, inverse = np.unique(key[ids], return_index=True, return_inverse=True)
-    if len(groups) > 0.7 * len(ids):
-        return scene  # not worth it: the mesh is about as coarse as the pixels
-    remap = np.zeros(len(pts), dtype=np.int64)
-    remap[ids] = inverse.reshape(-1)
+    shift = max(int(len(pts) - 1).bit_length(), 1)
+    if float(np.prod(dims)) < 2.0 ** (62 - shift):
+        packed = np.sort((key[ids] if len(ids) < len(pts) else key) << shift | ids)
+        cube = packed >> shift
+        starts = np.ones(len(packed), dtype=bool)
+        np.not_equal(cube[1:], cube[:-1], out=starts[1:])
+        groups = int(np.count_nonzero(starts))
+        if groups > 0.7 * len(ids):
+            return scene  # not worth it: the mesh is about as coarse as the pixels
+        members = packed & ((1 << shift) - 1)
+        reps = members[starts]
+        remap = np.zeros(len(pts), dtype=np.int64)
+        remap[members] = np.cumsum(starts) - 1
+    else:
+        _, first, inverse = np.unique(key[ids], return_index=True, return_inverse=True)
+        if len(first) > 0.7 * len(ids):
+            return scene
+        reps = ids[first]
+        remap = np.zeros(len(pts), dtype=np.int64)
+        remap[ids] = inverse.reshape(-1)
     tris = remap[scene.tris]
     keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])
-    reps = ids[first]
     base = scene.vertices
     # Drawn at the cell's centre: two pieces that end within a cell of each other (a sleeve
     # over an arm, segments of a limb) meet at the same grid points, so clustering closes
