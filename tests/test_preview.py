@@ -185,7 +185,7 @@ def _humanoid_view():
 
 
 def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> None:
-    rig, fits, scene, camera = _humanoid_view()
+    _, _, scene, camera = _humanoid_view()
     rgb, covered = preview.rasterize(camera, scene.points, scene.tris, preview.PREVIEW_SIZE)
     assert covered.sum() > 10_000
     # Chunks of a few triangles and batches of a few pixels: the same z-buffer.
@@ -213,7 +213,7 @@ def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> No
 
 
 def test_supersampling_only_the_capsules_box_changes_nothing() -> None:
-    rig, fits, scene, camera = _humanoid_view()
+    _, fits, scene, camera = _humanoid_view()
     canvas, _ = preview._render(camera, scene.points, scene.tris, preview.PREVIEW_SIZE)
     start, end, radii = preview._capsule_geometry(fits)
     severities = ["error" if f.part == "LeftArm" else "ok" for f in fits]
