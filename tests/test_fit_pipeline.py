@@ -98,14 +98,9 @@ def test_exact_radii_on_cylinder_limbs(fitted, synthetic_source) -> None:
     for part, bone in (("LeftArm", "mixamorig:LeftArm"), ("RightKnee", "mixamorig:RightLeg"),
                        ("LeftHips", "mixamorig:LeftUpLeg"), ("LeftElbow", "mixamorig:LeftForeArm"),
                        ("Head", "mixamorig:Neck"), ("Neck", "mixamorig:Spine2"),
-                       ("Hips", "mixamorig:Hips")):
+                       ("Spine", "mixamorig:Spine"), ("Hips", "mixamorig:Hips")):
         expected = synthetic.radii[bone]
         assert by_part[part].radius == pytest.approx(expected, rel=0.01), part
-    # Spine -> Spine2 spans two cylinders (r 0.14, then 0.15): the median of their surface is
-    # one of the two radii (the wider one's: more surface).
-    spine = by_part["Spine"].radius
-    assert spine == pytest.approx(synthetic.radii["mixamorig:Spine1"], rel=0.01)
-    assert synthetic.radii["mixamorig:Spine"] < spine
 
 
 def test_stage_valid_and_physics_parse(fitted) -> None:

@@ -49,10 +49,11 @@ def _tube(radii_and_heights: list[tuple[float, float]], sides: int = 16
 
 
 def _shin() -> tuple[Mesh, object]:
-    """Knee at z = 0.45, ankle at z = 0.0: a calf of r 0.06 with 4 rings over 0.33, then an
-    ankle of r 0.035 with 20 rings over its last 0.1 (0.005 apart), all on the shin bone."""
-    calf = [(CALF_R, z) for z in np.linspace(0.43, 0.1, 4)]
-    ankle = [(ANKLE_R, z) for z in np.linspace(0.098, 0.003, 20)]
+    """Knee at z = 0.45, ankle at z = 0.0: a calf of r 0.06 with 8 rings 0.04 apart, then an
+    ankle of r 0.035 with 16 rings 0.005 apart (14x less area per vertex: 3.7x less weight),
+    all on the shin bone."""
+    calf = [(CALF_R, z) for z in 0.43 - 0.04 * np.arange(8)]
+    ankle = [(ANKLE_R, z) for z in 0.08 - 0.005 * np.arange(16)]
     pts, quads = _tube(calf + ankle)
     skeleton, _, _ = build_skeleton(["Leg", "Foot"], [-1, 0], np.stack([
         np.eye(4), np.eye(4)]))
@@ -73,8 +74,8 @@ def test_area_weighting_measures_the_surface_not_the_crowded_end() -> None:
     by_area, _ = fit_parts(*args, FitOptions(), vertex_areas(mesh))
     by_vertex, _ = fit_parts(*args, FitOptions(weighting="vertex"), vertex_areas(mesh))
     unweighted, _ = fit_parts(*args, FitOptions())  # no areas given: per vertex
-    assert by_area[0].radius == pytest.approx(CALF_R, rel=1e-12)  # 0.0113 of 0.0135 m²
-    assert by_vertex[0].radius == pytest.approx(ANKLE_R, rel=1e-12)  # 320 of 384 vertices
+    assert by_area[0].radius == pytest.approx(CALF_R, rel=1e-12)  # 64 % of the weight
+    assert by_vertex[0].radius == pytest.approx(ANKLE_R, rel=1e-12)  # 256 of 384 vertices
     assert unweighted[0].radius == by_vertex[0].radius
     # The seed's rules never weigh.
     seed, _ = fit_parts(mesh.points, mesh.joint_indices, mesh.joint_weights, skeleton,
@@ -143,8 +144,9 @@ def test_surface_weights_count_a_shared_ring_by_its_skin_weight() -> None:
     areas = np.array([1.0, 1.0, 2.0])
     idx = np.array([[0, 1], [0, 1], [2, 0]])
     wts = np.array([[1.0, 0.0], [0.5, 0.5], [0.75, 0.25]])
+    areas = np.array([1.0, 1.0, 4.0])
     got = surface_weights(areas, idx, wts, np.array([0, 1, 2]), {0})
-    assert got.tolist() == [1.0, 0.5, 0.5]
+    assert got.tolist() == [1.0, 0.5, 0.5]  # sqrt(area) x the share on joint 0
 
 
 def test_blended_synthetic_humanoid_keeps_its_true_radii() -> None:
@@ -171,11 +173,16 @@ def test_job_option_and_command_line(tmp_path: Path) -> None:
         assert done.returncode == 0, done.stderr
         reports[rule] = json.loads((tmp_path / rule / "synth" / "report.json").read_text())
         assert reports[rule]["options"]["weighting"] == rule
-    spine = {rule: {c["part"]: c["radius"] for c in r["colliders"]}["Spine"]
-             for rule, r in reports.items()}
-    # Spine -> Spine2 spans cylinders of r 0.14 (more vertices) and 0.15 (more surface).
-    assert spine["vertex"] == pytest.approx(0.14, rel=1e-6)
-    assert spine["area"] == pytest.approx(0.15, rel=1e-6)
+    # Each run's radii are those of an in-process fit with that weighting.
+    from worker.pipeline import FitRequest, fit_asset
+
+    for rule, report in reports.items():
+        direct = fit_asset(FitRequest(input_path=rig_path, output_dir=tmp_path / f"x{rule}",
+                                      options=FitOptions(weighting=rule),  # type: ignore[arg-type]
+                                      previews=False))
+        assert {c["part"]: c["radius"] for c in report["colliders"]} == {
+            c.part: c.radius for c in direct.report.colliders}
+    assert reports["area"]["colliders"] != reports["vertex"]["colliders"]
     bad = subprocess.run([sys.executable, "-m", "worker", "fit", str(rig_path), "-o",
                           str(tmp_path / "bad"), "--weighting", "volume"],
                          capture_output=True, text=True, timeout=120)

@@ -213,14 +213,13 @@ class FitOptions:
     """Fill :attr:`CapsuleFit.member_vertices` (costs memory on big meshes)."""
     weighting: Weighting = "area"
     """``area``: when the fit is given each point's surface area (``vertex_areas``), a member
-    stands for its share of the surface in the radius statistic (the median is the distance
-    that half the part's *surface* lies within; a member's share is its area times its skin
-    weight on the part's joints, :func:`surface_weights`). ``vertex``: each member counts
+    weighs the square root of the surface around it times its skin weight on the part's
+    joints in the radius statistic (:class:`SurfaceWeights`). ``vertex``: each member counts
     once (the seed's). ``seed`` and ``any`` parts (the seed's members) always count per
-    vertex. Why area: exporters place vertices densely where the mesh bends (joint loops, an
+    vertex. Why: exporters place vertices densely where the mesh bends (joint loops, an
     ankle, a wrist) and sparsely over the broad flesh between, so a per-vertex median is
     pulled towards the narrow ends: Michelle's shin had 181 of its 256 members at the ankle,
-    and the capsules' union was 0.69 of the mesh volume (1.03 with area weights)."""
+    and the capsules' union was 0.69 of the mesh volume (0.98 weighted)."""
 
 
 @dataclass
@@ -1091,13 +1090,23 @@ def rig_influences(rig: Rig, fitting: bool = False
 
 
 class SurfaceWeights:
-    """Each point's share of the surface that a part's joints move: its area times the share
-    of its skin weight on them (:meth:`of`), prepared once for many parts.
+    """Each point's weight in a part's radius statistic: the square root of the surface area
+    around it, times the share of its skin weight on the part's joints (:meth:`of`),
+    prepared once for many parts.
+
+    Why the square root of the area: the area a vertex stands for varies most *along* the
+    bone (edge loops bunch up at the joints), and the largest areas of a low-poly mesh are
+    often triangles that reach into the neighbouring part (Fox's thigh: 6 of its 24 vertices
+    held 53 % of its members' area through the body's triangles, and the full-area median
+    put 0-25 % of the thigh's vertices inside). Measured on nine characters of the shared
+    rigs (bench/bench_fit_quality.py): per vertex, Michelle's and mannequiny's capsules hold
+    0.69 and 0.68 of their volume and QA warns of low coverage 19 times; weighted by area,
+    1.04 and 1.00 but 32 warnings; by the square root of the area, 0.98 and 0.84 with 18.
 
     Why the weight share: a blend ring shared with a neighbour is half the neighbour's
     surface. A thin neck whose influence reaches onto a broad chest's rings would otherwise
-    be outvoted by their area (on the synthetic humanoid blended over half of each segment:
-    the neck's median 0.16 against its true 0.05; 0.05 with the share).
+    be outvoted by them (on the synthetic humanoid blended over half of each segment, by
+    area: the neck's median 0.16 against its true 0.05; 0.05 with the share).
 
     Parameters
     ----------
@@ -1118,8 +1127,8 @@ class SurfaceWeights:
         total = np.zeros(len(idx))
         for column in self._weights:
             total += column
-        self._per_weight = np.divide(np.asarray(areas, dtype=np.float64), total,
-                                     out=np.zeros(len(idx)), where=total > 0)
+        root = np.sqrt(np.maximum(np.asarray(areas, dtype=np.float64), 0.0))
+        self._per_weight = np.divide(root, total, out=np.zeros(len(idx)), where=total > 0)
 
     def of(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
            ) -> NDArray[np.float64]:
