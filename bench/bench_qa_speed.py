@@ -14,7 +14,13 @@ Every figure of the two results is flattened (dataclass fields, recursively: cli
 overlap figures and frames, volumes, shares, symmetry, body, sampling counts, issues with their
 arguments) and compared: numbers by relative difference ``|a - b| / max(|a|, |b|, floor)``
 with a floor of 1e-9 of the body's size in rig units (the rounding of a vertex lying on its
-capsule's surface, ~1e-16, is no difference), everything else for equality. ::
+capsule's surface, ~1e-16, is no difference), everything else for equality.
+
+A part's worst frame over all clips is listed apart when it is another frame whose p90 ties
+with the old one's (within 1e-9 radii) and which ranks at least as bad by max outside distance
+and then inside share: the older tree compared raw p90s there, so rounding chose among tied
+frames (a part bound rigidly to its joint has one p90 on every frame). Any other change of
+that frame counts as a difference. ::
 
     git worktree add /tmp/qa_before <commit>
     python bench/bench_qa_speed.py --before /tmp/qa_before            # timing and comparison
@@ -106,12 +112,45 @@ def flatten(value: Any, key: str = "", out: dict[str, Any] | None = None) -> dic
     return out
 
 
-def compare(before: Any, after: Any, floor: float) -> tuple[float, str, list[str], int]:
+def _rank(o: Any) -> tuple[int, int, float]:
+    """A frame's figures ranked worst-largest: p90, max, then the smallest inside share, ties
+    within 1e-9 radii (the rule both versions apply within a clip)."""
+    quantum = 1e-9 * o.radius if o.radius > 0 else 1e-300
+    return round(o.p90 / quantum), round(o.max / quantum), -o.inside_fraction
+
+
+def part_choices(before: Any, after: Any) -> tuple[list[str], list[str], set[int]]:
+    """Parts whose worst clip or frame differs: those where the two picks tie on p90 and
+    the new one ranks at least as bad by :func:`_rank` (the old one was chosen by rounding
+    among tied p90s), the others, and the indices of all of them."""
+    ties, others, where = [], [], set()
+    for n, (pb, pa) in enumerate(zip(before.parts, after.parts, strict=True)):
+        if pb.animation is None or pa.animation is None:
+            continue
+        if (pb.animation_clip, pb.animation.frame) == (pa.animation_clip, pa.animation.frame):
+            continue
+        ob, oa = pb.animation.outside, pa.animation.outside
+        where.add(n)
+        line = (f"{pa.part}: {pb.animation_clip} {pb.animation.frame:g} -> {pa.animation_clip} "
+                f"{pa.animation.frame:g} (p90 {ob.p90:.6g} / {oa.p90:.6g}, max {ob.max:.6g} / "
+                f"{oa.max:.6g}, inside {ob.inside_fraction:.3f} / {oa.inside_fraction:.3f})")
+        (ties if _rank(oa)[0] == _rank(ob)[0] and _rank(oa) >= _rank(ob) else others).append(line)
+    return ties, others, where
+
+
+def compare(before: Any, after: Any, floor: float
+            ) -> tuple[float, str, list[str], list[str], int]:
     """Worst relative difference of the numbers (``floor``: the smallest magnitude divided
-    by), where, the other leaves that differ, and how many leaves there are."""
+    by), where, the leaves that differ otherwise, the parts whose worst frame over all clips
+    is another (:func:`part_choices`: their figures are another frame's, left out of the
+    numbers), and how many leaves there are."""
+    ties, others, moved = part_choices(before, after)
     a, b = flatten(before), flatten(after)
-    worst, where, unequal = 0.0, "-", []
+    skip = tuple(f".parts[{n}].animation" for n in moved)
+    worst, where, unequal = 0.0, "-", list(others)
     for key in sorted(set(a) | set(b)):
+        if key.startswith(skip):
+            continue
         x, y = a.get(key, "<absent>"), b.get(key, "<absent>")
         numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (x, y))
         if numbers and not (isinstance(x, int) and isinstance(y, int)):
@@ -123,7 +162,7 @@ def compare(before: Any, after: Any, floor: float) -> tuple[float, str, list[str
                 worst, where = diff, key
         elif x != y:
             unequal.append(f"{key}: {x!r} -> {y!r}")
-    return worst, where, unequal, len(a)
+    return worst, where, unequal, ties, len(a)
 
 
 def cpu_of(call: Callable[[], Any], settle: float) -> tuple[float, Any]:
@@ -161,7 +200,7 @@ def main() -> int:
             continue
         cold_b, res_b = cpu_of(lambda q=qa: q(qa_before), args.settle)
         cold_a, res_a = cpu_of(lambda q=qa: q(qa_after), args.settle)
-        worst, where, unequal, leaves = compare(res_b, res_a, 1e-9 * size)
+        worst, where, unequal, choices, leaves = compare(res_b, res_a, 1e-9 * size)
         worst_all = max(worst_all, worst, math.inf if unequal else 0.0)
         times: dict[str, list[float]] = {"before": [], "after": []}
         for _ in range(0 if args.no_timing else args.runs):
@@ -171,8 +210,8 @@ def main() -> int:
         ta = statistics.median(times["after"]) if times["after"] else math.nan
         print(f"{name:<44} {vertices:>9,} {tb:>9.3f} {ta:>9.3f} {tb / ta:>6.2f} "
               f"{cold_b:>6.3f}/{cold_a:<6.3f}  {worst:.2e} ({where}) of {leaves} leaves; "
-              f"{len(unequal)} unequal", flush=True)
-        for line in unequal[:20]:
+              f"{len(unequal)} unequal, {len(choices)} tie choices", flush=True)
+        for line in unequal[:20] + choices[:20]:
             print(f"    {line}")
     print(f"worst relative difference over all rigs: {worst_all:.3e}")
     return 0

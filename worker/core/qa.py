@@ -540,6 +540,13 @@ _BLOCK = 8192
 """Vertices per block of :class:`BlendMatrix` (bounds the size of one matrix product)."""
 
 
+def _present(values: NDArray[np.integer], span: int) -> NDArray[np.int64]:
+    """Sorted distinct ``values`` in ``0 .. span - 1`` (``np.unique`` by a mask: no sort)."""
+    mask = np.zeros(span, dtype=bool)
+    mask[values] = True
+    return np.flatnonzero(mask)
+
+
 class BlendMatrix:
     """Linear blend skinning of fixed bind-pose points, for many poses at once.
 
@@ -568,9 +575,17 @@ class BlendMatrix:
         wts = np.asarray(joint_weights)
         self.count = len(pts)
         live = wts > 0
-        self.joints = np.unique(idx[live])
-        column = np.zeros(int(idx.max(initial=0)) + 1, dtype=np.int64)
+        # Sorted distinct joints by a mask over the joint numbers (no sort), here and per
+        # block.
+        span = int(idx.max(initial=0)) + 1
+        self.joints = _present(idx[live], span)
+        column = np.zeros(span, dtype=np.int64)
         column[self.joints] = np.arange(len(self.joints))
+        # A joint listed twice in one row: its weights add up, as in LBS (np.add.at below).
+        repeated = np.zeros(len(idx), dtype=bool)
+        for a in range(idx.shape[1]):
+            for b in range(a + 1, idx.shape[1]):
+                repeated |= (idx[:, a] == idx[:, b]) & live[:, a] & live[:, b]
         # Per block only the joints its vertices use: a block of a 1,000-joint rig touches a
         # few of them, and the left factor stays (block, 4 * joints of the block).
         self.blocks: list[tuple[int, int, NDArray[np.int64], NDArray[np.floating]]] = []
@@ -579,16 +594,17 @@ class BlendMatrix:
             rows, slots = np.nonzero(live[lo:hi])
             vals = wts[lo:hi][rows, slots].astype(np.float64)
             used = column[idx[lo:hi][rows, slots]]
-            cols, local = np.unique(used, return_inverse=True)
+            cols = _present(used, len(self.joints))
+            rank = np.zeros(len(self.joints), dtype=np.int64)
+            rank[cols] = np.arange(len(cols))
             width = 4 * len(cols)
-            base = rows * width + 4 * local.reshape(-1)
+            base = rows * width + 4 * rank[used]
             homog = np.concatenate([pts[lo:hi][rows].astype(np.float64),
                                     np.ones((len(rows), 1))], axis=1)
             flat = (base[:, None] + np.arange(4)).ravel()
             contrib = (vals[:, None] * homog).ravel()
             left = np.zeros((hi - lo) * width, dtype=self.dtype)
-            # A joint listed twice in one row: its weights add up, as in LBS.
-            if len(np.unique(base)) == len(base):
+            if not repeated[lo:hi].any():
                 left[flat] = contrib
             else:
                 np.add.at(left, flat, contrib)
@@ -661,6 +677,25 @@ def skin_frame(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
         p = pts[lo:hi].astype(np.float64)
         out[lo:hi] = np.einsum("nij,nj->ni", blended[:, :, :3], p) + blended[:, :, 3]
     return out
+
+
+def skin_poses(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
+               joint_weights: NDArray[np.floating], skinning: NDArray[np.floating]
+               ) -> NDArray[np.float64]:
+    """(f, n, 3) float64 linear blend skinning of ``points`` (n, 3) for a few poses
+    ``skinning`` (f, j, 4, 4): :func:`skin_frame` for all poses at once (``n * f * k``
+    blended matrices; for a few thousand points and frames). Laid out vertex-major inside,
+    so each influence is one gather of whole (f, 3, 4) rows."""
+    pts = np.asarray(points, dtype=np.float64)
+    idx = np.asarray(joint_indices)
+    wts = np.asarray(joint_weights, dtype=np.float64)
+    mats = np.ascontiguousarray(np.asarray(skinning, dtype=np.float64)[:, :, :3, :]
+                                .transpose(1, 0, 2, 3))  # (j, f, 3, 4)
+    blended = np.zeros((len(pts), mats.shape[1], 3, 4))
+    for k in range(idx.shape[1]):
+        blended += wts[:, k, None, None, None] * mats[idx[:, k]]
+    posed = (blended[..., :3] @ pts[:, None, :, None])[..., 0] + blended[..., 3]
+    return np.asarray(posed.transpose(1, 0, 2))
 
 
 def skin_points_batch(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
@@ -867,7 +902,7 @@ def _lattice_columns(corners: NDArray[np.float64], spacing: float) -> list[NDArr
         keep = ((i + j) <= k) & ~corner
         u, v = i[keep] / k, j[keep] / k
         w = 1.0 - u - v
-        pts = np.empty((3, len(u), len(group)))
+        pts = np.zeros((3, len(u), len(group)))
         for c in range(3):
             plane = pts[c]
             np.multiply(w[:, None], group[None, :, 0, c], out=plane)
@@ -1023,7 +1058,7 @@ def _group_by_key(key: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np
     sorted_key = packed >> bits
     starts = np.ones(n, dtype=bool)
     starts[1:] = sorted_key[1:] != sorted_key[:-1]
-    inverse = np.empty(n, dtype=np.int64)
+    inverse = np.zeros(n, dtype=np.int64)
     inverse[position] = np.cumsum(starts) - 1
     return position[starts], inverse
 
@@ -1459,7 +1494,9 @@ class PartQA:
     """Deepest overlap with a non-adjacent capsule at bind pose (``None``: none overlaps)."""
     animation: ClipPart | None = None
     animation_clip: str | None = None
-    """Worst clip (largest p90 over the sampled frames), its frame and figures."""
+    """Worst clip, its frame and figures: the largest p90 over the sampled frames, then the
+    largest max outside distance, then the smallest inside share (ties within 1e-9 radii:
+    the first clip)."""
     outside_mesh: float | None = None
     """Share of the capsule's volume outside the mesh solid at bind pose (voxel estimate;
     ``None`` when not measured or the capsule covers fewer than 27 voxels)."""
@@ -1587,6 +1624,38 @@ def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float,
         return np.asarray(out[:, lo] + (h - lo) * (out[:, hi] - out[:, lo]), dtype=np.float64)
 
     return inside, pct(0.5), pct(0.9), out[:, -1]
+
+
+def _outside_rows_with(per_frame: NDArray[np.floating] | None, still: NDArray[np.floating],
+                       frames: int, radius: float, tolerance: float,
+                       slack: float | NDArray[np.floating]) -> tuple[NDArray[np.float64], ...]:
+    """:func:`_outside_rows` of ``frames`` rows of distances: ``per_frame`` (frames, m)
+    (``None``: none) and ``still``, (frames, s) or (s,) when the same on every row. Without
+    ``per_frame``, with a one-dimensional ``still`` and one slack, one row is measured for
+    all."""
+    fixed = np.asarray(still, dtype=np.float64)
+    dist: NDArray[np.floating]
+    if per_frame is None:
+        if fixed.ndim == 1 and (np.ndim(slack) == 0 or np.ptp(np.asarray(slack)) == 0):
+            one = float(np.max(slack))
+            return tuple(np.repeat(row, frames) for row in _outside_rows(
+                fixed[None], radius, tolerance, one))
+        dist = np.zeros((frames, 0))
+    else:
+        dist = per_frame
+    if fixed.shape[-1]:
+        dist = np.concatenate([np.broadcast_to(fixed.astype(dist.dtype), (frames, fixed.shape[-1])),
+                               dist], axis=1)
+    return _outside_rows(dist, radius, tolerance, slack)
+
+
+def _worst_key(o: Outside) -> tuple[int, int, float]:
+    """Rank of a frame's figures, worst largest: p90, then max outside distance, then the
+    smallest inside share, distances equal within 1e-9 radii counting as ties (rounding,
+    ~1e-16 of the coordinates, must not choose among frames that tie, such as a rigid
+    part's)."""
+    quantum = 1e-9 * o.radius if o.radius > 0 else 1e-300
+    return round(o.p90 / quantum), round(o.max / quantum), -o.inside_fraction
 
 
 def _severity_name(sev: Severity | None) -> SeverityName:
@@ -1719,8 +1788,8 @@ def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None 
         for clip in clips:
             for cp in clip.parts:
                 pq = parts[names.index(cp.part)]
-                if pq.animation is None or (cp.outside.p90, cp.outside.max) > (
-                        pq.animation.outside.p90, pq.animation.outside.max):
+                if pq.animation is None or _worst_key(cp.outside) > _worst_key(
+                        pq.animation.outside):
                     pq.animation, pq.animation_clip = cp, clip.name
         for pq in parts:
             if pq.animation is None:
@@ -1870,12 +1939,16 @@ def _spread_sample(vertices: NDArray[np.int64], limit: int) -> NDArray[np.int64]
     return vertices[np.unique(np.round(np.linspace(0, len(vertices) - 1, limit)).astype(np.int64))]
 
 
-RIGID_MOTION_TOLERANCE = 1e-9
+RIGID_MOTION_TOLERANCE = 1e-12
 """A joint's skinning matrix counts as a rigid motion when its 3 x 3 part is orthonormal
-within this (largest entry of ``R^T R - I``): distances then change by at most this share."""
+within this (largest entry of ``R^T R - I``): distances then change by at most 1.5 times this
+share (float64 rotations from float64 data; float32 data is ~1e-7 off)."""
 MAX_BLEND_JOINTS = 24
 """A part's float64 second pass uses :class:`BlendMatrix` (one product for all its frames)
 when its vertices use at most this many joints, else :func:`skin_frame` frame by frame."""
+SMALL_PART_VERTICES = 2048
+"""Up to this many vertices the second pass blends each vertex's matrices for all its poses
+at once (:func:`skin_poses`)."""
 
 
 def _rigid_to(joint_indices: NDArray[np.integer], joint_weights: NDArray[np.floating],
@@ -1898,19 +1971,79 @@ def _is_rigid_motion(skinning: NDArray[np.floating]) -> bool:
     return bool(np.abs(gram).max(initial=0.0) <= RIGID_MOTION_TOLERANCE)
 
 
+def _rigid_distances(points: NDArray[np.floating], start: NDArray[np.floating],
+                     end: NDArray[np.floating], skinning: NDArray[np.floating]
+                     ) -> NDArray[np.float64]:
+    """Distances of vertices bound to a capsule's joint alone (weight 1) to the capsule's
+    segment on each pose, without skinning them.
+
+    Such a vertex and the segment move by the same affine map, the joint's skinning matrix:
+    ``p' - a' = L (p - a)`` with ``L`` its 3 x 3 part, ``a`` the bind segment's start. So
+    ``|p' - a'|^2 = q^T G q`` and ``(p' - a') . (b' - a') = q^T G e`` with ``q = p - a``,
+    ``e = b - a``, ``G = L^T L``: six and three products per vertex and pose, the closed form
+    of :func:`point_segment_distances` on them (exact for any ``L``, uniform or not).
+    When every ``L`` is a rotation (:data:`RIGID_MOTION_TOLERANCE`) the bind distances hold
+    on every pose and are returned once.
+
+    Parameters
+    ----------
+    points : (s, 3) float
+        Bind-pose points.
+    start, end : (3,) float
+        The capsule's bind segment.
+    skinning : (f, 4, 4) float
+        The joint's skinning matrix per pose.
+
+    Returns
+    -------
+    distances : (s,) float64 when the same on every pose, else (f, s) float64
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    a = np.asarray(start, dtype=np.float64)
+    if len(pts) == 0:
+        return np.zeros(0)
+    if _is_rigid_motion(skinning):
+        return np.asarray(point_segment_distances(pts[None], a[None],
+                                                  np.asarray(end, dtype=np.float64)[None])[0])
+    lin = np.asarray(skinning, dtype=np.float64)[:, :3, :3]
+    gram = np.einsum("fki,fkj->fij", lin, lin)  # (f, 3, 3)
+    e = np.asarray(end, dtype=np.float64) - a
+    ge = gram @ e  # (f, 3)
+    length2 = ge @ e  # (f,)
+    q = pts - a
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    quad = np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z], axis=1)
+    coef = np.stack([gram[:, 0, 0], gram[:, 1, 1], gram[:, 2, 2], gram[:, 0, 1], gram[:, 0, 2],
+                     gram[:, 1, 2]], axis=0)  # (6, f)
+    d2 = (quad @ coef).T  # (f, s): |p' - a'|^2
+    s2 = 2 * (ge @ q.T)  # (f, s): 2 (p' - a') . (b' - a')
+    t = s2 * (0.5 / np.where(length2 > 0, length2, 1.0))[:, None]
+    np.clip(t, 0.0, 1.0, out=t)
+    s2 -= t * length2[:, None]
+    s2 *= t
+    d2 -= s2
+    np.maximum(d2, 0, out=d2)
+    return np.asarray(np.sqrt(d2, out=d2))
+
+
 def _skin_exact(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
                 joint_weights: NDArray[np.floating], skinning: NDArray[np.floating]
                 ) -> NDArray[np.float64]:
     """(f, n, 3) float64 skinning of a part's vertices for its few candidate poses
-    ``skinning`` (f, j, 4, 4): one :class:`BlendMatrix` product when they use few joints
-    (:data:`MAX_BLEND_JOINTS`; any count below :data:`_BLOCK` vertices), else sparse, frame
-    by frame (cost ``n * k`` whatever the joints)."""
+    ``skinning`` (f, j, 4, 4).
+
+    A few thousand vertices: each vertex's blended matrix for all poses at once
+    (:func:`skin_poses`; a :class:`BlendMatrix` costs more to build than to use here). More:
+    one :class:`BlendMatrix` product when they use few joints (:data:`MAX_BLEND_JOINTS`),
+    else sparse, frame by frame (cost ``n * k`` whatever the joints).
+    """
     frames = len(skinning)
     if len(points) == 0:
         return np.zeros((frames, 0, 3))
+    if len(points) <= SMALL_PART_VERTICES:
+        return skin_poses(points, joint_indices, joint_weights, skinning)
     wts = np.asarray(joint_weights)
-    joints = np.unique(np.asarray(joint_indices)[wts > 0])
-    if len(points) <= _BLOCK or len(joints) <= MAX_BLEND_JOINTS:
+    if len(np.unique(np.asarray(joint_indices)[wts > 0])) <= MAX_BLEND_JOINTS:
         return np.asarray(BlendMatrix(points, joint_indices, joint_weights).skin(skinning),
                           dtype=np.float64)
     return np.stack([skin_frame(points, joint_indices, joint_weights, pose) for pose in skinning])
@@ -1953,9 +2086,6 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     # and the second pass makes the figures exact.
     exact_first = len(union) * total <= FLOAT64_VERTEX_FRAMES and all(
         len(chosen[i]) == len(members[i]) for i in with_members)
-    blend = (BlendMatrix(points[union], idx[union], wts[union],
-                         dtype=np.float64 if exact_first else np.float32)
-             if len(union) else None)
     complete = {i for i in with_members if exact_first and len(chosen[i]) == len(members[i])}
     clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)])
     # Poses of every sampled frame of every clip, then the vertex work in a few big batches
@@ -1964,19 +2094,43 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
                             for anim, sm in zip(anims, samples, strict=True) if len(sm)])
     start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
     bind_start, bind_end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
+    skinning = world @ inv_bind  # once: both passes read it (the second, each part's rows)
+    # float64 first pass: a member bound rigidly to its capsule's joint (see the second pass)
+    # keeps its bind distance on every frame, only the others are skinned. (The float32
+    # pass skins them all: its noise, not the exact distance, is what its ranking tolerates.)
+    moving, still = dict(chosen), {i: np.zeros(0) for i in with_members}
+    if exact_first:
+        for i in with_members:
+            head = int(fits[i].head)
+            rigid = _rigid_to(idx[chosen[i]], wts[chosen[i]], head)
+            moving[i] = chosen[i][~rigid]
+            still[i] = _rigid_distances(points[chosen[i][rigid]], bind_start[i], bind_end[i],
+                                        skinning[:, head])
+    skin_set = (_distinct(np.concatenate(list(moving.values())), vertex_count) if moving
+                else np.zeros(0, dtype=np.int64))
+    position = {i: np.searchsorted(skin_set, m) for i, m in moving.items()}
+    still_size = max((float(np.abs(points[chosen[i]]).max()) for i in with_members
+                      if len(still[i])), default=0.0)
+    blend = (BlendMatrix(points[skin_set], idx[skin_set], wts[skin_set],
+                         dtype=np.float64 if exact_first else np.float32)
+             if len(skin_set) else None)
     figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
-    if blend is not None:
-        step = max(1, (1 << 22) // max(3 * len(union), 1))
+    if len(union):
+        step = max(1, (1 << 22) // max(3 * len(skin_set), 1))
         for lo in range(0, total, step):
             hi = min(lo + step, total)
-            skinned = blend.skin_columns(world[lo:hi] @ inv_bind)
+            skinned = (blend.skin_columns(skinning[lo:hi]) if blend is not None
+                       else np.zeros((0, 3, hi - lo)))
             # Rounding of the skinned points: float32 ~1e-7 of their magnitude (16 ulps here),
             # float64 well inside inside_tolerance's reach.
-            slack = (1e-12 if exact_first else 1e-6) * float(np.abs(skinned).max(initial=0.0))
+            slack = (1e-12 if exact_first else 1e-6) * max(
+                float(np.abs(skinned).max(initial=0.0)), still_size)
             for i in with_members:
-                dist = _column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
-                figures[i][:, lo:hi] = np.stack(
-                    _outside_rows(dist, float(radii[i]), tolerance, slack))
+                dist = (_column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
+                        if len(moving[i]) else None)
+                fixed = still[i] if still[i].ndim == 1 else still[i][lo:hi]
+                figures[i][:, lo:hi] = np.stack(_outside_rows_with(
+                    dist, fixed, hi - lo, float(radii[i]), tolerance, slack))
     used.vertex_frames_skinned = len(union) * total
     # A part's worst frame of each clip is chosen among the CANDIDATE_FRAMES worst on its
     # sample (float32), each measured again in float64 on every member vertex (or, over the
@@ -2012,30 +2166,22 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
             continue
         rows_all = [row for _, rows_of in keys_of for row in rows_of]
         verts = _spread_sample(members[i], max(len(chosen[i]), int(share * len(members[i]))))
-        poses = world[rows_all] @ inv_bind
+        poses = skinning[rows_all]
         head = int(fits[i].head)
-        # A vertex bound to the capsule's own joint alone (weight 1) moves rigidly with the
-        # capsule: while that joint's skinning is a rigid motion, its distance to the
-        # segment is its bind-pose distance on every frame (no skinning needed).
-        rigid = (_rigid_to(idx[verts], wts[verts], head) if _is_rigid_motion(poses[:, head])
-                 else np.zeros(len(verts), dtype=bool))
-        moving = verts[~rigid]
-        fixed = verts[rigid]
-        posed = _skin_exact(points[moving], idx[moving], wts[moving], poses)
+        # A vertex bound to the capsule's own joint alone (weight 1) moves with the capsule:
+        # its distances need no skinning (_rigid_distances).
+        rigid = _rigid_to(idx[verts], wts[verts], head)
+        shifted, bound = verts[~rigid], verts[rigid]
+        posed = _skin_exact(points[shifted], idx[shifted], wts[shifted], poses)
         # float64 rounding of the skinned points, well inside inside_tolerance's reach (the
-        # rigid vertices': their bind coordinates plus the joint's travel bound it).
-        slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)
-        if len(fixed):
-            travel = np.abs(poses[:, head, :3, 3]).max(axis=1)
-            slack = np.maximum(slack, 1e-12 * (float(np.abs(points[fixed]).max()) + travel))
-        dist = point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
-        if len(fixed):
-            still = point_segment_distances(points[fixed][None], bind_start[i][None],
-                                            bind_end[i][None])
-            dist = (np.broadcast_to(still, (len(rows_all), len(fixed))) if not len(moving)
-                    else np.concatenate([np.broadcast_to(still, (len(rows_all), len(fixed))),
-                                         dist], axis=1))
-        got_all = np.stack(_outside_rows(dist, float(radii[i]), tolerance, slack), axis=1)
+        # rigid vertices' distances: of their bind coordinates).
+        slack = 1e-12 * np.maximum(np.abs(posed).max(axis=(1, 2), initial=0.0),
+                                   float(np.abs(points[bound]).max(initial=0.0)))
+        dist = (point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
+                if len(shifted) else None)
+        got_all = np.stack(_outside_rows_with(
+            dist, _rigid_distances(points[bound], bind_start[i], bind_end[i], poses[:, head]),
+            len(rows_all), float(radii[i]), tolerance, slack), axis=1)
         used.vertex_frames_skinned += len(verts) * len(rows_all)
         used.exact_vertices += len(verts) * len(rows_all)
         quantum = 1e-9 * float(radii[i])  # float64: ties are ties
