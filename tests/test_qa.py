@@ -472,3 +472,202 @@ def test_surface_samples_voxelize_like_the_triangle_lattice() -> None:
         assert np.array_equal(got.origin, expected.origin)
         assert np.array_equal(got.surface, expected.surface)
         assert np.array_equal(got.solid, expected.solid)
+
+
+# --------------------------------------------------------------------------------------------
+# Fast paths against the plain computations they replace
+# --------------------------------------------------------------------------------------------
+
+
+def _reference_voxelize(corners: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The voxelization written plainly: every triangle's whole lattice (corners included,
+    ``w p0 + u p1 + v p2``), cells by three index arrays, spans by first and last surface
+    voxel per grid line. Returns origin, surface, solid."""
+    tri = np.asarray(corners, dtype=np.float64)
+    spacing = pitch / 2
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    steps = np.maximum(np.ceil(edges / spacing), 1).astype(np.int64)
+    samples = [tri.reshape(-1, 3)]
+    for k in np.unique(steps[steps > 1]):
+        group = tri[steps == k]
+        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        keep = (i + j) <= k
+        u, v = i[keep] / k, j[keep] / k
+        w = 1.0 - u - v
+        samples.append((w[None, :, None] * group[:, None, 0] + u[None, :, None] * group[:, None, 1]
+                        + v[None, :, None] * group[:, None, 2]).reshape(-1, 3))
+    pts = np.concatenate(samples)
+    lo = pts.min(axis=0) - pitch
+    dims = np.floor((pts.max(axis=0) - lo) / pitch).astype(np.int64) + 2
+    surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
+    cells = np.floor((pts - lo) / pitch).astype(np.int64)
+    surface[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+    votes = np.zeros(surface.shape, dtype=np.int8)
+    for axis in range(3):
+        any_surface = surface.any(axis=axis, keepdims=True)
+        first = np.argmax(surface, axis=axis)
+        last = surface.shape[axis] - 1 - np.argmax(np.flip(surface, axis=axis), axis=axis)
+        ramp = np.moveaxis(np.indices(surface.shape)[axis], 0, 0)
+        votes += (any_surface & (ramp >= np.expand_dims(first, axis))
+                  & (ramp <= np.expand_dims(last, axis)))
+    return lo, surface, (votes >= 2) | surface
+
+
+@pytest.mark.parametrize("divisions", [96, 20])
+def test_voxel_grid_equals_the_plain_lattice_voxelization(divisions: int) -> None:
+    """The coordinate-major surface columns without the lattices' corners, the flat-index
+    scatter and voxelize() fill exactly the cells of the plain computation (a dense body and
+    a coarse grid whose triangles are long)."""
+    rig = make_humanoid(frames=0).rig
+    mesh = rig.meshes[0]
+    pts, tris = mesh.bind_points(), qa.triangles(mesh)
+    pitch = float(np.ptp(pts, axis=0).max()) / divisions
+    origin, surface, solid = _reference_voxelize(pts[tris], pitch)
+    for grid in (qa.voxelize(pts[tris], pitch),
+                 qa._voxelize_columns(qa._surface_columns(pts, tris, pitch / 2), pitch)):
+        assert np.array_equal(grid.origin, origin)
+        assert np.array_equal(grid.surface, surface)
+        assert np.array_equal(grid.solid, solid)
+
+
+def test_group_by_key_is_numpys_unique() -> None:
+    rng = np.random.default_rng(3)
+    for top in (10, 1 << 20, 1 << 60):  # the last one is too wide to pack: numpy's path
+        key = rng.integers(0, top, 5000)
+        key[::7] = key[0]  # long runs of one key
+        first, inverse = qa._group_by_key(key)
+        _, want_first, want_inverse = np.unique(key, return_index=True, return_inverse=True)
+        assert np.array_equal(first, want_first)
+        assert np.array_equal(inverse, want_inverse.reshape(-1))
+
+
+def test_closed_volume_rejects_open_and_non_manifold_meshes() -> None:
+    cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    assert qa.closed_volume(cube, faces) == pytest.approx(1.0)
+    # A degenerate triangle (a repeated corner) changes nothing; a missing face opens it.
+    assert qa.closed_volume(cube, np.concatenate([faces, [[0, 0, 1]]])) == pytest.approx(1.0)
+    assert qa.closed_volume(cube, faces[1:]) is None
+    # Two cubes sharing an edge: every edge's reversal is there (the quick test passes) but
+    # the shared edge is used four times.
+    other = cube + np.array([1.0, 1.0, 0.0])
+    both = np.concatenate([cube, other])
+    assert qa.closed_volume(both, np.concatenate([faces, faces + 8])) is None
+
+
+def test_skin_poses_matches_skin_frame() -> None:
+    rig = make_humanoid(blend=0.4, frames=12).rig
+    mesh = rig.meshes[0]
+    world = rig.animations[0].world_matrices(rig.skeleton.parents, [0, 4, 11])
+    poses = world @ np.linalg.inv(rig.skeleton.bind_world)
+    pts = mesh.bind_points()[:3000]
+    idx, wts = mesh.joint_indices[:3000], mesh.joint_weights[:3000]
+    got = qa.skin_poses(pts, idx, wts, poses)
+    for f, pose in enumerate(poses):
+        assert np.abs(got[f] - qa.skin_frame(pts, idx, wts, pose)).max() < 1e-12
+
+
+def test_rigid_distances_match_skinned_distances() -> None:
+    """Vertices bound to one joint: distances from L^T L equal the skinned points' distances
+    to the moved segment, for rotations (one row) and for scaled, sheared maps (per pose)."""
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(500, 3))
+    start, end = np.array([0.1, -0.2, 0.0]), np.array([0.3, 0.9, 0.4])
+    angle = 0.7
+    rot = np.eye(4)
+    rot[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    rot[:3, 3] = [2.0, -1.0, 0.5]
+    sheared = rot.copy()
+    sheared[:3, :3] = rot[:3, :3] @ np.array([[1.3, 0.2, 0.0], [0.0, 0.8, 0.1], [0.0, 0.0, 1.1]])
+    poses = np.stack([rot, sheared])
+
+    def moved(m: np.ndarray) -> np.ndarray:
+        p = pts @ m[:3, :3].T + m[:3, 3]
+        a, b = m[:3, :3] @ start + m[:3, 3], m[:3, :3] @ end + m[:3, 3]
+        ab = b - a
+        t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        return np.asarray(np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
+
+    once = qa._rigid_distances(pts, start, end, poses[:1])
+    assert once.shape == (500,)
+    assert np.abs(once - moved(rot)).max() < 1e-12
+    per_pose = qa._rigid_distances(pts, start, end, poses)
+    assert per_pose.shape == (2, 500)
+    for f, m in enumerate(poses):
+        assert np.abs(per_pose[f] - moved(m)).max() < 1e-12
+
+
+def test_rigid_to_needs_weight_one_on_the_joint_alone() -> None:
+    idx = np.array([[3, 0], [3, 5], [3, 5], [4, 3], [3, 3]])
+    wts = np.array([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0], [0.5, 0.5]])
+    assert qa._rigid_to(idx, wts, 3).tolist() == [True, True, False, True, False]
+
+
+@pytest.mark.parametrize("sampled", [False, True])
+def test_animation_figures_equal_brute_force_skinning(sampled: bool) -> None:
+    """Every clip figure of every part is that of all its members skinned by skin_points at
+    the reported frame, on a rig whose members are bound rigidly to their joints (measured
+    without skinning) while the joints scale non-uniformly (no rigid motion). Unsampled (one
+    float64 pass) the reported frame is the worst of the sampled frames by the ranking;
+    sampled, the figures are the second pass's, exact on its candidate frames."""
+    rig = make_humanoid(frames=20).rig
+    anim = rig.animations[0]
+    scales = anim.scales.copy()
+    scales[:, :, 0] *= np.linspace(1.0, 1.3, anim.frame_count)[:, None]  # stretch along X
+    anim = replace(anim, scales=scales)
+    rig = replace(rig, animations=[anim])
+    fits, result = _evaluate(rig, _parts(rig), animations=rig.animations, volume=False,
+                             sampling=qa.QASampling(vertices_per_part=40) if sampled else None)
+    assert result.sampling is not None and result.sampling.sampled == sampled
+    (clip,) = result.clips
+    mesh = rig.meshes[0]
+    lengths = np.array([f.spine_length for f in fits])
+    frames = [int(fr - anim.start_frame) for fr in clip.sampled_frames]
+    world = anim.world_matrices(rig.skeleton.parents, frames)
+    start, end = qa.capsule_endpoints(qa.collider_transforms(rig, fits, world), lengths)
+    posed = np.stack([skin_points(mesh, rig.skeleton, w) for w in world])
+    for n, fit in enumerate(fits):
+        members = np.unique(np.asarray(fit.member_vertices))
+        dist = qa.point_segment_distances(posed[:, members], start[:, n], end[:, n])
+        inside, p50, p90, mx = qa._outside_rows(dist, fit.radius, 1e-9, 1e-12)
+        cp = next(c for c in clip.parts if c.part == fit.part)
+        row = frames.index(int(cp.frame - anim.start_frame))
+        got = cp.outside
+        assert got.inside_fraction == inside[row]
+        assert [got.p50, got.p90, got.max] == pytest.approx([p50[row], p90[row], mx[row]],
+                                                            abs=1e-9 * fit.radius)
+        if sampled:
+            continue
+        worst = max(range(len(frames)), key=lambda r: qa._worst_key(qa.Outside(
+            float(inside[r]), float(p50[r]), float(p90[r]), float(mx[r]), fit.radius)))
+        assert qa._worst_key(got) == qa._worst_key(qa.Outside(
+            float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
+            fit.radius))
+
+
+def test_worst_clip_ties_go_to_the_first_clip_and_then_by_max() -> None:
+    rig, parts = _two_sticks()
+    anim = rig.animations[0]
+    twin = replace(anim, name="again")
+    fits, result = _evaluate(rig, parts, animations=[anim, twin], volume=False)
+    for p in result.parts:  # the same motion twice: every figure ties, the first clip wins
+        assert p.animation_clip == anim.name
+    a = qa.Outside(0.5, 0.1, 0.2, 0.3, 1.0)
+    assert qa._worst_key(replace(a, p90=0.2 + 1e-12)) == qa._worst_key(a)  # a tie
+    assert qa._worst_key(replace(a, max=0.31)) > qa._worst_key(a)
+    assert qa._worst_key(replace(a, inside_fraction=0.4)) > qa._worst_key(a)
+
+
+def test_single_thread_blas_restores_the_thread_count() -> None:
+    with qa.single_thread_blas():
+        controls = qa._blas_threads[0]
+        if controls is None:
+            pytest.skip("no OpenBLAS thread controls in this numpy")
+        get, _ = controls
+        inside = get()
+    assert inside == 1
+    before = get()
+    with qa.single_thread_blas():
+        pass
+    assert get() == before

@@ -1946,6 +1946,9 @@ share (float64 rotations from float64 data; float32 data is ~1e-7 off)."""
 MAX_BLEND_JOINTS = 24
 """A part's float64 second pass uses :class:`BlendMatrix` (one product for all its frames)
 when its vertices use at most this many joints, else :func:`skin_frame` frame by frame."""
+FEW_BOUND_VERTICES = 64
+"""Fewer members bound to the capsule's joint alone are skinned with the others (measuring
+them apart, :func:`_rigid_distances`, costs more numpy calls than it saves)."""
 SMALL_PART_VERTICES = 2048
 """Up to this many vertices the second pass blends each vertex's matrices for all its poses
 at once (:func:`skin_poses`)."""
@@ -2090,8 +2093,10 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     clip_of = np.concatenate([np.full(len(sm), c) for c, sm in enumerate(samples)])
     # Poses of every sampled frame of every clip, then the vertex work in a few big batches
     # (fewer, larger numpy calls than clip by clip), at most ~4M skinned floats at a time.
-    world = np.concatenate([anim.world_matrices(skel.parents, sm.tolist())
-                            for anim, sm in zip(anims, samples, strict=True) if len(sm)])
+    # (One hierarchy walk for the sampled frames of all clips, not one per clip.)
+    world = tf.world_from_local(np.concatenate([
+        anim.local_matrices(sm.tolist()) for anim, sm in zip(anims, samples, strict=True)
+        if len(sm)]), skel.parents)
     start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
     bind_start, bind_end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
     skinning = world @ inv_bind  # once: both passes read it (the second, each part's rows)
@@ -2103,6 +2108,8 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         for i in with_members:
             head = int(fits[i].head)
             rigid = _rigid_to(idx[chosen[i]], wts[chosen[i]], head)
+            if np.count_nonzero(rigid) < FEW_BOUND_VERTICES:
+                rigid[:] = False
             moving[i] = chosen[i][~rigid]
             still[i] = _rigid_distances(points[chosen[i][rigid]], bind_start[i], bind_end[i],
                                         skinning[:, head])
@@ -2141,16 +2148,20 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     # (float64 on all its members already) is ranked on its own figures, ties at 1e-9 radii.
     worst_rows: dict[tuple[int, int], int] = {}
     candidates: dict[tuple[int, int], list[int]] = {}
+    # Worst first: p90, then max, then the smallest inside share; equal within the float32
+    # noise of the skinning (1e-4 radii) counts as a tie. All parts of a clip in one lexsort
+    # (row by row, stable).
+    stacked = np.stack([figures[i] for i in with_members]) if with_members else np.zeros((0, 4, total))
+    quanta = np.array([(1e-9 if i in complete else 1e-4) * float(radii[i])
+                       for i in with_members])[:, None]
     for c in range(len(anims)):
         rows = np.nonzero(clip_of == c)[0]
-        if len(rows) == 0:
+        if len(rows) == 0 or not with_members:
             continue
-        for i in with_members:
-            inside, p50, p90, mx = figures[i][:, rows]
-            # Worst first: p90, then max, then the smallest inside share; equal within the
-            # float32 noise of the skinning (1e-4 radii) counts as a tie.
-            quantum = (1e-9 if i in complete else 1e-4) * float(radii[i])
-            ranked = np.lexsort((inside, -np.round(mx / quantum), -np.round(p90 / quantum)))
+        inside, _, p90, mx = (stacked[:, k][:, rows] for k in range(4))
+        order = np.lexsort((inside, -np.round(mx / quanta), -np.round(p90 / quanta)), axis=-1)
+        for n, i in enumerate(with_members):
+            ranked = order[n]
             worst_rows[c, i] = int(rows[int(ranked[0])])
             if i not in complete:
                 candidates[c, i] = [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]]
@@ -2171,6 +2182,8 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         # A vertex bound to the capsule's own joint alone (weight 1) moves with the capsule:
         # its distances need no skinning (_rigid_distances).
         rigid = _rigid_to(idx[verts], wts[verts], head)
+        if np.count_nonzero(rigid) < FEW_BOUND_VERTICES:  # not worth the extra numpy calls
+            rigid[:] = False
         shifted, bound = verts[~rigid], verts[rigid]
         posed = _skin_exact(points[shifted], idx[shifted], wts[shifted], poses)
         # float64 rounding of the skinned points, well inside inside_tolerance's reach (the
@@ -2215,12 +2228,13 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         clip_pairs: list[Overlap] = []
         if len(pairs):
             best_frame = np.argmax(rel[rows], axis=0)
-            for q, fr in enumerate(best_frame):
-                if depth[rows[fr], q] > 0:
-                    i, k = (int(x) for x in pairs[q])
-                    clip_pairs.append(Overlap(names[i], names[k], float(depth[rows[fr], q]),
-                                              float(rel[rows[fr], q]), anim.name,
-                                              frames[int(fr)]))
+            span = np.arange(len(pairs))
+            deepest, deepest_rel = depth[rows[best_frame], span], rel[rows[best_frame], span]
+            for q in np.flatnonzero(deepest > 0).tolist():
+                i, k = (int(x) for x in pairs[q])
+                clip_pairs.append(Overlap(names[i], names[k], float(deepest[q]),
+                                          float(deepest_rel[q]), anim.name,
+                                          frames[int(best_frame[q])]))
         clip_pairs.sort(key=lambda o: -o.rel)
         out.append(ClipQA(anim.name, anim.frame_count, frames, clip_parts, clip_pairs))
     return out, used
