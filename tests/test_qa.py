@@ -650,7 +650,7 @@ def test_worst_clip_ties_go_to_the_first_clip_and_then_by_max() -> None:
     rig, parts = _two_sticks()
     anim = rig.animations[0]
     twin = replace(anim, name="again")
-    fits, result = _evaluate(rig, parts, animations=[anim, twin], volume=False)
+    _, result = _evaluate(rig, parts, animations=[anim, twin], volume=False)
     for p in result.parts:  # the same motion twice: every figure ties, the first clip wins
         assert p.animation_clip == anim.name
     a = qa.Outside(0.5, 0.1, 0.2, 0.3, 1.0)

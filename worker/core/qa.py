@@ -968,10 +968,27 @@ class VoxelGrid:
         c1 = np.clip(np.ceil((np.maximum(a, b) + radius - self.origin) / self.pitch) + 1, 0, dims)
         lo, hi = c0.astype(np.int64), c1.astype(np.int64)
         axes = [self.origin[k] + (np.arange(lo[k], hi[k]) + 0.5) * self.pitch for k in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(1, -1, 3)
-        inside = point_segment_distances(grid.astype(np.float32), a[None], b[None])[0] <= radius
+        # point_segment_distances (float32) on the grid of cell centres, its sums of three
+        # products formed by broadcasting the grid's three axes (the same float32 operations
+        # in the same order, so the same cells: no (cells, 3) grid is built).
+        a32 = a.astype(np.float32)
+        axis64 = b - a
+        length2 = float(axis64 @ axis64)
+        twice = 2 * axis64.astype(np.float32)
+        rel = [(axes[k].astype(np.float32) - a32[k]).reshape([-1 if j == k else 1 for j in range(3)])
+               for k in range(3)]
+        s2 = rel[0] * twice[0] + rel[1] * twice[1] + rel[2] * twice[2]
+        d2 = rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2]
+        inv = np.float32(1.0 / (length2 if length2 > 0 else 1.0))
+        t = s2 * (0.5 * inv)
+        np.clip(t, 0.0, 1.0, out=t)
+        s2 -= t * np.float32(length2)
+        s2 *= t
+        d2 -= s2
+        np.maximum(d2, 0, out=d2)
+        inside = np.sqrt(d2, out=d2) <= radius
         box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
-        return box, inside.reshape(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2])
+        return box, np.asarray(inside)
 
 
 def voxelize(corners: NDArray[np.floating], pitch: float,
