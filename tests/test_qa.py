@@ -598,10 +598,18 @@ def test_rigid_distances_match_skinned_distances() -> None:
         assert np.abs(per_pose[f] - moved(m)).max() < 1e-12
 
 
-def test_rigid_to_needs_weight_one_on_the_joint_alone() -> None:
-    idx = np.array([[3, 0], [3, 5], [3, 5], [4, 3], [3, 3]])
-    wts = np.array([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0], [0.5, 0.5]])
-    assert qa._rigid_to(idx, wts, 3).tolist() == [True, True, False, True, False]
+def test_sole_joint_needs_weight_one_on_the_joint_alone() -> None:
+    idx = np.array([[3, 0], [3, 5], [3, 5], [4, 3], [3, 3], [3, 3]])
+    wts = np.array([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0], [0.5, 0.5], [1.0, 0.5]])
+    assert qa._sole_joints(idx, wts).tolist() == [3, 3, -1, 3, -1, -1]
+    rng = np.random.default_rng(7)
+    idx = rng.integers(0, 4, (400, 3))
+    wts = rng.choice([0.0, 0.5, 1.0], (400, 3))
+    sole = qa._sole_joints(idx, wts)
+    for v in range(400):  # LBS by that joint alone: one non-zero weight, and it is 1
+        live = wts[v] != 0
+        expect = int(idx[v][live][0]) if live.sum() == 1 and wts[v][live][0] == 1.0 else -1
+        assert sole[v] == expect
 
 
 @pytest.mark.parametrize("sampled", [False, True])
@@ -671,3 +679,4 @@ def test_single_thread_blas_restores_the_thread_count() -> None:
     with qa.single_thread_blas():
         pass
     assert get() == before
+

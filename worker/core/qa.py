@@ -1041,8 +1041,11 @@ def cluster_vertices(points: NDArray[np.floating], tris: NDArray[np.integer], ce
     ids = np.flatnonzero(used)
     if len(ids) == 0 or not cell > 0:
         return pts[ids], np.zeros((0, 3), dtype=np.int64), ids
-    lo = column_range(pts[ids])[0]
-    cells = np.floor((pts[ids] - lo) / cell).astype(np.int64)
+    chosen = pts if len(ids) == len(pts) else pts[ids]  # (a gather of every point: skipped)
+    lo = column_range(chosen)[0]
+    scaled = chosen - lo
+    scaled /= cell
+    cells = np.floor(scaled, out=scaled).astype(np.int64)
     dims = column_range(cells)[1].astype(np.int64) + 1
     if float(np.prod(dims.astype(np.float64))) >= 2.0 ** 62:
         raise ValueError(f"cluster_vertices: cell {cell:g} is too small for the mesh")
@@ -1191,7 +1194,7 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
         if len(tris):
             used = np.zeros(len(pts), dtype=bool)
             used[tris.reshape(-1)] = True
-            corner_boxes.append(np.stack(column_range(pts[used])))
+            corner_boxes.append(np.stack(column_range(pts if used.all() else pts[used])))
     pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
     samples: list[NDArray[np.float64]] = []
     for _, pts, tris in bind:
@@ -1971,14 +1974,17 @@ SMALL_PART_VERTICES = 2048
 at once (:func:`skin_poses`)."""
 
 
-def _rigid_to(joint_indices: NDArray[np.integer], joint_weights: NDArray[np.floating],
-              joint: int) -> NDArray[np.bool_]:
-    """(n,) vertices skinned to ``joint`` alone with weight exactly 1 (the others' weights
-    zero): LBS moves them by that joint's skinning matrix only."""
+def _sole_joints(joint_indices: NDArray[np.integer], joint_weights: NDArray[np.floating]
+                 ) -> NDArray[np.int64]:
+    """(n,) per vertex the joint it is skinned to alone with weight exactly 1 (the other
+    weights zero), ``-1`` for a blended vertex: LBS moves such a vertex by that joint's
+    skinning matrix only."""
     w = np.asarray(joint_weights)
-    on = np.asarray(joint_indices) == joint
-    alone = ~((w != 0) & ~on).any(axis=1)
-    return np.asarray(((w == 1.0) & on).any(axis=1) & alone)
+    idx = np.asarray(joint_indices, dtype=np.int64)
+    one = w == 1.0
+    # Exactly one non-zero weight, and it is 1 (a joint listed twice adds up: not alone).
+    alone = one.any(axis=1) & (np.count_nonzero(w, axis=1) == 1)
+    return np.asarray(np.where(alone, idx[np.arange(len(idx)), np.argmax(one, axis=1)], -1))
 
 
 def _is_rigid_motion(skinning: NDArray[np.floating]) -> bool:
@@ -2100,6 +2106,8 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     if total == 0:
         return [], used
     idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
+    sole = _sole_joints(idx, wts)
+    size = float(np.abs(points).max(initial=0.0))  # the rounding scale of bind coordinates
     # A normal-size rig whose parts are all ranked on all their members is skinned in
     # float64 (a few hundred thousand vertex-frames): its figures are then exact on every
     # sampled frame and there is no second pass; otherwise float32 halves the first pass
@@ -2124,7 +2132,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     if exact_first:
         for i in with_members:
             head = int(fits[i].head)
-            rigid = _rigid_to(idx[chosen[i]], wts[chosen[i]], head)
+            rigid = sole[chosen[i]] == head
             if np.count_nonzero(rigid) < FEW_BOUND_VERTICES:
                 rigid[:] = False
             moving[i] = chosen[i][~rigid]
@@ -2133,8 +2141,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     skin_set = (_distinct(np.concatenate(list(moving.values())), vertex_count) if moving
                 else np.zeros(0, dtype=np.int64))
     position = {i: np.searchsorted(skin_set, m) for i, m in moving.items()}
-    still_size = max((float(np.abs(points[chosen[i]]).max()) for i in with_members
-                      if len(still[i])), default=0.0)
+    still_size = size if any(len(still[i]) for i in with_members) else 0.0
     blend = (BlendMatrix(points[skin_set], idx[skin_set], wts[skin_set],
                          dtype=np.float64 if exact_first else np.float32)
              if len(skin_set) else None)
@@ -2198,7 +2205,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         head = int(fits[i].head)
         # A vertex bound to the capsule's own joint alone (weight 1) moves with the capsule:
         # its distances need no skinning (_rigid_distances).
-        rigid = _rigid_to(idx[verts], wts[verts], head)
+        rigid = sole[verts] == head
         if np.count_nonzero(rigid) < FEW_BOUND_VERTICES:  # not worth the extra numpy calls
             rigid[:] = False
         shifted, bound = verts[~rigid], verts[rigid]
@@ -2206,7 +2213,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         # float64 rounding of the skinned points, well inside inside_tolerance's reach (the
         # rigid vertices' distances: of their bind coordinates).
         slack = 1e-12 * np.maximum(np.abs(posed).max(axis=(1, 2), initial=0.0),
-                                   float(np.abs(points[bound]).max(initial=0.0)))
+                                   size if len(bound) else 0.0)
         dist = (point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
                 if len(shifted) else None)
         got_all = np.stack(_outside_rows_with(
