@@ -46,6 +46,13 @@ The cost per part is then bounded on the frame axis and linear in its members on
 frames per clip. ``bench/bench_scale.py --sampling`` compares it with :meth:`QASampling.full`
 on the shared rigs.
 
+A member skinned to its capsule's head joint alone (weight 1) moves by the same affine map
+as the capsule, so its distances are computed from that map (:func:`_rigid_distances`,
+exact) instead of by skinning it, in the float64 passes; it still counts as skinned in
+``qa.sampling``. A part's worst clip is its worst clip frame by the same ranking (p90, max,
+smallest inside share; ties within 1e-9 radii go to the first clip). QA runs with OpenBLAS
+on one thread (:func:`single_thread_blas`).
+
 **Volume.** The mesh solid at bind pose is voxelized (96 cells along the longest side of the
 box around meshes and capsules, at most :data:`MAX_VOXELS` cells, :func:`voxelize`; all meshes
 together, holes tolerated; a mesh of more than :data:`CLUSTER_TRIANGLES` triangles is
@@ -1569,7 +1576,8 @@ class SamplingUsed:
     vertex_frames_full: int
     """Member vertices x sampled frames: the skinning of the full computation."""
     vertex_frames_skinned: int = 0
-    """Vertex-frames actually skinned (the selection on every frame, then the chosen ones)."""
+    """Vertex-frames measured (the selection on every frame, then the chosen ones); members
+    bound to their capsule's joint alone are measured without skinning (module docstring)."""
     exact_vertices: int = 0
     """Vertex-frames measured again (float64, all members) on each part's candidate frames."""
     exact: bool = True
