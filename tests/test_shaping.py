@@ -3,6 +3,7 @@ the end-part tips of a real Mixamo rig."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -465,3 +466,79 @@ def test_hand_with_merged_fingers_is_not_split() -> None:
     forced, _ = shape_rig_fits(rig, fits, FitOptions(keep_members=True),
                                ShapeOptions(flat_rigid=0.0))
     assert any(names[f.spec.head] in robot.digits and f.spec.split_of for f in forced)
+
+
+def test_short_end_part_runs_back_to_its_joint():
+    """A closed 0.01 x 0.04 x 0.01 box of five rings of four corners: the end part's own two
+    rings (0.03, 0.04) are shorter than two radii of the square's 0.0071; its segment runs
+    back to the joint instead of a ball growing to the corners past the box's end."""
+    half, corners = 0.005, [(-1, -1), (-1, 1), (1, 1), (1, -1)]
+    rings = [0.0, 0.01, 0.02, 0.03, 0.04]
+    points = np.array([(half * a, y, half * b) for y in rings for a, b in corners])
+    joints = np.repeat([0, 0, 0, 1, 1], 4)
+    skeleton = skeleton_of([("joint1", -1, (0.0, 0.0, 0.0)), ("joint2", 0, (0.0, 0.02, 0.0))])
+    parts = [PartSpec("joint1", 0, 1, membership="dominant"),
+             PartSpec("joint2", 1, 1, membership="dominant", tail_point=(0.0, 0.035, 0.0))]
+    _, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    end = {f.part: f for f in shaped}["joint2"]
+    corner = math.hypot(half, half)
+    assert end.radius == pytest.approx(corner, rel=1e-6)
+    start, tip = capsule_ends(end)
+    assert start[1] == pytest.approx(0.02 + corner, abs=1e-9)  # its back cap ends at the joint
+    assert tip[1] + end.radius == pytest.approx(0.04, abs=1e-9)  # no reach past the box
+    assert end.inside_fraction == pytest.approx(0.5)  # the 0.03 ring; the end face's corners not
+
+
+def thigh(offset: float, n_rings: int = 12, per_ring: int = 16
+          ) -> tuple[Skeleton, np.ndarray, np.ndarray, list[PartSpec]]:
+    """A flattened limb: elliptic rings (half-axes 0.15 across x, 0.3 across z) from y = 0.95
+    down to 0.05, its bone ``offset`` off the middle along x; a short shin below it."""
+    phi = np.linspace(0, 2 * np.pi, per_ring, endpoint=False)
+    ring = np.column_stack([0.15 * np.cos(phi), np.zeros(per_ring), 0.3 * np.sin(phi)])
+    ys = np.linspace(0.95, 0.05, n_rings)
+    upper = np.concatenate([ring + np.array([0.0, y, 0.0]) for y in ys])
+    lower = np.concatenate([0.3 * ring + np.array([0.0, y, 0.0]) for y in (-0.1, -0.3, -0.5)])
+    points = np.concatenate([upper, lower])
+    joints = np.concatenate([np.zeros(len(upper), int), np.ones(len(lower), int)])
+    skeleton = skeleton_of([("Thigh", -1, (offset, 1.0, 0.0)), ("Shin", 0, (offset, 0.0, 0.0)),
+                            ("Foot", 1, (offset, -0.6, 0.0))])
+    parts = [PartSpec("Thigh", 0, 1), PartSpec("Shin", 1, 2)]
+    return skeleton, points, joints, parts
+
+
+def test_off_centre_bone_in_a_flattened_limb_is_recentred():
+    skeleton, points, joints, parts = thigh(offset=0.08)
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    before = {f.part: f for f in fits}["Thigh"]
+    after = {f.part: f for f in shaped}["Thigh"]
+    assert before.bind_transform[:3, 3] == pytest.approx([0.08, 0.5, 0.0])  # on the bone
+    # Moved to the ellipse's middle, parallel to the bone, as long; the spec is the bone's.
+    assert after.bind_transform[:3, 3] == pytest.approx([0.0, 0.5, 0.0], abs=1e-9)
+    assert after.spine_length == pytest.approx(before.spine_length)
+    assert after.spec.head_point is None and after.spec.tail_point is None
+    # Radius: the median distance to the moved segment, bounded by sqrt 2 times the p90
+    # half-thickness across, but keeping 40 % of the vertices inside.
+    own = points[joints == 0]
+    dist = np.sort(segment_distances(own, *capsule_ends(after)))
+    bound = math.sqrt(2) * float(np.percentile(np.abs(own[:, 0]), 90))
+    floor = dist[math.ceil(0.4 * len(dist)) - 1]
+    expected = max(min(float(np.median(dist)), bound), floor)
+    assert after.radius == pytest.approx(expected, rel=1e-9)
+    assert after.radius < 0.95 * before.radius
+    assert after.inside_fraction >= 0.4
+
+
+def test_centred_bone_and_bone_outside_its_members_are_not_moved():
+    # The bone in the middle: nothing to correct.
+    skeleton, points, joints, parts = thigh(offset=0.0)
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    assert {f.part: f for f in shaped}["Thigh"] is {f.part: f for f in fits}["Thigh"]
+    # The bone outside the ring (a sheet on one side of it): kept on the bone.
+    skeleton, points, joints, parts = thigh(offset=0.45)
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    assert {f.part: f for f in shaped}["Thigh"] is {f.part: f for f in fits}["Thigh"]
+    # Off by too little of the radius to matter: with recentre_min above the offset's share.
+    skeleton, points, joints, parts = thigh(offset=0.08)
+    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts,
+                                    ShapeOptions(recentre_min=0.9))
+    assert {f.part: f for f in shaped}["Thigh"] is {f.part: f for f in fits}["Thigh"]

@@ -43,6 +43,25 @@ side by side across the middle axis, each along the long axis in the slab's mid-
 own strip of the members; all stay bound to the part's head joint, so they follow it in
 animation. A part already fitted within the bound is left alone.
 
+**End parts shorter than two radii** whose members begin past the joint on the parent's side
+(the last cube of a closed box) run back to the joint: the back cap ends at the joint and the
+radius is the cross-section's, not a ball between the members' extents that grows to reach
+their corners and overreaches the end (:func:`_near_end`).
+
+**Middle parts with an off-centre bone** (:func:`_recentre_middle`): in a flattened limb
+(cross-section spread ratio below :attr:`ShapeOptions.thin_ratio`) whose bone runs near the
+surface (Stegosaurus's thighs: ~0.0047 wide, 0.014 deep, the bone ~0.002 off the middle), a
+capsule on the bone sticks out sideways (45 % of its volume outside). The capsule moves,
+parallel to the bone, to the middle of the members' trimmed cross-section (p10..p90 on each
+of its principal axes: plates, spikes and single stray vertices do not move it) when the bone
+lies inside that range and is 0.15-0.5 of the radius off it (further, the members are not
+around the bone: the dorsal plates above a back's bones), with the fitter's statistic of the
+distances to the moved segment bounded by ``flat_cover`` times the cross-section's
+half-thickness and floored at ``min_inside`` of the members inside, and only where that is
+at most 0.95 of the fitted radius. The spec is kept (no ``head_point``/``tail_point``: the
+ragdoll reads a tail point as an end part's); only the capsule (its bind transform) moves. A
+recentred mirrored pair both get the larger radius, so that pooling keeps each one's floor.
+
 A part the profile or overrides placed (``offset``, ``fixed_radius``) is the artist's and is
 not re-shaped, and neither is one whose membership is the seed's; ``radius_scale`` scales the
 shaped radius (the shape itself, the tip included, comes from the unscaled one).
@@ -127,6 +146,20 @@ class ShapeOptions:
     their length only if it does (QA's ``QA_LOW_COVERAGE`` minimum)."""
     iterations: int = 4
     """Tip / radius rounds for an end part (they agree to well under 1 % after 3)."""
+    recentre: bool = True
+    """Move a middle part's capsule off an off-centre bone in a flattened limb (module
+    docstring)."""
+    recentre_trim: float = 10.0
+    """The cross-section's middle is halfway between this percentile of the members' offsets
+    across the bone and its complement, on each principal axis of the cross-section: a few
+    vertices of a plate, a spike or a neighbour's flesh do not move it."""
+    recentre_min: float = 0.15
+    """Recentred only when the bone is at least this share of the radius off the middle."""
+    recentre_max: float = 0.5
+    """... and at most this share: members whose middle is further from the bone are not
+    around it (a back's dorsal plates above the hips and body)."""
+    recentre_shrink: float = 0.95
+    """... and only when the recentred capsule is at most this share of the fitted radius."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,6 +395,24 @@ def _extents(points: NDArray[np.float64], axis: EndAxis, percentile: float
     low, far = (float(v) for v in np.percentile(along, [100 - percentile, percentile]))
     near = low if axis.back_allowed else max(low, 0.0)  # parent's side: the cap stops at the joint
     return near, far
+
+
+def _runs_back(axis: EndAxis, near: float, far: float, radius: float) -> bool:
+    """Does an end part's segment run back to its joint (:func:`_near_end`)?"""
+    return (not axis.back_allowed and near > 0.0 and far - near < 2.0 * radius
+            and far >= 2.0 * radius)
+
+
+def _near_end(axis: EndAxis, near: float, far: float, radius: float) -> float:
+    """Where the back cap of an end part ends along its axis: at the members' near extent,
+    or at the joint when they begin past it on the parent's side and are shorter than two
+    radii while the joint is at least that far from their far extent. The bone from the
+    joint is the part's own, and a ball between the members' extents grows until it reaches
+    their corners: the last cube of a closed box (0.01 x 0.01 across, its last two rings 0.01
+    apart) became a 0.0087 ball reaching 0.0016 past the box's end, where the segment from
+    the joint with the cross-section's 0.0071 ends at it. The radius is then the statistic of
+    the distances to the line, as an elongated part's."""
+    return 0.0 if _runs_back(axis, near, far, radius) else near
 
 
 def _segment(axis: EndAxis, near: float, far: float, radius: float
@@ -758,6 +809,7 @@ def shape_fits(
 
     out: list[CapsuleFit] = []
     issues: list[Issue] = []
+    recentred: dict[str, int] = {}
     for fit in fits:
         spec = fit.spec
         if fit.member_vertices is None or len(fit.member_vertices) < 2 or _left_alone(spec):
@@ -809,7 +861,13 @@ def shape_fits(
             continue
         reason = end_reason(spec, skeleton, headed, children)
         if reason is None:
-            out.append(fit)
+            weights = (None if surface is None or spec.membership in ("seed", "any") else
+                       surface.of(members, {*dominant_chain(parents, spec.head, spec.tail),
+                                            spec.head, spec.tail, *spec.extra_joints}))
+            moved = _recentre_middle(fit, members, pts, bind, fit_opts, opts, weights)
+            if moved is not None:
+                recentred[moved.part] = len(out)
+            out.append(fit if moved is None else moved)
             continue
         # An end part also covers the vertices of the bones below it that no part has.
         extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned, children)]
@@ -822,7 +880,37 @@ def shape_fits(
                                          *orphan_joints(spec, skeleton, owned, children)}))
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale, known, weights))
+    _same_radius_for_mirrors(out, recentred, pts, bind, fit_opts)
     return out, issues
+
+
+def _same_radius_for_mirrors(out: list[CapsuleFit], recentred: dict[str, int],
+                             pts: NDArray[np.float64], bind: NDArray[np.float64],
+                             fit_opts: FitOptions) -> None:
+    """Both recentred parts of a mirrored pair get the larger radius (in place): each keeps
+    its ``min_inside`` floor through :func:`worker.core.mirrored.pool_mirrored`, which would
+    otherwise average them (Stegosaurus's thighs: 0.00484 and 0.00459 pooled to 0.0047, 37 %
+    of the left one's vertices inside)."""
+    from worker.core.qa import is_left, mirror_name
+
+    for name, i in recentred.items():
+        other = mirror_name(name)
+        k = recentred.get(other) if other is not None and is_left(name) else None
+        if k is None:
+            continue
+        radius = max(out[i].radius, out[k].radius)
+        for j in (i, k):
+            fit = out[j]
+            if fit.radius < radius and fit.member_vertices is not None:
+                start, end = _ends(fit)
+                out[j] = _capsule(fit.spec, fit.member_vertices, start, end, radius, pts,
+                                  orthonormal_frame(bind[fit.spec.head]), fit_opts, fit,
+                                  fitted=radius / float(fit.spec.radius_scale or 1.0))
+
+
+def _ends(fit: CapsuleFit) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    half = 0.5 * fit.spine_length * fit.bind_transform[:3, 2]
+    return fit.bind_transform[:3, 3] - half, fit.bind_transform[:3, 3] + half
 
 
 def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
@@ -851,7 +939,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     radius = min(fit.fitted_radius, bound)
     for _ in range(max(opts.iterations, 1)):
         line = axis.towards_parent(radius, parent_dir)
-        if axis.elongated:
+        if axis.elongated or _runs_back(axis, near, far, radius):
             rel = part_pts - line.origin
             dist = _row_norms(rel - np.outer(rel @ line.direction, line.direction))
         else:
@@ -864,7 +952,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
         if settled:
             break
     line = axis.towards_parent(radius, parent_dir)
-    start, end = _segment(line, near, far, radius)
+    start, end = _segment(line, _near_end(axis, near, far, radius), far, radius)
     # At least min_inside of the members inside (QA's coverage minimum): the vertices behind
     # the joint on the parent's side, past the caps, count against the line's statistic.
     # A wider radius shortens the segment: the last round keeps the segment and only widens.
@@ -878,7 +966,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
         radius = need
         if last:
             line = axis.towards_parent(radius, parent_dir)
-            start, end = _segment(line, near, far, radius)
+            start, end = _segment(line, _near_end(axis, near, far, radius), far, radius)
     ball = 0.5 * (far - near)
     if np.allclose(start, end) and radius > ball > 0:
         # Shorter than its width: a ball no longer than the members (a paw's pad), unless
@@ -895,6 +983,58 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                         before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
                         added=len(members) - fit.vertex_count))
     return shaped
+
+
+def _recentre_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
+                     bind: NDArray[np.float64], fit_opts: FitOptions, opts: ShapeOptions,
+                     weights: NDArray[np.float64] | None = None) -> CapsuleFit | None:
+    """A middle part's capsule moved across its bone to the middle of a flattened
+    cross-section (:attr:`ShapeOptions.recentre`), or None where the rule does not apply.
+
+    The spec is kept (``head_point`` / ``tail_point`` stay None: the part still runs from
+    joint to joint for membership and the ragdoll); only the capsule moves, parallel to the
+    bone. ``weights``: per member, the radius statistic's."""
+    spec = fit.spec
+    length = fit.spine_length
+    if not opts.recentre or length <= 0 or len(members) < 2 * opts.min_piece_vertices:
+        return None
+    z = fit.bind_transform[:3, 2]
+    centre = fit.bind_transform[:3, 3]
+    start, end = centre - 0.5 * length * z, centre + 0.5 * length * z
+    part_pts = np.take(pts, members, axis=0)
+    rel = part_pts - start
+    across = rel - np.outer(rel @ z, z)
+    _, values, axes = principal_axes(across)  # values[0]: along the bone (~0)
+    if values[2] <= 0 or math.sqrt(values[1] / values[2]) >= opts.thin_ratio:
+        return None  # round enough: the median radius of the bone's line fits it
+    shift = np.zeros(3)
+    for w in (axes[:, 1], axes[:, 2]):
+        offsets = across @ w
+        lo, hi = (float(v) for v in np.percentile(offsets, [opts.recentre_trim,
+                                                            100 - opts.recentre_trim]))
+        mid = 0.5 * (lo + hi)
+        if abs(mid) >= 0.5 * (hi - lo):
+            return None  # the bone is outside its members (a ring or sheet on one side)
+        shift += mid * w
+    offset = float(np.linalg.norm(shift))
+    if not opts.recentre_min * fit.radius <= offset <= opts.recentre_max * fit.radius:
+        return None
+    start, end = start + shift, end + shift
+    dist = member_distances(pts, [members], start, end)
+    unscaled = replace(spec, radius_scale=1.0)
+    fitted = (radius_statistic(dist, unscaled, fit_opts.median, weights=weights)
+              if weights is not None else radius_statistic(dist, unscaled, fit_opts.median))
+    thin = axes[:, 1]
+    heights = (across - shift) @ thin
+    bound = opts.flat_cover * float(np.percentile(np.abs(heights), opts.thickness_percentile))
+    dist.sort()
+    need = float(dist[max(math.ceil(opts.min_inside * len(dist) - 1e-9), 1) - 1])
+    radius = max(min(fitted, bound), need)
+    if radius > opts.recentre_shrink * fit.fitted_radius:
+        return None  # no clearly thinner capsule: the bone's is kept
+    joint_rot = orthonormal_frame(bind[spec.head])
+    return _capsule(spec, members, start, end, radius * float(spec.radius_scale), pts,
+                    joint_rot, fit_opts, fit, fitted=radius)
 
 
 def thickness_bound(points: NDArray[np.floating], direction: NDArray[np.floating],
