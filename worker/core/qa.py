@@ -701,7 +701,10 @@ def skin_poses(points: NDArray[np.floating], joint_indices: NDArray[np.integer],
     blended = np.zeros((len(pts), mats.shape[1], 3, 4))
     for k in range(idx.shape[1]):
         blended += wts[:, k, None, None, None] * mats[idx[:, k]]
-    posed = (blended[..., :3] @ pts[:, None, :, None])[..., 0] + blended[..., 3]
+    # (Elementwise: numpy's matmul over thousands of 3 x 3 matrices is the slow part.)
+    posed = blended[..., 3] + blended[..., 0] * pts[:, 0, None, None]
+    posed += blended[..., 1] * pts[:, 1, None, None]
+    posed += blended[..., 2] * pts[:, 2, None, None]
     return np.asarray(posed.transpose(1, 0, 2))
 
 
@@ -1640,18 +1643,21 @@ def _outside_rows(dist: NDArray[np.floating], radius: float, tolerance: float,
     # Only five order statistics are read: a partial sort (linear) instead of a full one.
     ranks = sorted({math.floor((m - 1) * 0.5), min(math.floor((m - 1) * 0.5) + 1, m - 1),
                     math.floor((m - 1) * 0.9), min(math.floor((m - 1) * 0.9) + 1, m - 1), m - 1})
-    d = np.partition(dist, ranks, axis=1).astype(np.float64)
+    d = np.partition(dist, ranks, axis=1)
     limit = radius * (1.0 + tolerance) + np.asarray(slack, dtype=np.float64).reshape(-1, 1)
-    inside = (d <= limit).sum(axis=1) / m
-    out = np.maximum(d - radius, 0.0)
+    inside = (d <= limit).sum(axis=1) / m  # (float32 distances compare exactly as float64)
+    # Only the order statistics in float64 (the values the whole converted array held).
+    column = {r: n for n, r in enumerate(ranks)}
+    out = np.maximum(d[:, ranks].astype(np.float64) - radius, 0.0)
 
     def pct(q: float) -> NDArray[np.float64]:
         h = (m - 1) * q
         lo = math.floor(h)
         hi = min(lo + 1, m - 1)
-        return np.asarray(out[:, lo] + (h - lo) * (out[:, hi] - out[:, lo]), dtype=np.float64)
+        a, b = out[:, column[lo]], out[:, column[hi]]
+        return np.asarray(a + (h - lo) * (b - a), dtype=np.float64)
 
-    return inside, pct(0.5), pct(0.9), out[:, -1]
+    return inside, pct(0.5), pct(0.9), out[:, column[m - 1]]
 
 
 def _outside_rows_with(per_frame: NDArray[np.floating] | None, still: NDArray[np.floating],
