@@ -157,7 +157,12 @@ def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs:
     row: dict = {"rig": label, "vertices": len(points), "k": idx.shape[1], "parts": len(parts)}
     # The surface areas are inputs like the points (the pipeline computes them beside
     # rig_influences); their cost is its own column.
-    row["areas"], areas = timed(lambda: rig_vertex_areas(rig), max(3, runs // 3))
+    def fresh_areas() -> np.ndarray:
+        for mesh in rig.meshes:  # computed anew, not the copy remembered on the mesh
+            mesh._derived.clear()
+        return rig_vertex_areas(rig)
+
+    row["areas"], areas = timed(fresh_areas, max(3, runs // 3))
     core_ms, (fits, issues) = timed(
         lambda: fit_parts(points, idx, wts, skeleton, parts, None, areas), runs)
     row["capfit"] = core_ms

@@ -578,7 +578,8 @@ def radius_statistic(distances: NDArray[np.floating], spec: PartSpec,
 
 
 def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floating],
-                       spec: PartSpec, median: MedianMode = "interpolate") -> float:
+                       spec: PartSpec, median: MedianMode = "interpolate",
+                       nonnegative: bool = False) -> float:
     """``spec.radius_mode`` over ``distances`` with each sample weighted.
 
     The median is the smallest distance within which half the weight lies, ``percentile``
@@ -593,6 +594,8 @@ def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floa
     distances : (m,) float
     weights : (m,) float
         Non-negative (surface area per sample).
+    nonnegative : bool
+        The distances are known to be >= 0 (saves a pass).
     """
     d = np.asarray(distances, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
@@ -601,7 +604,7 @@ def weighted_statistic(distances: NDArray[np.floating], weights: NDArray[np.floa
     if spec.radius_mode == "mean":
         return float(d @ w / float(w.sum()))
     q = 0.5 if spec.radius_mode == "median" else spec.percentile / 100.0
-    return weighted_quantile(d, w, q)
+    return weighted_quantile(d, w, q, low_bound=0.0 if nonnegative else None)
 
 
 def _unweighted(spec: PartSpec, weights: NDArray[np.float64]) -> bool:
@@ -617,7 +620,7 @@ WEIGHTED_BINS = 4096
 
 
 def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
-                      q: float) -> float:
+                      q: float, low_bound: float | None = None) -> float:
     """The smallest of ``values`` at which the weight of the values at or below it reaches
     ``q`` of the total weight (the lower weighted quantile: a sample's value, as the seed's
     ``nth_element`` median is; equal values count together, so the order of ties does not
@@ -634,13 +637,20 @@ def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
     weights : (m,) float64, >= 0, with a positive sum
     q : float
         0..1.
+    low_bound : float, optional
+        A known lower bound of ``values`` (0 for distances): the histogram starts there
+        instead of at their minimum (one pass less).
     """
     target = q * float(weights.sum())
-    low, high = float(values.min()), float(values.max())
+    low = float(values.min()) if low_bound is None else low_bound
+    high = float(values.max())
     if high <= low:
         return low
-    bins = ((values - low) * (WEIGHTED_BINS / (high - low))).astype(np.int64)
-    np.minimum(bins, WEIGHTED_BINS - 1, out=bins)
+    scaled = np.subtract(values, low) if low else values.copy()
+    # Just under WEIGHTED_BINS per range, so the largest value floors into the last bin
+    # without a clamping pass.
+    scaled *= WEIGHTED_BINS * (1.0 - 1e-9) / (high - low)
+    bins = scaled.astype(np.intp)
     before = np.cumsum(np.bincount(bins, weights=weights, minlength=WEIGHTED_BINS))
     crossing = min(int(np.searchsorted(before, target, side="left")), WEIGHTED_BINS - 1)
     in_bin = bins == crossing
@@ -1033,7 +1043,7 @@ def _finish(plan: _Plan, dist: NDArray[np.float64], pts: NDArray[np.float64],
     # Sorted in place (numpy's SIMD sort): every statistic and metric is then an index or a
     # binary search, and unlike a multi-kth partition it does not slow down on ties. With
     # weights, one argsort orders both (and replaces the sort).
-    weighted = (weighted_statistic(dist, weights, spec, opts.median)
+    weighted = (weighted_statistic(dist, weights, spec, opts.median, nonnegative=True)
                 if weights is not None and not _unweighted(spec, weights) else None)
     dist.sort()
     fitted = _statistic_of_sorted(dist, spec, opts.median) if weighted is None else weighted
@@ -1123,6 +1133,7 @@ class SurfaceWeights:
         # Contiguous columns, once: a take from a strided column copies the whole column, and
         # a row reduction of an (n, k) array runs a k-long inner loop per row.
         self._joints = [np.ascontiguousarray(idx[:, c]) for c in range(idx.shape[1])]
+        self._joint_count = int(idx.max(initial=-1)) + 1
         self._weights = [np.maximum(wts[:, c], 0.0) for c in range(wts.shape[1])]
         total = np.zeros(len(idx))
         for column in self._weights:
@@ -1133,14 +1144,15 @@ class SurfaceWeights:
     def of(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
            ) -> NDArray[np.float64]:
         """(m,) weights of ``members`` for a part whose joints are ``joints``."""
-        wanted = sorted(joints)
+        # The part's joints as a 0/1 table over joint ids: one gather per column instead of
+        # one comparison per joint.
+        table = np.zeros(self._joint_count, dtype=np.float64)
+        table[[j for j in joints if 0 <= j < self._joint_count]] = 1.0
         own = np.zeros(len(members))
         for joint_column, weight_column in zip(self._joints, self._weights, strict=True):
-            joint = np.take(joint_column, members)
-            hit = np.zeros(len(members), dtype=bool)
-            for j in wanted:
-                hit |= joint == j
-            own += np.where(hit, np.take(weight_column, members), 0.0)
+            on = np.take(table, np.take(joint_column, members), mode="clip")
+            on *= np.take(weight_column, members)
+            own += on
         own *= np.take(self._per_weight, members)
         return own
 
