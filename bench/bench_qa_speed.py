@@ -7,8 +7,8 @@ both QA modules evaluate those same fits in this process: the older one is
 this tree, so only QA differs). The calls alternate, ``--runs`` each; a call's CPU time
 (``time.process_time``, every thread) is measured up to ``--settle`` seconds after it
 returns, idle, so that BLAS worker threads still spinning after the call are charged to it and
-not to the next one. The first call of each is reported apart (cold: first-call imports and
-caches).
+not to the next one. Medians are printed, and minimums (the least disturbed call, on a busy
+machine); the first call of each is reported apart (cold: first-call imports and caches).
 
 Every figure of the two results is flattened (dataclass fields, recursively: clip, part and
 overlap figures and frames, volumes, shares, symmetry, body, sampling counts, issues with their
@@ -190,7 +190,8 @@ def main() -> int:
 
     qa_before = load_before(args.before)
     print(f"{'rig':<44} {'vertices':>9} {'before s':>9} {'after s':>9} {'ratio':>6} "
-          f"{'cold b/a s':>13}  worst difference (figure); other differences")
+          f"{'min b/a s':>13} {'ratio':>5} {'cold b/a s':>13}  worst difference (figure); "
+          "other differences")
     worst_all = 0.0
     for name in names:
         try:
@@ -208,7 +209,10 @@ def main() -> int:
                 times[label].append(cpu_of(lambda m=module, q=qa: q(m), args.settle)[0])
         tb = statistics.median(times["before"]) if times["before"] else math.nan
         ta = statistics.median(times["after"]) if times["after"] else math.nan
+        lb = min(times["before"], default=math.nan)
+        la = min(times["after"], default=math.nan)
         print(f"{name:<44} {vertices:>9,} {tb:>9.3f} {ta:>9.3f} {tb / ta:>6.2f} "
+              f"{lb:>6.3f}/{la:<6.3f} {lb / la:>5.2f} "
               f"{cold_b:>6.3f}/{cold_a:<6.3f}  {worst:.2e} ({where}) of {leaves} leaves; "
               f"{len(unequal)} unequal, {len(choices)} tie choices", flush=True)
         for line in unequal[:20] + choices[:20]:

@@ -572,10 +572,14 @@ class BlendMatrix:
     dtype : numpy dtype
         Of the products and the result: ``float32`` halves the time and memory (relative
         error ~1e-6 of the coordinates, plenty for QA and pictures); ``float64`` for exactness.
+    block : int
+        Vertices per block (default :data:`_BLOCK`). Mesh order is spatially coherent, so a
+        smaller block uses fewer joints: less of its product multiplies zeros.
     """
 
     def __init__(self, points: NDArray[np.floating], joint_indices: NDArray[np.integer],
-                 joint_weights: NDArray[np.floating], dtype: type = np.float64) -> None:
+                 joint_weights: NDArray[np.floating], dtype: type = np.float64,
+                 block: int = 0) -> None:
         self.dtype = np.dtype(dtype)
         pts = np.asarray(points)
         idx = np.asarray(joint_indices, dtype=np.int64)
@@ -596,8 +600,9 @@ class BlendMatrix:
         # Per block only the joints its vertices use: a block of a 1,000-joint rig touches a
         # few of them, and the left factor stays (block, 4 * joints of the block).
         self.blocks: list[tuple[int, int, NDArray[np.int64], NDArray[np.floating]]] = []
-        for lo in range(0, self.count, _BLOCK):
-            hi = min(lo + _BLOCK, self.count)
+        size = block if block > 0 else _BLOCK
+        for lo in range(0, self.count, size):
+            hi = min(lo + size, self.count)
             rows, slots = np.nonzero(live[lo:hi])
             vals = wts[lo:hi][rows, slots].astype(np.float64)
             used = column[idx[lo:hi][rows, slots]]
@@ -902,7 +907,13 @@ def _lattice_columns(corners: NDArray[np.float64], spacing: float) -> list[NDArr
     tri = np.asarray(corners, dtype=np.float64)
     if len(tri) == 0:
         return []
-    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    # Longest edge: np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1), its
+    # sums of squares written out (the same operations in the same order, the same bits).
+    edges = np.zeros(len(tri))
+    for k in range(3):
+        d = tri[:, k] - tri[:, k - 1]
+        np.maximum(edges, np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]),
+                   out=edges)
     steps = np.maximum(np.ceil(edges / spacing), 1).astype(np.int64)
     out = []
     for k in np.unique(steps[steps > 1]).tolist():
@@ -1980,6 +1991,9 @@ share (float64 rotations from float64 data; float32 data is ~1e-7 off)."""
 MAX_BLEND_JOINTS = 24
 """A part's float64 second pass uses :class:`BlendMatrix` (one product for all its frames)
 when its vertices use at most this many joints, else :func:`skin_frame` frame by frame."""
+FIRST_PASS_BLOCK = 1024
+"""Vertices per :class:`BlendMatrix` block of the first pass (a body part's stretch of the
+mesh: a few joints, where 8192 vertices span most of a 65-joint rig's)."""
 FEW_BOUND_VERTICES = 64
 """Fewer members bound to the capsule's joint alone are skinned with the others (measuring
 them apart, :func:`_rigid_distances`, costs more numpy calls than it saves)."""
@@ -2157,7 +2171,8 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     position = {i: np.searchsorted(skin_set, m) for i, m in moving.items()}
     still_size = size if any(len(still[i]) for i in with_members) else 0.0
     blend = (BlendMatrix(points[skin_set], idx[skin_set], wts[skin_set],
-                         dtype=np.float64 if exact_first else np.float32)
+                         dtype=np.float64 if exact_first else np.float32,
+                         block=FIRST_PASS_BLOCK)
              if len(skin_set) else None)
     figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
     if len(union):
