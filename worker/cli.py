@@ -11,6 +11,13 @@ import errno
 import os
 import sys
 import time
+
+# One OpenBLAS thread per capfit process (before numpy loads it; a caller's setting wins): the
+# fit's matrix products are small, and idle BLAS threads spinning after each one cost more
+# CPU than they save (`capfit fit -q`, medians of 3 alternating: Michelle 2.96 -> 2.60 s CPU,
+# ybot 2.37 -> 2.12 s). Queue workers run one process per job slot, so they gain nothing
+# from BLAS threads either.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, cast
