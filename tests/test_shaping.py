@@ -4,6 +4,7 @@ the end-part tips of a real Mixamo rig."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,15 @@ from conftest import shared_rig
 
 from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts, segment_distances
 from worker.core.rig import Skeleton, build_skeleton
-from worker.core.shaping import ShapeOptions, end_tip, shape_fits, slab_of, thickness_bound
+from worker.core.shaping import (
+    ShapeOptions,
+    cross_span,
+    end_tip,
+    shape_fits,
+    slab_of,
+    surface_samples,
+    thickness_bound,
+)
 
 KEEP = FitOptions(keep_members=True)
 RNG = np.random.default_rng(20261217)
@@ -542,3 +551,163 @@ def test_centred_bone_and_bone_outside_its_members_are_not_moved():
     fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts,
                                     ShapeOptions(recentre_min=0.9))
     assert {f.part: f for f in shaped}["Thigh"] is {f.part: f for f in fits}["Thigh"]
+
+
+# --------------------------------------------------------------------------------------------
+# Coarse parts: the radius over their own faces; members behind the head joint
+# --------------------------------------------------------------------------------------------
+
+
+def tube_mesh(rings: list[float], around: int, radius: float, phase: float = 0.0
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """An open tube along x: ``around`` vertices on each ring (a circle of ``radius``), its
+    quads cut into triangles. Returns points (rings * around, 3), triangles (t, 3)."""
+    angle = phase + 2 * np.pi * np.arange(around) / around
+    points = np.array([(x, radius * math.cos(a), radius * math.sin(a))
+                       for x in rings for a in angle])
+    tris = []
+    for r in range(len(rings) - 1):
+        for k in range(around):
+            a, b = r * around + k, r * around + (k + 1) % around
+            c, d = a + around, b + around
+            tris += [(a, b, d), (a, d, c)]
+    return points, np.array(tris, dtype=np.int64)
+
+
+def corner_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """A third of each triangle's area at each of its corners (as the pipeline's)."""
+    a, b, c = (points[tris[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    out = np.zeros(len(points))
+    for k in range(3):
+        np.add.at(out, tris[:, k], area / 3)
+    return out
+
+
+def fit_and_shape_mesh(points: np.ndarray, tris: np.ndarray, joints: np.ndarray,
+                       skeleton: Skeleton, parts: list[PartSpec], with_faces: bool = True,
+                       options: ShapeOptions | None = None
+                       ) -> tuple[dict[str, CapsuleFit], dict[str, CapsuleFit]]:
+    """Fitted and shaped parts, area-weighted as the pipeline fits (faces passed or not)."""
+    idx, wts = rigid(joints)
+    areas = corner_areas(points, tris)
+    fits, issues = fit_parts(points, idx, wts, skeleton, parts, KEEP, areas)
+    assert not issues
+    height = float(np.ptp(points[:, 1]))
+    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, height, "Y", KEEP, options,
+                           vertex_areas=areas, triangles=tris if with_faces else None)
+    return {f.part: f for f in fits}, {f.part: f for f in shaped}
+
+
+def bar_rig(around: int, phase: float, rings: list[float], split: float, radius: float
+            ) -> tuple[Skeleton, np.ndarray, np.ndarray, np.ndarray, list[PartSpec]]:
+    """A tube along x on joints at x = 0, 2, 4: the rings before ``split`` are the first
+    joint's, the others the second's; parts Upper (0 -> 2, a middle part) and Lower (2 -> 4,
+    an end part)."""
+    skeleton = skeleton_of([("Upper", -1, (0.0, 0.0, 0.0)), ("Lower", 0, (2.0, 0.0, 0.0)),
+                            ("End", 1, (4.0, 0.0, 0.0))])
+    points, tris = tube_mesh(rings, around, radius, phase)
+    joints = np.where(points[:, 0] < split, 0, 1)
+    parts = [PartSpec("Upper", 0, 1), PartSpec("Lower", 1, 2)]
+    return skeleton, points, tris, joints, parts
+
+
+def test_surface_samples_are_even_over_the_area():
+    points = np.array([[0.0, 0, 0], [3.0, 0, 0], [0.0, 1.0, 0], [0.0, 0, 2.0]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    samples, weights = surface_samples(points, tris, 0.25)
+    assert weights.sum() == pytest.approx(1.5 + 1.0)
+    # Uniform over each triangle: the samples' weighted mean is the area-weighted centroid.
+    centroids = points[tris].mean(axis=1)
+    expected = (1.5 * centroids[0] + 1.0 * centroids[1]) / 2.5
+    assert (weights @ samples) / weights.sum() == pytest.approx(expected)
+    assert len(samples) == 13 ** 2 + 9 ** 2  # longest edges sqrt 10 and sqrt 5 over 0.25
+    # A corner weight of 0 at one corner fades linearly: a third of the area's weight lost.
+    _, faded = surface_samples(points, tris[:1], 0.25, np.array([1.0, 0.0, 1.0, 1.0]))
+    assert faded.sum() == pytest.approx(1.5 * 2 / 3)
+
+
+def test_cross_span_of_a_box_and_a_round_limb():
+    box, box_tris = tube_mesh([0.0, 1.0], 4, 1.0, math.pi / 4)
+    round_, round_tris = tube_mesh([0.0, 1.0], 12, 1.0)
+    x = np.array([1.0, 0.0, 0.0])
+    assert math.degrees(cross_span(box, box_tris, np.zeros(3), x)) == pytest.approx(90.0)
+    assert math.degrees(cross_span(round_, round_tris, np.zeros(3), x)) == pytest.approx(30.0)
+
+
+def test_box_part_radius_from_its_faces_not_its_corners():
+    # A square bar of half-side a: its only vertices are corners at the half-diagonal, so
+    # the vertices' median is the circumscribed radius sqrt(2) a. Over the side faces the
+    # distance to the bone is sqrt(a^2 + t^2), t uniform in -a..a: the median is sqrt(5)/2 a.
+    a = 0.25
+    skeleton, points, tris, joints, parts = bar_rig(4, math.pi / 4, [0.0, 1.0, 2.0, 3.0, 4.0],
+                                                    1.5, a * math.sqrt(2))
+    fits, vertex_only = fit_and_shape_mesh(points, tris, joints, skeleton, parts, False)
+    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    assert fits["Upper"].radius == pytest.approx(math.sqrt(2) * a)
+    assert vertex_only["Upper"].radius == pytest.approx(math.sqrt(2) * a)
+    upper = shaped["Upper"]
+    assert upper.radius == pytest.approx(math.sqrt(5) / 2 * a, rel=0.02)
+    # On its bone, as long; the corners are all outside it (QA counts vertices).
+    assert upper.bind_transform[:3, 3] == pytest.approx([1.0, 0.0, 0.0])
+    assert upper.spine_length == pytest.approx(2.0)
+    assert upper.inside_fraction == 0.0
+    # The end part's faces are as coarse: its radius is between the inscribed and the
+    # circumscribed one, not the corners' (its segment, cut to the faces' extent less the
+    # radius, puts the samples past its ends a little further away than across).
+    lower_vertex, lower = vertex_only["Lower"], shaped["Lower"]
+    assert a < lower.radius < 0.85 * min(lower_vertex.radius, math.sqrt(2) * a)
+    # A statistic that counts vertices is left to them.
+    covered = [replace(p, radius_mode="cover", cover_fraction=0.9) for p in parts]
+    _, kept = fit_and_shape_mesh(points, tris, joints, skeleton, covered)
+    assert kept["Upper"].radius == pytest.approx(math.sqrt(2) * a)
+
+
+def test_round_limb_faces_change_nothing():
+    skeleton, points, tris, joints, parts = bar_rig(16, 0.0, list(np.linspace(0, 4, 17)),
+                                                    1.9, 0.25)
+    _, without = fit_and_shape_mesh(points, tris, joints, skeleton, parts, False)
+    _, with_faces = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    for name in ("Upper", "Lower"):
+        assert with_faces[name].radius == without[name].radius
+        assert np.array_equal(with_faces[name].bind_transform, without[name].bind_transform)
+
+
+def test_members_behind_the_head_move_the_capsule_along_its_bone():
+    # The skin weights sit one bone behind the skeleton: the first joint's vertices lie
+    # before it (x -2..0). On the bone 0..2 the capsule's radius is their distance to the
+    # segment, mostly the gap along it; moved back along the bone over them, it is the tube's.
+    skeleton, points, tris, joints, parts = bar_rig(16, 0.0, list(np.linspace(-2, 4, 25)),
+                                                    -1e-9, 0.25)
+    parts = [replace(p, membership="dominant") for p in parts]  # the head joint's vertices
+    fits, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    before, after = fits["Upper"], shaped["Upper"]
+    assert before.radius > 0.8  # the median member is ~1 behind the head joint
+    assert after.radius == pytest.approx(0.25)
+    # The members' rings run from -2 to -0.25: their middle is -1.125 (by area, the end
+    # rings weigh half as much).
+    assert after.bind_transform[:3, 3] == pytest.approx([-1.125, 0.0, 0.0], abs=0.15)
+    assert after.bind_transform[:3, 2] == pytest.approx(before.bind_transform[:3, 2])
+    assert after.spine_length == pytest.approx(before.spine_length)
+    assert after.spec == before.spec and after.inside_fraction >= 0.4
+    # The same per vertex (no areas): the rule does not need the surface.
+    idx, wts = rigid(joints)
+    plain, _ = fit_parts(points, idx, wts, skeleton, parts, KEEP)
+    moved, _ = shape_fits(points, idx, wts, skeleton, plain, float(np.ptp(points[:, 1])), "Y",
+                          KEEP)
+    assert moved[0].radius == pytest.approx(0.25)
+    assert moved[0].bind_transform[:3, 3] == pytest.approx([-1.125, 0.0, 0.0])
+    # On the line instead, the capsule stays on the bone with the members' distance to the
+    # line (0.25), but at least the radius keeping 40 % of them inside the segment: with
+    # every member behind the head that is the gap along the bone again, and nothing shrinks.
+    _, line = fit_and_shape_mesh(points, tris, joints, skeleton, parts,
+                                 options=ShapeOptions(axial_gap="line"))
+    dist = np.sort(segment_distances(points[joints == 0], *capsule_ends(before)))
+    assert dist[math.ceil(0.4 * len(dist)) - 1] >= before.radius
+    assert line["Upper"].radius == before.radius
+    assert np.array_equal(line["Upper"].bind_transform, before.bind_transform)
+    # Off: the capsule stays on its bone.
+    _, kept = fit_and_shape_mesh(points, tris, joints, skeleton, parts,
+                                 options=ShapeOptions(axial_gap="off"))
+    assert kept["Upper"].radius == before.radius
+    assert np.array_equal(kept["Upper"].bind_transform, before.bind_transform)

@@ -62,6 +62,27 @@ at most 0.95 of the fitted radius. The spec is kept (no ``head_point``/``tail_po
 ragdoll reads a tail point as an end part's); only the capsule (its bind transform) moves. A
 recentred mirrored pair both get the larger radius, so that pooling keeps each one's floor.
 
+**Coarse parts** (:func:`cross_span`): where the part's own faces (triangles whose three
+corners are members, given as ``triangles``) span :attr:`ShapeOptions.coarse_span` or more
+around its capsule's line, its vertices are too few to sample its surface: a box's are all
+corners, at the half-diagonal, so their median is the circumscribed circle and 36 % or more
+of the capsule is outside (ufbx's transformed-skin box: 41 %). Its radius statistic, and the
+end parts' ``min_inside`` floor, are then taken over points spread evenly on those faces
+(:func:`surface_samples`, weighted by area times the interpolated skin-weight share on the
+part's joints): a square section of half-side ``a`` gets ``sqrt(5)/2 a`` over its sides, not
+``sqrt 2 a``. Only where the faces go round the line (:attr:`ShapeOptions.surround_sectors`)
+and the statistic is the median, a percentile or the mean (``cover`` and ``max`` count
+vertices). QA still counts vertices: the corners stay outside such a capsule.
+
+**Members behind the head joint** (:attr:`ShapeOptions.axial_gap`): a middle part whose
+members' weighted median projects outside its segment (skin weights one bone behind the
+skeleton: assimp's bar, each bone's vertices before its own head) gets a radius mostly made
+of that gap along the bone (there 1.5-2x the bar's half-width, union/mesh volume 2.04). Its
+capsule moves along its bone, as long, to the middle of the members' p10..p90 projections,
+with the statistic of the distances to the moved segment and the ``min_inside`` floor, where
+that shrinks it; like a recentred part's, only the capsule moves (the spec is kept), and it
+stays bound to its head joint, whose vertices these are.
+
 A part the profile or overrides placed (``offset``, ``fixed_radius``) is the artist's and is
 not re-shaped, and neither is one whose membership is the seed's; ``radius_scale`` scales the
 shaped radius (the shape itself, the tip included, comes from the unscaled one).
@@ -88,6 +109,9 @@ from worker.core.fitting import (
     member_distances,
     orthonormal_frame,
     radius_statistic,
+    segment_distances,
+    weighted_quantile,
+    weighted_statistic,
 )
 from worker.core.influences import keep_strongest
 from worker.core.rig import Rig, Skeleton
@@ -97,6 +121,8 @@ EndReason = Literal["sphere", "virtual tip", "leaf tail", "no part after the tai
 _Known = tuple[NDArray[np.float64],
                tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]
 """A part's member points (m, 3) and their :func:`principal_axes`."""
+_Samples = tuple[NDArray[np.float64], NDArray[np.float64]]
+"""Points on a part's own faces (s, 3) and their weights (s,) (:func:`surface_samples`)."""
 
 
 @dataclass(frozen=True)
@@ -160,6 +186,24 @@ class ShapeOptions:
     around it (a back's dorsal plates above the hips and body)."""
     recentre_shrink: float = 0.95
     """... and only when the recentred capsule is at most this share of the fitted radius."""
+    coarse_span: float = math.radians(80.0)
+    """A part's faces are too coarse for its vertices to sample its surface when they span
+    this angle (radians) or more around its capsule's line (:func:`cross_span`, area-weighted
+    median): a box's 90 degrees, not a hexagonal limb's 60 (on the shared rigs: the test
+    boxes 90-180, Fox's paws 88-102 and Stegosaurus's front legs 94; every other part 76 or
+    less). Its radius statistic is then taken over :func:`surface_samples` of its own faces
+    (module docstring)."""
+    sample_spacing: float = 0.2
+    """The surface samples' spacing, in fitted radii."""
+    surround_sectors: int = 6
+    """... and only when the faces go round the capsule's line: at least this many of eight
+    equal sectors around it hold 1 % or more of the samples' weight."""
+    axial_gap: Literal["off", "line", "shift"] = "shift"
+    """A middle part whose members lie mostly beyond its segment's ends (module docstring):
+    ``shift`` moves its capsule along the bone over them, ``line`` keeps it and measures
+    the radius from the segment's line (with the ``min_inside`` floor, which the gap along
+    the bone then sets: assimp's union/mesh volume 1.96 where ``shift`` gives 1.48),
+    ``off`` leaves it."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -727,6 +771,117 @@ def orphan_joints(spec: PartSpec, skeleton: Skeleton, owned: set[int],
     return found
 
 
+# --------------------------------------------------------------------------------------------
+# Coarse parts: the radius statistic over the part's own faces
+# --------------------------------------------------------------------------------------------
+
+
+def surface_samples(points: NDArray[np.floating], triangles: NDArray[np.integer],
+                    spacing: float, corner_weights: NDArray[np.floating] | None = None,
+                    max_split: int = 16) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points spread evenly over triangles, each standing for an equal share of its area.
+
+    Every triangle is cut into ``s * s`` congruent sub-triangles (``s`` its longest edge over
+    ``spacing``, rounded up, 1 to ``max_split``) and sampled at their centroids: a fixed
+    pattern (the same samples on every run), uniform over the area.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    triangles : (t, 3) int
+        Corner indices into ``points``.
+    spacing : float
+        The longest sub-triangle edge wanted (> 0).
+    corner_weights : (n,) float, optional
+        A weight per point, interpolated linearly over each triangle into its samples' weights
+        (a skin-weight share); default 1.
+    max_split : int
+        Most cuts along a triangle's edge.
+
+    Returns
+    -------
+    samples : (s, 3) float64
+    weights : (s,) float64
+        The area each sample stands for, times its interpolated ``corner_weights``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if len(tri) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    ab, ac = b - a, c - a
+    longest = np.maximum(np.maximum(_row_norms(ab), _row_norms(ac)), _row_norms(c - b))
+    area = 0.5 * _row_norms(np.cross(ab, ac))
+    cuts = np.clip(np.ceil(longest / max(spacing, 1e-300)), 1, max_split).astype(np.int64)
+    corner = (None if corner_weights is None
+              else np.asarray(corner_weights, dtype=np.float64)[tri])
+    out_p: list[NDArray[np.float64]] = []
+    out_w: list[NDArray[np.float64]] = []
+    for s in np.unique(cuts):
+        pick = np.flatnonzero(cuts == s)
+        i, j = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
+        up, down = i + j <= s - 1, i + j <= s - 2
+        # Barycentric (u along ab, v along ac) of the up and down sub-triangles' centroids.
+        u = np.concatenate([i[up] + 1 / 3, i[down] + 2 / 3]) / s
+        v = np.concatenate([j[up] + 1 / 3, j[down] + 2 / 3]) / s
+        p = (a[pick, None, :] + u[None, :, None] * ab[pick, None, :]
+             + v[None, :, None] * ac[pick, None, :])
+        w = np.repeat((area[pick] / (s * s))[:, None], len(u), axis=1)
+        if corner is not None:
+            k = corner[pick]
+            w = w * (k[:, 0, None] * (1 - u - v)[None] + k[:, 1, None] * u[None]
+                     + k[:, 2, None] * v[None])
+        out_p.append(p.reshape(-1, 3))
+        out_w.append(w.reshape(-1))
+    return np.concatenate(out_p), np.concatenate(out_w)
+
+
+def cross_span(points: NDArray[np.floating], triangles: NDArray[np.integer],
+               origin: NDArray[np.floating], direction: NDArray[np.floating]) -> float:
+    """How coarsely triangles go round a line: the area-weighted median of the angle each
+    spans around it (the largest angle between two of its corners, seen along the line).
+
+    A limb of ``k`` edges around has faces spanning ``360 / k`` degrees (an octagon's 45);
+    a box's sides span 90 and its end caps, cut along a diagonal, 180.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    triangles : (t, 3) int, t >= 1
+    origin, direction : (3,) float
+        The line (``direction`` unit).
+
+    Returns
+    -------
+    span : float
+        Radians, 0 to pi.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    z = np.asarray(direction, dtype=np.float64)
+    u, w = orthonormal_frame_of(z)
+    rel = pts[tri.reshape(-1)] - np.asarray(origin, dtype=np.float64)
+    angle = np.arctan2(rel @ w, rel @ u).reshape(-1, 3)
+    span = np.zeros(len(tri))
+    for p, q in ((0, 1), (1, 2), (0, 2)):
+        d = np.abs(angle[:, p] - angle[:, q])
+        span = np.maximum(span, np.minimum(d, 2 * np.pi - d))
+    a, b, c = (pts[tri[:, k]] for k in range(3))
+    area = 0.5 * _row_norms(np.cross(b - a, c - a))
+    if float(area.sum()) <= 0:
+        return float(np.median(span))
+    return weighted_quantile(span, area, 0.5)
+
+
+def orthonormal_frame_of(direction: NDArray[np.float64]
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors across ``direction`` (unit), orthogonal to each other."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(direction, helper)
+    u /= np.linalg.norm(u)
+    return u, np.cross(direction, u)
+
+
 def shape_fits(
     points: NDArray[np.floating],
     joint_indices: NDArray[np.integer],
@@ -738,6 +893,7 @@ def shape_fits(
     fitting: FitOptions | None = None,
     options: ShapeOptions | None = None,
     vertex_areas: NDArray[np.floating] | None = None,
+    triangles: NDArray[np.integer] | None = None,
 ) -> tuple[list[CapsuleFit], list[Issue]]:
     """End parts along their vertices, flat parts bounded by their thickness.
 
@@ -760,6 +916,9 @@ def shape_fits(
     vertex_areas : (n,) float, optional
         Surface area per point, as given to the fitter: an end part's radius statistic is
         area-weighted as the fit's is (``FitOptions.weighting``).
+    triangles : (t, 3) int, optional
+        The meshes' triangles, corners indexing ``points``: a coarse part's radius statistic
+        is then taken over its own faces (with area weighting only; module docstring).
 
     Returns
     -------
@@ -806,6 +965,8 @@ def shape_fits(
     up[{"X": 0, "Y": 1, "Z": 2}.get(up_axis, 1)] = 1.0
     scale = max(float(height), 1e-12)
     taken = {f.part for f in fits}
+    faces = (_FaceIndex(triangles, pts, idx, wts)
+             if triangles is not None and surface is not None and len(pts) else None)
 
     out: list[CapsuleFit] = []
     issues: list[Issue] = []
@@ -867,6 +1028,14 @@ def shape_fits(
             moved = _recentre_middle(fit, members, pts, bind, fit_opts, opts, weights)
             if moved is not None:
                 recentred[moved.part] = len(out)
+            else:
+                joints = {*dominant_chain(parents, spec.head, spec.tail), spec.head, spec.tail,
+                          *spec.extra_joints}
+                moved = _surface_middle(fit, members, pts, bind, fit_opts, opts,
+                                        np.ones(len(members)) if weights is None else weights,
+                                        faces, joints)
+                if moved is not None:
+                    recentred[moved.part] = len(out)
             out.append(fit if moved is None else moved)
             continue
         # An end part also covers the vertices of the bones below it that no part has.
@@ -874,12 +1043,18 @@ def shape_fits(
         extended = _sorted_distinct([members, *extra]) if extra else members
         if len(extended) != len(members):
             known = None
+        joints = {*dominant_chain(parents, spec.head, spec.tail), spec.head, spec.tail,
+                  *spec.extra_joints, *orphan_joints(spec, skeleton, owned, children)}
         weights = (None if surface is None or spec.membership in ("seed", "any") else
-                   surface.of(extended, {*dominant_chain(parents, spec.head, spec.tail),
-                                         spec.head, spec.tail, *spec.extra_joints,
-                                         *orphan_joints(spec, skeleton, owned, children)}))
+                   surface.of(extended, joints))
+        samples = None
+        if weights is not None and faces is not None:
+            line = bone_dir if fit.spine_length <= 0 else fit.bind_transform[:3, 2]
+            samples = (None if line is None else
+                       faces.coarse_samples(extended, head, line, joints, fit.fitted_radius,
+                                            fit.spec, opts))
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
-                                opts, reason, issues, scale, known, weights))
+                                opts, reason, issues, scale, known, weights, samples))
     _same_radius_for_mirrors(out, recentred, pts, bind, fit_opts)
     return out, issues
 
@@ -918,10 +1093,13 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                  parent_dir: NDArray[np.float64] | None, up: NDArray[np.float64],
                  fit_opts: FitOptions, opts: ShapeOptions, reason: EndReason,
                  issues: list[Issue], scale: float, known: _Known | None = None,
-                 weights: NDArray[np.float64] | None = None) -> CapsuleFit:
+                 weights: NDArray[np.float64] | None = None,
+                 samples: _Samples | None = None) -> CapsuleFit:
     """An end part's capsule along its vertices, tip and radius iterated to agree
     (``known``: the members' points and :func:`principal_axes`, when already computed;
-    ``weights``: per member, the radius statistic's)."""
+    ``weights``: per member, the radius statistic's; ``samples``: points on the part's own
+    faces and their weights, which then take the members' place in the radius statistic and
+    its ``min_inside`` floor)."""
     spec = fit.spec
     part_pts = np.take(pts, members, axis=0) if known is None else known[0]
     joint_rot = orthonormal_frame(bind[spec.head])
@@ -939,7 +1117,16 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     radius = min(fit.fitted_radius, bound)
     for _ in range(max(opts.iterations, 1)):
         line = axis.towards_parent(radius, parent_dir)
-        if axis.elongated or _runs_back(axis, near, far, radius):
+        on_line = axis.elongated or _runs_back(axis, near, far, radius)
+        if samples is not None:
+            dist = _sample_distances(samples[0], line, near, far, radius, on_line)
+            fitted = min(bound, weighted_statistic(dist, samples[1], unscaled, fit_opts.median))
+            settled = abs(fitted - radius) <= 1e-3 * max(radius, 1e-12)
+            radius = fitted
+            if settled:
+                break
+            continue
+        if on_line:
             rel = part_pts - line.origin
             dist = _row_norms(rel - np.outer(rel @ line.direction, line.direction))
         else:
@@ -957,10 +1144,8 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     # the joint on the parent's side, past the caps, count against the line's statistic.
     # A wider radius shortens the segment: the last round keeps the segment and only widens.
     for last in range(max(opts.iterations, 1), -1, -1):
-        dist = member_distances(pts, [members], start, end)
-        dist.sort()
         # The thickness bound wins: a slab's rim vertices stay outside a capsule as thin as it.
-        need = min(bound, float(dist[max(math.ceil(opts.min_inside * len(dist) - 1e-9), 1) - 1]))
+        need = min(bound, _inside_floor(pts, members, start, end, opts.min_inside, samples))
         if radius >= need:
             break
         radius = need
@@ -971,9 +1156,11 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     if np.allclose(start, end) and radius > ball > 0:
         # Shorter than its width: a ball no longer than the members (a paw's pad), unless
         # that leaves them uncovered (one edge loop of a neck: a ring around the ball).
-        small = _capsule(unscaled, members, start, end, ball, pts, joint_rot, fit_opts, fit,
-                         weights=weights)
-        if small.inside_fraction >= opts.min_inside:
+        if samples is not None:
+            if _inside_floor(pts, members, start, end, opts.min_inside, samples) <= ball:
+                radius = ball
+        elif _capsule(unscaled, members, start, end, ball, pts, joint_rot, fit_opts, fit,
+                      weights=weights).inside_fraction >= opts.min_inside:
             radius = ball
     new_spec = replace(spec, head_point=_tuple(start), tail_point=_tuple(end))
     shaped = _capsule(new_spec, members, start, end, radius * float(spec.radius_scale), pts,
@@ -1032,6 +1219,155 @@ def _recentre_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[n
     radius = max(min(fitted, bound), need)
     if radius > opts.recentre_shrink * fit.fitted_radius:
         return None  # no clearly thinner capsule: the bone's is kept
+    joint_rot = orthonormal_frame(bind[spec.head])
+    return _capsule(spec, members, start, end, radius * float(spec.radius_scale), pts,
+                    joint_rot, fit_opts, fit, fitted=radius)
+
+
+class _FaceIndex:
+    """The triangles by their first corner, for finding a part's own faces (all three
+    corners members) without scanning every triangle per part.
+
+    Parameters
+    ----------
+    triangles : (t, 3) int
+    points : (n, 3) float64
+    joint_indices, joint_weights : (n, k)
+        The influences (a sample's weight is its skin-weight share on the part's joints).
+    """
+
+    def __init__(self, triangles: NDArray[np.integer], points: NDArray[np.float64],
+                 joint_indices: NDArray[np.integer], joint_weights: NDArray[np.float64]) -> None:
+        count = len(points)
+        self._points = points
+        tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        tri = tri[(tri.min(axis=1) >= 0) & (tri.max(axis=1) < count)]
+        self.triangles = tri[np.argsort(tri[:, 0], kind="stable")]
+        self._starts = np.searchsorted(self.triangles[:, 0], np.arange(count + 1))
+        self._count = count
+        self._idx = joint_indices
+        self._wts = joint_weights
+
+    def own(self, members: NDArray[np.int64]) -> NDArray[np.int64]:
+        """(f, 3) the triangles whose corners are all ``members`` (distinct vertex ids)."""
+        first, last = self._starts[members], self._starts[members + 1]
+        lengths = last - first
+        total = int(lengths.sum())
+        if total == 0:
+            return np.zeros((0, 3), dtype=np.int64)
+        # Each triangle once, from its first corner; then its other two must be members.
+        offsets = np.repeat(first - np.cumsum(lengths) + lengths, lengths)
+        candidates = self.triangles[offsets + np.arange(total)]
+        member = np.zeros(self._count, dtype=bool)
+        member[members] = True
+        return candidates[member[candidates[:, 1]] & member[candidates[:, 2]]]
+
+    def share(self, vertices: NDArray[np.int64], joints: set[int]) -> NDArray[np.float64]:
+        """(v,) the share of each vertex's skin weight on ``joints``."""
+        idx, wts = np.take(self._idx, vertices, axis=0), np.take(self._wts, vertices, axis=0)
+        wts = np.maximum(wts, 0.0)
+        total = wts.sum(axis=1)
+        own = np.where(np.isin(idx, sorted(joints)), wts, 0.0).sum(axis=1)
+        return np.divide(own, total, out=np.zeros(len(vertices)), where=total > 0)
+
+    def coarse_samples(self, members: NDArray[np.int64], origin: NDArray[np.float64],
+                       direction: NDArray[np.float64], joints: set[int], radius: float,
+                       spec: PartSpec, opts: ShapeOptions) -> _Samples | None:
+        """Samples of the part's own faces where they are too coarse for its vertices
+        (:attr:`ShapeOptions.coarse_span` around the line ``origin``, ``direction``), else
+        None (also for a statistic that counts vertices, ``cover`` and ``max``)."""
+        if spec.radius_mode in ("cover", "max") or not radius > 0:
+            return None
+        own = self.own(members)
+        unit = _unit(np.asarray(direction, dtype=np.float64))
+        if len(own) == 0 or unit is None:
+            return None
+        pts = self._points
+        # Every k-th face for the span of a finely meshed part: a median of 500 or more of
+        # them, which only decides where it is near the threshold (fine parts are far below).
+        stride = max(len(own) // 500, 1)
+        if cross_span(pts, own[::stride], origin, unit) < opts.coarse_span:
+            return None
+        corners = np.unique(own)
+        weight = np.zeros(self._count)
+        weight[corners] = self.share(corners, joints)
+        samples, weights = surface_samples(pts, own, opts.sample_spacing * radius, weight)
+        if len(samples) == 0 or not float(weights.sum()) > 0:
+            return None
+        # The faces must go round the line: two end caps in a plane through it (the tips of
+        # two parallel bars joined by one tip part) are no cross-section.
+        u, w = orthonormal_frame_of(unit)
+        rel = samples - np.asarray(origin, dtype=np.float64)
+        sector = np.floor((np.arctan2(rel @ w, rel @ u) + np.pi) / (2 * np.pi) * 8).astype(int)
+        held = np.bincount(np.clip(sector, 0, 7), weights=weights, minlength=8)
+        if int(np.count_nonzero(held > 0.01 * float(weights.sum()))) < opts.surround_sectors:
+            return None
+        return samples, weights
+
+
+def _sample_distances(samples: NDArray[np.float64], line: EndAxis, near: float, far: float,
+                      radius: float, on_line: bool) -> NDArray[np.float64]:
+    """Distances of surface samples to an end part's line or to its segment."""
+    if on_line:
+        rel = samples - line.origin
+        return _row_norms(rel - np.outer(rel @ line.direction, line.direction))
+    start, end = _segment(line, near, far, radius)
+    return segment_distances(samples, start, end)
+
+
+def _inside_floor(pts: NDArray[np.float64], members: NDArray[np.int64],
+                  start: NDArray[np.float64], end: NDArray[np.float64], share: float,
+                  samples: _Samples | None) -> float:
+    """The smallest radius keeping ``share`` of the members (or of the samples' weight)
+    within it of segment ``start -> end``."""
+    if samples is not None:
+        return weighted_quantile(segment_distances(samples[0], start, end), samples[1], share)
+    dist = member_distances(pts, [members], start, end)
+    dist.sort()
+    return float(dist[max(math.ceil(share * len(dist) - 1e-9), 1) - 1])
+
+
+def _surface_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
+                    bind: NDArray[np.float64], fit_opts: FitOptions, opts: ShapeOptions,
+                    weights: NDArray[np.float64], faces: _FaceIndex | None,
+                    joints: set[int]) -> CapsuleFit | None:
+    """A middle part's radius from its own faces where they are coarse, and from its
+    segment's line where its members lie mostly beyond the segment's ends (module
+    docstring); None where neither applies or the radius would not shrink."""
+    spec = fit.spec
+    length = fit.spine_length
+    if length <= 0 or spec.radius_mode in ("cover", "max"):
+        return None
+    z = fit.bind_transform[:3, 2]
+    centre = fit.bind_transform[:3, 3]
+    start, end = centre - 0.5 * length * z, centre + 0.5 * length * z
+    samples = (None if faces is None else
+               faces.coarse_samples(members, start, z, joints, fit.fitted_radius, spec, opts))
+    where, weight = ((samples[0], samples[1]) if samples is not None
+                     else (np.take(pts, members, axis=0), weights))
+    if not float(weight.sum()) > 0:
+        return None
+    rel = where - start
+    along = rel @ z
+    middle = weighted_quantile(along, weight, 0.5)
+    gap = opts.axial_gap != "off" and not 0.0 <= middle <= length
+    if samples is None and not gap:
+        return None
+    if gap and opts.axial_gap == "shift":
+        lo, hi = (weighted_quantile(along, weight, q) for q in (0.1, 0.9))
+        delta = (0.5 * (lo + hi) - 0.5 * length) * z
+        start, end = start + delta, end + delta
+        gap = False
+    dist = (_row_norms(rel - np.outer(along, z)) if gap
+            else segment_distances(where, start, end))
+    unscaled = replace(spec, radius_scale=1.0)
+    fitted = weighted_statistic(dist, weight, unscaled, fit_opts.median)
+    floor = (weighted_quantile(segment_distances(where, start, end), weight, opts.min_inside)
+             if samples is not None else
+             _inside_floor(pts, members, start, end, opts.min_inside, None))
+    radius = max(fitted, floor)
+    if radius >= fit.fitted_radius * (1 - 1e-6):
+        return None
     joint_rot = orthonormal_frame(bind[spec.head])
     return _capsule(spec, members, start, end, radius * float(spec.radius_scale), pts,
                     joint_rot, fit_opts, fit, fitted=radius)
