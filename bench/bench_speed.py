@@ -144,6 +144,45 @@ CesiumMan.usdz, Fox and the synthetic FBX):
     0.093 -> 0.077 | 0.022 -> 0.008; 516 KiB, unchanged
   - `synthetic_humanoid_20s.fbx` (600 x 19): 0.224 -> 0.205 | 0.070 -> 0.015 |
     0.171 -> 0.161 | 0.069 -> 0.007; 3,468 KiB, unchanged
+
+Second round (the table's before: d397e71; every output the same, pictures pixel for pixel,
+USD files byte for byte, QA figures within 1.1e-8 except the documented tie rule below):
+
+- **One BLAS thread.** OpenBLAS's idle threads spin after each matrix product, and a fit's
+  products are small: `capfit` sets `OPENBLAS_NUM_THREADS=1` unless the caller set it (and QA
+  pins one thread while it runs, for library callers). `capfit fit -q`, medians of 3
+  alternating: Michelle 2.96 -> 2.60 s CPU, ybot 2.37 -> 2.12 s.
+- **QA: exact rewrites, no new sampling.** Members bound to their capsule's joint alone are
+  measured without skinning (their distances follow from the joint's 3x3 map, exact for any
+  affine map); the first pass skins blocks of 1,024 vertices (a stretch of mesh uses a few
+  joints); per-clip work is vectorized (one hierarchy walk, one ranking sort per clip); the
+  voxel volume's samples and capsule cells are computed without (cells, 3) grids. A part's
+  worst clip is now chosen by the documented ranking (p90, max, inside share, ties within
+  1e-9 radii) instead of raw p90s, which let rounding choose among tied clips (9 ybot parts,
+  3 Fox, 3 mannequiny report another tied frame). CPU per QA call, medians, old and new QA
+  on the same fits in one process (`bench/bench_qa_speed.py --before TREE`): Michelle 0.198
+  -> 0.083 s, ybot 0.225 -> 0.072, AnimatedHuman 0.129 -> 0.053, the 600k humanoid 1.53 ->
+  0.56.
+- **Previews: the same pixels, less work.** Triangles rasterized in chunks of 8k with reused
+  z-buffers (fresh temporaries were page faults), the contact sheet's tiles in one z-buffer
+  pass, corners sorted by a compare network, capsules drawn at double size only in their
+  box, PNGs written unfiltered at zlib level 1 (Pillow tried several filters per row).
+  CPU per call, medians (`bench/bench_preview_qa.py --before TREE`): Michelle 0.36-0.43 ->
+  0.32 s, ybot 0.47-0.49 -> 0.29-0.33, AnimatedHuman 0.27-0.31 -> 0.21-0.23, the 600k
+  humanoid 0.43-0.51 -> 0.34-0.41 (two runs each, load 2.4-2.6). A coarser mesh for the
+  contact sheet was measured and dropped: visibly different tiles.
+- **USD write: authored into layers, not through stages.** `colliders.usda`, baked and root
+  layers are written with Sdf specs directly (no stage composed over the layer while it is
+  written), `rig.usdc` in one change block; byte-identical files on 8 rigs x 3 option sets.
+  Write + validate CPU, cold / warm (`bench/bench_usd_write.py`): Michelle 0.165 -> 0.150 /
+  0.130 -> 0.112, ybot 0.076 -> 0.058 / 0.039 -> 0.025, AnimatedHuman 0.104 -> 0.087 /
+  0.065 -> 0.048, the 20 s synthetic 0.151 -> 0.156 / 0.125 -> 0.118. What remains is the
+  text export of the samples (~42 ms on Michelle) and one `SetTimeSample` call per sample
+  (usd-core has no bulk setter).
+- **Why the ratio target is still missed.** The fixed cost of a process (interpreter,
+  numpy, pxr, typer's and pydantic's set-up) is 0.75-0.95 s of CPU, which alone is 0.5 of
+  Blender's whole conversion of ybot (1.6-1.8 s) and of AnimatedHuman (2.4 s): only the
+  long clips (Michelle, the synthetic 20 s) leave room for the fit itself.
 """
 
 
