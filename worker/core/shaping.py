@@ -1460,10 +1460,25 @@ def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
 def shape_rig_fits(rig: Rig, fits: Sequence[CapsuleFit], fitting: FitOptions | None = None,
                    options: ShapeOptions | None = None) -> tuple[list[CapsuleFit], list[Issue]]:
     """:func:`shape_fits` on a whole rig (every mesh's bind points and fitting influences, the
-    surface areas when ``fitting`` weighs by area, as :func:`worker.core.fitting.fit_rig`)."""
+    surface areas when ``fitting`` weighs by area, as :func:`worker.core.fitting.fit_rig`,
+    and its triangles, :func:`rig_triangles`)."""
     from worker.core.fitting import rig_influences, rig_vertex_areas
 
     points, idx, wts = rig_influences(rig, fitting=True)
     area = (fitting or FitOptions()).weighting == "area"
     return shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(), rig.up_axis, fitting,
-                      options, rig_vertex_areas(rig) if area else None)
+                      options, rig_vertex_areas(rig) if area else None, rig_triangles(rig))
+
+
+def rig_triangles(rig: Rig) -> NDArray[np.int64]:
+    """(t, 3) every mesh's triangles (:func:`worker.core.rig.triangles`), their corners
+    indexing the meshes' points concatenated as :func:`worker.core.fitting.rig_influences`
+    concatenates them."""
+    from worker.core.rig import triangles
+
+    out = [np.zeros((0, 3), dtype=np.int64)]
+    base = 0
+    for mesh in rig.meshes:
+        out.append(np.asarray(triangles(mesh), dtype=np.int64) + base)
+        base += len(mesh.points)
+    return np.concatenate(out)
