@@ -386,15 +386,17 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
     from worker.core.fitting import fit_parts, rig_influences, rig_vertex_areas
     from worker.core.mirrored import pool_mirrored
-    from worker.core.shaping import shape_fits
+    from worker.core.shaping import rig_triangles, shape_fits
 
     points, idx, wts = rig_influences(rig, fitting=True)  # once for the fit and the shaping
     areas = rig_vertex_areas(rig) if options.weighting == "area" else None
     fits, fit_issues = fit_parts(points, idx, wts, rig.skeleton, parts,
                                  replace(options, keep_members=True), areas)
     # End parts along their own vertices, flat parts bounded by their thickness.
+    # Coarse parts (a box's corners) are measured over their own faces: the triangles.
     fits, shape_issues = shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(),
-                                    rig.up_axis, options, vertex_areas=areas)
+                                    rig.up_axis, options, vertex_areas=areas,
+                                    triangles=rig_triangles(rig))
     # Mirrored parts measure the same anatomy: one radius for both within weight noise.
     fits, mirror_issues = pool_mirrored(points, fits, options)
     shape_issues = [*shape_issues, *mirror_issues]
