@@ -140,6 +140,20 @@ def test_the_histogram_quantile_is_the_sorted_one(seed: int) -> None:
         assert weighted_quantile(d, w, q) == expected, (seed, trial)
 
 
+def test_a_crowded_bin_is_bucketed_again() -> None:
+    """Most samples at nearly one distance (a ring of vertices) fill one bin: it is bucketed
+    again (not sorted whole), with the same answer as a full sort."""
+    rng = np.random.default_rng(7)
+    for spread in (0.0, 1e-9, 1e-4):
+        d = np.concatenate([0.05 + spread * rng.random(30000), rng.random(3000)])
+        w = rng.random(len(d)) + 0.1
+        for q in (0.2, 0.5, 0.9):
+            order = np.argsort(d, kind="stable")
+            reached = np.cumsum(w[order])
+            expected = d[order][min(int(np.searchsorted(reached, q * w.sum())), len(d) - 1)]
+            assert weighted_quantile(d, w, q, low_bound=0.0) == expected, (spread, q)
+
+
 def test_surface_weights_count_a_shared_ring_by_its_skin_weight() -> None:
     areas = np.array([1.0, 1.0, 2.0])
     idx = np.array([[0, 1], [0, 1], [2, 0]])

@@ -617,6 +617,8 @@ def _unweighted(spec: PartSpec, weights: NDArray[np.float64]) -> bool:
 
 WEIGHTED_BINS = 4096
 """:func:`weighted_quantile` buckets the samples into this many bins first."""
+_SORTED_BIN = 2048
+"""A bin with more samples than this is bucketed again instead of sorted."""
 
 
 def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
@@ -644,21 +646,30 @@ def weighted_quantile(values: NDArray[np.float64], weights: NDArray[np.float64],
     target = q * float(weights.sum())
     low = float(values.min()) if low_bound is None else low_bound
     high = float(values.max())
-    if high <= low:
-        return low
-    scaled = np.subtract(values, low) if low else values.copy()
-    # Just under WEIGHTED_BINS per range, so the largest value floors into the last bin
-    # without a clamping pass.
-    scaled *= WEIGHTED_BINS * (1.0 - 1e-9) / (high - low)
-    bins = scaled.astype(np.intp)
-    before = np.cumsum(np.bincount(bins, weights=weights, minlength=WEIGHTED_BINS))
-    crossing = min(int(np.searchsorted(before, target, side="left")), WEIGHTED_BINS - 1)
-    in_bin = bins == crossing
-    chosen, chosen_w = values[in_bin], weights[in_bin]
-    if len(chosen) == 0:  # rounding left the target past the last bin's sum
-        return high
+    offset = 0.0  # weight of the samples below the current range
+    while True:
+        if high <= low:
+            return low
+        scaled = np.subtract(values, low) if low else values.copy()
+        # Just under WEIGHTED_BINS per range, so the largest value floors into the last bin
+        # without a clamping pass.
+        scaled *= WEIGHTED_BINS * (1.0 - 1e-9) / (high - low)
+        bins = scaled.astype(np.intp)
+        before = offset + np.cumsum(np.bincount(bins, weights=weights,
+                                                minlength=WEIGHTED_BINS))
+        crossing = min(int(np.searchsorted(before, target, side="left")), WEIGHTED_BINS - 1)
+        in_bin = bins == crossing
+        chosen, chosen_w = values[in_bin], weights[in_bin]
+        if len(chosen) == 0:  # rounding left the target past the last bin's sum
+            return high
+        offset = float(before[crossing - 1]) if crossing > 0 else offset
+        if len(chosen) <= _SORTED_BIN:
+            break
+        # A crowded bin (a ring of vertices at one distance): the bin's own histogram next,
+        # not a sort of most of the part.
+        values, weights = chosen, chosen_w
+        low, high = float(chosen.min()), float(chosen.max())
     order = np.argsort(chosen)
-    offset = float(before[crossing - 1]) if crossing > 0 else 0.0
     reached = offset + np.cumsum(chosen_w[order])
     k = min(int(np.searchsorted(reached, target, side="left")), len(chosen) - 1)
     return float(chosen[order][k])
