@@ -52,7 +52,6 @@ from worker.core.fitting import (  # noqa: E402
     PartSpec,
     fit_parts,
     rig_influences,
-    rig_vertex_areas,
     segment_distances,
 )
 from worker.core.influences import keep_strongest  # noqa: E402
@@ -157,6 +156,10 @@ def bench_rig(label: str, rig: Rig, parts: list[PartSpec], runs: int, port_runs:
     row: dict = {"rig": label, "vertices": len(points), "k": idx.shape[1], "parts": len(parts)}
     # The surface areas are inputs like the points (the pipeline computes them beside
     # rig_influences); their cost is its own column.
+    # Imported here: _fit_probe imports this module for its parts with an older tree's worker
+    # first on the path, which may have no surface areas.
+    from worker.core.fitting import rig_vertex_areas
+
     def fresh_areas() -> np.ndarray:
         for mesh in rig.meshes:  # computed anew, not the copy remembered on the mesh
             mesh._derived.clear()

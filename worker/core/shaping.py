@@ -200,6 +200,11 @@ class ShapeOptions:
     sample_spacing: float = 0.2
     """The surface samples' spacing, in fitted radii."""
     surround_sectors: int = 6
+    coarse_max_members: int = 512
+    """Parts with more members than this are never tested for coarse faces: a limb needs
+    only 4-8 edges around to span :attr:`coarse_span`, and the test's cost grows with the
+    mesh (on a 1M-vertex humanoid the fit stage took 1.2 s with it for every part, 0.3 s
+    without)."""
     """... and only when the faces go round the capsule's line: at least this many of eight
     equal sectors around it hold 1 % or more of the samples' weight."""
     axial_gap: Literal["off", "line", "shift"] = "shift"
@@ -1256,16 +1261,27 @@ class _FaceIndex:
                  joint_indices: NDArray[np.integer], joint_weights: NDArray[np.float64]) -> None:
         count = len(points)
         self._points = points
-        tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        tri = tri[(tri.min(axis=1) >= 0) & (tri.max(axis=1) < count)]
-        self.triangles = tri[np.argsort(tri[:, 0], kind="stable")]
-        self._starts = np.searchsorted(self.triangles[:, 0], np.arange(count + 1))
+        self._raw = triangles
+        self._sorted: NDArray[np.int64] | None = None
+        self._starts = np.zeros(0, dtype=np.int64)
         self._count = count
         self._idx = joint_indices
         self._wts = joint_weights
 
+    @property
+    def triangles(self) -> NDArray[np.int64]:
+        """(t, 3) the valid triangles, sorted by their first corner (built on first use: most
+        fits ask for no part's faces)."""
+        if self._sorted is None:
+            tri = np.asarray(self._raw, dtype=np.int64).reshape(-1, 3)
+            tri = tri[(tri.min(axis=1) >= 0) & (tri.max(axis=1) < self._count)]
+            self._sorted = tri[np.argsort(tri[:, 0], kind="stable")]
+            self._starts = np.searchsorted(self._sorted[:, 0], np.arange(self._count + 1))
+        return self._sorted
+
     def own(self, members: NDArray[np.int64]) -> NDArray[np.int64]:
         """(f, 3) the triangles whose corners are all ``members`` (distinct vertex ids)."""
+        triangles = self.triangles
         first, last = self._starts[members], self._starts[members + 1]
         lengths = last - first
         total = int(lengths.sum())
@@ -1273,7 +1289,7 @@ class _FaceIndex:
             return np.zeros((0, 3), dtype=np.int64)
         # Each triangle once, from its first corner; then its other two must be members.
         offsets = np.repeat(first - np.cumsum(lengths) + lengths, lengths)
-        candidates = self.triangles[offsets + np.arange(total)]
+        candidates = triangles[offsets + np.arange(total)]
         member = np.zeros(self._count, dtype=bool)
         member[members] = True
         return candidates[member[candidates[:, 1]] & member[candidates[:, 2]]]
@@ -1292,7 +1308,8 @@ class _FaceIndex:
         """Samples of the part's own faces where they are too coarse for its vertices
         (:attr:`ShapeOptions.coarse_span` around the line ``origin``, ``direction``), else
         None (also for a statistic that counts vertices, ``cover`` and ``max``)."""
-        if spec.radius_mode in ("cover", "max") or not radius > 0:
+        if (spec.radius_mode in ("cover", "max") or not radius > 0
+                or len(members) > opts.coarse_max_members):
             return None
         own = self.own(members)
         unit = _unit(np.asarray(direction, dtype=np.float64))
