@@ -711,39 +711,3 @@ def test_members_behind_the_head_move_the_capsule_along_its_bone():
                                  options=ShapeOptions(axial_gap="off"))
     assert kept["Upper"].radius == before.radius
     assert np.array_equal(kept["Upper"].bind_transform, before.bind_transform)
-
-
-def test_single_quad_sheet_becomes_strips_in_its_plane():
-    # One open quad, 2 x 2 in the x-y plane, on one joint at its middle: 4 vertices are too
-    # few for the flat-part rule (and their ring is hollow), so it was a ball of radius
-    # sqrt 2 around the corners. From samples of its two faces it is a flat part of no
-    # thickness: max_split strips across it, each of radius half its strip's width
-    # (2 / 8 / 2), edge to edge along a side of the square (not its diagonal).
-    skeleton = skeleton_of([("Sheet", -1, (0.0, 0.0, 0.0))])
-    points = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
-    tris = np.array([[0, 1, 2], [0, 2, 3]])
-    joints = np.zeros(4, dtype=np.int64)
-    parts = [PartSpec("Sheet", 0, 0, membership="dominant")]
-    fits, ball = fit_and_shape_mesh(points, tris, joints, skeleton, parts, with_faces=False)
-    assert fits["Sheet"].radius == pytest.approx(math.sqrt(2))
-    assert list(ball) == ["Sheet"]  # without its faces the part stays one capsule
-    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
-    strips = list(shaped.values())
-    assert len(strips) == ShapeOptions().max_split
-    assert [s.part for s in strips] == ["Sheet"] + [f"Sheet_{k}" for k in range(2, 9)]
-    extent = 2.0
-    across = []
-    for s in strips:
-        assert s.radius == pytest.approx(extent / 16, rel=1e-6)
-        assert s.radius <= extent / 4
-        z = s.bind_transform[:3, 2]
-        centre = s.bind_transform[:3, 3]
-        assert abs(centre[2]) < 1e-9 and abs(z[2]) < 1e-9  # in the sheet's plane
-        side = int(np.argmax(np.abs(z)))
-        assert abs(z[side]) == pytest.approx(1.0)  # along a side of the square
-        direction = np.eye(3)[side]
-        for d in (direction, -direction):  # the caps end at the sheet's edges (3 % of it)
-            assert abs(far_reach(s, d) - 1.0) <= 0.03 * extent
-        across.append(float(centre[1 - side]))
-        assert s.spec.split_of == "Sheet" and s.spec.head == 0
-    assert sorted(across) == pytest.approx(list(np.linspace(-0.875, 0.875, 8)))

@@ -41,11 +41,7 @@ smallest radius that covers a square of side ``2 h`` across a strip of the slab.
 such capsule cannot cover the part's width, it becomes several (at most ``max_split``),
 side by side across the middle axis, each along the long axis in the slab's mid-plane over its
 own strip of the members; all stay bound to the part's head joint, so they follow it in
-animation. A part already fitted within the bound is left alone. A part with fewer than
-``2 * min_piece_vertices`` vertices (one open quad: its 4 corners are a ring, and a ball of
-radius sqrt 2 around them) is tested and split the same way over points on its own faces
-and rim (:func:`_sheet_pieces`), its extra joints at the head's bind transform counting as
-the head's; the strips of a sheet with no long axis run along its longest rim edge.
+animation. A part already fitted within the bound is left alone.
 
 **End parts shorter than two radii** whose members begin past the joint on the parent's side
 (the last cube of a closed box) run back to the joint: the back cap ends at the joint and the
@@ -651,12 +647,10 @@ def flat_pieces(points: NDArray[np.floating], slab: Slab, options: ShapeOptions 
 
 
 def _rigid_share(members: NDArray[np.int64], spec: PartSpec, parents: NDArray[np.integer],
-                 own_vertices: Callable[[int], NDArray[np.int64]],
-                 also: Sequence[int] = ()) -> float:
+                 own_vertices: Callable[[int], NDArray[np.int64]]) -> float:
     """Share of ``members`` (ascending) whose strongest bone is the part's head or a bone on
-    its chain to the tail (or one of ``also``): the vertices that move with the head joint,
-    not merged bones'."""
-    chain = [*dominant_chain(parents, spec.head, spec.tail), *also]
+    its chain to the tail: the vertices that move with the head joint, not merged bones'."""
+    chain = dominant_chain(parents, spec.head, spec.tail)
     rigid = np.concatenate([own_vertices(j) for j in chain]) if chain else np.zeros(0, np.int64)
     return float(np.isin(members, rigid, assume_unique=False).mean()) if len(members) else 0.0
 
@@ -1027,16 +1021,6 @@ def shape_fits(
                 joint_rot = orthonormal_frame(bind[spec.head])
                 out.extend(_split(fit, pieces, members, pts, joint_rot, fit_opts, taken,
                                   slab, issues, height))
-                continue
-        elif (opts.flat_parts and faces is not None
-              and len(members) < 2 * opts.min_piece_vertices
-              and _rigid_share(members, spec, parents, own_vertices,
-                               _coincident(spec, bind, scale)) >= opts.flat_rigid):
-            sheet = _sheet_pieces(fit, members, pts, faces, bone_dir, opts)
-            if sheet is not None:
-                joint_rot = orthonormal_frame(bind[spec.head])
-                out.extend(_split(fit, sheet[0], members, pts, joint_rot, fit_opts, taken,
-                                  sheet[1], issues, height))
                 continue
         if not opts.end_parts:
             out.append(fit)
@@ -1454,84 +1438,6 @@ def thickness_bound(points: NDArray[np.floating], direction: NDArray[np.floating
     if slab.half_thickness <= 1e-4 * scale:
         return math.inf
     return opts.flat_cover * slab.half_thickness
-
-
-def _coincident(spec: PartSpec, bind: NDArray[np.float64], scale: float) -> list[int]:
-    """The part's extra joints whose bind transform is its head's (same place and frame):
-    the rest pose cannot tell their vertices from the head's (a sheet skinned to several
-    root joints at one origin), so the sheet's pieces count them as the head's own."""
-    head = bind[spec.head]
-    return [j for j in spec.extra_joints
-            if float(np.abs(bind[j, :3, :3] - head[:3, :3]).max()) <= 1e-6
-            and float(np.linalg.norm(bind[j, :3, 3] - head[:3, 3])) <= 1e-6 * scale]
-
-
-def _sheet_pieces(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
-                  faces: _FaceIndex, bone_dir: NDArray[np.float64] | None,
-                  opts: ShapeOptions) -> tuple[list[Piece], Slab] | None:
-    """A flat part with too few vertices for the flat-part rule (fewer than
-    ``2 * min_piece_vertices``: one quad's 4 corners are a ring, not a filled plane), split
-    from points spread on its own faces (:func:`surface_samples`, ``sample_spacing`` fitted
-    radii apart) by the same tests and :func:`flat_pieces`; None where those faces are no
-    flat part.
-
-    Returns
-    -------
-    pieces : list of Piece
-        Each piece's ``members`` are positions into ``members`` (ascending, distinct): the
-        corners of the faces its samples lie on (QA counts vertices).
-    slab : Slab
-        :func:`slab_of` the samples.
-    """
-    if len(members) >= 2 * opts.min_piece_vertices or not fit.fitted_radius > 0:
-        return None
-    own = faces.own(members)
-    if len(own) == 0:
-        return None
-    spacing = opts.sample_spacing * fit.fitted_radius
-    # The rim too (edges of one own face), finely: a strip's caps then end at the sheet's
-    # edge, not a sub-triangle's centroid short of it.
-    edges = np.sort(own[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 3, 2), axis=2)
-    pairs, count = np.unique(edges.reshape(-1, 2), axis=0, return_counts=True)
-    rim = pairs[count == 1]
-    # One face at a time, so that each sample knows its face (a part this small has few).
-    chunks = []
-    for k in range(len(own)):
-        inner = surface_samples(pts, own[k:k + 1], spacing)[0]
-        on_rim = [e for e in edges[k] if bool(np.any(np.all(rim == e, axis=1)))]
-        lines = [pts[a] + np.outer((np.arange(n) + 0.5) / n, pts[b] - pts[a])
-                 for a, b in on_rim
-                 for n in [max(math.ceil(4 * float(np.linalg.norm(pts[b] - pts[a])) / spacing),
-                               1)]]
-        chunks.append(np.concatenate([inner, *lines]))
-    samples = np.concatenate(chunks)
-    face_of = np.repeat(np.arange(len(own)), [len(c) for c in chunks])
-    if len(np.unique(samples, axis=0)) < 2 * opts.min_piece_vertices:
-        return None
-    _, variances, axes = principal_axes(samples)
-    if not variances[0] < opts.flat_ratio ** 2 * variances[1]:
-        return None
-    if bone_dir is not None and abs(float(axes[:, 0] @ bone_dir)) >= opts.flat_across:
-        return None
-    slab = slab_of(samples, opts.thickness_percentile)
-    if (slab.hollow >= opts.flat_hollow
-            or fit.radius <= opts.flat_cover * slab.half_thickness * (1 + 1e-9)):
-        return None
-    if variances[2] < 1.2 * variances[1] and len(rim):
-        # No long axis in the plane (a square: any two axes across each other are principal):
-        # the strips run along its longest rim edge, so that each spans the sheet edge to
-        # edge, not a diagonal whose corner strips are short.
-        direction = pts[rim[:, 1]] - pts[rim[:, 0]]
-        along = direction[int(np.argmax(_row_norms(direction)))]
-        along = along - (along @ slab.thin) * slab.thin
-        long = _unit(along)
-        if long is not None:
-            slab = replace(slab, long=long, middle=np.cross(slab.thin, long))
-    pieces = []
-    for piece in flat_pieces(samples, slab, opts):
-        corners = np.unique(own[np.unique(face_of[piece.members])])
-        pieces.append(replace(piece, members=np.searchsorted(members, corners)))
-    return pieces, slab
 
 
 def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
