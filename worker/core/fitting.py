@@ -1150,11 +1150,25 @@ class SurfaceWeights:
         for column in self._weights:
             total += column
         root = np.sqrt(np.maximum(np.asarray(areas, dtype=np.float64), 0.0))
-        self._per_weight = np.divide(root, total, out=np.zeros(len(idx)), where=total > 0)
+        self._inverse_total = np.divide(1.0, total, out=np.zeros(len(idx)), where=total > 0)
+        self._per_weight = root * self._inverse_total
 
     def of(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
            ) -> NDArray[np.float64]:
         """(m,) weights of ``members`` for a part whose joints are ``joints``."""
+        own = self._on_joints(members, joints)
+        own *= np.take(self._per_weight, members)
+        return own
+
+    def share(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
+              ) -> NDArray[np.float64]:
+        """(m,) the share of each member's skin weight on ``joints`` (no area)."""
+        own = self._on_joints(members, joints)
+        own *= np.take(self._inverse_total, members)
+        return own
+
+    def _on_joints(self, members: NDArray[np.integer], joints: Sequence[int] | set[int]
+                   ) -> NDArray[np.float64]:
         # The part's joints as a 0/1 table over joint ids: one gather per column instead of
         # one comparison per joint.
         table = np.zeros(self._joint_count, dtype=np.float64)
@@ -1164,7 +1178,6 @@ class SurfaceWeights:
             on = np.take(table, np.take(joint_column, members), mode="clip")
             on *= np.take(weight_column, members)
             own += on
-        own *= np.take(self._per_weight, members)
         return own
 
 

@@ -970,7 +970,7 @@ def shape_fits(
     up[{"X": 0, "Y": 1, "Z": 2}.get(up_axis, 1)] = 1.0
     scale = max(float(height), 1e-12)
     taken = {f.part for f in fits}
-    faces = (_FaceIndex(triangles, pts, idx, wts)
+    faces = (_FaceIndex(triangles, pts, surface)
              if triangles is not None and surface is not None and len(pts) else None)
 
     out: list[CapsuleFit] = []
@@ -1237,20 +1237,20 @@ class _FaceIndex:
     ----------
     triangles : (t, 3) int
     points : (n, 3) float64
-    joint_indices, joint_weights : (n, k)
-        The influences (a sample's weight is its skin-weight share on the part's joints).
+    surface : SurfaceWeights
+        The fit's influences (a sample's weight is its skin-weight share on the part's
+        joints, :meth:`SurfaceWeights.share`).
     """
 
     def __init__(self, triangles: NDArray[np.integer], points: NDArray[np.float64],
-                 joint_indices: NDArray[np.integer], joint_weights: NDArray[np.float64]) -> None:
+                 surface: SurfaceWeights) -> None:
         count = len(points)
         self._points = points
         self._raw = triangles
         self._sorted: NDArray[np.int64] | None = None
         self._starts = np.zeros(0, dtype=np.int64)
         self._count = count
-        self._idx = joint_indices
-        self._wts = joint_weights
+        self._surface = surface
 
     @property
     def triangles(self) -> NDArray[np.int64]:
@@ -1280,11 +1280,7 @@ class _FaceIndex:
 
     def share(self, vertices: NDArray[np.int64], joints: set[int]) -> NDArray[np.float64]:
         """(v,) the share of each vertex's skin weight on ``joints``."""
-        idx, wts = np.take(self._idx, vertices, axis=0), np.take(self._wts, vertices, axis=0)
-        wts = np.maximum(wts, 0.0)
-        total = wts.sum(axis=1)
-        own = np.where(np.isin(idx, sorted(joints)), wts, 0.0).sum(axis=1)
-        return np.divide(own, total, out=np.zeros(len(vertices)), where=total > 0)
+        return self._surface.share(vertices, joints)
 
     def coarse_samples(self, members: NDArray[np.int64], origin: NDArray[np.float64],
                        direction: NDArray[np.float64], joints: set[int], radius: float,
