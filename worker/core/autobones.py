@@ -540,7 +540,7 @@ def auto_parts(
     live = wts > 0
     deforms = np.bincount(idx[live].astype(np.int64), minlength=count)[:count] > 0
     kept_i, kept_w = keep_strongest(idx, wts, opts.max_influences, renormalize=False)
-    dom, _ = dominant_joints(kept_i, kept_w)
+    dom, _ = dominant_joints(kept_i, kept_w, pts, skeleton)
     # Vertex ids per dominant joint, from one stable sort.
     order = np.argsort(dom, kind="stable")
     starts = np.searchsorted(dom[order], np.arange(count + 1))

@@ -479,13 +479,25 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
                     flat_weights=weights, offsets=offsets, compact=compact)
 
 
-def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
+def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating],
+                    points: NDArray[np.floating] | None = None,
+                    skeleton: Skeleton | None = None
                     ) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
-    """Each vertex's strongest joint and its weight; ties go to the lower joint index.
+    """Each vertex's strongest joint and its weight.
+
+    Exact ties go to the lower joint index, or, given ``points`` and ``skeleton``, to the
+    joint whose bone the vertex lies on (:func:`tied_by_position`): a vertex on a joint's
+    plane weighted 0.5 / 0.5 between the bone before it and the bone after it is the start
+    of the bone after it, not the end of the one before (by index every such ring of a
+    chain went to the parent, and the child part kept only its far end: a ball there).
 
     Parameters
     ----------
     indices, weights : (n, k)
+    points : (n, 3) float, optional
+        Bind-pose vertex positions, rig space.
+    skeleton : Skeleton, optional
+        ``bind_world`` and ``parents`` are read.
 
     Returns
     -------
@@ -501,10 +513,83 @@ def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating]
     # Column by column: numpy's min/max over axis 1 of an (n, k) array runs a k-long inner
     # loop per row, ~8x slower than k passes over strided columns (same values).
     joint = np.full(len(idx), np.iinfo(np.int32).max, dtype=np.int64)
+    tied_count = np.zeros(len(idx), dtype=np.int32) if points is not None else None
     for c in range(idx.shape[1]):
-        np.minimum(joint, idx[:, c], out=joint, where=wts[:, c] == best)
+        strongest = wts[:, c] == best
+        np.minimum(joint, idx[:, c], out=joint, where=strongest)
+        if tied_count is not None:
+            tied_count += strongest
     joint[~(best > 0)] = -1
+    if tied_count is not None and skeleton is not None and idx.shape[1] > 1:
+        rows = np.flatnonzero((tied_count > 1) & (best > 0))
+        if len(rows):
+            pts = np.asarray(points, dtype=np.float64)
+            joint[rows] = tied_by_position(idx[rows], wts[rows] == best[rows, None],
+                                           pts[rows], skeleton)
     return joint.astype(np.int32), best
+
+
+def tied_by_position(indices: NDArray[np.integer], tied: NDArray[np.bool_],
+                     points: NDArray[np.floating], skeleton: Skeleton) -> NDArray[np.int64]:
+    """Of each vertex's tied joints, the one whose bone the vertex lies on.
+
+    A joint's bones run from it to each of its children (a leaf's is its position). The
+    nearest bone wins; at equal distances (within ``1e-6`` of the skeleton's size) the one
+    whose joint is nearer, so that a vertex level with a joint, as near to the bone ending
+    there as to the bone starting there, goes to the bone starting there; then the lower
+    joint index (a vertex on a mirror plane, between a left and a right bone).
+
+    Parameters
+    ----------
+    indices : (m, k) int
+        The vertices' joint indices.
+    tied : (m, k) bool
+        The items tied for the strongest weight (two or more per row).
+    points : (m, 3) float
+    skeleton : Skeleton
+
+    Returns
+    -------
+    joint : (m,) int64
+    """
+    bind = np.asarray(skeleton.bind_world, dtype=np.float64)
+    pos = bind[:, :3, 3]
+    count = len(pos)
+    children = skeleton.children()
+    tails = [kids if kids else [j] for j, kids in enumerate(children)]
+    bones = np.array([(j, t) for j, kids in enumerate(tails) for t in kids], dtype=np.int64)
+    first = np.searchsorted(bones[:, 0], np.arange(count + 1))
+    size = float(np.linalg.norm(np.ptp(pos, axis=0))) if count else 0.0
+    tolerance = 1e-6 * max(size, float(np.abs(pos).max(initial=0.0)), 1e-30)
+    pts = np.asarray(points, dtype=np.float64)
+    idx = np.asarray(indices, dtype=np.int64)
+    live = np.asarray(tied, dtype=bool) & (idx >= 0) & (idx < count)
+    along = np.full(idx.shape, np.inf)
+    near = np.full(idx.shape, np.inf)
+    for c in range(idx.shape[1]):
+        rows = np.flatnonzero(live[:, c])
+        if not len(rows):
+            continue
+        j = idx[rows, c]
+        near[rows, c] = np.linalg.norm(pts[rows] - pos[j], axis=1)
+        # Every bone of every tied joint: (item, bone) pairs, then the nearest per item.
+        counts = first[j + 1] - first[j]
+        item = np.repeat(np.arange(len(rows)), counts)
+        bone = np.repeat(first[j] - np.cumsum(counts) + counts, counts) + np.arange(len(item))
+        a, b = pos[bones[bone, 0]], pos[bones[bone, 1]]
+        axis = b - a
+        rel = pts[rows[item]] - a
+        length2 = np.einsum("ij,ij->i", axis, axis)
+        t = np.clip(np.einsum("ij,ij->i", rel, axis) / np.where(length2 > 0, length2, 1.0),
+                    0.0, 1.0)
+        dist = np.linalg.norm(rel - t[:, None] * axis, axis=1)
+        nearest = np.full(len(rows), np.inf)
+        np.minimum.at(nearest, item, dist)
+        along[rows, c] = nearest
+    keep = live & (along <= along.min(axis=1, keepdims=True) + tolerance)
+    near = np.where(keep, near, np.inf)
+    keep &= near <= near.min(axis=1, keepdims=True) + tolerance
+    return np.where(keep, idx, np.iinfo(np.int64).max).min(axis=1)
 
 
 def _row_max(values: NDArray[np.float64], initial: float | None = None) -> NDArray[np.float64]:
@@ -916,7 +1001,7 @@ def fit_parts(
                   for j in _segment_joints_of(s, parents)}
     dominant = None
     if dom_joints:
-        dj, dw = dominant_joints(kept_i, kept_w)
+        dj, dw = dominant_joints(kept_i, kept_w, pts, skeleton)
         dominant = _group_by_joint(dj, dw, dom_joints, joint_count, 1, keep_items=renormalize)
     strongest = None
     if seg_joints:

@@ -954,7 +954,7 @@ def shape_fits(
         joints are asked for, so one comparison each beats sorting every vertex)."""
         if not strongest:
             kept_i, kept_w = keep_strongest(idx, wts, fit_opts.max_influences, renormalize=False)
-            strongest.append(dominant_joints(kept_i, kept_w)[0])
+            strongest.append(dominant_joints(kept_i, kept_w, pts, skeleton)[0])
         if joint not in by_joint:
             by_joint[joint] = np.flatnonzero(strongest[0] == joint)
         return by_joint[joint]
