@@ -5,7 +5,8 @@ vertex assignment, small bones merged into their parent, child bones' vertices i
 unit-aware, mirror-consistent and explained bone by bone:
 
 1. **Assignment.** Each vertex goes to its strongest kept influence (the fitter's K-strongest
-   pruning, ties to the lower joint index): the bone's *own* vertices.
+   pruning; exact ties to the bone the vertex lies on,
+   :func:`worker.core.fitting.tied_by_position`): the bone's *own* vertices.
 2. **Skipping.** A bone that no vertex has any weight on deforms nothing: end bones
    (``*_end``, ``*_Nub``), IK / control / pole / roll helpers and plain leaves are skipped
    (reason by name).

@@ -25,7 +25,9 @@ The algorithm is the seed tool's, made exact, vectorized and configurable:
    median being the seed's upper one (whatever ``FitOptions.count`` / ``median`` say). ``any``:
    the same members, counted as ``FitOptions`` says (capfit's earlier default). ``dominant``:
    its strongest kept influence is the head or a joint strictly between head and tail (never
-   the tail: the tail's own vertices belong to the *next* bone), ties to the lower joint index;
+   the tail: the tail's own vertices belong to the *next* bone), exact ties to the bone the
+   vertex lies on (:func:`tied_by_position`: a joint's ring weighted 0.5 / 0.5 starts the bone
+   after it);
    a bone that dominates no vertex (a shoulder, a neck) leaves its part empty. All honour
    ``min_weight``.
 3. **Counting.** A vertex that is influenced by both head and tail is one sample of the

@@ -5,8 +5,8 @@ tail joint, with a radius from the members' distances to it. Two kinds of part a
 by that, and :func:`shape_fits` re-shapes them from their member vertices after the fit:
 
 **End parts** (a head, hand, foot, paw, tail tip): the part is a sphere (``head == tail``), has
-a virtual tip (:attr:`PartSpec.tail_point`, auto-bones), its tail is a leaf joint
-(``HeadTop_End``, ``*_end``, ``*_Nub``, a fox's head bone), or no part of the profile starts at
+a virtual tip (:attr:`PartSpec.tail_point`, auto-bones), its tail is a leaf joint that heads no
+part (``HeadTop_End``, ``*_end``, ``*_Nub``, a fox's head bone), or no part of the profile starts at
 its tail or below it (``Foot -> ToeBase``). Such a part also takes the vertices of its tail when
 no part has it (:func:`orphan_joints`: a foot's toes). On the bone an end part is a sphere
 around the joint (a fox's head: the snout bare) or a segment that stops at, or runs past, an end
@@ -720,7 +720,11 @@ def end_reason(spec: PartSpec, skeleton: Skeleton, headed: set[int],
     if spec.head == spec.tail:
         return "sphere"
     children = skeleton.children() if children is None else children
-    if not children[spec.tail]:
+    # A leaf tail that heads a part (a sphere or a virtual tip there) continues the chain:
+    # OpenUSD's LBS chain joint1 -> joint2 -> joint3 made joint2 an end part, a ball on the
+    # box's far half whose cap stuck out of its end (39 % outside), where on its bone it
+    # runs inside the box (20 %).
+    if not children[spec.tail] and spec.tail not in headed:
         return "leaf tail"
     stack = [spec.tail]
     while stack:  # a part starting at the tail or below it continues the chain

@@ -1,0 +1,113 @@
+"""Exact weight ties broken by position, and a part before a leaf that heads a part fitted on
+its bone: known answers on a built scene like OpenUSD's LBS test (a 2 x 1 x 1 box skinned to a
+three-joint chain, its middle ring weighted 0.5 / 0.5, and two thin bars beside it whose far
+ends belong to the tip joint)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from worker.core.autobones import auto_parts
+from worker.core.fitting import FitOptions, dominant_joints, fit_parts
+from worker.core.rig import Skeleton, build_skeleton
+from worker.core.shaping import end_reason, shape_fits
+
+
+def _chain() -> Skeleton:
+    """joint1 (0,0,0) -> joint2 (1,0,0) -> joint3 (2,0,0), identity rotations."""
+    rest = np.tile(np.eye(4), (3, 1, 1))
+    rest[1, :3, 3] = rest[2, :3, 3] = (1.0, 0.0, 0.0)
+    skeleton, _, _ = build_skeleton(["joint1", "joint2", "joint3"], [-1, 0, 1], rest)
+    return skeleton
+
+
+def _bar(centre_y: float, centre_z: float, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """A square bar along x from 0 to 2, rings at x = 0, 1, 2 (4 corners each), quads split
+    into triangles; every quad has its own corners (split vertices, as the USD scene's)."""
+    corners = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
+    points: list[tuple[float, float, float]] = []
+    tris: list[tuple[int, int, int]] = []
+
+    def quad(a: tuple[float, float, float], b: tuple[float, float, float],
+             c: tuple[float, float, float], d: tuple[float, float, float]) -> None:
+        n = len(points)
+        points.extend([a, b, c, d])
+        tris.extend([(n, n + 1, n + 2), (n, n + 2, n + 3)])
+
+    def at(x: float, k: int) -> tuple[float, float, float]:
+        cy, cz = corners[k % 4]
+        return (x, centre_y + half * cy, centre_z + half * cz)
+
+    for x0, x1 in ((0.0, 1.0), (1.0, 2.0)):
+        for k in range(4):
+            quad(at(x0, k), at(x1, k), at(x1, k + 1), at(x0, k + 1))
+    for x in (0.0, 2.0):
+        quad(at(x, 0), at(x, 1), at(x, 2), at(x, 3))
+    return np.asarray(points), np.asarray(tris, dtype=np.int64)
+
+
+def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[slice]]:
+    """The box (half-side 0.5 around the bone) and two bars of half-side 0.05 beside it, at
+    (y, z) = (0.5, 0.5) (on the box's edge) and (0.5, 1.1) (off it). Weights: x = 0 joint1,
+    x = 1 joint1 / joint2 0.5 each, x = 2 joint2 on the box and joint3 on the bars."""
+    pieces = [_bar(0.0, 0.0, 0.5), _bar(0.5, 0.5, 0.05), _bar(0.5, 1.1, 0.05)]
+    points, tris, idx, wts, where = [], [], [], [], []
+    for n, (p, t) in enumerate(pieces):
+        base = sum(len(q) for q in points)
+        where.append(slice(base, base + len(p)))
+        points.append(p)
+        tris.append(t + base)
+        x = p[:, 0]
+        far = 1 if n == 0 else 2
+        idx.append(np.where(x[:, None] < 1.5, [[0, 1]], [[far, 0]]))
+        wts.append(np.where(np.isclose(x, 1.0)[:, None], [[0.5, 0.5]], [[1.0, 0.0]]))
+    return (np.concatenate(points), np.concatenate(tris), np.concatenate(idx).astype(np.int32),
+            np.concatenate(wts), where)
+
+
+def test_a_tie_on_a_joints_plane_goes_to_the_bone_starting_there() -> None:
+    skeleton = _chain()
+    pts = np.array([[1.0, 0.5, 0.5], [0.9, 0.5, 0.5], [1.1, -0.5, 0.5], [0.5, 0.0, 0.0]])
+    idx = np.array([[0, 1], [0, 1], [1, 0], [0, 1]], dtype=np.int32)
+    wts = np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [0.7, 0.3]])
+    by_index, _ = dominant_joints(idx, wts)
+    by_position, _ = dominant_joints(idx, wts, pts, skeleton)
+    assert by_index.tolist() == [0, 0, 0, 0]
+    # Level with joint2: as near joint1's bone as joint2's, nearer joint2: joint2's. Before
+    # it: joint1's bone is nearer. Past it: joint2's. Not tied: the strongest.
+    assert by_position.tolist() == [1, 0, 1, 0]
+
+
+def test_a_tie_between_mirrored_bones_keeps_the_lower_index() -> None:
+    rest = np.tile(np.eye(4), (3, 1, 1))
+    rest[1, :3, 3], rest[2, :3, 3] = (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)
+    skeleton, _, _ = build_skeleton(["root", "left", "right"], [-1, 0, 0], rest)
+    pts = np.array([[0.0, 0.5, 0.0]])  # on the mirror plane x = 0
+    idx = np.array([[2, 1]], dtype=np.int32)
+    wts = np.array([[0.5, 0.5]])
+    assert dominant_joints(idx, wts, pts, skeleton)[0].tolist() == [1]
+
+
+def test_a_part_before_a_leaf_that_heads_a_part_is_no_end_part() -> None:
+    skeleton = _chain()
+    points, _, idx, wts, _ = _scene()
+    parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
+    middle = next(p for p in parts if p.head == 1)
+    assert middle.tail == 2
+    assert end_reason(middle, skeleton, {p.head for p in parts}) is None
+
+
+def test_the_middle_bone_owns_its_ring_and_runs_its_bone() -> None:
+    skeleton = _chain()
+    points, tris, idx, wts, where = _scene()
+    parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
+    opts = FitOptions(keep_members=True)
+    fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts)
+    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    by_head = {f.spec.head: f for f in shaped}
+    # joint2 owns the middle ring (the tie) and runs its bone, x = 1 .. 2, inside the box.
+    middle = by_head[1]
+    ring = np.flatnonzero(np.isclose(points[:, 0], 1.0) & (np.arange(len(points)) < where[0].stop))
+    assert np.isin(ring, middle.member_vertices).all()
+    assert np.allclose(middle.bind_transform[:3, 3], (1.5, 0.0, 0.0))
+    assert np.isclose(middle.spine_length, 1.0)
