@@ -35,6 +35,7 @@ BAD_OVERRIDES = {"schema_version": 1, "parts": {"Spine": {"radius_scale": 3.0},
                                                 "LeftArm": {"offset": [0, 0.25, 0]},
                                                 "Head": {"fixed_radius": 0.02}}}
 TIMINGS: dict[str, float] = {}
+SCENARIO: set[str] = set()  # the steps of the module's story that passed, for later tests
 
 
 @dataclass
@@ -182,7 +183,10 @@ def test_list_shows_the_fitted_assets_and_follows_new_jobs(stack: Stack, page: A
     assert worst == {"hero": "ok", "hero_bad": "error", "broken": "error"}
     issues = page.get_attribute("tr[data-asset='hero_bad'] td[data-issues]", "data-issues")
     assert issues is not None and int(issues) >= 5
-    assert page.evaluate("document.querySelector(\"tr[data-asset='hero'] img\").naturalWidth") > 0
+    # The thumbnail loads after the row appears (a cold first server answers it slower).
+    page.wait_for_function("() => { const img = document.querySelector(\"tr[data-asset='hero'] "
+                           "img\"); return img && img.complete && img.naturalWidth > 0; }",
+                           timeout=15_000)
     assert page.inner_text("[data-count='fitted'] b") == "1"
 
     page.fill("#q", "bad")
@@ -355,6 +359,7 @@ def test_approve_persists_across_a_server_restart(stack: Stack, page: Any) -> No
     page.fill("#token", TOKEN)
     page.click("#reject")
     page.wait_for_selector("[data-review='rejected']")
+    SCENARIO.add("reviews")
 
 
 def test_refit_of_a_changed_asset_needs_review_again(stack: Stack, page: Any) -> None:
@@ -375,6 +380,7 @@ def test_refit_of_a_changed_asset_needs_review_again(stack: Stack, page: Any) ->
     page.goto(stack.base + f"/qa/asset/hero?job={old['id']}")
     page.wait_for_selector("[data-review='approved']")
     assert page.query_selector("#not-latest") is not None  # the old fit says a newer one exists
+    SCENARIO.add("refit")
 
 
 def test_review_and_file_routes_refuse_bad_requests(stack: Stack) -> None:
@@ -401,6 +407,10 @@ def test_review_and_file_routes_refuse_bad_requests(stack: Stack) -> None:
 
 
 def test_decision_survives_losing_redis(stack: Stack) -> None:
+    if not {"reviews", "refit"} <= SCENARIO:
+        # The decisions checked here are made by the browser tests above; without them
+        # (no Chromium, or this test run alone) there is nothing to survive.
+        pytest.skip("needs the browser tests above to have passed (both reviews, the refit)")
     flush_db(stack.url)
     run = subprocess.run([CAPFIT, "reindex", "--no-requeue"], env=stack.env, capture_output=True,
                          text=True, timeout=60)
