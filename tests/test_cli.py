@@ -89,3 +89,14 @@ def test_demo_runs_and_prints_where_output_went(tmp_path: Path) -> None:
     root = tmp_path / "demo" / "synthetic_humanoid" / "synthetic_humanoid.usda"
     assert root.exists()
     assert str(root) in result.stdout
+
+
+def test_python_m_worker_cli_runs_every_command_group() -> None:
+    # As ``__main__`` the module used to import itself again through the command groups and
+    # stop on a half-initialised worker.cli_queue.
+    for module in ("worker", "worker.cli"):
+        run = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                             text=True, timeout=60)
+        assert run.returncode == 0, run.stderr
+        for command in ("fit", "submit", "worker", "profiles", "sweep"):
+            assert command in run.stdout, (module, command)

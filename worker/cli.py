@@ -280,7 +280,10 @@ def _register_extensions() -> None:
         module.register(app)
 
 
-_register_extensions()
+# Run as ``python -m worker.cli``, this file is ``__main__``, and the command groups import
+# ``worker.cli`` again under its own name: that module registers them and runs the command.
+if __name__ != "__main__":
+    _register_extensions()
 
 
 def main(argv: list[str] | None = None) -> Any:
@@ -308,4 +311,6 @@ def main(argv: list[str] | None = None) -> Any:
 
 
 if __name__ == "__main__":
-    main()
+    from worker import cli as _cli
+
+    _cli.main()
