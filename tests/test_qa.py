@@ -680,3 +680,102 @@ def test_single_thread_blas_restores_the_thread_count() -> None:
         pass
     assert get() == before
 
+
+
+# --------------------------------------------------------------------------------------------
+# Coverage measured over points on a part's faces (a flat sheet's strips)
+# --------------------------------------------------------------------------------------------
+
+
+def _sheet_rig(frames: int = 5) -> Rig:
+    """A 2 x 2 quad in the x-z plane on joints A (origin; corners at x = -1) and B (child at
+    x = 1; corners at x = 1); the clip lifts B by 0.5 along +y, evenly over its frames."""
+    names, parents = ["A", "B"], [-1, 0]
+    rest = np.tile(np.eye(4), (2, 1, 1))
+    rest[1, :3, 3] = [1.0, 0.0, 0.0]
+    skel, _, _ = build_skeleton(names, parents, rest, None)
+    points = np.array([[-1.0, 0, -1.0], [1.0, 0, -1.0], [1.0, 0, 1.0], [-1.0, 0, 1.0]])
+    idx = np.array([[0], [1], [1], [0]], dtype=np.int32)
+    mesh = Mesh("sheet", points, np.array([4], dtype=np.int32),
+                np.array([0, 1, 2, 3], dtype=np.int32), idx, np.ones((4, 1)))
+    translations = np.repeat(rest[None, :, :3, 3], frames, axis=0)
+    translations[:, 1, 1] = np.linspace(0.0, 0.5, frames)
+    rotations = np.tile([0.0, 0.0, 0.0, 1.0], (frames, 2, 1))
+    anim = Animation("lift", 10.0, 1.0, translations, rotations, np.ones((frames, 2, 3)))
+    return Rig(skel, [mesh], [anim], source_path="<sheet>")
+
+
+def _strip_fit(cover, radius: float = 0.3, stored_inside: float = 0.0):
+    """A capsule on A along x over -0.5..0.5 at z = 0, measured over ``cover``, with
+    deliberately wrong stored figures (QA must measure the surface itself)."""
+    from worker.core.fitting import CapsuleFit
+
+    transform = np.eye(4)
+    transform[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # local z -> rig +x
+    spec = PartSpec("Strip", 0, 0, membership="dominant", head_point=(-0.5, 0, 0),
+                    tail_point=(0.5, 0, 0))
+    return CapsuleFit("Strip", 0, 0, radius, 1.0, transform, 4, stored_inside, 9.0, 9.0, 9.0,
+                      spec, sample_count=len(cover), fitted_radius=radius,
+                      member_vertices=np.arange(4, dtype=np.int64), surface=cover)
+
+
+def _cover():
+    from worker.core.fitting import SurfaceCover
+
+    # Points on triangle (0, 1, 2) and (0, 2, 3) at known barycentric coordinates.
+    bary = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.1, 0.6, 0.3],
+                     [0.2, 0.2, 0.6], [0.25, 0.5, 0.25], [0.6, 0.3, 0.1]])
+    corners = np.array([[0, 1, 2], [0, 1, 2], [0, 1, 2], [0, 2, 3], [0, 2, 3], [0, 2, 3]])
+    return SurfaceCover(corners=corners, barycentric=bary)
+
+
+def test_surface_coverage_is_measured_on_the_faces_at_bind() -> None:
+    rig = _sheet_rig()
+    cover = _cover()
+    fit = _strip_fit(cover)
+    points = rig.meshes[0].bind_points()
+    where = cover.points(points)
+    # Brute force: distance to the segment x in [-0.5, 0.5] on the x axis.
+    along = np.clip(where[:, 0], -0.5, 0.5)
+    dist = np.linalg.norm(where - np.stack([along, 0 * along, 0 * along], axis=1), axis=1)
+    outside = np.maximum(dist - 0.3, 0.0)
+    got = qa.surface_outside(fit, points)
+    assert got.inside_fraction == pytest.approx(float(np.mean(dist <= 0.3 * (1 + 1e-9))))
+    assert got.p50 == pytest.approx(float(np.percentile(outside, 50)))
+    assert got.p90 == pytest.approx(float(np.percentile(outside, 90)))
+    assert got.max == pytest.approx(float(outside.max()))
+    # evaluate measures it itself (the stored figures say 0 % inside, 9 units out: a miss).
+    result = qa.evaluate(rig, [fit], animations=[], volume=False)
+    (part,) = result.parts
+    assert part.surface_samples == len(cover)
+    assert part.bind.inside_fraction == pytest.approx(got.inside_fraction)
+    assert part.bind.max == pytest.approx(got.max)
+    assert "QA_CAPSULE_MISSES_PART" not in _codes(result, "Strip")
+    # The same capsule judged on its member vertices (the sheet's corners) misses them.
+    on_corners = replace(fit, surface=None, inside_fraction=0.0, outside_p50=1.0,
+                         outside_p90=1.0, outside_max=1.0)
+    missed = qa.evaluate(rig, [on_corners], animations=[], volume=False)
+    assert "QA_CAPSULE_MISSES_PART" in _codes(missed, "Strip")
+
+
+def test_surface_coverage_follows_the_skinned_faces_in_animation() -> None:
+    rig = _sheet_rig(frames=5)
+    cover = _cover()
+    fit = _strip_fit(cover)
+    result = qa.evaluate(rig, [fit], animations=rig.animations, volume=False)
+    (clip,) = result.clips
+    (cp,) = clip.parts
+    # B's corners (1, 2) rise 0.5 on the last frame and the capsule stays with A: each point
+    # rises by its barycentric weight on them times 0.5, the worst frame is the last.
+    points = rig.meshes[0].bind_points()
+    on_b = np.isin(cover.corners, [1, 2])
+    lifted = cover.points(points) + np.outer(0.5 * (cover.barycentric * on_b).sum(axis=1),
+                                             [0.0, 1.0, 0.0])
+    along = np.clip(lifted[:, 0], -0.5, 0.5)
+    dist = np.linalg.norm(lifted - np.stack([along, 0 * along, 0 * along], axis=1), axis=1)
+    outside = np.maximum(dist - 0.3, 0.0)
+    assert cp.frame == 5.0
+    assert cp.outside.inside_fraction == pytest.approx(float(np.mean(dist <= 0.3 * (1 + 1e-9))))
+    assert cp.outside.p90 == pytest.approx(float(np.percentile(outside, 90)), abs=1e-12)
+    assert cp.outside.max == pytest.approx(float(outside.max()), abs=1e-12)
+    assert cp.outside.max > 0.1  # the lift shows

@@ -711,3 +711,75 @@ def test_members_behind_the_head_move_the_capsule_along_its_bone():
                                  options=ShapeOptions(axial_gap="off"))
     assert kept["Upper"].radius == before.radius
     assert np.array_equal(kept["Upper"].bind_transform, before.bind_transform)
+
+
+def test_single_quad_sheet_becomes_strips_in_its_plane():
+    # One open quad, 2 x 2 in the x-y plane, on one joint at its middle: 4 vertices are too
+    # few for the flat-part rule (and their ring is hollow), so it was a ball of radius
+    # sqrt 2 around the corners. From samples of its two faces it is a flat part of no
+    # thickness: max_split strips across it, each of radius half its strip's width
+    # (2 / 8 / 2), edge to edge along a side of the square (not its diagonal).
+    skeleton = skeleton_of([("Sheet", -1, (0.0, 0.0, 0.0))])
+    points = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    joints = np.zeros(4, dtype=np.int64)
+    parts = [PartSpec("Sheet", 0, 0, membership="dominant")]
+    fits, ball = fit_and_shape_mesh(points, tris, joints, skeleton, parts, with_faces=False)
+    assert fits["Sheet"].radius == pytest.approx(math.sqrt(2))
+    assert list(ball) == ["Sheet"]  # without its faces the part stays one capsule
+    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    strips = list(shaped.values())
+    assert len(strips) == ShapeOptions().max_split
+    assert [s.part for s in strips] == ["Sheet"] + [f"Sheet_{k}" for k in range(2, 9)]
+    extent = 2.0
+    across = []
+    for s in strips:
+        assert s.radius == pytest.approx(extent / 16, rel=1e-6)
+        assert s.radius <= extent / 4
+        z = s.bind_transform[:3, 2]
+        centre = s.bind_transform[:3, 3]
+        assert abs(centre[2]) < 1e-9 and abs(z[2]) < 1e-9  # in the sheet's plane
+        side = int(np.argmax(np.abs(z)))
+        assert abs(z[side]) == pytest.approx(1.0)  # along a side of the square
+        direction = np.eye(3)[side]
+        for d in (direction, -direction):  # the caps end at the sheet's edges (3 % of it)
+            assert abs(far_reach(s, d) - 1.0) <= 0.03 * extent
+        across.append(float(centre[1 - side]))
+        assert s.spec.split_of == "Sheet" and s.spec.head == 0
+        # Its members are the corners of the faces it covers (both triangles cross every
+        # strip): all 4, none inside it. Its coverage is measured over its own points on
+        # those faces instead, which all lie in its strip of the sheet.
+        assert s.member_vertices is not None and list(s.member_vertices) == [0, 1, 2, 3]
+        assert s.vertex_count == 4
+        assert s.surface is not None and s.sample_count == len(s.surface) >= 16
+        on_faces = s.surface.points(points)
+        assert np.allclose(s.surface.barycentric.sum(axis=1), 1.0)
+        assert np.all(s.surface.barycentric >= -1e-9)
+        offset = on_faces[:, 1 - side] - centre[1 - side]
+        assert np.all(np.abs(offset) <= extent / 16 + 1e-9)
+        dist = segment_distances(on_faces, *ends_of(s))
+        assert s.inside_fraction == pytest.approx(float(np.mean(dist <= s.radius * (1 + 1e-9))))
+        assert s.inside_fraction >= 0.9
+    assert sorted(across) == pytest.approx(list(np.linspace(-0.875, 0.875, 8)))
+    # The part's own warnings (4 vertices) are about the part: on its first strip only.
+    assert [s.issues for s in strips[1:]] == [[]] * 7
+
+
+def test_sheet_of_enough_vertices_is_not_measured_on_its_faces():
+    # A sheet of 5 x 5 vertices is split by the flat-part rule on its vertices, as before:
+    # no surface points.
+    skeleton = skeleton_of([("Sheet", -1, (0.0, 0.0, 0.0))])
+    grid = np.linspace(-1.0, 1.0, 5)
+    points = np.array([[x, y, 0.0] for y in grid for x in grid])
+    tris = np.array([t for r in range(4) for c in range(4) for t in
+                     ([5 * r + c, 5 * r + c + 1, 5 * r + c + 6],
+                      [5 * r + c, 5 * r + c + 6, 5 * r + c + 5])])
+    joints = np.zeros(len(points), dtype=np.int64)
+    parts = [PartSpec("Sheet", 0, 0, membership="dominant")]
+    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    assert len(shaped) > 1 and all(s.surface is None for s in shaped.values())
+
+
+def ends_of(fit: CapsuleFit) -> tuple[np.ndarray, np.ndarray]:
+    half = 0.5 * fit.spine_length * fit.bind_transform[:3, 2]
+    return fit.bind_transform[:3, 3] - half, fit.bind_transform[:3, 3] + half

@@ -132,6 +132,11 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("FIT_FLAT_PART", I,
      "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
      "bounded by its thickness, {before} -> {radius} of the height"),
+    ("FIT_FLAT_SHEET_STRIPS", I,
+     "part '{part}' is an open sheet of {vertices} vertices, flat ({thickness} of the height "
+     "thick, spread ratio {ratio}): {count} strips along it ({parts}), radius {before} -> "
+     "{radius} of the height; their coverage is measured over {samples} points on its faces, "
+     "not its vertices (its corners, which no strip holds)"),
     ("FIT_FLAT_PART_SPLIT", I,
      "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
      "bounded by its thickness ({before} -> {radius} of the height), split into {count} "

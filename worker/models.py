@@ -80,6 +80,11 @@ class ColliderQA(_Model):
     codes: list[str] = Field(default_factory=list,
                              description="Codes of the warnings/errors about this collider")
     vertex_count: int = Field(description="Member vertices")
+    surface_samples: int | None = Field(
+        None, description="The coverage figures (bind and animation) are over this many points "
+                          "on the part's own faces, not over its member vertices (a strip of a "
+                          "flat sheet, whose vertices are the sheet's corners: FIT_FLAT_SHEET_"
+                          "STRIPS); None: over the member vertices")
     bind: OutsideQA = Field(description="At bind pose")
     outside_mesh_fraction: float | None = Field(
         None, description="Share of the capsule's volume outside the mesh solid at bind pose "
@@ -208,7 +213,12 @@ class ColliderReport(_Model):
     height_m: float
     center: tuple[float, float, float] = Field(description="Bind pose, stage units")
     axis: tuple[float, float, float] = Field(description="Unit vector head -> tail at bind pose")
-    vertex_count: int = Field(description="Member vertices used for the fit")
+    vertex_count: int = Field(description="Member vertices used for the fit (a strip of a "
+                              "flat sheet: the corners of the faces it covers)")
+    surface_samples: int | None = Field(
+        None, description="inside_fraction and the outside figures are over this many points "
+                          "on the part's own faces, not over its member vertices (a strip of a "
+                          "flat sheet: FIT_FLAT_SHEET_STRIPS); None: over the member vertices")
     inside_fraction: float = Field(description="Share of member vertices inside the capsule")
     outside_p50: float = Field(description="Stage units; 0 for vertices inside")
     outside_p90: float
@@ -220,7 +230,8 @@ class ColliderReport(_Model):
     radius_mode: str
     adjusted: bool = Field(False, description="An override or profile option changed the fit")
     split_of: str | None = Field(None, description="The part this capsule is one of several "
-                                 "of: a flat part split across its width (FIT_FLAT_PART_SPLIT)")
+                                 "of: a flat part split across its width (FIT_FLAT_PART_SPLIT) "
+                                 "or a flat sheet into strips (FIT_FLAT_SHEET_STRIPS)")
     qa: ColliderQA | None = Field(None, description="Fit-quality metrics and severity")
 
 

@@ -41,7 +41,7 @@ def _frame(cp: ClipPart, clip: str, mpu: float) -> FrameOutsideQA:
 def collider_qa(part: PartQA, mpu: float) -> ColliderQA:
     return ColliderQA(
         severity=part.severity, codes=part.codes, vertex_count=part.vertex_count,
-        bind=OutsideQA(**_outside(part.bind, mpu)),
+        surface_samples=part.surface_samples, bind=OutsideQA(**_outside(part.bind, mpu)),
         outside_mesh_fraction=part.outside_mesh,
         bind_overlap=_overlap(part.bind_overlap, mpu) if part.bind_overlap else None,
         animation=(_frame(part.animation, part.animation_clip or "", mpu)

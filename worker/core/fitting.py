@@ -222,6 +222,36 @@ class FitOptions:
     and the capsules' union was 0.69 of the mesh volume (0.98 weighted)."""
 
 
+@dataclass(frozen=True)
+class SurfaceCover:
+    """Points on a part's own faces that its coverage is measured over, instead of its member
+    vertices: a strip of a flat sheet split into strips (:mod:`worker.core.shaping`), whose
+    vertices are the sheet's corners, outside every strip.
+
+    Each point lies on one triangle, at fixed barycentric coordinates: in a pose it is the
+    same combination of the skinned corners (the surface the renderer draws between them).
+
+    Attributes
+    ----------
+    corners : (s, 3) int64
+        The corners of each point's triangle, indices into the concatenated points.
+    barycentric : (s, 3) float64
+        Each point's weights on its corners (rows sum to 1).
+    """
+
+    corners: NDArray[np.int64]
+    barycentric: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return len(self.corners)
+
+    def points(self, corner_points: NDArray[np.floating]) -> NDArray[np.float64]:
+        """(s, 3) the points, from ``corner_points`` (n, 3) (bind or one pose's, indexed as
+        :attr:`corners`)."""
+        pts = np.asarray(corner_points, dtype=np.float64)
+        return np.einsum("sk,skc->sc", self.barycentric, pts[self.corners])
+
+
 @dataclass
 class CapsuleFit:
     """A fitted capsule at bind pose, in rig space.
@@ -255,7 +285,12 @@ class CapsuleFit:
     fitted_radius : float
         The statistic of the distances before ``fixed_radius`` / ``radius_scale``.
     member_vertices : (sample_count,) int64 or None
-        Indices into the concatenated points, when ``FitOptions.keep_members``.
+        Indices into the concatenated points, when ``FitOptions.keep_members`` (with
+        ``surface``: its points' corners, ``(vertex_count,)``).
+    surface : SurfaceCover or None
+        Points on the part's own faces: when set, ``inside_fraction``, the outside
+        percentiles and ``sample_count`` are over them, not over the member vertices (which
+        are the corners of their faces), and QA measures them too.
     """
 
     part: str
@@ -274,6 +309,7 @@ class CapsuleFit:
     sample_count: int = 0
     fitted_radius: float = 0.0
     member_vertices: NDArray[np.int64] | None = None
+    surface: SurfaceCover | None = None
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,6 +90,8 @@ def pool_mirrored(points: NDArray[np.floating], fits: Sequence[CapsuleFit],
             continue
         if left.member_vertices is None or right.member_vertices is None:
             continue
+        if left.surface is not None or right.surface is not None:
+            continue  # a sheet's strips: measured over their faces, not their members
         if (left.spec.radius_mode, left.spec.percentile, left.spec.cover_fraction) != (
                 right.spec.radius_mode, right.spec.percentile, right.spec.cover_fraction):
             continue

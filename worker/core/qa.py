@@ -17,6 +17,13 @@ seed's ``any`` membership the tail bone's vertices are members: they lie beyond 
 end, so a well fitted limb has a p90 outside distance of several radii; the default
 ``outside_p90_rel_max`` allows for that.
 
+**Surface-measured parts.** A fit with :attr:`CapsuleFit.surface` (a strip of a flat sheet
+whose few vertices are its corners, outside every strip: :mod:`worker.core.shaping`) is
+measured over those points on its faces instead of its members, at bind
+(:func:`surface_outside`, not the fitter's figures) and on every sampled frame (its faces'
+corners skinned in float64, each point the same barycentric combination of them,
+:func:`_surface_rows`; such parts are not in ``qa.sampling``'s counts of parts and members).
+
 **Animation.** Each clip as the USD writer stores it (:func:`~worker.core.precision.
 stored_animations`), at most ``frames_per_clip`` evenly spaced samples (first and last
 included) and at most ``max_frames`` over all clips (spread over the clips in proportion).
@@ -1543,6 +1550,31 @@ class PartQA:
     ``None`` when not measured or the capsule covers fewer than 27 voxels)."""
     severity: SeverityName = "ok"
     codes: list[str] = field(default_factory=list)
+    surface_samples: int | None = None
+    """The coverage figures (bind and animation) are over this many points on the part's own
+    faces (:attr:`CapsuleFit.surface`), not over its member vertices; ``None``: over them."""
+
+
+def surface_outside(fit: CapsuleFit, points: NDArray[np.floating],
+                    tolerance: float = 1e-9) -> Outside:
+    """Bind-pose coverage of a capsule measured over the points of :attr:`CapsuleFit.surface`
+    (which must be set) on the mesh's faces, not over its member vertices.
+
+    Parameters
+    ----------
+    fit : CapsuleFit
+    points : (n, 3) float
+        The rig's bind points, concatenated (what the corners index).
+    tolerance : float
+        As :attr:`FitOptions.inside_tolerance`.
+    """
+    assert fit.surface is not None
+    start, end = capsule_endpoints(fit.bind_transform[None], np.array([fit.spine_length]))
+    where = fit.surface.points(points)
+    dist = point_segment_distances(where[None], start, end)
+    inside, p50, p90, mx = (float(v[0]) for v in _outside_rows(
+        np.asarray(dist, dtype=np.float64), fit.radius, tolerance))
+    return Outside(inside, p50, p90, mx, fit.radius)
 
 
 @dataclass(frozen=True)
@@ -1781,8 +1813,10 @@ def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None 
     # --- bind pose: coverage ----------------------------------------------------------------
     parts: list[PartQA] = []
     for f in fits:
-        bind = Outside(f.inside_fraction, f.outside_p50, f.outside_p90, f.outside_max, f.radius)
-        parts.append(PartQA(f.part, f.vertex_count, bind, None))
+        bind = (Outside(f.inside_fraction, f.outside_p50, f.outside_p90, f.outside_max, f.radius)
+                if f.surface is None else surface_outside(f, all_points, inside_tolerance))
+        parts.append(PartQA(f.part, f.vertex_count, bind, None,
+                            surface_samples=None if f.surface is None else len(f.surface)))
         lim = cfg.of(f.part)
         pointer = f"part {f.part}"
         if bind.inside_fraction < lim.miss_inside_fraction_max and \
@@ -2103,6 +2137,28 @@ def _skin_exact(points: NDArray[np.floating], joint_indices: NDArray[np.integer]
     return np.stack([skin_frame(points, joint_indices, joint_weights, pose) for pose in skinning])
 
 
+def _surface_rows(fit: CapsuleFit, points: NDArray[np.float64], idx: NDArray[np.integer],
+                  wts: NDArray[np.floating], skinning: NDArray[np.float64],
+                  start: NDArray[np.float64], end: NDArray[np.float64], tolerance: float
+                  ) -> NDArray[np.float64]:
+    """(4, f) inside share, outside p50, p90, max on every pose of a capsule measured over
+    the points of :attr:`CapsuleFit.surface`: their faces' corners skinned (float64), each
+    point the same barycentric combination of them as at bind, against the capsule's segment
+    ``start -> end`` (f, 3) on each pose.
+
+    A part measured so has few vertices (a sheet's corners), so every pose is exact."""
+    cover = fit.surface
+    assert cover is not None
+    corners, where = np.unique(np.asarray(cover.corners), return_inverse=True)
+    posed = skin_poses(points[corners], idx[corners], wts[corners], skinning)  # (f, c, 3)
+    at = np.einsum("sk,fskc->fsc", cover.barycentric,
+                   posed[:, where.reshape(cover.corners.shape)])
+    dist = point_segment_distances(at, start, end)
+    slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)  # float64 rounding
+    return np.stack(_outside_rows(np.asarray(dist, dtype=np.float64), float(fit.radius),
+                                  tolerance, slack))
+
+
 def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
                   tolerance: float, sampling: QASampling, points: NDArray[np.float64]
@@ -2112,6 +2168,10 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     radii = np.array([f.radius for f in fits], dtype=np.float64)
     lengths = np.array([f.spine_length for f in fits], dtype=np.float64)
     vertex_count = sum(m.vertex_count for m in rig.meshes)
+    # Parts measured over points on their faces have their own (small) pass, after this one.
+    on_surface = [i for i in with_members if fits[i].surface is not None]
+    all_members, with_members = with_members, [i for i in with_members
+                                               if fits[i].surface is None]
     members = {i: _distinct(np.asarray(fits[i].member_vertices), vertex_count)
                for i in with_members}
     limit = int(sampling.vertices_per_part)
@@ -2134,6 +2194,7 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
     if total == 0:
         return [], used
     idx, wts = concatenate_influences([(m.joint_indices, m.joint_weights) for m in rig.meshes])
+    surface_rows: dict[int, NDArray[np.float64]] = {}
     sole = _sole_joints(idx, wts)
     size = float(np.abs(points).max(initial=0.0))  # the rounding scale of bind coordinates
     # A normal-size rig whose parts are all ranked on all their members is skinned in
@@ -2192,6 +2253,11 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
                 figures[i][:, lo:hi] = np.stack(_outside_rows_with(
                     dist, fixed, hi - lo, float(radii[i]), tolerance, slack))
     used.vertex_frames_skinned = len(union) * total
+    for i in on_surface:
+        surface_rows[i] = _surface_rows(fits[i], points, idx, wts, skinning, start[:, i],
+                                        end[:, i], tolerance)
+        corners = np.unique(np.asarray(fits[i].surface.corners))  # type: ignore[union-attr]
+        used.vertex_frames_skinned += len(corners) * total
     # A part's worst frame of each clip is chosen among the CANDIDATE_FRAMES worst on its
     # sample (float32), each measured again in float64 on every member vertex (or, over the
     # budget, on an even share of them): the reported figures are those of a real frame,
@@ -2273,9 +2339,17 @@ def _animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animatio
         rows = np.nonzero(clip_of == c)[0]
         frames = [float(anim.start_frame + k) for k in sm]
         clip_parts: list[ClipPart] = []
-        for i in with_members:
-            row = worst_rows[c, i]
-            inside, p50, p90, mx = exact_at.get((c, i), figures[i][:, row])
+        for i in all_members:
+            if i in surface_rows:  # exact on every sampled frame: its worst one
+                got = surface_rows[i][:, rows]
+                quantum = 1e-9 * float(radii[i]) if radii[i] > 0 else 1e-300
+                order = np.lexsort((got[0], -np.round(got[3] / quantum),
+                                    -np.round(got[2] / quantum)))
+                row = int(rows[int(order[0])])
+                inside, p50, p90, mx = surface_rows[i][:, row]
+            else:
+                row = worst_rows[c, i]
+                inside, p50, p90, mx = exact_at.get((c, i), figures[i][:, row])
             clip_parts.append(ClipPart(names[i], frames[row - int(rows[0])], Outside(
                 float(inside), float(p50), float(p90), float(mx), float(radii[i]))))
         clip_pairs: list[Overlap] = []

@@ -41,7 +41,16 @@ smallest radius that covers a square of side ``2 h`` across a strip of the slab.
 such capsule cannot cover the part's width, it becomes several (at most ``max_split``),
 side by side across the middle axis, each along the long axis in the slab's mid-plane over its
 own strip of the members; all stay bound to the part's head joint, so they follow it in
-animation. A part already fitted within the bound is left alone.
+animation. A part already fitted within the bound is left alone. A part with fewer than
+``2 * min_piece_vertices`` vertices (one open quad: its 4 corners are a ring, and a ball of
+radius sqrt 2 around them) is tested and split the same way over points on its own faces
+and rim (:func:`_sheet_pieces`), its extra joints at the head's bind transform counting as
+the head's; the strips of a sheet with no long axis run along its longest rim edge. A
+strip's *members* are the corners of the faces its samples lie on (the vertices whose
+skinning moves its piece of the surface; for one quad, all 4 corners, which no strip holds),
+and its coverage figures are over its samples of those faces' interiors
+(:attr:`CapsuleFit.surface`, ``FIT_FLAT_SHEET_STRIPS``), which QA measures too, at bind and
+in animation (:func:`worker.core.qa.surface_outside`).
 
 **End parts shorter than two radii** whose members begin past the joint on the parent's side
 (the last cube of a closed box) run back to the joint: the back cap ends at the joint and the
@@ -102,6 +111,7 @@ from worker.core.fitting import (
     CapsuleFit,
     FitOptions,
     PartSpec,
+    SurfaceCover,
     SurfaceWeights,
     capsule_frame,
     dominant_chain,
@@ -647,10 +657,12 @@ def flat_pieces(points: NDArray[np.floating], slab: Slab, options: ShapeOptions 
 
 
 def _rigid_share(members: NDArray[np.int64], spec: PartSpec, parents: NDArray[np.integer],
-                 own_vertices: Callable[[int], NDArray[np.int64]]) -> float:
+                 own_vertices: Callable[[int], NDArray[np.int64]],
+                 also: Sequence[int] = ()) -> float:
     """Share of ``members`` (ascending) whose strongest bone is the part's head or a bone on
-    its chain to the tail: the vertices that move with the head joint, not merged bones'."""
-    chain = dominant_chain(parents, spec.head, spec.tail)
+    its chain to the tail (or one of ``also``): the vertices that move with the head joint,
+    not merged bones'."""
+    chain = [*dominant_chain(parents, spec.head, spec.tail), *also]
     rigid = np.concatenate([own_vertices(j) for j in chain]) if chain else np.zeros(0, np.int64)
     return float(np.isin(members, rigid, assume_unique=False).mean()) if len(members) else 0.0
 
@@ -658,15 +670,18 @@ def _rigid_share(members: NDArray[np.int64], spec: PartSpec, parents: NDArray[np
 def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float64],
              end: NDArray[np.float64], radius: float | None, points: NDArray[np.float64],
              joint_rot: NDArray[np.float64], fitting: FitOptions, base: CapsuleFit,
-             fitted: float | None = None, weights: NDArray[np.float64] | None = None
-             ) -> CapsuleFit:
+             fitted: float | None = None, weights: NDArray[np.float64] | None = None,
+             cover: SurfaceCover | None = None) -> CapsuleFit:
     """A :class:`CapsuleFit` on segment ``start -> end`` over ``members`` (distinct vertex ids).
 
     ``radius`` None: the spec's statistic of the distances (times ``radius_scale``), as the
     fitter computes it; the metrics are the fitter's (inside share, outside percentiles).
     ``fitted``: the statistic reported as :attr:`CapsuleFit.fitted_radius` (default: over
-    the distances to the segment, ``weights`` per member weighting it)."""
-    dist = member_distances(points, [members], start, end)
+    the distances to the segment, ``weights`` per member weighting it). ``cover``: the
+    distances, statistic and metrics are over its points instead of the members
+    (:attr:`CapsuleFit.surface`)."""
+    dist = (member_distances(points, [members], start, end) if cover is None
+            else segment_distances(cover.points(points), start, end))
     if fitted is None and weights is not None:
         fitted = radius_statistic(dist, spec, fitting.median, weights=weights)
     dist.sort()
@@ -695,7 +710,7 @@ def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float
         outside_p50=outside(0.5), outside_p90=outside(0.9),
         outside_max=outside(1.0), spec=spec, issues=list(base.issues),
         sample_count=len(dist), fitted_radius=fitted,
-        member_vertices=members if fitting.keep_members else None)
+        member_vertices=members if fitting.keep_members else None, surface=cover)
 
 
 def _tuple(p: NDArray[np.float64]) -> tuple[float, float, float]:
@@ -1021,6 +1036,16 @@ def shape_fits(
                 joint_rot = orthonormal_frame(bind[spec.head])
                 out.extend(_split(fit, pieces, members, pts, joint_rot, fit_opts, taken,
                                   slab, issues, height))
+                continue
+        elif (opts.flat_parts and faces is not None
+              and len(members) < 2 * opts.min_piece_vertices
+              and _rigid_share(members, spec, parents, own_vertices,
+                               _coincident(spec, bind, scale)) >= opts.flat_rigid):
+            sheet = _sheet_pieces(fit, members, pts, faces, bone_dir, opts)
+            if sheet is not None:
+                joint_rot = orthonormal_frame(bind[spec.head])
+                out.extend(_split(fit, sheet[0], members, pts, joint_rot, fit_opts, taken,
+                                  sheet[2], issues, height, sheet[1]))
                 continue
         if not opts.end_parts:
             out.append(fit)
@@ -1436,10 +1461,116 @@ def thickness_bound(points: NDArray[np.floating], direction: NDArray[np.floating
     return opts.flat_cover * slab.half_thickness
 
 
+def _coincident(spec: PartSpec, bind: NDArray[np.float64], scale: float) -> list[int]:
+    """The part's extra joints whose bind transform is its head's (same place and frame):
+    the rest pose cannot tell their vertices from the head's (a sheet skinned to several
+    root joints at one origin), so the sheet's pieces count them as the head's own."""
+    head = bind[spec.head]
+    return [j for j in spec.extra_joints
+            if float(np.abs(bind[j, :3, :3] - head[:3, :3]).max()) <= 1e-6
+            and float(np.linalg.norm(bind[j, :3, 3] - head[:3, 3])) <= 1e-6 * scale]
+
+
+def _sheet_pieces(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
+                  faces: _FaceIndex, bone_dir: NDArray[np.float64] | None,
+                  opts: ShapeOptions) -> tuple[list[Piece], list[SurfaceCover], Slab] | None:
+    """A flat part with too few vertices for the flat-part rule (fewer than
+    ``2 * min_piece_vertices``: one quad's 4 corners are a ring, not a filled plane), split
+    from points spread on its own faces (:func:`surface_samples`, ``sample_spacing`` fitted
+    radii apart) and along its rim by the same tests and :func:`flat_pieces`; None where those
+    faces are no flat part.
+
+    Returns
+    -------
+    pieces : list of Piece
+        Each piece's ``members`` are positions into ``members`` (ascending, distinct): the
+        corners of the faces its samples lie on, the vertices whose skinning moves its strip
+        of the surface.
+    covers : list of SurfaceCover
+        Per piece, the samples of the faces' interiors in its strip (the rim's only where it
+        has none): its coverage is measured over them, since no strip holds a corner.
+    slab : Slab
+        :func:`slab_of` the samples.
+    """
+    if len(members) >= 2 * opts.min_piece_vertices or not fit.fitted_radius > 0:
+        return None
+    own = faces.own(members)
+    if len(own) == 0:
+        return None
+    # A quarter of the usual spacing: the strips are several times narrower than the one
+    # capsule fitted on the corners, and their coverage is measured on these samples.
+    spacing = 0.25 * opts.sample_spacing * fit.fitted_radius
+    # The rim too (edges of one own face), as finely: a strip's caps then end at the sheet's
+    # edge, not a sub-triangle's centroid short of it.
+    edges = np.sort(own[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 3, 2), axis=2)
+    pairs, count = np.unique(edges.reshape(-1, 2), axis=0, return_counts=True)
+    rim = pairs[count == 1]
+    # One face at a time, so that each sample knows its face and its barycentric coordinates
+    # (a part this small has few faces).
+    chunks, coords, inner_mask, face_ids = [], [], [], []
+    for k in range(len(own)):
+        a, b, c = (pts[own[k, n]] for n in range(3))
+        basis = np.stack([b - a, c - a], axis=1)  # (3, 2)
+        if not float(np.linalg.norm(np.cross(b - a, c - a))) > 0:
+            continue  # a degenerate face has no area to cover
+        inner = surface_samples(pts, own[k:k + 1], spacing)[0]
+        on_rim = [e for e in edges[k] if bool(np.any(np.all(rim == e, axis=1)))]
+        lines = [pts[e0] + np.outer((np.arange(n) + 0.5) / n, pts[e1] - pts[e0])
+                 for e0, e1 in on_rim
+                 for n in [max(math.ceil(float(np.linalg.norm(pts[e1] - pts[e0])) / spacing),
+                               1)]]
+        chunk = np.concatenate([inner, *lines])
+        uv = np.linalg.lstsq(basis, (chunk - a).T, rcond=None)[0].T  # (s, 2)
+        chunks.append(chunk)
+        coords.append(np.column_stack([1.0 - uv.sum(axis=1), uv]))
+        inner_mask.append(np.arange(len(chunk)) < len(inner))
+        face_ids.append(np.full(len(chunk), k))
+    if not chunks:
+        return None
+    samples = np.concatenate(chunks)
+    bary = np.concatenate(coords)
+    interior = np.concatenate(inner_mask)
+    face_of = np.concatenate(face_ids)
+    if len(np.unique(samples, axis=0)) < 2 * opts.min_piece_vertices:
+        return None
+    _, variances, axes = principal_axes(samples)
+    if not variances[0] < opts.flat_ratio ** 2 * variances[1]:
+        return None
+    if bone_dir is not None and abs(float(axes[:, 0] @ bone_dir)) >= opts.flat_across:
+        return None
+    slab = slab_of(samples, opts.thickness_percentile)
+    if (slab.hollow >= opts.flat_hollow
+            or fit.radius <= opts.flat_cover * slab.half_thickness * (1 + 1e-9)):
+        return None
+    if variances[2] < 1.2 * variances[1] and len(rim):
+        # No long axis in the plane (a square: any two axes across each other are principal):
+        # the strips run along its longest rim edge, so that each spans the sheet edge to
+        # edge, not a diagonal whose corner strips are short.
+        direction = pts[rim[:, 1]] - pts[rim[:, 0]]
+        along = direction[int(np.argmax(_row_norms(direction)))]
+        along = along - (along @ slab.thin) * slab.thin
+        long = _unit(along)
+        if long is not None:
+            slab = replace(slab, long=long, middle=np.cross(slab.thin, long))
+    pieces, covers = [], []
+    for piece in flat_pieces(samples, slab, opts):
+        corners = np.unique(own[np.unique(face_of[piece.members])])
+        pieces.append(replace(piece, members=np.searchsorted(members, corners)))
+        held = piece.members[interior[piece.members]]
+        held = held if len(held) else piece.members
+        covers.append(SurfaceCover(corners=own[face_of[held]], barycentric=bary[held]))
+    return pieces, covers, slab
+
+
 def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
            pts: NDArray[np.float64], joint_rot: NDArray[np.float64], fit_opts: FitOptions,
-           taken: set[str], slab: Slab, issues: list[Issue], height: float) -> list[CapsuleFit]:
-    """The capsules of a flat part (its name on the first, ``<part>_2`` ... on the others)."""
+           taken: set[str], slab: Slab, issues: list[Issue], height: float,
+           covers: Sequence[SurfaceCover] | None = None) -> list[CapsuleFit]:
+    """The capsules of a flat part (its name on the first, ``<part>_2`` ... on the others).
+
+    ``covers``: per piece, the points on the part's faces its coverage is measured over (a
+    sheet's strips, :func:`_sheet_pieces`); the part's own fit warnings then go on its first
+    capsule only, since they are about the part (its few vertices), not each strip."""
     spec = fit.spec
     names = []
     for n in range(len(pieces)):
@@ -1451,18 +1582,23 @@ def _split(fit: CapsuleFit, pieces: list[Piece], members: NDArray[np.int64],
         taken.add(name)
         names.append(name)
     out = []
-    for name, piece in zip(names, pieces, strict=True):
+    for n, (name, piece) in enumerate(zip(names, pieces, strict=True)):
         piece_spec = replace(spec, name=name, head_point=_tuple(piece.start),
                              tail_point=_tuple(piece.end),
                              split_of=spec.name if len(pieces) > 1 else None)
+        base = fit if covers is None or n == 0 else replace(fit, issues=[])
         out.append(_capsule(piece_spec, members[piece.members], piece.start, piece.end,
                             piece.radius * float(spec.radius_scale), pts, joint_rot, fit_opts,
-                            fit))
+                            base, cover=None if covers is None else covers[n]))
     scale = max(height, 1e-12)
     args = {"part": spec.name, "thickness": f"{2 * slab.half_thickness / scale:.3f}",
             "ratio": f"{slab.ratio:.2f}", "before": f"{fit.radius / scale:.3f}",
             "radius": f"{pieces[0].radius / scale:.3f}"}
-    if len(pieces) > 1:
+    if covers is not None:
+        issues.append(issue("FIT_FLAT_SHEET_STRIPS", f"part {spec.name}", count=len(pieces),
+                            parts=", ".join(names), vertices=len(members),
+                            samples=sum(len(c) for c in covers), **args))
+    elif len(pieces) > 1:
         issues.append(issue("FIT_FLAT_PART_SPLIT", f"part {spec.name}", count=len(pieces),
                             parts=", ".join(names), **args))
     else:
