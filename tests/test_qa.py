@@ -405,6 +405,30 @@ def test_mesh_volume_exact_for_one_closed_mesh() -> None:
     estimate = qa.mesh_volume(Rig(skel, [opened]))
     assert estimate.method == "voxel" and estimate.open_meshes == ["box"]
     assert estimate.volume == pytest.approx(6.0, rel=0.06)
+    assert estimate.encloses and estimate.beyond_surface is not None
+    assert estimate.beyond_surface > 0.5  # an open box still has an inside
+    assert volume.encloses
+
+
+def test_an_open_sheet_encloses_no_volume_and_is_not_checked_for_it() -> None:
+    # A flat 1 x 1 sheet of 10 x 10 quads, one joint: its voxel solid is only its surface.
+    skel, _, _ = build_skeleton(["root"], [-1], np.eye(4)[None], None)
+    u, v = np.meshgrid(np.linspace(0, 1, 11), np.linspace(0, 1, 11), indexing="ij")
+    pts = np.stack([u.ravel(), np.zeros(u.size), v.ravel()], axis=1)
+    quads = [[i * 11 + j, i * 11 + j + 1, (i + 1) * 11 + j + 1, (i + 1) * 11 + j]
+             for i in range(10) for j in range(10)]
+    sheet = Mesh("sheet", pts, np.full(len(quads), 4, dtype=np.int32),
+                 np.asarray(quads, dtype=np.int32).ravel(), np.zeros((len(pts), 1), dtype=np.int32),
+                 np.ones((len(pts), 1)))
+    rig = Rig(skel, [sheet])
+    volume = qa.mesh_volume(rig)
+    assert volume.method == "voxel" and volume.beyond_surface == 0.0 and not volume.encloses
+    # A ball on the sheet's joint: most of it is "outside" a solid that has no inside.
+    _, result = _evaluate(rig, [PartSpec("Sheet", 0, 0)], animations=[])
+    codes = [i.code for i in result.issues]
+    assert "QA_NO_ENCLOSED_VOLUME" in codes
+    assert "QA_CAPSULE_OUTSIDE_MESH" not in codes and "QA_VOLUME_RATIO" not in codes
+    assert result.parts[0].outside_mesh is not None and result.parts[0].outside_mesh > 0.6
 
 
 # --------------------------------------------------------------------------------------------

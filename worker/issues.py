@@ -220,6 +220,10 @@ CATALOGUE: dict[str, IssueType] = _types(
      "{extent} m (maximum {maximum})"),
     ("QA_VOLUME_ESTIMATED", I,
      "mesh volume estimated on a voxel grid (pitch {pitch} m): {why}"),
+    ("QA_NO_ENCLOSED_VOLUME", I,
+     "the mesh encloses no volume (an open sheet: {share} of its voxel solid lies beyond its "
+     "surface, under {minimum}): capsule shares outside the mesh and the volume ratio are "
+     "reported but not checked"),
 )
 
 

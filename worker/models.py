@@ -136,6 +136,9 @@ class VolumeQA(_Model):
                     "because a mesh is open")
     voxel_pitch_m: float | None = None
     open_meshes: list[str] = Field(default_factory=list)
+    encloses_volume: bool = Field(
+        True, description="false for an open single-sided sheet (QA_NO_ENCLOSED_VOLUME): "
+                          "outside shares and the ratio are not checked")
 
 
 class SpineQA(_Model):

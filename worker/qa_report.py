@@ -74,7 +74,7 @@ def qa_report_model(result: QAResult, mpu: float) -> QAReport:
                           mesh_m3=v.mesh.volume * cube,
                           ratio=v.ratio, method=v.mesh.method,
                           voxel_pitch_m=v.mesh.pitch * mpu if v.mesh.method == "voxel" else None,
-                          open_meshes=v.mesh.open_meshes)
+                          open_meshes=v.mesh.open_meshes, encloses_volume=v.mesh.encloses)
     body = None
     if result.plausibility is not None:
         b = result.plausibility

@@ -789,6 +789,27 @@ def is_left(name: str) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
+ENCLOSED_MIN = 0.01
+"""An open mesh encloses a volume when at least this share of its voxel solid lies more than a
+voxel beyond its surface voxels (measured: the shared characters without a closed mesh 13 % to
+40 %, single-sided sheets 0: a sheet on a voxel boundary leaves two surface layers, whose
+gap the solid fills, hence the one-voxel margin)."""
+
+
+def _beyond_surface(grid: VoxelGrid) -> float:
+    """Share of ``grid``'s solid with no surface voxel among its 26 neighbours."""
+    near = grid.surface.copy()
+    for axis in range(3):  # grown by one voxel, one axis at a time
+        grown = near.copy()
+        ahead, behind = [slice(None)] * 3, [slice(None)] * 3
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(ahead)] |= near[tuple(behind)]
+        grown[tuple(behind)] |= near[tuple(ahead)]
+        near = grown
+    solid = int(np.count_nonzero(grid.solid))
+    return int(np.count_nonzero(grid.solid & ~near)) / solid if solid else 0.0
+
+
 @dataclass
 class MeshVolume:
     volume: float
@@ -798,6 +819,16 @@ class MeshVolume:
     """Voxel edge (rig units) for ``voxel``."""
     open_meshes: list[str] = field(default_factory=list)
     """The single mesh, when it is not closed (several meshes are not checked)."""
+    beyond_surface: float | None = None
+    """``voxel``: share of the voxel solid more than a voxel beyond the surface voxels (see
+    :data:`ENCLOSED_MIN`)."""
+
+    @property
+    def encloses(self) -> bool:
+        """Whether the mesh has an inside: a capsule's share outside it and the union / mesh
+        volume mean nothing for an open single-sided sheet."""
+        return self.method == "exact" or (self.beyond_surface is not None
+                                          and self.beyond_surface >= ENCLOSED_MIN)
 
 
 def column_range(values: NDArray[np.floating] | NDArray[np.integer]
@@ -1248,7 +1279,8 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
     if closed is not None:
         mesh = MeshVolume(closed, "exact")
     else:
-        mesh = MeshVolume(grid.volume, "voxel", pitch, [bind[0][0].name] if len(bind) == 1 else [])
+        mesh = MeshVolume(grid.volume, "voxel", pitch, [bind[0][0].name] if len(bind) == 1 else [],
+                          _beyond_surface(grid))
     return _Solids(mesh, float(np.count_nonzero(union)) * pitch ** 3, outside)
 
 
@@ -1944,10 +1976,13 @@ def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None 
                          bind_points)
         mv = solids.mesh
         vol = VolumeQA(float(capsule_volume(radii, lengths).sum()), solids.union, mv)
+        if not mv.encloses:
+            add(issue("QA_NO_ENCLOSED_VOLUME", "",
+                      share=f"{mv.beyond_surface or 0.0:.1%}", minimum=f"{ENCLOSED_MIN:.0%}"))
         for pq, share in zip(parts, solids.outside, strict=True):
             pq.outside_mesh = share
             lim = cfg.of(pq.part)
-            if share is not None and share > lim.capsule_outside_mesh_max:
+            if share is not None and share > lim.capsule_outside_mesh_max and mv.encloses:
                 add(issue("QA_CAPSULE_OUTSIDE_MESH", f"part {pq.part}", part=pq.part,
                           share=f"{share:.0%}", maximum=f"{lim.capsule_outside_mesh_max:.0%}"),
                     pq.part)
@@ -1956,7 +1991,8 @@ def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None 
                    else f"mesh '{rig.meshes[0].name}' is not closed")
             add(issue("QA_VOLUME_ESTIMATED", "", why=why,
                       pitch=f"{mv.pitch * rig.meters_per_unit:.4g}"))
-        if mv.volume > 0 and not base.volume_ratio_min <= vol.ratio <= base.volume_ratio_max:
+        if (mv.volume > 0 and mv.encloses
+                and not base.volume_ratio_min <= vol.ratio <= base.volume_ratio_max):
             add(issue("QA_VOLUME_RATIO", "", ratio=f"{vol.ratio:.2f}",
                       minimum=f"{base.volume_ratio_min:g}", maximum=f"{base.volume_ratio_max:g}"))
 
