@@ -41,7 +41,7 @@ def _frame(cp: ClipPart, clip: str, mpu: float) -> FrameOutsideQA:
 def collider_qa(part: PartQA, mpu: float) -> ColliderQA:
     return ColliderQA(
         severity=part.severity, codes=part.codes, vertex_count=part.vertex_count,
-        bind=OutsideQA(**_outside(part.bind, mpu)),
+        surface_samples=part.surface_samples, bind=OutsideQA(**_outside(part.bind, mpu)),
         outside_mesh_fraction=part.outside_mesh,
         bind_overlap=_overlap(part.bind_overlap, mpu) if part.bind_overlap else None,
         animation=(_frame(part.animation, part.animation_clip or "", mpu)
@@ -74,7 +74,7 @@ def qa_report_model(result: QAResult, mpu: float) -> QAReport:
                           mesh_m3=v.mesh.volume * cube,
                           ratio=v.ratio, method=v.mesh.method,
                           voxel_pitch_m=v.mesh.pitch * mpu if v.mesh.method == "voxel" else None,
-                          open_meshes=v.mesh.open_meshes)
+                          open_meshes=v.mesh.open_meshes, encloses_volume=v.mesh.encloses)
     body = None
     if result.plausibility is not None:
         b = result.plausibility
