@@ -159,7 +159,10 @@ def test_auto_bones_on_every_shared_rig(name: str) -> None:
 
 EXPECTED_COUNTS = {  # measured; a change here is a change of behaviour to look at
     "Fox.glb": 20, "mixamo_ybot.fbx": 20, "mixamo_Michelle.glb": 19,
-    "ufbx_maya_kenney_character_7700_binary.fbx": 18,
+    # 18 while ties went to the lower joint index: the rings on UpperChest's plane (0.5 / 0.5
+    # Chest / UpperChest) were Chest's, UpperChest dominated 6 vertices and was merged.
+    # On the plane they start UpperChest's bone (21 vertices, a part of its own).
+    "ufbx_maya_kenney_character_7700_binary.fbx": 19,
     "quaternius_Stegosaurus.fbx": 27,  # 26 before FrontLeg.R followed FrontLeg.L
     "quad_skin.glb": 1, "CesiumMan.glb": 19,
 }

@@ -5,10 +5,12 @@ ends belong to the tip joint)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from worker.core.autobones import auto_parts
-from worker.core.fitting import FitOptions, dominant_joints, fit_parts
+from worker.core.fitting import FitOptions, PartSpec, dominant_joints, fit_parts
 from worker.core.rig import Skeleton, build_skeleton
 from worker.core.shaping import end_reason, shape_fits
 
@@ -111,3 +113,62 @@ def test_the_middle_bone_owns_its_ring_and_runs_its_bone() -> None:
     assert np.isin(ring, middle.member_vertices).all()
     assert np.allclose(middle.bind_transform[:3, 3], (1.5, 0.0, 0.0))
     assert np.isclose(middle.spine_length, 1.0)
+
+
+def test_a_tie_before_a_bent_childs_plane_stays_with_the_parent() -> None:
+    # joint1 -> joint2 bends down to joint3 (a leg to its foot): a vertex tied 0.5 / 0.5
+    # just before joint2's plane, in front of the knee, is nearer the bone after it than the
+    # bone it lies on; the plane, not the nearer bone, decides.
+    rest = np.tile(np.eye(4), (3, 1, 1))
+    rest[1, :3, 3], rest[2, :3, 3] = (1.0, 0.0, 0.0), (0.3, -0.5, 0.0)
+    skeleton, _, _ = build_skeleton(["joint1", "joint2", "joint3"], [-1, 0, 1], rest)
+    pts = np.array([[0.95, -0.2, 0.0], [1.0, -0.2, 0.0]])
+    idx = np.array([[0, 1], [1, 0]], dtype=np.int32)
+    wts = np.full((2, 2), 0.5)
+    assert dominant_joints(idx, wts, pts, skeleton)[0].tolist() == [0, 1]
+
+
+def test_ties_follow_a_rigid_motion_and_a_uniform_scale() -> None:
+    # Far from the origin and small, the same vertices on and near joint2's plane: the same
+    # joints (a tolerance in rig units, or one read off the absolute positions, is not).
+    skeleton = _chain()
+    pts = np.array([[1.0, 0.5, 0.5], [1.0 - 1e-3, 0.5, 0.5], [1.0 + 1e-3, 0.0, 0.5]])
+    idx = np.array([[0, 1], [0, 1], [1, 0]], dtype=np.int32)
+    wts = np.full((3, 2), 0.5)
+    expected = dominant_joints(idx, wts, pts, skeleton)[0].tolist()
+    assert expected == [1, 0, 1]
+    c, s = np.cos(0.7), np.sin(0.7)
+    move = np.eye(4)
+    move[:3, :3] = 0.001 * np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    move[:3, 3] = (100.0, -100.0, 100.0)
+    moved = replace(skeleton, bind_world=move @ skeleton.bind_world)
+    moved_pts = pts @ move[:3, :3].T + move[:3, 3]
+    assert dominant_joints(idx, wts, moved_pts, moved)[0].tolist() == expected
+
+
+def test_a_ring_of_a_closed_body_with_a_face_among_it_is_no_sheet() -> None:
+    # joint2's own vertices: a square ring round its bone at x = 1 and two more at x = 1.2
+    # that close one quad on the ring's top side, its only face (a ring of a low-poly torso
+    # with a face among it). Six members, the sheet rule's size, but two of them lie on no face
+    # of the part: strips over that one face would leave the rest of the ring bare.
+    skeleton = _chain()
+    r = 0.3
+    ring = [(1.0, r * np.cos(a), r * np.sin(a)) for a in np.radians([45, 135, 225, 315])]
+    points = np.array([(0.0, 0.0, r), (0.0, 0.0, -r), (0.0, r, 0.0), *ring,
+                       (1.2, ring[0][1], ring[0][2]), (1.2, ring[1][1], ring[1][2]),
+                       (2.0, 0.0, r), (2.0, 0.0, -r), (2.0, r, 0.0)])
+    tris = np.array([[0, 1, 2], [3, 4, 8], [3, 8, 7], [9, 10, 11]])
+    joint = np.array([0, 0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2])
+    idx = np.stack([joint, np.zeros_like(joint)], axis=1).astype(np.int32)
+    wts = np.stack([np.ones(len(joint)), np.zeros(len(joint))], axis=1)
+    parts = [PartSpec("joint2", 1, 2, membership="dominant")]
+    opts = FitOptions(keep_members=True)
+    areas = np.zeros(len(points))  # a third of each face's area at each of its corners
+    for tri in tris:
+        a, b, c = points[tri]
+        areas[tri] += float(np.linalg.norm(np.cross(b - a, c - a))) / 6.0
+    fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts, areas)
+    shaped, issues = shape_fits(points, idx, wts, skeleton, fits, 2.0, "Y", opts,
+                                vertex_areas=areas, triangles=tris)
+    assert [f.part for f in shaped] == ["joint2"]
+    assert not [i for i in issues if i.code == "FIT_FLAT_SHEET_STRIPS"]

@@ -517,6 +517,11 @@ def _group_by_joint(keys: NDArray[np.integer], weights: NDArray[np.float64], joi
                     flat_weights=weights, offsets=offsets, compact=compact)
 
 
+_TIE_PLANE_TOLERANCE = 1e-4
+"""How near a joint's plane, in units of the bone ending there, a tied vertex counts as on it
+(float32 corners on a joint's plane, composed joint transforms)."""
+
+
 def dominant_joints(indices: NDArray[np.integer], weights: NDArray[np.floating],
                     points: NDArray[np.floating] | None = None,
                     skeleton: Skeleton | None = None
@@ -571,11 +576,13 @@ def tied_by_position(indices: NDArray[np.integer], tied: NDArray[np.bool_],
                      points: NDArray[np.floating], skeleton: Skeleton) -> NDArray[np.int64]:
     """Of each vertex's tied joints, the one whose bone the vertex lies on.
 
-    A joint's bones run from it to each of its children (a leaf's is its position). The
-    nearest bone wins; at equal distances (within ``1e-6`` of the skeleton's size) the one
-    whose joint is nearer, so that a vertex level with a joint, as near to the bone ending
-    there as to the bone starting there, goes to the bone starting there; then the lower
-    joint index (a vertex on a mirror plane, between a left and a right bone).
+    A joint's plane (normal to the bone from its parent, through it) divides the parent's
+    bone from its own: a vertex tied between a joint and its parent goes to the joint when it
+    lies on that plane or beyond it (its projection on the parent's bone at least
+    ``1 - 1e-4`` of the bone's length), to the parent before it. Other ties (a left and a
+    right bone, two joints not parent and child) go to the lower joint index. The rule reads
+    projection parameters only, so a rigid motion or a uniform scale of the rig does not
+    change it.
 
     Parameters
     ----------
@@ -590,43 +597,30 @@ def tied_by_position(indices: NDArray[np.integer], tied: NDArray[np.bool_],
     -------
     joint : (m,) int64
     """
-    bind = np.asarray(skeleton.bind_world, dtype=np.float64)
-    pos = bind[:, :3, 3]
+    pos = np.asarray(skeleton.bind_world, dtype=np.float64)[:, :3, 3]
+    parents = np.asarray(skeleton.parents, dtype=np.int64)
     count = len(pos)
-    children = skeleton.children()
-    tails = [kids if kids else [j] for j, kids in enumerate(children)]
-    bones = np.array([(j, t) for j, kids in enumerate(tails) for t in kids], dtype=np.int64)
-    first = np.searchsorted(bones[:, 0], np.arange(count + 1))
-    size = float(np.linalg.norm(np.ptp(pos, axis=0))) if count else 0.0
-    tolerance = 1e-6 * max(size, float(np.abs(pos).max(initial=0.0)), 1e-30)
     pts = np.asarray(points, dtype=np.float64)
     idx = np.asarray(indices, dtype=np.int64)
     live = np.asarray(tied, dtype=bool) & (idx >= 0) & (idx < count)
-    along = np.full(idx.shape, np.inf)
-    near = np.full(idx.shape, np.inf)
+    safe = np.where(live, idx, 0)
+    parent = np.where(live, parents[safe], -1)
+    # A joint is passed over when its child is tied too and the vertex is on the child's side
+    # of the child's plane.
+    passed = np.zeros(idx.shape, dtype=bool)
     for c in range(idx.shape[1]):
-        rows = np.flatnonzero(live[:, c])
-        if not len(rows):
-            continue
-        j = idx[rows, c]
-        near[rows, c] = np.linalg.norm(pts[rows] - pos[j], axis=1)
-        # Every bone of every tied joint: (item, bone) pairs, then the nearest per item.
-        counts = first[j + 1] - first[j]
-        item = np.repeat(np.arange(len(rows)), counts)
-        bone = np.repeat(first[j] - np.cumsum(counts) + counts, counts) + np.arange(len(item))
-        a, b = pos[bones[bone, 0]], pos[bones[bone, 1]]
-        axis = b - a
-        rel = pts[rows[item]] - a
-        length2 = np.einsum("ij,ij->i", axis, axis)
-        t = np.clip(np.einsum("ij,ij->i", rel, axis) / np.where(length2 > 0, length2, 1.0),
-                    0.0, 1.0)
-        dist = np.linalg.norm(rel - t[:, None] * axis, axis=1)
-        nearest = np.full(len(rows), np.inf)
-        np.minimum.at(nearest, item, dist)
-        along[rows, c] = nearest
-    keep = live & (along <= along.min(axis=1, keepdims=True) + tolerance)
-    near = np.where(keep, near, np.inf)
-    keep &= near <= near.min(axis=1, keepdims=True) + tolerance
+        for p in range(idx.shape[1]):
+            rows = np.flatnonzero(live[:, c] & live[:, p] & (parent[:, c] == idx[:, p])
+                                  & (parent[:, c] >= 0))
+            if not len(rows):
+                continue
+            head, tail = pos[idx[rows, p]], pos[idx[rows, c]]
+            axis = tail - head
+            length2 = np.einsum("ij,ij->i", axis, axis)
+            t = np.einsum("ij,ij->i", pts[rows] - head, axis) / np.where(length2 > 0, length2, 1.0)
+            beyond = (length2 > 0) & (t >= 1.0 - _TIE_PLANE_TOLERANCE)
+            passed[rows[beyond], p] = True
+    keep = live & ~passed
     return np.where(keep, idx, np.iinfo(np.int64).max).min(axis=1)
 
 

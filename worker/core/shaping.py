@@ -1501,6 +1501,12 @@ def _sheet_pieces(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.f
     own = faces.own(members)
     if len(own) == 0:
         return None
+    # A sheet is its own faces: members off them (by position; split corners repeat one) make
+    # the part a band of a bigger surface, one ring of a closed body with a face or two among
+    # its vertices, which strips over those faces would leave bare.
+    corners = np.unique(pts[np.unique(own)], axis=0)
+    if len(np.unique(np.concatenate([corners, pts[members]]), axis=0)) > len(corners):
+        return None
     # A quarter of the usual spacing: the strips are several times narrower than the one
     # capsule fitted on the corners, and their coverage is measured on these samples.
     spacing = 0.25 * opts.sample_spacing * fit.fitted_radius
