@@ -1,7 +1,8 @@
-"""Exact weight ties broken by position, and a part before a leaf that heads a part fitted on
-its bone: known answers on a built scene like OpenUSD's LBS test (a 2 x 1 x 1 box skinned to a
-three-joint chain, its middle ring weighted 0.5 / 0.5, and two thin bars beside it whose far
-ends belong to the tip joint)."""
+"""Exact weight ties broken by position, a part before a leaf that heads a part fitted on its
+bone, and an end part beside its bone fitted on the mesh piece nearest it: known answers on a
+built scene like OpenUSD's LBS test (a 2 x 1 x 1 box skinned to a three-joint chain, its
+middle ring weighted 0.5 / 0.5, and two thin bars beside it whose far ends belong to the tip
+joint)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 from worker.core.autobones import auto_parts
 from worker.core.fitting import FitOptions, PartSpec, dominant_joints, fit_parts
 from worker.core.rig import Skeleton, build_skeleton
-from worker.core.shaping import end_reason, shape_fits
+from worker.core.shaping import end_reason, mesh_pieces, piece_along_bone, shape_fits
 
 
 def _chain() -> Skeleton:
@@ -172,3 +173,42 @@ def test_a_ring_of_a_closed_body_with_a_face_among_it_is_no_sheet() -> None:
                                 vertex_areas=areas, triangles=tris)
     assert [f.part for f in shaped] == ["joint2"]
     assert not [i for i in issues if i.code == "FIT_FLAT_SHEET_STRIPS"]
+
+
+def test_pieces_weld_split_vertices_and_part_coincident_but_separate_meshes() -> None:
+    points, tris, _, _, where = _scene()
+    members = np.arange(len(points))
+    piece = mesh_pieces(points, tris, members, 1e-6)
+    # Each bar is one piece though every quad has its own corners; the three are three.
+    assert len(np.unique(piece)) == 3
+    for s in where:
+        assert len(np.unique(piece[s])) == 1
+
+
+def test_pieces_are_dropped_only_where_none_goes_round_the_bone() -> None:
+    points, tris, _, _, where = _scene()
+    members = np.arange(len(points))
+    piece = mesh_pieces(points, tris, members, 1e-6)
+    start, end = np.array([1.0, 0, 0]), np.array([2.0, 0, 0])
+    # The box goes round the bone: the bars beside it stay (a head's hair and eyes do).
+    assert piece_along_bone(points, members, piece, start, end).tolist() == members.tolist()
+    # Only the two bars: neither goes round it, the nearer one is the part.
+    bars = np.arange(where[1].start, where[2].stop)
+    bar_piece = mesh_pieces(points, tris[len(tris) // 3:], bars, 1e-6)
+    kept = piece_along_bone(points, bars, bar_piece, start, end)
+    assert kept.tolist() == list(range(where[1].start, where[1].stop))
+
+
+def test_the_tip_joint_fits_the_bar_nearer_its_bone() -> None:
+    skeleton = _chain()
+    points, tris, idx, wts, where = _scene()
+    parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
+    opts = FitOptions(keep_members=True)
+    fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts)
+    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    # The tip joint's vertices are the two bars' far ends: its capsule lies on the nearer
+    # bar, not across the gap between them (centre at z = 0.8 before).
+    tip = next(f for f in shaped if f.spec.head == 2)
+    centre = tip.bind_transform[:3, 3]
+    assert np.hypot(centre[1] - 0.5, centre[2] - 0.5) < 0.05 + 1e-9
+    assert set(tip.member_vertices.tolist()) <= set(range(where[1].start, where[1].stop))

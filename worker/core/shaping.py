@@ -906,6 +906,111 @@ def orthonormal_frame_of(direction: NDArray[np.float64]
     return u, np.cross(direction, u)
 
 
+def mesh_pieces(points: NDArray[np.floating], faces: NDArray[np.integer], members: NDArray[np.int64],
+                weld: float) -> NDArray[np.int64]:
+    """Which connected piece of the mesh each member lies in, over the members' own faces.
+
+    Corners closer than ``weld`` count as one point (exporters split vertices at every UV
+    seam or face: OpenUSD's skinned box has its own four corners per quad).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    faces : (f, 3) int
+        Triangles whose corners are all ``members``.
+    members : (m,) int
+        Distinct vertex ids.
+    weld : float
+        The distance below which two corners are one point (> 0).
+
+    Returns
+    -------
+    piece : (m,) int64
+        A label per member, ``0 .. pieces - 1``, in order of first appearance.
+    """
+    ids = np.asarray(members, dtype=np.int64)
+    if len(ids) == 0:
+        return np.zeros(0, dtype=np.int64)
+    keys = np.floor(np.take(np.asarray(points, dtype=np.float64), ids, axis=0) / weld)
+    _, node = np.unique(keys, axis=0, return_inverse=True)
+    node = node.reshape(-1).astype(np.int64)
+    where = np.full(int(ids.max()) + 1, -1, dtype=np.int64)
+    where[ids] = np.arange(len(ids))
+    tri = node[where[np.asarray(faces, dtype=np.int64).reshape(-1, 3)]]
+    u = np.concatenate([tri[:, 0], tri[:, 1]])
+    v = np.concatenate([tri[:, 1], tri[:, 2]])
+    label = np.arange(int(node.max()) + 1)
+    while True:  # hook every edge's larger root onto the smaller, then flatten the trees
+        lu, lv = label[u], label[v]
+        low, high = np.minimum(lu, lv), np.maximum(lu, lv)
+        if not bool((low != high).any()):
+            break
+        np.minimum.at(label, high, low)
+        while True:
+            jumped = label[label]
+            if bool((jumped == label).all()):
+                break
+            label = jumped
+    _, piece = np.unique(label[node], return_inverse=True)
+    return piece.reshape(-1).astype(np.int64)
+
+
+def surrounds(points: NDArray[np.floating], origin: NDArray[np.floating],
+              direction: NDArray[np.floating], max_gap: float = math.radians(120.0)) -> bool:
+    """Do the points go round the line ``origin``, ``direction`` (unit): seen along it, no
+    angular gap between them wider than ``max_gap``? A box's corners (gaps of 90 degrees)
+    do; a bar beside the line does not."""
+    u, w = orthonormal_frame_of(np.asarray(direction, dtype=np.float64))
+    rel = np.asarray(points, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    x, y = rel @ u, rel @ w
+    off = np.hypot(x, y) > 1e-9 * max(float(np.abs(rel).max(initial=0.0)), 1e-300)
+    if int(np.count_nonzero(off)) < 3:
+        return False
+    angle = np.sort(np.arctan2(y[off], x[off]))
+    gaps = np.diff(np.concatenate([angle, angle[:1] + 2 * np.pi]))
+    return float(gaps.max()) <= max_gap
+
+
+def piece_along_bone(points: NDArray[np.floating], members: NDArray[np.int64],
+                     piece: NDArray[np.int64], start: NDArray[np.floating],
+                     end: NDArray[np.floating]) -> NDArray[np.int64]:
+    """The members on the mesh piece the part's bone runs along, where it runs along none.
+
+    Where a piece goes round the bone's line (:func:`surrounds`), the bone is in its flesh and
+    every member stays (a head with its hair and eyes, a foot with its claws: they are the
+    part too). Where none does (an end bone whose vertices are the tips of two bars beside
+    it), a capsule over all of them spans the gap between the pieces: the piece nearest the
+    bone segment (median member distance) is the part.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    members : (m,) int
+        Distinct vertex ids, ascending.
+    piece : (m,) int
+        :func:`mesh_pieces` of ``members``.
+    start, end : (3,) float
+        The bone (``end - start`` not zero).
+
+    Returns
+    -------
+    members : (k,) int64
+        Ascending; ``members`` itself when it is one piece.
+    """
+    count = int(piece.max()) + 1 if len(piece) else 0
+    if count <= 1:
+        return members
+    a = np.asarray(start, dtype=np.float64)
+    direction = np.asarray(end, dtype=np.float64) - a
+    direction = direction / float(np.linalg.norm(direction))
+    pts = np.take(np.asarray(points, dtype=np.float64), members, axis=0)
+    if any(surrounds(pts[piece == k], a, direction) for k in range(count)):
+        return members
+    dist = segment_distances(pts, a, a + direction * float(np.linalg.norm(np.asarray(end) - a)))
+    nearest = min(range(count), key=lambda k: (float(np.median(dist[piece == k])), k))
+    return members[piece == nearest]
+
+
 def shape_fits(
     points: NDArray[np.floating],
     joint_indices: NDArray[np.integer],
@@ -991,6 +1096,8 @@ def shape_fits(
     taken = {f.part for f in fits}
     faces = (_FaceIndex(triangles, pts, surface)
              if triangles is not None and surface is not None and len(pts) else None)
+    topology = (faces if faces is not None or triangles is None or not len(pts)
+                else _FaceIndex(triangles, pts, None))
 
     out: list[CapsuleFit] = []
     issues: list[Issue] = []
@@ -1075,6 +1182,19 @@ def shape_fits(
         # An end part also covers the vertices of the bones below it that no part has.
         extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned, children)]
         extended = _sorted_distinct([members, *extra]) if extra else members
+        # Only the mesh pieces the bone runs along: pieces beside it pull the capsule off
+        # its flesh (OpenUSD's LBS scene: the tip joint's capsule spanned the gap between
+        # the ends of two bars, 80 % of it outside the mesh). The bone is the skeleton's: a
+        # virtual tip was guessed from every piece's vertices.
+        bone_start = pos[spec.head] if parent < 0 or spec.tail != spec.head else pos[parent]
+        bone_end = pos[spec.tail] if spec.tail != spec.head else pos[spec.head]
+        if topology is not None and float(np.linalg.norm(bone_end - bone_start)) > 1e-6 * scale:
+            kept = piece_along_bone(pts, extended, mesh_pieces(
+                pts, topology.own(extended), extended, 1e-6 * scale), bone_start, bone_end)
+            if len(kept) != len(extended):
+                extended = kept
+                if spec.tail_point is not None:
+                    bone_dir = _unit(bone_end - bone_start)
         if len(extended) != len(members):
             known = None
         joints = {*dominant_chain(parents, spec.head, spec.tail), spec.head, spec.tail,
@@ -1272,7 +1392,7 @@ class _FaceIndex:
     """
 
     def __init__(self, triangles: NDArray[np.integer], points: NDArray[np.float64],
-                 surface: SurfaceWeights) -> None:
+                 surface: SurfaceWeights | None) -> None:
         count = len(points)
         self._points = points
         self._raw = triangles
@@ -1309,6 +1429,7 @@ class _FaceIndex:
 
     def share(self, vertices: NDArray[np.int64], joints: set[int]) -> NDArray[np.float64]:
         """(v,) the share of each vertex's skin weight on ``joints``."""
+        assert self._surface is not None, "a face index without skin weights has no shares"
         return self._surface.share(vertices, joints)
 
     def coarse_samples(self, members: NDArray[np.int64], origin: NDArray[np.float64],
