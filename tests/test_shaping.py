@@ -517,10 +517,16 @@ def thigh(offset: float, n_rings: int = 12, per_ring: int = 16
 
 def test_off_centre_bone_in_a_flattened_limb_is_recentred():
     skeleton, points, joints, parts = thigh(offset=0.08)
-    fits, shaped, _ = fit_and_shape(points, joints, skeleton, parts)
+    fits, shaped, notes = fit_and_shape(points, joints, skeleton, parts)
     before = {f.part: f for f in fits}["Thigh"]
     after = {f.part: f for f in shaped}["Thigh"]
     assert before.bind_transform[:3, 3] == pytest.approx([0.08, 0.5, 0.0])  # on the bone
+    # The report says so, with the move and the radii as shares of the height.
+    (note,) = [n for n in notes if n.args.get("part") == "Thigh"]
+    height = float(np.ptp(points[:, 1]))
+    assert note.code == "FIT_RECENTRED" and note.args["offset"] == f"{0.08 / height:.4f}"
+    assert note.args["radius"] == f"{after.radius / height:.4f}"
+    assert note.args["before"] == f"{before.radius / height:.4f}"
     # Moved to the ellipse's middle, parallel to the bone, as long; the spec is the bone's.
     assert after.bind_transform[:3, 3] == pytest.approx([0.0, 0.5, 0.0], abs=1e-9)
     assert after.spine_length == pytest.approx(before.spine_length)
@@ -586,16 +592,19 @@ def corner_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
 
 def fit_and_shape_mesh(points: np.ndarray, tris: np.ndarray, joints: np.ndarray,
                        skeleton: Skeleton, parts: list[PartSpec], with_faces: bool = True,
-                       options: ShapeOptions | None = None
+                       options: ShapeOptions | None = None, notes: list | None = None
                        ) -> tuple[dict[str, CapsuleFit], dict[str, CapsuleFit]]:
-    """Fitted and shaped parts, area-weighted as the pipeline fits (faces passed or not)."""
+    """Fitted and shaped parts, area-weighted as the pipeline fits (faces passed or not;
+    ``notes`` gets the shaping's issues)."""
     idx, wts = rigid(joints)
     areas = corner_areas(points, tris)
     fits, issues = fit_parts(points, idx, wts, skeleton, parts, KEEP, areas)
     assert not issues
     height = float(np.ptp(points[:, 1]))
-    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, height, "Y", KEEP, options,
-                           vertex_areas=areas, triangles=tris if with_faces else None)
+    shaped, found = shape_fits(points, idx, wts, skeleton, fits, height, "Y", KEEP, options,
+                               vertex_areas=areas, triangles=tris if with_faces else None)
+    if notes is not None:
+        notes.extend(found)
     return {f.part: f for f in fits}, {f.part: f for f in shaped}
 
 
@@ -643,7 +652,9 @@ def test_box_part_radius_from_its_faces_not_its_corners():
     skeleton, points, tris, joints, parts = bar_rig(4, math.pi / 4, [0.0, 1.0, 2.0, 3.0, 4.0],
                                                     1.5, a * math.sqrt(2))
     fits, vertex_only = fit_and_shape_mesh(points, tris, joints, skeleton, parts, False)
-    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    notes: list = []
+    _, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts, notes=notes)
+    assert [n.code for n in notes if n.args.get("part") == "Upper"] == ["FIT_COARSE_PART"]
     assert fits["Upper"].radius == pytest.approx(math.sqrt(2) * a)
     assert vertex_only["Upper"].radius == pytest.approx(math.sqrt(2) * a)
     upper = shaped["Upper"]
@@ -680,8 +691,13 @@ def test_members_behind_the_head_move_the_capsule_along_its_bone():
     skeleton, points, tris, joints, parts = bar_rig(16, 0.0, list(np.linspace(-2, 4, 25)),
                                                     -1e-9, 0.25)
     parts = [replace(p, membership="dominant") for p in parts]  # the head joint's vertices
-    fits, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts)
+    notes: list = []
+    fits, shaped = fit_and_shape_mesh(points, tris, joints, skeleton, parts, notes=notes)
     before, after = fits["Upper"], shaped["Upper"]
+    (note,) = [n for n in notes if n.args.get("part") == "Upper"]
+    moved_by = float(np.linalg.norm(after.bind_transform[:3, 3] - before.bind_transform[:3, 3]))
+    assert note.code == "FIT_AXIAL_SHIFT"
+    assert note.args["offset"] == f"{moved_by / float(np.ptp(points[:, 1])):.4f}"
     assert before.radius > 0.8  # the median member is ~1 behind the head joint
     assert after.radius == pytest.approx(0.25)
     # The members' rings run from -2 to -0.25: their middle is -1.125 (by area, the end

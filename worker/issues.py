@@ -132,6 +132,18 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("FIT_FLAT_PART", I,
      "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
      "bounded by its thickness, {before} -> {radius} of the height"),
+    ("FIT_RECENTRED", I,
+     "part '{part}' is flattened and its bone runs off the middle of its vertices: the capsule "
+     "moves {offset} of the height across to their middle (still bound to its joint), radius "
+     "{before} -> {radius} of the height"),
+    ("FIT_COARSE_PART", I,
+     "part '{part}' has too few vertices around its bone to sample its surface (a box's "
+     "corners): radius measured over points on its own faces, {before} -> {radius} of the "
+     "height"),
+    ("FIT_AXIAL_SHIFT", I,
+     "part '{part}': its vertices lie mostly beyond its segment's ends (skin weights a bone "
+     "off the skeleton): the capsule moves {offset} of the height along its bone, radius "
+     "{before} -> {radius} of the height"),
     ("FIT_FLAT_SHEET_STRIPS", I,
      "part '{part}' is an open sheet of {vertices} vertices, flat ({thickness} of the height "
      "thick, spread ratio {ratio}): {count} strips along it ({parts}), radius {before} -> "

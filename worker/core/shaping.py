@@ -1055,8 +1055,9 @@ def shape_fits(
         In the input order; a split part's capsules in its place, the first under the part's
         name, the others ``<part>_2`` ... (their ``spec.split_of`` is the part).
     issues : list of Issue
-        ``FIT_END_PART`` / ``FIT_FLAT_PART`` / ``FIT_FLAT_PART_SPLIT`` (info), one per
-        re-shaped part.
+        ``FIT_END_PART`` / ``FIT_FLAT_PART`` / ``FIT_FLAT_PART_SPLIT`` /
+        ``FIT_FLAT_SHEET_STRIPS`` / ``FIT_RECENTRED`` / ``FIT_COARSE_PART`` /
+        ``FIT_AXIAL_SHIFT`` (info), one per re-shaped part and change.
     """
     opts = options or ShapeOptions()
     fit_opts = fitting or FitOptions(keep_members=True)
@@ -1102,6 +1103,7 @@ def shape_fits(
     out: list[CapsuleFit] = []
     issues: list[Issue] = []
     recentred: dict[str, int] = {}
+    reshaped: list[tuple[int, CapsuleFit, tuple[str, ...]]] = []  # middle parts moved
     for fit in fits:
         spec = fit.spec
         if fit.member_vertices is None or len(fit.member_vertices) < 2 or _left_alone(spec):
@@ -1167,16 +1169,18 @@ def shape_fits(
                        surface.of(members, {*dominant_chain(parents, spec.head, spec.tail),
                                             spec.head, spec.tail, *spec.extra_joints}))
             moved = _recentre_middle(fit, members, pts, bind, fit_opts, opts, weights)
-            if moved is not None:
-                recentred[moved.part] = len(out)
-            else:
+            kinds: tuple[str, ...] = ("FIT_RECENTRED",)
+            if moved is None:
                 joints = {*dominant_chain(parents, spec.head, spec.tail), spec.head, spec.tail,
                           *spec.extra_joints}
-                moved = _surface_middle(fit, members, pts, bind, fit_opts, opts,
-                                        np.ones(len(members)) if weights is None else weights,
-                                        faces, joints)
-                if moved is not None:
-                    recentred[moved.part] = len(out)
+                surfaced = _surface_middle(fit, members, pts, bind, fit_opts, opts,
+                                           np.ones(len(members)) if weights is None else weights,
+                                           faces, joints)
+                if surfaced is not None:
+                    moved, kinds = surfaced
+            if moved is not None:
+                recentred[moved.part] = len(out)
+                reshaped.append((len(out), fit, kinds))
             out.append(fit if moved is None else moved)
             continue
         # An end part also covers the vertices of the bones below it that no part has.
@@ -1210,6 +1214,14 @@ def shape_fits(
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
                                 opts, reason, issues, scale, known, weights, samples))
     _same_radius_for_mirrors(out, recentred, pts, bind, fit_opts)
+    for i, before, kinds in reshaped:  # after the mirrors' radii agree: the final figures
+        shaped = out[i]
+        offset = float(np.linalg.norm(shaped.bind_transform[:3, 3] - before.bind_transform[:3, 3]))
+        for code in kinds:
+            issues.append(issue(code, f"part {shaped.part}", part=shaped.part,
+                                offset=f"{offset / scale:.4f}",
+                                before=f"{before.radius / scale:.4f}",
+                                radius=f"{shaped.radius / scale:.4f}"))
     return out, issues
 
 
@@ -1493,10 +1505,11 @@ def _inside_floor(pts: NDArray[np.float64], members: NDArray[np.int64],
 def _surface_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.float64],
                     bind: NDArray[np.float64], fit_opts: FitOptions, opts: ShapeOptions,
                     weights: NDArray[np.float64], faces: _FaceIndex | None,
-                    joints: set[int]) -> CapsuleFit | None:
+                    joints: set[int]) -> tuple[CapsuleFit, tuple[str, ...]] | None:
     """A middle part's radius from its own faces where they are coarse, and from its
     segment's line where its members lie mostly beyond the segment's ends (module
-    docstring); None where neither applies or the radius would not shrink."""
+    docstring), with the info codes that say which (``FIT_COARSE_PART``,
+    ``FIT_AXIAL_SHIFT``); None where neither applies or the radius would not shrink."""
     spec = fit.spec
     length = fit.spine_length
     if length <= 0 or spec.radius_mode in ("cover", "max"):
@@ -1516,6 +1529,8 @@ def _surface_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np
     gap = opts.axial_gap != "off" and not 0.0 <= middle <= length
     if samples is None and not gap:
         return None
+    kinds = (("FIT_COARSE_PART",) if samples is not None else ()) + (
+        ("FIT_AXIAL_SHIFT",) if gap and opts.axial_gap == "shift" else ())
     if gap and opts.axial_gap == "shift":
         lo, hi = (weighted_quantile(along, weight, q) for q in (0.1, 0.9))
         delta = (0.5 * (lo + hi) - 0.5 * length) * z
@@ -1533,7 +1548,7 @@ def _surface_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np
         return None
     joint_rot = orthonormal_frame(bind[spec.head])
     return _capsule(spec, members, start, end, radius * float(spec.radius_scale), pts,
-                    joint_rot, fit_opts, fit, fitted=radius)
+                    joint_rot, fit_opts, fit, fitted=radius), kinds
 
 
 def thickness_bound(points: NDArray[np.floating], direction: NDArray[np.floating],
