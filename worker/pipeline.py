@@ -163,8 +163,6 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     ``interruptions`` are exceptions that stop the job from outside wherever it is (Celery's
     soft time limit): the steps that turn their own failures into issues (QA, previews) let
     these through, so an interrupted job is not reported as a finished one."""
-    from worker.usd.asset import write_asset
-
     timings: dict[str, float] = {}
     started = time.perf_counter()
     input_path = Path(request.input_path)
@@ -207,6 +205,10 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 
     progress("write", 0.6)
     mark = time.perf_counter()
+    # Imported here, not before the load: the loader child is forked without USD and the
+    # import overlaps its read (:func:`_import_fit_modules`).
+    from worker.usd.asset import write_asset
+
     destination = Path(request.output_dir)
     tmp = _private_folder_beside(destination)
     try:

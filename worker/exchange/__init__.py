@@ -14,6 +14,10 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
 
+# np.unique imports numpy.ma on first use (numpy 2.3+, ~30 ms): imported here, a forked
+# loader child inherits it instead of importing it again.
+import numpy.ma  # noqa: F401
+
 from worker.core.limits import Limits
 from worker.core.rig import Rig, validate_rig
 from worker.exchange import rig_cache

@@ -596,12 +596,14 @@ class GltfReader:
         return out
 
     def ints(self, index: int, use: str, types: tuple[str, ...],
-             component_types: tuple[int, ...]) -> IntArray:
-        """An integer accessor (indices, joints) as ``(count, components)`` int64."""
+             component_types: tuple[int, ...], stored: bool = False) -> NDArray[np.integer]:
+        """An integer accessor (indices, joints) as ``(count, components)`` int64, or with
+        ``stored`` in its own component dtype (the decoded array itself: not to be written)."""
         info = self.check_use(index, use, types, component_types)
         if info.normalized:
             raise _parse_error(use, f"accessor {index} must not be normalized")
-        return self.raw(index).astype(np.int64)
+        raw = self.raw(index)
+        return raw if stored else raw.astype(np.int64)
 
     def check_use(self, index: int, use: str, types: tuple[str, ...],
                   component_types: tuple[int, ...] | None) -> AccessorInfo:
@@ -1257,7 +1259,8 @@ class _RigBuilder:
         points = self.r.floats(pos_index, pos_use, ("VEC3",))
         faces = [self._triangles(prims[p], pointer("meshes", mesh_index, "primitives", p), vcount)
                  for p in members]
-        tri = np.concatenate(faces) if faces else np.zeros((0, 3), dtype=np.int64)
+        tri = (faces[0] if len(faces) == 1 else np.concatenate(faces) if faces
+               else np.zeros((0, 3), dtype=np.int32))
         if skin is not None:
             indices, weights = self._influences(skin, sets, attr_ptr, vcount)
             geom_bind = skin.geom_bind.copy()
@@ -1282,7 +1285,7 @@ class _RigBuilder:
             name=unique,
             points=points,
             face_vertex_counts=np.full(len(tri), 3, dtype=np.int32),
-            face_vertex_indices=tri.reshape(-1).astype(np.int32),
+            face_vertex_indices=tri.reshape(-1).astype(np.int32, copy=False),
             joint_indices=indices,
             joint_weights=weights,
             geom_bind=geom_bind,
@@ -1304,18 +1307,22 @@ class _RigBuilder:
             a = int(self.parent[a])
         return self.skeleton.bind_world[joint] @ rel
 
-    def _triangles(self, prim: dict[str, Any], pptr: str, vcount: int) -> IntArray:
-        """(f, 3) triangle vertex indices of one primitive (strips and fans converted)."""
+    def _triangles(self, prim: dict[str, Any], pptr: str, vcount: int) -> NDArray[np.integer]:
+        """(f, 3) triangle vertex indices of one primitive (strips and fans converted), int32
+        or int64."""
         mode = _int(prim, "mode", pptr, default=4, maximum=6)
         if "indices" in prim:
             index = _ref(prim, "indices", pptr, len(self.r.items("accessors")), "accessor")
             assert index is not None
             use = pointer_join(pptr, "indices")
-            idx = self.r.ints(index, use, ("SCALAR",), UNSIGNED_INDEX_TYPES)[:, 0]
-            if len(idx) and int(idx.max()) >= vcount:
-                raise _bad_ref(use, f"vertex index {int(idx.max())} >= vertex count {vcount}")
+            # Checked as stored (unsigned) and then narrowed: every index is below the vertex
+            # count, so int32 holds it, and no int64 copy of a large index array is made.
+            stored = self.r.ints(index, use, ("SCALAR",), UNSIGNED_INDEX_TYPES, stored=True)[:, 0]
+            if len(stored) and int(stored.max()) >= vcount:
+                raise _bad_ref(use, f"vertex index {int(stored.max())} >= vertex count {vcount}")
+            idx = stored.astype(np.int32)
         else:
-            idx = np.arange(vcount, dtype=np.int64)
+            idx = np.arange(vcount, dtype=np.int32)
         if mode == 4:
             if len(idx) % 3:
                 raise _parse_error(pptr, f"{len(idx)} triangle indices is not a multiple of 3")
@@ -1353,19 +1360,28 @@ class _RigBuilder:
                 v, c = (int(a[0]) for a in np.nonzero(bad))
                 raise CapfitError("SKIN_JOINT_INDEX_OUT_OF_RANGE", j_use, index=int(joints[v, c]),
                                   count=len(skin.joints), vertex=v)
-            joint_cols.append(np.where(used, joints, 0))
+            joints[~used] = 0  # a fresh array; unused slots may hold any index
+            joint_cols.append(joints)
             weight_cols.append(weights)
-        joints = np.concatenate(joint_cols, axis=1)
-        weights = np.concatenate(weight_cols, axis=1)
-        to_skeleton = np.array([self.joint_of_node[node] for node in skin.joints], dtype=np.int64)
-        mapped = to_skeleton[joints]
+        joints = joint_cols[0] if len(joint_cols) == 1 else np.concatenate(joint_cols, axis=1)
+        weights = (weight_cols[0] if len(weight_cols) == 1
+                   else np.concatenate(weight_cols, axis=1))
+        to_skeleton = np.array([self.joint_of_node[node] for node in skin.joints], dtype=np.int32)
         # Compact: non-zero influences first (stable), drop columns that are zero everywhere.
-        order = np.argsort(weights == 0, axis=1, kind="stable")
-        weights = np.take_along_axis(weights, order, axis=1)
-        mapped = np.take_along_axis(mapped, order, axis=1)
-        width = max(1, int((weights != 0).sum(axis=1).max(initial=0)))
-        mapped = np.where(weights != 0, mapped, 0)
-        return mapped[:, :width].astype(np.int32), weights[:, :width].copy()
+        # Exporters mostly write rows that are compact already: then the stable order is the
+        # identity and the reordering is skipped (the same arrays either way).
+        zero = weights == 0
+        if (zero[:, :-1] & ~zero[:, 1:]).any():
+            order = np.argsort(zero, axis=1, kind="stable")
+            weights = np.take_along_axis(weights, order, axis=1)
+            joints = np.take_along_axis(joints, order, axis=1)
+            zero = np.take_along_axis(zero, order, axis=1)
+        # Compact rows: the columns with any non-zero weight are a prefix.
+        width = max(1, int((~zero).any(axis=0).sum()))
+        mapped = to_skeleton[joints[:, :width]]
+        mapped[zero[:, :width]] = 0
+        weights = weights if width == weights.shape[1] else weights[:, :width].copy()
+        return mapped, weights
 
     # -- animations -----------------------------------------------------------------------
 

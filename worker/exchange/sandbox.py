@@ -36,6 +36,11 @@ from typing import Any, NoReturn, TypeVar
 
 from worker.issues import CapfitError
 
+try:
+    import fcntl
+except ImportError:  # not POSIX
+    fcntl = None  # type: ignore[assignment]
+
 T = TypeVar("T")
 
 _HEADER = struct.Struct("!BQ")  # kind (0 ok, 1 coded error, 2 other error), payload length
@@ -43,6 +48,25 @@ _ELAPSED = struct.Struct("!d")
 """An answer's payload starts with the seconds the child spent on the call: a load that took
 longer than its budget is a timeout even when its answer was waiting, read late (the parent
 was busy importing meanwhile)."""
+_COUNT = struct.Struct("!Q")
+"""Then the pickle's length and the number of out-of-band buffers, then each buffer's length
+(pickle protocol 5): a rig's large arrays travel as their own bytes, written from the child's
+arrays and unpickled as views of the one buffer the parent reads the answer into, so neither
+side makes a copy of them (a 600k-vertex rig is ~40 MB)."""
+_ALIGN = 64
+"""Out-of-band buffers start at multiples of this many bytes from the answer's first byte."""
+_PIPE_BYTES = 1 << 20
+"""Pipe capacity asked for on Linux (default 64 KiB): fewer wake-ups per answer."""
+
+
+def _answer_pipe() -> tuple[int, int]:
+    """``os.pipe()``, with a larger capacity where the system allows it."""
+    read_fd, write_fd = os.pipe()
+    setsize = getattr(fcntl, "F_SETPIPE_SZ", None) if fcntl is not None else None
+    if setsize is not None:
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(write_fd, setsize, _PIPE_BYTES)
+    return read_fd, write_fd
 
 
 def run_isolated(
@@ -71,7 +95,7 @@ def run_isolated(
     reserved = _send_to_reserve(func, args, memory_bytes)
     if reserved is not None:
         return _answer_of_reserve(reserved, timeout, file, memory_bytes)
-    read_fd, write_fd = os.pipe()
+    read_fd, write_fd = _answer_pipe()
     pid = os.fork()
     if pid == 0:  # child
         _child_main((read_fd,), lambda: _serve_call(write_fd, func, args, memory_bytes))
@@ -172,7 +196,7 @@ def _serve_call(answer_fd: int, func: Callable[..., Any], args: tuple[Any, ...],
 
 def _fork_reserve() -> _Reserved:
     request_read, request_write = os.pipe()
-    answer_read, answer_write = os.pipe()
+    answer_read, answer_write = _answer_pipe()
     pid = os.fork()
     if pid == 0:  # child: wait for the call, then behave as a directly forked child
         def wait_for_call() -> None:
@@ -234,20 +258,13 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
                        memory_bytes: int | None) -> Any:
     """Read the reserve child's framed answer as soon as it is whole (its exit, which
     unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it)."""
-    chunks: list[bytes] = []
-    have, need = 0, _HEADER.size
     deadline = time.monotonic() + timeout
     pid, fd = reserved.pid, reserved.answers
     try:
-        while have < need:
-            chunk = _read_before(fd, pid, deadline, timeout, file, min(1 << 20, need - have))
-            if not chunk:  # it ended without a whole answer: how it ended is the error
-                _, status = os.waitpid(pid, 0)
-                raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
-            chunks.append(chunk)
-            have += len(chunk)
-            if have == _HEADER.size and need == _HEADER.size:
-                need += _HEADER.unpack(b"".join(chunks))[1]
+        data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd)
+        if data is None:  # it ended without a whole answer: how it ended is the error
+            _, status = os.waitpid(pid, 0)
+            raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
     except BaseException as err:
         if not isinstance(err, CapfitError):
             _kill_child(pid)  # interrupted (the job's soft time limit): it must not load on
@@ -256,7 +273,7 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
         _unreaped.append(pid)
     finally:
         os.close(fd)
-    return _decode(b"".join(chunks), file, memory_bytes, timeout)
+    return _decode(data, file, memory_bytes, timeout)
 
 
 MAX_LOADS_PER_PROCESS = 25
@@ -291,7 +308,7 @@ def reuse_loaders(on: bool = True) -> None:
 
 
 def _start_loader(module_name: str, memory_bytes: int | None, file: str) -> _Loader:
-    read_fd, write_fd = os.pipe()
+    read_fd, write_fd = _answer_pipe()
     try:
         proc = subprocess.Popen(
             [sys.executable, "-m", "worker.exchange.sandbox", module_name, str(write_fd),
@@ -330,7 +347,7 @@ def _exit_error(status: int, file: str, memory_bytes: int | None) -> CapfitError
     return CapfitError("IMPORT_LOADER_CRASHED", file=file, detail=f"exit status {status}")
 
 
-def _ask(loader: _Loader, request: bytes, timeout: float, file: str) -> bytes:
+def _ask(loader: _Loader, request: bytes, timeout: float, file: str) -> bytearray:
     """Send one request and read its whole answer; on a timeout or a death the loader is
     retired and a coded error raised."""
     assert loader.proc.stdin is not None
@@ -339,28 +356,25 @@ def _ask(loader: _Loader, request: bytes, timeout: float, file: str) -> bytes:
         loader.proc.stdin.flush()
     except BrokenPipeError:
         pass  # it died: reading finds the end at once
-    chunks: list[bytes] = []
-    have, need = 0, _HEADER.size
     deadline = time.monotonic() + timeout
-    while have < need:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            loader.proc.kill()
-            _retire(loader)
-            raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
-        ready, _, _ = select.select([loader.answers], [], [], min(remaining, 1.0))
-        if not ready:
-            continue
-        chunk = os.read(loader.answers, min(1 << 20, need - have))
-        if not chunk:
-            status = loader.proc.wait()
-            _retire(loader)
-            raise _exit_error(status, file, loader.memory_bytes)
-        chunks.append(chunk)
-        have += len(chunk)
-        if have == _HEADER.size and need == _HEADER.size:
-            need += _HEADER.unpack(b"".join(chunks))[1]
-    return b"".join(chunks)
+
+    def wait_readable() -> None:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                loader.proc.kill()
+                _retire(loader)
+                raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
+            ready, _, _ = select.select([loader.answers], [], [], min(remaining, 1.0))
+            if ready:
+                return
+
+    data = _read_answer(wait_readable, loader.answers)
+    if data is None:
+        status = loader.proc.wait()
+        _retire(loader)
+        raise _exit_error(status, file, loader.memory_bytes)
+    return data
 
 
 def run_spawned(
@@ -468,12 +482,15 @@ def _limit_child(memory_bytes: int | None) -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
 
-def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int | None) -> bytes:
-    """The child's framed answer to one call: the result, a coded error or another error,
-    after the seconds it took (:data:`_ELAPSED`)."""
+def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int | None
+            ) -> list[bytes | memoryview]:
+    """The child's framed answer to one call, as the pieces to write one after the other: the
+    result, a coded error or another error, after the seconds it took (:data:`_ELAPSED`), the
+    pickle and its out-of-band buffers (:data:`_COUNT`)."""
     started = time.monotonic()
+    buffers: list[pickle.PickleBuffer] = []
     try:
-        payload = pickle.dumps(func(*args), protocol=pickle.HIGHEST_PROTOCOL)
+        payload = pickle.dumps(func(*args), protocol=5, buffer_callback=buffers.append)
         kind = 0
     except CapfitError as err:
         payload, kind = pickle.dumps(err.issue), 1
@@ -487,38 +504,65 @@ def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int |
     except BaseException as err:
         payload = pickle.dumps((f"{type(err).__name__}: {err}", traceback.format_exc(limit=3)))
         kind = 2
-    elapsed = _ELAPSED.pack(time.monotonic() - started)
-    return _HEADER.pack(kind, len(elapsed) + len(payload)) + elapsed + payload
+    if kind != 0:
+        buffers = []
+    raws = [b.raw() for b in buffers]
+    lengths = [len(payload), len(raws), *(r.nbytes for r in raws)]
+    head = _ELAPSED.pack(time.monotonic() - started) + b"".join(_COUNT.pack(n) for n in lengths)
+    pieces: list[bytes | memoryview] = [head, payload]
+    at = _HEADER.size + len(head) + len(payload)
+    for raw in raws:
+        pad = -at % _ALIGN
+        pieces += [bytes(pad), raw]
+        at += pad + raw.nbytes
+    return [_HEADER.pack(kind, at - _HEADER.size), *pieces]
 
 
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
-        view = view[written:]
+def _write_all(fd: int, data: bytes | list[bytes | memoryview]) -> None:
+    for piece in [data] if isinstance(data, bytes) else data:
+        view = memoryview(piece).cast("B")
+        while view:
+            written = os.write(fd, view)
+            view = view[written:]
+
+
+def _read_answer(wait_readable: Callable[[], None], fd: int) -> bytearray | None:
+    """One framed answer from ``fd`` into one buffer (None: the other end closed before it was
+    whole); ``wait_readable`` returns once ``fd`` can be read (it raises on a timeout)."""
+    data = bytearray(_HEADER.size)
+    have = 0
+    while have < len(data):
+        wait_readable()
+        got = os.readv(fd, [memoryview(data)[have:]])
+        if not got:
+            return None
+        have += got
+        if have == _HEADER.size == len(data):
+            whole = bytearray(_HEADER.size + _HEADER.unpack_from(data)[1])
+            whole[:_HEADER.size] = data
+            data = whole
+    return data
 
 
 def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
-                     memory_bytes: int | None = None) -> bytes:
-    chunks: list[bytes] = []
+                     memory_bytes: int | None = None) -> bytearray:
     deadline = time.monotonic() + timeout
-    while True:
-        chunk = _read_before(fd, pid, deadline, timeout, file, 1 << 20)
-        if not chunk:
-            break
-        chunks.append(chunk)
+    data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd)
+    if data is not None:  # the whole answer: the child has nothing more to say, it is exiting
+        while True:
+            _wait_readable(fd, pid, deadline, timeout, file)
+            if not os.read(fd, 1 << 16):
+                break
     _, status = os.waitpid(pid, 0)
     code = os.waitstatus_to_exitcode(status)  # negative: the signal that killed it
-    data = b"".join(chunks)
-    if code != 0 or len(data) < _HEADER.size:
+    if code != 0 or data is None:
         raise _exit_error(code, file, memory_bytes)
     return data
 
 
-def _read_before(fd: int, pid: int, deadline: float, timeout: float, file: str, size: int
-                 ) -> bytes:
-    """Up to ``size`` bytes of the child's answer, once readable (``b""``: it closed its end);
-    past ``deadline`` the child is killed and the load is ``IMPORT_LOADER_TIMEOUT``."""
+def _wait_readable(fd: int, pid: int, deadline: float, timeout: float, file: str) -> None:
+    """Return once the child's answer pipe can be read (data, or its end closed); past
+    ``deadline`` the child is killed and the load is ``IMPORT_LOADER_TIMEOUT``."""
     while True:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
@@ -526,7 +570,7 @@ def _read_before(fd: int, pid: int, deadline: float, timeout: float, file: str, 
             raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
         ready, _, _ = select.select([fd], [], [], min(remaining, 1.0))
         if ready:
-            return os.read(fd, size)
+            return
 
 
 def _kill_child(pid: int) -> None:
@@ -535,17 +579,34 @@ def _kill_child(pid: int) -> None:
         os.waitpid(pid, 0)
 
 
-def _decode(data: bytes, file: str, memory_bytes: int | None,
+def _decode(data: bytearray, file: str, memory_bytes: int | None,
             timeout: float | None = None) -> Any:
-    kind, length = _HEADER.unpack_from(data)
-    body = data[_HEADER.size:_HEADER.size + length]
-    if len(body) != length or length < _ELAPSED.size:
+    """The value (or the raised error) of a framed answer; the out-of-band buffers become
+    views of ``data`` (no copies)."""
+    view = memoryview(data)
+    kind, length = _HEADER.unpack_from(view)
+    at = _HEADER.size + _ELAPSED.size + 2 * _COUNT.size
+    if len(view) != _HEADER.size + length or len(view) < at:
         raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail="result was cut short")
-    (elapsed,) = _ELAPSED.unpack_from(body)
+    (elapsed,) = _ELAPSED.unpack_from(view, _HEADER.size)
     if timeout is not None and elapsed > timeout:
         raise CapfitError("IMPORT_LOADER_TIMEOUT", file=file, seconds=round(timeout, 1))
-    payload = body[_ELAPSED.size:]
-    value = pickle.loads(payload)
+    (pickled,) = _COUNT.unpack_from(view, at - 2 * _COUNT.size)
+    (count,) = _COUNT.unpack_from(view, at - _COUNT.size)
+    if len(view) < at + count * _COUNT.size:
+        raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail="result was cut short")
+    sizes = [_COUNT.unpack_from(view, at + k * _COUNT.size)[0] for k in range(count)]
+    at += count * _COUNT.size
+    payload = view[at:at + pickled]
+    at += pickled
+    buffers = []
+    for size in sizes:
+        at += -at % _ALIGN
+        buffers.append(view[at:at + size])
+        at += size
+    if at != len(view) or len(payload) != pickled:
+        raise CapfitError("IMPORT_LOADER_CRASHED", file=file, detail="result was cut short")
+    value = pickle.loads(payload, buffers=buffers)
     if kind == 0:
         return value
     if kind == 1:
