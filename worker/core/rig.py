@@ -655,6 +655,9 @@ def triangles(mesh: Mesh) -> NDArray[np.int64]:
         size = int(counts[0])
         corners = np.asarray(mesh.face_vertex_indices).reshape(-1, size)
         polygons = len(corners)
+        if size == 3:  # the corners are the triangles
+            return mesh._remember("triangles", sources,  # type: ignore[return-value]
+                                  corners.astype(np.int64))
         out = np.zeros((polygons * (size - 2), 3), dtype=np.int64)
         for k in range(2, size):
             block = out[(k - 2) * polygons:(k - 1) * polygons]
@@ -691,10 +694,15 @@ def vertex_areas(mesh: Mesh) -> FloatArray:
     third = np.zeros(len(tris))
     # Blocks of triangles: the temporaries stay small enough to be reused from the heap
     # instead of being mapped (and page-faulted in) afresh for each of the dozen steps.
+    # Each corner taken on its own: contiguous (b, 3) rows to subtract, not strided slices of
+    # a (b, 3, 3) gather (the same differences, a third less time).
     for lo in range(0, len(tris), _AREA_BLOCK):
-        corners = np.take(pts, tris[lo:lo + _AREA_BLOCK], axis=0)  # (b, 3, 3)
-        u = corners[:, 1] - corners[:, 0]
-        v = corners[:, 2] - corners[:, 0]
+        block = tris[lo:lo + _AREA_BLOCK]
+        first = np.take(pts, block[:, 0], axis=0)
+        u = np.take(pts, block[:, 1], axis=0)
+        u -= first
+        v = np.take(pts, block[:, 2], axis=0)
+        v -= first
         cross = np.cross(u, v)
         np.sqrt(np.einsum("ij,ij->i", cross, cross), out=third[lo:lo + _AREA_BLOCK])
     third /= 6.0  # |u x v| / 2 per triangle, a third of it to each corner

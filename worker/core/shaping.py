@@ -1489,6 +1489,8 @@ def rig_triangles(rig: Rig) -> NDArray[np.int64]:
     concatenates them."""
     from worker.core.rig import triangles
 
+    if len(rig.meshes) == 1:  # the mesh's own (read-only) array: no 2 copies of it
+        return triangles(rig.meshes[0])
     out = [np.zeros((0, 3), dtype=np.int64)]
     base = 0
     for mesh in rig.meshes:
