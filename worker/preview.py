@@ -661,6 +661,8 @@ class _Scene:
 
 
 def _scene(rig: Rig) -> _Scene:
+    if len(rig.meshes) == 1:  # the mesh's own (read-only) triangles: no two copies of them
+        return _Scene(rig.bind_points(), triangles(rig.meshes[0]))
     offset = 0
     tris = []
     for mesh in rig.meshes:
