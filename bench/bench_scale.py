@@ -179,6 +179,22 @@ def write_rig(folder: Path, sweep: str, x: int) -> Point:
                  rig.animations[0].frame_count if rig.animations else 0)
 
 
+_COMPILED: set[Path] = set()
+
+
+def _process_env(code_root: Path) -> dict[str, str]:
+    """The timed process's environment: ``code_root`` first on ``sys.path`` and its bytecode
+    cached, as an installed package has it, whatever PYTHONDONTWRITEBYTECODE this shell has
+    (compiling ``worker/`` costs every process ~0.2 s of CPU otherwise)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPATH"] = str(code_root)
+    if code_root not in _COMPILED:
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(code_root / "worker")],
+                       env=env, check=True, stdout=subprocess.DEVNULL)
+        _COMPILED.add(code_root)
+    return env
+
+
 def run_fit(glb: Path, out: Path, code_root: Path = ROOT
             ) -> tuple[float, float, float, dict[str, Any]]:
     """One whole ``capfit fit`` process on ``glb`` with the code under ``code_root``.
@@ -190,7 +206,7 @@ def run_fit(glb: Path, out: Path, code_root: Path = ROOT
     cmd = [sys.executable, "-c",
            "import sys; from worker.cli import main; sys.argv[0] = 'capfit'; sys.exit(main())",
            "fit", str(glb), "-o", str(out), "-q"]
-    env = dict(os.environ, PYTHONPATH=str(code_root))
+    env = _process_env(code_root)
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=code_root, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
