@@ -128,7 +128,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("FIT_END_PART", I,
      "part '{part}' is an end part ({why}): its capsule runs along its vertices to their extent "
      "({length} of the height long, radius {before} -> {radius} of the height; {added} vertices "
-     "of bones without a part added)"),
+     "of bones without a part added, {left_out} on mesh pieces off its bone left out)"),
     ("FIT_FLAT_PART", I,
      "part '{part}' is flat ({thickness} of the height thick, spread ratio {ratio}): radius "
      "bounded by its thickness, {before} -> {radius} of the height"),

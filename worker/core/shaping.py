@@ -1186,6 +1186,7 @@ def shape_fits(
         # An end part also covers the vertices of the bones below it that no part has.
         extra = [own_vertices(j) for j in orphan_joints(spec, skeleton, owned, children)]
         extended = _sorted_distinct([members, *extra]) if extra else members
+        added, left_out = len(extended) - len(members), 0
         # Only the mesh pieces the bone runs along: pieces beside it pull the capsule off
         # its flesh (OpenUSD's LBS scene: the tip joint's capsule spanned the gap between
         # the ends of two bars, 80 % of it outside the mesh). The bone is the skeleton's: a
@@ -1196,6 +1197,7 @@ def shape_fits(
             kept = piece_along_bone(pts, extended, mesh_pieces(
                 pts, topology.own(extended), extended, 1e-6 * scale), bone_start, bone_end)
             if len(kept) != len(extended):
+                left_out = len(extended) - len(kept)
                 extended = kept
                 if spec.tail_point is not None:
                     bone_dir = _unit(bone_end - bone_start)
@@ -1212,7 +1214,8 @@ def shape_fits(
                        faces.coarse_samples(extended, head, line, joints, fit.fitted_radius,
                                             fit.spec, opts))
         out.append(_reshape_end(fit, extended, pts, bind, bone_dir, parent_dir, up, fit_opts,
-                                opts, reason, issues, scale, known, weights, samples))
+                                opts, reason, issues, scale, known, weights, samples,
+                                (added, left_out)))
     _same_radius_for_mirrors(out, recentred, pts, bind, fit_opts)
     for i, before, kinds in reshaped:  # after the mirrors' radii agree: the final figures
         shaped = out[i]
@@ -1260,12 +1263,14 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
                  fit_opts: FitOptions, opts: ShapeOptions, reason: EndReason,
                  issues: list[Issue], scale: float, known: _Known | None = None,
                  weights: NDArray[np.float64] | None = None,
-                 samples: _Samples | None = None) -> CapsuleFit:
+                 samples: _Samples | None = None,
+                 changed: tuple[int, int] = (0, 0)) -> CapsuleFit:
     """An end part's capsule along its vertices, tip and radius iterated to agree
     (``known``: the members' points and :func:`principal_axes`, when already computed;
     ``weights``: per member, the radius statistic's; ``samples``: points on the part's own
     faces and their weights, which then take the members' place in the radius statistic and
-    its ``min_inside`` floor)."""
+    its ``min_inside`` floor; ``changed``: how many vertices of bones without a part were
+    added to the fit's members, and how many on mesh pieces off the bone were left out)."""
     spec = fit.spec
     part_pts = np.take(pts, members, axis=0) if known is None else known[0]
     joint_rot = orthonormal_frame(bind[spec.head])
@@ -1334,7 +1339,7 @@ def _reshape_end(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np.fl
     issues.append(issue("FIT_END_PART", f"part {spec.name}", part=spec.name, why=reason,
                         length=f"{shaped.spine_length / scale:.3f}",
                         before=f"{fit.radius / scale:.3f}", radius=f"{shaped.radius / scale:.3f}",
-                        added=len(members) - fit.vertex_count))
+                        added=changed[0], left_out=changed[1]))
     return shaped
 
 
