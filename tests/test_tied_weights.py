@@ -205,10 +205,15 @@ def test_the_tip_joint_fits_the_bar_nearer_its_bone() -> None:
     parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
     opts = FitOptions(keep_members=True)
     fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts)
-    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    shaped, notes = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
     # The tip joint's vertices are the two bars' far ends: its capsule lies on the nearer
     # bar, not across the gap between them (centre at z = 0.8 before).
     tip = next(f for f in shaped if f.spec.head == 2)
     centre = tip.bind_transform[:3, 3]
     assert np.hypot(centre[1] - 0.5, centre[2] - 0.5) < 0.05 + 1e-9
     assert set(tip.member_vertices.tolist()) <= set(range(where[1].start, where[1].stop))
+    # The report counts the other bar's vertices as left out, not as a negative addition.
+    tip_fit = next(f for f in fits if f.spec.head == 2)
+    (note,) = [n for n in notes if n.code == "FIT_END_PART" and n.args["part"] == tip.part]
+    assert note.args["added"] == 0
+    assert note.args["left_out"] == tip_fit.vertex_count - len(tip.member_vertices) > 0
