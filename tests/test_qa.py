@@ -115,6 +115,21 @@ def test_displaced_capsule_is_an_error(synthetic) -> None:
     assert elbow.severity == "error" and result.severity == "error"
 
 
+def test_one_capsule_changing_leaves_the_others_outside_shares_alone(synthetic) -> None:
+    # The voxel grid is the mesh's: a capsule growing past the body (here the head, above
+    # the crown) must not move the cells the other capsules and the mesh volume are counted on.
+    rig = synthetic.rig
+    _, before = _evaluate(rig, _parts(rig), animations=[])
+    _, after = _evaluate(rig, _parts(rig, Head={"radius_scale": 8.0}), animations=[])
+    assert before.volume is not None and after.volume is not None
+    assert after.volume.mesh.volume == before.volume.mesh.volume
+    was = {p.part: p.outside_mesh for p in before.parts}
+    now = {p.part: p.outside_mesh for p in after.parts}
+    assert now["Head"] is not None and was["Head"] is not None and now["Head"] > was["Head"]
+    assert {k: v for k, v in now.items() if k != "Head"} == \
+        {k: v for k, v in was.items() if k != "Head"}
+
+
 def test_fat_capsule_overlaps_and_sticks_out_of_the_mesh(synthetic) -> None:
     rig = synthetic.rig
     _, result = _evaluate(rig, _parts(rig, LeftHips={"radius_scale": 4.0}))

@@ -1169,13 +1169,23 @@ def _voxelize_columns(columns: Sequence[NDArray[np.float64]], pitch: float,
     chunks = [c for c in columns if c.shape[1]]
     boxes = [np.stack([np.array([c[k].min() for k in range(3)]),
                        np.array([c[k].max() for k in range(3)])]) for c in chunks]
+    surface_box = column_range(np.concatenate(boxes)) if boxes else None
     if bounds is not None:
         boxes.append(np.stack([np.asarray(bounds[0], dtype=np.float64),
                                np.asarray(bounds[1], dtype=np.float64)]))
     everything = np.concatenate(boxes) if boxes else np.zeros((1, 3))
     box_lo, box_hi = column_range(everything)
-    lo = box_lo - pitch
-    dims = np.floor((box_hi - lo) / pitch).astype(np.int64) + 2
+    if surface_box is None:
+        base, shift = box_lo - pitch, np.zeros(3, dtype=np.int64)
+    else:
+        # The lattice is the surface's: cells start a voxel below its samples and the grid
+        # grows by whole cells to take the bounds in, so the mesh's voxels do not move when
+        # the capsules do (a refit with one radius changed leaves the others' figures alone).
+        # Samples are binned against the surface's own origin, then shifted by whole cells.
+        base = surface_box[0] - pitch
+        shift = np.ceil(np.maximum(base - box_lo, 0.0) / pitch).astype(np.int64)
+    lo = base - shift * pitch
+    dims = np.floor((box_hi - base) / pitch).astype(np.int64) + 2 + shift
     surface = np.zeros(tuple(int(d) for d in dims), dtype=bool)
     flat = surface.reshape(-1)
     for chunk in chunks:
@@ -1183,10 +1193,10 @@ def _voxelize_columns(columns: Sequence[NDArray[np.float64]], pitch: float,
         # the gathers of indexing by three arrays).
         index = np.zeros(chunk.shape[1], dtype=np.int64)
         for k in range(3):
-            cell = chunk[k] - lo[k]
+            cell = chunk[k] - base[k]
             cell /= pitch
             index *= dims[k]
-            index += np.floor(cell, out=cell).astype(np.int64)
+            index += np.floor(cell, out=cell).astype(np.int64) + shift[k]
         flat[index] = True
     votes = np.zeros(surface.shape, dtype=np.int8)
     for axis in range(3):
@@ -1254,7 +1264,14 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
             used = np.zeros(len(pts), dtype=bool)
             used[tris.reshape(-1)] = True
             corner_boxes.append(np.stack(column_range(pts if used.all() else pts[used])))
-    pitch = _pitch(np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3)), bounds)
+    mesh_box = np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3))
+    # The pitch is the mesh's alone (capsules change from fit to fit; the mesh does not),
+    # unless capsules reaching far beyond it would make that grid too large.
+    pitch = _pitch(mesh_box, None if len(mesh_box) else bounds)
+    if bounds is not None and len(mesh_box):
+        reach = np.ptp(np.concatenate([mesh_box, np.stack(bounds)]), axis=0) / pitch + 3
+        if float(np.prod(reach)) > 2 * MAX_VOXELS:
+            pitch = _pitch(mesh_box, bounds)
     samples: list[NDArray[np.float64]] = []
     for _, pts, tris in bind:
         if len(tris) == 0:
