@@ -1,5 +1,5 @@
 """``python -m worker`` is the ``capfit`` command."""
 
-from worker.cli import main
+from worker.cli import run
 
-main()
+run()

@@ -7,6 +7,7 @@ traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import sys
@@ -20,7 +21,7 @@ import time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, cast
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, cast
 
 import typer
 
@@ -310,7 +311,52 @@ def main(argv: list[str] | None = None) -> Any:
     sys.exit(0)
 
 
+def run() -> NoReturn:
+    """The ``capfit`` program (console script, ``python -m worker``): :func:`main`, then the
+    process ends without the interpreter's teardown.
+
+    Tearing down a process that has loaded numpy, pxr and pydantic (every module's objects
+    freed one by one, then OpenUSD's static destructors) costs about 0.1 s of CPU, a tenth of
+    a small ``capfit fit`` (mixamo_ybot, medians of 9 alternating: 1.19 -> 1.06 s), and
+    leaves nothing behind that the caller sees: every file capfit writes is closed when its
+    step ends. What an exit does that matters is done here, in the interpreter's order:
+    the atexit handlers, then Python's and C's standard streams flushed; the status is the
+    ``SystemExit``'s, as Python would give it. With a non-daemon thread still running, or a
+    stream that cannot be flushed, the interpreter exits as usual (it joins the thread,
+    reports the stream). An exception other than ``SystemExit`` leaves as usual too.
+    """
+    import atexit
+    import ctypes
+    import threading
+
+    code: str | int | None = None
+    try:
+        main()
+    except SystemExit as done:
+        code = done.code
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate()
+           if t is not threading.main_thread()):
+        sys.exit(code)
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:  # as Python does with sys.exit("message"), before its teardown
+        with contextlib.suppress(Exception):
+            print(code, file=sys.stderr)
+        status = 1
+    atexit._run_exitfuncs()  # runs and clears them: a fallback exit below does not rerun them
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+    except (OSError, ValueError):
+        sys.exit(status)
+    ctypes.CDLL(None).fflush(None)  # C stdio of native libraries, as exit() would
+    os._exit(status)
+
+
 if __name__ == "__main__":
     from worker import cli as _cli
 
-    _cli.main()
+    _cli.run()

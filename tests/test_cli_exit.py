@@ -1,0 +1,89 @@
+"""``worker.cli.run``: the ``capfit`` program ends without the interpreter's teardown, and
+nothing a normal exit gives the caller is lost (status, atexit handlers, buffered output)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from worker import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _program(body: str) -> subprocess.CompletedProcess[str]:
+    """Run ``body`` (which replaces ``cli.main``) then ``cli.run()`` in a fresh interpreter,
+    its stdout and stderr pipes (so Python's stdout and C's are block-buffered)."""
+    code = ("import atexit, ctypes, sys\nfrom worker import cli\n" + body
+            + "\ncli.run()\nprint('not reached')\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=60)
+
+
+def test_status_atexit_and_buffered_output_survive() -> None:
+    done = _program(
+        "atexit.register(lambda: print('atexit ran'))\n"
+        "def main():\n"
+        "    print('python out', end='')\n"
+        "    sys.stderr.write('python err')\n"
+        "    ctypes.CDLL(None).printf(b'c out ')\n"  # libc's stdout buffer, a pipe
+        "    sys.exit(3)\n"
+        "cli.main = main")
+    assert done.returncode == 3
+    assert done.stdout.count("python out") == 1 and "atexit ran" in done.stdout
+    assert "c out" in done.stdout and "not reached" not in done.stdout
+    assert done.stderr == "python err"
+
+
+@pytest.mark.parametrize(("exit_call", "status", "err"), [
+    ("sys.exit()", 0, ""), ("sys.exit(None)", 0, ""), ("return None", 0, ""),
+    ("sys.exit(True)", 1, ""), ("sys.exit(258)", 2, ""), ("sys.exit('bad input')", 1,
+                                                         "bad input\n")])
+def test_status_is_what_python_would_give(exit_call: str, status: int, err: str) -> None:
+    done = _program(f"def main():\n    {exit_call}\ncli.main = main")
+    plain = subprocess.run([sys.executable, "-c", f"import sys\ndef main():\n    {exit_call}\n"
+                            "main()"], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stderr) == (plain.returncode, plain.stderr) == (status, err)
+
+
+def test_an_exception_leaves_as_usual() -> None:
+    done = _program("def main():\n    raise RuntimeError('boom')\ncli.main = main")
+    assert done.returncode == 1
+    assert "Traceback" in done.stderr and "RuntimeError: boom" in done.stderr
+
+
+def test_a_running_thread_gets_the_usual_exit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A non-daemon thread still running: SystemExit is raised (the interpreter joins the
+    thread), no os._exit."""
+    release = threading.Event()
+    worker = threading.Thread(target=release.wait)
+    worker.start()
+
+    def main() -> None:
+        sys.exit(4)
+
+    monkeypatch.setattr(cli, "main", main)
+    try:
+        with pytest.raises(SystemExit) as done:
+            cli.run()
+    finally:
+        release.set()
+        worker.join()
+    assert done.value.code == 4
+
+
+def test_python_m_worker_runs_a_command() -> None:
+    """``python -m worker`` is ``run``: a coded error's line and status reach the caller."""
+    done = subprocess.run([sys.executable, "-m", "worker", "fit", "no/such/rig.fbx", "-o",
+                           "out", "-q"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert done.returncode == 1
+    assert done.stderr.startswith("IMPORT_FILE_NOT_FOUND")
+    help_text = subprocess.run([sys.executable, "-m", "worker", "--help"], capture_output=True,
+                               text=True, cwd=ROOT, timeout=60)
+    assert help_text.returncode == 0 and "fit" in help_text.stdout
