@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from pxr import Gf, Sdf, UsdGeom, Vt
+from pxr import Gf, Sdf, Vt  # schema tokens as strings (see skel.set_layer_metadata)
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
@@ -80,8 +80,8 @@ def author_colliders(
             attribute = specs.attribute
             attribute(capsule, "radius", _DOUBLE, float(fit.radius))
             attribute(capsule, "height", _DOUBLE, float(fit.spine_length))
-            attribute(capsule, "axis", _TOKEN, UsdGeom.Tokens.z, specs.UNIFORM)
-            attribute(capsule, "purpose", _TOKEN, UsdGeom.Tokens.guide, specs.UNIFORM)
+            attribute(capsule, "axis", _TOKEN, "Z", specs.UNIFORM)
+            attribute(capsule, "purpose", _TOKEN, "guide", specs.UNIFORM)
             attribute(capsule, "extent", _FLOAT3_ARRAY, _capsule_extent(fit))
             attribute(capsule, _TRANSFORM_OP, _MATRIX, placement)
             attribute(capsule, "xformOpOrder", _TOKEN_ARRAY, _OP_ORDER, specs.UNIFORM)
@@ -92,7 +92,7 @@ def author_colliders(
                     ("primvars:skel:jointIndices", _INT_ARRAY, Vt.IntArray([int(fit.head)])),
                     ("primvars:skel:jointWeights", _FLOAT_ARRAY, _UNIT_WEIGHT)):
                 spec = attribute(capsule, primvar, type_name, value)
-                spec.SetInfo("interpolation", UsdGeom.Tokens.constant)
+                spec.SetInfo("interpolation", "constant")
                 spec.SetInfo("elementSize", 1)
             attribute(capsule, "primvars:skel:geomBindTransform", _MATRIX, placement)
             _record_fit(capsule, fit, joint_names)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
+from pxr import Gf, Sdf, Usd, Vt  # schema tokens as the strings they are: see set_layer_metadata
 
 from worker import __version__
 from worker.core.precision import stored_animations
@@ -83,9 +83,11 @@ def set_layer_metadata(layer: Sdf.Layer, rig: Rig, default_prim: str) -> None:
     ``UsdGeom.SetStageUpAxis`` and the stage's setters write to its root layer, in that order).
     """
     root = layer.pseudoRoot
-    root.SetInfo(UsdGeom.Tokens.upAxis, UsdGeom.Tokens.z if rig.up_axis == "Z" else UsdGeom.Tokens.y)
-    root.SetInfo(UsdGeom.Tokens.metersPerUnit, float(rig.meters_per_unit))
-    root.SetInfo(UsdPhysics.Tokens.kilogramsPerUnit, 1.0)
+    # Schema tokens spelled out (UsdGeom.Tokens.upAxis is the str "upAxis"): importing
+    # pxr.UsdGeom and pxr.UsdPhysics for them cost a fit ~25 ms of CPU.
+    root.SetInfo("upAxis", "Z" if rig.up_axis == "Z" else "Y")
+    root.SetInfo("metersPerUnit", float(rig.meters_per_unit))
+    root.SetInfo("kilogramsPerUnit", 1.0)
     tcps = time_codes_per_second(rig)
     layer.timeCodesPerSecond = tcps
     layer.framesPerSecond = tcps  # BakeSkinning and players step by frames: keep them equal
@@ -149,7 +151,7 @@ def _author_rig_specs(layer: Sdf.Layer, rig: Rig, asset_name: str) -> RigPrims:
             np.ascontiguousarray(mesh.face_vertex_indices, dtype=np.int32)))
         specs.attribute(spec, "extent", Sdf.ValueTypeNames.Float3Array,
                         Vt.Vec3fArray.FromNumpy(_extent(points)))
-        specs.attribute(spec, "subdivisionScheme", _TOKEN, UsdGeom.Tokens.none, specs.UNIFORM)
+        specs.attribute(spec, "subdivisionScheme", _TOKEN, "none", specs.UNIFORM)
         specs.apply_schemas(spec, _BINDING_API)
         specs.relationship(spec, "skel:skeleton", [skel_path])
         k = mesh.influences_per_vertex
@@ -157,7 +159,7 @@ def _author_rig_specs(layer: Sdf.Layer, rig: Rig, asset_name: str) -> RigPrims:
         interp_constant = rigid and k == 1
         indices = mesh.joint_indices[:1] if interp_constant else mesh.joint_indices
         weights = mesh.joint_weights[:1] if interp_constant else mesh.joint_weights
-        interpolation = UsdGeom.Tokens.constant if interp_constant else UsdGeom.Tokens.vertex
+        interpolation = "constant" if interp_constant else "vertex"
         for primvar, type_name, value in (
                 ("primvars:skel:jointIndices", _INT_ARRAY, Vt.IntArray.FromNumpy(
                     np.ascontiguousarray(indices.reshape(-1), dtype=np.int32))),
