@@ -87,3 +87,37 @@ def test_python_m_worker_runs_a_command() -> None:
     help_text = subprocess.run([sys.executable, "-m", "worker", "--help"], capture_output=True,
                                text=True, cwd=ROOT, timeout=60)
     assert help_text.returncode == 0 and "fit" in help_text.stdout
+
+
+def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path) -> None:
+    """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.run``): that
+    costs no memory only while a fit's objects form no reference cycles. A second fit in this
+    process (the first one did the imports) leaves nothing for the collector."""
+    import gc
+
+    from worker.core.synthetic import make_humanoid
+    from worker.exchange.glb_export import build_glb
+    from worker.pipeline import FitRequest, fit_asset
+
+    rig_path = tmp_path / "humanoid.glb"
+    rig_path.write_bytes(build_glb(make_humanoid(frames=6).rig, asset_name="humanoid")[0])
+    fit_asset(FitRequest(rig_path, tmp_path / "first"))
+    gc.collect()
+    gc.disable()
+    try:
+        result = fit_asset(FitRequest(rig_path, tmp_path / "second", bake=True))
+        unreachable = gc.collect()
+    finally:
+        gc.enable()
+    assert result.report.colliders and (tmp_path / "second" / "preview_frames.png").exists()
+    assert unreachable == 0
+
+
+@pytest.mark.parametrize(("command", "collecting"), [("fit", False), ("convert", False),
+                                                      ("profiles", True), ("--help", True)])
+def test_only_one_job_commands_run_without_the_collector(command: str, collecting: bool) -> None:
+    """fit and convert are one job per process; every other command (queue workers, the API
+    server) keeps the cyclic garbage collector."""
+    done = _program(f"import gc\nsys.argv[1:] = [{command!r}]\n"
+                    "cli.main = lambda: print(gc.isenabled(), end='')")
+    assert done.returncode == 0 and done.stdout == str(collecting)

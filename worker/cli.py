@@ -327,8 +327,15 @@ def run() -> NoReturn:
     """
     import atexit
     import ctypes
+    import gc
     import threading
 
+    if sys.argv[1:2] in (["fit"], ["convert"]):
+        # One job, then the process ends: no cyclic garbage collection. A fit's own objects
+        # form no reference cycles (tests/test_cli_exit.py checks it), so the collector's
+        # passes only traverse, again and again, the objects the imports made: ~50 ms of CPU
+        # per fit (mixamo_ybot, Michelle: 120 young, 11 middle and one full pass).
+        gc.disable()
     code: str | int | None = None
     try:
         main()
