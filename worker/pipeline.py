@@ -69,9 +69,9 @@ def _import_fit_modules(previews: bool) -> None:
     import importlib
 
     names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa", "worker.qa_report",
-             "worker.models", "worker.overrides"]
-    if previews:
-        names += ["worker.preview", "PIL.Image", "PIL.ImageDraw", "PIL.PngImagePlugin"]
+             "worker.models"]
+    if previews:  # (no PIL.PngImagePlugin: worker.preview.save_png writes the PNGs)
+        names += ["worker.preview", "PIL.Image", "PIL.ImageDraw"]
     for name in names:
         importlib.import_module(name)
 
@@ -279,8 +279,8 @@ class ProfileInfo:
 
 def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], ProfileInfo, list[Issue]]:
     """Profile (named, a path, or ``auto``) + overrides -> resolved part specs."""
-    import worker.overrides as ovr
     import worker.profiles as profiles
+    from worker.override_files import find_overrides
 
     issues: list[Issue] = []
     skeleton = rig.skeleton
@@ -310,8 +310,10 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         reason = f"requested: {request.profile}"
     overrides_path = request.overrides
     if overrides_path is None and request.find_overrides:
-        overrides_path = ovr.find_overrides(request.input_path)
+        overrides_path = find_overrides(request.input_path)
     if overrides_path is not None:
+        import worker.overrides as ovr  # its pydantic models: only for an asset with overrides
+
         overrides = ovr.load_overrides(overrides_path)
         profile, override_issues = ovr.apply_overrides(profile, overrides, skeleton)
         issues += override_issues

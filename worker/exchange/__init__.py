@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from importlib.metadata import entry_points
 from pathlib import Path
 
 # np.unique imports numpy.ma on first use (numpy 2.3+, ~30 ms): imported here, a forked
@@ -49,6 +48,9 @@ def supported_suffixes() -> list[str]:
 
 
 def _plugin_loaders() -> dict[str, Loader]:
+    # Imported here: importlib.metadata costs ~15 ms, and a built-in suffix never asks.
+    from importlib.metadata import entry_points
+
     found: dict[str, Loader] = {}
     for ep in entry_points(group="capfit.importers"):
         loaders = ep.load()
