@@ -183,6 +183,34 @@ USD files byte for byte, QA figures within 1.1e-8 except the documented tie rule
   numpy, pxr, typer's and pydantic's set-up) is 0.75-0.95 s of CPU, which alone is 0.5 of
   Blender's whole conversion of ybot (1.6-1.8 s) and of AnimatedHuman (2.4 s): only the
   long clips (Michelle, the synthetic 20 s) leave room for the fit itself.
+
+Third round, a process's fixed costs (the table's before: 748eee7; every output byte for byte
+the same on mixamo_ybot, quaternius, Michelle, ybot with --bake --physics ragdoll, and
+`capfit convert`; report.json apart from timings):
+
+- **No interpreter teardown.** `capfit` (`worker.cli.run`, also `python -m worker`) runs the
+  atexit handlers, flushes Python's and C's standard streams and ends with `os._exit`:
+  freeing every module's objects and OpenUSD's static destructors cost ~0.1 s of CPU for
+  nothing the caller sees (ybot, medians of 9 alternating: 1.19 -> 1.06 s CPU). A running
+  non-daemon thread or a stream that cannot be flushed gets the usual exit.
+- **No cyclic garbage collector in `fit` / `convert`** (one job per process; other commands
+  keep it). The collector's passes re-traversed the objects the imports made: 120 young,
+  11 middle and 1 full pass, 50-60 ms of CPU per fit on ybot and Michelle (gc callbacks). A
+  fit's objects form no reference cycles (a test runs a fit with the collector off and
+  finds nothing to collect; the loaders on six shared rigs neither), so memory is the same.
+- **Imports a plain fit does not use.** The USD writer spells schema tokens as the strings
+  they are, so pxr.UsdGeom / UsdPhysics (with UsdShade, Sdr) are not imported: ~25 ms and
+  12 MiB; the overrides' pydantic models only for an asset with an overrides file (~5 ms),
+  no PIL.PngImagePlugin (`save_png` writes the PNGs; ~6 ms); importlib.metadata only for
+  plugin loaders (a `convert` saves ~15 ms; a fit's pydantic imports it for its own plugins).
+- **What remains fixed**, CPU in a fit process with the collector off (min of 5): the
+  interpreter ~0.035 s, imports ~0.47 s: pxr ~0.17 (Tf/Vt/Gf/Sdf wrappers), pydantic with
+  the report models ~0.13 (pydantic_core's schema module, typing_extensions, 22 models),
+  numpy ~0.09, typer ~0.02, Pillow ~0.02, capfit's own modules ~0.05. Measured and left:
+  regex compiles (19 ms, 3 of them capfit's), the previews' fonts (< 1 ms), typer on the
+  direct route (~22 ms; dropping it needs a second reading of the command's parameters),
+  PYDANTIC_DISABLE_PLUGINS (the entry-point scan is 5 ms, and it would switch off a user's
+  pydantic plugins).
 """
 
 
@@ -360,19 +388,21 @@ def breakdown_child(rig: str) -> None:
     """Where one fit's CPU goes (run in a fresh capfit process; prints JSON): the interpreter
     and the modules a fit imports, then each step called one after the other in this process
     (the loader too, without its child), CPU seconds (``time.process_time``); and the
-    functions with the most own time over those steps (cProfile)."""
+    functions with the most own time over those steps (cProfile). As in ``capfit fit``
+    (``worker.cli.run``), without the cyclic garbage collector."""
     import cProfile
+    import gc
     import io
     import pstats
 
+    gc.disable()
     start = time.process_time()
     sys.path.insert(0, str(ROOT))
     import importlib
 
     for name in ("numpy", "pxr.Usd", "worker.cli", "worker.pipeline", "worker.usd.asset",
                  "worker.usd.validate", "worker.core.qa", "worker.qa_report", "worker.models",
-                 "worker.overrides", "worker.preview", "worker.exchange.fbx",
-                 "worker.exchange.gltf", "PIL.Image", "PIL.ImageDraw", "PIL.PngImagePlugin"):
+                 "worker.preview", "PIL.Image", "PIL.ImageDraw"):
         importlib.import_module(name)
     from dataclasses import replace
 
@@ -391,10 +421,10 @@ def breakdown_child(rig: str) -> None:
     from worker.preview import write_previews
     from worker.usd.asset import write_asset
 
-    figures = {"interpreter + imports": time.process_time() - start}
     path = Path(rig)
+    loader = get_loader(path.suffix.lstrip(".").lower(), rig)  # imports this format's loader
+    figures = {"interpreter + imports": time.process_time() - start}
     request = FitRequest(input_path=path, output_dir=OUT / "breakdown" / path.stem)
-    loader = get_loader(path.suffix.lstrip(".").lower(), rig)
     profiler = cProfile.Profile(time.process_time)
 
     def steps(step: Any) -> None:
