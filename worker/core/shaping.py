@@ -906,6 +906,21 @@ def orthonormal_frame_of(direction: NDArray[np.float64]
     return u, np.cross(direction, u)
 
 
+def _weld_ids(cells: NDArray[np.float64]) -> NDArray[np.int64]:
+    """(m,) one id per distinct row of the (m, 3) integer-valued ``cells``, ``0 ..``: rows
+    packed into one int64 where their ranges allow (a 1-d unique is ~20x faster than
+    ``np.unique(axis=0)``), else by rows."""
+    lo = cells.min(axis=0) if len(cells) else np.zeros(3)
+    span = (cells.max(axis=0) - lo + 1) if len(cells) else np.ones(3)
+    if float(np.prod(span)) < 2.0 ** 62:
+        rel = (cells - lo).astype(np.int64)
+        packed = (rel[:, 0] * int(span[1]) + rel[:, 1]) * int(span[2]) + rel[:, 2]
+        _, node = np.unique(packed, return_inverse=True)
+    else:
+        _, node = np.unique(cells, axis=0, return_inverse=True)
+    return np.asarray(node, dtype=np.int64).reshape(-1)
+
+
 def mesh_pieces(points: NDArray[np.floating], faces: NDArray[np.integer], members: NDArray[np.int64],
                 weld: float) -> NDArray[np.int64]:
     """Which connected piece of the mesh each member lies in, over the members' own faces.
@@ -932,8 +947,7 @@ def mesh_pieces(points: NDArray[np.floating], faces: NDArray[np.integer], member
     if len(ids) == 0:
         return np.zeros(0, dtype=np.int64)
     keys = np.floor(np.take(np.asarray(points, dtype=np.float64), ids, axis=0) / weld)
-    _, node = np.unique(keys, axis=0, return_inverse=True)
-    node = node.reshape(-1).astype(np.int64)
+    node = _weld_ids(keys)
     where = np.full(int(ids.max()) + 1, -1, dtype=np.int64)
     where[ids] = np.arange(len(ids))
     tri = node[where[np.asarray(faces, dtype=np.int64).reshape(-1, 3)]]
@@ -1395,6 +1409,11 @@ def _recentre_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[n
                     joint_rot, fit_opts, fit, fitted=radius)
 
 
+_INDEXED_MEMBERS = 512
+"""Parts with more members find their faces by a pass over every triangle, not through the
+sorted index (:meth:`_FaceIndex.own`)."""
+
+
 class _FaceIndex:
     """The triangles by their first corner, for finding a part's own faces (all three
     corners members) without scanning every triangle per part.
@@ -1413,6 +1432,7 @@ class _FaceIndex:
         count = len(points)
         self._points = points
         self._raw = triangles
+        self._valid: NDArray[np.int64] | None = None
         self._sorted: NDArray[np.int64] | None = None
         self._starts = np.zeros(0, dtype=np.int64)
         self._count = count
@@ -1423,14 +1443,37 @@ class _FaceIndex:
         """(t, 3) the valid triangles, sorted by their first corner (built on first use: most
         fits ask for no part's faces)."""
         if self._sorted is None:
-            tri = np.asarray(self._raw, dtype=np.int64).reshape(-1, 3)
-            tri = tri[(tri.min(axis=1) >= 0) & (tri.max(axis=1) < self._count)]
+            tri = self._valid_triangles()
             self._sorted = tri[np.argsort(tri[:, 0], kind="stable")]
             self._starts = np.searchsorted(self._sorted[:, 0], np.arange(self._count + 1))
         return self._sorted
 
+    def _valid_triangles(self) -> NDArray[np.int64]:
+        if self._valid is None:
+            tri = np.asarray(self._raw, dtype=np.int64).reshape(-1, 3)
+            # Column by column (a row-wise min of a (t, 3) array is ~8x slower), and no copy
+            # when every triangle is valid (the loaders' are).
+            low = min((int(tri[:, k].min()) for k in range(3)), default=0) if len(tri) else 0
+            high = max((int(tri[:, k].max()) for k in range(3)), default=0) if len(tri) else 0
+            if low < 0 or high >= self._count:
+                ok = np.ones(len(tri), dtype=bool)
+                for k in range(3):
+                    ok &= (tri[:, k] >= 0) & (tri[:, k] < self._count)
+                tri = tri[ok]
+            self._valid = tri
+        return self._valid
+
     def own(self, members: NDArray[np.int64]) -> NDArray[np.int64]:
-        """(f, 3) the triangles whose corners are all ``members`` (distinct vertex ids)."""
+        """(f, 3) the triangles whose corners are all ``members`` (distinct vertex ids), in
+        the order of :attr:`triangles` (for a large part, in the meshes' order)."""
+        member = np.zeros(self._count, dtype=bool)
+        member[members] = True
+        if self._sorted is None and len(members) > _INDEXED_MEMBERS:
+            # A large part (a head or a hand of a dense mesh) touches many faces anyway: one
+            # pass over the triangles beats sorting them all for the index (600k vertices:
+            # ~15 ms a part against 0.25 s for the index).
+            valid = self._valid_triangles()
+            return valid[member[valid[:, 0]] & member[valid[:, 1]] & member[valid[:, 2]]]
         triangles = self.triangles
         first, last = self._starts[members], self._starts[members + 1]
         lengths = last - first
@@ -1440,8 +1483,6 @@ class _FaceIndex:
         # Each triangle once, from its first corner; then its other two must be members.
         offsets = np.repeat(first - np.cumsum(lengths) + lengths, lengths)
         candidates = triangles[offsets + np.arange(total)]
-        member = np.zeros(self._count, dtype=bool)
-        member[members] = True
         return candidates[member[candidates[:, 1]] & member[candidates[:, 2]]]
 
     def share(self, vertices: NDArray[np.int64], joints: set[int]) -> NDArray[np.float64]:
