@@ -340,7 +340,8 @@ class WarmWorker:
         env["CAPFIT_QUEUE"] = f"bench-{bench.run}"
         if code is not None:
             env["PYTHONPATH"] = str(code)
-        self.worker = Worker(env, f"{label}{bench.run}", bench.root / "logs" / f"{label}.log")
+        self.worker = Worker(env, f"{label}{bench.run}", bench.root / "logs" / f"{label}.log",
+                             program=None if code is None else [sys.executable, "-m", "worker"])
         self.worker.start()
         self.settings = load_settings(env)
         self.store = JobStore.from_url(self.settings.store_url)

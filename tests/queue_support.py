@@ -115,8 +115,12 @@ def flush_db(url: str) -> None:
 class Service:
     """A ``capfit`` subprocess (worker or API server) in its own process group."""
 
-    def __init__(self, args: list[str], env: dict[str, str], log: Path) -> None:
+    def __init__(self, args: list[str], env: dict[str, str], log: Path,
+                 program: list[str] | None = None) -> None:
         self.args = args
+        # The installed console script, or another command (``python -m worker`` runs the
+        # checkout first on PYTHONPATH, whatever entry point the script was made for).
+        self.program = program or [CAPFIT]
         self.env = env
         self.log = log
         self.proc: subprocess.Popen[bytes] | None = None
@@ -126,7 +130,7 @@ class Service:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log.open("ab")
         self.log_offset = handle.tell()  # what this run writes comes after
-        self.proc = subprocess.Popen([CAPFIT, *self.args], env=self.env, stdout=handle,
+        self.proc = subprocess.Popen([*self.program, *self.args], env=self.env, stdout=handle,
                                      stderr=subprocess.STDOUT, start_new_session=True)
         return self
 
@@ -160,9 +164,10 @@ def stop_all(services: list[Service]) -> None:
 
 
 class Worker(Service):
-    def __init__(self, env: dict[str, str], name: str, log: Path, concurrency: int = 1) -> None:
+    def __init__(self, env: dict[str, str], name: str, log: Path, concurrency: int = 1,
+                 program: list[str] | None = None) -> None:
         super().__init__(["worker", "-c", str(concurrency), "-n", f"{name}@%h", "-l", "INFO"],
-                         env, log)
+                         env, log, program)
         self.name = name
 
     def wait_ready(self, timeout: float = 60.0) -> Worker:
