@@ -52,6 +52,13 @@ and its coverage figures are over its samples of those faces' interiors
 (:attr:`CapsuleFit.surface`, ``FIT_FLAT_SHEET_STRIPS``), which QA measures too, at bind and
 in animation (:func:`worker.core.qa.surface_outside`).
 
+**End parts beside their bone** (:func:`mesh_pieces`, :func:`piece_along_bone`): an end
+part's members are grouped into the connected pieces of their own faces (split vertices
+welded). Where a piece goes round the bone's line the bone is in its flesh and every member
+stays (a head with its eyes and hair); where none does (OpenUSD's LBS scene: the tip joint's
+vertices are the ends of two bars beside its bone) the capsule would span the gap between the
+pieces, and the piece nearest the bone is the part (``FIT_END_PART`` counts what it left out).
+
 **End parts shorter than two radii** whose members begin past the joint on the parent's side
 (the last cube of a closed box) run back to the joint: the back cap ends at the joint and the
 radius is the cross-section's, not a ball between the members' extents that grows to reach
