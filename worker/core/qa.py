@@ -1162,10 +1162,13 @@ def _voxelize_samples(samples: NDArray[np.float64], pitch: float,
 
 
 def _voxelize_columns(columns: Sequence[NDArray[np.float64]], pitch: float,
-                      bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None
-                      ) -> VoxelGrid:
+                      bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None,
+                      surface_lattice: bool = False) -> VoxelGrid:
     """:func:`voxelize` from the surface samples on, given as (3, n) coordinate-major
-    chunks."""
+    chunks; ``surface_lattice``: the cells lie on the surface's own lattice (a voxel below
+    its samples), grown by whole cells to take ``bounds`` in, instead of starting a voxel
+    below everything (a caller's bounds then place the lattice: the mass split's centred
+    box)."""
     chunks = [c for c in columns if c.shape[1]]
     boxes = [np.stack([np.array([c[k].min() for k in range(3)]),
                        np.array([c[k].max() for k in range(3)])]) for c in chunks]
@@ -1175,7 +1178,7 @@ def _voxelize_columns(columns: Sequence[NDArray[np.float64]], pitch: float,
                                np.asarray(bounds[1], dtype=np.float64)]))
     everything = np.concatenate(boxes) if boxes else np.zeros((1, 3))
     box_lo, box_hi = column_range(everything)
-    if surface_box is None:
+    if surface_box is None or not surface_lattice:
         base, shift = box_lo - pitch, np.zeros(3, dtype=np.int64)
     else:
         # The lattice is the surface's: cells start a voxel below its samples and the grid
@@ -1281,7 +1284,7 @@ def _solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
             samples += _surface_columns(centres, coarse, pitch / 2)
         else:
             samples += _surface_columns(pts, tris, pitch / 2)
-    grid = _voxelize_columns(samples, pitch, bounds)
+    grid = _voxelize_columns(samples, pitch, bounds, surface_lattice=True)
     union = np.zeros_like(grid.solid)
     outside: list[float | None] = []
     for i in range(len(radii)):
