@@ -100,13 +100,19 @@ def test_a_part_before_a_leaf_that_heads_a_part_is_no_end_part() -> None:
     assert end_reason(middle, skeleton, {p.head for p in parts}) is None
 
 
-def test_the_middle_bone_owns_its_ring_and_runs_its_bone() -> None:
+def _fit_scene() -> tuple[np.ndarray, list[slice], list, list, list]:
+    """The scene fitted with auto-bones and shaped: points, where, fits, shaped, notes."""
     skeleton = _chain()
     points, tris, idx, wts, where = _scene()
     parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
     opts = FitOptions(keep_members=True)
     fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts)
-    shaped, _ = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    shaped, notes = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    return points, where, fits, shaped, notes
+
+
+def test_the_middle_bone_owns_its_ring_and_runs_its_bone() -> None:
+    points, where, _, shaped, _ = _fit_scene()
     by_head = {f.spec.head: f for f in shaped}
     # joint2 owns the middle ring (the tie) and runs its bone, x = 1 .. 2, inside the box.
     middle = by_head[1]
@@ -200,12 +206,7 @@ def test_pieces_are_dropped_only_where_none_goes_round_the_bone() -> None:
 
 
 def test_the_tip_joint_fits_the_bar_nearer_its_bone() -> None:
-    skeleton = _chain()
-    points, tris, idx, wts, where = _scene()
-    parts = auto_parts(skeleton, points, idx, wts, height=1.6).parts
-    opts = FitOptions(keep_members=True)
-    fits, _ = fit_parts(points, idx, wts, skeleton, parts, opts)
-    shaped, notes = shape_fits(points, idx, wts, skeleton, fits, 1.6, "Y", opts, triangles=tris)
+    _, where, fits, shaped, notes = _fit_scene()
     # The tip joint's vertices are the two bars' far ends: its capsule lies on the nearer
     # bar, not across the gap between them (centre at z = 0.8 before).
     tip = next(f for f in shaped if f.spec.head == 2)
