@@ -250,8 +250,7 @@ STAGE_NOTES = {
     "lease": "lease taken (one Lua call)",
     "started": "record set `running` (read + compare-and-set)",
     "staged": "input confined, size checked, sha256, profiles fingerprinted, content key",
-    "pipeline": "`fit_asset`, the rows below (QA and previews run beside write and validate: "
-                "those rows overlap)",
+    "pipeline": "`fit_asset`, the rows below, one after the other",
     "metrics": "fit-seconds histogram (after the status: not in the turnaround)",
     "record": "durable job record written (disk)",
     "status": "record set `succeeded` in Redis",
@@ -294,8 +293,8 @@ WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`wor
   after the end is recorded, and the input's format check no longer scans every installed
   package's entry points (~30 ms) for a built-in suffix.
 - **Not dropped**: QA, previews and USD validation run on every job (each job above is
-  checked for its QA block and its 3 previews); QA and previews run on a thread beside the
-  USD write and validation (`worker/pipeline.py`), so those rows overlap.
+  checked for its QA block and its 3 previews), one after the other in `worker/pipeline.py`
+  (on a thread beside the write they saved no wall time here and cost CPU: BENCHMARKS.md).
 """
 
 
