@@ -76,13 +76,17 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
     rotations = np.zeros_like(anim.rotations)
     scales = np.zeros_like(anim.scales)
     rounded_world = np.zeros_like(world)
+    # Each parent's rounded transform is inverted once, when it is made, not once per child.
+    rounded_inverse = np.zeros_like(world)
     depth = tf.joint_depths(parents)
+    has_children = np.zeros(len(depth), dtype=bool)
+    has_children[parents[parents >= 0]] = True
     for level in range(int(depth.max(initial=0)) + 1):
         idx = np.nonzero(depth == level)[0]
         if level == 0:
             relative = world[:, idx]
         else:
-            relative = tf.invert_affine(rounded_world[:, parents[idx]]) @ world[:, idx]
+            relative = rounded_inverse[:, parents[idx]] @ world[:, idx]
         t, r, s = tf.decompose_trs(relative)
         rounded = s.astype(np.float16).astype(np.float64)
         if pivots is not None:
@@ -96,6 +100,9 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
         local = tf.compose_trs(t, r, s)
         rounded_world[:, idx] = (local if level == 0
                                  else rounded_world[:, parents[idx]] @ local)
+        inner = idx[has_children[idx]]
+        if len(inner):
+            rounded_inverse[:, inner] = tf.invert_affine(rounded_world[:, inner])
     return Animation(anim.name, anim.fps, anim.start_frame, translations, rotations, scales)
 
 
