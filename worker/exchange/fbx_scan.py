@@ -30,6 +30,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 from worker.core.limits import Limits
 from worker.issues import CapfitError
@@ -186,7 +187,9 @@ def _object_label(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, st
 
 def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
     """Walk the records, read each first property's array header; sums kept in locals (this
-    loop visits 30,000 records of a file with 2,500 animation curves)."""
+    loop visits 30,000 records of a file with 2,500 animation curves, so it does per record
+    only what its answer needs: a record's name is sliced only when its length is that of a
+    name it is compared with, and record paths for messages are built only for a refusal)."""
     size = len(data)
     if size < _HEADER_BYTES:
         return  # the importer's structural scan reports it
@@ -195,14 +198,20 @@ def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
     unpack, hsize = head.unpack_from, head.size
     count_of = struct.Struct("<I").unpack_from
     item_bytes, leaves, watched = _ITEM_BYTES, _LEAF_NAMES, _WATCHED
+    watched_sizes, leaf_sizes = {len(n) for n in watched}, {len(n) for n in leaves}
     max_vertices, max_indices = budget.max_vertices, budget.max_indices
     max_weights, max_keys, max_bytes = budget.max_weights, budget.max_keys, budget.max_bytes
     vertices = indices = weights = keys = total = arrays = 0
-    # (pos, end, path, the object record's (properties start, end, count) or None)
+    # Per list of sibling records: (pos, end, path, the object record's (properties start,
+    # end, count) or None, state). The path is a chain (parent chain, name start, name stop)
+    # or None at the top (:func:`_chain_path`); state says whether the path is "" (the top,
+    # or below records without a name) and whether it is "Objects" (the records are objects).
     Owner = tuple[int, int, int] | None
-    stack: list[tuple[int, int, str, Owner]] = [(_HEADER_BYTES, size, "", None)]
+    Chain = tuple[Any, int, int] | None
+    stack: list[tuple[int, int, Chain, Owner, int]] = [(_HEADER_BYTES, size, None, None,
+                                                        _EMPTY)]
     while stack:
-        pos, end, parent, owner = stack.pop()
+        pos, end, chain, owner, state = stack.pop()
         while pos + hsize <= end:
             rec_end, nprops, plen, nlen = unpack(data, pos)
             if rec_end <= pos or rec_end > end:
@@ -212,7 +221,7 @@ def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
             props = pos + hsize + nlen
             if nprops:
                 if nprops > plen >> 1:  # every property takes at least 2 bytes
-                    here = _path(parent, data, pos + hsize, props)
+                    here = _path(_chain_path(data, chain), data, pos + hsize, props)
                     raise CapfitError("IMPORT_PARSE_FAILED", f"{here} (byte {pos})", file,
                                       detail=f"the record declares {nprops} values in {plen} "
                                       "bytes")
@@ -227,7 +236,7 @@ def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
                     arrays += 1
                     total += items * width
                     over: tuple[str, int, int] | None = None
-                    raw = data[pos + hsize:props]
+                    raw = data[pos + hsize:props] if nlen in watched_sizes else b""
                     if raw in watched:
                         if raw == b"KeyTime":
                             keys += items
@@ -253,23 +262,43 @@ def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
                         over = ("array data once inflated (declared, bytes)", total, max_bytes)
                     if over is not None:
                         label = _object_label(data, *owner)[0] if owner else ""
-                        here = _path(parent, data, pos + hsize, props)
+                        here = _path(_chain_path(data, chain), data, pos + hsize, props)
                         raise budget.refuse(over, _pointer(here, label))
             children = props + plen
-            if children < rec_end:
-                raw = data[pos + hsize:props]
-                if raw not in leaves:
-                    stack.append((rec_end, end, parent, owner))
-                    name = raw.decode("latin-1")
-                    if parent == "Objects":  # an object: it owns the records below it
-                        owner = (props, children, nprops)
-                    pos, end = children, rec_end
-                    parent = f"{parent}/{name}" if parent else name
-                    continue
+            if children < rec_end and (nlen not in leaf_sizes
+                                       or data[pos + hsize:props] not in leaves):
+                stack.append((rec_end, end, chain, owner, state))
+                if state == _OBJECTS:  # an object: it owns the records below it
+                    owner = (props, children, nprops)
+                if state == _EMPTY:  # the path becomes the name itself
+                    name = data[pos + hsize:props]
+                    state = _EMPTY if not name else _OBJECTS if name == b"Objects" else 0
+                else:
+                    state = 0
+                chain = (chain, pos + hsize, props)
+                pos, end = children, rec_end
+                continue
             pos = rec_end
     found = budget.found
     found.vertices, found.indices, found.weights, found.keys = vertices, indices, weights, keys
     found.array_bytes, found.arrays = total, arrays
+
+
+_EMPTY, _OBJECTS = 1, 2
+"""States of a list of sibling records in :func:`_scan_binary`: its path is "" / "Objects"."""
+
+
+def _chain_path(data: bytes, chain: tuple[Any, int, int] | None) -> str:
+    """The ``A/B/C`` path of a record list from :func:`_scan_binary`'s chain of names (names
+    that are empty at the top add nothing, as the scan's paths always did)."""
+    spans: list[tuple[int, int]] = []
+    while chain is not None:
+        chain, start, stop = chain
+        spans.append((start, stop))
+    path = ""
+    for start, stop in reversed(spans):
+        path = _path(path, data, start, stop)
+    return path
 
 
 def _subclass(data: bytes, owner: tuple[int, int, int] | None) -> str:
