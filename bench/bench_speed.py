@@ -396,6 +396,10 @@ def breakdown_child(rig: str) -> None:
     import pstats
 
     gc.disable()
+    # As worker.cli does before numpy loads OpenBLAS: with its default threads, their idle
+    # spinning after each product is billed to whichever step runs next (ybot's previews read
+    # 0.37 s instead of 0.28 s).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     start = time.process_time()
     sys.path.insert(0, str(ROOT))
     import importlib
