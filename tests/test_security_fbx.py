@@ -238,3 +238,29 @@ def test_array_copy_helper_of_the_crafted_files() -> None:
     for size in (10, (1 << 24) * 3 + 12345):
         assert zlib.decompress(zeros_deflate(size)) == bytes(size)
     assert Arr.of("i", [1, 2]).count == 2
+
+
+def test_a_loader_announcing_a_huge_answer_is_refused_before_allocating(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A child subverted by its file writes a frame header claiming 2**40 bytes: the parent
+    # refuses it (coded, the child killed and reaped) instead of allocating a terabyte.
+    import os
+    import struct
+
+    from worker.exchange import sandbox
+    from worker.issues import CapfitError
+
+    def subverted(func, args, memory_bytes):  # runs in the forked child
+        return [struct.pack("!BQ", 0, 1 << 40)]
+
+    monkeypatch.setattr(sandbox, "_answer", subverted)
+    monkeypatch.setattr(sandbox, "_send_to_reserve", lambda *a: None)  # a direct fork
+    before = set(os.listdir("/proc"))
+    with pytest.raises(CapfitError) as raised:
+        sandbox.run_isolated(len, "abc", timeout=30, memory_bytes=1 << 30, file="bad.fbx")
+    assert raised.value.issue.code == "IMPORT_LOADER_CRASHED"
+    assert "1099511627776 bytes" in raised.value.issue.message
+    children = [p for p in set(os.listdir("/proc")) - before if p.isdigit()]
+    for pid in children:  # no child of ours is left running or unreaped
+        with open(f"/proc/{pid}/stat") as stat:
+            assert int(stat.read().split(")")[1].split()[1]) != os.getpid()

@@ -261,7 +261,9 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
     deadline = time.monotonic() + timeout
     pid, fd = reserved.pid, reserved.answers
     try:
-        data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd)
+        data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd,
+                            memory_bytes,
+                            lambda n: _oversized(file, n, lambda: _kill_child(pid)))
         if data is None:  # it ended without a whole answer: how it ended is the error
             _, status = os.waitpid(pid, 0)
             raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
@@ -369,7 +371,12 @@ def _ask(loader: _Loader, request: bytes, timeout: float, file: str) -> bytearra
             if ready:
                 return
 
-    data = _read_answer(wait_readable, loader.answers)
+    def stop() -> None:
+        loader.proc.kill()
+        _retire(loader)
+
+    data = _read_answer(wait_readable, loader.answers, loader.memory_bytes,
+                        lambda n: _oversized(file, n, stop))
     if data is None:
         status = loader.proc.wait()
         _retire(loader)
@@ -526,9 +533,19 @@ def _write_all(fd: int, data: bytes | list[bytes | memoryview]) -> None:
             view = view[written:]
 
 
-def _read_answer(wait_readable: Callable[[], None], fd: int) -> bytearray | None:
+_MAX_ANSWER = 1 << 33
+"""The largest answer a loader without a memory limit may announce (8 GiB)."""
+
+
+def _read_answer(wait_readable: Callable[[], None], fd: int, most: int | None,
+                 refuse: Callable[[int], CapfitError]) -> bytearray | None:
     """One framed answer from ``fd`` into one buffer (None: the other end closed before it was
-    whole); ``wait_readable`` returns once ``fd`` can be read (it raises on a timeout)."""
+    whole); ``wait_readable`` returns once ``fd`` can be read (it raises on a timeout).
+
+    The buffer is allocated for the length the child's header announces, so a length above
+    ``most`` (the child's memory limit: no honest answer is larger) is refused, before any
+    allocation, with ``refuse(length)``'s error (it stops the child): a child subverted by
+    its file must not make the worker allocate what it likes."""
     data = bytearray(_HEADER.size)
     have = 0
     while have < len(data):
@@ -538,16 +555,26 @@ def _read_answer(wait_readable: Callable[[], None], fd: int) -> bytearray | None
             return None
         have += got
         if have == _HEADER.size == len(data):
-            whole = bytearray(_HEADER.size + _HEADER.unpack_from(data)[1])
+            claimed = _HEADER.unpack_from(data)[1]
+            if claimed > (most or _MAX_ANSWER):
+                raise refuse(claimed)
+            whole = bytearray(_HEADER.size + claimed)
             whole[:_HEADER.size] = data
             data = whole
     return data
 
 
+def _oversized(file: str, claimed: int, stop: Callable[[], None]) -> CapfitError:
+    stop()
+    return CapfitError("IMPORT_LOADER_CRASHED", file=file,
+                       detail=f"it announced an answer of {claimed} bytes, more than it may hold")
+
+
 def _read_until_exit(fd: int, pid: int, timeout: float, file: str,
                      memory_bytes: int | None = None) -> bytearray:
     deadline = time.monotonic() + timeout
-    data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd)
+    data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd,
+                        memory_bytes, lambda n: _oversized(file, n, lambda: _kill_child(pid)))
     if data is not None:  # the whole answer: the child has nothing more to say, it is exiting
         while True:
             _wait_readable(fd, pid, deadline, timeout, file)
