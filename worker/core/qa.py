@@ -796,18 +796,24 @@ voxel beyond its surface voxels (measured: the shared characters without a close
 gap the solid fills, hence the one-voxel margin)."""
 
 
-def _beyond_surface(grid: VoxelGrid) -> float:
-    """Share of ``grid``'s solid with no surface voxel among its 26 neighbours."""
-    near = grid.surface.copy()
-    for axis in range(3):  # grown by one voxel, one axis at a time
+def _dilated(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``mask`` grown by one voxel into its 26 neighbours (one axis at a time)."""
+    near = mask.copy()
+    for axis in range(3):
         grown = near.copy()
         ahead, behind = [slice(None)] * 3, [slice(None)] * 3
         ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
         grown[tuple(ahead)] |= near[tuple(behind)]
         grown[tuple(behind)] |= near[tuple(ahead)]
         near = grown
+    return near
+
+
+def _beyond_surface(grid: VoxelGrid) -> float:
+    """Share of ``grid``'s solid with no surface voxel among its 26 neighbours."""
     solid = int(np.count_nonzero(grid.solid))
-    return int(np.count_nonzero(grid.solid & ~near)) / solid if solid else 0.0
+    return (int(np.count_nonzero(grid.solid & ~_dilated(grid.surface))) / solid
+            if solid else 0.0)
 
 
 @dataclass

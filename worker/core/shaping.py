@@ -1460,9 +1460,8 @@ class _FaceIndex:
             tri = np.asarray(self._raw, dtype=np.int64).reshape(-1, 3)
             # Column by column (a row-wise min of a (t, 3) array is ~8x slower), and no copy
             # when every triangle is valid (the loaders' are).
-            low = min((int(tri[:, k].min()) for k in range(3)), default=0) if len(tri) else 0
-            high = max((int(tri[:, k].max()) for k in range(3)), default=0) if len(tri) else 0
-            if low < 0 or high >= self._count:
+            if len(tri) and (min(int(tri[:, k].min()) for k in range(3)) < 0
+                             or max(int(tri[:, k].max()) for k in range(3)) >= self._count):
                 ok = np.ones(len(tri), dtype=bool)
                 for k in range(3):
                     ok &= (tri[:, k] >= 0) & (tri[:, k] < self._count)
