@@ -1,0 +1,149 @@
+"""Files written whole or not at all, and values cached by the identity of the file they came from.
+
+Every writer of a file other processes may read at any moment (job records, USD layers, GLB
+exports, uploads, reports) goes through :func:`atomic_path` or :func:`atomic_write`: the bytes
+land in a temporary file in the destination's own folder (a rename is atomic only within one
+file system), are flushed to disk, get the permissions an ordinary new file would have, and
+replace the destination by a rename; the folder is then synced so the rename itself survives a
+crash. A reader therefore sees the old file or the new one, never a part of either.
+
+:class:`SignatureCache` memoizes what is derived from a file (a parsed profile, a layer's review,
+a JSON report) on the file's signature (device, inode, modification time, size): a rewrite by
+rename changes the inode, an in-place edit the time or the size, so a changed file is read again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Generic, TypeVar
+
+__all__ = ["FileSignature", "SignatureCache", "atomic_path", "atomic_write", "file_signature",
+           "fsync_folder"]
+
+T = TypeVar("T")
+
+FileSignature = tuple[int, int, int, int]
+
+
+def _default_mode() -> int:
+    """The permissions ``open(..., "w")`` would give a new file under the current umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def fsync_folder(folder: Path) -> None:
+    """Flush ``folder``'s entries (a rename into it) to disk; best effort, as some file systems
+    cannot sync a directory."""
+    with contextlib.suppress(OSError):
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, mode: int | None = None) -> Iterator[Path]:
+    """A temporary path beside ``path``; when the block ends without an exception, the file
+    written there replaces ``path``.
+
+    For writers that want a file name rather than a handle (``Sdf.Layer.Export``). The file is
+    synced, given ``mode`` (default: the mode of the file it replaces, or what a new file would
+    get under the umask; ``mkstemp``'s 0600 would hide it from readers running as other users)
+    and renamed over ``path``. On an exception the temporary file is removed and ``path`` is
+    left as it was.
+
+    Parameters
+    ----------
+    path : str or Path
+        The destination; its folder is created when missing.
+    mode : int, optional
+        Permission bits of the result.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, raw = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(raw)
+    try:
+        yield tmp
+        if mode is None:
+            try:
+                mode = path.stat().st_mode & 0o777
+            except OSError:
+                mode = _default_mode()
+        with tmp.open("rb") as handle:
+            os.fsync(handle.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fsync_folder(path.parent)
+
+
+def atomic_write(path: str | Path, data: bytes | str, mode: int | None = None) -> None:
+    """Write ``data`` (``str`` as UTF-8) to ``path`` whole or not at all (see :func:`atomic_path`)."""
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    with atomic_path(path, mode) as tmp:
+        tmp.write_bytes(payload)
+
+
+def file_signature(path: str | Path) -> FileSignature:
+    """(device, inode, mtime in ns, size) of ``path``; raises ``OSError`` when it cannot be read."""
+    st = os.stat(path)
+    return st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size
+
+
+class SignatureCache(Generic[T]):
+    """Values built from files, kept while the file's :func:`file_signature` is unchanged.
+
+    Thread-safe; holds at most ``capacity`` files and starts over when full (the values are
+    cheap to rebuild, and a bound keeps a long-running service from growing).
+
+    Parameters
+    ----------
+    build : callable
+        ``build(path) -> value``; called outside the lock.
+    capacity : int
+        Most files kept.
+    """
+
+    def __init__(self, build: Callable[[Path], T], capacity: int = 4096) -> None:
+        self._build = build
+        self._capacity = capacity
+        self._entries: dict[str, tuple[FileSignature, T]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, path: str | Path) -> T:
+        """``build(path)``, or the value built for the same signature before.
+
+        A file that cannot be stat'ed is built uncached (``build`` decides what a missing file
+        means).
+        """
+        path = Path(path)
+        try:
+            signature = file_signature(path)
+        except OSError:
+            return self._build(path)
+        key = str(path)
+        with self._lock:
+            hit = self._entries.get(key)
+        if hit is not None and hit[0] == signature:
+            return hit[1]
+        value = self._build(path)
+        with self._lock:
+            if len(self._entries) >= self._capacity:
+                self._entries.clear()
+            self._entries[key] = (signature, value)
+        return value
+
+    def clear(self) -> None:
+        """Forget every value (tests; a service reloading its configuration)."""
+        with self._lock:
+            self._entries.clear()
