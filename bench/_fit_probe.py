@@ -50,7 +50,7 @@ def measure(name: str, runs: int) -> dict[str, Any]:
 
     import worker.core.fitting as fitting
     from worker.core.fitting import fit_parts, rig_influences
-    from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
 
     rig = build(name)
     points, idx, wts = rig_influences(rig)
@@ -74,7 +74,7 @@ def main() -> None:
     # The tree's worker package first: bench_fit (for its parts) puts the work tree on the
     # path, which must not shadow the tree being measured.
     import worker.core.fitting
-    import worker.pipeline
+    import worker.pipeline.fit
 
     here = Path(worker.core.fitting.__file__).resolve()
     assert here.is_relative_to(Path(tree).resolve()), f"measured {here}, not {tree}"

@@ -809,7 +809,7 @@ def seed_compatibility() -> dict[str, Any] | None:
 def measure_rig(path: Path) -> RigQuality:
     """Fit one rig file as ``capfit fit`` does (default profile and options) and measure it."""
     from worker.issues import CapfitError
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     with tempfile.TemporaryDirectory() as tmp:
         try:

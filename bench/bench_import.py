@@ -20,7 +20,7 @@ from worker.core.rig import Animation, build_skeleton
 from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig
 from worker.issues import CapfitError
-from worker.pipeline import load_normalized
+from worker.pipeline.load import load_normalized
 from worker.usd.skel import write_rig
 
 

@@ -50,7 +50,8 @@ from worker.core import qa  # noqa: E402
 from worker.core.influences import keep_strongest  # noqa: E402
 from worker.core.rig import Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
-from worker.pipeline import FitRequest, load_normalized, resolve_parts  # noqa: E402
+from worker.pipeline.fit import FitRequest, resolve_parts  # noqa: E402
+from worker.pipeline.load import load_normalized  # noqa: E402
 
 RIGS = ["mixamo_ybot.fbx", "mixamo_Michelle.glb", "mannequiny.glb",
         "quaternius_AnimatedHuman.fbx", "Fox.glb", "ufbx_maya_kenney_character_7700_binary.fbx",
@@ -271,7 +272,7 @@ def seed_compatibility() -> str:
 
     import seed_port
 
-    from worker.pipeline import fit_asset
+    from worker.pipeline.fit import fit_asset
 
     path = SHARED_RIGS / "mixamo_ybot.fbx"
     if not path.exists():

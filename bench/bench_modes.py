@@ -50,7 +50,8 @@ from worker.core.precision import stored_animations  # noqa: E402
 from worker.core.rig import Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
 from worker.issues import Severity  # noqa: E402
-from worker.pipeline import FitRequest, fit_asset, load_normalized, resolve_parts  # noqa: E402
+from worker.pipeline.fit import FitRequest, fit_asset, resolve_parts  # noqa: E402
+from worker.pipeline.load import load_normalized  # noqa: E402
 
 CHARACTERS = ["mixamo_ybot.fbx", "mixamo_Michelle.glb", "mannequiny.glb",
               "quaternius_AnimatedHuman.fbx", "Fox.glb"]
@@ -160,7 +161,7 @@ def qa_timings(repeat: int) -> str:
         volume = _best(partial(qa.evaluate, rig, fits, animations=[]), repeat) - bind_only
         result = qa.evaluate(rig, fits, animations=stored)
         sampled = sum(len(c.sampled_frames) for c in result.clips)
-        from worker.preview import write_previews
+        from worker.pipeline.preview import write_previews
 
         with tempfile.TemporaryDirectory() as tmp:
             pictures = _best(partial(write_previews, Path(tmp), rig, fits, result, path.stem,
@@ -184,7 +185,7 @@ def qa_timings(repeat: int) -> str:
             "(a shared machine: other jobs ran at the same time). QA metrics: "
             "`worker.core.qa.evaluate` with the stored clips (at most 24 samples per clip, "
             "120 over all clips); previews: two views + the contact sheet "
-            "(`worker.preview.write_previews`).\n\n" + table(headers, rows) + "\n")
+            "(`worker.pipeline.preview.write_previews`).\n\n" + table(headers, rows) + "\n")
 
 
 def main() -> None:

@@ -1,5 +1,5 @@
 """CPU seconds of QA (``worker.core.qa.evaluate``) and of the previews
-(``worker.preview.write_previews``) on normal-size rigs, before and after a change, side by
+(``worker.pipeline.preview.write_previews``) on normal-size rigs, before and after a change, side by
 side in one run.
 
 Each rig is loaded, fitted and its clips stored as ``capfit fit`` does; then QA and the
@@ -39,8 +39,9 @@ def measure(rig_path: Path, runs: int, profile: bool = False) -> dict[str, float
 
     from worker.core.precision import stored_animations
     from worker.core.qa import QASettings, evaluate
-    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
-    from worker.preview import write_previews
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.load import load_normalized, with_default_clip
+    from worker.pipeline.preview import write_previews
 
     rig, _ = with_default_clip(load_normalized(rig_path))
     with tempfile.TemporaryDirectory(prefix="capfit-pq-") as tmp:

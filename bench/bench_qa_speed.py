@@ -66,7 +66,8 @@ def prepared(name: str) -> tuple[Callable[[ModuleType], Any], int, float]:
     """A call ``qa(module) -> QAResult`` on this tree's fit of rig ``name``, its vertex
     count and the body's size (largest extent, rig units)."""
     from worker.core.precision import stored_animations
-    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.load import load_normalized, with_default_clip
 
     if name == SYNTHETIC:
         from worker.core.synthetic import make_humanoid

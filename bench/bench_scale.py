@@ -248,8 +248,9 @@ def stage_cpu(sides: int, factor: int, runs: int = 3) -> dict[str, float]:
     from worker.core.precision import stored_animations
     from worker.core.qa import QASettings, evaluate
     from worker.exchange.glb_export import build_glb
-    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
-    from worker.preview import write_previews
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.load import load_normalized, with_default_clip
+    from worker.pipeline.preview import write_previews
 
     with tempfile.TemporaryDirectory(prefix="capfit-scale-") as tmp:
         glb = Path(tmp) / "rig.glb"
@@ -400,7 +401,7 @@ def sampling_rows(rigs: list[tuple[str, Rig]]) -> list[list[str]]:
     """Per rig: the default QA against the full computation, and timings of both."""
     from worker.core.precision import stored_animations
     from worker.core.qa import QASampling, QASettings, evaluate
-    from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
 
     rows = []
     for name, rig in rigs:
@@ -434,7 +435,7 @@ SAMPLING_HEADERS = ["rig", "vertices", "frame-selection vertices used / members"
 
 
 def sampling_rigs(include_synthetic: bool = True) -> list[tuple[str, Rig]]:
-    from worker.pipeline import load_normalized, with_default_clip
+    from worker.pipeline.load import load_normalized, with_default_clip
 
     rigs: list[tuple[str, Rig]] = []
     if SHARED.is_dir():

@@ -375,7 +375,7 @@ def bench_rig(rig: Path, runs: int, work: Path, baseline: Path | None) -> dict[s
 
 def rig_shape(rig: Path) -> str:
     sys.path.insert(0, str(ROOT))
-    from worker.pipeline import load_normalized
+    from worker.pipeline.load import load_normalized
 
     loaded = load_normalized(rig)
     frames = sum(a.frame_count for a in loaded.animations)
@@ -404,25 +404,26 @@ def breakdown_child(rig: str) -> None:
     sys.path.insert(0, str(ROOT))
     import importlib
 
-    for name in ("numpy", "pxr.Usd", "worker.cli", "worker.pipeline", "worker.usd.asset",
-                 "worker.usd.validate", "worker.core.qa", "worker.qa_report", "worker.models",
-                 "worker.preview", "PIL.Image", "PIL.ImageDraw"):
+    for name in ("numpy", "pxr.Usd", "worker.cli", "worker.pipeline.fit", "worker.usd.asset",
+                 "worker.usd.validate", "worker.core.qa", "worker.pipeline.report", "worker.contracts.report",
+                 "worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"):
         importlib.import_module(name)
     from dataclasses import replace
 
     from worker.core.precision import stored_animations
     from worker.core.rig import normalize_unit_scale
     from worker.exchange import get_loader
-    from worker.pipeline import (
+    from worker.pipeline.fit import (
         FitRequest,
-        build_report,
         fit_parts_of,
+        request_reports,
         resolve_parts,
         run_qa,
         validate_asset,
-        with_default_clip,
     )
-    from worker.preview import write_previews
+    from worker.pipeline.load import with_default_clip
+    from worker.pipeline.preview import write_previews
+    from worker.pipeline.report import build_report
     from worker.usd.asset import write_asset
 
     path = Path(rig)
@@ -443,8 +444,9 @@ def breakdown_child(rig: str) -> None:
         layers = step("write USD", lambda: write_asset(out, loaded, fits, path.stem))
         step("validate", lambda: validate_asset(layers.root_layer))
         step("previews", lambda: write_previews(out, loaded, fits, qa, path.stem, stored))
-        step("report", lambda: build_report(loaded, request, path.stem, path, out, layers, fits,
-                                            info, [], {}, qa=qa).model_dump_json(indent=2))
+        step("report", lambda: build_report(loaded, path.stem, path, out, layers, fits,
+                                            *request_reports(request, info, len(fits)), [], {},
+                                            qa=qa).model_dump_json(indent=2))
         shutil.rmtree(out, ignore_errors=True)
 
     def timed(name: str, call: Any) -> Any:

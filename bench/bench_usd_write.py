@@ -46,7 +46,8 @@ def child(rig: str, runs: int) -> None:
     from worker.core.precision import stored_animations
     from worker.core.rig import normalize_unit_scale
     from worker.exchange import get_loader
-    from worker.pipeline import FitRequest, fit_parts_of, resolve_parts, validate_asset, with_default_clip
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts, validate_asset
+    from worker.pipeline.load import with_default_clip
     from worker.usd.asset import write_asset
 
     path = Path(rig)

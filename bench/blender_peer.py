@@ -314,7 +314,7 @@ def fit(rig: Path, out: Path, bake: bool = False) -> Path:
     """capfit's asset for ``rig`` as ``capfit fit`` makes it (``bake``: with ``--bake``'s
     ``baked/<clip>.usda`` layers); returns the root layer."""
     sys.path.insert(0, str(ROOT))
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     result = fit_asset(FitRequest(input_path=rig, output_dir=out, find_overrides=False,
                                   previews=False, bake=bake))

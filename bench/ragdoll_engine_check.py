@@ -482,7 +482,7 @@ def _compose(a, b):  # type: ignore[no-untyped-def]
 
 def fit(rig: Path, out: Path, profile: str) -> Path:
     sys.path.insert(0, str(ROOT))
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     result = fit_asset(FitRequest(input_path=rig, output_dir=out / f"{rig.stem}-{profile}",
                                   profile=profile, physics="ragdoll", find_overrides=False))

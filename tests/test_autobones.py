@@ -21,7 +21,8 @@ from worker.core.autobones import (
 from worker.core.fitting import CapsuleFit, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, build_skeleton
 from worker.core.synthetic import make_humanoid
-from worker.pipeline import FitRequest, fit_asset, load_normalized
+from worker.pipeline.fit import FitRequest, fit_asset
+from worker.pipeline.load import load_normalized
 from worker.usd.skel import write_rig
 
 

@@ -97,7 +97,7 @@ def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path) -> None:
 
     from worker.core.synthetic import make_humanoid
     from worker.exchange.glb_export import build_glb
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     rig_path = tmp_path / "humanoid.glb"
     rig_path.write_bytes(build_glb(make_humanoid(frames=6).rig, asset_name="humanoid")[0])

@@ -21,7 +21,7 @@ from test_default_clip import humanoid
 
 from worker.core.precision import stored_animations
 from worker.exchange.glb_export import build_glb
-from worker.pipeline import FitRequest, FitResult, fit_asset
+from worker.pipeline.fit import FitRequest, FitResult, fit_asset
 from worker.usd.colliders import collider_world_transforms
 from worker.usd.skel import clip_time_codes
 

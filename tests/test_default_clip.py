@@ -30,7 +30,8 @@ from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig
 from worker.exchange.glb_export import build_glb
 from worker.issues import CapfitError
-from worker.pipeline import FitRequest, convert_file, fit_asset
+from worker.pipeline.convert import convert_file
+from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import CLIP_VARIANT_SET, write_rig
 
 FPS = 30.0
@@ -208,8 +209,8 @@ def test_glb_static_first_clip_default_is_the_moving_one(glb_static_first: Path,
 
 
 def test_contact_sheet_first_row_is_the_default_clip(glb_static_first: Path) -> None:
-    from worker.pipeline import with_default_clip
-    from worker.preview import _sheet_clips
+    from worker.pipeline.load import with_default_clip
+    from worker.pipeline.preview import _sheet_clips
 
     rig, _ = with_default_clip(load_rig(glb_static_first))
     rows = _sheet_clips(rig, None)

@@ -17,7 +17,7 @@ from worker.core.fitting import fit_rig
 from worker.core.rig import validate_rig
 from worker.core.shaping import shape_rig_fits
 from worker.core.synthetic import make_humanoid
-from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
+from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
 
 
 def _weights(rng: np.random.Generator, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ from fit_checks import (
 from pxr import Usd, UsdGeom, UsdPhysics, UsdSkel
 
 from worker.core.synthetic import make_humanoid
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import write_rig
 
 REQUIRED_HUMANOID = {"Head", "Neck", "Spine", "LeftShoulder", "LeftArm", "LeftElbow", "LeftHips",

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import worker.core.precision as precision
-import worker.pipeline as pipeline
+import worker.pipeline.fit as pipeline_fit
 from worker.core.rig import Animation, validate_rig
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import write_rig
 
 
@@ -90,7 +90,7 @@ def test_qa_failure_is_an_issue_and_the_asset_is_written(source: Path, tmp_path:
     def broken_qa(*args, **kwargs):
         raise RuntimeError("qa exploded")
 
-    monkeypatch.setattr(pipeline, "run_qa", broken_qa)
+    monkeypatch.setattr(pipeline_fit, "run_qa", broken_qa)
     result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
     assert "QA_FAILED" in codes(result) and result.qa is None
     assert (tmp_path / "out" / "report.json").is_file()
@@ -99,12 +99,12 @@ def test_qa_failure_is_an_issue_and_the_asset_is_written(source: Path, tmp_path:
 
 def test_preview_failure_is_an_issue(source: Path, tmp_path: Path,
                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    import worker.preview
+    import worker.pipeline.preview
 
     def broken(*args, **kwargs):
         raise ValueError("no pictures today")
 
-    monkeypatch.setattr(worker.preview, "write_previews", broken)
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", broken)
     result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
     assert codes(result)[-1] == "QA_PREVIEW_FAILED"  # after validation, as when sequential
     assert result.qa is not None and (tmp_path / "out" / "colliders.usda").is_file()
@@ -112,12 +112,12 @@ def test_preview_failure_is_an_issue(source: Path, tmp_path: Path,
 
 def test_unwritable_previews_are_a_write_failure_and_leave_nothing(
         source: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import worker.preview
+    import worker.pipeline.preview
 
     def unwritable(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(worker.preview, "write_previews", unwritable)
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", unwritable)
     with pytest.raises(CapfitError) as caught:
         fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
     assert caught.value.code == "USD_WRITE_FAILED"

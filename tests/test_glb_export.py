@@ -28,7 +28,7 @@ from worker.exchange.glb_export import (
     gltf_from_rig,
     top_influences,
 )
-from worker.pipeline import FitRequest, FitResult, fit_asset
+from worker.pipeline.fit import FitRequest, FitResult, fit_asset
 from worker.usd.colliders import collider_world_transforms
 from worker.usd.skel import write_rig
 

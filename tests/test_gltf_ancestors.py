@@ -31,7 +31,7 @@ from pxr import Usd, UsdGeom, UsdSkel
 from tests.conftest import shared_rig
 from worker.exchange import load_rig
 from worker.exchange.glb_export import pack_glb
-from worker.pipeline import convert_file
+from worker.pipeline.convert import convert_file
 
 HEIGHT, WIDTH, DEPTH = 1.8, 0.30, 0.20
 JOINT_HEIGHTS = [0.0, 0.9, 1.2, 1.5]  # root, hips, spine, head (a chain)

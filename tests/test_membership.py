@@ -22,7 +22,8 @@ from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts, fit
 from worker.core.rig import Rig, Skeleton, build_skeleton
 from worker.core.synthetic import _SEGMENTS, make_humanoid
 from worker.jobs import JobOptions
-from worker.pipeline import FitRequest, fit_asset, load_normalized, resolve_parts
+from worker.pipeline.fit import FitRequest, fit_asset, resolve_parts
+from worker.pipeline.load import load_normalized
 
 ROOT = Path(__file__).resolve().parents[1]
 P = "mixamorig:"

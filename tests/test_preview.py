@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from worker import preview
 from worker.core.synthetic import make_humanoid
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline import preview
+from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import write_rig
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -104,7 +104,7 @@ def test_shrunk_collider_is_drawn_in_the_warning_colour(shrunk) -> None:
 def test_error_collider_is_drawn_red(tmp_path: Path) -> None:
     rig = make_humanoid(frames=0).rig
     from worker.core.fitting import fit_rig
-    from worker.pipeline import resolve_parts
+    from worker.pipeline.fit import resolve_parts
 
     parts, _, _ = resolve_parts(rig, FitRequest(Path("x.usda"), tmp_path))
     fits, _ = fit_rig(rig, parts)
@@ -175,7 +175,7 @@ def test_png_writer_round_trips_the_pixels(tmp_path: Path) -> None:
 
 def _humanoid_view():
     from worker.core.fitting import fit_rig
-    from worker.pipeline import resolve_parts
+    from worker.pipeline.fit import resolve_parts
 
     rig = make_humanoid(frames=0, sides=24, ring_factor=3).rig
     parts, _, _ = resolve_parts(rig, FitRequest(Path("x.usda"), Path("out")))

@@ -11,7 +11,7 @@ from openpyxl import Workbook, load_workbook
 
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline.fit import FitRequest, fit_asset
 from worker.profile_xlsx import profile_to_csv, read_xlsx_profile, write_template
 from worker.profiles import PartRow, load_profile, load_types, parse_profile, resolve
 from worker.usd.skel import write_rig

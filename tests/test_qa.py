@@ -17,7 +17,8 @@ from worker.core.rig import Animation, Mesh, Rig, build_skeleton
 from worker.core.skinning import skin_points
 from worker.core.synthetic import make_humanoid
 from worker.issues import Severity
-from worker.pipeline import FitRequest, load_normalized, resolve_parts
+from worker.pipeline.fit import FitRequest, resolve_parts
+from worker.pipeline.load import load_normalized
 from worker.profiles import parse_profile
 
 KEEP = FitOptions(keep_members=True)

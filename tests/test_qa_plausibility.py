@@ -19,7 +19,8 @@ from worker.core.fitting import FitOptions, PartSpec, fit_rig
 from worker.core.rig import Rig, validate_rig
 from worker.core.synthetic import make_humanoid
 from worker.exchange.glb_export import build_glb
-from worker.pipeline import FitRequest, fit_asset, load_normalized, resolve_parts
+from worker.pipeline.fit import FitRequest, fit_asset, resolve_parts
+from worker.pipeline.load import load_normalized
 
 NEW = {"QA_ORIENTATION", "QA_UNUSUAL_SIZE", "QA_CAPSULE_OVERSIZE"}
 

@@ -22,7 +22,8 @@ from worker.core.fitting import fit_rig
 from worker.core.mass import capsule_volumes, distribute_mass, rig_mass_shares
 from worker.core.rig import Mesh, Rig, Skeleton, build_skeleton
 from worker.core.synthetic import SyntheticRig, make_humanoid
-from worker.pipeline import FitRequest, fit_asset, load_normalized
+from worker.pipeline.fit import FitRequest, fit_asset
+from worker.pipeline.load import load_normalized
 from worker.profiles import load_profile, resolve
 from worker.usd.ragdoll import capsule_mass, capsule_segment, forward_side, plan_ragdoll, segment_distance
 from worker.usd.skel import write_rig

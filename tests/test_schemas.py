@@ -10,24 +10,24 @@ from pathlib import Path
 import pytest
 from queue_support import CAPFIT
 
-from worker import schemas
+from worker.contracts import export
+from worker.contracts.report import FitReport
 from worker.issues import CATALOGUE
 from worker.jobs import JobList, JobRequest, JobStatus, Problem
-from worker.models import FitReport
 
 FIX = "run `capfit schemas` and commit the result"
 
 
-@pytest.mark.parametrize("name", sorted(schemas.render_all()))
+@pytest.mark.parametrize("name", sorted(export.render_all()))
 def test_committed_schema_file_matches_the_code(name: str) -> None:
-    path = schemas.SCHEMA_DIR / name
+    path = export.SCHEMA_DIR / name
     assert path.is_file(), f"schemas/{name} is missing: {FIX}"
-    assert path.read_text(encoding="utf-8") == schemas.render_all()[name], \
+    assert path.read_text(encoding="utf-8") == export.render_all()[name], \
         f"schemas/{name} differs from the code: {FIX}"
 
 
 def test_every_payload_model_is_versioned_and_exported() -> None:
-    exported = {name: json.loads(text) for name, text in schemas.render_all().items()
+    exported = {name: json.loads(text) for name, text in export.render_all().items()
                 if name.endswith(".json")}
     for model, file_name, version in [(FitReport, "fit_report.schema.json", "FitReport.1"),
                                       (JobRequest, "job_request.schema.json", "JobRequest.1"),
@@ -44,7 +44,7 @@ def test_every_payload_model_is_versioned_and_exported() -> None:
 
 
 def test_issues_md_lists_every_code() -> None:
-    text = schemas.issues_markdown()
+    text = export.issues_markdown()
     for code, kind in CATALOGUE.items():
         assert f"| `{code}` | {kind.severity.value} |" in text
     assert f"{len(CATALOGUE)} codes." in text
@@ -52,9 +52,9 @@ def test_issues_md_lists_every_code() -> None:
 
 def test_check_command_detects_drift(tmp_path: Path) -> None:
     folder = tmp_path / "schemas"
-    assert schemas.write_all(folder) == sorted(schemas.render_all())
-    assert schemas.stale_files(folder) == []
-    assert schemas.write_all(folder) == []  # nothing changed: nothing rewritten
+    assert export.write_all(folder) == sorted(export.render_all())
+    assert export.stale_files(folder) == []
+    assert export.write_all(folder) == []  # nothing changed: nothing rewritten
     ok = subprocess.run([CAPFIT, "schemas", "--check", "--out", str(folder)],
                         capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
@@ -62,7 +62,7 @@ def test_check_command_detects_drift(tmp_path: Path) -> None:
     (folder / "job_status.schema.json").write_text("{}\n")
     (folder / "ISSUES.md").unlink()
     shutil.copyfile(folder / "problem.schema.json", folder / "orphan.schema.json")
-    assert schemas.stale_files(folder) == ["ISSUES.md", "job_status.schema.json",
+    assert export.stale_files(folder) == ["ISSUES.md", "job_status.schema.json",
                                            "orphan.schema.json"]
     bad = subprocess.run([CAPFIT, "schemas", "--check", "--out", str(folder)],
                          capture_output=True, text=True)

@@ -385,7 +385,8 @@ def test_flat_split_off_keeps_the_one_capsule():
 
 
 def test_mixamo_end_parts_reach_their_vertices():
-    from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts
+    from worker.pipeline.load import load_normalized
 
     path = shared_rig("mixamo_ybot.fbx")
     rig = load_normalized(path)
@@ -424,7 +425,7 @@ def test_split_wings_through_fit_asset(tmp_path: Path) -> None:
     from creatures import make_bird
     from pxr import Usd, UsdGeom
 
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
     from worker.usd.skel import write_rig
 
     source = tmp_path / "bird.usda"

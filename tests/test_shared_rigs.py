@@ -22,7 +22,8 @@ from pxr import Usd
 from usd_checks import max_bind_joint_error, max_skinning_error
 
 from worker.issues import Severity
-from worker.pipeline import FitRequest, fit_asset, load_normalized
+from worker.pipeline.fit import FitRequest, fit_asset
+from worker.pipeline.load import load_normalized
 from worker.profiles import load_types
 from worker.usd.skel import write_rig
 

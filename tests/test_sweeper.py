@@ -192,8 +192,8 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
     limit into a finished job (seen under load: a 1.5 s job succeeding after 3.7 s). The
     progress goes to Redis from a thread of its own; the limit, a signal, strikes the job's
     thread, so it is tried where that thread hands a stage over."""
-    import worker.preview
-    from worker import pipeline
+    import worker.pipeline.preview
+    from worker.pipeline import fit
 
     settings, s = store
 
@@ -201,9 +201,9 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
         raise _SoftLimit
 
     if where == "qa":
-        monkeypatch.setattr(pipeline, "run_qa", strike)
+        monkeypatch.setattr(fit, "run_qa", strike)
     elif where == "previews":
-        monkeypatch.setattr(worker.preview, "write_previews", strike)
+        monkeypatch.setattr(worker.pipeline.preview, "write_previews", strike)
     else:
         handover = jobs.ProgressWriter.set
 

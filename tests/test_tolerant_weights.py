@@ -32,7 +32,7 @@ from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig
 from worker.exchange.glb_export import build_glb, pack_glb
 from worker.issues import CapfitError
-from worker.pipeline import FitRequest, FitResult, fit_asset
+from worker.pipeline.fit import FitRequest, FitResult, fit_asset
 from worker.usd.skel import clip_time_codes, write_rig
 
 HAIR_VERTICES = 122

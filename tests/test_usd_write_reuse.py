@@ -24,7 +24,7 @@ from worker import __version__
 from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Mesh, Rig
-from worker.pipeline import FitRequest, fit_parts_of, resolve_parts, validate_asset
+from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts, validate_asset
 from worker.usd.asset import write_asset
 from worker.usd.colliders import collider_world_transforms
 from worker.usd.skel import (

@@ -20,7 +20,7 @@ from worker.exchange import load_rig, rig_cache, sandbox
 from worker.exchange.glb_export import build_glb
 from worker.issues import CapfitError
 from worker.jobs import JobRequest, JobState, JobStatus, ProgressWriter, StageClock
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline.fit import FitRequest, fit_asset
 
 
 @pytest.fixture
@@ -271,7 +271,7 @@ def test_clip_motions_of_a_kept_rig_are_measured_once(cache: None, glb: Path) ->
     from dataclasses import replace
 
     from worker.core.clips import choose_default_clip, clip_motion, deforming_joints
-    from worker.pipeline import load_normalized
+    from worker.pipeline.load import load_normalized
 
     rig = load_normalized(glb)
     again = load_normalized(glb)

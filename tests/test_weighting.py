@@ -188,7 +188,7 @@ def test_job_option_and_command_line(tmp_path: Path) -> None:
         reports[rule] = json.loads((tmp_path / rule / "synth" / "report.json").read_text())
         assert reports[rule]["options"]["weighting"] == rule
     # Each run's radii are those of an in-process fit with that weighting.
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     for rule, report in reports.items():
         direct = fit_asset(FitRequest(input_path=rig_path, output_dir=tmp_path / f"x{rule}",

@@ -118,7 +118,7 @@ def convert(
     """Convert a rig to a UsdSkel stage."""
 
     def body() -> int:
-        from worker.pipeline import convert_file
+        from worker.pipeline.convert import convert_file
 
         started = time.perf_counter()
         result = convert_file(input, output, clip=clip)
@@ -159,7 +159,7 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
          membership: str | None = None, weighting: str = "area") -> int:
     from worker.config import load_limits
     from worker.core.fitting import FitOptions
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,

@@ -45,7 +45,7 @@ def check_command(
     from worker import profiles
     from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
     from worker.issues import has_errors
-    from worker.pipeline import load_normalized
+    from worker.pipeline.load import load_normalized
 
     def body() -> int:
         skeleton = load_normalized(rig).skeleton
@@ -72,7 +72,7 @@ def template_command(
     from worker import profiles
     from worker.cli import out_console, run_guarded
     from worker.issues import CapfitError
-    from worker.pipeline import load_normalized
+    from worker.pipeline.load import load_normalized
     from worker.profile_xlsx import write_template
 
     def body() -> int:

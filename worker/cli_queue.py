@@ -562,15 +562,15 @@ def schemas_command(
     """Write (or --check) schemas/*.schema.json and schemas/ISSUES.md from the code."""
 
     def body() -> int:
-        from worker import schemas
+        from worker.contracts import export
 
-        folder = out or schemas.SCHEMA_DIR
+        folder = out or export.SCHEMA_DIR
         if check:
-            stale = schemas.stale_files(folder)
+            stale = export.stale_files(folder)
             for name in stale:
                 err_console.print(f"stale: {folder / name} (run `capfit schemas`)", markup=False)
             return EXIT_ERROR if stale else 0
-        for name in schemas.write_all(folder):
+        for name in export.write_all(folder):
             typer.echo(f"wrote {folder / name}")
         return 0
 

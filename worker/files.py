@@ -15,6 +15,7 @@ rename changes the inode, an in-place edit the time or the size, so a changed fi
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 import threading
@@ -22,19 +23,24 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Generic, TypeVar
 
-__all__ = ["FileSignature", "SignatureCache", "atomic_path", "atomic_write", "file_signature",
-           "fsync_folder"]
+__all__ = ["FileSignature", "SignatureCache", "atomic_path", "atomic_write", "current_umask",
+           "file_signature", "fsync_folder", "sha256_of"]
 
 T = TypeVar("T")
 
 FileSignature = tuple[int, int, int, int]
 
 
-def _default_mode() -> int:
-    """The permissions ``open(..., "w")`` would give a new file under the current umask."""
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back: there is no getter)."""
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+def _default_mode() -> int:
+    """The permissions ``open(..., "w")`` would give a new file under the current umask."""
+    return 0o666 & ~current_umask()
 
 
 def fsync_folder(folder: Path) -> None:
@@ -49,7 +55,8 @@ def fsync_folder(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, mode: int | None = None) -> Iterator[Path]:
+def atomic_path(path: str | Path, mode: int | None = None, *, suffix: str = ".tmp"
+                ) -> Iterator[Path]:
     """A temporary path beside ``path``; when the block ends without an exception, the file
     written there replaces ``path``.
 
@@ -65,10 +72,13 @@ def atomic_path(path: str | Path, mode: int | None = None) -> Iterator[Path]:
         The destination; its folder is created when missing.
     mode : int, optional
         Permission bits of the result.
+    suffix : str
+        End of the temporary file's name. A writer that picks the format by the extension
+        (``Sdf.Layer.Export``: a ``.tmp`` file would be written as text) passes ``path``'s.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, raw = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, raw = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     tmp = Path(raw)
     try:
@@ -92,6 +102,16 @@ def atomic_write(path: str | Path, data: bytes | str, mode: int | None = None) -
     payload = data.encode("utf-8") if isinstance(data, str) else data
     with atomic_path(path, mode) as tmp:
         tmp.write_bytes(payload)
+
+
+def sha256_of(path: str | Path) -> str:
+    """Hex SHA-256 of the file's bytes, read in 1 MiB chunks (a fit report's ``input.sha256``
+    and the job content key)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def file_signature(path: str | Path) -> FileSignature:

@@ -44,8 +44,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker import __version__
 from worker.config import Settings
+from worker.contracts.issue import IssueModel
+from worker.contracts.report import FitReport
+from worker.files import sha256_of
 from worker.issues import CapfitError, Issue, issue
-from worker.models import FitReport, IssueModel
 from worker.overrides import Overrides
 from worker.review import Review
 
@@ -270,8 +272,6 @@ def asset_id_for(path: Path) -> str:
 
 def sha256_file(path: Path) -> str:
     """The input fingerprint: the same helper the report's ``input.sha256`` uses."""
-    from worker.pipeline import sha256_of
-
     return sha256_of(path)
 
 
@@ -1589,7 +1589,7 @@ def _spare(write: Callable[[], object], ctx: RunContext) -> None:
 def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     from worker.core.fitting import FitOptions
     from worker.exchange import check_input_path
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     settings, store = ctx.settings, ctx.store
     job_id = status.id

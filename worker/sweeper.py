@@ -44,8 +44,8 @@ from typing import TYPE_CHECKING, Any
 
 from worker import jobs
 from worker.config import Settings, load_settings
+from worker.contracts.issue import IssueModel
 from worker.issues import issue
-from worker.models import IssueModel
 
 if TYPE_CHECKING:
     import redis

@@ -33,7 +33,7 @@ PARENT_MODULES = (
     "worker.core.qa",
     "worker.core.precision",
     "worker.core.clips",
-    "worker.models",
+    "worker.contracts.report",
     "worker.profiles",
     "worker.overrides",
     "worker.exchange.gltf",
@@ -58,7 +58,7 @@ def warm_fit(folder: Path) -> float:
     from worker.core.limits import Limits
     from worker.core.synthetic import make_humanoid
     from worker.exchange.glb_export import build_glb
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     source = folder / "warm_up.glb"
     source.write_bytes(build_glb(make_humanoid(sides=8, frames=4).rig, asset_name="warm_up")[0])
@@ -70,7 +70,7 @@ def warm_fit(folder: Path) -> float:
 
 def warm_pool_process() -> None:
     """Everything a pool process reuses, done before its first job (see the module doc)."""
-    import worker.pipeline
+    import worker.pipeline.fit
     import worker.usd.asset  # noqa: F401
     from worker.exchange import rig_cache, sandbox
 

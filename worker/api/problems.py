@@ -6,9 +6,9 @@ from typing import Any
 
 from fastapi.responses import JSONResponse
 
+from worker.contracts.issue import IssueModel
 from worker.issues import CATALOGUE, CapfitError, Issue, issue
 from worker.jobs import Problem
-from worker.models import IssueModel
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 

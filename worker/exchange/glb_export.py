@@ -67,7 +67,7 @@ SEVERITY_COLOURS: dict[str, tuple[int, int, int]] = {
     "warning": (255, 170, 0),
     "error": (222, 30, 30),
 }
-"""sRGB colours of the QA severities (the same as :data:`worker.preview.COLOURS`)."""
+"""sRGB colours of the QA severities (the same as :data:`worker.pipeline.preview.COLOURS`)."""
 CAPSULE_ALPHA = 0.45
 MESH_SRGB = (196, 200, 208)
 
@@ -585,8 +585,8 @@ def export_asset_folder(folder: Path, out: Path, max_frames_per_clip: int | None
     """Write ``out`` (GLB) from a fitted asset folder: the rig as written to ``rig.usdc``
     (the clips as USD stores them), the colliders of ``colliders.usda``, the QA severities
     and the asset name of ``report.json``."""
+    from worker.contracts.report import FitReport
     from worker.exchange import load_rig
-    from worker.models import FitReport
 
     report = FitReport.model_validate_json((folder / "report.json").read_bytes())
     rig = load_rig(folder / Path(report.outputs.rig_layer).name)

@@ -18,8 +18,6 @@ are half precision): call :func:`worker.core.rig.normalize_unit_scale` first (th
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from pxr import Gf, Sdf, Usd, Vt  # schema tokens as the strings they are: see s
 from worker import __version__
 from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Rig
+from worker.files import atomic_path
 from worker.issues import CapfitError
 from worker.usd import specs
 from worker.usd.names import NameCache, valid_prim_name
@@ -248,29 +247,21 @@ def _author_clip_variants(root: Sdf.PrimSpec, skel: Sdf.PrimSpec, clips: dict[st
 
 
 def export_atomically(layer: Sdf.Layer, path: str | Path) -> None:
-    """Export ``layer`` to ``path`` via a temporary file in the same folder and a rename."""
+    """Export ``layer`` to ``path`` whole or not at all (:func:`worker.files.atomic_path`).
+
+    Raises
+    ------
+    CapfitError
+        ``USD_WRITE_FAILED`` when the folder, the temporary file or the export fails.
+    """
     path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-        os.close(fd)
-    except OSError as err:
-        raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
-                          detail=f"{type(err).__name__}: {err}") from None
-    try:
-        # mkstemp makes 0600; the layer is for readers running as other users too.
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        if not layer.Export(tmp):
-            raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
-                              detail="Sdf.Layer.Export returned false")
-        os.replace(tmp, path)
-    except CapfitError:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    except Exception as err:
-        Path(tmp).unlink(missing_ok=True)
+        # The temporary keeps the layer's extension: Sdf chooses the file format by it.
+        with atomic_path(path, suffix=path.suffix) as tmp:
+            if not layer.Export(str(tmp)):
+                raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
+                                  detail="Sdf.Layer.Export returned false")
+    except (OSError, RuntimeError) as err:  # RuntimeError: pxr's Tf.ErrorException
         raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
                           detail=f"{type(err).__name__}: {err}") from None
 

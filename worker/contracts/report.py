@@ -1,8 +1,9 @@
-"""Versioned payloads (pydantic): the single source of every serialized contract.
+"""The fit report (``report.json``, ``FitReport.1``) and its blocks, as pydantic models.
 
-Each model carries ``schema_version`` (``"<Name>.<n>"``, OpenTimelineIO style); the JSON Schema
-files in ``schemas/`` are generated from these models (``capfit schemas``) and a test fails
-when the committed files drift from the code.
+Each versioned model carries ``schema_version`` (``"<Name>.<n>"``, OpenTimelineIO style); the
+JSON Schema files in ``schemas/`` are generated from these models
+(:mod:`worker.contracts.export`, ``capfit schemas``) and a test fails when the committed files
+drift from the code.
 """
 
 from __future__ import annotations
@@ -11,26 +12,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.issues import Issue
+from worker.contracts.issue import IssueModel
 
 REPORT_SCHEMA = "FitReport.1"
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
-
-
-class IssueModel(_Model):
-    code: str = Field(description="Stable catalogue code, e.g. PROFILE_UNKNOWN_BONE")
-    severity: Literal["error", "warning", "info"]
-    message: str
-    pointer: str = Field("", description="Where: bone name, prim path, JSON pointer, line")
-    file: str = ""
-
-    @classmethod
-    def of(cls, item: Issue) -> IssueModel:
-        return cls(code=item.code, severity=item.severity.value, message=item.message,
-                   pointer=item.pointer, file=item.file)
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,14 +14,16 @@ from typing import Any
 
 from pydantic import BaseModel
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+from worker.contracts.report import FitReport
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 ISSUES_FILE = "ISSUES.md"
 
 
 def _models() -> dict[str, type[BaseModel]]:
+    # The job models' module is the whole job store (redis): imported for the export only.
     from worker.jobs import JobList, JobRequest, JobStatus, Problem
-    from worker.models import FitReport
 
     return {
         "fit_report.schema.json": FitReport,

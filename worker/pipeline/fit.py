@@ -1,39 +1,42 @@
-"""The pipeline functions that the CLI, the Celery task and the HTTP API all call.
+"""The fit that the CLI, the Celery task and the HTTP API all call: :func:`fit_asset`.
 
-:func:`fit_asset` is *the* job: import -> profile -> overrides -> fit -> write layers + report.
-It is a plain function (no broker needed); it writes into a private temporary folder beside
-the destination and renames it into place, so a reader never sees a half-written asset.
+It is *the* job: import -> profile -> overrides -> fit -> QA -> write layers, previews and the
+report. It is a plain function (no broker needed); it writes into a private temporary folder
+beside the destination and renames it into place (:mod:`worker.pipeline.output`), so a reader
+never sees a half-written asset. Its steps are functions of their own, for the benchmarks.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
-from worker import __version__
-from worker.core.fitting import CapsuleFit, FitOptions, Membership
+from worker.core.fitting import (
+    CapsuleFit,
+    FitOptions,
+    Membership,
+    fit_parts,
+    rig_influences,
+    rig_vertex_areas,
+)
 from worker.core.limits import Limits
-from worker.core.rig import Animation, Rig, normalize_unit_scale
+from worker.core.precision import stored_animations
+from worker.core.rig import Animation, Rig
+from worker.files import atomic_write
 from worker.issues import CapfitError, Issue, Severity, has_errors, issue
+from worker.pipeline.load import load_normalized, with_default_clip
+from worker.pipeline.output import staged_folder
 
 if TYPE_CHECKING:
+    from worker.contracts.report import FitOptionsReport, FitReport, ProfileReport
     from worker.core.autobones import AutoResult
-    from worker.core.clips import ClipChoice
     from worker.core.fitting import PartSpec
     from worker.core.qa import QAResult
-    from worker.models import FitReport
     from worker.profiles import Profile
-    from worker.usd.asset import AssetLayers
 
 Progress = Callable[[str, float], None]
 """``progress(stage_name, fraction_done)``; fraction in 0..1."""
@@ -43,64 +46,18 @@ def _no_progress(stage: str, fraction: float) -> None:
     return None
 
 
-@dataclass
-class ConvertResult:
-    rig: Rig
-    output: Path
-    issues: list[Issue] = field(default_factory=list)
-
-
-def load_normalized(path: str | Path, limits: Limits | None = None,
-                    meanwhile: Callable[[], object] | None = None) -> Rig:
-    """Import a rig file and move any shared unit scale out of the joints.
-
-    ``meanwhile``: work for this process while a loader child reads the file
-    (:func:`worker.exchange.load_rig`)."""
-    from worker.exchange import load_rig, rig_cache
-
-    # A worker that kept these bytes' rig also keeps its normalized form (same objects).
-    return rig_cache.derived(load_rig(path, limits, meanwhile=meanwhile), normalize_unit_scale)
-
-
 def _import_fit_modules(previews: bool) -> None:
     """What a fit imports after the load (USD above all), imported while the loader child
     reads the file: ``capfit fit`` pays for both at once instead of one after the other (a
     queue worker has them already; the child was forked before, so it has no USD state)."""
     import importlib
 
-    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa", "worker.qa_report",
-             "worker.models"]
-    if previews:  # (no PIL.PngImagePlugin: worker.preview.save_png writes the PNGs)
-        names += ["worker.preview", "PIL.Image", "PIL.ImageDraw"]
+    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa", "worker.pipeline.report",
+             "worker.contracts.report"]
+    if previews:  # (no PIL.PngImagePlugin: worker.pipeline.preview.save_png writes the PNGs)
+        names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"]
     for name in names:
         importlib.import_module(name)
-
-
-def convert_file(input_path: str | Path, output: str | Path, limits: Limits | None = None,
-                 clip: str | None = None) -> ConvertResult:
-    """``capfit convert``: rig file -> standalone UsdSkel stage (written atomically).
-
-    ``clip``: the default clip by name (default: :func:`worker.core.clips.choose_default_clip`).
-    """
-    from worker.usd.skel import write_rig
-
-    rig = load_normalized(input_path, limits)
-    rig, choice = with_default_clip(rig, clip)
-    write_rig(rig, output, asset_name=Path(input_path).stem)
-    return ConvertResult(rig=rig, output=Path(output),
-                         issues=[*rig.notes, *choice.issues(rig.source_path)])
-
-
-def with_default_clip(rig: Rig, requested: str | None = None) -> tuple[Rig, ClipChoice]:
-    """``rig`` with its default clip first (the writer, previews and GLB export take the
-    first clip as the default) and the choice (its ``issues()`` are the ``CLIP_`` notes).
-
-    Raises ``CLIP_UNKNOWN`` when ``requested`` names no clip of the rig.
-    """
-    from worker.core.clips import choose_default_clip, default_first
-
-    choice = choose_default_clip(rig, requested)
-    return replace(rig, animations=default_first(rig.animations, choice.index)), choice
 
 
 @dataclass
@@ -146,12 +103,21 @@ class FitResult:
         return not has_errors(self.issues)
 
 
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+def request_reports(request: FitRequest, profile: ProfileInfo, parts_fitted: int
+                    ) -> tuple[ProfileReport, FitOptionsReport]:
+    """The report's ``profile`` and ``options`` blocks of a fit of ``request``
+    (:func:`worker.pipeline.report.build_report`)."""
+    # pydantic models: imported during the load (_import_fit_modules).
+    from worker.contracts.report import FitOptionsReport, ProfileReport
+
+    return (
+        ProfileReport(name=profile.name, path=profile.path,
+                      character_type=profile.character_type, reason=profile.reason,
+                      parts_requested=profile.parts_requested, parts_fitted=parts_fitted),
+        FitOptionsReport(max_influences=request.options.max_influences,
+                         min_vertices=request.options.min_vertices, bake=request.bake,
+                         physics=request.physics, clip=request.clip,
+                         membership=request.membership, weighting=request.options.weighting))
 
 
 def fit_asset(request: FitRequest, progress: Progress = _no_progress,
@@ -190,14 +156,13 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 
     progress("qa", 0.5)
     mark = time.perf_counter()
-    from worker.core.precision import stored_animations
 
     stored = stored_animations(rig)  # the clips as written: QA and previews see what USD has
     qa_result: QAResult | None = None
     try:
         qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
         issues += qa_result.issues
-    except Exception as err:  # QA reports on the fit; a bug in it must not cost the colliders
+    except Exception as err:
         if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
             raise
         issues.append(issue("QA_FAILED", detail=f"{type(err).__name__}: {err}"))
@@ -210,8 +175,7 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     from worker.usd.asset import write_asset
 
     destination = Path(request.output_dir)
-    tmp = _private_folder_beside(destination)
-    try:
+    with staged_folder(destination) as tmp:  # an OSError in here: USD_WRITE_FAILED
         layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
                              kinematic=request.physics in ("kinematic", "ragdoll"),
                              ragdoll=request.physics == "ragdoll")
@@ -223,35 +187,29 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
         timings["validate_s"] = time.perf_counter() - mark
         previews: dict[str, Path] = {}
         if request.previews and qa_result is not None:
-            from worker.preview import write_previews
+            # PIL: only for a fit with previews (imported during the load, _import_fit_modules).
+            from worker.pipeline.preview import write_previews
 
             progress("preview", 0.9)
             mark = time.perf_counter()
             try:
                 previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
             except OSError:
-                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED below)
-            except Exception as err:  # pictures must not cost the asset either
+                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
+            except Exception as err:
                 if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
                     raise
                 issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
             timings["preview_s"] = time.perf_counter() - mark
         timings["total_s"] = time.perf_counter() - started
-        report = build_report(rig, request, asset_name, input_path, destination, layers, fits,
-                              profile_info, issues, timings, qa=qa_result, previews=previews,
-                              clip_choice=clip_choice)
-        (tmp / "report.json").write_text(report.model_dump_json(indent=2) + "\n")
-        _replace_folder(tmp, destination)
-    except CapfitError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    except OSError as err:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
-                          detail=f"{type(err).__name__}: {err}") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        # pydantic models: imported during the load (_import_fit_modules).
+        from worker.pipeline.report import build_report
+
+        profile_block, options_block = request_reports(request, profile_info, len(fits))
+        report = build_report(rig, asset_name, input_path, destination, layers, fits,
+                              profile_block, options_block, issues, timings, qa=qa_result,
+                              previews=previews, clip_choice=clip_choice)
+        atomic_write(tmp / "report.json", report.model_dump_json(indent=2) + "\n")
     progress("done", 1.0)
     return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
                      qa=qa_result)
@@ -349,6 +307,7 @@ AUTO_BONES = "auto-bones"
 
 
 def _auto_bones(rig: Rig, request: FitRequest) -> AutoResult:
+    # Only for a rig fitted with generated parts.
     from worker.core.autobones import AutoOptions, auto_parts_for_rig
 
     return auto_parts_for_rig(rig, AutoOptions(max_influences=request.options.max_influences))
@@ -373,8 +332,6 @@ def auto_bones_profile(auto: AutoResult) -> Profile:
 
 def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
     """A virtual tip belongs to the generated segment: drop it where overrides moved a bone."""
-    from dataclasses import replace
-
     generated = {p.name: p for p in auto.parts}
     out = []
     for spec in parts:
@@ -388,7 +345,10 @@ def _keep_auto_tips(parts: list[PartSpec], auto: AutoResult) -> list[PartSpec]:
 
 def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
-    from worker.core.fitting import fit_parts, rig_influences, rig_vertex_areas
+    """Fit, shape and pool the mirrored ``parts`` of ``rig``; the fits and every issue about
+    them. Members are kept on the fits only with ``options.keep_members`` (QA needs them)."""
+    # mirrored imports core.qa, which the fit imports while the loader reads
+    # (_import_fit_modules); shaping with it, after the load.
     from worker.core.mirrored import pool_mirrored
     from worker.core.shaping import rig_triangles, shape_fits
 
@@ -417,7 +377,7 @@ def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[
     """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate`) with the
     profile's thresholds; ``issues`` (found so far) explain missing parts; ``stored``: the
     clips as written (:func:`worker.core.precision.stored_animations`, the default)."""
-    from worker.core.precision import stored_animations
+    # Imported while the loader reads (_import_fit_modules).
     from worker.core.qa import QASettings, evaluate
 
     wanted = set(profile.part_names) | set(profile.required)
@@ -439,6 +399,7 @@ def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[
 
 def validate_asset(root_layer: Path) -> list[Issue]:
     """UsdValidation errors of the composed asset stage, as coded issues."""
+    # pxr: imported while the loader reads (_import_fit_modules), never before the fork.
     from pxr import Usd
 
     from worker.usd.validate import validate_stage
@@ -450,130 +411,3 @@ def validate_asset(root_layer: Path) -> list[Issue]:
             found.append(issue("USD_VALIDATION_ERROR", ", ".join(finding.sites),
                                validator=finding.validator, detail=finding.message))
     return found
-
-
-def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Path,
-                 destination: Path, layers: AssetLayers, fits: list[CapsuleFit],
-                 profile: ProfileInfo, issues: list[Issue], timings: dict[str, float],
-                 qa: QAResult | None = None, previews: dict[str, Path] | None = None,
-                 clip_choice: ClipChoice | None = None) -> FitReport:
-    from worker.models import (
-        ClipReport,
-        ColliderReport,
-        FitOptionsReport,
-        FitReport,
-        InputReport,
-        IssueModel,
-        OutputReport,
-        ProfileReport,
-        StageReport,
-    )
-
-    mpu = rig.meters_per_unit
-    names = rig.skeleton.names
-    prim_of = {id(c.fit): str(c.path) for c in layers.colliders}
-    collider_qa, qa_block = {}, None
-    if qa is not None:
-        from worker.qa_report import collider_qa_models, qa_report_model
-
-        collider_qa, qa_block = collider_qa_models(qa, mpu), qa_report_model(qa, mpu)
-    colliders = []
-    for fit in fits:
-        axis = fit.bind_transform[:3, 2] / max(float(np.linalg.norm(fit.bind_transform[:3, 2])),
-                                               1e-300)
-        center = fit.bind_transform[:3, 3]
-        spec = fit.spec
-        colliders.append(ColliderReport(
-            part=fit.part, head_joint=names[fit.head], tail_joint=names[fit.tail],
-            prim_path=prim_of[id(fit)], radius=fit.radius, height=fit.spine_length,
-            radius_m=fit.radius * mpu, height_m=fit.spine_length * mpu,
-            center=(float(center[0]), float(center[1]), float(center[2])),
-            axis=(float(axis[0]), float(axis[1]), float(axis[2])),
-            vertex_count=fit.vertex_count,
-            surface_samples=None if fit.surface is None else len(fit.surface),
-            inside_fraction=fit.inside_fraction,
-            outside_p50=fit.outside_p50, outside_p90=fit.outside_p90,
-            outside_max=fit.outside_max, outside_p50_m=fit.outside_p50 * mpu,
-            outside_p90_m=fit.outside_p90 * mpu, outside_max_m=fit.outside_max * mpu,
-            membership=spec.membership, radius_mode=spec.radius_mode,
-            adjusted=(spec.radius_scale != 1.0 or spec.fixed_radius is not None
-                      or any(spec.offset)),
-            split_of=spec.split_of, qa=collider_qa.get(fit.part)))
-    prims = layers.prims
-    # rig.animations has the default clip first; clip_choice.clips are in file order.
-    from worker.core.clips import default_first
-
-    motions = default_first(list(clip_choice.clips), clip_choice.index) if clip_choice else []
-    clips = [ClipReport(name=a.name, fps=a.fps, frames=a.frame_count,
-                        prim_path=str(prims.animations.get(a.name, "")) if prims else "",
-                        default=n == 0,
-                        static=motions[n].static if n < len(motions) else None,
-                        motion=motions[n].motion if n < len(motions) else None)
-             for n, a in enumerate(rig.animations)]
-    rel = {k: str(v) for k, v in layers.baked_layers.items()}
-    folder = destination
-    return FitReport(
-        capfit_version=__version__,
-        asset=asset_name,
-        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
-        input=InputReport(path=str(input_path), sha256=sha256_of(input_path),
-                          size_bytes=input_path.stat().st_size, format=rig.source_format,
-                          source_application=rig.source_app),
-        stage=StageReport(up_axis="Z" if rig.up_axis == "Z" else "Y", meters_per_unit=mpu,
-                          height=rig.height(), joint_count=rig.skeleton.joint_count,
-                          mesh_count=len(rig.meshes),
-                          vertex_count=sum(m.vertex_count for m in rig.meshes), clips=clips,
-                          default_clip=rig.animations[0].name if rig.animations else None,
-                          default_clip_reason=clip_choice.reason if clip_choice else ""),
-        profile=ProfileReport(name=profile.name, path=profile.path,
-                              character_type=profile.character_type, reason=profile.reason,
-                              parts_requested=profile.parts_requested, parts_fitted=len(fits)),
-        options=FitOptionsReport(max_influences=request.options.max_influences,
-                                 min_vertices=request.options.min_vertices, bake=request.bake,
-                                 physics=request.physics, clip=request.clip,
-                                 membership=request.membership,
-                                 weighting=request.options.weighting),
-        colliders=colliders,
-        issues=[IssueModel.of(i) for i in issues],
-        outputs=OutputReport(
-            folder=str(folder),
-            root_layer=str(folder / layers.root_layer.name),
-            rig_layer=str(folder / layers.rig_layer.name),
-            colliders_layer=str(folder / layers.colliders_layer.name),
-            report=str(folder / "report.json"),
-            baked_layers={k: str(folder / Path(v).relative_to(layers.root_layer.parent))
-                          for k, v in rel.items()},
-            previews={k: str(folder / Path(v).name) for k, v in (previews or {}).items()}),
-        timings={k: round(v, 6) for k, v in timings.items()},
-        ok=not has_errors(issues),
-        qa=qa_block,
-    )
-
-
-def _private_folder_beside(destination: Path) -> Path:
-    try:
-        destination.parent.mkdir(parents=True, exist_ok=True)
-        folder = Path(tempfile.mkdtemp(prefix=f".{destination.name}.tmp-", dir=destination.parent))
-        # mkdtemp makes 0700; the asset is for readers running as other users too.
-        folder.chmod(0o777 & ~_umask())
-        return folder
-    except OSError as err:
-        raise CapfitError("USD_WRITE_FAILED", file=str(destination), path=str(destination),
-                          detail=f"{type(err).__name__}: {err}") from None
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _replace_folder(tmp: Path, destination: Path) -> None:
-    """Move ``tmp`` to ``destination``; an existing destination is swapped out, then removed."""
-    if destination.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{destination.name}.old-", dir=destination.parent))
-        os.replace(destination, old / "asset")
-        os.replace(tmp, destination)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, destination)

@@ -1,0 +1,26 @@
+"""One issue as it is serialized: in fit reports, job statuses and problem responses."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from worker.issues import Issue
+
+
+# An Issue without its arguments (the message has them filled in). No docstring: pydantic
+# would put it in the published schemas as the model's description.
+class IssueModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    code: str = Field(description="Stable catalogue code, e.g. PROFILE_UNKNOWN_BONE")
+    severity: Literal["error", "warning", "info"]
+    message: str
+    pointer: str = Field("", description="Where: bone name, prim path, JSON pointer, line")
+    file: str = ""
+
+    @classmethod
+    def of(cls, item: Issue) -> IssueModel:
+        return cls(code=item.code, severity=item.severity.value, message=item.message,
+                   pointer=item.pointer, file=item.file)
