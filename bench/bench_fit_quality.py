@@ -7,7 +7,7 @@ Run from the project root::
     python bench/bench_fit_quality.py --json          # one JSON row per rig on stdout
     python bench/bench_fit_quality.py --commit 60f3799 --markdown docs/fit_quality_baseline.md
 
-Each rig goes through :func:`worker.pipeline.fit_asset` in-process, exactly as ``capfit fit``
+Each rig goes through :func:`worker.pipeline.fit.fit_asset` in-process, exactly as ``capfit fit``
 runs it: the default profile choice (``auto``), default options, no previews, into a
 temporary folder. The figures come from the fit's own QA (:func:`worker.core.qa.evaluate`,
 the ``qa`` block of report.json) where it has them; the rest is measured here on the same

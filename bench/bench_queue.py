@@ -293,7 +293,7 @@ WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`wor
   after the end is recorded, and the input's format check no longer scans every installed
   package's entry points (~30 ms) for a built-in suffix.
 - **Not dropped**: QA, previews and USD validation run on every job (each job above is
-  checked for its QA block and its 3 previews), one after the other in `worker/pipeline.py`
+  checked for its QA block and its 3 previews), one after the other in `worker/pipeline/fit.py`
   (on a thread beside the write they saved no wall time here and cost CPU: BENCHMARKS.md).
 """
 

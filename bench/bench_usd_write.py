@@ -3,7 +3,7 @@
 For each rig a child process per side (this tree, and ``--baseline DIR``: another checkout,
 ``DIR`` first on ``sys.path``) loads the rig in-process, fits it with the default profile,
 computes the half-precision clips (untimed), then times :func:`worker.usd.asset.write_asset`
-and :func:`worker.pipeline.validate_asset` in CPU seconds (``time.process_time``): the first
+and :func:`worker.pipeline.fit.validate_asset` in CPU seconds (``time.process_time``): the first
 call of each (what one ``capfit fit`` process pays: first-use costs of the schemas and
 validators included), then ``--runs`` more, each into a fresh folder (what a warm worker
 pays; medians); it prints those, their sums, and the size of each file written. The sides alternate

@@ -11,7 +11,7 @@ Two halves, two environments:
    bind bounds (``matrix_world @ v.co``, armature modifier not applied), and per collider the
    world centre at each requested frame. Big arrays go to an ``.npz`` next to the spec: the
    bind vertices and the evaluated (armature-deformed) vertices at each requested frame.
-2. **compare** (the project's venv): capfit fits the rig twice (``worker.pipeline.fit_asset``
+2. **compare** (the project's venv): capfit fits the rig twice (``worker.pipeline.fit.fit_asset``
    into a temporary folder: the default output, which Blender reads, and one with
    ``bake=True`` for the reference collider transforms); its output stage is then read with usd-core alone
    (``UsdSkel.Cache`` / ``SkinningQuery`` for skinned points, ``UsdGeom.XformCache`` for the

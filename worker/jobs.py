@@ -2,7 +2,7 @@
 
 The HTTP API, ``capfit submit`` / ``capfit watch`` (straight to the broker) and the Celery task
 all go through this module, and the runner calls the one pipeline function,
-:func:`worker.pipeline.fit_asset`. Nothing here imports Celery or FastAPI.
+:func:`worker.pipeline.fit.fit_asset`. Nothing here imports Celery or FastAPI.
 
 Where things live
 -----------------
@@ -1341,7 +1341,7 @@ class StageClock:
     """Where one delivery's time goes on the worker: wall seconds per stage, in order.
 
     :meth:`mark` closes the stage that ran since the previous mark (or since the message
-    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit_asset`'s own timings and
+    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit.fit_asset`'s own timings and
     ``progress_s`` the time spent writing progress to the store from inside it.
     """
 

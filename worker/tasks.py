@@ -1,5 +1,5 @@
 """The one Celery task. It stays thin: retries, time limits and message plumbing only; the job
-logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_asset`."""
+logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit.fit_asset`."""
 
 from __future__ import annotations
 
