@@ -40,6 +40,9 @@ The environment is the interface that scripts, containers and other tools rely o
                             above, 256 MiB + the file size limit + 1 KiB per allowed vertex
                             + 1 KiB per allowed animation sample (7.4 GiB with the defaults;
                             :func:`worker.core.limits.derived_load_memory`); set it to override
+``CAPFIT_LOG_LEVEL``        ``DEBUG``, ``INFO``, ``WARNING`` or ``ERROR`` (default INFO for the
+                            services' JSON lines, WARNING for the command line; :mod:`worker.logs`)
+``CAPFIT_DEBUG``            non-empty: coded errors also print the Python traceback that led to them
 =========================== =================================================================
 
 The limit variables are read by ``capfit fit`` too (its ``--max-...`` options win); exceeding
@@ -85,6 +88,8 @@ ENV_VARS = (
     "CAPFIT_MAX_ANIMATION_SAMPLES",
     "CAPFIT_LOAD_SECONDS",
     "CAPFIT_LOAD_MEMORY_BYTES",
+    "CAPFIT_LOG_LEVEL",
+    "CAPFIT_DEBUG",
 )
 """Every variable this module reads (the deploy tests check the manifests against it)."""
 
@@ -262,3 +267,15 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         queue=env.get("CAPFIT_QUEUE", "").strip() or "capfit",
         limits=limits,
     ).check()
+
+
+def log_level(env: Mapping[str, str] | None = None, default: str = "INFO") -> str:
+    """``CAPFIT_LOG_LEVEL`` (upper-cased), or ``default`` when it is unset or blank."""
+    env = os.environ if env is None else env
+    return env.get("CAPFIT_LOG_LEVEL", "").strip().upper() or default
+
+
+def debug_enabled(env: Mapping[str, str] | None = None) -> bool:
+    """``CAPFIT_DEBUG`` is set to anything non-empty."""
+    env = os.environ if env is None else env
+    return bool(env.get("CAPFIT_DEBUG"))
