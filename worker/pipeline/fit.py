@@ -8,13 +8,13 @@ never sees a half-written asset. Its steps are functions of their own, for the b
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from worker.config import debug_enabled
 from worker.core.fitting import (
     CapsuleFit,
     FitOptions,
@@ -163,7 +163,7 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
         qa_result = run_qa(rig, fits, profile_info, issues, request.options, stored)
         issues += qa_result.issues
     except Exception as err:
-        if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
+        if debug_enabled() or isinstance(err, interruptions):
             raise
         issues.append(issue("QA_FAILED", detail=f"{type(err).__name__}: {err}"))
     timings["qa_s"] = time.perf_counter() - mark
@@ -197,7 +197,7 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
             except OSError:
                 raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
             except Exception as err:
-                if os.environ.get("CAPFIT_DEBUG") or isinstance(err, interruptions):
+                if debug_enabled() or isinstance(err, interruptions):
                     raise
                 issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
             timings["preview_s"] = time.perf_counter() - mark
