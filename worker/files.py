@@ -55,8 +55,8 @@ def fsync_folder(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, mode: int | None = None, *, suffix: str = ".tmp"
-                ) -> Iterator[Path]:
+def atomic_path(path: str | Path, mode: int | None = None, *, suffix: str = ".tmp",
+                durable: bool = True) -> Iterator[Path]:
     """A temporary path beside ``path``; when the block ends without an exception, the file
     written there replaces ``path``.
 
@@ -75,6 +75,11 @@ def atomic_path(path: str | Path, mode: int | None = None, *, suffix: str = ".tm
     suffix : str
         End of the temporary file's name. A writer that picks the format by the extension
         (``Sdf.Layer.Export``: a ``.tmp`` file would be written as text) passes ``path``'s.
+    durable : bool
+        Sync the file and the folder to disk (default). A file inside a folder that is itself
+        published by one rename (an asset folder: a crash leaves the previous folder and the
+        job, being idempotent, runs again) may skip the syncs, which cost tens of milliseconds
+        per layer on a loaded disk; readers still never see a partial file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -88,19 +93,22 @@ def atomic_path(path: str | Path, mode: int | None = None, *, suffix: str = ".tm
                 mode = path.stat().st_mode & 0o777
             except OSError:
                 mode = _default_mode()
-        with tmp.open("rb") as handle:
-            os.fsync(handle.fileno())
+        if durable:
+            with tmp.open("rb") as handle:
+                os.fsync(handle.fileno())
         os.chmod(tmp, mode)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    fsync_folder(path.parent)
+    if durable:
+        fsync_folder(path.parent)
 
 
-def atomic_write(path: str | Path, data: bytes | str, mode: int | None = None) -> None:
+def atomic_write(path: str | Path, data: bytes | str, mode: int | None = None, *,
+                 durable: bool = True) -> None:
     """Write ``data`` (``str`` as UTF-8) to ``path`` whole or not at all (see :func:`atomic_path`)."""
     payload = data.encode("utf-8") if isinstance(data, str) else data
-    with atomic_path(path, mode) as tmp:
+    with atomic_path(path, mode, durable=durable) as tmp:
         tmp.write_bytes(payload)
 
 

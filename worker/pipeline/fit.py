@@ -209,7 +209,8 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
         report = build_report(rig, asset_name, input_path, destination, layers, fits,
                               profile_block, options_block, issues, timings, qa=qa_result,
                               previews=previews, clip_choice=clip_choice)
-        atomic_write(tmp / "report.json", report.model_dump_json(indent=2) + "\n")
+        # Inside the staged folder: published with it by one rename (see export_atomically).
+        atomic_write(tmp / "report.json", report.model_dump_json(indent=2) + "\n", durable=False)
     progress("done", 1.0)
     return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
                      qa=qa_result)

@@ -256,8 +256,10 @@ def export_atomically(layer: Sdf.Layer, path: str | Path) -> None:
     """
     path = Path(path)
     try:
-        # The temporary keeps the layer's extension: Sdf chooses the file format by it.
-        with atomic_path(path, suffix=path.suffix) as tmp:
+        # The temporary keeps the layer's extension: Sdf chooses the file format by it. No
+        # syncs: layers go into a staged asset folder that is published by one rename, and a
+        # crash before it leaves the previous folder for the idempotent job to rebuild.
+        with atomic_path(path, suffix=path.suffix, durable=False) as tmp:
             if not layer.Export(str(tmp)):
                 raise CapfitError("USD_WRITE_FAILED", file=str(path), path=str(path),
                                   detail="Sdf.Layer.Export returned false")
