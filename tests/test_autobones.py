@@ -441,13 +441,15 @@ def test_small_root_chain_merges_into_the_nearest_part() -> None:
 def test_a_profile_that_names_finger_bones_fits_them() -> None:
     """Merging digits is how auto-bones generates parts; a profile asks for fingers by naming
     them, and gets finger-sized capsules."""
-    from worker.profiles import parse_profile, resolve
+    from worker.profiles.csv_io import parse_profile
+    from worker.profiles.library import load_types
+    from worker.profiles.matching import resolve
 
     robot = make_robot()
     rig = robot.rig
     rows = ["Part Name,HeadBone,TailBone", "LeftHand,HandL,HandL",
             *(f"LeftFinger{f},HandL_0{f}_01,HandL_0{f}_03" for f in range(1, 6))]
-    profile = parse_profile("\n".join(rows), name="robot_fingers")
+    profile = parse_profile("\n".join(rows), name="robot_fingers", types=load_types())
     parts, issues = resolve(profile, rig.skeleton)
     assert not issues and len(parts) == 6
     fits, fit_issues = fit_rig(rig, parts)

@@ -61,6 +61,8 @@ def test_signature_cache_rebuilds_only_when_the_file_changes(tmp_path: Path) -> 
     atomic_write(source, "bb")  # a rename: new inode and size
     assert file_signature(source) != before
     assert cache.get(source) == "BB" and builds == ["a", "bb"]
+    cache.discard(source)  # something else the value depends on changed
+    assert cache.get(source) == "BB" and builds == ["a", "bb", "bb"]
     missing = tmp_path / "missing.csv"
     with pytest.raises(FileNotFoundError):
         cache.get(missing)

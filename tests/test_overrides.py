@@ -7,10 +7,19 @@ from pathlib import Path
 
 import pytest
 
-from worker import overrides as O
-from worker import profiles as P
+from worker.contracts.overrides import (
+    SCHEMA_PATH,
+    load_overrides,
+    overrides_schema,
+    parse_overrides,
+    schema_text,
+    write_schema,
+)
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError, Severity
+from worker.profiles.library import PROFILE_DIRS_ENV, load_profile
+from worker.profiles.matching import resolve
+from worker.profiles.overrides import apply_overrides, find_overrides
 
 
 def codes(issues) -> list[str]:
@@ -19,7 +28,7 @@ def codes(issues) -> list[str]:
 
 @pytest.fixture(autouse=True)
 def _shipped_profiles_only(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
 
 
 @pytest.fixture
@@ -28,9 +37,9 @@ def skel():
 
 
 def resolved(skel, data: dict, profile: str = "mixamo"):
-    ov = O.parse_overrides(data, "hero.capfit.yaml")
-    prof, notes = O.apply_overrides(P.load_profile(profile), ov)
-    parts, issues = P.resolve(prof, skel)
+    ov = parse_overrides(data, "hero.capfit.yaml")
+    prof, notes = apply_overrides(load_profile(profile), ov)
+    parts, issues = resolve(prof, skel)
     return {p.name: p for p in parts}, notes, issues
 
 
@@ -55,9 +64,9 @@ def test_override_keeps_profile_options_it_does_not_set(tmp_path: Path, skel) ->
     path = tmp_path / "tuned.csv"
     path.write_text("Part Name,HeadBone,TailBone,RadiusScale,RadiusMode\n"
                     "Head,mixamorig:Head,mixamorig:HeadTop_End,1.5,max\n")
-    ov = O.parse_overrides({"schema_version": 1, "parts": {"Head": {"radius_scale": 0.9}}})
-    prof, _ = O.apply_overrides(P.load_profile(path), ov)
-    (head,), _ = P.resolve(prof, skel)
+    ov = parse_overrides({"schema_version": 1, "parts": {"Head": {"radius_scale": 0.9}}})
+    prof, _ = apply_overrides(load_profile(path), ov)
+    (head,), _ = resolve(prof, skel)
     assert head.radius_scale == 0.9 and head.radius_mode == "max"
 
 
@@ -94,11 +103,11 @@ def test_add_part_with_options(skel) -> None:
 
 def test_replace_the_bones_of_a_part(skel) -> None:
     """The seed's LeftHips typo fixed per asset: LeftUpLeg -> RightFoot becomes -> LeftLeg."""
-    seed = P.load_profile(Path(__file__).parent / "data" / "profiles" / "seed_humanoid.csv")
-    ov = O.parse_overrides({"schema_version": 1,
+    seed = load_profile(Path(__file__).parent / "data" / "profiles" / "seed_humanoid.csv")
+    ov = parse_overrides({"schema_version": 1,
                             "parts": {"LeftHips": {"tail": "mixamorig:LeftLeg"}}}, "o.yaml")
-    fixed, _ = O.apply_overrides(seed, ov)
-    parts, issues = P.resolve(fixed, skel)
+    fixed, _ = apply_overrides(seed, ov)
+    parts, issues = resolve(fixed, skel)
     assert codes(issues) == ["PROFILE_BONE_NAMESPACE"]  # only the Neck typo is left
     hips = next(p for p in parts if p.name == "LeftHips")
     assert (hips.head, hips.tail) == (skel.index("mixamorig:LeftUpLeg"),
@@ -130,9 +139,9 @@ def test_profile_bone_of_a_partly_overridden_part_stays_a_profile_issue(tmp_path
                                                                           skel) -> None:
     path = tmp_path / "typo.csv"
     path.write_text("Part Name,HeadBone,TailBone\nArm,mixamorig:LeftArmm,mixamorig:LeftHand\n")
-    ov = O.parse_overrides({"schema_version": 1, "parts": {"Arm": {"tail": "mixamorig:Nope"}}})
-    prof, _ = O.apply_overrides(P.load_profile(path), ov)
-    _, issues = P.resolve(prof, skel)
+    ov = parse_overrides({"schema_version": 1, "parts": {"Arm": {"tail": "mixamorig:Nope"}}})
+    prof, _ = apply_overrides(load_profile(path), ov)
+    _, issues = resolve(prof, skel)
     assert codes(issues) == ["PROFILE_UNKNOWN_BONE", "OVERRIDE_UNKNOWN_BONE"]
 
 
@@ -170,7 +179,7 @@ def test_yaml_and_json_give_the_same_overrides(tmp_path: Path) -> None:
                                        "Chest": {"delete": True}},
                              "add": {"LeftToe": {"head": "mixamorig:LeftToeBase",
                                                  "tail": "mixamorig:LeftToe_End"}}}))
-    from_yaml, from_json = O.load_overrides(y), O.load_overrides(j)
+    from_yaml, from_json = load_overrides(y), load_overrides(j)
     assert from_yaml.model_dump() == from_json.model_dump()  # (their sources differ)
     assert from_yaml.source == str(y) and from_json.source == str(j)
     assert from_yaml.parts["Head"].offset == (0.0, 0.04, 0.0)
@@ -195,7 +204,7 @@ def test_yaml_and_json_give_the_same_overrides(tmp_path: Path) -> None:
 ])
 def test_validation_errors_point_at_the_field(data: dict, pointer: str, needle: str) -> None:
     with pytest.raises(CapfitError) as err:
-        O.parse_overrides(data, "x.yaml")
+        parse_overrides(data, "x.yaml")
     assert err.value.code == "OVERRIDE_SYNTAX"
     assert err.value.issue.pointer == pointer
     assert err.value.issue.file == "x.yaml"
@@ -214,7 +223,7 @@ def test_parse_errors(tmp_path: Path, name: str, text: str, pointer: str) -> Non
     path = tmp_path / name
     path.write_text(text)
     with pytest.raises(CapfitError) as err:
-        O.load_overrides(path)
+        load_overrides(path)
     assert err.value.code == "OVERRIDE_SYNTAX"
     assert err.value.issue.pointer == pointer
     assert err.value.issue.file == str(path)
@@ -222,23 +231,23 @@ def test_parse_errors(tmp_path: Path, name: str, text: str, pointer: str) -> Non
 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(CapfitError) as err:
-        O.load_overrides(tmp_path / "nope.capfit.yaml")
+        load_overrides(tmp_path / "nope.capfit.yaml")
     assert err.value.code == "OVERRIDE_NOT_FOUND"
 
 
 def test_find_overrides(tmp_path: Path) -> None:
     asset = tmp_path / "hero.fbx"
     asset.write_bytes(b"x")
-    assert O.find_overrides(asset) is None
+    assert find_overrides(asset) is None
     by_stem = tmp_path / "hero.capfit.json"
     by_stem.write_text("{}")
-    assert O.find_overrides(asset) == by_stem
+    assert find_overrides(asset) == by_stem
     by_name = tmp_path / "hero.fbx.capfit.yml"
     by_name.write_text("{}")
-    assert O.find_overrides(asset) == by_name  # the full file name is more specific
+    assert find_overrides(asset) == by_name  # the full file name is more specific
     (tmp_path / "hero.fbx.capfit.yaml").write_text("{}")
-    assert O.find_overrides(asset) == tmp_path / "hero.fbx.capfit.yaml"
-    assert O.find_overrides(tmp_path / "other.glb") is None
+    assert find_overrides(asset) == tmp_path / "hero.fbx.capfit.yaml"
+    assert find_overrides(tmp_path / "other.glb") is None
 
 
 def test_a_profile_key_is_refused_with_the_reason(tmp_path: Path) -> None:
@@ -247,24 +256,24 @@ def test_a_profile_key_is_refused_with_the_reason(tmp_path: Path) -> None:
     path = tmp_path / "hero.fbx.capfit.yaml"
     path.write_text("schema_version: 1\nprofile: mixamo_monster\n")
     with pytest.raises(CapfitError) as err:
-        O.load_overrides(path)
+        load_overrides(path)
     assert err.value.code == "OVERRIDE_SYNTAX"
     assert "--profile" in err.value.issue.message
-    assert "profile" not in O.overrides_schema()["properties"]
+    assert "profile" not in overrides_schema()["properties"]
 
 
 def test_schema_file_is_up_to_date() -> None:
-    """schemas/overrides.schema.json is generated: run `python -m worker.overrides`."""
-    assert O.SCHEMA_PATH.read_text(encoding="utf-8") == O.schema_text(), (
-        "schemas/overrides.schema.json is stale: run `python -m worker.overrides`")
+    """schemas/overrides.schema.json is generated: run `python -m worker.contracts.overrides`."""
+    assert SCHEMA_PATH.read_text(encoding="utf-8") == schema_text(), (
+        "schemas/overrides.schema.json is stale: run `python -m worker.contracts.overrides`")
 
 
 def test_schema_describes_the_model(tmp_path: Path) -> None:
-    schema = json.loads(O.schema_text())
+    schema = json.loads(schema_text())
     assert schema["required"] == ["schema_version"]
     assert schema["properties"]["schema_version"]["const"] == 1
     assert schema["additionalProperties"] is False
     part = schema["$defs"]["PartOverride"]["properties"]
     assert {"offset", "fixed_radius", "radius_scale", "delete", "head", "tail"} <= set(part)
-    written = O.write_schema(tmp_path / "s.json")
-    assert written.read_text() == O.schema_text()
+    written = write_schema(tmp_path / "s.json")
+    assert written.read_text() == schema_text()

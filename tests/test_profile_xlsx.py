@@ -12,8 +12,11 @@ from openpyxl import Workbook, load_workbook
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError
 from worker.pipeline import FitRequest, fit_asset
-from worker.profile_xlsx import profile_to_csv, read_xlsx_profile, write_template
-from worker.profiles import PartRow, load_profile, load_types, parse_profile, resolve
+from worker.profiles.csv_io import parse_profile, profile_to_csv
+from worker.profiles.library import load_profile, load_types
+from worker.profiles.matching import resolve
+from worker.profiles.model import PartRow
+from worker.profiles.xlsx import read_xlsx_profile, write_template
 from worker.usd.skel import write_rig
 
 
@@ -76,7 +79,7 @@ def test_round_trip_xlsx_csv_and_fit(rig_file: Path, tmp_path: Path) -> None:
     csv_path = tmp_path / "planner.csv"
     done = capfit("profiles", "export", str(xlsx), "-o", str(csv_path))
     assert done.returncode == 0, done.stderr
-    from_csv = parse_profile(csv_path.read_text(), "planner", str(csv_path))
+    from_csv = parse_profile(csv_path.read_text(), "planner", str(csv_path), types=load_types())
     strip = [(p.name, p.head, p.tail, p.options) for p in from_xlsx.parts]
     assert [(p.name, p.head, p.tail, p.options) for p in from_csv.parts] == strip
     assert from_csv.type == from_xlsx.type
@@ -112,7 +115,7 @@ def test_bad_cells_are_reported_by_sheet_row_and_column(tmp_path: Path) -> None:
         ["Hips", "Hips", "Spine", "big"],   # not a number -> D4
         [None, "Hips", "Spine"],            # bones without a part -> A5
     ])
-    profile = read_xlsx_profile(path)
+    profile = read_xlsx_profile(path, load_types())
     pointers = {i.pointer for i in profile.issues if i.code == "PROFILE_SYNTAX"}
     assert {"Editor!C3", "Editor!D4", "Editor!A5"} <= pointers
     assert [p.name for p in profile.parts] == ["Head"]
@@ -124,11 +127,11 @@ def test_unreadable_cells_and_files(tmp_path: Path) -> None:
     path = _book(tmp_path / "err.xlsx", [["Part Name", "HeadBone", "TailBone"],
                                          ["Head", "#REF!", "Head"]], sheet="Sheet1")
     with pytest.raises(CapfitError) as err:
-        read_xlsx_profile(path)
+        read_xlsx_profile(path, load_types())
     assert err.value.code == "PROFILE_SYNTAX" and err.value.issue.pointer == "Sheet1!B2"
     header = _book(tmp_path / "header.xlsx", [["Name", "Head", "Tail"], ["A", "B", "C"]])
     with pytest.raises(CapfitError) as err:
-        read_xlsx_profile(header)
+        read_xlsx_profile(header, load_types())
     assert err.value.code == "PROFILE_SYNTAX" and err.value.issue.pointer.startswith("Editor!")
     fake = tmp_path / "fake.xlsx"
     fake.write_text("Part Name,HeadBone,TailBone\n")

@@ -13,10 +13,20 @@ import numpy as np
 import pytest
 
 from tests.conftest import shared_rig
-from worker import profiles as P
 from worker.core.rig import Skeleton, build_skeleton
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError, Severity
+from worker.profiles.csv_io import parse_profile
+from worker.profiles.library import (
+    PROFILE_DIRS_ENV,
+    SHIPPED_PROFILE_DIR,
+    list_profiles,
+    load_profile,
+    load_types,
+)
+from worker.profiles.matching import check_profile, choose_profile, resolve, select_profile
+from worker.profiles.model import Profile
+from worker.profiles.names import BoneIndex, local_name
 
 DATA = Path(__file__).parent / "data" / "profiles"
 SEED = DATA / "seed_humanoid.csv"
@@ -36,8 +46,8 @@ def humanoid(prefix: str = "mixamorig:") -> Skeleton:
     return make_humanoid(prefix=prefix, frames=0).rig.skeleton
 
 
-def parse(text: str, name: str = "t") -> P.Profile:
-    return P.parse_profile(text, name, f"{name}.csv")
+def parse(text: str, name: str = "t") -> Profile:
+    return parse_profile(text, name, f"{name}.csv", types=load_types())
 
 
 # --------------------------------------------------------------------------------------------
@@ -66,7 +76,7 @@ def parse(text: str, name: str = "t") -> P.Profile:
     ("thigh.l", "thigh.l"),
 ])
 def test_local_name_rule(name: str, local: str) -> None:
-    assert P.local_name(name) == local
+    assert local_name(name) == local
 
 
 def test_namespaced_spellings_match_each_other() -> None:
@@ -74,7 +84,7 @@ def test_namespaced_spellings_match_each_other() -> None:
     for joint in spellings:
         skel = skeleton_of(["Root", joint, "Other"], [-1, 0, 1])
         for bone in spellings:
-            found = P._BoneIndex(skel.names).find(bone)
+            found = BoneIndex(skel.names).find(bone)
             assert found.joint == 1, (bone, joint)
             assert found.kind == ("exact" if bone == joint else "namespace")
 
@@ -86,8 +96,8 @@ def test_namespaced_spellings_match_each_other() -> None:
 
 def test_mixamo_resolves_exactly_on_the_synthetic_rig() -> None:
     skel = humanoid()
-    profile = P.load_profile("mixamo")
-    parts, issues = P.resolve(profile, skel)
+    profile = load_profile("mixamo")
+    parts, issues = resolve(profile, skel)
     assert issues == []
     assert [p.name for p in parts] == profile.part_names
     by_name = {p.name: p for p in parts}
@@ -103,8 +113,8 @@ def test_mixamo_resolves_exactly_on_the_synthetic_rig() -> None:
 @pytest.mark.parametrize("prefix", ["", "Model:", "mixamorig_", "mixamorig6:"])
 def test_mixamo_on_other_namespaces_warns_but_resolves(prefix: str) -> None:
     skel = humanoid(prefix)
-    profile = P.load_profile("mixamo")
-    parts, issues = P.resolve(profile, skel)
+    profile = load_profile("mixamo")
+    parts, issues = resolve(profile, skel)
     assert len(parts) == len(profile.parts)
     assert set(codes(issues)) == {"PROFILE_BONE_NAMESPACE"}
     assert all(i.severity is Severity.WARNING for i in issues)
@@ -119,12 +129,12 @@ def test_mixamo_on_other_namespaces_warns_but_resolves(prefix: str) -> None:
 
 def test_seed_sheet_as_shipped() -> None:
     """The seed's typos: mixamorig6:Neck (namespace warning), LeftUpLeg -> RightFoot (no chain)."""
-    profile = P.load_profile(SEED)
+    profile = load_profile(SEED)
     assert profile.type == "Humanoid"
     assert len(profile.parts) == 15
     assert profile.issues == ()
     skel = humanoid()
-    parts, issues = P.resolve(profile, skel)
+    parts, issues = resolve(profile, skel)
     assert codes(issues) == ["PROFILE_BONE_NAMESPACE", "PROFILE_NOT_A_CHAIN",
                              "PROFILE_MISSING_REQUIRED_PART"]
     ns, chain, missing = issues
@@ -139,11 +149,11 @@ def test_seed_sheet_as_shipped() -> None:
 
 
 def test_seed_monster_export_skips_zero_rows() -> None:
-    profile = P.load_profile(DATA / "seed_monster.csv")
+    profile = load_profile(DATA / "seed_monster.csv")
     assert profile.type == "Monster"
     assert profile.part_names == ["Head", "Body", "LeftLeg", "LeftArm", "RightLeg", "RightArm"]
     assert profile.required == ("Head", "Body", "LeftLeg", "LeftArm", "RightLeg", "RightArm")
-    parts, issues = P.resolve(profile, humanoid())
+    parts, issues = resolve(profile, humanoid())
     assert len(parts) == 6
     assert codes(issues) == ["PROFILE_BONE_NAMESPACE"]  # its Body row has mixamorig6:Neck too
 
@@ -152,7 +162,7 @@ def test_misspelt_bone_gets_suggestions_and_other_parts_still_resolve() -> None:
     profile = parse("Part Name,HeadBone,TailBone\n"
                     "LeftElbow,mixamorig:LeftForArm,mixamorig:LeftHand\n"
                     "Head,mixamorig:Head,mixamorig:HeadTop_End\n")
-    parts, issues = P.resolve(profile, humanoid())
+    parts, issues = resolve(profile, humanoid())
     assert [p.name for p in parts] == ["Head"]
     (bad,) = issues
     assert bad.code == "PROFILE_UNKNOWN_BONE" and bad.severity is Severity.ERROR
@@ -163,7 +173,7 @@ def test_misspelt_bone_gets_suggestions_and_other_parts_still_resolve() -> None:
 
 def test_unknown_bone_without_close_names() -> None:
     profile = parse("Part Name,HeadBone,TailBone\nX,Zzzzqqq,mixamorig:Head\n")
-    _, issues = P.resolve(profile, humanoid())
+    _, issues = resolve(profile, humanoid())
     assert codes(issues) == ["PROFILE_UNKNOWN_BONE"]
     assert issues[0].args["suggestions"] == "(none)"
 
@@ -174,7 +184,7 @@ def test_alternatives_use_the_first_bone_found() -> None:
                     "Foot,LeftFoot,LeftToe|LeftToeBase\n"       # LeftToe is absent
                     "Head,Head,HeadTop_End|Head\n"              # both present: the first wins
                     "Nope,Nothing1|Nothing2,Head\n")
-    parts, issues = P.resolve(profile, skel)
+    parts, issues = resolve(profile, skel)
     assert [(p.name, p.tail) for p in parts] == [("Foot", skel.index("LeftToeBase")),
                                                   ("Head", skel.index("HeadTop_End"))]
     assert codes(issues) == ["PROFILE_UNKNOWN_BONE"]
@@ -187,7 +197,7 @@ def test_chain_direction_and_spheres() -> None:
                     "Reversed,mixamorig:LeftHand,mixamorig:LeftArm\n"
                     "Sphere,mixamorig:Head,mixamorig:Head\n"
                     "Across,mixamorig:LeftHand,mixamorig:RightHand\n")
-    parts, issues = P.resolve(profile, skel)
+    parts, issues = resolve(profile, skel)
     assert [p.name for p in parts] == ["Reversed", "Sphere"]
     assert parts[1].head == parts[1].tail
     assert codes(issues) == ["PROFILE_NOT_A_CHAIN"]
@@ -197,7 +207,7 @@ def test_chain_direction_and_spheres() -> None:
 def test_ambiguous_namespace_match() -> None:
     skel = skeleton_of(["a:Hips", "a:Spine", "b:Hips", "b:Spine"], [-1, 0, -1, 2])
     profile = parse("Part Name,HeadBone,TailBone\nSpine,Hips,Spine\nExact,a:Hips,a:Spine\n")
-    parts, issues = P.resolve(profile, skel)
+    parts, issues = resolve(profile, skel)
     assert [p.name for p in parts] == ["Exact"]
     assert codes(issues) == ["PROFILE_AMBIGUOUS_BONE", "PROFILE_AMBIGUOUS_BONE"]
     assert "a:Hips, b:Hips" in issues[0].message
@@ -208,7 +218,7 @@ def test_usd_joint_paths_match_exactly() -> None:
     syn = humanoid("")
     paths = list(syn.paths)
     skel = skeleton_of(paths, syn.parents.tolist())
-    parts, issues = P.resolve(P.load_profile("mixamo_noprefix"), skel)
+    parts, issues = resolve(load_profile("mixamo_noprefix"), skel)
     assert issues == []
     assert next(p for p in parts if p.name == "Hips").head == skel.names.index("Hips")
 
@@ -217,7 +227,7 @@ def test_required_part_missing_from_the_profile() -> None:
     profile = parse("# type: Monster\nPart Name,HeadBone,TailBone\n"
                     "Head,mixamorig:Head,mixamorig:HeadTop_End\n"
                     "Body,mixamorig:Hips,mixamorig:Nek\n")
-    parts, issues = P.resolve(profile, humanoid())
+    parts, issues = resolve(profile, humanoid())
     missing = [i for i in issues if i.code == "PROFILE_MISSING_REQUIRED_PART"]
     assert [(i.args["part"], i.args["why"]) for i in missing] == [
         ("Body", "unresolvable"), ("LeftLeg", "not in the profile"), ("LeftArm", "not in the profile"),
@@ -231,7 +241,7 @@ def test_unknown_type() -> None:
     assert codes(profile.issues) == ["PROFILE_UNKNOWN_TYPE"]
     assert profile.issues[0].pointer == "line 1"
     assert profile.required == ()
-    parts, issues = P.resolve(profile, humanoid())
+    parts, issues = resolve(profile, humanoid())
     assert len(parts) == 1 and codes(issues) == ["PROFILE_UNKNOWN_TYPE"]
 
 
@@ -252,7 +262,7 @@ def test_clean_layout_with_option_columns() -> None:
     assert profile.type == "Humanoid"  # matched case-insensitively, spelled as in types.csv
     assert profile.description == "tuned"
     assert codes(profile.issues) == []
-    parts, _ = P.resolve(profile, humanoid())
+    parts, _ = resolve(profile, humanoid())
     arm, head = parts
     assert arm.radius_scale == 1.25 and arm.offset == (0.01, 0.0, -0.5)
     assert arm.fixed_radius == 0.07 and arm.membership == "dominant" and arm.min_weight == 0.2
@@ -273,14 +283,14 @@ def test_type_column_layout_and_conflicts() -> None:
 def test_no_type_means_no_required_parts() -> None:
     profile = parse("Part Name,HeadBone,TailBone\nA,mixamorig:Head,mixamorig:Head\n")
     assert profile.type is None and profile.required == ()
-    assert P.resolve(profile, humanoid())[1] == []
+    assert resolve(profile, humanoid())[1] == []
 
 
 def test_semicolon_delimiter_bom_and_crlf(tmp_path: Path) -> None:
     path = tmp_path / "excel.csv"
     path.write_bytes("\ufeffPart Name;HeadBone;TailBone;;Type:;Humanoid\r\n"
                      "Head;mixamorig:Head;mixamorig:HeadTop_End;;;\r\n".encode())
-    profile = P.load_profile(path)
+    profile = load_profile(path)
     assert profile.type == "Humanoid" and profile.part_names == ["Head"]
 
 
@@ -288,7 +298,7 @@ def test_cp932_text(tmp_path: Path) -> None:
     path = tmp_path / "jp.csv"
     path.write_bytes("# description: 人型\nPart Name,HeadBone,TailBone\n頭,Head,Head\n"
                      .encode("cp932"))
-    profile = P.load_profile(path)
+    profile = load_profile(path)
     assert profile.description == "人型" and profile.part_names == ["頭"]
 
 
@@ -338,7 +348,7 @@ def test_binary_file_raises_syntax(tmp_path: Path) -> None:
     path = tmp_path / "binary.csv"
     path.write_bytes(b"\xff\xfe\xfd\x00\x80" * 10)
     with pytest.raises(CapfitError) as err:
-        P.load_profile(path)
+        load_profile(path)
     assert err.value.code == "PROFILE_SYNTAX" and err.value.issue.file == str(path)
 
 
@@ -348,11 +358,11 @@ def test_binary_file_raises_syntax(tmp_path: Path) -> None:
 
 
 def test_shipped_profiles_are_clean(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
-    infos = P.list_profiles()
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
+    infos = list_profiles()
     assert {i.name for i in infos} == {"mixamo", "mixamo_noprefix", "mixamo_monster",
                                        "ue_mannequin", "fox", "stegosaurus"}
-    types = P.load_types()
+    types = load_types()
     assert types["Humanoid"] == ("Head", "Neck", "Spine", "LeftShoulder", "LeftArm", "LeftElbow",
                                  "LeftHips", "LeftKnee", "LeftFoot", "RightShoulder", "RightArm",
                                  "RightElbow", "RightHips", "RightKnee", "RightFoot")
@@ -360,7 +370,7 @@ def test_shipped_profiles_are_clean(monkeypatch: pytest.MonkeyPatch) -> None:
     assert "Quadruped" in types
     for info in infos:
         assert info.shipped and not info.shadowed and not info.error
-        profile = P.load_profile(info.name)
+        profile = load_profile(info.name)
         assert profile.issues == (), info.name
         assert profile.type in types
         assert set(profile.required) <= set(profile.part_names), info.name
@@ -368,7 +378,7 @@ def test_shipped_profiles_are_clean(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_mixamo_profiles_agree() -> None:
     """mixamo_noprefix is mixamo without the namespace, plus fallback alternatives."""
-    with_ns, plain = P.load_profile("mixamo"), P.load_profile("mixamo_noprefix")
+    with_ns, plain = load_profile("mixamo"), load_profile("mixamo_noprefix")
     assert with_ns.part_names == plain.part_names
     for a, b in zip(with_ns.parts, plain.parts, strict=True):
         assert a.head == "mixamorig:" + b.head.split("|")[0]
@@ -387,11 +397,11 @@ def test_ue_mannequin_covers_unreal_underscore_names() -> None:
                    (f"ball_{side}", f"foot_{side}")]
     names = [n for n, _ in joints]
     skel = skeleton_of(names, [names.index(p) if p else -1 for _, p in joints])
-    parts, issues = P.resolve(P.load_profile("ue_mannequin"), skel)
+    parts, issues = resolve(load_profile("ue_mannequin"), skel)
     assert issues == []
     spine = next(p for p in parts if p.name == "Spine")
     assert skel.names[spine.tail] == "spine_03"
-    assert P.choose_profile(skel)[0].name == "ue_mannequin"
+    assert choose_profile(skel)[0].name == "ue_mannequin"
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,8 +413,8 @@ def test_ue_mannequin_covers_unreal_underscore_names() -> None:
     ("mixamorig:", "mixamo"), ("", "mixamo_noprefix"), ("Model:", "mixamo_noprefix")])
 def test_auto_choice_on_the_synthetic_rig(prefix: str, expected: str,
                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
-    profile, choice = P.choose_profile(humanoid(prefix))
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
+    profile, choice = choose_profile(humanoid(prefix))
     assert profile.name == expected
     assert choice.code == "PROFILE_AUTO_CHOICE" and choice.severity is Severity.INFO
     assert choice.args["summary"].startswith("38/38 bones found")
@@ -414,26 +424,26 @@ def test_auto_choice_on_the_synthetic_rig(prefix: str, expected: str,
 
 
 def test_no_match(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
     skel = skeleton_of(["joint1", "joint2", "joint3"], [-1, 0, 1])
     with pytest.raises(CapfitError) as err:
-        P.choose_profile(skel)
+        choose_profile(skel)
     assert err.value.code == "PROFILE_NO_MATCH" and "joint1" in str(err.value)
     # partly matching (only the spine of a humanoid): closest profile is named
     skel = skeleton_of(["Hips", "Spine", "Spine2", "Neck", "Head"], [-1, 0, 1, 2, 3])
     with pytest.raises(CapfitError) as err:
-        P.choose_profile(skel)
+        choose_profile(skel)
     assert "closest is 'mixamo_noprefix'" in str(err.value)
 
 
 def test_select_profile(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
     skel = humanoid()
-    profile, notes = P.select_profile("auto", skel)
+    profile, notes = select_profile("auto", skel)
     assert profile.name == "mixamo" and codes(notes) == ["PROFILE_AUTO_CHOICE"]
-    profile, notes = P.select_profile("mixamo_monster", skel)
+    profile, notes = select_profile("mixamo_monster", skel)
     assert profile.name == "mixamo_monster" and notes == []
-    assert P.check_profile(profile, skel) == []
+    assert check_profile(profile, skel) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -442,15 +452,15 @@ def test_select_profile(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_lookup_by_name_path_and_not_found(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
-    assert P.load_profile("mixamo").path == str(P.SHIPPED_PROFILE_DIR / "mixamo.csv")
-    assert P.load_profile("MIXAMO").name == "mixamo"
-    assert P.load_profile(str(SEED)).name == "seed_humanoid"
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
+    assert load_profile("mixamo").path == str(SHIPPED_PROFILE_DIR / "mixamo.csv")
+    assert load_profile("MIXAMO").name == "mixamo"
+    assert load_profile(str(SEED)).name == "seed_humanoid"
     with pytest.raises(CapfitError) as err:
-        P.load_profile("mixamoo")
+        load_profile("mixamoo")
     assert err.value.code == "PROFILE_NOT_FOUND" and "mixamo_noprefix" in str(err.value)
     with pytest.raises(CapfitError) as err:
-        P.load_profile("/nonexistent/profile.csv")
+        load_profile("/nonexistent/profile.csv")
     assert err.value.code == "PROFILE_NOT_FOUND"
 
 
@@ -459,42 +469,42 @@ def test_extra_folders_are_searched_at_every_call(tmp_path: Path,
     first, second = tmp_path / "a", tmp_path / "b"
     first.mkdir()
     second.mkdir()
-    monkeypatch.setenv(P.PROFILE_DIRS_ENV, f"{first}{os.pathsep}{second}")
+    monkeypatch.setenv(PROFILE_DIRS_ENV, f"{first}{os.pathsep}{second}")
     with pytest.raises(CapfitError):
-        P.load_profile("studio")
+        load_profile("studio")
     studio = second / "studio.csv"
     studio.write_text("# type: Monster\nPart Name,HeadBone,TailBone\nHead,a,b\n")
-    assert P.load_profile("studio").part_names == ["Head"]  # picked up without a restart
+    assert load_profile("studio").part_names == ["Head"]  # picked up without a restart
     studio.write_text("# type: Monster\nPart Name,HeadBone,TailBone\nHead,a,b\nBody,c,d\n")
     os.utime(studio, ns=(1, 10**18))  # a different mtime even on coarse file systems
-    assert P.load_profile("studio").part_names == ["Head", "Body"]  # changed file re-read
+    assert load_profile("studio").part_names == ["Head", "Body"]  # changed file re-read
     # an earlier folder shadows the shipped profile of the same name
     (first / "mixamo.csv").write_text("Part Name,HeadBone,TailBone\nOnly,x,y\n")
-    assert P.load_profile("mixamo").part_names == ["Only"]
-    infos = [i for i in P.list_profiles() if i.name == "mixamo"]
+    assert load_profile("mixamo").part_names == ["Only"]
+    infos = [i for i in list_profiles() if i.name == "mixamo"]
     assert [(i.shipped, i.shadowed) for i in infos] == [(False, False), (True, True)]
     # a types file in an extra folder adds a type
     (second / "types.csv").write_text("Robot\nTorso\nHead\n")
     (first / "bot.csv").write_text("# type: Robot\nPart Name,HeadBone,TailBone\nHead,a,b\n")
-    bot = P.load_profile("bot")
+    bot = load_profile("bot")
     assert bot.type == "Robot" and bot.required == ("Torso", "Head")
-    assert P.load_types()["Humanoid"][0] == "Head"  # shipped types still there
+    assert load_types()["Humanoid"][0] == "Head"  # shipped types still there
 
 
 def test_broken_user_profile_is_listed_and_skipped_by_auto(tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     (tmp_path / "broken.csv").write_text("this is not a profile\n")
-    monkeypatch.setenv(P.PROFILE_DIRS_ENV, str(tmp_path))
-    info = next(i for i in P.list_profiles() if i.name == "broken")
+    monkeypatch.setenv(PROFILE_DIRS_ENV, str(tmp_path))
+    info = next(i for i in list_profiles() if i.name == "broken")
     assert "PROFILE_SYNTAX" in info.error
-    profile, _ = P.choose_profile(humanoid())
+    profile, _ = choose_profile(humanoid())
     assert profile.name == "mixamo"
 
 
 def test_bad_types_file_raises(tmp_path: Path) -> None:
     (tmp_path / "types.csv").write_text("Humanoid,,Monster\nHead,,Head\n")
     with pytest.raises(CapfitError) as err:
-        P.load_types([tmp_path])
+        load_types([tmp_path])
     assert err.value.code == "PROFILE_SYNTAX" and err.value.issue.pointer == "line 1"
 
 
@@ -581,11 +591,11 @@ def real_skeleton(path: Path) -> Skeleton:
 @pytest.mark.shared
 @pytest.mark.parametrize(("name", "expected"), REAL)
 def test_real_rig_auto_choice(name: str, expected: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
     skel = real_skeleton(shared_rig(name))
-    profile, choice = P.choose_profile(skel)
+    profile, choice = choose_profile(skel)
     assert profile.name == expected, choice.message
-    parts, issues = P.resolve(profile, skel)
+    parts, issues = resolve(profile, skel)
     assert [i for i in issues if i.severity is Severity.ERROR] == []
     assert set(profile.required) <= {p.name for p in parts}
     assert len(parts) == len(profile.parts)
@@ -599,8 +609,8 @@ def test_real_rig_auto_choice(name: str, expected: str, monkeypatch: pytest.Monk
 @pytest.mark.shared
 @pytest.mark.parametrize("name", NO_PROFILE)
 def test_real_rigs_without_a_profile(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(P.PROFILE_DIRS_ENV, raising=False)
+    monkeypatch.delenv(PROFILE_DIRS_ENV, raising=False)
     skel = real_skeleton(shared_rig(name))
     with pytest.raises(CapfitError) as err:
-        P.choose_profile(skel)
+        choose_profile(skel)
     assert err.value.code == "PROFILE_NO_MATCH"

@@ -18,7 +18,7 @@ from worker.core.skinning import skin_points
 from worker.core.synthetic import make_humanoid
 from worker.issues import Severity
 from worker.pipeline import FitRequest, load_normalized, resolve_parts
-from worker.profiles import parse_profile
+from worker.profiles.csv_io import parse_profile
 
 KEEP = FitOptions(keep_members=True)
 

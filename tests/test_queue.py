@@ -316,7 +316,7 @@ def test_cancel_a_queued_job(qenv: Env, solo: Worker) -> None:
 
 def test_workers_pick_up_new_and_changed_profiles_without_restart(qenv: Env, solo: Worker
                                                                    ) -> None:
-    from worker.profiles import SHIPPED_PROFILE_DIR
+    from worker.profiles.library import SHIPPED_PROFILE_DIR
 
     client = Client(qenv.settings("q-solo"))
     source = synthetic(qenv.assets, "studio_rig")

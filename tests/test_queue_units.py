@@ -13,9 +13,9 @@ from queue_support import synthetic
 from worker import jobs
 from worker.celery_app import celery_config
 from worker.config import ENV_VARS, load_settings
+from worker.contracts.overrides import parse_overrides
 from worker.issues import CapfitError
 from worker.jobs import JobOptions, confine_path, content_key, sniff_format
-from worker.overrides import parse_overrides
 
 
 def test_settings_from_the_environment(tmp_path: Path) -> None:

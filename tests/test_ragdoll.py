@@ -23,7 +23,8 @@ from worker.core.mass import capsule_volumes, distribute_mass, rig_mass_shares
 from worker.core.rig import Mesh, Rig, Skeleton, build_skeleton
 from worker.core.synthetic import SyntheticRig, make_humanoid
 from worker.pipeline import FitRequest, fit_asset, load_normalized
-from worker.profiles import load_profile, resolve
+from worker.profiles.library import load_profile
+from worker.profiles.matching import resolve
 from worker.usd.ragdoll import capsule_mass, capsule_segment, forward_side, plan_ragdoll, segment_distance
 from worker.usd.skel import write_rig
 from worker.usd.validate import validation_errors
@@ -587,7 +588,7 @@ def _toes_forward(rig: Rig) -> np.ndarray:
 def test_shared_humanoids_flex_knees_back_and_elbows_forward(name: str) -> None:
     """The knees of every shared humanoid flex toward the back, the elbows toward the front,
     of the side its toes point to (quaternius_AnimatedHuman faces +X, the others +Z)."""
-    from worker.profiles import choose_profile
+    from worker.profiles.matching import choose_profile
 
     rig = load_normalized(shared_rig(name))
     parts, _ = resolve(choose_profile(rig.skeleton)[0], rig.skeleton)

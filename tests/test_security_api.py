@@ -21,10 +21,11 @@ import pytest
 from fastapi.testclient import TestClient
 from queue_support import flush_db, redis_url, synthetic
 
-from worker import jobs, profiles
+from worker import jobs
 from worker.api import create_app
 from worker.config import Settings, load_settings
 from worker.issues import CapfitError
+from worker.profiles.library import SHIPPED_PROFILE_DIR, load_profile
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +47,7 @@ def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     (cwd / "mixamo").write_text(f"{SECRET}\n")  # shadows a shipped profile's name
     (assets / "notes.csv").write_text(f"password,{SECRET}\n")
     (assets / "notes.txt").write_text(f"Part Name,HeadBone,TailBone\n{SECRET},Hips,Spine\n")
-    (prof / "custom.csv").write_text((profiles.SHIPPED_PROFILE_DIR / "mixamo.csv").read_text())
+    (prof / "custom.csv").write_text((SHIPPED_PROFILE_DIR / "mixamo.csv").read_text())
     with redis_url(root / "redis") as base_url, pytest.MonkeyPatch.context() as mp:
         url = f"{base_url}/{DB}"
         flush_db(url)
@@ -112,8 +113,8 @@ def test_a_profile_file_in_the_profile_roots_is_accepted_by_path(
 def test_the_worker_reads_a_named_profile_from_the_profile_folders_not_the_working_folder(
         area: dict[str, Any]) -> None:
     assert (Path.cwd() / "mixamo").is_file()
-    profile = profiles.load_profile("mixamo")
-    assert Path(profile.path).parent == profiles.SHIPPED_PROFILE_DIR
+    profile = load_profile("mixamo")
+    assert Path(profile.path).parent == SHIPPED_PROFILE_DIR
 
 
 # --------------------------------------------------------------------------------------------

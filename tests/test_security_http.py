@@ -295,9 +295,9 @@ def test_the_413_message_quotes_the_configured_limit(stack: Stack) -> None:
 
 
 def test_the_overrides_profile_key_is_refused_with_a_reason(stack: Stack) -> None:
-    from worker import overrides as O
+    from worker.contracts.overrides import overrides_schema
 
-    assert "profile" not in O.overrides_schema()["properties"]
+    assert "profile" not in overrides_schema()["properties"]
     r = httpx.post(stack.base + "/v1/jobs", headers=AUTH, timeout=60, json={
         "input": "hardened.usda", "overrides": {"schema_version": 1, "profile": "fox"}})
     doc = _problem(r, 422, "OVERRIDE_SYNTAX")

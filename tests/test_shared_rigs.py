@@ -23,7 +23,7 @@ from usd_checks import max_bind_joint_error, max_skinning_error
 
 from worker.issues import Severity
 from worker.pipeline import FitRequest, fit_asset, load_normalized
-from worker.profiles import load_types
+from worker.profiles.library import load_types
 from worker.usd.skel import write_rig
 
 RIGS = shared_rigs_with_suffix(".fbx", ".glb", ".gltf", ".usd", ".usda", ".usdc", ".usdz")

@@ -16,14 +16,14 @@ def list_command() -> None:
     """List the profiles capfit can use (shipped and from $CAPFIT_PROFILE_DIRS)."""
     from rich.table import Table
 
-    from worker import profiles
     from worker.cli import out_console, run_guarded
+    from worker.profiles.library import list_profiles
 
     def body() -> int:
         table = Table(show_lines=False)
         for column in ("name", "type", "parts", "source", "path / problem"):
             table.add_column(column)
-        for info in profiles.list_profiles():
+        for info in list_profiles():
             source = "shipped" if info.shipped else "extra"
             if info.shadowed:
                 source += " (shadowed)"
@@ -42,15 +42,15 @@ def check_command(
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
 ) -> None:
     """Resolve a profile against a rig's skeleton and report every problem (exit 1 on errors)."""
-    from worker import profiles
     from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
     from worker.issues import has_errors
     from worker.pipeline import load_normalized
+    from worker.profiles.matching import match_profile, select_profile
 
     def body() -> int:
         skeleton = load_normalized(rig).skeleton
-        chosen, notes = profiles.select_profile(profile, skeleton)
-        match = profiles.match_profile(chosen, skeleton)
+        chosen, notes = select_profile(profile, skeleton)
+        match = match_profile(chosen, skeleton)
         issues = [*notes, *match.issues]
         print_issues(issues, show_info=verbose or profile == "auto")
         out_console.print(f"{chosen.name}: {match.summary()}", markup=False)
@@ -69,39 +69,41 @@ def template_command(
     """Write an Excel profile workbook for planners: Editor sheet (parts, bone drop-downs),
     Bones sheet (the rig's bones), Profile sheet (required parts per type). Bones are
     pre-filled from the best-matching shipped profile of that type, if any."""
-    from worker import profiles
     from worker.cli import out_console, run_guarded
     from worker.issues import CapfitError
     from worker.pipeline import load_normalized
-    from worker.profile_xlsx import write_template
+    from worker.profiles.library import list_profiles, load_profile, load_types
+    from worker.profiles.matching import Match, match_profile
+    from worker.profiles.model import PartRow
+    from worker.profiles.xlsx import write_template
 
     def body() -> int:
         if output.suffix.lower() != ".xlsx":
             raise CapfitError("JOB_BAD_REQUEST", detail=f"-o must name a .xlsx file, not {output}")
-        types = profiles.load_types()
+        types = load_types()
         kind = next((t for t in types if t.lower() == character_type.lower()), None)
         if kind is None:
             raise CapfitError("PROFILE_UNKNOWN_TYPE", type=character_type,
                               known=", ".join(sorted(types)) or "none")
         loaded = load_normalized(rig)
         skeleton = loaded.skeleton
-        best: profiles.Match | None = None
-        for info in profiles.list_profiles():
+        best: Match | None = None
+        for info in list_profiles():
             if info.shadowed or info.error or (info.type or "").lower() != kind.lower():
                 continue
-            match = profiles.match_profile(profiles.load_profile(info.path), skeleton)
+            match = match_profile(load_profile(info.path), skeleton)
             if best is None or match.score() > best.score():
                 best = match
-        prefill: list[profiles.PartRow] = []
+        prefill: list[PartRow] = []
         if best is not None and best.bones_found:
             resolved = {spec.name: spec for spec in best.parts}
             for row in best.profile.parts:
                 spec = resolved.get(row.name)
                 if spec is None:
-                    prefill.append(profiles.PartRow(row.name, "", "", dict(row.options)))
+                    prefill.append(PartRow(row.name, "", "", dict(row.options)))
                 else:
-                    prefill.append(profiles.PartRow(row.name, skeleton.names[spec.head],
-                                                    skeleton.names[spec.tail], dict(row.options)))
+                    prefill.append(PartRow(row.name, skeleton.names[spec.head],
+                                           skeleton.names[spec.tail], dict(row.options)))
         write_template(output, loaded, kind, types, prefill)
         source = (f", bones pre-filled from '{best.profile.name}' ({best.summary()})"
                   if prefill and best is not None else ", bones to fill in")
@@ -118,13 +120,13 @@ def export_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="CSV file to write")],
 ) -> None:
     """Export a profile (e.g. a planner's workbook) as CSV; exit 1 if it has errors."""
-    from worker import profiles
     from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
     from worker.issues import has_errors
-    from worker.profile_xlsx import profile_to_csv
+    from worker.profiles.csv_io import profile_to_csv
+    from worker.profiles.library import load_profile
 
     def body() -> int:
-        loaded = profiles.load_profile(profile)
+        loaded = load_profile(profile)
         issues = list(loaded.issues)
         print_issues(issues)
         output.parent.mkdir(parents=True, exist_ok=True)

@@ -207,7 +207,7 @@ def _make_submitter(api: str | None, token: str | None, broker: bool, by_path: b
     client = ApiClient(url, token or os.environ.get("CAPFIT_API_TOKEN")) if url else None
     inline = None
     if overrides is not None:
-        from worker.overrides import load_overrides
+        from worker.contracts.overrides import load_overrides
 
         inline = load_overrides(overrides).model_dump(mode="json", exclude_unset=True)
     options: dict[str, Any] = {"max_influences": max_influences, "bake": bake,

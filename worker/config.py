@@ -16,7 +16,7 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_ASSET_ROOTS``      ``:``-separated folders that job inputs may come from
 ``CAPFIT_OUTPUT_ROOT``      where asset folders are written (default ``./capfit-out``)
 ``CAPFIT_UPLOAD_DIR``       where uploaded check-ins are kept (default ``<output root>/.uploads``)
-``CAPFIT_PROFILE_DIRS``     extra profile folders (read by :mod:`worker.profiles` at every job)
+``CAPFIT_PROFILE_DIRS``     extra profile folders (read by :mod:`worker.profiles.library` at every job)
 ``CAPFIT_MAX_UPLOAD_BYTES`` upload size limit (default 512 MiB)
 ``CAPFIT_JOB_SOFT_LIMIT``   seconds before a job is asked to stop (``JOB_TIMEOUT``; default 600)
 ``CAPFIT_JOB_HARD_LIMIT``   seconds before its process is killed (default soft + 60)

@@ -143,6 +143,12 @@ class SignatureCache(Generic[T]):
             self._entries[key] = (signature, value)
         return value
 
+    def discard(self, path: str | Path) -> None:
+        """Forget the value of ``path``, so the next :meth:`get` builds it again (the value
+        depends on something besides the file that has changed)."""
+        with self._lock:
+            self._entries.pop(str(Path(path)), None)
+
     def clear(self) -> None:
         """Forget every value (tests; a service reloading its configuration)."""
         with self._lock:

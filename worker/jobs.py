@@ -44,9 +44,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker import __version__
 from worker.config import Settings
+from worker.contracts.overrides import Overrides
 from worker.issues import CapfitError, Issue, issue
 from worker.models import FitReport, IssueModel
-from worker.overrides import Overrides
 from worker.review import Review
 
 if TYPE_CHECKING:
@@ -558,10 +558,10 @@ def profile_fingerprint(extra: Path | None = None) -> list[list[str]]:
     All of them, not only the requested profile: ``auto`` may choose any, and overrides may
     name another. A changed, added or removed profile file therefore changes the key.
     """
-    from worker import profiles
+    from worker.profiles.library import profile_dirs
 
     rows: list[list[str]] = []
-    for rank, folder in enumerate(profiles.profile_dirs()):
+    for rank, folder in enumerate(profile_dirs()):
         if not folder.is_dir():
             continue
         for path in sorted(folder.glob("*.csv")):
@@ -640,9 +640,10 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
     input_sha256 : str, optional
         The input's hash when the caller has just computed it.
     """
-    from worker import profiles
+    from worker.contracts.overrides import load_overrides
     from worker.exchange import check_input_path
-    from worker.overrides import find_overrides, load_overrides
+    from worker.profiles.library import load_request_profile, profile_dirs
+    from worker.profiles.overrides import find_overrides
 
     roots = _roots_for(settings)
 
@@ -659,8 +660,8 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
 
     # auto, auto-bones, a profile folder's profile by name (never a file of the working
     # folder), or a profile file by path: inside the asset or profile roots for the API.
-    profile_roots = [*roots, *profiles.profile_dirs()]
-    profile_path = profiles.load_request_profile(
+    profile_roots = [*roots, *profile_dirs()]
+    profile_path = load_request_profile(
         request.profile,
         (lambda raw: confine_path(raw, profile_roots, "profile")) if confine else None)
 

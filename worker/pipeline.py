@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from worker.core.fitting import PartSpec
     from worker.core.qa import QAResult
     from worker.models import FitReport
-    from worker.profiles import Profile
+    from worker.profiles.model import Profile, ProfileInfo
     from worker.usd.asset import AssetLayers
 
 Progress = Callable[[str, float], None]
@@ -262,25 +262,12 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass
-class ProfileInfo:
-    name: str
-    path: str = ""
-    character_type: str = ""
-    reason: str = ""
-    parts_requested: int = 0
-    part_names: list[str] = field(default_factory=list)
-    """Parts of the profile after overrides (deleted parts left out)."""
-    required: list[str] = field(default_factory=list)
-    """Required parts of the character type that overrides did not delete."""
-    qa_settings: list[tuple[str, float]] = field(default_factory=list)
-    """The profile's ``# qa.`` thresholds."""
-
-
 def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], ProfileInfo, list[Issue]]:
     """Profile (named, a path, or ``auto``) + overrides -> resolved part specs."""
-    import worker.profiles as profiles
-    from worker.override_files import find_overrides
+    from worker.profiles.library import load_profile
+    from worker.profiles.matching import choose_profile, resolve
+    from worker.profiles.model import ProfileInfo
+    from worker.profiles.overrides import apply_overrides, find_overrides
 
     issues: list[Issue] = []
     skeleton = rig.skeleton
@@ -292,7 +279,7 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         issues += auto.issues(str(request.input_path))
     elif request.profile in ("", "auto"):
         try:
-            profile, choice = profiles.choose_profile(skeleton)
+            profile, choice = choose_profile(skeleton)
             issues.append(choice)
             reason = choice.message
         except CapfitError as err:
@@ -306,22 +293,23 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
             reason = fallback.message
             issues += [fallback, *auto.issues(str(request.input_path))]
     else:
-        profile = profiles.load_profile(request.profile)
+        profile = load_profile(request.profile)
         reason = f"requested: {request.profile}"
     overrides_path = request.overrides
     if overrides_path is None and request.find_overrides:
         overrides_path = find_overrides(request.input_path)
     if overrides_path is not None:
-        import worker.overrides as ovr  # its pydantic models: only for an asset with overrides
+        # its pydantic models: only for an asset with overrides
+        from worker.contracts.overrides import load_overrides
 
-        overrides = ovr.load_overrides(overrides_path)
-        profile, override_issues = ovr.apply_overrides(profile, overrides, skeleton)
+        overrides = load_overrides(overrides_path)
+        profile, override_issues = apply_overrides(profile, overrides, skeleton)
         issues += override_issues
     resolve_issues: list[Issue] = []
     if auto is not None and overrides_path is None:
         parts = list(auto.parts)  # already joint indices: nothing to resolve
     else:
-        parts, resolve_issues = profiles.resolve(profile, skeleton)
+        parts, resolve_issues = resolve(profile, skeleton)
         if auto is not None:
             parts = _keep_auto_tips(parts, auto)
     issues += resolve_issues
@@ -336,12 +324,7 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
             explicit = {n for n, o in changes.items() if o.membership is not None}
         parts = [p if p.name in explicit else replace(p, membership=request.membership)
                  for p in parts]
-    info = ProfileInfo(name=profile.name, path=str(profile.path or ""),
-                       character_type=profile.character_type, reason=reason,
-                       parts_requested=len(profile.parts), part_names=profile.part_names,
-                       required=[p for p in profile.required if p not in profile.exempt],
-                       qa_settings=list(getattr(profile, "qa", ())))
-    return parts, info, issues
+    return parts, ProfileInfo.of(profile, reason=reason), issues
 
 
 AUTO_BONES = "auto-bones"
@@ -359,7 +342,7 @@ def auto_bones_profile(auto: AutoResult) -> Profile:
     from dataclasses import fields
 
     from worker.core.fitting import PartSpec
-    from worker.profiles import PartRow, Profile
+    from worker.profiles.model import PartRow, Profile
 
     names = auto.skeleton.names
     defaults = {f.name: f.default for f in fields(PartSpec) if f.name not in ("name", "head", "tail")}
@@ -527,7 +510,7 @@ def build_report(rig: Rig, request: FitRequest, asset_name: str, input_path: Pat
                           default_clip_reason=clip_choice.reason if clip_choice else ""),
         profile=ProfileReport(name=profile.name, path=profile.path,
                               character_type=profile.character_type, reason=profile.reason,
-                              parts_requested=profile.parts_requested, parts_fitted=len(fits)),
+                              parts_requested=profile.part_count, parts_fitted=len(fits)),
         options=FitOptionsReport(max_influences=request.options.max_influences,
                                  min_vertices=request.options.min_vertices, bake=request.bake,
                                  physics=request.physics, clip=request.clip,

@@ -3,7 +3,7 @@
 
 ``capfit schemas`` writes them; ``capfit schemas --check`` (and ``tests/test_schemas.py``)
 fails when the committed files differ from what the code generates. The overrides schema is
-produced by :func:`worker.overrides.schema_text` (absorbed here, not duplicated).
+produced by :func:`worker.contracts.overrides.schema_text` (absorbed here, not duplicated).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def issues_markdown() -> str:
 
 def render_all() -> dict[str, str]:
     """File name -> exact text of every generated file in ``schemas/``."""
-    from worker.overrides import schema_text as overrides_schema_text
+    from worker.contracts.overrides import schema_text as overrides_schema_text
 
     files = {name: _json_text(model_schema(model, name)) for name, model in _models().items()}
     files["overrides.schema.json"] = overrides_schema_text()

@@ -34,8 +34,10 @@ PARENT_MODULES = (
     "worker.core.precision",
     "worker.core.clips",
     "worker.models",
-    "worker.profiles",
-    "worker.overrides",
+    "worker.profiles.library",
+    "worker.profiles.matching",
+    "worker.profiles.overrides",
+    "worker.contracts.overrides",
     "worker.exchange.gltf",
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""

@@ -12,9 +12,11 @@ A workbook made by :func:`write_template` (``capfit profiles template``) has thr
   layout as ``types.csv``).
 
 :func:`read_xlsx_profile` reads the Editor sheet (or the first sheet) into a
-:class:`~worker.profiles.Profile` through the CSV parser, so the two formats have one set of
-rules; its problems point at cells (``Editor!B7``). :func:`profile_to_csv` writes any profile
-as CSV (``capfit profiles export``). openpyxl does the file format.
+:class:`~worker.profiles.model.Profile` through the CSV parser, so the two formats have one set
+of rules; its problems point at cells (``Editor!B7``).
+:func:`worker.profiles.csv_io.profile_to_csv` writes any profile as CSV
+(``capfit profiles export``). openpyxl does the file format; the functions that need it import
+it, since only planners' workbooks do and it takes about 0.3 s to import.
 """
 
 from __future__ import annotations
@@ -23,13 +25,21 @@ import csv
 import datetime
 import io
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from worker.core.fitting import rig_influences
 from worker.core.rig import Rig
 from worker.issues import CapfitError, Issue, issue
-from worker.profiles import PartRow, Profile, parse_profile
+from worker.profiles.csv_io import OPTION_HEADERS, normalize_header, parse_profile
+from worker.profiles.model import PartRow, Profile
+
+__all__ = ["BONES_SHEET", "EDITOR_SHEET", "TEMPLATE_ROWS", "TYPES_SHEET", "read_xlsx_profile",
+           "write_template"]
 
 EDITOR_SHEET = "Editor"
 BONES_SHEET = "Bones"
@@ -37,30 +47,11 @@ TYPES_SHEET = "Profile"
 TEMPLATE_ROWS = 200
 """Rows of the Editor sheet that carry the bone drop-downs."""
 
-# PartSpec keyword -> column header, in the order export writes them.
-OPTION_HEADERS = {
-    "radius_scale": "RadiusScale",
-    "fixed_radius": "FixedRadius",
-    "membership": "Membership",
-    "min_weight": "MinWeight",
-    "radius_mode": "RadiusMode",
-    "percentile": "Percentile",
-    "cover_fraction": "CoverFraction",
-    "joint": "Joint",
-    "cone_limit": "ConeLimit",
-    "hinge_lower": "HingeLower",
-    "hinge_upper": "HingeUpper",
-}
-_OFFSET_HEADERS = ("OffsetX", "OffsetY", "OffsetZ")
 _LINE = re.compile(r"^line (\d+)$")
 
 
-def _norm(header: str) -> str:
-    return re.sub(r"[\s_\-]", "", header).lower()
-
-
 def _column_letter(index: int) -> str:
-    from openpyxl.utils import get_column_letter
+    from openpyxl.utils import get_column_letter  # heavy: only for workbooks
 
     return str(get_column_letter(index + 1))
 
@@ -85,9 +76,14 @@ def _cell_text(value: Any, sheet: str, row: int, col: int, path: str) -> str:
     return text.replace("\r", " ").replace("\n", " ")
 
 
-def read_xlsx_profile(path: str | Path, types: dict[str, tuple[str, ...]] | None = None
-                      ) -> Profile:
+def read_xlsx_profile(path: str | Path, types: Mapping[str, tuple[str, ...]]) -> Profile:
     """Read a profile workbook (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+    types : mapping
+        Character type -> required parts, as for :func:`~worker.profiles.csv_io.parse_profile`.
 
     Raises
     ------
@@ -96,12 +92,12 @@ def read_xlsx_profile(path: str | Path, types: dict[str, tuple[str, ...]] | None
         read (pointer ``Sheet!B7``); row problems are in ``Profile.issues`` with the same kind
         of pointer.
     """
-    from openpyxl import load_workbook
+    from openpyxl import load_workbook  # heavy: only for workbooks
 
     path = Path(path)
     try:
         book = load_workbook(path, read_only=True, data_only=True)
-    except Exception as err:  # zipfile / XML errors of a damaged or foreign file
+    except Exception as err:
         raise CapfitError("PROFILE_SYNTAX", "", str(path),
                           detail=f"not a readable .xlsx workbook ({type(err).__name__}: {err})"
                           ) from None
@@ -119,7 +115,7 @@ def read_xlsx_profile(path: str | Path, types: dict[str, tuple[str, ...]] | None
         # "#" starts a comment line in CSV profiles; in a sheet it is just text.
         writer.writerow([f" {c}" if i == 0 and c.startswith("#") else c for i, c in enumerate(row)])
     try:
-        profile = parse_profile(buffer.getvalue(), path.stem, str(path), types)
+        profile = parse_profile(buffer.getvalue(), path.stem, str(path), types=types)
     except CapfitError as err:
         raise CapfitError(err.issue.code, _cell_pointer(err.issue, name, rows), str(path),
                           **err.issue.args) from None
@@ -129,7 +125,7 @@ def read_xlsx_profile(path: str | Path, types: dict[str, tuple[str, ...]] | None
 def _header(rows: list[list[str]]) -> tuple[int, dict[str, int]]:
     for r, row in enumerate(rows):
         if any(row):
-            return r + 1, {_norm(h): i for i, h in reversed(list(enumerate(row))) if h}
+            return r + 1, {normalize_header(h): i for i, h in reversed(list(enumerate(row))) if h}
     return 1, {}
 
 
@@ -142,7 +138,7 @@ def _cell_pointer(item: Issue, sheet: str, rows: list[list[str]]) -> str:
     _, columns = _header(rows)
     detail = str(item.args.get("detail", ""))
     col = 0
-    candidates = {_norm(v): k for k, v in OPTION_HEADERS.items()}
+    candidates = {normalize_header(v): k for k, v in OPTION_HEADERS.items()}
     lowered = detail.lower()
     row = rows[line - 1] if 0 < line <= len(rows) else []
 
@@ -169,8 +165,6 @@ def _cell_pointer(item: Issue, sheet: str, rows: list[list[str]]) -> str:
 
 
 def _point_at_cells(profile: Profile, sheet: str, rows: list[list[str]]) -> Profile:
-    from dataclasses import replace
-
     issues = tuple(
         issue(i.code, _cell_pointer(i, sheet, rows), i.file, **i.args)
         if i.code == "PROFILE_SYNTAX" or _LINE.match(i.pointer) else i for i in profile.issues)
@@ -189,11 +183,10 @@ def write_template(path: str | Path, rig: Rig, character_type: str,
     ``prefill`` rows (a matching shipped profile's, bones renamed to the rig's joints) come
     first; every required part of the type they do not name gets a row with empty bones.
     """
+    # heavy: only for workbooks
     from openpyxl import Workbook
     from openpyxl.styles import Font, PatternFill
     from openpyxl.worksheet.datavalidation import DataValidation
-
-    from worker.core.fitting import rig_influences
 
     path = Path(path)
     book = Workbook()
@@ -223,8 +216,6 @@ def write_template(path: str | Path, rig: Rig, character_type: str,
         cell.font = bold
     skeleton = rig.skeleton
     _, idx, wts = rig_influences(rig)
-    import numpy as np
-
     live = wts > 0
     counts = np.bincount(idx[live].astype(np.int64), minlength=skeleton.joint_count)
     deformed = np.zeros(skeleton.joint_count, dtype=np.int64)
@@ -256,23 +247,3 @@ def write_template(path: str | Path, rig: Rig, character_type: str,
     path.parent.mkdir(parents=True, exist_ok=True)
     book.save(path)
     return path
-
-
-def profile_to_csv(profile: Profile) -> str:
-    """The profile as CSV text in the clean layout (``# type:`` comment, one row per part)."""
-    used = [k for k in OPTION_HEADERS if any(k in row.options for row in profile.parts)]
-    offsets = any("offset" in row.options for row in profile.parts)
-    buffer = io.StringIO()
-    if profile.type:
-        buffer.write(f"# type: {profile.type}\n")
-    if profile.description:
-        buffer.write(f"# description: {' '.join(profile.description.split())}\n")
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["Part Name", "HeadBone", "TailBone", *(OPTION_HEADERS[k] for k in used),
-                     *(_OFFSET_HEADERS if offsets else ())])
-    for row in profile.parts:
-        values = ["" if row.options.get(k) is None else str(row.options[k]) for k in used]
-        if offsets:
-            values += [str(v) for v in row.options.get("offset", ("", "", ""))]
-        writer.writerow([row.name, row.head, row.tail, *values])
-    return buffer.getvalue()

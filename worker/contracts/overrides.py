@@ -1,7 +1,8 @@
-"""Per-asset overrides: an artist's fixes to the profile's parts that survive the next check-in.
+"""The overrides file: an artist's fixes to a profile's parts that survive the next check-in.
 
-An overrides file sits next to the asset (``hero.fbx.capfit.yaml``, see :func:`find_overrides`)
-and is applied to the profile's part list *before* resolution::
+An overrides file sits next to the asset (``hero.fbx.capfit.yaml``, see
+:func:`worker.profiles.overrides.find_overrides`) and is applied to the profile's part list
+*before* resolution (:func:`worker.profiles.overrides.apply_overrides`)::
 
     schema_version: 1
     parts:
@@ -21,46 +22,34 @@ JSON with the same structure is accepted. The JSON Schema of the format is
 ``schemas/overrides.schema.json``, generated from :class:`Overrides` by :func:`write_schema`
 (a test fails when it drifts).
 
-Order of application: ``parts`` (changes and deletions), then ``add`` -- so a part may be
-deleted and added again under the same name. A deleted *required* part is not reported as
-missing (the artist removed it on purpose; an ``OVERRIDE_APPLIED`` note says so).
+This module holds the file's pydantic models and their reading; it is imported only for an
+asset that has an overrides file (or a request that carries overrides), which keeps building
+the models out of every other fit's start-up.
 """
 
 from __future__ import annotations
 
-import difflib
 import functools
 import json
 import os
 from collections.abc import Mapping
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
-from worker.core.rig import Skeleton
-from worker.issues import CapfitError, Issue, issue
-from worker.override_files import OVERRIDE_SUFFIXES, find_overrides
-from worker.profiles import (
-    PartOptions,
-    PartRow,
-    Profile,
-    with_parts,
-)
+from worker.contracts.part_options import PartOptions
+from worker.issues import CapfitError
 
 if TYPE_CHECKING:
     import yaml
 
 __all__ = [
-    "OVERRIDE_SUFFIXES",
     "SCHEMA_PATH",
     "SCHEMA_VERSION",
     "NewPart",
     "Overrides",
     "PartOverride",
-    "apply_overrides",
-    "find_overrides",
     "load_overrides",
     "overrides_schema",
     "parse_overrides",
@@ -69,7 +58,7 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-SCHEMA_PATH = Path(__file__).resolve().parents[1] / "schemas" / "overrides.schema.json"
+SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "overrides.schema.json"
 
 
 class PartOverride(PartOptions):
@@ -240,86 +229,6 @@ def load_overrides(path: str | os.PathLike[str]) -> Overrides:
 
 
 # --------------------------------------------------------------------------------------------
-# Applying
-# --------------------------------------------------------------------------------------------
-
-
-def _describe(options: Mapping[str, Any]) -> str:
-    return ", ".join(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in options.items())
-
-
-def apply_overrides(profile: Profile, overrides: Overrides, skeleton: Skeleton | None = None
-                    ) -> tuple[Profile, list[Issue]]:
-    """The profile with the overrides applied to its part list (bones are not resolved here).
-
-    ``skeleton`` is accepted for call-site symmetry and not used: bones named by overrides are
-    checked when the result is resolved, so each problem is reported once.
-
-    Returns
-    -------
-    profile : Profile
-        A copy; changed parts keep their line unless their bones were replaced.
-    issues : list of Issue
-        ``OVERRIDE_APPLIED`` (info) per change, ``OVERRIDE_UNKNOWN_PART`` for a ``parts`` entry
-        the profile lacks (with close part names in ``args["suggestions"]``),
-        ``OVERRIDE_SYNTAX`` for an ``add`` entry whose name the profile already has.
-        Unknown bones are found later by :func:`worker.profiles.resolve`
-        (``OVERRIDE_UNKNOWN_BONE``).
-    """
-    file = overrides.source
-    issues: list[Issue] = []
-    rows = list(profile.parts)
-    names = [r.name for r in rows]
-    deleted: list[str] = []
-    for name, change in overrides.parts.items():
-        pointer = f"parts.{name}"
-        if name not in names:
-            close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
-            issues.append(issue("OVERRIDE_UNKNOWN_PART", pointer, file, part=name,
-                                suggestions=", ".join(close) or "(none)"))
-            continue
-        at = names.index(name)
-        row = rows[at]
-        if change.delete:
-            deleted.append(name)
-            note = " (a required part)" if name in profile.required else ""
-            issues.append(issue("OVERRIDE_APPLIED", pointer, file,
-                                detail=f"deleted part {name}{note}"))
-            continue
-        options = change.spec_kwargs()
-        head = change.head or row.head
-        tail = change.tail or row.tail
-        bones_from = (("override" if change.head else row.bones_from[0]),
-                      ("override" if change.tail else row.bones_from[1]))
-        replaced = change.head is not None or change.tail is not None
-        rows[at] = replace(row, head=head, tail=tail, options={**row.options, **options},
-                           bones_from=bones_from, line=None if replaced else row.line,
-                           file=file if replaced else row.file)
-        what = [_describe(options)] if options else []
-        if replaced:
-            what.append(f"bones {head} -> {tail}")
-        issues.append(issue("OVERRIDE_APPLIED", pointer, file,
-                            detail=f"part {name}: " + ("; ".join(what) or "no change")))
-    rows = [r for r in rows if r.name not in deleted]
-    current = {r.name for r in rows}
-    for name, new in overrides.add.items():
-        pointer = f"add.{name}"
-        if name in current:
-            issues.append(issue("OVERRIDE_SYNTAX", pointer, file,
-                                detail=f"part '{name}' is already in profile "
-                                f"'{profile.name}'; change it under parts.{name}"))
-            continue
-        options = new.spec_kwargs()
-        rows.append(PartRow(name, new.head, new.tail, options, None, "override", file,
-                            ("override", "override")))
-        current.add(name)
-        extra = f" ({_describe(options)})" if options else ""
-        issues.append(issue("OVERRIDE_APPLIED", pointer, file,
-                            detail=f"added part {name}: {new.head} -> {new.tail}{extra}"))
-    return with_parts(profile, rows, exempt=[d for d in deleted if d not in current]), issues
-
-
-# --------------------------------------------------------------------------------------------
 # JSON Schema
 # --------------------------------------------------------------------------------------------
 
@@ -336,7 +245,7 @@ def schema_text() -> str:
 
 
 def write_schema(path: str | os.PathLike[str] = SCHEMA_PATH) -> Path:
-    """Write the schema file (run ``python -m worker.overrides`` after changing the model)."""
+    """Write the schema file (run ``python -m worker.contracts.overrides`` after changing the model)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(schema_text(), encoding="utf-8")
