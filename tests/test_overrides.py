@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -277,3 +279,26 @@ def test_schema_describes_the_model(tmp_path: Path) -> None:
     assert {"offset", "fixed_radius", "radius_scale", "delete", "head", "tail"} <= set(part)
     written = write_schema(tmp_path / "s.json")
     assert written.read_text() == schema_text()
+
+
+def test_a_fit_without_an_overrides_file_does_not_build_the_overrides_models(tmp_path: Path
+                                                                               ) -> None:
+    """The overrides' pydantic models are imported only for an asset that has overrides."""
+    from worker.usd.skel import write_rig
+
+    rig = tmp_path / "synth.usda"
+    write_rig(make_humanoid().rig, rig)
+    probe = ("import sys\nfrom worker import cli\ntry:\n    cli.main(sys.argv[1:])\n"
+             "except SystemExit as done:\n    assert done.code == 0, done.code\n"
+             "print('worker.contracts.overrides' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", probe, "fit", str(rig), "-o",
+                          str(tmp_path / "out"), "-q"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "False"
+    (tmp_path / "synth.capfit.yaml").write_text("schema_version: 1\n")
+    run = subprocess.run([sys.executable, "-c", probe, "fit", str(rig), "-o",
+                          str(tmp_path / "out2"), "-q"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "True"

@@ -22,9 +22,9 @@ JSON with the same structure is accepted. The JSON Schema of the format is
 ``schemas/overrides.schema.json``, generated from :class:`Overrides` by :func:`write_schema`
 (a test fails when it drifts).
 
-This module holds the file's pydantic models and their reading; it is imported only for an
-asset that has an overrides file (or a request that carries overrides), which keeps building
-the models out of every other fit's start-up.
+This module holds the file's pydantic models and their reading. ``capfit fit`` imports it only
+for an asset that has an overrides file, which keeps building the models out of every other
+fit's start-up (the job service's request models include them, so it always does).
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def _unique_key_loader() -> type[yaml.SafeLoader]:
 
     Made on first use: most fits have no overrides file, and PyYAML is a noticeable part of
     a ``capfit fit`` process's start-up."""
-    import yaml
+    import yaml  # on first use, as said above
 
     class UniqueKeyLoader(yaml.SafeLoader):
         pass
@@ -163,7 +163,7 @@ def _parse_text(text: str, file: str, as_json: bool) -> Any:
                               ) from None
         except ValueError as err:
             raise CapfitError("OVERRIDE_SYNTAX", "", file, detail=str(err)) from None
-    import yaml
+    import yaml  # only YAML files need PyYAML (see _unique_key_loader)
 
     try:
         return yaml.load(text, Loader=_unique_key_loader())  # a SafeLoader subclass
