@@ -19,7 +19,7 @@ from worker.core.synthetic import make_humanoid
 from worker.issues import Severity
 from worker.pipeline.fit import FitRequest, resolve_parts
 from worker.pipeline.load import load_normalized
-from worker.profiles import parse_profile
+from worker.profiles.csv_io import parse_profile
 
 KEEP = FitOptions(keep_members=True)
 
