@@ -308,3 +308,49 @@ def test_real_rig_exports_valid_glb(tmp_path: Path) -> None:
     assert severities == {c.part: c.qa.severity for c in report.colliders if c.qa is not None}
     issues = _validate(glb)
     assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), issues["messages"][:10]
+
+
+def test_continuous_quaternions_matches_the_three_former_copies() -> None:
+    """One sign-continuity rule for the glTF and FBX readers and the GLB writer, bit for bit
+    the same as the copies each of them had (written out here as they were)."""
+    rng = np.random.default_rng(7)
+    quats = rng.normal(size=(50, 6, 4))
+    quats[10:20] *= -1.0  # sign flips mid-clip
+    quats[5, 2] = 0.0  # a zero dot product keeps the sign
+
+    gltf_copy = quats.copy()  # worker/exchange/gltf.py: in place, cumprod of -1 / 1
+    signs = np.ones(gltf_copy.shape[:2])
+    signs[1:] = np.where(np.einsum("fjc,fjc->fj", gltf_copy[1:], gltf_copy[:-1]) < 0, -1.0, 1.0)
+    np.cumprod(signs, axis=0, out=signs)
+    gltf_copy *= signs[..., None]
+
+    step = np.sign(np.einsum("fjk,fjk->fj", quats[1:], quats[:-1]))  # worker/exchange/fbx.py
+    step[step == 0] = 1.0
+    fbx_copy = quats * np.concatenate([np.ones((1, 6)), np.cumprod(step, axis=0)])[..., None]
+
+    unit = quats / np.linalg.norm(quats, axis=-1, keepdims=True)  # glb_export.py: normalized
+    export_copy = unit.copy()
+    flips = np.cumsum(np.einsum("fjc,fjc->fj", unit[1:], unit[:-1]) < 0, axis=0) % 2 == 1
+    export_copy[1:] = np.where(flips[..., None], -unit[1:], unit[1:])
+
+    assert tf.continuous_quaternions(quats).tobytes() == gltf_copy.tobytes()
+    assert tf.continuous_quaternions(quats).tobytes() == fbx_copy.tobytes()
+    assert tf.continuous_quaternions(unit).tobytes() == export_copy.tobytes()
+    assert tf.continuous_quaternions(quats[:1]).tobytes() == quats[:1].tobytes()
+    assert not np.shares_memory(tf.continuous_quaternions(quats), quats)
+
+
+def test_write_glb_gives_an_ordinary_file_mode(tmp_path: Path) -> None:
+    import os
+
+    from worker.exchange.glb_export import write_glb
+
+    umask = os.umask(0o022)
+    try:
+        target = tmp_path / "out" / "asset.glb"
+        write_glb(target, b"glTF-bytes")
+    finally:
+        os.umask(umask)
+    assert target.read_bytes() == b"glTF-bytes"
+    assert target.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600
+    assert [p.name for p in target.parent.iterdir()] == ["asset.glb"]

@@ -132,6 +132,36 @@ def decompose_trs(matrices: NDArray[np.floating]) -> tuple[Array, Array, Array]:
     return translations, rotations, scales
 
 
+def continuous_quaternions(quats: NDArray[np.floating]) -> Array:
+    """Flip quaternion signs along the frame axis so consecutive frames share a hemisphere.
+
+    ``q`` and ``-q`` are the same rotation, but an interpolating reader (glTF LINEAR, USD's
+    slerp) takes the long way round between two keys whose dot product is negative.
+    Decomposed matrices come back with ``w >= 0``, which flips a turning joint's sign from one
+    frame to the next. Frame ``f`` is negated when an odd number of the steps up to it have a
+    negative dot product (``dot == 0`` keeps the sign); only signs change, so every value is
+    exactly ``+-`` its input.
+
+    Parameters
+    ----------
+    quats : (frames, joints, 4) float
+        ``(x, y, z, w)`` per frame and joint.
+
+    Returns
+    -------
+    quats : (frames, joints, 4) float64
+        A new array with ``dot(q[f], q[f - 1]) >= 0`` for every joint.
+    """
+    q = np.array(quats, dtype=np.float64)
+    if len(q) < 2:
+        return q
+    signs = np.ones(q.shape[:2])
+    signs[1:] = np.where(np.einsum("fjc,fjc->fj", q[1:], q[:-1]) < 0, -1.0, 1.0)
+    np.cumprod(signs, axis=0, out=signs)
+    q *= signs[..., None]
+    return q
+
+
 def invert_affine(matrices: NDArray[np.floating]) -> Array:
     """Inverse of affine ``(..., 4, 4)`` matrices (general 3x3 part, exact bottom row)."""
     m = np.asarray(matrices, dtype=np.float64)

@@ -804,7 +804,7 @@ class _SceneReader(ReaderContext):
             translations, rotations, scales = tf.decompose_trs(joint_local)
             out.append(Animation(name=stack.name, fps=fps, start_frame=float(first),
                                  translations=translations,
-                                 rotations=_continuous_quaternions(rotations), scales=scales))
+                                 rotations=tf.continuous_quaternions(rotations), scales=scales))
         return out
 
 
@@ -817,25 +817,6 @@ def _animated_elements(stack: ufbx.AnimStack) -> set[int]:
         for k in range(len(props)):
             ids.add(props[k].element.element_id)
     return ids
-
-
-def _continuous_quaternions(quats: FloatArray) -> FloatArray:
-    """Flip signs along the frame axis so consecutive samples are in the same hemisphere.
-
-    Parameters
-    ----------
-    quats : (frames, j, 4) float64
-
-    Returns
-    -------
-    quats : (frames, j, 4) float64, ``dot(q[f], q[f - 1]) >= 0``
-    """
-    if len(quats) < 2:
-        return quats
-    step = np.sign(np.einsum("fjk,fjk->fj", quats[1:], quats[:-1]))
-    step[step == 0] = 1.0
-    sign = np.concatenate([np.ones((1, quats.shape[1])), np.cumprod(step, axis=0)])
-    return quats * sign[..., None]
 
 
 def _influence_table(count: int, vertex_parts: list[IntArray], joint_parts: list[IntArray],

@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +46,7 @@ from numpy.typing import NDArray
 
 from worker.core import transforms as tf
 from worker.core.rig import Mesh, Rig
+from worker.files import atomic_write
 
 if TYPE_CHECKING:
     from worker.core.fitting import CapsuleFit
@@ -292,16 +291,6 @@ def _trs(matrix: FloatArray) -> dict[str, list[float]]:
     return out
 
 
-def _continuous(quats: FloatArray) -> FloatArray:
-    """Flip quaternions onto one hemisphere frame to frame (LINEAR takes the short way)."""
-    q = quats / np.linalg.norm(quats, axis=-1, keepdims=True)
-    if len(q) > 1:
-        dots = np.einsum("fjc,fjc->fj", q[1:], q[:-1])
-        flips = np.cumsum(dots < 0, axis=0) % 2 == 1
-        q[1:] = np.where(flips[..., None], -q[1:], q[1:])
-    return q
-
-
 def _frame_indices(count: int, limit: int | None) -> NDArray[np.int64]:
     if limit is None or count <= limit:
         return np.arange(count, dtype=np.int64)
@@ -470,7 +459,8 @@ def _animations(rig: Rig, w: FloatArray, local_bind: FloatArray, b: _Builder,
             # Root joints move in glTF space: decompose(W @ L(t)).
             local = tf.compose_trs(t[:, roots], r[:, roots], s[:, roots])
             t[:, roots], r[:, roots], s[:, roots] = tf.decompose_trs(w @ local)
-        r = _continuous(r)
+        # Unit quaternions on one hemisphere frame to frame: LINEAR then takes the short way.
+        r = tf.continuous_quaternions(r / np.linalg.norm(r, axis=-1, keepdims=True))
         times = b.accessor(keep / anim.fps, FLOAT, "SCALAR", bounds=True)
         samplers: list[dict[str, Any]] = []
         channels: list[dict[str, Any]] = []
@@ -518,18 +508,9 @@ def pack_glb(doc: dict[str, Any], blob: bytes) -> bytes:
 
 
 def write_glb(path: Path, glb: bytes) -> None:
-    """Write ``glb`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".glb.tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(glb)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``glb`` to ``path`` whole or not at all, with an ordinary file's permissions
+    (:func:`worker.files.atomic_write`)."""
+    atomic_write(path, glb)
 
 
 # --------------------------------------------------------------------------------------------

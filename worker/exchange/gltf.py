@@ -839,20 +839,6 @@ def sample_channels(channels: dict[tuple[int, str], tuple[FloatArray, FloatArray
     return out
 
 
-def _make_continuous(q: FloatArray) -> None:
-    """Flip signs along axis 0, in place, so consecutive quaternions lie in one hemisphere.
-
-    ``(frames, j, 4)``: decomposed matrices come back with ``w >= 0``, which can flip a
-    rotation's sign between frames; an interpolating reader would then spin the long way.
-    """
-    if len(q) < 2:
-        return
-    signs = np.ones(q.shape[:2])
-    signs[1:] = np.where(np.einsum("fjc,fjc->fj", q[1:], q[:-1]) < 0, -1.0, 1.0)
-    np.cumprod(signs, axis=0, out=signs)
-    q *= signs[..., None]
-
-
 # --------------------------------------------------------------------------------------------
 # Building the rig
 # --------------------------------------------------------------------------------------------
@@ -1487,7 +1473,7 @@ class _RigBuilder:
             part = slice(first, min(frames, first + SAMPLE_CHUNK))
             self._sample_frames(at[part], channels, translations[part], rotations[part],
                                 scales[part])
-        _make_continuous(rotations)
+        rotations = tf.continuous_quaternions(rotations)
         return Animation(name=name, fps=fps, start_frame=start_frame, translations=translations,
                          rotations=rotations, scales=scales)
 
