@@ -23,7 +23,7 @@ import numpy as np
 import pygltflib
 
 from worker.core.limits import Limits
-from worker.exchange.gltf import GltfReader, load_glb
+from worker.exchange.gltf.reader import load_glb, read_glb
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_RIGS = Path(os.environ.get("CAPFIT_SHARED_RIGS", ROOT.parent / "shared" / "rigs"))
@@ -50,7 +50,7 @@ def wanted_accessors(doc: dict[str, Any]) -> list[int]:
 
 
 def ours_read(path: Path, indices: list[int]) -> int:
-    reader = GltfReader.from_glb(path.read_bytes(), path.parent, Limits())
+    reader = read_glb(path.read_bytes(), path.parent, Limits())
     total = 0
     for i in indices:
         acc = reader.json["accessors"][i]
@@ -109,7 +109,7 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for path in files:
-        reader = GltfReader.from_glb(path.read_bytes(), path.parent, Limits())
+        reader = read_glb(path.read_bytes(), path.parent, Limits())
         json_kb = len(json_bytes(path)) / 1024
         indices = wanted_accessors(reader.json)
         ours_n = ours_read(path, indices)  # also warms caches / imports

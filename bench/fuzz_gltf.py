@@ -55,7 +55,7 @@ def fuzz_main(argv: list[str]) -> None:
     with atheris.instrument_imports(include=["worker"]):
         from worker.core.limits import Limits
         from worker.core.rig import validate_rig
-        from worker.exchange.gltf import read_rig_bytes
+        from worker.exchange.gltf.reader import read_rig_bytes
         from worker.issues import CapfitError
 
     limits = Limits(max_file_bytes=1 << 20, max_vertices=20_000, max_joints=512,

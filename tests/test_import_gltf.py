@@ -29,7 +29,8 @@ from worker.core.rig import Rig, validate_rig
 from worker.core.skinning import skin_points
 from worker.exchange import load_rig
 from worker.exchange.glb_export import pack_glb
-from worker.exchange.gltf import GltfReader, choose_fps, read_rig_bytes, sample_channel
+from worker.exchange.gltf.reader import read_glb, read_gltf, read_rig_bytes
+from worker.exchange.gltf.sampling import choose_fps, sample_channel
 from worker.issues import CapfitError
 
 GLB_RIGS = shared_rigs_with_suffix(".glb", ".gltf")
@@ -277,7 +278,7 @@ def test_accessors_match_pygltflib(name: str) -> None:
     """Every array the importer reads equals pygltflib's accessor/bufferView decoding."""
     path = shared_rig(name)
     ref = Reference(path)
-    read = GltfReader.from_glb if path.suffix.lower() == ".glb" else GltfReader.from_gltf
+    read = read_glb if path.suffix.lower() == ".glb" else read_gltf
     reader = read(path.read_bytes(), path.parent)
     checked = 0
     for _node, attrs in ref.skinned_primitives():

@@ -36,7 +36,7 @@ PARENT_MODULES = (
     "worker.models",
     "worker.profiles",
     "worker.overrides",
-    "worker.exchange.gltf",
+    "worker.exchange.gltf.reader",
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""
 

@@ -28,8 +28,8 @@ Loader = Callable[[Path, Limits], Rig]
 # fails when its format is used (trimesh's ExceptionWrapper idea).
 _BUILTIN_MODULES = {
     "fbx": "worker.exchange.fbx",
-    "glb": "worker.exchange.gltf",
-    "gltf": "worker.exchange.gltf",
+    "glb": "worker.exchange.gltf.reader",
+    "gltf": "worker.exchange.gltf.reader",
     "usd": "worker.exchange.usd",
     "usda": "worker.exchange.usd",
     "usdc": "worker.exchange.usd",
