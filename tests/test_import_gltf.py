@@ -664,13 +664,13 @@ def test_skins_disagreeing_on_a_shared_joint(tmp_path: Path) -> None:
     doc, binary = synthetic(skin1_joint2_bind=translate(0, 9, 1) @ S2)
     rig = load_rig(write_glb(tmp_path, doc, binary, "skins.glb"))
     np.testing.assert_allclose(rig.skeleton.bind_world, EXPECTED_BIND, atol=1e-12)
-    warnings = [n for n in rig.notes if n.code == "IMPORT_WARNING"]
+    warnings = [n for n in rig.notes if n.code == "IMPORT_GLTF_SKIN_BIND_MISMATCH"]
     assert [n.pointer for n in warnings] == ["/skins/1/inverseBindMatrices"]
     # bind_kept(node 2) @ IBM_1(node 2) = T(0, 4 - 9, 0) @ C_ARM, vs C_ARM from the hips.
     assert "mismatch 5" in warnings[0].message
     # Consistent sharing (the plain synthetic file) gives no warning.
     plain = load_rig(write_glb(tmp_path, *synthetic(), "plain.glb"))
-    assert not [n for n in plain.notes if n.code == "IMPORT_WARNING"]
+    assert not [n for n in plain.notes if n.severity == "warning"]
 
 
 def test_primitive_grouping_and_modes(tmp_path: Path) -> None:

@@ -113,9 +113,10 @@ def test_real_usd_imports_with_sane_counts(name: str) -> None:
     for mesh in rig.meshes:
         assert np.allclose(mesh.joint_weights.sum(axis=1), 1.0)
         assert len(mesh.face_vertex_counts) > 0
-    details = [n.args.get("detail", "") for n in rig.notes if n.code == "IMPORT_NOTE"]
-    assert any(d.startswith("skeleton /") for d in details)
-    assert any(d.startswith("skel root /") for d in details)
+    found = {n.code: n for n in rig.notes}
+    assert found["IMPORT_USD_SKELETON"].message.startswith("skeleton /")
+    assert found["IMPORT_USD_SKELETON"].args["path"] == found["IMPORT_USD_SKELETON"].pointer
+    assert found["IMPORT_USD_SKEL_ROOT"].message.startswith("skel root /")
     assert elapsed < 5.0, f"{name} took {elapsed:.2f} s"
 
 
@@ -391,7 +392,7 @@ def test_built_stage_usdz_package(tmp_path: Path) -> None:
     assert UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(layer)), str(usdz))
     rig = _check_against_usdskel(usdz, [1, 10])
     assert rig.source_format == "usdz"
-    assert not [n for n in rig.notes if n.code == "IMPORT_WARNING"]
+    assert not [n for n in rig.notes if n.code.startswith("IMPORT_USD_") and n.severity == "warning"]
 
 
 def test_built_stage_extra_clips_and_variants(tmp_path: Path) -> None:
@@ -417,7 +418,7 @@ def test_built_stage_several_skeletons_picks_most_points(tmp_path: Path) -> None
     assert rig.skeleton.names[0] == "Hips"
     assert [m.name for m in rig.meshes] == ["Body"]
     pointers = {n.pointer: n.code for n in rig.notes}
-    assert pointers.get("/Char/Prop") == "IMPORT_NOTE"
+    assert pointers.get("/Char/Prop") == "IMPORT_USD_SKELETON_LEFT_OUT"
     assert pointers.get("/Char/PropMesh") == "SKIN_UNUSED_MESH"
 
 

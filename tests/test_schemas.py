@@ -67,3 +67,18 @@ def test_check_command_detects_drift(tmp_path: Path) -> None:
     bad = subprocess.run([CAPFIT, "schemas", "--check", "--out", str(folder)],
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "job_status.schema.json" in bad.stderr
+
+
+def test_importers_report_only_precise_catalogue_codes() -> None:
+    """Every code the importers raise or note is in the catalogue, and none is a generic
+    free-text one: each condition has its own code (as glTF-Validator's)."""
+    import re
+
+    exchange = Path(schemas.__file__).resolve().parent / "exchange"
+    named = {m.group(1) for path in exchange.rglob("*.py")
+             for m in re.finditer(r'"((?:IMPORT|SKIN|USD)_[A-Z0-9_]+)"', path.read_text())}
+    assert named and named <= CATALOGUE.keys(), sorted(named - CATALOGUE.keys())
+    assert not {"IMPORT_NOTE", "IMPORT_WARNING", "USD_INPUT_INVALID"} & CATALOGUE.keys()
+    for code, kind in CATALOGUE.items():
+        if code.startswith(("IMPORT_GLTF_", "IMPORT_FBX_", "IMPORT_USD_")):
+            assert kind.template != "{detail}", code

@@ -3,7 +3,7 @@
 Every layer, reference, payload and value clip a stage would read is confined *before* it is
 opened (``worker.exchange.usd.open_confined``); anything else is the coded error
 ``IMPORT_REFERENCE_OUTSIDE_ROOTS``. Before the fix these files were fitted from a rig outside
-every root with only an ``IMPORT_WARNING``. Real usd-core files, the real loader child.
+every root with only a usd-core warning. Real usd-core files, the real loader child.
 """
 
 from __future__ import annotations
@@ -128,7 +128,7 @@ def test_layers_inside_the_folder_still_compose(place: Path) -> None:
     direct = load_rig(place / "assets" / "parts" / "own_rig.usda", LIMITS)
     assert composed.skeleton.names == direct.skeleton.names
     assert [m.vertex_count for m in composed.meshes] == [m.vertex_count for m in direct.meshes]
-    assert not [n for n in composed.notes if n.code == "IMPORT_WARNING"]
+    assert not [n for n in composed.notes if n.code == "IMPORT_USD_DIAGNOSTIC"]
 
 
 @pytest.mark.parametrize("case", ["sublayer_absolute", "sublayer_dotdot", "reference"])
@@ -206,4 +206,4 @@ def test_a_search_path_that_resolves_outside_is_refused(place: Path,
     missing = _layer(place / "assets", "missing_sub.usda",
                      "(\n    subLayers = [@no_such_layer.usda@, @./parts/own_rig.usda@]\n)\n")
     rig = load_rig(missing, LIMITS)
-    assert any("no_such_layer" in n.message for n in rig.notes if n.code == "IMPORT_WARNING")
+    assert any("no_such_layer" in n.message for n in rig.notes if n.code == "IMPORT_USD_DIAGNOSTIC")

@@ -493,9 +493,9 @@ class _SceneReader(ReaderContext):
         meshes = self._meshes(joints, new_index, skeleton.bind_world)
         animations = self._animations(joints, rest_closure, new_index)
         settings, metadata = scene.settings, scene.metadata
-        self.note("IMPORT_NOTE", detail=(
-            f"FBX {metadata.version} {'ASCII' if metadata.ascii else 'binary'}; "
-            f"{settings.original_unit_meters:g} m units converted to metres, Y up"))
+        self.note("IMPORT_FBX_SCENE", version=metadata.version,
+                  encoding="ASCII" if metadata.ascii else "binary",
+                  unit=f"{settings.original_unit_meters:g}")
         return Rig(
             skeleton=skeleton,
             meshes=meshes,
@@ -585,9 +585,8 @@ class _SceneReader(ReaderContext):
         if error > 1e-6 * max(size, 1.0):
             worst = int(np.abs(rest_world - ufbx_world).reshape(len(rest_world), -1)
                         .max(axis=1).argmax())
-            self.note("IMPORT_WARNING", f"node {joints.closure[worst].name}", detail=(
-                f"node transforms do not compose like plain matrices (off by {error:.3g}); "
-                "transform inherit modes are approximated"))
+            self.note("IMPORT_FBX_INHERIT_MODE_APPROXIMATED", f"node {joints.closure[worst].name}",
+                      error=f"{error:.3g}")
 
     @staticmethod
     def _joint_locals(joints: _Joints, local: FloatArray, world: FloatArray) -> FloatArray:
@@ -631,9 +630,8 @@ class _SceneReader(ReaderContext):
                 bind[j], has_bind[j] = matrix, True
         size = max(float(np.abs(bind[has_bind, :3, 3]).max(initial=0.0)), 1e-9)
         if worst > 1e-5 * size:
-            self.note("IMPORT_WARNING", f"joint {joints.nodes[worst_joint].name}", detail=(
-                f"skins disagree on this joint's bind matrix (by {worst:.3g}); the first "
-                "skin's is used"))
+            self.note("IMPORT_FBX_SKIN_BIND_MISMATCH", f"joint {joints.nodes[worst_joint].name}",
+                      mismatch=f"{worst:.3g}")
         return bind, has_bind
 
     # -- meshes -----------------------------------------------------------------------------------
@@ -686,8 +684,7 @@ class _SceneReader(ReaderContext):
         begin, counts = faces[:, 0], faces[:, 1]
         keep = counts >= 3
         if not keep.all():
-            self.note("IMPORT_WARNING", f"mesh {name}",
-                      detail=f"{int((~keep).sum())} faces with fewer than 3 vertices left out")
+            self.note("IMPORT_FBX_DEGENERATE_FACES", f"mesh {name}", count=int((~keep).sum()))
             begin, counts = begin[keep], counts[keep]
         offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else counts
         if np.array_equal(begin, offsets) and int(counts.sum()) == len(indices):
@@ -708,12 +705,11 @@ class _SceneReader(ReaderContext):
         deformers = mesh.skin_deformers
         skin = deformers[0]
         if len(deformers) > 1:
-            self.note("IMPORT_WARNING", f"mesh {name}", detail=(
-                f"{len(deformers)} skin deformers; only the first ({skin.name!r}) is used"))
+            self.note("IMPORT_FBX_EXTRA_SKIN_DEFORMERS", f"mesh {name}", count=len(deformers),
+                      name=repr(skin.name))
         if skin.skinning_method not in (ufbx.SkinningMethod.LINEAR, ufbx.SkinningMethod.RIGID):
-            self.note("IMPORT_WARNING", f"mesh {name}", detail=(
-                f"skin uses {skin.skinning_method.name.lower()} skinning; imported as linear "
-                "blend skinning"))
+            self.note("IMPORT_FBX_SKINNING_METHOD", f"mesh {name}",
+                      method=skin.skinning_method.name.lower())
         count = mesh.num_vertices
         points = us.array(mesh.vertices, np.float64, 3)
         counts, face_indices = self._topology(mesh, name)
@@ -730,7 +726,7 @@ class _SceneReader(ReaderContext):
                     raise self.fail("IMPORT_BAD_REFERENCE", where, detail=(
                         f"skin cluster {label} of mesh {name!r} has {cluster.num_weights} "
                         "weights but is not connected to a bone"))
-                self.note("IMPORT_WARNING", where, detail="empty skin cluster without a bone")
+                self.note("IMPORT_FBX_EMPTY_CLUSTER", where)
                 continue
             if geom_bind is None:
                 geom_bind = (us.matrix(cluster.bind_to_world)
@@ -773,7 +769,7 @@ class _SceneReader(ReaderContext):
         scene = self.scene
         fps = float(scene.settings.frames_per_second)
         if not np.isfinite(fps) or fps <= 0:
-            self.note("IMPORT_WARNING", detail=f"frame rate {fps} is not usable; 24 fps assumed")
+            self.note("IMPORT_FBX_BAD_FRAME_RATE", fps=fps)
             fps = 24.0
         stacks = [scene.anim_stacks[i] for i in range(len(scene.anim_stacks))]
         ranges = []

@@ -21,8 +21,8 @@ stage's world space in stage units (nothing is rescaled), so ``bind_world = S @ 
 
 Several skeletons in one file: the one with the most bound mesh points is imported; the others
 and their meshes are listed in ``rig.notes``. The imported skeleton's prim path and skel-root
-path are recorded as ``IMPORT_NOTE`` issues (pointer = prim path, detail ``skeleton /path`` and
-``skel root /path``).
+path are recorded as ``IMPORT_USD_SKELETON`` and ``IMPORT_USD_SKEL_ROOT`` issues (pointer and
+``path`` argument = the prim path).
 
 Composition is confined: the stage is composed only from layers inside the file's own folder
 (or ``.usdz`` package) or an asset root (``CAPFIT_ASSET_ROOTS``, :attr:`Limits.layer_roots`),
@@ -32,7 +32,7 @@ a subLayer, reference, payload or value clip naming anything else is
 
 usd-core reports problems through Tf diagnostics; everything here runs inside a
 ``Tf.DiagnosticTrap`` so nothing is printed: errors become coded :class:`CapfitError` s and
-warnings become ``IMPORT_WARNING`` notes.
+warnings become ``IMPORT_USD_DIAGNOSTIC`` notes.
 """
 
 from __future__ import annotations
@@ -106,10 +106,10 @@ def load_usd(path: Path, limits: Limits) -> Rig:
             trap.Clear()
     unique = list(dict.fromkeys(warnings))
     for text in unique[:_MAX_TF_WARNINGS]:
-        rig.notes.append(issue("IMPORT_WARNING", "usd", file, detail=f"usd-core: {text}"))
+        rig.notes.append(issue("IMPORT_USD_DIAGNOSTIC", "usd", file, detail=text))
     if len(unique) > _MAX_TF_WARNINGS:
-        rig.notes.append(issue("IMPORT_WARNING", "usd", file,
-                               detail=f"{len(unique) - _MAX_TF_WARNINGS} more usd-core warnings"))
+        rig.notes.append(issue("IMPORT_USD_MORE_DIAGNOSTICS", "usd", file,
+                               count=len(unique) - _MAX_TF_WARNINGS))
     return rig
 
 
@@ -439,8 +439,8 @@ class _UsdReader(ReaderContext):
         candidate = self._choose_skeleton(prims, skeleton_prims, cache, predicate)
         skel = candidate.skeleton
         skel_path = str(skel.GetPath())
-        self.note("IMPORT_NOTE", skel_path, detail=f"skeleton {skel_path}")
-        self.note("IMPORT_NOTE", candidate.root_path, detail=f"skel root {candidate.root_path}")
+        self.note("IMPORT_USD_SKELETON", skel_path, path=skel_path)
+        self.note("IMPORT_USD_SKEL_ROOT", candidate.root_path, path=candidate.root_path)
 
         skeleton, new_index, tokens = self._read_skeleton(skel)
         meshes = self._read_meshes(candidate.targets, skeleton, new_index, tokens, skel_path)
@@ -502,9 +502,8 @@ class _UsdReader(ReaderContext):
                         continue  # nested SkelRoots: the innermost binding was seen first
                     bound_paths.add(target_path)
                     if not target.IsA(UsdGeom.Mesh):
-                        self.note("IMPORT_NOTE", target_path,
-                                  detail=f"skinned {target.GetTypeName()} prim is not a Mesh; "
-                                         "left out")
+                        self.note("IMPORT_USD_SKINNED_NOT_MESH", target_path,
+                                  type=str(target.GetTypeName()))
                         continue
                     cand.targets.append(query)
                     points = UsdGeom.Mesh(target).GetPointsAttr().Get()
@@ -520,13 +519,9 @@ class _UsdReader(ReaderContext):
             skel = binding_api.GetInheritedSkeleton()
             if has_influences and not skel:
                 no_relationship.append(where)
-                self.note("IMPORT_WARNING", where,
-                          detail="mesh has skin influences but no skel:skeleton relationship; "
-                                 "left out")
+                self.note("IMPORT_USD_NO_SKELETON_RELATIONSHIP", where)
             elif has_influences and not self._under_skel_root(prim):
-                self.note("IMPORT_WARNING", where,
-                          detail="mesh is bound to a skeleton but is not under a SkelRoot "
-                                 "(UsdSkel does not skin it); left out")
+                self.note("IMPORT_USD_NOT_UNDER_SKEL_ROOT", where)
             else:
                 self.note("SKIN_UNUSED_MESH", where)
         with_meshes = [c for c in candidates.values() if c.targets]
@@ -539,9 +534,8 @@ class _UsdReader(ReaderContext):
             if cand is chosen:
                 continue
             other = str(cand.skeleton.GetPath())
-            self.note("IMPORT_NOTE", other,
-                      detail=f"skeleton {other} left out ({cand.points} bound points; "
-                             f"{chosen.skeleton.GetPath()} has {chosen.points})")
+            self.note("IMPORT_USD_SKELETON_LEFT_OUT", other, path=other, points=cand.points,
+                      chosen=str(chosen.skeleton.GetPath()), chosen_points=chosen.points)
             for query in cand.targets:
                 self.note("SKIN_UNUSED_MESH", str(query.GetPrim().GetPath()))
         return chosen
@@ -583,8 +577,7 @@ class _UsdReader(ReaderContext):
         names_attr = skel.GetJointNamesAttr()
         names = [str(n) for n in names_attr.Get()] if names_attr.HasAuthoredValue() else []
         if names and len(names) != count:
-            self.note("IMPORT_WARNING", where, detail=f"jointNames has {len(names)} entries for "
-                                                      f"{count} joints; using the joint tokens")
+            self.note("IMPORT_USD_JOINT_NAMES_MISMATCH", where, names=len(names), count=count)
             names = []
         # Original names where authored, else the joint's own path element.
         names = [(names[j] if names and names[j] else Sdf.Path(t).name)
@@ -615,7 +608,7 @@ class _UsdReader(ReaderContext):
             rest = _usd_matrices(rest_attr)
         elif bind is not None:
             # No rest pose: UsdSkel itself falls back to the bind pose for unanimated joints.
-            self.note("IMPORT_NOTE", where, detail="no restTransforms; rest pose = bind pose")
+            self.note("IMPORT_USD_NO_REST_TRANSFORMS", where)
             skel_bind = _usd_matrices(query.GetJointWorldBindTransforms())
             rest = skel_bind.copy()
             for j, p in enumerate(parents):
@@ -685,7 +678,7 @@ class _UsdReader(ReaderContext):
             total += n
             self.limits.check("vertex count", total, self.limits.max_vertices, where, self.file)
             if n == 0:
-                self.note("IMPORT_WARNING", where, detail="bound mesh has no points; left out")
+                self.note("IMPORT_USD_MESH_NO_POINTS", where)
                 continue
             points = np.array(points_value, dtype=np.float64).reshape(n, 3)
             if not np.isfinite(points).all():
@@ -697,9 +690,7 @@ class _UsdReader(ReaderContext):
             face_indices = np.array(indices if indices is not None else [], dtype=np.int32)
             if int(face_counts.sum()) != len(face_indices) or (
                     len(face_indices) and (face_indices.min() < 0 or face_indices.max() >= n)):
-                self.note("IMPORT_WARNING", where,
-                          detail="faceVertexCounts/faceVertexIndices are inconsistent; faces "
-                                 "dropped")
+                self.note("IMPORT_USD_INCONSISTENT_FACES", where)
                 face_counts = np.zeros(0, dtype=np.int32)
                 face_indices = np.zeros(0, dtype=np.int32)
 
@@ -727,10 +718,9 @@ class _UsdReader(ReaderContext):
 
             method = str(query.GetSkinningMethod())
             if method and method != "classicLinear":
-                self.note("IMPORT_WARNING", where,
-                          detail=f"skinningMethod '{method}' is read as classic linear blending")
+                self.note("IMPORT_USD_SKINNING_METHOD", where, method=method)
             if query.HasBlendShapes():
-                self.note("IMPORT_NOTE", where, detail="blend shapes are ignored")
+                self.note("IMPORT_USD_BLEND_SHAPES_IGNORED", where)
 
             geom_bind = self.skel_world_bind @ _usd_matrix(query.GetGeomBindTransform(earliest))
             rigid_joint = None
@@ -810,8 +800,8 @@ class _UsdReader(ReaderContext):
                 clips.append(clip)
                 self.bound_clip = clip.name
                 sampled.add(str(anim_prim.GetPath()))
-                self.note("IMPORT_NOTE", str(anim_prim.GetPath()),
-                          detail=f"animation source {anim_prim.GetPath()}")
+                self.note("IMPORT_USD_ANIMATION_SOURCE", str(anim_prim.GetPath()),
+                          path=str(anim_prim.GetPath()))
         for prim in Usd.PrimRange.Stage(self.stage, Usd.TraverseInstanceProxies()):
             if not prim.IsA(UsdSkel.Animation) or str(prim.GetPath()) in sampled:
                 continue
@@ -910,9 +900,8 @@ class _UsdReader(ReaderContext):
         anim_tokens = [str(t) for t in query.GetJointOrder()]
         missing = [t for t in anim_tokens if t not in token_index]
         if not anim_tokens or missing:
-            self.note("IMPORT_NOTE", where,
-                      detail="SkelAnimation left out: its joints are not those of the skeleton"
-                             + (f" ('{missing[0]}')" if missing else ""))
+            self.note("IMPORT_USD_ANIMATION_JOINTS_MISMATCH", where,
+                      missing=f" ('{missing[0]}')" if missing else "")
             return None
         anim_to_source = np.array([token_index[t] for t in anim_tokens], dtype=np.int64)
         times = self._time_codes(query)
@@ -938,8 +927,7 @@ class _UsdReader(ReaderContext):
         translations, rotations, scales = tf.decompose_trs(local)
         error = float(np.abs(tf.compose_trs(translations, rotations, scales) - local).max())
         if error > 1e-6 * max(1.0, float(np.abs(local[..., :3, 3]).max())):
-            self.note("IMPORT_WARNING", where,
-                      detail=f"joint transforms have shear; TRS differs by {error:.3g}")
+            self.note("IMPORT_USD_JOINT_SHEAR", where, error=f"{error:.3g}")
         return Animation(
             name=name or anim_prim.GetName(),
             fps=float(self.stage.GetTimeCodesPerSecond()),

@@ -95,12 +95,11 @@ class AnimationReader:
             path = target.get("path")
             tptr = pointer_join(cptr, "target")
             if path == "weights":
-                self.notes.note("IMPORT_NOTE", "/animations", key="weights", detail="morph target "
-                          "weight channels are ignored")
+                self.notes.note("IMPORT_GLTF_MORPH_WEIGHTS_IGNORED", "/animations")
                 continue
             if path not in ("translation", "rotation", "scale"):
-                self.notes.note("IMPORT_NOTE", pointer_join(tptr, "path"), key=f"path:{path!r:.30}",
-                          detail=f"animation channel path {path!r:.30} is not read")
+                self.notes.note("IMPORT_GLTF_CHANNEL_PATH_UNKNOWN", pointer_join(tptr, "path"),
+                                key=f"path:{path!r:.30}", path=f"{path!r:.30}")
                 continue
             node = ref_of(target, "node", tptr, self.tree.count, "node", required=False)
             if node is None or node not in self.sampled_nodes:
@@ -134,7 +133,7 @@ class AnimationReader:
             channels[(node, path)] = (times, values, interpolation)
         name = str_of(anim, "name") or f"animation_{a}"
         if not channels:
-            self.notes.note("IMPORT_NOTE", aptr, detail=f"animation {name!r} moves no joint; left out")
+            self.notes.note("IMPORT_GLTF_ANIMATION_UNUSED", aptr, name=repr(name))
             return None
         all_times = np.concatenate([t for t, _v, _i in channels.values()])
         fps, start_frame = choose_fps(all_times)
@@ -205,6 +204,4 @@ class AnimationReader:
         back = tf.compose_trs(*tf.decompose_trs(m))
         scale = max(1e-12, float(np.abs(m[..., :3, :3]).max()))
         if float(np.abs(back - m).max()) > 1e-5 * scale:
-            self.notes.note("IMPORT_WARNING", pointer("nodes", node), key="shear", detail=(
-                "a joint transform has shear (non-uniform scale under rotation), which joint "
-                "TRS animation cannot hold; animated joints lose the shear"))
+            self.notes.note("IMPORT_GLTF_JOINT_SHEAR", pointer("nodes", node), key="shear")

@@ -121,11 +121,10 @@ class MeshReader:
             attrs = as_object(prim.get("attributes"), pointer_join(pptr, "attributes"))
             mode = int_of(prim, "mode", pptr, default=4, maximum=6)
             if mode < 4:
-                self.notes.note("IMPORT_WARNING", pptr, detail=f"primitive mode {MODE_NAMES[mode]} has "
-                          "no triangles; left out")
+                self.notes.note("IMPORT_GLTF_PRIMITIVE_NOT_TRIANGLES", pptr, mode=MODE_NAMES[mode])
                 continue
             if "POSITION" not in attrs:
-                self.notes.note("IMPORT_WARNING", pptr, detail="primitive has no POSITION; left out")
+                self.notes.note("IMPORT_GLTF_PRIMITIVE_NO_POSITION", pptr)
                 continue
             pos_use = pointer_join(pptr, "attributes", "POSITION")
             self.doc.check_use(attrs["POSITION"], pos_use, ("VEC3",), None)
@@ -136,8 +135,7 @@ class MeshReader:
                 raise CapfitError("IMPORT_UNSUPPORTED_FEATURE", pptr,
                                   detail="Draco-compressed primitive without uncompressed data")
             if array_of(prim, "targets", pptr):
-                self.notes.note("IMPORT_NOTE", "/meshes", key="morph", detail="morph targets are "
-                          "ignored; the base shape is used")
+                self.notes.note("IMPORT_GLTF_MORPH_TARGETS_IGNORED", "/meshes")
             sets = self._influence_sets(attrs, pointer_join(pptr, "attributes"))
             skinned = skin is not None and bool(sets)
             key = (attrs["POSITION"], tuple(sets) if skinned else ())

@@ -269,9 +269,7 @@ def build_joints(document: GltfDocument, tree: NodeTree, skins: list[Skin],
     skeleton, new_index, found = build_skeleton(names, parents, rest, bind, has_bind)
     if any(n.code == "SKIN_MISSING_BIND_TRANSFORM" for n in found):
         # Expected for in-between nodes; say which kind of joints they are.
-        notes.note("IMPORT_NOTE", "/skins", detail=f"{int((~has_bind).sum())} joint nodes are "
-                   "not listed by any skin but sit between skin joints; their bind "
-                   "transform is derived from the rest pose")
+        notes.note("IMPORT_GLTF_DERIVED_BINDS", "/skins", count=int((~has_bind).sum()))
     else:
         notes.extend(found)
     of_node = {n: int(new_index[slot[n]]) for n in joint_nodes}
@@ -280,8 +278,7 @@ def build_joints(document: GltfDocument, tree: NodeTree, skins: list[Skin],
         by_index[k] = node
     dupes = len(names) - len(set(skeleton.names))
     if dupes:
-        notes.note("IMPORT_NOTE", "/nodes", detail=f"{dupes} joint names are used more than "
-                   "once; joint paths are made unique")
+        notes.note("IMPORT_GLTF_DUPLICATE_JOINT_NAMES", "/nodes", count=dupes)
     return JointMap(skeleton, joint_nodes, of_node, by_index, geom_binds)
 
 
@@ -305,14 +302,10 @@ def _binds(tree: NodeTree, skins: list[Skin], joint_nodes: list[int], slot: dict
                                      - geom).max()) for k in shared)
             ptr = pointer("skins", skin.index, "inverseBindMatrices")
             if worst > 1e-5 * scale:
-                notes.note("IMPORT_WARNING", ptr, detail=(
-                    f"skin {skin.index} shares joints with an earlier skin but has other "
-                    "inverse bind matrices; the earlier skin's bind transforms are kept, so "
-                    f"this skin's meshes deform approximately (mismatch {worst:.3g})"))
+                notes.note("IMPORT_GLTF_SKIN_BIND_MISMATCH", ptr, skin=skin.index,
+                           mismatch=f"{worst:.3g}")
             elif not np.allclose(geom, np.eye(4), atol=1e-6 * scale):
-                notes.note("IMPORT_NOTE", ptr, detail=(
-                    f"skin {skin.index}'s bind matrices differ from an earlier skin's by one "
-                    "transform; it is used as the mesh bind transform"))
+                notes.note("IMPORT_GLTF_SKIN_BIND_OFFSET", ptr, skin=skin.index)
             geom_binds.append(geom)
             binds = geom @ binds
         else:
@@ -357,10 +350,9 @@ def _bind_anchor(tree: NodeTree, skin: Skin, notes: NoteLog) -> FloatArray:
     anchor[3] = [0.0, 0.0, 0.0, 1.0]
     scale = max(1.0, float(np.abs(anchor).max()))
     if any(float(np.abs(m - anchor).max()) > 1e-4 * scale for _k, m in usable[1:]):
-        notes.note("IMPORT_NOTE", pointer("skins", skin.index, "inverseBindMatrices"),
-                   detail=(f"the root joints of skin {skin.index} do not all stand at their "
-                           "bind pose in the rest pose; the bind pose is placed by root node "
-                           f"{skin.joints[chosen]}"))
+        notes.note("IMPORT_GLTF_ROOTS_OFF_BIND_POSE",
+                   pointer("skins", skin.index, "inverseBindMatrices"), skin=skin.index,
+                   node=skin.joints[chosen])
     if float(np.abs(anchor - np.eye(4)).max()) <= 1e-5:
         # IBMs made from world transforms (Blender's exporter): float32 noise only.
         return np.eye(4)
