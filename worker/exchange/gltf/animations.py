@@ -109,27 +109,27 @@ class AnimationReader:
             interpolation = sampler.get("interpolation", "LINEAR")
             if interpolation not in ("LINEAR", "STEP", "CUBICSPLINE"):
                 raise parse_error(pointer_join(sptr, "interpolation"),
-                                   f"interpolation {interpolation!r:.30} is unknown")
+                                  f"interpolation {interpolation!r:.30} is unknown")
             in_index = ref_of(sampler, "input", sptr, accessors, "accessor")
             out_index = ref_of(sampler, "output", sptr, accessors, "accessor")
             assert in_index is not None and out_index is not None
             times = key_times.get(in_index)
             if times is None:  # one array per accessor: sample_channels groups by it
                 times = self.doc.floats(in_index, pointer_join(sptr, "input"), ("SCALAR",),
-                                      (FLOAT,))[:, 0]
+                                        (FLOAT,))[:, 0]
                 if len(times) > 1 and (np.diff(times) < 0).any():
                     raise parse_error(pointer_join(sptr, "input"),
-                                       f"accessor {in_index}: key times decrease")
+                                      f"accessor {in_index}: key times decrease")
                 key_times[in_index] = times
             kind = "VEC4" if path == "rotation" else "VEC3"
             ctypes = (FLOAT, 5120, 5121, 5122, 5123) if path == "rotation" else (FLOAT,)
             values = self.doc.floats(out_index, pointer_join(sptr, "output"), (kind,), ctypes,
-                                   require_normalized=True)
+                                     require_normalized=True)
             expected = len(times) * (3 if interpolation == "CUBICSPLINE" else 1)
             if len(values) != expected:
                 raise parse_error(pointer_join(sptr, "output"),
-                                   f"accessor {out_index} has {len(values)} values, "
-                                   f"{interpolation} with {len(times)} keys needs {expected}")
+                                  f"accessor {out_index} has {len(values)} values, "
+                                  f"{interpolation} with {len(times)} keys needs {expected}")
             channels[(node, path)] = (times, values, interpolation)
         name = str_of(anim, "name") or f"animation_{a}"
         if not channels:

@@ -62,7 +62,7 @@ def bad_reference(ptr: str, detail: str) -> CapfitError:
 def as_object(value: Any, ptr: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise parse_error(ptr, f"expected a JSON object at '{ptr or '/'}', "
-                                f"got {type(value).__name__}")
+                               f"got {type(value).__name__}")
     return value
 
 
@@ -82,7 +82,7 @@ def pointer_join(ptr: str, *parts: object) -> str:
 
 
 def int_of(obj: dict[str, Any], key: str, ptr: str, default: int | None = None,
-         minimum: int = 0, maximum: int | None = None) -> int:
+           minimum: int = 0, maximum: int | None = None) -> int:
     # Pointers are built only on failure: this runs for every property read.
     if key not in obj:
         if default is None:
@@ -92,7 +92,7 @@ def int_of(obj: dict[str, Any], key: str, ptr: str, default: int | None = None,
     # bool is an int subclass in Python; JSON true is not an integer.
     if type(value) is not int:
         raise parse_error(pointer_join(ptr, key), f"'{key}' must be an integer, "
-                                                   f"got {value!r:.40}")
+                                                  f"got {value!r:.40}")
     if value < minimum or (maximum is not None and value > maximum):
         span = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
         raise parse_error(pointer_join(ptr, key), f"'{key}' is {value}, must be {span}")
@@ -100,14 +100,14 @@ def int_of(obj: dict[str, Any], key: str, ptr: str, default: int | None = None,
 
 
 def ref_of(obj: dict[str, Any], key: str, ptr: str, count: int, what: str,
-         required: bool = True) -> int | None:
+           required: bool = True) -> int | None:
     """An index into a top-level array, or None when optional and absent."""
     if key not in obj and not required:
         return None
     index = int_of(obj, key, ptr)
     if index >= count:
         raise bad_reference(pointer_join(ptr, key), f"'{key}' refers to {what} {index}, "
-                                                f"but the file has {count}")
+                                                    f"but the file has {count}")
     return index
 
 
@@ -325,11 +325,11 @@ class GltfDocument:
         stride = int_of(bv, "byteStride", ptr, minimum=4, maximum=252) if "byteStride" in bv else None
         if stride is not None and stride % 4:
             raise parse_error(pointer_join(ptr, "byteStride"),
-                               f"byteStride {stride} is not a multiple of 4")
+                              f"byteStride {stride} is not a multiple of 4")
         data = self.buffer(buffer_index)
         if offset + length > len(data):
             raise bad_reference(ptr, f"bytes {offset}..{offset + length} are outside buffer "
-                                f"{buffer_index} ({len(data)} bytes)")
+                                     f"{buffer_index} ({len(data)} bytes)")
         return data[offset:offset + length], stride
 
     # -- accessors ------------------------------------------------------------------------
@@ -344,7 +344,7 @@ class GltfDocument:
         ctype = int_of(acc, "componentType", ptr, minimum=0)
         if ctype not in COMPONENT_DTYPES:
             raise parse_error(pointer_join(ptr, "componentType"),
-                               f"componentType {ctype} is not a glTF 2.0 component type")
+                              f"componentType {ctype} is not a glTF 2.0 component type")
         kind = acc.get("type")
         if not isinstance(kind, str) or kind not in TYPE_COMPONENTS:
             raise parse_error(pointer_join(ptr, "type"), f"accessor type {kind!r:.20} is unknown")
@@ -353,7 +353,7 @@ class GltfDocument:
             raise parse_error(pointer_join(ptr, "normalized"), "normalized must be a boolean")
         if normalized and ctype not in NORMALIZE_DIVISOR:
             raise parse_error(pointer_join(ptr, "normalized"),
-                               f"componentType {ctype} cannot be normalized")
+                              f"componentType {ctype} cannot be normalized")
         info = AccessorInfo(index, count, ctype, kind, TYPE_COMPONENTS[kind], normalized)
         self._info[index] = info
         return info
@@ -386,14 +386,14 @@ class GltfDocument:
             stride = stride or element
             if stride < element:
                 raise parse_error(pointer("bufferViews", bv_index, "byteStride"),
-                                   f"byteStride {stride} is smaller than the {element}-byte "
-                                   f"elements of accessor {index}")
+                                  f"byteStride {stride} is smaller than the {element}-byte "
+                                  f"elements of accessor {index}")
             offset = int_of(acc, "byteOffset", ptr, default=0)
             end = offset + stride * (info.count - 1) + element
             if end > len(data):
                 raise bad_reference(ptr, f"{info.count} elements of {element} bytes (stride {stride}) "
-                                    f"from offset {offset} need {end} bytes, bufferView "
-                                    f"{bv_index} has {len(data)}")
+                                         f"from offset {offset} need {end} bytes, bufferView "
+                                         f"{bv_index} has {len(data)}")
             arr = np.ndarray((info.count, info.components), dtype=dtype, buffer=data,
                              offset=offset, strides=(stride, dtype.itemsize)).copy()
         else:
@@ -415,15 +415,15 @@ class GltfDocument:
         ind_type = int_of(ind, "componentType", pointer_join(ptr, "indices"))
         if ind_type not in UNSIGNED_INDEX_TYPES:
             raise parse_error(pointer_join(ptr, "indices", "componentType"),
-                               f"sparse index componentType {ind_type} is not unsigned")
+                              f"sparse index componentType {ind_type} is not unsigned")
         idx = self._packed(ind, COMPONENT_DTYPES[ind_type], count, 1,
                            pointer_join(ptr, "indices"))[:, 0].astype(np.int64)
         if (idx >= info.count).any():
             raise bad_reference(pointer_join(ptr, "indices"),
-                           f"sparse index {int(idx.max())} >= accessor count {info.count}")
+                                f"sparse index {int(idx.max())} >= accessor count {info.count}")
         if count > 1 and (np.diff(idx) <= 0).any():
             raise parse_error(pointer_join(ptr, "indices"),
-                               "sparse indices are not strictly increasing")
+                              "sparse indices are not strictly increasing")
         values = self._packed(val, arr.dtype, count, info.components, pointer_join(ptr, "values"))
         arr[idx] = values
 
@@ -437,7 +437,7 @@ class GltfDocument:
         need = offset + count * components * dtype.itemsize
         if need > len(data):
             raise bad_reference(ptr, f"{count} sparse elements need {need} bytes, bufferView "
-                                f"{bv_index} has {len(data)}")
+                                     f"{bv_index} has {len(data)}")
         return np.frombuffer(data, dtype=dtype, count=count * components,
                              offset=offset).reshape(count, components).copy()
 
@@ -461,7 +461,7 @@ class GltfDocument:
         info = self.check_use(index, use, types, component_types)
         if require_normalized and info.component_type != FLOAT and not info.normalized:
             raise parse_error(use, f"accessor {index} has integer components but is not "
-                                    "normalized")
+                                   "normalized")
         raw = self.raw(index)
         out = raw.astype(np.float64)
         if info.normalized:
@@ -490,12 +490,12 @@ class GltfDocument:
             raise parse_error(use, f"accessor index must be an integer, got {index!r:.20}")
         if not 0 <= index < len(self.items("accessors")):
             raise bad_reference(use, f"refers to accessor {index}, but the file has "
-                                f"{len(self.items('accessors'))}")
+                                     f"{len(self.items('accessors'))}")
         info = self.accessor_info(index)
         if info.type not in types:
             raise parse_error(use, f"accessor {index} has type {info.type}, expected "
                                     + " or ".join(types))
         if component_types is not None and info.component_type not in component_types:
             raise parse_error(use, f"accessor {index} has componentType {info.component_type}, "
-                                    f"expected one of {list(component_types)}")
+                                   f"expected one of {list(component_types)}")
         return info

@@ -271,10 +271,10 @@ class MeshReader:
                 self.doc.check_use(acc, use, ("VEC4",), None)
                 if self.doc.accessor_info(acc).count != vcount:
                     raise bad_reference(use, f"has {self.doc.accessor_info(acc).count} elements, "
-                                        f"POSITION has {vcount}")
+                                             f"POSITION has {vcount}")
             joints = self.doc.ints(j_acc, j_use, ("VEC4",), JOINT_INDEX_TYPES)
             weights = self.doc.floats(w_acc, w_use, ("VEC4",), (FLOAT, 5121, 5123),
-                                    require_normalized=True)
+                                      require_normalized=True)
             # The shared rule: float noise down to -1e-3 is clamped by validate_rig.
             check_negative_weights(weights, w_use)
             used = weights != 0

@@ -50,7 +50,7 @@ def read_glb(data: bytes, base_dir: Path | None = None,
                           detail=f"header says {length} bytes, the file has {len(data)}")
     if length < len(data):
         raise parse_error("GLB header", f"header says {length} bytes, "
-                                         f"the file has {len(data)}")
+                                        f"the file has {len(data)}")
     view = memoryview(data)
     offset, chunk_index = 12, 0
     json_chunk: memoryview | None = None
@@ -63,11 +63,11 @@ def read_glb(data: bytes, base_dir: Path | None = None,
         start, end = offset + 8, offset + 8 + chunk_length
         if end > length:
             raise parse_error(where, f"chunk length {chunk_length} at byte {offset} runs "
-                                      f"past the end of the {length}-byte file")
+                                     f"past the end of the {length}-byte file")
         if chunk_index == 0:
             if chunk_type != CHUNK_JSON:
                 raise parse_error(where, f"first chunk must be JSON, got type "
-                                          f"0x{chunk_type:08x}")
+                                         f"0x{chunk_type:08x}")
             json_chunk = view[start:end]
         elif chunk_type == CHUNK_JSON:
             raise parse_error(where, "a second JSON chunk")
