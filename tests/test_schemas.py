@@ -74,7 +74,9 @@ def test_importers_report_only_precise_catalogue_codes() -> None:
     free-text one: each condition has its own code (as glTF-Validator's)."""
     import re
 
-    exchange = Path(schemas.__file__).resolve().parent / "exchange"
+    import worker.exchange
+
+    exchange = Path(worker.exchange.__file__).resolve().parent
     named = {m.group(1) for path in exchange.rglob("*.py")
              for m in re.finditer(r'"((?:IMPORT|SKIN|USD)_[A-Z0-9_]+)"', path.read_text())}
     assert named and named <= CATALOGUE.keys(), sorted(named - CATALOGUE.keys())
