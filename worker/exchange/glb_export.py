@@ -45,7 +45,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core import transforms as tf
-from worker.core.rig import Mesh, Rig
+from worker.core.rig import Mesh, Rig, triangles
+from worker.exchange import load_rig
 from worker.files import atomic_write
 
 if TYPE_CHECKING:
@@ -374,8 +375,6 @@ def build_glb(rig: Rig, capsules: Sequence[CapsuleShape] = (), asset_name: str =
 
     meshes: list[dict[str, Any]] = []
     joint_type = UNSIGNED_BYTE if skel.joint_count <= 256 else UNSIGNED_SHORT
-    from worker.core.qa import triangles
-
     for mesh in rig.meshes:
         points = tf.transform_points(w @ mesh.geom_bind, mesh.points)
         tris = triangles(mesh)
@@ -526,7 +525,7 @@ def capsules_from_layer(colliders_layer: Path, joint_names: Sequence[str],
     ``xformOp:transform`` (the bind placement), ``capfit:part`` and ``capfit:headJoint``
     (matched to ``joint_names``). A capsule whose joint is not in ``joint_names`` is left out.
     """
-    from pxr import Sdf
+    from pxr import Sdf  # usd-core: optional and heavy, only for reading an asset folder
 
     layer = Sdf.Layer.OpenAsAnonymous(str(colliders_layer))
     if layer is None:
@@ -566,8 +565,7 @@ def export_asset_folder(folder: Path, out: Path, max_frames_per_clip: int | None
     """Write ``out`` (GLB) from a fitted asset folder: the rig as written to ``rig.usdc``
     (the clips as USD stores them), the colliders of ``colliders.usda``, the QA severities
     and the asset name of ``report.json``."""
-    from worker.contracts.report import FitReport
-    from worker.exchange import load_rig
+    from worker.contracts.report import FitReport  # pydantic models: only this entry point needs them
 
     report = FitReport.model_validate_json((folder / "report.json").read_bytes())
     rig = load_rig(folder / Path(report.outputs.rig_layer).name)

@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote, urlsplit
 
 import numpy as np
 from numpy.typing import NDArray
@@ -287,8 +288,6 @@ class GltfDocument:
         return self._read_external(uri, length, ptr)
 
     def _read_external(self, uri: str, length: int, ptr: str) -> bytes:
-        from urllib.parse import unquote, urlsplit
-
         parts = urlsplit(uri)
         if parts.scheme or parts.netloc:
             raise CapfitError("IMPORT_UNSUPPORTED_FEATURE", ptr,
