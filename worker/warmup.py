@@ -38,7 +38,7 @@ PARENT_MODULES = (
     "worker.profiles.matching",
     "worker.profiles.overrides",
     "worker.contracts.overrides",
-    "worker.exchange.gltf",
+    "worker.exchange.gltf.reader",
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""
 
