@@ -9,7 +9,7 @@ Run from the project root::
 
 Each rig goes through :func:`worker.pipeline.fit_asset` in-process, exactly as ``capfit fit``
 runs it: the default profile choice (``auto``), default options, no previews, into a
-temporary folder. The figures come from the fit's own QA (:func:`worker.core.qa.evaluate`,
+temporary folder. The figures come from the fit's own QA (:func:`worker.core.qa.evaluate.evaluate`,
 the ``qa`` block of report.json) where it has them; the rest is measured here on the same
 bind-pose rig, with the QA module's geometry helpers.
 
@@ -20,7 +20,7 @@ the rig's up axis, its largest extent for a flat rig lying in the ground plane):
   estimate, ``PartQA.outside_mesh``); the count and share of measured capsules with at most
   35 % outside [>= 90 % of them]. QA leaves a capsule unmeasured when it covers fewer than 27
   voxels of its grid; such capsules (and their mirrored twins, so that a pair is measured
-  alike) are measured here on a finer grid of the same kind (:func:`worker.core.qa.voxelize`,
+  alike) are measured here on a finer grid of the same kind (:func:`worker.core.qa.volume.voxelize`,
   pitch a sixth of the smallest such radius). Surface voxels count as solid (QA's rule), so
   a capsule on a part only a few voxels thick reads as more inside than it is.
 - **volume**: union of the capsules / mesh volume (``VolumeQA.ratio``) [0.8 - 1.6].
@@ -80,7 +80,7 @@ BENCH = Path(__file__).resolve().parent
 
 if TYPE_CHECKING:
     from worker.core.fitting import CapsuleFit
-    from worker.core.qa import QAResult
+    from worker.core.qa.results import QAResult
     from worker.core.rig import Rig
 
 OUTSIDE_MAX = 0.35
@@ -155,7 +155,7 @@ def mirrored_joint_pairs(names: list[str]) -> list[tuple[int, int]]:
     -------
     list of (int, int)
     """
-    from worker.core.qa import is_left, mirror_name
+    from worker.core.qa.sides import is_left, mirror_name
 
     by_key: dict[str, int] = {}
     for i, n in enumerate(names):
@@ -246,15 +246,16 @@ def sagittal_plane(rig: Rig, surface: NDArray[np.float64] | None = None) -> Plan
 def surface_samples(rig: Rig, spacing: float) -> NDArray[np.float64]:
     """(s, 3) points on the bind-pose mesh: its vertices and its triangles sampled at most
     ``spacing`` apart."""
-    from worker.core import qa
+    from worker.core.qa.volume import _triangle_samples
+    from worker.core.rig import triangles
 
-    corners = [m.bind_points()[qa.triangles(m)] for m in rig.meshes]
+    corners = [m.bind_points()[triangles(m)] for m in rig.meshes]
     tris = np.concatenate([c for c in corners if len(c)]) if any(len(c) for c in corners) \
         else np.zeros((0, 3, 3))
     pts = rig.bind_points().astype(np.float64)
     if len(tris) == 0:
         return pts
-    samples = qa._triangle_samples(tris.astype(np.float64), spacing)
+    samples = _triangle_samples(tris.astype(np.float64), spacing)
     # One sample per half-spacing cell (neighbouring triangles repeat their edges' samples).
     _, first = np.unique(np.floor(samples / (spacing / 2)).astype(np.int64), axis=0,
                          return_index=True)
@@ -438,7 +439,7 @@ def end_reach(rig: Rig, fit: CapsuleFit, height: float) -> EndReach | None:
     divided by the members' extent ``max(v . u) - min(v . u)`` (the "height of its own
     vertices"), and by the character's height.
     """
-    from worker.core.qa import capsule_endpoints
+    from worker.core.geometry import capsule_endpoints
 
     if fit.member_vertices is None or len(fit.member_vertices) == 0 or height <= 0:
         return None
@@ -472,7 +473,7 @@ def end_reach(rig: Rig, fit: CapsuleFit, height: float) -> EndReach | None:
 def below_ground(rig: Rig, fits: list[CapsuleFit], height: float) -> float:
     """How far the lowest capsule point lies below the mesh's lowest point, share of the
     height (0 when none does)."""
-    from worker.core.qa import capsule_endpoints
+    from worker.core.geometry import capsule_endpoints
 
     if not fits or height <= 0:
         return 0.0
@@ -488,20 +489,22 @@ def below_ground(rig: Rig, fits: list[CapsuleFit], height: float) -> float:
 def refined_outside(rig: Rig, fits: list[CapsuleFit], which: list[int]) -> dict[int, float]:
     """Share of each listed capsule's volume outside the mesh solid, on a grid fine enough
     for it (pitch a sixth of the smallest listed radius, at least 1/600 of the mesh's extent)."""
-    from worker.core import qa
+    from worker.core.geometry import capsule_endpoints
+    from worker.core.qa.volume import voxelize
+    from worker.core.rig import triangles
 
     if not which or not rig.meshes:
         return {}
-    corners = [m.bind_points()[qa.triangles(m)] for m in rig.meshes]
+    corners = [m.bind_points()[triangles(m)] for m in rig.meshes]
     tris = np.concatenate([c for c in corners if len(c)]) if any(len(c) for c in corners) \
         else np.zeros((0, 3, 3))
     if len(tris) == 0:
         return {}
-    start, end = qa.capsule_endpoints(np.stack([f.bind_transform for f in fits]),
+    start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]),
                                       np.array([f.spine_length for f in fits]))
     extent = float(np.ptp(tris.reshape(-1, 3), axis=0).max())
     pitch = max(min(fits[i].radius for i in which) / 6.0, extent / 600.0)
-    grid = qa.voxelize(tris, pitch)
+    grid = voxelize(tris, pitch)
     out: dict[int, float] = {}
     for i in which:
         box, cells = grid.capsule_cells(start[i], end[i], float(fits[i].radius))
@@ -518,8 +521,8 @@ class Enclosure:
     has no inside).
 
     The mesh encloses a volume when one of its meshes is closed
-    (:func:`worker.core.qa.closed_volume`) or when at least :data:`ENCLOSED_MIN` of its voxel
-    solid (:func:`worker.core.qa.voxelize` at QA's resolution, the mesh's largest extent over
+    (:func:`worker.core.qa.volume.closed_volume`) or when at least :data:`ENCLOSED_MIN` of its voxel
+    solid (:func:`worker.core.qa.volume.voxelize` at QA's resolution, the mesh's largest extent over
     ``VOXELS_ALONG_HEIGHT``) lies more than a voxel beyond its surface voxels.
     """
 
@@ -569,15 +572,16 @@ def _dilated(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
 
 def enclosure(rig: Rig) -> Enclosure:
     """:class:`Enclosure` of the rig's bind-pose meshes."""
-    from worker.core import qa
+    from worker.core.qa.volume import VOXELS_ALONG_HEIGHT, closed_volume, voxelize
+    from worker.core.rig import triangles
 
     out = Enclosure(meshes=len(rig.meshes))
     corners, welded_edges = [], []
     for m in rig.meshes:
-        pts, tris = m.bind_points().astype(np.float64), qa.triangles(m)
+        pts, tris = m.bind_points().astype(np.float64), triangles(m)
         if not len(tris):
             continue
-        out.closed_meshes += qa.closed_volume(pts, tris) is not None
+        out.closed_meshes += closed_volume(pts, tris) is not None
         corners.append(pts[tris])
     if not corners:
         return out
@@ -596,7 +600,7 @@ def enclosure(rig: Rig) -> Enclosure:
     edges = edges[edges[:, 0] != edges[:, 1]]
     _, uses = np.unique(edges, axis=0, return_counts=True)
     out.edges, out.boundary_edges = len(uses), int(np.count_nonzero(uses == 1))
-    grid = qa.voxelize(tri, extent / qa.VOXELS_ALONG_HEIGHT)
+    grid = voxelize(tri, extent / VOXELS_ALONG_HEIGHT)
     out.surface_voxels = int(np.count_nonzero(grid.surface))
     out.solid_voxels = int(np.count_nonzero(grid.solid))
     # Beyond the voxels next to the surface: a sheet lying on a voxel boundary has its
@@ -731,7 +735,7 @@ def measure_fit(name: str, rig: Rig, fits: list[CapsuleFit], qa_result: QAResult
         if qa_result.volume is not None:
             row.volume_ratio = float(qa_result.volume.ratio)
             row.mesh_volume_method = qa_result.volume.mesh.method
-    from worker.core.qa import mirror_name
+    from worker.core.qa.sides import mirror_name
 
     missing = {i for i, f in enumerate(fits) if row.outside.get(f.part) is None}
     # A mirrored pair is measured on one grid: a capsule QA just measured is re-measured on

@@ -22,7 +22,7 @@ or flat-part shaping, so that only membership differs). Candidates:
   and the fallbacks (kept influences below ``min_vertices`` members, the seed's members when
   empty) -- capfit's implementation (:mod:`worker.core.fitting`), the default.
 
-Measured per rig (:func:`worker.core.qa.evaluate` at bind pose): parts fitted; parts left
+Measured per rig (:func:`worker.core.qa.evaluate.evaluate` at bind pose): parts fitted; parts left
 empty that the seed fills; parts that fell back; share of capsules with at most 35 % of their
 volume outside the mesh (voxel estimate); the union of the capsules over the mesh volume; the
 largest left/right radius asymmetry over mirrored pairs, next to the mesh's own (the largest
@@ -46,9 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import SHARED_RIGS, machine, table, update_section  # noqa: E402
 
 from worker.core import fitting as F  # noqa: E402
-from worker.core import qa  # noqa: E402
 from worker.core.influences import keep_strongest  # noqa: E402
-from worker.core.rig import Rig  # noqa: E402
+from worker.core.qa.evaluate import evaluate  # noqa: E402
+from worker.core.rig import Rig, triangles  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
 from worker.pipeline import FitRequest, load_normalized, resolve_parts  # noqa: E402
 
@@ -137,7 +137,7 @@ def thickness(rig: Rig, spec: F.PartSpec, rays: int = 24) -> float:
     points = rig.bind_points()
     tris, offset = [], 0
     for mesh in rig.meshes:
-        tris.append(qa.triangles(mesh) + offset)
+        tris.append(triangles(mesh) + offset)
         offset += mesh.vertex_count
     corners = points[np.concatenate(tris)]
     bind = np.asarray(rig.skeleton.bind_world, dtype=np.float64)
@@ -184,7 +184,7 @@ def measure(name: str, rig: Rig) -> list[dict[str, object]]:
     rows = []
     for rule in CANDIDATES:
         fits, fell = fit_candidate(rule, rig, parts)
-        result = qa.evaluate(rig, fits, animations=[])
+        result = evaluate(rig, fits, animations=[])
         if rule == "seed":
             seed_parts = {f.part for f in fits}
             pairs = [(by_name[s.left], by_name[s.right]) for s in result.symmetry]

@@ -9,7 +9,7 @@ Run from the project root::
 **Modes table** (``<!-- modes:begin -->``): every character fitted with its auto profile, all
 parts switched to one membership rule (``seed``, the seed tool's; ``segment``, the default;
 ``dominant``) and one radius mode -- ``median`` (the seed's), ``percentile`` 90, ``cover``
-(95 % of member vertices inside) -- and measured with :func:`worker.core.qa.evaluate`.
+(95 % of member vertices inside) -- and measured with :func:`worker.core.qa.evaluate.evaluate`.
 Aggregated over the colliders of a character: the median and the minimum share of member
 vertices inside; the median and the maximum p90 outside distance in radii; the median share
 of capsule volume outside the mesh; the union of the capsules over the mesh volume; the
@@ -44,9 +44,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import SHARED_RIGS, machine, table, update_section  # noqa: E402
 
-from worker.core import qa  # noqa: E402
 from worker.core.fitting import FitOptions, Membership, fit_rig  # noqa: E402
 from worker.core.precision import stored_animations  # noqa: E402
+from worker.core.qa.evaluate import evaluate  # noqa: E402
 from worker.core.rig import Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
 from worker.issues import Severity  # noqa: E402
@@ -85,7 +85,7 @@ def modes_table() -> tuple[str, str]:
             fits, _ = fit_rig(rig, [replace(p, membership=membership, **change) for p in parts],
                               FitOptions(keep_members=True,
                                          weighting=weighting))  # type: ignore[arg-type]
-            result = qa.evaluate(rig, fits, animations=[])
+            result = evaluate(rig, fits, animations=[])
             inside = [p.bind.inside_fraction for p in result.parts]
             p90 = [p.bind.p90_rel for p in result.parts]
             outside = [p.outside_mesh for p in result.parts if p.outside_mesh is not None]
@@ -155,10 +155,10 @@ def qa_timings(repeat: int) -> str:
         fits, _ = fit_rig(rig, parts, FitOptions(keep_members=True))
         stored = stored_animations(rig)
         frames = sum(a.frame_count for a in rig.animations)
-        metrics = _best(partial(qa.evaluate, rig, fits, animations=stored), repeat)
-        bind_only = _best(partial(qa.evaluate, rig, fits, animations=[], volume=False), repeat)
-        volume = _best(partial(qa.evaluate, rig, fits, animations=[]), repeat) - bind_only
-        result = qa.evaluate(rig, fits, animations=stored)
+        metrics = _best(partial(evaluate, rig, fits, animations=stored), repeat)
+        bind_only = _best(partial(evaluate, rig, fits, animations=[], volume=False), repeat)
+        volume = _best(partial(evaluate, rig, fits, animations=[]), repeat) - bind_only
+        result = evaluate(rig, fits, animations=stored)
         sampled = sum(len(c.sampled_frames) for c in result.clips)
         from worker.preview import write_previews
 
@@ -182,7 +182,7 @@ def qa_timings(repeat: int) -> str:
                "in fit_asset: qa + preview ms", "rest of fit_asset ms"]
     return (f"## Fit QA time\n\n`bench/bench_modes.py` on {machine()}; minimum of {repeat} runs "
             "(a shared machine: other jobs ran at the same time). QA metrics: "
-            "`worker.core.qa.evaluate` with the stored clips (at most 24 samples per clip, "
+            "`worker.core.qa.evaluate.evaluate` with the stored clips (at most 24 samples per clip, "
             "120 over all clips); previews: two views + the contact sheet "
             "(`worker.preview.write_previews`).\n\n" + table(headers, rows) + "\n")
 

@@ -1,4 +1,4 @@
-"""CPU seconds of QA (``worker.core.qa.evaluate``) and of the previews
+"""CPU seconds of QA (``worker.core.qa.evaluate.evaluate``) and of the previews
 (``worker.preview.write_previews``) on normal-size rigs, before and after a change, side by
 side in one run.
 
@@ -38,7 +38,8 @@ def measure(rig_path: Path, runs: int, profile: bool = False) -> dict[str, float
     from dataclasses import replace
 
     from worker.core.precision import stored_animations
-    from worker.core.qa import QASettings, evaluate
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASettings
     from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
     from worker.preview import write_previews
 

@@ -1,14 +1,15 @@
-"""QA (``worker.core.qa.evaluate``) of an older tree against this one, on the same fits:
+"""QA (``worker.core.qa.evaluate.evaluate``) of an older tree against this one, on the same fits:
 CPU time of each and every figure and issue compared.
 
 Each rig is loaded and fitted once by this tree (``capfit fit``'s steps, members kept), then
 both QA modules evaluate those same fits in this process: the older one is
-``<before>/worker/core/qa.py`` loaded under another name (it imports the rest of capfit from
-this tree, so only QA differs). The calls alternate, ``--runs`` each; a call's CPU time
-(``time.process_time``, every thread) is measured up to ``--settle`` seconds after it
-returns, idle, so that BLAS worker threads still spinning after the call are charged to it and
-not to the next one. Medians are printed, and minimums (the least disturbed call, on a busy
-machine); the first call of each is reported apart (cold: first-call imports and caches).
+``<before>/worker/core/qa.py`` (or its ``qa/`` package) loaded under another name (it imports
+the rest of capfit from this tree, so only QA differs). The calls alternate, ``--runs`` each;
+a call's CPU time (``time.process_time``, every thread) is measured up to ``--settle`` seconds
+after it returns, idle, so that BLAS worker threads still spinning after the call are charged
+to it and not to the next one. Medians are printed, and minimums (the least disturbed call, on
+a busy machine); the first call of each is reported apart (cold: first-call imports and
+caches).
 
 Every figure of the two results is flattened (dataclass fields, recursively: clip, part and
 overlap figures and frames, volumes, shares, symmetry, body, sampling counts, issues with their
@@ -40,7 +41,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from types import ModuleType
+from types import SimpleNamespace
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,17 +53,41 @@ SYNTHETIC = "synthetic-600k"
 SUFFIXES = (".fbx", ".glb", ".gltf", ".usd", ".usda", ".usdz")
 
 
-def load_before(tree: Path) -> ModuleType:
-    """``tree``'s QA module, imported as ``qa_before``."""
-    spec = importlib.util.spec_from_file_location("qa_before", tree / "worker" / "core" / "qa.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["qa_before"] = module
-    spec.loader.exec_module(module)
-    return module
+def load_before(tree: Path) -> Any:
+    """``tree``'s QA (``evaluate`` and ``QASettings``): its ``worker/core/qa.py`` imported as
+    ``qa_before`` (trees before the split into a package), or its ``worker/core/qa/`` package
+    imported in place of this tree's for the time of the import (its modules import one another
+    as ``worker.core.qa.*``; this tree's entries are put back after, and each function keeps
+    the module it was defined in)."""
+    single = tree / "worker" / "core" / "qa.py"
+    if single.exists():
+        spec = importlib.util.spec_from_file_location("qa_before", single)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["qa_before"] = module
+        spec.loader.exec_module(module)
+        return module
+    package = tree / "worker" / "core" / "qa"
+    ours = {k: v for k, v in sys.modules.items() if k == "worker.core.qa" or k.startswith("worker.core.qa.")}
+    for key in ours:
+        del sys.modules[key]
+    try:
+        spec = importlib.util.spec_from_file_location(
+            "worker.core.qa", package / "__init__.py", submodule_search_locations=[str(package)])
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["worker.core.qa"] = module
+        spec.loader.exec_module(module)
+        evaluate = importlib.import_module("worker.core.qa.evaluate")
+        settings = importlib.import_module("worker.core.qa.settings")
+        return SimpleNamespace(evaluate=evaluate.evaluate, QASettings=settings.QASettings)
+    finally:
+        for key in [k for k in sys.modules if k == "worker.core.qa" or k.startswith("worker.core.qa.")]:
+            del sys.modules[key]
+        sys.modules.update(ours)
 
 
-def prepared(name: str) -> tuple[Callable[[ModuleType], Any], int, float]:
+def prepared(name: str) -> tuple[Callable[[Any], Any], int, float]:
     """A call ``qa(module) -> QAResult`` on this tree's fit of rig ``name``, its vertex
     count and the body's size (largest extent, rig units)."""
     from worker.core.precision import stored_animations
@@ -79,7 +104,7 @@ def prepared(name: str) -> tuple[Callable[[ModuleType], Any], int, float]:
     fits, _ = fit_parts_of(rig, parts, replace(request.options, keep_members=True))
     stored = stored_animations(rig)
 
-    def qa(module: ModuleType) -> Any:
+    def qa(module: Any) -> Any:
         return module.evaluate(rig, fits, module.QASettings.from_pairs(info.qa_settings),
                                animations=stored, requested=info.part_names,
                                required=info.required,
@@ -186,7 +211,10 @@ def main() -> int:
     names = list(args.rigs) or list(DEFAULT_RIGS)
     if args.all:
         names = [*sorted(p.name for p in RIGS.iterdir() if p.suffix.lower() in SUFFIXES), SYNTHETIC]
-    from worker.core import qa as qa_after
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASettings
+
+    qa_after = SimpleNamespace(evaluate=evaluate, QASettings=QASettings)
 
     qa_before = load_before(args.before)
     print(f"{'rig':<44} {'vertices':>9} {'before s':>9} {'after s':>9} {'ratio':>6} "

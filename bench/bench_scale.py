@@ -246,7 +246,8 @@ def stage_cpu(sides: int, factor: int, runs: int = 3) -> dict[str, float]:
     import statistics
 
     from worker.core.precision import stored_animations
-    from worker.core.qa import QASettings, evaluate
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASettings
     from worker.exchange.glb_export import build_glb
     from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
     from worker.preview import write_previews
@@ -353,7 +354,7 @@ def qa_figures(result: object) -> dict[str, float]:
     """The QA figures sampling can change, flattened: per clip and part the worst frame's
     inside share and outside p50 / p90 / max (relative to the radius); the mesh and union
     volumes; per part the share of its capsule outside the mesh."""
-    from worker.core.qa import QAResult
+    from worker.core.qa.results import QAResult
 
     assert isinstance(result, QAResult)
     out: dict[str, float] = {}
@@ -399,7 +400,8 @@ def compare_qa(full: dict[str, float], sampled: dict[str, float]
 def sampling_rows(rigs: list[tuple[str, Rig]]) -> list[list[str]]:
     """Per rig: the default QA against the full computation, and timings of both."""
     from worker.core.precision import stored_animations
-    from worker.core.qa import QASampling, QASettings, evaluate
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASampling, QASettings
     from worker.pipeline import FitRequest, fit_parts_of, resolve_parts
 
     rows = []

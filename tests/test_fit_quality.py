@@ -18,8 +18,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import bench_fit_quality as fq  # noqa: E402
 
-from worker.core import qa  # noqa: E402
 from worker.core.fitting import CapsuleFit, PartSpec  # noqa: E402
+from worker.core.qa.evaluate import evaluate  # noqa: E402
 from worker.core.rig import Mesh, Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
 
@@ -159,7 +159,7 @@ def test_outside_share_inside_outside_and_half(humanoid):
     ball = ball[np.linalg.norm(ball, axis=1) <= r] + [0, 0, torso]
     exact = float(np.mean(np.hypot(ball[:, 0], ball[:, 2]) > torso))
     assert 0.5 < exact < 0.6
-    result = qa.evaluate(rig, fits, animations=[])
+    result = evaluate(rig, fits, animations=[])
     shares = {p.part: p.outside_mesh for p in result.parts}
     assert shares["Inside"] == pytest.approx(0.0, abs=0.02)
     assert shares["Outside"] == pytest.approx(1.0, abs=1e-9)
@@ -177,7 +177,7 @@ def test_capsules_too_small_for_qa_are_measured_on_the_finer_grid(humanoid):
     hand = _joint(rig, "LeftHand")
     a, b = _pos(rig, "LeftHand"), _pos(rig, "LeftHandMiddle1")
     fits = [capsule("Tiny", hand, hand, (a + b) / 2, (a + b) / 2, 0.01)]  # inside the hand
-    result = qa.evaluate(rig, fits, animations=[])
+    result = evaluate(rig, fits, animations=[])
     assert result.parts[0].outside_mesh is None  # fewer than 27 of QA's voxels
     row = fq.measure_fit("synthetic", rig, fits, result)
     assert row.outside_refined == ["Tiny"]
@@ -193,7 +193,7 @@ def test_a_mirrored_pair_is_measured_on_one_grid(humanoid):
     at_right = (_pos(rig, "RightHand") + _pos(rig, "RightHandMiddle1")) / 2
     fits = [capsule("LeftBall", left, left, at_left, at_left, 0.01),
             capsule("RightBall", right, right, at_right, at_right, 0.04)]
-    result = qa.evaluate(rig, fits, animations=[])
+    result = evaluate(rig, fits, animations=[])
     assert [p.outside_mesh is None for p in result.parts] == [True, False]
     row = fq.measure_fit("synthetic", rig, fits, result)
     assert row.outside_refined == ["LeftBall", "RightBall"]
@@ -323,7 +323,7 @@ def test_measure_fit_on_true_radii(humanoid):
         ("LeftUpLeg", "LeftLeg"), ("RightUpLeg", "RightLeg"), ("LeftArm", "LeftForeArm"),
         ("RightArm", "RightForeArm"), ("Spine", "Spine1"))}
     fits = _limb_fits(rig, radii)
-    result = qa.evaluate(rig, fits, animations=[])
+    result = evaluate(rig, fits, animations=[])
     row = fq.measure_fit("synthetic", rig, fits, result)
     assert row.symmetric_mesh is True
     assert {(p.left, p.right) for p in row.pairs} == {("LeftUpLeg", "RightUpLeg"),
@@ -345,7 +345,7 @@ def test_measure_fit_on_true_radii(humanoid):
 def test_measure_fit_reports_radius_asymmetry(humanoid):
     rig = humanoid.rig
     fits = _limb_fits(rig, {"LeftUpLeg": ("LeftLeg", 0.093), "RightUpLeg": ("RightLeg", 0.045)})
-    row = fq.measure_fit("synthetic", rig, fits, qa.evaluate(rig, fits, animations=[]))
+    row = fq.measure_fit("synthetic", rig, fits, evaluate(rig, fits, animations=[]))
     assert row.worst_pair is not None
     assert row.worst_pair.radius_asymmetry == pytest.approx(0.093 / 0.045 - 1)
     assert row.verdicts()["symmetry"] is False
@@ -465,7 +465,7 @@ def test_outside_and_volume_are_not_applicable_on_a_flat_grid(humanoid):
     rig = replace(humanoid.rig, meshes=[_flat_grid()])
     members = np.arange(rig.meshes[0].vertex_count, dtype=np.int64)
     fits = [capsule("Sheet", 0, 0, [-0.9, 0.5, 0.0], [0.9, 0.5, 0.0], 0.1, members)]
-    result = qa.evaluate(rig, fits, animations=[])
+    result = evaluate(rig, fits, animations=[])
     row = fq.measure_fit("grid", rig, fits, result)
     share = row.outside["Sheet"]
     assert share is not None and share > OUTSIDE_SHARE_ON_A_SHEET

@@ -244,7 +244,7 @@ def test_decimate_groups_by_cube_with_the_lowest_vertex_as_representative() -> N
     got = preview.decimate(preview._Scene(points, tris), cell)
     assert got.vertices is not None and len(got.points) < 0.7 * spare
     # Reference: np.unique over the used vertices' cubes.
-    from worker.core.qa import column_range
+    from worker.core.geometry import column_range
 
     lo = column_range(points)[0]
     cells = np.floor((points - lo) / cell).astype(np.int64)

@@ -1,4 +1,4 @@
-"""Fit-quality metrics (worker/core/qa.py): known answers on the synthetic humanoid and on
+"""Fit-quality metrics (worker/core/qa/): known answers on the synthetic humanoid and on
 hand-built rigs, the geometry against brute force, and every collider of the real rigs."""
 
 from __future__ import annotations
@@ -10,11 +10,35 @@ import numpy as np
 import pytest
 from conftest import shared_rig, shared_rigs_with_suffix
 
-from worker.core import qa
 from worker.core.fitting import FitOptions, PartSpec, fit_rig
+from worker.core.geometry import (
+    capsule_endpoints,
+    capsule_volume,
+    point_segment_distances,
+    segment_segment_distance,
+)
 from worker.core.precision import stored_animations
-from worker.core.rig import Animation, Mesh, Rig, build_skeleton
-from worker.core.skinning import skin_points
+from worker.core.qa.blas import _blas_threads, single_thread_blas
+from worker.core.qa.coverage import outside_rows, surface_outside, worst_key
+from worker.core.qa.evaluate import evaluate
+from worker.core.qa.motion import _rigid_distances, _sole_joints, frame_budget, sample_frames
+from worker.core.qa.overlaps import adjacency, collider_transforms, non_adjacent_pairs
+from worker.core.qa.results import Outside, QAResult
+from worker.core.qa.settings import QASampling, QASettings, QAThresholds
+from worker.core.qa.sides import is_left, mirror_name
+from worker.core.qa.volume import (
+    _group_by_key,
+    _surface_columns,
+    _surface_samples,
+    _voxelize_columns,
+    _voxelize_samples,
+    closed_volume,
+    mesh_volume,
+    voxel_volume,
+    voxelize,
+)
+from worker.core.rig import Animation, Mesh, Rig, build_skeleton, triangles
+from worker.core.skinning import BlendMatrix, skin_frame, skin_points, skin_points_batch, skin_poses
 from worker.core.synthetic import make_humanoid
 from worker.issues import Severity
 from worker.pipeline import FitRequest, load_normalized, resolve_parts
@@ -33,13 +57,13 @@ def _parts(rig: Rig, **changes: dict) -> list[PartSpec]:
     return [replace(p, **changes.get(p.name, {})) for p in parts]
 
 
-def _evaluate(rig: Rig, parts: list[PartSpec], settings: qa.QASettings | None = None,
-              **kwargs) -> tuple[list, qa.QAResult]:
+def _evaluate(rig: Rig, parts: list[PartSpec], settings: QASettings | None = None,
+              **kwargs) -> tuple[list, QAResult]:
     fits, _ = fit_rig(rig, parts, KEEP)
-    return fits, qa.evaluate(rig, fits, settings, **kwargs)
+    return fits, evaluate(rig, fits, settings, **kwargs)
 
 
-def _codes(result: qa.QAResult, part: str) -> set[str]:
+def _codes(result: QAResult, part: str) -> set[str]:
     return {i.code for i in result.issues
             if part in (i.args.get("part"), i.args.get("other"))}
 
@@ -165,7 +189,7 @@ def test_profile_thresholds_apply(synthetic) -> None:
     profile = parse_profile(text, "t", types={"Humanoid": ()})
     assert profile.issues == ()
     assert dict(profile.qa) == {"inside_fraction_min": 0.9, "LeftArm.inside_fraction_min": 0.0}
-    settings = qa.QASettings.from_pairs(profile.qa)
+    settings = QASettings.from_pairs(profile.qa)
     assert settings.of("RightArm").inside_fraction_min == 0.9
     assert settings.of("LeftArm").inside_fraction_min == 0.0
     rig = synthetic.rig
@@ -235,7 +259,7 @@ def _two_sticks(frames: int = 11) -> tuple[Rig, list[PartSpec]]:
 
 def test_animation_overlap_and_drift_on_known_motion() -> None:
     rig, parts = _two_sticks()
-    settings = qa.QASettings(replace(qa.QAThresholds(), animation_overlap_rel_max=1.0))
+    settings = QASettings(replace(QAThresholds(), animation_overlap_rel_max=1.0))
     fits, result = _evaluate(rig, parts, settings, animations=rig.animations, volume=False)
     assert [f.radius for f in fits] == pytest.approx([0.1, 0.1])
     assert result.overlaps == []  # 2 apart at bind
@@ -263,15 +287,15 @@ def test_blend_matrix_matches_skin_points(synthetic) -> None:
     anim = rig.animations[0]
     world = anim.world_matrices(rig.skeleton.parents)
     mesh = rig.meshes[0]
-    got = qa.skin_points_batch(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
+    got = skin_points_batch(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
                                world @ np.linalg.inv(rig.skeleton.bind_world))
     for f in (0, 5, 11):
         ref = skin_points(mesh, rig.skeleton, world[f])
         assert np.abs(got[f] - ref).max() < 1e-12
-    f32 = qa.BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
+    f32 = BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights,
                          np.float32).skin(world @ np.linalg.inv(rig.skeleton.bind_world))
     assert np.abs(f32 - got).max() < 1e-5 * rig.height()
-    columns = qa.BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights).skin_columns(
+    columns = BlendMatrix(mesh.bind_points(), mesh.joint_indices, mesh.joint_weights).skin_columns(
         world @ np.linalg.inv(rig.skeleton.bind_world))
     assert np.array_equal(columns.transpose(2, 0, 1), got)
 
@@ -283,7 +307,7 @@ def test_collider_transforms_match_the_usd_writer(synthetic) -> None:
     fits, _ = fit_rig(rig, _parts(rig))
     anim = stored_animations(rig)[0]
     world = anim.world_matrices(rig.skeleton.parents)
-    assert np.array_equal(qa.collider_transforms(rig, fits, world),
+    assert np.array_equal(collider_transforms(rig, fits, world),
                           collider_world_transforms(rig.skeleton, fits, anim))
 
 
@@ -318,7 +342,7 @@ def test_segment_segment_distance_against_brute_force() -> None:
         np.array([base, base + d, base + np.array([0, 0, 3]), base + np.array([0, 0, 3])]),
         np.array([base, base, base + np.array([3, 4, 0]), base + np.array([3, 4, 0])]),
     ]
-    got = qa.segment_segment_distance(*np.stack(cases).transpose(1, 0, 2))
+    got = segment_segment_distance(*np.stack(cases).transpose(1, 0, 2))
     for case, value in zip(cases, got, strict=True):
         ref = _brute_segment_distance(*case)
         # The brute force samples one segment: it is an upper bound, close to exact.
@@ -331,7 +355,7 @@ def test_adjacency_definition(synthetic) -> None:
     rig = synthetic.rig
     fits, _ = fit_rig(rig, _parts(rig))
     names = [f.part for f in fits]
-    adj = qa.adjacency(fits, rig.skeleton.parents)
+    adj = adjacency(fits, rig.skeleton.parents)
 
     def adjacent(a: str, b: str) -> bool:
         return bool(adj[names.index(a), names.index(b)])
@@ -346,27 +370,27 @@ def test_adjacency_definition(synthetic) -> None:
     assert not adjacent("LeftArm", "Spine")  # two joints apart
     assert adjacent("LeftHand", "LeftArm")  # LeftArm's tail LeftForeArm is LeftHand's parent
     assert not adjacent("LeftHand", "LeftShoulder")
-    pairs = qa.non_adjacent_pairs(fits, rig.skeleton.parents)
+    pairs = non_adjacent_pairs(fits, rig.skeleton.parents)
     assert len(pairs) == int((~adj).sum()) // 2
     assert (pairs[:, 0] < pairs[:, 1]).all()
 
 
 def test_mirror_names() -> None:
-    assert qa.mirror_name("LeftArm") == "RightArm"
-    assert qa.mirror_name("HindRightPaw") == "HindLeftPaw"
-    assert qa.mirror_name("thigh_l") == "thigh_r"
-    assert qa.mirror_name("Leg.R") == "Leg.L"
-    assert qa.mirror_name("Head") is None and qa.mirror_name("LLeg") is None
-    assert qa.is_left("FrontLeftFoot") and not qa.is_left("clavicle_r")
+    assert mirror_name("LeftArm") == "RightArm"
+    assert mirror_name("HindRightPaw") == "HindLeftPaw"
+    assert mirror_name("thigh_l") == "thigh_r"
+    assert mirror_name("Leg.R") == "Leg.L"
+    assert mirror_name("Head") is None and mirror_name("LLeg") is None
+    assert is_left("FrontLeftFoot") and not is_left("clavicle_r")
 
 
 def test_frame_sampling() -> None:
-    assert qa.sample_frames(10, 24).tolist() == list(range(10))
-    picked = qa.sample_frames(547, 24)
+    assert sample_frames(10, 24).tolist() == list(range(10))
+    picked = sample_frames(547, 24)
     assert len(picked) == 24 and picked[0] == 0 and picked[-1] == 546
     assert np.all(np.diff(picked) > 0)
-    assert qa.frame_budget([33, 29, 36, 6], 24, 1000) == [24, 24, 24, 6]
-    budget = qa.frame_budget([33, 29, 36, 6, 2], 24, 40)
+    assert frame_budget([33, 29, 36, 6], 24, 1000) == [24, 24, 24, 6]
+    budget = frame_budget([33, 29, 36, 6, 2], 24, 40)
     assert sum(budget) <= 40 and min(budget) >= 1
 
 
@@ -375,14 +399,14 @@ def test_voxel_volume_of_closed_and_open_solids() -> None:
 
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     exact = 4 / 3 * np.pi
-    assert qa.voxel_volume(sphere.vertices[sphere.faces], 2 / 96) == pytest.approx(exact, rel=0.03)
+    assert voxel_volume(sphere.vertices[sphere.faces], 2 / 96) == pytest.approx(exact, rel=0.03)
     box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
     corners = box.vertices[box.faces]
     open_box = corners[np.abs(box.face_normals[:, 2] - 1) > 1e-9]  # the top removed
     assert len(open_box) == len(corners) - 2
     for soup in (corners, open_box):
-        assert qa.voxel_volume(soup, 3 / 96) == pytest.approx(6.0, rel=0.05)
-    assert qa.capsule_volume(1.0, 2.0) == pytest.approx(2 * np.pi + 4 / 3 * np.pi)
+        assert voxel_volume(soup, 3 / 96) == pytest.approx(6.0, rel=0.05)
+    assert capsule_volume(1.0, 2.0) == pytest.approx(2 * np.pi + 4 / 3 * np.pi)
 
 
 @pytest.mark.shared
@@ -393,11 +417,11 @@ def test_closed_volume_agrees_with_trimesh(name: str) -> None:
 
     rig = load_normalized(shared_rig(name))
     for mesh in rig.meshes:
-        pts, tris = mesh.bind_points(), qa.triangles(mesh)
+        pts, tris = mesh.bind_points(), triangles(mesh)
         reference = trimesh.Trimesh(vertices=pts, faces=tris, process=False)
         reference.merge_vertices()
         closed = reference.is_watertight and reference.is_winding_consistent
-        got = qa.closed_volume(pts, tris)
+        got = closed_volume(pts, tris)
         assert (got is not None) == closed, mesh.name
         if got is not None:
             assert got == pytest.approx(abs(reference.volume), rel=1e-9)
@@ -413,11 +437,11 @@ def test_mesh_volume_exact_for_one_closed_mesh() -> None:
     mesh = Mesh("box", pts, np.full(len(box.faces), 3, dtype=np.int32),
                 np.arange(len(pts), dtype=np.int32), np.zeros((len(pts), 1), dtype=np.int32),
                 np.ones((len(pts), 1)))
-    volume = qa.mesh_volume(Rig(skel, [mesh]))
+    volume = mesh_volume(Rig(skel, [mesh]))
     assert volume.method == "exact" and volume.volume == pytest.approx(6.0, rel=1e-9)
     opened = replace(mesh, face_vertex_counts=mesh.face_vertex_counts[:-2],
                      face_vertex_indices=mesh.face_vertex_indices[:-6])
-    estimate = qa.mesh_volume(Rig(skel, [opened]))
+    estimate = mesh_volume(Rig(skel, [opened]))
     assert estimate.method == "voxel" and estimate.open_meshes == ["box"]
     assert estimate.volume == pytest.approx(6.0, rel=0.06)
     assert estimate.encloses and estimate.beyond_surface is not None
@@ -436,7 +460,7 @@ def test_an_open_sheet_encloses_no_volume_and_is_not_checked_for_it() -> None:
                  np.asarray(quads, dtype=np.int32).ravel(), np.zeros((len(pts), 1), dtype=np.int32),
                  np.ones((len(pts), 1)))
     rig = Rig(skel, [sheet])
-    volume = qa.mesh_volume(rig)
+    volume = mesh_volume(rig)
     assert volume.method == "voxel" and volume.beyond_surface == 0.0 and not volume.encloses
     # A ball on the sheet's joint: most of it is "outside" a solid that has no inside.
     _, result = _evaluate(rig, [PartSpec("Sheet", 0, 0)], animations=[])
@@ -468,10 +492,10 @@ def test_metrics_for_every_collider_of_real_rigs(name: str) -> None:
     fits, _ = fit_rig(rig, parts, KEEP)
     if not fits:
         pytest.skip(f"{name}: nothing fitted")
-    result = qa.evaluate(rig, fits, requested=[p.name for p in parts])
+    result = evaluate(rig, fits, requested=[p.name for p in parts])
     assert [p.part for p in result.parts] == [f.part for f in fits]
     sampled = sum(len(c.sampled_frames) for c in result.clips)
-    assert sampled <= qa.QAThresholds().max_frames + len(rig.animations)
+    assert sampled <= QAThresholds().max_frames + len(rig.animations)
     for part, fit in zip(result.parts, fits, strict=True):
         assert part.vertex_count == fit.vertex_count > 0
         figures = part.bind
@@ -483,7 +507,7 @@ def test_metrics_for_every_collider_of_real_rigs(name: str) -> None:
             assert np.isfinite(part.animation.outside.p90_rel)
     for clip in result.clips:
         assert {c.part for c in clip.parts} == {f.part for f in fits}
-        assert 1 <= len(clip.sampled_frames) <= qa.QAThresholds().frames_per_clip
+        assert 1 <= len(clip.sampled_frames) <= QAThresholds().frames_per_clip
     assert result.volume is not None and result.volume.mesh.volume > 0
     assert result.volume.union > 0 and np.isfinite(result.volume.ratio)
     for item in result.issues:
@@ -503,11 +527,11 @@ def test_surface_samples_voxelize_like_the_triangle_lattice() -> None:
     triangle's lattice (a dense patch and a few triangles longer than the spacing)."""
     rig = make_humanoid(frames=0).rig
     mesh = rig.meshes[0]
-    pts, tris = mesh.bind_points(), qa.triangles(mesh)
+    pts, tris = mesh.bind_points(), triangles(mesh)
     extent = float(np.ptp(pts, axis=0).max())
     for pitch in (extent / 96, extent / 20):
-        expected = qa.voxelize(pts[tris], pitch)
-        got = qa._voxelize_samples(qa._surface_samples(pts, tris, pitch / 2), pitch)
+        expected = voxelize(pts[tris], pitch)
+        got = _voxelize_samples(_surface_samples(pts, tris, pitch / 2), pitch)
         assert np.array_equal(got.origin, expected.origin)
         assert np.array_equal(got.surface, expected.surface)
         assert np.array_equal(got.solid, expected.solid)
@@ -559,11 +583,11 @@ def test_voxel_grid_equals_the_plain_lattice_voxelization(divisions: int) -> Non
     a coarse grid whose triangles are long)."""
     rig = make_humanoid(frames=0).rig
     mesh = rig.meshes[0]
-    pts, tris = mesh.bind_points(), qa.triangles(mesh)
+    pts, tris = mesh.bind_points(), triangles(mesh)
     pitch = float(np.ptp(pts, axis=0).max()) / divisions
     origin, surface, solid = _reference_voxelize(pts[tris], pitch)
-    for grid in (qa.voxelize(pts[tris], pitch),
-                 qa._voxelize_columns(qa._surface_columns(pts, tris, pitch / 2), pitch)):
+    for grid in (voxelize(pts[tris], pitch),
+                 _voxelize_columns(_surface_columns(pts, tris, pitch / 2), pitch)):
         assert np.array_equal(grid.origin, origin)
         assert np.array_equal(grid.surface, surface)
         assert np.array_equal(grid.solid, solid)
@@ -574,7 +598,7 @@ def test_group_by_key_is_numpys_unique() -> None:
     for top in (10, 1 << 20, 1 << 60):  # the last one is too wide to pack: numpy's path
         key = rng.integers(0, top, 5000)
         key[::7] = key[0]  # long runs of one key
-        first, inverse = qa._group_by_key(key)
+        first, inverse = _group_by_key(key)
         _, want_first, want_inverse = np.unique(key, return_index=True, return_inverse=True)
         assert np.array_equal(first, want_first)
         assert np.array_equal(inverse, want_inverse.reshape(-1))
@@ -584,15 +608,15 @@ def test_closed_volume_rejects_open_and_non_manifold_meshes() -> None:
     cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
     faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
-    assert qa.closed_volume(cube, faces) == pytest.approx(1.0)
+    assert closed_volume(cube, faces) == pytest.approx(1.0)
     # A degenerate triangle (a repeated corner) changes nothing; a missing face opens it.
-    assert qa.closed_volume(cube, np.concatenate([faces, [[0, 0, 1]]])) == pytest.approx(1.0)
-    assert qa.closed_volume(cube, faces[1:]) is None
+    assert closed_volume(cube, np.concatenate([faces, [[0, 0, 1]]])) == pytest.approx(1.0)
+    assert closed_volume(cube, faces[1:]) is None
     # Two cubes sharing an edge: every edge's reversal is there (the quick test passes) but
     # the shared edge is used four times.
     other = cube + np.array([1.0, 1.0, 0.0])
     both = np.concatenate([cube, other])
-    assert qa.closed_volume(both, np.concatenate([faces, faces + 8])) is None
+    assert closed_volume(both, np.concatenate([faces, faces + 8])) is None
 
 
 def test_skin_poses_matches_skin_frame() -> None:
@@ -602,9 +626,9 @@ def test_skin_poses_matches_skin_frame() -> None:
     poses = world @ np.linalg.inv(rig.skeleton.bind_world)
     pts = mesh.bind_points()[:3000]
     idx, wts = mesh.joint_indices[:3000], mesh.joint_weights[:3000]
-    got = qa.skin_poses(pts, idx, wts, poses)
+    got = skin_poses(pts, idx, wts, poses)
     for f, pose in enumerate(poses):
-        assert np.abs(got[f] - qa.skin_frame(pts, idx, wts, pose)).max() < 1e-12
+        assert np.abs(got[f] - skin_frame(pts, idx, wts, pose)).max() < 1e-12
 
 
 def test_rigid_distances_match_skinned_distances() -> None:
@@ -628,10 +652,10 @@ def test_rigid_distances_match_skinned_distances() -> None:
         t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
         return np.asarray(np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
 
-    once = qa._rigid_distances(pts, start, end, poses[:1])
+    once = _rigid_distances(pts, start, end, poses[:1])
     assert once.shape == (500,)
     assert np.abs(once - moved(rot)).max() < 1e-12
-    per_pose = qa._rigid_distances(pts, start, end, poses)
+    per_pose = _rigid_distances(pts, start, end, poses)
     assert per_pose.shape == (2, 500)
     for f, m in enumerate(poses):
         assert np.abs(per_pose[f] - moved(m)).max() < 1e-12
@@ -640,11 +664,11 @@ def test_rigid_distances_match_skinned_distances() -> None:
 def test_sole_joint_needs_weight_one_on_the_joint_alone() -> None:
     idx = np.array([[3, 0], [3, 5], [3, 5], [4, 3], [3, 3], [3, 3]])
     wts = np.array([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0], [0.5, 0.5], [1.0, 0.5]])
-    assert qa._sole_joints(idx, wts).tolist() == [3, 3, -1, 3, -1, -1]
+    assert _sole_joints(idx, wts).tolist() == [3, 3, -1, 3, -1, -1]
     rng = np.random.default_rng(7)
     idx = rng.integers(0, 4, (400, 3))
     wts = rng.choice([0.0, 0.5, 1.0], (400, 3))
-    sole = qa._sole_joints(idx, wts)
+    sole = _sole_joints(idx, wts)
     for v in range(400):  # LBS by that joint alone: one non-zero weight, and it is 1
         live = wts[v] != 0
         expect = int(idx[v][live][0]) if live.sum() == 1 and wts[v][live][0] == 1.0 else -1
@@ -665,19 +689,19 @@ def test_animation_figures_equal_brute_force_skinning(sampled: bool) -> None:
     anim = replace(anim, scales=scales)
     rig = replace(rig, animations=[anim])
     fits, result = _evaluate(rig, _parts(rig), animations=rig.animations, volume=False,
-                             sampling=qa.QASampling(vertices_per_part=40) if sampled else None)
+                             sampling=QASampling(vertices_per_part=40) if sampled else None)
     assert result.sampling is not None and result.sampling.sampled == sampled
     (clip,) = result.clips
     mesh = rig.meshes[0]
     lengths = np.array([f.spine_length for f in fits])
     frames = [int(fr - anim.start_frame) for fr in clip.sampled_frames]
     world = anim.world_matrices(rig.skeleton.parents, frames)
-    start, end = qa.capsule_endpoints(qa.collider_transforms(rig, fits, world), lengths)
+    start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
     posed = np.stack([skin_points(mesh, rig.skeleton, w) for w in world])
     for n, fit in enumerate(fits):
         members = np.unique(np.asarray(fit.member_vertices))
-        dist = qa.point_segment_distances(posed[:, members], start[:, n], end[:, n])
-        inside, p50, p90, mx = qa._outside_rows(dist, fit.radius, 1e-9, 1e-12)
+        dist = point_segment_distances(posed[:, members], start[:, n], end[:, n])
+        inside, p50, p90, mx = outside_rows(dist, fit.radius, 1e-9, 1e-12)
         cp = next(c for c in clip.parts if c.part == fit.part)
         row = frames.index(int(cp.frame - anim.start_frame))
         got = cp.outside
@@ -686,9 +710,9 @@ def test_animation_figures_equal_brute_force_skinning(sampled: bool) -> None:
                                                             abs=1e-9 * fit.radius)
         if sampled:
             continue
-        worst = max(range(len(frames)), key=lambda r: qa._worst_key(qa.Outside(
+        worst = max(range(len(frames)), key=lambda r: worst_key(Outside(
             float(inside[r]), float(p50[r]), float(p90[r]), float(mx[r]), fit.radius)))
-        assert qa._worst_key(got) == qa._worst_key(qa.Outside(
+        assert worst_key(got) == worst_key(Outside(
             float(inside[worst]), float(p50[worst]), float(p90[worst]), float(mx[worst]),
             fit.radius))
 
@@ -700,22 +724,22 @@ def test_worst_clip_ties_go_to_the_first_clip_and_then_by_max() -> None:
     _, result = _evaluate(rig, parts, animations=[anim, twin], volume=False)
     for p in result.parts:  # the same motion twice: every figure ties, the first clip wins
         assert p.animation_clip == anim.name
-    a = qa.Outside(0.5, 0.1, 0.2, 0.3, 1.0)
-    assert qa._worst_key(replace(a, p90=0.2 + 1e-12)) == qa._worst_key(a)  # a tie
-    assert qa._worst_key(replace(a, max=0.31)) > qa._worst_key(a)
-    assert qa._worst_key(replace(a, inside_fraction=0.4)) > qa._worst_key(a)
+    a = Outside(0.5, 0.1, 0.2, 0.3, 1.0)
+    assert worst_key(replace(a, p90=0.2 + 1e-12)) == worst_key(a)  # a tie
+    assert worst_key(replace(a, max=0.31)) > worst_key(a)
+    assert worst_key(replace(a, inside_fraction=0.4)) > worst_key(a)
 
 
 def test_single_thread_blas_restores_the_thread_count() -> None:
-    with qa.single_thread_blas():
-        controls = qa._blas_threads[0]
+    with single_thread_blas():
+        controls = _blas_threads[0]
         if controls is None:
             pytest.skip("no OpenBLAS thread controls in this numpy")
         get, _ = controls
         inside = get()
     assert inside == 1
     before = get()
-    with qa.single_thread_blas():
+    with single_thread_blas():
         pass
     assert get() == before
 
@@ -778,13 +802,13 @@ def test_surface_coverage_is_measured_on_the_faces_at_bind() -> None:
     along = np.clip(where[:, 0], -0.5, 0.5)
     dist = np.linalg.norm(where - np.stack([along, 0 * along, 0 * along], axis=1), axis=1)
     outside = np.maximum(dist - 0.3, 0.0)
-    got = qa.surface_outside(fit, points)
+    got = surface_outside(fit, points)
     assert got.inside_fraction == pytest.approx(float(np.mean(dist <= 0.3 * (1 + 1e-9))))
     assert got.p50 == pytest.approx(float(np.percentile(outside, 50)))
     assert got.p90 == pytest.approx(float(np.percentile(outside, 90)))
     assert got.max == pytest.approx(float(outside.max()))
     # evaluate measures it itself (the stored figures say 0 % inside, 9 units out: a miss).
-    result = qa.evaluate(rig, [fit], animations=[], volume=False)
+    result = evaluate(rig, [fit], animations=[], volume=False)
     (part,) = result.parts
     assert part.surface_samples == len(cover)
     assert part.bind.inside_fraction == pytest.approx(got.inside_fraction)
@@ -793,7 +817,7 @@ def test_surface_coverage_is_measured_on_the_faces_at_bind() -> None:
     # The same capsule judged on its member vertices (the sheet's corners) misses them.
     on_corners = replace(fit, surface=None, inside_fraction=0.0, outside_p50=1.0,
                          outside_p90=1.0, outside_max=1.0)
-    missed = qa.evaluate(rig, [on_corners], animations=[], volume=False)
+    missed = evaluate(rig, [on_corners], animations=[], volume=False)
     assert "QA_CAPSULE_MISSES_PART" in _codes(missed, "Strip")
 
 
@@ -801,7 +825,7 @@ def test_surface_coverage_follows_the_skinned_faces_in_animation() -> None:
     rig = _sheet_rig(frames=5)
     cover = _cover()
     fit = _strip_fit(cover)
-    result = qa.evaluate(rig, [fit], animations=rig.animations, volume=False)
+    result = evaluate(rig, [fit], animations=rig.animations, volume=False)
     (clip,) = result.clips
     (cp,) = clip.parts
     # B's corners (1, 2) rise 0.5 on the last frame and the capsule stays with A: each point

@@ -13,9 +13,12 @@ import numpy as np
 import pytest
 from conftest import shared_rig
 
-from worker.core import qa
 from worker.core import transforms as tf
 from worker.core.fitting import FitOptions, PartSpec, fit_rig
+from worker.core.qa.evaluate import evaluate as evaluate_qa
+from worker.core.qa.plausibility import plausibility
+from worker.core.qa.results import QAResult
+from worker.core.qa.settings import QASettings
 from worker.core.rig import Rig, validate_rig
 from worker.core.synthetic import make_humanoid
 from worker.exchange.glb_export import build_glb
@@ -49,15 +52,15 @@ def humanoid(scale: float = 1.0) -> Rig:
     return validate_rig(make_humanoid(scale=scale, frames=0).rig)
 
 
-def evaluate(rig: Rig, **part_changes: dict) -> tuple[list, qa.QAResult]:
+def evaluate(rig: Rig, **part_changes: dict) -> tuple[list, QAResult]:
     parts, _, _ = resolve_parts(rig, FitRequest(Path("synthetic.usda"), Path("/nonexistent")))
     parts = [replace(p, **part_changes.get(p.name, {})) for p in parts]
     fits, issues = fit_rig(rig, parts, FitOptions(keep_members=True))
     assert not issues
-    return fits, qa.evaluate(rig, fits, volume=False)
+    return fits, evaluate_qa(rig, fits, volume=False)
 
 
-def codes(result: qa.QAResult) -> list[str]:
+def codes(result: QAResult) -> list[str]:
     return [i.code for i in result.issues if i.code in NEW]
 
 
@@ -116,7 +119,7 @@ def test_a_standing_quadruped_is_not_lying() -> None:
     points[moved] = tf.transform_points(turn, points[moved])
     rig = replace(rig, skeleton=replace(skel, bind_world=bind),
                   meshes=[replace(mesh, points=points)])
-    figures, found = qa.plausibility(rig, [], qa.QASettings())
+    figures, found = plausibility(rig, [], QASettings())
     assert figures is not None and figures.spine is not None
     assert figures.spine.tilt == pytest.approx(80, abs=1e-6)
     assert found == [] and not figures.lying
@@ -159,8 +162,8 @@ def test_an_oversized_capsule_is_flagged() -> None:
     # A profile can move the limit, per part too.
     fits, _ = fit_rig(rig, [PartSpec("Spine", rig.skeleton.index("mixamorig:Spine"),
                                      rig.skeleton.index("mixamorig:Spine1"), fixed_radius=0.6)])
-    loose = qa.QASettings.from_pairs([("Spine.capsule_radius_fraction_max", "0.4")])
-    assert codes(qa.evaluate(rig, fits, loose, volume=False)) == []
+    loose = QASettings.from_pairs([("Spine.capsule_radius_fraction_max", "0.4")])
+    assert codes(evaluate_qa(rig, fits, loose, volume=False)) == []
 
 
 def test_the_findings_reach_report_json(tmp_path: Path) -> None:
@@ -196,7 +199,7 @@ def test_shared_rigs_standing_correctly_are_not_lying(name: str) -> None:
     """Upright humanoid, standing quadrupeds (horizontal spines, legs down), a flat grid (no
     spine: two bones)."""
     rig = load_normalized(shared_rig(name))
-    figures, found = qa.plausibility(rig, [], qa.QASettings())
+    figures, found = plausibility(rig, [], QASettings())
     assert figures is not None and not figures.lying
     assert "QA_ORIENTATION" not in [i.code for i, _ in found]
 
@@ -206,6 +209,6 @@ def test_shared_rigs_standing_correctly_are_not_lying(name: str) -> None:
     ("mixamo_ybot.fbx", "Z", 90), ("Fox.glb", "Z", 90), ("quaternius_Stegosaurus.fbx", "X", 180)])
 def test_shared_rigs_turned_over_are_lying(name: str, axis: str, degrees: float) -> None:
     rig = replace(load_normalized(shared_rig(name)), animations=[])
-    figures, found = qa.plausibility(turned(rig, rotation(axis, degrees)), [], qa.QASettings())
+    figures, found = plausibility(turned(rig, rotation(axis, degrees)), [], QASettings())
     assert figures is not None and figures.lying
     assert [i.code for i, _ in found if i.code == "QA_ORIENTATION"] == ["QA_ORIENTATION"]

@@ -195,7 +195,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("JOB_INPUT_CHANGED", E,
      "the input changed after check-in (sha256 {expected} then, {actual} now); check it in again"),
     ("JOB_NOT_REVIEWABLE", E, "job {id} is {state} and has no fitted asset to review"),
-    # --- fit quality (worker/core/qa.py; thresholds: profile "# qa.<name>: value" lines) ---------
+    # --- fit quality (worker/core/qa/; thresholds: profile "# qa.<name>: value" lines) ---------
     ("QA_LOW_COVERAGE", W,
      "part '{part}': only {inside} of its vertices are inside the capsule (minimum {minimum})"),
     ("QA_OUTSIDE_FAR", W, "part '{part}': vertices stick out {p90_rel} radii at p90 (maximum {maximum})"),

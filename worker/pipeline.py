@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from worker.core.autobones import AutoResult
     from worker.core.clips import ClipChoice
     from worker.core.fitting import PartSpec
-    from worker.core.qa import QAResult
+    from worker.core.qa.results import QAResult
     from worker.models import FitReport
     from worker.profiles import Profile
     from worker.usd.asset import AssetLayers
@@ -68,7 +68,7 @@ def _import_fit_modules(previews: bool) -> None:
     queue worker has them already; the child was forked before, so it has no USD state)."""
     import importlib
 
-    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa", "worker.qa_report",
+    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa.evaluate", "worker.qa_report",
              "worker.models"]
     if previews:  # (no PIL.PngImagePlugin: worker.preview.save_png writes the PNGs)
         names += ["worker.preview", "PIL.Image", "PIL.ImageDraw"]
@@ -414,11 +414,12 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
 
 def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[Issue],
            options: FitOptions, stored: list[Animation] | None = None) -> QAResult:
-    """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate`) with the
+    """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate.evaluate`) with the
     profile's thresholds; ``issues`` (found so far) explain missing parts; ``stored``: the
     clips as written (:func:`worker.core.precision.stored_animations`, the default)."""
     from worker.core.precision import stored_animations
-    from worker.core.qa import QASettings, evaluate
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASettings
 
     wanted = set(profile.part_names) | set(profile.required)
     reasons: dict[str, str] = {}

@@ -42,22 +42,18 @@ from numpy.typing import NDArray
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
+from worker.core.geometry import capsule_endpoints, column_range
 from worker.core.influences import concatenate_influences
-from worker.core.qa import (
-    BlendMatrix,
-    capsule_endpoints,
-    collider_transforms,
-    column_range,
-    sample_frames,
-    triangles,
-)
-from worker.core.rig import Animation, Rig
+from worker.core.qa.motion import sample_frames
+from worker.core.qa.overlaps import collider_transforms
+from worker.core.rig import Animation, Rig, triangles
+from worker.core.skinning import BlendMatrix
 
 if TYPE_CHECKING:
     from PIL import Image as PILImage
     from PIL import ImageFont
 
-    from worker.core.qa import QAResult
+    from worker.core.qa.results import QAResult
 
 PREVIEW_SIZE = (640, 800)
 """(width, height) of ``preview_front.png`` and ``preview_side.png``."""

@@ -233,7 +233,7 @@ class Profile:
         Required parts that may be absent (deleted on purpose by an asset's overrides).
     qa : tuple of (str, float)
         Fit-quality thresholds set by ``# qa.<name>: value`` / ``# qa.<Part>.<name>: value``
-        comment lines (keys without ``qa.``; :func:`worker.core.qa.parse_qa_setting`).
+        comment lines (keys without ``qa.``; :func:`worker.core.qa.settings.parse_qa_setting`).
     """
 
     name: str
@@ -468,7 +468,7 @@ _QA_LINE = re.compile(r"^#\s*qa\.(\S+?)\s*:\s*(.*?)\s*$", re.IGNORECASE)
 
 def _qa_settings(text: str, path: str, issues: list[Issue]) -> tuple[tuple[str, float], ...]:
     """``# qa.<name>: value`` comment lines, validated (a bad one is a PROFILE_SYNTAX issue)."""
-    from worker.core.qa import parse_qa_setting
+    from worker.core.qa.settings import parse_qa_setting
 
     found: dict[str, float] = {}
     for number, line in enumerate(text.splitlines(), start=1):

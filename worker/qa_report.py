@@ -1,10 +1,10 @@
-"""QA results (:class:`worker.core.qa.QAResult`, rig units) -> report models (metres)."""
+"""QA results (:class:`worker.core.qa.results.QAResult`, rig units) -> report models (metres)."""
 
 from __future__ import annotations
 
 from dataclasses import asdict
 
-from worker.core.qa import ClipPart, Outside, Overlap, PartQA, QAResult
+from worker.core.qa.results import ClipPart, Outside, Overlap, PartQA, QAResult
 from worker.models import (
     BodyQA,
     ClipColliderQA,

@@ -30,7 +30,7 @@ PARENT_MODULES = (
     "PIL.PngImagePlugin",
     "worker.core.rig",
     "worker.core.fitting",
-    "worker.core.qa",
+    "worker.core.qa.evaluate",
     "worker.core.precision",
     "worker.core.clips",
     "worker.models",

@@ -11,7 +11,7 @@ unit-aware, mirror-consistent and explained bone by bone:
    (``*_end``, ``*_Nub``), IK / control / pole / roll helpers and plain leaves are skipped
    (reason by name).
 3. **Mirrors.** Every joint gets its mirror joint (itself for a joint on the plane of symmetry)
-   where one exists: by name (:func:`worker.core.qa.mirror_name`, a side letter glued to a
+   where one exists: by name (:func:`worker.core.qa.sides.mirror_name`, a side letter glued to a
    word: ``UpperArmL``, also with a trailing serial number dropped: ``b_LeftFoot01_017`` /
    ``b_RightFoot01_021``), else by geometry (the joint's bind position reflected in the
    skeleton's plane of symmetry lands on a child of its parent's mirror). Mirrored joints are
@@ -210,7 +210,7 @@ def _name_mirrors(names: list[str]) -> dict[int, int]:
     """Joint -> the joint its name mirrors (``LeftArm`` / ``RightArm``, ``thigh_l`` / ``thigh_r``,
     ``UpperArmL`` / ``UpperArmR``; with a trailing serial number dropped when that makes the
     match unique: ``b_LeftHand_011`` / ``b_RightHand_08``)."""
-    from worker.core.qa import mirror_name  # only here: the profile-name check imports us
+    from worker.core.qa.sides import mirror_name  # only here: the profile-name check imports us
 
     index = {n: j for j, n in enumerate(names)}
     stems: dict[str, list[int]] = {}

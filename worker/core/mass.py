@@ -4,15 +4,15 @@ Capsules overlap at every joint and stick out of the flesh, so the sum of their 
 not the body's volume (1.7x a humanoid's, 5x a dragon's). Here the *mesh* decides the total
 and the capsules decide who carries it:
 
-1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.voxelize`,
-   at the QA volume figures' resolution: :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells
+1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.volume.voxelize`,
+   at the QA volume figures' resolution: :data:`~worker.core.qa.volume.VOXELS_ALONG_HEIGHT` cells
    along the longest side of the box around the meshes, the grid centred on that box so a
    mirror-symmetric mesh voxelizes symmetrically). Surface voxels count half, as in
-   :attr:`~worker.core.qa.VoxelGrid.volume`.
+   :attr:`~worker.core.qa.volume.VoxelGrid.volume`.
 2. Every solid voxel goes to the capsules whose solid contains its centre, shared equally
    when several do; a voxel in no capsule goes to the capsule whose surface is nearest.
 3. The total is the mesh volume x density: the exact volume (divergence theorem,
-   :func:`worker.core.qa.closed_volume`) when the rig has a single closed mesh (the voxel
+   :func:`worker.core.qa.volume.closed_volume`) when the rig has a single closed mesh (the voxel
    shares are scaled to it: rule ``mesh-exact``), else the voxel solid's volume (open or
    several possibly overlapping meshes: rule ``mesh-voxel``, the figure QA reports).
 4. Fallback (rule ``capsules``): no triangles, or a mesh that encloses no volume (a flat
@@ -35,8 +35,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.core.qa import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, triangles, voxelize
-from worker.core.rig import Rig
+from worker.core.qa.volume import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, voxelize
+from worker.core.rig import Rig, triangles
 
 MassRule = Literal["mesh-exact", "mesh-voxel", "capsules"]
 
@@ -99,8 +99,8 @@ def _segment_distances(points: NDArray[np.float64], start: NDArray[np.float64],
 
 def grid_pitch(points: NDArray[np.floating]) -> float:
     """Voxel edge for the box around the mesh ``points`` (n, 3): the QA grid's rule (the
-    longest side in :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells, at most
-    :data:`~worker.core.qa.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
+    longest side in :data:`~worker.core.qa.volume.VOXELS_ALONG_HEIGHT` cells, at most
+    :data:`~worker.core.qa.volume.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
     does not depend on the fit."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:

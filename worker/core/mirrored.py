@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core.fitting import CapsuleFit, FitOptions, _outside_metrics, member_distances
-from worker.core.qa import is_left, mirror_name
+from worker.core.qa.sides import is_left, mirror_name
 from worker.issues import Issue, issue
 
 

@@ -50,7 +50,7 @@ strip's *members* are the corners of the faces its samples lie on (the vertices 
 skinning moves its piece of the surface; for one quad, all 4 corners, which no strip holds),
 and its coverage figures are over its samples of those faces' interiors
 (:attr:`CapsuleFit.surface`, ``FIT_FLAT_SHEET_STRIPS``), which QA measures too, at bind and
-in animation (:func:`worker.core.qa.surface_outside`).
+in animation (:func:`worker.core.qa.coverage.surface_outside`).
 
 **End parts beside their bone** (:func:`mesh_pieces`, :func:`piece_along_bone`): an end
 part's members are grouped into the connected pieces of their own faces (split vertices
@@ -1256,7 +1256,7 @@ def _same_radius_for_mirrors(out: list[CapsuleFit], recentred: dict[str, int],
     its ``min_inside`` floor through :func:`worker.core.mirrored.pool_mirrored`, which would
     otherwise average them (Stegosaurus's thighs: 0.00484 and 0.00459 pooled to 0.0047, 37 %
     of the left one's vertices inside)."""
-    from worker.core.qa import is_left, mirror_name
+    from worker.core.qa.sides import is_left, mirror_name
 
     for name, i in recentred.items():
         other = mirror_name(name)

@@ -385,7 +385,7 @@ def build_glb(rig: Rig, capsules: Sequence[CapsuleShape] = (), asset_name: str =
 
     meshes: list[dict[str, Any]] = []
     joint_type = UNSIGNED_BYTE if skel.joint_count <= 256 else UNSIGNED_SHORT
-    from worker.core.qa import triangles
+    from worker.core.rig import triangles
 
     for mesh in rig.meshes:
         points = tf.transform_points(w @ mesh.geom_bind, mesh.points)
