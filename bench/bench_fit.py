@@ -52,8 +52,8 @@ from worker.core.fitting import (  # noqa: E402
     PartSpec,
     fit_parts,
     rig_influences,
-    segment_distances,
 )
+from worker.core.geometry import point_segment_distances  # noqa: E402
 from worker.core.influences import keep_strongest  # noqa: E402
 from worker.core.rig import Rig  # noqa: E402
 from worker.core.synthetic import make_humanoid  # noqa: E402
@@ -144,7 +144,7 @@ def seed_numpy(points: np.ndarray, idx: np.ndarray, wts: np.ndarray, rig: Rig,
     for p in parts:
         hit = ((kept_i == p.head) | (kept_i == p.tail)) & (kept_w > 0)
         rows = np.nonzero(hit)[0]  # one row per matching kept bone, as the seed appends
-        d = segment_distances(points[rows], pos[p.head], pos[p.tail])
+        d = point_segment_distances(points[rows], pos[p.head], pos[p.tail])
         out[p.name] = float(np.partition(d, len(d) // 2)[len(d) // 2]) if len(d) else float("nan")
     return out
 

@@ -38,8 +38,11 @@ def measure(rig_path: Path, runs: int, profile: bool = False) -> dict[str, float
     from dataclasses import replace
 
     from worker.core.precision import stored_animations
-    from worker.core.qa.evaluate import evaluate
-    from worker.core.qa.settings import QASettings
+    try:
+        from worker.core.qa.evaluate import evaluate
+        from worker.core.qa.settings import QASettings
+    except ModuleNotFoundError:  # a --before tree from when worker.core.qa was one module
+        from worker.core.qa import QASettings, evaluate  # type: ignore[attr-defined,no-redef]
     from worker.pipeline import FitRequest, fit_parts_of, load_normalized, resolve_parts, with_default_clip
     from worker.preview import write_previews
 

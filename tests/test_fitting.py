@@ -25,8 +25,8 @@ from worker.core.fitting import (
     fit_rig,
     radius_statistic,
     rig_influences,
-    segment_distances,
 )
+from worker.core.geometry import point_segment_distances
 from worker.core.influences import concatenate_influences, prune_influences
 from worker.core.rig import Mesh, Rig, Skeleton, build_skeleton
 from worker.core.synthetic import _SEGMENTS, make_humanoid
@@ -145,7 +145,7 @@ def test_segment_distances_full_precision_near_the_axis() -> None:
     a, b = np.array([-0.3, 0.2, 0.1]), np.array([0.7, -0.1, 0.4])
     for spread in (1e-9, 1e-4, 1e-1, 10.0):
         pts = a + rng.uniform(-0.5, 1.5, size=(5000, 1)) * (b - a) + rng.normal(size=(5000, 3)) * spread
-        got = segment_distances(pts, a, b)
+        got = point_segment_distances(pts, a, b)
         rel = pts.astype(np.longdouble) - a.astype(np.longdouble)
         axis = (b - a).astype(np.longdouble)
         t = np.clip(rel @ axis / (axis @ axis), 0, 1)
@@ -154,7 +154,7 @@ def test_segment_distances_full_precision_near_the_axis() -> None:
         bound = 1e-12 * ref + 4 * np.finfo(np.float64).eps * np.linalg.norm(pts - a, axis=1)
         assert (np.abs(got - ref) <= bound).all(), spread
     # A zero-length segment: distance to the point.
-    assert segment_distances(np.array([[3.0, 4.0, 0.0]]), a * 0, a * 0)[0] == 5.0
+    assert point_segment_distances(np.array([[3.0, 4.0, 0.0]]), a * 0, a * 0)[0] == 5.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,7 +394,7 @@ def test_offset_is_in_the_head_joint_frame_without_its_scale() -> None:
     pts = rig.bind_points()
     members = rig.meshes[0].joint_indices[:, 0] == head
     shift = rot @ [0.01, 0.0, 0.02]
-    d = segment_distances(pts[members], bind[head, :3, 3] + shift,
+    d = point_segment_distances(pts[members], bind[head, :3, 3] + shift,
                           bind[skel.index(P + "LeftForeArm"), :3, 3] + shift)
     out = np.maximum(d - f1.radius, 0)
     assert f1.inside_fraction == pytest.approx(np.mean(d <= f1.radius * (1 + 1e-9)))
@@ -424,7 +424,7 @@ def test_metrics_match_numpy_on_random_data() -> None:
     skeleton = line_skeleton([(0, 0, 0), (0.3, 0.1, 1.0)])
     pts = rng.normal(size=(997, 3)) * 0.3 + [0.15, 0.05, 0.5]
     idx, wts = one_joint_influences(len(pts))
-    d = segment_distances(pts, *skeleton.bind_positions())
+    d = point_segment_distances(pts, *skeleton.bind_positions())
     for mode, extra in (("median", {}), ("percentile", {"percentile": 80.0}),
                         ("cover", {"cover_fraction": 0.75}), ("mean", {}), ("max", {})):
         (fit,), _ = fit_parts(pts, idx, wts, skeleton, [PartSpec("p", 0, 1, radius_mode=mode, **extra)])

@@ -700,7 +700,7 @@ def test_animation_figures_equal_brute_force_skinning(sampled: bool) -> None:
     posed = np.stack([skin_points(mesh, rig.skeleton, w) for w in world])
     for n, fit in enumerate(fits):
         members = np.unique(np.asarray(fit.member_vertices))
-        dist = point_segment_distances(posed[:, members], start[:, n], end[:, n])
+        dist = point_segment_distances(posed[:, members], start[:, n], end[:, n], exact=False)
         inside, p50, p90, mx = outside_rows(dist, fit.radius, 1e-9, 1e-12)
         cp = next(c for c in clip.parts if c.part == fit.part)
         row = frames.index(int(cp.frame - anim.start_frame))

@@ -19,12 +19,13 @@ from pxr import Gf, Usd, UsdGeom, UsdPhysics, UsdSkel
 from worker.core import synthetic
 from worker.core.autobones import auto_parts_for_rig
 from worker.core.fitting import fit_rig
-from worker.core.mass import capsule_volumes, distribute_mass, rig_mass_shares
+from worker.core.geometry import capsule_volume, segment_segment_distance
+from worker.core.mass import distribute_mass, rig_mass_shares
 from worker.core.rig import Mesh, Rig, Skeleton, build_skeleton
 from worker.core.synthetic import SyntheticRig, make_humanoid
 from worker.pipeline import FitRequest, fit_asset, load_normalized
 from worker.profiles import load_profile, resolve
-from worker.usd.ragdoll import capsule_mass, capsule_segment, forward_side, plan_ragdoll, segment_distance
+from worker.usd.ragdoll import capsule_mass, capsule_segment, forward_side, plan_ragdoll
 from worker.usd.skel import write_rig
 from worker.usd.validate import validation_errors
 
@@ -106,7 +107,7 @@ def test_parser_reports_every_body_joint_and_filtered_pair(ragdoll) -> None:
                       fa.bind_transform[:3, 3] + fa.bind_transform[:3, 2] * fa.spine_length / 2)
                 pb = (fb.bind_transform[:3, 3] - fb.bind_transform[:3, 2] * fb.spine_length / 2,
                       fb.bind_transform[:3, 3] + fb.bind_transform[:3, 2] * fb.spine_length / 2)
-                if segment_distance(*pa, *pb) < fa.radius + fb.radius:
+                if segment_segment_distance(*pa, *pb) < fa.radius + fb.radius:
                     assert frozenset((a, b)) in filtered, (a, b)
 
 
@@ -186,11 +187,11 @@ def test_capsule_mass_matches_its_limits_and_sampling() -> None:
 
 def test_segment_distance() -> None:
     a, b = np.array([0.0, 0, 0]), np.array([1.0, 0, 0])
-    assert segment_distance(a, b, np.array([0.5, 1, 0]), np.array([0.5, 2, 0])) == pytest.approx(1)
-    assert segment_distance(a, b, np.array([2.0, 0, 1]), np.array([3.0, 0, 1])) == \
+    assert segment_segment_distance(a, b, np.array([0.5, 1, 0]), np.array([0.5, 2, 0])) == pytest.approx(1)
+    assert segment_segment_distance(a, b, np.array([2.0, 0, 1]), np.array([3.0, 0, 1])) == \
         pytest.approx(math.sqrt(2))
-    assert segment_distance(a, a, b, b) == pytest.approx(1)
-    assert segment_distance(a, b, np.array([0.0, 1, 0]), np.array([1.0, 1, 0])) == pytest.approx(1)
+    assert segment_segment_distance(a, a, b, b) == pytest.approx(1)
+    assert segment_segment_distance(a, b, np.array([0.0, 1, 0]), np.array([1.0, 1, 0])) == pytest.approx(1)
 
 
 def test_hinges_and_profile_limits() -> None:
@@ -360,7 +361,7 @@ def test_mass_of_a_closed_mesh_is_its_exact_volume() -> None:
 
 def test_mass_falls_back_to_capsules_without_a_solid() -> None:
     starts, ends = np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
-    own = 1000 * capsule_volumes(np.array([0.1]), np.array([1.0]))
+    own = 1000 * capsule_volume(np.array([0.1]), np.array([1.0]))
     none = distribute_mass(np.zeros((0, 3, 3)), starts, ends, np.array([0.1]), 1000.0)
     assert none.rule == "capsules" and none.reason == "no mesh triangles"
     assert none.masses == pytest.approx(own)
@@ -380,7 +381,7 @@ def test_a_capsule_far_from_the_flesh_keeps_a_floor_mass() -> None:
     ends = np.array([[0.0, 0.9, 0.0], [3.0, 0.6, 0.0]])
     shares = rig_mass_shares(rig, starts, ends, [0.1, 0.05], 1000.0)
     assert shares.raised == [1]
-    own = 1000 * capsule_volumes(np.array([0.05]), np.array([0.1]))[0]
+    own = 1000 * capsule_volume(np.array([0.05]), np.array([0.1]))[0]
     assert shares.masses[1] == pytest.approx(0.05 * own)
 
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from conftest import shared_rig
 
-from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts, segment_distances
+from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts
+from worker.core.geometry import point_segment_distances
 from worker.core.rig import Skeleton, build_skeleton
 from worker.core.shaping import (
     ShapeOptions,
@@ -156,7 +157,7 @@ def test_end_part_tip_stops_at_the_skull():
     assert abs(after.radius - 0.12) < 0.05 * 0.12
     assert float(np.linalg.norm(after.bind_transform[:3, 3] - [0.0, 1.33, 0.0])) < 0.01
     head_pts = points[joints == 2]
-    dist = segment_distances(head_pts, *capsule_ends(after))
+    dist = point_segment_distances(head_pts, *capsule_ends(after))
     assert np.mean(dist <= after.radius * 1.05) > 0.9
 
 
@@ -262,7 +263,7 @@ def test_flat_wing_gets_its_thickness_and_enough_capsules():
     wing_pts = points[joints == 2]
     covered = np.zeros(len(wing_pts), dtype=bool)
     for f in wing:
-        covered |= segment_distances(wing_pts, *capsule_ends(f)) <= f.radius * (1 + 1e-9)
+        covered |= point_segment_distances(wing_pts, *capsule_ends(f)) <= f.radius * (1 + 1e-9)
     assert covered.mean() >= 0.9
     split = [n for n in notes if n.code == "FIT_FLAT_PART_SPLIT"]
     assert {n.args["part"] for n in split} == {"LeftWing", "RightWing"}
@@ -534,7 +535,7 @@ def test_off_centre_bone_in_a_flattened_limb_is_recentred():
     # Radius: the median distance to the moved segment, bounded by sqrt 2 times the p90
     # half-thickness across, but keeping 40 % of the vertices inside.
     own = points[joints == 0]
-    dist = np.sort(segment_distances(own, *capsule_ends(after)))
+    dist = np.sort(point_segment_distances(own, *capsule_ends(after)))
     bound = math.sqrt(2) * float(np.percentile(np.abs(own[:, 0]), 90))
     floor = dist[math.ceil(0.4 * len(dist)) - 1]
     expected = max(min(float(np.median(dist)), bound), floor)
@@ -718,7 +719,7 @@ def test_members_behind_the_head_move_the_capsule_along_its_bone():
     # every member behind the head that is the gap along the bone again, and nothing shrinks.
     _, line = fit_and_shape_mesh(points, tris, joints, skeleton, parts,
                                  options=ShapeOptions(axial_gap="line"))
-    dist = np.sort(segment_distances(points[joints == 0], *capsule_ends(before)))
+    dist = np.sort(point_segment_distances(points[joints == 0], *capsule_ends(before)))
     assert dist[math.ceil(0.4 * len(dist)) - 1] >= before.radius
     assert line["Upper"].radius == before.radius
     assert np.array_equal(line["Upper"].bind_transform, before.bind_transform)
@@ -773,7 +774,7 @@ def test_single_quad_sheet_becomes_strips_in_its_plane():
         assert np.all(s.surface.barycentric >= -1e-9)
         offset = on_faces[:, 1 - side] - centre[1 - side]
         assert np.all(np.abs(offset) <= extent / 16 + 1e-9)
-        dist = segment_distances(on_faces, *ends_of(s))
+        dist = point_segment_distances(on_faces, *ends_of(s))
         assert s.inside_fraction == pytest.approx(float(np.mean(dist <= s.radius * (1 + 1e-9))))
         assert s.inside_fraction >= 0.9
     assert sorted(across) == pytest.approx(list(np.linspace(-0.875, 0.875, 8)))

@@ -58,7 +58,8 @@ No loop over all vertices per part: the live (vertex, kept influence) pairs are 
 joint once (a one-byte radix sort), and each part takes the slices of its head and tail
 joints; a vertex on both is found by binary search between the two (ascending) slices.
 Distances are computed per part over its members only, in cache-sized blocks, with a
-cancellation-safe closed form (:func:`segment_distances`); the statistics come from one
+cancellation-safe closed form (:func:`~worker.core.geometry.point_segment_distances`); the
+statistics come from one
 in-place sort of them per part. The loop is over parts, never over vertices: a batched pass
 over all members of all parts at once (per-sample segment arrays via ``np.repeat``) was
 measured and is no faster -- on a 28k-vertex rig it saves the per-part call overhead but
@@ -80,6 +81,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.core.geometry import point_segment_distances
 from worker.core.influences import concatenate_influences, keep_strongest
 from worker.core.rig import Rig, Skeleton, vertex_areas
 from worker.issues import Issue, issue
@@ -319,55 +321,6 @@ class CapsuleFit:
 # --------------------------------------------------------------------------------------------
 
 
-def segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
-                      end: NDArray[np.floating]) -> NDArray[np.float64]:
-    """Distance of each point to the segment ``start -> end`` (a point when they coincide).
-
-    Parameters
-    ----------
-    points : (m, 3) float
-    start, end : (3,) float
-
-    Returns
-    -------
-    distances : (m,) float64
-    """
-    rel = np.array(points, dtype=np.float64)
-    return _distances_inplace(rel, start, end, np.zeros(len(rel)))
-
-
-def _distances_inplace(rel: NDArray[np.float64], start: NDArray[np.floating],
-                       end: NDArray[np.floating], out: NDArray[np.float64]) -> NDArray[np.float64]:
-    """:func:`segment_distances` into ``out`` (m,), overwriting ``rel`` (a fresh (m, 3) array)."""
-    a = np.asarray(start, dtype=np.float64)
-    axis = np.asarray(end, dtype=np.float64) - a
-    rel -= a
-    d2 = np.einsum("ij,ij->i", rel, rel, out=out)
-    length2 = float(axis @ axis)
-    if length2 == 0:
-        return np.sqrt(d2, out=d2)
-    # |rel - t axis|^2 = |rel|^2 - t (2 s - t L^2), s = rel . axis, t = clip(s / L^2, 0, 1):
-    # (m,) arrays only after two passes over rel, everything in place. The gemv gives 2 s
-    # directly.
-    s2 = rel @ (2.0 * axis)
-    t = s2 * (0.5 / length2)
-    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # np.clip's wrapper costs more here
-    tl = t * length2
-    s2 -= tl
-    s2 *= t
-    d2 -= s2
-    # The subtraction's rounding error is a few eps * (L^2 + d^2), i.e. up to ~4 eps L^2 / d^2
-    # relative: points with d^2 < 1e-3 L^2 (few: near the axis or an end joint) are
-    # recomputed from the residual, so every distance is within ~5e-13 relative of exact
-    # (plus the eps * |p - head| that rounding the input difference itself costs).
-    threshold = 1e-3 * length2
-    if float(d2.min(initial=np.inf)) < threshold:
-        close = np.flatnonzero(d2 < threshold)
-        res = rel[close] - t[close, None] * axis
-        d2[close] = np.einsum("ij,ij->i", res, res)
-    return np.sqrt(d2, out=d2)
-
-
 _CHUNK = 1 << 15
 """Members per block in :func:`member_distances`: the temporaries stay in cache, and no
 allocation is big enough for the allocator to map (and page-fault in) fresh memory."""
@@ -375,7 +328,8 @@ allocation is big enough for the allocator to map (and page-fault in) fresh memo
 
 def member_distances(points: NDArray[np.float64], members: Sequence[NDArray[np.integer]],
                      start: NDArray[np.floating], end: NDArray[np.floating]) -> NDArray[np.float64]:
-    """:func:`segment_distances` of ``points[concatenate(members)]``, block by block.
+    """:func:`~worker.core.geometry.point_segment_distances` of ``points[concatenate(members)]``,
+    block by block.
 
     Parameters
     ----------
@@ -392,13 +346,14 @@ def member_distances(points: NDArray[np.float64], members: Sequence[NDArray[np.i
     out = np.zeros(total)
     if total <= _CHUNK:  # small part: one call beats one call per index array
         block = np.concatenate(members) if len(members) > 1 else members[0]
-        return _distances_inplace(np.take(points, block, axis=0), start, end, out)
+        return np.asarray(point_segment_distances(np.take(points, block, axis=0), start, end,
+                                                  overwrite_points=True, out=out))
     row = 0
     for chunk in members:
         for lo in range(0, len(chunk), _CHUNK):
             block = chunk[lo:lo + _CHUNK]
-            _distances_inplace(np.take(points, block, axis=0), start, end,
-                               out[row:row + len(block)])
+            point_segment_distances(np.take(points, block, axis=0), start, end,
+                                    overwrite_points=True, out=out[row:row + len(block)])
             row += len(block)
     return out
 

@@ -3,6 +3,8 @@ and segments, capsules placed by transforms, bounding boxes."""
 
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -90,28 +92,74 @@ def segment_segment_distance(p0: NDArray[np.floating], p1: NDArray[np.floating],
     return np.asarray(np.sqrt(np.einsum("...i,...i->...", gap, gap)), dtype=np.float64)
 
 
+@overload
 def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
-                            end: NDArray[np.floating]) -> NDArray[np.floating]:
-    """Distance of points to per-frame segments, in the points' float type.
+                            end: NDArray[np.floating], *, exact: Literal[True] = ...,
+                            overwrite_points: bool = ...,
+                            out: NDArray[np.float64] | None = ...) -> NDArray[np.float64]: ...
 
-    ``|rel|^2 - t (2 s - t L^2)`` with ``s = rel . axis``, ``t = clip(s / L^2, 0, 1)``: no
-    (f, m, 3) residual is formed. The subtraction loses about ``|rel|^2 / d^2`` ulps, a few
-    hundred at most for a limb (harmless for QA; the fitter has the exact version).
+
+@overload
+def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
+                            end: NDArray[np.floating], *, exact: bool,
+                            overwrite_points: bool = ...,
+                            out: NDArray[np.float64] | None = ...) -> NDArray[np.floating]: ...
+
+
+def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floating],
+                            end: NDArray[np.floating], *, exact: bool = True,
+                            overwrite_points: bool = False,
+                            out: NDArray[np.float64] | None = None) -> NDArray[np.floating]:
+    """Distance of points to a segment (a point when its ends coincide), or to one segment
+    per frame.
+
+    Both ways use the closed form ``|rel|^2 - t (2 s - t L^2)`` with ``rel = p - start``,
+    ``s = rel . axis``, ``t = clip(s / L^2, 0, 1)``: no residual ``rel - t axis`` is formed for
+    most points. Its subtraction loses about ``|rel|^2 / d^2`` ulps.
 
     Parameters
     ----------
-    points : (f, m, 3) float
-    start, end : (f, 3) float
+    points : (m, 3) or (f, m, 3) float
+        Against one segment, or frame ``i``'s points against segment ``i``. A view whose
+        coordinates are not contiguous (a transposed ``(m, 3, f)`` block of skinned points)
+        is read plane by plane, without a transposing copy.
+    start, end : (3,) or (f, 3) float
+    exact : bool
+        ``True`` (the fitter's radii): float64, and the points within ~3 % of the segment
+        length of its axis (where the closed form cancels) recomputed from the residual, so
+        every distance is within ~5e-13 relative of exact (plus the eps * |p - start| of
+        rounding the difference itself). ``False`` (QA's many frames): in the points' float
+        type (float32 stays float32), nothing recomputed (a few hundred ulps at most for a
+        limb); negative squares clamp to 0.
+    overwrite_points : bool
+        ``exact`` with one segment only: ``points`` is a fresh float64 (m, 3) array the caller
+        no longer needs, used as scratch space (one copy less).
+    out : (m,) float64, optional
+        ``exact`` with one segment only: written and returned.
 
     Returns
     -------
-    distances : (f, m), float32 for float32 points, else float64
+    distances : (m,) or (f, m)
+        float64 when ``exact``; otherwise float32 for float32 points, else float64.
     """
+    if exact:
+        a = np.asarray(start, dtype=np.float64)
+        if a.ndim == 2:  # one segment per frame
+            return np.stack([point_segment_distances(p, s, e) for p, s, e in
+                             zip(np.asarray(points), a, np.asarray(end), strict=True)])
+        scratch: NDArray[np.float64] = (points if overwrite_points  # type: ignore[assignment]
+                                        else np.array(points, dtype=np.float64))
+        return _exact_distances(scratch, a, end, np.zeros(len(scratch)) if out is None else out)
     pts = np.asarray(points)
     dtype: type[np.floating] = np.float32 if pts.dtype == np.float32 else np.float64
     a = np.asarray(start, dtype=np.float64)
     axis64 = np.asarray(end, dtype=np.float64) - a
-    length2 = np.einsum("fi,fi->f", axis64, axis64)
+    length2 = np.einsum("...i,...i->...", axis64, axis64)
+    if pts.ndim == 3 and pts.strides[-1] != pts.itemsize:
+        return _plane_distances(pts, a, axis64, length2)
+    if pts.ndim == 2:
+        pts, a, axis64, length2 = pts[None], a[None], axis64[None], length2[None]
+        return point_segment_distances(pts, a, a + axis64, exact=False)[0]
     rel: NDArray[np.floating] = pts.astype(dtype, copy=True)
     rel -= a[:, None, :].astype(dtype)
     axis: NDArray[np.floating] = axis64.astype(dtype)
@@ -127,20 +175,50 @@ def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floa
     return np.sqrt(d2, out=d2)
 
 
-def _column_distances(block: NDArray[np.floating], start: NDArray[np.floating],
-                      end: NDArray[np.floating]) -> NDArray[np.floating]:
-    """(f, m) distances of gathered skinned points ``block`` (m, 3, f) to per-frame segments
-    (f, 3): the same closed form as :func:`point_segment_distances`, on contiguous (m, f)
-    planes of each coordinate."""
-    dtype = block.dtype
+def _exact_distances(rel: NDArray[np.float64], start: NDArray[np.floating],
+                     end: NDArray[np.floating], out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`point_segment_distances` with ``exact`` and one segment, into ``out`` (m,),
+    overwriting ``rel`` (a fresh (m, 3) float64 array)."""
     a = np.asarray(start, dtype=np.float64)
     axis = np.asarray(end, dtype=np.float64) - a
-    length2 = np.einsum("fi,fi->f", axis, axis)
-    inv = (0.5 / np.where(length2 > 0, length2, 1.0)).astype(dtype)
-    rx = block[:, 0, :] - a[:, 0].astype(dtype)
-    ry = block[:, 1, :] - a[:, 1].astype(dtype)
-    rz = block[:, 2, :] - a[:, 2].astype(dtype)
-    ax, ay, az = ((2 * axis[:, k]).astype(dtype) for k in range(3))
+    rel -= a
+    d2 = np.einsum("ij,ij->i", rel, rel, out=out)
+    length2 = float(axis @ axis)
+    if length2 == 0:
+        return np.sqrt(d2, out=d2)
+    # (m,) arrays only after two passes over rel, everything in place. The gemv gives 2 s
+    # directly.
+    s2 = rel @ (2.0 * axis)
+    t = s2 * (0.5 / length2)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # np.clip's wrapper costs more here
+    tl = t * length2
+    s2 -= tl
+    s2 *= t
+    d2 -= s2
+    # The subtraction's rounding error is a few eps * (L^2 + d^2), i.e. up to ~4 eps L^2 / d^2
+    # relative: points with d^2 < 1e-3 L^2 (few: near the axis or an end joint) are
+    # recomputed from the residual.
+    threshold = 1e-3 * length2
+    if float(d2.min(initial=np.inf)) < threshold:
+        close = np.flatnonzero(d2 < threshold)
+        res = rel[close] - t[close, None] * axis
+        d2[close] = np.einsum("ij,ij->i", res, res)
+    return np.sqrt(d2, out=d2)
+
+
+def _plane_distances(points: NDArray[np.floating], a: NDArray[np.float64],
+                     axis64: NDArray[np.float64], length2: NDArray[np.float64]
+                     ) -> NDArray[np.floating]:
+    """The inexact closed form of :func:`point_segment_distances` for (f, m, 3) ``points``
+    whose coordinates are not contiguous, one (f, m) coordinate plane at a time (the same
+    operations in the same order as the contiguous path's sums of three products), C-ordered
+    (f, m) result."""
+    dtype = points.dtype
+    inv = (0.5 / np.where(length2 > 0, length2, 1.0)).astype(dtype)[:, None]
+    rx = points[..., 0] - a[:, 0, None].astype(dtype)
+    ry = points[..., 1] - a[:, 1, None].astype(dtype)
+    rz = points[..., 2] - a[:, 2, None].astype(dtype)
+    ax, ay, az = ((2 * axis64[:, k, None]).astype(dtype) for k in range(3))
     s2 = rx * ax
     s2 += ry * ay
     s2 += rz * az
@@ -149,9 +227,9 @@ def _column_distances(block: NDArray[np.floating], start: NDArray[np.floating],
     d2 += rz * rz
     t = s2 * inv
     np.clip(t, 0.0, 1.0, out=t)
-    s2 -= t * length2.astype(dtype)
+    s2 -= t * length2.astype(dtype)[:, None]
     s2 *= t
     d2 -= s2
     np.maximum(d2, 0, out=d2)
     np.sqrt(d2, out=d2)
-    return np.ascontiguousarray(d2.T)
+    return np.ascontiguousarray(d2)

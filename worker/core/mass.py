@@ -35,6 +35,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from worker.core.geometry import capsule_volume, point_segment_distances
 from worker.core.qa.volume import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, voxelize
 from worker.core.rig import Rig, triangles
 
@@ -77,24 +78,6 @@ class MassShares:
     pitch: float = 0.0
     reason: str = ""
     raised: list[int] | None = None
-
-
-def capsule_volumes(radii: NDArray[np.floating], lengths: NDArray[np.floating]
-                    ) -> NDArray[np.float64]:
-    """(parts,) solid capsule volumes, ``pi r^2 L + 4/3 pi r^3``."""
-    r = np.asarray(radii, dtype=np.float64)
-    return np.pi * r * r * np.asarray(lengths, dtype=np.float64) + 4.0 / 3.0 * np.pi * r ** 3
-
-
-def _segment_distances(points: NDArray[np.float64], start: NDArray[np.float64],
-                       end: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(m,) exact distances of points (m, 3) to the segment ``start -> end`` (float64)."""
-    axis = end - start
-    length2 = float(axis @ axis)
-    rel = points - start
-    t = np.clip(rel @ axis / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(points))
-    gap = rel - t[:, None] * axis
-    return np.sqrt(np.einsum("ij,ij->i", gap, gap))
 
 
 def grid_pitch(points: NDArray[np.floating]) -> float:
@@ -153,7 +136,7 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     b = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
     r = np.asarray(radii, dtype=np.float64).reshape(-1)
     count = len(r)
-    own = capsule_volumes(r, np.linalg.norm(b - a, axis=1))
+    own = capsule_volume(r, np.linalg.norm(b - a, axis=1))
     tri = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
 
     def fallback(reason: str, mesh_mass: float = 0.0, step: float = 0.0) -> MassShares:
@@ -177,7 +160,7 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     volumes = np.zeros(count)
     for lo in range(0, len(centres), _CHUNK):
         block = centres[lo:lo + _CHUNK]
-        gap = np.stack([_segment_distances(block, a[i], b[i]) for i in range(count)],
+        gap = np.stack([point_segment_distances(block, a[i], b[i]) for i in range(count)],
                        axis=1) - r[None, :]
         inside = gap <= 0.0
         holders = inside.sum(axis=1)

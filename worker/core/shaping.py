@@ -126,10 +126,10 @@ from worker.core.fitting import (
     member_distances,
     orthonormal_frame,
     radius_statistic,
-    segment_distances,
     weighted_quantile,
     weighted_statistic,
 )
+from worker.core.geometry import point_segment_distances
 from worker.core.influences import keep_strongest
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
@@ -688,7 +688,7 @@ def _capsule(spec: PartSpec, members: NDArray[np.int64], start: NDArray[np.float
     distances, statistic and metrics are over its points instead of the members
     (:attr:`CapsuleFit.surface`)."""
     dist = (member_distances(points, [members], start, end) if cover is None
-            else segment_distances(cover.points(points), start, end))
+            else point_segment_distances(cover.points(points), start, end))
     if fitted is None and weights is not None:
         fitted = radius_statistic(dist, spec, fitting.median, weights=weights)
     dist.sort()
@@ -1027,7 +1027,7 @@ def piece_along_bone(points: NDArray[np.floating], members: NDArray[np.int64],
     pts = np.take(np.asarray(points, dtype=np.float64), members, axis=0)
     if any(surrounds(pts[piece == k], a, direction) for k in range(count)):
         return members
-    dist = segment_distances(pts, a, a + direction * float(np.linalg.norm(np.asarray(end) - a)))
+    dist = point_segment_distances(pts, a, a + direction * float(np.linalg.norm(np.asarray(end) - a)))
     nearest = min(range(count), key=lambda k: (float(np.median(dist[piece == k])), k))
     return members[piece == nearest]
 
@@ -1539,7 +1539,7 @@ def _sample_distances(samples: NDArray[np.float64], line: EndAxis, near: float, 
         rel = samples - line.origin
         return _row_norms(rel - np.outer(rel @ line.direction, line.direction))
     start, end = _segment(line, near, far, radius)
-    return segment_distances(samples, start, end)
+    return point_segment_distances(samples, start, end)
 
 
 def _inside_floor(pts: NDArray[np.float64], members: NDArray[np.int64],
@@ -1548,7 +1548,7 @@ def _inside_floor(pts: NDArray[np.float64], members: NDArray[np.int64],
     """The smallest radius keeping ``share`` of the members (or of the samples' weight)
     within it of segment ``start -> end``."""
     if samples is not None:
-        return weighted_quantile(segment_distances(samples[0], start, end), samples[1], share)
+        return weighted_quantile(point_segment_distances(samples[0], start, end), samples[1], share)
     dist = member_distances(pts, [members], start, end)
     dist.sort()
     return float(dist[max(math.ceil(share * len(dist) - 1e-9), 1) - 1])
@@ -1589,10 +1589,10 @@ def _surface_middle(fit: CapsuleFit, members: NDArray[np.int64], pts: NDArray[np
         start, end = start + delta, end + delta
         gap = False
     dist = (_row_norms(rel - np.outer(along, z)) if gap
-            else segment_distances(where, start, end))
+            else point_segment_distances(where, start, end))
     unscaled = replace(spec, radius_scale=1.0)
     fitted = weighted_statistic(dist, weight, unscaled, fit_opts.median)
-    floor = (weighted_quantile(segment_distances(where, start, end), weight, opts.min_inside)
+    floor = (weighted_quantile(point_segment_distances(where, start, end), weight, opts.min_inside)
              if samples is not None else
              _inside_floor(pts, members, start, end, opts.min_inside, None))
     radius = max(fitted, floor)

@@ -76,6 +76,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit, dominant_chain
+from worker.core.geometry import segment_segment_distance
 from worker.core.mass import MassRule, rig_mass_shares
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
@@ -168,32 +169,6 @@ def capsule_mass(radius: float, height: float, density: float) -> tuple[float, N
     transverse = (m_cyl * (h * h / 12 + r * r / 4)
                   + m_caps * (83.0 / 320.0 * r * r + off * off))
     return m_cyl + m_caps, np.array([transverse, transverse, axial])
-
-
-def segment_distance(p0: NDArray[np.float64], p1: NDArray[np.float64], q0: NDArray[np.float64],
-                     q1: NDArray[np.float64]) -> float:
-    """Shortest distance between segments ``p0 -> p1`` and ``q0 -> q1`` (points allowed)."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
-    tiny = 1e-300
-    if a <= tiny and e <= tiny:
-        return float(np.linalg.norm(r))
-    if a <= tiny:
-        s, t = 0.0, min(max(f / e, 0.0), 1.0)
-    else:
-        c = float(d1 @ r)
-        if e <= tiny:
-            s, t = min(max(-c / a, 0.0), 1.0), 0.0
-        else:
-            b = float(d1 @ d2)
-            denom = a * e - b * b
-            s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-12 * a * e else 0.0
-            t = (b * s + f) / e
-            if t < 0.0:
-                s, t = min(max(-c / a, 0.0), 1.0), 0.0
-            elif t > 1.0:
-                s, t = min(max((b - c) / a, 0.0), 1.0), 1.0
-    return float(np.linalg.norm(p0 + d1 * s - (q0 + d2 * t)))
 
 
 def capsule_segment(fit: CapsuleFit) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -439,6 +414,8 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
             i = parent_of[i]
         return i
 
+    starts = np.stack([s[0] for s in segments])
+    ends = np.stack([s[1] for s in segments])
     size = float(np.linalg.norm(np.ptp(np.concatenate([np.stack(s) for s in segments]), axis=0)))
     size = max(size, max(f.radius for f in fits) * 2)
     roots = [i for i in range(count) if parent_of[i] < 0]
@@ -451,10 +428,11 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
             continue
         anchor = pos[tops[r]]
         best, best_gap = -1, math.inf
+        reach = segment_segment_distance(anchor, anchor, starts, ends)  # (count,)
         for k in range(count):
             if root_of(k) == root_of(r):
                 continue
-            gap = max(segment_distance(anchor, anchor, *segments[k]) - fits[k].radius, 0.0)
+            gap = max(float(reach[k]) - fits[k].radius, 0.0)
             if gap < best_gap:
                 best, best_gap = k, gap
         if best >= 0 and best_gap <= ATTACH_REACH * size:
@@ -586,10 +564,11 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
         plan.joints.append(joint)
 
     pairs = {(min(j.parent, j.child), max(j.parent, j.child)) for j in plan.joints}
+    # Every pair's distance at once (count, count).
+    between = segment_segment_distance(starts[:, None], ends[:, None], starts[None], ends[None])
     for a in range(count):
         for b in range(a + 1, count):
-            gap = segment_distance(*segments[a], *segments[b])
-            if gap < fits[a].radius + fits[b].radius:
+            if float(between[a, b]) < fits[a].radius + fits[b].radius:
                 pairs.add((a, b))
     plan.filtered = sorted(pairs)
     return plan

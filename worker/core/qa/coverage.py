@@ -89,7 +89,7 @@ def surface_outside(fit: CapsuleFit, points: NDArray[np.floating],
     assert fit.surface is not None
     start, end = capsule_endpoints(fit.bind_transform[None], np.array([fit.spine_length]))
     where = fit.surface.points(points)
-    dist = point_segment_distances(where[None], start, end)
+    dist = point_segment_distances(where[None], start, end, exact=False)
     inside, p50, p90, mx = (float(v[0]) for v in outside_rows(
         np.asarray(dist, dtype=np.float64), fit.radius, tolerance))
     return Outside(inside, p50, p90, mx, fit.radius)

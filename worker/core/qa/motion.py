@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
-from worker.core.geometry import _column_distances, capsule_endpoints, point_segment_distances
+from worker.core.geometry import capsule_endpoints, point_segment_distances
 from worker.core.influences import concatenate_influences
 from worker.core.qa.coverage import outside_rows, outside_rows_with
 from worker.core.qa.overlaps import collider_transforms, overlap_depths
@@ -148,7 +148,8 @@ def _rigid_distances(points: NDArray[np.floating], start: NDArray[np.floating],
         return np.zeros(0)
     if _is_rigid_motion(skinning):
         return np.asarray(point_segment_distances(pts[None], a[None],
-                                                  np.asarray(end, dtype=np.float64)[None])[0])
+                                                  np.asarray(end, dtype=np.float64)[None],
+                                                  exact=False)[0])
     lin = np.asarray(skinning, dtype=np.float64)[:, :3, :3]
     gram = np.einsum("fki,fkj->fij", lin, lin)  # (f, 3, 3)
     e = np.asarray(end, dtype=np.float64) - a
@@ -209,7 +210,7 @@ def _surface_rows(fit: CapsuleFit, points: NDArray[np.float64], idx: NDArray[np.
     posed = skin_poses(points[corners], idx[corners], wts[corners], skinning)  # (f, c, 3)
     at = np.einsum("sk,fskc->fsc", cover.barycentric,
                    posed[:, where.reshape(cover.corners.shape)])
-    dist = point_segment_distances(at, start, end)
+    dist = point_segment_distances(at, start, end, exact=False)
     slack = 1e-12 * np.abs(posed).max(axis=(1, 2), initial=0.0)  # float64 rounding
     return np.stack(outside_rows(np.asarray(dist, dtype=np.float64), float(fit.radius),
                                   tolerance, slack))
@@ -303,7 +304,9 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
             slack = (1e-12 if exact_first else 1e-6) * max(
                 float(np.abs(skinned).max(initial=0.0)), still_size)
             for i in with_members:
-                dist = (_column_distances(skinned[position[i]], start[lo:hi, i], end[lo:hi, i])
+                # (m, 3, f) gathered columns, read as (f, m, 3) without a transposing copy.
+                dist = (point_segment_distances(skinned[position[i]].transpose(2, 0, 1),
+                                                start[lo:hi, i], end[lo:hi, i], exact=False)
                         if len(moving[i]) else None)
                 fixed = still[i] if still[i].ndim == 1 else still[i][lo:hi]
                 figures[i][:, lo:hi] = np.stack(outside_rows_with(
@@ -365,7 +368,7 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
         # rigid vertices' distances: of their bind coordinates).
         slack = 1e-12 * np.maximum(np.abs(posed).max(axis=(1, 2), initial=0.0),
                                    size if len(bound) else 0.0)
-        dist = (point_segment_distances(posed, start[rows_all, i], end[rows_all, i])
+        dist = (point_segment_distances(posed, start[rows_all, i], end[rows_all, i], exact=False)
                 if len(shifted) else None)
         got_all = np.stack(outside_rows_with(
             dist, _rigid_distances(points[bound], bind_start[i], bind_end[i], poses[:, head]),
