@@ -1,7 +1,22 @@
 """Fit-quality (QA) metrics of fitted capsules, and the thresholds that turn them into issues.
 
-Pure numpy. The pipeline calls :func:`evaluate` after fitting; the report and the previews read its
-:class:`QAResult`.
+Pure numpy. The pipeline calls :func:`worker.core.qa.evaluate.evaluate` after fitting; the
+report and the previews read its :class:`~worker.core.qa.results.QAResult`. Import from the
+module that defines a name (this package re-exports nothing):
+
+- :mod:`~worker.core.qa.settings`: thresholds, per-part settings, :class:`QASampling`;
+- :mod:`~worker.core.qa.evaluate`: :func:`evaluate`, the entry point;
+- :mod:`~worker.core.qa.results`: the result dataclasses;
+- :mod:`~worker.core.qa.coverage`: inside share and outside percentiles;
+- :mod:`~worker.core.qa.motion`: the animation passes and frame sampling;
+- :mod:`~worker.core.qa.overlaps`: adjacency and capsule overlaps;
+- :mod:`~worker.core.qa.volume`: closed-mesh volume, voxel solids;
+- :mod:`~worker.core.qa.plausibility`: size, spine, orientation;
+- :mod:`~worker.core.qa.sides`: left / right names;
+- :mod:`~worker.core.qa.blas`: OpenBLAS on one thread.
+
+Distances and capsule geometry are :mod:`worker.core.geometry`'s, many-pose skinning
+:mod:`worker.core.skinning`'s.
 
 Definitions
 -----------
