@@ -7,7 +7,7 @@ Run from the project root::
     python bench/bench_fit_quality.py --json          # one JSON row per rig on stdout
     python bench/bench_fit_quality.py --commit 60f3799 --markdown docs/fit_quality_baseline.md
 
-Each rig goes through :func:`worker.pipeline.fit_asset` in-process, exactly as ``capfit fit``
+Each rig goes through :func:`worker.pipeline.fit.fit_asset` in-process, exactly as ``capfit fit``
 runs it: the default profile choice (``auto``), default options, no previews, into a
 temporary folder. The figures come from the fit's own QA (:func:`worker.core.qa.evaluate.evaluate`,
 the ``qa`` block of report.json) where it has them; the rest is measured here on the same
@@ -23,7 +23,7 @@ the rig's up axis, its largest extent for a flat rig lying in the ground plane):
   alike) are measured here on a finer grid of the same kind (:func:`worker.core.qa.volume.voxelize`,
   pitch a sixth of the smallest such radius). Surface voxels count as solid (QA's rule), so
   a capsule on a part only a few voxels thick reads as more inside than it is.
-- **volume**: union of the capsules / mesh volume (``VolumeQA.ratio``) [0.8 - 1.6].
+- **volume**: union of the capsules / mesh volume (``VolumeResult.ratio``) [0.8 - 1.6].
 - **symmetry**: per mirrored pair of parts (QA's ``Symmetry``: ``Left``/``Right`` names), the
   radius asymmetry ``max / min - 1``; the worst pair [<= 2 % where the mesh is
   mirror-symmetric]. Next to it the mesh's own asymmetry: the bind-pose vertices mirrored
@@ -813,7 +813,7 @@ def seed_compatibility() -> dict[str, Any] | None:
 def measure_rig(path: Path) -> RigQuality:
     """Fit one rig file as ``capfit fit`` does (default profile and options) and measure it."""
     from worker.issues import CapfitError
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     with tempfile.TemporaryDirectory() as tmp:
         try:

@@ -3,7 +3,7 @@
 For each rig a child process per side (this tree, and ``--baseline DIR``: another checkout,
 ``DIR`` first on ``sys.path``) loads the rig in-process, fits it with the default profile,
 computes the half-precision clips (untimed), then times :func:`worker.usd.asset.write_asset`
-and :func:`worker.pipeline.validate_asset` in CPU seconds (``time.process_time``): the first
+and :func:`worker.pipeline.fit.validate_asset` in CPU seconds (``time.process_time``): the first
 call of each (what one ``capfit fit`` process pays: first-use costs of the schemas and
 validators included), then ``--runs`` more, each into a fresh folder (what a warm worker
 pays; medians); it prints those, their sums, and the size of each file written. The sides alternate
@@ -46,7 +46,8 @@ def child(rig: str, runs: int) -> None:
     from worker.core.precision import stored_animations
     from worker.core.rig import normalize_unit_scale
     from worker.exchange import get_loader
-    from worker.pipeline import FitRequest, fit_parts_of, resolve_parts, validate_asset, with_default_clip
+    from worker.pipeline.fit import FitRequest, fit_parts_of, resolve_parts, validate_asset
+    from worker.pipeline.load import with_default_clip
     from worker.usd.asset import write_asset
 
     path = Path(rig)
