@@ -65,6 +65,7 @@ from numpy.typing import NDArray
 
 from worker.core.fitting import Membership, PartSpec, dominant_joints, orthonormal_frame
 from worker.core.influences import keep_strongest
+from worker.core.qa.sides import mirror_name
 from worker.core.rig import Rig, Skeleton
 from worker.core.shaping import end_tip
 from worker.issues import Issue, issue
@@ -210,8 +211,6 @@ def _name_mirrors(names: list[str]) -> dict[int, int]:
     """Joint -> the joint its name mirrors (``LeftArm`` / ``RightArm``, ``thigh_l`` / ``thigh_r``,
     ``UpperArmL`` / ``UpperArmR``; with a trailing serial number dropped when that makes the
     match unique: ``b_LeftHand_011`` / ``b_RightHand_08``)."""
-    from worker.core.qa.sides import mirror_name  # only here: the profile-name check imports us
-
     index = {n: j for j, n in enumerate(names)}
     stems: dict[str, list[int]] = {}
     for j, n in enumerate(names):

@@ -131,6 +131,7 @@ from worker.core.fitting import (
 )
 from worker.core.geometry import point_segment_distances
 from worker.core.influences import keep_strongest
+from worker.core.qa.sides import is_left, mirror_name
 from worker.core.rig import Rig, Skeleton
 from worker.issues import Issue, issue
 
@@ -1256,8 +1257,6 @@ def _same_radius_for_mirrors(out: list[CapsuleFit], recentred: dict[str, int],
     its ``min_inside`` floor through :func:`worker.core.mirrored.pool_mirrored`, which would
     otherwise average them (Stegosaurus's thighs: 0.00484 and 0.00459 pooled to 0.0047, 37 %
     of the left one's vertices inside)."""
-    from worker.core.qa.sides import is_left, mirror_name
-
     for name, i in recentred.items():
         other = mirror_name(name)
         k = recentred.get(other) if other is not None and is_left(name) else None

@@ -10,6 +10,7 @@ import numpy as np
 
 from worker.core.fitting import CapsuleFit
 from worker.core.geometry import capsule_endpoints, capsule_volume
+from worker.core.precision import stored_animations
 from worker.core.qa.blas import single_thread_blas
 from worker.core.qa.coverage import surface_outside, worst_key
 from worker.core.qa.motion import animation_qa
@@ -91,8 +92,6 @@ def _evaluate(rig: Rig, fits: Sequence[CapsuleFit], settings: QASettings | None 
               inside_tolerance: float = 1e-9, volume: bool = True,
               sampling: QASampling | None = None) -> QAResult:
     """The body of :func:`evaluate`."""
-    from worker.core.precision import stored_animations
-
     cfg = settings or QASettings()
     base = cfg.base
     bind_points = [m.bind_points() for m in rig.meshes]  # once: QA's steps all need them
