@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from worker.contracts.report import FitOptionsReport, FitReport, ProfileReport
     from worker.core.autobones import AutoResult
     from worker.core.fitting import PartSpec
-    from worker.core.qa import QAResult
+    from worker.core.qa.results import QAResult
     from worker.profiles.model import Profile, ProfileInfo
 
 Progress = Callable[[str, float], None]
@@ -52,7 +52,7 @@ def _import_fit_modules(previews: bool) -> None:
     queue worker has them already; the child was forked before, so it has no USD state)."""
     import importlib
 
-    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa", "worker.pipeline.report",
+    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa.evaluate", "worker.pipeline.report",
              "worker.contracts.report"]
     if previews:  # (no PIL.PngImagePlugin: worker.pipeline.preview.save_png writes the PNGs)
         names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"]
@@ -359,11 +359,12 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
 
 def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[Issue],
            options: FitOptions, stored: list[Animation] | None = None) -> QAResult:
-    """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate`) with the
+    """Fit-quality metrics and ``QA_`` issues (:func:`worker.core.qa.evaluate.evaluate`) with the
     profile's thresholds; ``issues`` (found so far) explain missing parts; ``stored``: the
     clips as written (:func:`worker.core.precision.stored_animations`, the default)."""
     # Imported while the loader reads (_import_fit_modules).
-    from worker.core.qa import QASettings, evaluate
+    from worker.core.qa.evaluate import evaluate
+    from worker.core.qa.settings import QASettings
 
     wanted = set(profile.part_names) | set(profile.required)
     reasons: dict[str, str] = {}
