@@ -47,9 +47,9 @@ from _report import SHARED_RIGS, machine, table, update_section
 from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 
 from worker import jobs
-from worker.celery_app import enqueuer, make_celery
 from worker.config import load_settings
 from worker.jobs import JobRequest, JobState, JobStore
+from worker.queue.app import enqueuer, make_celery
 
 
 def quantile(values: list[float], q: float) -> float:
@@ -267,7 +267,7 @@ STAGE_NOTES = {
 }
 
 
-WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`worker/warmup.py`,
+WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`worker/queue/warmup.py`,
 `worker/exchange/sandbox.py`, `worker/exchange/rig_cache.py`, `worker/jobs.py`):
 
 - **Imported and warmed**: the main process imports numpy, Pillow and the pipeline's pure
@@ -315,7 +315,7 @@ def _padded_copy(src: Path, dst: Path, pad: int) -> Path:
 
 def worker_stages(log_text: str) -> dict[str, dict[str, Any]]:
     """The ``job stages:`` documents of a worker log, by job id."""
-    from worker.tasks import STAGES_LOG_PREFIX
+    from worker.queue.tasks import STAGES_LOG_PREFIX
 
     found = {}
     for line in log_text.splitlines():

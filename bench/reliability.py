@@ -81,9 +81,9 @@ class Area:
                 "CAPFIT_QUEUE": queue, **extra}
 
     def client(self, queue: str) -> Any:
-        from worker.celery_app import enqueuer, make_celery
         from worker.config import load_settings
         from worker.jobs import JobStore
+        from worker.queue.app import enqueuer, make_celery
 
         settings = load_settings(self.env(queue))
         return settings, JobStore.from_url(settings.store_url), enqueuer(make_celery(settings),
@@ -571,7 +571,7 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     import zipfile
 
     from worker import jobs
-    from worker.celery_app import TASK_NAME, make_celery
+    from worker.queue.app import TASK_NAME, make_celery
 
     area, settings, client, worker = env.area, env.settings, env.client, env.worker
     auth, store = env.auth, env.store

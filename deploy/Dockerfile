@@ -19,7 +19,7 @@ COPY worker/ worker/
 COPY profiles/ profiles/
 COPY schemas/ schemas/
 RUN pip install -e . \
-    && python -c "import pxr, ufbx, celery, fastapi, uvicorn; import worker.tasks, worker.api"
+    && python -c "import pxr, ufbx, celery, fastapi, uvicorn; import worker.queue.lifecycle, worker.api"
 
 USER capfit
 ENV CAPFIT_ASSET_ROOTS=/data/assets \

@@ -30,9 +30,9 @@ from queue_support import (
 )
 
 from worker import jobs
-from worker.celery_app import enqueuer, make_celery
 from worker.config import Settings, load_settings
 from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+from worker.queue.app import enqueuer, make_celery
 
 pytestmark = pytest.mark.slow
 

@@ -11,11 +11,11 @@ from conftest import SHARED_RIGS, shared_rig, shared_rig_names
 from queue_support import synthetic
 
 from worker import jobs
-from worker.celery_app import celery_config
 from worker.config import ENV_VARS, load_settings
 from worker.issues import CapfitError
 from worker.jobs import JobOptions, confine_path, content_key, sniff_format
 from worker.overrides import parse_overrides
+from worker.queue.app import celery_config
 
 
 def test_settings_from_the_environment(tmp_path: Path) -> None:
@@ -63,7 +63,7 @@ def test_celery_configuration() -> None:
 
 
 def test_retry_backoff_grows_and_is_capped() -> None:
-    from worker.tasks import backoff
+    from worker.queue.tasks import backoff
 
     for retries, (low, high) in enumerate([(1, 2), (2, 4), (4, 8), (8, 16)]):
         waits = [backoff(retries) for _ in range(50)]

@@ -490,7 +490,7 @@ def send_pickled(url: str, queue: str, job_id: str, marker: Path) -> None:
     """Publish a task message serialized with pickle whose body would create ``marker``."""
     from kombu import Connection
 
-    from worker.celery_app import TASK_NAME
+    from worker.queue.app import TASK_NAME
 
     body = ((f"{job_id}", {"id": job_id, "input": str(marker)}), {}, {})
     headers = {"lang": "py", "task": TASK_NAME, "id": job_id, "root_id": job_id,
@@ -508,9 +508,9 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
     the pool process is SIGKILLed in three jobs at random moments: each is redelivered and ends
     once, with an output identical to an undisturbed ``capfit fit``."""
     from worker import jobs
-    from worker.celery_app import enqueuer, make_celery
     from worker.config import load_settings
     from worker.jobs import JobRequest, JobState, JobStore
+    from worker.queue.app import enqueuer, make_celery
 
     env = {**api_env["env"], "CAPFIT_QUEUE": "q-rel-kill"}
     settings = load_settings(env)

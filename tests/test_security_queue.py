@@ -22,10 +22,10 @@ import pytest
 from queue_support import Worker, flush_db, redis_url, synthetic, wait_for
 
 from worker import jobs
-from worker.celery_app import TASK_NAME, enqueuer, make_celery
 from worker.config import Settings, load_settings
 from worker.issues import CapfitError
 from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+from worker.queue.app import TASK_NAME, enqueuer, make_celery
 
 pytestmark = pytest.mark.slow
 

@@ -30,9 +30,9 @@ from queue_support import (
 )
 
 from worker import jobs, sweeper
-from worker.celery_app import enqueuer, make_celery
 from worker.config import Settings, load_settings
 from worker.jobs import JobRequest, JobState, JobStatus, JobStore, Lease
+from worker.queue.app import enqueuer, make_celery
 
 DB = 4
 
@@ -155,7 +155,7 @@ def test_the_hard_time_limit_fails_the_job_with_job_timeout(
     ``JOB_TIMEOUT`` instead of staying ``running`` (Celery calls the handler; here we do)."""
     from celery.exceptions import TimeLimitExceeded
 
-    from worker.tasks import process_checkin
+    from worker.queue.tasks import CheckinTask
 
     settings, s = store
     for name, value in (("CAPFIT_BROKER_URL", settings.broker_url), ("CAPFIT_OUTPUT_ROOT",
@@ -165,7 +165,7 @@ def test_the_hard_time_limit_fails_the_job_with_job_timeout(
     monkeypatch.delenv("CAPFIT_RESULT_BACKEND", raising=False)
     job = _record(settings, JobState.RUNNING, 8, "hard_limited")
     s.put(job)
-    process_checkin.on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
+    CheckinTask().on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
         mode="json")], {}, None)
     final = s.get(job.id)
     assert final is not None and final.state is JobState.FAILED
@@ -174,7 +174,7 @@ def test_the_hard_time_limit_fails_the_job_with_job_timeout(
     record = json.loads(final.record_path(settings.output_root).read_text())
     assert record["state"] == "failed"
     # A job that had already ended is left alone (a late or repeated report).
-    process_checkin.on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
+    CheckinTask().on_failure(TimeLimitExceeded(7.0), job.id, [job.id, job.model_dump(
         mode="json")], {}, None)
     assert s.get(job.id) == final
 

@@ -259,7 +259,7 @@ def test_progress_writer_never_overwrites_an_ended_job() -> None:
 
 
 def test_warm_up_fit_runs_every_stage(tmp_path: Path) -> None:
-    from worker.warmup import warm_fit
+    from worker.queue.warmup import warm_fit
 
     warm_fit(tmp_path)
     names = {p.name for p in (tmp_path / "out").iterdir()}

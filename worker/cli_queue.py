@@ -158,8 +158,8 @@ class Submitter:
         from pydantic import ValidationError
 
         from worker import jobs
-        from worker.celery_app import enqueuer
         from worker.config import load_settings
+        from worker.queue.app import enqueuer
 
         settings = load_settings()
         store = jobs.store_for(settings)
@@ -194,9 +194,10 @@ _celery_app: Any = None
 def _celery() -> Any:
     global _celery_app
     if _celery_app is None:
-        from worker.celery_app import make_celery
+        from worker.config import load_settings
+        from worker.queue.app import make_celery
 
-        _celery_app = make_celery()
+        _celery_app = make_celery(load_settings())
     return _celery_app
 
 
@@ -234,8 +235,8 @@ def worker_command(
     """Run a queue worker (Celery) that processes check-in jobs."""
 
     def body() -> int:
-        from worker.celery_app import app
         from worker.config import load_settings
+        from worker.queue.main import app
 
         settings = load_settings()
         n = concurrency or os.cpu_count() or 1
@@ -585,8 +586,8 @@ def reindex_command(
 
     def body() -> int:
         from worker import jobs
-        from worker.celery_app import enqueuer
         from worker.config import load_settings
+        from worker.queue.app import enqueuer
 
         settings = load_settings()
         store = jobs.store_for(settings)

@@ -284,7 +284,7 @@ def broker_client(settings: Settings) -> redis.Redis | None:
 
 def sweep_once(settings: Settings) -> SweepReport:
     """One sweep with fresh connections (``capfit sweep``)."""
-    from worker.celery_app import enqueuer, make_celery
+    from worker.queue.app import enqueuer, make_celery
 
     store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
     return sweep(settings, store, enqueuer(make_celery(settings), settings),
@@ -305,7 +305,7 @@ def run_forever(settings: Settings, parent_pid: int | None = None,
     """
     import redis as redislib
 
-    from worker.celery_app import enqueuer, make_celery
+    from worker.queue.app import enqueuer, make_celery
 
     store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
     enqueue = enqueuer(make_celery(settings), settings)

@@ -265,7 +265,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
     """
     from celery import Celery
 
-    from worker.celery_app import enqueuer, make_celery, revoker
+    from worker.queue.app import enqueuer, make_celery, revoker
 
     settings = settings or load_settings()
     if not settings.api_token and not insecure:

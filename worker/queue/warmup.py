@@ -2,12 +2,14 @@
 
 A pool process that starts cold pays, on its first job, for importing usd-core, numpy, Pillow
 and the pipeline, for OpenUSD loading its plugins and validators, for reading the profile
-library and for the first loader fork. :func:`warm_pool_process` pays all of that up front by
-running one real fit of a tiny synthetic rig (written as GLB, so the forked loader path runs
-too) into a temporary folder, then turns on what a long-lived worker reuses between jobs:
-the USD loader process (:func:`worker.exchange.sandbox.reuse_loaders`), the rigs loaded by
-input content (:mod:`worker.exchange.rig_cache`) and a forked loader child kept in reserve
-(:func:`worker.exchange.sandbox.reserve_forks`).
+library and for the first loader fork. :func:`warm_pool_process` pays the imports and the
+first-use costs up front by running one real fit of a tiny synthetic rig (written as GLB, so the
+forked loader path runs too) into a temporary folder. What a long-lived worker then reuses
+between jobs is switched on by :func:`reuse_between_jobs`: the USD loader process
+(:func:`worker.exchange.sandbox.reuse_loaders`), the rigs loaded by input content
+(:mod:`worker.exchange.rig_cache`) and a forked loader child kept in reserve
+(:func:`worker.exchange.sandbox.reserve_forks`). Both are called by
+:mod:`worker.queue.lifecycle` as each pool process starts.
 
 :func:`preload_parent` imports what is safe to import before the pool forks (no usd-core: a
 forked child of a process that has used OpenUSD inherits its thread pool broken), so every pool
@@ -21,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-log = logging.getLogger("capfit.worker")
+log = logging.getLogger(__name__)
 
 PARENT_MODULES = (
     "numpy",
@@ -48,13 +50,14 @@ def preload_parent() -> None:
     for name in PARENT_MODULES:
         try:
             importlib.import_module(name)
-        except Exception as err:  # an optional part missing must not stop the worker
+        except Exception as err:  # noqa: BLE001 - any import failure: warn, the worker still runs
             log.warning("warm-up: could not import %s: %s", name, err)
 
 
 def warm_fit(folder: Path) -> float:
     """One fit of a small synthetic humanoid (GLB, one short clip, previews, QA, validation)
     into ``folder``; returns its wall seconds."""
+    # Here, not at the top: the pipeline brings usd-core, which must not load before the fork.
     from worker.core.limits import Limits
     from worker.core.synthetic import make_humanoid
     from worker.exchange.glb_export import build_glb
@@ -69,18 +72,23 @@ def warm_fit(folder: Path) -> float:
 
 
 def warm_pool_process() -> None:
-    """Everything a pool process reuses, done before its first job (see the module doc)."""
+    """Import the pipeline and usd-core and run :func:`warm_fit` once (see the module doc)."""
+    # In the pool process only: usd-core loaded before the fork breaks the children.
     import worker.pipeline
     import worker.usd.asset  # noqa: F401
-    from worker.exchange import rig_cache, sandbox
 
-    began = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix="capfit-warm-") as tmp:
             warm_fit(Path(tmp))
-    except Exception as err:  # a worker that cannot warm up still takes jobs (cold)
+    except Exception as err:  # noqa: BLE001 - a worker that cannot warm up still takes jobs (cold)
         log.warning("warm-up fit failed: %s: %s", type(err).__name__, err)
+
+
+def reuse_between_jobs() -> None:
+    """Switch on what a long-lived pool process keeps from one job to the next (a one-off
+    ``capfit fit`` keeps nothing): call once in each pool process, after the warm-up fit."""
+    from worker.exchange import rig_cache, sandbox  # pool process only, like the warm-up
+
     sandbox.reuse_loaders()  # USD loads then do not start an interpreter each
     rig_cache.enable()  # the same input bytes again: no load at all
     sandbox.reserve_forks()  # the next glTF/FBX load finds its child already forked
-    log.info("pool process warmed up in %.2f s", time.perf_counter() - began)

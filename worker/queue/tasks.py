@@ -1,5 +1,9 @@
 """The one Celery task. It stays thin: retries, time limits and message plumbing only; the job
-logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_asset`."""
+logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_asset`.
+
+:func:`process_checkin` is a plain function until :func:`register_tasks` registers it with an
+app (the worker's, :func:`worker.queue.lifecycle.worker_app`): no app exists at import time.
+"""
 
 from __future__ import annotations
 
@@ -9,17 +13,17 @@ import random
 import time
 from typing import Any, NoReturn
 
-from celery import Task
+from celery import Celery, Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded, TimeLimitExceeded
 from pydantic import ValidationError
 
 from worker import jobs
-from worker.celery_app import TASK_NAME, app
 from worker.config import RETRY_BACKOFF_MAX, load_settings
 from worker.exchange import sandbox
 from worker.issues import issue
+from worker.queue.app import TASK_NAME
 
-log = logging.getLogger("capfit.worker")
+log = logging.getLogger(__name__)
 STAGES_LOG_PREFIX = "job stages:"
 """After each delivery the worker logs this and :meth:`worker.jobs.StageClock.summary` as
 JSON: where the job's time went, stage by stage (``bench/bench_queue.py --warm`` reads it)."""
@@ -34,6 +38,8 @@ def backoff(retries: int) -> float:
 
 
 class CheckinTask(Task):
+    """The task class of :func:`process_checkin`: what happens when Celery itself ends it."""
+
     def on_failure(self, exc: BaseException, task_id: str, args: Any, kwargs: Any,
                    einfo: Any) -> None:
         """Runs in the worker's main process when the hard time limit killed the pool process:
@@ -49,8 +55,6 @@ class CheckinTask(Task):
                                 settings, jobs.store_for(settings), template)
 
 
-@app.task(bind=True, base=CheckinTask, name=TASK_NAME, acks_late=True,
-          reject_on_worker_lost=True)
 def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     """Convert, fit, write the USD layers and the report, record the result.
 
@@ -85,10 +89,10 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
                 return {"id": job_id, "state": status.state.value}
             countdown = backoff(retries)
             jobs.mark_retrying(job_id, err.issue, store, retries + 1)
-        except Exception:
+        except Exception:  # noqa: BLE001 - retry not recorded: requeue, never lose it
             _give_back(err)
         raise self.retry(countdown=countdown, max_retries=settings.max_retries) from err
-    except Exception as err:  # recording the end failed: record it as internal, or give back
+    except Exception as err:  # noqa: BLE001 - recording the end failed: internal or give back
         try:
             status = jobs.fail_if_active(
                 job_id, issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"), settings,
@@ -97,9 +101,19 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
             return _dead_letter(self, store, args, kwargs,
                                 f"the stored record of job {job_id} does not validate "
                                 f"({bad.error_count()} error(s))")
-        except Exception:
+        except Exception:  # noqa: BLE001 - store unreachable: requeue, never lose it
             _give_back(err)
     return {"id": job_id, "state": status.state.value}
+
+
+def register_tasks(celery: Celery) -> Task:
+    """Register :func:`process_checkin` with ``celery`` as :data:`TASK_NAME`; returns the task.
+
+    Only with this app (``shared=False``): a client app (API, CLI) sends by name and needs none.
+    """
+    task: Task = celery.task(bind=True, base=CheckinTask, name=TASK_NAME, acks_late=True,
+                             reject_on_worker_lost=True, shared=False)(process_checkin)
+    return task
 
 
 def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
@@ -109,7 +123,7 @@ def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
                        "kwargs": kwargs}, default=repr)
     try:
         jobs.dead_letter(store, body, reason)
-    except Exception as err:  # the store is down: give it back, as for any outage
+    except Exception as err:  # noqa: BLE001 - the store is down: give it back, as in any outage
         _give_back(err)
     log.warning("dead-lettered task message %s: %s", task.request.id, reason)
     return {"id": str(task.request.id), "state": "dead-lettered", "reason": reason}

@@ -1,4 +1,8 @@
-"""The Celery application, configured from the environment (:mod:`worker.config`).
+"""The Celery application, built from :class:`worker.config.Settings` by :func:`make_celery`.
+
+Nothing here reads the environment or builds an app at import time: the API, the CLI and the
+sweeper build a client app (to send and revoke messages) from their settings; the worker's own
+app, with the task and the process hooks, is :data:`worker.queue.main.app`.
 
 Reliability settings, and why:
 
@@ -20,16 +24,17 @@ from collections.abc import Callable
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 
-from worker.config import Settings, load_settings
+from worker.config import Settings
 
 TASK_NAME = "capfit.process_checkin"
+"""The one task's name: the message contract between :func:`enqueuer` and the worker."""
 MAX_MEMORY_PER_CHILD_KB = 4 * 1024 * 1024
 """A pool process that grew past 4 GiB resident is replaced after its current job."""
 
 
 def celery_config(settings: Settings) -> dict[str, Any]:
+    """The Celery configuration for ``settings`` (see the module doc for why each setting)."""
     transport = {"visibility_timeout": int(settings.visibility_timeout)}
     return {
         "broker_url": settings.broker_url,
@@ -58,15 +63,13 @@ def celery_config(settings: Settings) -> dict[str, Any]:
     }
 
 
-def make_celery(settings: Settings | None = None) -> Celery:
-    settings = settings or load_settings()
-    celery = Celery("capfit", include=["worker.tasks"])
-    config = celery_config(settings)
-    celery.conf.update(config)
+def make_celery(settings: Settings) -> Celery:
+    """A Celery app configured for ``settings``, without tasks: enough to send and revoke
+    messages (:func:`enqueuer`, :func:`revoker`). The worker adds its task and hooks
+    (:func:`worker.queue.lifecycle.worker_app`)."""
+    celery = Celery("capfit")
+    celery.conf.update(celery_config(settings))
     return celery
-
-
-app = make_celery()
 
 
 def enqueuer(celery: Celery, settings: Settings) -> Callable[[Any], None]:
@@ -86,51 +89,3 @@ def revoker(celery: Celery) -> Callable[[str], None]:
         celery.control.revoke(job_id)
 
     return revoke
-
-
-@worker_init.connect
-def _preload(**_: Any) -> None:
-    """Import what every job uses and is safe before a fork (no usd-core) in the main process:
-    each pool process, also a replacement for a recycled one, starts with it."""
-    from worker.warmup import preload_parent
-
-    preload_parent()
-
-
-@worker_process_init.connect
-def _warm_up(**_: Any) -> None:
-    """Warm each pool process before its first job arrives: imports, one small real fit, the
-    reused USD loader and a forked loader child in reserve (:mod:`worker.warmup`)."""
-    from worker.warmup import warm_pool_process
-
-    warm_pool_process()
-
-
-_sweeper: list[Any] = []
-
-
-@worker_ready.connect
-def _start_sweeper(**_: Any) -> None:
-    """Start the sweeper (:mod:`worker.sweeper`) beside this worker, as its own process: no
-    thread of it lives in the process that forks the pool. It exits with the worker."""
-    import os
-    import subprocess
-    import sys
-
-    settings = load_settings()
-    if settings.sweep_interval <= 0 or _sweeper:
-        return
-    _sweeper.append(subprocess.Popen(
-        [sys.executable, "-m", "worker.sweeper", "--parent", str(os.getpid())],
-        stdin=subprocess.DEVNULL))
-
-
-@worker_shutdown.connect
-def _stop_sweeper(**_: Any) -> None:
-    while _sweeper:
-        proc = _sweeper.pop()
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except Exception:
-            proc.kill()
