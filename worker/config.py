@@ -12,6 +12,9 @@ The environment is the interface that scripts, containers and other tools rely o
 ``CAPFIT_API_DOCS``         ``1``: serve the interactive API page at ``/docs`` (Swagger UI from
                             the dashboard's ``node_modules``, never a CDN; default off;
                             ``/openapi.json`` is always served)
+``CAPFIT_QA_NODE_MODULES``  a ``node_modules`` folder holding three.js (and ``swagger-ui-dist``)
+                            for the dashboard's 3D view and ``/docs`` (default:
+                            ``worker/qa_web/node_modules``, then the repository's)
 ``CAPFIT_API_URL``          where ``capfit submit`` / ``capfit watch`` reach the API (optional)
 ``CAPFIT_ASSET_ROOTS``      ``:``-separated folders that job inputs may come from
 ``CAPFIT_OUTPUT_ROOT``      where asset folders are written (default ``./capfit-out``)
@@ -68,6 +71,8 @@ ENV_VARS = (
     "CAPFIT_RESULT_BACKEND",
     "CAPFIT_API_TOKEN",
     "CAPFIT_READ_TOKEN_REQUIRED",
+    "CAPFIT_API_DOCS",
+    "CAPFIT_QA_NODE_MODULES",
     "CAPFIT_API_URL",
     "CAPFIT_ASSET_ROOTS",
     "CAPFIT_OUTPUT_ROOT",
@@ -107,6 +112,9 @@ class Settings:
     ``--insecure-dev``)."""
     api_docs: bool = False
     """Serve ``/docs`` (Swagger UI from local files)."""
+    qa_node_modules: Path | None = None
+    """Where the dashboard finds three.js first (``CAPFIT_QA_NODE_MODULES``; see
+    :func:`worker.api.web.vendor_root`)."""
     api_url: str | None = None
     asset_roots: tuple[Path, ...] = ()
     output_root: Path = field(default_factory=lambda: Path("capfit-out").resolve())
@@ -241,6 +249,7 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     output_root = Path(env.get("CAPFIT_OUTPUT_ROOT", "").strip() or "capfit-out").expanduser()
     output_root = output_root.resolve()
     upload = env.get("CAPFIT_UPLOAD_DIR", "").strip()
+    node_modules = env.get("CAPFIT_QA_NODE_MODULES", "").strip()
     soft = _number(env, "CAPFIT_JOB_SOFT_LIMIT", 600.0)
     hard = _number(env, "CAPFIT_JOB_HARD_LIMIT", soft + 60.0)
     # The file loader must give up well inside the job's soft limit.
@@ -251,6 +260,7 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         api_token=env.get("CAPFIT_API_TOKEN", "").strip() or None,
         read_token_required=_flag(env, "CAPFIT_READ_TOKEN_REQUIRED"),
         api_docs=bool(_flag(env, "CAPFIT_API_DOCS")),
+        qa_node_modules=Path(node_modules).expanduser() if node_modules else None,
         api_url=env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None,
         asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
         output_root=output_root,

@@ -28,12 +28,9 @@ job, with its decision, is the latest again. Decisions are read from the job rec
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import json
 import mimetypes
-import os
-import re
 import tempfile
 import threading
 import zipfile
@@ -41,7 +38,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import (
     FileResponse,
     HTMLResponse,
@@ -54,14 +51,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.background import BackgroundTask
 
 from worker import jobs
-from worker.api.app import require_read_token, require_token
+from worker.api.deps import READ_FILE_ACCESS, WRITE_ACCESS, SettingsDep, StoreDep
 from worker.api.problems import problem_response
+from worker.api.web import WEB_DIR, vendor_root
 from worker.config import Settings
+from worker.files import SignatureCache
 from worker.issues import CATALOGUE, CapfitError, issue
 from worker.jobs import JobState, JobStatus, JobStore
-from worker.review import Review, record_review, write_review
+from worker.review import Review, new_review, record_review, write_review
 
-WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
 STATIC_FILES = frozenset({"qa.css", "common.js", "list.js", "asset.js", "viewer.js",
                           "favicon.svg", "docs.js"})
 VIEWER_MAX_FRAMES = 2000
@@ -93,68 +91,16 @@ class ReviewRequest(BaseModel):
 # ============================================================================================
 
 
-def _settings(request: Request) -> Settings:
-    settings: Settings = request.app.state.settings
-    return settings
-
-
-def _store(request: Request) -> JobStore:
-    store: JobStore = request.app.state.store
-    return store
-
-
-def vendor_root() -> Path | None:
-    """The ``node_modules`` folder that holds three.js, or None (the 3D view says how to get it).
-
-    ``$CAPFIT_QA_NODE_MODULES``, then ``worker/qa_web/node_modules`` (``npm ci`` there), then
-    ``node_modules`` at the repository root.
-    """
-    candidates = [os.environ.get("CAPFIT_QA_NODE_MODULES", ""), str(WEB_DIR / "node_modules"),
-                  str(WEB_DIR.parents[1] / "node_modules")]
-    for raw in candidates:
-        if raw and (Path(raw) / "three" / "build" / "three.module.js").is_file():
-            return Path(raw).resolve()
-    return None
-
-
-_INLINE_SCRIPT = re.compile(r"<script(?![^>]*\bsrc=)[^>]*>(.*?)</script>", re.S)
-
-
-def inline_script_hashes() -> tuple[str, ...]:
-    """base64 sha256 of every inline ``<script>`` of the pages (the asset page's import map,
-    which cannot be a file): the Content-Security-Policy allows exactly these."""
-    found = []
-    for page in sorted(WEB_DIR.glob("*.html")):
-        for body in _INLINE_SCRIPT.findall(page.read_text(encoding="utf-8")):
-            found.append(base64.b64encode(hashlib.sha256(body.encode()).digest()).decode())
-    return tuple(found)
-
-
-_json_cache: dict[str, tuple[tuple[int, int, int], Any]] = {}
-_json_lock = threading.Lock()
-
-
-def _cached_json(path: Path) -> Any:
-    """``json.load`` of ``path``, cached by (inode, mtime, size); None when unreadable."""
+def _read_json(path: Path) -> Any:
+    """``json.load`` of ``path``; None when it cannot be read or parsed."""
     try:
-        st = path.stat()
-    except OSError:
-        return None
-    signature = (st.st_ino, st.st_mtime_ns, st.st_size)
-    key = str(path)
-    with _json_lock:
-        hit = _json_cache.get(key)
-    if hit is not None and hit[0] == signature:
-        return hit[1]
-    try:
-        doc = json.loads(path.read_bytes())
+        return json.loads(path.read_bytes())
     except (OSError, ValueError):
-        doc = None
-    with _json_lock:
-        if len(_json_cache) > 2048:
-            _json_cache.clear()
-        _json_cache[key] = (signature, doc)
-    return doc
+        return None
+
+
+_json_files: SignatureCache[Any] = SignatureCache(_read_json, capacity=2048)
+"""The reports the list reads at every poll, parsed once per version of the file."""
 
 
 def _folder(job: JobStatus, settings: Settings) -> Path:
@@ -162,7 +108,7 @@ def _folder(job: JobStatus, settings: Settings) -> Path:
 
 
 def _report(job: JobStatus, settings: Settings) -> dict[str, Any] | None:
-    doc = _cached_json(_folder(job, settings) / "report.json")
+    doc = _json_files.get(_folder(job, settings) / "report.json")
     return doc if isinstance(doc, dict) else None
 
 
@@ -364,9 +310,9 @@ def qa_static(name: str) -> FileResponse:
 
 
 @router.get("/vendor/three/{path:path}", include_in_schema=False)
-def qa_vendor(path: str) -> FileResponse:
+def qa_vendor(settings: SettingsDep, path: str) -> FileResponse:
     """three.js modules from ``node_modules`` (``build/`` and ``examples/jsm/`` only)."""
-    root = vendor_root()
+    root = vendor_root(settings)
     if root is None:
         raise CapfitError("JOB_NOT_FOUND", path, id="three.js (run npm ci in worker/qa_web)")
     base = root / "three"
@@ -386,8 +332,7 @@ def qa_vendor(path: str) -> FileResponse:
 
 
 @router.get("/api/assets", summary="QA: the latest fit of every asset")
-def qa_assets(request: Request) -> Response:
-    settings, store = _settings(request), _store(request)
+def qa_assets(request: Request, settings: SettingsDep, store: StoreDep) -> Response:
     rows = [asset_row(job, settings, total) for job, total in latest_per_asset(store)]
     rows.sort(key=lambda r: r["time"] or "", reverse=True)
     counts: dict[str, int] = {}
@@ -397,10 +342,9 @@ def qa_assets(request: Request) -> Response:
 
 
 @router.get("/api/assets/{asset}", summary="QA: one asset's fit, report, decision and files")
-def qa_asset(request: Request, asset: str,
+def qa_asset(request: Request, settings: SettingsDep, store: StoreDep, asset: str,
              job: Annotated[str | None, Query(description="A job id of this asset (default: "
                                                 "its latest fit)")] = None) -> Response:
-    settings, store = _settings(request), _store(request)
     latest, history = _latest_of(store, asset)
     if latest is None:
         raise CapfitError("JOB_NOT_FOUND", asset, id=asset)
@@ -434,7 +378,7 @@ def qa_asset(request: Request, asset: str,
         "glb": _file_url(chosen, f"{asset}.glb") if report is not None else None,
         "zip": _file_url(chosen, f"{asset}.zip") if report is not None else None,
         "catalogue": catalogue,
-        "three": vendor_root() is not None,
+        "three": vendor_root(settings) is not None,
         "history": [{"job_id": j.id, "key": j.key[:jobs.KEY_DIGITS], "state": j.state.value,
                      "created_at": j.created_at, "finished_at": j.finished_at,
                      "display_state": display_state(j, _review(j, settings, _report(j, settings))),
@@ -443,12 +387,10 @@ def qa_asset(request: Request, asset: str,
     return _etag_response(request, body)
 
 
-@router.post("/api/jobs/{job_id}/review", dependencies=[Depends(require_token)],
+@router.post("/api/jobs/{job_id}/review", dependencies=WRITE_ACCESS,
              summary="QA: approve or reject a fit (bearer token)")
-def qa_review(request: Request, job_id: str, body: ReviewRequest) -> JSONResponse:
-    from worker.review import new_review
-
-    settings, store = _settings(request), _store(request)
+def qa_review(request: Request, settings: SettingsDep, store: StoreDep, job_id: str,
+              body: ReviewRequest) -> JSONResponse:
     job = _job(store, job_id)
     report = _report(job, settings)
     layer = _colliders_layer(job, settings, report)
@@ -475,7 +417,7 @@ _glb_locks_guard = threading.Lock()
 
 def glb_path(job: JobStatus, settings: Settings) -> Path:
     """The GLB of a fit, built on first use into ``<output root>/.qa-cache/<asset>/``."""
-    from worker.exchange.glb_export import export_asset_folder
+    from worker.exchange.glb_export import export_asset_folder  # reads USD: loads usd-core
 
     folder = _folder(job, settings)
     report_path = folder / "report.json"
@@ -521,10 +463,9 @@ def _zip_stream(folder: Path, prefix: str) -> tuple[Iterator[bytes], Any]:
 @router.get("/files/{job_id}/{name:path}", summary="QA: a file of a fit (USD layers, report, "
             "previews), its GLB (<asset>.glb) or a zip of its folder (<asset>.zip); the "
             "bearer token (or the dashboard's cookie) unless CAPFIT_READ_TOKEN_REQUIRED=0",
-            dependencies=[Depends(require_read_token)])
-def qa_file(request: Request, job_id: str, name: str,
+            dependencies=READ_FILE_ACCESS)
+def qa_file(settings: SettingsDep, store: StoreDep, job_id: str, name: str,
             download: Annotated[bool, Query()] = False) -> Response:
-    settings, store = _settings(request), _store(request)
     job = _job(store, job_id)
     folder = _folder(job, settings)
     if not (folder / "report.json").is_file():
