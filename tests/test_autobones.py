@@ -21,7 +21,8 @@ from worker.core.autobones import (
 from worker.core.fitting import CapsuleFit, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, build_skeleton
 from worker.core.synthetic import make_humanoid
-from worker.pipeline import FitRequest, fit_asset, load_normalized
+from worker.pipeline.fit import FitRequest, fit_asset
+from worker.pipeline.load import load_normalized
 from worker.usd.skel import write_rig
 
 
@@ -441,13 +442,15 @@ def test_small_root_chain_merges_into_the_nearest_part() -> None:
 def test_a_profile_that_names_finger_bones_fits_them() -> None:
     """Merging digits is how auto-bones generates parts; a profile asks for fingers by naming
     them, and gets finger-sized capsules."""
-    from worker.profiles import parse_profile, resolve
+    from worker.profiles.csv_io import parse_profile
+    from worker.profiles.library import load_types
+    from worker.profiles.matching import resolve
 
     robot = make_robot()
     rig = robot.rig
     rows = ["Part Name,HeadBone,TailBone", "LeftHand,HandL,HandL",
             *(f"LeftFinger{f},HandL_0{f}_01,HandL_0{f}_03" for f in range(1, 6))]
-    profile = parse_profile("\n".join(rows), name="robot_fingers")
+    profile = parse_profile("\n".join(rows), name="robot_fingers", types=load_types())
     parts, issues = resolve(profile, rig.skeleton)
     assert not issues and len(parts) == 6
     fits, fit_issues = fit_rig(rig, parts)

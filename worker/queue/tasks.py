@@ -1,5 +1,5 @@
 """The one Celery task. It stays thin: retries, time limits and message plumbing only; the job
-logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_asset`.
+logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit.fit_asset`.
 
 :func:`process_checkin` is a plain function until :func:`register_tasks` registers it with an
 app (the worker's, :func:`worker.queue.lifecycle.worker_app`): no app exists at import time.

@@ -18,6 +18,7 @@ process, also one that replaces a recycled one, shares those pages and starts fa
 
 from __future__ import annotations
 
+import importlib
 import logging
 import tempfile
 import time
@@ -35,9 +36,11 @@ PARENT_MODULES = (
     "worker.core.qa",
     "worker.core.precision",
     "worker.core.clips",
-    "worker.models",
-    "worker.profiles",
-    "worker.overrides",
+    "worker.contracts.report",
+    "worker.profiles.library",
+    "worker.profiles.matching",
+    "worker.profiles.overrides",
+    "worker.contracts.overrides",
     "worker.exchange.gltf",
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""
@@ -45,8 +48,6 @@ PARENT_MODULES = (
 
 def preload_parent() -> None:
     """Import :data:`PARENT_MODULES` in the worker's main process, before the pool forks."""
-    import importlib
-
     for name in PARENT_MODULES:
         try:
             importlib.import_module(name)
@@ -61,7 +62,7 @@ def warm_fit(folder: Path) -> float:
     from worker.core.limits import Limits
     from worker.core.synthetic import make_humanoid
     from worker.exchange.glb_export import build_glb
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     source = folder / "warm_up.glb"
     source.write_bytes(build_glb(make_humanoid(sides=8, frames=4).rig, asset_name="warm_up")[0])
@@ -74,7 +75,7 @@ def warm_fit(folder: Path) -> float:
 def warm_pool_process() -> None:
     """Import the pipeline and usd-core and run :func:`warm_fit` once (see the module doc)."""
     # In the pool process only: usd-core loaded before the fork breaks the children.
-    import worker.pipeline
+    import worker.pipeline.fit
     import worker.usd.asset  # noqa: F401
 
     try:

@@ -3,7 +3,7 @@
 
 ``capfit schemas`` writes them; ``capfit schemas --check`` (and ``tests/test_schemas.py``)
 fails when the committed files differ from what the code generates. The overrides schema is
-produced by :func:`worker.overrides.schema_text` (absorbed here, not duplicated).
+produced by :func:`worker.contracts.overrides.schema_text` (absorbed here, not duplicated).
 """
 
 from __future__ import annotations
@@ -14,14 +14,16 @@ from typing import Any
 
 from pydantic import BaseModel
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+from worker.contracts.report import FitReport
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 ISSUES_FILE = "ISSUES.md"
 
 
 def _models() -> dict[str, type[BaseModel]]:
+    # The job models' module is the whole job store (redis): imported for the export only.
     from worker.jobs import JobList, JobRequest, JobStatus, Problem
-    from worker.models import FitReport
 
     return {
         "fit_report.schema.json": FitReport,
@@ -81,7 +83,7 @@ def issues_markdown() -> str:
 
 def render_all() -> dict[str, str]:
     """File name -> exact text of every generated file in ``schemas/``."""
-    from worker.overrides import schema_text as overrides_schema_text
+    from worker.contracts.overrides import schema_text as overrides_schema_text
 
     files = {name: _json_text(model_schema(model, name)) for name, model in _models().items()}
     files["overrides.schema.json"] = overrides_schema_text()
