@@ -48,6 +48,7 @@ from worker.profiles import (
     Profile,
     with_parts,
 )
+from worker.resources import schema_dir
 
 if TYPE_CHECKING:
     import yaml
@@ -69,7 +70,7 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-SCHEMA_PATH = Path(__file__).resolve().parents[1] / "schemas" / "overrides.schema.json"
+SCHEMA_PATH = schema_dir() / "overrides.schema.json"
 
 
 class PartOverride(PartOptions):

@@ -82,6 +82,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from worker.core.fitting import PartSpec
 from worker.core.rig import Skeleton
 from worker.issues import CapfitError, Issue, Severity, issue
+from worker.resources import shipped_profiles_dir
 
 __all__ = [
     "PROFILE_DIRS_ENV",
@@ -106,7 +107,7 @@ __all__ = [
 ]
 
 PROFILE_DIRS_ENV = "CAPFIT_PROFILE_DIRS"
-SHIPPED_PROFILE_DIR = Path(__file__).resolve().parents[1] / "profiles"
+SHIPPED_PROFILE_DIR = shipped_profiles_dir()
 TYPES_FILE = "types.csv"
 
 # --------------------------------------------------------------------------------------------

@@ -14,7 +14,9 @@ from typing import Any
 
 from pydantic import BaseModel
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+from worker.resources import schema_dir
+
+SCHEMA_DIR = schema_dir()
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 ISSUES_FILE = "ISSUES.md"
 
