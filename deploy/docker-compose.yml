@@ -1,10 +1,12 @@
 # One machine: Redis (AOF), the check-in API and N workers; Flower on request.
 #   export CAPFIT_API_TOKEN=$(openssl rand -hex 24)
-#   docker compose -f deploy/docker-compose.yml up -d --build --scale worker=3
-#   docker compose -f deploy/docker-compose.yml --profile flower up -d flower
+#   docker compose -p capfit -f deploy/docker-compose.yml up -d --build --scale worker=3
+#   docker compose -p capfit -f deploy/docker-compose.yml --profile flower up -d flower
 # Rig files go into ${CAPFIT_HOST_ASSETS} (default deploy/data/assets); results appear in
 # ${CAPFIT_HOST_OUT} (default deploy/data/out).
-name: capfit
+# The project is named on the command line (-p), not by a top-level `name:`, so that the
+# Compose v1 of Debian's docker-compose package reads this file too (it then needs
+# --compatibility, or --scale, for the workers' replicas).
 
 x-capfit-env: &capfit-env
   CAPFIT_BROKER_URL: redis://redis:6379/0
