@@ -48,15 +48,38 @@ def test_dockerfile() -> None:
     text = (DEPLOY / "Dockerfile").read_text()
     lines = [line.strip() for line in text.splitlines() if line.strip()
              and not line.lstrip().startswith("#")]
-    assert lines[0].startswith("FROM python:3.11")
-    for needed in ("COPY worker/", "COPY profiles/", "COPY pyproject.toml"):
+    # The base is an argument (a debootstrap image where Docker Hub is out of reach).
+    assert lines[0].startswith("ARG BASE=python:3.11")
+    assert all(line.startswith("FROM ${BASE}") for line in lines if line.startswith("FROM "))
+    for needed in ("COPY worker/", "COPY profiles/", "COPY schemas/", "COPY pyproject.toml",
+                   "COPY --from=wheel", "COPY --from=web"):
         assert any(line.startswith(needed) for line in lines), needed
-    assert re.search(r"pip install -e \.", text)
+    # The wheel is installed (its profiles and schemas inside it), never the source tree.
+    assert "pip install -e" not in text and re.search(r"pip wheel .*--no-deps", text)
+    assert re.search(r"pip install .*\.whl", text) and "npm ci" in text
     user = [line for line in lines if line.startswith("USER ")]
     assert user and user[-1] not in ("USER root", "USER 0")
     assert 'ENTRYPOINT ["capfit"]' in lines and 'CMD ["worker"]' in lines
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text()
     assert "!worker/**" in ignore and "!profiles/**" in ignore
+
+
+def test_hostnet_override() -> None:
+    """The test override keeps every service on the host network and names what it needs."""
+    base = yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())
+    override = yaml.safe_load((DEPLOY / "docker-compose.hostnet.yml").read_text())
+    services = override["services"]
+    assert {"redis", "api", "worker", "worker-2"} == set(services)
+    assert all(s["network_mode"] == "host" for s in services.values())
+    assert services["redis"]["command"][:3] == ["redis-server", "--appendonly", "yes"]
+    worker, extra = services["worker"], services["worker-2"]
+    names = {s["command"][s["command"].index("--hostname") + 1] for s in (worker, extra)}
+    assert len(names) == 2 and worker["deploy"]["replicas"] == 1
+    # worker-2 is defined whole here: the same environment and mounts as the base's worker.
+    assert set(extra["environment"]) <= set(ENV_VARS)
+    base_worker = base["services"]["worker"]
+    assert {_target(m) for m in extra["volumes"]} == {_target(m) for m in base_worker["volumes"]}
+    assert extra["command"][0] == base["services"]["worker"]["command"][0] == "worker"
 
 
 def test_compose() -> None:

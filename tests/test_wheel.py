@@ -4,7 +4,8 @@ into a fresh venv (no editable install, no access to this checkout), and it fits
 synthetic rig with the shipped profiles and writes a stage usd-core reads back.
 
 The dependencies come from the package index through pip's cache, so a rerun downloads
-nothing (measured here: about 60 s cold, 25 s with a warm cache).
+nothing (measured on the 2-core machine: 86 s with a cold cache, 71 s warm, most of it pip
+installing usd-core, numpy and the rest into the venv).
 """
 
 from __future__ import annotations
