@@ -27,6 +27,22 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; 
     $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
     >/dev/null 2>&1 || echo "warning: could not install chromium: the dashboard tests skip" >&2
 fi
+# tests/test_docker_stack.py builds deploy/Dockerfile and runs the compose stack: it needs a
+# Docker engine (Debian's docker.io; the test starts dockerd when none answers and stops it),
+# Compose (the plugin, or Debian's v1 docker-compose) and debootstrap (the base image, as Docker
+# Hub is out of reach). In CI (CI=true) that test must run, so they are installed when missing;
+# elsewhere it skips and says what is missing.
+if [ "${CI:-}" = "true" ] && command -v apt-get >/dev/null 2>&1; then
+  if ! command -v dockerd >/dev/null 2>&1 || ! command -v debootstrap >/dev/null 2>&1 \
+     || ! { command -v docker-compose >/dev/null 2>&1 || docker compose version >/dev/null 2>&1; }; then
+    SUDO=""
+    if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo -n"; fi
+    echo "docker.io / docker-compose / debootstrap missing: installing them with apt-get" >&2
+    { $SUDO apt-get update -qq && \
+      $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker.io docker-compose debootstrap; } \
+      >/dev/null 2>&1 || echo "warning: could not install docker.io: the Docker stack test fails" >&2
+  fi
+fi
 # Blender 5.0.1 as a Python module (PyPI bpy, CPython 3.11, about 375 MB) in its own venv, the
 # independent reader of tests/test_blender_peer.py: created (or completed) when bpy is missing
 # from .venv-blender; a no-op when it is there. In CI (CI=true) those tests must not skip, so a
