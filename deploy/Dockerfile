@@ -9,15 +9,16 @@ ARG BASE=python:3.11-slim
 
 # ---- the wheel, built from the source tree (the profiles and schemas go inside it) ----
 FROM ${BASE} AS wheel
+# The build backend first (its own layer: a change to the code does not fetch it again).
+RUN --mount=type=secret,id=ca \
+    if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi \
+    && python3 -m venv /opt/build && /opt/build/bin/pip install -q "setuptools>=69"
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY profiles/ profiles/
 COPY schemas/ schemas/
 COPY worker/ worker/
-RUN --mount=type=secret,id=ca \
-    if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi \
-    && python3 -m venv /opt/build && /opt/build/bin/pip install -q "setuptools>=69" \
-    && /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /dist .
+RUN /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /dist .
 
 # ---- the dashboard's browser libraries (three.js for the 3D view, Swagger UI) ----
 FROM ${BASE} AS web
