@@ -2,7 +2,7 @@
 
 The HTTP API, ``capfit submit`` / ``capfit watch`` (straight to the broker) and the Celery task
 all go through this module, and the runner calls the one pipeline function,
-:func:`worker.pipeline.fit_asset`. Nothing here imports Celery or FastAPI.
+:func:`worker.pipeline.fit.fit_asset`. Nothing here imports Celery or FastAPI.
 
 Where things live
 -----------------
@@ -44,8 +44,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker import __version__
 from worker.config import Settings
+from worker.contracts.issue import IssueModel
+from worker.contracts.report import FitReport
+from worker.files import sha256_of
 from worker.issues import CapfitError, Issue, issue
-from worker.models import FitReport, IssueModel
 from worker.overrides import Overrides
 from worker.review import Review
 
@@ -270,8 +272,6 @@ def asset_id_for(path: Path) -> str:
 
 def sha256_file(path: Path) -> str:
     """The input fingerprint: the same helper the report's ``input.sha256`` uses."""
-    from worker.pipeline import sha256_of
-
     return sha256_of(path)
 
 
@@ -1341,7 +1341,7 @@ class StageClock:
     """Where one delivery's time goes on the worker: wall seconds per stage, in order.
 
     :meth:`mark` closes the stage that ran since the previous mark (or since the message
-    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit_asset`'s own timings and
+    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit.fit_asset`'s own timings and
     ``progress_s`` the time spent writing progress to the store from inside it.
     """
 
@@ -1589,7 +1589,7 @@ def _spare(write: Callable[[], object], ctx: RunContext) -> None:
 def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     from worker.core.fitting import FitOptions
     from worker.exchange import check_input_path
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset
 
     settings, store = ctx.settings, ctx.store
     job_id = status.id

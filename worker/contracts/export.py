@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from worker.contracts.report import FitReport
 from worker.resources import schema_dir
 
 SCHEMA_DIR = schema_dir()
@@ -22,8 +23,8 @@ ISSUES_FILE = "ISSUES.md"
 
 
 def _models() -> dict[str, type[BaseModel]]:
+    # The job models' module is the whole job store (redis): imported for the export only.
     from worker.jobs import JobList, JobRequest, JobStatus, Problem
-    from worker.models import FitReport
 
     return {
         "fit_report.schema.json": FitReport,
