@@ -59,9 +59,10 @@ from worker.api.problems import problem_response
 from worker.config import Settings
 from worker.issues import CATALOGUE, CapfitError, issue
 from worker.jobs import JobState, JobStatus, JobStore
+from worker.resources import qa_web_dir
 from worker.review import Review, record_review, write_review
 
-WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
+WEB_DIR = qa_web_dir()
 STATIC_FILES = frozenset({"qa.css", "common.js", "list.js", "asset.js", "viewer.js",
                           "favicon.svg", "docs.js"})
 VIEWER_MAX_FRAMES = 2000
