@@ -29,7 +29,8 @@ from worker.core.rig import Rig, validate_rig
 from worker.core.skinning import skin_points
 from worker.exchange import load_rig
 from worker.exchange.glb_export import pack_glb
-from worker.exchange.gltf import GltfReader, choose_fps, read_rig_bytes, sample_channel
+from worker.exchange.gltf.reader import read_glb, read_gltf, read_rig_bytes
+from worker.exchange.gltf.sampling import choose_fps, sample_channel
 from worker.issues import CapfitError
 
 GLB_RIGS = shared_rigs_with_suffix(".glb", ".gltf")
@@ -277,7 +278,7 @@ def test_accessors_match_pygltflib(name: str) -> None:
     """Every array the importer reads equals pygltflib's accessor/bufferView decoding."""
     path = shared_rig(name)
     ref = Reference(path)
-    read = GltfReader.from_glb if path.suffix.lower() == ".glb" else GltfReader.from_gltf
+    read = read_glb if path.suffix.lower() == ".glb" else read_gltf
     reader = read(path.read_bytes(), path.parent)
     checked = 0
     for _node, attrs in ref.skinned_primitives():
@@ -663,13 +664,13 @@ def test_skins_disagreeing_on_a_shared_joint(tmp_path: Path) -> None:
     doc, binary = synthetic(skin1_joint2_bind=translate(0, 9, 1) @ S2)
     rig = load_rig(write_glb(tmp_path, doc, binary, "skins.glb"))
     np.testing.assert_allclose(rig.skeleton.bind_world, EXPECTED_BIND, atol=1e-12)
-    warnings = [n for n in rig.notes if n.code == "IMPORT_WARNING"]
+    warnings = [n for n in rig.notes if n.code == "IMPORT_GLTF_SKIN_BIND_MISMATCH"]
     assert [n.pointer for n in warnings] == ["/skins/1/inverseBindMatrices"]
     # bind_kept(node 2) @ IBM_1(node 2) = T(0, 4 - 9, 0) @ C_ARM, vs C_ARM from the hips.
     assert "mismatch 5" in warnings[0].message
     # Consistent sharing (the plain synthetic file) gives no warning.
     plain = load_rig(write_glb(tmp_path, *synthetic(), "plain.glb"))
-    assert not [n for n in plain.notes if n.code == "IMPORT_WARNING"]
+    assert not [n for n in plain.notes if n.severity == "warning"]
 
 
 def test_primitive_grouping_and_modes(tmp_path: Path) -> None:

@@ -30,13 +30,15 @@ PARENT_MODULES = (
     "PIL.PngImagePlugin",
     "worker.core.rig",
     "worker.core.fitting",
-    "worker.core.qa",
+    "worker.core.qa.evaluate",
     "worker.core.precision",
     "worker.core.clips",
     "worker.contracts.report",
-    "worker.profiles",
-    "worker.overrides",
-    "worker.exchange.gltf",
+    "worker.profiles.library",
+    "worker.profiles.matching",
+    "worker.profiles.overrides",
+    "worker.contracts.overrides",
+    "worker.exchange.gltf.reader",
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""
 
