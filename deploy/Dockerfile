@@ -55,7 +55,7 @@ RUN --mount=type=secret,id=ca \
 COPY --from=wheel /dist/ /tmp/dist/
 RUN pip install -q --no-deps /tmp/dist/*.whl && rm -rf /tmp/dist \
     && pip check \
-    && python -c "import pxr, ufbx, celery, fastapi, uvicorn; import worker.tasks, worker.api"
+    && python -c "import pxr, ufbx, celery, fastapi, uvicorn, worker.api" && capfit --help >/dev/null
 COPY --from=web /web/node_modules/ /opt/capfit-web/node_modules/
 
 USER capfit
