@@ -4,7 +4,8 @@ Read from the source with ``ast`` (nothing is imported), so a violation is repor
 module, the line and the import, not as an ImportError somewhere else. The layers, lowest first
 (a module may import its own layer and the layers below; CONTRIBUTING.md has the picture):
 
-0. ``worker`` (the package), ``worker.issues`` (the code catalogue), ``worker.files``
+0. ``worker`` (the package), ``worker.issues`` (the code catalogue), ``worker.files``,
+   ``worker.resources`` (the shipped data)
 1. ``worker.core`` -- pure numpy
 2. ``worker.config``, ``worker.logs``, ``worker.contracts``
 3. ``worker.profiles``, ``worker.exchange``, ``worker.usd``
@@ -27,7 +28,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "worker"
 
 LAYERS: dict[str, int] = {
-    "worker": 0, "worker.issues": 0, "worker.files": 0,
+    "worker": 0, "worker.issues": 0, "worker.files": 0, "worker.resources": 0,
     "worker.core": 1,
     "worker.config": 2, "worker.logs": 2, "worker.contracts": 2,
     "worker.profiles": 3, "worker.exchange": 3, "worker.usd": 3,

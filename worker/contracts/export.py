@@ -15,8 +15,9 @@ from typing import Any
 from pydantic import BaseModel
 
 from worker.contracts.report import FitReport
+from worker.resources import schema_dir
 
-SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas"
+SCHEMA_DIR = schema_dir()
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 ISSUES_FILE = "ISSUES.md"
 

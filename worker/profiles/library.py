@@ -27,6 +27,7 @@ from worker.issues import CapfitError
 from worker.profiles.csv_io import decode_text, parse_profile, parse_types
 from worker.profiles.model import Profile, ProfileInfo
 from worker.profiles.xlsx import read_xlsx_profile
+from worker.resources import shipped_profiles_dir
 
 __all__ = [
     "PROFILE_DIRS_ENV",
@@ -45,7 +46,7 @@ __all__ = [
 ]
 
 PROFILE_DIRS_ENV = "CAPFIT_PROFILE_DIRS"
-SHIPPED_PROFILE_DIR = Path(__file__).resolve().parents[2] / "profiles"
+SHIPPED_PROFILE_DIR = shipped_profiles_dir()
 """The profiles shipped with capfit: the one place that says where they are."""
 TYPES_FILE = "types.csv"
 PROFILE_SUFFIXES = (".csv", ".xlsx")
