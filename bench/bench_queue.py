@@ -42,10 +42,11 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+# The checkout, last: tests.queue_support from it, worker still from wherever it is installed.
+sys.path.append(str(Path(__file__).resolve().parents[1]))
 from _report import SHARED_RIGS, machine, table, update_section
-from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 
+from tests.queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 from worker import jobs
 from worker.config import load_settings
 from worker.jobs import JobRequest, JobState, JobStore

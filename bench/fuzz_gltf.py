@@ -21,7 +21,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+# The checkout, last: the tests package from it, worker still from wherever it is installed.
+sys.path.append(str(ROOT))
 REGRESSIONS = ROOT / "tests" / "data" / "fuzz_regressions"
 SHARED_SEEDS = ("quad_skin.glb", "Fox.glb")
 
@@ -29,8 +30,7 @@ SHARED_SEEDS = ("quad_skin.glb", "Fox.glb")
 def _seed(folder: Path) -> None:
     import json
 
-    from corpus import tiny_gltf
-
+    from tests.corpus import tiny_gltf
     from worker.exchange.glb_export import pack_glb
 
     folder.mkdir(parents=True, exist_ok=True)

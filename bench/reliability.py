@@ -34,9 +34,10 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT / "tests"))
-from corpus import Case, build_corpus, judge, leftovers  # noqa: E402
-from queue_support import (  # noqa: E402
+# The checkout, last: the tests package from it, worker still from wherever it is installed.
+sys.path.append(str(ROOT))
+from tests.corpus import Case, build_corpus, judge, leftovers  # noqa: E402
+from tests.queue_support import (  # noqa: E402
     CAPFIT,
     ApiServer,
     RedisServer,
@@ -445,9 +446,9 @@ def run_burst(area: Area, results: dict[str, Any], count: int = 500) -> None:
 def run_security(area: Area, results: dict[str, Any]) -> None:
     import httpx
     from fastapi.testclient import TestClient
-    from test_reliability import BAD_AUTH, auth_matrix, send_pickled
-    from test_security_http import api_routes
 
+    from tests.test_reliability import BAD_AUTH, auth_matrix, send_pickled
+    from tests.test_security_http import api_routes
     from worker.api import create_app
     from worker.config import load_settings
 
@@ -816,8 +817,7 @@ def probes_item_5(env: ProbeEnv) -> list[Row]:
     read (ufbx does not allocate by the count) and failed on its content; the loader memory
     limit was 8 GiB whatever the input limits.
     """
-    import fbx_craft
-
+    from tests import fbx_craft
     from worker.exchange.fbx import _sniff
     from worker.exchange.fbx_scan import check_declared_arrays
     from worker.exchange.sandbox import run_isolated
@@ -921,8 +921,8 @@ def probes_items_8_and_9(env: ProbeEnv) -> list[Row]:
     import urllib.parse
 
     from fastapi.testclient import TestClient
-    from test_security_http import api_routes
 
+    from tests.test_security_http import api_routes
     from worker.api import create_app
 
     http, auth, settings = env.http, env.auth, env.settings

@@ -106,7 +106,9 @@ EOF
 fi
 
 set +e
-"$VENV/bin/python" -m pytest -q "$@"
+# -m "" overrides the -m "not slow" of pyproject.toml's addopts (a later -m wins): CI runs the
+# slow tests too. Arguments given to this script come after it and can narrow it again.
+"$VENV/bin/python" -m pytest -q -m "" "$@"
 status=$?
 set -e
 exit "$status"

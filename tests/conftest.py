@@ -1,62 +1,81 @@
-"""Shared fixtures. Tests that need the real rigs skip with a reason when ../shared is absent."""
+"""Shared fixtures (helpers that test modules call live in ``tests/support.py``)."""
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Iterator
 from pathlib import Path
-from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import pytest
+
+from tests.queue_support import redis_url
+from tests.rigs import write_humanoid_glb
 
 if TYPE_CHECKING:
     from fastapi.testclient import TestClient
 
     from worker.config import Settings
-
-ROOT = Path(__file__).resolve().parents[1]
-SHARED_RIGS = Path(os.environ.get("CAPFIT_SHARED_RIGS", ROOT.parent / "shared" / "rigs"))
+    from worker.core.synthetic import SyntheticRig
 
 
-def load_seed_port() -> ModuleType:
-    """``bench/seed_port.py``, the literal port of the seed tool's radius loop (not a package
-    module: loaded from its file, once)."""
-    import importlib.util
-    import sys
-
-    if "seed_port" in sys.modules:
-        return sys.modules["seed_port"]
-    spec = importlib.util.spec_from_file_location("seed_port", ROOT / "bench" / "seed_port.py")
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["seed_port"] = module
-    spec.loader.exec_module(module)
-    return module
+# --------------------------------------------------------------------------------------------
+# The synthetic humanoid, built once: tests only read these (a test that changes the rig makes
+# its own with make_humanoid, or dataclasses.replace on this one)
+# --------------------------------------------------------------------------------------------
 
 
-def shared_rig_names() -> list[str]:
-    """File names of the real third-party rigs (empty when ../shared/rigs is absent)."""
-    manifest = SHARED_RIGS / "manifest.json"
-    if not manifest.exists():
-        return []
-    return sorted(entry["file"] for entry in json.loads(manifest.read_text()))
+def _freeze(value: object) -> None:
+    """Every numpy array reachable through ``value``'s dataclass fields made read-only, so a
+    test that writes into the shared rig fails there instead of changing the others' input."""
+    import dataclasses
+
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        value.flags.writeable = False
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for field in dataclasses.fields(value):
+            _freeze(getattr(value, field.name))
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _freeze(item)
+    elif isinstance(value, dict):
+        for item in value.values():
+            _freeze(item)
 
 
-def shared_rig(name: str) -> Path:
-    """Path of one shared rig, skipping the test when the shared folder is absent."""
-    path = SHARED_RIGS / name
-    if not path.exists():
-        pytest.skip(f"real rig {name} not available: {SHARED_RIGS} is absent "
-                    "(set CAPFIT_SHARED_RIGS or check out ../shared)")
-    return path
+@pytest.fixture(scope="session")
+def humanoid() -> SyntheticRig:
+    """``make_humanoid(frames=0)``: the standing synthetic humanoid and its true radii, no
+    animation; its arrays are read-only (shared by every test that asks for it)."""
+    from worker.core.synthetic import make_humanoid
+
+    built = make_humanoid(frames=0)
+    _freeze(built)
+    return built
 
 
-def shared_rigs_with_suffix(*suffixes: str) -> list[str]:
-    names = [n for n in shared_rig_names() if n.lower().endswith(suffixes)]
-    # One placeholder param keeps the test visible (and skipped with a reason) without ../shared.
-    return names or ["<shared rigs absent>"]
+@pytest.fixture(scope="session")
+def humanoid_glb(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``make_humanoid(frames=6)`` as ``humanoid.glb`` (asset name "humanoid"), written once into
+    a session folder: an input file tests fit (outputs go elsewhere), never change."""
+    return write_humanoid_glb(tmp_path_factory.mktemp("humanoid") / "humanoid.glb", frames=6)
+
+
+# --------------------------------------------------------------------------------------------
+# Redis: one server for the whole session, each module (or test) on its own database number
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def redis_base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The test Redis base URL, no database number: ``$CAPFIT_TEST_REDIS_URL`` (what
+    ``scripts/test.sh`` gives CI) or one private ``redis-server`` started on first use and
+    stopped at the end of the session. Modules run one after another and each flushes its own
+    database number first, so sharing the server is what CI does anyway; a test that stops or
+    restarts Redis starts its own :class:`tests.queue_support.RedisServer`."""
+    with redis_url(tmp_path_factory.mktemp("redis")) as url:
+        yield url
 
 
 # --------------------------------------------------------------------------------------------

@@ -291,10 +291,9 @@ def crafted_gltf(folder: Path) -> list[Case]:
 
 
 def _synthetic_usda(path: Path) -> None:
-    from worker.core.synthetic import make_humanoid
-    from worker.usd.skel import write_rig
+    from tests.rigs import write_humanoid_usd  # pxr: only when the corpus is built
 
-    write_rig(make_humanoid(frames=4, sides=6).rig, path)
+    write_humanoid_usd(path, frames=4, sides=6)
 
 
 def _edit_usd(source: Path, target: Path, edit: Callable[[Any], None]) -> None:

@@ -2,8 +2,9 @@
 serve`` subprocesses, and helpers to build inputs and compare asset folders.
 
 Redis: ``$CAPFIT_TEST_REDIS_URL`` (``scripts/test.sh`` starts one) or a private
-``redis-server`` on a free port; the tests skip with a reason only when neither is possible.
-Each test module uses its own database number, queue names and folders.
+``redis-server`` on a free port, one for the session (the ``redis_base_url`` fixture of
+``tests/conftest.py``); the tests skip with a reason only when neither is possible. Each test
+module uses its own database number, queue names and folders.
 """
 
 from __future__ import annotations
@@ -238,12 +239,12 @@ def children_of(pid: int) -> list[int]:
 
 
 def synthetic(folder: Path, name: str, suffix: str = ".usda", **kwargs: Any) -> Path:
-    from worker.core.synthetic import make_humanoid
-    from worker.usd.skel import write_rig
+    """``make_humanoid(**kwargs)`` as ``folder/<name><suffix>``, written unless it is there."""
+    from tests.rigs import write_humanoid_usd  # pxr and the synthetic rig: only when asked
 
     path = folder / f"{name}{suffix}"
     if not path.exists():
-        write_rig(make_humanoid(**kwargs).rig, path)
+        write_humanoid_usd(path, **kwargs)
     return path
 
 

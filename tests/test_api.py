@@ -13,20 +13,19 @@ from typing import Any
 
 import httpx
 import pytest
-from conftest import SHARED_RIGS, shared_rig
 from fastapi.testclient import TestClient
-from queue_support import (
+
+from tests.queue_support import (
     CAPFIT,
     ApiServer,
     Worker,
     flush_db,
     free_port,
-    redis_url,
     stop_all,
     synthetic,
     wait_for,
 )
-
+from tests.support import SHARED_RIGS, shared_rig
 from worker.api import create_app
 from worker.config import Settings
 from worker.issues import CapfitError
@@ -40,21 +39,20 @@ UPLOAD_LIMIT = 400_000  # Fox.glb (163 kB) fits, mixamo_ybot.fbx (2.2 MB) does n
 
 
 @pytest.fixture(scope="module")
-def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+def area(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("api")
     assets, out, outside = root / "assets", root / "out", root / "outside"
     for folder in (assets, out, outside):
         folder.mkdir()
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": f"{assets}:{SHARED_RIGS}", "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT), "CAPFIT_QUEUE": "q-api-routes"}
-        for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
-            env.pop(key, None)
-        yield {"root": root, "assets": assets, "out": out, "outside": outside, "env": env,
-               "url": url}
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": f"{assets}:{SHARED_RIGS}", "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT), "CAPFIT_QUEUE": "q-api-routes"}
+    for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
+        env.pop(key, None)
+    yield {"root": root, "assets": assets, "out": out, "outside": outside, "env": env,
+           "url": url}
 
 
 def assert_problem(response: httpx.Response, status: int, code: str) -> dict[str, Any]:

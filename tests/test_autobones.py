@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig, shared_rig_names
-from creatures import Creature, make_bird, make_dragon, make_quadruped, make_robot, make_spider
 
+from tests.creatures import Creature, make_bird, make_dragon, make_quadruped, make_robot, make_spider
+from tests.support import shared_rig, shared_rig_names
 from worker.core.autobones import (
     AutoOptions,
     AutoResult,

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import ROOT, shared_rig, shared_rigs_with_suffix
+
+from tests.support import ROOT, shared_rig, shared_rigs_with_suffix
 
 _SPEC = importlib.util.spec_from_file_location("blender_peer", ROOT / "bench" / "blender_peer.py")
 assert _SPEC is not None and _SPEC.loader is not None

@@ -89,23 +89,19 @@ def test_python_m_worker_runs_a_command() -> None:
     assert help_text.returncode == 0 and "fit" in help_text.stdout
 
 
-def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path) -> None:
+def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path, humanoid_glb: Path) -> None:
     """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.run``): that
     costs no memory only while a fit's objects form no reference cycles. A second fit in this
     process (the first one did the imports) leaves nothing for the collector."""
     import gc
 
-    from worker.core.synthetic import make_humanoid
-    from worker.exchange.glb_export import build_glb
     from worker.pipeline.fit import FitRequest, fit_asset
 
-    rig_path = tmp_path / "humanoid.glb"
-    rig_path.write_bytes(build_glb(make_humanoid(frames=6).rig, asset_name="humanoid")[0])
-    fit_asset(FitRequest(rig_path, tmp_path / "first"))
+    fit_asset(FitRequest(humanoid_glb, tmp_path / "first"))
     gc.collect()
     gc.disable()
     try:
-        result = fit_asset(FitRequest(rig_path, tmp_path / "second", bake=True))
+        result = fit_asset(FitRequest(humanoid_glb, tmp_path / "second", bake=True))
         unreachable = gc.collect()
     finally:
         gc.enable()

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel
-from test_default_clip import humanoid
 
+from tests.rigs import humanoid_with_clips
 from worker.core.precision import stored_animations
 from worker.exchange.glb_export import build_glb
 from worker.pipeline.fit import FitRequest, FitResult, fit_asset
@@ -37,7 +37,7 @@ def fitted(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     with --bake; the expected transforms of both clips."""
     folder = tmp_path_factory.mktemp("follow")
     source = folder / "two_clips.glb"
-    source.write_bytes(build_glb(humanoid(["Small", "Wave"]), asset_name="two_clips")[0])
+    source.write_bytes(build_glb(humanoid_with_clips(["Small", "Wave"]), asset_name="two_clips")[0])
     result: FitResult = fit_asset(FitRequest(input_path=source, output_dir=folder / "out",
                                              bake=True, previews=False))
     assert result.ok
@@ -177,7 +177,7 @@ def test_time_samples_leave_the_asset_valid(fitted: dict[str, Any]) -> None:
 
 
 def test_a_rig_without_clips_gets_no_samples(tmp_path: Path) -> None:
-    rig = humanoid(["Wave"])
+    rig = humanoid_with_clips(["Wave"])
     source = tmp_path / "still.glb"
     source.write_bytes(build_glb(replace(rig, animations=[]), asset_name="still")[0])
     result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out",

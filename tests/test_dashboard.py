@@ -20,7 +20,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from queue_support import CAPFIT, ApiServer, Worker, flush_db, redis_url, stop_all, synthetic, wait_for
+
+from tests.queue_support import CAPFIT, ApiServer, Worker, flush_db, stop_all, synthetic, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -74,39 +75,38 @@ def _broken_glb(path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+def stack(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[Stack]:
     root = tmp_path_factory.mktemp("dashboard")
     assets, out = root / "assets", root / "out"
     assets.mkdir()
     synthetic(assets, "hero")
     synthetic(assets, "hero_bad")
     _broken_glb(assets / "broken.glb")
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-dashboard",
-               # The page is tested before a token is saved; token-gated files (the default):
-               # tests/test_security_api.py.
-               "CAPFIT_READ_TOKEN_REQUIRED": "0"}
-        for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
-            env.pop(key, None)
-        worker = Worker(env, "qaw", root / "logs" / "worker.log").start()
-        server = ApiServer(env, root / "logs" / "api.log").start()
-        s = Stack(root, assets, out, env, url, worker, server)
-        try:
-            worker.wait_ready()
-            server.wait_ready()
-            bodies = {"hero": {"input": "hero.usda"},
-                      "hero_bad": {"input": "hero_bad.usda", "overrides": BAD_OVERRIDES},
-                      "broken": {"input": "broken.glb"}}
-            submitted = {name: s.submit(body)["id"] for name, body in bodies.items()}
-            s.jobs = {name: s.wait(job_id) for name, job_id in submitted.items()}
-            assert [s.jobs[n]["state"] for n in bodies] == ["succeeded", "failed", "failed"]
-            yield s
-        finally:
-            stop_all([s.server, s.worker])
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_QUEUE": "q-dashboard",
+           # The page is tested before a token is saved; token-gated files (the default):
+           # tests/test_security_api.py.
+           "CAPFIT_READ_TOKEN_REQUIRED": "0"}
+    for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS"):
+        env.pop(key, None)
+    worker = Worker(env, "qaw", root / "logs" / "worker.log").start()
+    server = ApiServer(env, root / "logs" / "api.log").start()
+    s = Stack(root, assets, out, env, url, worker, server)
+    try:
+        worker.wait_ready()
+        server.wait_ready()
+        bodies = {"hero": {"input": "hero.usda"},
+                  "hero_bad": {"input": "hero_bad.usda", "overrides": BAD_OVERRIDES},
+                  "broken": {"input": "broken.glb"}}
+        submitted = {name: s.submit(body)["id"] for name, body in bodies.items()}
+        s.jobs = {name: s.wait(job_id) for name, job_id in submitted.items()}
+        assert [s.jobs[n]["state"] for n in bodies] == ["succeeded", "failed", "failed"]
+        yield s
+    finally:
+        stop_all([s.server, s.worker])
 
 
 @pytest.fixture(scope="module")

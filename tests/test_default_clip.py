@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig
-from fbx_craft import fbx_binary
 from pxr import Sdf, Usd, UsdSkel
 
+from tests.fbx_craft import fbx_binary
+from tests.rigs import CLIP_FPS, humanoid_with_clips, still_clip
+from tests.support import shared_rig
 from worker.core import transforms as tf
 from worker.core.clips import STATIC_TOLERANCE, choose_default_clip, clip_motion
-from worker.core.rig import Animation, Rig
 from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig
 from worker.exchange.glb_export import build_glb
@@ -34,42 +34,9 @@ from worker.pipeline.convert import convert_file
 from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import CLIP_VARIANT_SET, write_rig
 
-FPS = 30.0
-
-
 # --------------------------------------------------------------------------------------------
-# Crafted clips on the synthetic humanoid
+# Crafted clips on the synthetic humanoid (tests/rigs.py)
 # --------------------------------------------------------------------------------------------
-
-
-def still_clip(wave: Animation, name: str, frames: int, start: float = 0.0) -> Animation:
-    """``frames`` identical samples of the wave's first pose (a Mixamo "Take 001")."""
-    pick = [0] * frames
-    return replace(wave, name=name, start_frame=start, translations=wave.translations[pick],
-                   rotations=wave.rotations[pick], scales=wave.scales[pick])
-
-
-def damped_clip(wave: Animation, name: str, amount: float, start: float = 0.0) -> Animation:
-    """The wave with every joint's rotation pulled towards its first pose (less motion)."""
-    first = wave.rotations[:1]
-    mixed = first + amount * (wave.rotations - first)
-    mixed /= np.linalg.norm(mixed, axis=-1, keepdims=True)
-    return replace(wave, name=name, start_frame=start, rotations=mixed,
-                   translations=np.repeat(wave.translations[:1], wave.frame_count, axis=0))
-
-
-def humanoid(clips: list[str], frames: int = 40) -> Rig:
-    """The synthetic humanoid with clips named ``Take 001`` (static, 101 frames from 0),
-    ``Wave`` (40 frames from 10) or ``Small`` (the wave damped to 30 %, 25 frames from 5)."""
-    rig = make_humanoid(frames=frames, fps=FPS).rig
-    wave = replace(rig.animations[0], start_frame=10.0)
-    made = {"Take 001": still_clip(wave, "Take 001", 101),
-            "Wave": wave,
-            "Small": replace(damped_clip(wave, "Small", 0.3), start_frame=5.0)}
-    small = made["Small"]
-    made["Small"] = replace(small, translations=small.translations[:25],
-                            rotations=small.rotations[:25], scales=small.scales[:25])
-    return replace(rig, animations=[made[name] for name in clips])
 
 
 def stage_range(path: Path) -> tuple[float, float]:
@@ -91,7 +58,7 @@ def selected_clip(path: Path) -> str:
 @pytest.fixture(scope="module")
 def glb_static_first(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A GLB whose first clip is static ("Take 001", frames 0-100), the second moves."""
-    glb, _ = build_glb(humanoid(["Take 001", "Wave"]), asset_name="mixamo_like")
+    glb, _ = build_glb(humanoid_with_clips(["Take 001", "Wave"]), asset_name="mixamo_like")
     path = tmp_path_factory.mktemp("glb") / "mixamo_like.glb"
     path.write_bytes(glb)
     return path
@@ -111,7 +78,7 @@ def fit(source: Path, out: Path, clip: str | None = None, bake: bool = False,
 
 
 def test_static_clip_is_never_the_default_and_most_motion_wins() -> None:
-    rig = humanoid(["Take 001", "Small", "Wave"])
+    rig = humanoid_with_clips(["Take 001", "Small", "Wave"])
     choice = choose_default_clip(rig)
     assert (choice.name, choice.rule) == ("Wave", "most_motion")
     assert "(next: 'Small'" in choice.reason
@@ -123,7 +90,7 @@ def test_static_clip_is_never_the_default_and_most_motion_wins() -> None:
 
 
 def test_declared_active_clip_wins_unless_it_is_static() -> None:
-    rig = humanoid(["Take 001", "Small", "Wave"])
+    rig = humanoid_with_clips(["Take 001", "Small", "Wave"])
     declared = choose_default_clip(replace(rig, active_clip="Small", source_format="fbx"))
     assert (declared.name, declared.rule) == ("Small", "declared")
     assert "FBX file's active animation stack" in declared.reason
@@ -133,8 +100,8 @@ def test_declared_active_clip_wins_unless_it_is_static() -> None:
 
 
 def test_when_no_clip_moves_the_declared_else_the_first_clip_stays() -> None:
-    rig = humanoid(["Take 001"])
-    wave = make_humanoid(frames=40, fps=FPS).rig.animations[0]
+    rig = humanoid_with_clips(["Take 001"])
+    wave = make_humanoid(frames=40, fps=CLIP_FPS).rig.animations[0]
     rig = replace(rig, animations=[still_clip(wave, "Take 001", 101),
                                    still_clip(wave, "mixamo.com", 2)])
     first = choose_default_clip(rig)
@@ -145,7 +112,7 @@ def test_when_no_clip_moves_the_declared_else_the_first_clip_stays() -> None:
 
 
 def test_requested_clip_wins_even_when_static_and_unknown_names_are_listed() -> None:
-    rig = humanoid(["Take 001", "Wave"])
+    rig = humanoid_with_clips(["Take 001", "Wave"])
     asked = choose_default_clip(rig, "Take 001")
     assert (asked.name, asked.index, asked.rule) == ("Take 001", 0, "requested")
     assert "no joint moves" in asked.reason
@@ -156,7 +123,7 @@ def test_requested_clip_wins_even_when_static_and_unknown_names_are_listed() -> 
 
 
 def test_a_joint_turning_in_place_is_motion_a_control_bone_is_not() -> None:
-    rig = humanoid(["Take 001"])
+    rig = humanoid_with_clips(["Take 001"])
     still = rig.animations[0]
     names = rig.skeleton.names
     # The head is the last deforming joint of its chain (its end joint carries no weight):
@@ -261,7 +228,7 @@ def usd_bound_to_second(tmp_path: Path) -> Path:
     """A UsdSkel stage with SkelAnimations Wave and Small whose skeleton is bound to Small
     (no variants: a plain ``skel:animationSource``), though Wave moves more."""
     path = tmp_path / "bound_second.usda"
-    write_rig(humanoid(["Wave", "Small"]), path)
+    write_rig(humanoid_with_clips(["Wave", "Small"]), path)
     layer = Sdf.Layer.FindOrOpen(str(path))
     root = layer.GetPrimAtPath(layer.defaultPrim)
     root.variantSetNameList.ClearEdits()
@@ -322,19 +289,17 @@ def test_legacy_fbx_current_take_is_the_active_clip() -> None:
 
 
 @pytest.fixture()
-def job_store(tmp_path: Path) -> Iterator[tuple[object, object]]:
-    from queue_support import flush_db, redis_url
-
+def job_store(tmp_path: Path, redis_base_url: str) -> Iterator[tuple[object, object]]:
+    from tests.queue_support import flush_db
     from worker.config import load_settings
     from worker.jobs import JobStore
 
-    with redis_url(tmp_path / "redis") as base:
-        url = f"{base}/7"
-        flush_db(url)
-        settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
-                                  str(tmp_path / "out"), "CAPFIT_QUEUE": "q-clip"})
-        yield settings, JobStore.from_url(settings.store_url)
-        flush_db(url)
+    url = f"{redis_base_url}/7"
+    flush_db(url)
+    settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
+                              str(tmp_path / "out"), "CAPFIT_QUEUE": "q-clip"})
+    yield settings, JobStore.from_url(settings.store_url)
+    flush_db(url)
 
 
 def test_job_option_clip(job_store: tuple[object, object], glb_static_first: Path) -> None:

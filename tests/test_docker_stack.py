@@ -25,8 +25,9 @@ from typing import Any
 import httpx
 import pytest
 import yaml
-from fit_checks import physics_capsules
-from queue_support import wait_for
+
+from tests.fit_checks import physics_capsules
+from tests.queue_support import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -174,14 +175,8 @@ def _stack_file(compose: list[str], env: dict[str, str], target: Path) -> None:
     target.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
-def _synthetic_glb(path: Path) -> None:
-    from worker.core.synthetic import make_humanoid
-    from worker.exchange.glb_export import build_glb
-
-    path.write_bytes(build_glb(make_humanoid(frames=6).rig, asset_name="humanoid")[0])
-
-
-def test_compose_stack_fits_a_checked_in_rig(images: str, tmp_path: Path) -> None:
+def test_compose_stack_fits_a_checked_in_rig(images: str, tmp_path: Path,
+                                             humanoid_glb: Path) -> None:
     docker = images
     compose = _compose_command(docker)
     if compose is None:
@@ -191,7 +186,7 @@ def test_compose_stack_fits_a_checked_in_rig(images: str, tmp_path: Path) -> Non
     for folder in folders.values():
         folder.mkdir()
     folders["out"].chmod(0o777)  # the image runs as uid 10001
-    _synthetic_glb(folders["assets"] / "humanoid.glb")
+    shutil.copyfile(humanoid_glb, folders["assets"] / "humanoid.glb")
     api_port = _free_port()
     env = {"CAPFIT_API_TOKEN": TOKEN, "CAPFIT_TEST_REDIS_PORT": str(_free_port()),
            "CAPFIT_TEST_API_PORT": str(api_port), "CAPFIT_IMAGE": IMAGE,

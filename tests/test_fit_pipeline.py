@@ -9,7 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from fit_checks import (
+from pxr import Usd, UsdGeom, UsdPhysics, UsdSkel
+
+from tests.fit_checks import (
     check_colliders_match_report,
     max_baked_error,
     max_collider_follow_error,
@@ -17,8 +19,6 @@ from fit_checks import (
     physics_capsules,
     validation_errors,
 )
-from pxr import Usd, UsdGeom, UsdPhysics, UsdSkel
-
 from worker.core.synthetic import make_humanoid
 from worker.pipeline.fit import FitRequest, fit_asset
 from worker.usd.skel import write_rig

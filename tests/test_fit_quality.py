@@ -21,14 +21,8 @@ import bench_fit_quality as fq  # noqa: E402
 from worker.core.fitting import CapsuleFit, PartSpec  # noqa: E402
 from worker.core.qa.evaluate import evaluate  # noqa: E402
 from worker.core.rig import Mesh, Rig  # noqa: E402
-from worker.core.synthetic import make_humanoid  # noqa: E402
 
 PREFIX = "mixamorig:"
-
-
-@pytest.fixture(scope="module")
-def humanoid():
-    return make_humanoid(frames=0)
 
 
 def _joint(rig: Rig, name: str) -> int:
@@ -373,7 +367,7 @@ def test_verdicts_thresholds():
 
 @pytest.mark.slow
 def test_benchmark_measures_a_shared_rig():
-    from conftest import shared_rig
+    from tests.support import shared_rig
 
     row = fq.measure_rig(shared_rig("Fox.glb"))
     assert not row.skipped

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import load_seed_port, shared_rig
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.support import load_seed_port, shared_rig
 from worker.core import transforms as tf
 from worker.core.fitting import (
     FitOptions,

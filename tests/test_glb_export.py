@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import ROOT, shared_rig
 from pygltflib import GLTF2
 
+from tests.support import ROOT, shared_rig
 from worker.core import transforms as tf
 from worker.core.rig import Animation, Rig
 from worker.core.skinning import skin_points

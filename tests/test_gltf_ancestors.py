@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdSkel
 
-from tests.conftest import shared_rig
+from tests.support import shared_rig
 from worker.exchange import load_rig
 from worker.exchange.glb_export import pack_glb
 from worker.pipeline.convert import convert_file

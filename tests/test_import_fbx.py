@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.conftest import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
+from tests.support import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
 from worker.core.limits import Limits
 from worker.core.rig import Rig
 from worker.core.skinning import skin_points

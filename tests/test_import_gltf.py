@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tests.conftest import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
+from tests.support import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
 from worker.core import transforms as tf
 from worker.core.limits import Limits
 from worker.core.rig import Rig, validate_rig

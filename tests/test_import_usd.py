@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt
 
+from tests.support import SHARED_RIGS, shared_rig, shared_rigs_with_suffix
 from worker.core.limits import Limits
 from worker.core.rig import Rig
 from worker.core.skinning import skin_points

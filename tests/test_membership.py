@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import load_seed_port, shared_rig
 from pydantic import ValidationError
 
+from tests.support import load_seed_port, shared_rig
 from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, Skeleton, build_skeleton
 from worker.core.synthetic import _SEGMENTS, make_humanoid
@@ -381,29 +381,27 @@ def test_job_option_membership() -> None:
         JobOptions(membership="most")  # type: ignore[arg-type]
 
 
-def test_job_option_membership_reaches_the_fit(tmp_path: Path) -> None:
+def test_job_option_membership_reaches_the_fit(tmp_path: Path, redis_base_url: str) -> None:
     """Through a real Redis and the job runner, as a check-in would: the report says which
     rule was asked for, every collider was fitted with it."""
-    from queue_support import flush_db, redis_url
-
+    from tests.queue_support import flush_db
     from worker import jobs
     from worker.config import load_settings
     from worker.jobs import JobRequest, JobState, JobStatus, JobStore
 
     source = _synthetic_input(tmp_path)
-    with redis_url(tmp_path / "redis") as base:
-        url = f"{base}/7"
-        flush_db(url)
-        settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
-                                  str(tmp_path / "out"), "CAPFIT_QUEUE": "q-membership"})
-        store = JobStore.from_url(settings.store_url)
-        request = JobRequest.model_validate({"input": str(source),
-                                             "options": {"membership": "seed"}})
-        queued: list[JobStatus] = []
-        job = jobs.submit(request, settings, store, queued.append, confine=False).status
-        done = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
-                            jobs.RunContext(settings=settings, store=store))
-        flush_db(url)
+    url = f"{redis_base_url}/7"
+    flush_db(url)
+    settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
+                              str(tmp_path / "out"), "CAPFIT_QUEUE": "q-membership"})
+    store = JobStore.from_url(settings.store_url)
+    request = JobRequest.model_validate({"input": str(source),
+                                         "options": {"membership": "seed"}})
+    queued: list[JobStatus] = []
+    job = jobs.submit(request, settings, store, queued.append, confine=False).status
+    done = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
+                        jobs.RunContext(settings=settings, store=store))
+    flush_db(url)
     assert done.state is JobState.SUCCEEDED, done.issues
     assert done.output is not None
     report = json.loads(Path(done.output.report).read_text())

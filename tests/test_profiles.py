@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import shared_rig
+from tests.support import shared_rig
 from worker.core.rig import Skeleton, build_skeleton
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError, Severity

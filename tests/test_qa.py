@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig, shared_rigs_with_suffix
 
+from tests.support import shared_rig, shared_rigs_with_suffix
 from worker.core.fitting import FitOptions, PartSpec, fit_rig
 from worker.core.geometry import (
     capsule_endpoints,

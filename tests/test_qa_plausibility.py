@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig
 
+from tests.support import shared_rig
 from worker.core import transforms as tf
 from worker.core.fitting import FitOptions, PartSpec, fit_rig
 from worker.core.qa.evaluate import evaluate as evaluate_qa

@@ -15,20 +15,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from conftest import SHARED_RIGS, shared_rig
-from queue_support import (
+
+from tests.queue_support import (
     CAPFIT,
     RedisServer,
     Worker,
     assert_same_asset,
     cli_fit,
     flush_db,
-    redis_url,
     stop_all,
     synthetic,
     wait_for,
 )
-
+from tests.support import SHARED_RIGS, shared_rig
 from worker import jobs
 from worker.config import Settings, load_settings
 from worker.jobs import JobRequest, JobState, JobStatus, JobStore
@@ -84,13 +83,13 @@ class Client:
 
 
 @pytest.fixture(scope="module")
-def qenv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
+def qenv(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[Env]:
     root = tmp_path_factory.mktemp("queue")
     assets, out, profiles = root / "assets", root / "out", root / "profiles"
     for folder in (assets, out, profiles):
         folder.mkdir()
-    with redis_url(root / "redis") as base_url, pytest.MonkeyPatch.context() as mp:
-        url = f"{base_url}/{DB}"
+    with pytest.MonkeyPatch.context() as mp:
+        url = f"{redis_base_url}/{DB}"
         flush_db(url)
         # The test process computes content keys too: it must see the workers' profile dirs.
         mp.setenv("CAPFIT_PROFILE_DIRS", str(profiles))
@@ -277,7 +276,7 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
 def _children(pid: int) -> list[int]:
     """The pool process's forked loader children (not its reused USD loader, a separate
     interpreter that waits for the next USD job; not children already gone)."""
-    from queue_support import children_of, runs_module
+    from tests.queue_support import children_of, runs_module
 
     try:
         found = children_of(pid)

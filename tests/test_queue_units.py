@@ -7,9 +7,9 @@ import shutil
 from pathlib import Path
 
 import pytest
-from conftest import SHARED_RIGS, shared_rig, shared_rig_names
-from queue_support import synthetic
 
+from tests.queue_support import synthetic
+from tests.support import SHARED_RIGS, shared_rig, shared_rig_names
 from worker import jobs
 from worker.config import ENV_VARS, load_settings
 from worker.contracts.overrides import parse_overrides

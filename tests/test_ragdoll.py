@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import ROOT, shared_rig
 from pxr import Gf, Usd, UsdGeom, UsdPhysics, UsdSkel
 
+from tests.support import ROOT, shared_rig
 from worker.core import synthetic
 from worker.core.autobones import auto_parts_for_rig
 from worker.core.fitting import fit_rig
@@ -699,8 +699,7 @@ def test_split_flat_part_is_one_rigid_piece() -> None:
     """The capsules a flat part is split into (a bird's wing) are welded to each other with
     fixed joints, not hung on ball joints from one another; what hangs below the wing still
     hangs from its first piece."""
-    from creatures import make_bird
-
+    from tests.creatures import make_bird
     from worker.core.autobones import auto_parts_for_rig
     from worker.core.fitting import FitOptions, fit_rig
     from worker.core.shaping import shape_rig_fits

@@ -20,18 +20,18 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import SHARED_RIGS
-from corpus import Case, build_corpus, judge, leftovers
-from queue_support import (
+
+from tests.corpus import Case, build_corpus, judge, leftovers
+from tests.queue_support import (
     CAPFIT,
     Worker,
     assert_same_asset,
     cli_fit,
     flush_db,
-    redis_url,
     synthetic,
     wait_for,
 )
+from tests.support import SHARED_RIGS
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 20240611
@@ -229,14 +229,12 @@ def test_workers_reuse_the_usd_loader_process_within_limits(tmp_path: Path) -> N
     """With reuse on (queue workers), USD loads share one loader process until it has served
     MAX_LOADS_PER_PROCESS loads; a load over its time is killed with its process and the next
     load gets a fresh one; a loader that died between loads is replaced without an error."""
+    from tests.rigs import write_humanoid_usd
     from worker.core.limits import Limits
-    from worker.core.synthetic import make_humanoid
     from worker.exchange import load_rig, sandbox
     from worker.issues import CapfitError
-    from worker.usd.skel import write_rig
 
-    usd = tmp_path / "reused_rig.usda"
-    write_rig(make_humanoid(frames=10).rig, usd)
+    usd = write_humanoid_usd(tmp_path / "reused_rig.usda", frames=10)
     reference = load_rig(usd, isolate=False)
     sandbox.reuse_loaders()
     try:
@@ -381,19 +379,19 @@ WRITE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
 
 
 @pytest.fixture(scope="module")
-def api_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+def api_env(tmp_path_factory: pytest.TempPathFactory,
+        redis_base_url: str) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("rel-api")
     assets, out = root / "assets", root / "out"
     assets.mkdir()
     out.mkdir()
-    with redis_url(root / "redis") as base:
-        url = f"{base}/7"
-        flush_db(url)
-        env = {**{k: v for k, v in os.environ.items() if not k.startswith("CAPFIT_")},
-               "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-reliability"}
-        yield {"root": root, "assets": assets, "out": out, "env": env, "url": url}
+    url = f"{redis_base_url}/7"
+    flush_db(url)
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("CAPFIT_")},
+           "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_QUEUE": "q-reliability"}
+    yield {"root": root, "assets": assets, "out": out, "env": env, "url": url}
 
 
 def write_routes(app: Any) -> list[tuple[str, str]]:

@@ -8,8 +8,8 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from queue_support import CAPFIT
 
+from tests.queue_support import CAPFIT
 from worker.contracts import export
 from worker.contracts.report import FitReport
 from worker.issues import CATALOGUE

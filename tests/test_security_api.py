@@ -19,8 +19,8 @@ from typing import Any
 import httpx
 import pytest
 from fastapi.testclient import TestClient
-from queue_support import flush_db, redis_url, synthetic
 
+from tests.queue_support import flush_db, synthetic
 from worker import jobs
 from worker.api import create_app
 from worker.config import Settings, load_settings
@@ -36,7 +36,7 @@ SECRET = "hunter2-do-not-show"
 
 
 @pytest.fixture(scope="module")
-def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+def area(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("secapi")
     assets, out, prof, cwd = root / "assets", root / "out", root / "profiles", root / "cwd"
     for folder in (assets, out, prof, cwd):
@@ -48,8 +48,8 @@ def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     (assets / "notes.csv").write_text(f"password,{SECRET}\n")
     (assets / "notes.txt").write_text(f"Part Name,HeadBone,TailBone\n{SECRET},Hips,Spine\n")
     (prof / "custom.csv").write_text((SHIPPED_PROFILE_DIR / "mixamo.csv").read_text())
-    with redis_url(root / "redis") as base_url, pytest.MonkeyPatch.context() as mp:
-        url = f"{base_url}/{DB}"
+    with pytest.MonkeyPatch.context() as mp:
+        url = f"{redis_base_url}/{DB}"
         flush_db(url)
         mp.chdir(cwd)
         mp.setenv("CAPFIT_PROFILE_DIRS", str(prof))

@@ -13,10 +13,10 @@ from typing import Any
 
 import httpx
 import pytest
-from queue_support import (
+
+from tests.queue_support import (
     fitted_behind_api,
     flush_db,
-    redis_url,
     synthetic,
     wait_for,
 )
@@ -32,22 +32,22 @@ BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networkin
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict[str, Any]]]:
+def served(tmp_path_factory: pytest.TempPathFactory,
+        redis_base_url: str) -> Iterator[tuple[str, dict[str, Any]]]:
     root = tmp_path_factory.mktemp("secdash")
     assets, out = root / "assets", root / "out"
     assets.mkdir()
     rig = synthetic(assets, "gated", frames=3, sides=8)
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-sec-dash"}
-        for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS",
-                    "CAPFIT_READ_TOKEN_REQUIRED"):
-            env.pop(key, None)
-        with fitted_behind_api(env, "secdash", root / "logs", rig, AUTH) as (server, job):
-            yield server.url, job
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    env = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_QUEUE": "q-sec-dash"}
+    for key in ("CAPFIT_RESULT_BACKEND", "CAPFIT_API_URL", "CAPFIT_PROFILE_DIRS",
+                "CAPFIT_READ_TOKEN_REQUIRED"):
+        env.pop(key, None)
+    with fitted_behind_api(env, "secdash", root / "logs", rig, AUTH) as (server, job):
+        yield server.url, job
 
 
 @pytest.fixture(scope="module")

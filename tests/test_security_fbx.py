@@ -16,8 +16,8 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import shared_rig, shared_rigs_with_suffix
 from tests.fbx_craft import Arr, bomb_ascii, bomb_binary, bomb_records, fbx_binary, zeros_deflate
+from tests.support import shared_rig, shared_rigs_with_suffix
 from worker.core.limits import Limits, derived_load_memory
 from worker.issues import CapfitError
 
@@ -181,7 +181,7 @@ def test_shared_rigs_pass_the_pre_scan(name: str) -> None:
     """Every shared FBX passes, and the declared control points are the file's vertices."""
     import json
 
-    from tests.conftest import SHARED_RIGS
+    from tests.support import SHARED_RIGS
     from worker.exchange.fbx import _sniff
     from worker.exchange.fbx_scan import check_declared_arrays
 

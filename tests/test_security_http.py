@@ -23,13 +23,12 @@ import httpx
 import pytest
 from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
-from queue_support import (
+
+from tests.queue_support import (
     fitted_behind_api,
     flush_db,
-    redis_url,
     synthetic,
 )
-
 from worker.api import create_app
 from worker.config import load_settings
 
@@ -59,21 +58,20 @@ class Stack:
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+def stack(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[Stack]:
     root = tmp_path_factory.mktemp("sechttp")
     assets, out = root / "assets", root / "out"
     assets.mkdir()
     rig = synthetic(assets, "hardened", frames=4, sides=8)
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        env = {**{k: v for k, v in os.environ.items() if not k.startswith("CAPFIT_")},
-               "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-sec-http", "CAPFIT_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT),
-               "CAPFIT_API_DOCS": "1"}
-        with fitted_behind_api(env, "sechttp", root / "logs", rig, AUTH) as (server, job):
-            yield Stack(server.url, env, assets, job)
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("CAPFIT_")},
+           "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_QUEUE": "q-sec-http", "CAPFIT_MAX_UPLOAD_BYTES": str(UPLOAD_LIMIT),
+           "CAPFIT_API_DOCS": "1"}
+    with fitted_behind_api(env, "sechttp", root / "logs", rig, AUTH) as (server, job):
+        yield Stack(server.url, env, assets, job)
 
 
 def _problem(r: httpx.Response, status: int, code: str) -> dict[str, Any]:

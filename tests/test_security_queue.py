@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from queue_support import Worker, flush_db, redis_url, synthetic, wait_for
 
+from tests.queue_support import Worker, flush_db, synthetic, wait_for
 from worker import jobs
 from worker.config import Settings, load_settings
 from worker.issues import CapfitError
@@ -67,26 +67,25 @@ class Env:
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
+def env(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[Env]:
     root = tmp_path_factory.mktemp("secqueue")
     assets, out = root / "assets", root / "out"
     assets.mkdir()
     out.mkdir()
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        environ = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-                   "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_QUEUE": QUEUE,
-                   "CAPFIT_SWEEP_INTERVAL": "0"}
-        environ.pop("CAPFIT_RESULT_BACKEND", None)
-        settings = load_settings(environ)
-        worker = Worker(environ, "sec", root / "logs" / "sec.log").start()
-        try:
-            worker.wait_ready()
-            yield Env(root, assets, out, settings, JobStore.from_url(settings.store_url),
-                      make_celery(settings), worker)
-        finally:
-            worker.stop()
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    environ = {**os.environ, "CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_QUEUE": QUEUE,
+               "CAPFIT_SWEEP_INTERVAL": "0"}
+    environ.pop("CAPFIT_RESULT_BACKEND", None)
+    settings = load_settings(environ)
+    worker = Worker(environ, "sec", root / "logs" / "sec.log").start()
+    try:
+        worker.wait_ready()
+        yield Env(root, assets, out, settings, JobStore.from_url(settings.store_url),
+                  make_celery(settings), worker)
+    finally:
+        worker.stop()
 
 
 def _dead_for(env: Env, task_id: str) -> list[dict[str, Any]]:

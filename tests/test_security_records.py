@@ -24,8 +24,8 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from queue_support import CAPFIT, flush_db, redis_url, synthetic
 
+from tests.queue_support import CAPFIT, flush_db, synthetic
 from worker import jobs
 from worker.config import Settings
 from worker.jobs import JobState, JobStatus
@@ -44,22 +44,21 @@ BAD_OVERRIDES = {"schema_version": 1, "parts": {"Spine": {"radius_scale": 3.0},
 
 
 @pytest.fixture(scope="module")
-def area(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+def area(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("secrec")
     assets, out, outside = root / "assets", root / "out", root / "outside"
     for folder in (assets, out, outside):
         folder.mkdir()
     secret = outside / "secrets.yaml"
     secret.write_text("".join(f"{k}: hunter2\n" for k in KEY_NAMES))
-    with redis_url(root / "redis") as base_url:
-        url = f"{base_url}/{DB}"
-        flush_db(url)
-        env = {"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
-               "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
-               "CAPFIT_QUEUE": "q-sec-records", "CAPFIT_READ_TOKEN_REQUIRED": "0"}
-        yield {"root": root, "assets": assets, "out": out, "outside": outside,
-               "secret": secret, "env": env, "url": url}
-        flush_db(url)
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    env = {"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT": str(out),
+           "CAPFIT_ASSET_ROOTS": str(assets), "CAPFIT_API_TOKEN": TOKEN,
+           "CAPFIT_QUEUE": "q-sec-records", "CAPFIT_READ_TOKEN_REQUIRED": "0"}
+    yield {"root": root, "assets": assets, "out": out, "outside": outside,
+           "secret": secret, "env": env, "url": url}
+    flush_db(url)
 
 
 def _rig(folder: Path, name: str, frames: int = 3) -> Path:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_rig
 
+from tests.support import shared_rig
 from worker.core.fitting import CapsuleFit, FitOptions, PartSpec, fit_parts
 from worker.core.geometry import point_segment_distances
 from worker.core.rig import Skeleton, build_skeleton
@@ -423,9 +423,9 @@ def test_mixamo_end_parts_reach_their_vertices():
 def test_split_wings_through_fit_asset(tmp_path: Path) -> None:
     import json
 
-    from creatures import make_bird
     from pxr import Usd, UsdGeom
 
+    from tests.creatures import make_bird
     from worker.pipeline.fit import FitRequest, fit_asset
     from worker.usd.skel import write_rig
 
@@ -456,8 +456,7 @@ def test_hand_with_merged_fingers_is_not_split() -> None:
     """A robot's palm with merged fingers is flat, but strips bound to the hand joint cannot
     follow curling fingers: the hand stays one capsule; with every member its own, the same
     slab would be split."""
-    from creatures import make_robot
-
+    from tests.creatures import make_robot
     from worker.core.autobones import auto_parts_for_rig
     from worker.core.fitting import fit_rig
     from worker.core.shaping import shape_rig_fits

@@ -10,17 +10,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from conftest import shared_rig, shared_rigs_with_suffix
-from fit_checks import (
+from pxr import Usd
+
+from tests.fit_checks import (
     check_colliders_match_report,
     max_baked_error,
     max_collider_follow_error,
     open_asset,
     validation_errors,
 )
-from pxr import Usd
-from usd_checks import max_bind_joint_error, max_skinning_error
-
+from tests.support import shared_rig, shared_rigs_with_suffix
+from tests.usd_checks import max_bind_joint_error, max_skinning_error
 from worker.issues import Severity
 from worker.pipeline.fit import FitRequest, fit_asset
 from worker.pipeline.load import load_normalized

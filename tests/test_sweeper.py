@@ -18,17 +18,16 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
-from queue_support import (
+
+from tests.queue_support import (
     RedisServer,
     Worker,
     assert_same_asset,
     cli_fit,
     flush_db,
-    redis_url,
     synthetic,
     wait_for,
 )
-
 from worker import jobs, sweeper
 from worker.config import Settings, load_settings
 from worker.jobs import JobRequest, JobState, JobStatus, JobStore, Lease
@@ -38,15 +37,14 @@ DB = 4
 
 
 @pytest.fixture()
-def store(tmp_path: Path) -> Iterator[tuple[Settings, JobStore]]:
-    with redis_url(tmp_path / "redis") as base:
-        url = f"{base}/{DB}"
-        flush_db(url)
-        settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
-                                  str(tmp_path / "out"), "CAPFIT_LEASE_SECONDS": "2",
-                                  "CAPFIT_QUEUE": "q-sweep"})
-        yield settings, JobStore.from_url(settings.store_url)
-        flush_db(url)
+def store(tmp_path: Path, redis_base_url: str) -> Iterator[tuple[Settings, JobStore]]:
+    url = f"{redis_base_url}/{DB}"
+    flush_db(url)
+    settings = load_settings({"CAPFIT_BROKER_URL": url, "CAPFIT_OUTPUT_ROOT":
+                              str(tmp_path / "out"), "CAPFIT_LEASE_SECONDS": "2",
+                              "CAPFIT_QUEUE": "q-sweep"})
+    yield settings, JobStore.from_url(settings.store_url)
+    flush_db(url)
 
 
 def _record(settings: Settings, state: JobState, age_s: float, name: str,
@@ -299,7 +297,7 @@ def test_sweep_requeues_exactly_the_orphans(store: tuple[Settings, JobStore]) ->
 
 def test_capfit_sweep_requeues_and_reports_an_outage(store: tuple[Settings, JobStore],
                                                      tmp_path: Path) -> None:
-    from queue_support import CAPFIT, free_port
+    from tests.queue_support import CAPFIT, free_port
 
     settings, s = store
     orphan = _record(settings, JobState.RUNNING, 10, "cli_orphan")
@@ -408,37 +406,36 @@ def test_redis_restart_mid_job_loses_nothing(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path) -> None:
+def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path, redis_base_url: str) -> None:
     """The whole worker (main process, pool, sweeper) is SIGKILLed mid-job, as when its
     machine goes away: its message stays reserved for the visibility timeout (an hour), yet a
     second worker's sweeper queues the job again once the lease lapses (4 s here)."""
-    with redis_url(tmp_path / "redis") as base:
-        url = f"{base}/{DB + 1}"
-        flush_db(url)
-        area = _Area(tmp_path, url)
-        source = synthetic(area.assets, "lost_slow", ".usdc", frames=6000, sides=16)
-        first = area.worker("lost1", "q-lost").start().wait_ready()
-        job = area.submit("q-lost", source)
-        _, s, _ = area.client("q-lost")
+    url = f"{redis_base_url}/{DB + 1}"
+    flush_db(url)
+    area = _Area(tmp_path, url)
+    source = synthetic(area.assets, "lost_slow", ".usdc", frames=6000, sides=16)
+    first = area.worker("lost1", "q-lost").start().wait_ready()
+    job = area.submit("q-lost", source)
+    _, s, _ = area.client("q-lost")
+    try:
+        wait_for(lambda: (j := s.get(job.id)) is not None and j.state is JobState.RUNNING,
+                 60, interval=0.02, what="the job to run")
+        assert first.proc is not None
+        os.killpg(first.proc.pid, signal.SIGKILL)
+        first.proc.wait()
+        killed_at = time.monotonic()
+        assert s.get(job.id).state is JobState.RUNNING  # type: ignore[union-attr]
+        second = area.worker("lost2", "q-lost").start().wait_ready()
         try:
-            wait_for(lambda: (j := s.get(job.id)) is not None and j.state is JobState.RUNNING,
-                     60, interval=0.02, what="the job to run")
-            assert first.proc is not None
-            os.killpg(first.proc.pid, signal.SIGKILL)
-            first.proc.wait()
-            killed_at = time.monotonic()
-            assert s.get(job.id).state is JobState.RUNNING  # type: ignore[union-attr]
-            second = area.worker("lost2", "q-lost").start().wait_ready()
-            try:
-                final = wait_for(lambda: (j := s.get(job.id)) is not None and j.state in
-                                 jobs.TERMINAL_STATES and j, 90, interval=0.2,
-                                 what="the job to end")
-                recovered_s = time.monotonic() - killed_at
-            finally:
-                second.stop()
+            final = wait_for(lambda: (j := s.get(job.id)) is not None and j.state in
+                             jobs.TERMINAL_STATES and j, 90, interval=0.2,
+                             what="the job to end")
+            recovered_s = time.monotonic() - killed_at
         finally:
-            first.stop()
-            flush_db(url)
+            second.stop()
+    finally:
+        first.stop()
+        flush_db(url)
     assert final.state is JobState.SUCCEEDED, final.issues
     assert final.last_error is not None and final.last_error.code == "JOB_REQUEUED"
     assert final.attempts == 2
@@ -448,25 +445,24 @@ def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_queued_jobs_whose_messages_vanished_are_run(tmp_path: Path) -> None:
+def test_queued_jobs_whose_messages_vanished_are_run(tmp_path: Path, redis_base_url: str) -> None:
     """The messages of accepted jobs are gone from the broker (the AOF's last second, a flushed
     list): the worker's sweeper finds the queued records without a message once they are
     older than the lease and queues them again; each runs once."""
-    with redis_url(tmp_path / "redis") as base:
-        url = f"{base}/{DB + 2}"
+    url = f"{redis_base_url}/{DB + 2}"
+    flush_db(url)
+    area = _Area(tmp_path, url)
+    _, s, _ = area.client("q-vanish")
+    ids = [area.submit("q-vanish", synthetic(area.assets, f"vanish_{i}")).id
+           for i in range(3)]
+    assert s.client.llen("q-vanish") == 3
+    s.client.delete("q-vanish")  # every message lost; the records say queued
+    worker = area.worker("vanish", "q-vanish").start().wait_ready()
+    try:
+        done = _wait_all(s, ids, 90)
+    finally:
+        worker.stop()
         flush_db(url)
-        area = _Area(tmp_path, url)
-        _, s, _ = area.client("q-vanish")
-        ids = [area.submit("q-vanish", synthetic(area.assets, f"vanish_{i}")).id
-               for i in range(3)]
-        assert s.client.llen("q-vanish") == 3
-        s.client.delete("q-vanish")  # every message lost; the records say queued
-        worker = area.worker("vanish", "q-vanish").start().wait_ready()
-        try:
-            done = _wait_all(s, ids, 90)
-        finally:
-            worker.stop()
-            flush_db(url)
     assert {d.state for d in done.values()} == {JobState.SUCCEEDED}
     for d in done.values():
         assert d.last_error is not None and d.last_error.code == "JOB_REQUEUED"

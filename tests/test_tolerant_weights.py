@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 from pxr import Usd, UsdSkel
-from usd_checks import skel_binding
 
+from tests.usd_checks import skel_binding
 from worker.core import transforms as tf
 from worker.core.fitting import FitOptions, PartSpec, fit_rig
 from worker.core.rig import (

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, UsdSkel, Vt
-from test_default_clip import humanoid
 
+from tests.rigs import humanoid_with_clips
 from worker import __version__
 from worker.core.fitting import CapsuleFit
 from worker.core.precision import stored_animations
@@ -69,7 +69,7 @@ def _arm_only(rig: Rig) -> tuple[Rig, set[int]]:
 
 
 def test_still_capsules_get_one_sample_and_read_the_skinned_placement(tmp_path: Path) -> None:
-    rig, moving = _arm_only(humanoid(["Wave"]))
+    rig, moving = _arm_only(humanoid_with_clips(["Wave"]))
     fits = _fitted(rig)
     layers = write_asset(tmp_path, rig, fits, "hero")
     stored = stored_animations(rig)[0]
@@ -107,7 +107,7 @@ def test_still_capsules_get_one_sample_and_read_the_skinned_placement(tmp_path: 
 
 def test_validation_composes_the_written_layers_and_finds_what_parsing_finds(
         tmp_path: Path) -> None:
-    rig = humanoid(["Wave"])
+    rig = humanoid_with_clips(["Wave"])
     fits = _fitted(rig)
     layers = write_asset(tmp_path, rig, fits, "hero", bake=True, ragdoll=True)
     identifiers = [layer.identifier for layer in layers.open_layers]
@@ -134,7 +134,7 @@ def test_validation_composes_the_written_layers_and_finds_what_parsing_finds(
 
 def test_a_second_write_into_the_same_folder_replaces_what_held_layers_say(
         tmp_path: Path) -> None:
-    rig = humanoid(["Wave"])
+    rig = humanoid_with_clips(["Wave"])
     fits = _fitted(rig)
     first = write_asset(tmp_path, rig, fits, "hero")
     smaller = [replace(fit, radius=fit.radius / 2) for fit in fits]
@@ -229,7 +229,7 @@ def _schema_api_rig(stage: Usd.Stage, rig: Rig, asset: str) -> None:
 
 
 def _two_clips_and_a_hat() -> Rig:
-    rig = humanoid(["Wave", "Small"])
+    rig = humanoid_with_clips(["Wave", "Small"])
     head = rig.skeleton.names.index("mixamorig:Head")
     hat = Mesh("Hat", np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0.0]]), np.array([3], np.int32),
                np.array([0, 1, 2], np.int32), np.full((3, 1), head, np.int32), np.ones((3, 1)),
@@ -288,7 +288,7 @@ def _schema_api_colliders(layer: Sdf.Layer, rig_path: Path, prims: RigPrims,
 
 @pytest.mark.parametrize("kinematic", [True, False])
 def test_collider_layers_are_what_the_schema_api_writes(tmp_path: Path, kinematic: bool) -> None:
-    rig = humanoid(["Wave", "Small"])
+    rig = humanoid_with_clips(["Wave", "Small"])
     fits = _fitted(rig)
     layers = write_asset(tmp_path, rig, fits, "hero", kinematic=kinematic, bake=True)
     assert layers.prims is not None

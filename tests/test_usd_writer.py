@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdPhysics, UsdSkel
-from usd_checks import max_bind_joint_error, max_skinning_error
 
+from tests.usd_checks import max_bind_joint_error, max_skinning_error
 from worker.core.rig import Animation, Mesh, validate_rig
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError

@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from queue_support import assert_same_asset
 
+from tests.queue_support import assert_same_asset
+from tests.rigs import write_humanoid_glb
 from worker.core.limits import Limits
-from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig, rig_cache, sandbox
-from worker.exchange.glb_export import build_glb
 from worker.issues import CapfitError
 from worker.jobs import JobRequest, JobState, JobStatus, ProgressWriter, StageClock
 from worker.pipeline.fit import FitRequest, fit_asset
@@ -46,8 +45,7 @@ def cache() -> Iterator[None]:
 @pytest.fixture
 def glb(tmp_path: Path) -> Path:
     path = tmp_path / "walker.glb"
-    path.write_bytes(build_glb(make_humanoid(sides=8, frames=6).rig, asset_name="walker")[0])
-    return path
+    return write_humanoid_glb(path, asset_name="walker", sides=8, frames=6)
 
 
 def _crash() -> None:
@@ -131,7 +129,7 @@ def test_same_bytes_same_rig_other_bytes_a_new_load(cache: None, glb: Path, tmp_
     copy.write_bytes(glb.read_bytes())
     assert load_rig(copy) is first  # keyed by content, not by name
     assert load_rig(glb, Limits(max_vertices=10**6)) is not first  # other limits: other key
-    glb.write_bytes(build_glb(make_humanoid(sides=8, frames=7).rig, asset_name="walker")[0])
+    write_humanoid_glb(glb, asset_name="walker", sides=8, frames=7)
     changed = load_rig(glb)
     assert changed is not first and changed.animations[0].frame_count == 7
 
@@ -148,7 +146,7 @@ def test_the_cache_is_bounded(cache: None, tmp_path: Path) -> None:
     paths = []
     for n in range(rig_cache.MAX_ENTRIES + 2):
         path = tmp_path / f"r{n}.glb"
-        path.write_bytes(build_glb(make_humanoid(sides=8, frames=3 + n).rig)[0])
+        write_humanoid_glb(path, asset_name="asset", sides=8, frames=3 + n)
         paths.append(path)
         load_rig(path)
     assert len(rig_cache._entries) == rig_cache.MAX_ENTRIES

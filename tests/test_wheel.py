@@ -20,7 +20,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from fit_checks import physics_capsules
+
+from tests.fit_checks import physics_capsules
 
 pytestmark = pytest.mark.slow
 
@@ -36,13 +37,11 @@ def _run(cmd: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProce
     return done
 
 
-def test_wheel_installs_and_fits(tmp_path: Path) -> None:
+def test_wheel_installs_and_fits(tmp_path: Path, humanoid_glb: Path) -> None:
     git = shutil.which("git")
     if git is None or not (REPO / ".git").exists():
         pytest.skip("not a git checkout: no committed tree to build the wheel from")
     from worker import __version__
-    from worker.core.synthetic import make_humanoid
-    from worker.exchange.glb_export import build_glb
 
     start = time.monotonic()
     src = tmp_path / "src"
@@ -82,8 +81,7 @@ def test_wheel_installs_and_fits(tmp_path: Path) -> None:
     listed = _run([str(venv / "bin" / "capfit"), "profiles", "list"], tmp_path, 120).stdout
     assert "mixamo" in listed, listed
 
-    rig = tmp_path / "humanoid.glb"
-    rig.write_bytes(build_glb(make_humanoid(frames=6).rig, asset_name="humanoid")[0])
+    rig = humanoid_glb
     _run([str(venv / "bin" / "capfit"), "fit", str(rig), "-o", str(tmp_path / "out")], tmp_path, 300)
     print(f"wheel: build {built - start:.1f} s, venv + install {installed - built:.1f} s, "
           f"fit {time.monotonic() - installed:.1f} s")
