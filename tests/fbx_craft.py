@@ -155,7 +155,7 @@ def bomb_records(vertices: int = 0, indices: int = 0, weights: int = 0, keys: in
     links = [("OO", 11, 0), ("OO", 12, 0), ("OO", 10, 11), ("OO", 13, 12), ("OO", 14, 10),
              ("OO", 15, 14), ("OO", 12, 15), ("OO", 17, 16), ("OO", 18, 17),
              ("OP", 18, 12, "Lcl Translation"), ("OP", 19, 18, "d|X")]
-    connections = [("C", list(link), []) for link in links]
+    connections: list[Record] = [("C", list(link), []) for link in links]
     return [
         ("FBXHeaderExtension", [], [("FBXHeaderVersion", [1003], []),
                                     ("FBXVersion", [7400], [])]),
@@ -164,7 +164,7 @@ def bomb_records(vertices: int = 0, indices: int = 0, weights: int = 0, keys: in
     ]
 
 
-def bomb_binary(version: int = 7400, **counts: int) -> bytes:
+def bomb_binary(version: int = 7400, **counts: Any) -> bytes:
     """:func:`bomb_records` as a binary FBX."""
     return fbx_binary(version, bomb_records(**counts))
 

@@ -17,12 +17,15 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Self
 
 import pytest
+
+if TYPE_CHECKING:
+    from worker.jobs import JobOutput, JobStatus
 
 CAPFIT = str(Path(sys.executable).with_name("capfit"))
 REDIS_SERVER = shutil.which("redis-server")
@@ -127,7 +130,7 @@ class Service:
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_offset = 0
 
-    def start(self) -> Service:
+    def start(self) -> Self:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         handle = self.log.open("ab")
         self.log_offset = handle.tell()  # what this run writes comes after
@@ -154,7 +157,7 @@ class Service:
         self.proc = None
 
 
-def stop_all(services: list[Service]) -> None:
+def stop_all(services: Sequence[Service]) -> None:
     """SIGTERM every service at once, then wait for each (warm shutdowns overlap)."""
     for service in services:
         if service.alive():
@@ -246,6 +249,12 @@ def synthetic(folder: Path, name: str, suffix: str = ".usda", **kwargs: Any) -> 
     if not path.exists():
         write_humanoid_usd(path, **kwargs)
     return path
+
+
+def output_of(status: JobStatus) -> JobOutput:
+    """The output of a job that has one (a succeeded or failed fit), failing the test if not."""
+    assert status.output is not None, f"job {status.id} has no output: {status.state}"
+    return status.output
 
 
 VOLATILE_REPORT_KEYS = ("created_at", "timings")

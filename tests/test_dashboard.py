@@ -98,7 +98,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory, redis_base_url: str) -> Iter
     try:
         worker.wait_ready()
         server.wait_ready()
-        bodies = {"hero": {"input": "hero.usda"},
+        bodies: dict[str, dict[str, Any]] = {"hero": {"input": "hero.usda"},
                   "hero_bad": {"input": "hero_bad.usda", "overrides": BAD_OVERRIDES},
                   "broken": {"input": "broken.glb"}}
         submitted = {name: s.submit(body)["id"] for name, body in bodies.items()}

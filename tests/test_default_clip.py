@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdSkel
 
-from tests.fbx_craft import fbx_binary
+from tests.fbx_craft import Record, fbx_binary
 from tests.rigs import CLIP_FPS, humanoid_with_clips, still_clip
 from tests.support import shared_rig
 from worker.core import transforms as tf
@@ -335,11 +335,11 @@ def test_fbx_binary_active_stack_and_current_take(version: int) -> None:
     from worker.exchange.fbx import _declared_stack
 
     def document(active: str) -> tuple[str, list[str], list]:
-        prop = ("P", ["ActiveAnimStackName", "KString", "", "", active], [])
+        prop: Record = ("P", ["ActiveAnimStackName", "KString", "", "", active], [])
         return ("Documents", [], [("Document", ["", "Scene"], [
             ("Properties70", [], [("P", ["SourceObject", "object", "", ""], []), prop])])])
 
-    takes = ("Takes", [], [("Current", ["Take 001"], [])])
+    takes: Record = ("Takes", [], [("Current", ["Take 001"], [])])
     assert _declared_stack(fbx_binary(version, [document("mixamo.com"), takes]),
                            "binary") == "mixamo.com"
     # Blender writes an empty name: the legacy Takes section is next, else nothing.

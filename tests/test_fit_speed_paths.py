@@ -9,13 +9,14 @@ import gc
 import threading
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 import worker.core.precision as precision
 import worker.pipeline.fit as pipeline_fit
-from worker.core.rig import Animation, validate_rig
+from worker.core.rig import Animation, Rig, validate_rig
 from worker.core.synthetic import make_humanoid
 from worker.issues import CapfitError
 from worker.pipeline.fit import FitRequest, fit_asset
@@ -55,10 +56,14 @@ def test_clips_in_one_pass_equal_clip_by_clip() -> None:
 
 
 def test_stored_clips_are_computed_once_per_rig(monkeypatch: pytest.MonkeyPatch) -> None:
-    calls = []
+    calls: list[int] = []
     real = precision._stored_animations
-    monkeypatch.setattr(precision, "_stored_animations",
-                        lambda rig: calls.append(1) or real(rig))
+
+    def counted(rig: Rig) -> Any:
+        calls.append(1)
+        return real(rig)
+
+    monkeypatch.setattr(precision, "_stored_animations", counted)
     rig = clips_with_off_scales()
     first = precision.stored_animations(rig)
     again = precision.stored_animations(rig)

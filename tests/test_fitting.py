@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from worker.core import transforms as tf
 from worker.core.fitting import (
     FitOptions,
     PartSpec,
+    RadiusMode,
     dominant_chain,
     fit_parts,
     fit_rig,
@@ -47,12 +49,12 @@ MIXAMO_PARTS = [
 ]
 
 
-def mixamo_parts(skeleton: Skeleton, **kw: object) -> list[PartSpec]:
+def mixamo_parts(skeleton: Skeleton, **kw: Any) -> list[PartSpec]:
     return [PartSpec(name, skeleton.index(P + h), skeleton.index(P + t), **kw)
             for name, h, t in MIXAMO_PARTS]
 
 
-def segment_parts(skeleton: Skeleton, **kw: object) -> list[PartSpec]:
+def segment_parts(skeleton: Skeleton, **kw: Any) -> list[PartSpec]:
     """One part per synthetic segment: bone -> the joint its cylinder ends at."""
     return [PartSpec(bone, skeleton.index(P + bone), skeleton.index(P + end), **kw)
             for bone, (end, _, _) in _SEGMENTS.items()]
@@ -253,6 +255,7 @@ def test_vertex_on_head_and_tail_counts_once_seed_counts_twice() -> None:
     # Keeping the member list shows the duplicate.
     kept, _ = fit_parts(pts, idx, wts, skeleton, part,
                         FitOptions(min_vertices=1, count="influence", keep_members=True))
+    assert kept[0].member_vertices is not None
     assert sorted(kept[0].member_vertices.tolist()) == [0, 1, 1, 2]
 
 
@@ -266,6 +269,7 @@ def test_min_weight_and_dominant_membership() -> None:
         spec = PartSpec("p", 0, 1, **{"membership": "any", **kw})  # type: ignore[arg-type]
         fits, _ = fit_parts(pts, idx, wts, skeleton, [spec],
                             FitOptions(min_vertices=1, keep_members=True))
+        assert fits[0].member_vertices is not None
         return sorted(fits[0].member_vertices.tolist())
 
     assert members() == [0, 1, 2, 3]
@@ -425,8 +429,10 @@ def test_metrics_match_numpy_on_random_data() -> None:
     pts = rng.normal(size=(997, 3)) * 0.3 + [0.15, 0.05, 0.5]
     idx, wts = one_joint_influences(len(pts))
     d = point_segment_distances(pts, *skeleton.bind_positions())
-    for mode, extra in (("median", {}), ("percentile", {"percentile": 80.0}),
-                        ("cover", {"cover_fraction": 0.75}), ("mean", {}), ("max", {})):
+    modes: tuple[tuple[RadiusMode, dict[str, Any]], ...] = (
+        ("median", {}), ("percentile", {"percentile": 80.0}), ("cover", {"cover_fraction": 0.75}),
+        ("mean", {}), ("max", {}))
+    for mode, extra in modes:
         (fit,), _ = fit_parts(pts, idx, wts, skeleton, [PartSpec("p", 0, 1, radius_mode=mode, **extra)])
         out = np.maximum(d - fit.radius, 0)
         assert fit.inside_fraction == pytest.approx(np.mean(d <= fit.radius * (1 + 1e-9)))

@@ -286,6 +286,7 @@ def test_accessors_match_pygltflib(name: str) -> None:
             if index is None or not (key == "POSITION" or key.startswith(("JOINTS_", "WEIGHTS_"))):
                 continue
             expected = ref.accessor(index)
+            got: np.ndarray
             if key.startswith("JOINTS_"):
                 got = reader.ints(index, key, ("VEC4",), (5121, 5123))
             else:
@@ -612,13 +613,13 @@ def test_synthetic_rig_exact(tmp_path: Path) -> None:
     assert body.face_vertex_indices.tolist() == [0, 1, 2, 0, 2, 3]
     np.testing.assert_array_equal(body.joint_indices, [[0, 1, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0],
                                                        [0, 1, 0, 1]])
-    np.testing.assert_allclose(body.joint_weights, [[0.8, 0.2, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0],
-                                                    [0.2, 0.2, 0.3, 0.3]], atol=1e-12)
+    np.testing.assert_allclose(body.joint_weights, np.array([[0.8, 0.2, 0, 0], [1, 0, 0, 0], [1, 0, 0, 0],
+                                                             [0.2, 0.2, 0.3, 0.3]]), atol=1e-12)
     np.testing.assert_array_equal(body.geom_bind, np.eye(4))  # the node's own T(5,5,5) ignored
     # The strip (0,1,2),(1,3,2); skin 1 order [hand, hips, head] -> skeleton [4, 0, 2].
     assert arm.face_vertex_indices.tolist() == [0, 1, 2, 1, 3, 2]
     np.testing.assert_array_equal(arm.joint_indices, [[4, 0], [0, 0], [2, 0], [4, 0]])
-    np.testing.assert_allclose(arm.joint_weights, [[1, 0], [1, 0], [1, 0], [0.5, 0.5]])
+    np.testing.assert_allclose(arm.joint_weights, np.array([[1, 0], [1, 0], [1, 0], [0.5, 0.5]]))
     np.testing.assert_allclose(arm.geom_bind, C_ARM, atol=1e-12)
     # Rigid hat under the head: follows the head's bind, not its rest.
     assert hat.rigid_joint == 2 and hat.influences_per_vertex == 1
@@ -720,7 +721,7 @@ def test_choose_fps() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def expect(path: Path, code: str, pointer: str | None = None, **limits: int) -> CapfitError:
+def expect(path: Path, code: str, pointer: str | None = None, **limits: Any) -> CapfitError:
     with pytest.raises(CapfitError) as info:
         load_rig(path, Limits(**limits) if limits else None)
     assert info.value.code == code, info.value

@@ -7,6 +7,7 @@ import json
 import time
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from worker.issues import CapfitError
 
 USD_RIGS = shared_rigs_with_suffix(".usd", ".usda", ".usdc", ".usdz")
 # Time codes compared per file (the brief asks for 1/10/20/30 on OpenUSD_lbs).
-TIMES = {"OpenUSD_lbs.usda": [1, 10, 20, 30], "CesiumMan.usdz": [1, 12, 30, 48]}
+TIMES: dict[str, list[float]] = {"OpenUSD_lbs.usda": [1, 10, 20, 30], "CesiumMan.usdz": [1, 12, 30, 48]}
 
 
 def _col(m: object) -> np.ndarray:
@@ -42,7 +43,9 @@ def _usd_reference(path: Path, times: list[float]) -> tuple[dict, dict, dict]:
     """
     stage = Usd.Stage.Open(str(path))
     cache = UsdSkel.Cache()
-    points, joints, binds = {}, {}, {}
+    points: dict[Any, Any] = {}
+    joints: dict[Any, Any] = {}
+    binds: dict[Any, Any] = {}
     pred = Usd.TraverseInstanceProxies()
     for prim in stage.Traverse():
         if not prim.IsA(UsdSkel.Root):

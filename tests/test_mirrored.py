@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worker.core.fitting import FitOptions, PartSpec, fit_parts
+from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts
 from worker.core.mirrored import MirrorOptions, pool_mirrored
 from worker.core.rig import build_skeleton
 
@@ -19,7 +19,7 @@ def _tube(start: np.ndarray, end: np.ndarray, radius: float, rings: int, sides: 
 
 
 def _legs(left_radius: float, right_radius: float, right_rings: int = 20,
-          membership: str = "segment"):
+          membership: Membership = "segment"):
     """Two horizontal 'legs' along x from a root, mirrored in x: LeftLeg (+x), RightLeg (-x)."""
     names = ["Root", "LeftLeg", "LeftFoot", "RightLeg", "RightFoot"]
     parents = [-1, 0, 1, 0, 3]

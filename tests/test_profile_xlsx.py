@@ -142,7 +142,7 @@ def test_unreadable_cells_and_files(tmp_path: Path) -> None:
 
 def test_template_without_a_matching_profile_has_empty_required_rows(tmp_path: Path) -> None:
     rig = make_humanoid().rig
-    types = {"Robot": ("Torso", "Head")}
+    types: dict[str, tuple[str, ...]] = {"Robot": ("Torso", "Head")}
     out = write_template(tmp_path / "robot.xlsx", rig, "Robot", types,
                          [PartRow("Antenna", "mixamorig:Head", "mixamorig:HeadTop_End")])
     rows = list(load_workbook(out)["Editor"].iter_rows(min_row=2, values_only=True))

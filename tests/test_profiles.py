@@ -332,7 +332,8 @@ def test_duplicate_part() -> None:
     profile = parse("Part Name,HeadBone,TailBone\nHead,a,b\nNeck,c,d\nHead,e,f\n")
     assert codes(profile.issues) == ["PROFILE_DUPLICATE_PART"]
     assert profile.issues[0].pointer == "Head (line 4)"
-    assert profile.part("Head").head == "a"  # the first definition is kept
+    head = profile.part("Head")
+    assert head is not None and head.head == "a"  # the first definition is kept
 
 
 @pytest.mark.parametrize("text", ["", "\n\n", "# only: comments\n", "Name,Head,Tail\nA,b,c\n",

@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -23,6 +24,7 @@ from tests.queue_support import (
     assert_same_asset,
     cli_fit,
     flush_db,
+    output_of,
     stop_all,
     synthetic,
     wait_for,
@@ -55,7 +57,7 @@ class Env:
     def settings(self, queue: str, **extra: str) -> Settings:
         return load_settings(self.env(queue, **extra))
 
-    def worker(self, name: str, queue: str, concurrency: int = 1, **extra: str) -> Worker:
+    def worker(self, name: str, queue: str, *, concurrency: int = 1, **extra: str) -> Worker:
         return Worker(self.env(queue, **extra), name, self.root / "logs" / f"{name}.log",
                       concurrency)
 
@@ -131,7 +133,7 @@ def _slow_rig(qenv: Env) -> Path:
 def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Worker]) -> None:
     client = Client(qenv.settings("q-pair"))
     inputs: list[tuple[Path, dict[str, object], list[str]]] = []
-    variants = [
+    variants: list[dict[str, Any]] = [
         {"prefix": "mixamorig:"}, {"prefix": ""}, {"prefix": "Model:"},
         {"scale": 0.8}, {"scale": 1.25, "sides": 12}, {"meters_per_unit": 0.01},
         {"blend": 0.25}, {"blend": 0.5, "prefix": ""}, {"ring_factor": 2},
@@ -160,11 +162,11 @@ def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Wor
         assert final.state is JobState.SUCCEEDED, (path.name, final.issues)
         assert final.attempts == 1 and final.retries == 0 and not final.reused
         assert final.output is not None
-        folder = Path(final.output.folder)
+        folder = Path(output_of(final).folder)
         assert folder == final.output_dir(qenv.out)
-        assert Path(final.output.root_layer).is_file()
+        assert Path(output_of(final).root_layer).is_file()
         assert_same_asset(folder, reference)
-        on_disk = JobStatus.model_validate_json(Path(final.output.record).read_bytes())
+        on_disk = JobStatus.model_validate_json(Path(output_of(final).record).read_bytes())
         assert on_disk.model_dump(exclude={"updated_at"}) == final.model_dump(
             exclude={"updated_at"})
     hosts = {f.worker_host for f in finals}
@@ -175,7 +177,7 @@ def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Wor
     assert not again.created and again.status.id == finals[0].id
 
     # With the index lost, a new job finds the finished folder and reuses it without refitting.
-    report = Path(finals[1].output.report)
+    report = Path(output_of(finals[1]).report)
     mtime = report.stat().st_mtime_ns
     client.store.client.delete(client.store._k("ref", finals[1].ref))
     fresh = client.submit(inputs[1][0], **inputs[1][1])
@@ -184,7 +186,7 @@ def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Wor
     assert reused.state is JobState.SUCCEEDED and reused.reused
     assert reused.issues[0].code == "JOB_RESULT_REUSED"
     assert report.stat().st_mtime_ns == mtime
-    assert reused.output == finals[1].output.model_copy(update={"record": reused.output.record})
+    assert reused.output == output_of(finals[1]).model_copy(update={"record": output_of(reused).record})
 
 
 def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Worker) -> None:
@@ -208,13 +210,13 @@ def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Wor
     assert final.attempts == 2 and final.retries == 0
     assert final.worker_pid != victim and solo.alive()
     reference = cli_fit(source, qenv.root / "reference")
-    assert_same_asset(Path(final.output.folder), reference)
+    assert_same_asset(Path(output_of(final).folder), reference)
     # Exactly one result: one job for the asset, one folder, one record, no torn temp folder.
     listed, total = client.store.list_jobs(asset=job.asset)
     assert total == 1 and listed[0].id == job.id
     assert sorted(p.name for p in asset_dir.iterdir()) == [
         job.key[:16], f"{job.key[:16]}.{job.id}.job.json"]
-    assert json.loads(Path(final.output.record).read_text())["state"] == "succeeded"
+    assert json.loads(Path(output_of(final).record).read_text())["state"] == "succeeded"
 
 
 def test_corrupt_file_fails_with_its_code_and_the_worker_goes_on(qenv: Env, solo: Worker
@@ -323,7 +325,7 @@ def test_workers_pick_up_new_and_changed_profiles_without_restart(qenv: Env, sol
     shutil.copyfile(SHIPPED_PROFILE_DIR / "mixamo.csv", profile)  # added after the start
     first = client.wait(client.submit(source, profile="studio_custom").status.id)
     assert first.state is JobState.SUCCEEDED, first.issues
-    report = json.loads(Path(first.output.report).read_text())
+    report = json.loads(Path(output_of(first).report).read_text())
     assert report["profile"]["name"] == "studio_custom"
 
     lines = profile.read_text().splitlines()
@@ -334,9 +336,9 @@ def test_workers_pick_up_new_and_changed_profiles_without_restart(qenv: Env, sol
     assert second.created and second.status.key != first.key  # the profile is in the key
     changed = client.wait(second.status.id)
     assert changed.state is JobState.SUCCEEDED, changed.issues
-    parts = {c["part"] for c in json.loads(Path(changed.output.report).read_text())["colliders"]}
+    parts = {c["part"] for c in json.loads(Path(output_of(changed).report).read_text())["colliders"]}
     assert parts and not parts & {"LeftHand", "RightHand"}
-    assert len(json.loads(Path(first.output.report).read_text())["colliders"]) == \
+    assert len(json.loads(Path(output_of(first).report).read_text())["colliders"]) == \
         len(parts) + 2
     profile.unlink()
 
@@ -369,7 +371,7 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
         remount(healthy)
         final = client.wait(job.id, 60)
         assert final.state is JobState.SUCCEEDED and final.retries >= 1, final.issues
-        assert Path(final.output.root_layer).is_relative_to(healthy / "out")  # resolved
+        assert Path(output_of(final).root_layer).is_relative_to(healthy / "out")  # resolved
 
         remount(broken)
         doomed = client.wait(client.submit(synthetic(qenv.assets, "flaky_two")).status.id, 90)
@@ -422,7 +424,8 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
         assert [client.get(j.id).state for j in first] == [JobState.QUEUED] * 3
         assert jobs.queue_depth(client.store.client, "q-aof") == 3
 
-        worker = qenv.worker("aof", "q-aof", **env).start().wait_ready()
+        # env: CAPFIT_* settings only, never a "concurrency" key.
+        worker = qenv.worker("aof", "q-aof", **env).start().wait_ready()  # type: ignore[arg-type]
         done = [client.wait(j.id) for j in first]
         worker.stop()
         assert all(d.state is JobState.SUCCEEDED for d in done)
@@ -437,7 +440,7 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
             assert restored.state is JobState.SUCCEEDED and restored.output == d.output
         _, total = client.store.list_jobs(state=JobState.SUCCEEDED)
         assert total == 3
-        worker = qenv.worker("aof2", "q-aof", **env).start().wait_ready()
+        worker = qenv.worker("aof2", "q-aof", **env).start().wait_ready()  # type: ignore[arg-type]
         try:
             again = [client.wait(j.id) for j in late]
         finally:

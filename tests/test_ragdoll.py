@@ -439,7 +439,7 @@ def facing_ragdoll(request: pytest.FixtureRequest, tmp_path_factory: pytest.Temp
     return result, stage, np.array(forward, dtype=np.float64)
 
 
-def _rotation(q) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _rotation(q) -> np.ndarray:
     return np.array(Gf.Matrix3d(Gf.Rotation(q))).T  # Gf is row-vector
 
 
@@ -454,7 +454,7 @@ def _hinges(stage: Usd.Stage) -> dict[str, dict[str, Any]]:
         axis = w0[:3, :3] @ _rotation(d.localPose0Orientation) @ np.array([1.0, 0, 0])
         anchor = (w0 @ np.array([*d.localPose0Position, 1.0]))[:3]
 
-        def far_cap(w: np.ndarray, body, anchor: np.ndarray = anchor  # type: ignore[no-untyped-def]
+        def far_cap(w: np.ndarray, body, anchor: np.ndarray = anchor
                     ) -> np.ndarray:
             h = UsdGeom.Capsule(stage.GetPrimAtPath(body)).GetHeightAttr().Get()
             caps = [(w @ np.array([0, 0, s * h / 2, 1.0]))[:3] for s in (-1, 1)]

@@ -400,7 +400,7 @@ def write_routes(app: Any) -> list[tuple[str, str]]:
     found = []
     for route in app.routes:
         if isinstance(route, APIRoute):
-            found += [(m, route.path) for m in sorted(route.methods & WRITE_METHODS)]
+            found += [(m, route.path) for m in sorted((route.methods or set()) & WRITE_METHODS)]
     return found
 
 
@@ -490,7 +490,7 @@ def send_pickled(url: str, queue: str, job_id: str, marker: Path) -> None:
 
     from worker.queue.app import TASK_NAME
 
-    body = ((f"{job_id}", {"id": job_id, "input": str(marker)}), {}, {})
+    body: tuple[Any, ...] = ((f"{job_id}", {"id": job_id, "input": str(marker)}), {}, {})
     headers = {"lang": "py", "task": TASK_NAME, "id": job_id, "root_id": job_id,
                "parent_id": None, "group": None, "retries": 0, "argsrepr": "", "kwargsrepr": ""}
     with Connection(url) as conn:
@@ -538,10 +538,14 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
 
             s = wait_for(running, 60, interval=0.01, what="the job to start")
             time.sleep(rng.uniform(0.0, 0.8))  # a random moment of the attempt
-            assert store.get(job.id).state is JobState.RUNNING, "ended before the kill"
+            now = store.get(job.id)
+            assert now is not None and now.state is JobState.RUNNING, "ended before the kill"
             os.kill(s.worker_pid, signal.SIGKILL)
-            final = wait_for(lambda j=job.id: (x := store.get(j)) and
-                             x.state in jobs.TERMINAL_STATES and x, 120, what="the job to end")
+            def ended(job_id: str = job.id) -> Any:
+                x = store.get(job_id)
+                return x if x is not None and x.state in jobs.TERMINAL_STATES else None
+
+            final = wait_for(ended, 120, what="the job to end")
             runs.append((source, job, final, s.worker_pid))
         assert worker.alive()
     finally:

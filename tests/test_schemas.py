@@ -8,6 +8,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from pydantic import BaseModel
 
 from tests.queue_support import CAPFIT
 from worker.contracts import export
@@ -29,10 +30,12 @@ def test_committed_schema_file_matches_the_code(name: str) -> None:
 def test_every_payload_model_is_versioned_and_exported() -> None:
     exported = {name: json.loads(text) for name, text in export.render_all().items()
                 if name.endswith(".json")}
-    for model, file_name, version in [(FitReport, "fit_report.schema.json", "FitReport.1"),
-                                      (JobRequest, "job_request.schema.json", "JobRequest.1"),
-                                      (JobStatus, "job_status.schema.json", "JobStatus.1"),
-                                      (JobList, "job_list.schema.json", "JobList.1")]:
+    models: list[tuple[type[BaseModel], str, str]] = [
+        (FitReport, "fit_report.schema.json", "FitReport.1"),
+        (JobRequest, "job_request.schema.json", "JobRequest.1"),
+        (JobStatus, "job_status.schema.json", "JobStatus.1"),
+        (JobList, "job_list.schema.json", "JobList.1")]
+    for model, file_name, version in models:
         doc = exported[file_name]
         assert doc["$schema"].endswith("2020-12/schema") and doc["$id"] == file_name
         assert doc["properties"]["schema_version"]["const"] == version

@@ -163,7 +163,7 @@ def api_routes(app: Any) -> list[APIRoute]:
 
 def _get_paths(stack: Stack) -> list[str]:
     app = create_app(load_settings(stack.env))
-    paths = sorted({r.path for r in api_routes(app) if "GET" in r.methods})
+    paths = sorted({r.path for r in api_routes(app) if "GET" in (r.methods or ())})
     assert {"/qa/files/{job_id}/{name:path}", "/qa/asset/{asset}"} <= set(paths)
     return paths
 

@@ -25,6 +25,7 @@ from tests.queue_support import (
     assert_same_asset,
     cli_fit,
     flush_db,
+    output_of,
     synthetic,
     wait_for,
 )
@@ -114,7 +115,7 @@ def test_heartbeat_renews_and_notices_a_takeover(store: tuple[Settings, JobStore
         beat.check()
         s.client.set(s.lease_key("hb"), Lease(host="x", pid=1, started="1").value(), px=5000)
         with pytest.raises(jobs.LeaseLost):
-            wait_for(lambda: beat.check(), 3, what="the heartbeat to notice")  # type: ignore[func-returns-value]
+            wait_for(lambda: beat.check(), 3, what="the heartbeat to notice")
     assert s.leased(["hb"]) == [True]  # someone else's lease is not dropped on exit
 
 
@@ -400,7 +401,7 @@ def test_redis_restart_mid_job_loses_nothing(tmp_path: Path) -> None:
         server.stop()
     assert {d.state for d in done.values()} == {JobState.SUCCEEDED}, \
         {i: (d.state, d.issues) for i, d in done.items()}
-    assert_same_asset(Path(done[ids[0]].output.folder), cli_fit(slow, tmp_path / "reference"))
+    assert_same_asset(Path(output_of(done[ids[0]]).folder), cli_fit(slow, tmp_path / "reference"))
     folders = sorted(p.name for p in (area.out / "rs_slow").iterdir())
     assert len(folders) == 2  # one asset folder and its record: nothing duplicated or torn
 
@@ -441,7 +442,7 @@ def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path, redis_base
     assert final.attempts == 2
     print(f"lost worker: job done by the second worker {recovered_s:.1f} s after the kill")
     assert recovered_s < 60
-    assert_same_asset(Path(final.output.folder), cli_fit(source, tmp_path / "reference"))
+    assert_same_asset(Path(output_of(final).folder), cli_fit(source, tmp_path / "reference"))
 
 
 @pytest.mark.slow

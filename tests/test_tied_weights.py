@@ -54,7 +54,11 @@ def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[slice
     (y, z) = (0.5, 0.5) (on the box's edge) and (0.5, 1.1) (off it). Weights: x = 0 joint1,
     x = 1 joint1 / joint2 0.5 each, x = 2 joint2 on the box and joint3 on the bars."""
     pieces = [_bar(0.0, 0.0, 0.5), _bar(0.5, 0.5, 0.05), _bar(0.5, 1.1, 0.05)]
-    points, tris, idx, wts, where = [], [], [], [], []
+    points: list[np.ndarray] = []
+    tris: list[np.ndarray] = []
+    idx: list[np.ndarray] = []
+    wts: list[np.ndarray] = []
+    where: list[slice] = []
     for n, (p, t) in enumerate(pieces):
         base = sum(len(q) for q in points)
         where.append(slice(base, base + len(p)))

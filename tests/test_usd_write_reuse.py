@@ -197,8 +197,9 @@ def _schema_api_rig(stage: Usd.Stage, rig: Rig, asset: str) -> None:
         skel_anim.CreateJointsAttr(Vt.TokenArray(sk.paths))
         attrs = (skel_anim.CreateTranslationsAttr(), skel_anim.CreateRotationsAttr(),
                  skel_anim.CreateScalesAttr())
-        values = (anim.translations.astype(np.float32), anim.rotations.astype(np.float32),
-                  anim.scales.astype(np.float16))
+        values: tuple[np.ndarray, ...] = (anim.translations.astype(np.float32),
+                                          anim.rotations.astype(np.float32),
+                                          anim.scales.astype(np.float16))
         for frame, time in enumerate(clip_time_codes(anim, rig.animations[0].fps).tolist()):
             for attr, array, kind in zip(attrs, values, (Vt.Vec3fArray, Vt.QuatfArray,
                                                          Vt.Vec3hArray), strict=True):

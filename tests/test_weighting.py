@@ -26,7 +26,7 @@ from worker.core.fitting import (
     weighted_quantile,
     weighted_statistic,
 )
-from worker.core.rig import Mesh, build_skeleton, triangles, vertex_areas
+from worker.core.rig import Mesh, Skeleton, build_skeleton, triangles, vertex_areas
 from worker.core.synthetic import make_humanoid
 from worker.jobs import JobOptions
 from worker.usd.skel import write_rig
@@ -48,7 +48,7 @@ def _tube(radii_and_heights: list[tuple[float, float]], sides: int = 16
     return pts, np.concatenate(quads)
 
 
-def _shin() -> tuple[Mesh, object]:
+def _shin() -> tuple[Mesh, Skeleton]:
     """Knee at z = 0.45, ankle at z = 0.0: a calf of r 0.06 with 8 rings 0.04 apart, then an
     ankle of r 0.035 with 16 rings 0.005 apart (14x less area per vertex: 3.7x less weight),
     all on the shin bone."""

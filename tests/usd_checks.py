@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdSkel
 
-from worker.core.rig import Rig
+from worker.core.rig import Animation, Rig
 from worker.core.skinning import skin_points
 from worker.usd.skel import CLIP_VARIANT_SET, clip_time_codes, gf_to_matrix, time_codes_per_second
 
@@ -33,7 +33,7 @@ def max_skinning_error(rig: Rig, stage: Usd.Stage, samples: int = 4) -> float:
     """
     worst = 0.0
     tcps = time_codes_per_second(rig)
-    clips = rig.animations or [None]
+    clips: list[Animation | None] = [*rig.animations] or [None]
     vset = stage.GetDefaultPrim().GetVariantSets().GetVariantSet(CLIP_VARIANT_SET)
     # Variants are named after the clips' SkelAnimation prims, authored in clip order.
     anim_scope = stage.GetDefaultPrim().GetChild("Animations")
