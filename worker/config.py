@@ -104,6 +104,9 @@ RETRY_BACKOFF_MAX = 60.0
 
 @dataclass(frozen=True)
 class Settings:
+    """Every setting of the queue, the worker and the API, one field per ``CAPFIT_*`` variable of
+    the table above; built by :func:`load_settings`, validated by :meth:`check`."""
+
     broker_url: str = DEFAULT_BROKER_URL
     result_backend: str = DEFAULT_BROKER_URL
     api_token: str | None = None

@@ -22,23 +22,30 @@ from typing import Any
 
 
 class Severity(enum.StrEnum):
+    """How bad an issue is: an ``error`` makes the result not ok (``ok: false``, a failing exit
+    code); ``warning`` and ``info`` are only reported."""
+
     ERROR = "error"
     WARNING = "warning"
     INFO = "info"
 
     @property
     def rank(self) -> int:
+        """Order for picking the worst severity: error 2, warning 1, info 0."""
         return {"error": 2, "warning": 1, "info": 0}[self.value]
 
 
 @dataclass(frozen=True)
 class IssueType:
+    """One catalogue entry: a stable code, its fixed severity and its message template."""
+
     code: str
     severity: Severity
     template: str
     """A ``str.format`` template; its fields are the issue's ``args``."""
 
     def fields(self) -> set[str]:
+        """The names the template formats: the arguments :func:`issue` must be given."""
         return {name for _, name, _, _ in string.Formatter().parse(self.template) if name}
 
 
@@ -317,6 +324,7 @@ class Issue:
         return f"{self.code}: {self.message}" + (f" [{where}]" if where else "")
 
     def to_dict(self) -> dict[str, Any]:
+        """The JSON form (the fields of ``IssueModel``): ``args`` left out, the message has them."""
         return {
             "code": self.code,
             "severity": self.severity.value,
@@ -361,6 +369,7 @@ class CapfitError(Exception):
 
     @property
     def code(self) -> str:
+        """The catalogue code of the carried issue."""
         return self.issue.code
 
     def with_file(self, file: str) -> CapfitError:
@@ -371,8 +380,10 @@ class CapfitError(Exception):
 
 
 def worst(issues: list[Issue]) -> Severity | None:
+    """The highest severity among ``issues``; None when there are none."""
     return max((i.severity for i in issues), key=lambda s: s.rank, default=None)
 
 
 def has_errors(issues: list[Issue]) -> bool:
+    """Whether any of ``issues`` is an error, i.e. the result they describe is not ok."""
     return any(i.severity is Severity.ERROR for i in issues)

@@ -23,12 +23,26 @@ from worker.jobs import JobStore, queue_depth
 
 
 class JobCollector(Collector):
+    """A Prometheus collector that reads the job store and the broker's queue afresh at every
+    scrape (no in-process counters, so every API replica reports the same values).
+
+    Parameters
+    ----------
+    store : JobStore
+        The job store holding the state counts, dead letters and fit-time histogram.
+    broker : Any
+        A connection to the Celery broker, to measure the queue depth.
+    queue : str
+        The name of the job queue.
+    """
+
     def __init__(self, store: JobStore, broker: Any, queue: str) -> None:
         self.store = store
         self.broker = broker
         self.queue = queue
 
     def collect(self) -> Iterator[Metric]:
+        """Jobs by state, queue depth, dead letters and the fit-duration histogram."""
         jobs = GaugeMetricFamily("capfit_jobs", "Jobs by state", labels=["state"])
         for state, count in self.store.counts().items():
             jobs.add_metric([state], count)
@@ -47,6 +61,8 @@ class JobCollector(Collector):
 
 
 def render(store: JobStore, broker: Any, queue: str) -> tuple[bytes, str]:
+    """The ``/metrics`` body and its content type, from a fresh registry holding only the job
+    collector (so the process's own default metrics are not exported)."""
     registry = CollectorRegistry(auto_describe=False)
     registry.register(JobCollector(store, broker, queue))
     return generate_latest(registry), CONTENT_TYPE_LATEST

@@ -45,6 +45,7 @@ class BodyLimit:
         return f"{JSON_BODY_LIMIT} (a JSON request body)"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on, counting its body; methods without a body pass unchecked."""
         if scope["type"] != "http" or scope.get("method") in ("GET", "HEAD", "DELETE"):
             await self.app(scope, receive, send)
             return
@@ -126,6 +127,7 @@ class SecurityHeaders:
                         for k, v in headers.items()]
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Pass the request on, appending the missing headers to the response's start."""
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -148,6 +150,7 @@ class HeadAsGet:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Run a ``HEAD`` request as ``GET``, sending its headers and one empty body."""
         if scope["type"] != "http" or scope.get("method") != "HEAD":
             await self.app(scope, receive, send)
             return

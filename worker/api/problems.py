@@ -45,6 +45,20 @@ def status_for(code: str) -> int:
 
 def problem(item: Issue, status: int | None = None, instance: str | None = None,
             extra: dict[str, Any] | None = None) -> Problem:
+    """The problem document of one issue.
+
+    Parameters
+    ----------
+    item : Issue
+        The issue; its code names the problem (``type`` ``/v1/issues/<code>``) and its message
+        is the ``detail``.
+    status : int, optional
+        HTTP status; default :func:`status_for` the code.
+    instance : str, optional
+        The request path the problem is about.
+    extra : dict, optional
+        Further members of the document (e.g. pydantic's ``errors`` of a 422).
+    """
     status = status or status_for(item.code)
     doc = Problem(type=f"/v1/issues/{item.code}", title=_TITLES.get(status, "Error"),
                   status=status, detail=item.message, instance=instance, code=item.code,
@@ -55,6 +69,8 @@ def problem(item: Issue, status: int | None = None, instance: str | None = None,
 def problem_response(item: Issue | CapfitError, status: int | None = None,
                      instance: str | None = None, headers: dict[str, str] | None = None,
                      extra: dict[str, Any] | None = None) -> JSONResponse:
+    """:func:`problem` as an ``application/problem+json`` response (a 401 also carries the
+    ``WWW-Authenticate`` challenge); a :class:`CapfitError` stands for its issue."""
     if isinstance(item, CapfitError):
         item = item.issue
     doc = problem(item, status, instance, extra)
@@ -65,10 +81,13 @@ def problem_response(item: Issue | CapfitError, status: int | None = None,
 
 
 def bad_request(detail: str, pointer: str = "") -> Issue:
+    """A ``JOB_BAD_REQUEST`` issue: a request the API cannot take, ``detail`` saying why."""
     return issue("JOB_BAD_REQUEST", pointer, detail=detail)
 
 
 def catalogue_entry(code: str) -> dict[str, str] | None:
+    """The ``/v1/issues`` entry of ``code`` (code, severity, message template); None when the
+    code is not in the catalogue."""
     kind = CATALOGUE.get(code)
     if kind is None:
         return None

@@ -35,6 +35,8 @@ def _models() -> dict[str, type[BaseModel]]:
 
 
 def model_schema(model: type[BaseModel], file_name: str) -> dict[str, Any]:
+    """The JSON Schema document of ``model`` as written to ``schemas/<file_name>``: pydantic's
+    schema headed by the draft 2020-12 dialect and ``$id`` set to the file name."""
     return {"$schema": DIALECT, "$id": file_name, **model.model_json_schema()}
 
 

@@ -9,9 +9,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from worker.issues import Issue
 
 
-# An Issue without its arguments (the message has them filled in). No docstring: pydantic
-# would put it in the published schemas as the model's description.
-class IssueModel(BaseModel):
+# An Issue without its arguments (the message has them filled in).
+class IssueModel(BaseModel):  # noqa: D101 - a docstring would become the schema's description
     model_config = ConfigDict(extra="forbid")
 
     code: str = Field(description="Stable catalogue code, e.g. PROFILE_UNKNOWN_BONE")
@@ -22,5 +21,6 @@ class IssueModel(BaseModel):
 
     @classmethod
     def of(cls, item: Issue) -> IssueModel:
+        """The serialized form of ``item``: its severity as the plain string, arguments dropped."""
         return cls(code=item.code, severity=item.severity.value, message=item.message,
                    pointer=item.pointer, file=item.file)

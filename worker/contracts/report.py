@@ -83,11 +83,11 @@ class ColliderQA(_Model):
         None, description="Worst sampled frame over all clips (skinned vertices, moving capsule)")
 
 
-class ClipColliderQA(FrameOutsideQA):
+class ClipColliderQA(FrameOutsideQA):  # noqa: D101 - a docstring would become the schema's description
     part: str
 
 
-class ClipQA(_Model):
+class ClipQA(_Model):  # noqa: D101 - a docstring would become the schema's description
     name: str
     frames: int = Field(description="Frames in the clip")
     sampled_frames: list[float] = Field(description="Frame numbers checked")
@@ -100,7 +100,7 @@ class ClipQA(_Model):
     worst_overlap: OverlapQA | None = None
 
 
-class SymmetryQA(_Model):
+class SymmetryQA(_Model):  # noqa: D101 - a docstring would become the schema's description
     left: str
     right: str
     radius_ratio: float = Field(description="Left radius / right radius")
@@ -108,13 +108,13 @@ class SymmetryQA(_Model):
                                        "None when both are spheres")
 
 
-class MissingPartQA(_Model):
+class MissingPartQA(_Model):  # noqa: D101 - a docstring would become the schema's description
     part: str
     reason: str = Field(description="Code of the issue that explains it, or a short text")
     required: bool = Field(description="A required part of the character type")
 
 
-class VolumeQA(_Model):
+class VolumeQA(_Model):  # noqa: D101 - a docstring would become the schema's description
     colliders_m3: float = Field(description="Sum of capsule volumes (overlaps counted twice)")
     union_m3: float = Field(description="Volume of the union of the capsules (voxel grid)")
     mesh_m3: float = Field(description="Mesh solid volume at bind pose")
@@ -129,7 +129,7 @@ class VolumeQA(_Model):
                           "outside shares and the ratio are not checked")
 
 
-class SpineQA(_Model):
+class SpineQA(_Model):  # noqa: D101 - a docstring would become the schema's description
     hips: str = Field(description="Joint where the spine starts: the first deforming joint "
                                   "with three or more deforming children")
     chest: str = Field(description="Joint where it ends: the next such joint (or a leaf)")
@@ -193,7 +193,7 @@ class QAReport(_Model):
                                                           "sampled (None: no animation)")
 
 
-class ColliderReport(_Model):
+class ColliderReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     part: str
     head_joint: str = Field(description="Original name of the joint the collider is bound to")
     tail_joint: str
@@ -226,7 +226,7 @@ class ColliderReport(_Model):
     qa: ColliderQA | None = Field(None, description="Fit-quality metrics and severity")
 
 
-class ProfileReport(_Model):
+class ProfileReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     name: str
     path: str = ""
     character_type: str = ""
@@ -235,7 +235,7 @@ class ProfileReport(_Model):
     parts_fitted: int = 0
 
 
-class InputReport(_Model):
+class InputReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     path: str
     sha256: str
     size_bytes: int
@@ -243,7 +243,7 @@ class InputReport(_Model):
     source_application: str = ""
 
 
-class ClipReport(_Model):
+class ClipReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     name: str
     fps: float
     frames: int
@@ -256,7 +256,7 @@ class ClipReport(_Model):
                                  "default unless the file declares an active clip")
 
 
-class StageReport(_Model):
+class StageReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     up_axis: Literal["Y", "Z"]
     meters_per_unit: float
     height: float = Field(description="Rig height at bind pose, stage units")
@@ -268,7 +268,7 @@ class StageReport(_Model):
     default_clip_reason: str = Field("", description="Why it is the default (CLIP_DEFAULT)")
 
 
-class OutputReport(_Model):
+class OutputReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     folder: str
     root_layer: str
     rig_layer: str
@@ -279,7 +279,7 @@ class OutputReport(_Model):
         default_factory=dict, description="PNG previews: front, side, frames (contact sheet)")
 
 
-class FitOptionsReport(_Model):
+class FitOptionsReport(_Model):  # noqa: D101 - a docstring would become the schema's description
     max_influences: int
     min_vertices: int
     bake: bool

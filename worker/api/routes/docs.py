@@ -47,12 +47,14 @@ def _swagger_dir(settings: Settings) -> Path:
 
 @router.get("/docs")
 def docs_page(settings: SettingsDep) -> HTMLResponse:
+    """The Swagger UI page; a coded 404 when ``swagger-ui-dist`` is not installed."""
     _swagger_dir(settings)
     return HTMLResponse(DOCS_PAGE, headers={"Cache-Control": "no-cache"})
 
 
 @router.get("/docs/assets/{name}")
 def docs_asset(settings: SettingsDep, name: str) -> FileResponse:
+    """One of :data:`DOCS_ASSETS` from ``swagger-ui-dist``; any other name is a coded 404."""
     if name not in DOCS_ASSETS:
         raise CapfitError("JOB_NOT_FOUND", name, id=name)
     return FileResponse(_swagger_dir(settings) / name, media_type=DOCS_ASSETS[name],

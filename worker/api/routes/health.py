@@ -19,7 +19,7 @@ router = APIRouter()
 
 @router.get("/healthz", summary="Liveness and Redis reachability",
             responses={503: PROBLEM_RESPONSES[503]})
-def healthz(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Any:
+def healthz(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Any:  # noqa: D103 - a docstring would become the OpenAPI description
     checks: dict[str, str] = {}
     try:
         store.ping()
@@ -35,6 +35,6 @@ def healthz(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Any:
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
-def metrics(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Response:
+def metrics(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Response:  # noqa: D103 - a docstring would become the OpenAPI description
     body, content_type = render(store, broker, settings.queue)
     return Response(body, media_type=content_type)

@@ -11,12 +11,12 @@ router = APIRouter()
 
 
 @router.get("/v1/issues", summary="The issue-code catalogue")
-def list_issues() -> list[dict[str, str]]:
+def list_issues() -> list[dict[str, str]]:  # noqa: D103 - a docstring would become the OpenAPI description
     return [e for code in CATALOGUE if (e := catalogue_entry(code)) is not None]
 
 
 @router.get("/v1/issues/{code}", responses=PROBLEM_RESPONSES, summary="One issue code")
-def get_issue(code: str) -> dict[str, str]:
+def get_issue(code: str) -> dict[str, str]:  # noqa: D103 - a docstring would become the OpenAPI description
     entry = catalogue_entry(code)
     if entry is None:
         raise CapfitError("JOB_NOT_FOUND", code, id=code)

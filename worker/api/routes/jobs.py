@@ -39,7 +39,7 @@ def _accepted(response: Response, submission: jobs.Submission) -> JobStatus:
 @router.post("/v1/jobs", status_code=202, response_model=JobStatus, dependencies=WRITE_ACCESS,
              responses=_ACCEPTED_RESPONSES,
              summary="Check in a rig by path (inside CAPFIT_ASSET_ROOTS)")
-def create_job(settings: SettingsDep, store: StoreDep, enqueue: EnqueueDep, body: JobRequest,
+def create_job(settings: SettingsDep, store: StoreDep, enqueue: EnqueueDep, body: JobRequest,  # noqa: D103 - a docstring would become the OpenAPI description
                response: Response) -> JobStatus:
     submission = jobs.submit(body, settings, store, enqueue, source="api", confine=True)
     return _accepted(response, submission)
@@ -48,7 +48,7 @@ def create_job(settings: SettingsDep, store: StoreDep, enqueue: EnqueueDep, body
 @router.post(UPLOAD_PATH, status_code=202, response_model=JobStatus, dependencies=WRITE_ACCESS,
              responses=_ACCEPTED_RESPONSES,
              summary="Check in a rig by uploading it (multipart/form-data)")
-def create_checkin(
+def create_checkin(  # noqa: D103 - a docstring would become the OpenAPI description
     settings: SettingsDep,
     store: StoreDep,
     enqueue: EnqueueDep,
@@ -83,7 +83,7 @@ def create_checkin(
 
 @router.get("/v1/jobs/{job_id}", response_model=JobStatus, responses=PROBLEM_RESPONSES,
             summary="A job's state, progress, issues and output paths")
-def get_job(store: StoreDep, job_id: str) -> JobStatus:
+def get_job(store: StoreDep, job_id: str) -> JobStatus:  # noqa: D103 - a docstring would become the OpenAPI description
     status = store.get(job_id)
     if status is None:
         raise CapfitError("JOB_NOT_FOUND", job_id, id=job_id)
@@ -92,7 +92,7 @@ def get_job(store: StoreDep, job_id: str) -> JobStatus:
 
 @router.get("/v1/jobs", response_model=JobList, responses=PROBLEM_RESPONSES,
             summary="Jobs, newest first, filtered by state and/or asset")
-def list_jobs(
+def list_jobs(  # noqa: D103 - a docstring would become the OpenAPI description
     store: StoreDep,
     status: Annotated[JobState | None, Query(description="queued, running, succeeded, "
                                              "failed or cancelled")] = None,
@@ -108,7 +108,7 @@ def list_jobs(
 
 @router.delete("/v1/jobs/{job_id}", response_model=JobStatus, dependencies=WRITE_ACCESS,
                responses=PROBLEM_RESPONSES, summary="Cancel a queued job")
-def cancel_job(settings: SettingsDep, store: StoreDep, revoke: RevokeDep,
+def cancel_job(settings: SettingsDep, store: StoreDep, revoke: RevokeDep,  # noqa: D103 - a docstring would become the OpenAPI description
                job_id: str) -> JobStatus:
     return jobs.cancel(job_id, settings, store, revoke)
 

@@ -78,7 +78,7 @@ router = APIRouter(prefix="/qa", include_in_schema=True, tags=["qa"])
 # ============================================================================================
 
 
-class ReviewRequest(BaseModel):
+class ReviewRequest(BaseModel):  # noqa: D101 - a docstring would become the OpenAPI description
     model_config = ConfigDict(extra="forbid")
 
     status: Literal["approved", "rejected"]
@@ -289,21 +289,25 @@ def _page(name: str) -> HTMLResponse:
 
 @router.get("", include_in_schema=False)
 def qa_root() -> RedirectResponse:
+    """``/qa`` to ``/qa/``: the dashboard's one canonical address."""
     return RedirectResponse("/qa/", status_code=307)
 
 
 @router.get("/", include_in_schema=False)
 def qa_list_page() -> HTMLResponse:
+    """The asset list page (its script fetches ``/qa/api/assets``)."""
     return _page("index.html")
 
 
 @router.get("/asset/{asset}", include_in_schema=False)
 def qa_asset_page(asset: str) -> HTMLResponse:
+    """The page of one asset; always the same HTML, its script reads the asset from the URL."""
     return _page("asset.html")
 
 
 @router.get("/static/{name}", include_in_schema=False)
 def qa_static(name: str) -> FileResponse:
+    """One of the dashboard's own files (:data:`STATIC_FILES`); any other name is a coded 404."""
     if name not in STATIC_FILES or not (WEB_DIR / name).is_file():
         raise CapfitError("JOB_NOT_FOUND", name, id=name)
     return FileResponse(WEB_DIR / name, headers={"Cache-Control": "no-cache"})
@@ -332,7 +336,7 @@ def qa_vendor(settings: SettingsDep, path: str) -> FileResponse:
 
 
 @router.get("/api/assets", summary="QA: the latest fit of every asset")
-def qa_assets(request: Request, settings: SettingsDep, store: StoreDep) -> Response:
+def qa_assets(request: Request, settings: SettingsDep, store: StoreDep) -> Response:  # noqa: D103 - a docstring would become the OpenAPI description
     rows = [asset_row(job, settings, total) for job, total in latest_per_asset(store)]
     rows.sort(key=lambda r: r["time"] or "", reverse=True)
     counts: dict[str, int] = {}
@@ -342,7 +346,7 @@ def qa_assets(request: Request, settings: SettingsDep, store: StoreDep) -> Respo
 
 
 @router.get("/api/assets/{asset}", summary="QA: one asset's fit, report, decision and files")
-def qa_asset(request: Request, settings: SettingsDep, store: StoreDep, asset: str,
+def qa_asset(request: Request, settings: SettingsDep, store: StoreDep, asset: str,  # noqa: D103 - a docstring would become the OpenAPI description
              job: Annotated[str | None, Query(description="A job id of this asset (default: "
                                                 "its latest fit)")] = None) -> Response:
     latest, history = _latest_of(store, asset)
@@ -389,7 +393,7 @@ def qa_asset(request: Request, settings: SettingsDep, store: StoreDep, asset: st
 
 @router.post("/api/jobs/{job_id}/review", dependencies=WRITE_ACCESS,
              summary="QA: approve or reject a fit (bearer token)")
-def qa_review(request: Request, settings: SettingsDep, store: StoreDep, job_id: str,
+def qa_review(request: Request, settings: SettingsDep, store: StoreDep, job_id: str,  # noqa: D103 - a docstring would become the OpenAPI description
               body: ReviewRequest) -> JSONResponse:
     job = _job(store, job_id)
     report = _report(job, settings)
@@ -464,7 +468,7 @@ def _zip_stream(folder: Path, prefix: str) -> tuple[Iterator[bytes], Any]:
             "previews), its GLB (<asset>.glb) or a zip of its folder (<asset>.zip); the "
             "bearer token (or the dashboard's cookie) unless CAPFIT_READ_TOKEN_REQUIRED=0",
             dependencies=READ_FILE_ACCESS)
-def qa_file(settings: SettingsDep, store: StoreDep, job_id: str, name: str,
+def qa_file(settings: SettingsDep, store: StoreDep, job_id: str, name: str,  # noqa: D103 - a docstring would become the OpenAPI description
             download: Annotated[bool, Query()] = False) -> Response:
     job = _job(store, job_id)
     folder = _folder(job, settings)
