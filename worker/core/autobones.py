@@ -125,6 +125,9 @@ class AutoDecision:
 
 @dataclass
 class AutoResult:
+    """The parts :func:`auto_parts` chose for a rig, with a decision for every deforming joint
+    (made a part, merged into one, or skipped) to report why."""
+
     parts: list[PartSpec]
     decisions: list[AutoDecision]
     skeleton: Skeleton

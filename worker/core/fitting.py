@@ -197,6 +197,10 @@ class PartSpec:
 
 @dataclass(frozen=True)
 class FitOptions:
+    """Settings of the capsule fit shared by every part of a run (the job options
+    ``max_influences``, ``min_vertices``, ``weighting``); a part's membership rule decides which
+    of them it reads (see the module docstring)."""
+
     max_influences: int = 4
     """K: each vertex keeps its K strongest influences (the seed keeps 4)."""
     min_vertices: int = 8
@@ -615,7 +619,7 @@ def dominant_chain(parents: NDArray[np.integer], head: int, tail: int) -> list[i
 
 
 def _linear_positions(count: int, fraction: float) -> tuple[int, int, float]:
-    """numpy's linear-percentile positions: (lower index, upper index, weight of upper)."""
+    """The linear-percentile positions numpy uses: (lower index, upper index, weight of upper)."""
     h = (count - 1) * fraction
     lo = math.floor(h)
     hi = min(lo + 1, count - 1)

@@ -34,6 +34,10 @@ def derived_load_memory(max_file_bytes: int, max_vertices: int, max_animation_sa
 
 @dataclass(frozen=True)
 class Limits:
+    """The input limits of a job (``CAPFIT_MAX_*``, ``CAPFIT_LOAD_*``): a file over a size or
+    count limit is refused with ``IMPORT_LIMIT_EXCEEDED`` instead of exhausting the worker; the
+    time and memory limits bound the child process that reads it."""
+
     max_file_bytes: int = 512 * 1024 * 1024
     max_vertices: int = 5_000_000
     max_joints: int = 4096
@@ -58,6 +62,8 @@ class Limits:
             object.__setattr__(self, "load_memory_bytes", derived)  # frozen: set once, here
 
     def check(self, what: str, value: int, limit: int, pointer: str = "", file: str = "") -> None:
+        """Raise ``IMPORT_LIMIT_EXCEEDED`` when ``value`` (a count described by ``what``, e.g.
+        ``"vertex count"``) is over ``limit``."""
         from worker.issues import CapfitError
 
         if value > limit:

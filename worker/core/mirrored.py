@@ -28,6 +28,9 @@ from worker.issues import Issue, issue
 
 @dataclass(frozen=True)
 class MirrorOptions:
+    """Settings of :func:`pool_mirrored`: whether mirrored pairs share a radius, and how far
+    apart their radii may be for that."""
+
     enabled: bool = True
     max_difference: float = 0.10
     """Largest relative difference of the two fitted radii, ``|r_l - r_r| / max(r_l, r_r)``,

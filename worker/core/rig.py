@@ -50,9 +50,11 @@ class Skeleton:
 
     @property
     def joint_count(self) -> int:
+        """Number of joints, ``j``."""
         return len(self.names)
 
     def index(self, name: str) -> int:
+        """Index of the joint with original name ``name``; ``ValueError`` when there is none."""
         return self.names.index(name)
 
     def rest_world(self) -> FloatArray:
@@ -64,6 +66,7 @@ class Skeleton:
         return self.bind_world[:, :3, 3].copy()
 
     def children(self) -> list[list[int]]:
+        """Per joint, the indices of its children, ascending (``j`` lists)."""
         kids: list[list[int]] = [[] for _ in self.names]
         for j, p in enumerate(self.parents):
             if p >= 0:
@@ -151,10 +154,12 @@ class Mesh:
 
     @property
     def vertex_count(self) -> int:
+        """Number of points, ``n``."""
         return len(self.points)
 
     @property
     def influences_per_vertex(self) -> int:
+        """Influence slots per vertex, ``k`` (padding included)."""
         return int(self.joint_indices.shape[1])
 
     def bind_points(self) -> FloatArray:
@@ -207,6 +212,7 @@ class Animation:
 
     @property
     def frame_count(self) -> int:
+        """Number of samples, ``frames``."""
         return int(self.translations.shape[0])
 
     @property

@@ -80,6 +80,8 @@ _SEGMENTS: dict[str, tuple[str, float, int]] = {
 
 @dataclass
 class SyntheticRig:
+    """A rig from :func:`make_humanoid` and the radii its fit must find."""
+
     rig: Rig
     radii: dict[str, float] = field(default_factory=dict)
     """Original joint name -> radius of the cylinder around that bone's segment (rig units)."""

@@ -20,7 +20,7 @@ _blas_threads: list[tuple[Callable[[], int], Callable[[int], None]] | None] = []
 
 
 def _find_blas_threads() -> tuple[Callable[[], int], Callable[[int], None]] | None:
-    """numpy's OpenBLAS thread controls, from the libraries this process has mapped (Linux;
+    """The thread controls of numpy's OpenBLAS, from the libraries this process has mapped (Linux;
     elsewhere, or with another BLAS, ``None``)."""
     try:
         with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:

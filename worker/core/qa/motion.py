@@ -220,6 +220,37 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
                   tolerance: float, sampling: QASampling, points: NDArray[np.float64]
                   ) -> tuple[list[ClipResult], SamplingUsed]:
+    """Each part's worst sampled frame of every clip, and the overlaps on the sampled frames.
+
+    Parameters
+    ----------
+    rig : Rig
+        The skeleton and meshes (skin influences) the clips animate.
+    fits : sequence of CapsuleFit
+        The fitted capsules; each moves with its head joint.
+    anims : sequence of Animation
+        The clips to sample (:func:`sample_frames`, within :func:`frame_budget`).
+    cfg : QASettings
+        ``frames_per_clip`` and ``max_frames`` bound the sampled frames.
+    pairs : (p, 2) int
+        Indices into ``fits`` of the non-adjacent pairs whose overlap is measured.
+    with_members : list of int
+        Indices into ``fits`` of the parts with member vertices: only they get coverage
+        figures.
+    tolerance : float
+        ``FitOptions.inside_tolerance``, relative to the radius.
+    sampling : QASampling
+        How many member vertices per part choose its worst frame (see *Sampling*).
+    points : (n, 3) float
+        Bind-pose vertex positions of all meshes, rig space.
+
+    Returns
+    -------
+    clips : list of ClipResult
+        In the order of ``anims``; empty when no frame is sampled.
+    used : SamplingUsed
+        What the figures were computed from (the report's ``qa.sampling``).
+    """
     skel = rig.skeleton
     names = [f.part for f in fits]
     radii = np.array([f.radius for f in fits], dtype=np.float64)

@@ -28,14 +28,17 @@ class Outside:
 
     @property
     def p50_rel(self) -> float:
+        """Median outside distance / radius."""
         return self.p50 / self.radius
 
     @property
     def p90_rel(self) -> float:
+        """90th-percentile outside distance / radius."""
         return self.p90 / self.radius
 
     @property
     def max_rel(self) -> float:
+        """Largest outside distance / radius."""
         return self.max / self.radius
 
 
@@ -65,6 +68,8 @@ class ClipPart:
 
 @dataclass
 class ClipResult:
+    """QA of one clip: the frames sampled, each part's worst one, the overlaps."""
+
     name: str
     frame_count: int
     sampled_frames: list[float]
@@ -75,11 +80,14 @@ class ClipResult:
 
     @property
     def worst_overlap(self) -> Overlap | None:
+        """The deepest overlap of the clip (relative); None when no pair overlaps."""
         return self.overlaps[0] if self.overlaps else None
 
 
 @dataclass
 class Symmetry:
+    """How a mirrored pair of capsules compares (``left``, ``right``: part names)."""
+
     left: str
     right: str
     radius_ratio: float
@@ -90,6 +98,9 @@ class Symmetry:
 
 @dataclass
 class MissingPart:
+    """A part that got no collider: one the profile asks for or the character type requires,
+    or the mirror twin of a fitted part."""
+
     part: str
     reason: str
     """The code of the issue that explains it, or a short text."""
@@ -98,6 +109,8 @@ class MissingPart:
 
 @dataclass
 class VolumeResult:
+    """How much of the mesh's volume the capsules fill, rig units cubed."""
+
     colliders: float
     """Sum of capsule volumes (overlaps counted twice), rig units cubed."""
     union: float
@@ -112,6 +125,9 @@ class VolumeResult:
 
 @dataclass
 class PartQA:
+    """Everything QA measured about one collider, and its verdict (``severity``, the codes of
+    the warnings and errors about it)."""
+
     part: str
     vertex_count: int
     bind: Outside
@@ -161,6 +177,7 @@ class SamplingUsed:
 
     @property
     def sampled(self) -> bool:
+        """Whether the worst frames were chosen on a sample of the member vertices."""
         return self.selection_vertices < self.member_vertices
 
 
@@ -193,19 +210,25 @@ class Plausibility:
 
     @property
     def size(self) -> float:
+        """The largest extent: the character's size."""
         return max(self.extents)
 
     @property
     def up_extent(self) -> float:
+        """The extent along the up axis: the character's height when it stands."""
         return self.extents[AXIS_INDEX[self.up_axis]]
 
     @property
     def horizontal_extent(self) -> float:
+        """The largest extent across the up axis."""
         return max(e for a, e in enumerate(self.extents) if a != AXIS_INDEX[self.up_axis])
 
 
 @dataclass
 class QAResult:
+    """The fit-quality check of one character (:func:`evaluate`): per part, per clip,
+    symmetry, missing parts, volume, plausibility, and the issues raised."""
+
     settings: QASettings
     parts: list[PartQA]
     overlaps: list[Overlap]
@@ -222,10 +245,13 @@ class QAResult:
 
     @property
     def severities(self) -> dict[str, SeverityName]:
+        """Part name -> the worst severity of its collider."""
         return {p.part: p.severity for p in self.parts}
 
     @property
     def severity(self) -> SeverityName:
+        """The worst severity of the character: of its issues (info counts as ok) and of every
+        part."""
         ranks: dict[SeverityName, int] = {"ok": 0, "warning": 1, "error": 2}
         worst: SeverityName = "ok"
         for item in self.issues:

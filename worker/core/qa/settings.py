@@ -134,6 +134,7 @@ class QASettings:
     parts: Mapping[str, QAThresholds] = field(default_factory=dict)
 
     def of(self, part: str) -> QAThresholds:
+        """The thresholds in force for ``part``: its own, else the profile-wide ones."""
         return self.parts.get(part, self.base)
 
     @classmethod

@@ -51,6 +51,9 @@ def _beyond_surface(grid: VoxelGrid) -> float:
 
 @dataclass
 class MeshVolume:
+    """The volume of the mesh solid at bind pose, and how it was measured: ``exact`` for a
+    single closed mesh, else estimated on a voxel grid."""
+
     volume: float
     """Rig units cubed."""
     method: Literal["exact", "voxel"]
@@ -458,6 +461,10 @@ def _pitch(points: NDArray[np.float64],
 
 @dataclass
 class Solids:
+    """What :func:`bind_solids` measured: the mesh's volume, the capsules' union volume and
+    each capsule's share of voxels outside the mesh solid (None: the capsule covers fewer than
+    27 voxels, too few for a share)."""
+
     mesh: MeshVolume
     union: float
     outside: list[float | None]
