@@ -44,6 +44,8 @@ SPAWNED_SUFFIXES = {"usd", "usda", "usdc", "usdz"}
 
 
 def supported_suffixes() -> list[str]:
+    """Every file suffix a loader exists for (built-in and ``capfit.importers`` plug-ins),
+    lower case without the dot, sorted."""
     return sorted(set(_BUILTIN_MODULES) | set(_plugin_loaders()))
 
 

@@ -162,7 +162,7 @@ def check_declared_arrays(data: bytes, kind: str, limits: Limits, file: str = ""
 
 
 def _object_label(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, str]:
-    """(name, subclass) of an object record: ``L id, S "name\\x00\\x01Class", S "Subclass"``
+    r"""(name, subclass) of an object record: ``L id, S "name\x00\x01Class", S "Subclass"``
     (FBX 7) or ``S "Class::name", S "Subclass"`` (FBX 6); ("", "") for anything else."""
     strings: list[str] = []
     for _ in range(min(nprops, 3)):

@@ -101,6 +101,7 @@ class CapsuleShape:
 
     @classmethod
     def from_fit(cls, fit: CapsuleFit, severity: str = "ok") -> CapsuleShape:
+        """The capsule of ``fit`` at its bind placement, drawn in the colour of ``severity``."""
         return cls(fit.part, int(fit.head), float(fit.radius), float(fit.spine_length),
                    np.asarray(fit.bind_transform, dtype=np.float64), severity)
 

@@ -44,6 +44,7 @@ misses = 0
 
 
 def enable(on: bool = True) -> None:
+    """Turn the cache on (a long-lived worker process) or off, which also drops every kept rig."""
     global _enabled
     _enabled = on
     if not on:
@@ -52,6 +53,7 @@ def enable(on: bool = True) -> None:
 
 
 def enabled() -> bool:
+    """Whether :func:`enable` turned the cache on in this process."""
     return _enabled
 
 
@@ -70,6 +72,8 @@ def key_for(path: Path, suffix: str, limits: Limits) -> tuple[Key, tuple[int, ..
 
 
 def get(key: Key) -> Rig | None:
+    """The kept rig of ``key`` (made most recently used), None when it is not kept; counted
+    in :data:`hits` / :data:`misses`."""
     global hits, misses
     found = _entries.get(key)
     if found is None:

@@ -64,6 +64,9 @@ class AnimationReader:
             self.sampled_nodes.update(tree.ancestors(joints.by_index[k]))
 
     def read(self) -> list[Animation]:
+        """Every animation that moves a joint, resampled to frames, in file order; names made
+        unique (``walk``, ``walk_1``). Raises ``IMPORT_LIMIT_EXCEEDED`` past
+        ``limits.max_animation_samples``."""
         animations: list[Animation] = []
         budget = self.limits.max_animation_samples
         used_names: set[str] = set()

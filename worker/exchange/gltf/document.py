@@ -53,14 +53,17 @@ def pointer(*parts: object) -> str:
 
 
 def parse_error(ptr: str, detail: str) -> CapfitError:
+    """``IMPORT_PARSE_FAILED`` at JSON pointer ``ptr``: the file breaks the glTF schema."""
     return CapfitError("IMPORT_PARSE_FAILED", ptr, detail=detail)
 
 
 def bad_reference(ptr: str, detail: str) -> CapfitError:
+    """``IMPORT_BAD_REFERENCE`` at ``ptr``: an index points past the array it refers to."""
     return CapfitError("IMPORT_BAD_REFERENCE", ptr, detail=detail)
 
 
 def as_object(value: Any, ptr: str) -> dict[str, Any]:
+    """``value`` if it is a JSON object, else ``IMPORT_PARSE_FAILED`` at ``ptr``."""
     if not isinstance(value, dict):
         raise parse_error(ptr, f"expected a JSON object at '{ptr or '/'}', "
                                f"got {type(value).__name__}")
@@ -68,6 +71,8 @@ def as_object(value: Any, ptr: str) -> dict[str, Any]:
 
 
 def array_of(obj: dict[str, Any], key: str, ptr: str, required: bool = False) -> list[Any]:
+    """The array ``obj[key]``; ``[]`` when absent and not ``required``, else
+    ``IMPORT_PARSE_FAILED`` (absent, or not an array)."""
     if key not in obj:
         if required:
             raise parse_error(pointer_join(ptr, key), f"required property '{key}' is missing")
@@ -79,11 +84,14 @@ def array_of(obj: dict[str, Any], key: str, ptr: str, required: bool = False) ->
 
 
 def pointer_join(ptr: str, *parts: object) -> str:
+    """``ptr`` extended by ``parts``: ``pointer_join("/meshes/0", "primitives", 1)``."""
     return ptr + pointer(*parts)
 
 
 def int_of(obj: dict[str, Any], key: str, ptr: str, default: int | None = None,
            minimum: int = 0, maximum: int | None = None) -> int:
+    """The integer ``obj[key]`` within ``minimum..maximum``; ``default`` when absent (None:
+    required). Anything else (a float, a bool, out of range) is ``IMPORT_PARSE_FAILED``."""
     # Pointers are built only on failure: this runs for every property read.
     if key not in obj:
         if default is None:
@@ -119,6 +127,9 @@ def str_of(obj: dict[str, Any], key: str) -> str:
 
 
 def numbers_of(obj: dict[str, Any], key: str, ptr: str, length: int) -> FloatArray | None:
+    """``obj[key]`` as a ``(length,)`` float64 array (a node's ``translation``, ``matrix``...);
+    None when absent. Not ``length`` numbers: ``IMPORT_PARSE_FAILED``; not finite:
+    ``IMPORT_NON_FINITE``."""
     if key not in obj:
         return None
     where = pointer_join(ptr, key)
@@ -238,10 +249,12 @@ class GltfDocument:
         return array_of(self.json, key, "")
 
     def item(self, key: str, index: int) -> dict[str, Any]:
+        """The object ``key[index]`` of a top-level array (the index already validated)."""
         return as_object(self.items(key)[index], pointer(key, index))
 
     @property
     def generator(self) -> str:
+        """``asset.generator``: the application that wrote the file; ``""`` when unnamed."""
         return str_of(as_object(self.json.get("asset"), "/asset"), "generator")
 
     # -- buffers --------------------------------------------------------------------------

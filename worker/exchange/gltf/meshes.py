@@ -95,6 +95,9 @@ class MeshReader:
         return [n for n in reachable if "mesh" in nodes[n]]
 
     def read(self) -> list[Mesh]:
+        """The meshes of every node of :meth:`mesh_nodes`, bound to the node's skin (an
+        unskinned node: rigidly to the nearest joint above it); primitives that cannot be
+        read as triangles are skipped with a note."""
         meshes: list[Mesh] = []
         nodes = self.doc.items("nodes")
         mesh_count = len(self.doc.items("meshes"))

@@ -71,6 +71,8 @@ class NodeTree:
 
 @dataclass(frozen=True)
 class Skin:
+    """One validated ``skins[index]`` of the file."""
+
     index: int
     joints: list[int]
     """Node index of each skin joint."""
