@@ -13,6 +13,9 @@ from worker.pipeline.load import load_normalized, with_default_clip
 
 @dataclass
 class ConvertResult:
+    """What :func:`convert_file` wrote: the rig as loaded (default clip first), the stage's
+    path, and the loader's notes and the default-clip choice."""
+
     rig: Rig
     output: Path
     issues: list[Issue] = field(default_factory=list)

@@ -91,6 +91,9 @@ class FitRequest:
 
 @dataclass
 class FitResult:
+    """One fit (:func:`fit_file`): the report written, the asset folder, every issue, the
+    fitted capsules, the rig they were fitted on and the QA of them (None: QA not run)."""
+
     report: FitReport
     output_dir: Path
     issues: list[Issue]
@@ -100,6 +103,7 @@ class FitResult:
 
     @property
     def ok(self) -> bool:
+        """No issue is an error (the report's ``ok``)."""
         return not has_errors(self.issues)
 
 

@@ -155,6 +155,8 @@ def _frame(cp: ClipPart, clip: str, mpu: float) -> FrameOutsideQA:
 
 
 def collider_qa(part: PartQA, mpu: float) -> ColliderQA:
+    """The ``colliders[].qa`` block of one part; ``mpu`` (metres per rig unit) turns its rig-unit
+    distances into the report's metres."""
     return ColliderQA(
         severity=part.severity, codes=part.codes, vertex_count=part.vertex_count,
         surface_samples=part.surface_samples, bind=OutsideQA(**_outside(part.bind, mpu)),

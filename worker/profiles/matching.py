@@ -62,10 +62,12 @@ class Match:
 
     @property
     def bones_found(self) -> int:
+        """Bone cells found, exactly or ignoring namespaces."""
         return self.bones_exact + self.bones_namespace
 
     @property
     def part_count(self) -> int:
+        """Parts the profile asks for (resolved or not)."""
         return len(self.profile.parts)
 
     @property

@@ -43,6 +43,9 @@ RAGDOLL_LAYER = "ragdoll.usda"
 
 @dataclass
 class AssetLayers:
+    """The layers :func:`write_asset` wrote and the prims in them; keep it alive while stages
+    opened on the root layer should reuse the open text layers (module docstring)."""
+
     root_layer: Path
     rig_layer: Path
     colliders_layer: Path

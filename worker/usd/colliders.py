@@ -46,6 +46,8 @@ COLLIDERS_SCOPE = "Colliders"
 
 @dataclass
 class ColliderPrim:
+    """One authored collider: the fit it shows and its prim's path."""
+
     fit: CapsuleFit
     path: Sdf.Path
 

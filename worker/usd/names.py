@@ -17,6 +17,8 @@ class NameCache:
         self._taken: set[str] = set()
 
     def claim(self, name: str, fallback: str = "prim") -> str:
+        """A valid name for ``name`` (``fallback`` when nothing of it is valid), suffixed
+        ``_1``, ``_2``... when already handed out; it is taken from then on."""
         base = valid_prim_name(name, fallback)
         candidate, n = base, 1
         while candidate in self._taken:

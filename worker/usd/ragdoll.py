@@ -132,6 +132,9 @@ class RagdollJoint:
 
 @dataclass
 class RagdollPlan:
+    """The ragdoll of a set of fits before any USD is written (:func:`plan_ragdoll`): one body
+    per fit (index = the fit's), their masses, the joints between them and the filtered pairs."""
+
     masses: NDArray[np.float64]
     """(parts,) kg."""
     inertia: NDArray[np.float64]
@@ -581,6 +584,9 @@ def plan_ragdoll(skeleton: Skeleton, fits: Sequence[CapsuleFit], meters_per_unit
 
 @dataclass
 class RagdollPrims:
+    """What :func:`author_ragdoll` wrote: the body and joint prims, the plan they follow, and
+    its findings (free bodies, guessed hinges, the mass rule, the ``USD_RAGDOLL`` summary)."""
+
     bodies: list[Sdf.Path]
     joints: list[Sdf.Path]
     plan: RagdollPlan

@@ -55,14 +55,18 @@ def matrices_to_vt(matrices: NDArray[np.floating]) -> Vt.Matrix4dArray:
 
 
 def matrix_to_gf(matrix: NDArray[np.floating]) -> Gf.Matrix4d:
+    """(4, 4) column-vector matrix -> Gf.Matrix4d (row-vector: the transpose)."""
     return Gf.Matrix4d(np.asarray(matrix, dtype=np.float64).T.tolist())
 
 
 def gf_to_matrix(matrix: Gf.Matrix4d) -> NDArray[np.float64]:
+    """Gf.Matrix4d (row-vector) -> (4, 4) float64 column-vector matrix."""
     return np.array(matrix, dtype=np.float64).T
 
 
 def time_codes_per_second(rig: Rig) -> float:
+    """The stage's time codes per second: the first clip's fps (24 without clips); other clips
+    are retimed to it (:func:`clip_time_codes`)."""
     return float(rig.animations[0].fps) if rig.animations else 24.0
 
 

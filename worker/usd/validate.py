@@ -9,6 +9,9 @@ from pxr import Usd, UsdValidation
 
 @dataclass(frozen=True)
 class ValidationFinding:
+    """One finding of a UsdValidation validator: who found it, how bad, what, and where (prim
+    paths or layer identifiers)."""
+
     validator: str
     severity: str
     """``error``, ``warning`` or ``info``."""
@@ -45,4 +48,5 @@ def validate_stage(stage: Usd.Stage) -> list[ValidationFinding]:
 
 
 def validation_errors(stage: Usd.Stage) -> list[ValidationFinding]:
+    """The findings of :func:`validate_stage` that are errors."""
     return [f for f in validate_stage(stage) if f.severity == "error"]
