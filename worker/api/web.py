@@ -9,8 +9,9 @@ import re
 from pathlib import Path
 
 from worker.config import Settings
+from worker.resources import qa_web_dir
 
-WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
+WEB_DIR = qa_web_dir()
 """The dashboard's pages, styles and scripts (no build step)."""
 
 

@@ -40,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from worker.contracts.part_options import PartOptions
 from worker.issues import CapfitError
+from worker.resources import schema_dir
 
 if TYPE_CHECKING:
     import yaml
@@ -58,7 +59,7 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "overrides.schema.json"
+SCHEMA_PATH = schema_dir() / "overrides.schema.json"
 
 
 class PartOverride(PartOptions):
