@@ -34,8 +34,9 @@ def wall(args: list[str], runs: int = 5) -> float:
 def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        start_only = wall([sys.executable, "-c", "import worker.cli"])
-        rows.append(["`import worker.cli` (interpreter + imports only)", "—", f"{start_only:.2f}"])
+        start_only = wall([sys.executable, "-c", "import worker.cli.main"])
+        rows.append(["`import worker.cli.main` (interpreter + imports only)", "—",
+                     f"{start_only:.2f}"])
         demo = wall([*CAPFIT, "demo", "-o", f"{tmp}/demo"])
         rows.append(["`capfit demo` (synthetic rig, --bake)", "—", f"{demo:.2f}"])
         for name in RIGS:

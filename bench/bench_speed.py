@@ -91,7 +91,7 @@ CesiumMan.usdz, Fox and the synthetic FBX):
 - **Argument handling and the console: out of a plain fit's way.** typer built one pydantic
   `TypeAdapter` per command parameter (16 for `fit`, given or not) before the command ran,
   about 0.13-0.2 s of CPU per process; a plain well-formed `capfit fit` / `convert` call is
-  now read straight from the command's own typer annotations (`worker/cli_fastpath.py`: the
+  now read straight from the command's own typer annotations (`worker/cli/fastpath.py`: the
   same names, defaults and types) and anything else (help, a bad or unusual value, an unknown
   or repeated option, `--name=value`, completion, `CAPFIT_DEBUG`) goes through typer as
   before, so messages and exit codes are typer's (tests/test_cli_fastpath.py compares the
@@ -188,7 +188,7 @@ Third round, a process's fixed costs (the table's before: 748eee7; every output 
 the same on mixamo_ybot, quaternius, Michelle, ybot with --bake --physics ragdoll, and
 `capfit convert`; report.json apart from timings):
 
-- **No interpreter teardown.** `capfit` (`worker.cli.run`, also `python -m worker`) runs the
+- **No interpreter teardown.** `capfit` (`worker.cli.main.run`, also `python -m worker`) runs the
   atexit handlers, flushes Python's and C's standard streams and ends with `os._exit`:
   freeing every module's objects and OpenUSD's static destructors cost ~0.1 s of CPU for
   nothing the caller sees (ybot, medians of 9 alternating: 1.19 -> 1.06 s CPU). A running
@@ -389,14 +389,14 @@ def breakdown_child(rig: str) -> None:
     and the modules a fit imports, then each step called one after the other in this process
     (the loader too, without its child), CPU seconds (``time.process_time``); and the
     functions with the most own time over those steps (cProfile). As in ``capfit fit``
-    (``worker.cli.run``), without the cyclic garbage collector."""
+    (``worker.cli.main.run``), without the cyclic garbage collector."""
     import cProfile
     import gc
     import io
     import pstats
 
     gc.disable()
-    # As worker.cli does before numpy loads OpenBLAS: with its default threads, their idle
+    # As the worker.cli package does before numpy loads OpenBLAS: with its default threads, their idle
     # spinning after each product is billed to whichever step runs next (ybot's previews read
     # 0.37 s instead of 0.28 s).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -404,7 +404,7 @@ def breakdown_child(rig: str) -> None:
     sys.path.insert(0, str(ROOT))
     import importlib
 
-    for name in ("numpy", "pxr.Usd", "worker.cli", "worker.pipeline", "worker.usd.asset",
+    for name in ("numpy", "pxr.Usd", "worker.cli.main", "worker.pipeline", "worker.usd.asset",
                  "worker.usd.validate", "worker.core.qa", "worker.qa_report", "worker.models",
                  "worker.preview", "PIL.Image", "PIL.ImageDraw"):
         importlib.import_module(name)

@@ -56,7 +56,9 @@ REDISTRIBUTABLE = {
 def fit(rig: Path, out: Path, pythonpath: Path) -> Path:
     """``capfit fit`` of the worker at ``pythonpath``; returns the asset folder."""
     env = dict(os.environ, PYTHONPATH=str(pythonpath))
-    code = "import worker, sys; sys.argv[0] = 'capfit'; from worker.cli import main; main()"
+    # worker.cli.main.main; in a tree from before worker/cli/ was a package, worker.cli.main.
+    code = ("import worker, sys\nsys.argv[0] = 'capfit'\ntry:\n    from worker.cli.main import main\n"
+            "except ModuleNotFoundError:\n    from worker.cli import main\nmain()")
     done = subprocess.run([sys.executable, "-c", code, "fit", str(rig), "-o", str(out), "-q"],
                           env=env, cwd=str(out.parent), capture_output=True, text=True)
     asset = out / rig.stem

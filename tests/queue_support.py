@@ -282,7 +282,7 @@ def cli_fit(input_path: Path, out: Path, *args: str) -> Path:
     """``capfit fit INPUT -o OUT`` through the real CLI command (in-process)."""
     from typer.testing import CliRunner
 
-    from worker.cli import app
+    from worker.cli.main import app
 
     result = CliRunner().invoke(app, ["fit", str(input_path), "-o", str(out), "-q", *args])
     assert result.exit_code in (0, 1), result.output

@@ -92,8 +92,9 @@ def test_demo_runs_and_prints_where_output_went(tmp_path: Path) -> None:
 
 
 def test_python_m_worker_cli_runs_every_command_group() -> None:
-    # As ``__main__`` the module used to import itself again through the command groups and
-    # stop on a half-initialised worker.cli_queue.
+    # ``python -m worker.cli`` runs worker/cli/__main__.py; the old single-module CLI, run as
+    # ``__main__``, imported itself again through its command groups and stopped on a
+    # half-initialised worker.cli_queue.
     for module in ("worker", "worker.cli"):
         run = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
                              text=True, timeout=60)

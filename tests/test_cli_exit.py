@@ -1,4 +1,4 @@
-"""``worker.cli.run``: the ``capfit`` program ends without the interpreter's teardown, and
+"""``worker.cli.main.run``: the ``capfit`` program ends without the interpreter's teardown, and
 nothing a normal exit gives the caller is lost (status, atexit handlers, buffered output)."""
 
 from __future__ import annotations
@@ -11,16 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from worker import cli
+from worker.cli import main as program
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _program(body: str) -> subprocess.CompletedProcess[str]:
-    """Run ``body`` (which replaces ``cli.main``) then ``cli.run()`` in a fresh interpreter,
+    """Run ``body`` (which replaces ``program.main``) then ``program.run()`` in a fresh interpreter,
     its stdout and stderr pipes (so Python's stdout and C's are block-buffered)."""
-    code = ("import atexit, ctypes, sys\nfrom worker import cli\n" + body
-            + "\ncli.run()\nprint('not reached')\n")
+    code = ("import atexit, ctypes, sys\nfrom worker.cli import main as program\n" + body
+            + "\nprogram.run()\nprint('not reached')\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=ROOT, env=env, timeout=60)
@@ -34,7 +34,7 @@ def test_status_atexit_and_buffered_output_survive() -> None:
         "    sys.stderr.write('python err')\n"
         "    ctypes.CDLL(None).printf(b'c out ')\n"  # libc's stdout buffer, a pipe
         "    sys.exit(3)\n"
-        "cli.main = main")
+        "program.main = main")
     assert done.returncode == 3
     assert done.stdout.count("python out") == 1 and "atexit ran" in done.stdout
     assert "c out" in done.stdout and "not reached" not in done.stdout
@@ -46,14 +46,14 @@ def test_status_atexit_and_buffered_output_survive() -> None:
     ("sys.exit(True)", 1, ""), ("sys.exit(258)", 2, ""), ("sys.exit('bad input')", 1,
                                                          "bad input\n")])
 def test_status_is_what_python_would_give(exit_call: str, status: int, err: str) -> None:
-    done = _program(f"def main():\n    {exit_call}\ncli.main = main")
+    done = _program(f"def main():\n    {exit_call}\nprogram.main = main")
     plain = subprocess.run([sys.executable, "-c", f"import sys\ndef main():\n    {exit_call}\n"
                             "main()"], capture_output=True, text=True, timeout=60)
     assert (done.returncode, done.stderr) == (plain.returncode, plain.stderr) == (status, err)
 
 
 def test_an_exception_leaves_as_usual() -> None:
-    done = _program("def main():\n    raise RuntimeError('boom')\ncli.main = main")
+    done = _program("def main():\n    raise RuntimeError('boom')\nprogram.main = main")
     assert done.returncode == 1
     assert "Traceback" in done.stderr and "RuntimeError: boom" in done.stderr
 
@@ -68,10 +68,10 @@ def test_a_running_thread_gets_the_usual_exit(monkeypatch: pytest.MonkeyPatch) -
     def main() -> None:
         sys.exit(4)
 
-    monkeypatch.setattr(cli, "main", main)
+    monkeypatch.setattr(program, "main", main)
     try:
         with pytest.raises(SystemExit) as done:
-            cli.run()
+            program.run()
     finally:
         release.set()
         worker.join()
@@ -90,7 +90,7 @@ def test_python_m_worker_runs_a_command() -> None:
 
 
 def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path) -> None:
-    """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.run``): that
+    """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.main.run``): that
     costs no memory only while a fit's objects form no reference cycles. A second fit in this
     process (the first one did the imports) leaves nothing for the collector."""
     import gc
@@ -119,5 +119,5 @@ def test_only_one_job_commands_run_without_the_collector(command: str, collectin
     """fit and convert are one job per process; every other command (queue workers, the API
     server) keeps the cyclic garbage collector."""
     done = _program(f"import gc\nsys.argv[1:] = [{command!r}]\n"
-                    "cli.main = lambda: print(gc.isenabled(), end='')")
+                    "program.main = lambda: print(gc.isenabled(), end='')")
     assert done.returncode == 0 and done.stdout == str(collecting)

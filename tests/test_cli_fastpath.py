@@ -10,8 +10,9 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from worker import cli
-from worker.cli_fastpath import direct_call, parse
+from worker.cli.fastpath import direct_call, parse
+from worker.cli.fit import convert, fit
+from worker.cli.main import main
 
 PLAIN_CALLS = [
     ["rig.fbx", "-o", "out"],
@@ -56,32 +57,32 @@ def typer_kwargs(command: Any, args: list[str]) -> dict[str, Any] | None:
 
 @pytest.mark.parametrize("args", PLAIN_CALLS, ids=" ".join)
 def test_direct_route_calls_fit_as_typer_does(args: list[str]) -> None:
-    direct = parse(args, cli.fit)
+    direct = parse(args, fit)
     assert direct is not None
-    expected = typer_kwargs(cli.fit, args)
+    expected = typer_kwargs(fit, args)
     assert direct == expected
     assert {k: type(v) for k, v in direct.items()} == {k: type(v) for k, v in expected.items()}
 
 
 @pytest.mark.parametrize("args", TYPER_CALLS, ids=" ".join)
 def test_anything_else_is_left_to_typer(args: list[str]) -> None:
-    assert parse(args, cli.fit) is None
+    assert parse(args, fit) is None
 
 
 def test_convert_reads_the_same(tmp_path: Path) -> None:
     args = ["rig.glb", "-o", "x.usda", "--clip", "Run", "-v"]
-    assert parse(args, cli.convert) == typer_kwargs(cli.convert, args)
+    assert parse(args, convert) == typer_kwargs(convert, args)
 
 
 def test_debug_and_completion_go_through_typer(monkeypatch: pytest.MonkeyPatch) -> None:
     argv = ["fit", "rig.fbx", "-o", "out"]
-    assert direct_call(argv, {"fit": cli.fit}) is not None
-    assert direct_call(["profiles", "list"], {"fit": cli.fit}) is None
+    assert direct_call(argv, {"fit": fit}) is not None
+    assert direct_call(["profiles", "list"], {"fit": fit}) is None
     monkeypatch.setenv("CAPFIT_DEBUG", "1")
-    assert direct_call(argv, {"fit": cli.fit}) is None
+    assert direct_call(argv, {"fit": fit}) is None
     monkeypatch.delenv("CAPFIT_DEBUG")
     monkeypatch.setenv("_CAPFIT_COMPLETE", "bash_complete")
-    assert direct_call(argv, {"fit": cli.fit}) is None
+    assert direct_call(argv, {"fit": fit}) is None
 
 
 def test_a_command_with_a_checked_option_is_not_read(tmp_path: Path) -> None:
@@ -96,9 +97,34 @@ def test_a_command_with_a_checked_option_is_not_read(tmp_path: Path) -> None:
 def test_main_exit_codes_are_the_commands(tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as done:
-        cli.main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "-q"])
+        main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "-q"])
     assert done.value.code == 1
     assert capsys.readouterr().err.startswith("IMPORT_FILE_NOT_FOUND")
     with pytest.raises(SystemExit) as done:
-        cli.main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "--physics", "x"])
+        main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "--physics", "x"])
     assert done.value.code == 2
+
+
+def test_a_plain_fit_loads_no_console_queue_or_http_module(tmp_path: Path) -> None:
+    """The direct route keeps ``capfit fit -q`` light: no rich (nothing to print), no click
+    (typer's argument handling), no Celery, Redis, FastAPI or HTTP client (queue commands)."""
+    import subprocess
+    import sys
+
+    from worker.core.synthetic import make_humanoid
+    from worker.usd.skel import write_rig
+
+    rig = tmp_path / "synth.usda"
+    write_rig(make_humanoid(frames=3).rig, rig)
+    code = ("import sys\nfrom worker.cli.main import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as done:\n    code = done.code\n"
+            "print(code, *sorted(sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code, "fit", str(rig), "-o",
+                           str(tmp_path / "out"), "-q"], capture_output=True, text=True,
+                          timeout=120)
+    status, *loaded = done.stdout.split()
+    assert status == "0", done.stderr
+    assert (tmp_path / "out" / "synth" / "report.json").is_file()
+    packages = {name.split(".")[0] for name in loaded}
+    assert not {"rich", "click", "celery", "kombu", "redis", "fastapi", "uvicorn"} & packages
+    assert "http.client" not in loaded

@@ -388,7 +388,7 @@ def test_dashboard_and_docs_work_under_the_policy_in_a_browser(stack: Stack,
 def test_capfit_fit_codes_a_path_the_file_system_cannot_take(tmp_path: Path, raw: str) -> None:
     from typer.testing import CliRunner
 
-    from worker.cli import app
+    from worker.cli.main import app
 
     result = CliRunner().invoke(app, ["fit", raw, "-o", str(tmp_path)])
     assert result.exit_code == 1, result.output

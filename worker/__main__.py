@@ -1,5 +1,5 @@
 """``python -m worker`` is the ``capfit`` command."""
 
-from worker.cli import run
+from worker.cli.main import run
 
 run()

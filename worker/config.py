@@ -229,6 +229,19 @@ def load_limits(given: Mapping[str, float | None] | None = None,
     return Limits(**values, layer_roots=layer_roots)  # type: ignore[arg-type]  # by name
 
 
+def load_api_endpoint(env: Mapping[str, str] | None = None) -> tuple[str | None, str | None]:
+    """Where the CLI reaches the check-in API: ``CAPFIT_API_URL`` and ``CAPFIT_API_TOKEN`` of
+    ``env`` (default: ``os.environ``), each None when unset or blank.
+
+    Read on its own, without :func:`load_settings`' checks: a client of the API needs none of
+    the queue's settings to be valid.
+    """
+    env = os.environ if env is None else env
+    url = env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None
+    token = env.get("CAPFIT_API_TOKEN", "").strip() or None
+    return url, token
+
+
 def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     """Settings from ``env`` (default: ``os.environ``), validated with :meth:`Settings.check`."""
     env = os.environ if env is None else env
@@ -240,13 +253,14 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     hard = _number(env, "CAPFIT_JOB_HARD_LIMIT", soft + 60.0)
     # The file loader must give up well inside the job's soft limit.
     limits = load_limits(env=env, default_load_seconds=max(1.0, min(300.0, soft * 0.8)))
+    api_url, api_token = load_api_endpoint(env)
     return Settings(
         broker_url=broker,
         result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
-        api_token=env.get("CAPFIT_API_TOKEN", "").strip() or None,
+        api_token=api_token,
         read_token_required=_flag(env, "CAPFIT_READ_TOKEN_REQUIRED"),
         api_docs=bool(_flag(env, "CAPFIT_API_DOCS")),
-        api_url=env.get("CAPFIT_API_URL", "").strip().rstrip("/") or None,
+        api_url=api_url,
         asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
         output_root=output_root,
         upload_dir=Path(upload).expanduser().resolve() if upload else output_root / ".uploads",

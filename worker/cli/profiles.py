@@ -1,4 +1,4 @@
-"""``capfit profiles list`` and ``capfit profiles check PROFILE --rig RIG``."""
+"""``capfit profiles list|check|template|export``: the bone profiles, seen from the command line."""
 
 from __future__ import annotations
 
@@ -7,6 +7,9 @@ from typing import Annotated
 
 import typer
 
+from worker.cli.reporting import EXIT_ERROR, out_console, print_issues, run_guarded
+from worker.issues import CapfitError, has_errors
+
 profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, check against a rig, "
                            "Excel templates for planners, export to CSV.")
 
@@ -14,10 +17,10 @@ profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, chec
 @profiles_app.command("list")
 def list_command() -> None:
     """List the profiles capfit can use (shipped and from $CAPFIT_PROFILE_DIRS)."""
+    # rich and the profile library: only when this command runs, not at every capfit start.
     from rich.table import Table
 
     from worker import profiles
-    from worker.cli import out_console, run_guarded
 
     def body() -> int:
         table = Table(show_lines=False)
@@ -42,9 +45,8 @@ def check_command(
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
 ) -> None:
     """Resolve a profile against a rig's skeleton and report every problem (exit 1 on errors)."""
+    # The profile library and the rig readers (numpy, pxr): only when this command runs.
     from worker import profiles
-    from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
-    from worker.issues import has_errors
     from worker.pipeline import load_normalized
 
     def body() -> int:
@@ -69,9 +71,8 @@ def template_command(
     """Write an Excel profile workbook for planners: Editor sheet (parts, bone drop-downs),
     Bones sheet (the rig's bones), Profile sheet (required parts per type). Bones are
     pre-filled from the best-matching shipped profile of that type, if any."""
+    # The profile library, the rig readers (numpy, pxr) and openpyxl: only for this command.
     from worker import profiles
-    from worker.cli import out_console, run_guarded
-    from worker.issues import CapfitError
     from worker.pipeline import load_normalized
     from worker.profile_xlsx import write_template
 
@@ -118,9 +119,8 @@ def export_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="CSV file to write")],
 ) -> None:
     """Export a profile (e.g. a planner's workbook) as CSV; exit 1 if it has errors."""
+    # The profile library and openpyxl: only for this command.
     from worker import profiles
-    from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
-    from worker.issues import has_errors
     from worker.profile_xlsx import profile_to_csv
 
     def body() -> int:
@@ -133,7 +133,3 @@ def export_command(
         return EXIT_ERROR if has_errors(issues) else 0
 
     run_guarded(body)
-
-
-def register(app: typer.Typer) -> None:
-    app.add_typer(profiles_app, name="profiles")

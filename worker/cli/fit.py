@@ -1,71 +1,23 @@
-"""The ``capfit`` command line.
+"""``capfit fit``, ``capfit convert`` and ``capfit demo``: one rig in, files out, no queue.
 
-Every command reports problems as one line per issue starting with its code
-(``PROFILE_UNKNOWN_BONE: ...``) on stderr, and exits 0 only when no error occurred. No
-traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
+These are plain functions with typer annotations, registered by :mod:`worker.cli.main`; a plain
+``fit`` / ``convert`` call is read straight from those annotations
+(:mod:`worker.cli.fastpath`), so this module imports nothing heavy at the top: the pipeline,
+pxr and rich load inside the command that needs them.
 """
 
 from __future__ import annotations
 
-import contextlib
-import errno
-import os
-import sys
 import time
-
-# One OpenBLAS thread per capfit process (before numpy loads it; a caller's setting wins): the
-# fit's matrix products are small, and idle BLAS threads spinning after each one cost more
-# CPU than they save (`capfit fit -q`, medians of 3 alternating: Michelle 2.96 -> 2.60 s CPU,
-# ybot 2.37 -> 2.12 s). Queue workers run one process per job slot, so they gain nothing
-# from BLAS threads either.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, NoReturn, cast
+from typing import Annotated, Any
 
 import typer
 
-from worker.issues import CapfitError, Issue, Severity, issue
+from worker.cli.reporting import EXIT_ERROR, EXIT_USAGE, out_console, print_issues, run_guarded
+from worker.config import load_limits
+from worker.issues import issue
 
-if TYPE_CHECKING:
-    from rich.console import Console
-
-
-class _ConsoleOnFirstUse:
-    """A ``rich.console.Console`` made when first used: importing rich costs about 0.06 s of
-    CPU, and a quiet fit with nothing to report prints nothing. (Console looks ``sys.stdout``
-    / ``sys.stderr`` up when it writes, so making it later changes nothing.)"""
-
-    def __init__(self, **options: Any) -> None:
-        self._options = options
-        self._console: Console | None = None
-
-    def _made(self) -> Console:
-        if self._console is None:
-            from rich.console import Console
-
-            self._console = Console(**self._options)
-        return self._console
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._made(), name)
-
-    # Special methods are looked up on the type, not through __getattr__: rich's Progress and
-    # Live enter the console they are given.
-    def __enter__(self) -> Console:
-        return self._made().__enter__()
-
-    def __exit__(self, *exc: object) -> None:
-        self._made().__exit__(*exc)
-
-
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Fit capsule colliders to skinned characters and write them into USD.")
-err_console = cast("Console", _ConsoleOnFirstUse(stderr=True, highlight=False, soft_wrap=True))
-out_console = cast("Console", _ConsoleOnFirstUse(highlight=False, soft_wrap=True))
-
-EXIT_ERROR = 1
-EXIT_USAGE = 2
 MEMBERSHIPS = ("segment", "seed", "any", "dominant")
 WEIGHTINGS = ("area", "vertex")
 CLIP_HELP = ("The default clip by name: the stage's time range, the selected animationClip "
@@ -73,42 +25,6 @@ CLIP_HELP = ("The default clip by name: the stage's time range, the selected ani
              "one with the most joint motion)")
 
 
-@app.callback()
-def _root() -> None:
-    """capfit: capsule colliders for skinned characters, in USD."""
-
-
-def print_issues(issues: Iterable[Issue], show_info: bool = False) -> None:
-    styles = {Severity.ERROR: "bold red", Severity.WARNING: "yellow", Severity.INFO: "dim"}
-    for item in issues:
-        if item.severity is Severity.INFO and not show_info:
-            continue
-        err_console.print(item.line(), style=styles[item.severity], markup=False)
-
-
-def run_guarded(action: Callable[[], int]) -> None:
-    """Run a command body; coded errors and unexpected exceptions become one line + exit 1."""
-    try:
-        code = action()
-    except CapfitError as err:
-        print_issues([err.issue])
-        raise typer.Exit(EXIT_ERROR) from None
-    except KeyboardInterrupt:
-        raise typer.Exit(130) from None
-    except (typer.Exit, typer.Abort):
-        raise
-    except Exception as err:
-        if os.environ.get("CAPFIT_DEBUG"):
-            raise
-        # Redis (or a broker) out of reach is an outage, not a bug of ours.
-        unreachable = type(err).__module__.split(".")[0] in ("redis", "kombu", "amqp")
-        print_issues([issue("JOB_UNAVAILABLE" if unreachable else "JOB_INTERNAL",
-                            detail=f"{type(err).__name__}: {err}")])
-        raise typer.Exit(EXIT_ERROR) from None
-    raise typer.Exit(code)
-
-
-@app.command()
 def convert(
     input: Annotated[Path, typer.Argument(help="Rig file: .fbx .glb .gltf .usd .usda .usdc .usdz")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Output stage (.usd/.usda/.usdc)")],
@@ -118,7 +34,7 @@ def convert(
     """Convert a rig to a UsdSkel stage."""
 
     def body() -> int:
-        from worker.pipeline import convert_file
+        from worker.pipeline import convert_file  # pxr and the importers: only when used
 
         started = time.perf_counter()
         result = convert_file(input, output, clip=clip)
@@ -134,7 +50,7 @@ def convert(
 
 
 def _print_fit_summary(result: Any) -> None:
-    from rich.table import Table
+    from rich.table import Table  # rich only when a summary is printed (not with -q)
 
     report = result.report
     table = Table(title=f"{report.asset}: {len(report.colliders)} colliders "
@@ -157,7 +73,8 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
          physics: str, max_influences: int, quiet: bool, verbose: bool,
          limits: dict[str, float | None] | None = None, clip: str | None = None,
          membership: str | None = None, weighting: str = "area") -> int:
-    from worker.config import load_limits
+    # The pipeline (numpy, pxr, the importers) loads here, not when the CLI starts: `--help`
+    # and the queue commands never need it.
     from worker.core.fitting import FitOptions
     from worker.pipeline import FitRequest, fit_asset
 
@@ -174,7 +91,6 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
     return 0 if result.ok else EXIT_ERROR
 
 
-@app.command()
 def fit(
     input: Annotated[Path, typer.Argument(help="Rig file: .fbx .glb .gltf .usd .usda .usdc .usdz")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Output folder; the asset goes "
@@ -248,7 +164,6 @@ def fit(
                              quiet, verbose, limits, clip, membership, weighting))
 
 
-@app.command()
 def demo(
     output: Annotated[Path, typer.Option("-o", "--output", help="Output folder")] = Path(
         "capfit-out"),
@@ -256,6 +171,7 @@ def demo(
     """Fit the built-in synthetic humanoid (no input file, no Redis, no network)."""
 
     def body() -> int:
+        # numpy and pxr: only for the demo itself.
         from worker.core.synthetic import make_humanoid
         from worker.usd.skel import write_rig
 
@@ -265,105 +181,3 @@ def demo(
         return _fit(source, output, "auto", None, True, "kinematic", 4, False, False)
 
     run_guarded(body)
-
-
-def _register_extensions() -> None:
-    """Command groups that live in their own modules (queue, QA) add themselves here."""
-    import importlib
-
-    for name in ("worker.cli_profiles", "worker.cli_queue", "worker.cli_qa"):
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:
-                continue
-            raise
-        module.register(app)
-
-
-# Run as ``python -m worker.cli``, this file is ``__main__``, and the command groups import
-# ``worker.cli`` again under its own name: that module registers them and runs the command.
-if __name__ != "__main__":
-    _register_extensions()
-
-
-def main(argv: list[str] | None = None) -> Any:
-    """Console-script entry point.
-
-    A plain ``fit`` or ``convert`` call runs its command directly (see
-    :mod:`worker.cli_fastpath`: typer's argument handling costs more CPU than a small fit);
-    everything else, help and errors included, goes through typer.
-    """
-    args = list(argv if argv is not None else sys.argv[1:])
-    from worker.cli_fastpath import direct_call
-
-    call = direct_call(args, {"fit": fit, "convert": convert})
-    if call is None:
-        return app(args=args, prog_name="capfit")
-    try:
-        call()
-    except typer.Exit as done:
-        sys.exit(done.exit_code)
-    except OSError as err:  # as click does: a closed pipe (capfit fit ... | head) is exit 1
-        if err.errno != errno.EPIPE:
-            raise
-        sys.exit(1)
-    sys.exit(0)
-
-
-def run() -> NoReturn:
-    """The ``capfit`` program (console script, ``python -m worker``): :func:`main`, then the
-    process ends without the interpreter's teardown.
-
-    Tearing down a process that has loaded numpy, pxr and pydantic (every module's objects
-    freed one by one, then OpenUSD's static destructors) costs about 0.1 s of CPU, a tenth of
-    a small ``capfit fit`` (mixamo_ybot, medians of 9 alternating: 1.19 -> 1.06 s), and
-    leaves nothing behind that the caller sees: every file capfit writes is closed when its
-    step ends. What an exit does that matters is done here, in the interpreter's order:
-    the atexit handlers, then Python's and C's standard streams flushed; the status is the
-    ``SystemExit``'s, as Python would give it. With a non-daemon thread still running, or a
-    stream that cannot be flushed, the interpreter exits as usual (it joins the thread,
-    reports the stream). An exception other than ``SystemExit`` leaves as usual too.
-    """
-    import atexit
-    import ctypes
-    import gc
-    import threading
-
-    if sys.argv[1:2] in (["fit"], ["convert"]):
-        # One job, then the process ends: no cyclic garbage collection. A fit's own objects
-        # form no reference cycles (tests/test_cli_exit.py checks it), so the collector's
-        # passes only traverse, again and again, the objects the imports made: ~50 ms of CPU
-        # per fit (mixamo_ybot, Michelle: 120 young, 11 middle and one full pass).
-        gc.disable()
-    code: str | int | None = None
-    try:
-        main()
-    except SystemExit as done:
-        code = done.code
-    if any(t.is_alive() and not t.daemon for t in threading.enumerate()
-           if t is not threading.main_thread()):
-        sys.exit(code)
-    if code is None:
-        status = 0
-    elif isinstance(code, int):
-        status = code
-    else:  # as Python does with sys.exit("message"), before its teardown
-        with contextlib.suppress(Exception):
-            print(code, file=sys.stderr)
-        status = 1
-    atexit._run_exitfuncs()  # runs and clears them: a fallback exit below does not rerun them
-    try:
-        for stream in (sys.stdout, sys.stderr):
-            if stream is not None:
-                stream.flush()
-    except (OSError, ValueError):
-        sys.exit(status)
-    ctypes.CDLL(None).fflush(None)  # C stdio of native libraries, as exit() would
-    os._exit(status)
-
-
-if __name__ == "__main__":
-    from worker import cli as _cli
-
-    _cli.run()

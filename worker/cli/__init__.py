@@ -1,0 +1,22 @@
+"""The ``capfit`` command line: one module per command group, registered in :mod:`worker.cli.main`.
+
+=========================== =================================================================
+:mod:`worker.cli.main`      the typer app, every command registered explicitly, ``run``
+:mod:`worker.cli.reporting` consoles, coded one-line issues, exit codes (shared by all groups)
+:mod:`worker.cli.fastpath`  argv read directly for a plain ``fit`` / ``convert`` call
+:mod:`worker.cli.fit`       ``fit``, ``convert``, ``demo``
+:mod:`worker.cli.profiles`  ``profiles list|check|template|export``
+:mod:`worker.cli.client`    the check-in API client, or the broker directly (``submit``, ``watch``)
+:mod:`worker.cli.queue`     ``worker``, ``serve``, ``submit``, ``schemas``, ``reindex``, ``sweep``
+:mod:`worker.cli.watch`     ``watch``: a check-in drop folder
+=========================== =================================================================
+"""
+
+import os
+
+# One OpenBLAS thread per capfit process (before numpy loads it, so here, ahead of every CLI
+# module; a caller's setting wins): the fit's matrix products are small, and idle BLAS threads
+# spinning after each one cost more CPU than they save (`capfit fit -q`, medians of 3
+# alternating: Michelle 2.96 -> 2.60 s CPU, ybot 2.37 -> 2.12 s). Queue workers run one
+# process per job slot, so they gain nothing from BLAS threads either.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

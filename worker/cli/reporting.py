@@ -1,0 +1,85 @@
+"""How every ``capfit`` command reports: consoles, coded one-line issues and exit codes.
+
+Every command reports problems as one line per issue starting with its code
+(``PROFILE_UNKNOWN_BONE: ...``) on stderr, and exits 0 only when no error occurred. No
+traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any, cast
+
+import typer
+
+from worker.issues import CapfitError, Issue, Severity, issue
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+
+
+class _ConsoleOnFirstUse:
+    """A ``rich.console.Console`` made when first used: importing rich costs about 0.06 s of
+    CPU, and a quiet fit with nothing to report prints nothing. (Console looks ``sys.stdout``
+    / ``sys.stderr`` up when it writes, so making it later changes nothing.)"""
+
+    def __init__(self, **options: Any) -> None:
+        self._options = options
+        self._console: Console | None = None
+
+    def _made(self) -> Console:
+        if self._console is None:
+            from rich.console import Console  # ~0.06 s of CPU: only once something is printed
+
+            self._console = Console(**self._options)
+        return self._console
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._made(), name)
+
+    # Special methods are looked up on the type, not through __getattr__: rich's Progress and
+    # Live enter the console they are given.
+    def __enter__(self) -> Console:
+        return self._made().__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        self._made().__exit__(*exc)
+
+
+err_console = cast("Console", _ConsoleOnFirstUse(stderr=True, highlight=False, soft_wrap=True))
+out_console = cast("Console", _ConsoleOnFirstUse(highlight=False, soft_wrap=True))
+
+
+def print_issues(issues: Iterable[Issue], show_info: bool = False) -> None:
+    """Print each issue as its one coded line on stderr (info notes only with ``show_info``)."""
+    styles = {Severity.ERROR: "bold red", Severity.WARNING: "yellow", Severity.INFO: "dim"}
+    for item in issues:
+        if item.severity is Severity.INFO and not show_info:
+            continue
+        err_console.print(item.line(), style=styles[item.severity], markup=False)
+
+
+def run_guarded(action: Callable[[], int]) -> None:
+    """Run a command body; coded errors and unexpected exceptions become one line + exit 1."""
+    try:
+        code = action()
+    except CapfitError as err:
+        print_issues([err.issue])
+        raise typer.Exit(EXIT_ERROR) from None
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
+    except (typer.Exit, typer.Abort):
+        raise
+    except Exception as err:  # noqa: BLE001 - the CLI's last resort: one coded line, no traceback
+        if os.environ.get("CAPFIT_DEBUG"):
+            raise
+        # Redis (or a broker) out of reach is an outage, not a bug of ours.
+        unreachable = type(err).__module__.split(".")[0] in ("redis", "kombu", "amqp")
+        print_issues([issue("JOB_UNAVAILABLE" if unreachable else "JOB_INTERNAL",
+                            detail=f"{type(err).__name__}: {err}")])
+        raise typer.Exit(EXIT_ERROR) from None
+    raise typer.Exit(code)
