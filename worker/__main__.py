@@ -1,5 +1,5 @@
 """``python -m worker`` is the ``capfit`` command."""
 
-from worker.cli.main import run
+from worker.cli import run
 
 run()

@@ -1,5 +1,8 @@
 """The ``capfit`` command line: one module per command group, registered in :mod:`worker.cli.main`.
 
+:func:`run` is the ``capfit`` program (console script, ``python -m worker``,
+``python -m worker.cli``).
+
 =========================== =================================================================
 :mod:`worker.cli.main`      the typer app, every command registered explicitly, ``run``
 :mod:`worker.cli.reporting` consoles, coded one-line issues, exit codes (shared by all groups)
@@ -20,3 +23,8 @@ import os
 # alternating: Michelle 2.96 -> 2.60 s CPU, ybot 2.37 -> 2.12 s). Queue workers run one
 # process per job slot, so they gain nothing from BLAS threads either.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+# The console script's entry point (pyproject.toml: ``capfit = "worker.cli:run"``).
+from worker.cli.main import run
+
+__all__ = ["run"]

@@ -19,9 +19,18 @@ from typing import Any, NoReturn
 
 import typer
 
-from worker.cli import profiles, queue, watch
 from worker.cli.fastpath import direct_call
 from worker.cli.fit import convert, demo, fit
+from worker.cli.profiles import profiles_app
+from worker.cli.queue import (
+    reindex_command,
+    schemas_command,
+    serve_command,
+    submit_command,
+    sweep_command,
+    worker_command,
+)
+from worker.cli.watch import watch_command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Fit capsule colliders to skinned characters and write them into USD.")
@@ -35,14 +44,14 @@ def _root() -> None:
 app.command()(convert)
 app.command()(fit)
 app.command()(demo)
-app.add_typer(profiles.profiles_app, name="profiles")
-app.command("worker")(queue.worker_command)
-app.command("serve")(queue.serve_command)
-app.command("submit")(queue.submit_command)
-app.command("watch")(watch.watch_command)
-app.command("schemas")(queue.schemas_command)
-app.command("reindex")(queue.reindex_command)
-app.command("sweep")(queue.sweep_command)
+app.add_typer(profiles_app, name="profiles")
+app.command("worker")(worker_command)
+app.command("serve")(serve_command)
+app.command("submit")(submit_command)
+app.command("watch")(watch_command)
+app.command("schemas")(schemas_command)
+app.command("reindex")(reindex_command)
+app.command("sweep")(sweep_command)
 
 
 def main(argv: list[str] | None = None) -> Any:
