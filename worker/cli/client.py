@@ -146,8 +146,8 @@ class Submitter:
         # The broker route needs pydantic, Redis and Celery; the API route none of them.
         from pydantic import ValidationError
 
-        from worker import jobs
-        from worker.celery_app import enqueuer
+        from worker import jobs  # pydantic and Redis: only on the broker route
+        from worker.celery_app import enqueuer  # Celery: only on the broker route
 
         settings = load_settings()
         store = jobs.store_for(settings)
@@ -200,7 +200,7 @@ def make_submitter(api: str | None, token: str | None, broker: bool, by_path: bo
     client = ApiClient(url, token or env_token) if url else None
     inline = None
     if overrides is not None:
-        from worker.overrides import load_overrides  # pydantic: only with an overrides file
+        from worker.contracts.overrides import load_overrides  # pydantic: only with an overrides file
 
         inline = load_overrides(overrides).model_dump(mode="json", exclude_unset=True)
     options: dict[str, Any] = {"max_influences": max_influences, "bake": bake,

@@ -34,7 +34,7 @@ def convert(
     """Convert a rig to a UsdSkel stage."""
 
     def body() -> int:
-        from worker.pipeline import convert_file  # pxr and the importers: only when used
+        from worker.pipeline.convert import convert_file  # pxr and the importers: only when used
 
         started = time.perf_counter()
         result = convert_file(input, output, clip=clip)
@@ -76,7 +76,7 @@ def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: 
     # The pipeline (numpy, pxr, the importers) loads here, not when the CLI starts: `--help`
     # and the queue commands never need it.
     from worker.core.fitting import FitOptions
-    from worker.pipeline import FitRequest, fit_asset
+    from worker.pipeline.fit import FitRequest, fit_asset  # numpy, pxr: only for a fit
 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
                          overrides=overrides, bake=bake, physics=physics,
@@ -173,7 +173,7 @@ def demo(
     def body() -> int:
         # numpy and pxr: only for the demo itself.
         from worker.core.synthetic import make_humanoid
-        from worker.usd.skel import write_rig
+        from worker.usd.skel import write_rig  # pxr: only for the demo itself
 
         source = output / "synthetic_humanoid.usda"
         write_rig(make_humanoid(bind_differs_from_rest=True).rig, source)

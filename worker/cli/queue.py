@@ -61,7 +61,7 @@ def serve_command(
         # FastAPI and uvicorn: only for the server itself.
         import uvicorn
 
-        from worker.api import create_app
+        from worker.api import create_app  # FastAPI: only for the server itself
 
         app = create_app(insecure=insecure_dev)
         if insecure_dev and not app.state.settings.api_token:
@@ -187,15 +187,15 @@ def schemas_command(
     """Write (or --check) schemas/*.schema.json and schemas/ISSUES.md from the code."""
 
     def body() -> int:
-        from worker import schemas  # pydantic and every payload model: only here
+        from worker.contracts import export  # pydantic and every payload model: only here
 
-        folder = out or schemas.SCHEMA_DIR
+        folder = out or export.SCHEMA_DIR
         if check:
-            stale = schemas.stale_files(folder)
+            stale = export.stale_files(folder)
             for name in stale:
                 err_console.print(f"stale: {folder / name} (run `capfit schemas`)", markup=False)
             return EXIT_ERROR if stale else 0
-        for name in schemas.write_all(folder):
+        for name in export.write_all(folder):
             typer.echo(f"wrote {folder / name}")
         return 0
 
@@ -211,7 +211,7 @@ def reindex_command(
     def body() -> int:
         # Redis, pydantic and Celery: only for the rebuild.
         from worker import jobs
-        from worker.celery_app import enqueuer
+        from worker.celery_app import enqueuer  # Celery: only for the rebuild
 
         settings = load_settings()
         store = jobs.store_for(settings)

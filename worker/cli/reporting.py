@@ -7,12 +7,12 @@ traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, cast
 
 import typer
 
+from worker.config import debug_enabled
 from worker.issues import CapfitError, Issue, Severity, issue
 
 if TYPE_CHECKING:
@@ -75,7 +75,7 @@ def run_guarded(action: Callable[[], int]) -> None:
     except (typer.Exit, typer.Abort):
         raise
     except Exception as err:  # noqa: BLE001 - the CLI's last resort: one coded line, no traceback
-        if os.environ.get("CAPFIT_DEBUG"):
+        if debug_enabled():
             raise
         # Redis (or a broker) out of reach is an outage, not a bug of ours.
         unreachable = type(err).__module__.split(".")[0] in ("redis", "kombu", "amqp")
