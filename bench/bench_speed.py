@@ -405,7 +405,8 @@ def breakdown_child(rig: str) -> None:
     import importlib
 
     for name in ("numpy", "pxr.Usd", "worker.cli.main", "worker.pipeline.fit", "worker.usd.asset",
-                 "worker.usd.validate", "worker.core.qa", "worker.pipeline.report", "worker.contracts.report",
+                 "worker.usd.validate", "worker.core.qa.evaluate", "worker.pipeline.report",
+                 "worker.contracts.report",
                  "worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"):
         importlib.import_module(name)
     from dataclasses import replace

@@ -64,12 +64,73 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("IMPORT_LIMIT_EXCEEDED", E, "{what} is {value}, over the limit of {limit}"),
     ("IMPORT_BAD_REFERENCE", E, "{detail}"),
     ("IMPORT_NON_FINITE", E, "{what} contains NaN or infinite values"),
-    ("IMPORT_NOTE", I, "{detail}"),
-    ("IMPORT_WARNING", W, "{detail}"),
     ("IMPORT_UNSAFE_ARCHIVE", E, "unsafe archive: {detail}"),
     ("IMPORT_REFERENCE_OUTSIDE_ROOTS", E,
      "the file names the layer or clip '{asset}', which is outside {folder}; "
      "only layers inside the file's own folder (or package) or an asset root are read"),
+    # --- glTF (worker/exchange/gltf; pointer: a JSON pointer) ------------------------------
+    ("IMPORT_GLTF_DERIVED_BINDS", I,
+     "{count} joint nodes are not listed by any skin but sit between skin joints; their bind "
+     "transform is derived from the rest pose"),
+    ("IMPORT_GLTF_DUPLICATE_JOINT_NAMES", I,
+     "{count} joint names are used more than once; joint paths are made unique"),
+    ("IMPORT_GLTF_SKIN_BIND_MISMATCH", W,
+     "skin {skin} shares joints with an earlier skin but has other inverse bind matrices; the "
+     "earlier skin's bind transforms are kept, so this skin's meshes deform approximately "
+     "(mismatch {mismatch})"),
+    ("IMPORT_GLTF_SKIN_BIND_OFFSET", I,
+     "skin {skin}'s bind matrices differ from an earlier skin's by one transform; it is used as "
+     "the mesh bind transform"),
+    ("IMPORT_GLTF_ROOTS_OFF_BIND_POSE", I,
+     "the root joints of skin {skin} do not all stand at their bind pose in the rest pose; the "
+     "bind pose is placed by root node {node}"),
+    ("IMPORT_GLTF_PRIMITIVE_NOT_TRIANGLES", W, "primitive mode {mode} has no triangles; left out"),
+    ("IMPORT_GLTF_PRIMITIVE_NO_POSITION", W, "primitive has no POSITION; left out"),
+    ("IMPORT_GLTF_MORPH_TARGETS_IGNORED", I, "morph targets are ignored; the base shape is used"),
+    ("IMPORT_GLTF_MORPH_WEIGHTS_IGNORED", I, "morph target weight channels are ignored"),
+    ("IMPORT_GLTF_CHANNEL_PATH_UNKNOWN", I, "animation channel path {path} is not read"),
+    ("IMPORT_GLTF_ANIMATION_UNUSED", I, "animation {name} moves no joint; left out"),
+    ("IMPORT_GLTF_JOINT_SHEAR", W,
+     "a joint transform has shear (non-uniform scale under rotation), which joint TRS "
+     "animation cannot hold; animated joints lose the shear"),
+    # --- FBX (worker/exchange/fbx.py; pointer: the node, joint or mesh) ----------------------
+    ("IMPORT_FBX_SCENE", I, "FBX {version} {encoding}; {unit} m units converted to metres, Y up"),
+    ("IMPORT_FBX_INHERIT_MODE_APPROXIMATED", W,
+     "node transforms do not compose like plain matrices (off by {error}); transform inherit "
+     "modes are approximated"),
+    ("IMPORT_FBX_SKIN_BIND_MISMATCH", W,
+     "skins disagree on this joint's bind matrix (by {mismatch}); the first skin's is used"),
+    ("IMPORT_FBX_DEGENERATE_FACES", W, "{count} faces with fewer than 3 vertices left out"),
+    ("IMPORT_FBX_EXTRA_SKIN_DEFORMERS", W, "{count} skin deformers; only the first ({name}) is used"),
+    ("IMPORT_FBX_SKINNING_METHOD", W,
+     "skin uses {method} skinning; imported as linear blend skinning"),
+    ("IMPORT_FBX_EMPTY_CLUSTER", W, "empty skin cluster without a bone"),
+    ("IMPORT_FBX_BAD_FRAME_RATE", W, "frame rate {fps} is not usable; 24 fps assumed"),
+    # --- USD input (worker/exchange/usd.py; pointer: a prim path) ----------------------------
+    ("IMPORT_USD_DIAGNOSTIC", W, "usd-core: {detail}"),
+    ("IMPORT_USD_MORE_DIAGNOSTICS", W, "{count} more usd-core warnings"),
+    ("IMPORT_USD_SKELETON", I, "skeleton {path}"),
+    ("IMPORT_USD_SKEL_ROOT", I, "skel root {path}"),
+    ("IMPORT_USD_SKINNED_NOT_MESH", I, "skinned {type} prim is not a Mesh; left out"),
+    ("IMPORT_USD_NO_SKELETON_RELATIONSHIP", W,
+     "mesh has skin influences but no skel:skeleton relationship; left out"),
+    ("IMPORT_USD_NOT_UNDER_SKEL_ROOT", W,
+     "mesh is bound to a skeleton but is not under a SkelRoot (UsdSkel does not skin it); left "
+     "out"),
+    ("IMPORT_USD_SKELETON_LEFT_OUT", I,
+     "skeleton {path} left out ({points} bound points; {chosen} has {chosen_points})"),
+    ("IMPORT_USD_JOINT_NAMES_MISMATCH", W,
+     "jointNames has {names} entries for {count} joints; using the joint tokens"),
+    ("IMPORT_USD_NO_REST_TRANSFORMS", I, "no restTransforms; rest pose = bind pose"),
+    ("IMPORT_USD_MESH_NO_POINTS", W, "bound mesh has no points; left out"),
+    ("IMPORT_USD_INCONSISTENT_FACES", W,
+     "faceVertexCounts/faceVertexIndices are inconsistent; faces dropped"),
+    ("IMPORT_USD_SKINNING_METHOD", W, "skinningMethod '{method}' is read as classic linear blending"),
+    ("IMPORT_USD_BLEND_SHAPES_IGNORED", I, "blend shapes are ignored"),
+    ("IMPORT_USD_ANIMATION_SOURCE", I, "animation source {path}"),
+    ("IMPORT_USD_ANIMATION_JOINTS_MISMATCH", I,
+     "SkelAnimation left out: its joints are not those of the skeleton{missing}"),
+    ("IMPORT_USD_JOINT_SHEAR", W, "joint transforms have shear; TRS differs by {error}"),
     # --- skin data ---------------------------------------------------------------------------
     ("SKIN_NO_SKELETON", E, "the file has no skeleton (no joints)"),
     ("SKIN_NO_SKINNED_MESH", E, "the file has no mesh bound to the skeleton"),
@@ -161,7 +222,6 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("USD_WRITE_FAILED", E, "could not write {path}: {detail}"),
     ("USD_VALIDATION", W, "{validator}: {detail}"),
     ("USD_VALIDATION_ERROR", E, "the written stage fails {validator}: {detail}"),
-    ("USD_INPUT_INVALID", E, "{detail}"),
     ("USD_RAGDOLL", I,
      "ragdoll: {bodies} bodies, {joints} joints ({detail}), {filtered} filtered pairs, {mass} kg"),
     ("USD_RAGDOLL_FREE_BODY", W,
@@ -195,7 +255,7 @@ CATALOGUE: dict[str, IssueType] = _types(
     ("JOB_INPUT_CHANGED", E,
      "the input changed after check-in (sha256 {expected} then, {actual} now); check it in again"),
     ("JOB_NOT_REVIEWABLE", E, "job {id} is {state} and has no fitted asset to review"),
-    # --- fit quality (worker/core/qa.py; thresholds: profile "# qa.<name>: value" lines) ---------
+    # --- fit quality (worker/core/qa/; thresholds: profile "# qa.<name>: value" lines) ---------
     ("QA_LOW_COVERAGE", W,
      "part '{part}': only {inside} of its vertices are inside the capsule (minimum {minimum})"),
     ("QA_OUTSIDE_FAR", W, "part '{part}': vertices stick out {p90_rel} radii at p90 (maximum {maximum})"),

@@ -147,7 +147,7 @@ class Submitter:
         from pydantic import ValidationError
 
         from worker import jobs  # pydantic and Redis: only on the broker route
-        from worker.celery_app import enqueuer  # Celery: only on the broker route
+        from worker.queue.app import enqueuer  # Celery: only on the broker route
 
         settings = load_settings()
         store = jobs.store_for(settings)
@@ -183,9 +183,9 @@ def celery_app() -> Any:
     only the broker route and ``reindex`` need it)."""
     global _celery_app
     if _celery_app is None:
-        from worker.celery_app import make_celery  # Celery: only when a job is enqueued
+        from worker.queue.app import make_celery  # Celery: only when a job is enqueued
 
-        _celery_app = make_celery()
+        _celery_app = make_celery(load_settings())
     return _celery_app
 
 

@@ -33,7 +33,7 @@ def worker_command(
     """Run a queue worker (Celery) that processes check-in jobs."""
 
     def body() -> int:
-        from worker.celery_app import app  # Celery: only for the worker itself
+        from worker.queue.main import app  # Celery: only for the worker itself
 
         settings = load_settings()
         n = concurrency or os.cpu_count() or 1
@@ -211,7 +211,7 @@ def reindex_command(
     def body() -> int:
         # Redis, pydantic and Celery: only for the rebuild.
         from worker import jobs
-        from worker.celery_app import enqueuer  # Celery: only for the rebuild
+        from worker.queue.app import enqueuer  # Celery: only for the rebuild
 
         settings = load_settings()
         store = jobs.store_for(settings)

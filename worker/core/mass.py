@@ -4,15 +4,15 @@ Capsules overlap at every joint and stick out of the flesh, so the sum of their 
 not the body's volume (1.7x a humanoid's, 5x a dragon's). Here the *mesh* decides the total
 and the capsules decide who carries it:
 
-1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.voxelize`,
-   at the QA volume figures' resolution: :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells
+1. The meshes' solid at bind pose is put on a voxel grid (:func:`worker.core.qa.volume.voxelize`,
+   at the QA volume figures' resolution: :data:`~worker.core.qa.volume.VOXELS_ALONG_HEIGHT` cells
    along the longest side of the box around the meshes, the grid centred on that box so a
    mirror-symmetric mesh voxelizes symmetrically). Surface voxels count half, as in
-   :attr:`~worker.core.qa.VoxelGrid.volume`.
+   :attr:`~worker.core.qa.volume.VoxelGrid.volume`.
 2. Every solid voxel goes to the capsules whose solid contains its centre, shared equally
    when several do; a voxel in no capsule goes to the capsule whose surface is nearest.
 3. The total is the mesh volume x density: the exact volume (divergence theorem,
-   :func:`worker.core.qa.closed_volume`) when the rig has a single closed mesh (the voxel
+   :func:`worker.core.qa.volume.closed_volume`) when the rig has a single closed mesh (the voxel
    shares are scaled to it: rule ``mesh-exact``), else the voxel solid's volume (open or
    several possibly overlapping meshes: rule ``mesh-voxel``, the figure QA reports).
 4. Fallback (rule ``capsules``): no triangles, or a mesh that encloses no volume (a flat
@@ -35,8 +35,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.core.qa import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, triangles, voxelize
-from worker.core.rig import Rig
+from worker.core.geometry import capsule_volume, point_segment_distances
+from worker.core.qa.volume import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, voxelize
+from worker.core.rig import Rig, triangles
 
 MassRule = Literal["mesh-exact", "mesh-voxel", "capsules"]
 
@@ -79,28 +80,10 @@ class MassShares:
     raised: list[int] | None = None
 
 
-def capsule_volumes(radii: NDArray[np.floating], lengths: NDArray[np.floating]
-                    ) -> NDArray[np.float64]:
-    """(parts,) solid capsule volumes, ``pi r^2 L + 4/3 pi r^3``."""
-    r = np.asarray(radii, dtype=np.float64)
-    return np.pi * r * r * np.asarray(lengths, dtype=np.float64) + 4.0 / 3.0 * np.pi * r ** 3
-
-
-def _segment_distances(points: NDArray[np.float64], start: NDArray[np.float64],
-                       end: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(m,) exact distances of points (m, 3) to the segment ``start -> end`` (float64)."""
-    axis = end - start
-    length2 = float(axis @ axis)
-    rel = points - start
-    t = np.clip(rel @ axis / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(points))
-    gap = rel - t[:, None] * axis
-    return np.sqrt(np.einsum("ij,ij->i", gap, gap))
-
-
 def grid_pitch(points: NDArray[np.floating]) -> float:
     """Voxel edge for the box around the mesh ``points`` (n, 3): the QA grid's rule (the
-    longest side in :data:`~worker.core.qa.VOXELS_ALONG_HEIGHT` cells, at most
-    :data:`~worker.core.qa.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
+    longest side in :data:`~worker.core.qa.volume.VOXELS_ALONG_HEIGHT` cells, at most
+    :data:`~worker.core.qa.volume.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
     does not depend on the fit."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:
@@ -153,7 +136,7 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     b = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
     r = np.asarray(radii, dtype=np.float64).reshape(-1)
     count = len(r)
-    own = capsule_volumes(r, np.linalg.norm(b - a, axis=1))
+    own = capsule_volume(r, np.linalg.norm(b - a, axis=1))
     tri = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
 
     def fallback(reason: str, mesh_mass: float = 0.0, step: float = 0.0) -> MassShares:
@@ -177,7 +160,7 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     volumes = np.zeros(count)
     for lo in range(0, len(centres), _CHUNK):
         block = centres[lo:lo + _CHUNK]
-        gap = np.stack([_segment_distances(block, a[i], b[i]) for i in range(count)],
+        gap = np.stack([point_segment_distances(block, a[i], b[i]) for i in range(count)],
                        axis=1) - r[None, :]
         inside = gap <= 0.0
         holders = inside.sum(axis=1)

@@ -35,9 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,7 +45,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core import transforms as tf
-from worker.core.rig import Mesh, Rig
+from worker.core.rig import Mesh, Rig, triangles
+from worker.exchange import load_rig
+from worker.files import atomic_write
 
 if TYPE_CHECKING:
     from worker.core.fitting import CapsuleFit
@@ -292,16 +292,6 @@ def _trs(matrix: FloatArray) -> dict[str, list[float]]:
     return out
 
 
-def _continuous(quats: FloatArray) -> FloatArray:
-    """Flip quaternions onto one hemisphere frame to frame (LINEAR takes the short way)."""
-    q = quats / np.linalg.norm(quats, axis=-1, keepdims=True)
-    if len(q) > 1:
-        dots = np.einsum("fjc,fjc->fj", q[1:], q[:-1])
-        flips = np.cumsum(dots < 0, axis=0) % 2 == 1
-        q[1:] = np.where(flips[..., None], -q[1:], q[1:])
-    return q
-
-
 def _frame_indices(count: int, limit: int | None) -> NDArray[np.int64]:
     if limit is None or count <= limit:
         return np.arange(count, dtype=np.int64)
@@ -385,8 +375,6 @@ def build_glb(rig: Rig, capsules: Sequence[CapsuleShape] = (), asset_name: str =
 
     meshes: list[dict[str, Any]] = []
     joint_type = UNSIGNED_BYTE if skel.joint_count <= 256 else UNSIGNED_SHORT
-    from worker.core.qa import triangles
-
     for mesh in rig.meshes:
         points = tf.transform_points(w @ mesh.geom_bind, mesh.points)
         tris = triangles(mesh)
@@ -470,7 +458,8 @@ def _animations(rig: Rig, w: FloatArray, local_bind: FloatArray, b: _Builder,
             # Root joints move in glTF space: decompose(W @ L(t)).
             local = tf.compose_trs(t[:, roots], r[:, roots], s[:, roots])
             t[:, roots], r[:, roots], s[:, roots] = tf.decompose_trs(w @ local)
-        r = _continuous(r)
+        # Unit quaternions on one hemisphere frame to frame: LINEAR then takes the short way.
+        r = tf.continuous_quaternions(r / np.linalg.norm(r, axis=-1, keepdims=True))
         times = b.accessor(keep / anim.fps, FLOAT, "SCALAR", bounds=True)
         samplers: list[dict[str, Any]] = []
         channels: list[dict[str, Any]] = []
@@ -518,18 +507,9 @@ def pack_glb(doc: dict[str, Any], blob: bytes) -> bytes:
 
 
 def write_glb(path: Path, glb: bytes) -> None:
-    """Write ``glb`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".glb.tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(glb)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``glb`` to ``path`` whole or not at all, with an ordinary file's permissions
+    (:func:`worker.files.atomic_write`)."""
+    atomic_write(path, glb)
 
 
 # --------------------------------------------------------------------------------------------
@@ -545,7 +525,7 @@ def capsules_from_layer(colliders_layer: Path, joint_names: Sequence[str],
     ``xformOp:transform`` (the bind placement), ``capfit:part`` and ``capfit:headJoint``
     (matched to ``joint_names``). A capsule whose joint is not in ``joint_names`` is left out.
     """
-    from pxr import Sdf
+    from pxr import Sdf  # usd-core: optional and heavy, only for reading an asset folder
 
     layer = Sdf.Layer.OpenAsAnonymous(str(colliders_layer))
     if layer is None:
@@ -585,8 +565,7 @@ def export_asset_folder(folder: Path, out: Path, max_frames_per_clip: int | None
     """Write ``out`` (GLB) from a fitted asset folder: the rig as written to ``rig.usdc``
     (the clips as USD stores them), the colliders of ``colliders.usda``, the QA severities
     and the asset name of ``report.json``."""
-    from worker.contracts.report import FitReport
-    from worker.exchange import load_rig
+    from worker.contracts.report import FitReport  # pydantic models: only this entry point needs them
 
     report = FitReport.model_validate_json((folder / "report.json").read_bytes())
     rig = load_rig(folder / Path(report.outputs.rig_layer).name)

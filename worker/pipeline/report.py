@@ -2,7 +2,7 @@
 well, and every issue.
 
 Lengths of the rig are in stage units; the ``_m`` figures and the QA blocks are in metres (QA
-results, :class:`worker.core.qa.QAResult`, are in rig units and converted here).
+results, :class:`worker.core.qa.results.QAResult`, are in rig units and converted here).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from worker.contracts.report import (
 )
 from worker.core.clips import ClipChoice, default_first
 from worker.core.fitting import CapsuleFit
-from worker.core.qa import ClipPart, Outside, Overlap, PartQA, QAResult
+from worker.core.qa.results import ClipPart, Outside, Overlap, PartQA, QAResult
 from worker.core.rig import Rig
 from worker.files import sha256_of
 from worker.issues import Issue, has_errors

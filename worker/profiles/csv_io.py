@@ -50,7 +50,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from worker.contracts.part_options import PartOptions
-from worker.core.qa import parse_qa_setting
+from worker.core.qa.settings import parse_qa_setting
 from worker.issues import CapfitError, Issue, issue
 from worker.profiles.model import PartRow, Profile
 

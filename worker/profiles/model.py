@@ -77,7 +77,7 @@ class Profile:
         Required parts that may be absent (deleted on purpose by an asset's overrides).
     qa : tuple of (str, float)
         Fit-quality thresholds set by ``# qa.<name>: value`` / ``# qa.<Part>.<name>: value``
-        comment lines (keys without ``qa.``; :func:`worker.core.qa.parse_qa_setting`).
+        comment lines (keys without ``qa.``; :func:`worker.core.qa.settings.parse_qa_setting`).
     """
 
     name: str
