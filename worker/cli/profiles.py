@@ -1,4 +1,4 @@
-"""``capfit profiles list`` and ``capfit profiles check PROFILE --rig RIG``."""
+"""``capfit profiles list|check|template|export``: the bone profiles, seen from the command line."""
 
 from __future__ import annotations
 
@@ -7,6 +7,9 @@ from typing import Annotated
 
 import typer
 
+from worker.cli.reporting import EXIT_ERROR, out_console, print_issues, run_guarded
+from worker.issues import CapfitError, has_errors
+
 profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, check against a rig, "
                            "Excel templates for planners, export to CSV.")
 
@@ -14,10 +17,10 @@ profiles_app = typer.Typer(no_args_is_help=True, help="Bone profiles: list, chec
 @profiles_app.command("list")
 def list_command() -> None:
     """List the profiles capfit can use (shipped and from $CAPFIT_PROFILE_DIRS)."""
+    # rich and the profile library: only when this command runs, not at every capfit start.
     from rich.table import Table
 
-    from worker.cli import out_console, run_guarded
-    from worker.profiles.library import list_profiles
+    from worker.profiles.library import list_profiles  # the library: only for this command
 
     def body() -> int:
         table = Table(show_lines=False)
@@ -42,10 +45,9 @@ def check_command(
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Also print info notes")] = False,
 ) -> None:
     """Resolve a profile against a rig's skeleton and report every problem (exit 1 on errors)."""
-    from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
-    from worker.issues import has_errors
+    # The profile library and the rig readers (numpy, pxr): only when this command runs.
     from worker.pipeline.load import load_normalized
-    from worker.profiles.matching import match_profile, select_profile
+    from worker.profiles.matching import match_profile, select_profile  # only for this command
 
     def body() -> int:
         skeleton = load_normalized(rig).skeleton
@@ -69,13 +71,12 @@ def template_command(
     """Write an Excel profile workbook for planners: Editor sheet (parts, bone drop-downs),
     Bones sheet (the rig's bones), Profile sheet (required parts per type). Bones are
     pre-filled from the best-matching shipped profile of that type, if any."""
-    from worker.cli import out_console, run_guarded
-    from worker.issues import CapfitError
+    # The profile library, the rig readers (numpy, pxr) and openpyxl: only for this command.
     from worker.pipeline.load import load_normalized
-    from worker.profiles.library import list_profiles, load_profile, load_types
-    from worker.profiles.matching import Match, match_profile
-    from worker.profiles.model import PartRow
-    from worker.profiles.xlsx import write_template
+    from worker.profiles.library import list_profiles, load_profile, load_types  # as above
+    from worker.profiles.matching import Match, match_profile  # as above
+    from worker.profiles.model import PartRow  # as above
+    from worker.profiles.xlsx import write_template  # openpyxl: only for this command
 
     def body() -> int:
         if output.suffix.lower() != ".xlsx":
@@ -120,10 +121,9 @@ def export_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="CSV file to write")],
 ) -> None:
     """Export a profile (e.g. a planner's workbook) as CSV; exit 1 if it has errors."""
-    from worker.cli import EXIT_ERROR, out_console, print_issues, run_guarded
-    from worker.issues import has_errors
+    # The profile library and openpyxl: only for this command.
     from worker.profiles.csv_io import profile_to_csv
-    from worker.profiles.library import load_profile
+    from worker.profiles.library import load_profile  # as above
 
     def body() -> int:
         loaded = load_profile(profile)
@@ -135,7 +135,3 @@ def export_command(
         return EXIT_ERROR if has_errors(issues) else 0
 
     run_guarded(body)
-
-
-def register(app: typer.Typer) -> None:
-    app.add_typer(profiles_app, name="profiles")
