@@ -46,10 +46,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _report import SHARED_RIGS, machine, table, update_section
 from queue_support import RedisServer, Worker, flush_db, synthetic, wait_for
 
-from worker import jobs
 from worker.celery_app import enqueuer, make_celery
 from worker.config import load_settings
-from worker.jobs import JobRequest, JobState, JobStore
+from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
+from worker.jobs.store import JobStore
+from worker.jobs.submit import submit
 
 
 def quantile(values: list[float], q: float) -> float:
@@ -107,15 +108,15 @@ class Bench:
 
     @staticmethod
     def submit(settings: Any, store: JobStore, enqueue: Any, path: Path,
-               **fields: Any) -> jobs.JobStatus:
+               **fields: Any) -> JobStatus:
         request = JobRequest.model_validate({"input": str(path), **fields})
-        return jobs.submit(request, settings, store, enqueue, source="cli").status
+        return submit(request, settings, store, enqueue, source="cli").status
 
     @staticmethod
-    def wait(store: JobStore, job_id: str, interval: float = 0.002) -> tuple[jobs.JobStatus, float]:
+    def wait(store: JobStore, job_id: str, interval: float = 0.002) -> tuple[JobStatus, float]:
         while True:
             status = store.get(job_id)
-            if status is not None and status.state in jobs.TERMINAL_STATES:
+            if status is not None and status.state in TERMINAL_STATES:
                 return status, time.time()
             time.sleep(interval)
 
@@ -268,7 +269,7 @@ STAGE_NOTES = {
 
 
 WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`worker/warmup.py`,
-`worker/exchange/sandbox.py`, `worker/exchange/rig_cache.py`, `worker/jobs.py`):
+`worker/exchange/sandbox.py`, `worker/exchange/rig_cache.py`, `worker/jobs/runner.py`):
 
 - **Imported and warmed**: the main process imports numpy, Pillow and the pipeline's pure
   modules before the pool forks (shared pages; no usd-core there, a fork of a process that used

@@ -83,7 +83,7 @@ class Area:
     def client(self, queue: str) -> Any:
         from worker.celery_app import enqueuer, make_celery
         from worker.config import load_settings
-        from worker.jobs import JobStore
+        from worker.jobs.store import JobStore
 
         settings = load_settings(self.env(queue))
         return settings, JobStore.from_url(settings.store_url), enqueuer(make_celery(settings),
@@ -112,19 +112,20 @@ class Area:
 
 def submit(area: Area, queue: str, path: Path) -> tuple[str | None, str]:
     """(job id, '') or (None, code of the refusal at check-in)."""
-    from worker import jobs
+    from worker.contracts.jobs import JobRequest
     from worker.issues import CapfitError
+    from worker.jobs.submit import submit
 
     settings, store, enqueue = area.client(queue)
     try:
-        request = jobs.JobRequest.model_validate({"input": str(path)})
-        return jobs.submit(request, settings, store, enqueue, source="cli").status.id, ""
+        request = JobRequest.model_validate({"input": str(path)})
+        return submit(request, settings, store, enqueue, source="cli").status.id, ""
     except CapfitError as err:
         return None, err.code
 
 
 def wait_jobs(store: Any, ids: list[str], timeout: float) -> dict[str, Any]:
-    from worker import jobs
+    from worker.contracts.jobs import TERMINAL_STATES
 
     deadline = time.monotonic() + timeout
     done: dict[str, Any] = {}
@@ -132,7 +133,7 @@ def wait_jobs(store: Any, ids: list[str], timeout: float) -> dict[str, Any]:
         for job_id in ids:
             if job_id not in done:
                 s = store.get(job_id)
-                if s is not None and s.state in jobs.TERMINAL_STATES:
+                if s is not None and s.state in TERMINAL_STATES:
                     done[job_id] = s
         time.sleep(0.2)
     return done
@@ -226,7 +227,7 @@ def run_fuzz(area: Area, seconds: float, results: dict[str, Any]) -> None:
 
 
 def run_kill(area: Area, seed: int, results: dict[str, Any], count: int = 10) -> None:
-    from worker.jobs import JobState
+    from worker.contracts.jobs import JobState
 
     rng = random.Random(seed)
     _, store, _ = area.client("q-kill")
@@ -265,7 +266,7 @@ def run_lost_worker(area: Area, results: dict[str, Any], count: int = 3) -> None
     """A whole worker (main process, pool, sweeper) SIGKILLed while its pool runs a job, as
     when its machine goes away; a second worker is running all along. Default lease and sweep
     interval."""
-    from worker.jobs import JobState
+    from worker.contracts.jobs import JobState
 
     queue = "q-lost"
     _, store, _ = area.client(queue)
@@ -570,8 +571,9 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     import json
     import zipfile
 
-    from worker import jobs
     from worker.celery_app import TASK_NAME, make_celery
+    from worker.contracts.jobs import JobRequest
+    from worker.jobs.submit import new_job_id, submit
 
     area, settings, client, worker = env.area, env.settings, env.client, env.worker
     auth, store = env.auth, env.store
@@ -622,13 +624,13 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     finally:
         os.chdir(here)
     # 3. Malformed messages: dead-lettered once, no job touched, real jobs not delayed.
-    victim = jobs.submit(jobs.JobRequest.model_validate(
+    victim = submit(JobRequest.model_validate(
         {"input": str(synthetic(area.assets, "sec_victim"))}), settings, store,
         lambda s: None, source="cli").status
     before = store.dead_letters()
     celery.send_task(TASK_NAME, args=[victim.id, {"id": victim.id, "garbage": 1}],
                      task_id=victim.id, queue="q-sec")
-    ghost = jobs.new_job_id()
+    ghost = new_job_id()
     celery.send_task(TASK_NAME, args=[ghost, {"not": "a job"}], task_id=ghost, queue="q-sec")
     wait_for(lambda: store.dead_letters() >= before + 2, 30, what="dead letters")
     time.sleep(6)  # the old code gave a malformed message back every 5 s
@@ -642,7 +644,7 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     newer = submit(area, "q-sec", synthetic(area.assets, "sec_newer"))[0]
     assert newer is not None
     wait_jobs(store, [newer], 120)
-    fresh = jobs.submit(jobs.JobRequest.model_validate(
+    fresh = submit(JobRequest.model_validate(
         {"input": str(synthetic(area.assets, "sec_future"))}), settings, store,
         lambda s: None, source="cli").status
     doc = fresh.model_dump(mode="json")
@@ -652,7 +654,7 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
     rows.append(("message with a field this worker does not know", "succeeded",
                  ended.state.value if ended else "not finished"))
     # 4. The asset name in a message.
-    climb = jobs.submit(jobs.JobRequest.model_validate(
+    climb = submit(JobRequest.model_validate(
         {"input": str(synthetic(area.assets, "sec_climb"))}), settings, store,
         lambda s: None, source="cli").status
     forged = climb.model_dump(mode="json")
@@ -678,8 +680,10 @@ def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
     dashboard's JSON read the folder's layer); ``v2, fitted`` listed as latest; reindex
     restored 12 of 13 jobs.
     """
-    from worker import jobs
+    from worker.contracts.jobs import read_status
     from worker.core.synthetic import make_humanoid
+    from worker.jobs.reindex import rebuild_index
+    from worker.jobs.store import JobStore
     from worker.usd.skel import write_rig
 
     area, http, auth, store = env.area, env.http, env.auth, env.store
@@ -723,7 +727,7 @@ def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
     approve(first.id)
     second = ended(checkin(body)["id"])
     kept = first.record_path(area.out)
-    on_disk = jobs.read_status(kept.read_bytes()) if kept.is_file() else None
+    on_disk = read_status(kept.read_bytes()) if kept.is_file() else None
 
     def decisions(job_id: str) -> str:
         api = http.get(f"/v1/jobs/{job_id}").json().get("review") or {}
@@ -764,9 +768,9 @@ def probes_items_6_and_7(env: ProbeEnv) -> list[Row]:
 
     # 7. Reindex into an empty index (a fresh key prefix: the bench's own index stays).
     known = {s.id for s in store.list_jobs(limit=100_000)[0]}
-    fresh = jobs.JobStore(store.client, prefix="capfit-reindex-probe")
+    fresh = JobStore(store.client, prefix="capfit-reindex-probe")
     try:
-        report = jobs.rebuild_index(env.settings, fresh)
+        report = rebuild_index(env.settings, fresh)
         rebuilt = {s.id for s in fresh.list_jobs(limit=100_000)[0]}
     finally:
         doomed = list(store.client.scan_iter(match="capfit-reindex-probe:*", count=1000))
@@ -1244,7 +1248,7 @@ def write_report(results: dict[str, Any], seed: int, path: Path) -> None:
     if results.get("redis", {}).get("stuck"):
         lines += ["## Open problems", "",
                   "- Jobs still unfinished 4 min after a Redis restart (see Faults): the "
-                  "sweeper (`worker/sweeper.py`) did not recover them.", ""]
+                  "sweeper (`worker/jobs/sweeper.py`) did not recover them.", ""]
     path.write_text("\n".join(lines) + "\n")
 
 

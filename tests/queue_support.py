@@ -197,7 +197,7 @@ def runs_module(pid: int, module: str) -> bool:
 
 
 def _is_sweeper(pid: int) -> bool:
-    return runs_module(pid, "worker.sweeper")
+    return runs_module(pid, "worker.queue.sweeper")
 
 
 class ApiServer(Service):

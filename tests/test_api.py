@@ -136,7 +136,7 @@ def test_paths_are_confined_to_the_asset_roots(client: TestClient, area: dict[st
 
 def test_uploads_are_checked_for_size_and_type_before_queueing(client: TestClient,
                                                                settings: Settings) -> None:
-    from worker.jobs import JobStore
+    from worker.jobs.store import JobStore
 
     store = JobStore.from_url(settings.store_url)
     before = store.counts()["queued"]

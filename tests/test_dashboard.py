@@ -305,7 +305,7 @@ def test_asset_page_shows_previews_metrics_and_a_live_3d_view(stack: Stack, page
 def test_approve_persists_across_a_server_restart(stack: Stack, page: Any) -> None:
     from pxr import Usd
 
-    from worker.review import read_review
+    from worker.jobs.review import read_review
 
     folder = Path(stack.jobs["hero"]["output"]["folder"])
     layer = folder / "colliders.usda"

@@ -325,7 +325,7 @@ def job_store(tmp_path: Path) -> Iterator[tuple[object, object]]:
     from queue_support import flush_db, redis_url
 
     from worker.config import load_settings
-    from worker.jobs import JobStore
+    from worker.jobs.store import JobStore
 
     with redis_url(tmp_path / "redis") as base:
         url = f"{base}/7"
@@ -337,8 +337,9 @@ def job_store(tmp_path: Path) -> Iterator[tuple[object, object]]:
 
 
 def test_job_option_clip(job_store: tuple[object, object], glb_static_first: Path) -> None:
-    from worker import jobs
-    from worker.jobs import JobRequest, JobState, JobStatus
+    from worker.contracts.jobs import JobRequest, JobState, JobStatus
+    from worker.jobs.runner import RunContext, run_job
+    from worker.jobs.submit import submit
 
     settings, store = job_store
     results = {}
@@ -346,10 +347,10 @@ def test_job_option_clip(job_store: tuple[object, object], glb_static_first: Pat
         request = JobRequest.model_validate({"input": str(glb_static_first),
                                              "options": {"clip": clip}})
         queued: list[JobStatus] = []
-        job = jobs.submit(request, settings, store, queued.append,  # type: ignore[arg-type]
+        job = submit(request, settings, store, queued.append,  # type: ignore[arg-type]
                           confine=False).status
-        results[clip] = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
-                                     jobs.RunContext(settings=settings,  # type: ignore[arg-type]
+        results[clip] = run_job(job.id, queued[0].model_dump(mode="json"),
+                                     RunContext(settings=settings,  # type: ignore[arg-type]
                                                      store=store))  # type: ignore[arg-type]
     done = results["Take 001"]
     assert done.state is JobState.SUCCEEDED, done.issues

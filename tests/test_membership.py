@@ -18,10 +18,10 @@ import pytest
 from conftest import load_seed_port, shared_rig
 from pydantic import ValidationError
 
+from worker.contracts.jobs import JobOptions
 from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, Skeleton, build_skeleton
 from worker.core.synthetic import _SEGMENTS, make_humanoid
-from worker.jobs import JobOptions
 from worker.pipeline import FitRequest, fit_asset, load_normalized, resolve_parts
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -385,9 +385,11 @@ def test_job_option_membership_reaches_the_fit(tmp_path: Path) -> None:
     rule was asked for, every collider was fitted with it."""
     from queue_support import flush_db, redis_url
 
-    from worker import jobs
     from worker.config import load_settings
-    from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+    from worker.contracts.jobs import JobRequest, JobState, JobStatus
+    from worker.jobs.runner import RunContext, run_job
+    from worker.jobs.store import JobStore
+    from worker.jobs.submit import submit
 
     source = _synthetic_input(tmp_path)
     with redis_url(tmp_path / "redis") as base:
@@ -399,9 +401,9 @@ def test_job_option_membership_reaches_the_fit(tmp_path: Path) -> None:
         request = JobRequest.model_validate({"input": str(source),
                                              "options": {"membership": "seed"}})
         queued: list[JobStatus] = []
-        job = jobs.submit(request, settings, store, queued.append, confine=False).status
-        done = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
-                            jobs.RunContext(settings=settings, store=store))
+        job = submit(request, settings, store, queued.append, confine=False).status
+        done = run_job(job.id, queued[0].model_dump(mode="json"),
+                            RunContext(settings=settings, store=store))
         flush_db(url)
     assert done.state is JobState.SUCCEEDED, done.issues
     assert done.output is not None

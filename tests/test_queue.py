@@ -29,10 +29,14 @@ from queue_support import (
     wait_for,
 )
 
-from worker import jobs
 from worker.celery_app import enqueuer, make_celery
 from worker.config import Settings, load_settings
-from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
+from worker.issues import CapfitError
+from worker.jobs.intake import sha256_file
+from worker.jobs.reindex import rebuild_index
+from worker.jobs.store import JobStore, queue_depth
+from worker.jobs.submit import Submission, cancel, submit
 
 pytestmark = pytest.mark.slow
 
@@ -69,9 +73,9 @@ class Client:
         self.store = JobStore.from_url(settings.store_url)
         self.enqueue = enqueuer(make_celery(settings), settings)
 
-    def submit(self, path: Path, **fields: object) -> jobs.Submission:
+    def submit(self, path: Path, **fields: object) -> Submission:
         request = JobRequest.model_validate({"input": str(path), **fields})
-        return jobs.submit(request, self.settings, self.store, self.enqueue, source="cli")
+        return submit(request, self.settings, self.store, self.enqueue, source="cli")
 
     def get(self, job_id: str) -> JobStatus:
         status = self.store.get(job_id)
@@ -79,7 +83,7 @@ class Client:
         return status
 
     def wait(self, job_id: str, timeout: float = 90.0) -> JobStatus:
-        return wait_for(lambda: (s := self.get(job_id)).state in jobs.TERMINAL_STATES and s,
+        return wait_for(lambda: (s := self.get(job_id)).state in TERMINAL_STATES and s,
                         timeout, what=f"job {job_id}")
 
 
@@ -195,7 +199,7 @@ def test_sigkill_of_the_pool_process_mid_job_is_redelivered(qenv: Env, solo: Wor
 
     def writing() -> JobStatus | None:
         s = client.get(job.id)
-        assert s.state not in jobs.TERMINAL_STATES, ("ended before the kill", s.issues)
+        assert s.state not in TERMINAL_STATES, ("ended before the kill", s.issues)
         return s if s.state is JobState.RUNNING and s.progress.stage == "write" else None
 
     running = wait_for(writing, 60, interval=0.01, what="the job to reach the write stage")
@@ -257,7 +261,7 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
                 for child in _children(pool):
                     os.kill(child, signal.SIGKILL)
                     killed = True
-            if not killed and client.get(job.id).state in jobs.TERMINAL_STATES:
+            if not killed and client.get(job.id).state in TERMINAL_STATES:
                 break
         final = client.wait(job.id)
         assert solo.pool_pids() == [pool], "the pool process itself must survive"
@@ -299,10 +303,10 @@ def test_cancel_a_queued_job(qenv: Env, solo: Worker) -> None:
     busy = client.submit(_slow_rig(qenv), options={"max_influences": 3}).status
     waiting = client.submit(synthetic(qenv.assets, "to_cancel")).status
     wait_for(lambda: client.get(busy.id).state is JobState.RUNNING, 60, what="busy job")
-    cancelled = jobs.cancel(waiting.id, client.settings, client.store)
+    cancelled = cancel(waiting.id, client.settings, client.store)
     assert cancelled.state is JobState.CANCELLED
-    with pytest.raises(jobs.CapfitError) as err:
-        jobs.cancel(busy.id, client.settings, client.store)
+    with pytest.raises(CapfitError) as err:
+        cancel(busy.id, client.settings, client.store)
     assert err.value.code == "JOB_NOT_CANCELLABLE"
     assert client.wait(busy.id, 120).state is JobState.SUCCEEDED
     after = client.wait(client.submit(synthetic(qenv.assets, "after_cancel")).status.id)
@@ -421,7 +425,7 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
         server.start()  # same folder, same port: the AOF is replayed
         client = Client(settings)
         assert [client.get(j.id).state for j in first] == [JobState.QUEUED] * 3
-        assert jobs.queue_depth(client.store.client, "q-aof") == 3
+        assert queue_depth(client.store.client, "q-aof") == 3
 
         worker = qenv.worker("aof", "q-aof", **env).start().wait_ready()
         done = [client.wait(j.id) for j in first]
@@ -431,7 +435,7 @@ def test_redis_restart_and_index_rebuild_lose_nothing_accepted(qenv: Env) -> Non
         late = [client.submit(synthetic(qenv.assets, f"aof_late_{i}")).status for i in range(2)]
         client.store.client.flushall()  # records and messages gone
         assert client.store.get(late[0].id) is None
-        report = jobs.rebuild_index(settings, client.store, client.enqueue)
+        report = rebuild_index(settings, client.store, client.enqueue)
         assert (report.restored, report.requeued, report.errors) == (5, 2, [])
         for d in done:
             restored = client.get(d.id)
@@ -491,7 +495,7 @@ def test_watch_submits_each_file_once_when_complete(qenv: Env) -> None:
             assert jobs_for("dropped") == [], "submitted while still open for writing"
         found = wait_for(lambda: jobs_for("dropped"), 20, what="the watcher's submission")
         assert len(found) == 1
-        assert found[0].input_sha256 == jobs.sha256_file(target)
+        assert found[0].input_sha256 == sha256_file(target)
         # 3. copied under a temporary name, then renamed into place
         part = drop / "second.usda.part"
         part.write_bytes(synthetic(qenv.assets, "second_drop").read_bytes())

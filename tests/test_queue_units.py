@@ -10,11 +10,11 @@ import pytest
 from conftest import SHARED_RIGS, shared_rig, shared_rig_names
 from queue_support import synthetic
 
-from worker import jobs
 from worker.celery_app import celery_config
 from worker.config import ENV_VARS, load_settings
+from worker.contracts.jobs import JobOptions, JobRequest
 from worker.issues import CapfitError
-from worker.jobs import JobOptions, confine_path, content_key, sniff_format
+from worker.jobs.intake import confine_path, content_key, prepare, sha256_file, sniff_format
 from worker.overrides import parse_overrides
 
 
@@ -150,25 +150,25 @@ def test_prepare_resolves_and_checks_before_anything_is_queued(tmp_path: Path) -
     rig = synthetic(assets, "Hero Run!")
     settings = load_settings({"CAPFIT_ASSET_ROOTS": str(assets),
                               "CAPFIT_OUTPUT_ROOT": str(tmp_path / "out")})
-    prepared = jobs.prepare(jobs.JobRequest(input="Hero Run!.usda"), settings)
+    prepared = prepare(JobRequest(input="Hero Run!.usda"), settings)
     assert prepared.input == rig and prepared.asset == "Hero_Run"
-    assert prepared.input_sha256 == jobs.sha256_file(rig) and len(prepared.key) == 64
+    assert prepared.input_sha256 == sha256_file(rig) and len(prepared.key) == 64
     (assets / "Hero Run!.usda.capfit.yaml").write_text("schema_version: 1\n")
-    with_sidecar = jobs.prepare(jobs.JobRequest(input=str(rig)), settings)
+    with_sidecar = prepare(JobRequest(input=str(rig)), settings)
     assert with_sidecar.overrides == assets / "Hero Run!.usda.capfit.yaml"
     assert with_sidecar.key != prepared.key  # the overrides next to the asset count
-    ignored = jobs.prepare(jobs.JobRequest(input=str(rig), find_overrides=False), settings)
+    ignored = prepare(JobRequest(input=str(rig), find_overrides=False), settings)
     assert ignored.key == prepared.key
     (assets / "empty.fbx").write_bytes(b"")
     with pytest.raises(CapfitError) as err:
-        jobs.prepare(jobs.JobRequest(input="empty.fbx"), settings)
+        prepare(JobRequest(input="empty.fbx"), settings)
     assert err.value.code == "IMPORT_EMPTY_FILE"
     with pytest.raises(CapfitError) as err:
-        jobs.prepare(jobs.JobRequest(input=str(rig), profile="nope"), settings)
+        prepare(JobRequest(input=str(rig), profile="nope"), settings)
     assert err.value.code == "PROFILE_NOT_FOUND"
     if SHARED_RIGS.is_dir():
-        outside = jobs.JobRequest(input=str(SHARED_RIGS / "Fox.glb"))
+        outside = JobRequest(input=str(SHARED_RIGS / "Fox.glb"))
         with pytest.raises(CapfitError) as err:
-            jobs.prepare(outside, settings)
+            prepare(outside, settings)
         assert err.value.code == "JOB_PATH_OUTSIDE_ROOTS"
-        assert jobs.prepare(outside, settings, confine=False).asset == "Fox"
+        assert prepare(outside, settings, confine=False).asset == "Fox"

@@ -431,7 +431,7 @@ def test_every_write_route_refuses_missing_or_wrong_tokens(api_env: dict[str, An
 
     from worker.api import create_app
     from worker.config import load_settings
-    from worker.jobs import JobStore
+    from worker.jobs.store import JobStore
 
     settings = load_settings(api_env["env"])
     app = create_app(settings)
@@ -507,10 +507,11 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
     """One real worker: a pickled task message is refused (never runs, worker goes on); then
     the pool process is SIGKILLed in three jobs at random moments: each is redelivered and ends
     once, with an output identical to an undisturbed ``capfit fit``."""
-    from worker import jobs
     from worker.celery_app import enqueuer, make_celery
     from worker.config import load_settings
-    from worker.jobs import JobRequest, JobState, JobStore
+    from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState
+    from worker.jobs.store import JobStore
+    from worker.jobs.submit import submit
 
     env = {**api_env["env"], "CAPFIT_QUEUE": "q-rel-kill"}
     settings = load_settings(env)
@@ -531,11 +532,11 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
             source = synthetic(api_env["assets"], f"killed{n}", ".usdc", frames=3000 + 200 * n,
                                sides=12)
             request = JobRequest.model_validate({"input": str(source)})
-            job = jobs.submit(request, settings, store, enqueue, source="cli").status
+            job = submit(request, settings, store, enqueue, source="cli").status
 
             def running(job_id: str = job.id) -> Any:
                 s = store.get(job_id)
-                assert s is not None and s.state not in jobs.TERMINAL_STATES, s
+                assert s is not None and s.state not in TERMINAL_STATES, s
                 return s if s.state is JobState.RUNNING and s.worker_pid else None
 
             s = wait_for(running, 60, interval=0.01, what="the job to start")
@@ -543,7 +544,7 @@ def test_pickled_message_is_refused_and_three_kills_lose_nothing(
             assert store.get(job.id).state is JobState.RUNNING, "ended before the kill"
             os.kill(s.worker_pid, signal.SIGKILL)
             final = wait_for(lambda j=job.id: (x := store.get(j)) and
-                             x.state in jobs.TERMINAL_STATES and x, 120, what="the job to end")
+                             x.state in TERMINAL_STATES and x, 120, what="the job to end")
             runs.append((source, job, final, s.worker_pid))
         assert worker.alive()
     finally:

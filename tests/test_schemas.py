@@ -11,8 +11,8 @@ import pytest
 from queue_support import CAPFIT
 
 from worker import schemas
+from worker.contracts.jobs import JobList, JobRequest, JobStatus, Problem
 from worker.issues import CATALOGUE
-from worker.jobs import JobList, JobRequest, JobStatus, Problem
 from worker.models import FitReport
 
 FIX = "run `capfit schemas` and commit the result"

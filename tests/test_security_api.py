@@ -21,9 +21,10 @@ import pytest
 from fastapi.testclient import TestClient
 from queue_support import flush_db, redis_url, synthetic
 
-from worker import jobs, profiles
+from worker import profiles
 from worker.api import create_app
 from worker.config import Settings, load_settings
+from worker.contracts.jobs import JobStatus
 from worker.issues import CapfitError
 
 pytestmark = pytest.mark.slow
@@ -127,7 +128,7 @@ def fitted(client: TestClient, area: dict[str, Any], settings: Settings) -> str:
     r = client.post("/v1/jobs", headers=AUTH, json={"input": str(area["rig"]),
                                                       "asset": "read_gate"})
     assert r.status_code == 202, r.text
-    status = jobs.JobStatus.model_validate(r.json())
+    status = JobStatus.model_validate(r.json())
     folder = status.output_dir(settings.output_root)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "report.json").write_text(json.dumps({"secret": SECRET}))

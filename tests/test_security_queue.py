@@ -21,11 +21,12 @@ from typing import Any
 import pytest
 from queue_support import Worker, flush_db, redis_url, synthetic, wait_for
 
-from worker import jobs
 from worker.celery_app import TASK_NAME, enqueuer, make_celery
 from worker.config import Settings, load_settings
+from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
 from worker.issues import CapfitError
-from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+from worker.jobs.store import JobStore, queue_depth
+from worker.jobs.submit import new_job_id, submit
 
 pytestmark = pytest.mark.slow
 
@@ -56,12 +57,12 @@ class Env:
         """A job accepted (record in Redis and on disk) whose message is not sent yet."""
         request = JobRequest.model_validate({"input": str(path), **fields})
         held: list[JobStatus] = []
-        return jobs.submit(request, self.settings, self.store, held.append, source="cli").status
+        return submit(request, self.settings, self.store, held.append, source="cli").status
 
     def wait(self, job_id: str, timeout: float = 90.0) -> JobStatus:
         def ended() -> JobStatus | None:
             s = self.store.get(job_id)
-            return s if s is not None and s.state in jobs.TERMINAL_STATES else None
+            return s if s is not None and s.state in TERMINAL_STATES else None
 
         return wait_for(ended, timeout, what=f"job {job_id}")
 
@@ -114,7 +115,7 @@ def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_un
 
 def test_a_malformed_message_is_not_requeued_and_does_not_delay_real_jobs(env: Env) -> None:
     before = env.store.dead_letters()
-    ghost = jobs.new_job_id()  # no such job: before the fix, requeued every 5 s forever
+    ghost = new_job_id()  # no such job: before the fix, requeued every 5 s forever
     env.send(ghost, [ghost, {"not": "a job"}])
     env.send(f"{ghost}x", [1, 2, 3])  # wrong arguments altogether
     env.send(f"{ghost}y", [], {"job_id": ghost, "job": [], "extra": 1})
@@ -127,7 +128,7 @@ def test_a_malformed_message_is_not_requeued_and_does_not_delay_real_jobs(env: E
     time.sleep(6)  # longer than the old requeue pause: a looping message would come back
     assert env.store.dead_letters() == before + 3
     assert len(_dead_for(env, ghost)) == 1
-    assert jobs.queue_depth(env.store.client, QUEUE) == 0
+    assert queue_depth(env.store.client, QUEUE) == 0
     assert env.store.get(ghost) is None  # no record was made for it
     assert waited < 30, waited
 

@@ -1,5 +1,5 @@
 """Issue 12, items 6 and 7, through the real FastAPI app on a real Redis with real files (no
-worker on the queue: jobs are run in this process with :func:`worker.jobs.run_job`, the
+worker on the queue: jobs are run in this process with :func:`worker.jobs.runner.run_job`, the
 function the Celery task calls).
 
 6. The overrides file found next to the input (``hero.capfit.yaml``, ``hero.usda.capfit.yaml``)
@@ -26,9 +26,20 @@ import pytest
 from fastapi.testclient import TestClient
 from queue_support import CAPFIT, flush_db, redis_url, synthetic
 
-from worker import jobs
 from worker.config import Settings
-from worker.jobs import JobState, JobStatus
+from worker.contracts.jobs import (
+    KEY_DIGITS,
+    TERMINAL_STATES,
+    JobOutput,
+    JobRequest,
+    JobState,
+    JobStatus,
+    now_iso,
+)
+from worker.jobs.records import save_record
+from worker.jobs.runner import RunContext, run_job
+from worker.jobs.store import store_for
+from worker.jobs.submit import new_job_id
 
 pytestmark = pytest.mark.slow
 
@@ -75,11 +86,11 @@ def _submit(client: TestClient, body: dict[str, Any]) -> tuple[int, dict[str, An
 
 def _run(settings: Settings, client: TestClient, job_id: str) -> dict[str, Any]:
     """Run the job here, as the Celery task would, and return its record from the API."""
-    store = jobs.store_for(settings)
+    store = store_for(settings)
     message = store.get(job_id)
     assert message is not None
-    final = jobs.run_job(job_id, message, jobs.RunContext(settings, store))
-    assert final.state in jobs.TERMINAL_STATES, final
+    final = run_job(job_id, message, RunContext(settings, store))
+    assert final.state in TERMINAL_STATES, final
     doc: dict[str, Any] = client.get(f"/v1/jobs/{job_id}").json()
     return doc
 
@@ -193,9 +204,9 @@ def test_reindex_after_wiping_redis_restores_every_job(
     _, queued = _submit(client, {"input": "cx_a.usda"})
     ids.append(queued["id"])
     # A record in the old layout (one per content key), from before this version.
-    legacy = JobStatus.model_validate({**queued, "id": jobs.new_job_id(), "asset": "legacy",
+    legacy = JobStatus.model_validate({**queued, "id": new_job_id(), "asset": "legacy",
                                        "state": "cancelled", "output": None})
-    legacy_path = out / "legacy" / f"{legacy.key[:jobs.KEY_DIGITS]}.job.json"
+    legacy_path = out / "legacy" / f"{legacy.key[:KEY_DIGITS]}.job.json"
     legacy_path.parent.mkdir()
     legacy_path.write_text(legacy.model_dump_json(indent=2))
     ids.append(legacy.id)
@@ -260,26 +271,26 @@ def test_a_record_of_the_old_layout_moves_when_its_job_is_saved_and_only_its_own
     out = area["out"]
 
     def legacy_record(asset: str) -> JobStatus:
-        stamp = jobs.now_iso()
-        job = JobStatus(id=jobs.new_job_id(), state=JobState.SUCCEEDED, asset=asset,
+        stamp = now_iso()
+        job = JobStatus(id=new_job_id(), state=JobState.SUCCEEDED, asset=asset,
                         key="cd" * 32, input="/assets/x.usda", input_sha256="0" * 64,
-                        request=jobs.JobRequest(input="/assets/x.usda"), created_at=stamp,
+                        request=JobRequest(input="/assets/x.usda"), created_at=stamp,
                         updated_at=stamp)
         path = job.legacy_record_path(out)
-        folder = str(path.with_name(job.key[:jobs.KEY_DIGITS]))
-        job.output = jobs.JobOutput(folder=folder, root_layer="", rig_layer="",
+        folder = str(path.with_name(job.key[:KEY_DIGITS]))
+        job.output = JobOutput(folder=folder, root_layer="", rig_layer="",
                                     colliders_layer="", report="", record=str(path))
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(job.model_dump_json())
         return job
 
     mine = legacy_record("moved")
-    jobs.save_record(mine, settings)
+    save_record(mine, settings)
     assert not mine.legacy_record_path(out).exists()
     saved = JobStatus.model_validate_json(mine.record_path(out).read_bytes())
     assert saved.output is not None and saved.output.record == str(mine.record_path(out))
     # Another job's record under the same content key is history: it stays.
     other = legacy_record("kept")
-    newer = other.model_copy(update={"id": jobs.new_job_id()})
-    jobs.save_record(newer, settings)
+    newer = other.model_copy(update={"id": new_job_id()})
+    save_record(newer, settings)
     assert other.legacy_record_path(out).exists() and newer.record_path(out).exists()

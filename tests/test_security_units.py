@@ -10,22 +10,27 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
-from worker import jobs
 from worker.config import load_settings
+from worker.contracts.jobs import JobRequest, JobState, JobStatus, now_iso, read_status
 from worker.issues import CapfitError
-from worker.jobs import JobRequest, JobState, JobStatus
+from worker.jobs.intake import inside_output
+from worker.jobs.records import save_record
+from worker.jobs.runner import MalformedMessage, parse_message
+from worker.jobs.submit import new_job_id
+from worker.models import IssueModel
+from worker.overrides import Overrides
 
 
 def _status(**extra: Any) -> JobStatus:
-    return JobStatus(id=jobs.new_job_id(), state=JobState.QUEUED, asset="hero",
+    return JobStatus(id=new_job_id(), state=JobState.QUEUED, asset="hero",
                      key="ab" * 32, input="/assets/hero.usda", input_sha256="0" * 64,
                      request=JobRequest(input="/assets/hero.usda",
-                                        overrides=jobs.Overrides(schema_version=1)),
-                     created_at=jobs.now_iso(), updated_at=jobs.now_iso(), **extra)
+                                        overrides=Overrides(schema_version=1)),
+                     created_at=now_iso(), updated_at=now_iso(), **extra)
 
 
 def test_records_from_a_newer_version_are_read_without_their_unknown_fields() -> None:
-    status = _status(issues=[jobs.IssueModel(code="IMPORT_NOTE", severity="info",
+    status = _status(issues=[IssueModel(code="IMPORT_NOTE", severity="info",
                                              message="m", pointer="", file="")])
     doc = status.model_dump(mode="json")
     doc["new_top_level"] = {"x": 1}
@@ -36,10 +41,10 @@ def test_records_from_a_newer_version_are_read_without_their_unknown_fields() ->
     with pytest.raises(ValidationError):
         JobStatus.model_validate(doc)  # the strict model refuses it ...
     for form in (doc, json.dumps(doc), json.dumps(doc).encode()):
-        assert jobs.read_status(form) == status  # ... the reader keeps what it knows
+        assert read_status(form) == status  # ... the reader keeps what it knows
     wrong = {**doc, "attempts": "many"}
     with pytest.raises(ValidationError):  # anything else still does not validate
-        jobs.read_status(wrong)
+        read_status(wrong)
 
 
 @pytest.mark.parametrize("args,kwargs,reason", [
@@ -52,21 +57,21 @@ def test_records_from_a_newer_version_are_read_without_their_unknown_fields() ->
 ])
 def test_malformed_task_arguments_are_refused_with_a_reason(
         args: tuple[Any, ...], kwargs: dict[str, Any], reason: str) -> None:
-    with pytest.raises(jobs.MalformedMessage, match=reason.replace("(", r"\(").replace(")", r"\)")):
-        jobs.parse_message(args, kwargs)
+    with pytest.raises(MalformedMessage, match=reason.replace("(", r"\(").replace(")", r"\)")):
+        parse_message(args, kwargs)
 
 
 def test_a_message_must_carry_its_own_record() -> None:
     status = _status()
     doc = status.model_dump(mode="json")
-    assert jobs.parse_message((status.id, doc), {}) == (status.id, status)
-    assert jobs.parse_message((), {"job_id": status.id, "job": doc})[1] == status
-    with pytest.raises(jobs.MalformedMessage, match="differs"):
-        jobs.parse_message((jobs.new_job_id(), doc), {})
+    assert parse_message((status.id, doc), {}) == (status.id, status)
+    assert parse_message((), {"job_id": status.id, "job": doc})[1] == status
+    with pytest.raises(MalformedMessage, match="differs"):
+        parse_message((new_job_id(), doc), {})
     for field, value in (("asset", "../../outside/pwned"), ("asset", "a/b"), ("key", "../" * 8),
                          ("id", "../x")):
-        with pytest.raises(jobs.MalformedMessage, match=field):
-            jobs.parse_message((status.id, {**doc, field: value}), {})
+        with pytest.raises(MalformedMessage, match=field):
+            parse_message((status.id, {**doc, field: value}), {})
 
 
 def test_output_paths_are_checked_where_they_are_written(tmp_path: Path) -> None:
@@ -75,13 +80,13 @@ def test_output_paths_are_checked_where_they_are_written(tmp_path: Path) -> None
     elsewhere.mkdir()
     (out / "linked").symlink_to(elsewhere, target_is_directory=True)
     settings = load_settings({"CAPFIT_OUTPUT_ROOT": str(out)})
-    assert jobs.inside_output(out / "hero" / "k", settings) == out / "hero" / "k"
+    assert inside_output(out / "hero" / "k", settings) == out / "hero" / "k"
     for path in (out / "linked" / "k", out / ".." / "x", out):
         with pytest.raises(CapfitError) as err:
-            jobs.inside_output(path, settings)
+            inside_output(path, settings)
         assert err.value.code == "JOB_PATH_OUTSIDE_ROOTS"
     # A record built past the model (model_construct skips validation) is still not written.
     status = _status().model_copy(update={"asset": "../escaped"})
     with pytest.raises(CapfitError):
-        jobs.save_record(status, settings)
+        save_record(status, settings)
     assert not (tmp_path / "escaped").exists()

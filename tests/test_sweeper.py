@@ -1,6 +1,6 @@
 """Leases and the sweeper: no accepted job is left unfinished when its message vanishes.
 
-Unit part: a real Redis, the store and :func:`worker.sweeper.sweep` called directly. End to end:
+Unit part: a real Redis, the store and :func:`worker.jobs.sweeper.sweep` called directly. End to end:
 real ``capfit worker`` processes whose sweeper runs beside them, a Redis restarted mid-job
 (the case that used to strand jobs in ``running``) and a whole worker killed mid-job.
 """
@@ -29,10 +29,14 @@ from queue_support import (
     wait_for,
 )
 
-from worker import jobs, sweeper
 from worker.celery_app import enqueuer, make_celery
 from worker.config import Settings, load_settings
-from worker.jobs import JobRequest, JobState, JobStatus, JobStore, Lease
+from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
+from worker.jobs import sweeper
+from worker.jobs.lease import Heartbeat, Lease, LeaseLost, _process_start
+from worker.jobs.runner import ProgressWriter, RunContext, run_job
+from worker.jobs.store import JobStore
+from worker.jobs.submit import Enqueue, new_job_id, submit
 
 DB = 4
 
@@ -53,7 +57,7 @@ def _record(settings: Settings, state: JobState, age_s: float, name: str,
             queue: str | None = None) -> JobStatus:
     stamp = (datetime.now(UTC) - timedelta(seconds=age_s)).isoformat()
     path = f"/nowhere/{name}.usda"
-    return JobStatus(id=jobs.new_job_id(), state=state, asset=name, key=name * 8, input=path,
+    return JobStatus(id=new_job_id(), state=state, asset=name, key=name * 8, input=path,
                      input_sha256="0" * 64, request=JobRequest(input=path),
                      queue=settings.queue if queue is None else queue, created_at=stamp,
                      updated_at=stamp)
@@ -88,7 +92,7 @@ def test_a_lease_has_one_holder_and_knows_a_dead_local_one(store: tuple[Settings
     reused_pid = Lease(host=mine.host, pid=os.getppid(), started="1")  # pid alive, other start
     assert reused_pid.stale()
     alive = Lease.mine()
-    alive = Lease(host=alive.host, pid=os.getppid(), started=jobs._process_start(os.getppid()))
+    alive = Lease(host=alive.host, pid=os.getppid(), started=_process_start(os.getppid()))
     assert not alive.stale()
 
     # Taking over from a holder succeeds only while that holder still has it.
@@ -110,12 +114,12 @@ def test_heartbeat_renews_and_notices_a_takeover(store: tuple[Settings, JobStore
     _, s = store
     lease = Lease.mine()
     assert s.take_lease("hb", lease, 1.0) is None
-    with jobs.Heartbeat(s, "hb", lease, 1.0) as beat:
+    with Heartbeat(s, "hb", lease, 1.0) as beat:
         time.sleep(1.6)  # longer than the lease: only renewals keep it
         assert s.leased(["hb"]) == [True]
         beat.check()
         s.client.set(s.lease_key("hb"), Lease(host="x", pid=1, started="1").value(), px=5000)
-        with pytest.raises(jobs.LeaseLost):
+        with pytest.raises(LeaseLost):
             wait_for(lambda: beat.check(), 3, what="the heartbeat to notice")  # type: ignore[func-returns-value]
     assert s.leased(["hb"]) == [True]  # someone else's lease is not dropped on exit
 
@@ -127,8 +131,8 @@ def test_a_delivery_stands_down_while_a_live_holder_runs_the_job(
     s.put(job)
     elsewhere = Lease(host="elsewhere", pid=1, started="1")
     assert s.take_lease(job.id, elsewhere, 30) is None
-    ctx = jobs.RunContext(settings=settings, store=s)
-    result = jobs.run_job(job.id, job.model_dump(mode="json"), ctx)
+    ctx = RunContext(settings=settings, store=s)
+    result = run_job(job.id, job.model_dump(mode="json"), ctx)
     assert result.state is JobState.QUEUED and result.attempts == 0
     assert s.get(job.id) == result
 
@@ -139,11 +143,11 @@ def test_a_delivery_takes_over_from_a_dead_local_holder(store: tuple[Settings, J
     source = synthetic(tmp_path, "takeover")
     request = JobRequest(input=str(source))
     enqueued: list[JobStatus] = []
-    job = jobs.submit(request, settings, s, enqueued.append, confine=False).status
+    job = submit(request, settings, s, enqueued.append, confine=False).status
     dead = Lease(host=Lease.mine().host, pid=_dead_pid(), started="42")
     assert s.take_lease(job.id, dead, 30) is None
-    final = jobs.run_job(job.id, enqueued[0].model_dump(mode="json"),
-                         jobs.RunContext(settings=settings, store=s))
+    final = run_job(job.id, enqueued[0].model_dump(mode="json"),
+                         RunContext(settings=settings, store=s))
     assert final.state is JobState.SUCCEEDED, final.issues
     assert s.leased([job.id]) == [False]  # dropped when the delivery ended
 
@@ -205,20 +209,20 @@ def test_the_soft_time_limit_is_not_swallowed_by_a_step_that_survives_its_own_er
     elif where == "previews":
         monkeypatch.setattr(worker.preview, "write_previews", strike)
     else:
-        handover = jobs.ProgressWriter.set
+        handover = ProgressWriter.set
 
-        def set_unless_writing(writer: jobs.ProgressWriter, stage: str, fraction: float
+        def set_unless_writing(writer: ProgressWriter, stage: str, fraction: float
                                ) -> None:
             if stage == "write":
                 strike()
             handover(writer, stage, fraction)
 
-        monkeypatch.setattr(jobs.ProgressWriter, "set", set_unless_writing)
+        monkeypatch.setattr(ProgressWriter, "set", set_unless_writing)
     enqueued: list[JobStatus] = []
-    job = jobs.submit(JobRequest(input=str(synthetic(tmp_path, f"soft_{where}"))), settings, s,
+    job = submit(JobRequest(input=str(synthetic(tmp_path, f"soft_{where}"))), settings, s,
                       enqueued.append, confine=False).status
-    final = jobs.run_job(job.id, enqueued[0].model_dump(mode="json"),
-                         jobs.RunContext(settings=settings, store=s, timeout_errors=(_SoftLimit,)))
+    final = run_job(job.id, enqueued[0].model_dump(mode="json"),
+                         RunContext(settings=settings, store=s, timeout_errors=(_SoftLimit,)))
     assert final.state is JobState.FAILED, final.issues
     assert [i.code for i in final.issues] == ["JOB_TIMEOUT"]
     asset = job.output_dir(settings.output_root).parent
@@ -341,14 +345,14 @@ class _Area:
     def worker(self, name: str, queue: str) -> Worker:
         return Worker(self.env(queue), name, self.root / "logs" / f"{name}.log")
 
-    def client(self, queue: str) -> tuple[Settings, JobStore, jobs.Enqueue]:
+    def client(self, queue: str) -> tuple[Settings, JobStore, Enqueue]:
         settings = load_settings(self.env(queue))
         return settings, JobStore.from_url(settings.store_url), enqueuer(
             make_celery(settings), settings)
 
     def submit(self, queue: str, path: Path) -> JobStatus:
         settings, s, enqueue = self.client(queue)
-        return jobs.submit(JobRequest(input=str(path)), settings, s, enqueue,
+        return submit(JobRequest(input=str(path)), settings, s, enqueue,
                            confine=False).status
 
 
@@ -357,7 +361,7 @@ def _wait_all(s: JobStore, ids: list[str], timeout: float,
     def ended() -> dict[str, JobStatus] | None:
         got = {i: s.get(i) for i in ids}
         done = {i: v for i, v in got.items() if v is not None and v.state in
-                jobs.TERMINAL_STATES}
+                TERMINAL_STATES}
         return done if len(done) == len(ids) else None
 
     try:
@@ -431,7 +435,7 @@ def test_a_worker_lost_mid_job_is_finished_by_another(tmp_path: Path) -> None:
             second = area.worker("lost2", "q-lost").start().wait_ready()
             try:
                 final = wait_for(lambda: (j := s.get(job.id)) is not None and j.state in
-                                 jobs.TERMINAL_STATES and j, 90, interval=0.2,
+                                 TERMINAL_STATES and j, 90, interval=0.2,
                                  what="the job to end")
                 recovered_s = time.monotonic() - killed_at
             finally:

@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 from queue_support import assert_same_asset
 
+from worker.contracts.jobs import JobRequest, JobState, JobStatus
 from worker.core.limits import Limits
 from worker.core.synthetic import make_humanoid
 from worker.exchange import load_rig, rig_cache, sandbox
 from worker.exchange.glb_export import build_glb
 from worker.issues import CapfitError
-from worker.jobs import JobRequest, JobState, JobStatus, ProgressWriter, StageClock
+from worker.jobs.runner import ProgressWriter, StageClock
 from worker.pipeline import FitRequest, fit_asset
 
 
@@ -200,7 +201,7 @@ def test_stage_clock_adds_up() -> None:
 
 
 class _Store:
-    """Records progress the way :meth:`worker.jobs.JobStore.update` applies a change."""
+    """Records progress the way :meth:`worker.jobs.store.JobStore.update` applies a change."""
 
     def __init__(self, status: JobStatus, delay: float = 0.0) -> None:
         self.status, self.delay = status, delay

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from worker.contracts.jobs import JobOptions
 from worker.core.fitting import (
     FitOptions,
     PartSpec,
@@ -28,7 +29,6 @@ from worker.core.fitting import (
 )
 from worker.core.rig import Mesh, build_skeleton, triangles, vertex_areas
 from worker.core.synthetic import make_humanoid
-from worker.jobs import JobOptions
 from worker.usd.skel import write_rig
 
 CALF_R, ANKLE_R = 0.06, 0.035

@@ -70,7 +70,7 @@ app = make_celery()
 
 
 def enqueuer(celery: Celery, settings: Settings) -> Callable[[Any], None]:
-    """A ``worker.jobs.Enqueue`` that sends through ``celery``: job id + record as accepted."""
+    """A ``worker.jobs.submit.Enqueue`` that sends through ``celery``: job id + record as accepted."""
 
     def enqueue(status: Any) -> None:
         celery.send_task(TASK_NAME, args=[status.id, status.model_dump(mode="json")],
@@ -111,7 +111,7 @@ _sweeper: list[Any] = []
 
 @worker_ready.connect
 def _start_sweeper(**_: Any) -> None:
-    """Start the sweeper (:mod:`worker.sweeper`) beside this worker, as its own process: no
+    """Start the sweeper (:mod:`worker.queue.sweeper`) beside this worker, as its own process: no
     thread of it lives in the process that forks the pool. It exits with the worker."""
     import os
     import subprocess
@@ -121,7 +121,7 @@ def _start_sweeper(**_: Any) -> None:
     if settings.sweep_interval <= 0 or _sweeper:
         return
     _sweeper.append(subprocess.Popen(
-        [sys.executable, "-m", "worker.sweeper", "--parent", str(os.getpid())],
+        [sys.executable, "-m", "worker.queue.sweeper", "--parent", str(os.getpid())],
         stdin=subprocess.DEVNULL))
 
 

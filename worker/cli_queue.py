@@ -157,20 +157,22 @@ class Submitter:
             return self.api.upload(path, fields)
         from pydantic import ValidationError
 
-        from worker import jobs
         from worker.celery_app import enqueuer
         from worker.config import load_settings
+        from worker.contracts.jobs import JobRequest
+        from worker.jobs.store import store_for
+        from worker.jobs.submit import submit
 
         settings = load_settings()
-        store = jobs.store_for(settings)
+        store = store_for(settings)
         try:
-            req = jobs.JobRequest.model_validate({
+            req = JobRequest.model_validate({
                 "input": str(path.resolve()), "profile": self.profile,
                 "overrides": self.overrides, "options": self.options})
         except ValidationError as err:
             raise CapfitError("JOB_BAD_REQUEST", detail=str(err).splitlines()[0]) from None
-        submission = jobs.submit(req, settings, store, enqueuer(_celery(), settings),
-                                 source=self.source, confine=bool(settings.asset_roots))
+        submission = submit(req, settings, store, enqueuer(_celery(), settings),
+                            source=self.source, confine=bool(settings.asset_roots))
         return submission.status.model_dump(mode="json")
 
     def get(self, job_id: str) -> dict[str, Any] | None:
@@ -181,10 +183,10 @@ class Submitter:
                 if err.status == 404:
                     return None
                 raise
-        from worker import jobs
         from worker.config import load_settings
+        from worker.jobs.store import store_for
 
-        status = jobs.store_for(load_settings()).get(job_id)
+        status = store_for(load_settings()).get(job_id)
         return status.model_dump(mode="json") if status is not None else None
 
 
@@ -439,9 +441,9 @@ class DropFolder:
         return {"schema_version": WATCH_SCHEMA, "folder": str(self.folder), "files": {}}
 
     def _save(self) -> None:
-        from worker.jobs import write_atomically
+        from worker.files import atomic_write
 
-        write_atomically(self.state_path, json.dumps(self.state, indent=2, sort_keys=True) + "\n")
+        atomic_write(self.state_path, json.dumps(self.state, indent=2, sort_keys=True) + "\n")
 
     def candidates(self) -> list[Path]:
         found = []
@@ -457,7 +459,7 @@ class DropFolder:
 
     def poll(self, now: float | None = None) -> list[tuple[Path, dict[str, Any]]]:
         """One scan; returns the (file, job record) pairs submitted by it."""
-        from worker.jobs import sha256_file
+        from worker.jobs.intake import sha256_file
 
         now = time.monotonic() if now is None else now
         files: dict[str, Any] = self.state["files"]
@@ -584,14 +586,15 @@ def reindex_command(
     """Rebuild the Redis job index from the records and reports under CAPFIT_OUTPUT_ROOT."""
 
     def body() -> int:
-        from worker import jobs
         from worker.celery_app import enqueuer
         from worker.config import load_settings
+        from worker.jobs.reindex import rebuild_index
+        from worker.jobs.store import store_for
 
         settings = load_settings()
-        store = jobs.store_for(settings)
-        report = jobs.rebuild_index(settings, store,
-                                    enqueuer(_celery(), settings) if requeue else None)
+        store = store_for(settings)
+        report = rebuild_index(settings, store,
+                               enqueuer(_celery(), settings) if requeue else None)
         typer.echo(f"restored {report.restored}, requeued {report.requeued}, synthesized "
                    f"{report.synthesized}, unchanged {report.unchanged}, migrated "
                    f"{report.migrated}, errors "
@@ -608,10 +611,12 @@ def sweep_command() -> None:
     with no message (workers run this every CAPFIT_SWEEP_INTERVAL seconds by themselves)."""
 
     def body() -> int:
+        from worker.celery_app import enqueuer, make_celery
         from worker.config import load_settings
-        from worker.sweeper import sweep_once
+        from worker.jobs.sweeper import sweep_once
 
-        report = sweep_once(load_settings())
+        settings = load_settings()
+        report = sweep_once(settings, enqueuer(make_celery(settings), settings))
         typer.echo(report.line())
         for job_id in report.requeued:
             typer.echo(f"requeued {job_id}")

@@ -24,7 +24,7 @@ def find_overrides(asset_path: str | os.PathLike[str],
     ----------
     confine : callable, optional
         The check an explicit overrides path gets (the API and queue workers pass
-        :func:`worker.jobs.confine_path` to the asset roots). The file found goes through it
+        :func:`worker.jobs.intake.confine_path` to the asset roots). The file found goes through it
         before anything of it is read, so a link next to the input that points out of the
         roots is refused (``JOB_PATH_OUTSIDE_ROOTS``) instead of read, and its content (key
         names in an ``OVERRIDE_SYNTAX`` message) never reaches a job record. With it a

@@ -20,7 +20,7 @@ ISSUES_FILE = "ISSUES.md"
 
 
 def _models() -> dict[str, type[BaseModel]]:
-    from worker.jobs import JobList, JobRequest, JobStatus, Problem
+    from worker.contracts.jobs import JobList, JobRequest, JobStatus, Problem
     from worker.models import FitReport
 
     return {

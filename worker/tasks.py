@@ -1,5 +1,5 @@
 """The one Celery task. It stays thin: retries, time limits and message plumbing only; the job
-logic is :func:`worker.jobs.run_job`, which calls :func:`worker.pipeline.fit_asset`."""
+logic is :func:`worker.jobs.runner.run_job`, which calls :func:`worker.pipeline.fit_asset`."""
 
 from __future__ import annotations
 
@@ -13,15 +13,25 @@ from celery import Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded, TimeLimitExceeded
 from pydantic import ValidationError
 
-from worker import jobs
 from worker.celery_app import TASK_NAME, app
 from worker.config import RETRY_BACKOFF_MAX, load_settings
 from worker.exchange import sandbox
 from worker.issues import issue
+from worker.jobs.runner import (
+    MalformedMessage,
+    RunContext,
+    StageClock,
+    TransientJobError,
+    fail_if_active,
+    mark_retrying,
+    parse_message,
+    run_job,
+)
+from worker.jobs.store import JobStore, store_for
 
 log = logging.getLogger("capfit.worker")
 STAGES_LOG_PREFIX = "job stages:"
-"""After each delivery the worker logs this and :meth:`worker.jobs.StageClock.summary` as
+"""After each delivery the worker logs this and :meth:`worker.jobs.runner.StageClock.summary` as
 JSON: where the job's time went, stage by stage (``bench/bench_queue.py --warm`` reads it)."""
 
 
@@ -41,12 +51,12 @@ class CheckinTask(Task):
         if isinstance(exc, TimeLimitExceeded):
             settings = load_settings()
             try:
-                job_id, template = jobs.parse_message(args, kwargs)
-            except jobs.MalformedMessage:
+                job_id, template = parse_message(args, kwargs)
+            except MalformedMessage:
                 return  # it never ran: the task dead-lettered it
-            jobs.fail_if_active(job_id, issue("JOB_TIMEOUT",
-                                               seconds=round(settings.hard_time_limit, 1)),
-                                settings, jobs.store_for(settings), template)
+            fail_if_active(job_id, issue("JOB_TIMEOUT",
+                                         seconds=round(settings.hard_time_limit, 1)),
+                           settings, store_for(settings), template)
 
 
 @app.task(bind=True, base=CheckinTask, name=TASK_NAME, acks_late=True,
@@ -60,37 +70,37 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     dead-lettered once: kept in ``capfit:dead``, counted, logged, acknowledged, and no job
     record is touched.
     """
-    clock = jobs.StageClock()
+    clock = StageClock()
     settings = load_settings()
-    store = jobs.store_for(settings)
+    store = store_for(settings)
     try:
-        job_id, template = jobs.parse_message(args, kwargs)
-    except jobs.MalformedMessage as err:
+        job_id, template = parse_message(args, kwargs)
+    except MalformedMessage as err:
         return _dead_letter(self, store, args, kwargs, str(err))
     retries = int(self.request.retries or 0)
-    ctx = jobs.RunContext(settings=settings, store=store, retries=retries,
-                          host=str(self.request.hostname or ""),
-                          timeout_errors=(SoftTimeLimitExceeded,), clock=clock)
+    ctx = RunContext(settings=settings, store=store, retries=retries,
+                     host=str(self.request.hostname or ""),
+                     timeout_errors=(SoftTimeLimitExceeded,), clock=clock)
     clock.mark("message")
     try:
-        status = jobs.run_job(job_id, template, ctx)
+        status = run_job(job_id, template, ctx)
         clock.mark("released")
         log.info("%s %s", STAGES_LOG_PREFIX,
                  json.dumps(clock.summary(job_id, status.state.value), sort_keys=True))
         sandbox.refill_reserve()  # the next job's loader child, forked while nobody waits
-    except jobs.TransientJobError as err:
+    except TransientJobError as err:
         try:
             if retries >= settings.max_retries:
-                status = jobs.fail_if_active(job_id, err.issue, settings, store) or template
+                status = fail_if_active(job_id, err.issue, settings, store) or template
                 return {"id": job_id, "state": status.state.value}
             countdown = backoff(retries)
-            jobs.mark_retrying(job_id, err.issue, store, retries + 1)
+            mark_retrying(job_id, err.issue, store, retries + 1)
         except Exception:
             _give_back(err)
         raise self.retry(countdown=countdown, max_retries=settings.max_retries) from err
     except Exception as err:  # recording the end failed: record it as internal, or give back
         try:
-            status = jobs.fail_if_active(
+            status = fail_if_active(
                 job_id, issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"), settings,
                 store) or template
         except ValidationError as bad:  # the stored record itself does not validate
@@ -102,13 +112,13 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     return {"id": job_id, "state": status.state.value}
 
 
-def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
+def _dead_letter(task: Task, store: JobStore, args: Any, kwargs: Any,
                  reason: str) -> dict[str, Any]:
     """Keep the message in ``capfit:dead`` and acknowledge it (it is not requeued)."""
     body = json.dumps({"id": task.request.id, "task": task.name, "args": args,
                        "kwargs": kwargs}, default=repr)
     try:
-        jobs.dead_letter(store, body, reason)
+        store.dead_letter(body, reason)
     except Exception as err:  # the store is down: give it back, as for any outage
         _give_back(err)
     log.warning("dead-lettered task message %s: %s", task.request.id, reason)

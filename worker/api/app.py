@@ -3,7 +3,7 @@
 Every write needs ``Authorization: Bearer $CAPFIT_API_TOKEN``; :func:`create_app` refuses to
 build an app without a token unless ``insecure=True`` (``capfit serve --insecure-dev``).
 Errors are RFC 9457 problem documents with the capfit issue code. The app does no fitting: it
-validates, records and enqueues (:func:`worker.jobs.submit`), and reads the job store.
+validates, records and enqueues (:func:`worker.jobs.submit.submit`), and reads the job store.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from worker import __version__, jobs
+from worker import __version__
 from worker.api.problems import (
     PROBLEM_MEDIA_TYPE,
     PROBLEM_RESPONSES,
@@ -39,8 +39,11 @@ from worker.api.problems import (
     problem_response,
 )
 from worker.config import Settings, load_settings
+from worker.contracts.jobs import ASSET_PATTERN, TERMINAL_STATES, JobList, JobRequest, JobState, JobStatus
 from worker.issues import CATALOGUE, CapfitError, issue
-from worker.jobs import JobList, JobRequest, JobState, JobStatus
+from worker.jobs.intake import sniff_format
+from worker.jobs.store import JobStore, queue_depth
+from worker.jobs.submit import Submission, cancel, submit
 
 log = logging.getLogger("capfit.api")
 
@@ -272,7 +275,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
         raise CapfitError("JOB_CONFIG", detail="CAPFIT_API_TOKEN is not set; refusing to serve "
                           "writes without authentication (use --insecure-dev for local "
                           "development only)")
-    store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
+    store = JobStore.from_url(settings.store_url, settings.key_prefix)
     celery: Celery = make_celery(settings)
     enqueue = enqueuer(celery, settings)
     revoke = revoker(celery)
@@ -339,10 +342,10 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
 
     # ---- jobs --------------------------------------------------------------------------
 
-    def accepted(response: Response, submission: jobs.Submission) -> JobStatus:
+    def accepted(response: Response, submission: Submission) -> JobStatus:
         status = submission.status
         response.status_code = 202 if submission.created or status.state not in \
-            jobs.TERMINAL_STATES else 200
+            TERMINAL_STATES else 200
         response.headers["Location"] = f"/v1/jobs/{status.id}"
         return status
 
@@ -351,7 +354,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
                                "already succeeded: that job"}, **PROBLEM_RESPONSES},
               summary="Check in a rig by path (inside CAPFIT_ASSET_ROOTS)")
     def create_job(body: JobRequest, response: Response) -> JobStatus:
-        submission = jobs.submit(body, settings, store, enqueue, source="api", confine=True)
+        submission = submit(body, settings, store, enqueue, source="api", confine=True)
         return accepted(response, submission)
 
     @app.post(UPLOAD_PATH, status_code=202, response_model=JobStatus, dependencies=write_access,
@@ -379,8 +382,8 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
                 request = JobRequest.model_validate(fields)
             except ValidationError as err:
                 raise RequestValidationError(err.errors()) from None
-            submission = jobs.submit(request, settings, store, enqueue, source="upload",
-                                     confine=True, input_path=path)
+            submission = submit(request, settings, store, enqueue, source="upload",
+                                confine=True, input_path=path)
         except BaseException:
             if fresh:  # refused: do not keep what nobody asked to fit
                 _remove_upload(path)
@@ -401,7 +404,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
         request: Request,
         status: Annotated[JobState | None, Query(description="queued, running, succeeded, "
                                                  "failed or cancelled")] = None,
-        asset: Annotated[str | None, Query(pattern=jobs.ASSET_PATTERN)] = None,
+        asset: Annotated[str | None, Query(pattern=ASSET_PATTERN)] = None,
         offset: Annotated[int, Query(ge=0)] = 0,
         limit: Annotated[int, Query(ge=1, le=500)] = 50,
     ) -> JobList:
@@ -413,7 +416,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
     @app.delete("/v1/jobs/{job_id}", response_model=JobStatus, dependencies=write_access,
                 responses=PROBLEM_RESPONSES, summary="Cancel a queued job")
     def cancel_job(job_id: str) -> JobStatus:
-        return jobs.cancel(job_id, settings, store, revoke)
+        return cancel(job_id, settings, store, revoke)
 
     # ---- catalogue, health, metrics ----------------------------------------------------
 
@@ -437,7 +440,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
             checks["store"] = "ok"
             broker_client.ping()
             checks["broker"] = "ok"
-            depth = jobs.queue_depth(broker_client, settings.queue)
+            depth = queue_depth(broker_client, settings.queue)
         except Exception as err:
             doc = problem(issue("JOB_UNAVAILABLE", detail=f"{type(err).__name__}: {err}"))
             body = {**doc.model_dump(mode="json", exclude_none=True), "checks": checks}
@@ -575,7 +578,7 @@ def _store_upload(upload: UploadFile, settings: Settings) -> tuple[Path, bool]:
     except OSError as err:
         raise CapfitError("JOB_STORAGE", detail=f"{type(err).__name__}: {err}") from None
     try:
-        jobs.sniff_format(final)
+        sniff_format(final)
     except CapfitError as err:
         if fresh:
             _remove_upload(final)

@@ -19,7 +19,7 @@ from prometheus_client.core import (
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from prometheus_client.registry import Collector
 
-from worker.jobs import JobStore, queue_depth
+from worker.jobs.store import JobStore, queue_depth
 
 
 class JobCollector(Collector):

@@ -6,8 +6,8 @@ from typing import Any
 
 from fastapi.responses import JSONResponse
 
+from worker.contracts.jobs import Problem
 from worker.issues import CATALOGUE, CapfitError, Issue, issue
-from worker.jobs import Problem
 from worker.models import IssueModel
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"

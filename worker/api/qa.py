@@ -11,7 +11,7 @@ Pages (static files of ``worker/qa_web``, no build step):
   metrics, the issues, downloads, and approve / reject.
 
 JSON: ``GET /qa/api/assets``, ``GET /qa/api/assets/<asset>``, ``POST
-/qa/api/jobs/<id>/review`` (bearer token, like every write; :mod:`worker.review` records the
+/qa/api/jobs/<id>/review`` (bearer token, like every write; :mod:`worker.jobs.review` records the
 decision in the colliders layer and the job record). The JSON reads are open, as the rest of
 the API's; the fitted asset's files (``/qa/files/...``) need the token too unless
 ``CAPFIT_READ_TOKEN_REQUIRED=0`` (``--insecure-dev``: off): the bearer header, or the
@@ -23,7 +23,7 @@ check-in of changed content is a new job with a new content key, so it has no de
 the asset needs review again). A check-in of content that an earlier job still answers (v1's
 bytes again after v2) is that job's latest check-in (``JobStatus.last_checkin_at``), so that
 job, with its decision, is the latest again. Decisions are read from the job record only
-(:mod:`worker.review`), as ``/v1/jobs`` reads them.
+(:mod:`worker.jobs.review`), as ``/v1/jobs`` reads them.
 """
 
 from __future__ import annotations
@@ -53,13 +53,14 @@ from fastapi.responses import (
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.background import BackgroundTask
 
-from worker import jobs
 from worker.api.app import require_read_token, require_token
 from worker.api.problems import problem_response
 from worker.config import Settings
+from worker.contracts.jobs import KEY_DIGITS, JobState, JobStatus, Review
 from worker.issues import CATALOGUE, CapfitError, issue
-from worker.jobs import JobState, JobStatus, JobStore
-from worker.review import Review, record_review, write_review
+from worker.jobs.intake import check_path_text
+from worker.jobs.review import record_review, write_review
+from worker.jobs.store import JobStore
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "qa_web"
 STATIC_FILES = frozenset({"qa.css", "common.js", "list.js", "asset.js", "viewer.js",
@@ -178,7 +179,7 @@ def _review(job: JobStatus, settings: Settings, report: dict[str, Any] | None
             ) -> Review | None:
     """The job's decision: its record's, the one source of truth (the same ``/v1/jobs``
     answers). The colliders layer's copy is per folder, so after an identical re-check-in it
-    may name an earlier job's decision (:mod:`worker.review`)."""
+    may name an earlier job's decision (:mod:`worker.jobs.review`)."""
     return job.review
 
 
@@ -224,7 +225,7 @@ def asset_row(job: JobStatus, settings: Settings, fits: int = 1) -> dict[str, An
         if "front" in (report.get("outputs", {}).get("previews") or {}):
             thumb = _file_url(job, "preview_front.png")
     return {
-        "asset": job.asset, "job_id": job.id, "key": job.key[:jobs.KEY_DIGITS],
+        "asset": job.asset, "job_id": job.id, "key": job.key[:KEY_DIGITS],
         "state": display_state(job, review), "job_state": job.state.value,
         "profile": profile, "requested_profile": job.request.profile,
         "worst": _worst(counts, job.state), "qa_severity": qa_severity,
@@ -240,40 +241,22 @@ def asset_row(job: JobStatus, settings: Settings, fits: int = 1) -> dict[str, An
 
 def latest_per_asset(store: JobStore) -> list[tuple[JobStatus, int]]:
     """(latest non-cancelled job, number of check-ins) of every asset in the store."""
-    client, prefix = store.client, store.prefix
-    keys = sorted(str(k) for k in client.scan_iter(match=f"{prefix}:asset:*", count=1000))
-    if not keys:
-        return []
-    pipe = client.pipeline()
-    for key in keys:
-        pipe.zrevrange(key, 0, RECENT - 1)
-        pipe.zcard(key)
-    answers = pipe.execute()
-    recent = [[str(i) for i in answers[2 * n]] for n in range(len(keys))]
-    totals = [int(answers[2 * n + 1]) for n in range(len(keys))]
-    pipe = client.pipeline()
-    for ids in recent:
-        for job_id in ids:
-            pipe.hget(f"{prefix}:job:{job_id}", "state")
-    states = iter(pipe.execute())
+    assets = store.recent_per_asset(RECENT)
+    states = iter(store.states([job_id for ids, _ in assets for job_id in ids]))
     chosen: list[str | None] = []
-    for ids in recent:
+    for ids, _ in assets:
         picked = [(job_id, next(states)) for job_id in ids]
         live = [j for j, s in picked if s is not None]
         chosen.append(next((j for j, s in picked if s not in (None, "cancelled")),
                            live[0] if live else None))
-    pipe = client.pipeline()
-    for pick in chosen:
-        if pick is not None:
-            pipe.hget(f"{prefix}:job:{pick}", "doc")
-    docs = iter(pipe.execute())
+    records = iter(store.get_many([pick for pick in chosen if pick is not None]))
     out = []
-    for pick, total in zip(chosen, totals, strict=True):
+    for pick, (_, total) in zip(chosen, assets, strict=True):
         if pick is None:
             continue
-        doc = next(docs)
-        if doc is not None:
-            out.append((jobs.read_status(doc), total))
+        job = next(records)
+        if job is not None:
+            out.append((job, total))
     return out
 
 
@@ -308,7 +291,7 @@ def _confined(folder: Path, name: str) -> Path | None:
     if not parts or any(p.startswith(".") or p in ("..", "/") for p in parts):
         return None
     try:
-        jobs.check_path_text(name, "file")
+        check_path_text(name, "file")
         path = (folder / name).resolve()
         root = folder.resolve()
         if not path.is_relative_to(root) or not path.is_file():
@@ -435,7 +418,7 @@ def qa_asset(request: Request, asset: str,
         "zip": _file_url(chosen, f"{asset}.zip") if report is not None else None,
         "catalogue": catalogue,
         "three": vendor_root() is not None,
-        "history": [{"job_id": j.id, "key": j.key[:jobs.KEY_DIGITS], "state": j.state.value,
+        "history": [{"job_id": j.id, "key": j.key[:KEY_DIGITS], "state": j.state.value,
                      "created_at": j.created_at, "finished_at": j.finished_at,
                      "display_state": display_state(j, _review(j, settings, _report(j, settings))),
                      "input": Path(j.input).name} for j in history],
@@ -446,7 +429,7 @@ def qa_asset(request: Request, asset: str,
 @router.post("/api/jobs/{job_id}/review", dependencies=[Depends(require_token)],
              summary="QA: approve or reject a fit (bearer token)")
 def qa_review(request: Request, job_id: str, body: ReviewRequest) -> JSONResponse:
-    from worker.review import new_review
+    from worker.jobs.review import new_review
 
     settings, store = _settings(request), _store(request)
     job = _job(store, job_id)
@@ -479,7 +462,7 @@ def glb_path(job: JobStatus, settings: Settings) -> Path:
 
     folder = _folder(job, settings)
     report_path = folder / "report.json"
-    cache = settings.output_root / CACHE_DIR / job.asset / f"{job.key[:jobs.KEY_DIGITS]}.glb"
+    cache = settings.output_root / CACHE_DIR / job.asset / f"{job.key[:KEY_DIGITS]}.glb"
 
     def fresh() -> bool:
         try:
@@ -537,7 +520,7 @@ def qa_file(request: Request, job_id: str, name: str,
                             headers={"Cache-Control": "no-cache"})
     if name == f"{job.asset}.zip":
         chunks, spool = _zip_stream(folder, job.asset)
-        zip_name = f"{job.asset}-{job.key[:jobs.KEY_DIGITS]}.zip"
+        zip_name = f"{job.asset}-{job.key[:KEY_DIGITS]}.zip"
         return StreamingResponse(chunks, media_type="application/zip",
                                  headers={"Content-Disposition":
                                           f'attachment; filename="{zip_name}"'},

@@ -24,31 +24,34 @@ Queuing again is always safe: a delivery of a job that already ended returns at 
 two deliveries never run one job at the same time (the lease), so the worst outcome of a
 needless requeue is a message that does nothing.
 
-The worker starts it as a separate process (``python -m worker.sweeper``) when it is ready,
-so no thread of it lives in the process that forks the pool; ``capfit sweep`` runs one sweep
-by hand.
+The worker starts it as a separate process (``python -m worker.queue.sweeper``, which passes
+in the Celery enqueuer: nothing here imports Celery) when it is ready, so no thread of it
+lives in the process that forks the pool; ``capfit sweep`` runs one sweep by hand.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
+import logging
 import os
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from worker import jobs
+import redis
+
 from worker.config import Settings, load_settings
-from worker.issues import issue
+from worker.contracts.jobs import TERMINAL_STATES, JobProgress, JobState, JobStatus
+from worker.issues import CapfitError, issue
+from worker.jobs.records import save_record
+from worker.jobs.store import JobStore, queue_lists
+from worker.jobs.submit import Enqueue
 from worker.models import IssueModel
 
-if TYPE_CHECKING:
-    import redis
+log = logging.getLogger(__name__)
 
 UNACKED_KEY = "unacked"
 """kombu's Redis transport keeps delivered, unacknowledged messages in this hash."""
@@ -128,7 +131,7 @@ def broker_view(client: redis.Redis, queue: str, grace: float,
     """
     now = time.time() if now is None else now
     pipe = client.pipeline()
-    for name in jobs.queue_lists(queue):
+    for name in queue_lists(queue):
         pipe.lrange(name, 0, -1)
     pipe.hgetall(UNACKED_KEY)
     pipe.zrange(UNACKED_INDEX_KEY, 0, -1, withscores=True)
@@ -174,55 +177,58 @@ def _age_seconds(stamp: str) -> float:
         return float("inf")
 
 
-def requeue(job_id: str, reason: str, settings: Settings, store: jobs.JobStore,
-            enqueue: jobs.Enqueue, expect: Callable[[jobs.JobStatus], bool]) -> bool:
+def requeue(job_id: str, reason: str, settings: Settings, store: JobStore,
+            enqueue: Enqueue, expect: Callable[[JobStatus], bool]) -> bool:
     """Put the job back to ``queued`` (if ``expect`` still holds) and send its message."""
     note = IssueModel.of(issue("JOB_REQUEUED", reason=reason))
     changed: list[bool] = []
 
-    def change(s: jobs.JobStatus) -> jobs.JobStatus | None:
+    def change(s: JobStatus) -> JobStatus | None:
         changed.clear()
-        if s.state in jobs.TERMINAL_STATES or not expect(s):
+        if s.state in TERMINAL_STATES or not expect(s):
             return None
-        s.state = jobs.JobState.QUEUED
+        s.state = JobState.QUEUED
         s.last_error = note
-        s.progress = jobs.JobProgress(stage="requeued", fraction=0.0)
+        s.progress = JobProgress(stage="requeued", fraction=0.0)
         changed.append(True)
         return s
 
     status = store.update(job_id, change)
     if status is None or not changed:
         return False  # gone, ended or changed in between: nothing to do
-    with contextlib.suppress(Exception):
-        jobs.save_record(status, settings)
+    try:
+        save_record(status, settings)
+    except CapfitError as err:  # Redis has the change; the job's end rewrites the file
+        log.warning("job %s: durable record not rewritten: %s", job_id, err.issue.line())
     enqueue(status)
+    log.info("capfit sweeper: job %s queued again: %s", job_id, reason)
     return True
 
 
-def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
+def sweep(settings: Settings, store: JobStore, enqueue: Enqueue,
           broker: redis.Redis | None = None, second_look: float = 1.0) -> SweepReport:
     """One sweep (see the module text). ``broker``: a client of the Redis broker, to check
     queued jobs against the messages; None skips that check."""
     report = SweepReport(broker_checked=broker is not None)
     grace = settings.lease_seconds
 
-    def ours(s: jobs.JobStatus) -> bool:  # several queues may share one job store
+    def ours(s: JobStatus) -> bool:  # several queues may share one job store
         return s.queue in ("", settings.queue)
 
-    running = store.state_ids(jobs.JobState.RUNNING)
+    running = store.state_ids(JobState.RUNNING)
     report.running_checked = len(running)
     for job_id, leased in zip(running, store.leased(running), strict=True):
         if leased:
             continue
         status = store.get(job_id)
-        if status is None or status.state is not jobs.JobState.RUNNING or not ours(status):
+        if status is None or status.state is not JobState.RUNNING or not ours(status):
             continue
         if _age_seconds(status.updated_at) < grace:
             continue  # a lease renewed within the last beat may just have been dropped
         stamp = status.updated_at
 
-        def still_orphaned(s: jobs.JobStatus, stamp: str = stamp) -> bool:
-            return s.state is jobs.JobState.RUNNING and s.updated_at == stamp
+        def still_orphaned(s: JobStatus, stamp: str = stamp) -> bool:
+            return s.state is JobState.RUNNING and s.updated_at == stamp
 
         if not store.leased([job_id])[0] and requeue(
                 job_id, f"it was running with no live worker (no lease renewal for "
@@ -231,12 +237,12 @@ def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
 
     if broker is None:
         return report
-    queued = store.state_ids(jobs.JobState.QUEUED)
+    queued = store.state_ids(JobState.QUEUED)
     report.queued_checked = len(queued)
     candidates: dict[str, str] = {}
     for job_id in queued:
         status = store.get(job_id)
-        if status is None or status.state is not jobs.JobState.QUEUED or not ours(status):
+        if status is None or status.state is not JobState.QUEUED or not ours(status):
             continue
         if _age_seconds(status.updated_at) >= grace:
             candidates[job_id] = status.updated_at
@@ -252,8 +258,8 @@ def sweep(settings: Settings, store: jobs.JobStore, enqueue: jobs.Enqueue,
             if job_id in view.present or store.leased([job_id])[0]:
                 continue
 
-            def unchanged(s: jobs.JobStatus, stamp: str = stamp) -> bool:
-                return s.state is jobs.JobState.QUEUED and s.updated_at == stamp
+            def unchanged(s: JobStatus, stamp: str = stamp) -> bool:
+                return s.state is JobState.QUEUED and s.updated_at == stamp
 
             stale = view.stale.get(job_id, [])
             reason = ("its message was delivered to a worker that no longer holds it"
@@ -282,48 +288,36 @@ def broker_client(settings: Settings) -> redis.Redis | None:
     return redis.Redis.from_url(settings.broker_url, socket_timeout=10, socket_connect_timeout=5)
 
 
-def sweep_once(settings: Settings) -> SweepReport:
-    """One sweep with fresh connections (``capfit sweep``)."""
-    from worker.celery_app import enqueuer, make_celery
-
-    store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
-    return sweep(settings, store, enqueuer(make_celery(settings), settings),
-                 broker_client(settings))
+def sweep_once(settings: Settings, enqueue: Enqueue) -> SweepReport:
+    """One sweep with fresh connections (``capfit sweep``); ``enqueue`` sends a message."""
+    store = JobStore.from_url(settings.store_url, settings.key_prefix)
+    return sweep(settings, store, enqueue, broker_client(settings))
 
 
-def _to_stderr(line: str) -> None:
-    sys.stderr.write(line + "\n")
-    sys.stderr.flush()
-
-
-def run_forever(settings: Settings, parent_pid: int | None = None,
-                log: Callable[[str], Any] = _to_stderr) -> None:
+def run_forever(settings: Settings, enqueue: Enqueue, parent_pid: int | None = None) -> None:
     """Sweep every ``settings.sweep_interval`` seconds while ``parent_pid`` lives.
 
-    One sweeper per queue at a time: the lock ``<prefix>:sweeper:<queue>`` lasts a little less than the
-    interval, so the workers' sweepers take turns and a dead one is replaced at the next tick.
+    One sweeper per queue at a time: the lock ``<prefix>:sweeper:<queue>`` lasts a little less
+    than the interval, so the workers' sweepers take turns and a dead one is replaced at the
+    next tick. What it requeues is logged (warning: a lost message is worth a look).
     """
-    import redis as redislib
-
-    from worker.celery_app import enqueuer, make_celery
-
-    store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
-    enqueue = enqueuer(make_celery(settings), settings)
+    store = JobStore.from_url(settings.store_url, settings.key_prefix)
     broker = broker_client(settings)
     interval = settings.sweep_interval
     me = f"{os.uname().nodename}:{os.getpid()}"
-    lock = f"{settings.key_prefix}:sweeper:{settings.queue}"
     while parent_pid is None or _alive(parent_pid):
         try:
-            if store.client.set(lock, me, nx=True, px=int(interval * 900)):
+            if store.take_sweep_turn(settings.queue, me, interval * 0.9):
                 report = sweep(settings, store, enqueue, broker)
                 if report.requeued:
-                    log(f"capfit sweeper: {report.line()}: {', '.join(report.requeued)}")
-        except redislib.RedisError as err:
-            log(f"capfit sweeper: Redis unavailable ({type(err).__name__}); next try in "
-                f"{interval:g} s")
-        except Exception as err:
-            log(f"capfit sweeper: sweep failed: {type(err).__name__}: {err}")
+                    log.warning("capfit sweeper: %s: %s", report.line(),
+                                ", ".join(report.requeued))
+        except redis.RedisError as err:
+            log.warning("capfit sweeper: Redis unavailable (%s); next try in %g s",
+                        type(err).__name__, interval)
+        # Broad on purpose: one bad sweep (a broker error, a bug) must not end the sweeper.
+        except Exception:
+            log.exception("capfit sweeper: sweep failed")
         _sleep_watching(interval, parent_pid)
 
 
@@ -339,8 +333,11 @@ def _sleep_watching(seconds: float, parent_pid: int | None) -> None:
         time.sleep(min(1.0, max(0.0, end - time.monotonic())))
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m worker.sweeper")
+def main(argv: list[str] | None, make_enqueue: Callable[[Settings], Enqueue],
+         prog: str = "python -m worker.queue.sweeper") -> int:
+    """The sweeper process: ``[--parent PID]``; ``make_enqueue`` builds the broker's
+    :data:`~worker.jobs.submit.Enqueue` from the settings (the queue layer passes Celery's)."""
+    parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("--parent", type=int, default=None,
                         help="exit when this process (the worker) is gone")
     args = parser.parse_args(argv)
@@ -348,11 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     if settings.sweep_interval <= 0:
         return 0
     try:
-        run_forever(settings, args.parent)
+        run_forever(settings, make_enqueue(settings), args.parent)
     except KeyboardInterrupt:
         pass
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

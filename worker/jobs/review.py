@@ -27,49 +27,32 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import logging
 import os
-import tempfile
-import threading
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
-
+from worker.config import Settings
+from worker.contracts.jobs import (
+    MAX_COMMENT,
+    MAX_REVIEWER,
+    JobStatus,
+    Review,
+    ReviewStatus,
+)
+from worker.files import SignatureCache, atomic_path
 from worker.issues import CapfitError
+from worker.jobs.records import save_record
+from worker.jobs.store import JobStore
 
-if TYPE_CHECKING:
-    from worker.config import Settings
-    from worker.jobs import JobStatus, JobStore
+log = logging.getLogger(__name__)
 
-REVIEW_SCHEMA = "Review.1"
 LAYER_KEY = "capfit"
 """``customLayerData`` dictionary that capfit owns (the writer puts ``source``, ``version``
 there); the decision is its ``review`` entry."""
 REVIEW_KEY = "review"
-MAX_COMMENT = 4000
-MAX_REVIEWER = 120
-
-ReviewStatus = Literal["approved", "rejected"]
-
-
-class Review(BaseModel):
-    """A reviewer's decision on one fitted asset folder."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    schema_version: Literal["Review.1"] = "Review.1"
-    status: ReviewStatus
-    reviewer: str = Field(min_length=1, max_length=MAX_REVIEWER)
-    time: str = Field(description="ISO 8601 UTC, when the decision was recorded")
-    comment: str = Field(default="", max_length=MAX_COMMENT)
-    job_id: str = Field(default="", description="The job whose output was reviewed")
-    key: str = Field(default="", description="Content key (16 hex digits) of the reviewed fit")
-
-    def layer_dict(self) -> dict[str, str]:
-        return {"status": self.status, "reviewer": self.reviewer, "time": self.time,
-                "comment": self.comment, "job_id": self.job_id, "key": self.key}
 
 
 def clean_text(text: str, limit: int) -> str:
@@ -90,38 +73,25 @@ def new_review(status: ReviewStatus, reviewer: str, comment: str = "", job_id: s
 # The colliders layer
 # --------------------------------------------------------------------------------------------
 
-_cache: dict[str, tuple[tuple[int, int, int], Review | None]] = {}
-_cache_lock = threading.Lock()
-
-
-def _signature(path: Path) -> tuple[int, int, int]:
-    st = path.stat()
-    return st.st_ino, st.st_mtime_ns, st.st_size
-
-
 def read_review(colliders_layer: Path) -> Review | None:
     """The decision copied into ``colliders_layer``, or None (no decision, or no layer).
 
     This is the asset's travelling copy (its ``job_id`` says whose decision it is); what a
     job's decision *is* comes from its record (``JobStatus.review``).
 
-    Cached per file identity (inode, mtime, size): the rename of a new decision changes it.
+    Cached per file signature (:class:`worker.files.SignatureCache`): the rename of a new
+    decision changes it.
     """
-    try:
-        signature = _signature(colliders_layer)
-    except OSError:
+    return _reviews.get(colliders_layer)
+
+
+def _read_uncached(colliders_layer: Path) -> Review | None:
+    if not colliders_layer.exists():
         return None
-    name = str(colliders_layer)
-    with _cache_lock:
-        hit = _cache.get(name)
-    if hit is not None and hit[0] == signature:
-        return hit[1]
-    review = _parse(_layer_data(colliders_layer))
-    with _cache_lock:
-        if len(_cache) > 4096:
-            _cache.clear()
-        _cache[name] = (signature, review)
-    return review
+    return _parse(_layer_data(colliders_layer))
+
+
+_reviews: SignatureCache[Review | None] = SignatureCache(_read_uncached)
 
 
 def _layer_data(path: Path) -> dict[str, Any]:
@@ -181,32 +151,15 @@ def write_review(colliders_layer: Path, review: Review | None) -> None:
                 owned[REVIEW_KEY] = review.layer_dict()
             data[LAYER_KEY] = owned
             layer.customLayerData = data
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.review-", suffix=path.suffix,
-                                       dir=path.parent)
-            os.close(fd)
-            try:
-                if not layer.Export(tmp):
+            # The temporary file's name ends in .tmp: Export then keeps the layer's own format
+            # (the text format colliders.usda was read in).
+            with atomic_path(path) as tmp:  # the mode of the layer it replaces
+                if not layer.Export(str(tmp)):
                     raise OSError(f"Sdf.Layer.Export({tmp}) returned false")
-                with open(tmp, "rb") as handle:
-                    os.fsync(handle.fileno())
-                os.chmod(tmp, path.stat().st_mode & 0o777)
-                os.replace(tmp, path)
-            finally:
-                Path(tmp).unlink(missing_ok=True)
-            _fsync_dir(path.parent)
     except OSError as err:
         raise CapfitError("JOB_STORAGE", file=str(path),
                           detail=f"cannot record the review: {type(err).__name__}: {err}"
                           ) from None
-
-
-def _fsync_dir(folder: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,7 +178,6 @@ def record_review(job_id: str, review: Review | None, settings: Settings, store:
         ``JOB_NOT_FOUND``; ``JOB_STORAGE`` when the durable file cannot be written (or lies
         outside the output root).
     """
-    from worker.jobs import save_record
 
     def change(status: JobStatus) -> JobStatus:
         status.review = review
@@ -237,4 +189,6 @@ def record_review(job_id: str, review: Review | None, settings: Settings, store:
     if updated is None:
         raise CapfitError("JOB_NOT_FOUND", job_id, id=job_id)
     save_record(updated, settings)
+    log.info("job %s review: %s", job_id,
+             f"{review.status} by {review.reviewer}" if review is not None else "cleared")
     return updated
