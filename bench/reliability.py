@@ -659,7 +659,7 @@ def probes_items_1_to_4(env: ProbeEnv) -> list[Row]:
         lambda s: None, source="cli").status
     forged = climb.model_dump(mode="json")
     forged["asset"] = "../../outside/pwned"
-    store.client.delete(store._k("job", climb.id))  # its record lost: the message is all
+    store.client.delete(store.redis_key("job", climb.id))  # its record lost: the message is all
     count = store.dead_letters()
     celery.send_task(TASK_NAME, args=[climb.id, forged], task_id=climb.id, queue="q-sec")
     wait_for(lambda: store.dead_letters() > count, 30, what="dead letter")

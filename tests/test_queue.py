@@ -182,7 +182,7 @@ def test_batch_of_20_on_two_workers_matches_capfit_fit(qenv: Env, pair: list[Wor
     # With the index lost, a new job finds the finished folder and reuses it without refitting.
     report = Path(finals[1].output.report)
     mtime = report.stat().st_mtime_ns
-    client.store.client.delete(client.store._k("ref", finals[1].ref))
+    client.store.client.delete(client.store.redis_key("ref", finals[1].ref))
     fresh = client.submit(inputs[1][0], **inputs[1][1])
     assert fresh.created and fresh.status.id != finals[1].id
     reused = client.wait(fresh.status.id)

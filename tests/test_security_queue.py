@@ -97,7 +97,7 @@ def _dead_for(env: Env, task_id: str) -> list[dict[str, Any]]:
 def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_untouched(
         env: Env) -> None:
     job = env.accept(synthetic(env.assets, "victim", frames=3, sides=6))
-    doc_before = env.store.client.hget(env.store._k("job", job.id), "doc")
+    doc_before = env.store.client.hget(env.store.redis_key("job", job.id), "doc")
     # The right task name and the real job's id, a record that does not validate.
     env.send(job.id, [job.id, {"id": job.id, "state": "queued", "garbage": True}])
     letters = wait_for(lambda: _dead_for(env, job.id), DEAD_WAIT, what="the dead letter")
@@ -105,7 +105,7 @@ def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_un
     assert "does not validate" in letters[0]["reason"]
     assert json.loads(letters[0]["body"])["args"][1]["garbage"] is True
     # The job's record was not touched (before the fix: failed with JOB_INTERNAL).
-    assert env.store.client.hget(env.store._k("job", job.id), "doc") == doc_before
+    assert env.store.client.hget(env.store.redis_key("job", job.id), "doc") == doc_before
     assert env.store.get(job.id).state is JobState.QUEUED  # type: ignore[union-attr]
     # The real message still runs it.
     enqueuer(env.celery, env.settings)(job)
@@ -156,7 +156,7 @@ def test_an_asset_name_that_climbs_out_of_the_output_root_is_refused(env: Env) -
     forged["asset"] = "../../outside/pwned"
     # Its record lost from Redis (or never made): before the fix the worker recreated it from
     # the message and wrote the asset folder to <output root>/../../outside/pwned.
-    env.store.client.delete(env.store._k("job", job.id))
+    env.store.client.delete(env.store.redis_key("job", job.id))
     env.send(job.id, [job.id, forged])
     letters = wait_for(lambda: _dead_for(env, job.id), DEAD_WAIT, what="the dead letter")
     assert "asset" in letters[0]["reason"]
