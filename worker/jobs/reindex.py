@@ -179,8 +179,8 @@ def rebuild_index(settings: Settings, store: JobStore, enqueue: Enqueue | None =
             result.synthesized += 1
         else:
             result.unchanged += 1
-    for error in result.errors:
-        log.warning("reindex: %s", error)
+    for error in result.errors:  # the caller reports them too (capfit reindex prints them)
+        log.info("reindex: %s", error)
     log.info("reindex of %s: restored %d (requeued %d), synthesized %d, unchanged %d, "
              "migrated %d, errors %d", root, result.restored, result.requeued,
              result.synthesized, result.unchanged, result.migrated, len(result.errors))

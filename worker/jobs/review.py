@@ -95,7 +95,7 @@ _reviews: SignatureCache[Review | None] = SignatureCache(_read_uncached)
 
 
 def _layer_data(path: Path) -> dict[str, Any]:
-    from pxr import Sdf
+    from pxr import Sdf  # usd-core is heavy: loaded only where a layer is read or written
 
     layer = Sdf.Layer.OpenAsAnonymous(str(path))
     if layer is None:
@@ -135,7 +135,7 @@ def write_review(colliders_layer: Path, review: Review | None) -> None:
     CapfitError
         ``JOB_STORAGE`` when the layer cannot be read or written.
     """
-    from pxr import Sdf
+    from pxr import Sdf  # usd-core is heavy: loaded only where a layer is read or written
 
     path = Path(colliders_layer)
     try:

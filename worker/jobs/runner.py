@@ -103,7 +103,7 @@ def parse_message(args: tuple[Any, ...] | list[Any], kwargs: Mapping[str, Any]
 class ProgressWriter:
     """Writes a running job's progress to the store from a daemon thread, the latest value
     only: the pipeline hands a stage over and goes on, instead of waiting for a read and a
-    compare-and-set per stage. A write fails quietly (progress is not worth a job);
+    compare-and-set per stage. A failed write is only logged (progress is not worth a job);
     :meth:`close` drops what is still pending (the job's end record follows) and waits for a
     write in flight, so it cannot race the end record's compare-and-set."""
 

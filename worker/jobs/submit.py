@@ -80,11 +80,12 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
     # The broker's client raises its own errors (kombu, redis, socket): each one fails the job.
     except Exception as err:  # noqa: BLE001 - turned into the coded error raised below
         failure = err.issue if isinstance(err, CapfitError) else unavailable(err).issue
-        log.warning("job %s not queued: %s", status.id, failure.line())
+        log.info("job %s not queued: %s", status.id, failure.line())  # the caller reports it
         try:
             finish(status.id, settings, store, JobState.FAILED, [IssueModel.of(failure)])
-        except Exception:  # broad: the caller gets the first failure, raised below
-            log.exception("job %s: its failure could not be recorded", status.id)
+        except Exception as second:  # noqa: BLE001 - the caller gets the first failure, below
+            log.warning("job %s: its failure could not be recorded (%s: %s)", status.id,
+                        type(second).__name__, second)
         raise CapfitError(failure.code, failure.pointer, failure.file, **failure.args) from None
     return Submission(status, True)
 

@@ -281,8 +281,6 @@ def _forget_deliveries(broker: redis.Redis, tags: list[str]) -> None:
 
 def broker_client(settings: Settings) -> redis.Redis | None:
     """A client of the broker when it is Redis (the only broker whose messages we can read)."""
-    import redis
-
     if not settings.broker_url.startswith(("redis://", "rediss://", "unix://")):
         return None
     return redis.Redis.from_url(settings.broker_url, socket_timeout=10, socket_connect_timeout=5)
