@@ -13,9 +13,9 @@ from queue_support import synthetic
 from worker.celery_app import celery_config
 from worker.config import ENV_VARS, load_settings
 from worker.contracts.jobs import JobOptions, JobRequest
+from worker.contracts.overrides import parse_overrides
 from worker.issues import CapfitError
 from worker.jobs.intake import confine_path, content_key, prepare, sha256_file, sniff_format
-from worker.overrides import parse_overrides
 
 
 def test_settings_from_the_environment(tmp_path: Path) -> None:

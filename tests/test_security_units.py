@@ -11,14 +11,14 @@ import pytest
 from pydantic import ValidationError
 
 from worker.config import load_settings
+from worker.contracts.issue import IssueModel
 from worker.contracts.jobs import JobRequest, JobState, JobStatus, now_iso, read_status
+from worker.contracts.overrides import Overrides
 from worker.issues import CapfitError
 from worker.jobs.intake import inside_output
 from worker.jobs.records import save_record
 from worker.jobs.runner import MalformedMessage, parse_message
 from worker.jobs.submit import new_job_id
-from worker.models import IssueModel
-from worker.overrides import Overrides
 
 
 def _status(**extra: Any) -> JobStatus:

@@ -2,7 +2,7 @@
 
 Registered into the main ``capfit`` app by :func:`worker.cli._register_extensions`.
 ``submit`` and ``watch`` talk to the check-in API when ``--api`` / ``$CAPFIT_API_URL`` is set,
-otherwise straight to the broker (the same :func:`worker.jobs.submit` the API calls).
+otherwise straight to the broker (the same :func:`worker.jobs.submit.submit` the API calls).
 """
 
 from __future__ import annotations
@@ -209,7 +209,7 @@ def _make_submitter(api: str | None, token: str | None, broker: bool, by_path: b
     client = ApiClient(url, token or os.environ.get("CAPFIT_API_TOKEN")) if url else None
     inline = None
     if overrides is not None:
-        from worker.overrides import load_overrides
+        from worker.contracts.overrides import load_overrides
 
         inline = load_overrides(overrides).model_dump(mode="json", exclude_unset=True)
     options: dict[str, Any] = {"max_influences": max_influences, "bake": bake,
@@ -564,15 +564,15 @@ def schemas_command(
     """Write (or --check) schemas/*.schema.json and schemas/ISSUES.md from the code."""
 
     def body() -> int:
-        from worker import schemas
+        from worker.contracts import export
 
-        folder = out or schemas.SCHEMA_DIR
+        folder = out or export.SCHEMA_DIR
         if check:
-            stale = schemas.stale_files(folder)
+            stale = export.stale_files(folder)
             for name in stale:
                 err_console.print(f"stale: {folder / name} (run `capfit schemas`)", markup=False)
             return EXIT_ERROR if stale else 0
-        for name in schemas.write_all(folder):
+        for name in export.write_all(folder):
             typer.echo(f"wrote {folder / name}")
         return 0
 

@@ -6,9 +6,9 @@ from typing import Any
 
 from fastapi.responses import JSONResponse
 
+from worker.contracts.issue import IssueModel
 from worker.contracts.jobs import Problem
 from worker.issues import CATALOGUE, CapfitError, Issue, issue
-from worker.models import IssueModel
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 

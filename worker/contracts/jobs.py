@@ -17,8 +17,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from worker.models import IssueModel
-from worker.overrides import Overrides
+from worker.contracts.issue import IssueModel
+from worker.contracts.overrides import Overrides
 
 JOB_REQUEST_SCHEMA = "JobRequest.1"
 JOB_STATUS_SCHEMA = "JobStatus.1"

@@ -4,7 +4,7 @@ reviews. The job contracts (``JobRequest``, ``JobStatus``, ...) are in
 
 The HTTP API, ``capfit submit`` / ``capfit watch`` (straight to the broker) and the Celery task
 all go through this package, and the runner calls the one pipeline function,
-:func:`worker.pipeline.fit_asset`. Nothing here imports Celery or FastAPI: what needs the
+:func:`worker.pipeline.fit.fit_asset`. Nothing here imports Celery or FastAPI: what needs the
 broker (sending a message, revoking one) is passed in by the queue layer as a callable.
 
 Modules

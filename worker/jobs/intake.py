@@ -16,13 +16,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from worker import __version__, profiles
+from worker import __version__
 from worker.config import Settings
 from worker.contracts.jobs import JobOptions, JobRequest
+from worker.contracts.overrides import Overrides, load_overrides
 from worker.exchange import check_input_path, supported_suffixes
+from worker.files import sha256_of
 from worker.issues import CapfitError
-from worker.overrides import Overrides, find_overrides, load_overrides
-from worker.pipeline import sha256_of
+from worker.profiles.library import load_request_profile, profile_dirs
+from worker.profiles.overrides import find_overrides
 
 
 def asset_id_for(path: Path) -> str:
@@ -178,7 +180,7 @@ def profile_fingerprint(extra: Path | None = None) -> list[list[str]]:
     name another. A changed, added or removed profile file therefore changes the key.
     """
     rows: list[list[str]] = []
-    for rank, folder in enumerate(profiles.profile_dirs()):
+    for rank, folder in enumerate(profile_dirs()):
         if not folder.is_dir():
             continue
         for path in sorted(folder.glob("*.csv")):
@@ -273,8 +275,8 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
 
     # auto, auto-bones, a profile folder's profile by name (never a file of the working
     # folder), or a profile file by path: inside the asset or profile roots for the API.
-    profile_roots = [*roots, *profiles.profile_dirs()]
-    profile_path = profiles.load_request_profile(
+    profile_roots = [*roots, *profile_dirs()]
+    profile_path = load_request_profile(
         request.profile,
         (lambda raw: confine_path(raw, profile_roots, "profile")) if confine else None)
 

@@ -14,10 +14,10 @@ from pydantic import ValidationError
 
 from worker.config import Settings
 from worker.contracts.jobs import JobStatus, read_status
+from worker.contracts.report import FitReport
 from worker.files import atomic_write
 from worker.issues import CapfitError
 from worker.jobs.intake import inside_output
-from worker.models import FitReport
 
 
 def save_record(status: JobStatus, settings: Settings) -> None:

@@ -24,11 +24,11 @@ from worker.contracts.jobs import (
     now_iso,
     read_status,
 )
+from worker.contracts.report import FitReport
 from worker.issues import CapfitError
 from worker.jobs.records import read_report, save_record
 from worker.jobs.store import JobStore, index_score
 from worker.jobs.submit import Enqueue
-from worker.models import FitReport
 
 log = logging.getLogger(__name__)
 

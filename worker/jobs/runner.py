@@ -3,7 +3,7 @@ the queue layer calls :func:`parse_message` and :func:`run_job`; nothing here kn
 
 A delivery takes the job's lease (or stands down for the delivery that holds it), marks the
 job running, checks the input again, reuses a finished output of the same content or calls
-the one pipeline function, :func:`worker.pipeline.fit_asset`, and records the end: the
+the one pipeline function, :func:`worker.pipeline.fit.fit_asset`, and records the end: the
 durable file first, then Redis. Storage and broker trouble raises
 :class:`TransientJobError` (the task retries); everything else ends the job with its code.
 """
@@ -28,6 +28,7 @@ import redis
 from pydantic import ValidationError
 
 from worker.config import Settings
+from worker.contracts.issue import IssueModel
 from worker.contracts.jobs import (
     JOB_ID_PATTERN,
     TERMINAL_STATES,
@@ -39,6 +40,8 @@ from worker.contracts.jobs import (
     now_iso,
     read_status,
 )
+from worker.contracts.overrides import Overrides
+from worker.contracts.report import FitReport
 from worker.core.fitting import FitOptions
 from worker.exchange import check_input_path
 from worker.files import atomic_write
@@ -47,9 +50,7 @@ from worker.jobs.intake import confine_path, inside_output, prepare, roots_for, 
 from worker.jobs.lease import Heartbeat, Lease, LeaseLost
 from worker.jobs.records import read_report, remove_record, save_record
 from worker.jobs.store import JobStore, unavailable
-from worker.models import FitReport, IssueModel
-from worker.overrides import Overrides
-from worker.pipeline import FitRequest, fit_asset
+from worker.pipeline.fit import FitRequest, fit_asset
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +171,7 @@ class StageClock:
     """Where one delivery's time goes on the worker: wall seconds per stage, in order.
 
     :meth:`mark` closes the stage that ran since the previous mark (or since the message
-    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit_asset`'s own timings and
+    reached the task). ``pipeline`` holds :func:`worker.pipeline.fit.fit_asset`'s own timings and
     ``progress_s`` the time spent writing progress to the store from inside it.
     """
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import redis
 
 from worker.config import Settings
+from worker.contracts.issue import IssueModel
 from worker.contracts.jobs import (
     TERMINAL_STATES,
     JobProgress,
@@ -29,7 +30,6 @@ from worker.jobs.intake import prepare
 from worker.jobs.records import save_record
 from worker.jobs.runner import finish
 from worker.jobs.store import JobStore, unavailable
-from worker.models import IssueModel
 
 log = logging.getLogger(__name__)
 

@@ -44,12 +44,12 @@ from typing import Any
 import redis
 
 from worker.config import Settings, load_settings
+from worker.contracts.issue import IssueModel
 from worker.contracts.jobs import TERMINAL_STATES, JobProgress, JobState, JobStatus
 from worker.issues import CapfitError, issue
 from worker.jobs.records import save_record
 from worker.jobs.store import JobStore, queue_lists
 from worker.jobs.submit import Enqueue
-from worker.models import IssueModel
 
 log = logging.getLogger(__name__)
 
