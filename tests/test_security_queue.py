@@ -21,10 +21,11 @@ from typing import Any
 import pytest
 from queue_support import Worker, flush_db, redis_url, synthetic, wait_for
 
-from worker import jobs
 from worker.config import Settings, load_settings
+from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
 from worker.issues import CapfitError
-from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+from worker.jobs.store import JobStore, queue_depth
+from worker.jobs.submit import new_job_id, submit
 from worker.queue.app import TASK_NAME, enqueuer, make_celery
 
 pytestmark = pytest.mark.slow
@@ -56,12 +57,12 @@ class Env:
         """A job accepted (record in Redis and on disk) whose message is not sent yet."""
         request = JobRequest.model_validate({"input": str(path), **fields})
         held: list[JobStatus] = []
-        return jobs.submit(request, self.settings, self.store, held.append, source="cli").status
+        return submit(request, self.settings, self.store, held.append, source="cli").status
 
     def wait(self, job_id: str, timeout: float = 90.0) -> JobStatus:
         def ended() -> JobStatus | None:
             s = self.store.get(job_id)
-            return s if s is not None and s.state in jobs.TERMINAL_STATES else None
+            return s if s is not None and s.state in TERMINAL_STATES else None
 
         return wait_for(ended, timeout, what=f"job {job_id}")
 
@@ -96,7 +97,7 @@ def _dead_for(env: Env, task_id: str) -> list[dict[str, Any]]:
 def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_untouched(
         env: Env) -> None:
     job = env.accept(synthetic(env.assets, "victim", frames=3, sides=6))
-    doc_before = env.store.client.hget(env.store._k("job", job.id), "doc")
+    doc_before = env.store.client.hget(env.store.redis_key("job", job.id), "doc")
     # The right task name and the real job's id, a record that does not validate.
     env.send(job.id, [job.id, {"id": job.id, "state": "queued", "garbage": True}])
     letters = wait_for(lambda: _dead_for(env, job.id), DEAD_WAIT, what="the dead letter")
@@ -104,7 +105,7 @@ def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_un
     assert "does not validate" in letters[0]["reason"]
     assert json.loads(letters[0]["body"])["args"][1]["garbage"] is True
     # The job's record was not touched (before the fix: failed with JOB_INTERNAL).
-    assert env.store.client.hget(env.store._k("job", job.id), "doc") == doc_before
+    assert env.store.client.hget(env.store.redis_key("job", job.id), "doc") == doc_before
     assert env.store.get(job.id).state is JobState.QUEUED  # type: ignore[union-attr]
     # The real message still runs it.
     enqueuer(env.celery, env.settings)(job)
@@ -114,7 +115,7 @@ def test_a_malformed_copy_of_a_real_jobs_message_is_dead_lettered_and_the_job_un
 
 def test_a_malformed_message_is_not_requeued_and_does_not_delay_real_jobs(env: Env) -> None:
     before = env.store.dead_letters()
-    ghost = jobs.new_job_id()  # no such job: before the fix, requeued every 5 s forever
+    ghost = new_job_id()  # no such job: before the fix, requeued every 5 s forever
     env.send(ghost, [ghost, {"not": "a job"}])
     env.send(f"{ghost}x", [1, 2, 3])  # wrong arguments altogether
     env.send(f"{ghost}y", [], {"job_id": ghost, "job": [], "extra": 1})
@@ -127,7 +128,7 @@ def test_a_malformed_message_is_not_requeued_and_does_not_delay_real_jobs(env: E
     time.sleep(6)  # longer than the old requeue pause: a looping message would come back
     assert env.store.dead_letters() == before + 3
     assert len(_dead_for(env, ghost)) == 1
-    assert jobs.queue_depth(env.store.client, QUEUE) == 0
+    assert queue_depth(env.store.client, QUEUE) == 0
     assert env.store.get(ghost) is None  # no record was made for it
     assert waited < 30, waited
 
@@ -155,7 +156,7 @@ def test_an_asset_name_that_climbs_out_of_the_output_root_is_refused(env: Env) -
     forged["asset"] = "../../outside/pwned"
     # Its record lost from Redis (or never made): before the fix the worker recreated it from
     # the message and wrote the asset folder to <output root>/../../outside/pwned.
-    env.store.client.delete(env.store._k("job", job.id))
+    env.store.client.delete(env.store.redis_key("job", job.id))
     env.send(job.id, [job.id, forged])
     letters = wait_for(lambda: _dead_for(env, job.id), DEAD_WAIT, what="the dead letter")
     assert "asset" in letters[0]["reason"]

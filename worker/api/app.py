@@ -19,7 +19,7 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from starlette.types import ASGIApp
 
-from worker import __version__, jobs
+from worker import __version__
 from worker.api.errors import add_error_handlers
 from worker.api.middleware import BodyLimit, HeadAsGet, SecurityHeaders, security_headers
 from worker.api.routes import docs, health, issues, qa
@@ -27,6 +27,7 @@ from worker.api.routes import jobs as job_routes
 from worker.api.web import inline_script_hashes
 from worker.config import Settings, load_settings
 from worker.issues import CapfitError
+from worker.jobs.store import JobStore
 from worker.queue.app import enqueuer, make_celery, revoker
 
 
@@ -84,7 +85,7 @@ def create_app(settings: Settings | None = None, insecure: bool = False) -> Fast
     app.state.settings = settings
     app.state.insecure = insecure
     app.state.read_token_required = read_token_required
-    app.state.store = jobs.JobStore.from_url(settings.store_url, settings.key_prefix)
+    app.state.store = JobStore.from_url(settings.store_url, settings.key_prefix)
     app.state.enqueue = enqueuer(celery, settings)
     app.state.revoke = revoker(celery)
     app.state.broker = _broker_client(settings)

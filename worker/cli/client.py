@@ -156,19 +156,22 @@ class Submitter:
         # The broker route needs pydantic, Redis and Celery; the API route none of them.
         from pydantic import ValidationError
 
-        from worker import jobs  # pydantic and Redis: only on the broker route
+        # pydantic and Redis: only on the broker route
+        from worker.contracts.jobs import JobRequest
+        from worker.jobs.store import store_for
+        from worker.jobs.submit import submit
         from worker.queue.app import enqueuer  # Celery: only on the broker route
 
         settings = load_settings()
-        store = jobs.store_for(settings)
+        store = store_for(settings)
         try:
-            req = jobs.JobRequest.model_validate({
+            req = JobRequest.model_validate({
                 "input": str(path.resolve()), "profile": self.profile,
                 "overrides": self.overrides, "options": self.options})
         except ValidationError as err:
             raise CapfitError("JOB_BAD_REQUEST", detail=str(err).splitlines()[0]) from None
-        submission = jobs.submit(req, settings, store, enqueuer(celery_app(), settings),
-                                 source=self.source, confine=bool(settings.asset_roots))
+        submission = submit(req, settings, store, enqueuer(celery_app(), settings),
+                            source=self.source, confine=bool(settings.asset_roots))
         return submission.status.model_dump(mode="json")
 
     def get(self, job_id: str) -> dict[str, Any] | None:
@@ -180,9 +183,9 @@ class Submitter:
                 if err.status == 404:
                     return None
                 raise
-        from worker import jobs  # Redis and pydantic: only the broker route reads the store
+        from worker.jobs.store import store_for  # Redis and pydantic: only on the broker route
 
-        status = jobs.store_for(load_settings()).get(job_id)
+        status = store_for(load_settings()).get(job_id)
         return status.model_dump(mode="json") if status is not None else None
 
 

@@ -105,7 +105,7 @@ def _wait(submitter: Submitter, jobs_: dict[str, str], timeout: float) -> dict[s
                     continue
                 try:
                     record = submitter.get(job_id)
-                except Exception:  # noqa: BLE001 - API or Redis briefly away: retry next round
+                except Exception:
                     continue
                 if record is None:
                     continue
@@ -210,12 +210,13 @@ def reindex_command(
 
     def body() -> int:
         # Redis, pydantic and Celery: only for the rebuild.
-        from worker import jobs
+        from worker.jobs.reindex import rebuild_index
+        from worker.jobs.store import store_for
         from worker.queue.app import enqueuer  # Celery: only for the rebuild
 
         settings = load_settings()
-        store = jobs.store_for(settings)
-        report = jobs.rebuild_index(settings, store,
+        store = store_for(settings)
+        report = rebuild_index(settings, store,
                                     enqueuer(celery_app(), settings) if requeue else None)
         typer.echo(f"restored {report.restored}, requeued {report.requeued}, synthesized "
                    f"{report.synthesized}, unchanged {report.unchanged}, migrated "
@@ -233,9 +234,12 @@ def sweep_command() -> None:
     with no message (workers run this every CAPFIT_SWEEP_INTERVAL seconds by themselves)."""
 
     def body() -> int:
-        from worker.sweeper import sweep_once  # Redis: only for the sweep
+        # Redis and Celery: only for the sweep
+        from worker.jobs.sweeper import sweep_once
+        from worker.queue.app import enqueuer, make_celery
 
-        report = sweep_once(load_settings())
+        settings = load_settings()
+        report = sweep_once(settings, enqueuer(make_celery(settings), settings))
         typer.echo(report.line())
         for job_id in report.requeued:
             typer.echo(f"requeued {job_id}")

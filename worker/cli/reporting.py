@@ -74,7 +74,7 @@ def run_guarded(action: Callable[[], int]) -> None:
         raise typer.Exit(130) from None
     except (typer.Exit, typer.Abort):
         raise
-    except Exception as err:  # noqa: BLE001 - the CLI's last resort: one coded line, no traceback
+    except Exception as err:
         if debug_enabled():
             raise
         # Redis (or a broker) out of reach is an outage, not a bug of ours.

@@ -17,6 +17,7 @@ import typer
 
 from worker.cli.client import ApiError, make_submitter
 from worker.cli.reporting import EXIT_USAGE, print_issues, run_guarded
+from worker.files import atomic_write
 from worker.issues import CapfitError, issue
 
 WATCH_STATE_FILE = ".capfit-watch.json"
@@ -85,9 +86,7 @@ class DropFolder:
         return {"schema_version": WATCH_SCHEMA, "folder": str(self.folder), "files": {}}
 
     def _save(self) -> None:
-        from worker.jobs import write_atomically  # redis, pydantic: not at CLI start
-
-        write_atomically(self.state_path, json.dumps(self.state, indent=2, sort_keys=True) + "\n")
+        atomic_write(self.state_path, json.dumps(self.state, indent=2, sort_keys=True) + "\n")
 
     def candidates(self) -> list[Path]:
         """Files in the folder that may be check-ins: supported suffixes, no hidden parts, no
@@ -105,7 +104,7 @@ class DropFolder:
 
     def poll(self, now: float | None = None) -> list[tuple[Path, dict[str, Any]]]:
         """One scan; returns the (file, job record) pairs submitted by it."""
-        from worker.jobs import sha256_file  # redis, pydantic: not at CLI start
+        from worker.jobs.intake import sha256_file  # redis, pydantic: not at CLI start
 
         now = time.monotonic() if now is None else now
         files: dict[str, Any] = self.state["files"]

@@ -63,7 +63,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from worker.core.fitting import Membership, PartSpec, dominant_joints, orthonormal_frame
+from worker.core.fitting import Membership, PartSpec, dominant_joints, orthonormal_frame, rig_influences
 from worker.core.influences import keep_strongest
 from worker.core.qa.sides import mirror_name
 from worker.core.rig import Rig, Skeleton
@@ -725,8 +725,6 @@ def auto_parts(
 
 def auto_parts_for_rig(rig: Rig, options: AutoOptions | None = None) -> AutoResult:
     """:func:`auto_parts` on a whole rig (all meshes' bind points and influences)."""
-    from worker.core.fitting import rig_influences
-
     points, idx, wts = rig_influences(rig, fitting=True)
     return auto_parts(rig.skeleton, points, idx, wts, rig.height(), rig.meters_per_unit,
                       rig.up_axis, options)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from worker.issues import CapfitError
+
 LOAD_MEMORY_BASE = 256 * 1024 * 1024
 """Memory a loader needs whatever the file: ufbx's and OpenUSD's working sets, the result's
 pickle, Python objects."""
@@ -64,8 +66,6 @@ class Limits:
     def check(self, what: str, value: int, limit: int, pointer: str = "", file: str = "") -> None:
         """Raise ``IMPORT_LIMIT_EXCEEDED`` when ``value`` (a count described by ``what``, e.g.
         ``"vertex count"``) is over ``limit``."""
-        from worker.issues import CapfitError
-
         if value > limit:
             raise CapfitError("IMPORT_LIMIT_EXCEEDED", pointer, file, what=what, value=value,
                               limit=limit)

@@ -118,6 +118,8 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     CapfitError
         With an ``IMPORT_...`` or ``SKIN_...`` code that names the file.
     """
+    # The sandbox (multiprocessing, resource limits) only when a file is read, not when the
+    # registry is asked which suffixes exist.
     from worker.exchange.sandbox import run_isolated, run_spawned
 
     limits = limits or Limits()

@@ -44,6 +44,7 @@ from worker.core import transforms as tf
 from worker.core.fitting import CapsuleFit
 from worker.core.geometry import capsule_endpoints, column_range
 from worker.core.influences import concatenate_influences
+from worker.core.precision import stored_animations
 from worker.core.qa.motion import sample_frames
 from worker.core.qa.overlaps import collider_transforms
 from worker.core.rig import Animation, Rig, triangles
@@ -880,8 +881,6 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     the rig's mesh (or a finer decimation of it) when already at hand.
     """
     from PIL import ImageDraw
-
-    from worker.core.precision import stored_animations
 
     clips = _sheet_clips(rig, qa)
     if not clips or not fits:

@@ -73,7 +73,7 @@ def make_celery(settings: Settings) -> Celery:
 
 
 def enqueuer(celery: Celery, settings: Settings) -> Callable[[Any], None]:
-    """A ``worker.jobs.Enqueue`` that sends through ``celery``: job id + record as accepted."""
+    """A ``worker.jobs.submit.Enqueue`` that sends through ``celery``: job id + record as accepted."""
 
     def enqueue(status: Any) -> None:
         celery.send_task(TASK_NAME, args=[status.id, status.model_dump(mode="json")],

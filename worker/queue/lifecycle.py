@@ -80,12 +80,13 @@ class _WorkerHooks:
         log.info("pool process warmed up in %.2f s", time.perf_counter() - began)
 
     def start_sweeper(self, **_: Any) -> None:
-        """Start the sweeper (:mod:`worker.sweeper`) beside this worker, as its own process:
+        """Start the sweeper (:mod:`worker.queue.sweeper`, running :mod:`worker.jobs.sweeper`)
+        beside this worker, as its own process:
         no thread of it lives in the process that forks the pool. It exits with the worker."""
         if self.settings.sweep_interval <= 0 or self.sweeper is not None:
             return
         self.sweeper = subprocess.Popen(
-            [sys.executable, "-m", "worker.sweeper", "--parent", str(os.getpid())],
+            [sys.executable, "-m", "worker.queue.sweeper", "--parent", str(os.getpid())],
             stdin=subprocess.DEVNULL)
 
     def stop_sweeper(self, **_: Any) -> None:

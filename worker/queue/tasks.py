@@ -17,15 +17,25 @@ from celery import Celery, Task
 from celery.exceptions import Reject, SoftTimeLimitExceeded, TimeLimitExceeded
 from pydantic import ValidationError
 
-from worker import jobs
 from worker.config import RETRY_BACKOFF_MAX, load_settings
 from worker.exchange import sandbox
 from worker.issues import issue
+from worker.jobs.runner import (
+    MalformedMessage,
+    RunContext,
+    StageClock,
+    TransientJobError,
+    fail_if_active,
+    mark_retrying,
+    parse_message,
+    run_job,
+)
+from worker.jobs.store import JobStore, store_for
 from worker.queue.app import TASK_NAME
 
 log = logging.getLogger(__name__)
 STAGES_LOG_PREFIX = "job stages:"
-"""After each delivery the worker logs this and :meth:`worker.jobs.StageClock.summary` as
+"""After each delivery the worker logs this and :meth:`worker.jobs.runner.StageClock.summary` as
 JSON: where the job's time went, stage by stage (``bench/bench_queue.py --warm`` reads it)."""
 
 
@@ -47,12 +57,12 @@ class CheckinTask(Task):
         if isinstance(exc, TimeLimitExceeded):
             settings = load_settings()
             try:
-                job_id, template = jobs.parse_message(args, kwargs)
-            except jobs.MalformedMessage:
+                job_id, template = parse_message(args, kwargs)
+            except MalformedMessage:
                 return  # it never ran: the task dead-lettered it
-            jobs.fail_if_active(job_id, issue("JOB_TIMEOUT",
-                                               seconds=round(settings.hard_time_limit, 1)),
-                                settings, jobs.store_for(settings), template)
+            fail_if_active(job_id, issue("JOB_TIMEOUT",
+                                         seconds=round(settings.hard_time_limit, 1)),
+                           settings, store_for(settings), template)
 
 
 def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
@@ -64,44 +74,44 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     dead-lettered once: kept in ``capfit:dead``, counted, logged, acknowledged, and no job
     record is touched.
     """
-    clock = jobs.StageClock()
+    clock = StageClock()
     settings = load_settings()
-    store = jobs.store_for(settings)
+    store = store_for(settings)
     try:
-        job_id, template = jobs.parse_message(args, kwargs)
-    except jobs.MalformedMessage as err:
+        job_id, template = parse_message(args, kwargs)
+    except MalformedMessage as err:
         return _dead_letter(self, store, args, kwargs, str(err))
     retries = int(self.request.retries or 0)
-    ctx = jobs.RunContext(settings=settings, store=store, retries=retries,
-                          host=str(self.request.hostname or ""),
-                          timeout_errors=(SoftTimeLimitExceeded,), clock=clock)
+    ctx = RunContext(settings=settings, store=store, retries=retries,
+                     host=str(self.request.hostname or ""),
+                     timeout_errors=(SoftTimeLimitExceeded,), clock=clock)
     clock.mark("message")
     try:
-        status = jobs.run_job(job_id, template, ctx)
+        status = run_job(job_id, template, ctx)
         clock.mark("released")
         log.info("%s %s", STAGES_LOG_PREFIX,
                  json.dumps(clock.summary(job_id, status.state.value), sort_keys=True))
         sandbox.refill_reserve()  # the next job's loader child, forked while nobody waits
-    except jobs.TransientJobError as err:
+    except TransientJobError as err:
         try:
             if retries >= settings.max_retries:
-                status = jobs.fail_if_active(job_id, err.issue, settings, store) or template
+                status = fail_if_active(job_id, err.issue, settings, store) or template
                 return {"id": job_id, "state": status.state.value}
             countdown = backoff(retries)
-            jobs.mark_retrying(job_id, err.issue, store, retries + 1)
-        except Exception:  # noqa: BLE001 - retry not recorded: requeue, never lose it
+            mark_retrying(job_id, err.issue, store, retries + 1)
+        except Exception:
             _give_back(err)
         raise self.retry(countdown=countdown, max_retries=settings.max_retries) from err
-    except Exception as err:  # noqa: BLE001 - recording the end failed: internal or give back
+    except Exception as err:
         try:
-            status = jobs.fail_if_active(
+            status = fail_if_active(
                 job_id, issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"), settings,
                 store) or template
         except ValidationError as bad:  # the stored record itself does not validate
             return _dead_letter(self, store, args, kwargs,
                                 f"the stored record of job {job_id} does not validate "
                                 f"({bad.error_count()} error(s))")
-        except Exception:  # noqa: BLE001 - store unreachable: requeue, never lose it
+        except Exception:
             _give_back(err)
     return {"id": job_id, "state": status.state.value}
 
@@ -116,14 +126,14 @@ def register_tasks(celery: Celery) -> Task:
     return task
 
 
-def _dead_letter(task: Task, store: jobs.JobStore, args: Any, kwargs: Any,
+def _dead_letter(task: Task, store: JobStore, args: Any, kwargs: Any,
                  reason: str) -> dict[str, Any]:
     """Keep the message in ``capfit:dead`` and acknowledge it (it is not requeued)."""
     body = json.dumps({"id": task.request.id, "task": task.name, "args": args,
                        "kwargs": kwargs}, default=repr)
     try:
-        jobs.dead_letter(store, body, reason)
-    except Exception as err:  # noqa: BLE001 - the store is down: give it back, as in any outage
+        store.dead_letter(body, reason)
+    except Exception as err:
         _give_back(err)
     log.warning("dead-lettered task message %s: %s", task.request.id, reason)
     return {"id": str(task.request.id), "state": "dead-lettered", "reason": reason}

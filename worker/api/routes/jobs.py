@@ -12,12 +12,12 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
-from worker import jobs
 from worker.api.deps import WRITE_ACCESS, EnqueueDep, RevokeDep, SettingsDep, StoreDep
 from worker.api.problems import PROBLEM_RESPONSES
 from worker.api.uploads import UPLOAD_PATH, remove_upload, store_upload
+from worker.contracts.jobs import ASSET_PATTERN, TERMINAL_STATES, JobList, JobRequest, JobState, JobStatus
 from worker.issues import CapfitError
-from worker.jobs import JobList, JobRequest, JobState, JobStatus
+from worker.jobs.submit import Submission, cancel, submit
 
 router = APIRouter()
 
@@ -27,11 +27,11 @@ _ACCEPTED_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _accepted(response: Response, submission: jobs.Submission) -> JobStatus:
+def _accepted(response: Response, submission: Submission) -> JobStatus:
     """202 and ``Location`` for a new (or still running) job; 200 for a finished one."""
     status = submission.status
     response.status_code = 202 if submission.created or status.state not in \
-        jobs.TERMINAL_STATES else 200
+        TERMINAL_STATES else 200
     response.headers["Location"] = f"/v1/jobs/{status.id}"
     return status
 
@@ -41,7 +41,7 @@ def _accepted(response: Response, submission: jobs.Submission) -> JobStatus:
              summary="Check in a rig by path (inside CAPFIT_ASSET_ROOTS)")
 def create_job(settings: SettingsDep, store: StoreDep, enqueue: EnqueueDep, body: JobRequest,  # noqa: D103 - a docstring would become the OpenAPI description
                response: Response) -> JobStatus:
-    submission = jobs.submit(body, settings, store, enqueue, source="api", confine=True)
+    submission = submit(body, settings, store, enqueue, source="api", confine=True)
     return _accepted(response, submission)
 
 
@@ -72,7 +72,7 @@ def create_checkin(  # noqa: D103 - a docstring would become the OpenAPI descrip
             request = JobRequest.model_validate(fields)
         except ValidationError as err:
             raise RequestValidationError(err.errors()) from None
-        submission = jobs.submit(request, settings, store, enqueue, source="upload",
+        submission = submit(request, settings, store, enqueue, source="upload",
                                  confine=True, input_path=path)
     except BaseException:
         if fresh:  # refused: do not keep what nobody asked to fit
@@ -96,7 +96,7 @@ def list_jobs(  # noqa: D103 - a docstring would become the OpenAPI description
     store: StoreDep,
     status: Annotated[JobState | None, Query(description="queued, running, succeeded, "
                                              "failed or cancelled")] = None,
-    asset: Annotated[str | None, Query(pattern=jobs.ASSET_PATTERN)] = None,
+    asset: Annotated[str | None, Query(pattern=ASSET_PATTERN)] = None,
     offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> JobList:
@@ -110,7 +110,7 @@ def list_jobs(  # noqa: D103 - a docstring would become the OpenAPI description
                responses=PROBLEM_RESPONSES, summary="Cancel a queued job")
 def cancel_job(settings: SettingsDep, store: StoreDep, revoke: RevokeDep,  # noqa: D103 - a docstring would become the OpenAPI description
                job_id: str) -> JobStatus:
-    return jobs.cancel(job_id, settings, store, revoke)
+    return cancel(job_id, settings, store, revoke)
 
 
 def _json_field(text: str, name: str) -> Any:
