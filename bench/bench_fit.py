@@ -205,7 +205,7 @@ def load_real(name: str) -> Rig | None:
         from worker.exchange import load_rig
 
         return load_rig(path)
-    except Exception as err:  # a missing importer is a skip, not a benchmark failure
+    except Exception as err:  # noqa: BLE001 - a missing importer is a skip, not a benchmark failure
         print(f"  ({name}: cannot load yet: {err})")
         return None
 

@@ -828,7 +828,7 @@ def measure_rig(path: Path) -> RigQuality:
     try:
         return measure_fit(path.name, result.rig, result.fits, result.qa,
                            result.report.profile.name if result.report.profile else "")
-    except Exception as err:  # one rig's failure must not cost the other rigs' figures
+    except Exception as err:  # noqa: BLE001 - one rig's failure must not cost the other rigs' figures
         traceback.print_exc()
         return RigQuality(path.name, skipped=f"measurement failed: {type(err).__name__}: {err}")
 

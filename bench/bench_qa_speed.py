@@ -225,7 +225,7 @@ def main() -> int:
     for name in names:
         try:
             qa, vertices, size = prepared(name)
-        except Exception as err:  # a rig capfit refuses has no QA to compare
+        except Exception as err:  # noqa: BLE001 - a rig capfit refuses has no QA to compare
             print(f"{name:<44} skipped: {type(err).__name__}: {err}")
             continue
         cold_b, res_b = cpu_of(lambda q=qa: q(qa_before), args.settle)

@@ -321,9 +321,15 @@ def worker_stages(log_text: str) -> dict[str, dict[str, Any]]:
     found = {}
     for line in log_text.splitlines():
         at = line.find(STAGES_LOG_PREFIX)
-        if at >= 0:
-            doc = json.loads(line[at + len(STAGES_LOG_PREFIX):])
-            found[doc["id"]] = doc
+        if at < 0:
+            continue
+        if line.startswith("{"):  # a JSON line (worker.logs): the document is its field
+            doc = json.loads(line).get("stages")
+            if isinstance(doc, dict):
+                found[doc["id"]] = doc
+            continue
+        doc = json.loads(line[at + len(STAGES_LOG_PREFIX):])  # a plain line (older checkouts)
+        found[doc["id"]] = doc
     return found
 
 

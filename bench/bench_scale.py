@@ -449,7 +449,7 @@ def sampling_rigs(include_synthetic: bool = True) -> list[tuple[str, Rig]]:
                 continue
             try:
                 rig, _ = with_default_clip(load_normalized(path))
-            except Exception:  # a rig capfit refuses has no QA to compare
+            except Exception:  # noqa: BLE001 - a rig capfit refuses has no QA to compare
                 continue
             rigs.append((path.name, rig))
     if include_synthetic:

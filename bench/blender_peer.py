@@ -234,7 +234,7 @@ def read_job(bpy: Any, np: Any, job: dict[str, Any], arrays: dict[str, Any],
     started = time.perf_counter()
     try:
         _import(bpy, job["path"], job["kind"])
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - Blender's operators raise anything; the read reports it
         # The operator's message ends with a traceback: keep its last real line, no paths.
         lines = [line.strip() for line in str(exc).strip().splitlines()
                  if line.strip() and not line.strip().startswith("Location:")]

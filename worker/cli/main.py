@@ -31,6 +31,7 @@ from worker.cli.queue import (
     worker_command,
 )
 from worker.cli.watch import watch_command
+from worker.logs import configure
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Fit capsule colliders to skinned characters and write them into USD.")
@@ -62,6 +63,8 @@ def main(argv: list[str] | None = None) -> Any:
     everything else, help and errors included, goes through typer.
     """
     args = list(argv if argv is not None else sys.argv[1:])
+    # Plain lines for people; the service commands (worker, serve) switch to JSON lines.
+    configure("plain")
     call = direct_call(args, {"fit": fit, "convert": convert})
     if call is None:
         return app(args=args, prog_name="capfit")

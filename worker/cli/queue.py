@@ -19,6 +19,7 @@ from worker.cli.client import ApiError, Submitter, celery_app, make_submitter
 from worker.cli.reporting import EXIT_ERROR, err_console, print_issues, run_guarded
 from worker.config import load_settings
 from worker.issues import CapfitError
+from worker.logs import configure
 
 
 def worker_command(
@@ -63,11 +64,13 @@ def serve_command(
 
         from worker.api import create_app  # FastAPI: only for the server itself
 
+        # A service: JSON lines; uvicorn's own loggers (errors, access) propagate to them.
+        configure("json", log_level)
         app = create_app(insecure=insecure_dev)
         if insecure_dev and not app.state.settings.api_token:
             err_console.print("WARNING: --insecure-dev: writes are not authenticated",
                               style="bold yellow")
-        uvicorn.run(app, host=host, port=port, log_level=log_level)
+        uvicorn.run(app, host=host, port=port, log_level=log_level, log_config=None)
         return 0
 
     run_guarded(body)
@@ -105,7 +108,7 @@ def _wait(submitter: Submitter, jobs_: dict[str, str], timeout: float) -> dict[s
                     continue
                 try:
                     record = submitter.get(job_id)
-                except Exception:
+                except Exception:  # noqa: BLE001 - a status poll that fails is retried on the next round
                     continue
                 if record is None:
                     continue

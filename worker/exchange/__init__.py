@@ -155,7 +155,7 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     except MemoryError:
         raise CapfitError("IMPORT_LIMIT_EXCEEDED", file=file, what="memory", value="more",
                           limit=limits.load_memory_bytes) from None
-    except Exception as err:  # a loader bug or an unforeseen corrupt input: still coded
+    except Exception as err:  # noqa: BLE001 - a loader bug or an unforeseen corrupt input: still coded
         raise CapfitError("IMPORT_PARSE_FAILED", file=file,
                           detail=f"{type(err).__name__}: {err}") from None
     limits.check("vertex count", sum(m.vertex_count for m in rig.meshes), limits.max_vertices,

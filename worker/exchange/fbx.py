@@ -436,7 +436,7 @@ def load_fbx(path: Path, limits: Limits) -> Rig:
         scene = us.load_scene(path)
     except MemoryError:
         raise
-    except Exception as err:  # ufbx.UfbxError and anything else the bindings raise
+    except Exception as err:  # noqa: BLE001 - ufbx.UfbxError and anything else the bindings raise
         raise _load_error(err, path, data, kind, limits) from None
     declared = _declared_stack(data, kind)
     del data

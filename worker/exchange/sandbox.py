@@ -181,7 +181,7 @@ def _child_main(unused_fds: tuple[int, ...], work: Callable[[], None]) -> NoRetu
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         work()
-    except BaseException:  # the child reports any failure by its exit status, never a traceback
+    except BaseException:  # noqa: BLE001 - the child reports any failure by its exit status, never a traceback
         status = 3
     finally:
         os._exit(status)
@@ -241,7 +241,7 @@ def _send_to_reserve(func: Callable[..., Any], args: tuple[Any, ...],
         return None
     try:
         body = pickle.dumps((func, args, memory_bytes), protocol=pickle.HIGHEST_PROTOCOL)
-    except Exception:  # unpicklable arguments (any type can refuse): the caller forks instead
+    except Exception:  # noqa: BLE001 - unpicklable arguments (any type can refuse): the caller forks instead
         _release(reserved)
         return None
     try:
@@ -468,7 +468,7 @@ def _spawned_child(module_name: str, answer_fd: int, memory_bytes: int) -> None:
                 break
             func_name, args = pickle.loads(body)
             _write_all(answer_fd, _answer(getattr(module, func_name), args, memory_bytes))
-    except BaseException:  # the loader process reports any failure by its exit status
+    except BaseException:  # noqa: BLE001 - the loader process reports any failure by its exit status
         status = 3
     finally:
         os._exit(status)
@@ -508,7 +508,7 @@ def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int |
         payload = pickle.dumps(("MemoryError", "") if starved else
                                (f"{type(err).__name__}: {err}", ""))
         kind = 2
-    except BaseException as err:  # any failure of the loader goes back to the parent, coded there
+    except BaseException as err:  # noqa: BLE001 - any failure of the loader goes back to the parent, coded there
         payload = pickle.dumps((f"{type(err).__name__}: {err}", traceback.format_exc(limit=3)))
         kind = 2
     if kind != 0:

@@ -291,7 +291,7 @@ def open_confined(path: Path, roots: Sequence[str] = ()) -> ConfinedLayers:
                                       what="layer count", value="more", limit=_MAX_LAYERS)
                 try:
                     sub = Sdf.Layer.FindOrOpen(identifier)
-                except Exception:  # Tf.ErrorException: the stage reports it as before
+                except Exception:  # noqa: BLE001 - Tf.ErrorException: the stage reports it as before
                     sub = None
                 if sub is not None:
                     # Under both names: as anchored here and as the stage will list it.

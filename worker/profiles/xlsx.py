@@ -97,7 +97,7 @@ def read_xlsx_profile(path: str | Path, types: Mapping[str, tuple[str, ...]]) ->
     path = Path(path)
     try:
         book = load_workbook(path, read_only=True, data_only=True)
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 - openpyxl raises many types on a corrupt workbook
         raise CapfitError("PROFILE_SYNTAX", "", str(path),
                           detail=f"not a readable .xlsx workbook ({type(err).__name__}: {err})"
                           ) from None

@@ -24,9 +24,16 @@ import time
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
+from celery.signals import (
+    setup_logging,
+    worker_init,
+    worker_process_init,
+    worker_ready,
+    worker_shutdown,
+)
 
 from worker.config import Settings
+from worker.logs import configure
 from worker.queue.app import make_celery
 from worker.queue.tasks import register_tasks
 from worker.queue.warmup import preload_parent, reuse_between_jobs, warm_pool_process
@@ -50,7 +57,8 @@ def connect_worker_hooks(settings: Settings) -> None:
     """Connect this module's start and stop hooks to Celery's worker signals (once per
     process: calling it again replaces the earlier connection)."""
     hooks = _WorkerHooks(settings)
-    for signal, hook in ((worker_init, hooks.preload),
+    for signal, hook in ((setup_logging, hooks.setup_logging),
+                         (worker_init, hooks.preload),
                          (worker_process_init, hooks.start_pool_process),
                          (worker_ready, hooks.start_sweeper),
                          (worker_shutdown, hooks.stop_sweeper)):
@@ -65,6 +73,12 @@ class _WorkerHooks:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.sweeper: subprocess.Popen[bytes] | None = None
+
+    def setup_logging(self, loglevel: int | str | None = None, **_: Any) -> None:
+        """Capfit's one logging configuration, JSON lines (:mod:`worker.logs`), instead of
+        Celery's: with a receiver connected to ``setup_logging`` Celery configures nothing.
+        The level is the worker's ``--loglevel``; the pool processes inherit the handler."""
+        configure("json", loglevel)
 
     def preload(self, **_: Any) -> None:
         """Import what every job uses and is safe before a fork (no usd-core) in the main

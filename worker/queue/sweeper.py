@@ -11,6 +11,7 @@ import sys
 from worker.config import Settings
 from worker.jobs import sweeper
 from worker.jobs.submit import Enqueue
+from worker.logs import configure
 from worker.queue.app import enqueuer, make_celery
 
 
@@ -21,6 +22,7 @@ def celery_enqueue(settings: Settings) -> Enqueue:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the sweeper process (``--parent PID``; ``--help`` for the options); its exit code."""
+    configure("json")  # a service: JSON lines, the level from CAPFIT_LOG_LEVEL
     return sweeper.main(argv, celery_enqueue)
 
 

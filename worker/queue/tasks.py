@@ -89,8 +89,10 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
     try:
         status = run_job(job_id, template, ctx)
         clock.mark("released")
-        log.info("%s %s", STAGES_LOG_PREFIX,
-                 json.dumps(clock.summary(job_id, status.state.value), sort_keys=True))
+        stages = clock.summary(job_id, status.state.value)
+        # The document both in the message (plain logs) and as a field of the JSON line.
+        log.info("%s %s", STAGES_LOG_PREFIX, json.dumps(stages, sort_keys=True),
+                 extra={"job_id": job_id, "stages": stages})
         sandbox.refill_reserve()  # the next job's loader child, forked while nobody waits
     except TransientJobError as err:
         try:
@@ -99,10 +101,10 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
                 return {"id": job_id, "state": status.state.value}
             countdown = backoff(retries)
             mark_retrying(job_id, err.issue, store, retries + 1)
-        except Exception:
+        except Exception:  # noqa: BLE001 - retry not recorded: requeue, never lose it
             _give_back(err)
         raise self.retry(countdown=countdown, max_retries=settings.max_retries) from err
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 - recording the end failed: internal or give back
         try:
             status = fail_if_active(
                 job_id, issue("JOB_INTERNAL", detail=f"{type(err).__name__}: {err}"), settings,
@@ -111,7 +113,7 @@ def process_checkin(self: Task, *args: Any, **kwargs: Any) -> dict[str, Any]:
             return _dead_letter(self, store, args, kwargs,
                                 f"the stored record of job {job_id} does not validate "
                                 f"({bad.error_count()} error(s))")
-        except Exception:
+        except Exception:  # noqa: BLE001 - the record cannot be written: give the message back
             _give_back(err)
     return {"id": job_id, "state": status.state.value}
 
@@ -133,7 +135,7 @@ def _dead_letter(task: Task, store: JobStore, args: Any, kwargs: Any,
                        "kwargs": kwargs}, default=repr)
     try:
         store.dead_letter(body, reason)
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 - the dead letter cannot be stored: give the message back
         _give_back(err)
     log.warning("dead-lettered task message %s: %s", task.request.id, reason)
     return {"id": str(task.request.id), "state": "dead-lettered", "reason": reason}

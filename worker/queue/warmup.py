@@ -51,7 +51,7 @@ def preload_parent() -> None:
     for name in PARENT_MODULES:
         try:
             importlib.import_module(name)
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - warm-up is an optimisation: a failure is logged, never fatal
             log.warning("warm-up: could not import %s: %s", name, err)
 
 
@@ -81,7 +81,7 @@ def warm_pool_process() -> None:
     try:
         with tempfile.TemporaryDirectory(prefix="capfit-warm-") as tmp:
             warm_fit(Path(tmp))
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 - warm-up is an optimisation: a failure is logged, never fatal
         log.warning("warm-up fit failed: %s: %s", type(err).__name__, err)
 
 

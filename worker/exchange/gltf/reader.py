@@ -156,7 +156,7 @@ def _load(path: Path, limits: Limits, binary: bool) -> Rig:
     except MemoryError:
         raise CapfitError("IMPORT_LIMIT_EXCEEDED", file=file, what="memory", value="more",
                           limit=limits.load_memory_bytes) from None
-    except Exception as err:  # a bug on an unforeseen input: still a coded error
+    except Exception as err:  # noqa: BLE001 - a bug on an unforeseen input: still a coded error
         raise CapfitError("IMPORT_PARSE_FAILED", file=file,
                           detail=f"unexpected {type(err).__name__}: {err}") from None
 
