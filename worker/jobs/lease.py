@@ -22,9 +22,18 @@ log = logging.getLogger(__name__)
 class LeaseKeeper(Protocol):
     """What a :class:`Heartbeat` needs of the job store."""
 
-    def renew_lease(self, job_id: str, lease: Lease, seconds: float) -> bool: ...
+    def renew_lease(self, job_id: str, lease: Lease, seconds: float) -> bool:
+        """Extend ``lease`` on ``job_id`` to ``seconds`` from now, if it is ours or free.
 
-    def drop_lease(self, job_id: str, lease: Lease) -> None: ...
+        Returns
+        -------
+        bool
+            False when another delivery holds the lease: the heartbeat then stops and the
+            job's next :meth:`Heartbeat.check` raises :class:`LeaseLost`.
+        """
+
+    def drop_lease(self, job_id: str, lease: Lease) -> None:
+        """Release ``lease`` on ``job_id`` if it is still ours (someone else's is left alone)."""
 
 
 def _process_start(pid: int) -> str:
@@ -55,15 +64,42 @@ class Lease:
 
     @classmethod
     def mine(cls, node: str = "") -> Lease:
+        """A new lease for this process: its host, pid and kernel start time, a fresh token.
+
+        Parameters
+        ----------
+        node
+            The delivering worker's name (``RunContext.host``, Celery's worker hostname),
+            for whoever reads the lease; :meth:`stale` goes by ``host`` and ``pid`` only.
+        """
         pid = os.getpid()
         return cls(host=socket.gethostname(), pid=pid, started=_process_start(pid), node=node)
 
     def value(self) -> str:
+        """The lease as stored in Redis: JSON with sorted keys.
+
+        The store's Lua scripts compare this string byte for byte to tell our lease from
+        another delivery's, so one lease must always serialise the same way (hence the sorted
+        keys and the random ``token``, which keeps two leases of one process apart).
+        """
         return json.dumps({"host": self.host, "pid": self.pid, "started": self.started,
                            "node": self.node, "token": self.token}, sort_keys=True)
 
     @classmethod
     def parse(cls, value: str) -> Lease | None:
+        """The lease that :meth:`value` wrote, or None when ``value`` is not one.
+
+        Parameters
+        ----------
+        value
+            The lease key's content in Redis (JSON).
+
+        Returns
+        -------
+        Lease or None
+            None for anything that is not a lease's JSON (not JSON, a field missing or of
+            the wrong type): the caller treats such a holder as unknown, never as stale.
+        """
         try:
             doc = json.loads(value)
             return cls(host=str(doc["host"]), pid=int(doc["pid"]), started=str(doc["started"]),
@@ -112,6 +148,16 @@ class Heartbeat:
                             self.job_id, type(err).__name__, err, self.seconds / 4)
 
     def check(self) -> None:
+        """Raise :class:`LeaseLost` if a renewal found another delivery holding the lease.
+
+        Called at every progress step, so a delivery that lost its job stops before it
+        writes more; it does not touch Redis (the daemon thread found out already).
+
+        Raises
+        ------
+        LeaseLost
+            Another delivery took the lease: this one must stop without recording an end.
+        """
         if self._lost.is_set():
             raise LeaseLost(self.job_id)
 

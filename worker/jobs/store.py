@@ -150,6 +150,19 @@ class JobStore:
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "capfit") -> JobStore:
+        """A store on a new Redis client for ``url`` (the result-backend URL).
+
+        The client decodes replies to ``str`` (the store's methods expect text) and has
+        bounded socket timeouts, so an unreachable Redis raises :class:`redis.RedisError`
+        instead of hanging a request or a job.
+
+        Parameters
+        ----------
+        url
+            A ``redis://``, ``rediss://`` or ``unix://`` URL.
+        prefix
+            The first part of every key (:meth:`redis_key`).
+        """
         client = redis.Redis.from_url(url, decode_responses=True, socket_timeout=15,
                                       socket_connect_timeout=5, health_check_interval=30,
                                       retry_on_timeout=True)
@@ -161,10 +174,12 @@ class JobStore:
 
     @property
     def dead_key(self) -> str:
+        """The list of dead-lettered task messages, newest first (:meth:`dead_letter`)."""
         return self.redis_key("dead")
 
     @property
     def dead_count_key(self) -> str:
+        """The counter of dead-lettered task messages (:meth:`dead_letters`)."""
         return self.redis_key("metrics", "dead_letters")
 
     def dead_letter(self, body: str, reason: str) -> None:
@@ -190,11 +205,19 @@ class JobStore:
         return int(self.client.get(self.dead_count_key) or 0)
 
     def ping(self) -> bool:
+        """Whether Redis answers (the health check).
+
+        Raises
+        ------
+        redis.RedisError
+            Redis cannot be reached.
+        """
         return bool(self.client.ping())
 
     # --- reading -------------------------------------------------------------------------
 
     def get(self, job_id: str) -> JobStatus | None:
+        """The job's record, or None when there is no such job."""
         found = self._get(job_id)
         return found[0] if found else None
 
@@ -209,6 +232,14 @@ class JobStore:
         return read_status(doc), str(rev)
 
     def find_ref(self, ref: str) -> str | None:
+        """The id of the job that owns the output location ``ref`` (``<asset>/<key16>``).
+
+        Returns
+        -------
+        str or None
+            None when no job has claimed it. The index is not cleared when a job ends, so
+            the job named may have failed or been cancelled: read its record.
+        """
         value = self.client.get(self.redis_key("ref", ref))
         return str(value) if value is not None else None
 
@@ -266,6 +297,8 @@ class JobStore:
                 for n in range(len(keys))]
 
     def counts(self) -> dict[str, int]:
+        """The number of jobs in each state, by the state's value, every state present (the
+        ``capfit_jobs`` metric), from the state indices in one round trip."""
         pipe = self.client.pipeline()
         for state in JobState:
             pipe.zcard(self.redis_key("state", state.value))
@@ -345,6 +378,8 @@ class JobStore:
     # --- leases (who runs a job) ----------------------------------------------------------
 
     def lease_key(self, job_id: str) -> str:
+        """The key of the job's lease: :meth:`worker.jobs.lease.Lease.value` with a time to
+        live."""
         return self.redis_key("lease", job_id)
 
     def take_lease(self, job_id: str, lease: Lease, seconds: float,
@@ -362,19 +397,39 @@ class JobStore:
         return Lease.parse(str(held)) or Lease(host="?", pid=0, started="", token=str(held))
 
     def renew_lease(self, job_id: str, lease: Lease, seconds: float) -> bool:
+        """Extend our ``lease`` to ``seconds`` from now; called by the heartbeat.
+
+        A Lua script, so the check and the write are one step: a lease that lapsed (Redis
+        was away longer than ``seconds``) and that nobody else took is taken back, so an
+        outage alone does not lose a running job its lease.
+
+        Returns
+        -------
+        bool
+            False when another delivery holds the lease (this one must stop).
+        """
         return bool(self._lease_renew(keys=[self.lease_key(job_id)],
                                       args=[lease.value(), int(seconds * 1000)]))
 
     def drop_lease(self, job_id: str, lease: Lease) -> None:
+        """Delete the job's lease if it is still ``lease`` (a Lua compare-and-delete, so a
+        delivery that lost its lease cannot delete its successor's)."""
         self._lease_drop(keys=[self.lease_key(job_id)], args=[lease.value()])
 
     def leased(self, job_ids: list[str]) -> list[bool]:
+        """Whether each of ``job_ids`` has a lease that has not lapsed, in one round trip
+        (the sweeper: a ``running`` job without one has no live worker)."""
         pipe = self.client.pipeline()
         for job_id in job_ids:
             pipe.exists(self.lease_key(job_id))
         return [bool(n) for n in pipe.execute()] if job_ids else []
 
     def state_ids(self, state: JobState) -> list[str]:
+        """The ids of every job in ``state``, oldest check-in first (the sweeper).
+
+        A snapshot of the state index: a job may have moved on by the time its record is
+        read, so callers read the record and change it by compare-and-set (:meth:`update`).
+        """
         return [str(i) for i in self.client.zrange(self.redis_key("state", state.value), 0, -1)]
 
     def take_sweep_turn(self, queue: str, holder: str, seconds: float) -> bool:
@@ -386,6 +441,13 @@ class JobStore:
     # --- metrics -------------------------------------------------------------------------
 
     def record_fit_seconds(self, seconds: float) -> None:
+        """Count one fit of ``seconds`` (the pipeline's wall time) in the histogram
+        ``<prefix>:metrics:fit_seconds``.
+
+        Only the smallest bucket that holds it is incremented (plus ``count`` and ``sum``);
+        :meth:`fit_seconds` makes the buckets cumulative when it reads them. Buckets are
+        :data:`FIT_SECONDS_BUCKETS` and ``+Inf``.
+        """
         bucket = next((f"{b:g}" for b in FIT_SECONDS_BUCKETS if seconds <= b), "+Inf")
         pipe = self.client.pipeline()
         key = self.redis_key("metrics", "fit_seconds")
