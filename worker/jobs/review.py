@@ -63,6 +63,31 @@ def clean_text(text: str, limit: int) -> str:
 
 def new_review(status: ReviewStatus, reviewer: str, comment: str = "", job_id: str = "",
                key: str = "") -> Review:
+    """A decision made now (UTC, to the second), its free text cleaned.
+
+    Parameters
+    ----------
+    status
+        Approved or rejected.
+    reviewer
+        Who decided; control characters stripped, trimmed, at most ``MAX_REVIEWER`` characters.
+    comment
+        Why; cleaned the same way, at most ``MAX_COMMENT`` characters.
+    job_id
+        The job whose fit is decided on.
+    key
+        That job's content key; its first 16 hex digits are kept (the output folder's name).
+
+    Returns
+    -------
+    Review
+        Not yet stored anywhere: :func:`write_review`, then :func:`record_review`.
+
+    Raises
+    ------
+    pydantic.ValidationError
+        ``reviewer`` is empty once cleaned.
+    """
     return Review(status=status, reviewer=clean_text(reviewer, MAX_REVIEWER),
                   comment=clean_text(comment, MAX_COMMENT),
                   time=datetime.now(UTC).isoformat(timespec="seconds"), job_id=job_id,

@@ -117,6 +117,17 @@ class ProgressWriter:
                                         daemon=True)
 
     def set(self, stage: str, fraction: float) -> None:
+        """Hand over the job's progress; returns at once (the thread writes it).
+
+        A value not yet written is replaced: only the latest progress is worth a write.
+
+        Parameters
+        ----------
+        stage
+            The pipeline stage now running.
+        fraction
+            How far the job is, clamped to [0, 1].
+        """
         with self._cond:
             self._pending = (stage, min(max(fraction, 0.0), 1.0))
             self._cond.notify()
@@ -152,6 +163,8 @@ class ProgressWriter:
         self.close()
 
     def close(self) -> None:
+        """Stop the thread: drop the progress not yet written and wait (up to 5 s) for a write
+        in flight, so the job's end record is not overwritten by a late progress write."""
         with self._cond:
             self._closed = True
             self._cond.notify()
@@ -184,11 +197,14 @@ class StageClock:
         self.progress_s = 0.0
 
     def mark(self, stage: str) -> None:
+        """Close ``stage``: add the seconds since the previous mark to it (a stage marked twice
+        adds up)."""
         now = time.perf_counter()
         self.stages[stage] = self.stages.get(stage, 0.0) + now - self._last
         self._last = now
 
     def elapsed(self) -> float:
+        """Seconds since the clock began (the message reached the task)."""
         return time.perf_counter() - self._start
 
     def summary(self, job_id: str, state: str) -> dict[str, Any]:
@@ -201,12 +217,20 @@ class StageClock:
 
 @dataclass
 class RunContext:
+    """What one delivery of a job runs with: the task's side of :func:`run_job`.
+
+    The queue layer builds it from the Celery request (retries, worker name, soft time limit),
+    so nothing here imports Celery; tests build it with the defaults.
+    """
+
     settings: Settings
     store: JobStore
     retries: int = 0
     """How many times this job was retried so far (Celery's ``request.retries``)."""
     host: str = field(default_factory=socket.gethostname)
+    """The worker's name, recorded as the job's ``worker_host`` and in its lease."""
     pid: int = field(default_factory=os.getpid)
+    """The process that runs the job, recorded as the job's ``worker_pid``."""
     timeout_errors: tuple[type[BaseException], ...] = ()
     """Exceptions that mean the job ran out of time (Celery's ``SoftTimeLimitExceeded``)."""
     heartbeat: Heartbeat | None = None

@@ -39,7 +39,10 @@ Enqueue = Callable[[JobStatus], None]
 
 @dataclass
 class Submission:
+    """What :func:`submit` did with a check-in: a new job, or the identical one that answers it."""
+
     status: JobStatus
+    """The job's record as stored: the new job's, or the existing job's."""
     created: bool
     """False: an identical check-in exists and ``status`` is that job."""
 

@@ -61,14 +61,19 @@ UNACKED_INDEX_KEY = "unacked_index"
 
 @dataclass
 class SweepReport:
+    """What one :func:`sweep` looked at and what it queued again."""
+
     running_checked: int = 0
+    """``running`` jobs looked at (their lease)."""
     queued_checked: int = 0
+    """``queued`` jobs looked at (0 when the broker was not read)."""
     requeued: list[str] = field(default_factory=list)
     """Job ids queued again."""
     broker_checked: bool = False
     """False when the broker is not Redis: queued jobs were not checked against it."""
 
     def line(self) -> str:
+        """The report as one line (``capfit sweep`` prints it; the sweeper logs it when it queued some)."""
         return (f"running checked {self.running_checked}, queued checked "
                 f"{self.queued_checked}{'' if self.broker_checked else ' (broker not read)'}, "
                 f"requeued {len(self.requeued)}")
