@@ -31,9 +31,11 @@ class LeaseKeeper(Protocol):
             False when another delivery holds the lease: the heartbeat then stops and the
             job's next :meth:`Heartbeat.check` raises :class:`LeaseLost`.
         """
+        ...
 
     def drop_lease(self, job_id: str, lease: Lease) -> None:
         """Release ``lease`` on ``job_id`` if it is still ours (someone else's is left alone)."""
+        ...
 
 
 def _process_start(pid: int) -> str:
