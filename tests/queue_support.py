@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Self
 import pytest
 
 if TYPE_CHECKING:
-    from worker.jobs import JobOutput, JobStatus
+    from worker.contracts.jobs import JobOutput, JobStatus
 
 CAPFIT = str(Path(sys.executable).with_name("capfit"))
 REDIS_SERVER = shutil.which("redis-server")
@@ -201,7 +201,7 @@ def runs_module(pid: int, module: str) -> bool:
 
 
 def _is_sweeper(pid: int) -> bool:
-    return runs_module(pid, "worker.sweeper")
+    return runs_module(pid, "worker.queue.sweeper")
 
 
 class ApiServer(Service):
@@ -292,7 +292,7 @@ def cli_fit(input_path: Path, out: Path, *args: str) -> Path:
     """``capfit fit INPUT -o OUT`` through the real CLI command (in-process)."""
     from typer.testing import CliRunner
 
-    from worker.cli import app
+    from worker.cli.main import app
 
     result = CliRunner().invoke(app, ["fit", str(input_path), "-o", str(out), "-q", *args])
     assert result.exit_code in (0, 1), result.output

@@ -83,9 +83,14 @@ def _imports(module: str, path: Path) -> Iterator[Import]:
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
 
     def commented(node: ast.stmt) -> bool:
-        here = lines[node.lineno - 1]
-        above = lines[node.lineno - 2].strip() if node.lineno > 1 else ""
-        return "#" in here or above.startswith("#")
+        """A comment on the import's line, or above the run of import lines it belongs to."""
+        if "#" in lines[node.lineno - 1]:
+            return True
+        row = node.lineno - 2
+        while row >= 0 and (not lines[row].strip()
+                            or lines[row].strip().startswith(("from ", "import "))):
+            row -= 1
+        return row >= 0 and lines[row].strip().startswith("#")
 
     def walk(node: ast.AST, in_function: bool) -> Iterator[Import]:
         for child in ast.iter_child_nodes(node):

@@ -18,10 +18,10 @@ import pytest
 from pydantic import ValidationError
 
 from tests.support import load_seed_port, shared_rig
+from worker.contracts.jobs import JobOptions
 from worker.core.fitting import FitOptions, Membership, PartSpec, fit_parts, fit_rig
 from worker.core.rig import Rig, Skeleton, build_skeleton
 from worker.core.synthetic import _SEGMENTS, make_humanoid
-from worker.jobs import JobOptions
 from worker.pipeline.fit import FitRequest, fit_asset, resolve_parts
 from worker.pipeline.load import load_normalized
 
@@ -290,7 +290,7 @@ def seed_deviations(rig: Rig, fits: Sequence[Any]) -> dict[str, tuple[float, flo
 def test_seed_sheet_on_ybot_reproduces_the_seed_within_3_percent(tmp_path: Path) -> None:
     """The seed-compatibility check: a seed-format profile with ``--membership seed``, through
     the whole CLI, gives every part's radius and length within 3 % of the port's."""
-    from worker.cli import main
+    from worker.cli.main import main
 
     rig_path = shared_rig("mixamo_ybot.fbx")
     with pytest.raises(SystemExit) as done:
@@ -365,7 +365,7 @@ def test_option_reaches_auto_bones_parts_and_the_report(tmp_path: Path) -> None:
 
 def test_cli_refuses_an_unknown_membership(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    from worker.cli import main
+    from worker.cli.main import main
 
     with pytest.raises(SystemExit) as done:
         main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "--membership", "most"])
@@ -385,9 +385,11 @@ def test_job_option_membership_reaches_the_fit(tmp_path: Path, redis_base_url: s
     """Through a real Redis and the job runner, as a check-in would: the report says which
     rule was asked for, every collider was fitted with it."""
     from tests.queue_support import flush_db
-    from worker import jobs
     from worker.config import load_settings
-    from worker.jobs import JobRequest, JobState, JobStatus, JobStore
+    from worker.contracts.jobs import JobRequest, JobState, JobStatus
+    from worker.jobs.runner import RunContext, run_job
+    from worker.jobs.store import JobStore
+    from worker.jobs.submit import submit
 
     source = _synthetic_input(tmp_path)
     url = f"{redis_base_url}/7"
@@ -398,9 +400,9 @@ def test_job_option_membership_reaches_the_fit(tmp_path: Path, redis_base_url: s
     request = JobRequest.model_validate({"input": str(source),
                                          "options": {"membership": "seed"}})
     queued: list[JobStatus] = []
-    job = jobs.submit(request, settings, store, queued.append, confine=False).status
-    done = jobs.run_job(job.id, queued[0].model_dump(mode="json"),
-                        jobs.RunContext(settings=settings, store=store))
+    job = submit(request, settings, store, queued.append, confine=False).status
+    done = run_job(job.id, queued[0].model_dump(mode="json"),
+                   RunContext(settings=settings, store=store))
     flush_db(url)
     assert done.state is JobState.SUCCEEDED, done.issues
     assert done.output is not None

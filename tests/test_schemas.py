@@ -12,9 +12,9 @@ from pydantic import BaseModel
 
 from tests.queue_support import CAPFIT
 from worker.contracts import export
+from worker.contracts.jobs import JobList, JobRequest, JobStatus, Problem
 from worker.contracts.report import FitReport
 from worker.issues import CATALOGUE
-from worker.jobs import JobList, JobRequest, JobStatus, Problem
 
 FIX = "run `capfit schemas` and commit the result"
 

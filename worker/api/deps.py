@@ -17,10 +17,10 @@ from typing import Annotated, Any
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from worker import jobs
 from worker.config import Settings
 from worker.issues import CapfitError
-from worker.jobs import JobStore
+from worker.jobs.store import JobStore
+from worker.jobs.submit import Enqueue
 
 READ_COOKIE = "capfit_token"
 """Cookie the dashboard sets (path ``/qa/files``, ``SameSite=Strict``) so that ``<img>`` and
@@ -45,9 +45,9 @@ def get_store(request: Request) -> JobStore:
     return store
 
 
-def get_enqueue(request: Request) -> jobs.Enqueue:
+def get_enqueue(request: Request) -> Enqueue:
     """Sends an accepted job's message to the queue."""
-    enqueue: jobs.Enqueue = request.app.state.enqueue
+    enqueue: Enqueue = request.app.state.enqueue
     return enqueue
 
 
@@ -64,7 +64,7 @@ def get_broker(request: Request) -> Any:
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
-EnqueueDep = Annotated[jobs.Enqueue, Depends(get_enqueue)]
+EnqueueDep = Annotated[Enqueue, Depends(get_enqueue)]
 RevokeDep = Annotated[Callable[[str], None], Depends(get_revoke)]
 BrokerDep = Annotated[Any, Depends(get_broker)]
 

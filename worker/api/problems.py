@@ -7,8 +7,8 @@ from typing import Any
 from fastapi.responses import JSONResponse
 
 from worker.contracts.issue import IssueModel
+from worker.contracts.jobs import Problem
 from worker.issues import CATALOGUE, CapfitError, Issue, issue
-from worker.jobs import Problem
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 

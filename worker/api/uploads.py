@@ -15,10 +15,10 @@ from pathlib import Path
 
 from fastapi import UploadFile
 
-from worker import jobs
 from worker.config import Settings
 from worker.files import fsync_folder
 from worker.issues import CapfitError
+from worker.jobs.intake import sniff_format
 
 UPLOAD_PATH = "/v1/checkins"
 """The upload route (its body limit is the upload limit, not the JSON one)."""
@@ -74,7 +74,7 @@ def store_upload(upload: UploadFile, settings: Settings) -> tuple[Path, bool]:
     except OSError as err:
         raise CapfitError("JOB_STORAGE", detail=f"{type(err).__name__}: {err}") from None
     try:
-        jobs.sniff_format(final)
+        sniff_format(final)
     except CapfitError as err:
         if fresh:
             remove_upload(final)

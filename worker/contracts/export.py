@@ -14,7 +14,9 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from worker.contracts.jobs import JobList, JobRequest, JobStatus, Problem
 from worker.contracts.report import FitReport
+from worker.issues import CATALOGUE
 from worker.resources import schema_dir
 
 SCHEMA_DIR = schema_dir()
@@ -23,9 +25,6 @@ ISSUES_FILE = "ISSUES.md"
 
 
 def _models() -> dict[str, type[BaseModel]]:
-    # The job models' module is the whole job store (redis): imported for the export only.
-    from worker.jobs import JobList, JobRequest, JobStatus, Problem
-
     return {
         "fit_report.schema.json": FitReport,
         "job_request.schema.json": JobRequest,
@@ -47,8 +46,6 @@ def _json_text(doc: dict[str, Any]) -> str:
 
 def issues_markdown() -> str:
     """``schemas/ISSUES.md``: every issue code with its severity and message template."""
-    from worker.issues import CATALOGUE
-
     families = {
         "IMPORT": "Reading the input file",
         "SKIN": "Skin and skeleton data",
@@ -86,6 +83,8 @@ def issues_markdown() -> str:
 
 def render_all() -> dict[str, str]:
     """File name -> exact text of every generated file in ``schemas/``."""
+    # The overrides models are built lazily everywhere else (a fit without an overrides file
+    # never needs them): only this export and the overrides loader import them.
     from worker.contracts.overrides import schema_text as overrides_schema_text
 
     files = {name: _json_text(model_schema(model, name)) for name, model in _models().items()}

@@ -126,13 +126,15 @@ from worker.core.fitting import (
     member_distances,
     orthonormal_frame,
     radius_statistic,
+    rig_influences,
+    rig_vertex_areas,
     weighted_quantile,
     weighted_statistic,
 )
 from worker.core.geometry import point_segment_distances
 from worker.core.influences import keep_strongest
 from worker.core.qa.sides import is_left, mirror_name
-from worker.core.rig import Rig, Skeleton
+from worker.core.rig import Rig, Skeleton, triangles
 from worker.issues import Issue, issue
 
 EndReason = Literal["sphere", "virtual tip", "leaf tail", "no part after the tail"]
@@ -1808,8 +1810,6 @@ def shape_rig_fits(rig: Rig, fits: Sequence[CapsuleFit], fitting: FitOptions | N
     """:func:`shape_fits` on a whole rig (every mesh's bind points and fitting influences, the
     surface areas when ``fitting`` weighs by area, as :func:`worker.core.fitting.fit_rig`,
     and its triangles, :func:`rig_triangles`)."""
-    from worker.core.fitting import rig_influences, rig_vertex_areas
-
     points, idx, wts = rig_influences(rig, fitting=True)
     area = (fitting or FitOptions()).weighting == "area"
     return shape_fits(points, idx, wts, rig.skeleton, fits, rig.height(), rig.up_axis, fitting,
@@ -1820,8 +1820,6 @@ def rig_triangles(rig: Rig) -> NDArray[np.int64]:
     """(t, 3) every mesh's triangles (:func:`worker.core.rig.triangles`), their corners
     indexing the meshes' points concatenated as :func:`worker.core.fitting.rig_influences`
     concatenates them."""
-    from worker.core.rig import triangles
-
     if len(rig.meshes) == 1:  # the mesh's own (read-only) array: no 2 copies of it
         return triangles(rig.meshes[0])
     out = [np.zeros((0, 3), dtype=np.int64)]

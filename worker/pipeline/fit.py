@@ -306,6 +306,7 @@ def auto_bones_profile(auto: AutoResult) -> Profile:
     """The generated parts as a profile (bone names), so that overrides apply to them."""
     from dataclasses import fields
 
+    # Only for auto-bones fits; the profile model comes with the library resolve_parts defers.
     from worker.core.fitting import PartSpec
     from worker.profiles.model import PartRow, Profile
 

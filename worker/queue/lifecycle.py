@@ -24,9 +24,16 @@ import time
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
+from celery.signals import (
+    setup_logging,
+    worker_init,
+    worker_process_init,
+    worker_ready,
+    worker_shutdown,
+)
 
 from worker.config import Settings
+from worker.logs import configure
 from worker.queue.app import make_celery
 from worker.queue.tasks import register_tasks
 from worker.queue.warmup import preload_parent, reuse_between_jobs, warm_pool_process
@@ -50,7 +57,8 @@ def connect_worker_hooks(settings: Settings) -> None:
     """Connect this module's start and stop hooks to Celery's worker signals (once per
     process: calling it again replaces the earlier connection)."""
     hooks = _WorkerHooks(settings)
-    for signal, hook in ((worker_init, hooks.preload),
+    for signal, hook in ((setup_logging, hooks.setup_logging),
+                         (worker_init, hooks.preload),
                          (worker_process_init, hooks.start_pool_process),
                          (worker_ready, hooks.start_sweeper),
                          (worker_shutdown, hooks.stop_sweeper)):
@@ -66,6 +74,12 @@ class _WorkerHooks:
         self.settings = settings
         self.sweeper: subprocess.Popen[bytes] | None = None
 
+    def setup_logging(self, loglevel: int | str | None = None, **_: Any) -> None:
+        """Capfit's one logging configuration, JSON lines (:mod:`worker.logs`), instead of
+        Celery's: with a receiver connected to ``setup_logging`` Celery configures nothing.
+        The level is the worker's ``--loglevel``; the pool processes inherit the handler."""
+        configure("json", loglevel)
+
     def preload(self, **_: Any) -> None:
         """Import what every job uses and is safe before a fork (no usd-core) in the main
         process: each pool process starts with it."""
@@ -80,12 +94,13 @@ class _WorkerHooks:
         log.info("pool process warmed up in %.2f s", time.perf_counter() - began)
 
     def start_sweeper(self, **_: Any) -> None:
-        """Start the sweeper (:mod:`worker.sweeper`) beside this worker, as its own process:
+        """Start the sweeper (:mod:`worker.queue.sweeper`, running :mod:`worker.jobs.sweeper`)
+        beside this worker, as its own process:
         no thread of it lives in the process that forks the pool. It exits with the worker."""
         if self.settings.sweep_interval <= 0 or self.sweeper is not None:
             return
         self.sweeper = subprocess.Popen(
-            [sys.executable, "-m", "worker.sweeper", "--parent", str(os.getpid())],
+            [sys.executable, "-m", "worker.queue.sweeper", "--parent", str(os.getpid())],
             stdin=subprocess.DEVNULL)
 
     def stop_sweeper(self, **_: Any) -> None:

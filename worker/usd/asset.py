@@ -125,6 +125,7 @@ def write_asset(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], asset_name: 
     ragdoll_path: Path | None = None
     found: list[Issue] = []
     if ragdoll and fits:
+        # Only with --physics ragdoll: the body and joint planner is a large module.
         from worker.usd.ragdoll import author_ragdoll
 
         ragdoll_path = folder / RAGDOLL_LAYER

@@ -8,11 +8,12 @@ import redis
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 
-from worker import __version__, jobs
+from worker import __version__
 from worker.api.deps import BrokerDep, SettingsDep, StoreDep
 from worker.api.metrics import render
 from worker.api.problems import PROBLEM_MEDIA_TYPE, PROBLEM_RESPONSES, problem
 from worker.issues import issue
+from worker.jobs.store import queue_depth
 
 router = APIRouter()
 
@@ -26,7 +27,7 @@ def healthz(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Any:  
         checks["store"] = "ok"
         broker.ping()
         checks["broker"] = "ok"
-        depth = jobs.queue_depth(broker, settings.queue)
+        depth = queue_depth(broker, settings.queue)
     except (redis.RedisError, OSError) as err:  # Redis (store or broker) unreachable or failing
         doc = problem(issue("JOB_UNAVAILABLE", detail=f"{type(err).__name__}: {err}"))
         body = {**doc.model_dump(mode="json", exclude_none=True), "checks": checks}

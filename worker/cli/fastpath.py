@@ -26,6 +26,8 @@ from typing import Any
 from typer.models import ArgumentInfo, OptionInfo
 from typer.utils import get_params_from_function
 
+from worker.config import debug_enabled
+
 # ParameterInfo attributes that change nothing about how a value is read from argv.
 _PRESENTATION = {"param_decls", "help", "default", "rich_help_panel", "show_default", "metavar",
                  "show_choices", "show_envvar", "hidden"}
@@ -160,7 +162,7 @@ def direct_call(argv: Sequence[str], commands: Mapping[str, Callable[..., Any]],
     prog_name : str
         The program's name; shell completion (``_CAPFIT_COMPLETE``) is typer's.
     """
-    if not argv or argv[0] not in commands or os.environ.get("CAPFIT_DEBUG") \
+    if not argv or argv[0] not in commands or debug_enabled() \
             or f"_{prog_name.upper().replace('-', '_')}_COMPLETE" in os.environ:
         return None
     function = commands[argv[0]]
