@@ -74,7 +74,8 @@ def redis_base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     stopped at the end of the session. Modules run one after another and each flushes its own
     database number first, so sharing the server is what CI does anyway; a test that stops or
     restarts Redis starts its own :class:`tests.queue_support.RedisServer`."""
-    with redis_url(tmp_path_factory.mktemp("redis")) as url:
+    # Detached (daemonized): tests that count the test process's children must not see it.
+    with redis_url(tmp_path_factory.mktemp("redis"), detach=True) as url:
         yield url
 
 

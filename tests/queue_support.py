@@ -50,9 +50,13 @@ def wait_for(predicate: Callable[[], Any], timeout: float = 30.0, interval: floa
 
 
 class RedisServer:
-    """A private redis-server with AOF (``appendfsync always``) in its own folder."""
+    """A private redis-server with AOF (``appendfsync always``) in its own folder.
 
-    def __init__(self, folder: Path, port: int | None = None) -> None:
+    ``detach``: the server daemonizes (``--daemonize yes``), so it is no child of the test
+    process: the session server must not show up in the tests that count their children.
+    """
+
+    def __init__(self, folder: Path, port: int | None = None, detach: bool = False) -> None:
         if REDIS_SERVER is None:
             pytest.skip("redis-server is not installed (apt-get install redis-server) and "
                         "CAPFIT_TEST_REDIS_URL is not set")
@@ -60,6 +64,8 @@ class RedisServer:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
         self.proc: subprocess.Popen[bytes] | None = None
+        self.detach = detach
+        self.daemon_pid: int | None = None
 
     @property
     def url(self) -> str:
@@ -67,10 +73,17 @@ class RedisServer:
 
     def start(self) -> RedisServer:
         log = (self.folder / "redis.log").open("ab")
-        self.proc = subprocess.Popen(
-            [str(REDIS_SERVER), "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "yes", "--appendfsync", "always", "--dir", str(self.folder),
-             "--protected-mode", "no"], stdout=log, stderr=subprocess.STDOUT)
+        args = [str(REDIS_SERVER), "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+                "--appendonly", "yes", "--appendfsync", "always", "--dir", str(self.folder),
+                "--protected-mode", "no"]
+        pidfile = self.folder / "redis.pid"
+        if self.detach:
+            args += ["--daemonize", "yes", "--pidfile", str(pidfile),
+                     "--logfile", str(self.folder / "redis.log")]
+        self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+        if self.detach:
+            assert self.proc.wait(15) == 0, "redis-server did not daemonize"
+            self.proc = None
         import redis
 
         client = redis.Redis(port=self.port, socket_connect_timeout=0.5)
@@ -79,13 +92,24 @@ class RedisServer:
             try:
                 return bool(client.ping())
             except redis.RedisError:
-                assert self.proc is not None and self.proc.poll() is None, "redis-server died"
+                assert self.detach or (self.proc is not None and self.proc.poll() is None), \
+                    "redis-server died"
                 return False
 
         wait_for(up, 15, what="redis-server")
+        if self.detach:
+            self.daemon_pid = int(pidfile.read_text())
         return self
 
     def stop(self) -> None:
+        if self.daemon_pid is not None:
+            try:
+                os.kill(self.daemon_pid, signal.SIGTERM)  # redis flushes the AOF and exits
+            except ProcessLookupError:
+                pass
+            wait_for(lambda: not Path(f"/proc/{self.daemon_pid}").exists(), 15,
+                     what="redis-server to exit")
+            self.daemon_pid = None
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()  # SIGTERM: redis flushes the AOF and exits
             try:
@@ -97,13 +121,13 @@ class RedisServer:
 
 
 @contextmanager
-def redis_url(folder: Path) -> Iterator[str]:
-    """The test Redis base URL (no database number)."""
+def redis_url(folder: Path, detach: bool = False) -> Iterator[str]:
+    """The test Redis base URL (no database number); ``detach``: see :class:`RedisServer`."""
     given = os.environ.get("CAPFIT_TEST_REDIS_URL", "").strip()
     if given:
         yield given.rstrip("/").rsplit("/", 1)[0] if given.count("/") > 2 else given
         return
-    server = RedisServer(folder).start()
+    server = RedisServer(folder, detach=detach).start()
     try:
         yield server.url
     finally:
