@@ -388,7 +388,8 @@ def test_storage_failures_retry_with_backoff_then_give_up(qenv: Env) -> None:
 
 def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
     # The soft limit leaves room for the quick job on a busy machine (2.5 s seen with every
-    # core taken); the slow one is 12,000 baked frames (about 3x that limit on an idle machine).
+    # core taken); the slow one is 30,000 baked frames (about 15 s, 3x that limit, on an idle
+    # machine: 12,000 frames took 4.9 s once fitting got faster, and sometimes finished).
     # The loader gets its own generous budget: left to its default (80 % of the soft limit)
     # a busy machine's read of the long rig could end as IMPORT_LOADER_TIMEOUT instead.
     worker = qenv.worker("limited", "q-limited", CAPFIT_JOB_SOFT_LIMIT="5",
@@ -397,7 +398,7 @@ def test_soft_time_limit_fails_the_job_with_job_timeout(qenv: Env) -> None:
     try:
         worker.wait_ready()
         client = Client(qenv.settings("q-limited"))
-        longest = synthetic(qenv.assets, "slower_walker", ".usdc", frames=12000, sides=16)
+        longest = synthetic(qenv.assets, "slower_walker", ".usdc", frames=30000, sides=16)
         slow = client.wait(client.submit(longest, options={"bake": True}).status.id, 120)
         assert slow.state is JobState.FAILED
         assert [i.code for i in slow.issues] == ["JOB_TIMEOUT"] and slow.attempts == 1

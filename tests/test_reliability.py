@@ -400,9 +400,13 @@ def write_routes(app: Any) -> list[tuple[str, str]]:
     from fastapi.routing import APIRoute
 
     found = []
-    for route in app.routes:
+    for route in getattr(app, "routes", ()):
         if isinstance(route, APIRoute):
             found += [(m, route.path) for m in sorted(route.methods & WRITE_METHODS)]
+        # FastAPI 0.16x keeps an included router as one entry of ``app.routes``.
+        included = getattr(getattr(route, "include_context", None), "included_router", None)
+        if included is not None:
+            found += write_routes(included)
     return found
 
 
