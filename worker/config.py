@@ -306,3 +306,11 @@ def debug_enabled(env: Mapping[str, str] | None = None) -> bool:
     """``CAPFIT_DEBUG`` is set to anything non-empty."""
     env = os.environ if env is None else env
     return bool(env.get("CAPFIT_DEBUG"))
+
+
+def profile_dirs_setting(env: Mapping[str, str] | None = None) -> list[Path]:
+    """The folders of ``CAPFIT_PROFILE_DIRS`` (``os.pathsep``-separated, ``~`` expanded), in
+    order; read at every call, so a studio's new folder counts from the next job on."""
+    env = os.environ if env is None else env
+    return [Path(p).expanduser() for p in env.get("CAPFIT_PROFILE_DIRS", "").split(os.pathsep)
+            if p.strip()]

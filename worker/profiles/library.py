@@ -21,6 +21,7 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from worker.config import profile_dirs_setting
 from worker.core.autobones import AUTO_PROFILE_NAME
 from worker.files import SignatureCache
 from worker.issues import CapfitError
@@ -55,8 +56,7 @@ PROFILE_SUFFIXES = (".csv", ".xlsx")
 
 def profile_dirs() -> list[Path]:
     """Profile folders in search order: ``$CAPFIT_PROFILE_DIRS`` entries, then the shipped one."""
-    extra = [Path(p).expanduser() for p in os.environ.get(PROFILE_DIRS_ENV, "").split(os.pathsep)
-             if p.strip()]
+    extra = profile_dirs_setting()
     dirs = []
     for d in [*extra, SHIPPED_PROFILE_DIR]:
         if d not in dirs:
