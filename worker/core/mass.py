@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from worker.core.geometry import capsule_volume, point_segment_distances
-from worker.core.qa.volume import MAX_VOXELS, VOXELS_ALONG_HEIGHT, closed_volume, voxelize
+from worker.core.qa.volume import closed_volume, grid_pitch, voxelize
 from worker.core.rig import Rig, triangles
 
 MassRule = Literal["mesh-exact", "mesh-voxel", "capsules"]
@@ -80,21 +80,6 @@ class MassShares:
     raised: list[int] | None = None
 
 
-def grid_pitch(points: NDArray[np.floating]) -> float:
-    """Voxel edge for the box around the mesh ``points`` (n, 3): the QA grid's rule (the
-    longest side in :data:`~worker.core.qa.volume.VOXELS_ALONG_HEIGHT` cells, at most
-    :data:`~worker.core.qa.volume.MAX_VOXELS` cells). The capsules play no part: the mesh's mass
-    does not depend on the fit."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) == 0:
-        return 1.0
-    extent = np.maximum(np.ptp(pts, axis=0), 1e-12)
-    pitch = float(extent.max()) / VOXELS_ALONG_HEIGHT
-    cells = float(np.prod(extent / pitch + 3))
-    if cells > MAX_VOXELS:
-        pitch *= (cells / MAX_VOXELS) ** (1 / 3)
-    return pitch
-
 
 def centred_box(points: NDArray[np.floating], pitch: float
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -126,7 +111,8 @@ def distribute_mass(corners: NDArray[np.floating], starts: NDArray[np.floating],
     exact_volume : float, optional
         The mesh's exact volume (a single closed mesh), rig units^3: the total is scaled to it.
     pitch : float, optional
-        Voxel edge; default :func:`grid_pitch` of the corners.
+        Voxel edge; default :func:`~worker.core.qa.volume.grid_pitch` of the corners (the QA
+        grid's rule; the capsules play no part: the mesh's mass does not depend on the fit).
 
     Returns
     -------

@@ -443,8 +443,12 @@ def voxel_volume(corners: NDArray[np.floating], pitch: float) -> float:
     return voxelize(corners, pitch).volume
 
 
-def _pitch(points: NDArray[np.float64],
-           bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None) -> float:
+def grid_pitch(points: NDArray[np.floating],
+               bounds: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None) -> float:
+    """Voxel edge for the box around ``points`` (n, 3) and ``bounds`` (lo (3,), hi (3,)): the
+    longest side in :data:`VOXELS_ALONG_HEIGHT` cells, coarser when that would make more than
+    :data:`MAX_VOXELS` cells; 1.0 for nothing at all."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     boxes = [points] if len(points) else []
     if bounds is not None:
         boxes.append(np.stack([np.asarray(b, dtype=np.float64) for b in bounds]))
@@ -488,11 +492,11 @@ def bind_solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
     mesh_box = np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3))
     # The pitch is the mesh's alone (capsules change from fit to fit; the mesh does not),
     # unless capsules reaching far beyond it would make that grid too large.
-    pitch = _pitch(mesh_box, None if len(mesh_box) else bounds)
+    pitch = grid_pitch(mesh_box, None if len(mesh_box) else bounds)
     if bounds is not None and len(mesh_box):
         reach = np.ptp(np.concatenate([mesh_box, np.stack(bounds)]), axis=0) / pitch + 3
         if float(np.prod(reach)) > 2 * MAX_VOXELS:
-            pitch = _pitch(mesh_box, bounds)
+            pitch = grid_pitch(mesh_box, bounds)
     samples: list[NDArray[np.float64]] = []
     for _, pts, tris in bind:
         if len(tris) == 0:
