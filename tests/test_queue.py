@@ -257,13 +257,17 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
         job = client.submit(source).status
         deadline = time.monotonic() + 20
         killed = False
-        while time.monotonic() < deadline and not killed:
-            if client.get(job.id).state is JobState.RUNNING:
+        # Kill every loader child for as long as the job runs: a kill before the load begins
+        # finds only the reserve (the load then forks afresh, and that child is killed too).
+        # Loads take ~70 ms since issue 14, so one kill at the first `running` mostly missed.
+        while time.monotonic() < deadline:
+            state = client.get(job.id).state
+            if state in TERMINAL_STATES:
+                break
+            if state is JobState.RUNNING:
                 for child in _children(pool):
                     os.kill(child, signal.SIGKILL)
                     killed = True
-            if not killed and client.get(job.id).state in TERMINAL_STATES:
-                break
         final = client.wait(job.id)
         assert solo.pool_pids() == [pool], "the pool process itself must survive"
         if killed and final.state is JobState.FAILED:
