@@ -32,8 +32,8 @@ from tests.queue_support import (
 from tests.support import SHARED_RIGS, shared_rig
 from worker.config import Settings, load_settings
 from worker.contracts.jobs import TERMINAL_STATES, JobRequest, JobState, JobStatus
+from worker.files import sha256_of
 from worker.issues import CapfitError
-from worker.jobs.intake import sha256_file
 from worker.jobs.reindex import rebuild_index
 from worker.jobs.store import JobStore, queue_depth
 from worker.jobs.submit import Submission, cancel, submit
@@ -502,7 +502,7 @@ def test_watch_submits_each_file_once_when_complete(qenv: Env) -> None:
             assert jobs_for("dropped") == [], "submitted while still open for writing"
         found = wait_for(lambda: jobs_for("dropped"), 20, what="the watcher's submission")
         assert len(found) == 1
-        assert found[0].input_sha256 == sha256_file(target)
+        assert found[0].input_sha256 == sha256_of(target)
         # 3. copied under a temporary name, then renamed into place
         part = drop / "second.usda.part"
         part.write_bytes(synthetic(qenv.assets, "second_drop").read_bytes())

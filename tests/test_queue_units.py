@@ -13,8 +13,9 @@ from tests.support import SHARED_RIGS, shared_rig, shared_rig_names
 from worker.config import ENV_VARS, load_settings
 from worker.contracts.jobs import JobOptions, JobRequest
 from worker.contracts.overrides import parse_overrides
+from worker.files import sha256_of
 from worker.issues import CapfitError
-from worker.jobs.intake import confine_path, content_key, prepare, sha256_file, sniff_format
+from worker.jobs.intake import confine_path, content_key, prepare, sniff_format
 from worker.queue.app import celery_config
 
 
@@ -152,7 +153,7 @@ def test_prepare_resolves_and_checks_before_anything_is_queued(tmp_path: Path) -
                               "CAPFIT_OUTPUT_ROOT": str(tmp_path / "out")})
     prepared = prepare(JobRequest(input="Hero Run!.usda"), settings)
     assert prepared.input == rig and prepared.asset == "Hero_Run"
-    assert prepared.input_sha256 == sha256_file(rig) and len(prepared.key) == 64
+    assert prepared.input_sha256 == sha256_of(rig) and len(prepared.key) == 64
     (assets / "Hero Run!.usda.capfit.yaml").write_text("schema_version: 1\n")
     with_sidecar = prepare(JobRequest(input=str(rig)), settings)
     assert with_sidecar.overrides == assets / "Hero Run!.usda.capfit.yaml"

@@ -17,7 +17,7 @@ import typer
 
 from worker.cli.client import ApiError, make_submitter
 from worker.cli.reporting import EXIT_USAGE, print_issues, run_guarded
-from worker.files import atomic_write
+from worker.files import atomic_write, sha256_of
 from worker.issues import CapfitError, issue
 
 WATCH_STATE_FILE = ".capfit-watch.json"
@@ -104,8 +104,6 @@ class DropFolder:
 
     def poll(self, now: float | None = None) -> list[tuple[Path, dict[str, Any]]]:
         """One scan; returns the (file, job record) pairs submitted by it."""
-        from worker.jobs.intake import sha256_file  # redis, pydantic: not at CLI start
-
         now = time.monotonic() if now is None else now
         files: dict[str, Any] = self.state["files"]
         done = []
@@ -128,7 +126,7 @@ class DropFolder:
                 continue  # already handled in this form
             if now - previous[1] < self.settle or st.st_size == 0 or _open_for_writing(path):
                 continue
-            sha = sha256_file(path)
+            sha = sha256_of(path)
             if entry and entry.get("sha256") == sha:
                 entry.update(size=st.st_size, mtime_ns=st.st_mtime_ns)  # touched, same content
                 self._save()

@@ -36,11 +36,6 @@ def asset_id_for(path: Path) -> str:
     return cleaned or "asset"
 
 
-def sha256_file(path: Path) -> str:
-    """The input fingerprint: the same helper the report's ``input.sha256`` uses."""
-    return sha256_of(path)
-
-
 def _canonical(doc: Any) -> bytes:
     return json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
 
@@ -185,9 +180,9 @@ def profile_fingerprint(extra: Path | None = None) -> list[list[str]]:
             continue
         for path in sorted(folder.glob("*.csv")):
             if path.is_file():
-                rows.append([str(rank), path.name, sha256_file(path)])
+                rows.append([str(rank), path.name, sha256_of(path)])
     if extra is not None:
-        rows.append(["path", extra.name, sha256_file(extra)])
+        rows.append(["path", extra.name, sha256_of(extra)])
     return rows
 
 
@@ -212,7 +207,7 @@ def content_key(input_sha256: str, profile: str, profile_path: Path | None,
         overrides_fp: Any = ["inline", hashlib.sha256(
             _canonical(overrides.model_dump(mode="json"))).hexdigest()]
     elif overrides is not None:
-        overrides_fp = ["file", sha256_file(overrides)]
+        overrides_fp = ["file", sha256_of(overrides)]
     else:
         overrides_fp = None
     doc = {
@@ -295,7 +290,7 @@ def prepare(request: JobRequest, settings: Settings, confine: bool = True,
         if overrides is not None:
             load_overrides(overrides)
 
-    sha = input_sha256 or sha256_file(path)
+    sha = input_sha256 or sha256_of(path)
     asset = request.asset or asset_id_for(path)
     key = content_key(sha, request.profile, profile_path, overrides, request.options,
                       request.asset)

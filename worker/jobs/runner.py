@@ -44,9 +44,9 @@ from worker.contracts.overrides import Overrides
 from worker.contracts.report import FitReport
 from worker.core.fitting import FitOptions
 from worker.exchange import check_input_path
-from worker.files import atomic_write
+from worker.files import atomic_write, sha256_of
 from worker.issues import CapfitError, Issue, issue
-from worker.jobs.intake import confine_path, inside_output, prepare, roots_for, sha256_file
+from worker.jobs.intake import confine_path, inside_output, prepare, roots_for
 from worker.jobs.lease import Heartbeat, Lease, LeaseLost
 from worker.jobs.records import read_report, remove_record, save_record
 from worker.jobs.store import JobStore, unavailable
@@ -442,7 +442,7 @@ def _fit(status: JobStatus, ctx: RunContext) -> JobStatus:
     if confine:  # defence in depth: the submitter checked too
         confine_path(str(path), roots_for(settings))
     check_input_path(path, settings.limits)
-    sha = sha256_file(path)
+    sha = sha256_of(path)
     if sha != status.input_sha256:
         raise CapfitError("JOB_INPUT_CHANGED", file=str(path), expected=status.input_sha256[:12],
                           actual=sha[:12])
