@@ -33,7 +33,9 @@ fi
 # Hub is out of reach). In CI (CI=true) that test must run, so they are installed when missing;
 # elsewhere it skips and says what is missing.
 if [ "${CI:-}" = "true" ] && command -v apt-get >/dev/null 2>&1; then
-  if ! command -v dockerd >/dev/null 2>&1 || ! command -v debootstrap >/dev/null 2>&1 \
+  # /usr/sbin is not on every user's PATH: look there too before reinstalling.
+  if ! { command -v dockerd >/dev/null 2>&1 || [ -x /usr/sbin/dockerd ]; } \
+     || ! { command -v debootstrap >/dev/null 2>&1 || [ -x /usr/sbin/debootstrap ]; } \
      || ! { command -v docker-compose >/dev/null 2>&1 || docker compose version >/dev/null 2>&1; }; then
     SUDO=""
     if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo -n"; fi

@@ -61,7 +61,7 @@ def test_dockerfile() -> None:
     assert user and user[-1] not in ("USER root", "USER 0")
     assert 'ENTRYPOINT ["capfit"]' in lines and 'CMD ["worker"]' in lines
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text()
-    assert "!worker/**" in ignore and "!profiles/**" in ignore
+    assert "!worker/**" in ignore and "!profiles/**" in ignore and "!schemas/**" in ignore
 
 
 def test_hostnet_override() -> None:

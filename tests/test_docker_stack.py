@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -27,11 +26,12 @@ import pytest
 import yaml
 
 from tests.fit_checks import physics_capsules
-from tests.queue_support import wait_for
+from tests.queue_support import free_port, wait_for
+from tests.support import ROOT
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = ROOT
 DEPLOY = REPO / "deploy"
 BASE_IMAGE = os.environ.get("CAPFIT_DOCKER_BASE", "local/debian-python:bookworm")
 IMAGE = "capfit:test"
@@ -55,12 +55,6 @@ def _run(cmd: list[str], timeout: float, env: dict[str, str] | None = None,
         raise AssertionError(f"{' '.join(cmd)} exited {done.returncode}:\n"
                              f"{done.stdout[-4000:]}\n{done.stderr[-4000:]}")
     return done
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _answers(docker: str) -> bool:
@@ -171,7 +165,9 @@ def _stack_file(compose: list[str], env: dict[str, str], target: Path) -> None:
     for service in doc["services"].values():
         service.pop("ports", None)
         service.pop("build", None)
-        assert service.get("network_mode", "host") == "host", service
+        # Every service that runs by default is on the host network (optional ones, behind a
+        # compose profile, are not started here).
+        assert service.get("profiles") or service.get("network_mode") == "host", service
     target.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
@@ -187,8 +183,8 @@ def test_compose_stack_fits_a_checked_in_rig(images: str, tmp_path: Path,
         folder.mkdir()
     folders["out"].chmod(0o777)  # the image runs as uid 10001
     shutil.copyfile(humanoid_glb, folders["assets"] / "humanoid.glb")
-    api_port = _free_port()
-    env = {"CAPFIT_API_TOKEN": TOKEN, "CAPFIT_TEST_REDIS_PORT": str(_free_port()),
+    api_port = free_port()
+    env = {"CAPFIT_API_TOKEN": TOKEN, "CAPFIT_TEST_REDIS_PORT": str(free_port()),
            "CAPFIT_TEST_API_PORT": str(api_port), "CAPFIT_IMAGE": IMAGE,
            "CAPFIT_REDIS_IMAGE": REDIS_IMAGE,
            **{f"CAPFIT_HOST_{name.upper()}": str(folder) for name, folder in folders.items()}}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import ROOT
+
 MODULES = sorted(f"worker.jobs.{p.stem}" for p in (ROOT / "worker" / "jobs").glob("*.py")
                  if p.stem != "__init__")
 

@@ -72,7 +72,9 @@ def _layer_key(module: str) -> str:
     """The longest ``LAYERS`` key that is ``module`` or a package holding it."""
     best = ""
     for key in LAYERS:
-        if (module == key or module.startswith(key + ".")) and len(key) > len(best):
+        # The package itself is layer 0 only by its own name: a new subpackage must be listed.
+        inside = module.startswith(key + ".") and key != "worker"
+        if (module == key or inside) and len(key) > len(best):
             best = key
     return best
 

@@ -128,7 +128,8 @@ def test_layers_inside_the_folder_still_compose(place: Path) -> None:
     direct = load_rig(place / "assets" / "parts" / "own_rig.usda", LIMITS)
     assert composed.skeleton.names == direct.skeleton.names
     assert [m.vertex_count for m in composed.meshes] == [m.vertex_count for m in direct.meshes]
-    assert not [n for n in composed.notes if n.code == "IMPORT_USD_DIAGNOSTIC"]
+    # No importer warning at all (each was IMPORT_WARNING before the codes were split).
+    assert not [n for n in composed.notes if n.code.startswith("IMPORT_USD_") and n.severity == "warning"]
 
 
 @pytest.mark.parametrize("case", ["sublayer_absolute", "sublayer_dotdot", "reference"])

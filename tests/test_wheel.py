@@ -22,10 +22,11 @@ from pathlib import Path
 import pytest
 
 from tests.fit_checks import physics_capsules
+from tests.support import ROOT
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = ROOT
 
 
 def _run(cmd: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
@@ -55,8 +56,9 @@ def test_wheel_installs_and_fits(tmp_path: Path, humanoid_glb: Path) -> None:
     assert wheel.name.startswith(f"capfit-{__version__}-")
     with zipfile.ZipFile(wheel) as zf:
         names = set(zf.namelist())
-    shipped = {f"worker/_data/profiles/{p.name}" for p in (REPO / "profiles").glob("*.csv")}
-    schemas = {f"worker/_data/schemas/{p.name}" for p in (REPO / "schemas").iterdir()}
+    # What the committed tree ships (the archive), not the work tree's uncommitted files.
+    shipped = {f"worker/_data/profiles/{p.name}" for p in (src / "profiles").glob("*.csv")}
+    schemas = {f"worker/_data/schemas/{p.name}" for p in (src / "schemas").iterdir()}
     assert shipped and schemas and (shipped | schemas) <= names, sorted((shipped | schemas) - names)
     built = time.monotonic()
 

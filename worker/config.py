@@ -118,7 +118,6 @@ class Settings:
     qa_node_modules: Path | None = None
     """Where the dashboard finds three.js first (``CAPFIT_QA_NODE_MODULES``; see
     :func:`worker.api.web.vendor_root`)."""
-    api_url: str | None = None
     asset_roots: tuple[Path, ...] = ()
     output_root: Path = field(default_factory=lambda: Path("capfit-out").resolve())
     upload_dir: Path = field(default_factory=lambda: Path("capfit-out/.uploads").resolve())
@@ -270,7 +269,7 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
     hard = _number(env, "CAPFIT_JOB_HARD_LIMIT", soft + 60.0)
     # The file loader must give up well inside the job's soft limit.
     limits = load_limits(env=env, default_load_seconds=max(1.0, min(300.0, soft * 0.8)))
-    api_url, api_token = load_api_endpoint(env)
+    _, api_token = load_api_endpoint(env)
     return Settings(
         broker_url=broker,
         result_backend=env.get("CAPFIT_RESULT_BACKEND", "").strip() or broker,
@@ -278,7 +277,6 @@ def load_settings(env: Mapping[str, str] | None = None) -> Settings:
         read_token_required=_flag(env, "CAPFIT_READ_TOKEN_REQUIRED"),
         api_docs=bool(_flag(env, "CAPFIT_API_DOCS")),
         qa_node_modules=Path(node_modules).expanduser() if node_modules else None,
-        api_url=api_url,
         asset_roots=_roots(env.get("CAPFIT_ASSET_ROOTS", "")),
         output_root=output_root,
         upload_dir=Path(upload).expanduser().resolve() if upload else output_root / ".uploads",

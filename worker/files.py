@@ -32,7 +32,19 @@ FileSignature = tuple[int, int, int, int]
 
 
 def current_umask() -> int:
-    """The process's umask (read by setting it and putting it back: there is no getter)."""
+    """The process's umask.
+
+    Read from ``/proc/self/status`` where there is one: setting it and putting it back (the
+    only portable way, there is no getter) opens a moment in which another thread of the
+    process (the API's) would create files and folders with no mask at all.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0)
     os.umask(mask)
     return mask

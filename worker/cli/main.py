@@ -63,10 +63,11 @@ def main(argv: list[str] | None = None) -> Any:
     everything else, help and errors included, goes through typer.
     """
     args = list(argv if argv is not None else sys.argv[1:])
-    # Plain lines for people; the service commands (worker, serve) switch to JSON lines.
-    configure("plain")
     call = direct_call(args, {"fit": fit, "convert": convert})
     if call is None:
+        # Plain lines for people; the service commands (worker, serve) switch to JSON lines.
+        # Not on the fast path: nothing a plain fit runs logs, and `logging` costs ~7 ms.
+        configure("plain")
         return app(args=args, prog_name="capfit")
     try:
         call()

@@ -239,10 +239,10 @@ def sweep_command() -> None:
     def body() -> int:
         # Redis and Celery: only for the sweep
         from worker.jobs.sweeper import sweep_once
-        from worker.queue.app import enqueuer, make_celery
+        from worker.queue.sweeper import celery_enqueue
 
         settings = load_settings()
-        report = sweep_once(settings, enqueuer(make_celery(settings), settings))
+        report = sweep_once(settings, celery_enqueue(settings))
         typer.echo(report.line())
         for job_id in report.requeued:
             typer.echo(f"requeued {job_id}")

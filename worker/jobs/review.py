@@ -176,9 +176,9 @@ def write_review(colliders_layer: Path, review: Review | None) -> None:
                 owned[REVIEW_KEY] = review.layer_dict()
             data[LAYER_KEY] = owned
             layer.customLayerData = data
-            # The temporary file's name ends in .tmp: Export then keeps the layer's own format
-            # (the text format colliders.usda was read in).
-            with atomic_path(path) as tmp:  # the mode of the layer it replaces
+            # The temporary keeps the layer's extension (Sdf picks the format by it) and gets
+            # the mode of the layer it replaces.
+            with atomic_path(path, suffix=path.suffix) as tmp:
                 if not layer.Export(str(tmp)):
                     raise OSError(f"Sdf.Layer.Export({tmp}) returned false")
     except OSError as err:

@@ -16,7 +16,7 @@ from datetime import datetime
 import redis
 
 from worker.config import Settings
-from worker.contracts.jobs import JobState, JobStatus, now_iso, read_status
+from worker.contracts.jobs import KEY_DIGITS, JobState, JobStatus, now_iso, read_status
 from worker.issues import CapfitError
 from worker.jobs.lease import Lease
 
@@ -198,7 +198,6 @@ class JobStore:
         pipe.ltrim(self.dead_key, 0, MAX_DEAD_LETTERS - 1)
         pipe.incr(self.dead_count_key)
         pipe.execute()
-        log.warning("task message dead-lettered: %s", reason)
 
     def dead_letters(self) -> int:
         """Task messages dead-lettered since the store began (``capfit_dead_letters_total``)."""
@@ -314,7 +313,7 @@ class JobStore:
                                  index_score(status), status.asset, self.prefix, "1" if force else "0"])
         if got == status.id:
             log.info("job %s %s (asset %s, key %s)", status.id, status.state.value,
-                     status.asset, status.key[:16])
+                     status.asset, status.key[:KEY_DIGITS])
             return status, True
         existing = self.get(str(got))
         if existing is None:  # removed in between: try once more without dedup

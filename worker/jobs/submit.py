@@ -28,7 +28,6 @@ from worker.contracts.jobs import (
 from worker.issues import CapfitError
 from worker.jobs.intake import prepare
 from worker.jobs.records import save_record
-from worker.jobs.runner import finish
 from worker.jobs.store import JobStore, unavailable
 
 log = logging.getLogger(__name__)
@@ -84,6 +83,10 @@ def submit(request: JobRequest, settings: Settings, store: JobStore, enqueue: En
     except Exception as err:  # noqa: BLE001 - turned into the coded error raised below
         failure = err.issue if isinstance(err, CapfitError) else unavailable(err).issue
         log.info("job %s not queued: %s", status.id, failure.line())  # the caller reports it
+        # The runner imports the fit pipeline (numpy, the core): only on this failure path, so
+        # the API, the sweeper and reindex, which import this module, do not load it.
+        from worker.jobs.runner import finish
+
         try:
             finish(status.id, settings, store, JobState.FAILED, [IssueModel.of(failure)])
         except Exception as second:  # noqa: BLE001 - the caller gets the first failure, below

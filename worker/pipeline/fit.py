@@ -267,7 +267,7 @@ def resolve_parts(rig: Rig, request: FitRequest) -> tuple[list[PartSpec], Profil
         from worker.contracts.overrides import load_overrides
 
         overrides = load_overrides(overrides_path)
-        profile, override_issues = apply_overrides(profile, overrides, skeleton)
+        profile, override_issues = apply_overrides(profile, overrides)
         issues += override_issues
     resolve_issues: list[Issue] = []
     if auto is not None and overrides_path is None:
@@ -337,7 +337,7 @@ def fit_parts_of(rig: Rig, parts: list[PartSpec], options: FitOptions
                  ) -> tuple[list[CapsuleFit], list[Issue]]:
     """Fit, shape and pool the mirrored ``parts`` of ``rig``; the fits and every issue about
     them. Members are kept on the fits only with ``options.keep_members`` (QA needs them)."""
-    # mirrored imports core.qa, which the fit imports while the loader reads
+    # mirrored and shaping import core.qa modules, which the fit imports while the loader reads
     # (_import_fit_modules); shaping with it, after the load.
     from worker.core.mirrored import pool_mirrored
     from worker.core.shaping import rig_triangles, shape_fits

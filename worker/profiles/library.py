@@ -22,7 +22,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from worker.config import profile_dirs_setting
-from worker.core.autobones import AUTO_PROFILE_NAME
 from worker.files import SignatureCache
 from worker.issues import CapfitError
 from worker.profiles.csv_io import decode_text, parse_profile, parse_types
@@ -210,6 +209,10 @@ def load_request_profile(spec: str, confine: Callable[[str], Path] | None = None
     CapfitError
         ``PROFILE_NOT_FOUND``, ``PROFILE_SYNTAX``, ``JOB_PATH_OUTSIDE_ROOTS``.
     """
+    # Only for the name: auto-bones imports the fitter and shaping (~20 ms), which the API
+    # and `capfit profiles list` do not need.
+    from worker.core.autobones import AUTO_PROFILE_NAME
+
     if spec in ("", "auto", AUTO_PROFILE_NAME):
         return None
     looks_like_path = "/" in spec or os.sep in spec or spec.lower().endswith(PROFILE_SUFFIXES)

@@ -19,7 +19,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from worker.core.rig import Skeleton
 from worker.issues import Issue, issue
 from worker.profiles.model import PartRow, Profile, with_parts
 
@@ -71,12 +70,10 @@ def _describe(options: Mapping[str, Any]) -> str:
     return ", ".join(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in options.items())
 
 
-def apply_overrides(profile: Profile, overrides: Overrides, skeleton: Skeleton | None = None
-                    ) -> tuple[Profile, list[Issue]]:
-    """The profile with the overrides applied to its part list (bones are not resolved here).
-
-    ``skeleton`` is accepted for call-site symmetry and not used: bones named by overrides are
-    checked when the result is resolved, so each problem is reported once.
+def apply_overrides(profile: Profile, overrides: Overrides) -> tuple[Profile, list[Issue]]:
+    """The profile with the overrides applied to its part list (bones are not resolved here:
+    bones named by overrides are checked when the result is resolved, so each problem is
+    reported once).
 
     Returns
     -------

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import redis
 from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 
@@ -28,7 +27,7 @@ def healthz(settings: SettingsDep, store: StoreDep, broker: BrokerDep) -> Any:  
         broker.ping()
         checks["broker"] = "ok"
         depth = queue_depth(broker, settings.queue)
-    except (redis.RedisError, OSError) as err:  # Redis (store or broker) unreachable or failing
+    except Exception as err:  # noqa: BLE001 - any failure of a check is "unavailable" (503), as before
         doc = problem(issue("JOB_UNAVAILABLE", detail=f"{type(err).__name__}: {err}"))
         body = {**doc.model_dump(mode="json", exclude_none=True), "checks": checks}
         return JSONResponse(body, status_code=503, media_type=PROBLEM_MEDIA_TYPE)
