@@ -151,15 +151,15 @@ def point_segment_distances(points: NDArray[np.floating], start: NDArray[np.floa
                                         else np.array(points, dtype=np.float64))
         return _exact_distances(scratch, a, end, np.zeros(len(scratch)) if out is None else out)
     pts = np.asarray(points)
+    if pts.ndim == 2:  # one segment: as one frame
+        return point_segment_distances(pts[None], np.asarray(start)[None], np.asarray(end)[None],
+                                       exact=False)[0]
     dtype: type[np.floating] = np.float32 if pts.dtype == np.float32 else np.float64
     a = np.asarray(start, dtype=np.float64)
     axis64 = np.asarray(end, dtype=np.float64) - a
     length2 = np.einsum("...i,...i->...", axis64, axis64)
     if pts.ndim == 3 and pts.strides[-1] != pts.itemsize:
         return _plane_distances(pts, a, axis64, length2)
-    if pts.ndim == 2:
-        pts, a, axis64, length2 = pts[None], a[None], axis64[None], length2[None]
-        return point_segment_distances(pts, a, a + axis64, exact=False)[0]
     rel: NDArray[np.floating] = pts.astype(dtype, copy=True)
     rel -= a[:, None, :].astype(dtype)
     axis: NDArray[np.floating] = axis64.astype(dtype)
