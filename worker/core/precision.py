@@ -71,38 +71,61 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
     """
     if half_exact(anim.scales):
         return anim
-    world = anim.world_matrices(parents)
     translations = np.zeros_like(anim.translations)
     rotations = np.zeros_like(anim.rotations)
     scales = np.zeros_like(anim.scales)
-    rounded_world = np.zeros_like(world)
-    # Each parent's rounded transform is inverted once, when it is made, not once per child.
-    rounded_inverse = np.zeros_like(world)
+    pivots_arr = None if pivots is None else np.asarray(pivots, dtype=np.float64)
     depth = tf.joint_depths(parents)
     has_children = np.zeros(len(depth), dtype=bool)
     has_children[parents[parents >= 0]] = True
+    # Every parent is one level up: only the previous level's joints with children are kept,
+    # with their exact world transform, their rounded one and its inverse (inverted once, when
+    # made, not once per child). ``slot``: a joint's index in those.
+    slot = np.zeros(len(depth), dtype=np.intp)
+    world = rounded_world = rounded_inverse = np.zeros((anim.frame_count, 0, 4, 4))
+    # The exact world transforms are made here level by level too (Animation.world_matrices'
+    # arithmetic, the same bits), so that every array of a level stays small.
     for level in range(int(depth.max(initial=0)) + 1):
         idx = np.nonzero(depth == level)[0]
+        source_rotations = anim.rotations[:, idx]
+        exact = tf.compose_trs(anim.translations[:, idx], source_rotations, anim.scales[:, idx])
         if level == 0:
-            relative = world[:, idx]
+            relative = exact
         else:
-            relative = rounded_inverse[:, parents[idx]] @ world[:, idx]
+            above = slot[parents[idx]]
+            exact = world[:, above] @ exact
+            relative = rounded_inverse[:, above] @ exact
         t, r, s = tf.decompose_trs(relative)
         rounded = s.astype(np.float16).astype(np.float64)
-        if pivots is not None:
-            shift = (s - rounded) * np.asarray(pivots, dtype=np.float64)[idx]
-            t = t + np.einsum("...ij,...j->...i", tf.quat_to_matrix3(r), shift)
-        s = rounded
+        # The rotation as a matrix, for the pivot shift and the rounded transform (the sign
+        # flip of the quaternion below gives the same matrix, bit for bit).
+        rotation_matrices = None
+        if pivots_arr is not None:
+            rotation_matrices = tf.quat_to_matrix3(r)
+            shift = (s - rounded) * pivots_arr[idx]
+            t = t + np.einsum("...ij,...j->...i", rotation_matrices, shift)
         # Keep rotations sign-continuous with the source so interpolation takes the short way.
-        flip = np.sum(r * anim.rotations[:, idx], axis=-1, keepdims=True) < 0
-        r = np.where(flip, -r, r)
-        translations[:, idx], rotations[:, idx], scales[:, idx] = t, r, s
-        local = tf.compose_trs(t, r, s)
-        rounded_world[:, idx] = (local if level == 0
-                                 else rounded_world[:, parents[idx]] @ local)
-        inner = idx[has_children[idx]]
-        if len(inner):
-            rounded_inverse[:, inner] = tf.invert_affine(rounded_world[:, inner])
+        dot = r[..., 0] * source_rotations[..., 0]
+        for c in (1, 2, 3):  # summed in np.sum's order: the same sign, bit for bit
+            dot += r[..., c] * source_rotations[..., c]
+        r = np.where((dot < 0)[..., None], -r, r)
+        translations[:, idx], rotations[:, idx], scales[:, idx] = t, r, rounded
+        parent_of = has_children[idx]
+        if not parent_of.any():
+            continue
+        if not parent_of.all():
+            t, r, rounded, exact = t[:, parent_of], r[:, parent_of], rounded[:, parent_of], \
+                exact[:, parent_of]
+            if rotation_matrices is not None:
+                rotation_matrices = rotation_matrices[:, parent_of]
+        if rotation_matrices is None:
+            rotation_matrices = tf.quat_to_matrix3(r)
+        local = tf.affine_from_parts(t, rotation_matrices, rounded)
+        inner = idx[parent_of]
+        rounded_world = local if level == 0 else rounded_world[:, slot[parents[inner]]] @ local
+        rounded_inverse = tf.invert_affine(rounded_world)
+        world = exact
+        slot[inner] = np.arange(len(inner))
     return Animation(anim.name, anim.fps, anim.start_frame, translations, rotations, scales)
 
 

@@ -17,6 +17,12 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 
+# Most of these work one matrix entry or quaternion component at a time: numpy runs each as one
+# long (strided) loop, where an operation over a trailing axis of 3 or 4 (``m / s[..., None, :]``)
+# runs as many 3-long loops, several times slower. The arithmetic (and so every bit) is the
+# same as the whole-array form.
+
+
 def quat_to_matrix3(quats: NDArray[np.floating]) -> Array:
     """Rotation matrices from unit quaternions.
 
@@ -30,20 +36,39 @@ def quat_to_matrix3(quats: NDArray[np.floating]) -> Array:
     rot : (..., 3, 3) float64
     """
     q = np.asarray(quats, dtype=np.float64)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = q / np.where(norm > 0, norm, 1.0)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rot = np.zeros((*q.shape[:-1], 3, 3))
-    rot[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    rot[..., 0, 1] = 2 * (x * y - z * w)
-    rot[..., 0, 2] = 2 * (x * z + y * w)
-    rot[..., 1, 0] = 2 * (x * y + z * w)
-    rot[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    rot[..., 1, 2] = 2 * (y * z - x * w)
-    rot[..., 2, 0] = 2 * (x * z - y * w)
-    rot[..., 2, 1] = 2 * (y * z + x * w)
-    rot[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    _rotation_entries(rot, q)
     return rot
+
+
+def _rotation_entries(out: Array, quats: Array, scales: Array | None = None) -> None:
+    """Write the rotation matrices of ``quats`` (..., 4), times ``scales`` (..., 3) per column
+    when given, into ``out`` (..., 3+, 3+)."""
+    q = quats
+    norm = np.sqrt(_sum_of_squares(q[..., 0], q[..., 1], q[..., 2], q[..., 3]))
+    norm = np.where(norm > 0, norm, 1.0)
+    x, y, z, w = q[..., 0] / norm, q[..., 1] / norm, q[..., 2] / norm, q[..., 3] / norm
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    xw, yw, zw = x * w, y * w, z * w
+    entries = ((1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)),
+               (2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)),
+               (2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)))
+    for i, row in enumerate(entries):
+        for j, entry in enumerate(row):
+            if scales is None:
+                out[..., i, j] = entry
+            else:
+                np.multiply(entry, scales[..., j], out=out[..., i, j])
+
+
+def _sum_of_squares(*parts: Array) -> Array:
+    """``((a*a + b*b) + c*c) + ...``, the order in which ``np.linalg.norm`` sums a short axis
+    (so the same bits), without its short-axis reduction's cost."""
+    total = parts[0] * parts[0]
+    for part in parts[1:]:
+        total += part * part
+    return total
 
 
 def matrix3_to_quat(rot: NDArray[np.floating]) -> Array:
@@ -53,33 +78,44 @@ def matrix3_to_quat(rot: NDArray[np.floating]) -> Array:
     denominators is used per matrix, so it is stable for every rotation.
     """
     m = np.asarray(rot, dtype=np.float64)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    return _quat_from_entries([[m[..., i, j] for j in range(3)] for i in range(3)])
+
+
+def _quat_from_entries(m: list[list[Array]]) -> Array:
+    """:func:`matrix3_to_quat` of the matrices whose entry ``(i, j)`` is ``m[i][j]`` (...)."""
+    m00, m11, m22 = m[0][0], m[1][1], m[2][2]
     trace = m00 + m11 + m22
-    candidates = np.stack([trace, m00, m11, m22], axis=-1)
-    pick = np.argmax(candidates, axis=-1)
-    q = np.zeros((*m.shape[:-2], 4))
-    # case 0: w largest
-    s = np.sqrt(np.maximum(1.0 + trace, 1e-300)) * 2
-    q0 = np.stack(
-        [(m[..., 2, 1] - m[..., 1, 2]) / s, (m[..., 0, 2] - m[..., 2, 0]) / s,
-         (m[..., 1, 0] - m[..., 0, 1]) / s, 0.25 * s], axis=-1)
-    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2
-    q1 = np.stack(
-        [0.25 * s, (m[..., 0, 1] + m[..., 1, 0]) / s, (m[..., 0, 2] + m[..., 2, 0]) / s,
-         (m[..., 2, 1] - m[..., 1, 2]) / s], axis=-1)
-    s = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-300)) * 2
-    q2 = np.stack(
-        [(m[..., 0, 1] + m[..., 1, 0]) / s, 0.25 * s, (m[..., 1, 2] + m[..., 2, 1]) / s,
-         (m[..., 0, 2] - m[..., 2, 0]) / s], axis=-1)
-    s = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-300)) * 2
-    q3 = np.stack(
-        [(m[..., 0, 2] + m[..., 2, 0]) / s, (m[..., 1, 2] + m[..., 2, 1]) / s, 0.25 * s,
-         (m[..., 1, 0] - m[..., 0, 1]) / s], axis=-1)
-    for case, cand in enumerate((q0, q1, q2, q3)):
-        sel = pick == case
-        q[sel] = cand[sel]
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., 3:4] < 0, -q, q)
+    # The case per matrix: the largest of trace, m00, m11, m22, the first of equals (argmax).
+    best = np.maximum(np.maximum(trace, m00), np.maximum(m11, m22))
+    not0 = trace != best
+    case1 = not0 & (m00 == best)
+    not01 = not0 & (m00 != best)
+    case2 = not01 & (m11 == best)
+    case3 = not01 & (m11 != best) & (m22 == best)
+
+    def per_case(v0: Array, v1: Array, v2: Array, v3: Array) -> Array:
+        return np.where(case3, v3, np.where(case2, v2, np.where(case1, v1, v0)))
+
+    s = np.sqrt(np.maximum(per_case(1.0 + trace, 1.0 + m00 - m11 - m22, 1.0 + m11 - m00 - m22,
+                                    1.0 + m22 - m00 - m11), 1e-300)) * 2
+    # Each case's own component (w, x, y, z for cases 0-3) is s / 4, the others are these
+    # sums and differences over s: each computed once, with the picked case's s only.
+    d21 = (m[2][1] - m[1][2]) / s
+    d02 = (m[0][2] - m[2][0]) / s
+    d10 = (m[1][0] - m[0][1]) / s
+    a01 = (m[0][1] + m[1][0]) / s
+    a02 = (m[0][2] + m[2][0]) / s
+    a12 = (m[1][2] + m[2][1]) / s
+    quarter = 0.25 * s
+    parts = (per_case(d21, quarter, a01, a02), per_case(d02, a01, quarter, a12),
+             per_case(d10, a02, a12, quarter), per_case(quarter, d21, d02, d10))
+    norm = np.sqrt(_sum_of_squares(*parts))
+    negative_w = parts[3] / norm < 0
+    q = np.zeros((*trace.shape, 4))
+    for c, part in enumerate(parts):
+        q[..., c] = part / norm
+        np.negative(q[..., c], out=q[..., c], where=negative_w)
+    return q
 
 
 def compose_trs(
@@ -100,10 +136,44 @@ def compose_trs(
     matrices : (..., 4, 4) float64
     """
     t = np.asarray(translations, dtype=np.float64)
-    rs = quat_to_matrix3(rotations) * np.asarray(scales, dtype=np.float64)[..., None, :]
-    out = np.zeros((*t.shape[:-1], 4, 4))
-    out[..., :3, :3] = rs
-    out[..., :3, 3] = t
+    out = _affine_frame(t)
+    _rotation_entries(out, np.asarray(rotations, dtype=np.float64),
+                      np.asarray(scales, dtype=np.float64))
+    return out
+
+
+def affine_from_parts(translations: NDArray[np.floating], rotation_matrices: NDArray[np.floating],
+                      scales: NDArray[np.floating]) -> Array:
+    """``T @ R @ S`` matrices from rotation matrices: :func:`compose_trs` (the same bits) for a
+    caller that has the matrices already.
+
+    Parameters
+    ----------
+    translations : (..., 3) float
+    rotation_matrices : (..., 3, 3) float
+    scales : (..., 3) float
+
+    Returns
+    -------
+    matrices : (..., 4, 4) float64
+    """
+    t = np.asarray(translations, dtype=np.float64)
+    rot = np.asarray(rotation_matrices, dtype=np.float64)
+    s = np.asarray(scales, dtype=np.float64)
+    out = _affine_frame(t)
+    for i in range(3):
+        for j in range(3):
+            np.multiply(rot[..., i, j], s[..., j], out=out[..., i, j])
+    return out
+
+
+def _affine_frame(translations: Array) -> Array:
+    """(..., 4, 4) with ``translations`` in the last column and the bottom row ``0 0 0 1``; the
+    3x3 block is left for the caller to fill."""
+    out = np.zeros((*translations.shape[:-1], 4, 4))
+    for i in range(3):
+        out[..., i, 3] = translations[..., i]
+        out[..., 3, i] = 0.0
     out[..., 3, 3] = 1.0
     return out
 
@@ -122,14 +192,40 @@ def decompose_trs(matrices: NDArray[np.floating]) -> tuple[Array, Array, Array]:
     scales : (..., 3) float64
     """
     m = np.asarray(matrices, dtype=np.float64)
-    translations = m[..., :3, 3].copy()
-    basis = m[..., :3, :3]
-    scales = np.linalg.norm(basis, axis=-2)
-    flip = np.linalg.det(basis) < 0
-    scales[..., 0] = np.where(flip, -scales[..., 0], scales[..., 0])
-    safe = np.where(np.abs(scales) > 1e-300, scales, 1.0)
-    rotations = matrix3_to_quat(basis / safe[..., None, :])
+    translations = np.zeros((*m.shape[:-2], 3))
+    for i in range(3):
+        translations[..., i] = m[..., i, 3]
+    b = [[m[..., i, j] for j in range(3)] for i in range(3)]
+    # Column norms summed in np.linalg.norm's order: the same bits.
+    norms = [np.sqrt(_sum_of_squares(b[0][j], b[1][j], b[2][j])) for j in range(3)]
+    flip = _negative_determinant(m, b, norms)
+    norms[0] = np.where(flip, -norms[0], norms[0])
+    scales = np.zeros((*m.shape[:-2], 3))
+    safe = []
+    for j in range(3):
+        scales[..., j] = norms[j]
+        safe.append(np.where(np.abs(norms[j]) > 1e-300, norms[j], 1.0))
+    rotations = _quat_from_entries([[b[i][j] / safe[j] for j in range(3)] for i in range(3)])
     return translations, rotations, scales
+
+
+def _negative_determinant(matrices: Array, b: list[list[Array]], column_norms: list[Array]
+                          ) -> NDArray[np.bool_]:
+    """``np.linalg.det(matrices[..., :3, :3]) < 0``, from the entries ``b`` and column norms.
+
+    The closed form has the sign of LAPACK's LU whenever ``|det|`` is not tiny against its
+    bound (the product of the column norms): both are then far from zero compared with their
+    rounding errors. The rest (near-singular, zero or non-finite) go to LAPACK.
+    """
+    det = (b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+           - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+           + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]))
+    bound = column_norms[0] * column_norms[1] * column_norms[2]
+    unsure = ~(np.abs(det) > 1e-8 * bound)
+    negative = np.asarray(det < 0)
+    if unsure.any():
+        negative[unsure] = np.linalg.det(matrices[..., :3, :3][unsure]) < 0
+    return negative
 
 
 def continuous_quaternions(quats: NDArray[np.floating]) -> Array:
@@ -167,7 +263,11 @@ def invert_affine(matrices: NDArray[np.floating]) -> Array:
     m = np.asarray(matrices, dtype=np.float64)
     inv3 = np.linalg.inv(m[..., :3, :3])
     out = np.zeros_like(m)
-    out[..., :3, :3] = inv3
+    for i in range(3):
+        for j in range(3):
+            out[..., i, j] = inv3[..., i, j]
+        out[..., 3, i] = 0.0
+    # einsum's summation order depends on the memory layout: kept, for the same bits.
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", inv3, m[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
