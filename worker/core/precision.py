@@ -71,30 +71,35 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
     """
     if half_exact(anim.scales):
         return anim
-    translations = np.zeros_like(anim.translations)
-    rotations = np.zeros_like(anim.rotations)
-    scales = np.zeros_like(anim.scales)
     pivots_arr = None if pivots is None else np.asarray(pivots, dtype=np.float64)
     depth = tf.joint_depths(parents)
+    levels = int(depth.max(initial=0)) + 1
     has_children = np.zeros(len(depth), dtype=bool)
     has_children[parents[parents >= 0]] = True
+    # Joint-major, level after level: a level's joints are one contiguous block of every array.
+    order = np.argsort(depth, kind="stable")
+    bounds = np.searchsorted(depth[order], np.arange(levels + 1))
+    source_t, source_r, source_s = (
+        np.ascontiguousarray(np.swapaxes(a, 0, 1)[order], dtype=np.float64)
+        for a in (anim.translations, anim.rotations, anim.scales))
+    out_t, out_r, out_s = (np.zeros_like(a) for a in (source_t, source_r, source_s))
     # Every parent is one level up: only the previous level's joints with children are kept,
     # with their exact world transform, their rounded one and its inverse (inverted once, when
     # made, not once per child). ``slot``: a joint's index in those.
     slot = np.zeros(len(depth), dtype=np.intp)
-    world = rounded_world = rounded_inverse = np.zeros((anim.frame_count, 0, 4, 4))
+    world = rounded_world = rounded_inverse = np.zeros((0, anim.frame_count, 4, 4))
     # The exact world transforms are made here level by level too (Animation.world_matrices'
     # arithmetic, the same bits), so that every array of a level stays small.
-    for level in range(int(depth.max(initial=0)) + 1):
-        idx = np.nonzero(depth == level)[0]
-        source_rotations = anim.rotations[:, idx]
-        exact = tf.compose_trs(anim.translations[:, idx], source_rotations, anim.scales[:, idx])
+    for level in range(levels):
+        block = slice(bounds[level], bounds[level + 1])
+        joints = order[block]
+        exact = tf.compose_trs(source_t[block], source_r[block], source_s[block])
         if level == 0:
             relative = exact
         else:
-            above = slot[parents[idx]]
-            exact = world[:, above] @ exact
-            relative = rounded_inverse[:, above] @ exact
+            above = slot[parents[joints]]
+            exact = world[above] @ exact
+            relative = rounded_inverse[above] @ exact
         t, r, s = tf.decompose_trs(relative)
         rounded = s.astype(np.float16).astype(np.float64)
         # The rotation as a matrix, for the pivot shift and the rounded transform (the sign
@@ -102,30 +107,35 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
         rotation_matrices = None
         if pivots_arr is not None:
             rotation_matrices = tf.quat_to_matrix3(r)
-            shift = (s - rounded) * pivots_arr[idx]
+            shift = (s - rounded) * pivots_arr[joints][:, None, :]
             t = t + np.einsum("...ij,...j->...i", rotation_matrices, shift)
         # Keep rotations sign-continuous with the source so interpolation takes the short way.
-        dot = r[..., 0] * source_rotations[..., 0]
+        source = source_r[block]
+        dot = r[..., 0] * source[..., 0]
         for c in (1, 2, 3):  # summed in np.sum's order: the same sign, bit for bit
-            dot += r[..., c] * source_rotations[..., c]
+            dot += r[..., c] * source[..., c]
         r = np.where((dot < 0)[..., None], -r, r)
-        translations[:, idx], rotations[:, idx], scales[:, idx] = t, r, rounded
-        parent_of = has_children[idx]
+        out_t[block], out_r[block], out_s[block] = t, r, rounded
+        parent_of = has_children[joints]
         if not parent_of.any():
             continue
         if not parent_of.all():
-            t, r, rounded, exact = t[:, parent_of], r[:, parent_of], rounded[:, parent_of], \
-                exact[:, parent_of]
+            t, r, rounded, exact = t[parent_of], r[parent_of], rounded[parent_of], \
+                exact[parent_of]
             if rotation_matrices is not None:
-                rotation_matrices = rotation_matrices[:, parent_of]
+                rotation_matrices = rotation_matrices[parent_of]
         if rotation_matrices is None:
             rotation_matrices = tf.quat_to_matrix3(r)
         local = tf.affine_from_parts(t, rotation_matrices, rounded)
-        inner = idx[parent_of]
-        rounded_world = local if level == 0 else rounded_world[:, slot[parents[inner]]] @ local
+        inner = joints[parent_of]
+        rounded_world = local if level == 0 else rounded_world[slot[parents[inner]]] @ local
         rounded_inverse = tf.invert_affine(rounded_world)
         world = exact
         slot[inner] = np.arange(len(inner))
+    position = np.zeros_like(order)
+    position[order] = np.arange(len(order))
+    translations, rotations, scales = (np.ascontiguousarray(np.swapaxes(a[position], 0, 1))
+                                       for a in (out_t, out_r, out_s))
     return Animation(anim.name, anim.fps, anim.start_frame, translations, rotations, scales)
 
 
