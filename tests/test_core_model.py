@@ -65,6 +65,40 @@ def test_decompose_inverts_compose_including_mirror() -> None:
     assert np.abs(m - m2).max() < 1e-12
 
 
+def test_affine_from_parts_is_compose_bit_for_bit() -> None:
+    rng = np.random.default_rng(12)
+    t, q = rng.normal(size=(40, 5, 3)), random_quats(rng, 200).reshape(40, 5, 4)
+    s = rng.uniform(-2, 2, size=(40, 5, 3))
+    assert np.array_equal(tf.affine_from_parts(t, tf.quat_to_matrix3(q), s),
+                          tf.compose_trs(t, q, s))
+
+
+def test_mirror_sign_is_lapacks_for_near_singular_and_zero_scales() -> None:
+    rng = np.random.default_rng(13)
+    m = tf.compose_trs(rng.normal(size=(60, 3)), random_quats(rng, 60),
+                       rng.uniform(0.5, 2, size=(60, 3)) * rng.choice([-1, 1], size=(60, 3)))
+    m[:10, :3, 1] = m[:10, :3, 0] * (1 + 1e-13)  # nearly dependent columns: LAPACK decides
+    m[10:20, :3, 2] = 0.0  # a zero scale
+    m[20:25, :3, 2] *= 1e-200  # tiny but not zero
+    _, _, scales = tf.decompose_trs(m)
+    assert np.array_equal(scales[:, 0] < 0, np.linalg.det(m[:, :3, :3]) < 0)
+
+
+def test_matrix3_to_quat_with_tied_diagonals() -> None:
+    # Signed permutation matrices (every quarter turn): ties between the Shepperd candidates.
+    rotations = []
+    for perm in ([0, 1, 2], [1, 2, 0], [2, 0, 1], [1, 0, 2], [0, 2, 1], [2, 1, 0]):
+        for signs in np.ndindex(2, 2, 2):
+            r = np.zeros((3, 3))
+            r[[0, 1, 2], perm] = np.where(np.array(signs) == 1, -1.0, 1.0)
+            if np.linalg.det(r) > 0:
+                rotations.append(r)
+    rot = np.array(rotations)
+    q = tf.matrix3_to_quat(rot)
+    assert len(rot) == 24 and (q[:, 3] >= 0).all()
+    assert np.abs(tf.quat_to_matrix3(q) - rot).max() < 1e-15
+
+
 def test_invert_affine() -> None:
     rng = np.random.default_rng(3)
     m = tf.compose_trs(rng.normal(size=(50, 3)), random_quats(rng, 50), rng.uniform(0.5, 2, (50, 3)))

@@ -64,3 +64,23 @@ def test_stored_animations_are_float32_and_half_exact() -> None:
     assert np.array_equal(stored.translations.astype(np.float32), stored.translations)
     assert np.array_equal(stored.rotations.astype(np.float32), stored.rotations)
     assert half_exact(stored.scales)
+
+
+def test_joint_order_does_not_change_the_fit() -> None:
+    # Another parents-first order of the same skeleton (each level backwards) gives every joint
+    # the same fitted values, bit for bit: the fit works level by level, whatever the order.
+    rig = squash_and_stretch_rig()
+    anim, parents = rig.animations[0], rig.skeleton.parents
+    pivots = scale_pivots(rig)
+    depth = np.zeros(len(parents), dtype=int)
+    for j, p in enumerate(parents):
+        depth[j] = depth[p] + 1 if p >= 0 else 0
+    order = np.lexsort((-np.arange(len(parents)), depth))
+    position = np.argsort(order)
+    reordered = np.where(parents[order] >= 0, position[parents[order]], -1)
+    moved = replace(anim, translations=anim.translations[:, order],
+                    rotations=anim.rotations[:, order], scales=anim.scales[:, order])
+    fitted = fit_to_half_scales(anim, parents, pivots)
+    fitted_moved = fit_to_half_scales(moved, reordered, pivots[order])
+    for key in ("translations", "rotations", "scales"):
+        assert np.array_equal(getattr(fitted_moved, key), getattr(fitted, key)[:, order])
