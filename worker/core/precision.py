@@ -82,7 +82,9 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
     source_t, source_r, source_s = (
         np.ascontiguousarray(np.swapaxes(a, 0, 1)[order], dtype=np.float64)
         for a in (anim.translations, anim.rotations, anim.scales))
-    out_t, out_r, out_s = (np.zeros_like(a) for a in (source_t, source_r, source_s))
+    out_t, out_r, out_s = (np.zeros(s.shape, dtype=a.dtype) for s, a in
+                           ((source_t, anim.translations), (source_r, anim.rotations),
+                            (source_s, anim.scales)))
     # Every parent is one level up: only the previous level's joints with children are kept,
     # with their exact world transform, their rounded one and its inverse (inverted once, when
     # made, not once per child). ``slot``: a joint's index in those.
