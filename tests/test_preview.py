@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +172,10 @@ def test_png_writer_round_trips_the_pixels(tmp_path: Path) -> None:
     assert (_image(path) == pixels).all()
     with Image.open(path) as img:
         assert img.size == (53, 37)
+    # Rows fed to the deflate stream one by one: the same IDAT as one buffer of all rows.
+    rows = np.zeros((37, 3 * 53 + 1), dtype=np.uint8)
+    rows[:, 1:] = pixels.reshape(37, -1)
+    assert zlib.compress(rows.tobytes(), 1) in path.read_bytes()
 
 
 def _humanoid_view():

@@ -972,15 +972,24 @@ def save_png(image: PILImage.Image, path: Path) -> None:
     Pillow's PNG writer tries four row filters on every row and keeps the one whose bytes
     sum smallest, which costs about as much as the deflate itself; on these pictures (flat
     colours, mostly background) unfiltered rows deflate as small or smaller, in about half
-    the time. Any PNG reader decodes the same pixels.
+    the time. Any PNG reader decodes the same pixels. The rows go into the deflate stream
+    one by one, each after its filter-type byte, straight from Pillow's bytes: the same
+    stream as from one buffer of all rows (so the same file), without building that buffer
+    nor copying the picture first (together about a third of the time of a picture).
     """
     width, height = image.size
-    rows = np.zeros((height, 3 * width + 1), dtype=np.uint8)  # column 0: filter type None
-    rows[:, 1:] = np.frombuffer(image.convert("RGB").tobytes(), dtype=np.uint8).reshape(
-        height, 3 * width)
+    pixels = memoryview(image.tobytes() if image.mode == "RGB" else image.convert("RGB").tobytes())
+    stride = 3 * width
+    deflate = zlib.compressobj(1)
+    no_filter = b"\x00"
+    idat = []
+    for start in range(0, height * stride, stride):
+        idat.append(deflate.compress(no_filter))
+        idat.append(deflate.compress(pixels[start:start + stride]))
+    idat.append(deflate.flush())
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
     path.write_bytes(_PNG_SIGNATURE + _png_chunk(b"IHDR", header)
-                     + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), 1)) + _png_chunk(b"IEND", b""))
+                     + _png_chunk(b"IDAT", b"".join(idat)) + _png_chunk(b"IEND", b""))
 
 
 def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QAResult | None,
