@@ -1,12 +1,16 @@
 """The speed paths of one fit keep its results: half-precision clips computed once (and, for
 several clips, in one pass), the writer's modules imported while the loader child reads the
-file, and the coded outcomes when QA, the previews or the job itself fail; no thread or
-temporary folder outlives a failed job."""
+file, the previews drawn in a forked child beside the USD write, and the coded outcomes when
+QA, the previews or the job itself fail; no thread, child process or temporary folder
+outlives a failed job."""
 
 from __future__ import annotations
 
 import gc
+import os
+import signal
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -155,3 +159,84 @@ def test_progress_stages_keep_their_order(source: Path, tmp_path: Path) -> None:
     assert list(result.report.timings) == ["import_s", "profile_s", "fit_s", "qa_s", "write_s",
                                            "validate_s", "preview_s", "total_s"]
     assert set(result.report.outputs.previews) == {"front", "side", "frames"}
+
+
+# --------------------------------------------------------------------------------------------
+# The previews beside the write (worker.pipeline.beside)
+# --------------------------------------------------------------------------------------------
+
+
+def _pixels(folder: Path) -> dict[str, bytes]:
+    from PIL import Image
+
+    return {p.name: Image.open(p).tobytes() for p in sorted(folder.glob("*.png"))}
+
+
+def test_previews_are_drawn_in_a_child_and_equal_the_inline_ones(
+        source: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.pipeline.preview
+
+    real = worker.pipeline.preview.write_previews
+
+    def recorded(folder: Path, *args: Any) -> Any:
+        (folder.parent / f"drawn_by_{os.getpid()}").touch()  # the child's memory is its own
+        return real(folder, *args)
+
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", recorded)
+    forked = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "forked" / "a"))
+    drawn_by = [int(p.name.rsplit("_", 1)[1]) for p in (tmp_path / "forked").glob("drawn_by_*")]
+    assert drawn_by and drawn_by != [os.getpid()]
+    monkeypatch.setenv("CAPFIT_DEBUG", "1")  # debug: the step runs in this process
+    inline = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "inline" / "a"))
+    assert [int(p.name.rsplit("_", 1)[1]) for p in (tmp_path / "inline").glob("drawn_by_*")] \
+        == [os.getpid()]
+    assert set(forked.report.outputs.previews) == {"front", "side", "frames"}
+    assert forked.report.outputs.previews.keys() == inline.report.outputs.previews.keys()
+    assert _pixels(tmp_path / "forked" / "a") == _pixels(tmp_path / "inline" / "a")
+    assert forked.report.timings["preview_s"] > 0
+    assert codes(forked) == codes(inline)
+
+
+def test_a_preview_child_that_dies_is_a_preview_failure(source: Path, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.pipeline.preview
+
+    def dies(*args: object) -> None:
+        os.kill(os.getpid(), signal.SIGKILL)  # as a crash in native code would end it
+
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", dies)
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    assert codes(result)[-1] == "QA_PREVIEW_FAILED"
+    assert "SIGKILL" in result.issues[-1].message
+    assert result.report.ok and result.report.outputs.previews == {}
+    assert (tmp_path / "out" / "colliders.usda").is_file()
+    assert not list((tmp_path / "out").glob("*.png"))
+
+
+def test_an_interrupted_job_stops_its_preview_child(source: Path, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.pipeline.preview
+
+    pid_file = tmp_path / "child.pid"
+
+    def slow(*args: object) -> None:
+        pid_file.write_text(str(os.getpid()))
+        time.sleep(60)
+
+    def progress(name: str, fraction: float) -> None:
+        if name == "validate":
+            deadline = time.monotonic() + 20
+            while not pid_file.exists() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            raise Stop
+
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", slow)
+    started = time.monotonic()
+    with pytest.raises(Stop):
+        fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out" / "a"), progress,
+                  interruptions=(Stop,))
+    assert time.monotonic() - started < 30  # the child's minute was not waited for
+    child = int(pid_file.read_text())
+    with pytest.raises(ProcessLookupError):  # killed and reaped: no such process
+        os.kill(child, 0)
+    assert not (tmp_path / "out").exists() or list((tmp_path / "out").iterdir()) == []

@@ -92,6 +92,7 @@ def run_isolated(
     when it ends gets its whole ``timeout`` from then on; one whose call took longer than
     ``timeout`` is a timeout even if its answer was already waiting.
     """
+    _reap_finished()  # children whose answers were read earlier (the reserve's, a step's)
     reserved = _send_to_reserve(func, args, memory_bytes)
     if reserved is not None:
         return _answer_of_reserve(reserved, timeout, file, memory_bytes)
@@ -258,24 +259,73 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
                        memory_bytes: int | None) -> Any:
     """Read the reserve child's framed answer as soon as it is whole (its exit, which
     unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it)."""
-    deadline = time.monotonic() + timeout
-    pid, fd = reserved.pid, reserved.answers
-    try:
-        data = _read_answer(lambda: _wait_readable(fd, pid, deadline, timeout, file), fd,
-                            memory_bytes,
-                            lambda n: _oversized(file, n, lambda: _kill_child(pid)))
-        if data is None:  # it ended without a whole answer: how it ended is the error
-            _, status = os.waitpid(pid, 0)
-            raise _exit_error(os.waitstatus_to_exitcode(status), file, memory_bytes)
-    except BaseException as err:
-        if not isinstance(err, CapfitError):
-            _kill_child(pid)  # interrupted (the job's soft time limit): it must not load on
-        raise
-    else:
-        _unreaped.append(pid)
-    finally:
-        os.close(fd)
-    return _decode(data, file, memory_bytes, timeout)
+    return Forked(reserved.pid, reserved.answers, time.monotonic() + timeout, timeout, file,
+                  memory_bytes).result()
+
+
+# --- a call beside this process's own work ----------------------------------------------
+
+
+@dataclass
+class Forked:
+    """A call running in a forked child (:func:`fork_call`, the reserve): :meth:`result`
+    reads its answer, :meth:`cancel` stops it."""
+
+    pid: int
+    answers: int
+    """Read end of the pipe the child answers on (closed once the answer is read)."""
+    deadline: float
+    """``time.monotonic()`` past which the child is killed (``IMPORT_LOADER_TIMEOUT``)."""
+    timeout: float
+    file: str
+    memory_bytes: int | None = None
+    done: bool = False
+
+    def result(self) -> Any:
+        """The call's value, or its error, as :func:`run_isolated` reports them; read as soon
+        as the answer is whole (the child's exit is not waited for: it is reaped later)."""
+        if self.done:
+            raise RuntimeError("the answer of a forked call is read once")
+        self.done = True
+        pid, fd, file = self.pid, self.answers, self.file
+        try:
+            data = _read_answer(
+                lambda: _wait_readable(fd, pid, self.deadline, self.timeout, file), fd,
+                self.memory_bytes, lambda n: _oversized(file, n, lambda: _kill_child(pid)))
+            if data is None:  # it ended without a whole answer: how it ended is the error
+                _, status = os.waitpid(pid, 0)
+                raise _exit_error(os.waitstatus_to_exitcode(status), file, self.memory_bytes)
+        except BaseException as err:
+            if not isinstance(err, CapfitError):
+                _kill_child(pid)  # interrupted (the job's soft time limit): it must not go on
+            raise
+        else:
+            _unreaped.append(pid)
+        finally:
+            os.close(fd)
+        return _decode(data, file, self.memory_bytes, self.timeout)
+
+    def cancel(self) -> None:
+        """Stop the child if its answer was not read (the caller failed or was interrupted)."""
+        if not self.done:
+            self.done = True
+            _kill_child(self.pid)
+            with contextlib.suppress(OSError):
+                os.close(self.answers)
+
+
+def fork_call(func: Callable[..., Any], *args: Any, timeout: float = 300.0,
+              memory_bytes: int | None = None, file: str = "") -> Forked:
+    """Start ``func(*args)`` in a forked child and return at once; the child sees this
+    process's memory as it is now (nothing is pickled on the way in), its answer comes back
+    as :func:`run_isolated`'s does. The child must not use OpenUSD (see the module)."""
+    _reap_finished()
+    read_fd, write_fd = _answer_pipe()
+    pid = os.fork()
+    if pid == 0:  # child
+        _child_main((read_fd,), lambda: _serve_call(write_fd, func, args, memory_bytes))
+    os.close(write_fd)
+    return Forked(pid, read_fd, time.monotonic() + timeout, timeout, file, memory_bytes)
 
 
 MAX_LOADS_PER_PROCESS = 25

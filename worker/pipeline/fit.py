@@ -28,6 +28,7 @@ from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Rig
 from worker.files import atomic_write
 from worker.issues import CapfitError, Issue, Severity, has_errors, issue
+from worker.pipeline.beside import Beside
 from worker.pipeline.load import load_normalized, with_default_clip
 from worker.pipeline.output import staged_folder
 
@@ -180,31 +181,39 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 
     destination = Path(request.output_dir)
     with staged_folder(destination) as tmp:  # an OSError in here: USD_WRITE_FAILED
-        layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
-                             kinematic=request.physics in ("kinematic", "ragdoll"),
-                             ragdoll=request.physics == "ragdoll")
-        issues += layers.issues
-        timings["write_s"] = time.perf_counter() - mark
-        progress("validate", 0.8)
-        mark = time.perf_counter()
-        issues += validate_asset(layers.root_layer)
-        timings["validate_s"] = time.perf_counter() - mark
-        previews: dict[str, Path] = {}
-        if request.previews and qa_result is not None:
-            # PIL: only for a fit with previews (imported during the load, _import_fit_modules).
-            from worker.pipeline.preview import write_previews
-
-            progress("preview", 0.9)
+        # The previews need QA but nothing the writer makes: drawn beside the write and the
+        # validation on a second core (worker.pipeline.beside).
+        drawing = (Beside(_draw_previews, tmp, rig, fits, qa_result, asset_name, stored,
+                          label=str(input_path))
+                   if request.previews and qa_result is not None else None)
+        try:
+            layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
+                                 kinematic=request.physics in ("kinematic", "ragdoll"),
+                                 ragdoll=request.physics == "ragdoll")
+            issues += layers.issues
+            timings["write_s"] = time.perf_counter() - mark
+            progress("validate", 0.8)
             mark = time.perf_counter()
-            try:
-                previews = write_previews(tmp, rig, fits, qa_result, asset_name, stored)
-            except OSError:
-                raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
-            except Exception as err:
-                if debug_enabled() or isinstance(err, interruptions):
-                    raise
-                issues.append(issue("QA_PREVIEW_FAILED", detail=f"{type(err).__name__}: {err}"))
-            timings["preview_s"] = time.perf_counter() - mark
+            issues += validate_asset(layers.root_layer)
+            timings["validate_s"] = time.perf_counter() - mark
+            previews: dict[str, Path] = {}
+            if drawing is not None:
+                progress("preview", 0.9)
+                try:
+                    previews = drawing.result()
+                except OSError:
+                    raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
+                except CapfitError as err:  # the child died: the pictures are what is missing
+                    issues.append(issue("QA_PREVIEW_FAILED", detail=err.issue.message))
+                except Exception as err:
+                    if debug_enabled() or isinstance(err, interruptions):
+                        raise
+                    issues.append(issue("QA_PREVIEW_FAILED",
+                                        detail=f"{type(err).__name__}: {err}"))
+                timings["preview_s"] = drawing.seconds
+        finally:
+            if drawing is not None:
+                drawing.cancel()
         timings["total_s"] = time.perf_counter() - started
         # pydantic models: imported during the load (_import_fit_modules).
         from worker.pipeline.report import build_report
@@ -402,3 +411,12 @@ def validate_asset(root_layer: Path) -> list[Issue]:
             found.append(issue("USD_VALIDATION_ERROR", ", ".join(finding.sites),
                                validator=finding.validator, detail=finding.message))
     return found
+
+
+def _draw_previews(folder: Path, rig: Rig, fits: list[CapsuleFit], qa: QAResult, asset_name: str,
+                   stored: list[Animation]) -> dict[str, Path]:
+    """The preview step (run beside the USD write: :class:`~worker.pipeline.beside.Beside`)."""
+    # PIL: only for a fit with previews (imported during the load, _import_fit_modules).
+    from worker.pipeline.preview import write_previews
+
+    return write_previews(folder, rig, fits, qa, asset_name, stored)

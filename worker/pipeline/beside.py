@@ -1,0 +1,76 @@
+"""A step of a fit run in a forked child while this process goes on with the next ones.
+
+The previews need the QA result but nothing the USD writer makes, and the writer needs
+nothing from them: on a machine with a second core they can be drawn while the layers are
+written and validated. A thread would not do: both steps are many small numpy, Pillow and
+OpenUSD calls that hold the GIL (measured: no wall time saved, 10 % more CPU). A forked
+child sees the rig, the fits and the QA result as they are (copy-on-write, nothing pickled
+on the way in) and sends back only what the step returns.
+
+The step behaves as if it ran here: its value, or the exception it raised (re-raised here,
+so the caller's handling of an unwritable folder, a failure or an interruption is the same),
+and the seconds it took in the child. A child that dies or cannot answer is a
+:class:`~worker.issues.CapfitError` from :meth:`Beside.result`. Where there is no ``fork``
+(or with ``CAPFIT_DEBUG``, for a traceback of the step itself), the step runs here when its
+result is asked for.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import time
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+from worker.config import debug_enabled
+from worker.exchange.sandbox import Forked, fork_call
+
+T = TypeVar("T")
+
+STEP_TIMEOUT_S = 900.0
+"""A step's child is killed after this long (a job's own time limit is shorter)."""
+
+
+def _outcome(func: Callable[..., T], args: tuple[Any, ...]) -> tuple[bool, Any, float]:
+    """In the child: ``(True, value, seconds)`` or ``(False, exception, seconds)``."""
+    started = time.perf_counter()
+    try:
+        value = func(*args)
+    except BaseException as err:  # noqa: BLE001 - the step's own error goes back to be raised in the parent
+        try:
+            pickle.loads(pickle.dumps(err))
+        except Exception:  # noqa: BLE001 - any exception type may refuse (un)pickling: send its text
+            err = RuntimeError(f"{type(err).__name__}: {err}")
+        return False, err, time.perf_counter() - started
+    return True, value, time.perf_counter() - started
+
+
+class Beside(Generic[T]):
+    """``func(*args)`` started now in a forked child; :meth:`result` waits for it."""
+
+    def __init__(self, func: Callable[..., T], *args: Any, label: str = "") -> None:
+        self._func, self._args = func, args
+        self._forked: Forked | None = None
+        self.seconds = 0.0
+        """How long the step took (in the child, or here)."""
+        if hasattr(os, "fork") and not debug_enabled():
+            self._forked = fork_call(_outcome, func, args, timeout=STEP_TIMEOUT_S, file=label)
+
+    def result(self) -> T:
+        """The step's value; raises what it raised (or the child's death as a CapfitError)."""
+        if self._forked is None:
+            started = time.perf_counter()
+            try:
+                return self._func(*self._args)
+            finally:
+                self.seconds = time.perf_counter() - started
+        ok, value, self.seconds = self._forked.result()
+        if not ok:
+            raise value
+        return value
+
+    def cancel(self) -> None:
+        """Stop the child if its result was not asked for (the caller failed first)."""
+        if self._forked is not None:
+            self._forked.cancel()
