@@ -240,3 +240,21 @@ def test_an_interrupted_job_stops_its_preview_child(source: Path, tmp_path: Path
     with pytest.raises(ProcessLookupError):  # killed and reaped: no such process
         os.kill(child, 0)
     assert not (tmp_path / "out").exists() or list((tmp_path / "out").iterdir()) == []
+
+
+def test_a_fit_leaves_no_child_once_reaped(source: Path, tmp_path: Path) -> None:
+    """The preview child is reaped at the next load, or at exit (``reap_children`` is an
+    atexit handler): a process that ends leaves no child to init, and the children's CPU
+    time is counted as its own children's."""
+    from worker.exchange import sandbox
+
+    fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    sandbox.reap_children()
+    own = os.getpid()
+    children = [c for c in Path(f"/proc/{own}/task").glob("*/children") if c.read_text().split()]
+    reserve = sandbox._reserved
+    assert not children or (reserve is not None and children_pids(children) == {reserve.pid})
+
+
+def children_pids(files: list[Path]) -> set[int]:
+    return {int(pid) for f in files for pid in f.read_text().split()}

@@ -18,6 +18,7 @@ Two kinds of child:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib
 import os
@@ -220,6 +221,19 @@ def _release(reserved: _Reserved) -> None:
     with contextlib.suppress(OSError):
         os.close(reserved.answers)
     _unreaped.append(reserved.pid)
+
+
+def reap_children() -> None:
+    """Wait for every child whose answer was read (registered with :mod:`atexit`): a process
+    that ends leaves none of them to init, and their CPU time and memory are counted as its
+    children's (``wait4``, ``RUSAGE_CHILDREN``), where a caller measuring it looks."""
+    while _unreaped:
+        with contextlib.suppress(ChildProcessError, InterruptedError):
+            os.waitpid(_unreaped[-1], 0)
+        _unreaped.pop()
+
+
+atexit.register(reap_children)
 
 
 def _reap_finished() -> None:
