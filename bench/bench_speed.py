@@ -309,6 +309,24 @@ def capfit_cmd(rig: Path, out: Path) -> list[str]:
     return [sys.executable, "-m", "worker", "fit", str(rig), "-o", str(out), "-q"]
 
 
+FLOOR_CODE = """
+import os
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import worker.cli.main
+import worker.pipeline.fit as fit
+import worker.exchange.fbx, worker.exchange.gltf
+fit._import_fit_modules(previews=True)
+os._exit(0)
+"""
+"""The floor of any ``capfit fit`` process: the interpreter and the modules a fit imports
+(the CLI, the pipeline, both loaders, USD, the report models, Pillow), nothing else; ended
+as ``capfit`` ends (no teardown)."""
+
+
+def floor_cmd() -> list[str]:
+    return [sys.executable, "-c", FLOOR_CODE]
+
+
 def stage_timings(out: Path) -> dict[str, float]:
     reports = list(out.glob("*/report.json"))
     if not reports:
@@ -334,7 +352,7 @@ def process_env(pycache: Path, baseline: Path | None = None) -> dict[str, str]:
 
 
 def bench_rig(rig: Path, runs: int, work: Path, baseline: Path | None) -> dict[str, Any]:
-    sides: dict[str, list[dict[str, float]]] = {"capfit": [], "blender": []}
+    sides: dict[str, list[dict[str, float]]] = {"capfit": [], "blender": [], "floor": []}
     if baseline is not None:
         sides["baseline"] = []
     stages: list[dict[str, float]] = []
@@ -361,9 +379,11 @@ def bench_rig(rig: Path, runs: int, work: Path, baseline: Path | None) -> dict[s
     measure(blender, ROOT, env)
     if baseline is not None:
         capfit_run("baseline", baseline, base_env)
+    measure(floor_cmd(), ROOT, env)
     for _ in range(runs):
         sides["capfit"].append(capfit_run("capfit", ROOT, env))
         sides["blender"].append(measure(blender, ROOT, env))
+        sides["floor"].append(measure(floor_cmd(), ROOT, env))
         if baseline is not None:
             sides["baseline"].append(capfit_run("baseline", baseline, base_env))
     result: dict[str, Any] = {name: median_of(s) for name, s in sides.items()}
@@ -561,10 +581,14 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
                         if a else "—"]
         met = (c["wall"] <= WALL_TARGET * b["wall"] and c["cpu"] <= CPU_TARGET * b["cpu"]
                and c["peak_mib"] <= PEAK_TARGET_MIB)
+        f = r.get("floor")
+        row.append(f"{f['wall']:.2f} / {f['cpu']:.2f} ({_ratio(f['wall'], b['wall'])} / "
+                   f"{_ratio(f['cpu'], b['cpu'])})" if f else "—")
         row.append("yes" if met else "no")
         rows.append(row)
     headers = ["rig", "capfit wall s / CPU s / peak MiB", "Blender wall s / CPU s / peak MiB",
-               "capfit / Blender (wall / CPU)", "target met"]
+               "capfit / Blender (wall / CPU)",
+               "floor: interpreter + a fit's imports, wall s / CPU s (/ Blender)", "target met"]
     if has_base:
         headers[1:1] = ["before: capfit wall s / CPU s / peak MiB",
                         "before / Blender (wall / CPU)"]
@@ -620,7 +644,10 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
             "capfit: `capfit fit RIG -o OUT -q` (import, profile, fit, QA, USD layers, "
             "validation, previews). Blender: `import bpy`, FBX / glTF import, `wm.usd_export` "
             "with animation and armatures over the active action's frame range. Target: "
-            f"capfit <= {WALL_TARGET} x Blender wall and CPU, peak <= {PEAK_TARGET_MIB:.0f} MiB."
+            f"capfit <= {WALL_TARGET} x Blender wall and CPU, peak <= {PEAK_TARGET_MIB:.0f} MiB. "
+            "The floor column is a process that only starts the interpreter and imports what a "
+            "fit imports (`FLOOR_CODE`), timed in the same alternation: no `capfit fit` can be "
+            "cheaper."
             + (f" Before: {baseline_label or 'the --baseline checkout'}; after: the work tree "
                f"at {head} (with what was not committed yet)." if has_base else
                f" capfit: the work tree at {head}.")
