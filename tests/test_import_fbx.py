@@ -433,6 +433,56 @@ def _hammer_safe_wrapper(path: Path) -> int:
     return copied
 
 
+def _direct_and_binding_samples(path: Path) -> tuple[list[str], int, int]:
+    """Runs in a child: (why the direct C call is refused, clips whose samples are bit for bit
+    the binding's, clips sampled)."""
+    from worker.exchange import _ufbx_safe as us
+
+    scene = us.load_scene(path)
+    nodes = [scene.nodes[i] for i in range(len(scene.nodes))]
+    same = 0
+    for i in range(len(scene.anim_stacks)):
+        stack = scene.anim_stacks[i]
+        times = np.linspace(stack.time_begin, stack.time_end, 7).tolist()
+        direct = us.sample_local_transforms(stack.anim, nodes, times)
+        binding = us._binding_samples(stack.anim, nodes, times).reshape(direct.shape)
+        same += direct.tobytes() == binding.tobytes()
+    return sorted(us._DIRECT_REFUSED), same, len(scene.anim_stacks)
+
+
+@pytest.mark.shared
+def test_direct_sampling_is_the_bindings_bit_for_bit() -> None:
+    """The sampler calls ufbx's C ``ufbx_evaluate_transform`` through ctypes (with pointers read
+    out of the binding's wrappers): it must be used with the pinned binding, and give what the
+    binding's ``evaluate_transform`` gives."""
+    refused, same, clips = run_isolated(_direct_and_binding_samples,
+                                        shared_rig("quaternius_AnimatedHuman.fbx"))
+    assert refused == []
+    assert same == clips > 1
+
+
+def _sample_with_layout_unknown(path: Path) -> tuple[list[str], bool]:
+    """Runs in a child: the binding's own function is used when the version is not known."""
+    from worker.exchange import _ufbx_safe as us
+
+    us._direct_evaluator.cache_clear()
+    us._LAYOUT_KNOWN = frozenset()
+    scene = us.load_scene(path)
+    nodes = [scene.nodes[i] for i in range(len(scene.nodes))]
+    stack = scene.anim_stacks[0]
+    samples = us.sample_local_transforms(stack.anim, nodes, [0.0, 0.5])
+    binding = us._binding_samples(stack.anim, nodes, [0.0, 0.5]).reshape(samples.shape)
+    return sorted(us._DIRECT_REFUSED), samples.tobytes() == binding.tobytes()
+
+
+@pytest.mark.shared
+def test_unknown_binding_version_falls_back_to_the_binding() -> None:
+    refused, same = run_isolated(_sample_with_layout_unknown,
+                                 shared_rig("quaternius_Stegosaurus.fbx"))
+    assert refused and "layout" in refused[0]
+    assert same
+
+
 @pytest.mark.shared
 def test_safe_wrapper_survives_repeated_access() -> None:
     copied = run_isolated(_hammer_safe_wrapper, shared_rig("quaternius_Stegosaurus.fbx"))

@@ -32,13 +32,26 @@ be ignored as silently.
 Never call ``ufbx.evaluate_scene`` on the loaded scene in the loader: the evaluated scene is a
 new scene whose elements would need pinning too (163 MB leaked over 300 frames). Animation is
 sampled with ``evaluate_transform`` instead (:func:`sample_local_transforms`).
+
+Speed: the binding's ``evaluate_transform`` spends 2 us per sample, 0.3 us of it in ufbx's C
+function and the rest building a ``Transform`` of three tuples of Python floats. The extension
+module exports ufbx's C API (``ufbx_evaluate_transform`` among it), so the sampler calls that
+function through ctypes with the C pointers the binding's wrappers hold (0.9 us per sample):
+see :func:`_direct_evaluator` for what is checked before a pointer is used, and the fallback to
+the binding's own function when anything does not match. Baking (``ufbx.bake_anim``) is not a
+way round it: its keys are Python objects too (no buffer), they sit at the curves' key times
+rather than at the frames, and it evaluates with other transform flags (componentwise scale
+ignored), so its values are not the ones ``evaluate_transform`` gives.
 """
 
 from __future__ import annotations
 
 import ctypes
-from collections.abc import Iterable, Sequence
-from itertools import chain
+import importlib.metadata
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from functools import cache
+from itertools import chain, repeat
 from pathlib import Path
 from typing import Any
 
@@ -181,16 +194,117 @@ def transforms(ts: Sequence[ufbx.Transform]) -> FloatArray:
 
 def sample_local_transforms(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], times: Sequence[float]
                             ) -> FloatArray:
-    """Local transforms of ``nodes`` at ``times`` (seconds) with ``ufbx.evaluate_transform``.
+    """Local transforms of ``nodes`` at ``times`` (seconds), as ``ufbx.evaluate_transform``
+    gives them (bit for bit: the same C function, called directly when it can be).
 
     Returns
     -------
     trs : (frames, nodes, 10) float64
         ``[translation(3), rotation quaternion x, y, z, w (4), scale(3)]`` per node and frame.
     """
-    evaluate = ufbx.evaluate_transform
     frames = [float(t) for t in times]
+    shape = (len(frames), len(nodes), 10)
+    evaluate = _direct_evaluator() if frames and nodes else None
+    pointers = _direct_pointers(anim, nodes) if evaluate is not None else None
+    if evaluate is None or pointers is None:
+        return _binding_samples(anim, nodes, frames).reshape(shape)
+    anim_at, node_at = pointers
+    count = len(frames) * len(nodes)
+    frame_of_sample = [t for t in frames for _ in node_at]
+    # map() drives the loop in C; each result is an 80-byte struct, joined into one buffer.
+    raw = b"".join(map(bytes, map(evaluate, repeat(anim_at, count), node_at * len(frames),
+                                  frame_of_sample)))
+    trs = np.frombuffer(raw, dtype=np.float64).reshape(shape)
+    # The call itself is checked once per clip: its first sample against the binding's.
+    if trs[0, 0].tobytes() != _binding_samples(anim, nodes[:1], frames[:1]).tobytes():
+        _DIRECT_REFUSED.add("a sample differed from the binding's")
+        _direct_evaluator.cache_clear()
+        return _binding_samples(anim, nodes, frames).reshape(shape)
+    return trs.copy()  # writable, and owning its memory
+
+
+def _binding_samples(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], frames: Sequence[float]
+                     ) -> FloatArray:
+    """(frames * nodes * 10,) flat samples from the binding's ``evaluate_transform``."""
+    evaluate = ufbx.evaluate_transform
     samples = (evaluate(anim, node, t) for t in frames for node in nodes)
     flat = chain.from_iterable(chain.from_iterable(samples))
-    count = 10 * len(frames) * len(nodes)
-    return np.fromiter(flat, dtype=np.float64, count=count).reshape(len(frames), len(nodes), 10)
+    return np.fromiter(flat, dtype=np.float64, count=10 * len(frames) * len(nodes))
+
+
+# -- ufbx's C evaluation, called directly ---------------------------------------------------------
+
+_LAYOUT_KNOWN = frozenset({"0.0.5"})
+"""Binding versions whose wrappers were read as below: ``PyObject_HEAD`` then the C pointer
+(``typedef struct { PyObject_HEAD; ufbx_node *data; Context *ctx; ... } Node`` in the binding's
+generated code; ``Anim`` likewise). Another version falls back to ``ufbx.evaluate_transform``
+until it is checked and added here."""
+_NAME_LENGTH_AT, _ELEMENT_ID_AT = 8, 48
+"""Byte offsets in ``ufbx_element`` (64-bit): ``ufbx_string name`` (data, length), ``ufbx_props
+props`` (32 bytes), then ``uint32_t element_id, typed_id``."""
+_DIRECT_REFUSED: set[str] = set()
+"""Why the direct call is not used in this process (empty while it is)."""
+
+
+class _CTransform(ctypes.Structure):
+    """``ufbx_transform`` with ``ufbx_real = double``: translation, rotation, scale."""
+
+    _fields_ = [("values", ctypes.c_double * 10)]
+
+
+@cache
+def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
+    """``ufbx_evaluate_transform`` from the extension module, or None when it cannot be
+    trusted here (another binding version, not a 64-bit build, the symbol missing). Through
+    ``PyDLL``: the call keeps the GIL (0.3 us of work does not pay for releasing it)."""
+    try:
+        version = importlib.metadata.version("ufbx")
+    except importlib.metadata.PackageNotFoundError:
+        version = ""
+    if version not in _LAYOUT_KNOWN:
+        _DIRECT_REFUSED.add(f"ufbx {version or '?'} is not a binding whose layout was checked")
+        return None
+    if ctypes.sizeof(ctypes.c_void_p) != 8 or sys.byteorder != "little":
+        _DIRECT_REFUSED.add("not a 64-bit little-endian build")
+        return None
+    if _DIRECT_REFUSED:
+        return None
+    try:
+        function = ctypes.PyDLL(ufbx._native.__file__).ufbx_evaluate_transform
+    except (OSError, AttributeError) as err:
+        _DIRECT_REFUSED.add(f"ufbx_evaluate_transform not found ({err})")
+        return None
+    function.restype = _CTransform
+    function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
+    evaluate: Callable[[int, int, float], _CTransform] = function
+    return evaluate
+
+
+def _wrapped_pointer(obj: object) -> int:
+    """The C pointer a binding wrapper holds (the first field after ``PyObject_HEAD``)."""
+    return ctypes.c_void_p.from_address(id(obj) + object.__basicsize__).value or 0
+
+
+def _direct_pointers(anim: ufbx.Anim, nodes: Sequence[ufbx.Node]) -> tuple[int, list[int]] | None:
+    """(``ufbx_anim *``, ``ufbx_node *`` per node), each checked against what the wrapper's
+    own properties say (ids and name length for a node, time range for the anim), or None
+    when one does not match: the direct call then is not made."""
+    if type(anim) is not ufbx.Anim or not all(type(n) is ufbx.Node for n in nodes):
+        return None
+    anim_at = _wrapped_pointer(anim)
+    if not anim_at or anim_at % 8:
+        return None
+    if list((ctypes.c_double * 2).from_address(anim_at)) != [anim.time_begin, anim.time_end]:
+        return None  # (a NaN range never matches: the binding's function is used then)
+    node_at = []
+    for node in nodes:
+        at = _wrapped_pointer(node)
+        if not at or at % 8:
+            return None
+        ids = (ctypes.c_uint32 * 2).from_address(at + _ELEMENT_ID_AT)
+        name_length = ctypes.c_size_t.from_address(at + _NAME_LENGTH_AT).value
+        if ((ids[0], ids[1]) != (node.element_id, node.typed_id)
+                or name_length != len(node.name.encode("utf-8"))):
+            return None
+        node_at.append(at)
+    return anim_at, node_at
