@@ -100,8 +100,10 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
             relative = exact
         else:
             above = slot[parents[joints]]
-            exact = world[above] @ exact
-            relative = rounded_inverse[above] @ exact
+            if not np.array_equal(above, np.arange(len(world))):  # else: one child each, in order
+                world, rounded_inverse = world[above], rounded_inverse[above]
+            exact = world @ exact
+            relative = rounded_inverse @ exact
         t, r, s = tf.decompose_trs(relative)
         rounded = s.astype(np.float16).astype(np.float64)
         # The rotation as a matrix, for the pivot shift and the rounded transform (the sign
@@ -130,7 +132,12 @@ def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
             rotation_matrices = tf.quat_to_matrix3(r)
         local = tf.affine_from_parts(t, rotation_matrices, rounded)
         inner = joints[parent_of]
-        rounded_world = local if level == 0 else rounded_world[slot[parents[inner]]] @ local
+        if level > 0:
+            above = slot[parents[inner]]
+            if not np.array_equal(above, np.arange(len(rounded_world))):
+                rounded_world = rounded_world[above]
+            local = rounded_world @ local
+        rounded_world = local
         rounded_inverse = tf.invert_affine(rounded_world)
         world = exact
         slot[inner] = np.arange(len(inner))

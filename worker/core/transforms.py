@@ -169,11 +169,10 @@ def affine_from_parts(translations: NDArray[np.floating], rotation_matrices: NDA
 
 def _affine_frame(translations: Array) -> Array:
     """(..., 4, 4) with ``translations`` in the last column and the bottom row ``0 0 0 1``; the
-    3x3 block is left for the caller to fill."""
+    3x3 block is left zero for the caller to fill."""
     out = np.zeros((*translations.shape[:-1], 4, 4))
     for i in range(3):
         out[..., i, 3] = translations[..., i]
-        out[..., 3, i] = 0.0
     out[..., 3, 3] = 1.0
     return out
 
@@ -263,12 +262,12 @@ def invert_affine(matrices: NDArray[np.floating]) -> Array:
     m = np.asarray(matrices, dtype=np.float64)
     inv3 = np.linalg.inv(m[..., :3, :3])
     out = np.zeros_like(m)
+    # einsum's summation order depends on the memory layout: kept, for the same bits.
+    moved = np.einsum("...ij,...j->...i", inv3, m[..., :3, 3])
     for i in range(3):
         for j in range(3):
             out[..., i, j] = inv3[..., i, j]
-        out[..., 3, i] = 0.0
-    # einsum's summation order depends on the memory layout: kept, for the same bits.
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", inv3, m[..., :3, 3])
+        np.negative(moved[..., i], out=out[..., i, 3])
     out[..., 3, 3] = 1.0
     return out
 
