@@ -84,3 +84,19 @@ def test_joint_order_does_not_change_the_fit() -> None:
     fitted_moved = fit_to_half_scales(moved, reordered, pivots[order])
     for key in ("translations", "rotations", "scales"):
         assert np.array_equal(getattr(fitted_moved, key), getattr(fitted, key)[:, order])
+
+
+def test_extremes_by_joint_are_ufunc_at_bit_for_bit() -> None:
+    from worker.core.precision import _extremes_by_joint
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        joints = rng.integers(0, 6, size=int(rng.integers(0, 80)))
+        points = rng.choice([0.0, -0.0, 1.0, -1.0, 2.5], size=(len(joints), 3))
+        lo, hi = np.full((6, 3), np.inf), np.full((6, 3), -np.inf)
+        lo_at, hi_at = lo.copy(), hi.copy()
+        for part in (slice(0, len(joints) // 2), slice(len(joints) // 2, None)):  # two meshes
+            _extremes_by_joint(lo, hi, joints[part], points[part])
+            np.minimum.at(lo_at, joints[part], points[part])
+            np.maximum.at(hi_at, joints[part], points[part])
+        assert lo.tobytes() == lo_at.tobytes() and hi.tobytes() == hi_at.tobytes()

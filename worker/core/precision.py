@@ -43,12 +43,38 @@ def scale_pivots(rig: Rig, min_weight: float = 0.25) -> NDArray[np.float64]:
         joints = mesh.joint_indices[rows, cols]
         local = np.einsum("nij,nj->ni", inv_bind[joints, :3, :3], points[rows]) \
             + inv_bind[joints, :3, 3]
-        np.minimum.at(lo, joints, local)
-        np.maximum.at(hi, joints, local)
+        _extremes_by_joint(lo, hi, joints, local)
     moved = np.isfinite(lo).all(axis=1)
     centre = np.zeros((count, 3))
     centre[moved] = (lo[moved] + hi[moved]) / 2
     return centre
+
+
+def _extremes_by_joint(lo: NDArray[np.float64], hi: NDArray[np.float64],
+                       joints: NDArray[np.integer], points: NDArray[np.float64]) -> None:
+    """``np.minimum.at(lo, joints, points)`` and ``np.maximum.at(hi, ...)``, the same bits.
+
+    Grouped by a stable sort and reduced per group in the points' order, as ``.at`` does (min and
+    max are exact); the order only shows in the sign of a zero (``min(-0.0, 0.0)`` is its second
+    operand), so joints with a zero extreme are done again with ``.at``.
+    """
+    if len(joints) == 0:
+        return
+    by_joint = np.argsort(joints, kind="stable")
+    grouped = joints[by_joint]
+    starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
+    owners = grouped[starts]
+    sorted_points = points[by_joint]
+    lo_before, hi_before = lo[owners], hi[owners]
+    lo[owners] = np.minimum(lo_before, np.minimum.reduceat(sorted_points, starts, axis=0))
+    hi[owners] = np.maximum(hi_before, np.maximum.reduceat(sorted_points, starts, axis=0))
+    redo = ((lo[owners] == 0) | (hi[owners] == 0)).any(axis=1)
+    if redo.any():
+        zero = owners[redo]
+        lo[zero], hi[zero] = lo_before[redo], hi_before[redo]
+        again = np.isin(joints, zero)
+        np.minimum.at(lo, joints[again], points[again])
+        np.maximum.at(hi, joints[again], points[again])
 
 
 def fit_to_half_scales(anim: Animation, parents: NDArray[np.integer],
