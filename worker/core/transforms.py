@@ -214,13 +214,15 @@ def _negative_determinant(matrices: Array, b: list[list[Array]], column_norms: l
 
     The closed form has the sign of LAPACK's LU whenever ``|det|`` is not tiny against its
     bound (the product of the column norms): both are then far from zero compared with their
-    rounding errors. The rest (near-singular, zero or non-finite) go to LAPACK.
+    rounding errors (a few ulps of the bound). The rest (near-singular, zero, non-finite or
+    near underflow) go to LAPACK.
     """
     det = (b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
            - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
            + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]))
     bound = column_norms[0] * column_norms[1] * column_norms[2]
-    unsure = ~(np.abs(det) > 1e-8 * bound)
+    # Also LAPACK's where the products may have lost bits to underflow.
+    unsure = ~((np.abs(det) > 1e-8 * bound) & (bound > 1e-250))
     negative = np.asarray(det < 0)
     if unsure.any():
         negative[unsure] = np.linalg.det(matrices[..., :3, :3][unsure]) < 0
