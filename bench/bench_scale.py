@@ -422,21 +422,23 @@ def sampling_rows(rigs: list[tuple[str, Rig]]) -> list[list[str]]:
                 requested=info.part_names, required=info.required,
                 inside_tolerance=request.options.inside_tolerance, sampling=sampling)
             timings[label] = time.perf_counter() - start
-        worst, where, differing, total = compare_qa(qa_figures(results["full"]),
-                                                    qa_figures(results["sampled"]))
+        full_figures, sampled_figures = qa_figures(results["full"]), qa_figures(results["sampled"])
+        worst, where, differing, total = compare_qa(full_figures, sampled_figures)
+        values = (f"{full_figures[where]:.4g} / {sampled_figures.get(where, math.nan):.4g}"
+                  if where in full_figures else "-")
         used = results["sampled"].sampling
         counts = ("-", "-") if used is None else (
             f"{used.selection_vertices:,} / {used.member_vertices:,}",
             f"{used.vertex_frames_skinned:,} / {used.vertex_frames_full:,}")
         rows.append([name, f"{sum(m.vertex_count for m in rig.meshes):,}", *counts,
-                     f"{differing} / {total}", f"{worst:.2%}", where,
+                     f"{differing} / {total}", f"{worst:.2%}", where, values,
                      f"{timings['full'] * 1e3:,.0f}", f"{timings['sampled'] * 1e3:,.0f}"])
     return rows
 
 
 SAMPLING_HEADERS = ["rig", "vertices", "frame-selection vertices used / members",
                     "skinned vertex-frames used / full", "figures that differ", "worst difference",
-                    "worst figure", "full QA ms", "sampled QA ms"]
+                    "worst figure", "its full / sampled value", "full QA ms", "sampled QA ms"]
 
 
 def sampling_rigs(include_synthetic: bool = True) -> list[tuple[str, Rig]]:

@@ -32,6 +32,7 @@ from worker.core.qa.volume import (
     _surface_samples,
     _voxelize_columns,
     _voxelize_samples,
+    bind_solids,
     closed_volume,
     mesh_volume,
     voxel_volume,
@@ -843,3 +844,25 @@ def test_surface_coverage_follows_the_skinned_faces_in_animation() -> None:
     assert cp.outside.p90 == pytest.approx(float(np.percentile(outside, 90)), abs=1e-12)
     assert cp.outside.max == pytest.approx(float(outside.max()), abs=1e-12)
     assert cp.outside.max > 0.1  # the lift shows
+
+
+def test_clustered_surface_keeps_the_full_grid_and_every_capsules_voxels() -> None:
+    """A mesh above ``surface_triangles`` is voxelized from its vertex-clustered surface; the
+    grid still lies where the full surface's does (the mesh's extreme vertices are among the
+    samples), so the capsules cover the same voxels: the union volume is the full one, and the
+    mesh volume and the capsules' outside shares differ only by the surface voxels the
+    clustering moved (a small capsule's share can differ by several of its voxels: the
+    figures the default sampling changes are listed by ``bench/bench_scale.py --sampling``).
+    Before, cluster centres (half a cluster cell inside the mesh's box) moved the whole grid by
+    1/32 of a voxel: every figure could change, 10 of 97 did on the 600k synthetic humanoid."""
+    rig = make_humanoid(sides=32, ring_factor=16, frames=2).rig  # 150k vertices, 300k triangles
+    fits = fit_rig(rig, resolve_parts(rig, FitRequest(Path("x"), Path("y")))[0])[0]
+    start, end = capsule_endpoints(np.stack([f.bind_transform for f in fits]),
+                                   np.array([f.spine_length for f in fits]))
+    radii = np.array([f.radius for f in fits])
+    triangle_count = sum(len(triangles(m)) for m in rig.meshes)
+    clustered = bind_solids(rig, start, end, radii, surface_triangles=triangle_count - 1)
+    full = bind_solids(rig, start, end, radii, surface_triangles=0)
+    assert clustered.union == full.union
+    assert clustered.mesh.volume == pytest.approx(full.mesh.volume, rel=0.01)
+    assert [a is None for a in clustered.outside] == [b is None for b in full.outside]

@@ -484,11 +484,17 @@ def bind_solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
     bounds = (np.minimum(start, end).min(axis=0) - radii.max(initial=0.0),
               np.maximum(start, end).max(axis=0) + radii.max(initial=0.0)) if len(radii) else None
     corner_boxes = []
+    extremes: list[NDArray[np.float64]] = []
     for _, pts, tris in bind:
         if len(tris):
             used = np.zeros(len(pts), dtype=bool)
             used[tris.reshape(-1)] = True
-            corner_boxes.append(np.stack(column_range(pts if used.all() else pts[used])))
+            corners = pts if used.all() else pts[used]
+            corner_boxes.append(np.stack(column_range(corners)))
+            extremes.append(corners[np.concatenate([corners.argmin(axis=0),
+                                                    corners.argmax(axis=0)])])
+        else:
+            extremes.append(np.zeros((0, 3)))
     mesh_box = np.concatenate(corner_boxes) if corner_boxes else np.zeros((0, 3))
     # The pitch is the mesh's alone (capsules change from fit to fit; the mesh does not),
     # unless capsules reaching far beyond it would make that grid too large.
@@ -498,12 +504,17 @@ def bind_solids(rig: Rig, start: NDArray[np.float64], end: NDArray[np.float64],
         if float(np.prod(reach)) > 2 * MAX_VOXELS:
             pitch = grid_pitch(mesh_box, bounds)
     samples: list[NDArray[np.float64]] = []
-    for _, pts, tris in bind:
+    for (_, pts, tris), extreme in zip(bind, extremes, strict=True):
         if len(tris) == 0:
             continue
         if 0 < surface_triangles < len(tris):
             centres, coarse, _ = cluster_vertices(pts, tris, pitch / 16)
             samples += _surface_columns(centres, coarse, pitch / 2)
+            # With the mesh's own extreme vertices the grid lies where the full surface's
+            # does (it starts a voxel below the lowest sample; cluster centres sit up to half
+            # a cluster cell inside the mesh's box): every capsule covers the same voxels as
+            # in the full computation, only surface voxels the clustering moved can differ.
+            samples.append(np.ascontiguousarray(extreme.T))
         else:
             samples += _surface_columns(pts, tris, pitch / 2)
     grid = _voxelize_columns(samples, pitch, bounds, surface_lattice=True)
