@@ -252,7 +252,7 @@ STAGE_NOTES = {
     "lease": "lease taken (one Lua call)",
     "started": "record set `running` (read + compare-and-set)",
     "staged": "input confined, size checked, sha256, profiles fingerprinted, content key",
-    "pipeline": "`fit_asset`, the rows below (`preview` in a child beside `write` + `validate`)",
+    "pipeline": "`fit_asset`, the rows below, one after the other",
     "metrics": "fit-seconds histogram (after the status: not in the turnaround)",
     "record": "durable job record written (disk)",
     "status": "record set `succeeded` in Redis",
@@ -262,7 +262,7 @@ STAGE_NOTES = {
     "qa_s": "QA (stored-precision clips, metrics)",
     "write_s": "USD layers written",
     "validate_s": "stage opened and validated",
-    "preview_s": "3 preview PNGs (forked child, beside the write)",
+    "preview_s": "3 preview PNGs",
     "report": "report built, written, folder renamed into place",
     "progress": "progress writes to Redis (inside the pipeline)",
     "released": "heartbeat stopped, lease dropped (after the status: not in the turnaround)",
@@ -295,10 +295,12 @@ WARM_NOTES = """What a warm worker has that a cold one pays for on its job (`wor
   after the end is recorded, and the input's format check no longer scans every installed
   package's entry points (~30 ms) for a built-in suffix.
 - **Not dropped**: QA, previews and USD validation run on every job (each job above is
-  checked for its QA block and its 3 previews). The previews are drawn in a forked child of
-  the pool process beside the USD write and validation (`worker/pipeline/beside.py`: they
-  need QA, nothing the writer makes; a thread saved no wall time, both steps hold the GIL),
-  so the `preview` row overlaps `write` and `validate`.
+  checked for its QA block and its 3 previews), one after the other in the pool process.
+  `capfit fit` draws its previews in a forked child beside the USD write and validation
+  (`worker/pipeline/beside.py`); a worker does not: on these 2 cores, with the broker, the
+  worker's main process and the polling client running, the fork made the same-file job
+  slower (median 0.45 -> 0.52 s, CPU 0.55 -> 0.63 s per job; every-file-new: no change), and
+  a worker with one pool process per core has no idle core to give it.
 """
 
 

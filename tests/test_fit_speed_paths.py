@@ -183,13 +183,21 @@ def test_previews_are_drawn_in_a_child_and_equal_the_inline_ones(
         return real(folder, *args)
 
     monkeypatch.setattr(worker.pipeline.preview, "write_previews", recorded)
-    forked = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "forked" / "a"))
+    forked = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "forked" / "a",
+                                  previews_beside=True))
     drawn_by = [int(p.name.rsplit("_", 1)[1]) for p in (tmp_path / "forked").glob("drawn_by_*")]
     assert drawn_by and drawn_by != [os.getpid()]
-    monkeypatch.setenv("CAPFIT_DEBUG", "1")  # debug: the step runs in this process
+    # By default (a queue worker, a library call) the previews are drawn in this process.
     inline = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "inline" / "a"))
     assert [int(p.name.rsplit("_", 1)[1]) for p in (tmp_path / "inline").glob("drawn_by_*")] \
         == [os.getpid()]
+    monkeypatch.setenv("CAPFIT_DEBUG", "1")  # debug: in this process, asked or not
+    debug = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "debug" / "a",
+                                 previews_beside=True))
+    assert [int(p.name.rsplit("_", 1)[1]) for p in (tmp_path / "debug").glob("drawn_by_*")] \
+        == [os.getpid()]
+    assert _pixels(tmp_path / "debug" / "a") == _pixels(tmp_path / "inline" / "a")
+    assert codes(debug) == codes(inline)
     assert set(forked.report.outputs.previews) == {"front", "side", "frames"}
     assert forked.report.outputs.previews.keys() == inline.report.outputs.previews.keys()
     assert _pixels(tmp_path / "forked" / "a") == _pixels(tmp_path / "inline" / "a")
@@ -205,7 +213,8 @@ def test_a_preview_child_that_dies_is_a_preview_failure(source: Path, tmp_path: 
         os.kill(os.getpid(), signal.SIGKILL)  # as a crash in native code would end it
 
     monkeypatch.setattr(worker.pipeline.preview, "write_previews", dies)
-    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    result = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out",
+                                  previews_beside=True))
     assert codes(result)[-1] == "QA_PREVIEW_FAILED"
     assert "SIGKILL" in result.issues[-1].message
     assert result.report.ok and result.report.outputs.previews == {}
@@ -233,8 +242,8 @@ def test_an_interrupted_job_stops_its_preview_child(source: Path, tmp_path: Path
     monkeypatch.setattr(worker.pipeline.preview, "write_previews", slow)
     started = time.monotonic()
     with pytest.raises(Stop):
-        fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out" / "a"), progress,
-                  interruptions=(Stop,))
+        fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out" / "a",
+                             previews_beside=True), progress, interruptions=(Stop,))
     assert time.monotonic() - started < 30  # the child's minute was not waited for
     child = int(pid_file.read_text())
     with pytest.raises(ProcessLookupError):  # killed and reaped: no such process
@@ -248,7 +257,7 @@ def test_a_fit_leaves_no_child_once_reaped(source: Path, tmp_path: Path) -> None
     time is counted as its own children's."""
     from worker.exchange import sandbox
 
-    fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out"))
+    fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "out", previews_beside=True))
     sandbox.reap_children()
     own = os.getpid()
     children = [c for c in Path(f"/proc/{own}/task").glob("*/children") if c.read_text().split()]
@@ -258,3 +267,24 @@ def test_a_fit_leaves_no_child_once_reaped(source: Path, tmp_path: Path) -> None
 
 def children_pids(files: list[Path]) -> set[int]:
     return {int(pid) for f in files for pid in f.read_text().split()}
+
+
+def test_capfit_fit_draws_its_previews_beside_the_write(source: Path, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    import worker.pipeline.preview
+    from worker.cli.main import app
+
+    real = worker.pipeline.preview.write_previews
+
+    def recorded(folder: Path, *args: Any) -> Any:
+        (tmp_path / f"drawn_by_{os.getpid()}").touch()
+        return real(folder, *args)
+
+    monkeypatch.setattr(worker.pipeline.preview, "write_previews", recorded)
+    done = CliRunner().invoke(app, ["fit", str(source), "-o", str(tmp_path / "out"), "-q"])
+    assert done.exit_code in (0, 1), done.output
+    drawn_by = [int(p.name.rsplit("_", 1)[1]) for p in tmp_path.glob("drawn_by_*")]
+    assert drawn_by and drawn_by != [os.getpid()]
+    assert len(list((tmp_path / "out").glob("*/preview_*.png"))) == 3

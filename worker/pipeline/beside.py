@@ -13,6 +13,12 @@ and the seconds it took in the child. A child that dies or cannot answer is a
 :class:`~worker.issues.CapfitError` from :meth:`Beside.result`. Where there is no ``fork``
 (or with ``CAPFIT_DEBUG``, for a traceback of the step itself), the step runs here when its
 result is asked for.
+
+It pays only where a core is idle: ``capfit fit`` on a workstation (wall -8 to -12 % on the
+shared rigs, 2 cores: BENCHMARKS.md), not a queue worker, whose other processes keep the
+cores busy: there the fork's cost (page tables, copy-on-write faults on both sides) made a
+Michelle job slower (bench/bench_queue.py, 2 cores: 0.45 -> 0.52 s), so the worker draws in
+its own process (``FitRequest.previews_beside``).
 """
 
 from __future__ import annotations
@@ -47,14 +53,16 @@ def _outcome(func: Callable[..., T], args: tuple[Any, ...]) -> tuple[bool, Any, 
 
 
 class Beside(Generic[T]):
-    """``func(*args)`` started now in a forked child; :meth:`result` waits for it."""
+    """``func(*args)`` started now in a forked child; :meth:`result` waits for it. With
+    ``fork=False`` (or no ``fork``, or ``CAPFIT_DEBUG``) :meth:`result` runs it here."""
 
-    def __init__(self, func: Callable[..., T], *args: Any, label: str = "") -> None:
+    def __init__(self, func: Callable[..., T], *args: Any, label: str = "", fork: bool = True
+                 ) -> None:
         self._func, self._args = func, args
         self._forked: Forked | None = None
         self.seconds = 0.0
         """How long the step took (in the child, or here)."""
-        if hasattr(os, "fork") and not debug_enabled():
+        if fork and hasattr(os, "fork") and not debug_enabled():
             self._forked = fork_call(_outcome, func, args, timeout=STEP_TIMEOUT_S, file=label)
 
     def result(self) -> T:

@@ -80,6 +80,12 @@ class FitRequest:
     asset_name: str | None = None
     previews: bool = True
     """Write PNG previews next to the report (front, side, animation contact sheet)."""
+    previews_beside: bool = False
+    """Draw the previews in a forked child while the USD layers are written and validated
+    (:mod:`worker.pipeline.beside`): ``capfit fit`` does, a process doing one fit on an
+    otherwise idle machine gains a core. A queue worker does not: its other pool processes,
+    the broker and the main process keep the cores busy, and the fork's copy-on-write faults
+    then cost more than the overlap saves (measured on 2 cores: bench/bench_queue.py)."""
     clip: str | None = None
     """The default clip by name; None: :func:`worker.core.clips.choose_default_clip` picks it
     (the file's active clip, else the one with the most joint motion)."""
@@ -182,9 +188,10 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     destination = Path(request.output_dir)
     with staged_folder(destination) as tmp:  # an OSError in here: USD_WRITE_FAILED
         # The previews need QA but nothing the writer makes: drawn beside the write and the
-        # validation on a second core (worker.pipeline.beside).
+        # validation on a second core when the request says so (worker.pipeline.beside), else
+        # after the validation.
         drawing = (Beside(_draw_previews, tmp, rig, fits, qa_result, asset_name, stored,
-                          label=str(input_path))
+                          label=str(input_path), fork=request.previews_beside)
                    if request.previews and qa_result is not None else None)
         try:
             layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
