@@ -63,16 +63,13 @@ still run by default, and the stage, report and pictures are byte for byte what 
 before these changes, apart from timings; checked on mixamo_ybot, quaternius, Michelle,
 CesiumMan.usdz, Fox and the synthetic FBX):
 
-- **Previews, QA and validation: run where they were, measured concurrent.** QA and then the
-  previews on a second thread while the main thread wrote and validated the USD layers
-  (numpy and Pillow release the GIL in their larger array loops) kept every output the
-  same but did not pay here: in one process on mixamo_Michelle.glb, 7 alternations, wall
-  2.64 s threaded vs 2.70 s one after the other, CPU 1.43 s vs 1.30 s (the steps are many
-  small numpy calls and pxr calls that hold the GIL; the hand-offs cost CPU), and 15 MiB
-  more peak. A 2-core machine with other work gains nothing from a second runnable thread
-  that waits for the GIL, and the target is CPU as much as wall, so they stay sequential;
-  their own cost as meshes grow is the scaling section's work (vertex sampling, a
-  clustered mesh for the pictures).
+- **Previews, QA and validation: a thread did not pay, a forked child does (fourth round).**
+  QA and then the previews on a second thread while the main thread wrote and validated
+  the USD layers kept every output the same but did not pay: in one process on
+  mixamo_Michelle.glb, 7 alternations, wall 2.64 s threaded vs 2.70 s one after the other,
+  CPU 1.43 s vs 1.30 s (the steps are many small numpy and pxr calls that hold the GIL; the
+  hand-offs cost CPU), and 15 MiB more peak. What does pay is a forked child for the
+  previews (see the fourth round below).
 - **Half-precision clips: computed once.** `stored_animations` remembers its result for as
   long as the rig's skeleton, meshes and clips live (the rig writer, the baked collider
   transforms, QA and previews asked for it three times), and fits every clip that needs it
@@ -211,6 +208,59 @@ the same on mixamo_ybot, quaternius, Michelle, ybot with --bake --physics ragdol
   direct route (~22 ms; dropping it needs a second reading of the command's parameters),
   PYDANTIC_DISABLE_PLUGINS (the entry-point scan is 5 ms, and it would switch off a user's
   pydantic plugins).
+
+Fourth round (the table's before: 1823c3e; the stage, report and pictures byte for byte the
+same on the shared rigs, apart from timings):
+
+- **Previews in a forked child beside the USD write** (`worker/pipeline/beside.py`, on
+  `worker.exchange.sandbox.fork_call`). The previews need QA, nothing the writer makes, and
+  the writer nothing of them; a fork sees the rig, the fits and QA as they are (nothing
+  pickled on the way in), and sends back only the three paths and its time. A thread could
+  not overlap them (above); a process can: the preview step leaves the critical path of a
+  `capfit fit` wherever the write and validation are at least as long. Only `capfit fit`
+  asks for it (`FitRequest.previews_beside`): a queue worker has no idle core to give
+  (`bench/bench_queue.py`: on these 2 cores a warm worker's same-file job got slower with
+  it, 0.45 -> 0.52 s median, and new files gained nothing), so it draws in its own process.
+  The child's CPU and memory are counted: `capfit` waits for every child before it exits
+  (`sandbox.reap_children`, at exit), so `wait4` sees them; its peak is its own, not added
+  to the parent's (the peak column is the larger of the two).
+- **FBX animation sampled by ufbx's own C function, called directly.** The binding's
+  `evaluate_transform` spends ~2 us per sample, ~0.3 us of it in ufbx and the rest building
+  a `Transform` of Python tuples; `ufbx_evaluate_transform` is exported by the binding's
+  extension module, and is now called through ctypes with the C pointers the binding's
+  wrappers hold, checked against what the wrappers say (node ids and name length, the anim's
+  time range) and against the binding's own first sample of each clip; any mismatch or
+  another binding version falls back to the binding (`worker/exchange/_ufbx_safe.py`).
+  Bit for bit the same rigs on every FBX in ../shared/rigs and the synthetic one; in-process
+  load CPU (medians of 9 alternating rounds): AnimatedHuman 122 -> 96 ms, the synthetic 20 s
+  77 -> 60, Stegosaurus 46 -> 37, ybot (nothing to sample) unchanged. `ufbx.bake_anim` was
+  measured and not used: its keys are Python objects too, sit at the curves' key times, and
+  it evaluates with other transform flags (not the same values).
+- **Half-precision clips 1.6-1.9x cheaper** (`worker/core/precision.py`,
+  `worker/core/transforms.py`): exact world transforms built level by level with the same
+  arithmetic instead of the whole clip's world matrices, joint-major arrays ordered by level
+  (one contiguous block per level), the rotation matrix computed once for the pivot shift and
+  the rounded transform, no rounded inverse for joints without children; in transforms,
+  arithmetic one matrix entry at a time (numpy ran the trailing-axis-of-3 operations as
+  thousands of 3-long loops), a closed-form determinant for the mirror sign (LAPACK where it
+  is near-singular), the quaternion of a rotation matrix from its chosen case only. Bitwise
+  the same clips (and float64 values before rounding) on all 19 shared rigs and the test
+  rigs; `stored_animations` CPU, medians of 11 alternating: Michelle 89 -> 53 ms,
+  AnimatedHuman 65 -> 35, mannequiny 21 -> 13, the synthetic 20 s 38 -> 22.
+- **PNG rows straight into the deflate stream** (`save_png`): no `convert()` copy of the
+  picture and no rows buffer; the same PNG bytes; 0.4-13 ms per rig.
+- **Measured, not done**: the preview rasterizer (a back-face occlusion cull, exact, removed
+  30-40 % of the scanned triangles and was 5-15 % slower for the extra pass), other PNG
+  filters and zlib levels (none faster than level 1 unfiltered), a closed-form 3x3 inverse
+  in the half-precision fit (not bit for bit: thousands of stored values change), removing
+  pydantic from a plain fit (its import and the report models are ~0.13-0.16 s of every
+  process's CPU; the report, the issue models and the profile rows are pydantic models, the
+  contract of every payload).
+- **The floor** (the column above): a process that only starts the interpreter and imports
+  what a fit imports. On ybot it is already ~0.4-0.5 of Blender's whole conversion (Blender
+  converts its 31 frames in about 1.0-1.4 s), so no `capfit fit` that imports numpy, pxr and
+  pydantic can reach 0.5 there; on the long clips (Michelle, the synthetic 20 s) the floor is
+  0.14-0.3 of Blender.
 """
 
 
