@@ -226,7 +226,10 @@ def run_fit(glb: Path, out: Path, code_root: Path = ROOT
     return wall, cpu, usage.ru_maxrss / 1024.0, json.loads(reports[0].read_text())
 
 
-def measure(sweep: str, x: int, code_root: Path = ROOT) -> Point:
+def measure(sweep: str, x: int, code_root: Path = ROOT, repeat: int = 1) -> Point:
+    """One point: ``repeat`` whole processes on the same rig, each figure their median."""
+    import statistics
+
     with tempfile.TemporaryDirectory(prefix="capfit-scale-") as tmp:
         folder = Path(tmp)
         # The rig is built in a child of its own: a process's peak RSS as wait4 reports it
@@ -234,10 +237,15 @@ def measure(sweep: str, x: int, code_root: Path = ROOT) -> Point:
         made = subprocess.run([sys.executable, __file__, "--write-rig", sweep, str(x), str(folder)],
                               check=True, capture_output=True, text=True)
         point = Point(**json.loads(made.stdout.strip().splitlines()[-1]))
-        wall, cpu, peak, report = run_fit(folder / "rig.glb", folder / "out", code_root)
-    point.wall_s, point.cpu_s, point.peak_mb = wall, cpu, peak
-    point.timings = {k: float(v) for k, v in report.get("timings", {}).items()}
-    point.sampling = dict((report.get("qa") or {}).get("sampling") or {})
+        runs = []
+        for k in range(max(repeat, 1)):
+            runs.append(run_fit(folder / "rig.glb", folder / f"out{k}", code_root))
+    point.wall_s, point.cpu_s, point.peak_mb = (statistics.median(r[i] for r in runs)
+                                                for i in range(3))
+    timings = [r[3].get("timings", {}) for r in runs]
+    point.timings = {key: statistics.median(float(t[key]) for t in timings if key in t)
+                     for key in timings[0]}
+    point.sampling = dict((runs[0][3].get("qa") or {}).get("sampling") or {})
     return point
 
 
@@ -469,6 +477,8 @@ def main() -> int:
     parser.add_argument("--sweep", choices=("vertices", "joints", "seconds"), action="append")
     parser.add_argument("--sizes", type=int, nargs="*", help="points of the chosen sweep")
     parser.add_argument("--sampling", action="store_true", help="only the sampling comparison")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="processes per point (each figure is their median)")
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     parser.add_argument("--code", type=Path, default=ROOT,
                         help="run capfit from this source tree (e.g. an earlier commit's)")
@@ -512,7 +522,7 @@ def main() -> int:
             xs = [1, 10] if args.quick else list(SECONDS_POINTS)
         points[sweep] = []
         for x in xs:
-            p = measure(sweep, x, args.code)
+            p = measure(sweep, x, args.code, args.repeat)
             points[sweep].append(p)
             t = p.timings
             print(f"{sweep:8s} {x:>9,}: {p.vertices:>9,} v {p.joints:>5} j {p.frames:>6} f  "
@@ -599,15 +609,16 @@ def main() -> int:
         f"`python bench/bench_scale.py` on {machine()}: one whole `capfit fit X.glb -o out -q` "
         "process per point on capfit's synthetic humanoid written as GLB (see the script's "
         "docstring for the rigs); wall time, peak RSS of the process and its loader child "
-        "(`wait4`), and the report's stage timings. One run per point on a shared machine "
-        "(other jobs ran at the same time: wall times are inflated and noisy, the CPU column "
-        "less so).\n\n"
+        "(`wait4`), and the report's stage timings; each figure the median of "
+        f"{args.repeat} processes per point (a 2-core virtual machine: single runs of the "
+        "same tree differ by up to 30 %).\n\n"
         "What keeps QA and previews linear and cheap (nothing is dropped; both still run by "
         "default): QA ranks each part's sampled frames on at most 2,048 of its member vertices "
         "(`QASampling`, reported as `qa.sampling`), then measures the 3 worst frames on every "
         "member in float64 (sparse one-pose skinning), so each reported figure is exact for a "
         "real frame; the voxel volume of a mesh over 200k triangles is computed from the mesh "
-        "vertex-clustered at 1/16 of the voxel pitch (the grid itself is bounded: 96 cells "
+        "vertex-clustered at 1/16 of the voxel pitch, its grid laid where the full surface's "
+        "is (the mesh's extreme vertices among the samples; the grid itself is bounded: 96 cells "
         "along the longest side, at most 4M cells); the dense skinning matrix keeps only each "
         "block's joints. Previews draw a vertex-clustered mesh at the picture's pixel (one "
         "vertex per covered pixel instead of dozens: the 600k humanoid's 1.2M triangles "
@@ -618,7 +629,7 @@ def main() -> int:
         + verdict + "\n" + sampling_block)
     if before:
         body += (f"\n**Before** ({args.before_label}; same script, `--code` on that tree, "
-                 "one run per point):\n\n")
+                 f"{args.repeat} runs per point):\n\n")
         for sweep, pts in before.items():
             body += "\n" + sweep_block(f"{sweep.capitalize()}, before", pts)
     update_section("scale", body)
