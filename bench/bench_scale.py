@@ -240,8 +240,9 @@ def measure(sweep: str, x: int, code_root: Path = ROOT, repeat: int = 1) -> Poin
         runs = []
         for k in range(max(repeat, 1)):
             runs.append(run_fit(folder / "rig.glb", folder / f"out{k}", code_root))
-    point.wall_s, point.cpu_s, point.peak_mb = (statistics.median(r[i] for r in runs)
-                                                for i in range(3))
+    point.wall_s = statistics.median(r[0] for r in runs)
+    point.cpu_s = statistics.median(r[1] for r in runs)
+    point.peak_mb = statistics.median(r[2] for r in runs)
     timings = [r[3].get("timings", {}) for r in runs]
     point.timings = {key: statistics.median(float(t[key]) for t in timings if key in t)
                      for key in timings[0]}
@@ -486,6 +487,10 @@ def main() -> int:
     parser.add_argument("--before", type=Path, nargs="*", default=[],
                         help="JSON files saved by --json from a run with --code on an earlier "
                              "tree: their points go into the section as a 'before' table")
+    parser.add_argument("--baseline-code", type=Path, default=None,
+                        help="another source tree measured point by point beside --code "
+                             "(each of its points right before the same point of --code): "
+                             "the 'before' tables from the same run")
     parser.add_argument("--before-label", default="before",
                         help="what the --before points were measured on (e.g. a commit)")
     parser.add_argument("--points", type=Path,
@@ -507,6 +512,7 @@ def main() -> int:
 
     sweeps = args.sweep or ([] if args.sampling else ["vertices", "joints", "seconds"])
     points: dict[str, list[Point]] = {}
+    interleaved: dict[str, list[Point]] = {}
     if args.points:
         points = {k: [Point(**row) for row in v]
                   for k, v in json.loads(args.points.read_text()).items()}
@@ -522,6 +528,11 @@ def main() -> int:
             xs = [1, 10] if args.quick else list(SECONDS_POINTS)
         points[sweep] = []
         for x in xs:
+            if args.baseline_code is not None:
+                # The other tree's point right before this one's: the same machine state
+                # for both (a whole run of one tree, then of the other, saw drift as change).
+                interleaved.setdefault(sweep, []).append(
+                    measure(sweep, x, args.baseline_code, args.repeat))
             p = measure(sweep, x, args.code, args.repeat)
             points[sweep].append(p)
             t = p.timings
@@ -587,7 +598,7 @@ def main() -> int:
         print(verdict, end="")
     if args.quick or args.no_write or args.sizes or set(sweeps) != {"vertices", "joints", "seconds"}:
         return 0
-    before: dict[str, list[Point]] = {}
+    before: dict[str, list[Point]] = dict(interleaved)
     for path in args.before:
         for sweep, rows in json.loads(path.read_text()).items():
             before.setdefault(sweep, []).extend(Point(**row) for row in rows)
@@ -628,8 +639,9 @@ def main() -> int:
         + sweep_block("Animation length (4.7k vertices, 30 fps)", points["seconds"]) + "\n"
         + verdict + "\n" + sampling_block)
     if before:
-        body += (f"\n**Before** ({args.before_label}; same script, `--code` on that tree, "
-                 f"{args.repeat} runs per point):\n\n")
+        how = ("measured in the same run, each point right before the same point above "
+               "(`--baseline-code`)" if interleaved else "same script, `--code` on that tree")
+        body += (f"\n**Before** ({args.before_label}; {how}, {args.repeat} runs per point):\n\n")
         for sweep, pts in before.items():
             body += "\n" + sweep_block(f"{sweep.capitalize()}, before", pts)
     update_section("scale", body)
