@@ -14,8 +14,8 @@ and the seconds it took in the child. A child that dies or cannot answer is a
 (or with ``CAPFIT_DEBUG``, for a traceback of the step itself), the step runs here when its
 result is asked for.
 
-It pays only where a core is idle: ``capfit fit`` on a workstation (wall -8 to -12 % on the
-shared rigs, 2 cores: BENCHMARKS.md), not a queue worker, whose other processes keep the
+It pays only where a core is idle: ``capfit fit`` on a workstation (wall -4 to -16 % on the
+speed rigs of bench_speed, 2 cores), not a queue worker, whose other processes keep the
 cores busy: there the fork's cost (page tables, copy-on-write faults on both sides) made a
 Michelle job slower (bench/bench_queue.py, 2 cores: 0.45 -> 0.52 s), so the worker draws in
 its own process (``FitRequest.previews_beside``).
