@@ -211,6 +211,8 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
                 except OSError:
                     raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
                 except CapfitError as err:  # the child died: the pictures are what is missing
+                    if debug_enabled():  # (debug draws here: the step's own error)
+                        raise
                     issues.append(issue("QA_PREVIEW_FAILED", detail=err.issue.message))
                 except Exception as err:
                     if debug_enabled() or isinstance(err, interruptions):
