@@ -212,7 +212,7 @@ def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> No
     hits = preview._zbuffer(x, y, z, tris, preview.PREVIEW_SIZE,
                             np.repeat(np.arange(2), t), 2)
     stack = preview._canvas(preview.PREVIEW_SIZE, 2)
-    preview._paint(stack, hits, preview._shade(hits, camera.scale))
+    preview._paint(stack, hits, camera.scale)
     assert (preview._as_rgb(stack[1]) == rgb).all()
     assert (preview._as_rgb(stack[0]) != rgb).any()
 

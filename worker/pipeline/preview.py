@@ -203,9 +203,20 @@ class _Hits:
 def _sort3(ya: NDArray[np.float64], xa: NDArray[np.float64], yb: NDArray[np.float64],
            xb: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
     """One compare-exchange of a sorting network: the pair ordered by ``y`` (ties keep their
-    order, so three of them sort as a stable argsort would)."""
+    order, so three of them sort as a stable argsort would).
+
+    The ``x`` are exchanged by their bits (xor under an all-ones mask where ``swap``): the
+    same values as ``np.where(swap, xb, xa)``, without its branch per element, which the
+    random order of the corners mispredicts (about twice as fast).
+    """
     swap = yb < ya
-    return np.minimum(ya, yb), np.where(swap, xb, xa), np.maximum(ya, yb), np.where(swap, xa, xb)
+    mask = swap.view(np.int8).astype(np.int64)
+    np.negative(mask, out=mask)
+    bits_a, bits_b = xa.view(np.int64), xb.view(np.int64)
+    diff = bits_a ^ bits_b
+    diff &= mask
+    return (np.minimum(ya, yb), (bits_a ^ diff).view(np.float64), np.maximum(ya, yb),
+            (bits_b ^ diff).view(np.float64))
 
 
 _CHUNK = 1 << 13
@@ -276,32 +287,54 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
           zbuf: NDArray[np.int64], zhi: float, zscale: float, offset: int
           ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """One chunk of :func:`_zbuffer` into ``zbuf``; its live triangles are numbered from
-    ``offset`` in the keys. Returns the live rows of ``tri`` and their depth-plane slopes."""
+    ``offset`` in the keys. Returns the live rows of ``tri`` and their depth-plane slopes.
+
+    Written for a chunk's few thousand items, where numpy's fixed costs per call and a
+    fresh output array per operation weigh: results go into arrays already at hand
+    (``out=``, in-place operators: the same operations on the same operands, so the same
+    values), and every gather is ``np.take(..., mode="clip")`` (the indices are in range by
+    construction; the default mode's bounds check makes it about twice as slow).
+    """
     width, height = size
     # (3, t) corner arrays (row k: corner k of every triangle): 1-D gathers, contiguous rows.
     corner = np.ascontiguousarray(tri.T)
-    cx = np.take(x, corner)
-    cy = np.take(y, corner)
+    cx = np.take(x, corner, mode="clip")
+    cy = np.take(y, corner, mode="clip")
     # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
     # per pixel, most triangles of a dense mesh are such slivers), nor does a flat one.
-    row_lo = np.maximum(np.ceil(np.minimum(np.minimum(cy[0], cy[1]), cy[2]) - 0.5), 0)
-    row_hi = np.minimum(np.floor(np.maximum(np.maximum(cy[0], cy[1]), cy[2]) - 0.5), height - 1)
-    col_lo = np.maximum(np.ceil(np.minimum(np.minimum(cx[0], cx[1]), cx[2]) - 0.5), 0)
-    col_hi = np.minimum(np.floor(np.maximum(np.maximum(cx[0], cx[1]), cx[2]) - 0.5), width - 1)
-    area2 = (cx[1] - cx[0]) * (cy[2] - cy[0]) - (cy[1] - cy[0]) * (cx[2] - cx[0])
-    live = np.flatnonzero((row_hi >= row_lo) & (col_hi >= col_lo) & (np.abs(area2) > 1e-12))
+    row_lo = _bound(np.minimum, cy, np.ceil, np.maximum, 0)
+    row_hi = _bound(np.maximum, cy, np.floor, np.minimum, height - 1)
+    col_lo = _bound(np.minimum, cx, np.ceil, np.maximum, 0)
+    col_hi = _bound(np.maximum, cx, np.floor, np.minimum, width - 1)
+    area2 = cx[1] - cx[0]
+    area2 *= cy[2] - cy[0]
+    area2 -= (cy[1] - cy[0]) * (cx[2] - cx[0])
+    keep = row_hi >= row_lo
+    keep &= col_hi >= col_lo
+    keep &= np.abs(area2) > 1e-12
+    live = np.flatnonzero(keep)
     if len(live) == 0:
         return live, np.zeros(0), np.zeros(0)
     # np.take along an axis: several times faster than cx[:, live] (advanced indexing).
-    cx, cy = np.take(cx, live, axis=1), np.take(cy, live, axis=1)
-    cz = np.take(z, np.take(corner, live, axis=1))
-    area2, row_lo, row_hi = np.take(area2, live), np.take(row_lo, live), np.take(row_hi, live)
+    cx, cy = np.take(cx, live, axis=1, mode="clip"), np.take(cy, live, axis=1, mode="clip")
+    cz = np.take(z, np.take(corner, live, axis=1, mode="clip"), mode="clip")
+    area2 = np.take(area2, live, mode="clip")
+    row_lo, row_hi = np.take(row_lo, live, mode="clip"), np.take(row_hi, live, mode="clip")
     # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
     ex1, ey1, ez1 = cx[1] - cx[0], cy[1] - cy[0], cz[1] - cz[0]
     ex2, ey2, ez2 = cx[2] - cx[0], cy[2] - cy[0], cz[2] - cz[0]
-    plane_a = -(ey1 * ez2 - ez1 * ey2) / area2
-    plane_b = -(ez1 * ex2 - ex1 * ez2) / area2
-    plane_c = cz[0] - plane_a * cx[0] - plane_b * cy[0]
+    plane_a = ey1 * ez2
+    plane_a -= ez1 * ey2
+    np.negative(plane_a, out=plane_a)
+    plane_a /= area2
+    plane_b = ez1 * ex2
+    plane_b -= ex1 * ez2
+    np.negative(plane_b, out=plane_b)
+    plane_b /= area2
+    plane_c = plane_a * cx[0]
+    np.subtract(cz[0], plane_c, out=plane_c)
+    plane_c -= np.multiply(plane_b, cy[0], out=ex1)
+    del ex1, ey1, ez1, ex2, ey2, ez2, area2, cz
 
     # Corners sorted by y (top 0, middle 1, bottom 2) by a three-exchange network (an
     # argsort along the short axis costs several times more). On every pixel row the long
@@ -311,85 +344,149 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     y0, x0, y1, x1 = _sort3(cy[0], cx[0], cy[1], cx[1])
     y1, x1, y2, x2 = _sort3(y1, x1, cy[2], cx[2])
     y0, x0, y1, x1 = _sort3(y0, x0, y1, x1)
-
-    def slope(xk: NDArray[np.float64], yk: NDArray[np.float64], xm: NDArray[np.float64],
-              ym: NDArray[np.float64]) -> NDArray[np.float64]:
-        dy = ym - yk
-        flat = dy == 0  # a horizontal edge: only its own row, where the other edges bound
-        return np.where(flat, 0.0, (xm - xk) / np.where(flat, 1.0, dy))
-
-    s02 = slope(x0, y0, x2, y2)
+    s02 = _slope(x0, y0, x2, y2)
     count = len(live)
     # Trapezoid q = 2 * triangle + (0 upper, 1 lower): its short edge (from corner
     # (ex, ey) with slope es) and its rows. Row r is above the middle corner when
     # r + 0.5 < y1, i.e. r < ceil(y1 - 0.5).
-    mid_row = np.ceil(y1 - 0.5)
+    mid_row = y1 - 0.5
+    np.ceil(mid_row, out=mid_row)
     edge_x, edge_y, edge_s = (np.zeros(2 * count) for _ in range(3))
     edge_x[0::2], edge_x[1::2] = x0, x1
     edge_y[0::2], edge_y[1::2] = y0, y1
-    edge_s[0::2], edge_s[1::2] = slope(x0, y0, x1, y1), slope(x1, y1, x2, y2)
+    edge_s[0::2], edge_s[1::2] = _slope(x0, y0, x1, y1), _slope(x1, y1, x2, y2)
     first, last = np.zeros(2 * count), np.zeros(2 * count)
-    first[0::2], first[1::2] = row_lo, np.maximum(row_lo, mid_row)
-    last[0::2], last[1::2] = np.minimum(row_hi, mid_row - 1), row_hi
-    rows = np.maximum(last - first + 1, 0).astype(np.int64)
+    first[0::2] = row_lo
+    np.maximum(row_lo, mid_row, out=first[1::2])
+    mid_row -= 1
+    np.minimum(row_hi, mid_row, out=last[0::2])
+    last[1::2] = row_hi
+    last -= first
+    last += 1
+    np.maximum(last, 0, out=last)
+    rows = last.astype(np.int64)
     spans = int(rows.sum())
+    # Span -> its trapezoid: the one expansion; the rest are gathers through it (np.repeat
+    # of a few items each costs several times a gather).
     trap = np.repeat(np.arange(2 * count), rows)
     owner = trap >> 1
-    row = np.arange(spans) - np.repeat(np.cumsum(rows) - rows - first.astype(np.int64), rows)
-    yc = row + 0.5
-    x_long = np.take(x0, owner) + (yc - np.take(y0, owner)) * np.take(s02, owner)
-    x_short = np.take(edge_x, trap) + (yc - np.take(edge_y, trap)) * np.take(edge_s, trap)
-    span_lo = np.maximum(np.ceil(np.minimum(x_long, x_short) - 0.5), 0).astype(np.int64)
-    span_hi = np.minimum(np.floor(np.maximum(x_long, x_short) - 0.5), width - 1).astype(np.int64)
-    runs = np.maximum(span_hi - span_lo + 1, 0)
+    start_row = np.cumsum(rows)
+    start_row -= rows
+    start_row -= first.astype(np.int64)
+    row = np.arange(spans)
+    row -= np.take(start_row, trap, mode="clip")
+    yc = row.astype(np.float64)
+    yc += 0.5
+    x_long = np.take(y0, owner, mode="clip")
+    np.subtract(yc, x_long, out=x_long)
+    x_long *= np.take(s02, owner, mode="clip")
+    x_long += np.take(x0, owner, mode="clip")
+    x_short = np.take(edge_y, trap, mode="clip")
+    np.subtract(yc, x_short, out=x_short)
+    x_short *= np.take(edge_s, trap, mode="clip")
+    x_short += np.take(edge_x, trap, mode="clip")
+    del trap
+    edge = np.minimum(x_long, x_short)
+    edge -= 0.5
+    np.ceil(edge, out=edge)
+    np.maximum(edge, 0, out=edge)
+    span_lo = edge.astype(np.int64)
+    np.maximum(x_long, x_short, out=edge)
+    edge -= 0.5
+    np.floor(edge, out=edge)
+    np.minimum(edge, width - 1, out=edge)
+    runs = edge.astype(np.int64)
+    del x_long, x_short, edge
+    runs -= span_lo
+    runs += 1
+    np.maximum(runs, 0, out=runs)
     # Per span its first pixel and that pixel's depth; a pixel is a step along its span.
-    base = row * width + span_lo
+    base = row
+    base *= width
+    base += span_lo
     if image is not None:
-        first_pixel = np.take(np.asarray(image, dtype=np.int64), live) * (width * height)
-        base += np.take(first_pixel, owner)
-    span_a = np.take(plane_a, owner)
-    base_depth = span_a * (span_lo + 0.5) + np.take(plane_b, owner) * yc + np.take(plane_c, owner)
+        first_pixel = np.take(np.asarray(image, dtype=np.int64), live, mode="clip")
+        first_pixel *= width * height
+        base += np.take(first_pixel, owner, mode="clip")
+    span_a = np.take(plane_a, owner, mode="clip")
+    base_depth = span_lo.astype(np.float64)
+    base_depth += 0.5
+    base_depth *= span_a
+    yc *= np.take(plane_b, owner, mode="clip")
+    base_depth += yc
+    base_depth += np.take(plane_c, owner, mode="clip")
+    del yc, span_lo
+    owner += offset
     ends = np.cumsum(runs)
+    begins = ends - runs
     start = 0
     while start < len(runs):
         # A batch of whole spans with at most _MAX_CANDIDATES pixels.
-        stop = int(np.searchsorted(ends, (ends[start - 1] if start else 0) + _MAX_CANDIDATES,
-                                   side="right"))
-        stop = max(stop, start + 1)
-        cnt = runs[start:stop]
-        total = int(cnt.sum())
-        step = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        depth = np.repeat(base_depth[start:stop], cnt)
-        depth += np.repeat(span_a[start:stop], cnt) * step
+        lo = int(begins[start])
+        stop = max(int(np.searchsorted(ends, lo + _MAX_CANDIDATES, side="right")), start + 1)
+        span = np.repeat(np.arange(start, stop), runs[start:stop])
+        step = np.arange(lo, int(ends[stop - 1]))
+        step -= np.take(begins, span, mode="clip")
+        depth = np.take(span_a, span, mode="clip")
+        depth *= step
+        depth += np.take(base_depth, span, mode="clip")
         # Nearest first: key = quantized (far - depth), then the triangle (index in live).
         np.subtract(zhi, depth, out=depth)
         depth *= zscale
         np.clip(depth, 0, 2 ** 30 - 1, out=depth)
         key = depth.astype(np.int64)
         key <<= 32
-        key |= np.repeat(owner[start:stop] + offset, cnt)
-        step += np.repeat(base[start:stop], cnt)
+        key |= np.take(owner, span, mode="clip")
+        step += np.take(base, span, mode="clip")
         np.minimum.at(zbuf, step, key)
         start = stop
     return live, plane_a, plane_b
 
 
+def _bound(pick: np.ufunc, corners: NDArray[np.float64], rounding: np.ufunc, clamp: np.ufunc,
+           limit: int) -> NDArray[np.float64]:
+    """``clamp(rounding(pick(pick(c0, c1), c2) - 0.5), limit)`` of (3, t) ``corners``: the
+    first or last pixel row (column) whose centre a triangle's box holds."""
+    out: NDArray[np.float64] = pick(corners[0], corners[1])
+    pick(out, corners[2], out=out)
+    out -= 0.5
+    rounding(out, out=out)
+    clamp(out, limit, out=out)
+    return out
 
 
-def _shade(hits: _Hits, scale: float | NDArray[np.float64]) -> NDArray[np.uint32]:
-    """(l,) RGBX words of the live triangles: flat Lambert shading ``|n . light|`` (two-sided),
-    the light from the viewer, a little up and left.
+def _slope(xk: NDArray[np.float64], yk: NDArray[np.float64], xm: NDArray[np.float64],
+           ym: NDArray[np.float64]) -> NDArray[np.float64]:
+    """dx/dy of the edges from (xk, yk) to (xm, ym), 0 for a horizontal one (only its own
+    row, where the other edges bound): the values of ``np.where(flat, 0, dx / np.where(flat,
+    1, dy))``, by masked writes instead of two branchy selects (edges are rarely flat)."""
+    dy = ym - yk
+    flat = dy == 0
+    any_flat = bool(flat.any())
+    if any_flat:
+        np.putmask(dy, flat, 1.0)
+    out = xm - xk
+    out /= dy
+    if any_flat:
+        np.putmask(out, flat, 0.0)
+    return out
+
+
+def _shade(dzdx: NDArray[np.float64], dzdy: NDArray[np.float64],
+           scale: float | NDArray[np.float64]) -> NDArray[np.uint32]:
+    """(k,) RGBX words of triangles with these depth-plane slopes (k,): flat Lambert shading
+    ``|n . light|`` (two-sided), the light from the viewer, a little up and left.
 
     The normal comes from the depth plane: with x = scale * u and y = -scale * v (screen
     coordinates u, v along ``view.right``/``view.up``), the surface z(u, v) has the normal
     (-A scale, B scale, 1) in the (right, up, toward) frame, the light there has the
     components (-0.3, 0.45, 1) -- the views' axes are orthonormal. ``scale``: pixels per rig
-    unit, one per live triangle when they come from differently framed images.
+    unit, one per triangle (k,) when they come from differently framed images.
     """
     light = np.array([-0.3, 0.45, 1.0])
     light /= np.linalg.norm(light)
-    du = hits.dzdx * scale
-    dv = hits.dzdy * scale
+    du = dzdx * scale
+    dv = dzdy * scale
     shade = 0.42 + 0.58 * np.abs(light[2] - light[0] * du + light[1] * dv) / np.sqrt(
         du * du + dv * dv + 1.0)
     words = np.full(len(shade), 255 << 24, dtype=np.uint32)
@@ -405,8 +502,22 @@ def _canvas(size: tuple[int, int], images: int = 1) -> NDArray[np.uint32]:
     return np.full((images, height, width), _BACKGROUND_RGBX, dtype="<u4")
 
 
-def _paint(canvas: NDArray[np.uint32], hits: _Hits, words: NDArray[np.uint32]) -> None:
-    """The nearest triangle's colour into every covered pixel of ``canvas`` (stacked images)."""
+def _paint(canvas: NDArray[np.uint32], hits: _Hits, scale: float | NDArray[np.float64],
+           image_of: NDArray[np.int64] | None = None) -> None:
+    """The nearest triangle's colour (:func:`_shade`) into every covered pixel of ``canvas``
+    (stacked images).
+
+    Only the triangles nearest at some pixel are shaded (on a dense mesh most live ones are
+    hidden or cover no pixel centre). ``scale``: pixels per rig unit, or (images,) of them
+    with ``image_of``, the image of every triangle row.
+    """
+    shown = np.zeros(len(hits.live), dtype=bool)
+    shown[hits.nearest] = True
+    which = np.flatnonzero(shown)
+    if image_of is not None:
+        scale = np.take(np.asarray(scale), np.take(image_of, np.take(hits.live, which)))
+    words = np.zeros(len(hits.live), dtype=np.uint32)
+    words[which] = _shade(np.take(hits.dzdx, which), np.take(hits.dzdy, which), scale)
     flat = canvas.reshape(-1)
     flat[hits.pixels] = np.take(words, hits.nearest)
 
@@ -450,7 +561,7 @@ def _render(camera: Camera, points: NDArray[np.floating], tris: NDArray[np.integ
     hits = _zbuffer(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
                     camera.depth(pts), tris, size)
     canvas = _canvas(size)
-    _paint(canvas, hits, _shade(hits, camera.scale))
+    _paint(canvas, hits, camera.scale)
     return canvas, hits
 
 
@@ -921,7 +1032,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     hits = _zbuffer(x, y, z, tris, TILE_SIZE, tile_of, count)
     scales = np.array([c.scale for c in cameras])
     stack = _canvas(TILE_SIZE, count)
-    _paint(stack, hits, _shade(hits, np.take(scales, np.take(tile_of, hits.live))))
+    _paint(stack, hits, scales, tile_of)
     width, height = sheet_size(len(clips))
     pixels = _canvas((width, height))[0]
     first = np.cumsum([0] + [len(sm) for sm in samples_of])
