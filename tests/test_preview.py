@@ -163,19 +163,24 @@ def test_stadium_outline_is_at_the_radius() -> None:
     assert np.allclose(np.linalg.norm(circle - a, axis=1), 3.0)
 
 
-def test_png_writer_round_trips_the_pixels(tmp_path: Path) -> None:
+def test_png_writer_round_trips_the_pixels(tmp_path: Path, monkeypatch) -> None:
     rng = np.random.default_rng(3)
-    pixels = rng.integers(0, 256, size=(37, 53, 3), dtype=np.uint8)
+    pixels = rng.integers(0, 256, size=(150, 53, 3), dtype=np.uint8)
     pixels[10:20] = preview.BACKGROUND  # flat runs as well as noise
     path = tmp_path / "x.png"
     preview.save_png(Image.fromarray(pixels, "RGB"), path)
     assert (_image(path) == pixels).all()
     with Image.open(path) as img:
-        assert img.size == (53, 37)
-    # Rows fed to the deflate stream one by one: the same IDAT as one buffer of all rows.
-    rows = np.zeros((37, 3 * 53 + 1), dtype=np.uint8)
-    rows[:, 1:] = pixels.reshape(37, -1)
+        assert img.size == (53, 150)
+    # Rows fed to the deflate stream a few at a time (the last piece shorter): the same
+    # IDAT as one buffer of all rows, whatever the piece.
+    rows = np.zeros((150, 3 * 53 + 1), dtype=np.uint8)
+    rows[:, 1:] = pixels.reshape(150, -1)
     assert zlib.compress(rows.tobytes(), 1) in path.read_bytes()
+    assert preview._PNG_ROWS < 150 and 150 % preview._PNG_ROWS
+    monkeypatch.setattr(preview, "_PNG_ROWS", 7)
+    preview.save_png(Image.fromarray(pixels, "RGB"), tmp_path / "y.png")
+    assert (tmp_path / "y.png").read_bytes() == path.read_bytes()
 
 
 def _humanoid_view():

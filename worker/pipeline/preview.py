@@ -846,14 +846,14 @@ def decimate(scene: _Scene, cell: float) -> _Scene:
         reps = ids[first]
         remap = np.zeros(len(pts), dtype=np.int64)
         remap[ids] = inverse.reshape(-1)
-    tris = remap[scene.tris]
+    tris = np.take(remap, scene.tris, mode="clip")  # (in range: a faster gather)
     keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])
     base = scene.vertices
     # Drawn at the cell's centre: two pieces that end within a cell of each other (a sleeve
     # over an arm, segments of a limb) meet at the same grid points, so clustering closes
     # sub-pixel gaps instead of widening them (the representative's own position could move
     # each side inwards by a cell).
-    centres = lo + (cells[reps] + 0.5) * cell
+    centres = lo + (np.take(cells, reps, axis=0, mode="clip") + 0.5) * cell
     return _Scene(centres, tris[keep], reps if base is None else base[reps])
 
 
@@ -1093,6 +1093,11 @@ def _png_chunk(tag: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
 
 
+_PNG_ROWS = 64
+"""Rows per piece fed to the deflate stream by :func:`save_png` (a piece's buffer stays
+small; the stream does not depend on how its input is cut)."""
+
+
 def save_png(image: PILImage.Image, path: Path) -> None:
     """Write an RGB image as a PNG: every row unfiltered, deflated at zlib level 1.
 
@@ -1100,19 +1105,21 @@ def save_png(image: PILImage.Image, path: Path) -> None:
     sum smallest, which costs about as much as the deflate itself; on these pictures (flat
     colours, mostly background) unfiltered rows deflate as small or smaller, in about half
     the time. Any PNG reader decodes the same pixels. The rows go into the deflate stream
-    one by one, each after its filter-type byte, straight from Pillow's bytes: the same
-    stream as from one buffer of all rows (so the same file), without building that buffer
-    nor copying the picture first (together about a third of the time of a picture).
+    :data:`_PNG_ROWS` at a time, each after its filter-type byte, copied from Pillow's bytes
+    into one small buffer: the same stream as from one buffer of all rows (so the same
+    file), without building that buffer, and with a fiftieth of the calls of a row at a time.
     """
     width, height = image.size
-    pixels = memoryview(image.tobytes() if image.mode == "RGB" else image.convert("RGB").tobytes())
+    data = image.tobytes() if image.mode == "RGB" else image.convert("RGB").tobytes()
     stride = 3 * width
+    pixels = np.frombuffer(data, dtype=np.uint8).reshape(height, stride)
+    rows = np.zeros((min(_PNG_ROWS, height), stride + 1), dtype=np.uint8)  # column 0: filter 0
     deflate = zlib.compressobj(1)
-    no_filter = b"\x00"
     idat = []
-    for start in range(0, height * stride, stride):
-        idat.append(deflate.compress(no_filter))
-        idat.append(deflate.compress(pixels[start:start + stride]))
+    for lo in range(0, height, _PNG_ROWS):
+        count = min(_PNG_ROWS, height - lo)
+        rows[:count, 1:] = pixels[lo:lo + count]
+        idat.append(deflate.compress(rows[:count].data))
     idat.append(deflate.flush())
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
     path.write_bytes(_PNG_SIGNATURE + _png_chunk(b"IHDR", header)
