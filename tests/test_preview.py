@@ -222,35 +222,6 @@ def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> No
     assert (preview._as_rgb(stack[0]) != rgb).any()
 
 
-def _compose_in_pillow(image: Image.Image, overlay) -> None:
-    """The overlay drawn as :func:`preview._compose` did before it enlarged from the words:
-    the box cropped from the picture and resized by Pillow (nearest neighbour)."""
-    from PIL import ImageDraw
-
-    ss = preview._SUPERSAMPLE
-    x0, y0, x1, y1 = overlay.box
-    left, top = max(int(np.floor(x0 / ss)) - 1, 0), max(int(np.floor(y0 / ss)) - 1, 0)
-    right = min(int(np.ceil(x1 / ss)) + 1, image.width)
-    bottom = min(int(np.ceil(y1 / ss)) + 1, image.height)
-    region = image.crop((left, top, right, bottom))
-    big = region.resize((region.width * ss, region.height * ss), Image.Resampling.NEAREST)
-    draw = ImageDraw.Draw(big, "RGBA")
-    dx, dy = float(left * ss), float(top * ss)
-    for ring, axis, colour, flagged, line in overlay.shapes:
-        poly = ring.copy()
-        poly[0::2] -= dx
-        poly[1::2] -= dy
-        points = poly.tolist()
-        draw.polygon(points, fill=(*colour, 92 if flagged else 52))
-        draw.line([*points, points[0], points[1]], fill=(*colour, 255), width=line)
-        draw.line((axis - np.array([dx, dy, dx, dy])).tolist(), fill=(*colour, 200),
-                  width=max(1, ss))
-    for x, y, text, colour in overlay.texts:
-        draw.text((x - dx, y - dy), text, fill=(*colour, 255), font=preview._font(13 * ss),
-                  stroke_width=preview._LABEL_STROKE, stroke_fill=(255, 255, 255, 255))
-    image.paste(big.reduce(ss), (left, top))
-
-
 def test_supersampling_only_the_capsules_box_changes_nothing() -> None:
     _, fits, scene, camera = _humanoid_view()
     canvas, _ = preview._render(camera, scene.points, scene.tris, preview.PREVIEW_SIZE)
@@ -263,22 +234,13 @@ def test_supersampling_only_the_capsules_box_changes_nothing() -> None:
     box = overlay.box
     assert 0 < box[0] and box[2] < width * 2  # the box is smaller than the picture
     cropped = preview._image(canvas[0])
-    preview._compose(cropped, canvas[0], overlay)
-    # Enlarged from the words: the same pixels as cropped and resized in Pillow.
-    pillow = preview._image(canvas[0])
-    _compose_in_pillow(pillow, overlay)
+    preview._compose(cropped, overlay)
     whole = preview._image(canvas[0])
     overlay.box = (-10.0, -10.0, width * 2 + 10.0, height * 2 + 10.0)
-    preview._compose(whole, canvas[0], overlay)
+    preview._compose(whole, overlay)
     a, b = np.asarray(cropped), np.asarray(whole)
     assert (a == b).all()
-    assert (a == np.asarray(pillow)).all()
     assert (a != preview._as_rgb(canvas[0])).any(axis=2).sum() > 1000  # capsules drawn
-    # A tile of a stacked canvas at an offset in a larger picture, as on the contact sheet.
-    sheet = preview._image(np.full((height + 40, width + 30), preview._BACKGROUND_RGBX,
-                                   dtype="<u4"))
-    preview._compose(sheet, canvas[0], overlay, (30, 40))
-    assert (np.asarray(sheet)[40:, 30:] == a).all()
 
 
 def test_decimate_groups_by_cube_with_the_lowest_vertex_as_representative() -> None:

@@ -712,27 +712,23 @@ def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float
     return _Overlay(shapes, texts, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
 
 
-def _compose(image: PILImage.Image, source: NDArray[np.uint32], overlay: _Overlay,
-             origin: tuple[int, int] = (0, 0)) -> None:
-    """Draw ``overlay`` into the picture area at ``origin`` of ``image`` in place:
-    supersampled and reduced back (antialiased outlines).
+def _compose(image: PILImage.Image, overlay: _Overlay, origin: tuple[int, int] = (0, 0),
+             size: tuple[int, int] | None = None) -> None:
+    """Draw ``overlay`` into the picture at ``origin`` (of ``size``, default all of
+    ``image``) in place: supersampled and reduced back (antialiased outlines).
 
-    ``source``: the area's (height, width) RGBX words as they are in ``image`` (nothing
-    drawn on the overlay's box since): the box is enlarged from them by repeating each
-    pixel, which is what Pillow's nearest-neighbour resize at a whole factor does, without
-    cropping and resizing in Pillow. Only the box the overlay touches is supersampled: a
-    pixel that nothing is drawn on comes back from the enlargement and the box filter
-    unchanged, so the result is the same as enlarging the whole picture. The box is cut at
-    whole pixels (even supersampled ones) and every drawn coordinate shifted by it exactly
-    (a positive double minus a smaller integer is exact), so Pillow rounds every point as it
-    would have.
+    Only the box the overlay touches is supersampled: a pixel that nothing is drawn on
+    comes back from the nearest-neighbour enlargement and the box filter unchanged, so the
+    result is the same as enlarging the whole picture. The box is cut at whole pixels (even
+    supersampled ones) and every drawn coordinate shifted by it exactly (a positive double
+    minus a smaller integer is exact), so Pillow rounds every point as it would have.
     """
-    from PIL import ImageDraw
+    from PIL import Image, ImageDraw
 
     if not overlay.shapes and not overlay.texts:
         return
     ss = _SUPERSAMPLE
-    height, width = source.shape
+    width, height = size if size is not None else image.size
     x0, y0, x1, y1 = overlay.box
     left = max(math.floor(x0 / ss) - 1, 0) if math.isfinite(x0) else 0
     top = max(math.floor(y0 / ss) - 1, 0) if math.isfinite(y0) else 0
@@ -740,10 +736,9 @@ def _compose(image: PILImage.Image, source: NDArray[np.uint32], overlay: _Overla
     bottom = min(math.ceil(y1 / ss) + 1, height) if math.isfinite(y1) else height
     if right <= left or bottom <= top:
         return
-    region = source[top:bottom, left:right]
-    big = _image(np.broadcast_to(region[:, None, :, None],
-                                 (bottom - top, ss, right - left, ss)).reshape(
-        (bottom - top) * ss, (right - left) * ss))
+    ox, oy = origin
+    region = image.crop((ox + left, oy + top, ox + right, oy + bottom))
+    big = region.resize((region.width * ss, region.height * ss), Image.Resampling.NEAREST)
     draw = ImageDraw.Draw(big, "RGBA")
     dx, dy = float(left * ss), float(top * ss)
     for ring, axis, colour, flagged, line in overlay.shapes:
@@ -759,7 +754,6 @@ def _compose(image: PILImage.Image, source: NDArray[np.uint32], overlay: _Overla
     for x, y, text, colour in overlay.texts:
         draw.text((x - dx, y - dy), text, fill=(*colour, 255), font=font,
                   stroke_width=_LABEL_STROKE, stroke_fill=(255, 255, 255, 255))
-    ox, oy = origin
     image.paste(big.reduce(ss), (ox + left, oy + top))
 
 
@@ -919,8 +913,7 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
     canvas, _ = _render(camera, scene.points, scene.tris, PREVIEW_SIZE)
     image = _image(canvas[0])
     sev = [severities.get(f.part, "ok") for f in fits]
-    _compose(image, canvas[0],
-             _overlay(camera, start, end, radii, sev, [f.part for f in fits], PREVIEW_SIZE))
+    _compose(image, _overlay(camera, start, end, radii, sev, [f.part for f in fits], PREVIEW_SIZE))
     draw = ImageDraw.Draw(image)
     head_font, small = _font(15), _font(12)
     draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
@@ -1057,11 +1050,6 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
             pixels[y0:y0 + th, x0:x0 + tw] = stack[k]
             places.append((k, stored[clip_index], int(samples_of[row][col]), x0, y0))
     sheet = _image(pixels)
-    # The capsules first, each tile's from its own words: the tiles, the header and the
-    # labels do not overlap, so no tile has anything drawn on it before its capsules.
-    for k, _, _, x0, y0 in places:
-        _compose(sheet, stack[k], _overlay(cameras[k], start_all[k], end_all[k], radii, sev,
-                                           None, TILE_SIZE), (x0, y0))
     draw = ImageDraw.Draw(sheet)
     head_font, small = _font(15), _font(11)
     draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
@@ -1069,7 +1057,9 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     counts = _counts_text(sev)
     draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
               font=small)
-    for _, anim, sample, x0, y0 in places:
+    for k, anim, sample, x0, y0 in places:
+        _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
+                                 TILE_SIZE), (x0, y0), TILE_SIZE)
         label = f"{anim.name}  ·  frame {anim.start_frame + sample:g}"
         while draw.textlength(label, font=small) > tw - 8 and len(label) > 8:
             label = label[:-2]
