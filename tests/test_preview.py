@@ -209,17 +209,21 @@ def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> No
     # a shifted copy in the first: the second image is the picture drawn alone.
     pts = np.asarray(scene.points, dtype=np.float64)
     xy = camera.project(pts)
-    n, t = len(pts), len(scene.tris)
+    n = len(pts)
     x = np.concatenate([xy[:, 0] + 40, xy[:, 0]])
     y = np.concatenate([xy[:, 1], xy[:, 1]])
     z = np.concatenate([camera.depth(pts), camera.depth(pts)])
-    tris = np.concatenate([scene.tris, scene.tris + n])
-    hits = preview._zbuffer(x, y, z, tris, preview.PREVIEW_SIZE,
-                            np.repeat(np.arange(2), t), 2)
+    hits = preview._zbuffer(x, y, z, scene.tris, preview.PREVIEW_SIZE, 2, n)
     stack = preview._canvas(preview.PREVIEW_SIZE, 2)
     preview._paint(stack, hits, camera.scale)
     assert (preview._as_rgb(stack[1]) == rgb).all()
     assert (preview._as_rgb(stack[0]) != rgb).any()
+    # Rows of the copies: copy k of triangle i is row k * t + i; chunks do not matter.
+    assert hits.live.max() >= len(scene.tris) > hits.live.min()
+    monkeypatch.setattr(preview, "_CHUNK", 7)
+    small = preview._zbuffer(x, y, z, scene.tris, preview.PREVIEW_SIZE, 2, n)
+    for field in ("pixels", "nearest", "live", "dzdx", "dzdy"):
+        assert (getattr(small, field) == getattr(hits, field)).all(), field
 
 
 def test_supersampling_only_the_capsules_box_changes_nothing() -> None:

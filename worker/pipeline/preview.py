@@ -243,8 +243,8 @@ def _zbuffer_memory(size: int) -> NDArray[np.int64]:
 
 
 def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
-             tris: NDArray[np.integer], size: tuple[int, int],
-             image: NDArray[np.int64] | None = None, images: int = 1) -> _Hits:
+             tris: NDArray[np.integer], size: tuple[int, int], copies: int = 1,
+             stride: int = 0) -> _Hits:
     """Scan-convert triangles into a z-buffer (nearest = largest ``z``).
 
     Parameters
@@ -257,8 +257,11 @@ def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float
     tris : (t, 3) int
     size : (width, height)
         Of every image; a triangle is clipped to its own.
-    image : (t,) int64, optional
-        Which of ``images`` stacked images each triangle is drawn in (default: all in one).
+    copies, stride : int
+        The triangles are drawn ``copies`` times, copy ``k`` with its corners ``k * stride``
+        points on, into the ``k``-th of ``copies`` stacked images; triangle row ``k * t + i``
+        (in :attr:`_Hits.live`) is copy ``k`` of ``tris[i]``. The contact sheet's tiles: one
+        pass, without a (copies * t, 3) array of triangles.
     """
     width, height = size
     tri = np.asarray(tris, dtype=np.int64)
@@ -267,14 +270,18 @@ def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float
         return _Hits(none, none, none, np.zeros(0), np.zeros(0))
     zlo, zhi = float(z.min()), float(z.max())
     zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
-    zbuf = _zbuffer_memory(images * width * height)
+    zbuf = _zbuffer_memory(copies * width * height)
+    # Corner-major (3, t): a chunk's corners are one contiguous (3, c) array (its copy's).
+    corners = np.ascontiguousarray(tri.T)
     pieces = []
     done = 0
-    for lo in range(0, len(tri), _CHUNK):
-        found = _scan(x, y, z, tri[lo:lo + _CHUNK], size,
-                      None if image is None else image[lo:lo + _CHUNK], zbuf, zhi, zscale, done)
-        pieces.append((found[0] + lo, found[1], found[2]))
-        done += len(found[0])
+    for copy in range(copies):
+        for lo in range(0, len(tri), _CHUNK):
+            corner = corners[:, lo:lo + _CHUNK] + copy * stride
+            found = _scan(x, y, z, corner, size, copy * width * height, zbuf, zhi, zscale,
+                          done)
+            pieces.append((found[0] + (copy * len(tri) + lo), found[1], found[2]))
+            done += len(found[0])
     pixels = np.flatnonzero(zbuf != _NONE)
     nearest = np.take(zbuf, pixels)
     nearest &= 0xFFFFFFFF
@@ -283,11 +290,13 @@ def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float
 
 
 def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
-          tri: NDArray[np.int64], size: tuple[int, int], image: NDArray[np.int64] | None,
+          corner: NDArray[np.int64], size: tuple[int, int], first_pixel: int,
           zbuf: NDArray[np.int64], zhi: float, zscale: float, offset: int
           ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-    """One chunk of :func:`_zbuffer` into ``zbuf``; its live triangles are numbered from
-    ``offset`` in the keys. Returns the live rows of ``tri`` and their depth-plane slopes.
+    """One chunk of :func:`_zbuffer` into ``zbuf``: triangles ``corner`` (3, c) (row ``k``:
+    corner ``k`` of each) into the image that starts at pixel ``first_pixel``; its live
+    triangles are numbered from ``offset`` in the keys. Returns the live columns of
+    ``corner`` and their depth-plane slopes.
 
     Written for a chunk's few thousand items, where numpy's fixed costs per call and a
     fresh output array per operation weigh: results go into arrays already at hand
@@ -296,8 +305,7 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     construction; the default mode's bounds check makes it about twice as slow).
     """
     width, height = size
-    # (3, t) corner arrays (row k: corner k of every triangle): 1-D gathers, contiguous rows.
-    corner = np.ascontiguousarray(tri.T)
+    # (3, c) corner arrays: 1-D gathers, contiguous rows.
     cx = np.take(x, corner, mode="clip")
     cy = np.take(y, corner, mode="clip")
     # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
@@ -404,10 +412,8 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     base = row
     base *= width
     base += span_lo
-    if image is not None:
-        first_pixel = np.take(np.asarray(image, dtype=np.int64), live, mode="clip")
-        first_pixel *= width * height
-        base += np.take(first_pixel, owner, mode="clip")
+    if first_pixel:
+        base += first_pixel
     span_a = np.take(plane_a, owner, mode="clip")
     base_depth = span_lo.astype(np.float64)
     base_depth += 0.5
@@ -503,19 +509,19 @@ def _canvas(size: tuple[int, int], images: int = 1) -> NDArray[np.uint32]:
 
 
 def _paint(canvas: NDArray[np.uint32], hits: _Hits, scale: float | NDArray[np.float64],
-           image_of: NDArray[np.int64] | None = None) -> None:
+           per_image: int = 0) -> None:
     """The nearest triangle's colour (:func:`_shade`) into every covered pixel of ``canvas``
     (stacked images).
 
     Only the triangles nearest at some pixel are shaded (on a dense mesh most live ones are
     hidden or cover no pixel centre). ``scale``: pixels per rig unit, or (images,) of them
-    with ``image_of``, the image of every triangle row.
+    for triangle rows ``per_image`` to an image (:func:`_zbuffer`'s copies).
     """
     shown = np.zeros(len(hits.live), dtype=bool)
     shown[hits.nearest] = True
     which = np.flatnonzero(shown)
-    if image_of is not None:
-        scale = np.take(np.asarray(scale), np.take(image_of, np.take(hits.live, which)))
+    if per_image:
+        scale = np.take(np.asarray(scale), np.take(hits.live, which) // per_image)
     words = np.zeros(len(hits.live), dtype=np.uint32)
     words[which] = _shade(np.take(hits.dzdx, which), np.take(hits.dzdy, which), scale)
     flat = canvas.reshape(-1)
@@ -1033,12 +1039,10 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
         xy = camera.project(pts)
         x[k * npts:(k + 1) * npts], y[k * npts:(k + 1) * npts] = xy[:, 0], xy[:, 1]
         z[k * npts:(k + 1) * npts] = camera.depth(pts)
-    tris = (scene.tris[None] + (np.arange(count) * npts)[:, None, None]).reshape(-1, 3)
-    tile_of = np.repeat(np.arange(count), len(scene.tris))
-    hits = _zbuffer(x, y, z, tris, TILE_SIZE, tile_of, count)
+    hits = _zbuffer(x, y, z, scene.tris, TILE_SIZE, count, npts)
     scales = np.array([c.scale for c in cameras])
     stack = _canvas(TILE_SIZE, count)
-    _paint(stack, hits, scales, tile_of)
+    _paint(stack, hits, scales, len(scene.tris))
     width, height = sheet_size(len(clips))
     pixels = _canvas((width, height))[0]
     first = np.cumsum([0] + [len(sm) for sm in samples_of])
