@@ -161,6 +161,9 @@ def test_stadium_outline_is_at_the_radius() -> None:
     assert np.allclose(dist, 5.0)
     circle = np.array(preview.stadium(a, a, 3.0))
     assert np.allclose(np.linalg.norm(circle - a, axis=1), 3.0)
+    # All capsules at once: the same points, a sphere's circle too.
+    batch = preview._stadium_outlines(np.stack([a, a]), np.stack([b, a]), np.array([5.0, 3.0]))
+    assert (batch[0] == poly.ravel()).all() and (batch[1] == circle.ravel()).all()
 
 
 def test_png_writer_round_trips_the_pixels(tmp_path: Path, monkeypatch) -> None:

@@ -625,8 +625,12 @@ def _stadium_outlines(a: NDArray[np.float64], b: NDArray[np.float64], radii: NDA
                               np.repeat(a[:, None], steps + 1, axis=1)], axis=1)
     ring = centres + radii[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], axis=2)
     flat = list(ring.reshape(len(a), -1))
-    for i in np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) < 1e-9):  # a sphere: a circle
-        flat[i] = np.asarray(stadium(a[i], b[i], float(radii[i]), steps)).ravel()
+    spheres = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) < 1e-9)
+    if len(spheres):  # a circle: stadium()'s, without its list of tuples
+        around = np.linspace(0, 2 * np.pi, 4 * steps, endpoint=False)
+        unit = np.stack([np.cos(around), np.sin(around)], axis=1)
+        for i in spheres:
+            flat[i] = (a[i] + float(radii[i]) * unit).ravel()
     return flat
 
 
