@@ -227,6 +227,8 @@ def test_chunked_scan_and_stacked_images_give_the_same_pixels(monkeypatch) -> No
     small = preview._zbuffer(x, y, z, scene.tris, preview.PREVIEW_SIZE, 2, n)
     for field in ("pixels", "nearest", "live", "dzdx", "dzdy"):
         assert (getattr(small, field) == getattr(hits, field)).all(), field
+    # The z-buffer memory kept for the next call is empty again.
+    assert (preview._MEMORY.zbuf == preview._NONE).all()
 
 
 def test_supersampling_only_the_capsules_box_changes_nothing() -> None:

@@ -205,16 +205,14 @@ def _sort3(ya: NDArray[np.float64], xa: NDArray[np.float64], yb: NDArray[np.floa
     """One compare-exchange of a sorting network: the pair ordered by ``y`` (ties keep their
     order, so three of them sort as a stable argsort would).
 
-    The ``x`` are exchanged by their bits (xor under an all-ones mask where ``swap``): the
-    same values as ``np.where(swap, xb, xa)``, without its branch per element, which the
-    random order of the corners mispredicts (about twice as fast).
+    The ``x`` are exchanged by their bits (xor with their difference where ``swap``, zero
+    elsewhere): the same values as ``np.where(swap, xb, xa)``, without its branch per
+    element, which the random order of the corners mispredicts (about twice as fast).
     """
     swap = yb < ya
-    mask = swap.view(np.int8).astype(np.int64)
-    np.negative(mask, out=mask)
     bits_a, bits_b = xa.view(np.int64), xb.view(np.int64)
     diff = bits_a ^ bits_b
-    diff &= mask
+    diff *= swap
     return (np.minimum(ya, yb), (bits_a ^ diff).view(np.float64), np.maximum(ya, yb),
             (bits_b ^ diff).view(np.float64))
 
@@ -232,13 +230,14 @@ _MEMORY = threading.local()
 def _zbuffer_memory(size: int) -> NDArray[np.int64]:
     """A z-buffer of ``size`` empty cells, in memory kept per thread across calls: at most
     the largest picture's (a contact sheet's, 7 MB), page-faulted in once, not on every
-    picture."""
+    picture. The kept memory is all empty between calls: :func:`_zbuffer` empties the cells
+    it wrote when it is done with them (a few per cent of the cells), instead of every cell
+    being filled here."""
     held = getattr(_MEMORY, "zbuf", None)
     if held is None or len(held) < size:
-        held = np.zeros(size, dtype=np.int64)
+        held = np.full(size, _NONE, dtype=np.int64)
         _MEMORY.zbuf = held
     zbuf: NDArray[np.int64] = held[:size]
-    zbuf.fill(_NONE)
     return zbuf
 
 
@@ -275,15 +274,20 @@ def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float
     corners = np.ascontiguousarray(tri.T)
     pieces = []
     done = 0
-    for copy in range(copies):
-        for lo in range(0, len(tri), _CHUNK):
-            corner = corners[:, lo:lo + _CHUNK] + copy * stride
-            found = _scan(x, y, z, corner, size, copy * width * height, zbuf, zhi, zscale,
-                          done)
-            pieces.append((found[0] + (copy * len(tri) + lo), found[1], found[2]))
-            done += len(found[0])
-    pixels = np.flatnonzero(zbuf != _NONE)
-    nearest = np.take(zbuf, pixels)
+    try:
+        for copy in range(copies):
+            for lo in range(0, len(tri), _CHUNK):
+                corner = corners[:, lo:lo + _CHUNK] + copy * stride
+                found = _scan(x, y, z, corner, size, copy * width * height, zbuf, zhi, zscale,
+                              done)
+                pieces.append((found[0] + (copy * len(tri) + lo), found[1], found[2]))
+                done += len(found[0])
+        pixels = np.flatnonzero(zbuf != _NONE)
+        nearest = np.take(zbuf, pixels)
+        zbuf[pixels] = _NONE  # empty again for the next call
+    except BaseException:
+        zbuf.fill(_NONE)
+        raise
     nearest &= 0xFFFFFFFF
     live, dzdx, dzdy = (np.concatenate([piece[k] for piece in pieces]) for k in range(3))
     return _Hits(pixels, nearest, live, dzdx, dzdy)
@@ -814,9 +818,11 @@ def decimate(scene: _Scene, cell: float) -> _Scene:
     pts = scene.points
     if len(scene.tris) == 0 or cell <= 0 or not np.isfinite(cell):
         return scene
-    lo = column_range(pts)[0]
+    lo, hi = column_range(pts)
     cells = np.floor((pts - lo) / cell)
-    dims = column_range(cells)[1] + 1
+    # The largest cell per axis is the top point's: each step is monotonic (no pass over
+    # the cells).
+    dims = np.floor((hi - lo) / cell) + 1
     if float(np.prod(dims)) >= 2.0 ** 62:
         return scene
     if float(np.prod(dims)) < 2.0 ** 52:  # the cube's number, exact in float64
