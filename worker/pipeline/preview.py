@@ -358,35 +358,32 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     y0, x0, y1, x1 = _sort3(y0, x0, y1, x1)
     s02 = _slope(x0, y0, x2, y2)
     count = len(live)
-    # Trapezoid q = 2 * triangle + (0 upper, 1 lower): its short edge (from corner
-    # (ex, ey) with slope es) and its rows. Row r is above the middle corner when
-    # r + 0.5 < y1, i.e. r < ceil(y1 - 0.5).
+    # A row's span lies between the long edge and the short edge of its half: edge 0-1
+    # above the middle corner (row r with r + 0.5 < y1, i.e. r < ceil(y1 - 0.5)), edge 1-2
+    # below. The short edges of both halves side by side: half h of triangle i at
+    # h * count + i (copies of rows, not strided interleaving).
     mid_row = y1 - 0.5
     np.ceil(mid_row, out=mid_row)
-    edge_x, edge_y, edge_s = (np.zeros(2 * count) for _ in range(3))
-    edge_x[0::2], edge_x[1::2] = x0, x1
-    edge_y[0::2], edge_y[1::2] = y0, y1
-    edge_s[0::2], edge_s[1::2] = _slope(x0, y0, x1, y1), _slope(x1, y1, x2, y2)
-    first, last = np.zeros(2 * count), np.zeros(2 * count)
-    first[0::2] = row_lo
-    np.maximum(row_lo, mid_row, out=first[1::2])
-    mid_row -= 1
-    np.minimum(row_hi, mid_row, out=last[0::2])
-    last[1::2] = row_hi
-    last -= first
-    last += 1
-    np.maximum(last, 0, out=last)
-    rows = last.astype(np.int64)
-    spans = int(rows.sum())
-    # Span -> its trapezoid: the one expansion; the rest are gathers through it (np.repeat
-    # of a few items each costs several times a gather).
-    trap = np.repeat(np.arange(2 * count), rows)
-    owner = trap >> 1
-    start_row = np.cumsum(rows)
-    start_row -= rows
-    start_row -= first.astype(np.int64)
+    edge_x = np.concatenate([x0, x1])
+    edge_y = np.concatenate([y0, y1])
+    edge_s = np.concatenate([_slope(x0, y0, x1, y1), _slope(x1, y1, x2, y2)])
+    rows = row_hi - row_lo
+    rows += 1
+    counts = rows.astype(np.int64)  # >= 1: a live triangle's box holds a pixel row
+    spans = int(counts.sum())
+    # Span -> its triangle: the one expansion; the rest are gathers through it (np.repeat
+    # of a few items each costs several times a gather). Rows in order, triangle by
+    # triangle: the spans of the upper half, then the lower's.
+    owner = np.repeat(np.arange(count), counts)
+    start_row = np.cumsum(counts)
+    start_row -= counts
+    start_row -= row_lo.astype(np.int64)
     row = np.arange(spans)
-    row -= np.take(start_row, trap, mode="clip")
+    row -= np.take(start_row, owner, mode="clip")
+    lower = row >= np.take(mid_row, owner, mode="clip")
+    trap = lower.view(np.int8).astype(np.int64)
+    trap *= count
+    trap += owner
     yc = row.astype(np.float64)
     yc += 0.5
     x_long = np.take(y0, owner, mode="clip")
