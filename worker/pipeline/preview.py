@@ -589,6 +589,16 @@ def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
         return ImageFont.load_default()
 
 
+@functools.lru_cache(maxsize=4096)
+def _text_length(font: ImageFont.FreeTypeFont | ImageFont.ImageFont, text: str) -> float:
+    """``ImageDraw.textlength`` of ``text`` in ``font`` on an RGB picture (a font's own
+    measure, the same on every such picture), remembered: the views, the footers' fitting
+    loops and the labels measure the same strings again."""
+    from PIL import Image, ImageDraw
+
+    return float(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(text, font=font))
+
+
 def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, steps: int = 14
             ) -> list[tuple[float, float]]:
     """Outline of the stadium ``{p : dist(p, segment ab) <= radius}`` in 2D (a circle when
@@ -694,7 +704,7 @@ def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float
         for i in reversed(order):  # errors first: they get the best spots
             if severities[i] == "ok" or not labels[i]:
                 continue
-            text_w = measure.textlength(labels[i], font=font)
+            text_w = _text_length(font, labels[i])
             text_h = 15 * ss
             mid = (a2[i] + b2[i]) / 2
             gap = float(r2[i]) + 4 * ss
@@ -934,7 +944,7 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
     draw.text((10, 8), f"{title}  ·  {views(rig.up_axis)[view].label}", fill=(30, 30, 30),
               font=head_font)
     counts = _counts_text(sev)
-    draw.text((width - 10 - draw.textlength(counts, font=small), 11), counts, fill=(80, 80, 80),
+    draw.text((width - 10 - _text_length(small, counts), 11), counts, fill=(80, 80, 80),
               font=small)
     _footer(draw, (0, height - FOOTER, width, height), fits, sev, codes or {}, small)
     return image
@@ -953,7 +963,7 @@ def _footer(draw: object, box: tuple[int, int, int, int], fits: Sequence[Capsule
     for name, colour in COLOURS.items():
         draw.rectangle((x, y0 + 10, x + 14, y0 + 22), fill=colour)
         draw.text((x + 19, y0 + 9), name, fill=(40, 40, 40), font=font)
-        x += 30 + int(draw.textlength(name, font=font))
+        x += 30 + int(_text_length(font, name))
     flagged = sorted((i for i, s in enumerate(sev) if s != "ok"),
                      key=lambda i: (-_RANK[sev[i]], fits[i].part))
     line_h, top = 16, y0 + 30
@@ -970,7 +980,7 @@ def _footer(draw: object, box: tuple[int, int, int, int], fits: Sequence[Capsule
                       font=font)
             break
         text = f"{fits[i].part}: {', '.join(codes.get(fits[i].part, [])) or sev[i]}"
-        while draw.textlength(text, font=font) > col_w - 8 and len(text) > 10:
+        while _text_length(font, text) > col_w - 8 and len(text) > 10:
             text = text[:-2] + "…" if not text.endswith("…") else text[:-3] + "…"
         draw.text((x, y), text, fill=_darker(COLOURS[sev[i]], 0.75), font=font)
 
@@ -1066,13 +1076,13 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     draw.rectangle((0, 0, width, HEADER - 1), fill=(255, 255, 255))
     draw.text((10, 8), f"{title}  ·  animation, {view.label}", fill=(30, 30, 30), font=head_font)
     counts = _counts_text(sev)
-    draw.text((width - 10 - draw.textlength(counts, font=small), 12), counts, fill=(80, 80, 80),
+    draw.text((width - 10 - _text_length(small, counts), 12), counts, fill=(80, 80, 80),
               font=small)
     for k, anim, sample, x0, y0 in places:
         _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
                                  TILE_SIZE), (x0, y0), TILE_SIZE)
         label = f"{anim.name}  ·  frame {anim.start_frame + sample:g}"
-        while draw.textlength(label, font=small) > tw - 8 and len(label) > 8:
+        while _text_length(small, label) > tw - 8 and len(label) > 8:
             label = label[:-2]
         draw.text((x0 + 4, y0 + 2), label, fill=(50, 50, 50), font=small)
         draw.rectangle((x0, y0, x0 + tw - 1, y0 + th - 1), outline=(215, 215, 215))
