@@ -20,9 +20,11 @@ depth from each triangle's plane) into a z-buffer, flat Lambert shading with bot
 (inconsistent winding does not matter); then the capsules are drawn with Pillow at twice the
 resolution and box-filtered down (antialiased outlines). What keeps it cheap (the pictures
 are the same pixels as a straightforward implementation's): the contact sheet's tiles go
-through one z-buffer pass, only the box the capsules touch is supersampled, triangles are
-scanned in chunks whose temporaries glibc reuses instead of page-faulting them in, and the
-PNGs are written with unfiltered rows (:func:`save_png`).
+through one z-buffer pass (copies of one triangle list), only the box the capsules touch is
+supersampled, triangles are scanned in chunks whose temporaries glibc reuses instead of
+page-faulting them in (most operations in place, gathers without bounds checks), only the
+triangles nearest somewhere are shaded, and the PNGs are written with unfiltered rows
+(:func:`save_png`).
 """
 
 from __future__ import annotations
@@ -466,7 +468,8 @@ def _slope(xk: NDArray[np.float64], yk: NDArray[np.float64], xm: NDArray[np.floa
            ym: NDArray[np.float64]) -> NDArray[np.float64]:
     """dx/dy of the edges from (xk, yk) to (xm, ym), 0 for a horizontal one (only its own
     row, where the other edges bound): the values of ``np.where(flat, 0, dx / np.where(flat,
-    1, dy))``, by masked writes instead of two branchy selects (edges are rarely flat)."""
+    1, dy))``, by masked writes in place instead of two selects that take a branch per
+    element."""
     dy = ym - yk
     flat = dy == 0
     any_flat = bool(flat.any())
