@@ -118,6 +118,23 @@ def test_error_collider_is_drawn_red(tmp_path: Path) -> None:
     assert image.size == preview.PREVIEW_SIZE
 
 
+def test_footer_strip_of_one_view_is_the_others(tmp_path: Path) -> None:
+    rig = make_humanoid(frames=0).rig
+    from worker.core.fitting import fit_rig
+    from worker.pipeline.fit import resolve_parts
+
+    parts, _, _ = resolve_parts(rig, FitRequest(Path("x.usda"), tmp_path))
+    fits, _ = fit_rig(rig, parts)
+    severities = {"RightKnee": "error", "LeftArm": "warning"}
+    codes = {"RightKnee": ["QA_SELF_OVERLAP"], "LeftArm": ["CAPSULE_SHRUNK"]}
+    front = preview.render_view(rig, fits, severities, "front", "t", codes)
+    side = preview.render_view(rig, fits, severities, "side", "t", codes)
+    pasted = preview.render_view(rig, fits, severities, "side", "t", codes,
+                                 footer=preview._footer_strip(front))
+    assert (np.asarray(pasted) == np.asarray(side)).all()
+    assert (np.asarray(side)[-preview.FOOTER:] != 255).any()  # the footer lists the parts
+
+
 def test_no_animation_no_contact_sheet(tmp_path: Path) -> None:
     source = tmp_path / "still.usda"
     write_rig(make_humanoid(frames=0).rig, source)

@@ -910,8 +910,8 @@ def _counts_text(severities: Sequence[str]) -> str:
 
 def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, str],
                 view: str, title: str = "", codes: Mapping[str, Sequence[str]] | None = None,
-                scene: _Scene | None = None, camera: Camera | None = None
-                ) -> PILImage.Image:
+                scene: _Scene | None = None, camera: Camera | None = None,
+                footer: PILImage.Image | None = None) -> PILImage.Image:
     """``preview_front.png`` / ``preview_side.png`` as a Pillow image (:data:`PREVIEW_SIZE`).
 
     Parameters
@@ -927,6 +927,10 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
         The mesh to draw (default: the rig's mesh, :func:`decimate` to the picture's pixels).
     camera : Camera, optional
         :func:`view_camera` of this view, when already at hand.
+    footer : PIL image, optional
+        The footer strip (:data:`FOOTER` rows) of another view of the same fits,
+        severities and codes, pasted instead of drawn: the strip is filled before anything
+        is drawn on it, so it does not depend on the view (:func:`_footer_strip`).
     """
     from PIL import ImageDraw
 
@@ -949,8 +953,17 @@ def render_view(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, s
     counts = _counts_text(sev)
     draw.text((width - 10 - _text_length(small, counts), 11), counts, fill=(80, 80, 80),
               font=small)
-    _footer(draw, (0, height - FOOTER, width, height), fits, sev, codes or {}, small)
+    if footer is not None and footer.size == (width, FOOTER):
+        image.paste(footer, (0, height - FOOTER))
+    else:
+        _footer(draw, (0, height - FOOTER, width, height), fits, sev, codes or {}, small)
     return image
+
+
+def _footer_strip(view_image: PILImage.Image) -> PILImage.Image:
+    """The footer strip of a picture of :func:`render_view`, for ``render_view(footer=)``."""
+    width, height = view_image.size
+    return view_image.crop((0, height - FOOTER, width, height))
 
 
 def _footer(draw: object, box: tuple[int, int, int, int], fits: Sequence[CapsuleFit],
@@ -1151,9 +1164,11 @@ def write_previews(folder: Path, rig: Rig, fits: Sequence[CapsuleFit], qa: QARes
     full = _scene(rig)
     cameras = {v: view_camera(rig, fits, v, full.points) for v in ("front", "side")}
     scene = decimate(full, DECIMATE_PIXELS / max(c.scale for c in cameras.values()))
+    footer = None  # the same for both views: drawn once
     for view in ("front", "side"):
         image = render_view(rig, fits, severities, view, asset_name, codes, scene,
-                            cameras[view])
+                            cameras[view], footer)
+        footer = _footer_strip(image)
         path = folder / FILES[view]
         save_png(image, path)
         written[view] = path
