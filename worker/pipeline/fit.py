@@ -8,11 +8,12 @@ never sees a half-written asset. Its steps are functions of their own, for the b
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from worker.config import debug_enabled
 from worker.core.fitting import (
@@ -33,7 +34,7 @@ from worker.pipeline.load import load_normalized, with_default_clip
 from worker.pipeline.output import staged_folder
 
 if TYPE_CHECKING:
-    from worker.contracts.report import FitOptionsReport, FitReport, ProfileReport
+    from worker.contracts.report import FitReport
     from worker.core.autobones import AutoResult
     from worker.core.fitting import PartSpec
     from worker.core.qa.results import QAResult
@@ -53,8 +54,8 @@ def _import_fit_modules(previews: bool) -> None:
     queue worker has them already; the child was forked before, so it has no USD state)."""
     import importlib
 
-    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa.evaluate", "worker.pipeline.report",
-             "worker.contracts.report"]
+    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa.evaluate",
+             "worker.pipeline.report"]
     if previews:  # (no PIL.PngImagePlugin: worker.pipeline.preview.save_png writes the PNGs)
         names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"]
     for name in names:
@@ -101,7 +102,8 @@ class FitResult:
     """One fit (:func:`fit_file`): the report written, the asset folder, every issue, the
     fitted capsules, the rig they were fitted on and the QA of them (None: QA not run)."""
 
-    report: FitReport
+    report_data: dict[str, Any]
+    """``report.json`` as plain data (:func:`worker.pipeline.report.build_report`)."""
     output_dir: Path
     issues: list[Issue]
     fits: list[CapsuleFit]
@@ -113,22 +115,27 @@ class FitResult:
         """No issue is an error (the report's ``ok``)."""
         return not has_errors(self.issues)
 
+    @functools.cached_property
+    def report(self) -> FitReport:
+        """The report as its model, validated when first asked for: a fit that only writes
+        ``report.json`` (``capfit fit -q``) never builds the pydantic models."""
+        from worker.contracts.report import FitReport  # pydantic: only for who reads the model
+
+        return FitReport.model_validate(self.report_data)
+
 
 def request_reports(request: FitRequest, profile: ProfileInfo, parts_fitted: int
-                    ) -> tuple[ProfileReport, FitOptionsReport]:
-    """The report's ``profile`` and ``options`` blocks of a fit of ``request``
-    (:func:`worker.pipeline.report.build_report`)."""
-    # pydantic models: imported during the load (_import_fit_modules).
-    from worker.contracts.report import FitOptionsReport, ProfileReport
-
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The report's ``profile`` and ``options`` blocks (``ProfileReport``,
+    ``FitOptionsReport``) of a fit of ``request`` (:func:`worker.pipeline.report.build_report`)."""
     return (
-        ProfileReport(name=profile.name, path=profile.path,
-                      character_type=profile.character_type, reason=profile.reason,
-                      parts_requested=profile.part_count, parts_fitted=parts_fitted),
-        FitOptionsReport(max_influences=request.options.max_influences,
-                         min_vertices=request.options.min_vertices, bake=request.bake,
-                         physics=request.physics, clip=request.clip,
-                         membership=request.membership, weighting=request.options.weighting))
+        {"name": profile.name, "path": profile.path, "character_type": profile.character_type,
+         "reason": profile.reason, "parts_requested": profile.part_count,
+         "parts_fitted": parts_fitted},
+        {"max_influences": request.options.max_influences,
+         "min_vertices": request.options.min_vertices, "bake": request.bake,
+         "physics": request.physics, "clip": request.clip, "membership": request.membership,
+         "weighting": request.options.weighting})
 
 
 def fit_asset(request: FitRequest, progress: Progress = _no_progress,
@@ -224,7 +231,8 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
             if drawing is not None:
                 drawing.cancel()
         timings["total_s"] = time.perf_counter() - started
-        # pydantic models: imported during the load (_import_fit_modules).
+        # Imported during the load (_import_fit_modules).
+        from worker.contracts.plain import dumps
         from worker.pipeline.report import build_report
 
         profile_block, options_block = request_reports(request, profile_info, len(fits))
@@ -232,9 +240,9 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
                               profile_block, options_block, issues, timings, qa=qa_result,
                               previews=previews, clip_choice=clip_choice)
         # Inside the staged folder: published with it by one rename (see export_atomically).
-        atomic_write(tmp / "report.json", report.model_dump_json(indent=2) + "\n", durable=False)
+        atomic_write(tmp / "report.json", dumps(report) + "\n", durable=False)
     progress("done", 1.0)
-    return FitResult(report=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
+    return FitResult(report_data=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
                      qa=qa_result)
 
 

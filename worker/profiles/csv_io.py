@@ -47,9 +47,6 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-from pydantic import ValidationError
-
-from worker.contracts.part_options import PartOptions
 from worker.core.qa.settings import parse_qa_setting
 from worker.issues import CapfitError, Issue, issue
 from worker.profiles.model import PartRow, Profile
@@ -293,6 +290,12 @@ def _row_options(row: list[str], columns: dict[str, int], line: int, path: str,
         raw["offset"] = [v or "0" for v in offset]
     if not raw:
         return {}
+    # pydantic: only for a profile whose rows set options (the shipped ones set none, and
+    # building the model is ~0.1 s of a fit's CPU).
+    from pydantic import ValidationError
+
+    from worker.contracts.part_options import PartOptions
+
     try:
         return PartOptions.model_validate(raw).spec_kwargs()
     except ValidationError as err:
