@@ -203,10 +203,12 @@ def run_fit(glb: Path, out: Path, code_root: Path = ROOT
     process's peak RSS in MB (``wait4``: the maximum over it and its loader child), and the
     report.
     """
-    # worker.cli.main.main; in a tree from before worker/cli/ was a package, worker.cli.main.
+    # worker.cli.program.main; in older trees worker.cli.main.main, and before worker/cli/ was
+    # a package, worker.cli.main.
     cmd = [sys.executable, "-c",
-           "import sys\ntry:\n    from worker.cli.main import main\n"
-           "except ModuleNotFoundError:\n    from worker.cli import main\n"
+           "import sys\ntry:\n    from worker.cli.program import main\n"
+           "except ModuleNotFoundError:\n    try:\n        from worker.cli.main import main\n"
+           "    except ImportError:\n        from worker.cli import main\n"
            "sys.argv[0] = 'capfit'; sys.exit(main())",
            "fit", str(glb), "-o", str(out), "-q"]
     env = _process_env(code_root)

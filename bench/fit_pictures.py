@@ -56,9 +56,12 @@ REDISTRIBUTABLE = {
 def fit(rig: Path, out: Path, pythonpath: Path) -> Path:
     """``capfit fit`` of the worker at ``pythonpath``; returns the asset folder."""
     env = dict(os.environ, PYTHONPATH=str(pythonpath))
-    # worker.cli.main.main; in a tree from before worker/cli/ was a package, worker.cli.main.
-    code = ("import worker, sys\nsys.argv[0] = 'capfit'\ntry:\n    from worker.cli.main import main\n"
-            "except ModuleNotFoundError:\n    from worker.cli import main\nmain()")
+    # worker.cli.program.main; in older trees worker.cli.main.main, and before worker/cli/ was
+    # a package, worker.cli.main.
+    code = ("import worker, sys\nsys.argv[0] = 'capfit'\ntry:\n"
+            "    from worker.cli.program import main\nexcept ModuleNotFoundError:\n    try:\n"
+            "        from worker.cli.main import main\n    except ImportError:\n"
+            "        from worker.cli import main\nmain()")
     done = subprocess.run([sys.executable, "-c", code, "fit", str(rig), "-o", str(out), "-q"],
                           env=env, cwd=str(out.parent), capture_output=True, text=True)
     asset = out / rig.stem

@@ -1,4 +1,4 @@
-"""``worker.cli.main.run``: the ``capfit`` program ends without the interpreter's teardown, and
+"""``worker.cli.program.run``: the ``capfit`` program ends without the interpreter's teardown, and
 nothing a normal exit gives the caller is lost (status, atexit handlers, buffered output)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from worker.cli import main as program
+from worker.cli import program
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _program(body: str) -> subprocess.CompletedProcess[str]:
     """Run ``body`` (which replaces ``program.main``) then ``program.run()`` in a fresh interpreter,
     its stdout and stderr pipes (so Python's stdout and C's are block-buffered)."""
-    code = ("import atexit, ctypes, sys\nfrom worker.cli import main as program\n" + body
+    code = ("import atexit, ctypes, sys\nfrom worker.cli import program\n" + body
             + "\nprogram.run()\nprint('not reached')\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -90,7 +90,7 @@ def test_python_m_worker_runs_a_command() -> None:
 
 
 def test_a_fit_leaves_no_cyclic_garbage(tmp_path: Path, humanoid_glb: Path) -> None:
-    """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.main.run``): that
+    """``capfit fit`` runs without the cyclic garbage collector (see ``worker.cli.program.run``): that
     costs no memory only while a fit's objects form no reference cycles. A second fit in this
     process (the first one did the imports) leaves nothing for the collector."""
     import gc

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -10,9 +11,12 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from worker.cli.fastpath import direct_call, parse
+from worker.cli import direct_table
+from worker.cli.direct import direct_call, params_of, parse
+from worker.cli.fastpath import TABLE_PATH, read_params, render_table
 from worker.cli.fit import convert, fit
-from worker.cli.main import main
+from worker.cli.fit_run import convert_command, fit_command
+from worker.cli.program import main
 
 PLAIN_CALLS = [
     ["rig.fbx", "-o", "out"],
@@ -57,7 +61,7 @@ def typer_kwargs(command: Any, args: list[str]) -> dict[str, Any] | None:
 
 @pytest.mark.parametrize("args", PLAIN_CALLS, ids=" ".join)
 def test_direct_route_calls_fit_as_typer_does(args: list[str]) -> None:
-    direct = parse(args, fit)
+    direct = parse(args, params_of("fit"))
     assert direct is not None
     expected = typer_kwargs(fit, args)
     assert direct == expected
@@ -66,23 +70,40 @@ def test_direct_route_calls_fit_as_typer_does(args: list[str]) -> None:
 
 @pytest.mark.parametrize("args", TYPER_CALLS, ids=" ".join)
 def test_anything_else_is_left_to_typer(args: list[str]) -> None:
-    assert parse(args, fit) is None
+    assert parse(args, params_of("fit")) is None
 
 
 def test_convert_reads_the_same(tmp_path: Path) -> None:
     args = ["rig.glb", "-o", "x.usda", "--clip", "Run", "-v"]
-    assert parse(args, convert) == typer_kwargs(convert, args)
+    assert parse(args, params_of("convert")) == typer_kwargs(convert, args)
+
+
+def test_the_committed_table_is_the_annotations() -> None:
+    """worker/cli/direct_table.py is what the typer annotations give (rewrite it with
+    ``python -m worker.cli.fastpath``), and each body takes exactly its command's parameters."""
+    assert TABLE_PATH.read_text(encoding="utf-8") == render_table(), \
+        "worker/cli/direct_table.py is stale: run `python -m worker.cli.fastpath`"
+    for command, body in (("fit", fit_command), ("convert", convert_command)):
+        assert direct_table.COMMANDS[command][0] == f"worker.cli.fit_run:{body.__name__}"
+        names = [p.name for p in params_of(command)]
+        assert list(inspect.signature(body).parameters) == names
+
+
+def test_the_table_refuses_what_the_route_cannot_read() -> None:
+    def defaulted(out: Annotated[Path, typer.Option("-o")] = Path("x")) -> None: ...
+
+    assert read_params(defaulted) is None  # only literal defaults go in the table
 
 
 def test_debug_and_completion_go_through_typer(monkeypatch: pytest.MonkeyPatch) -> None:
     argv = ["fit", "rig.fbx", "-o", "out"]
-    assert direct_call(argv, {"fit": fit}) is not None
-    assert direct_call(["profiles", "list"], {"fit": fit}) is None
+    assert direct_call(argv) is not None
+    assert direct_call(["profiles", "list"]) is None
     monkeypatch.setenv("CAPFIT_DEBUG", "1")
-    assert direct_call(argv, {"fit": fit}) is None
+    assert direct_call(argv) is None
     monkeypatch.delenv("CAPFIT_DEBUG")
     monkeypatch.setenv("_CAPFIT_COMPLETE", "bash_complete")
-    assert direct_call(argv, {"fit": fit}) is None
+    assert direct_call(argv) is None
 
 
 def test_a_command_with_a_checked_option_is_not_read(tmp_path: Path) -> None:
@@ -90,8 +111,8 @@ def test_a_command_with_a_checked_option_is_not_read(tmp_path: Path) -> None:
 
     def ranged(n: Annotated[int, typer.Option("-n", min=1)] = 1) -> None: ...
 
-    assert parse(["--path", str(tmp_path)], checked) is None
-    assert parse(["-n", "3"], ranged) is None
+    assert read_params(checked) is None
+    assert read_params(ranged) is None
 
 
 def test_main_exit_codes_are_the_commands(tmp_path: Path,
@@ -116,7 +137,7 @@ def test_a_plain_fit_loads_no_console_queue_or_http_module(tmp_path: Path) -> No
 
     rig = tmp_path / "synth.usda"
     write_rig(make_humanoid(frames=3).rig, rig)
-    code = ("import sys\nfrom worker.cli.main import main\n"
+    code = ("import sys\nfrom worker.cli.program import main\n"
             "try:\n    main(sys.argv[1:])\nexcept SystemExit as done:\n    code = done.code\n"
             "print(code, *sorted(sys.modules))")
     done = subprocess.run([sys.executable, "-c", code, "fit", str(rig), "-o",

@@ -290,7 +290,7 @@ def seed_deviations(rig: Rig, fits: Sequence[Any]) -> dict[str, tuple[float, flo
 def test_seed_sheet_on_ybot_reproduces_the_seed_within_3_percent(tmp_path: Path) -> None:
     """The seed-compatibility check: a seed-format profile with ``--membership seed``, through
     the whole CLI, gives every part's radius and length within 3 % of the port's."""
-    from worker.cli.main import main
+    from worker.cli.program import main
 
     rig_path = shared_rig("mixamo_ybot.fbx")
     with pytest.raises(SystemExit) as done:
@@ -365,7 +365,7 @@ def test_option_reaches_auto_bones_parts_and_the_report(tmp_path: Path) -> None:
 
 def test_cli_refuses_an_unknown_membership(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    from worker.cli.main import main
+    from worker.cli.program import main
 
     with pytest.raises(SystemExit) as done:
         main(["fit", str(tmp_path / "none.fbx"), "-o", str(tmp_path), "--membership", "most"])

@@ -288,7 +288,7 @@ def test_a_fit_without_an_overrides_file_does_not_build_the_overrides_models(tmp
 
     rig = tmp_path / "synth.usda"
     write_rig(make_humanoid().rig, rig)
-    probe = ("import sys\nfrom worker.cli.main import main\ntry:\n    main(sys.argv[1:])\n"
+    probe = ("import sys\nfrom worker.cli.program import main\ntry:\n    main(sys.argv[1:])\n"
              "except SystemExit as done:\n    assert done.code == 0, done.code\n"
              "print('worker.contracts.overrides' in sys.modules)")
     run = subprocess.run([sys.executable, "-c", probe, "fit", str(rig), "-o",

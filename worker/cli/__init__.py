@@ -4,9 +4,12 @@
 ``python -m worker.cli``).
 
 =========================== =================================================================
-:mod:`worker.cli.main`      the typer app, every command registered explicitly, ``run``
+:mod:`worker.cli.program`   ``main`` and ``run``: the program, typer only when needed
+:mod:`worker.cli.main`      the typer app, every command registered explicitly
 :mod:`worker.cli.reporting` consoles, coded one-line issues, exit codes (shared by all groups)
-:mod:`worker.cli.fastpath`  argv read directly for a plain ``fit`` / ``convert`` call
+:mod:`worker.cli.direct`    argv read directly for a plain ``fit`` / ``convert`` call
+:mod:`worker.cli.fastpath`  the direct route's argument table, read from the typer annotations
+:mod:`worker.cli.fit_run`   the bodies of ``fit`` and ``convert``, without typer
 :mod:`worker.cli.fit`       ``fit``, ``convert``, ``demo``
 :mod:`worker.cli.profiles`  ``profiles list|check|template|export``
 :mod:`worker.cli.client`    the check-in API client, or the broker directly (``submit``, ``watch``)
@@ -25,6 +28,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # The console script's entry point (pyproject.toml: ``capfit = "worker.cli:run"``).
-from worker.cli.main import run
+from worker.cli.program import run
 
 __all__ = ["run"]

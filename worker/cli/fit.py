@@ -1,25 +1,21 @@
 """``capfit fit``, ``capfit convert`` and ``capfit demo``: one rig in, files out, no queue.
 
-These are plain functions with typer annotations, registered by :mod:`worker.cli.main`; a plain
-``fit`` / ``convert`` call is read straight from those annotations
-(:mod:`worker.cli.fastpath`), so this module imports nothing heavy at the top: the pipeline,
-pxr and rich load inside the command that needs them.
+These are plain functions with typer annotations, registered by :mod:`worker.cli.main`: the
+commands' interface. Their bodies are :mod:`worker.cli.fit_run` (without typer), which a plain
+``fit`` / ``convert`` call reaches directly (:mod:`worker.cli.direct`, its argument table
+generated from these annotations by :mod:`worker.cli.fastpath`).
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-from worker.cli.reporting import EXIT_ERROR, EXIT_USAGE, out_console, print_issues, run_guarded
-from worker.config import load_limits
-from worker.issues import issue
+from worker.cli.fit_run import convert_command, fit_command, fit_rig
+from worker.cli.reporting import out_console, run_guarded
 
-MEMBERSHIPS = ("segment", "seed", "any", "dominant")
-WEIGHTINGS = ("area", "vertex")
 CLIP_HELP = ("The default clip by name: the stage's time range, the selected animationClip "
              "variant, the colliders' time samples (default: the file's active clip, else the "
              "one with the most joint motion)")
@@ -32,64 +28,7 @@ def convert(
     clip: Annotated[str | None, typer.Option("--clip", help=CLIP_HELP)] = None,
 ) -> None:
     """Convert a rig to a UsdSkel stage."""
-
-    def body() -> int:
-        from worker.pipeline.convert import convert_file  # pxr and the importers: only when used
-
-        started = time.perf_counter()
-        result = convert_file(input, output, clip=clip)
-        print_issues(result.issues, show_info=verbose)
-        rig = result.rig
-        out_console.print(
-            f"wrote {output} ({rig.skeleton.joint_count} joints, {len(rig.meshes)} meshes, "
-            f"{len(rig.animations)} clips) in {time.perf_counter() - started:.2f} s",
-            markup=False)
-        return 0
-
-    run_guarded(body)
-
-
-def _print_fit_summary(result: Any) -> None:
-    from rich.table import Table  # rich only when a summary is printed (not with -q)
-
-    report = result.report
-    table = Table(title=f"{report.asset}: {len(report.colliders)} colliders "
-                  f"(profile {report.profile.name})", show_lines=False)
-    for column in ("part", "head -> tail", "radius m", "height m", "verts", "inside"):
-        table.add_column(column, justify="right" if column not in ("part", "head -> tail")
-                         else "left")
-    for c in report.colliders:
-        table.add_row(c.part, f"{c.head_joint} -> {c.tail_joint}", f"{c.radius_m:.4f}",
-                      f"{c.height_m:.4f}", str(c.vertex_count), f"{c.inside_fraction:.0%}")
-    out_console.print(table)
-    if report.stage.default_clip is not None:
-        out_console.print(f"clip:       {report.stage.default_clip} "
-                          f"({report.stage.default_clip_reason})", markup=False)
-    out_console.print(f"root layer: {report.outputs.root_layer}", markup=False)
-    out_console.print(f"report:     {report.outputs.report}", markup=False)
-
-
-def _fit(input: Path, output: Path, profile: str, overrides: Path | None, bake: bool,
-         physics: str, max_influences: int, quiet: bool, verbose: bool,
-         limits: dict[str, float | None] | None = None, clip: str | None = None,
-         membership: str | None = None, weighting: str = "area") -> int:
-    # The pipeline (numpy, pxr, the importers) loads here, not when the CLI starts: `--help`
-    # and the queue commands never need it.
-    from worker.core.fitting import FitOptions
-    from worker.pipeline.fit import FitRequest, fit_asset  # numpy, pxr: only for a fit
-
-    request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,
-                         overrides=overrides, bake=bake, physics=physics,
-                         options=FitOptions(max_influences=max_influences,
-                                            weighting=weighting),  # type: ignore[arg-type]
-                         limits=load_limits(limits), clip=clip,
-                         membership=membership,  # type: ignore[arg-type]  # checked in fit()
-                         previews_beside=True)  # one fit, the machine's other cores idle
-    result = fit_asset(request)
-    print_issues(result.issues, show_info=verbose)
-    if not quiet:
-        _print_fit_summary(result)
-    return 0 if result.ok else EXIT_ERROR
+    raise typer.Exit(convert_command(input, output, verbose=verbose, clip=clip))
 
 
 def fit(
@@ -145,24 +84,13 @@ def fit(
 
     Exceeding a limit is the coded error IMPORT_LIMIT_EXCEEDED (IMPORT_LOADER_TIMEOUT for time).
     """
-    if physics not in ("kinematic", "none", "ragdoll"):
-        print_issues([issue("JOB_BAD_REQUEST", detail=f"--physics must be kinematic, none or "
-                            f"ragdoll, not {physics!r}")])
-        raise typer.Exit(EXIT_USAGE)
-    if membership is not None and membership not in MEMBERSHIPS:
-        print_issues([issue("JOB_BAD_REQUEST", detail=f"--membership must be one of "
-                            f"{', '.join(MEMBERSHIPS)}, not {membership!r}")])
-        raise typer.Exit(EXIT_USAGE)
-    if weighting not in WEIGHTINGS:
-        print_issues([issue("JOB_BAD_REQUEST", detail=f"--weighting must be one of "
-                            f"{', '.join(WEIGHTINGS)}, not {weighting!r}")])
-        raise typer.Exit(EXIT_USAGE)
-    limits: dict[str, float | None] = {
-        "max_file_bytes": max_file_bytes, "max_vertices": max_vertices, "max_joints": max_joints,
-        "max_animation_samples": max_animation_samples, "load_seconds": load_seconds,
-        "load_memory_bytes": load_memory_bytes}
-    run_guarded(lambda: _fit(input, output, profile, overrides, bake, physics, max_influences,
-                             quiet, verbose, limits, clip, membership, weighting))
+    raise typer.Exit(fit_command(
+        input, output, profile=profile, overrides=overrides, bake=bake, clip=clip,
+        physics=physics, max_influences=max_influences, membership=membership,
+        weighting=weighting, quiet=quiet, verbose=verbose, max_file_bytes=max_file_bytes,
+        max_vertices=max_vertices, max_joints=max_joints,
+        max_animation_samples=max_animation_samples, load_seconds=load_seconds,
+        load_memory_bytes=load_memory_bytes))
 
 
 def demo(
@@ -179,6 +107,6 @@ def demo(
         source = output / "synthetic_humanoid.usda"
         write_rig(make_humanoid(bind_differs_from_rest=True).rig, source)
         out_console.print(f"synthetic rig written to {source}", markup=False)
-        return _fit(source, output, "auto", None, True, "kinematic", 4, False, False)
+        return fit_rig(source, output, "auto", None, True, "kinematic", 4, False, False)
 
     run_guarded(body)

@@ -1,25 +1,15 @@
-"""The ``capfit`` program: the typer app with every command registered here, and ``run``.
+"""The ``capfit`` typer app, with every command registered here.
 
 Each command group lives in its own module and is registered below, explicitly and in the
 order ``capfit --help`` lists them; the groups share :mod:`worker.cli.reporting` and import
-nothing from here, so there is no cycle.
+nothing from here, so there is no cycle. The program itself (``main``, ``run``) is
+:mod:`worker.cli.program`, which imports this module only for a call that needs typer.
 """
 
 from __future__ import annotations
 
-import atexit
-import contextlib
-import ctypes
-import errno
-import gc
-import os
-import sys
-import threading
-from typing import Any, NoReturn
-
 import typer
 
-from worker.cli.fastpath import direct_call
 from worker.cli.fit import convert, demo, fit
 from worker.cli.profiles import profiles_app
 from worker.cli.queue import (
@@ -31,7 +21,6 @@ from worker.cli.queue import (
     worker_command,
 )
 from worker.cli.watch import watch_command
-from worker.logs import configure
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Fit capsule colliders to skinned characters and write them into USD.")
@@ -53,75 +42,3 @@ app.command("watch")(watch_command)
 app.command("schemas")(schemas_command)
 app.command("reindex")(reindex_command)
 app.command("sweep")(sweep_command)
-
-
-def main(argv: list[str] | None = None) -> Any:
-    """Console-script entry point.
-
-    A plain ``fit`` or ``convert`` call runs its command directly (see
-    :mod:`worker.cli.fastpath`: typer's argument handling costs more CPU than a small fit);
-    everything else, help and errors included, goes through typer.
-    """
-    args = list(argv if argv is not None else sys.argv[1:])
-    call = direct_call(args, {"fit": fit, "convert": convert})
-    if call is None:
-        # Plain lines for people; the service commands (worker, serve) switch to JSON lines.
-        # Not on the fast path: nothing a plain fit runs logs, and `logging` costs ~7 ms.
-        configure("plain")
-        return app(args=args, prog_name="capfit")
-    try:
-        call()
-    except typer.Exit as done:
-        sys.exit(done.exit_code)
-    except OSError as err:  # as click does: a closed pipe (capfit fit ... | head) is exit 1
-        if err.errno != errno.EPIPE:
-            raise
-        sys.exit(1)
-    sys.exit(0)
-
-
-def run() -> NoReturn:
-    """The ``capfit`` program (console script, ``python -m worker``): :func:`main`, then the
-    process ends without the interpreter's teardown.
-
-    Tearing down a process that has loaded numpy, pxr and pydantic (every module's objects
-    freed one by one, then OpenUSD's static destructors) costs about 0.1 s of CPU, a tenth of
-    a small ``capfit fit`` (mixamo_ybot, medians of 9 alternating: 1.19 -> 1.06 s), and
-    leaves nothing behind that the caller sees: every file capfit writes is closed when its
-    step ends. What an exit does that matters is done here, in the interpreter's order:
-    the atexit handlers, then Python's and C's standard streams flushed; the status is the
-    ``SystemExit``'s, as Python would give it. With a non-daemon thread still running, or a
-    stream that cannot be flushed, the interpreter exits as usual (it joins the thread,
-    reports the stream). An exception other than ``SystemExit`` leaves as usual too.
-    """
-    if sys.argv[1:2] in (["fit"], ["convert"]):
-        # One job, then the process ends: no cyclic garbage collection. A fit's own objects
-        # form no reference cycles (tests/test_cli_exit.py checks it), so the collector's
-        # passes only traverse, again and again, the objects the imports made: ~50 ms of CPU
-        # per fit (mixamo_ybot, Michelle: 120 young, 11 middle and one full pass).
-        gc.disable()
-    code: str | int | None = None
-    try:
-        main()
-    except SystemExit as done:
-        code = done.code
-    if any(t.is_alive() and not t.daemon for t in threading.enumerate()
-           if t is not threading.main_thread()):
-        sys.exit(code)
-    if code is None:
-        status = 0
-    elif isinstance(code, int):
-        status = code
-    else:  # as Python does with sys.exit("message"), before its teardown
-        with contextlib.suppress(Exception):
-            print(code, file=sys.stderr)
-        status = 1
-    atexit._run_exitfuncs()  # runs and clears them: a fallback exit below does not rerun them
-    try:
-        for stream in (sys.stdout, sys.stderr):
-            if stream is not None:
-                stream.flush()
-    except (OSError, ValueError):
-        sys.exit(status)
-    ctypes.CDLL(None).fflush(None)  # C stdio of native libraries, as exit() would
-    os._exit(status)

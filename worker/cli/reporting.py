@@ -7,10 +7,9 @@ traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, cast
-
-import typer
 
 from worker.config import debug_enabled
 from worker.issues import CapfitError, Issue, Severity, issue
@@ -63,23 +62,31 @@ def print_issues(issues: Iterable[Issue], show_info: bool = False) -> None:
         err_console.print(item.line(), style=styles[item.severity], markup=False)
 
 
-def run_guarded(action: Callable[[], int]) -> None:
-    """Run a command body; coded errors and unexpected exceptions become one line + exit 1."""
+def guarded(action: Callable[[], int]) -> int:
+    """Run a command body and return its exit status; coded errors and unexpected exceptions
+    become one line and status 1. typer's own exits pass through (a body may raise them)."""
     try:
-        code = action()
+        return action()
     except CapfitError as err:
         print_issues([err.issue])
-        raise typer.Exit(EXIT_ERROR) from None
+        return EXIT_ERROR
     except KeyboardInterrupt:
-        raise typer.Exit(130) from None
-    except (typer.Exit, typer.Abort):
-        raise
+        return 130
     except Exception as err:
+        typer = sys.modules.get("typer")  # imported by whoever could raise its exits
+        if typer is not None and isinstance(err, (typer.Exit, typer.Abort)):
+            raise
         if debug_enabled():
             raise
         # Redis (or a broker) out of reach is an outage, not a bug of ours.
         unreachable = type(err).__module__.split(".")[0] in ("redis", "kombu", "amqp")
         print_issues([issue("JOB_UNAVAILABLE" if unreachable else "JOB_INTERNAL",
                             detail=f"{type(err).__name__}: {err}")])
-        raise typer.Exit(EXIT_ERROR) from None
-    raise typer.Exit(code)
+        return EXIT_ERROR
+
+
+def run_guarded(action: Callable[[], int]) -> None:
+    """:func:`guarded` for a typer command: its status as ``typer.Exit``."""
+    import typer  # the commands that call this are typer's
+
+    raise typer.Exit(guarded(action))
