@@ -47,7 +47,6 @@ ignored), so its values are not the ones ``evaluate_transform`` gives.
 from __future__ import annotations
 
 import ctypes
-import importlib.metadata
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from functools import cache
@@ -252,15 +251,21 @@ class _CTransform(ctypes.Structure):
     _fields_ = [("values", ctypes.c_double * 10)]
 
 
+def _binding_version() -> str:
+    """The installed ufbx binding's version, from its ``ufbx-<version>.dist-info`` folder
+    beside the package ("" when there is not exactly one): ``importlib.metadata`` would cost
+    every load ~25 ms of CPU for its import (email parsing) alone."""
+    site = Path(ufbx.__file__).resolve().parent.parent
+    found = [p.name[len("ufbx-"):-len(".dist-info")] for p in site.glob("ufbx-*.dist-info")]
+    return found[0] if len(found) == 1 else ""
+
+
 @cache
 def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
     """``ufbx_evaluate_transform`` from the extension module, or None when it cannot be
     trusted here (another binding version, not a 64-bit build, the symbol missing). Through
     ``PyDLL``: the call keeps the GIL (0.3 us of work does not pay for releasing it)."""
-    try:
-        version = importlib.metadata.version("ufbx")
-    except importlib.metadata.PackageNotFoundError:
-        version = ""
+    version = _binding_version()
     if version not in _LAYOUT_KNOWN:
         _DIRECT_REFUSED.add(f"ufbx {version or '?'} is not a binding whose layout was checked")
         return None
