@@ -7,6 +7,8 @@ traceback reaches the user (set ``CAPFIT_DEBUG=1`` to see one).
 
 from __future__ import annotations
 
+import os
+import re
 import sys
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, cast
@@ -56,10 +58,41 @@ out_console = cast("Console", _ConsoleOnFirstUse(highlight=False, soft_wrap=True
 def print_issues(issues: Iterable[Issue], show_info: bool = False) -> None:
     """Print each issue as its one coded line on stderr (info notes only with ``show_info``)."""
     styles = {Severity.ERROR: "bold red", Severity.WARNING: "yellow", Severity.INFO: "dim"}
+    plain = not _is_terminal(sys.stderr)
     for item in issues:
         if item.severity is Severity.INFO and not show_info:
             continue
-        err_console.print(item.line(), style=styles[item.severity], markup=False)
+        line = item.line()
+        if plain and _rich_writes_as_is(line):
+            sys.stderr.write(line + "\n")  # what rich writes, without its ~0.06 s import
+        else:
+            err_console.print(line, style=styles[item.severity], markup=False)
+
+
+_REWRITTEN = re.compile(r"[\t\x07\x08\x0b\x0c\x0d]|:\S*?:")
+"""What rich would change in a line it writes to a file: tabs (expanded by cell width),
+the control codes it strips, and anything its emoji codes (``:name:``) could match."""
+
+
+def _rich_writes_as_is(line: str) -> bool:
+    return _REWRITTEN.search(line) is None
+
+
+def _is_terminal(stream: Any) -> bool:
+    """Whether rich would treat ``stream`` as a terminal (styles, colours): its
+    ``Console.is_terminal`` rules; a notebook or IDLE counts as one here (rich decides)."""
+    if "ipykernel" in sys.modules or "idlelib" in sys.modules:
+        return True
+    tty_compatible = os.environ.get("TTY_COMPATIBLE", "")
+    if tty_compatible in ("0", "1"):
+        return tty_compatible == "1"
+    force_color = os.environ.get("FORCE_COLOR")
+    if force_color is not None:
+        return force_color != ""
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
 
 
 def guarded(action: Callable[[], int]) -> int:
