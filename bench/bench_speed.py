@@ -362,15 +362,18 @@ def capfit_cmd(rig: Path, out: Path) -> list[str]:
 FLOOR_CODE = """
 import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-import worker.cli.main
+try:  # the direct route of a plain fit: no typer app
+    import worker.cli.program, worker.cli.fit_run
+except ModuleNotFoundError:  # trees before it
+    import worker.cli.main
 import worker.pipeline.fit as fit
 import worker.exchange.fbx, worker.exchange.gltf
 fit._import_fit_modules(previews=True)
 os._exit(0)
 """
 """The floor of any ``capfit fit`` process: the interpreter and the modules a fit imports
-(the CLI, the pipeline, both loaders, USD, the report models, Pillow), nothing else; ended
-as ``capfit`` ends (no teardown)."""
+(the program and the fit command's body, the pipeline, both loaders, USD, the report writer,
+Pillow), nothing else; ended as ``capfit`` ends (no teardown)."""
 
 
 def floor_cmd() -> list[str]:
@@ -459,7 +462,7 @@ def breakdown_child(rig: str) -> None:
     and the modules a fit imports, then each step called one after the other in this process
     (the loader too, without its child), CPU seconds (``time.process_time``); and the
     functions with the most own time over those steps (cProfile). As in ``capfit fit``
-    (``worker.cli.main.run``), without the cyclic garbage collector."""
+    (``worker.cli.program.run``), without the cyclic garbage collector."""
     import cProfile
     import gc
     import io
@@ -474,9 +477,9 @@ def breakdown_child(rig: str) -> None:
     sys.path.insert(0, str(ROOT))
     import importlib
 
-    for name in ("numpy", "pxr.Usd", "worker.cli.main", "worker.pipeline.fit", "worker.usd.asset",
-                 "worker.usd.validate", "worker.core.qa.evaluate", "worker.pipeline.report",
-                 "worker.contracts.report",
+    for name in ("numpy", "pxr.Usd", "worker.cli.program", "worker.cli.fit_run",
+                 "worker.pipeline.fit", "worker.usd.asset", "worker.usd.validate",
+                 "worker.core.qa.evaluate", "worker.pipeline.report",
                  "worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"):
         importlib.import_module(name)
     from dataclasses import replace
