@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.support import shared_rig
+from worker.contracts import plain
 from worker.contracts.plain import conform, dumps, schema
 from worker.contracts.report import FitReport
 from worker.core.synthetic import make_humanoid
@@ -29,14 +30,19 @@ def _issue(**changes: Any) -> dict[str, Any]:
     return {"code": "FIT_X", "severity": "warning", "message": "m", **changes}
 
 
-def _conform_issue(value: dict[str, Any]) -> dict[str, Any]:
-    """One ``IssueModel`` through the report schema (its ``$defs`` entry)."""
-    document = schema(REPORT)
-    node = document["$defs"]["IssueModel"]
-    from worker.contracts import plain
+def _conform_node(value: Any, node: dict[str, Any], where: str) -> Any:
+    """``value`` through one node of the report schema, refusals placed under ``where``."""
+    convert = plain._Compiler(schema(REPORT)).compile(node)
+    try:
+        return convert(value)
+    except plain._Refused as err:
+        err.path.append(where)
+        raise ValueError(err.text()) from None
 
-    result: dict[str, Any] = plain._conform(value, node, document, "issues/0")
-    return result
+
+def _conform_issue(value: Any) -> Any:
+    """One ``IssueModel`` through the report schema (its ``$defs`` entry)."""
+    return _conform_node(value, schema(REPORT)["$defs"]["IssueModel"], "issues/0")
 
 
 def test_fields_come_in_the_models_order_with_literal_defaults_filled_in() -> None:
@@ -64,10 +70,9 @@ def test_values_become_the_json_values_the_model_writes() -> None:
         RED = "warning"
 
     document = schema(REPORT)
-    from worker.contracts import plain
 
     def one(value: Any, node: dict[str, Any]) -> Any:
-        return plain._conform(value, node, document, "x")
+        return _conform_node(value, node, "x")
 
     assert one(np.float32(0.5), {"type": "number"}) == 0.5
     assert type(one(np.float64(2.0), {"type": "number"})) is float
@@ -89,8 +94,18 @@ def test_values_become_the_json_values_the_model_writes() -> None:
             one(bad, node)
 
 
+def test_a_refusal_names_the_place_in_the_payload(tmp_path: Path) -> None:
+    data = {"code": "X", "severity": "info", "message": "m"}
+    issues = schema(REPORT)["properties"]["issues"]
+    with pytest.raises(ValueError, match=r"^issues/2/severity: 'bad' is not one of"):
+        _conform_node([data, data, {**data, "severity": "bad"}], issues, "issues")
+    with pytest.raises(ValueError, match=r"^capfit_version: missing"):
+        conform({}, REPORT)
+
+
 def test_dumps_writes_what_json_dumps_indent_2_writes() -> None:
-    payload = {"a": [], "b": {}, "c": [{"d": None, "e": [1.5, -0.0, 1e-05, 10 ** 20]}],
+    payload = {"a": [], "b": {}, "c": [{"d": None, "e": [1.5, -0.0, 1e-05, 10 ** 20, False]}],
+               "t": (1, "x", (2.5,)), "n": 7,
                "é\u2603": "tab\there \"q\" \\ \x01 ☃", "f": True, "g": [[], [{}]]}
     assert dumps(payload) == json.dumps(payload, indent=2, ensure_ascii=False)
     with pytest.raises(ValueError):
