@@ -1060,6 +1060,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     world_all = np.concatenate([stored[c].world_matrices(rig.skeleton.parents, sm.tolist())
                                 for c, sm in zip(clips, samples_of, strict=True)])
     skinned_all = blend.skin(world_all @ inv_bind)
+    del blend  # its dense factors (MBs) are not kept through the z-buffer pass
     start_all, end_all = capsule_endpoints(collider_transforms(rig, fits, world_all), lengths)
     # One z-buffer pass for all tiles: tile k's triangles are drawn in the k-th of a stack
     # of tile-sized images (each in its own camera's pixels, clipped to its tile as before).
