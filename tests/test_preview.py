@@ -167,6 +167,12 @@ def test_rasterizer_covers_triangles_and_keeps_the_nearest(tmp_path: Path) -> No
     behind[4:, 2] -= 5
     rgb3, _ = preview.rasterize(camera, behind, np.concatenate([tris, [[4, 5, 6]]]), (100, 100))
     assert (rgb3 == rgb).all()
+    # Corner indices as numpy indexing takes them (the gathers skip the bounds checks): a
+    # negative one counts from the end, one past the end raises.
+    wrapped, _ = preview.rasterize(camera, square, np.array([[0, 1, -2], [0, -2, 3]]), (100, 100))
+    assert (wrapped == rgb).all()
+    with pytest.raises(IndexError):
+        preview.rasterize(camera, square, np.array([[0, 1, 4]]), (100, 100))
 
 
 def test_stadium_outline_is_at_the_radius() -> None:

@@ -272,6 +272,10 @@ def _zbuffer(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float
     zlo, zhi = float(z.min()), float(z.max())
     zscale = (2 ** 30 - 1) / (zhi - zlo) if zhi > zlo else 0.0
     zbuf = _zbuffer_memory(copies * width * height)
+    # The corners are gathered without bounds checks (:func:`_scan`): an index out of range
+    # raises here, as the checked gathers did.
+    if int(tri.max()) + (copies - 1) * stride >= len(x) or int(tri.min()) < -len(x):
+        raise IndexError(f"a triangle corner is out of bounds for {len(x)} points")
     # Corner-major (3, t): a chunk's corners are one contiguous (3, c) array (its copy's).
     corners = np.ascontiguousarray(tri.T)
     pieces = []
@@ -307,13 +311,14 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
     Written for a chunk's few thousand items, where numpy's fixed costs per call and a
     fresh output array per operation weigh: results go into arrays already at hand
     (``out=``, in-place operators: the same operations on the same operands, so the same
-    values), and every gather is ``np.take(..., mode="clip")`` (the indices are in range by
-    construction; the default mode's bounds check makes it about twice as slow).
+    values), and every gather is ``np.take`` in "clip" or "wrap" mode (the indices are in
+    range by construction, the points' checked by :func:`_zbuffer`; the default mode's
+    bounds check makes it about twice as slow).
     """
     width, height = size
     # (3, c) corner arrays: 1-D gathers, contiguous rows.
-    cx = np.take(x, corner, mode="clip")
-    cy = np.take(y, corner, mode="clip")
+    cx = np.take(x, corner, mode="wrap")  # negative from the end, as np.take's default
+    cy = np.take(y, corner, mode="wrap")
     # Cull first: a triangle whose box holds no pixel centre covers no pixel (at one cell
     # per pixel, most triangles of a dense mesh are such slivers), nor does a flat one.
     row_lo = _bound(np.minimum, cy, np.ceil, np.maximum, 0)
@@ -331,7 +336,7 @@ def _scan(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
         return live, np.zeros(0), np.zeros(0)
     # np.take along an axis: several times faster than cx[:, live] (advanced indexing).
     cx, cy = np.take(cx, live, axis=1, mode="clip"), np.take(cy, live, axis=1, mode="clip")
-    cz = np.take(z, np.take(corner, live, axis=1, mode="clip"), mode="clip")
+    cz = np.take(z, np.take(corner, live, axis=1, mode="clip"), mode="wrap")
     area2 = np.take(area2, live, mode="clip")
     row_lo, row_hi = np.take(row_lo, live, mode="clip"), np.take(row_hi, live, mode="clip")
     # Depth from each triangle's plane z = A x + B y + C (no per-pixel edge functions).
@@ -866,7 +871,9 @@ def decimate(scene: _Scene, cell: float) -> _Scene:
         reps = ids[first]
         remap = np.zeros(len(pts), dtype=np.int64)
         remap[ids] = inverse.reshape(-1)
-    tris = np.take(remap, scene.tris, mode="clip")  # (in range: a faster gather)
+    # Checked by the mask above (an index past the end raised, a negative one counts from
+    # the end as in indexing): a gather without the bounds check.
+    tris = np.take(remap, scene.tris, mode="wrap")
     keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])
     base = scene.vertices
     # Drawn at the cell's centre: two pieces that end within a cell of each other (a sleeve
