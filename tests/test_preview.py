@@ -189,6 +189,19 @@ def test_stadium_outline_is_at_the_radius() -> None:
     assert (batch[0] == poly.ravel()).all() and (batch[1] == circle.ravel()).all()
 
 
+def test_remembered_text_measures_are_pillows() -> None:
+    from PIL import ImageDraw
+
+    draw = ImageDraw.Draw(Image.new("RGB", (1, 1)), "RGBA")
+    font = preview._font(13 * preview._SUPERSAMPLE)
+    for text in ("RightShoulder", "Head"):
+        assert preview._text_length(font, text) == draw.textlength(text, font=font)
+        for x, y in ((228.94010315576895, 229.0073074861631), (8.5528628149503, 1093.59043766)):
+            box = preview._text_box(font, text, preview._LABEL_STROKE)
+            assert (box[0] + x, box[1] + y, box[2] + x, box[3] + y) == draw.textbbox(
+                (x, y), text, font=font, stroke_width=preview._LABEL_STROKE)
+
+
 def test_png_writer_round_trips_the_pixels(tmp_path: Path, monkeypatch) -> None:
     rng = np.random.default_rng(3)
     pixels = rng.integers(0, 256, size=(150, 53, 3), dtype=np.uint8)

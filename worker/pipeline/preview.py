@@ -607,6 +607,18 @@ def _text_length(font: ImageFont.FreeTypeFont | ImageFont.ImageFont, text: str) 
     return float(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(text, font=font))
 
 
+@functools.lru_cache(maxsize=1024)
+def _text_box(font: ImageFont.FreeTypeFont | ImageFont.ImageFont, text: str, stroke: int
+              ) -> tuple[float, float, float, float]:
+    """``ImageDraw.textbbox`` of ``text`` at (0, 0) with a ``stroke`` (the font's own box of
+    the string, shifted by the position), remembered: both views place the same labels."""
+    from PIL import Image, ImageDraw
+
+    box = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), text, font=font,
+                                                           stroke_width=stroke)
+    return float(box[0]), float(box[1]), float(box[2]), float(box[3])
+
+
 def stadium(a: NDArray[np.floating], b: NDArray[np.floating], radius: float, steps: int = 14
             ) -> list[tuple[float, float]]:
     """Outline of the stadium ``{p : dist(p, segment ab) <= radius}`` in 2D (a circle when
@@ -677,8 +689,6 @@ def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float
     """Lay out the capsules of a picture of ``size`` (its pixels; ``camera`` maps into it):
     translucent fills outlined in the severity's colour, flagged ones on top, and the flagged
     ones' ``labels`` placed where they overlap no other label."""
-    from PIL import Image, ImageDraw
-
     ss = _SUPERSAMPLE
     width, height = size[0] * ss, size[1] * ss
     a2 = camera.project(starts) * ss
@@ -707,7 +717,6 @@ def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float
     texts: list[tuple[float, float, str, tuple[int, int, int]]] = []
     if labels is not None:
         font = _font(13 * ss)
-        measure = ImageDraw.Draw(Image.new("RGB", (1, 1)), "RGBA")  # the drawing's text mode
         taken: list[tuple[float, float, float, float]] = []
         for i in reversed(order):  # errors first: they get the best spots
             if severities[i] == "ok" or not labels[i]:
@@ -734,8 +743,8 @@ def _overlay(camera: Camera, starts: NDArray[np.float64], ends: NDArray[np.float
                 continue  # no free spot: the footer lists it anyway
             taken.append(best)
             texts.append((best[0], best[1], labels[i], _darker(COLOURS[severities[i]], 0.7)))
-            inked = measure.textbbox((best[0], best[1]), labels[i], font=font,
-                                     stroke_width=_LABEL_STROKE)
+            ink = _text_box(font, labels[i], _LABEL_STROKE)
+            inked = (ink[0] + best[0], ink[1] + best[1], ink[2] + best[0], ink[3] + best[1])
             lo = np.minimum(lo, np.minimum(np.array(inked[:2], dtype=np.float64), best[:2]) - 2)
             hi = np.maximum(hi, np.array(inked[2:], dtype=np.float64) + 2)
     return _Overlay(shapes, texts, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
