@@ -433,11 +433,17 @@ def _hammer_safe_wrapper(path: Path) -> int:
     return copied
 
 
-def _direct_and_binding_samples(path: Path) -> tuple[list[str], int, int]:
+def _direct_and_binding_samples(path: Path, result_pointer: bool
+                                ) -> tuple[list[str], int, int, bool]:
     """Runs in a child: (why the direct C call is refused, clips whose samples are bit for bit
-    the binding's, clips sampled)."""
+    the binding's, clips sampled, whether ufbx wrote the samples in place). Without
+    ``result_pointer`` the call returns its struct (as on a machine that passes the result
+    pointer elsewhere)."""
     from worker.exchange import _ufbx_safe as us
 
+    if not result_pointer:
+        us._evaluator_into.cache_clear()
+        us._HIDDEN_RESULT_POINTER = frozenset()
     scene = us.load_scene(path)
     nodes = [scene.nodes[i] for i in range(len(scene.nodes))]
     same = 0
@@ -447,18 +453,23 @@ def _direct_and_binding_samples(path: Path) -> tuple[list[str], int, int]:
         direct = us.sample_local_transforms(stack.anim, nodes, times)
         binding = us._binding_samples(stack.anim, nodes, times).reshape(direct.shape)
         same += direct.tobytes() == binding.tobytes()
-    return sorted(us._DIRECT_REFUSED), same, len(scene.anim_stacks)
+    in_place = us._evaluator_into() is not None
+    return sorted(us._DIRECT_REFUSED), same, len(scene.anim_stacks), in_place
 
 
 @pytest.mark.shared
-def test_direct_sampling_is_the_bindings_bit_for_bit() -> None:
+@pytest.mark.parametrize("result_pointer", [True, False])
+def test_direct_sampling_is_the_bindings_bit_for_bit(result_pointer: bool) -> None:
     """The sampler calls ufbx's C ``ufbx_evaluate_transform`` through ctypes (with pointers read
     out of the binding's wrappers): it must be used with the pinned binding, and give what the
-    binding's ``evaluate_transform`` gives."""
-    refused, same, clips = run_isolated(_direct_and_binding_samples,
-                                        shared_rig("quaternius_AnimatedHuman.fbx"))
+    binding's ``evaluate_transform`` gives, written in place (x86-64) or returned."""
+    import platform
+
+    refused, same, clips, in_place = run_isolated(
+        _direct_and_binding_samples, shared_rig("quaternius_AnimatedHuman.fbx"), result_pointer)
     assert refused == []
     assert same == clips > 1
+    assert in_place == (result_pointer and platform.machine() in ("x86_64", "AMD64"))
 
 
 def _sample_with_layout_unknown(path: Path) -> tuple[list[str], bool]:

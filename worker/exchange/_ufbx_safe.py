@@ -38,17 +38,21 @@ function and the rest building a ``Transform`` of three tuples of Python floats.
 module exports ufbx's C API (``ufbx_evaluate_transform`` among it), so the sampler calls that
 function through ctypes with the C pointers the binding's wrappers hold (0.9 us per sample):
 see :func:`_direct_evaluator` for what is checked before a pointer is used, and the fallback to
-the binding's own function when anything does not match. Baking (``ufbx.bake_anim``) is not a
-way round it: its keys are Python objects too (no buffer), they sit at the curves' key times
-rather than at the frames, and it evaluates with other transform flags (componentwise scale
-ignored), so its values are not the ones ``evaluate_transform`` gives.
+the binding's own function when anything does not match. On x86-64 the call also passes the
+result's address (:func:`_evaluator_into`), so no struct is built and copied per sample.
+Baking (``ufbx.bake_anim``) is not a way round it: its keys are Python objects too (no
+buffer), they sit at the curves' key times rather than at the frames, and it evaluates with
+other transform flags (componentwise scale ignored), so its values are not the ones
+``evaluate_transform`` gives.
 """
 
 from __future__ import annotations
 
 import ctypes
 import importlib.metadata
+import platform
 import sys
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from functools import cache
 from itertools import chain, repeat
@@ -211,16 +215,23 @@ def sample_local_transforms(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], times: 
     anim_at, node_at = pointers
     count = len(frames) * len(nodes)
     frame_of_sample = [t for t in frames for _ in node_at]
-    # map() drives the loop in C; each result is an 80-byte struct, joined into one buffer.
-    raw = b"".join(map(bytes, map(evaluate, repeat(anim_at, count), node_at * len(frames),
-                                  frame_of_sample)))
-    trs = np.frombuffer(raw, dtype=np.float64).reshape(shape)
+    into = _evaluator_into()
+    # map() drives the loop in C (a zero-length deque consumes it without a Python loop).
+    if into is not None:  # each sample written by ufbx straight into its place in trs
+        trs = np.zeros(shape)
+        first = trs.ctypes.data
+        deque(map(into, range(first, first + _SAMPLE_BYTES * count, _SAMPLE_BYTES),
+                  repeat(anim_at, count), node_at * len(frames), frame_of_sample), maxlen=0)
+    else:  # each result is an 80-byte struct, joined into one buffer
+        raw = b"".join(map(bytes, map(evaluate, repeat(anim_at, count), node_at * len(frames),
+                                      frame_of_sample)))
+        trs = np.frombuffer(raw, dtype=np.float64).reshape(shape).copy()
     # The call itself is checked once per clip: its first sample against the binding's.
     if trs[0, 0].tobytes() != _binding_samples(anim, nodes[:1], frames[:1]).tobytes():
         _DIRECT_REFUSED.add("a sample differed from the binding's")
         _direct_evaluator.cache_clear()
         return _binding_samples(anim, nodes, frames).reshape(shape)
-    return trs.copy()  # writable, and owning its memory
+    return trs
 
 
 def _binding_samples(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], frames: Sequence[float]
@@ -278,6 +289,34 @@ def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
     function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
     evaluate: Callable[[int, int, float], _CTransform] = function
     return evaluate
+
+
+_SAMPLE_BYTES = ctypes.sizeof(_CTransform)
+
+_HIDDEN_RESULT_POINTER = frozenset({"x86_64", "AMD64"})
+"""Machines (``platform.machine()``) whose C calling convention returns a struct as large as
+``ufbx_transform`` (80 bytes) through a pointer the caller passes as a hidden first argument
+(x86-64 System V and Windows x64): ``ufbx_transform f(anim, node, time)`` is called there
+exactly as ``void f(ufbx_transform *out, anim, node, time)`` would be. Elsewhere (arm64
+passes that pointer in a register of its own) :func:`_evaluator_into` is None."""
+
+
+@cache
+def _evaluator_into() -> Callable[[int, int, int, float], None] | None:
+    """``ufbx_evaluate_transform`` declared with its result pointer as the first argument
+    (see :data:`_HIDDEN_RESULT_POINTER`): ufbx writes each sample where it belongs, with no
+    struct object made and copied per sample (2.3 -> 1.8 us a sample here). Only used where
+    :func:`_direct_evaluator` is."""
+    if platform.machine() not in _HIDDEN_RESULT_POINTER:
+        return None
+    try:
+        function = ctypes.PyDLL(ufbx._native.__file__).ufbx_evaluate_transform
+    except (OSError, AttributeError):
+        return None
+    function.restype = None
+    function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
+    into: Callable[[int, int, int, float], None] = function
+    return into
 
 
 def _wrapped_pointer(obj: object) -> int:
