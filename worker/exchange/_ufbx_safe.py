@@ -49,7 +49,6 @@ other transform flags (componentwise scale ignored), so its values are not the o
 from __future__ import annotations
 
 import ctypes
-import importlib.metadata
 import platform
 import sys
 from collections import deque
@@ -268,10 +267,7 @@ def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
     """``ufbx_evaluate_transform`` from the extension module, or None when it cannot be
     trusted here (another binding version, not a 64-bit build, the symbol missing). Through
     ``PyDLL``: the call keeps the GIL (0.3 us of work does not pay for releasing it)."""
-    try:
-        version = importlib.metadata.version("ufbx")
-    except importlib.metadata.PackageNotFoundError:
-        version = ""
+    version = _binding_version()
     if version not in _LAYOUT_KNOWN:
         _DIRECT_REFUSED.add(f"ufbx {version or '?'} is not a binding whose layout was checked")
         return None
@@ -317,6 +313,31 @@ def _evaluator_into() -> Callable[[int, int, int, float], None] | None:
     function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
     into: Callable[[int, int, int, float], None] = function
     return into
+
+
+def _binding_version() -> str:
+    """The version of the installed ufbx binding ("" when unknown), from the ``METADATA`` of
+    the one ``ufbx-*.dist-info`` beside the imported package: ``importlib.metadata`` imports
+    email, zipfile, csv and more to find and parse that file, 20-45 ms of a ``capfit fit``'s
+    CPU here (nothing else in a fit imports it). It answers only where that file is not
+    found (another kind of installation)."""
+    found = list(Path(ufbx.__file__).parent.parent.glob("ufbx-*.dist-info/METADATA"))
+    if len(found) == 1:
+        try:
+            with found[0].open(encoding="utf-8") as metadata:
+                for line in metadata:
+                    if not line.strip():
+                        break  # the end of the headers
+                    if line.startswith("Version:"):
+                        return line.split(":", 1)[1].strip()
+        except (OSError, UnicodeDecodeError):
+            pass
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("ufbx")
+    except importlib.metadata.PackageNotFoundError:
+        return ""
 
 
 def _wrapped_pointer(obj: object) -> int:
