@@ -5,6 +5,7 @@ and the warm-up fit itself."""
 from __future__ import annotations
 
 import os
+import platform
 import signal
 import time
 from collections.abc import Callable, Iterator
@@ -93,6 +94,35 @@ def test_reserve_child_keeps_the_outcomes_of_a_direct_fork(reserve: None) -> Non
     with pytest.raises(CapfitError) as err:  # the memory limit counts from the child's size
         sandbox.run_isolated(np.ones, 2**31, memory_bytes=256 * 2**20, file="c.fbx")
     assert err.value.code == "IMPORT_LIMIT_EXCEEDED"
+
+
+def _churn_faults() -> int:
+    """Page faults of five rounds of four 1 MiB arrays made and freed together (after one
+    round to warm up): glibc's defaults give the freed top of the heap back to the kernel
+    each round, and the next round faults every page in again (~1,000 a round)."""
+    import resource
+
+    def churn() -> None:
+        arrays = [np.ones(1 << 17) for _ in range(4)]
+        del arrays
+
+    churn()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        churn()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+def test_loader_children_keep_the_memory_they_free(reserve: None) -> None:
+    """A forked loader child reuses what it frees (sandbox._keep_freed_memory): a direct fork
+    and the reserve child alike."""
+    assert sandbox.run_isolated(_churn_faults) < 100  # the reserve child
+    assert sandbox.run_isolated(_churn_faults) < 100  # a direct fork (the reserve is used up)
+    pid = os.fork()
+    if pid == 0:  # a plain fork, for comparison: the defaults fault
+        os._exit(0 if _churn_faults() > 1000 else 1)
+    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
 
 
 def test_a_dead_reserve_child_or_an_unpicklable_call_falls_back_to_a_fork(reserve: None

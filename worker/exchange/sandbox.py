@@ -193,7 +193,35 @@ def _serve_call(answer_fd: int, func: Callable[..., Any], args: tuple[Any, ...],
                 memory_bytes: int | None) -> None:
     """In a child: the memory limit, the call, its framed answer written to ``answer_fd``."""
     _limit_child(memory_bytes)
+    _keep_freed_memory()
     _write_all(answer_fd, _answer(func, args, memory_bytes))
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters."""
+_MMAP_THRESHOLD = 32 << 20
+"""glibc's own ceiling for the threshold it moves by itself (``DEFAULT_MMAP_THRESHOLD_MAX``)."""
+_TRIM_THRESHOLD = 1 << 30
+
+
+def _keep_freed_memory() -> None:
+    """In a forked child (it exits after one call): let glibc's malloc keep the memory the
+    call frees for the call's next allocations, instead of returning it to the kernel and
+    taking fresh pages again, each one a page fault (~5 us on a VM). A load's numpy
+    temporaries above 128 KiB came and went that way: quaternius_AnimatedHuman's loader
+    child took 8,000 page faults, 5,800 with this. Its peak memory stays the same (within
+    1 MiB on the shared rigs: the freed blocks are what is reused); the limit set above is
+    unchanged. No-op where ``mallopt`` is missing (not glibc) or refuses."""
+    import ctypes  # (already imported by the loaders)
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):
+        return
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    # Both set: setting either turns off glibc's own moving of the mmap threshold.
+    mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+    mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
 def _fork_reserve() -> _Reserved:
