@@ -498,3 +498,44 @@ def test_unknown_binding_version_falls_back_to_the_binding() -> None:
 def test_safe_wrapper_survives_repeated_access() -> None:
     copied = run_isolated(_hammer_safe_wrapper, shared_rig("quaternius_Stegosaurus.fbx"))
     assert copied > 0
+
+
+def test_influence_table_keeps_the_lexsort_order() -> None:
+    """The per-vertex influence table sorts each vertex's influences by decreasing weight,
+    ties in the order the clusters list them: what np.lexsort((-weights, vertices)) gave
+    (the table is built without it now), bit for bit, with ties, signed zeros, NaN and
+    infinite weights, unused vertices and empty clusters."""
+    from worker.exchange.fbx import _influence_table
+
+    def by_lexsort(count: int, vertex_parts: list[Any], joint_parts: list[Any],
+                   weight_parts: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+        vertices, joints, weights = (np.concatenate(p) for p in
+                                     (vertex_parts, joint_parts, weight_parts))
+        order = np.lexsort((-weights, vertices))
+        vertices, joints, weights = vertices[order], joints[order], weights[order]
+        per_vertex = np.bincount(vertices, minlength=count)
+        width = max(int(per_vertex.max(initial=0)), 1)
+        rank = np.arange(len(vertices)) - (np.cumsum(per_vertex) - per_vertex)[vertices]
+        table_joints = np.zeros((count, width), dtype=np.int32)
+        table_weights = np.zeros((count, width))
+        table_joints[vertices, rank] = joints
+        table_weights[vertices, rank] = weights
+        return table_joints, table_weights
+
+    rng = np.random.default_rng(7)
+    odd = np.array([0.0, -0.0, 0.5, 1.0, np.nan, 0.25, 1e-300, -1.0, np.inf, -np.inf])
+    for trial in range(400):
+        count = int(rng.integers(1, 300))
+        vertex_parts, joint_parts, weight_parts = [], [], []
+        for _ in range(int(rng.integers(1, 8))):
+            vertices = rng.integers(0, count, int(rng.integers(0, 200)))
+            if trial % 3 == 0:  # each cluster names a vertex once, as FBX clusters do
+                vertices = np.unique(vertices)
+            vertex_parts.append(vertices.astype(np.int64))
+            joint_parts.append(np.full(len(vertices), int(rng.integers(0, 70))))
+            weight_parts.append(rng.choice(odd, len(vertices)) if trial % 2 else
+                                rng.random(len(vertices)).round(int(rng.integers(1, 4))))
+        got = _influence_table(count, vertex_parts, joint_parts, weight_parts)
+        want = by_lexsort(count, vertex_parts, joint_parts, weight_parts)
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
