@@ -494,6 +494,43 @@ def test_unknown_binding_version_falls_back_to_the_binding() -> None:
     assert same
 
 
+def _index_lists_read_both_ways(layout_known: bool) -> tuple[int, int, int]:
+    """Runs in a child: (non-empty Uint32Lists read, read from their C arrays, equal to the
+    binding's own items) over every mesh's polygon indices and every cluster's vertices of
+    the shared FBX rigs."""
+    from worker.exchange import _ufbx_safe as us
+
+    if not layout_known:
+        us._uint32_layout_known.cache_clear()
+        us._LAYOUT_KNOWN = frozenset()
+    lists = direct = same = 0
+    for name in FBX_FILES:
+        scene = us.load_scene(shared_rig(name))
+        for i in range(len(scene.meshes)):
+            mesh = scene.meshes[i]
+            found = [mesh.vertex_indices, mesh.vertex_position.indices]
+            for k in range(len(mesh.skin_deformers)):
+                clusters = mesh.skin_deformers[k].clusters
+                found += [clusters[c].vertices for c in range(len(clusters))]
+            for lst in (f for f in found if len(f)):
+                lists += 1
+                direct += us._uint32_values(lst, len(lst)) is not None
+                copied = us.array(lst, np.int64)
+                binding = np.fromiter(lst, dtype=np.int64, count=len(lst))
+                same += copied.dtype == binding.dtype and copied.tobytes() == binding.tobytes()
+    return lists, direct, same
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("layout_known", [True, False])
+def test_index_lists_are_the_bindings(layout_known: bool) -> None:
+    """``Uint32List`` has no buffer: with the binding whose layout was checked its C array is
+    copied directly, otherwise item by item; both give the binding's values."""
+    lists, direct, same = run_isolated(_index_lists_read_both_ways, layout_known, timeout=120)
+    assert lists > 100 and same == lists
+    assert direct == (lists if layout_known else 0)
+
+
 @pytest.mark.shared
 def test_safe_wrapper_survives_repeated_access() -> None:
     copied = run_isolated(_hammer_safe_wrapper, shared_rig("quaternius_Stegosaurus.fbx"))

@@ -12,7 +12,8 @@ this module does about each:
    so each ``np.asarray(lst)`` that is later freed takes a reference off the list.
    :func:`array` adds the missing reference before numpy takes a buffer and always copies.
    Lists without a buffer (``Uint32List``, ``SkinWeightList``, ...) are read with
-   ``np.fromiter`` and need no compensation.
+   ``np.fromiter`` and need no compensation, except ``Uint32List`` with the binding whose
+   layout was checked: its C array is copied directly (:func:`_uint32_values`).
 3. ``ufbx.transform_to_matrix`` crashes on first use: matrices are built here with numpy.
 
 The price of (1) is that a loaded scene is never freed (about 14 MB per mid-size character).
@@ -162,9 +163,12 @@ def array(lst: Any, dtype: type = np.float64, width: int = 0) -> NDArray[Any]:
     values : (n,) or (n, width) array of ``dtype``
     """
     count = len(lst)
+    direct = _uint32_values(lst, count) if not width else None
     if count and _has_buffer(lst):
         _incref(lst)  # bug 2: the release inside np.array drops one reference too many
         out: NDArray[Any] = np.array(lst, dtype=dtype, copy=True)
+    elif direct is not None:
+        out = direct.astype(dtype)  # a copy, as np.fromiter would give
     elif width:
         flat = chain.from_iterable(lst)
         out = np.fromiter(flat, dtype=dtype, count=count * width)
@@ -254,6 +258,37 @@ _NAME_LENGTH_AT, _ELEMENT_ID_AT = 8, 48
 props`` (32 bytes), then ``uint32_t element_id, typed_id``."""
 _DIRECT_REFUSED: set[str] = set()
 """Why the direct call is not used in this process (empty while it is)."""
+_UINT32_LIST_DATA_AT = 24
+"""Byte offset, after ``PyObject_HEAD``, of ``Uint32List``'s ``ufbx_uint32_list`` (data pointer,
+then count): ``typedef struct { PyObject_HEAD; Context *ctx; Py_ssize_t shape[2];
+ufbx_uint32_list data; } Uint32List`` in the binding's generated code."""
+
+
+@cache
+def _uint32_layout_known() -> bool:
+    """May a ``Uint32List``'s C array be read directly here (the binding version whose layout
+    was checked, a 64-bit little-endian build, the wrapper of the expected size)?"""
+    return (_binding_version() in _LAYOUT_KNOWN and ctypes.sizeof(ctypes.c_void_p) == 8
+            and sys.byteorder == "little"
+            and ufbx.Uint32List.__basicsize__ == object.__basicsize__ + _UINT32_LIST_DATA_AT + 16)
+
+
+def _uint32_values(lst: Any, count: int) -> NDArray[np.uint32] | None:
+    """A read-only view of the C array a ``Uint32List`` wraps, or None (another type or
+    layout; an empty list; a count, pointer or first and last value that is not what the
+    binding itself says). The binding's item getter makes a Python int per value: 150 ns each,
+    20-25 ms of mixamo_ybot's and AnimLabSimpleMale's loads (polygon and cluster indices)."""
+    if type(lst) is not ufbx.Uint32List or not count or not _uint32_layout_known():
+        return None
+    at = id(lst) + object.__basicsize__ + _UINT32_LIST_DATA_AT
+    data = ctypes.c_void_p.from_address(at).value or 0
+    if not data or data % 4 or ctypes.c_size_t.from_address(at + 8).value != count:
+        return None
+    values = np.frombuffer(memoryview((ctypes.c_uint32 * count).from_address(data)),
+                           dtype=np.uint32)
+    if int(values[0]) != lst[0] or int(values[-1]) != lst[count - 1]:
+        return None
+    return values
 
 
 class _CTransform(ctypes.Structure):
