@@ -55,3 +55,22 @@ def shared_rigs_with_suffix(*suffixes: str) -> list[str]:
     names = [n for n in shared_rig_names() if n.lower().endswith(suffixes)]
     # One placeholder param keeps the test visible (and skipped with a reason) without ../shared.
     return names or ["<shared rigs absent>"]
+
+
+def churn_faults() -> int:
+    """Page faults of five rounds of four 1 MiB arrays made and freed together, after one
+    round to warm up: with glibc's defaults the freed top of the heap goes back to the kernel
+    each round, and the next round faults every page in again (~1,000 a round)."""
+    import resource
+
+    import numpy as np
+
+    def churn() -> None:
+        arrays = [np.ones(1 << 17) for _ in range(4)]
+        del arrays
+
+    churn()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        churn()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before

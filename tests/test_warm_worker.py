@@ -16,6 +16,7 @@ import pytest
 
 from tests.queue_support import assert_same_asset
 from tests.rigs import write_humanoid_glb
+from tests.support import churn_faults
 from worker.contracts.jobs import JobRequest, JobState, JobStatus
 from worker.core.limits import Limits
 from worker.exchange import load_rig, rig_cache, sandbox
@@ -96,33 +97,31 @@ def test_reserve_child_keeps_the_outcomes_of_a_direct_fork(reserve: None) -> Non
     assert err.value.code == "IMPORT_LIMIT_EXCEEDED"
 
 
-def _churn_faults() -> int:
-    """Page faults of five rounds of four 1 MiB arrays made and freed together (after one
-    round to warm up): glibc's defaults give the freed top of the heap back to the kernel
-    each round, and the next round faults every page in again (~1,000 a round)."""
-    import resource
-
-    def churn() -> None:
-        arrays = [np.ones(1 << 17) for _ in range(4)]
-        del arrays
-
-    churn()
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(5):
-        churn()
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+_CHURN_IN_A_FRESH_PROCESS = """
+import sys
+from tests.support import churn_faults
+from worker.exchange import sandbox
+if sys.argv[1] == "keep":
+    sandbox._keep_freed_memory()
+print(churn_faults())
+"""
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
 def test_loader_children_keep_the_memory_they_free(reserve: None) -> None:
-    """A forked loader child reuses what it frees (sandbox._keep_freed_memory): a direct fork
-    and the reserve child alike."""
-    assert sandbox.run_isolated(_churn_faults) < 100  # the reserve child
-    assert sandbox.run_isolated(_churn_faults) < 100  # a direct fork (the reserve is used up)
-    pid = os.fork()
-    if pid == 0:  # a plain fork, for comparison: the defaults fault
-        os._exit(0 if _churn_faults() > 1000 else 1)
-    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
+    """A forked loader child reuses what it frees (sandbox._keep_freed_memory): the reserve
+    child and a direct fork alike; a fresh process without it faults its pages in again."""
+    import subprocess
+    import sys
+
+    assert sandbox.run_isolated(churn_faults) < 100  # the reserve child
+    assert sandbox.run_isolated(churn_faults) < 100  # a direct fork (the reserve is used up)
+    # (This process's own heap may happen to spare its children the faults; a fresh one not.)
+    faults = {how: int(subprocess.run(
+        [sys.executable, "-c", _CHURN_IN_A_FRESH_PROCESS, how], capture_output=True,
+        text=True, check=True, cwd=Path(__file__).parent.parent).stdout)
+        for how in ("keep", "defaults")}
+    assert faults["keep"] < 100 < 1000 < faults["defaults"], faults
 
 
 def test_a_dead_reserve_child_or_an_unpicklable_call_falls_back_to_a_fork(reserve: None
