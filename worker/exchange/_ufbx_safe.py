@@ -297,6 +297,15 @@ class _CTransform(ctypes.Structure):
     _fields_ = [("values", ctypes.c_double * 10)]
 
 
+def _binding_version() -> str:
+    """The installed ufbx binding's version, from its ``ufbx-<version>.dist-info`` folder
+    beside the package ("" when there is not exactly one): ``importlib.metadata`` would cost
+    every load ~25 ms of CPU for its import (email parsing) alone."""
+    site = Path(ufbx.__file__).resolve().parent.parent
+    found = [p.name[len("ufbx-"):-len(".dist-info")] for p in site.glob("ufbx-*.dist-info")]
+    return found[0] if len(found) == 1 else ""
+
+
 @cache
 def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
     """``ufbx_evaluate_transform`` from the extension module, or None when it cannot be
@@ -348,31 +357,6 @@ def _evaluator_into() -> Callable[[int, int, int, float], None] | None:
     function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
     into: Callable[[int, int, int, float], None] = function
     return into
-
-
-def _binding_version() -> str:
-    """The version of the installed ufbx binding ("" when unknown), from the ``METADATA`` of
-    the one ``ufbx-*.dist-info`` beside the imported package: ``importlib.metadata`` imports
-    email, zipfile, csv and more to find and parse that file, 20-45 ms of a ``capfit fit``'s
-    CPU here (nothing else in a fit imports it). It answers only where that file is not
-    found (another kind of installation)."""
-    found = list(Path(ufbx.__file__).parent.parent.glob("ufbx-*.dist-info/METADATA"))
-    if len(found) == 1:
-        try:
-            with found[0].open(encoding="utf-8") as metadata:
-                for line in metadata:
-                    if not line.strip():
-                        break  # the end of the headers
-                    if line.startswith("Version:"):
-                        return line.split(":", 1)[1].strip()
-        except (OSError, UnicodeDecodeError):
-            pass
-    import importlib.metadata
-
-    try:
-        return importlib.metadata.version("ufbx")
-    except importlib.metadata.PackageNotFoundError:
-        return ""
 
 
 def _wrapped_pointer(obj: object) -> int:
