@@ -828,27 +828,30 @@ def _influence_table(count: int, vertex_parts: list[IntArray], joint_parts: list
     if not vertex_parts:
         return np.zeros((count, 1), dtype=np.int32), np.zeros((count, 1))
     vertices = np.concatenate(vertex_parts)
-    # The order of np.lexsort((-weights, vertices)) (by vertex, then decreasing weight, then
-    # as listed), in two cheaper steps: a stable sort of the vertex indices, then one of each
-    # vertex's few weights in its row of the table (lexsort: 11 ms for AnimLabSimpleMale's
-    # 41,000 influences; this: 4 ms).
+    # The order np.lexsort((-weights, vertices)) gave (by vertex, then decreasing weight, then
+    # as listed), without its slow sort of the weights: a stable sort of the vertex indices,
+    # then, for the vertices with k > 1 influences, one stable sort of each one's k weights
+    # (all vertices with k at once). In a loader child, AnimLabSimpleMale's 41,000 influences:
+    # 21 -> 15 ms; no table larger than the result is made (fresh pages cost there).
     by_vertex = np.argsort(vertices, kind="stable")
     vertices = vertices[by_vertex]
+    weights = np.concatenate(weight_parts)[by_vertex]
     per_vertex = np.bincount(vertices, minlength=count)
     width = max(int(per_vertex.max(initial=0)), 1)
-    starts = np.cumsum(per_vertex) - per_vertex
-    cell = vertices * width + (np.arange(len(vertices)) - starts[vertices])  # as listed
-    weights = np.concatenate(weight_parts)[by_vertex]
+    place = np.arange(len(vertices)) - (np.cumsum(per_vertex) - per_vertex)[vertices]
+    size = per_vertex[vertices]  # of each influence's vertex
+    for k in (np.flatnonzero(np.bincount(per_vertex)[2:]) + 2).tolist():
+        group = size == k  # whole vertices, each one's k influences in a row
+        order = np.argsort(-weights[group].reshape(-1, k), axis=1, kind="stable")
+        ranked = np.zeros_like(order)
+        ranked[np.arange(len(order))[:, None], order] = np.arange(k)
+        place[group] = ranked.reshape(-1)
+    cell = vertices * width + place
     joint_indices = np.zeros(count * width, dtype=np.int32)
     joint_weights = np.zeros(count * width)
     joint_indices[cell] = np.concatenate(joint_parts)[by_vertex]
     joint_weights[cell] = weights
-    # NaN sorts last, after every weight (a NaN weight too: it comes before the padding).
-    key = np.full(count * width, np.nan)
-    key[cell] = -weights
-    order = np.argsort(key.reshape(count, width), axis=1, kind="stable")
-    order += (np.arange(count) * width)[:, None]
-    return joint_indices[order], joint_weights[order]
+    return joint_indices.reshape(count, width), joint_weights.reshape(count, width)
 
 
 LOADERS = {"fbx": load_fbx}
