@@ -192,37 +192,13 @@ def test_shared_rigs_pass_the_pre_scan(name: str) -> None:
     assert found.array_bytes < 4 * len(data)  # float arrays barely compress
 
 
-def _scan_outcome(scan: Any, data: bytes, limits: Limits) -> Any:
-    from worker.exchange import fbx_scan
+def test_arrays_that_are_not_what_they_are_named_are_not_counted() -> None:
+    """What the pre-scan's limits count: a blend shape's Vertices and the Weights of a
+    deformer that is no cluster count towards the inflated bytes only; directly in Objects
+    (no object owns them, though a cluster comes right before) Vertices count as control
+    points and Weights do not."""
+    from worker.exchange.fbx_scan import check_declared_arrays
 
-    budget = fbx_scan._Budget(limits, "f.fbx", len(data))
-    try:
-        scan(data, budget, "f.fbx")
-    except CapfitError as err:
-        return err.issue.code, err.issue.pointer, err.issue.message
-    return budget.found
-
-
-def test_the_quick_count_agrees_with_the_record_walk() -> None:
-    """The pre-scan counts a binary file's arrays with numpy after a lean walk
-    (``_count_binary``) and walks record by record (``_walk_binary``) only for a file the
-    count does not clear: sums, refusals and early stops must be the walk's, on the shared
-    rigs, the crafted bombs under tight limits, and randomly corrupted copies of both."""
-    import random
-    import struct
-
-    from worker.exchange import fbx_scan
-
-    tight = [Limits(), Limits(max_vertices=1000, max_animation_samples=1000),
-             Limits(max_vertices=1001, max_animation_samples=1000),
-             Limits(max_vertices=100, max_animation_samples=100, load_memory_bytes=1 << 22)]
-    shared = [d for d in (shared_rig(n).read_bytes() for n in FBX_FILES)
-              if d.startswith(b"Kaydara")]
-    files = shared + [bomb_binary(v, **c) for v in (6100, 7400, 7500)
-                      for c in ({}, {"vertices": 10**6}, {"weights": 10**6}, {"keys": 10**6})]
-    # Arrays that are not what they are named: a blend shape's Vertices, the Weights of a
-    # deformer that is no cluster, Vertices and Weights directly in Objects (no object owns
-    # them, though a cluster comes right before).
     records = bomb_records()
     objects = records[1][2]
     objects += [("Geometry", [20, "Smile\x00\x01Geometry", "Shape"],
@@ -232,28 +208,10 @@ def test_the_quick_count_agrees_with_the_record_walk() -> None:
                 ("Vertices", [Arr.of("d", [0.0] * 3000)], []),
                 ("Deformer", [22, "Spine\x00\x01SubDeformer", "Cluster"], [("Version", [100], [])]),
                 ("Weights", [Arr.of("d", [0.0] * 40_000)], [])]
-    files += [fbx_binary(v, records) for v in (7400, 7500)]
-    for data in files:
-        for limits in tight:
-            assert (_scan_outcome(fbx_scan._scan_binary, data, limits)
-                    == _scan_outcome(fbx_scan._walk_binary, data, limits))
-    small = [d for d in files if len(d) < 300_000]
-    rnd = random.Random(5)
-    for _ in range(300):
-        data = bytearray(rnd.choice(small))
-        for _ in range(rnd.choice([1, 2, 4])):
-            at = rnd.randrange(27, len(data) - 8)
-            if rnd.random() < 0.3:  # a record length or count gone wrong
-                data[at:at + 8] = struct.pack("<Q", rnd.choice([0, 2**32, 2**63, 2**64 - 1]))
-            else:
-                data[at] = rnd.randrange(256)
-        limits = rnd.choice(tight)
-        assert (_scan_outcome(fbx_scan._scan_binary, bytes(data), limits)
-                == _scan_outcome(fbx_scan._walk_binary, bytes(data), limits))
-    # The count itself clears the shared rigs (the walk is not what answered).
-    assert shared and all(
-        fbx_scan._count_binary(d, fbx_scan._Budget(Limits(), "", len(d))) is not None
-        for d in shared)
+    for version in (7400, 7500):
+        found = check_declared_arrays(fbx_binary(version, records), "binary", Limits())
+        assert (found.vertices, found.weights) == (3 + 1000, 3)  # with the triangle's
+        assert found.array_bytes > 8 * (2 * 3000 + 2 * 40_000)
 
 
 def test_loader_memory_follows_the_input_limits() -> None:

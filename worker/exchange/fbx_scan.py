@@ -32,9 +32,6 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from worker.core.limits import Limits
 from worker.issues import CapfitError
 
@@ -175,17 +172,6 @@ def _object_label(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, st
 
 
 def _scan_binary(data: bytes, budget: _Budget, file: str) -> None:
-    """The sums of :func:`_count_binary`; a file it does not clear (a sum over its limit, an
-    inconsistent record, a size numpy's integers cannot hold) gets :func:`_walk_binary`,
-    whose refusal (or early stop) is then the answer, as it always was."""
-    found = _count_binary(data, budget)
-    if found is None:
-        _walk_binary(data, budget, file)
-    else:
-        budget.found = found
-
-
-def _walk_binary(data: bytes, budget: _Budget, file: str) -> None:
     """Walk the records, read each first property's array header; sums kept in locals (this
     loop visits 30,000 records of a file with 2,500 animation curves, so it does per record
     only what its answer needs: a record's name is sliced only when its length is that of a
@@ -285,144 +271,11 @@ def _walk_binary(data: bytes, budget: _Budget, file: str) -> None:
 
 
 _EMPTY, _OBJECTS = 1, 2
-"""States of a list of sibling records in :func:`_walk_binary`: its path is "" / "Objects"."""
-
-_SAFE_COUNT = 1 << 40
-"""Declared counts at or above this go to :func:`_walk_binary` (no int64 product or sum of
-them can overflow; any of them is far over every limit anyway)."""
-
-
-def _count_binary(data: bytes, budget: _Budget) -> Declared | None:
-    """:func:`_walk_binary`'s sums for a file within its limits, or None (then the walk
-    decides: a refusal, an inconsistent record, an early stop).
-
-    The same records in the same order, but the loop over them only finds where they are;
-    the first property of each record with properties is read afterwards, by numpy, for
-    all of them at once. The walk does that per record in Python, ~1 us each, and an
-    animated character has many: 29,000 in quaternius_AnimatedHuman (30 -> 23 ms here).
-    Only the few ``Vertices`` and ``Weights`` arrays are looked at one by one (their
-    object's subclass decides whether they count).
-    """
-    size = len(data)
-    if size < _HEADER_BYTES:
-        return Declared()
-    version = int.from_bytes(data[23:27], "little")
-    head = struct.Struct("<QQQB" if version >= 7500 else "<IIIB")
-    unpack, hsize = head.unpack_from, head.size
-    leaves, leaf_sizes = _LEAF_NAMES, {len(n) for n in _LEAF_NAMES}
-    # Records with properties (their header's position), and the objects descended into
-    # (position, end, properties start, children start, property count), both in file order.
-    with_props: list[int] = []
-    objects: list[tuple[int, int, int, int, int]] = []
-    add = with_props.append
-    stack: list[tuple[int, int, int]] = [(_HEADER_BYTES, size, _EMPTY)]
-    while stack:
-        pos, end, state = stack.pop()
-        while pos + hsize <= end:
-            rec_end, nprops, plen, nlen = unpack(data, pos)
-            if rec_end <= pos or rec_end > end:
-                if rec_end:
-                    return None
-                break
-            if nprops:
-                add(pos)
-            props = pos + hsize + nlen
-            children = props + plen
-            if children < rec_end and (nlen not in leaf_sizes
-                                       or data[pos + hsize:props] not in leaves):
-                stack.append((rec_end, end, state))
-                if state == _OBJECTS:
-                    objects.append((pos, rec_end, props, children, nprops))
-                    state = 0
-                elif state == _EMPTY:
-                    name = data[pos + hsize:props]
-                    state = _EMPTY if not name else _OBJECTS if name == b"Objects" else 0
-                else:
-                    state = 0
-                pos, end = children, rec_end
-                continue
-            pos = rec_end
-    return _declared_sums(data, np.array(with_props, dtype=np.int64), hsize, objects, budget)
-
-
-_ITEM_WIDTH = np.zeros(256, dtype=np.int64)
-for _code, _width in _ITEM_BYTES.items():
-    _ITEM_WIDTH[_code] = _width
-
-
-def _declared_sums(data: bytes, at: NDArray[np.int64], hsize: int,
-                   objects: list[tuple[int, int, int, int, int]], budget: _Budget
-                   ) -> Declared | None:
-    """What :func:`_walk_binary` sums over the records whose headers start at ``at``, or None
-    where it would refuse (or a count is too large to sum here)."""
-    found = Declared()
-    if not len(at):
-        return found
-    size = len(data)
-    raw = np.frombuffer(data, dtype=np.uint8)
-    word = 8 if hsize == 25 else 4
-
-    def unsigned(offsets: NDArray[np.int64], width: int) -> NDArray[np.uint64]:
-        """Little-endian unsigned integers of ``width`` bytes at ``offsets`` (every offset
-        + ``width`` within the data)."""
-        # Element i of this view is the integer whose first byte is byte i.
-        every = np.ndarray((size - width + 1,), dtype=f"<u{width}", buffer=data, strides=(1,))
-        return every[offsets].astype(np.uint64)
-
-    nprops = unsigned(at + word, word)
-    plen = unsigned(at + 2 * word, word)
-    if int(nprops.max()) >= _SAFE_COUNT or bool((nprops > (plen >> np.uint64(1))).any()):
-        return None  # refused for its property count (or a size numpy cannot hold)
-    count = nprops.astype(np.int64)
-    nlen = raw[at + 3 * word].astype(np.int64)
-    props = at + hsize + nlen
-    coded = props < size
-    width = np.zeros(len(at), dtype=np.int64)
-    width[coded] = _ITEM_WIDTH[raw[props[coded]]]
-    arrays = width > 0
-    items = np.zeros(len(at), dtype=np.int64)
-    counted = arrays & (props + 5 <= size)
-    if counted.any():
-        declared = unsigned(props[counted] + 1, 4).astype(np.int64)
-        items[counted] = declared
-    runs = ~arrays & (count > 8)  # a pre-7000 array record: a run of scalar values
-    items[runs], width[runs] = count[runs], 8
-    if int(items.max()) >= _SAFE_COUNT:
-        return None
-    kept = items > 0
-    found.arrays = int(kept.sum())
-    found.array_bytes = int((items * width).sum())
-    # The watched arrays, by name: only names of a watched name's length are compared.
-    starts: list[int] = []
-    for name in _WATCHED:
-        pick = kept & (nlen == len(name))
-        if not pick.any():
-            continue
-        spelt = raw[(at[pick] + hsize)[:, None] + np.arange(len(name))]
-        hit = (spelt == np.frombuffer(name, dtype=np.uint8)).all(axis=1)
-        where, counts = at[pick][hit], items[pick][hit]
-        if name == b"KeyTime":
-            found.keys = int(counts.sum())
-        elif name == b"PolygonVertexIndex":
-            found.indices = int(counts.sum())
-        else:
-            starts = starts or [o[0] for o in objects]
-            for pos, n in zip(where.tolist(), counts.tolist(), strict=True):
-                k = bisect.bisect_right(starts, pos) - 1
-                inside = k >= 0 and objects[k][0] < pos < objects[k][1]
-                subclass = _object_strings(data, *objects[k][2:])[1] if inside else ""
-                if name == b"Vertices" and subclass != "Shape":
-                    found.vertices += n // 3
-                elif name == b"Weights" and subclass == "Cluster":
-                    found.weights += n
-    over = (found.vertices > budget.max_vertices or found.indices > budget.max_indices
-            or found.weights > budget.max_weights or found.keys > budget.max_keys
-            or found.array_bytes > budget.max_bytes)
-    return None if over else found
+"""States of a list of sibling records in :func:`_scan_binary`: its path is "" / "Objects"."""
 
 
 def _chain_path(data: bytes, chain: tuple[Any, int, int] | None) -> str:
-    """The ``A/B/C`` path of a record list from :func:`_walk_binary`'s chain of names (names
+    """The ``A/B/C`` path of a record list from :func:`_scan_binary`'s chain of names (names
     that are empty at the top add nothing, as the scan's paths always did)."""
     spans: list[tuple[int, int]] = []
     while chain is not None:
@@ -440,7 +293,7 @@ def _subclass(data: bytes, owner: tuple[int, int, int] | None) -> str:
 
 def _object_strings(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, str]:
     """The first two string properties of an object record (ids skipped), each cut to 200
-    bytes; ("", "") when it has fewer than two."""
+    bytes; ("", "") when it has fewer than two (a subclass needs no printable name)."""
     strings: list[str] = []
     for _ in range(min(nprops, 3)):
         if pos >= end:
