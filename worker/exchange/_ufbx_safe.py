@@ -274,7 +274,7 @@ def _uint32_layout_known() -> bool:
 
 
 def _uint32_values(lst: Any, count: int) -> NDArray[np.uint32] | None:
-    """A read-only view of the C array a ``Uint32List`` wraps, or None (another type or
+    """A read-only copy of the C array a ``Uint32List`` wraps, or None (another type or
     layout; an empty list; a count, pointer or first and last value that is not what the
     binding itself says). The binding's item getter makes a Python int per value: 150 ns each,
     20-25 ms of mixamo_ybot's and AnimLabSimpleMale's loads (polygon and cluster indices)."""
@@ -284,8 +284,8 @@ def _uint32_values(lst: Any, count: int) -> NDArray[np.uint32] | None:
     data = ctypes.c_void_p.from_address(at).value or 0
     if not data or data % 4 or ctypes.c_size_t.from_address(at + 8).value != count:
         return None
-    values = np.frombuffer(memoryview((ctypes.c_uint32 * count).from_address(data)),
-                           dtype=np.uint32)
+    # (string_at copies the bytes: a ctypes array type per length would cost 27 us each)
+    values = np.frombuffer(ctypes.string_at(data, 4 * count), dtype=np.uint32)
     if int(values[0]) != lst[0] or int(values[-1]) != lst[count - 1]:
         return None
     return values
@@ -297,6 +297,7 @@ class _CTransform(ctypes.Structure):
     _fields_ = [("values", ctypes.c_double * 10)]
 
 
+@cache
 def _binding_version() -> str:
     """The installed ufbx binding's version, from its ``ufbx-<version>.dist-info`` folder
     beside the package ("" when there is not exactly one): ``importlib.metadata`` would cost
@@ -387,3 +388,10 @@ def _direct_pointers(anim: ufbx.Anim, nodes: Sequence[ufbx.Node]) -> tuple[int, 
             return None
         node_at.append(at)
     return anim_at, node_at
+
+
+# Answered here, in the process that imports the loader: a forked loader child inherits the
+# answers instead of finding them again for each load (the dist-info lookup alone is ~1 ms).
+_direct_evaluator()
+_evaluator_into()
+_uint32_layout_known()
