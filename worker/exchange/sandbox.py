@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import ctypes
 import importlib
 import os
 import pickle
@@ -204,24 +205,35 @@ _MMAP_THRESHOLD = 32 << 20
 _TRIM_THRESHOLD = 1 << 30
 
 
+def _find_mallopt() -> Callable[[int, int], int] | None:
+    try:
+        function = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):  # not glibc
+        return None
+    function.argtypes = [ctypes.c_int, ctypes.c_int]
+    function.restype = ctypes.c_int
+    mallopt: Callable[[int, int], int] = function
+    return mallopt
+
+
+_MALLOPT = _find_mallopt()
+"""Found here, before any fork: in a child, finding it costs ~1 ms (0.1 ms to call it)."""
+
+
 def _keep_freed_memory() -> None:
     """In a forked child (it exits after one call): let glibc's malloc keep the memory the
     call frees for the call's next allocations, instead of returning it to the kernel and
     taking fresh pages again, each one a page fault (~5 us on a VM). A load's numpy
     temporaries above 128 KiB came and went that way: quaternius_AnimatedHuman's loader
-    child took 8,000 page faults, 5,800 with this. Its peak memory stays the same (within
+    child takes 6,200 page faults without this, 5,400 with it (mixamo_ybot 4,650 / 4,100),
+    the CPU of the load 1-4 % less (a child of a process that has loaded before gains
+    nothing: glibc had raised its thresholds there). Its peak memory stays the same (within
     1 MiB on the shared rigs: the freed blocks are what is reused); the limit set above is
     unchanged. No-op where ``mallopt`` is missing (not glibc) or refuses."""
-    import ctypes  # (already imported by the loaders)
-
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (AttributeError, OSError):
-        return
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    # Both set: setting either turns off glibc's own moving of the mmap threshold.
-    mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
-    mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+    if _MALLOPT is not None:
+        # Both set: setting either turns off glibc's own moving of the mmap threshold.
+        _MALLOPT(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+        _MALLOPT(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
 def _fork_reserve() -> _Reserved:
