@@ -584,9 +584,12 @@ def _limit_child(memory_bytes: int | None) -> None:
     core dump (a crash on a corrupt file would write one into the worker's folder each time)."""
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     if memory_bytes:
-        try:
-            with open("/proc/self/statm") as statm:
-                mapped = int(statm.read().split()[0]) * resource.getpagesize()
+        try:  # (os.read: in a fresh fork the text file stack costs ~0.8 ms, this 0.1)
+            statm = os.open("/proc/self/statm", os.O_RDONLY)
+            try:
+                mapped = int(os.read(statm, 256).split()[0]) * resource.getpagesize()
+            finally:
+                os.close(statm)
         except (OSError, ValueError, IndexError):
             mapped = 0  # no /proc: the limit is absolute, which is only stricter
         limit = mapped + memory_bytes
