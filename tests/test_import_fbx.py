@@ -433,11 +433,17 @@ def _hammer_safe_wrapper(path: Path) -> int:
     return copied
 
 
-def _direct_and_binding_samples(path: Path) -> tuple[list[str], int, int]:
+def _direct_and_binding_samples(path: Path, result_pointer: bool
+                                ) -> tuple[list[str], int, int, bool]:
     """Runs in a child: (why the direct C call is refused, clips whose samples are bit for bit
-    the binding's, clips sampled)."""
+    the binding's, clips sampled, whether ufbx wrote the samples in place). Without
+    ``result_pointer`` the call returns its struct (as on a machine that passes the result
+    pointer elsewhere)."""
     from worker.exchange import _ufbx_safe as us
 
+    if not result_pointer:
+        us._evaluator_into.cache_clear()
+        us._HIDDEN_RESULT_POINTER = frozenset()
     scene = us.load_scene(path)
     nodes = [scene.nodes[i] for i in range(len(scene.nodes))]
     same = 0
@@ -447,18 +453,23 @@ def _direct_and_binding_samples(path: Path) -> tuple[list[str], int, int]:
         direct = us.sample_local_transforms(stack.anim, nodes, times)
         binding = us._binding_samples(stack.anim, nodes, times).reshape(direct.shape)
         same += direct.tobytes() == binding.tobytes()
-    return sorted(us._DIRECT_REFUSED), same, len(scene.anim_stacks)
+    in_place = us._evaluator_into() is not None
+    return sorted(us._DIRECT_REFUSED), same, len(scene.anim_stacks), in_place
 
 
 @pytest.mark.shared
-def test_direct_sampling_is_the_bindings_bit_for_bit() -> None:
+@pytest.mark.parametrize("result_pointer", [True, False])
+def test_direct_sampling_is_the_bindings_bit_for_bit(result_pointer: bool) -> None:
     """The sampler calls ufbx's C ``ufbx_evaluate_transform`` through ctypes (with pointers read
     out of the binding's wrappers): it must be used with the pinned binding, and give what the
-    binding's ``evaluate_transform`` gives."""
-    refused, same, clips = run_isolated(_direct_and_binding_samples,
-                                        shared_rig("quaternius_AnimatedHuman.fbx"))
+    binding's ``evaluate_transform`` gives, written in place (x86-64) or returned."""
+    import platform
+
+    refused, same, clips, in_place = run_isolated(
+        _direct_and_binding_samples, shared_rig("quaternius_AnimatedHuman.fbx"), result_pointer)
     assert refused == []
     assert same == clips > 1
+    assert in_place == (result_pointer and platform.machine() in ("x86_64", "AMD64"))
 
 
 def _sample_with_layout_unknown(path: Path) -> tuple[list[str], bool]:
@@ -483,7 +494,85 @@ def test_unknown_binding_version_falls_back_to_the_binding() -> None:
     assert same
 
 
+def _index_lists_read_both_ways(layout_known: bool) -> tuple[int, int, int]:
+    """Runs in a child: (non-empty Uint32Lists read, read from their C arrays, equal to the
+    binding's own items) over every mesh's polygon indices and every cluster's vertices of
+    the shared FBX rigs."""
+    from worker.exchange import _ufbx_safe as us
+
+    if not layout_known:
+        us._uint32_layout_known.cache_clear()
+        us._LAYOUT_KNOWN = frozenset()
+    lists = direct = same = 0
+    for name in FBX_FILES:
+        scene = us.load_scene(shared_rig(name))
+        for i in range(len(scene.meshes)):
+            mesh = scene.meshes[i]
+            found = [mesh.vertex_indices, mesh.vertex_position.indices]
+            for k in range(len(mesh.skin_deformers)):
+                clusters = mesh.skin_deformers[k].clusters
+                found += [clusters[c].vertices for c in range(len(clusters))]
+            for lst in (f for f in found if len(f)):
+                lists += 1
+                direct += us._uint32_values(lst, len(lst)) is not None
+                copied = us.array(lst, np.int64)
+                binding = np.fromiter(lst, dtype=np.int64, count=len(lst))
+                same += copied.dtype == binding.dtype and copied.tobytes() == binding.tobytes()
+    return lists, direct, same
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("layout_known", [True, False])
+def test_index_lists_are_the_bindings(layout_known: bool) -> None:
+    """``Uint32List`` has no buffer: with the binding whose layout was checked its C array is
+    copied directly, otherwise item by item; both give the binding's values."""
+    lists, direct, same = run_isolated(_index_lists_read_both_ways, layout_known, timeout=120)
+    assert lists > 100 and same == lists
+    assert direct == (lists if layout_known else 0)
+
+
 @pytest.mark.shared
 def test_safe_wrapper_survives_repeated_access() -> None:
     copied = run_isolated(_hammer_safe_wrapper, shared_rig("quaternius_Stegosaurus.fbx"))
     assert copied > 0
+
+
+def test_influence_table_keeps_the_lexsort_order() -> None:
+    """The per-vertex influence table sorts each vertex's influences by decreasing weight,
+    ties in the order the clusters list them: what np.lexsort((-weights, vertices)) gave
+    (the table is built without it now), bit for bit, with ties, signed zeros, NaN and
+    infinite weights, unused vertices and empty clusters."""
+    from worker.exchange.fbx import _influence_table
+
+    def by_lexsort(count: int, vertex_parts: list[Any], joint_parts: list[Any],
+                   weight_parts: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+        vertices, joints, weights = (np.concatenate(p) for p in
+                                     (vertex_parts, joint_parts, weight_parts))
+        order = np.lexsort((-weights, vertices))
+        vertices, joints, weights = vertices[order], joints[order], weights[order]
+        per_vertex = np.bincount(vertices, minlength=count)
+        width = max(int(per_vertex.max(initial=0)), 1)
+        rank = np.arange(len(vertices)) - (np.cumsum(per_vertex) - per_vertex)[vertices]
+        table_joints = np.zeros((count, width), dtype=np.int32)
+        table_weights = np.zeros((count, width))
+        table_joints[vertices, rank] = joints
+        table_weights[vertices, rank] = weights
+        return table_joints, table_weights
+
+    rng = np.random.default_rng(7)
+    odd = np.array([0.0, -0.0, 0.5, 1.0, np.nan, 0.25, 1e-300, -1.0, np.inf, -np.inf])
+    for trial in range(400):
+        count = int(rng.integers(1, 300))
+        vertex_parts, joint_parts, weight_parts = [], [], []
+        for _ in range(int(rng.integers(1, 8))):
+            vertices = rng.integers(0, count, int(rng.integers(0, 200)))
+            if trial % 3 == 0:  # each cluster names a vertex once, as FBX clusters do
+                vertices = np.unique(vertices)
+            vertex_parts.append(vertices.astype(np.int64))
+            joint_parts.append(np.full(len(vertices), int(rng.integers(0, 70))))
+            weight_parts.append(rng.choice(odd, len(vertices)) if trial % 2 else
+                                rng.random(len(vertices)).round(int(rng.integers(1, 4))))
+        got = _influence_table(count, vertex_parts, joint_parts, weight_parts)
+        want = by_lexsort(count, vertex_parts, joint_parts, weight_parts)
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()

@@ -192,6 +192,28 @@ def test_shared_rigs_pass_the_pre_scan(name: str) -> None:
     assert found.array_bytes < 4 * len(data)  # float arrays barely compress
 
 
+def test_arrays_that_are_not_what_they_are_named_are_not_counted() -> None:
+    """What the pre-scan's limits count: a blend shape's Vertices and the Weights of a
+    deformer that is no cluster count towards the inflated bytes only; directly in Objects
+    (no object owns them, though a cluster comes right before) Vertices count as control
+    points and Weights do not."""
+    from worker.exchange.fbx_scan import check_declared_arrays
+
+    records = bomb_records()
+    objects = records[1][2]
+    objects += [("Geometry", [20, "Smile\x00\x01Geometry", "Shape"],
+                 [("Vertices", [Arr.of("d", [0.0] * 3000)], [])]),
+                ("Deformer", [21, "Blend\x00\x01Deformer", "BlendShape"],
+                 [("Weights", [Arr.of("d", [0.0] * 40_000)], [])]),
+                ("Vertices", [Arr.of("d", [0.0] * 3000)], []),
+                ("Deformer", [22, "Spine\x00\x01SubDeformer", "Cluster"], [("Version", [100], [])]),
+                ("Weights", [Arr.of("d", [0.0] * 40_000)], [])]
+    for version in (7400, 7500):
+        found = check_declared_arrays(fbx_binary(version, records), "binary", Limits())
+        assert (found.vertices, found.weights) == (3 + 1000, 3)  # with the triangle's
+        assert found.array_bytes > 8 * (2 * 3000 + 2 * 40_000)
+
+
 def test_loader_memory_follows_the_input_limits() -> None:
     from worker.config import load_limits
 

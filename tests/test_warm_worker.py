@@ -5,6 +5,7 @@ and the warm-up fit itself."""
 from __future__ import annotations
 
 import os
+import platform
 import signal
 import time
 from collections.abc import Callable, Iterator
@@ -15,6 +16,7 @@ import pytest
 
 from tests.queue_support import assert_same_asset
 from tests.rigs import write_humanoid_glb
+from tests.support import churn_faults
 from worker.contracts.jobs import JobRequest, JobState, JobStatus
 from worker.core.limits import Limits
 from worker.exchange import load_rig, rig_cache, sandbox
@@ -93,6 +95,33 @@ def test_reserve_child_keeps_the_outcomes_of_a_direct_fork(reserve: None) -> Non
     with pytest.raises(CapfitError) as err:  # the memory limit counts from the child's size
         sandbox.run_isolated(np.ones, 2**31, memory_bytes=256 * 2**20, file="c.fbx")
     assert err.value.code == "IMPORT_LIMIT_EXCEEDED"
+
+
+_CHURN_IN_A_FRESH_PROCESS = """
+import sys
+from tests.support import churn_faults
+from worker.exchange import sandbox
+if sys.argv[1] == "keep":
+    sandbox._keep_freed_memory()
+print(churn_faults())
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+def test_loader_children_keep_the_memory_they_free(reserve: None) -> None:
+    """A forked loader child reuses what it frees (sandbox._keep_freed_memory): the reserve
+    child and a direct fork alike; a fresh process without it faults its pages in again."""
+    import subprocess
+    import sys
+
+    assert sandbox.run_isolated(churn_faults) < 100  # the reserve child
+    assert sandbox.run_isolated(churn_faults) < 100  # a direct fork (the reserve is used up)
+    # (This process's own heap may happen to spare its children the faults; a fresh one not.)
+    faults = {how: int(subprocess.run(
+        [sys.executable, "-c", _CHURN_IN_A_FRESH_PROCESS, how], capture_output=True,
+        text=True, check=True, cwd=Path(__file__).parent.parent).stdout)
+        for how in ("keep", "defaults")}
+    assert faults["keep"] < 100 < 1000 < faults["defaults"], faults
 
 
 def test_a_dead_reserve_child_or_an_unpicklable_call_falls_back_to_a_fork(reserve: None

@@ -12,7 +12,8 @@ this module does about each:
    so each ``np.asarray(lst)`` that is later freed takes a reference off the list.
    :func:`array` adds the missing reference before numpy takes a buffer and always copies.
    Lists without a buffer (``Uint32List``, ``SkinWeightList``, ...) are read with
-   ``np.fromiter`` and need no compensation.
+   ``np.fromiter`` and need no compensation, except ``Uint32List`` with the binding whose
+   layout was checked: its C array is copied directly (:func:`_uint32_values`).
 3. ``ufbx.transform_to_matrix`` crashes on first use: matrices are built here with numpy.
 
 The price of (1) is that a loaded scene is never freed (about 14 MB per mid-size character).
@@ -38,16 +39,20 @@ function and the rest building a ``Transform`` of three tuples of Python floats.
 module exports ufbx's C API (``ufbx_evaluate_transform`` among it), so the sampler calls that
 function through ctypes with the C pointers the binding's wrappers hold (0.9 us per sample):
 see :func:`_direct_evaluator` for what is checked before a pointer is used, and the fallback to
-the binding's own function when anything does not match. Baking (``ufbx.bake_anim``) is not a
-way round it: its keys are Python objects too (no buffer), they sit at the curves' key times
-rather than at the frames, and it evaluates with other transform flags (componentwise scale
-ignored), so its values are not the ones ``evaluate_transform`` gives.
+the binding's own function when anything does not match. On x86-64 the call also passes the
+result's address (:func:`_evaluator_into`), so no struct is built and copied per sample.
+Baking (``ufbx.bake_anim``) is not a way round it: its keys are Python objects too (no
+buffer), they sit at the curves' key times rather than at the frames, and it evaluates with
+other transform flags (componentwise scale ignored), so its values are not the ones
+``evaluate_transform`` gives.
 """
 
 from __future__ import annotations
 
 import ctypes
+import platform
 import sys
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from functools import cache
 from itertools import chain, repeat
@@ -158,9 +163,12 @@ def array(lst: Any, dtype: type = np.float64, width: int = 0) -> NDArray[Any]:
     values : (n,) or (n, width) array of ``dtype``
     """
     count = len(lst)
+    direct = _uint32_values(lst, count) if not width else None
     if count and _has_buffer(lst):
         _incref(lst)  # bug 2: the release inside np.array drops one reference too many
         out: NDArray[Any] = np.array(lst, dtype=dtype, copy=True)
+    elif direct is not None:
+        out = direct.astype(dtype)  # a copy, as np.fromiter would give
     elif width:
         flat = chain.from_iterable(lst)
         out = np.fromiter(flat, dtype=dtype, count=count * width)
@@ -210,16 +218,23 @@ def sample_local_transforms(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], times: 
     anim_at, node_at = pointers
     count = len(frames) * len(nodes)
     frame_of_sample = [t for t in frames for _ in node_at]
-    # map() drives the loop in C; each result is an 80-byte struct, joined into one buffer.
-    raw = b"".join(map(bytes, map(evaluate, repeat(anim_at, count), node_at * len(frames),
-                                  frame_of_sample)))
-    trs = np.frombuffer(raw, dtype=np.float64).reshape(shape)
+    into = _evaluator_into()
+    # map() drives the loop in C (a zero-length deque consumes it without a Python loop).
+    if into is not None:  # each sample written by ufbx straight into its place in trs
+        trs = np.zeros(shape)
+        first = trs.ctypes.data
+        deque(map(into, range(first, first + _SAMPLE_BYTES * count, _SAMPLE_BYTES),
+                  repeat(anim_at, count), node_at * len(frames), frame_of_sample), maxlen=0)
+    else:  # each result is an 80-byte struct, joined into one buffer
+        raw = b"".join(map(bytes, map(evaluate, repeat(anim_at, count), node_at * len(frames),
+                                      frame_of_sample)))
+        trs = np.frombuffer(raw, dtype=np.float64).reshape(shape).copy()
     # The call itself is checked once per clip: its first sample against the binding's.
     if trs[0, 0].tobytes() != _binding_samples(anim, nodes[:1], frames[:1]).tobytes():
         _DIRECT_REFUSED.add("a sample differed from the binding's")
         _direct_evaluator.cache_clear()
         return _binding_samples(anim, nodes, frames).reshape(shape)
-    return trs.copy()  # writable, and owning its memory
+    return trs
 
 
 def _binding_samples(anim: ufbx.Anim, nodes: Sequence[ufbx.Node], frames: Sequence[float]
@@ -243,6 +258,37 @@ _NAME_LENGTH_AT, _ELEMENT_ID_AT = 8, 48
 props`` (32 bytes), then ``uint32_t element_id, typed_id``."""
 _DIRECT_REFUSED: set[str] = set()
 """Why the direct call is not used in this process (empty while it is)."""
+_UINT32_LIST_DATA_AT = 24
+"""Byte offset, after ``PyObject_HEAD``, of ``Uint32List``'s ``ufbx_uint32_list`` (data pointer,
+then count): ``typedef struct { PyObject_HEAD; Context *ctx; Py_ssize_t shape[2];
+ufbx_uint32_list data; } Uint32List`` in the binding's generated code."""
+
+
+@cache
+def _uint32_layout_known() -> bool:
+    """May a ``Uint32List``'s C array be read directly here (the binding version whose layout
+    was checked, a 64-bit little-endian build, the wrapper of the expected size)?"""
+    return (_binding_version() in _LAYOUT_KNOWN and ctypes.sizeof(ctypes.c_void_p) == 8
+            and sys.byteorder == "little"
+            and ufbx.Uint32List.__basicsize__ == object.__basicsize__ + _UINT32_LIST_DATA_AT + 16)
+
+
+def _uint32_values(lst: Any, count: int) -> NDArray[np.uint32] | None:
+    """A read-only copy of the C array a ``Uint32List`` wraps, or None (another type or
+    layout; an empty list; a count, pointer or first and last value that is not what the
+    binding itself says). The binding's item getter makes a Python int per value: 150 ns each,
+    20-25 ms of mixamo_ybot's and AnimLabSimpleMale's loads (polygon and cluster indices)."""
+    if type(lst) is not ufbx.Uint32List or not count or not _uint32_layout_known():
+        return None
+    at = id(lst) + object.__basicsize__ + _UINT32_LIST_DATA_AT
+    data = ctypes.c_void_p.from_address(at).value or 0
+    if not data or data % 4 or ctypes.c_size_t.from_address(at + 8).value != count:
+        return None
+    # (string_at copies the bytes: a ctypes array type per length would cost 27 us each)
+    values = np.frombuffer(ctypes.string_at(data, 4 * count), dtype=np.uint32)
+    if int(values[0]) != lst[0] or int(values[-1]) != lst[count - 1]:
+        return None
+    return values
 
 
 class _CTransform(ctypes.Structure):
@@ -251,6 +297,7 @@ class _CTransform(ctypes.Structure):
     _fields_ = [("values", ctypes.c_double * 10)]
 
 
+@cache
 def _binding_version() -> str:
     """The installed ufbx binding's version, from its ``ufbx-<version>.dist-info`` folder
     beside the package ("" when there is not exactly one): ``importlib.metadata`` would cost
@@ -285,6 +332,34 @@ def _direct_evaluator() -> Callable[[int, int, float], _CTransform] | None:
     return evaluate
 
 
+_SAMPLE_BYTES = ctypes.sizeof(_CTransform)
+
+_HIDDEN_RESULT_POINTER = frozenset({"x86_64", "AMD64"})
+"""Machines (``platform.machine()``) whose C calling convention returns a struct as large as
+``ufbx_transform`` (80 bytes) through a pointer the caller passes as a hidden first argument
+(x86-64 System V and Windows x64): ``ufbx_transform f(anim, node, time)`` is called there
+exactly as ``void f(ufbx_transform *out, anim, node, time)`` would be. Elsewhere (arm64
+passes that pointer in a register of its own) :func:`_evaluator_into` is None."""
+
+
+@cache
+def _evaluator_into() -> Callable[[int, int, int, float], None] | None:
+    """``ufbx_evaluate_transform`` declared with its result pointer as the first argument
+    (see :data:`_HIDDEN_RESULT_POINTER`): ufbx writes each sample where it belongs, with no
+    struct object made and copied per sample (2.3 -> 1.8 us a sample here). Only used where
+    :func:`_direct_evaluator` is."""
+    if platform.machine() not in _HIDDEN_RESULT_POINTER:
+        return None
+    try:
+        function = ctypes.PyDLL(ufbx._native.__file__).ufbx_evaluate_transform
+    except (OSError, AttributeError):
+        return None
+    function.restype = None
+    function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
+    into: Callable[[int, int, int, float], None] = function
+    return into
+
+
 def _wrapped_pointer(obj: object) -> int:
     """The C pointer a binding wrapper holds (the first field after ``PyObject_HEAD``)."""
     return ctypes.c_void_p.from_address(id(obj) + object.__basicsize__).value or 0
@@ -313,3 +388,10 @@ def _direct_pointers(anim: ufbx.Anim, nodes: Sequence[ufbx.Node]) -> tuple[int, 
             return None
         node_at.append(at)
     return anim_at, node_at
+
+
+# Answered here, in the process that imports the loader: a forked loader child inherits the
+# answers instead of finding them again for each load (the dist-info lookup alone is ~1 ms).
+_direct_evaluator()
+_evaluator_into()
+_uint32_layout_known()

@@ -164,21 +164,7 @@ def check_declared_arrays(data: bytes, kind: str, limits: Limits, file: str = ""
 def _object_label(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, str]:
     r"""(name, subclass) of an object record: ``L id, S "name\x00\x01Class", S "Subclass"``
     (FBX 7) or ``S "Class::name", S "Subclass"`` (FBX 6); ("", "") for anything else."""
-    strings: list[str] = []
-    for _ in range(min(nprops, 3)):
-        if pos >= end:
-            break
-        code = data[pos]
-        if code == ord("L"):
-            pos += 9
-            continue
-        if code != ord("S") or pos + 5 > end:
-            break
-        length = int.from_bytes(data[pos + 1:pos + 5], "little")
-        strings.append(data[pos + 5:pos + 5 + min(length, 200)].decode("utf-8", "replace"))
-        pos += 5 + length
-    if len(strings) < 2:
-        return "", ""
+    strings = _object_strings(data, pos, end, nprops)
     name = strings[0].split("\x00")[0]
     if "::" in name:
         name = name.split("::", 1)[1]
@@ -302,7 +288,26 @@ def _chain_path(data: bytes, chain: tuple[Any, int, int] | None) -> str:
 
 
 def _subclass(data: bytes, owner: tuple[int, int, int] | None) -> str:
-    return _object_label(data, *owner)[1] if owner else ""
+    return _object_strings(data, *owner)[1] if owner else ""
+
+
+def _object_strings(data: bytes, pos: int, end: int, nprops: int) -> tuple[str, str]:
+    """The first two string properties of an object record (ids skipped), each cut to 200
+    bytes; ("", "") when it has fewer than two (a subclass needs no printable name)."""
+    strings: list[str] = []
+    for _ in range(min(nprops, 3)):
+        if pos >= end:
+            break
+        code = data[pos]
+        if code == ord("L"):
+            pos += 9
+            continue
+        if code != ord("S") or pos + 5 > end:
+            break
+        length = int.from_bytes(data[pos + 1:pos + 5], "little")
+        strings.append(data[pos + 5:pos + 5 + min(length, 200)].decode("utf-8", "replace"))
+        pos += 5 + length
+    return (strings[0], strings[1]) if len(strings) >= 2 else ("", "")
 
 
 def _path(parent: str, data: bytes, start: int, stop: int) -> str:

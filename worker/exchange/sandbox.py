@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import ctypes
 import importlib
 import os
 import pickle
@@ -193,7 +194,46 @@ def _serve_call(answer_fd: int, func: Callable[..., Any], args: tuple[Any, ...],
                 memory_bytes: int | None) -> None:
     """In a child: the memory limit, the call, its framed answer written to ``answer_fd``."""
     _limit_child(memory_bytes)
+    _keep_freed_memory()
     _write_all(answer_fd, _answer(func, args, memory_bytes))
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+"""glibc's ``mallopt`` parameters."""
+_MMAP_THRESHOLD = 32 << 20
+"""glibc's own ceiling for the threshold it moves by itself (``DEFAULT_MMAP_THRESHOLD_MAX``)."""
+_TRIM_THRESHOLD = 1 << 30
+
+
+def _find_mallopt() -> Callable[[int, int], int] | None:
+    try:
+        function = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):  # not glibc
+        return None
+    function.argtypes = [ctypes.c_int, ctypes.c_int]
+    function.restype = ctypes.c_int
+    mallopt: Callable[[int, int], int] = function
+    return mallopt
+
+
+_MALLOPT = _find_mallopt()
+"""Found here, before any fork: in a child, finding it costs ~1 ms (0.1 ms to call it)."""
+
+
+def _keep_freed_memory() -> None:
+    """In a forked child (it exits after one call): let glibc's malloc keep the memory the
+    call frees for the call's next allocations, instead of returning it to the kernel and
+    taking fresh pages again, each one a page fault (~5 us on a VM). A load's numpy
+    temporaries above 128 KiB came and went that way: quaternius_AnimatedHuman's loader
+    child takes 6,200 page faults without this, 5,400 with it (mixamo_ybot 4,650 / 4,100),
+    the CPU of the load 1-4 % less (a child of a process that has loaded before gains
+    nothing: glibc had raised its thresholds there). Its peak memory stays the same (within
+    1 MiB on the shared rigs: the freed blocks are what is reused); the limit set above is
+    unchanged. No-op where ``mallopt`` is missing (not glibc) or refuses."""
+    if _MALLOPT is not None:
+        # Both set: setting either turns off glibc's own moving of the mmap threshold.
+        _MALLOPT(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+        _MALLOPT(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
 def _fork_reserve() -> _Reserved:
@@ -544,9 +584,12 @@ def _limit_child(memory_bytes: int | None) -> None:
     core dump (a crash on a corrupt file would write one into the worker's folder each time)."""
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     if memory_bytes:
-        try:
-            with open("/proc/self/statm") as statm:
-                mapped = int(statm.read().split()[0]) * resource.getpagesize()
+        try:  # (os.read: in a fresh fork the text file stack costs ~0.8 ms, this 0.1)
+            statm = os.open("/proc/self/statm", os.O_RDONLY)
+            try:
+                mapped = int(os.read(statm, 256).split()[0]) * resource.getpagesize()
+            finally:
+                os.close(statm)
         except (OSError, ValueError, IndexError):
             mapped = 0  # no /proc: the limit is absolute, which is only stricter
         limit = mapped + memory_bytes
