@@ -484,6 +484,7 @@ def breakdown_child(rig: str) -> None:
         importlib.import_module(name)
     from dataclasses import replace
 
+    from worker.contracts.plain import dumps
     from worker.core.precision import stored_animations
     from worker.core.rig import normalize_unit_scale
     from worker.exchange import get_loader
@@ -518,9 +519,9 @@ def breakdown_child(rig: str) -> None:
         layers = step("write USD", lambda: write_asset(out, loaded, fits, path.stem))
         step("validate", lambda: validate_asset(layers.root_layer))
         step("previews", lambda: write_previews(out, loaded, fits, qa, path.stem, stored))
-        step("report", lambda: build_report(loaded, path.stem, path, out, layers, fits,
-                                            *request_reports(request, info, len(fits)), [], {},
-                                            qa=qa).model_dump_json(indent=2))
+        step("report", lambda: dumps(build_report(loaded, path.stem, path, out, layers, fits,
+                                                  *request_reports(request, info, len(fits)),
+                                                  [], {}, qa=qa)))
         shutil.rmtree(out, ignore_errors=True)
 
     def timed(name: str, call: Any) -> Any:
