@@ -261,6 +261,57 @@ same on the shared rigs, apart from timings):
   converts its 31 frames in about 1.0-1.4 s), so no `capfit fit` that imports numpy, pxr and
   pydantic can reach 0.5 there; on the long clips (Michelle, the synthetic 20 s) the floor is
   0.14-0.3 of Blender.
+
+Fifth round, the floor itself (the table's before: 0633139; the stage and the pictures byte
+for byte the same, report.json the same values: checked on mixamo_ybot, AnimatedHuman,
+Michelle and the synthetic humanoid, tests/test_plain_report.py):
+
+- **No pydantic in a plain fit.** Importing pydantic and building the report's models was
+  0.24-0.35 s of a `capfit fit` process (`-X importtime`: `worker.contracts.report`
+  cumulative, two machine states). report.json is now built as plain data and conformed to
+  the committed `schemas/fit_report.schema.json` (`worker.contracts.plain`: the schema read
+  once into converters; the model's field order, its literal defaults, unknown fields
+  refused, each value of the schema's type); `FitResult.report` validates the model on first
+  use (the CLI's summary table, the queue worker's status). The profile's option columns
+  load their pydantic model only when a row sets one (no shipped profile does). Conforming
+  and writing AnimatedHuman's 156 KB report: 2.3 + 6.3 ms (the models' way, in a process
+  that had them built: ~1 ms).
+- **No typer in a plain fit.** The direct route read argv from the command's typer
+  annotations, so typer and every command group (queue, watch, the HTTP client) were
+  imported first: 0.12-0.22 s (`worker.cli` cumulative). It now reads a generated argument
+  table (`worker/cli/direct_table.py`, `python -m worker.cli.fastpath`; a test fails when it
+  differs from the annotations) and runs the typer-free bodies (`worker/cli/fit_run.py`);
+  `worker.cli.program` imports the typer app only for other calls. Issue lines to a file are
+  written directly where rich would write them unchanged (no tab, control code or
+  `:name:`-like text), so rich (~0.06 s) is imported only for a terminal or such a line.
+  `importlib.metadata` (~25 ms, for the ufbx binding's version) is replaced by its
+  dist-info folder's name.
+- Together, whole `capfit fit` processes, 5 alternating runs on a loaded machine: ybot
+  2.19 -> 1.70 s CPU, AnimatedHuman 1.94 -> 1.78 s.
+- **Previews 13-31 % cheaper, the same PNG bytes** (`write_previews` in one process, 21
+  alternating rounds, CPU medians: ybot 428 -> 274 ms, Michelle 418 -> 322, AnimatedHuman
+  348 -> 299, the synthetic humanoid 228 -> 194): in-place arithmetic and unchecked gathers
+  in the scan (one check per pass keeps out-of-range indices an error), spans expanded per
+  triangle, only the triangles that win a pixel shaded, the kept z-buffer emptied by
+  resetting the cells a pass wrote, the contact sheet's tiles drawn as copies of one
+  triangle list, text widths and label boxes remembered per (font, string), the side view's
+  footer pasted from the front view's, PNG rows deflated 64 at a time, the sheet's blend
+  matrix freed before the z-buffer pass. Tried and dropped: other scan chunk sizes, packed
+  row tables, one-row and one-pixel special cases, enlarging the capsules' box in numpy
+  (slower than Pillow's crop and resize), reusing Pillow images, zlib's RLE strategy.
+- **FBX loads 7-20 % cheaper, the same Rig bit for bit** (child + parent CPU, fresh
+  processes, 25 alternating rounds: ybot 0.187 -> 0.155 s, AnimatedHuman 0.375 -> 0.311, the
+  synthetic 20 s 0.282 -> 0.179, AnimLabSimpleMale 0.153 -> 0.126): ufbx_evaluate_transform
+  writes each sample into the result array (its hidden result pointer passed, x86-64),
+  polygon and cluster index lists copied from the binding's C arrays (checked layout, 20-25
+  -> 1-2 ms), the influence table ordered without lexsort, loader children keep the memory
+  they free (`mallopt`: AnimatedHuman's child 6,200 -> 5,400 page faults). The child's own
+  overhead over an in-process load is ~15 ms fixed (fork, answer, pickle, exit), not the
+  0.1 s the earlier breakdown suggested (it compared a warm in-process median with a child's
+  first-touch load).
+- **Measured, not done**: the same `mallopt` for the whole `capfit fit` process
+  (`GLIBC_TUNABLES` mmap and trim thresholds, 7 alternating runs): 10-13 % fewer page faults
+  but CPU -0.06 s on ybot, +0.08 s on Michelle, +0.02 s on AnimatedHuman, peak +1-4 MiB.
 """
 
 

@@ -42,6 +42,7 @@ PARENT_MODULES = (
     "worker.profiles.overrides",
     "worker.contracts.overrides",
     "worker.exchange.gltf.reader",
+    "worker.exchange.fbx",  # ufbx: its generated classes are ~40 ms to import, no threads
 )
 """Modules without usd-core that every job uses (imported in the worker's main process)."""
 
