@@ -61,7 +61,8 @@ TECHNIQUES = """
 How each part of a fit was made cheaper (nothing is dropped: previews, QA and USD validation
 still run by default, and the stage, report and pictures are byte for byte what they were
 before these changes, apart from timings; checked on mixamo_ybot, quaternius, Michelle,
-CesiumMan.usdz, Fox and the synthetic FBX):
+CesiumMan.usdz, Fox and the synthetic FBX; since the fifth round report.json holds the same
+values with some floats spelled as Python spells them, `1e-05` for `0.00001`):
 
 - **Previews, QA and validation: a thread did not pay, a forked child does (fourth round).**
   QA and then the previews on a second thread while the main thread wrote and validated
