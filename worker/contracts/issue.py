@@ -22,5 +22,4 @@ class IssueModel(BaseModel):  # noqa: D101 - a docstring would become the schema
     @classmethod
     def of(cls, item: Issue) -> IssueModel:
         """The serialized form of ``item``: its severity as the plain string, arguments dropped."""
-        return cls(code=item.code, severity=item.severity.value, message=item.message,
-                   pointer=item.pointer, file=item.file)
+        return cls(**item.to_dict())

@@ -105,7 +105,7 @@ def build_report(rig: Rig, asset_name: str, input_path: Path, destination: Path,
         "profile": profile,
         "options": options,
         "colliders": colliders,
-        "issues": [issue_block(i) for i in issues],
+        "issues": [i.to_dict() for i in issues],
         "outputs": {
             "folder": str(folder),
             "root_layer": str(folder / layers.root_layer.name),
@@ -119,13 +119,6 @@ def build_report(rig: Rig, asset_name: str, input_path: Path, destination: Path,
         "ok": not has_errors(issues),
         "qa": qa_block,
     }, REPORT_SCHEMA_FILE)
-
-
-def issue_block(item: Issue) -> Block:
-    """The serialized form of ``item`` (:meth:`worker.contracts.issue.IssueModel.of`): its
-    severity as the plain string, arguments dropped."""
-    return {"code": item.code, "severity": item.severity.value, "message": item.message,
-                "pointer": item.pointer, "file": item.file}
 
 
 # --------------------------------------------------------------------------------------------
