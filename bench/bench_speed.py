@@ -553,6 +553,12 @@ def breakdown_child(rig: str) -> None:
     from worker.pipeline.report import build_report
     from worker.usd.asset import write_asset
 
+    try:  # the report reads plain data of the layers since the writer child
+        from worker.pipeline.write import written_layers as report_layers
+    except ImportError:
+        def report_layers(layers: Any, fits: Any) -> Any:
+            return layers
+
     path = Path(rig)
     loader = get_loader(path.suffix.lstrip(".").lower(), rig)  # imports this format's loader
     figures = {"interpreter + imports": time.process_time() - start}
@@ -571,7 +577,8 @@ def breakdown_child(rig: str) -> None:
         layers = step("write USD", lambda: write_asset(out, loaded, fits, path.stem))
         step("validate", lambda: validate_asset(layers.root_layer))
         step("previews", lambda: write_previews(out, loaded, fits, qa, path.stem, stored))
-        step("report", lambda: dumps(build_report(loaded, path.stem, path, out, layers, fits,
+        step("report", lambda: dumps(build_report(loaded, path.stem, path, out,
+                                                  report_layers(layers, fits), fits,
                                                   *request_reports(request, info, len(fits)),
                                                   [], {}, qa=qa)))
         shutil.rmtree(out, ignore_errors=True)

@@ -266,7 +266,10 @@ def test_loader_child_crash_is_a_coded_failure(qenv: Env, solo: Worker) -> None:
                 break
             if state is JobState.RUNNING:
                 for child in _children(pool):
-                    os.kill(child, signal.SIGKILL)
+                    try:
+                        os.kill(child, signal.SIGKILL)
+                    except ProcessLookupError:  # it ended between the listing and the kill
+                        continue
                     killed = True
         final = client.wait(job.id)
         assert solo.pool_pids() == [pool], "the pool process itself must survive"

@@ -106,7 +106,7 @@ def fit_rig(input: Path, output: Path, profile: str, overrides: Path | None, bak
                                             weighting=weighting),  # type: ignore[arg-type]
                          limits=load_limits(limits), clip=clip,
                          membership=membership,  # type: ignore[arg-type]  # checked in fit()
-                         previews_beside=True)  # one fit, the machine's other cores idle
+                         write_beside=True)  # one fit, the machine's other cores idle
     result = fit_asset(request)
     print_issues(result.issues, show_info=verbose)
     if not quiet:

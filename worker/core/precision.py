@@ -200,9 +200,23 @@ def stored_animations(rig: Rig) -> list[Animation]:
     if hit is not None and all(ref() is o for ref, o in zip(hit[0], owners, strict=True)):
         return list(hit[1])
     out = _stored_animations(rig)
+    _remember(owners, out)
+    return list(out)
+
+
+def keep_stored(rig: Rig, stored: list[Animation]) -> None:
+    """Remember ``stored`` as ``rig``'s :func:`stored_animations`: they were computed from an
+    equal rig elsewhere (the process that handed this one ``rig`` by pickle)."""
+    if len(stored) != len(rig.animations):
+        raise ValueError(f"{len(stored)} stored clips for {len(rig.animations)} clips")
+    _remember([rig.skeleton, *rig.meshes, *rig.animations], list(stored))
+
+
+def _remember(owners: list[object], out: list[Animation]) -> None:
     for anim in out:
         for array in (anim.translations, anim.rotations, anim.scales):
             array.flags.writeable = False
+    key = tuple(id(o) for o in owners)
 
     def forget(_: object, key: tuple[int, ...] = key) -> None:
         with _stored_lock:
@@ -211,7 +225,6 @@ def stored_animations(rig: Rig) -> list[Animation]:
     refs: list[weakref.ref[object]] = [weakref.ref(o, forget) for o in owners]
     with _stored_lock:
         _stored[key] = (refs, out)
-    return list(out)
 
 
 def _stored_animations(rig: Rig) -> list[Animation]:

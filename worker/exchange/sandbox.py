@@ -236,12 +236,15 @@ def _keep_freed_memory() -> None:
         _MALLOPT(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
-def _fork_reserve() -> _Reserved:
+def _fork_reserve(prepare: Callable[[], object] | None = None) -> _Reserved:
     request_read, request_write = os.pipe()
     answer_read, answer_write = _answer_pipe()
     pid = os.fork()
     if pid == 0:  # child: wait for the call, then behave as a directly forked child
         def wait_for_call() -> None:
+            if prepare is not None:
+                with contextlib.suppress(Exception):  # preparation: the call fails again itself
+                    prepare()
             with os.fdopen(request_read, "rb") as stream:
                 header = _read_exactly(stream, _HEADER.size)
                 body = _read_exactly(stream, _HEADER.unpack(header)[1]) if header else None
@@ -294,6 +297,12 @@ def _send_to_reserve(func: Callable[..., Any], args: tuple[Any, ...],
     reserved, _reserved = _reserved, None
     if reserved is None:
         return None
+    return _send(reserved, func, args, memory_bytes)
+
+
+def _send(reserved: _Reserved, func: Callable[..., Any], args: tuple[Any, ...],
+          memory_bytes: int | None) -> _Reserved | None:
+    """Write the call to a waiting child; None (the child let go) when it cannot be sent."""
     try:
         body = pickle.dumps((func, args, memory_bytes), protocol=pickle.HIGHEST_PROTOCOL)
     except Exception:  # noqa: BLE001 - unpicklable arguments (any type can refuse): the caller forks instead
@@ -366,6 +375,43 @@ class Forked:
             _kill_child(self.pid)
             with contextlib.suppress(OSError):
                 os.close(self.answers)
+
+
+class Waiting:
+    """A forked child that ran ``prepare()`` and waits for one call (:func:`fork_waiting`).
+
+    Where :func:`fork_call` needs its arguments at the fork, this child is forked before they
+    exist and spends the time until then on ``prepare`` (``capfit fit``'s writer imports
+    OpenUSD while this process loads and fits the rig); the call's function and arguments
+    are pickled to it by :meth:`call`.
+    """
+
+    def __init__(self, prepare: Callable[[], object] | None = None) -> None:
+        _reap_finished()
+        self._reserved: _Reserved | None = _fork_reserve(prepare)
+
+    def call(self, func: Callable[..., Any], *args: Any, timeout: float = 300.0,
+             file: str = "") -> Forked | None:
+        """Hand ``func(*args)`` to the child; its answer comes back as :func:`fork_call`'s.
+        None when it cannot be sent (unpicklable arguments, a child that died): the caller
+        runs the call itself. A waiting child takes one call."""
+        reserved, self._reserved = self._reserved, None
+        if reserved is None:
+            raise RuntimeError("a waiting child takes one call")
+        sent = _send(reserved, func, args, None)
+        if sent is None:
+            return None
+        return Forked(sent.pid, sent.answers, time.monotonic() + timeout, timeout, file)
+
+    def release(self) -> None:
+        """Stop the child if it was given no call (the caller failed first): what it was
+        preparing is for nobody now."""
+        reserved, self._reserved = self._reserved, None
+        if reserved is not None:
+            _kill_child(reserved.pid)
+            for fd in (reserved.requests, reserved.answers):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
 
 def fork_call(func: Callable[..., Any], *args: Any, timeout: float = 300.0,

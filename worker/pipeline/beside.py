@@ -1,5 +1,10 @@
 """A step of a fit run in a forked child while this process goes on with the next ones.
 
+Two kinds: :class:`Beside` forks with the step and its arguments (the previews, beside the
+USD write); :class:`Ahead` forks before the arguments exist, lets the child prepare (import)
+meanwhile, and hands it the step by pickle later (``capfit fit``'s USD writer, forked before
+the load: its OpenUSD import overlaps the load, the fit and QA here).
+
 The previews need the QA result but nothing the USD writer makes, and the writer needs
 nothing from them: on a machine with a second core they can be drawn while the layers are
 written and validated. A thread would not do: both steps are many small numpy, Pillow and
@@ -30,7 +35,8 @@ from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
 from worker.config import debug_enabled
-from worker.exchange.sandbox import Forked, fork_call
+from worker.exchange.sandbox import Forked, Waiting, fork_call
+from worker.issues import CapfitError
 
 T = TypeVar("T")
 
@@ -80,5 +86,68 @@ class Beside(Generic[T]):
 
     def cancel(self) -> None:
         """Stop the child if its result was not asked for (the caller failed first)."""
+        if self._forked is not None:
+            self._forked.cancel()
+
+
+class Ahead(Generic[T]):
+    """A step whose child is forked now, before its arguments exist: the child runs
+    ``prepare()`` (imports) meanwhile; :meth:`start` hands it the step (pickled) and
+    :meth:`result` waits for it, with :class:`Beside`'s outcomes.
+
+    ``capfit fit`` writes the USD layers so: the writer's child imports OpenUSD (~0.2 s)
+    while this process loads, fits and checks the rig, then writes and validates while this
+    process draws the previews; this process never imports OpenUSD. With ``fork=False`` (or
+    no ``fork``, or ``CAPFIT_DEBUG``), or when the arguments cannot be pickled, the step
+    runs here when its result is asked for.
+    """
+
+    def __init__(self, prepare: Callable[[], object], *, label: str = "", fork: bool = True
+                 ) -> None:
+        self._label = label
+        self._waiting: Waiting | None = None
+        self._forked: Forked | None = None
+        self._step: tuple[Callable[..., T], tuple[Any, ...]] | None = None
+        self.seconds = 0.0
+        """How long the step took (in the child, or here)."""
+        self.died = False
+        """The child died or ran out of time (the CapfitError :meth:`result` raised is that,
+        not the step's own)."""
+        if fork and hasattr(os, "fork") and not debug_enabled():
+            self._waiting = Waiting(prepare)
+
+    def start(self, func: Callable[..., T], *args: Any) -> None:
+        """Give the step to the child (or keep it for :meth:`result` to run here)."""
+        self._step = (func, args)
+        if self._waiting is not None:
+            waiting, self._waiting = self._waiting, None
+            self._forked = waiting.call(_outcome, func, args, timeout=STEP_TIMEOUT_S,
+                                        file=self._label)
+
+    def result(self) -> T:
+        """The step's value; raises what it raised (or the child's death as a CapfitError)."""
+        if self._step is None:
+            raise RuntimeError("Ahead.result before start")
+        if self._forked is None:
+            func, args = self._step
+            started = time.perf_counter()
+            try:
+                return func(*args)
+            finally:
+                self.seconds = time.perf_counter() - started
+        try:
+            ok, value, self.seconds = self._forked.result()
+        except CapfitError:
+            self.died = True
+            raise
+        if not ok:
+            raise value
+        return value
+
+    def cancel(self) -> None:
+        """Stop the child if its result was not asked for (the caller failed first)."""
+        if self._waiting is not None:
+            self._waiting.release()
+            self._waiting = None
         if self._forked is not None:
             self._forked.cancel()

@@ -9,6 +9,7 @@ never sees a half-written asset. Its steps are functions of their own, for the b
 from __future__ import annotations
 
 import functools
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -29,9 +30,15 @@ from worker.core.precision import stored_animations
 from worker.core.rig import Animation, Rig
 from worker.files import atomic_write
 from worker.issues import CapfitError, Issue, Severity, has_errors, issue
-from worker.pipeline.beside import Beside
+from worker.pipeline.beside import Ahead, Beside
 from worker.pipeline.load import load_normalized, with_default_clip
 from worker.pipeline.output import staged_folder
+from worker.pipeline.write import (  # noqa: F401 - validate_asset: the fit's step, named here too
+    WriteOutcome,
+    import_writer,
+    validate_asset,
+    write_and_validate,
+)
 
 if TYPE_CHECKING:
     from worker.contracts.report import FitReport
@@ -48,14 +55,16 @@ def _no_progress(stage: str, fraction: float) -> None:
     return None
 
 
-def _import_fit_modules(previews: bool) -> None:
+def _import_fit_modules(previews: bool, usd: bool = True) -> None:
     """What a fit imports after the load (USD above all), imported while the loader child
     reads the file: ``capfit fit`` pays for both at once instead of one after the other (a
-    queue worker has them already; the child was forked before, so it has no USD state)."""
+    queue worker has them already; the child was forked before, so it has no USD state).
+    ``usd=False``: a writer child imports OpenUSD instead (``FitRequest.write_beside``)."""
     import importlib
 
-    names = ["worker.usd.asset", "worker.usd.validate", "worker.core.qa.evaluate",
-             "worker.pipeline.report"]
+    names = ["worker.core.qa.evaluate", "worker.pipeline.report"]
+    if usd:
+        names[:0] = ["worker.usd.asset", "worker.usd.validate"]
     if previews:  # (no PIL.PngImagePlugin: worker.pipeline.preview.save_png writes the PNGs)
         names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"]
     for name in names:
@@ -83,10 +92,17 @@ class FitRequest:
     """Write PNG previews next to the report (front, side, animation contact sheet)."""
     previews_beside: bool = False
     """Draw the previews in a forked child while the USD layers are written and validated
-    (:mod:`worker.pipeline.beside`): ``capfit fit`` does, a process doing one fit on an
-    otherwise idle machine gains a core. A queue worker does not: its other pool processes,
-    the broker and the main process keep the cores busy, and the fork's copy-on-write faults
-    then cost more than the overlap saves (measured on 2 cores: bench/bench_queue.py)."""
+    (:mod:`worker.pipeline.beside`): a process doing one fit on an otherwise idle machine
+    gains a core (``capfit fit`` does this where it cannot use ``write_beside``). A queue
+    worker does not: its other pool processes, the broker and the main process keep the
+    cores busy, and the fork's copy-on-write faults then cost more than the overlap saves
+    (measured on 2 cores: bench/bench_queue.py)."""
+    write_beside: bool = False
+    """Write and validate the USD layers in a child forked before the load, which imports
+    OpenUSD (~0.2 s) while this process loads, fits and checks the rig, then writes while
+    this process draws the previews (:class:`~worker.pipeline.beside.Ahead`); this process
+    never imports OpenUSD. ``capfit fit`` does: one fit on an otherwise idle machine gains
+    a core. Takes the place of ``previews_beside`` (the previews are drawn here)."""
     clip: str | None = None
     """The default clip by name; None: :func:`worker.core.clips.choose_default_clip` picks it
     (the file's active clip, else the one with the most joint motion)."""
@@ -147,14 +163,35 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     ``interruptions`` are exceptions that stop the job from outside wherever it is (Celery's
     soft time limit): the steps that turn their own failures into issues (QA, previews) let
     these through, so an interrupted job is not reported as a finished one."""
+    # Forked before the load: it imports the writer while the rig is loaded, fitted and
+    # checked here. Only from a process without OpenUSD: a fork of one that has used it
+    # inherits its thread pool broken (worker.exchange.sandbox); such a process writes here
+    # and draws the previews beside instead.
+    writer: Ahead[WriteOutcome] | None = None
+    if request.write_beside:
+        if "pxr" in sys.modules:
+            request = replace(request, write_beside=False, previews_beside=True)
+        else:
+            writer = Ahead(import_writer, label=str(request.input_path))
+    try:
+        return _fit_asset(request, progress, interruptions, writer)
+    finally:
+        if writer is not None:
+            writer.cancel()
+
+
+def _fit_asset(request: FitRequest, progress: Progress,
+               interruptions: tuple[type[BaseException], ...],
+               writer: Ahead[WriteOutcome] | None) -> FitResult:
     timings: dict[str, float] = {}
     started = time.perf_counter()
     input_path = Path(request.input_path)
     asset_name = request.asset_name or input_path.stem
 
     progress("import", 0.0)
-    rig = load_normalized(input_path, request.limits,
-                          meanwhile=lambda: _import_fit_modules(request.previews))
+    rig = load_normalized(
+        input_path, request.limits,
+        meanwhile=lambda: _import_fit_modules(request.previews, usd=writer is None))
     rig, clip_choice = with_default_clip(rig, request.clip)
     timings["import_s"] = time.perf_counter() - started
     issues: list[Issue] = [*rig.notes, *clip_choice.issues(str(input_path))]
@@ -188,55 +225,75 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
 
     progress("write", 0.6)
     mark = time.perf_counter()
-    # Imported here, not before the load: the loader child is forked without USD and the
-    # import overlaps its read (:func:`_import_fit_modules`).
-    from worker.usd.asset import write_asset
-
     destination = Path(request.output_dir)
-    with staged_folder(destination) as tmp:  # an OSError in here: USD_WRITE_FAILED
-        # The previews need QA but nothing the writer makes: drawn beside the write and the
-        # validation on a second core when the request says so (worker.pipeline.beside), else
-        # after the validation.
-        drawing = (Beside(_draw_previews, tmp, rig, fits, qa_result, asset_name, stored,
-                          label=str(input_path), fork=request.previews_beside)
-                   if request.previews and qa_result is not None else None)
+    write_args = (rig, fits, asset_name, request.bake,
+                  request.physics in ("kinematic", "ragdoll"), request.physics == "ragdoll")
+    checked = qa_result if request.previews else None  # the previews draw what QA found
+    preview_issues: list[Issue] = []
+    previews: dict[str, Path] = {}
+
+    def previews_of(draw: Callable[[], dict[str, Path]]) -> dict[str, Path]:
+        """The pictures, or none and a QA_PREVIEW_FAILED for what went wrong."""
         try:
-            layers = write_asset(tmp, rig, fits, asset_name, bake=request.bake,
-                                 kinematic=request.physics in ("kinematic", "ragdoll"),
-                                 ragdoll=request.physics == "ragdoll")
-            issues += layers.issues
-            timings["write_s"] = time.perf_counter() - mark
-            progress("validate", 0.8)
-            mark = time.perf_counter()
-            issues += validate_asset(layers.root_layer)
-            timings["validate_s"] = time.perf_counter() - mark
-            previews: dict[str, Path] = {}
-            if drawing is not None:
-                progress("preview", 0.9)
-                try:
-                    previews = drawing.result()
-                except OSError:
-                    raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
-                except CapfitError as err:  # the child died: the pictures are what is missing
-                    if debug_enabled():  # (debug draws here: the step's own error)
-                        raise
-                    issues.append(issue("QA_PREVIEW_FAILED", detail=err.issue.message))
-                except Exception as err:
-                    if debug_enabled() or isinstance(err, interruptions):
-                        raise
-                    issues.append(issue("QA_PREVIEW_FAILED",
+            return draw()
+        except OSError:
+            raise  # an unwritable folder is the asset's problem (USD_WRITE_FAILED)
+        except CapfitError as err:  # the child died: the pictures are what is missing
+            if debug_enabled():  # (debug draws here: the step's own error)
+                raise
+            preview_issues.append(issue("QA_PREVIEW_FAILED", detail=err.issue.message))
+        except Exception as err:
+            if debug_enabled() or isinstance(err, interruptions):
+                raise
+            preview_issues.append(issue("QA_PREVIEW_FAILED",
                                         detail=f"{type(err).__name__}: {err}"))
-                timings["preview_s"] = drawing.seconds
+        return {}
+
+    with staged_folder(destination) as tmp:  # an OSError in here: USD_WRITE_FAILED
+        drawing: Beside[dict[str, Path]] | None = None
+        try:
+            if writer is not None:
+                # The layers are written and validated in the writer's child while the
+                # previews are drawn here.
+                writer.start(write_and_validate, tmp, *write_args, stored)
+                if checked is not None:
+                    progress("preview", 0.7)
+                    mark = time.perf_counter()
+                    previews = previews_of(functools.partial(
+                        _draw_previews, tmp, rig, fits, checked, asset_name, stored))
+                    preview_s = time.perf_counter() - mark
+                progress("validate", 0.9)
+                outcome = _written(writer, tmp)
+            else:
+                # The previews need QA but nothing the writer makes: drawn beside the write
+                # and the validation on a second core when the request says so
+                # (worker.pipeline.beside), else after the validation.
+                if checked is not None:
+                    drawing = Beside(_draw_previews, tmp, rig, fits, checked, asset_name,
+                                     stored, label=str(input_path), fork=request.previews_beside)
+                outcome = write_and_validate(tmp, *write_args,
+                                             on_validate=lambda: progress("validate", 0.8))
+                if drawing is not None:
+                    progress("preview", 0.9)
+                    previews = previews_of(drawing.result)
+                    preview_s = drawing.seconds
         finally:
             if drawing is not None:
                 drawing.cancel()
+        issues += outcome.write_issues
+        issues += outcome.validation_issues
+        issues += preview_issues
+        timings["write_s"] = outcome.write_s
+        timings["validate_s"] = outcome.validate_s
+        if checked is not None:
+            timings["preview_s"] = preview_s
         timings["total_s"] = time.perf_counter() - started
         # Imported during the load (_import_fit_modules).
         from worker.contracts.plain import dumps
         from worker.pipeline.report import build_report
 
         profile_block, options_block = request_reports(request, profile_info, len(fits))
-        report = build_report(rig, asset_name, input_path, destination, layers, fits,
+        report = build_report(rig, asset_name, input_path, destination, outcome.layers, fits,
                               profile_block, options_block, issues, timings, qa=qa_result,
                               previews=previews, clip_choice=clip_choice)
         # Inside the staged folder: published with it by one rename (see export_atomically).
@@ -244,6 +301,18 @@ def fit_asset(request: FitRequest, progress: Progress = _no_progress,
     progress("done", 1.0)
     return FitResult(report_data=report, output_dir=destination, issues=issues, fits=fits, rig=rig,
                      qa=qa_result)
+
+
+def _written(writer: Ahead[WriteOutcome], folder: Path) -> WriteOutcome:
+    """The writer child's outcome; its death is the asset's failure (USD_WRITE_FAILED)."""
+    try:
+        return writer.result()
+    except CapfitError as err:
+        if not writer.died:
+            raise
+        raise CapfitError("USD_WRITE_FAILED", file=str(folder), path=str(folder),
+                          detail=f"the writer process ended: {err.issue.args.get('detail', '')}"
+                          ) from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,25 +483,10 @@ def run_qa(rig: Rig, fits: list[CapsuleFit], profile: ProfileInfo, issues: list[
                     inside_tolerance=options.inside_tolerance)
 
 
-def validate_asset(root_layer: Path) -> list[Issue]:
-    """UsdValidation errors of the composed asset stage, as coded issues."""
-    # pxr: imported while the loader reads (_import_fit_modules), never before the fork.
-    from pxr import Usd
-
-    from worker.usd.validate import validate_stage
-
-    stage = Usd.Stage.Open(str(root_layer))
-    found = []
-    for finding in validate_stage(stage):
-        if finding.severity == "error":
-            found.append(issue("USD_VALIDATION_ERROR", ", ".join(finding.sites),
-                               validator=finding.validator, detail=finding.message))
-    return found
-
-
 def _draw_previews(folder: Path, rig: Rig, fits: list[CapsuleFit], qa: QAResult, asset_name: str,
                    stored: list[Animation]) -> dict[str, Path]:
-    """The preview step (run beside the USD write: :class:`~worker.pipeline.beside.Beside`)."""
+    """The preview step (drawn here, or beside the USD write:
+    :class:`~worker.pipeline.beside.Beside`)."""
     # PIL: only for a fit with previews (imported during the load, _import_fit_modules).
     from worker.pipeline.preview import write_previews
 

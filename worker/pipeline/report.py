@@ -28,7 +28,7 @@ from worker.files import sha256_of
 from worker.issues import Issue, has_errors
 
 if TYPE_CHECKING:
-    from worker.usd.asset import AssetLayers
+    from worker.pipeline.write import WrittenLayers
 
 REPORT_SCHEMA_FILE = "fit_report.schema.json"
 """The schema :func:`build_report`'s payload is conformed to (``FitReport``'s, in ``schemas/``)."""
@@ -38,7 +38,7 @@ Block = dict[str, Any]
 
 
 def build_report(rig: Rig, asset_name: str, input_path: Path, destination: Path,
-                 layers: AssetLayers, fits: list[CapsuleFit], profile: Block,
+                 layers: WrittenLayers, fits: list[CapsuleFit], profile: Block,
                  options: Block, issues: list[Issue], timings: dict[str, float],
                  qa: QAResult | None = None, previews: dict[str, Path] | None = None,
                  clip_choice: ClipChoice | None = None) -> Block:
@@ -52,19 +52,18 @@ def build_report(rig: Rig, asset_name: str, input_path: Path, destination: Path,
     """
     mpu = rig.meters_per_unit
     names = rig.skeleton.names
-    prim_of = {id(c.fit): str(c.path) for c in layers.colliders}
     collider_qa, qa_block = {}, None
     if qa is not None:
         collider_qa, qa_block = collider_qa_models(qa, mpu), qa_report_model(qa, mpu)
     colliders = []
-    for fit in fits:
+    for fit, prim_path in zip(fits, layers.collider_paths, strict=True):
         axis = fit.bind_transform[:3, 2] / max(float(np.linalg.norm(fit.bind_transform[:3, 2])),
                                                1e-300)
         center = fit.bind_transform[:3, 3]
         spec = fit.spec
         colliders.append({
             "part": fit.part, "head_joint": names[fit.head], "tail_joint": names[fit.tail],
-            "prim_path": prim_of[id(fit)], "radius": fit.radius, "height": fit.spine_length,
+            "prim_path": prim_path, "radius": fit.radius, "height": fit.spine_length,
             "radius_m": fit.radius * mpu, "height_m": fit.spine_length * mpu,
             "center": (float(center[0]), float(center[1]), float(center[2])),
             "axis": (float(axis[0]), float(axis[1]), float(axis[2])),
@@ -78,11 +77,10 @@ def build_report(rig: Rig, asset_name: str, input_path: Path, destination: Path,
             "adjusted": (spec.radius_scale != 1.0 or spec.fixed_radius is not None
                          or any(spec.offset)),
             "split_of": spec.split_of, "qa": collider_qa.get(fit.part)})
-    prims = layers.prims
     # rig.animations has the default clip first; clip_choice.clips are in file order.
     motions = default_first(list(clip_choice.clips), clip_choice.index) if clip_choice else []
     clips = [{"name": a.name, "fps": a.fps, "frames": a.frame_count,
-              "prim_path": str(prims.animations.get(a.name, "")) if prims else "",
+              "prim_path": layers.animation_paths.get(a.name, ""),
               "default": n == 0,
               "static": motions[n].static if n < len(motions) else None,
               "motion": motions[n].motion if n < len(motions) else None}
