@@ -660,6 +660,16 @@ def _ratio(a: float, b: float) -> str:
     return f"{a / b:.2f}" if b else "—"
 
 
+def _paired(runs: dict[str, list[dict[str, float]]], top: str, bottom: str) -> str:
+    """Median over the rounds of ``top / bottom`` (the two ran next to each other), wall and
+    CPU: steadier than the ratio of the medians when the machine's speed drifts."""
+    pairs = list(zip(runs.get(top, []), runs.get(bottom, []), strict=False))
+    if not pairs or not all(b["wall"] and b["cpu"] for _, b in pairs):
+        return "—"
+    return " / ".join(f"{statistics.median(a[k] / b[k] for a, b in pairs):.2f}"
+                      for k in ("wall", "cpu"))
+
+
 def _where(stats_line: str) -> str:
     """The function of a pstats line, its path relative to the project or site-packages."""
     where = " ".join(stats_line.split()[5:])
@@ -687,6 +697,7 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
         row = [f"`{name}` ({r['shape']})", f"{c['wall']:.2f} / {c['cpu']:.2f} / {c['peak_mib']:.0f}",
                f"{b['wall']:.2f} / {b['cpu']:.2f} / {b['peak_mib']:.0f}",
                f"{_ratio(c['wall'], b['wall'])} / {_ratio(c['cpu'], b['cpu'])}"]
+        row.append(_paired(r.get("runs", {}), "capfit", "blender"))
         if has_base:
             a = r.get("baseline")
             row[1:1] = [f"{a['wall']:.2f} / {a['cpu']:.2f} / {a['peak_mib']:.0f}" if a else "—",
@@ -698,15 +709,19 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
         row.append(f"{f['wall']:.2f} / {f['cpu']:.2f} ({_ratio(f['wall'], b['wall'])} / "
                    f"{_ratio(f['cpu'], b['cpu'])})" if f else "—")
         row.append("yes" if met else "no")
+        if has_base:
+            row.append(_paired(r.get("runs", {}), "capfit", "baseline"))
         rows.append(row)
     headers = ["rig", "capfit wall s / CPU s / peak MiB", "Blender wall s / CPU s / peak MiB",
-               "capfit / Blender (wall / CPU)",
+               "capfit / Blender (wall / CPU)", "capfit / Blender, median of rounds",
                "floor: interpreter + a fit's imports, wall s / CPU s (/ Blender)", "target met"]
     if has_base:
         headers[1:1] = ["before: capfit wall s / CPU s / peak MiB",
                         "before / Blender (wall / CPU)"]
         headers[3] = "after: capfit wall s / CPU s / peak MiB"
         headers[5] = "after / Blender (wall / CPU)"
+        headers[6] = "after / Blender, median of rounds"
+        headers.append("after / before, median of rounds")
     stage_rows = []
     stage_keys = ["import_s", "profile_s", "fit_s", "qa_s", "write_s", "validate_s",
                   "preview_s", "total_s"]
