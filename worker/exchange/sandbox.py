@@ -237,7 +237,9 @@ def _keep_freed_memory() -> None:
 
 
 def _fork_reserve(prepare: Callable[[], object] | None = None) -> _Reserved:
-    request_read, request_write = os.pipe()
+    # (a call of up to the pipe's capacity is handed over without waiting for the child to
+    # have finished ``prepare``; a larger one waits for it to read)
+    request_read, request_write = _answer_pipe()
     answer_read, answer_write = _answer_pipe()
     pid = os.fork()
     if pid == 0:  # child: wait for the call, then behave as a directly forked child
@@ -245,11 +247,12 @@ def _fork_reserve(prepare: Callable[[], object] | None = None) -> _Reserved:
             if prepare is not None:
                 with contextlib.suppress(Exception):  # preparation: the call fails again itself
                     prepare()
-            with os.fdopen(request_read, "rb") as stream:
-                header = _read_exactly(stream, _HEADER.size)
-                body = _read_exactly(stream, _HEADER.unpack(header)[1]) if header else None
-            if body is not None:  # None: the parent let it go (or died)
-                _serve_call(answer_write, *pickle.loads(body))
+            try:
+                request = _read_answer(lambda: None, request_read, None, _refused_request)
+            finally:
+                os.close(request_read)
+            if request is not None:  # None: the parent let it go (or died)
+                _serve_call(answer_write, *_decode(request, "", None))
 
         _child_main((request_write, answer_read), wait_for_call)
     os.close(request_read)
@@ -304,12 +307,14 @@ def _send(reserved: _Reserved, func: Callable[..., Any], args: tuple[Any, ...],
           memory_bytes: int | None) -> _Reserved | None:
     """Write the call to a waiting child; None (the child let go) when it cannot be sent."""
     try:
-        body = pickle.dumps((func, args, memory_bytes), protocol=pickle.HIGHEST_PROTOCOL)
+        # Framed as an answer is: the arguments' large arrays go out of band, written to the
+        # pipe from where they are, and the child's unpickled arrays are views of its buffer.
+        request = _framed(0, 0.0, (func, args, memory_bytes))
     except Exception:  # noqa: BLE001 - unpicklable arguments (any type can refuse): the caller forks instead
         _release(reserved)
         return None
     try:
-        _write_all(reserved.requests, _HEADER.pack(0, len(body)) + body)
+        _write_all(reserved.requests, request)
     except OSError:  # it died while waiting: fork one now
         _release(reserved)
         return None
@@ -378,12 +383,12 @@ class Forked:
 
 
 class Waiting:
-    """A forked child that ran ``prepare()`` and waits for one call (:func:`fork_waiting`).
+    """A forked child that runs ``prepare()`` and then waits for one call.
 
     Where :func:`fork_call` needs its arguments at the fork, this child is forked before they
     exist and spends the time until then on ``prepare`` (``capfit fit``'s writer imports
     OpenUSD while this process loads and fits the rig); the call's function and arguments
-    are pickled to it by :meth:`call`.
+    are pickled to it by :meth:`call`, their large arrays out of band (as answers are).
     """
 
     def __init__(self, prepare: Callable[[], object] | None = None) -> None:
@@ -648,10 +653,9 @@ def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int |
     result, a coded error or another error, after the seconds it took (:data:`_ELAPSED`), the
     pickle and its out-of-band buffers (:data:`_COUNT`)."""
     started = time.monotonic()
-    buffers: list[pickle.PickleBuffer] = []
     try:
-        payload = pickle.dumps(func(*args), protocol=5, buffer_callback=buffers.append)
-        kind = 0
+        value = func(*args)
+        return _framed(0, time.monotonic() - started, value)
     except CapfitError as err:
         payload, kind = pickle.dumps(err.issue), 1
     except MemoryError:
@@ -664,11 +668,26 @@ def _answer(func: Callable[..., Any], args: tuple[Any, ...], memory_bytes: int |
     except BaseException as err:  # noqa: BLE001 - any failure of the loader goes back to the parent, coded there
         payload = pickle.dumps((f"{type(err).__name__}: {err}", traceback.format_exc(limit=3)))
         kind = 2
-    if kind != 0:
-        buffers = []
+    return _pieces(kind, time.monotonic() - started, payload, [])
+
+
+def _framed(kind: int, elapsed: float, value: Any) -> list[bytes | memoryview]:
+    """``value`` pickled (protocol 5, its large buffers out of band) as a framed message."""
+    buffers: list[pickle.PickleBuffer] = []
+    payload = pickle.dumps(value, protocol=5, buffer_callback=buffers.append)
+    return _pieces(kind, elapsed, payload, buffers)
+
+
+def _refused_request(claimed: int) -> CapfitError:
+    return CapfitError("IMPORT_LOADER_CRASHED", detail=f"a call of {claimed} bytes")
+
+
+def _pieces(kind: int, elapsed: float, payload: bytes, buffers: list[pickle.PickleBuffer]
+            ) -> list[bytes | memoryview]:
+    """The frame of one message, as the pieces to write one after the other (:func:`_answer`)."""
     raws = [b.raw() for b in buffers]
     lengths = [len(payload), len(raws), *(r.nbytes for r in raws)]
-    head = _ELAPSED.pack(time.monotonic() - started) + b"".join(_COUNT.pack(n) for n in lengths)
+    head = _ELAPSED.pack(elapsed) + b"".join(_COUNT.pack(n) for n in lengths)
     pieces: list[bytes | memoryview] = [head, payload]
     at = _HEADER.size + len(head) + len(payload)
     for raw in raws:
