@@ -313,6 +313,38 @@ Michelle and the synthetic humanoid, tests/test_plain_report.py):
 - **Measured, not done**: the same `mallopt` for the whole `capfit fit` process
   (`GLIBC_TUNABLES` mmap and trim thresholds, 7 alternating runs): 10-13 % fewer page faults
   but CPU -0.06 s on ybot, +0.08 s on Michelle, +0.02 s on AnimatedHuman, peak +1-4 MiB.
+
+Sixth round, the USD writer in a child of its own (the table's before: c374f03; the stage,
+the pictures and report.json byte for byte and value for value the same, apart from
+timings and paths: tests/test_writer_child.py, and mixamo_ybot checked by hand):
+
+- **The fitting process never imports OpenUSD.** `capfit fit` forks a writer child at the
+  start of the fit (`FitRequest.write_beside`, `worker.pipeline.beside.Ahead` on
+  `worker.exchange.sandbox.Waiting`): it imports pxr and the writer (~0.2 s) while this
+  process loads, fits and checks the rig, is then handed the rig, the fits and the stored
+  clips (pickled, their arrays out of band) and writes and validates the layers while this
+  process draws the previews; it answers with plain data (`worker.pipeline.write`:
+  `WrittenLayers`, the issues, the seconds). Before, the pxr import overlapped only the
+  loader child's read (tens of ms on these rigs), and the write came after QA. Whole
+  `capfit fit` processes, medians of the rounds' own after / before ratios (13-15
+  alternating pairs): wall 0.84 (ybot), 0.87 (Michelle), 0.92 (AnimatedHuman); CPU 1.00-1.06
+  (the fork, the hand-over, a second process's exit). The table's last column is the same
+  ratio from this run. Its failures are the write's: an unwritable folder stays
+  `USD_WRITE_FAILED`, a writer that dies is `USD_WRITE_FAILED` naming the signal, and a fit
+  that fails before the write kills the waiting writer. A process that has already used
+  OpenUSD (a library caller) writes in-process and draws the previews beside, as before: a
+  fork of it would inherit a broken TBB pool.
+- **The hand-over framed like an answer**: the call's arrays travel out of band and are
+  views of the child's one buffer, through a 1 MiB pipe: Michelle's 7.2 MiB request cost
+  ~7 ms of page faults to pickle in band (paired, 13 rounds: CPU 0.97 on Michelle, 0.95 on
+  AnimatedHuman, peak 3-7 MiB lower).
+- **Tried and dropped** (paired A/B, 11-15 rounds each): the animation sheet drawn in a
+  second forked child while this process drew the two views (wall 0.99-1.02, CPU +2-9 %:
+  the child's copy-on-write faults cost what the overlap saved); the write handed over
+  before QA (the previews, not the write, are the longer step after it); the writer child
+  at nice 10 while it imports (wall 0.97-1.01, within noise); reading the shipped profiles
+  during the load (wall 1.00-1.01); `GLIBC_TUNABLES=glibc.malloc.hugetlb=1` (half the page
+  faults, CPU 0.97-0.99: too little for a re-exec of every process).
 """
 
 

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from worker.core.synthetic import make_humanoid
@@ -208,6 +209,34 @@ def test_ahead_raises_the_steps_error_and_names_a_death() -> None:
     with pytest.raises(CapfitError, match="SIGKILL"):
         dying.result()
     assert dying.died
+
+
+def _checksum(arrays: list[np.ndarray]) -> list[tuple[tuple[int, ...], str, float, bool]]:
+    return [(a.shape, str(a.dtype), float(a.sum()), a.flags.c_contiguous) for a in arrays]
+
+
+def _slow_prepare() -> None:
+    time.sleep(0.3)  # still preparing when the call is written: the parent waits for it
+
+
+def test_ahead_hands_large_arrays_over_whole() -> None:
+    """The call's arrays travel out of band (more than the pipe holds, while the child is
+    still preparing); the child sees them equal, with their shapes and types."""
+    rng = np.random.default_rng(3)
+    arrays = [rng.random((700, 1000)), np.arange(10, dtype=np.int32),
+              rng.random((50, 4, 4))[:, :3, 1:], np.zeros((0, 3))]
+    ahead: Ahead[list[tuple[tuple[int, ...], str, float, bool]]] = Ahead(_slow_prepare)
+    ahead.start(_checksum, arrays)
+    assert ahead.result() == _checksum([np.ascontiguousarray(a) for a in arrays])
+
+
+def test_stored_clips_kept_for_a_rig_must_match_its_clips() -> None:
+    from worker.core.precision import keep_stored, stored_animations
+
+    rig = make_humanoid(frames=6).rig
+    stored = stored_animations(rig)
+    with pytest.raises(ValueError, match="1 clips"):
+        keep_stored(rig, [*stored, *stored])
 
 
 def test_ahead_without_fork_runs_here() -> None:
