@@ -814,7 +814,7 @@ def report(results: dict[str, dict[str, Any]], runs: int, blender: str,
             + "\n\n" + table(headers, rows) + "\n\n"
             "capfit's stages in the same runs (report `timings`, medians, seconds; "
             "`import_s` is the rig load, interpreter start and module imports come before "
-            "it):\n\n"
+            "it; `write_s` and `validate_s` are the writer child's, beside `preview_s`):\n\n"
             + table(["rig", *stage_keys], stage_rows) + "\n" + breakdown_text + TECHNIQUES)
 
 
