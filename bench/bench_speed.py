@@ -340,7 +340,12 @@ timings and paths: tests/test_writer_child.py, and mixamo_ybot checked by hand):
   AnimatedHuman, peak 3-7 MiB lower).
 - **Tried and dropped** (paired A/B, 11-15 rounds each): the animation sheet drawn in a
   second forked child while this process drew the two views (wall 0.99-1.02, CPU +2-9 %:
-  the child's copy-on-write faults cost what the overlap saved); the write handed over
+  the child's copy-on-write faults cost what the overlap saved); QA run by the writer child
+  and answered ahead of the write while this process shaded the previews' meshes (what
+  needs no QA; the pictures were the same bytes): wall 0.96 on ybot, 0.94 on Michelle, 1.10
+  on AnimatedHuman (its sheet's clips depend on QA), CPU +0-4 %, peak +5-12 MiB (the
+  shading ran beside QA on the same two cores, and the request waited for the child's
+  import); the write handed over
   before QA (the previews, not the write, are the longer step after it); the writer child
   at nice 10 while it imports (wall 0.97-1.01, within noise); reading the shipped profiles
   during the load (wall 1.00-1.01); `GLIBC_TUNABLES=glibc.malloc.hugetlb=1` (half the page
