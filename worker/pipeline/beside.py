@@ -58,78 +58,25 @@ def _outcome(func: Callable[..., T], args: tuple[Any, ...]) -> tuple[bool, Any, 
     return True, value, time.perf_counter() - started
 
 
-class Beside(Generic[T]):
-    """``func(*args)`` started now in a forked child; :meth:`result` waits for it. With
-    ``fork=False`` (or no ``fork``, or ``CAPFIT_DEBUG``) :meth:`result` runs it here."""
+class _Step(Generic[T]):
+    """A step that runs in a forked child (``_forked``) or here: its value, its error, the
+    seconds it took."""
 
-    def __init__(self, func: Callable[..., T], *args: Any, label: str = "", fork: bool = True
-                 ) -> None:
-        self._func, self._args = func, args
+    def __init__(self) -> None:
+        self._call: tuple[Callable[..., T], tuple[Any, ...]] | None = None
         self._forked: Forked | None = None
-        self.seconds = 0.0
-        """How long the step took (in the child, or here)."""
-        if fork and hasattr(os, "fork") and not debug_enabled():
-            self._forked = fork_call(_outcome, func, args, timeout=STEP_TIMEOUT_S, file=label)
-
-    def result(self) -> T:
-        """The step's value; raises what it raised (or the child's death as a CapfitError)."""
-        if self._forked is None:
-            started = time.perf_counter()
-            try:
-                return self._func(*self._args)
-            finally:
-                self.seconds = time.perf_counter() - started
-        ok, value, self.seconds = self._forked.result()
-        if not ok:
-            raise value
-        return value
-
-    def cancel(self) -> None:
-        """Stop the child if its result was not asked for (the caller failed first)."""
-        if self._forked is not None:
-            self._forked.cancel()
-
-
-class Ahead(Generic[T]):
-    """A step whose child is forked now, before its arguments exist: the child runs
-    ``prepare()`` (imports) meanwhile; :meth:`start` hands it the step (pickled) and
-    :meth:`result` waits for it, with :class:`Beside`'s outcomes.
-
-    ``capfit fit`` writes the USD layers so: the writer's child imports OpenUSD (~0.2 s)
-    while this process loads, fits and checks the rig, then writes and validates while this
-    process draws the previews; this process never imports OpenUSD. With ``fork=False`` (or
-    no ``fork``, or ``CAPFIT_DEBUG``), or when the arguments cannot be pickled, the step
-    runs here when its result is asked for.
-    """
-
-    def __init__(self, prepare: Callable[[], object], *, label: str = "", fork: bool = True
-                 ) -> None:
-        self._label = label
-        self._waiting: Waiting | None = None
-        self._forked: Forked | None = None
-        self._step: tuple[Callable[..., T], tuple[Any, ...]] | None = None
         self.seconds = 0.0
         """How long the step took (in the child, or here)."""
         self.died = False
         """The child died or ran out of time (the CapfitError :meth:`result` raised is that,
         not the step's own)."""
-        if fork and hasattr(os, "fork") and not debug_enabled():
-            self._waiting = Waiting(prepare)
-
-    def start(self, func: Callable[..., T], *args: Any) -> None:
-        """Give the step to the child (or keep it for :meth:`result` to run here)."""
-        self._step = (func, args)
-        if self._waiting is not None:
-            waiting, self._waiting = self._waiting, None
-            self._forked = waiting.call(_outcome, func, args, timeout=STEP_TIMEOUT_S,
-                                        file=self._label)
 
     def result(self) -> T:
         """The step's value; raises what it raised (or the child's death as a CapfitError)."""
-        if self._step is None:
-            raise RuntimeError("Ahead.result before start")
+        if self._call is None:
+            raise RuntimeError("the step's result asked for before it was started")
         if self._forked is None:
-            func, args = self._step
+            func, args = self._call
             started = time.perf_counter()
             try:
                 return func(*args)
@@ -143,6 +90,52 @@ class Ahead(Generic[T]):
         if not ok:
             raise value
         return value
+
+
+class Beside(_Step[T]):
+    """``func(*args)`` started now in a forked child; :meth:`result` waits for it. With
+    ``fork=False`` (or no ``fork``, or ``CAPFIT_DEBUG``) :meth:`result` runs it here."""
+
+    def __init__(self, func: Callable[..., T], *args: Any, label: str = "", fork: bool = True
+                 ) -> None:
+        super().__init__()
+        self._call = (func, args)
+        if fork and hasattr(os, "fork") and not debug_enabled():
+            self._forked = fork_call(_outcome, func, args, timeout=STEP_TIMEOUT_S, file=label)
+
+    def cancel(self) -> None:
+        """Stop the child if its result was not asked for (the caller failed first)."""
+        if self._forked is not None:
+            self._forked.cancel()
+
+
+class Ahead(_Step[T]):
+    """A step whose child is forked now, before its arguments exist: the child runs
+    ``prepare()`` (imports) meanwhile; :meth:`start` hands it the step (pickled) and
+    :meth:`result` waits for it, with :class:`Beside`'s outcomes.
+
+    ``capfit fit`` writes the USD layers so: the writer's child imports OpenUSD (~0.2 s)
+    while this process loads, fits and checks the rig, then writes and validates while this
+    process draws the previews; this process never imports OpenUSD. With ``fork=False`` (or
+    no ``fork``, or ``CAPFIT_DEBUG``), or when the arguments cannot be pickled, the step
+    runs here when its result is asked for.
+    """
+
+    def __init__(self, prepare: Callable[[], object], *, label: str = "", fork: bool = True
+                 ) -> None:
+        super().__init__()
+        self._label = label
+        self._waiting: Waiting | None = None
+        if fork and hasattr(os, "fork") and not debug_enabled():
+            self._waiting = Waiting(prepare)
+
+    def start(self, func: Callable[..., T], *args: Any) -> None:
+        """Give the step to the child (or keep it for :meth:`result` to run here)."""
+        self._call = (func, args)
+        if self._waiting is not None:
+            waiting, self._waiting = self._waiting, None
+            self._forked = waiting.call(_outcome, func, args, timeout=STEP_TIMEOUT_S,
+                                        file=self._label)
 
     def cancel(self) -> None:
         """Stop the child if its result was not asked for (the caller failed first)."""
