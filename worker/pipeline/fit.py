@@ -224,7 +224,6 @@ def _fit_asset(request: FitRequest, progress: Progress,
     timings["qa_s"] = time.perf_counter() - mark
 
     progress("write", 0.6)
-    mark = time.perf_counter()
     destination = Path(request.output_dir)
     write_args = (rig, fits, asset_name, request.bake,
                   request.physics in ("kinematic", "ragdoll"), request.physics == "ragdoll")
@@ -263,7 +262,7 @@ def _fit_asset(request: FitRequest, progress: Progress,
                         _draw_previews, tmp, rig, fits, checked, asset_name, stored))
                     preview_s = time.perf_counter() - mark
                 progress("validate", 0.9)
-                outcome = _written(writer, tmp)
+                outcome = _written(writer, destination)
             else:
                 # The previews need QA but nothing the writer makes: drawn beside the write
                 # and the validation on a second core when the request says so
@@ -304,7 +303,8 @@ def _fit_asset(request: FitRequest, progress: Progress,
 
 
 def _written(writer: Ahead[WriteOutcome], folder: Path) -> WriteOutcome:
-    """The writer child's outcome; its death is the asset's failure (USD_WRITE_FAILED)."""
+    """The writer child's outcome; its death is the failure of the asset at ``folder``
+    (USD_WRITE_FAILED)."""
     try:
         return writer.result()
     except CapfitError as err:
