@@ -74,6 +74,8 @@ if case == "pxr_loaded":
     preview.write_previews = recorded
 request = FitRequest(input_path=source, output_dir=out,
                      profile="no-such-profile" if case == "fails_before" else "auto",
+                     bake=case == "bake_ragdoll",
+                     physics="ragdoll" if case == "bake_ragdoll" else "kinematic",
                      write_beside=True)
 answer = {"pid": os.getpid()}
 try:
@@ -113,21 +115,27 @@ def comparable(report: dict) -> dict:
     return {k: v for k, v in report.items() if k not in ("timings", "outputs", "created_at")}
 
 
-def test_the_writer_child_writes_what_an_in_process_fit_writes(source: Path,
+@pytest.mark.parametrize("case", ["plain", "bake_ragdoll"])
+def test_the_writer_child_writes_what_an_in_process_fit_writes(case: str, source: Path,
                                                                tmp_path: Path) -> None:
-    answer, out, marks = run_case("plain", source, tmp_path)
+    answer, out, marks = run_case(case, source, tmp_path)
     writers = [int(p.name.split("_")[1]) for p in marks.glob("writer_*")]
     assert writers and writers[0] != answer["pid"]
     assert not answer["pxr_loaded"], "the fitting process imported OpenUSD"
     assert answer["children"] == []
-    here = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "here" / "synth_man"))
+    extra = case == "bake_ragdoll"
+    here = fit_asset(FitRequest(input_path=source, output_dir=tmp_path / "here" / "synth_man",
+                                bake=extra, physics="ragdoll" if extra else "kinematic"))
     assert answer["ok"] and here.ok
     assert comparable(answer["report"]) == comparable(json.loads(json.dumps(here.report_data)))
-    names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(p.name for p in here.output_dir.iterdir())
-    assert {"rig.usdc", "colliders.usda", "synth_man.usda", "preview_front.png"} <= set(names)
-    for name in names:
-        if name != "report.json":
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(here.output_dir) for p in here.output_dir.rglob("*")
+                           if p.is_file())
+    names = {str(f) for f in files}
+    assert {"rig.usdc", "colliders.usda", "synth_man.usda", "preview_front.png"} <= names
+    assert ("ragdoll.usda" in names and any(n.startswith("baked/") for n in names)) == extra
+    for name in files:
+        if name.name != "report.json":
             assert (out / name).read_bytes() == (here.output_dir / name).read_bytes(), name
     timings = answer["report"]["timings"]
     assert timings["write_s"] > 0 and timings["validate_s"] > 0 and timings["preview_s"] > 0
