@@ -193,7 +193,7 @@ def stored_animations(rig: Rig) -> list[Animation]:
     ``dataclasses.replace``, it never writes into a loaded rig's arrays), so the objects'
     identity is their content. The returned list is new; its clips are shared, read-only.
     """
-    owners: list[object] = [rig.skeleton, *rig.meshes, *rig.animations]
+    owners = _owners(rig)
     key = tuple(id(o) for o in owners)
     with _stored_lock:
         hit = _stored.get(key)
@@ -209,7 +209,12 @@ def keep_stored(rig: Rig, stored: list[Animation]) -> None:
     equal rig elsewhere (the process that handed this one ``rig`` by pickle)."""
     if len(stored) != len(rig.animations):
         raise ValueError(f"{len(stored)} stored clips for {len(rig.animations)} clips")
-    _remember([rig.skeleton, *rig.meshes, *rig.animations], list(stored))
+    _remember(_owners(rig), list(stored))
+
+
+def _owners(rig: Rig) -> list[object]:
+    """What a rig's stored clips depend on (the cache's key is their identity)."""
+    return [rig.skeleton, *rig.meshes, *rig.animations]
 
 
 def _remember(owners: list[object], out: list[Animation]) -> None:

@@ -336,8 +336,8 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
 
 @dataclass
 class Forked:
-    """A call running in a forked child (:func:`fork_call`, the reserve): :meth:`result`
-    reads its answer, :meth:`cancel` stops it."""
+    """A call running in a forked child (:func:`fork_call`, the reserve, :class:`Waiting`):
+    :meth:`result` reads its answer, :meth:`cancel` stops it."""
 
     pid: int
     answers: int
