@@ -96,7 +96,12 @@ def fit_rig(input: Path, output: Path, profile: str, overrides: Path | None, bak
             membership: str | None = None, weighting: str = "area") -> int:
     """One fit into ``output/<input stem>/``, its issues printed; the exit status."""
     # The pipeline (numpy, pxr, the importers) loads here, not when the CLI starts: `--help`
-    # and the queue commands never need it.
+    # and the queue commands never need it. The loader child first, forked once numpy is
+    # imported (worker.exchange): it imports the format's loader while this process imports
+    # the pipeline.
+    from worker.exchange import start_loading
+
+    start_loading(input)
     from worker.core.fitting import FitOptions
     from worker.pipeline.fit import FitRequest, fit_asset  # numpy, pxr: only for a fit
 

@@ -9,8 +9,10 @@ asks for isolation), validates the rig and turns every failure into a coded erro
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 # np.unique imports numpy.ma on first use (numpy 2.3+, ~30 ms): imported here, a forked
@@ -70,6 +72,10 @@ def get_loader(suffix: str, file: str = "") -> Loader:
             return plugins[key]
         raise CapfitError("IMPORT_UNSUPPORTED_FORMAT", file=file, suffix=f".{key}" if key else "",
                           supported=", ".join("." + s for s in supported_suffixes()))
+    return _builtin_loader(module_name, key, file)
+
+
+def _builtin_loader(module_name: str, key: str, file: str) -> Loader:
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
@@ -77,6 +83,46 @@ def get_loader(suffix: str, file: str = "") -> Loader:
                           hint=f"pip install capfit (missing: {err.name})") from err
     loader: Loader = module.LOADERS[key]
     return loader
+
+
+@dataclass(frozen=True)
+class BuiltinLoader:
+    """A built-in loader by the name of its module, imported where it is called: handed to
+    a loader child that imported the module itself (:func:`start_loading`), it spares this
+    process the import (FBX: ufbx and its generated enums, ~30 ms)."""
+
+    module_name: str
+    suffix: str
+
+    def __call__(self, path: Path, limits: Limits) -> Rig:
+        """The module's loader for the suffix, on ``path`` (``IMPORT_LOADER_UNAVAILABLE``
+        when the module cannot be imported)."""
+        return _builtin_loader(self.module_name, self.suffix, str(path))(path, limits)
+
+
+def start_loading(path: str | Path) -> None:
+    """Fork the child that will read ``path`` now, ahead of :func:`load_rig`, for the
+    suffixes read in a forked child (:data:`ISOLATED_SUFFIXES`); a no-op for the others and
+    for a path that is no file (:func:`load_rig` says what is wrong with it).
+
+    The child imports the format's loader while this process goes on with its own imports
+    (``capfit fit``: the pipeline's), and waits; the next :func:`load_rig` hands it the call
+    (:func:`worker.exchange.sandbox.reserve_once`). For a process that loads one file: a
+    queue worker keeps a child in reserve for every job
+    (:func:`worker.exchange.sandbox.reserve_forks`)."""
+    path = Path(path)
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix not in ISOLATED_SUFFIXES:
+        return
+    try:
+        if not path.is_file():
+            return
+    except (OSError, ValueError):
+        return
+    from worker.exchange.sandbox import reserve_once
+
+    module_name = _BUILTIN_MODULES[suffix]
+    reserve_once(functools.partial(importlib.import_module, module_name), module_name)
 
 
 def check_input_path(path: Path, limits: Limits) -> None:
@@ -120,16 +166,21 @@ def load_rig(path: str | Path, limits: Limits | None = None, isolate: bool | Non
     """
     # The sandbox (multiprocessing, resource limits) only when a file is read, not when the
     # registry is asked which suffixes exist.
-    from worker.exchange.sandbox import run_isolated, run_spawned
+    from worker.exchange.sandbox import reserved_for, run_isolated, run_spawned
 
     limits = limits or Limits()
     path = Path(path)
     file = str(path)
     check_input_path(path, limits)
     suffix = path.suffix.lower().lstrip(".")
-    loader = get_loader(suffix, file)
     builtin = suffix in ISOLATED_SUFFIXES | SPAWNED_SUFFIXES
     use_child = builtin if isolate is None else isolate
+    loader: Loader
+    if (use_child and suffix in ISOLATED_SUFFIXES
+            and reserved_for() == (module_name := _BUILTIN_MODULES[suffix])):
+        loader = BuiltinLoader(module_name, suffix)  # the waiting child imported it
+    else:
+        loader = get_loader(suffix, file)
     cached = None
     if builtin and rig_cache.enabled():  # a worker: the same bytes may have been loaded
         try:

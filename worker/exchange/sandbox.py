@@ -33,7 +33,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, NoReturn, TypeVar
 
 from worker.issues import CapfitError
@@ -97,7 +97,7 @@ def run_isolated(
     _reap_finished()  # children whose answers were read earlier (the reserve's, a step's)
     reserved = _send_to_reserve(func, args, memory_bytes)
     if reserved is not None:
-        return _answer_of_reserve(reserved, timeout, file, memory_bytes)
+        return _answer_of_reserve(reserved, timeout, file, memory_bytes, meanwhile)
     read_fd, write_fd = _answer_pipe()
     pid = os.fork()
     if pid == 0:  # child
@@ -134,6 +134,8 @@ class _Reserved:
     requests: int
     """Write end of the pipe the child reads its call from (closing it lets the child go)."""
     answers: int
+    prepared: str = ""
+    """What the child prepared while it waited (:func:`reserve_once`'s ``label``)."""
 
 
 _reserved: _Reserved | None = None
@@ -324,11 +326,61 @@ def _send(reserved: _Reserved, func: Callable[..., Any], args: tuple[Any, ...],
 
 
 def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
-                       memory_bytes: int | None) -> Any:
+                       memory_bytes: int | None,
+                       meanwhile: Callable[[], object] | None = None) -> Any:
     """Read the reserve child's framed answer as soon as it is whole (its exit, which
-    unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it)."""
+    unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it),
+    after ``meanwhile`` (as :func:`run_isolated`'s, the whole ``timeout`` from then on)."""
+    if meanwhile is not None:
+        try:
+            with contextlib.suppress(Exception):
+                meanwhile()
+        except BaseException:
+            _stop_waiting(reserved)  # interrupted (the job's soft time limit): no load for nobody
+            raise
     return Forked(reserved.pid, reserved.answers, time.monotonic() + timeout, timeout, file,
                   memory_bytes).result()
+
+
+def reserve_once(prepare: Callable[[], object], label: str) -> None:
+    """Fork a child now for the next :func:`run_isolated` call, one that runs ``prepare()``
+    while it waits for the call (``label`` says what that is: :func:`reserved_for`), and is
+    not replaced once used (:func:`reserve_forks` keeps one ready for every call).
+
+    ``capfit fit`` forks its loader child this way as soon as numpy is imported, the loader
+    module imported in the child (``prepare``) while this process imports the pipeline:
+    the two overlap instead of adding up, and this process never imports the loader. No-op
+    when a child is waiting already. One never called is stopped at exit."""
+    global _reserved
+    _reap_finished()
+    if _reserved is None:
+        _reserved = replace(_fork_reserve(prepare), prepared=label)
+
+
+def reserved_for() -> str | None:
+    """The ``label`` of the :func:`reserve_once` child the next :func:`run_isolated` call
+    goes to; None when there is none (or the waiting child is a worker's reserve)."""
+    return _reserved.prepared if _reserved is not None and _reserved.prepared else None
+
+
+def _stop_unused_reserve() -> None:
+    """At exit (before :func:`reap_children`): kill a :func:`reserve_once` child given no
+    call, what it prepares is for nobody now (a worker's reserve exits by itself)."""
+    global _reserved
+    if _reserved is not None and _reserved.prepared:
+        reserved, _reserved = _reserved, None
+        _stop_waiting(reserved)
+
+
+atexit.register(_stop_unused_reserve)  # after reap_children: atexit runs it first
+
+
+def _stop_waiting(reserved: _Reserved) -> None:
+    """Kill a child still waiting for its call and close its pipes."""
+    _kill_child(reserved.pid)
+    for fd in (reserved.requests, reserved.answers):
+        with contextlib.suppress(OSError):
+            os.close(fd)
 
 
 # --- a call beside this process's own work ----------------------------------------------
@@ -413,10 +465,7 @@ class Waiting:
         preparing is for nobody now."""
         reserved, self._reserved = self._reserved, None
         if reserved is not None:
-            _kill_child(reserved.pid)
-            for fd in (reserved.requests, reserved.answers):
-                with contextlib.suppress(OSError):
-                    os.close(fd)
+            _stop_waiting(reserved)
 
 
 def fork_call(func: Callable[..., Any], *args: Any, timeout: float = 300.0,
