@@ -62,11 +62,13 @@ def _import_fit_modules(previews: bool, usd: bool = True) -> None:
     ``usd=False``: a writer child imports OpenUSD instead (``FitRequest.write_beside``)."""
     import importlib
 
-    names = ["worker.core.qa.evaluate", "worker.pipeline.report"]
+    # The profile library and the shaping too: the steps right after the load import them.
+    names = ["worker.profiles.matching", "worker.profiles.overrides", "worker.core.shaping",
+             "worker.core.mirrored", "worker.core.qa.evaluate", "worker.pipeline.report"]
     if usd:
         names[:0] = ["worker.usd.asset", "worker.usd.validate"]
     if previews:  # (no PIL.PngImagePlugin: worker.pipeline.preview.save_png writes the PNGs)
-        names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw"]
+        names += ["worker.pipeline.preview", "PIL.Image", "PIL.ImageDraw", "PIL.ImageFont"]
     for name in names:
         importlib.import_module(name)
 
