@@ -138,7 +138,11 @@ if case == "unused":
     start_loading(source)
     print(json.dumps({"pid": os.getpid(), "waiting": sandbox._reserved.pid}))
     sys.exit(0)  # the child, given no call, is stopped at exit
-status = fit_rig(source, out, "auto", None, False, "kinematic", 4, True, False)
+if case == "convert":
+    from worker.cli.fit_run import convert_command
+    status = convert_command(source, out / "rig.usda")
+else:
+    status = fit_rig(source, out, "auto", None, False, "kinematic", 4, True, False)
 sandbox.reap_children()
 own = os.getpid()
 print(json.dumps({
@@ -179,6 +183,19 @@ def test_capfit_fit_of_an_fbx_never_imports_ufbx(tmp_path: Path) -> None:
     assert answer["status"] == 0 and answer["loader_imported"] == []
     report = json.loads((tmp_path / "out" / "mixamo_ybot" / "report.json").read_text())
     assert len(report["colliders"]) >= 15 and report["ok"]
+
+
+def test_capfit_convert_never_imports_the_loader(glb: Path, tmp_path: Path) -> None:
+    from pxr import Usd, UsdSkel
+
+    (tmp_path / "out").mkdir()
+    answer = _run(glb, tmp_path / "out", "convert")
+    assert answer["status"] == 0 and answer["loader_imported"] == []
+    assert answer["pxr"]  # convert writes in its own process, after the fork
+    stage = Usd.Stage.Open(str(tmp_path / "out" / "rig.usda"))
+    skeletons = [p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
+    assert len(skeletons) == 1
+    assert len(UsdSkel.Skeleton(skeletons[0]).GetJointsAttr().Get()) > 10
 
 
 def test_a_child_given_no_call_is_stopped_at_exit(glb: Path, tmp_path: Path) -> None:

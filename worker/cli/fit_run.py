@@ -25,6 +25,9 @@ def convert_command(input: Path, output: Path, verbose: bool = False,
     """``capfit convert``: the rig as a UsdSkel stage."""
 
     def body() -> int:
+        from worker.exchange import start_loading  # the loader child first, as fit_rig's
+
+        start_loading(input)
         from worker.pipeline.convert import convert_file  # pxr and the importers: only when used
 
         started = time.perf_counter()
