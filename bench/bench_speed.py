@@ -18,7 +18,8 @@ children, the FBX / glTF loader child included). Target (issue 14): capfit <= 0.
 wall and CPU, and <= 250 MiB peak, on each rig.
 
 ``--baseline DIR`` also times another checkout of capfit (same interpreter, ``DIR`` first on
-``sys.path``) in the same alternation: a before/after table from one run.
+``sys.path``) in the same alternation, right before or after this one's run, the two orders
+alternating: a before/after table from one run.
 
 Rigs: mixamo_Michelle.glb, mixamo_ybot.fbx, quaternius_AnimatedHuman.fbx from ../shared/rigs,
 and a synthetic FBX-sized rig with a 20 s clip: capfit's synthetic humanoid
@@ -350,6 +351,34 @@ timings and paths: tests/test_writer_child.py, and mixamo_ybot checked by hand):
   at nice 10 while it imports (wall 0.97-1.01, within noise); reading the shipped profiles
   during the load (wall 1.00-1.01); `GLIBC_TUNABLES=glibc.malloc.hugetlb=1` (half the page
   faults, CPU 0.97-0.99: too little for a re-exec of every process).
+
+Seventh round, the loader child forked ahead (the table's before: 671fa34; the rigs and the
+reports the same: tests/test_early_loader.py):
+
+- **The loader child forked as soon as numpy is imported.** `capfit fit` (and `capfit
+  convert`) call `worker.exchange.start_loading` before importing the pipeline: it forks the
+  FBX/glTF child at once (`sandbox.reserve_once`), the child imports the format's loader
+  (FBX: ufbx, its generated enums and capfit's reader, 40-55 ms) while the command imports
+  the pipeline, and `load_rig` then hands it the load, the loader by name
+  (`worker.exchange.BuiltinLoader`): the command never imports ufbx. Before, the command
+  imported ufbx and the reader, then forked, then imported the fit's modules while the child
+  read. The profile library, the shaping and Pillow's font module, which the steps right
+  after the load imported, are now imported while the child reads (the command waited for
+  the child 30-45 ms there). Whole `capfit fit` processes, medians of the rounds' own after
+  / before ratios on ybot: wall 0.947 and 0.957 (two runs of 31 alternating pairs), CPU
+  1.00 and 0.99; the imports moved into the wait: wall 0.97 on ybot, 1.01 on AnimatedHuman
+  (21 pairs). This machine swung between two speeds from one process to the next during
+  these runs (the floor, interpreter + imports, 0.45 s or 0.70 s), so effects under 5 % are
+  within the noise of any one run.
+- **Tried and dropped**: the PNGs deflated in threads while the next picture is drawn
+  (zlib lets go of the GIL): wall 0.996, CPU 1.01 (21 pairs); glibc's mmap and trim
+  thresholds raised for the whole process (`MALLOC_MMAP_THRESHOLD_=8 MiB`,
+  `MALLOC_TRIM_THRESHOLD_=64 MiB`): a fifth fewer page faults (40k -> 32k on ybot), CPU 0.995,
+  wall 1.03 (11 pairs).
+- **Where the CPU goes** (`perf record` of one ybot fit, every process): the command 65 %,
+  the writer child 26 %, the loader child 9 %; the writer's share is mostly loading OpenUSD
+  (the dynamic linker's relocations of `libusd_ms` alone 6 % of the whole, its Python
+  bindings' registration most of the rest), which no change to capfit's code reaches.
 """
 
 
@@ -522,12 +551,17 @@ def bench_rig(rig: Path, runs: int, work: Path, baseline: Path | None) -> dict[s
     if baseline is not None:
         capfit_run("baseline", baseline, base_env)
     measure(floor_cmd(), ROOT, env)
-    for _ in range(runs):
-        sides["capfit"].append(capfit_run("capfit", ROOT, env))
+    for round_index in range(runs):
+        # The two capfit trees next to each other, in alternating order (a fixed order gave
+        # the one after the other a position of its own: a paired ratio 1.00 where
+        # alternating pairs measured 0.95), then Blender and the floor.
+        pair = [("capfit", ROOT, env)]
+        if baseline is not None:
+            pair.append(("baseline", baseline, base_env))
+        for name, cwd, environ in (pair if round_index % 2 == 0 else pair[::-1]):
+            sides[name].append(capfit_run(name, cwd, environ))
         sides["blender"].append(measure(blender, ROOT, env))
         sides["floor"].append(measure(floor_cmd(), ROOT, env))
-        if baseline is not None:
-            sides["baseline"].append(capfit_run("baseline", baseline, base_env))
     result: dict[str, Any] = {name: median_of(s) for name, s in sides.items()}
     result["runs"] = dict(sides)
     result["stages"] = median_of(stages) if stages and stages[0] else {}

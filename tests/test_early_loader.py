@@ -104,6 +104,19 @@ def test_a_dead_waiting_child_falls_back_to_a_fork(glb: Path) -> None:
     assert rig.skeleton.joint_count > 10
 
 
+def test_the_work_meanwhile_runs_while_the_child_reads(glb: Path) -> None:
+    start_loading(glb)
+    ran: list[int] = []
+
+    def meanwhile() -> None:
+        ran.append(os.getpid())
+        raise ValueError("preparation: what fails here fails again where it is needed")
+
+    rig = load_rig(glb, meanwhile=meanwhile)
+    assert ran == [os.getpid()] and rig.skeleton.joint_count > 10
+    assert sandbox.reserved_for() is None
+
+
 def test_an_interrupted_wait_stops_the_child(glb: Path) -> None:
     start_loading(glb)
     reserved = sandbox._reserved
