@@ -319,3 +319,58 @@ def test_decimate_groups_by_cube_with_the_lowest_vertex_as_representative() -> N
         expected[:, 2] != expected[:, 0])
     assert (got.tris == expected[keep]).all()
     assert np.allclose(got.points, lo + (cells[got.vertices] + 0.5) * cell)
+
+
+def test_distinct_poses_are_bit_for_bit_and_keep_the_first_frame() -> None:
+    pose = np.tile(np.eye(4), (3, 1, 1))
+    other = pose.copy()
+    other[1, 0, 3] = 1.0
+    nudged = pose.copy()
+    nudged[2, 1, 3] = np.nextafter(0.0, 1.0)  # one ulp away is another pose
+    world = np.stack([pose, other, pose, nudged, other, pose])
+    poses, pose_of = preview.distinct_poses(world)
+    assert poses.tolist() == [0, 1, 3]
+    assert pose_of.tolist() == [0, 1, 0, 2, 1, 0]
+    assert (world[poses[pose_of]] == world).all()
+    empty, none = preview.distinct_poses(np.zeros((0, 3, 4, 4)))
+    assert len(empty) == 0 and len(none) == 0
+
+
+def test_sheet_draws_each_pose_once_and_every_tile_as_before(tmp_path: Path,
+                                                            monkeypatch) -> None:
+    """A still clip's tiles are one pose: drawn once, pasted into each tile; the sheet is the
+    one drawn tile by tile (each pose its own) but for float32 rounding of the skinning."""
+    from tests.rigs import humanoid_with_clips
+    from worker.core.fitting import FitOptions
+    from worker.core.precision import stored_animations
+    from worker.pipeline.fit import fit_parts_of, resolve_parts
+
+    rig = humanoid_with_clips(["Take 001", "Wave"])
+    parts, _, _ = resolve_parts(rig, FitRequest(input_path=tmp_path / "x.glb",
+                                                output_dir=tmp_path / "out"))
+    fits, _ = fit_parts_of(rig, parts, FitOptions())
+    stored = stored_animations(rig)
+    skinned: list[int] = []
+    real_skin = preview.BlendMatrix.skin
+
+    def counted(self, skinning):
+        skinned.append(len(skinning))
+        return real_skin(self, skinning)
+
+    monkeypatch.setattr(preview.BlendMatrix, "skin", counted)
+    once = np.asarray(preview.render_sheet(rig, fits, {}, "synth", None, stored))
+    # The still clip holds the wave's first pose: its whole row and the wave's first tile are
+    # one pose, the wave's other tiles one each.
+    assert skinned == [preview.SHEET_COLUMNS]
+    monkeypatch.setattr(preview, "distinct_poses",
+                        lambda world: (np.arange(len(world)), np.arange(len(world))))
+    each = np.asarray(preview.render_sheet(rig, fits, {}, "synth", None, stored))
+    assert skinned[1] == 2 * preview.SHEET_COLUMNS
+    assert once.shape == each.shape
+    differ = np.count_nonzero((once != each).any(axis=2))
+    assert differ <= 0.001 * once.shape[0] * once.shape[1], differ
+    tw, th = preview.TILE_SIZE
+    row = once[preview.HEADER + 20:preview.HEADER + th]  # below the labels
+    tiles = [row[:, c * tw:(c + 1) * tw] for c in range(preview.SHEET_COLUMNS)]
+    assert all((tile == tiles[0]).all() for tile in tiles[1:])  # the still clip's row
+    assert tiles[0].std() > 5  # a character, not an empty tile

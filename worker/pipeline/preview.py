@@ -1073,12 +1073,16 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     tw, th = TILE_SIZE
     # Every tile's pose, then the mesh skinned for all of them in one product.
     samples_of = [sample_frames(stored[c].frame_count, SHEET_COLUMNS) for c in clips]
-    world_all = np.concatenate([stored[c].world_matrices(rig.skeleton.parents, sm.tolist())
-                                for c, sm in zip(clips, samples_of, strict=True)])
+    world_tiles = np.concatenate([stored[c].world_matrices(rig.skeleton.parents, sm.tolist())
+                                  for c, sm in zip(clips, samples_of, strict=True)])
+    # Tiles of one pose (a still clip's frames, a clip that starts at another's pose) are one
+    # picture: drawn once (mixamo_ybot: 6 tiles, 2 poses).
+    poses, pose_of = distinct_poses(world_tiles)
+    world_all = world_tiles[poses]
     skinned_all = blend.skin(world_all @ inv_bind)
     del blend  # its dense factors (MBs) are not kept through the z-buffer pass
     start_all, end_all = capsule_endpoints(collider_transforms(rig, fits, world_all), lengths)
-    # One z-buffer pass for all tiles: tile k's triangles are drawn in the k-th of a stack
+    # One z-buffer pass for all poses: pose k's triangles are drawn in the k-th of a stack
     # of tile-sized images (each in its own camera's pixels, clipped to its tile as before).
     count, npts = len(skinned_all), len(scene.points)
     cameras = [frame_camera(view, skinned_all[k], start_all[k], end_all[k], radii,
@@ -1099,7 +1103,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     places = []
     for row, clip_index in enumerate(clips):
         for col in range(len(samples_of[row])):
-            k = int(first[row]) + col
+            k = int(pose_of[int(first[row]) + col])
             x0, y0 = col * tw, HEADER + row * th
             pixels[y0:y0 + th, x0:x0 + tw] = stack[k]
             places.append((k, stored[clip_index], int(samples_of[row][col]), x0, y0))
@@ -1111,15 +1115,36 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     counts = _counts_text(sev)
     draw.text((width - 10 - _text_length(small, counts), 12), counts, fill=(80, 80, 80),
               font=small)
+    composed: dict[int, PILImage.Image] = {}  # per pose, its tile with the capsules
     for k, anim, sample, x0, y0 in places:
-        _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
-                                 TILE_SIZE), (x0, y0), TILE_SIZE)
+        if k in composed:  # the same pixels as composing again (a tile depends on nothing else)
+            sheet.paste(composed[k], (x0, y0))
+        else:
+            _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
+                                     TILE_SIZE), (x0, y0), TILE_SIZE)
+            if np.count_nonzero(pose_of == k) > 1:
+                composed[k] = sheet.crop((x0, y0, x0 + tw, y0 + th))
         label = f"{anim.name}  ·  frame {anim.start_frame + sample:g}"
         while _text_length(small, label) > tw - 8 and len(label) > 8:
             label = label[:-2]
         draw.text((x0 + 4, y0 + 2), label, fill=(50, 50, 50), font=small)
         draw.rectangle((x0, y0, x0 + tw - 1, y0 + th - 1), outline=(215, 215, 215))
     return sheet
+
+
+def distinct_poses(world: NDArray[np.floating]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The distinct poses among ``world`` (f, j, 4, 4), bit for bit: the first frame of each,
+    in order (p,), and per frame the index of its pose in those (f,)."""
+    index: dict[bytes, int] = {}
+    firsts: list[int] = []
+    pose_of = np.zeros(len(world), dtype=np.int64)
+    for frame in range(len(world)):
+        key = np.ascontiguousarray(world[frame]).tobytes()
+        if key not in index:
+            index[key] = len(firsts)
+            firsts.append(frame)
+        pose_of[frame] = index[key]
+    return np.array(firsts, dtype=np.int64), pose_of
 
 
 def _image(pixels: NDArray[np.uint32]) -> PILImage.Image:
