@@ -268,3 +268,18 @@ def test_synthetic_rig_skins_to_bind_at_rest() -> None:
     assert np.abs(skin_points(rig.meshes[0], rig.skeleton, world[0])
                   - rig.meshes[0].bind_points()).max() < 1e-12
     assert rig.height() == pytest.approx(1.82, abs=0.02)
+
+
+def test_distinct_poses_are_bit_for_bit_and_keep_the_first_frame() -> None:
+    pose = np.tile(np.eye(4), (3, 1, 1))
+    other = pose.copy()
+    other[1, 0, 3] = 1.0
+    nudged = pose.copy()
+    nudged[2, 1, 3] = np.nextafter(0.0, 1.0)  # one ulp away is another pose
+    world = np.stack([pose, other, pose, nudged, other, pose])
+    poses, pose_of = tf.distinct_poses(world)
+    assert poses.tolist() == [0, 1, 3]
+    assert pose_of.tolist() == [0, 1, 0, 2, 1, 0]
+    assert (world[poses[pose_of]] == world).all()
+    empty, none = tf.distinct_poses(np.zeros((0, 3, 4, 4)))
+    assert len(empty) == 0 and len(none) == 0

@@ -321,21 +321,6 @@ def test_decimate_groups_by_cube_with_the_lowest_vertex_as_representative() -> N
     assert np.allclose(got.points, lo + (cells[got.vertices] + 0.5) * cell)
 
 
-def test_distinct_poses_are_bit_for_bit_and_keep_the_first_frame() -> None:
-    pose = np.tile(np.eye(4), (3, 1, 1))
-    other = pose.copy()
-    other[1, 0, 3] = 1.0
-    nudged = pose.copy()
-    nudged[2, 1, 3] = np.nextafter(0.0, 1.0)  # one ulp away is another pose
-    world = np.stack([pose, other, pose, nudged, other, pose])
-    poses, pose_of = preview.distinct_poses(world)
-    assert poses.tolist() == [0, 1, 3]
-    assert pose_of.tolist() == [0, 1, 0, 2, 1, 0]
-    assert (world[poses[pose_of]] == world).all()
-    empty, none = preview.distinct_poses(np.zeros((0, 3, 4, 4)))
-    assert len(empty) == 0 and len(none) == 0
-
-
 def test_sheet_draws_each_pose_once_and_every_tile_as_before(tmp_path: Path,
                                                             monkeypatch) -> None:
     """A still clip's tiles are one pose: drawn once, pasted into each tile; the sheet is the
@@ -362,7 +347,7 @@ def test_sheet_draws_each_pose_once_and_every_tile_as_before(tmp_path: Path,
     # The still clip holds the wave's first pose: its whole row and the wave's first tile are
     # one pose, the wave's other tiles one each.
     assert skinned == [preview.SHEET_COLUMNS]
-    monkeypatch.setattr(preview, "distinct_poses",
+    monkeypatch.setattr(preview.tf, "distinct_poses",
                         lambda world: (np.arange(len(world)), np.arange(len(world))))
     each = np.asarray(preview.render_sheet(rig, fits, {}, "synth", None, stored))
     assert skinned[1] == 2 * preview.SHEET_COLUMNS

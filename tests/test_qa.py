@@ -866,3 +866,41 @@ def test_clustered_surface_keeps_the_full_grid_and_every_capsules_voxels() -> No
     assert clustered.union == full.union
     assert clustered.mesh.volume == pytest.approx(full.mesh.volume, rel=0.01)
     assert [a is None for a in clustered.outside] == [b is None for b in full.outside]
+
+
+@pytest.mark.parametrize("sampling", [QASampling(), QASampling.full(),
+                                      QASampling(vertices_per_part=16)])
+def test_frames_of_one_pose_are_measured_once_with_the_same_figures(monkeypatch,
+                                                                     sampling) -> None:
+    """A still clip's frames (and a clip starting at its pose) are one pose: skinned once,
+    and every figure is the one measured frame by frame."""
+    from tests.rigs import humanoid_with_clips
+    from worker.core import transforms as tf
+
+    rig = humanoid_with_clips(["Take 001", "Wave"])
+    parents = rig.skeleton.parents
+
+    def blended(mesh: Mesh) -> Mesh:  # 60/40 with the parent joint: the wave bends the skin
+        idx, wts = mesh.joint_indices.copy(), np.zeros(mesh.joint_weights.shape)
+        own = idx[:, 0]
+        up = np.where(parents[own] >= 0, parents[own], own)
+        idx[:, 1], wts[:, 0], wts[:, 1] = up, 0.6, 0.4
+        return replace(mesh, joint_indices=idx, joint_weights=wts)
+
+    rig = replace(rig, meshes=[blended(m) for m in rig.meshes])
+    fits, _ = fit_rig(rig, _parts(rig), KEEP)
+    once = evaluate(rig, fits, sampling=sampling)
+    wave = next(c for c in once.clips if c.name == "Wave")
+    assert len({p.frame for p in wave.parts}) > 1  # the parts' worst frames differ
+    monkeypatch.setattr(tf, "distinct_poses",
+                        lambda world: (np.arange(len(world)), np.arange(len(world))))
+    each = evaluate(rig, fits, sampling=sampling)
+    assert [c.parts for c in once.clips] == [c.parts for c in each.clips]
+    assert [c.overlaps for c in once.clips] == [c.overlaps for c in each.clips]
+    assert once.issues == each.issues
+    used, used_each = once.sampling, each.sampling
+    assert used is not None and used_each is not None
+    assert used.sampled_frames == used_each.sampled_frames
+    assert used.sampled == (sampling.vertices_per_part == 16)  # the ranking's sample
+    # The still clip's sampled frames are one pose (the wave's first): skinned once.
+    assert used.vertex_frames_skinned < used_each.vertex_frames_skinned

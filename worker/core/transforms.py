@@ -317,3 +317,18 @@ def uniform_scale_of(matrices: NDArray[np.floating]) -> Array:
     """Cube root of |det| of the 3x3 part: the uniform scale of each ``(..., 4, 4)`` matrix."""
     m = np.asarray(matrices, dtype=np.float64)
     return np.asarray(np.cbrt(np.abs(np.linalg.det(m[..., :3, :3]))), dtype=np.float64)
+
+
+def distinct_poses(world: NDArray[np.floating]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The distinct poses among ``world`` (f, j, 4, 4), bit for bit: the first frame of each,
+    in order (p,), and per frame the index of its pose in those (f,)."""
+    index: dict[bytes, int] = {}
+    firsts: list[int] = []
+    pose_of = np.zeros(len(world), dtype=np.int64)
+    for frame in range(len(world)):
+        key = np.ascontiguousarray(world[frame]).tobytes()
+        if key not in index:
+            index[key] = len(firsts)
+            firsts.append(frame)
+        pose_of[frame] = index[key]
+    return np.array(firsts, dtype=np.int64), pose_of

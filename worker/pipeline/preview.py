@@ -1077,7 +1077,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
                                   for c, sm in zip(clips, samples_of, strict=True)])
     # Tiles of one pose (a still clip's frames, a clip that starts at another's pose) are one
     # picture: drawn once (mixamo_ybot: 6 tiles, 2 poses).
-    poses, pose_of = distinct_poses(world_tiles)
+    poses, pose_of = tf.distinct_poses(world_tiles)
     world_all = world_tiles[poses]
     skinned_all = blend.skin(world_all @ inv_bind)
     del blend  # its dense factors (MBs) are not kept through the z-buffer pass
@@ -1130,21 +1130,6 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
         draw.text((x0 + 4, y0 + 2), label, fill=(50, 50, 50), font=small)
         draw.rectangle((x0, y0, x0 + tw - 1, y0 + th - 1), outline=(215, 215, 215))
     return sheet
-
-
-def distinct_poses(world: NDArray[np.floating]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """The distinct poses among ``world`` (f, j, 4, 4), bit for bit: the first frame of each,
-    in order (p,), and per frame the index of its pose in those (f,)."""
-    index: dict[bytes, int] = {}
-    firsts: list[int] = []
-    pose_of = np.zeros(len(world), dtype=np.int64)
-    for frame in range(len(world)):
-        key = np.ascontiguousarray(world[frame]).tobytes()
-        if key not in index:
-            index[key] = len(firsts)
-            firsts.append(frame)
-        pose_of[frame] = index[key]
-    return np.array(firsts, dtype=np.int64), pose_of
 
 
 def _image(pixels: NDArray[np.uint32]) -> PILImage.Image:

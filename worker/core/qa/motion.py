@@ -216,6 +216,19 @@ def _surface_rows(fit: CapsuleFit, points: NDArray[np.float64], idx: NDArray[np.
                                   tolerance, slack))
 
 
+def _first_of_each_pose(rows: list[int], pose_of: NDArray[np.int64]) -> list[int]:
+    """``rows`` (frames, in rank order) without the later frames of a pose already listed:
+    they measure the same, and of equal figures the first frame is the one reported."""
+    seen: set[int] = set()
+    kept = []
+    for row in rows:
+        pose = int(pose_of[row])
+        if pose not in seen:
+            seen.add(pose)
+            kept.append(row)
+    return kept
+
+
 def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation],
                   cfg: QASettings, pairs: NDArray[np.int64], with_members: list[int],
                   tolerance: float, sampling: QASampling, points: NDArray[np.float64]
@@ -302,6 +315,13 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
     start, end = capsule_endpoints(collider_transforms(rig, fits, world), lengths)
     bind_start, bind_end = capsule_endpoints(np.stack([f.bind_transform for f in fits]), lengths)
     skinning = world @ inv_bind  # once: both passes read it (the second, each part's rows)
+    # Frames of one pose (a still clip's, a clip that starts at another's pose) are measured
+    # once: the first pass and the surface parts skin each distinct pose, their figures are
+    # then every frame's; the second pass measures a pose once among a part's candidates.
+    distinct, pose_of = tf.distinct_poses(world)
+    repeated = len(distinct) < total
+    pose_skinning = skinning[distinct] if repeated else skinning
+    pose_start, pose_end = (start[distinct], end[distinct]) if repeated else (start, end)
     # float64 first pass: a member bound rigidly to its capsule's joint (see the second pass)
     # keeps its bind distance on every frame, only the others are skinned. (The float32
     # pass skins them all: its noise, not the exact distance, is what its ranking tolerates.)
@@ -314,7 +334,7 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
                 rigid[:] = False
             moving[i] = chosen[i][~rigid]
             still[i] = _rigid_distances(points[chosen[i][rigid]], bind_start[i], bind_end[i],
-                                        skinning[:, head])
+                                        pose_skinning[:, head])
     skin_set = (_distinct(np.concatenate(list(moving.values())), vertex_count) if moving
                 else np.zeros(0, dtype=np.int64))
     position = {i: np.searchsorted(skin_set, m) for i, m in moving.items()}
@@ -323,12 +343,13 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
                          dtype=np.float64 if exact_first else np.float32,
                          block=FIRST_PASS_BLOCK)
              if len(skin_set) else None)
-    figures = {i: np.zeros((4, total)) for i in with_members}  # inside, p50, p90, max
+    measured = len(distinct)
+    figures = {i: np.zeros((4, measured)) for i in with_members}  # inside, p50, p90, max
     if len(union):
         step = max(1, (1 << 22) // max(3 * len(skin_set), 1))
-        for lo in range(0, total, step):
-            hi = min(lo + step, total)
-            skinned = (blend.skin_columns(skinning[lo:hi]) if blend is not None
+        for lo in range(0, measured, step):
+            hi = min(lo + step, measured)
+            skinned = (blend.skin_columns(pose_skinning[lo:hi]) if blend is not None
                        else np.zeros((0, 3, hi - lo)))
             # Rounding of the skinned points: float32 ~1e-7 of their magnitude (16 ulps here),
             # float64 well inside inside_tolerance's reach.
@@ -337,17 +358,21 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
             for i in with_members:
                 # (m, 3, f) gathered columns, read as (f, m, 3) without a transposing copy.
                 dist = (point_segment_distances(skinned[position[i]].transpose(2, 0, 1),
-                                                start[lo:hi, i], end[lo:hi, i], exact=False)
+                                                pose_start[lo:hi, i], pose_end[lo:hi, i],
+                                                exact=False)
                         if len(moving[i]) else None)
                 fixed = still[i] if still[i].ndim == 1 else still[i][lo:hi]
                 figures[i][:, lo:hi] = np.stack(outside_rows_with(
                     dist, fixed, hi - lo, float(radii[i]), tolerance, slack))
-    used.vertex_frames_skinned = len(union) * total
+    if repeated:
+        figures = {i: got[:, pose_of] for i, got in figures.items()}
+    used.vertex_frames_skinned = len(union) * measured
     for i in on_surface:
-        surface_rows[i] = _surface_rows(fits[i], points, idx, wts, skinning, start[:, i],
-                                        end[:, i], tolerance)
+        on_poses = _surface_rows(fits[i], points, idx, wts, pose_skinning, pose_start[:, i],
+                                 pose_end[:, i], tolerance)
+        surface_rows[i] = on_poses[:, pose_of] if repeated else on_poses
         corners = np.unique(np.asarray(fits[i].surface.corners))  # type: ignore[union-attr]
-        used.vertex_frames_skinned += len(corners) * total
+        used.vertex_frames_skinned += len(corners) * measured
     # A part's worst frame of each clip is chosen among the CANDIDATE_FRAMES worst on its
     # sample (float32), each measured again in float64 on every member vertex (or, over the
     # budget, on an even share of them): the reported figures are those of a real frame,
@@ -373,7 +398,8 @@ def animation_qa(rig: Rig, fits: Sequence[CapsuleFit], anims: Sequence[Animation
             ranked = order[n]
             worst_rows[c, i] = int(rows[int(ranked[0])])
             if i not in complete:
-                candidates[c, i] = [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]]
+                candidates[c, i] = _first_of_each_pose(
+                    [int(rows[int(r)]) for r in ranked[:CANDIDATE_FRAMES]], pose_of)
     wanted = sum(len(members[i]) * len(rows) for (_, i), rows in candidates.items())
     share = 1.0 if sampling.exact_vertex_frames <= 0 or wanted <= sampling.exact_vertex_frames \
         else sampling.exact_vertex_frames / wanted

@@ -167,8 +167,9 @@ class SamplingUsed:
     vertex_frames_full: int
     """Member vertices x sampled frames: the skinning of the full computation."""
     vertex_frames_skinned: int = 0
-    """Vertex-frames measured (the selection on every frame, then the chosen ones); members
-    bound to their capsule's joint alone are measured without skinning (module docstring)."""
+    """Vertex-frames measured (the selection on every sampled pose, then the chosen ones;
+    frames of one pose, a still clip's, are measured once); members bound to their capsule's
+    joint alone are measured without skinning (module docstring)."""
     exact_vertices: int = 0
     """Vertex-frames measured again (float64, all members) on each part's candidate frames."""
     exact: bool = True
