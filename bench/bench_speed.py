@@ -370,6 +370,25 @@ reports the same: tests/test_early_loader.py):
   (21 pairs). This machine swung between two speeds from one process to the next during
   these runs (the floor, interpreter + imports, 0.45 s or 0.70 s), so effects under 5 % are
   within the noise of any one run.
+- **Each distinct pose drawn and measured once.** The contact sheet's tiles whose joint
+  transforms are the same bits (a still clip's frames; a clip that starts at another's pose)
+  are one picture: skinned, rasterized and overlaid once, then pasted
+  (`worker.core.transforms.distinct_poses`; the sheet byte for byte the same on ybot,
+  AnimatedHuman and Fox, 2 pixels of Michelle's differ by float32 rounding). QA's animation
+  pass measures each distinct sampled pose once and gives every frame of it its figures
+  (every figure and issue of the shared rigs the same). mixamo_ybot's sheet has 6 tiles of 2
+  poses and QA samples 26 frames of 2 poses: previews CPU 0.114 -> 0.078 s, QA 0.047 -> 0.038
+  s (`bench_preview_qa.py`, 5 processes); the whole process, paired (21 rounds): wall 0.92,
+  CPU 0.96 on ybot; the clips of Michelle and AnimatedHuman move, so they gain 3-6 % of the
+  previews at most.
+- **What is left on ybot's critical path** (stage medians of one process, fast phase): the
+  interpreter and imports ~0.15 s, the load 0.083 (the loader child), profile 0.007, fit
+  0.055, QA 0.056, previews 0.098 s, while the writer child imports OpenUSD (~0.2 s, until
+  about the end of the fit) and then writes and validates (0.05 s) beside the previews.
+  Both cores are busy until QA ends; after it, the previews and the write are 0.15 s of work
+  for two cores, so splitting them differently (the side view drawn by the writer child, the
+  write handed over before QA) can save 0.01-0.025 s at most; forking the writer child as
+  early as the loader child measured 0.998 wall (21 pairs).
 - **Tried and dropped**: the PNGs deflated in threads while the next picture is drawn
   (zlib lets go of the GIL): wall 0.996, CPU 1.01 (21 pairs); glibc's mmap and trim
   thresholds raised for the whole process (`MALLOC_MMAP_THRESHOLD_=8 MiB`,
