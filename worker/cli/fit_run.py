@@ -105,7 +105,7 @@ def fit_rig(input: Path, output: Path, profile: str, overrides: Path | None, bak
     from worker.exchange import start_loading
 
     start_loading(input)
-    from worker.core.fitting import FitOptions
+    from worker.core.fitting import FitOptions  # numpy: only for a fit
     from worker.pipeline.fit import FitRequest, fit_asset  # numpy, pxr: only for a fit
 
     request = FitRequest(input_path=input, output_dir=output / input.stem, profile=profile,

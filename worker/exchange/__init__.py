@@ -119,7 +119,7 @@ def start_loading(path: str | Path) -> None:
             return
     except (OSError, ValueError):
         return
-    from worker.exchange.sandbox import reserve_once
+    from worker.exchange.sandbox import reserve_once  # as load_rig: only when a file is read
 
     module_name = _BUILTIN_MODULES[suffix]
     reserve_once(functools.partial(importlib.import_module, module_name), module_name)
