@@ -336,7 +336,7 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
             with contextlib.suppress(Exception):
                 meanwhile()
         except BaseException:
-            _stop_waiting(reserved)  # interrupted (the job's soft time limit): no load for nobody
+            _stop_waiting(reserved)  # interrupted (the job's soft time limit): nobody wants the load
             raise
     return Forked(reserved.pid, reserved.answers, time.monotonic() + timeout, timeout, file,
                   memory_bytes).result()

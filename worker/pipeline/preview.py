@@ -1078,18 +1078,18 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     # Tiles of one pose (a still clip's frames, a clip that starts at another's pose) are one
     # picture: drawn once (mixamo_ybot: 6 tiles, 2 poses).
     poses, pose_of = tf.distinct_poses(world_tiles)
-    world_all = world_tiles[poses]
-    skinned_all = blend.skin(world_all @ inv_bind)
+    world_poses = world_tiles[poses]
+    skinned_poses = blend.skin(world_poses @ inv_bind)
     del blend  # its dense factors (MBs) are not kept through the z-buffer pass
-    start_all, end_all = capsule_endpoints(collider_transforms(rig, fits, world_all), lengths)
+    start_poses, end_poses = capsule_endpoints(collider_transforms(rig, fits, world_poses), lengths)
     # One z-buffer pass for all poses: pose k's triangles are drawn in the k-th of a stack
     # of tile-sized images (each in its own camera's pixels, clipped to its tile as before).
-    count, npts = len(skinned_all), len(scene.points)
-    cameras = [frame_camera(view, skinned_all[k], start_all[k], end_all[k], radii,
+    count, npts = len(skinned_poses), len(scene.points)
+    cameras = [frame_camera(view, skinned_poses[k], start_poses[k], end_poses[k], radii,
                             (0, 16, tw, th), margin=0.05) for k in range(count)]
     x, y, z = (np.zeros(count * npts) for _ in range(3))
     for k, camera in enumerate(cameras):
-        pts = np.asarray(skinned_all[k], dtype=np.float64)
+        pts = np.asarray(skinned_poses[k], dtype=np.float64)
         xy = camera.project(pts)
         x[k * npts:(k + 1) * npts], y[k * npts:(k + 1) * npts] = xy[:, 0], xy[:, 1]
         z[k * npts:(k + 1) * npts] = camera.depth(pts)
@@ -1120,7 +1120,7 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
         if k in composed:  # the same pixels as composing again (a tile depends on nothing else)
             sheet.paste(composed[k], (x0, y0))
         else:
-            _compose(sheet, _overlay(cameras[k], start_all[k], end_all[k], radii, sev, None,
+            _compose(sheet, _overlay(cameras[k], start_poses[k], end_poses[k], radii, sev, None,
                                      TILE_SIZE), (x0, y0), TILE_SIZE)
             if np.count_nonzero(pose_of == k) > 1:
                 composed[k] = sheet.crop((x0, y0, x0 + tw, y0 + th))
