@@ -104,9 +104,7 @@ def run_isolated(
         _child_main((read_fd,), lambda: _serve_call(write_fd, func, args, memory_bytes))
     os.close(write_fd)
     try:
-        if meanwhile is not None:
-            with contextlib.suppress(Exception):
-                meanwhile()
+        _prepare(meanwhile)
         data = _read_until_exit(read_fd, pid, timeout, file, memory_bytes)
     except BaseException as err:
         # Interrupted here (the job's soft time limit, a shutdown): the child must not outlive
@@ -119,13 +117,22 @@ def run_isolated(
     return _decode(data, file, memory_bytes, timeout)
 
 
-# --- a forked child in reserve (queue workers) -------------------------------------------
+def _prepare(meanwhile: Callable[[], object] | None) -> None:
+    """Run :func:`run_isolated`'s ``meanwhile``; what it raises is ignored (preparation:
+    whatever failed fails again where it is needed), an interruption is not."""
+    if meanwhile is not None:
+        with contextlib.suppress(Exception):
+            meanwhile()
+
+
+# --- a forked child in reserve (queue workers; capfit fit's, forked ahead) -------------------
 #
 # Forking a warm worker (hundreds of MiB mapped) costs tens of ms, and so does tearing the
 # child down when it exits; a job waited for both. With a reserve, the child is forked between
 # jobs (:func:`refill_reserve`) and waits for its one call on a pipe; the answer is read as soon
 # as it is complete and the child is reaped later. Each load still gets a child of its own, with
-# the same limits and outcomes as a direct fork.
+# the same limits and outcomes as a direct fork. ``capfit fit`` forks one such child itself,
+# before its own imports (:func:`reserve_once`), and never replaces it.
 
 
 @dataclass
@@ -331,13 +338,11 @@ def _answer_of_reserve(reserved: _Reserved, timeout: float, file: str,
     """Read the reserve child's framed answer as soon as it is whole (its exit, which
     unmaps a copy of the whole worker, is not waited for: :func:`refill_reserve` reaps it),
     after ``meanwhile`` (as :func:`run_isolated`'s, the whole ``timeout`` from then on)."""
-    if meanwhile is not None:
-        try:
-            with contextlib.suppress(Exception):
-                meanwhile()
-        except BaseException:
-            _stop_waiting(reserved)  # interrupted (the job's soft time limit): nobody wants the load
-            raise
+    try:
+        _prepare(meanwhile)
+    except BaseException:
+        _stop_waiting(reserved)  # interrupted (the job's soft time limit): nobody wants the load
+        raise
     return Forked(reserved.pid, reserved.answers, time.monotonic() + timeout, timeout, file,
                   memory_bytes).result()
 

@@ -1115,14 +1115,15 @@ def render_sheet(rig: Rig, fits: Sequence[CapsuleFit], severities: Mapping[str, 
     counts = _counts_text(sev)
     draw.text((width - 10 - _text_length(small, counts), 12), counts, fill=(80, 80, 80),
               font=small)
-    composed: dict[int, PILImage.Image] = {}  # per pose, its tile with the capsules
+    composed: dict[int, PILImage.Image] = {}  # per repeated pose, its tile with the capsules
+    repeats = np.bincount(pose_of, minlength=count)
     for k, anim, sample, x0, y0 in places:
         if k in composed:  # the same pixels as composing again (a tile depends on nothing else)
             sheet.paste(composed[k], (x0, y0))
         else:
             _compose(sheet, _overlay(cameras[k], start_poses[k], end_poses[k], radii, sev, None,
                                      TILE_SIZE), (x0, y0), TILE_SIZE)
-            if np.count_nonzero(pose_of == k) > 1:
+            if repeats[k] > 1:
                 composed[k] = sheet.crop((x0, y0, x0 + tw, y0 + th))
         label = f"{anim.name}  ·  frame {anim.start_frame + sample:g}"
         while _text_length(small, label) > tw - 8 and len(label) > 8:
