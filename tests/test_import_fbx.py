@@ -494,18 +494,18 @@ def test_unknown_binding_version_falls_back_to_the_binding() -> None:
     assert same
 
 
-def _index_lists_read_both_ways(layout_known: bool) -> tuple[int, int, int]:
+def _index_lists_read_both_ways(layout_known: bool, paths: list[Path]) -> tuple[int, int, int]:
     """Runs in a child: (non-empty Uint32Lists read, read from their C arrays, equal to the
     binding's own items) over every mesh's polygon indices and every cluster's vertices of
-    the shared FBX rigs."""
+    the FBX rigs at ``paths``."""
     from worker.exchange import _ufbx_safe as us
 
     if not layout_known:
         us._uint32_layout_known.cache_clear()
         us._LAYOUT_KNOWN = frozenset()
     lists = direct = same = 0
-    for name in FBX_FILES:
-        scene = us.load_scene(shared_rig(name))
+    for path in paths:
+        scene = us.load_scene(path)
         for i in range(len(scene.meshes)):
             mesh = scene.meshes[i]
             found = [mesh.vertex_indices, mesh.vertex_position.indices]
@@ -526,7 +526,11 @@ def _index_lists_read_both_ways(layout_known: bool) -> tuple[int, int, int]:
 def test_index_lists_are_the_bindings(layout_known: bool) -> None:
     """``Uint32List`` has no buffer: with the binding whose layout was checked its C array is
     copied directly, otherwise item by item; both give the binding's values."""
-    lists, direct, same = run_isolated(_index_lists_read_both_ways, layout_known, timeout=120)
+    # The rigs found here: without ../shared the test skips (in the child, the skip would be
+    # the child's failure).
+    paths = [shared_rig(name) for name in FBX_FILES]
+    lists, direct, same = run_isolated(_index_lists_read_both_ways, layout_known, paths,
+                                       timeout=120)
     assert lists > 100 and same == lists
     assert direct == (lists if layout_known else 0)
 
